@@ -1,0 +1,37 @@
+# The only build entry. Every target does its own set-up from a fresh clone.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+M03    := $(VENV)/bin/m03
+STAMP  := $(VENV)/.installed
+FMU_DIR := build/fmu
+PYTEST_ARGS ?=
+
+.PHONY: setup fmu demo test test-all bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $@
+
+# Generates C from the CasADi models and builds the FMI 2.0 and 3.0 Co-Simulation FMUs.
+fmu: setup
+	$(M03) build-fmu --out $(FMU_DIR)
+
+demo: fmu
+	$(M03) demo --fmu-dir $(FMU_DIR) --out results/demo
+
+test: fmu
+	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+
+test-all: fmu
+	$(PY) -m pytest $(PYTEST_ARGS)
+
+bench: fmu
+	@set -e; for b in tests/bench/bench_*.py; do echo "== $$b"; $(PY) $$b --fmu-dir $(FMU_DIR); done
+
+clean:
+	rm -rf build results

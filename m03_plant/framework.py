@@ -1,0 +1,89 @@
+"""The model framework's public contract: what a plant is, as every consumer sees it.
+
+A plant is an immutable description (cf. MuJoCo's mjModel): named states, inputs, parameters and
+outputs, plus CasADi functions for its continuous dynamics and outputs. Code generation and FMU
+packaging (m03_plant.codegen / fmu_build), the Python-side simulation and the residual loop all
+take a ``PlantModel`` and nothing else, so one model definition feeds them all.
+
+Contract (kept stable; extend, do not break):
+- ``ode``:           casadi.Function  (x[nx], u[nu], p[np]) -> xdot[nx]
+- ``output_fn``:     casadi.Function  (x[nx], u[nu], p[np]) -> y[ny]
+- ``initial_state``: casadi.Function  (p[np]) -> x0[nx]   (a consistent start, e.g. standing)
+All three are SX-based and code-generatable; the order of entries in x, u, p, y is the order of
+``states``, ``inputs``, ``parameters``, ``outputs``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import casadi as ca
+
+
+@dataclass(frozen=True)
+class Variable:
+    """A named signal (state, input or output). ``name`` uses FMI structured naming (``knee_l.q``)."""
+    name: str
+    unit: str = ""
+    description: str = ""
+    start: float = 0.0
+    min: float | None = None
+    max: float | None = None
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """A named model parameter with its provenance.
+
+    ``source`` cites the paper's place for a value taken from it, or says why an assumed value was
+    chosen. ``variability`` follows FMI: ``fixed`` (settable before initialisation only) or
+    ``tunable`` (settable between steps, where that is physically safe).
+    """
+    name: str
+    value: float
+    unit: str = ""
+    description: str = ""
+    source: str = ""
+    min: float | None = None
+    max: float | None = None
+    variability: Literal["fixed", "tunable"] = "fixed"
+
+
+@dataclass(frozen=True)
+class PlantModel:
+    name: str                       # also the FMU model identifier: a C identifier
+    description: str
+    states: tuple[Variable, ...]
+    inputs: tuple[Variable, ...]
+    parameters: tuple[Parameter, ...]
+    outputs: tuple[Variable, ...]
+    ode: ca.Function
+    output_fn: ca.Function
+    initial_state: ca.Function
+    notes: tuple[str, ...] = field(default_factory=tuple)  # stated simplifications, e.g. locked joints
+
+    @property
+    def nx(self) -> int:
+        return len(self.states)
+
+    @property
+    def nu(self) -> int:
+        return len(self.inputs)
+
+    @property
+    def np(self) -> int:
+        return len(self.parameters)
+
+    @property
+    def ny(self) -> int:
+        return len(self.outputs)
+
+    def parameter_values(self) -> list[float]:
+        return [p.value for p in self.parameters]
+
+    def index(self, kind: Literal["states", "inputs", "parameters", "outputs"], name: str) -> int:
+        """Position of the named entry in x, u, p or y; KeyError naming the kind if absent."""
+        for i, v in enumerate(getattr(self, kind)):
+            if v.name == name:
+                return i
+        raise KeyError(f"{self.name}: no {kind[:-1]} named {name!r}")
