@@ -1,0 +1,268 @@
+"""Reading a measured log through a column map into model signals.
+
+The column map (MAP.toml) says which log column is which model signal and in what unit::
+
+    [time]
+    column = "time"          # the time column (non-uniform sampling allowed, strictly increasing)
+    unit = "s"
+
+    [signals]                # model signal name (a state, input or output of the plant) -> column
+    "joint.q"   = { column = "position", unit = "rad" }
+    "joint.tau" = { column = "torque",   unit = "N*m" }
+
+    [constants]              # inputs that the log does not hold, at a constant value (model units)
+    "joint.enable" = 1.0
+
+    [fit]                    # optional: what to fit and how (see m03_plant.ident.loop)
+    free = ["link_mass"]     # parameters to fit; default: the identifiable ones
+    derive = ["joint.dq"]    # states taken as the derivative of their position, not from a column
+
+    [filter]                 # optional: preprocessing (see m03_plant.ident.preprocess)
+    window_s = 0.05
+    polyorder = 3
+
+    [can]                    # only for python-can logs: the DBC that decodes the frames
+    dbc = "../../../can_emulator/m03.dbc"   # relative to the map file
+
+    [reference]              # optional: published values the report sets next to the fit
+    source = "..."
+    law = "..."
+    parameters = { J = { value = 0.0626, unit = "kg*m^2" } }
+
+Logs: CSV with a header row (``.csv``; ``,`` or ``;`` separated), or a python-can log
+(``.log`` candump, ``.asc``, ``.blf``, ``.csv`` written by python-can is not supported: use the
+other formats) read with ``can.LogReader`` and decoded with the DBC via cantools. A decoded CAN
+column is named ``Message.Signal``; for a multiplexed message ``Message[mux].Signal``, where
+``mux`` is the multiplexer value. Each CAN column keeps its own timestamps; all are put on one
+time base by :mod:`m03_plant.ident.preprocess`.
+"""
+from __future__ import annotations
+
+import csv
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import units
+from .errors import DataError, MapError
+
+CAN_SUFFIXES = (".log", ".asc", ".blf", ".trc", ".mf4")
+
+
+@dataclass(frozen=True)
+class SignalMap:
+    """One model signal fed by one log column."""
+    signal: str
+    column: str
+    unit: str
+
+
+@dataclass(frozen=True)
+class ColumnMap:
+    """A parsed MAP.toml (see the module docstring)."""
+    path: str
+    time_column: str
+    time_unit: str
+    signals: tuple[SignalMap, ...]
+    constants: dict[str, float] = field(default_factory=dict)
+    fit: dict = field(default_factory=dict)
+    filter: dict = field(default_factory=dict)
+    can: dict = field(default_factory=dict)
+    reference: dict = field(default_factory=dict)
+
+
+@dataclass
+class Log:
+    """Model signals read from a log, in model units, each on its own time base (seconds).
+
+    ``series[signal] = (t, values)``; for a CSV all share one time vector.
+    """
+    path: str
+    series: dict[str, tuple[np.ndarray, np.ndarray]]
+    notes: list[str] = field(default_factory=list)
+
+
+_MAP_KEYS = {"time", "signals", "constants", "fit", "filter", "can", "reference", "plant", "description"}
+
+
+def load_map(path: str | Path) -> ColumnMap:
+    """Parse MAP.toml; MapError naming the file and the problem (missing table, bad entry, unit)."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise MapError(f"column map {path} not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise MapError(f"column map {path}: not valid TOML: {e}") from None
+    unknown = set(raw) - _MAP_KEYS
+    if unknown:
+        raise MapError(f"column map {path}: unknown table(s) {sorted(unknown)}; known: {sorted(_MAP_KEYS)}")
+    if "time" not in raw or "column" not in raw.get("time", {}):
+        raise MapError(f"column map {path}: needs [time] with 'column' (and 'unit', default s)")
+    time_unit = raw["time"].get("unit", "s")
+    if units.dimension(time_unit) != "time":
+        raise MapError(f"column map {path}: time unit {time_unit!r} is not a unit of time")
+    sigs = []
+    for name, entry in raw.get("signals", {}).items():
+        if isinstance(entry, str):
+            entry = {"column": entry}
+        if not isinstance(entry, dict) or "column" not in entry:
+            raise MapError(f"column map {path}: signal {name!r} needs a 'column' (and a 'unit')")
+        if "unit" not in entry:
+            raise MapError(f"column map {path}: signal {name!r} has no 'unit'")
+        units.canonical(entry["unit"])  # unknown unit -> MapError naming it
+        sigs.append(SignalMap(name, str(entry["column"]), entry["unit"]))
+    if not sigs:
+        raise MapError(f"column map {path}: [signals] is empty")
+    consts = {}
+    for k, v in raw.get("constants", {}).items():
+        if not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise MapError(f"column map {path}: constant {k!r} must be a finite number, got {v!r}")
+        consts[k] = float(v)
+    return ColumnMap(str(path), str(raw["time"]["column"]), time_unit, tuple(sigs), consts,
+                     dict(raw.get("fit", {})), dict(raw.get("filter", {})), dict(raw.get("can", {})),
+                     dict(raw.get("reference", {})))
+
+
+def check_signals(cmap: ColumnMap, known: dict[str, str]) -> None:
+    """MapError if the map names a signal the plant does not have. ``known``: name -> model unit."""
+    for s in cmap.signals:
+        if s.signal not in known:
+            raise MapError(f"column map {cmap.path}: unknown signal {s.signal!r} (column {s.column!r}); "
+                           f"the plant's signals are: {', '.join(sorted(known))}")
+        units.factor(s.unit, known[s.signal] or "1", what=f"signal {s.signal!r}")
+    for k in cmap.constants:
+        if k not in known:
+            raise MapError(f"column map {cmap.path}: [constants] names unknown signal {k!r}; "
+                           f"the plant's signals are: {', '.join(sorted(known))}")
+
+
+def read_log(path: str | Path, cmap: ColumnMap, model_units: dict[str, str]) -> Log:
+    """Read the mapped columns of a log into model units; DataError naming file, column and row."""
+    path = Path(path)
+    if not path.exists():
+        raise DataError(f"log {path} not found")
+    if path.suffix.lower() in CAN_SUFFIXES:
+        table = _read_can(path, cmap)
+    else:
+        table = _read_csv(path, cmap)
+    series = {}
+    for s in cmap.signals:
+        if s.column not in table:
+            raise DataError(f"log {path}: column {s.column!r} (for signal {s.signal!r}) not found; "
+                            f"columns: {', '.join(sorted(table)[:40])}")
+        t, v = table[s.column]
+        k = units.factor(s.unit, model_units[s.signal] or "1", what=f"signal {s.signal!r}")
+        series[s.signal] = (t, v * k)
+    return Log(str(path), series)
+
+
+def _check_time(path: Path, name: str, t: np.ndarray) -> None:
+    bad = np.flatnonzero(~np.isfinite(t))
+    if bad.size:
+        raise DataError(f"log {path}: time column {name!r} has NaN/Inf at data row {bad[0] + 1}")
+    d = np.diff(t)
+    bad = np.flatnonzero(d <= 0)
+    if bad.size:
+        i = bad[0]
+        raise DataError(f"log {path}: time column {name!r} is not strictly increasing at data row "
+                        f"{i + 2} ({t[i]!r} -> {t[i + 1]!r}); {bad.size} such place(s)")
+
+
+def _read_csv(path: Path, cmap: ColumnMap) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    text = path.read_text()
+    lines = text.splitlines()
+    if len(lines) < 2:
+        raise DataError(f"log {path}: no data rows")
+    dialect = csv.Sniffer().sniff(lines[0], delimiters=",;\t")
+    header = [h.strip() for h in next(csv.reader([lines[0]], dialect))]
+    if cmap.time_column not in header:
+        raise DataError(f"log {path}: time column {cmap.time_column!r} not found; columns: {', '.join(header)}")
+    wanted = {cmap.time_column} | {s.column for s in cmap.signals}
+    idx = {h: i for i, h in enumerate(header) if h in wanted}
+    rows = list(csv.reader(lines[1:], dialect))
+    data = {h: np.empty(len(rows)) for h in idx}
+    for r, row in enumerate(rows):
+        if len(row) != len(header):
+            if not row or all(not c.strip() for c in row):
+                raise DataError(f"log {path}: empty data row {r + 1}")
+            raise DataError(f"log {path}: data row {r + 1} has {len(row)} fields, header has {len(header)}")
+        for h, i in idx.items():
+            try:
+                data[h][r] = float(row[i])
+            except ValueError:
+                raise DataError(f"log {path}: column {h!r}, data row {r + 1}: not a number: {row[i]!r}") from None
+    tf = units.factor(cmap.time_unit, "s", what="time")
+    t = data.pop(cmap.time_column) * tf
+    _check_time(path, cmap.time_column, t)
+    for h, v in data.items():
+        bad = np.flatnonzero(~np.isfinite(v))
+        if bad.size:
+            raise DataError(f"log {path}: column {h!r} has NaN/Inf at data row {bad[0] + 1} "
+                            f"({bad.size} value(s)); clean or cut the log")
+    return {h: (t, v) for h, v in data.items()}
+
+
+def _read_can(path: Path, cmap: ColumnMap) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Decode a python-can log with the map's DBC: one column per decoded signal."""
+    import can
+    import cantools
+
+    dbc = cmap.can.get("dbc")
+    if not dbc:
+        raise MapError(f"column map {cmap.path}: a CAN log needs [can] dbc = 'path/to.dbc'")
+    dbc_path = Path(dbc)
+    if not dbc_path.is_absolute():
+        dbc_path = Path(cmap.path).parent / dbc_path
+    if not dbc_path.exists():
+        raise MapError(f"column map {cmap.path}: DBC {dbc_path} not found")
+    db = cantools.database.load_file(str(dbc_path))
+    wanted = {s.column for s in cmap.signals}
+    cols: dict[str, tuple[list, list]] = {}
+    n_frames = 0
+    try:
+        reader = can.LogReader(str(path))
+        for msg in reader:
+            n_frames += 1
+            if msg.is_error_frame or msg.is_remote_frame:
+                continue
+            try:
+                m = db.get_message_by_frame_id(msg.arbitration_id)
+            except KeyError:
+                continue
+            try:
+                dec = m.decode(bytes(msg.data), decode_choices=False, scaling=True)
+            except Exception:  # a malformed frame is skipped (counted below), not fatal
+                continue
+            prefix = m.name
+            if m.is_multiplexed():
+                muxes = [s.name for s in m.signals if s.is_multiplexer]
+                prefix = f"{m.name}[{','.join(str(int(dec[k])) for k in muxes)}]"
+            for sig, val in dec.items():
+                key = f"{prefix}.{sig}"
+                if key in wanted:
+                    tl, vl = cols.setdefault(key, ([], []))
+                    tl.append(float(msg.timestamp))
+                    vl.append(float(val))
+    except (ValueError, OSError) as e:
+        raise DataError(f"log {path}: cannot read as a python-can log: {e}") from None
+    if n_frames == 0:
+        raise DataError(f"log {path}: no CAN frames")
+    tf = units.factor(cmap.time_unit, "s", what="time")
+    out = {}
+    for key, (tl, vl) in cols.items():
+        t = np.asarray(tl) * tf
+        v = np.asarray(vl)
+        bad = np.flatnonzero(np.diff(t) < 0)
+        if bad.size:
+            raise DataError(f"log {path}: frame timestamps of {key!r} go backwards at frame {bad[0] + 2} "
+                            f"({t[bad[0]]!r} -> {t[bad[0] + 1]!r})")
+        # python-can logs may repeat a timestamp (same-tick frames): keep the last value per time
+        t, last = np.unique(t[::-1], return_index=True)
+        v = v[::-1][last]
+        _check_time(path, key, t)
+        out[key] = (t, v)
+    return out

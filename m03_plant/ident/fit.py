@@ -1,0 +1,393 @@
+"""Equation-error fitting of a PlantModel to prepared log data — generic over plants.
+
+Formulation (why: it needs nothing but the model's own ``ode`` and ``output_fn``, works for every
+plant of the framework and for users' own models, is linear-time in the log length, and has no
+simulation drift, which matters for chaotic rigs such as the double pendulum):
+
+* **States from data.** Every state of the plant is obtained, in this order of preference, as
+  (a) a mapped column naming the state; (b) a mapped output whose ``output_fn`` row is
+  ``y = c(p)·x_i + d(p)`` (an encoder reading a state through a gear ratio or offset), so
+  ``x_i = (y − d)/c``; (c) the derivative of a known state through a *kinematic* ode row
+  ``ẋ_j = c(p)·x_i`` (a velocity from its position); (d) otherwise the state is *internal*
+  (an effect state: hysteresis, a delay's lag, ...) and is integrated along the data by RK4 from
+  the measured signals, starting from ``initial_state(p)``.
+* **Residuals.** For each known state with a non-kinematic ode row (the acceleration rows):
+  ``r = ode_j(x, u, p) − ẋ_j`` with ``ẋ_j`` the Savitzky–Golay derivative of the data (unit: the
+  state's unit per second, e.g. rad/s²). When the plant has torque inputs (unit N·m) that enter
+  those rows through a square, invertible ``B = ∂ode/∂u``, the residual is mapped to input units,
+  ``r_τ = −B⁻¹ r`` (the torque the model would have needed minus the torque applied): the classic
+  inverse-dynamics residual in N·m. For every measured output not used to reconstruct a state
+  (e.g. a motor's reported torque): ``r = output_fn_k(x, u, p) − y_k``.
+* **Fit.** ``scipy.optimize.least_squares`` (trust-region reflective, parameter bounds from the
+  model) on the residuals divided by their robust scale (1.4826·MAD of the starting residuals, kept
+  fixed for all candidates so that costs compare), with the ``soft_l1`` loss: spikes that escape
+  despiking cost linearly, not quadratically. Jacobians are exact (CasADi AD).
+* Residuals are evaluated every ``stride`` samples of the uniform grid (stride ≈ SG window / 5):
+  the smoothed signals carry nothing above the filter's bandwidth, so a denser evaluation repeats
+  correlated samples and only costs time. Internal states are integrated on the full grid.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+from scipy.optimize import least_squares
+
+from ..framework import PlantModel
+from . import units
+from .errors import DataError, MapError
+from .preprocess import Prepared
+
+
+@dataclass
+class StateSource:
+    kind: str          # "column", "output", "kinematic", "internal"
+    source: str = ""   # the signal it comes from (column/output name, or the state it derives from)
+
+
+def _is_const_linear(expr: ca.SX, wrt: ca.SX, others: list[ca.SX]) -> tuple[int, ca.SX] | None:
+    """If ``expr`` = c·wrt[i] + d with c, d free of ``wrt`` and of ``others``: (i, c); else None."""
+    J = ca.jacobian(expr, wrt)
+    if J.nnz() != 1:
+        return None
+    for o in others:
+        if o.numel() and ca.jacobian(expr, o).nnz():
+            return None
+    i = J.sparsity().get_col()[0]
+    c = J[0, i]
+    if ca.depends_on(c, wrt):
+        return None
+    d = ca.substitute(expr, wrt, ca.DM.zeros(wrt.shape)) if True else None
+    if ca.depends_on(d, wrt):
+        return None
+    return i, c
+
+
+class EquationError:
+    """The equation-error residual of one plant on one prepared log.
+
+    ``residuals(p)`` -> (n_signals, n_eval) array in signal units; ``signals`` names its rows and
+    ``signal_units`` their units; ``fit(p0, free)`` fits the named parameters.
+    """
+
+    def __init__(self, model: PlantModel, prep: Prepared, constants: dict[str, float] | None = None,
+                 derive: tuple[str, ...] = (), stride: int | None = None, substeps: int | None = None,
+                 edge: int | None = None):
+        self.model = model
+        self.prep = prep
+        constants = dict(constants or {})
+        self.constants = constants
+        xs = ca.SX.sym("x", model.nx)
+        us = ca.SX.sym("u", model.nu)
+        ps = ca.SX.sym("p", model.np)
+        f = model.ode(xs, us, ps)
+        y = model.output_fn(xs, us, ps)
+        snames = [v.name for v in model.states]
+        inames = [v.name for v in model.inputs]
+        onames = [v.name for v in model.outputs]
+        measured = list(prep.value)
+        for d in derive:
+            if d not in snames:
+                raise MapError(f"[fit] derive names {d!r}, which is not a state of {model.name}; "
+                               f"states: {', '.join(snames)}")
+
+        # data symbols: value, d1, d2 of every measured signal
+        ns = len(measured)
+        dk = ca.SX.sym("d", 3 * ns)
+        val = {m: dk[3 * i] for i, m in enumerate(measured)}
+        d1 = {m: dk[3 * i + 1] for i, m in enumerate(measured)}
+        d2 = {m: dk[3 * i + 2] for i, m in enumerate(measured)}
+
+        # inputs
+        u = []
+        for n in inames:
+            if n in val:
+                u.append(val[n])
+            elif n in constants:
+                u.append(ca.SX(constants[n]))
+            else:
+                raise MapError(f"input {n!r} of {model.name} is neither mapped to a column nor given "
+                               f"in [constants]")
+        u = ca.vertcat(*u) if u else ca.SX(0, 1)
+
+        # kinematic rows: xdot_j = c * x_i
+        kin = {}
+        for j in range(model.nx):
+            r = _is_const_linear(f[j], xs, [us])
+            if r is not None:
+                kin[j] = r
+
+        # states from data
+        sval: dict[int, ca.SX] = {}
+        sd1: dict[int, ca.SX] = {}
+        sd2: dict[int, ca.SX] = {}
+        self.sources: dict[str, StateSource] = {}
+        used_outputs = set()
+        for i, n in enumerate(snames):
+            if n in val and n not in derive:
+                sval[i], sd1[i], sd2[i] = val[n], d1[n], d2[n]
+                self.sources[n] = StateSource("column", n)
+        for k, on in enumerate(onames):
+            if on not in val:
+                continue
+            r = _is_const_linear(y[k], xs, [us])
+            if r is None:
+                continue
+            i, c = r
+            if i in sval or snames[i] in derive:
+                continue
+            dconst = ca.substitute(y[k], xs, ca.DM.zeros(model.nx))
+            sval[i] = (val[on] - dconst) / c
+            sd1[i], sd2[i] = d1[on] / c, d2[on] / c
+            self.sources[snames[i]] = StateSource("output", on)
+            used_outputs.add(on)
+        changed = True
+        while changed:
+            changed = False
+            for j, (i, c) in kin.items():
+                if j in sval and i not in sval:
+                    sval[i], sd1[i] = sd1[j] / c, sd2[j] / c
+                    sd2[i] = ca.SX.nan()  # third derivative not estimated (not needed: i's row is dynamic)
+                    self.sources[snames[i]] = StateSource("kinematic", snames[j])
+                    changed = True
+        internal = [i for i in range(model.nx) if i not in sval]
+        for i in internal:
+            self.sources[snames[i]] = StateSource("internal")
+        self.internal = [snames[i] for i in internal]
+        nz = len(internal)
+        zs = ca.SX.sym("z", nz)
+        xfull = []
+        for i in range(model.nx):
+            xfull.append(sval[i] if i in sval else zs[internal.index(i)])
+        xexpr = ca.vertcat(*xfull)
+        fx = ca.substitute(f, ca.vertcat(xs, us), ca.vertcat(xexpr, u))
+        yx = ca.substitute(y, ca.vertcat(xs, us), ca.vertcat(xexpr, u))
+
+        # residual rows: acceleration rows first (n_dyn of them), then output rows
+        dyn = [j for j in range(model.nx) if j in sval and j not in kin]
+        rows, names, runits = [], [], []
+        acc = ca.vertcat(*[fx[j] - sd1[j] for j in dyn]) if dyn else ca.SX(0, 1)
+        self.n_dyn = len(dyn)
+        self.dyn_states = [snames[j] for j in dyn]
+        torque_inputs = [k for k, v in enumerate(model.inputs)
+                         if n_unit(v.unit) == "torque" and v.name in val]
+        self._B = None
+        if dyn and len(torque_inputs) == len(dyn):
+            Bsym = ca.jacobian(ca.vertcat(*[f[j] for j in dyn]), us[torque_inputs])
+            if not ca.depends_on(Bsym, us):
+                B = ca.substitute(Bsym, ca.vertcat(xs, us), ca.vertcat(xexpr, u))
+                self._B = ca.Function("B", [dk, zs, ps], [ca.vec(B)])
+                names += [inames[k] for k in torque_inputs]
+                runits += [model.inputs[k].unit for k in torque_inputs]
+        if self._B is None and dyn:
+            names += [f"der({snames[j]})" for j in dyn]
+            runits += [_per_second(model.states[j].unit) for j in dyn]
+        rows.append(acc)
+        for k, on in enumerate(onames):
+            if on in val and on not in used_outputs:
+                rows.append(yx[k] - val[on])
+                names.append(on)
+                runits.append(model.outputs[k].unit)
+        if len(names) == 0:
+            raise MapError(f"the mapped signals give no residual for {model.name}: map at least the "
+                           f"states (or outputs) whose dynamics carry the parameters, and the inputs")
+        self.signals = names
+        self.signal_units = runits
+        rvec = ca.vertcat(*rows)
+        g = ca.Function("g", [dk, zs, ps], [rvec])
+        self.nr = rvec.numel()
+
+        # data matrix
+        N = prep.t.size
+        D = np.empty((3 * ns, N))
+        for i, m in enumerate(measured):
+            D[3 * i], D[3 * i + 1], D[3 * i + 2] = prep.value[m], prep.d1[m], prep.d2[m]
+        self.D = D
+        w = prep.window
+        self.stride = max(1, w // 5) if stride is None else int(stride)
+        self.edge = w if edge is None else int(edge)   # SG 'interp' edges are less accurate: drop
+        idx = np.arange(self.edge, N - self.edge, self.stride)
+        if idx.size < 20:
+            raise DataError(f"log too short: {idx.size} residual samples after dropping the filter edges")
+        self.eval_idx = idx
+        self.t_eval = prep.t[idx]
+
+        P = ca.MX.sym("P", model.np)
+        Dm = ca.MX.sym("D", 3 * ns, N)
+        if nz:
+            h = prep.dt
+            m_sub = int(substeps) if substeps else max(1, int(np.ceil(h / 5e-4)))
+            fz = ca.Function("fz", [dk, zs, ps], [ca.vertcat(*[fx[i] for i in internal])])
+            za = ca.SX.sym("za", nz)
+            dka = ca.SX.sym("dka", 3 * ns)
+            dkb = ca.SX.sym("dkb", 3 * ns)
+            hs = h / m_sub
+            zc = za
+            for s in range(m_sub):
+                a0 = s / m_sub
+                a1 = (s + 0.5) / m_sub
+                a2 = (s + 1.0) / m_sub
+                dA = (1 - a0) * dka + a0 * dkb
+                dM = (1 - a1) * dka + a1 * dkb
+                dB = (1 - a2) * dka + a2 * dkb
+                k1 = fz(dA, zc, ps)
+                k2 = fz(dM, zc + hs / 2 * k1, ps)
+                k3 = fz(dM, zc + hs / 2 * k2, ps)
+                k4 = fz(dB, zc + hs * k3, ps)
+                zc = zc + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            step = ca.Function("zstep", [za, dka, dkb, ps], [zc])
+            x0 = model.initial_state(P)
+            z0 = ca.vertcat(*[x0[i] for i in internal])
+            acc_fn = step.mapaccum("zacc", N - 1)
+            Zrest = acc_fn(z0, Dm[:, :-1], Dm[:, 1:], ca.repmat(P, 1, N - 1))
+            Z = ca.horzcat(z0, Zrest)
+            Zsel = Z[:, idx.tolist()]
+            self._zfun = ca.Function("Z", [P, Dm], [Z])
+        else:
+            Zsel = ca.MX(0, idx.size)
+            self._zfun = None
+        Dsel = Dm[:, idx.tolist()]
+        R = g.map(idx.size)(Dsel, Zsel, ca.repmat(P, 1, idx.size))
+        self._R = ca.Function("R", [P, Dm], [R])
+        self._Psym, self._Dsym, self._Rexpr = P, Dm, R
+        self._jac_cache: dict[tuple, ca.Function] = {}
+        self.pnames = [p.name for p in model.parameters]
+        if self._B is not None:
+            Bm = self._B.map(idx.size)
+            self._Bfun = ca.Function("Bs", [P, Dm], [Bm(Dsel, Zsel, ca.repmat(P, 1, idx.size))])
+        self.W = None
+        if self._B is not None:
+            self.set_weights(self.torque_weights(np.array(model.parameter_values(), float)))
+
+    # ------------------------------------------------------------------ torque weighting
+    def torque_weights(self, p: np.ndarray) -> np.ndarray | None:
+        """Per evaluated sample, W = −B⁻¹ (B = ∂(acceleration rows)/∂(torque inputs)) at ``p``:
+        maps acceleration residuals to torque residuals. None when the plant has no such inputs."""
+        if self._B is None:
+            return None
+        nd = self.n_dyn
+        B = np.asarray(self._Bfun(p, self.D)).reshape(nd, nd, -1, order="F")  # (nd*nd, n) col-major
+        B = np.moveaxis(B, 2, 0)
+        return -np.linalg.inv(B)
+
+    def set_weights(self, W: np.ndarray | None) -> None:
+        """Fix the acceleration-to-torque map (kept from the baseline fit, so that every candidate
+        model's residual is the same quantity and costs compare)."""
+        self.W = W
+
+    def _apply_w(self, r: np.ndarray) -> np.ndarray:
+        if self.W is None:
+            return r
+        r = r.copy()
+        r[: self.n_dyn] = np.einsum("kij,jk->ik", self.W, r[: self.n_dyn])
+        return r
+
+    def _apply_w_jac(self, jac: np.ndarray) -> np.ndarray:
+        if self.W is None:
+            return jac
+        n = self.t_eval.size
+        j3 = jac.reshape(n, self.nr, -1).copy()
+        j3[:, : self.n_dyn] = np.einsum("kij,kjf->kif", self.W, j3[:, : self.n_dyn])
+        return j3.reshape(n * self.nr, -1)
+
+    # ------------------------------------------------------------------ evaluation
+    def residuals(self, p: np.ndarray) -> np.ndarray:
+        """Residual array (n_signals, n_eval) at the full parameter vector ``p``."""
+        return self._apply_w(np.asarray(self._R(p, self.D)))
+
+    def internal_states(self, p: np.ndarray) -> np.ndarray | None:
+        return None if self._zfun is None else np.asarray(self._zfun(p, self.D))
+
+    def _jac(self, free: tuple[int, ...]) -> ca.Function:
+        if free not in self._jac_cache:
+            th = ca.MX.sym("th", len(free))
+            base = ca.MX.sym("base", self.model.np)
+            S = np.zeros((self.model.np, len(free)))
+            for c, i in enumerate(free):
+                S[i, c] = 1.0
+            mask = np.ones(self.model.np)
+            mask[list(free)] = 0.0
+            p = base * mask + ca.mtimes(ca.DM(S), th)
+            Rf = ca.Function("Rf", [self._Psym, self._Dsym], [ca.vec(self._Rexpr)])
+            r = Rf(p, self._Dsym)
+            self._jac_cache[free] = ca.Function("J", [th, base, self._Dsym], [r, ca.jacobian(r, th)])
+        return self._jac_cache[free]
+
+    def jacobian(self, p: np.ndarray, free: list[int]) -> np.ndarray:
+        """d vec(residuals) / d p[free] at p (rows ordered as ``residuals(p).ravel(order='F')``)."""
+        J = self._jac(tuple(free))
+        _, jac = J(np.asarray(p)[list(free)], p, self.D)
+        return self._apply_w_jac(np.asarray(jac))
+
+    def fit(self, p0: np.ndarray, free: list[int], scale: np.ndarray, mask: np.ndarray,
+            loss: str = "soft_l1", max_nfev: int = 60) -> tuple[np.ndarray, dict]:
+        """Fit ``p[free]`` from ``p0`` on the samples where ``mask`` (n_eval bool) is True.
+
+        ``scale`` (n_signals): the residuals' robust scale; they are divided by it.
+        Returns the full parameter vector and a summary (cost, nfev, status, message)."""
+        p0 = np.asarray(p0, float).copy()
+        if not free:
+            return p0, {"nfev": 0, "status": "nothing free", "cost": self.cost(p0, scale, mask, loss)}
+        J = self._jac(tuple(free))
+        wrow = np.tile(1.0 / scale, self.t_eval.size)
+        sel = np.repeat(mask, self.nr)
+        lo = np.array([self.model.parameters[i].min if self.model.parameters[i].min is not None else -np.inf
+                       for i in free])
+        hi = np.array([self.model.parameters[i].max if self.model.parameters[i].max is not None else np.inf
+                       for i in free])
+        th0 = np.clip(p0[free], lo, hi)
+        # least_squares needs a strictly interior start
+        span = np.where(np.isfinite(hi - lo), hi - lo, np.maximum(1.0, np.abs(th0)))
+        th0 = np.clip(th0, lo + 1e-9 * span, hi - 1e-9 * span)
+        cache = {}
+
+        def ev(th):
+            key = th.tobytes()
+            if key not in cache:
+                cache.clear()
+                r, jac = J(th, p0, self.D)
+                r = self._apply_w(np.asarray(r).reshape(self.nr, -1, order="F")).ravel(order="F") * wrow
+                jac = self._apply_w_jac(np.asarray(jac)) * wrow[:, None]
+                r[~np.isfinite(r)] = 1e6
+                jac[~np.isfinite(jac)] = 0.0
+                cache[key] = (r[sel], jac[sel])
+            return cache[key]
+
+        sol = least_squares(lambda th: ev(th)[0], th0, jac=lambda th: ev(th)[1], bounds=(lo, hi),
+                            loss=loss, f_scale=1.0, x_scale="jac", method="trf", max_nfev=max_nfev,
+                            xtol=1e-10, ftol=1e-10, gtol=1e-10)
+        p = p0.copy()
+        p[free] = sol.x
+        return p, {"nfev": int(sol.nfev), "status": int(sol.status), "message": sol.message,
+                   "cost": self.cost(p, scale, mask, loss)}
+
+    def cost(self, p: np.ndarray, scale: np.ndarray, mask: np.ndarray, loss: str = "soft_l1") -> float:
+        """Sum of the robust loss of the scaled residuals on the masked samples."""
+        r = (self.residuals(p)[:, mask] / scale[:, None]).ravel()
+        r = np.where(np.isfinite(r), r, 1e6)
+        return float(np.sum(robust_rho(r * r, loss)))
+
+
+def robust_rho(z: np.ndarray, loss: str) -> np.ndarray:
+    """scipy.optimize.least_squares' loss functions rho(z), z = r² (f_scale = 1)."""
+    if loss == "linear":
+        return z
+    if loss == "soft_l1":
+        return 2.0 * (np.sqrt(1.0 + z) - 1.0)
+    if loss == "huber":
+        return np.where(z <= 1.0, z, 2.0 * np.sqrt(z) - 1.0)
+    if loss == "cauchy":
+        return np.log1p(z)
+    raise ValueError(f"unknown loss {loss!r}")
+
+
+def n_unit(unit: str) -> str:
+    try:
+        return units.dimension(unit)
+    except MapError:
+        return ""
+
+
+def _per_second(unit: str) -> str:
+    return f"{unit}/s" if unit else "1/s"
