@@ -133,7 +133,7 @@ def check_signals(cmap: ColumnMap, known: dict[str, str]) -> None:
         if s.signal not in known:
             raise MapError(f"column map {cmap.path}: unknown signal {s.signal!r} (column {s.column!r}); "
                            f"the plant's signals are: {', '.join(sorted(known))}")
-        units.factor(s.unit, known[s.signal] or "1", what=f"signal {s.signal!r}")
+        units.to_model(s.unit, known[s.signal], what=f"signal {s.signal!r}")
     for k in cmap.constants:
         if k not in known:
             raise MapError(f"column map {cmap.path}: [constants] names unknown signal {k!r}; "
@@ -155,7 +155,7 @@ def read_log(path: str | Path, cmap: ColumnMap, model_units: dict[str, str]) -> 
             raise DataError(f"log {path}: column {s.column!r} (for signal {s.signal!r}) not found; "
                             f"columns: {', '.join(sorted(table)[:40])}")
         t, v = table[s.column]
-        k = units.factor(s.unit, model_units[s.signal] or "1", what=f"signal {s.signal!r}")
+        k = units.to_model(s.unit, model_units[s.signal], what=f"signal {s.signal!r}")
         series[s.signal] = (t, v * k)
     return Log(str(path), series)
 

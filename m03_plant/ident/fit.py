@@ -174,12 +174,12 @@ class EquationError:
                          if n_unit(v.unit) == "torque" and v.name in val]
         self._B = None
         if dyn and len(torque_inputs) == len(dyn):
+            # B is evaluated numerically per sample (it may hold the torque clamp's branches)
             Bsym = ca.jacobian(ca.vertcat(*[f[j] for j in dyn]), us[torque_inputs])
-            if not ca.depends_on(Bsym, us):
-                B = ca.substitute(Bsym, ca.vertcat(xs, us), ca.vertcat(xexpr, u))
-                self._B = ca.Function("B", [dk, zs, ps], [ca.vec(B)])
-                names += [inames[k] for k in torque_inputs]
-                runits += [model.inputs[k].unit for k in torque_inputs]
+            B = ca.substitute(Bsym, ca.vertcat(xs, us), ca.vertcat(xexpr, u))
+            self._B = ca.Function("B", [dk, zs, ps], [ca.densify(ca.vec(B))])
+            names += [inames[k] for k in torque_inputs]
+            runits += [model.inputs[k].unit for k in torque_inputs]
         if self._B is None and dyn:
             names += [f"der({snames[j]})" for j in dyn]
             runits += [_per_second(model.states[j].unit) for j in dyn]
@@ -269,7 +269,8 @@ class EquationError:
         nd = self.n_dyn
         B = np.asarray(self._Bfun(p, self.D)).reshape(nd, nd, -1, order="F")  # (nd*nd, n) col-major
         B = np.moveaxis(B, 2, 0)
-        return -np.linalg.inv(B)
+        # pinv: a sample where a torque input is clamped (B singular) gets no torque residual there
+        return -np.linalg.pinv(B, rcond=1e-9)
 
     def set_weights(self, W: np.ndarray | None) -> None:
         """Fix the acceleration-to-torque map (kept from the baseline fit, so that every candidate

@@ -18,8 +18,9 @@ Choices (all repeated in the report):
 * **Nesting** — an effect that generalises one already added at the same place (Stribeck over
   Coulomb friction) is tried as a replacement of it, not on top.
 * **Starts** — each candidate is fitted from the current parameters with the effect's parameters
-  at their defaults and, second start, at ten times those (clipped to bounds); the start
-  with the lower training cost is kept.
+  at their defaults and at each of the effect's listed starting values (``EffectDef.starts``;
+  without any: ten times the defaults, clipped to bounds); the start with the lowest training
+  cost is kept. Numerical settings of an effect (``EffectParam.identify = False``) stay fixed.
 """
 from __future__ import annotations
 
@@ -88,7 +89,8 @@ class Loop:
     def __init__(self, build: Callable[[list], PlantModel], prep: Prepared, candidates: list[Candidate],
                  constants: dict, derive: tuple = (), start_values: dict | None = None,
                  free_names: list[str] | None = None, declared: list | None = None,
-                 max_steps: int = 4, log: Callable[[str], None] = lambda s: None):
+                 max_steps: int = 4, log: Callable[[str], None] = lambda s: None,
+                 effect_info: Callable[[str, str], tuple[set, list]] = lambda e, w: (set(), [])):
         self.build = build
         self.prep = prep
         self.candidates = candidates
@@ -99,6 +101,7 @@ class Loop:
         self.declared = list(declared or [])
         self.max_steps = max_steps
         self.log = log
+        self.effect_info = effect_info
         self.notes: list[str] = []
         self.steps: list[dict] = []
         self.tested: list[dict] = []
@@ -113,13 +116,16 @@ class Loop:
     def _p_from(self, model: PlantModel, values: dict[str, float]) -> np.ndarray:
         return np.array([values.get(pp.name, pp.value) for pp in model.parameters], float)
 
-    def _fit_stage(self, effects: list, values: dict, free_names: list[str], new_names: list[str]) -> Stage:
+    def _fit_stage(self, effects: list, values: dict, free_names: list[str], new_names: list[str],
+                   extra_starts: Sequence[dict] = ()) -> Stage:
         model = self.build(effects)
         eq = self._eq(model)
         names = [pp.name for pp in model.parameters]
         free = [names.index(n) for n in free_names if n in names]
         starts = [self._p_from(model, values)]
-        if new_names:
+        for extra in extra_starts:
+            starts.append(self._p_from(model, {**values, **extra}))
+        if new_names and not extra_starts:
             alt = starts[0].copy()
             for n in new_names:
                 i = names.index(n)
@@ -203,11 +209,13 @@ class Loop:
                     self.tested.append({"round": step + 1, "effect": c.effect, "where": c.where,
                                         "error": f"{type(e).__name__}: {e}"})
                     continue
-                new_names = [pp.name for pp in cand_model.parameters if pp.name not in model_names]
+                fixed, starts = self.effect_info(c.effect, c.where)
+                new_names = [pp.name for pp in cand_model.parameters
+                             if pp.name not in model_names and pp.name not in fixed]
                 removed = model_names - {pp.name for pp in cand_model.parameters}
                 free = [n for n in cur_free_names if n not in removed] + new_names
                 try:
-                    st = self._fit_stage(effects, cur.params(), free, new_names)
+                    st = self._fit_stage(effects, cur.params(), free, new_names, starts)
                 except Exception as e:  # noqa: BLE001
                     self.tested.append({"round": step + 1, "effect": c.effect, "where": c.where,
                                         "error": f"{type(e).__name__}: {e}"})

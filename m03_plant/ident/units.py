@@ -66,3 +66,13 @@ def factor(from_unit: str, to_unit: str, what: str = "") -> float:
     if da != db:
         raise MapError(f"{what}: unit {from_unit!r} ({da}) cannot be converted to {to_unit!r} ({db})")
     return fa / fb
+
+
+def to_model(from_unit: str, model_unit: str, what: str = "") -> float:
+    """Multiplier from a log unit to a model signal's unit. A model signal without a unit
+    (``""``, e.g. a generalised coordinate that may be an angle or a length) takes the SI unit of
+    the log unit's dimension (rad, rad/s, m, N*m, ...)."""
+    canonical(from_unit)
+    if not (model_unit or "").strip():
+        return _UNITS[canonical(from_unit)][1]
+    return factor(from_unit, model_unit, what)

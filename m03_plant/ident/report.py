@@ -1,0 +1,308 @@
+"""The report of one ident run: ``report.json`` (the dict), ``report.md`` (for people), figures."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from . import fit as fit_mod
+from . import loop as loop_mod
+from . import preprocess as pre_mod
+
+SCORE_DOC = ("held-out BIC difference n_eff*ln(C_new/C_cur) + dk*ln(n_eff) (dimensionless); "
+             f"an effect pays when score <= {loop_mod.BIC_PAYS} and it lowers some signal's held-out "
+             f"RMS by >= {loop_mod.MIN_GAIN:.0%}")
+
+
+def _param_table(stage) -> dict:
+    return {pp.name: {"value": float(v), "unit": pp.unit, "free": i in stage.free}
+            for i, (pp, v) in enumerate(zip(stage.model.parameters, stage.p))}
+
+
+def build_report(plant, data, cmap, prep, loop, summary, source, params=None) -> dict:
+    start, base, fin = summary["start"], summary["baseline"], summary["final"]
+    eq = fin.eq
+    sig_units = dict(zip(eq.signals, eq.signal_units))
+    diag = summary["diagnostics"]
+    unexplained = any(d["structured"] for d in diag.values())
+    effects_tested = sorted({c.effect for c in loop.candidates})
+    notes = list(summary["notes"])
+    notes += [
+        f"Preprocessing: Hampel despiking (|x - median| > {prep.settings['spike_sigma']} x 1.4826 MAD "
+        f"over {2 * prep.settings['spike_halfwidth'] + 1} samples and > 3 quantisation steps; replaced by "
+        f"the median); spikes replaced per signal: {prep.spikes}.",
+        f"Resampled to a uniform grid, dt = {prep.dt:.6g} s, by linear interpolation; Savitzky-Golay "
+        f"smoothing and derivatives (order {prep.polyorder}, window {prep.window} samples = "
+        f"{prep.window * prep.dt:.4g} s) applied identically to every signal.",
+        f"Formulation: equation error on the plant's own ode (see m03_plant.ident.fit); states from "
+        f"data: " + ", ".join(f"{k} <- {v.kind}{' ' + v.source if v.source else ''}"
+                              for k, v in eq.sources.items()) + ".",
+        f"Residuals evaluated every {eq.stride} grid samples ({eq.t_eval.size} samples), "
+        f"{eq.edge} samples dropped at each end (filter edges).",
+        "Held-out data: 10 contiguous time blocks, blocks 2, 5, 8 held out (30 %), the rest fitted.",
+        "Fit: scipy.optimize.least_squares (trf, soft_l1 loss, f_scale 1) on residuals divided by "
+        "their robust scale (1.4826 MAD, fixed after the baseline fit): "
+        + ", ".join(f"{s} {v:.4g} {sig_units[s]}" for s, v in zip(eq.signals, summary["scale"])) + ".",
+        "Score: " + SCORE_DOC + ".",
+    ]
+    if eq.W is not None:
+        notes.append("Acceleration residuals are mapped to the torque inputs' units by -B^-1, "
+                     "B = d(acceleration)/d(torque input) of the baseline model at its start "
+                     "parameters (the same map for every candidate): residual = torque the model "
+                     "needs minus torque applied.")
+    if unexplained:
+        notes.append("Structure remains in the final residual (see diagnostics): the library's "
+                     "effects do not explain everything.")
+    tested = []
+    for t in summary["tested"]:
+        tested.append({k: v for k, v in t.items()})
+    rep = {
+        "plant": plant,
+        "data": data,
+        "columns": cmap.path,
+        "params": params,
+        "complete": True,
+        "signals": sig_units,
+        "units": {"rms": sig_units, "holdout_rms": sig_units,
+                  "parameters": {pp.name: pp.unit for pp in fin.model.parameters},
+                  "score": SCORE_DOC, "time": "s"},
+        "preprocessing": {"dt": prep.dt, "n_samples": int(prep.t.size), "duration": float(prep.t[-1]),
+                          "savgol_window": prep.window, "savgol_polyorder": prep.polyorder,
+                          "spikes_replaced": prep.spikes, "settings": prep.settings,
+                          "residual_stride": eq.stride},
+        "holdout": {"scheme": "10 time blocks, blocks 2,5,8 held out",
+                    "n_eval_fit": int((~summary["mask"]).sum()), "n_eval_holdout": int(summary["mask"].sum())},
+        "state_sources": {k: {"kind": v.kind, "source": v.source} for k, v in eq.sources.items()},
+        "start": {"rms": start.rms, "holdout_rms": start.holdout_rms},
+        "baseline": {"rms": base.rms, "holdout_rms": base.holdout_rms, "parameters": _param_table(base),
+                     "effects": [list(e) for e in base.effects], "fit": _jsonable(base.info)},
+        "steps": summary["steps"],
+        "final": {"rms": fin.rms, "holdout_rms": fin.holdout_rms, "parameters": _param_table(fin),
+                  "effects": [list(e) for e in fin.effects], "fit": _jsonable(fin.info),
+                  "holdout_rms_change": {s: (fin.holdout_rms[s] / base.holdout_rms[s] - 1.0)
+                                         if base.holdout_rms[s] > 0 else 0.0 for s in fin.holdout_rms}},
+        "effects_tested": effects_tested,
+        "candidates": tested,
+        "diagnostics": {s: {"best_regressor": d["best_regressor"], "best_r2": d["best_r2"],
+                            "structured": d["structured"], "ljung_box_p": d["whiteness"]["p"],
+                            "acf": d["whiteness"]["acf"],
+                            "r2_vs": {k: v["r2"] for k, v in d["vs"].items()},
+                            "lag_peak_s": {k: v["lag_s"] for k, v in d["lag"].items()},
+                            "lag_peak_corr": {k: v["corr"] for k, v in d["lag"].items()}}
+                        for s, d in diag.items()},
+        "unexplained": bool(unexplained),
+        "notes": notes,
+    }
+    return _jsonable(rep)
+
+
+def _jsonable(o):
+    if isinstance(o, dict):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, (np.floating, float)):
+        v = float(o)
+        return v if math.isfinite(v) else None
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    return o
+
+
+def write_outputs(folder: Path, rep: dict, summary, loop, prep, figures: bool = True) -> None:
+    folder = Path(folder)
+    figs = _figures(folder, summary, loop, prep) if figures else []
+    rep["figures"] = figs
+    (folder / "report.json").write_text(json.dumps(rep, indent=2))
+    (folder / "report.md").write_text(markdown(rep))
+
+
+def _fmt(v, unit=""):
+    if v is None:
+        return "–"
+    return f"{v:.4g}{(' ' + unit) if unit else ''}"
+
+
+def markdown(rep: dict) -> str:
+    su = rep["signals"]
+    L = [f"# Residual loop: {rep['plant']} on `{Path(rep['data']).name}`", ""]
+    L += [f"Log `{rep['data']}`, map `{rep['columns']}`" + (f", parameters `{rep['params']}`" if rep['params'] else "")
+          + f". {rep['preprocessing']['n_samples']} samples at dt = {rep['preprocessing']['dt']:.4g} s "
+          f"({rep['preprocessing']['duration']:.3g} s).", ""]
+    L += ["## Held-out error before and after", "",
+          "| signal | unit | nominal model | declared model fitted | final | change |", "|---|---|---|---|---|---|"]
+    for s in su:
+        b = rep["baseline"]["holdout_rms"][s]
+        f = rep["final"]["holdout_rms"][s]
+        L.append(f"| {s} | {su[s]} | {_fmt(rep['start']['holdout_rms'][s])} | {_fmt(b)} | {_fmt(f)} | "
+                 f"{(f / b - 1) * 100:+.1f} % |" if b else f"| {s} | {su[s]} | – | – | – | – |")
+    L.append("")
+    L += ["## Effects added", ""]
+    if not rep["steps"]:
+        L.append("None paid for itself: no effect of the library lowers the held-out error enough for "
+                 "its parameters (score rule below).")
+    for k, st in enumerate(rep["steps"], 1):
+        rp = f" (replacing {', '.join('@'.join(r) for r in st['replaces'])})" if st.get("replaces") else ""
+        L.append(f"{k}. **{st['effect']}** at `{st['where']}`{rp}: score {st['score']:.1f}; held-out RMS "
+                 + ", ".join(f"{s} {_fmt(v, su[s])}" for s, v in st["holdout_rms"].items())
+                 + "; parameters " + ", ".join(f"`{n}` = {_fmt(v, rep['units']['parameters'].get(n, ''))}"
+                                               for n, v in st["parameters"].items()))
+    L.append("")
+    L.append(f"Unexplained structure left: **{'yes' if rep['unexplained'] else 'no'}**.")
+    L.append("")
+    ref = rep.get("reference")
+    if ref:
+        L += ["## Against the published model", "", f"Source: {ref['source']}", "",
+              f"Published law: `{ref['law']}`", ""]
+        if ref["parameters"]:
+            L += ["| quantity | unit | published | this fit | relative difference | verdict |",
+                  "|---|---|---|---|---|---|"]
+            for r in ref["parameters"]:
+                verdict = "–" if "agree" not in r else ("agrees" if r["agree"] else "**disagrees**")
+                L.append(f"| {r['name']} | {r['unit']} | {_fmt(r['published'])} | {_fmt(r.get('ours'))} | "
+                         f"{_fmt(100 * r['rel_diff']) + ' %' if 'rel_diff' in r else '–'} | {verdict} |")
+            L.append("")
+            L.append(f"`this fit` is computed from our fitted parameters by: "
+                     + "; ".join(f"{r['name']} = `{r['ours_expr']}`" for r in ref["parameters"] if r["ours_expr"]))
+            L.append("")
+        if "model_holdout_rms" in ref:
+            L.append("The published model with its published parameters on the same held-out data: "
+                     + ", ".join(f"{s} {_fmt(v, su.get(s, ''))}" for s, v in ref["model_holdout_rms"].items())
+                     + " (ours, final: " + ", ".join(f"{s} {_fmt(v, su[s])}" for s, v in rep["final"]["holdout_rms"].items())
+                     + ").")
+            L.append("")
+        for n in ref.get("notes", []):
+            L.append(f"- {n}")
+        L.append("")
+    L += ["## Final parameters", "", "| parameter | value | unit | fitted |", "|---|---|---|---|"]
+    for n, e in rep["final"]["parameters"].items():
+        L.append(f"| `{n}` | {_fmt(e['value'])} | {e['unit']} | {'yes' if e['free'] else ''} |")
+    L.append("")
+    L += ["## Candidates scored", "", "| round | effect | where | score | best held-out gain |", "|---|---|---|---|---|"]
+    for c in rep["candidates"]:
+        if "error" in c:
+            L.append(f"| {c['round']} | {c['effect']} | {c['where']} | failed: {c['error']} | |")
+        else:
+            L.append(f"| {c['round']} | {c['effect']} | {c['where']} | {c['score']:.1f} | {100 * c['max_gain']:.1f} % |")
+    L.append("")
+    L += ["## Diagnostics of the final held-out residual", ""]
+    for s, d in rep["diagnostics"].items():
+        r2 = ", ".join(f"{k} {v:.2f}" for k, v in d["r2_vs"].items())
+        lag = ", ".join(f"{k} {1000 * v:.0f} ms (r = {d['lag_peak_corr'][k]:.2f})" for k, v in d["lag_peak_s"].items())
+        L.append(f"- `{s}`: variance explained by binned means vs {r2}; cross-correlation peaks: {lag}; "
+                 f"Ljung-Box p = {d['ljung_box_p']:.3g} (decimated to one sample per filter window); "
+                 f"{'structured' if d['structured'] else 'no clear structure'}.")
+    L.append("")
+    L += ["## Method", ""] + [f"- {n}" for n in rep["notes"]] + [""]
+    if rep.get("figures"):
+        L += ["## Figures", ""] + [f"![{f}]({f})" for f in rep["figures"]] + [""]
+    return "\n".join(L)
+
+
+def _figures(folder: Path, summary, loop, prep) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    base, fin = summary["baseline"], summary["final"]
+    mask = summary["mask"]
+    eq = fin.eq
+    rb = base.eq.residuals(base.p)
+    rf = eq.residuals(fin.p)
+    t = eq.t_eval
+    names = []
+    ns = len(eq.signals)
+    fig, axs = plt.subplots(ns, 1, figsize=(10, 2.6 * ns), squeeze=False)
+    for i, s in enumerate(eq.signals):
+        ax = axs[i, 0]
+        ax.plot(t, rb[i], lw=0.6, label="declared model (fitted)")
+        ax.plot(t, rf[i], lw=0.6, label="final model")
+        ax.fill_between(t, 0, 1, where=mask, color="0.85", alpha=0.5, transform=ax.get_xaxis_transform(),
+                        label="held out")
+        ax.set_ylabel(f"{s} [{eq.signal_units[i]}]")
+        ax.legend(loc="upper right", fontsize=7)
+    axs[-1, 0].set_xlabel("time [s]")
+    fig.suptitle("residuals")
+    fig.tight_layout()
+    fig.savefig(folder / "residuals_time.png", dpi=90)
+    plt.close(fig)
+    names.append("residuals_time.png")
+
+    regs = loop._regressors(eq)
+    keys = list(regs)
+    fig, axs = plt.subplots(ns, len(keys), figsize=(3.2 * len(keys), 2.6 * ns), squeeze=False)
+    from .diagnostics import binned
+
+    for i, s in enumerate(eq.signals):
+        for j, k in enumerate(keys):
+            ax = axs[i, j]
+            x = regs[k][mask]
+            ax.plot(x, rb[i, mask], ",", alpha=0.3, color="C0")
+            ax.plot(x, rf[i, mask], ",", alpha=0.3, color="C1")
+            for r, c, lab in ((rb, "C0", "declared"), (rf, "C1", "final")):
+                bb = binned(r[i, mask], x)
+                ax.plot(bb["centres"], bb["means"], "-o", ms=3, color=c, label=f"{lab} (r2 {bb['r2']:.2f})")
+            ax.set_xlabel(k, fontsize=8)
+            if j == 0:
+                ax.set_ylabel(s, fontsize=8)
+            ax.legend(fontsize=6)
+    fig.suptitle("held-out residual vs measured signals (binned means)")
+    fig.tight_layout()
+    fig.savefig(folder / "residuals_vs_signals.png", dpi=80)
+    plt.close(fig)
+    names.append("residuals_vs_signals.png")
+
+    from .diagnostics import ljung_box, xcorr_peak
+
+    fig, axs = plt.subplots(ns, 2, figsize=(10, 2.6 * ns), squeeze=False)
+    dte = prep.dt * eq.stride
+    runs = _runs(mask)
+    a, b = max(runs, key=lambda ab: ab[1] - ab[0])
+    for i, s in enumerate(eq.signals):
+        for k in keys:
+            xc = xcorr_peak(rf[i, a:b], regs[k][a:b], dte)
+            axs[i, 0].plot(np.array(xc["lags_s"]) * 1000, xc["corrs"], label=k)
+        axs[i, 0].set_xlabel("lag [ms]")
+        axs[i, 0].set_ylabel(f"xcorr {s}", fontsize=8)
+        axs[i, 0].legend(fontsize=6)
+        dec = max(1, int(round(prep.window / eq.stride)))
+        for r, lab in ((rb, "declared"), (rf, "final")):
+            lb = ljung_box(np.concatenate([r[i, a2:b2][::dec] for a2, b2 in runs]))
+            axs[i, 1].stem(np.arange(1, len(lb["acf"]) + 1) + (0.15 if lab == "final" else 0), lb["acf"],
+                           linefmt="C1-" if lab == "final" else "C0-", label=f"{lab} (LB p={lb['p']:.2g})")
+        axs[i, 1].set_xlabel("lag [filter windows]")
+        axs[i, 1].set_ylabel("autocorrelation", fontsize=8)
+        axs[i, 1].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(folder / "residual_lags.png", dpi=80)
+    plt.close(fig)
+    names.append("residual_lags.png")
+
+    rounds = sorted({c["round"] for c in summary["tested"] if "score" in c})
+    if rounds:
+        fig, axs = plt.subplots(len(rounds), 1, figsize=(10, 2.8 * len(rounds)), squeeze=False)
+        for k, r in enumerate(rounds):
+            cs = [c for c in summary["tested"] if c["round"] == r and "score" in c]
+            lab = [f"{c['effect']}@{c['where']}" for c in cs]
+            sc = [max(c["score"], -1e4) for c in cs]
+            ax = axs[k, 0]
+            ax.barh(lab, sc, color=["C2" if v <= loop_mod.BIC_PAYS else "C7" for v in sc])
+            ax.axvline(loop_mod.BIC_PAYS, color="k", lw=0.8, ls="--")
+            ax.set_title(f"round {r}: held-out BIC score (<= {loop_mod.BIC_PAYS} pays)", fontsize=9)
+            ax.tick_params(labelsize=7)
+        fig.tight_layout()
+        fig.savefig(folder / "candidate_scores.png", dpi=80)
+        plt.close(fig)
+        names.append("candidate_scores.png")
+    return names
+
+
+def _runs(mask):
+    m = np.concatenate([[False], mask, [False]]).astype(int)
+    d = np.diff(m)
+    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)))
