@@ -15,7 +15,7 @@ All three are SX-based and code-generatable; the order of entries in x, u, p, y 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, Mapping
 
 import casadi as ca
 
@@ -61,6 +61,14 @@ class PlantModel:
     output_fn: ca.Function
     initial_state: ca.Function
     notes: tuple[str, ...] = field(default_factory=tuple)  # stated simplifications, e.g. locked joints
+    # Extensions (optional for consumers):
+    # generalised coordinates of the rigid part, in the order of the q block of x (x = [q; dq; z])
+    coordinates: tuple[str, ...] = field(default_factory=tuple)
+    # effect hook points: hook name -> valid where-names (see m03_plant.effects)
+    hook_points: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    # further SX functions, e.g. "mass_matrix" (q, p) -> M, "bias" (q, dq, p) -> h,
+    # "energy" (x, p) -> [kinetic, potential], "hold_torque" (x, p) -> Q the drives must supply
+    functions: Mapping[str, ca.Function] = field(default_factory=dict)
 
     @property
     def nx(self) -> int:

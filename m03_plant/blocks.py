@@ -1,0 +1,79 @@
+"""Building blocks shared by every plant: small functions on CasADi SX expressions.
+
+Each physical law is written once here and reused by all models (never copied):
+motor inner law and limits, cable strand tension, point contact, composite inertia.
+"""
+from __future__ import annotations
+
+import casadi as ca
+
+
+def mit_torque(p_des, v_des, kp, kd, tau_ff, q, dq):
+    """AK-series MIT-mode inner law on the output-shaft side: kp(p_des - q) + kd(v_des - dq) + tau_ff.
+
+    The real motor runs it at 40 kHz; here it is part of the continuous dynamics."""
+    return kp * (p_des - q) + kd * (v_des - dq) + tau_ff
+
+
+def torque_speed_envelope(tau, dq, tau_peak, speed_no_load, speed_full_torque):
+    """Clamp ``tau`` to the motor's torque-speed envelope (exact, piecewise linear).
+
+    Motoring torque (same sign as dq) is tau_peak up to ``speed_full_torque`` and falls linearly
+    to zero at ``speed_no_load`` (the voltage limit: back-EMF eats the supply); braking torque
+    (opposite sign) is always available up to tau_peak (current limit only). Symmetric in sign.
+    """
+    span = ca.fmax(speed_no_load - speed_full_torque, 1e-9)
+    up = tau_peak * ca.fmin(1.0, ca.fmax(0.0, (speed_no_load - dq) / span))    # limit for tau > 0
+    lo = -tau_peak * ca.fmin(1.0, ca.fmax(0.0, (speed_no_load + dq) / span))   # limit for tau < 0
+    return ca.fmin(up, ca.fmax(lo, tau))
+
+
+def motor_torque(p_des, v_des, kp, kd, tau_ff, enable, q, dq, tau_peak, speed_no_load,
+                 speed_full_torque):
+    """Torque the motor commands and reports: MIT law, envelope-limited, zero unless enable > 0.5.
+
+    ``enable`` is an input in [0, 1]; the plant treats it as a switch (threshold 0.5)."""
+    tau = mit_torque(p_des, v_des, kp, kd, tau_ff, q, dq)
+    tau = torque_speed_envelope(tau, dq, tau_peak, speed_no_load, speed_full_torque)
+    return ca.if_else(enable > 0.5, tau, 0.0)
+
+
+def strand_tension(unclamped):
+    """A strand cannot push: exact max(0, T) (no smoothing, so a slack strand carries exactly 0)."""
+    return ca.fmax(0.0, unclamped)
+
+
+def contact_point_force(z, vx, vz, stiffness, damping, friction, v_slip):
+    """Compliant ground contact of a point at height ``z`` above the ground plane z = 0.
+
+    Normal: Fn = max(0, k*pen - d*vz) while pen = -z > 0, else 0: a linear spring-damper that
+    never pulls (the max) and is inactive in the air. Tangential: regularised Coulomb
+    Ft = -mu*Fn*tanh(vx/v_slip). Returns (Fn, Ft) in world z and x.
+    """
+    pen = -z
+    fn = ca.if_else(pen > 0, ca.fmax(0.0, stiffness * pen - damping * vz), 0.0)
+    ft = -friction * fn * ca.tanh(vx / v_slip)
+    return fn, ft
+
+
+def combine_inertia(parts):
+    """Composite of rigid parts in one body frame.
+
+    ``parts``: iterable of (mass, com_x, com_z, inertia_about_own_com). Returns
+    (mass, com_x, com_z, inertia about the composite COM) by the parallel-axis theorem."""
+    parts = list(parts)
+    m = sum(p[0] for p in parts)
+    cx = sum(p[0] * p[1] for p in parts) / m
+    cz = sum(p[0] * p[2] for p in parts) / m
+    inertia = sum(p[3] + p[0] * ((p[1] - cx) ** 2 + (p[2] - cz) ** 2) for p in parts)
+    return m, cx, cz, inertia
+
+
+def rod_inertia(mass, length):
+    """Inertia of a slender uniform rod about its centre (m L^2 / 12)."""
+    return mass * length ** 2 / 12.0
+
+
+def box_inertia(mass, a, b):
+    """Inertia of a uniform a x b plate about its centre, axis normal to it (m (a^2+b^2) / 12)."""
+    return mass * (a ** 2 + b ** 2) / 12.0

@@ -1,0 +1,292 @@
+"""PlantBuilder: assembles a PlantModel from a planar tree and the shared building blocks.
+
+Every model (m03, joint_bench, simple_pendulum, double_pendulum) is a short script on this class:
+1. declare bodies and coordinates (``link``, ``floating_base``, ``coordinate``);
+2. ``start_dynamics()``; then add drives (``mit_motor``, ``torque_motor``, ``cable_drive``),
+   contacts (``contact_point``) and outputs (``output``), all as SX in ``q``, ``dq``, inputs and
+   (for accelerometers) ``ddq``;
+3. ``build(...)`` → PlantModel with ode / output_fn / initial_state and the test functions.
+
+State vector x = [q; dq; z]: q the generalised coordinates (names ``q.<coord>``), dq their rates
+(``dq.<coord>``), z the effect states (``z.<site>.<effect>.<state>``).
+Dynamics: M(q) ddq = Q - h(q, dq), Q = drives + cables + contacts + effect forces.
+"""
+from __future__ import annotations
+
+import casadi as ca
+
+from . import blocks
+from .effects import EffectSet, HOOKS
+from .framework import Parameter, PlantModel, Variable
+from .multibody import PlanarTree
+from .params import ParamFile, ParameterError
+
+
+class PlantBuilder:
+    def __init__(self, name: str, description: str, pf: ParamFile, effects=()):
+        self.name, self.description, self.pf = name, description, pf
+        self._psym = {k: ca.SX.sym(k) for k in pf.parameters}
+        self._used: set[str] = set()
+        self.effects = EffectSet(list(effects), None, model=name)
+        self.tree = PlanarTree(gravity=self.p("gravity"))
+        self.hook_points: dict[str, list[str]] = {h: [] for h in HOOKS}
+        self.notes: list[str] = list(pf.notes)
+        self.inputs: list[tuple[Variable, ca.SX]] = []
+        self.outputs: list[tuple[Variable, ca.SX]] = []
+        self._Q: ca.SX | None = None
+        self._tau_drive: dict[str, ca.SX] = {}
+        self.q = self.dq = self.ddq = None
+        self._extra_params: list[tuple[Parameter, ca.SX]] = []
+
+    # --- parameters ----------------------------------------------------------------------
+    def p(self, name: str) -> ca.SX:
+        """The SX symbol of a file parameter (ParameterError naming the file if absent)."""
+        if name not in self._psym:
+            raise ParameterError(f"{self.pf.path}: missing parameter {name!r} (needed by model {self.name!r})")
+        self._used.add(name)
+        return self._psym[name]
+
+    def value(self, name: str) -> float:
+        """Numeric value of a file parameter (only for structural choices made at build time)."""
+        self.p(name)
+        return self.pf[name].value
+
+    # --- structure -------------------------------------------------------------------------
+    def _inertial(self, where, kind, mass, cx, cz, inertia):
+        self.hook_points["inertia"].append(where)
+        ctx = self.effects.inertia(where, kind, mass, cx, cz, inertia)
+        return ctx.mass, ctx.com_x, ctx.com_z, ctx.inertia
+
+    def coordinate_hooks(self, coord: str, armature=0.0):
+        self.hook_points["generalized_force"].append(coord)
+        return self._inertial(coord, "coordinate", 0, 0, 0, armature)[3]
+
+    def floating_base(self, body: str, mass, com, inertia):
+        m, cx, cz, i = self._inertial(body, "link", mass, com[0], com[1], inertia)
+        self.tree.add_floating_base(body, m, (cx, cz), i)
+        for c in ("base.x", "base.z", "base.pitch"):
+            self.coordinate_hooks(c)
+
+    def link(self, name, parent, joint, joint_pos, mass, com, inertia, armature=0.0):
+        """A body on a revolute joint (coordinate ``joint``) or welded (``joint=None``)."""
+        m, cx, cz, i = self._inertial(name, "link", mass, com[0], com[1], inertia)
+        arm = self.coordinate_hooks(joint, armature) if joint is not None else 0.0
+        self.tree.add_body(name, parent, joint, joint_pos, m, (cx, cz), i, armature=arm)
+
+    # --- dynamics --------------------------------------------------------------------------
+    def start_dynamics(self):
+        n = self.tree.nq
+        self.q = ca.SX.sym("q", n)
+        self.dq = ca.SX.sym("dq", n)
+        self.ddq = ca.SX.sym("ddq", n)
+        self._Q = ca.SX.zeros(n)
+        self.M, self.h = self.tree.mass_matrix_and_bias(self.q, self.dq)
+        self.poses = self.tree.kinematics(self.q)
+
+    def idx(self, coord: str) -> int:
+        return self.tree.coordinates.index(coord)
+
+    def qc(self, coord):
+        return self.q[self.idx(coord)]
+
+    def dqc(self, coord):
+        return self.dq[self.idx(coord)]
+
+    def ddqc(self, coord):
+        return self.ddq[self.idx(coord)]
+
+    def add_force(self, coord: str, f):
+        self._Q[self.idx(coord)] += f
+
+    def add_point_force(self, body: str, offset, fx, fz):
+        """Apply a world-frame force at a point of a body: Q += J^T F."""
+        pt = self.tree.point(self.q, body, offset)
+        J = ca.jacobian(pt, self.q)
+        self._Q += J.T @ ca.vertcat(fx, fz)
+
+    def input(self, name, unit="", description="", start=0.0, min=None, max=None) -> ca.SX:
+        s = ca.SX.sym(name)
+        self.inputs.append((Variable(name, unit, description, start, min, max), s))
+        return s
+
+    def output(self, name, expr, unit="", description=""):
+        if any(v.name == name for v, _ in self.outputs):
+            raise ValueError(f"{self.name}: output {name!r} defined twice")
+        self.outputs.append((Variable(name, unit, description), ca.SX(expr)))
+
+    def point(self, body, offset):
+        return self.tree.point(self.q, body, offset)
+
+    def point_velocity(self, body, offset):
+        pt = self.point(body, offset)
+        return ca.jacobian(pt, self.q) @ self.dq
+
+    def point_acceleration(self, body, offset):
+        pt = self.point(body, offset)
+        J = ca.jacobian(pt, self.q)
+        return J @ self.ddq + ca.jacobian(J @ self.dq, self.q) @ self.dq
+
+    # --- drives ----------------------------------------------------------------------------
+    def _deliver(self, motor: str, coord: str, tau_cmd):
+        self.hook_points["actuator"].append(motor)
+        q, dq = self.qc(coord), self.dqc(coord)
+        tau = self.effects.actuator(motor, tau_cmd, q, dq)
+        self._tau_drive[coord] = self._tau_drive.get(coord, 0) + tau
+        self.add_force(coord, tau)
+        return tau
+
+    def mit_motor(self, motor: str, coord: str, tau_peak, speed_no_load, speed_full_torque,
+                  describe: str = "") -> ca.SX:
+        """An AK-series motor in MIT mode driving coordinate ``coord`` (its output shaft).
+
+        Inputs ``motor.{p_des,v_des,kp,kd,tau_ff,enable}``; outputs ``motor.{q,dq,tau}`` (output
+        shaft angle, rate, and the torque the motor reports = commanded torque after limits).
+        Returns the reported torque."""
+        u = {k: self.input(f"{motor}.{k}", unit, f"{describe} MIT {k}", 0.0, lo, hi)
+             for k, unit, lo, hi in (("p_des", "rad", None, None), ("v_des", "rad/s", None, None),
+                                     ("kp", "N*m/rad", 0.0, None), ("kd", "N*m*s/rad", 0.0, None),
+                                     ("tau_ff", "N*m", None, None), ("enable", "1", 0.0, 1.0))}
+        q, dq = self.qc(coord), self.dqc(coord)
+        tau = blocks.motor_torque(u["p_des"], u["v_des"], u["kp"], u["kd"], u["tau_ff"],
+                                  u["enable"], q, dq, tau_peak, speed_no_load, speed_full_torque)
+        self._deliver(motor, coord, tau)
+        self.output(f"{motor}.q", q, "rad", f"{describe} motor output-shaft angle")
+        self.output(f"{motor}.dq", dq, "rad/s", f"{describe} motor output-shaft speed")
+        self.output(f"{motor}.tau", tau, "N*m", f"{describe} torque the motor reports (commanded, limited)")
+        return tau
+
+    def torque_motor(self, motor: str, coord: str, tau_peak, describe: str = "") -> ca.SX:
+        """A torque-driven motor (input ``motor.tau_cmd``), clamped to +-tau_peak.
+        Outputs ``motor.{q,dq,tau}``; tau is the commanded torque after the clamp (reported)."""
+        cmd = self.input(f"{motor}.tau_cmd", "N*m", f"{describe} commanded torque")
+        tau = ca.fmin(tau_peak, ca.fmax(-tau_peak, cmd))
+        self._deliver(motor, coord, tau)
+        self.output(f"{motor}.q", self.qc(coord), "rad", f"{describe} angle")
+        self.output(f"{motor}.dq", self.dqc(coord), "rad/s", f"{describe} speed")
+        self.output(f"{motor}.tau", tau, "N*m", f"{describe} torque the motor reports")
+        return tau
+
+    def cable_drive(self, name: str, motor_coord: str, motor_radius, joint_terms, pretension,
+                    stiffness, damping):
+        """A closed cable loop of two strands between a motor pulley and joint pulley(s).
+
+        Strand stretch (m), zero at pretension: s = motor_radius*q_motor - sum(r_i * q_i) for the
+        ``pos`` strand (it pulls the joint in the + direction) and -s for the ``neg`` strand.
+        ``joint_terms``: [(coordinate, effective radius)], e.g. the joint pulley and, for the
+        ankle, the knee idler's term (radius = coupling * ankle pulley radius).
+        Tension T = max(0, T0 + k*s + c*ds) per strand (transmission effects act before the max);
+        generalised forces Q = -T * ds/dq. Returns (T_pos, T_neg)."""
+        self.hook_points["transmission"].append(name)
+        s = motor_radius * self.qc(motor_coord) - sum(r * self.qc(c) for c, r in joint_terms)
+        ds = ca.jacobian(s, self.q) @ self.dq
+        a = ca.jacobian(s, self.q).T
+        tensions = []
+        for strand, sign in (("pos", 1.0), ("neg", -1.0)):
+            t = blocks.strand_tension(self.effects.transmission(
+                name, strand, sign * s, sign * ds, pretension, stiffness, damping))
+            self._Q += -t * sign * a
+            tensions.append(t)
+            self.output(f"{name}.cable.tension_{strand}", t, "N",
+                        f"tension of the {strand} strand of the {name} cable loop")
+        return tuple(tensions)
+
+    def contact_point(self, name: str, body: str, offset, stiffness, damping, friction, v_slip):
+        """Ground contact at a point of ``body``; outputs ``name.fn`` and ``name.ft`` (world z/x)."""
+        pt = self.point(body, offset)
+        v = self.point_velocity(body, offset)
+        fn, ft = blocks.contact_point_force(pt[1], v[0], v[1], stiffness, damping, friction, v_slip)
+        J = ca.jacobian(pt, self.q)
+        self._Q += J.T @ ca.vertcat(ft, fn)
+        self.output(f"{name}.fn", fn, "N", f"normal ground force at {name}")
+        self.output(f"{name}.ft", ft, "N", f"tangential (x) ground force at {name}")
+        return fn, ft
+
+    # --- assembly --------------------------------------------------------------------------
+    def build(self, initial_pose: dict | None = None, solve_for=(), balance=(), guess: dict | None = None,
+              newton_iterations: int = 30) -> PlantModel:
+        """Finish the model.
+
+        ``initial_pose``: coordinate → SX (in parameters) of the initial state (others 0).
+        ``solve_for`` / ``balance``: coordinates whose initial values are found by Newton's method
+        (``newton_iterations`` unrolled steps, code-generatable) so that the generalised-force
+        residual Q - h at the ``balance`` coordinates vanishes at rest with all inputs zero;
+        ``guess`` gives their starting values (default: the pose)."""
+        for c in self.tree.coordinates:
+            i = self.idx(c)
+            self._Q[i] += self.effects.generalized_force(c, self.q[i], self.dq[i],
+                                                         self._tau_drive.get(c, 0.0))
+        unused = set(self.pf.parameters) - self._used
+        if unused:
+            raise ParameterError(f"{self.pf.path}: unknown parameter(s) {sorted(unused)} "
+                                 f"(not used by model {self.name!r})")
+        self._check_effect_places()
+        n = self.tree.nq
+        z = ca.vertcat(*self.effects.x_syms) if self.effects.x_syms else ca.SX(0, 1)
+        zdot = ca.vertcat(*self.effects.xdot) if self.effects.xdot else ca.SX(0, 1)
+        u = ca.vertcat(*[s for _, s in self.inputs]) if self.inputs else ca.SX(0, 1)
+        params = [self.pf.parameters[k] for k in self.pf.parameters] + list(self.effects.parameters)
+        p = ca.vertcat(*[self._psym[k] for k in self.pf.parameters], *self.effects.p_syms)
+        x = ca.vertcat(self.q, self.dq, z)
+        ddq = ca.solve(self.M, self._Q - self.h)
+        xdot = ca.vertcat(self.dq, ddq, zdot)
+        ode = ca.Function("ode", [x, u, p], [xdot], ["x", "u", "p"], ["xdot"])
+        y = ca.vertcat(*[e for _, e in self.outputs]) if self.outputs else ca.SX(0, 1)
+        y = ca.substitute(y, self.ddq, ddq)
+        output_fn = ca.Function("outputs", [x, u, p], [y], ["x", "u", "p"], ["y"])
+
+        # initial state: pose, then Newton on the static residual at rest, inputs zero
+        pose = dict(initial_pose or {})
+        q0 = ca.vertcat(*[ca.SX(pose.get(c, 0.0)) for c in self.tree.coordinates])
+        z0 = ca.DM([s.start for s in self.effects.states]) if self.effects.states else ca.DM(0, 1)
+        residual_all = ca.substitute(self._Q - self.h, ca.vertcat(self.dq, u, z),
+                                     ca.vertcat(ca.DM.zeros(n), ca.DM.zeros(u.numel()), z0))
+        if len(solve_for) != len(balance):
+            raise ValueError(f"{self.name}: solve_for and balance must have the same length")
+        if solve_for:
+            ui = [self.idx(c) for c in solve_for]
+            bi = [self.idx(c) for c in balance]
+            yv = ca.SX.sym("y", len(ui))
+            qy = ca.SX(q0)
+            for k, i in enumerate(ui):
+                qy[i] = yv[k]
+            r = ca.substitute(residual_all[bi], self.q, qy)
+            rf = ca.Function("r", [yv, p], [r, ca.jacobian(r, yv)])
+            g = dict(guess or {})
+            yk = ca.vertcat(*[ca.SX(g.get(c, pose.get(c, 0.0))) for c in solve_for])
+            for _ in range(newton_iterations):
+                rk, jk = rf(yk, p)
+                yk = yk - ca.solve(jk, rk)
+            for k, i in enumerate(ui):
+                q0[i] = yk[k]
+        x0 = ca.vertcat(q0, ca.DM.zeros(n), z0)
+        initial_state = ca.Function("initial_state", [p], [x0], ["p"], ["x0"])
+
+        kin, pot = self.tree.energy(self.q, self.dq)
+        functions = {
+            "mass_matrix": ca.Function("mass_matrix", [self.q, p], [self.M]),
+            "bias": ca.Function("bias", [self.q, self.dq, p], [self.h]),
+            "energy": ca.Function("energy", [x, p], [kin, pot]),
+            "hold_torque": ca.Function("hold_torque", [x, p],
+                                       [-ca.substitute(self._Q - self.h, ca.vertcat(self.dq, u, z),
+                                                       ca.vertcat(ca.DM.zeros(n), ca.DM.zeros(u.numel()), z))]),
+            "generalized_force": ca.Function("generalized_force", [x, u, p], [self._Q]),
+        }
+        states = tuple([Variable(f"q.{c}", "", f"coordinate {c}") for c in self.tree.coordinates]
+                       + [Variable(f"dq.{c}", "", f"rate of {c}") for c in self.tree.coordinates]
+                       + self.effects.states)
+        return PlantModel(
+            name=self.name, description=self.description, states=states,
+            inputs=tuple(v for v, _ in self.inputs), parameters=tuple(params),
+            outputs=tuple(v for v, _ in self.outputs), ode=ode, output_fn=output_fn,
+            initial_state=initial_state, notes=tuple(self.notes),
+            coordinates=tuple(self.tree.coordinates),
+            hook_points={h: tuple(dict.fromkeys(v)) for h, v in self.hook_points.items()},
+            functions=functions)
+
+    def _check_effect_places(self):
+        for hook, insts in self.effects._by_hook.items():
+            valid = tuple(dict.fromkeys(self.hook_points[hook]))
+            for inst in insts:
+                if inst.where not in valid:
+                    raise KeyError(f"{self.name}: effect {inst.effect.name!r} ({hook} hook) cannot apply "
+                                   f"at {inst.where!r}; valid places: {', '.join(valid) or 'none'}")

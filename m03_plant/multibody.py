@@ -1,0 +1,164 @@
+"""Planar rigid-body trees in CasADi SX: mass matrix, bias forces and point kinematics.
+
+One formulation, used by every plant: **projected Newton–Euler (Kane's method)** on a tree of
+planar bodies. Each body i has a world angle phi_i(q) (linear in q) and a centre of mass c_i(q);
+with the Jacobians Jc_i = dc_i/dq and Jphi_i = dphi_i/dq (CasADi AD),
+
+    M(q)      = sum_i m_i Jc_i^T Jc_i + I_i Jphi_i^T Jphi_i + diag(armature)
+    h(q, dq)  = sum_i m_i Jc_i^T (dJc_i/dt dq) + m_i g Jc_i^T e_z        (Coriolis + gravity)
+
+so that the equations of motion read M(q) ddq + h(q, dq) = Q (generalised forces). The term
+dJc_i/dt dq is the AD directional derivative jacobian(Jc_i dq, q) dq. Planar rotation has no
+gyroscopic term (Jphi is constant). ``armature`` is a reflected rotor inertia on a coordinate's
+diagonal (J_rotor * GR^2, MuJoCo's ``armature``, Pinocchio's ``model.armature``): the usual
+approximation that ignores the rotor's coupling to the carrier's rotation.
+
+Conventions (the whole project's): world x forward, z up, gravity -z. Every angle - base pitch
+and every joint - is counter-clockwise in the x-z plane seen from the robot's right side, i.e.
+right-handed about the world -y axis (y = robot's left). A rotation by phi maps a body-frame
+vector (x, z) to (x cos phi - z sin phi, x sin phi + z cos phi). With links hanging along -z at
+zero angle, a positive hip angle swings the thigh forward (flexion) and a positive knee angle
+stretches the shank forward past straight (so knee flexion is negative, as in Table 1's
+knee range -120 deg ... 5 deg).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import casadi as ca
+
+SXLike = "ca.SX | float"
+
+
+def rot(phi: ca.SX) -> ca.SX:
+    """2x2 rotation matrix of a planar angle (counter-clockwise in the x-z plane)."""
+    c, s = ca.cos(phi), ca.sin(phi)
+    return ca.vertcat(ca.horzcat(c, -s), ca.horzcat(s, c))
+
+
+@dataclass
+class Body:
+    """A rigid body of the tree. Positions are in the parent body's frame (``joint_pos``) or in
+    this body's frame (``com``); ``inertia`` is about the centre of mass."""
+    name: str
+    parent: str | None          # None: attached to the world (fixed base) or the floating base
+    joint: str | None           # coordinate name of the revolute joint to the parent; None: welded
+    joint_pos: ca.SX            # 2-vector, joint axis position in the parent frame
+    mass: ca.SX
+    com: ca.SX                  # 2-vector in this body's frame
+    inertia: ca.SX              # about the COM, around the pitch axis
+    angle_offset: ca.SX | float = 0.0   # body angle relative to parent at zero joint angle
+
+
+@dataclass
+class PlanarTree:
+    """A planar kinematic tree, optionally on a floating base (x, z, pitch).
+
+    Build it with ``add_coordinate`` / ``add_floating_base`` / ``add_body``; then ``kinematics``
+    gives every body's pose as SX in the coordinate vector ``q`` (order of ``coordinates``).
+    """
+    gravity: ca.SX | float = 9.81
+    coordinates: list[str] = field(default_factory=list)
+    armature: dict[str, ca.SX] = field(default_factory=dict)
+    bodies: list[Body] = field(default_factory=list)
+    floating_base: str | None = None      # name of the base body when floating
+
+    # --- building -------------------------------------------------------------------------
+    def add_coordinate(self, name: str, armature: ca.SX | float = 0.0) -> str:
+        if name in self.coordinates:
+            raise ValueError(f"coordinate {name!r} defined twice")
+        self.coordinates.append(name)
+        self.armature[name] = armature
+        return name
+
+    def add_floating_base(self, body: str, mass, com, inertia) -> None:
+        """A base body moving freely in the plane: coordinates base.x, base.z, base.pitch
+        (position of the base frame origin in the world and its angle)."""
+        if self.bodies:
+            raise ValueError("the floating base must be the first body")
+        for c in ("x", "z", "pitch"):
+            self.add_coordinate(f"base.{c}")
+        self.floating_base = body
+        self.bodies.append(Body(body, None, None, ca.SX.zeros(2), mass, _vec(com), inertia))
+
+    def add_body(self, name: str, parent: str | None, joint: str | None, joint_pos, mass, com,
+                 inertia, armature: ca.SX | float = 0.0, angle_offset=0.0) -> Body:
+        """Attach a body by a revolute joint (a new coordinate named ``joint``) or, with
+        ``joint=None``, weld it to its parent. ``parent=None`` attaches it to the world."""
+        if parent is not None and parent not in {b.name for b in self.bodies}:
+            raise ValueError(f"body {name!r}: unknown parent {parent!r}")
+        if joint is not None:
+            self.add_coordinate(joint, armature)
+        b = Body(name, parent, joint, _vec(joint_pos), mass, _vec(com), inertia, angle_offset)
+        self.bodies.append(b)
+        return b
+
+    @property
+    def nq(self) -> int:
+        return len(self.coordinates)
+
+    # --- kinematics ------------------------------------------------------------------------
+    def kinematics(self, q: ca.SX) -> dict[str, tuple[ca.SX, ca.SX]]:
+        """World (origin position 2-vector, angle) of every body frame, as SX in ``q``."""
+        idx = {c: i for i, c in enumerate(self.coordinates)}
+        poses: dict[str, tuple[ca.SX, ca.SX]] = {}
+        for b in self.bodies:
+            if b.parent is None and b.name == self.floating_base:
+                pos = ca.vertcat(q[idx["base.x"]], q[idx[f"base.z"]])
+                poses[b.name] = (pos, q[idx["base.pitch"]])
+                continue
+            if b.parent is None:
+                ppos, pphi = ca.SX.zeros(2), ca.SX(0)
+            else:
+                ppos, pphi = poses[b.parent]
+            pos = ppos + rot(pphi) @ b.joint_pos
+            phi = pphi + b.angle_offset + (q[idx[b.joint]] if b.joint is not None else 0)
+            poses[b.name] = (pos, phi)
+        return poses
+
+    def point(self, q: ca.SX, body: str, offset) -> ca.SX:
+        """World position (2-vector) of a point fixed in ``body`` at ``offset`` (body frame)."""
+        pos, phi = self.kinematics(q)[body]
+        return pos + rot(phi) @ _vec(offset)
+
+    def body_angle(self, q: ca.SX, body: str) -> ca.SX:
+        return self.kinematics(q)[body][1]
+
+    def com(self, q: ca.SX) -> tuple[ca.SX, ca.SX]:
+        """(total mass, world centre of mass 2-vector)."""
+        poses = self.kinematics(q)
+        mtot = sum(b.mass for b in self.bodies)
+        mc = sum(b.mass * (poses[b.name][0] + rot(poses[b.name][1]) @ b.com) for b in self.bodies)
+        return mtot, mc / mtot
+
+    # --- dynamics --------------------------------------------------------------------------
+    def mass_matrix_and_bias(self, q: ca.SX, dq: ca.SX) -> tuple[ca.SX, ca.SX]:
+        """M(q) and h(q, dq) = Coriolis/centrifugal + gravity, so that M ddq + h = Q."""
+        poses = self.kinematics(q)
+        n = self.nq
+        M = ca.SX.zeros(n, n)
+        h = ca.SX.zeros(n, 1)
+        for b in self.bodies:
+            pos, phi = poses[b.name]
+            c = pos + rot(phi) @ b.com
+            Jc = ca.jacobian(c, q)
+            Jphi = ca.jacobian(phi, q)
+            dJc_dq = ca.jacobian(Jc @ dq, q) @ dq
+            M += b.mass * (Jc.T @ Jc) + b.inertia * (Jphi.T @ Jphi)
+            h += b.mass * (Jc.T @ dJc_dq) + b.mass * self.gravity * Jc[1, :].T
+        for i, c in enumerate(self.coordinates):
+            M[i, i] += self.armature[c]
+        return M, h
+
+    def energy(self, q: ca.SX, dq: ca.SX) -> tuple[ca.SX, ca.SX]:
+        """(kinetic, potential) energy of the rigid part, armature included."""
+        M, _ = self.mass_matrix_and_bias(q, dq)
+        _, com = self.com(q)
+        mtot = sum(b.mass for b in self.bodies)
+        return 0.5 * ca.dot(dq, M @ dq), mtot * self.gravity * com[1]
+
+
+def _vec(v) -> ca.SX:
+    if isinstance(v, ca.SX):
+        return ca.reshape(v, 2, 1)
+    return ca.vertcat(*v)
