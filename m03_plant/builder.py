@@ -36,7 +36,7 @@ class PlantBuilder:
         self._Q: ca.SX | None = None
         self._tau_drive: dict[str, ca.SX] = {}
         self.q = self.dq = self.ddq = None
-        self._extra_params: list[tuple[Parameter, ca.SX]] = []
+        self._elastic = ca.SX(0)   # nominal cable elastic energy (effects not included)
 
     # --- parameters ----------------------------------------------------------------------
     def p(self, name: str) -> ca.SX:
@@ -186,6 +186,9 @@ class PlantBuilder:
                 name, strand, sign * s, sign * ds, pretension, stiffness, damping))
             self._Q += -t * sign * a
             tensions.append(t)
+            # nominal strand potential (T0 + k s)^2 / 2k while taut: for the energy function
+            t_nom = pretension + stiffness * sign * s
+            self._elastic += ca.if_else(t_nom > 0, t_nom ** 2 / (2 * ca.fmax(stiffness, 1e-12)), 0)
             self.output(f"{name}.cable.tension_{strand}", t, "N",
                         f"tension of the {strand} strand of the {name} cable loop")
         return tuple(tensions)
@@ -265,7 +268,8 @@ class PlantBuilder:
         functions = {
             "mass_matrix": ca.Function("mass_matrix", [self.q, p], [self.M]),
             "bias": ca.Function("bias", [self.q, self.dq, p], [self.h]),
-            "energy": ca.Function("energy", [x, p], [kin, pot]),
+            # [kinetic, gravity + nominal cable elastic] energy; contact and effects not included
+            "energy": ca.Function("energy", [x, p], [kin, pot + self._elastic]),
             "hold_torque": ca.Function("hold_torque", [x, p],
                                        [-ca.substitute(self._Q - self.h, ca.vertcat(self.dq, u, z),
                                                        ca.vertcat(ca.DM.zeros(n), ca.DM.zeros(u.numel()), z))]),

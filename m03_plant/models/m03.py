@@ -1,0 +1,115 @@
+"""M03, sagittal reduction: floating torso+hip, per leg hip/knee/ankle pitch, 4 cable-coupled
+AK80-9 rotors, heel/toe ground contact, optional payload. Conventions: m03_plant.multibody and
+the notes of params/m03.toml (also in ``PlantModel.notes``).
+
+Bodies: torso (floating base; origin on the hip axis), payload (welded to torso),
+thigh_x (hip_x), shank_x (knee_x), foot_x (ankle_x), knee_x.pulley / ankle_x.pulley (motor
+output pulleys on the thigh, coordinates knee_x.motor / ankle_x.motor), x in {l, r}.
+"""
+from __future__ import annotations
+
+import casadi as ca
+
+from .. import blocks
+from ..builder import PlantBuilder
+from ._drives import ak80_cable_drive, ak80_pulley
+
+SIDES = ("l", "r")
+MOTORS = ("hip_l", "knee_l", "ankle_l", "hip_r", "knee_r", "ankle_r")
+
+
+def _leg_masses(P):
+    """Per-leg rigid parts from the paper's breakdown (Sec. 2.2): (thigh, shank, foot) as
+    (mass, com_x, com_z, inertia) in each link frame (origin at the proximal joint)."""
+    L1, L2 = P("thigh_length"), P("shank_length")
+    misc = P("leg_misc_mass")
+    f_th, f_sh = P("misc_fraction_thigh"), P("misc_fraction_shank")
+    housing = P("leg_motors_mass") / 2 - P("motor_pulley_mass")     # each AK80-9 minus its pulley
+    z_motor = -(L1 - P("motor_to_knee"))
+    r_h = P("motor_housing_radius")
+    thigh = blocks.combine_inertia([
+        (P("thigh_structure_mass"), 0, -L1 / 2, blocks.rod_inertia(P("thigh_structure_mass"), L1)),
+        (misc * f_th, 0, -L1 / 2, blocks.rod_inertia(misc * f_th, L1)),
+        (2 * housing, 0, z_motor, 2 * housing * r_h ** 2 / 2),
+    ])
+    shank = blocks.combine_inertia([
+        (P("shank_structure_mass"), 0, -L2 / 2, blocks.rod_inertia(P("shank_structure_mass"), L2)),
+        (misc * f_sh, 0, 0, 0),                                           # knee pulley on the axis
+    ])
+    foot_len = P("toe_x") - P("heel_x")
+    m_foot = P("foot_mass") + misc * (1 - f_th - f_sh)                   # + ankle pulley
+    foot = (m_foot, (P("toe_x") + P("heel_x")) / 2, -P("ankle_height") / 2,
+            blocks.box_inertia(m_foot, foot_len, P("ankle_height")))
+    leg_mass = P("leg_motors_mass") + P("thigh_structure_mass") + P("shank_structure_mass") \
+        + P("foot_mass") + misc
+    return thigh, shank, foot, leg_mass
+
+
+def assemble(pf, effects):
+    b = PlantBuilder("m03", pf.description, pf, effects)
+    P = b.p
+    thigh, shank, foot, leg_mass = _leg_masses(P)
+    L1, L2 = P("thigh_length"), P("shank_length")
+    b.floating_base("torso", P("total_mass") - 2 * leg_mass, (P("torso_com_x"), P("torso_com_z")),
+                    P("torso_inertia"))
+    m_pl, a_pl = P("payload_mass"), P("payload_size")
+    b.link("payload", "torso", None, (P("payload_com_x"), P("payload_com_z")), m_pl, (0, 0),
+           m_pl * a_pl ** 2 / 6)
+    z_motor = -(L1 - P("motor_to_knee"))
+    for s in SIDES:
+        b.link(f"thigh_{s}", "torso", f"hip_{s}", (0, 0), thigh[0], thigh[1:3], thigh[3],
+               armature=P("hip_reflected_inertia"))
+        b.link(f"shank_{s}", f"thigh_{s}", f"knee_{s}", (0, -L1), shank[0], shank[1:3], shank[3])
+        b.link(f"foot_{s}", f"shank_{s}", f"ankle_{s}", (0, -L2), foot[0], foot[1:3], foot[3])
+        for j in ("knee", "ankle"):
+            ak80_pulley(b, f"{j}_{s}", f"thigh_{s}", (0, z_motor))
+    b.start_dynamics()
+
+    r_m = P("motor_pulley_radius")
+    for s in SIDES:
+        b.mit_motor(f"hip_{s}", f"hip_{s}", P("hip_peak_torque"), P("hip_no_load_speed"),
+                    P("hip_full_torque_speed"), f"hip_{s} pitch")
+        ak80_cable_drive(b, f"knee_{s}", f"knee_{s}", P("knee_cable_ratio"), P("knee_cable_length"))
+        # the ankle strands also wrap the knee pulley: length term coupling * r_ankle * knee angle
+        r_a = P("ankle_cable_ratio") * r_m
+        ak80_cable_drive(b, f"ankle_{s}", f"ankle_{s}", P("ankle_cable_ratio"), P("ankle_cable_length"),
+                         route_terms=[(f"knee_{s}", P("ankle_knee_coupling") * r_a)])
+        for pt, x in (("heel", P("heel_x")), ("toe", P("toe_x"))):
+            b.contact_point(f"foot_{s}.{pt}", f"foot_{s}", (x, -P("ankle_height")),
+                            P("contact_stiffness"), P("contact_damping"), P("contact_friction"),
+                            P("contact_slip_velocity"))
+
+    # base, IMU, centre of mass
+    for c, unit in (("x", "m"), ("z", "m"), ("pitch", "rad")):
+        b.output(f"base.{c}", b.qc(f"base.{c}"), unit, f"torso+hip {c}")
+        b.output(f"base.d{c}", b.dqc(f"base.{c}"), unit + "/s", f"rate of base.{c}")
+    imu = (P("imu_x"), P("imu_z"))
+    phi = b.qc("base.pitch")
+    acc = b.point_acceleration("torso", imu) + ca.vertcat(0, P("gravity"))   # specific force
+    c, sn = ca.cos(phi), ca.sin(phi)
+    b.output("imu.pitch", phi, "rad", "IMU pitch (torso angle, + = leaning back)")
+    b.output("imu.pitch_rate", b.dqc("base.pitch"), "rad/s", "IMU pitch rate")
+    b.output("imu.ax", c * acc[0] + sn * acc[1], "m/s2", "accelerometer, torso-frame forward axis")
+    b.output("imu.az", -sn * acc[0] + c * acc[1], "m/s2", "accelerometer, torso-frame up axis (+g at rest)")
+    mtot, com = b.tree.com(b.q)
+    dcom = ca.jacobian(com, b.q) @ b.dq
+    for i, c_ in enumerate(("x", "z")):
+        b.output(f"com.{c_}", com[i], "m", f"centre of mass {c_}")
+        b.output(f"com.d{c_}", dcom[i], "m/s", f"centre of mass velocity {c_}")
+    b.output("mass.total", mtot, "kg", "total mass (payload included)")
+
+    # initial state: feet flat at the stand pose; base height and pitch from the contact statics,
+    # motor angles from the cable statics (strands carry the gravity torques), at rest
+    hip, knee = P("stand_hip_angle"), P("stand_knee_angle")
+    pose = {}
+    for s in SIDES:
+        pose.update({f"hip_{s}": hip, f"knee_{s}": knee, f"ankle_{s}": -(hip + knee),
+                     f"knee_{s}.motor": P("knee_cable_ratio") * knee,
+                     f"ankle_{s}.motor": P("ankle_cable_ratio") * (-(hip + knee))
+                     + P("ankle_cable_ratio") * P("ankle_knee_coupling") * knee})
+    height = L1 * ca.cos(hip) + L2 * ca.cos(hip + knee) + P("ankle_height")
+    pen = (P("total_mass") + m_pl) * P("gravity") / (4 * P("contact_stiffness"))
+    pose["base.z"] = height - pen
+    solve = ["base.z", "base.pitch"] + [f"{j}_{s}.motor" for s in SIDES for j in ("knee", "ankle")]
+    balance = ["base.z", "base.pitch"] + [f"{j}_{s}" for s in SIDES for j in ("knee", "ankle")]
+    return b, dict(initial_pose=pose, solve_for=solve, balance=balance)
