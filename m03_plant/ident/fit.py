@@ -213,8 +213,14 @@ class EquationError:
         self.eval_idx = idx
         self.t_eval = prep.t[idx]
 
-        P = ca.MX.sym("P", model.np)
-        Dm = ca.MX.sym("D", 3 * ns, N)
+        # numeric evaluation: per-sample SX functions mapped over the evaluated samples (fast VM),
+        # internal states by a mapaccum'ed RK4 step with forward sensitivities dz/dp
+        n_eval = idx.size
+        self.Dsel = D[:, idx]
+        self._gmap = g.map(n_eval)
+        gJ = ca.Function("gJ", [dk, zs, ps], [rvec, ca.jacobian(rvec, ps), ca.jacobian(rvec, zs)])
+        self._gJmap = gJ.map(n_eval)
+        self.nz = nz
         if nz:
             h = prep.dt
             m_sub = int(substeps) if substeps else max(1, int(np.ceil(h / 5e-4)))
@@ -224,10 +230,8 @@ class EquationError:
             dkb = ca.SX.sym("dkb", 3 * ns)
             hs = h / m_sub
             zc = za
-            for s in range(m_sub):
-                a0 = s / m_sub
-                a1 = (s + 0.5) / m_sub
-                a2 = (s + 1.0) / m_sub
+            for s_ in range(m_sub):
+                a0, a1, a2 = s_ / m_sub, (s_ + 0.5) / m_sub, (s_ + 1.0) / m_sub
                 dA = (1 - a0) * dka + a0 * dkb
                 dM = (1 - a1) * dka + a1 * dkb
                 dB = (1 - a2) * dka + a2 * dkb
@@ -236,26 +240,20 @@ class EquationError:
                 k3 = fz(dM, zc + hs / 2 * k2, ps)
                 k4 = fz(dB, zc + hs * k3, ps)
                 zc = zc + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-            step = ca.Function("zstep", [za, dka, dkb, ps], [zc])
-            x0 = model.initial_state(P)
+            Ssym = ca.SX.sym("S", nz, model.np)
+            Sn = ca.mtimes(ca.jacobian(zc, za), Ssym) + ca.jacobian(zc, ps)
+            zstep = ca.Function("zstep", [za, dka, dkb, ps], [zc])
+            zsstep = ca.Function("zsstep", [ca.vertcat(za, ca.vec(Ssym)), dka, dkb, ps],
+                                 [ca.vertcat(zc, ca.vec(Sn))])
+            self._zacc = zstep.mapaccum("zacc", N - 1)
+            self._zsacc = zsstep.mapaccum("zsacc", N - 1)
+            x0 = model.initial_state(ps)
             z0 = ca.vertcat(*[x0[i] for i in internal])
-            acc_fn = step.mapaccum("zacc", N - 1)
-            Zrest = acc_fn(z0, Dm[:, :-1], Dm[:, 1:], ca.repmat(P, 1, N - 1))
-            Z = ca.horzcat(z0, Zrest)
-            Zsel = Z[:, idx.tolist()]
-            self._zfun = ca.Function("Z", [P, Dm], [Z])
-        else:
-            Zsel = ca.MX(0, idx.size)
-            self._zfun = None
-        Dsel = Dm[:, idx.tolist()]
-        R = g.map(idx.size)(Dsel, Zsel, ca.repmat(P, 1, idx.size))
-        self._R = ca.Function("R", [P, Dm], [R])
-        self._Psym, self._Dsym, self._Rexpr = P, Dm, R
+            self._z0 = ca.Function("z0", [ps], [z0, ca.jacobian(z0, ps)])
         self._jac_cache: dict[tuple, ca.Function] = {}
         self.pnames = [p.name for p in model.parameters]
         if self._B is not None:
-            Bm = self._B.map(idx.size)
-            self._Bfun = ca.Function("Bs", [P, Dm], [Bm(Dsel, Zsel, ca.repmat(P, 1, idx.size))])
+            self._Bmap = self._B.map(n_eval)
         self.W = None
         if self._B is not None:
             self.set_weights(self.torque_weights(np.array(model.parameter_values(), float)))
@@ -267,7 +265,8 @@ class EquationError:
         if self._B is None:
             return None
         nd = self.n_dyn
-        B = np.asarray(self._Bfun(p, self.D)).reshape(nd, nd, -1, order="F")  # (nd*nd, n) col-major
+        B = np.asarray(self._Bmap(self.Dsel, self._zsel(p), np.tile(np.asarray(p, float)[:, None], (1, self.t_eval.size))))
+        B = B.reshape(nd, nd, -1, order="F")  # (nd*nd, n), each column a column-major B
         B = np.moveaxis(B, 2, 0)
         # pinv: a sample where a torque input is clamped (B singular) gets no torque residual there
         return -np.linalg.pinv(B, rcond=1e-9)
@@ -293,33 +292,55 @@ class EquationError:
         return j3.reshape(n * self.nr, -1)
 
     # ------------------------------------------------------------------ evaluation
-    def residuals(self, p: np.ndarray) -> np.ndarray:
-        """Residual array (n_signals, n_eval) at the full parameter vector ``p``."""
-        return self._apply_w(np.asarray(self._R(p, self.D)))
+    def _pm(self, p, n):
+        return np.tile(np.asarray(p, float).reshape(-1, 1), (1, n))
 
     def internal_states(self, p: np.ndarray) -> np.ndarray | None:
-        return None if self._zfun is None else np.asarray(self._zfun(p, self.D))
+        """Internal (effect) states along the whole grid, (nz, N); None when there are none."""
+        if not self.nz:
+            return None
+        z0, _ = self._z0(p)
+        N = self.D.shape[1]
+        Z = np.asarray(self._zacc(z0, self.D[:, :-1], self.D[:, 1:], self._pm(p, N - 1)))
+        return np.hstack([np.asarray(z0).reshape(-1, 1), Z])
 
-    def _jac(self, free: tuple[int, ...]) -> ca.Function:
-        if free not in self._jac_cache:
-            th = ca.MX.sym("th", len(free))
-            base = ca.MX.sym("base", self.model.np)
-            S = np.zeros((self.model.np, len(free)))
-            for c, i in enumerate(free):
-                S[i, c] = 1.0
-            mask = np.ones(self.model.np)
-            mask[list(free)] = 0.0
-            p = base * mask + ca.mtimes(ca.DM(S), th)
-            Rf = ca.Function("Rf", [self._Psym, self._Dsym], [ca.vec(self._Rexpr)])
-            r = Rf(p, self._Dsym)
-            self._jac_cache[free] = ca.Function("J", [th, base, self._Dsym], [r, ca.jacobian(r, th)])
-        return self._jac_cache[free]
+    def _zsel(self, p):
+        if not self.nz:
+            return np.zeros((0, self.t_eval.size))
+        return self.internal_states(p)[:, self.eval_idx]
+
+    def residuals(self, p: np.ndarray) -> np.ndarray:
+        """Residual array (n_signals, n_eval) at the full parameter vector ``p``."""
+        r = np.asarray(self._gmap(self.Dsel, self._zsel(p), self._pm(p, self.t_eval.size)))
+        return self._apply_w(r)
+
+    def residuals_and_jacobian(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(residuals (nr, n_eval), d vec_F(residuals)/dp (n_eval*nr, np)) at ``p`` — rows in the
+        order of ``residuals(p).ravel(order='F')``: sample by sample."""
+        n = self.t_eval.size
+        npar = self.model.np
+        if self.nz:
+            z0, dz0 = self._z0(p)
+            N = self.D.shape[1]
+            zs0 = np.concatenate([np.asarray(z0).ravel(), np.asarray(dz0).ravel(order="F")])
+            acc = np.asarray(self._zsacc(zs0, self.D[:, :-1], self.D[:, 1:], self._pm(p, N - 1)))
+            acc = np.hstack([zs0.reshape(-1, 1), acc])[:, self.eval_idx]
+            Z = acc[: self.nz]
+            S = acc[self.nz:].reshape(self.nz, npar, n, order="F")
+        else:
+            Z = np.zeros((0, n))
+        r, Jp, Jz = self._gJmap(self.Dsel, Z, self._pm(p, n))
+        r = np.asarray(r)
+        J = np.asarray(Jp).reshape(self.nr, n, npar).transpose(1, 0, 2)
+        if self.nz:
+            Jz = np.asarray(Jz).reshape(self.nr, n, self.nz).transpose(1, 0, 2)
+            J = J + np.einsum("kiz,zjk->kij", Jz, S)
+        J = J.reshape(n * self.nr, npar)
+        return self._apply_w(r), self._apply_w_jac(J)
 
     def jacobian(self, p: np.ndarray, free: list[int]) -> np.ndarray:
         """d vec(residuals) / d p[free] at p (rows ordered as ``residuals(p).ravel(order='F')``)."""
-        J = self._jac(tuple(free))
-        _, jac = J(np.asarray(p)[list(free)], p, self.D)
-        return self._apply_w_jac(np.asarray(jac))
+        return self.residuals_and_jacobian(p)[1][:, list(free)]
 
     def fit(self, p0: np.ndarray, free: list[int], scale: np.ndarray, mask: np.ndarray,
             loss: str = "soft_l1", max_nfev: int = 60) -> tuple[np.ndarray, dict]:
@@ -330,7 +351,6 @@ class EquationError:
         p0 = np.asarray(p0, float).copy()
         if not free:
             return p0, {"nfev": 0, "status": "nothing free", "cost": self.cost(p0, scale, mask, loss)}
-        J = self._jac(tuple(free))
         wrow = np.tile(1.0 / scale, self.t_eval.size)
         sel = np.repeat(mask, self.nr)
         lo = np.array([self.model.parameters[i].min if self.model.parameters[i].min is not None else -np.inf
@@ -347,9 +367,11 @@ class EquationError:
             key = th.tobytes()
             if key not in cache:
                 cache.clear()
-                r, jac = J(th, p0, self.D)
-                r = self._apply_w(np.asarray(r).reshape(self.nr, -1, order="F")).ravel(order="F") * wrow
-                jac = self._apply_w_jac(np.asarray(jac)) * wrow[:, None]
+                p = p0.copy()
+                p[free] = th
+                r, jac = self.residuals_and_jacobian(p)
+                r = r.ravel(order="F") * wrow
+                jac = jac[:, free] * wrow[:, None]
                 r[~np.isfinite(r)] = 1e6
                 jac[~np.isfinite(jac)] = 0.0
                 cache[key] = (r[sel], jac[sel])

@@ -136,11 +136,14 @@ class Loop:
                 alt[i] = float(np.clip(v, lo, hi))
             starts.append(alt)
         best = None
+        # several starts: a few iterations each, then the best one to convergence
         for p0 in starts:
-            p, info = eq.fit(p0, free, self.scale, ~self.mask)
+            p, info = eq.fit(p0, free, self.scale, ~self.mask, max_nfev=6 if len(starts) > 1 else 60)
             if best is None or info["cost"] < best[1]["cost"]:
                 best = (p, info)
         p, info = best
+        if len(starts) > 1:
+            p, info = eq.fit(p, free, self.scale, ~self.mask)
         res = eq.residuals(p)
         return Stage(list(effects), model, eq, p, free, info["cost"], eq.cost(p, self.scale, self.mask),
                      rms_by_signal(res, self.mask, eq.signals), rms_by_signal(res, ~self.mask, eq.signals),

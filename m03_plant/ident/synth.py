@@ -1,0 +1,115 @@
+"""Synthetic logs from a "truth" plant: the plant with effects switched on that the fitted model
+does not declare, driven by a rich excitation, measured like a real rig (MIT-protocol
+quantisation, noise, single-sample spikes), written as a CSV with its column map.
+
+Used by the tests, the benchmark and the paper case (squat–stand on M03). The simulation is the
+framework's own (``m03_plant.simulate``: the same equations the FMU is generated from).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from ..effects import EffectSpec
+from ..models import build
+from ..simulate import simulate
+
+# MIT protocol quanta for the AK80-9 (docs/ak_series_can.md): p 16 bit over ±12.5 rad, v 12 bit
+# over ±50 rad/s, t 12 bit over ±18 N·m
+MIT_QUANTA = {"rad": 25.0 / 65535, "rad/s": 100.0 / 4095, "N*m": 36.0 / 4095}
+
+
+@dataclass
+class Measurement:
+    """How a signal is measured: quantum (0: none), noise standard deviation, spike count/size."""
+    quantum: float = 0.0
+    noise: float = 0.0
+    spikes: int = 0
+    spike_size: float = 0.0
+
+
+def multisine(t: np.ndarray, amps, freqs, phases=None) -> np.ndarray:
+    """Sum of sines, the standard rich excitation for identification."""
+    phases = np.zeros(len(amps)) if phases is None else phases
+    return sum(a * np.sin(2 * np.pi * f * t + ph) for a, f, ph in zip(amps, freqs, phases))
+
+
+def excitation(kind: str, t: np.ndarray, seed: int = 0, scale: float = 1.0) -> dict[str, np.ndarray]:
+    """Input signals by name for a framework plant ``kind`` (documented multisines)."""
+    rng = np.random.default_rng(seed)
+    ph = lambda n: rng.uniform(0, 2 * np.pi, n)  # noqa: E731
+    if kind == "simple_pendulum":
+        return {"joint1.tau_cmd": scale * multisine(t, [0.9, 0.6, 0.4, 0.3], [0.23, 0.61, 1.3, 2.9], ph(4))}
+    if kind == "double_pendulum":
+        return {"joint1.tau_cmd": scale * multisine(t, [0.5, 0.3, 0.2], [0.3, 0.8, 1.9], ph(3)),
+                "joint2.tau_cmd": scale * multisine(t, [0.35, 0.2, 0.12], [0.41, 1.1, 2.3], ph(3))}
+    if kind == "joint_bench":
+        # joint-space MIT position tracking of a swing, through the 3:1 cable (motor angle = 3 q)
+        q = scale * multisine(t, [0.5, 0.25, 0.12, 0.05], [0.17, 0.43, 1.1, 2.7], ph(4))
+        dq = np.gradient(q, t)
+        return {"knee.p_des": 3.0 * q, "knee.v_des": 3.0 * dq, "knee.kp": np.full_like(t, 40.0),
+                "knee.kd": np.full_like(t, 1.0), "knee.tau_ff": np.zeros_like(t),
+                "knee.enable": np.ones_like(t)}
+    raise KeyError(f"no excitation for {kind!r}")
+
+
+def measure(values: np.ndarray, m: Measurement, rng) -> np.ndarray:
+    v = values.copy()
+    if m.noise:
+        v = v + rng.normal(0.0, m.noise, v.size)
+    if m.quantum:
+        v = np.round(v / m.quantum) * m.quantum
+    if m.spikes:
+        idx = rng.choice(v.size, m.spikes, replace=False)
+        v[idx] += rng.choice([-1.0, 1.0], m.spikes) * m.spike_size * rng.uniform(0.5, 1.0, m.spikes)
+    return v
+
+
+def make_log(kind: str, effects: list[tuple[str, str, Mapping[str, float]]], t_end: float, dt: float,
+             out_csv: str | Path, signals: Mapping[str, Measurement], seed: int = 0,
+             params: Mapping[str, float] | None = None, inputs: Mapping[str, np.ndarray] | None = None,
+             substeps: int = 4, exc_scale: float = 1.0) -> dict:
+    """Simulate the truth plant ``kind`` with ``effects`` = [(effect, where, params)] and write the
+    measured ``signals`` (model outputs or inputs by name) to ``out_csv`` with a ``time`` column
+    (columns named like the signals). Returns {"model", "sim", "columns"}."""
+    model = build(kind, params, [EffectSpec(e, w, dict(p)) for e, w, p in effects])
+    t = np.arange(int(round(t_end / dt)) + 1) * dt
+    u = inputs if inputs is not None else excitation(kind, t, seed, exc_scale)
+    U = np.tile([v.start for v in model.inputs], (t.size, 1)).astype(float)
+    for k, v in u.items():
+        U[:, model.index("inputs", k)] = v
+    sim = simulate(model, t[-1], dt, inputs=U, substeps=substeps)
+    rng = np.random.default_rng(seed + 1)
+    cols = {"time": sim.time}
+    for name, m in signals.items():
+        if any(v.name == name for v in model.outputs):
+            raw = sim.y(name)
+        else:
+            raw = sim.u(name)
+        cols[name] = measure(raw, m, rng)
+    out_csv = Path(out_csv)
+    header = ",".join(cols)
+    np.savetxt(out_csv, np.column_stack(list(cols.values())), delimiter=",", header=header, comments="")
+    return {"model": model, "sim": sim, "columns": list(cols)}
+
+
+def write_map(path: str | Path, model, columns: list[str], constants: Mapping[str, float] | None = None,
+              fit: Mapping | None = None, filter: Mapping | None = None) -> Path:
+    """A column map for a log written by ``make_log`` (columns named like the model signals)."""
+    import tomli_w
+
+    units = {v.name: v.unit for v in (*model.inputs, *model.outputs)}
+    doc = {"time": {"column": "time", "unit": "s"},
+           "signals": {c: {"column": c, "unit": units[c] or "1"} for c in columns if c != "time"}}
+    if constants:
+        doc["constants"] = dict(constants)
+    if fit:
+        doc["fit"] = dict(fit)
+    if filter:
+        doc["filter"] = dict(filter)
+    path = Path(path)
+    path.write_text(tomli_w.dumps(doc))
+    return path
