@@ -431,7 +431,7 @@ def _time_delay(ctx: ActuatorContext, p, z):
 register(EffectDef(
     "time_delay", "actuator", _time_delay,
     params=(EffectParam("T", 0.005, "s", "dead time between commanded and delivered torque",
-                        min=5e-4, max=0.2),),
+                        min=1e-3, max=0.2),),
     states=(EffectState("w1", 0.0, "N*m", "Pade state: filtered torque"),
             EffectState("w2", 0.0, "N*m/s", "Pade state: its rate")),
     description="Input dead time tau_delivered(t) = tau_cmd(t - T), realised by the 2nd-order Pade "

@@ -85,7 +85,7 @@ class Log:
     notes: list[str] = field(default_factory=list)
 
 
-_MAP_KEYS = {"time", "signals", "constants", "fit", "filter", "can", "reference", "plant", "description"}
+_MAP_KEYS = {"time", "signals", "constants", "fit", "filter", "can", "reference", "description"}
 
 
 def load_map(path: str | Path) -> ColumnMap:

@@ -73,7 +73,7 @@ class EquationError:
 
     def __init__(self, model: PlantModel, prep: Prepared, constants: dict[str, float] | None = None,
                  derive: tuple[str, ...] = (), stride: int | None = None, substeps: int | None = None,
-                 edge: int | None = None):
+                 edge: int | None = None, exclude_outputs: tuple[str, ...] = ()):
         self.model = model
         self.prep = prep
         constants = dict(constants or {})
@@ -184,9 +184,15 @@ class EquationError:
             names += [f"der({snames[j]})" for j in dyn]
             runits += [_per_second(model.states[j].unit) for j in dyn]
         rows.append(acc)
+        self.parameter_free_outputs = []
         for k, on in enumerate(onames):
-            if on in val and on not in used_outputs:
-                rows.append(yx[k] - val[on])
+            if on in val and on not in used_outputs and on not in exclude_outputs:
+                rk = yx[k] - val[on]
+                if not (ca.depends_on(rk, ps) or ca.depends_on(rk, zs)):
+                    # e.g. a measured rate whose state was derived from the position: a consistency
+                    # check of the data that no parameter can change
+                    self.parameter_free_outputs.append(on)
+                rows.append(rk)
                 names.append(on)
                 runits.append(model.outputs[k].unit)
         if len(names) == 0:
@@ -240,17 +246,16 @@ class EquationError:
                 k3 = fz(dM, zc + hs / 2 * k2, ps)
                 k4 = fz(dB, zc + hs * k3, ps)
                 zc = zc + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-            Ssym = ca.SX.sym("S", nz, model.np)
-            Sn = ca.mtimes(ca.jacobian(zc, za), Ssym) + ca.jacobian(zc, ps)
             zstep = ca.Function("zstep", [za, dka, dkb, ps], [zc])
-            zsstep = ca.Function("zsstep", [ca.vertcat(za, ca.vec(Ssym)), dka, dkb, ps],
-                                 [ca.vertcat(zc, ca.vec(Sn))])
-            self._zacc = zstep.mapaccum("zacc", N - 1)
-            self._zsacc = zsstep.mapaccum("zsacc", N - 1)
+            self._zacc = self._compile(zstep.mapaccum("zacc", N - 1), N * nz)
+            self._zstep_parts = (za, dka, dkb, ps, zc)
+            self._zsacc: dict[tuple, ca.Function] = {}
             x0 = model.initial_state(ps)
             z0 = ca.vertcat(*[x0[i] for i in internal])
             self._z0 = ca.Function("z0", [ps], [z0, ca.jacobian(z0, ps)])
-        self._jac_cache: dict[tuple, ca.Function] = {}
+        known_idx = [i for i in range(model.nx) if i in sval]
+        self._known_names = [snames[i] for i in known_idx]
+        self._xknown = ca.Function("xk", [dk, ps], [ca.vertcat(*[sval[i] for i in known_idx])]).map(n_eval)
         self.pnames = [p.name for p in model.parameters]
         if self._B is not None:
             self._Bmap = self._B.map(n_eval)
@@ -265,7 +270,7 @@ class EquationError:
         if self._B is None:
             return None
         nd = self.n_dyn
-        B = np.asarray(self._Bmap(self.Dsel, self._zsel(p), np.tile(np.asarray(p, float)[:, None], (1, self.t_eval.size))))
+        B = np.asarray(self._Bmap(self.Dsel, self._zsel(p), self._pm(p, 0)))
         B = B.reshape(nd, nd, -1, order="F")  # (nd*nd, n), each column a column-major B
         B = np.moveaxis(B, 2, 0)
         # pinv: a sample where a torque input is clamped (B singular) gets no torque residual there
@@ -292,8 +297,42 @@ class EquationError:
         return j3.reshape(n * self.nr, -1)
 
     # ------------------------------------------------------------------ evaluation
-    def _pm(self, p, n):
-        return np.tile(np.asarray(p, float).reshape(-1, 1), (1, n))
+    JIT_MIN_WORK = 40000  # state-steps above which the accumulation is compiled to C (~1 s of gcc)
+
+    def _compile(self, fun: ca.Function, work: int) -> ca.Function:
+        """Long accumulations are JIT-compiled (CasADi C code generation + gcc), ~5x faster than
+        CasADi's virtual machine; falls back to the VM if no compiler works."""
+        if work < self.JIT_MIN_WORK:
+            return fun
+        try:
+            a = [ca.MX.sym(f"i{k}", fun.size_in(k)) for k in range(fun.n_in())]
+            return ca.Function(fun.name() + "_jit", a, fun(*a),
+                               {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"]}})
+        except Exception:  # noqa: BLE001 - no working C compiler: the VM is correct, only slower
+            return fun
+
+    def _zs_acc(self, free: tuple[int, ...]) -> ca.Function:
+        """Accumulation of the internal states with their sensitivities to p[free]."""
+        if free not in self._zsacc:
+            za, dka, dkb, ps, zc = self._zstep_parts
+            nf = len(free)
+            Ssym = ca.SX.sym("S", self.nz, nf)
+            Sn = ca.mtimes(ca.jacobian(zc, za), Ssym) + ca.jacobian(zc, ps[list(free)])
+            f = ca.Function("zsstep", [ca.vertcat(za, ca.vec(Ssym)), dka, dkb, ps],
+                            [ca.vertcat(zc, ca.vec(Sn))])
+            N = self.D.shape[1]
+            self._zsacc[free] = self._compile(f.mapaccum("zsacc", N - 1), N * self.nz * (1 + nf))
+        return self._zsacc[free]
+
+    @staticmethod
+    def _pm(p, n):
+        # a single column: CasADi's map broadcasts an input of the unmapped size
+        return np.asarray(p, float).reshape(-1, 1)
+
+    def known_states(self, p: np.ndarray) -> dict[str, np.ndarray]:
+        """The states reconstructed from data, by name, on the evaluated samples."""
+        X = np.asarray(self._xknown(self.Dsel, self._pm(p, 0)))
+        return {n: X[k] for k, n in enumerate(self._known_names)}
 
     def internal_states(self, p: np.ndarray) -> np.ndarray | None:
         """Internal (effect) states along the whole grid, (nz, N); None when there are none."""
@@ -314,33 +353,38 @@ class EquationError:
         r = np.asarray(self._gmap(self.Dsel, self._zsel(p), self._pm(p, self.t_eval.size)))
         return self._apply_w(r)
 
-    def residuals_and_jacobian(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(residuals (nr, n_eval), d vec_F(residuals)/dp (n_eval*nr, np)) at ``p`` — rows in the
-        order of ``residuals(p).ravel(order='F')``: sample by sample."""
+    def residuals_and_jacobian(self, p: np.ndarray, free: list[int] | None = None
+                               ) -> tuple[np.ndarray, np.ndarray]:
+        """(residuals (nr, n_eval), d vec_F(residuals)/dp[free] (n_eval*nr, n_free)) at ``p``
+        (``free`` None: all parameters) — rows in the order of ``residuals(p).ravel(order='F')``:
+        sample by sample."""
         n = self.t_eval.size
         npar = self.model.np
+        free = list(range(npar)) if free is None else list(free)
+        nf = len(free)
         if self.nz:
             z0, dz0 = self._z0(p)
             N = self.D.shape[1]
-            zs0 = np.concatenate([np.asarray(z0).ravel(), np.asarray(dz0).ravel(order="F")])
-            acc = np.asarray(self._zsacc(zs0, self.D[:, :-1], self.D[:, 1:], self._pm(p, N - 1)))
+            dz0 = np.asarray(dz0).reshape(self.nz, npar)[:, free]
+            zs0 = np.concatenate([np.asarray(z0).ravel(), dz0.ravel(order="F")])
+            acc = np.asarray(self._zs_acc(tuple(free))(zs0, self.D[:, :-1], self.D[:, 1:], self._pm(p, N - 1)))
             acc = np.hstack([zs0.reshape(-1, 1), acc])[:, self.eval_idx]
             Z = acc[: self.nz]
-            S = acc[self.nz:].reshape(self.nz, npar, n, order="F")
+            S = acc[self.nz:].reshape(self.nz, nf, n, order="F")
         else:
             Z = np.zeros((0, n))
         r, Jp, Jz = self._gJmap(self.Dsel, Z, self._pm(p, n))
         r = np.asarray(r)
-        J = np.asarray(Jp).reshape(self.nr, n, npar).transpose(1, 0, 2)
+        J = np.asarray(Jp).reshape(self.nr, n, npar).transpose(1, 0, 2)[:, :, free]
         if self.nz:
             Jz = np.asarray(Jz).reshape(self.nr, n, self.nz).transpose(1, 0, 2)
             J = J + np.einsum("kiz,zjk->kij", Jz, S)
-        J = J.reshape(n * self.nr, npar)
+        J = J.reshape(n * self.nr, nf)
         return self._apply_w(r), self._apply_w_jac(J)
 
     def jacobian(self, p: np.ndarray, free: list[int]) -> np.ndarray:
         """d vec(residuals) / d p[free] at p (rows ordered as ``residuals(p).ravel(order='F')``)."""
-        return self.residuals_and_jacobian(p)[1][:, list(free)]
+        return self.residuals_and_jacobian(p, free)[1]
 
     def fit(self, p0: np.ndarray, free: list[int], scale: np.ndarray, mask: np.ndarray,
             loss: str = "soft_l1", max_nfev: int = 60) -> tuple[np.ndarray, dict]:
@@ -369,9 +413,9 @@ class EquationError:
                 cache.clear()
                 p = p0.copy()
                 p[free] = th
-                r, jac = self.residuals_and_jacobian(p)
+                r, jac = self.residuals_and_jacobian(p, free)
                 r = r.ravel(order="F") * wrow
-                jac = jac[:, free] * wrow[:, None]
+                jac = jac * wrow[:, None]
                 r[~np.isfinite(r)] = 1e6
                 jac[~np.isfinite(jac)] = 0.0
                 cache[key] = (r[sel], jac[sel])

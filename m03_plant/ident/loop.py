@@ -108,7 +108,8 @@ class Loop:
 
     # ------------------------------------------------------------------ helpers
     def _eq(self, model: PlantModel) -> EquationError:
-        eq = EquationError(model, self.prep, self.constants, self.derive)
+        eq = EquationError(model, self.prep, self.constants, self.derive,
+                           exclude_outputs=self.exclude_outputs)
         if self.W is not None:
             eq.set_weights(self.W)
         return eq
@@ -163,8 +164,14 @@ class Loop:
     # ------------------------------------------------------------------ the loop
     def run(self) -> dict:
         self.W = None
+        self.exclude_outputs = ()
         base_model = self.build(self.declared)
         eq0 = EquationError(base_model, self.prep, self.constants, self.derive)
+        if eq0.parameter_free_outputs:
+            self.exclude_outputs = tuple(eq0.parameter_free_outputs)
+            self.notes.append("measured outputs left out of the residual because no parameter of the "
+                              f"declared model changes them: {', '.join(self.exclude_outputs)}")
+            eq0 = self._eq(base_model)
         self.mask = holdout_mask(eq0.t_eval.size)
         p0 = self._p_from(base_model, self.start_values)
         # the acceleration-to-torque weighting and the residual scale, fixed from here on
@@ -259,11 +266,11 @@ class Loop:
     def _regressors(self, eq: EquationError) -> dict[str, np.ndarray]:
         """Measured states and inputs on the evaluated samples (for the diagnostics)."""
         out = {}
+        for name, v in eq.known_states(self.final.p if hasattr(self, "final") else eq.model.parameter_values()).items():
+            out[name] = v
         for name in self.prep.value:
-            out[name] = self.prep.value[name][eq.eval_idx]
-        for name, src in eq.sources.items():
-            if src.kind == "kinematic":
-                out[name] = self.prep.d1[src.source][eq.eval_idx]
+            if not any(name == s.source and s.kind in ("column", "output") for s in eq.sources.values()):
+                out[name] = self.prep.value[name][eq.eval_idx]
         return out
 
 

@@ -273,6 +273,8 @@ def _figures(folder: Path, summary, loop, prep) -> list[str]:
         dec = max(1, int(round(prep.window / eq.stride)))
         for r, lab in ((rb, "declared"), (rf, "final")):
             lb = ljung_box(np.concatenate([r[i, a2:b2][::dec] for a2, b2 in runs]))
+            if not lb["acf"]:
+                continue
             axs[i, 1].stem(np.arange(1, len(lb["acf"]) + 1) + (0.15 if lab == "final" else 0), lb["acf"],
                            linefmt="C1-" if lab == "final" else "C0-", label=f"{lab} (LB p={lb['p']:.2g})")
         axs[i, 1].set_xlabel("lag [filter windows]")

@@ -117,7 +117,7 @@ def _reference(cmap, src: PlantSource, loop: Loop, prep) -> dict:
         effects = [tuple(e) if not isinstance(e, dict) else (e["effect"], e["where"])
                    for e in model.get("effects", [])]
         m = src.build(effects)
-        eq = EquationError(m, prep, cmap.constants, loop.derive)
+        eq = EquationError(m, prep, cmap.constants, loop.derive, exclude_outputs=loop.exclude_outputs)
         eq.set_weights(loop.W)
         names = [pp.name for pp in m.parameters]
         vals = dict(model.get("parameters", {}))
