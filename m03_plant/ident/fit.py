@@ -124,6 +124,8 @@ class EquationError:
         sd2: dict[int, ca.SX] = {}
         self.sources: dict[str, StateSource] = {}
         used_outputs = set()
+        unit_of = {v.name: v.unit for v in (*model.states, *model.inputs, *model.outputs)}
+        sunit = {i: model.states[i].unit for i in range(model.nx)}
         for i, n in enumerate(snames):
             if n in val and n not in derive:
                 sval[i], sd1[i], sd2[i] = val[n], d1[n], d2[n]
@@ -140,6 +142,7 @@ class EquationError:
             dconst = ca.substitute(y[k], xs, ca.DM.zeros(model.nx))
             sval[i] = (val[on] - dconst) / c
             sd1[i], sd2[i] = d1[on] / c, d2[on] / c
+            sunit[i] = sunit[i] or unit_of[on]
             self.sources[snames[i]] = StateSource("output", on)
             used_outputs.add(on)
         changed = True
@@ -150,6 +153,7 @@ class EquationError:
                     sval[i], sd1[i] = sd1[j] / c, sd2[j] / c
                     sd2[i] = ca.SX.nan()  # third derivative not estimated (not needed: i's row is dynamic)
                     self.sources[snames[i]] = StateSource("kinematic", snames[j])
+                    sunit[i] = sunit[i] or (_per_second(sunit[j]) if sunit[j] else "")
                     changed = True
         internal = [i for i in range(model.nx) if i not in sval]
         for i in internal:
@@ -182,7 +186,7 @@ class EquationError:
             runits += [model.inputs[k].unit for k in torque_inputs]
         if self._B is None and dyn:
             names += [f"der({snames[j]})" for j in dyn]
-            runits += [_per_second(model.states[j].unit) for j in dyn]
+            runits += [_per_second(sunit[j]) for j in dyn]
         rows.append(acc)
         self.parameter_free_outputs = []
         for k, on in enumerate(onames):
@@ -457,4 +461,8 @@ def n_unit(unit: str) -> str:
 
 
 def _per_second(unit: str) -> str:
-    return f"{unit}/s" if unit else "1/s"
+    if not unit:
+        return "1/s"
+    if unit.endswith("/s"):
+        return unit + "2" if not unit.endswith("/s2") else unit
+    return f"{unit}/s"

@@ -228,13 +228,15 @@ def _figures(folder: Path, summary, loop, prep) -> list[str]:
         ax.legend(loc="upper right", fontsize=7)
     axs[-1, 0].set_xlabel("time [s]")
     fig.suptitle("residuals")
-    fig.tight_layout()
+    fig.subplots_adjust(hspace=0.45, wspace=0.3)
     fig.savefig(folder / "residuals_time.png", dpi=90)
     plt.close(fig)
     names.append("residuals_time.png")
 
     regs = loop._regressors(eq)
-    keys = list(regs)
+    # figure columns: the states reconstructed from data (positions, rates); all regressors are in
+    # the json diagnostics
+    keys = [k for k in regs if k in eq.known_states(fin.p)][:6] or list(regs)[:6]
     fig, axs = plt.subplots(ns, len(keys), figsize=(3.2 * len(keys), 2.6 * ns), squeeze=False)
     from .diagnostics import binned
 
@@ -252,7 +254,7 @@ def _figures(folder: Path, summary, loop, prep) -> list[str]:
                 ax.set_ylabel(s, fontsize=8)
             ax.legend(fontsize=6)
     fig.suptitle("held-out residual vs measured signals (binned means)")
-    fig.tight_layout()
+    fig.subplots_adjust(hspace=0.45, wspace=0.3)
     fig.savefig(folder / "residuals_vs_signals.png", dpi=80)
     plt.close(fig)
     names.append("residuals_vs_signals.png")
@@ -280,7 +282,7 @@ def _figures(folder: Path, summary, loop, prep) -> list[str]:
         axs[i, 1].set_xlabel("lag [filter windows]")
         axs[i, 1].set_ylabel("autocorrelation", fontsize=8)
         axs[i, 1].legend(fontsize=6)
-    fig.tight_layout()
+    fig.subplots_adjust(hspace=0.45, wspace=0.3)
     fig.savefig(folder / "residual_lags.png", dpi=80)
     plt.close(fig)
     names.append("residual_lags.png")
@@ -297,7 +299,7 @@ def _figures(folder: Path, summary, loop, prep) -> list[str]:
             ax.axvline(loop_mod.BIC_PAYS, color="k", lw=0.8, ls="--")
             ax.set_title(f"round {r}: held-out BIC score (<= {loop_mod.BIC_PAYS} pays)", fontsize=9)
             ax.tick_params(labelsize=7)
-        fig.tight_layout()
+        fig.subplots_adjust(hspace=0.45, wspace=0.3)
         fig.savefig(folder / "candidate_scores.png", dpi=80)
         plt.close(fig)
         names.append("candidate_scores.png")

@@ -72,16 +72,26 @@ def make_log(kind: str, effects: list[tuple[str, str, Mapping[str, float]]], t_e
              out_csv: str | Path, signals: Mapping[str, Measurement], seed: int = 0,
              params: Mapping[str, float] | None = None, inputs: Mapping[str, np.ndarray] | None = None,
              substeps: int = 4, exc_scale: float = 1.0) -> dict:
-    """Simulate the truth plant ``kind`` with ``effects`` = [(effect, where, params)] and write the
+    """Simulate the truth plant ``kind`` with ``effects`` = [(effect, where, params)] (``inputs``:
+    arrays on the fine grid of ``t_end / (dt/8)`` steps, default ``excitation``) and write the
     measured ``signals`` (model outputs or inputs by name) to ``out_csv`` with a ``time`` column
     (columns named like the signals). Returns {"model", "sim", "columns"}."""
     model = build(kind, params, [EffectSpec(e, w, dict(p)) for e, w, p in effects])
-    t = np.arange(int(round(t_end / dt)) + 1) * dt
+    # the truth runs on a grid `oversample` times finer than the log, so that its inputs are close
+    # to continuous signals (a zero-order hold at the log rate would put a half-sample lag between
+    # the logged and the applied inputs), and the log keeps every `oversample`-th sample
+    oversample = 8
+    dts = dt / oversample
+    n = int(round(t_end / dt)) * oversample
+    t = np.arange(n + 1) * dts
     u = inputs if inputs is not None else excitation(kind, t, seed, exc_scale)
     U = np.tile([v.start for v in model.inputs], (t.size, 1)).astype(float)
     for k, v in u.items():
         U[:, model.index("inputs", k)] = v
-    sim = simulate(model, t[-1], dt, inputs=U, substeps=substeps)
+    fine = simulate(model, t[-1], dts, inputs=U, substeps=max(1, substeps // 4))
+    keep = slice(0, None, oversample)
+    sim = type(fine)(model, fine.time[keep], fine.states[keep], fine.outputs[keep], fine.inputs[keep],
+                     fine.parameters)
     rng = np.random.default_rng(seed + 1)
     cols = {"time": sim.time}
     for name, m in signals.items():
