@@ -12,6 +12,9 @@ Choices (all repeated in the report):
   soft-L1 loss of the scaled residuals), ``Δk`` the number of added free parameters, and
   ``n_eff`` = held-out samples × signals / Savitzky–Golay window (the filter makes the samples
   within a window dependent; one window is one independent observation).
+* **Screening** — every candidate is fitted with a few iterations (``SCREEN_NFEV``); the best
+  ``N_REFINE`` = 3 by score are fitted to convergence and only those can be added (every score
+  is in the report, marked ``screen`` when it comes from the short fit).
 * **Pays** — ``score ≤ −10`` (Kass & Raftery's "very strong" evidence, ΔBIC > 10) *and* the
   held-out RMS of at least one signal falls by ≥ ``min_gain`` (2 %). The best paying candidate is
   added, everything refitted, and the round repeats until nothing pays (or ``max_steps``).
@@ -37,6 +40,8 @@ from .preprocess import Prepared
 
 BIC_PAYS = -10.0
 MIN_GAIN = 0.02
+SCREEN_NFEV = 8   # least-squares evaluations per candidate in the screening pass
+N_REFINE = 3      # candidates of a round fitted to convergence (the best of the screening)
 
 
 @dataclass(frozen=True)
@@ -118,7 +123,7 @@ class Loop:
         return np.array([values.get(pp.name, pp.value) for pp in model.parameters], float)
 
     def _fit_stage(self, effects: list, values: dict, free_names: list[str], new_names: list[str],
-                   extra_starts: Sequence[dict] = ()) -> Stage:
+                   extra_starts: Sequence[dict] = (), max_nfev: int = 60) -> Stage:
         model = self.build(effects)
         eq = self._eq(model)
         names = [pp.name for pp in model.parameters]
@@ -139,12 +144,13 @@ class Loop:
         best = None
         # several starts: a few iterations each, then the best one to convergence
         for p0 in starts:
-            p, info = eq.fit(p0, free, self.scale, ~self.mask, max_nfev=6 if len(starts) > 1 else 60)
+            p, info = eq.fit(p0, free, self.scale, ~self.mask,
+                             max_nfev=min(4, max_nfev) if len(starts) > 1 else max_nfev)
             if best is None or info["cost"] < best[1]["cost"]:
                 best = (p, info)
         p, info = best
         if len(starts) > 1:
-            p, info = eq.fit(p, free, self.scale, ~self.mask)
+            p, info = eq.fit(p, free, self.scale, ~self.mask, max_nfev=max_nfev)
         res = eq.residuals(p)
         return Stage(list(effects), model, eq, p, free, info["cost"], eq.cost(p, self.scale, self.mask),
                      rms_by_signal(res, self.mask, eq.signals), rms_by_signal(res, ~self.mask, eq.signals),
@@ -225,7 +231,8 @@ class Loop:
                 removed = model_names - {pp.name for pp in cand_model.parameters}
                 free = [n for n in cur_free_names if n not in removed] + new_names
                 try:
-                    st = self._fit_stage(effects, cur.params(), free, new_names, starts)
+                    st = self._fit_stage(effects, cur.params(), free, new_names, starts,
+                                         max_nfev=SCREEN_NFEV)
                 except Exception as e:  # noqa: BLE001
                     self.tested.append({"round": step + 1, "effect": c.effect, "where": c.where,
                                         "error": f"{type(e).__name__}: {e}"})
@@ -233,7 +240,7 @@ class Loop:
                 sc = self._score(st, cur)
                 gain = max((1.0 - st.holdout_rms[s] / cur.holdout_rms[s]) if cur.holdout_rms[s] > 0 else 0.0
                            for s in cur.holdout_rms)
-                rec = {"round": step + 1, "effect": c.effect, "where": c.where,
+                rec = {"round": step + 1, "effect": c.effect, "where": c.where, "screen": True,
                        "replaces": [list(r) for r in c.replaces if tuple(r) in have],
                        "score": sc, "holdout_rms": st.holdout_rms, "max_gain": gain,
                        "parameters": {n: float(st.p[[pp.name for pp in st.model.parameters].index(n)])
@@ -241,8 +248,22 @@ class Loop:
                        "n_params": len(new_names)}
                 self.tested.append(rec)
                 self.log(f"  round {step + 1}: {c.effect}@{c.where}: score {sc:.1f}, gain {gain:.1%}")
-                results.append((sc, gain, rec, st, free))
-            paying = [r for r in results if r[0] <= BIC_PAYS and r[1] >= MIN_GAIN]
+                results.append((sc, gain, rec, st, free, effects, new_names, starts))
+            # the best few of the screening are fitted to convergence; only those can be added
+            results.sort(key=lambda r: r[0])
+            final = []
+            for sc, gain, rec, st, free, effects, new_names, starts in results[:N_REFINE]:
+                st = self._fit_stage(effects, st.params(), free, new_names, (), max_nfev=60)
+                sc = self._score(st, cur)
+                gain = max((1.0 - st.holdout_rms[s] / cur.holdout_rms[s]) if cur.holdout_rms[s] > 0 else 0.0
+                           for s in cur.holdout_rms)
+                rec.update({"screen": False, "score": sc, "holdout_rms": st.holdout_rms, "max_gain": gain,
+                            "parameters": {n: float(st.p[[pp.name for pp in st.model.parameters].index(n)])
+                                           for n in new_names}})
+                self.log(f"  round {step + 1}: refined {rec['effect']}@{rec['where']}: score {sc:.1f}, "
+                         f"gain {gain:.1%}")
+                final.append((sc, gain, rec, st, free))
+            paying = [r for r in final if r[0] <= BIC_PAYS and r[1] >= MIN_GAIN]
             if not paying:
                 break
             sc, gain, rec, st, free = min(paying, key=lambda r: r[0])

@@ -1,0 +1,95 @@
+"""The loop on logs with an undeclared effect: it must name the effect and remove most of the
+error the effect causes; with no extra effect it must add nothing.
+
+"Substantially" is measured against the oracle: the true model (truth effect, true parameters)
+evaluated by the same machinery on the same held-out data leaves noise, quantisation and filter
+distortion — the floor no model can go below. The final model must remove at least
+``EXPLAINED = 70 %`` of the baseline's excess over that floor on the most disturbed signal (a
+different effect that merely correlates removes much less: e.g. viscous friction for Coulomb
+friction ~20 %), and the held-out RMS must fall by at least 25 %. The truth magnitudes are set so
+that the effect's error is comparable to or larger than the floor — as a rig's effects are.
+The sweep over every effect and several joints is `slow`; the default run covers each hook kind
+(generalised force, actuator with internal states, transmission with internal states) and the
+negative case.
+"""
+from __future__ import annotations
+
+import pytest
+
+from ident_cases import excess_explained, run_case
+
+EXPLAINED = 0.70
+MIN_CUT = 0.25
+
+# (plant, effect, where, truth parameters, acceptable places: equivalent sites give the same term)
+FAST = [
+    ("simple_pendulum", "coulomb_friction", "joint1", {"fc": 0.15}, {"joint1"}),
+    ("simple_pendulum", "time_delay", "joint1", {"T": 0.01}, {"joint1"}),
+    ("joint_bench", "cable_hysteresis", "knee", {"f_h": 40.0, "sigma": 3e5}, {"knee"}),
+]
+SLOW = [
+    ("simple_pendulum", "viscous_friction", "joint1", {"b": 0.05}, {"joint1"}),
+    ("simple_pendulum", "torque_offset", "joint1", {"tau0": 0.06}, {"joint1"}),
+    ("simple_pendulum", "torque_constant_saturation", "joint1", {"tau_sat": 1.2}, {"joint1"}),
+    ("simple_pendulum", "load_dependent_friction", "joint1", {"mu": 0.1}, {"joint1"}),
+    ("simple_pendulum", "position_ripple", "joint1", {"n": 4.0, "a_sin": 0.05, "a_cos": 0.02}, {"joint1"}),
+    ("simple_pendulum", "stribeck_friction", "joint1", {"fc": 0.05, "fs": 0.25, "vs": 0.6}, {"joint1"}),
+    ("double_pendulum", "coulomb_friction", "joint2", {"fc": 0.1}, {"joint2"}),
+    ("double_pendulum", "torque_offset", "joint1", {"tau0": 0.08}, {"joint1"}),
+    ("double_pendulum", "inertia_error", "link2", {"rel": 0.5}, {"link2", "joint2"}),
+    ("joint_bench", "backlash", "knee", {"gap": 3e-4}, {"knee"}),
+    ("joint_bench", "cable_stiffness_nonlinearity", "knee", {"c": 3000.0}, {"knee"}),
+    ("joint_bench", "coulomb_friction", "knee.motor", {"fc": 0.3}, {"knee.motor"}),
+    ("joint_bench", "time_delay", "knee", {"T": 0.004}, {"knee"}),
+]
+
+
+def _check(rep, effect, places, truth):
+    steps = rep["steps"]
+    assert steps, f"nothing added; candidates: {rep['candidates']}"
+    first = steps[0]
+    final_effects = {e for e, _ in rep["final"]["effects"]}
+    assert effect in final_effects, f"expected {effect}, got {[s['effect'] for s in steps]}"
+    assert first["effect"] == effect or (effect == "stribeck_friction" and first["effect"] == "coulomb_friction"), \
+        f"first step {first['effect']}, expected {effect}"
+    assert first["where"] in places
+    sig, frac = excess_explained(rep)
+    cut = 1 - rep["final"]["holdout_rms"][sig] / rep["baseline"]["holdout_rms"][sig]
+    assert frac >= EXPLAINED, f"{sig}: only {frac:.0%} of the excess error explained"
+    assert cut >= MIN_CUT, f"{sig}: held-out RMS cut only {cut:.0%}"
+    return sig, frac, cut
+
+
+@pytest.mark.parametrize("plant,effect,where,truth,places", FAST, ids=[f"{c[0]}-{c[1]}" for c in FAST])
+def test_names_the_undeclared_effect(tmp_path, plant, effect, where, truth, places):
+    rep = run_case(tmp_path, plant, [(effect, where, truth)])
+    _check(rep, effect, places, truth)
+    # the identified parameters of the added effect are close to the truth
+    fin = rep["final"]["parameters"]
+    for k, v in truth.items():
+        name = f"{where}.{effect}.{k}"
+        if name in fin and effect != "cable_hysteresis":  # its two parameters trade off (see report)
+            assert fin[name]["value"] == pytest.approx(v, rel=0.35), name
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("plant,effect,where,truth,places", SLOW, ids=[f"{c[0]}-{c[1]}-{c[2]}" for c in SLOW])
+def test_names_the_undeclared_effect_sweep(tmp_path, plant, effect, where, truth, places):
+    rep = run_case(tmp_path, plant, [(effect, where, truth)])
+    _check(rep, effect, places, truth)
+
+
+def test_no_extra_effect_adds_nothing(tmp_path):
+    rep = run_case(tmp_path, "simple_pendulum", [])
+    assert rep["steps"] == [], f"added {rep['steps']} to data without any extra effect"
+    assert rep["final"]["holdout_rms"] == rep["baseline"]["holdout_rms"]
+    # every library effect was scored, and none paid
+    assert set(rep["effects_tested"]) >= {"coulomb_friction", "viscous_friction", "stribeck_friction",
+                                          "time_delay", "torque_offset", "position_ripple"}
+    assert all(c["score"] > -10 for c in rep["candidates"] if "score" in c)
+
+
+@pytest.mark.slow
+def test_no_extra_effect_joint_bench(tmp_path):
+    rep = run_case(tmp_path, "joint_bench", [])
+    assert rep["steps"] == []
