@@ -169,7 +169,7 @@ def _check_time(path: Path, name: str, t: np.ndarray) -> None:
     if bad.size:
         i = bad[0]
         raise DataError(f"log {path}: time column {name!r} is not strictly increasing at data row "
-                        f"{i + 2} ({t[i]!r} -> {t[i + 1]!r}); {bad.size} such place(s)")
+                        f"{i + 2} ({float(t[i])!r} -> {float(t[i + 1])!r}); {bad.size} such place(s)")
 
 
 def _read_csv(path: Path, cmap: ColumnMap) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -259,7 +259,7 @@ def _read_can(path: Path, cmap: ColumnMap) -> dict[str, tuple[np.ndarray, np.nda
         bad = np.flatnonzero(np.diff(t) < 0)
         if bad.size:
             raise DataError(f"log {path}: frame timestamps of {key!r} go backwards at frame {bad[0] + 2} "
-                            f"({t[bad[0]]!r} -> {t[bad[0] + 1]!r})")
+                            f"({float(t[bad[0]])!r} -> {float(t[bad[0] + 1])!r})")
         # python-can logs may repeat a timestamp (same-tick frames): keep the last value per time
         t, last = np.unique(t[::-1], return_index=True)
         v = v[::-1][last]

@@ -228,8 +228,8 @@ class EquationError:
         n_eval = idx.size
         self.Dsel = D[:, idx]
         self._gmap = g.map(n_eval)
-        gJ = ca.Function("gJ", [dk, zs, ps], [rvec, ca.jacobian(rvec, ps), ca.jacobian(rvec, zs)])
-        self._gJmap = gJ.map(n_eval)
+        self._g_parts = (dk, zs, ps, rvec)
+        self._gJmaps: dict[tuple, ca.Function] = {}
         self.nz = nz
         if nz:
             h = prep.dt
@@ -257,6 +257,10 @@ class EquationError:
             x0 = model.initial_state(ps)
             z0 = ca.vertcat(*[x0[i] for i in internal])
             self._z0 = ca.Function("z0", [ps], [z0, ca.jacobian(z0, ps)])
+            # the parameters the internal-state trajectory depends on (structurally)
+            cols = set(ca.jacobian(zc, ps).sparsity().get_col()) | set(ca.jacobian(z0, ps).sparsity().get_col())
+            self._z_dep = sorted(cols)
+            self._z_cache: dict[bytes, np.ndarray] = {}
         known_idx = [i for i in range(model.nx) if i in sval]
         self._known_names = [snames[i] for i in known_idx]
         self._xknown = ca.Function("xk", [dk, ps], [ca.vertcat(*[sval[i] for i in known_idx])]).map(n_eval)
@@ -315,6 +319,15 @@ class EquationError:
         except Exception:  # noqa: BLE001 - no working C compiler: the VM is correct, only slower
             return fun
 
+    def _gJ(self, free: tuple[int, ...]) -> ca.Function:
+        """Residuals with their Jacobians to p[free] and to the internal states, per sample."""
+        if free not in self._gJmaps:
+            dk, zs, ps, rvec = self._g_parts
+            f = ca.Function("gJ", [dk, zs, ps], [rvec, ca.jacobian(rvec, ps[list(free)]),
+                                                 ca.jacobian(rvec, zs)])
+            self._gJmaps[free] = f.map(self.t_eval.size)
+        return self._gJmaps[free]
+
     def _zs_acc(self, free: tuple[int, ...]) -> ca.Function:
         """Accumulation of the internal states with their sensitivities to p[free]."""
         if free not in self._zsacc:
@@ -366,21 +379,35 @@ class EquationError:
         npar = self.model.np
         free = list(range(npar)) if free is None else list(free)
         nf = len(free)
+        S = None
         if self.nz:
-            z0, dz0 = self._z0(p)
-            N = self.D.shape[1]
-            dz0 = np.asarray(dz0).reshape(self.nz, npar)[:, free]
-            zs0 = np.concatenate([np.asarray(z0).ravel(), dz0.ravel(order="F")])
-            acc = np.asarray(self._zs_acc(tuple(free))(zs0, self.D[:, :-1], self.D[:, 1:], self._pm(p, N - 1)))
-            acc = np.hstack([zs0.reshape(-1, 1), acc])[:, self.eval_idx]
-            Z = acc[: self.nz]
-            S = acc[self.nz:].reshape(self.nz, nf, n, order="F")
+            zfree = [i for i in free if i in self._z_dep]
+            if not zfree:
+                # the trajectory does not move with these parameters: reuse it
+                key = np.asarray(p, float)[self._z_dep].tobytes()
+                if key not in self._z_cache:
+                    self._z_cache.clear()
+                    self._z_cache[key] = self.internal_states(p)[:, self.eval_idx]
+                Z = self._z_cache[key]
+            else:
+                z0, dz0 = self._z0(p)
+                N = self.D.shape[1]
+                dz0 = np.asarray(dz0).reshape(self.nz, npar)[:, zfree]
+                zs0 = np.concatenate([np.asarray(z0).ravel(), dz0.ravel(order="F")])
+                acc = np.asarray(self._zs_acc(tuple(zfree))(zs0, self.D[:, :-1], self.D[:, 1:],
+                                                            self._pm(p, N - 1)))
+                acc = np.hstack([zs0.reshape(-1, 1), acc])[:, self.eval_idx]
+                Z = acc[: self.nz]
+                Sz = acc[self.nz:].reshape(self.nz, len(zfree), n, order="F")
+                S = np.zeros((self.nz, nf, n))
+                for c, i in enumerate(zfree):
+                    S[:, free.index(i)] = Sz[:, c]
         else:
             Z = np.zeros((0, n))
-        r, Jp, Jz = self._gJmap(self.Dsel, Z, self._pm(p, n))
+        r, Jp, Jz = self._gJ(tuple(free))(self.Dsel, Z, self._pm(p, n))
         r = np.asarray(r)
-        J = np.asarray(Jp).reshape(self.nr, n, npar).transpose(1, 0, 2)[:, :, free]
-        if self.nz:
+        J = np.asarray(Jp).reshape(self.nr, n, nf).transpose(1, 0, 2)
+        if S is not None:
             Jz = np.asarray(Jz).reshape(self.nr, n, self.nz).transpose(1, 0, 2)
             J = J + np.einsum("kiz,zjk->kij", Jz, S)
         J = J.reshape(n * self.nr, nf)

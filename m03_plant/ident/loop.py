@@ -40,7 +40,7 @@ from .preprocess import Prepared
 
 BIC_PAYS = -10.0
 MIN_GAIN = 0.02
-SCREEN_NFEV = 8   # least-squares evaluations per candidate in the screening pass
+SCREEN_NFEV = 6   # least-squares evaluations per candidate in the screening pass
 N_REFINE = 3      # candidates of a round fitted to convergence (the best of the screening)
 
 
@@ -160,9 +160,9 @@ class Loop:
         per_window = self.prep.window / eq.stride
         return max(1.0, self.mask.sum() * len(eq.signals) / per_window)
 
-    def _score(self, new: Stage, cur: Stage) -> float:
+    def _score(self, new: Stage, cur: Stage, dk: int | None = None) -> float:
         n = self._n_eff(cur.eq)
-        dk = len(new.free) - len(cur.free)
+        dk = len(new.free) - len(cur.free) if dk is None else dk
         if new.hold_cost <= 0 or cur.hold_cost <= 0:
             return 0.0
         return float(n * math.log(new.hold_cost / cur.hold_cost) + dk * math.log(n))
@@ -230,14 +230,17 @@ class Loop:
                              if pp.name not in model_names and pp.name not in fixed]
                 removed = model_names - {pp.name for pp in cand_model.parameters}
                 free = [n for n in cur_free_names if n not in removed] + new_names
+                # screening keeps the effects added earlier at their fitted values (only the
+                # declared model's free parameters and the candidate's move); refinement frees all
+                screen_free = [n for n in free_names if n not in removed] + new_names
                 try:
-                    st = self._fit_stage(effects, cur.params(), free, new_names, starts,
+                    st = self._fit_stage(effects, cur.params(), screen_free, new_names, starts,
                                          max_nfev=SCREEN_NFEV)
                 except Exception as e:  # noqa: BLE001
                     self.tested.append({"round": step + 1, "effect": c.effect, "where": c.where,
                                         "error": f"{type(e).__name__}: {e}"})
                     continue
-                sc = self._score(st, cur)
+                sc = self._score(st, cur, len(free) - len(cur.free))
                 gain = max((1.0 - st.holdout_rms[s] / cur.holdout_rms[s]) if cur.holdout_rms[s] > 0 else 0.0
                            for s in cur.holdout_rms)
                 rec = {"round": step + 1, "effect": c.effect, "where": c.where, "screen": True,

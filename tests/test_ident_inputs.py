@@ -1,0 +1,218 @@
+"""Bad input gets a clear error (exception type + message naming the problem) and never a partial
+report; the log readers (CSV, non-uniform time, unit conversion, python-can logs via a DBC)."""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ident_cases import make_case
+from m03_plant.ident import DataError, MapError, PlantError, run
+from m03_plant.ident.data import load_map, read_log
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    """A short, valid simple-pendulum log and its map."""
+    d = tmp_path_factory.mktemp("case")
+    return make_case(d, "simple_pendulum", [("coulomb_friction", "joint1", {"fc": 0.15})], t_end=6.0, dt=0.004)
+
+
+def _edit_csv(src: Path, dst: Path, fn) -> Path:
+    lines = src.read_text().splitlines()
+    dst.write_text("\n".join(fn(lines)) + "\n")
+    return dst
+
+
+def _expect(exc, match, tmp_path, *args, **kw):
+    out = tmp_path / "out"
+    with pytest.raises(exc, match=match):
+        run(*args, out=out, figures=False, **kw)
+    # no report presented as a result: neither the folder nor a leftover temporary one
+    assert not out.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out.incomplete")]
+
+
+def test_missing_column(case, tmp_path):
+    log, mp = case
+    bad = _edit_csv(log, tmp_path / "log.csv", lambda L: [L[0].replace("joint1.tau_cmd", "torque_x")] + L[1:])
+    _expect(DataError, r"column 'joint1.tau_cmd' .*not found", tmp_path, "simple_pendulum", bad, mp)
+
+
+def test_non_monotonic_time(case, tmp_path):
+    log, mp = case
+
+    def swap(L):
+        L = list(L)
+        L[101], L[102] = L[102], L[101]
+        return L
+    bad = _edit_csv(log, tmp_path / "log.csv", swap)
+    _expect(DataError, r"not strictly increasing at data row 102 \(0.404 -> 0.4\)", tmp_path, "simple_pendulum", bad, mp)
+
+
+def test_nan_in_log(case, tmp_path):
+    log, mp = case
+
+    def nan(L):
+        L = list(L)
+        f = L[50].split(",")
+        f[2] = "nan"
+        L[50] = ",".join(f)
+        return L
+    bad = _edit_csv(log, tmp_path / "log.csv", nan)
+    _expect(DataError, r"column 'joint1.dq' has NaN/Inf at data row 50", tmp_path, "simple_pendulum", bad, mp)
+
+
+def test_too_short_log(case, tmp_path):
+    log, mp = case
+    bad = _edit_csv(log, tmp_path / "log.csv", lambda L: L[:60])
+    _expect(DataError, r"log too short: 59 samples", tmp_path, "simple_pendulum", bad, mp)
+
+
+def test_map_names_unknown_signal(case, tmp_path):
+    log, mp = case
+    bad = tmp_path / "map.toml"
+    bad.write_text(mp.read_text().replace('[signals."joint1.q"]', '[signals."joint9.q"]'))
+    _expect(MapError, r"unknown signal 'joint9.q'.*the plant's signals are", tmp_path, "simple_pendulum", log, bad)
+
+
+def test_unknown_unit(case, tmp_path):
+    log, mp = case
+    bad = tmp_path / "map.toml"
+    text = mp.read_text()
+    i = text.index('[signals."joint1.q"]')
+    j = text.index('unit = "rad"', i)
+    bad.write_text(text[:j] + 'unit = "furlong"' + text[j + len('unit = "rad"'):])
+    _expect(MapError, r"unknown unit 'furlong'", tmp_path, "simple_pendulum", log, bad)
+
+
+def test_incompatible_unit(case, tmp_path):
+    log, mp = case
+    bad = tmp_path / "map.toml"
+    text = mp.read_text()
+    i = text.index('[signals."joint1.q"]')
+    j = text.index('unit = "rad"', i)
+    bad.write_text(text[:j] + 'unit = "N*m"' + text[j + len('unit = "rad"'):])
+    _expect(MapError, r"'N\*m' \(torque\) cannot be converted to 'rad' \(angle\)", tmp_path,
+            "simple_pendulum", log, bad)
+
+
+def test_unknown_plant_and_bad_model_file(case, tmp_path):
+    log, mp = case
+    _expect(PlantError, r"unknown plant 'pendulum3'", tmp_path, "pendulum3", log, mp)
+    f = tmp_path / "mymodel.py"
+    f.write_text("x = 1\n")
+    _expect(PlantError, r"defines no build\(params=None, effects=\(\)\)", tmp_path, str(f), log, mp)
+
+
+def test_unmapped_input(case, tmp_path):
+    log, mp = case
+    bad = tmp_path / "map.toml"
+    text = mp.read_text()
+    i = text.index('[signals."joint1.tau_cmd"]')
+    bad.write_text(text[:i])
+    _expect(MapError, r"input 'joint1.tau_cmd' .* neither mapped to a column nor given in \[constants\]",
+            tmp_path, "simple_pendulum", log, bad)
+
+
+def test_failed_run_keeps_previous_report(case, tmp_path):
+    """A failing run neither writes a partial report nor destroys the last good one."""
+    log, mp = case
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "report.json").write_text("{\"previous\": true}")
+    bad = _edit_csv(log, tmp_path / "log.csv", lambda L: L[:60])
+    with pytest.raises(DataError):
+        run("simple_pendulum", bad, mp, out=out, figures=False)
+    assert (out / "report.json").read_text() == "{\"previous\": true}"
+
+
+def test_units_and_non_uniform_time(case, tmp_path):
+    """Degrees and milliseconds in the log, jittered sampling: read and converted."""
+    log, mp = case
+    data = np.loadtxt(log, delimiter=",", skiprows=1)
+    rng = np.random.default_rng(0)
+    keep = np.sort(rng.choice(data.shape[0], int(0.8 * data.shape[0]), replace=False))  # drop 20 %
+    d = data[keep].copy()
+    d[:, 0] *= 1000.0                           # ms
+    d[:, 1] = np.degrees(d[:, 1])               # deg
+    header = log.read_text().splitlines()[0]
+    f = tmp_path / "log.csv"
+    np.savetxt(f, d, delimiter=",", header=header, comments="")
+    text = mp.read_text().replace('unit = "s"', 'unit = "ms"', 1)
+    i = text.index('[signals."joint1.q"]')
+    j = text.index('unit = "rad"', i)
+    m2 = tmp_path / "map.toml"
+    m2.write_text(text[:j] + 'unit = "deg"' + text[j + len('unit = "rad"'):])
+    cm = load_map(m2)
+    lg = read_log(f, cm, {"joint1.q": "rad", "joint1.dq": "rad/s", "joint1.tau_cmd": "N*m"})
+    t, q = lg.series["joint1.q"]
+    assert t[-1] == pytest.approx(data[keep][-1, 0])
+    assert q == pytest.approx(data[keep][:, 1])
+    rep = run("simple_pendulum", f, m2, figures=False)
+    assert rep["steps"][0]["effect"] == "coulomb_friction"
+
+
+DBC = """VERSION ""
+
+NS_ :
+
+BS_:
+
+BU_: MOTOR HOST
+
+BO_ 1 MotorState: 8 MOTOR
+ SG_ position : 7|16@0+ (0.001,-30) [-30|35.535] "rad" HOST
+ SG_ velocity : 23|16@0+ (0.001,-30) [-30|35.535] "rad/s" HOST
+ SG_ torque : 39|16@0+ (0.001,-30) [-30|35.535] "N*m" HOST
+"""
+
+
+def test_python_can_log_decoded_with_dbc(case, tmp_path):
+    """A candump/.asc log written by python-can, decoded with a DBC through cantools."""
+    import can
+    import cantools
+
+    log, mp = case
+    data = np.loadtxt(log, delimiter=",", skiprows=1)
+    dbc = tmp_path / "rig.dbc"
+    dbc.write_text(DBC)
+    db = cantools.database.load_file(str(dbc))
+    msg = db.get_message_by_name("MotorState")
+    for suffix in (".log", ".asc"):
+        f = tmp_path / f"rig{suffix}"
+        with can.Logger(str(f)) as w:
+            for row in data:
+                payload = msg.encode({"position": row[1], "velocity": row[2], "torque": row[3]})
+                w(can.Message(timestamp=1000.0 + row[0], arbitration_id=1, data=payload,
+                              is_extended_id=False))
+        cmap = tmp_path / "can.toml"
+        cmap.write_text(f"""
+[time]
+column = "t"
+unit = "s"
+[signals]
+"joint1.q" = {{ column = "MotorState.position", unit = "rad" }}
+"joint1.dq" = {{ column = "MotorState.velocity", unit = "rad/s" }}
+"joint1.tau_cmd" = {{ column = "MotorState.torque", unit = "N*m" }}
+[fit]
+free = ["link1_mass", "link1_inertia_com"]
+[can]
+dbc = "rig.dbc"
+""")
+        cm = load_map(cmap)
+        lg = read_log(f, cm, {"joint1.q": "rad", "joint1.dq": "rad/s", "joint1.tau_cmd": "N*m"})
+        t, q = lg.series["joint1.q"]
+        assert t.size == data.shape[0]
+        assert np.max(np.abs(q - data[:, 1])) <= 0.0011      # the DBC's 0.001 rad scaling
+        rep = run("simple_pendulum", f, cmap, figures=False)
+        assert rep["steps"][0]["effect"] == "coulomb_friction"
+
+
+def test_can_log_without_dbc_is_an_error(case, tmp_path):
+    log, mp = case
+    f = tmp_path / "x.log"
+    f.write_text("(1.0) vcan0 001#0011223344556677\n")
+    _expect(MapError, r"a CAN log needs \[can\] dbc", tmp_path, "simple_pendulum", f, mp)
