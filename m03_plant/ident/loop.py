@@ -15,7 +15,7 @@ Choices (all repeated in the report):
 * **Screening** — every candidate is fitted with a few iterations (``SCREEN_NFEV``); the best
   ``N_REFINE`` = 3 by score are fitted to convergence and only those can be added (every score
   is in the report, marked ``screen`` when it comes from the short fit).
-* **Pays** — ``score ≤ −10`` (Kass & Raftery's "very strong" evidence, ΔBIC > 10) *and* the
+* **Pays** — ``score ≤ −6`` (Kass & Raftery's "strong" evidence, ΔBIC > 6) *and* the
   held-out RMS of at least one signal falls by ≥ ``min_gain`` (2 %). The best paying candidate is
   added, everything refitted, and the round repeats until nothing pays (or ``max_steps``).
 * **Nesting** — an effect that generalises one already added at the same place (Stribeck over
@@ -38,7 +38,7 @@ from .diagnostics import analyse
 from .fit import EquationError
 from .preprocess import Prepared
 
-BIC_PAYS = -10.0
+BIC_PAYS = -6.0
 MIN_GAIN = 0.02
 SCREEN_NFEV = 6   # least-squares evaluations per candidate in the screening pass
 N_REFINE = 3      # candidates of a round fitted to convergence (the best of the screening)

@@ -281,7 +281,8 @@ def _figures(folder: Path, summary, loop, prep) -> list[str]:
                            linefmt="C1-" if lab == "final" else "C0-", label=f"{lab} (LB p={lb['p']:.2g})")
         axs[i, 1].set_xlabel("lag [filter windows]")
         axs[i, 1].set_ylabel("autocorrelation", fontsize=8)
-        axs[i, 1].legend(fontsize=6)
+        if axs[i, 1].get_legend_handles_labels()[0]:
+            axs[i, 1].legend(fontsize=6)
     fig.subplots_adjust(hspace=0.45, wspace=0.3)
     fig.savefig(folder / "residual_lags.png", dpi=80)
     plt.close(fig)
