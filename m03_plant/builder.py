@@ -37,6 +37,10 @@ class PlantBuilder:
         self._tau_drive: dict[str, ca.SX] = {}
         self.q = self.dq = self.ddq = None
         self._elastic = ca.SX(0)   # nominal cable elastic energy (effects not included)
+        # structure records (SX in the parameters) for generators such as m03_plant.mjcf
+        self.motors: list[dict] = []
+        self.cables: list[dict] = []
+        self.contacts: list[dict] = []
 
     # --- parameters ----------------------------------------------------------------------
     def p(self, name: str) -> ca.SX:
@@ -150,6 +154,7 @@ class PlantBuilder:
         tau = blocks.motor_torque(u["p_des"], u["v_des"], u["kp"], u["kd"], u["tau_ff"],
                                   u["enable"], q, dq, tau_peak, speed_no_load, speed_full_torque)
         self._deliver(motor, coord, tau)
+        self.motors.append(dict(name=motor, coordinate=coord, kind="mit", tau_peak=tau_peak))
         self.output(f"{motor}.q", q, "rad", f"{describe} motor output-shaft angle")
         self.output(f"{motor}.dq", dq, "rad/s", f"{describe} motor output-shaft speed")
         self.output(f"{motor}.tau", tau, "N*m", f"{describe} torque the motor reports (commanded, limited)")
@@ -161,6 +166,7 @@ class PlantBuilder:
         cmd = self.input(f"{motor}.tau_cmd", "N*m", f"{describe} commanded torque")
         tau = ca.fmin(tau_peak, ca.fmax(-tau_peak, cmd))
         self._deliver(motor, coord, tau)
+        self.motors.append(dict(name=motor, coordinate=coord, kind="torque", tau_peak=tau_peak))
         self.output(f"{motor}.q", self.qc(coord), "rad", f"{describe} angle")
         self.output(f"{motor}.dq", self.dqc(coord), "rad/s", f"{describe} speed")
         self.output(f"{motor}.tau", tau, "N*m", f"{describe} torque the motor reports")
@@ -177,6 +183,9 @@ class PlantBuilder:
         Tension T = max(0, T0 + k*s + c*ds) per strand (transmission effects act before the max);
         generalised forces Q = -T * ds/dq. Returns (T_pos, T_neg)."""
         self.hook_points["transmission"].append(name)
+        self.cables.append(dict(name=name, terms=[(motor_coord, motor_radius)]
+                                + [(c, -r) for c, r in joint_terms],
+                                pretension=pretension, stiffness=stiffness, damping=damping))
         s = motor_radius * self.qc(motor_coord) - sum(r * self.qc(c) for c, r in joint_terms)
         ds = ca.jacobian(s, self.q) @ self.dq
         a = ca.jacobian(s, self.q).T
@@ -195,6 +204,8 @@ class PlantBuilder:
 
     def contact_point(self, name: str, body: str, offset, stiffness, damping, friction, v_slip):
         """Ground contact at a point of ``body``; outputs ``name.fn`` and ``name.ft`` (world z/x)."""
+        self.contacts.append(dict(name=name, body=body, offset=offset, stiffness=stiffness,
+                                  damping=damping, friction=friction, v_slip=v_slip))
         pt = self.point(body, offset)
         v = self.point_velocity(body, offset)
         fn, ft = blocks.contact_point_force(pt[1], v[0], v[1], stiffness, damping, friction, v_slip)
@@ -203,6 +214,20 @@ class PlantBuilder:
         self.output(f"{name}.fn", fn, "N", f"normal ground force at {name}")
         self.output(f"{name}.ft", ft, "N", f"tangential (x) ground force at {name}")
         return fn, ft
+
+    # --- numbers -------------------------------------------------------------------------
+    def parameter_symbols(self) -> ca.SX:
+        """SX vector of all parameters in PlantModel order (file parameters, then effects')."""
+        return ca.vertcat(*[self._psym[k] for k in self.pf.parameters], *self.effects.p_syms)
+
+    def parameter_values(self) -> list[float]:
+        return [self.pf.parameters[k].value for k in self.pf.parameters] + \
+            [p.value for p in self.effects.parameters]
+
+    def numeric(self, expr, p=None) -> float:
+        """Evaluate an SX expression of the parameters (default values unless ``p`` given)."""
+        f = ca.Function("num", [self.parameter_symbols()], [ca.SX(expr)])
+        return float(f(self.parameter_values() if p is None else p))
 
     # --- assembly --------------------------------------------------------------------------
     def build(self, initial_pose: dict | None = None, solve_for=(), balance=(), guess: dict | None = None,

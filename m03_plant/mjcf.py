@@ -1,0 +1,137 @@
+"""MJCF (MuJoCo XML) generated from the same parameters and structure as the CasADi plants.
+
+``describe(name, params)`` evaluates a model's structure numerically (bodies, coordinates,
+armature, drives, cables, contacts); ``generate(name, params)`` writes MJCF from it, so that
+MuJoCo simulates the same rigid bodies. Mapping:
+
+- every coordinate is a MuJoCo joint of the same name: ``base.x``/``base.z`` slides along world
+  x/z and ``base.pitch`` and revolute joints hinge about axis (0, -1, 0) (the project's
+  counter-clockwise convention), so MuJoCo's ``qpos``/``qvel`` equal our q/dq entry by entry;
+- armature (reflected rotor inertia) is MuJoCo's joint ``armature``;
+- each body's planar inertia I is given as ``diaginertia="I I I"`` at its COM (only Iyy enters);
+- a cable loop becomes a fixed tendon over its coordinates (coefficients = the strand's radii)
+  with stiffness 2k and damping 2c: exactly our two strands while both are taut (the usual
+  operating range; MuJoCo's linear tendon spring cannot go slack);
+- heel/toe contact points become small spheres touching a floor plane with MuJoCo's soft contact
+  (``solref``/``solimp``, pyramidal friction ``contact_friction``) - MuJoCo's own contact model,
+  not a copy of ours;
+- MIT motors become ``position`` actuators (kp, kv = the MIT gains, force range = peak torque);
+  torque motors become ``motor`` actuators.
+"""
+from __future__ import annotations
+
+from xml.sax.saxutils import quoteattr
+
+from .models import assemble
+
+CONTACT_SPHERE_RADIUS = 0.005
+
+
+def describe(name: str, params=None, effects=()) -> dict:
+    """Numeric structure of model ``name`` with ``params`` (None | path | dict of overrides)."""
+    b, kwargs = assemble(name, params, effects)
+    pv = b.parameter_values()
+    num = lambda e: b.numeric(e, pv)  # noqa: E731
+    tree = b.tree
+    bodies = []
+    for body in tree.bodies:
+        bodies.append(dict(
+            name=body.name, parent=body.parent, joint=body.joint,
+            joint_pos=(num(body.joint_pos[0]), num(body.joint_pos[1])),
+            mass=num(body.mass), com=(num(body.com[0]), num(body.com[1])),
+            inertia=num(body.inertia), angle_offset=num(body.angle_offset)))
+    return dict(
+        name=name, gravity=num(tree.gravity), floating_base=tree.floating_base,
+        coordinates=list(tree.coordinates),
+        armature={c: num(a) for c, a in tree.armature.items()},
+        bodies=bodies,
+        motors=[dict(name=m["name"], coordinate=m["coordinate"], kind=m["kind"],
+                     tau_peak=num(m["tau_peak"])) for m in b.motors],
+        cables=[dict(name=c["name"], terms=[(k, num(r)) for k, r in c["terms"]],
+                     pretension=num(c["pretension"]), stiffness=num(c["stiffness"]),
+                     damping=num(c["damping"])) for c in b.cables],
+        contacts=[dict(name=c["name"], body=c["body"],
+                       offset=(num(c["offset"][0]), num(c["offset"][1])),
+                       stiffness=num(c["stiffness"]), damping=num(c["damping"]),
+                       friction=num(c["friction"])) for c in b.contacts],
+        parameter_values=pv)
+
+
+def _f(*v) -> str:
+    return " ".join(repr(float(x)) for x in v)
+
+
+def generate(name: str, params=None, timestep: float = 0.001, kp: float = 50.0, kd: float = 1.0,
+             integrator: str = "Euler", contact_timeconst: float = 0.01,
+             contact_dampratio: float = 0.7) -> str:
+    """MJCF text of model ``name``. ``kp``/``kd``: gains of the position actuators standing in
+    for the MIT motors (change at run time via ``model.actuator_gainprm``/``biasprm``)."""
+    d = describe(name, params)
+    children: dict[str | None, list[dict]] = {}
+    for body in d["bodies"]:
+        children.setdefault(body["parent"], []).append(body)
+    contacts_by_body: dict[str, list[dict]] = {}
+    for c in d["contacts"]:
+        contacts_by_body.setdefault(c["body"], []).append(c)
+    out: list[str] = []
+    w = out.append
+
+    def emit(body: dict, indent: str):
+        if body["mass"] <= 0 and body["joint"] is None and body["name"] != d["floating_base"]:
+            return  # a massless welded body (e.g. payload of mass 0) adds nothing
+        jx, jz = body["joint_pos"]
+        w(f'{indent}<body name={quoteattr(body["name"])} pos="{_f(jx, 0, jz)}">')
+        ii = indent + "  "
+        if body["name"] == d["floating_base"]:
+            w(f'{ii}<joint name="base.x" type="slide" axis="1 0 0"/>')
+            w(f'{ii}<joint name="base.z" type="slide" axis="0 0 1"/>')
+            w(f'{ii}<joint name="base.pitch" type="hinge" axis="0 -1 0"/>')
+        elif body["joint"] is not None:
+            arm = d["armature"][body["joint"]]
+            w(f'{ii}<joint name={quoteattr(body["joint"])} type="hinge" axis="0 -1 0" '
+              f'armature="{_f(arm)}"/>')
+        inertia = max(body["inertia"], 1e-12)
+        w(f'{ii}<inertial pos="{_f(body["com"][0], 0, body["com"][1])}" mass="{_f(max(body["mass"], 1e-12))}" '
+          f'diaginertia="{_f(inertia, inertia, inertia)}"/>')
+        for c in contacts_by_body.get(body["name"], []):
+            ox, oz = c["offset"]
+            w(f'{ii}<geom name={quoteattr(c["name"])} type="sphere" size="{_f(CONTACT_SPHERE_RADIUS)}" '
+              f'pos="{_f(ox, 0, oz + CONTACT_SPHERE_RADIUS)}" contype="1" conaffinity="0" condim="3" '
+              f'friction="{_f(c["friction"], 0.005, 0.0001)}" '
+              f'solref="{_f(contact_timeconst, contact_dampratio)}"/>')
+        for ch in children.get(body["name"], []):
+            emit(ch, ii)
+        w(f"{indent}</body>")
+
+    w(f'<mujoco model={quoteattr(name)}>')
+    w('  <compiler angle="radian" autolimits="true"/>')
+    w(f'  <option timestep="{_f(timestep)}" gravity="{_f(0, 0, -d["gravity"])}" integrator="{integrator}"/>')
+    w('  <default><geom contype="0" conaffinity="0"/></default>')
+    w('  <worldbody>')
+    if d["contacts"]:
+        w('    <geom name="floor" type="plane" size="0 0 1" contype="0" conaffinity="1"/>')
+    for body in children.get(None, []):
+        emit(body, "    ")
+    w('  </worldbody>')
+    if d["cables"]:
+        w('  <tendon>')
+        for c in d["cables"]:
+            w(f'    <fixed name={quoteattr(c["name"] + ".cable")} stiffness="{_f(2 * c["stiffness"])}" '
+              f'damping="{_f(2 * c["damping"])}" springlength="0 0">')
+            for coord, coef in c["terms"]:
+                w(f'      <joint joint={quoteattr(coord)} coef="{_f(coef)}"/>')
+            w('    </fixed>')
+        w('  </tendon>')
+    if d["motors"]:
+        w('  <actuator>')
+        for m in d["motors"]:
+            rng = f'forcerange="{_f(-m["tau_peak"], m["tau_peak"])}"'
+            if m["kind"] == "mit":
+                w(f'    <position name={quoteattr(m["name"])} joint={quoteattr(m["coordinate"])} '
+                  f'kp="{_f(kp)}" kv="{_f(kd)}" {rng}/>')
+            else:
+                w(f'    <motor name={quoteattr(m["name"])} joint={quoteattr(m["coordinate"])} '
+                  f'ctrlrange="{_f(-m["tau_peak"], m["tau_peak"])}" {rng}/>')
+        w('  </actuator>')
+    w('</mujoco>')
+    return "\n".join(out) + "\n"
