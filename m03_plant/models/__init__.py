@@ -24,8 +24,9 @@ def _module(name: str):
 def assemble(name: str, params=None, effects=()):
     """The model's PlantBuilder before ``build`` (tree, drives, contacts) and the build kwargs;
     used by the MJCF generator to read the same structure."""
+    module = _module(name)
     pf = params if isinstance(params, ParamFile) else resolve_params(name, params)
-    return _module(name).assemble(pf, tuple(effects))
+    return module.assemble(pf, tuple(effects))
 
 
 def build(name: str, params: None | str | Mapping[str, float] = None, effects=()) -> PlantModel:
