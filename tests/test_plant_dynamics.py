@@ -7,6 +7,7 @@ import mujoco
 import numpy as np
 import pinocchio as pin
 import pytest
+from plant_reference import pinocchio_model
 
 from m03_plant.mjcf import describe, generate
 from m03_plant.models import MODELS, build
@@ -14,35 +15,6 @@ from m03_plant.models import MODELS, build
 CASES = [(name, None) for name in MODELS] + [("m03", {"payload_mass": 3.0})]
 IDS = [n if p is None else f"{n}-payload3kg" for n, p in CASES]
 N_STATES = 20
-
-
-def _pinocchio_model(d: dict) -> pin.Model:
-    """Planar tree in Pinocchio: PX, PZ and RevoluteUnaligned(0,-1,0) joints (our conventions)."""
-    model = pin.Model()
-    model.gravity.linear = np.array([0.0, 0.0, -d["gravity"]])
-    frame_of: dict[str, tuple[int, pin.SE3]] = {}   # body -> (joint id, body placement in joint)
-    axis = (0.0, -1.0, 0.0)
-    for b in d["bodies"]:
-        if b["name"] == d["floating_base"]:
-            jx = model.addJoint(0, pin.JointModelPX(), pin.SE3.Identity(), "base.x")
-            jz = model.addJoint(jx, pin.JointModelPZ(), pin.SE3.Identity(), "base.z")
-            jid = model.addJoint(jz, pin.JointModelRevoluteUnaligned(*axis), pin.SE3.Identity(), "base.pitch")
-            placement = pin.SE3.Identity()
-        else:
-            pj, pplace = frame_of[b["parent"]] if b["parent"] is not None else (0, pin.SE3.Identity())
-            offset = pplace * pin.SE3(np.eye(3), np.array([b["joint_pos"][0], 0.0, b["joint_pos"][1]]))
-            assert b["angle_offset"] == 0.0
-            if b["joint"] is None:
-                jid, placement = pj, offset
-            else:
-                jid = model.addJoint(pj, pin.JointModelRevoluteUnaligned(*axis), offset, b["joint"])
-                placement = pin.SE3.Identity()
-        frame_of[b["name"]] = (jid, placement)
-        inertia = pin.Inertia(b["mass"], np.array([b["com"][0], 0.0, b["com"][1]]), np.eye(3) * b["inertia"])
-        model.appendBodyToJoint(jid, inertia, placement)
-    for c, arm in d["armature"].items():
-        model.armature[model.joints[model.getJointId(c)].idx_v] = arm
-    return model
 
 
 def _full_mass_matrix(mm, md, out):
@@ -89,9 +61,8 @@ def test_mass_matrix_and_bias_equal_mujoco(case):
 def test_mass_matrix_and_bias_equal_pinocchio(case):
     name, params, plant, p = case
     d = describe(name, params)
-    model = _pinocchio_model(d)
+    model, order = pinocchio_model(d)
     data = model.createData()
-    order = [model.joints[model.getJointId(c)].idx_v for c in plant.coordinates]
     assert sorted(order) == list(range(model.nv))
     worst = 0.0
     for q, dq in _random_states(model.nv, 2):
