@@ -83,7 +83,7 @@ class PlantBuilder:
         self.q = ca.SX.sym("q", n)
         self.dq = ca.SX.sym("dq", n)
         self.ddq = ca.SX.sym("ddq", n)
-        self._Q = ca.SX.zeros(n)
+        self._Q = ca.SX(n, 1)
         self.M, self.h = self.tree.mass_matrix_and_bias(self.q, self.dq)
         self.poses = self.tree.kinematics(self.q)
 
@@ -255,7 +255,7 @@ class PlantBuilder:
         params = [self.pf.parameters[k] for k in self.pf.parameters] + list(self.effects.parameters)
         p = ca.vertcat(*[self._psym[k] for k in self.pf.parameters], *self.effects.p_syms)
         x = ca.vertcat(self.q, self.dq, z)
-        ddq = ca.solve(self.M, self._Q - self.h)
+        ddq = self.tree.solve_mass_matrix(self.M, self._Q - self.h)
         xdot = ca.vertcat(self.dq, ddq, zdot)
         ode = ca.Function("ode", [x, u, p], [xdot], ["x", "u", "p"], ["xdot"])
         y = ca.vertcat(*[e for _, e in self.outputs]) if self.outputs else ca.SX(0, 1)

@@ -136,8 +136,8 @@ class PlanarTree:
         """M(q) and h(q, dq) = Coriolis/centrifugal + gravity, so that M ddq + h = Q."""
         poses = self.kinematics(q)
         n = self.nq
-        M = ca.SX.zeros(n, n)
-        h = ca.SX.zeros(n, 1)
+        M = ca.SX(n, n)          # structurally zero: M keeps the tree's sparsity
+        h = ca.SX(n, 1)
         for b in self.bodies:
             pos, phi = poses[b.name]
             c = pos + rot(phi) @ b.com
@@ -149,6 +149,56 @@ class PlanarTree:
         for i, c in enumerate(self.coordinates):
             M[i, i] += self.armature[c]
         return M, h
+
+    def coordinate_parents(self) -> list[int]:
+        """For each coordinate, the index of its nearest ancestor coordinate in the tree (-1 at
+        the root). Coordinates are numbered parents-first, so parent < child."""
+        owner: dict[str, int] = {}          # body -> index of the coordinate that moves it last
+        parents = [-1] * self.nq
+        idx = {c: i for i, c in enumerate(self.coordinates)}
+        for b in self.bodies:
+            up = owner.get(b.parent, -1) if b.parent is not None else -1
+            if b.name == self.floating_base:
+                ix, iz, ip = idx["base.x"], idx["base.z"], idx["base.pitch"]
+                parents[ix], parents[iz], parents[ip] = -1, ix, iz
+                owner[b.name] = ip
+            elif b.joint is not None:
+                parents[idx[b.joint]] = up
+                owner[b.name] = idx[b.joint]
+            else:
+                owner[b.name] = up
+        return parents
+
+    def solve_mass_matrix(self, M: ca.SX, b: ca.SX) -> ca.SX:
+        """x = M^-1 b by the sparse L^T D L factorisation of a tree's mass matrix (Featherstone,
+        Rigid Body Dynamics Algorithms, Sec. 6.5): no fill-in when parents precede children, so
+        it costs far fewer operations than a dense symbolic solve."""
+        lam = self.coordinate_parents()
+        n = self.nq
+        H = [[M[i, j] for j in range(n)] for i in range(n)]
+        for k in range(n - 1, -1, -1):
+            i = lam[k]
+            while i != -1:
+                a = H[k][i] / H[k][k]
+                j = i
+                while j != -1:
+                    H[i][j] = H[i][j] - a * H[k][j]
+                    j = lam[j]
+                H[k][i] = a
+                i = lam[i]
+        z = [b[i] for i in range(n)]
+        for k in range(n - 1, -1, -1):       # L^T z = b
+            i = lam[k]
+            while i != -1:
+                z[i] = z[i] - H[k][i] * z[k]
+                i = lam[i]
+        x = [z[k] / H[k][k] for k in range(n)]  # D
+        for k in range(n):                    # L x = w
+            i = lam[k]
+            while i != -1:
+                x[k] = x[k] - H[k][i] * x[i]
+                i = lam[i]
+        return ca.vertcat(*x)
 
     def energy(self, q: ca.SX, dq: ca.SX) -> tuple[ca.SX, ca.SX]:
         """(kinetic, potential) energy of the rigid part, armature included."""
