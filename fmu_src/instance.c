@@ -1,0 +1,441 @@
+/*
+ * Model instance: life cycle, value access with validation, FMU-state snapshots and logging.
+ * Shared by the FMI 2 and FMI 3 layers; knows nothing of either standard.
+ */
+#include <math.h>
+#include <stdarg.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "model.h"
+
+/* ---- logging ------------------------------------------------------------------------------ */
+
+static const char *categoryName(LogCategory category) {
+    switch (category) {
+        case LogEvents:  return "logEvents";
+        case LogWarning: return "logStatusWarning";
+        default:         return "logStatusError";
+    }
+}
+
+void logMessage(ModelInstance *comp, Status status, LogCategory category, const char *fmt, ...) {
+    if (!comp || !comp->logSink) return;
+    if (category != LogError && !(comp->logCategories & category)) return;
+    char message[1024];
+    va_list args;
+    va_start(args, fmt);
+    vsnprintf(message, sizeof(message), fmt, args);
+    va_end(args);
+    comp->logSink(comp, status, categoryName(category), message);
+}
+
+Status instanceSetDebugLogging(ModelInstance *comp, bool loggingOn, size_t nCategories,
+                               const char *const categories[]) {
+    if (!loggingOn) {
+        comp->logCategories = 0;
+        return OK;
+    }
+    if (nCategories == 0 || !categories) {
+        comp->logCategories = LogEvents | LogWarning | LogError;
+        return OK;
+    }
+    unsigned mask = 0;
+    for (size_t i = 0; i < nCategories; i++) {
+        const char *c = categories[i];
+        if (!c) {
+            logMessage(comp, Error, LogError, "setDebugLogging: category %zu is NULL", i);
+            return Error;
+        } else if (!strcmp(c, "logEvents")) {
+            mask |= LogEvents;
+        } else if (!strcmp(c, "logStatusWarning")) {
+            mask |= LogWarning;
+        } else if (!strcmp(c, "logStatusError")) {
+            mask |= LogError;
+        } else {
+            logMessage(comp, Error, LogError,
+                       "setDebugLogging: unknown log category \"%s\" (known: logEvents, "
+                       "logStatusWarning, logStatusError)", c);
+            return Error;
+        }
+    }
+    comp->logCategories = mask;
+    return OK;
+}
+
+/* ---- life cycle ----------------------------------------------------------------------------- */
+
+static void setStartValues(ModelInstance *comp) {
+    memset(&comp->d, 0, sizeof(comp->d));
+    comp->d.state = Instantiated;
+    for (size_t vr = 0; vr < N_VARIABLES; vr++) {
+        const VariableInfo *v = &modelVariables[vr];
+        switch (v->storage) {
+            case StoreInput:     comp->d.u[v->index] = v->start; break;
+            case StoreParameter: comp->d.p[v->index] = v->start; break;
+            case StoreSolver:    comp->d.solver[v->index] = v->start; break;
+            default: break;
+        }
+    }
+    comp->startTime = 0;
+    comp->stopTimeDefined = false;
+    comp->stopTime = 0;
+    comp->outputsValid = false;
+}
+
+ModelInstance *instanceCreate(const char *instanceName, void *environment,
+                              GenericFunction fmiLogger, LogSink sink, bool loggingOn) {
+    ModelInstance *comp = calloc(1, sizeof(ModelInstance));
+    if (!comp) return NULL;
+    const char *name = instanceName ? instanceName : "";
+    comp->instanceName = malloc(strlen(name) + 1);
+    if (!comp->instanceName) {
+        free(comp);
+        return NULL;
+    }
+    strcpy(comp->instanceName, name);
+    comp->environment = environment;
+    comp->fmiLogger = fmiLogger;
+    comp->logSink = sink;
+    comp->logCategories = loggingOn ? (LogEvents | LogWarning | LogError) : 0;
+    setStartValues(comp);
+    return comp;
+}
+
+void instanceFree(ModelInstance *comp) {
+    if (!comp) return;
+    free(comp->instanceName);
+    free(comp);
+}
+
+void instanceReset(ModelInstance *comp) {
+    setStartValues(comp);
+    logMessage(comp, OK, LogEvents, "reset to start values");
+}
+
+/* ---- argument and state checks ------------------------------------------------------------- */
+
+static const char *stateName(ModelState s) {
+    switch (s) {
+        case Instantiated:       return "Instantiated";
+        case InitializationMode: return "Initialization Mode";
+        case StepMode:           return "Step Mode";
+        case StepFailed:         return "Step Failed (after an error in doStep)";
+        case Terminated:         return "Terminated";
+        default:                 return "unknown";
+    }
+}
+
+Status checkState(ModelInstance *comp, const char *function, unsigned mask) {
+    if (comp->d.state & mask) return OK;
+    char allowed[200] = "";
+    for (unsigned bit = 1; bit <= Terminated; bit <<= 1) {
+        if (mask & bit) {
+            if (allowed[0]) strncat(allowed, ", ", sizeof(allowed) - strlen(allowed) - 1);
+            strncat(allowed, stateName((ModelState)bit), sizeof(allowed) - strlen(allowed) - 1);
+        }
+    }
+    logMessage(comp, Error, LogError, "%s must not be called in state %s (allowed in: %s)",
+               function, stateName(comp->d.state), allowed[0] ? allowed : "no state");
+    return Error;
+}
+
+Status checkNotNull(ModelInstance *comp, const char *function, const char *argument,
+                    const void *p) {
+    if (p) return OK;
+    logMessage(comp, Error, LogError, "%s: argument %s must not be NULL", function, argument);
+    return Error;
+}
+
+/* ---- model core calls ----------------------------------------------------------------------- */
+
+static int callCore(ModelInstance *comp,
+                    int (*f)(const casadi_real **, casadi_real **, casadi_int *, casadi_real *, int),
+                    const double *a0, const double *a1, const double *a2, const double *a3,
+                    double *r0) {
+    /* MODEL_SZ_ARG >= 4 (the step function takes x, u, p, h); unused slots are ignored. */
+    comp->arg[0] = a0;
+    comp->arg[1] = a1;
+    comp->arg[2] = a2;
+    comp->arg[3] = a3;
+    comp->res[0] = r0;
+    return f(comp->arg, comp->res, comp->iw, comp->w, 0);
+}
+
+int firstNonFinite(const double *v, size_t n) {
+    for (size_t i = 0; i < n; i++)
+        if (!isfinite(v[i])) return (int)i;
+    return -1;
+}
+
+const char *nameOf(Storage storage, size_t index) {
+    for (size_t vr = 0; vr < N_VARIABLES; vr++)
+        if (modelVariables[vr].storage == storage && modelVariables[vr].index == index)
+            return modelVariables[vr].name;
+    return "?";
+}
+
+/* Computes x0(p) into x; Error (logged) if the core fails or the result is not finite. */
+static Status computeInitialState(ModelInstance *comp, double *x) {
+    if (callCore(comp, MODEL_INITIAL_STATE, comp->d.p, NULL, NULL, NULL, x) != 0) {
+        logMessage(comp, Error, LogError, "initial state: the model core failed");
+        return Error;
+    }
+    const int bad = firstNonFinite(x, NX);
+    if (bad >= 0) {
+        logMessage(comp, Error, LogError,
+                   "initial state: state %s is not finite (%g) for the given parameters",
+                   nameOf(StoreState, (size_t)bad), x[bad]);
+        return Error;
+    }
+    return OK;
+}
+
+int modelStep(ModelInstance *comp, const double *x, double h, double *xNext) {
+    return callCore(comp, MODEL_STEP, x, comp->d.u, comp->d.p, &h, xNext);
+}
+
+/* Before initialisation the state is the consistent start x0(p); afterwards the integrated one. */
+static Status currentState(ModelInstance *comp, const double **x, double *scratch) {
+    if (comp->d.state & (Instantiated | InitializationMode)) {
+        if (computeInitialState(comp, scratch) != OK) return Error;
+        *x = scratch;
+    } else {
+        *x = comp->d.x;
+    }
+    return OK;
+}
+
+static Status updateOutputs(ModelInstance *comp) {
+    if (comp->outputsValid) return OK;
+    double scratch[ARRAY_LEN(NX)];
+    const double *x = NULL;
+    if (currentState(comp, &x, scratch) != OK) return Error;
+    if (callCore(comp, MODEL_OUTPUTS, x, comp->d.u, comp->d.p, NULL, comp->y) != 0) {
+        logMessage(comp, Error, LogError, "outputs: the model core failed");
+        return Error;
+    }
+    comp->outputsValid = true;
+    return OK;
+}
+
+/* ---- value access ---------------------------------------------------------------------------- */
+
+static Status checkValueReference(ModelInstance *comp, const char *function, uint32_t vr) {
+    if (vr < N_VARIABLES) return OK;
+    logMessage(comp, Error, LogError,
+               "%s: unknown value reference %u (this model has 0..%u, all Float64)", function,
+               (unsigned)vr, (unsigned)(N_VARIABLES - 1));
+    return Error;
+}
+
+Status getFloat64(ModelInstance *comp, const char *function, uint32_t vr, double *value) {
+    if (checkValueReference(comp, function, vr) != OK) return Error;
+    const VariableInfo *v = &modelVariables[vr];
+    switch (v->storage) {
+        case StoreTime:      *value = comp->d.time; return OK;
+        case StoreInput:     *value = comp->d.u[v->index]; return OK;
+        case StoreParameter: *value = comp->d.p[v->index]; return OK;
+        case StoreSolver:    *value = comp->d.solver[v->index]; return OK;
+        case StoreOutput:
+            if (updateOutputs(comp) != OK) return Error;
+            *value = comp->y[v->index];
+            return OK;
+        case StoreState: {
+            double scratch[ARRAY_LEN(NX)];
+            const double *x = NULL;
+            if (currentState(comp, &x, scratch) != OK) return Error;
+            *value = x[v->index];
+            return OK;
+        }
+    }
+    return Error;
+}
+
+Status setFloat64(ModelInstance *comp, const char *function, uint32_t vr, double value,
+                  bool apply) {
+    if (checkValueReference(comp, function, vr) != OK) return Error;
+    const VariableInfo *v = &modelVariables[vr];
+    const ModelState s = comp->d.state;
+
+    switch (v->storage) {
+        case StoreTime:
+        case StoreOutput:
+        case StoreState:
+            logMessage(comp, Error, LogError, "%s: variable %s (vr %u) is %s and cannot be set",
+                       function, v->name, (unsigned)vr,
+                       v->storage == StoreTime ? "the independent variable"
+                       : v->storage == StoreOutput ? "an output" : "a state");
+            return Error;
+        case StoreInput:
+            if (!(s & (Instantiated | InitializationMode | StepMode))) {
+                logMessage(comp, Error, LogError, "%s: input %s cannot be set in state %s",
+                           function, v->name, stateName(s));
+                return Error;
+            }
+            break;
+        case StoreParameter:
+        case StoreSolver:
+            if (v->variability == Fixed && !(s & (Instantiated | InitializationMode))) {
+                logMessage(comp, Error, LogError,
+                           "%s: parameter %s is fixed: set it before initialisation ends "
+                           "(state is %s)", function, v->name, stateName(s));
+                return Error;
+            }
+            if (v->variability == Tunable && !(s & (Instantiated | InitializationMode | StepMode))) {
+                logMessage(comp, Error, LogError, "%s: parameter %s cannot be set in state %s",
+                           function, v->name, stateName(s));
+                return Error;
+            }
+            break;
+    }
+    if (!isfinite(value)) {
+        logMessage(comp, Error, LogError, "%s: %s = %g is not finite; value not applied",
+                   function, v->name, value);
+        return Error;
+    }
+    if (value < v->min || value > v->max) {
+        logMessage(comp, Error, LogError,
+                   "%s: %s = %.17g is outside its range [%g, %g]; value not applied", function,
+                   v->name, value, v->min, v->max);
+        return Error;
+    }
+    if (!apply) return OK;
+    switch (v->storage) {
+        case StoreInput:     comp->d.u[v->index] = value; break;
+        case StoreParameter: comp->d.p[v->index] = value; break;
+        case StoreSolver:    comp->d.solver[v->index] = value; break;
+        default: break;
+    }
+    if (v->storage != StoreInput && (s & StepMode))
+        logMessage(comp, OK, LogEvents, "t = %.9g: %s set to %.17g", comp->d.time, v->name, value);
+    comp->outputsValid = false;
+    return OK;
+}
+
+Status setFloat64Array(ModelInstance *comp, const char *function, const uint32_t vr[], size_t n,
+                       const double values[]) {
+    for (size_t i = 0; i < n; i++)
+        if (setFloat64(comp, function, vr[i], values[i], false) != OK) return Error;
+    for (size_t i = 0; i < n; i++) setFloat64(comp, function, vr[i], values[i], true);
+    return OK;
+}
+
+/* ---- initialisation ---------------------------------------------------------------------- */
+
+Status enterInitializationMode(ModelInstance *comp, double startTime, bool stopTimeDefined,
+                               double stopTime) {
+    if (!isfinite(startTime)) {
+        logMessage(comp, Error, LogError, "start time %g is not finite", startTime);
+        return Error;
+    }
+    if (stopTimeDefined && !(stopTime >= startTime)) {
+        logMessage(comp, Error, LogError, "stop time %g is not after start time %g", stopTime,
+                   startTime);
+        return Error;
+    }
+    comp->startTime = startTime;
+    comp->stopTimeDefined = stopTimeDefined;
+    comp->stopTime = stopTime;
+    comp->d.time = startTime;
+    comp->d.state = InitializationMode;
+    comp->outputsValid = false;
+    return OK;
+}
+
+Status exitInitializationMode(ModelInstance *comp) {
+    if (computeInitialState(comp, comp->d.x) != OK) return Error;
+    comp->d.state = StepMode;
+    comp->d.nSubsteps = 0;
+    comp->outputsValid = false;
+    logMessage(comp, OK, LogEvents, "initialised at t = %g (%d states, sub-step %g s)",
+               comp->d.time, NX, comp->d.solver[SOLVER_SUBSTEP]);
+    return OK;
+}
+
+/* ---- snapshots ------------------------------------------------------------------------------- */
+
+#define SNAPSHOT_MAGIC "M03FMUS"   /* 8 bytes with the terminating zero */
+#define SNAPSHOT_FORMAT 1u
+#define TOKEN_BYTES 64
+
+typedef struct {
+    char magic[8];
+    uint32_t format;
+    uint32_t dataSize;
+    char token[TOKEN_BYTES];
+} SnapshotHeader;
+
+InstanceData *snapshotCreate(ModelInstance *comp) {
+    InstanceData *s = malloc(sizeof(InstanceData));
+    if (!s) {
+        logMessage(comp, Error, LogError, "getFMUState: out of memory");
+        return NULL;
+    }
+    memcpy(s, &comp->d, sizeof(InstanceData));
+    return s;
+}
+
+void snapshotRestore(ModelInstance *comp, const InstanceData *snapshot) {
+    memcpy(&comp->d, snapshot, sizeof(InstanceData));
+    comp->outputsValid = false;
+}
+
+size_t snapshotSerializedSize(void) {
+    return sizeof(SnapshotHeader) + sizeof(InstanceData);
+}
+
+void snapshotSerialize(const InstanceData *snapshot, uint8_t *buffer) {
+    SnapshotHeader h;
+    memset(&h, 0, sizeof(h));
+    memcpy(h.magic, SNAPSHOT_MAGIC, sizeof(h.magic));
+    h.format = SNAPSHOT_FORMAT;
+    h.dataSize = (uint32_t)sizeof(InstanceData);
+    strncpy(h.token, INSTANTIATION_TOKEN, TOKEN_BYTES - 1);
+    memcpy(buffer, &h, sizeof(h));
+    memcpy(buffer + sizeof(h), snapshot, sizeof(InstanceData));
+}
+
+Status snapshotDeserialize(ModelInstance *comp, const uint8_t *buffer, size_t size,
+                           InstanceData **snapshot) {
+    SnapshotHeader h;
+    if (size != snapshotSerializedSize()) {
+        logMessage(comp, Error, LogError,
+                   "deserializeFMUState: %zu bytes given, a state of this model has %zu", size,
+                   snapshotSerializedSize());
+        return Error;
+    }
+    memcpy(&h, buffer, sizeof(h));
+    if (memcmp(h.magic, SNAPSHOT_MAGIC, sizeof(h.magic)) != 0 || h.format != SNAPSHOT_FORMAT) {
+        logMessage(comp, Error, LogError,
+                   "deserializeFMUState: not a serialized state of this FMU (bad header)");
+        return Error;
+    }
+    h.token[TOKEN_BYTES - 1] = '\0';
+    if (strcmp(h.token, INSTANTIATION_TOKEN) != 0 || h.dataSize != sizeof(InstanceData)) {
+        logMessage(comp, Error, LogError,
+                   "deserializeFMUState: state belongs to model %s, this FMU is %s", h.token,
+                   INSTANTIATION_TOKEN);
+        return Error;
+    }
+    InstanceData data;
+    memcpy(&data, buffer + sizeof(h), sizeof(data));
+    const unsigned validStates = Instantiated | InitializationMode | StepMode | StepFailed | Terminated;
+    int bad = -1;
+    if (!(data.state & validStates) || (data.state & (data.state - 1)) || !isfinite(data.time) ||
+        (bad = firstNonFinite(data.x, NX)) >= 0) {
+        logMessage(comp, Error, LogError,
+                   "deserializeFMUState: corrupt state (%s)",
+                   bad >= 0 ? nameOf(StoreState, (size_t)bad) : "life-cycle state or time");
+        return Error;
+    }
+    InstanceData *s = *snapshot ? *snapshot : malloc(sizeof(InstanceData));
+    if (!s) {
+        logMessage(comp, Error, LogError, "deserializeFMUState: out of memory");
+        return Error;
+    }
+    memcpy(s, &data, sizeof(data));
+    *snapshot = s;
+    return OK;
+}

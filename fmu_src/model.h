@@ -1,0 +1,186 @@
+/*
+ * The model interface: the one contract between the shared FMI glue (fmi2Functions.c,
+ * fmi3Functions.c, instance.c, cosimulation.c) and a generated model core.
+ *
+ * A model is only generated files, the glue never changes per model:
+ *   config.h            identifier, instantiation token, sizes, names of the core functions
+ *   model_variables.c   the variable table (name, storage, variability, start, min, max), indexed by
+ *                       value reference
+ *   <id>_core.c/.h      the CasADi-generated step, output and initial-state functions
+ * The glue is FMI-version agnostic except for fmi2Functions.c / fmi3Functions.c, which translate
+ * the two standards' calls into the functions declared here.
+ *
+ * Every value is a 64-bit float (FMI 2 Real / FMI 3 Float64): plant signals, parameters and the
+ * solver's own parameter alike.
+ */
+#ifndef M03_MODEL_H
+#define M03_MODEL_H
+
+#include <stddef.h>
+#include <stdbool.h>
+#include <stdint.h>
+
+#include "config.h"
+
+/* A fixed-size array must have at least one element in ISO C. */
+#define ARRAY_LEN(n) ((n) > 0 ? (n) : 1)
+
+#define xstr(s) str(s)
+#define str(s) #s
+
+/* Status codes: numerically equal to fmi2Status and fmi3Status. */
+typedef enum { OK = 0, Warning = 1, Discard = 2, Error = 3, Fatal = 4 } Status;
+
+/* Life-cycle states, one bit each so that each FMI function can declare the states it accepts. */
+typedef enum {
+    Instantiated       = 1 << 0,
+    InitializationMode = 1 << 1,
+    StepMode           = 1 << 2,  /* FMI 2 "stepComplete", FMI 3 "Step Mode" */
+    StepFailed         = 1 << 3,  /* a step diverged: state rolled back, only inspection and recovery */
+    Terminated         = 1 << 4
+} ModelState;
+
+#define ANY_STATE (Instantiated | InitializationMode | StepMode | StepFailed | Terminated)
+
+/* Where a variable's value lives. */
+typedef enum {
+    StoreTime,       /* the independent variable */
+    StoreInput,      /* u[index] */
+    StoreParameter,  /* p[index] */
+    StoreSolver,     /* solver parameters owned by the glue; index SOLVER_SUBSTEP */
+    StoreOutput,     /* y[index], computed from (x, u, p) */
+    StoreState       /* x[index], read-only */
+} Storage;
+
+typedef enum { Continuous, Fixed, Tunable } Variability;
+
+enum { SOLVER_SUBSTEP = 0, N_SOLVER_PARAMETERS };
+
+typedef struct {
+    const char *name;
+    Storage storage;
+    Variability variability;
+    size_t index;
+    double start;
+    double min;   /* -INFINITY when unbounded */
+    double max;   /* +INFINITY when unbounded */
+} VariableInfo;
+
+/* Indexed by value reference; generated (model_variables.c). */
+extern const VariableInfo modelVariables[N_VARIABLES];
+
+/* Log categories (the names are listed in both modelDescription.xml files). */
+typedef enum {
+    LogEvents  = 1 << 0,   /* "logEvents": life cycle and parameter changes */
+    LogWarning = 1 << 1,   /* "logStatusWarning" */
+    LogError   = 1 << 2    /* "logStatusError": always delivered */
+} LogCategory;
+
+struct ModelInstance;
+
+/* Any function pointer (ISO C converts between function pointer types, not to void *). */
+typedef void (*GenericFunction)(void);
+
+/* Delivers one formatted message to the importer's logger (set by the FMI 2 / FMI 3 layer). */
+typedef void (*LogSink)(struct ModelInstance *comp, Status status, const char *category,
+                        const char *message);
+
+/* Everything an FMU state snapshot holds: the instance's mutable data, nothing else. */
+typedef struct {
+    ModelState state;
+    double time;
+    double x[ARRAY_LEN(NX)];
+    double u[ARRAY_LEN(NU)];
+    double p[ARRAY_LEN(NP)];
+    double solver[N_SOLVER_PARAMETERS];
+    uint64_t nSubsteps;       /* internal steps taken since initialisation */
+} InstanceData;
+
+typedef struct ModelInstance {
+    InstanceData d;
+
+    char *instanceName;
+    void *environment;          /* the importer's componentEnvironment / instanceEnvironment */
+    GenericFunction fmiLogger;  /* the FMI 2 or FMI 3 logger; the version's sink casts it back */
+    LogSink logSink;
+    unsigned logCategories;     /* enabled categories; LogError is delivered regardless */
+
+    double startTime;
+    bool stopTimeDefined;
+    double stopTime;
+
+    bool outputsValid;          /* y matches (x, u, p) */
+    double y[ARRAY_LEN(NY)];
+
+    /* CasADi work memory, sized for the largest of the three core functions. */
+    const casadi_real *arg[MODEL_SZ_ARG];   /* >= 4 */
+    casadi_real *res[MODEL_SZ_RES];
+    casadi_int iw[ARRAY_LEN(MODEL_SZ_IW)];
+    casadi_real w[ARRAY_LEN(MODEL_SZ_W)];
+} ModelInstance;
+
+/* ---- instance.c: life cycle, values, snapshots, logging -------------------------------- */
+
+ModelInstance *instanceCreate(const char *instanceName, void *environment,
+                              GenericFunction fmiLogger, LogSink sink, bool loggingOn);
+void instanceFree(ModelInstance *comp);
+/* Back to the freshly instantiated state with start values. */
+void instanceReset(ModelInstance *comp);
+
+void logMessage(ModelInstance *comp, Status status, LogCategory category, const char *fmt, ...)
+#if defined(__GNUC__)
+    __attribute__((format(printf, 4, 5)))
+#endif
+    ;
+/* Enables categories by name; NULL or empty list with loggingOn enables all. Error on unknown. */
+Status instanceSetDebugLogging(ModelInstance *comp, bool loggingOn, size_t nCategories,
+                               const char *const categories[]);
+
+/* Error (logged, naming function and state) unless comp->d.state is in mask. */
+Status checkState(ModelInstance *comp, const char *function, unsigned mask);
+/* Error (logged) if p is NULL. */
+Status checkNotNull(ModelInstance *comp, const char *function, const char *argument,
+                    const void *p);
+
+Status getFloat64(ModelInstance *comp, const char *function, uint32_t vr, double *value);
+/* Validates the value reference, the life-cycle state against the variable's causality and
+ * variability, finiteness and [min, max]; the value is stored only if all checks pass and
+ * apply is true (apply = false only checks). */
+Status setFloat64(ModelInstance *comp, const char *function, uint32_t vr, double value,
+                  bool apply);
+/* Sets n values atomically: all are checked first, none is applied if one is rejected. */
+Status setFloat64Array(ModelInstance *comp, const char *function, const uint32_t vr[], size_t n,
+                       const double values[]);
+
+Status enterInitializationMode(ModelInstance *comp, double startTime, bool stopTimeDefined,
+                               double stopTime);
+/* Computes the consistent initial state x0(p) and enters Step Mode. */
+Status exitInitializationMode(ModelInstance *comp);
+
+/* Snapshots (FMI "FMU state"). */
+InstanceData *snapshotCreate(ModelInstance *comp);
+void snapshotRestore(ModelInstance *comp, const InstanceData *snapshot);
+size_t snapshotSerializedSize(void);
+void snapshotSerialize(const InstanceData *snapshot, uint8_t *buffer);
+/* Validates format, model token and size; Error (logged) naming the mismatch. */
+Status snapshotDeserialize(ModelInstance *comp, const uint8_t *buffer, size_t size,
+                           InstanceData **snapshot);
+
+/* One step of the generated integrator from x over h with the current u and p; 0 on success. */
+int modelStep(ModelInstance *comp, const double *x, double h, double *xNext);
+/* Index of the first non-finite entry of v[0..n), or -1. */
+int firstNonFinite(const double *v, size_t n);
+/* Name of the variable stored at (storage, index), for messages. */
+const char *nameOf(Storage storage, size_t index);
+
+/* ---- cosimulation.c: the fixed-step solver --------------------------------------------- */
+
+/* Advances from currentTime by h with ceil(h / solver.substep) equal sub-steps of the generated
+ * step function. On a bad argument nothing changes; on divergence (a non-finite state) the
+ * state is rolled back to currentTime and the instance enters StepFailed. */
+Status doStep(ModelInstance *comp, const char *function, double currentTime, double h);
+
+/* The largest number of sub-steps one doStep may take; more means an absurd step size. */
+#define MAX_SUBSTEPS_PER_DOSTEP 10000000ULL
+
+#endif /* M03_MODEL_H */

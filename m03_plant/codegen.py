@@ -1,0 +1,292 @@
+"""C code generation for a PlantModel: the per-model half of an FMU.
+
+``generate_sources(model, out_dir)`` writes the files that, together with the shared hand-written
+glue in ``fmu_src/`` (which never changes per model), make a complete FMU source tree:
+
+- ``<id>_core.c`` / ``<id>_core.h`` — CasADi-generated C for three functions:
+  ``<id>_step(x, u, p, h) -> x_next`` (one step of the chosen fixed-step scheme),
+  ``<id>_outputs(x, u, p) -> y`` and ``<id>_initial_state(p) -> x0``;
+- ``config.h`` — model identifier, instantiation token, sizes, CasADi work sizes and the names of
+  the three core functions;
+- ``model_variables.c`` — the variable table indexed by value reference (storage, variability,
+  start, min, max) that the glue uses for access and validation.
+
+The same ``fmu_variables(model)`` list drives the C table here and both modelDescription.xml
+files in ``m03_plant.fmu_build``, so value references cannot disagree between them.
+
+Integration scheme (why the default is what it is) — see ``DEFAULT_SCHEME`` below and the
+accuracy study in ``tests/test_fmu_integrator_choice.py``.
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import casadi as ca
+
+from .framework import PlantModel
+
+#: The scheme generated into the FMU's step function (see module docstring of
+#: ``m03_plant.integrators`` for the available ones) and its default internal step.
+#: Chosen by ``tests/test_fmu_integrator_choice.py``; the reasoning is in README.md ("FMU solver").
+DEFAULT_SCHEME = "rk4"
+DEFAULT_SUBSTEP = 2.5e-4  # s
+
+#: The glue's own parameters (model.h ``SOLVER_*``), exposed after the model's parameters.
+SOLVER_SUBSTEP_NAME = "solver.substep"
+
+Storage = Literal["time", "input", "parameter", "solver", "output", "state"]
+
+_C_STORAGE = {
+    "time": "StoreTime", "input": "StoreInput", "parameter": "StoreParameter",
+    "solver": "StoreSolver", "output": "StoreOutput", "state": "StoreState",
+}
+
+
+@dataclass(frozen=True)
+class FmuVariable:
+    """One FMU variable: its value reference, where the glue stores it, and its FMI attributes."""
+    vr: int
+    name: str
+    storage: Storage
+    index: int                 # position in x, u, p, y or the solver array
+    causality: str             # FMI: independent, input, parameter, output, local
+    variability: str           # FMI: continuous, fixed, tunable
+    initial: str | None        # FMI: exact, calculated or None (not allowed for the causality)
+    start: float | None
+    min: float | None
+    max: float | None
+    unit: str
+    description: str
+
+
+@dataclass(frozen=True)
+class GeneratedModel:
+    """What ``generate_sources`` produced: the files (names relative to ``out_dir``) and facts
+    the packager needs."""
+    identifier: str
+    token: str
+    scheme: str
+    substep: float
+    variables: tuple[FmuVariable, ...]
+    files: tuple[str, ...]
+    output_dependencies: dict[str, tuple[str, ...]]  # output name -> names of inputs it reads
+
+
+def state_variable_name(state_name: str) -> str:
+    """The FMU name of a model state (states are read-only locals, prefixed to stay distinct
+    from outputs of the same physical name)."""
+    return f"state.{state_name}"
+
+
+def fmu_variables(model: PlantModel, substep: float = DEFAULT_SUBSTEP) -> tuple[FmuVariable, ...]:
+    """The FMU's variables in value-reference order: time, inputs, parameters, solver
+    parameters, outputs, states. ValueError naming the problem on duplicate names or
+    non-finite start values."""
+    out: list[FmuVariable] = []
+
+    def add(**kw):
+        out.append(FmuVariable(vr=len(out), **kw))
+
+    add(name="time", storage="time", index=0, causality="independent", variability="continuous",
+        initial=None, start=None, min=None, max=None, unit="s", description="simulation time")
+    for i, v in enumerate(model.inputs):
+        add(name=v.name, storage="input", index=i, causality="input", variability="continuous",
+            initial=None, start=v.start, min=v.min, max=v.max, unit=v.unit,
+            description=v.description)
+    for i, p in enumerate(model.parameters):
+        add(name=p.name, storage="parameter", index=i, causality="parameter",
+            variability=p.variability, initial="exact", start=p.value, min=p.min, max=p.max,
+            unit=p.unit, description=_with_source(p.description, p.source))
+    add(name=SOLVER_SUBSTEP_NAME, storage="solver", index=0, causality="parameter",
+        variability="tunable", initial="exact", start=substep, min=1e-9, max=1.0, unit="s",
+        description="largest internal fixed step of the solver; each doStep takes "
+                    "ceil(h / solver.substep) equal sub-steps")
+    for i, v in enumerate(model.outputs):
+        add(name=v.name, storage="output", index=i, causality="output", variability="continuous",
+            initial="calculated", start=None, min=None, max=None, unit=v.unit,
+            description=v.description)
+    for i, v in enumerate(model.states):
+        add(name=state_variable_name(v.name), storage="state", index=i, causality="local",
+            variability="continuous", initial="calculated", start=None, min=None, max=None,
+            unit=v.unit, description=v.description or f"state {v.name}")
+
+    seen: dict[str, int] = {}
+    for v in out:
+        if v.name in seen:
+            raise ValueError(f"model {model.name!r}: FMU variable name {v.name!r} is used twice "
+                             f"(value references {seen[v.name]} and {v.vr})")
+        seen[v.name] = v.vr
+        for attr in ("start", "min", "max"):
+            val = getattr(v, attr)
+            if val is not None and not math.isfinite(val) and attr == "start":
+                raise ValueError(f"model {model.name!r}: {v.name}.{attr} = {val} is not finite")
+        if v.min is not None and v.max is not None and v.min > v.max:
+            raise ValueError(f"model {model.name!r}: {v.name} has min {v.min} > max {v.max}")
+        if v.start is not None and ((v.min is not None and v.start < v.min)
+                                    or (v.max is not None and v.start > v.max)):
+            raise ValueError(f"model {model.name!r}: start {v.start} of {v.name} is outside "
+                             f"[{v.min}, {v.max}]")
+    return tuple(out)
+
+
+def _with_source(description: str, source: str) -> str:
+    return f"{description} [{source}]" if source else description
+
+
+def default_step_function(model: PlantModel, scheme: str = DEFAULT_SCHEME) -> ca.Function:
+    """One step of ``scheme`` for ``model``: ``(x, u, p, h) -> x_next`` from
+    ``m03_plant.integrators`` (the single home of the integration schemes)."""
+    from .integrators import make_step_function
+    return make_step_function(model, method=scheme, substeps=1)
+
+
+def output_dependencies(model: PlantModel) -> dict[str, tuple[str, ...]]:
+    """For each output, the inputs it depends on structurally (direct feedthrough), from the
+    sparsity of d output_fn / d u. Outputs that depend only on the state map to ()."""
+    x = ca.SX.sym("x", model.nx)
+    u = ca.SX.sym("u", model.nu)
+    p = ca.SX.sym("p", model.np)
+    y = model.output_fn(x, u, p)
+    if not isinstance(y, ca.SX):
+        y = ca.SX(y)
+    jac = ca.jacobian(y, u).sparsity()
+    deps: dict[str, list[str]] = {v.name: [] for v in model.outputs}
+    for row, col in zip(*jac.get_triplet()):
+        deps[model.outputs[row].name].append(model.inputs[col].name)
+    return {k: tuple(v) for k, v in deps.items()}
+
+
+def _c_double(value: float | None, unbounded: str) -> str:
+    if value is None:
+        return unbounded
+    if not math.isfinite(value):
+        return "INFINITY" if value > 0 else "-INFINITY"
+    return repr(float(value))
+
+
+def _c_string(text: str) -> str:
+    return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _core_functions(model: PlantModel, step: ca.Function) -> list[ca.Function]:
+    """The three core functions under their C names, re-expressed in SX so that they are
+    generated as one flat, allocation-free C function each."""
+    ident = model.name
+    x = ca.SX.sym("x", model.nx)
+    u = ca.SX.sym("u", model.nu)
+    p = ca.SX.sym("p", model.np)
+    h = ca.SX.sym("h")
+    return [
+        ca.Function(f"{ident}_step", [x, u, p, h], [step(x, u, p, h)], ["x", "u", "p", "h"],
+                    ["x_next"]),
+        ca.Function(f"{ident}_outputs", [x, u, p], [model.output_fn(x, u, p)], ["x", "u", "p"],
+                    ["y"]),
+        ca.Function(f"{ident}_initial_state", [p], [model.initial_state(p)], ["p"], ["x0"]),
+    ]
+
+
+def generate_sources(model: PlantModel, out_dir: Path | str, *, scheme: str = DEFAULT_SCHEME,
+                     substep: float = DEFAULT_SUBSTEP,
+                     step_function: ca.Function | None = None) -> GeneratedModel:
+    """Writes the model's generated C files into ``out_dir`` and returns what was written.
+
+    ``step_function`` (``(x, u, p, h) -> x_next``) overrides the scheme's step from
+    ``m03_plant.integrators``; ``scheme`` then only names it in the FMU's description.
+    """
+    ident = model.name
+    if not ident.isidentifier() or not ident.isascii():
+        raise ValueError(f"model name {ident!r} is not a C identifier (it is the FMU's "
+                         f"modelIdentifier)")
+    if not (substep > 0 and math.isfinite(substep)):
+        raise ValueError(f"substep must be positive and finite, got {substep}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    step = step_function if step_function is not None else default_step_function(model, scheme)
+    _check_signature(model, step)
+    functions = _core_functions(model, step)
+
+    core = f"{ident}_core"
+    cg = ca.CodeGenerator(f"{core}.c", {"with_header": True, "with_export": False,
+                                        "casadi_real": "double", "casadi_int": "long long int",
+                                        "verbose": False})
+    for f in functions:
+        cg.add(f)
+    cg.generate(str(out_dir) + "/")
+    core_c = (out_dir / f"{core}.c").read_text()
+
+    variables = fmu_variables(model, substep)
+    token = _instantiation_token(core_c, variables)
+
+    sz_arg = max(4, *(f.sz_arg() for f in functions))
+    sz_res = max(f.sz_res() for f in functions)
+    sz_iw = max(f.sz_iw() for f in functions)
+    sz_w = max(f.sz_w() for f in functions)
+
+    config = f"""/* Generated by m03_plant.codegen for model {ident}: do not edit. */
+#ifndef config_h
+#define config_h
+
+#define MODEL_IDENTIFIER {ident}
+#define INSTANTIATION_TOKEN "{token}"
+
+#define NX {model.nx}
+#define NU {model.nu}
+#define NP {model.np}
+#define NY {model.ny}
+#define N_VARIABLES {len(variables)}
+
+#include "{core}.h"
+#define MODEL_STEP          {ident}_step
+#define MODEL_OUTPUTS       {ident}_outputs
+#define MODEL_INITIAL_STATE {ident}_initial_state
+#define MODEL_SZ_ARG {sz_arg}
+#define MODEL_SZ_RES {sz_res}
+#define MODEL_SZ_IW  {sz_iw}
+#define MODEL_SZ_W   {sz_w}
+
+#endif /* config_h */
+"""
+    (out_dir / "config.h").write_text(config)
+
+    rows = []
+    for v in variables:
+        variability = {"fixed": "Fixed", "tunable": "Tunable"}.get(v.variability, "Continuous")
+        rows.append(f"    {{{_c_string(v.name)}, {_C_STORAGE[v.storage]}, {variability}, {v.index}, "
+                    f"{_c_double(v.start, '0.0')}, {_c_double(v.min, '-INFINITY')}, "
+                    f"{_c_double(v.max, 'INFINITY')}}},  /* vr {v.vr} */")
+    table = (f"/* Generated by m03_plant.codegen for model {ident}: do not edit. */\n"
+             "#include <math.h>\n\n#include \"model.h\"\n\n"
+             "const VariableInfo modelVariables[N_VARIABLES] = {\n"
+             "    /* name, storage, variability, index, start, min, max */\n"
+             + "\n".join(rows) + "\n};\n")
+    (out_dir / "model_variables.c").write_text(table)
+
+    return GeneratedModel(identifier=ident, token=token, scheme=scheme, substep=substep,
+                          variables=variables,
+                          files=(f"{core}.c", f"{core}.h", "config.h", "model_variables.c"),
+                          output_dependencies=output_dependencies(model))
+
+
+def _check_signature(model: PlantModel, step: ca.Function) -> None:
+    expected = [(model.nx, 1), (model.nu, 1), (model.np, 1), (1, 1)]
+    got = [(step.size1_in(i), step.size2_in(i)) for i in range(step.n_in())]
+    if step.n_in() != 4 or got != expected or step.n_out() < 1 or \
+            (step.size1_out(0), step.size2_out(0)) != (model.nx, 1):
+        raise ValueError(f"step function for {model.name!r} must map (x[{model.nx}], "
+                         f"u[{model.nu}], p[{model.np}], h) -> x_next[{model.nx}]; got {step}")
+
+
+def _instantiation_token(core_c: str, variables: tuple[FmuVariable, ...]) -> str:
+    """A GUID-shaped digest of the generated core and the variable table: equal sources give
+    equal tokens (deterministic builds), any change of the model gives a new one."""
+    digest = hashlib.sha256()
+    digest.update(core_c.encode())
+    for v in variables:
+        digest.update(repr(v).encode())
+    hx = digest.hexdigest()
+    return "{" + f"{hx[0:8]}-{hx[8:12]}-{hx[12:16]}-{hx[16:20]}-{hx[20:32]}" + "}"
