@@ -25,3 +25,12 @@ def real_data_dir() -> Path:
     if not d.is_dir():
         pytest.fail(f"real data folder not found at {d} (set M03_SHARED)")
     return d
+
+
+@pytest.fixture(scope="session")
+def fmu_files() -> dict[str, Path]:
+    """The project's FMUs as {"<model>_fmi<v>": path}, built once per session into fmu_dir() by
+    `m03 build-fmu` when missing or stale (models the registry does not have yet are absent)."""
+    from m03_plant.fmu_build import build_all
+    build_all(fmu_dir(), required=False, log=lambda *_: None)
+    return {p.stem: p for p in sorted(fmu_dir().glob("*_fmi[23].fmu"))}

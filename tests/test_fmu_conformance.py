@@ -1,0 +1,120 @@
+"""The FMUs are accepted by two independent checkers: fmpy's validation (schema and semantic
+rules of FMI 2.0 / 3.0) and fmu-manipulation-toolbox's ``fmutool -check``; and their shipped
+sources rebuild into a working binary with fmpy's own CMake-based build (a second build
+system that reads only what the .fmu declares)."""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+from fmpy import read_model_description
+from fmpy.validation import validate_fmu
+
+from fmu_harness import OK, Slave, pendulum_fmus  # noqa: F401  (fixture)
+
+PROJECT_FMUS = [f"{m}_fmi{v}" for m in ("joint_bench", "m03") for v in (2, 3)]
+
+
+def project_fmu(fmu_files, key) -> Path:
+    if key not in fmu_files:
+        pytest.skip(f"{key}: model not in the registry yet")
+    return fmu_files[key]
+
+
+def check_fmu(path: Path):
+    problems = validate_fmu(str(path))
+    assert problems == [], f"fmpy validate: {problems}"
+    tool = Path(sys.executable).with_name("fmutool")
+    r = subprocess.run([str(tool), "-input", str(path), "-check"], capture_output=True, text=True)
+    text = r.stdout + r.stderr
+    assert r.returncode == 0, text
+    version = read_model_description(str(path)).fmiVersion[0]
+    assert f"This FMU seems to be compliant with FMI-{version}.0" in text, text
+    assert f"No semantic error against the FMI-{version} standard" in text, text
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_test_plant_fmu_passes_fmpy_and_fmutool(pendulum_fmus, version):
+    check_fmu(pendulum_fmus[version])
+
+
+@pytest.mark.parametrize("key", PROJECT_FMUS)
+def test_project_fmu_passes_fmpy_and_fmutool(fmu_files, key):
+    check_fmu(project_fmu(fmu_files, key))
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_fmu_layout_and_description(pendulum_fmus, version):
+    """Binaries for the FMI version's platform name, complete sources, units defined, the
+    capability flags that the glue implements."""
+    path = pendulum_fmus[version]
+    names = set(zipfile.ZipFile(path).namelist())
+    platform = "linux64" if version == 2 else "x86_64-linux"
+    assert f"binaries/{platform}/mit_pendulum.so" in names
+    for f in ("model.h", "instance.c", "cosimulation.c", f"fmi{version}Functions.c", "config.h",
+              "model_variables.c", "mit_pendulum_core.c", f"fmi{version}Functions.h"):
+        assert f"sources/{f}" in names, f
+    md = read_model_description(str(path))
+    cs = md.coSimulation
+    assert cs.canGetAndSetFMUstate and cs.canSerializeFMUstate
+    assert cs.canHandleVariableCommunicationStepSize
+    if version == 3:
+        assert "sources/buildDescription.xml" in names
+    # FMI 2 <SourceFiles> / FMI 3 buildDescription.xml list exactly the shipped C files.
+    listed = md.buildConfigurations[0].sourceFileSets[0].sourceFiles
+    assert set(listed) == {n[len("sources/"):] for n in names
+                           if n.startswith("sources/") and n.endswith(".c")}
+    units = {u.name for u in md.unitDefinitions}
+    by_name = {v.name: v for v in md.modelVariables}
+    assert by_name["joint.kd"].unit == "N.m.s/rad" and "N.m.s/rad" in units
+    nms = next(u for u in md.unitDefinitions if u.name == "N.m.s/rad").baseUnit
+    assert (nms.kg, nms.m, nms.s, nms.rad) == (1, 2, -1, -1)
+    assert by_name["mass"].variability == "fixed" and by_name["damping"].variability == "tunable"
+    assert float(by_name["mass"].min) == 1e-6
+    assert by_name["solver.substep"].causality == "parameter"
+    # joint.tau feeds through from the MIT inputs; joint.q depends on the state only.
+    outs = {u.variable.name: u for u in md.outputs}
+    assert {d.name for d in outs["joint.tau"].dependencies} == {
+        f"joint.{k}" for k in ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")}
+    assert outs["joint.q"].dependencies == []
+
+
+def test_reproducible_build(pendulum_fmus, tmp_path):
+    """Same model, same tools: byte-identical .fmu (deterministic code, token and zip)."""
+    from fmu_test_models import casadi_rk4_step, mit_pendulum
+    from m03_plant.fmu_build import build_fmu
+    model = mit_pendulum()
+    again = build_fmu(model, 3, tmp_path, step_function=casadi_rk4_step(model), scheme="rk4")
+    assert again.read_bytes() == pendulum_fmus[3].read_bytes()
+
+
+@pytest.mark.skipif(shutil.which("cmake") is None and not
+                    Path(sys.executable).with_name("cmake").exists(), reason="needs cmake")
+@pytest.mark.parametrize("version", [2, 3])
+def test_sources_rebuild_with_fmpy(pendulum_fmus, tmp_path, version):
+    """fmpy rebuilds the binary from sources/ alone (its CMake project, its compiler flags);
+    the rebuilt FMU simulates the same trajectory as ours."""
+    from fmpy import extract
+    from fmpy.build import build_platform_binary
+    from fmu_harness import simulate
+    platform = "linux64" if version == 2 else "x86_64-linux"
+    unzipped = Path(extract(str(pendulum_fmus[version]), unzipdir=str(tmp_path / "unzipped")))
+    shutil.rmtree(unzipped / "binaries")   # only the rebuilt binary can be simulated
+    os.environ["PATH"] = str(Path(sys.executable).parent) + os.pathsep + os.environ["PATH"]
+    (tmp_path / "cmake").mkdir()
+    build_platform_binary(unzipped, build_dir=tmp_path / "cmake")
+    assert (unzipped / "binaries" / platform / "mit_pendulum.so").is_file()
+    stripped = tmp_path / "rebuilt.fmu"
+    with zipfile.ZipFile(stripped, "w") as z:
+        for f in sorted(unzipped.rglob("*")):
+            if f.is_file():
+                z.write(f, f.relative_to(unzipped).as_posix())
+    inputs = {"joint.kp": 20.0, "joint.kd": 0.5, "joint.p_des": 1.0}
+    a = simulate(pendulum_fmus[version], inputs, 0.5, 1e-3, outputs=["joint.q"])
+    b = simulate(stripped, inputs, 0.5, 1e-3, outputs=["joint.q"])
+    assert abs(a["joint.q"] - b["joint.q"]).max() < 1e-12
