@@ -29,11 +29,16 @@ import casadi as ca
 
 from .framework import PlantModel
 
-#: The scheme generated into the FMU's step function (see module docstring of
-#: ``m03_plant.integrators`` for the available ones) and its default internal step.
-#: Chosen by ``tests/test_fmu_integrator_choice.py``; the reasoning is in README.md ("FMU solver").
-DEFAULT_SCHEME = "rk4"
-DEFAULT_SUBSTEP = 2.5e-4  # s
+#: The scheme generated into the FMU's step function (see ``m03_plant.integrators`` for the
+#: available ones) and its default internal step. Why: README.md, section "FMU solver", and
+#: ``tests/test_fmu_integrator_choice.py``. In short: the plants are stiff through
+#: velocity-proportional forces (regularised ground friction, contact and cable damping: real
+#: eigenvalues near -2.5e4/s for M03 standing), so explicit schemes need sub-steps below
+#: ~1e-4 s and sit at the edge of stability; the semi-implicit Euler step is stable for those
+#: forces at any step and costs ~2.6 ode evaluations, which makes it the cheapest stable scheme
+#: at the accuracy an order-1 peer (MuJoCo's Euler at 1 ms) reaches.
+DEFAULT_SCHEME = "semi_implicit_euler"
+DEFAULT_SUBSTEP = 5e-4  # s: two sub-steps per 1 ms communication step
 
 #: The glue's own parameters (model.h ``SOLVER_*``), exposed after the model's parameters.
 SOLVER_SUBSTEP_NAME = "solver.substep"

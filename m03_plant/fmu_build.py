@@ -75,13 +75,14 @@ _FACTOR_RE = re.compile(r"^([A-Za-z]+|1)(-?\d+)?$")
 
 
 def unit_to_base(unit: str) -> tuple[float, dict[str, int]]:
-    """Parses a Modelica-style unit string (``N.m.s/rad``, ``m/s2``, ``kg.m2``) into a factor and
+    """Parses a Modelica-style unit string (``N.m.s/rad``, ``m/s2``, ``kg.m2``; ``*`` also
+    multiplies) into a factor and
     SI base-unit exponents; ValueError naming the unit and the unknown part."""
     parts = unit.split("/")
     factor, exps = 1.0, {b: 0 for b in _BASE}
     for k, part in enumerate(parts):
         sign = 1 if k == 0 else -1
-        for token in part.split("."):
+        for token in re.split(r"[.*]", part):
             m = _FACTOR_RE.match(token)
             if not m or m.group(1) not in _ATOMS:
                 raise ValueError(f"unit {unit!r}: unknown unit {token!r} (known: "

@@ -7,6 +7,18 @@ code-generated and used with ``mapaccum``.
 
 Schemes (classical Butcher tableaus): ``euler`` (order 1), ``midpoint`` (order 2),
 ``rk4`` (order 4). The FMU's scheme is chosen by an accuracy test (see the FMU notes).
+
+``semi_implicit_euler`` (order 1) is for mechanical plants whose states are ``q.*`` then ``dq.*``
+(same coordinates, same order; further effect states after them): the velocities take a
+linearly implicit step, the positions use the new velocities, effect states an explicit one,
+
+    dq+ = dq + h (I - h dA/d(dq))^-1 a(q, dq),   q+ = q + h dq+,   z+ = z + h zdot,
+
+(the scheme MuJoCo's ``implicit`` integrators use). Velocity-proportional forces — damping,
+regularised friction, contact damping — are what make these plants stiff (real eigenvalues of
+order -1e4/s), and the implicit velocity update is stable for them at any step, while the
+symplectic position update keeps stiff springs (contact, cables) stable up to h*omega < 2.
+Its Jacobian is only da/d(dq), so one step costs about 2.6 ode evaluations.
 """
 from __future__ import annotations
 
@@ -14,7 +26,7 @@ import casadi as ca
 
 from .framework import PlantModel
 
-METHODS = ("euler", "midpoint", "rk4")
+METHODS = ("euler", "midpoint", "rk4", "semi_implicit_euler")
 
 
 def _one_step(f, x, u, p, h, method):
@@ -32,6 +44,29 @@ def _one_step(f, x, u, p, h, method):
     raise ValueError(f"unknown integration method {method!r}; known: {', '.join(METHODS)}")
 
 
+def mechanical_layout(model: PlantModel) -> int:
+    """nq for a model whose states are q.<c> (nq of them), then dq.<c> in the same order, then
+    any others; ValueError naming the model otherwise."""
+    names = [v.name for v in model.states]
+    nq = sum(1 for n in names if n.startswith("q."))
+    ok = nq > 0 and 2 * nq <= len(names) and all(
+        names[i] == "q." + names[nq + i][3:] and names[nq + i].startswith("dq.")
+        for i in range(nq))
+    if not ok:
+        raise ValueError(f"{model.name}: semi_implicit_euler needs states q.<c> then dq.<c> in the "
+                         f"same order; got {names[:4]}...")
+    return nq
+
+
+def _semi_implicit_euler(model, x, u, p, h):
+    nq = mechanical_layout(model)
+    q, dq, z = x[:nq], x[nq:2 * nq], x[2 * nq:]
+    f = model.ode(x, u, p)
+    a, zdot = f[nq:2 * nq], f[2 * nq:]
+    dq_next = dq + ca.solve(ca.SX.eye(nq) - h * ca.jacobian(a, dq), h * a)
+    return ca.vertcat(q + h * dq_next, dq_next, z + h * zdot)
+
+
 def make_step_function(model: PlantModel, method: str = "rk4", substeps: int = 1) -> ca.Function:
     """casadi.Function (x, u, p, h) -> x_next: ``substeps`` steps of ``method`` of size h/substeps."""
     if method not in METHODS:
@@ -44,7 +79,11 @@ def make_step_function(model: PlantModel, method: str = "rk4", substeps: int = 1
     h = ca.SX.sym("h")
     # one internal step as its own Function keeps the graph small for many substeps
     hs = ca.SX.sym("hs")
-    inner = ca.Function("substep", [x, u, p, hs], [_one_step(model.ode, x, u, p, hs, method)])
+    if method == "semi_implicit_euler":
+        xn1 = _semi_implicit_euler(model, x, u, p, hs)
+    else:
+        xn1 = _one_step(model.ode, x, u, p, hs, method)
+    inner = ca.Function("substep", [x, u, p, hs], [xn1])
     xn = x
     for _ in range(int(substeps)):
         xn = inner(xn, u, p, h / substeps)

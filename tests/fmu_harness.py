@@ -136,7 +136,7 @@ class Slave:
 
     def deserialize(self, data: bytes):
         return self.fmu.deserializeFMUState(data) if self.version == 3 else \
-            self.fmu.deserializeFMUstate(data)
+            self.fmu.deSerializeFMUstate(data)
 
     def close(self):
         try:

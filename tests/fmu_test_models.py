@@ -33,7 +33,7 @@ def mit_pendulum(name: str = "mit_pendulum") -> PlantModel:
     return PlantModel(
         name=name,
         description="damped pendulum behind one MIT-law motor (FMU test plant)",
-        states=(Variable("q", "rad"), Variable("dq", "rad/s")),
+        states=(Variable("q.joint", "rad"), Variable("dq.joint", "rad/s")),
         inputs=(Variable(f"{m}.p_des", "rad", "position setpoint", 0.0, -12.5, 12.5),
                 Variable(f"{m}.v_des", "rad/s", "velocity setpoint", 0.0, -50.0, 50.0),
                 Variable(f"{m}.kp", "N.m/rad", "position gain", 0.0, 0.0, 500.0),

@@ -1,0 +1,207 @@
+"""Every bad call or value gets the FMI error status and a logged message naming the problem, and
+nothing already applied is lost: tried through fmpy's low-level FMU2Slave / FMU3Slave with a
+logger callback, for both FMI versions."""
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from fmu_harness import ERROR, OK, Slave, pendulum_fmus  # noqa: F401  (fixture)
+
+VERSIONS = [2, 3]
+
+
+@pytest.fixture(params=VERSIONS, ids=lambda v: f"fmi{v}")
+def slave(request, pendulum_fmus):
+    s = Slave(pendulum_fmus[request.param])
+    yield s
+    s.close()
+
+
+def running(slave):
+    slave.init()
+    return slave
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_input_rejected_and_old_value_kept(slave, bad):
+    running(slave)
+    assert slave.set("joint.p_des", 0.5) == OK
+    assert slave.set("joint.p_des", bad) == ERROR
+    assert "joint.p_des" in slave.last_error() and "not finite" in slave.last_error()
+    assert slave.get("joint.p_des") == 0.5
+    assert slave.do_step(0.0, 1e-3) == OK   # the instance is still usable
+
+
+def test_out_of_range_input_names_range(slave):
+    running(slave)
+    assert slave.set("joint.kp", 1e6) == ERROR
+    msg = slave.last_error()
+    assert "joint.kp" in msg and "outside its range [0, 500]" in msg
+
+
+def test_set_is_atomic(slave):
+    """A rejected value in a vector set leaves every value of that call unapplied."""
+    running(slave)
+    assert slave.set(["joint.kp", "joint.kd"], [10.0, math.nan]) == ERROR
+    assert slave.get("joint.kp") == 0.0
+
+
+@pytest.mark.parametrize("name,value", [("mass", -1.0), ("length", 0.0), ("gravity", -9.81),
+                                        ("damping", -0.1)])
+def test_negative_or_zero_physical_parameter_rejected(slave, name, value):
+    assert slave.set(name, value) == ERROR
+    assert name in slave.last_error() and "outside its range" in slave.last_error()
+
+
+def test_fixed_parameter_after_initialisation(slave):
+    running(slave)
+    assert slave.set("mass", 1.0) == ERROR
+    assert "mass is fixed" in slave.last_error()
+    assert slave.set("damping", 0.2) == OK    # tunable
+    assert slave.get("damping") == 0.2
+
+
+@pytest.mark.parametrize("name", ["joint.q", "state.q.joint", "time"])
+def test_outputs_states_time_are_read_only(slave, name):
+    running(slave)
+    assert slave.set(name, 1.0) == ERROR
+    assert name in slave.last_error() and "cannot be set" in slave.last_error()
+
+
+def test_unknown_value_reference(slave):
+    running(slave)
+    assert slave.set_vr([9999], [1.0]) == ERROR
+    assert "unknown value reference 9999" in slave.last_error()
+    assert slave.get_vr([9999]) is None
+    assert "unknown value reference 9999" in slave.last_error()
+
+
+@pytest.mark.parametrize("h,words", [(0.0, "not positive"), (-1e-3, "not positive"),
+                                     (math.nan, "must be finite"), (math.inf, "must be finite"),
+                                     (1e6, "absurd"), (1e-300, "too small to advance")])
+def test_bad_step_size(slave, h, words):
+    running(slave)
+    assert slave.do_step(0.0, 1e-3) == OK
+    state_before = slave.get("state.q.joint")
+    assert slave.do_step(1e-3, h) == ERROR
+    assert words in slave.last_error(), slave.last_error()
+    assert slave.get("state.q.joint") == state_before
+    assert slave.do_step(1e-3, 1e-3) == OK    # a bad step does not break the instance
+
+
+def test_communication_point_mismatch(slave):
+    running(slave)
+    assert slave.do_step(0.5, 1e-3) == ERROR
+    assert "does not match the FMU's time" in slave.last_error()
+
+
+def test_step_past_stop_time(slave):
+    slave.init(stop_time=0.01)
+    assert slave.do_step(0.0, 0.02) == ERROR
+    assert "stop time" in slave.last_error()
+
+
+def test_calls_in_wrong_order(slave):
+    assert slave.do_step(0.0, 1e-3) == ERROR                 # before initialisation
+    assert "must not be called in state Instantiated" in slave.last_error()
+    assert slave.call("exitInitializationMode") == ERROR     # never entered
+    assert "Initialization Mode" in slave.last_error()
+    assert slave.call("terminate") == ERROR
+    slave.init()
+    assert slave.setup() == ERROR                            # initialise twice
+    assert "Step Mode" in slave.last_error()
+    assert slave.call("terminate") == OK
+    assert slave.do_step(0.0, 1e-3) == ERROR                 # after terminate
+    assert "Terminated" in slave.last_error()
+    assert slave.call("reset") == OK                         # reset is always allowed
+    slave.init()
+    assert slave.do_step(0.0, 1e-3) == OK
+
+
+def test_diverged_state_is_rolled_back_and_recoverable(slave):
+    """A sub-step far beyond the stability limit (strong damping, 1 s sub-steps of the test
+    plant's explicit RK4) makes the state non-finite: Error naming the state, state rolled back,
+    then only inspection and recovery."""
+    running(slave)
+    assert slave.set(["joint.kp", "joint.kd", "joint.p_des", "damping"],
+                     [50.0, 1.0, 1.0, 10.0]) == OK
+    assert slave.do_step(0.0, 1e-3) == OK
+    good = slave.get_state()
+    q_good = slave.get("state.q.joint")
+    assert slave.set("solver.substep", 1.0) == OK
+    status = OK
+    t = 1e-3
+    for _ in range(200):   # |1 + h*lambda + ...| ~ 1e8 per step: overflow within ~40 steps
+        status = slave.do_step(t, 1.0)
+        if status != OK:
+            break
+        t += 1.0
+    assert status == ERROR
+    msg = slave.last_error()
+    assert "diverged" in msg and ("state.q.joint =" in msg or "state.dq.joint =" in msg)
+    assert "rolled back" in msg
+    assert all(math.isfinite(v) for v in slave.get(["state.q.joint", "state.dq.joint"]))
+    assert slave.do_step(t, 1e-3) == ERROR
+    assert "Step Failed" in slave.last_error()
+    assert slave.set_state(good) == OK                         # recovery from a saved state
+    assert slave.set("solver.substep", 5e-4) == OK
+    assert slave.get("state.q.joint") == q_good
+    assert slave.do_step(1e-3, 1e-3) == OK
+    slave.free_state(good)
+
+
+def test_corrupt_serialized_state(slave):
+    running(slave)
+    state = slave.get_state()
+    data = slave.serialize(state)
+    for bad in (data[:-1], b"x" * len(data), data[:8] + b"\0" * (len(data) - 8)):
+        with pytest.raises(Exception):
+            slave.deserialize(bad)
+        assert "deserializeFMUState" in slave.last_error()
+    slave.free_state(state)
+
+
+def test_wrong_guid_refused(pendulum_fmus):
+    """An importer with a stale modelDescription (wrong token) gets no instance and a reason."""
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Slave
+    md = read_model_description(str(pendulum_fmus[2]))
+    d = extract(str(pendulum_fmus[2]))
+    fmu = FMU2Slave(guid="{00000000-0000-0000-0000-000000000000}", unzipDirectory=d,
+                    modelIdentifier=md.coSimulation.modelIdentifier, instanceName="x")
+    with pytest.raises(Exception, match="Failed to instantiate"):
+        fmu.instantiate()
+
+
+def test_unsupported_types_and_interfaces(slave):
+    running(slave)
+    method = "getInteger" if slave.version == 2 else "getInt32"
+    assert slave.call(method, [1]) == ERROR
+    assert "no " in slave.last_error()
+
+
+def test_logging_categories(slave):
+    assert slave.call("setDebugLogging", True, ["logEvents"]) == OK
+    running(slave)
+    assert any("initialised" in m for _, _, m in slave.messages)
+    assert slave.call("setDebugLogging", True, ["noSuchCategory"]) == ERROR
+    assert "unknown log category" in slave.last_error()
+
+
+def test_project_fmu_rejects_bad_values(fmu_files):
+    """The same checks hold for a generated project model (the glue is generic): M03's motor
+    inputs and physical parameters."""
+    key = "m03_fmi3" if "m03_fmi3" in fmu_files else "joint_bench_fmi3"
+    if key not in fmu_files:
+        pytest.skip("no project FMU built")
+    with Slave(fmu_files[key]) as s:
+        pname = "payload_mass" if key.startswith("m03") else "link_mass"
+        assert s.set(pname, -3.0) == ERROR
+        assert pname in s.last_error()
+        s.init()
+        first_input = next(v.name for v in s.md.modelVariables if v.causality == "input")
+        assert s.set(first_input, math.nan) == ERROR
+        assert first_input in s.last_error()
+        assert s.do_step(0.0, 1e-3) == OK
