@@ -1,0 +1,82 @@
+"""Wire protocol between the bus server and its members, and where the server's socket lives.
+
+Transport: one ``AF_UNIX`` / ``SOCK_SEQPACKET`` connection per member (message boundaries kept,
+a dead member is seen as end-of-stream). Every datagram starts with a 16-byte header::
+
+    u8  type     one of the constants below
+    u8  flags
+    u16 reserved
+    u32 aux      meaning depends on type (counts, sequence numbers)
+    i64 time_ns  bus time in integer nanoseconds (NO_DEADLINE = none)
+
+followed by the payload: a 16-byte Linux ``struct can_frame`` for SEND / FRAME, UTF-8 JSON for
+HELLO / WELCOME / CTRL / REPLY / NOTICE, nothing for WAIT / WAKE. Host byte order, as SocketCAN.
+
+Socket path: ``<dir>/<channel>.sock`` where ``<dir>`` is ``$M03_CAN_DIR`` if set, else
+``$XDG_RUNTIME_DIR/m03-can``, else ``/tmp/m03-can-<uid>``; the directory is created mode 0700, so
+only the owning user can join. There is never a network port.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import struct
+from pathlib import Path
+
+HEADER = struct.Struct("=BBHIq")
+HEADER_SIZE = HEADER.size  # 16
+NO_DEADLINE = (1 << 63) - 1
+PROTOCOL_VERSION = 1
+
+# member -> server
+HELLO = 1      # JSON: name, pid, recv_own, filters, err_mask, tx_queue_len, requested config
+SEND = 2       # can_frame; time_ns = sender's bus time (realtime) ; aux = sender's tx sequence
+WAIT = 3       # lockstep: flags WAIT_ON_FRAME; time_ns = deadline; aux = frames received so far
+CTRL = 4       # JSON request {"op": ..., ...}; aux = request id
+# server -> member
+WELCOME = 16   # JSON: member id, server config, epoch
+FRAME = 17     # can_frame; time_ns = timestamp; flags FRAME_OWN; aux = member's tx frames done
+WAKE = 18      # lockstep: the wait's deadline was reached; time_ns = now
+REPLY = 19     # JSON answer to CTRL; aux = request id
+NOTICE = 20    # JSON: asynchronous news for this member (state change, rejected datagram)
+
+WAIT_ON_FRAME = 0x01   # a frame delivered to the member ends the wait (recv); else only the deadline
+FRAME_OWN = 0x01       # this is the member's own frame echoed back (receive_own_messages)
+
+CLOCKS = ("lockstep", "realtime")
+_CHANNEL_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+
+def pack(kind: int, payload: bytes = b"", *, flags: int = 0, aux: int = 0, time_ns: int = 0) -> bytes:
+    return HEADER.pack(kind, flags, 0, aux & 0xFFFFFFFF, time_ns) + payload
+
+
+def pack_json(kind: int, obj, *, aux: int = 0, time_ns: int = 0) -> bytes:
+    return pack(kind, json.dumps(obj, separators=(",", ":")).encode(), aux=aux, time_ns=time_ns)
+
+
+def check_channel(channel) -> str:
+    """The channel name, validated: it becomes a file name."""
+    if not isinstance(channel, str) or not _CHANNEL_RE.match(channel):
+        raise ValueError(f"bad channel name {channel!r}: use 1-64 characters of A-Z a-z 0-9 _ . -")
+    return channel
+
+
+def socket_dir(explicit: str | os.PathLike | None = None) -> Path:
+    """Directory holding the bus sockets (see module docstring), created mode 0700."""
+    if explicit is not None:
+        d = Path(explicit)
+    elif os.environ.get("M03_CAN_DIR"):
+        d = Path(os.environ["M03_CAN_DIR"])
+    elif os.environ.get("XDG_RUNTIME_DIR"):
+        d = Path(os.environ["XDG_RUNTIME_DIR"]) / "m03-can"
+    else:
+        d = Path(f"/tmp/m03-can-{os.getuid()}")
+    d.mkdir(mode=0o700, parents=True, exist_ok=True)
+    return d
+
+
+def socket_path(channel: str, directory: str | os.PathLike | None = None) -> Path:
+    """Path of the Unix socket of ``channel``'s bus server."""
+    return socket_dir(directory) / f"{check_channel(channel)}.sock"

@@ -1,0 +1,872 @@
+"""The bus server: one process per channel that members join over a Unix socket.
+
+It is the shared medium. Each member has a bounded FIFO transmit queue; whenever the bus is free,
+the heads of all queues arbitrate and the lowest arbitration field wins (standard vs extended
+compared bit by bit as on the wire; equal IDs by member join order). The winner occupies the bus
+for its exact bit length (:mod:`can_emulator.frame_timing`); receivers get it stamped with its
+end-of-frame time (end of the 7-bit EOF field; the 3-bit intermission follows before the next
+SOF). Every frame goes to every other member whose acceptance filters pass it, to the sender only
+if it asked (``receive_own_messages``), as SocketCAN's raw sockets do.
+
+Clocks:
+
+- ``lockstep``: virtual time. Members tell the server when they wait (``recv`` with a timeout,
+  ``clock.sleep``); time stands still while any member runs, and when all wait the server jumps
+  to the next event (a delivery, an end of frame, the earliest wait deadline). Arbitration at an
+  instant happens only once every member waits, so what they queued at that instant competes.
+  Nothing depends on OS scheduling: same traffic, same log.
+- ``realtime``: wall time (``time.monotonic_ns() - epoch``). Arbitration runs when the wall clock
+  reaches the bus-free instant (the server busy-polls the last ``spin_us``); the winner is sent to
+  receivers at once with its end-of-frame timestamp and each member releases it at that time
+  (see :mod:`can_emulator.interface`), so process wake-up latency does not add to delivery.
+
+The server never blocks on a member: a member that does not read loses frames (counted per member
+as ``rx_overflow``), as a SocketCAN socket with a full receive buffer does.
+"""
+from __future__ import annotations
+
+import argparse
+import errno
+import heapq
+import json
+import logging
+import os
+import random
+import select
+import signal
+import socket
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from . import bus_protocol as bp
+from .bus_faults import Faults
+from .bus_stats import BusStats
+from .can_frame import (
+    CAN_ERR_BUSERROR, CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE,
+    CAN_ERR_PROT, CAN_ERR_PROT_BIT, CAN_ERR_RESTARTED, Acceptance, Frame, FrameError,
+    error_frame, make_frame, unpack_frame,
+)
+from .frame_timing import ERROR_FRAME_BITS, arbitration_key, bits_to_ns, frame_bits
+
+log = logging.getLogger("can_emulator.bus")
+
+DEFAULT_BITRATE = 1_000_000
+DEFAULT_TX_QUEUE_LEN = 10     # like a Linux CAN netdev's txqueuelen
+MAX_TX_QUEUE_LEN = 65536
+RX_BACKLOG_LIMIT = 8192       # frames waiting for a member that does not read, before drops
+EOF_TO_BUS_FREE_BITS = 3      # intermission after the end-of-frame field
+
+
+@dataclass
+class BusConfig:
+    """Server configuration (also what an auto-started server is given by the first member)."""
+
+    channel: str
+    bitrate: int = DEFAULT_BITRATE
+    clock: str = "realtime"
+    tx_queue_len: int = DEFAULT_TX_QUEUE_LEN
+    start_members: int = 0        # lockstep: virtual time stays at 0 until this many have joined
+    seed: int = 0
+    faults: dict = field(default_factory=dict)
+    idle_exit: float | None = None  # exit after this many wall seconds without members
+    stats_json: str | None = None   # write statistics here when the server stops
+    spin_us: int = 200
+    cpu: int | None = None          # pin the server process to this CPU
+    socket_dir: str | None = None
+
+    def __post_init__(self):
+        bp.check_channel(self.channel)
+        if self.clock not in bp.CLOCKS:
+            raise ValueError(f"clock {self.clock!r}: one of {bp.CLOCKS}")
+        if not isinstance(self.bitrate, int) or not 1_000 <= self.bitrate <= 1_000_000:
+            raise ValueError(f"bitrate {self.bitrate!r}: classical CAN runs 1 kbit/s .. 1 Mbit/s")
+        if not 1 <= int(self.tx_queue_len) <= MAX_TX_QUEUE_LEN:
+            raise ValueError(f"tx_queue_len {self.tx_queue_len!r}: 1..{MAX_TX_QUEUE_LEN}")
+        Faults.from_dict(self.faults)  # validate early, with a clear message
+
+    def public(self) -> dict:
+        return {"channel": self.channel, "bitrate": self.bitrate, "clock": self.clock,
+                "tx_queue_len": self.tx_queue_len, "start_members": self.start_members,
+                "seed": self.seed}
+
+
+class Pending:
+    """A frame in a transmit queue."""
+
+    __slots__ = ("frame", "owner", "seq", "queued_ns", "bits", "key", "attempts")
+
+    def __init__(self, frame: Frame, owner, seq: int, queued_ns: int):
+        self.frame = frame
+        self.owner = owner
+        self.seq = seq
+        self.queued_ns = queued_ns
+        self.bits = frame_bits(frame.arbitration_id, frame.data, is_extended_id=frame.is_extended,
+                               is_remote_frame=frame.is_remote, dlc=frame.dlc)
+        self.key = (arbitration_key(frame.arbitration_id, frame.is_extended, frame.is_remote),
+                    owner.id)
+        self.attempts = 0
+
+
+class Member:
+    """One joined connection (a python-can bus object, a node, a tool)."""
+
+    def __init__(self, mid: int, sock: socket.socket):
+        self.id = mid
+        self.sock = sock
+        self.fd = sock.fileno()
+        self.name = f"#{mid}"
+        self.pid = 0
+        self.joined = False
+        self.recv_own = False
+        self.acceptance = Acceptance()
+        self.queue: deque[Pending] = deque()
+        self.tx_queue_len = DEFAULT_TX_QUEUE_LEN
+        self.on_wire = 0            # 1 while one of its frames is being transmitted
+        self.tx_done = 0            # frames of this member completed on the wire
+        self.tx_frames = 0
+        self.rx_frames = 0
+        self.rx_overflow = 0
+        self.dropped = 0
+        self.frames_sent = 0        # FRAME datagrams sent to it (lockstep wait bookkeeping)
+        self.waiting: tuple[int, bool] | None = None  # (deadline_ns, ends on a frame)
+        self.last_delivery_ns = 0
+        self.state = "active"       # active | passive | bus_off
+        self.tec = 0
+        self.rec = 0
+        self.backlog: deque[bytes] = deque()
+        self.backlog_frames = 0
+
+    def occupancy(self) -> int:
+        return len(self.queue) + self.on_wire
+
+    def info(self) -> dict:
+        return {"id": self.id, "name": self.name, "pid": self.pid, "state": self.state,
+                "tec": self.tec, "rec": self.rec, "tx_frames": self.tx_frames,
+                "tx_done": self.tx_done, "rx_frames": self.rx_frames,
+                "rx_overflow": self.rx_overflow, "dropped": self.dropped,
+                "queued": self.occupancy(), "tx_queue_len": self.tx_queue_len,
+                "receive_own_messages": self.recv_own}
+
+
+class Babbler:
+    """The babbling-node fault: an always-ready transmitter outside any member."""
+
+    id = -1
+    name = "babbler"
+
+    def __init__(self, spec, bitrate: int):
+        self.frame = make_frame(spec.id, bytes.fromhex(spec.data), is_extended_id=spec.extended)
+        self.period_ns = int(round(spec.period * 1e9))
+        self.next_ns = int(round(spec.start * 1e9))
+        self.seq = 0
+        self.tx_done = 0
+        self.recv_own = False
+        self.state = "active"
+        self.tec = 0
+
+    def head(self) -> Pending:
+        p = Pending(self.frame, self, self.seq, self.next_ns)
+        return p
+
+
+class BusServer:
+    """The bus of one channel. ``serve_forever()`` runs it; ``stop()`` ends it from any thread."""
+
+    def __init__(self, config: BusConfig):
+        self.config = config
+        self.lockstep = config.clock == "lockstep"
+        self.bitrate = config.bitrate
+        self.path = bp.socket_path(config.channel, config.socket_dir)
+        self.stats = BusStats(self.bitrate)
+        self.rng = random.Random(config.seed)
+        self.faults = Faults.from_dict(config.faults)
+        self.babbler = Babbler(self.faults.babble, self.bitrate) if self.faults.babble else None
+        self.epoch_ns = time.monotonic_ns()
+        self.vnow = 0                          # lockstep virtual time (ns)
+        self.busy_until = 0                    # bus free from this instant (ns)
+        self.members: dict[int, Member] = {}   # by fd
+        self.by_id: dict[int, Member] = {}
+        self.next_member_id = 0
+        self.joined_ever = 0
+        self.events: list = []                 # heap of (time_ns, seq, kind, data)
+        self.event_seq = 0
+        self.wire_owner: dict[int, Member] = {}
+        self._running = False
+        self._wakeup_r, self._wakeup_w = os.pipe()
+        self._last_member_wall = time.monotonic()
+        self.listener = self._listen()
+
+    # -- socket set-up ----------------------------------------------------------------------------
+    def _listen(self) -> socket.socket:
+        path = str(self.path)
+        if self.path.exists():
+            probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+            try:
+                probe.connect(path)
+            except OSError:
+                self.path.unlink()  # stale socket of a server that is gone
+            else:
+                probe.close()
+                raise RuntimeError(f"a bus server already runs on channel {self.config.channel!r} "
+                                   f"({path})")
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        old_umask = os.umask(0o177)
+        try:
+            sock.bind(path)
+        finally:
+            os.umask(old_umask)
+        os.chmod(path, 0o600)
+        sock.listen(64)
+        sock.setblocking(False)
+        return sock
+
+    # -- time ---------------------------------------------------------------------------------------
+    def now(self) -> int:
+        return self.vnow if self.lockstep else time.monotonic_ns() - self.epoch_ns
+
+    # -- main loop ----------------------------------------------------------------------------------
+    def serve_forever(self) -> None:
+        if self.config.cpu is not None:
+            try:
+                os.sched_setaffinity(0, {self.config.cpu})
+            except (OSError, AttributeError) as exc:
+                log.warning("cannot pin bus server to CPU %s: %s", self.config.cpu, exc)
+        self._running = True
+        spin_ns = self.config.spin_us * 1000
+        try:
+            while self._running:
+                self._poll_sockets(self._timeout(spin_ns))
+                self._run_due()
+                if self._idle_expired():
+                    log.info("bus %s: no members for %.1f s, exiting", self.config.channel,
+                             self.config.idle_exit)
+                    break
+        finally:
+            self._close()
+
+    def stop(self) -> None:
+        self._running = False
+        try:
+            os.write(self._wakeup_w, b"x")
+        except OSError:
+            pass
+
+    def _idle_expired(self) -> bool:
+        if self.config.idle_exit is None or self.members:
+            return False
+        return time.monotonic() - self._last_member_wall > self.config.idle_exit
+
+    def _timeout(self, spin_ns: int) -> float | None:
+        """Seconds select() may block before the next thing the server must do."""
+        if self.lockstep:
+            if self._due_now() or (self._may_advance() and self._next_event() is not None):
+                return 0.0
+            return self._idle_timeout()
+        t = self._next_event()
+        if t is None:
+            return self._idle_timeout()
+        left = t - self.now() - spin_ns
+        return max(0.0, left * 1e-9)
+
+    def _idle_timeout(self) -> float | None:
+        if self.config.idle_exit is None:
+            return None
+        return max(0.05, min(1.0, self.config.idle_exit / 4))
+
+    def _poll_sockets(self, timeout: float | None) -> None:
+        fds = [self.listener.fileno(), self._wakeup_r, *self.members]
+        wfds = [fd for fd, m in self.members.items() if m.backlog]
+        try:
+            readable, writable, _ = select.select(fds, wfds, [], timeout)
+        except InterruptedError:
+            return
+        for fd in writable:
+            m = self.members.get(fd)
+            if m is not None:
+                self._flush_backlog(m)
+        for fd in readable:
+            if fd == self.listener.fileno():
+                self._accept()
+            elif fd == self._wakeup_r:
+                os.read(self._wakeup_r, 64)
+            else:
+                m = self.members.get(fd)
+                if m is not None:
+                    self._read_member(m)
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                conn, _ = self.listener.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            conn.setblocking(False)
+            for opt in (socket.SO_SNDBUF, socket.SO_RCVBUF):
+                try:
+                    conn.setsockopt(socket.SOL_SOCKET, opt, 4 << 20)
+                except OSError:
+                    pass
+            m = Member(self.next_member_id, conn)
+            self.next_member_id += 1
+            self.members[m.fd] = m
+
+    def _read_member(self, m: Member) -> None:
+        for _ in range(256):  # bounded, so one flooding member cannot starve the loop
+            try:
+                data = m.sock.recv(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                data = b""
+            if not data:
+                self._remove(m, "closed the connection")
+                return
+            self._handle(m, data)
+            if m.fd not in self.members:
+                return
+
+    # -- messages from members ----------------------------------------------------------------------
+    def _reject(self, m: Member, reason: str, what: str) -> None:
+        self.stats.dropped[reason] += 1
+        m.dropped += 1
+        log.info("bus %s: member %s: %s", self.config.channel, m.name, what)
+        self._send_ctrl(m, bp.NOTICE, {"error": what, "reason": reason})
+
+    def _handle(self, m: Member, data: bytes) -> None:
+        if len(data) < bp.HEADER_SIZE:
+            self._reject(m, "malformed", f"datagram of {len(data)} bytes is shorter than the "
+                                         f"{bp.HEADER_SIZE}-byte header")
+            return
+        kind, flags, _res, aux, t_ns = bp.HEADER.unpack_from(data)
+        payload = data[bp.HEADER_SIZE:]
+        if not m.joined:
+            if kind != bp.HELLO:
+                self._reject(m, "malformed", f"message type {kind} before HELLO")
+                return
+            self._hello(m, payload)
+            return
+        if kind == bp.SEND:
+            self._on_send(m, payload, t_ns)
+        elif kind == bp.WAIT:
+            self._on_wait(m, flags, aux, t_ns)
+        elif kind == bp.CTRL:
+            self._on_ctrl(m, aux, payload)
+        else:
+            self._reject(m, "malformed", f"unknown message type {kind}")
+
+    def _hello(self, m: Member, payload: bytes) -> None:
+        try:
+            hello = json.loads(payload)
+            if not isinstance(hello, dict):
+                raise ValueError("HELLO payload is not a JSON object")
+            m.name = str(hello.get("name") or m.name)
+            m.pid = int(hello.get("pid") or 0)
+            m.recv_own = bool(hello.get("receive_own_messages", False))
+            m.acceptance.set([tuple(p) for p in hello.get("filters", [[0, 0]])],
+                             int(hello.get("err_mask", 0x1FFFFFFF)))
+            qlen = int(hello.get("tx_queue_len") or self.config.tx_queue_len)
+            if not 1 <= qlen <= MAX_TX_QUEUE_LEN:
+                raise ValueError(f"tx_queue_len {qlen}: 1..{MAX_TX_QUEUE_LEN}")
+            m.tx_queue_len = qlen
+            if hello.get("version") != bp.PROTOCOL_VERSION:
+                raise ValueError(f"protocol version {hello.get('version')!r}, server speaks "
+                                 f"{bp.PROTOCOL_VERSION}")
+        except (ValueError, TypeError) as exc:
+            self._reject(m, "malformed", f"bad HELLO: {exc}")
+            self._remove(m, "bad HELLO")
+            return
+        m.joined = True
+        self.by_id[m.id] = m
+        self.joined_ever += 1
+        if m.name in self.faults.bus_off or f"#{m.id}" in self.faults.bus_off:
+            self._go_bus_off(m)
+        self._send_ctrl(m, bp.WELCOME, {"member_id": m.id, "config": self.config.public(),
+                                        "epoch_ns": self.epoch_ns, "now_ns": self.now(),
+                                        "tx_queue_len": m.tx_queue_len, "state": m.state})
+        log.info("bus %s: %s (pid %s) joined as member %d", self.config.channel, m.name, m.pid, m.id)
+
+    def _on_send(self, m: Member, payload: bytes, t_ns: int) -> None:
+        try:
+            frame = unpack_frame(payload)
+        except FrameError as exc:
+            self._reject(m, "invalid_frame", f"frame rejected: {exc}")
+            return
+        if m.state == "bus_off":
+            self._reject(m, "bus_off", "frame rejected: controller is bus-off")
+            return
+        if m.occupancy() >= m.tx_queue_len:
+            self._reject(m, "queue_full", f"frame rejected: transmit queue full "
+                                          f"({m.tx_queue_len} frames, ENOBUFS)")
+            return
+        now = self.now()
+        queued = now if self.lockstep else min(max(t_ns, 0), now)
+        m.queue.append(Pending(frame, m, m.tx_frames, queued))
+        m.tx_frames += 1
+
+    def _on_wait(self, m: Member, flags: int, seen: int, deadline: int) -> None:
+        if not self.lockstep:
+            self._send(m, bp.pack(bp.WAKE, time_ns=self.now()), control=True)
+            return
+        on_frame = bool(flags & bp.WAIT_ON_FRAME)
+        if on_frame and seen != (m.frames_sent & 0xFFFFFFFF):
+            return  # a frame is already on its way to it: it will not block
+        m.waiting = (deadline, on_frame)
+
+    def _on_ctrl(self, m: Member, req_id: int, payload: bytes) -> None:
+        try:
+            req = json.loads(payload)
+            op = req["op"]
+            result = self._control(m, op, req)
+            answer = {"ok": True, "result": result}
+        except Exception as exc:  # a bad request must not take the bus down
+            answer = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+        self._send(m, bp.pack_json(bp.REPLY, answer, aux=req_id, time_ns=self.now()), control=True)
+
+    def _control(self, m: Member, op: str, req: dict):
+        if op == "stats":
+            return self.snapshot()
+        if op == "write_stats":
+            return self.write_stats(req["path"])
+        if op == "tx_status":
+            return {"queued": m.occupancy(), "tx_done": m.tx_done, "state": m.state,
+                    "tec": m.tec, "rec": m.rec}
+        if op == "set_filters":
+            m.acceptance.set([tuple(p) for p in req["filters"]], req.get("err_mask"))
+            return None
+        if op == "set_receive_own":
+            m.recv_own = bool(req["value"])
+            return None
+        if op == "members":
+            return [x.info() for x in self.by_id.values()]
+        if op == "set_faults":
+            return self.set_faults(req.get("faults", {}), req.get("seed"))
+        if op == "get_faults":
+            return self.faults.to_dict()
+        if op == "flush_tx":
+            n = len(m.queue)
+            m.queue.clear()
+            return n
+        if op == "shutdown":
+            self.stop()
+            return None
+        raise ValueError(f"unknown control op {op!r}")
+
+    # -- faults -------------------------------------------------------------------------------------
+    def set_faults(self, faults: dict, seed: int | None = None) -> dict:
+        """Replace the active faults (validated first); ``seed`` re-seeds the fault RNG."""
+        new = Faults.from_dict(faults)
+        old_off = set(self.faults.bus_off)
+        self.faults = new
+        if seed is not None:
+            self.rng = random.Random(seed)
+        if new.babble is None:
+            self.babbler = None
+        else:
+            self.babbler = Babbler(new.babble, self.bitrate)
+            self.babbler.next_ns = max(self.babbler.next_ns, self.now())
+        for mem in self.by_id.values():
+            forced = mem.name in new.bus_off or f"#{mem.id}" in new.bus_off
+            was = mem.name in old_off or f"#{mem.id}" in old_off
+            if forced and mem.state != "bus_off":
+                self._go_bus_off(mem)
+            elif was and not forced and mem.state == "bus_off":
+                self._restart(mem)
+        return new.to_dict()
+
+    def _go_bus_off(self, m: Member) -> None:
+        m.state = "bus_off"
+        n = len(m.queue)
+        if n:
+            self.stats.dropped["bus_off"] += n
+            m.dropped += n
+            m.queue.clear()
+        self._deliver_error(m, error_frame(CAN_ERR_BUSOFF), self.now())
+        self._send_ctrl(m, bp.NOTICE, {"state": "bus_off", "tec": m.tec, "rec": m.rec,
+                                       "flushed": n})
+
+    def _restart(self, m: Member) -> None:
+        m.state, m.tec, m.rec = "active", 0, 0
+        self._deliver_error(m, error_frame(CAN_ERR_RESTARTED), self.now())
+        self._send_ctrl(m, bp.NOTICE, {"state": "active", "tec": 0, "rec": 0})
+
+    def _update_error_state(self, m: Member) -> None:
+        if m.state == "bus_off":
+            return
+        if m.tec > 255:
+            self._go_bus_off(m)
+            return
+        new = "passive" if (m.tec >= 128 or m.rec >= 128) else "active"
+        if new != m.state:
+            m.state = new
+            if new == "passive":
+                detail = bytes([0, (CAN_ERR_CRTL_TX_PASSIVE if m.tec >= 128 else 0) |
+                                (CAN_ERR_CRTL_RX_PASSIVE if m.rec >= 128 else 0), 0, 0, 0, 0,
+                                m.tec & 0xFF, m.rec & 0xFF])
+                self._deliver_error(m, error_frame(CAN_ERR_CRTL, detail), self.now())
+            self._send_ctrl(m, bp.NOTICE, {"state": new, "tec": m.tec, "rec": m.rec})
+
+    # -- the medium ---------------------------------------------------------------------------------
+    def _heads(self, upto_ns: int) -> list[Pending]:
+        heads = [m.queue[0] for m in self.by_id.values()
+                 if m.queue and m.queue[0].queued_ns <= upto_ns and not m.on_wire]
+        if self.babbler is not None and self.babbler.next_ns <= upto_ns:
+            heads.append(self.babbler.head())
+        return heads
+
+    def _earliest_ready(self) -> int | None:
+        t = None
+        for m in self.by_id.values():
+            if m.queue and not m.on_wire:
+                q = m.queue[0].queued_ns
+                t = q if t is None or q < t else t
+        if self.babbler is not None:
+            b = self.babbler.next_ns
+            t = b if t is None or b < t else t
+        return t
+
+    def _arbitrate(self, now: int) -> bool:
+        """Start the next frame if the bus is free at ``now``; True if one started."""
+        if self.busy_until > now:
+            return False
+        ready = self._earliest_ready()
+        if ready is None:
+            return False
+        sof = max(self.busy_until, ready)
+        if sof > now:
+            return False
+        heads = self._heads(sof)
+        winner = min(heads, key=lambda p: p.key)
+        self._transmit(winner, sof)
+        return True
+
+    def _transmit(self, p: Pending, sof: int) -> None:
+        frame, owner = p.frame, p.owner
+        faults = self.faults
+        hit = faults.applies_to(frame.arbitration_id)
+        br = self.bitrate
+        if hit and faults.corrupt and self.rng.random() < faults.corrupt:
+            # A bit error at a random bit of the frame (before the EOF); the error flag follows.
+            err_bit = self.rng.randrange(1, p.bits - 10)
+            t_err = sof + bits_to_ns(err_bit + 6, br)
+            self.busy_until = sof + bits_to_ns(err_bit + ERROR_FRAME_BITS, br)
+            self.stats.busy_ns += self.busy_until - sof
+            self.stats.corrupted += 1
+            self.stats.error_frames += 1
+            self.stats.retransmissions += 1
+            p.attempts += 1
+            err = error_frame(CAN_ERR_PROT | CAN_ERR_BUSERROR, bytes([0, 0, CAN_ERR_PROT_BIT, 0, 0, 0,
+                                                                       0, 0]))
+            for m in self.by_id.values():
+                if m.state == "bus_off":
+                    continue
+                if m is owner:
+                    m.tec += 8
+                else:
+                    m.rec = min(m.rec + 1, 255)
+                self._deliver_error(m, err, t_err)
+            if isinstance(owner, Member):
+                self._update_error_state(owner)
+            for m in list(self.by_id.values()):
+                if m is not owner:
+                    self._update_error_state(m)
+            if isinstance(owner, Babbler):
+                owner.next_ns = self.busy_until  # it retries like any controller
+            return
+        eof = sof + bits_to_ns(p.bits - EOF_TO_BUS_FREE_BITS, br)
+        self.busy_until = sof + bits_to_ns(p.bits, br)
+        lost = hit and faults.loss and self.rng.random() < faults.loss
+        extra = int(round(faults.latency * 1e9)) if hit else 0
+        jitter_ns = faults.jitter * 1e9 if hit else 0.0
+        if isinstance(owner, Babbler):
+            owner.seq += 1
+            owner.next_ns = (sof + owner.period_ns) if owner.period_ns else self.busy_until
+        else:
+            owner.queue.popleft()
+            owner.on_wire = 1
+        packed = frame.pack()
+        can_id = frame.can_id
+        for m in self.by_id.values():
+            own = m is owner
+            if m.state == "bus_off" or (own and not m.recv_own) or (lost and not own):
+                continue
+            if not m.acceptance.accepts(can_id):
+                continue
+            t = eof + extra + (int(self.rng.random() * jitter_ns) if jitter_ns else 0)
+            if t < m.last_delivery_ns:
+                t = m.last_delivery_ns
+            m.last_delivery_ns = t
+            self._schedule_delivery(m, packed, t, bp.FRAME_OWN if own else 0)
+        if lost:
+            self.stats.lost += 1
+        self._push_event(eof, "complete", (p, sof, eof))
+
+    def _complete(self, p: Pending, sof: int, eof: int) -> None:
+        owner = p.owner
+        owner.tx_done += 1
+        if isinstance(owner, Member):
+            owner.on_wire = 0
+            if owner.tec > 0:
+                owner.tec -= 1
+                self._update_error_state(owner)
+        for m in self.by_id.values():
+            if m is not owner and m.rec > 0:
+                m.rec -= 1
+        self.stats.frame_done(p.frame.is_extended, p.frame.arbitration_id, p.bits,
+                              bits_to_ns(p.bits, self.bitrate), eof - p.queued_ns)
+
+    def _deliver_error(self, m: Member, frame: Frame, t: int) -> None:
+        if not m.acceptance.accepts(frame.can_id):
+            return
+        t = max(t, m.last_delivery_ns)
+        m.last_delivery_ns = t
+        self._schedule_delivery(m, frame.pack(), t, 0)
+
+    def _schedule_delivery(self, m: Member, packed: bytes, t: int, flags: int) -> None:
+        if self.lockstep and t > self.vnow:
+            self._push_event(t, "deliver", (m, packed, flags))
+        else:
+            self._deliver(m, packed, t, flags)
+
+    def _deliver(self, m: Member, packed: bytes, t: int, flags: int) -> None:
+        if self.members.get(m.fd) is not m:
+            return  # it left (its fd may already belong to a newer member)
+        if m.backlog_frames >= RX_BACKLOG_LIMIT:
+            m.rx_overflow += 1
+            self.stats.dropped["rx_overflow"] += 1
+            return
+        m.frames_sent += 1
+        m.rx_frames += 1
+        self.stats.deliveries += 1
+        self._send(m, bp.HEADER.pack(bp.FRAME, flags, 0, m.tx_done & 0xFFFFFFFF, t) + packed)
+        if m.waiting is not None and m.waiting[1]:
+            m.waiting = None
+
+    def _push_event(self, t: int, kind: str, data) -> None:
+        self.event_seq += 1
+        heapq.heappush(self.events, (t, self.event_seq, kind, data))
+
+    # -- sending to members -------------------------------------------------------------------------
+    def _send_ctrl(self, m: Member, kind: int, obj: dict) -> None:
+        self._send(m, bp.pack_json(kind, obj, time_ns=self.now()), control=True)
+
+    def _send(self, m: Member, data: bytes, control: bool = False) -> None:
+        if self.members.get(m.fd) is not m:
+            return
+        if m.backlog:
+            m.backlog.append(data)
+            if not control:
+                m.backlog_frames += 1
+            return
+        try:
+            m.sock.send(data)
+        except (BlockingIOError, InterruptedError):
+            m.backlog.append(data)
+            if not control:
+                m.backlog_frames += 1
+        except OSError:
+            self._remove(m, "connection lost")
+
+    def _flush_backlog(self, m: Member) -> None:
+        while m.backlog:
+            data = m.backlog[0]
+            try:
+                m.sock.send(data)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                self._remove(m, "connection lost")
+                return
+            m.backlog.popleft()
+            if data[0] == bp.FRAME:
+                m.backlog_frames -= 1
+
+    def _remove(self, m: Member, why: str) -> None:
+        if self.members.pop(m.fd, None) is None:
+            return
+        self.by_id.pop(m.id, None)
+        n = len(m.queue)
+        if n:
+            self.stats.dropped["member_gone"] += n
+            m.dropped += n
+            m.queue.clear()
+        try:
+            m.sock.close()
+        except OSError:
+            pass
+        if m.joined:
+            log.info("bus %s: member %s left (%s), %d queued frames dropped",
+                     self.config.channel, m.name, why, n)
+        if not self.members:
+            self._last_member_wall = time.monotonic()
+
+    # -- scheduling ---------------------------------------------------------------------------------
+    def _may_advance(self) -> bool:
+        """Lockstep: may virtual time move? Only when every member waits."""
+        if not self.by_id or self.joined_ever < self.config.start_members:
+            return False
+        return all(m.waiting is not None for m in self.by_id.values())
+
+    def _due_now(self) -> bool:
+        now = self.now()
+        if self.events and self.events[0][0] <= now:
+            return True
+        if self.lockstep:
+            if any(m.waiting is not None and m.waiting[0] <= now for m in self.by_id.values()):
+                return True
+            if self._may_advance() and self.busy_until <= now:
+                ready = self._earliest_ready()
+                return ready is not None and ready <= now
+            return False
+        ready = self._earliest_ready()
+        return ready is not None and max(ready, self.busy_until) <= now
+
+    def _next_event(self) -> int | None:
+        """The next instant something happens by itself (ns), or None."""
+        t = self.events[0][0] if self.events else None
+        ready = self._earliest_ready()
+        if ready is not None:
+            a = max(ready, self.busy_until)
+            t = a if t is None or a < t else t
+        if self.lockstep:
+            for m in self.by_id.values():
+                if m.waiting is not None and m.waiting[0] != bp.NO_DEADLINE:
+                    d = m.waiting[0]
+                    t = d if t is None or d < t else t
+        return t
+
+    def _run_due(self) -> None:
+        while True:
+            now = self.now()
+            progressed = False
+            while self.events and self.events[0][0] <= now:
+                _t, _seq, kind, data = heapq.heappop(self.events)
+                if kind == "deliver":
+                    m, packed, flags = data
+                    self._deliver(m, packed, _t, flags)
+                else:
+                    self._complete(*data)
+                progressed = True
+            if self.lockstep:
+                for m in list(self.by_id.values()):
+                    if m.waiting is not None and m.waiting[0] <= now:
+                        m.waiting = None
+                        self._send(m, bp.pack(bp.WAKE, time_ns=now), control=True)
+                        progressed = True
+                if self._may_advance() and self._arbitrate(now):
+                    continue
+                if progressed:
+                    continue
+                if self._may_advance():
+                    t = self._next_event()
+                    if t is not None and t > now:
+                        self.vnow = t
+                        continue
+                return
+            if self._arbitrate(now):
+                continue
+            if not progressed:
+                return
+
+    # -- statistics ---------------------------------------------------------------------------------
+    def snapshot(self) -> dict:
+        snap = self.stats.snapshot(self.now(), [m.info() for m in self.by_id.values()])
+        snap["channel"] = self.config.channel
+        snap["clock"] = self.config.clock
+        snap["faults"] = self.faults.to_dict()
+        return snap
+
+    def write_stats(self, path) -> str:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps(self.snapshot(), indent=2, allow_nan=True))
+        tmp.replace(path)
+        return str(path)
+
+    def _close(self) -> None:
+        if self.config.stats_json:
+            try:
+                self.write_stats(self.config.stats_json)
+            except OSError as exc:
+                log.error("cannot write bus statistics to %s: %s", self.config.stats_json, exc)
+        for m in list(self.members.values()):
+            self._remove(m, "server stopped")
+        try:
+            self.listener.close()
+        finally:
+            try:
+                self.path.unlink()
+            except FileNotFoundError:
+                pass
+        for fd in (self._wakeup_r, self._wakeup_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
+# -- command line -----------------------------------------------------------------------------------
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="m03 can-bus", description="Run the virtual CAN bus server of "
+                                "one channel (members join with can.Bus(interface='can_emulator', "
+                                "channel=NAME)).")
+    p.add_argument("--channel", required=True, help="channel name (socket <dir>/<channel>.sock)")
+    p.add_argument("--bitrate", type=int, default=DEFAULT_BITRATE, help="bit/s (default 1000000)")
+    p.add_argument("--clock", choices=bp.CLOCKS, default="realtime")
+    p.add_argument("--tx-queue-len", type=int, default=DEFAULT_TX_QUEUE_LEN,
+                   help="default transmit queue length per member (frames)")
+    p.add_argument("--start-members", type=int, default=0,
+                   help="lockstep: hold virtual time at 0 until this many members have joined")
+    p.add_argument("--seed", type=int, default=0, help="seed of the fault random generator")
+    p.add_argument("--faults", default=None,
+                   help="faults as JSON text or @file.json, e.g. '{\"loss\": 0.01}'")
+    p.add_argument("--stats-json", default=None, help="write statistics here on exit")
+    p.add_argument("--idle-exit", type=float, default=None,
+                   help="exit after this many seconds without members (default: run until killed)")
+    p.add_argument("--cpu", type=int, default=None, help="pin the server to this CPU")
+    p.add_argument("--spin-us", type=int, default=200,
+                   help="realtime: busy-poll this long before each bus event (µs)")
+    p.add_argument("--socket-dir", default=None, help="directory of the sockets (default: see docs)")
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+def _load_faults(text: str | None) -> dict:
+    if not text:
+        return {}
+    if text.startswith("@"):
+        text = Path(text[1:]).read_text()
+    obj = json.loads(text)
+    if not isinstance(obj, dict):
+        raise ValueError("--faults must be a JSON object")
+    return obj
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``m03 can-bus``: run one channel's bus server until SIGINT/SIGTERM (or --idle-exit)."""
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(name)s %(message)s")
+    try:
+        config = BusConfig(channel=args.channel, bitrate=args.bitrate, clock=args.clock,
+                           tx_queue_len=args.tx_queue_len, start_members=args.start_members,
+                           seed=args.seed, faults=_load_faults(args.faults),
+                           idle_exit=args.idle_exit, stats_json=args.stats_json,
+                           spin_us=args.spin_us, cpu=args.cpu, socket_dir=args.socket_dir)
+        server = BusServer(config)
+    except (ValueError, RuntimeError, OSError) as exc:
+        print(f"m03 can-bus: {exc}", file=sys.stderr)
+        return 2
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: server.stop())
+    print(f"m03 can-bus: channel {config.channel} on {server.path} ({config.clock}, "
+          f"{config.bitrate} bit/s)", file=sys.stderr, flush=True)
+    server.serve_forever()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,551 @@
+"""python-can interface ``can_emulator``: ``can.Bus(interface="can_emulator", channel="m03")``.
+
+Registered through python-can's ``can.interface`` entry point, so it works in any process and in
+python-can's own tools (``python -m can.logger -i can_emulator -c m03``, ``can.player``,
+``can.viewer``). Each bus object is one member of the channel's bus server
+(:mod:`can_emulator.bus_server`); if no server runs on the channel, the first member starts one
+(``autostart=True``): a detached process that exits ``idle_exit`` seconds after its last member
+left. Its socket is ``<dir>/<channel>.sock`` (see :mod:`can_emulator.bus_protocol`), its log
+``<dir>/<channel>.log``.
+
+Keyword arguments (all optional): ``receive_own_messages`` (like ``CAN_RAW_RECV_OWN_MSGS``),
+``can_filters`` (applied by the server as the kernel does), ``tx_queue_len`` (this member's
+transmit queue; a full queue makes ``send`` raise ``CanOperationError`` with ENOBUFS),
+``name`` (shown in statistics; fault targets), ``bitrate``/``clock`` (checked against the running
+server; used to start one), and for an auto-started server ``start_members``, ``seed``, ``faults``,
+``idle_exit``, ``stats_json``, ``socket_dir``, ``autostart``, ``cpu`` (pin this process).
+
+``bus.clock`` is the bus's clock (``now()``, ``sleep()``; :mod:`can_emulator.clock`); message
+timestamps are in its time base (seconds since the server started). In lockstep mode this member
+counts as waiting only inside ``recv()`` and ``bus.clock.sleep()``; use one bus object per thread
+of control.
+"""
+from __future__ import annotations
+
+import errno
+import fcntl
+import itertools
+import json
+import logging
+import os
+import select
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+
+import can
+from can import BusABC, BusState, CanInitializationError, CanOperationError, Message
+
+from . import bus_protocol as bp
+from .can_frame import (
+    CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_FLAG, CAN_ERR_MASK, CAN_RTR_FLAG, CAN_SFF_MASK,
+    FrameError, filters_from_python_can, make_frame, unpack_any,
+)
+
+log = logging.getLogger("can_emulator.interface")
+
+SPIN_NS = 200_000          # busy-poll the last 200 µs before a frame is due (realtime)
+_STATES = {"active": BusState.ACTIVE, "passive": BusState.PASSIVE, "bus_off": BusState.ERROR}
+
+
+class LockstepClock:
+    """Virtual time of a lockstep bus, as seen by one member (see :mod:`can_emulator.clock`)."""
+
+    def __init__(self, bus: "EmulatorBus"):
+        self._bus = bus
+
+    def now(self) -> float:
+        return self._bus._now_ns * 1e-9
+
+    def sleep(self, seconds: float) -> None:
+        self._bus._lockstep_sleep(seconds)
+
+
+class RealtimeClock:
+    """Wall time of a realtime bus: seconds since its server started (monotonic clock)."""
+
+    def __init__(self, epoch_ns: int):
+        self.epoch_ns = epoch_ns
+
+    def now(self) -> float:
+        return (time.monotonic_ns() - self.epoch_ns) * 1e-9
+
+    def sleep(self, seconds: float) -> None:
+        """Sleep precisely: OS sleep for the bulk, busy-wait the last 200 µs."""
+        if seconds <= 0:
+            return
+        end = time.monotonic_ns() + int(seconds * 1e9)
+        bulk = end - SPIN_NS - time.monotonic_ns()
+        if bulk > 0:
+            time.sleep(bulk * 1e-9)
+        while time.monotonic_ns() < end:
+            pass
+
+
+class EmulatorBus(BusABC):
+    """One member of the emulated CAN bus of ``channel`` (see the module docstring)."""
+
+    def __init__(self, channel: str = "m03", can_filters=None, receive_own_messages: bool = False,
+                 bitrate: int | None = None, clock: str | None = None,
+                 tx_queue_len: int | None = None, name: str | None = None,
+                 autostart: bool = True, socket_dir: str | None = None,
+                 start_members: int = 0, seed: int = 0, faults: dict | str | None = None,
+                 idle_exit: float = 2.0, stats_json: str | None = None,
+                 connect_timeout: float = 10.0, cpu: int | None = None, fd: bool = False,
+                 **kwargs):
+        if fd:
+            raise CanInitializationError("can_emulator emulates classical CAN only (fd=True given)")
+        if clock is not None and clock not in bp.CLOCKS:
+            raise ValueError(f"clock {clock!r}: one of {bp.CLOCKS}")
+        if isinstance(bitrate, str):
+            bitrate = int(bitrate)
+        self.channel = bp.check_channel(str(channel))
+        self._path = bp.socket_path(self.channel, socket_dir)
+        self._lock = threading.RLock()
+        self._reply_cv = threading.Condition()
+        self._replies: dict[int, dict] = {}
+        self._req_ids = itertools.count(1)
+        self._rx: deque = deque()
+        self._frames_received = 0
+        self._woken = False
+        self._now_ns = 0
+        self._errors: deque[str] = deque(maxlen=32)
+        self._state = "active"
+        self._tx_sent_since_sync = 0
+        self._queued_at_sync = 0
+        self._done_at_sync = 0
+        self._done_hint = 0
+        self._recv_own = bool(receive_own_messages)
+        self._sock = None
+        if cpu is not None:
+            os.sched_setaffinity(0, {int(cpu)})
+
+        server_args = {"bitrate": bitrate, "clock": clock, "start_members": start_members,
+                       "seed": seed, "faults": faults, "idle_exit": idle_exit,
+                       "stats_json": stats_json, "socket_dir": socket_dir}
+        self._sock = self._connect(autostart, server_args, connect_timeout)
+        hello = {"version": bp.PROTOCOL_VERSION, "name": name or _default_name(),
+                 "pid": os.getpid(), "receive_own_messages": self._recv_own,
+                 "filters": filters_from_python_can(can_filters), "err_mask": CAN_ERR_MASK,
+                 "tx_queue_len": tx_queue_len}
+        self._sock.send(bp.pack_json(bp.HELLO, hello))
+        welcome = self._await_welcome(connect_timeout)
+        cfg = welcome["config"]
+        self.server_config = cfg
+        self.member_id = welcome["member_id"]
+        self.tx_queue_len = welcome["tx_queue_len"]
+        self._state = welcome.get("state", "active")
+        self._now_ns = welcome["now_ns"]
+        if bitrate is not None and int(bitrate) != cfg["bitrate"]:
+            self._sock.close()
+            raise CanInitializationError(f"bus {self.channel!r} runs at {cfg['bitrate']} bit/s, "
+                                         f"not the {bitrate} bit/s asked for")
+        if clock is not None and clock != cfg["clock"]:
+            self._sock.close()
+            raise CanInitializationError(f"bus {self.channel!r} runs a {cfg['clock']} clock, not "
+                                         f"{clock}")
+        self.lockstep = cfg["clock"] == "lockstep"
+        self.bitrate = cfg["bitrate"]
+        self._epoch_ns = welcome["epoch_ns"]
+        self.clock = LockstepClock(self) if self.lockstep else RealtimeClock(self._epoch_ns)
+        self.channel_info = (f"can_emulator channel {self.channel!r} ({cfg['clock']}, "
+                             f"{self.bitrate} bit/s, member {self.member_id})")
+        self._can_filters_applied = False
+        super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
+        self._can_filters_applied = True
+
+    # -- connection ---------------------------------------------------------------------------------
+    def _try_connect(self):
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:
+            sock.connect(str(self._path))
+        except OSError:
+            sock.close()
+            return None
+        return sock
+
+    def _connect(self, autostart: bool, server_args: dict, timeout: float) -> socket.socket:
+        sock = self._try_connect()
+        if sock is not None:
+            return sock
+        if not autostart:
+            raise CanInitializationError(f"no bus server on channel {self.channel!r} "
+                                         f"({self._path}); start one with `m03 can-bus --channel "
+                                         f"{self.channel}` or pass autostart=True")
+        lock_path = self._path.with_suffix(".lock")
+        with open(lock_path, "w") as lock_file:
+            fcntl.flock(lock_file, fcntl.LOCK_EX)  # one starter at a time
+            try:
+                sock = self._try_connect()
+                if sock is not None:
+                    return sock
+                proc = _spawn_server(self.channel, self._path, server_args)
+                deadline = time.monotonic() + timeout
+                while time.monotonic() < deadline:
+                    sock = self._try_connect()
+                    if sock is not None:
+                        return sock
+                    if proc.poll() is not None:
+                        break
+                    time.sleep(0.01)
+                log_path = self._path.with_suffix(".log")
+                raise CanInitializationError(f"could not start the bus server of channel "
+                                             f"{self.channel!r}; see {log_path}")
+            finally:
+                fcntl.flock(lock_file, fcntl.LOCK_UN)
+
+    def _await_welcome(self, timeout: float) -> dict:
+        self._sock.settimeout(timeout)
+        try:
+            while True:
+                data = self._sock.recv(65536)
+                if not data:
+                    raise CanInitializationError(f"bus server of {self.channel!r} closed the "
+                                                 f"connection during join")
+                kind = data[0]
+                body = json.loads(data[bp.HEADER_SIZE:]) if len(data) > bp.HEADER_SIZE else {}
+                if kind == bp.WELCOME:
+                    return body
+                if kind == bp.NOTICE and "error" in body:
+                    raise CanInitializationError(f"bus refused join: {body['error']}")
+        except socket.timeout as exc:
+            raise CanInitializationError(f"no answer from the bus server of {self.channel!r}") from exc
+        finally:
+            self._sock.settimeout(None)
+            self._sock.setblocking(True)
+
+    # -- reading the socket -------------------------------------------------------------------------
+    def _dispatch(self, data: bytes) -> None:
+        if not data:
+            raise CanOperationError(f"bus server of channel {self.channel!r} went away")
+        kind, flags, _res, aux, t_ns = bp.HEADER.unpack_from(data)
+        if kind == bp.FRAME:
+            self._frames_received += 1
+            if self.lockstep and t_ns > self._now_ns:
+                self._now_ns = t_ns
+            if aux > self._done_hint:
+                self._done_hint = aux
+            self._rx.append((t_ns, flags, data[bp.HEADER_SIZE:]))
+            return
+        if self.lockstep and t_ns > self._now_ns and kind != bp.REPLY:
+            self._now_ns = t_ns
+        if kind == bp.WAKE:
+            self._woken = True
+        elif kind == bp.REPLY:
+            with self._reply_cv:
+                self._replies[aux] = json.loads(data[bp.HEADER_SIZE:])
+                self._reply_cv.notify_all()
+        elif kind == bp.NOTICE:
+            body = json.loads(data[bp.HEADER_SIZE:])
+            if "state" in body:
+                self._state = body["state"]
+                log.info("%s: controller state %s (tec %s rec %s)", self.channel_info,
+                         body["state"], body.get("tec"), body.get("rec"))
+            if "error" in body:
+                self._errors.append(body["error"])
+                log.warning("%s: bus rejected a datagram: %s", self.channel_info, body["error"])
+
+    def _drain(self) -> None:
+        """Read everything already in the socket, without blocking (caller holds the lock)."""
+        sock = self._sock
+        while True:
+            try:
+                data = sock.recv(65536, socket.MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
+                raise CanOperationError(f"{self.channel_info}: {exc}") from exc
+            self._dispatch(data)
+
+    def _read_blocking(self, timeout: float | None = None) -> bool:
+        """Wait for one datagram (at most ``timeout`` s) and dispatch it; False on timeout."""
+        if timeout is not None:
+            r, _, _ = select.select([self._sock], [], [], max(0.0, timeout))
+            if not r:
+                return False
+        try:
+            data = self._sock.recv(65536)
+        except OSError as exc:
+            raise CanOperationError(f"{self.channel_info}: {exc}") from exc
+        self._dispatch(data)
+        return True
+
+    def _message(self, item) -> Message:
+        t_ns, flags, raw = item
+        f = unpack_any(raw)
+        can_id = f.can_id
+        is_error = bool(can_id & CAN_ERR_FLAG)
+        ext = bool(can_id & CAN_EFF_FLAG)
+        return Message(timestamp=t_ns * 1e-9,
+                       arbitration_id=can_id & (CAN_ERR_MASK if is_error else
+                                                (CAN_EFF_MASK if ext else CAN_SFF_MASK)),
+                       is_extended_id=ext, is_remote_frame=bool(can_id & CAN_RTR_FLAG),
+                       is_error_frame=is_error, dlc=f.dlc, data=f.data, channel=self.channel,
+                       is_rx=not (flags & bp.FRAME_OWN), check=False)
+
+    # -- python-can API -----------------------------------------------------------------------------
+    def recv(self, timeout: float | None = None) -> Message | None:
+        """Next frame for this member, or None after ``timeout`` seconds of *bus* time.
+
+        Lockstep: virtual time (waiting lets the bus advance). Realtime: a frame is returned at
+        its end-of-frame time, not earlier. Filters are applied by the server.
+        """
+        msg, _ = self._recv_internal(timeout)
+        if msg is not None:
+            log.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
+        return msg
+
+    def _recv_internal(self, timeout: float | None):
+        if self._is_shutdown:
+            raise CanOperationError(f"{self.channel_info} is shut down")
+        with self._lock:
+            if self.lockstep:
+                return self._recv_lockstep(timeout), True
+            return self._recv_realtime(timeout), True
+
+    def _recv_lockstep(self, timeout: float | None) -> Message | None:
+        self._drain()
+        if self._rx:
+            return self._message(self._rx.popleft())
+        if timeout is not None and timeout <= 0:
+            return None
+        deadline = bp.NO_DEADLINE if timeout is None else self._now_ns + max(1, round(timeout * 1e9))
+        self._woken = False
+        self._sock.send(bp.pack(bp.WAIT, flags=bp.WAIT_ON_FRAME,
+                                aux=self._frames_received & 0xFFFFFFFF, time_ns=deadline))
+        while True:
+            self._read_blocking()
+            if self._rx:
+                return self._message(self._rx.popleft())
+            if self._woken:
+                return None
+
+    def _recv_realtime(self, timeout: float | None) -> Message | None:
+        epoch = self._epoch_ns
+        deadline = None if timeout is None else time.monotonic_ns() + max(0, int(timeout * 1e9))
+        rx = self._rx
+        while True:
+            self._drain()
+            now = time.monotonic_ns()
+            if rx and rx[0][0] + epoch <= now:
+                return self._message(rx.popleft())
+            target = deadline
+            if rx:
+                due = rx[0][0] + epoch
+                target = due if target is None or due < target else target
+            if deadline is not None and now >= deadline:
+                return None
+            left = None if target is None else target - now
+            if left is None or left > SPIN_NS:
+                r, _, _ = select.select([self._sock], [], [],
+                                        None if left is None else (left - SPIN_NS) * 1e-9)
+            # else: spin (the loop re-drains without blocking)
+
+    def _lockstep_sleep(self, seconds: float) -> None:
+        if seconds <= 0:
+            return
+        with self._lock:
+            deadline = self._now_ns + max(1, round(seconds * 1e9))
+            self._woken = False
+            self._sock.send(bp.pack(bp.WAIT, time_ns=deadline))
+            while not self._woken:
+                self._read_blocking()
+
+    def send(self, msg: Message, timeout: float | None = None) -> None:
+        """Queue ``msg`` in this member's transmit queue.
+
+        Raises ValueError for a frame classical CAN cannot carry (ID/DLC out of range, CAN FD,
+        error frame), ``CanOperationError`` when the controller is bus-off or the transmit queue
+        is full (ENOBUFS, as python-can's socketcan raises), or when the bus rejected an earlier
+        datagram of this member.
+        """
+        if self._is_shutdown:
+            raise CanOperationError(f"{self.channel_info} is shut down")
+        frame = self._to_frame(msg)
+        if self._lock.acquire(blocking=False):
+            try:
+                self._drain()
+            finally:
+                self._lock.release()
+        if self._errors:
+            raise CanOperationError(f"{self.channel_info}: bus rejected an earlier frame: "
+                                    f"{self._errors.popleft()}")
+        if self._state == "bus_off":
+            raise CanOperationError(f"{self.channel_info}: controller is bus-off; frame not sent")
+        if self._inflight() >= self.tx_queue_len:
+            self._sync_tx_status()
+            if self._inflight() >= self.tx_queue_len:
+                raise CanOperationError(
+                    f"Failed to transmit: [Errno {errno.ENOBUFS}] No buffer space available: "
+                    f"transmit queue of {self.channel_info} is full ({self.tx_queue_len} frames)",
+                    error_code=errno.ENOBUFS)
+        stamp = 0 if self.lockstep else time.monotonic_ns() - self._epoch_ns
+        try:
+            self._sock.send(bp.HEADER.pack(bp.SEND, 0, 0, 0, stamp) + frame.pack())
+        except OSError as exc:
+            raise CanOperationError(f"{self.channel_info}: send failed: {exc}",
+                                    error_code=exc.errno) from exc
+        self._tx_sent_since_sync += 1
+
+    @staticmethod
+    def _to_frame(msg: Message):
+        if msg.is_fd:
+            raise FrameError("CAN FD frames are not emulated (classical CAN only)")
+        if msg.is_error_frame:
+            raise FrameError("members may not transmit error frames")
+        return make_frame(msg.arbitration_id, bytes(msg.data), is_extended_id=msg.is_extended_id,
+                          is_remote_frame=msg.is_remote_frame, dlc=msg.dlc)
+
+    def _inflight(self) -> int:
+        return self._queued_at_sync + self._tx_sent_since_sync - (self._done_hint - self._done_at_sync)
+
+    def _sync_tx_status(self) -> None:
+        st = self._request("tx_status")
+        self._queued_at_sync = st["queued"]
+        self._done_at_sync = self._done_hint = st["tx_done"]
+        self._tx_sent_since_sync = 0
+        self._state = st["state"]
+
+    def _request(self, op: str, timeout: float = 10.0, **args):
+        """Send a control request and return its result (raises CanOperationError on error)."""
+        req_id = next(self._req_ids)
+        self._sock.send(bp.pack_json(bp.CTRL, {"op": op, **args}, aux=req_id))
+        end = time.monotonic() + timeout
+        while True:
+            with self._reply_cv:
+                if req_id in self._replies:
+                    answer = self._replies.pop(req_id)
+                    break
+            if time.monotonic() > end:
+                raise CanOperationError(f"{self.channel_info}: no answer to {op!r}")
+            if self._lock.acquire(timeout=0.001):
+                try:
+                    if req_id not in self._replies:
+                        self._read_blocking(0.05)
+                finally:
+                    self._lock.release()
+            else:
+                with self._reply_cv:
+                    if req_id not in self._replies:
+                        self._reply_cv.wait(0.01)
+        if not answer["ok"]:
+            raise CanOperationError(f"{self.channel_info}: {op} failed: {answer['error']}")
+        return answer["result"]
+
+    def _apply_filters(self, filters) -> None:
+        if self._sock is None or not getattr(self, "_can_filters_applied", False):
+            return  # given in HELLO already
+        self._request("set_filters", filters=filters_from_python_can(filters),
+                      err_mask=CAN_ERR_MASK)
+
+    @property
+    def state(self) -> BusState:
+        """ACTIVE, PASSIVE (error-passive) or ERROR (bus-off), as the server reports it."""
+        if self._lock.acquire(blocking=False):
+            try:
+                self._drain()
+            finally:
+                self._lock.release()
+        return _STATES[self._state]
+
+    @state.setter
+    def state(self, new_state: BusState) -> None:
+        raise NotImplementedError("can_emulator has no listen-only mode")
+
+    @property
+    def receive_own_messages(self) -> bool:
+        return self._recv_own
+
+    @receive_own_messages.setter
+    def receive_own_messages(self, value: bool) -> None:
+        self._request("set_receive_own", value=bool(value))
+        self._recv_own = bool(value)
+
+    def flush_tx_buffer(self) -> None:
+        """Drop this member's frames still waiting in its transmit queue."""
+        self._request("flush_tx")
+        self._sync_tx_status()
+
+    def shutdown(self) -> None:
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        if self._sock is not None:
+            try:
+                self._sock.close()
+            except OSError:
+                pass
+
+    # -- emulator extras ----------------------------------------------------------------------------
+    def bus_stats(self) -> dict:
+        """The server's statistics: bus load, per-ID counts and queue-to-EOF latency, drops."""
+        return self._request("stats")
+
+    def write_bus_stats(self, path) -> str:
+        """Have the server write its statistics as JSON to ``path``; returns the path."""
+        return self._request("write_stats", path=os.fspath(os.path.abspath(path)))
+
+    def set_faults(self, seed: int | None = None, **faults) -> dict:
+        """Replace the bus's active faults (see :class:`can_emulator.bus_faults.Faults`)."""
+        return self._request("set_faults", faults=faults, seed=seed)
+
+    def members(self) -> list[dict]:
+        """Who is on the bus (id, name, pid, state, counters)."""
+        return self._request("members")
+
+    def wait_for_members(self, n: int, timeout: float = 10.0) -> None:
+        """Block (wall clock) until at least ``n`` members have joined; TimeoutError otherwise."""
+        end = time.monotonic() + timeout
+        while len(self.members()) < n:
+            if time.monotonic() > end:
+                raise TimeoutError(f"{self.channel_info}: fewer than {n} members after {timeout} s")
+            time.sleep(0.01)
+
+    def shutdown_server(self) -> None:
+        """Stop the bus server of this channel (every member is disconnected)."""
+        try:
+            self._request("shutdown", timeout=2.0)
+        except CanOperationError:
+            pass
+
+    @staticmethod
+    def _detect_available_configs():
+        try:
+            d = bp.socket_dir()
+        except OSError:
+            return []
+        return [{"interface": "can_emulator", "channel": p.stem} for p in sorted(d.glob("*.sock"))]
+
+
+def _default_name() -> str:
+    prog = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "python"
+    return f"{prog}:{os.getpid()}"
+
+
+def _spawn_server(channel: str, path, args: dict) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "can_emulator.bus_server", "--channel", channel,
+           "--idle-exit", str(args.get("idle_exit") if args.get("idle_exit") is not None else 2.0)]
+    if args.get("bitrate"):
+        cmd += ["--bitrate", str(int(args["bitrate"]))]
+    if args.get("clock"):
+        cmd += ["--clock", args["clock"]]
+    if args.get("start_members"):
+        cmd += ["--start-members", str(int(args["start_members"]))]
+    if args.get("seed"):
+        cmd += ["--seed", str(int(args["seed"]))]
+    if args.get("faults"):
+        faults = args["faults"]
+        cmd += ["--faults", faults if isinstance(faults, str) else json.dumps(faults)]
+    if args.get("stats_json"):
+        cmd += ["--stats-json", str(args["stats_json"])]
+    if args.get("socket_dir"):
+        cmd += ["--socket-dir", str(args["socket_dir"])]
+    log_file = open(path.with_suffix(".log"), "ab")
+    try:
+        return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file,
+                                start_new_session=True, close_fds=True)
+    finally:
+        log_file.close()
