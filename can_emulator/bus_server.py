@@ -120,6 +120,7 @@ class Member:
         self.name = f"#{mid}"
         self.pid = 0
         self.joined = False
+        self.control_only = False
         self.recv_own = False
         self.acceptance = Acceptance()
         self.queue: deque[Pending] = deque()
@@ -348,7 +349,9 @@ class BusServer:
                 return
             self._hello(m, payload)
             return
-        if kind == bp.SEND:
+        if m.control_only and kind != bp.CTRL:
+            self._reject(m, "malformed", f"message type {kind} on a control-only connection")
+        elif kind == bp.SEND:
             self._on_send(m, payload, t_ns)
         elif kind == bp.WAIT:
             self._on_wait(m, flags, aux, t_ns)
@@ -379,6 +382,13 @@ class BusServer:
             self._remove(m, "bad HELLO")
             return
         m.joined = True
+        if hello.get("control_only"):
+            # statistics / faults / shutdown only: not a member of the bus, never waited for
+            self._send_ctrl(m, bp.WELCOME, {"member_id": None, "config": self.config.public(),
+                                            "epoch_ns": self.epoch_ns, "now_ns": self.now(),
+                                            "tx_queue_len": 0, "state": "active"})
+            m.control_only = True
+            return
         self.by_id[m.id] = m
         self.joined_ever += 1
         if m.name in self.faults.bus_off or f"#{m.id}" in self.faults.bus_off:

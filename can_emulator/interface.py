@@ -14,6 +14,8 @@ transmit queue; a full queue makes ``send`` raise ``CanOperationError`` with ENO
 ``name`` (shown in statistics; fault targets), ``bitrate``/``clock`` (checked against the running
 server; used to start one), and for an auto-started server ``start_members``, ``seed``, ``faults``,
 ``idle_exit``, ``stats_json``, ``socket_dir``, ``autostart``, ``cpu`` (pin this process).
+``control_only=True`` joins without being a member (statistics, faults, shutdown; no traffic; never
+waited for in lockstep).
 
 ``bus.clock`` is the bus's clock (``now()``, ``sleep()``; :mod:`can_emulator.clock`); message
 timestamps are in its time base (seconds since the server started). In lockstep mode this member
@@ -95,7 +97,7 @@ class EmulatorBus(BusABC):
                  start_members: int = 0, seed: int = 0, faults: dict | str | None = None,
                  idle_exit: float = 2.0, stats_json: str | None = None,
                  connect_timeout: float = 10.0, cpu: int | None = None, fd: bool = False,
-                 **kwargs):
+                 control_only: bool = False, **kwargs):
         if fd:
             raise CanInitializationError("can_emulator emulates classical CAN only (fd=True given)")
         if clock is not None and clock not in bp.CLOCKS:
@@ -119,6 +121,7 @@ class EmulatorBus(BusABC):
         self._done_at_sync = 0
         self._done_hint = 0
         self._recv_own = bool(receive_own_messages)
+        self.control_only = bool(control_only)
         self._sock = None
         if cpu is not None:
             os.sched_setaffinity(0, {int(cpu)})
@@ -130,7 +133,7 @@ class EmulatorBus(BusABC):
         hello = {"version": bp.PROTOCOL_VERSION, "name": name or _default_name(),
                  "pid": os.getpid(), "receive_own_messages": self._recv_own,
                  "filters": filters_from_python_can(can_filters), "err_mask": CAN_ERR_MASK,
-                 "tx_queue_len": tx_queue_len}
+                 "tx_queue_len": tx_queue_len, "control_only": bool(control_only)}
         self._sock.send(bp.pack_json(bp.HELLO, hello))
         welcome = self._await_welcome(connect_timeout)
         cfg = welcome["config"]
@@ -301,6 +304,8 @@ class EmulatorBus(BusABC):
     def _recv_internal(self, timeout: float | None):
         if self._is_shutdown:
             raise CanOperationError(f"{self.channel_info} is shut down")
+        if self.control_only:
+            raise CanOperationError(f"{self.channel_info} is a control-only connection")
         with self._lock:
             if self.lockstep:
                 return self._recv_lockstep(timeout), True
@@ -364,6 +369,8 @@ class EmulatorBus(BusABC):
         """
         if self._is_shutdown:
             raise CanOperationError(f"{self.channel_info} is shut down")
+        if self.control_only:
+            raise CanOperationError(f"{self.channel_info} is a control-only connection")
         frame = self._to_frame(msg)
         if self._lock.acquire(blocking=False):
             try:
@@ -436,7 +443,7 @@ class EmulatorBus(BusABC):
         return answer["result"]
 
     def _apply_filters(self, filters) -> None:
-        if self._sock is None or not getattr(self, "_can_filters_applied", False):
+        if self._sock is None or self.control_only or not getattr(self, "_can_filters_applied", False):
             return  # given in HELLO already
         self._request("set_filters", filters=filters_from_python_can(filters),
                       err_mask=CAN_ERR_MASK)

@@ -1,0 +1,237 @@
+"""SocketCAN semantics of the emulated bus: arbitration, EOF timestamps, bounded queues, filters,
+own-message echo, both clocks. Expected times come from adding can-utils-checked frame lengths."""
+from __future__ import annotations
+
+import errno
+import random
+
+import can
+import pytest
+
+from can_bus_helpers import bits_of, bus_server, join, msg, ns, run_members, serial_eof_times_ns
+from can_emulator.can_frame import Acceptance, filters_from_python_can
+from can_emulator.interface import EmulatorBus
+
+MIT_ZERO = bytes.fromhex("8000800000000800")
+
+
+def collect(n, timeout=1.0):
+    def fn(bus):
+        out = []
+        while len(out) < n:
+            m = bus.recv(timeout)
+            if m is None:
+                break
+            out.append(m)
+        return out
+    return fn
+
+
+def sender(*messages, then_wait=0.01):
+    def fn(bus):
+        for m in messages:
+            bus.send(m)
+        bus.clock.sleep(then_wait)
+    return fn
+
+
+def test_interface_is_registered_with_python_can():
+    with bus_server() as srv:
+        bus = join(srv)
+        try:
+            assert isinstance(bus, EmulatorBus)
+            assert bus.state == can.BusState.ACTIVE
+            assert bus.protocol == can.CanProtocol.CAN_20
+        finally:
+            bus.shutdown()
+
+
+def test_arbitration_lowest_id_first_and_eof_timestamps():
+    # Three nodes queue at t=0; the bus sends them lowest arbitration field first:
+    # standard 0x100 < extended with base 0x100 < standard 0x300.
+    a = msg(0x300, MIT_ZERO)
+    b = msg(0x100, b"\x01\x02")
+    c = msg(0x100 << 18 | 0x155, b"\xff" * 8, extended=True)
+    with bus_server() as srv:
+        got, *_ = run_members(srv, (collect(3), {}), (sender(a), {}), (sender(b), {}),
+                              (sender(c), {}))
+    order = [(m.arbitration_id, m.is_extended_id) for m in got]
+    assert order == [(0x100, False), (0x100 << 18 | 0x155, True), (0x300, False)]
+    expected = serial_eof_times_ns([b, c, a])
+    assert [ns(m.timestamp) for m in got] == expected
+    assert [bytes(m.data) for m in got] == [bytes(b.data), bytes(c.data), bytes(a.data)]
+
+
+def test_per_member_queue_is_fifo():
+    # Like a Linux host's qdisc: only the head of a node's queue competes.
+    first, second = msg(0x300, b"\x01"), msg(0x001, b"\x02")
+    other = msg(0x200, b"\x03")
+    with bus_server() as srv:
+        got, *_ = run_members(srv, (collect(3), {}), (sender(first, second), {}),
+                              (sender(other), {}))
+    assert [m.arbitration_id for m in got] == [0x200, 0x300, 0x001]
+    assert [ns(m.timestamp) for m in got] == serial_eof_times_ns([other, first, second])
+
+
+def test_bounded_queue_raises_enobufs_then_recovers():
+    def fn(bus):
+        for i in range(3):
+            bus.send(msg(0x10 + i, b"\x00"))
+        with pytest.raises(can.CanOperationError, match="ENOBUFS|No buffer space") as exc:
+            bus.send(msg(0x20, b"\x00"))
+        assert exc.value.error_code == errno.ENOBUFS
+        bus.clock.sleep(0.001)          # let the bus drain the queue
+        bus.send(msg(0x21, b"\x00"))    # room again
+        bus.clock.sleep(0.001)
+        return True
+
+    with bus_server() as srv:
+        got, ok = run_members(srv, (collect(4, timeout=0.01), {}), (fn, {"tx_queue_len": 3}))
+        stats = srv.snapshot()
+    assert ok
+    assert [m.arbitration_id for m in got] == [0x10, 0x11, 0x12, 0x21]
+    assert stats["dropped_total"] == 0  # refused at the sender, nothing lost silently
+
+
+def test_own_messages_only_when_asked():
+    m1 = msg(0x123, b"\xaa")
+
+    def talker(bus):
+        bus.send(m1)
+        return collect(1, timeout=0.01)(bus)
+
+    with bus_server() as srv:
+        echo, = run_members(srv, (talker, {"receive_own_messages": True}))
+        silent, = run_members(srv, (talker, {"receive_own_messages": False}))
+    assert len(echo) == 1 and echo[0].is_rx is False and echo[0].arbitration_id == 0x123
+    assert silent == []
+
+
+def test_filters_end_to_end():
+    frames = [msg(0x100, b"\x01"), msg(0x1FF, b"\x02"), msg(0x200, b"\x03"),
+              msg(0x100, b"\x04", extended=True)]
+    filters = [{"can_id": 0x100, "can_mask": 0x700, "extended": False}]
+    with bus_server() as srv:
+        got, _ = run_members(srv, (collect(4, timeout=0.01), {"can_filters": filters}),
+                             (sender(*frames), {}))
+    assert [bytes(m.data) for m in got] == [b"\x01", b"\x02"]
+
+
+def test_set_filters_at_runtime():
+    def rx(bus):
+        bus.set_filters([{"can_id": 0x7, "can_mask": 0x7FF}])
+        bus.clock.sleep(0.0005)
+        return collect(3, timeout=0.01)(bus)
+
+    def tx(bus):
+        bus.clock.sleep(0.001)
+        for i in (5, 7, 9):
+            bus.send(msg(i, b"\x00"))
+        bus.clock.sleep(0.01)
+
+    with bus_server() as srv:
+        got, _ = run_members(srv, (rx, {}), (tx, {}))
+    assert [m.arbitration_id for m in got] == [7]
+
+
+def test_filter_semantics_match_python_can_software_filter():
+    # python-can's own BusABC._matches_filters is an independent implementation of the same rule
+    # for in-range IDs; ours follows the kernel (af_can.c) and must agree with it.
+    rng = random.Random(5)
+    for _ in range(300):
+        filters = []
+        for _ in range(rng.randint(1, 3)):
+            f = {"can_id": rng.randrange(1 << 11), "can_mask": rng.choice([0x7FF, 0x700, 0x0F0, 0])}
+            if rng.random() < 0.5:
+                f["extended"] = rng.random() < 0.5
+            if f.get("extended"):
+                f["can_id"] = rng.randrange(1 << 29)
+                f["can_mask"] = rng.choice([0x1FFFFFFF, 0x1FFFFF00, 0xFF, 0])
+            filters.append(f)
+        acc = Acceptance(filters_from_python_can(filters))
+        ref = can.Bus(interface="virtual", channel="filter-reference", can_filters=filters)
+        for _ in range(20):
+            ext = rng.random() < 0.5
+            ident = rng.randrange(1 << (29 if ext else 11))
+            can_id = ident | (0x80000000 if ext else 0)
+            m = msg(ident, extended=ext)
+            assert acc.accepts(can_id) == ref._matches_filters(m), (filters, hex(ident), ext)
+        ref.shutdown()
+
+
+def test_bad_frames_rejected_at_sender():
+    with bus_server() as srv:
+        bus = join(srv)
+        try:
+            with pytest.raises(ValueError, match="out of range"):
+                bus.send(msg(0x800, b""))
+            with pytest.raises(ValueError, match="out of range"):
+                bus.send(msg(1 << 29, b"", extended=True))
+            with pytest.raises(ValueError, match="DLC"):
+                bus.send(can.Message(arbitration_id=1, is_extended_id=False, data=bytes(9),
+                                     check=False))
+            with pytest.raises(ValueError, match="FD"):
+                bus.send(can.Message(arbitration_id=1, is_extended_id=False, is_fd=True,
+                                     data=bytes(12)))
+        finally:
+            bus.shutdown()
+
+
+def test_realtime_frames_arrive_at_their_eof_time():
+    frames = [msg(i, MIT_ZERO) for i in range(1, 7)]
+
+    def rx(bus):
+        out = []
+        for _ in range(6):
+            m = bus.recv(2.0)
+            assert m is not None
+            out.append((m, bus.clock.now()))
+        return out
+
+    def tx(bus):
+        for m in frames:
+            bus.send(m)
+        bus.clock.sleep(0.01)
+
+    with bus_server(clock="realtime") as srv:
+        got, _ = run_members(srv, (rx, {}), (tx, {}))
+    ts = [ns(m.timestamp) for m, _ in got]
+    assert [m.arbitration_id for m, _ in got] == [1, 2, 3, 4, 5, 6]
+    for prev, cur, m in zip(ts, ts[1:], frames[1:]):
+        assert cur - prev >= bits_of(m) * 1000  # one frame at a time on the medium
+    for m, seen in got:
+        assert seen >= m.timestamp  # never handed out before its end of frame
+
+
+def test_lockstep_sleep_and_timeout_are_virtual():
+    def fn(bus):
+        t0 = bus.clock.now()
+        bus.clock.sleep(3600.0)  # an hour of bus time, instantly
+        assert bus.recv(timeout=0.25) is None
+        return bus.clock.now() - t0
+
+    with bus_server() as srv:
+        dt, = run_members(srv, (fn, {}))
+    assert ns(dt) == ns(3600.25)
+
+
+def test_stats_json_written(tmp_path):
+    frames = [msg(1, MIT_ZERO), msg(0, bytes.fromhex("0180008008001900"))]
+
+    def tx(bus):
+        for m in frames:
+            bus.send(m)
+        bus.clock.sleep(0.001)
+        path = bus.write_bus_stats(tmp_path / "bus.json")
+        return bus.bus_stats(), path
+
+    with bus_server() as srv:
+        (stats, path), = run_members(srv, (tx, {}))
+    import json
+    on_disk = json.loads(open(path).read())
+    assert on_disk["frames"] == stats["frames"] == 2
+    assert stats["per_id"]["0x001"]["bits"] == 125 and stats["per_id"]["0x000"]["bits"] == 125
+    # queue-to-EOF latency; one member's queue is FIFO, so ID 0 waits behind ID 1
+    assert stats["per_id"]["0x001"]["latency_s"]["max"] == pytest.approx(122e-6)
+    assert stats["per_id"]["0x000"]["latency_s"]["max"] == pytest.approx(247e-6)
+    assert stats["bus_load"] == pytest.approx(250e-6 / stats["time_s"])
