@@ -2,7 +2,7 @@
 
 It is the shared medium. Each member has a bounded FIFO transmit queue; whenever the bus is free,
 the heads of all queues arbitrate and the lowest arbitration field wins (standard vs extended
-compared bit by bit as on the wire; equal IDs by member join order). The winner occupies the bus
+compared bit by bit as on the wire; equal IDs by member name, then join order). The winner occupies the bus
 for its exact bit length (:mod:`can_emulator.frame_timing`); receivers get it stamped with its
 end-of-frame time (end of the 7-bit EOF field; the 3-bit intermission follows before the next
 SOF). Every frame goes to every other member whose acceptance filters pass it, to the sender only
@@ -105,8 +105,10 @@ class Pending:
         self.queued_ns = queued_ns
         self.bits = frame_bits(frame.arbitration_id, frame.data, is_extended_id=frame.is_extended,
                                is_remote_frame=frame.is_remote, dlc=frame.dlc)
+        # equal arbitration fields (two nodes, same ID): member name, then join order, so that
+        # the outcome never depends on which process the OS ran first
         self.key = (arbitration_key(frame.arbitration_id, frame.is_extended, frame.is_remote),
-                    owner.id)
+                    owner.name, owner.id)
         self.attempts = 0
 
 
