@@ -41,7 +41,7 @@ def join(srv: BusServer, **kw) -> can.BusABC:
                    socket_dir=srv.config.socket_dir, autostart=False, **kw)
 
 
-def run_members(srv: BusServer, *members, timeout: float = 60.0) -> list:
+def run_members(srv: BusServer, *members, timeout: float = 20.0) -> list:
     """Run ``(function, bus_kwargs)`` pairs, each on its own bus in its own thread.
 
     All buses are joined before any thread starts (in argument order, which is the join order),

@@ -1,0 +1,198 @@
+"""Bad input: malformed datagrams, a member that dies mid-send, a flood, out-of-range frames.
+
+The bus and the other members keep working, every drop is counted by reason, and the offender
+is told (a NOTICE naming the problem) where it can be.
+"""
+from __future__ import annotations
+
+import json
+import socket
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+
+from can_bus_helpers import bus_server, join, msg, run_members
+from can_emulator import bus_protocol as bp
+
+SCRIPTS = str(Path(__file__).with_name("can_bus_scripts.py"))
+
+
+class RawClient:
+    """Speaks the wire protocol by hand, to send what python-can never would."""
+
+    def __init__(self, srv):
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        self.sock.connect(str(srv.path))
+        self.sock.settimeout(5)
+
+    def hello(self, **kw):
+        h = {"version": bp.PROTOCOL_VERSION, "name": "raw", "pid": 0, **kw}
+        self.sock.send(bp.pack_json(bp.HELLO, h))
+        return self.expect(bp.WELCOME)
+
+    def expect(self, kind):
+        while True:
+            data = self.sock.recv(65536)
+            assert data, "server closed the connection"
+            if data[0] == kind:
+                return json.loads(data[bp.HEADER_SIZE:]) if len(data) > bp.HEADER_SIZE else data
+
+    def send_frame(self, can_id: int, length: int, data: bytes = bytes(8)):
+        frame = struct.pack("=IBBBB8s", can_id, length, 0, 0, 0, data)
+        self.sock.send(bp.pack(bp.SEND, frame))
+
+    def close(self):
+        self.sock.close()
+
+
+def test_malformed_datagrams_are_counted_and_named():
+    with bus_server() as srv:
+        raw = RawClient(srv)
+        raw.sock.send(b"\x01")                                   # shorter than a header
+        assert "shorter" in raw.expect(bp.NOTICE)["error"]
+        raw.sock.send(bp.pack(bp.SEND, bytes(16)))               # frame before HELLO
+        assert "before HELLO" in raw.expect(bp.NOTICE)["error"]
+        raw.hello()
+        raw.sock.send(bp.pack(99))                               # unknown type
+        assert "unknown message type" in raw.expect(bp.NOTICE)["error"]
+        raw.sock.send(bp.pack(bp.SEND, bytes(15)))               # truncated can_frame
+        assert "16 bytes" in raw.expect(bp.NOTICE)["error"]
+        raw.send_frame(0x800, 8)                                 # 12-bit ID without EFF
+        assert "out of range" in raw.expect(bp.NOTICE)["error"]
+        raw.send_frame(0x123, 9)                                 # DLC 9
+        assert "DLC 9" in raw.expect(bp.NOTICE)["error"]
+        raw.send_frame(0x20000000 | 0x10, 8)                     # error frame
+        assert "error frames" in raw.expect(bp.NOTICE)["error"]
+        raw.sock.send(bp.pack(bp.CTRL, b"{not json", aux=7))   # bad control request
+        reply = raw.expect(bp.REPLY)
+        assert reply["ok"] is False
+        raw.sock.send(bp.pack(bp.WAIT, time_ns=bp.NO_DEADLINE))  # a lockstep member must wait
+
+        # a second raw client whose HELLO is garbage is refused and disconnected
+        bad = RawClient(srv)
+        bad.sock.send(bp.pack(bp.HELLO, b"\xff\xfe"))
+        assert "bad HELLO" in bad.expect(bp.NOTICE)["error"]
+        assert bad.sock.recv(100) == b""
+        bad.close()
+
+        # the bus still works for well-behaved members
+        def tx(bus):
+            bus.send(msg(0x42, b"ok"))
+            bus.clock.sleep(0.001)
+
+        def rx(bus):
+            return bus.recv(0.01)
+
+        got, _ = run_members(srv, (rx, {}), (tx, {}))
+        raw.close()
+        time.sleep(0.05)
+        stats = srv.snapshot()
+    assert got is not None and bytes(got.data) == b"ok"
+    assert stats["dropped"] == {"invalid_frame": 4, "malformed": 4}
+
+
+def test_flood_from_one_member_is_bounded_and_counted():
+    # A raw member ignores its queue bound and floods 1000 frames (lockstep: time stands still
+    # while it floods, so exactly tx_queue_len are accepted), then waits forever. Time starts
+    # once all three members are in.
+    with bus_server(start_members=3) as srv:
+        raw = RawClient(srv)
+        raw.hello(tx_queue_len=5)
+        for i in range(1000):
+            raw.send_frame(0x300, 8, bytes([i & 0xFF]) * 8)
+        raw.sock.send(bp.pack(bp.WAIT, time_ns=bp.NO_DEADLINE))  # sleep forever
+
+        def victim(bus):
+            bus.send(msg(0x100, b"\x01"))     # higher priority than the flood: goes first
+            bus.send(msg(0x500, b"\x02"))     # lower priority: after the 5 accepted flood frames
+            out = []
+            while (m := bus.recv(0.01)) is not None:
+                out.append(m)
+            return out
+
+        def other(bus):
+            return [m.arbitration_id for m in iter(lambda: bus.recv(0.01), None)]
+
+        time.sleep(0.2)  # let the server read the whole flood
+        _, ids = run_members(srv, (victim, {}), (other, {}))
+        stats = srv.snapshot()
+        raw.close()
+    assert ids == [0x100] + [0x300] * 5 + [0x500]
+    assert stats["dropped"]["queue_full"] == 995
+
+
+def _spawn_doomed(srv, *extra):
+    return subprocess.Popen([sys.executable, SCRIPTS, "die", "--channel", srv.config.channel,
+                             "--dir", srv.config.socket_dir, "--frames", "20", *extra])
+
+
+def test_member_dying_with_frames_queued_lockstep():
+    with bus_server() as srv:
+        ctl = join(srv, control_only=True)
+        p = _spawn_doomed(srv)
+        assert p.wait(30) == -9
+        time.sleep(0.1)
+        stats = ctl.bus_stats()
+
+        def rx(bus):
+            bus.send(msg(0x10, b"\x01"))
+            return bus.recv(0.01)
+
+        def tx(bus):
+            m = bus.recv(0.01)
+            bus.send(msg(0x11, b"\x02"))
+            bus.clock.sleep(0.001)
+            return m
+
+        a, b = run_members(srv, (rx, {}), (tx, {}))
+        ctl.shutdown()
+    # it was running (time stood still) when it died: all 20 frames were still queued
+    assert stats["dropped"] == {"member_gone": 20}
+    assert stats["frames"] == 0
+    assert b.arbitration_id == 0x10 and a.arbitration_id == 0x11
+
+
+def test_member_dying_mid_send_realtime():
+    with bus_server(clock="realtime") as srv:
+        ctl = join(srv, control_only=True)
+        listener = join(srv)
+        p = _spawn_doomed(srv)
+        assert p.wait(30) == -9
+        received = []
+        while (m := listener.recv(0.2)) is not None:
+            received.append(m)
+        stats = ctl.bus_stats()
+        listener.send(msg(0x1, b"alive"))
+        time.sleep(0.01)
+        assert ctl.bus_stats()["frames"] == stats["frames"] + 1
+        listener.shutdown()
+        ctl.shutdown()
+    # what went out before it died was delivered; the rest is counted, none silently lost
+    assert len(received) == stats["frames"]
+    assert stats["frames"] + stats["dropped"].get("member_gone", 0) == 20
+    assert [m.arbitration_id for m in received] == [0x400 + i for i in range(len(received))]
+
+
+def test_out_of_range_from_python_can_gets_clear_error_and_bus_unaffected():
+    with bus_server(clock="realtime") as srv:
+        a, b = join(srv), join(srv)
+        try:
+            for bad in (msg(0x800), msg(0x20000000, extended=True),
+                        can.Message(arbitration_id=5, is_extended_id=False, data=bytes(9),
+                                    check=False)):
+                try:
+                    a.send(bad)
+                except ValueError as exc:
+                    assert "range" in str(exc) or "DLC" in str(exc)
+                else:
+                    raise AssertionError(f"{bad} was accepted")
+            a.send(msg(0x7FF, b"\x01"))
+            m = b.recv(1.0)
+            assert m is not None and m.arbitration_id == 0x7FF
+        finally:
+            a.shutdown()
+            b.shutdown()
