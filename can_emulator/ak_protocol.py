@@ -1,0 +1,478 @@
+"""The AK-series (CubeMars / T-Motor) CAN protocol: the one codec both sides of the bus use.
+
+Pure Python, standard library only (no numpy, no emulator), so a controller can import it cheaply.
+Every fact below is from ``docs/ak_series_can.md`` in the steering repository, which names its
+sources: MAN = CubeMars AK Series Actuator Driver Manual V1.0.8, TCC = TMotorCANControl 1.2.6,
+BK = Ben Katz's motorcontrol firmware, DFKI = mini-cheetah-tmotor-python-can.
+
+MIT mode (standard 11-bit IDs, 8-byte command to ID = motor ID)
+    command  p 16 bit | v 12 | kp 12 | kd 12 | t_ff 12, big-endian bit packing
+    reply    [motor ID, p 16, v 12, torque 12, temperature, error] (8 bytes; 6 on old firmware,
+             without temperature and error), sent to the master ID (0 by default, BK) and matched
+             by clients on data[0] (TCC)
+    special  FF FF FF FF FF FF FF FC / FD / FE: enter motor mode / exit motor mode / set zero
+
+Two float->uint conventions exist and both are here, because they give different bytes:
+    BK  ``float_to_uint_bk``  ``int((x - min) * (2^b - 1) / span)``: truncates toward zero, no
+        clamp; the motor's firmware uses it for replies, and since only the low b bits reach the
+        frame, values past the range wrap around (what TCC unwraps by counting crossings).
+    TCC ``float_to_uint_tcc`` clamps x to [min, max - 2*span/2^b], then ``int((x-min)*2^b/span)``:
+        0 rad -> 32768, +12.5 rad -> 65534. The test vectors in the facts file use it.
+Decoding is the same everywhere: ``x = u * span / (2^b - 1) + min`` (``uint_to_float``).
+
+Servo mode (extended 29-bit IDs, ID = (mode << 8) | node ID, big-endian integers, MAN)
+    0 duty int32 x100000 | 1 current int32 mA | 2 brake current int32 mA | 3 speed int32 ERPM
+    4 position int32 deg x10000 | 5 set origin uint8 (0 temporary, 1 permanent, 2 restore default)
+    6 position+speed: int32 deg x10000, int16 ERPM/10, int16 ERPM/s /10
+    status from the motor on 0x2900 | id: int16 0.1 deg, int16 10 ERPM, int16 10 mA, int8 degC,
+    uint8 error.  (TCC 1.2.6 sends position mode as x1e6, the VESC scale; we follow MAN.)
+"""
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from enum import IntEnum
+
+# ---------------------------------------------------------------------------------------------
+# MIT mode: ranges per motor type and firmware version (data, not constants in the code paths)
+# ---------------------------------------------------------------------------------------------
+
+P_BITS, V_BITS, KP_BITS, KD_BITS, T_BITS = 16, 12, 12, 12, 12
+
+MASTER_ID = 0
+"""Arbitration ID of MIT replies by default: BK replies to the CAN master, ID 0."""
+
+
+@dataclass(frozen=True)
+class MitRanges:
+    """The float ranges one firmware maps onto the MIT fields; ``source`` says where they are from."""
+    name: str
+    p_min: float
+    p_max: float
+    v_min: float
+    v_max: float
+    kp_min: float
+    kp_max: float
+    kd_min: float
+    kd_max: float
+    t_min: float
+    t_max: float
+    source: str = ""
+
+    @property
+    def p_quantum(self) -> float:
+        """Position resolution of one count in rad (3.815e-4 rad for AK80-9)."""
+        return (self.p_max - self.p_min) / ((1 << P_BITS) - 1)
+
+    @property
+    def v_quantum(self) -> float:
+        return (self.v_max - self.v_min) / ((1 << V_BITS) - 1)
+
+    @property
+    def t_quantum(self) -> float:
+        return (self.t_max - self.t_min) / ((1 << T_BITS) - 1)
+
+
+def _ranges(name, p, v, t, source, kp=500.0, kd=5.0) -> MitRanges:
+    return MitRanges(name, -p, p, -v, v, 0.0, kp, 0.0, kd, -t, t, source)
+
+
+MIT_RANGES: dict[str, MitRanges] = {
+    r.name: r
+    for r in (
+        _ranges("AK80-9", 12.5, 50.0, 18.0, "CubeMars manual V1.0.8 table; TCC 1.2.6 MIT_Params"),
+        _ranges("AK80-9-DFKI-V1.1", 12.5, 22.5, 18.0, "DFKI canmotorlib AK80_9_V1p1_PARAMS"),
+        _ranges("AK80-9-DFKI-V2", 12.5, 25.64, 18.0, "DFKI canmotorlib AK80_9_V2_PARAMS"),
+        _ranges("AK80-9-V3", 12.56, 65.0, 18.0, "V3 firmware (epicallypowerful MOTOR_PARAMS 'AK80-9-V3')"),
+    )
+}
+"""Known MIT ranges by name. Add a firmware by adding a :class:`MitRanges` here or passing one."""
+
+
+def mit_ranges(name_or_ranges: "str | MitRanges") -> MitRanges:
+    """The :class:`MitRanges` for a name in :data:`MIT_RANGES` (or the argument if it already is one)."""
+    if isinstance(name_or_ranges, MitRanges):
+        return name_or_ranges
+    try:
+        return MIT_RANGES[name_or_ranges]
+    except KeyError:
+        raise ValueError(f"unknown MIT range set {name_or_ranges!r}; known: "
+                         f"{', '.join(sorted(MIT_RANGES))}") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# float <-> uint
+# ---------------------------------------------------------------------------------------------
+
+def _finite(name: str, x: float) -> float:
+    x = float(x)
+    if not math.isfinite(x):
+        raise ValueError(f"{name} must be a finite number, got {x!r}")
+    return x
+
+
+def float_to_uint_bk(x: float, x_min: float, x_max: float, bits: int) -> int:
+    """BK firmware encoder: ``int((x - min) * (2^bits - 1) / span)``, truncating toward zero.
+
+    Not clamped: the result may lie outside [0, 2^bits - 1]; :func:`wrap_uint` keeps the low bits
+    as the frame does. Used by the motor for its replies.
+    """
+    return int((x - x_min) * ((1 << bits) - 1) / (x_max - x_min))
+
+
+def float_to_uint_tcc(x: float, x_min: float, x_max: float, bits: int) -> int:
+    """TMotorCANControl encoder: clamp x to [min, max - 2*span/2^bits], then ``int((x-min)*2^bits/span)``."""
+    span = x_max - x_min
+    ratio = (1 << bits) / span
+    x = min(max(x, x_min), x_max - 2.0 / ratio)
+    return min(max(int((x - x_min) * ratio), 0), int(span * ratio))
+
+
+def wrap_uint(u: int, bits: int) -> int:
+    """The low ``bits`` bits of u (two's complement for negatives), as a CAN frame carries them."""
+    return u & ((1 << bits) - 1)
+
+
+def uint_to_float(u: int, x_min: float, x_max: float, bits: int) -> float:
+    """Decoder common to all firmwares and clients: ``u * span / (2^bits - 1) + min``."""
+    return u * (x_max - x_min) / ((1 << bits) - 1) + x_min
+
+
+ENCODERS = {"tcc": float_to_uint_tcc, "bk": float_to_uint_bk}
+
+
+def _encode(x: float, lo: float, hi: float, bits: int, convention: str) -> int:
+    if convention == "bk":
+        # BK's host-side pack_cmd clamps to the range first (fminf/fmaxf), then truncates.
+        return float_to_uint_bk(min(max(x, lo), hi), lo, hi, bits)
+    if convention == "tcc":
+        return float_to_uint_tcc(x, lo, hi, bits)
+    raise ValueError(f"unknown encoder convention {convention!r}; use 'tcc' or 'bk'")
+
+
+# ---------------------------------------------------------------------------------------------
+# MIT command
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class MitCommand:
+    """An MIT-mode setpoint: tau = kp (p_des - q) + kd (v_des - dq) + t_ff, in output-side units."""
+    p_des: float
+    v_des: float
+    kp: float
+    kd: float
+    t_ff: float
+
+
+def pack_mit_raw(p: int, v: int, kp: int, kd: int, t: int) -> bytes:
+    """Pack already-quantised field values into the 8-byte MIT command layout."""
+    return bytes((
+        (p >> 8) & 0xFF, p & 0xFF,
+        (v >> 4) & 0xFF, ((v & 0xF) << 4) | ((kp >> 8) & 0xF),
+        kp & 0xFF,
+        (kd >> 4) & 0xFF, ((kd & 0xF) << 4) | ((t >> 8) & 0xF),
+        t & 0xFF,
+    ))
+
+
+def unpack_mit_raw(data: bytes) -> tuple[int, int, int, int, int]:
+    """The five raw field values (p, v, kp, kd, t) of an 8-byte MIT command."""
+    d = bytes(data)
+    if len(d) != 8:
+        raise ValueError(f"MIT command needs 8 data bytes, got {len(d)}")
+    return ((d[0] << 8) | d[1], (d[2] << 4) | (d[3] >> 4), ((d[3] & 0xF) << 8) | d[4],
+            (d[5] << 4) | (d[6] >> 4), ((d[6] & 0xF) << 8) | d[7])
+
+
+def pack_mit_command(p_des: float, v_des: float, kp: float, kd: float, t_ff: float,
+                     ranges: "str | MitRanges" = "AK80-9", convention: str = "tcc") -> bytes:
+    """The 8 data bytes of an MIT command. Out-of-range values are clamped (both conventions)."""
+    r = mit_ranges(ranges)
+    vals = [_finite(n, x) for n, x in
+            (("p_des", p_des), ("v_des", v_des), ("kp", kp), ("kd", kd), ("t_ff", t_ff))]
+    return pack_mit_raw(
+        _encode(vals[0], r.p_min, r.p_max, P_BITS, convention),
+        _encode(vals[1], r.v_min, r.v_max, V_BITS, convention),
+        _encode(vals[2], r.kp_min, r.kp_max, KP_BITS, convention),
+        _encode(vals[3], r.kd_min, r.kd_max, KD_BITS, convention),
+        _encode(vals[4], r.t_min, r.t_max, T_BITS, convention),
+    )
+
+
+def unpack_mit_command(data: bytes, ranges: "str | MitRanges" = "AK80-9") -> MitCommand:
+    """Decode 8 command bytes as the firmware does (``uint_to_float`` per field)."""
+    r = mit_ranges(ranges)
+    p, v, kp, kd, t = unpack_mit_raw(data)
+    return MitCommand(uint_to_float(p, r.p_min, r.p_max, P_BITS),
+                      uint_to_float(v, r.v_min, r.v_max, V_BITS),
+                      uint_to_float(kp, r.kp_min, r.kp_max, KP_BITS),
+                      uint_to_float(kd, r.kd_min, r.kd_max, KD_BITS),
+                      uint_to_float(t, r.t_min, r.t_max, T_BITS))
+
+
+# ---------------------------------------------------------------------------------------------
+# Special frames
+# ---------------------------------------------------------------------------------------------
+
+class Special(IntEnum):
+    """Last byte of the special MIT frames (the first seven bytes are all 0xFF)."""
+    ENTER_MOTOR_MODE = 0xFC
+    EXIT_MOTOR_MODE = 0xFD
+    SET_ZERO = 0xFE
+
+
+def special_frame(kind: Special) -> bytes:
+    """The 8 data bytes of a special frame, e.g. ``FF FF FF FF FF FF FF FC`` for enter."""
+    return b"\xff" * 7 + bytes((int(Special(kind)),))
+
+
+ENTER_MOTOR_MODE = special_frame(Special.ENTER_MOTOR_MODE)
+EXIT_MOTOR_MODE = special_frame(Special.EXIT_MOTOR_MODE)
+SET_ZERO = special_frame(Special.SET_ZERO)
+
+
+def parse_special(data: bytes) -> Special | None:
+    """Which special frame ``data`` is, or None for an ordinary command (or anything else)."""
+    d = bytes(data)
+    if len(d) == 8 and d[:7] == b"\xff" * 7 and d[7] in (0xFC, 0xFD, 0xFE):
+        return Special(d[7])
+    return None
+
+
+# ---------------------------------------------------------------------------------------------
+# Reply, temperature, error codes
+# ---------------------------------------------------------------------------------------------
+
+class MitError(IntEnum):
+    """Error byte of an 8-byte MIT reply (TCC's table)."""
+    NONE = 0
+    OVER_TEMPERATURE = 1
+    OVER_CURRENT = 2
+    OVER_VOLTAGE = 3
+    UNDER_VOLTAGE = 4
+    ENCODER = 5
+    PHASE_CURRENT_UNBALANCE = 6
+
+
+TEMPERATURE_OFFSETS = {"raw": 0, "offset40": 40}
+"""Temperature byte encodings: ``raw`` byte = degC (what TCC reads; it faults above 50), and
+``offset40`` byte = degC + 40 (newer CubeMars manual)."""
+
+
+def encode_temperature(celsius: float, encoding: str = "raw") -> int:
+    """The temperature byte for ``celsius`` (rounded, saturated to 0..255)."""
+    off = _temperature_offset(encoding)
+    return min(max(int(round(_finite("temperature", celsius))) + off, 0), 255)
+
+
+def decode_temperature(byte: int, encoding: str = "raw") -> int:
+    """Degrees Celsius from a temperature byte."""
+    return int(byte) - _temperature_offset(encoding)
+
+
+def _temperature_offset(encoding: str) -> int:
+    try:
+        return TEMPERATURE_OFFSETS[encoding]
+    except KeyError:
+        raise ValueError(f"unknown temperature encoding {encoding!r}; known: "
+                         f"{', '.join(TEMPERATURE_OFFSETS)}") from None
+
+
+@dataclass(frozen=True)
+class MitReply:
+    """A decoded MIT reply. ``temperature`` (degC) and ``error`` are None for a 6-byte reply."""
+    motor_id: int
+    position: float
+    velocity: float
+    torque: float
+    temperature: int | None = None
+    error: int | None = None
+
+
+def pack_mit_reply(motor_id: int, position: float, velocity: float, torque: float,
+                   ranges: "str | MitRanges" = "AK80-9", temperature: float = 25.0,
+                   error: int = 0, length: int = 8, temperature_encoding: str = "raw") -> bytes:
+    """A reply as the firmware builds it: BK encoder, low bits kept, so p and v wrap past the range.
+
+    ``length`` 8 (with temperature and error bytes) or 6 (legacy firmware).
+    """
+    r = mit_ranges(ranges)
+    if not 0 <= int(motor_id) <= 0xFF:
+        raise ValueError(f"motor_id must be 0..255, got {motor_id!r}")
+    if length not in (6, 8):
+        raise ValueError(f"MIT reply length must be 6 or 8, got {length!r}")
+    p = wrap_uint(float_to_uint_bk(_finite("position", position), r.p_min, r.p_max, P_BITS), P_BITS)
+    v = wrap_uint(float_to_uint_bk(_finite("velocity", velocity), r.v_min, r.v_max, V_BITS), V_BITS)
+    t = wrap_uint(float_to_uint_bk(_finite("torque", torque), r.t_min, r.t_max, T_BITS), T_BITS)
+    head = bytes((int(motor_id), p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (t >> 8), t & 0xFF))
+    if length == 6:
+        return head
+    return head + bytes((encode_temperature(temperature, temperature_encoding), int(error) & 0xFF))
+
+
+def unpack_mit_reply(data: bytes, ranges: "str | MitRanges" = "AK80-9",
+                     temperature_encoding: str = "raw") -> MitReply:
+    """Decode a 6- or 8-byte MIT reply."""
+    r = mit_ranges(ranges)
+    d = bytes(data)
+    if len(d) not in (6, 8):
+        raise ValueError(f"MIT reply must have 6 or 8 data bytes, got {len(d)}")
+    p = (d[1] << 8) | d[2]
+    v = (d[3] << 4) | (d[4] >> 4)
+    t = ((d[4] & 0xF) << 8) | d[5]
+    temp = decode_temperature(d[6], temperature_encoding) if len(d) == 8 else None
+    err = d[7] if len(d) == 8 else None
+    return MitReply(d[0], uint_to_float(p, r.p_min, r.p_max, P_BITS),
+                    uint_to_float(v, r.v_min, r.v_max, V_BITS),
+                    uint_to_float(t, r.t_min, r.t_max, T_BITS), temp, err)
+
+
+# ---------------------------------------------------------------------------------------------
+# Servo mode
+# ---------------------------------------------------------------------------------------------
+
+class ServoMode(IntEnum):
+    """Servo-mode packet types: the high bits of the extended ID (MAN)."""
+    DUTY = 0
+    CURRENT = 1
+    CURRENT_BRAKE = 2
+    RPM = 3
+    POSITION = 4
+    SET_ORIGIN = 5
+    POSITION_SPEED = 6
+
+
+SERVO_STATUS = 0x29
+"""Packet type of the status frame the motor sends in servo mode: ID 0x2900 | node ID."""
+
+
+def servo_id(mode: int, node_id: int) -> int:
+    """Extended arbitration ID ``(mode << 8) | node_id``."""
+    if not 0 <= int(node_id) <= 0xFF:
+        raise ValueError(f"servo node_id must be 0..255, got {node_id!r}")
+    return (int(mode) << 8) | int(node_id)
+
+
+def split_servo_id(arbitration_id: int) -> tuple[int, int]:
+    """(packet type, node ID) of an extended servo-mode ID."""
+    return (arbitration_id >> 8) & 0x1FFFFF, arbitration_id & 0xFF
+
+
+@dataclass(frozen=True)
+class ServoCommand:
+    """A decoded servo-mode command. ``value`` is, by mode: duty (-1..1), current A, brake current A,
+    speed ERPM, position deg, origin mode (0/1/2), position deg (with ``speed_erpm``, ``accel_erpm_s``).
+    """
+    mode: ServoMode
+    node_id: int
+    value: float
+    speed_erpm: float = 0.0
+    accel_erpm_s: float = 0.0
+
+
+_INT32 = (-(1 << 31), (1 << 31) - 1)
+_INT16 = (-(1 << 15), (1 << 15) - 1)
+
+
+def _int_in(name: str, x: float, lim: tuple[int, int]) -> int:
+    i = int(_finite(name, x))  # C cast: truncation toward zero, as the manual's sample code
+    if not lim[0] <= i <= lim[1]:
+        raise ValueError(f"{name} = {x!r} does not fit the frame's integer field")
+    return i
+
+
+def pack_servo_command(mode: ServoMode, node_id: int, value: float, speed_erpm: float = 0.0,
+                       accel_erpm_s: float = 0.0) -> tuple[int, bytes]:
+    """(extended arbitration ID, data) of a servo-mode command. See the module doc for units."""
+    mode = ServoMode(mode)
+    if mode == ServoMode.DUTY:
+        data = struct.pack(">i", _int_in("duty", value * 100000.0, _INT32))
+    elif mode in (ServoMode.CURRENT, ServoMode.CURRENT_BRAKE):
+        data = struct.pack(">i", _int_in("current", value * 1000.0, _INT32))
+    elif mode == ServoMode.RPM:
+        data = struct.pack(">i", _int_in("speed", value, _INT32))
+    elif mode == ServoMode.POSITION:
+        data = struct.pack(">i", _int_in("position", value * 10000.0, _INT32))
+    elif mode == ServoMode.SET_ORIGIN:
+        if int(value) not in (0, 1, 2):
+            raise ValueError(f"set-origin mode must be 0, 1 or 2, got {value!r}")
+        data = bytes((int(value),))
+    else:  # POSITION_SPEED
+        data = struct.pack(">ihh", _int_in("position", value * 10000.0, _INT32),
+                           _int_in("speed", speed_erpm / 10.0, _INT16),
+                           _int_in("acceleration", accel_erpm_s / 10.0, _INT16))
+    return servo_id(mode, node_id), data
+
+
+_SERVO_DLC = {ServoMode.DUTY: 4, ServoMode.CURRENT: 4, ServoMode.CURRENT_BRAKE: 4,
+              ServoMode.RPM: 4, ServoMode.POSITION: 4, ServoMode.SET_ORIGIN: 1,
+              ServoMode.POSITION_SPEED: 8}
+
+
+def unpack_servo_command(arbitration_id: int, data: bytes) -> ServoCommand:
+    """Decode a servo-mode command frame; ValueError for an unknown packet type or wrong length."""
+    mode_raw, node_id = split_servo_id(arbitration_id)
+    try:
+        mode = ServoMode(mode_raw)
+    except ValueError:
+        raise ValueError(f"extended ID 0x{arbitration_id:x}: packet type {mode_raw} is not a "
+                         f"servo command") from None
+    d = bytes(data)
+    if len(d) != _SERVO_DLC[mode]:
+        raise ValueError(f"servo {mode.name} frame needs {_SERVO_DLC[mode]} data bytes, got {len(d)}")
+    if mode == ServoMode.SET_ORIGIN:
+        return ServoCommand(mode, node_id, float(d[0]))
+    if mode == ServoMode.POSITION_SPEED:
+        pos, spd, acc = struct.unpack(">ihh", d)
+        return ServoCommand(mode, node_id, pos / 10000.0, spd * 10.0, acc * 10.0)
+    (raw,) = struct.unpack(">i", d)
+    scale = {ServoMode.DUTY: 1e-5, ServoMode.CURRENT: 1e-3, ServoMode.CURRENT_BRAKE: 1e-3,
+             ServoMode.RPM: 1.0, ServoMode.POSITION: 1e-4}[mode]
+    return ServoCommand(mode, node_id, raw * scale)
+
+
+@dataclass(frozen=True)
+class ServoStatus:
+    """The servo-mode status frame: output position deg, speed ERPM, current A, degC, error code."""
+    node_id: int
+    position_deg: float
+    speed_erpm: float
+    current_a: float
+    temperature: int
+    error: int
+
+
+def _sat(x: float, lim: tuple[int, int]) -> int:
+    return min(max(int(round(x)), lim[0]), lim[1])
+
+
+def pack_servo_status(node_id: int, position_deg: float, speed_erpm: float, current_a: float,
+                      temperature: float, error: int = 0) -> tuple[int, bytes]:
+    """(0x2900 | id, 8 data bytes). Values past a field's range saturate at its limit."""
+    data = struct.pack(">hhhbB", _sat(_finite("position", position_deg) * 10.0, _INT16),
+                       _sat(_finite("speed", speed_erpm) / 10.0, _INT16),
+                       _sat(_finite("current", current_a) * 100.0, _INT16),
+                       _sat(_finite("temperature", temperature), (-128, 127)), int(error) & 0xFF)
+    return servo_id(SERVO_STATUS, node_id), data
+
+
+def unpack_servo_status(arbitration_id: int, data: bytes) -> ServoStatus:
+    mode, node_id = split_servo_id(arbitration_id)
+    if mode != SERVO_STATUS:
+        raise ValueError(f"extended ID 0x{arbitration_id:x} is not a servo status frame")
+    d = bytes(data)
+    if len(d) != 8:
+        raise ValueError(f"servo status frame needs 8 data bytes, got {len(d)}")
+    pos, spd, cur, temp, err = struct.unpack(">hhhbB", d)
+    return ServoStatus(node_id, pos * 0.1, spd * 10.0, cur * 0.01, temp, err)
+
+
+def erpm_from_output_speed(omega_out: float, pole_pairs: int = 21, gear_ratio: float = 9.0) -> float:
+    """Electrical RPM of the rotor for an output speed in rad/s (AK80-9: 21 pole pairs, 9:1)."""
+    return omega_out * gear_ratio * pole_pairs * 60.0 / (2.0 * math.pi)
+
+
+def output_speed_from_erpm(erpm: float, pole_pairs: int = 21, gear_ratio: float = 9.0) -> float:
+    """Output speed in rad/s for an electrical RPM."""
+    return erpm * 2.0 * math.pi / (60.0 * gear_ratio * pole_pairs)
