@@ -1,0 +1,548 @@
+"""An emulated AK80-9 motor node: the firmware's CAN behaviour in front of a plant.
+
+The node speaks the protocol of :mod:`can_emulator.ak_protocol` on any python-can bus (ours, the
+``virtual`` interface, or a real SocketCAN channel) and does NOT integrate physics: it hands its
+setpoints to a :class:`MotorPlant` and reports the plant's angle, speed and torque, quantised as
+the protocol does. Facts and their sources: ``docs/ak_series_can.md`` (abbreviations as there).
+
+Firmware behaviour modelled (MIT mode, defaults in :class:`AkNodeConfig`):
+- States: ``rest`` (motor mode exited, limp: the "off" of the firmware), ``motor``, ``zeroing``,
+  ``fault``. FC enters motor mode, FD exits, FE sets the current position as zero.
+- One reply per accepted frame addressed to the motor's ID (BK replies in rest mode too), on
+  ``reply_id`` (0, the master, as BK) with data[0] = motor ID; 8 bytes, or 6 (legacy firmware).
+- ``reply_state="before"``: the reply carries the state sampled when the command arrived, before
+  the command acts (BK packs it in the receive interrupt); ``"after"``: sampled when sent.
+- ``processing_latency``: the reply is queued that long after the command; it then goes to the
+  bus like any frame and competes in arbitration there.
+- Watchdog (BK CAN_TIMEOUT): no frame for ``watchdog_timeout`` s -> setpoints and gains zero, the
+  motor goes limp but stays in motor mode; the next command resumes. ``None`` disables it.
+- Zeroing: after FE the motor is silent for ``zero_pause`` s (0.5-1.5 s on real motors), frames
+  are dropped (counted), then it replies once with the new zero.
+- Position and velocity wrap at the range limits (the firmware keeps only the low bits).
+- Errors: a first-order thermal model (I^2 R heating, thermal resistance and capacitance) gives the
+  temperature byte and the over-temperature fault; the plant's torque gives the q-axis current
+  for the over-current check. A fault latches: the motor goes limp, replies carry the code,
+  commands are ignored; FD clears it (over-temperature only once cooled below ``clear_below_c``).
+- Unknown IDs are ignored; frames to our ID with a wrong DLC, remote or FD frames are counted as
+  malformed and ignored (no reply). Nothing here raises on bus input.
+
+Servo mode (``mode="servo"``, same node and plant): extended IDs (packet << 8) | ID; duty,
+current, brake, speed, position (profiled at the manual's default 12000 ERPM, 40000 ERPM/s),
+set-origin and position+speed (trapezoidal profile); a status frame 0x2900 | ID every
+``servo_status_period`` s. MIT frames are ignored in servo mode and servo frames in MIT mode.
+How each servo command becomes MIT-law setpoints is documented at :meth:`AkNode._servo_setpoint`.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Callable, Protocol
+
+import can
+
+from . import ak_protocol as ak
+
+
+class MotorPlant(Protocol):
+    """What a node drives. Output-side SI units (rad, rad/s, N m); time in seconds of the node's clock.
+
+    - ``set_command``: the MIT law's setpoints, applied from the plant's current time on
+      (tau = kp (p_des - q) + kd (v_des - dq) + tau_ff, limited by the motor; ``enabled`` False
+      means no torque at all).
+    - ``advance_to(t)``: bring the plant to time t before the node reads or commands it. A plant
+      stepped by somebody else (the co-simulation master doing ``doStep`` on an FMU) may treat it
+      as a no-op and simply hold its latest outputs.
+    - ``state()``: (motor output angle, speed, torque) at the plant's current time; the angle is
+      unwrapped (multi-turn); the node applies the zero offset and the protocol's wrap.
+    """
+
+    def set_command(self, p_des: float, v_des: float, kp: float, kd: float, tau_ff: float,
+                    enabled: bool) -> None: ...
+
+    def advance_to(self, t: float) -> None: ...
+
+    def state(self) -> tuple[float, float, float]: ...
+
+
+class FirmwareState(str, Enum):
+    REST = "rest"          # motor mode exited: limp (the firmware's "off")
+    MOTOR = "motor"
+    ZEROING = "zeroing"
+    FAULT = "fault"
+
+
+@dataclass(frozen=True)
+class ThermalModel:
+    """Winding temperature, first order: C dT/dt = 1.5 R i_q^2 - (T - T_amb) / R_th.
+
+    1.5 R i_q^2 is the copper loss of three phases for an amplitude-invariant q-axis current.
+    The AK80-9's thermal data are not published; the defaults are assumptions of the right order
+    for an 80 mm, 485 g actuator: R = 0.17 ohm phase resistance, R_th = 1.5 K/W to ambient,
+    C = 400 J/K (time constant 10 min), fault at 80 degC, clearable below 70 degC.
+    """
+    resistance_ohm: float = 0.17
+    thermal_resistance_k_per_w: float = 1.5
+    thermal_capacitance_j_per_k: float = 400.0
+    ambient_c: float = 25.0
+    over_temperature_c: float = 80.0
+    clear_below_c: float = 70.0
+
+    def heating_power(self, current_a: float) -> float:
+        return 1.5 * self.resistance_ohm * current_a * current_a
+
+    def step(self, temperature: float, current_a: float, dt: float) -> float:
+        """Temperature after dt s at constant current (the exact solution of the linear ODE)."""
+        t_inf = self.ambient_c + self.heating_power(current_a) * self.thermal_resistance_k_per_w
+        tau = self.thermal_resistance_k_per_w * self.thermal_capacitance_j_per_k
+        return t_inf + (temperature - t_inf) * math.exp(-dt / tau)
+
+
+@dataclass(frozen=True)
+class AkNodeConfig:
+    """Options of one emulated motor; defaults follow the facts file (sources in brackets)."""
+    motor_id: int = 1
+    mode: str = "mit"                              # "mit" or "servo" (set in the motor's tool)
+    ranges: "str | ak.MitRanges" = "AK80-9"        # MIT float ranges of the firmware [MAN, TCC]
+    reply_id: int = ak.MASTER_ID                   # BK replies to the master, ID 0
+    reply_length: int = 8                          # 6 = legacy firmware (no temperature/error)
+    reply_state: str = "before"                    # "before" (BK) or "after" the command acts
+    processing_latency: float = 0.0                # s from command arrival to reply queued
+    reply_in_rest: bool = True                     # BK answers every frame to its ID
+    remember_last_command: bool = True             # FC re-applies the last command (DFKI "kick")
+    temperature_encoding: str = "raw"              # "raw" (TCC reads degC) or "offset40" (MAN)
+    watchdog_timeout: float | None = 0.025         # BK CAN_TIMEOUT 1000 cycles at 40 kHz
+    zero_pause: float = 1.0                        # s of silence after FE (0.5-1.5 s, TCC, DFKI)
+    thermal: ThermalModel = field(default_factory=ThermalModel)
+    thermal_period: float = 0.01                   # s between thermal/over-current updates
+    overcurrent_a: float | None = 25.0             # q-axis A; 18 N m needs 17.4 A (assumption)
+    torque_constant: float = 0.115                 # N m/A motor side [TCC's measurement]
+    gear_ratio: float = 9.0                        # [CubeMars]
+    pole_pairs: int = 21                           # [CubeMars]
+    bus_voltage: float = 48.0                      # V, for duty mode
+    # servo mode
+    servo_status_period: float | None = 0.02       # s between status frames (configurable in the motor)
+    servo_position_kp: float = 60.0                # N m/rad, the servo position loop (assumed)
+    servo_position_kd: float = 1.0                 # N m s/rad
+    servo_speed_kd: float = 2.0                    # N m s/rad, the servo speed loop (assumed)
+    servo_default_speed_erpm: float = 12000.0      # position mode profile [MAN via TCC comment]
+    servo_default_accel_erpm_s: float = 40000.0
+    servo_profile_period: float = 0.001            # s between profile setpoint updates
+
+    def __post_init__(self):
+        problems = []
+        if not 0 < self.motor_id <= 0xFF:       # data[0] of the reply carries it: one byte
+            problems.append(f"motor_id {self.motor_id} not in 1..255")
+        if self.mode == "mit" and self.motor_id == self.reply_id:
+            problems.append(f"motor_id {self.motor_id} equals reply_id")
+        if self.mode not in ("mit", "servo"):
+            problems.append(f"mode {self.mode!r} is not 'mit' or 'servo'")
+        if self.reply_length not in (6, 8):
+            problems.append(f"reply_length {self.reply_length} is not 6 or 8")
+        if self.reply_state not in ("before", "after"):
+            problems.append(f"reply_state {self.reply_state!r} is not 'before' or 'after'")
+        if self.temperature_encoding not in ak.TEMPERATURE_OFFSETS:
+            problems.append(f"temperature_encoding {self.temperature_encoding!r} unknown")
+        if self.processing_latency < 0 or self.zero_pause < 0 or self.thermal_period <= 0:
+            problems.append("processing_latency, zero_pause must be >= 0, thermal_period > 0")
+        if self.watchdog_timeout is not None and self.watchdog_timeout <= 0:
+            problems.append("watchdog_timeout must be positive or None")
+        if problems:
+            raise ValueError("AkNodeConfig: " + "; ".join(problems))
+        ak.mit_ranges(self.ranges)                     # raises for an unknown name
+
+    @property
+    def torque_per_amp(self) -> float:
+        """Output torque per q-axis ampere: Kt * gear ratio."""
+        return self.torque_constant * self.gear_ratio
+
+
+@dataclass
+class NodeStats:
+    """Counters a node keeps; nothing it drops goes uncounted."""
+    received: int = 0            # frames addressed to this node
+    commands: int = 0            # MIT or servo commands applied
+    replies: int = 0
+    status_frames: int = 0
+    malformed: int = 0           # wrong DLC / remote / FD frames to our ID
+    wrong_mode: int = 0          # MIT frames in servo mode or servo frames in MIT mode
+    ignored_in_rest: int = 0
+    ignored_in_fault: int = 0
+    dropped_while_zeroing: int = 0
+    watchdog_trips: int = 0
+    faults: int = 0
+    send_errors: int = 0
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def wrap_to_range(x: float, lo: float, hi: float) -> float:
+    """x wrapped into [lo, hi) with period hi - lo (what a client sees of a multi-turn angle)."""
+    return (x - lo) % (hi - lo) + lo
+
+
+class AkNode:
+    """One AK80-9 on a bus. Event driven: the runner calls :meth:`handle` for each received frame,
+    :meth:`poll` when time passes, and sleeps until :meth:`next_deadline`.
+
+    ``send`` is where the node's frames go (``bus.send`` normally). Time is whatever clock the
+    runner passes in (``clock_of(bus).now()``).
+    """
+
+    def __init__(self, config: AkNodeConfig, plant: MotorPlant,
+                 send: Callable[[can.Message], None] | None = None):
+        self.config = config
+        self.plant = plant
+        self.ranges = ak.mit_ranges(config.ranges)
+        self._send = send
+        self.stats = NodeStats()
+        self.state = FirmwareState.MOTOR if config.mode == "servo" else FirmwareState.REST
+        self.error = ak.MitError.NONE
+        self.temperature = config.thermal.ambient_c
+        self.zero_offset = 0.0              # plant angle that reads as 0
+        self._last_mit: ak.MitCommand | None = None
+        self._last_frame_time: float | None = None
+        self._limp = True
+        self._pending: deque[tuple[float, object]] = deque()   # (due, payload or snapshot)
+        self._zero_until: float | None = None
+        self._zero_return_state = FirmwareState.REST
+        self._thermal_time: float | None = None
+        self._next_status: float | None = None
+        self._profile = None                # servo trapezoid in progress
+        self._next_profile: float | None = None
+        self.plant.set_command(0.0, 0.0, 0.0, 0.0, 0.0, False)
+
+    # --- wiring ----------------------------------------------------------------------------------
+
+    def attach(self, send: Callable[[can.Message], None]) -> None:
+        self._send = send
+
+    def _emit(self, msg: can.Message) -> None:
+        try:
+            self._send(msg)
+        except can.CanError:
+            self.stats.send_errors += 1     # e.g. a full transmit queue (ENOBUFS): count, go on
+
+    # --- time ------------------------------------------------------------------------------------
+
+    def next_deadline(self) -> float | None:
+        """The earliest time at which :meth:`poll` has something to do."""
+        times = [self._thermal_due()]
+        if self._pending:
+            times.append(self._pending[0][0])
+        if self._zero_until is not None:
+            times.append(self._zero_until)
+        if (self.config.watchdog_timeout is not None and not self._limp
+                and self._last_frame_time is not None and self.state == FirmwareState.MOTOR):
+            times.append(self._last_frame_time + self.config.watchdog_timeout)
+        if self._next_status is not None:
+            times.append(self._next_status)
+        if self._next_profile is not None:
+            times.append(self._next_profile)
+        times = [t for t in times if t is not None]
+        return min(times) if times else None
+
+    def _thermal_due(self) -> float | None:
+        return None if self._thermal_time is None else self._thermal_time + self.config.thermal_period
+
+    def poll(self, now: float) -> None:
+        """Do everything due by ``now``: thermal update, watchdog, end of zeroing, profile, frames."""
+        self.plant.advance_to(now)
+        if self._thermal_time is None:
+            self._thermal_time = now
+            if self.config.mode == "servo" and self.config.servo_status_period:
+                self._status_start, self._status_count = now, 1
+                self._next_status = now + self.config.servo_status_period
+        if now >= self._thermal_time + self.config.thermal_period:
+            self._update_thermal(now)
+        if self._zero_until is not None and now >= self._zero_until:
+            self._finish_zeroing(now)
+        cfg = self.config
+        if (cfg.watchdog_timeout is not None and not self._limp and self.state == FirmwareState.MOTOR
+                and self._last_frame_time is not None
+                and now >= self._last_frame_time + cfg.watchdog_timeout):
+            self._go_limp(enabled=True)
+            self._profile = self._next_profile = None
+            self.stats.watchdog_trips += 1
+        if self._next_profile is not None and now >= self._next_profile:
+            self._advance_profile(now)
+        while self._pending and self._pending[0][0] <= now:
+            _, payload = self._pending.popleft()
+            self._emit(self._reply_message(payload if payload is not None else self._snapshot()))
+        if self._next_status is not None and now >= self._next_status:
+            self._emit(self._status_message())
+            self.stats.status_frames += 1
+            # on a fixed grid start + k * period (no drift); samples missed by a late wake are skipped
+            period = cfg.servo_status_period
+            self._status_count = max(self._status_count + 1,
+                                     math.floor((now - self._status_start) / period + 1e-9) + 1)
+            self._next_status = self._status_start + self._status_count * period
+
+    # --- thermal and faults ----------------------------------------------------------------------
+
+    def current_a(self) -> float:
+        """The q-axis current the plant's torque implies."""
+        return self.plant.state()[2] / self.config.torque_per_amp
+
+    def _update_thermal(self, now: float) -> None:
+        dt = now - self._thermal_time
+        self._thermal_time = now
+        i = self.current_a()
+        self.temperature = self.config.thermal.step(self.temperature, i, dt)
+        if self.state == FirmwareState.FAULT:
+            return
+        if self.temperature >= self.config.thermal.over_temperature_c:
+            self._fault(ak.MitError.OVER_TEMPERATURE)
+        elif self.config.overcurrent_a is not None and abs(i) > self.config.overcurrent_a:
+            self._fault(ak.MitError.OVER_CURRENT)
+
+    def _fault(self, code: ak.MitError) -> None:
+        self.error = code
+        self.state = FirmwareState.FAULT
+        self.stats.faults += 1
+        self._profile = self._next_profile = None
+        self._go_limp(enabled=False)
+
+    def _go_limp(self, enabled: bool) -> None:
+        self.plant.set_command(0.0, 0.0, 0.0, 0.0, 0.0, enabled)
+        self._limp = True
+
+    # --- frames in -------------------------------------------------------------------------------
+
+    def handle(self, msg: can.Message, now: float) -> None:
+        """React to one received frame (anything: foreign, malformed, error frames are fine)."""
+        if msg.is_error_frame:
+            return
+        self.poll(now)
+        if self.config.mode == "mit":
+            self._handle_mit(msg, now)
+        else:
+            self._handle_servo(msg, now)
+
+    def _addressed_mit(self, msg: can.Message) -> bool:
+        return not msg.is_extended_id and msg.arbitration_id == self.config.motor_id
+
+    def _addressed_servo(self, msg: can.Message) -> bool:
+        if not msg.is_extended_id or (msg.arbitration_id & 0xFF) != self.config.motor_id:
+            return False
+        return (msg.arbitration_id >> 8) in {m.value for m in ak.ServoMode}
+
+    def _handle_mit(self, msg: can.Message, now: float) -> None:
+        if not self._addressed_mit(msg):
+            if self._addressed_servo(msg):
+                self.stats.wrong_mode += 1
+            return
+        self.stats.received += 1
+        if msg.is_remote_frame or getattr(msg, "is_fd", False) or msg.dlc != 8 or len(msg.data) != 8:
+            self.stats.malformed += 1
+            return
+        if self.state == FirmwareState.ZEROING:
+            self.stats.dropped_while_zeroing += 1
+            return
+        self._last_frame_time = now          # BK: any frame to our ID resets the CAN timeout
+        data = bytes(msg.data)
+        special = ak.parse_special(data)
+        before = self._snapshot() if self.config.reply_state == "before" else None
+        if special is ak.Special.SET_ZERO:
+            if self.state == FirmwareState.FAULT:
+                self.stats.ignored_in_fault += 1
+            else:
+                self._start_zeroing(now)
+                return                        # the reply comes when zeroing is done
+        elif special is ak.Special.ENTER_MOTOR_MODE:
+            if self.state == FirmwareState.FAULT:
+                self.stats.ignored_in_fault += 1
+            else:
+                self.state = FirmwareState.MOTOR
+                if self.config.remember_last_command and self._last_mit is not None:
+                    self._apply_mit(self._last_mit)
+                else:
+                    self._go_limp(enabled=True)
+        elif special is ak.Special.EXIT_MOTOR_MODE:
+            if self.state == FirmwareState.FAULT and not self._fault_clearable():
+                self.stats.ignored_in_fault += 1
+            else:
+                self.state = FirmwareState.REST
+                self.error = ak.MitError.NONE
+                self._go_limp(enabled=False)
+        elif self.state == FirmwareState.MOTOR:
+            cmd = ak.unpack_mit_command(data, self.ranges)
+            self._last_mit = cmd
+            self._apply_mit(cmd)
+            self.stats.commands += 1
+        elif self.state == FirmwareState.FAULT:
+            self.stats.ignored_in_fault += 1
+        else:
+            self.stats.ignored_in_rest += 1
+            if not self.config.reply_in_rest:
+                return
+        self._queue_reply(now, before)
+
+    def _fault_clearable(self) -> bool:
+        if self.error == ak.MitError.OVER_TEMPERATURE:
+            return self.temperature < self.config.thermal.clear_below_c
+        return True
+
+    def _apply_mit(self, cmd: ak.MitCommand) -> None:
+        self.plant.set_command(cmd.p_des + self.zero_offset, cmd.v_des, cmd.kp, cmd.kd, cmd.t_ff, True)
+        self._limp = False
+
+    def _start_zeroing(self, now: float) -> None:
+        self._zero_return_state = self.state
+        self.state = FirmwareState.ZEROING
+        self._zero_until = now + self.config.zero_pause
+        self._go_limp(enabled=False)
+
+    def _finish_zeroing(self, now: float) -> None:
+        self._zero_until = None
+        self.zero_offset = self.plant.state()[0]
+        self.state = self._zero_return_state
+        self._last_mit = None
+        self._go_limp(enabled=self.state == FirmwareState.MOTOR)
+        self._last_frame_time = now
+        self._queue_reply(now, None)
+
+    # --- frames out ------------------------------------------------------------------------------
+
+    def _snapshot(self) -> tuple[float, float, float, float]:
+        """What the motor measures now: (angle from its zero, speed, torque, temperature)."""
+        q, dq, tau = self.plant.state()
+        return q - self.zero_offset, dq, tau, self.temperature
+
+    def _queue_reply(self, now: float, before) -> None:
+        self.stats.replies += 1
+        if self.config.processing_latency > 0:
+            self._pending.append((now + self.config.processing_latency, before))
+        else:
+            self._emit(self._reply_message(before if before is not None else self._snapshot()))
+
+    def _reply_message(self, snap) -> can.Message:
+        # The measurement may be from before the command; the error byte is the firmware's flag
+        # when the reply is packed (after a special frame such as FD has been processed).
+        q, dq, tau, temp = snap
+        data = ak.pack_mit_reply(self.config.motor_id, q, dq, tau, self.ranges, temperature=temp,
+                                 error=int(self.error), length=self.config.reply_length,
+                                 temperature_encoding=self.config.temperature_encoding)
+        return can.Message(arbitration_id=self.config.reply_id, data=data, is_extended_id=False)
+
+    def _status_message(self) -> can.Message:
+        q, dq, tau, temp = self._snapshot()
+        err = int(self.error)
+        cfg = self.config
+        arb, data = ak.pack_servo_status(
+            cfg.motor_id, math.degrees(q), ak.erpm_from_output_speed(dq, cfg.pole_pairs, cfg.gear_ratio),
+            tau / cfg.torque_per_amp, temp, err)
+        return can.Message(arbitration_id=arb, data=data, is_extended_id=True)
+
+    # --- servo mode ------------------------------------------------------------------------------
+
+    def _handle_servo(self, msg: can.Message, now: float) -> None:
+        if self._addressed_mit(msg):
+            self.stats.wrong_mode += 1
+            return
+        if not self._addressed_servo(msg):
+            return
+        self.stats.received += 1
+        if msg.is_remote_frame or getattr(msg, "is_fd", False):
+            self.stats.malformed += 1
+            return
+        try:
+            cmd = ak.unpack_servo_command(msg.arbitration_id, bytes(msg.data[:msg.dlc]))
+        except ValueError:
+            self.stats.malformed += 1
+            return
+        self._last_frame_time = now
+        if self.state == FirmwareState.FAULT:
+            self.stats.ignored_in_fault += 1
+            return
+        self._servo_setpoint(cmd, now)
+        self.stats.commands += 1
+
+    def _servo_setpoint(self, cmd: ak.ServoCommand, now: float) -> None:
+        """Servo commands as MIT-law setpoints for the plant (output side; offsets applied):
+
+        - duty d (|d| <= 0.95): an ideal bridge and a resistive winding, i = (d V - Ke w_rotor) / R
+          with Ke = Kt, so tau = Kt GR d V / R - (Kt GR)^2 / R * w: t_ff and kd of the MIT law.
+        - current I: t_ff = Kt GR I.   brake current: hold the present angle (position law).
+        - speed (ERPM): v_des from ERPM / (pole pairs * GR), kd = ``servo_speed_kd``.
+        - position, position+speed: a trapezoidal profile from the present angle, updated every
+          ``servo_profile_period``; p_des, v_des follow it with the servo position gains.
+        - set origin: 0/1 make the present angle zero, 2 restores the factory zero.
+        The real motor's loops are PI/PID with unpublished gains: these are stated assumptions.
+        """
+        cfg = self.config
+        self._profile = self._next_profile = None
+        self._limp = False
+        q_now = self.plant.state()[0]
+        mode = cmd.mode
+        if mode == ak.ServoMode.DUTY:
+            d = min(max(cmd.value, -0.95), 0.95)
+            r = cfg.thermal.resistance_ohm
+            kd = cfg.torque_per_amp ** 2 / r
+            self.plant.set_command(0.0, 0.0, 0.0, kd, cfg.torque_per_amp * d * cfg.bus_voltage / r, True)
+        elif mode == ak.ServoMode.CURRENT:
+            self.plant.set_command(0.0, 0.0, 0.0, 0.0, cfg.torque_per_amp * cmd.value, True)
+        elif mode == ak.ServoMode.CURRENT_BRAKE:
+            self.plant.set_command(q_now, 0.0, cfg.servo_position_kp, cfg.servo_position_kd, 0.0, True)
+        elif mode == ak.ServoMode.RPM:
+            v = ak.output_speed_from_erpm(cmd.value, cfg.pole_pairs, cfg.gear_ratio)
+            self.plant.set_command(0.0, v, 0.0, cfg.servo_speed_kd, 0.0, True)
+        elif mode == ak.ServoMode.SET_ORIGIN:
+            self.zero_offset = 0.0 if int(cmd.value) == 2 else q_now
+            self._go_limp(enabled=True)
+        else:
+            if mode == ak.ServoMode.POSITION:
+                speed, accel = cfg.servo_default_speed_erpm, cfg.servo_default_accel_erpm_s
+            else:
+                speed, accel = cmd.speed_erpm, cmd.accel_erpm_s
+            to_rad = lambda erpm: abs(ak.output_speed_from_erpm(erpm, cfg.pole_pairs, cfg.gear_ratio))
+            self._profile = TrapezoidProfile(q_now, math.radians(cmd.value) + self.zero_offset,
+                                             to_rad(speed), to_rad(accel), now)
+            self._advance_profile(now)
+
+    def _advance_profile(self, now: float) -> None:
+        prof = self._profile
+        p, v = prof.at(now)
+        self.plant.set_command(p, v, self.config.servo_position_kp, self.config.servo_position_kd,
+                               0.0, True)
+        if now >= prof.t_end:
+            self._profile = self._next_profile = None
+        else:
+            self._next_profile = now + self.config.servo_profile_period
+
+
+class TrapezoidProfile:
+    """Rest-to-rest move from p0 to p1 with speed limit vmax and acceleration amax, starting at t0.
+
+    Triangular when the distance is too short to reach vmax. A zero limit means "unlimited" (a step).
+    """
+
+    def __init__(self, p0: float, p1: float, vmax: float, amax: float, t0: float):
+        self.p0, self.p1, self.t0 = p0, p1, t0
+        dist = abs(p1 - p0)
+        self.sign = 1.0 if p1 >= p0 else -1.0
+        if dist == 0 or vmax <= 0 or amax <= 0:
+            self.vpeak, self.amax, self.t_acc, self.t_flat = 0.0, 0.0, 0.0, 0.0
+        else:
+            self.amax = amax
+            self.vpeak = min(vmax, math.sqrt(dist * amax))
+            self.t_acc = self.vpeak / amax
+            self.t_flat = max(0.0, dist / self.vpeak - self.t_acc)
+        self.t_end = t0 + 2 * self.t_acc + self.t_flat
+
+    def at(self, t: float) -> tuple[float, float]:
+        """(position, velocity) at time t."""
+        if self.vpeak == 0.0 or t >= self.t_end:
+            return self.p1, 0.0
+        s = max(0.0, t - self.t0)
+        a, vp, ta, tf = self.amax, self.vpeak, self.t_acc, self.t_flat
+        if s < ta:
+            d, v = 0.5 * a * s * s, a * s
+        elif s < ta + tf:
+            d, v = 0.5 * a * ta * ta + vp * (s - ta), vp
+        else:
+            r = self.t_end - self.t0 - s
+            d, v = abs(self.p1 - self.p0) - 0.5 * a * r * r, a * r
+        return self.p0 + self.sign * d, self.sign * v

@@ -1,0 +1,158 @@
+"""Run several emulated nodes (motors, sensors) on one python-can bus, in one thread.
+
+The runner owns the receive loop: it waits on ``bus.recv`` until the earliest node deadline,
+hands every frame to every node, and lets each node do what is due. Time comes from
+``clock_of(bus)``: virtual time on the project's lockstep bus, wall time anywhere else, so the
+same nodes serve a real SocketCAN channel (e.g. ``vcan0``) unchanged.
+
+CLI: ``m03 motors --channel CH --ids 1,2,... [--plant tiny] [--interface can_emulator]``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+from typing import Iterable
+
+import can
+
+from .clock import clock_of
+
+
+class NodeRunner:
+    """Drives ``nodes`` (objects with ``attach``, ``handle``, ``poll``, ``next_deadline``) on ``bus``.
+
+    ``max_wait`` bounds one wait so :meth:`stop` is noticed promptly (seconds on the bus clock).
+    """
+
+    def __init__(self, bus: can.BusABC, nodes: Iterable, clock=None, max_wait: float = 0.05):
+        self.bus = bus
+        self.nodes = list(nodes)
+        self.clock = clock if clock is not None else clock_of(bus)
+        self.max_wait = float(max_wait)
+        self.frames_received = 0
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        for node in self.nodes:
+            node.attach(bus.send)
+
+    def step(self) -> None:
+        """One wait-and-dispatch round."""
+        now = self.clock.now()
+        for node in self.nodes:
+            node.poll(now)
+        deadlines = [d for d in (n.next_deadline() for n in self.nodes) if d is not None]
+        timeout = self.max_wait
+        if deadlines:
+            timeout = min(timeout, max(0.0, min(deadlines) - self.clock.now()))
+        msg = self.bus.recv(timeout)
+        if msg is not None:
+            self.frames_received += 1
+            now = self.clock.now()
+            for node in self.nodes:
+                node.handle(msg, now)
+
+    def run(self, duration: float | None = None) -> None:
+        """Serve until :meth:`stop` (or for ``duration`` s of bus-clock time)."""
+        end = None if duration is None else self.clock.now() + duration
+        while not self._stop.is_set() and (end is None or self.clock.now() < end):
+            self.step()
+
+    def start(self) -> "NodeRunner":
+        """Serve in a daemon thread; an exception inside is kept in ``error``."""
+        def target():
+            try:
+                self.run()
+            except BaseException as exc:          # noqa: BLE001 - kept for the caller to see
+                self.error = exc
+        self._stop.clear()
+        self._thread = threading.Thread(target=target, name="ak-node-runner", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+        if self.error is not None:
+            raise RuntimeError("node runner failed") from self.error
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+
+def _parse_ids(text: str) -> list[int]:
+    try:
+        ids = [int(x, 0) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--ids must be a comma-separated list of integers, got {text!r}")
+    if not ids or len(set(ids)) != len(ids):
+        raise argparse.ArgumentTypeError(f"--ids must list distinct motor IDs, got {text!r}")
+    return ids
+
+
+def build_motor_nodes(ids, plant: str = "tiny", **config):
+    """AkNodes for ``ids``, each with its own plant (``tiny`` only: FMU plants are bound by the
+    co-simulation master). Returns [(node, plant)]."""
+    from .ak_node import AkNode, AkNodeConfig
+    from .tiny_plant import TinyPlant
+    if plant != "tiny":
+        raise ValueError(f"unknown plant {plant!r}; the CLI offers 'tiny'")
+    out = []
+    for i in ids:
+        p = TinyPlant()
+        out.append((AkNode(AkNodeConfig(motor_id=i, **config), p), p))
+    return out
+
+
+def motors_main(argv: list[str]) -> int:
+    """``m03 motors``: serve emulated AK80-9 motors on a bus until Ctrl-C (or --duration)."""
+    ap = argparse.ArgumentParser(prog="m03 motors", description=motors_main.__doc__)
+    ap.add_argument("--channel", required=True, help="bus channel, e.g. m03 or vcan0")
+    ap.add_argument("--interface", default="can_emulator",
+                    help="python-can interface (default can_emulator; socketcan for vcan0)")
+    ap.add_argument("--ids", type=_parse_ids, required=True, help="motor IDs, e.g. 1,2,3")
+    ap.add_argument("--plant", default="tiny", choices=["tiny"])
+    ap.add_argument("--mode", default="mit", choices=["mit", "servo"])
+    ap.add_argument("--ranges", default="AK80-9", help="MIT range set (see ak_protocol.MIT_RANGES)")
+    ap.add_argument("--reply-length", type=int, default=8, choices=[6, 8])
+    ap.add_argument("--reply-state", default="before", choices=["before", "after"])
+    ap.add_argument("--latency", type=float, default=0.0, help="processing latency, s")
+    ap.add_argument("--watchdog", type=float, default=0.025, help="CAN timeout s; 0 = off")
+    ap.add_argument("--zero-pause", type=float, default=1.0)
+    ap.add_argument("--temperature-encoding", default="raw", choices=["raw", "offset40"])
+    ap.add_argument("--duration", type=float, default=None, help="stop after this many s")
+    args = ap.parse_args(argv)
+    try:
+        pairs = build_motor_nodes(
+            args.ids, args.plant, mode=args.mode, ranges=args.ranges,
+            reply_length=args.reply_length, reply_state=args.reply_state,
+            processing_latency=args.latency, watchdog_timeout=args.watchdog or None,
+            zero_pause=args.zero_pause, temperature_encoding=args.temperature_encoding)
+    except ValueError as exc:
+        print(f"m03 motors: {exc}", file=sys.stderr)
+        return 2
+    try:
+        bus = can.Bus(interface=args.interface, channel=args.channel)
+    except Exception as exc:                       # noqa: BLE001 - report any backend's failure
+        print(f"m03 motors: cannot open {args.interface} channel {args.channel!r}: {exc}",
+              file=sys.stderr)
+        return 1
+    runner = NodeRunner(bus, [n for n, _ in pairs])
+    print(f"m03 motors: AK80-9 {args.mode} IDs {args.ids} on {args.interface}:{args.channel}",
+          file=sys.stderr)
+    try:
+        runner.run(args.duration)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bus.shutdown()
+        stats = {n.config.motor_id: n.stats.as_dict() for n, _ in pairs}
+        print(json.dumps({"frames_received": runner.frames_received, "motors": stats}))
+    return 0

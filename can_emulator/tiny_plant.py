@@ -1,0 +1,70 @@
+"""A one-joint motor plant for the node's own tests and for ``m03 motors --plant tiny``.
+
+Output-side rotor inertia, viscous friction and an optional constant load, driven by the AK
+motor's MIT law  tau = clip(kp (p_des - q) + kd (v_des - dq) + t_ff, +-tau_max), integrated on
+the clock's time with fixed sub-steps (semi-implicit Euler). It implements
+:class:`can_emulator.ak_node.MotorPlant`; the real plant (an FMU through fmpy) replaces it.
+
+Assumptions (the AK80-9 rotor inertia is not published):
+- ``inertia`` 5e-3 kg m^2 at the output: an 80 mm outrunner rotor of about 6e-5 kg m^2 seen
+  through the 9:1 gear (J * 81), plus a little for the output flange.
+- ``damping`` 0.02 N m s/rad: a small viscous loss so an unpowered rotor coasts down.
+- ``tau_max`` 18 N m, the AK80-9 peak torque (CubeMars), as the firmware's current limit.
+- Sub-step 1e-4 s: for kp = 500 and kd = 5 (the range maxima) h * sqrt(kp/J) = 0.03 and
+  h * kd / J = 0.1, well inside the stable region of the integrator.
+The MIT law runs at 40 kHz on the motor; here it is evaluated every sub-step, i.e. treated as
+continuous, as the design asks (the t_ff low-pass of BK's firmware is left out).
+"""
+from __future__ import annotations
+
+import math
+
+
+class TinyPlant:
+    """Rotor inertia + MIT law + torque limit. ``state()`` is (q, dq, tau) at ``time``."""
+
+    def __init__(self, inertia: float = 5e-3, damping: float = 0.02, tau_max: float = 18.0,
+                 load_torque: float = 0.0, substep: float = 1e-4, q0: float = 0.0,
+                 dq0: float = 0.0, t0: float | None = None):
+        if inertia <= 0 or substep <= 0 or tau_max <= 0:
+            raise ValueError("inertia, tau_max and substep must be positive")
+        self.inertia, self.damping, self.tau_max = float(inertia), float(damping), float(tau_max)
+        self.load_torque, self.substep = float(load_torque), float(substep)
+        self.q, self.dq = float(q0), float(dq0)
+        self.time = t0                    # None until the first advance_to: starts there
+        self.p_des = self.v_des = self.kp = self.kd = self.tau_ff = 0.0
+        self.enabled = False
+        self.tau = 0.0
+
+    def set_command(self, p_des: float, v_des: float, kp: float, kd: float, tau_ff: float,
+                    enabled: bool) -> None:
+        self.p_des, self.v_des, self.kp, self.kd, self.tau_ff = p_des, v_des, kp, kd, tau_ff
+        self.enabled = bool(enabled)
+        self.tau = self._motor_torque()
+
+    def _motor_torque(self) -> float:
+        if not self.enabled:
+            return 0.0
+        tau = self.kp * (self.p_des - self.q) + self.kd * (self.v_des - self.dq) + self.tau_ff
+        return min(max(tau, -self.tau_max), self.tau_max)
+
+    def advance_to(self, t: float) -> None:
+        """Integrate up to time ``t`` (the node's clock); earlier times are ignored."""
+        if self.time is None:
+            self.time = t
+        remaining = t - self.time
+        if remaining <= 0:
+            return
+        n = max(1, math.ceil(remaining / self.substep - 1e-9))
+        h = remaining / n
+        for _ in range(n):
+            tau = self._motor_torque()
+            acc = (tau - self.damping * self.dq + self.load_torque) / self.inertia
+            self.dq += h * acc
+            self.q += h * self.dq
+        self.time = t
+        self.tau = self._motor_torque()
+
+    def state(self) -> tuple[float, float, float]:
+        """(output angle rad, speed rad/s, motor torque N m) at ``self.time``."""
+        return self.q, self.dq, self.tau
