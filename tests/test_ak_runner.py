@@ -1,0 +1,91 @@
+"""Several nodes on one python-can bus in one thread, and the `m03 motors` command."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+import uuid
+
+import can
+import pytest
+
+from can_emulator import ak_protocol as ak
+from can_emulator.ak_node import AkNode, AkNodeConfig, FirmwareState
+from can_emulator.node_runner import NodeRunner, motors_main
+from can_emulator.tiny_plant import TinyPlant
+
+
+def _recv_all(bus, n, timeout=1.0):
+    out, end = [], time.monotonic() + timeout
+    while len(out) < n and time.monotonic() < end:
+        m = bus.recv(0.05)
+        if m is not None:
+            out.append(m)
+    return out
+
+
+def test_six_motors_one_thread_each_answers_for_itself():
+    ch = f"run-{uuid.uuid4().hex[:8]}"
+    node_bus, client = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+    plants = {i: TinyPlant() for i in range(1, 7)}
+    nodes = [AkNode(AkNodeConfig(motor_id=i, watchdog_timeout=None), plants[i]) for i in plants]
+    with NodeRunner(node_bus, nodes):
+        for i in plants:
+            client.send(can.Message(arbitration_id=i, data=ak.ENTER_MOTOR_MODE, is_extended_id=False))
+        replies = _recv_all(client, 6)
+        assert sorted(m.data[0] for m in replies) == [1, 2, 3, 4, 5, 6]
+        assert {m.arbitration_id for m in replies} == {0}
+        for i in plants:                                   # each motor to its own target
+            client.send(can.Message(arbitration_id=i, is_extended_id=False,
+                                    data=ak.pack_mit_command(0.1 * i, 0, 30, 1, 0)))
+        _recv_all(client, 6)
+        time.sleep(0.6)
+        # garbage on the bus does not disturb anybody
+        client.send(can.Message(arbitration_id=3, data=b"\x01\x02", is_extended_id=False))
+        client.send(can.Message(arbitration_id=0x7FF, data=b"\xff" * 8, is_extended_id=False))
+        for i in plants:
+            client.send(can.Message(arbitration_id=i, is_extended_id=False,
+                                    data=ak.pack_mit_command(0.1 * i, 0, 30, 1, 0)))
+        replies = {m.data[0]: ak.unpack_mit_reply(m.data) for m in _recv_all(client, 6)}
+    for i, p in plants.items():
+        assert p.q == pytest.approx(0.1 * i, abs=2e-3)
+        assert replies[i].position == pytest.approx(p.q, abs=2e-3)
+    assert nodes[2].stats.malformed == 1
+    assert all(n.state == FirmwareState.MOTOR for n in nodes)
+    node_bus.shutdown()
+    client.shutdown()
+
+
+def test_runner_reports_a_crash_in_its_thread():
+    class Broken:
+        def attach(self, send): pass
+        def handle(self, msg, now): pass
+        def next_deadline(self): return None
+        def poll(self, now): raise ZeroDivisionError("plant exploded")
+
+    ch = f"run-{uuid.uuid4().hex[:8]}"
+    bus = can.Bus(interface="virtual", channel=ch)
+    runner = NodeRunner(bus, [Broken()]).start()
+    time.sleep(0.1)
+    with pytest.raises(RuntimeError, match="node runner failed"):
+        runner.stop()
+    bus.shutdown()
+
+
+def test_motors_cli_runs_and_reports(capsys):
+    rc = motors_main(["--interface", "virtual", "--channel", f"cli-{uuid.uuid4().hex[:6]}",
+                      "--ids", "1,2,3", "--duration", "0.2"])
+    assert rc == 0
+    stats = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert sorted(stats["motors"]) == ["1", "2", "3"]
+
+
+def test_motors_cli_bad_input_is_named():
+    res = subprocess.run([sys.executable, "-m", "m03_plant.cli", "motors", "--channel", "x",
+                          "--ids", "1,1"], capture_output=True, text=True)
+    assert res.returncode == 2 and "distinct" in res.stderr
+    res = subprocess.run([sys.executable, "-m", "m03_plant.cli", "motors", "--channel", "x",
+                          "--ids", "1", "--interface", "no_such_interface"],
+                         capture_output=True, text=True)
+    assert res.returncode == 1 and "cannot open no_such_interface" in res.stderr
