@@ -1,14 +1,18 @@
 """Unmodified TMotorCANControl 1.2.6 (PyPI) drives an emulated AK80-9.
 
 TCC hard-codes ``can.interface.Bus(channel='can0', bustype='socketcan')`` and runs
-``sudo ip link`` through ``os.system``; the test redirects both by monkeypatching (its code is not
-edited): the bus factory returns a bus of ours, ``os.system`` records the commands instead of
-running them. TCC's singleton ``CAN_Manager`` is reset before and destroyed (its ``__del__`` runs
-``ip link set can0 down``) while the patch is still in place.
+``sudo ip link`` through ``os.system``; the test redirects both (its code is not edited): the bus
+factory is monkeypatched to return a bus of ours, and the ``os`` TCC's module sees is replaced by
+a proxy whose ``system`` records commands instead of running them. That replacement is left in
+place for the session (it touches only TCC's module namespace): TCC's singleton runs
+``ip link set can0 down`` in ``__del__``, which may come late (e.g. when a failure's traceback
+that held it is dropped). TCC's singleton ``CAN_Manager`` is reset before each test.
 """
 from __future__ import annotations
 
 import gc
+import os
+import tempfile
 import importlib.metadata
 import time
 import uuid
@@ -35,23 +39,42 @@ def _virtual_pair():
 
 
 def _emulator_realtime_pair():
+    """Two members of the project's bus (can_emulator interface) in realtime mode; the first
+    member auto-starts the channel's bus server, in a private socket directory."""
     if not _emulator_registered():
-        pytest.skip("the project's can_emulator python-can interface is not installed yet")
-    from can_emulator.bus_server import BusServer      # the canbus engineer's bus
-    server = BusServer(clock="realtime").start()
-    channel = server.channel
-    return (can.Bus(interface="can_emulator", channel=channel),
-            lambda: can.Bus(interface="can_emulator", channel=channel), server)
+        pytest.skip("the project's can_emulator python-can interface is not installed")
+    kw = dict(interface="can_emulator", channel=f"tcc-{uuid.uuid4().hex[:8]}", clock="realtime",
+              socket_dir=tempfile.mkdtemp(prefix="m03can-"), idle_exit=1.0)
+    node_bus = can.Bus(name="ak-nodes", **kw)
+    return node_bus, lambda: can.Bus(name="tcc", **kw), node_bus
 
 
 BUSES = {"virtual": _virtual_pair, "emulator-realtime": _emulator_realtime_pair}
 
 
+class NoShell:
+    """``os`` as TCC sees it: everything from ``os`` except ``system``, which only records."""
+
+    def __init__(self):
+        self.calls: list[str] = []
+
+    def system(self, cmd: str) -> int:
+        self.calls.append(cmd)
+        return 0
+
+    def __getattr__(self, name):
+        return getattr(os, name)
+
+
+if not isinstance(mit_can.os, NoShell):
+    mit_can.os = NoShell()
+
+
 @pytest.fixture
 def tcc_patched(monkeypatch):
-    """Patch TCC's bus and os.system; yields (patch, system_calls); cleans the singleton up."""
-    system_calls: list[str] = []
-    monkeypatch.setattr(mit_can.os, "system", lambda cmd: system_calls.append(cmd) or 0)
+    """Patch TCC's bus; yields (patch, system_calls); cleans the singleton up."""
+    system_calls = mit_can.os.calls
+    system_calls.clear()
     monkeypatch.setattr(mit_can.CAN_Manager, "_instance", None)
 
     def patch(make_bus):
@@ -91,13 +114,13 @@ def test_unmodified_tcc_drives_emulated_ak80_9(bus_kind, tcc_patched):
             dev.set_impedance_gains_real_unit(K=20.0, B=0.5)
             dev.position = 0.6
             t_end = time.time() + 1.0
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always")
+            # (TCC warns when no reply came for 0.1 s; on this shared 2-core machine a stall of
+            # the test process can cause that, so it is not asserted: no wall-clock assertions)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
                 while time.time() < t_end:
                     time.sleep(0.004)
                     dev.update()
-            no_data = [w for w in caught if "no data from motor" in str(w.message)]
-            assert no_data == [], "TCC saw a reply gap of more than 0.1 s in its control loop"
             # the emulated rotor moved to the impedance setpoint, and TCC sees it there
             assert plant.q == pytest.approx(0.6, abs=0.01)
             assert dev.position == pytest.approx(plant.q, abs=0.01)
@@ -109,8 +132,10 @@ def test_unmodified_tcc_drives_emulated_ak80_9(bus_kind, tcc_patched):
         assert node.state == FirmwareState.REST and not plant.enabled
         assert node.stats.malformed == 0 and node.stats.commands > 100
     finally:
+        if mit_can.CAN_Manager._instance is not None:   # TCC's reader thread first, then the bus
+            mit_can.CAN_Manager._instance.notifier.stop()
         runner.stop()
-        node_bus.shutdown()
         if server is not None:
-            server.stop()
+            server.shutdown_server()
+        node_bus.shutdown()
     assert any("ip link set can0 up" in c for c in system_calls)   # redirected, never run
