@@ -127,6 +127,8 @@ def motors_main(argv: list[str]) -> int:
     ap.add_argument("--watchdog", type=float, default=0.025, help="CAN timeout s; 0 = off")
     ap.add_argument("--zero-pause", type=float, default=1.0)
     ap.add_argument("--temperature-encoding", default="raw", choices=["raw", "offset40"])
+    ap.add_argument("--clock", choices=["realtime", "lockstep"], default=None,
+                    help="can_emulator only: the clock a server started by us uses")
     ap.add_argument("--duration", type=float, default=None, help="stop after this many s")
     args = ap.parse_args(argv)
     try:
@@ -139,7 +141,9 @@ def motors_main(argv: list[str]) -> int:
         print(f"m03 motors: {exc}", file=sys.stderr)
         return 2
     try:
-        bus = can.Bus(interface=args.interface, channel=args.channel)
+        extra = {"clock": args.clock, "name": "m03-motors"} if args.interface == "can_emulator" else {}
+        bus = can.Bus(interface=args.interface, channel=args.channel,
+                      **{k: v for k, v in extra.items() if v is not None})
     except Exception as exc:                       # noqa: BLE001 - report any backend's failure
         print(f"m03 motors: cannot open {args.interface} channel {args.channel!r}: {exc}",
               file=sys.stderr)

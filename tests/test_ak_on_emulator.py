@@ -166,3 +166,23 @@ def test_lockstep_runs_are_identical():
     assert last[6].position == pytest.approx(1.8, abs=0.06)  # 0.12 s in: nearly at the target
     knee = [sn.unpack_sensor(a, d) for _, a, d in log1 if a == sn.ENCODER_IDS["knee_l"]]
     assert knee[-1].values["angle"] == pytest.approx(0.6 / 3.0, abs=0.02)
+
+
+def test_servo_status_frames_on_the_bus_clock():
+    """Servo status every 10 ms: on the lockstep bus each frame ends exactly its bit length after
+    the scheduled send time (the bus is otherwise idle)."""
+    node = AkNode(AkNodeConfig(motor_id=4, mode="servo", servo_status_period=0.01,
+                               watchdog_timeout=None), TinyPlant())
+    bus = Lockstep([node])
+    try:
+        arb, data = ak.pack_servo_command(ak.ServoMode.RPM, 4, 2000)
+        bus.send(arb, data, ext=True)
+        frames = bus.recv(20, timeout=0.05)
+    finally:
+        bus.close()
+    assert len(frames) == 20 and all(m.arbitration_id == 0x2904 and m.is_extended_id for m in frames)
+    starts = [m.timestamp - (bits(m) - INTERMISSION) * US for m in frames]
+    gaps = [b - a for a, b in zip(starts, starts[1:])]
+    assert gaps == pytest.approx([0.01] * 19, abs=1e-9)
+    speeds = [ak.unpack_servo_status(m.arbitration_id, m.data).speed_erpm for m in frames]
+    assert speeds[-1] == pytest.approx(2000, abs=30)        # the speed loop reached the command

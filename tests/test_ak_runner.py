@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 
@@ -89,3 +90,36 @@ def test_motors_cli_bad_input_is_named():
                           "--ids", "1", "--interface", "no_such_interface"],
                          capture_output=True, text=True)
     assert res.returncode == 1 and "cannot open no_such_interface" in res.stderr
+
+
+def test_motors_cli_process_serves_a_client_on_the_emulated_bus(tmp_path):
+    """`m03 motors` as its own process on the project's bus (realtime); a client in this process
+    enters motor mode on both motors and gets their replies; Ctrl-C prints the counters."""
+    import importlib.metadata
+    import os
+    import signal
+    if not any(ep.name == "can_emulator" for ep in importlib.metadata.entry_points(group="can.interface")):
+        pytest.skip("can_emulator interface not installed")
+    sock_dir = tempfile.mkdtemp(prefix="m03can-")
+    channel = f"cli-{uuid.uuid4().hex[:6]}"
+    client = can.Bus(interface="can_emulator", channel=channel, clock="realtime",
+                     socket_dir=sock_dir, idle_exit=1.0)
+    env = dict(os.environ, M03_CAN_DIR=sock_dir)
+    proc = subprocess.Popen([sys.executable, "-m", "m03_plant.cli", "motors", "--channel", channel,
+                             "--ids", "1,2"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        client.wait_for_members(2, timeout=20)
+        time.sleep(0.2)                      # the runner is in its receive loop
+        for i in (1, 2):
+            client.send(can.Message(arbitration_id=i, data=ak.ENTER_MOTOR_MODE, is_extended_id=False))
+        replies = _recv_all(client, 2, timeout=5.0)
+        assert sorted(m.data[0] for m in replies) == [1, 2]
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=20)
+        client.shutdown_server()
+        client.shutdown()
+    assert proc.returncode == 0, err
+    stats = json.loads(out.strip().splitlines()[-1])
+    assert stats["motors"]["1"]["replies"] == 1 and stats["motors"]["2"]["replies"] == 1
