@@ -178,9 +178,7 @@ class NodeStats:
         return dict(self.__dict__)
 
 
-def wrap_to_range(x: float, lo: float, hi: float) -> float:
-    """x wrapped into [lo, hi) with period hi - lo (what a client sees of a multi-turn angle)."""
-    return (x - lo) % (hi - lo) + lo
+_SERVO_PACKETS = frozenset(m.value for m in ak.ServoMode)
 
 
 class AkNode:
@@ -248,7 +246,15 @@ class AkNode:
         return None if self._thermal_time is None else self._thermal_time + self.config.thermal_period
 
     def poll(self, now: float) -> None:
-        """Do everything due by ``now``: thermal update, watchdog, end of zeroing, profile, frames."""
+        """Do everything due by ``now``: thermal update, watchdog, end of zeroing, profile, frames.
+
+        Cheap when nothing is due (the runner polls every node on every frame)."""
+        due = self.next_deadline()
+        if due is not None and now < due:
+            return
+        self._service(now)
+
+    def _service(self, now: float) -> None:
         self.plant.advance_to(now)
         if self._thermal_time is None:
             self._thermal_time = now
@@ -264,6 +270,7 @@ class AkNode:
                 and self._last_frame_time is not None
                 and now >= self._last_frame_time + cfg.watchdog_timeout):
             self._go_limp(enabled=True)
+            self._last_mit = None             # BK zero_commands: the remembered command is zero
             self._profile = self._next_profile = None
             self.stats.watchdog_trips += 1
         if self._next_profile is not None and now >= self._next_profile:
@@ -315,7 +322,6 @@ class AkNode:
         """React to one received frame (anything: foreign, malformed, error frames are fine)."""
         if msg.is_error_frame:
             return
-        self.poll(now)
         if self.config.mode == "mit":
             self._handle_mit(msg, now)
         else:
@@ -327,7 +333,7 @@ class AkNode:
     def _addressed_servo(self, msg: can.Message) -> bool:
         if not msg.is_extended_id or (msg.arbitration_id & 0xFF) != self.config.motor_id:
             return False
-        return (msg.arbitration_id >> 8) in {m.value for m in ak.ServoMode}
+        return (msg.arbitration_id >> 8) in _SERVO_PACKETS
 
     def _handle_mit(self, msg: can.Message, now: float) -> None:
         if not self._addressed_mit(msg):
@@ -335,6 +341,7 @@ class AkNode:
                 self.stats.wrong_mode += 1
             return
         self.stats.received += 1
+        self._service(now)                    # plant, timers and thermal state up to now
         if msg.is_remote_frame or getattr(msg, "is_fd", False) or msg.dlc != 8 or len(msg.data) != 8:
             self.stats.malformed += 1
             return
@@ -445,6 +452,7 @@ class AkNode:
         if not self._addressed_servo(msg):
             return
         self.stats.received += 1
+        self._service(now)
         if msg.is_remote_frame or getattr(msg, "is_fd", False):
             self.stats.malformed += 1
             return
