@@ -129,6 +129,8 @@ class AkNodeConfig:
     servo_default_speed_erpm: float = 12000.0      # position mode profile [MAN via TCC comment]
     servo_default_accel_erpm_s: float = 40000.0
     servo_profile_period: float = 0.001            # s between profile setpoint updates
+    servo_current_limit_a: float = 60.0            # current / brake commands clamp here [MAN]
+    servo_speed_limit_erpm: float = 100000.0       # speed commands clamp here [MAN via TCC]
 
     def __post_init__(self):
         problems = []
@@ -304,6 +306,12 @@ class AkNode:
             self._fault(ak.MitError.OVER_TEMPERATURE)
         elif self.config.overcurrent_a is not None and abs(i) > self.config.overcurrent_a:
             self._fault(ak.MitError.OVER_CURRENT)
+
+    def inject_fault(self, code: "ak.MitError | int") -> None:
+        """Put the motor into a fault with this error code now (e.g. 3 over-voltage, 5 encoder:
+        faults the model does not produce by itself), to test how a driver handles it. It
+        behaves as a modelled fault: limp, code in every reply, FD clears it."""
+        self._fault(ak.MitError(code))
 
     def _fault(self, code: ak.MitError) -> None:
         self.error = code
@@ -491,11 +499,13 @@ class AkNode:
             kd = cfg.torque_per_amp ** 2 / r
             self.plant.set_command(0.0, 0.0, 0.0, kd, cfg.torque_per_amp * d * cfg.bus_voltage / r, True)
         elif mode == ak.ServoMode.CURRENT:
-            self.plant.set_command(0.0, 0.0, 0.0, 0.0, cfg.torque_per_amp * cmd.value, True)
+            i = min(max(cmd.value, -cfg.servo_current_limit_a), cfg.servo_current_limit_a)
+            self.plant.set_command(0.0, 0.0, 0.0, 0.0, cfg.torque_per_amp * i, True)
         elif mode == ak.ServoMode.CURRENT_BRAKE:
             self.plant.set_command(q_now, 0.0, cfg.servo_position_kp, cfg.servo_position_kd, 0.0, True)
         elif mode == ak.ServoMode.RPM:
-            v = ak.output_speed_from_erpm(cmd.value, cfg.pole_pairs, cfg.gear_ratio)
+            erpm = min(max(cmd.value, -cfg.servo_speed_limit_erpm), cfg.servo_speed_limit_erpm)
+            v = ak.output_speed_from_erpm(erpm, cfg.pole_pairs, cfg.gear_ratio)
             self.plant.set_command(0.0, v, 0.0, cfg.servo_speed_kd, 0.0, True)
         elif mode == ak.ServoMode.SET_ORIGIN:
             self.zero_offset = 0.0 if int(cmd.value) == 2 else q_now

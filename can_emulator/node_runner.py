@@ -111,6 +111,27 @@ def build_motor_nodes(ids, plant: str = "tiny", **config):
     return out
 
 
+CABLE_RATIO = 3.0       # M03's knee and ankle pulleys: 3:1 (the paper); motor angle / 3 = joint
+
+
+def build_sensor_nodes(plants_by_id: dict, sensor_map: str, period: float = 0.002) -> list:
+    """Stand-in sensors for a run without the plant FMU: each joint encoder reads its motor's
+    tiny plant through the 3:1 cable (``sensor_map`` like ``knee_l=2,ankle_l=3``), and the torso
+    IMU reports a still, upright torso (pitch 0, ax 0, az +9.81 m/s^2 specific force)."""
+    from .sensor_nodes import ImuNode, JointEncoderNode
+    nodes = []
+    for item in filter(None, (x.strip() for x in sensor_map.split(","))):
+        joint, _, motor = item.partition("=")
+        try:
+            plant = plants_by_id[int(motor, 0)]
+        except (ValueError, KeyError):
+            raise ValueError(f"--sensor-map entry {item!r}: motor must be one of the --ids "
+                             f"{sorted(plants_by_id)}") from None
+        nodes.append(JointEncoderNode(joint, lambda t, p=plant: p.q / CABLE_RATIO, period=period))
+    nodes.append(ImuNode(lambda t: (0.0, 0.0, 0.0, 9.81), period=period))
+    return nodes
+
+
 def motors_main(argv: list[str]) -> int:
     """``m03 motors``: serve emulated AK80-9 motors on a bus until Ctrl-C (or --duration)."""
     ap = argparse.ArgumentParser(prog="m03 motors", description=motors_main.__doc__)
@@ -127,6 +148,10 @@ def motors_main(argv: list[str]) -> int:
     ap.add_argument("--watchdog", type=float, default=0.025, help="CAN timeout s; 0 = off")
     ap.add_argument("--zero-pause", type=float, default=1.0)
     ap.add_argument("--temperature-encoding", default="raw", choices=["raw", "offset40"])
+    ap.add_argument("--sensors", action="store_true",
+                    help="also serve joint encoders (motor angle / 3) and a still torso IMU")
+    ap.add_argument("--sensor-map", default="knee_l=2,ankle_l=3,knee_r=5,ankle_r=6",
+                    help="which motor each joint encoder follows (default: %(default)s)")
     ap.add_argument("--clock", choices=["realtime", "lockstep"], default=None,
                     help="can_emulator only: the clock a server started by us uses")
     ap.add_argument("--duration", type=float, default=None, help="stop after this many s")
@@ -137,6 +162,8 @@ def motors_main(argv: list[str]) -> int:
             reply_length=args.reply_length, reply_state=args.reply_state,
             processing_latency=args.latency, watchdog_timeout=args.watchdog or None,
             zero_pause=args.zero_pause, temperature_encoding=args.temperature_encoding)
+        sensors = (build_sensor_nodes({n.config.motor_id: p for n, p in pairs}, args.sensor_map)
+                   if args.sensors else [])
     except ValueError as exc:
         print(f"m03 motors: {exc}", file=sys.stderr)
         return 2
@@ -148,7 +175,7 @@ def motors_main(argv: list[str]) -> int:
         print(f"m03 motors: cannot open {args.interface} channel {args.channel!r}: {exc}",
               file=sys.stderr)
         return 1
-    runner = NodeRunner(bus, [n for n, _ in pairs])
+    runner = NodeRunner(bus, [n for n, _ in pairs] + sensors)
     print(f"m03 motors: AK80-9 {args.mode} IDs {args.ids} on {args.interface}:{args.channel}",
           file=sys.stderr)
     try:

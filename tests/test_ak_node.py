@@ -415,3 +415,25 @@ def test_servo_malformed_frames_counted():
     h.frame(b"\x00\x01", arbitration_id=0x101, extended=True)          # current needs 4 bytes
     h.frame(b"\x00" * 4, arbitration_id=0x1101, extended=True)         # unknown packet: foreign
     assert h.node.stats.malformed == 1
+
+
+def test_injected_fault_is_reported_and_cleared_by_exit():
+    h = Harness(watchdog_timeout=None)
+    h.enter()
+    h.command(p=0.2, kp=20)
+    h.node.inject_fault(ak.MitError.ENCODER)
+    rep = ak.unpack_mit_reply(h.command(p=0.2, kp=20)[0].data)
+    assert rep.error == 5 and not h.plant.enabled
+    h.frame(ak.EXIT_MOTOR_MODE)
+    assert ak.unpack_mit_reply(h.enter()[0].data).error == 0
+
+
+def test_servo_commands_clamp_to_the_manual_limits():
+    h = servo()
+    arb, data = ak.pack_servo_command(ak.ServoMode.CURRENT, 1, 500.0)
+    h.frame(data, arbitration_id=arb, extended=True)
+    assert h.plant.tau_ff == pytest.approx(60.0 * 0.115 * 9)
+    assert h.plant.tau == pytest.approx(18.0)                  # and the motor's torque limit
+    arb, data = ak.pack_servo_command(ak.ServoMode.RPM, 1, -2_000_000)
+    h.frame(data, arbitration_id=arb, extended=True)
+    assert h.plant.v_des == pytest.approx(ak.output_speed_from_erpm(-100000.0))

@@ -82,6 +82,22 @@ def test_motors_cli_runs_and_reports(capsys):
     assert sorted(stats["motors"]) == ["1", "2", "3"]
 
 
+def test_motors_cli_with_sensors_on_virtual(capsys):
+    ch = f"cli-{uuid.uuid4().hex[:6]}"
+    listener = can.Bus(interface="virtual", channel=ch)
+    rc = motors_main(["--interface", "virtual", "--channel", ch, "--ids", "1,2,3,4,5,6",
+                      "--sensors", "--duration", "0.1"])
+    assert rc == 0
+    frames = []
+    while (m := listener.recv(0)) is not None:
+        frames.append(m.arbitration_id)
+    listener.shutdown()
+    assert {0x110, 0x111, 0x112, 0x113, 0x120, 0x121} <= set(frames)
+    assert motors_main(["--interface", "virtual", "--channel", ch, "--ids", "1,2", "--sensors",
+                        "--duration", "0.1"]) == 2          # motor 3 is not among the IDs
+    assert "--sensor-map entry 'ankle_l=3': motor must be one of the --ids" in capsys.readouterr().err
+
+
 def test_motors_cli_bad_input_is_named():
     res = subprocess.run([sys.executable, "-m", "m03_plant.cli", "motors", "--channel", "x",
                           "--ids", "1,1"], capture_output=True, text=True)
