@@ -281,13 +281,21 @@ class PlantBuilder:
             rf = ca.Function("r", [yv, p], [r, ca.jacobian(r, yv)])
             g = dict(guess or {})
             yk = ca.vertcat(*[ca.SX(g.get(c, pose.get(c, 0.0))) for c in solve_for])
+            y_guess = yk
             for _ in range(newton_iterations):
                 rk, jk = rf(yk, p)
                 yk = yk - ca.solve(jk, rk)
+            # not converged (no static solution, e.g. contact switched off; NaN compares false):
+            # fall back to the guessed pose rather than hand out NaN
+            r_end = ca.mmax(ca.fabs(rf(yk, p)[0]))
+            init_residual = ca.if_else(r_end < 1e-6, r_end, ca.inf)
+            yk = ca.if_else(r_end < 1e-6, yk, y_guess)
             for k, i in enumerate(ui):
                 q0[i] = yk[k]
         x0 = ca.vertcat(q0, ca.DM.zeros(n), z0)
         initial_state = ca.Function("initial_state", [p], [x0], ["p"], ["x0"])
+        if not solve_for:
+            init_residual = ca.SX(0)
 
         kin, pot = self.tree.energy(self.q, self.dq)
         functions = {
@@ -299,6 +307,9 @@ class PlantBuilder:
                                        [-ca.substitute(self._Q - self.h, ca.vertcat(self.dq, u, z),
                                                        ca.vertcat(ca.DM.zeros(n), ca.DM.zeros(u.numel()), z))]),
             "generalized_force": ca.Function("generalized_force", [x, u, p], [self._Q]),
+            # max |static residual| of initial_state(p); inf when no static solution was found
+            # (initial_state then returns the guessed pose)
+            "initial_residual": ca.Function("initial_residual", [p], [init_residual]),
         }
         states = tuple([Variable(f"q.{c}", "", f"coordinate {c}") for c in self.tree.coordinates]
                        + [Variable(f"dq.{c}", "", f"rate of {c}") for c in self.tree.coordinates]

@@ -110,6 +110,17 @@ def test_initial_state_is_static_on_flat_feet(standing):
     assert y["imu.az"] == pytest.approx(9.81 * np.cos(y["imu.pitch"]), abs=1e-9)
 
 
+def test_initial_state_reports_its_residual_and_never_nan():
+    plant = build("m03")
+    assert float(plant.functions["initial_residual"](plant.parameter_values())) < 1e-9
+    floating = build("m03", {"contact_stiffness": 0.0})        # no static solution exists
+    p = floating.parameter_values()
+    x0 = np.array(floating.initial_state(p)).ravel()
+    assert np.all(np.isfinite(x0))
+    assert float(floating.functions["initial_residual"](p)) == np.inf
+    assert x0[floating.coordinates.index("knee_l.motor")] == pytest.approx(3 * -0.5)  # guessed pose
+
+
 def test_joint_torques_equal_gravity_load_from_pinocchio(standing):
     params, plant, p, x0 = standing
     d = describe("m03", params)

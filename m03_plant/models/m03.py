@@ -108,7 +108,8 @@ def assemble(pf, effects):
                      f"ankle_{s}.motor": P("ankle_cable_ratio") * (-(hip + knee))
                      + P("ankle_cable_ratio") * P("ankle_knee_coupling") * knee})
     height = L1 * ca.cos(hip) + L2 * ca.cos(hip + knee) + P("ankle_height")
-    pen = (P("total_mass") + m_pl) * P("gravity") / (4 * P("contact_stiffness"))
+    k_c = P("contact_stiffness")
+    pen = ca.if_else(k_c > 0, (P("total_mass") + m_pl) * P("gravity") / (4 * k_c), 0.0)
     pose["base.z"] = height - pen
     solve = ["base.z", "base.pitch"] + [f"{j}_{s}.motor" for s in SIDES for j in ("knee", "ankle")]
     balance = ["base.z", "base.pitch"] + [f"{j}_{s}" for s in SIDES for j in ("knee", "ankle")]
