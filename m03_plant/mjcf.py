@@ -15,6 +15,7 @@ MuJoCo simulates the same rigid bodies. Mapping:
 - heel/toe contact points become small spheres touching a floor plane with MuJoCo's soft contact
   (``solref``/``solimp``, pyramidal friction ``contact_friction``) - MuJoCo's own contact model,
   not a copy of ours;
+- visual capsules (no collision, no mass) show the links in MuJoCo's viewer;
 - MIT motors become ``position`` actuators (kp, kv = the MIT gains, force range = peak torque);
   torque motors become ``motor`` actuators.
 """
@@ -93,6 +94,16 @@ def generate(name: str, params=None, timestep: float = 0.001, kp: float = 50.0, 
         inertia = max(body["inertia"], 1e-12)
         w(f'{ii}<inertial pos="{_f(body["com"][0], 0, body["com"][1])}" mass="{_f(max(body["mass"], 1e-12))}" '
           f'diaginertia="{_f(inertia, inertia, inertia)}"/>')
+        # visual geometry only (contype 0, and explicit <inertial> keeps it out of the masses):
+        # a capsule to every child joint and contact point, else a sphere at the COM
+        ends = [ch["joint_pos"] for ch in children.get(body["name"], [])
+                if any(ch["joint_pos"]) and (ch["mass"] > 0 or ch["joint"] is not None)]
+        ends += [c["offset"] for c in contacts_by_body.get(body["name"], [])]
+        for ex, ez in ends or [body["com"]]:
+            if abs(ex) + abs(ez) > 1e-9:
+                w(f'{ii}<geom type="capsule" size="0.01" fromto="{_f(0, 0, 0, ex, 0, ez)}" rgba="0.6 0.6 0.7 1"/>')
+            else:
+                w(f'{ii}<geom type="sphere" size="0.02" rgba="0.6 0.6 0.7 1"/>')
         for c in contacts_by_body.get(body["name"], []):
             ox, oz = c["offset"]
             w(f'{ii}<geom name={quoteattr(c["name"])} type="sphere" size="{_f(CONTACT_SPHERE_RADIUS)}" '
