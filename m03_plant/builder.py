@@ -321,7 +321,8 @@ class PlantBuilder:
             initial_state=initial_state, notes=tuple(self.notes),
             coordinates=tuple(self.tree.coordinates),
             hook_points={h: tuple(dict.fromkeys(v)) for h, v in self.hook_points.items()},
-            functions=functions)
+            functions=functions,
+            motors={m["name"]: (m["kind"], m["coordinate"]) for m in self.motors})
 
     def _check_effect_places(self):
         for hook, insts in self.effects._by_hook.items():

@@ -69,6 +69,8 @@ class PlantModel:
     # further SX functions, e.g. "mass_matrix" (q, p) -> M, "bias" (q, dq, p) -> h,
     # "energy" (x, p) -> [kinetic, potential], "hold_torque" (x, p) -> Q the drives must supply
     functions: Mapping[str, ca.Function] = field(default_factory=dict)
+    # motor name -> (kind "mit" | "torque", coordinate it drives), e.g. knee_l -> ("mit", "knee_l.motor")
+    motors: Mapping[str, tuple[str, str]] = field(default_factory=dict)
 
     @property
     def nx(self) -> int:

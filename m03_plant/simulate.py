@@ -52,6 +52,28 @@ def parameter_vector(model: PlantModel, params: Mapping[str, float] | None = Non
     return p
 
 
+def hold_inputs(model: PlantModel, x, p=None, kp: float = 40.0, kd: float = 1.0,
+                gains: Mapping[str, tuple[float, float]] | None = None) -> np.ndarray:
+    """Input vector that holds every motor where state ``x`` has it: MIT motors get p_des = their
+    coordinate, v_des = 0, the gains (``gains[motor]`` or kp/kd), tau_ff = the static torque
+    ``functions["hold_torque"]`` and enable = 1; torque motors get tau_cmd = that torque.
+    At a static state (e.g. ``initial_state``) the plant then stays at rest."""
+    p = np.array(model.parameter_values() if p is None else p, dtype=float)
+    x = np.asarray(x, dtype=float).reshape(-1)
+    hold = np.array(model.functions["hold_torque"](x, p)).ravel()
+    u = np.array([v.start for v in model.inputs], dtype=float)
+    for motor, (kind, coord) in model.motors.items():
+        i = model.coordinates.index(coord)
+        if kind == "torque":
+            u[model.index("inputs", f"{motor}.tau_cmd")] = hold[i]
+            continue
+        g_kp, g_kd = (gains or {}).get(motor, (kp, kd))
+        for k, v in (("p_des", x[i]), ("v_des", 0.0), ("kp", g_kp), ("kd", g_kd),
+                     ("tau_ff", hold[i]), ("enable", 1.0)):
+            u[model.index("inputs", f"{motor}.{k}")] = v
+    return u
+
+
 def _input_matrix(model, t, inputs) -> np.ndarray:
     n = len(t)
     if inputs is None:
