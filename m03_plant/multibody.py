@@ -99,27 +99,49 @@ class PlanarTree:
 
     # --- kinematics ------------------------------------------------------------------------
     def kinematics(self, q: ca.SX) -> dict[str, tuple[ca.SX, ca.SX]]:
-        """World (origin position 2-vector, angle) of every body frame, as SX in ``q``."""
+        """World (origin position 2-vector, angle) of every body frame, as SX in ``q``.
+
+        Cached per ``q`` object (and tree size), so that every point, Jacobian and the dynamics
+        share one set of expressions (one sin/cos per body angle in the generated code)."""
+        return self._cached(q)[0]
+
+    def rotation(self, q: ca.SX, body: str) -> ca.SX:
+        """World rotation matrix of ``body`` (shared expressions, see ``kinematics``)."""
+        return self._cached(q)[1][body]
+
+    def _cached(self, q: ca.SX):
+        key = (id(q), len(self.bodies))
+        cache = self.__dict__.setdefault("_kin_cache", {})
+        if key not in cache or cache[key][0] is not q:
+            cache[key] = (q, self._kinematics(q))
+        return cache[key][1]
+
+    def _kinematics(self, q: ca.SX):
         idx = {c: i for i, c in enumerate(self.coordinates)}
         poses: dict[str, tuple[ca.SX, ca.SX]] = {}
+        rots: dict[str, ca.SX] = {}
         for b in self.bodies:
             if b.parent is None and b.name == self.floating_base:
-                pos = ca.vertcat(q[idx["base.x"]], q[idx[f"base.z"]])
-                poses[b.name] = (pos, q[idx["base.pitch"]])
-                continue
-            if b.parent is None:
-                ppos, pphi = ca.SX.zeros(2), ca.SX(0)
+                pos = ca.vertcat(q[idx["base.x"]], q[idx["base.z"]])
+                phi = q[idx["base.pitch"]]
             else:
-                ppos, pphi = poses[b.parent]
-            pos = ppos + rot(pphi) @ b.joint_pos
-            phi = pphi + b.angle_offset + (q[idx[b.joint]] if b.joint is not None else 0)
+                if b.parent is None:
+                    pos = b.joint_pos
+                    pphi = ca.SX(0)
+                else:
+                    ppos, pphi = poses[b.parent]
+                    pos = ppos + rots[b.parent] @ b.joint_pos
+                phi = pphi + b.angle_offset + (q[idx[b.joint]] if b.joint is not None else 0)
             poses[b.name] = (pos, phi)
-        return poses
+            same = b.parent is not None and b.joint is None and isinstance(b.angle_offset, float) \
+                and b.angle_offset == 0.0
+            rots[b.name] = rots[b.parent] if same else rot(phi)
+        return poses, rots
 
     def point(self, q: ca.SX, body: str, offset) -> ca.SX:
         """World position (2-vector) of a point fixed in ``body`` at ``offset`` (body frame)."""
-        pos, phi = self.kinematics(q)[body]
-        return pos + rot(phi) @ _vec(offset)
+        pos = self.kinematics(q)[body][0]
+        return pos + self.rotation(q, body) @ _vec(offset)
 
     def body_angle(self, q: ca.SX, body: str) -> ca.SX:
         return self.kinematics(q)[body][1]
@@ -128,7 +150,7 @@ class PlanarTree:
         """(total mass, world centre of mass 2-vector)."""
         poses = self.kinematics(q)
         mtot = sum(b.mass for b in self.bodies)
-        mc = sum(b.mass * (poses[b.name][0] + rot(poses[b.name][1]) @ b.com) for b in self.bodies)
+        mc = sum(b.mass * (poses[b.name][0] + self.rotation(q, b.name) @ b.com) for b in self.bodies)
         return mtot, mc / mtot
 
     # --- dynamics --------------------------------------------------------------------------
@@ -140,7 +162,7 @@ class PlanarTree:
         h = ca.SX(n, 1)
         for b in self.bodies:
             pos, phi = poses[b.name]
-            c = pos + rot(phi) @ b.com
+            c = pos + self.rotation(q, b.name) @ b.com
             Jc = ca.jacobian(c, q)
             Jphi = ca.jacobian(phi, q)
             dJc_dq = ca.jacobian(Jc @ dq, q) @ dq
