@@ -1,17 +1,20 @@
 """Planar rigid-body trees in CasADi SX: mass matrix, bias forces and point kinematics.
 
-One formulation, used by every plant: **projected Newton–Euler (Kane's method)** on a tree of
-planar bodies. Each body i has a world angle phi_i(q) (linear in q) and a centre of mass c_i(q);
-with the Jacobians Jc_i = dc_i/dq and Jphi_i = dphi_i/dq (CasADi AD),
+One formulation, used by every plant: Featherstone's **recursive Newton-Euler (bias forces)
+and composite-rigid-body (mass matrix) algorithms** in planar spatial algebra, written in world
+coordinates about the world origin (motion vectors (omega, vx, vz), force vectors (n, fx, fz);
+Rigid Body Dynamics Algorithms, Ch. 2-6). With S_i the motion subspace of coordinate i,
 
-    M(q)      = sum_i m_i Jc_i^T Jc_i + I_i Jphi_i^T Jphi_i + diag(armature)
-    h(q, dq)  = sum_i m_i Jc_i^T (dJc_i/dt dq) + m_i g Jc_i^T e_z        (Coriolis + gravity)
+    M(q)      : M_ij = S_j^T Ic_i S_i  (Ic_i = composite inertia of the bodies coordinate i moves)
+    h(q, dq)  : RNEA with ddq = 0 and the base accelerating upward at g (Coriolis + gravity)
 
-so that the equations of motion read M(q) ddq + h(q, dq) = Q (generalised forces). The term
-dJc_i/dt dq is the AD directional derivative jacobian(Jc_i dq, q) dq. Planar rotation has no
-gyroscopic term (Jphi is constant). ``armature`` is a reflected rotor inertia on a coordinate's
-diagonal (J_rotor * GR^2, MuJoCo's ``armature``, Pinocchio's ``model.armature``): the usual
-approximation that ignores the rotor's coupling to the carrier's rotation.
+so that the equations of motion read M(q) ddq + h(q, dq) = Q (generalised forces), and
+``solve_mass_matrix`` gives ddq by the tree's sparse L^T D L factorisation. ``armature`` is a
+reflected rotor inertia on a coordinate's diagonal (J_rotor * GR^2, MuJoCo's ``armature``,
+Pinocchio's ``model.armature``): the usual approximation that ignores the rotor's coupling to
+the carrier's rotation. Point positions, velocities and Jacobians (contacts, IMU, COM) use CasADi
+AD on the shared kinematic expressions. Checked against MuJoCo and Pinocchio in
+tests/test_plant_dynamics.py.
 
 Conventions (the whole project's): world x forward, z up, gravity -z. Every angle - base pitch
 and every joint - is counter-clockwise in the x-z plane seen from the robot's right side, i.e.
@@ -155,19 +158,56 @@ class PlanarTree:
 
     # --- dynamics --------------------------------------------------------------------------
     def mass_matrix_and_bias(self, q: ca.SX, dq: ca.SX) -> tuple[ca.SX, ca.SX]:
-        """M(q) and h(q, dq) = Coriolis/centrifugal + gravity, so that M ddq + h = Q."""
-        poses = self.kinematics(q)
+        """M(q) and h(q, dq) = Coriolis/centrifugal + gravity, so that M ddq + h = Q.
+
+        Planar spatial algebra in world coordinates about the world origin (Featherstone, RBDA
+        Ch. 2-6): motion (omega, vx, vz), force (n, fx, fz). h by the recursive Newton-Euler
+        algorithm with ddq = 0 and the base accelerating upward at g; M by the composite-rigid-
+        body algorithm, M_ij = S_j^T Ic_i S_i; plus the armature on the diagonal."""
         n = self.nq
-        M = ca.SX(n, n)          # structurally zero: M keeps the tree's sparsity
+        idx = {c: i for i, c in enumerate(self.coordinates)}
+        poses = self.kinematics(q)
+        zero = ca.SX.zeros(3)
+        vel, acc, inertia, subspaces = {}, {}, {}, {}
+        for b in self.bodies:                                   # forward pass
+            pos = poses[b.name][0]
+            if b.name == self.floating_base:
+                v, a = zero, ca.vertcat(0, 0, self.gravity)
+                joints = [("base.x", ca.vertcat(0, 1, 0)), ("base.z", ca.vertcat(0, 0, 1)),
+                          ("base.pitch", _revolute_subspace(pos))]
+            else:
+                v = vel[b.parent] if b.parent is not None else zero
+                a = acc[b.parent] if b.parent is not None else ca.vertcat(0, 0, self.gravity)
+                joints = [(b.joint, _revolute_subspace(pos))] if b.joint is not None else []
+            for c, S in joints:
+                v = v + S * dq[idx[c]]
+                a = a + _crm(v, S) * dq[idx[c]]
+            subspaces[b.name] = joints
+            vel[b.name], acc[b.name] = v, a
+            com = pos + self.rotation(q, b.name) @ b.com
+            inertia[b.name] = _spatial_inertia(b.mass, com, b.inertia)
+        force = {b.name: inertia[b.name] @ acc[b.name] + _crf(vel[b.name], inertia[b.name] @ vel[b.name])
+                 for b in self.bodies}
+        composite = dict(inertia)
         h = ca.SX(n, 1)
-        for b in self.bodies:
-            pos, phi = poses[b.name]
-            c = pos + self.rotation(q, b.name) @ b.com
-            Jc = ca.jacobian(c, q)
-            Jphi = ca.jacobian(phi, q)
-            dJc_dq = ca.jacobian(Jc @ dq, q) @ dq
-            M += b.mass * (Jc.T @ Jc) + b.inertia * (Jphi.T @ Jphi)
-            h += b.mass * (Jc.T @ dJc_dq) + b.mass * self.gravity * Jc[1, :].T
+        M = ca.SX(n, n)          # structurally zero: M keeps the tree's sparsity
+        parent = {b.name: b.parent for b in self.bodies}
+        for b in reversed(self.bodies):                          # backward pass
+            for c, S in subspaces[b.name]:
+                i = idx[c]
+                h[i] = ca.dot(S, force[b.name])
+                F = composite[b.name] @ S
+                # M_ij for every coordinate j at this body or above it (j's subtree holds i's)
+                up = b.name
+                while up is not None:
+                    for c2, S2 in subspaces[up]:
+                        j = idx[c2]
+                        if j <= i:
+                            M[i, j] = M[j, i] = ca.dot(S2, F)
+                    up = parent[up]
+            if b.parent is not None:
+                force[b.parent] = force[b.parent] + force[b.name]
+                composite[b.parent] = composite[b.parent] + composite[b.name]
         for i, c in enumerate(self.coordinates):
             M[i, i] += self.armature[c]
         return M, h
@@ -228,6 +268,31 @@ class PlanarTree:
         _, com = self.com(q)
         mtot = sum(b.mass for b in self.bodies)
         return 0.5 * ca.dot(dq, M @ dq), mtot * self.gravity * com[1]
+
+
+def _revolute_subspace(o: ca.SX) -> ca.SX:
+    """Motion subspace of a revolute joint at world point o, about the world origin: a unit
+    rotation about o moves the body point at the origin with -J o = (o_z, -o_x)."""
+    return ca.vertcat(1, o[1], -o[0])
+
+
+def _crm(v: ca.SX, m: ca.SX) -> ca.SX:
+    """Planar spatial motion cross product v x m (omega J m_lin - omega_m J v_lin, J = 90° CCW)."""
+    return ca.vertcat(0, -v[0] * m[2] + m[0] * v[2], v[0] * m[1] - m[0] * v[1])
+
+
+def _crf(v: ca.SX, f: ca.SX) -> ca.SX:
+    """Planar spatial force cross product v x* f = (v_lin x f_lin, omega J f_lin)."""
+    return ca.vertcat(v[1] * f[2] - v[2] * f[1], -v[0] * f[2], v[0] * f[1])
+
+
+def _spatial_inertia(m, c: ca.SX, inertia) -> ca.SX:
+    """Planar spatial inertia about the world origin of a body of mass m, COM c (world), and
+    rotational inertia ``inertia`` about the COM."""
+    return ca.vertcat(
+        ca.horzcat(inertia + m * (c[0] ** 2 + c[1] ** 2), -m * c[1], m * c[0]),
+        ca.horzcat(-m * c[1], m, 0),
+        ca.horzcat(m * c[0], 0, m))
 
 
 def _vec(v) -> ca.SX:
