@@ -231,12 +231,13 @@ class PlantBuilder:
 
     # --- assembly --------------------------------------------------------------------------
     def build(self, initial_pose: dict | None = None, solve_for=(), balance=(), guess: dict | None = None,
-              newton_iterations: int = 30) -> PlantModel:
+              newton_iterations: int = 40, newton_step_limit: float = 0.01) -> PlantModel:
         """Finish the model.
 
         ``initial_pose``: coordinate → SX (in parameters) of the initial state (others 0).
         ``solve_for`` / ``balance``: coordinates whose initial values are found by Newton's method
-        (``newton_iterations`` unrolled steps, code-generatable) so that the generalised-force
+        (``newton_iterations`` unrolled steps with each component's step clipped to
+        ``newton_step_limit``; code-generatable) so that the generalised-force
         residual Q - h at the ``balance`` coordinates vanishes at rest with all inputs zero;
         ``guess`` gives their starting values (default: the pose)."""
         for c in self.tree.coordinates:
@@ -284,7 +285,10 @@ class PlantBuilder:
             y_guess = yk
             for _ in range(newton_iterations):
                 rk, jk = rf(yk, p)
-                yk = yk - ca.solve(jk, rk)
+                # Newton step, each component clipped to +-newton_step_limit (m or rad): keeps
+                # the iteration finite where the residual is flat (slack strand, backlash band)
+                step = ca.solve(jk, rk)
+                yk = yk - ca.fmin(newton_step_limit, ca.fmax(-newton_step_limit, step))
             # not converged (no static solution, e.g. contact switched off; NaN compares false):
             # fall back to the guessed pose rather than hand out NaN
             r_end = ca.mmax(ca.fabs(rf(yk, p)[0]))

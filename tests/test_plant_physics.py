@@ -266,3 +266,19 @@ def test_slack_strand_carries_nothing_and_halves_the_stiffness():
     r_j = 3 * pv["motor_pulley_radius"]
     e1 = y["knee.q"] / 3 - y["knee.q_joint"]
     assert e1 == pytest.approx(y["knee.cable.tension_pos"] / (pv["cable_EA"] / pv["knee_cable_length"] * r_j), rel=1e-9)
+
+
+def test_initial_state_solves_statics_with_library_effects_on():
+    """The static solve runs through the effect hooks: with backlash (a flat dead band in the
+    strand law) and cable hysteresis (extra states) it still finds the resting state."""
+    from m03_plant import effects as fx
+    specs = [fx.EffectSpec(n, "knee_l") for n in ("backlash",) if n in fx.known_effects()]
+    specs += [fx.EffectSpec(n, "ankle_r") for n in ("cable_hysteresis",) if n in fx.known_effects()]
+    specs += [fx.EffectSpec("coulomb_friction", "knee_l", {"fc": 0.5})]
+    plant = build("m03", effects=specs)
+    p = np.array(plant.parameter_values())
+    assert float(plant.functions["initial_residual"](p)) < 1e-8
+    x0 = np.array(plant.initial_state(p)).ravel()
+    u = _hold_inputs(plant, x0, p)
+    n = len(plant.coordinates)
+    assert np.abs(np.array(plant.ode(x0, u, p)).ravel()[n:2 * n]).max() < 1e-7
