@@ -88,7 +88,9 @@ def _input_matrix(model, t, inputs) -> np.ndarray:
             U[:, j] = [float(v(float(ti))) for ti in t] if callable(v) else np.broadcast_to(v, n)
     else:
         U = np.asarray(inputs, dtype=float)
-        if U.ndim == 1 and model.nu == 1:
+        if U.ndim == 1 and U.shape[0] == model.nu and model.nu != n:   # one constant input vector
+            U = np.tile(U, (n, 1))
+        elif U.ndim == 1 and model.nu == 1:
             U = U[:, None]
         if U.shape[0] == n - 1:                       # one row per step: repeat the last
             U = np.vstack([U, U[-1:]])
@@ -108,7 +110,8 @@ def simulate(model: PlantModel, t_end: float, dt: float,
     at communication step ``dt``.
 
     ``inputs``: None (every input at its start value), a function t -> u vector, a dict
-    input name -> constant or function of t (others at start value), or an array [n(+1), nu].
+    input name -> constant or function of t (others at start value), one constant u vector
+    [nu], or an array [n(+1), nu] (one row per sample, or per step).
     ``params``: dict of overrides by name, or a full parameter vector.
     ``step_function``: reuse a prebuilt ``make_step_function`` result (tests build it once)."""
     if not (dt > 0 and np.isfinite(dt)):

@@ -9,6 +9,7 @@ import pytest
 
 from m03_plant.mjcf import generate
 from m03_plant.models import build
+from m03_plant.simulate import simulate
 
 
 @pytest.mark.parametrize("payload", [0.0, 3.0])
@@ -46,3 +47,65 @@ def test_mjcf_names_and_actuators():
     assert mm.ntendon == 4
     dp = mujoco.MjModel.from_xml_string(generate("double_pendulum"))
     assert dp.nu == 2 and all(dp.geom_contype == 0) and all(dp.geom_conaffinity == 0)
+
+
+# the envelope is MuJoCo-free: push the speed corners out of reach so both clamp only at the peak
+NO_ENVELOPE = {"hip_no_load_speed": 1e4, "hip_full_torque_speed": 1e3,
+               "ak80_no_load_speed": 1e4, "ak80_full_torque_speed": 1e3}
+
+
+def _mujoco_rollout(xml, qpos, qvel, ctrl_by_name, t_end, dt, every):
+    mm = mujoco.MjModel.from_xml_string(xml)
+    md = mujoco.MjData(mm)
+    md.qpos[:], md.qvel[:] = qpos, qvel
+    for i in range(mm.nu):
+        md.ctrl[i] = ctrl_by_name[mm.actuator(i).name]
+    out = [md.qpos.copy()]
+    for k in range(int(round(t_end / dt))):
+        mujoco.mj_step(mm, md)
+        if (k + 1) % every == 0:
+            out.append(md.qpos.copy())
+    return np.array(out), md
+
+
+def test_m03_in_flight_trajectory_equals_mujoco():
+    """13 DOF tumbling in the air for 0.3 s, motors tracking offset targets through the cables:
+    our RK4 and MuJoCo's RK4 (tendons for the taut cable loops, position actuators for the MIT
+    law with v_des = tau_ff = 0) give the same trajectory."""
+    over = {"contact_stiffness": 0.0, "contact_damping": 0.0, **NO_ENVELOPE}
+    plant = build("m03", over)
+    std = build("m03")
+    x0 = np.array(std.initial_state(std.parameter_values())).ravel()
+    n = len(plant.coordinates)
+    x0[plant.coordinates.index("base.z")] += 1.0
+    x0[n:2 * n] = np.random.default_rng(4).uniform(-0.5, 0.5, n)
+    kp, kd = 30.0, 0.8
+    u = np.zeros(plant.nu)
+    targets = {}
+    for motor, (_, coord) in plant.motors.items():
+        targets[motor] = x0[plant.coordinates.index(coord)] + 0.1
+        for k, v in (("p_des", targets[motor]), ("kp", kp), ("kd", kd), ("enable", 1.0)):
+            u[plant.index("inputs", f"{motor}.{k}")] = v
+    res = simulate(plant, 0.3, 1e-3, inputs=u, x0=x0, substeps=10)
+    xml = generate("m03", over, kp=kp, kd=kd, timestep=1e-4, integrator="RK4")
+    traj, md = _mujoco_rollout(xml, x0[:n], x0[n:2 * n], targets, 0.3, 1e-4, 10)
+    assert md.ncon == 0
+    tensions = [res.y(f"{j}_{s}.cable.tension_{d}") for j in ("knee", "ankle") for s in "lr" for d in ("pos", "neg")]
+    assert min(t.min() for t in tensions) > 0                  # taut: the tendon model is exact
+    moved = np.abs(res.states[-1, :n] - x0[:n]).max()
+    err = np.abs(traj - res.states[:, :n]).max()
+    print(f"m03 flight vs MuJoCo RK4: max |q - q_mujoco| = {err:.2e} (motion {moved:.2f})")
+    assert moved > 0.05 and err < 1e-7
+
+
+def test_joint_bench_trajectory_equals_mujoco():
+    bench_over = {k: v for k, v in NO_ENVELOPE.items() if k.startswith("ak80")}
+    plant = build("joint_bench", bench_over)
+    x0 = np.array([1.0, 2.9, 0.0, 0.0])                       # link raised, motor lagging
+    u = {"knee.p_des": 3.0, "knee.kp": 20.0, "knee.kd": 0.3, "knee.enable": 1.0}
+    res = simulate(plant, 0.5, 1e-3, inputs=u, x0=x0, substeps=10)
+    xml = generate("joint_bench", bench_over, kp=20.0, kd=0.3, timestep=1e-4, integrator="RK4")
+    traj, _ = _mujoco_rollout(xml, x0[:2], x0[2:], {"knee": 3.0}, 0.5, 1e-4, 10)
+    err = np.abs(traj - res.states[:, :2]).max()
+    print(f"joint bench vs MuJoCo RK4: max |q - q_mujoco| = {err:.2e}")
+    assert err < 1e-7
