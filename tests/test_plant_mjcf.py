@@ -108,5 +108,6 @@ def test_joint_bench_trajectory_equals_mujoco():
     xml = generate("joint_bench", bench_over, kp=20.0, kd=0.3, timestep=1e-4, integrator="RK4")
     traj, _ = _mujoco_rollout(xml, x0[:2], x0[2:], {"knee": 3.0}, 0.5, 1e-4, 10)
     err = np.abs(traj - res.states[:, :2]).max()
-    print(f"joint bench vs MuJoCo RK4: max |q - q_mujoco| = {err:.2e}")
-    assert err < 1e-7
+    moved = np.abs(traj[-1] - traj[0]).max()
+    print(f"joint bench vs MuJoCo RK4: max |q - q_mujoco| = {err:.2e} (motion {moved:.3f})")
+    assert moved > 0.01 and err < 1e-7
