@@ -231,7 +231,7 @@ class PlantBuilder:
 
     # --- assembly --------------------------------------------------------------------------
     def build(self, initial_pose: dict | None = None, solve_for=(), balance=(), guess: dict | None = None,
-              newton_iterations: int = 40, newton_step_limit: float = 0.01) -> PlantModel:
+              newton_iterations: int = 20, newton_step_limit: float = 0.01) -> PlantModel:
         """Finish the model.
 
         ``initial_pose``: coordinate → SX (in parameters) of the initial state (others 0).
