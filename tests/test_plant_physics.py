@@ -222,6 +222,7 @@ def test_cable_steady_error_is_hookes_law_m03(payload):
             e2 = (targets[m] - y[f"{m}.q"]) / ratio
             assert abs(F) > 20                                     # loaded
             assert e1 == pytest.approx(F / K, rel=1e-9, abs=1e-13)
+            assert y[f"{m}.cable.elastic_error"] == pytest.approx(e1, rel=1e-12, abs=1e-15)
             assert e2 == pytest.approx(y[f"{m}.tau"] / (ratio * kp), rel=1e-9)
             if m == "knee_l":
                 print(f"payload {payload} kg: knee F = {F:.2f} N, e_k1 = {e1:.6e} rad, F/K = {F / K:.6e}, "

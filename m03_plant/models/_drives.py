@@ -25,6 +25,12 @@ def ak80_cable_drive(b, name: str, joint: str, ratio, length, route_terms=()):
                       P("ak80_full_torque_speed"), f"{name} AK80-9")
     tensions = b.cable_drive(name, f"{name}.motor", r_m, [(joint, ratio * r_m), *route_terms],
                              P("cable_pretension"), P("cable_EA") / length, P("cable_damping"))
+    # the paper's elastic error e_1 = m/ratio - j (Sec. 3), with the route terms: strand stretch
+    # over the joint pulley radius; = (T_pos - T_neg) / (2 k r_j) while both strands are taut
+    r_j = ratio * r_m
+    stretch = r_m * b.qc(f"{name}.motor") - r_j * b.qc(joint) - sum(r * b.qc(c) for c, r in route_terms)
+    b.output(f"{name}.cable.elastic_error", stretch / r_j, "rad",
+             f"{name} cable's elastic joint error e1 = motor/ratio - joint (- route coupling)")
     b.output(f"{name}.q_joint", b.qc(joint), "rad", f"{name} joint absolute encoder")
     b.output(f"{name}.dq_joint", b.dqc(joint), "rad/s", f"{name} joint speed")
     return tau, tensions
