@@ -189,10 +189,13 @@ def _equilibrium(plant, p, u, x_guess):
     return xe
 
 
-@pytest.mark.parametrize("payload", [0.0, 3.0])
-def test_cable_steady_error_is_hookes_law_m03(payload):
-    """The paper's uncompensated PD (Sec. 3, eq. 1-2): motor targets m_t = 3 j_t, no feed-forward."""
-    plant = build("m03", {"payload_mass": payload})
+@pytest.mark.parametrize("payload,choice", [(0.0, {}), (3.0, {}),
+                                            (3.0, {"ankle_cable_ratio": 2.0, "ankle_knee_coupling": 0.0})],
+                         ids=["no_payload", "payload_3kg", "payload_3kg-table1_ankle_2to1-no_coupling"])
+def test_cable_steady_error_is_hookes_law_m03(payload, choice):
+    """The paper's uncompensated PD (Sec. 3, eq. 1-2): motor targets m_t = ratio * j_t, no
+    feed-forward; also with Table 1's 2:1 ankle and the paper's uncoupled ankle formula."""
+    plant = build("m03", {"payload_mass": payload, **choice})
     p = np.array(plant.parameter_values())
     pv = {k.name: k.value for k in plant.parameters}
     x0 = np.array(plant.initial_state(p)).ravel()
