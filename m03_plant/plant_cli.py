@@ -70,7 +70,8 @@ def _info(args) -> int:
             print(f"  {v.name:34s} [{v.unit}] {v.description}")
     print(f"\nparameters ({m.np}):")
     for p in m.parameters:
-        print(f"  {p.name:34s} = {p.value:<12.6g} [{p.unit}] {p.variability:7s} {p.source}")
+        print(f"  {p.name:34s} = {p.value:<12.6g} [{p.unit}] {p.variability:7s} {p.description}")
+        print(f"  {'':34s}   {p.source}")
     print("\neffect hook points:")
     for hook, wheres in m.hook_points.items():
         print(f"  {hook}: {', '.join(wheres)}")
