@@ -32,6 +32,7 @@ def test_every_packaged_value_has_unit_and_provenance(name):
     for p in pf.parameters.values():
         assert p.source.startswith(("Paper: ", "Assumed: ")) and len(p.source) > 20, p.name
         assert p.unit != "" or p.name.endswith("ratio"), p.name
+        assert p.description, p.name
 
 
 def test_m03_values_cite_the_paper():
