@@ -71,11 +71,17 @@ class PlantBuilder:
         for c in ("base.x", "base.z", "base.pitch"):
             self.coordinate_hooks(c)
 
-    def link(self, name, parent, joint, joint_pos, mass, com, inertia, armature=0.0):
-        """A body on a revolute joint (coordinate ``joint``) or welded (``joint=None``)."""
+    def link(self, name, parent, joint, joint_pos, mass, com, inertia, armature=0.0, rotor=None):
+        """A body on a revolute joint (coordinate ``joint``) or welded (``joint=None``).
+
+        ``armature``: reflected rotor inertia J*GR^2 on the joint's diagonal. ``rotor`` =
+        (J, signed ratio, kappa): the driving rotor sits on ``parent`` and its coupling to the
+        parent's rotation is added (see PlanarTree.add_rotor_coupling; kappa 0 = armature only)."""
         m, cx, cz, i = self._inertial(name, "link", mass, com[0], com[1], inertia)
         arm = self.coordinate_hooks(joint, armature) if joint is not None else 0.0
         self.tree.add_body(name, parent, joint, joint_pos, m, (cx, cz), i, armature=arm)
+        if rotor is not None and joint is not None:
+            self.tree.add_rotor_coupling(joint, parent, *rotor)
 
     # --- dynamics --------------------------------------------------------------------------
     def start_dynamics(self):

@@ -7,7 +7,9 @@ MuJoCo simulates the same rigid bodies. Mapping:
 - every coordinate is a MuJoCo joint of the same name: ``base.x``/``base.z`` slides along world
   x/z and ``base.pitch`` and revolute joints hinge about axis (0, -1, 0) (the project's
   counter-clockwise convention), so MuJoCo's ``qpos``/``qvel`` equal our q/dq entry by entry;
-- armature (reflected rotor inertia) is MuJoCo's joint ``armature``;
+- armature (reflected rotor inertia) is MuJoCo's joint ``armature``; the optional exact
+  rotor-carrier coupling (parameter ``rotor_coupling`` > 0) has no MuJoCo equivalent and is left
+  out with a comment in the XML (set rotor_coupling = 0 for an identical model);
 - each body's planar inertia I is given as ``diaginertia="I I I"`` at its COM (only Iyy enters);
 - a cable loop becomes a fixed tendon over its coordinates (coefficients = the strand's radii)
   with stiffness 2k and damping 2c: exactly our two strands while both are taut (the usual
@@ -51,6 +53,8 @@ def describe(name: str, params=None, effects=()) -> dict:
         cables=[dict(name=c["name"], terms=[(k, num(r)) for k, r in c["terms"]],
                      pretension=num(c["pretension"]), stiffness=num(c["stiffness"]),
                      damping=num(c["damping"])) for c in b.cables],
+        rotor_couplings=[dict(coordinate=c, carrier=carrier, inertia=num(J), ratio=num(r), kappa=num(k))
+                         for c, carrier, J, r, k in tree.rotor_couplings],
         contacts=[dict(name=c["name"], body=c["body"],
                        offset=(num(c["offset"][0]), num(c["offset"][1])),
                        stiffness=num(c["stiffness"]), damping=num(c["damping"]),
@@ -115,6 +119,10 @@ def generate(name: str, params=None, timestep: float = 0.001, kp: float = 50.0, 
         w(f"{indent}</body>")
 
     w(f'<mujoco model={quoteattr(name)}>')
+    coupled = [r for r in d["rotor_couplings"] if r["kappa"] != 0.0]
+    if coupled:
+        w('  <!-- NOTE: rotor-carrier coupling (rotor_coupling > 0) is not representable with joint '
+          'armature and is left out here: ' + ", ".join(r["coordinate"] for r in coupled) + ' -->')
     w('  <compiler angle="radian" autolimits="true"/>')
     w(f'  <option timestep="{_f(timestep)}" gravity="{_f(0, 0, -d["gravity"])}" integrator="{integrator}"/>')
     w('  <default><geom contype="0" conaffinity="0"/></default>')

@@ -65,6 +65,8 @@ class PlanarTree:
     armature: dict[str, ca.SX] = field(default_factory=dict)
     bodies: list[Body] = field(default_factory=list)
     floating_base: str | None = None      # name of the base body when floating
+    # exact rotor-carrier coupling terms: (coordinate, carrier body, J_rotor, signed ratio, kappa)
+    rotor_couplings: list[tuple] = field(default_factory=list)
 
     # --- building -------------------------------------------------------------------------
     def add_coordinate(self, name: str, armature: ca.SX | float = 0.0) -> str:
@@ -95,6 +97,17 @@ class PlanarTree:
         b = Body(name, parent, joint, _vec(joint_pos), mass, _vec(com), inertia, angle_offset)
         self.bodies.append(b)
         return b
+
+    def add_rotor_coupling(self, coordinate: str, carrier: str | None, rotor_inertia, signed_ratio,
+                           kappa) -> None:
+        """Make a geared rotor's kinetic energy exact: a rotor of inertia J on ``carrier`` spinning
+        at omega_carrier + signed_ratio * dq_coordinate has energy J/2 (omega_c + n dq_c)^2. Its
+        n^2 J part is the coordinate's armature (added separately); this adds, scaled by
+        ``kappa`` (0 = armature only, as MuJoCo/Pinocchio model rotors; 1 = exact),
+        J (kappa^2 a a^T + kappa n (a e_c^T + e_c a^T)) with a = d(phi_carrier)/dq. Planar
+        carriers turn linearly in q, so the bias forces get nothing."""
+        if carrier is not None:
+            self.rotor_couplings.append((coordinate, carrier, rotor_inertia, signed_ratio, kappa))
 
     @property
     def nq(self) -> int:
@@ -210,6 +223,11 @@ class PlanarTree:
                 composite[b.parent] = composite[b.parent] + composite[b.name]
         for i, c in enumerate(self.coordinates):
             M[i, i] += self.armature[c]
+        for coord, carrier, J, ratio, kappa in self.rotor_couplings:
+            a = ca.jacobian(poses[carrier][1], q)                 # constant: carrier's angle rate
+            e = ca.SX(1, n)
+            e[0, idx[coord]] = 1
+            M += J * (kappa ** 2 * (a.T @ a) + kappa * ratio * (a.T @ e + e.T @ a))
         return M, h
 
     def coordinate_parents(self) -> list[int]:

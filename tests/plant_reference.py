@@ -9,11 +9,17 @@ import pinocchio as pin
 AXIS = (0.0, -1.0, 0.0)
 
 
-def pinocchio_model(d: dict) -> tuple[pin.Model, list[int]]:
-    """(model, order): ``order[i]`` is the Pinocchio velocity index of our coordinate i."""
+def pinocchio_model(d: dict, rotors: bool = False):
+    """(model, order): ``order[i]`` is the Pinocchio velocity index of our coordinate i.
+
+    ``rotors=True``: every geared rotor with an exact carrier coupling (kappa = 1) becomes its own
+    body on its own revolute joint on the carrier; returns (model, order, G) with G mapping our
+    velocities to Pinocchio's (rotor rate = ratio * coordinate rate), so that our M = G^T M_pin G
+    and h = G^T h_pin."""
     model = pin.Model()
     model.gravity.linear = np.array([0.0, 0.0, -d["gravity"]])
     frame_of: dict[str, tuple[int, pin.SE3]] = {}   # body -> (joint id, body placement in joint)
+    rotor_joints = []
     for b in d["bodies"]:
         if b["name"] == d["floating_base"]:
             jx = model.addJoint(0, pin.JointModelPX(), pin.SE3.Identity(), "base.x")
@@ -32,14 +38,31 @@ def pinocchio_model(d: dict) -> tuple[pin.Model, list[int]]:
         frame_of[b["name"]] = (jid, placement)
         inertia = pin.Inertia(b["mass"], np.array([b["com"][0], 0.0, b["com"][1]]), np.eye(3) * b["inertia"])
         model.appendBodyToJoint(jid, inertia, placement)
+        # rotors riding on this body: added right here so that every subtree keeps contiguous
+        # velocity indices (Pinocchio's CRBA relies on depth-first joint order)
+        for r in d["rotor_couplings"] if rotors else ():
+            if r["carrier"] != b["name"] or r["kappa"] == 0.0:
+                continue                                   # kappa 0: armature only, nothing to add
+            assert r["kappa"] == 1.0, "the Pinocchio reference models armature-only or exact rotors"
+            jr = model.addJoint(jid, pin.JointModelRevoluteUnaligned(*AXIS), placement, f"rotor.{r['coordinate']}")
+            model.appendBodyToJoint(jr, pin.Inertia(0.0, np.zeros(3), np.eye(3) * r["inertia"]), pin.SE3.Identity())
+            rotor_joints.append((jr, r))
     for c, arm in d["armature"].items():
-        model.armature[model.joints[model.getJointId(c)].idx_v] = arm
+        reflected = sum(r["inertia"] * r["ratio"] ** 2 for _, r in rotor_joints if r["coordinate"] == c)
+        model.armature[model.joints[model.getJointId(c)].idx_v] = arm - reflected
     for c in d["contacts"]:
         jid, placement = frame_of[c["body"]]
         pt = placement * pin.SE3(np.eye(3), np.array([c["offset"][0], 0.0, c["offset"][1]]))
         model.addFrame(pin.Frame(c["name"], jid, pt, pin.FrameType.OP_FRAME))
     order = [model.joints[model.getJointId(c)].idx_v for c in d["coordinates"]]
-    return model, order
+    if not rotors:
+        return model, order
+    G = np.zeros((model.nv, len(order)))
+    for i, vi in enumerate(order):
+        G[vi, i] = 1.0
+    for jr, r in rotor_joints:
+        G[model.joints[jr].idx_v, d["coordinates"].index(r["coordinate"])] = r["ratio"]
+    return model, order, G
 
 
 def to_pinocchio(order, q):

@@ -12,8 +12,9 @@ from plant_reference import pinocchio_model
 from m03_plant.mjcf import describe, generate
 from m03_plant.models import MODELS, build
 
-CASES = [(name, None) for name in MODELS] + [("m03", {"payload_mass": 3.0})]
-IDS = [n if p is None else f"{n}-payload3kg" for n, p in CASES]
+CASES = [(name, None) for name in MODELS] + [("m03", {"payload_mass": 3.0}),
+                                             ("m03", {"rotor_coupling": 1.0})]
+IDS = list(MODELS) + ["m03-payload3kg", "m03-exact_rotors"]
 N_STATES = 20
 
 
@@ -37,8 +38,19 @@ def _random_states(n, seed):
     return [(rng.uniform(-1.5, 1.5, n), rng.uniform(-3, 3, n)) for _ in range(N_STATES)]
 
 
+def _armature_only(name, params):
+    """MuJoCo models a rotor by armature only: the same plant with rotor_coupling = 0."""
+    d = describe(name, params)
+    if any(r["kappa"] != 0.0 for r in d["rotor_couplings"]):
+        return {**(params or {}), "rotor_coupling": 0.0}
+    return params
+
+
 def test_mass_matrix_and_bias_equal_mujoco(case):
-    name, params, plant, p = case
+    name, params, _, _ = case
+    params = _armature_only(name, params)
+    plant = build(name, params)
+    p = np.array(plant.parameter_values())
     mm = mujoco.MjModel.from_xml_string(generate(name, params))
     md = mujoco.MjData(mm)
     joints = [mujoco.mj_id2name(mm, mujoco.mjtObj.mjOBJ_JOINT, i) for i in range(mm.njnt)]
@@ -61,21 +73,21 @@ def test_mass_matrix_and_bias_equal_mujoco(case):
 def test_mass_matrix_and_bias_equal_pinocchio(case):
     name, params, plant, p = case
     d = describe(name, params)
-    model, order = pinocchio_model(d)
+    model, order, G = pinocchio_model(d, rotors=True)      # exact rotors as their own bodies
     data = model.createData()
-    assert sorted(order) == list(range(model.nv))
+    assert G.shape == (model.nv, len(order)) and np.linalg.matrix_rank(G) == len(order)
     worst = 0.0
-    for q, dq in _random_states(model.nv, 2):
-        qp, vp = np.zeros(model.nq), np.zeros(model.nv)
-        qp[order], vp[order] = q, dq
+    for q, dq in _random_states(len(order), 2):
+        qp = np.zeros(model.nq)
+        qp[order] = q
         M = pin.crba(model, data, qp)
-        M = np.triu(M) + np.triu(M, 1).T
-        h = pin.nonLinearEffects(model, data, qp, vp)
+        M = G.T @ (np.triu(M) + np.triu(M, 1).T) @ G
+        h = G.T @ pin.nonLinearEffects(model, data, qp, G @ dq)
         ours_M = np.array(plant.functions["mass_matrix"](q, p))
         ours_h = np.array(plant.functions["bias"](q, dq, p)).ravel()
-        np.testing.assert_allclose(ours_M, M[np.ix_(order, order)], rtol=0, atol=1e-9)
-        np.testing.assert_allclose(ours_h, h[order], rtol=0, atol=1e-9)
-        worst = max(worst, np.abs(ours_M - M[np.ix_(order, order)]).max(), np.abs(ours_h - h[order]).max())
+        np.testing.assert_allclose(ours_M, M, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(ours_h, h, rtol=0, atol=1e-9)
+        worst = max(worst, np.abs(ours_M - M).max(), np.abs(ours_h - h).max())
     print(f"{name}: max |M - M_pinocchio|, |h - h_pinocchio| = {worst:.2e}")
 
 
@@ -88,3 +100,25 @@ def test_payload_adds_its_mass_and_moves_the_com():
         assert y[plant.index("outputs", "mass.total")] == pytest.approx(mass, abs=1e-12)
     d = describe("m03", {"payload_mass": 3.0})
     assert [b["mass"] for b in d["bodies"] if b["name"] == "payload"] == [3.0]
+
+
+def test_double_pendulum_equals_the_authors_plant_model():
+    """DFKI's own double-pendulum dynamics (their symbolic plant; README parameters):
+    M11 = I1 + I2 + m2 l1^2 + 2 m2 l1 r2 c2 + gr^2 Ir + Ir, M12 = I2 + m2 l1 r2 c2 - gr Ir,
+    M22 = I2 + gr^2 Ir; C = m2 l1 r2 s2 [[-2 dq2, -dq2], [dq1, 0]]; G = g [m1 r1 s1 + m2 (l1 s1 + r2 s12), m2 r2 s12]."""
+    plant = build("double_pendulum")
+    p = np.array(plant.parameter_values())
+    v = {k.name: k.value for k in plant.parameters}
+    I1, I2, m1, m2 = v["link1_inertia_joint"], v["link2_inertia_joint"], v["link1_mass"], v["link2_mass"]
+    l1, r1, r2, gr, Ir, g = v["link1_length"], v["link1_com"], v["link2_com"], v["gear_ratio"], v["rotor_inertia"], v["gravity"]
+    rng = np.random.default_rng(9)
+    for _ in range(N_STATES):
+        (q1, q2), (d1, d2) = rng.uniform(-3, 3, 2), rng.uniform(-5, 5, 2)
+        c2, s2 = np.cos(q2), np.sin(q2)
+        M = np.array([[I1 + I2 + m2 * l1 ** 2 + 2 * m2 * l1 * r2 * c2 + gr ** 2 * Ir + Ir, I2 + m2 * l1 * r2 * c2 - gr * Ir],
+                      [I2 + m2 * l1 * r2 * c2 - gr * Ir, I2 + gr ** 2 * Ir]])
+        C = m2 * l1 * r2 * s2 * np.array([[-2 * d2, -d2], [d1, 0.0]])
+        G = g * np.array([m1 * r1 * np.sin(q1) + m2 * (l1 * np.sin(q1) + r2 * np.sin(q1 + q2)), m2 * r2 * np.sin(q1 + q2)])
+        np.testing.assert_allclose(np.array(plant.functions["mass_matrix"]([q1, q2], p)), M, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.array(plant.functions["bias"]([q1, q2], [d1, d2], p)).ravel(),
+                                   C @ [d1, d2] + G, rtol=0, atol=1e-12)

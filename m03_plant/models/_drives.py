@@ -2,7 +2,8 @@
 
 Two halves because a builder first declares bodies, then dynamics:
 ``ak80_pulley`` adds the motor's output pulley as a body on the motor coordinate ``<name>.motor``
-(armature = reflected rotor J_rotor*GR^2); ``ak80_cable_drive`` adds the MIT motor on that
+(armature = reflected rotor J_rotor*GR^2; on a moving carrier also the rotor-carrier coupling
+scaled by ``rotor_coupling``); ``ak80_cable_drive`` adds the MIT motor on that
 coordinate, the two-strand cable loop to the joint pulley (radius = ratio * motor pulley radius,
 plus optional route terms such as the ankle cable over the knee pulley), and the joint-encoder
 outputs ``<name>.q_joint``/``<name>.dq_joint``.
@@ -12,8 +13,10 @@ from __future__ import annotations
 
 def ak80_pulley(b, name: str, parent: str | None, pos):
     P = b.p
+    J, gr = P("ak80_rotor_inertia"), P("ak80_gear_ratio")
     b.link(f"{name}.pulley", parent, f"{name}.motor", pos, P("motor_pulley_mass"), (0, 0),
-           P("motor_pulley_inertia"), armature=P("ak80_rotor_inertia") * P("ak80_gear_ratio") ** 2)
+           P("motor_pulley_inertia"), armature=J * gr ** 2,
+           rotor=None if parent is None else (J, P("ak80_rotor_direction") * gr, P("rotor_coupling")))
 
 
 def ak80_cable_drive(b, name: str, joint: str, ratio, length, route_terms=()):

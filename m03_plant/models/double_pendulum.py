@@ -9,12 +9,14 @@ from ..builder import PlantBuilder
 def assemble(pf, effects):
     b = PlantBuilder("double_pendulum", pf.description, pf, effects)
     P = b.p
-    arm = P("rotor_inertia") * P("gear_ratio") ** 2
+    J, gr = P("rotor_inertia"), P("gear_ratio")
     b.value("link2_length")  # geometry only
-    for i, parent, pos in ((1, None, (0, 0)), (2, "link1", (0, -P("link1_length")))):
+    # motor 2 sits on link 1: its rotor couples to link 1's rotation (DFKI's own plant model)
+    rotor2 = (J, P("rotor2_direction") * gr, P("rotor_coupling"))
+    for i, parent, pos, rotor in ((1, None, (0, 0), None), (2, "link1", (0, -P("link1_length")), rotor2)):
         m, r = P(f"link{i}_mass"), P(f"link{i}_com")
         b.link(f"link{i}", parent, f"joint{i}", pos, m, (0, -r),
-               P(f"link{i}_inertia_joint") - m * r ** 2, armature=arm)
+               P(f"link{i}_inertia_joint") - m * r ** 2, armature=J * gr ** 2, rotor=rotor)
     b.start_dynamics()
     for i in (1, 2):
         b.torque_motor(f"joint{i}", f"joint{i}", P("torque_limit"), f"joint {i}")
