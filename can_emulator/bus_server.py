@@ -2,7 +2,7 @@
 
 It is the shared medium. Each member has a bounded FIFO transmit queue; whenever the bus is free,
 the heads of all queues arbitrate and the lowest arbitration field wins (standard vs extended
-compared bit by bit as on the wire; equal IDs by member join order). The winner occupies the bus
+compared bit by bit as on the wire; equal IDs by member name, then join order). The winner occupies the bus
 for its exact bit length (:mod:`can_emulator.frame_timing`); receivers get it stamped with its
 end-of-frame time (end of the 7-bit EOF field; the 3-bit intermission follows before the next
 SOF). Every frame goes to every other member whose acceptance filters pass it, to the sender only
@@ -105,8 +105,10 @@ class Pending:
         self.queued_ns = queued_ns
         self.bits = frame_bits(frame.arbitration_id, frame.data, is_extended_id=frame.is_extended,
                                is_remote_frame=frame.is_remote, dlc=frame.dlc)
+        # equal arbitration fields (two nodes, same ID): member name, then join order, so that
+        # the outcome never depends on which process the OS ran first
         self.key = (arbitration_key(frame.arbitration_id, frame.is_extended, frame.is_remote),
-                    owner.id)
+                    owner.name, owner.id)
         self.attempts = 0
 
 
@@ -120,6 +122,7 @@ class Member:
         self.name = f"#{mid}"
         self.pid = 0
         self.joined = False
+        self.control_only = False
         self.recv_own = False
         self.acceptance = Acceptance()
         self.queue: deque[Pending] = deque()
@@ -348,7 +351,9 @@ class BusServer:
                 return
             self._hello(m, payload)
             return
-        if kind == bp.SEND:
+        if m.control_only and kind != bp.CTRL:
+            self._reject(m, "malformed", f"message type {kind} on a control-only connection")
+        elif kind == bp.SEND:
             self._on_send(m, payload, t_ns)
         elif kind == bp.WAIT:
             self._on_wait(m, flags, aux, t_ns)
@@ -379,6 +384,13 @@ class BusServer:
             self._remove(m, "bad HELLO")
             return
         m.joined = True
+        if hello.get("control_only"):
+            # statistics / faults / shutdown only: not a member of the bus, never waited for
+            self._send_ctrl(m, bp.WELCOME, {"member_id": None, "config": self.config.public(),
+                                            "epoch_ns": self.epoch_ns, "now_ns": self.now(),
+                                            "tx_queue_len": 0, "state": "active"})
+            m.control_only = True
+            return
         self.by_id[m.id] = m
         self.joined_ever += 1
         if m.name in self.faults.bus_off or f"#{m.id}" in self.faults.bus_off:
