@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import math
 import random
+import subprocess
+import sys
 import time
 import uuid
 
@@ -74,10 +76,30 @@ def _record_traffic(path):
             b.shutdown()
 
 
-def test_dbc_decodes_recorded_traffic_like_the_codec(db, tmp_path):
-    path = tmp_path / "traffic.log"
+@pytest.fixture(scope="module")
+def traffic_log(tmp_path_factory):
+    path = tmp_path_factory.mktemp("traffic") / "traffic.log"
     _record_traffic(path)
-    frames = list(can.LogReader(str(path)))
+    return path
+
+
+def test_cantools_command_line_decodes_the_candump_log(traffic_log):
+    """The tool-chain a user would use: candump log | python -m cantools decode m03.dbc.
+    (cantools' CLI does not mark 8-digit candump IDs as extended, so servo frames show as unknown
+    there; the API test below covers them.)"""
+    res = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(DBC_PATH)],
+                         input=traffic_log.read_text(), capture_output=True, text=True, check=True)
+    lines = res.stdout.splitlines()
+    frames = list(can.LogReader(str(traffic_log)))
+    # (its CLI also rejects the 6-byte legacy replies as "wrong data size": 8-byte ones counted)
+    n_replies = sum(1 for m in frames if not m.is_extended_id and m.arbitration_id == 0 and m.dlc == 8)
+    assert sum(":: MIT_REPLY(" in ln for ln in lines) == n_replies > 100
+    assert any(":: MIT_CMD_3(p_des:" in ln for ln in lines)
+    assert any(":: ENCODER_KNEE_L(angle:" in ln for ln in lines)
+
+
+def test_dbc_decodes_recorded_traffic_like_the_codec(db, traffic_log):
+    frames = list(can.LogReader(str(traffic_log)))
     seen = set()
     for msg in frames:
         data = bytes(msg.data)
