@@ -29,7 +29,8 @@ Firmware behaviour modelled (MIT mode, defaults in :class:`AkNodeConfig`):
 Servo mode (``mode="servo"``, same node and plant): extended IDs (packet << 8) | ID; duty,
 current, brake, speed, position (profiled at the manual's default 12000 ERPM, 40000 ERPM/s),
 set-origin and position+speed (trapezoidal profile); a status frame 0x2900 | ID every
-``servo_status_period`` s. MIT frames are ignored in servo mode and servo frames in MIT mode.
+``servo_status_period`` s; its CAN timeout is ``servo_watchdog_timeout`` (1 s). MIT frames are
+ignored in servo mode and servo frames in MIT mode.
 How each servo command becomes MIT-law setpoints is documented at :meth:`AkNode._servo_setpoint`.
 """
 from __future__ import annotations
@@ -113,6 +114,7 @@ class AkNodeConfig:
     remember_last_command: bool = True             # FC re-applies the last command (DFKI "kick")
     temperature_encoding: str = "raw"              # "raw" (TCC reads degC) or "offset40" (MAN)
     watchdog_timeout: float | None = 0.025         # BK CAN_TIMEOUT 1000 cycles at 40 kHz
+    servo_watchdog_timeout: float | None = 1.0     # servo mode (VESC lineage: app timeout 1000 ms)
     zero_pause: float = 1.0                        # s of silence after FE (0.5-1.5 s, TCC, DFKI)
     thermal: ThermalModel = field(default_factory=ThermalModel)
     thermal_period: float = 0.01                   # s between thermal/over-current updates
@@ -148,11 +150,18 @@ class AkNodeConfig:
             problems.append(f"temperature_encoding {self.temperature_encoding!r} unknown")
         if self.processing_latency < 0 or self.zero_pause < 0 or self.thermal_period <= 0:
             problems.append("processing_latency, zero_pause must be >= 0, thermal_period > 0")
-        if self.watchdog_timeout is not None and self.watchdog_timeout <= 0:
-            problems.append("watchdog_timeout must be positive or None")
+        for name in ("watchdog_timeout", "servo_watchdog_timeout"):
+            value = getattr(self, name)
+            if value is not None and value <= 0:
+                problems.append(f"{name} must be positive or None")
         if problems:
             raise ValueError("AkNodeConfig: " + "; ".join(problems))
         ak.mit_ranges(self.ranges)                     # raises for an unknown name
+
+    @property
+    def active_watchdog(self) -> float | None:
+        """The CAN timeout of the configured mode (s), None if off."""
+        return self.servo_watchdog_timeout if self.mode == "servo" else self.watchdog_timeout
 
     @property
     def torque_per_amp(self) -> float:
@@ -234,9 +243,10 @@ class AkNode:
             times.append(self._pending[0][0])
         if self._zero_until is not None:
             times.append(self._zero_until)
-        if (self.config.watchdog_timeout is not None and not self._limp
+        wd = self.config.active_watchdog
+        if (wd is not None and not self._limp
                 and self._last_frame_time is not None and self.state == FirmwareState.MOTOR):
-            times.append(self._last_frame_time + self.config.watchdog_timeout)
+            times.append(self._last_frame_time + wd)
         if self._next_status is not None:
             times.append(self._next_status)
         if self._next_profile is not None:
@@ -268,9 +278,9 @@ class AkNode:
         if self._zero_until is not None and now >= self._zero_until:
             self._finish_zeroing(now)
         cfg = self.config
-        if (cfg.watchdog_timeout is not None and not self._limp and self.state == FirmwareState.MOTOR
-                and self._last_frame_time is not None
-                and now >= self._last_frame_time + cfg.watchdog_timeout):
+        wd = cfg.active_watchdog
+        if (wd is not None and not self._limp and self.state == FirmwareState.MOTOR
+                and self._last_frame_time is not None and now >= self._last_frame_time + wd):
             self._go_limp(enabled=True)
             self._last_mit = None             # BK zero_commands: the remembered command is zero
             self._profile = self._next_profile = None

@@ -313,7 +313,8 @@ def test_config_errors_are_named():
 # --- servo mode ---------------------------------------------------------------------------------
 
 def servo(**kw):
-    return Harness(mode="servo", watchdog_timeout=None, **kw)
+    kw.setdefault("servo_watchdog_timeout", None)
+    return Harness(mode="servo", **kw)
 
 
 def statuses(h, since=0):
@@ -437,3 +438,13 @@ def test_servo_commands_clamp_to_the_manual_limits():
     arb, data = ak.pack_servo_command(ak.ServoMode.RPM, 1, -2_000_000)
     h.frame(data, arbitration_id=arb, extended=True)
     assert h.plant.v_des == pytest.approx(ak.output_speed_from_erpm(-100000.0))
+
+
+def test_servo_watchdog_releases_the_motor_after_its_timeout():
+    h = servo(servo_watchdog_timeout=0.5)
+    arb, data = ak.pack_servo_command(ak.ServoMode.CURRENT, 1, 2.0)
+    h.frame(data, arbitration_id=arb, extended=True)
+    h.advance(0.499)
+    assert h.plant.tau_ff > 0
+    h.advance(0.501)
+    assert h.plant.tau_ff == 0 and h.node.stats.watchdog_trips == 1

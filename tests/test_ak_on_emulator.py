@@ -172,7 +172,7 @@ def test_servo_status_frames_on_the_bus_clock():
     """Servo status every 10 ms: on the lockstep bus each frame ends exactly its bit length after
     the scheduled send time (the bus is otherwise idle)."""
     node = AkNode(AkNodeConfig(motor_id=4, mode="servo", servo_status_period=0.01,
-                               watchdog_timeout=None), TinyPlant())
+                               servo_watchdog_timeout=None), TinyPlant())
     bus = Lockstep([node])
     try:
         arb, data = ak.pack_servo_command(ak.ServoMode.RPM, 4, 2000)
