@@ -19,7 +19,7 @@ from cantools.database.can import Message, Node, Signal
 from cantools.database.conversion import BaseConversion
 
 from . import ak_protocol as ak
-from . import sensor_nodes as sn
+from . import sensor_protocol as sn
 
 DBC_PATH = Path(__file__).with_name("m03.dbc")
 M03_MOTOR_IDS = (1, 2, 3, 4, 5, 6)       # hip, knee, ankle motors of both legs

@@ -257,10 +257,11 @@ def test_erpm_conversion():
     assert ak.output_speed_from_erpm(ak.erpm_from_output_speed(3.3)) == pytest.approx(3.3)
 
 
-def test_codec_imports_nothing_heavy():
+def test_codecs_import_nothing_heavy():
+    """A controller imports the motor and sensor codecs without python-can, numpy or the emulator."""
     import subprocess
     import sys
-    code = ("import sys, can_emulator.ak_protocol; "
+    code = ("import sys, can_emulator.ak_protocol, can_emulator.sensor_protocol; "
             "bad = [m for m in ('numpy', 'can', 'fmpy', 'casadi') if m in sys.modules]; "
             "print(bad); sys.exit(1 if bad else 0)")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
