@@ -448,3 +448,33 @@ def test_servo_watchdog_releases_the_motor_after_its_timeout():
     assert h.plant.tau_ff > 0
     h.advance(0.501)
     assert h.plant.tau_ff == 0 and h.node.stats.watchdog_trips == 1
+
+
+@pytest.mark.parametrize("mode", ["mit", "servo"])
+def test_random_frames_never_crash_the_node(mode):
+    """5000 random frames (IDs near ours, any DLC, remote, extended): no exception, and the
+    documented accounting holds: in MIT mode exactly one reply per accepted frame (the FE reply
+    comes after its pause); in servo mode every frame to us is applied or counted as dropped."""
+    import random
+    rng = random.Random(1)
+    h = Harness(mode=mode, motor_id=3, zero_pause=0.1)
+    for k in range(5000):
+        ext = rng.random() < 0.5
+        arb = (rng.randrange(0, 8) << 8 | rng.choice([3, 3, 4])) if ext else rng.choice([0, 2, 3, 3, 4])
+        n = rng.randrange(0, 9)
+        data = bytes(rng.randrange(256) for _ in range(n))
+        if rng.random() < 0.05:
+            data = ak.ENTER_MOTOR_MODE if rng.random() < 0.5 else ak.SET_ZERO
+        h.frame(data, arbitration_id=arb, extended=ext, is_remote_frame=rng.random() < 0.02,
+                dlc=len(data))
+        h.advance(h.t + rng.choice([0.0, 1e-4, 1e-3, 0.03]))
+    h.advance(h.t + 1.0)                      # let a last zeroing finish
+    s = h.node.stats
+    assert s.received > 500 and s.malformed > 0
+    if mode == "mit":
+        replies = sum(1 for m in h.sent if not m.is_extended_id)
+        assert s.dropped_while_zeroing > 0 and s.commands > 0
+        assert replies == s.replies == s.received - s.malformed - s.dropped_while_zeroing
+    else:
+        assert s.received == s.commands + s.malformed + s.ignored_in_fault
+        assert s.wrong_mode > 0
