@@ -26,10 +26,15 @@ M03_MOTOR_IDS = (1, 2, 3, 4, 5, 6)       # hip, knee, ankle motors of both legs
 
 
 def _sig(name, start, length, scale=1.0, offset=0.0, signed=False, big=True, unit=None,
-         minimum=None, maximum=None, comment=None):
+         minimum=None, maximum=None, comment=None, choices=None):
+    conversion = BaseConversion.factory(scale=scale, offset=offset, choices=choices)
     return Signal(name, start, length, byte_order="big_endian" if big else "little_endian",
-                  is_signed=signed, conversion=BaseConversion.factory(scale=scale, offset=offset),
-                  unit=unit, minimum=minimum, maximum=maximum, comment=comment)
+                  is_signed=signed, conversion=conversion, unit=unit, minimum=minimum,
+                  maximum=maximum, comment=comment)
+
+
+ERROR_CHOICES = {int(e): e.name for e in ak.MitError}
+ORIGIN_CHOICES = {0: "TEMPORARY", 1: "PERMANENT", 2: "RESTORE_DEFAULT"}
 
 
 def _span(lo, hi, bits):
@@ -65,8 +70,7 @@ def mit_messages(motor_ids, ranges: ak.MitRanges) -> list[Message]:
             _sig("velocity", 31, 12, _span(r.v_min, r.v_max, 12), r.v_min, unit="rad/s"),
             _sig("torque", 35, 12, _span(r.t_min, r.t_max, 12), r.t_min, unit="Nm"),
             _sig("temperature", 55, 8, unit="degC", comment="raw encoding; offset40 firmware: byte - 40"),
-            _sig("error", 63, 8, comment="0 none, 1 over-temperature, 2 over-current, 3 over-voltage, "
-                                         "4 under-voltage, 5 encoder, 6 phase-current unbalance"),
+            _sig("error", 63, 8, choices=ERROR_CHOICES, comment="TCC's error table"),
         ]))
     return out
 
@@ -85,7 +89,7 @@ def servo_messages(motor_ids) -> list[Message]:
             "servo brake current")
         msg(M.RPM, 4, [_sig("speed", 7, 32, 1.0, signed=True, unit="ERPM")], "servo speed")
         msg(M.POSITION, 4, [_sig("position", 7, 32, 1e-4, signed=True, unit="deg")], "servo position")
-        msg(M.SET_ORIGIN, 1, [_sig("origin_mode", 7, 8)],
+        msg(M.SET_ORIGIN, 1, [_sig("origin_mode", 7, 8, choices=ORIGIN_CHOICES)],
             "0 temporary origin, 1 permanent, 2 restore default")
         msg(M.POSITION_SPEED, 8, [_sig("position", 7, 32, 1e-4, signed=True, unit="deg"),
                                   _sig("speed", 39, 16, 10.0, signed=True, unit="ERPM"),
@@ -98,7 +102,7 @@ def servo_messages(motor_ids) -> list[Message]:
                      _sig("speed", 23, 16, 10.0, signed=True, unit="ERPM"),
                      _sig("current", 39, 16, 0.01, signed=True, unit="A"),
                      _sig("temperature", 55, 8, signed=True, unit="degC"),
-                     _sig("error", 63, 8)]))
+                     _sig("error", 63, 8, choices=ERROR_CHOICES)]))
     return out
 
 

@@ -32,7 +32,8 @@ def test_committed_dbc_is_current(db):
 
     def layout(d):
         return sorted((m.name, m.frame_id, m.is_extended_frame, m.length,
-                       tuple((s.name, s.start, s.length, s.byte_order, s.is_signed, s.scale, s.offset)
+                       tuple((s.name, s.start, s.length, s.byte_order, s.is_signed, s.scale, s.offset,
+                              dict(s.choices or {}))
                              for s in m.signals)) for m in d.messages)
     assert layout(db) == layout(fresh), "m03.dbc is stale: run python -m can_emulator.dbc"
 
@@ -104,7 +105,8 @@ def test_dbc_decodes_recorded_traffic_like_the_codec(db, traffic_log):
     for msg in frames:
         data = bytes(msg.data)
         if msg.is_extended_id:
-            dec = db.decode_message(msg.arbitration_id, data, force_extended_id=True)
+            dec = db.decode_message(msg.arbitration_id, data, force_extended_id=True,
+                                    decode_choices=False)
             mode, node = ak.split_servo_id(msg.arbitration_id)
             if mode == ak.SERVO_STATUS:
                 st = ak.unpack_servo_status(msg.arbitration_id, data)
@@ -120,7 +122,7 @@ def test_dbc_decodes_recorded_traffic_like_the_codec(db, traffic_log):
                 if cmd.mode == ak.ServoMode.POSITION_SPEED:
                     ours.update(speed=cmd.speed_erpm, acceleration=cmd.accel_erpm_s)
         elif msg.arbitration_id == ak.MASTER_ID:
-            dec = db.decode_message(0, data, allow_truncated=True)
+            dec = db.decode_message(0, data, allow_truncated=True, decode_choices=False)
             rep = ak.unpack_mit_reply(data)
             ours = {"motor_id": rep.motor_id, "position": rep.position, "velocity": rep.velocity,
                     "torque": rep.torque}
