@@ -139,3 +139,41 @@ def test_unmodified_tcc_drives_emulated_ak80_9(bus_kind, tcc_patched):
             server.shutdown_server()
         node_bus.shutdown()
     assert any("ip link set can0 up" in c for c in system_calls)   # redirected, never run
+
+
+def test_unmodified_tcc_zeroing_sees_the_pause(tcc_patched):
+    """TCC's set_zero_position: 'This code will shut off communication with the motor for about
+    a second' (TCC docstring). During the emulated pause TCC's own stale-data warning fires;
+    afterwards TCC reads the new zero."""
+    patch, _ = tcc_patched
+    node_bus, make_client_bus, _ = _virtual_pair()
+    patch(make_client_bus)
+    plant = TinyPlant(q0=1.3)
+    node = AkNode(AkNodeConfig(motor_id=2, zero_pause=0.6), plant)
+    runner = NodeRunner(node_bus, [node]).start()
+    try:
+        with mit_can.TMotorManager_mit_can(motor_type="AK80-9", motor_ID=2) as dev:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                dev.update()
+            assert dev.position == pytest.approx(1.3, abs=1e-3)
+            dev.set_zero_position()
+            with warnings.catch_warnings(record=True) as during:
+                warnings.simplefilter("always")
+                time.sleep(0.15)                   # TCC warns if a command went out < 0.25 s
+                dev.update()                       # ago and no reply came for 0.1 s
+                time.sleep(0.15)
+                dev.update()
+            assert any("no data from motor" in str(w.message) for w in during)
+            time.sleep(0.4)                        # pause over (0.6 s): one reply with the new zero
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                for _ in range(5):
+                    dev.update()
+                    time.sleep(0.01)
+            assert abs(dev.position) < 5e-3
+            assert node.stats.dropped_while_zeroing >= 1
+    finally:
+        mit_can.CAN_Manager._instance.notifier.stop()
+        runner.stop()
+        node_bus.shutdown()
