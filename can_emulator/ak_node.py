@@ -100,6 +100,18 @@ class ThermalModel:
         return t_inf + (temperature - t_inf) * math.exp(-dt / tau)
 
 
+BK_LOOP_HZ = 40_000.0
+"""Rate of the BK firmware's control loop, which counts the CAN timeout in cycles."""
+
+
+def can_timeout_seconds(cycles: int, loop_hz: float = BK_LOOP_HZ) -> float | None:
+    """``watchdog_timeout`` for a firmware CAN_TIMEOUT given in loop cycles (0 = off -> None);
+    BK's default 1000 cycles at 40 kHz is 0.025 s."""
+    if cycles < 0 or loop_hz <= 0:
+        raise ValueError(f"CAN timeout needs cycles >= 0 and loop_hz > 0, got {cycles}, {loop_hz}")
+    return None if cycles == 0 else cycles / loop_hz
+
+
 @dataclass(frozen=True)
 class AkNodeConfig:
     """Options of one emulated motor; defaults follow the facts file (sources in brackets)."""

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import math
 
-import can
 import pytest
 from ak_harness import Harness
 
 from can_emulator import ak_protocol as ak
-from can_emulator.ak_node import AkNode, AkNodeConfig, FirmwareState, ThermalModel, TrapezoidProfile
+from can_emulator.ak_node import (AkNodeConfig, FirmwareState, ThermalModel, TrapezoidProfile,
+                                  can_timeout_seconds)
 from can_emulator.tiny_plant import TinyPlant
 
 R = ak.mit_ranges("AK80-9")
@@ -109,7 +109,8 @@ def test_watchdog_goes_limp_stays_in_motor_mode_and_resumes():
 
 
 def test_watchdog_timeout_from_cycles():
-    h = Harness(watchdog_timeout=200 / 40000)           # CAN_TIMEOUT = 200 cycles at 40 kHz
+    assert can_timeout_seconds(1000) == 0.025 and can_timeout_seconds(0) is None   # BK default, off
+    h = Harness(watchdog_timeout=can_timeout_seconds(200))   # CAN_TIMEOUT = 200 cycles at 40 kHz
     h.enter()
     h.command(kp=10)
     h.advance(0.0049)
