@@ -186,3 +186,30 @@ def test_servo_status_frames_on_the_bus_clock():
     assert gaps == pytest.approx([0.01] * 19, abs=1e-9)
     speeds = [ak.unpack_servo_status(m.arbitration_id, m.data).speed_erpm for m in frames]
     assert speeds[-1] == pytest.approx(2000, abs=30)        # the speed loop reached the command
+
+
+def test_zeroing_pause_and_watchdog_on_the_lockstep_bus():
+    """The firmware timers in bus time: after FE the next reply ends exactly zero_pause + its
+    length after the FE frame's end; after 30 ms without frames (watchdog 25 ms) the motor's
+    torque reads zero."""
+    node = AkNode(AkNodeConfig(motor_id=1, zero_pause=0.7), TinyPlant(load_torque=-3.0))
+    bus = Lockstep([node])
+    try:
+        bus.send(1, ak.ENTER_MOTOR_MODE)
+        bus.recv(1)
+        bus.send(1, ak.SET_ZERO)
+        t_fe_start = bus.client.clock.now() + INTERMISSION * US    # bus free after the last EOF
+        (rep,) = bus.recv(1, timeout=2.0)
+        t_fe_eof = t_fe_start + (bits(1, ak.SET_ZERO) - INTERMISSION) * US
+        assert rep.timestamp - t_fe_eof == pytest.approx(0.7 + (bits(rep) - INTERMISSION) * US, abs=1e-9)
+        assert abs(ak.unpack_mit_reply(rep.data).position) <= ak.mit_ranges("AK80-9").p_quantum
+        bus.send(1, ak.pack_mit_command(0, 0, 0, 0, 3.0))             # hold against the load
+        bus.recv(1)
+        bus.send(1, ak.pack_mit_command(0, 0, 0, 0, 3.0))
+        assert ak.unpack_mit_reply(bus.recv(1)[0].data).torque == pytest.approx(3.0, abs=0.01)
+        bus.client.clock.sleep(0.030)
+        bus.send(1, ak.ENTER_MOTOR_MODE)                               # probe: does not set gains
+        assert ak.unpack_mit_reply(bus.recv(1)[0].data).torque == pytest.approx(0.0, abs=0.01)
+        assert node.stats.watchdog_trips == 1
+    finally:
+        bus.close()
