@@ -393,11 +393,12 @@ class BusServer:
             return
         self.by_id[m.id] = m
         self.joined_ever += 1
-        if m.name in self.faults.bus_off or f"#{m.id}" in self.faults.bus_off:
-            self._go_bus_off(m)
+        forced_off = m.name in self.faults.bus_off or f"#{m.id}" in self.faults.bus_off
         self._send_ctrl(m, bp.WELCOME, {"member_id": m.id, "config": self.config.public(),
                                         "epoch_ns": self.epoch_ns, "now_ns": self.now(),
                                         "tx_queue_len": m.tx_queue_len, "state": m.state})
+        if forced_off:
+            self._go_bus_off(m)
         log.info("bus %s: %s (pid %s) joined as member %d", self.config.channel, m.name, m.pid, m.id)
 
     def _on_send(self, m: Member, payload: bytes, t_ns: int) -> None:

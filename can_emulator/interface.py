@@ -209,10 +209,10 @@ class EmulatorBus(BusABC):
                     raise CanInitializationError(f"bus server of {self.channel!r} closed the "
                                                  f"connection during join")
                 kind = data[0]
-                body = json.loads(data[bp.HEADER_SIZE:]) if len(data) > bp.HEADER_SIZE else {}
                 if kind == bp.WELCOME:
-                    return body
-                if kind == bp.NOTICE and "error" in body:
+                    return json.loads(data[bp.HEADER_SIZE:])
+                if kind == bp.NOTICE and b'"error"' in data:
+                    body = json.loads(data[bp.HEADER_SIZE:])
                     raise CanInitializationError(f"bus refused join: {body['error']}")
         except socket.timeout as exc:
             raise CanInitializationError(f"no answer from the bus server of {self.channel!r}") from exc
