@@ -34,6 +34,8 @@ HELLO = 1      # JSON: name, pid, recv_own, filters, err_mask, tx_queue_len, req
 SEND = 2       # can_frame; time_ns = sender's bus time (realtime) ; aux = sender's tx sequence
 WAIT = 3       # lockstep: flags WAIT_ON_FRAME; time_ns = deadline; aux = frames received so far
 CTRL = 4       # JSON request {"op": ..., ...}; aux = request id
+BYE = 5        # graceful leave: frames already queued still go out (as from a closed SocketCAN
+               # socket); a connection that ends without BYE is a member that died: queue dropped
 # server -> member
 WELCOME = 16   # JSON: member id, server config, epoch
 FRAME = 17     # can_frame; time_ns = timestamp; flags FRAME_OWN; aux = member's tx frames done

@@ -123,6 +123,7 @@ class Member:
         self.pid = 0
         self.joined = False
         self.control_only = False
+        self.leaving = False        # said BYE: its queue drains, then it is gone
         self.recv_own = False
         self.acceptance = Acceptance()
         self.queue: deque[Pending] = deque()
@@ -196,7 +197,6 @@ class BusServer:
         self.joined_ever = 0
         self.events: list = []                 # heap of (time_ns, seq, kind, data)
         self.event_seq = 0
-        self.wire_owner: dict[int, Member] = {}
         self._running = False
         self._wakeup_r, self._wakeup_w = os.pipe()
         self._last_member_wall = time.monotonic()
@@ -359,6 +359,8 @@ class BusServer:
             self._on_wait(m, flags, aux, t_ns)
         elif kind == bp.CTRL:
             self._on_ctrl(m, aux, payload)
+        elif kind == bp.BYE:
+            m.leaving = True
         else:
             self._reject(m, "malformed", f"unknown message type {kind}")
 
@@ -499,6 +501,8 @@ class BusServer:
         self._deliver_error(m, error_frame(CAN_ERR_BUSOFF), self.now())
         self._send_ctrl(m, bp.NOTICE, {"state": "bus_off", "tec": m.tec, "rec": m.rec,
                                        "flushed": n})
+        if m.leaving and self.members.get(m.fd) is not m:
+            self._remove(m, "bus-off after it left")
 
     def _restart(self, m: Member) -> None:
         m.state, m.tec, m.rec = "active", 0, 0
@@ -621,6 +625,8 @@ class BusServer:
         owner.tx_done += 1
         if isinstance(owner, Member):
             owner.on_wire = 0
+            if owner.leaving and not owner.queue and self.members.get(owner.fd) is not owner:
+                self._remove(owner, "left after its queue drained")
             if owner.tec > 0:
                 owner.tec -= 1
                 self._update_error_state(owner)
@@ -697,30 +703,41 @@ class BusServer:
                 m.backlog_frames -= 1
 
     def _remove(self, m: Member, why: str) -> None:
-        if self.members.pop(m.fd, None) is None:
+        """The connection is gone. A member that said BYE keeps its queued frames on the bus
+        until they are sent; one that just vanished (crashed, killed) loses them, counted."""
+        if self.members.get(m.fd) is m:
+            del self.members[m.fd]
+            try:
+                m.sock.close()
+            except OSError:
+                pass
+            if not self.members:
+                self._last_member_wall = time.monotonic()
+        if m.leaving and (m.queue or m.on_wire) and m.state != "bus_off":
+            m.waiting = (bp.NO_DEADLINE, False)  # can add nothing more: never waited for
             return
-        self.by_id.pop(m.id, None)
+        if self.by_id.pop(m.id, None) is None:
+            return
         n = len(m.queue)
         if n:
             self.stats.dropped["member_gone"] += n
             m.dropped += n
             m.queue.clear()
-        try:
-            m.sock.close()
-        except OSError:
-            pass
         if m.joined:
             log.info("bus %s: member %s left (%s), %d queued frames dropped",
                      self.config.channel, m.name, why, n)
-        if not self.members:
-            self._last_member_wall = time.monotonic()
 
     # -- scheduling ---------------------------------------------------------------------------------
     def _may_advance(self) -> bool:
         """Lockstep: may virtual time move? Only when every member waits."""
-        if not self.by_id or self.joined_ever < self.config.start_members:
+        if len(self.by_id) == 0 or self.joined_ever < self.config.start_members:
             return False
-        return all(m.waiting is not None for m in self.by_id.values())
+        connected = False
+        for m in self.by_id.values():
+            if m.waiting is None:
+                return False
+            connected = connected or not m.leaving
+        return connected  # members that left cannot make time move on their own
 
     def _due_now(self) -> bool:
         now = self.now()
@@ -750,8 +767,10 @@ class BusServer:
                     t = d if t is None or d < t else t
         return t
 
-    def _run_due(self) -> None:
-        while True:
+    def _run_due(self, max_steps: int = 2000) -> None:
+        # bounded, so that the server keeps reading its sockets (and can be stopped) however
+        # busy the bus is
+        for _ in range(max_steps):
             now = self.now()
             progressed = False
             while self.events and self.events[0][0] <= now:

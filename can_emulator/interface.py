@@ -482,6 +482,10 @@ class EmulatorBus(BusABC):
         super().shutdown()
         if self._sock is not None:
             try:
+                self._sock.send(bp.pack(bp.BYE))  # frames still queued go out, as on SocketCAN
+            except OSError:
+                pass
+            try:
                 self._sock.close()
             except OSError:
                 pass
