@@ -164,3 +164,48 @@ def test_open_loop_controller_sees_model_latencies(rate_hz, tx_queue_len):
         else:
             assert refused  # the controller is told (ENOBUFS), nothing is dropped silently
         assert stats["dropped_total"] == 0
+
+
+def test_closed_loop_rate_with_ak80_9_nodes():
+    """The same capacity check with the real emulated AK80-9 firmware (engineer aknode's nodes,
+    all six served by one member through NodeRunner): replies are whatever the firmware sends."""
+    from can_emulator.ak_node import AkNode, AkNodeConfig
+    from can_emulator.node_runner import NodeRunner
+    from can_emulator.tiny_plant import TinyPlant
+
+    cycles = 12
+    stop = threading.Event()
+    enter = bytes.fromhex("FFFFFFFFFFFFFFFC")
+
+    def nodes(bus):
+        runner = NodeRunner(bus, [AkNode(AkNodeConfig(motor_id=j), TinyPlant()) for j in MOTORS])
+        while not stop.is_set():
+            runner.step()
+
+    def controller(bus):
+        for j in MOTORS:                       # enter motor mode, one reply each
+            bus.send(msg(j, enter))
+        assert len([bus.recv(0.1) for _ in MOTORS]) == 6
+        starts, frames = [], []
+        for k in range(cycles):
+            starts.append(ns(bus.clock.now()))
+            cmds = [command(j, k) for j in MOTORS]
+            for c in cmds:
+                bus.send(c)
+            replies = [bus.recv(0.1) for _ in MOTORS]
+            assert all(r is not None and r.arbitration_id == 0 for r in replies)
+            assert sorted(r.data[0] for r in replies) == list(MOTORS)
+            frames.append(cmds + replies)
+        stop.set()
+        return starts, frames
+
+    filt = {"can_filters": [{"can_id": 0, "can_mask": 0x7FF, "extended": False}],
+            "name": "controller"}
+    with bus_server() as srv:
+        (starts, frames), _ = run_members(srv, (controller, filt), (nodes, {"name": "ak-nodes"}))
+    periods = [b - a for a, b in zip(starts, starts[1:])]
+    sums = [sum(bits_of(f) for f in fr) * 1000 for fr in frames]
+    # every cycle starts at the EOF of the previous cycle's last reply (as cycle 0 starts at
+    # the EOF of the last enter-mode reply), so each lasts exactly its frames' bit times
+    assert periods == sums[:-1]
+    assert 617 <= 1e9 / (sum(periods) / len(periods)) <= 751
