@@ -209,10 +209,10 @@ class EmulatorBus(BusABC):
                     raise CanInitializationError(f"bus server of {self.channel!r} closed the "
                                                  f"connection during join")
                 kind = data[0]
-                body = json.loads(data[bp.HEADER_SIZE:]) if len(data) > bp.HEADER_SIZE else {}
                 if kind == bp.WELCOME:
-                    return body
-                if kind == bp.NOTICE and "error" in body:
+                    return json.loads(data[bp.HEADER_SIZE:])
+                if kind == bp.NOTICE and b'"error"' in data:
+                    body = json.loads(data[bp.HEADER_SIZE:])
                     raise CanInitializationError(f"bus refused join: {body['error']}")
         except socket.timeout as exc:
             raise CanInitializationError(f"no answer from the bus server of {self.channel!r}") from exc
@@ -481,6 +481,10 @@ class EmulatorBus(BusABC):
             return
         super().shutdown()
         if self._sock is not None:
+            try:
+                self._sock.send(bp.pack(bp.BYE))  # frames still queued go out, as on SocketCAN
+            except OSError:
+                pass
             try:
                 self._sock.close()
             except OSError:
