@@ -1,0 +1,197 @@
+"""Benchmark: the M03 plant FMU's doStep rate at a 1 ms communication step against MuJoCo
+simulating the same walker (MJCF from m03_plant.mjcf) at the same step, in the same run, with
+each one's trajectory error against its own fine-step reference over 2 s of standing (motors
+holding the start pose) and falling (motors disabled at t = 1 s).
+
+Numbers measured on the project machine are in README.md ("FMU benchmark").
+
+Fairness: no Python in either per-step path. The FMU is driven by a small C program compiled
+here (tests/bench/fmu_step_driver.c) that dlopens the FMI 2 binary and loops fmi2DoStep, reading
+all 26 states (as locals) with fmi2GetReal after each step — what a master reading its outputs
+does. MuJoCo is driven by ``mujoco.rollout`` (its C loop over mj_step), which also records the
+full state each step. Both run single-threaded; the best of several repetitions is reported
+(the machine is shared). The two models differ in their contact and cable formulations
+(MuJoCo's soft constraints vs our penalty contact and slack-capable strands), so each
+trajectory error is against a fine-step run of the same simulator (FMU: solver.substep = 10 us;
+MuJoCo: timestep = 10 us), not against each other.
+
+Usage: python tests/bench/bench_fmu.py --fmu-dir build/fmu
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+sys.path.insert(0, str(ROOT))
+
+T_FALL = 1.0
+T_END = 2.0
+H = 1e-3
+REPEATS = 5
+
+
+def compile_driver(tmp: Path) -> Path:
+    from m03_plant.fmu_build import CC, fmi_header_dir
+    exe = tmp / "fmu_step_driver"
+    subprocess.run([CC, "-O2", "-std=c99", "-I", str(fmi_header_dir()),
+                    str(HERE / "fmu_step_driver.c"), "-o", str(exe), "-ldl"], check=True)
+    return exe
+
+
+def stand_setpoints(model):
+    """(motor names, p_des = start angles, kp, kd) from the Python-side model."""
+    from m03_plant.demo import HOLD_GAINS, motors_of
+    p = np.array(model.parameter_values())
+    x0 = np.array(model.initial_state(p)).ravel()
+    u0 = np.array([v.start for v in model.inputs])
+    y0 = np.array(model.output_fn(x0, u0, p)).ravel()
+    motors = motors_of([v.name for v in model.inputs])
+    q0 = [float(y0[model.index("outputs", f"{m}.q")]) for m in motors]
+    gains = [HOLD_GAINS[next(k for k in HOLD_GAINS if m.startswith(k))] for m in motors]
+    return motors, q0, gains, x0
+
+
+def run_fmu(driver: Path, fmu: Path, substep: float, motors, q0, gains, unzip: Path):
+    from fmpy import extract, read_model_description
+    md = read_model_description(str(fmu))
+    if not (unzip / "modelDescription.xml").exists():
+        extract(str(fmu), unzipdir=str(unzip))
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    states = [v for v in md.modelVariables if v.name.startswith("state.")]
+    n = int(round(T_END / H))
+    k_fall = int(round(T_FALL / H))
+    sets = [f"0:{vr['solver.substep']}={substep!r}"]
+    for m, q, (kp, kd) in zip(motors, q0, gains):
+        sets += [f"0:{vr[m + '.p_des']}={q!r}", f"0:{vr[m + '.kp']}={kp!r}",
+                 f"0:{vr[m + '.kd']}={kd!r}", f"0:{vr[m + '.enable']}=1",
+                 f"{k_fall}:{vr[m + '.enable']}=0"]
+    lib = unzip / "binaries" / "linux64" / f"{md.coSimulation.modelIdentifier}.so"
+    out = unzip / f"traj_{substep:g}.bin"
+    best = float("inf")
+    for _ in range(REPEATS if substep >= 1e-4 else 1):
+        r = subprocess.run([str(driver), str(lib), md.guid, repr(H), str(n),
+                            ",".join(str(v.valueReference) for v in states), str(out), *sets],
+                           capture_output=True, text=True)
+        if r.returncode != 0:
+            raise RuntimeError(f"FMU driver failed: {r.stderr.strip()}")
+        best = min(best, float(r.stdout.split()[1]))
+    X = np.fromfile(out).reshape(n + 1, len(states))
+    return best * 1e-9, X
+
+
+def run_mujoco(model_name: str, timestep: float, motors, q0, gains, x0):
+    import mujoco
+    from mujoco import rollout
+    from m03_plant import mjcf
+    m = mujoco.MjModel.from_xml_string(mjcf.generate(model_name, timestep=timestep))
+    d = mujoco.MjData(m)
+    nq = m.nq
+    d.qpos[:] = x0[:nq]
+    d.qvel[:] = 0.0
+    mujoco.mj_forward(m, d)
+    act = [m.actuator(mname).id for mname in motors]
+    ctrl = np.zeros(m.nu)
+    for a, q, (kp, kd) in zip(act, q0, gains):
+        ctrl[a] = q
+        m.actuator_gainprm[a, 0] = kp
+        m.actuator_biasprm[a, 1] = -kp
+        m.actuator_biasprm[a, 2] = -kd
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state0 = np.empty(mujoco.mj_stateSize(m, spec))
+    mujoco.mj_getState(m, d, state0, spec)
+    n_stand = int(round(T_FALL / timestep))
+    n_fall = int(round((T_END - T_FALL) / timestep))
+
+    m_fall = mujoco.MjModel.from_xml_string(mjcf.generate(model_name, timestep=timestep))
+    for a in act:   # motors disabled: zero gains, zero torque
+        m_fall.actuator_gainprm[a, 0] = 0.0
+        m_fall.actuator_biasprm[a, 1] = 0.0
+        m_fall.actuator_biasprm[a, 2] = 0.0
+    u_stand = np.tile(ctrl, (n_stand, 1))
+    u_fall = np.tile(ctrl, (n_fall, 1))
+
+    def both_phases():
+        s1, _ = rollout.rollout(m, d, state0, u_stand)
+        s2, _ = rollout.rollout(m_fall, d, s1[0, -1], u_fall)
+        return np.vstack([state0[None], s1[0], s2[0]])
+
+    best = float("inf")
+    states = None
+    for _ in range(REPEATS if timestep >= 1e-4 else 1):
+        t0 = time.perf_counter()
+        states = both_phases()
+        best = min(best, (time.perf_counter() - t0) / (n_stand + n_fall))
+    if timestep >= 1e-4:
+        # rollout's per-call overhead can exceed a plain mj_step loop's: keep MuJoCo's best.
+        for _ in range(REPEATS):
+            mujoco.mj_setState(m, d, state0, spec)
+            t0 = time.perf_counter()
+            for _ in range(n_stand):
+                mujoco.mj_step(m, d)
+            best = min(best, (time.perf_counter() - t0) / n_stand)
+    # FULLPHYSICS state: [time, qpos, qvel, act, ...]
+    return best, states[:, 1:1 + nq], states[:, 1 + nq:1 + nq + m.nv]
+
+
+def errors(q, q_ref, k_fall):
+    return {"stand": float(np.abs(q[:k_fall + 1] - q_ref[:k_fall + 1]).max()),
+            "all": float(np.abs(q - q_ref).max()),
+            "rms": float(np.sqrt(np.mean((q - q_ref) ** 2)))}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--fmu-dir", type=Path, default=ROOT / "build" / "fmu")
+    a = ap.parse_args(argv)
+    fmu = a.fmu_dir / "m03_fmi2.fmu"
+    if not fmu.is_file():
+        print(f"bench_fmu: {fmu} missing; run `make fmu`", file=sys.stderr)
+        return 1
+    from m03_plant import models
+    model = models.build("m03")
+    motors, q0, gains, x0 = stand_setpoints(model)
+    nq = 13
+    k_fall = int(round(T_FALL / H))
+    with tempfile.TemporaryDirectory(prefix="m03_bench_") as tmp:
+        tmp = Path(tmp)
+        driver = compile_driver(tmp)
+        unzip = tmp / "fmu"
+        sec_ref, X_ref = run_fmu(driver, fmu, 1e-5, motors, q0, gains, unzip)
+        fmu_rows = []
+        for sub in (1e-3, 5e-4):
+            sec, X = run_fmu(driver, fmu, sub, motors, q0, gains, unzip)
+            fmu_rows.append((sub, sec, errors(X[:, :nq], X_ref[:, :nq], k_fall)))
+    mj_sec, mj_q, _ = run_mujoco("m03", H, motors, q0, gains, x0)
+    _, mj_q_fine, _ = run_mujoco("m03", 1e-5, motors, q0, gains, x0)
+    mj_ref = mj_q_fine[::100]
+    mj_err = errors(mj_q, mj_ref, k_fall)
+
+    print(f"M03, 1 ms communication step, {T_END:g} s (stand, motors off at {T_FALL:g} s); "
+          f"best of {REPEATS}; max |q error| over 13 coordinates vs own 10-us reference")
+    print(f"  MuJoCo {mujoco_version()} Euler (best of rollout / mj_step loop): {1 / mj_sec:10.0f} steps/s "
+          f"({mj_sec * 1e6:6.2f} us/step)  err stand {mj_err['stand']:.2e}  "
+          f"all {mj_err['all']:.2e}  rms {mj_err['rms']:.2e}")
+    for sub, sec, err in fmu_rows:
+        print(f"  FMU doStep, semi-implicit Euler, sub-step {sub * 1e3:g} ms: {1 / sec:10.0f} "
+              f"steps/s ({sec * 1e6:6.2f} us/step)  err stand {err['stand']:.2e}  "
+              f"all {err['all']:.2e}  rms {err['rms']:.2e}  ratio FMU/MuJoCo "
+              f"{mj_sec / sec:.2f}x")
+    return 0
+
+
+def mujoco_version() -> str:
+    import mujoco
+    return mujoco.__version__
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
