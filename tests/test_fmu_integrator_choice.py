@@ -1,0 +1,112 @@
+"""Why the FMU integrates with semi-implicit Euler at 0.5 ms sub-steps (codegen.DEFAULT_SCHEME /
+DEFAULT_SUBSTEP): the facts behind the choice, each checked on the M03 model standing with its
+motors holding (Python-side, with m03_plant.simulate and the same step functions the FMU runs).
+
+1. The plant is stiff through velocity-proportional forces: its stiffest eigenvalues are real
+   (damping-like, not oscillatory) and live in the velocity block, at a few thousand per second.
+2. Those eigenvalues scale with tunable parameters (contact damping here): an explicit scheme
+   sized for the defaults goes unstable when a user raises them, the semi-implicit velocity
+   update does not (it is unconditionally stable for such forces).
+3. The semi-implicit Euler error is first order and, at the default sub-step, below MuJoCo's own
+   1 ms error on the same standing phase (8e-4 rad in tests/bench/bench_fmu.py).
+4. Cost: it is cheaper per millisecond than RK4 run with a factor-2 stability margin.
+The reference is RK4 at 20 us (50 sub-steps per ms), whose own error is below 1e-10 here.
+"""
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from m03_plant.codegen import DEFAULT_SCHEME, DEFAULT_SUBSTEP
+from m03_plant.integrators import make_step_function
+
+H = 1e-3
+T = 0.2
+RK4_REAL_AXIS_LIMIT = 2.785   # |h lambda| at which classical RK4 loses stability on the real axis
+
+
+@pytest.fixture(scope="module")
+def m03():
+    from m03_plant import models
+    from m03_plant.demo import HOLD_GAINS, motors_of
+    model = models.build("m03")
+    p = np.array(model.parameter_values())
+    x0 = np.array(model.initial_state(p)).ravel()
+    u0 = np.array([v.start for v in model.inputs])
+    y0 = np.array(model.output_fn(x0, u0, p)).ravel()
+    inputs = {}
+    for m in motors_of([v.name for v in model.inputs]):
+        kp, kd = HOLD_GAINS[next(k for k in HOLD_GAINS if m.startswith(k))]
+        inputs.update({f"{m}.p_des": float(y0[model.index("outputs", f"{m}.q")]),
+                       f"{m}.kp": kp, f"{m}.kd": kd, f"{m}.enable": 1.0})
+    u = u0.copy()
+    for k, v in inputs.items():
+        u[model.index("inputs", k)] = v
+    return model, inputs, p, x0, u
+
+
+@pytest.fixture(scope="module")
+def reference(m03):
+    from m03_plant.simulate import simulate
+    model, inputs, *_ = m03
+    return simulate(model, T, H, inputs=inputs, method="rk4", substeps=50)
+
+
+def stiffest(model, x0, u, p):
+    x = ca.SX.sym("x", model.nx)
+    jac = ca.Function("J", [x], [ca.jacobian(model.ode(x, u, p), x)])
+    ev, vec = np.linalg.eig(np.array(jac(x0)))
+    i = int(np.argmax(np.abs(ev)))
+    return ev[i], vec[:, i]
+
+
+def test_stiffness_is_velocity_proportional(m03):
+    model, _, p, x0, u = m03
+    lam, vec = stiffest(model, x0, u, p)
+    assert abs(lam.imag) < 1e-6 * abs(lam) and lam.real < -2000
+    nq = model.nx // 2
+    assert np.linalg.norm(vec[nq:]) > 0.99 * np.linalg.norm(vec)   # a velocity mode
+    # RK4 must stay below 2.785/|lambda| (~0.4 ms here) and sits near that edge at 0.25 ms
+    assert RK4_REAL_AXIS_LIMIT / abs(lam.real) < 2 * 2.5e-4
+
+
+def test_semi_implicit_euler_stays_stable_where_explicit_fails(m03):
+    from m03_plant.simulate import simulate
+    model, inputs, p, x0, u = m03
+    cd = model.parameters[model.index("parameters", "contact_damping")]
+    assert cd.variability == "tunable"
+    stiffer = {"contact_damping": 4 * cd.value}
+    nq = model.nx // 2
+    euler = simulate(model, T, H, inputs=inputs, params=stiffer, method="euler", substeps=4)
+    sie = simulate(model, T, H, inputs=inputs, params=stiffer, method=DEFAULT_SCHEME,
+                   substeps=math.ceil(H / DEFAULT_SUBSTEP))
+    worst = lambda r: np.nanmax(np.abs(r.states[:, nq:2 * nq]))  # noqa: E731
+    assert not np.all(np.isfinite(euler.states)) or worst(euler) > 10.0
+    assert np.all(np.isfinite(sie.states)) and worst(sie) < 2.0
+
+
+def test_default_scheme_is_first_order_and_accurate(m03, reference):
+    from m03_plant.simulate import simulate
+    model, inputs, *_ = m03
+    nq = model.nx // 2
+    errs = []
+    for substeps in (1, 2, 4):
+        r = simulate(model, T, H, inputs=inputs, method=DEFAULT_SCHEME, substeps=substeps)
+        errs.append(np.abs(r.states[:, :nq] - reference.states[:, :nq]).max())
+    ratios = [errs[0] / errs[1], errs[1] / errs[2]]
+    assert all(1.6 < r < 2.4 for r in ratios), (errs, ratios)
+    default = errs[[1, 2, 4].index(math.ceil(H / DEFAULT_SUBSTEP))]
+    assert default < 2e-4, errs
+
+
+def test_default_scheme_is_cheaper_than_rk4_with_margin(m03):
+    model, _, p, x0, u = m03
+    lam, _ = stiffest(model, x0, u, p)
+    h_rk4 = RK4_REAL_AXIS_LIMIT / abs(lam.real) / 2          # factor-2 stability margin
+    rk4_cost = math.ceil(H / h_rk4) * make_step_function(model, "rk4").n_instructions()
+    sie_cost = math.ceil(H / DEFAULT_SUBSTEP) * \
+        make_step_function(model, DEFAULT_SCHEME).n_instructions()
+    assert sie_cost < rk4_cost, (sie_cost, rk4_cost)
