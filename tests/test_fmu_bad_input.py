@@ -197,9 +197,11 @@ def test_project_fmu_rejects_bad_values(fmu_files):
     if key not in fmu_files:
         pytest.skip("no project FMU built")
     with Slave(fmu_files[key]) as s:
-        pname = "payload_mass" if key.startswith("m03") else "link_mass"
-        assert s.set(pname, -3.0) == ERROR
-        assert pname in s.last_error()
+        names = (["payload_mass", "cable_EA", "contact_stiffness"] if key.startswith("m03")
+                 else ["link_mass", "cable_EA"])
+        for pname in names:     # a negative mass or stiffness
+            assert s.set(pname, -3.0) == ERROR
+            assert pname in s.last_error() and "outside its range" in s.last_error()
         s.init()
         first_input = next(v.name for v in s.md.modelVariables if v.causality == "input")
         assert s.set(first_input, math.nan) == ERROR
