@@ -304,15 +304,35 @@ def _run(cmd: list[str], what: str) -> None:
 
 
 def compile_binary(sources_dir: Path, source_files: list[str], output: Path,
-                   core_files: set[str]) -> None:
-    """Compiles ``source_files`` (in ``sources_dir``) into the shared library ``output``."""
+                   core_files: set[str], cache_dir: Path | None = None) -> None:
+    """Compiles ``source_files`` (in ``sources_dir``) into the shared library ``output``.
+
+    With ``cache_dir``, the objects of the (large, version-independent) generated core files are
+    kept there under a hash of their source, headers, flags and compiler, so the FMI 2 and FMI 3
+    builds of one model compile the core once."""
     with tempfile.TemporaryDirectory(prefix="m03_obj_") as obj_dir:
         objects = []
         for f in source_files:
             obj = Path(obj_dir) / (Path(f).stem + ".o")
             flags = CFLAGS + (CORE_EXTRA_CFLAGS if f in core_files else [])
+            cached = None
+            if cache_dir is not None and f.endswith("_core.c"):   # self-contained CasADi C
+                h = hashlib.sha256(repr((flags, _compiler_version())).encode())
+                h.update((sources_dir / f).read_bytes())
+                h.update((sources_dir / (Path(f).stem + ".h")).read_bytes())
+                cached = cache_dir / f"{Path(f).stem}-{h.hexdigest()[:24]}.o"
+                if cached.is_file():
+                    objects.append(str(cached))
+                    continue
             _run([CC, *flags, "-I", str(sources_dir), "-c", str(sources_dir / f), "-o", str(obj)],
                  f"compiling {f}")
+            if cached is not None:
+                cache_dir.mkdir(parents=True, exist_ok=True)
+                for old in cache_dir.glob(f"{Path(f).stem}-*.o"):   # keep one per core
+                    old.unlink()
+                tmp = cached.with_suffix(".partial")
+                shutil.copy(obj, tmp)
+                tmp.replace(cached)
             objects.append(str(obj))
         output.parent.mkdir(parents=True, exist_ok=True)
         _run([CC, "-shared", "-o", str(output), *objects, "-lm"], f"linking {output.name}")
@@ -332,9 +352,11 @@ def _write_zip(root: Path, fmu_path: Path) -> None:
 
 def build_fmu(model: PlantModel, fmi_version: int, out_dir: Path | str, *,
               scheme: str = codegen.DEFAULT_SCHEME, substep: float = codegen.DEFAULT_SUBSTEP,
-              step_function: ca.Function | None = None, fmu_name: str | None = None) -> Path:
+              step_function: ca.Function | None = None, fmu_name: str | None = None,
+              object_cache: Path | None = None) -> Path:
     """Generates, compiles and zips one Co-Simulation FMU; returns the .fmu path
-    (``<out_dir>/<model.name>_fmi<v>.fmu`` unless ``fmu_name`` is given). BuildError naming the
+    (``<out_dir>/<model.name>_fmi<v>.fmu`` unless ``fmu_name`` is given). ``object_cache``: a
+    folder where the compiled model core is reused between builds. BuildError naming the
     model and the failing step."""
     if fmi_version not in FMI_VERSIONS:
         raise ValueError(f"fmi_version must be 2 or 3, got {fmi_version!r}")
@@ -355,7 +377,8 @@ def build_fmu(model: PlantModel, fmi_version: int, out_dir: Path | str, *,
             shutil.copy(h, src / h.name)
         files = _source_files(gen, fmi_version)
         binary = root / "binaries" / PLATFORM_DIR[fmi_version] / f"{gen.identifier}.so"
-        compile_binary(src, files, binary, core_files={f for f in gen.files if f.endswith(".c")})
+        compile_binary(src, files, binary, core_files={f for f in gen.files if f.endswith(".c")},
+                       cache_dir=object_cache)
         if fmi_version == 2:
             md = model_description_fmi2(model, gen)
         else:
@@ -423,7 +446,8 @@ def build_all(out_dir: Path | str, names=DEFAULT_MODELS, fmi_versions=FMI_VERSIO
                     log(f"{name}: skipped, not in the model registry yet ({e})")
                     break
             stamp.unlink(missing_ok=True)
-            path = build_fmu(model, v, out_dir, scheme=scheme, substep=substep)
+            path = build_fmu(model, v, out_dir, scheme=scheme, substep=substep,
+                             object_cache=out_dir / ".object-cache")
             stamp.write_text(digest)
             log(f"{path}: built")
             built.append(path)
