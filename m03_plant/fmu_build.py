@@ -151,21 +151,26 @@ def _tool() -> str:
 
 
 def model_description_fmi2(model: PlantModel, gen: codegen.GeneratedModel) -> str:
-    """FMI 2.0 Co-Simulation modelDescription.xml text."""
-    v_by_name = {v.name: v for v in gen.variables}
+    """FMI 2.0 Co-Simulation modelDescription.xml text.
+
+    ``time`` is left out: FMI 2 makes the independent variable optional (implicitly ``time`` in
+    s) and FMI Library (used by OSP libcosim) rejects its declaration without a start value,
+    which the standard forbids for it. Value references are the same as in the FMI 3 build."""
+    listed = [v for v in gen.variables if v.causality != "independent"]
+    # FMI 2 ModelStructure refers to variables by 1-based position in ModelVariables.
+    position = {v.name: i + 1 for i, v in enumerate(listed)}
     sources = "\n".join(f'      <File name="{f}"/>' for f in _source_files(gen, 2))
     mv = []
-    for v in gen.variables:
-        mv.append(f"    <!-- {v.vr + 1} -->\n    <ScalarVariable {_variable_attrs(v)}>"
+    for v in listed:
+        mv.append(f"    <!-- {position[v.name]} -->\n    <ScalarVariable {_variable_attrs(v)}>"
                   f"<Real{_value_attrs(v)}/></ScalarVariable>")
-    # FMI 2 ModelStructure refers to variables by 1-based index in ModelVariables.
     outputs, initial = [], []
-    for v in gen.variables:
+    for v in listed:
         if v.causality != "output":
             continue
-        deps = " ".join(str(v_by_name[d].vr + 1) for d in gen.output_dependencies[v.name])
-        outputs.append(f'      <Unknown index="{v.vr + 1}" dependencies="{deps}"/>')
-        initial.append(f'      <Unknown index="{v.vr + 1}"/>')
+        deps = " ".join(str(position[d]) for d in gen.output_dependencies[v.name])
+        outputs.append(f'      <Unknown index="{position[v.name]}" dependencies="{deps}"/>')
+        initial.append(f'      <Unknown index="{position[v.name]}"/>')
     cats = "\n".join(f"    <Category name=\"{n}\" description={quoteattr(d)}/>"
                      for n, d in LOG_CATEGORIES)
     return f"""<?xml version="1.0" encoding="UTF-8"?>

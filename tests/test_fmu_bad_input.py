@@ -66,7 +66,9 @@ def test_fixed_parameter_after_initialisation(slave):
 @pytest.mark.parametrize("name", ["joint.q", "state.q.joint", "time"])
 def test_outputs_states_time_are_read_only(slave, name):
     running(slave)
-    assert slave.set(name, 1.0) == ERROR
+    # time is value reference 0 in both versions (FMI 2's description leaves it implicit)
+    status = slave.set_vr([0], [1.0]) if name == "time" else slave.set(name, 1.0)
+    assert status == ERROR
     assert name in slave.last_error() and "cannot be set" in slave.last_error()
 
 
