@@ -365,6 +365,9 @@ def build_fmu(model: PlantModel, fmi_version: int, out_dir: Path | str, *,
     model and the failing step."""
     if fmi_version not in FMI_VERSIONS:
         raise ValueError(f"fmi_version must be 2 or 3, got {fmi_version!r}")
+    if not (GLUE_DIR / "model.h").is_file():
+        raise BuildError(f"the FMI glue sources are not at {GLUE_DIR} (fmu_src/ beside m03_plant/); "
+                         f"use the project from a clone (pip install -e .)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     fmu_path = out_dir / (fmu_name or f"{model.name}_fmi{fmi_version}.fmu")
