@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import math
 import random
+import subprocess
+import sys
 import time
 import uuid
 
@@ -30,7 +32,8 @@ def test_committed_dbc_is_current(db):
 
     def layout(d):
         return sorted((m.name, m.frame_id, m.is_extended_frame, m.length,
-                       tuple((s.name, s.start, s.length, s.byte_order, s.is_signed, s.scale, s.offset)
+                       tuple((s.name, s.start, s.length, s.byte_order, s.is_signed, s.scale, s.offset,
+                              dict(s.choices or {}))
                              for s in m.signals)) for m in d.messages)
     assert layout(db) == layout(fresh), "m03.dbc is stale: run python -m can_emulator.dbc"
 
@@ -74,15 +77,36 @@ def _record_traffic(path):
             b.shutdown()
 
 
-def test_dbc_decodes_recorded_traffic_like_the_codec(db, tmp_path):
-    path = tmp_path / "traffic.log"
+@pytest.fixture(scope="module")
+def traffic_log(tmp_path_factory):
+    path = tmp_path_factory.mktemp("traffic") / "traffic.log"
     _record_traffic(path)
-    frames = list(can.LogReader(str(path)))
+    return path
+
+
+def test_cantools_command_line_decodes_the_candump_log(traffic_log):
+    """The tool-chain a user would use: candump log | python -m cantools decode m03.dbc.
+    (cantools' CLI does not mark 8-digit candump IDs as extended, so servo frames show as unknown
+    there; the API test below covers them.)"""
+    res = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(DBC_PATH)],
+                         input=traffic_log.read_text(), capture_output=True, text=True, check=True)
+    lines = res.stdout.splitlines()
+    frames = list(can.LogReader(str(traffic_log)))
+    # (its CLI also rejects the 6-byte legacy replies as "wrong data size": 8-byte ones counted)
+    n_replies = sum(1 for m in frames if not m.is_extended_id and m.arbitration_id == 0 and m.dlc == 8)
+    assert sum(":: MIT_REPLY(" in ln for ln in lines) == n_replies > 100
+    assert any(":: MIT_CMD_3(p_des:" in ln for ln in lines)
+    assert any(":: ENCODER_KNEE_L(angle:" in ln for ln in lines)
+
+
+def test_dbc_decodes_recorded_traffic_like_the_codec(db, traffic_log):
+    frames = list(can.LogReader(str(traffic_log)))
     seen = set()
     for msg in frames:
         data = bytes(msg.data)
         if msg.is_extended_id:
-            dec = db.decode_message(msg.arbitration_id, data, force_extended_id=True)
+            dec = db.decode_message(msg.arbitration_id, data, force_extended_id=True,
+                                    decode_choices=False)
             mode, node = ak.split_servo_id(msg.arbitration_id)
             if mode == ak.SERVO_STATUS:
                 st = ak.unpack_servo_status(msg.arbitration_id, data)
@@ -98,7 +122,7 @@ def test_dbc_decodes_recorded_traffic_like_the_codec(db, tmp_path):
                 if cmd.mode == ak.ServoMode.POSITION_SPEED:
                     ours.update(speed=cmd.speed_erpm, acceleration=cmd.accel_erpm_s)
         elif msg.arbitration_id == ak.MASTER_ID:
-            dec = db.decode_message(0, data, allow_truncated=True)
+            dec = db.decode_message(0, data, allow_truncated=True, decode_choices=False)
             rep = ak.unpack_mit_reply(data)
             ours = {"motor_id": rep.motor_id, "position": rep.position, "velocity": rep.velocity,
                     "torque": rep.torque}
