@@ -231,12 +231,13 @@ class PlantBuilder:
 
     # --- assembly --------------------------------------------------------------------------
     def build(self, initial_pose: dict | None = None, solve_for=(), balance=(), guess: dict | None = None,
-              newton_iterations: int = 30) -> PlantModel:
+              newton_iterations: int = 20, newton_step_limit: float = 0.01) -> PlantModel:
         """Finish the model.
 
         ``initial_pose``: coordinate → SX (in parameters) of the initial state (others 0).
         ``solve_for`` / ``balance``: coordinates whose initial values are found by Newton's method
-        (``newton_iterations`` unrolled steps, code-generatable) so that the generalised-force
+        (``newton_iterations`` unrolled steps with each component's step clipped to
+        ``newton_step_limit``; code-generatable) so that the generalised-force
         residual Q - h at the ``balance`` coordinates vanishes at rest with all inputs zero;
         ``guess`` gives their starting values (default: the pose)."""
         for c in self.tree.coordinates:
@@ -281,13 +282,24 @@ class PlantBuilder:
             rf = ca.Function("r", [yv, p], [r, ca.jacobian(r, yv)])
             g = dict(guess or {})
             yk = ca.vertcat(*[ca.SX(g.get(c, pose.get(c, 0.0))) for c in solve_for])
+            y_guess = yk
             for _ in range(newton_iterations):
                 rk, jk = rf(yk, p)
-                yk = yk - ca.solve(jk, rk)
+                # Newton step, each component clipped to +-newton_step_limit (m or rad): keeps
+                # the iteration finite where the residual is flat (slack strand, backlash band)
+                step = ca.solve(jk, rk)
+                yk = yk - ca.fmin(newton_step_limit, ca.fmax(-newton_step_limit, step))
+            # not converged (no static solution, e.g. contact switched off; NaN compares false):
+            # fall back to the guessed pose rather than hand out NaN
+            r_end = ca.mmax(ca.fabs(rf(yk, p)[0]))
+            init_residual = ca.if_else(r_end < 1e-6, r_end, ca.inf)
+            yk = ca.if_else(r_end < 1e-6, yk, y_guess)
             for k, i in enumerate(ui):
                 q0[i] = yk[k]
         x0 = ca.vertcat(q0, ca.DM.zeros(n), z0)
         initial_state = ca.Function("initial_state", [p], [x0], ["p"], ["x0"])
+        if not solve_for:
+            init_residual = ca.SX(0)
 
         kin, pot = self.tree.energy(self.q, self.dq)
         functions = {
@@ -299,6 +311,9 @@ class PlantBuilder:
                                        [-ca.substitute(self._Q - self.h, ca.vertcat(self.dq, u, z),
                                                        ca.vertcat(ca.DM.zeros(n), ca.DM.zeros(u.numel()), z))]),
             "generalized_force": ca.Function("generalized_force", [x, u, p], [self._Q]),
+            # max |static residual| of initial_state(p); inf when no static solution was found
+            # (initial_state then returns the guessed pose)
+            "initial_residual": ca.Function("initial_residual", [p], [init_residual]),
         }
         states = tuple([Variable(f"q.{c}", "", f"coordinate {c}") for c in self.tree.coordinates]
                        + [Variable(f"dq.{c}", "", f"rate of {c}") for c in self.tree.coordinates]
@@ -310,7 +325,8 @@ class PlantBuilder:
             initial_state=initial_state, notes=tuple(self.notes),
             coordinates=tuple(self.tree.coordinates),
             hook_points={h: tuple(dict.fromkeys(v)) for h, v in self.hook_points.items()},
-            functions=functions)
+            functions=functions,
+            motors={m["name"]: (m["kind"], m["coordinate"]) for m in self.motors})
 
     def _check_effect_places(self):
         for hook, insts in self.effects._by_hook.items():

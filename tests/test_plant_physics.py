@@ -110,6 +110,17 @@ def test_initial_state_is_static_on_flat_feet(standing):
     assert y["imu.az"] == pytest.approx(9.81 * np.cos(y["imu.pitch"]), abs=1e-9)
 
 
+def test_initial_state_reports_its_residual_and_never_nan():
+    plant = build("m03")
+    assert float(plant.functions["initial_residual"](plant.parameter_values())) < 1e-9
+    floating = build("m03", {"contact_stiffness": 0.0})        # no static solution exists
+    p = floating.parameter_values()
+    x0 = np.array(floating.initial_state(p)).ravel()
+    assert np.all(np.isfinite(x0))
+    assert float(floating.functions["initial_residual"](p)) == np.inf
+    assert x0[floating.coordinates.index("knee_l.motor")] == pytest.approx(3 * -0.5)  # guessed pose
+
+
 def test_joint_torques_equal_gravity_load_from_pinocchio(standing):
     params, plant, p, x0 = standing
     d = describe("m03", params)
@@ -255,3 +266,19 @@ def test_slack_strand_carries_nothing_and_halves_the_stiffness():
     r_j = 3 * pv["motor_pulley_radius"]
     e1 = y["knee.q"] / 3 - y["knee.q_joint"]
     assert e1 == pytest.approx(y["knee.cable.tension_pos"] / (pv["cable_EA"] / pv["knee_cable_length"] * r_j), rel=1e-9)
+
+
+def test_initial_state_solves_statics_with_library_effects_on():
+    """The static solve runs through the effect hooks: with backlash (a flat dead band in the
+    strand law) and cable hysteresis (extra states) it still finds the resting state."""
+    from m03_plant import effects as fx
+    specs = [fx.EffectSpec(n, "knee_l") for n in ("backlash",) if n in fx.known_effects()]
+    specs += [fx.EffectSpec(n, "ankle_r") for n in ("cable_hysteresis",) if n in fx.known_effects()]
+    specs += [fx.EffectSpec("coulomb_friction", "knee_l", {"fc": 0.5})]
+    plant = build("m03", effects=specs)
+    p = np.array(plant.parameter_values())
+    assert float(plant.functions["initial_residual"](p)) < 1e-8
+    x0 = np.array(plant.initial_state(p)).ravel()
+    u = _hold_inputs(plant, x0, p)
+    n = len(plant.coordinates)
+    assert np.abs(np.array(plant.ode(x0, u, p)).ravel()[n:2 * n]).max() < 1e-7
