@@ -18,7 +18,7 @@
 #define MASK_ExitInitializationMode   InitializationMode
 #define MASK_Terminate                (StepMode | StepFailed)
 #define MASK_Reset                    ANY_STATE
-#define MASK_GetFloat64               (InitializationMode | StepMode | StepFailed | Terminated)
+#define MASK_GetFloat64               ANY_STATE   /* FMI 3 allows reading in Instantiated too */
 #define MASK_SetFloat64               (Instantiated | InitializationMode | StepMode)
 #define MASK_FMUState                 ANY_STATE
 #define MASK_DoStep                   StepMode

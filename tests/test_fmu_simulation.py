@@ -170,3 +170,16 @@ def test_m03_state_restore_bit_exact(fmu_files):
         assert s.set_state(s.deserialize(blob)) == OK
         b = run()
         assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_fmpy_high_level_simulate_fmu(pendulum_fmus, version):
+    """fmpy's own master (simulate_fmu, its defaults for everything not given) reproduces the
+    low-level harness run."""
+    from fmpy import simulate_fmu
+    start = {"joint.kp": 20.0, "joint.kd": 0.5, "joint.p_des": 1.0}
+    r = simulate_fmu(str(pendulum_fmus[version]), stop_time=0.5, step_size=H,
+                     output_interval=H, start_values=start, output=["joint.q", "joint.tau"])
+    ref = simulate(pendulum_fmus[version], start, 0.5, H, outputs=["joint.q", "joint.tau"])
+    np.testing.assert_allclose(r["joint.q"], ref["joint.q"], rtol=0, atol=1e-12)
+    assert abs(r["joint.q"][-1] - 1.0) < 0.1     # pulled towards p_des by the MIT law
