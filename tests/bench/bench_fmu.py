@@ -60,7 +60,8 @@ def stand_setpoints(model):
     return motors, q0, gains, x0
 
 
-def run_fmu(driver: Path, fmu: Path, substep: float, motors, q0, gains, unzip: Path):
+def run_fmu(driver: Path, fmu: Path, substep: float, motors, q0, gains, unzip: Path,
+            repeats: int = 1):
     from fmpy import extract, read_model_description
     md = read_model_description(str(fmu))
     if not (unzip / "modelDescription.xml").exists():
@@ -77,7 +78,7 @@ def run_fmu(driver: Path, fmu: Path, substep: float, motors, q0, gains, unzip: P
     lib = unzip / "binaries" / "linux64" / f"{md.coSimulation.modelIdentifier}.so"
     out = unzip / f"traj_{substep:g}.bin"
     best = float("inf")
-    for _ in range(REPEATS if substep >= 1e-4 else 1):
+    for _ in range(repeats):
         r = subprocess.run([str(driver), str(lib), md.guid, repr(H), str(n),
                             ",".join(str(v.valueReference) for v in states), str(out), *sets],
                            capture_output=True, text=True)
@@ -88,7 +89,7 @@ def run_fmu(driver: Path, fmu: Path, substep: float, motors, q0, gains, unzip: P
     return best * 1e-9, X
 
 
-def run_mujoco(model_name: str, timestep: float, motors, q0, gains, x0):
+def run_mujoco(model_name: str, timestep: float, motors, q0, gains, x0, repeats: int = 1):
     import mujoco
     from mujoco import rollout
     from m03_plant import mjcf
@@ -126,13 +127,13 @@ def run_mujoco(model_name: str, timestep: float, motors, q0, gains, x0):
 
     best = float("inf")
     states = None
-    for _ in range(REPEATS if timestep >= 1e-4 else 1):
+    for _ in range(repeats):
         t0 = time.perf_counter()
         states = both_phases()
         best = min(best, (time.perf_counter() - t0) / (n_stand + n_fall))
     if timestep >= 1e-4:
         # rollout's per-call overhead can exceed a plain mj_step loop's: keep MuJoCo's best.
-        for _ in range(REPEATS):
+        for _ in range(repeats):
             mujoco.mj_setState(m, d, state0, spec)
             t0 = time.perf_counter()
             for _ in range(n_stand):
@@ -166,13 +167,21 @@ def main(argv=None) -> int:
         driver = compile_driver(tmp)
         unzip = tmp / "fmu"
         sec_ref, X_ref = run_fmu(driver, fmu, 1e-5, motors, q0, gains, unzip)
-        fmu_rows = []
-        for sub in (1e-3, 5e-4):
-            sec, X = run_fmu(driver, fmu, sub, motors, q0, gains, unzip)
-            fmu_rows.append((sub, sec, errors(X[:, :nq], X_ref[:, :nq], k_fall)))
-    mj_sec, mj_q, _ = run_mujoco("m03", H, motors, q0, gains, x0)
-    _, mj_q_fine, _ = run_mujoco("m03", 1e-5, motors, q0, gains, x0)
-    mj_ref = mj_q_fine[::100]
+        _, mj_q_fine, _ = run_mujoco("m03", 1e-5, motors, q0, gains, x0)
+        mj_ref = mj_q_fine[::100]
+        # Interleaved repetitions, best of each: the machine is shared and its load drifts.
+        subs = (1e-3, 5e-4)
+        best = {s: float("inf") for s in subs}
+        mj_sec = float("inf")
+        traj = {}
+        for _ in range(REPEATS):
+            sec, mj_q, _ = run_mujoco("m03", H, motors, q0, gains, x0)
+            mj_sec = min(mj_sec, sec)
+            for sub in subs:
+                sec, traj[sub] = run_fmu(driver, fmu, sub, motors, q0, gains, unzip)
+                best[sub] = min(best[sub], sec)
+        fmu_rows = [(sub, best[sub], errors(traj[sub][:, :nq], X_ref[:, :nq], k_fall))
+                    for sub in subs]
     mj_err = errors(mj_q, mj_ref, k_fall)
 
     print(f"M03, 1 ms communication step, {T_END:g} s (stand, motors off at {T_FALL:g} s); "
