@@ -217,6 +217,13 @@ static Status updateOutputs(ModelInstance *comp) {
         return Error;
     }
     comp->outputsValid = true;
+    const int bad = firstNonFinite(comp->y, NY);
+    if (bad >= 0) {   /* delivered as computed, but never silently */
+        logMessage(comp, Warning, LogWarning, "t = %.17g: output %s is not finite (%g)",
+                   comp->d.time, nameOf(StoreOutput, (size_t)bad), comp->y[bad]);
+        comp->outputsValid = false;   /* warn again on the next read */
+        return Warning;
+    }
     return OK;
 }
 
@@ -238,10 +245,12 @@ Status getFloat64(ModelInstance *comp, const char *function, uint32_t vr, double
         case StoreInput:     *value = comp->d.u[v->index]; return OK;
         case StoreParameter: *value = comp->d.p[v->index]; return OK;
         case StoreSolver:    *value = comp->d.solver[v->index]; return OK;
-        case StoreOutput:
-            if (updateOutputs(comp) != OK) return Error;
+        case StoreOutput: {
+            const Status status = updateOutputs(comp);
+            if (status > Warning) return status;
             *value = comp->y[v->index];
-            return OK;
+            return status;
+        }
         case StoreState: {
             double scratch[ARRAY_LEN(NX)];
             const double *x = NULL;

@@ -3,11 +3,12 @@ nothing already applied is lost: tried through fmpy's low-level FMU2Slave / FMU3
 logger callback, for both FMI versions."""
 from __future__ import annotations
 
+import ctypes
 import math
 
 import pytest
 
-from fmu_harness import ERROR, OK, Slave, pendulum_fmus  # noqa: F401  (fixture)
+from fmu_harness import ERROR, OK, WARNING, Slave, pendulum_fmus  # noqa: F401  (fixture)
 
 VERSIONS = [2, 3]
 
@@ -209,3 +210,33 @@ def test_project_fmu_rejects_bad_values(fmu_files):
         assert s.set(first_input, math.nan) == ERROR
         assert first_input in s.last_error()
         assert s.do_step(0.0, 1e-3) == OK
+
+
+def test_non_finite_output_is_a_logged_warning(tmp_path):
+    """An output that cannot be evaluated at a finite state (here sqrt of a negative angle) is
+    delivered as computed but with fmiWarning and a message naming it."""
+    import dataclasses
+
+    import casadi as ca
+
+    from fmu_test_models import casadi_rk4_step, mit_pendulum
+    from m03_plant.framework import Variable
+    from m03_plant.fmu_build import build_fmu
+    model = mit_pendulum("sqrt_pendulum")
+    x, u, p = (ca.SX.sym(n, k) for n, k in (("x", model.nx), ("u", model.nu), ("p", model.np)))
+    out = ca.Function("out", [x, u, p], [ca.vertcat(model.output_fn(x, u, p), ca.sqrt(x[0]))])
+    model = dataclasses.replace(model, output_fn=out,
+                                outputs=(*model.outputs, Variable("joint.sqrt_q", "1")))
+    path = build_fmu(model, 3, tmp_path, step_function=casadi_rk4_step(model))
+    with Slave(path) as s:
+        s.init()
+        assert s.get("joint.sqrt_q") > 0          # q starts at 0.3
+        assert s.set(["joint.kp", "joint.p_des"], [50.0, -1.0]) == OK
+        for k in range(300):
+            assert s.do_step(k * 1e-3, 1e-3) == OK
+        vr = (ctypes.c_uint32 * 1)(s.vr["joint.sqrt_q"])
+        value = (ctypes.c_double * 1)()
+        assert s.fmu.fmi3GetFloat64(s.fmu.component, vr, 1, value, 1) == WARNING
+        assert math.isnan(value[0])
+        warnings = [m for st, cat, m in s.messages if st == WARNING and cat == "logStatusWarning"]
+        assert warnings and "joint.sqrt_q is not finite" in warnings[-1]
