@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 import threading
 from typing import Iterable
@@ -133,7 +134,7 @@ def build_sensor_nodes(plants_by_id: dict, sensor_map: str, period: float = 0.00
 
 
 def motors_main(argv: list[str]) -> int:
-    """``m03 motors``: serve emulated AK80-9 motors on a bus until Ctrl-C (or --duration)."""
+    """``m03 motors``: serve emulated AK80-9 motors on a bus until Ctrl-C / SIGTERM (or --duration)."""
     ap = argparse.ArgumentParser(prog="m03 motors", description=motors_main.__doc__)
     ap.add_argument("--channel", required=True, help="bus channel, e.g. m03 or vcan0")
     ap.add_argument("--interface", default="can_emulator",
@@ -178,12 +179,30 @@ def motors_main(argv: list[str]) -> int:
     runner = NodeRunner(bus, [n for n, _ in pairs] + sensors)
     print(f"m03 motors: AK80-9 {args.mode} IDs {args.ids} on {args.interface}:{args.channel}",
           file=sys.stderr)
+    previous = _interrupt_on_signals()
     try:
         runner.run(args.duration)
     except KeyboardInterrupt:
         pass
     finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         bus.shutdown()
         stats = {n.config.motor_id: n.stats.as_dict() for n, _ in pairs}
-        print(json.dumps({"frames_received": runner.frames_received, "motors": stats}))
+        print(json.dumps({"frames_received": runner.frames_received, "motors": stats}), flush=True)
     return 0
+
+
+def _interrupt_on_signals() -> dict:
+    """Make SIGINT and SIGTERM raise KeyboardInterrupt (the counters are then printed), as the
+    bus server stops on both. Explicit handlers, because a process started in the background by
+    a non-interactive shell (CI jobs, ``cmd &``) inherits SIGINT *ignored*, and supervisors stop
+    services with SIGTERM. Raising (not setting a flag) also ends a lockstep wait that would
+    never return. Returns the previous handlers (none outside the main thread)."""
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    return {sig: signal.signal(sig, interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}

@@ -6,6 +6,10 @@ as the node runner does, so timing is exact and runs take no wall time.
 """
 from __future__ import annotations
 
+import atexit
+import shutil
+import tempfile
+
 import can
 
 from can_emulator import ak_protocol as ak
@@ -59,3 +63,14 @@ class Harness:
         while self.t + period <= until + 1e-12:
             self.advance(self.t + period)
             self.command(**cmd)
+
+
+def private_socket_dir() -> str:
+    """A fresh directory for one test's bus sockets, so parallel runs never share a channel.
+
+    Short (under /tmp: AF_UNIX paths are limited to 107 bytes) and removed when the test process
+    exits, also when a test fails half-way (a bus server still idling out then loses nothing: its
+    socket is only unlinked, and it exits on its own)."""
+    path = tempfile.mkdtemp(prefix="m03can-")
+    atexit.register(shutil.rmtree, path, True)
+    return path

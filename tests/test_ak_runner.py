@@ -1,15 +1,18 @@
 """Several nodes on one python-can bus in one thread, and the `m03 motors` command."""
 from __future__ import annotations
 
+import importlib.metadata
 import json
+import os
+import signal
 import subprocess
 import sys
-import tempfile
 import time
 import uuid
 
 import can
 import pytest
+from ak_harness import private_socket_dir
 
 from can_emulator import ak_protocol as ak
 from can_emulator.ak_node import AkNode, AkNodeConfig, FirmwareState
@@ -17,7 +20,8 @@ from can_emulator.node_runner import NodeRunner, motors_main
 from can_emulator.tiny_plant import TinyPlant
 
 
-def _recv_all(bus, n, timeout=1.0):
+def _recv_all(bus, n, timeout=10.0):
+    """Up to n frames, waiting at most ``timeout`` wall s (generous: returns as soon as n came)."""
     out, end = [], time.monotonic() + timeout
     while len(out) < n and time.monotonic() < end:
         m = bus.recv(0.05)
@@ -68,7 +72,9 @@ def test_runner_reports_a_crash_in_its_thread():
     ch = f"run-{uuid.uuid4().hex[:8]}"
     bus = can.Bus(interface="virtual", channel=ch)
     runner = NodeRunner(bus, [Broken()]).start()
-    time.sleep(0.1)
+    end = time.monotonic() + 30.0          # (a fixed sleep races the thread's first poll)
+    while runner.error is None and time.monotonic() < end:
+        time.sleep(0.01)
     with pytest.raises(RuntimeError, match="node runner failed"):
         runner.stop()
     bus.shutdown()
@@ -108,15 +114,15 @@ def test_motors_cli_bad_input_is_named():
     assert res.returncode == 1 and "cannot open no_such_interface" in res.stderr
 
 
-def test_motors_cli_process_serves_a_client_on_the_emulated_bus(tmp_path):
+@pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM])
+def test_motors_cli_process_serves_a_client_on_the_emulated_bus(stop_signal):
     """`m03 motors` as its own process on the project's bus (realtime); a client in this process
-    enters motor mode on both motors and gets their replies; Ctrl-C prints the counters."""
-    import importlib.metadata
-    import os
-    import signal
+    enters motor mode on both motors and gets their replies; Ctrl-C (SIGINT) or SIGTERM stops it
+    and it prints the counters. SIGINT must work even when this test runs in a background job,
+    whose children inherit SIGINT ignored."""
     if not any(ep.name == "can_emulator" for ep in importlib.metadata.entry_points(group="can.interface")):
         pytest.skip("can_emulator interface not installed")
-    sock_dir = tempfile.mkdtemp(prefix="m03can-")
+    sock_dir = private_socket_dir()
     channel = f"cli-{uuid.uuid4().hex[:6]}"
     client = can.Bus(interface="can_emulator", channel=channel, clock="realtime",
                      socket_dir=sock_dir, idle_exit=1.0)
@@ -125,15 +131,22 @@ def test_motors_cli_process_serves_a_client_on_the_emulated_bus(tmp_path):
                              "--ids", "1,2"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     try:
-        client.wait_for_members(2, timeout=20)
-        time.sleep(0.2)                      # the runner is in its receive loop
-        for i in (1, 2):
-            client.send(can.Message(arbitration_id=i, data=ak.ENTER_MOTOR_MODE, is_extended_id=False))
-        replies = _recv_all(client, 2, timeout=5.0)
-        assert sorted(m.data[0] for m in replies) == [1, 2]
+        try:
+            client.wait_for_members(2, timeout=60)
+            # frames sent now wait in the member's socket until its runner reads them
+            for i in (1, 2):
+                client.send(can.Message(arbitration_id=i, data=ak.ENTER_MOTOR_MODE, is_extended_id=False))
+            replies = _recv_all(client, 2, timeout=30.0)
+            assert sorted(m.data[0] for m in replies) == [1, 2]
+        finally:
+            proc.send_signal(stop_signal)
+            try:
+                out, err = proc.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()                  # never leave the process (and its bus server) behind
+                out, err = proc.communicate()
+                pytest.fail(f"m03 motors ignored {stop_signal.name}: {err}")
     finally:
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=20)
         client.shutdown_server()
         client.shutdown()
     assert proc.returncode == 0, err
