@@ -11,15 +11,15 @@ that held it is dropped). TCC's singleton ``CAN_Manager`` is reset before each t
 from __future__ import annotations
 
 import gc
-import os
-import tempfile
 import importlib.metadata
+import os
 import time
 import uuid
 import warnings
 
 import can
 import pytest
+from ak_harness import private_socket_dir
 
 from can_emulator.ak_node import AkNode, AkNodeConfig, FirmwareState
 from can_emulator.node_runner import NodeRunner
@@ -44,7 +44,7 @@ def _emulator_realtime_pair():
     if not _emulator_registered():
         pytest.skip("the project's can_emulator python-can interface is not installed")
     kw = dict(interface="can_emulator", channel=f"tcc-{uuid.uuid4().hex[:8]}", clock="realtime",
-              socket_dir=tempfile.mkdtemp(prefix="m03can-"), idle_exit=1.0)
+              socket_dir=private_socket_dir(), idle_exit=1.0)
     node_bus = can.Bus(name="ak-nodes", **kw)
     return node_bus, lambda: can.Bus(name="tcc", **kw), node_bus
 
@@ -113,12 +113,12 @@ def test_unmodified_tcc_drives_emulated_ak80_9(bus_kind, tcc_patched):
             assert dev.position == pytest.approx(0.0, abs=1e-3)     # reads position
             dev.set_impedance_gains_real_unit(K=20.0, B=0.5)
             dev.position = 0.6
-            t_end = time.time() + 1.0
-            # (TCC warns when no reply came for 0.1 s; on this shared 2-core machine a stall of
-            # the test process can cause that, so it is not asserted: no wall-clock assertions)
+            # a fixed number of updates (>= 1 s, the rotor settles in ~0.1 s), not a wall-clock
+            # window: on a loaded machine a window may hold too few updates. (TCC warns when no
+            # reply came for 0.1 s; a stall of the test process can cause that: not asserted.)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
-                while time.time() < t_end:
+                for _ in range(250):
                     time.sleep(0.004)
                     dev.update()
             # the emulated rotor moved to the impedance setpoint, and TCC sees it there
@@ -126,8 +126,8 @@ def test_unmodified_tcc_drives_emulated_ak80_9(bus_kind, tcc_patched):
             assert dev.position == pytest.approx(plant.q, abs=0.01)
             assert dev.temperature == 25 and dev.error == 0
         # __exit__ powered the motor off (FD): the node left motor mode and the rotor is free
-        deadline = time.time() + 1.0
-        while node.state != FirmwareState.REST and time.time() < deadline:
+        deadline = time.monotonic() + 30.0           # generous: returns as soon as it is done
+        while node.state != FirmwareState.REST and time.monotonic() < deadline:
             time.sleep(0.01)
         assert node.state == FirmwareState.REST and not plant.enabled
         assert node.stats.malformed == 0 and node.stats.commands > 100
@@ -144,12 +144,17 @@ def test_unmodified_tcc_drives_emulated_ak80_9(bus_kind, tcc_patched):
 def test_unmodified_tcc_zeroing_sees_the_pause(tcc_patched):
     """TCC's set_zero_position: 'This code will shut off communication with the motor for about
     a second' (TCC docstring). During the emulated pause TCC's own stale-data warning fires;
-    afterwards TCC reads the new zero."""
+    afterwards TCC reads the new zero.
+
+    TCC warns in update() when its last command went out < 0.25 s ago and no reply came for
+    0.1 s. Each update() sends a command, so updating every 10 ms through the pause makes the
+    warning fire on the first update after 0.1 s of silence whose predecessor is < 0.25 s old:
+    a stall of this process only delays it (no single wall-clock window has to be hit)."""
     patch, _ = tcc_patched
     node_bus, make_client_bus, _ = _virtual_pair()
     patch(make_client_bus)
     plant = TinyPlant(q0=1.3)
-    node = AkNode(AkNodeConfig(motor_id=2, zero_pause=0.6), plant)
+    node = AkNode(AkNodeConfig(motor_id=2, zero_pause=1.0), plant)
     runner = NodeRunner(node_bus, [node]).start()
     try:
         with mit_can.TMotorManager_mit_can(motor_type="AK80-9", motor_ID=2) as dev:
@@ -158,20 +163,30 @@ def test_unmodified_tcc_zeroing_sees_the_pause(tcc_patched):
                 dev.update()
             assert dev.position == pytest.approx(1.3, abs=1e-3)
             dev.set_zero_position()
+            stale = False
             with warnings.catch_warnings(record=True) as during:
                 warnings.simplefilter("always")
-                time.sleep(0.15)                   # TCC warns if a command went out < 0.25 s
-                dev.update()                       # ago and no reply came for 0.1 s
-                time.sleep(0.15)
-                dev.update()
-            assert any("no data from motor" in str(w.message) for w in during)
-            time.sleep(0.4)                        # pause over (0.6 s): one reply with the new zero
+                while not stale and node.state != FirmwareState.REST:
+                    time.sleep(0.01)
+                    dev.update()
+                    stale = any("no data from motor" in str(w.message) for w in during)
+                    if node.state != FirmwareState.ZEROING:
+                        break
+            zeroing_when_warned = node.state == FirmwareState.ZEROING
+            assert stale and zeroing_when_warned      # TCC saw the silence, during the pause
+            # after the pause: one reply with the new zero, then replies to TCC's commands again
+            deadline = time.monotonic() + 30.0
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
-                for _ in range(5):
+                while time.monotonic() < deadline:
                     dev.update()
+                    if node.state == FirmwareState.MOTOR and abs(dev.position) < 0.05:
+                        break
                     time.sleep(0.01)
-            assert abs(dev.position) < 5e-3
+            # TCC's idle command is not exactly zero torque (2048 of 4095 decodes to +4.4 mN m),
+            # so the free rotor creeps a few mrad: the reading is small, not exactly zero
+            assert abs(dev.position) < 0.05                  # was 1.3 rad: the new zero
+            assert node.zero_offset == pytest.approx(1.3, abs=0.05)
             assert node.stats.dropped_while_zeroing >= 1
     finally:
         mit_can.CAN_Manager._instance.notifier.stop()
