@@ -6,11 +6,11 @@ re-checked here)."""
 from __future__ import annotations
 
 import importlib.metadata
-import tempfile
 import uuid
 
 import can
 import pytest
+from ak_harness import private_socket_dir
 
 from can_emulator import ak_protocol as ak
 from can_emulator import sensor_nodes as sn
@@ -39,7 +39,7 @@ class Lockstep:
 
     def __init__(self, nodes):
         kw = dict(interface="can_emulator", channel=f"ak-{uuid.uuid4().hex[:8]}", clock="lockstep",
-                  start_members=2, socket_dir=tempfile.mkdtemp(prefix="m03can-"), idle_exit=1.0)
+                  start_members=2, socket_dir=private_socket_dir(), idle_exit=1.0)
         self.node_bus = can.Bus(name="ak-nodes", **kw)
         self.client = can.Bus(name="client", **kw)
         self.runner = NodeRunner(self.node_bus, nodes).start()

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
+import shutil
 import sys
 import tempfile
 import time
@@ -66,8 +67,9 @@ def bench_tcc_client_path(seconds: float) -> float | None:
 def bench_lockstep_six_motors(cycles: int) -> tuple[float, float] | None:
     if not any(ep.name == "can_emulator" for ep in importlib.metadata.entry_points(group="can.interface")):
         return None
+    sock_dir = tempfile.mkdtemp(prefix="m03can-")
     kw = dict(interface="can_emulator", channel=f"bench-{uuid.uuid4().hex[:6]}", clock="lockstep",
-              start_members=2, socket_dir=tempfile.mkdtemp(prefix="m03can-"), idle_exit=1.0)
+              start_members=2, socket_dir=sock_dir, idle_exit=1.0)
     node_bus, client = can.Bus(name="nodes", **kw), can.Bus(name="client", **kw)
     nodes = [AkNode(AkNodeConfig(motor_id=i, watchdog_timeout=None), TinyPlant()) for i in range(1, 7)]
     runner = NodeRunner(node_bus, nodes).start()
@@ -92,6 +94,7 @@ def bench_lockstep_six_motors(cycles: int) -> tuple[float, float] | None:
         runner.stop()
         node_bus.shutdown_server()
         node_bus.shutdown()
+        shutil.rmtree(sock_dir, ignore_errors=True)
     return cycles / wall, cycles / virtual
 
 
