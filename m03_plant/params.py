@@ -45,6 +45,8 @@ class ParamFile:
     description: str
     notes: tuple[str, ...]
     parameters: dict[str, Parameter] = field(default_factory=dict)
+    # effects switched on by the file ([[effects]] tables: name, where, params): (name, where, {short: value})
+    effects: tuple = ()
 
     def value(self, name: str) -> float:
         return self[name].value
@@ -68,7 +70,7 @@ class ParamFile:
                                      f"(file {self.path}); known: {', '.join(new)}")
             new[k] = replace(new[k], value=_number(v, f"{origin}: parameter {k!r}"))
             _check_bounds(new[k], origin)
-        return ParamFile(self.path, self.model, self.description, self.notes, new)
+        return ParamFile(self.path, self.model, self.description, self.notes, new, self.effects)
 
 
 def default_path(model: str) -> Path:
@@ -87,10 +89,11 @@ def load_params(path: str | Path) -> ParamFile:
     model = doc.get("model", {})
     if not isinstance(model, dict) or "name" not in model:
         raise ParameterError(f"{path}: missing [model] table with a 'name' key")
-    unknown_top = set(doc) - {"model", "parameters"}
+    unknown_top = set(doc) - {"model", "parameters", "effects"}
     if unknown_top:
         raise ParameterError(f"{path}: unknown top-level key(s) {sorted(unknown_top)}; "
-                             f"expected [model] and [parameters.<name>] tables")
+                             f"expected [model], [parameters.<name>] and [[effects]] tables")
+    effects = _effects(doc.get("effects", []), path)
     table = doc.get("parameters")
     if not isinstance(table, dict) or not table:
         raise ParameterError(f"{path}: no [parameters.<name>] tables")
@@ -125,7 +128,26 @@ def load_params(path: str | Path) -> ParamFile:
         _check_bounds(p, str(path))
         params[name] = p
     return ParamFile(str(path), str(model["name"]), str(model.get("description", "")),
-                     tuple(str(n) for n in model.get("notes", ())), params)
+                     tuple(str(n) for n in model.get("notes", ())), params, effects)
+
+
+def _effects(entries, path) -> tuple:
+    """``[[effects]]`` tables: ``name``, ``where`` (a place or a list), optional ``params`` (short
+    name -> number) and ``source``/``why`` (e.g. written by ``m03 ident --write-params``)."""
+    if not isinstance(entries, list):
+        raise ParameterError(f"{path}: 'effects' must be an array of tables ([[effects]])")
+    out = []
+    for k, e in enumerate(entries):
+        where = f"{path}: effects[{k}]"
+        if not isinstance(e, dict) or "name" not in e or "where" not in e:
+            raise ParameterError(f"{where}: needs 'name' and 'where'")
+        unknown = set(e) - {"name", "where", "params", "source", "why"}
+        if unknown:
+            raise ParameterError(f"{where}: unknown key(s) {sorted(unknown)}")
+        w = e["where"] if isinstance(e["where"], str) else tuple(e["where"])
+        pv = {str(n): _number(v, f"{where}: params.{n}") for n, v in dict(e.get("params", {})).items()}
+        out.append((str(e["name"]), w, pv))
+    return tuple(out)
 
 
 def resolve_params(model: str, params: None | str | Path | Mapping[str, float] = None) -> ParamFile:

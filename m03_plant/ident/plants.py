@@ -76,6 +76,7 @@ class PlantSource:
 
         out = []
         hp = getattr(model, "hook_points", {}) or {}
+        present = {pp.name for pp in model.parameters}
         for name in known_effects():
             eff = get_effect(name)
             for where in hp.get(eff.hook, ()):
@@ -83,6 +84,8 @@ class PlantSource:
                     continue
                 if self._restrict is not None and (name, where) not in {tuple(c) for c in self._restrict}:
                     continue
+                if any(n.startswith(f"{where}.{name}.") for n in present):
+                    continue   # already in the model (declared, e.g. by the parameter file)
                 rep = tuple((g, where) for g in getattr(eff, "generalises", ()))
                 out.append(Candidate(name, where, rep))
         return out

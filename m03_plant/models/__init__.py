@@ -26,7 +26,11 @@ def assemble(name: str, params=None, effects=()):
     used by the MJCF generator to read the same structure."""
     module = _module(name)
     pf = params if isinstance(params, ParamFile) else resolve_params(name, params)
-    return module.assemble(pf, tuple(effects))
+    from ..effects import EffectSpec
+
+    # effects the parameter file switches on ([[effects]], e.g. written by m03 ident), then the caller's
+    declared = tuple(EffectSpec(n, w, p) for n, w, p in pf.effects)
+    return module.assemble(pf, declared + tuple(effects))
 
 
 def build(name: str, params: None | str | Mapping[str, float] = None, effects=()) -> PlantModel:
