@@ -35,7 +35,8 @@ PLANTS = {
 
 
 def make_case(folder: Path, plant: str, effects: list, seed: int = 1, t_end: float | None = None,
-              dt: float | None = None, free: list | None = None) -> tuple[Path, Path]:
+              dt: float | None = None, free: list | None = None, max_steps: int | None = None
+              ) -> tuple[Path, Path]:
     """Write ``log.csv`` and ``map.toml`` for ``plant`` with the undeclared ``effects``
     [(effect, where, params)]. The map's [reference.model] is the truth (effects and their
     parameters), so the report also gives the oracle residual: what the true model leaves
@@ -44,7 +45,8 @@ def make_case(folder: Path, plant: str, effects: list, seed: int = 1, t_end: flo
     folder.mkdir(parents=True, exist_ok=True)
     info = make_log(plant, effects, t_end or T, dt or dt0, folder / "log.csv", signals, seed=seed)
     mp = write_map(folder / "map.toml", info["model"], info["columns"], constants=constants,
-                   fit={"free": free if free is not None else free0})
+                   fit={"free": free if free is not None else free0,
+                        **({"max_steps": max_steps} if max_steps else {})})
     doc = __import__("tomllib").loads(mp.read_text())
     doc["reference"] = {"source": "truth plant of the synthetic case", "law": "",
                         "model": {"effects": [[e, w] for e, w, _ in effects],

@@ -62,7 +62,9 @@ def _check(rep, effect, places, truth):
 
 @pytest.mark.parametrize("plant,effect,where,truth,places", FAST, ids=[f"{c[0]}-{c[1]}" for c in FAST])
 def test_names_the_undeclared_effect(tmp_path, plant, effect, where, truth, places):
-    rep = run_case(tmp_path, plant, [(effect, where, truth)])
+    # the default run stops after the first effect on the joint bench (28 candidates a round);
+    # the sweep and the negative case run the loop until nothing pays
+    rep = run_case(tmp_path, plant, [(effect, where, truth)], max_steps=1 if plant == "joint_bench" else None)
     _check(rep, effect, places, truth)
     # the identified parameters of the added effect are close to the truth
     fin = rep["final"]["parameters"]

@@ -207,8 +207,9 @@ dbc = "rig.dbc"
         t, q = lg.series["joint1.q"]
         assert t.size == data.shape[0]
         assert np.max(np.abs(q - data[:, 1])) <= 0.0011      # the DBC's 0.001 rad scaling
-        rep = run("simple_pendulum", f, cmap, figures=False)
-        assert rep["steps"][0]["effect"] == "coulomb_friction"
+    # the whole loop on the last one
+    rep = run("simple_pendulum", f, cmap, figures=False)
+    assert rep["steps"][0]["effect"] == "coulomb_friction"
 
 
 def test_can_log_without_dbc_is_an_error(case, tmp_path):

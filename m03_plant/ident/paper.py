@@ -97,6 +97,10 @@ def make_squat_case(folder: Path, gains: str = "large", t_end: float = 3.0, dt: 
            "time": {"column": "time", "unit": "s"},
            "signals": {c: {"column": c, "unit": units[c] or "1"} for c in info["columns"] if c != "time"},
            "constants": consts,
+           # a squat is slow (3 s period): a 0.15 s Savitzky-Golay window keeps its content and
+           # averages the encoder quantisation out of the cable stretch rate, which drives the
+           # hysteresis state (a 0.05 s window leaves the rate's noise above its signal)
+           "filter": {"window_s": 0.15},
            # the declared model's parameters are taken as known (CAD and the paper); the loop
            # looks for what the cable drives lack
            "fit": {"free": [], "candidates": ["cable_hysteresis", "cable_stiffness_nonlinearity", "backlash"],
