@@ -317,13 +317,16 @@ register(EffectDef(
                         "prismatic coordinates", min=0.0),
             EffectParam("v_eps", 0.01, "rad/s", "regularisation velocity: at dq = v_eps the "
                         "friction is half its level", min=1e-9, identify=False)),
-    description="Regularised Coulomb friction Q = -fc*(2/pi)*atan(dq/v_eps) at a coordinate.",
+    description="Regularised Coulomb friction Q = -fc*(2/pi)*atan(dq/v_eps) at a coordinate "
+                "(Olsson, Astrom, Canudas de Wit et al. 1998, 'Friction models and friction "
+                "compensation', Eur. J. Control 4(3); the DFKI rigs' law cf*atan(100*qd)).",
     starts=({"fc": 0.05}, {"fc": 0.5})))
 
 register(EffectDef(
     "viscous_friction", "generalized_force", _viscous,
     params=(EffectParam("b", 0.0, "N*m*s/rad", "viscous coefficient", min=0.0),),
-    description="Viscous friction Q = -b*dq at a coordinate.",
+    description="Viscous friction Q = -b*dq at a coordinate (Olsson et al. 1998, Eur. J. "
+                "Control 4(3): the linear, lubricated part of the Stribeck curve).",
     starts=({"b": 0.01}, {"b": 0.1})))
 
 

@@ -76,8 +76,8 @@ def signals() -> dict[str, Measurement]:
     return sig
 
 
-def make_squat_case(folder: Path, gains: str = "large", t_end: float = 3.0, dt: float = 0.002,
-                    truth: dict | None = None, seed: int = 3) -> tuple[Path, Path, dict]:
+def make_squat_case(folder: Path, gains: str = "large", t_end: float = 5.0, dt: float = 0.002,
+                    truth: dict | None = None, seed: int = 3, cycles: int = 2) -> tuple[Path, Path, dict]:
     """Write the truth squat–stand log and its column map; returns (log, map, make_log info)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -86,7 +86,7 @@ def make_squat_case(folder: Path, gains: str = "large", t_end: float = 3.0, dt: 
     nominal = build("m03")
     n = int(round(t_end / dt)) * 8
     t_fine = np.arange(n + 1) * (dt / 8)
-    u = squat_inputs(nominal, t_fine, GAINS[gains])
+    u = squat_inputs(nominal, t_fine, GAINS[gains], period=t_end / cycles)
     info = make_log("m03", effects, t_end, dt, folder / "log.csv", signals(), seed=seed, inputs=u)
     units = {v.name: v.unit for v in (*info["model"].inputs, *info["model"].outputs)}
     consts = {}
@@ -97,7 +97,7 @@ def make_squat_case(folder: Path, gains: str = "large", t_end: float = 3.0, dt: 
            "time": {"column": "time", "unit": "s"},
            "signals": {c: {"column": c, "unit": units[c] or "1"} for c in info["columns"] if c != "time"},
            "constants": consts,
-           # a squat is slow (3 s period): a 0.15 s Savitzky-Golay window keeps its content and
+           # a squat is slow (2.5 s period): a 0.15 s Savitzky-Golay window keeps its content and
            # averages the encoder quantisation out of the cable stretch rate, which drives the
            # hysteresis state (a 0.05 s window leaves the rate's noise above its signal)
            "filter": {"window_s": 0.15},
@@ -144,7 +144,7 @@ def knee_error_estimates(log: Path, params: dict, side: str = "l", hysteresis: d
     return out
 
 
-def run_case(folder: Path, gains: str = "large", t_end: float = 3.0, log=lambda s: None) -> dict:
+def run_case(folder: Path, gains: str = "large", t_end: float = 5.0, log=lambda s: None) -> dict:
     """Generate, identify, rebuild the estimator; returns the numbers (also written to
     ``folder/paper_case.json``)."""
     import json
