@@ -69,7 +69,7 @@ def analyse(res: np.ndarray, mask: np.ndarray, t_eval: np.ndarray, signals: list
 
     ``regressors``: name -> series on the evaluated samples (states, inputs). Returns per signal
     the binned curves, cross-correlation peaks, Ljung–Box test and a ``structured`` verdict:
-    structure explains ≥ 10 % of the variance (binned r2) or the decimated lag-1 autocorrelation
+    structure explains ≥ 25 % of the variance (binned r2) or the decimated lag-1 autocorrelation
     is ≥ 0.3 with Ljung–Box p < 0.01."""
     out = {}
     dec = max(1, int(round(window_samples)))
@@ -84,7 +84,7 @@ def analyse(res: np.ndarray, mask: np.ndarray, t_eval: np.ndarray, signals: list
         lb = ljung_box(np.concatenate([res[i, a2:b2][::dec] for a2, b2 in runs]) if runs else r)
         best_r2 = max((d["r2"] for d in vs.values()), default=0.0)
         acf1 = lb["acf"][0] if lb["acf"] else 0.0
-        structured = bool(best_r2 >= 0.10 or (acf1 >= 0.3 and lb["p"] < 0.01))
+        structured = bool(best_r2 >= 0.25 or (acf1 >= 0.3 and lb["p"] < 0.01))
         out[name] = {"vs": vs, "lag": lag, "whiteness": lb, "best_r2": best_r2,
                      "best_regressor": max(vs, key=lambda k: vs[k]["r2"]) if vs else "",
                      "structured": structured}

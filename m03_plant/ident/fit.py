@@ -184,6 +184,10 @@ class EquationError:
             self._B = ca.Function("B", [dk, zs, ps], [ca.densify(ca.vec(B))])
             names += [inames[k] for k in torque_inputs]
             runits += [model.inputs[k].unit for k in torque_inputs]
+        if self._B is not None:
+            refs = [val[inames[k]] for k in torque_inputs]
+        else:
+            refs = [sd1[j] for j in dyn]
         if self._B is None and dyn:
             names += [f"der({snames[j]})" for j in dyn]
             runits += [_per_second(sunit[j]) for j in dyn]
@@ -197,6 +201,7 @@ class EquationError:
                     # check of the data that no parameter can change
                     self.parameter_free_outputs.append(on)
                 rows.append(rk)
+                refs.append(val[on])
                 names.append(on)
                 runits.append(model.outputs[k].unit)
         if len(names) == 0:
@@ -204,6 +209,7 @@ class EquationError:
                            f"states (or outputs) whose dynamics carry the parameters, and the inputs")
         self.signals = names
         self.signal_units = runits
+        self._refs = ca.Function("refs", [dk, ps], [ca.vertcat(*refs)])
         rvec = ca.vertcat(*rows)
         g = ca.Function("g", [dk, zs, ps], [rvec])
         self.nr = rvec.numel()
@@ -345,6 +351,13 @@ class EquationError:
     def _pm(p, n):
         # a single column: CasADi's map broadcasts an input of the unmapped size
         return np.asarray(p, float).reshape(-1, 1)
+
+    def measured_rms(self, p: np.ndarray, mask: np.ndarray) -> dict[str, float]:
+        """RMS of the measured quantity each residual row compares with (the torque applied, the
+        estimated acceleration, the measured output) on the masked samples: the scale against
+        which a residual is small or large."""
+        R = np.asarray(self._refs.map(self.t_eval.size)(self.Dsel, self._pm(p, 0)))
+        return {s: float(np.sqrt(np.mean(R[i, mask] ** 2))) for i, s in enumerate(self.signals)}
 
     def known_states(self, p: np.ndarray) -> dict[str, np.ndarray]:
         """The states reconstructed from data, by name, on the evaluated samples."""

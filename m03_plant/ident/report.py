@@ -11,6 +11,7 @@ from . import fit as fit_mod
 from . import loop as loop_mod
 from . import preprocess as pre_mod
 
+UNEXPLAINED_RATIO = 0.25
 SCORE_DOC = ("held-out BIC difference n_eff*ln(C_new/C_cur) + dk*ln(n_eff) (dimensionless); "
              f"an effect pays when score <= {loop_mod.BIC_PAYS} and it lowers some signal's held-out "
              f"RMS by >= {loop_mod.MIN_GAIN:.0%}")
@@ -26,7 +27,12 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
     eq = fin.eq
     sig_units = dict(zip(eq.signals, eq.signal_units))
     diag = summary["diagnostics"]
-    unexplained = any(d["structured"] for d in diag.values())
+    # unexplained: structure the diagnostics see, or a residual that is not small against the
+    # measured quantity (the model leaves more than ~6 % of its variance: RMS ratio > 0.25)
+    meas = eq.measured_rms(fin.p, summary["mask"])
+    ratio = {s: (fin.holdout_rms[s] / meas[s]) if meas[s] > 0 else 0.0 for s in eq.signals}
+    large = [s for s in eq.signals if ratio[s] > UNEXPLAINED_RATIO]
+    unexplained = any(d["structured"] for d in diag.values()) or bool(large)
     effects_tested = sorted({c.effect for c in loop.candidates})
     notes = list(summary["notes"])
     notes += [
@@ -53,8 +59,11 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                      "parameters (the same map for every candidate): residual = torque the model "
                      "needs minus torque applied.")
     if unexplained:
-        notes.append("Structure remains in the final residual (see diagnostics): the library's "
-                     "effects do not explain everything.")
+        notes.append("Not explained by the model and the library's effects: "
+                     + (f"held-out residual large against the measured quantity for {', '.join(large)} "
+                        f"(RMS ratio > {UNEXPLAINED_RATIO}); " if large else "")
+                     + ("structure remains in " + ", ".join(s for s, d in diag.items() if d["structured"])
+                        + " (see diagnostics)" if any(d["structured"] for d in diag.values()) else ""))
     tested = []
     for t in summary["tested"]:
         tested.append({k: v for k, v in t.items()})
@@ -93,6 +102,7 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                             "lag_peak_corr": {k: v["corr"] for k, v in d["lag"].items()}}
                         for s, d in diag.items()},
         "unexplained": bool(unexplained),
+        "residual_to_measured_rms": ratio,
         "notes": notes,
     }
     return _jsonable(rep)

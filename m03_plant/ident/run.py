@@ -16,6 +16,7 @@ from .fit import EquationError
 from .loop import Loop, holdout_mask, rms_by_signal
 from .plants import PlantSource
 from .preprocess import prepare
+from .report import build_report, write_outputs
 
 
 def run(plant: str, data: str | Path, columns: str | Path, params: str | Path | None = None,
@@ -64,8 +65,6 @@ def run(plant: str, data: str | Path, columns: str | Path, params: str | Path | 
                 max_steps=int(fit_opts.get("max_steps", max_steps)), log=log,
                 effect_info=src.effect_info)
     summary = loop.run()
-    from .report import build_report, write_outputs
-
     rep = build_report(plant=str(plant), data=str(data), cmap=cmap, prep=prep, loop=loop,
                        summary=summary, source=src, params=None if params is None else str(params))
     rep["reference"] = _reference(cmap, src, loop, prep) if cmap.reference else None
