@@ -22,9 +22,11 @@ simulation drift, which matters for chaotic rigs such as the double pendulum):
   model) on the residuals divided by their robust scale (1.4826·MAD of the starting residuals, kept
   fixed for all candidates so that costs compare), with the ``soft_l1`` loss: spikes that escape
   despiking cost linearly, not quadratically. Jacobians are exact (CasADi AD).
-* Residuals are evaluated every ``stride`` samples of the uniform grid (stride ≈ SG window / 5):
-  the smoothed signals carry nothing above the filter's bandwidth, so a denser evaluation repeats
-  correlated samples and only costs time. Internal states are integrated on the full grid.
+* Residuals are evaluated every ``stride`` samples of the uniform grid (stride ≈ SG window / 5,
+  larger for long logs so that at most ``MAX_EVAL`` samples are evaluated): the smoothed signals
+  carry nothing above the filter's bandwidth, so a denser evaluation repeats correlated samples
+  and only costs time. Internal states are integrated along the same grid from the log's start,
+  with RK4 sub-steps of at most 0.5 ms on the linearly interpolated smoothed signals.
 """
 from __future__ import annotations
 
@@ -73,7 +75,8 @@ class EquationError:
 
     def __init__(self, model: PlantModel, prep: Prepared, constants: dict[str, float] | None = None,
                  derive: tuple[str, ...] = (), stride: int | None = None, substeps: int | None = None,
-                 edge: int | None = None, exclude_outputs: tuple[str, ...] = ()):
+                 edge: int | None = None, exclude_outputs: tuple[str, ...] = (),
+                 z_cache: dict | None = None):
         self.model = model
         self.prep = prep
         constants = dict(constants or {})
@@ -221,8 +224,9 @@ class EquationError:
             D[3 * i], D[3 * i + 1], D[3 * i + 2] = prep.value[m], prep.d1[m], prep.d2[m]
         self.D = D
         w = prep.window
-        self.stride = max(1, w // 5) if stride is None else int(stride)
         self.edge = w if edge is None else int(edge)   # SG 'interp' edges are less accurate: drop
+        self.stride = (max(1, w // 5, int(np.ceil((N - 2 * self.edge) / self.MAX_EVAL)))
+                       if stride is None else int(stride))
         idx = np.arange(self.edge, N - self.edge, self.stride)
         if idx.size < 20:
             raise DataError(f"log too short: {idx.size} residual samples after dropping the filter edges")
@@ -237,9 +241,16 @@ class EquationError:
         self._g_parts = (dk, zs, ps, rvec)
         self._gJmaps: dict[tuple, ca.Function] = {}
         self.nz = nz
+        # internal states are integrated on the evaluation grid (every `stride` samples, from the
+        # log's start), RK4 sub-steps of at most 0.5 ms, the smoothed signals linear in between
+        first = self.edge % self.stride
+        self._zidx = np.arange(first, N, self.stride)
+        self._zpos = (idx - first) // self.stride
+        self.Dz = D[:, self._zidx]
+        self.z_cache = z_cache if z_cache is not None else {}
         if nz:
-            h = prep.dt
-            m_sub = int(substeps) if substeps else max(1, int(np.ceil(h / 5e-4)))
+            h = prep.dt * self.stride
+            m_sub = int(substeps) if substeps else max(1, int(np.ceil(h / 5e-4 - 1e-9)))
             fz = ca.Function("fz", [dk, zs, ps], [ca.vertcat(*[fx[i] for i in internal])])
             za = ca.SX.sym("za", nz)
             dka = ca.SX.sym("dka", 3 * ns)
@@ -257,7 +268,9 @@ class EquationError:
                 k4 = fz(dB, zc + hs * k3, ps)
                 zc = zc + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
             zstep = ca.Function("zstep", [za, dka, dkb, ps], [zc])
-            self._zacc = self._compile(zstep.mapaccum("zacc", N - 1), N * nz)
+            Nz = self._zidx.size
+            self._zacc = self._compile(zstep.mapaccum("zacc", Nz - 1), Nz * m_sub * nz)
+            self._m_sub = m_sub
             self._zstep_parts = (za, dka, dkb, ps, zc)
             self._zsacc: dict[tuple, ca.Function] = {}
             x0 = model.initial_state(ps)
@@ -266,7 +279,6 @@ class EquationError:
             # the parameters the internal-state trajectory depends on (structurally)
             cols = set(ca.jacobian(zc, ps).sparsity().get_col()) | set(ca.jacobian(z0, ps).sparsity().get_col())
             self._z_dep = sorted(cols)
-            self._z_cache: dict[bytes, np.ndarray] = {}
         known_idx = [i for i in range(model.nx) if i in sval]
         self._known_names = [snames[i] for i in known_idx]
         self._xknown = ca.Function("xk", [dk, ps], [ca.vertcat(*[sval[i] for i in known_idx])]).map(n_eval)
@@ -311,6 +323,7 @@ class EquationError:
         return j3.reshape(n * self.nr, -1)
 
     # ------------------------------------------------------------------ evaluation
+    MAX_EVAL = 4000       # evaluated samples at most (the stride grows for long logs)
     JIT_MIN_WORK = 40000  # state-steps above which the accumulation is compiled to C (~1 s of gcc)
 
     def _compile(self, fun: ca.Function, work: int) -> ca.Function:
@@ -343,8 +356,8 @@ class EquationError:
             Sn = ca.mtimes(ca.jacobian(zc, za), Ssym) + ca.jacobian(zc, ps[list(free)])
             f = ca.Function("zsstep", [ca.vertcat(za, ca.vec(Ssym)), dka, dkb, ps],
                             [ca.vertcat(zc, ca.vec(Sn))])
-            N = self.D.shape[1]
-            self._zsacc[free] = self._compile(f.mapaccum("zsacc", N - 1), N * self.nz * (1 + nf))
+            Nz = self._zidx.size
+            self._zsacc[free] = self._compile(f.mapaccum("zsacc", Nz - 1), Nz * self._m_sub * self.nz * (1 + nf))
         return self._zsacc[free]
 
     @staticmethod
@@ -365,18 +378,18 @@ class EquationError:
         return {n: X[k] for k, n in enumerate(self._known_names)}
 
     def internal_states(self, p: np.ndarray) -> np.ndarray | None:
-        """Internal (effect) states along the whole grid, (nz, N); None when there are none."""
+        """Internal (effect) states on the integration grid (every ``stride`` samples from the
+        start), (nz, n); None when there are none."""
         if not self.nz:
             return None
         z0, _ = self._z0(p)
-        N = self.D.shape[1]
-        Z = np.asarray(self._zacc(z0, self.D[:, :-1], self.D[:, 1:], self._pm(p, N - 1)))
+        Z = np.asarray(self._zacc(z0, self.Dz[:, :-1], self.Dz[:, 1:], self._pm(p, 0)))
         return np.hstack([np.asarray(z0).reshape(-1, 1), Z])
 
     def _zsel(self, p):
         if not self.nz:
             return np.zeros((0, self.t_eval.size))
-        return self.internal_states(p)[:, self.eval_idx]
+        return self.internal_states(p)[:, self._zpos]
 
     def residuals(self, p: np.ndarray) -> np.ndarray:
         """Residual array (n_signals, n_eval) at the full parameter vector ``p``."""
@@ -397,19 +410,21 @@ class EquationError:
             zfree = [i for i in free if i in self._z_dep]
             if not zfree:
                 # the trajectory does not move with these parameters: reuse it
-                key = np.asarray(p, float)[self._z_dep].tobytes()
-                if key not in self._z_cache:
-                    self._z_cache.clear()
-                    self._z_cache[key] = self.internal_states(p)[:, self.eval_idx]
-                Z = self._z_cache[key]
+                # the cache may be shared between candidate models (same internal states, same
+                # values of the parameters they depend on -> same trajectory)
+                key = (tuple(self.internal), tuple((self.pnames[i], float(p[i])) for i in self._z_dep))
+                if key not in self.z_cache:
+                    if len(self.z_cache) > 8:
+                        self.z_cache.clear()
+                    self.z_cache[key] = self.internal_states(p)[:, self._zpos]
+                Z = self.z_cache[key]
             else:
                 z0, dz0 = self._z0(p)
-                N = self.D.shape[1]
                 dz0 = np.asarray(dz0).reshape(self.nz, npar)[:, zfree]
                 zs0 = np.concatenate([np.asarray(z0).ravel(), dz0.ravel(order="F")])
-                acc = np.asarray(self._zs_acc(tuple(zfree))(zs0, self.D[:, :-1], self.D[:, 1:],
-                                                            self._pm(p, N - 1)))
-                acc = np.hstack([zs0.reshape(-1, 1), acc])[:, self.eval_idx]
+                acc = np.asarray(self._zs_acc(tuple(zfree))(zs0, self.Dz[:, :-1], self.Dz[:, 1:],
+                                                            self._pm(p, 0)))
+                acc = np.hstack([zs0.reshape(-1, 1), acc])[:, self._zpos]
                 Z = acc[: self.nz]
                 Sz = acc[self.nz:].reshape(self.nz, len(zfree), n, order="F")
                 S = np.zeros((self.nz, nf, n))

@@ -114,7 +114,7 @@ class Loop:
     # ------------------------------------------------------------------ helpers
     def _eq(self, model: PlantModel) -> EquationError:
         eq = EquationError(model, self.prep, self.constants, self.derive,
-                           exclude_outputs=self.exclude_outputs)
+                           exclude_outputs=self.exclude_outputs, z_cache=self.z_cache)
         if self.W is not None:
             eq.set_weights(self.W)
         return eq
@@ -171,6 +171,7 @@ class Loop:
     def run(self) -> dict:
         self.W = None
         self.exclude_outputs = ()
+        self.z_cache: dict = {}   # internal-state trajectories shared between candidate models
         base_model = self.build(self.declared)
         eq0 = EquationError(base_model, self.prep, self.constants, self.derive)
         if eq0.parameter_free_outputs:
