@@ -26,7 +26,8 @@ simulation drift, which matters for chaotic rigs such as the double pendulum):
   larger for long logs so that at most ``MAX_EVAL`` samples are evaluated): the smoothed signals
   carry nothing above the filter's bandwidth, so a denser evaluation repeats correlated samples
   and only costs time. Internal states are integrated along the same grid from the log's start,
-  with RK4 sub-steps of at most 0.5 ms on the linearly interpolated smoothed signals.
+  with RK4 sub-steps of at most 0.5 ms on the smoothed signals interpolated by cubic Hermite
+  polynomials (values from their first, first derivatives from their second derivatives).
 """
 from __future__ import annotations
 
@@ -242,11 +243,19 @@ class EquationError:
         self._gJmaps: dict[tuple, ca.Function] = {}
         self.nz = nz
         # internal states are integrated on the evaluation grid (every `stride` samples, from the
-        # log's start), RK4 sub-steps of at most 0.5 ms, the smoothed signals linear in between
+        # log's start), RK4 sub-steps of at most 0.5 ms, the smoothed signals Hermite in between
         first = self.edge % self.stride
         self._zidx = np.arange(first, N, self.stride)
         self._zpos = (idx - first) // self.stride
-        self.Dz = D[:, self._zidx]
+        # the integration data are block means over each stride (an anti-aliasing boxcar): the
+        # smoothed rates still carry some high-frequency noise, which point samples would alias
+        if self.stride > 1:
+            c = np.cumsum(np.pad(D, ((0, 0), (1, 0))), axis=1)
+            lo = np.clip(self._zidx - self.stride // 2, 0, N)
+            hi = np.clip(self._zidx + (self.stride + 1) // 2, 0, N)
+            self.Dz = (c[:, hi] - c[:, lo]) / (hi - lo)
+        else:
+            self.Dz = D[:, self._zidx]
         self.z_cache = z_cache if z_cache is not None else {}
         if nz:
             h = prep.dt * self.stride
@@ -257,11 +266,25 @@ class EquationError:
             dkb = ca.SX.sym("dkb", 3 * ns)
             hs = h / m_sub
             zc = za
+            def interp(a):
+                # cubic Hermite in time for each value (from its derivative) and each first
+                # derivative (from the second): a linear interpolation's O(h^2) error would swamp
+                # small differences of large signals, such as a cable's stretch rate
+                h00, h10 = 2 * a ** 3 - 3 * a ** 2 + 1, a ** 3 - 2 * a ** 2 + a
+                h01, h11 = -2 * a ** 3 + 3 * a ** 2, a ** 3 - a ** 2
+                out = []
+                for i in range(ns):
+                    v0, v1 = dka[3 * i], dkb[3 * i]
+                    g0, g1 = dka[3 * i + 1], dkb[3 * i + 1]
+                    c0, c1 = dka[3 * i + 2], dkb[3 * i + 2]
+                    out += [h00 * v0 + h10 * h * g0 + h01 * v1 + h11 * h * g1,
+                            h00 * g0 + h10 * h * c0 + h01 * g1 + h11 * h * c1,
+                            (1 - a) * c0 + a * c1]
+                return ca.vertcat(*out)
+
             for s_ in range(m_sub):
                 a0, a1, a2 = s_ / m_sub, (s_ + 0.5) / m_sub, (s_ + 1.0) / m_sub
-                dA = (1 - a0) * dka + a0 * dkb
-                dM = (1 - a1) * dka + a1 * dkb
-                dB = (1 - a2) * dka + a2 * dkb
+                dA, dM, dB = interp(a0), interp(a1), interp(a2)
                 k1 = fz(dA, zc, ps)
                 k2 = fz(dM, zc + hs / 2 * k1, ps)
                 k3 = fz(dM, zc + hs / 2 * k2, ps)

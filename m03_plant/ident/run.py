@@ -115,6 +115,9 @@ def _reference(cmap, src: PlantSource, loop: Loop, prep) -> dict:
     if model:
         effects = [tuple(e) if not isinstance(e, dict) else (e["effect"], e["where"])
                    for e in model.get("effects", [])]
+        # effects the parameter file already switches on are not added twice
+        have = {pp.name for pp in src.build([]).parameters}
+        effects = [(e, w) for e, w in effects if not any(n.startswith(f"{w}.{e}.") for n in have)]
         m = src.build(effects)
         eq = EquationError(m, prep, cmap.constants, loop.derive, exclude_outputs=loop.exclude_outputs)
         eq.set_weights(loop.W)
