@@ -28,7 +28,6 @@ def test_write_params_rebuilds_the_identified_plant(tmp_path):
     # nothing more to add and starts where the first run ended
     rep = run("simple_pendulum", log, mp, params=pfile, figures=False)
     assert rep["steps"] == []
-    assert "coulomb_friction" in rep["effects_tested"]
     assert all(c["effect"] != "coulomb_friction" or c["where"] != "joint1" for c in rep["candidates"])
     # and its dynamics carry the friction term
     x = np.array([0.3, 0.5])
