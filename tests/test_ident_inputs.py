@@ -217,3 +217,45 @@ def test_can_log_without_dbc_is_an_error(case, tmp_path):
     f = tmp_path / "x.log"
     f.write_text("(1.0) vcan0 001#0011223344556677\n")
     _expect(MapError, r"a CAN log needs \[can\] dbc", tmp_path, "simple_pendulum", f, mp)
+
+
+def test_project_dbc_mit_replies_by_motor_id(case, tmp_path):
+    """The project's DBC (can_emulator/m03.dbc, read as a data file): MIT replies of two motors on
+    the same CAN ID, split by their motor_id signal; values within the protocol's quanta."""
+    import can
+    import cantools
+
+    from conftest import ROOT
+
+    dbc = ROOT / "can_emulator" / "m03.dbc"
+    if not dbc.exists():
+        pytest.skip("can_emulator/m03.dbc not in this tree")
+    log, mp = case
+    data = np.loadtxt(log, delimiter=",", skiprows=1)[:400]
+    db = cantools.database.load_file(str(dbc))
+    reply = db.get_message_by_name("MIT_REPLY")
+    f = tmp_path / "mit.log"
+    with can.Logger(str(f)) as w:
+        for row in data:
+            for mid, sign in ((1, 1.0), (2, -1.0)):
+                payload = reply.encode({"motor_id": mid, "position": sign * row[1], "velocity": row[2],
+                                        "torque": row[3], "temperature": 30, "error": 0}, strict=False)
+                w(can.Message(timestamp=row[0], arbitration_id=reply.frame_id, data=payload,
+                              is_extended_id=False))
+    cmap = tmp_path / "mit.toml"
+    cmap.write_text(f"""
+[time]
+column = "t"
+unit = "s"
+[signals]
+"joint1.q" = {{ column = "MIT_REPLY[motor_id=2].position", unit = "rad" }}
+"joint1.tau_cmd" = {{ column = "MIT_REPLY[motor_id=1].torque", unit = "N*m" }}
+[can]
+dbc = "{dbc}"
+""")
+    lg = read_log(f, load_map(cmap), {"joint1.q": "rad", "joint1.tau_cmd": "N*m"})
+    t, q = lg.series["joint1.q"]
+    assert t.size == data.shape[0]
+    assert np.max(np.abs(q + data[:, 1])) <= 3.82e-4          # motor 2's sign, 16-bit quantum
+    _, tq = lg.series["joint1.tau_cmd"]
+    assert np.max(np.abs(tq - np.clip(data[:, 3], -18, 18))) <= 8.8e-3   # 12-bit torque quantum

@@ -33,13 +33,16 @@ Logs: CSV with a header row (``.csv``; ``,`` or ``;`` separated), or a python-ca
 (``.log`` candump, ``.asc``, ``.blf``, ``.csv`` written by python-can is not supported: use the
 other formats) read with ``can.LogReader`` and decoded with the DBC via cantools. A decoded CAN
 column is named ``Message.Signal``; for a multiplexed message ``Message[mux].Signal``, where
-``mux`` is the multiplexer value. Each CAN column keeps its own timestamps; all are put on one
+``mux`` is the multiplexer value; ``Message[selector=value].Signal`` keeps only the frames whose
+signal ``selector`` has that value (the project's ``MIT_REPLY[motor_id=1].position``: every AK
+motor replies on one ID with its id in the payload). Each CAN column keeps its own timestamps; all are put on one
 time base by :mod:`m03_plant.ident.preprocess`.
 """
 from __future__ import annotations
 
 import csv
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -221,6 +224,18 @@ def _read_can(path: Path, cmap: ColumnMap) -> dict[str, tuple[np.ndarray, np.nda
         raise MapError(f"column map {cmap.path}: DBC {dbc_path} not found")
     db = cantools.database.load_file(str(dbc_path))
     wanted = {s.column for s in cmap.signals}
+    # "Message[selector=value].Signal": frames of Message whose signal `selector` equals value
+    # (e.g. MIT_REPLY[motor_id=2].position: all AK motors reply on one ID with their id inside)
+    selected: dict[str, list[tuple[str, float, str, str]]] = {}
+    for col in wanted:
+        mm = re.fullmatch(r"([^.\[\]]+)\[([^=\]]+)=([^\]]+)\]\.(.+)", col)
+        if mm:
+            try:
+                value = float(mm.group(3))
+            except ValueError:
+                raise MapError(f"column map {cmap.path}: column {col!r}: selector value "
+                               f"{mm.group(3)!r} is not a number") from None
+            selected.setdefault(mm.group(1), []).append((mm.group(2), value, mm.group(4), col))
     cols: dict[str, tuple[list, list]] = {}
     n_frames = 0
     try:
@@ -247,6 +262,11 @@ def _read_can(path: Path, cmap: ColumnMap) -> dict[str, tuple[np.ndarray, np.nda
                     tl, vl = cols.setdefault(key, ([], []))
                     tl.append(float(msg.timestamp))
                     vl.append(float(val))
+            for sel, value, sig, key in selected.get(m.name, ()):
+                if sel in dec and sig in dec and float(dec[sel]) == value:
+                    tl, vl = cols.setdefault(key, ([], []))
+                    tl.append(float(msg.timestamp))
+                    vl.append(float(dec[sig]))
     except (ValueError, OSError) as e:
         raise DataError(f"log {path}: cannot read as a python-can log: {e}") from None
     if n_frames == 0:
