@@ -498,8 +498,9 @@ class EquationError:
                 r, jac = self.residuals_and_jacobian(p, free)
                 r = r.ravel(order="F") * wrow
                 jac = jac * wrow[:, None]
-                r[~np.isfinite(r)] = 1e6
-                jac[~np.isfinite(jac)] = 0.0
+                # a trial step into a region where the model blows up costs a lot, not an overflow
+                r = np.clip(np.nan_to_num(r, nan=1e6, posinf=1e6, neginf=-1e6), -1e6, 1e6)
+                jac = np.clip(np.nan_to_num(jac, nan=0.0, posinf=0.0, neginf=0.0), -1e12, 1e12)
                 cache[key] = (r[sel], jac[sel])
             return cache[key]
 
