@@ -291,9 +291,9 @@ class EquationError:
                 k4 = fz(dB, zc + hs * k3, ps)
                 zc = zc + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
             zstep = ca.Function("zstep", [za, dka, dkb, ps], [zc])
-            Nz = self._zidx.size
-            self._zacc = self._compile(zstep.mapaccum("zacc", Nz - 1), Nz * m_sub * nz)
-            self._m_sub = m_sub
+            self._zstep = zstep
+            self._zacc_fn = None      # built (and maybe compiled) on first use: a shared
+            self._m_sub = m_sub       # trajectory from the cache may make it unnecessary
             self._zstep_parts = (za, dka, dkb, ps, zc)
             self._zsacc: dict[tuple, ca.Function] = {}
             x0 = model.initial_state(ps)
@@ -406,7 +406,10 @@ class EquationError:
         if not self.nz:
             return None
         z0, _ = self._z0(p)
-        Z = np.asarray(self._zacc(z0, self.Dz[:, :-1], self.Dz[:, 1:], self._pm(p, 0)))
+        if self._zacc_fn is None:
+            Nz = self._zidx.size
+            self._zacc_fn = self._compile(self._zstep.mapaccum("zacc", Nz - 1), Nz * self._m_sub * self.nz)
+        Z = np.asarray(self._zacc_fn(z0, self.Dz[:, :-1], self.Dz[:, 1:], self._pm(p, 0)))
         return np.hstack([np.asarray(z0).reshape(-1, 1), Z])
 
     def _zsel(self, p):
