@@ -38,7 +38,7 @@ SLOW = [
     ("double_pendulum", "torque_offset", "joint1", {"tau0": 0.08}, {"joint1"}),
     ("double_pendulum", "inertia_error", "link2", {"rel": 0.5}, {"link2", "joint2"}),
     ("joint_bench", "backlash", "knee", {"gap": 3e-4}, {"knee"}),
-    ("joint_bench", "cable_stiffness_nonlinearity", "knee", {"c": 3000.0}, {"knee"}),
+    ("joint_bench", "cable_stiffness_nonlinearity", "knee", {"c": 2e4}, {"knee"}),
     ("joint_bench", "coulomb_friction", "knee.motor", {"fc": 0.3}, {"knee.motor"}),
     ("joint_bench", "time_delay", "knee", {"T": 0.004}, {"knee"}),
 ]

@@ -257,7 +257,11 @@ class Loop:
             results.sort(key=lambda r: r[0])
             final = []
             for sc, gain, rec, st, free, effects, new_names, starts in results[:N_REFINE]:
-                st = self._fit_stage(effects, st.params(), free, new_names, (), max_nfev=60)
+                try:
+                    st = self._fit_stage(effects, st.params(), free, new_names, (), max_nfev=60)
+                except Exception as e:  # noqa: BLE001 - a failed refinement is reported, not fatal
+                    rec.update({"screen": False, "error": f"refinement failed: {type(e).__name__}: {e}"})
+                    continue
                 sc = self._score(st, cur)
                 gain = max((1.0 - st.holdout_rms[s] / cur.holdout_rms[s]) if cur.holdout_rms[s] > 0 else 0.0
                            for s in cur.holdout_rms)

@@ -88,7 +88,10 @@ def make_log(kind: str, effects: list[tuple[str, str, Mapping[str, float]]], t_e
     U = np.tile([v.start for v in model.inputs], (t.size, 1)).astype(float)
     for k, v in u.items():
         U[:, model.index("inputs", k)] = v
-    fine = simulate(model, t[-1], dts, inputs=U, substeps=max(1, substeps // 4))
+    # the simulation holds each input over a step: hold its value at the step's midpoint, so the
+    # applied input has no half-step lag against the logged one (a centred zero-order hold)
+    Uc = np.column_stack([np.interp(t + dts / 2, t, U[:, j]) for j in range(U.shape[1])]) if U.size else U
+    fine = simulate(model, t[-1], dts, inputs=Uc, substeps=max(1, substeps // 4))
     keep = slice(0, None, oversample)
     sim = type(fine)(model, fine.time[keep], fine.states[keep], fine.outputs[keep], fine.inputs[keep],
                      fine.parameters)
@@ -98,7 +101,7 @@ def make_log(kind: str, effects: list[tuple[str, str, Mapping[str, float]]], t_e
         if any(v.name == name for v in model.outputs):
             raw = sim.y(name)
         else:
-            raw = sim.u(name)
+            raw = U[keep, model.index("inputs", name)]     # the input at the logged instant
         cols[name] = measure(raw, m, rng)
     out_csv = Path(out_csv)
     header = ",".join(cols)
