@@ -38,6 +38,14 @@ def motor_torque(p_des, v_des, kp, kd, tau_ff, enable, q, dq, tau_peak, speed_no
     return ca.if_else(enable > 0.5, tau, 0.0)
 
 
+def joint_stop_torque(q, dq, lower, upper, stiffness, damping):
+    """End stops of a joint's range [lower, upper]: a spring-damper that acts only beyond the
+    range and only pushes back (max/min, never pulls the joint out of the stop); 0 inside."""
+    below = ca.fmax(0.0, stiffness * (lower - q) - damping * dq)
+    above = ca.fmin(0.0, stiffness * (upper - q) - damping * dq)
+    return ca.if_else(q < lower, below, 0.0) + ca.if_else(q > upper, above, 0.0)
+
+
 def strand_tension(unclamped):
     """A strand cannot push: exact max(0, T) (no smoothing, so a slack strand carries exactly 0)."""
     return ca.fmax(0.0, unclamped)

@@ -41,6 +41,7 @@ class PlantBuilder:
         self.motors: list[dict] = []
         self.cables: list[dict] = []
         self.contacts: list[dict] = []
+        self.stops: list[dict] = []
 
     # --- parameters ----------------------------------------------------------------------
     def p(self, name: str) -> ca.SX:
@@ -207,6 +208,12 @@ class PlantBuilder:
             self.output(f"{name}.cable.tension_{strand}", t, "N",
                         f"tension of the {strand} strand of the {name} cable loop")
         return tuple(tensions)
+
+    def joint_stop(self, coord: str, lower, upper, stiffness, damping):
+        """End stops of coordinate ``coord`` outside [lower, upper] (blocks.joint_stop_torque)."""
+        self.stops.append(dict(coordinate=coord, lower=lower, upper=upper))
+        self.add_force(coord, blocks.joint_stop_torque(self.qc(coord), self.dqc(coord), lower, upper,
+                                                       stiffness, damping))
 
     def contact_point(self, name: str, body: str, offset, stiffness, damping, friction, v_slip):
         """Ground contact at a point of ``body``; outputs ``name.fn`` and ``name.ft`` (world z/x)."""

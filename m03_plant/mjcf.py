@@ -17,6 +17,7 @@ MuJoCo simulates the same rigid bodies. Mapping:
 - heel/toe contact points become small spheres touching a floor plane with MuJoCo's soft contact
   (``solref``/``solimp``, pyramidal friction ``contact_friction``) - MuJoCo's own contact model,
   not a copy of ours;
+- joint end stops (Table 1 ranges) become MuJoCo joint ranges (its own soft limit constraints);
 - visual capsules (no collision, no mass) show the links in MuJoCo's viewer;
 - MIT motors become ``position`` actuators (kp, kv = the MIT gains, force range = peak torque);
   torque motors become ``motor`` actuators.
@@ -55,6 +56,7 @@ def describe(name: str, params=None, effects=()) -> dict:
                      damping=num(c["damping"])) for c in b.cables],
         rotor_couplings=[dict(coordinate=c, carrier=carrier, inertia=num(J), ratio=num(r), kappa=num(k))
                          for c, carrier, J, r, k in tree.rotor_couplings],
+        stops={st["coordinate"]: (num(st["lower"]), num(st["upper"])) for st in b.stops},
         contacts=[dict(name=c["name"], body=c["body"],
                        offset=(num(c["offset"][0]), num(c["offset"][1])),
                        stiffness=num(c["stiffness"]), damping=num(c["damping"]),
@@ -93,8 +95,10 @@ def generate(name: str, params=None, timestep: float = 0.001, kp: float = 50.0, 
             w(f'{ii}<joint name="base.pitch" type="hinge" axis="0 -1 0"/>')
         elif body["joint"] is not None:
             arm = d["armature"][body["joint"]]
+            rng = d["stops"].get(body["joint"])
+            lim = f' range="{_f(*rng)}"' if rng else ""
             w(f'{ii}<joint name={quoteattr(body["joint"])} type="hinge" axis="0 -1 0" '
-              f'armature="{_f(arm)}"/>')
+              f'armature="{_f(arm)}"{lim}/>')
         inertia = max(body["inertia"], 1e-12)
         w(f'{ii}<inertial pos="{_f(body["com"][0], 0, body["com"][1])}" mass="{_f(max(body["mass"], 1e-12))}" '
           f'diaginertia="{_f(inertia, inertia, inertia)}"/>')

@@ -180,3 +180,30 @@ def test_paper_error_decomposition_from_outputs_sums_to_joint_error():
     e1, e2 = m_kc / 3 - j_kc, (2.4 - m_kc) / 3
     np.testing.assert_allclose(e1 + e2, 0.8 - j_kc, atol=1e-14)
     assert np.all(e1[-10:] > 0) and np.all(e2[-10:] > 0)            # gravity pulls the link down
+
+
+def test_joint_stops_act_only_beyond_table1_ranges_and_never_pull():
+    plant = build("m03")
+    p = np.array(plant.parameter_values())
+    pv = {k.name: k.value for k in plant.parameters}
+    k, d = pv["joint_stop_stiffness"], pv["joint_stop_damping"]
+    assert pv["knee_range_min"] == pytest.approx(np.radians(-120)) and pv["hip_range_max"] == pytest.approx(np.radians(90))
+    n = len(plant.coordinates)
+    i = plant.coordinates.index("knee_r")
+    x0 = np.zeros(plant.nx)
+    x0[plant.coordinates.index("base.z")] = 2.0                    # in the air, cables slack-free
+    Q = lambda x: np.array(plant.functions["generalized_force"](x, np.zeros(plant.nu), p)).ravel()[i]  # noqa: E731
+
+    def at(q, dq):
+        x = x0.copy()
+        x[i], x[n + i] = q, dq
+        x[plant.coordinates.index("knee_r.motor")] = 3 * q          # cables at pretension: no cable torque
+        x[plant.coordinates.index("ankle_r.motor")] = 3 * pv["ankle_knee_coupling"] * q
+        return Q(x)
+
+    assert at(-1.0, 0.0) == 0.0 and at(0.0, 2.0) == 0.0             # inside the range
+    over = pv["knee_range_max"] + 0.02
+    assert at(over, 0.0) == pytest.approx(-k * 0.02)                 # pushes back into the range
+    assert at(over, -50.0) == 0.0                                    # leaving fast: never pulls
+    under = pv["knee_range_min"] - 0.01
+    assert at(under, -0.3) == pytest.approx(k * 0.01 + d * 0.3)

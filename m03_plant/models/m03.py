@@ -74,6 +74,10 @@ def assemble(pf, effects):
         r_a = P("ankle_cable_ratio") * r_m
         ak80_cable_drive(b, f"ankle_{s}", f"ankle_{s}", P("ankle_cable_ratio"), P("ankle_cable_length"),
                          route_terms=[(f"knee_{s}", P("ankle_knee_coupling") * r_a)])
+        for j in ("hip", "knee", "ankle"):                      # Table 1 ranges as end stops
+            c = f"{j}_{s}"
+            b.joint_stop(c, P(f"{j}_range_min"), P(f"{j}_range_max"), P("joint_stop_stiffness"),
+                         P("joint_stop_damping"))
         for pt, x in (("heel", P("heel_x")), ("toe", P("toe_x"))):
             b.contact_point(f"foot_{s}.{pt}", f"foot_{s}", (x, -P("ankle_height")),
                             P("contact_stiffness"), P("contact_damping"), P("contact_friction"),
