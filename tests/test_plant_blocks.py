@@ -199,6 +199,8 @@ def test_joint_stops_act_only_beyond_table1_ranges_and_never_pull():
         x[i], x[n + i] = q, dq
         x[plant.coordinates.index("knee_r.motor")] = 3 * q          # cables at pretension: no cable torque
         x[plant.coordinates.index("ankle_r.motor")] = 3 * pv["ankle_knee_coupling"] * q
+        x[n + plant.coordinates.index("knee_r.motor")] = 3 * dq     # and not stretching: no damping
+        x[n + plant.coordinates.index("ankle_r.motor")] = 3 * pv["ankle_knee_coupling"] * dq
         return Q(x)
 
     assert at(-1.0, 0.0) == 0.0 and at(0.0, 2.0) == 0.0             # inside the range
