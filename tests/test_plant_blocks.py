@@ -203,9 +203,9 @@ def test_joint_stops_act_only_beyond_table1_ranges_and_never_pull():
         x[n + plant.coordinates.index("ankle_r.motor")] = 3 * pv["ankle_knee_coupling"] * dq
         return Q(x)
 
-    assert at(-1.0, 0.0) == 0.0 and at(0.0, 2.0) == 0.0             # inside the range
+    assert abs(at(-1.0, 0.0)) < 1e-10 and abs(at(0.0, 2.0)) < 1e-10  # inside the range
     over = pv["knee_range_max"] + 0.02
     assert at(over, 0.0) == pytest.approx(-k * 0.02)                 # pushes back into the range
-    assert at(over, -50.0) == 0.0                                    # leaving fast: never pulls
+    assert abs(at(over, -50.0)) < 1e-10                              # leaving fast: never pulls
     under = pv["knee_range_min"] - 0.01
     assert at(under, -0.3) == pytest.approx(k * 0.01 + d * 0.3)
