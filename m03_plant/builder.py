@@ -1,8 +1,9 @@
 """PlantBuilder: assembles a PlantModel from a planar tree and the shared building blocks.
 
 Every model (m03, joint_bench, simple_pendulum, double_pendulum) is a short script on this class:
-1. declare bodies and coordinates (``link``, ``floating_base``, ``coordinate``);
-2. ``start_dynamics()``; then add drives (``mit_motor``, ``torque_motor``, ``cable_drive``),
+1. declare bodies and their coordinates (``floating_base``, ``link``);
+2. ``start_dynamics()``; then add drives (``mit_motor``, ``torque_motor``, ``cable_drive``), end
+   stops (``joint_stop``),
    contacts (``contact_point``) and outputs (``output``), all as SX in ``q``, ``dq``, inputs and
    (for accelerometers) ``ddq``;
 3. ``build(...)`` → PlantModel with ode / output_fn / initial_state and the test functions.
@@ -17,7 +18,7 @@ import casadi as ca
 
 from . import blocks
 from .effects import EffectSet, HOOKS
-from .framework import Parameter, PlantModel, Variable
+from .framework import PlantModel, Variable
 from .multibody import PlanarTree
 from .params import ParamFile, ParameterError
 

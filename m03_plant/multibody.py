@@ -30,7 +30,6 @@ from dataclasses import dataclass, field
 
 import casadi as ca
 
-SXLike = "ca.SX | float"
 
 
 def rot(phi: ca.SX) -> ca.SX:
