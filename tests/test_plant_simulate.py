@@ -85,3 +85,11 @@ def test_bad_input_gets_a_clear_error(dp):
         make_step_function(dp, "rk45")
     with pytest.raises(ValueError, match="substeps must be a positive integer"):
         make_step_function(dp, "rk4", 0)
+
+
+def test_jit_step_function_gives_the_same_trajectory(dp):
+    from m03_plant.integrators import jit_step_function
+    u = lambda t: [0.4 * np.sin(3 * t), 0.8 * np.cos(2 * t)]        # noqa: E731
+    a = simulate(dp, 0.5, 0.01, inputs=u, substeps=2)
+    b = simulate(dp, 0.5, 0.01, inputs=u, step_function=jit_step_function(dp, "rk4", 2))
+    np.testing.assert_allclose(b.states, a.states, rtol=0, atol=1e-13)

@@ -16,7 +16,7 @@ import casadi as ca
 import mujoco
 import numpy as np
 
-from m03_plant.integrators import make_step_function
+from m03_plant.integrators import jit_step_function, make_step_function
 from m03_plant.mjcf import generate
 from m03_plant.models import build
 from m03_plant.simulate import hold_inputs, simulate
@@ -47,10 +47,9 @@ def main(argv=None) -> int:
     t_vm = _best(lambda: simulate(plant, T_END, DT, inputs=u, x0=x0, params=p, step_function=step_vm))
 
     x, us, ps = ca.SX.sym("x", plant.nx), ca.SX.sym("u", plant.nu), ca.SX.sym("p", plant.np)
-    step_sx = step_vm.expand()
     t0 = time.perf_counter()
-    step_jit = ca.Function("m03_step_jit", [x, us, ps], [step_sx(x, us, ps, DT)],
-                           {"jit": True, "compiler": "shell", "jit_options": {"compiler_flags": ["-O2"]}})
+    jit = jit_step_function(plant, "rk4", SUBSTEPS)
+    step_jit = ca.Function("m03_step_dt", [x, us, ps], [jit(x, us, ps, DT)])
     t_compile = time.perf_counter() - t0
     roll_jit = step_jit.mapaccum(n_steps)
     U, P = np.tile(u, (n_steps, 1)).T, np.tile(p, (n_steps, 1)).T
