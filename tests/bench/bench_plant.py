@@ -46,7 +46,8 @@ def main(argv=None) -> int:
     step_vm = make_step_function(plant, "rk4", SUBSTEPS)
     t_vm = _best(lambda: simulate(plant, T_END, DT, inputs=u, x0=x0, params=p, step_function=step_vm))
 
-    x, us, ps = ca.SX.sym("x", plant.nx), ca.SX.sym("u", plant.nu), ca.SX.sym("p", plant.np)
+    # MX wrapper: an SX one would inline (re-interpret) the compiled function
+    x, us, ps = ca.MX.sym("x", plant.nx), ca.MX.sym("u", plant.nu), ca.MX.sym("p", plant.np)
     t0 = time.perf_counter()
     jit = jit_step_function(plant, "rk4", SUBSTEPS)
     step_jit = ca.Function("m03_step_dt", [x, us, ps], [jit(x, us, ps, DT)])
