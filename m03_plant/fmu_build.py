@@ -151,21 +151,26 @@ def _tool() -> str:
 
 
 def model_description_fmi2(model: PlantModel, gen: codegen.GeneratedModel) -> str:
-    """FMI 2.0 Co-Simulation modelDescription.xml text."""
-    v_by_name = {v.name: v for v in gen.variables}
+    """FMI 2.0 Co-Simulation modelDescription.xml text.
+
+    ``time`` is left out: FMI 2 makes the independent variable optional (implicitly ``time`` in
+    s) and FMI Library (used by OSP libcosim) rejects its declaration without a start value,
+    which the standard forbids for it. Value references are the same as in the FMI 3 build."""
+    listed = [v for v in gen.variables if v.causality != "independent"]
+    # FMI 2 ModelStructure refers to variables by 1-based position in ModelVariables.
+    position = {v.name: i + 1 for i, v in enumerate(listed)}
     sources = "\n".join(f'      <File name="{f}"/>' for f in _source_files(gen, 2))
     mv = []
-    for v in gen.variables:
-        mv.append(f"    <!-- {v.vr + 1} -->\n    <ScalarVariable {_variable_attrs(v)}>"
+    for v in listed:
+        mv.append(f"    <!-- {position[v.name]} -->\n    <ScalarVariable {_variable_attrs(v)}>"
                   f"<Real{_value_attrs(v)}/></ScalarVariable>")
-    # FMI 2 ModelStructure refers to variables by 1-based index in ModelVariables.
     outputs, initial = [], []
-    for v in gen.variables:
+    for v in listed:
         if v.causality != "output":
             continue
-        deps = " ".join(str(v_by_name[d].vr + 1) for d in gen.output_dependencies[v.name])
-        outputs.append(f'      <Unknown index="{v.vr + 1}" dependencies="{deps}"/>')
-        initial.append(f'      <Unknown index="{v.vr + 1}"/>')
+        deps = " ".join(str(position[d]) for d in gen.output_dependencies[v.name])
+        outputs.append(f'      <Unknown index="{position[v.name]}" dependencies="{deps}"/>')
+        initial.append(f'      <Unknown index="{position[v.name]}"/>')
     cats = "\n".join(f"    <Category name=\"{n}\" description={quoteattr(d)}/>"
                      for n, d in LOG_CATEGORIES)
     return f"""<?xml version="1.0" encoding="UTF-8"?>
@@ -304,15 +309,35 @@ def _run(cmd: list[str], what: str) -> None:
 
 
 def compile_binary(sources_dir: Path, source_files: list[str], output: Path,
-                   core_files: set[str]) -> None:
-    """Compiles ``source_files`` (in ``sources_dir``) into the shared library ``output``."""
+                   core_files: set[str], cache_dir: Path | None = None) -> None:
+    """Compiles ``source_files`` (in ``sources_dir``) into the shared library ``output``.
+
+    With ``cache_dir``, the objects of the (large, version-independent) generated core files are
+    kept there under a hash of their source, headers, flags and compiler, so the FMI 2 and FMI 3
+    builds of one model compile the core once."""
     with tempfile.TemporaryDirectory(prefix="m03_obj_") as obj_dir:
         objects = []
         for f in source_files:
             obj = Path(obj_dir) / (Path(f).stem + ".o")
             flags = CFLAGS + (CORE_EXTRA_CFLAGS if f in core_files else [])
+            cached = None
+            if cache_dir is not None and f.endswith("_core.c"):   # self-contained CasADi C
+                h = hashlib.sha256(repr((flags, _compiler_version())).encode())
+                h.update((sources_dir / f).read_bytes())
+                h.update((sources_dir / (Path(f).stem + ".h")).read_bytes())
+                cached = cache_dir / f"{Path(f).stem}-{h.hexdigest()[:24]}.o"
+                if cached.is_file():
+                    objects.append(str(cached))
+                    continue
             _run([CC, *flags, "-I", str(sources_dir), "-c", str(sources_dir / f), "-o", str(obj)],
                  f"compiling {f}")
+            if cached is not None:
+                cache_dir.mkdir(parents=True, exist_ok=True)
+                for old in cache_dir.glob(f"{Path(f).stem}-*.o"):   # keep one per core
+                    old.unlink()
+                tmp = cached.with_suffix(".partial")
+                shutil.copy(obj, tmp)
+                tmp.replace(cached)
             objects.append(str(obj))
         output.parent.mkdir(parents=True, exist_ok=True)
         _run([CC, "-shared", "-o", str(output), *objects, "-lm"], f"linking {output.name}")
@@ -332,12 +357,17 @@ def _write_zip(root: Path, fmu_path: Path) -> None:
 
 def build_fmu(model: PlantModel, fmi_version: int, out_dir: Path | str, *,
               scheme: str = codegen.DEFAULT_SCHEME, substep: float = codegen.DEFAULT_SUBSTEP,
-              step_function: ca.Function | None = None, fmu_name: str | None = None) -> Path:
+              step_function: ca.Function | None = None, fmu_name: str | None = None,
+              object_cache: Path | None = None) -> Path:
     """Generates, compiles and zips one Co-Simulation FMU; returns the .fmu path
-    (``<out_dir>/<model.name>_fmi<v>.fmu`` unless ``fmu_name`` is given). BuildError naming the
+    (``<out_dir>/<model.name>_fmi<v>.fmu`` unless ``fmu_name`` is given). ``object_cache``: a
+    folder where the compiled model core is reused between builds. BuildError naming the
     model and the failing step."""
     if fmi_version not in FMI_VERSIONS:
         raise ValueError(f"fmi_version must be 2 or 3, got {fmi_version!r}")
+    if not (GLUE_DIR / "model.h").is_file():
+        raise BuildError(f"the FMI glue sources are not at {GLUE_DIR} (fmu_src/ beside m03_plant/); "
+                         f"use the project from a clone (pip install -e .)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     fmu_path = out_dir / (fmu_name or f"{model.name}_fmi{fmi_version}.fmu")
@@ -355,7 +385,8 @@ def build_fmu(model: PlantModel, fmi_version: int, out_dir: Path | str, *,
             shutil.copy(h, src / h.name)
         files = _source_files(gen, fmi_version)
         binary = root / "binaries" / PLATFORM_DIR[fmi_version] / f"{gen.identifier}.so"
-        compile_binary(src, files, binary, core_files={f for f in gen.files if f.endswith(".c")})
+        compile_binary(src, files, binary, core_files={f for f in gen.files if f.endswith(".c")},
+                       cache_dir=object_cache)
         if fmi_version == 2:
             md = model_description_fmi2(model, gen)
         else:
@@ -423,7 +454,8 @@ def build_all(out_dir: Path | str, names=DEFAULT_MODELS, fmi_versions=FMI_VERSIO
                     log(f"{name}: skipped, not in the model registry yet ({e})")
                     break
             stamp.unlink(missing_ok=True)
-            path = build_fmu(model, v, out_dir, scheme=scheme, substep=substep)
+            path = build_fmu(model, v, out_dir, scheme=scheme, substep=substep,
+                             object_cache=out_dir / ".object-cache")
             stamp.write_text(digest)
             log(f"{path}: built")
             built.append(path)
