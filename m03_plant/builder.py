@@ -37,7 +37,7 @@ class PlantBuilder:
         self._Q: ca.SX | None = None
         self._tau_drive: dict[str, ca.SX] = {}
         self.q = self.dq = self.ddq = None
-        self._elastic = ca.SX(0)   # nominal cable elastic energy (effects not included)
+        self._elastic = ca.SX(0)   # nominal cable and end-stop spring energy (effects not included)
         # structure records (SX in the parameters) for generators such as m03_plant.mjcf
         self.motors: list[dict] = []
         self.cables: list[dict] = []
@@ -213,8 +213,11 @@ class PlantBuilder:
     def joint_stop(self, coord: str, lower, upper, stiffness, damping):
         """End stops of coordinate ``coord`` outside [lower, upper] (blocks.joint_stop_torque)."""
         self.stops.append(dict(coordinate=coord, lower=lower, upper=upper))
-        self.add_force(coord, blocks.joint_stop_torque(self.qc(coord), self.dqc(coord), lower, upper,
+        q = self.qc(coord)
+        self.add_force(coord, blocks.joint_stop_torque(q, self.dqc(coord), lower, upper,
                                                        stiffness, damping))
+        # its spring's potential, for the energy function
+        self._elastic += 0.5 * stiffness * (ca.fmax(0, lower - q) ** 2 + ca.fmax(0, q - upper) ** 2)
 
     def contact_point(self, name: str, body: str, offset, stiffness, damping, friction, v_slip):
         """Ground contact at a point of ``body``; outputs ``name.fn`` and ``name.ft`` (world z/x)."""
@@ -319,7 +322,7 @@ class PlantBuilder:
         functions = {
             "mass_matrix": ca.Function("mass_matrix", [self.q, p], [self.M]),
             "bias": ca.Function("bias", [self.q, self.dq, p], [self.h]),
-            # [kinetic, gravity + nominal cable elastic] energy; contact and effects not included
+            # [kinetic, gravity + nominal cable and end-stop springs]; contact and effects not included
             "energy": ca.Function("energy", [x, p], [kin, pot + self._elastic]),
             "hold_torque": ca.Function("hold_torque", [x, p],
                                        [-ca.substitute(self._Q - self.h, ca.vertcat(self.dq, u, z),
