@@ -7,7 +7,7 @@
 ``info`` lists states, inputs, outputs, parameters (value, unit, variability, provenance), effect
 hook points and the model's notes. ``mjcf`` writes the MuJoCo model of the same parameters.
 ``stiffness`` linearises the plant at its initial state held by its motors and prints the
-fastest eigenvalues with the largest stable step of each explicit scheme (real-axis bounds).
+fastest eigenvalues and the largest step for which each explicit scheme is linearly stable.
 """
 from __future__ import annotations
 
@@ -22,8 +22,32 @@ from .models import MODELS, build
 from .params import ParameterError
 from .simulate import hold_inputs
 
-# stability interval of each explicit scheme on the negative real axis
-REAL_AXIS_BOUND = {"euler": 2.0, "midpoint": 2.0, "rk4": 2.785}
+# stability polynomials R(z) of the explicit schemes (z = h * lambda); stable where |R| <= 1
+STABILITY = {
+    "euler": lambda z: 1 + z,
+    "midpoint": lambda z: 1 + z + z ** 2 / 2,
+    "rk4": lambda z: 1 + z + z ** 2 / 2 + z ** 3 / 6 + z ** 4 / 24,
+}
+
+
+def largest_stable_step(eigenvalues, scheme: str, h_max: float = 1.0) -> float:
+    """Largest h with |R(h lambda)| <= 1 for every damped eigenvalue (Re lambda < 0): scan the
+    step upward on a log grid for the first unstable one, then bisect."""
+    lam = np.asarray([e for e in eigenvalues if e.real < -1e-9])
+    if lam.size == 0:
+        return h_max
+    R = STABILITY[scheme]
+    ok = lambda h: bool(np.all(np.abs(R(h * lam)) <= 1 + 1e-12))  # noqa: E731
+    grid = np.geomspace(1e-7, h_max, 400)
+    bad = next((h for h in grid if not ok(h)), None)
+    if bad is None:
+        return h_max
+    lo = grid[max(0, np.searchsorted(grid, bad) - 1)]
+    hi = bad
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+    return lo
 
 
 def _overrides(items) -> dict[str, float]:
@@ -101,9 +125,9 @@ def _stiffness(args) -> int:
           f"(kp={args.kp}, kd={args.kd}); largest |lambda| first:")
     for e in ev[:8]:
         print(f"  {e.real:12.1f} {e.imag:+12.1f}j")
-    lam = np.abs(ev[0])
-    for scheme, bound in REAL_AXIS_BOUND.items():
-        print(f"  {scheme:9s} stable for h < ~{bound / lam * 1e3:.3f} ms (real-axis bound {bound}/|lambda|)")
+    for scheme in STABILITY:
+        h = largest_stable_step(ev, scheme)
+        print(f"  {scheme:9s} linearly stable for h <= {h * 1e3:.3f} ms (|R(h lambda)| <= 1 for all damped modes)")
     print(f"  most unstable: {max(ev, key=lambda e: e.real).real:.4g} 1/s")
     return 0
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import mujoco
+import pytest
 
 from m03_plant.plant_cli import main
 
@@ -33,3 +34,12 @@ def test_bad_input_rc2(capsys):
     assert main(["info", "m03", "--set", "payload_mass=heavy"]) == 2
     assert main(["info", "m03", "--effect", "nope@knee_l"]) == 2
     assert "unknown effect 'nope'" in capsys.readouterr().err
+
+
+def test_largest_stable_step_matches_the_textbook_intervals():
+    import numpy as np
+    from m03_plant.plant_cli import largest_stable_step
+    lam = [-1000.0 + 0j]
+    assert largest_stable_step(lam, "euler") == pytest.approx(2.0e-3, rel=1e-9)
+    assert largest_stable_step(lam, "rk4") == pytest.approx(2.785293563e-3, rel=1e-6)
+    assert largest_stable_step([complex(-1e-3, 1000.0)], "rk4") == pytest.approx(2 * np.sqrt(2) / 1000, rel=1e-3)
