@@ -220,7 +220,8 @@ class PlantBuilder:
         self._elastic += 0.5 * stiffness * (ca.fmax(0, lower - q) ** 2 + ca.fmax(0, q - upper) ** 2)
 
     def contact_point(self, name: str, body: str, offset, stiffness, damping, friction, v_slip):
-        """Ground contact at a point of ``body``; outputs ``name.fn`` and ``name.ft`` (world z/x)."""
+        """Ground contact at a point of ``body``; outputs ``name.x``, ``name.z`` (its position) and
+        ``name.fn``, ``name.ft`` (normal = world z and tangential = world x force on the robot)."""
         self.contacts.append(dict(name=name, body=body, offset=offset, stiffness=stiffness,
                                   damping=damping, friction=friction, v_slip=v_slip))
         pt = self.point(body, offset)
@@ -228,6 +229,8 @@ class PlantBuilder:
         fn, ft = blocks.contact_point_force(pt[1], v[0], v[1], stiffness, damping, friction, v_slip)
         J = ca.jacobian(pt, self.q)
         self._Q += J.T @ ca.vertcat(ft, fn)
+        self.output(f"{name}.x", pt[0], "m", f"world x of contact point {name}")
+        self.output(f"{name}.z", pt[1], "m", f"height of contact point {name} above the ground")
         self.output(f"{name}.fn", fn, "N", f"normal ground force at {name}")
         self.output(f"{name}.ft", ft, "N", f"tangential (x) ground force at {name}")
         return fn, ft

@@ -163,7 +163,7 @@ def test_m03_io_names_follow_the_issue():
         assert {f"{j}.q_joint", f"{j}.cable.tension_pos", f"{j}.cable.tension_neg"} <= outputs
     assert {"base.x", "base.z", "base.pitch", "base.dx", "base.dz", "base.dpitch", "imu.pitch",
             "imu.pitch_rate", "imu.ax", "imu.az", "com.x", "com.z"} <= outputs
-    assert {f"foot_{s}.{pt}.{f}" for s in "lr" for pt in ("heel", "toe") for f in ("fn", "ft")} <= outputs
+    assert {f"foot_{s}.{pt}.{f}" for s in "lr" for pt in ("heel", "toe") for f in ("fn", "ft", "x", "z")} <= outputs
     assert plant.nu == 36 and len(plant.coordinates) == 13
     assert any("LOCKED" in n for n in plant.notes)
     tunable = {p.name for p in plant.parameters if p.variability == "tunable"}

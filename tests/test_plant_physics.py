@@ -104,6 +104,10 @@ def test_initial_state_is_static_on_flat_feet(standing):
     fn = sum(y[f"foot_{s}.{pt}.fn"] for s in SIDES for pt in ("heel", "toe"))
     assert fn == pytest.approx(weight, rel=1e-9)
     assert all(y[f"foot_{s}.{pt}.fn"] > 0 for s in SIDES for pt in ("heel", "toe"))  # flat feet
+    for s in SIDES:                                            # penetration = Fn / k at rest
+        for pt in ("heel", "toe"):
+            assert -y[f"foot_{s}.{pt}.z"] == pytest.approx(y[f"foot_{s}.{pt}.fn"] / 1e5, rel=1e-9)
+        assert y[f"foot_{s}.toe.x"] - y[f"foot_{s}.heel.x"] == pytest.approx(0.2, abs=1e-4)
     for s in SIDES:                                           # cables at (loaded) pretension, taut
         for j in ("knee", "ankle"):
             assert min(y[f"{j}_{s}.cable.tension_pos"], y[f"{j}_{s}.cable.tension_neg"]) > 100
