@@ -10,15 +10,17 @@ Schemes (classical Butcher tableaus): ``euler`` (order 1), ``midpoint`` (order 2
 
 ``semi_implicit_euler`` (order 1) is for mechanical plants whose states are ``q.*`` then ``dq.*``
 (same coordinates, same order; further effect states after them): the velocities take a
-linearly implicit step, the positions use the new velocities, effect states an explicit one,
+linearly implicit step, the positions use the new velocities, effect states (Pade delays,
+hysteresis, filters) a linearly implicit step of their own,
 
-    dq+ = dq + h (I - h dA/d(dq))^-1 a(q, dq),   q+ = q + h dq+,   z+ = z + h zdot,
+    dq+ = dq + h (I - h da/d(dq))^-1 a(q, dq),   q+ = q + h dq+,
+    z+ = z + h (I - h dzdot/dz)^-1 zdot,
 
-(the scheme MuJoCo's ``implicit`` integrators use). Velocity-proportional forces — damping,
+(the idea behind MuJoCo's ``implicit`` integrators). Velocity-proportional forces — damping,
 regularised friction, contact damping — are what make these plants stiff (real eigenvalues of
-order -1e4/s), and the implicit velocity update is stable for them at any step, while the
+order -1e3..-1e4/s), and the implicit velocity update is stable for them at any step, while the
 symplectic position update keeps stiff springs (contact, cables) stable up to h*omega < 2.
-Its Jacobian is only da/d(dq), so one step costs about 2.6 ode evaluations.
+Its Jacobian is only da/d(dq) (and dzdot/dz), so one M03 step costs about four ode evaluations.
 """
 from __future__ import annotations
 
@@ -64,7 +66,12 @@ def _semi_implicit_euler(model, x, u, p, h):
     f = model.ode(x, u, p)
     a, zdot = f[nq:2 * nq], f[2 * nq:]
     dq_next = dq + ca.solve(ca.SX.eye(nq) - h * ca.jacobian(a, dq), h * a)
-    return ca.vertcat(q + h * dq_next, dq_next, z + h * zdot)
+    nz = z.numel()
+    if nz:   # effect states (filters, Pade delays) can be fast too: linearly implicit as well
+        z_next = z + ca.solve(ca.SX.eye(nz) - h * ca.jacobian(zdot, z), h * zdot)
+    else:
+        z_next = z
+    return ca.vertcat(q + h * dq_next, dq_next, z_next)
 
 
 def make_step_function(model: PlantModel, method: str = "rk4", substeps: int = 1) -> ca.Function:
