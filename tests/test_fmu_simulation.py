@@ -208,3 +208,30 @@ def test_model_with_effect_states(tmp_path):
     delay_states = [v.name for v in plant.states[4:]]
     peak = max(np.abs(a[state_variable_name(n)]).max() for n in delay_states)
     assert 0.01 < peak < 1e3     # excited, and bounded (an explicit update diverges here)
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_substeps_and_variable_communication_steps(pendulum_fmus, version):
+    """doStep(h) is ceil(h / solver.substep) equal sub-steps: one 1 ms call with a 0.5 ms
+    sub-step is bit-identical to two 0.5 ms calls; irregular steps (as an event-driven CAN
+    master makes) are accepted and stay close to the regular run."""
+    inputs = {"joint.kp": 20.0, "joint.kd": 0.5, "joint.p_des": 1.0}
+    names = ["state.q.joint", "state.dq.joint"]
+
+    def run(steps):
+        with Slave(pendulum_fmus[version], logging_on=False) as s:
+            s.init(params={"solver.substep": 5e-4, **inputs})
+            t, out = 0.0, {}
+            for h in steps:
+                assert s.do_step(t, h) == OK, s.last_error()
+                t += h
+                out[round(t, 9)] = s.get(names)
+            return out
+
+    one_ms = run([1e-3] * 100)
+    half_ms = run([5e-4] * 200)
+    assert all(one_ms[t] == half_ms[t] for t in one_ms)
+    irregular = run([3e-4, 7e-4] * 100)
+    common = [t for t in one_ms if t in irregular]
+    assert len(common) == 100
+    assert max(abs(one_ms[t][0] - irregular[t][0]) for t in common) < 1e-3
