@@ -139,7 +139,10 @@ def fmu_variables(model: PlantModel, substep: float = DEFAULT_SUBSTEP) -> tuple[
 
 
 def _with_source(description: str, source: str) -> str:
-    return f"{description} [{source}]" if source else description
+    """The parameter's description followed by its provenance (paper place or reasoning)."""
+    if description and source:
+        return f"{description} [{source}]"
+    return description or source
 
 
 def default_step_function(model: PlantModel, scheme: str = DEFAULT_SCHEME) -> ca.Function:
