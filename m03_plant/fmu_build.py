@@ -335,7 +335,7 @@ def compile_binary(sources_dir: Path, source_files: list[str], output: Path,
                 cache_dir.mkdir(parents=True, exist_ok=True)
                 for old in cache_dir.glob(f"{Path(f).stem}-*.o"):   # keep one per core
                     old.unlink()
-                tmp = cached.with_suffix(".partial")
+                tmp = cached.with_name(f".{cached.name}.{os.getpid()}.partial")
                 shutil.copy(obj, tmp)
                 tmp.replace(cached)
             objects.append(str(obj))
@@ -345,7 +345,7 @@ def compile_binary(sources_dir: Path, source_files: list[str], output: Path,
 
 def _write_zip(root: Path, fmu_path: Path) -> None:
     """Zips ``root`` into ``fmu_path`` with sorted entries and fixed timestamps (reproducible)."""
-    tmp = fmu_path.with_suffix(".fmu.partial")
+    tmp = fmu_path.with_name(f".{fmu_path.name}.{os.getpid()}.partial")   # unique per builder
     with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
         for f in sorted(p for p in root.rglob("*") if p.is_file()):
             info = zipfile.ZipInfo(f.relative_to(root).as_posix(), date_time=(2024, 1, 1, 0, 0, 0))
