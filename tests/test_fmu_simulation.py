@@ -235,3 +235,29 @@ def test_substeps_and_variable_communication_steps(pendulum_fmus, version):
     common = [t for t in one_ms if t in irregular]
     assert len(common) == 100
     assert max(abs(one_ms[t][0] - irregular[t][0]) for t in common) < 1e-3
+
+
+def test_instances_are_independent(pendulum_fmus):
+    """Several live instances in one process (FMI 2 and FMI 3 of the same model, and two of
+    one binary) stepped interleaved with different inputs give exactly their solo results:
+    no shared state in the glue or the generated core."""
+    solo_a = simulate(pendulum_fmus[2], {"joint.kp": 20.0, "joint.p_des": 1.0}, 0.2, H,
+                      outputs=["joint.q"])["joint.q"]
+    solo_b = simulate(pendulum_fmus[3], {"joint.kp": 5.0, "joint.p_des": -1.0}, 0.2, H,
+                      outputs=["joint.q"])["joint.q"]
+    a, b = Slave(pendulum_fmus[2], "a"), Slave(pendulum_fmus[3], "b")
+    c = Slave(pendulum_fmus[3], "c")
+    try:
+        a.init(params={"joint.kp": 20.0, "joint.p_des": 1.0})
+        b.init(params={"joint.kp": 5.0, "joint.p_des": -1.0})
+        c.init(params={"joint.kp": 50.0})
+        qa, qb = [a.get("joint.q")], [b.get("joint.q")]
+        for k in range(200):
+            for s in (c, a, b):
+                assert s.do_step(k * H, H) == OK
+            qa.append(a.get("joint.q"))
+            qb.append(b.get("joint.q"))
+        assert np.array_equal(qa, solo_a) and np.array_equal(qb, solo_b)
+    finally:
+        for s in (a, b, c):
+            s.close()
