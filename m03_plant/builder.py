@@ -1,8 +1,9 @@
 """PlantBuilder: assembles a PlantModel from a planar tree and the shared building blocks.
 
 Every model (m03, joint_bench, simple_pendulum, double_pendulum) is a short script on this class:
-1. declare bodies and coordinates (``link``, ``floating_base``, ``coordinate``);
-2. ``start_dynamics()``; then add drives (``mit_motor``, ``torque_motor``, ``cable_drive``),
+1. declare bodies and their coordinates (``floating_base``, ``link``);
+2. ``start_dynamics()``; then add drives (``mit_motor``, ``torque_motor``, ``cable_drive``), end
+   stops (``joint_stop``),
    contacts (``contact_point``) and outputs (``output``), all as SX in ``q``, ``dq``, inputs and
    (for accelerometers) ``ddq``;
 3. ``build(...)`` → PlantModel with ode / output_fn / initial_state and the test functions.
@@ -17,7 +18,7 @@ import casadi as ca
 
 from . import blocks
 from .effects import EffectSet, HOOKS
-from .framework import Parameter, PlantModel, Variable
+from .framework import PlantModel, Variable
 from .multibody import PlanarTree
 from .params import ParamFile, ParameterError
 
@@ -41,6 +42,7 @@ class PlantBuilder:
         self.motors: list[dict] = []
         self.cables: list[dict] = []
         self.contacts: list[dict] = []
+        self.stops: list[dict] = []
 
     # --- parameters ----------------------------------------------------------------------
     def p(self, name: str) -> ca.SX:
@@ -71,11 +73,17 @@ class PlantBuilder:
         for c in ("base.x", "base.z", "base.pitch"):
             self.coordinate_hooks(c)
 
-    def link(self, name, parent, joint, joint_pos, mass, com, inertia, armature=0.0):
-        """A body on a revolute joint (coordinate ``joint``) or welded (``joint=None``)."""
+    def link(self, name, parent, joint, joint_pos, mass, com, inertia, armature=0.0, rotor=None):
+        """A body on a revolute joint (coordinate ``joint``) or welded (``joint=None``).
+
+        ``armature``: reflected rotor inertia J*GR^2 on the joint's diagonal. ``rotor`` =
+        (J, signed ratio, kappa): the driving rotor sits on ``parent`` and its coupling to the
+        parent's rotation is added (see PlanarTree.add_rotor_coupling; kappa 0 = armature only)."""
         m, cx, cz, i = self._inertial(name, "link", mass, com[0], com[1], inertia)
         arm = self.coordinate_hooks(joint, armature) if joint is not None else 0.0
         self.tree.add_body(name, parent, joint, joint_pos, m, (cx, cz), i, armature=arm)
+        if rotor is not None and joint is not None:
+            self.tree.add_rotor_coupling(joint, parent, *rotor)
 
     # --- dynamics --------------------------------------------------------------------------
     def start_dynamics(self):
@@ -201,6 +209,12 @@ class PlantBuilder:
             self.output(f"{name}.cable.tension_{strand}", t, "N",
                         f"tension of the {strand} strand of the {name} cable loop")
         return tuple(tensions)
+
+    def joint_stop(self, coord: str, lower, upper, stiffness, damping):
+        """End stops of coordinate ``coord`` outside [lower, upper] (blocks.joint_stop_torque)."""
+        self.stops.append(dict(coordinate=coord, lower=lower, upper=upper))
+        self.add_force(coord, blocks.joint_stop_torque(self.qc(coord), self.dqc(coord), lower, upper,
+                                                       stiffness, damping))
 
     def contact_point(self, name: str, body: str, offset, stiffness, damping, friction, v_slip):
         """Ground contact at a point of ``body``; outputs ``name.fn`` and ``name.ft`` (world z/x)."""

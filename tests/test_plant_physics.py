@@ -189,10 +189,13 @@ def _equilibrium(plant, p, u, x_guess):
     return xe
 
 
-@pytest.mark.parametrize("payload", [0.0, 3.0])
-def test_cable_steady_error_is_hookes_law_m03(payload):
-    """The paper's uncompensated PD (Sec. 3, eq. 1-2): motor targets m_t = 3 j_t, no feed-forward."""
-    plant = build("m03", {"payload_mass": payload})
+@pytest.mark.parametrize("payload,choice", [(0.0, {}), (3.0, {}),
+                                            (3.0, {"ankle_cable_ratio": 2.0, "ankle_knee_coupling": 0.0})],
+                         ids=["no_payload", "payload_3kg", "payload_3kg-table1_ankle_2to1-no_coupling"])
+def test_cable_steady_error_is_hookes_law_m03(payload, choice):
+    """The paper's uncompensated PD (Sec. 3, eq. 1-2): motor targets m_t = ratio * j_t, no
+    feed-forward; also with Table 1's 2:1 ankle and the paper's uncoupled ankle formula."""
+    plant = build("m03", {"payload_mass": payload, **choice})
     p = np.array(plant.parameter_values())
     pv = {k.name: k.value for k in plant.parameters}
     x0 = np.array(plant.initial_state(p)).ravel()
@@ -222,6 +225,7 @@ def test_cable_steady_error_is_hookes_law_m03(payload):
             e2 = (targets[m] - y[f"{m}.q"]) / ratio
             assert abs(F) > 20                                     # loaded
             assert e1 == pytest.approx(F / K, rel=1e-9, abs=1e-13)
+            assert y[f"{m}.cable.elastic_error"] == pytest.approx(e1, rel=1e-12, abs=1e-15)
             assert e2 == pytest.approx(y[f"{m}.tau"] / (ratio * kp), rel=1e-9)
             if m == "knee_l":
                 print(f"payload {payload} kg: knee F = {F:.2f} N, e_k1 = {e1:.6e} rad, F/K = {F / K:.6e}, "
