@@ -33,10 +33,12 @@ from .framework import PlantModel
 #: available ones) and its default internal step. Why: README.md, section "FMU solver", and
 #: ``tests/test_fmu_integrator_choice.py``. In short: the plants are stiff through
 #: velocity-proportional forces (regularised ground friction, contact and cable damping: real
-#: eigenvalues near -2.5e4/s for M03 standing), so explicit schemes need sub-steps below
-#: ~1e-4 s and sit at the edge of stability; the semi-implicit Euler step is stable for those
-#: forces at any step and costs ~2.6 ode evaluations, which makes it the cheapest stable scheme
-#: at the accuracy an order-1 peer (MuJoCo's Euler at 1 ms) reaches.
+#: eigenvalues near -6.7e3/s for M03 standing, more when a user raises those tunable
+#: parameters), so explicit schemes live on a stability margin those parameters move; the
+#: semi-implicit Euler step is stable for such forces at any step, and at 0.5 ms it is more
+#: accurate than an order-1 peer (MuJoCo's Euler at 1 ms) and cheaper than RK4 run with a
+#: factor-2 stability margin. Its position update keeps the stiffest spring (contact,
+#: omega ~ 1.2e3 rad/s) stable up to 1.7 ms: 0.5 ms leaves a margin above 3.
 DEFAULT_SCHEME = "semi_implicit_euler"
 DEFAULT_SUBSTEP = 5e-4  # s: two sub-steps per 1 ms communication step
 
