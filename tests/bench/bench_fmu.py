@@ -144,9 +144,12 @@ def run_mujoco(model_name: str, timestep: float, motors, q0, gains, x0, repeats:
 
 
 def errors(q, q_ref, k_fall):
-    return {"stand": float(np.abs(q[:k_fall + 1] - q_ref[:k_fall + 1]).max()),
-            "all": float(np.abs(q - q_ref).max()),
-            "rms": float(np.sqrt(np.mean((q - q_ref) ** 2)))}
+    """Max |q error| over the standing phase, the first 0.5 s of the fall (before the chaotic
+    tumbling after the first impacts, where any two simulations part ways), and the whole run."""
+    e = np.abs(q - q_ref).max(axis=1)
+    k_early = k_fall + int(round(0.5 / H))
+    return {"stand": float(e[:k_fall + 1].max()), "fall": float(e[:k_early + 1].max()),
+            "all": float(e.max()), "rms": float(np.sqrt(np.mean((q - q_ref) ** 2)))}
 
 
 def main(argv=None) -> int:
@@ -188,11 +191,11 @@ def main(argv=None) -> int:
           f"best of {REPEATS}; max |q error| over 13 coordinates vs own 10-us reference")
     print(f"  MuJoCo {mujoco_version()} Euler (best of rollout / mj_step loop): {1 / mj_sec:10.0f} steps/s "
           f"({mj_sec * 1e6:6.2f} us/step)  err stand {mj_err['stand']:.2e}  "
-          f"all {mj_err['all']:.2e}  rms {mj_err['rms']:.2e}")
+          f"fall(1-1.5 s) {mj_err['fall']:.2e}  all {mj_err['all']:.2e}")
     for sub, sec, err in fmu_rows:
         print(f"  FMU doStep, semi-implicit Euler, sub-step {sub * 1e3:g} ms: {1 / sec:10.0f} "
               f"steps/s ({sec * 1e6:6.2f} us/step)  err stand {err['stand']:.2e}  "
-              f"all {err['all']:.2e}  rms {err['rms']:.2e}  ratio FMU/MuJoCo "
+              f"fall(1-1.5 s) {err['fall']:.2e}  all {err['all']:.2e}  ratio FMU/MuJoCo "
               f"{mj_sec / sec:.2f}x")
     return 0
 
