@@ -261,3 +261,27 @@ def test_instances_are_independent(pendulum_fmus):
     finally:
         for s in (a, b, c):
             s.close()
+
+
+def test_parameters_take_effect(fmu_files):
+    """A fixed parameter set before initialisation reaches the initial state and the outputs
+    (the paper's 3 kg payload: total mass 15.6 -> 18.6 kg, feet carry the extra weight); a
+    tunable one changes the dynamics between steps."""
+    path = project_fmu(fmu_files, "m03_fmi2")
+    inputs = hold_inputs(path)
+    with Slave(path, logging_on=False) as plain, Slave(path, logging_on=False) as loaded:
+        plain.init()
+        loaded.init(params={"payload_mass": 3.0})
+        m0, m1 = plain.get("mass.total"), loaded.get("mass.total")
+        assert abs(m1 - m0 - 3.0) < 1e-12
+        feet = [f"foot_{s}.{p}.fn" for s in "lr" for p in ("heel", "toe")]
+        f0, f1 = sum(plain.get(feet)), sum(loaded.get(feet))
+        assert abs((f1 - f0) - 3.0 * 9.81) < 0.5, (f0, f1)
+        for s in (plain, loaded):
+            assert s.set(list(inputs), list(inputs.values())) == OK
+        # tunable: weaker motor torque limit mid-run changes the knee motor torque
+        for k in range(100):
+            assert plain.do_step(k * H, H) == OK
+        tau_before = plain.get("knee_l.tau")
+        assert plain.set("ak80_peak_torque", 0.5) == OK
+        assert abs(plain.get("knee_l.tau")) <= 0.5 + 1e-12 < abs(tau_before)
