@@ -15,7 +15,7 @@ import pytest
 from fmpy import read_model_description
 from fmpy.validation import validate_fmu
 
-from fmu_harness import OK, Slave, pendulum_fmus  # noqa: F401  (fixture)
+from fmu_harness import pendulum_fmus  # noqa: F401  (fixture)
 
 PROJECT_FMUS = [f"{m}_fmi{v}" for m in ("joint_bench", "m03") for v in (2, 3)]
 

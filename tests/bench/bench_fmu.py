@@ -20,7 +20,6 @@ Usage: python tests/bench/bench_fmu.py --fmu-dir build/fmu
 from __future__ import annotations
 
 import argparse
-import os
 import subprocess
 import sys
 import tempfile
