@@ -56,6 +56,8 @@ def test_fmu_layout_and_description(pendulum_fmus, version):
     names = set(zipfile.ZipFile(path).namelist())
     platform = "linux64" if version == 2 else "x86_64-linux"
     assert f"binaries/{platform}/mit_pendulum.so" in names
+    doc = zipfile.ZipFile(path).read("documentation/index.html").decode()
+    assert "joint.kd" in doc and "N.m.s/rad" in doc and "AK80-9 peak" in doc
     for f in ("model.h", "instance.c", "cosimulation.c", f"fmi{version}Functions.c", "config.h",
               "model_variables.c", "mit_pendulum_core.c", f"fmi{version}Functions.h"):
         assert f"sources/{f}" in names, f
