@@ -240,3 +240,59 @@ def test_non_finite_output_is_a_logged_warning(tmp_path):
         assert math.isnan(value[0])
         warnings = [m for st, cat, m in s.messages if st == WARNING and cat == "logStatusWarning"]
         assert warnings and "joint.sqrt_q is not finite" in warnings[-1]
+
+
+FUZZ = r"""
+import math, random, sys
+sys.path.insert(0, sys.argv[2])
+from fmu_harness import Slave, OK, WARNING, ERROR
+rng = random.Random(int(sys.argv[3]))
+values = [0.0, 1.0, -1.0, 1e300, -1e300, math.nan, math.inf, -math.inf, 5e-324, 0.5, 500.0]
+s = Slave(sys.argv[1])
+names = list(s.vr)
+t, saved, statuses = 0.0, [], set()
+for i in range(1500):
+    op = rng.randrange(9)
+    if op <= 2:
+        st = s.set(rng.choice(names), rng.choice(values))
+    elif op == 3:
+        st = s.setup(0.0, rng.choice([None, 1.0]))
+    elif op == 4:
+        st = s.call("exitInitializationMode")
+    elif op == 5:
+        h = rng.choice([1e-3, 0.0, -1e-3, math.nan, 10.0, 1e-300, 1e-4])
+        st = s.do_step(t, h)
+        if st == OK:
+            t += h
+    elif op == 6:
+        saved.append(s.get_state()); st = OK
+    elif op == 7 and saved:
+        st = s.set_state(rng.choice(saved))
+        t = s.get_vr([0])[0] if s.get_vr([0]) is not None else t
+    else:
+        st = rng.choice([lambda: s.call("terminate"), lambda: s.call("reset"),
+                         lambda: (s.get(rng.choice(names)), OK)[1]])()
+        if st == OK:
+            t = 0.0 if s.get_vr([0]) is None else s.get_vr([0])[0]
+    statuses.add(st)
+assert statuses <= {OK, WARNING, ERROR}, statuses
+assert all(isinstance(m, str) and m for _, _, m in s.messages)
+print("survived", len(s.messages), sorted(statuses))
+"""
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+def test_random_call_sequences_never_crash(pendulum_fmus, version, tmp_path):
+    """1500 random calls (bad values, bad steps, wrong order, state restores, resets) in a child
+    process: it must survive (no crash, no Fatal) and every status is OK, Warning or Error."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    script = tmp_path / "fuzz.py"
+    script.write_text(FUZZ)
+    for seed in (1, 2):
+        r = subprocess.run([sys.executable, str(script), str(pendulum_fmus[version]),
+                            str(Path(__file__).parent), str(seed)],
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert "survived" in r.stdout
