@@ -183,3 +183,105 @@ def test_fmpy_high_level_simulate_fmu(pendulum_fmus, version):
     ref = simulate(pendulum_fmus[version], start, 0.5, H, outputs=["joint.q", "joint.tau"])
     np.testing.assert_allclose(r["joint.q"], ref["joint.q"], rtol=0, atol=1e-12)
     assert abs(r["joint.q"][-1] - 1.0) < 0.1     # pulled towards p_des by the MIT law
+
+
+def test_model_with_effect_states(tmp_path):
+    """A plant with effect states (the joint bench with a 1 ms Pade torque delay: two extra
+    states, eigenvalues near -6/T = -6e3/s) builds unchanged glue, stays stable at the default
+    sub-step, and matches the CasADi simulation."""
+    from m03_plant import models
+    from m03_plant.codegen import DEFAULT_SCHEME, DEFAULT_SUBSTEP, state_variable_name
+    from m03_plant.effects import EffectSpec
+    from m03_plant.fmu_build import build_fmu
+    from m03_plant.simulate import simulate as casadi_simulate
+    plant = models.build("joint_bench", effects=[EffectSpec("time_delay", "knee", {"T": 1e-3})])
+    assert plant.nx == 6
+    path = build_fmu(plant, 3, tmp_path)
+    inputs = hold_inputs(path)
+    inputs["knee.tau_ff"] = 0.5
+    a = simulate(path, inputs, 0.3, H)
+    ref = casadi_simulate(plant, 0.3, H, inputs=inputs, method=DEFAULT_SCHEME,
+                          substeps=int(np.ceil(H / DEFAULT_SUBSTEP - 1e-12)))
+    for v in plant.states:
+        np.testing.assert_allclose(a[state_variable_name(v.name)], ref.x(v.name), rtol=0,
+                                   atol=1e-9, err_msg=v.name)
+    delay_states = [v.name for v in plant.states[4:]]
+    peak = max(np.abs(a[state_variable_name(n)]).max() for n in delay_states)
+    assert 0.01 < peak < 1e3     # excited, and bounded (an explicit update diverges here)
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_substeps_and_variable_communication_steps(pendulum_fmus, version):
+    """doStep(h) is ceil(h / solver.substep) equal sub-steps: one 1 ms call with a 0.5 ms
+    sub-step is bit-identical to two 0.5 ms calls; irregular steps (as an event-driven CAN
+    master makes) are accepted and stay close to the regular run."""
+    inputs = {"joint.kp": 20.0, "joint.kd": 0.5, "joint.p_des": 1.0}
+    names = ["state.q.joint", "state.dq.joint"]
+
+    def run(steps):
+        with Slave(pendulum_fmus[version], logging_on=False) as s:
+            s.init(params={"solver.substep": 5e-4, **inputs})
+            t, out = 0.0, {}
+            for h in steps:
+                assert s.do_step(t, h) == OK, s.last_error()
+                t += h
+                out[round(t, 9)] = s.get(names)
+            return out
+
+    one_ms = run([1e-3] * 100)
+    half_ms = run([5e-4] * 200)
+    assert all(one_ms[t] == half_ms[t] for t in one_ms)
+    irregular = run([3e-4, 7e-4] * 100)
+    common = [t for t in one_ms if t in irregular]
+    assert len(common) == 100
+    assert max(abs(one_ms[t][0] - irregular[t][0]) for t in common) < 1e-3
+
+
+def test_instances_are_independent(pendulum_fmus):
+    """Several live instances in one process (FMI 2 and FMI 3 of the same model, and two of
+    one binary) stepped interleaved with different inputs give exactly their solo results:
+    no shared state in the glue or the generated core."""
+    solo_a = simulate(pendulum_fmus[2], {"joint.kp": 20.0, "joint.p_des": 1.0}, 0.2, H,
+                      outputs=["joint.q"])["joint.q"]
+    solo_b = simulate(pendulum_fmus[3], {"joint.kp": 5.0, "joint.p_des": -1.0}, 0.2, H,
+                      outputs=["joint.q"])["joint.q"]
+    a, b = Slave(pendulum_fmus[2], "a"), Slave(pendulum_fmus[3], "b")
+    c = Slave(pendulum_fmus[3], "c")
+    try:
+        a.init(params={"joint.kp": 20.0, "joint.p_des": 1.0})
+        b.init(params={"joint.kp": 5.0, "joint.p_des": -1.0})
+        c.init(params={"joint.kp": 50.0})
+        qa, qb = [a.get("joint.q")], [b.get("joint.q")]
+        for k in range(200):
+            for s in (c, a, b):
+                assert s.do_step(k * H, H) == OK
+            qa.append(a.get("joint.q"))
+            qb.append(b.get("joint.q"))
+        assert np.array_equal(qa, solo_a) and np.array_equal(qb, solo_b)
+    finally:
+        for s in (a, b, c):
+            s.close()
+
+
+def test_parameters_take_effect(fmu_files):
+    """A fixed parameter set before initialisation reaches the initial state and the outputs
+    (the paper's 3 kg payload: total mass 15.6 -> 18.6 kg, feet carry the extra weight); a
+    tunable one changes the dynamics between steps."""
+    path = project_fmu(fmu_files, "m03_fmi2")
+    inputs = hold_inputs(path)
+    with Slave(path, logging_on=False) as plain, Slave(path, logging_on=False) as loaded:
+        plain.init()
+        loaded.init(params={"payload_mass": 3.0})
+        m0, m1 = plain.get("mass.total"), loaded.get("mass.total")
+        assert abs(m1 - m0 - 3.0) < 1e-12
+        feet = [f"foot_{s}.{p}.fn" for s in "lr" for p in ("heel", "toe")]
+        f0, f1 = sum(plain.get(feet)), sum(loaded.get(feet))
+        assert abs((f1 - f0) - 3.0 * 9.81) < 0.5, (f0, f1)
+        for s in (plain, loaded):
+            assert s.set(list(inputs), list(inputs.values())) == OK
+        # tunable: weaker motor torque limit mid-run changes the knee motor torque
+        for k in range(100):
+            assert plain.do_step(k * H, H) == OK
+        tau_before = plain.get("knee_l.tau")
+        assert plain.set("ak80_peak_torque", 0.5) == OK
+        assert abs(plain.get("knee_l.tau")) <= 0.5 + 1e-12 < abs(tau_before)
