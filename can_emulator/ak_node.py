@@ -14,8 +14,11 @@ Firmware behaviour modelled (MIT mode, defaults in :class:`AkNodeConfig`):
   the command acts (BK packs it in the receive interrupt); ``"after"``: sampled when sent.
 - ``processing_latency``: the reply is queued that long after the command; it then goes to the
   bus like any frame and competes in arbitration there.
-- Watchdog (BK CAN_TIMEOUT): no frame for ``watchdog_timeout`` s -> setpoints and gains zero, the
-  motor goes limp but stays in motor mode; the next command resumes. ``None`` disables it.
+- Watchdog (BK CAN_TIMEOUT): no ordinary command for ``watchdog_timeout`` s (special frames do
+  not reset it, as in BK's receive interrupt) -> setpoints and gains zero, the motor goes limp but
+  stays in motor mode; the next command resumes. ``None`` disables it.
+- A command received in rest mode does not act, but is kept (BK unpacks commands in every
+  state): with ``remember_last_command`` entering motor mode applies it (DFKI's "kick").
 - Zeroing: after FE the motor is silent for ``zero_pause`` s (0.5-1.5 s on real motors), frames
   are dropped (counted), then it replies once with the new zero.
 - Position and velocity wrap at the range limits (the firmware keeps only the low bits).
@@ -224,7 +227,7 @@ class AkNode:
         self.temperature = config.thermal.ambient_c
         self.zero_offset = 0.0              # plant angle that reads as 0
         self._last_mit: ak.MitCommand | None = None
-        self._last_frame_time: float | None = None
+        self._last_command_time: float | None = None
         self._limp = True
         self._pending: deque[tuple[float, object]] = deque()   # (due, payload or snapshot)
         self._zero_until: float | None = None
@@ -257,8 +260,8 @@ class AkNode:
             times.append(self._zero_until)
         wd = self.config.active_watchdog
         if (wd is not None and not self._limp
-                and self._last_frame_time is not None and self.state == FirmwareState.MOTOR):
-            times.append(self._last_frame_time + wd)
+                and self._last_command_time is not None and self.state == FirmwareState.MOTOR):
+            times.append(self._last_command_time + wd)
         if self._next_status is not None:
             times.append(self._next_status)
         if self._next_profile is not None:
@@ -292,7 +295,7 @@ class AkNode:
         cfg = self.config
         wd = cfg.active_watchdog
         if (wd is not None and not self._limp and self.state == FirmwareState.MOTOR
-                and self._last_frame_time is not None and now >= self._last_frame_time + wd):
+                and self._last_command_time is not None and now >= self._last_command_time + wd):
             self._go_limp(enabled=True)
             self._last_mit = None             # BK zero_commands: the remembered command is zero
             self._profile = self._next_profile = None
@@ -378,10 +381,15 @@ class AkNode:
         if self.state == FirmwareState.ZEROING:
             self.stats.dropped_while_zeroing += 1
             return
-        self._last_frame_time = now          # BK: any frame to our ID resets the CAN timeout
         data = bytes(msg.data)
         special = ak.parse_special(data)
         before = self._snapshot() if self.config.reply_state == "before" else None
+        if special is None and self.state != FirmwareState.FAULT:
+            # BK's receive interrupt unpacks an ordinary command in every state and only then
+            # resets the CAN timeout (special frames do not); it acts in motor mode only
+            self._last_command_time = now
+            cmd = ak.unpack_mit_command(data, self.ranges)
+            self._last_mit = cmd
         if special is ak.Special.SET_ZERO:
             if self.state == FirmwareState.FAULT:
                 self.stats.ignored_in_fault += 1
@@ -405,8 +413,6 @@ class AkNode:
                 self.error = ak.MitError.NONE
                 self._go_limp(enabled=False)
         elif self.state == FirmwareState.MOTOR:
-            cmd = ak.unpack_mit_command(data, self.ranges)
-            self._last_mit = cmd
             self._apply_mit(cmd)
             self.stats.commands += 1
         elif self.state == FirmwareState.FAULT:
@@ -438,7 +444,7 @@ class AkNode:
         self.state = self._zero_return_state
         self._last_mit = None
         self._go_limp(enabled=self.state == FirmwareState.MOTOR)
-        self._last_frame_time = now
+        self._last_command_time = now
         self._queue_reply(now, None)
 
     # --- frames out ------------------------------------------------------------------------------
@@ -491,7 +497,7 @@ class AkNode:
         except ValueError:
             self.stats.malformed += 1
             return
-        self._last_frame_time = now
+        self._last_command_time = now
         if self.state == FirmwareState.FAULT:
             self.stats.ignored_in_fault += 1
             return

@@ -108,6 +108,34 @@ def test_watchdog_goes_limp_stays_in_motor_mode_and_resumes():
     assert off.node.stats.watchdog_trips == 0 and off.plant.kp > 0
 
 
+def test_watchdog_is_reset_by_commands_only():
+    """BK's receive handler resets the CAN timeout in the branch that unpacks an ordinary command;
+    the special frames (FC/FD/FE) and malformed frames do not feed it."""
+    h = Harness()
+    h.enter()
+    h.command(p=0.5, kp=40, kd=1)
+    t_cmd = h.t
+    h.advance(t_cmd + 0.020)
+    h.enter()                                                   # FC while in motor mode
+    h.frame(b"\x80\x00\x80\x00\x00\x00\x08")                       # DLC 7
+    h.advance(t_cmd + 0.0251)
+    assert h.node.stats.watchdog_trips == 1 and h.plant.kp == 0
+    h.command(p=0.5, kp=40, kd=1)                               # a command resumes
+    assert h.plant.kp == pytest.approx(40, abs=0.2)
+
+
+def test_command_in_rest_mode_is_kept_and_acts_on_enter():
+    """BK unpacks commands in every state; in rest mode they do not act. With
+    remember_last_command, FC then applies the kept command at once (DFKI's 'kick')."""
+    h = Harness(watchdog_timeout=None)
+    h.command(p=1.0, kp=30)
+    h.advance(0.1)
+    assert not h.plant.enabled and h.plant.q == 0.0
+    h.enter()
+    assert h.plant.enabled and h.plant.kp == pytest.approx(30, abs=0.2)
+    assert h.plant.p_des == pytest.approx(1.0, abs=1e-3)
+
+
 def test_watchdog_timeout_from_cycles():
     assert can_timeout_seconds(1000) == 0.025 and can_timeout_seconds(0) is None   # BK default, off
     h = Harness(watchdog_timeout=can_timeout_seconds(200))   # CAN_TIMEOUT = 200 cycles at 40 kHz
