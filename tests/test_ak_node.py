@@ -58,17 +58,25 @@ def test_impedance_command_moves_the_motor_and_reply_reports_it():
 
 
 def test_reply_carries_state_from_before_the_command():
-    """'BK packs the reply in the receive interrupt before applying the new command'."""
+    """'BK packs the reply in the receive interrupt before applying the new command'. (The
+    firmware's t_ff filter needs ~2 ms to reach 5 N m; an ideal plant without it shows the
+    'after' reply's new torque at zero latency.)"""
     h = Harness(watchdog_timeout=None)
     h.enter()
     rep = ak.unpack_mit_reply(h.command(t=5.0)[0].data)
     assert rep.torque == pytest.approx(0.0, abs=R.t_quantum)        # the old (zero) torque
+    h.advance(0.002)
     rep = ak.unpack_mit_reply(h.command(t=5.0)[0].data)
-    assert rep.torque == pytest.approx(5.0, abs=R.t_quantum)
-    after = Harness(watchdog_timeout=None, reply_state="after")
+    assert rep.torque == pytest.approx(5.0, abs=2 * R.t_quantum)    # (two encodings truncate)
+    after = Harness(plant=TinyPlant(tff_filter_cycle=None), watchdog_timeout=None,
+                    reply_state="after")
     after.enter()
     rep = ak.unpack_mit_reply(after.command(t=5.0)[0].data)
     assert rep.torque == pytest.approx(5.0, abs=R.t_quantum)
+    before = Harness(plant=TinyPlant(tff_filter_cycle=None), watchdog_timeout=None)
+    before.enter()
+    rep = ak.unpack_mit_reply(before.command(t=5.0)[0].data)
+    assert rep.torque == pytest.approx(0.0, abs=R.t_quantum)
 
 
 def test_processing_latency_delays_the_reply():
@@ -80,8 +88,9 @@ def test_processing_latency_delays_the_reply():
     h.advance(0.0105)
     (msg,) = h.sent[n:]
     assert msg.timestamp == pytest.approx(0.01 + 300e-6)
-    # 'after': the reply shows 300 us of acceleration under 10 N m on 5e-3 kg m^2
-    v_expected = 10.0 / h.plant.inertia * 300e-6
+    # 'after': the reply shows 300 us of acceleration under 10 N m on 5e-3 kg m^2, through the
+    # firmware's t_ff filter: 12 cycles of 25 us, each f <- 0.9 f + 0.1 t_ff
+    v_expected = sum(10.0 * (1 - 0.9 ** k) for k in range(1, 13)) * 25e-6 / h.plant.inertia
     assert ak.unpack_mit_reply(msg.data).velocity == pytest.approx(v_expected, abs=R.v_quantum)
 
 
@@ -376,7 +385,8 @@ def test_servo_current_mode_accelerates_by_kt_gr():
     h.frame(data, arbitration_id=arb, extended=True)
     h.advance(0.1)
     tau = 2.0 * 0.115 * 9
-    assert h.plant.dq == pytest.approx(tau / h.plant.inertia * 0.1, rel=1e-6)
+    # the firmware's t_ff filter (0.9/0.1 per 25 us) costs a step 9 cycles of impulse
+    assert h.plant.dq == pytest.approx(tau / h.plant.inertia * (0.1 - 9 * 25e-6), rel=1e-6)
     st = statuses(h)[-1]
     assert st.current_a == pytest.approx(2.0, abs=0.01)
     assert st.speed_erpm == pytest.approx(ak.erpm_from_output_speed(h.plant.dq), abs=60)
@@ -463,6 +473,7 @@ def test_servo_commands_clamp_to_the_manual_limits():
     arb, data = ak.pack_servo_command(ak.ServoMode.CURRENT, 1, 500.0)
     h.frame(data, arbitration_id=arb, extended=True)
     assert h.plant.tau_ff == pytest.approx(60.0 * 0.115 * 9)
+    h.plant.advance_to(0.001)          # through the t_ff filter (before the over-current check)
     assert h.plant.tau == pytest.approx(18.0)                  # and the motor's torque limit
     arb, data = ak.pack_servo_command(ak.ServoMode.RPM, 1, -2_000_000)
     h.frame(data, arbitration_id=arb, extended=True)

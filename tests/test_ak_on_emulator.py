@@ -205,6 +205,7 @@ def test_zeroing_pause_and_watchdog_on_the_lockstep_bus():
         assert abs(ak.unpack_mit_reply(rep.data).position) <= ak.mit_ranges("AK80-9").p_quantum
         bus.send(1, ak.pack_mit_command(0, 0, 0, 0, 3.0))             # hold against the load
         bus.recv(1)
+        bus.client.clock.sleep(0.005)                                  # the t_ff filter settles
         bus.send(1, ak.pack_mit_command(0, 0, 0, 0, 3.0))
         assert ak.unpack_mit_reply(bus.recv(1)[0].data).torque == pytest.approx(3.0, abs=0.01)
         bus.client.clock.sleep(0.030)
