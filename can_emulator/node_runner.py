@@ -128,9 +128,18 @@ def build_sensor_nodes(plants_by_id: dict, sensor_map: str, period: float = 0.00
         except (ValueError, KeyError):
             raise ValueError(f"--sensor-map entry {item!r}: motor must be one of the --ids "
                              f"{sorted(plants_by_id)}") from None
-        nodes.append(JointEncoderNode(joint, lambda t, p=plant: p.q / CABLE_RATIO, period=period))
+        nodes.append(JointEncoderNode(joint, _joint_angle_reader(plant), period=period))
     nodes.append(ImuNode(lambda t: (0.0, 0.0, 0.0, 9.81), period=period))
     return nodes
+
+
+def _joint_angle_reader(plant):
+    """read_angle(t) of a joint encoder behind ``plant``'s motor: the plant is brought to t first
+    (its motor node advances it only on frames and its own deadlines, up to 10 ms apart)."""
+    def read_angle(t: float) -> float:
+        plant.advance_to(t)
+        return plant.state()[0] / CABLE_RATIO
+    return read_angle
 
 
 def motors_main(argv: list[str]) -> int:

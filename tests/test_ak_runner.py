@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import json
+import math
 import os
 import signal
 import subprocess
@@ -102,6 +103,23 @@ def test_motors_cli_with_sensors_on_virtual(capsys):
     assert motors_main(["--interface", "virtual", "--channel", ch, "--ids", "1,2", "--sensors",
                         "--duration", "0.1"]) == 2          # motor 3 is not among the IDs
     assert "--sensor-map entry 'ankle_l=3': motor must be one of the --ids" in capsys.readouterr().err
+
+
+def test_stand_in_encoder_reads_the_plant_at_its_own_sample_time():
+    """The encoder follows its motor's plant through the 3:1 cable at the sample time, not at
+    the last time the motor node happened to advance the plant."""
+    from can_emulator import sensor_nodes as sn
+    from can_emulator.node_runner import CABLE_RATIO, build_sensor_nodes
+    plant = TinyPlant(dq0=1.0)                      # coasting: q(t) = (1 - exp(-4 t)) / 4
+    sent = []
+    enc = build_sensor_nodes({2: plant}, "knee_l=2", period=0.002)[0]
+    enc.attach(sent.append)
+    enc.poll(0.0)
+    enc.poll(0.5)
+    angle = sn.unpack_sensor(sent[-1].arbitration_id, sent[-1].data).values["angle"]
+    q_expected = (1 - math.exp(-4.0 * 0.5)) / 4.0
+    assert plant.time == 0.5
+    assert angle == pytest.approx(q_expected / CABLE_RATIO, abs=2e-3)
 
 
 def test_motors_cli_bad_input_is_named():
