@@ -49,7 +49,21 @@ def _emulator_realtime_pair():
     return node_bus, lambda: can.Bus(name="tcc", **kw), node_bus
 
 
-BUSES = {"virtual": _virtual_pair, "emulator-realtime": _emulator_realtime_pair}
+def _socketcan_pair():
+    """Two sockets on a kernel vcan channel (``$M03_VCAN``, default vcan0): the nodes serve the
+    unmodified driver on real SocketCAN. Skipped where the kernel has no CAN (as here)."""
+    import socket
+    channel = os.environ.get("M03_VCAN", "vcan0")
+    if not hasattr(socket, "AF_CAN"):
+        pytest.skip("this Python has no AF_CAN (SocketCAN)")
+    if not os.path.exists(f"/sys/class/net/{channel}"):
+        pytest.skip(f"no SocketCAN interface {channel} (sudo ip link add dev {channel} type vcan)")
+    return (can.Bus(interface="socketcan", channel=channel),
+            lambda: can.Bus(interface="socketcan", channel=channel), None)
+
+
+BUSES = {"virtual": _virtual_pair, "emulator-realtime": _emulator_realtime_pair,
+         "socketcan-vcan": _socketcan_pair}
 
 
 class NoShell:
@@ -93,7 +107,9 @@ def tcc_patched(monkeypatch):
     gc.collect()                           # CAN_Manager.__del__ runs now, under the patch
 
 
-@pytest.mark.parametrize("bus_kind", list(BUSES))
+@pytest.mark.parametrize("bus_kind", [
+    pytest.param(kind, marks=[pytest.mark.socketcan] if kind.startswith("socketcan") else [])
+    for kind in BUSES])
 def test_unmodified_tcc_drives_emulated_ak80_9(bus_kind, tcc_patched):
     patch, system_calls = tcc_patched
     node_bus, make_client_bus, server = BUSES[bus_kind]()
