@@ -33,7 +33,8 @@ Servo mode (``mode="servo"``, same node and plant): extended IDs (packet << 8) |
 current, brake, speed, position (profiled at the manual's default 12000 ERPM, 40000 ERPM/s),
 set-origin and position+speed (trapezoidal profile); a status frame 0x2900 | ID every
 ``servo_status_period`` s; its CAN timeout is ``servo_watchdog_timeout`` (1 s). MIT frames are
-ignored in servo mode and servo frames in MIT mode.
+ignored in servo mode and servo frames in MIT mode. In servo mode a fault is cleared by the next command once
+its cause is gone (over-temperature: cooled below ``clear_below_c``), an assumption.
 How each servo command becomes MIT-law setpoints is documented at :meth:`AkNode._servo_setpoint`.
 """
 from __future__ import annotations
@@ -499,8 +500,13 @@ class AkNode:
             return
         self._last_command_time = now
         if self.state == FirmwareState.FAULT:
-            self.stats.ignored_in_fault += 1
-            return
+            if not self._fault_clearable():
+                self.stats.ignored_in_fault += 1
+                return
+            # servo mode has no FD frame: a command clears a fault whose cause is gone (the
+            # VESC lineage does not latch faults; the AK's servo behaviour is unpublished)
+            self.state = FirmwareState.MOTOR
+            self.error = ak.MitError.NONE
         self._servo_setpoint(cmd, now)
         self.stats.commands += 1
 

@@ -480,6 +480,29 @@ def test_servo_commands_clamp_to_the_manual_limits():
     assert h.plant.v_des == pytest.approx(ak.output_speed_from_erpm(-100000.0))
 
 
+def test_servo_fault_is_reported_and_cleared_by_the_next_command():
+    """Servo status carries the error byte (MAN); with no FD frame in servo mode, the next
+    command clears a fault once its cause is gone (over-temperature only after cooling)."""
+    h = servo(servo_status_period=0.01)
+    arb, data = ak.pack_servo_command(ak.ServoMode.CURRENT, 1, 2.0)
+    h.frame(data, arbitration_id=arb, extended=True)
+    h.node.inject_fault(ak.MitError.ENCODER)
+    h.advance(0.02)
+    assert statuses(h)[-1].error == 5 and not h.plant.enabled
+    h.frame(data, arbitration_id=arb, extended=True)
+    n = len(h.sent)
+    h.advance(0.04)
+    assert statuses(h, n)[-1].error == 0 and h.plant.enabled and h.plant.tau_ff > 0
+    h.node.temperature = 90.0                              # hot: over-temperature at the next check
+    h.advance(0.06)
+    assert h.node.error == ak.MitError.OVER_TEMPERATURE
+    h.frame(data, arbitration_id=arb, extended=True)       # still hot: ignored
+    assert h.node.error == ak.MitError.OVER_TEMPERATURE and h.node.stats.ignored_in_fault == 1
+    h.node.temperature = 60.0                              # cooled below clear_below_c (70)
+    h.frame(data, arbitration_id=arb, extended=True)
+    assert h.node.error == 0 and h.node.state == FirmwareState.MOTOR
+
+
 def test_servo_watchdog_releases_the_motor_after_its_timeout():
     h = servo(servo_watchdog_timeout=0.5)
     arb, data = ak.pack_servo_command(ak.ServoMode.CURRENT, 1, 2.0)
