@@ -71,11 +71,17 @@ class PlantBuilder:
         for c in ("base.x", "base.z", "base.pitch"):
             self.coordinate_hooks(c)
 
-    def link(self, name, parent, joint, joint_pos, mass, com, inertia, armature=0.0):
-        """A body on a revolute joint (coordinate ``joint``) or welded (``joint=None``)."""
+    def link(self, name, parent, joint, joint_pos, mass, com, inertia, armature=0.0, rotor=None):
+        """A body on a revolute joint (coordinate ``joint``) or welded (``joint=None``).
+
+        ``armature``: reflected rotor inertia J*GR^2 on the joint's diagonal. ``rotor`` =
+        (J, signed ratio, kappa): the driving rotor sits on ``parent`` and its coupling to the
+        parent's rotation is added (see PlanarTree.add_rotor_coupling; kappa 0 = armature only)."""
         m, cx, cz, i = self._inertial(name, "link", mass, com[0], com[1], inertia)
         arm = self.coordinate_hooks(joint, armature) if joint is not None else 0.0
         self.tree.add_body(name, parent, joint, joint_pos, m, (cx, cz), i, armature=arm)
+        if rotor is not None and joint is not None:
+            self.tree.add_rotor_coupling(joint, parent, *rotor)
 
     # --- dynamics --------------------------------------------------------------------------
     def start_dynamics(self):
@@ -83,7 +89,7 @@ class PlantBuilder:
         self.q = ca.SX.sym("q", n)
         self.dq = ca.SX.sym("dq", n)
         self.ddq = ca.SX.sym("ddq", n)
-        self._Q = ca.SX.zeros(n)
+        self._Q = ca.SX(n, 1)
         self.M, self.h = self.tree.mass_matrix_and_bias(self.q, self.dq)
         self.poses = self.tree.kinematics(self.q)
 
@@ -231,12 +237,13 @@ class PlantBuilder:
 
     # --- assembly --------------------------------------------------------------------------
     def build(self, initial_pose: dict | None = None, solve_for=(), balance=(), guess: dict | None = None,
-              newton_iterations: int = 30) -> PlantModel:
+              newton_iterations: int = 20, newton_step_limit: float = 0.01) -> PlantModel:
         """Finish the model.
 
         ``initial_pose``: coordinate → SX (in parameters) of the initial state (others 0).
         ``solve_for`` / ``balance``: coordinates whose initial values are found by Newton's method
-        (``newton_iterations`` unrolled steps, code-generatable) so that the generalised-force
+        (``newton_iterations`` unrolled steps with each component's step clipped to
+        ``newton_step_limit``; code-generatable) so that the generalised-force
         residual Q - h at the ``balance`` coordinates vanishes at rest with all inputs zero;
         ``guess`` gives their starting values (default: the pose)."""
         for c in self.tree.coordinates:
@@ -255,7 +262,7 @@ class PlantBuilder:
         params = [self.pf.parameters[k] for k in self.pf.parameters] + list(self.effects.parameters)
         p = ca.vertcat(*[self._psym[k] for k in self.pf.parameters], *self.effects.p_syms)
         x = ca.vertcat(self.q, self.dq, z)
-        ddq = ca.solve(self.M, self._Q - self.h)
+        ddq = self.tree.solve_mass_matrix(self.M, self._Q - self.h)
         xdot = ca.vertcat(self.dq, ddq, zdot)
         ode = ca.Function("ode", [x, u, p], [xdot], ["x", "u", "p"], ["xdot"])
         y = ca.vertcat(*[e for _, e in self.outputs]) if self.outputs else ca.SX(0, 1)
@@ -281,13 +288,24 @@ class PlantBuilder:
             rf = ca.Function("r", [yv, p], [r, ca.jacobian(r, yv)])
             g = dict(guess or {})
             yk = ca.vertcat(*[ca.SX(g.get(c, pose.get(c, 0.0))) for c in solve_for])
+            y_guess = yk
             for _ in range(newton_iterations):
                 rk, jk = rf(yk, p)
-                yk = yk - ca.solve(jk, rk)
+                # Newton step, each component clipped to +-newton_step_limit (m or rad): keeps
+                # the iteration finite where the residual is flat (slack strand, backlash band)
+                step = ca.solve(jk, rk)
+                yk = yk - ca.fmin(newton_step_limit, ca.fmax(-newton_step_limit, step))
+            # not converged (no static solution, e.g. contact switched off; NaN compares false):
+            # fall back to the guessed pose rather than hand out NaN
+            r_end = ca.mmax(ca.fabs(rf(yk, p)[0]))
+            init_residual = ca.if_else(r_end < 1e-6, r_end, ca.inf)
+            yk = ca.if_else(r_end < 1e-6, yk, y_guess)
             for k, i in enumerate(ui):
                 q0[i] = yk[k]
         x0 = ca.vertcat(q0, ca.DM.zeros(n), z0)
         initial_state = ca.Function("initial_state", [p], [x0], ["p"], ["x0"])
+        if not solve_for:
+            init_residual = ca.SX(0)
 
         kin, pot = self.tree.energy(self.q, self.dq)
         functions = {
@@ -299,6 +317,9 @@ class PlantBuilder:
                                        [-ca.substitute(self._Q - self.h, ca.vertcat(self.dq, u, z),
                                                        ca.vertcat(ca.DM.zeros(n), ca.DM.zeros(u.numel()), z))]),
             "generalized_force": ca.Function("generalized_force", [x, u, p], [self._Q]),
+            # max |static residual| of initial_state(p); inf when no static solution was found
+            # (initial_state then returns the guessed pose)
+            "initial_residual": ca.Function("initial_residual", [p], [init_residual]),
         }
         states = tuple([Variable(f"q.{c}", "", f"coordinate {c}") for c in self.tree.coordinates]
                        + [Variable(f"dq.{c}", "", f"rate of {c}") for c in self.tree.coordinates]
@@ -310,7 +331,8 @@ class PlantBuilder:
             initial_state=initial_state, notes=tuple(self.notes),
             coordinates=tuple(self.tree.coordinates),
             hook_points={h: tuple(dict.fromkeys(v)) for h, v in self.hook_points.items()},
-            functions=functions)
+            functions=functions,
+            motors={m["name"]: (m["kind"], m["coordinate"]) for m in self.motors})
 
     def _check_effect_places(self):
         for hook, insts in self.effects._by_hook.items():

@@ -52,6 +52,28 @@ def parameter_vector(model: PlantModel, params: Mapping[str, float] | None = Non
     return p
 
 
+def hold_inputs(model: PlantModel, x, p=None, kp: float = 40.0, kd: float = 1.0,
+                gains: Mapping[str, tuple[float, float]] | None = None) -> np.ndarray:
+    """Input vector that holds every motor where state ``x`` has it: MIT motors get p_des = their
+    coordinate, v_des = 0, the gains (``gains[motor]`` or kp/kd), tau_ff = the static torque
+    ``functions["hold_torque"]`` and enable = 1; torque motors get tau_cmd = that torque.
+    At a static state (e.g. ``initial_state``) the plant then stays at rest."""
+    p = np.array(model.parameter_values() if p is None else p, dtype=float)
+    x = np.asarray(x, dtype=float).reshape(-1)
+    hold = np.array(model.functions["hold_torque"](x, p)).ravel()
+    u = np.array([v.start for v in model.inputs], dtype=float)
+    for motor, (kind, coord) in model.motors.items():
+        i = model.coordinates.index(coord)
+        if kind == "torque":
+            u[model.index("inputs", f"{motor}.tau_cmd")] = hold[i]
+            continue
+        g_kp, g_kd = (gains or {}).get(motor, (kp, kd))
+        for k, v in (("p_des", x[i]), ("v_des", 0.0), ("kp", g_kp), ("kd", g_kd),
+                     ("tau_ff", hold[i]), ("enable", 1.0)):
+            u[model.index("inputs", f"{motor}.{k}")] = v
+    return u
+
+
 def _input_matrix(model, t, inputs) -> np.ndarray:
     n = len(t)
     if inputs is None:
@@ -66,7 +88,9 @@ def _input_matrix(model, t, inputs) -> np.ndarray:
             U[:, j] = [float(v(float(ti))) for ti in t] if callable(v) else np.broadcast_to(v, n)
     else:
         U = np.asarray(inputs, dtype=float)
-        if U.ndim == 1 and model.nu == 1:
+        if U.ndim == 1 and U.shape[0] == model.nu and model.nu != n:   # one constant input vector
+            U = np.tile(U, (n, 1))
+        elif U.ndim == 1 and model.nu == 1:
             U = U[:, None]
         if U.shape[0] == n - 1:                       # one row per step: repeat the last
             U = np.vstack([U, U[-1:]])
@@ -86,7 +110,8 @@ def simulate(model: PlantModel, t_end: float, dt: float,
     at communication step ``dt``.
 
     ``inputs``: None (every input at its start value), a function t -> u vector, a dict
-    input name -> constant or function of t (others at start value), or an array [n(+1), nu].
+    input name -> constant or function of t (others at start value), one constant u vector
+    [nu], or an array [n(+1), nu] (one row per sample, or per step).
     ``params``: dict of overrides by name, or a full parameter vector.
     ``step_function``: reuse a prebuilt ``make_step_function`` result (tests build it once)."""
     if not (dt > 0 and np.isfinite(dt)):
