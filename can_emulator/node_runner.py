@@ -73,10 +73,16 @@ class NodeRunner:
         self._thread.start()
         return self
 
-    def stop(self, timeout: float = 2.0) -> None:
+    def stop(self, timeout: float = 10.0) -> None:
+        """End the serving thread (it notices within one ``max_wait``). Raises RuntimeError if
+        the thread failed (the cause chained) or did not end within ``timeout`` wall seconds
+        (a runner still serving must not go unnoticed; ``stop`` may be called again)."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout)
+            if self._thread.is_alive():
+                raise RuntimeError(f"node runner thread did not stop within {timeout} s "
+                                   f"(blocked in bus.recv?)")
             self._thread = None
         if self.error is not None:
             raise RuntimeError("node runner failed") from self.error

@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 import uuid
 
@@ -78,6 +79,28 @@ def test_runner_reports_a_crash_in_its_thread():
         time.sleep(0.01)
     with pytest.raises(RuntimeError, match="node runner failed"):
         runner.stop()
+    bus.shutdown()
+
+
+def test_runner_that_does_not_stop_is_reported():
+    class Stuck:                                   # a node whose poll never returns in time
+        def __init__(self):
+            self.entered, self.release = threading.Event(), threading.Event()
+        def attach(self, send): pass
+        def handle(self, msg, now): pass
+        def next_deadline(self): return None
+        def poll(self, now):
+            self.entered.set()
+            self.release.wait(30)
+
+    bus = can.Bus(interface="virtual", channel=f"run-{uuid.uuid4().hex[:8]}")
+    stuck = Stuck()
+    runner = NodeRunner(bus, [stuck]).start()
+    assert stuck.entered.wait(30)
+    with pytest.raises(RuntimeError, match="did not stop"):
+        runner.stop(timeout=0.2)
+    stuck.release.set()
+    runner.stop()                                  # now it ends
     bus.shutdown()
 
 
