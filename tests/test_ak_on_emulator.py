@@ -37,11 +37,11 @@ def bits(msg_or_id, data=None):
 class Lockstep:
     """A lockstep channel with the nodes in a runner thread and a client bus in the test."""
 
-    def __init__(self, nodes):
+    def __init__(self, nodes, **client_kw):
         kw = dict(interface="can_emulator", channel=f"ak-{uuid.uuid4().hex[:8]}", clock="lockstep",
                   start_members=2, socket_dir=private_socket_dir(), idle_exit=1.0)
         self.node_bus = can.Bus(name="ak-nodes", **kw)
-        self.client = can.Bus(name="client", **kw)
+        self.client = can.Bus(name="client", **kw, **client_kw)
         self.runner = NodeRunner(self.node_bus, nodes).start()
 
     def send(self, arb, data, ext=False):
@@ -126,6 +126,65 @@ def test_six_motor_cycle_takes_exactly_the_sum_of_frame_lengths():
         assert all(617 <= r <= 751 for r in rates), rates
     finally:
         bus.close()
+
+
+@pytest.mark.parametrize("rate_hz", [500, 900])
+def test_faster_controller_sees_queueing_and_late_replies_as_modelled(rate_hz):
+    """6 AK80-9 nodes, a controller sending 6 commands every 1/rate s whatever came back. The
+    model, from frame lengths alone: the bus carries command, reply, command, reply, ... (a
+    reply, ID 0, is queued at its command's end of frame and wins the next arbitration); each
+    command starts at the later of its tick and the bus being free. Below the bus limit
+    (694 Hz for these frames) every reply ends one command + reply after its tick; above it
+    the backlog grows by (cycle bits - period) every cycle, and every reply is exactly that
+    late."""
+    nodes = [AkNode(AkNodeConfig(motor_id=i), TinyPlant()) for i in range(1, 7)]
+    bus = Lockstep(nodes, tx_queue_len=64)
+    period, cycles = 1.0 / rate_hz, 16
+    try:
+        for i in range(1, 7):
+            bus.send(i, ak.ENTER_MOTOR_MODE)
+        bus.recv(6)
+        bus.client.clock.sleep(0.001)                 # an idle bus to start from
+        t0 = bus.client.clock.now()
+        sent, replies = [], []
+        for k in range(cycles):
+            tick = t0 + k * period
+            while (left := tick - bus.client.clock.now()) > 1e-12:
+                m = bus.client.recv(left)
+                if m is not None:
+                    replies.append(m)
+            for i in range(1, 7):
+                data = ak.pack_mit_command(0.05 * i, 0.0, 20.0, 0.5, 0.01 * k)
+                bus.send(i, data)
+                sent.append((tick, i, data))
+        while (m := bus.client.recv(0.01)) is not None:
+            replies.append(m)
+    finally:
+        bus.close()
+    assert len(replies) == len(sent) == 6 * cycles
+    # replies come back in command order (one FIFO of commands, each answered before the next)
+    assert [m.data[0] for m in replies] == [i for _, i, _ in sent]
+    bus_free, model_eof = 0.0, []
+    for (tick, i, data), rep in zip(sent, replies):
+        sof = max(bus_free, tick)
+        bus_free = sof + bits(i, data) * US
+        model_eof.append(bus_free + (bits(rep) - INTERMISSION) * US)
+        bus_free += bits(rep) * US
+    assert [m.timestamp for m in replies] == pytest.approx(model_eof, abs=1e-9)
+    # each cycle's bus time: its 6 commands and 6 replies (stuff bits differ cycle to cycle)
+    cycle_s = [sum(bits(i, d) for _, i, d in sent[6 * k:6 * k + 6]) * US
+               + sum(bits(m) for m in replies[6 * k:6 * k + 6]) * US for k in range(cycles)]
+    lateness = [m.timestamp - tick for m, (tick, _, _) in zip(replies, sent)]
+    if period > max(cycle_s):
+        assert max(lateness) < max(cycle_s)             # never more than one cycle of traffic
+    else:
+        # saturated from the first cycle: the last reply of cycle k is late by its own cycle
+        # plus the backlog sum(cycle_j - period, j < k) (EOF vs end of intermission: -3 bits)
+        for k in range(cycles):
+            backlog = sum(c - period for c in cycle_s[:k])
+            assert lateness[6 * k + 5] == pytest.approx(backlog + cycle_s[k] - INTERMISSION * US,
+                                                        abs=1e-9)
+        assert lateness[-1] > 10 * (min(cycle_s) - period)   # and it keeps growing
 
 
 def _scripted_run():
