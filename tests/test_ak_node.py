@@ -58,17 +58,25 @@ def test_impedance_command_moves_the_motor_and_reply_reports_it():
 
 
 def test_reply_carries_state_from_before_the_command():
-    """'BK packs the reply in the receive interrupt before applying the new command'."""
+    """'BK packs the reply in the receive interrupt before applying the new command'. (The
+    firmware's t_ff filter needs ~2 ms to reach 5 N m; an ideal plant without it shows the
+    'after' reply's new torque at zero latency.)"""
     h = Harness(watchdog_timeout=None)
     h.enter()
     rep = ak.unpack_mit_reply(h.command(t=5.0)[0].data)
     assert rep.torque == pytest.approx(0.0, abs=R.t_quantum)        # the old (zero) torque
+    h.advance(0.002)
     rep = ak.unpack_mit_reply(h.command(t=5.0)[0].data)
-    assert rep.torque == pytest.approx(5.0, abs=R.t_quantum)
-    after = Harness(watchdog_timeout=None, reply_state="after")
+    assert rep.torque == pytest.approx(5.0, abs=2 * R.t_quantum)    # (two encodings truncate)
+    after = Harness(plant=TinyPlant(tff_filter_cycle=None), watchdog_timeout=None,
+                    reply_state="after")
     after.enter()
     rep = ak.unpack_mit_reply(after.command(t=5.0)[0].data)
     assert rep.torque == pytest.approx(5.0, abs=R.t_quantum)
+    before = Harness(plant=TinyPlant(tff_filter_cycle=None), watchdog_timeout=None)
+    before.enter()
+    rep = ak.unpack_mit_reply(before.command(t=5.0)[0].data)
+    assert rep.torque == pytest.approx(0.0, abs=R.t_quantum)
 
 
 def test_processing_latency_delays_the_reply():
@@ -80,8 +88,9 @@ def test_processing_latency_delays_the_reply():
     h.advance(0.0105)
     (msg,) = h.sent[n:]
     assert msg.timestamp == pytest.approx(0.01 + 300e-6)
-    # 'after': the reply shows 300 us of acceleration under 10 N m on 5e-3 kg m^2
-    v_expected = 10.0 / h.plant.inertia * 300e-6
+    # 'after': the reply shows 300 us of acceleration under 10 N m on 5e-3 kg m^2, through the
+    # firmware's t_ff filter: 12 cycles of 25 us, each f <- 0.9 f + 0.1 t_ff
+    v_expected = sum(10.0 * (1 - 0.9 ** k) for k in range(1, 13)) * 25e-6 / h.plant.inertia
     assert ak.unpack_mit_reply(msg.data).velocity == pytest.approx(v_expected, abs=R.v_quantum)
 
 
@@ -106,6 +115,34 @@ def test_watchdog_goes_limp_stays_in_motor_mode_and_resumes():
     off.command(p=0.5, kp=40, kd=1)
     off.advance(5.0)
     assert off.node.stats.watchdog_trips == 0 and off.plant.kp > 0
+
+
+def test_watchdog_is_reset_by_commands_only():
+    """BK's receive handler resets the CAN timeout in the branch that unpacks an ordinary command;
+    the special frames (FC/FD/FE) and malformed frames do not feed it."""
+    h = Harness()
+    h.enter()
+    h.command(p=0.5, kp=40, kd=1)
+    t_cmd = h.t
+    h.advance(t_cmd + 0.020)
+    h.enter()                                                   # FC while in motor mode
+    h.frame(b"\x80\x00\x80\x00\x00\x00\x08")                       # DLC 7
+    h.advance(t_cmd + 0.0251)
+    assert h.node.stats.watchdog_trips == 1 and h.plant.kp == 0
+    h.command(p=0.5, kp=40, kd=1)                               # a command resumes
+    assert h.plant.kp == pytest.approx(40, abs=0.2)
+
+
+def test_command_in_rest_mode_is_kept_and_acts_on_enter():
+    """BK unpacks commands in every state; in rest mode they do not act. With
+    remember_last_command, FC then applies the kept command at once (DFKI's 'kick')."""
+    h = Harness(watchdog_timeout=None)
+    h.command(p=1.0, kp=30)
+    h.advance(0.1)
+    assert not h.plant.enabled and h.plant.q == 0.0
+    h.enter()
+    assert h.plant.enabled and h.plant.kp == pytest.approx(30, abs=0.2)
+    assert h.plant.p_des == pytest.approx(1.0, abs=1e-3)
 
 
 def test_watchdog_timeout_from_cycles():
@@ -348,7 +385,8 @@ def test_servo_current_mode_accelerates_by_kt_gr():
     h.frame(data, arbitration_id=arb, extended=True)
     h.advance(0.1)
     tau = 2.0 * 0.115 * 9
-    assert h.plant.dq == pytest.approx(tau / h.plant.inertia * 0.1, rel=1e-6)
+    # the firmware's t_ff filter (0.9/0.1 per 25 us) costs a step 9 cycles of impulse
+    assert h.plant.dq == pytest.approx(tau / h.plant.inertia * (0.1 - 9 * 25e-6), rel=1e-6)
     st = statuses(h)[-1]
     assert st.current_a == pytest.approx(2.0, abs=0.01)
     assert st.speed_erpm == pytest.approx(ak.erpm_from_output_speed(h.plant.dq), abs=60)
@@ -435,10 +473,34 @@ def test_servo_commands_clamp_to_the_manual_limits():
     arb, data = ak.pack_servo_command(ak.ServoMode.CURRENT, 1, 500.0)
     h.frame(data, arbitration_id=arb, extended=True)
     assert h.plant.tau_ff == pytest.approx(60.0 * 0.115 * 9)
+    h.plant.advance_to(0.001)          # through the t_ff filter (before the over-current check)
     assert h.plant.tau == pytest.approx(18.0)                  # and the motor's torque limit
     arb, data = ak.pack_servo_command(ak.ServoMode.RPM, 1, -2_000_000)
     h.frame(data, arbitration_id=arb, extended=True)
     assert h.plant.v_des == pytest.approx(ak.output_speed_from_erpm(-100000.0))
+
+
+def test_servo_fault_is_reported_and_cleared_by_the_next_command():
+    """Servo status carries the error byte (MAN); with no FD frame in servo mode, the next
+    command clears a fault once its cause is gone (over-temperature only after cooling)."""
+    h = servo(servo_status_period=0.01)
+    arb, data = ak.pack_servo_command(ak.ServoMode.CURRENT, 1, 2.0)
+    h.frame(data, arbitration_id=arb, extended=True)
+    h.node.inject_fault(ak.MitError.ENCODER)
+    h.advance(0.02)
+    assert statuses(h)[-1].error == 5 and not h.plant.enabled
+    h.frame(data, arbitration_id=arb, extended=True)
+    n = len(h.sent)
+    h.advance(0.04)
+    assert statuses(h, n)[-1].error == 0 and h.plant.enabled and h.plant.tau_ff > 0
+    h.node.temperature = 90.0                              # hot: over-temperature at the next check
+    h.advance(0.06)
+    assert h.node.error == ak.MitError.OVER_TEMPERATURE
+    h.frame(data, arbitration_id=arb, extended=True)       # still hot: ignored
+    assert h.node.error == ak.MitError.OVER_TEMPERATURE and h.node.stats.ignored_in_fault == 1
+    h.node.temperature = 60.0                              # cooled below clear_below_c (70)
+    h.frame(data, arbitration_id=arb, extended=True)
+    assert h.node.error == 0 and h.node.state == FirmwareState.MOTOR
 
 
 def test_servo_watchdog_releases_the_motor_after_its_timeout():
