@@ -3,10 +3,12 @@ from __future__ import annotations
 
 import importlib.metadata
 import json
+import math
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 import uuid
 
@@ -80,6 +82,28 @@ def test_runner_reports_a_crash_in_its_thread():
     bus.shutdown()
 
 
+def test_runner_that_does_not_stop_is_reported():
+    class Stuck:                                   # a node whose poll never returns in time
+        def __init__(self):
+            self.entered, self.release = threading.Event(), threading.Event()
+        def attach(self, send): pass
+        def handle(self, msg, now): pass
+        def next_deadline(self): return None
+        def poll(self, now):
+            self.entered.set()
+            self.release.wait(30)
+
+    bus = can.Bus(interface="virtual", channel=f"run-{uuid.uuid4().hex[:8]}")
+    stuck = Stuck()
+    runner = NodeRunner(bus, [stuck]).start()
+    assert stuck.entered.wait(30)
+    with pytest.raises(RuntimeError, match="did not stop"):
+        runner.stop(timeout=0.2)
+    stuck.release.set()
+    runner.stop()                                  # now it ends
+    bus.shutdown()
+
+
 def test_motors_cli_runs_and_reports(capsys):
     rc = motors_main(["--interface", "virtual", "--channel", f"cli-{uuid.uuid4().hex[:6]}",
                       "--ids", "1,2,3", "--duration", "0.2"])
@@ -102,6 +126,23 @@ def test_motors_cli_with_sensors_on_virtual(capsys):
     assert motors_main(["--interface", "virtual", "--channel", ch, "--ids", "1,2", "--sensors",
                         "--duration", "0.1"]) == 2          # motor 3 is not among the IDs
     assert "--sensor-map entry 'ankle_l=3': motor must be one of the --ids" in capsys.readouterr().err
+
+
+def test_stand_in_encoder_reads_the_plant_at_its_own_sample_time():
+    """The encoder follows its motor's plant through the 3:1 cable at the sample time, not at
+    the last time the motor node happened to advance the plant."""
+    from can_emulator import sensor_nodes as sn
+    from can_emulator.node_runner import CABLE_RATIO, build_sensor_nodes
+    plant = TinyPlant(dq0=1.0)                      # coasting: q(t) = (1 - exp(-4 t)) / 4
+    sent = []
+    enc = build_sensor_nodes({2: plant}, "knee_l=2", period=0.002)[0]
+    enc.attach(sent.append)
+    enc.poll(0.0)
+    enc.poll(0.5)
+    angle = sn.unpack_sensor(sent[-1].arbitration_id, sent[-1].data).values["angle"]
+    q_expected = (1 - math.exp(-4.0 * 0.5)) / 4.0
+    assert plant.time == 0.5
+    assert angle == pytest.approx(q_expected / CABLE_RATIO, abs=2e-3)
 
 
 def test_motors_cli_bad_input_is_named():
