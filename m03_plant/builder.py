@@ -1,8 +1,9 @@
 """PlantBuilder: assembles a PlantModel from a planar tree and the shared building blocks.
 
 Every model (m03, joint_bench, simple_pendulum, double_pendulum) is a short script on this class:
-1. declare bodies and coordinates (``link``, ``floating_base``, ``coordinate``);
-2. ``start_dynamics()``; then add drives (``mit_motor``, ``torque_motor``, ``cable_drive``),
+1. declare bodies and their coordinates (``floating_base``, ``link``);
+2. ``start_dynamics()``; then add drives (``mit_motor``, ``torque_motor``, ``cable_drive``), end
+   stops (``joint_stop``),
    contacts (``contact_point``) and outputs (``output``), all as SX in ``q``, ``dq``, inputs and
    (for accelerometers) ``ddq``;
 3. ``build(...)`` → PlantModel with ode / output_fn / initial_state and the test functions.
@@ -17,7 +18,7 @@ import casadi as ca
 
 from . import blocks
 from .effects import EffectSet, HOOKS
-from .framework import Parameter, PlantModel, Variable
+from .framework import PlantModel, Variable
 from .multibody import PlanarTree
 from .params import ParamFile, ParameterError
 
@@ -36,11 +37,12 @@ class PlantBuilder:
         self._Q: ca.SX | None = None
         self._tau_drive: dict[str, ca.SX] = {}
         self.q = self.dq = self.ddq = None
-        self._elastic = ca.SX(0)   # nominal cable elastic energy (effects not included)
+        self._elastic = ca.SX(0)   # nominal cable and end-stop spring energy (effects not included)
         # structure records (SX in the parameters) for generators such as m03_plant.mjcf
         self.motors: list[dict] = []
         self.cables: list[dict] = []
         self.contacts: list[dict] = []
+        self.stops: list[dict] = []
 
     # --- parameters ----------------------------------------------------------------------
     def p(self, name: str) -> ca.SX:
@@ -208,8 +210,18 @@ class PlantBuilder:
                         f"tension of the {strand} strand of the {name} cable loop")
         return tuple(tensions)
 
+    def joint_stop(self, coord: str, lower, upper, stiffness, damping):
+        """End stops of coordinate ``coord`` outside [lower, upper] (blocks.joint_stop_torque)."""
+        self.stops.append(dict(coordinate=coord, lower=lower, upper=upper))
+        q = self.qc(coord)
+        self.add_force(coord, blocks.joint_stop_torque(q, self.dqc(coord), lower, upper,
+                                                       stiffness, damping))
+        # its spring's potential, for the energy function
+        self._elastic += 0.5 * stiffness * (ca.fmax(0, lower - q) ** 2 + ca.fmax(0, q - upper) ** 2)
+
     def contact_point(self, name: str, body: str, offset, stiffness, damping, friction, v_slip):
-        """Ground contact at a point of ``body``; outputs ``name.fn`` and ``name.ft`` (world z/x)."""
+        """Ground contact at a point of ``body``; outputs ``name.x``, ``name.z`` (its position) and
+        ``name.fn``, ``name.ft`` (normal = world z and tangential = world x force on the robot)."""
         self.contacts.append(dict(name=name, body=body, offset=offset, stiffness=stiffness,
                                   damping=damping, friction=friction, v_slip=v_slip))
         pt = self.point(body, offset)
@@ -217,6 +229,8 @@ class PlantBuilder:
         fn, ft = blocks.contact_point_force(pt[1], v[0], v[1], stiffness, damping, friction, v_slip)
         J = ca.jacobian(pt, self.q)
         self._Q += J.T @ ca.vertcat(ft, fn)
+        self.output(f"{name}.x", pt[0], "m", f"world x of contact point {name}")
+        self.output(f"{name}.z", pt[1], "m", f"height of contact point {name} above the ground")
         self.output(f"{name}.fn", fn, "N", f"normal ground force at {name}")
         self.output(f"{name}.ft", ft, "N", f"tangential (x) ground force at {name}")
         return fn, ft
@@ -311,7 +325,7 @@ class PlantBuilder:
         functions = {
             "mass_matrix": ca.Function("mass_matrix", [self.q, p], [self.M]),
             "bias": ca.Function("bias", [self.q, self.dq, p], [self.h]),
-            # [kinetic, gravity + nominal cable elastic] energy; contact and effects not included
+            # [kinetic, gravity + nominal cable and end-stop springs]; contact and effects not included
             "energy": ca.Function("energy", [x, p], [kin, pot + self._elastic]),
             "hold_torque": ca.Function("hold_torque", [x, p],
                                        [-ca.substitute(self._Q - self.h, ca.vertcat(self.dq, u, z),
