@@ -76,6 +76,7 @@ class BusConfig:
     spin_us: int = 200
     cpu: int | None = None          # pin the server process to this CPU
     socket_dir: str | None = None
+    lookahead: int = 2048           # lockstep: at most this many speculative frames (0 = off)
 
     def __post_init__(self):
         bp.check_channel(self.channel)
@@ -142,6 +143,8 @@ class Member:
         self.rec = 0
         self.backlog: deque[bytes] = deque()
         self.backlog_frames = 0
+        self.spec: list[int] = []    # timestamps of the speculative frames last sent to it
+        self.spec_plan: list = []    # the bus events that lead to them (see _maybe_speculate)
 
     def occupancy(self) -> int:
         return len(self.queue) + self.on_wire
@@ -197,6 +200,7 @@ class BusServer:
         self.joined_ever = 0
         self.events: list = []                 # heap of (time_ns, seq, kind, data)
         self.event_seq = 0
+        self._woken_pass: list[Member] = []   # lockstep: woken by a FRAME, owed a SPEC
         self._running = False
         self._wakeup_r, self._wakeup_w = os.pipe()
         self._last_member_wall = time.monotonic()
@@ -238,6 +242,8 @@ class BusServer:
             except (OSError, AttributeError) as exc:
                 log.warning("cannot pin bus server to CPU %s: %s", self.config.cpu, exc)
         self._running = True
+        if not self.lockstep:
+            bp.reduce_timer_slack()
         spin_ns = self.config.spin_us * 1000
         try:
             while self._running:
@@ -351,6 +357,11 @@ class BusServer:
                 return
             self._hello(m, payload)
             return
+        if kind == bp.COMMIT:
+            self._commit(m, aux)
+            return
+        if m.spec:
+            m.spec = []  # it did something else than consume: the speculation is void
         if m.control_only and kind != bp.CTRL:
             self._reject(m, "malformed", f"message type {kind} on a control-only connection")
         elif kind == bp.SEND:
@@ -605,6 +616,9 @@ class BusServer:
             owner.on_wire = 1
         packed = frame.pack()
         can_id = frame.can_id
+        if not self.lockstep:
+            # how long before its end of frame the server hands a frame out (realtime)
+            self.stats.send_lead_ns.append(eof - self.now())
         for m in self.by_id.values():
             own = m is owner
             if m.state == "bus_off" or (own and not m.recv_own) or (lost and not own):
@@ -659,9 +673,13 @@ class BusServer:
         m.frames_sent += 1
         m.rx_frames += 1
         self.stats.deliveries += 1
-        self._send(m, bp.HEADER.pack(bp.FRAME, flags, 0, m.tx_done & 0xFFFFFFFF, t) + packed)
-        if m.waiting is not None and m.waiting[1]:
+        wakes = m.waiting is not None and m.waiting[1]
+        if wakes:
             m.waiting = None
+            if self.lockstep:
+                flags |= bp.FRAME_WOKE
+                self._woken_pass.append(m)
+        self._send(m, bp.HEADER.pack(bp.FRAME, flags, 0, m.tx_done & 0xFFFFFFFF, t) + packed)
 
     def _push_event(self, t: int, kind: str, data) -> None:
         self.event_seq += 1
@@ -796,11 +814,120 @@ class BusServer:
                     if t is not None and t > now:
                         self.vnow = t
                         continue
+                self._maybe_speculate()
                 return
             if self._arbitrate(now):
                 continue
             if not progressed:
                 return
+
+    # -- lockstep lookahead --------------------------------------------------------------------------
+    def _maybe_speculate(self) -> None:
+        """Every member a FRAME woke in this pass gets its SPEC: the frames it will receive next
+        provided it only calls recv() (computed without changing state), when it is the only one
+        running and no fault draws random numbers; an empty SPEC otherwise."""
+        woken, self._woken_pass = self._woken_pass, []
+        if not woken:
+            return
+        runner = woken[0] if len(woken) == 1 else None
+        f = self.faults
+        if (not self.config.lookahead or self.babbler is not None or f.loss or f.corrupt
+                or f.latency or f.jitter or any(kind == "deliver" for _t, _s, kind, _d in self.events)):
+            runner = None
+        other_deadline = bp.NO_DEADLINE
+        if runner is not None:
+            for m in self.by_id.values():
+                if m is runner:
+                    continue
+                if m.waiting is None or self.members.get(runner.fd) is not runner:
+                    runner = None
+                    break
+                if m.waiting[0] < other_deadline:
+                    other_deadline = m.waiting[0]
+        for m in woken:
+            if m is not runner:
+                self._send(m, bp.pack(bp.SPEC, aux=m.frames_sent & 0xFFFFFFFF, time_ns=self.vnow),
+                           control=True)
+        if runner is None:
+            return
+        members = list(self.by_id.values())
+        pos = {m.id: 0 for m in members}
+        bus_free = max(self.busy_until, self.vnow)
+        br = self.bitrate
+        entries, times, plan = [], [], []
+        while len(entries) < self.config.lookahead:
+            best = None
+            for m in members:
+                i = pos[m.id]
+                if i < len(m.queue):
+                    p = m.queue[i]
+                    if best is None or p.key < best.key:
+                        best = p
+            if best is None or bus_free >= other_deadline:
+                break
+            eof = bus_free + bits_to_ns(best.bits - EOF_TO_BUS_FREE_BITS, br)
+            if eof >= other_deadline:
+                break
+            owner, can_id = best.owner, best.frame.can_id
+            to_runner, wakes_other, others = False, False, []
+            for m in members:
+                if m.state == "bus_off" or (m is owner and not m.recv_own):
+                    continue
+                if not m.acceptance.accepts(can_id):
+                    continue
+                if m is runner:
+                    to_runner = True
+                elif m.waiting is not None and m.waiting[1] and not m.leaving:
+                    wakes_other = True
+                else:
+                    others.append(m)  # sleeping or gone: gets it without waking
+            if wakes_other:
+                break
+            flags = bp.FRAME_OWN if owner is runner else 0
+            if to_runner:
+                entries.append(bp.SPEC_ENTRY.pack(eof, flags, best.frame.pack()))
+                times.append(eof)
+            plan.append((best, bus_free, eof, to_runner, others))
+            pos[owner.id] += 1
+            bus_free += bits_to_ns(best.bits, br)
+        runner.spec = times
+        runner.spec_plan = plan
+        self._send(runner, bp.pack(bp.SPEC, b"".join(entries),
+                                   aux=runner.frames_sent & 0xFFFFFFFF, time_ns=self.vnow),
+                   control=True)
+
+    def _commit(self, m: Member, used: int) -> None:
+        """The member consumed ``used`` speculative frames: apply the planned bus events up to
+        the last of them, exactly as the event loop would have (nobody else could act meanwhile)."""
+        plan, m.spec_plan = m.spec_plan, []
+        offered, m.spec = len(m.spec), []
+        if used == 0:
+            return
+        if used > offered or m.waiting is not None:
+            self._reject(m, "malformed", f"COMMIT of {used} frames, {offered} offered")
+            return
+        br = self.bitrate
+        for p, sof, eof, to_runner, others in plan:
+            owner = p.owner
+            if not owner.queue or owner.queue[0] is not p:
+                log.error("bus %s: lookahead plan of %s no longer matches the queues",
+                          self.config.channel, m.name)
+                return
+            owner.queue.popleft()
+            owner.on_wire = 1
+            self.busy_until = sof + bits_to_ns(p.bits, br)
+            self.vnow = eof
+            if others:
+                packed = p.frame.pack()
+                for o in others:
+                    self._deliver(o, packed, eof, bp.FRAME_OWN if o is owner else 0)
+            self._complete(p, sof, eof)
+            if to_runner:
+                m.rx_frames += 1
+                self.stats.deliveries += 1
+                used -= 1
+                if not used:
+                    return
 
     # -- statistics ---------------------------------------------------------------------------------
     def snapshot(self) -> dict:
@@ -862,6 +989,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--spin-us", type=int, default=200,
                    help="realtime: busy-poll this long before each bus event (µs)")
     p.add_argument("--socket-dir", default=None, help="directory of the sockets (default: see docs)")
+    p.add_argument("--lookahead", type=int, default=2048,
+                   help="lockstep: max speculative frames per round trip (0 = off; same results)")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -887,7 +1016,8 @@ def main(argv: list[str] | None = None) -> int:
                            tx_queue_len=args.tx_queue_len, start_members=args.start_members,
                            seed=args.seed, faults=_load_faults(args.faults),
                            idle_exit=args.idle_exit, stats_json=args.stats_json,
-                           spin_us=args.spin_us, cpu=args.cpu, socket_dir=args.socket_dir)
+                           spin_us=args.spin_us, cpu=args.cpu, socket_dir=args.socket_dir,
+                           lookahead=args.lookahead)
         server = BusServer(config)
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"m03 can-bus: {exc}", file=sys.stderr)

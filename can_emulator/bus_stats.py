@@ -37,6 +37,7 @@ class BusStats:
         self.retransmissions = 0
         self.deliveries = 0
         self.dropped: Counter[str] = Counter()
+        self.send_lead_ns = array("q")  # realtime: EOF minus the wall time the frame was sent
 
     def frame_done(self, extended: bool, arbitration_id: int, bits: int, busy_ns: int,
                    latency_ns: int) -> None:
@@ -49,6 +50,11 @@ class BusStats:
         s.latency_ns.append(latency_ns)
         self.busy_ns += busy_ns
         self.frames += 1
+
+    def _lead(self) -> dict:
+        lead = sorted(self.send_lead_ns)
+        return {"count": len(lead), "min": lead[0] * 1e-9 if lead else float("nan"),
+                "p1": _percentile(lead, 1), "p50": _percentile(lead, 50)}
 
     def snapshot(self, now_ns: int, members: list[dict] | None = None) -> dict:
         elapsed = now_ns * 1e-9
@@ -82,5 +88,6 @@ class BusStats:
             "dropped": dict(sorted(self.dropped.items())),
             "dropped_total": sum(self.dropped.values()),
             "per_id": per_id,
+            "realtime_send_lead_s": self._lead(),
             "members": members or [],
         }

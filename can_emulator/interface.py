@@ -43,13 +43,13 @@ from can import BusABC, BusState, CanInitializationError, CanOperationError, Mes
 
 from . import bus_protocol as bp
 from .can_frame import (
-    CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_FLAG, CAN_ERR_MASK, CAN_RTR_FLAG, CAN_SFF_MASK,
-    FrameError, filters_from_python_can, make_frame, unpack_any,
+    CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_FLAG, CAN_ERR_MASK, CAN_FRAME, CAN_RTR_FLAG,
+    CAN_SFF_MASK, FrameError, filters_from_python_can, make_frame,
 )
 
 log = logging.getLogger("can_emulator.interface")
 
-SPIN_NS = 200_000          # busy-poll the last 200 µs before a frame is due (realtime)
+SPIN_NS = int(os.environ.get("M03_CAN_SPIN_US", "200")) * 1000  # realtime: busy-poll before due
 _STATES = {"active": BusState.ACTIVE, "passive": BusState.PASSIVE, "bus_off": BusState.ERROR}
 
 
@@ -120,6 +120,10 @@ class EmulatorBus(BusABC):
         self._queued_at_sync = 0
         self._done_at_sync = 0
         self._done_hint = 0
+        self._spec: deque = deque()      # lockstep lookahead frames (see bus_protocol)
+        self._spec_used = 0
+        self._spec_ok = False            # the last waking FRAME's SPEC may be used
+        self._spec_wait = False          # ... and has not arrived yet
         self._recv_own = bool(receive_own_messages)
         self.control_only = bool(control_only)
         self._sock = None
@@ -154,6 +158,8 @@ class EmulatorBus(BusABC):
         self.bitrate = cfg["bitrate"]
         self._epoch_ns = welcome["epoch_ns"]
         self.clock = LockstepClock(self) if self.lockstep else RealtimeClock(self._epoch_ns)
+        if not self.lockstep:
+            bp.reduce_timer_slack()
         self.channel_info = (f"can_emulator channel {self.channel!r} ({cfg['clock']}, "
                              f"{self.bitrate} bit/s, member {self.member_id})")
         self._can_filters_applied = False
@@ -227,6 +233,9 @@ class EmulatorBus(BusABC):
         kind, flags, _res, aux, t_ns = bp.HEADER.unpack_from(data)
         if kind == bp.FRAME:
             self._frames_received += 1
+            if flags & bp.FRAME_WOKE:
+                self._spec_ok = self._spec_wait = True   # a SPEC for this frame count follows
+                self._spec.clear()
             if self.lockstep and t_ns > self._now_ns:
                 self._now_ns = t_ns
             if aux > self._done_hint:
@@ -235,6 +244,14 @@ class EmulatorBus(BusABC):
             return
         if self.lockstep and t_ns > self._now_ns and kind != bp.REPLY:
             self._now_ns = t_ns
+        if kind == bp.SPEC:
+            if self._spec_ok and aux == (self._frames_received & 0xFFFFFFFF):
+                body = data[bp.HEADER_SIZE:]
+                step = bp.SPEC_ENTRY.size
+                self._spec.extend(bp.SPEC_ENTRY.unpack_from(body, i)
+                                  for i in range(0, len(body) - step + 1, step))
+                self._spec_wait = False
+            return
         if kind == bp.WAKE:
             self._woken = True
         elif kind == bp.REPLY:
@@ -250,6 +267,16 @@ class EmulatorBus(BusABC):
             if "error" in body:
                 self._errors.append(body["error"])
                 log.warning("%s: bus rejected a datagram: %s", self.channel_info, body["error"])
+
+    def _out(self, data: bytes) -> None:
+        """Send a datagram to the server, first reporting consumed lookahead frames (COMMIT)."""
+        if self._spec_ok or self._spec:
+            if self._spec_used:
+                self._sock.send(bp.pack(bp.COMMIT, aux=self._spec_used))
+            self._spec_used = 0
+            self._spec.clear()
+            self._spec_ok = self._spec_wait = False
+        self._sock.send(data)
 
     def _drain(self) -> None:
         """Read everything already in the socket, without blocking (caller holds the lock)."""
@@ -278,15 +305,16 @@ class EmulatorBus(BusABC):
 
     def _message(self, item) -> Message:
         t_ns, flags, raw = item
-        f = unpack_any(raw)
-        can_id = f.can_id
+        can_id, dlc, _p, _r, _l, data = CAN_FRAME.unpack(raw)
         is_error = bool(can_id & CAN_ERR_FLAG)
         ext = bool(can_id & CAN_EFF_FLAG)
+        rtr = bool(can_id & CAN_RTR_FLAG)
+        dlc = min(dlc, 8)
         return Message(timestamp=t_ns * 1e-9,
                        arbitration_id=can_id & (CAN_ERR_MASK if is_error else
                                                 (CAN_EFF_MASK if ext else CAN_SFF_MASK)),
-                       is_extended_id=ext, is_remote_frame=bool(can_id & CAN_RTR_FLAG),
-                       is_error_frame=is_error, dlc=f.dlc, data=f.data, channel=self.channel,
+                       is_extended_id=ext, is_remote_frame=rtr, is_error_frame=is_error,
+                       dlc=dlc, data=None if rtr else data[:dlc], channel=self.channel,
                        is_rx=not (flags & bp.FRAME_OWN), check=False)
 
     # -- python-can API -----------------------------------------------------------------------------
@@ -312,15 +340,26 @@ class EmulatorBus(BusABC):
             return self._recv_realtime(timeout), True
 
     def _recv_lockstep(self, timeout: float | None) -> Message | None:
-        self._drain()
+        if not self._spec:
+            self._drain()  # (while it consumes lookahead frames nothing else can be sent to it)
         if self._rx:
             return self._message(self._rx.popleft())
         if timeout is not None and timeout <= 0:
             return None
         deadline = bp.NO_DEADLINE if timeout is None else self._now_ns + max(1, round(timeout * 1e9))
+        while self._spec_wait:           # the server sends it right after the waking frame
+            self._read_blocking()
+            if self._rx:
+                return self._message(self._rx.popleft())
+        if self._spec and self._spec[0][0] <= deadline:
+            # what the server would deliver next, since this member did nothing but wait
+            t_ns, flags, raw = self._spec.popleft()
+            self._spec_used += 1
+            self._now_ns = t_ns
+            return self._message((t_ns, flags, raw))
         self._woken = False
-        self._sock.send(bp.pack(bp.WAIT, flags=bp.WAIT_ON_FRAME,
-                                aux=self._frames_received & 0xFFFFFFFF, time_ns=deadline))
+        self._out(bp.pack(bp.WAIT, flags=bp.WAIT_ON_FRAME,
+                          aux=self._frames_received & 0xFFFFFFFF, time_ns=deadline))
         while True:
             self._read_blocking()
             if self._rx:
@@ -355,7 +394,7 @@ class EmulatorBus(BusABC):
         with self._lock:
             deadline = self._now_ns + max(1, round(seconds * 1e9))
             self._woken = False
-            self._sock.send(bp.pack(bp.WAIT, time_ns=deadline))
+            self._out(bp.pack(bp.WAIT, time_ns=deadline))
             while not self._woken:
                 self._read_blocking()
 
@@ -391,7 +430,7 @@ class EmulatorBus(BusABC):
                     error_code=errno.ENOBUFS)
         stamp = 0 if self.lockstep else time.monotonic_ns() - self._epoch_ns
         try:
-            self._sock.send(bp.HEADER.pack(bp.SEND, 0, 0, 0, stamp) + frame.pack())
+            self._out(bp.HEADER.pack(bp.SEND, 0, 0, 0, stamp) + frame.pack())
         except OSError as exc:
             raise CanOperationError(f"{self.channel_info}: send failed: {exc}",
                                     error_code=exc.errno) from exc
@@ -419,7 +458,7 @@ class EmulatorBus(BusABC):
     def _request(self, op: str, timeout: float = 10.0, **args):
         """Send a control request and return its result (raises CanOperationError on error)."""
         req_id = next(self._req_ids)
-        self._sock.send(bp.pack_json(bp.CTRL, {"op": op, **args}, aux=req_id))
+        self._out(bp.pack_json(bp.CTRL, {"op": op, **args}, aux=req_id))
         end = time.monotonic() + timeout
         while True:
             with self._reply_cv:
@@ -482,7 +521,7 @@ class EmulatorBus(BusABC):
         super().shutdown()
         if self._sock is not None:
             try:
-                self._sock.send(bp.pack(bp.BYE))  # frames still queued go out, as on SocketCAN
+                self._out(bp.pack(bp.BYE))  # frames still queued go out, as on SocketCAN
             except OSError:
                 pass
             try:

@@ -24,6 +24,7 @@ def bus_server(clock: str = "lockstep", **kw):
     """A bus server on a fresh channel and socket directory, run in a thread."""
     d = tempfile.mkdtemp(prefix="m03can-")
     channel = "t" + uuid.uuid4().hex[:10]
+    kw.setdefault("lookahead", int(os.environ.get("M03_BUS_LOOKAHEAD", "2048")))
     srv = BusServer(BusConfig(channel=channel, clock=clock, socket_dir=d, **kw))
     th = threading.Thread(target=srv.serve_forever, daemon=True)
     th.start()

@@ -16,12 +16,12 @@ from pathlib import Path
 SCRIPTS = str(Path(__file__).with_name("can_bus_scripts.py"))
 
 
-def run_once(tmp: Path, tag: str) -> dict[str, str]:
+def run_once(tmp: Path, tag: str, lookahead: int = 2048) -> dict[str, str]:
     d = tempfile.mkdtemp(prefix="m03det-")
     stats = tmp / f"stats-{tag}.json"
     server = subprocess.Popen([sys.executable, "-m", "can_emulator.bus_server", "--channel", "det",
                                "--clock", "lockstep", "--start-members", "4", "--socket-dir", d,
-                               "--stats-json", str(stats)])
+                               "--stats-json", str(stats), "--lookahead", str(lookahead)])
     sock = Path(d) / "det.sock"
     for _ in range(500):
         if sock.exists():
@@ -59,3 +59,11 @@ def test_same_traffic_twice_gives_identical_logs(tmp_path):
     assert first["listener"].count("\n") == 30 * 4 + 1  # 2 commands + 2 replies per cycle + stop
     for name in first:
         assert first[name] == second[name], f"{name} log differs between runs"
+
+
+def test_lookahead_changes_nothing_but_speed(tmp_path):
+    """The lockstep lookahead (speculative delivery, see bus_protocol) must be invisible."""
+    with_lookahead = run_once(tmp_path, "la")
+    without = run_once(tmp_path, "nola", lookahead=0)
+    for name in with_lookahead:
+        assert with_lookahead[name] == without[name], f"{name} log differs with lookahead off"

@@ -1,0 +1,327 @@
+"""Benchmark of the emulated CAN bus (run by `make bench`; `--fmu-dir` is accepted and ignored).
+
+1. Lockstep throughput: frames/s from one sender process through the bus server to one receiver
+   process (every frame is a virtual-time event the receiver waits for). Peer, same run:
+   python-can's own ``virtual`` interface (in-process queues, no timing model at all).
+2. Realtime delivery jitter: 6 motors polled at 500 Hz (controller process; one responder
+   process answering IDs 1..6 on ID 0). For every frame a member receives, delivered - modelled
+   = (bus clock when ``recv`` returned it) - (its modelled end-of-frame timestamp). p50/p99 for
+   several CPU placements. Peer, same run: python-can ``virtual`` receive latency of the same
+   traffic pattern between two threads (its timestamps are the send time).
+
+    python tests/bench/bench_can_bus.py [--frames 20000] [--seconds 4] [--json out.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+
+import can
+
+HERE = os.path.abspath(__file__)
+
+
+def _bus(channel, sockdir, **kw):
+    return can.Bus(interface="can_emulator", channel=channel, socket_dir=sockdir, autostart=False,
+                   **kw)
+
+
+def _pin(cpu):
+    if cpu is not None and cpu >= 0:
+        os.sched_setaffinity(0, {cpu})
+
+
+# -- roles run in their own processes ---------------------------------------------------------------
+def role_sender(a):
+    _pin(a.cpu)
+    bus = _bus(a.channel, a.dir, name="sender", tx_queue_len=a.frames)
+    data = bytes(range(8))
+    t0 = time.monotonic()
+    for i in range(a.frames):
+        bus.send(can.Message(arbitration_id=0x100 + (i & 0xFF), data=data, is_extended_id=False))
+    print(json.dumps({"t_first_send": t0}), flush=True)
+    bus.clock.sleep(a.frames * 130e-6)      # longer than the frames take on the bus
+    bus.shutdown()
+
+
+def role_receiver(a):
+    _pin(a.cpu)
+    bus = _bus(a.channel, a.dir, name="receiver")
+    got = 0
+    while got < a.frames:
+        if bus.recv(1.0) is not None:
+            got += 1
+    print(json.dumps({"frames": got, "t_last_recv": time.monotonic(), "bus_s": bus.clock.now()}),
+          flush=True)
+    bus.shutdown()
+
+
+def role_poller(a):
+    """Closed loop: 6 commands, wait for the 6 replies, repeat (each frame wakes someone else)."""
+    _pin(a.cpu)
+    bus = _bus(a.channel, a.dir, name="controller",
+               can_filters=[{"can_id": 0, "can_mask": 0x7FF, "extended": False}])
+    cycles = int(a.seconds * a.rate)
+    t0 = time.monotonic()
+    for k in range(cycles):
+        for j in range(1, 7):
+            p = (32768 + k + j) & 0xFFFF
+            bus.send(can.Message(arbitration_id=j, is_extended_id=False,
+                                 data=bytes([p >> 8, p & 0xFF, 0x80, 0, 0, 0, 8, 0])))
+        for _ in range(6):
+            assert bus.recv(0.01) is not None
+    dt = time.monotonic() - t0
+    print(json.dumps({"frames": 12 * cycles, "wall_s": dt, "bus_s": bus.clock.now()}), flush=True)
+    bus.shutdown()
+
+
+def role_motors(a):
+    _pin(a.cpu)
+    bus = _bus(a.channel, a.dir, name="motors", tx_queue_len=64, can_filters=[
+        {"can_id": j, "can_mask": 0x7FF, "extended": False} for j in range(1, 7)])
+    late = []
+    end = bus.clock.now() + a.seconds + 0.5
+    while bus.clock.now() < end:
+        m = bus.recv(0.1)
+        if m is None:
+            continue
+        late.append(bus.clock.now() - m.timestamp)
+        d = bytes(m.data)
+        bus.send(can.Message(arbitration_id=0, is_extended_id=False,
+                             data=bytes([m.arbitration_id]) + d[:2] + b"\x80\x08\x00\x19\x00"))
+    print(json.dumps({"late": late}), flush=True)
+    bus.shutdown()
+
+
+def role_controller(a):
+    _pin(a.cpu)
+    bus = _bus(a.channel, a.dir, name="controller",
+               can_filters=[{"can_id": 0, "can_mask": 0x7FF, "extended": False}])
+    clock = bus.clock
+    period = 1.0 / a.rate
+    late, missing, refused = [], 0, 0
+    t_next = clock.now() + 0.2
+    cycles = int(a.seconds * a.rate)
+    for k in range(cycles):
+        clock.sleep(t_next - clock.now())
+        for j in range(1, 7):
+            p = (32768 + k + j) & 0xFFFF
+            try:
+                bus.send(can.Message(arbitration_id=j, is_extended_id=False,
+                                     data=bytes([p >> 8, p & 0xFF, 0x80, 0, 0, 0, 8, 0])))
+            except can.CanOperationError:
+                refused += 1
+        t_next += period
+        got = 0
+        while got < 6:
+            m = bus.recv(max(0.0, t_next - clock.now() - 50e-6))
+            if m is None:
+                missing += 6 - got
+                break
+            late.append(clock.now() - m.timestamp)
+            got += 1
+    print(json.dumps({"late": late, "missing": missing, "refused": refused, "cycles": cycles}),
+          flush=True)
+    bus.shutdown()
+
+
+ROLES = {"sender": role_sender, "receiver": role_receiver, "motors": role_motors,
+         "controller": role_controller, "poller": role_poller}
+
+
+# -- orchestration ----------------------------------------------------------------------------------
+def _server(clock, cpu=None, **extra):
+    d = tempfile.mkdtemp(prefix="m03bench-")
+    ch = "b" + uuid.uuid4().hex[:8]
+    cmd = [sys.executable, "-m", "can_emulator.bus_server", "--channel", ch, "--clock", clock,
+           "--socket-dir", d]
+    if cpu is not None:
+        cmd += ["--cpu", str(cpu)]
+    for k, v in extra.items():
+        cmd += [f"--{k.replace('_', '-')}", str(v)]
+    proc = subprocess.Popen(cmd, stderr=subprocess.DEVNULL)
+    sock = os.path.join(d, f"{ch}.sock")
+    for _ in range(1000):
+        if os.path.exists(sock):
+            break
+        time.sleep(0.01)
+    return proc, ch, d
+
+
+def _role(role, ch, d, cpu=None, **kw):
+    cmd = [sys.executable, HERE, "--role", role, "--channel", ch, "--dir", d]
+    if cpu is not None:
+        cmd += ["--cpu", str(cpu)]
+    for k, v in kw.items():
+        cmd += [f"--{k}", str(v)]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE)
+
+
+def _result(proc, timeout=300):
+    out, _ = proc.communicate(timeout=timeout)
+    return json.loads(out.decode().strip().splitlines()[-1])
+
+
+def _run(clock, roles, cpu=None, **server_kw):
+    """Start a server and the given roles [(role, cpu, kwargs)], return their JSON results;
+    every process is ended whatever happens."""
+    srv, ch, d = _server(clock, cpu=cpu, **server_kw)
+    procs = []
+    try:
+        for role, rcpu, kw in roles:
+            procs.append(_role(role, ch, d, cpu=rcpu, **kw))
+            if clock == "realtime":
+                time.sleep(0.3)   # let it join before the next starts
+        return [_result(p) for p in reversed(procs)][::-1]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+            p.wait()
+        srv.terminate()
+        srv.wait(10)
+
+
+def lockstep_throughput(frames, cpu=None):
+    r, t = _run("lockstep", [("receiver", cpu, {"frames": frames}),
+                             ("sender", cpu, {"frames": frames})], cpu=cpu, start_members=2)
+    return r["frames"] / (r["t_last_recv"] - t["t_first_send"]), r["bus_s"]
+
+
+def lockstep_request_reply(cycles, cpu=None):
+    m, r = _run("lockstep", [("motors", cpu, {"seconds": 1e6}),
+                             ("poller", cpu, {"seconds": cycles, "rate": 1})],
+                cpu=cpu, start_members=2)
+    return r["frames"] / r["wall_s"], r["bus_s"]
+
+
+def virtual_throughput(frames):
+    ch = "bench" + uuid.uuid4().hex[:6]
+    a = can.Bus(interface="virtual", channel=ch)
+    b = can.Bus(interface="virtual", channel=ch)
+    data = bytes(range(8))
+    t0 = time.perf_counter()
+    for i in range(frames):
+        a.send(can.Message(arbitration_id=0x100 + (i & 0xFF), data=data, is_extended_id=False))
+        b.recv(1.0)
+    dt = time.perf_counter() - t0
+    a.shutdown()
+    b.shutdown()
+    return frames / dt
+
+
+def virtual_latency(seconds, rate):
+    """Receive latency (recv return - send timestamp) of python-can virtual, 6 frames per tick."""
+    ch = "bench" + uuid.uuid4().hex[:6]
+    a = can.Bus(interface="virtual", channel=ch)
+    b = can.Bus(interface="virtual", channel=ch)
+    late = []
+    stop = threading.Event()
+
+    def rx():
+        while not stop.is_set():
+            m = b.recv(0.1)
+            if m is not None:
+                late.append(time.time() - m.timestamp)
+
+    th = threading.Thread(target=rx)
+    th.start()
+    t_next = time.monotonic() + 0.1
+    for _k in range(int(seconds * rate)):
+        delay = t_next - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        for j in range(1, 7):
+            a.send(can.Message(arbitration_id=j, data=bytes(8), is_extended_id=False))
+        t_next += 1.0 / rate
+    time.sleep(0.1)
+    stop.set()
+    th.join()
+    a.shutdown()
+    b.shutdown()
+    return late
+
+
+def realtime_jitter(seconds, rate, server_cpu, member_cpu, spin_us=200):
+    m, c = _run("realtime", [("motors", member_cpu, {"seconds": seconds}),
+                             ("controller", member_cpu, {"seconds": seconds, "rate": rate})],
+                cpu=server_cpu, spin_us=spin_us)
+    return c["late"] + m["late"], c["missing"], c["refused"], c["cycles"]
+
+
+def pct(xs, q):
+    xs = sorted(xs)
+    if not xs:
+        return float("nan")
+    return xs[min(len(xs) - 1, max(0, -(-int(q * len(xs)) // 100) - 1))]
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--fmu-dir", default=None, help="accepted for `make bench`; unused")
+    p.add_argument("--frames", type=int, default=20000)
+    p.add_argument("--seconds", type=float, default=4.0)
+    p.add_argument("--rate", type=float, default=500.0)
+    p.add_argument("--json", default=None, help="also write the results here")
+    p.add_argument("--role", choices=sorted(ROLES), help=argparse.SUPPRESS)
+    p.add_argument("--channel", help=argparse.SUPPRESS)
+    p.add_argument("--dir", help=argparse.SUPPRESS)
+    p.add_argument("--cpu", type=int, default=None, help=argparse.SUPPRESS)
+    a = p.parse_args(argv)
+    if a.role:
+        ROLES[a.role](a)
+        return 0
+
+    results = {}
+    ncpu = len(os.sched_getaffinity(0))
+    print("== lockstep throughput (sender -> bus server -> receiver, 3 processes)")
+    virt = virtual_throughput(a.frames)
+    results["virtual_frames_per_s"] = virt
+    for label, cpu in (("unpinned", None), ("all on one CPU", ncpu - 1)):
+        fps, bus_s = lockstep_throughput(a.frames, cpu=cpu)
+        results[f"lockstep_frames_per_s[{label}]"] = fps
+        print(f"  can_emulator lockstep, {label:15s}: {fps:9.0f} frames/s "
+              f"({fps * bus_s / a.frames:5.1f}x a real 1 Mbit/s bus carrying them; "
+              f"{fps / virt:.3f}x python-can virtual)")
+    print(f"  python-can virtual (peer, no timing):  {virt:9.0f} frames/s")
+    print("== lockstep request/reply: 6 motors polled closed-loop (every frame wakes another "
+          "process)")
+    fps, bus_s = lockstep_request_reply(max(50, a.frames // 24))
+    results["lockstep_request_reply_frames_per_s"] = fps
+    print(f"  can_emulator lockstep: {fps:9.0f} frames/s "
+          f"({fps * bus_s / (12 * max(50, a.frames // 24)):5.2f}x real time; "
+          f"{fps / virt:.3f}x python-can virtual streaming)")
+
+    print(f"== realtime delivery - modelled EOF time, 6 motors at {a.rate:.0f} Hz, {a.seconds} s")
+    vl = virtual_latency(a.seconds, a.rate)
+    results["virtual_latency_us"] = {"p50": pct(vl, 50) * 1e6, "p99": pct(vl, 99) * 1e6}
+    placements = [("unpinned", None, None)]
+    if ncpu >= 2:
+        placements += [("server cpu0, members cpu1", 0, 1), ("all on cpu1", 1, 1)]
+    for label, scpu, mcpu in placements:
+        late, missing, refused, cycles = realtime_jitter(a.seconds, a.rate, scpu, mcpu)
+        r = {"p50": pct(late, 50) * 1e6, "p99": pct(late, 99) * 1e6, "max": max(late) * 1e6,
+             "min": min(late) * 1e6, "frames": len(late), "late_replies": missing,
+             "refused_sends": refused, "cycles": cycles}
+        results[f"realtime_late_us[{label}]"] = r
+        print(f"  {label:26s}: p50 {r['p50']:7.1f} us  p99 {r['p99']:7.1f} us  "
+              f"max {r['max']:8.1f} us  ({r['frames']} frames; {missing} replies not back "
+              f"within the period, {refused} sends refused)")
+    print(f"  python-can virtual (peer, recv - send time): p50 "
+          f"{results['virtual_latency_us']['p50']:.1f} us  p99 "
+          f"{results['virtual_latency_us']['p99']:.1f} us")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(results, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
