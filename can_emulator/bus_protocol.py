@@ -106,3 +106,15 @@ def reduce_timer_slack() -> None:
         libc.prctl(29, 1000, 0, 0, 0)  # PR_SET_TIMERSLACK, ns
     except (OSError, AttributeError):
         pass
+
+
+def set_realtime_priority(priority: int | None) -> str | None:
+    """Run this process under SCHED_FIFO at ``priority`` (1..99; needs CAP_SYS_NICE/root).
+    Returns None on success, else the reason it was not possible (the caller warns)."""
+    if not priority:
+        return None
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+    except (OSError, AttributeError, ValueError) as exc:
+        return f"cannot set SCHED_FIFO priority {priority}: {exc}"
+    return None

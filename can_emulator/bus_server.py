@@ -75,6 +75,7 @@ class BusConfig:
     stats_json: str | None = None   # write statistics here when the server stops
     spin_us: int = 200
     cpu: int | None = None          # pin the server process to this CPU
+    rt_priority: int | None = None  # realtime: run the server under SCHED_FIFO at this priority
     socket_dir: str | None = None
     lookahead: int = 2048           # lockstep: at most this many speculative frames (0 = off)
 
@@ -244,6 +245,9 @@ class BusServer:
         self._running = True
         if not self.lockstep:
             bp.reduce_timer_slack()
+            problem = bp.set_realtime_priority(self.config.rt_priority)
+            if problem:
+                log.warning("bus %s: %s", self.config.channel, problem)
         spin_ns = self.config.spin_us * 1000
         try:
             while self._running:
@@ -986,6 +990,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--idle-exit", type=float, default=None,
                    help="exit after this many seconds without members (default: run until killed)")
     p.add_argument("--cpu", type=int, default=None, help="pin the server to this CPU")
+    p.add_argument("--rt-priority", type=int, default=None,
+                   help="realtime: SCHED_FIFO priority of the server (needs root/CAP_SYS_NICE)")
     p.add_argument("--spin-us", type=int, default=200,
                    help="realtime: busy-poll this long before each bus event (µs)")
     p.add_argument("--socket-dir", default=None, help="directory of the sockets (default: see docs)")
@@ -1017,7 +1023,7 @@ def main(argv: list[str] | None = None) -> int:
                            seed=args.seed, faults=_load_faults(args.faults),
                            idle_exit=args.idle_exit, stats_json=args.stats_json,
                            spin_us=args.spin_us, cpu=args.cpu, socket_dir=args.socket_dir,
-                           lookahead=args.lookahead)
+                           lookahead=args.lookahead, rt_priority=args.rt_priority)
         server = BusServer(config)
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"m03 can-bus: {exc}", file=sys.stderr)

@@ -14,7 +14,8 @@ transmit queue; a full queue makes ``send`` raise ``CanOperationError`` with ENO
 ``name`` (shown in statistics; fault targets), ``bitrate``/``clock`` (checked against the running
 server; used to start one), and for an auto-started server ``start_members``, ``seed``, ``faults``,
 ``idle_exit``, ``stats_json``, ``socket_dir``, ``autostart``, ``cpu`` (pin this process).
-``control_only=True`` joins without being a member (statistics, faults, shutdown; no traffic; never
+``rt_priority`` (realtime: put this process under SCHED_FIFO; measured to cut delivery lateness
+on a loaded machine by an order of magnitude, see the benchmark). ``control_only=True`` joins without being a member (statistics, faults, shutdown; no traffic; never
 waited for in lockstep).
 
 ``bus.clock`` is the bus's clock (``now()``, ``sleep()``; :mod:`can_emulator.clock`); message
@@ -97,7 +98,7 @@ class EmulatorBus(BusABC):
                  start_members: int = 0, seed: int = 0, faults: dict | str | None = None,
                  idle_exit: float = 2.0, stats_json: str | None = None,
                  connect_timeout: float = 10.0, cpu: int | None = None, fd: bool = False,
-                 control_only: bool = False, **kwargs):
+                 control_only: bool = False, rt_priority: int | None = None, **kwargs):
         if fd:
             raise CanInitializationError("can_emulator emulates classical CAN only (fd=True given)")
         if clock is not None and clock not in bp.CLOCKS:
@@ -160,6 +161,9 @@ class EmulatorBus(BusABC):
         self.clock = LockstepClock(self) if self.lockstep else RealtimeClock(self._epoch_ns)
         if not self.lockstep:
             bp.reduce_timer_slack()
+            problem = bp.set_realtime_priority(rt_priority)
+            if problem:
+                log.warning("%s: %s", self.channel_info, problem)
         self.channel_info = (f"can_emulator channel {self.channel!r} ({cfg['clock']}, "
                              f"{self.bitrate} bit/s, member {self.member_id})")
         self._can_filters_applied = False

@@ -28,9 +28,13 @@ import can
 HERE = os.path.abspath(__file__)
 
 
+RT_PRIORITY = None   # set by --rt for the member roles
+STOP = 0x7FF         # ends the motors role
+
+
 def _bus(channel, sockdir, **kw):
     return can.Bus(interface="can_emulator", channel=channel, socket_dir=sockdir, autostart=False,
-                   **kw)
+                   rt_priority=RT_PRIORITY, **kw)
 
 
 def _pin(cpu):
@@ -78,6 +82,7 @@ def role_poller(a):
         for _ in range(6):
             assert bus.recv(0.01) is not None
     dt = time.monotonic() - t0
+    bus.send(can.Message(arbitration_id=STOP, is_extended_id=False))
     print(json.dumps({"frames": 12 * cycles, "wall_s": dt, "bus_s": bus.clock.now()}), flush=True)
     bus.shutdown()
 
@@ -85,18 +90,23 @@ def role_poller(a):
 def role_motors(a):
     _pin(a.cpu)
     bus = _bus(a.channel, a.dir, name="motors", tx_queue_len=64, can_filters=[
-        {"can_id": j, "can_mask": 0x7FF, "extended": False} for j in range(1, 7)])
-    late = []
+        {"can_id": j, "can_mask": 0x7FF, "extended": False} for j in (1, 2, 3, 4, 5, 6, STOP)])
+    late, refused = [], 0
     end = bus.clock.now() + a.seconds + 0.5
     while bus.clock.now() < end:
         m = bus.recv(0.1)
         if m is None:
             continue
+        if m.arbitration_id == STOP:
+            break
         late.append(bus.clock.now() - m.timestamp)
         d = bytes(m.data)
-        bus.send(can.Message(arbitration_id=0, is_extended_id=False,
-                             data=bytes([m.arbitration_id]) + d[:2] + b"\x80\x08\x00\x19\x00"))
-    print(json.dumps({"late": late}), flush=True)
+        try:
+            bus.send(can.Message(arbitration_id=0, is_extended_id=False,
+                                 data=bytes([m.arbitration_id]) + d[:2] + b"\x80\x08\x00\x19\x00"))
+        except can.CanOperationError:
+            refused += 1
+    print(json.dumps({"late": late, "refused": refused}), flush=True)
     bus.shutdown()
 
 
@@ -127,6 +137,7 @@ def role_controller(a):
                 break
             late.append(clock.now() - m.timestamp)
             got += 1
+    bus.send(can.Message(arbitration_id=STOP, is_extended_id=False))
     print(json.dumps({"late": late, "missing": missing, "refused": refused, "cycles": cycles}),
           flush=True)
     bus.shutdown()
@@ -155,8 +166,10 @@ def _server(clock, cpu=None, **extra):
     return proc, ch, d
 
 
-def _role(role, ch, d, cpu=None, **kw):
+def _role(role, ch, d, cpu=None, rt=None, **kw):
     cmd = [sys.executable, HERE, "--role", role, "--channel", ch, "--dir", d]
+    if rt:
+        cmd += ["--rt", str(rt)]
     if cpu is not None:
         cmd += ["--cpu", str(cpu)]
     for k, v in kw.items():
@@ -169,17 +182,19 @@ def _result(proc, timeout=300):
     return json.loads(out.decode().strip().splitlines()[-1])
 
 
-def _run(clock, roles, cpu=None, **server_kw):
+def _run(clock, roles, cpu=None, rt=None, **server_kw):
     """Start a server and the given roles [(role, cpu, kwargs)], return their JSON results;
     every process is ended whatever happens."""
+    if rt:
+        server_kw["rt_priority"] = rt
     srv, ch, d = _server(clock, cpu=cpu, **server_kw)
     procs = []
     try:
         for role, rcpu, kw in roles:
-            procs.append(_role(role, ch, d, cpu=rcpu, **kw))
+            procs.append(_role(role, ch, d, cpu=rcpu, rt=rt, **kw))
             if clock == "realtime":
                 time.sleep(0.3)   # let it join before the next starts
-        return [_result(p) for p in reversed(procs)][::-1]
+        return [_result(p) for p in procs]
     finally:
         for p in procs:
             if p.poll() is None:
@@ -249,11 +264,11 @@ def virtual_latency(seconds, rate):
     return late
 
 
-def realtime_jitter(seconds, rate, server_cpu, member_cpu, spin_us=200):
+def realtime_jitter(seconds, rate, server_cpu, member_cpu, spin_us=200, rt=None):
     m, c = _run("realtime", [("motors", member_cpu, {"seconds": seconds}),
                              ("controller", member_cpu, {"seconds": seconds, "rate": rate})],
-                cpu=server_cpu, spin_us=spin_us)
-    return c["late"] + m["late"], c["missing"], c["refused"], c["cycles"]
+                cpu=server_cpu, spin_us=spin_us, rt=rt)
+    return c["late"] + m["late"], c["missing"], c["refused"] + m["refused"], c["cycles"]
 
 
 def pct(xs, q):
@@ -274,8 +289,11 @@ def main(argv=None) -> int:
     p.add_argument("--channel", help=argparse.SUPPRESS)
     p.add_argument("--dir", help=argparse.SUPPRESS)
     p.add_argument("--cpu", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--rt", type=int, default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.role:
+        global RT_PRIORITY
+        RT_PRIORITY = a.rt
         ROLES[a.role](a)
         return 0
 
@@ -302,11 +320,15 @@ def main(argv=None) -> int:
     print(f"== realtime delivery - modelled EOF time, 6 motors at {a.rate:.0f} Hz, {a.seconds} s")
     vl = virtual_latency(a.seconds, a.rate)
     results["virtual_latency_us"] = {"p50": pct(vl, 50) * 1e6, "p99": pct(vl, 99) * 1e6}
-    placements = [("unpinned", None, None)]
+    placements = [("unpinned", None, None, None), ("unpinned, SCHED_FIFO 10", None, None, 10)]
     if ncpu >= 2:
-        placements += [("server cpu0, members cpu1", 0, 1), ("all on cpu1", 1, 1)]
-    for label, scpu, mcpu in placements:
-        late, missing, refused, cycles = realtime_jitter(a.seconds, a.rate, scpu, mcpu)
+        placements += [("server cpu0, members cpu1", 0, 1, None),
+                       ("srv cpu0, members cpu1, FIFO", 0, 1, 10)]
+    for label, scpu, mcpu, rt in placements:
+        if rt and os.geteuid() != 0:
+            print(f"  {label:26s}: skipped (SCHED_FIFO needs root)")
+            continue
+        late, missing, refused, cycles = realtime_jitter(a.seconds, a.rate, scpu, mcpu, rt=rt)
         r = {"p50": pct(late, 50) * 1e6, "p99": pct(late, 99) * 1e6, "max": max(late) * 1e6,
              "min": min(late) * 1e6, "frames": len(late), "late_replies": missing,
              "refused_sends": refused, "cycles": cycles}
