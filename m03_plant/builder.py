@@ -1,8 +1,9 @@
 """PlantBuilder: assembles a PlantModel from a planar tree and the shared building blocks.
 
 Every model (m03, joint_bench, simple_pendulum, double_pendulum) is a short script on this class:
-1. declare bodies and coordinates (``link``, ``floating_base``, ``coordinate``);
-2. ``start_dynamics()``; then add drives (``mit_motor``, ``torque_motor``, ``cable_drive``),
+1. declare bodies and their coordinates (``floating_base``, ``link``);
+2. ``start_dynamics()``; then add drives (``mit_motor``, ``torque_motor``, ``cable_drive``), end
+   stops (``joint_stop``),
    contacts (``contact_point``) and outputs (``output``), all as SX in ``q``, ``dq``, inputs and
    (for accelerometers) ``ddq``;
 3. ``build(...)`` → PlantModel with ode / output_fn / initial_state and the test functions.
@@ -17,7 +18,7 @@ import casadi as ca
 
 from . import blocks
 from .effects import EffectSet, HOOKS
-from .framework import Parameter, PlantModel, Variable
+from .framework import PlantModel, Variable
 from .multibody import PlanarTree
 from .params import ParamFile, ParameterError
 
@@ -36,11 +37,12 @@ class PlantBuilder:
         self._Q: ca.SX | None = None
         self._tau_drive: dict[str, ca.SX] = {}
         self.q = self.dq = self.ddq = None
-        self._elastic = ca.SX(0)   # nominal cable elastic energy (effects not included)
+        self._elastic = ca.SX(0)   # nominal cable and end-stop spring energy (effects not included)
         # structure records (SX in the parameters) for generators such as m03_plant.mjcf
         self.motors: list[dict] = []
         self.cables: list[dict] = []
         self.contacts: list[dict] = []
+        self.stops: list[dict] = []
 
     # --- parameters ----------------------------------------------------------------------
     def p(self, name: str) -> ca.SX:
@@ -71,11 +73,17 @@ class PlantBuilder:
         for c in ("base.x", "base.z", "base.pitch"):
             self.coordinate_hooks(c)
 
-    def link(self, name, parent, joint, joint_pos, mass, com, inertia, armature=0.0):
-        """A body on a revolute joint (coordinate ``joint``) or welded (``joint=None``)."""
+    def link(self, name, parent, joint, joint_pos, mass, com, inertia, armature=0.0, rotor=None):
+        """A body on a revolute joint (coordinate ``joint``) or welded (``joint=None``).
+
+        ``armature``: reflected rotor inertia J*GR^2 on the joint's diagonal. ``rotor`` =
+        (J, signed ratio, kappa): the driving rotor sits on ``parent`` and its coupling to the
+        parent's rotation is added (see PlanarTree.add_rotor_coupling; kappa 0 = armature only)."""
         m, cx, cz, i = self._inertial(name, "link", mass, com[0], com[1], inertia)
         arm = self.coordinate_hooks(joint, armature) if joint is not None else 0.0
         self.tree.add_body(name, parent, joint, joint_pos, m, (cx, cz), i, armature=arm)
+        if rotor is not None and joint is not None:
+            self.tree.add_rotor_coupling(joint, parent, *rotor)
 
     # --- dynamics --------------------------------------------------------------------------
     def start_dynamics(self):
@@ -83,7 +91,7 @@ class PlantBuilder:
         self.q = ca.SX.sym("q", n)
         self.dq = ca.SX.sym("dq", n)
         self.ddq = ca.SX.sym("ddq", n)
-        self._Q = ca.SX.zeros(n)
+        self._Q = ca.SX(n, 1)
         self.M, self.h = self.tree.mass_matrix_and_bias(self.q, self.dq)
         self.poses = self.tree.kinematics(self.q)
 
@@ -202,8 +210,18 @@ class PlantBuilder:
                         f"tension of the {strand} strand of the {name} cable loop")
         return tuple(tensions)
 
+    def joint_stop(self, coord: str, lower, upper, stiffness, damping):
+        """End stops of coordinate ``coord`` outside [lower, upper] (blocks.joint_stop_torque)."""
+        self.stops.append(dict(coordinate=coord, lower=lower, upper=upper))
+        q = self.qc(coord)
+        self.add_force(coord, blocks.joint_stop_torque(q, self.dqc(coord), lower, upper,
+                                                       stiffness, damping))
+        # its spring's potential, for the energy function
+        self._elastic += 0.5 * stiffness * (ca.fmax(0, lower - q) ** 2 + ca.fmax(0, q - upper) ** 2)
+
     def contact_point(self, name: str, body: str, offset, stiffness, damping, friction, v_slip):
-        """Ground contact at a point of ``body``; outputs ``name.fn`` and ``name.ft`` (world z/x)."""
+        """Ground contact at a point of ``body``; outputs ``name.x``, ``name.z`` (its position) and
+        ``name.fn``, ``name.ft`` (normal = world z and tangential = world x force on the robot)."""
         self.contacts.append(dict(name=name, body=body, offset=offset, stiffness=stiffness,
                                   damping=damping, friction=friction, v_slip=v_slip))
         pt = self.point(body, offset)
@@ -211,6 +229,8 @@ class PlantBuilder:
         fn, ft = blocks.contact_point_force(pt[1], v[0], v[1], stiffness, damping, friction, v_slip)
         J = ca.jacobian(pt, self.q)
         self._Q += J.T @ ca.vertcat(ft, fn)
+        self.output(f"{name}.x", pt[0], "m", f"world x of contact point {name}")
+        self.output(f"{name}.z", pt[1], "m", f"height of contact point {name} above the ground")
         self.output(f"{name}.fn", fn, "N", f"normal ground force at {name}")
         self.output(f"{name}.ft", ft, "N", f"tangential (x) ground force at {name}")
         return fn, ft
@@ -231,12 +251,13 @@ class PlantBuilder:
 
     # --- assembly --------------------------------------------------------------------------
     def build(self, initial_pose: dict | None = None, solve_for=(), balance=(), guess: dict | None = None,
-              newton_iterations: int = 30) -> PlantModel:
+              newton_iterations: int = 20, newton_step_limit: float = 0.01) -> PlantModel:
         """Finish the model.
 
         ``initial_pose``: coordinate → SX (in parameters) of the initial state (others 0).
         ``solve_for`` / ``balance``: coordinates whose initial values are found by Newton's method
-        (``newton_iterations`` unrolled steps, code-generatable) so that the generalised-force
+        (``newton_iterations`` unrolled steps with each component's step clipped to
+        ``newton_step_limit``; code-generatable) so that the generalised-force
         residual Q - h at the ``balance`` coordinates vanishes at rest with all inputs zero;
         ``guess`` gives their starting values (default: the pose)."""
         for c in self.tree.coordinates:
@@ -255,7 +276,7 @@ class PlantBuilder:
         params = [self.pf.parameters[k] for k in self.pf.parameters] + list(self.effects.parameters)
         p = ca.vertcat(*[self._psym[k] for k in self.pf.parameters], *self.effects.p_syms)
         x = ca.vertcat(self.q, self.dq, z)
-        ddq = ca.solve(self.M, self._Q - self.h)
+        ddq = self.tree.solve_mass_matrix(self.M, self._Q - self.h)
         xdot = ca.vertcat(self.dq, ddq, zdot)
         ode = ca.Function("ode", [x, u, p], [xdot], ["x", "u", "p"], ["xdot"])
         y = ca.vertcat(*[e for _, e in self.outputs]) if self.outputs else ca.SX(0, 1)
@@ -281,24 +302,38 @@ class PlantBuilder:
             rf = ca.Function("r", [yv, p], [r, ca.jacobian(r, yv)])
             g = dict(guess or {})
             yk = ca.vertcat(*[ca.SX(g.get(c, pose.get(c, 0.0))) for c in solve_for])
+            y_guess = yk
             for _ in range(newton_iterations):
                 rk, jk = rf(yk, p)
-                yk = yk - ca.solve(jk, rk)
+                # Newton step, each component clipped to +-newton_step_limit (m or rad): keeps
+                # the iteration finite where the residual is flat (slack strand, backlash band)
+                step = ca.solve(jk, rk)
+                yk = yk - ca.fmin(newton_step_limit, ca.fmax(-newton_step_limit, step))
+            # not converged (no static solution, e.g. contact switched off; NaN compares false):
+            # fall back to the guessed pose rather than hand out NaN
+            r_end = ca.mmax(ca.fabs(rf(yk, p)[0]))
+            init_residual = ca.if_else(r_end < 1e-6, r_end, ca.inf)
+            yk = ca.if_else(r_end < 1e-6, yk, y_guess)
             for k, i in enumerate(ui):
                 q0[i] = yk[k]
         x0 = ca.vertcat(q0, ca.DM.zeros(n), z0)
         initial_state = ca.Function("initial_state", [p], [x0], ["p"], ["x0"])
+        if not solve_for:
+            init_residual = ca.SX(0)
 
         kin, pot = self.tree.energy(self.q, self.dq)
         functions = {
             "mass_matrix": ca.Function("mass_matrix", [self.q, p], [self.M]),
             "bias": ca.Function("bias", [self.q, self.dq, p], [self.h]),
-            # [kinetic, gravity + nominal cable elastic] energy; contact and effects not included
+            # [kinetic, gravity + nominal cable and end-stop springs]; contact and effects not included
             "energy": ca.Function("energy", [x, p], [kin, pot + self._elastic]),
             "hold_torque": ca.Function("hold_torque", [x, p],
                                        [-ca.substitute(self._Q - self.h, ca.vertcat(self.dq, u, z),
                                                        ca.vertcat(ca.DM.zeros(n), ca.DM.zeros(u.numel()), z))]),
             "generalized_force": ca.Function("generalized_force", [x, u, p], [self._Q]),
+            # max |static residual| of initial_state(p); inf when no static solution was found
+            # (initial_state then returns the guessed pose)
+            "initial_residual": ca.Function("initial_residual", [p], [init_residual]),
         }
         states = tuple([Variable(f"q.{c}", "", f"coordinate {c}") for c in self.tree.coordinates]
                        + [Variable(f"dq.{c}", "", f"rate of {c}") for c in self.tree.coordinates]
@@ -310,7 +345,8 @@ class PlantBuilder:
             initial_state=initial_state, notes=tuple(self.notes),
             coordinates=tuple(self.tree.coordinates),
             hook_points={h: tuple(dict.fromkeys(v)) for h, v in self.hook_points.items()},
-            functions=functions)
+            functions=functions,
+            motors={m["name"]: (m["kind"], m["coordinate"]) for m in self.motors})
 
     def _check_effect_places(self):
         for hook, insts in self.effects._by_hook.items():

@@ -7,7 +7,9 @@ MuJoCo simulates the same rigid bodies. Mapping:
 - every coordinate is a MuJoCo joint of the same name: ``base.x``/``base.z`` slides along world
   x/z and ``base.pitch`` and revolute joints hinge about axis (0, -1, 0) (the project's
   counter-clockwise convention), so MuJoCo's ``qpos``/``qvel`` equal our q/dq entry by entry;
-- armature (reflected rotor inertia) is MuJoCo's joint ``armature``;
+- armature (reflected rotor inertia) is MuJoCo's joint ``armature``; the optional exact
+  rotor-carrier coupling (parameter ``rotor_coupling`` > 0) has no MuJoCo equivalent and is left
+  out with a comment in the XML (set rotor_coupling = 0 for an identical model);
 - each body's planar inertia I is given as ``diaginertia="I I I"`` at its COM (only Iyy enters);
 - a cable loop becomes a fixed tendon over its coordinates (coefficients = the strand's radii)
   with stiffness 2k and damping 2c: exactly our two strands while both are taut (the usual
@@ -15,6 +17,8 @@ MuJoCo simulates the same rigid bodies. Mapping:
 - heel/toe contact points become small spheres touching a floor plane with MuJoCo's soft contact
   (``solref``/``solimp``, pyramidal friction ``contact_friction``) - MuJoCo's own contact model,
   not a copy of ours;
+- joint end stops (Table 1 ranges) become MuJoCo joint ranges (its own soft limit constraints);
+- visual capsules (no collision, no mass) show the links in MuJoCo's viewer;
 - MIT motors become ``position`` actuators (kp, kv = the MIT gains, force range = peak torque);
   torque motors become ``motor`` actuators.
 """
@@ -50,6 +54,9 @@ def describe(name: str, params=None, effects=()) -> dict:
         cables=[dict(name=c["name"], terms=[(k, num(r)) for k, r in c["terms"]],
                      pretension=num(c["pretension"]), stiffness=num(c["stiffness"]),
                      damping=num(c["damping"])) for c in b.cables],
+        rotor_couplings=[dict(coordinate=c, carrier=carrier, inertia=num(J), ratio=num(r), kappa=num(k))
+                         for c, carrier, J, r, k in tree.rotor_couplings],
+        stops={st["coordinate"]: (num(st["lower"]), num(st["upper"])) for st in b.stops},
         contacts=[dict(name=c["name"], body=c["body"],
                        offset=(num(c["offset"][0]), num(c["offset"][1])),
                        stiffness=num(c["stiffness"]), damping=num(c["damping"]),
@@ -88,11 +95,23 @@ def generate(name: str, params=None, timestep: float = 0.001, kp: float = 50.0, 
             w(f'{ii}<joint name="base.pitch" type="hinge" axis="0 -1 0"/>')
         elif body["joint"] is not None:
             arm = d["armature"][body["joint"]]
+            rng = d["stops"].get(body["joint"])
+            lim = f' range="{_f(*rng)}"' if rng else ""
             w(f'{ii}<joint name={quoteattr(body["joint"])} type="hinge" axis="0 -1 0" '
-              f'armature="{_f(arm)}"/>')
+              f'armature="{_f(arm)}"{lim}/>')
         inertia = max(body["inertia"], 1e-12)
         w(f'{ii}<inertial pos="{_f(body["com"][0], 0, body["com"][1])}" mass="{_f(max(body["mass"], 1e-12))}" '
           f'diaginertia="{_f(inertia, inertia, inertia)}"/>')
+        # visual geometry only (contype 0, and explicit <inertial> keeps it out of the masses):
+        # a capsule to every child joint and contact point, else a sphere at the COM
+        ends = [ch["joint_pos"] for ch in children.get(body["name"], [])
+                if any(ch["joint_pos"]) and (ch["mass"] > 0 or ch["joint"] is not None)]
+        ends += [c["offset"] for c in contacts_by_body.get(body["name"], [])]
+        for ex, ez in ends or [body["com"]]:
+            if abs(ex) + abs(ez) > 1e-9:
+                w(f'{ii}<geom type="capsule" size="0.01" fromto="{_f(0, 0, 0, ex, 0, ez)}" rgba="0.6 0.6 0.7 1"/>')
+            else:
+                w(f'{ii}<geom type="sphere" size="0.02" rgba="0.6 0.6 0.7 1"/>')
         for c in contacts_by_body.get(body["name"], []):
             ox, oz = c["offset"]
             w(f'{ii}<geom name={quoteattr(c["name"])} type="sphere" size="{_f(CONTACT_SPHERE_RADIUS)}" '
@@ -104,6 +123,10 @@ def generate(name: str, params=None, timestep: float = 0.001, kp: float = 50.0, 
         w(f"{indent}</body>")
 
     w(f'<mujoco model={quoteattr(name)}>')
+    coupled = [r for r in d["rotor_couplings"] if r["kappa"] != 0.0]
+    if coupled:
+        w('  <!-- NOTE: rotor-carrier coupling (rotor_coupling > 0) is not representable with joint '
+          'armature and is left out here: ' + ", ".join(r["coordinate"] for r in coupled) + ' -->')
     w('  <compiler angle="radian" autolimits="true"/>')
     w(f'  <option timestep="{_f(timestep)}" gravity="{_f(0, 0, -d["gravity"])}" integrator="{integrator}"/>')
     w('  <default><geom contype="0" conaffinity="0"/></default>')

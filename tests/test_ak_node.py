@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import math
 
-import can
 import pytest
 from ak_harness import Harness
 
 from can_emulator import ak_protocol as ak
-from can_emulator.ak_node import AkNode, AkNodeConfig, FirmwareState, ThermalModel, TrapezoidProfile
+from can_emulator.ak_node import (AkNodeConfig, FirmwareState, ThermalModel, TrapezoidProfile,
+                                  can_timeout_seconds)
 from can_emulator.tiny_plant import TinyPlant
 
 R = ak.mit_ranges("AK80-9")
@@ -58,17 +58,25 @@ def test_impedance_command_moves_the_motor_and_reply_reports_it():
 
 
 def test_reply_carries_state_from_before_the_command():
-    """'BK packs the reply in the receive interrupt before applying the new command'."""
+    """'BK packs the reply in the receive interrupt before applying the new command'. (The
+    firmware's t_ff filter needs ~2 ms to reach 5 N m; an ideal plant without it shows the
+    'after' reply's new torque at zero latency.)"""
     h = Harness(watchdog_timeout=None)
     h.enter()
     rep = ak.unpack_mit_reply(h.command(t=5.0)[0].data)
     assert rep.torque == pytest.approx(0.0, abs=R.t_quantum)        # the old (zero) torque
+    h.advance(0.002)
     rep = ak.unpack_mit_reply(h.command(t=5.0)[0].data)
-    assert rep.torque == pytest.approx(5.0, abs=R.t_quantum)
-    after = Harness(watchdog_timeout=None, reply_state="after")
+    assert rep.torque == pytest.approx(5.0, abs=2 * R.t_quantum)    # (two encodings truncate)
+    after = Harness(plant=TinyPlant(tff_filter_cycle=None), watchdog_timeout=None,
+                    reply_state="after")
     after.enter()
     rep = ak.unpack_mit_reply(after.command(t=5.0)[0].data)
     assert rep.torque == pytest.approx(5.0, abs=R.t_quantum)
+    before = Harness(plant=TinyPlant(tff_filter_cycle=None), watchdog_timeout=None)
+    before.enter()
+    rep = ak.unpack_mit_reply(before.command(t=5.0)[0].data)
+    assert rep.torque == pytest.approx(0.0, abs=R.t_quantum)
 
 
 def test_processing_latency_delays_the_reply():
@@ -80,8 +88,9 @@ def test_processing_latency_delays_the_reply():
     h.advance(0.0105)
     (msg,) = h.sent[n:]
     assert msg.timestamp == pytest.approx(0.01 + 300e-6)
-    # 'after': the reply shows 300 us of acceleration under 10 N m on 5e-3 kg m^2
-    v_expected = 10.0 / h.plant.inertia * 300e-6
+    # 'after': the reply shows 300 us of acceleration under 10 N m on 5e-3 kg m^2, through the
+    # firmware's t_ff filter: 12 cycles of 25 us, each f <- 0.9 f + 0.1 t_ff
+    v_expected = sum(10.0 * (1 - 0.9 ** k) for k in range(1, 13)) * 25e-6 / h.plant.inertia
     assert ak.unpack_mit_reply(msg.data).velocity == pytest.approx(v_expected, abs=R.v_quantum)
 
 
@@ -108,8 +117,37 @@ def test_watchdog_goes_limp_stays_in_motor_mode_and_resumes():
     assert off.node.stats.watchdog_trips == 0 and off.plant.kp > 0
 
 
+def test_watchdog_is_reset_by_commands_only():
+    """BK's receive handler resets the CAN timeout in the branch that unpacks an ordinary command;
+    the special frames (FC/FD/FE) and malformed frames do not feed it."""
+    h = Harness()
+    h.enter()
+    h.command(p=0.5, kp=40, kd=1)
+    t_cmd = h.t
+    h.advance(t_cmd + 0.020)
+    h.enter()                                                   # FC while in motor mode
+    h.frame(b"\x80\x00\x80\x00\x00\x00\x08")                       # DLC 7
+    h.advance(t_cmd + 0.0251)
+    assert h.node.stats.watchdog_trips == 1 and h.plant.kp == 0
+    h.command(p=0.5, kp=40, kd=1)                               # a command resumes
+    assert h.plant.kp == pytest.approx(40, abs=0.2)
+
+
+def test_command_in_rest_mode_is_kept_and_acts_on_enter():
+    """BK unpacks commands in every state; in rest mode they do not act. With
+    remember_last_command, FC then applies the kept command at once (DFKI's 'kick')."""
+    h = Harness(watchdog_timeout=None)
+    h.command(p=1.0, kp=30)
+    h.advance(0.1)
+    assert not h.plant.enabled and h.plant.q == 0.0
+    h.enter()
+    assert h.plant.enabled and h.plant.kp == pytest.approx(30, abs=0.2)
+    assert h.plant.p_des == pytest.approx(1.0, abs=1e-3)
+
+
 def test_watchdog_timeout_from_cycles():
-    h = Harness(watchdog_timeout=200 / 40000)           # CAN_TIMEOUT = 200 cycles at 40 kHz
+    assert can_timeout_seconds(1000) == 0.025 and can_timeout_seconds(0) is None   # BK default, off
+    h = Harness(watchdog_timeout=can_timeout_seconds(200))   # CAN_TIMEOUT = 200 cycles at 40 kHz
     h.enter()
     h.command(kp=10)
     h.advance(0.0049)
@@ -313,7 +351,8 @@ def test_config_errors_are_named():
 # --- servo mode ---------------------------------------------------------------------------------
 
 def servo(**kw):
-    return Harness(mode="servo", watchdog_timeout=None, **kw)
+    kw.setdefault("servo_watchdog_timeout", None)
+    return Harness(mode="servo", **kw)
 
 
 def statuses(h, since=0):
@@ -346,7 +385,8 @@ def test_servo_current_mode_accelerates_by_kt_gr():
     h.frame(data, arbitration_id=arb, extended=True)
     h.advance(0.1)
     tau = 2.0 * 0.115 * 9
-    assert h.plant.dq == pytest.approx(tau / h.plant.inertia * 0.1, rel=1e-6)
+    # the firmware's t_ff filter (0.9/0.1 per 25 us) costs a step 9 cycles of impulse
+    assert h.plant.dq == pytest.approx(tau / h.plant.inertia * (0.1 - 9 * 25e-6), rel=1e-6)
     st = statuses(h)[-1]
     assert st.current_a == pytest.approx(2.0, abs=0.01)
     assert st.speed_erpm == pytest.approx(ak.erpm_from_output_speed(h.plant.dq), abs=60)
@@ -433,7 +473,71 @@ def test_servo_commands_clamp_to_the_manual_limits():
     arb, data = ak.pack_servo_command(ak.ServoMode.CURRENT, 1, 500.0)
     h.frame(data, arbitration_id=arb, extended=True)
     assert h.plant.tau_ff == pytest.approx(60.0 * 0.115 * 9)
+    h.plant.advance_to(0.001)          # through the t_ff filter (before the over-current check)
     assert h.plant.tau == pytest.approx(18.0)                  # and the motor's torque limit
     arb, data = ak.pack_servo_command(ak.ServoMode.RPM, 1, -2_000_000)
     h.frame(data, arbitration_id=arb, extended=True)
     assert h.plant.v_des == pytest.approx(ak.output_speed_from_erpm(-100000.0))
+
+
+def test_servo_fault_is_reported_and_cleared_by_the_next_command():
+    """Servo status carries the error byte (MAN); with no FD frame in servo mode, the next
+    command clears a fault once its cause is gone (over-temperature only after cooling)."""
+    h = servo(servo_status_period=0.01)
+    arb, data = ak.pack_servo_command(ak.ServoMode.CURRENT, 1, 2.0)
+    h.frame(data, arbitration_id=arb, extended=True)
+    h.node.inject_fault(ak.MitError.ENCODER)
+    h.advance(0.02)
+    assert statuses(h)[-1].error == 5 and not h.plant.enabled
+    h.frame(data, arbitration_id=arb, extended=True)
+    n = len(h.sent)
+    h.advance(0.04)
+    assert statuses(h, n)[-1].error == 0 and h.plant.enabled and h.plant.tau_ff > 0
+    h.node.temperature = 90.0                              # hot: over-temperature at the next check
+    h.advance(0.06)
+    assert h.node.error == ak.MitError.OVER_TEMPERATURE
+    h.frame(data, arbitration_id=arb, extended=True)       # still hot: ignored
+    assert h.node.error == ak.MitError.OVER_TEMPERATURE and h.node.stats.ignored_in_fault == 1
+    h.node.temperature = 60.0                              # cooled below clear_below_c (70)
+    h.frame(data, arbitration_id=arb, extended=True)
+    assert h.node.error == 0 and h.node.state == FirmwareState.MOTOR
+
+
+def test_servo_watchdog_releases_the_motor_after_its_timeout():
+    h = servo(servo_watchdog_timeout=0.5)
+    arb, data = ak.pack_servo_command(ak.ServoMode.CURRENT, 1, 2.0)
+    h.frame(data, arbitration_id=arb, extended=True)
+    h.advance(0.499)
+    assert h.plant.tau_ff > 0
+    h.advance(0.501)
+    assert h.plant.tau_ff == 0 and h.node.stats.watchdog_trips == 1
+
+
+@pytest.mark.parametrize("mode", ["mit", "servo"])
+def test_random_frames_never_crash_the_node(mode):
+    """5000 random frames (IDs near ours, any DLC, remote, extended): no exception, and the
+    documented accounting holds: in MIT mode exactly one reply per accepted frame (the FE reply
+    comes after its pause); in servo mode every frame to us is applied or counted as dropped."""
+    import random
+    rng = random.Random(1)
+    h = Harness(mode=mode, motor_id=3, zero_pause=0.1)
+    for k in range(5000):
+        ext = rng.random() < 0.5
+        arb = (rng.randrange(0, 8) << 8 | rng.choice([3, 3, 4])) if ext else rng.choice([0, 2, 3, 3, 4])
+        n = rng.randrange(0, 9)
+        data = bytes(rng.randrange(256) for _ in range(n))
+        if rng.random() < 0.05:
+            data = ak.ENTER_MOTOR_MODE if rng.random() < 0.5 else ak.SET_ZERO
+        h.frame(data, arbitration_id=arb, extended=ext, is_remote_frame=rng.random() < 0.02,
+                dlc=len(data))
+        h.advance(h.t + rng.choice([0.0, 1e-4, 1e-3, 0.03]))
+    h.advance(h.t + 1.0)                      # let a last zeroing finish
+    s = h.node.stats
+    assert s.received > 500 and s.malformed > 0
+    if mode == "mit":
+        replies = sum(1 for m in h.sent if not m.is_extended_id)
+        assert s.dropped_while_zeroing > 0 and s.commands > 0
+        assert replies == s.replies == s.received - s.malformed - s.dropped_while_zeroing
+    else:
+        assert s.received == s.commands + s.malformed + s.ignored_in_fault
+        assert s.wrong_mode > 0

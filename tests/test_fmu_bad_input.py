@@ -3,11 +3,12 @@ nothing already applied is lost: tried through fmpy's low-level FMU2Slave / FMU3
 logger callback, for both FMI versions."""
 from __future__ import annotations
 
+import ctypes
 import math
 
 import pytest
 
-from fmu_harness import ERROR, OK, Slave, pendulum_fmus  # noqa: F401  (fixture)
+from fmu_harness import ERROR, OK, WARNING, Slave, pendulum_fmus  # noqa: F401  (fixture)
 
 VERSIONS = [2, 3]
 
@@ -66,7 +67,9 @@ def test_fixed_parameter_after_initialisation(slave):
 @pytest.mark.parametrize("name", ["joint.q", "state.q.joint", "time"])
 def test_outputs_states_time_are_read_only(slave, name):
     running(slave)
-    assert slave.set(name, 1.0) == ERROR
+    # time is value reference 0 in both versions (FMI 2's description leaves it implicit)
+    status = slave.set_vr([0], [1.0]) if name == "time" else slave.set(name, 1.0)
+    assert status == ERROR
     assert name in slave.last_error() and "cannot be set" in slave.last_error()
 
 
@@ -197,11 +200,99 @@ def test_project_fmu_rejects_bad_values(fmu_files):
     if key not in fmu_files:
         pytest.skip("no project FMU built")
     with Slave(fmu_files[key]) as s:
-        pname = "payload_mass" if key.startswith("m03") else "link_mass"
-        assert s.set(pname, -3.0) == ERROR
-        assert pname in s.last_error()
+        names = (["payload_mass", "cable_EA", "contact_stiffness"] if key.startswith("m03")
+                 else ["link_mass", "cable_EA"])
+        for pname in names:     # a negative mass or stiffness
+            assert s.set(pname, -3.0) == ERROR
+            assert pname in s.last_error() and "outside its range" in s.last_error()
         s.init()
         first_input = next(v.name for v in s.md.modelVariables if v.causality == "input")
         assert s.set(first_input, math.nan) == ERROR
         assert first_input in s.last_error()
         assert s.do_step(0.0, 1e-3) == OK
+
+
+def test_non_finite_output_is_a_logged_warning(tmp_path):
+    """An output that cannot be evaluated at a finite state (here sqrt of a negative angle) is
+    delivered as computed but with fmiWarning and a message naming it."""
+    import dataclasses
+
+    import casadi as ca
+
+    from fmu_test_models import casadi_rk4_step, mit_pendulum
+    from m03_plant.framework import Variable
+    from m03_plant.fmu_build import build_fmu
+    model = mit_pendulum("sqrt_pendulum")
+    x, u, p = (ca.SX.sym(n, k) for n, k in (("x", model.nx), ("u", model.nu), ("p", model.np)))
+    out = ca.Function("out", [x, u, p], [ca.vertcat(model.output_fn(x, u, p), ca.sqrt(x[0]))])
+    model = dataclasses.replace(model, output_fn=out,
+                                outputs=(*model.outputs, Variable("joint.sqrt_q", "1")))
+    path = build_fmu(model, 3, tmp_path, step_function=casadi_rk4_step(model))
+    with Slave(path) as s:
+        s.init()
+        assert s.get("joint.sqrt_q") > 0          # q starts at 0.3
+        assert s.set(["joint.kp", "joint.p_des"], [50.0, -1.0]) == OK
+        for k in range(300):
+            assert s.do_step(k * 1e-3, 1e-3) == OK
+        vr = (ctypes.c_uint32 * 1)(s.vr["joint.sqrt_q"])
+        value = (ctypes.c_double * 1)()
+        assert s.fmu.fmi3GetFloat64(s.fmu.component, vr, 1, value, 1) == WARNING
+        assert math.isnan(value[0])
+        warnings = [m for st, cat, m in s.messages if st == WARNING and cat == "logStatusWarning"]
+        assert warnings and "joint.sqrt_q is not finite" in warnings[-1]
+
+
+FUZZ = r"""
+import math, random, sys
+sys.path.insert(0, sys.argv[2])
+from fmu_harness import Slave, OK, WARNING, ERROR
+rng = random.Random(int(sys.argv[3]))
+values = [0.0, 1.0, -1.0, 1e300, -1e300, math.nan, math.inf, -math.inf, 5e-324, 0.5, 500.0]
+s = Slave(sys.argv[1])
+names = list(s.vr)
+t, saved, statuses = 0.0, [], set()
+for i in range(1500):
+    op = rng.randrange(9)
+    if op <= 2:
+        st = s.set(rng.choice(names), rng.choice(values))
+    elif op == 3:
+        st = s.setup(0.0, rng.choice([None, 1.0]))
+    elif op == 4:
+        st = s.call("exitInitializationMode")
+    elif op == 5:
+        h = rng.choice([1e-3, 0.0, -1e-3, math.nan, 10.0, 1e-300, 1e-4])
+        st = s.do_step(t, h)
+        if st == OK:
+            t += h
+    elif op == 6:
+        saved.append(s.get_state()); st = OK
+    elif op == 7 and saved:
+        st = s.set_state(rng.choice(saved))
+        t = s.get_vr([0])[0] if s.get_vr([0]) is not None else t
+    else:
+        st = rng.choice([lambda: s.call("terminate"), lambda: s.call("reset"),
+                         lambda: (s.get(rng.choice(names)), OK)[1]])()
+        if st == OK:
+            t = 0.0 if s.get_vr([0]) is None else s.get_vr([0])[0]
+    statuses.add(st)
+assert statuses <= {OK, WARNING, ERROR}, statuses
+assert all(isinstance(m, str) and m for _, _, m in s.messages)
+print("survived", len(s.messages), sorted(statuses))
+"""
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+def test_random_call_sequences_never_crash(pendulum_fmus, version, tmp_path):
+    """1500 random calls (bad values, bad steps, wrong order, state restores, resets) in a child
+    process: it must survive (no crash, no Fatal) and every status is OK, Warning or Error."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    script = tmp_path / "fuzz.py"
+    script.write_text(FUZZ)
+    for seed in (1, 2):
+        r = subprocess.run([sys.executable, str(script), str(pendulum_fmus[version]),
+                            str(Path(__file__).parent), str(seed)],
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert "survived" in r.stdout

@@ -104,10 +104,25 @@ def test_initial_state_is_static_on_flat_feet(standing):
     fn = sum(y[f"foot_{s}.{pt}.fn"] for s in SIDES for pt in ("heel", "toe"))
     assert fn == pytest.approx(weight, rel=1e-9)
     assert all(y[f"foot_{s}.{pt}.fn"] > 0 for s in SIDES for pt in ("heel", "toe"))  # flat feet
+    for s in SIDES:                                            # penetration = Fn / k at rest
+        for pt in ("heel", "toe"):
+            assert -y[f"foot_{s}.{pt}.z"] == pytest.approx(y[f"foot_{s}.{pt}.fn"] / 1e5, rel=1e-9)
+        assert y[f"foot_{s}.toe.x"] - y[f"foot_{s}.heel.x"] == pytest.approx(0.2, abs=1e-4)
     for s in SIDES:                                           # cables at (loaded) pretension, taut
         for j in ("knee", "ankle"):
             assert min(y[f"{j}_{s}.cable.tension_pos"], y[f"{j}_{s}.cable.tension_neg"]) > 100
     assert y["imu.az"] == pytest.approx(9.81 * np.cos(y["imu.pitch"]), abs=1e-9)
+
+
+def test_initial_state_reports_its_residual_and_never_nan():
+    plant = build("m03")
+    assert float(plant.functions["initial_residual"](plant.parameter_values())) < 1e-9
+    floating = build("m03", {"contact_stiffness": 0.0})        # no static solution exists
+    p = floating.parameter_values()
+    x0 = np.array(floating.initial_state(p)).ravel()
+    assert np.all(np.isfinite(x0))
+    assert float(floating.functions["initial_residual"](p)) == np.inf
+    assert x0[floating.coordinates.index("knee_l.motor")] == pytest.approx(3 * -0.5)  # guessed pose
 
 
 def test_joint_torques_equal_gravity_load_from_pinocchio(standing):
@@ -178,10 +193,13 @@ def _equilibrium(plant, p, u, x_guess):
     return xe
 
 
-@pytest.mark.parametrize("payload", [0.0, 3.0])
-def test_cable_steady_error_is_hookes_law_m03(payload):
-    """The paper's uncompensated PD (Sec. 3, eq. 1-2): motor targets m_t = 3 j_t, no feed-forward."""
-    plant = build("m03", {"payload_mass": payload})
+@pytest.mark.parametrize("payload,choice", [(0.0, {}), (3.0, {}),
+                                            (3.0, {"ankle_cable_ratio": 2.0, "ankle_knee_coupling": 0.0})],
+                         ids=["no_payload", "payload_3kg", "payload_3kg-table1_ankle_2to1-no_coupling"])
+def test_cable_steady_error_is_hookes_law_m03(payload, choice):
+    """The paper's uncompensated PD (Sec. 3, eq. 1-2): motor targets m_t = ratio * j_t, no
+    feed-forward; also with Table 1's 2:1 ankle and the paper's uncoupled ankle formula."""
+    plant = build("m03", {"payload_mass": payload, **choice})
     p = np.array(plant.parameter_values())
     pv = {k.name: k.value for k in plant.parameters}
     x0 = np.array(plant.initial_state(p)).ravel()
@@ -211,6 +229,7 @@ def test_cable_steady_error_is_hookes_law_m03(payload):
             e2 = (targets[m] - y[f"{m}.q"]) / ratio
             assert abs(F) > 20                                     # loaded
             assert e1 == pytest.approx(F / K, rel=1e-9, abs=1e-13)
+            assert y[f"{m}.cable.elastic_error"] == pytest.approx(e1, rel=1e-12, abs=1e-15)
             assert e2 == pytest.approx(y[f"{m}.tau"] / (ratio * kp), rel=1e-9)
             if m == "knee_l":
                 print(f"payload {payload} kg: knee F = {F:.2f} N, e_k1 = {e1:.6e} rad, F/K = {F / K:.6e}, "
@@ -255,3 +274,19 @@ def test_slack_strand_carries_nothing_and_halves_the_stiffness():
     r_j = 3 * pv["motor_pulley_radius"]
     e1 = y["knee.q"] / 3 - y["knee.q_joint"]
     assert e1 == pytest.approx(y["knee.cable.tension_pos"] / (pv["cable_EA"] / pv["knee_cable_length"] * r_j), rel=1e-9)
+
+
+def test_initial_state_solves_statics_with_library_effects_on():
+    """The static solve runs through the effect hooks: with backlash (a flat dead band in the
+    strand law) and cable hysteresis (extra states) it still finds the resting state."""
+    from m03_plant import effects as fx
+    specs = [fx.EffectSpec(n, "knee_l") for n in ("backlash",) if n in fx.known_effects()]
+    specs += [fx.EffectSpec(n, "ankle_r") for n in ("cable_hysteresis",) if n in fx.known_effects()]
+    specs += [fx.EffectSpec("coulomb_friction", "knee_l", {"fc": 0.5})]
+    plant = build("m03", effects=specs)
+    p = np.array(plant.parameter_values())
+    assert float(plant.functions["initial_residual"](p)) < 1e-8
+    x0 = np.array(plant.initial_state(p)).ravel()
+    u = _hold_inputs(plant, x0, p)
+    n = len(plant.coordinates)
+    assert np.abs(np.array(plant.ode(x0, u, p)).ravel()[n:2 * n]).max() < 1e-7

@@ -22,9 +22,12 @@ simulation drift, which matters for chaotic rigs such as the double pendulum):
   model) on the residuals divided by their robust scale (1.4826·MAD of the starting residuals, kept
   fixed for all candidates so that costs compare), with the ``soft_l1`` loss: spikes that escape
   despiking cost linearly, not quadratically. Jacobians are exact (CasADi AD).
-* Residuals are evaluated every ``stride`` samples of the uniform grid (stride ≈ SG window / 5):
-  the smoothed signals carry nothing above the filter's bandwidth, so a denser evaluation repeats
-  correlated samples and only costs time. Internal states are integrated on the full grid.
+* Residuals are evaluated every ``stride`` samples of the uniform grid (stride ≈ SG window / 5,
+  larger for long logs so that at most ``MAX_EVAL`` samples are evaluated): the smoothed signals
+  carry nothing above the filter's bandwidth, so a denser evaluation repeats correlated samples
+  and only costs time. Internal states are integrated along the same grid from the log's start,
+  with RK4 sub-steps of at most 0.5 ms on the smoothed signals interpolated by cubic Hermite
+  polynomials (values from their first, first derivatives from their second derivatives).
 """
 from __future__ import annotations
 
@@ -73,7 +76,8 @@ class EquationError:
 
     def __init__(self, model: PlantModel, prep: Prepared, constants: dict[str, float] | None = None,
                  derive: tuple[str, ...] = (), stride: int | None = None, substeps: int | None = None,
-                 edge: int | None = None):
+                 edge: int | None = None, exclude_outputs: tuple[str, ...] = (),
+                 z_cache: dict | None = None):
         self.model = model
         self.prep = prep
         constants = dict(constants or {})
@@ -124,6 +128,8 @@ class EquationError:
         sd2: dict[int, ca.SX] = {}
         self.sources: dict[str, StateSource] = {}
         used_outputs = set()
+        unit_of = {v.name: v.unit for v in (*model.states, *model.inputs, *model.outputs)}
+        sunit = {i: model.states[i].unit for i in range(model.nx)}
         for i, n in enumerate(snames):
             if n in val and n not in derive:
                 sval[i], sd1[i], sd2[i] = val[n], d1[n], d2[n]
@@ -140,6 +146,7 @@ class EquationError:
             dconst = ca.substitute(y[k], xs, ca.DM.zeros(model.nx))
             sval[i] = (val[on] - dconst) / c
             sd1[i], sd2[i] = d1[on] / c, d2[on] / c
+            sunit[i] = sunit[i] or unit_of[on]
             self.sources[snames[i]] = StateSource("output", on)
             used_outputs.add(on)
         changed = True
@@ -150,6 +157,7 @@ class EquationError:
                     sval[i], sd1[i] = sd1[j] / c, sd2[j] / c
                     sd2[i] = ca.SX.nan()  # third derivative not estimated (not needed: i's row is dynamic)
                     self.sources[snames[i]] = StateSource("kinematic", snames[j])
+                    sunit[i] = sunit[i] or (_per_second(sunit[j]) if sunit[j] else "")
                     changed = True
         internal = [i for i in range(model.nx) if i not in sval]
         for i in internal:
@@ -180,13 +188,24 @@ class EquationError:
             self._B = ca.Function("B", [dk, zs, ps], [ca.densify(ca.vec(B))])
             names += [inames[k] for k in torque_inputs]
             runits += [model.inputs[k].unit for k in torque_inputs]
+        if self._B is not None:
+            refs = [val[inames[k]] for k in torque_inputs]
+        else:
+            refs = [sd1[j] for j in dyn]
         if self._B is None and dyn:
             names += [f"der({snames[j]})" for j in dyn]
-            runits += [_per_second(model.states[j].unit) for j in dyn]
+            runits += [_per_second(sunit[j]) for j in dyn]
         rows.append(acc)
+        self.parameter_free_outputs = []
         for k, on in enumerate(onames):
-            if on in val and on not in used_outputs:
-                rows.append(yx[k] - val[on])
+            if on in val and on not in used_outputs and on not in exclude_outputs:
+                rk = yx[k] - val[on]
+                if not (ca.depends_on(rk, ps) or ca.depends_on(rk, zs)):
+                    # e.g. a measured rate whose state was derived from the position: a consistency
+                    # check of the data that no parameter can change
+                    self.parameter_free_outputs.append(on)
+                rows.append(rk)
+                refs.append(val[on])
                 names.append(on)
                 runits.append(model.outputs[k].unit)
         if len(names) == 0:
@@ -194,6 +213,7 @@ class EquationError:
                            f"states (or outputs) whose dynamics carry the parameters, and the inputs")
         self.signals = names
         self.signal_units = runits
+        self._refs = ca.Function("refs", [dk, ps], [ca.vertcat(*refs)])
         rvec = ca.vertcat(*rows)
         g = ca.Function("g", [dk, zs, ps], [rvec])
         self.nr = rvec.numel()
@@ -205,8 +225,9 @@ class EquationError:
             D[3 * i], D[3 * i + 1], D[3 * i + 2] = prep.value[m], prep.d1[m], prep.d2[m]
         self.D = D
         w = prep.window
-        self.stride = max(1, w // 5) if stride is None else int(stride)
         self.edge = w if edge is None else int(edge)   # SG 'interp' edges are less accurate: drop
+        self.stride = (max(1, w // 5, int(np.ceil((N - 2 * self.edge) / self.MAX_EVAL)))
+                       if stride is None else int(stride))
         idx = np.arange(self.edge, N - self.edge, self.stride)
         if idx.size < 20:
             raise DataError(f"log too short: {idx.size} residual samples after dropping the filter edges")
@@ -218,39 +239,72 @@ class EquationError:
         n_eval = idx.size
         self.Dsel = D[:, idx]
         self._gmap = g.map(n_eval)
-        gJ = ca.Function("gJ", [dk, zs, ps], [rvec, ca.jacobian(rvec, ps), ca.jacobian(rvec, zs)])
-        self._gJmap = gJ.map(n_eval)
+        self._g_parts = (dk, zs, ps, rvec)
+        self._gJmaps: dict[tuple, ca.Function] = {}
         self.nz = nz
+        # internal states are integrated on the evaluation grid (every `stride` samples, from the
+        # log's start), RK4 sub-steps of at most 0.5 ms, the smoothed signals Hermite in between
+        first = self.edge % self.stride
+        self._zidx = np.arange(first, N, self.stride)
+        self._zpos = (idx - first) // self.stride
+        # the integration data are block means over each stride (an anti-aliasing boxcar): the
+        # smoothed rates still carry some high-frequency noise, which point samples would alias
+        if self.stride > 1:
+            c = np.cumsum(np.pad(D, ((0, 0), (1, 0))), axis=1)
+            lo = np.clip(self._zidx - self.stride // 2, 0, N)
+            hi = np.clip(self._zidx + (self.stride + 1) // 2, 0, N)
+            self.Dz = (c[:, hi] - c[:, lo]) / (hi - lo)
+        else:
+            self.Dz = D[:, self._zidx]
+        self.z_cache = z_cache if z_cache is not None else {}
         if nz:
-            h = prep.dt
-            m_sub = int(substeps) if substeps else max(1, int(np.ceil(h / 5e-4)))
+            h = prep.dt * self.stride
+            m_sub = int(substeps) if substeps else max(1, int(np.ceil(h / 5e-4 - 1e-9)))
             fz = ca.Function("fz", [dk, zs, ps], [ca.vertcat(*[fx[i] for i in internal])])
             za = ca.SX.sym("za", nz)
             dka = ca.SX.sym("dka", 3 * ns)
             dkb = ca.SX.sym("dkb", 3 * ns)
             hs = h / m_sub
             zc = za
+            def interp(a):
+                # cubic Hermite in time for each value (from its derivative) and each first
+                # derivative (from the second): a linear interpolation's O(h^2) error would swamp
+                # small differences of large signals, such as a cable's stretch rate
+                h00, h10 = 2 * a ** 3 - 3 * a ** 2 + 1, a ** 3 - 2 * a ** 2 + a
+                h01, h11 = -2 * a ** 3 + 3 * a ** 2, a ** 3 - a ** 2
+                out = []
+                for i in range(ns):
+                    v0, v1 = dka[3 * i], dkb[3 * i]
+                    g0, g1 = dka[3 * i + 1], dkb[3 * i + 1]
+                    c0, c1 = dka[3 * i + 2], dkb[3 * i + 2]
+                    out += [h00 * v0 + h10 * h * g0 + h01 * v1 + h11 * h * g1,
+                            h00 * g0 + h10 * h * c0 + h01 * g1 + h11 * h * c1,
+                            (1 - a) * c0 + a * c1]
+                return ca.vertcat(*out)
+
             for s_ in range(m_sub):
                 a0, a1, a2 = s_ / m_sub, (s_ + 0.5) / m_sub, (s_ + 1.0) / m_sub
-                dA = (1 - a0) * dka + a0 * dkb
-                dM = (1 - a1) * dka + a1 * dkb
-                dB = (1 - a2) * dka + a2 * dkb
+                dA, dM, dB = interp(a0), interp(a1), interp(a2)
                 k1 = fz(dA, zc, ps)
                 k2 = fz(dM, zc + hs / 2 * k1, ps)
                 k3 = fz(dM, zc + hs / 2 * k2, ps)
                 k4 = fz(dB, zc + hs * k3, ps)
                 zc = zc + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-            Ssym = ca.SX.sym("S", nz, model.np)
-            Sn = ca.mtimes(ca.jacobian(zc, za), Ssym) + ca.jacobian(zc, ps)
             zstep = ca.Function("zstep", [za, dka, dkb, ps], [zc])
-            zsstep = ca.Function("zsstep", [ca.vertcat(za, ca.vec(Ssym)), dka, dkb, ps],
-                                 [ca.vertcat(zc, ca.vec(Sn))])
-            self._zacc = zstep.mapaccum("zacc", N - 1)
-            self._zsacc = zsstep.mapaccum("zsacc", N - 1)
+            Nz = self._zidx.size
+            self._zacc = self._compile(zstep.mapaccum("zacc", Nz - 1), Nz * m_sub * nz)
+            self._m_sub = m_sub
+            self._zstep_parts = (za, dka, dkb, ps, zc)
+            self._zsacc: dict[tuple, ca.Function] = {}
             x0 = model.initial_state(ps)
             z0 = ca.vertcat(*[x0[i] for i in internal])
             self._z0 = ca.Function("z0", [ps], [z0, ca.jacobian(z0, ps)])
-        self._jac_cache: dict[tuple, ca.Function] = {}
+            # the parameters the internal-state trajectory depends on (structurally)
+            cols = set(ca.jacobian(zc, ps).sparsity().get_col()) | set(ca.jacobian(z0, ps).sparsity().get_col())
+            self._z_dep = sorted(cols)
+        known_idx = [i for i in range(model.nx) if i in sval]
+        self._known_names = [snames[i] for i in known_idx]
+        self._xknown = ca.Function("xk", [dk, ps], [ca.vertcat(*[sval[i] for i in known_idx])]).map(n_eval)
         self.pnames = [p.name for p in model.parameters]
         if self._B is not None:
             self._Bmap = self._B.map(n_eval)
@@ -265,7 +319,7 @@ class EquationError:
         if self._B is None:
             return None
         nd = self.n_dyn
-        B = np.asarray(self._Bmap(self.Dsel, self._zsel(p), np.tile(np.asarray(p, float)[:, None], (1, self.t_eval.size))))
+        B = np.asarray(self._Bmap(self.Dsel, self._zsel(p), self._pm(p, 0)))
         B = B.reshape(nd, nd, -1, order="F")  # (nd*nd, n), each column a column-major B
         B = np.moveaxis(B, 2, 0)
         # pinv: a sample where a torque input is clamped (B singular) gets no torque residual there
@@ -292,55 +346,127 @@ class EquationError:
         return j3.reshape(n * self.nr, -1)
 
     # ------------------------------------------------------------------ evaluation
-    def _pm(self, p, n):
-        return np.tile(np.asarray(p, float).reshape(-1, 1), (1, n))
+    MAX_EVAL = 4000       # evaluated samples at most (the stride grows for long logs)
+    JIT_MIN_WORK = 40000  # state-steps above which the accumulation is compiled to C (~1 s of gcc)
+
+    def _compile(self, fun: ca.Function, work: int) -> ca.Function:
+        """Long accumulations are JIT-compiled (CasADi C code generation + gcc), ~5x faster than
+        CasADi's virtual machine; falls back to the VM if no compiler works."""
+        if work < self.JIT_MIN_WORK:
+            return fun
+        try:
+            a = [ca.MX.sym(f"i{k}", fun.size_in(k)) for k in range(fun.n_in())]
+            return ca.Function(fun.name() + "_jit", a, fun(*a),
+                               {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"]}})
+        except Exception:  # noqa: BLE001 - no working C compiler: the VM is correct, only slower
+            return fun
+
+    def _gJ(self, free: tuple[int, ...]) -> ca.Function:
+        """Residuals with their Jacobians to p[free] and to the internal states, per sample."""
+        if free not in self._gJmaps:
+            dk, zs, ps, rvec = self._g_parts
+            f = ca.Function("gJ", [dk, zs, ps], [rvec, ca.jacobian(rvec, ps[list(free)]),
+                                                 ca.jacobian(rvec, zs)])
+            self._gJmaps[free] = f.map(self.t_eval.size)
+        return self._gJmaps[free]
+
+    def _zs_acc(self, free: tuple[int, ...]) -> ca.Function:
+        """Accumulation of the internal states with their sensitivities to p[free]."""
+        if free not in self._zsacc:
+            za, dka, dkb, ps, zc = self._zstep_parts
+            nf = len(free)
+            Ssym = ca.SX.sym("S", self.nz, nf)
+            Sn = ca.mtimes(ca.jacobian(zc, za), Ssym) + ca.jacobian(zc, ps[list(free)])
+            f = ca.Function("zsstep", [ca.vertcat(za, ca.vec(Ssym)), dka, dkb, ps],
+                            [ca.vertcat(zc, ca.vec(Sn))])
+            Nz = self._zidx.size
+            self._zsacc[free] = self._compile(f.mapaccum("zsacc", Nz - 1), Nz * self._m_sub * self.nz * (1 + nf))
+        return self._zsacc[free]
+
+    @staticmethod
+    def _pm(p, n):
+        # a single column: CasADi's map broadcasts an input of the unmapped size
+        return np.asarray(p, float).reshape(-1, 1)
+
+    def measured_rms(self, p: np.ndarray, mask: np.ndarray) -> dict[str, float]:
+        """RMS of the measured quantity each residual row compares with (the torque applied, the
+        estimated acceleration, the measured output) on the masked samples: the scale against
+        which a residual is small or large."""
+        R = np.asarray(self._refs.map(self.t_eval.size)(self.Dsel, self._pm(p, 0)))
+        return {s: float(np.sqrt(np.mean(R[i, mask] ** 2))) for i, s in enumerate(self.signals)}
+
+    def known_states(self, p: np.ndarray) -> dict[str, np.ndarray]:
+        """The states reconstructed from data, by name, on the evaluated samples."""
+        X = np.asarray(self._xknown(self.Dsel, self._pm(p, 0)))
+        return {n: X[k] for k, n in enumerate(self._known_names)}
 
     def internal_states(self, p: np.ndarray) -> np.ndarray | None:
-        """Internal (effect) states along the whole grid, (nz, N); None when there are none."""
+        """Internal (effect) states on the integration grid (every ``stride`` samples from the
+        start), (nz, n); None when there are none."""
         if not self.nz:
             return None
         z0, _ = self._z0(p)
-        N = self.D.shape[1]
-        Z = np.asarray(self._zacc(z0, self.D[:, :-1], self.D[:, 1:], self._pm(p, N - 1)))
+        Z = np.asarray(self._zacc(z0, self.Dz[:, :-1], self.Dz[:, 1:], self._pm(p, 0)))
         return np.hstack([np.asarray(z0).reshape(-1, 1), Z])
 
     def _zsel(self, p):
         if not self.nz:
             return np.zeros((0, self.t_eval.size))
-        return self.internal_states(p)[:, self.eval_idx]
+        return self.internal_states(p)[:, self._zpos]
 
     def residuals(self, p: np.ndarray) -> np.ndarray:
         """Residual array (n_signals, n_eval) at the full parameter vector ``p``."""
         r = np.asarray(self._gmap(self.Dsel, self._zsel(p), self._pm(p, self.t_eval.size)))
         return self._apply_w(r)
 
-    def residuals_and_jacobian(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(residuals (nr, n_eval), d vec_F(residuals)/dp (n_eval*nr, np)) at ``p`` — rows in the
-        order of ``residuals(p).ravel(order='F')``: sample by sample."""
+    def residuals_and_jacobian(self, p: np.ndarray, free: list[int] | None = None
+                               ) -> tuple[np.ndarray, np.ndarray]:
+        """(residuals (nr, n_eval), d vec_F(residuals)/dp[free] (n_eval*nr, n_free)) at ``p``
+        (``free`` None: all parameters) — rows in the order of ``residuals(p).ravel(order='F')``:
+        sample by sample."""
         n = self.t_eval.size
         npar = self.model.np
+        free = list(range(npar)) if free is None else list(free)
+        nf = len(free)
+        S = None
         if self.nz:
-            z0, dz0 = self._z0(p)
-            N = self.D.shape[1]
-            zs0 = np.concatenate([np.asarray(z0).ravel(), np.asarray(dz0).ravel(order="F")])
-            acc = np.asarray(self._zsacc(zs0, self.D[:, :-1], self.D[:, 1:], self._pm(p, N - 1)))
-            acc = np.hstack([zs0.reshape(-1, 1), acc])[:, self.eval_idx]
-            Z = acc[: self.nz]
-            S = acc[self.nz:].reshape(self.nz, npar, n, order="F")
+            zfree = [i for i in free if i in self._z_dep]
+            if not zfree:
+                # the trajectory does not move with these parameters: reuse it
+                # the cache may be shared between candidate models (same internal states, same
+                # values of the parameters they depend on -> same trajectory)
+                key = (tuple(self.internal), tuple((self.pnames[i], float(p[i])) for i in self._z_dep))
+                if key not in self.z_cache:
+                    if len(self.z_cache) > 8:
+                        self.z_cache.clear()
+                    self.z_cache[key] = self.internal_states(p)[:, self._zpos]
+                Z = self.z_cache[key]
+            else:
+                z0, dz0 = self._z0(p)
+                dz0 = np.asarray(dz0).reshape(self.nz, npar)[:, zfree]
+                zs0 = np.concatenate([np.asarray(z0).ravel(), dz0.ravel(order="F")])
+                acc = np.asarray(self._zs_acc(tuple(zfree))(zs0, self.Dz[:, :-1], self.Dz[:, 1:],
+                                                            self._pm(p, 0)))
+                acc = np.hstack([zs0.reshape(-1, 1), acc])[:, self._zpos]
+                Z = acc[: self.nz]
+                Sz = acc[self.nz:].reshape(self.nz, len(zfree), n, order="F")
+                S = np.zeros((self.nz, nf, n))
+                for c, i in enumerate(zfree):
+                    S[:, free.index(i)] = Sz[:, c]
         else:
             Z = np.zeros((0, n))
-        r, Jp, Jz = self._gJmap(self.Dsel, Z, self._pm(p, n))
+        r, Jp, Jz = self._gJ(tuple(free))(self.Dsel, Z, self._pm(p, n))
         r = np.asarray(r)
-        J = np.asarray(Jp).reshape(self.nr, n, npar).transpose(1, 0, 2)
-        if self.nz:
+        J = np.asarray(Jp).reshape(self.nr, n, nf).transpose(1, 0, 2)
+        if S is not None:
             Jz = np.asarray(Jz).reshape(self.nr, n, self.nz).transpose(1, 0, 2)
             J = J + np.einsum("kiz,zjk->kij", Jz, S)
-        J = J.reshape(n * self.nr, npar)
+        J = J.reshape(n * self.nr, nf)
         return self._apply_w(r), self._apply_w_jac(J)
 
     def jacobian(self, p: np.ndarray, free: list[int]) -> np.ndarray:
         """d vec(residuals) / d p[free] at p (rows ordered as ``residuals(p).ravel(order='F')``)."""
-        return self.residuals_and_jacobian(p)[1][:, list(free)]
+        return self.residuals_and_jacobian(p, free)[1]
 
     def fit(self, p0: np.ndarray, free: list[int], scale: np.ndarray, mask: np.ndarray,
             loss: str = "soft_l1", max_nfev: int = 60) -> tuple[np.ndarray, dict]:
@@ -369,9 +495,9 @@ class EquationError:
                 cache.clear()
                 p = p0.copy()
                 p[free] = th
-                r, jac = self.residuals_and_jacobian(p)
+                r, jac = self.residuals_and_jacobian(p, free)
                 r = r.ravel(order="F") * wrow
-                jac = jac[:, free] * wrow[:, None]
+                jac = jac * wrow[:, None]
                 r[~np.isfinite(r)] = 1e6
                 jac[~np.isfinite(jac)] = 0.0
                 cache[key] = (r[sel], jac[sel])
@@ -413,4 +539,8 @@ def n_unit(unit: str) -> str:
 
 
 def _per_second(unit: str) -> str:
-    return f"{unit}/s" if unit else "1/s"
+    if not unit:
+        return "1/s"
+    if unit.endswith("/s"):
+        return unit + "2" if not unit.endswith("/s2") else unit
+    return f"{unit}/s"

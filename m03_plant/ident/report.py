@@ -11,6 +11,7 @@ from . import fit as fit_mod
 from . import loop as loop_mod
 from . import preprocess as pre_mod
 
+UNEXPLAINED_RATIO = 0.25
 SCORE_DOC = ("held-out BIC difference n_eff*ln(C_new/C_cur) + dk*ln(n_eff) (dimensionless); "
              f"an effect pays when score <= {loop_mod.BIC_PAYS} and it lowers some signal's held-out "
              f"RMS by >= {loop_mod.MIN_GAIN:.0%}")
@@ -26,7 +27,12 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
     eq = fin.eq
     sig_units = dict(zip(eq.signals, eq.signal_units))
     diag = summary["diagnostics"]
-    unexplained = any(d["structured"] for d in diag.values())
+    # unexplained: structure the diagnostics see, or a residual that is not small against the
+    # measured quantity (the model leaves more than ~6 % of its variance: RMS ratio > 0.25)
+    meas = eq.measured_rms(fin.p, summary["mask"])
+    ratio = {s: (fin.holdout_rms[s] / meas[s]) if meas[s] > 0 else 0.0 for s in eq.signals}
+    large = [s for s in eq.signals if ratio[s] > UNEXPLAINED_RATIO]
+    unexplained = any(d["structured"] for d in diag.values()) or bool(large)
     effects_tested = sorted({c.effect for c in loop.candidates})
     notes = list(summary["notes"])
     notes += [
@@ -53,8 +59,11 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                      "parameters (the same map for every candidate): residual = torque the model "
                      "needs minus torque applied.")
     if unexplained:
-        notes.append("Structure remains in the final residual (see diagnostics): the library's "
-                     "effects do not explain everything.")
+        notes.append("Not explained by the model and the library's effects: "
+                     + (f"held-out residual large against the measured quantity for {', '.join(large)} "
+                        f"(RMS ratio > {UNEXPLAINED_RATIO}); " if large else "")
+                     + ("structure remains in " + ", ".join(s for s, d in diag.items() if d["structured"])
+                        + " (see diagnostics)" if any(d["structured"] for d in diag.values()) else ""))
     tested = []
     for t in summary["tested"]:
         tested.append({k: v for k, v in t.items()})
@@ -93,6 +102,7 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                             "lag_peak_corr": {k: v["corr"] for k, v in d["lag"].items()}}
                         for s, d in diag.items()},
         "unexplained": bool(unexplained),
+        "residual_to_measured_rms": ratio,
         "notes": notes,
     }
     return _jsonable(rep)
@@ -228,13 +238,15 @@ def _figures(folder: Path, summary, loop, prep) -> list[str]:
         ax.legend(loc="upper right", fontsize=7)
     axs[-1, 0].set_xlabel("time [s]")
     fig.suptitle("residuals")
-    fig.tight_layout()
+    fig.subplots_adjust(hspace=0.45, wspace=0.3)
     fig.savefig(folder / "residuals_time.png", dpi=90)
     plt.close(fig)
     names.append("residuals_time.png")
 
     regs = loop._regressors(eq)
-    keys = list(regs)
+    # figure columns: the states reconstructed from data (positions, rates); all regressors are in
+    # the json diagnostics
+    keys = [k for k in regs if k in eq.known_states(fin.p)][:6] or list(regs)[:6]
     fig, axs = plt.subplots(ns, len(keys), figsize=(3.2 * len(keys), 2.6 * ns), squeeze=False)
     from .diagnostics import binned
 
@@ -252,7 +264,7 @@ def _figures(folder: Path, summary, loop, prep) -> list[str]:
                 ax.set_ylabel(s, fontsize=8)
             ax.legend(fontsize=6)
     fig.suptitle("held-out residual vs measured signals (binned means)")
-    fig.tight_layout()
+    fig.subplots_adjust(hspace=0.45, wspace=0.3)
     fig.savefig(folder / "residuals_vs_signals.png", dpi=80)
     plt.close(fig)
     names.append("residuals_vs_signals.png")
@@ -273,12 +285,15 @@ def _figures(folder: Path, summary, loop, prep) -> list[str]:
         dec = max(1, int(round(prep.window / eq.stride)))
         for r, lab in ((rb, "declared"), (rf, "final")):
             lb = ljung_box(np.concatenate([r[i, a2:b2][::dec] for a2, b2 in runs]))
+            if not lb["acf"]:
+                continue
             axs[i, 1].stem(np.arange(1, len(lb["acf"]) + 1) + (0.15 if lab == "final" else 0), lb["acf"],
                            linefmt="C1-" if lab == "final" else "C0-", label=f"{lab} (LB p={lb['p']:.2g})")
         axs[i, 1].set_xlabel("lag [filter windows]")
         axs[i, 1].set_ylabel("autocorrelation", fontsize=8)
-        axs[i, 1].legend(fontsize=6)
-    fig.tight_layout()
+        if axs[i, 1].get_legend_handles_labels()[0]:
+            axs[i, 1].legend(fontsize=6)
+    fig.subplots_adjust(hspace=0.45, wspace=0.3)
     fig.savefig(folder / "residual_lags.png", dpi=80)
     plt.close(fig)
     names.append("residual_lags.png")
@@ -295,7 +310,7 @@ def _figures(folder: Path, summary, loop, prep) -> list[str]:
             ax.axvline(loop_mod.BIC_PAYS, color="k", lw=0.8, ls="--")
             ax.set_title(f"round {r}: held-out BIC score (<= {loop_mod.BIC_PAYS} pays)", fontsize=9)
             ax.tick_params(labelsize=7)
-        fig.tight_layout()
+        fig.subplots_adjust(hspace=0.45, wspace=0.3)
         fig.savefig(folder / "candidate_scores.png", dpi=80)
         plt.close(fig)
         names.append("candidate_scores.png")

@@ -16,6 +16,7 @@ from .fit import EquationError
 from .loop import Loop, holdout_mask, rms_by_signal
 from .plants import PlantSource
 from .preprocess import prepare
+from .report import build_report, write_outputs
 
 
 def run(plant: str, data: str | Path, columns: str | Path, params: str | Path | None = None,
@@ -64,8 +65,6 @@ def run(plant: str, data: str | Path, columns: str | Path, params: str | Path | 
                 max_steps=int(fit_opts.get("max_steps", max_steps)), log=log,
                 effect_info=src.effect_info)
     summary = loop.run()
-    from .report import build_report, write_outputs
-
     rep = build_report(plant=str(plant), data=str(data), cmap=cmap, prep=prep, loop=loop,
                        summary=summary, source=src, params=None if params is None else str(params))
     rep["reference"] = _reference(cmap, src, loop, prep) if cmap.reference else None
@@ -116,8 +115,11 @@ def _reference(cmap, src: PlantSource, loop: Loop, prep) -> dict:
     if model:
         effects = [tuple(e) if not isinstance(e, dict) else (e["effect"], e["where"])
                    for e in model.get("effects", [])]
+        # effects the parameter file already switches on are not added twice
+        have = {pp.name for pp in src.build([]).parameters}
+        effects = [(e, w) for e, w in effects if not any(n.startswith(f"{w}.{e}.") for n in have)]
         m = src.build(effects)
-        eq = EquationError(m, prep, cmap.constants, loop.derive)
+        eq = EquationError(m, prep, cmap.constants, loop.derive, exclude_outputs=loop.exclude_outputs)
         eq.set_weights(loop.W)
         names = [pp.name for pp in m.parameters]
         vals = dict(model.get("parameters", {}))

@@ -74,6 +74,10 @@ def assemble(pf, effects):
         r_a = P("ankle_cable_ratio") * r_m
         ak80_cable_drive(b, f"ankle_{s}", f"ankle_{s}", P("ankle_cable_ratio"), P("ankle_cable_length"),
                          route_terms=[(f"knee_{s}", P("ankle_knee_coupling") * r_a)])
+        for j in ("hip", "knee", "ankle"):                      # Table 1 ranges as end stops
+            c = f"{j}_{s}"
+            b.joint_stop(c, P(f"{j}_range_min"), P(f"{j}_range_max"), P("joint_stop_stiffness"),
+                         P("joint_stop_damping"))
         for pt, x in (("heel", P("heel_x")), ("toe", P("toe_x"))):
             b.contact_point(f"foot_{s}.{pt}", f"foot_{s}", (x, -P("ankle_height")),
                             P("contact_stiffness"), P("contact_damping"), P("contact_friction"),
@@ -108,7 +112,8 @@ def assemble(pf, effects):
                      f"ankle_{s}.motor": P("ankle_cable_ratio") * (-(hip + knee))
                      + P("ankle_cable_ratio") * P("ankle_knee_coupling") * knee})
     height = L1 * ca.cos(hip) + L2 * ca.cos(hip + knee) + P("ankle_height")
-    pen = (P("total_mass") + m_pl) * P("gravity") / (4 * P("contact_stiffness"))
+    k_c = P("contact_stiffness")
+    pen = ca.if_else(k_c > 0, (P("total_mass") + m_pl) * P("gravity") / (4 * k_c), 0.0)
     pose["base.z"] = height - pen
     solve = ["base.z", "base.pitch"] + [f"{j}_{s}.motor" for s in SIDES for j in ("knee", "ankle")]
     balance = ["base.z", "base.pitch"] + [f"{j}_{s}" for s in SIDES for j in ("knee", "ankle")]
