@@ -93,7 +93,8 @@ def role_motors(a):
         {"can_id": j, "can_mask": 0x7FF, "extended": False} for j in (1, 2, 3, 4, 5, 6, STOP)])
     late, refused = [], 0
     end = bus.clock.now() + a.seconds + 0.5
-    while bus.clock.now() < end:
+    wall_end = time.monotonic() + 120          # guard: never outlive the benchmark
+    while bus.clock.now() < end and time.monotonic() < wall_end:
         m = bus.recv(0.1)
         if m is None:
             continue
@@ -311,10 +312,11 @@ def main(argv=None) -> int:
     print(f"  python-can virtual (peer, no timing):  {virt:9.0f} frames/s")
     print("== lockstep request/reply: 6 motors polled closed-loop (every frame wakes another "
           "process)")
-    fps, bus_s = lockstep_request_reply(max(50, a.frames // 24))
+    rr_cycles = 300
+    fps, bus_s = lockstep_request_reply(rr_cycles)
     results["lockstep_request_reply_frames_per_s"] = fps
     print(f"  can_emulator lockstep: {fps:9.0f} frames/s "
-          f"({fps * bus_s / (12 * max(50, a.frames // 24)):5.2f}x real time; "
+          f"({fps * bus_s / (12 * rr_cycles):5.2f}x real time; "
           f"{fps / virt:.3f}x python-can virtual streaming)")
 
     print(f"== realtime delivery - modelled EOF time, 6 motors at {a.rate:.0f} Hz, {a.seconds} s")
