@@ -10,12 +10,11 @@ a dead member is seen as end-of-stream). Every datagram starts with a 16-byte he
     i64 time_ns  bus time in integer nanoseconds (NO_DEADLINE = none)
 
 followed by the payload: a 16-byte Linux ``struct can_frame`` for SEND / FRAME, UTF-8 JSON for
-HELLO / WELCOME / CTRL / REPLY / NOTICE, nothing for WAIT / WAKE / BYE / COMMIT, SPEC_ENTRY
-records for SPEC. Host byte order, as SocketCAN.
+HELLO / WELCOME / CTRL / REPLY / NOTICE, nothing for WAIT / WAKE / BYE / COMMIT. Host byte order, as SocketCAN.
 
-Lockstep lookahead (SPEC / COMMIT): when a frame wakes exactly one member and nobody else can act
-before some later instant, the server also sends that member the frames it will receive next if
-it only keeps calling ``recv`` (no send, no sleep), computed without changing anything. The member
+Lockstep lookahead (FRAME_WOKE / COMMIT): when a frame wakes exactly one member and nobody else can
+act before some later instant, the server appends to that FRAME the frames the member will receive
+next if it only keeps calling ``recv`` (no send, no sleep), computed without changing anything. The member
 hands them out locally while its ``recv`` deadlines allow, and before its next message to the
 server says how many it used (COMMIT); the server then replays exactly that much of the bus and
 continues. Logs are identical with and without it (tested); it only saves round trips.
@@ -44,20 +43,19 @@ WAIT = 3       # lockstep: flags WAIT_ON_FRAME; time_ns = deadline; aux = frames
 CTRL = 4       # JSON request {"op": ..., ...}; aux = request id
 BYE = 5        # graceful leave: frames already queued still go out (as from a closed SocketCAN
                # socket); a connection that ends without BYE is a member that died: queue dropped
-COMMIT = 6     # lockstep: aux = how many speculative frames (SPEC) the member consumed
+COMMIT = 6     # lockstep: aux = how many lookahead frames the member consumed
 # server -> member
 WELCOME = 16   # JSON: member id, server config, epoch
 FRAME = 17     # can_frame; time_ns = timestamp; flags FRAME_OWN; aux = member's tx frames done
 WAKE = 18      # lockstep: the wait's deadline was reached; time_ns = now
 REPLY = 19     # JSON answer to CTRL; aux = request id
 NOTICE = 20    # JSON: asynchronous news for this member (state change, rejected datagram)
-SPEC = 21      # lockstep lookahead: aux = FRAME count it follows; payload = SPEC_ENTRY records:
-               # the frames this member gets next *if it does nothing but recv()*
-SPEC_ENTRY = struct.Struct("=qB7x16s")   # timestamp ns, FRAME flags, struct can_frame
+SPEC_ENTRY = struct.Struct("=qB7x16s")   # lookahead frame: timestamp ns, FRAME flags, can_frame
 
 WAIT_ON_FRAME = 0x01   # a frame delivered to the member ends the wait (recv); else only the deadline
 FRAME_OWN = 0x01       # this is the member's own frame echoed back (receive_own_messages)
-FRAME_WOKE = 0x02      # lockstep: this frame ended the member's recv wait; a SPEC follows
+FRAME_WOKE = 0x02      # lockstep: this frame ended the member's recv wait; SPEC_ENTRY records
+                       # (its lookahead, possibly none) follow the can_frame in the datagram
 
 CLOCKS = ("lockstep", "realtime")
 _CHANNEL_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")

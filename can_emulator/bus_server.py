@@ -146,6 +146,7 @@ class Member:
         self.backlog_frames = 0
         self.spec: list[int] = []    # timestamps of the speculative frames last sent to it
         self.spec_plan: list = []    # the bus events that lead to them (see _maybe_speculate)
+        self.deferred: list[bytes] | None = None  # lockstep: its waking FRAME and what follows
 
     def occupancy(self) -> int:
         return len(self.queue) + self.on_wire
@@ -201,7 +202,7 @@ class BusServer:
         self.joined_ever = 0
         self.events: list = []                 # heap of (time_ns, seq, kind, data)
         self.event_seq = 0
-        self._woken_pass: list[Member] = []   # lockstep: woken by a FRAME, owed a SPEC
+        self._woken_pass: list[Member] = []   # lockstep: woken by a FRAME held for its lookahead
         self._running = False
         self._wakeup_r, self._wakeup_w = os.pipe()
         self._last_member_wall = time.monotonic()
@@ -275,7 +276,8 @@ class BusServer:
     def _timeout(self, spin_ns: int) -> float | None:
         """Seconds select() may block before the next thing the server must do."""
         if self.lockstep:
-            if self._due_now() or (self._may_advance() and self._next_event() is not None):
+            if self._woken_pass or self._due_now() or (self._may_advance()
+                                                        and self._next_event() is not None):
                 return 0.0
             return self._idle_timeout()
         t = self._next_event()
@@ -680,9 +682,12 @@ class BusServer:
         wakes = m.waiting is not None and m.waiting[1]
         if wakes:
             m.waiting = None
-            if self.lockstep:
-                flags |= bp.FRAME_WOKE
+            if self.lockstep and m.deferred is None:
+                # held until the end of this pass, when its lookahead is known (_maybe_speculate)
+                m.deferred = [bp.HEADER.pack(bp.FRAME, flags | bp.FRAME_WOKE, 0,
+                                             m.tx_done & 0xFFFFFFFF, t) + packed]
                 self._woken_pass.append(m)
+                return
         self._send(m, bp.HEADER.pack(bp.FRAME, flags, 0, m.tx_done & 0xFFFFFFFF, t) + packed)
 
     def _push_event(self, t: int, kind: str, data) -> None:
@@ -695,6 +700,9 @@ class BusServer:
 
     def _send(self, m: Member, data: bytes, control: bool = False) -> None:
         if self.members.get(m.fd) is not m:
+            return
+        if m.deferred is not None:
+            m.deferred.append(data)  # keeps the order behind its held waking FRAME
             return
         if m.backlog:
             m.backlog.append(data)
@@ -827,9 +835,9 @@ class BusServer:
 
     # -- lockstep lookahead --------------------------------------------------------------------------
     def _maybe_speculate(self) -> None:
-        """Every member a FRAME woke in this pass gets its SPEC: the frames it will receive next
-        provided it only calls recv() (computed without changing state), when it is the only one
-        running and no fault draws random numbers; an empty SPEC otherwise."""
+        """Release the FRAMEs that woke members in this pass. The woken member gets appended to
+        it the frames it will receive next provided it only calls recv() (computed without
+        changing state), when it is the only one running and no fault draws random numbers."""
         woken, self._woken_pass = self._woken_pass, []
         if not woken:
             return
@@ -850,8 +858,7 @@ class BusServer:
                     other_deadline = m.waiting[0]
         for m in woken:
             if m is not runner:
-                self._send(m, bp.pack(bp.SPEC, aux=m.frames_sent & 0xFFFFFFFF, time_ns=self.vnow),
-                           control=True)
+                self._release(m, b"")
         if runner is None:
             return
         members = list(self.by_id.values())
@@ -896,9 +903,17 @@ class BusServer:
             bus_free += bits_to_ns(best.bits, br)
         runner.spec = times
         runner.spec_plan = plan
-        self._send(runner, bp.pack(bp.SPEC, b"".join(entries),
-                                   aux=runner.frames_sent & 0xFFFFFFFF, time_ns=self.vnow),
-                   control=True)
+        self._release(runner, b"".join(entries))
+
+    def _release(self, m: Member, lookahead: bytes) -> None:
+        """Send a member its held waking FRAME, with ``lookahead`` entries appended, and what
+        was queued behind it."""
+        held, m.deferred = m.deferred or [], None
+        if not held:
+            return
+        self._send(m, held[0] + lookahead, control=True)
+        for data in held[1:]:
+            self._send(m, data, control=data[0] != bp.FRAME)
 
     def _commit(self, m: Member, used: int) -> None:
         """The member consumed ``used`` speculative frames: apply the planned bus events up to

@@ -123,8 +123,7 @@ class EmulatorBus(BusABC):
         self._done_hint = 0
         self._spec: deque = deque()      # lockstep lookahead frames (see bus_protocol)
         self._spec_used = 0
-        self._spec_ok = False            # the last waking FRAME's SPEC may be used
-        self._spec_wait = False          # ... and has not arrived yet
+        self._spec_ok = False            # the last waking FRAME's lookahead may be used
         self._recv_own = bool(receive_own_messages)
         self.control_only = bool(control_only)
         self._sock = None
@@ -237,25 +236,22 @@ class EmulatorBus(BusABC):
         kind, flags, _res, aux, t_ns = bp.HEADER.unpack_from(data)
         if kind == bp.FRAME:
             self._frames_received += 1
+            end = bp.HEADER_SIZE + CAN_FRAME.size
             if flags & bp.FRAME_WOKE:
-                self._spec_ok = self._spec_wait = True   # a SPEC for this frame count follows
+                # lookahead entries follow the frame (see bus_protocol)
+                self._spec_ok = True
                 self._spec.clear()
+                step = bp.SPEC_ENTRY.size
+                self._spec.extend(bp.SPEC_ENTRY.unpack_from(data, i)
+                                  for i in range(end, len(data) - step + 1, step))
             if self.lockstep and t_ns > self._now_ns:
                 self._now_ns = t_ns
             if aux > self._done_hint:
                 self._done_hint = aux
-            self._rx.append((t_ns, flags, data[bp.HEADER_SIZE:]))
+            self._rx.append((t_ns, flags, data[bp.HEADER_SIZE:end]))
             return
         if self.lockstep and t_ns > self._now_ns and kind != bp.REPLY:
             self._now_ns = t_ns
-        if kind == bp.SPEC:
-            if self._spec_ok and aux == (self._frames_received & 0xFFFFFFFF):
-                body = data[bp.HEADER_SIZE:]
-                step = bp.SPEC_ENTRY.size
-                self._spec.extend(bp.SPEC_ENTRY.unpack_from(body, i)
-                                  for i in range(0, len(body) - step + 1, step))
-                self._spec_wait = False
-            return
         if kind == bp.WAKE:
             self._woken = True
         elif kind == bp.REPLY:
@@ -279,7 +275,7 @@ class EmulatorBus(BusABC):
                 self._sock.send(bp.pack(bp.COMMIT, aux=self._spec_used))
             self._spec_used = 0
             self._spec.clear()
-            self._spec_ok = self._spec_wait = False
+            self._spec_ok = False
         self._sock.send(data)
 
     def _drain(self) -> None:
@@ -351,10 +347,6 @@ class EmulatorBus(BusABC):
         if timeout is not None and timeout <= 0:
             return None
         deadline = bp.NO_DEADLINE if timeout is None else self._now_ns + max(1, round(timeout * 1e9))
-        while self._spec_wait:           # the server sends it right after the waking frame
-            self._read_blocking()
-            if self._rx:
-                return self._message(self._rx.popleft())
         if self._spec and self._spec[0][0] <= deadline:
             # what the server would deliver next, since this member did nothing but wait
             t_ns, flags, raw = self._spec.popleft()
