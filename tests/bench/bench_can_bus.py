@@ -88,26 +88,29 @@ def role_poller(a):
 
 
 def role_motors(a):
+    """Answers IDs 1..6 on ID 0 until the controller's STOP frame; always reports."""
     _pin(a.cpu)
     bus = _bus(a.channel, a.dir, name="motors", tx_queue_len=64, can_filters=[
         {"can_id": j, "can_mask": 0x7FF, "extended": False} for j in (1, 2, 3, 4, 5, 6, STOP)])
-    late, refused = [], 0
-    end = bus.clock.now() + a.seconds + 0.5
+    late, refused, error = [], 0, None
     wall_end = time.monotonic() + 120          # guard: never outlive the benchmark
-    while bus.clock.now() < end and time.monotonic() < wall_end:
-        m = bus.recv(0.1)
-        if m is None:
-            continue
-        if m.arbitration_id == STOP:
-            break
-        late.append(bus.clock.now() - m.timestamp)
-        d = bytes(m.data)
-        try:
-            bus.send(can.Message(arbitration_id=0, is_extended_id=False,
-                                 data=bytes([m.arbitration_id]) + d[:2] + b"\x80\x08\x00\x19\x00"))
-        except can.CanOperationError:
-            refused += 1
-    print(json.dumps({"late": late, "refused": refused}), flush=True)
+    try:
+        while time.monotonic() < wall_end:
+            m = bus.recv(0.1)
+            if m is None:
+                continue
+            if m.arbitration_id == STOP:
+                break
+            late.append(bus.clock.now() - m.timestamp)
+            d = bytes(m.data)
+            try:
+                bus.send(can.Message(arbitration_id=0, is_extended_id=False,
+                                     data=bytes([m.arbitration_id]) + d[:2] + b"\x80\x08\x00\x19\x00"))
+            except can.CanOperationError:
+                refused += 1
+    except Exception as exc:  # noqa: BLE001 - reported to the orchestrator
+        error = repr(exc)
+    print(json.dumps({"late": late, "refused": refused, "error": error}), flush=True)
     bus.shutdown()
 
 
