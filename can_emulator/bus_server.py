@@ -624,7 +624,7 @@ class BusServer:
         can_id = frame.can_id
         if not self.lockstep:
             # how long before its end of frame the server hands a frame out (realtime)
-            self.stats.send_lead_ns.append(eof - self.now())
+            self.stats.send_lead.add(eof - self.now())
         for m in self.by_id.values():
             own = m is owner
             if m.state == "bus_off" or (own and not m.recv_own) or (lost and not own):

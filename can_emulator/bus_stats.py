@@ -1,8 +1,54 @@
-"""Bus statistics: load, per-ID counts and queue-to-end-of-frame latency, drops by reason."""
+"""Bus statistics: load, per-ID counts and queue-to-end-of-frame latency, drops by reason.
+
+Counts, sums, minima and maxima are exact; percentiles come from at most SAMPLES values per
+series (a uniform reservoir sample with a fixed seed once a series is longer), so memory stays
+bounded in long runs and the numbers stay reproducible.
+"""
 from __future__ import annotations
 
+import random
 from array import array
 from collections import Counter
+
+SAMPLES = 1_000_000
+
+
+class Series:
+    """Exact count/sum/min/max of integer nanoseconds plus a bounded sample for percentiles."""
+
+    __slots__ = ("n", "total", "lo", "hi", "sample", "_rng")
+
+    def __init__(self):
+        self.n = 0
+        self.total = 0
+        self.lo = None
+        self.hi = None
+        self.sample = array("q")
+        self._rng = None
+
+    def add(self, v: int) -> None:
+        self.n += 1
+        self.total += v
+        if self.lo is None or v < self.lo:
+            self.lo = v
+        if self.hi is None or v > self.hi:
+            self.hi = v
+        if len(self.sample) < SAMPLES:
+            self.sample.append(v)
+        else:  # reservoir sampling (Vitter's algorithm R)
+            if self._rng is None:
+                self._rng = random.Random(0)
+            j = self._rng.randrange(self.n)
+            if j < SAMPLES:
+                self.sample[j] = v
+
+    def summary(self) -> dict:
+        s = sorted(self.sample)
+        nan = float("nan")
+        return {"min": self.lo * 1e-9 if self.n else nan,
+                "mean": self.total / self.n * 1e-9 if self.n else nan,
+                "p50": _percentile(s, 50), "p99": _percentile(s, 99),
+                "max": self.hi * 1e-9 if self.n else nan}
 
 
 def _percentile(sorted_ns: list[int], q: float) -> float:
@@ -14,13 +60,13 @@ def _percentile(sorted_ns: list[int], q: float) -> float:
 
 
 class IdStats:
-    __slots__ = ("count", "bits", "busy_ns", "latency_ns")
+    __slots__ = ("count", "bits", "busy_ns", "latency")
 
     def __init__(self):
         self.count = 0
         self.bits = 0
         self.busy_ns = 0
-        self.latency_ns = array("q")
+        self.latency = Series()
 
 
 class BusStats:
@@ -37,7 +83,7 @@ class BusStats:
         self.retransmissions = 0
         self.deliveries = 0
         self.dropped: Counter[str] = Counter()
-        self.send_lead_ns = array("q")  # realtime: EOF minus the wall time the frame was sent
+        self.send_lead = Series()  # realtime: EOF minus the wall time the frame was sent
 
     def frame_done(self, extended: bool, arbitration_id: int, bits: int, busy_ns: int,
                    latency_ns: int) -> None:
@@ -47,32 +93,26 @@ class BusStats:
         s.count += 1
         s.bits += bits
         s.busy_ns += busy_ns
-        s.latency_ns.append(latency_ns)
+        s.latency.add(latency_ns)
         self.busy_ns += busy_ns
         self.frames += 1
 
     def _lead(self) -> dict:
-        lead = sorted(self.send_lead_ns)
-        return {"count": len(lead), "min": lead[0] * 1e-9 if lead else float("nan"),
-                "p1": _percentile(lead, 1), "p50": _percentile(lead, 50)}
+        d = self.send_lead.summary()
+        s = sorted(self.send_lead.sample)
+        return {"count": self.send_lead.n, "min": d["min"], "p1": _percentile(s, 1),
+                "p50": d["p50"]}
 
     def snapshot(self, now_ns: int, members: list[dict] | None = None) -> dict:
         elapsed = now_ns * 1e-9
         per_id = {}
         for (ext, ident), s in sorted(self.per_id.items(), key=lambda kv: (kv[0][0], kv[0][1])):
-            lat = sorted(s.latency_ns)
             per_id[f"0x{ident:08X}" if ext else f"0x{ident:03X}"] = {
                 "extended": ext,
                 "count": s.count,
                 "bits": s.bits,
                 "load": (s.busy_ns * 1e-9 / elapsed) if elapsed > 0 else 0.0,
-                "latency_s": {
-                    "min": lat[0] * 1e-9 if lat else float("nan"),
-                    "mean": (sum(lat) / len(lat)) * 1e-9 if lat else float("nan"),
-                    "p50": _percentile(lat, 50),
-                    "p99": _percentile(lat, 99),
-                    "max": lat[-1] * 1e-9 if lat else float("nan"),
-                },
+                "latency_s": s.latency.summary(),
             }
         return {
             "time_s": elapsed,

@@ -235,3 +235,20 @@ def test_stats_json_written(tmp_path):
     assert stats["per_id"]["0x001"]["latency_s"]["max"] == pytest.approx(122e-6)
     assert stats["per_id"]["0x000"]["latency_s"]["max"] == pytest.approx(247e-6)
     assert stats["bus_load"] == pytest.approx(250e-6 / stats["time_s"])
+
+
+def test_latency_statistics_stay_bounded_and_exact_where_promised(monkeypatch):
+    import statistics
+
+    from can_emulator import bus_stats
+    monkeypatch.setattr(bus_stats, "SAMPLES", 2000)
+    rng = random.Random(1)
+    values = [rng.randrange(10**6) for _ in range(50_000)]
+    s = bus_stats.Series()
+    for v in values:
+        s.add(v)
+    d = s.summary()
+    assert len(s.sample) == 2000                                  # bounded memory
+    assert d["min"] == min(values) * 1e-9 and d["max"] == max(values) * 1e-9   # exact
+    assert d["mean"] == pytest.approx(statistics.fmean(values) * 1e-9)
+    assert d["p50"] == pytest.approx(statistics.median(values) * 1e-9, rel=0.05)  # sampled
