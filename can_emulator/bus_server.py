@@ -58,6 +58,7 @@ DEFAULT_TX_QUEUE_LEN = 10     # like a Linux CAN netdev's txqueuelen
 MAX_TX_QUEUE_LEN = 65536
 RX_BACKLOG_LIMIT = 8192       # frames waiting for a member that does not read, before drops
 EOF_TO_BUS_FREE_BITS = 3      # intermission after the end-of-frame field
+DECIDE_MARGIN_NS = 100_000    # realtime: time allowed for a sent frame to reach the server
 
 
 @dataclass
@@ -76,6 +77,8 @@ class BusConfig:
     spin_us: int = 200
     cpu: int | None = None          # pin the server process to this CPU
     rt_priority: int | None = None  # realtime: run the server under SCHED_FIFO at this priority
+    tx_latency: float = 0.0         # s from send() until the frame can compete for the bus (the
+                                    # host-to-controller path of a real adapter); both clocks
     socket_dir: str | None = None
     lookahead: int = 2048           # lockstep: at most this many speculative frames (0 = off)
 
@@ -88,11 +91,13 @@ class BusConfig:
         if not 1 <= int(self.tx_queue_len) <= MAX_TX_QUEUE_LEN:
             raise ValueError(f"tx_queue_len {self.tx_queue_len!r}: 1..{MAX_TX_QUEUE_LEN}")
         Faults.from_dict(self.faults)  # validate early, with a clear message
+        if not isinstance(self.tx_latency, (int, float)) or not 0 <= self.tx_latency <= 1:
+            raise ValueError(f"tx_latency {self.tx_latency!r}: seconds in [0, 1]")
 
     def public(self) -> dict:
         return {"channel": self.channel, "bitrate": self.bitrate, "clock": self.clock,
                 "tx_queue_len": self.tx_queue_len, "start_members": self.start_members,
-                "seed": self.seed}
+                "seed": self.seed, "tx_latency": self.tx_latency}
 
 
 class Pending:
@@ -194,6 +199,11 @@ class BusServer:
         self.faults = Faults.from_dict(config.faults)
         self.babbler = Babbler(self.faults.babble, self.bitrate) if self.faults.babble else None
         self.epoch_ns = time.monotonic_ns()
+        self.tx_latency_ns = int(round(config.tx_latency * 1e9))
+        # realtime: a frame eligible at T was sent by T - tx_latency, so arbitration at T can be
+        # decided that much earlier (minus a margin for the datagram to arrive), which gives the
+        # receivers more lead before the end of frame; exact, not an approximation
+        self.decide_ahead_ns = 0 if self.lockstep else max(0, self.tx_latency_ns - DECIDE_MARGIN_NS)
         self.vnow = 0                          # lockstep virtual time (ns)
         self.busy_until = 0                    # bus free from this instant (ns)
         self.members: dict[int, Member] = {}   # by fd
@@ -283,7 +293,7 @@ class BusServer:
         t = self._next_event()
         if t is None:
             return self._idle_timeout()
-        left = t - self.now() - spin_ns
+        left = t - self.decide_ahead_ns - self.now() - spin_ns
         return max(0.0, left * 1e-9)
 
     def _idle_timeout(self) -> float | None:
@@ -434,7 +444,7 @@ class BusServer:
                                           f"({m.tx_queue_len} frames, ENOBUFS)")
             return
         now = self.now()
-        queued = now if self.lockstep else min(max(t_ns, 0), now)
+        queued = (now if self.lockstep else min(max(t_ns, 0), now)) + self.tx_latency_ns
         m.queue.append(Pending(frame, m, m.tx_frames, queued))
         m.tx_frames += 1
 
@@ -562,14 +572,16 @@ class BusServer:
         return t
 
     def _arbitrate(self, now: int) -> bool:
-        """Start the next frame if the bus is free at ``now``; True if one started."""
-        if self.busy_until > now:
+        """Start the next frame if the bus is free at ``now`` (realtime: up to
+        ``decide_ahead_ns`` later, see __init__); True if one started."""
+        horizon = now + self.decide_ahead_ns
+        if self.busy_until > horizon:
             return False
         ready = self._earliest_ready()
         if ready is None:
             return False
         sof = max(self.busy_until, ready)
-        if sof > now:
+        if sof > horizon:
             return False
         heads = self._heads(sof)
         winner = min(heads, key=lambda p: p.key)
@@ -781,7 +793,7 @@ class BusServer:
                 return ready is not None and ready <= now
             return False
         ready = self._earliest_ready()
-        return ready is not None and max(ready, self.busy_until) <= now
+        return ready is not None and max(ready, self.busy_until) <= now + self.decide_ahead_ns
 
     def _next_event(self) -> int | None:
         """The next instant something happens by itself (ns), or None."""
@@ -867,16 +879,14 @@ class BusServer:
         br = self.bitrate
         entries, times, plan = [], [], []
         while len(entries) < self.config.lookahead:
-            best = None
-            for m in members:
-                i = pos[m.id]
-                if i < len(m.queue):
-                    p = m.queue[i]
-                    if best is None or p.key < best.key:
-                        best = p
-            if best is None or bus_free >= other_deadline:
+            heads = [m.queue[pos[m.id]] for m in members if pos[m.id] < len(m.queue)]
+            if not heads:
                 break
-            eof = bus_free + bits_to_ns(best.bits - EOF_TO_BUS_FREE_BITS, br)
+            sof = max(bus_free, min(p.queued_ns for p in heads))
+            if sof >= other_deadline:
+                break
+            best = min((p for p in heads if p.queued_ns <= sof), key=lambda p: p.key)
+            eof = sof + bits_to_ns(best.bits - EOF_TO_BUS_FREE_BITS, br)
             if eof >= other_deadline:
                 break
             owner, can_id = best.owner, best.frame.can_id
@@ -898,9 +908,9 @@ class BusServer:
             if to_runner:
                 entries.append(bp.SPEC_ENTRY.pack(eof, flags, best.frame.pack()))
                 times.append(eof)
-            plan.append((best, bus_free, eof, to_runner, others))
+            plan.append((best, sof, eof, to_runner, others))
             pos[owner.id] += 1
-            bus_free += bits_to_ns(best.bits, br)
+            bus_free = sof + bits_to_ns(best.bits, br)
         runner.spec = times
         runner.spec_plan = plan
         self._release(runner, b"".join(entries))
@@ -1005,6 +1015,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--idle-exit", type=float, default=None,
                    help="exit after this many seconds without members (default: run until killed)")
     p.add_argument("--cpu", type=int, default=None, help="pin the server to this CPU")
+    p.add_argument("--tx-latency", type=float, default=0.0,
+                   help="seconds from send() until a frame competes for the bus (adapter path)")
     p.add_argument("--rt-priority", type=int, default=None,
                    help="realtime: SCHED_FIFO priority of the server (needs root/CAP_SYS_NICE)")
     p.add_argument("--spin-us", type=int, default=200,
@@ -1038,7 +1050,8 @@ def main(argv: list[str] | None = None) -> int:
                            seed=args.seed, faults=_load_faults(args.faults),
                            idle_exit=args.idle_exit, stats_json=args.stats_json,
                            spin_us=args.spin_us, cpu=args.cpu, socket_dir=args.socket_dir,
-                           lookahead=args.lookahead, rt_priority=args.rt_priority)
+                           lookahead=args.lookahead, rt_priority=args.rt_priority,
+                           tx_latency=args.tx_latency)
         server = BusServer(config)
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"m03 can-bus: {exc}", file=sys.stderr)

@@ -98,7 +98,8 @@ class EmulatorBus(BusABC):
                  start_members: int = 0, seed: int = 0, faults: dict | str | None = None,
                  idle_exit: float = 2.0, stats_json: str | None = None,
                  connect_timeout: float = 10.0, cpu: int | None = None, fd: bool = False,
-                 control_only: bool = False, rt_priority: int | None = None, **kwargs):
+                 control_only: bool = False, rt_priority: int | None = None,
+                 tx_latency: float | None = None, **kwargs):
         if fd:
             raise CanInitializationError("can_emulator emulates classical CAN only (fd=True given)")
         if clock is not None and clock not in bp.CLOCKS:
@@ -132,7 +133,8 @@ class EmulatorBus(BusABC):
 
         server_args = {"bitrate": bitrate, "clock": clock, "start_members": start_members,
                        "seed": seed, "faults": faults, "idle_exit": idle_exit,
-                       "stats_json": stats_json, "socket_dir": socket_dir}
+                       "stats_json": stats_json, "socket_dir": socket_dir,
+                       "tx_latency": tx_latency}
         self._sock = self._connect(autostart, server_args, connect_timeout)
         hello = {"version": bp.PROTOCOL_VERSION, "name": name or _default_name(),
                  "pid": os.getpid(), "receive_own_messages": self._recv_own,
@@ -589,6 +591,8 @@ def _spawn_server(channel: str, path, args: dict) -> subprocess.Popen:
         cmd += ["--stats-json", str(args["stats_json"])]
     if args.get("socket_dir"):
         cmd += ["--socket-dir", str(args["socket_dir"])]
+    if args.get("tx_latency"):
+        cmd += ["--tx-latency", repr(float(args["tx_latency"]))]
     log_file = open(path.with_suffix(".log"), "ab")
     try:
         return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file,

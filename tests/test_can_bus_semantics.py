@@ -252,3 +252,53 @@ def test_latency_statistics_stay_bounded_and_exact_where_promised(monkeypatch):
     assert d["min"] == min(values) * 1e-9 and d["max"] == max(values) * 1e-9   # exact
     assert d["mean"] == pytest.approx(statistics.fmean(values) * 1e-9)
     assert d["p50"] == pytest.approx(statistics.median(values) * 1e-9, rel=0.05)  # sampled
+
+
+def test_tx_latency_delays_eligibility_in_the_model():
+    # A frame competes for the bus tx_latency after send(): its EOF moves by exactly that much.
+    f = msg(0x20, MIT_ZERO)
+    with bus_server(tx_latency=200e-6) as srv:
+        got, _ = run_members(srv, (collect(1), {}), (sender(f), {}))
+    assert ns(got[0].timestamp) == 200_000 + serial_eof_times_ns([f])[0]
+
+
+@pytest.mark.parametrize("tx_latency", [0.0, 150e-6])
+def test_lookahead_is_invisible_with_and_without_tx_latency(tx_latency):
+    # Six request/reply pairs plus a listener; logs with the lookahead on and off must agree.
+    import threading
+
+    def scenario(lookahead):
+        stop = threading.Event()
+
+        def controller(bus):
+            out = []
+            for k in range(8):
+                for j in range(1, 7):
+                    bus.send(msg(j, bytes([k, j]) + bytes(6)))
+                for _ in range(6):
+                    m = bus.recv(0.1)
+                    out.append((ns(m.timestamp), m.arbitration_id, bytes(m.data)))
+            stop.set()
+            return out
+
+        def motors(bus):
+            while not stop.is_set():
+                m = bus.recv(0.01)
+                if m is not None:
+                    bus.send(msg(0, bytes([m.arbitration_id]) + bytes(m.data[:2])))
+
+        def listener(bus):
+            out = []
+            while (m := bus.recv(0.05)) is not None:
+                out.append((ns(m.timestamp), m.arbitration_id, bytes(m.data)))
+            return out
+
+        only0 = {"can_filters": [{"can_id": 0, "can_mask": 0x7FF, "extended": False}]}
+        cmds = {"can_filters": [{"can_id": j, "can_mask": 0x7FF, "extended": False}
+                                for j in range(1, 7)]}
+        with bus_server(tx_latency=tx_latency, lookahead=lookahead) as srv:
+            return run_members(srv, (controller, only0), (motors, cmds), (listener, {}))
+
+    on, off = scenario(2048), scenario(0)
+    assert on[0] == off[0] and on[2] == off[2]
+    assert len(on[2]) == 8 * 12
