@@ -268,10 +268,11 @@ def virtual_latency(seconds, rate):
     return late
 
 
-def realtime_jitter(seconds, rate, server_cpu, member_cpu, spin_us=200, rt=None):
+def realtime_jitter(seconds, rate, server_cpu, member_cpu, spin_us=200, rt=None, tx_latency=0.0):
+    kw = {"tx_latency": tx_latency} if tx_latency else {}
     m, c = _run("realtime", [("motors", member_cpu, {"seconds": seconds}),
                              ("controller", member_cpu, {"seconds": seconds, "rate": rate})],
-                cpu=server_cpu, spin_us=spin_us, rt=rt)
+                cpu=server_cpu, spin_us=spin_us, rt=rt, **kw)
     return c["late"] + m["late"], c["missing"], c["refused"] + m["refused"], c["cycles"]
 
 
@@ -325,15 +326,18 @@ def main(argv=None) -> int:
     print(f"== realtime delivery - modelled EOF time, 6 motors at {a.rate:.0f} Hz, {a.seconds} s")
     vl = virtual_latency(a.seconds, a.rate)
     results["virtual_latency_us"] = {"p50": pct(vl, 50) * 1e6, "p99": pct(vl, 99) * 1e6}
-    placements = [("unpinned", None, None, None), ("unpinned, SCHED_FIFO 10", None, None, 10)]
+    placements = [("unpinned", None, None, None, 0.0),
+                  ("unpinned, SCHED_FIFO 10", None, None, 10, 0.0),
+                  ("FIFO, tx_latency 200 us", None, None, 10, 200e-6)]
     if ncpu >= 2:
-        placements += [("server cpu0, members cpu1", 0, 1, None),
-                       ("srv cpu0, members cpu1, FIFO", 0, 1, 10)]
-    for label, scpu, mcpu, rt in placements:
+        placements += [("server cpu0, members cpu1", 0, 1, None, 0.0),
+                       ("srv cpu0, members cpu1, FIFO", 0, 1, 10, 0.0)]
+    for label, scpu, mcpu, rt, txl in placements:
         if rt and os.geteuid() != 0:
             print(f"  {label:26s}: skipped (SCHED_FIFO needs root)")
             continue
-        late, missing, refused, cycles = realtime_jitter(a.seconds, a.rate, scpu, mcpu, rt=rt)
+        late, missing, refused, cycles = realtime_jitter(a.seconds, a.rate, scpu, mcpu, rt=rt,
+                                                         tx_latency=txl)
         r = {"p50": pct(late, 50) * 1e6, "p99": pct(late, 99) * 1e6, "max": max(late) * 1e6,
              "min": min(late) * 1e6, "frames": len(late), "late_replies": missing,
              "refused_sends": refused, "cycles": cycles}
