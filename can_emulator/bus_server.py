@@ -26,7 +26,6 @@ as ``rx_overflow``), as a SocketCAN socket with a full receive buffer does.
 from __future__ import annotations
 
 import argparse
-import errno
 import heapq
 import json
 import logging

@@ -39,7 +39,6 @@ import threading
 import time
 from collections import deque
 
-import can
 from can import BusABC, BusState, CanInitializationError, CanOperationError, Message
 
 from . import bus_protocol as bp
