@@ -439,6 +439,25 @@ Status snapshotDeserialize(ModelInstance *comp, const uint8_t *buffer, size_t si
                    bad >= 0 ? nameOf(StoreState, (size_t)bad) : "life-cycle state or time");
         return Error;
     }
+    /* The settable values must pass the same checks as a set call: a serialized state is
+     * outside input from a file, and a negative mass must not enter through it. */
+    for (size_t vr = 0; vr < N_VARIABLES; vr++) {
+        const VariableInfo *v = &modelVariables[vr];
+        double value;
+        switch (v->storage) {
+            case StoreInput:     value = data.u[v->index]; break;
+            case StoreParameter: value = data.p[v->index]; break;
+            case StoreSolver:    value = data.solver[v->index]; break;
+            default: continue;
+        }
+        if (!isfinite(value) || value < v->min || value > v->max) {
+            logMessage(comp, Error, LogError,
+                       "deserializeFMUState: corrupt state: %s = %.17g is %s [%g, %g]", v->name,
+                       value, isfinite(value) ? "outside its range" : "not finite, range",
+                       v->min, v->max);
+            return Error;
+        }
+    }
     InstanceData *s = *snapshot ? *snapshot : malloc(sizeof(InstanceData));
     if (!s) {
         logMessage(comp, Error, LogError, "deserializeFMUState: out of memory");

@@ -166,6 +166,25 @@ def test_corrupt_serialized_state(slave):
     slave.free_state(state)
 
 
+@pytest.mark.parametrize("bad", [-1.0, math.nan])
+def test_serialized_state_with_bad_parameter_refused(slave, bad):
+    """A serialized state is outside data: a negative (or NaN) mass in it is refused like a set
+    call would refuse it, and the instance keeps its values."""
+    import struct
+    assert slave.set("mass", 1.2345678901) == OK      # a value that occurs once in the bytes
+    running(slave)
+    state = slave.get_state()
+    data = bytearray(slave.serialize(state))
+    at = data.find(struct.pack("<d", 1.2345678901))
+    assert at > 0 and data.count(struct.pack("<d", 1.2345678901)) == 1
+    data[at:at + 8] = struct.pack("<d", bad)
+    with pytest.raises(Exception):
+        slave.deserialize(bytes(data))
+    assert "corrupt state: mass" in slave.last_error()
+    assert slave.get("mass") == 1.2345678901
+    slave.free_state(state)
+
+
 def test_wrong_guid_refused(pendulum_fmus):
     """An importer with a stale modelDescription (wrong token) gets no instance and a reason."""
     from fmpy import extract, read_model_description
