@@ -353,14 +353,32 @@ Status enterInitializationMode(ModelInstance *comp, double startTime, bool stopT
     return OK;
 }
 
+/* Warning (logged) when x0(p) is not the static equilibrium the model solves for: for these
+ * parameters none was found and the start is only the model's guessed pose. */
+static Status checkInitialResidual(ModelInstance *comp) {
+    double r = 0;
+    if (callCore(comp, MODEL_INITIAL_RESIDUAL, comp->d.p, NULL, NULL, NULL, &r) != 0) {
+        logMessage(comp, Error, LogError, "initial state: the model core failed");
+        return Error;
+    }
+    if (r <= MODEL_INITIAL_RESIDUAL_TOLERANCE) return OK;
+    logMessage(comp, Warning, LogWarning,
+               "initial state: no static equilibrium found for the given parameters (residual "
+               "%g > %g); the simulation starts from the model's guessed pose, not at rest",
+               r, MODEL_INITIAL_RESIDUAL_TOLERANCE);
+    return Warning;
+}
+
 Status exitInitializationMode(ModelInstance *comp) {
     if (computeInitialState(comp, comp->d.x) != OK) return Error;
+    const Status status = checkInitialResidual(comp);
+    if (status > Warning) return status;
     comp->d.state = StepMode;
     comp->d.nSubsteps = 0;
     comp->outputsValid = false;
     logMessage(comp, OK, LogEvents, "initialised at t = %g (%d states, sub-step %g s)",
                comp->d.time, NX, comp->d.solver[SOLVER_SUBSTEP]);
-    return OK;
+    return status;
 }
 
 /* ---- snapshots ------------------------------------------------------------------------------- */

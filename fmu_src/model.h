@@ -6,7 +6,8 @@
  *   config.h            identifier, instantiation token, sizes, names of the core functions
  *   model_variables.c   the variable table (name, storage, variability, start, min, max), indexed by
  *                       value reference
- *   <id>_core.c/.h      the CasADi-generated step, output and initial-state functions
+ *   <id>_core.c/.h      the CasADi-generated step, output, initial-state and initial-residual
+ *                       functions
  * The glue is FMI-version agnostic except for fmi2Functions.c / fmi3Functions.c, which translate
  * the two standards' calls into the functions declared here.
  *
@@ -112,7 +113,7 @@ typedef struct ModelInstance {
     bool outputsValid;          /* y matches (x, u, p) */
     double y[ARRAY_LEN(NY)];
 
-    /* CasADi work memory, sized for the largest of the three core functions. */
+    /* CasADi work memory, sized for the largest of the core functions. */
     const casadi_real *arg[MODEL_SZ_ARG];   /* >= 4 */
     casadi_real *res[MODEL_SZ_RES];
     casadi_int iw[ARRAY_LEN(MODEL_SZ_IW)];
@@ -154,7 +155,8 @@ Status setFloat64Array(ModelInstance *comp, const char *function, const uint32_t
 
 Status enterInitializationMode(ModelInstance *comp, double startTime, bool stopTimeDefined,
                                double stopTime);
-/* Computes the consistent initial state x0(p) and enters Step Mode. */
+/* Computes the consistent initial state x0(p) and enters Step Mode; Warning (logged) when x0 is
+ * not at the model's static equilibrium (initial residual above its tolerance). */
 Status exitInitializationMode(ModelInstance *comp);
 
 /* Snapshots (FMI "FMU state"). */

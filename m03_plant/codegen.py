@@ -3,9 +3,10 @@
 ``generate_sources(model, out_dir)`` writes the files that, together with the shared hand-written
 glue in ``fmu_src/`` (which never changes per model), make a complete FMU source tree:
 
-- ``<id>_core.c`` / ``<id>_core.h`` — CasADi-generated C for three functions:
+- ``<id>_core.c`` / ``<id>_core.h`` — CasADi-generated C for four functions:
   ``<id>_step(x, u, p, h) -> x_next`` (one step of the chosen fixed-step scheme),
-  ``<id>_outputs(x, u, p) -> y`` and ``<id>_initial_state(p) -> x0``;
+  ``<id>_outputs(x, u, p) -> y``, ``<id>_initial_state(p) -> x0`` and
+  ``<id>_initial_residual(p) -> r`` (how far x0 is from the static equilibrium it solves for);
 - ``config.h`` — model identifier, instantiation token, sizes, CasADi work sizes and the names of
   the three core functions;
 - ``model_variables.c`` — the variable table indexed by value reference (storage, variability,
@@ -183,7 +184,7 @@ def _c_string(text: str) -> str:
 
 
 def _core_functions(model: PlantModel, step: ca.Function) -> list[ca.Function]:
-    """The three core functions under their C names, re-expressed in SX so that they are
+    """The four core functions under their C names, re-expressed in SX so that they are
     generated as one flat, allocation-free C function each."""
     ident = model.name
     x = ca.SX.sym("x", model.nx)
@@ -199,7 +200,24 @@ def _core_functions(model: PlantModel, step: ca.Function) -> list[ca.Function]:
         ca.Function(f"{ident}_outputs", [x, u, p], [model.output_fn(x, u, p)], ["x", "u", "p"],
                     ["y"], opts),
         ca.Function(f"{ident}_initial_state", [p], [model.initial_state(p)], ["p"], ["x0"], opts),
+        ca.Function(f"{ident}_initial_residual", [p], [_initial_residual(model, p)], ["p"], ["r"],
+                    opts),
     ]
+
+
+#: Largest static residual (generalised-force units) of x0(p) the glue accepts without a warning
+#: at the end of initialisation; the builder's own convergence threshold.
+INITIAL_RESIDUAL_TOLERANCE = 1e-6
+
+
+def _initial_residual(model: PlantModel, p: ca.SX) -> ca.SX:
+    """max |static residual| of ``initial_state(p)`` when the model provides it
+    (``functions["initial_residual"]``, inf when no static solution was found and the start is
+    only the guessed pose), else 0 (a start the model defines without solving anything)."""
+    f = model.functions.get("initial_residual")
+    if f is None:
+        return ca.SX(0)
+    return f(p)
 
 
 def generate_sources(model: PlantModel, out_dir: Path | str, *, scheme: str = DEFAULT_SCHEME,
@@ -257,6 +275,8 @@ def generate_sources(model: PlantModel, out_dir: Path | str, *, scheme: str = DE
 #define MODEL_STEP          {ident}_step
 #define MODEL_OUTPUTS       {ident}_outputs
 #define MODEL_INITIAL_STATE {ident}_initial_state
+#define MODEL_INITIAL_RESIDUAL {ident}_initial_residual
+#define MODEL_INITIAL_RESIDUAL_TOLERANCE {INITIAL_RESIDUAL_TOLERANCE!r}
 #define MODEL_SZ_ARG {sz_arg}
 #define MODEL_SZ_RES {sz_res}
 #define MODEL_SZ_IW  {sz_iw}

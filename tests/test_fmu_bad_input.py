@@ -315,3 +315,28 @@ def test_random_call_sequences_never_crash(pendulum_fmus, version, tmp_path):
                            capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stderr[-2000:]
         assert "survived" in r.stdout
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+def test_no_static_equilibrium_is_a_logged_warning(fmu_files, version):
+    """Parameters for which the model finds no standing equilibrium (no ground stiffness, or a
+    200 kg payload) leave the start at the guessed pose: exitInitializationMode says so with
+    fmiWarning instead of starting silently out of balance. The default parameters start at rest
+    with OK."""
+    key = f"m03_fmi{version}"
+    if key not in fmu_files:
+        pytest.skip(f"{key}: model not in the registry yet")
+    for params, expected in (({}, OK), ({"contact_stiffness": 0.0}, WARNING),
+                             ({"payload_mass": 200.0}, WARNING)):
+        with Slave(fmu_files[key]) as s:
+            for name, value in params.items():
+                assert s.set(name, value) == OK
+            assert s.setup() == OK
+            exit_init = getattr(s.fmu, f"fmi{version}ExitInitializationMode")
+            assert exit_init(s.fmu.component) == expected, params
+            warnings = [m for st, _, m in s.messages if st == WARNING]
+            if expected == OK:
+                assert not warnings
+            else:
+                assert warnings and "no static equilibrium" in warnings[-1]
+                assert s.do_step(0.0, 1e-3) == OK     # still in Step Mode and usable
