@@ -369,8 +369,44 @@ static Status checkInitialResidual(ModelInstance *comp) {
     return Warning;
 }
 
+/* Error (logged, naming the coordinate) unless the mass matrix at the initial state is positive
+ * definite: a negative mass or inertia that each parameter's own range cannot exclude (e.g. a
+ * body mass defined as a difference of two parameters). Cholesky factorisation in place. */
+static Status checkMassMatrix(ModelInstance *comp) {
+#if MODEL_NQ > 0
+    double m[MODEL_NQ * MODEL_NQ];   /* column-major, as CasADi writes a dense matrix */
+    if (callCore(comp, MODEL_START_MASS_MATRIX, comp->d.p, NULL, NULL, NULL, m) != 0) {
+        logMessage(comp, Error, LogError, "initial state: the model core failed");
+        return Error;
+    }
+    for (int j = 0; j < MODEL_NQ; j++) {
+        double d = m[j + j * MODEL_NQ];
+        for (int k = 0; k < j; k++) d -= m[j + k * MODEL_NQ] * m[j + k * MODEL_NQ];
+        if (!(d > 0) || !isfinite(d)) {
+            logMessage(comp, Error, LogError,
+                       "the mass matrix at the initial state is not positive definite for the "
+                       "given parameters (pivot %g at coordinate %s): check the mass and inertia "
+                       "parameters for a negative or zero body mass", d,
+                       nameOf(StoreState, (size_t)j));
+            return Error;
+        }
+        const double l = sqrt(d);
+        m[j + j * MODEL_NQ] = l;
+        for (int i = j + 1; i < MODEL_NQ; i++) {
+            double v = m[i + j * MODEL_NQ];
+            for (int k = 0; k < j; k++) v -= m[i + k * MODEL_NQ] * m[j + k * MODEL_NQ];
+            m[i + j * MODEL_NQ] = v / l;
+        }
+    }
+#else
+    (void)comp;
+#endif
+    return OK;
+}
+
 Status exitInitializationMode(ModelInstance *comp) {
     if (computeInitialState(comp, comp->d.x) != OK) return Error;
+    if (checkMassMatrix(comp) != OK) return Error;
     const Status status = checkInitialResidual(comp);
     if (status > Warning) return status;
     comp->d.state = StepMode;

@@ -155,8 +155,9 @@ Status setFloat64Array(ModelInstance *comp, const char *function, const uint32_t
 
 Status enterInitializationMode(ModelInstance *comp, double startTime, bool stopTimeDefined,
                                double stopTime);
-/* Computes the consistent initial state x0(p) and enters Step Mode; Warning (logged) when x0 is
- * not at the model's static equilibrium (initial residual above its tolerance). */
+/* Computes the consistent initial state x0(p) and enters Step Mode. Error (logged) when the
+ * mass matrix at x0 is not positive definite (MODEL_NQ > 0); Warning (logged) when x0 is not at
+ * the model's static equilibrium (initial residual above its tolerance). */
 Status exitInitializationMode(ModelInstance *comp);
 
 /* Snapshots (FMI "FMU state"). */

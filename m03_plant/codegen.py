@@ -3,10 +3,11 @@
 ``generate_sources(model, out_dir)`` writes the files that, together with the shared hand-written
 glue in ``fmu_src/`` (which never changes per model), make a complete FMU source tree:
 
-- ``<id>_core.c`` / ``<id>_core.h`` — CasADi-generated C for four functions:
+- ``<id>_core.c`` / ``<id>_core.h`` — CasADi-generated C for five functions:
   ``<id>_step(x, u, p, h) -> x_next`` (one step of the chosen fixed-step scheme),
-  ``<id>_outputs(x, u, p) -> y``, ``<id>_initial_state(p) -> x0`` and
-  ``<id>_initial_residual(p) -> r`` (how far x0 is from the static equilibrium it solves for);
+  ``<id>_outputs(x, u, p) -> y``, ``<id>_initial_state(p) -> x0``,
+  ``<id>_initial_residual(p) -> r`` (how far x0 is from the static equilibrium it solves for)
+  and ``<id>_start_mass_matrix(p) -> M`` (the mass matrix at x0, checked for definiteness);
 - ``config.h`` — model identifier, instantiation token, sizes, CasADi work sizes and the names of
   the three core functions;
 - ``model_variables.c`` — the variable table indexed by value reference (storage, variability,
@@ -184,7 +185,7 @@ def _c_string(text: str) -> str:
 
 
 def _core_functions(model: PlantModel, step: ca.Function) -> list[ca.Function]:
-    """The four core functions under their C names, re-expressed in SX so that they are
+    """The core functions under their C names, re-expressed in SX so that they are
     generated as one flat, allocation-free C function each."""
     ident = model.name
     x = ca.SX.sym("x", model.nx)
@@ -202,7 +203,26 @@ def _core_functions(model: PlantModel, step: ca.Function) -> list[ca.Function]:
         ca.Function(f"{ident}_initial_state", [p], [model.initial_state(p)], ["p"], ["x0"], opts),
         ca.Function(f"{ident}_initial_residual", [p], [_initial_residual(model, p)], ["p"], ["r"],
                     opts),
+        ca.Function(f"{ident}_start_mass_matrix", [p], [_start_mass_matrix(model, p)], ["p"],
+                    ["M"], opts),
     ]
+
+
+def mass_matrix_size(model: PlantModel) -> int:
+    """Number of generalised coordinates whose mass matrix the FMU checks at initialisation
+    (0 when the model provides no ``functions["mass_matrix"]``)."""
+    return len(model.coordinates) if "mass_matrix" in model.functions else 0
+
+
+def _start_mass_matrix(model: PlantModel, p: ca.SX) -> ca.SX:
+    """The dense mass matrix M(q0(p), p) at the initial state (column-major in C; empty when the
+    model has none): the glue refuses parameters for which it is not positive definite (a
+    negative mass or inertia), which no per-parameter range can express."""
+    nq = mass_matrix_size(model)
+    if nq == 0:
+        return ca.SX(0, 0)
+    q0 = model.initial_state(p)[:nq]
+    return ca.densify(ca.SX(model.functions["mass_matrix"](q0, p)))
 
 
 #: Largest static residual (generalised-force units) of x0(p) the glue accepts without a warning
@@ -277,6 +297,8 @@ def generate_sources(model: PlantModel, out_dir: Path | str, *, scheme: str = DE
 #define MODEL_INITIAL_STATE {ident}_initial_state
 #define MODEL_INITIAL_RESIDUAL {ident}_initial_residual
 #define MODEL_INITIAL_RESIDUAL_TOLERANCE {INITIAL_RESIDUAL_TOLERANCE!r}
+#define MODEL_START_MASS_MATRIX {ident}_start_mass_matrix
+#define MODEL_NQ {mass_matrix_size(model)}  /* size of its output; 0: no check */
 #define MODEL_SZ_ARG {sz_arg}
 #define MODEL_SZ_RES {sz_res}
 #define MODEL_SZ_IW  {sz_iw}

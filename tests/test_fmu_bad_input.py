@@ -340,3 +340,23 @@ def test_no_static_equilibrium_is_a_logged_warning(fmu_files, version):
             else:
                 assert warnings and "no static equilibrium" in warnings[-1]
                 assert s.do_step(0.0, 1e-3) == OK     # still in Step Mode and usable
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+def test_indefinite_mass_matrix_refused_at_initialisation(fmu_files, version):
+    """A total mass below the legs' own masses makes the torso's mass (total_mass - legs)
+    negative although total_mass is inside its range [0, inf): the mass matrix at the start is
+    then not positive definite, and exitInitializationMode refuses with Error and the reason
+    instead of simulating a negative mass. Corrected in Initialization Mode, it proceeds."""
+    key = f"m03_fmi{version}"
+    if key not in fmu_files:
+        pytest.skip(f"{key}: model not in the registry yet")
+    with Slave(fmu_files[key]) as s:
+        assert s.set("total_mass", 1.0) == OK
+        assert s.setup() == OK
+        assert s.call("exitInitializationMode") == ERROR
+        assert "mass matrix" in s.last_error() and "not positive definite" in s.last_error()
+        assert s.do_step(0.0, 1e-3) == ERROR                # not initialised
+        assert s.set("total_mass", 15.6) == OK             # fixed: still settable here
+        assert s.call("exitInitializationMode") == OK, s.last_error()
+        assert s.do_step(0.0, 1e-3) == OK
