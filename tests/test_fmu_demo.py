@@ -34,6 +34,22 @@ def test_demo_m03_squat(fmu_files, tmp_path):
                                atol=1e-9)
     np.testing.assert_allclose(col["knee_l.e_k2"], (col["knee_l.p_des"] - col["knee_l.q"]) / 3,
                                atol=1e-9)
+    # ... and e_k1 is the cable's elastic error by Hooke's law, from the tension outputs alone:
+    # (T_pos - T_neg) / (2 k r_j) with k = EA / length while both strands are taut (the residue
+    # is the strands' damping force, ~0.5 % during the squat)
+    from fmpy import read_model_description
+    start = {v.name: float(v.start) for v in
+             read_model_description(str(fmu_files["m03_fmi3"])).modelVariables
+             if v.causality == "parameter"}
+    k = start["cable_EA"] / start["knee_cable_length"]
+    r_j = start["knee_cable_ratio"] * start["motor_pulley_radius"]
+    for leg in ("knee_l", "knee_r"):
+        t_pos, t_neg = col[f"{leg}.cable.tension_pos"], col[f"{leg}.cable.tension_neg"]
+        taut = (t_pos > 1.0) & (t_neg > 1.0)
+        assert taut.mean() > 0.9
+        hooke = (t_pos - t_neg) / (2 * k * r_j)
+        assert np.abs(col[f"{leg}.e_k1"]).max() > 1e-3        # a real, loaded error
+        np.testing.assert_allclose(col[f"{leg}.e_k1"][taut], hooke[taut], rtol=0, atol=1e-4)
 
 
 def test_demo_without_fmus_explains(tmp_path, capsys):
