@@ -8,9 +8,11 @@
  *   a step that fails, reset and re-run (must reproduce the first run bit-exactly), terminate and
  *   read after it, free.
  *
- *   fmu_memcheck_driver 2|3 LIB TOKEN NVARS NSTEPS
+ *   fmu_memcheck_driver 2|3 LIB TOKEN NVARS NSTEPS SUBSTEP_VR
  *
- * NVARS: number of value references (0..NVARS-1, all Real/Float64). Exit status 0 when every
+ * NVARS: number of value references (0..NVARS-1, all Real/Float64). SUBSTEP_VR: value reference
+ * of solver.substep, raised to 1 s to make a step diverge (rollback path; "diverged: yes" in the
+ * output when it did). Exit status 0 when every
  * call returned the status the FMI standard and the FMU's documentation promise, 1 otherwise
  * (the failing check is printed), 2 on a usage or loading problem.
  */
@@ -26,6 +28,7 @@
 
 static int failures = 0;
 static unsigned long messages = 0;
+static int diverged = 0;   /* the 1 s sub-step run diverged (and was recovered from) */
 
 #define CHECK(cond)                                                                   \
     do {                                                                              \
@@ -51,7 +54,8 @@ static void logger3(fmi3InstanceEnvironment env, fmi3Status status, fmi3String c
     messages++;
 }
 
-static int run2(void *lib, const char *token, unsigned nvars, int nsteps) {
+static int run2(void *lib, const char *token, unsigned nvars, int nsteps,
+                fmi2ValueReference substepVr) {
     LOAD(fmi2InstantiateTYPE, fmi2Instantiate)
     LOAD(fmi2FreeInstanceTYPE, fmi2FreeInstance)
     LOAD(fmi2SetupExperimentTYPE, fmi2SetupExperiment)
@@ -128,6 +132,23 @@ static int run2(void *lib, const char *token, unsigned nvars, int nsteps) {
     CHECK(memcmp(a, b, nvars * sizeof(double)) == 0);               /* restore reproduces */
     CHECK(fmi2SetFMUstate(c, s2) == fmi2OK);
 
+    /* a diverging step (1 s sub-steps): Error, rollback, only recovery allowed */
+    const double huge = 1.0, small = 5e-4;
+    CHECK(fmi2GetFMUstate(c, &s1) == fmi2OK);
+    double tau = 0;
+    CHECK(fmi2GetReal(c, &vr[0], 1, &tau) == fmi2OK);
+    CHECK(fmi2SetReal(c, &substepVr, 1, &huge) == fmi2OK);
+    fmi2Status st = fmi2OK;
+    for (int k = 0; k < 200 && st == fmi2OK; k++, tau += 1.0) st = fmi2DoStep(c, tau, 1.0, 1);
+    CHECK(st == fmi2OK || st == fmi2Error);
+    if (st == fmi2Error) {
+        diverged = 1;
+        CHECK(fmi2GetReal(c, vr, nvars, b) <= fmi2Warning);
+        CHECK(fmi2DoStep(c, tau, 1e-3, 1) == fmi2Error);
+    }
+    CHECK(fmi2SetFMUstate(c, s1) == fmi2OK);
+    CHECK(fmi2SetReal(c, &substepVr, 1, &small) == fmi2OK);
+
     CHECK(fmi2Terminate(c) == fmi2OK);
     CHECK(fmi2GetReal(c, vr, nvars, b) <= fmi2Warning);              /* readable after it */
     CHECK(fmi2DoStep(c, t, 1e-3, fmi2True) == fmi2Error);
@@ -152,7 +173,8 @@ static int run2(void *lib, const char *token, unsigned nvars, int nsteps) {
     return 0;
 }
 
-static int run3(void *lib, const char *token, unsigned nvars, int nsteps) {
+static int run3(void *lib, const char *token, unsigned nvars, int nsteps,
+                fmi3ValueReference substepVr) {
     LOAD(fmi3InstantiateCoSimulationTYPE, fmi3InstantiateCoSimulation)
     LOAD(fmi3FreeInstanceTYPE, fmi3FreeInstance)
     LOAD(fmi3EnterInitializationModeTYPE, fmi3EnterInitializationMode)
@@ -224,6 +246,24 @@ static int run3(void *lib, const char *token, unsigned nvars, int nsteps) {
     CHECK(memcmp(a, b, nvars * sizeof(double)) == 0);
     CHECK(fmi3SetFMUState(c, s2) == fmi3OK);
 
+    /* a diverging step (1 s sub-steps): Error, rollback, only recovery allowed */
+    const double huge = 1.0, small = 5e-4;
+    CHECK(fmi3GetFMUState(c, &s1) == fmi3OK);
+    double tau = 0;
+    CHECK(fmi3GetFloat64(c, &vr[0], 1, &tau, 1) == fmi3OK);
+    CHECK(fmi3SetFloat64(c, &substepVr, 1, &huge, 1) == fmi3OK);
+    fmi3Status st = fmi3OK;
+    for (int k = 0; k < 200 && st == fmi3OK; k++, tau += 1.0)
+        st = fmi3DoStep(c, tau, 1.0, 1, &ev, &term, &early, &last);
+    CHECK(st == fmi3OK || st == fmi3Error);
+    if (st == fmi3Error) {
+        diverged = 1;
+        CHECK(fmi3GetFloat64(c, vr, nvars, b, nvars) <= fmi3Warning);
+        CHECK(fmi3DoStep(c, tau, 1e-3, 1, &ev, &term, &early, &last) == fmi3Error);
+    }
+    CHECK(fmi3SetFMUState(c, s1) == fmi3OK);
+    CHECK(fmi3SetFloat64(c, &substepVr, 1, &small, 1) == fmi3OK);
+
     CHECK(fmi3Terminate(c) == fmi3OK);
     CHECK(fmi3GetFloat64(c, vr, nvars, b, nvars) <= fmi3Warning);
     CHECK(fmi3DoStep(c, t, 1e-3, 1, &ev, &term, &early, &last) == fmi3Error);
@@ -247,18 +287,20 @@ static int run3(void *lib, const char *token, unsigned nvars, int nsteps) {
 }
 
 int main(int argc, char **argv) {
-    if (argc != 6) {
-        fprintf(stderr, "usage: %s 2|3 LIB TOKEN NVARS NSTEPS\n", argv[0]);
+    if (argc != 7) {
+        fprintf(stderr, "usage: %s 2|3 LIB TOKEN NVARS NSTEPS SUBSTEP_VR\n", argv[0]);
         return 2;
     }
     void *lib = dlopen(argv[2], RTLD_NOW | RTLD_LOCAL);
     if (!lib) { fprintf(stderr, "%s\n", dlerror()); return 2; }
     const unsigned nvars = (unsigned)atoi(argv[4]);
     const int nsteps = atoi(argv[5]);
-    const int rc = argv[1][0] == '2' ? run2(lib, argv[3], nvars, nsteps)
-                                     : run3(lib, argv[3], nvars, nsteps);
+    const unsigned substepVr = (unsigned)atoi(argv[6]);
+    const int rc = argv[1][0] == '2' ? run2(lib, argv[3], nvars, nsteps, substepVr)
+                                     : run3(lib, argv[3], nvars, nsteps, substepVr);
     dlclose(lib);
     if (rc) return rc;
-    printf("checks failed: %d, messages logged: %lu\n", failures, messages);
+    printf("checks failed: %d, messages logged: %lu, diverged: %s\n", failures, messages,
+           diverged ? "yes" : "no");
     return failures ? 1 : 0;
 }

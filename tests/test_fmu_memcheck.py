@@ -1,6 +1,6 @@
 """The FMU binaries have no memory errors and no leaks: a C driver (tests/fmu_memcheck_driver.c)
 walks each FMU through its whole life cycle and the awkward corners of the API (NULL arrays with
-zero and non-zero lengths, bad values, failed steps, state get/set/serialise into fresh and
+zero and non-zero lengths, bad values, rejected and diverging steps with rollback, state get/set/serialise into fresh and
 reused buffers, reset and re-run, terminate and read afterwards) under valgrind's memcheck, an
 independent judge of every read, write and allocation. The driver also checks the FMI statuses
 and that a restored state and a reset reproduce the first run bit-exactly."""
@@ -31,7 +31,8 @@ def driver(tmp_path_factory) -> Path:
     return exe
 
 
-def memcheck(driver: Path, fmu: Path, tmp_path: Path, steps: int) -> None:
+def memcheck(driver: Path, fmu: Path, tmp_path: Path, steps: int) -> str:
+    """Runs the driver under valgrind; returns its summary line."""
     md = read_model_description(str(fmu))
     version = md.fmiVersion[0]
     token = md.guid if version == "2" else md.instantiationToken
@@ -39,12 +40,15 @@ def memcheck(driver: Path, fmu: Path, tmp_path: Path, steps: int) -> None:
     platform = "linux64" if version == "2" else "x86_64-linux"
     lib = d / "binaries" / platform / f"{md.coSimulation.modelIdentifier}.so"
     n_vars = max(v.valueReference for v in md.modelVariables) + 1
+    substep_vr = next(v.valueReference for v in md.modelVariables if v.name == "solver.substep")
     r = subprocess.run(["valgrind", "-q", "--error-exitcode=99", "--leak-check=full",
                         "--errors-for-leak-kinds=definite,indirect,possible",
-                        str(driver), version, str(lib), token, str(n_vars), str(steps)],
+                        str(driver), version, str(lib), token, str(n_vars), str(steps),
+                        str(substep_vr)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, f"exit {r.returncode}:\n{r.stdout}\n{r.stderr[-4000:]}"
     assert "checks failed: 0" in r.stdout
+    return r.stdout
 
 
 @pytest.mark.parametrize("version", [2, 3])
@@ -56,4 +60,5 @@ def test_test_plant_fmu_memcheck(driver, pendulum_fmus, version, tmp_path):
 def test_m03_fmu_memcheck(driver, fmu_files, key, tmp_path):
     if key not in fmu_files:
         pytest.skip(f"{key}: model not in the registry yet")
-    memcheck(driver, fmu_files[key], tmp_path, steps=20)
+    out = memcheck(driver, fmu_files[key], tmp_path, steps=20)
+    assert "diverged: yes" in out     # the rollback path ran under memcheck too
