@@ -353,14 +353,68 @@ Status enterInitializationMode(ModelInstance *comp, double startTime, bool stopT
     return OK;
 }
 
+/* Warning (logged) when x0(p) is not the static equilibrium the model solves for: for these
+ * parameters none was found and the start is only the model's guessed pose. */
+static Status checkInitialResidual(ModelInstance *comp) {
+    double r = 0;
+    if (callCore(comp, MODEL_INITIAL_RESIDUAL, comp->d.p, NULL, NULL, NULL, &r) != 0) {
+        logMessage(comp, Error, LogError, "initial state: the model core failed");
+        return Error;
+    }
+    if (r <= MODEL_INITIAL_RESIDUAL_TOLERANCE) return OK;
+    logMessage(comp, Warning, LogWarning,
+               "initial state: no static equilibrium found for the given parameters (residual "
+               "%g > %g); the simulation starts from the model's guessed pose, not at rest",
+               r, MODEL_INITIAL_RESIDUAL_TOLERANCE);
+    return Warning;
+}
+
+/* Error (logged, naming the coordinate) unless the mass matrix at the initial state is positive
+ * definite: a negative mass or inertia that each parameter's own range cannot exclude (e.g. a
+ * body mass defined as a difference of two parameters). Cholesky factorisation in place. */
+static Status checkMassMatrix(ModelInstance *comp) {
+#if MODEL_NQ > 0
+    double m[MODEL_NQ * MODEL_NQ];   /* column-major, as CasADi writes a dense matrix */
+    if (callCore(comp, MODEL_START_MASS_MATRIX, comp->d.p, NULL, NULL, NULL, m) != 0) {
+        logMessage(comp, Error, LogError, "initial state: the model core failed");
+        return Error;
+    }
+    for (int j = 0; j < MODEL_NQ; j++) {
+        double d = m[j + j * MODEL_NQ];
+        for (int k = 0; k < j; k++) d -= m[j + k * MODEL_NQ] * m[j + k * MODEL_NQ];
+        if (!(d > 0) || !isfinite(d)) {
+            logMessage(comp, Error, LogError,
+                       "the mass matrix at the initial state is not positive definite for the "
+                       "given parameters (pivot %g at coordinate %s): check the mass and inertia "
+                       "parameters for a negative or zero body mass", d,
+                       nameOf(StoreState, (size_t)j));
+            return Error;
+        }
+        const double l = sqrt(d);
+        m[j + j * MODEL_NQ] = l;
+        for (int i = j + 1; i < MODEL_NQ; i++) {
+            double v = m[i + j * MODEL_NQ];
+            for (int k = 0; k < j; k++) v -= m[i + k * MODEL_NQ] * m[j + k * MODEL_NQ];
+            m[i + j * MODEL_NQ] = v / l;
+        }
+    }
+#else
+    (void)comp;
+#endif
+    return OK;
+}
+
 Status exitInitializationMode(ModelInstance *comp) {
     if (computeInitialState(comp, comp->d.x) != OK) return Error;
+    if (checkMassMatrix(comp) != OK) return Error;
+    const Status status = checkInitialResidual(comp);
+    if (status > Warning) return status;
     comp->d.state = StepMode;
     comp->d.nSubsteps = 0;
     comp->outputsValid = false;
     logMessage(comp, OK, LogEvents, "initialised at t = %g (%d states, sub-step %g s)",
                comp->d.time, NX, comp->d.solver[SOLVER_SUBSTEP]);
-    return OK;
+    return status;
 }
 
 /* ---- snapshots ------------------------------------------------------------------------------- */
@@ -438,6 +492,25 @@ Status snapshotDeserialize(ModelInstance *comp, const uint8_t *buffer, size_t si
                    "deserializeFMUState: corrupt state (%s)",
                    bad >= 0 ? nameOf(StoreState, (size_t)bad) : "life-cycle state or time");
         return Error;
+    }
+    /* The settable values must pass the same checks as a set call: a serialized state is
+     * outside input from a file, and a negative mass must not enter through it. */
+    for (size_t vr = 0; vr < N_VARIABLES; vr++) {
+        const VariableInfo *v = &modelVariables[vr];
+        double value;
+        switch (v->storage) {
+            case StoreInput:     value = data.u[v->index]; break;
+            case StoreParameter: value = data.p[v->index]; break;
+            case StoreSolver:    value = data.solver[v->index]; break;
+            default: continue;
+        }
+        if (!isfinite(value) || value < v->min || value > v->max) {
+            logMessage(comp, Error, LogError,
+                       "deserializeFMUState: corrupt state: %s = %.17g is %s [%g, %g]", v->name,
+                       value, isfinite(value) ? "outside its range" : "not finite, range",
+                       v->min, v->max);
+            return Error;
+        }
     }
     InstanceData *s = *snapshot ? *snapshot : malloc(sizeof(InstanceData));
     if (!s) {
