@@ -219,11 +219,17 @@ class PlantBuilder:
         # its spring's potential, for the energy function
         self._elastic += 0.5 * stiffness * (ca.fmax(0, lower - q) ** 2 + ca.fmax(0, q - upper) ** 2)
 
-    def contact_point(self, name: str, body: str, offset, stiffness, damping, friction, v_slip):
+    def contact_point(self, name: str, body: str, offset, stiffness, damping, friction, v_slip,
+                      outward=(0.0, -1.0)):
         """Ground contact at a point of ``body``; outputs ``name.x``, ``name.z`` (its position) and
-        ``name.fn``, ``name.ft`` (normal = world z and tangential = world x force on the robot)."""
+        ``name.fn``, ``name.ft`` (normal = world z and tangential = world x force on the robot).
+
+        ``outward``: direction (body frame, need not be unit) in which the body's surface faces
+        at the point - (0, -1) for a sole, diagonal for a corner. The contact law ignores it; the
+        MJCF generator places its collision sphere inside the body along it."""
         self.contacts.append(dict(name=name, body=body, offset=offset, stiffness=stiffness,
-                                  damping=damping, friction=friction, v_slip=v_slip))
+                                  damping=damping, friction=friction, v_slip=v_slip,
+                                  outward=outward))
         pt = self.point(body, offset)
         v = self.point_velocity(body, offset)
         fn, ft = blocks.contact_point_force(pt[1], v[0], v[1], stiffness, damping, friction, v_slip)

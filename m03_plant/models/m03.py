@@ -1,5 +1,6 @@
 """M03, sagittal reduction: floating torso+hip, per leg hip/knee/ankle pitch, 4 cable-coupled
-AK80-9 rotors, heel/toe ground contact, optional payload. Conventions: m03_plant.multibody and
+AK80-9 rotors, heel/toe ground contact, fall contact points (front of each knee, pelvis and
+torso corners), optional payload. Conventions: m03_plant.multibody and
 the notes of params/m03.toml (also in ``PlantModel.notes``).
 
 Bodies: torso (floating base; origin on the hip axis), payload (welded to torso),
@@ -45,6 +46,15 @@ def _leg_masses(P):
     return thigh, shank, foot, leg_mass
 
 
+def body_contact(b, name, body, offset, outward):
+    """A fall contact point (knee front, pelvis and torso corners): the same contact law as the
+    feet, with the body_contact_* parameters. Far above the floor when standing, where the law
+    gives exactly zero force (so standing dynamics do not change)."""
+    P = b.p
+    b.contact_point(name, body, offset, P("body_contact_stiffness"), P("body_contact_damping"),
+                    P("body_contact_friction"), P("contact_slip_velocity"), outward=outward)
+
+
 def assemble(pf, effects):
     b = PlantBuilder("m03", pf.description, pf, effects)
     P = b.p
@@ -82,6 +92,15 @@ def assemble(pf, effects):
             b.contact_point(f"foot_{s}.{pt}", f"foot_{s}", (x, -P("ankle_height")),
                             P("contact_stiffness"), P("contact_damping"), P("contact_friction"),
                             P("contact_slip_velocity"))
+        # fall contact: the front of the knee (shank frame, at the knee axis height)
+        body_contact(b, f"shank_{s}.knee", f"shank_{s}", (P("knee_front_x"), 0.0), (1.0, 0.0))
+    # fall contact: the torso as its rectangle's four corners (a convex body meets a flat floor
+    # first at a corner): pelvis (hip motor housings) below, torso top above the hip axis
+    d_t, z_top, z_pel = P("torso_half_depth"), P("torso_top_z"), P("pelvis_bottom_z")
+    for pt, sx, top in (("pelvis_front", 1, False), ("pelvis_back", -1, False),
+                        ("top_front", 1, True), ("top_back", -1, True)):
+        body_contact(b, f"torso.{pt}", "torso", (sx * d_t, z_top if top else z_pel),
+                     (float(sx), 1.0 if top else -1.0))
 
     # base, IMU, centre of mass
     for c, unit in (("x", "m"), ("z", "m"), ("pitch", "rad")):
