@@ -14,9 +14,15 @@ MuJoCo simulates the same rigid bodies. Mapping:
 - a cable loop becomes a fixed tendon over its coordinates (coefficients = the strand's radii)
   with stiffness 2k and damping 2c: exactly our two strands while both are taut (the usual
   operating range; MuJoCo's linear tendon spring cannot go slack);
-- heel/toe contact points become small spheres touching a floor plane with MuJoCo's soft contact
-  (``solref``/``solimp``, pyramidal friction ``contact_friction``) - MuJoCo's own contact model,
-  not a copy of ours;
+- every contact point (heel/toe, and M03's fall points: knee fronts, pelvis and torso corners)
+  becomes a small sphere inside its body whose surface passes through the point along the
+  point's ``outward`` direction (the sole's: down), touching a floor plane with MuJoCo's soft
+  contact (``solref``/``solimp``, pyramidal friction = the point's coefficient) - MuJoCo's own
+  contact model, not a copy of ours (``contact_timeconst`` is the soles' time constant; a point
+  k times stiffer gets it / sqrt(k), at least 2 timesteps, and priority over the floor so that
+  its own solref and friction hold; the soles' are averaged with the floor's defaults, 0.02 s and
+  friction 1); a corner's sphere meets the floor within
+  r(1 - cos 45 deg) = 1.5 mm of the point when the body lies flat on one side;
 - joint end stops (Table 1 ranges) become MuJoCo joint ranges (its own soft limit constraints);
 - visual capsules (no collision, no mass) show the links in MuJoCo's viewer;
 - MIT motors become ``position`` actuators (kp, kv = the MIT gains, force range = peak torque);
@@ -24,6 +30,7 @@ MuJoCo simulates the same rigid bodies. Mapping:
 """
 from __future__ import annotations
 
+import math
 from xml.sax.saxutils import quoteattr
 
 from .models import assemble
@@ -60,7 +67,8 @@ def describe(name: str, params=None, effects=()) -> dict:
         contacts=[dict(name=c["name"], body=c["body"],
                        offset=(num(c["offset"][0]), num(c["offset"][1])),
                        stiffness=num(c["stiffness"]), damping=num(c["damping"]),
-                       friction=num(c["friction"])) for c in b.contacts],
+                       friction=num(c["friction"]),
+                       outward=(num(c["outward"][0]), num(c["outward"][1]))) for c in b.contacts],
         parameter_values=pv)
 
 
@@ -80,6 +88,22 @@ def generate(name: str, params=None, timestep: float = 0.001, kp: float = 50.0, 
     contacts_by_body: dict[str, list[dict]] = {}
     for c in d["contacts"]:
         contacts_by_body.setdefault(c["body"], []).append(c)
+    # contact_timeconst is the softest (sole) points'; stiffer points get a time constant shorter
+    # by sqrt(k_sole / k) (the time constant of a spring-mass goes as 1/sqrt(k)), at least
+    # 2 timesteps (MuJoCo's stability limit for solref)
+    k_positive = [c["stiffness"] for c in d["contacts"] if c["stiffness"] > 0]
+    k_ref = min(k_positive) if k_positive else 0.0
+
+    def timeconst(c):
+        if c["stiffness"] <= 0 or c["stiffness"] == k_ref:
+            return contact_timeconst
+        return max(contact_timeconst * math.sqrt(k_ref / c["stiffness"]), 2 * timestep)
+
+    def priority(c):
+        # MuJoCo averages solref with the floor's (default 0.02 s) and takes the larger friction;
+        # a stiffer point's own time constant and friction hold only with priority over the floor.
+        # The sole points keep the averaging (as the benchmark has always run them).
+        return "" if c["stiffness"] <= 0 or c["stiffness"] == k_ref else ' priority="1"'
     out: list[str] = []
     w = out.append
 
@@ -113,11 +137,14 @@ def generate(name: str, params=None, timestep: float = 0.001, kp: float = 50.0, 
             else:
                 w(f'{ii}<geom type="sphere" size="0.02" rgba="0.6 0.6 0.7 1"/>')
         for c in contacts_by_body.get(body["name"], []):
+            # sphere inside the body along the surface's outward direction, touching the point
             ox, oz = c["offset"]
+            nx, nz = c["outward"]
+            r = CONTACT_SPHERE_RADIUS / math.hypot(nx, nz)
             w(f'{ii}<geom name={quoteattr(c["name"])} type="sphere" size="{_f(CONTACT_SPHERE_RADIUS)}" '
-              f'pos="{_f(ox, 0, oz + CONTACT_SPHERE_RADIUS)}" contype="1" conaffinity="0" condim="3" '
+              f'pos="{_f(ox - r * nx, 0, oz - r * nz)}" contype="1" conaffinity="0" condim="3" '
               f'friction="{_f(c["friction"], 0.005, 0.0001)}" '
-              f'solref="{_f(contact_timeconst, contact_dampratio)}"/>')
+              f'solref="{_f(timeconst(c), contact_dampratio)}"{priority(c)}/>')
         for ch in children.get(body["name"], []):
             emit(ch, ii)
         w(f"{indent}</body>")
