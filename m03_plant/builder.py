@@ -37,7 +37,7 @@ class PlantBuilder:
         self._Q: ca.SX | None = None
         self._tau_drive: dict[str, ca.SX] = {}
         self.q = self.dq = self.ddq = None
-        self._elastic = ca.SX(0)   # nominal cable elastic energy (effects not included)
+        self._elastic = ca.SX(0)   # nominal cable and end-stop spring energy (effects not included)
         # structure records (SX in the parameters) for generators such as m03_plant.mjcf
         self.motors: list[dict] = []
         self.cables: list[dict] = []
@@ -213,18 +213,30 @@ class PlantBuilder:
     def joint_stop(self, coord: str, lower, upper, stiffness, damping):
         """End stops of coordinate ``coord`` outside [lower, upper] (blocks.joint_stop_torque)."""
         self.stops.append(dict(coordinate=coord, lower=lower, upper=upper))
-        self.add_force(coord, blocks.joint_stop_torque(self.qc(coord), self.dqc(coord), lower, upper,
+        q = self.qc(coord)
+        self.add_force(coord, blocks.joint_stop_torque(q, self.dqc(coord), lower, upper,
                                                        stiffness, damping))
+        # its spring's potential, for the energy function
+        self._elastic += 0.5 * stiffness * (ca.fmax(0, lower - q) ** 2 + ca.fmax(0, q - upper) ** 2)
 
-    def contact_point(self, name: str, body: str, offset, stiffness, damping, friction, v_slip):
-        """Ground contact at a point of ``body``; outputs ``name.fn`` and ``name.ft`` (world z/x)."""
+    def contact_point(self, name: str, body: str, offset, stiffness, damping, friction, v_slip,
+                      outward=(0.0, -1.0)):
+        """Ground contact at a point of ``body``; outputs ``name.x``, ``name.z`` (its position) and
+        ``name.fn``, ``name.ft`` (normal = world z and tangential = world x force on the robot).
+
+        ``outward``: direction (body frame, need not be unit) in which the body's surface faces
+        at the point - (0, -1) for a sole, diagonal for a corner. The contact law ignores it; the
+        MJCF generator places its collision sphere inside the body along it."""
         self.contacts.append(dict(name=name, body=body, offset=offset, stiffness=stiffness,
-                                  damping=damping, friction=friction, v_slip=v_slip))
+                                  damping=damping, friction=friction, v_slip=v_slip,
+                                  outward=outward))
         pt = self.point(body, offset)
         v = self.point_velocity(body, offset)
         fn, ft = blocks.contact_point_force(pt[1], v[0], v[1], stiffness, damping, friction, v_slip)
         J = ca.jacobian(pt, self.q)
         self._Q += J.T @ ca.vertcat(ft, fn)
+        self.output(f"{name}.x", pt[0], "m", f"world x of contact point {name}")
+        self.output(f"{name}.z", pt[1], "m", f"height of contact point {name} above the ground")
         self.output(f"{name}.fn", fn, "N", f"normal ground force at {name}")
         self.output(f"{name}.ft", ft, "N", f"tangential (x) ground force at {name}")
         return fn, ft
@@ -319,7 +331,7 @@ class PlantBuilder:
         functions = {
             "mass_matrix": ca.Function("mass_matrix", [self.q, p], [self.M]),
             "bias": ca.Function("bias", [self.q, self.dq, p], [self.h]),
-            # [kinetic, gravity + nominal cable elastic] energy; contact and effects not included
+            # [kinetic, gravity + nominal cable and end-stop springs]; contact and effects not included
             "energy": ca.Function("energy", [x, p], [kin, pot + self._elastic]),
             "hold_torque": ca.Function("hold_torque", [x, p],
                                        [-ca.substitute(self._Q - self.h, ca.vertcat(self.dq, u, z),

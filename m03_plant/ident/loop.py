@@ -114,7 +114,7 @@ class Loop:
     # ------------------------------------------------------------------ helpers
     def _eq(self, model: PlantModel) -> EquationError:
         eq = EquationError(model, self.prep, self.constants, self.derive,
-                           exclude_outputs=self.exclude_outputs)
+                           exclude_outputs=self.exclude_outputs, z_cache=self.z_cache)
         if self.W is not None:
             eq.set_weights(self.W)
         return eq
@@ -171,6 +171,7 @@ class Loop:
     def run(self) -> dict:
         self.W = None
         self.exclude_outputs = ()
+        self.z_cache: dict = {}   # internal-state trajectories shared between candidate models
         base_model = self.build(self.declared)
         eq0 = EquationError(base_model, self.prep, self.constants, self.derive)
         if eq0.parameter_free_outputs:
@@ -256,7 +257,11 @@ class Loop:
             results.sort(key=lambda r: r[0])
             final = []
             for sc, gain, rec, st, free, effects, new_names, starts in results[:N_REFINE]:
-                st = self._fit_stage(effects, st.params(), free, new_names, (), max_nfev=60)
+                try:
+                    st = self._fit_stage(effects, st.params(), free, new_names, (), max_nfev=60)
+                except Exception as e:  # noqa: BLE001 - a failed refinement is reported, not fatal
+                    rec.update({"screen": False, "error": f"refinement failed: {type(e).__name__}: {e}"})
+                    continue
                 sc = self._score(st, cur)
                 gain = max((1.0 - st.holdout_rms[s] / cur.holdout_rms[s]) if cur.holdout_rms[s] > 0 else 0.0
                            for s in cur.holdout_rms)
