@@ -431,12 +431,15 @@ def build_fmu(model: PlantModel, fmi_version: int, out_dir: Path | str, *,
 
 # ---- m03 build-fmu ---------------------------------------------------------------------------
 
-def inputs_digest(name: str, fmi_version: int, scheme: str, substep: float) -> str:
+def inputs_digest(name: str, fmi_version: int, scheme: str, substep: float,
+                  params: Path | None = None) -> str:
     """Hash of everything an FMU is built from: the model package's Python and parameter files,
-    the glue sources, fmpy's FMI headers, tool versions and the build options."""
+    a user's parameter file, the glue sources, fmpy's FMI headers, tool versions and the build
+    options."""
     h = hashlib.sha256()
     files = sorted([*PACKAGE_DIR.rglob("*.py"), *PACKAGE_DIR.rglob("*.toml"),
-                    *GLUE_DIR.glob("*.[ch]"), *_fmi_headers(fmi_version)])
+                    *GLUE_DIR.glob("*.[ch]"), *_fmi_headers(fmi_version),
+                    *([Path(params)] if params is not None else [])])
     for f in files:
         if "__pycache__" in f.parts:
             continue
@@ -454,16 +457,27 @@ def _compiler_version() -> str:
         raise BuildError(f"C compiler {CC!r} not found ({e}); install gcc or set CC") from e
 
 
-def _load_model(name: str) -> PlantModel:
+def _load_model(name: str, params: Path | None = None) -> PlantModel:
     from . import models  # the plant engineer's registry
-    return models.build(name)
+    return models.build(name, params=None if params is None else str(params))
 
 
 def build_all(out_dir: Path | str, names=DEFAULT_MODELS, fmi_versions=FMI_VERSIONS, *,
               scheme: str = codegen.DEFAULT_SCHEME, substep: float = codegen.DEFAULT_SUBSTEP,
-              force: bool = False, required: bool = True, log=print) -> list[Path]:
+              force: bool = False, required: bool = True, params: Path | str | None = None,
+              log=print) -> list[Path]:
     """Builds ``<name>_fmi<v>.fmu`` for every name and version, skipping up-to-date ones.
-    With ``required=False`` a model the registry does not (yet) have is skipped with a note."""
+    With ``required=False`` a model the registry does not (yet) have is skipped with a note.
+    ``params``: a plant parameter file (e.g. one written by ``m03 ident --write-params``, which
+    may declare ``[[effects]]``) used instead of the packaged defaults; only with one model name,
+    since a parameter file belongs to one plant."""
+    if params is not None:
+        params = Path(params)
+        if len(names) != 1:
+            raise BuildError(f"a parameter file belongs to one plant: give exactly one model "
+                             f"with it (got {', '.join(names) or 'none'})")
+        if not params.is_file():
+            raise BuildError(f"parameter file {params} not found")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     built = []
@@ -472,19 +486,21 @@ def build_all(out_dir: Path | str, names=DEFAULT_MODELS, fmi_versions=FMI_VERSIO
         for v in fmi_versions:
             fmu = out_dir / f"{name}_fmi{v}.fmu"
             stamp = out_dir / f".{name}_fmi{v}.inputs"
-            digest = inputs_digest(name, v, scheme, substep)
+            digest = inputs_digest(name, v, scheme, substep, params)
             if not force and fmu.is_file() and stamp.is_file() and stamp.read_text() == digest:
                 log(f"{fmu}: up to date")
                 built.append(fmu)
                 continue
             if model is None:
                 try:
-                    model = _load_model(name)
+                    model = _load_model(name, params)
                 except (ImportError, KeyError) as e:
                     if required:
                         raise BuildError(f"model {name!r} is not available: {e}") from e
                     log(f"{name}: skipped, not in the model registry yet ({e})")
                     break
+                except ValueError as e:   # ParameterError: names the file and the key
+                    raise BuildError(f"{name}: {e}") from e
             stamp.unlink(missing_ok=True)
             path = build_fmu(model, v, out_dir, scheme=scheme, substep=substep,
                              object_cache=out_dir / ".object-cache")
@@ -509,11 +525,14 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--substep", type=float, default=codegen.DEFAULT_SUBSTEP,
                     help=f"default solver.substep in s (default {codegen.DEFAULT_SUBSTEP})")
     ap.add_argument("--force", action="store_true", help="rebuild even when up to date")
+    ap.add_argument("--params", type=Path, metavar="P.toml",
+                    help="plant parameter file instead of the packaged defaults (with one --model); "
+                         "e.g. the file `m03 ident --write-params` wrote, effects included")
     a = ap.parse_args(argv)
     try:
         built = build_all(a.out, a.models or DEFAULT_MODELS, a.versions or FMI_VERSIONS,
                           scheme=a.scheme, substep=a.substep, force=a.force,
-                          required=a.models is not None)
+                          required=a.models is not None, params=a.params)
     except BuildError as e:
         print(f"m03 build-fmu: {e}", file=sys.stderr)
         return 1

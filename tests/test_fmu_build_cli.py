@@ -55,3 +55,46 @@ def test_bad_unit_names_the_variable():
                                               *model.outputs[1:]))
     with pytest.raises(BuildError, match="joint.q"):
         fmu_build._unit_definitions(fmu_variables(bad))
+
+
+def test_params_file_with_effect_builds_an_fmu_that_carries_it(tmp_path):
+    """The residual loop's write-back path: a parameter file with an ``[[effects]]`` table (as
+    `m03 ident --write-params` writes) builds an FMU whose variables and dynamics include the
+    effect; the packaged FMU has neither."""
+    from fmpy import read_model_description, simulate_fmu
+
+    from m03_plant.params import default_path
+    pfile = tmp_path / "bench_with_friction.toml"
+    pfile.write_text(default_path("joint_bench").read_text()
+                     + '\n[[effects]]\nname = "coulomb_friction"\nwhere = "knee"\n'
+                       'params = { fc = 0.8 }\nwhy = "test: the write-back path"\n')
+    plain, rubbed = tmp_path / "plain", tmp_path / "rubbed"
+    assert fmu_build.main(["--out", str(plain), "--model", "joint_bench", "--fmi", "3"]) == 0
+    assert fmu_build.main(["--out", str(rubbed), "--model", "joint_bench", "--fmi", "3",
+                           "--params", str(pfile)]) == 0
+    fmu_plain, fmu_rubbed = plain / "joint_bench_fmi3.fmu", rubbed / "joint_bench_fmi3.fmu"
+    names = {v.name: v for v in read_model_description(str(fmu_rubbed)).modelVariables}
+    assert names["knee.coulomb_friction.fc"].start == "0.8"
+    assert "knee.coulomb_friction.fc" not in {
+        v.name for v in read_model_description(str(fmu_plain)).modelVariables}
+    # a free swing of the link (motor disabled): Coulomb friction at the joint slows it
+    runs = [simulate_fmu(str(f), stop_time=1.0, output_interval=1e-3, output=["knee.q_joint"],
+                         start_values={"initial_joint_angle": -1.0})
+            for f in (fmu_plain, fmu_rubbed)]
+    swing = [float(abs(r["knee.q_joint"] - r["knee.q_joint"][0]).max()) for r in runs]
+    assert swing[1] < 0.9 * swing[0], swing
+
+
+def test_params_file_errors_are_clear(tmp_path, capsys):
+    missing = tmp_path / "nope.toml"
+    assert fmu_build.main(["--out", str(tmp_path), "--model", "joint_bench",
+                           "--params", str(missing)]) == 1
+    assert "nope.toml not found" in capsys.readouterr().err
+    assert fmu_build.main(["--out", str(tmp_path), "--params", str(missing)]) == 1
+    assert "exactly one model" in capsys.readouterr().err
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[model]\nname = "joint_bench"\n[parameters.gravity]\nvalue = "heavy"\n')
+    assert fmu_build.main(["--out", str(tmp_path), "--model", "joint_bench",
+                           "--params", str(bad)]) == 1
+    err = capsys.readouterr().err
+    assert "bad.toml" in err and "gravity" in err
