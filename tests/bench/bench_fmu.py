@@ -190,12 +190,12 @@ def main(argv=None) -> int:
           f"best of {REPEATS}; max |q error| over 13 coordinates vs own 10-us reference")
     print(f"  MuJoCo {mujoco_version()} Euler (best of rollout / mj_step loop): {1 / mj_sec:10.0f} steps/s "
           f"({mj_sec * 1e6:6.2f} us/step)  err stand {mj_err['stand']:.2e}  "
-          f"fall(1-1.5 s) {mj_err['fall']:.2e}  all {mj_err['all']:.2e}")
+          f"fall(1-1.5 s) {mj_err['fall']:.2e}  all {mj_err['all']:.2e}  min base.z {mj_q[:, 1].min():.3f} m")
     for sub, sec, err in fmu_rows:
         print(f"  FMU doStep, semi-implicit Euler, sub-step {sub * 1e3:g} ms: {1 / sec:10.0f} "
               f"steps/s ({sec * 1e6:6.2f} us/step)  err stand {err['stand']:.2e}  "
-              f"fall(1-1.5 s) {err['fall']:.2e}  all {err['all']:.2e}  ratio FMU/MuJoCo "
-              f"{mj_sec / sec:.2f}x")
+              f"fall(1-1.5 s) {err['fall']:.2e}  all {err['all']:.2e}  min base.z "
+              f"{traj[sub][:, 1].min():.3f} m  ratio FMU/MuJoCo {mj_sec / sec:.2f}x")
     return 0
 
 
