@@ -166,6 +166,25 @@ def test_corrupt_serialized_state(slave):
     slave.free_state(state)
 
 
+@pytest.mark.parametrize("bad", [-1.0, math.nan])
+def test_serialized_state_with_bad_parameter_refused(slave, bad):
+    """A serialized state is outside data: a negative (or NaN) mass in it is refused like a set
+    call would refuse it, and the instance keeps its values."""
+    import struct
+    assert slave.set("mass", 1.2345678901) == OK      # a value that occurs once in the bytes
+    running(slave)
+    state = slave.get_state()
+    data = bytearray(slave.serialize(state))
+    at = data.find(struct.pack("<d", 1.2345678901))
+    assert at > 0 and data.count(struct.pack("<d", 1.2345678901)) == 1
+    data[at:at + 8] = struct.pack("<d", bad)
+    with pytest.raises(Exception):
+        slave.deserialize(bytes(data))
+    assert "corrupt state: mass" in slave.last_error()
+    assert slave.get("mass") == 1.2345678901
+    slave.free_state(state)
+
+
 def test_wrong_guid_refused(pendulum_fmus):
     """An importer with a stale modelDescription (wrong token) gets no instance and a reason."""
     from fmpy import extract, read_model_description
@@ -296,3 +315,48 @@ def test_random_call_sequences_never_crash(pendulum_fmus, version, tmp_path):
                            capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stderr[-2000:]
         assert "survived" in r.stdout
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+def test_no_static_equilibrium_is_a_logged_warning(fmu_files, version):
+    """Parameters for which the model finds no standing equilibrium (no ground stiffness, or a
+    200 kg payload) leave the start at the guessed pose: exitInitializationMode says so with
+    fmiWarning instead of starting silently out of balance. The default parameters start at rest
+    with OK."""
+    key = f"m03_fmi{version}"
+    if key not in fmu_files:
+        pytest.skip(f"{key}: model not in the registry yet")
+    for params, expected in (({}, OK), ({"contact_stiffness": 0.0}, WARNING),
+                             ({"payload_mass": 200.0}, WARNING)):
+        with Slave(fmu_files[key]) as s:
+            for name, value in params.items():
+                assert s.set(name, value) == OK
+            assert s.setup() == OK
+            exit_init = getattr(s.fmu, f"fmi{version}ExitInitializationMode")
+            assert exit_init(s.fmu.component) == expected, params
+            warnings = [m for st, _, m in s.messages if st == WARNING]
+            if expected == OK:
+                assert not warnings
+            else:
+                assert warnings and "no static equilibrium" in warnings[-1]
+                assert s.do_step(0.0, 1e-3) == OK     # still in Step Mode and usable
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+def test_indefinite_mass_matrix_refused_at_initialisation(fmu_files, version):
+    """A total mass below the legs' own masses makes the torso's mass (total_mass - legs)
+    negative although total_mass is inside its range [0, inf): the mass matrix at the start is
+    then not positive definite, and exitInitializationMode refuses with Error and the reason
+    instead of simulating a negative mass. Corrected in Initialization Mode, it proceeds."""
+    key = f"m03_fmi{version}"
+    if key not in fmu_files:
+        pytest.skip(f"{key}: model not in the registry yet")
+    with Slave(fmu_files[key]) as s:
+        assert s.set("total_mass", 1.0) == OK
+        assert s.setup() == OK
+        assert s.call("exitInitializationMode") == ERROR
+        assert "mass matrix" in s.last_error() and "not positive definite" in s.last_error()
+        assert s.do_step(0.0, 1e-3) == ERROR                # not initialised
+        assert s.set("total_mass", 15.6) == OK             # fixed: still settable here
+        assert s.call("exitInitializationMode") == OK, s.last_error()
+        assert s.do_step(0.0, 1e-3) == OK
