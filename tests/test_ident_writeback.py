@@ -43,3 +43,23 @@ def test_bad_effects_table_is_an_error(tmp_path):
                  'source = "x"\n[[effects]]\nwhere = "joint1"\n')
     with pytest.raises(ParameterError, match=r"effects\[0\]: needs 'name' and 'where'"):
         load_params(f)
+
+
+def test_fmu_rebuilt_with_the_identified_effect(tmp_path):
+    """Joint bench with cable hysteresis: the loop's --write-params file goes into `m03 build-fmu
+    --params`, and the FMU carries the effect's states and identified parameters."""
+    from fmpy import read_model_description
+
+    from m03_plant.fmu_build import build_all
+
+    log, mp = make_case(tmp_path, "joint_bench", [("cable_hysteresis", "knee", {"f_h": 40.0, "sigma": 3e5})],
+                        t_end=4.0, max_steps=1)
+    pfile = tmp_path / "jb.toml"
+    rep = run("joint_bench", log, mp, write_params=pfile, figures=False)
+    assert rep["steps"][0]["effect"] == "cable_hysteresis"
+    fmus = build_all(tmp_path / "fmu", ["joint_bench"], [2], params=pfile, log=lambda s: None)
+    md = read_model_description(str(fmus[0]))
+    names = {v.name: v for v in md.modelVariables}
+    assert float(names["knee.cable_hysteresis.f_h"].start) == pytest.approx(
+        rep["final"]["parameters"]["knee.cable_hysteresis.f_h"]["value"])
+    assert any("cable_hysteresis" in n and n.startswith("state.") for n in names)
