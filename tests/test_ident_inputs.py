@@ -259,3 +259,18 @@ dbc = "{dbc}"
     assert np.max(np.abs(q + data[:, 1])) <= 3.82e-4          # motor 2's sign, 16-bit quantum
     _, tq = lg.series["joint1.tau_cmd"]
     assert np.max(np.abs(tq - np.clip(data[:, 3], -18, 18))) <= 8.8e-3   # 12-bit torque quantum
+
+
+def test_user_model_file(case, tmp_path):
+    """A user's own model file (build(params=None, effects=()) -> PlantModel), here a pendulum on
+    the framework's builder with its own parameter values, and its CANDIDATES restriction."""
+    log, mp = case
+    f = tmp_path / "my_pendulum.py"
+    f.write_text(
+        "from m03_plant.models import build as _build\n"
+        "CANDIDATES = [('coulomb_friction', 'joint1'), ('viscous_friction', 'joint1')]\n"
+        "def build(params=None, effects=()):\n"
+        "    return _build('simple_pendulum', params, effects)\n")
+    rep = run(str(f), log, mp, figures=False)
+    assert {c["effect"] for c in rep["candidates"]} == {"coulomb_friction", "viscous_friction"}
+    assert rep["steps"][0]["effect"] == "coulomb_friction"
