@@ -266,25 +266,11 @@ class EquationError:
             dkb = ca.SX.sym("dkb", 3 * ns)
             hs = h / m_sub
             zc = za
-            def interp(a):
-                # cubic Hermite in time for each value (from its derivative) and each first
-                # derivative (from the second): a linear interpolation's O(h^2) error would swamp
-                # small differences of large signals, such as a cable's stretch rate
-                h00, h10 = 2 * a ** 3 - 3 * a ** 2 + 1, a ** 3 - 2 * a ** 2 + a
-                h01, h11 = -2 * a ** 3 + 3 * a ** 2, a ** 3 - a ** 2
-                out = []
-                for i in range(ns):
-                    v0, v1 = dka[3 * i], dkb[3 * i]
-                    g0, g1 = dka[3 * i + 1], dkb[3 * i + 1]
-                    c0, c1 = dka[3 * i + 2], dkb[3 * i + 2]
-                    out += [h00 * v0 + h10 * h * g0 + h01 * v1 + h11 * h * g1,
-                            h00 * g0 + h10 * h * c0 + h01 * g1 + h11 * h * c1,
-                            (1 - a) * c0 + a * c1]
-                return ca.vertcat(*out)
+            interp = _hermite_interp(ns, h)
 
             for s_ in range(m_sub):
                 a0, a1, a2 = s_ / m_sub, (s_ + 0.5) / m_sub, (s_ + 1.0) / m_sub
-                dA, dM, dB = interp(a0), interp(a1), interp(a2)
+                dA, dM, dB = interp(dka, dkb, a0), interp(dka, dkb, a1), interp(dka, dkb, a2)
                 k1 = fz(dA, zc, ps)
                 k2 = fz(dM, zc + hs / 2 * k1, ps)
                 k3 = fz(dM, zc + hs / 2 * k2, ps)
@@ -520,6 +506,32 @@ class EquationError:
         r = (self.residuals(p)[:, mask] / scale[:, None]).ravel()
         r = np.where(np.isfinite(r), r, 1e6)
         return float(np.sum(robust_rho(r * r, loss)))
+
+
+_HERMITE: dict[tuple[int, float], ca.Function] = {}
+
+
+def _hermite_interp(ns: int, h: float) -> ca.Function:
+    """``interp(dka, dkb, a)``: the data vector (value, d1, d2 of ``ns`` signals) at the fraction
+    ``a`` of a step of length ``h`` between two samples: cubic Hermite for each value (from its
+    derivative) and each first derivative (from the second), the second derivative linear. A
+    linear interpolation's O(h²) error would swamp small differences of large signals, such as a
+    cable's stretch rate. One SX function per (ns, h), inlined into each RK4 sub-step's
+    expression by CasADi (built once: building it in Python per sub-step cost most of a
+    candidate model's set-up time)."""
+    key = (ns, float(h))
+    if key not in _HERMITE:
+        dka, dkb, a = ca.SX.sym("dka", 3 * ns), ca.SX.sym("dkb", 3 * ns), ca.SX.sym("a")
+        h00, h10 = 2 * a ** 3 - 3 * a ** 2 + 1, a ** 3 - 2 * a ** 2 + a
+        h01, h11 = -2 * a ** 3 + 3 * a ** 2, a ** 3 - a ** 2
+        v0, g0, c0 = dka[0::3], dka[1::3], dka[2::3]
+        v1, g1, c1 = dkb[0::3], dkb[1::3], dkb[2::3]
+        val = h00 * v0 + h10 * h * g0 + h01 * v1 + h11 * h * g1
+        der = h00 * g0 + h10 * h * c0 + h01 * g1 + h11 * h * c1
+        acc = (1 - a) * c0 + a * c1
+        out = ca.reshape(ca.horzcat(val, der, acc).T, 3 * ns, 1)
+        _HERMITE[key] = ca.Function("interp", [dka, dkb, a], [out])
+    return _HERMITE[key]
 
 
 def robust_rho(z: np.ndarray, loss: str) -> np.ndarray:
