@@ -398,10 +398,27 @@ class EquationError:
         Z = np.asarray(self._zacc_fn(z0, self.Dz[:, :-1], self.Dz[:, 1:], self._pm(p, 0)))
         return np.hstack([np.asarray(z0).reshape(-1, 1), Z])
 
+    def _zkey(self, p) -> tuple:
+        # the trajectory depends only on the parameters its equations contain (structurally); the
+        # cache may be shared between candidate models (same internal states, same values of the
+        # parameters they depend on -> same trajectory)
+        return (tuple(self.internal), tuple((self.pnames[i], float(p[i])) for i in self._z_dep))
+
+    def _zstore(self, key: tuple, Z: np.ndarray) -> None:
+        if len(self.z_cache) >= 16:
+            self.z_cache.pop(next(iter(self.z_cache)))
+        self.z_cache[key] = Z
+
     def _zsel(self, p):
+        """Internal states on the evaluated samples, from the cache when this trajectory was
+        already integrated (a fit's last Jacobian evaluation, the cost and residuals after it,
+        other candidates at the same values)."""
         if not self.nz:
             return np.zeros((0, self.t_eval.size))
-        return self.internal_states(p)[:, self._zpos]
+        key = self._zkey(p)
+        if key not in self.z_cache:
+            self._zstore(key, self.internal_states(p)[:, self._zpos])
+        return self.z_cache[key]
 
     def residuals(self, p: np.ndarray) -> np.ndarray:
         """Residual array (n_signals, n_eval) at the full parameter vector ``p``."""
@@ -422,14 +439,7 @@ class EquationError:
             zfree = [i for i in free if i in self._z_dep]
             if not zfree:
                 # the trajectory does not move with these parameters: reuse it
-                # the cache may be shared between candidate models (same internal states, same
-                # values of the parameters they depend on -> same trajectory)
-                key = (tuple(self.internal), tuple((self.pnames[i], float(p[i])) for i in self._z_dep))
-                if key not in self.z_cache:
-                    if len(self.z_cache) > 8:
-                        self.z_cache.clear()
-                    self.z_cache[key] = self.internal_states(p)[:, self._zpos]
-                Z = self.z_cache[key]
+                Z = self._zsel(p)
             else:
                 z0, dz0 = self._z0(p)
                 dz0 = np.asarray(dz0).reshape(self.nz, npar)[:, zfree]
@@ -438,6 +448,7 @@ class EquationError:
                                                             self._pm(p, 0)))
                 acc = np.hstack([zs0.reshape(-1, 1), acc])[:, self._zpos]
                 Z = acc[: self.nz]
+                self._zstore(self._zkey(p), Z)
                 Sz = acc[self.nz:].reshape(self.nz, len(zfree), n, order="F")
                 S = np.zeros((self.nz, nf, n))
                 for c, i in enumerate(zfree):
