@@ -95,3 +95,19 @@ def test_no_extra_effect_adds_nothing(tmp_path):
 def test_no_extra_effect_joint_bench(tmp_path):
     rep = run_case(tmp_path, "joint_bench", [])
     assert rep["steps"] == []
+
+
+def test_long_log_adds_nothing_spurious(tmp_path):
+    # a long, densely sampled log (15 s at 1 kHz: 4x the samples of the fast case): the small misfit
+    # left by the identified hysteresis law is strongly autocorrelated, so it carries few
+    # independent observations; counted sample by sample (the loop before the autocorrelation-based
+    # n_eff and the held-out consistency rule) it made torque_offset "pay" after cable_hysteresis
+    # here, and three spurious effects on the 60 s benchmark log
+    rep = run_case(tmp_path, "joint_bench", [("cable_hysteresis", "knee", {"f_h": 40.0, "sigma": 3e5})],
+                   t_end=15.0, dt=1e-3)
+    assert [(s["effect"], s["where"]) for s in rep["steps"]] == [("cable_hysteresis", "knee")], \
+        f"added {[(s['effect'], s['where'], round(s['score'], 1)) for s in rep['steps']]}"
+    sig, frac = excess_explained(rep)
+    assert frac >= EXPLAINED, f"{sig}: only {frac:.0%} of the excess error explained"
+    # the paying step improved the held-out cost consistently, not on one stretch
+    assert rep["steps"][0]["block_wins"] >= 0.75

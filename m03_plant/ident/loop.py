@@ -10,14 +10,22 @@ Choices (all repeated in the report):
 * **Score** — a Bayesian information criterion on the held-out residuals:
   ``score = n_eff·ln(C_new / C_cur) + Δk·ln(n_eff)`` with ``C`` the held-out robust cost (sum of the
   soft-L1 loss of the scaled residuals), ``Δk`` the number of added free parameters, and
-  ``n_eff`` = held-out samples × signals / Savitzky–Golay window (the filter makes the samples
-  within a window dependent; one window is one independent observation).
+  ``n_eff`` the independent held-out observations: per signal, held-out samples ÷ the current
+  residual's integrated autocorrelation time (at least one Savitzky–Golay window: the filter
+  makes the samples within a window dependent), summed over signals. A residual still holding a
+  slow misfit is strongly correlated; counting its samples as independent would make any small
+  improvement of a long log look significant.
 * **Screening** — every candidate is fitted with a few iterations (``SCREEN_NFEV``); the best
   ``N_REFINE`` = 3 by score are fitted to convergence and only those can be added (every score
-  is in the report, marked ``screen`` when it comes from the short fit).
+  is in the report, marked ``screen`` when it comes from the short fit). From the second round
+  on only the previous round's best ``N_RESCREEN`` = 8 (and the generalisations of the effect
+  just added) are re-screened; the others keep their previous round's score.
 * **Pays** — ``score ≤ −6`` (Kass & Raftery's "strong" evidence, ΔBIC > 6) *and* the
-  held-out RMS of at least one signal falls by ≥ ``min_gain`` (2 %). The best paying candidate is
-  added, everything refitted, and the round repeats until nothing pays (or ``max_steps``).
+  held-out RMS of at least one signal falls by ≥ ``min_gain`` (2 %) *and* the robust cost falls on
+  at least ``MIN_WINS`` = 75 % of the held-out sub-blocks (each held-out block cut in
+  ``SUB_BLOCKS`` = 4): an effect the data need pays throughout the log, not on one stretch. The
+  best paying candidate is added, everything refitted, and the round repeats until nothing pays
+  (or ``max_steps``).
 * **Nesting** — an effect that generalises one already added at the same place (Stribeck over
   Coulomb friction) is tried as a replacement of it, not on top.
 * **Starts** — each candidate is fitted from the current parameters with the effect's parameters
@@ -28,20 +36,33 @@ Choices (all repeated in the report):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Sequence
 
 import numpy as np
 
 from ..framework import PlantModel
 from .diagnostics import analyse
-from .fit import EquationError
+from .fit import EquationError, robust_rho
 from .preprocess import Prepared
 
 BIC_PAYS = -6.0
 MIN_GAIN = 0.02
 SCREEN_NFEV = 6   # least-squares evaluations per candidate in the screening pass
 N_REFINE = 3      # candidates of a round fitted to convergence (the best of the screening)
+N_RESCREEN = 8    # from round 2: candidates re-screened (the previous round's best by score)
+SUB_BLOCKS = 4    # each held-out block is cut into this many for the consistency test
+MIN_WINS = 0.75   # fraction of held-out sub-blocks an effect must improve to pay
+SCREEN_SECONDS = 20.0  # longer logs: candidates are screened on this first part
+
+
+@dataclass
+class _Data:
+    """A prepared log with its held-out mask, torque weighting and internal-state cache."""
+    prep: Prepared
+    mask: np.ndarray | None
+    W: np.ndarray | None
+    z_cache: dict
 
 
 @dataclass(frozen=True)
@@ -64,6 +85,7 @@ class Stage:
     holdout_rms: dict
     rms: dict
     info: dict = field(default_factory=dict)
+    mask: np.ndarray | None = None   # held-out samples of the data set the stage was fitted on
 
     def params(self) -> dict[str, float]:
         return {pp.name: float(v) for pp, v in zip(self.model.parameters, self.p)}
@@ -111,21 +133,50 @@ class Loop:
         self.steps: list[dict] = []
         self.tested: list[dict] = []
 
+    @property
+    def W(self) -> np.ndarray | None:
+        """The acceleration-to-torque weighting of the whole log's evaluated samples (fixed from
+        the declared model at the start values)."""
+        return self.full.W
+
     # ------------------------------------------------------------------ helpers
-    def _eq(self, model: PlantModel) -> EquationError:
-        eq = EquationError(model, self.prep, self.constants, self.derive,
-                           exclude_outputs=self.exclude_outputs, z_cache=self.z_cache)
-        if self.W is not None:
-            eq.set_weights(self.W)
+    def _eq(self, model: PlantModel, data: "_Data | None" = None) -> EquationError:
+        data = data or self.full
+        eq = EquationError(model, data.prep, self.constants, self.derive,
+                           exclude_outputs=self.exclude_outputs, z_cache=data.z_cache)
+        if data.W is not None:
+            eq.set_weights(data.W)
         return eq
+
+    def _screen_data(self, base_model: PlantModel, p0: np.ndarray) -> "_Data":
+        """The data the candidates are screened on: the whole log, or for a long log its first
+        ``SCREEN_SECONDS`` (own held-out blocks by the same rule; the same residual scale and
+        torque weighting formula). Only the ranking comes from it: the best candidates are
+        refitted and scored on the whole log."""
+        prep = self.prep
+        n = int(round(SCREEN_SECONDS / prep.dt)) + 1
+        if prep.t.size <= 1.5 * n:
+            return self.full
+        sl = slice(0, n)
+        sub = replace(prep, t=prep.t[sl], value={k: v[sl] for k, v in prep.value.items()},
+                      d1={k: v[sl] for k, v in prep.d1.items()}, d2={k: v[sl] for k, v in prep.d2.items()})
+        eq = EquationError(base_model, sub, self.constants, self.derive, exclude_outputs=self.exclude_outputs)
+        W = eq.torque_weights(p0) if eq.W is not None else None
+        self.notes.append(f"candidates screened on the log's first {SCREEN_SECONDS:g} s (of "
+                          f"{prep.t[-1] - prep.t[0]:.4g} s; held-out blocks by the same rule), the best "
+                          f"{N_REFINE} of each round refitted and scored on the whole log")
+        return _Data(sub, holdout_mask(eq.t_eval.size), W, {})
 
     def _p_from(self, model: PlantModel, values: dict[str, float]) -> np.ndarray:
         return np.array([values.get(pp.name, pp.value) for pp in model.parameters], float)
 
     def _fit_stage(self, effects: list, values: dict, free_names: list[str], new_names: list[str],
-                   extra_starts: Sequence[dict] = (), max_nfev: int = 60) -> Stage:
+                   extra_starts: Sequence[dict] = (), max_nfev: int = 60, data: "_Data | None" = None
+                   ) -> Stage:
+        data = data or self.full
+        mask = data.mask
         model = self.build(effects)
-        eq = self._eq(model)
+        eq = self._eq(model, data)
         names = [pp.name for pp in model.parameters]
         free = [names.index(n) for n in free_names if n in names]
         starts = [self._p_from(model, values)]
@@ -144,24 +195,53 @@ class Loop:
         best = None
         # several starts: a few iterations each, then the best one to convergence
         for p0 in starts:
-            p, info = eq.fit(p0, free, self.scale, ~self.mask,
+            p, info = eq.fit(p0, free, self.scale, ~mask,
                              max_nfev=min(4, max_nfev) if len(starts) > 1 else max_nfev)
             if best is None or info["cost"] < best[1]["cost"]:
                 best = (p, info)
         p, info = best
         if len(starts) > 1:
-            p, info = eq.fit(p, free, self.scale, ~self.mask, max_nfev=max_nfev)
+            p, info = eq.fit(p, free, self.scale, ~mask, max_nfev=max_nfev)
         res = eq.residuals(p)
-        return Stage(list(effects), model, eq, p, free, info["cost"], eq.cost(p, self.scale, self.mask),
-                     rms_by_signal(res, self.mask, eq.signals), rms_by_signal(res, ~self.mask, eq.signals),
-                     info)
+        return Stage(list(effects), model, eq, p, free, info["cost"], eq.cost(p, self.scale, mask),
+                     rms_by_signal(res, mask, eq.signals), rms_by_signal(res, ~mask, eq.signals),
+                     info, mask)
 
-    def _n_eff(self, eq: EquationError) -> float:
-        per_window = self.prep.window / eq.stride
-        return max(1.0, self.mask.sum() * len(eq.signals) / per_window)
+    def _restage(self, st: Stage, data: "_Data") -> Stage:
+        """``st``'s model and parameters evaluated (not refitted) on other data."""
+        eq = self._eq(st.model, data)
+        res = eq.residuals(st.p)
+        return Stage(list(st.effects), st.model, eq, st.p, list(st.free),
+                     eq.cost(st.p, self.scale, ~data.mask), eq.cost(st.p, self.scale, data.mask),
+                     rms_by_signal(res, data.mask, eq.signals), rms_by_signal(res, ~data.mask, eq.signals),
+                     {}, data.mask)
+
+    def _n_eff(self, cur: Stage) -> float:
+        """Independent held-out observations: per signal, held-out samples ÷ the residual's
+        integrated autocorrelation time (never less than one filter window), summed."""
+        if "n_eff" not in cur.info:
+            per_window = self.prep.window / cur.eq.stride
+            r = cur.eq.residuals(cur.p)
+            mask = self.mask if cur.mask is None else cur.mask
+            taus = [max(per_window, _autocorr_time(r[i], mask)) for i in range(r.shape[0])]
+            cur.info["tau"] = taus
+            cur.info["n_eff"] = max(1.0, float(sum(mask.sum() / t for t in taus)))
+        return cur.info["n_eff"]
+
+    def _block_wins(self, new: Stage, cur: Stage) -> float:
+        """Fraction of the held-out sub-blocks (each held-out block cut into
+        ``SUB_BLOCKS``) on which the candidate lowers the robust cost: an effect the data need
+        pays throughout the log, not on one stretch."""
+        rn = new.eq.residuals(new.p) / self.scale[:, None]
+        rc = cur.eq.residuals(cur.p) / self.scale[:, None]
+        cn = np.sum(robust_rho(rn * rn, "soft_l1"), axis=0)
+        cc = np.sum(robust_rho(rc * rc, "soft_l1"), axis=0)
+        blocks = _holdout_blocks(self.mask, SUB_BLOCKS)
+        wins = [np.sum(cn[b]) < np.sum(cc[b]) for b in blocks]
+        return float(np.mean(wins)) if wins else 0.0
 
     def _score(self, new: Stage, cur: Stage, dk: int | None = None) -> float:
-        n = self._n_eff(cur.eq)
+        n = self._n_eff(cur)
         dk = len(new.free) - len(cur.free) if dk is None else dk
         if new.hold_cost <= 0 or cur.hold_cost <= 0:
             return 0.0
@@ -169,9 +249,9 @@ class Loop:
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> dict:
-        self.W = None
         self.exclude_outputs = ()
-        self.z_cache: dict = {}   # internal-state trajectories shared between candidate models
+        # internal-state trajectories shared between candidate models
+        self.full = _Data(self.prep, None, None, {})
         base_model = self.build(self.declared)
         eq0 = EquationError(base_model, self.prep, self.constants, self.derive)
         if eq0.parameter_free_outputs:
@@ -180,10 +260,11 @@ class Loop:
                               f"declared model changes them: {', '.join(self.exclude_outputs)}")
             eq0 = self._eq(base_model)
         self.mask = holdout_mask(eq0.t_eval.size)
+        self.full.mask = self.mask
         p0 = self._p_from(base_model, self.start_values)
         # the acceleration-to-torque weighting and the residual scale, fixed from here on
-        self.W = eq0.torque_weights(p0) if eq0.W is not None else None
-        eq0.set_weights(self.W)
+        self.full.W = eq0.torque_weights(p0) if eq0.W is not None else None
+        eq0.set_weights(self.full.W)
         r0 = eq0.residuals(p0)
         self.scale = _robust_scale(r0[:, ~self.mask])
         if self.free_names is None:
@@ -203,7 +284,8 @@ class Loop:
         self.log(f"baseline fit of {base_model.name}: free {free_names}")
         self.start = Stage(list(self.declared), base_model, eq0, p0, [], eq0.cost(p0, self.scale, ~self.mask),
                            eq0.cost(p0, self.scale, self.mask), rms_by_signal(r0, self.mask, eq0.signals),
-                           rms_by_signal(r0, ~self.mask, eq0.signals))
+                           rms_by_signal(r0, ~self.mask, eq0.signals), {}, self.mask)
+        self.scr = self._screen_data(base_model, p0)
         base = self._fit_stage(self.declared, self.start_values, free_names, [])
         # rescale on the fitted baseline's training residuals and refit once, so that the scale is
         # the model's, not the start values'
@@ -212,12 +294,25 @@ class Loop:
         self.baseline = base
         cur = base
         cur_free_names = list(free_names)
+        prev_rank: list[tuple[str, str]] | None = None   # the previous round's screening order
         for step in range(self.max_steps):
             have = set(map(tuple, cur.effects))
             results = []
-            for c in self.candidates:
-                if (c.effect, c.where) in have:
-                    continue
+            cur_s = cur if self.scr is self.full else self._restage(cur, self.scr)
+            todo = [c for c in self.candidates if (c.effect, c.where) not in have]
+            if prev_rank is not None:
+                # an added effect changes the scores of the others little except for the ones that
+                # competed with it: re-screen only the previous round's best few (and the effects
+                # that would replace the one just added); the rest keep their previous score
+                keep = set(prev_rank[:N_RESCREEN])
+                skipped = [c for c in todo if (c.effect, c.where) not in keep
+                           and (self.steps[-1]["effect"], self.steps[-1]["where"]) not in c.replaces]
+                todo = [c for c in todo if c not in skipped]
+                if skipped:
+                    self.notes.append(f"round {step + 1}: re-screened the previous round's best {len(todo)} "
+                                      f"candidates; {len(skipped)} others scored no better than those in "
+                                      f"round {step} and were not re-fitted")
+            for c in todo:
                 effects = [e for e in cur.effects if tuple(e) not in set(c.replaces)] + [(c.effect, c.where)]
                 try:
                     model_names = {pp.name for pp in self.build(cur.effects).parameters}
@@ -236,14 +331,14 @@ class Loop:
                 screen_free = [n for n in free_names if n not in removed] + new_names
                 try:
                     st = self._fit_stage(effects, cur.params(), screen_free, new_names, starts,
-                                         max_nfev=SCREEN_NFEV)
+                                         max_nfev=SCREEN_NFEV, data=self.scr)
                 except Exception as e:  # noqa: BLE001
                     self.tested.append({"round": step + 1, "effect": c.effect, "where": c.where,
                                         "error": f"{type(e).__name__}: {e}"})
                     continue
-                sc = self._score(st, cur, len(free) - len(cur.free))
-                gain = max((1.0 - st.holdout_rms[s] / cur.holdout_rms[s]) if cur.holdout_rms[s] > 0 else 0.0
-                           for s in cur.holdout_rms)
+                sc = self._score(st, cur_s, len(free) - len(cur.free))
+                gain = max((1.0 - st.holdout_rms[s] / cur_s.holdout_rms[s]) if cur_s.holdout_rms[s] > 0 else 0.0
+                           for s in cur_s.holdout_rms)
                 rec = {"round": step + 1, "effect": c.effect, "where": c.where, "screen": True,
                        "replaces": [list(r) for r in c.replaces if tuple(r) in have],
                        "score": sc, "holdout_rms": st.holdout_rms, "max_gain": gain,
@@ -255,6 +350,7 @@ class Loop:
                 results.append((sc, gain, rec, st, free, effects, new_names, starts))
             # the best few of the screening are fitted to convergence; only those can be added
             results.sort(key=lambda r: r[0])
+            prev_rank = [(r[2]["effect"], r[2]["where"]) for r in results]
             final = []
             for sc, gain, rec, st, free, effects, new_names, starts in results[:N_REFINE]:
                 try:
@@ -265,19 +361,21 @@ class Loop:
                 sc = self._score(st, cur)
                 gain = max((1.0 - st.holdout_rms[s] / cur.holdout_rms[s]) if cur.holdout_rms[s] > 0 else 0.0
                            for s in cur.holdout_rms)
+                wins = self._block_wins(st, cur)
                 rec.update({"screen": False, "score": sc, "holdout_rms": st.holdout_rms, "max_gain": gain,
+                            "block_wins": wins, "n_eff": self._n_eff(cur),
                             "parameters": {n: float(st.p[[pp.name for pp in st.model.parameters].index(n)])
                                            for n in new_names}})
                 self.log(f"  round {step + 1}: refined {rec['effect']}@{rec['where']}: score {sc:.1f}, "
-                         f"gain {gain:.1%}")
-                final.append((sc, gain, rec, st, free))
-            paying = [r for r in final if r[0] <= BIC_PAYS and r[1] >= MIN_GAIN]
+                         f"gain {gain:.1%}, held-out sub-blocks improved {wins:.0%}")
+                final.append((sc, gain, wins, rec, st, free))
+            paying = [r for r in final if r[0] <= BIC_PAYS and r[1] >= MIN_GAIN and r[2] >= MIN_WINS]
             if not paying:
                 break
-            sc, gain, rec, st, free = min(paying, key=lambda r: r[0])
+            sc, gain, wins, rec, st, free = min(paying, key=lambda r: r[0])
             self.steps.append({"effect": rec["effect"], "where": rec["where"], "replaces": rec["replaces"],
                                "parameters": rec["parameters"], "holdout_rms": st.holdout_rms,
-                               "score": sc, "max_gain": gain})
+                               "score": sc, "max_gain": gain, "block_wins": wins})
             cur, cur_free_names = st, free
         self.final = cur
         return self.summary()
@@ -339,3 +437,42 @@ def identifiable(eq: EquationError, p: np.ndarray, scale: np.ndarray, mask: np.n
     free = [names[cand[k]] for k in sorted(keep)]
     dropped = [nm for nm in names if nm not in free]
     return free, dropped
+
+
+def _holdout_blocks(mask: np.ndarray, sub: int) -> list[np.ndarray]:
+    """Indices of the held-out samples, by contiguous held-out block, each cut into ``sub``."""
+    idx = np.flatnonzero(mask)
+    if idx.size == 0:
+        return []
+    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+    return [b for run in runs for b in np.array_split(run, sub) if b.size]
+
+
+def _autocorr_time(r: np.ndarray, mask: np.ndarray) -> float:
+    """Integrated autocorrelation time (in samples) of ``r`` on the held-out blocks:
+    1 + 2·Σρ_k, the autocorrelation averaged over the blocks and summed up to its first
+    non-positive lag (Geyer's initial positive sequence, simplified). A residual that still
+    holds a slow structure (a misfit) has a long correlation time: it carries fewer independent
+    observations than samples, and a small relative improvement of a long log counts less."""
+    acc, cnt = None, None
+    for b in _holdout_blocks(mask, 1):
+        x = r[b]
+        x = x[np.isfinite(x)]
+        if x.size < 8:
+            continue
+        x = x - x.mean()
+        n = x.size
+        F = np.fft.rfft(x, 2 * n)
+        a = np.fft.irfft(F * np.conj(F))[:n]
+        if acc is None or a.size < acc.size:
+            acc = a if acc is None else acc[: a.size] + a
+            cnt = 1 if cnt is None else cnt + 1
+        else:
+            acc = acc + a[: acc.size]
+            cnt += 1
+    if acc is None or acc[0] <= 0:
+        return 1.0
+    rho = acc / acc[0]
+    neg = np.flatnonzero(rho[1:] <= 0)
+    k = int(neg[0]) + 1 if neg.size else rho.size
+    return float(max(1.0, 1.0 + 2.0 * np.sum(rho[1:k])))

@@ -12,9 +12,11 @@ from . import loop as loop_mod
 from . import preprocess as pre_mod
 
 UNEXPLAINED_RATIO = 0.25
-SCORE_DOC = ("held-out BIC difference n_eff*ln(C_new/C_cur) + dk*ln(n_eff) (dimensionless); "
-             f"an effect pays when score <= {loop_mod.BIC_PAYS} and it lowers some signal's held-out "
-             f"RMS by >= {loop_mod.MIN_GAIN:.0%}")
+SCORE_DOC = ("held-out BIC difference n_eff*ln(C_new/C_cur) + dk*ln(n_eff) (dimensionless; n_eff: "
+             "held-out samples / the residual's integrated autocorrelation time, at least one filter "
+             f"window, summed over signals); an effect pays when score <= {loop_mod.BIC_PAYS}, it lowers "
+             f"some signal's held-out RMS by >= {loop_mod.MIN_GAIN:.0%} and the held-out cost falls on >= "
+             f"{loop_mod.MIN_WINS:.0%} of the held-out sub-blocks ({loop_mod.SUB_BLOCKS} per block)")
 
 
 def _param_table(stage) -> dict:
