@@ -19,7 +19,9 @@ Choices (all repeated in the report):
   ``N_REFINE`` = 3 by score are fitted to convergence and only those can be added (every score
   is in the report, marked ``screen`` when it comes from the short fit). From the second round
   on only the previous round's best ``N_RESCREEN`` = 8 (and the generalisations of the effect
-  just added) are re-screened; the others keep their previous round's score.
+  just added) are re-screened; the others keep their previous round's score. A log longer than
+  1.5 × ``SCREEN_SECONDS`` (20 s) is screened on its first 20 s only (its own held-out blocks by
+  the same rule): screening only ranks, the best candidates are refitted and scored on all data.
 * **Pays** — ``score ≤ −6`` (Kass & Raftery's "strong" evidence, ΔBIC > 6) *and* the
   held-out RMS of at least one signal falls by ≥ ``min_gain`` (2 %) *and* the robust cost falls on
   at least ``MIN_WINS`` = 75 % of the held-out sub-blocks (each held-out block cut in

@@ -76,8 +76,13 @@ def main(argv=None) -> int:
           f"(goal < 30 s)")
     print(f"  ratio loop / peer: {t_loop / t_peer:.1f}")
     print(f"  effects found: {[s['effect'] + '@' + s['where'] for s in rep['steps']]}")
+    orc = rep["reference"]["model_holdout_rms"]
     for s, v in rep["baseline"]["holdout_rms"].items():
-        print(f"  held-out RMS {s}: {v:.4g} -> {rep['final']['holdout_rms'][s]:.4g} {rep['signals'][s]}")
+        print(f"  held-out RMS {s}: {v:.4g} -> {rep['final']['holdout_rms'][s]:.4g} "
+              f"(oracle, the truth model: {orc[s]:.4g}) {rep['signals'][s]}")
+    fin = rep["final"]["parameters"]
+    print("  identified: " + ", ".join(f"{k} {v['value']:.4g} {v['unit']}" for k, v in fin.items()
+                                       if ".cable_hysteresis." in k) + " (truth f_h 40 N, sigma 3e5 N/m)")
     return 0
 
 
