@@ -25,8 +25,9 @@ simulation drift, which matters for chaotic rigs such as the double pendulum):
 * Residuals are evaluated every ``stride`` samples of the uniform grid (stride ≈ SG window / 5,
   larger for long logs so that at most ``MAX_EVAL`` samples are evaluated): the smoothed signals
   carry nothing above the filter's bandwidth, so a denser evaluation repeats correlated samples
-  and only costs time. Internal states are integrated along the same grid from the log's start,
-  with RK4 sub-steps of at most 0.5 ms on the smoothed signals interpolated by cubic Hermite
+  and only costs time. Internal states are integrated from the log's start on a grid of every
+  ``zstride`` samples (a divisor of ``stride``, at most a tenth of the filter window, whatever the
+  log's length: a coarser grid biases a hysteresis state driven by a stretch rate), with RK4 sub-steps of at most 0.5 ms on the smoothed signals interpolated by cubic Hermite
   polynomials (values from their first, first derivatives from their second derivatives).
 """
 from __future__ import annotations
@@ -242,23 +243,29 @@ class EquationError:
         self._g_parts = (dk, zs, ps, rvec)
         self._gJmaps: dict[tuple, ca.Function] = {}
         self.nz = nz
-        # internal states are integrated on the evaluation grid (every `stride` samples, from the
-        # log's start), RK4 sub-steps of at most 0.5 ms, the smoothed signals Hermite in between
-        first = self.edge % self.stride
-        self._zidx = np.arange(first, N, self.stride)
-        self._zpos = (idx - first) // self.stride
-        # the integration data are block means over each stride (an anti-aliasing boxcar): the
+        # internal states are integrated on a grid of every `zstride` samples from the log's start
+        # (a divisor of the evaluation stride, at most a tenth of the filter window: independent of
+        # the log's length), RK4 sub-steps of at most 0.5 ms, the smoothed signals Hermite in
+        # between. A coarser grid (the evaluation stride of a long log) biased a hysteresis state
+        # driven by the stretch rate: on 60 s at 1 kHz (stride 15) the fitted Dahl f_h was 31 N for
+        # 40 N true, 37 N with stride 10. The sub-step count, hence the cost, is the same.
+        zmax = max(1, w // 10)
+        self.zstride = max(d for d in range(1, self.stride + 1) if self.stride % d == 0 and d <= zmax)
+        first = self.edge % self.zstride
+        self._zidx = np.arange(first, N, self.zstride)
+        self._zpos = (idx - first) // self.zstride
+        # the integration data are block means over each zstride (an anti-aliasing boxcar): the
         # smoothed rates still carry some high-frequency noise, which point samples would alias
-        if self.stride > 1:
+        if self.zstride > 1:
             c = np.cumsum(np.pad(D, ((0, 0), (1, 0))), axis=1)
-            lo = np.clip(self._zidx - self.stride // 2, 0, N)
-            hi = np.clip(self._zidx + (self.stride + 1) // 2, 0, N)
+            lo = np.clip(self._zidx - self.zstride // 2, 0, N)
+            hi = np.clip(self._zidx + (self.zstride + 1) // 2, 0, N)
             self.Dz = (c[:, hi] - c[:, lo]) / (hi - lo)
         else:
             self.Dz = D[:, self._zidx]
         self.z_cache = z_cache if z_cache is not None else {}
         if nz:
-            h = prep.dt * self.stride
+            h = prep.dt * self.zstride
             m_sub = int(substeps) if substeps else max(1, int(np.ceil(h / 5e-4 - 1e-9)))
             fz = ca.Function("fz", [dk, zs, ps], [ca.vertcat(*[fx[i] for i in internal])])
             za = ca.SX.sym("za", nz)
@@ -387,7 +394,7 @@ class EquationError:
         return {n: X[k] for k, n in enumerate(self._known_names)}
 
     def internal_states(self, p: np.ndarray) -> np.ndarray | None:
-        """Internal (effect) states on the integration grid (every ``stride`` samples from the
+        """Internal (effect) states on the integration grid (every ``zstride`` samples from the
         start), (nz, n); None when there are none."""
         if not self.nz:
             return None

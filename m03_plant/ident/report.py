@@ -47,7 +47,8 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
         f"Formulation: equation error on the plant's own ode (see m03_plant.ident.fit); states from "
         f"data: " + ", ".join(f"{k} <- {v.kind}{' ' + v.source if v.source else ''}"
                               for k, v in eq.sources.items()) + ".",
-        f"Residuals evaluated every {eq.stride} grid samples ({eq.t_eval.size} samples), "
+        f"Residuals evaluated every {eq.stride} grid samples ({eq.t_eval.size} samples; internal states "
+        f"integrated every {eq.zstride}), "
         f"{eq.edge} samples dropped at each end (filter edges).",
         "Held-out data: 10 contiguous time blocks, blocks 2, 5, 8 held out (30 %), the rest fitted.",
         "Fit: scipy.optimize.least_squares (trf, soft_l1 loss, f_scale 1) on residuals divided by "
