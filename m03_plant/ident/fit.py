@@ -26,8 +26,9 @@ simulation drift, which matters for chaotic rigs such as the double pendulum):
   larger for long logs so that at most ``MAX_EVAL`` samples are evaluated): the smoothed signals
   carry nothing above the filter's bandwidth, so a denser evaluation repeats correlated samples
   and only costs time. Internal states are integrated from the log's start on a grid of every
-  ``zstride`` samples (a divisor of ``stride``, at most a tenth of the filter window, whatever the
-  log's length: a coarser grid biases a hysteresis state driven by a stretch rate), with RK4 sub-steps of at most 0.5 ms on the smoothed signals interpolated by cubic Hermite
+  ``zstride`` samples (``stride``, or its largest divisor not above a fifth of the filter window
+  when a long log's stride grew: a coarser grid biases a hysteresis state driven by a stretch
+  rate), with RK4 sub-steps of at most 0.5 ms on the smoothed signals interpolated by cubic Hermite
   polynomials (values from their first, first derivatives from their second derivatives).
 """
 from __future__ import annotations
@@ -243,13 +244,13 @@ class EquationError:
         self._g_parts = (dk, zs, ps, rvec)
         self._gJmaps: dict[tuple, ca.Function] = {}
         self.nz = nz
-        # internal states are integrated on a grid of every `zstride` samples from the log's start
-        # (a divisor of the evaluation stride, at most a tenth of the filter window: independent of
-        # the log's length), RK4 sub-steps of at most 0.5 ms, the smoothed signals Hermite in
-        # between. A coarser grid (the evaluation stride of a long log) biased a hysteresis state
-        # driven by the stretch rate: on 60 s at 1 kHz (stride 15) the fitted Dahl f_h was 31 N for
-        # 40 N true, 37 N with stride 10. The sub-step count, hence the cost, is the same.
-        zmax = max(1, w // 10)
+        # internal states are integrated on a grid of every `zstride` samples from the log's start:
+        # the evaluation stride, or for a long log whose stride grew beyond a fifth of the filter
+        # window its largest divisor not above that, RK4 sub-steps of at most 0.5 ms, the smoothed
+        # signals Hermite in between. The long log's coarse grid biased a hysteresis state driven
+        # by the stretch rate: on 60 s at 1 kHz (stride 15) the fitted Dahl f_h was 31 N for 40 N
+        # true, 38.6 N on a 5-sample grid. The sub-step count, hence the cost, is the same.
+        zmax = max(1, w // 5)
         self.zstride = max(d for d in range(1, self.stride + 1) if self.stride % d == 0 and d <= zmax)
         first = self.edge % self.zstride
         self._zidx = np.arange(first, N, self.zstride)
