@@ -161,7 +161,9 @@ class Member:
                 "tx_done": self.tx_done, "rx_frames": self.rx_frames,
                 "rx_overflow": self.rx_overflow, "dropped": self.dropped,
                 "queued": self.occupancy(), "tx_queue_len": self.tx_queue_len,
-                "receive_own_messages": self.recv_own}
+                "receive_own_messages": self.recv_own,
+                # lockstep: blocked in recv()/clock.sleep() with every frame sent to it taken
+                "waiting": self.waiting is not None}
 
 
 class Babbler:

@@ -53,12 +53,19 @@ def same(a: can.Message, b: can.Message) -> bool:
     return key(a) == key(b)
 
 
+def _sigint_default():
+    """In the child: SIGINT back to its default, so Python turns it into KeyboardInterrupt even
+    when the test runs as a background job (which starts with SIGINT ignored, inherited)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_can_logger_records_from_our_bus(sockdir, tmp_path):
     ch = channel()
     out = tmp_path / "x.log"
     logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "can_emulator", "-c", ch,
                                "-f", str(out)], env=env_with_socket_dir(sockdir),
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              preexec_fn=_sigint_default)
     bus = can.Bus(interface="can_emulator", channel=ch)   # joins (or starts) the same server
     try:
         bus.wait_for_members(2)
