@@ -62,23 +62,30 @@ def _sigint_default():
 def test_can_logger_records_from_our_bus(sockdir, tmp_path):
     ch = channel()
     out = tmp_path / "x.log"
+    # lockstep, so that the server can tell when the logger has taken every frame: it then
+    # waits in recv() with nothing left for it (member info "waiting")
+    bus = can.Bus(interface="can_emulator", channel=ch, clock="lockstep")
     logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "can_emulator", "-c", ch,
                                "-f", str(out)], env=env_with_socket_dir(sockdir),
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                               preexec_fn=_sigint_default)
-    bus = can.Bus(interface="can_emulator", channel=ch)   # joins (or starts) the same server
     try:
-        bus.wait_for_members(2)
+        bus.wait_for_members(2, timeout=60)
         for m in FRAMES:
             bus.send(m)
-        wait_for(lambda: bus.bus_stats()["frames"] == len(FRAMES), what="frames on the bus")
-        time.sleep(0.3)
+        bus.clock.sleep(0.01)  # virtual time: every frame goes out and reaches the logger
+
+        def logger_took_all():
+            info = [m for m in bus.members() if m["pid"] == logger.pid]
+            return bool(info) and info[0]["rx_frames"] == len(FRAMES) and info[0]["waiting"]
+        wait_for(logger_took_all, timeout=60, what="the logger to take every frame")
         logger.send_signal(signal.SIGINT)
-        assert logger.wait(20) == 0, logger.stdout.read().decode()
+        assert logger.wait(30) == 0, logger.stdout.read().decode()
     finally:
         bus.shutdown()
         if logger.poll() is None:
             logger.kill()
+            logger.wait()
     recorded = list(can.LogReader(str(out)))
     assert len(recorded) == len(FRAMES)
     assert all(same(a, b) for a, b in zip(recorded, FRAMES))
