@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import tempfile
 import threading
+import time
 import uuid
 from contextlib import contextmanager
 
@@ -72,6 +73,19 @@ def run_members(srv: BusServer, *members, timeout: float = 20.0) -> list:
     if errors:
         raise errors[0]
     return results
+
+
+def wait_until(pred, timeout: float = 60.0, what: str = "condition", every: float = 0.01):
+    """Poll ``pred()`` (wall clock) until it returns something true, which is returned; a
+    generous deadline, then AssertionError naming ``what`` (CI machines can be very slow)."""
+    end = time.monotonic() + timeout
+    while True:
+        got = pred()
+        if got:
+            return got
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(every)
 
 
 def msg(can_id: int, data=b"", extended: bool = False, **kw) -> can.Message:

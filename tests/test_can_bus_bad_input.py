@@ -15,7 +15,7 @@ from pathlib import Path
 
 import can
 
-from can_bus_helpers import bus_server, join, msg, run_members
+from can_bus_helpers import bus_server, join, msg, run_members, wait_until
 from can_emulator import bus_protocol as bp
 
 SCRIPTS = str(Path(__file__).with_name("can_bus_scripts.py"))
@@ -135,8 +135,10 @@ def test_member_dying_with_frames_queued_lockstep():
         ctl = join(srv, control_only=True)
         p = _spawn_doomed(srv)
         assert p.wait(30) == -9
-        time.sleep(0.1)
-        stats = ctl.bus_stats()
+        # the server sees the dead member's end of stream in its own time (possibly after
+        # serving a stats request in the same select round): poll
+        stats = wait_until(lambda: (s := ctl.bus_stats())["dropped"] and s,
+                           what="the dead member's queue to be counted")
 
         def rx(bus):
             bus.send(msg(0x10, b"\x01"))
