@@ -169,8 +169,9 @@ def test_member_dying_mid_send_realtime():
             received.append(m)
         stats = ctl.bus_stats()
         listener.send(msg(0x1, b"alive"))
-        time.sleep(0.01)
-        assert ctl.bus_stats()["frames"] == stats["frames"] + 1
+        after = wait_until(lambda: (n := ctl.bus_stats()["frames"]) > stats["frames"] and n,
+                           what="the survivor's frame on the bus")
+        assert after == stats["frames"] + 1
         listener.shutdown()
         ctl.shutdown()
     # what went out before it died was delivered; the rest is counted, none silently lost
