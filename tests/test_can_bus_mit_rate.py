@@ -185,7 +185,9 @@ def test_closed_loop_rate_with_ak80_9_nodes():
     def controller(bus):
         for j in MOTORS:                       # enter motor mode, one reply each
             bus.send(msg(j, enter))
-        assert len([bus.recv(0.1) for _ in MOTORS]) == 6
+        entered = [bus.recv(0.1) for _ in MOTORS]  # one MIT reply (ID 0, data[0] = motor) each
+        assert all(r is not None and r.arbitration_id == 0 for r in entered), entered
+        assert sorted(r.data[0] for r in entered) == list(MOTORS)
         starts, frames = [], []
         for k in range(cycles):
             starts.append(ns(bus.clock.now()))
