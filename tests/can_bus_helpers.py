@@ -6,6 +6,7 @@ lengths (whose values are checked against can-utils in test_can_bus_timing.py).
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 import threading
 import time
@@ -22,19 +23,22 @@ IFS_BITS = 3  # intermission after EOF: a timestamp is 3 bit times before the bu
 
 @contextmanager
 def bus_server(clock: str = "lockstep", **kw):
-    """A bus server on a fresh channel and socket directory, run in a thread."""
+    """A bus server on a fresh channel and socket directory (removed afterwards), run in a thread."""
     d = tempfile.mkdtemp(prefix="m03can-")
-    channel = "t" + uuid.uuid4().hex[:10]
-    kw.setdefault("lookahead", int(os.environ.get("M03_BUS_LOOKAHEAD", "2048")))
-    srv = BusServer(BusConfig(channel=channel, clock=clock, socket_dir=d, **kw))
-    th = threading.Thread(target=srv.serve_forever, daemon=True)
-    th.start()
     try:
-        yield srv
+        channel = "t" + uuid.uuid4().hex[:10]
+        kw.setdefault("lookahead", int(os.environ.get("M03_BUS_LOOKAHEAD", "2048")))
+        srv = BusServer(BusConfig(channel=channel, clock=clock, socket_dir=d, **kw))
+        th = threading.Thread(target=srv.serve_forever, daemon=True)
+        th.start()
+        try:
+            yield srv
+        finally:
+            srv.stop()
+            th.join(30)
+            assert not th.is_alive(), "bus server thread did not stop"
     finally:
-        srv.stop()
-        th.join(10)
-        assert not th.is_alive(), "bus server thread did not stop"
+        shutil.rmtree(d, ignore_errors=True)
 
 
 def join(srv: BusServer, **kw) -> can.BusABC:

@@ -7,6 +7,7 @@ schedules them differently each run; every received frame and timestamp must sti
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -17,7 +18,14 @@ SCRIPTS = str(Path(__file__).with_name("can_bus_scripts.py"))
 
 
 def run_once(tmp: Path, tag: str, lookahead: int = 2048) -> dict[str, str]:
-    d = tempfile.mkdtemp(prefix="m03det-")
+    d = tempfile.mkdtemp(prefix="m03det-")  # short (AF_UNIX path limit), removed afterwards
+    try:
+        return _run_in(d, tmp, tag, lookahead)
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def _run_in(d: str, tmp: Path, tag: str, lookahead: int) -> dict[str, str]:
     stats = tmp / f"stats-{tag}.json"
     server = subprocess.Popen([sys.executable, "-m", "can_emulator.bus_server", "--channel", "det",
                                "--clock", "lockstep", "--start-members", "4", "--socket-dir", d,

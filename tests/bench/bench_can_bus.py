@@ -18,6 +18,7 @@ import json
 import os
 import subprocess
 import sys
+import shutil
 import tempfile
 import threading
 import time
@@ -206,6 +207,7 @@ def _run(clock, roles, cpu=None, rt=None, **server_kw):
             p.wait()
         srv.terminate()
         srv.wait(10)
+        shutil.rmtree(d, ignore_errors=True)
 
 
 def lockstep_throughput(frames, cpu=None):
