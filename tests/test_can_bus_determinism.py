@@ -31,9 +31,14 @@ def _run_in(d: str, tmp: Path, tag: str, lookahead: int) -> dict[str, str]:
                                "--clock", "lockstep", "--start-members", "4", "--socket-dir", d,
                                "--stats-json", str(stats), "--lookahead", str(lookahead)])
     sock = Path(d) / "det.sock"
-    for _ in range(500):
-        if sock.exists():
-            break
+    deadline = time.monotonic() + 60  # generous: a loaded CI machine starts Python slowly
+    while not sock.exists():
+        if server.poll() is not None:
+            raise AssertionError(f"bus server exited with {server.returncode} before listening")
+        if time.monotonic() > deadline:
+            server.kill()
+            server.wait()
+            raise AssertionError(f"bus server did not listen on {sock} within 60 s")
         time.sleep(0.01)
     common = ["--channel", "det", "--dir", d]
     roles = {
