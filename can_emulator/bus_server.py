@@ -232,15 +232,37 @@ class BusServer:
                 probe.close()
                 raise RuntimeError(f"a bus server already runs on channel {self.config.channel!r} "
                                    f"({path})")
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-        old_umask = os.umask(0o177)
+        # Bound and listening under a temporary name first, then published under the real one:
+        # a member connecting between bind() and listen() would be refused. link() (not
+        # rename) so that a server that raced us to the name is never clobbered.
+        tmp = str(self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp"))
         try:
-            sock.bind(path)
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:
+            old_umask = os.umask(0o177)
+            try:
+                sock.bind(tmp)
+            finally:
+                os.umask(old_umask)
+            os.chmod(tmp, 0o600)
+            sock.listen(64)
+            sock.setblocking(False)
+            try:
+                os.link(tmp, path)
+            except FileExistsError:
+                raise RuntimeError(f"a bus server already runs on channel "
+                                   f"{self.config.channel!r} ({path})") from None
+        except BaseException:
+            sock.close()
+            raise
         finally:
-            os.umask(old_umask)
-        os.chmod(path, 0o600)
-        sock.listen(64)
-        sock.setblocking(False)
+            try:
+                os.unlink(tmp)
+            except FileNotFoundError:
+                pass
         return sock
 
     # -- time ---------------------------------------------------------------------------------------
