@@ -53,6 +53,10 @@ SPIN_NS = int(os.environ.get("M03_CAN_SPIN_US", "200")) * 1000  # realtime: busy
 _STATES = {"active": BusState.ACTIVE, "passive": BusState.PASSIVE, "bus_off": BusState.ERROR}
 
 
+class ServerGone(CanOperationError):
+    """The bus server closed this member's connection (it stopped or died)."""
+
+
 class LockstepClock:
     """Virtual time of a lockstep bus, as seen by one member (see :mod:`can_emulator.clock`)."""
 
@@ -233,7 +237,7 @@ class EmulatorBus(BusABC):
     # -- reading the socket -------------------------------------------------------------------------
     def _dispatch(self, data: bytes) -> None:
         if not data:
-            raise CanOperationError(f"bus server of channel {self.channel!r} went away")
+            raise ServerGone(f"bus server of channel {self.channel!r} went away")
         kind, flags, _res, aux, t_ns = bp.HEADER.unpack_from(data)
         if kind == bp.FRAME:
             self._frames_received += 1
@@ -288,7 +292,7 @@ class EmulatorBus(BusABC):
             except (BlockingIOError, InterruptedError):
                 return
             except OSError as exc:
-                raise CanOperationError(f"{self.channel_info}: {exc}") from exc
+                raise _read_error(self.channel_info, exc) from exc
             self._dispatch(data)
 
     def _read_blocking(self, timeout: float | None = None) -> bool:
@@ -300,7 +304,7 @@ class EmulatorBus(BusABC):
         try:
             data = self._sock.recv(65536)
         except OSError as exc:
-            raise CanOperationError(f"{self.channel_info}: {exc}") from exc
+            raise _read_error(self.channel_info, exc) from exc
         self._dispatch(data)
         return True
 
@@ -552,11 +556,18 @@ class EmulatorBus(BusABC):
             time.sleep(0.01)
 
     def shutdown_server(self) -> None:
-        """Stop the bus server of this channel (every member is disconnected)."""
+        """Stop the bus server of this channel (every member is disconnected). A server that
+        is already gone, or that closes the connection before its answer arrives, is what was
+        asked for; anything else (no answer, a refusal, this bus shut down) raises
+        ``CanOperationError``."""
+        if self._is_shutdown:
+            raise CanOperationError(f"{self.channel_info} is shut down: cannot reach its server")
         try:
-            self._request("shutdown", timeout=2.0)
-        except CanOperationError:
+            self._request("shutdown", timeout=10.0)
+        except ServerGone:
             pass
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # it had stopped before the request went out
 
     @staticmethod
     def _detect_available_configs():
@@ -565,6 +576,11 @@ class EmulatorBus(BusABC):
         except OSError:
             return []
         return [{"interface": "can_emulator", "channel": p.stem} for p in sorted(d.glob("*.sock"))]
+
+
+def _read_error(where: str, exc: OSError) -> CanOperationError:
+    cls = ServerGone if isinstance(exc, ConnectionResetError) else CanOperationError
+    return cls(f"{where}: {exc}", error_code=exc.errno)
 
 
 def _default_name() -> str:

@@ -8,7 +8,8 @@ import random
 import can
 import pytest
 
-from can_bus_helpers import bits_of, bus_server, join, msg, ns, run_members, serial_eof_times_ns
+from can_bus_helpers import (bits_of, bus_server, join, msg, ns, run_members, serial_eof_times_ns,
+                             wait_until)
 from can_emulator.can_frame import Acceptance, filters_from_python_can
 from can_emulator.interface import EmulatorBus
 
@@ -302,3 +303,15 @@ def test_lookahead_is_invisible_with_and_without_tx_latency(tx_latency):
     on, off = scenario(2048), scenario(0)
     assert on[0] == off[0] and on[2] == off[2]
     assert len(on[2]) == 8 * 12
+
+
+def test_shutdown_server_stops_it_and_reports_real_problems():
+    with bus_server() as srv:
+        a, b = join(srv), join(srv)
+        a.shutdown_server()                   # the server closes the connection: that is success
+        wait_until(lambda: not srv.path.exists(), what="the server to stop")
+        b.shutdown_server()                   # already gone: nothing to do, no error
+        a.shutdown()
+        b.shutdown()
+        with pytest.raises(can.CanOperationError, match="shut down"):
+            a.shutdown_server()               # a caller error is reported, not swallowed
