@@ -34,6 +34,7 @@ import random
 import select
 import signal
 import socket
+import struct
 import sys
 import time
 from collections import deque
@@ -45,7 +46,7 @@ from .bus_faults import Faults
 from .bus_stats import BusStats
 from .can_frame import (
     CAN_ERR_BUSERROR, CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE,
-    CAN_ERR_PROT, CAN_ERR_PROT_BIT, CAN_ERR_RESTARTED, Acceptance, Frame, FrameError,
+    CAN_ERR_PROT, CAN_ERR_PROT_BIT, CAN_ERR_RESTARTED, CAN_MTU, Acceptance, Frame, FrameError,
     error_frame, make_frame, unpack_frame,
 )
 from .frame_timing import ERROR_FRAME_BITS, arbitration_key, bits_to_ns, frame_bits
@@ -58,6 +59,8 @@ MAX_TX_QUEUE_LEN = 65536
 RX_BACKLOG_LIMIT = 8192       # frames waiting for a member that does not read, before drops
 EOF_TO_BUS_FREE_BITS = 3      # intermission after the end-of-frame field
 DECIDE_MARGIN_NS = 100_000    # realtime: time allowed for a sent frame to reach the server
+FRAME_CACHE_SIZE = 65536      # distinct frames whose FrameInfo is kept
+_TIME_AT = struct.Struct("=q").unpack_from   # the header's time_ns field, at offset 8
 
 
 @dataclass
@@ -99,22 +102,39 @@ class BusConfig:
                 "seed": self.seed, "tx_latency": self.tx_latency}
 
 
+class FrameInfo:
+    """What the bus needs of a frame, computed once (frames repeat: the server caches these by
+    their 16 wire bytes): its bit length, durations at the bus's bitrate, arbitration field."""
+
+    __slots__ = ("frame", "packed", "bits", "arb", "eof_ns", "dur_ns", "extended", "ident")
+
+    def __init__(self, frame: Frame, bitrate: int):
+        self.frame = frame
+        self.packed = frame.pack()
+        self.extended = frame.is_extended
+        self.ident = frame.arbitration_id
+        self.bits = frame_bits(self.ident, frame.data, is_extended_id=self.extended,
+                               is_remote_frame=frame.is_remote, dlc=frame.dlc)
+        self.arb = arbitration_key(self.ident, self.extended, frame.is_remote)
+        self.eof_ns = bits_to_ns(self.bits - EOF_TO_BUS_FREE_BITS, bitrate)  # SOF to end of EOF
+        self.dur_ns = bits_to_ns(self.bits, bitrate)                         # SOF to bus free
+
+
 class Pending:
     """A frame in a transmit queue."""
 
-    __slots__ = ("frame", "owner", "seq", "queued_ns", "bits", "key", "attempts")
+    __slots__ = ("frame", "info", "owner", "seq", "queued_ns", "bits", "key", "attempts")
 
-    def __init__(self, frame: Frame, owner, seq: int, queued_ns: int):
-        self.frame = frame
+    def __init__(self, info: FrameInfo, owner, seq: int, queued_ns: int):
+        self.info = info
+        self.frame = info.frame
         self.owner = owner
         self.seq = seq
         self.queued_ns = queued_ns
-        self.bits = frame_bits(frame.arbitration_id, frame.data, is_extended_id=frame.is_extended,
-                               is_remote_frame=frame.is_remote, dlc=frame.dlc)
+        self.bits = info.bits
         # equal arbitration fields (two nodes, same ID): member name, then join order, so that
         # the outcome never depends on which process the OS ran first
-        self.key = (arbitration_key(frame.arbitration_id, frame.is_extended, frame.is_remote),
-                    owner.name, owner.id)
+        self.key = (info.arb, owner.name, owner.id)
         self.attempts = 0
 
 
@@ -174,6 +194,7 @@ class Babbler:
 
     def __init__(self, spec, bitrate: int):
         self.frame = make_frame(spec.id, bytes.fromhex(spec.data), is_extended_id=spec.extended)
+        self.info = FrameInfo(self.frame, bitrate)
         self.period_ns = int(round(spec.period * 1e9))
         self.next_ns = int(round(spec.start * 1e9))
         self.seq = 0
@@ -183,7 +204,7 @@ class Babbler:
         self.tec = 0
 
     def head(self) -> Pending:
-        p = Pending(self.frame, self, self.seq, self.next_ns)
+        p = Pending(self.info, self, self.seq, self.next_ns)
         return p
 
 
@@ -217,6 +238,8 @@ class BusServer:
         self._running = False
         self._wakeup_r, self._wakeup_w = os.pipe()
         self._last_member_wall = time.monotonic()
+        self._frame_cache: dict[bytes, FrameInfo] = {}   # by the 16 wire bytes (see FrameInfo)
+        self._rbuf = bytearray(65536)                     # every datagram is read into this
         self.listener = self._listen()
 
     # -- socket set-up ----------------------------------------------------------------------------
@@ -362,18 +385,29 @@ class BusServer:
             self.members[m.fd] = m
 
     def _read_member(self, m: Member) -> None:
+        buf = self._rbuf
+        view = memoryview(buf)
+        recv_into = m.sock.recv_into
+        members = self.members
+        send_size = bp.HEADER_SIZE + CAN_MTU
         for _ in range(256):  # bounded, so one flooding member cannot starve the loop
             try:
-                data = m.sock.recv(65536)
+                n = recv_into(buf)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
-                data = b""
-            if not data:
+                n = 0
+            if not n:
                 self._remove(m, "closed the connection")
                 return
-            self._handle(m, data)
-            if m.fd not in self.members:
+            if n == send_size and buf[0] == bp.SEND and m.joined and not m.control_only:
+                # the hot path: one frame (same checks as _handle, without its general dispatch)
+                if m.spec:
+                    m.spec = []
+                self._on_send(m, bytes(view[bp.HEADER_SIZE:n]), _TIME_AT(buf, 8)[0])
+                continue
+            self._handle(m, bytes(view[:n]))
+            if m.fd not in members:
                 return
 
     # -- messages from members ----------------------------------------------------------------------
@@ -454,11 +488,16 @@ class BusServer:
         log.info("bus %s: %s (pid %s) joined as member %d", self.config.channel, m.name, m.pid, m.id)
 
     def _on_send(self, m: Member, payload: bytes, t_ns: int) -> None:
-        try:
-            frame = unpack_frame(payload)
-        except FrameError as exc:
-            self._reject(m, "invalid_frame", f"frame rejected: {exc}")
-            return
+        info = self._frame_cache.get(payload)
+        if info is None:
+            try:
+                info = FrameInfo(unpack_frame(payload), self.bitrate)
+            except FrameError as exc:
+                self._reject(m, "invalid_frame", f"frame rejected: {exc}")
+                return
+            if len(self._frame_cache) >= FRAME_CACHE_SIZE:
+                self._frame_cache.clear()
+            self._frame_cache[payload] = info
         if m.state == "bus_off":
             self._reject(m, "bus_off", "frame rejected: controller is bus-off")
             return
@@ -468,7 +507,7 @@ class BusServer:
             return
         now = self.now()
         queued = (now if self.lockstep else min(max(t_ns, 0), now)) + self.tx_latency_ns
-        m.queue.append(Pending(frame, m, m.tx_frames, queued))
+        m.queue.append(Pending(info, m, m.tx_frames, queued))
         m.tx_frames += 1
 
     def _on_wait(self, m: Member, flags: int, seen: int, deadline: int) -> None:
@@ -644,8 +683,9 @@ class BusServer:
             if isinstance(owner, Babbler):
                 owner.next_ns = self.busy_until  # it retries like any controller
             return
-        eof = sof + bits_to_ns(p.bits - EOF_TO_BUS_FREE_BITS, br)
-        self.busy_until = sof + bits_to_ns(p.bits, br)
+        info = p.info
+        eof = sof + info.eof_ns
+        self.busy_until = sof + info.dur_ns
         lost = hit and faults.loss and self.rng.random() < faults.loss
         extra = int(round(faults.latency * 1e9)) if hit else 0
         jitter_ns = faults.jitter * 1e9 if hit else 0.0
@@ -655,7 +695,7 @@ class BusServer:
         else:
             owner.queue.popleft()
             owner.on_wire = 1
-        packed = frame.pack()
+        packed = info.packed
         can_id = frame.can_id
         if not self.lockstep:
             # how long before its end of frame the server hands a frame out (realtime)
@@ -688,8 +728,8 @@ class BusServer:
         for m in self.by_id.values():
             if m is not owner and m.rec > 0:
                 m.rec -= 1
-        self.stats.frame_done(p.frame.is_extended, p.frame.arbitration_id, p.bits,
-                              bits_to_ns(p.bits, self.bitrate), eof - p.queued_ns)
+        info = p.info
+        self.stats.frame_done(info.extended, info.ident, info.bits, info.dur_ns, eof - p.queued_ns)
 
     def _deliver_error(self, m: Member, frame: Frame, t: int) -> None:
         if not m.acceptance.accepts(frame.can_id):
@@ -901,6 +941,7 @@ class BusServer:
         bus_free = max(self.busy_until, self.vnow)
         br = self.bitrate
         entries, times, plan = [], [], []
+        spec_pack = bp.SPEC_ENTRY.pack
         while len(entries) < self.config.lookahead:
             heads = [m.queue[pos[m.id]] for m in members if pos[m.id] < len(m.queue)]
             if not heads:
@@ -908,8 +949,12 @@ class BusServer:
             sof = max(bus_free, min(p.queued_ns for p in heads))
             if sof >= other_deadline:
                 break
-            best = min((p for p in heads if p.queued_ns <= sof), key=lambda p: p.key)
-            eof = sof + bits_to_ns(best.bits - EOF_TO_BUS_FREE_BITS, br)
+            if len(heads) == 1:
+                best = heads[0]
+            else:
+                best = min((p for p in heads if p.queued_ns <= sof), key=lambda p: p.key)
+            info = best.info
+            eof = sof + info.eof_ns
             if eof >= other_deadline:
                 break
             owner, can_id = best.owner, best.frame.can_id
@@ -929,11 +974,11 @@ class BusServer:
                 break
             flags = bp.FRAME_OWN if owner is runner else 0
             if to_runner:
-                entries.append(bp.SPEC_ENTRY.pack(eof, flags, best.frame.pack()))
+                entries.append(spec_pack(eof, flags, info.packed))
                 times.append(eof)
             plan.append((best, sof, eof, to_runner, others))
             pos[owner.id] += 1
-            bus_free = sof + bits_to_ns(best.bits, br)
+            bus_free = sof + info.dur_ns
         runner.spec = times
         runner.spec_plan = plan
         self._release(runner, b"".join(entries))
@@ -967,10 +1012,10 @@ class BusServer:
                 return
             owner.queue.popleft()
             owner.on_wire = 1
-            self.busy_until = sof + bits_to_ns(p.bits, br)
+            self.busy_until = sof + p.info.dur_ns
             self.vnow = eof
             if others:
-                packed = p.frame.pack()
+                packed = p.info.packed
                 for o in others:
                     self._deliver(o, packed, eof, bp.FRAME_OWN if o is owner else 0)
             self._complete(p, sof, eof)
