@@ -33,6 +33,7 @@ import logging
 import os
 import select
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -139,6 +140,8 @@ class EmulatorBus(BusABC):
                        "stats_json": stats_json, "socket_dir": socket_dir,
                        "tx_latency": tx_latency}
         self._sock = self._connect(autostart, server_args, connect_timeout)
+        self._readable = select.poll()   # cheap "anything to read?" before a drain (no exception)
+        self._readable.register(self._sock, select.POLLIN | select.POLLHUP | select.POLLERR)
         hello = {"version": bp.PROTOCOL_VERSION, "name": name or _default_name(),
                  "pid": os.getpid(), "receive_own_messages": self._recv_own,
                  "filters": filters_from_python_can(can_filters), "err_mask": CAN_ERR_MASK,
@@ -285,6 +288,8 @@ class EmulatorBus(BusABC):
 
     def _drain(self) -> None:
         """Read everything already in the socket, without blocking (caller holds the lock)."""
+        if not self._readable.poll(0):
+            return
         sock = self._sock
         while True:
             try:
@@ -411,7 +416,7 @@ class EmulatorBus(BusABC):
             raise CanOperationError(f"{self.channel_info} is shut down")
         if self.control_only:
             raise CanOperationError(f"{self.channel_info} is a control-only connection")
-        frame = self._to_frame(msg)
+        wire = _wire_frame(msg)
         if self._lock.acquire(blocking=False):
             try:
                 self._drain()
@@ -431,7 +436,7 @@ class EmulatorBus(BusABC):
                     error_code=errno.ENOBUFS)
         stamp = 0 if self.lockstep else time.monotonic_ns() - self._epoch_ns
         try:
-            self._out(bp.HEADER.pack(bp.SEND, 0, 0, 0, stamp) + frame.pack())
+            self._out(_SEND_DATAGRAM.pack(bp.SEND, 0, 0, 0, stamp, *wire))
         except OSError as exc:
             raise CanOperationError(f"{self.channel_info}: send failed: {exc}",
                                     error_code=exc.errno) from exc
@@ -576,6 +581,25 @@ class EmulatorBus(BusABC):
         except OSError:
             return []
         return [{"interface": "can_emulator", "channel": p.stem} for p in sorted(d.glob("*.sock"))]
+
+
+_SEND_DATAGRAM = struct.Struct("=BBHIq" + CAN_FRAME.format.lstrip("="))  # header + can_frame
+
+
+def _wire_frame(msg: Message) -> tuple:
+    """The ``struct can_frame`` fields of ``msg`` (can_id with flags, len, pad, res0, len8_dlc,
+    data), validated: the common case directly, anything unusual through
+    :meth:`EmulatorBus._to_frame`, which raises the precise error."""
+    if not (msg.is_fd or msg.is_error_frame or msg.is_remote_frame):
+        ident, data, dlc = msg.arbitration_id, msg.data, msg.dlc
+        if type(ident) is int and type(dlc) is int and 0 <= dlc <= 8 and len(data) == dlc:
+            if msg.is_extended_id:
+                if 0 <= ident <= CAN_EFF_MASK:
+                    return ident | CAN_EFF_FLAG, dlc, 0, 0, 0, bytes(data)
+            elif 0 <= ident <= CAN_SFF_MASK:
+                return ident, dlc, 0, 0, 0, bytes(data)
+    frame = EmulatorBus._to_frame(msg)
+    return frame.can_id, frame.dlc, 0, 0, 0, frame.data
 
 
 def _read_error(where: str, exc: OSError) -> CanOperationError:
