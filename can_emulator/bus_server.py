@@ -26,6 +26,7 @@ as ``rx_overflow``), as a SocketCAN socket with a full receive buffer does.
 from __future__ import annotations
 
 import argparse
+import gc
 import heapq
 import json
 import logging
@@ -301,6 +302,9 @@ class BusServer:
                 log.warning("cannot pin bus server to CPU %s: %s", self.config.cpu, exc)
         self._running = True
         if not self.lockstep:
+            # what exists now (modules, config) is never garbage: keep it out of the cyclic
+            # collector's full passes, which otherwise stall the loop for milliseconds
+            gc.freeze()
             bp.reduce_timer_slack()
             problem = bp.set_realtime_priority(self.config.rt_priority)
             if problem:
@@ -308,7 +312,10 @@ class BusServer:
         spin_ns = self.config.spin_us * 1000
         try:
             while self._running:
-                self._poll_sockets(self._timeout(spin_ns))
+                timeout = self._timeout(spin_ns)
+                self._poll_sockets(timeout)
+                if timeout == 0.0 and not self.lockstep:
+                    os.sched_yield()  # busy-polling: let members of equal SCHED_FIFO priority run
                 self._run_due()
                 if self._idle_expired():
                     log.info("bus %s: no members for %.1f s, exiting", self.config.channel,

@@ -51,6 +51,10 @@ from .can_frame import (
 log = logging.getLogger("can_emulator.interface")
 
 SPIN_NS = int(os.environ.get("M03_CAN_SPIN_US", "200")) * 1000  # realtime: busy-poll before due
+# Busy-polling yields the CPU on every turn: under SCHED_FIFO a spinning process would otherwise
+# keep every other process of its priority off its CPU until it blocks (measured: members on
+# one CPU then delayed each other by a whole burst of frames, 0.3-0.7 ms at p99).
+_yield_cpu = getattr(os, "sched_yield", lambda: None)
 _STATES = {"active": BusState.ACTIVE, "passive": BusState.PASSIVE, "bus_off": BusState.ERROR}
 
 
@@ -89,7 +93,7 @@ class RealtimeClock:
         if bulk > 0:
             time.sleep(bulk * 1e-9)
         while time.monotonic_ns() < end:
-            pass
+            _yield_cpu()
 
 
 class EmulatorBus(BusABC):
@@ -392,7 +396,8 @@ class EmulatorBus(BusABC):
             if left is None or left > SPIN_NS:
                 r, _, _ = select.select([self._sock], [], [],
                                         None if left is None else (left - SPIN_NS) * 1e-9)
-            # else: spin (the loop re-drains without blocking)
+            else:
+                _yield_cpu()  # spin (the loop re-drains without blocking), letting others run
 
     def _lockstep_sleep(self, seconds: float) -> None:
         if seconds <= 0:

@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import subprocess
@@ -41,6 +42,7 @@ def _bus(channel, sockdir, **kw):
 def _pin(cpu):
     if cpu is not None and cpu >= 0:
         os.sched_setaffinity(0, {cpu})
+    gc.freeze()  # as a realtime program would: start-up objects out of the collector's passes
 
 
 # -- roles run in their own processes ---------------------------------------------------------------
