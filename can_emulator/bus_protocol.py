@@ -51,6 +51,8 @@ WAKE = 18      # lockstep: the wait's deadline was reached; time_ns = now
 REPLY = 19     # JSON answer to CTRL; aux = request id
 NOTICE = 20    # JSON: asynchronous news for this member (state change, rejected datagram)
 SPEC_ENTRY = struct.Struct("=qB7x16s")   # lookahead frame: timestamp ns, FRAME flags, can_frame
+MAX_DATAGRAM = 1 << 18   # bytes; members read into a buffer this big, the server never sends more
+MAX_LOOKAHEAD = (MAX_DATAGRAM - HEADER_SIZE - 16) // SPEC_ENTRY.size   # 8191 frames
 
 WAIT_ON_FRAME = 0x01   # a frame delivered to the member ends the wait (recv); else only the deadline
 FRAME_OWN = 0x01       # this is the member's own frame echoed back (receive_own_messages)

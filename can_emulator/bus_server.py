@@ -949,7 +949,8 @@ class BusServer:
         br = self.bitrate
         entries, times, plan = [], [], []
         spec_pack = bp.SPEC_ENTRY.pack
-        while len(entries) < self.config.lookahead:
+        limit = min(self.config.lookahead, bp.MAX_LOOKAHEAD)  # one datagram must carry them
+        while len(entries) < limit:
             heads = [m.queue[pos[m.id]] for m in members if pos[m.id] < len(m.queue)]
             if not heads:
                 break

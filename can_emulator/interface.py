@@ -144,6 +144,8 @@ class EmulatorBus(BusABC):
                        "stats_json": stats_json, "socket_dir": socket_dir,
                        "tx_latency": tx_latency}
         self._sock = self._connect(autostart, server_args, connect_timeout)
+        self._rbuf = bytearray(bp.MAX_DATAGRAM)   # every datagram is read into this (no per-read
+        self._rview = memoryview(self._rbuf)      # allocation; lookahead datagrams are large)
         self._readable = select.poll()   # cheap "anything to read?" before a drain (no exception)
         self._readable.register(self._sock, select.POLLIN | select.POLLHUP | select.POLLERR)
         hello = {"version": bp.PROTOCOL_VERSION, "name": name or _default_name(),
@@ -297,12 +299,12 @@ class EmulatorBus(BusABC):
         sock = self._sock
         while True:
             try:
-                data = sock.recv(65536, socket.MSG_DONTWAIT)
+                n = sock.recv_into(self._rbuf, bp.MAX_DATAGRAM, socket.MSG_DONTWAIT)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError as exc:
                 raise _read_error(self.channel_info, exc) from exc
-            self._dispatch(data)
+            self._dispatch(bytes(self._rview[:n]))
 
     def _read_blocking(self, timeout: float | None = None) -> bool:
         """Wait for one datagram (at most ``timeout`` s) and dispatch it; False on timeout."""
@@ -311,10 +313,10 @@ class EmulatorBus(BusABC):
             if not r:
                 return False
         try:
-            data = self._sock.recv(65536)
+            n = self._sock.recv_into(self._rbuf, bp.MAX_DATAGRAM)
         except OSError as exc:
             raise _read_error(self.channel_info, exc) from exc
-        self._dispatch(data)
+        self._dispatch(bytes(self._rview[:n]))
         return True
 
     def _message(self, item) -> Message:
