@@ -412,6 +412,8 @@ class BusServer:
                 if m.spec:
                     m.spec = []
                 self._on_send(m, bytes(view[bp.HEADER_SIZE:n]), _TIME_AT(buf, 8)[0])
+                if m.fd not in members:  # its rejection could not be delivered: gone
+                    return
                 continue
             self._handle(m, bytes(view[:n]))
             if m.fd not in members:

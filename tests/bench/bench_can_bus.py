@@ -117,6 +117,19 @@ def role_motors(a):
     bus.shutdown()
 
 
+def _send_stop(bus):
+    """The STOP frame, however full the transmit queue still is (it drains on the bus)."""
+    end = time.monotonic() + 10
+    while True:
+        try:
+            bus.send(can.Message(arbitration_id=STOP, is_extended_id=False))
+            return
+        except can.CanOperationError:
+            if time.monotonic() > end:
+                raise
+            bus.clock.sleep(0.001)
+
+
 def role_controller(a):
     _pin(a.cpu)
     bus = _bus(a.channel, a.dir, name="controller",
@@ -144,7 +157,7 @@ def role_controller(a):
                 break
             late.append(clock.now() - m.timestamp)
             got += 1
-    bus.send(can.Message(arbitration_id=STOP, is_extended_id=False))
+    _send_stop(bus)
     print(json.dumps({"late": late, "missing": missing, "refused": refused, "cycles": cycles}),
           flush=True)
     bus.shutdown()
