@@ -84,6 +84,7 @@ class BusConfig:
                                     # host-to-controller path of a real adapter); both clocks
     socket_dir: str | None = None
     lookahead: int = 2048           # lockstep: at most this many speculative frames (0 = off)
+    busy_poll_us: int = 0           # realtime: after a datagram, poll without sleeping this long
 
     def __post_init__(self):
         bp.check_channel(self.channel)
@@ -94,6 +95,8 @@ class BusConfig:
         if not 1 <= int(self.tx_queue_len) <= MAX_TX_QUEUE_LEN:
             raise ValueError(f"tx_queue_len {self.tx_queue_len!r}: 1..{MAX_TX_QUEUE_LEN}")
         Faults.from_dict(self.faults)  # validate early, with a clear message
+        if not isinstance(self.busy_poll_us, int) or not 0 <= self.busy_poll_us <= 1_000_000:
+            raise ValueError(f"busy_poll_us {self.busy_poll_us!r}: integer µs in [0, 1e6]")
         if not isinstance(self.tx_latency, (int, float)) or not 0 <= self.tx_latency <= 1:
             raise ValueError(f"tx_latency {self.tx_latency!r}: seconds in [0, 1]")
 
@@ -239,6 +242,7 @@ class BusServer:
         self._running = False
         self._wakeup_r, self._wakeup_w = os.pipe()
         self._last_member_wall = time.monotonic()
+        self._poll_until = 0   # realtime: busy-poll until then (ns, see BusConfig.busy_poll_us)
         self._frame_cache: dict[bytes, FrameInfo] = {}   # by the 16 wire bytes (see FrameInfo)
         self._rbuf = bytearray(65536)                     # every datagram is read into this
         self.listener = self._listen()
@@ -343,10 +347,13 @@ class BusServer:
                                                         and self._next_event() is not None):
                 return 0.0
             return self._idle_timeout()
+        now = self.now()
+        if now < self._poll_until:
+            return 0.0  # busy-poll window: a frame sent now is seen without a wake-up delay
         t = self._next_event()
         if t is None:
             return self._idle_timeout()
-        left = t - self.decide_ahead_ns - self.now() - spin_ns
+        left = t - self.decide_ahead_ns - now - spin_ns
         return max(0.0, left * 1e-9)
 
     def _idle_timeout(self) -> float | None:
@@ -374,6 +381,8 @@ class BusServer:
                 m = self.members.get(fd)
                 if m is not None:
                     self._read_member(m)
+        if readable and self.config.busy_poll_us and not self.lockstep:
+            self._poll_until = self.now() + self.config.busy_poll_us * 1000
 
     def _accept(self) -> None:
         while True:
@@ -1099,6 +1108,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="realtime: SCHED_FIFO priority of the server (needs root/CAP_SYS_NICE)")
     p.add_argument("--spin-us", type=int, default=200,
                    help="realtime: busy-poll this long before each bus event (µs)")
+    p.add_argument("--busy-poll-us", type=int, default=0,
+                   help="realtime: after each datagram keep polling this long without sleeping "
+                        "(µs; no wake-up delay for frames sent meanwhile; burns a CPU)")
     p.add_argument("--socket-dir", default=None, help="directory of the sockets (default: see docs)")
     p.add_argument("--lookahead", type=int, default=2048,
                    help="lockstep: max speculative frames per round trip (0 = off; same results)")
@@ -1129,7 +1141,7 @@ def main(argv: list[str] | None = None) -> int:
                            idle_exit=args.idle_exit, stats_json=args.stats_json,
                            spin_us=args.spin_us, cpu=args.cpu, socket_dir=args.socket_dir,
                            lookahead=args.lookahead, rt_priority=args.rt_priority,
-                           tx_latency=args.tx_latency)
+                           tx_latency=args.tx_latency, busy_poll_us=args.busy_poll_us)
         server = BusServer(config)
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"m03 can-bus: {exc}", file=sys.stderr)

@@ -15,7 +15,9 @@ transmit queue; a full queue makes ``send`` raise ``CanOperationError`` with ENO
 server; used to start one), and for an auto-started server ``start_members``, ``seed``, ``faults``,
 ``idle_exit``, ``stats_json``, ``socket_dir``, ``autostart``, ``cpu`` (pin this process).
 ``rt_priority`` (realtime: put this process under SCHED_FIFO; measured to cut delivery lateness
-on a loaded machine by an order of magnitude, see the benchmark). ``control_only=True`` joins without being a member (statistics, faults, shutdown; no traffic; never
+on a loaded machine by an order of magnitude, see the benchmark). ``busy_poll_us`` (realtime,
+default 0): each ``recv`` polls the socket without sleeping for this long before it blocks, so a
+frame handed out shortly before its end of frame is not delayed by a process wake-up (costs CPU). ``control_only=True`` joins without being a member (statistics, faults, shutdown; no traffic; never
 waited for in lockstep).
 
 ``bus.clock`` is the bus's clock (``now()``, ``sleep()``; :mod:`can_emulator.clock`); message
@@ -107,7 +109,7 @@ class EmulatorBus(BusABC):
                  idle_exit: float = 2.0, stats_json: str | None = None,
                  connect_timeout: float = 10.0, cpu: int | None = None, fd: bool = False,
                  control_only: bool = False, rt_priority: int | None = None,
-                 tx_latency: float | None = None, **kwargs):
+                 tx_latency: float | None = None, busy_poll_us: float = 0, **kwargs):
         if fd:
             raise CanInitializationError("can_emulator emulates classical CAN only (fd=True given)")
         if clock is not None and clock not in bp.CLOCKS:
@@ -134,6 +136,9 @@ class EmulatorBus(BusABC):
         self._spec_used = 0
         self._spec_ok = False            # the last waking FRAME's lookahead may be used
         self._recv_own = bool(receive_own_messages)
+        if not 0 <= busy_poll_us <= 1e6:
+            raise ValueError(f"busy_poll_us {busy_poll_us!r}: 0 .. 1e6 microseconds")
+        self._busy_poll_ns = int(busy_poll_us * 1000)
         self.control_only = bool(control_only)
         self._sock = None
         if cpu is not None:
@@ -381,7 +386,9 @@ class EmulatorBus(BusABC):
 
     def _recv_realtime(self, timeout: float | None) -> Message | None:
         epoch = self._epoch_ns
-        deadline = None if timeout is None else time.monotonic_ns() + max(0, int(timeout * 1e9))
+        start = time.monotonic_ns()
+        deadline = None if timeout is None else start + max(0, int(timeout * 1e9))
+        poll_until = start + self._busy_poll_ns  # spin, not sleep, this long for a datagram
         rx = self._rx
         while True:
             self._drain()
@@ -395,7 +402,9 @@ class EmulatorBus(BusABC):
             if deadline is not None and now >= deadline:
                 return None
             left = None if target is None else target - now
-            if left is None or left > SPIN_NS:
+            if now < poll_until and (left is None or left > SPIN_NS):
+                _yield_cpu()  # busy-poll window: no wake-up latency if a frame arrives now
+            elif left is None or left > SPIN_NS:
                 r, _, _ = select.select([self._sock], [], [],
                                         None if left is None else (left - SPIN_NS) * 1e-9)
             else:

@@ -34,9 +34,12 @@ RT_PRIORITY = None   # set by --rt for the member roles
 STOP = 0x7FF         # ends the motors role
 
 
+BUSY_POLL_US = 0     # set by --busy-poll-us for the member roles
+
+
 def _bus(channel, sockdir, **kw):
     return can.Bus(interface="can_emulator", channel=channel, socket_dir=sockdir, autostart=False,
-                   rt_priority=RT_PRIORITY, **kw)
+                   rt_priority=RT_PRIORITY, busy_poll_us=BUSY_POLL_US, **kw)
 
 
 def _pin(cpu):
@@ -117,6 +120,13 @@ def role_motors(a):
     bus.shutdown()
 
 
+def _reply_cycle(m) -> int:
+    """Cycle number (mod 2**16) of a motors-role reply: it echoes the command's position bytes,
+    p = 32768 + cycle + motor."""
+    d = m.data
+    return (((d[1] << 8) | d[2]) - 32768 - d[0]) & 0xFFFF
+
+
 def _send_stop(bus):
     """The STOP frame, however full the transmit queue still is (it drains on the bus)."""
     end = time.monotonic() + 10
@@ -136,7 +146,7 @@ def role_controller(a):
                can_filters=[{"can_id": 0, "can_mask": 0x7FF, "extended": False}])
     clock = bus.clock
     period = 1.0 / a.rate
-    late, missing, refused = [], 0, 0
+    late, missing, refused, stale = [], 0, 0, 0
     t_next = clock.now() + 0.2
     cycles = int(a.seconds * a.rate)
     for k in range(cycles):
@@ -155,10 +165,17 @@ def role_controller(a):
             if m is None:
                 missing += 6 - got
                 break
+            if _reply_cycle(m) != k & 0xFFFF:
+                # a reply of an earlier cycle, already counted missing there: how long it then
+                # waited for this loop to read it says nothing about the bus, so it is skipped
+                # (without this, one missed reply put every later reading a cycle behind)
+                stale += 1
+                continue
             late.append(clock.now() - m.timestamp)
             got += 1
     _send_stop(bus)
-    print(json.dumps({"late": late, "missing": missing, "refused": refused, "cycles": cycles}),
+    print(json.dumps({"late": late, "missing": missing, "refused": refused, "cycles": cycles,
+                      "stale": stale}),
           flush=True)
     bus.shutdown()
 
@@ -186,10 +203,12 @@ def _server(clock, cpu=None, **extra):
     return proc, ch, d
 
 
-def _role(role, ch, d, cpu=None, rt=None, **kw):
+def _role(role, ch, d, cpu=None, rt=None, busy_poll_us=0, **kw):
     cmd = [sys.executable, HERE, "--role", role, "--channel", ch, "--dir", d]
     if rt:
         cmd += ["--rt", str(rt)]
+    if busy_poll_us:
+        cmd += ["--busy-poll-us", str(busy_poll_us)]
     if cpu is not None:
         cmd += ["--cpu", str(cpu)]
     for k, v in kw.items():
@@ -202,16 +221,18 @@ def _result(proc, timeout=300):
     return json.loads(out.decode().strip().splitlines()[-1])
 
 
-def _run(clock, roles, cpu=None, rt=None, **server_kw):
+def _run(clock, roles, cpu=None, rt=None, busy_poll_us=0, **server_kw):
     """Start a server and the given roles [(role, cpu, kwargs)], return their JSON results;
     every process is ended whatever happens."""
     if rt:
         server_kw["rt_priority"] = rt
+    if busy_poll_us:
+        server_kw["busy_poll_us"] = busy_poll_us   # the server polls as the members do
     srv, ch, d = _server(clock, cpu=cpu, **server_kw)
     procs = []
     try:
         for role, rcpu, kw in roles:
-            procs.append(_role(role, ch, d, cpu=rcpu, rt=rt, **kw))
+            procs.append(_role(role, ch, d, cpu=rcpu, rt=rt, busy_poll_us=busy_poll_us, **kw))
             if clock == "realtime":
                 time.sleep(0.3)   # let it join before the next starts
         return [_result(p) for p in procs]
@@ -285,12 +306,14 @@ def virtual_latency(seconds, rate):
     return late
 
 
-def realtime_jitter(seconds, rate, server_cpu, member_cpu, spin_us=200, rt=None, tx_latency=0.0):
+def realtime_jitter(seconds, rate, server_cpu, member_cpu, spin_us=200, rt=None, tx_latency=0.0,
+                    busy_poll_us=0):
     kw = {"tx_latency": tx_latency} if tx_latency else {}
     m, c = _run("realtime", [("motors", member_cpu, {"seconds": seconds}),
                              ("controller", member_cpu, {"seconds": seconds, "rate": rate})],
-                cpu=server_cpu, spin_us=spin_us, rt=rt, **kw)
-    return c["late"] + m["late"], c["missing"], c["refused"] + m["refused"], c["cycles"]
+                cpu=server_cpu, spin_us=spin_us, rt=rt, busy_poll_us=busy_poll_us, **kw)
+    return (c["late"] + m["late"], c["missing"], c["refused"] + m["refused"], c["cycles"],
+            c.get("stale", 0))
 
 
 def pct(xs, q):
@@ -312,10 +335,11 @@ def main(argv=None) -> int:
     p.add_argument("--dir", help=argparse.SUPPRESS)
     p.add_argument("--cpu", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--rt", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--busy-poll-us", type=float, default=0, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.role:
-        global RT_PRIORITY
-        RT_PRIORITY = a.rt
+        global RT_PRIORITY, BUSY_POLL_US
+        RT_PRIORITY, BUSY_POLL_US = a.rt, a.busy_poll_us
         ROLES[a.role](a)
         return 0
 
@@ -343,25 +367,29 @@ def main(argv=None) -> int:
     print(f"== realtime delivery - modelled EOF time, 6 motors at {a.rate:.0f} Hz, {a.seconds} s")
     vl = virtual_latency(a.seconds, a.rate)
     results["virtual_latency_us"] = {"p50": pct(vl, 50) * 1e6, "p99": pct(vl, 99) * 1e6}
-    placements = [("unpinned", None, None, None, 0.0),
-                  ("unpinned, SCHED_FIFO 10", None, None, 10, 0.0),
-                  ("FIFO, tx_latency 200 us", None, None, 10, 200e-6)]
+    placements = [("unpinned", None, None, None, 0.0, 0),
+                  ("unpinned, SCHED_FIFO 10", None, None, 10, 0.0, 0),
+                  ("FIFO, tx_latency 200 us", None, None, 10, 200e-6, 0),
+                  ("FIFO, busy-poll 300 us", None, None, 10, 0.0, 300)]
     if ncpu >= 2:
-        placements += [("server cpu0, members cpu1", 0, 1, None, 0.0),
-                       ("srv cpu0, members cpu1, FIFO", 0, 1, 10, 0.0)]
-    for label, scpu, mcpu, rt, txl in placements:
+        placements += [("server cpu0, members cpu1", 0, 1, None, 0.0, 0),
+                       ("srv cpu0, members cpu1, FIFO", 0, 1, 10, 0.0, 0),
+                       ("srv0 mem1 FIFO busy-poll 300", 0, 1, 10, 0.0, 300)]
+    for label, scpu, mcpu, rt, txl, bpoll in placements:
         if rt and os.geteuid() != 0:
             print(f"  {label:26s}: skipped (SCHED_FIFO needs root)")
             continue
-        late, missing, refused, cycles = realtime_jitter(a.seconds, a.rate, scpu, mcpu, rt=rt,
-                                                         tx_latency=txl)
+        late, missing, refused, cycles, stale = realtime_jitter(
+            a.seconds, a.rate, scpu, mcpu, rt=rt, tx_latency=txl, busy_poll_us=bpoll)
         r = {"p50": pct(late, 50) * 1e6, "p99": pct(late, 99) * 1e6, "max": max(late) * 1e6,
              "min": min(late) * 1e6, "frames": len(late), "late_replies": missing,
-             "refused_sends": refused, "cycles": cycles}
+             "refused_sends": refused, "cycles": cycles, "stale_replies_skipped": stale}
         results[f"realtime_late_us[{label}]"] = r
         print(f"  {label:26s}: p50 {r['p50']:7.1f} us  p99 {r['p99']:7.1f} us  "
               f"max {r['max']:8.1f} us  ({r['frames']} frames; {missing} replies not back "
               f"within the period, {refused} sends refused)")
+        if stale:
+            print(f"  {'':26s}  ({stale} replies read only in a later cycle: not counted)")
     print(f"  python-can virtual (peer, recv - send time): p50 "
           f"{results['virtual_latency_us']['p50']:.1f} us  p99 "
           f"{results['virtual_latency_us']['p99']:.1f} us")
