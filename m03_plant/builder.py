@@ -341,8 +341,10 @@ class PlantBuilder:
             # (initial_state then returns the guessed pose)
             "initial_residual": ca.Function("initial_residual", [p], [init_residual]),
         }
-        states = tuple([Variable(f"q.{c}", "", f"coordinate {c}") for c in self.tree.coordinates]
-                       + [Variable(f"dq.{c}", "", f"rate of {c}") for c in self.tree.coordinates]
+        states = tuple([Variable(f"q.{c}", self.tree.coordinate_unit(c), self._coordinate_text(c))
+                        for c in self.tree.coordinates]
+                       + [Variable(f"dq.{c}", self.tree.coordinate_unit(c) + "/s",
+                                   f"rate of {self._coordinate_text(c)}") for c in self.tree.coordinates]
                        + self.effects.states)
         return PlantModel(
             name=self.name, description=self.description, states=states,
@@ -353,6 +355,20 @@ class PlantBuilder:
             hook_points={h: tuple(dict.fromkeys(v)) for h, v in self.hook_points.items()},
             functions=functions,
             motors={m["name"]: (m["kind"], m["coordinate"]) for m in self.motors})
+
+    def _coordinate_text(self, c: str) -> str:
+        """What a generalised coordinate is, for the state descriptions."""
+        if c in ("base.x", "base.z") and self.tree.floating_base is not None:
+            return f"{c}: {'horizontal' if c == 'base.x' else 'vertical'} position of the floating base " \
+                   f"({self.tree.floating_base}) frame origin in the world"
+        if c == "base.pitch" and self.tree.floating_base is not None:
+            return f"{c}: pitch angle of the floating base ({self.tree.floating_base})"
+        body = next(b for b in self.tree.bodies if b.joint == c)
+        motor = next((m["name"] for m in self.motors if m["coordinate"] == c), None)
+        if motor is not None and body.name.endswith(".pulley"):
+            return f"{c}: output-shaft angle of motor {motor} relative to {body.parent or 'the world'}"
+        driven = f", driven directly by motor {motor}" if motor is not None else ""
+        return f"{c}: angle of joint {body.parent or 'world'} -> {body.name}{driven}"
 
     def _check_effect_places(self):
         for hook, insts in self.effects._by_hook.items():

@@ -85,6 +85,13 @@ class PlanarTree:
         self.floating_base = body
         self.bodies.append(Body(body, None, None, ca.SX.zeros(2), mass, _vec(com), inertia))
 
+    def coordinate_unit(self, name: str) -> str:
+        """SI unit of a coordinate: "m" for the floating base's translations base.x/base.z,
+        "rad" for base.pitch and every revolute joint."""
+        if name not in self.coordinates:
+            raise KeyError(f"unknown coordinate {name!r}")
+        return "m" if self.floating_base is not None and name in ("base.x", "base.z") else "rad"
+
     def add_body(self, name: str, parent: str | None, joint: str | None, joint_pos, mass, com,
                  inertia, armature: ca.SX | float = 0.0, angle_offset=0.0) -> Body:
         """Attach a body by a revolute joint (a new coordinate named ``joint``) or, with
