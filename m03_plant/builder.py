@@ -148,16 +148,32 @@ class PlantBuilder:
         return tau
 
     def mit_motor(self, motor: str, coord: str, tau_peak, speed_no_load, speed_full_torque,
-                  describe: str = "") -> ca.SX:
+                  describe: str = "", protocol: str | None = None) -> ca.SX:
         """An AK-series motor in MIT mode driving coordinate ``coord`` (its output shaft).
 
         Inputs ``motor.{p_des,v_des,kp,kd,tau_ff,enable}``; outputs ``motor.{q,dq,tau}`` (output
         shaft angle, rate, and the torque the motor reports = commanded torque after limits).
+        ``protocol``: prefix of the file parameters ``<protocol>_mit_{p,v,kp,kd,t}_max`` giving the
+        command ranges of the motor's MIT protocol (p_des, v_des, tau_ff in +-max, kp and kd in
+        0..max); they become the inputs' min/max, so an FMU refuses a command the motor could
+        not even encode. Read at build time (structural). None: p/v/tau_ff unbounded, kp/kd >= 0.
         Returns the reported torque."""
-        u = {k: self.input(f"{motor}.{k}", unit, f"{describe} MIT {k}", 0.0, lo, hi)
-             for k, unit, lo, hi in (("p_des", "rad", None, None), ("v_des", "rad/s", None, None),
-                                     ("kp", "N*m/rad", 0.0, None), ("kd", "N*m*s/rad", 0.0, None),
-                                     ("tau_ff", "N*m", None, None), ("enable", "1", 0.0, 1.0))}
+        if protocol is None:
+            rng = dict(p=None, v=None, kp=None, kd=None, t=None)
+        else:
+            rng = {k: self.value(f"{protocol}_mit_{k}_max") for k in ("p", "v", "kp", "kd", "t")}
+        sym = lambda r: (None if r is None else -r, r)                          # noqa: E731
+        spec = (("p_des", "rad", *sym(rng["p"]), "position target"),
+                ("v_des", "rad/s", *sym(rng["v"]), "velocity target"),
+                ("kp", "N*m/rad", 0.0, rng["kp"], "position gain"),
+                ("kd", "N*m*s/rad", 0.0, rng["kd"], "velocity gain"),
+                ("tau_ff", "N*m", *sym(rng["t"]), "feed-forward torque"),
+                ("enable", "1", 0.0, 1.0, "enable"))
+        where = f" ({protocol}_mit_* parameters)" if protocol is not None else ""
+        u = {k: self.input(f"{motor}.{k}", unit, f"{describe} MIT {text}"
+                           + (f", range [{lo:g}, {hi:g}] of the motor's MIT protocol{where}"
+                              if k != "enable" and hi is not None else ""), 0.0, lo, hi)
+             for k, unit, lo, hi, text in spec}
         q, dq = self.qc(coord), self.dqc(coord)
         tau = blocks.motor_torque(u["p_des"], u["v_des"], u["kp"], u["kd"], u["tau_ff"],
                                   u["enable"], q, dq, tau_peak, speed_no_load, speed_full_torque)

@@ -360,3 +360,21 @@ def test_indefinite_mass_matrix_refused_at_initialisation(fmu_files, version):
         assert s.set("total_mass", 15.6) == OK             # fixed: still settable here
         assert s.call("exitInitializationMode") == OK, s.last_error()
         assert s.do_step(0.0, 1e-3) == OK
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+@pytest.mark.parametrize("name,bad,good", [("knee_l.kp", 600.0, 500.0), ("ankle_r.kd", 5.5, 5.0),
+                                           ("knee_r.tau_ff", -18.5, -18.0),
+                                           ("ankle_l.p_des", 13.0, 12.5),
+                                           ("knee_l.v_des", -51.0, -50.0),
+                                           ("hip_l.tau_ff", 84.0, 83.0), ("hip_r.kp", 501.0, 0.0)])
+def test_m03_motor_commands_outside_the_mit_protocol_refused(fmu_files, version, name, bad, good):
+    """The M03 FMU's motor inputs carry the AK80-9 MIT protocol ranges (hip: same protocol, its
+    83 N*m peak for tau_ff): a command the motor could not encode is refused, naming its range."""
+    key = f"m03_fmi{version}"
+    with Slave(fmu_files[key]) as s:
+        s.init()
+        assert s.set(name, good) == OK, s.last_error()
+        assert s.set(name, bad) == ERROR
+        assert name in s.last_error() and "outside its range" in s.last_error()
+        assert s.get(name) == good

@@ -37,3 +37,37 @@ def test_every_state_has_its_si_unit_and_a_description(plant):
     fmu_states = [v for v in fmu_variables(plant) if v.storage == "state"]
     assert len(fmu_states) == plant.nx
     assert all(f.unit == s.unit and f.unit for f, s in zip(fmu_states, plant.states))
+
+
+def _ak80_protocol_ranges(shared_dir) -> dict[str, tuple[float, float]]:
+    """The AK80-9 MIT command ranges as the motor documentation states them (independent of the
+    parameter files): 'AK80-9 ranges: p ±12.5 rad, v ±50 rad/s, t ±18 N·m, kp 0…500, kd 0…5.'"""
+    import re
+    text = (shared_dir / "docs" / "ak_series_can.md").read_text(encoding="utf-8")
+    line = next(ln for ln in text.splitlines() if "AK80-9 ranges:" in ln)
+    num = r"([0-9.]+)"
+    sym = {k: float(re.search(rf"\b{k} ±{num}", line).group(1)) for k in ("p", "v", "t")}
+    gain = {k: float(re.search(rf"\b{k} 0…{num}", line).group(1)) for k in ("kp", "kd")}
+    return {"p_des": (-sym["p"], sym["p"]), "v_des": (-sym["v"], sym["v"]),
+            "tau_ff": (-sym["t"], sym["t"]), "kp": (0.0, gain["kp"]), "kd": (0.0, gain["kd"]),
+            "enable": (0.0, 1.0)}
+
+
+@pytest.mark.parametrize("name", ["m03", "joint_bench"])
+def test_mit_inputs_carry_the_protocol_ranges(name):
+    """Every MIT input has the AK80-9 protocol's range (hip motors: the same protocol, tau_ff up
+    to their own 83 N*m peak of Table 1); the descriptions say where the range comes from."""
+    from conftest import shared_dir
+    ranges = _ak80_protocol_ranges(shared_dir())
+    plant = build(name)
+    motors = [m for m, (kind, _) in plant.motors.items() if kind == "mit"]
+    assert len(motors) == (6 if name == "m03" else 1)
+    for m in motors:
+        for k, (lo, hi) in ranges.items():
+            v = plant.inputs[plant.index("inputs", f"{m}.{k}")]
+            if m.startswith("hip") and k == "tau_ff":
+                lo, hi = -83.0, 83.0                      # Table 1: 'Hip pitch: 83 N*m'
+            assert (v.min, v.max) == (lo, hi), (v.name, v.min, v.max)
+            assert lo <= v.start <= hi
+            if k != "enable":
+                assert "MIT protocol" in v.description, v.description

@@ -25,7 +25,7 @@ def ak80_cable_drive(b, name: str, joint: str, ratio, length, route_terms=()):
     P = b.p
     r_m = P("motor_pulley_radius")
     tau = b.mit_motor(name, f"{name}.motor", P("ak80_peak_torque"), P("ak80_no_load_speed"),
-                      P("ak80_full_torque_speed"), f"{name} AK80-9")
+                      P("ak80_full_torque_speed"), f"{name} AK80-9", protocol="ak80")
     tensions = b.cable_drive(name, f"{name}.motor", r_m, [(joint, ratio * r_m), *route_terms],
                              P("cable_pretension"), P("cable_EA") / length, P("cable_damping"))
     # the paper's elastic error e_1 = m/ratio - j (Sec. 3), with the route terms: strand stretch

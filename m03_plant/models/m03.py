@@ -78,7 +78,7 @@ def assemble(pf, effects):
     r_m = P("motor_pulley_radius")
     for s in SIDES:
         b.mit_motor(f"hip_{s}", f"hip_{s}", P("hip_peak_torque"), P("hip_no_load_speed"),
-                    P("hip_full_torque_speed"), f"hip_{s} pitch")
+                    P("hip_full_torque_speed"), f"hip_{s} pitch", protocol="hip")
         ak80_cable_drive(b, f"knee_{s}", f"knee_{s}", P("knee_cable_ratio"), P("knee_cable_length"))
         # the ankle strands also wrap the knee pulley: length term coupling * r_ankle * knee angle
         r_a = P("ankle_cable_ratio") * r_m
