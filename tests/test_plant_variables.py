@@ -56,7 +56,8 @@ def _ak80_protocol_ranges(shared_dir) -> dict[str, tuple[float, float]]:
 @pytest.mark.parametrize("name", ["m03", "joint_bench"])
 def test_mit_inputs_carry_the_protocol_ranges(name):
     """Every MIT input has the AK80-9 protocol's range (hip motors: the same protocol, tau_ff up
-    to their own 83 N*m peak of Table 1); the descriptions say where the range comes from."""
+    to their own 83 N*m peak of Table 1); the descriptions say where the range comes from and
+    that enable is on above 0.5."""
     from conftest import shared_dir
     ranges = _ak80_protocol_ranges(shared_dir())
     plant = build(name)
@@ -69,5 +70,7 @@ def test_mit_inputs_carry_the_protocol_ranges(name):
                 lo, hi = -83.0, 83.0                      # Table 1: 'Hip pitch: 83 N*m'
             assert (v.min, v.max) == (lo, hi), (v.name, v.min, v.max)
             assert lo <= v.start <= hi
-            if k != "enable":
+            if k == "enable":
+                assert "> 0.5" in v.description and "0 or 1" in v.description, v.description
+            else:
                 assert "MIT protocol" in v.description, v.description
