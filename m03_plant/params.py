@@ -13,8 +13,8 @@ File layout (``m03_plant/params/<model>.toml``)::
     source = "Sec. 2.2: '...250 mm'"   # the paper's place, OR
     why = "reasoning for an assumed value"
     description = "..."                # optional
-    min = 0.0                          # optional bounds (checked against the value)
-    max = 1.0
+    min = 0.0                          # bounds (checked against the value); -inf / inf =
+    max = 1.0                          # unbounded on that side, stated (packaged files give both)
     variability = "fixed"              # optional: "fixed" (default) or "tunable" (FMI meaning)
 
 Every problem is a ``ParameterError`` whose message names the file and the key.
@@ -121,8 +121,8 @@ def load_params(path: str | Path) -> ParamFile:
             unit=str(entry["unit"]),
             description=str(entry.get("description", "")),
             source=prov,
-            min=None if "min" not in entry else _number(entry["min"], f"{where}: key 'min'"),
-            max=None if "max" not in entry else _number(entry["max"], f"{where}: key 'max'"),
+            min=_bound(entry, "min", where),
+            max=_bound(entry, "max", where),
             variability=variability,
         )
         _check_bounds(p, str(path))
@@ -174,7 +174,20 @@ def _number(v, where: str) -> float:
     return v
 
 
+def _bound(entry: dict, key: str, where: str) -> float | None:
+    """A ``min``/``max`` key: a finite number, or -inf (min) / inf (max) = stated unbounded (None)."""
+    if key not in entry:
+        return None
+    v = entry[key]
+    unbounded = -math.inf if key == "min" else math.inf
+    if isinstance(v, float) and v == unbounded:
+        return None
+    return _number(v, f"{where}: key {key!r}")
+
+
 def _check_bounds(p: Parameter, origin: str) -> None:
+    if p.min is not None and p.max is not None and p.min > p.max:
+        raise ParameterError(f"{origin}: parameter {p.name!r} has min {p.min} > max {p.max}")
     if p.min is not None and p.value < p.min:
         raise ParameterError(f"{origin}: parameter {p.name!r} = {p.value} is below its minimum {p.min}")
     if p.max is not None and p.value > p.max:

@@ -118,3 +118,48 @@ def test_override_changes_the_model():
 def test_unknown_model():
     with pytest.raises(KeyError, match="known models: m03, joint_bench"):
         build("m04")
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_every_parameter_states_both_bounds_and_its_default_lies_inside(name):
+    """Every packaged parameter has an explicit ``min`` and ``max`` (``-inf``/``inf`` = stated
+    unbounded on that side), each with its reason as a comment on the line, and the default value
+    lies inside; the loaded Parameter carries the finite ones (the FMU's min/max)."""
+    import math
+    import tomllib
+    path = default_path(name)
+    raw = tomllib.loads(path.read_text(encoding="utf-8"))["parameters"]
+    lines = path.read_text(encoding="utf-8").splitlines()
+    pf = load_params(path)
+    for key, entry in raw.items():
+        assert "min" in entry and "max" in entry, f"{path.name}: {key} lacks min or max"
+        lo, hi = float(entry["min"]), float(entry["max"])
+        assert lo <= entry["value"] <= hi, (key, lo, entry["value"], hi)
+        assert lo < math.inf and hi > -math.inf, key
+        p = pf.parameters[key]
+        assert p.min == (None if lo == -math.inf else lo) and p.max == (None if hi == math.inf else hi)
+    reasons = [ln for ln in lines if ln.startswith(("min =", "max ="))]
+    assert len(reasons) == 2 * len(raw)
+    assert all("#" in ln and len(ln.split("#", 1)[1].strip()) > 5 for ln in reasons), \
+        [ln for ln in reasons if "#" not in ln]
+
+
+@pytest.mark.parametrize("model,key,bad", [("m03", "gravity", -9.81), ("m03", "thigh_length", 0.0),
+                                           ("m03", "ak80_gear_ratio", 0.0),
+                                           ("m03", "ak80_gear_ratio", -9.0),
+                                           ("m03", "contact_friction", 5.0),
+                                           ("m03", "cable_pretension", 3000.0),
+                                           ("m03", "ankle_knee_coupling", 10.0),
+                                           ("joint_bench", "ak80_gear_ratio", 0.5),
+                                           ("simple_pendulum", "gear_ratio", -6.0),
+                                           ("double_pendulum", "link1_inertia_joint", -0.1)])
+def test_unphysical_parameter_values_refused(model, key, bad):
+    with pytest.raises(ParameterError, match=f"{key}.*(below its minimum|above its maximum)"):
+        resolve_params(model, {key: bad})
+
+
+def test_min_above_max_and_wrong_sided_infinity_refused(tmp_path):
+    with pytest.raises(ParameterError, match="min 2.0 > max 1.0"):
+        load_params(_write(tmp_path, GOOD.replace("value = 9.81", "value = 1.5\nmin = 2.0\nmax = 1.0")))
+    with pytest.raises(ParameterError, match="'max': must be finite"):
+        load_params(_write(tmp_path, GOOD + "max = -inf\n"))
