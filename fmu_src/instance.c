@@ -404,7 +404,34 @@ static Status checkMassMatrix(ModelInstance *comp) {
     return OK;
 }
 
+/* Error (logged, naming the quantity, its value and the parameters it comes from) unless every
+ * derived quantity of the model (PlantModel.derived, e.g. the torso mass total_mass - legs) is
+ * above its minimum: a parameter combination no single parameter's range can exclude. */
+static Status checkDerived(ModelInstance *comp) {
+#if MODEL_N_DERIVED > 0
+    double d[MODEL_N_DERIVED];
+    if (callCore(comp, MODEL_DERIVED, comp->d.p, NULL, NULL, NULL, d) != 0) {
+        logMessage(comp, Error, LogError, "derived parameters: the model core failed");
+        return Error;
+    }
+    for (int k = 0; k < MODEL_N_DERIVED; k++) {
+        const DerivedInfo *q = &modelDerived[k];
+        const int ok = q->strict ? d[k] > q->min : d[k] >= q->min;
+        if (!ok || !isfinite(d[k])) {
+            logMessage(comp, Error, LogError,
+                       "derived parameter %s = %g %s must be %s %g for the given parameters: %s",
+                       q->name, d[k], q->unit, q->strict ? ">" : ">=", q->min, q->description);
+            return Error;
+        }
+    }
+#else
+    (void)comp;
+#endif
+    return OK;
+}
+
 Status exitInitializationMode(ModelInstance *comp) {
+    if (checkDerived(comp) != OK) return Error;
     if (computeInitialState(comp, comp->d.x) != OK) return Error;
     if (checkMassMatrix(comp) != OK) return Error;
     const Status status = checkInitialResidual(comp);

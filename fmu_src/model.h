@@ -70,6 +70,18 @@ typedef struct {
 /* Indexed by value reference; generated (model_variables.c). */
 extern const VariableInfo modelVariables[N_VARIABLES];
 
+/* A physical quantity derived from several parameters (e.g. torso mass = total - legs) that
+ * must be > min (strict) or >= min; checked at exitInitializationMode. Generated. */
+typedef struct {
+    const char *name;
+    const char *unit;
+    const char *description;   /* what it is and from which parameters */
+    double min;
+    int strict;
+} DerivedInfo;
+
+extern const DerivedInfo modelDerived[MODEL_N_DERIVED > 0 ? MODEL_N_DERIVED : 1];
+
 /* Log categories (the names are listed in both modelDescription.xml files). */
 typedef enum {
     LogEvents  = 1 << 0,   /* "logEvents": life cycle and parameter changes */

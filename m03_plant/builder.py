@@ -18,7 +18,7 @@ import casadi as ca
 
 from . import blocks
 from .effects import EffectSet, HOOKS
-from .framework import PlantModel, Variable
+from .framework import DerivedQuantity, PlantModel, Variable
 from .multibody import PlanarTree
 from .params import ParamFile, ParameterError
 
@@ -43,6 +43,7 @@ class PlantBuilder:
         self.cables: list[dict] = []
         self.contacts: list[dict] = []
         self.stops: list[dict] = []
+        self.derived: list[tuple[DerivedQuantity, ca.SX]] = []
 
     # --- parameters ----------------------------------------------------------------------
     def p(self, name: str) -> ca.SX:
@@ -56,6 +57,17 @@ class PlantBuilder:
         """Numeric value of a file parameter (only for structural choices made at build time)."""
         self.p(name)
         return self.pf[name].value
+
+    def derived_quantity(self, name: str, expr, unit: str, description: str, min: float = 0.0,
+                         strict: bool = True) -> ca.SX:
+        """Declare a physical quantity computed from parameters that must stay above ``min``
+        (e.g. the torso mass total - legs) and return ``expr`` for use in the model, so the checked
+        expression is the one the model uses. ``build`` refuses default/overridden values that
+        violate it (ParameterError naming it); the FMU checks it at initialisation."""
+        if any(d.name == name for d, _ in self.derived):
+            raise ValueError(f"{self.name}: derived quantity {name!r} declared twice")
+        self.derived.append((DerivedQuantity(name, unit, description, float(min), strict), ca.SX(expr)))
+        return expr
 
     # --- structure -------------------------------------------------------------------------
     def _inertial(self, where, kind, mass, cx, cz, inertia):
@@ -176,6 +188,13 @@ class PlantBuilder:
                            + (f", range [{lo:g}, {hi:g}] of the motor's MIT protocol{where}"
                               if k != "enable" and hi is not None else ""), 0.0, lo, hi)
              for k, unit, lo, hi, text in spec}
+        if protocol is not None:
+            key = f"{protocol}_envelope_span"
+            if not any(d.name == key for d, _ in self.derived):
+                self.derived_quantity(key, speed_no_load - speed_full_torque, "rad/s",
+                                      f"{protocol}_no_load_speed - {protocol}_full_torque_speed: "
+                                      "the torque-speed envelope falls from peak torque to 0 "
+                                      "between them", strict=False)
         q, dq = self.qc(coord), self.dqc(coord)
         tau = blocks.motor_torque(u["p_des"], u["v_des"], u["kp"], u["kd"], u["tau_ff"],
                                   u["enable"], q, dq, tau_peak, speed_no_load, speed_full_torque)
@@ -293,6 +312,10 @@ class PlantBuilder:
             raise ParameterError(f"{self.pf.path}: unknown parameter(s) {sorted(unused)} "
                                  f"(not used by model {self.name!r})")
         self._check_effect_places()
+        derived_fn = ca.Function("derived", [self.parameter_symbols()],
+                                 [ca.vertcat(*[e for _, e in self.derived]) if self.derived
+                                  else ca.SX(0, 1)])
+        self._check_derived(derived_fn)
         n = self.tree.nq
         z = ca.vertcat(*self.effects.x_syms) if self.effects.x_syms else ca.SX(0, 1)
         zdot = ca.vertcat(*self.effects.xdot) if self.effects.xdot else ca.SX(0, 1)
@@ -358,6 +381,7 @@ class PlantBuilder:
             # max |static residual| of initial_state(p); inf when no static solution was found
             # (initial_state then returns the guessed pose)
             "initial_residual": ca.Function("initial_residual", [p], [init_residual]),
+            "derived": derived_fn,
         }
         states = tuple([Variable(f"q.{c}", self.tree.coordinate_unit(c), self._coordinate_text(c))
                         for c in self.tree.coordinates]
@@ -372,7 +396,14 @@ class PlantBuilder:
             coordinates=tuple(self.tree.coordinates),
             hook_points={h: tuple(dict.fromkeys(v)) for h, v in self.hook_points.items()},
             functions=functions,
-            motors={m["name"]: (m["kind"], m["coordinate"]) for m in self.motors})
+            motors={m["name"]: (m["kind"], m["coordinate"]) for m in self.motors},
+            derived=tuple(d for d, _ in self.derived))
+
+    def _check_derived(self, derived_fn: ca.Function) -> None:
+        values = [float(v) for v in ca.DM(derived_fn(self.parameter_values())).full().ravel()]
+        bad = [d.message(v) for (d, _), v in zip(self.derived, values) if d.violated(v)]
+        if bad:
+            raise ParameterError(f"{self.pf.path}: model {self.name!r}: " + "; ".join(bad))
 
     def _coordinate_text(self, c: str) -> str:
         """What a generalised coordinate is, for the state descriptions."""

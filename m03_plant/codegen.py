@@ -3,11 +3,13 @@
 ``generate_sources(model, out_dir)`` writes the files that, together with the shared hand-written
 glue in ``fmu_src/`` (which never changes per model), make a complete FMU source tree:
 
-- ``<id>_core.c`` / ``<id>_core.h`` — CasADi-generated C for five functions:
+- ``<id>_core.c`` / ``<id>_core.h`` — CasADi-generated C for six functions:
   ``<id>_step(x, u, p, h) -> x_next`` (one step of the chosen fixed-step scheme),
   ``<id>_outputs(x, u, p) -> y``, ``<id>_initial_state(p) -> x0``,
   ``<id>_initial_residual(p) -> r`` (how far x0 is from the static equilibrium it solves for)
-  and ``<id>_start_mass_matrix(p) -> M`` (the mass matrix at x0, checked for definiteness);
+  ``<id>_start_mass_matrix(p) -> M`` (the mass matrix at x0, checked for definiteness)
+  and ``<id>_derived(p) -> d`` (the model's derived quantities, ``PlantModel.derived``, each
+  checked against its minimum at exitInitializationMode);
 - ``config.h`` — model identifier, instantiation token, sizes, CasADi work sizes and the names of
   the three core functions;
 - ``model_variables.c`` — the variable table indexed by value reference (storage, variability,
@@ -205,7 +207,25 @@ def _core_functions(model: PlantModel, step: ca.Function) -> list[ca.Function]:
                     opts),
         ca.Function(f"{ident}_start_mass_matrix", [p], [_start_mass_matrix(model, p)], ["p"],
                     ["M"], opts),
+        ca.Function(f"{ident}_derived", [p], [_derived(model, p)], ["p"], ["d"], opts),
     ]
+
+
+def _derived(model: PlantModel, p: ca.SX) -> ca.SX:
+    """The model's derived quantities (``PlantModel.derived``) as SX in p; the glue checks each
+    against its minimum at exitInitializationMode. They must depend on fixed parameters only
+    (a tunable one could break them after that check): ValueError naming both otherwise."""
+    f = model.functions.get("derived")
+    if f is None or not model.derived:
+        return ca.SX(1, 1)                     # a placeholder entry, MODEL_N_DERIVED = 0
+    d = ca.SX(f(p))
+    for i, par in enumerate(model.parameters):
+        if par.variability == "tunable":
+            for k, q in enumerate(model.derived):
+                if ca.depends_on(d[k], p[i]):
+                    raise ValueError(f"model {model.name!r}: derived quantity {q.name} depends on "
+                                     f"the tunable parameter {par.name}; make it fixed")
+    return d
 
 
 def mass_matrix_size(model: PlantModel) -> int:
@@ -299,6 +319,8 @@ def generate_sources(model: PlantModel, out_dir: Path | str, *, scheme: str = DE
 #define MODEL_INITIAL_RESIDUAL_TOLERANCE {INITIAL_RESIDUAL_TOLERANCE!r}
 #define MODEL_START_MASS_MATRIX {ident}_start_mass_matrix
 #define MODEL_NQ {mass_matrix_size(model)}  /* size of its output; 0: no check */
+#define MODEL_DERIVED {ident}_derived
+#define MODEL_N_DERIVED {len(model.derived)}  /* derived quantities checked at initialisation */
 #define MODEL_SZ_ARG {sz_arg}
 #define MODEL_SZ_RES {sz_res}
 #define MODEL_SZ_IW  {sz_iw}
@@ -318,13 +340,25 @@ def generate_sources(model: PlantModel, out_dir: Path | str, *, scheme: str = DE
              "#include <math.h>\n\n#include \"model.h\"\n\n"
              "const VariableInfo modelVariables[N_VARIABLES] = {\n"
              "    /* name, storage, variability, index, start, min, max */\n"
-             + "\n".join(rows) + "\n};\n")
+             + "\n".join(rows) + "\n};\n"
+             + _derived_table(model))
     (out_dir / "model_variables.c").write_text(table)
 
     return GeneratedModel(identifier=ident, token=token, scheme=scheme, substep=substep,
                           variables=variables,
                           files=(f"{core}.c", f"{core}.h", "config.h", "model_variables.c"),
                           output_dependencies=output_dependencies(model))
+
+
+def _derived_table(model: PlantModel) -> str:
+    """C table of the derived quantities (name, unit, description, min, strict), in the order of
+    ``<id>_derived``'s output; one placeholder row when there are none."""
+    rows = [f"    {{{_c_string(d.name)}, {_c_string(d.unit)}, {_c_string(d.description)}, "
+            f"{_c_double(d.min, '0.0')}, {int(d.strict)}}}," for d in model.derived]
+    if not rows:
+        rows = ['    {"", "", "", 0.0, 0},  /* none */']
+    return ("\nconst DerivedInfo modelDerived[MODEL_N_DERIVED > 0 ? MODEL_N_DERIVED : 1] = {\n"
+            "    /* name, unit, description, min, strict */\n" + "\n".join(rows) + "\n};\n")
 
 
 def _check_signature(model: PlantModel, step: ca.Function) -> None:

@@ -50,6 +50,28 @@ class Parameter:
 
 
 @dataclass(frozen=True)
+class DerivedQuantity:
+    """A physical quantity the model computes from several parameters (e.g. the torso mass =
+    total_mass - the legs' masses) that must stay above ``min`` (``strict``: > min, else >= min)
+    for the model to be physical; no single parameter's range can guarantee it.
+    ``description`` says what it is and from which parameters. Evaluated by
+    ``PlantModel.functions["derived"]`` (p) -> values in this order; the builder refuses
+    parameters violating one, and the FMU refuses them at exitInitializationMode."""
+    name: str
+    unit: str
+    description: str
+    min: float = 0.0
+    strict: bool = True
+
+    def violated(self, value: float) -> bool:
+        return not (value > self.min if self.strict else value >= self.min)
+
+    def message(self, value: float) -> str:
+        return (f"derived parameter {self.name} = {value:.6g} {self.unit} must be "
+                f"{'>' if self.strict else '>='} {self.min:g}: {self.description}")
+
+
+@dataclass(frozen=True)
 class PlantModel:
     name: str                       # also the FMU model identifier: a C identifier
     description: str
@@ -71,6 +93,8 @@ class PlantModel:
     functions: Mapping[str, ca.Function] = field(default_factory=dict)
     # motor name -> (kind "mit" | "torque", coordinate it drives), e.g. knee_l -> ("mit", "knee_l.motor")
     motors: Mapping[str, tuple[str, str]] = field(default_factory=dict)
+    # derived quantities that must stay positive (functions["derived"] evaluates them)
+    derived: tuple[DerivedQuantity, ...] = field(default_factory=tuple)
 
     @property
     def nx(self) -> int:

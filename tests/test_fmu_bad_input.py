@@ -343,21 +343,30 @@ def test_no_static_equilibrium_is_a_logged_warning(fmu_files, version):
 
 
 @pytest.mark.parametrize("version", VERSIONS)
-def test_indefinite_mass_matrix_refused_at_initialisation(fmu_files, version):
+@pytest.mark.parametrize("name,bad,quantity", [("total_mass", 3.9, "torso_mass = -0.06 kg"),
+                                               ("total_mass", 1.0, "torso_mass = -2.96 kg"),
+                                               ("misc_fraction_shank", 0.6, "misc_fraction_foot = -0.1 1"),
+                                               ("motor_pulley_mass", 0.45, "ak80_housing_mass = -0.05 kg")])
+def test_unphysical_derived_parameter_refused_at_initialisation(fmu_files, version, name, bad,
+                                                                quantity):
     """A total mass below the legs' own masses makes the torso's mass (total_mass - legs)
-    negative although total_mass is inside its range [0, inf): the mass matrix at the start is
-    then not positive definite, and exitInitializationMode refuses with Error and the reason
-    instead of simulating a negative mass. Corrected in Initialization Mode, it proceeds."""
+    negative although total_mass is inside its own range (at 3.9 kg: -0.06 kg, with the mass
+    matrix still positive definite): exitInitializationMode checks the model's derived
+    quantities and refuses with Error naming the quantity, its value and the parameters it comes
+    from, instead of simulating a negative mass. Corrected in Initialization Mode, it proceeds."""
+    from m03_plant.params import default_path, load_params
     key = f"m03_fmi{version}"
     if key not in fmu_files:
         pytest.skip(f"{key}: model not in the registry yet")
     with Slave(fmu_files[key]) as s:
-        assert s.set("total_mass", 1.0) == OK
+        good = load_params(default_path("m03")).value(name)
+        assert s.set(name, bad) == OK                      # inside its own range
         assert s.setup() == OK
         assert s.call("exitInitializationMode") == ERROR
-        assert "mass matrix" in s.last_error() and "not positive definite" in s.last_error()
+        msg = s.last_error()
+        assert f"derived parameter {quantity} must be" in msg and name in msg, msg
         assert s.do_step(0.0, 1e-3) == ERROR                # not initialised
-        assert s.set("total_mass", 15.6) == OK             # fixed: still settable here
+        assert s.set(name, good) == OK                     # fixed: still settable here
         assert s.call("exitInitializationMode") == OK, s.last_error()
         assert s.do_step(0.0, 1e-3) == OK
 

@@ -163,3 +163,43 @@ def test_min_above_max_and_wrong_sided_infinity_refused(tmp_path):
         load_params(_write(tmp_path, GOOD.replace("value = 9.81", "value = 1.5\nmin = 2.0\nmax = 1.0")))
     with pytest.raises(ParameterError, match="'max': must be finite"):
         load_params(_write(tmp_path, GOOD + "max = -inf\n"))
+
+
+@pytest.mark.parametrize("model,over,quantity,value", [
+    ("m03", {"total_mass": 3.9}, "torso_mass", "-0.06"),              # 2 legs weigh 3.96 kg
+    ("m03", {"misc_fraction_thigh": 0.7, "misc_fraction_shank": 0.5}, "misc_fraction_foot", "-0.2"),
+    ("m03", {"motor_to_knee": 0.3}, "thigh_motor_offset", "-0.05"),
+    ("m03", {"motor_pulley_mass": 0.5}, "ak80_housing_mass", "-0.1"),
+    ("m03", {"toe_x": 0.0, "heel_x": 0.0}, "foot_length", "0"),
+    ("m03", {"ak80_full_torque_speed": 30.0}, "ak80_envelope_span", "-3.3"),
+    ("m03", {"hip_full_torque_speed": 8.0}, "hip_envelope_span", "-0.984"),
+    ("joint_bench", {"ak80_full_torque_speed": 27.0}, "ak80_envelope_span", "-0.3"),
+    ("double_pendulum", {"link1_inertia_joint": 0.04}, "link1_inertia_com", "-0.010346"),  # 0.04 - 0.5594*0.3^2
+    ("double_pendulum", {"link2_com": 0.3}, "link2_inertia_com", "-0.030467"),  # 0.02392 - 0.6043*0.3^2
+])
+def test_unphysical_derived_quantity_refused_naming_it(model, over, quantity, value):
+    """Every parameter inside its own range, yet a quantity the model derives from several of
+    them is unphysical (e.g. the torso's mass total_mass - legs < 0 at total_mass 3.9 kg): the
+    build refuses with a ParameterError naming the derived quantity and its value."""
+    for k, v in over.items():                   # each override alone is inside its own bounds
+        p = load_params(default_path(model)).parameters[k]
+        assert (p.min is None or v >= p.min) and (p.max is None or v <= p.max), k
+    with pytest.raises(ParameterError, match=rf"derived parameter {quantity} = {value}\b"):
+        build(model, over)
+
+
+def test_derived_torso_mass_is_the_one_the_model_uses():
+    """The checked torso mass is the model's own: torso + both legs' links and pulleys = the
+    model's total mass output = total_mass (one definition, not a copy)."""
+    import casadi as ca
+    plant = build("m03", {"total_mass": 14.0, "payload_mass": 0.0})
+    p = plant.parameter_values()
+    d = dict(zip([q.name for q in plant.derived],
+                 ca.DM(plant.functions["derived"](p)).full().ravel()))
+    pf = load_params(default_path("m03"))
+    pulleys = 4 * pf.value("motor_pulley_mass")
+    legs = 2 * (d["thigh_link_mass"] + d["shank_link_mass"] + d["foot_link_mass"]) + pulleys
+    x0 = plant.initial_state(p)
+    y = ca.DM(plant.output_fn(x0, [0.0] * plant.nu, p)).full().ravel()
+    assert d["torso_mass"] + legs == pytest.approx(14.0, abs=1e-12)
+    assert y[plant.index("outputs", "mass.total")] == pytest.approx(14.0, abs=1e-12)

@@ -15,8 +15,11 @@ def assemble(pf, effects):
     rotor2 = (J, P("rotor2_direction") * gr, P("rotor_coupling"))
     for i, parent, pos, rotor in ((1, None, (0, 0), None), (2, "link1", (0, -P("link1_length")), rotor2)):
         m, r = P(f"link{i}_mass"), P(f"link{i}_com")
-        b.link(f"link{i}", parent, f"joint{i}", pos, m, (0, -r),
-               P(f"link{i}_inertia_joint") - m * r ** 2, armature=J * gr ** 2, rotor=rotor)
+        i_com = b.derived_quantity(f"link{i}_inertia_com", P(f"link{i}_inertia_joint") - m * r ** 2,
+                                   "kg*m2", f"link {i} inertia about its COM = link{i}_inertia_joint"
+                                   f" - link{i}_mass * link{i}_com^2 (parallel axes)", strict=False)
+        b.link(f"link{i}", parent, f"joint{i}", pos, m, (0, -r), i_com, armature=J * gr ** 2,
+               rotor=rotor)
     b.start_dynamics()
     for i in (1, 2):
         b.torque_motor(f"joint{i}", f"joint{i}", P("torque_limit"), f"joint {i}")

@@ -19,14 +19,24 @@ SIDES = ("l", "r")
 MOTORS = ("hip_l", "knee_l", "ankle_l", "hip_r", "knee_r", "ankle_r")
 
 
-def _leg_masses(P):
+def _leg_masses(b):
     """Per-leg rigid parts from the paper's breakdown (Sec. 2.2): (thigh, shank, foot) as
-    (mass, com_x, com_z, inertia) in each link frame (origin at the proximal joint)."""
+    (mass, com_x, com_z, inertia) in each link frame (origin at the proximal joint), and the
+    leg's mass. Quantities derived from several parameters that must stay physical are declared
+    with ``b.derived_quantity`` (checked at build and FMU initialisation)."""
+    P, D = b.p, b.derived_quantity
     L1, L2 = P("thigh_length"), P("shank_length")
     misc = P("leg_misc_mass")
     f_th, f_sh = P("misc_fraction_thigh"), P("misc_fraction_shank")
-    housing = P("leg_motors_mass") / 2 - P("motor_pulley_mass")     # each AK80-9 minus its pulley
-    z_motor = -(L1 - P("motor_to_knee"))
+    f_foot = D("misc_fraction_foot", 1 - f_th - f_sh, "1",
+               "share of leg_misc_mass on the foot = 1 - misc_fraction_thigh - misc_fraction_shank",
+               strict=False)
+    housing = D("ak80_housing_mass", P("leg_motors_mass") / 2 - P("motor_pulley_mass"), "kg",
+                "each AK80-9's mass without its output pulley = leg_motors_mass/2 - motor_pulley_mass",
+                strict=False)
+    z_motor = -D("thigh_motor_offset", L1 - P("motor_to_knee"), "m",
+                 "knee/ankle motor axes below the hip axis = thigh_length - motor_to_knee (the "
+                 "motors sit on the thigh)", strict=False)
     r_h = P("motor_housing_radius")
     thigh = blocks.combine_inertia([
         (P("thigh_structure_mass"), 0, -L1 / 2, blocks.rod_inertia(P("thigh_structure_mass"), L1)),
@@ -37,10 +47,15 @@ def _leg_masses(P):
         (P("shank_structure_mass"), 0, -L2 / 2, blocks.rod_inertia(P("shank_structure_mass"), L2)),
         (misc * f_sh, 0, 0, 0),                                           # knee pulley on the axis
     ])
-    foot_len = P("toe_x") - P("heel_x")
-    m_foot = P("foot_mass") + misc * (1 - f_th - f_sh)                   # + ankle pulley
+    foot_len = D("foot_length", P("toe_x") - P("heel_x"), "m", "heel to toe = toe_x - heel_x")
+    m_foot = P("foot_mass") + misc * f_foot                              # + ankle pulley
     foot = (m_foot, (P("toe_x") + P("heel_x")) / 2, -P("ankle_height") / 2,
             blocks.box_inertia(m_foot, foot_len, P("ankle_height")))
+    for part, (m, _, _, i) in (("thigh", thigh), ("shank", shank), ("foot", foot)):
+        D(f"{part}_link_mass", m, "kg", f"{part} link mass ({part} parameters + its share of "
+          "leg_misc_mass" + (" + the motor housings)" if part == "thigh" else ")"), strict=False)
+        D(f"{part}_link_inertia", i, "kg*m2", f"{part} link pitch inertia about its COM "
+          "(composite of its parts)", strict=False)
     leg_mass = P("leg_motors_mass") + P("thigh_structure_mass") + P("shank_structure_mass") \
         + P("foot_mass") + misc
     return thigh, shank, foot, leg_mass
@@ -58,14 +73,17 @@ def body_contact(b, name, body, offset, outward):
 def assemble(pf, effects):
     b = PlantBuilder("m03", pf.description, pf, effects)
     P = b.p
-    thigh, shank, foot, leg_mass = _leg_masses(P)
+    thigh, shank, foot, leg_mass = _leg_masses(b)
     L1, L2 = P("thigh_length"), P("shank_length")
-    b.floating_base("torso", P("total_mass") - 2 * leg_mass, (P("torso_com_x"), P("torso_com_z")),
-                    P("torso_inertia"))
+    m_torso = b.derived_quantity(
+        "torso_mass", P("total_mass") - 2 * leg_mass, "kg",
+        "torso+hip mass = total_mass - 2 x (leg_motors_mass + thigh_structure_mass + "
+        "shank_structure_mass + foot_mass + leg_misc_mass): total_mass must exceed both legs' masses")
+    b.floating_base("torso", m_torso, (P("torso_com_x"), P("torso_com_z")), P("torso_inertia"))
     m_pl, a_pl = P("payload_mass"), P("payload_size")
     b.link("payload", "torso", None, (P("payload_com_x"), P("payload_com_z")), m_pl, (0, 0),
            m_pl * a_pl ** 2 / 6)
-    z_motor = -(L1 - P("motor_to_knee"))
+    z_motor = -(L1 - P("motor_to_knee"))          # thigh_motor_offset (checked in _leg_masses)
     for s in SIDES:
         b.link(f"thigh_{s}", "torso", f"hip_{s}", (0, 0), thigh[0], thigh[1:3], thigh[3],
                armature=P("hip_reflected_inertia"))
