@@ -19,9 +19,10 @@ MuJoCo simulates the same rigid bodies. Mapping:
   point's ``outward`` direction (the sole's: down), touching a floor plane with MuJoCo's soft
   contact (``solref``/``solimp``, pyramidal friction = the point's coefficient) - MuJoCo's own
   contact model, not a copy of ours (``contact_timeconst`` is the soles' time constant; a point
-  k times stiffer gets it / sqrt(k), at least 2 timesteps, and priority over the floor so that
-  its own solref and friction hold; the soles' are averaged with the floor's defaults, 0.02 s and
-  friction 1); a corner's sphere meets the floor within
+  k times stiffer gets it / sqrt(k), at least 2 timesteps); every contact sphere, soles included,
+  has priority over the floor, so that its own solref and friction hold (without it MuJoCo
+  averages solref with the floor's default 0.02 s - 0.015 s for the soles - and takes the
+  larger friction, the floor's 1.0 instead of the soles' 0.8); a corner's sphere meets the floor within
   r(1 - cos 45 deg) = 1.5 mm of the point when the body lies flat on one side;
 - joint end stops (Table 1 ranges) become MuJoCo joint ranges (its own soft limit constraints);
 - visual capsules (no collision, no mass) show the links in MuJoCo's viewer;
@@ -101,9 +102,9 @@ def generate(name: str, params=None, timestep: float = 0.001, kp: float = 50.0, 
 
     def priority(c):
         # MuJoCo averages solref with the floor's (default 0.02 s) and takes the larger friction;
-        # a stiffer point's own time constant and friction hold only with priority over the floor.
-        # The sole points keep the averaging (as the benchmark has always run them).
-        return "" if c["stiffness"] <= 0 or c["stiffness"] == k_ref else ' priority="1"'
+        # a point's own time constant and friction (the parameters') hold only with priority
+        # over the floor - for the soles as for the stiffer fall points.
+        return "" if c["stiffness"] <= 0 else ' priority="1"'
     out: list[str] = []
     w = out.append
 

@@ -111,3 +111,37 @@ def test_joint_bench_trajectory_equals_mujoco():
     moved = np.abs(traj[-1] - traj[0]).max()
     print(f"joint bench vs MuJoCo RK4: max |q - q_mujoco| = {err:.2e} (motion {moved:.3f})")
     assert moved > 0.01 and err < 1e-7
+
+
+def test_mujoco_contacts_use_the_parameters_time_constant_and_friction():
+    """MuJoCo's own contact records (what its solver uses after mixing geom and floor) carry each
+    point's parameters: the soles' time constant contact_timeconst (0.01 s, not the 0.015 s of
+    averaging with the floor's default 0.02 s) and contact_friction 0.8 (not the floor's 1.0);
+    the same for the fall points (body_contact_friction 0.5)."""
+    plant = build("m03")
+    p = np.array(plant.parameter_values())
+    x0 = np.array(plant.initial_state(p)).ravel()
+    mm = mujoco.MjModel.from_xml_string(generate("m03", contact_timeconst=0.01))
+    md = mujoco.MjData(mm)
+    md.qpos[:] = x0[:mm.nq]
+    md.qpos[plant.coordinates.index("base.z")] -= 0.002           # soles slightly in the floor
+    mujoco.mj_forward(mm, md)
+    soles = {mm.geom(f"foot_{s}.{pt}").id for s in "lr" for pt in ("heel", "toe")}
+    seen = set()
+    for i in range(md.ncon):
+        c = md.contact[i]
+        g = c.geom1 if c.geom1 in soles else c.geom2
+        assert g in soles
+        seen.add(g)
+        assert c.solref[0] == pytest.approx(0.01, rel=1e-12)
+        assert c.friction[0] == pytest.approx(0.8, rel=1e-12)
+    assert seen == soles
+    # the fall points: drop the robot lying on its back onto the floor plane
+    md.qpos[:] = 0.0
+    md.qpos[plant.coordinates.index("base.pitch")] = np.pi / 2     # torso horizontal, face up
+    md.qpos[plant.coordinates.index("base.z")] = 0.0
+    mujoco.mj_forward(mm, md)
+    fall = [md.contact[i] for i in range(md.ncon)
+            if "torso" in mm.geom(md.contact[i].geom1).name + mm.geom(md.contact[i].geom2).name]
+    assert fall
+    assert all(c.friction[0] == pytest.approx(0.5, rel=1e-12) for c in fall)
