@@ -26,6 +26,7 @@ as ``rx_overflow``), as a SocketCAN socket with a full receive buffer does.
 from __future__ import annotations
 
 import argparse
+import gc
 import heapq
 import json
 import logging
@@ -34,6 +35,7 @@ import random
 import select
 import signal
 import socket
+import struct
 import sys
 import time
 from collections import deque
@@ -45,7 +47,7 @@ from .bus_faults import Faults
 from .bus_stats import BusStats
 from .can_frame import (
     CAN_ERR_BUSERROR, CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE,
-    CAN_ERR_PROT, CAN_ERR_PROT_BIT, CAN_ERR_RESTARTED, Acceptance, Frame, FrameError,
+    CAN_ERR_PROT, CAN_ERR_PROT_BIT, CAN_ERR_RESTARTED, CAN_MTU, Acceptance, Frame, FrameError,
     error_frame, make_frame, unpack_frame,
 )
 from .frame_timing import ERROR_FRAME_BITS, arbitration_key, bits_to_ns, frame_bits
@@ -58,6 +60,8 @@ MAX_TX_QUEUE_LEN = 65536
 RX_BACKLOG_LIMIT = 8192       # frames waiting for a member that does not read, before drops
 EOF_TO_BUS_FREE_BITS = 3      # intermission after the end-of-frame field
 DECIDE_MARGIN_NS = 100_000    # realtime: time allowed for a sent frame to reach the server
+FRAME_CACHE_SIZE = 65536      # distinct frames whose FrameInfo is kept
+_TIME_AT = struct.Struct("=q").unpack_from   # the header's time_ns field, at offset 8
 
 
 @dataclass
@@ -80,6 +84,7 @@ class BusConfig:
                                     # host-to-controller path of a real adapter); both clocks
     socket_dir: str | None = None
     lookahead: int = 2048           # lockstep: at most this many speculative frames (0 = off)
+    busy_poll_us: int = 0           # realtime: after a datagram, poll without sleeping this long
 
     def __post_init__(self):
         bp.check_channel(self.channel)
@@ -90,6 +95,8 @@ class BusConfig:
         if not 1 <= int(self.tx_queue_len) <= MAX_TX_QUEUE_LEN:
             raise ValueError(f"tx_queue_len {self.tx_queue_len!r}: 1..{MAX_TX_QUEUE_LEN}")
         Faults.from_dict(self.faults)  # validate early, with a clear message
+        if not isinstance(self.busy_poll_us, int) or not 0 <= self.busy_poll_us <= 1_000_000:
+            raise ValueError(f"busy_poll_us {self.busy_poll_us!r}: integer µs in [0, 1e6]")
         if not isinstance(self.tx_latency, (int, float)) or not 0 <= self.tx_latency <= 1:
             raise ValueError(f"tx_latency {self.tx_latency!r}: seconds in [0, 1]")
 
@@ -99,22 +106,39 @@ class BusConfig:
                 "seed": self.seed, "tx_latency": self.tx_latency}
 
 
+class FrameInfo:
+    """What the bus needs of a frame, computed once (frames repeat: the server caches these by
+    their 16 wire bytes): its bit length, durations at the bus's bitrate, arbitration field."""
+
+    __slots__ = ("frame", "packed", "bits", "arb", "eof_ns", "dur_ns", "extended", "ident")
+
+    def __init__(self, frame: Frame, bitrate: int):
+        self.frame = frame
+        self.packed = frame.pack()
+        self.extended = frame.is_extended
+        self.ident = frame.arbitration_id
+        self.bits = frame_bits(self.ident, frame.data, is_extended_id=self.extended,
+                               is_remote_frame=frame.is_remote, dlc=frame.dlc)
+        self.arb = arbitration_key(self.ident, self.extended, frame.is_remote)
+        self.eof_ns = bits_to_ns(self.bits - EOF_TO_BUS_FREE_BITS, bitrate)  # SOF to end of EOF
+        self.dur_ns = bits_to_ns(self.bits, bitrate)                         # SOF to bus free
+
+
 class Pending:
     """A frame in a transmit queue."""
 
-    __slots__ = ("frame", "owner", "seq", "queued_ns", "bits", "key", "attempts")
+    __slots__ = ("frame", "info", "owner", "seq", "queued_ns", "bits", "key", "attempts")
 
-    def __init__(self, frame: Frame, owner, seq: int, queued_ns: int):
-        self.frame = frame
+    def __init__(self, info: FrameInfo, owner, seq: int, queued_ns: int):
+        self.info = info
+        self.frame = info.frame
         self.owner = owner
         self.seq = seq
         self.queued_ns = queued_ns
-        self.bits = frame_bits(frame.arbitration_id, frame.data, is_extended_id=frame.is_extended,
-                               is_remote_frame=frame.is_remote, dlc=frame.dlc)
+        self.bits = info.bits
         # equal arbitration fields (two nodes, same ID): member name, then join order, so that
         # the outcome never depends on which process the OS ran first
-        self.key = (arbitration_key(frame.arbitration_id, frame.is_extended, frame.is_remote),
-                    owner.name, owner.id)
+        self.key = (info.arb, owner.name, owner.id)
         self.attempts = 0
 
 
@@ -161,7 +185,9 @@ class Member:
                 "tx_done": self.tx_done, "rx_frames": self.rx_frames,
                 "rx_overflow": self.rx_overflow, "dropped": self.dropped,
                 "queued": self.occupancy(), "tx_queue_len": self.tx_queue_len,
-                "receive_own_messages": self.recv_own}
+                "receive_own_messages": self.recv_own,
+                # lockstep: blocked in recv()/clock.sleep() with every frame sent to it taken
+                "waiting": self.waiting is not None}
 
 
 class Babbler:
@@ -172,6 +198,7 @@ class Babbler:
 
     def __init__(self, spec, bitrate: int):
         self.frame = make_frame(spec.id, bytes.fromhex(spec.data), is_extended_id=spec.extended)
+        self.info = FrameInfo(self.frame, bitrate)
         self.period_ns = int(round(spec.period * 1e9))
         self.next_ns = int(round(spec.start * 1e9))
         self.seq = 0
@@ -181,7 +208,7 @@ class Babbler:
         self.tec = 0
 
     def head(self) -> Pending:
-        p = Pending(self.frame, self, self.seq, self.next_ns)
+        p = Pending(self.info, self, self.seq, self.next_ns)
         return p
 
 
@@ -215,6 +242,9 @@ class BusServer:
         self._running = False
         self._wakeup_r, self._wakeup_w = os.pipe()
         self._last_member_wall = time.monotonic()
+        self._poll_until = 0   # realtime: busy-poll until then (ns, see BusConfig.busy_poll_us)
+        self._frame_cache: dict[bytes, FrameInfo] = {}   # by the 16 wire bytes (see FrameInfo)
+        self._rbuf = bytearray(65536)                     # every datagram is read into this
         self.listener = self._listen()
 
     # -- socket set-up ----------------------------------------------------------------------------
@@ -230,15 +260,37 @@ class BusServer:
                 probe.close()
                 raise RuntimeError(f"a bus server already runs on channel {self.config.channel!r} "
                                    f"({path})")
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-        old_umask = os.umask(0o177)
+        # Bound and listening under a temporary name first, then published under the real one:
+        # a member connecting between bind() and listen() would be refused. link() (not
+        # rename) so that a server that raced us to the name is never clobbered.
+        tmp = str(self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp"))
         try:
-            sock.bind(path)
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:
+            old_umask = os.umask(0o177)
+            try:
+                sock.bind(tmp)
+            finally:
+                os.umask(old_umask)
+            os.chmod(tmp, 0o600)
+            sock.listen(64)
+            sock.setblocking(False)
+            try:
+                os.link(tmp, path)
+            except FileExistsError:
+                raise RuntimeError(f"a bus server already runs on channel "
+                                   f"{self.config.channel!r} ({path})") from None
+        except BaseException:
+            sock.close()
+            raise
         finally:
-            os.umask(old_umask)
-        os.chmod(path, 0o600)
-        sock.listen(64)
-        sock.setblocking(False)
+            try:
+                os.unlink(tmp)
+            except FileNotFoundError:
+                pass
         return sock
 
     # -- time ---------------------------------------------------------------------------------------
@@ -254,6 +306,9 @@ class BusServer:
                 log.warning("cannot pin bus server to CPU %s: %s", self.config.cpu, exc)
         self._running = True
         if not self.lockstep:
+            # what exists now (modules, config) is never garbage: keep it out of the cyclic
+            # collector's full passes, which otherwise stall the loop for milliseconds
+            gc.freeze()
             bp.reduce_timer_slack()
             problem = bp.set_realtime_priority(self.config.rt_priority)
             if problem:
@@ -261,7 +316,10 @@ class BusServer:
         spin_ns = self.config.spin_us * 1000
         try:
             while self._running:
-                self._poll_sockets(self._timeout(spin_ns))
+                timeout = self._timeout(spin_ns)
+                self._poll_sockets(timeout)
+                if timeout == 0.0 and not self.lockstep:
+                    os.sched_yield()  # busy-polling: let members of equal SCHED_FIFO priority run
                 self._run_due()
                 if self._idle_expired():
                     log.info("bus %s: no members for %.1f s, exiting", self.config.channel,
@@ -289,10 +347,13 @@ class BusServer:
                                                         and self._next_event() is not None):
                 return 0.0
             return self._idle_timeout()
+        now = self.now()
+        if now < self._poll_until:
+            return 0.0  # busy-poll window: a frame sent now is seen without a wake-up delay
         t = self._next_event()
         if t is None:
             return self._idle_timeout()
-        left = t - self.decide_ahead_ns - self.now() - spin_ns
+        left = t - self.decide_ahead_ns - now - spin_ns
         return max(0.0, left * 1e-9)
 
     def _idle_timeout(self) -> float | None:
@@ -320,6 +381,8 @@ class BusServer:
                 m = self.members.get(fd)
                 if m is not None:
                     self._read_member(m)
+        if readable and self.config.busy_poll_us and not self.lockstep:
+            self._poll_until = self.now() + self.config.busy_poll_us * 1000
 
     def _accept(self) -> None:
         while True:
@@ -338,18 +401,31 @@ class BusServer:
             self.members[m.fd] = m
 
     def _read_member(self, m: Member) -> None:
+        buf = self._rbuf
+        view = memoryview(buf)
+        recv_into = m.sock.recv_into
+        members = self.members
+        send_size = bp.HEADER_SIZE + CAN_MTU
         for _ in range(256):  # bounded, so one flooding member cannot starve the loop
             try:
-                data = m.sock.recv(65536)
+                n = recv_into(buf)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
-                data = b""
-            if not data:
+                n = 0
+            if not n:
                 self._remove(m, "closed the connection")
                 return
-            self._handle(m, data)
-            if m.fd not in self.members:
+            if n == send_size and buf[0] == bp.SEND and m.joined and not m.control_only:
+                # the hot path: one frame (same checks as _handle, without its general dispatch)
+                if m.spec:
+                    m.spec = []
+                self._on_send(m, bytes(view[bp.HEADER_SIZE:n]), _TIME_AT(buf, 8)[0])
+                if m.fd not in members:  # its rejection could not be delivered: gone
+                    return
+                continue
+            self._handle(m, bytes(view[:n]))
+            if m.fd not in members:
                 return
 
     # -- messages from members ----------------------------------------------------------------------
@@ -430,11 +506,16 @@ class BusServer:
         log.info("bus %s: %s (pid %s) joined as member %d", self.config.channel, m.name, m.pid, m.id)
 
     def _on_send(self, m: Member, payload: bytes, t_ns: int) -> None:
-        try:
-            frame = unpack_frame(payload)
-        except FrameError as exc:
-            self._reject(m, "invalid_frame", f"frame rejected: {exc}")
-            return
+        info = self._frame_cache.get(payload)
+        if info is None:
+            try:
+                info = FrameInfo(unpack_frame(payload), self.bitrate)
+            except FrameError as exc:
+                self._reject(m, "invalid_frame", f"frame rejected: {exc}")
+                return
+            if len(self._frame_cache) >= FRAME_CACHE_SIZE:
+                self._frame_cache.clear()
+            self._frame_cache[payload] = info
         if m.state == "bus_off":
             self._reject(m, "bus_off", "frame rejected: controller is bus-off")
             return
@@ -444,7 +525,7 @@ class BusServer:
             return
         now = self.now()
         queued = (now if self.lockstep else min(max(t_ns, 0), now)) + self.tx_latency_ns
-        m.queue.append(Pending(frame, m, m.tx_frames, queued))
+        m.queue.append(Pending(info, m, m.tx_frames, queued))
         m.tx_frames += 1
 
     def _on_wait(self, m: Member, flags: int, seen: int, deadline: int) -> None:
@@ -620,8 +701,9 @@ class BusServer:
             if isinstance(owner, Babbler):
                 owner.next_ns = self.busy_until  # it retries like any controller
             return
-        eof = sof + bits_to_ns(p.bits - EOF_TO_BUS_FREE_BITS, br)
-        self.busy_until = sof + bits_to_ns(p.bits, br)
+        info = p.info
+        eof = sof + info.eof_ns
+        self.busy_until = sof + info.dur_ns
         lost = hit and faults.loss and self.rng.random() < faults.loss
         extra = int(round(faults.latency * 1e9)) if hit else 0
         jitter_ns = faults.jitter * 1e9 if hit else 0.0
@@ -631,7 +713,7 @@ class BusServer:
         else:
             owner.queue.popleft()
             owner.on_wire = 1
-        packed = frame.pack()
+        packed = info.packed
         can_id = frame.can_id
         if not self.lockstep:
             # how long before its end of frame the server hands a frame out (realtime)
@@ -664,8 +746,8 @@ class BusServer:
         for m in self.by_id.values():
             if m is not owner and m.rec > 0:
                 m.rec -= 1
-        self.stats.frame_done(p.frame.is_extended, p.frame.arbitration_id, p.bits,
-                              bits_to_ns(p.bits, self.bitrate), eof - p.queued_ns)
+        info = p.info
+        self.stats.frame_done(info.extended, info.ident, info.bits, info.dur_ns, eof - p.queued_ns)
 
     def _deliver_error(self, m: Member, frame: Frame, t: int) -> None:
         if not m.acceptance.accepts(frame.can_id):
@@ -877,15 +959,21 @@ class BusServer:
         bus_free = max(self.busy_until, self.vnow)
         br = self.bitrate
         entries, times, plan = [], [], []
-        while len(entries) < self.config.lookahead:
+        spec_pack = bp.SPEC_ENTRY.pack
+        limit = min(self.config.lookahead, bp.MAX_LOOKAHEAD)  # one datagram must carry them
+        while len(entries) < limit:
             heads = [m.queue[pos[m.id]] for m in members if pos[m.id] < len(m.queue)]
             if not heads:
                 break
             sof = max(bus_free, min(p.queued_ns for p in heads))
             if sof >= other_deadline:
                 break
-            best = min((p for p in heads if p.queued_ns <= sof), key=lambda p: p.key)
-            eof = sof + bits_to_ns(best.bits - EOF_TO_BUS_FREE_BITS, br)
+            if len(heads) == 1:
+                best = heads[0]
+            else:
+                best = min((p for p in heads if p.queued_ns <= sof), key=lambda p: p.key)
+            info = best.info
+            eof = sof + info.eof_ns
             if eof >= other_deadline:
                 break
             owner, can_id = best.owner, best.frame.can_id
@@ -905,11 +993,11 @@ class BusServer:
                 break
             flags = bp.FRAME_OWN if owner is runner else 0
             if to_runner:
-                entries.append(bp.SPEC_ENTRY.pack(eof, flags, best.frame.pack()))
+                entries.append(spec_pack(eof, flags, info.packed))
                 times.append(eof)
             plan.append((best, sof, eof, to_runner, others))
             pos[owner.id] += 1
-            bus_free = sof + bits_to_ns(best.bits, br)
+            bus_free = sof + info.dur_ns
         runner.spec = times
         runner.spec_plan = plan
         self._release(runner, b"".join(entries))
@@ -943,10 +1031,10 @@ class BusServer:
                 return
             owner.queue.popleft()
             owner.on_wire = 1
-            self.busy_until = sof + bits_to_ns(p.bits, br)
+            self.busy_until = sof + p.info.dur_ns
             self.vnow = eof
             if others:
-                packed = p.frame.pack()
+                packed = p.info.packed
                 for o in others:
                     self._deliver(o, packed, eof, bp.FRAME_OWN if o is owner else 0)
             self._complete(p, sof, eof)
@@ -1020,6 +1108,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="realtime: SCHED_FIFO priority of the server (needs root/CAP_SYS_NICE)")
     p.add_argument("--spin-us", type=int, default=200,
                    help="realtime: busy-poll this long before each bus event (µs)")
+    p.add_argument("--busy-poll-us", type=int, default=0,
+                   help="realtime: after each datagram keep polling this long without sleeping "
+                        "(µs; no wake-up delay for frames sent meanwhile; burns a CPU)")
     p.add_argument("--socket-dir", default=None, help="directory of the sockets (default: see docs)")
     p.add_argument("--lookahead", type=int, default=2048,
                    help="lockstep: max speculative frames per round trip (0 = off; same results)")
@@ -1050,7 +1141,7 @@ def main(argv: list[str] | None = None) -> int:
                            idle_exit=args.idle_exit, stats_json=args.stats_json,
                            spin_us=args.spin_us, cpu=args.cpu, socket_dir=args.socket_dir,
                            lookahead=args.lookahead, rt_priority=args.rt_priority,
-                           tx_latency=args.tx_latency)
+                           tx_latency=args.tx_latency, busy_poll_us=args.busy_poll_us)
         server = BusServer(config)
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"m03 can-bus: {exc}", file=sys.stderr)

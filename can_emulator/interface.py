@@ -15,7 +15,9 @@ transmit queue; a full queue makes ``send`` raise ``CanOperationError`` with ENO
 server; used to start one), and for an auto-started server ``start_members``, ``seed``, ``faults``,
 ``idle_exit``, ``stats_json``, ``socket_dir``, ``autostart``, ``cpu`` (pin this process).
 ``rt_priority`` (realtime: put this process under SCHED_FIFO; measured to cut delivery lateness
-on a loaded machine by an order of magnitude, see the benchmark). ``control_only=True`` joins without being a member (statistics, faults, shutdown; no traffic; never
+on a loaded machine by an order of magnitude, see the benchmark). ``busy_poll_us`` (realtime,
+default 0): each ``recv`` polls the socket without sleeping for this long before it blocks, so a
+frame handed out shortly before its end of frame is not delayed by a process wake-up (costs CPU). ``control_only=True`` joins without being a member (statistics, faults, shutdown; no traffic; never
 waited for in lockstep).
 
 ``bus.clock`` is the bus's clock (``now()``, ``sleep()``; :mod:`can_emulator.clock`); message
@@ -33,6 +35,7 @@ import logging
 import os
 import select
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -50,7 +53,15 @@ from .can_frame import (
 log = logging.getLogger("can_emulator.interface")
 
 SPIN_NS = int(os.environ.get("M03_CAN_SPIN_US", "200")) * 1000  # realtime: busy-poll before due
+# Busy-polling yields the CPU on every turn: under SCHED_FIFO a spinning process would otherwise
+# keep every other process of its priority off its CPU until it blocks (measured: members on
+# one CPU then delayed each other by a whole burst of frames, 0.3-0.7 ms at p99).
+_yield_cpu = getattr(os, "sched_yield", lambda: None)
 _STATES = {"active": BusState.ACTIVE, "passive": BusState.PASSIVE, "bus_off": BusState.ERROR}
+
+
+class ServerGone(CanOperationError):
+    """The bus server closed this member's connection (it stopped or died)."""
 
 
 class LockstepClock:
@@ -84,7 +95,7 @@ class RealtimeClock:
         if bulk > 0:
             time.sleep(bulk * 1e-9)
         while time.monotonic_ns() < end:
-            pass
+            _yield_cpu()
 
 
 class EmulatorBus(BusABC):
@@ -98,7 +109,7 @@ class EmulatorBus(BusABC):
                  idle_exit: float = 2.0, stats_json: str | None = None,
                  connect_timeout: float = 10.0, cpu: int | None = None, fd: bool = False,
                  control_only: bool = False, rt_priority: int | None = None,
-                 tx_latency: float | None = None, **kwargs):
+                 tx_latency: float | None = None, busy_poll_us: float = 0, **kwargs):
         if fd:
             raise CanInitializationError("can_emulator emulates classical CAN only (fd=True given)")
         if clock is not None and clock not in bp.CLOCKS:
@@ -125,6 +136,9 @@ class EmulatorBus(BusABC):
         self._spec_used = 0
         self._spec_ok = False            # the last waking FRAME's lookahead may be used
         self._recv_own = bool(receive_own_messages)
+        if not 0 <= busy_poll_us <= 1e6:
+            raise ValueError(f"busy_poll_us {busy_poll_us!r}: 0 .. 1e6 microseconds")
+        self._busy_poll_ns = int(busy_poll_us * 1000)
         self.control_only = bool(control_only)
         self._sock = None
         if cpu is not None:
@@ -135,6 +149,10 @@ class EmulatorBus(BusABC):
                        "stats_json": stats_json, "socket_dir": socket_dir,
                        "tx_latency": tx_latency}
         self._sock = self._connect(autostart, server_args, connect_timeout)
+        self._rbuf = bytearray(bp.MAX_DATAGRAM)   # every datagram is read into this (no per-read
+        self._rview = memoryview(self._rbuf)      # allocation; lookahead datagrams are large)
+        self._readable = select.poll()   # cheap "anything to read?" before a drain (no exception)
+        self._readable.register(self._sock, select.POLLIN | select.POLLHUP | select.POLLERR)
         hello = {"version": bp.PROTOCOL_VERSION, "name": name or _default_name(),
                  "pid": os.getpid(), "receive_own_messages": self._recv_own,
                  "filters": filters_from_python_can(can_filters), "err_mask": CAN_ERR_MASK,
@@ -233,7 +251,7 @@ class EmulatorBus(BusABC):
     # -- reading the socket -------------------------------------------------------------------------
     def _dispatch(self, data: bytes) -> None:
         if not data:
-            raise CanOperationError(f"bus server of channel {self.channel!r} went away")
+            raise ServerGone(f"bus server of channel {self.channel!r} went away")
         kind, flags, _res, aux, t_ns = bp.HEADER.unpack_from(data)
         if kind == bp.FRAME:
             self._frames_received += 1
@@ -281,15 +299,17 @@ class EmulatorBus(BusABC):
 
     def _drain(self) -> None:
         """Read everything already in the socket, without blocking (caller holds the lock)."""
+        if not self._readable.poll(0):
+            return
         sock = self._sock
         while True:
             try:
-                data = sock.recv(65536, socket.MSG_DONTWAIT)
+                n = sock.recv_into(self._rbuf, bp.MAX_DATAGRAM, socket.MSG_DONTWAIT)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError as exc:
-                raise CanOperationError(f"{self.channel_info}: {exc}") from exc
-            self._dispatch(data)
+                raise _read_error(self.channel_info, exc) from exc
+            self._dispatch(bytes(self._rview[:n]))
 
     def _read_blocking(self, timeout: float | None = None) -> bool:
         """Wait for one datagram (at most ``timeout`` s) and dispatch it; False on timeout."""
@@ -298,10 +318,10 @@ class EmulatorBus(BusABC):
             if not r:
                 return False
         try:
-            data = self._sock.recv(65536)
+            n = self._sock.recv_into(self._rbuf, bp.MAX_DATAGRAM)
         except OSError as exc:
-            raise CanOperationError(f"{self.channel_info}: {exc}") from exc
-        self._dispatch(data)
+            raise _read_error(self.channel_info, exc) from exc
+        self._dispatch(bytes(self._rview[:n]))
         return True
 
     def _message(self, item) -> Message:
@@ -366,7 +386,9 @@ class EmulatorBus(BusABC):
 
     def _recv_realtime(self, timeout: float | None) -> Message | None:
         epoch = self._epoch_ns
-        deadline = None if timeout is None else time.monotonic_ns() + max(0, int(timeout * 1e9))
+        start = time.monotonic_ns()
+        deadline = None if timeout is None else start + max(0, int(timeout * 1e9))
+        poll_until = start + self._busy_poll_ns  # spin, not sleep, this long for a datagram
         rx = self._rx
         while True:
             self._drain()
@@ -380,10 +402,13 @@ class EmulatorBus(BusABC):
             if deadline is not None and now >= deadline:
                 return None
             left = None if target is None else target - now
-            if left is None or left > SPIN_NS:
+            if now < poll_until and (left is None or left > SPIN_NS):
+                _yield_cpu()  # busy-poll window: no wake-up latency if a frame arrives now
+            elif left is None or left > SPIN_NS:
                 r, _, _ = select.select([self._sock], [], [],
                                         None if left is None else (left - SPIN_NS) * 1e-9)
-            # else: spin (the loop re-drains without blocking)
+            else:
+                _yield_cpu()  # spin (the loop re-drains without blocking), letting others run
 
     def _lockstep_sleep(self, seconds: float) -> None:
         if seconds <= 0:
@@ -407,7 +432,7 @@ class EmulatorBus(BusABC):
             raise CanOperationError(f"{self.channel_info} is shut down")
         if self.control_only:
             raise CanOperationError(f"{self.channel_info} is a control-only connection")
-        frame = self._to_frame(msg)
+        wire = _wire_frame(msg)
         if self._lock.acquire(blocking=False):
             try:
                 self._drain()
@@ -427,7 +452,7 @@ class EmulatorBus(BusABC):
                     error_code=errno.ENOBUFS)
         stamp = 0 if self.lockstep else time.monotonic_ns() - self._epoch_ns
         try:
-            self._out(bp.HEADER.pack(bp.SEND, 0, 0, 0, stamp) + frame.pack())
+            self._out(_SEND_DATAGRAM.pack(bp.SEND, 0, 0, 0, stamp, *wire))
         except OSError as exc:
             raise CanOperationError(f"{self.channel_info}: send failed: {exc}",
                                     error_code=exc.errno) from exc
@@ -552,11 +577,18 @@ class EmulatorBus(BusABC):
             time.sleep(0.01)
 
     def shutdown_server(self) -> None:
-        """Stop the bus server of this channel (every member is disconnected)."""
+        """Stop the bus server of this channel (every member is disconnected). A server that
+        is already gone, or that closes the connection before its answer arrives, is what was
+        asked for; anything else (no answer, a refusal, this bus shut down) raises
+        ``CanOperationError``."""
+        if self._is_shutdown:
+            raise CanOperationError(f"{self.channel_info} is shut down: cannot reach its server")
         try:
-            self._request("shutdown", timeout=2.0)
-        except CanOperationError:
+            self._request("shutdown", timeout=10.0)
+        except ServerGone:
             pass
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # it had stopped before the request went out
 
     @staticmethod
     def _detect_available_configs():
@@ -565,6 +597,30 @@ class EmulatorBus(BusABC):
         except OSError:
             return []
         return [{"interface": "can_emulator", "channel": p.stem} for p in sorted(d.glob("*.sock"))]
+
+
+_SEND_DATAGRAM = struct.Struct("=BBHIq" + CAN_FRAME.format.lstrip("="))  # header + can_frame
+
+
+def _wire_frame(msg: Message) -> tuple:
+    """The ``struct can_frame`` fields of ``msg`` (can_id with flags, len, pad, res0, len8_dlc,
+    data), validated: the common case directly, anything unusual through
+    :meth:`EmulatorBus._to_frame`, which raises the precise error."""
+    if not (msg.is_fd or msg.is_error_frame or msg.is_remote_frame):
+        ident, data, dlc = msg.arbitration_id, msg.data, msg.dlc
+        if type(ident) is int and type(dlc) is int and 0 <= dlc <= 8 and len(data) == dlc:
+            if msg.is_extended_id:
+                if 0 <= ident <= CAN_EFF_MASK:
+                    return ident | CAN_EFF_FLAG, dlc, 0, 0, 0, bytes(data)
+            elif 0 <= ident <= CAN_SFF_MASK:
+                return ident, dlc, 0, 0, 0, bytes(data)
+    frame = EmulatorBus._to_frame(msg)
+    return frame.can_id, frame.dlc, 0, 0, 0, frame.data
+
+
+def _read_error(where: str, exc: OSError) -> CanOperationError:
+    cls = ServerGone if isinstance(exc, ConnectionResetError) else CanOperationError
+    return cls(f"{where}: {exc}", error_code=exc.errno)
 
 
 def _default_name() -> str:

@@ -6,8 +6,10 @@ lengths (whose values are checked against can-utils in test_can_bus_timing.py).
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 import threading
+import time
 import uuid
 from contextlib import contextmanager
 
@@ -21,19 +23,22 @@ IFS_BITS = 3  # intermission after EOF: a timestamp is 3 bit times before the bu
 
 @contextmanager
 def bus_server(clock: str = "lockstep", **kw):
-    """A bus server on a fresh channel and socket directory, run in a thread."""
+    """A bus server on a fresh channel and socket directory (removed afterwards), run in a thread."""
     d = tempfile.mkdtemp(prefix="m03can-")
-    channel = "t" + uuid.uuid4().hex[:10]
-    kw.setdefault("lookahead", int(os.environ.get("M03_BUS_LOOKAHEAD", "2048")))
-    srv = BusServer(BusConfig(channel=channel, clock=clock, socket_dir=d, **kw))
-    th = threading.Thread(target=srv.serve_forever, daemon=True)
-    th.start()
     try:
-        yield srv
+        channel = "t" + uuid.uuid4().hex[:10]
+        kw.setdefault("lookahead", int(os.environ.get("M03_BUS_LOOKAHEAD", "2048")))
+        srv = BusServer(BusConfig(channel=channel, clock=clock, socket_dir=d, **kw))
+        th = threading.Thread(target=srv.serve_forever, daemon=True)
+        th.start()
+        try:
+            yield srv
+        finally:
+            srv.stop()
+            th.join(30)
+            assert not th.is_alive(), "bus server thread did not stop"
     finally:
-        srv.stop()
-        th.join(10)
-        assert not th.is_alive(), "bus server thread did not stop"
+        shutil.rmtree(d, ignore_errors=True)
 
 
 def join(srv: BusServer, **kw) -> can.BusABC:
@@ -72,6 +77,19 @@ def run_members(srv: BusServer, *members, timeout: float = 20.0) -> list:
     if errors:
         raise errors[0]
     return results
+
+
+def wait_until(pred, timeout: float = 60.0, what: str = "condition", every: float = 0.01):
+    """Poll ``pred()`` (wall clock) until it returns something true, which is returned; a
+    generous deadline, then AssertionError naming ``what`` (CI machines can be very slow)."""
+    end = time.monotonic() + timeout
+    while True:
+        got = pred()
+        if got:
+            return got
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(every)
 
 
 def msg(can_id: int, data=b"", extended: bool = False, **kw) -> can.Message:
