@@ -266,25 +266,11 @@ class EquationError:
             dkb = ca.SX.sym("dkb", 3 * ns)
             hs = h / m_sub
             zc = za
-            def interp(a):
-                # cubic Hermite in time for each value (from its derivative) and each first
-                # derivative (from the second): a linear interpolation's O(h^2) error would swamp
-                # small differences of large signals, such as a cable's stretch rate
-                h00, h10 = 2 * a ** 3 - 3 * a ** 2 + 1, a ** 3 - 2 * a ** 2 + a
-                h01, h11 = -2 * a ** 3 + 3 * a ** 2, a ** 3 - a ** 2
-                out = []
-                for i in range(ns):
-                    v0, v1 = dka[3 * i], dkb[3 * i]
-                    g0, g1 = dka[3 * i + 1], dkb[3 * i + 1]
-                    c0, c1 = dka[3 * i + 2], dkb[3 * i + 2]
-                    out += [h00 * v0 + h10 * h * g0 + h01 * v1 + h11 * h * g1,
-                            h00 * g0 + h10 * h * c0 + h01 * g1 + h11 * h * c1,
-                            (1 - a) * c0 + a * c1]
-                return ca.vertcat(*out)
+            interp = _hermite_interp(ns, h)
 
             for s_ in range(m_sub):
                 a0, a1, a2 = s_ / m_sub, (s_ + 0.5) / m_sub, (s_ + 1.0) / m_sub
-                dA, dM, dB = interp(a0), interp(a1), interp(a2)
+                dA, dM, dB = interp(dka, dkb, a0), interp(dka, dkb, a1), interp(dka, dkb, a2)
                 k1 = fz(dA, zc, ps)
                 k2 = fz(dM, zc + hs / 2 * k1, ps)
                 k3 = fz(dM, zc + hs / 2 * k2, ps)
@@ -412,10 +398,27 @@ class EquationError:
         Z = np.asarray(self._zacc_fn(z0, self.Dz[:, :-1], self.Dz[:, 1:], self._pm(p, 0)))
         return np.hstack([np.asarray(z0).reshape(-1, 1), Z])
 
+    def _zkey(self, p) -> tuple:
+        # the trajectory depends only on the parameters its equations contain (structurally); the
+        # cache may be shared between candidate models (same internal states, same values of the
+        # parameters they depend on -> same trajectory)
+        return (tuple(self.internal), tuple((self.pnames[i], float(p[i])) for i in self._z_dep))
+
+    def _zstore(self, key: tuple, Z: np.ndarray) -> None:
+        if len(self.z_cache) >= 16:
+            self.z_cache.pop(next(iter(self.z_cache)))
+        self.z_cache[key] = Z
+
     def _zsel(self, p):
+        """Internal states on the evaluated samples, from the cache when this trajectory was
+        already integrated (a fit's last Jacobian evaluation, the cost and residuals after it,
+        other candidates at the same values)."""
         if not self.nz:
             return np.zeros((0, self.t_eval.size))
-        return self.internal_states(p)[:, self._zpos]
+        key = self._zkey(p)
+        if key not in self.z_cache:
+            self._zstore(key, self.internal_states(p)[:, self._zpos])
+        return self.z_cache[key]
 
     def residuals(self, p: np.ndarray) -> np.ndarray:
         """Residual array (n_signals, n_eval) at the full parameter vector ``p``."""
@@ -436,14 +439,7 @@ class EquationError:
             zfree = [i for i in free if i in self._z_dep]
             if not zfree:
                 # the trajectory does not move with these parameters: reuse it
-                # the cache may be shared between candidate models (same internal states, same
-                # values of the parameters they depend on -> same trajectory)
-                key = (tuple(self.internal), tuple((self.pnames[i], float(p[i])) for i in self._z_dep))
-                if key not in self.z_cache:
-                    if len(self.z_cache) > 8:
-                        self.z_cache.clear()
-                    self.z_cache[key] = self.internal_states(p)[:, self._zpos]
-                Z = self.z_cache[key]
+                Z = self._zsel(p)
             else:
                 z0, dz0 = self._z0(p)
                 dz0 = np.asarray(dz0).reshape(self.nz, npar)[:, zfree]
@@ -452,6 +448,7 @@ class EquationError:
                                                             self._pm(p, 0)))
                 acc = np.hstack([zs0.reshape(-1, 1), acc])[:, self._zpos]
                 Z = acc[: self.nz]
+                self._zstore(self._zkey(p), Z)
                 Sz = acc[self.nz:].reshape(self.nz, len(zfree), n, order="F")
                 S = np.zeros((self.nz, nf, n))
                 for c, i in enumerate(zfree):
@@ -520,6 +517,32 @@ class EquationError:
         r = (self.residuals(p)[:, mask] / scale[:, None]).ravel()
         r = np.where(np.isfinite(r), r, 1e6)
         return float(np.sum(robust_rho(r * r, loss)))
+
+
+_HERMITE: dict[tuple[int, float], ca.Function] = {}
+
+
+def _hermite_interp(ns: int, h: float) -> ca.Function:
+    """``interp(dka, dkb, a)``: the data vector (value, d1, d2 of ``ns`` signals) at the fraction
+    ``a`` of a step of length ``h`` between two samples: cubic Hermite for each value (from its
+    derivative) and each first derivative (from the second), the second derivative linear. A
+    linear interpolation's O(h²) error would swamp small differences of large signals, such as a
+    cable's stretch rate. One SX function per (ns, h), inlined into each RK4 sub-step's
+    expression by CasADi (built once: building it in Python per sub-step cost most of a
+    candidate model's set-up time)."""
+    key = (ns, float(h))
+    if key not in _HERMITE:
+        dka, dkb, a = ca.SX.sym("dka", 3 * ns), ca.SX.sym("dkb", 3 * ns), ca.SX.sym("a")
+        h00, h10 = 2 * a ** 3 - 3 * a ** 2 + 1, a ** 3 - 2 * a ** 2 + a
+        h01, h11 = -2 * a ** 3 + 3 * a ** 2, a ** 3 - a ** 2
+        v0, g0, c0 = dka[0::3], dka[1::3], dka[2::3]
+        v1, g1, c1 = dkb[0::3], dkb[1::3], dkb[2::3]
+        val = h00 * v0 + h10 * h * g0 + h01 * v1 + h11 * h * g1
+        der = h00 * g0 + h10 * h * c0 + h01 * g1 + h11 * h * c1
+        acc = (1 - a) * c0 + a * c1
+        out = ca.reshape(ca.horzcat(val, der, acc).T, 3 * ns, 1)
+        _HERMITE[key] = ca.Function("interp", [dka, dkb, a], [out])
+    return _HERMITE[key]
 
 
 def robust_rho(z: np.ndarray, loss: str) -> np.ndarray:
