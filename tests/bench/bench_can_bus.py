@@ -196,9 +196,13 @@ def _server(clock, cpu=None, **extra):
         cmd += [f"--{k.replace('_', '-')}", str(v)]
     proc = subprocess.Popen(cmd, stderr=subprocess.DEVNULL)
     sock = os.path.join(d, f"{ch}.sock")
-    for _ in range(1000):
-        if os.path.exists(sock):
-            break
+    deadline = time.monotonic() + 60
+    while not os.path.exists(sock):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            proc.wait()
+            shutil.rmtree(d, ignore_errors=True)
+            raise RuntimeError(f"bench: bus server did not listen on {sock}")
         time.sleep(0.01)
     return proc, ch, d
 
