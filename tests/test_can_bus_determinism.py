@@ -7,6 +7,7 @@ schedules them differently each run; every received frame and timestamp must sti
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -17,15 +18,27 @@ SCRIPTS = str(Path(__file__).with_name("can_bus_scripts.py"))
 
 
 def run_once(tmp: Path, tag: str, lookahead: int = 2048) -> dict[str, str]:
-    d = tempfile.mkdtemp(prefix="m03det-")
+    d = tempfile.mkdtemp(prefix="m03det-")  # short (AF_UNIX path limit), removed afterwards
+    try:
+        return _run_in(d, tmp, tag, lookahead)
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def _run_in(d: str, tmp: Path, tag: str, lookahead: int) -> dict[str, str]:
     stats = tmp / f"stats-{tag}.json"
     server = subprocess.Popen([sys.executable, "-m", "can_emulator.bus_server", "--channel", "det",
                                "--clock", "lockstep", "--start-members", "4", "--socket-dir", d,
                                "--stats-json", str(stats), "--lookahead", str(lookahead)])
     sock = Path(d) / "det.sock"
-    for _ in range(500):
-        if sock.exists():
-            break
+    deadline = time.monotonic() + 60  # generous: a loaded CI machine starts Python slowly
+    while not sock.exists():
+        if server.poll() is not None:
+            raise AssertionError(f"bus server exited with {server.returncode} before listening")
+        if time.monotonic() > deadline:
+            server.kill()
+            server.wait()
+            raise AssertionError(f"bus server did not listen on {sock} within 60 s")
         time.sleep(0.01)
     common = ["--channel", "det", "--dir", d]
     roles = {
