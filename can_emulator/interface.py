@@ -433,7 +433,7 @@ class EmulatorBus(BusABC):
         if self.control_only:
             raise CanOperationError(f"{self.channel_info} is a control-only connection")
         wire = _wire_frame(msg)
-        if self._lock.acquire(blocking=False):
+        if self._readable.poll(0) and self._lock.acquire(blocking=False):
             try:
                 self._drain()
             finally:
@@ -443,7 +443,8 @@ class EmulatorBus(BusABC):
                                     f"{self._errors.popleft()}")
         if self._state == "bus_off":
             raise CanOperationError(f"{self.channel_info}: controller is bus-off; frame not sent")
-        if self._inflight() >= self.tx_queue_len:
+        if (self._queued_at_sync + self._tx_sent_since_sync - self._done_hint + self._done_at_sync
+                >= self.tx_queue_len):   # = self._inflight(), inlined: the per-frame hot path
             self._sync_tx_status()
             if self._inflight() >= self.tx_queue_len:
                 raise CanOperationError(
@@ -452,7 +453,11 @@ class EmulatorBus(BusABC):
                     error_code=errno.ENOBUFS)
         stamp = 0 if self.lockstep else time.monotonic_ns() - self._epoch_ns
         try:
-            self._out(_SEND_DATAGRAM.pack(bp.SEND, 0, 0, 0, stamp, *wire))
+            datagram = _SEND_DATAGRAM.pack(bp.SEND, 0, 0, 0, stamp, *wire)
+            if self._spec_ok or self._spec:
+                self._out(datagram)          # reports consumed lookahead first
+            else:
+                self._sock.send(datagram)
         except OSError as exc:
             raise CanOperationError(f"{self.channel_info}: send failed: {exc}",
                                     error_code=exc.errno) from exc
