@@ -589,7 +589,7 @@ class BusServer:
         else:
             self.babbler = Babbler(new.babble, self.bitrate)
             self.babbler.next_ns = max(self.babbler.next_ns, self.now())
-        for mem in self.by_id.values():
+        for mem in tuple(self.by_id.values()):   # going bus-off can remove a dead member
             forced = mem.name in new.bus_off or f"#{mem.id}" in new.bus_off
             was = mem.name in old_off or f"#{mem.id}" in old_off
             if forced and mem.state != "bus_off":
@@ -685,7 +685,7 @@ class BusServer:
             p.attempts += 1
             err = error_frame(CAN_ERR_PROT | CAN_ERR_BUSERROR, bytes([0, 0, CAN_ERR_PROT_BIT, 0, 0, 0,
                                                                        0, 0]))
-            for m in self.by_id.values():
+            for m in tuple(self.by_id.values()):   # a failed send removes a member
                 if m.state == "bus_off":
                     continue
                 if m is owner:
@@ -718,7 +718,8 @@ class BusServer:
         if not self.lockstep:
             # how long before its end of frame the server hands a frame out (realtime)
             self.stats.send_lead.add(eof - self.now())
-        for m in self.by_id.values():
+        # a copy: a member whose connection turns out to be gone is removed by _deliver
+        for m in tuple(self.by_id.values()):
             own = m is owner
             if m.state == "bus_off" or (own and not m.recv_own) or (lost and not own):
                 continue

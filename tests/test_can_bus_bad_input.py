@@ -17,6 +17,7 @@ import can
 
 from can_bus_helpers import bus_server, join, msg, run_members, wait_until
 from can_emulator import bus_protocol as bp
+from can_emulator.bus_server import BusConfig, BusServer
 
 SCRIPTS = str(Path(__file__).with_name("can_bus_scripts.py"))
 
@@ -178,6 +179,34 @@ def test_member_dying_mid_send_realtime():
     assert len(received) == stats["frames"]
     assert stats["frames"] + stats["dropped"].get("member_gone", 0) == 20
     assert [m.arbitration_id for m in received] == [0x400 + i for i in range(len(received))]
+
+
+def test_receiver_gone_at_delivery_is_removed_and_the_bus_goes_on(tmp_path):
+    """A member whose connection is found dead only when a frame is delivered to it (its end
+    closed, the server has not read the hang-up yet) is removed; the frame still reaches the
+    others and the server keeps running (it used to die of the member list changing mid-loop)."""
+    srv = BusServer(BusConfig(channel="gone", clock="realtime", socket_dir=str(tmp_path)))
+    try:
+        clients = [RawClient(srv) for _ in range(3)]
+        for i, c in enumerate(clients):
+            c.sock.send(bp.pack_json(bp.HELLO, {"version": bp.PROTOCOL_VERSION, "name": f"m{i}",
+                                                "pid": 0}))
+        for _ in range(4):
+            srv._poll_sockets(0.05)      # accept, then read the HELLOs
+        for c in clients:
+            c.expect(bp.WELCOME)
+        sender, doomed, survivor = clients
+        by_name = {m.name: m for m in srv.by_id.values()}
+        doomed.close()
+        sender.send_frame(0x123, 8)
+        srv._read_member(by_name["m0"])  # only the sender's socket: the hang-up stays unread
+        srv._run_due()                   # arbitrates and delivers: the doomed member's send fails
+        assert [m.name for m in srv.by_id.values()] == ["m0", "m2"]
+        while (got := survivor.sock.recv(65536))[0] != bp.FRAME:
+            pass
+        assert struct.unpack_from("=I", got, bp.HEADER_SIZE)[0] == 0x123
+    finally:
+        srv._close()
 
 
 def test_out_of_range_from_python_can_gets_clear_error_and_bus_unaffected():
