@@ -15,7 +15,6 @@ CAN FD is not modelled (can-utils has no exact FD count either).
 """
 from __future__ import annotations
 
-import re
 from functools import lru_cache
 
 #: bits after the CRC that are never stuffed: CRC delimiter 1, ACK slot 1, ACK delimiter 1, EOF 7,
@@ -27,7 +26,6 @@ TRAILER_BITS = 3 + 7 + 3
 ERROR_FRAME_BITS = 6 + 6 + 8 + 3
 
 _CRC15_POLY = 0x4599
-_RUNS = re.compile(r"0+|1+")
 
 
 def _crc15_table() -> tuple[int, ...]:
@@ -57,26 +55,66 @@ def crc15(bits: int, nbits: int) -> int:
     return crc
 
 
-def stuff_bit_count(bitstring: str) -> int:
-    """Number of stuff bits a transmitter inserts into ``bitstring`` (a str of '0'/'1').
+def _stuff_step(state: int, bit: int) -> tuple[int, int]:
+    """One bit through the transmitter's stuffing rule. ``state`` 0 = no bit yet, else
+    1 + 4*last_bit + (run length - 1) for runs of 1..4 equal bits. Returns (state, stuff bits
+    inserted after this bit: 0 or 1); a stuff bit (opposite value) starts a run of one."""
+    if state and (state - 1) // 4 == bit:
+        run = (state - 1) % 4 + 2
+    else:
+        run = 1
+    if run == 5:
+        return 1 + 4 * (1 - bit), 1
+    return 1 + 4 * bit + run - 1, 0
+
+
+def _stuff_tables() -> list[list[int]]:
+    """For chunk widths k = 1..8: table[k][state << k | chunk] = new_state << 4 | stuff bits,
+    the chunk's bits taken MSB first (computed once from :func:`_stuff_step`)."""
+    tables: list[list[int]] = [[]]
+    for k in range(1, 9):
+        table = []
+        for state in range(9):
+            for chunk in range(1 << k):
+                st, n = state, 0
+                for i in range(k - 1, -1, -1):
+                    st, inserted = _stuff_step(st, (chunk >> i) & 1)
+                    n += inserted
+                table.append(st << 4 | n)
+        tables.append(table)
+    return tables
+
+
+_STUFF_TABLES = _stuff_tables()
+
+
+def stuffed_bit_count(bits: int, nbits: int) -> int:
+    """Number of stuff bits a transmitter inserts into the ``nbits`` least significant bits of
+    ``bits`` (sent MSB first).
 
     After five consecutive equal bits one opposite bit is inserted; that stuff bit starts the
     next run, so a run that ends exactly with a stuff bit lends one bit to the following run.
     A run of five that ends on the last bit still gets its stuff bit (as on the wire, where the
-    CRC delimiter follows it).
+    CRC delimiter follows it). Table-driven, a byte per step (it is on the bus server's
+    per-frame path).
     """
-    stuffed = 0
-    carry = 0  # 1 when the previous run ended with a stuff bit (of this run's value)
-    for run in _RUNS.finditer(bitstring):
-        length = run.end() - run.start()
-        first = 5 - carry  # original bits of this run until the first stuff bit
-        if length >= first:
-            extra = length - first
-            stuffed += 1 + extra // 5
-            carry = 1 if extra % 5 == 0 else 0
-        else:
-            carry = 0
+    head = nbits % 8
+    tables = _STUFF_TABLES
+    state = stuffed = 0
+    if head:
+        e = tables[head][(bits >> (nbits - head)) & ((1 << head) - 1)]
+        state, stuffed = e >> 4, e & 15
+    table = tables[8]
+    for byte in (bits & ((1 << (nbits - head)) - 1)).to_bytes((nbits - head) // 8, "big"):
+        e = table[state << 8 | byte]
+        state = e >> 4
+        stuffed += e & 15
     return stuffed
+
+
+def stuff_bit_count(bitstring: str) -> int:
+    """:func:`stuffed_bit_count` of a str of '0'/'1' (first character sent first)."""
+    return stuffed_bit_count(int(bitstring, 2), len(bitstring)) if bitstring else 0
 
 
 def _unstuffed_bits(arbitration_id: int, is_extended_id: bool, is_remote_frame: bool,
@@ -105,8 +143,7 @@ def _frame_bits_cached(arbitration_id: int, is_extended_id: bool, is_remote_fram
                        dlc: int, data: bytes) -> int:
     bits, nbits = _unstuffed_bits(arbitration_id, is_extended_id, is_remote_frame, dlc, data)
     crc = crc15(bits, nbits)
-    stream = format((bits << 15) | crc, f"0{nbits + 15}b")
-    return nbits + 15 + stuff_bit_count(stream) + TRAILER_BITS
+    return nbits + 15 + stuffed_bit_count((bits << 15) | crc, nbits + 15) + TRAILER_BITS
 
 
 def frame_bits(arbitration_id: int, data: bytes = b"", *, is_extended_id: bool = False,

@@ -108,6 +108,30 @@ def test_stuffing_rule():
     assert stuff_bit_count("0" * 9) == 1
 
 
+def _stuffed_on_the_wire(bitstring: str) -> str:
+    """What a transmitter sends: after five equal bits (counting stuff bits) one opposite bit."""
+    out, run, last = [], 0, None
+    for b in bitstring:
+        out.append(b)
+        run = run + 1 if b == last else 1
+        last = b
+        if run == 5:
+            last = "1" if b == "0" else "0"
+            out.append(last)
+            run = 1
+    return "".join(out)
+
+
+def test_table_driven_stuffing_equals_a_bit_by_bit_transmitter():
+    import random
+    rng = random.Random(7)
+    for n in range(0, 200):
+        for _ in range(20):
+            # runs of random length, so long runs (many stuff bits) are common
+            s = "".join(rng.choice("01") * rng.choice((1, 1, 2, 4, 5, 6, 9, 10, 11)) for _ in range(n))[:n]
+            assert stuff_bit_count(s) == len(_stuffed_on_the_wire(s)) - len(s), s
+
+
 def test_remote_frame_has_no_data_field():
     # A remote frame with DLC 8 is as long as a data frame with no data (different DLC bits).
     assert frame_bits(0x123, is_remote_frame=True, dlc=8) < frame_bits(0x123, bytes(8))
