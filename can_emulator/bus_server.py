@@ -245,6 +245,7 @@ class BusServer:
         self._poll_until = 0   # realtime: busy-poll until then (ns, see BusConfig.busy_poll_us)
         self._frame_cache: dict[bytes, FrameInfo] = {}   # by the 16 wire bytes (see FrameInfo)
         self._rbuf = bytearray(65536)                     # every datagram is read into this
+        self._reads_per_round = 256 if self.lockstep else 1
         self.listener = self._listen()
 
     # -- socket set-up ----------------------------------------------------------------------------
@@ -406,7 +407,10 @@ class BusServer:
         recv_into = m.sock.recv_into
         members = self.members
         send_size = bp.HEADER_SIZE + CAN_MTU
-        for _ in range(256):  # bounded, so one flooding member cannot starve the loop
+        # bounded, so one flooding member cannot starve the loop; in realtime one datagram per
+        # round: a frame sent onto an idle bus is decided before the sender's next frames (which
+        # queue behind it and cannot compete) are read, not after them
+        for _ in range(self._reads_per_round):
             try:
                 n = recv_into(buf)
             except (BlockingIOError, InterruptedError):

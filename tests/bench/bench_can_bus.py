@@ -236,7 +236,9 @@ def _run(clock, roles, cpu=None, rt=None, busy_poll_us=0, **server_kw):
     procs = []
     try:
         for role, rcpu, kw in roles:
-            procs.append(_role(role, ch, d, cpu=rcpu, rt=rt, busy_poll_us=busy_poll_us, **kw))
+            kw = dict(kw)
+            role_poll = kw.pop("busy_poll_us", busy_poll_us)   # a role may poll on its own terms
+            procs.append(_role(role, ch, d, cpu=rcpu, rt=rt, busy_poll_us=role_poll, **kw))
             if clock == "realtime":
                 time.sleep(0.3)   # let it join before the next starts
         return [_result(p) for p in procs]
@@ -311,11 +313,19 @@ def virtual_latency(seconds, rate):
 
 
 def realtime_jitter(seconds, rate, server_cpu, member_cpu, spin_us=200, rt=None, tx_latency=0.0,
-                    busy_poll_us=0):
-    kw = {"tx_latency": tx_latency} if tx_latency else {}
-    m, c = _run("realtime", [("motors", member_cpu, {"seconds": seconds}),
-                             ("controller", member_cpu, {"seconds": seconds, "rate": rate})],
-                cpu=server_cpu, spin_us=spin_us, rt=rt, busy_poll_us=busy_poll_us, **kw)
+                    busy_poll_us=0, motors_cpu="members", controller_busy_poll_us=None, **server_kw):
+    """Lateness of every delivered frame; ``motors_cpu`` (default: ``member_cpu``) places the
+    emulated motors apart from the controller, ``controller_busy_poll_us`` gives the
+    controller (the driver under test) its own busy-poll window."""
+    if tx_latency:
+        server_kw["tx_latency"] = tx_latency
+    motors_cpu = member_cpu if motors_cpu == "members" else motors_cpu
+    ctl = {"seconds": seconds, "rate": rate}
+    if controller_busy_poll_us is not None:
+        ctl["busy_poll_us"] = controller_busy_poll_us
+    m, c = _run("realtime", [("motors", motors_cpu, {"seconds": seconds}),
+                             ("controller", member_cpu, ctl)],
+                cpu=server_cpu, spin_us=spin_us, rt=rt, busy_poll_us=busy_poll_us, **server_kw)
     return (c["late"] + m["late"], c["missing"], c["refused"] + m["refused"], c["cycles"],
             c.get("stale", 0))
 
