@@ -433,7 +433,8 @@ class EmulatorBus(BusABC):
         if self.control_only:
             raise CanOperationError(f"{self.channel_info} is a control-only connection")
         wire = _wire_frame(msg)
-        if self._readable.poll(0) and self._lock.acquire(blocking=False):
+        # (the lock first: the poll object refuses a second thread while a recv() polls it)
+        if self._lock.acquire(blocking=False):
             try:
                 self._drain()
             finally:

@@ -204,6 +204,48 @@ def test_realtime_frames_arrive_at_their_eof_time():
         assert seen >= m.timestamp  # never handed out before its end of frame
 
 
+def test_realtime_send_from_one_thread_while_another_receives():
+    """python-can's Notifier pattern (TMotorCANControl uses it): a thread blocked in recv() and
+    another calling send() on the same bus object. Every frame arrives, in order, and send()
+    never trips over the receive thread's socket polling."""
+    import threading
+    n = 300
+    with bus_server(clock="realtime") as srv:
+        echo, peer = join(srv, receive_own_messages=True), join(srv)
+        got, errors = [], []
+
+        def receive():
+            try:
+                while len(got) < 2 * n + (n + 3) // 4:   # own frames and the peer's
+                    m = echo.recv(2.0)
+                    if m is None:
+                        break
+                    got.append(m)
+            except Exception as exc:   # noqa: BLE001 - reported below
+                errors.append(exc)
+
+        th = threading.Thread(target=receive)
+        th.start()
+        for i in range(n):
+            echo.send(msg(0x100 + (i & 0xFF), bytes([i & 0xFF])))    # own frame, echoed
+            if i % 4 == 0:
+                peer.send(msg(0x50, bytes([i & 0xFF])))   # arrives while recv() polls
+            while True:
+                try:
+                    echo.send(msg(0x7F0, bytes([i & 0xFF])))
+                    break
+                except can.CanOperationError as exc:       # full queue: wait, as drivers do
+                    assert exc.error_code == errno.ENOBUFS
+                    echo.clock.sleep(0.001)
+        th.join(30)
+        echo.shutdown()
+        peer.shutdown()
+    assert not errors, errors
+    own = [m for m in got if not m.is_rx]
+    assert len(own) == 2 * n
+    assert [m.data[0] for m in own if m.arbitration_id != 0x7F0] == [i & 0xFF for i in range(n)]
+
+
 def test_lockstep_sleep_and_timeout_are_virtual():
     def fn(bus):
         t0 = bus.clock.now()
