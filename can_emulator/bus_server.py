@@ -47,10 +47,11 @@ from .bus_faults import Faults
 from .bus_stats import BusStats
 from .can_frame import (
     CAN_ERR_BUSERROR, CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE,
-    CAN_ERR_PROT, CAN_ERR_PROT_BIT, CAN_ERR_RESTARTED, CAN_MTU, Acceptance, Frame, FrameError,
+    CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_PROT, CAN_ERR_PROT_BIT, CAN_ERR_RESTARTED, CAN_MTU,
+    CAN_RTR_FLAG, CAN_SFF_MASK, Acceptance, Frame, FrameError,
     error_frame, make_frame, unpack_frame,
 )
-from .frame_timing import ERROR_FRAME_BITS, arbitration_key, bits_to_ns, frame_bits
+from .frame_timing import ERROR_FRAME_BITS, arbitration_key, bits_to_ns, exact_frame_bits
 
 log = logging.getLogger("can_emulator.bus")
 
@@ -113,15 +114,19 @@ class FrameInfo:
     __slots__ = ("frame", "packed", "bits", "arb", "eof_ns", "dur_ns", "extended", "ident")
 
     def __init__(self, frame: Frame, bitrate: int):
+        # (the per-frame path of every distinct frame: no detours through Frame's properties;
+        # the frame was validated when it was made)
         self.frame = frame
+        can_id = frame.can_id
         self.packed = frame.pack()
-        self.extended = frame.is_extended
-        self.ident = frame.arbitration_id
-        self.bits = frame_bits(self.ident, frame.data, is_extended_id=self.extended,
-                               is_remote_frame=frame.is_remote, dlc=frame.dlc)
-        self.arb = arbitration_key(self.ident, self.extended, frame.is_remote)
-        self.eof_ns = bits_to_ns(self.bits - EOF_TO_BUS_FREE_BITS, bitrate)  # SOF to end of EOF
-        self.dur_ns = bits_to_ns(self.bits, bitrate)                         # SOF to bus free
+        self.extended = extended = bool(can_id & CAN_EFF_FLAG)
+        remote = bool(can_id & CAN_RTR_FLAG)
+        self.ident = ident = can_id & (CAN_EFF_MASK if extended else CAN_SFF_MASK)
+        self.bits = bits = exact_frame_bits(ident, extended, remote, frame.dlc, frame.data)
+        self.arb = arbitration_key(ident, extended, remote)
+        half = bitrate // 2
+        self.eof_ns = ((bits - EOF_TO_BUS_FREE_BITS) * 1_000_000_000 + half) // bitrate  # SOF
+        self.dur_ns = (bits * 1_000_000_000 + half) // bitrate   # to end of EOF; to bus free
 
 
 class Pending:

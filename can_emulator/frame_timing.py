@@ -138,12 +138,42 @@ def _unstuffed_bits(arbitration_id: int, is_extended_id: bool, is_remote_frame: 
     return bits, nbits
 
 
-@lru_cache(maxsize=65536)
-def _frame_bits_cached(arbitration_id: int, is_extended_id: bool, is_remote_frame: bool,
-                       dlc: int, data: bytes) -> int:
-    bits, nbits = _unstuffed_bits(arbitration_id, is_extended_id, is_remote_frame, dlc, data)
+@lru_cache(maxsize=8192)
+def _header_state(arbitration_id: int, is_extended_id: bool, is_remote_frame: bool,
+                  dlc: int) -> tuple[int, int, int, int]:
+    """SOF..DLC of a frame: (its bit count, the CRC register after it, the stuffing state after
+    it, stuff bits in it). The data bytes and the CRC are then added a byte at a time (the CRC
+    of a zero-padded prefix: leading zeros do not change a CRC with initial value 0, and the
+    data are whole bytes, so the padding is the one :func:`crc15` would use)."""
+    bits, nbits = _unstuffed_bits(arbitration_id, is_extended_id, is_remote_frame, dlc, b"")
     crc = crc15(bits, nbits)
-    return nbits + 15 + stuffed_bit_count((bits << 15) | crc, nbits + 15) + TRAILER_BITS
+    head = nbits % 8
+    state, stuffed = 0, 0
+    if head:
+        e = _STUFF_TABLES[head][bits >> (nbits - head)]
+        state, stuffed = e >> 4, e & 15
+    for byte in (bits & ((1 << (nbits - head)) - 1)).to_bytes((nbits - head) // 8, "big"):
+        e = _STUFF_TABLES[8][state << 8 | byte]
+        state, stuffed = e >> 4, stuffed + (e & 15)
+    return nbits, crc, state, stuffed
+
+
+@lru_cache(maxsize=65536)
+def exact_frame_bits(arbitration_id: int, is_extended_id: bool, is_remote_frame: bool,
+                       dlc: int, data: bytes) -> int:
+    """:func:`frame_bits` of an already validated frame (``data`` = its ``dlc`` data bytes, b""
+    for a remote frame), without the checks; cached."""
+    nbits, crc, state, stuffed = _header_state(arbitration_id, is_extended_id, is_remote_frame,
+                                               dlc)
+    crc_table, stuff8 = _CRC15_TABLE, _STUFF_TABLES[8]
+    for byte in data:
+        crc = (crc_table[((crc >> 7) ^ byte) & 0xFF] ^ (crc << 8)) & 0x7FFF
+        e = stuff8[state << 8 | byte]
+        state, stuffed = e >> 4, stuffed + (e & 15)
+    e = _STUFF_TABLES[7][state << 7 | crc >> 8]     # the CRC's 15 bits: 7, then 8
+    state, stuffed = e >> 4, stuffed + (e & 15)
+    stuffed += stuff8[state << 8 | (crc & 0xFF)] & 15
+    return nbits + 8 * len(data) + 15 + stuffed + TRAILER_BITS
 
 
 def frame_bits(arbitration_id: int, data: bytes = b"", *, is_extended_id: bool = False,
@@ -163,7 +193,7 @@ def frame_bits(arbitration_id: int, data: bytes = b"", *, is_extended_id: bool =
         raise ValueError(f"DLC {dlc} out of range 0..8 for a classical CAN frame")
     if not is_remote_frame and len(data) < dlc:
         raise ValueError(f"DLC {dlc} but only {len(data)} data bytes")
-    return _frame_bits_cached(arbitration_id, bool(is_extended_id), bool(is_remote_frame), dlc,
+    return exact_frame_bits(arbitration_id, bool(is_extended_id), bool(is_remote_frame), dlc,
                               bytes(data[:dlc]) if not is_remote_frame else b"")
 
 

@@ -132,6 +132,34 @@ def test_table_driven_stuffing_equals_a_bit_by_bit_transmitter():
             assert stuff_bit_count(s) == len(_stuffed_on_the_wire(s)) - len(s), s
 
 
+def _frame_bits_iso(ident: int, ext: bool, rtr: bool, dlc: int, data: bytes) -> int:
+    """Frame length as ISO 11898-1 describes the transmitter, bit by bit: the fields as a bit
+    string, the CRC-15 register shifted bit-serially, stuffing by :func:`_stuffed_on_the_wire`."""
+    if ext:
+        head = "0" + f"{ident >> 18:011b}" + "11" + f"{ident & 0x3FFFF:018b}" + str(int(rtr)) + "00"
+    else:
+        head = "0" + f"{ident:011b}" + str(int(rtr)) + "00"
+    body = head + f"{dlc:04b}" + "".join(f"{b:08b}" for b in ([] if rtr else data[:dlc]))
+    crc = 0
+    for b in body:
+        nxt = int(b) ^ (crc >> 14)
+        crc = (crc << 1) & 0x7FFF
+        if nxt:
+            crc ^= 0x4599
+    return len(_stuffed_on_the_wire(body + f"{crc:015b}")) + 3 + 7 + 3
+
+
+def test_frame_bits_equal_a_bit_serial_transmitter_on_random_frames():
+    import random
+    rng = random.Random(11)
+    for _ in range(3000):
+        ext, rtr = rng.random() < 0.5, rng.random() < 0.1
+        ident, dlc = rng.randrange(1 << 29 if ext else 1 << 11), rng.randrange(9)
+        data = bytes(rng.choice((0, 0xFF, 0x0F, 0xF0, rng.randrange(256))) for _ in range(dlc))
+        assert frame_bits(ident, data, is_extended_id=ext, is_remote_frame=rtr, dlc=dlc) == \
+            _frame_bits_iso(ident, ext, rtr, dlc, data), (ident, ext, rtr, dlc, data.hex())
+
+
 def test_remote_frame_has_no_data_field():
     # A remote frame with DLC 8 is as long as a data frame with no data (different DLC bits).
     assert frame_bits(0x123, is_remote_frame=True, dlc=8) < frame_bits(0x123, bytes(8))
