@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import bus_protocol as bp
+from . import keep_awake
 from .bus_faults import Faults
 from .bus_stats import BusStats
 from .can_frame import (
@@ -86,6 +87,8 @@ class BusConfig:
     socket_dir: str | None = None
     lookahead: int = 2048           # lockstep: at most this many speculative frames (0 = off)
     busy_poll_us: int = 0           # realtime: after a datagram, poll without sleeping this long
+    keep_awake: bool = False        # keep every CPU from halting while the server runs (see
+                                    # can_emulator.keep_awake; burns idle CPU time)
 
     def __post_init__(self):
         bp.check_channel(self.channel)
@@ -251,6 +254,7 @@ class BusServer:
         self._frame_cache: dict[bytes, FrameInfo] = {}   # by the 16 wire bytes (see FrameInfo)
         self._rbuf = bytearray(65536)                     # every datagram is read into this
         self._reads_per_round = 256 if self.lockstep else 1
+        self._keepers: list = []   # keep_awake processes
         self.listener = self._listen()
 
     # -- socket set-up ----------------------------------------------------------------------------
@@ -305,6 +309,8 @@ class BusServer:
 
     # -- main loop ----------------------------------------------------------------------------------
     def serve_forever(self) -> None:
+        if self.config.keep_awake:
+            self._keepers = keep_awake.start(os.sched_getaffinity(0))  # all CPUs we may use
         if self.config.cpu is not None:
             try:
                 os.sched_setaffinity(0, {self.config.cpu})
@@ -1072,6 +1078,8 @@ class BusServer:
         return str(path)
 
     def _close(self) -> None:
+        keep_awake.stop(self._keepers)
+        self._keepers = []
         if self.config.stats_json:
             try:
                 self.write_stats(self.config.stats_json)
@@ -1121,6 +1129,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--busy-poll-us", type=int, default=0,
                    help="realtime: after each datagram keep polling this long without sleeping "
                         "(µs; no wake-up delay for frames sent meanwhile; burns a CPU)")
+    p.add_argument("--keep-awake", action="store_true",
+                   help="keep every CPU from halting while the server runs (one SCHED_IDLE "
+                        "spinner per CPU: faster wake-ups on a VM; burns idle CPU time)")
     p.add_argument("--socket-dir", default=None, help="directory of the sockets (default: see docs)")
     p.add_argument("--lookahead", type=int, default=2048,
                    help="lockstep: max speculative frames per round trip (0 = off; same results)")
@@ -1151,7 +1162,8 @@ def main(argv: list[str] | None = None) -> int:
                            idle_exit=args.idle_exit, stats_json=args.stats_json,
                            spin_us=args.spin_us, cpu=args.cpu, socket_dir=args.socket_dir,
                            lookahead=args.lookahead, rt_priority=args.rt_priority,
-                           tx_latency=args.tx_latency, busy_poll_us=args.busy_poll_us)
+                           tx_latency=args.tx_latency, busy_poll_us=args.busy_poll_us,
+                           keep_awake=args.keep_awake)
         server = BusServer(config)
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"m03 can-bus: {exc}", file=sys.stderr)
