@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -171,6 +172,12 @@ def motors_main(argv: list[str]) -> int:
     ap.add_argument("--clock", choices=["realtime", "lockstep"], default=None,
                     help="can_emulator only: the clock a server started by us uses")
     ap.add_argument("--duration", type=float, default=None, help="stop after this many s")
+    ap.add_argument("--cpu", type=int, default=None, help="pin this process to this CPU")
+    ap.add_argument("--rt-priority", type=int, default=None,
+                    help="run under SCHED_FIFO at this priority (needs root/CAP_SYS_NICE)")
+    ap.add_argument("--busy-poll-us", type=int, default=0,
+                    help="can_emulator realtime: each recv polls this long before it sleeps "
+                         "(no wake-up delay for frames arriving meanwhile; burns CPU)")
     args = ap.parse_args(argv)
     try:
         pairs = build_motor_nodes(
@@ -183,8 +190,23 @@ def motors_main(argv: list[str]) -> int:
     except ValueError as exc:
         print(f"m03 motors: {exc}", file=sys.stderr)
         return 2
+    placement = {"cpu": args.cpu, "rt_priority": args.rt_priority,
+                 "busy_poll_us": args.busy_poll_us or None}
+    if args.interface != "can_emulator":
+        # (can_emulator's bus applies these itself, after joining)
+        if args.busy_poll_us:
+            print("m03 motors: --busy-poll-us applies to can_emulator only; ignored",
+                  file=sys.stderr)
+        if args.cpu is not None:
+            os.sched_setaffinity(0, {args.cpu})
+        from .bus_protocol import set_realtime_priority
+        problem = set_realtime_priority(args.rt_priority)
+        if problem:
+            print(f"m03 motors: {problem}", file=sys.stderr)
+        placement = {}
     try:
-        extra = {"clock": args.clock, "name": "m03-motors"} if args.interface == "can_emulator" else {}
+        extra = ({"clock": args.clock, "name": "m03-motors", **placement}
+                 if args.interface == "can_emulator" else {})
         bus = can.Bus(interface=args.interface, channel=args.channel,
                       **{k: v for k, v in extra.items() if v is not None})
     except Exception as exc:                       # noqa: BLE001 - report any backend's failure
