@@ -6,7 +6,9 @@
 2. Realtime delivery jitter: 6 motors polled at 500 Hz (controller process; one responder
    process answering IDs 1..6 on ID 0). For every frame a member receives, delivered - modelled
    = (bus clock when ``recv`` returned it) - (its modelled end-of-frame timestamp). p50/p99 for
-   several CPU placements. Peer, same run: python-can ``virtual`` receive latency of the same
+   several CPU placements, the last one the recommended realtime set-up of can_emulator/BUS.md
+   (server pinned to CPU 0, members to CPU 1, all SCHED_FIFO 10, busy-poll windows of 300 µs,
+   ``--keep-awake``). Peer, same run: python-can ``virtual`` receive latency of the same
    traffic pattern between two threads (its timestamps are the send time).
 
     python tests/bench/bench_can_bus.py [--frames 20000] [--seconds 4] [--json out.json]
@@ -193,7 +195,10 @@ def _server(clock, cpu=None, **extra):
     if cpu is not None:
         cmd += ["--cpu", str(cpu)]
     for k, v in extra.items():
-        cmd += [f"--{k.replace('_', '-')}", str(v)]
+        if v is True:
+            cmd += [f"--{k.replace('_', '-')}"]          # a flag
+        else:
+            cmd += [f"--{k.replace('_', '-')}", str(v)]
     proc = subprocess.Popen(cmd, stderr=subprocess.DEVNULL)
     sock = os.path.join(d, f"{ch}.sock")
     deadline = time.monotonic() + 60
@@ -381,29 +386,33 @@ def main(argv=None) -> int:
     print(f"== realtime delivery - modelled EOF time, 6 motors at {a.rate:.0f} Hz, {a.seconds} s")
     vl = virtual_latency(a.seconds, a.rate)
     results["virtual_latency_us"] = {"p50": pct(vl, 50) * 1e6, "p99": pct(vl, 99) * 1e6}
-    placements = [("unpinned", None, None, None, 0.0, 0),
-                  ("unpinned, SCHED_FIFO 10", None, None, 10, 0.0, 0),
-                  ("FIFO, tx_latency 200 us", None, None, 10, 200e-6, 0),
-                  ("FIFO, busy-poll 300 us", None, None, 10, 0.0, 300)]
+    placements = [("unpinned", None, None, None, 0.0, 0, {}),
+                  ("unpinned, SCHED_FIFO 10", None, None, 10, 0.0, 0, {}),
+                  ("FIFO, tx_latency 200 us", None, None, 10, 200e-6, 0, {}),
+                  ("FIFO, busy-poll 300 us", None, None, 10, 0.0, 300, {})]
     if ncpu >= 2:
-        placements += [("server cpu0, members cpu1", 0, 1, None, 0.0, 0),
-                       ("srv cpu0, members cpu1, FIFO", 0, 1, 10, 0.0, 0),
-                       ("srv0 mem1 FIFO busy-poll 300", 0, 1, 10, 0.0, 300)]
-    for label, scpu, mcpu, rt, txl, bpoll in placements:
+        placements += [("server cpu0, members cpu1", 0, 1, None, 0.0, 0, {}),
+                       ("srv cpu0, members cpu1, FIFO", 0, 1, 10, 0.0, 0, {}),
+                       ("srv0 mem1 FIFO busy-poll 300", 0, 1, 10, 0.0, 300, {}),
+                       ("srv0 mem1 FIFO keep-awake", 0, 1, 10, 0.0, 0, {"keep_awake": True}),
+                       # the recommended realtime set-up (can_emulator/BUS.md)
+                       ("RECOMMENDED: srv0 mem1 FIFO poll300 keep-awake", 0, 1, 10, 0.0, 300,
+                        {"keep_awake": True})]
+    for label, scpu, mcpu, rt, txl, bpoll, extra in placements:
         if rt and os.geteuid() != 0:
-            print(f"  {label:26s}: skipped (SCHED_FIFO needs root)")
+            print(f"  {label:30s}: skipped (SCHED_FIFO needs root)")
             continue
         late, missing, refused, cycles, stale = realtime_jitter(
-            a.seconds, a.rate, scpu, mcpu, rt=rt, tx_latency=txl, busy_poll_us=bpoll)
+            a.seconds, a.rate, scpu, mcpu, rt=rt, tx_latency=txl, busy_poll_us=bpoll, **extra)
         r = {"p50": pct(late, 50) * 1e6, "p99": pct(late, 99) * 1e6, "max": max(late) * 1e6,
              "min": min(late) * 1e6, "frames": len(late), "late_replies": missing,
              "refused_sends": refused, "cycles": cycles, "stale_replies_skipped": stale}
         results[f"realtime_late_us[{label}]"] = r
-        print(f"  {label:26s}: p50 {r['p50']:7.1f} us  p99 {r['p99']:7.1f} us  "
+        print(f"  {label:30s}: p50 {r['p50']:7.1f} us  p99 {r['p99']:7.1f} us  "
               f"max {r['max']:8.1f} us  ({r['frames']} frames; {missing} replies not back "
               f"within the period, {refused} sends refused)")
         if stale:
-            print(f"  {'':26s}  ({stale} replies read only in a later cycle: not counted)")
+            print(f"  {'':30s}  ({stale} replies read only in a later cycle: not counted)")
     print(f"  python-can virtual (peer, recv - send time): p50 "
           f"{results['virtual_latency_us']['p50']:.1f} us  p99 "
           f"{results['virtual_latency_us']['p99']:.1f} us")
