@@ -955,52 +955,67 @@ class BusServer:
         if runner is None:
             return
         members = list(self.by_id.values())
-        pos = {m.id: 0 for m in members}
+        # members with frames still to plan, each with the index of its next one; nothing
+        # changes queues or member states while planning, so per (sender, ID) where a frame
+        # goes is the same every time: worked out once (routes)
+        active = [[m, 0] for m in members if m.queue]
+        routes = {}
         bus_free = max(self.busy_until, self.vnow)
-        br = self.bitrate
         entries, times, plan = [], [], []
         spec_pack = bp.SPEC_ENTRY.pack
         limit = min(self.config.lookahead, bp.MAX_LOOKAHEAD)  # one datagram must carry them
-        while len(entries) < limit:
-            heads = [m.queue[pos[m.id]] for m in members if pos[m.id] < len(m.queue)]
-            if not heads:
-                break
-            sof = max(bus_free, min(p.queued_ns for p in heads))
+        while active and len(entries) < limit:
+            if len(active) == 1:
+                head = active[0]
+                best = head[0].queue[head[1]]
+                sof = bus_free if bus_free > best.queued_ns else best.queued_ns
+            else:
+                heads = [(h[0].queue[h[1]], h) for h in active]
+                ready = min(p.queued_ns for p, _h in heads)
+                sof = bus_free if bus_free > ready else ready
+                best, head = min(((p, h) for p, h in heads if p.queued_ns <= sof),
+                                 key=lambda ph: ph[0].key)
             if sof >= other_deadline:
                 break
-            if len(heads) == 1:
-                best = heads[0]
-            else:
-                best = min((p for p in heads if p.queued_ns <= sof), key=lambda p: p.key)
             info = best.info
             eof = sof + info.eof_ns
             if eof >= other_deadline:
                 break
             owner, can_id = best.owner, best.frame.can_id
-            to_runner, wakes_other, others = False, False, []
-            for m in members:
-                if m.state == "bus_off" or (m is owner and not m.recv_own):
-                    continue
-                if not m.acceptance.accepts(can_id):
-                    continue
-                if m is runner:
-                    to_runner = True
-                elif m.waiting is not None and m.waiting[1] and not m.leaving:
-                    wakes_other = True
-                else:
-                    others.append(m)  # sleeping or gone: gets it without waking
+            route = routes.get((owner.id, can_id))
+            if route is None:
+                route = routes[(owner.id, can_id)] = self._spec_route(owner, can_id, runner)
+            to_runner, wakes_other, others = route
             if wakes_other:
                 break
-            flags = bp.FRAME_OWN if owner is runner else 0
             if to_runner:
-                entries.append(spec_pack(eof, flags, info.packed))
+                entries.append(spec_pack(eof, bp.FRAME_OWN if owner is runner else 0, info.packed))
                 times.append(eof)
             plan.append((best, sof, eof, to_runner, others))
-            pos[owner.id] += 1
+            head[1] += 1
+            if head[1] == len(owner.queue):
+                active.remove(head)
             bus_free = sof + info.dur_ns
         runner.spec = times
         runner.spec_plan = plan
         self._release(runner, b"".join(entries))
+
+    def _spec_route(self, owner, can_id: int, runner: Member) -> tuple[bool, bool, list]:
+        """Where a frame of ``owner`` with ``can_id`` goes while planning a lookahead:
+        (to the runner, wakes another member, the members that get it without waking)."""
+        to_runner, wakes_other, others = False, False, []
+        for m in self.by_id.values():
+            if m.state == "bus_off" or (m is owner and not m.recv_own):
+                continue
+            if not m.acceptance.accepts(can_id):
+                continue
+            if m is runner:
+                to_runner = True
+            elif m.waiting is not None and m.waiting[1] and not m.leaving:
+                wakes_other = True
+            else:
+                others.append(m)  # sleeping or gone: gets it without waking
+        return to_runner, wakes_other, others
 
     def _release(self, m: Member, lookahead: bytes) -> None:
         """Send a member its held waking FRAME, with ``lookahead`` entries appended, and what
