@@ -57,6 +57,8 @@ SPIN_NS = int(os.environ.get("M03_CAN_SPIN_US", "200")) * 1000  # realtime: busy
 # keep every other process of its priority off its CPU until it blocks (measured: members on
 # one CPU then delayed each other by a whole burst of frames, 0.3-0.7 ms at p99).
 _yield_cpu = getattr(os, "sched_yield", lambda: None)
+_ID_DLC = struct.Struct("=IB")   # the leading can_id and len of a struct can_frame
+_ID_FLAGS = CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG
 _STATES = {"active": BusState.ACTIVE, "passive": BusState.PASSIVE, "bus_off": BusState.ERROR}
 
 
@@ -326,16 +328,22 @@ class EmulatorBus(BusABC):
 
     def _message(self, item) -> Message:
         t_ns, flags, raw = item
-        can_id, dlc, _p, _r, _l, data = CAN_FRAME.unpack(raw)
+        can_id, dlc = _ID_DLC.unpack_from(raw)
+        if dlc > 8:
+            dlc = 8
+        if not can_id & _ID_FLAGS:
+            # the common case (a data frame, standard ID), per frame: python-can's Message built
+            # with positional arguments, its own field order (about half the cost of keywords)
+            return Message(t_ns * 1e-9, can_id, False, False, False, self.channel, dlc,
+                           bytearray(raw[8:8 + dlc]), False, not flags & bp.FRAME_OWN)
         is_error = bool(can_id & CAN_ERR_FLAG)
         ext = bool(can_id & CAN_EFF_FLAG)
         rtr = bool(can_id & CAN_RTR_FLAG)
-        dlc = min(dlc, 8)
         return Message(timestamp=t_ns * 1e-9,
                        arbitration_id=can_id & (CAN_ERR_MASK if is_error else
                                                 (CAN_EFF_MASK if ext else CAN_SFF_MASK)),
                        is_extended_id=ext, is_remote_frame=rtr, is_error_frame=is_error,
-                       dlc=dlc, data=None if rtr else data[:dlc], channel=self.channel,
+                       dlc=dlc, data=None if rtr else raw[8:8 + dlc], channel=self.channel,
                        is_rx=not (flags & bp.FRAME_OWN), check=False)
 
     # -- python-can API -----------------------------------------------------------------------------

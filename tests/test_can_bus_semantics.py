@@ -315,3 +315,41 @@ def test_shutdown_server_stops_it_and_reports_real_problems():
         b.shutdown()
         with pytest.raises(can.CanOperationError, match="shut down"):
             a.shutdown_server()               # a caller error is reported, not swallowed
+
+
+def test_received_message_fields_match_python_cans_own_constructor():
+    """Members build python-can Messages from the wire bytes on a fast path (positional
+    arguments); every field must equal what python-can's keyword constructor gives for the same
+    frame: data and remote frames, standard and extended IDs, error frames, short DLCs, own frames."""
+    from can_emulator import bus_protocol as bp
+    from can_emulator.can_frame import (CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_FRAME, CAN_RTR_FLAG)
+
+    class Member:
+        channel = "m03"
+
+    rng = random.Random(5)
+    fields = [f for f in can.Message.__slots__ if f != "__weakref__"]
+    for _ in range(2000):
+        kind = rng.choice(["std", "ext", "rtr", "ext_rtr", "err"])
+        ext = kind in ("ext", "ext_rtr")
+        ident = rng.randrange(1 << 29) if ext else rng.randrange(1 << 11)
+        dlc = rng.randrange(9)
+        data = bytes(rng.randrange(256) for _ in range(8))
+        can_id = ident | (CAN_EFF_FLAG if ext else 0)
+        if kind in ("rtr", "ext_rtr"):
+            can_id |= CAN_RTR_FLAG
+        if kind == "err":
+            ident = rng.randrange(1 << 29)
+            can_id = ident | CAN_ERR_FLAG
+            dlc = 8
+        own = rng.random() < 0.3
+        t_ns = rng.randrange(1 << 40)
+        got = EmulatorBus._message(Member(), (t_ns, bp.FRAME_OWN if own else 0,
+                                              CAN_FRAME.pack(can_id, dlc, 0, 0, 0, data)))
+        rtr = "rtr" in kind
+        want = can.Message(timestamp=t_ns * 1e-9, arbitration_id=ident, is_extended_id=ext,
+                           is_remote_frame=rtr, is_error_frame=kind == "err", dlc=dlc,
+                           data=None if rtr else data[:dlc], channel="m03", is_rx=not own)
+        for f in fields:
+            assert getattr(got, f) == getattr(want, f), (kind, f, getattr(got, f), getattr(want, f))
+        assert type(got.data) is bytearray
