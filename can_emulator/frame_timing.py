@@ -79,6 +79,64 @@ def stuff_bit_count(bitstring: str) -> int:
     return stuffed
 
 
+# The same rule as a byte-wise automaton, for the per-frame hot path (every distinct frame on the
+# bus needs its length; MIT traffic makes nearly every frame distinct). State = (value of the
+# last bit on the wire, how many equal bits end the wire so far: 0..4) as v * 5 + count; state 5
+# (value 1, none yet) is the start, as :func:`stuff_bit_count` begins. A count reaching 5
+# inserts a stuff bit of the other value, which then counts 1.
+def _stuff_step(state: int, bit: int) -> tuple[int, int]:
+    v, count = divmod(state, 5)
+    if bit != v or count == 0:
+        return 0, bit * 5 + 1
+    if count + 1 == 5:
+        return 1, (1 - v) * 5 + 1
+    return 0, state + 1
+
+
+def _stuff_table() -> tuple[tuple[int, int], ...]:
+    table = []
+    for state in range(10):
+        for byte in range(256):
+            s, n = state, 0
+            for k in range(7, -1, -1):
+                inc, s = _stuff_step(s, (byte >> k) & 1)
+                n += inc
+            table.append((n, s))
+    return tuple(table)
+
+
+def _stuff_head_table() -> tuple[tuple[int, int], ...]:
+    """From the start state, the first ``h`` (0..7) bits of a stream with value ``x``:
+    (stuff bits, state), at index h * 256 + x."""
+    table = []
+    for h in range(8):
+        for x in range(256):
+            s, n = _STUFF_START, 0
+            for k in range(h - 1, -1, -1):
+                inc, s = _stuff_step(s, (x >> k) & 1)
+                n += inc
+            table.append((n, s))
+    return tuple(table)
+
+
+_STUFF_START = 5
+_STUFF_TABLE = _stuff_table()
+_STUFF_HEAD = _stuff_head_table()
+
+
+def stuff_bits_of(bits: int, nbits: int) -> int:
+    """:func:`stuff_bit_count` of the ``nbits`` least significant bits of ``bits`` (MSB first),
+    a byte at a time (the ``nbits % 8`` leading bits first)."""
+    head = nbits % 8
+    body = nbits - head
+    stuffed, state = _STUFF_HEAD[head * 256 + ((bits >> body) & 0xFF)]
+    table = _STUFF_TABLE
+    for byte in (bits & ((1 << body) - 1)).to_bytes(body // 8, "big"):
+        inc, state = table[state * 256 + byte]
+        stuffed += inc
+    return stuffed
+
+
 def _unstuffed_bits(arbitration_id: int, is_extended_id: bool, is_remote_frame: bool,
                     dlc: int, data: bytes) -> tuple[int, int]:
     """(bits, nbits) of SOF..last data bit, MSB first, before stuffing."""
@@ -105,8 +163,7 @@ def _frame_bits_cached(arbitration_id: int, is_extended_id: bool, is_remote_fram
                        dlc: int, data: bytes) -> int:
     bits, nbits = _unstuffed_bits(arbitration_id, is_extended_id, is_remote_frame, dlc, data)
     crc = crc15(bits, nbits)
-    stream = format((bits << 15) | crc, f"0{nbits + 15}b")
-    return nbits + 15 + stuff_bit_count(stream) + TRAILER_BITS
+    return nbits + 15 + stuff_bits_of((bits << 15) | crc, nbits + 15) + TRAILER_BITS
 
 
 def frame_bits(arbitration_id: int, data: bytes = b"", *, is_extended_id: bool = False,

@@ -15,7 +15,7 @@ import pytest
 
 from can_emulator.frame_timing import (
     ERROR_FRAME_BITS, arbitration_key, bits_to_ns, crc15, frame_bits, frame_duration,
-    stuff_bit_count,
+    stuff_bit_count, stuff_bits_of,
 )
 
 # (arbitration ID, extended, data hex, exact bits incl. 3-bit intermission)
@@ -106,6 +106,21 @@ def test_stuffing_rule():
     assert stuff_bit_count("0000011110") == 2     # the stuff bit (1) starts the next run of ones
     assert stuff_bit_count("0" * 10) == 2
     assert stuff_bit_count("0" * 9) == 1
+
+
+def test_bytewise_stuffing_equals_the_run_rule():
+    """The byte-table automaton used per frame counts what the run rule counts, on random and
+    run-heavy streams of every length a classical frame can have (and short ones)."""
+    import random
+    rng = random.Random(11)
+    for n in [*range(1, 41), *range(40, 161)]:
+        for _ in range(60):
+            if rng.random() < 0.5:
+                x = rng.getrandbits(n)
+            else:  # runs of 1..11 equal bits: every stuffing case, incl. runs ending on a stuff bit
+                s = "".join(rng.choice("01") * rng.randrange(1, 12) for _ in range(n))[:n]
+                x = int(s, 2)
+            assert stuff_bits_of(x, n) == stuff_bit_count(format(x, f"0{n}b")), (n, x)
 
 
 def test_remote_frame_has_no_data_field():
