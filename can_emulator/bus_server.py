@@ -685,7 +685,7 @@ class BusServer:
             p.attempts += 1
             err = error_frame(CAN_ERR_PROT | CAN_ERR_BUSERROR, bytes([0, 0, CAN_ERR_PROT_BIT, 0, 0, 0,
                                                                        0, 0]))
-            for m in self.by_id.values():
+            for m in list(self.by_id.values()):  # a failed delivery removes a member
                 if m.state == "bus_off":
                     continue
                 if m is owner:
@@ -718,7 +718,7 @@ class BusServer:
         if not self.lockstep:
             # how long before its end of frame the server hands a frame out (realtime)
             self.stats.send_lead.add(eof - self.now())
-        for m in self.by_id.values():
+        for m in list(self.by_id.values()):  # a delivery that fails removes its member
             own = m is owner
             if m.state == "bus_off" or (own and not m.recv_own) or (lost and not own):
                 continue

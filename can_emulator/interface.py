@@ -441,7 +441,9 @@ class EmulatorBus(BusABC):
         if self.control_only:
             raise CanOperationError(f"{self.channel_info} is a control-only connection")
         wire = _wire_frame(msg)
-        if self._readable.poll(0) and self._lock.acquire(blocking=False):
+        # the lock first: the poll object may not be used by two threads at once (a thread
+        # blocked in recv() holds the lock and reads the socket itself)
+        if self._lock.acquire(blocking=False):
             try:
                 self._drain()
             finally:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import errno
 import random
+import time
 
 import can
 import pytest
@@ -353,3 +354,45 @@ def test_received_message_fields_match_python_cans_own_constructor():
         for f in fields:
             assert getattr(got, f) == getattr(want, f), (kind, f, getattr(got, f), getattr(want, f))
         assert type(got.data) is bytearray
+
+
+@pytest.mark.filterwarnings("error::pytest.PytestUnhandledThreadExceptionWarning")  # server thread
+def test_one_bus_object_shared_by_a_receiving_and_a_sending_thread():
+    """As python-can's Notifier or TMotorCANControl use a bus: one thread blocked in recv(), another
+    sending on the same object. Neither may see an error from the other's socket reading, and the
+    frames of a peer all arrive."""
+    import threading
+    n = 3000
+    with bus_server(clock="realtime") as srv:
+        shared = join(srv, name="shared", tx_queue_len=n)
+        peer = join(srv, name="peer", tx_queue_len=n)
+        errors, got = [], []
+        stop = threading.Event()
+
+        def receive():
+            try:
+                while not stop.is_set():
+                    m = shared.recv(0.0005)   # short timeouts: the drain/poll path runs constantly
+                    if m is not None:
+                        got.append(m.arbitration_id)
+            except Exception as exc:  # noqa: BLE001 - reported below
+                errors.append(exc)
+
+        th = threading.Thread(target=receive)
+        th.start()
+        try:
+            for i in range(n):
+                shared.send(msg(0x100 + (i & 0xFF), MIT_ZERO))
+                if i % 10 == 0:
+                    peer.send(msg(0x20, MIT_ZERO))
+        except Exception as exc:  # noqa: BLE001
+            errors.append(exc)
+        deadline = time.monotonic() + 30
+        while len(got) < n // 10 and time.monotonic() < deadline and not errors:
+            time.sleep(0.01)
+        stop.set()
+        th.join(10)
+        shared.shutdown()
+        peer.shutdown()
+    assert not errors, errors
+    assert got == [0x20] * (n // 10)
