@@ -611,7 +611,8 @@ class EmulatorBus(BusABC):
             d = bp.socket_dir()
         except OSError:
             return []
-        return [{"interface": "can_emulator", "channel": p.stem} for p in sorted(d.glob("*.sock"))]
+        return [{"interface": "can_emulator", "channel": p.stem} for p in sorted(d.glob("*.sock"))
+                if _server_listens(p)]
 
 
 _SEND_DATAGRAM = struct.Struct("=BBHIq" + CAN_FRAME.format.lstrip("="))  # header + can_frame
@@ -631,6 +632,20 @@ def _wire_frame(msg: Message) -> tuple:
                 return ident, dlc, 0, 0, 0, bytes(data)
     frame = EmulatorBus._to_frame(msg)
     return frame.can_id, frame.dlc, 0, 0, 0, frame.data
+
+
+def _server_listens(path) -> bool:
+    """Whether a bus server accepts connections on the socket ``path`` (a server that was killed
+    leaves its socket file behind; connecting to it is refused)."""
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        probe.settimeout(1.0)
+        probe.connect(str(path))
+        return True
+    except OSError:
+        return False
+    finally:
+        probe.close()
 
 
 def _read_error(where: str, exc: OSError) -> CanOperationError:

@@ -152,6 +152,24 @@ def test_autostarted_server_exits_after_last_member(sockdir):
     wait_for(lambda: not sock.exists(), timeout=10, what="the idle server to exit")
 
 
+def test_discovery_lists_live_servers_only(sockdir):
+    """A killed server leaves its socket file; channel discovery must not offer it."""
+    import socket as _socket
+    stale = Path(sockdir) / "stale.sock"
+    s = _socket.socket(_socket.AF_UNIX, _socket.SOCK_SEQPACKET)
+    s.bind(str(stale))
+    s.close()                      # the file stays, nobody listens: what a SIGKILL leaves
+    ch = channel()
+    bus = can.Bus(interface="can_emulator", channel=ch, idle_exit=0.5)
+    try:
+        found = can.detect_available_configs(interfaces=["can_emulator"])
+        assert stale.exists()
+        assert {"interface": "can_emulator", "channel": ch} in found
+        assert {"interface": "can_emulator", "channel": "stale"} not in found
+    finally:
+        bus.shutdown()
+
+
 def test_no_server_and_no_autostart_is_a_clear_error(sockdir):
     with pytest.raises(can.CanInitializationError, match="m03 can-bus"):
         can.Bus(interface="can_emulator", channel=channel(), autostart=False)
