@@ -61,6 +61,12 @@ RX_BACKLOG_LIMIT = 8192       # frames waiting for a member that does not read, 
 EOF_TO_BUS_FREE_BITS = 3      # intermission after the end-of-frame field
 DECIDE_MARGIN_NS = 100_000    # realtime: time allowed for a sent frame to reach the server
 FRAME_CACHE_SIZE = 65536      # distinct frames whose FrameInfo is kept
+# Bus-off recovery (ISO 11898-1): a restarted controller is error-active again once it has seen
+# 128 occurrences of 11 consecutive recessive bits; every frame ends with 11 of them (ACK
+# delimiter, EOF, intermission), an idle bus gives one per 11 bit times.
+RECOVERY_OCCURRENCES = 128
+RECESSIVE_RUN_BITS = 11
+MAX_RESTART_MS = 60_000
 _TIME_AT = struct.Struct("=q").unpack_from   # the header's time_ns field, at offset 8
 
 
@@ -175,6 +181,9 @@ class Member:
         self.spec: list[int] = []    # timestamps of the speculative frames last sent to it
         self.spec_plan: list = []    # the bus events that lead to them (see _maybe_speculate)
         self.deferred: list[bytes] | None = None  # lockstep: its waking FRAME and what follows
+        self.restart_ms = 0.0       # automatic restart this long after bus-off (0: stays off)
+        self.recovery: list[int] | None = None  # restarted, recovering: [occurrences, run start ns]
+        self.restart_gen = 0        # invalidates scheduled restart/recovery events
 
     def occupancy(self) -> int:
         return len(self.queue) + self.on_wire
@@ -480,6 +489,11 @@ class BusServer:
             if not 1 <= qlen <= MAX_TX_QUEUE_LEN:
                 raise ValueError(f"tx_queue_len {qlen}: 1..{MAX_TX_QUEUE_LEN}")
             m.tx_queue_len = qlen
+            restart_ms = float(hello.get("restart_ms") or 0.0)
+            if not 0.0 <= restart_ms <= MAX_RESTART_MS:
+                raise ValueError(f"restart_ms {restart_ms!r}: 0 (no automatic restart) .. "
+                                 f"{MAX_RESTART_MS} ms")
+            m.restart_ms = restart_ms
             if hello.get("version") != bp.PROTOCOL_VERSION:
                 raise ValueError(f"protocol version {hello.get('version')!r}, server speaks "
                                  f"{bp.PROTOCOL_VERSION}")
@@ -497,7 +511,7 @@ class BusServer:
             return
         self.by_id[m.id] = m
         self.joined_ever += 1
-        forced_off = m.name in self.faults.bus_off or f"#{m.id}" in self.faults.bus_off
+        forced_off = self._forced_off(m)
         self._send_ctrl(m, bp.WELCOME, {"member_id": m.id, "config": self.config.public(),
                                         "epoch_ns": self.epoch_ns, "now_ns": self.now(),
                                         "tx_queue_len": m.tx_queue_len, "state": m.state})
@@ -567,6 +581,16 @@ class BusServer:
             return self.set_faults(req.get("faults", {}), req.get("seed"))
         if op == "get_faults":
             return self.faults.to_dict()
+        if op == "restart":
+            # as `ip link set canX type can restart`: only a bus-off controller can restart
+            if m.state != "bus_off":
+                return {"restarted": False, "reason": f"controller is {m.state}, not bus-off"}
+            if self._forced_off(m):
+                return {"restarted": False, "reason": "held bus-off by the fault set (remove it "
+                                                      "from faults' bus_off)"}
+            if m.recovery is None:
+                self._begin_recovery(m)
+            return {"restarted": True}
         if op == "flush_tx":
             n = len(m.queue)
             m.queue.clear()
@@ -598,39 +622,96 @@ class BusServer:
                 self._restart(mem)
         return new.to_dict()
 
-    def _go_bus_off(self, m: Member) -> None:
+    @property
+    def _recovering(self) -> bool:
+        """Whether any controller is counting its bus-off recovery sequence."""
+        return any(m.recovery is not None for m in self.by_id.values())
+
+    def _forced_off(self, m: Member) -> bool:
+        return m.name in self.faults.bus_off or f"#{m.id}" in self.faults.bus_off
+
+    def _go_bus_off(self, m: Member, t: int | None = None) -> None:
+        """Bus-off at ``t`` (default now; an error counter crosses 255 when the error is
+        signalled). The state notice goes out before the error frame, so a member that read
+        the error frame sees the new ``bus.state``."""
+        t = self.now() if t is None else t
         m.state = "bus_off"
+        m.recovery = None
+        m.restart_gen += 1
+        if m.restart_ms and not self._forced_off(m):
+            # SocketCAN's restart-ms: the driver restarts the controller, which then recovers
+            self._push_event(t + int(round(m.restart_ms * 1e6)), "restart", (m, m.restart_gen))
         n = len(m.queue)
         if n:
             self.stats.dropped["bus_off"] += n
             m.dropped += n
             m.queue.clear()
-        self._deliver_error(m, error_frame(CAN_ERR_BUSOFF), self.now())
         self._send_ctrl(m, bp.NOTICE, {"state": "bus_off", "tec": m.tec, "rec": m.rec,
                                        "flushed": n})
+        self._deliver_error(m, error_frame(CAN_ERR_BUSOFF), t)
         if m.leaving and self.members.get(m.fd) is not m:
             self._remove(m, "bus-off after it left")
 
+    def _begin_recovery(self, m: Member) -> None:
+        """The controller restarts: it counts runs of 11 recessive bits from now on (the tail of
+        a frame on the wire counts from its ACK delimiter)."""
+        eleven = bits_to_ns(RECESSIVE_RUN_BITS, self.bitrate)
+        m.recovery = [0, max(self.now(), self.busy_until - eleven)]
+        self._schedule_recovered(m)
+
+    def _schedule_recovered(self, m: Member) -> None:
+        occurrences, run_start = m.recovery
+        m.restart_gen += 1
+        t = run_start + (RECOVERY_OCCURRENCES - occurrences) * bits_to_ns(RECESSIVE_RUN_BITS,
+                                                                          self.bitrate)
+        self._push_event(t, "recovered", (m, m.restart_gen))
+
+    def _bus_activity(self, sof: int, end: int) -> None:
+        """A frame or error frame occupies the bus from ``sof`` to ``end`` (bus free): recovering
+        controllers count the recessive run it ends and start a new one at its last 11 bits."""
+        eleven = bits_to_ns(RECESSIVE_RUN_BITS, self.bitrate)
+        for m in self.by_id.values():
+            if m.recovery is not None:
+                occurrences, run_start = m.recovery
+                if sof > run_start:
+                    occurrences += (sof - run_start) // eleven
+                m.recovery = [occurrences, max(run_start, end - eleven)]
+                self._schedule_recovered(m)
+
+    def _on_recovery_event(self, kind: str, m: Member, gen: int) -> None:
+        if (gen != m.restart_gen or m.state != "bus_off" or self.by_id.get(m.id) is not m
+                or self._forced_off(m)):
+            return  # superseded: bus activity moved it, the member left, or a fault holds it
+        if kind == "restart":
+            self._begin_recovery(m)
+        else:
+            m.recovery = None
+            self._restart(m)
+
     def _restart(self, m: Member) -> None:
         m.state, m.tec, m.rec = "active", 0, 0
-        self._deliver_error(m, error_frame(CAN_ERR_RESTARTED), self.now())
+        m.recovery = None
+        m.restart_gen += 1
         self._send_ctrl(m, bp.NOTICE, {"state": "active", "tec": 0, "rec": 0})
+        self._deliver_error(m, error_frame(CAN_ERR_RESTARTED), self.now())
 
-    def _update_error_state(self, m: Member) -> None:
+    def _update_error_state(self, m: Member, t: int | None = None) -> None:
+        """Apply fault confinement after the counters changed at ``t`` (default now)."""
         if m.state == "bus_off":
             return
         if m.tec > 255:
-            self._go_bus_off(m)
+            self._go_bus_off(m, t)
             return
         new = "passive" if (m.tec >= 128 or m.rec >= 128) else "active"
         if new != m.state:
             m.state = new
+            self._send_ctrl(m, bp.NOTICE, {"state": new, "tec": m.tec, "rec": m.rec})
             if new == "passive":
                 detail = bytes([0, (CAN_ERR_CRTL_TX_PASSIVE if m.tec >= 128 else 0) |
                                 (CAN_ERR_CRTL_RX_PASSIVE if m.rec >= 128 else 0), 0, 0, 0, 0,
                                 m.tec & 0xFF, m.rec & 0xFF])
-                self._deliver_error(m, error_frame(CAN_ERR_CRTL, detail), self.now())
-            self._send_ctrl(m, bp.NOTICE, {"state": new, "tec": m.tec, "rec": m.rec})
+                self._deliver_error(m, error_frame(CAN_ERR_CRTL, detail),
+                                    self.now() if t is None else t)
 
     # -- the medium ---------------------------------------------------------------------------------
     def _heads(self, upto_ns: int) -> list[Pending]:
@@ -678,6 +759,8 @@ class BusServer:
             err_bit = self.rng.randrange(1, p.bits - 10)
             t_err = sof + bits_to_ns(err_bit + 6, br)
             self.busy_until = sof + bits_to_ns(err_bit + ERROR_FRAME_BITS, br)
+            if self._recovering:
+                self._bus_activity(sof, self.busy_until)
             self.stats.busy_ns += self.busy_until - sof
             self.stats.corrupted += 1
             self.stats.error_frames += 1
@@ -694,16 +777,18 @@ class BusServer:
                     m.rec = min(m.rec + 1, 255)
                 self._deliver_error(m, err, t_err)
             if isinstance(owner, Member):
-                self._update_error_state(owner)
+                self._update_error_state(owner, t_err)
             for m in list(self.by_id.values()):
                 if m is not owner:
-                    self._update_error_state(m)
+                    self._update_error_state(m, t_err)
             if isinstance(owner, Babbler):
                 owner.next_ns = self.busy_until  # it retries like any controller
             return
         info = p.info
         eof = sof + info.eof_ns
         self.busy_until = sof + info.dur_ns
+        if self._recovering:
+            self._bus_activity(sof, self.busy_until)
         lost = hit and faults.loss and self.rng.random() < faults.loss
         extra = int(round(faults.latency * 1e9)) if hit else 0
         jitter_ns = faults.jitter * 1e9 if hit else 0.0
@@ -901,6 +986,8 @@ class BusServer:
                 if kind == "deliver":
                     m, packed, flags = data
                     self._deliver(m, packed, _t, flags)
+                elif kind in ("restart", "recovered"):
+                    self._on_recovery_event(kind, *data)
                 else:
                     self._complete(*data)
                 progressed = True
@@ -937,7 +1024,8 @@ class BusServer:
         runner = woken[0] if len(woken) == 1 else None
         f = self.faults
         if (not self.config.lookahead or self.babbler is not None or f.loss or f.corrupt
-                or f.latency or f.jitter or any(kind == "deliver" for _t, _s, kind, _d in self.events)):
+                or f.latency or f.jitter or self._recovering
+                or any(kind != "complete" for _t, _s, kind, _d in self.events)):
             runner = None
         other_deadline = bp.NO_DEADLINE
         if runner is not None:

@@ -14,6 +14,10 @@ transmit queue; a full queue makes ``send`` raise ``CanOperationError`` with ENO
 ``name`` (shown in statistics; fault targets), ``bitrate``/``clock`` (checked against the running
 server; used to start one), and for an auto-started server ``start_members``, ``seed``, ``faults``,
 ``idle_exit``, ``stats_json``, ``socket_dir``, ``autostart``, ``cpu`` (pin this process).
+``restart_ms`` (default 0, as SocketCAN's ``restart-ms``): after a bus-off caused by error
+counters, restart this member's controller automatically that many ms later (0: it stays bus-off
+until :meth:`EmulatorBus.restart_controller`); a restarted controller is error-active again after
+the ISO 11898-1 recovery sequence of 128 × 11 recessive bits on the bus.
 ``rt_priority`` (realtime: put this process under SCHED_FIFO; measured to cut delivery lateness
 on a loaded machine by an order of magnitude, see the benchmark). ``busy_poll_us`` (realtime,
 default 0): each ``recv`` polls the socket without sleeping for this long before it blocks, so a
@@ -111,7 +115,8 @@ class EmulatorBus(BusABC):
                  idle_exit: float = 2.0, stats_json: str | None = None,
                  connect_timeout: float = 10.0, cpu: int | None = None, fd: bool = False,
                  control_only: bool = False, rt_priority: int | None = None,
-                 tx_latency: float | None = None, busy_poll_us: float = 0, **kwargs):
+                 tx_latency: float | None = None, busy_poll_us: float = 0,
+                 restart_ms: float = 0, **kwargs):
         if fd:
             raise CanInitializationError("can_emulator emulates classical CAN only (fd=True given)")
         if clock is not None and clock not in bp.CLOCKS:
@@ -158,7 +163,8 @@ class EmulatorBus(BusABC):
         hello = {"version": bp.PROTOCOL_VERSION, "name": name or _default_name(),
                  "pid": os.getpid(), "receive_own_messages": self._recv_own,
                  "filters": filters_from_python_can(can_filters), "err_mask": CAN_ERR_MASK,
-                 "tx_queue_len": tx_queue_len, "control_only": bool(control_only)}
+                 "tx_queue_len": tx_queue_len, "control_only": bool(control_only),
+                 "restart_ms": restart_ms}
         self._sock.send(bp.pack_json(bp.HELLO, hello))
         welcome = self._await_welcome(connect_timeout)
         cfg = welcome["config"]
@@ -546,6 +552,16 @@ class EmulatorBus(BusABC):
     def receive_own_messages(self, value: bool) -> None:
         self._request("set_receive_own", value=bool(value))
         self._recv_own = bool(value)
+
+    def restart_controller(self) -> None:
+        """Restart this member's bus-off CAN controller, as ``ip link set canX type can restart``
+        does: it becomes error-active (a ``CAN_ERR_RESTARTED`` error frame tells it) once it has
+        seen 128 runs of 11 recessive bits on the bus. Raises ``CanOperationError`` with EBUSY
+        when the controller is not bus-off, or a fault holds it there."""
+        result = self._request("restart")
+        if not result["restarted"]:
+            raise CanOperationError(f"{self.channel_info}: cannot restart: {result['reason']}",
+                                    error_code=errno.EBUSY)
 
     def flush_tx_buffer(self) -> None:
         """Drop this member's frames still waiting in its transmit queue."""

@@ -5,7 +5,9 @@ import can
 import pytest
 
 from can_bus_helpers import bits_of, bus_server, msg, ns, run_members, serial_eof_times_ns
-from can_emulator.can_frame import CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_PROT
+import errno
+
+from can_emulator.can_frame import CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_PROT, CAN_ERR_RESTARTED
 
 N = 100
 FRAMES = [msg(0x100 + (i % 7), bytes([i, 0x55, i ^ 0xFF])) for i in range(N)]
@@ -96,6 +98,115 @@ def test_error_counter_drives_sender_bus_off():
     assert any(m.is_error_frame and m.arbitration_id & CAN_ERR_CRTL for m in seen)   # passive
     assert any(m.is_error_frame and m.arbitration_id & CAN_ERR_BUSOFF for m in seen)
     assert stats["dropped"] == {"bus_off": 2}
+
+
+US = 1000  # ns
+
+
+def _drive_to_bus_off(bus):
+    """Every attempt of 0x123 is destroyed (faults corrupt=1.0 on that ID): 32 errors, bus-off."""
+    bus.send(msg(0x123, b"\x01"))
+    seen = []
+    while not any(m.is_error_frame and m.arbitration_id & CAN_ERR_BUSOFF for m in seen):
+        m = bus.recv(0.05)
+        assert m is not None, "no bus-off"
+        seen.append(m)
+    return ns(seen[-1].timestamp)
+
+
+def _restarted(bus, timeout=0.1):
+    """Timestamp (ns) of the CAN_ERR_RESTARTED error frame, reading what comes before it."""
+    while (m := bus.recv(timeout)) is not None:
+        if m.is_error_frame and m.arbitration_id & CAN_ERR_RESTARTED:
+            return ns(m.timestamp)
+    return None
+
+
+def _recovery_end(t_restart, recessive_intervals, bit_ns=1000, need=128):
+    """Reference: walk the recessive stretches of the bus after the restart, one occurrence per
+    whole 11 bits of each; the instant the 128th completes."""
+    for a, b in recessive_intervals:
+        a = max(a, t_restart)
+        k = (b - a) // (11 * bit_ns)
+        if k >= need:
+            return a + need * 11 * bit_ns
+        need -= max(0, k)
+    raise AssertionError("not enough recessive bits")
+
+
+def test_bus_off_restart_ms_recovers_after_128_runs_of_11_recessive_bits():
+    # idle bus after the bus-off: restart restart_ms later, error-active 128 x 11 bit times after
+    def fn(bus):
+        t_off = _drive_to_bus_off(bus)
+        t_back = _restarted(bus)
+        state = bus.state
+        bus.send(msg(0x200, b"\x02"))            # it transmits again
+        bus.clock.sleep(0.001)
+        return t_off, t_back, state
+
+    def rx(bus):
+        return [m for m in iter(lambda: bus.recv(0.05), None) if not m.is_error_frame]
+
+    with bus_server(faults={"corrupt": 1.0, "ids": [0x123]}) as srv:
+        got, (t_off, t_back, state) = run_members(srv, (rx, {}),
+                                                  (fn, {"name": "sender", "restart_ms": 5}))
+    assert state == can.BusState.ACTIVE
+    assert t_back == t_off + 5_000 * US + 128 * 11 * US
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x200, b"\x02")]
+
+
+def test_manual_restart_counts_runs_between_other_nodes_frames():
+    # restart_ms 0 (the default) stays bus-off; restart_controller() at 20 ms; from 20.1 ms a
+    # talker keeps the bus busy, so the sequence is counted frame by frame (each frame's
+    # ACK delimiter + EOF + intermission is one run of 11)
+    talk = [msg(0x300 + (i % 5), bytes([i & 0xFF, 0xA5, 0x0F])) for i in range(300)]
+
+    def victim(bus):
+        _drive_to_bus_off(bus)
+        assert _restarted(bus, timeout=0.005) is None        # no automatic restart
+        bus.clock.sleep(0.020 - bus.clock.now())
+        t_restart = ns(bus.clock.now())
+        bus.restart_controller()
+        return t_restart, _restarted(bus)
+
+    def talker(bus):
+        bus.clock.sleep(0.0201)
+        t0 = ns(bus.clock.now())
+        for m in talk:
+            bus.send(m)
+        bus.clock.sleep(0.02)
+        return t0
+
+    with bus_server(faults={"corrupt": 1.0, "ids": [0x123]}) as srv:
+        (t_restart, t_back), t0 = run_members(
+            srv, (victim, {"name": "victim", "can_filters": [{"can_id": 0x7FF, "can_mask": 0x7FF}]}),
+            (talker, {"name": "talker", "tx_queue_len": len(talk)}))
+    eofs = serial_eof_times_ns(talk, start_ns=t0)
+    ends = [e + 3 * US for e in eofs]                       # bus free after the intermission
+    sofs = [t0] + ends[:-1]
+    recessive = [(t_restart, t0)] + [(end - 11 * US, nxt) for end, nxt in zip(ends, sofs[1:])]
+    assert t_back == _recovery_end(t_restart, recessive)
+    assert t0 < t_back < ends[-1]                           # it finished during the talk
+
+
+def test_restart_refused_unless_bus_off():
+    with bus_server(faults={"bus_off": ["held"]}) as srv:
+        def active(bus):
+            with pytest.raises(can.CanOperationError, match="not bus-off") as exc:
+                bus.restart_controller()
+            return exc.value.error_code
+
+        def held(bus):
+            with pytest.raises(can.CanOperationError, match="fault") as exc:
+                bus.restart_controller()
+            return exc.value.error_code, bus.state
+
+        code_active, (code_held, state) = run_members(srv, (active, {}), (held, {"name": "held"}))
+    assert code_active == code_held == errno.EBUSY and state == can.BusState.ERROR
+    with bus_server() as srv:
+        with pytest.raises(can.CanInitializationError, match="restart_ms"):
+            can.Bus(interface="can_emulator", channel=srv.config.channel,
+                    socket_dir=srv.config.socket_dir, autostart=False, restart_ms=-1)
 
 
 def test_latency_and_jitter_seeded():
