@@ -93,33 +93,30 @@ def _stuff_step(state: int, bit: int) -> tuple[int, int]:
     return 0, state + 1
 
 
+def _run_bits(state: int, value: int, h: int, step) -> tuple[int, int]:
+    """Feed the ``h`` low bits of ``value`` (MSB first) from ``state``: (stuff bits, state)."""
+    n = 0
+    for k in range(h - 1, -1, -1):
+        inc, state = step[state][(value >> k) & 1]
+        n += inc
+    return n, state
+
+
+_STUFF_START = 5
+_STEP = tuple(tuple(_stuff_step(state, bit) for bit in (0, 1)) for state in range(10))
+
+
 def _stuff_table() -> tuple[tuple[int, int], ...]:
-    table = []
-    for state in range(10):
-        for byte in range(256):
-            s, n = state, 0
-            for k in range(7, -1, -1):
-                inc, s = _stuff_step(s, (byte >> k) & 1)
-                n += inc
-            table.append((n, s))
-    return tuple(table)
+    """Per state and byte: (stuff bits, state after the byte), at index state * 256 + byte."""
+    return tuple(_run_bits(state, byte, 8, _STEP) for state in range(10) for byte in range(256))
 
 
 def _stuff_head_table() -> tuple[tuple[int, int], ...]:
     """From the start state, the first ``h`` (0..7) bits of a stream with value ``x``:
     (stuff bits, state), at index h * 256 + x."""
-    table = []
-    for h in range(8):
-        for x in range(256):
-            s, n = _STUFF_START, 0
-            for k in range(h - 1, -1, -1):
-                inc, s = _stuff_step(s, (x >> k) & 1)
-                n += inc
-            table.append((n, s))
-    return tuple(table)
+    return tuple(_run_bits(_STUFF_START, x, h, _STEP) for h in range(8) for x in range(256))
 
 
-_STUFF_START = 5
 _STUFF_TABLE = _stuff_table()
 _STUFF_HEAD = _stuff_head_table()
 
