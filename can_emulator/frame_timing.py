@@ -15,6 +15,7 @@ CAN FD is not modelled (can-utils has no exact FD count either).
 """
 from __future__ import annotations
 
+import re
 from functools import lru_cache
 
 #: bits after the CRC that are never stuffed: CRC delimiter 1, ACK slot 1, ACK delimiter 1, EOF 7,
@@ -26,6 +27,7 @@ TRAILER_BITS = 3 + 7 + 3
 ERROR_FRAME_BITS = 6 + 6 + 8 + 3
 
 _CRC15_POLY = 0x4599
+_RUNS = re.compile(r"0+|1+")
 
 
 def _crc15_table() -> tuple[int, ...]:
@@ -55,66 +57,81 @@ def crc15(bits: int, nbits: int) -> int:
     return crc
 
 
-def _stuff_step(state: int, bit: int) -> tuple[int, int]:
-    """One bit through the transmitter's stuffing rule. ``state`` 0 = no bit yet, else
-    1 + 4*last_bit + (run length - 1) for runs of 1..4 equal bits. Returns (state, stuff bits
-    inserted after this bit: 0 or 1); a stuff bit (opposite value) starts a run of one."""
-    if state and (state - 1) // 4 == bit:
-        run = (state - 1) % 4 + 2
-    else:
-        run = 1
-    if run == 5:
-        return 1 + 4 * (1 - bit), 1
-    return 1 + 4 * bit + run - 1, 0
-
-
-def _stuff_tables() -> list[list[int]]:
-    """For chunk widths k = 1..8: table[k][state << k | chunk] = new_state << 4 | stuff bits,
-    the chunk's bits taken MSB first (computed once from :func:`_stuff_step`)."""
-    tables: list[list[int]] = [[]]
-    for k in range(1, 9):
-        table = []
-        for state in range(9):
-            for chunk in range(1 << k):
-                st, n = state, 0
-                for i in range(k - 1, -1, -1):
-                    st, inserted = _stuff_step(st, (chunk >> i) & 1)
-                    n += inserted
-                table.append(st << 4 | n)
-        tables.append(table)
-    return tables
-
-
-_STUFF_TABLES = _stuff_tables()
-
-
-def stuffed_bit_count(bits: int, nbits: int) -> int:
-    """Number of stuff bits a transmitter inserts into the ``nbits`` least significant bits of
-    ``bits`` (sent MSB first).
+def stuff_bit_count(bitstring: str) -> int:
+    """Number of stuff bits a transmitter inserts into ``bitstring`` (a str of '0'/'1').
 
     After five consecutive equal bits one opposite bit is inserted; that stuff bit starts the
     next run, so a run that ends exactly with a stuff bit lends one bit to the following run.
     A run of five that ends on the last bit still gets its stuff bit (as on the wire, where the
-    CRC delimiter follows it). Table-driven, a byte per step (it is on the bus server's
-    per-frame path).
+    CRC delimiter follows it).
     """
-    head = nbits % 8
-    tables = _STUFF_TABLES
-    state = stuffed = 0
-    if head:
-        e = tables[head][(bits >> (nbits - head)) & ((1 << head) - 1)]
-        state, stuffed = e >> 4, e & 15
-    table = tables[8]
-    for byte in (bits & ((1 << (nbits - head)) - 1)).to_bytes((nbits - head) // 8, "big"):
-        e = table[state << 8 | byte]
-        state = e >> 4
-        stuffed += e & 15
+    stuffed = 0
+    carry = 0  # 1 when the previous run ended with a stuff bit (of this run's value)
+    for run in _RUNS.finditer(bitstring):
+        length = run.end() - run.start()
+        first = 5 - carry  # original bits of this run until the first stuff bit
+        if length >= first:
+            extra = length - first
+            stuffed += 1 + extra // 5
+            carry = 1 if extra % 5 == 0 else 0
+        else:
+            carry = 0
     return stuffed
 
 
-def stuff_bit_count(bitstring: str) -> int:
-    """:func:`stuffed_bit_count` of a str of '0'/'1' (first character sent first)."""
-    return stuffed_bit_count(int(bitstring, 2), len(bitstring)) if bitstring else 0
+# The same rule as a byte-wise automaton, for the per-frame hot path (every distinct frame on the
+# bus needs its length; MIT traffic makes nearly every frame distinct). State = (value of the
+# last bit on the wire, how many equal bits end the wire so far: 0..4) as v * 5 + count; state 5
+# (value 1, none yet) is the start, as :func:`stuff_bit_count` begins. A count reaching 5
+# inserts a stuff bit of the other value, which then counts 1.
+def _stuff_step(state: int, bit: int) -> tuple[int, int]:
+    v, count = divmod(state, 5)
+    if bit != v or count == 0:
+        return 0, bit * 5 + 1
+    if count + 1 == 5:
+        return 1, (1 - v) * 5 + 1
+    return 0, state + 1
+
+
+def _run_bits(state: int, value: int, h: int, step) -> tuple[int, int]:
+    """Feed the ``h`` low bits of ``value`` (MSB first) from ``state``: (stuff bits, state)."""
+    n = 0
+    for k in range(h - 1, -1, -1):
+        inc, state = step[state][(value >> k) & 1]
+        n += inc
+    return n, state
+
+
+_STUFF_START = 5
+_STEP = tuple(tuple(_stuff_step(state, bit) for bit in (0, 1)) for state in range(10))
+
+
+def _stuff_table() -> tuple[tuple[int, int], ...]:
+    """Per state and byte: (stuff bits, state after the byte), at index state * 256 + byte."""
+    return tuple(_run_bits(state, byte, 8, _STEP) for state in range(10) for byte in range(256))
+
+
+def _stuff_head_table() -> tuple[tuple[int, int], ...]:
+    """From the start state, the first ``h`` (0..7) bits of a stream with value ``x``:
+    (stuff bits, state), at index h * 256 + x."""
+    return tuple(_run_bits(_STUFF_START, x, h, _STEP) for h in range(8) for x in range(256))
+
+
+_STUFF_TABLE = _stuff_table()
+_STUFF_HEAD = _stuff_head_table()
+
+
+def stuff_bits_of(bits: int, nbits: int) -> int:
+    """:func:`stuff_bit_count` of the ``nbits`` least significant bits of ``bits`` (MSB first),
+    a byte at a time (the ``nbits % 8`` leading bits first)."""
+    head = nbits % 8
+    body = nbits - head
+    stuffed, state = _STUFF_HEAD[head * 256 + ((bits >> body) & 0xFF)]
+    table = _STUFF_TABLE
+    for byte in (bits & ((1 << body) - 1)).to_bytes(body // 8, "big"):
+        inc, state = table[state * 256 + byte]
+        stuffed += inc
+    return stuffed
 
 
 def _unstuffed_bits(arbitration_id: int, is_extended_id: bool, is_remote_frame: bool,
@@ -138,42 +155,17 @@ def _unstuffed_bits(arbitration_id: int, is_extended_id: bool, is_remote_frame: 
     return bits, nbits
 
 
-@lru_cache(maxsize=8192)
-def _header_state(arbitration_id: int, is_extended_id: bool, is_remote_frame: bool,
-                  dlc: int) -> tuple[int, int, int, int]:
-    """SOF..DLC of a frame: (its bit count, the CRC register after it, the stuffing state after
-    it, stuff bits in it). The data bytes and the CRC are then added a byte at a time (the CRC
-    of a zero-padded prefix: leading zeros do not change a CRC with initial value 0, and the
-    data are whole bytes, so the padding is the one :func:`crc15` would use)."""
-    bits, nbits = _unstuffed_bits(arbitration_id, is_extended_id, is_remote_frame, dlc, b"")
-    crc = crc15(bits, nbits)
-    head = nbits % 8
-    state, stuffed = 0, 0
-    if head:
-        e = _STUFF_TABLES[head][bits >> (nbits - head)]
-        state, stuffed = e >> 4, e & 15
-    for byte in (bits & ((1 << (nbits - head)) - 1)).to_bytes((nbits - head) // 8, "big"):
-        e = _STUFF_TABLES[8][state << 8 | byte]
-        state, stuffed = e >> 4, stuffed + (e & 15)
-    return nbits, crc, state, stuffed
-
-
 @lru_cache(maxsize=65536)
-def exact_frame_bits(arbitration_id: int, is_extended_id: bool, is_remote_frame: bool,
+def _frame_bits_cached(arbitration_id: int, is_extended_id: bool, is_remote_frame: bool,
                        dlc: int, data: bytes) -> int:
-    """:func:`frame_bits` of an already validated frame (``data`` = its ``dlc`` data bytes, b""
-    for a remote frame), without the checks; cached."""
-    nbits, crc, state, stuffed = _header_state(arbitration_id, is_extended_id, is_remote_frame,
-                                               dlc)
-    crc_table, stuff8 = _CRC15_TABLE, _STUFF_TABLES[8]
-    for byte in data:
-        crc = (crc_table[((crc >> 7) ^ byte) & 0xFF] ^ (crc << 8)) & 0x7FFF
-        e = stuff8[state << 8 | byte]
-        state, stuffed = e >> 4, stuffed + (e & 15)
-    e = _STUFF_TABLES[7][state << 7 | crc >> 8]     # the CRC's 15 bits: 7, then 8
-    state, stuffed = e >> 4, stuffed + (e & 15)
-    stuffed += stuff8[state << 8 | (crc & 0xFF)] & 15
-    return nbits + 8 * len(data) + 15 + stuffed + TRAILER_BITS
+    bits, nbits = _unstuffed_bits(arbitration_id, is_extended_id, is_remote_frame, dlc, data)
+    crc = crc15(bits, nbits)
+    return nbits + 15 + stuff_bits_of((bits << 15) | crc, nbits + 15) + TRAILER_BITS
+
+
+#: :func:`frame_bits` of an already validated frame (``data`` = its ``dlc`` data bytes, b"" for
+#: a remote frame) without the checks: the bus server's per-frame path (cached)
+exact_frame_bits = _frame_bits_cached
 
 
 def frame_bits(arbitration_id: int, data: bytes = b"", *, is_extended_id: bool = False,
@@ -193,7 +185,7 @@ def frame_bits(arbitration_id: int, data: bytes = b"", *, is_extended_id: bool =
         raise ValueError(f"DLC {dlc} out of range 0..8 for a classical CAN frame")
     if not is_remote_frame and len(data) < dlc:
         raise ValueError(f"DLC {dlc} but only {len(data)} data bytes")
-    return exact_frame_bits(arbitration_id, bool(is_extended_id), bool(is_remote_frame), dlc,
+    return _frame_bits_cached(arbitration_id, bool(is_extended_id), bool(is_remote_frame), dlc,
                               bytes(data[:dlc]) if not is_remote_frame else b"")
 
 

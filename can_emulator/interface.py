@@ -14,6 +14,10 @@ transmit queue; a full queue makes ``send`` raise ``CanOperationError`` with ENO
 ``name`` (shown in statistics; fault targets), ``bitrate``/``clock`` (checked against the running
 server; used to start one), and for an auto-started server ``start_members``, ``seed``, ``faults``,
 ``idle_exit``, ``stats_json``, ``socket_dir``, ``autostart``, ``cpu`` (pin this process).
+``restart_ms`` (default 0, as SocketCAN's ``restart-ms``): after a bus-off caused by error
+counters, restart this member's controller automatically that many ms later (0: it stays bus-off
+until :meth:`EmulatorBus.restart_controller`); a restarted controller is error-active again after
+the ISO 11898-1 recovery sequence of 128 × 11 recessive bits on the bus.
 ``rt_priority`` (realtime: put this process under SCHED_FIFO; measured to cut delivery lateness
 on a loaded machine by an order of magnitude, see the benchmark). ``busy_poll_us`` (realtime,
 default 0): each ``recv`` polls the socket without sleeping for this long before it blocks, so a
@@ -57,6 +61,8 @@ SPIN_NS = int(os.environ.get("M03_CAN_SPIN_US", "200")) * 1000  # realtime: busy
 # keep every other process of its priority off its CPU until it blocks (measured: members on
 # one CPU then delayed each other by a whole burst of frames, 0.3-0.7 ms at p99).
 _yield_cpu = getattr(os, "sched_yield", lambda: None)
+_ID_DLC = struct.Struct("=IB")   # the leading can_id and len of a struct can_frame
+_ID_FLAGS = CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG
 _STATES = {"active": BusState.ACTIVE, "passive": BusState.PASSIVE, "bus_off": BusState.ERROR}
 
 
@@ -109,7 +115,8 @@ class EmulatorBus(BusABC):
                  idle_exit: float = 2.0, stats_json: str | None = None,
                  connect_timeout: float = 10.0, cpu: int | None = None, fd: bool = False,
                  control_only: bool = False, rt_priority: int | None = None,
-                 tx_latency: float | None = None, busy_poll_us: float = 0, **kwargs):
+                 tx_latency: float | None = None, busy_poll_us: float = 0,
+                 restart_ms: float = 0, **kwargs):
         if fd:
             raise CanInitializationError("can_emulator emulates classical CAN only (fd=True given)")
         if clock is not None and clock not in bp.CLOCKS:
@@ -156,7 +163,8 @@ class EmulatorBus(BusABC):
         hello = {"version": bp.PROTOCOL_VERSION, "name": name or _default_name(),
                  "pid": os.getpid(), "receive_own_messages": self._recv_own,
                  "filters": filters_from_python_can(can_filters), "err_mask": CAN_ERR_MASK,
-                 "tx_queue_len": tx_queue_len, "control_only": bool(control_only)}
+                 "tx_queue_len": tx_queue_len, "control_only": bool(control_only),
+                 "restart_ms": restart_ms}
         self._sock.send(bp.pack_json(bp.HELLO, hello))
         welcome = self._await_welcome(connect_timeout)
         cfg = welcome["config"]
@@ -326,16 +334,22 @@ class EmulatorBus(BusABC):
 
     def _message(self, item) -> Message:
         t_ns, flags, raw = item
-        can_id, dlc, _p, _r, _l, data = CAN_FRAME.unpack(raw)
+        can_id, dlc = _ID_DLC.unpack_from(raw)
+        if dlc > 8:
+            dlc = 8
+        if not can_id & _ID_FLAGS:
+            # the common case (a data frame, standard ID), per frame: python-can's Message built
+            # with positional arguments, its own field order (about half the cost of keywords)
+            return Message(t_ns * 1e-9, can_id, False, False, False, self.channel, dlc,
+                           bytearray(raw[8:8 + dlc]), False, not flags & bp.FRAME_OWN)
         is_error = bool(can_id & CAN_ERR_FLAG)
         ext = bool(can_id & CAN_EFF_FLAG)
         rtr = bool(can_id & CAN_RTR_FLAG)
-        dlc = min(dlc, 8)
         return Message(timestamp=t_ns * 1e-9,
                        arbitration_id=can_id & (CAN_ERR_MASK if is_error else
                                                 (CAN_EFF_MASK if ext else CAN_SFF_MASK)),
                        is_extended_id=ext, is_remote_frame=rtr, is_error_frame=is_error,
-                       dlc=dlc, data=None if rtr else data[:dlc], channel=self.channel,
+                       dlc=dlc, data=None if rtr else raw[8:8 + dlc], channel=self.channel,
                        is_rx=not (flags & bp.FRAME_OWN), check=False)
 
     # -- python-can API -----------------------------------------------------------------------------
@@ -433,7 +447,8 @@ class EmulatorBus(BusABC):
         if self.control_only:
             raise CanOperationError(f"{self.channel_info} is a control-only connection")
         wire = _wire_frame(msg)
-        # (the lock first: the poll object refuses a second thread while a recv() polls it)
+        # the lock first: the poll object may not be used by two threads at once (a thread
+        # blocked in recv() holds the lock and reads the socket itself)
         if self._lock.acquire(blocking=False):
             try:
                 self._drain()
@@ -538,6 +553,16 @@ class EmulatorBus(BusABC):
         self._request("set_receive_own", value=bool(value))
         self._recv_own = bool(value)
 
+    def restart_controller(self) -> None:
+        """Restart this member's bus-off CAN controller, as ``ip link set canX type can restart``
+        does: it becomes error-active (a ``CAN_ERR_RESTARTED`` error frame tells it) once it has
+        seen 128 runs of 11 recessive bits on the bus. Raises ``CanOperationError`` with EBUSY
+        when the controller is not bus-off, or a fault holds it there."""
+        result = self._request("restart")
+        if not result["restarted"]:
+            raise CanOperationError(f"{self.channel_info}: cannot restart: {result['reason']}",
+                                    error_code=errno.EBUSY)
+
     def flush_tx_buffer(self) -> None:
         """Drop this member's frames still waiting in its transmit queue."""
         self._request("flush_tx")
@@ -602,7 +627,8 @@ class EmulatorBus(BusABC):
             d = bp.socket_dir()
         except OSError:
             return []
-        return [{"interface": "can_emulator", "channel": p.stem} for p in sorted(d.glob("*.sock"))]
+        return [{"interface": "can_emulator", "channel": p.stem} for p in sorted(d.glob("*.sock"))
+                if _server_listens(p)]
 
 
 _SEND_DATAGRAM = struct.Struct("=BBHIq" + CAN_FRAME.format.lstrip("="))  # header + can_frame
@@ -622,6 +648,20 @@ def _wire_frame(msg: Message) -> tuple:
                 return ident, dlc, 0, 0, 0, bytes(data)
     frame = EmulatorBus._to_frame(msg)
     return frame.can_id, frame.dlc, 0, 0, 0, frame.data
+
+
+def _server_listens(path) -> bool:
+    """Whether a bus server accepts connections on the socket ``path`` (a server that was killed
+    leaves its socket file behind; connecting to it is refused)."""
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        probe.settimeout(1.0)
+        probe.connect(str(path))
+        return True
+    except OSError:
+        return False
+    finally:
+        probe.close()
 
 
 def _read_error(where: str, exc: OSError) -> CanOperationError:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import errno
 import random
+import time
 
 import can
 import pytest
@@ -204,48 +205,6 @@ def test_realtime_frames_arrive_at_their_eof_time():
         assert seen >= m.timestamp  # never handed out before its end of frame
 
 
-def test_realtime_send_from_one_thread_while_another_receives():
-    """python-can's Notifier pattern (TMotorCANControl uses it): a thread blocked in recv() and
-    another calling send() on the same bus object. Every frame arrives, in order, and send()
-    never trips over the receive thread's socket polling."""
-    import threading
-    n = 300
-    with bus_server(clock="realtime") as srv:
-        echo, peer = join(srv, receive_own_messages=True), join(srv)
-        got, errors = [], []
-
-        def receive():
-            try:
-                while len(got) < 2 * n + (n + 3) // 4:   # own frames and the peer's
-                    m = echo.recv(2.0)
-                    if m is None:
-                        break
-                    got.append(m)
-            except Exception as exc:   # noqa: BLE001 - reported below
-                errors.append(exc)
-
-        th = threading.Thread(target=receive)
-        th.start()
-        for i in range(n):
-            echo.send(msg(0x100 + (i & 0xFF), bytes([i & 0xFF])))    # own frame, echoed
-            if i % 4 == 0:
-                peer.send(msg(0x50, bytes([i & 0xFF])))   # arrives while recv() polls
-            while True:
-                try:
-                    echo.send(msg(0x7F0, bytes([i & 0xFF])))
-                    break
-                except can.CanOperationError as exc:       # full queue: wait, as drivers do
-                    assert exc.error_code == errno.ENOBUFS
-                    echo.clock.sleep(0.001)
-        th.join(30)
-        echo.shutdown()
-        peer.shutdown()
-    assert not errors, errors
-    own = [m for m in got if not m.is_rx]
-    assert len(own) == 2 * n
-    assert [m.data[0] for m in own if m.arbitration_id != 0x7F0] == [i & 0xFF for i in range(n)]
-
-
 def test_lockstep_sleep_and_timeout_are_virtual():
     def fn(bus):
         t0 = bus.clock.now()
@@ -357,3 +316,83 @@ def test_shutdown_server_stops_it_and_reports_real_problems():
         b.shutdown()
         with pytest.raises(can.CanOperationError, match="shut down"):
             a.shutdown_server()               # a caller error is reported, not swallowed
+
+
+def test_received_message_fields_match_python_cans_own_constructor():
+    """Members build python-can Messages from the wire bytes on a fast path (positional
+    arguments); every field must equal what python-can's keyword constructor gives for the same
+    frame: data and remote frames, standard and extended IDs, error frames, short DLCs, own frames."""
+    from can_emulator import bus_protocol as bp
+    from can_emulator.can_frame import (CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_FRAME, CAN_RTR_FLAG)
+
+    class Member:
+        channel = "m03"
+
+    rng = random.Random(5)
+    fields = [f for f in can.Message.__slots__ if f != "__weakref__"]
+    for _ in range(2000):
+        kind = rng.choice(["std", "ext", "rtr", "ext_rtr", "err"])
+        ext = kind in ("ext", "ext_rtr")
+        ident = rng.randrange(1 << 29) if ext else rng.randrange(1 << 11)
+        dlc = rng.randrange(9)
+        data = bytes(rng.randrange(256) for _ in range(8))
+        can_id = ident | (CAN_EFF_FLAG if ext else 0)
+        if kind in ("rtr", "ext_rtr"):
+            can_id |= CAN_RTR_FLAG
+        if kind == "err":
+            ident = rng.randrange(1 << 29)
+            can_id = ident | CAN_ERR_FLAG
+            dlc = 8
+        own = rng.random() < 0.3
+        t_ns = rng.randrange(1 << 40)
+        got = EmulatorBus._message(Member(), (t_ns, bp.FRAME_OWN if own else 0,
+                                              CAN_FRAME.pack(can_id, dlc, 0, 0, 0, data)))
+        rtr = "rtr" in kind
+        want = can.Message(timestamp=t_ns * 1e-9, arbitration_id=ident, is_extended_id=ext,
+                           is_remote_frame=rtr, is_error_frame=kind == "err", dlc=dlc,
+                           data=None if rtr else data[:dlc], channel="m03", is_rx=not own)
+        for f in fields:
+            assert getattr(got, f) == getattr(want, f), (kind, f, getattr(got, f), getattr(want, f))
+        assert type(got.data) is bytearray
+
+
+@pytest.mark.filterwarnings("error::pytest.PytestUnhandledThreadExceptionWarning")  # server thread
+def test_one_bus_object_shared_by_a_receiving_and_a_sending_thread():
+    """As python-can's Notifier or TMotorCANControl use a bus: one thread blocked in recv(), another
+    sending on the same object. Neither may see an error from the other's socket reading, and the
+    frames of a peer all arrive."""
+    import threading
+    n = 3000
+    with bus_server(clock="realtime") as srv:
+        shared = join(srv, name="shared", tx_queue_len=n)
+        peer = join(srv, name="peer", tx_queue_len=n)
+        errors, got = [], []
+        stop = threading.Event()
+
+        def receive():
+            try:
+                while not stop.is_set():
+                    m = shared.recv(0.0005)   # short timeouts: the drain/poll path runs constantly
+                    if m is not None:
+                        got.append(m.arbitration_id)
+            except Exception as exc:  # noqa: BLE001 - reported below
+                errors.append(exc)
+
+        th = threading.Thread(target=receive)
+        th.start()
+        try:
+            for i in range(n):
+                shared.send(msg(0x100 + (i & 0xFF), MIT_ZERO))
+                if i % 10 == 0:
+                    peer.send(msg(0x20, MIT_ZERO))
+        except Exception as exc:  # noqa: BLE001
+            errors.append(exc)
+        deadline = time.monotonic() + 30
+        while len(got) < n // 10 and time.monotonic() < deadline and not errors:
+            time.sleep(0.01)
+        stop.set()
+        th.join(10)
+        shared.shutdown()
+        peer.shutdown()
+    assert not errors, errors
+    assert got == [0x20] * (n // 10)

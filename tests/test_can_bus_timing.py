@@ -15,7 +15,7 @@ import pytest
 
 from can_emulator.frame_timing import (
     ERROR_FRAME_BITS, arbitration_key, bits_to_ns, crc15, frame_bits, frame_duration,
-    stuff_bit_count,
+    stuff_bit_count, stuff_bits_of,
 )
 
 # (arbitration ID, extended, data hex, exact bits incl. 3-bit intermission)
@@ -108,6 +108,21 @@ def test_stuffing_rule():
     assert stuff_bit_count("0" * 9) == 1
 
 
+def test_bytewise_stuffing_equals_the_run_rule():
+    """The byte-table automaton used per frame counts what the run rule counts, on random and
+    run-heavy streams of every length a classical frame can have (and short ones)."""
+    import random
+    rng = random.Random(11)
+    for n in [*range(1, 41), *range(40, 161)]:
+        for _ in range(60):
+            if rng.random() < 0.5:
+                x = rng.getrandbits(n)
+            else:  # runs of 1..11 equal bits: every stuffing case, incl. runs ending on a stuff bit
+                s = "".join(rng.choice("01") * rng.randrange(1, 12) for _ in range(n))[:n]
+                x = int(s, 2)
+            assert stuff_bits_of(x, n) == stuff_bit_count(format(x, f"0{n}b")), (n, x)
+
+
 def _stuffed_on_the_wire(bitstring: str) -> str:
     """What a transmitter sends: after five equal bits (counting stuff bits) one opposite bit."""
     out, run, last = [], 0, None
@@ -120,16 +135,6 @@ def _stuffed_on_the_wire(bitstring: str) -> str:
             out.append(last)
             run = 1
     return "".join(out)
-
-
-def test_table_driven_stuffing_equals_a_bit_by_bit_transmitter():
-    import random
-    rng = random.Random(7)
-    for n in range(0, 200):
-        for _ in range(20):
-            # runs of random length, so long runs (many stuff bits) are common
-            s = "".join(rng.choice("01") * rng.choice((1, 1, 2, 4, 5, 6, 9, 10, 11)) for _ in range(n))[:n]
-            assert stuff_bit_count(s) == len(_stuffed_on_the_wire(s)) - len(s), s
 
 
 def _frame_bits_iso(ident: int, ext: bool, rtr: bool, dlc: int, data: bytes) -> int:
