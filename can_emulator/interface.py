@@ -21,7 +21,9 @@ the ISO 11898-1 recovery sequence of 128 × 11 recessive bits on the bus.
 ``rt_priority`` (realtime: put this process under SCHED_FIFO; measured to cut delivery lateness
 on a loaded machine by an order of magnitude, see the benchmark). ``busy_poll_us`` (realtime,
 default 0): each ``recv`` polls the socket without sleeping for this long before it blocks, so a
-frame handed out shortly before its end of frame is not delayed by a process wake-up (costs CPU). ``control_only=True`` joins without being a member (statistics, faults, shutdown; no traffic; never
+frame handed out shortly before its end of frame is not delayed by a process wake-up (costs CPU);
+the recommended realtime set-up (``cpu``, ``rt_priority``, ``busy_poll_us`` and the server's
+options) is in ``can_emulator/BUS.md``. ``control_only=True`` joins without being a member (statistics, faults, shutdown; no traffic; never
 waited for in lockstep).
 
 ``bus.clock`` is the bus's clock (``now()``, ``sleep()``; :mod:`can_emulator.clock`); message
