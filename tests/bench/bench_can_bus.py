@@ -8,7 +8,8 @@
    = (bus clock when ``recv`` returned it) - (its modelled end-of-frame timestamp). p50/p99 for
    several CPU placements, the last one the recommended realtime set-up of can_emulator/BUS.md
    (server pinned to CPU 0, members to CPU 1, all SCHED_FIFO 10, busy-poll windows of 300 µs,
-   ``--keep-awake``). Peer, same run: python-can ``virtual`` receive latency of the same
+   ``--keep-awake``), and that set-up once more with real AK80-9 nodes (``m03 motors``' node
+   runner, tiny plants) answering instead of the echoing stand-in. Peer, same run: python-can ``virtual`` receive latency of the same
    traffic pattern between two threads (its timestamps are the send time).
 
     python tests/bench/bench_can_bus.py [--frames 20000] [--seconds 4] [--json out.json]
@@ -182,8 +183,87 @@ def role_controller(a):
     bus.shutdown()
 
 
+def role_akmotors(a):
+    """Six emulated AK80-9 nodes (tiny plants) as ``m03 motors`` runs them (its NodeRunner), until
+    the controller's STOP frame; records delivered - modelled of every frame they receive."""
+    from can_emulator.node_runner import NodeRunner, build_motor_nodes
+    _pin(a.cpu)
+    bus = _bus(a.channel, a.dir, name="m03-motors", tx_queue_len=64, can_filters=[
+        {"can_id": j, "can_mask": 0x7FF, "extended": False} for j in (1, 2, 3, 4, 5, 6, STOP)])
+    late, stop = [], []
+    receive = bus.recv
+
+    def recv(timeout=None):
+        m = receive(timeout)
+        if m is not None:
+            late.append(bus.clock.now() - m.timestamp)
+            if m.arbitration_id == STOP:
+                stop.append(m)
+                return None
+        return m
+
+    bus.recv = recv
+    runner = NodeRunner(bus, [n for n, _p in build_motor_nodes(range(1, 7))])
+    wall_end = time.monotonic() + 120          # guard: never outlive the benchmark
+    error = None
+    try:
+        while not stop and time.monotonic() < wall_end:
+            runner.step()
+    except Exception as exc:  # noqa: BLE001 - reported to the orchestrator
+        error = repr(exc)
+    print(json.dumps({"late": late, "refused": 0, "error": error}), flush=True)
+    bus.shutdown()
+
+
+def role_akcontroller(a):
+    """The controller role for real AK80-9 nodes: enter motor mode, then 6 MIT commands per
+    period; a reply is of this cycle if its end of frame is after this cycle's first send
+    (AK replies carry state, not the command), else it is skipped as stale."""
+    from can_emulator import ak_protocol as ak
+    _pin(a.cpu)
+    bus = _bus(a.channel, a.dir, name="controller",
+               can_filters=[{"can_id": 0, "can_mask": 0x7FF, "extended": False}])
+    clock = bus.clock
+    for j in range(1, 7):
+        bus.send(can.Message(arbitration_id=j, is_extended_id=False,
+                             data=ak.special_frame(ak.Special.ENTER_MOTOR_MODE)))
+    while bus.recv(0.05) is not None:
+        pass
+    period = 1.0 / a.rate
+    late, missing, refused, stale = [], 0, 0, 0
+    t_next = clock.now() + 0.2
+    cycles = int(a.seconds * a.rate)
+    for k in range(cycles):
+        clock.sleep(t_next - clock.now())
+        t_cycle = clock.now()
+        for j in range(1, 7):
+            try:
+                bus.send(can.Message(arbitration_id=j, is_extended_id=False,
+                                     data=ak.pack_mit_command(0.01 * ((k + j) % 50), 0.0, 5.0,
+                                                              0.5, 0.0)))
+            except can.CanOperationError:
+                refused += 1
+        t_next += period
+        got = 0
+        while got < 6:
+            m = bus.recv(max(0.0, t_next - clock.now() - 50e-6))
+            if m is None:
+                missing += 6 - got
+                break
+            if m.timestamp < t_cycle:
+                stale += 1
+                continue
+            late.append(clock.now() - m.timestamp)
+            got += 1
+    _send_stop(bus)
+    print(json.dumps({"late": late, "missing": missing, "refused": refused, "cycles": cycles,
+                      "stale": stale}), flush=True)
+    bus.shutdown()
+
+
 ROLES = {"sender": role_sender, "receiver": role_receiver, "motors": role_motors,
-         "controller": role_controller, "poller": role_poller}
+         "controller": role_controller, "poller": role_poller, "akmotors": role_akmotors,
+         "akcontroller": role_akcontroller}
 
 
 # -- orchestration ----------------------------------------------------------------------------------
@@ -318,18 +398,20 @@ def virtual_latency(seconds, rate):
 
 
 def realtime_jitter(seconds, rate, server_cpu, member_cpu, spin_us=200, rt=None, tx_latency=0.0,
-                    busy_poll_us=0, motors_cpu="members", controller_busy_poll_us=None, **server_kw):
+                    busy_poll_us=0, motors_cpu="members", controller_busy_poll_us=None,
+                    roles=("motors", "controller"), **server_kw):
     """Lateness of every delivered frame; ``motors_cpu`` (default: ``member_cpu``) places the
     emulated motors apart from the controller, ``controller_busy_poll_us`` gives the
-    controller (the driver under test) its own busy-poll window."""
+    controller (the driver under test) its own busy-poll window; ``roles`` = ("akmotors",
+    "akcontroller") runs real AK80-9 nodes instead of the echoing stand-in."""
     if tx_latency:
         server_kw["tx_latency"] = tx_latency
     motors_cpu = member_cpu if motors_cpu == "members" else motors_cpu
     ctl = {"seconds": seconds, "rate": rate}
     if controller_busy_poll_us is not None:
         ctl["busy_poll_us"] = controller_busy_poll_us
-    m, c = _run("realtime", [("motors", motors_cpu, {"seconds": seconds}),
-                             ("controller", member_cpu, ctl)],
+    m, c = _run("realtime", [(roles[0], motors_cpu, {"seconds": seconds}),
+                             (roles[1], member_cpu, ctl)],
                 cpu=server_cpu, spin_us=spin_us, rt=rt, busy_poll_us=busy_poll_us, **server_kw)
     return (c["late"] + m["late"], c["missing"], c["refused"] + m["refused"], c["cycles"],
             c.get("stale", 0))
@@ -397,7 +479,10 @@ def main(argv=None) -> int:
                        ("srv0 mem1 FIFO keep-awake", 0, 1, 10, 0.0, 0, {"keep_awake": True}),
                        # the recommended realtime set-up (can_emulator/BUS.md)
                        ("RECOMMENDED: srv0 mem1 FIFO poll300 keep-awake", 0, 1, 10, 0.0, 300,
-                        {"keep_awake": True})]
+                        {"keep_awake": True}),
+                       # the same with m03 motors' AK80-9 nodes (tiny plants) as the motors
+                       ("RECOMMENDED, real AK80-9 nodes", 0, 1, 10, 0.0, 300,
+                        {"keep_awake": True, "roles": ("akmotors", "akcontroller")})]
     for label, scpu, mcpu, rt, txl, bpoll, extra in placements:
         if rt and os.geteuid() != 0:
             print(f"  {label:30s}: skipped (SCHED_FIFO needs root)")
