@@ -41,6 +41,7 @@ from scipy.optimize import least_squares
 
 from ..framework import PlantModel
 from . import units
+from .accumulate import Accumulator
 from .errors import DataError, MapError
 from .preprocess import Prepared
 
@@ -284,18 +285,21 @@ class EquationError:
                 k3 = fz(dM, zc + hs / 2 * k2, ps)
                 k4 = fz(dB, zc + hs * k3, ps)
                 zc = zc + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-            zstep = ca.Function("zstep", [za, dka, dkb, ps], [zc])
-            self._zstep = zstep
-            self._zacc_fn = None      # built (and maybe compiled) on first use: a shared
-            self._m_sub = m_sub       # trajectory from the cache may make it unnecessary
-            self._zstep_parts = (za, dka, dkb, ps, zc)
-            self._zsacc: dict[tuple, ca.Function] = {}
             x0 = model.initial_state(ps)
             z0 = ca.vertcat(*[x0[i] for i in internal])
             self._z0 = ca.Function("z0", [ps], [z0, ca.jacobian(z0, ps)])
-            # the parameters the internal-state trajectory depends on (structurally)
+            # the parameters the internal-state trajectory depends on (structurally); the step
+            # functions take only those (pz = p[z_dep]), so that another candidate model with the
+            # same internal states has the same step (the same compiled code, see accumulate.py)
             cols = set(ca.jacobian(zc, ps).sparsity().get_col()) | set(ca.jacobian(z0, ps).sparsity().get_col())
             self._z_dep = sorted(cols)
+            pz = ca.SX.sym("pz", len(self._z_dep))
+            zc = ca.substitute(zc, ps[self._z_dep], pz) if self._z_dep else zc
+            self._zstep = ca.Function("zstep", [za, dka, dkb, pz], [zc])
+            self._zacc_fn = None      # built (and maybe compiled) on first use: a shared
+            self._m_sub = m_sub       # trajectory from the cache may make it unnecessary
+            self._zstep_parts = (za, dka, dkb, pz, zc)
+            self._zsacc: dict[tuple, Accumulator] = {}
         known_idx = [i for i in range(model.nx) if i in sval]
         self._known_names = [snames[i] for i in known_idx]
         self._xknown = ca.Function("xk", [dk, ps], [ca.vertcat(*[sval[i] for i in known_idx])]).map(n_eval)
@@ -341,19 +345,13 @@ class EquationError:
 
     # ------------------------------------------------------------------ evaluation
     MAX_EVAL = 4000       # evaluated samples at most (the stride grows for long logs)
-    JIT_MIN_WORK = 40000  # state-steps above which the accumulation is compiled to C (~1 s of gcc)
+    JIT_MIN_WORK = 40000  # state-steps × sub-steps above which the accumulation is compiled to C
 
-    def _compile(self, fun: ca.Function, work: int) -> ca.Function:
-        """Long accumulations are JIT-compiled (CasADi C code generation + gcc), ~5x faster than
-        CasADi's virtual machine; falls back to the VM if no compiler works."""
-        if work < self.JIT_MIN_WORK:
-            return fun
-        try:
-            a = [ca.MX.sym(f"i{k}", fun.size_in(k)) for k in range(fun.n_in())]
-            return ca.Function(fun.name() + "_jit", a, fun(*a),
-                               {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"]}})
-        except Exception:  # noqa: BLE001 - no working C compiler: the VM is correct, only slower
-            return fun
+    def _accumulator(self, step: ca.Function, width: int) -> Accumulator:
+        """The step accumulated over the integration grid: compiled to C for long accumulations
+        (``width`` states and sensitivities per step), CasADi's virtual machine otherwise."""
+        Nz = self._zidx.size
+        return Accumulator(step, Nz - 1, compile=Nz * self._m_sub * width >= self.JIT_MIN_WORK)
 
     def _gJ(self, free: tuple[int, ...]) -> ca.Function:
         """Residuals with their Jacobians to p[free] and to the internal states, per sample."""
@@ -364,18 +362,23 @@ class EquationError:
             self._gJmaps[free] = f.map(self.t_eval.size)
         return self._gJmaps[free]
 
-    def _zs_acc(self, free: tuple[int, ...]) -> ca.Function:
-        """Accumulation of the internal states with their sensitivities to p[free]."""
-        if free not in self._zsacc:
-            za, dka, dkb, ps, zc = self._zstep_parts
-            nf = len(free)
+    def _zs_acc(self, zfree: tuple[int, ...]) -> Accumulator:
+        """Accumulation of the internal states with their sensitivities to p[zfree] (indices
+        into the full parameter vector, each one of ``_z_dep``)."""
+        if zfree not in self._zsacc:
+            za, dka, dkb, pz, zc = self._zstep_parts
+            loc = [self._z_dep.index(i) for i in zfree]
+            nf = len(zfree)
             Ssym = ca.SX.sym("S", self.nz, nf)
-            Sn = ca.mtimes(ca.jacobian(zc, za), Ssym) + ca.jacobian(zc, ps[list(free)])
-            f = ca.Function("zsstep", [ca.vertcat(za, ca.vec(Ssym)), dka, dkb, ps],
+            Sn = ca.mtimes(ca.jacobian(zc, za), Ssym) + ca.jacobian(zc, pz[loc])
+            f = ca.Function("zsstep", [ca.vertcat(za, ca.vec(Ssym)), dka, dkb, pz],
                             [ca.vertcat(zc, ca.vec(Sn))])
-            Nz = self._zidx.size
-            self._zsacc[free] = self._compile(f.mapaccum("zsacc", Nz - 1), Nz * self._m_sub * self.nz * (1 + nf))
-        return self._zsacc[free]
+            self._zsacc[zfree] = self._accumulator(f, self.nz * (1 + nf))
+        return self._zsacc[zfree]
+
+    def _pz(self, p) -> np.ndarray:
+        """The parameters the internal-state steps take: p[z_dep]."""
+        return np.asarray(p, float)[self._z_dep]
 
     @staticmethod
     def _pm(p, n):
@@ -401,9 +404,8 @@ class EquationError:
             return None
         z0, _ = self._z0(p)
         if self._zacc_fn is None:
-            Nz = self._zidx.size
-            self._zacc_fn = self._compile(self._zstep.mapaccum("zacc", Nz - 1), Nz * self._m_sub * self.nz)
-        Z = np.asarray(self._zacc_fn(z0, self.Dz[:, :-1], self.Dz[:, 1:], self._pm(p, 0)))
+            self._zacc_fn = self._accumulator(self._zstep, self.nz)
+        Z = self._zacc_fn(z0, self.Dz[:, :-1], self.Dz[:, 1:], self._pz(p))
         return np.hstack([np.asarray(z0).reshape(-1, 1), Z])
 
     def _zkey(self, p) -> tuple:
@@ -452,8 +454,7 @@ class EquationError:
                 z0, dz0 = self._z0(p)
                 dz0 = np.asarray(dz0).reshape(self.nz, npar)[:, zfree]
                 zs0 = np.concatenate([np.asarray(z0).ravel(), dz0.ravel(order="F")])
-                acc = np.asarray(self._zs_acc(tuple(zfree))(zs0, self.Dz[:, :-1], self.Dz[:, 1:],
-                                                            self._pm(p, 0)))
+                acc = self._zs_acc(tuple(zfree))(zs0, self.Dz[:, :-1], self.Dz[:, 1:], self._pz(p))
                 acc = np.hstack([zs0.reshape(-1, 1), acc])[:, self._zpos]
                 Z = acc[: self.nz]
                 self._zstore(self._zkey(p), Z)
