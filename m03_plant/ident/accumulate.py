@@ -27,7 +27,7 @@ import tempfile
 import casadi as ca
 import numpy as np
 
-MIN_WORK = 40000   # steps × state size above which the accumulation is compiled (~0.5 s of gcc)
+MIN_WORK = 40000   # steps × state size above which the accumulation is compiled (~0.4 s of gcc -O1: -O2 takes twice as long to compile and runs no faster)
 
 _DRIVER = r"""
 /* the driver: x_{k+1} = step(x_k, a_k, b_k, p), columns of a, b and out contiguous */
@@ -89,7 +89,7 @@ def _library(step: ca.Function) -> ctypes.CDLL | None:
             with open(c_file, "w") as fh:
                 fh.write(src)
             try:
-                subprocess.run([cc, "-O2", "-fPIC", "-shared", "-Wl,-Bsymbolic", "-o", so_file, c_file, "-lm"],
+                subprocess.run([cc, "-O1", "-fPIC", "-shared", "-Wl,-Bsymbolic", "-o", so_file, c_file, "-lm"],
                                check=True, capture_output=True, timeout=120)
                 lib = ctypes.CDLL(so_file)
                 f = lib.m03_accumulate
@@ -103,40 +103,45 @@ def _library(step: ca.Function) -> ctypes.CDLL | None:
 
 
 class Accumulator:
-    """``acc(x0, A, B, p)`` -> (nx, n) array: the states after each of the ``n`` steps.
+    """``acc(x0, p)`` -> (nx, n) array: the states after each of the ``n`` steps along the data.
 
     ``step(x, a, b, p) -> x_next`` is an SX function with dense inputs and output; ``A`` and ``B``
-    are (na, n) arrays (step k gets their columns k), ``p`` is constant over the steps."""
+    are (na, n) arrays (step k gets their columns k), fixed for the accumulator's life (converted
+    once: a conversion per call cost as much as the evaluation); ``p`` is constant over the steps.
+    ``compile`` None: compiled when steps × states ≥ ``MIN_WORK``."""
 
-    def __init__(self, step: ca.Function, n_steps: int, compile: bool | None = None):
-        self.n = int(n_steps)
+    def __init__(self, step: ca.Function, A: np.ndarray, B: np.ndarray, compile: bool | None = None):
+        self.na, self.n = A.shape
+        if B.shape != A.shape or step.size1_in(1) != self.na:
+            raise ValueError(f"accumulation data of shape {A.shape}, {B.shape} for a step taking "
+                             f"{step.size1_in(1)} data values")
         self.nx = step.size1_out(0)
-        self.na = step.size1_in(1)
         args = step.sx_in()
         self.step = ca.Function("m03_ident_step", args, [ca.densify(step.call(args)[0])])
-        work = self.n * self.nx
-        self._lib = _library(self.step) if (compile if compile is not None else work >= MIN_WORK) else None
-        self._vm = None
+        if compile is None:
+            compile = self.n * self.nx >= MIN_WORK
+        self._lib = _library(self.step) if compile else None
+        if self._lib is None:
+            self._vm = self.step.mapaccum("acc", self.n)
+            self._A, self._B = ca.DM(A), ca.DM(B)
+        else:
+            self._A = np.asfortranarray(A, dtype=float)
+            self._B = np.asfortranarray(B, dtype=float)
 
     @property
     def compiled(self) -> bool:
         return self._lib is not None
 
-    def __call__(self, x0, A: np.ndarray, B: np.ndarray, p) -> np.ndarray:
+    def __call__(self, x0, p) -> np.ndarray:
         x0 = np.ascontiguousarray(np.asarray(x0, float).ravel())
         p = np.ascontiguousarray(np.asarray(p, float).ravel())
         if self._lib is None:
-            if self._vm is None:
-                self._vm = self.step.mapaccum("acc", self.n)
-            return np.asarray(self._vm(x0, A, B, p)).reshape(self.nx, self.n)
-        A = np.asfortranarray(A, dtype=float)
-        B = np.asfortranarray(B, dtype=float)
-        if A.shape != (self.na, self.n) or B.shape != (self.na, self.n):
-            raise ValueError(f"accumulation data of shape {A.shape}, {B.shape}; expected {(self.na, self.n)}")
+            return np.asarray(self._vm(x0, self._A, self._B, p)).reshape(self.nx, self.n)
         out = np.empty((self.nx, self.n), order="F")
         dp = ctypes.POINTER(ctypes.c_double)
-        flag = self._lib.m03_accumulate(self.n, self.nx, self.na, x0.ctypes.data_as(dp), A.ctypes.data_as(dp),
-                                        B.ctypes.data_as(dp), p.ctypes.data_as(dp), out.ctypes.data_as(dp))
+        flag = self._lib.m03_accumulate(self.n, self.nx, self.na, x0.ctypes.data_as(dp),
+                                        self._A.ctypes.data_as(dp), self._B.ctypes.data_as(dp),
+                                        p.ctypes.data_as(dp), out.ctypes.data_as(dp))
         if flag:
             raise RuntimeError(f"compiled state accumulation failed (flag {flag})")
         return np.ascontiguousarray(out)

@@ -241,6 +241,7 @@ class EquationError:
         # internal states by a mapaccum'ed RK4 step with forward sensitivities dz/dp
         n_eval = idx.size
         self.Dsel = D[:, idx]
+        self._Dsel_dm = ca.DM(self.Dsel)   # converted once: a conversion per call cost as much as the evaluation
         self._gmap = g.map(n_eval)
         self._g_parts = (dk, zs, ps, rvec)
         self._gJmaps: dict[tuple, ca.Function] = {}
@@ -317,7 +318,7 @@ class EquationError:
         if self._B is None:
             return None
         nd = self.n_dyn
-        B = np.asarray(self._Bmap(self.Dsel, self._zsel(p), self._pm(p, 0)))
+        B = np.asarray(self._Bmap(self._Dsel_dm, self._zsel(p), self._pm(p, 0)))
         B = B.reshape(nd, nd, -1, order="F")  # (nd*nd, n), each column a column-major B
         B = np.moveaxis(B, 2, 0)
         # pinv: a sample where a torque input is clamped (B singular) gets no torque residual there
@@ -351,7 +352,8 @@ class EquationError:
         """The step accumulated over the integration grid: compiled to C for long accumulations
         (``width`` states and sensitivities per step), CasADi's virtual machine otherwise."""
         Nz = self._zidx.size
-        return Accumulator(step, Nz - 1, compile=Nz * self._m_sub * width >= self.JIT_MIN_WORK)
+        return Accumulator(step, self.Dz[:, :-1], self.Dz[:, 1:],
+                           compile=Nz * self._m_sub * width >= self.JIT_MIN_WORK)
 
     def _gJ(self, free: tuple[int, ...]) -> ca.Function:
         """Residuals with their Jacobians to p[free] and to the internal states, per sample."""
@@ -389,12 +391,12 @@ class EquationError:
         """RMS of the measured quantity each residual row compares with (the torque applied, the
         estimated acceleration, the measured output) on the masked samples: the scale against
         which a residual is small or large."""
-        R = np.asarray(self._refs.map(self.t_eval.size)(self.Dsel, self._pm(p, 0)))
+        R = np.asarray(self._refs.map(self.t_eval.size)(self._Dsel_dm, self._pm(p, 0)))
         return {s: float(np.sqrt(np.mean(R[i, mask] ** 2))) for i, s in enumerate(self.signals)}
 
     def known_states(self, p: np.ndarray) -> dict[str, np.ndarray]:
         """The states reconstructed from data, by name, on the evaluated samples."""
-        X = np.asarray(self._xknown(self.Dsel, self._pm(p, 0)))
+        X = np.asarray(self._xknown(self._Dsel_dm, self._pm(p, 0)))
         return {n: X[k] for k, n in enumerate(self._known_names)}
 
     def internal_states(self, p: np.ndarray) -> np.ndarray | None:
@@ -405,7 +407,7 @@ class EquationError:
         z0, _ = self._z0(p)
         if self._zacc_fn is None:
             self._zacc_fn = self._accumulator(self._zstep, self.nz)
-        Z = self._zacc_fn(z0, self.Dz[:, :-1], self.Dz[:, 1:], self._pz(p))
+        Z = self._zacc_fn(z0, self._pz(p))
         return np.hstack([np.asarray(z0).reshape(-1, 1), Z])
 
     def _zkey(self, p) -> tuple:
@@ -432,7 +434,7 @@ class EquationError:
 
     def residuals(self, p: np.ndarray) -> np.ndarray:
         """Residual array (n_signals, n_eval) at the full parameter vector ``p``."""
-        r = np.asarray(self._gmap(self.Dsel, self._zsel(p), self._pm(p, self.t_eval.size)))
+        r = np.asarray(self._gmap(self._Dsel_dm, self._zsel(p), self._pm(p, self.t_eval.size)))
         return self._apply_w(r)
 
     def residuals_and_jacobian(self, p: np.ndarray, free: list[int] | None = None
@@ -454,7 +456,7 @@ class EquationError:
                 z0, dz0 = self._z0(p)
                 dz0 = np.asarray(dz0).reshape(self.nz, npar)[:, zfree]
                 zs0 = np.concatenate([np.asarray(z0).ravel(), dz0.ravel(order="F")])
-                acc = self._zs_acc(tuple(zfree))(zs0, self.Dz[:, :-1], self.Dz[:, 1:], self._pz(p))
+                acc = self._zs_acc(tuple(zfree))(zs0, self._pz(p))
                 acc = np.hstack([zs0.reshape(-1, 1), acc])[:, self._zpos]
                 Z = acc[: self.nz]
                 self._zstore(self._zkey(p), Z)
@@ -464,7 +466,7 @@ class EquationError:
                     S[:, free.index(i)] = Sz[:, c]
         else:
             Z = np.zeros((0, n))
-        r, Jp, Jz = self._gJ(tuple(free))(self.Dsel, Z, self._pm(p, n))
+        r, Jp, Jz = self._gJ(tuple(free))(self._Dsel_dm, Z, self._pm(p, n))
         r = np.asarray(r)
         J = np.asarray(Jp).reshape(self.nr, n, nf).transpose(1, 0, 2)
         if S is not None:
