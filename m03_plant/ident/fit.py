@@ -274,32 +274,34 @@ class EquationError:
             za = ca.SX.sym("za", nz)
             dka = ca.SX.sym("dka", 3 * ns)
             dkb = ca.SX.sym("dkb", 3 * ns)
-            hs = h / m_sub
-            zc = za
-            interp = _hermite_interp(ns, h)
-
-            for s_ in range(m_sub):
-                a0, a1, a2 = s_ / m_sub, (s_ + 0.5) / m_sub, (s_ + 1.0) / m_sub
-                dA, dM, dB = interp(dka, dkb, a0), interp(dka, dkb, a1), interp(dka, dkb, a2)
-                k1 = fz(dA, zc, ps)
-                k2 = fz(dM, zc + hs / 2 * k1, ps)
-                k3 = fz(dM, zc + hs / 2 * k2, ps)
-                k4 = fz(dB, zc + hs * k3, ps)
-                zc = zc + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            # one RK4 sub-step from the fraction a0 of the step to a2 (midpoint a1), step length h,
+            # sub-step length hs: the table of these constants (one column per sub-step) is the
+            # accumulator's, so that the sub-step's code is the same for every step length
+            cs = ca.SX.sym("c", 5)
+            a0, a1, a2, h_, hs_ = (cs[k] for k in range(5))
+            interp = _hermite_interp(ns)
+            dA, dM, dB = interp(dka, dkb, a0, h_), interp(dka, dkb, a1, h_), interp(dka, dkb, a2, h_)
+            k1 = fz(dA, za, ps)
+            k2 = fz(dM, za + hs_ / 2 * k1, ps)
+            k3 = fz(dM, za + hs_ / 2 * k2, ps)
+            k4 = fz(dB, za + hs_ * k3, ps)
+            zn = za + hs_ / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            self._zsub_table = np.array([[s_ / m_sub, (s_ + 0.5) / m_sub, (s_ + 1.0) / m_sub, h, h / m_sub]
+                                         for s_ in range(m_sub)]).T
             x0 = model.initial_state(ps)
             z0 = ca.vertcat(*[x0[i] for i in internal])
             self._z0 = ca.Function("z0", [ps], [z0, ca.jacobian(z0, ps)])
-            # the parameters the internal-state trajectory depends on (structurally); the step
+            # the parameters the internal-state trajectory depends on (structurally); the sub-step
             # functions take only those (pz = p[z_dep]), so that another candidate model with the
-            # same internal states has the same step (the same compiled code, see accumulate.py)
-            cols = set(ca.jacobian(zc, ps).sparsity().get_col()) | set(ca.jacobian(z0, ps).sparsity().get_col())
+            # same internal states has the same sub-step (the same compiled code, see accumulate.py)
+            cols = set(ca.jacobian(zn, ps).sparsity().get_col()) | set(ca.jacobian(z0, ps).sparsity().get_col())
             self._z_dep = sorted(cols)
             pz = ca.SX.sym("pz", len(self._z_dep))
-            zc = ca.substitute(zc, ps[self._z_dep], pz) if self._z_dep else zc
-            self._zstep = ca.Function("zstep", [za, dka, dkb, pz], [zc])
+            zn = ca.substitute(zn, ps[self._z_dep], pz) if self._z_dep else zn
+            self._zsub = ca.Function("zsub", [za, dka, dkb, cs, pz], [zn])
             self._zacc_fn = None      # built (and maybe compiled) on first use: a shared
             self._m_sub = m_sub       # trajectory from the cache may make it unnecessary
-            self._zstep_parts = (za, dka, dkb, pz, zc)
+            self._zsub_parts = (za, dka, dkb, cs, pz, zn)
             self._zsacc: dict[tuple, Accumulator] = {}
         known_idx = [i for i in range(model.nx) if i in sval]
         self._known_names = [snames[i] for i in known_idx]
@@ -348,11 +350,11 @@ class EquationError:
     MAX_EVAL = 4000       # evaluated samples at most (the stride grows for long logs)
     JIT_MIN_WORK = 40000  # state-steps × sub-steps above which the accumulation is compiled to C
 
-    def _accumulator(self, step: ca.Function, width: int) -> Accumulator:
-        """The step accumulated over the integration grid: compiled to C for long accumulations
-        (``width`` states and sensitivities per step), CasADi's virtual machine otherwise."""
+    def _accumulator(self, sub: ca.Function, width: int) -> Accumulator:
+        """The RK4 sub-step accumulated over the integration grid: compiled to C for long
+        accumulations (``width`` states and sensitivities), CasADi's virtual machine otherwise."""
         Nz = self._zidx.size
-        return Accumulator(step, self.Dz[:, :-1], self.Dz[:, 1:],
+        return Accumulator(sub, self.Dz[:, :-1], self.Dz[:, 1:], self._zsub_table,
                            compile=Nz * self._m_sub * width >= self.JIT_MIN_WORK)
 
     def _gJ(self, free: tuple[int, ...]) -> ca.Function:
@@ -368,13 +370,13 @@ class EquationError:
         """Accumulation of the internal states with their sensitivities to p[zfree] (indices
         into the full parameter vector, each one of ``_z_dep``)."""
         if zfree not in self._zsacc:
-            za, dka, dkb, pz, zc = self._zstep_parts
+            za, dka, dkb, cs, pz, zn = self._zsub_parts
             loc = [self._z_dep.index(i) for i in zfree]
             nf = len(zfree)
             Ssym = ca.SX.sym("S", self.nz, nf)
-            Sn = ca.mtimes(ca.jacobian(zc, za), Ssym) + ca.jacobian(zc, pz[loc])
-            f = ca.Function("zsstep", [ca.vertcat(za, ca.vec(Ssym)), dka, dkb, pz],
-                            [ca.vertcat(zc, ca.vec(Sn))])
+            Sn = ca.mtimes(ca.jacobian(zn, za), Ssym) + ca.jacobian(zn, pz[loc])
+            f = ca.Function("zssub", [ca.vertcat(za, ca.vec(Ssym)), dka, dkb, cs, pz],
+                            [ca.vertcat(zn, ca.vec(Sn))])
             self._zsacc[zfree] = self._accumulator(f, self.nz * (1 + nf))
         return self._zsacc[zfree]
 
@@ -406,7 +408,7 @@ class EquationError:
             return None
         z0, _ = self._z0(p)
         if self._zacc_fn is None:
-            self._zacc_fn = self._accumulator(self._zstep, self.nz)
+            self._zacc_fn = self._accumulator(self._zsub, self.nz)
         Z = self._zacc_fn(z0, self._pz(p))
         return np.hstack([np.asarray(z0).reshape(-1, 1), Z])
 
@@ -530,30 +532,32 @@ class EquationError:
         return float(np.sum(robust_rho(r * r, loss)))
 
 
-_HERMITE: dict[tuple[int, float], ca.Function] = {}
+_HERMITE: list[ca.Function] = []
 
 
-def _hermite_interp(ns: int, h: float) -> ca.Function:
-    """``interp(dka, dkb, a)``: the data vector (value, d1, d2 of ``ns`` signals) at the fraction
-    ``a`` of a step of length ``h`` between two samples: cubic Hermite for each value (from its
-    derivative) and each first derivative (from the second), the second derivative linear. A
-    linear interpolation's O(h²) error would swamp small differences of large signals, such as a
-    cable's stretch rate. One SX function per (ns, h), inlined into each RK4 sub-step's
+def _hermite_interp(ns: int) -> ca.Function:
+    """``interp(dka, dkb, a, h)``: the data vector (value, d1, d2 of ``ns`` signals) at the
+    fraction ``a`` of a step of length ``h`` between two samples: cubic Hermite for each value
+    (from its derivative) and each first derivative (from the second), the second derivative
+    linear. A linear interpolation's O(h²) error would swamp small differences of large signals,
+    such as a cable's stretch rate. One SX function per ``ns``, inlined into the RK4 sub-step's
     expression by CasADi (built once: building it in Python per sub-step cost most of a
     candidate model's set-up time)."""
-    key = (ns, float(h))
-    if key not in _HERMITE:
-        dka, dkb, a = ca.SX.sym("dka", 3 * ns), ca.SX.sym("dkb", 3 * ns), ca.SX.sym("a")
-        h00, h10 = 2 * a ** 3 - 3 * a ** 2 + 1, a ** 3 - 2 * a ** 2 + a
-        h01, h11 = -2 * a ** 3 + 3 * a ** 2, a ** 3 - a ** 2
-        v0, g0, c0 = dka[0::3], dka[1::3], dka[2::3]
-        v1, g1, c1 = dkb[0::3], dkb[1::3], dkb[2::3]
-        val = h00 * v0 + h10 * h * g0 + h01 * v1 + h11 * h * g1
-        der = h00 * g0 + h10 * h * c0 + h01 * g1 + h11 * h * c1
-        acc = (1 - a) * c0 + a * c1
-        out = ca.reshape(ca.horzcat(val, der, acc).T, 3 * ns, 1)
-        _HERMITE[key] = ca.Function("interp", [dka, dkb, a], [out])
-    return _HERMITE[key]
+    for f in _HERMITE:
+        if f.size1_in(0) == 3 * ns:
+            return f
+    dka, dkb = ca.SX.sym("dka", 3 * ns), ca.SX.sym("dkb", 3 * ns)
+    a, h = ca.SX.sym("a"), ca.SX.sym("h")
+    h00, h10 = 2 * a ** 3 - 3 * a ** 2 + 1, a ** 3 - 2 * a ** 2 + a
+    h01, h11 = -2 * a ** 3 + 3 * a ** 2, a ** 3 - a ** 2
+    v0, g0, c0 = dka[0::3], dka[1::3], dka[2::3]
+    v1, g1, c1 = dkb[0::3], dkb[1::3], dkb[2::3]
+    val = h00 * v0 + h10 * h * g0 + h01 * v1 + h11 * h * g1
+    der = h00 * g0 + h10 * h * c0 + h01 * g1 + h11 * h * c1
+    acc = (1 - a) * c0 + a * c1
+    out = ca.reshape(ca.horzcat(val, der, acc).T, 3 * ns, 1)
+    _HERMITE.append(ca.Function("interp", [dka, dkb, a, h], [out]))
+    return _HERMITE[-1]
 
 
 def robust_rho(z: np.ndarray, loss: str) -> np.ndarray:
