@@ -70,6 +70,38 @@ def _is_const_linear(expr: ca.SX, wrt: ca.SX, others: list[ca.SX]) -> tuple[int,
     return i, c
 
 
+class _BufferedMap:
+    """A CasADi Function mapped over the evaluated samples, evaluated on bound numpy buffers
+    (``Function.buffer``): no conversion of inputs and outputs per call (the conversions of a
+    4000-sample map cost as much as its evaluation). ``f`` takes (data, internal states,
+    parameters) per sample; the parameters are shared by every sample (``reduce_in``), the data
+    are bound once. ``__call__(Z, p)`` returns copies of the outputs, each (rows, n·cols) as
+    CasADi's map lays them out."""
+
+    def __init__(self, f: ca.Function, n: int, D: np.ndarray):
+        args = f.sx_in()
+        f = ca.Function(f.name(), args, [ca.densify(o) for o in f.call(args)])
+        self.f = f.map(f.name() + "_map", "serial", n, [2], [])
+        self.buf, self._eval = self.f.buffer()
+        self._D = np.asarray(D, float).ravel(order="F").copy()
+        self._Z = np.zeros(self.f.nnz_in(1))
+        self._p = np.zeros(self.f.nnz_in(2))
+        self._out = [np.zeros(self.f.nnz_out(k)) for k in range(self.f.n_out())]
+        self.buf.set_arg(0, memoryview(self._D))
+        self.buf.set_arg(1, memoryview(self._Z))
+        self.buf.set_arg(2, memoryview(self._p))
+        for k, o in enumerate(self._out):
+            self.buf.set_res(k, memoryview(o))
+
+    def __call__(self, Z: np.ndarray, p: np.ndarray) -> list[np.ndarray]:
+        self._Z[:] = np.asarray(Z, float).ravel(order="F")
+        self._p[:] = np.asarray(p, float).ravel()
+        self._eval()
+        if self.buf.ret():
+            raise RuntimeError(f"evaluation of {self.f.name()} failed (code {self.buf.ret()})")
+        return [o.reshape(self.f.size_out(k), order="F").copy() for k, o in enumerate(self._out)]
+
+
 class EquationError:
     """The equation-error residual of one plant on one prepared log.
 
@@ -80,7 +112,7 @@ class EquationError:
     def __init__(self, model: PlantModel, prep: Prepared, constants: dict[str, float] | None = None,
                  derive: tuple[str, ...] = (), stride: int | None = None, substeps: int | None = None,
                  edge: int | None = None, exclude_outputs: tuple[str, ...] = (),
-                 z_cache: dict | None = None):
+                 z_cache: dict | None = None, data_cache: dict | None = None):
         self.model = model
         self.prep = prep
         constants = dict(constants or {})
@@ -221,12 +253,17 @@ class EquationError:
         g = ca.Function("g", [dk, zs, ps], [rvec])
         self.nr = rvec.numel()
 
-        # data matrix
+        # data matrix (``data_cache``: shared by the models fitted to the same prepared log, which
+        # must not change while the cache is in use)
         N = prep.t.size
-        D = np.empty((3 * ns, N))
-        for i, m in enumerate(measured):
-            D[3 * i], D[3 * i + 1], D[3 * i + 2] = prep.value[m], prep.d1[m], prep.d2[m]
-        self.D = D
+        cache = data_cache if data_cache is not None else {}
+        if ("D", tuple(measured)) not in cache:
+            D = np.empty((3 * ns, N))
+            for i, m in enumerate(measured):
+                D[3 * i], D[3 * i + 1], D[3 * i + 2] = prep.value[m], prep.d1[m], prep.d2[m]
+            D.flags.writeable = False
+            cache[("D", tuple(measured))] = D
+        D = self.D = cache[("D", tuple(measured))]
         w = prep.window
         self.edge = w if edge is None else int(edge)   # SG 'interp' edges are less accurate: drop
         self.stride = (max(1, w // 5, int(np.ceil((N - 2 * self.edge) / self.MAX_EVAL)))
@@ -241,8 +278,8 @@ class EquationError:
         # internal states by a mapaccum'ed RK4 step with forward sensitivities dz/dp
         n_eval = idx.size
         self.Dsel = D[:, idx]
-        self._Dsel_dm = ca.DM(self.Dsel)   # converted once: a conversion per call cost as much as the evaluation
-        self._gmap = g.map(n_eval)
+        self._dsel_dm = None
+        self._gmap = _BufferedMap(g, n_eval, self.Dsel)
         self._g_parts = (dk, zs, ps, rvec)
         self._gJmaps: dict[tuple, ca.Function] = {}
         self.nz = nz
@@ -259,13 +296,18 @@ class EquationError:
         self._zpos = (idx - first) // self.zstride
         # the integration data are block means over each zstride (an anti-aliasing boxcar): the
         # smoothed rates still carry some high-frequency noise, which point samples would alias
-        if self.zstride > 1:
-            c = np.cumsum(np.pad(D, ((0, 0), (1, 0))), axis=1)
-            lo = np.clip(self._zidx - self.zstride // 2, 0, N)
-            hi = np.clip(self._zidx + (self.zstride + 1) // 2, 0, N)
-            self.Dz = (c[:, hi] - c[:, lo]) / (hi - lo)
-        else:
-            self.Dz = D[:, self._zidx]
+        zkey = ("Dz", tuple(measured), self.zstride, first)
+        if zkey not in cache:
+            if self.zstride > 1:
+                c = np.cumsum(np.pad(D, ((0, 0), (1, 0))), axis=1)
+                lo = np.clip(self._zidx - self.zstride // 2, 0, N)
+                hi = np.clip(self._zidx + (self.zstride + 1) // 2, 0, N)
+                Dz = (c[:, hi] - c[:, lo]) / (hi - lo)
+            else:
+                Dz = D[:, self._zidx]
+            Dz.flags.writeable = False
+            cache[zkey] = Dz
+        self.Dz = cache[zkey]
         self.z_cache = z_cache if z_cache is not None else {}
         if nz:
             h = prep.dt * self.zstride
@@ -305,10 +347,8 @@ class EquationError:
             self._zsacc: dict[tuple, Accumulator] = {}
         known_idx = [i for i in range(model.nx) if i in sval]
         self._known_names = [snames[i] for i in known_idx]
-        self._xknown = ca.Function("xk", [dk, ps], [ca.vertcat(*[sval[i] for i in known_idx])]).map(n_eval)
+        self._xknown = ca.Function("xk", [dk, ps], [ca.vertcat(*[sval[i] for i in known_idx])])
         self.pnames = [p.name for p in model.parameters]
-        if self._B is not None:
-            self._Bmap = self._B.map(n_eval)
         self.W = None
         if self._B is not None:
             self.set_weights(self.torque_weights(np.array(model.parameter_values(), float)))
@@ -320,7 +360,7 @@ class EquationError:
         if self._B is None:
             return None
         nd = self.n_dyn
-        B = np.asarray(self._Bmap(self._Dsel_dm, self._zsel(p), self._pm(p, 0)))
+        B = np.asarray(self._B.map(self.t_eval.size)(self._Dsel_dm, self._zsel(p), self._pm(p, 0)))
         B = B.reshape(nd, nd, -1, order="F")  # (nd*nd, n), each column a column-major B
         B = np.moveaxis(B, 2, 0)
         # pinv: a sample where a torque input is clamped (B singular) gets no torque residual there
@@ -357,13 +397,13 @@ class EquationError:
         return Accumulator(sub, self.Dz[:, :-1], self.Dz[:, 1:], self._zsub_table,
                            compile=Nz * self._m_sub * width >= self.JIT_MIN_WORK)
 
-    def _gJ(self, free: tuple[int, ...]) -> ca.Function:
+    def _gJ(self, free: tuple[int, ...]) -> _BufferedMap:
         """Residuals with their Jacobians to p[free] and to the internal states, per sample."""
         if free not in self._gJmaps:
             dk, zs, ps, rvec = self._g_parts
             f = ca.Function("gJ", [dk, zs, ps], [rvec, ca.jacobian(rvec, ps[list(free)]),
                                                  ca.jacobian(rvec, zs)])
-            self._gJmaps[free] = f.map(self.t_eval.size)
+            self._gJmaps[free] = _BufferedMap(f, self.t_eval.size, self.Dsel)
         return self._gJmaps[free]
 
     def _zs_acc(self, zfree: tuple[int, ...]) -> Accumulator:
@@ -379,6 +419,14 @@ class EquationError:
                             [ca.vertcat(zn, ca.vec(Sn))])
             self._zsacc[zfree] = self._accumulator(f, self.nz * (1 + nf))
         return self._zsacc[zfree]
+
+    @property
+    def _Dsel_dm(self) -> ca.DM:
+        """The evaluated samples' data as a CasADi matrix (for the rarely called maps; converted
+        once, on first use)."""
+        if self._dsel_dm is None:
+            self._dsel_dm = ca.DM(self.Dsel)
+        return self._dsel_dm
 
     def _pz(self, p) -> np.ndarray:
         """The parameters the internal-state steps take: p[z_dep]."""
@@ -398,7 +446,7 @@ class EquationError:
 
     def known_states(self, p: np.ndarray) -> dict[str, np.ndarray]:
         """The states reconstructed from data, by name, on the evaluated samples."""
-        X = np.asarray(self._xknown(self._Dsel_dm, self._pm(p, 0)))
+        X = np.asarray(self._xknown.map(self.t_eval.size)(self._Dsel_dm, self._pm(p, 0)))
         return {n: X[k] for k, n in enumerate(self._known_names)}
 
     def internal_states(self, p: np.ndarray) -> np.ndarray | None:
@@ -436,7 +484,7 @@ class EquationError:
 
     def residuals(self, p: np.ndarray) -> np.ndarray:
         """Residual array (n_signals, n_eval) at the full parameter vector ``p``."""
-        r = np.asarray(self._gmap(self._Dsel_dm, self._zsel(p), self._pm(p, self.t_eval.size)))
+        r, = self._gmap(self._zsel(p), p)
         return self._apply_w(r)
 
     def residuals_and_jacobian(self, p: np.ndarray, free: list[int] | None = None
@@ -468,11 +516,10 @@ class EquationError:
                     S[:, free.index(i)] = Sz[:, c]
         else:
             Z = np.zeros((0, n))
-        r, Jp, Jz = self._gJ(tuple(free))(self._Dsel_dm, Z, self._pm(p, n))
-        r = np.asarray(r)
-        J = np.asarray(Jp).reshape(self.nr, n, nf).transpose(1, 0, 2)
+        r, Jp, Jz = self._gJ(tuple(free))(Z, p)
+        J = Jp.reshape(self.nr, n, nf).transpose(1, 0, 2)
         if S is not None:
-            Jz = np.asarray(Jz).reshape(self.nr, n, self.nz).transpose(1, 0, 2)
+            Jz = Jz.reshape(self.nr, n, self.nz).transpose(1, 0, 2)
             J = J + np.einsum("kiz,zjk->kij", Jz, S)
         J = J.reshape(n * self.nr, nf)
         return self._apply_w(r), self._apply_w_jac(J)

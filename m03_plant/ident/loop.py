@@ -60,11 +60,13 @@ SCREEN_SECONDS = 20.0  # longer logs: candidates are screened on this first part
 
 @dataclass
 class _Data:
-    """A prepared log with its held-out mask, torque weighting and internal-state cache."""
+    """A prepared log with its held-out mask, torque weighting, internal-state cache and the
+    data arrays every model fitted to it shares."""
     prep: Prepared
     mask: np.ndarray | None
     W: np.ndarray | None
     z_cache: dict
+    arrays: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -145,7 +147,8 @@ class Loop:
     def _eq(self, model: PlantModel, data: "_Data | None" = None) -> EquationError:
         data = data or self.full
         eq = EquationError(model, data.prep, self.constants, self.derive,
-                           exclude_outputs=self.exclude_outputs, z_cache=data.z_cache)
+                           exclude_outputs=self.exclude_outputs, z_cache=data.z_cache,
+                           data_cache=data.arrays)
         if data.W is not None:
             eq.set_weights(data.W)
         return eq
@@ -162,12 +165,14 @@ class Loop:
         sl = slice(0, n)
         sub = replace(prep, t=prep.t[sl], value={k: v[sl] for k, v in prep.value.items()},
                       d1={k: v[sl] for k, v in prep.d1.items()}, d2={k: v[sl] for k, v in prep.d2.items()})
-        eq = EquationError(base_model, sub, self.constants, self.derive, exclude_outputs=self.exclude_outputs)
+        arrays: dict = {}
+        eq = EquationError(base_model, sub, self.constants, self.derive, exclude_outputs=self.exclude_outputs,
+                           data_cache=arrays)
         W = eq.torque_weights(p0) if eq.W is not None else None
         self.notes.append(f"candidates screened on the log's first {SCREEN_SECONDS:g} s (of "
                           f"{prep.t[-1] - prep.t[0]:.4g} s; held-out blocks by the same rule), the best "
                           f"{N_REFINE} of each round refitted and scored on the whole log")
-        return _Data(sub, holdout_mask(eq.t_eval.size), W, {})
+        return _Data(sub, holdout_mask(eq.t_eval.size), W, {}, arrays)
 
     def _p_from(self, model: PlantModel, values: dict[str, float]) -> np.ndarray:
         return np.array([values.get(pp.name, pp.value) for pp in model.parameters], float)
@@ -255,7 +260,7 @@ class Loop:
         # internal-state trajectories shared between candidate models
         self.full = _Data(self.prep, None, None, {})
         base_model = self.build(self.declared)
-        eq0 = EquationError(base_model, self.prep, self.constants, self.derive)
+        eq0 = EquationError(base_model, self.prep, self.constants, self.derive, data_cache=self.full.arrays)
         if eq0.parameter_free_outputs:
             self.exclude_outputs = tuple(eq0.parameter_free_outputs)
             self.notes.append("measured outputs left out of the residual because no parameter of the "

@@ -119,7 +119,8 @@ def _reference(cmap, src: PlantSource, loop: Loop, prep) -> dict:
         have = {pp.name for pp in src.build([]).parameters}
         effects = [(e, w) for e, w in effects if not any(n.startswith(f"{w}.{e}.") for n in have)]
         m = src.build(effects)
-        eq = EquationError(m, prep, cmap.constants, loop.derive, exclude_outputs=loop.exclude_outputs)
+        eq = EquationError(m, prep, cmap.constants, loop.derive, exclude_outputs=loop.exclude_outputs,
+                           data_cache=loop.full.arrays)
         eq.set_weights(loop.W)
         names = [pp.name for pp in m.parameters]
         vals = dict(model.get("parameters", {}))
