@@ -217,10 +217,13 @@ def markdown(rep: dict) -> str:
 
 
 def _figures(folder: Path, summary, loop, prep) -> list[str]:
-    import matplotlib
+    # the object-oriented API without pyplot: no GUI backend machinery (pyplot's import alone
+    # took ~0.9 s of the benchmark), figures rendered by Agg on savefig
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    def subplots(nrows, ncols, figsize):
+        fig = Figure(figsize=figsize)
+        return fig, fig.subplots(nrows, ncols, squeeze=False)
 
     base, fin = summary["baseline"], summary["final"]
     mask = summary["mask"]
@@ -230,7 +233,7 @@ def _figures(folder: Path, summary, loop, prep) -> list[str]:
     t = eq.t_eval
     names = []
     ns = len(eq.signals)
-    fig, axs = plt.subplots(ns, 1, figsize=(10, 2.6 * ns), squeeze=False)
+    fig, axs = subplots(ns, 1, (10, 2.6 * ns))
     for i, s in enumerate(eq.signals):
         ax = axs[i, 0]
         ax.plot(t, rb[i], lw=0.6, label="declared model (fitted)")
@@ -243,14 +246,13 @@ def _figures(folder: Path, summary, loop, prep) -> list[str]:
     fig.suptitle("residuals")
     fig.subplots_adjust(hspace=0.45, wspace=0.3)
     fig.savefig(folder / "residuals_time.png", dpi=90)
-    plt.close(fig)
     names.append("residuals_time.png")
 
     regs = loop._regressors(eq)
     # figure columns: the states reconstructed from data (positions, rates); all regressors are in
     # the json diagnostics
     keys = [k for k in regs if k in eq.known_states(fin.p)][:6] or list(regs)[:6]
-    fig, axs = plt.subplots(ns, len(keys), figsize=(3.2 * len(keys), 2.6 * ns), squeeze=False)
+    fig, axs = subplots(ns, len(keys), (3.2 * len(keys), 2.6 * ns))
     from .diagnostics import binned
 
     for i, s in enumerate(eq.signals):
@@ -269,12 +271,11 @@ def _figures(folder: Path, summary, loop, prep) -> list[str]:
     fig.suptitle("held-out residual vs measured signals (binned means)")
     fig.subplots_adjust(hspace=0.45, wspace=0.3)
     fig.savefig(folder / "residuals_vs_signals.png", dpi=80)
-    plt.close(fig)
     names.append("residuals_vs_signals.png")
 
     from .diagnostics import ljung_box, xcorr_peak
 
-    fig, axs = plt.subplots(ns, 2, figsize=(10, 2.6 * ns), squeeze=False)
+    fig, axs = subplots(ns, 2, (10, 2.6 * ns))
     dte = prep.dt * eq.stride
     runs = _runs(mask)
     a, b = max(runs, key=lambda ab: ab[1] - ab[0])
@@ -298,12 +299,11 @@ def _figures(folder: Path, summary, loop, prep) -> list[str]:
             axs[i, 1].legend(fontsize=6)
     fig.subplots_adjust(hspace=0.45, wspace=0.3)
     fig.savefig(folder / "residual_lags.png", dpi=80)
-    plt.close(fig)
     names.append("residual_lags.png")
 
     rounds = sorted({c["round"] for c in summary["tested"] if "score" in c})
     if rounds:
-        fig, axs = plt.subplots(len(rounds), 1, figsize=(10, 2.8 * len(rounds)), squeeze=False)
+        fig, axs = subplots(len(rounds), 1, (10, 2.8 * len(rounds)))
         for k, r in enumerate(rounds):
             cs = [c for c in summary["tested"] if c["round"] == r and "score" in c]
             lab = [f"{c['effect']}@{c['where']}" for c in cs]
@@ -315,7 +315,6 @@ def _figures(folder: Path, summary, loop, prep) -> list[str]:
             ax.tick_params(labelsize=7)
         fig.subplots_adjust(hspace=0.45, wspace=0.3)
         fig.savefig(folder / "candidate_scores.png", dpi=80)
-        plt.close(fig)
         names.append("candidate_scores.png")
     return names
 
