@@ -187,6 +187,34 @@ def _read_csv(path: Path, cmap: ColumnMap) -> dict[str, tuple[np.ndarray, np.nda
     wanted = {cmap.time_column} | {s.column for s in cmap.signals}
     idx = {h: i for i, h in enumerate(header) if h in wanted}
     rows = list(csv.reader(lines[1:], dialect))
+    data = _columns_fast(rows, len(header), idx)
+    if data is None:
+        data = _columns_checked(path, rows, header, idx)
+    tf = units.factor(cmap.time_unit, "s", what="time")
+    t = data.pop(cmap.time_column) * tf
+    _check_time(path, cmap.time_column, t)
+    for h, v in data.items():
+        bad = np.flatnonzero(~np.isfinite(v))
+        if bad.size:
+            raise DataError(f"log {path}: column {h!r} has NaN/Inf at data row {bad[0] + 1} "
+                            f"({bad.size} value(s)); clean or cut the log")
+    return {h: (t, v) for h, v in data.items()}
+
+
+def _columns_fast(rows: list[list[str]], width: int, idx: dict[str, int]) -> dict[str, np.ndarray] | None:
+    """The wanted columns parsed by numpy (C speed); None if any row is malformed, so that the
+    checked parser can name the problem."""
+    if not rows or any(len(row) != width for row in rows):
+        return None
+    try:
+        return {h: np.array([row[i] for row in rows], dtype=float) for h, i in idx.items()}
+    except ValueError:
+        return None
+
+
+def _columns_checked(path: Path, rows: list[list[str]], header: list[str], idx: dict[str, int]
+                     ) -> dict[str, np.ndarray]:
+    """The wanted columns parsed cell by cell; DataError naming the first bad row or cell."""
     data = {h: np.empty(len(rows)) for h in idx}
     for r, row in enumerate(rows):
         if len(row) != len(header):
@@ -198,15 +226,7 @@ def _read_csv(path: Path, cmap: ColumnMap) -> dict[str, tuple[np.ndarray, np.nda
                 data[h][r] = float(row[i])
             except ValueError:
                 raise DataError(f"log {path}: column {h!r}, data row {r + 1}: not a number: {row[i]!r}") from None
-    tf = units.factor(cmap.time_unit, "s", what="time")
-    t = data.pop(cmap.time_column) * tf
-    _check_time(path, cmap.time_column, t)
-    for h, v in data.items():
-        bad = np.flatnonzero(~np.isfinite(v))
-        if bad.size:
-            raise DataError(f"log {path}: column {h!r} has NaN/Inf at data row {bad[0] + 1} "
-                            f"({bad.size} value(s)); clean or cut the log")
-    return {h: (t, v) for h, v in data.items()}
+    return data
 
 
 def _read_can(path: Path, cmap: ColumnMap) -> dict[str, tuple[np.ndarray, np.ndarray]]:
