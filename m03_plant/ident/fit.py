@@ -74,28 +74,29 @@ class _BufferedMap:
     """A CasADi Function mapped over the evaluated samples, evaluated on bound numpy buffers
     (``Function.buffer``): no conversion of inputs and outputs per call (the conversions of a
     4000-sample map cost as much as its evaluation). ``f`` takes (data, internal states,
-    parameters) per sample; the parameters are shared by every sample (``reduce_in``), the data
-    are bound once. ``__call__(Z, p)`` returns copies of the outputs, each (rows, n·cols) as
-    CasADi's map lays them out."""
+    parameters) per sample; the data are bound once, the parameters repeated for every sample
+    (a plain map builds in 0.3 ms; sharing them by ``reduce_in`` wraps it in an MX function,
+    2.5 ms). ``__call__(Z, p)`` returns copies of the outputs, each (rows, n·cols) as CasADi's
+    map lays them out."""
 
     def __init__(self, f: ca.Function, n: int, D: np.ndarray):
         args = f.sx_in()
         f = ca.Function(f.name(), args, [ca.densify(o) for o in f.call(args)])
-        self.f = f.map(f.name() + "_map", "serial", n, [2], [])
+        self.f = f.map(n)
         self.buf, self._eval = self.f.buffer()
         self._D = np.asarray(D, float).ravel(order="F").copy()
         self._Z = np.zeros(self.f.nnz_in(1))
-        self._p = np.zeros(self.f.nnz_in(2))
+        self._P = np.zeros((n, f.nnz_in(2)))     # row k: the parameters of sample k
         self._out = [np.zeros(self.f.nnz_out(k)) for k in range(self.f.n_out())]
         self.buf.set_arg(0, memoryview(self._D))
         self.buf.set_arg(1, memoryview(self._Z))
-        self.buf.set_arg(2, memoryview(self._p))
+        self.buf.set_arg(2, memoryview(self._P.reshape(-1)))
         for k, o in enumerate(self._out):
             self.buf.set_res(k, memoryview(o))
 
     def __call__(self, Z: np.ndarray, p: np.ndarray) -> list[np.ndarray]:
         self._Z[:] = np.asarray(Z, float).ravel(order="F")
-        self._p[:] = np.asarray(p, float).ravel()
+        self._P[:] = np.asarray(p, float).ravel()[None, :]
         self._eval()
         if self.buf.ret():
             raise RuntimeError(f"evaluation of {self.f.name()} failed (code {self.buf.ret()})")
