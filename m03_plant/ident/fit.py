@@ -560,7 +560,7 @@ class EquationError:
                 r = r.ravel(order="F") * wrow
                 jac = jac * wrow[:, None]
                 # a trial step into a region where the model blows up costs a lot, not an overflow
-                r = np.clip(np.nan_to_num(r, nan=1e6, posinf=1e6, neginf=-1e6), -1e6, 1e6)
+                r = clip_scaled(r)
                 jac = np.clip(np.nan_to_num(jac, nan=0.0, posinf=0.0, neginf=0.0), -1e12, 1e12)
                 cache[key] = (r[sel], jac[sel])
             return cache[key]
@@ -576,8 +576,7 @@ class EquationError:
     def cost(self, p: np.ndarray, scale: np.ndarray, mask: np.ndarray, loss: str = "soft_l1") -> float:
         """Sum of the robust loss of the scaled residuals on the masked samples."""
         r = (self.residuals(p)[:, mask] / scale[:, None]).ravel()
-        r = np.where(np.isfinite(r), r, 1e6)
-        return float(np.sum(robust_rho(r * r, loss)))
+        return float(np.sum(robust_rho(clip_scaled(r) ** 2, loss)))
 
 
 _HERMITE: list[ca.Function] = []
@@ -606,6 +605,17 @@ def _hermite_interp(ns: int) -> ca.Function:
     out = ca.reshape(ca.horzcat(val, der, acc).T, 3 * ns, 1)
     _HERMITE.append(ca.Function("interp", [dka, dkb, a, h], [out]))
     return _HERMITE[-1]
+
+
+RESIDUAL_CLIP = 1e6   # scaled residuals beyond this many robust standard deviations count as this many
+
+
+def clip_scaled(r: np.ndarray) -> np.ndarray:
+    """Scaled residuals with NaN/±Inf and magnitudes beyond ``RESIDUAL_CLIP`` clipped to it: a
+    model evaluated where it blows up (a trial step, a wild start value) costs a lot, and its
+    cost neither overflows (the squares of 1e160 did, on the backlash case) nor turns NaN."""
+    r = np.nan_to_num(np.asarray(r, float), nan=RESIDUAL_CLIP, posinf=RESIDUAL_CLIP, neginf=-RESIDUAL_CLIP)
+    return np.clip(r, -RESIDUAL_CLIP, RESIDUAL_CLIP)
 
 
 def robust_rho(z: np.ndarray, loss: str) -> np.ndarray:

@@ -45,7 +45,7 @@ import numpy as np
 
 from ..framework import PlantModel
 from .diagnostics import analyse
-from .fit import EquationError, robust_rho
+from .fit import EquationError, clip_scaled, robust_rho
 from .preprocess import Prepared
 
 BIC_PAYS = -6.0
@@ -241,8 +241,8 @@ class Loop:
         pays throughout the log, not on one stretch."""
         rn = new.eq.residuals(new.p) / self.scale[:, None]
         rc = cur.eq.residuals(cur.p) / self.scale[:, None]
-        cn = np.sum(robust_rho(rn * rn, "soft_l1"), axis=0)
-        cc = np.sum(robust_rho(rc * rc, "soft_l1"), axis=0)
+        cn = np.sum(robust_rho(clip_scaled(rn) ** 2, "soft_l1"), axis=0)
+        cc = np.sum(robust_rho(clip_scaled(rc) ** 2, "soft_l1"), axis=0)
         blocks = _holdout_blocks(self.mask, SUB_BLOCKS)
         wins = [np.sum(cn[b]) < np.sum(cc[b]) for b in blocks]
         return float(np.mean(wins)) if wins else 0.0
