@@ -30,6 +30,11 @@ simulation drift, which matters for chaotic rigs such as the double pendulum):
   when a long log's stride grew: a coarser grid biases a hysteresis state driven by a stretch
   rate), with RK4 sub-steps of at most 0.5 ms on the smoothed signals interpolated by cubic Hermite
   polynomials (values from their first, first derivatives from their second derivatives).
+* Evaluation (why it is fast enough for a 60 s, 1 kHz log): the per-sample residual and its
+  Jacobian are SX functions mapped over the evaluated samples and called on bound numpy buffers
+  (``Function.buffer``: no conversions per call); the internal-state integration of a long log,
+  with its sensitivities, runs as generated C (``accumulate.py``: one RK4 sub-step compiled by
+  gcc, looped over the log), CasADi's virtual machine for short logs.
 """
 from __future__ import annotations
 
@@ -275,8 +280,9 @@ class EquationError:
         self.eval_idx = idx
         self.t_eval = prep.t[idx]
 
-        # numeric evaluation: per-sample SX functions mapped over the evaluated samples (fast VM),
-        # internal states by a mapaccum'ed RK4 step with forward sensitivities dz/dp
+        # numeric evaluation: per-sample SX functions mapped over the evaluated samples (CasADi's VM
+        # on bound buffers), internal states by accumulated RK4 sub-steps with forward
+        # sensitivities dz/dp (compiled to C for long logs)
         n_eval = idx.size
         self.Dsel = D[:, idx]
         self._dsel_dm = None
