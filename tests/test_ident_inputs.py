@@ -274,3 +274,47 @@ def test_user_model_file(case, tmp_path):
     rep = run(str(f), log, mp, figures=False)
     assert {c["effect"] for c in rep["candidates"]} == {"coulomb_friction", "viscous_friction"}
     assert rep["steps"][0]["effect"] == "coulomb_friction"
+
+
+def test_held_command_timing(tmp_path):
+    """A command the rig holds between samples (zero-order hold at the log rate, 200 Hz) lags the
+    states by half a sample; the map's hold = "zoh" moves its time stamps to the middle of each
+    hold interval. Reference: the truth parameters and the same log's fit without the correction."""
+    import tomllib
+
+    import tomli_w
+
+    from ident_cases import SP_SIGNALS
+    from m03_plant.ident.data import hold_centres
+    from m03_plant.ident.synth import excitation, make_log, write_map
+
+    # the time stamps: each moved by half its own interval, the last by half the median one
+    np.testing.assert_allclose(hold_centres(np.array([0.0, 1.0, 3.0, 4.0])), [0.5, 2.0, 3.5, 4.5])
+    dt, T = 0.005, 10.0
+    fine = np.arange(int(round(T / dt)) * 8 + 1) * dt / 8          # the truth's grid (dt / 8)
+    u = excitation("simple_pendulum", np.floor(fine / dt + 1e-9) * dt, 0)   # held over each log interval
+    info = make_log("simple_pendulum", [], T, dt, tmp_path / "log.csv", SP_SIGNALS, seed=0, inputs=u)
+    free = ["link1_mass", "link1_inertia_com"]
+    reps = {}
+    for hold in ("sample", "zoh"):
+        mp = write_map(tmp_path / f"map_{hold}.toml", info["model"], info["columns"], fit={"free": free})
+        doc = tomllib.loads(mp.read_text())
+        doc["signals"]["joint1.tau_cmd"]["hold"] = hold
+        mp.write_text(tomli_w.dumps(doc))
+        reps[hold] = run("simple_pendulum", tmp_path / "log.csv", mp, figures=False, max_steps=1)
+    raw, held = (reps[h]["baseline"] for h in ("sample", "zoh"))
+    assert held["holdout_rms"]["joint1.tau_cmd"] < 0.93 * raw["holdout_rms"]["joint1.tau_cmd"]
+    truth = {pp.name: pp.value for pp in info["model"].parameters}
+    assert held["parameters"]["link1_inertia_com"]["value"] == pytest.approx(truth["link1_inertia_com"], rel=0.01)
+    assert any("middle of their hold intervals: joint1.tau_cmd" in n for n in reps["zoh"]["notes"])
+    assert any("taken as sampled at its time stamps" in n for n in reps["sample"]["notes"])
+    assert reps["zoh"]["steps"] == []
+
+
+def test_unknown_hold_is_an_error(case, tmp_path):
+    log, mp = case
+    text = mp.read_text()
+    i = text.index('[signals."joint1.tau_cmd"]')
+    bad = tmp_path / "map.toml"
+    bad.write_text(text[:i] + '[signals."joint1.tau_cmd"]\nhold = "foh"' + text[i + len('[signals."joint1.tau_cmd"]'):])
+    _expect(MapError, r"joint1.tau_cmd.*hold = 'foh'.*'sample', 'zoh'", tmp_path, "simple_pendulum", log, bad)

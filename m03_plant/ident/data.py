@@ -9,6 +9,7 @@ The column map (MAP.toml) says which log column is which model signal and in wha
     [signals]                # model signal name (a state, input or output of the plant) -> column
     "joint.q"   = { column = "position", unit = "rad" }
     "joint.tau" = { column = "torque",   unit = "N*m" }
+    "joint.tau_cmd" = { column = "command", unit = "N*m", hold = "zoh" }   # see below
 
     [constants]              # inputs that the log does not hold, at a constant value (model units)
     "joint.enable" = 1.0
@@ -28,6 +29,15 @@ The column map (MAP.toml) says which log column is which model signal and in wha
     source = "..."
     law = "..."
     parameters = { J = { value = 0.0626, unit = "kg*m^2" } }
+
+**Sample timing** (``hold``, per signal): ``"sample"`` (default) — the value at its time stamp, as
+a sensor reading or a reported quantity is. ``"zoh"`` — a value the rig *holds* from its time
+stamp until the next one (a command the motor driver applies until the next command arrives):
+taken at its own time stamps it lags the states by half a sample interval (1 ms at 500 Hz), which
+the loop would otherwise see as a ``time_delay``. Its time stamps are moved to the middle of each
+hold interval (the next stamp; the median interval for the last), where the held value is the
+interval's mean. The map must say it: whether a column is held is a property of the rig, not
+visible in the data.
 
 Logs: CSV with a header row (``.csv``; ``,`` or ``;`` separated), or a python-can log
 (``.log`` candump, ``.asc``, ``.blf``, ``.csv`` written by python-can is not supported: use the
@@ -61,6 +71,7 @@ class SignalMap:
     signal: str
     column: str
     unit: str
+    hold: str = "sample"   # "sample" or "zoh" (see the module docstring)
 
 
 @dataclass(frozen=True)
@@ -88,6 +99,7 @@ class Log:
     notes: list[str] = field(default_factory=list)
 
 
+HOLDS = ("sample", "zoh")
 _MAP_KEYS = {"time", "signals", "constants", "fit", "filter", "can", "reference", "description"}
 
 
@@ -117,7 +129,11 @@ def load_map(path: str | Path) -> ColumnMap:
         if "unit" not in entry:
             raise MapError(f"column map {path}: signal {name!r} has no 'unit'")
         units.canonical(entry["unit"])  # unknown unit -> MapError naming it
-        sigs.append(SignalMap(name, str(entry["column"]), entry["unit"]))
+        hold = entry.get("hold", "sample")
+        if hold not in HOLDS:
+            raise MapError(f"column map {path}: signal {name!r}: hold = {hold!r}; known: "
+                           f"{', '.join(repr(h) for h in HOLDS)}")
+        sigs.append(SignalMap(name, str(entry["column"]), entry["unit"], hold))
     if not sigs:
         raise MapError(f"column map {path}: [signals] is empty")
     consts = {}
@@ -159,8 +175,20 @@ def read_log(path: str | Path, cmap: ColumnMap, model_units: dict[str, str]) -> 
                             f"columns: {', '.join(sorted(table)[:40])}")
         t, v = table[s.column]
         k = units.to_model(s.unit, model_units[s.signal], what=f"signal {s.signal!r}")
+        if s.hold == "zoh":
+            t = hold_centres(t)
         series[s.signal] = (t, v * k)
     return Log(str(path), series)
+
+
+def hold_centres(t: np.ndarray) -> np.ndarray:
+    """Time stamps of values held from each stamp to the next, moved to the middle of their
+    hold interval (the last one by half the median interval)."""
+    t = np.asarray(t, float)
+    if t.size < 2:
+        return t.copy()
+    dt = np.diff(t)
+    return t + 0.5 * np.append(dt, np.median(dt))
 
 
 def _check_time(path: Path, name: str, t: np.ndarray) -> None:

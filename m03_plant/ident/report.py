@@ -41,6 +41,13 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
         f"Preprocessing: Hampel despiking (|x - median| > {prep.settings['spike_sigma']} x 1.4826 MAD "
         f"over {2 * prep.settings['spike_halfwidth'] + 1} samples and > 3 quantisation steps; replaced by "
         f"the median); spikes replaced per signal: {prep.spikes}.",
+        "Sample timing: " + (
+            "every signal is taken as sampled at its time stamps (a column the rig holds between "
+            "samples, such as a command applied until the next one, would lag the states by half a "
+            "sample: the map marks such a column hold = \"zoh\")" if not any(s.hold == "zoh" for s in cmap.signals)
+            else "held (zero-order hold) columns moved to the middle of their hold intervals: "
+            + ", ".join(s.signal for s in cmap.signals if s.hold == "zoh")
+            + "; the others taken at their time stamps") + ".",
         f"Resampled to a uniform grid, dt = {prep.dt:.6g} s, by linear interpolation; Savitzky-Golay "
         f"smoothing and derivatives (order {prep.polyorder}, window {prep.window} samples = "
         f"{prep.window * prep.dt:.4g} s) applied identically to every signal.",
