@@ -100,11 +100,11 @@ def _library(sub: ca.Function) -> ctypes.CDLL | None:
         cc = shutil.which(compiler)
         lib = None
         if cc:
-            d = _build_dir()
-            c_file, so_file = os.path.join(d, f"{key}.c"), os.path.join(d, f"{key}.so")
-            with open(c_file, "w") as fh:
-                fh.write(src)
             try:
+                d = _build_dir()
+                c_file, so_file = os.path.join(d, f"{key}.c"), os.path.join(d, f"{key}.so")
+                with open(c_file, "w") as fh:
+                    fh.write(src)
                 subprocess.run([cc, "-O1", "-fPIC", "-shared", "-Wl,-Bsymbolic", "-o", so_file, c_file, "-lm"],
                                check=True, capture_output=True, timeout=120)
                 lib = ctypes.CDLL(so_file)
@@ -113,7 +113,8 @@ def _library(sub: ca.Function) -> ctypes.CDLL | None:
                 dp = ctypes.POINTER(ctypes.c_double)
                 f.argtypes = [ctypes.c_longlong] * 5 + [dp] * 6
             except (OSError, subprocess.SubprocessError):
-                lib = None   # no working compiler: the virtual machine is correct, only slower
+                lib = None   # no working compiler (or no writable temp folder): the virtual machine
+                             # is correct, only slower
         _LIBS[key] = lib
     return _LIBS[key]
 
