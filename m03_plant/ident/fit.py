@@ -30,6 +30,11 @@ simulation drift, which matters for chaotic rigs such as the double pendulum):
   when a long log's stride grew: a coarser grid biases a hysteresis state driven by a stretch
   rate), with RK4 sub-steps of at most 0.5 ms on the smoothed signals interpolated by cubic Hermite
   polynomials (values from their first, first derivatives from their second derivatives).
+* Evaluation (why it is fast enough for a 60 s, 1 kHz log): the per-sample residual and its
+  Jacobian are SX functions mapped over the evaluated samples and called on bound numpy buffers
+  (``Function.buffer``: no conversions per call); the internal-state integration of a long log,
+  with its sensitivities, runs as generated C (``accumulate.py``: one RK4 sub-step compiled by
+  gcc, looped over the log), CasADi's virtual machine for short logs.
 """
 from __future__ import annotations
 
@@ -41,6 +46,7 @@ from scipy.optimize import least_squares
 
 from ..framework import PlantModel
 from . import units
+from .accumulate import Accumulator
 from .errors import DataError, MapError
 from .preprocess import Prepared
 
@@ -69,6 +75,39 @@ def _is_const_linear(expr: ca.SX, wrt: ca.SX, others: list[ca.SX]) -> tuple[int,
     return i, c
 
 
+class _BufferedMap:
+    """A CasADi Function mapped over the evaluated samples, evaluated on bound numpy buffers
+    (``Function.buffer``): no conversion of inputs and outputs per call (the conversions of a
+    4000-sample map cost as much as its evaluation). ``f`` takes (data, internal states,
+    parameters) per sample; the data are bound once, the parameters repeated for every sample
+    (a plain map builds in 0.3 ms; sharing them by ``reduce_in`` wraps it in an MX function,
+    2.5 ms). ``__call__(Z, p)`` returns copies of the outputs, each (rows, n·cols) as CasADi's
+    map lays them out."""
+
+    def __init__(self, f: ca.Function, n: int, D: np.ndarray):
+        args = f.sx_in()
+        f = ca.Function(f.name(), args, [ca.densify(o) for o in f.call(args)])
+        self.f = f.map(n)
+        self.buf, self._eval = self.f.buffer()
+        self._D = np.asarray(D, float).ravel(order="F").copy()
+        self._Z = np.zeros(self.f.nnz_in(1))
+        self._P = np.zeros((n, f.nnz_in(2)))     # row k: the parameters of sample k
+        self._out = [np.zeros(self.f.nnz_out(k)) for k in range(self.f.n_out())]
+        self.buf.set_arg(0, memoryview(self._D))
+        self.buf.set_arg(1, memoryview(self._Z))
+        self.buf.set_arg(2, memoryview(self._P.reshape(-1)))
+        for k, o in enumerate(self._out):
+            self.buf.set_res(k, memoryview(o))
+
+    def __call__(self, Z: np.ndarray, p: np.ndarray) -> list[np.ndarray]:
+        self._Z[:] = np.asarray(Z, float).ravel(order="F")
+        self._P[:] = np.asarray(p, float).ravel()[None, :]
+        self._eval()
+        if self.buf.ret():
+            raise RuntimeError(f"evaluation of {self.f.name()} failed (code {self.buf.ret()})")
+        return [o.reshape(self.f.size_out(k), order="F").copy() for k, o in enumerate(self._out)]
+
+
 class EquationError:
     """The equation-error residual of one plant on one prepared log.
 
@@ -79,7 +118,7 @@ class EquationError:
     def __init__(self, model: PlantModel, prep: Prepared, constants: dict[str, float] | None = None,
                  derive: tuple[str, ...] = (), stride: int | None = None, substeps: int | None = None,
                  edge: int | None = None, exclude_outputs: tuple[str, ...] = (),
-                 z_cache: dict | None = None):
+                 z_cache: dict | None = None, data_cache: dict | None = None):
         self.model = model
         self.prep = prep
         constants = dict(constants or {})
@@ -220,12 +259,17 @@ class EquationError:
         g = ca.Function("g", [dk, zs, ps], [rvec])
         self.nr = rvec.numel()
 
-        # data matrix
+        # data matrix (``data_cache``: shared by the models fitted to the same prepared log, which
+        # must not change while the cache is in use)
         N = prep.t.size
-        D = np.empty((3 * ns, N))
-        for i, m in enumerate(measured):
-            D[3 * i], D[3 * i + 1], D[3 * i + 2] = prep.value[m], prep.d1[m], prep.d2[m]
-        self.D = D
+        cache = data_cache if data_cache is not None else {}
+        if ("D", tuple(measured)) not in cache:
+            D = np.empty((3 * ns, N))
+            for i, m in enumerate(measured):
+                D[3 * i], D[3 * i + 1], D[3 * i + 2] = prep.value[m], prep.d1[m], prep.d2[m]
+            D.flags.writeable = False
+            cache[("D", tuple(measured))] = D
+        D = self.D = cache[("D", tuple(measured))]
         w = prep.window
         self.edge = w if edge is None else int(edge)   # SG 'interp' edges are less accurate: drop
         self.stride = (max(1, w // 5, int(np.ceil((N - 2 * self.edge) / self.MAX_EVAL)))
@@ -236,11 +280,13 @@ class EquationError:
         self.eval_idx = idx
         self.t_eval = prep.t[idx]
 
-        # numeric evaluation: per-sample SX functions mapped over the evaluated samples (fast VM),
-        # internal states by a mapaccum'ed RK4 step with forward sensitivities dz/dp
+        # numeric evaluation: per-sample SX functions mapped over the evaluated samples (CasADi's VM
+        # on bound buffers), internal states by accumulated RK4 sub-steps with forward
+        # sensitivities dz/dp (compiled to C for long logs)
         n_eval = idx.size
         self.Dsel = D[:, idx]
-        self._gmap = g.map(n_eval)
+        self._dsel_dm = None
+        self._gmap = _BufferedMap(g, n_eval, self.Dsel)
         self._g_parts = (dk, zs, ps, rvec)
         self._gJmaps: dict[tuple, ca.Function] = {}
         self.nz = nz
@@ -257,13 +303,18 @@ class EquationError:
         self._zpos = (idx - first) // self.zstride
         # the integration data are block means over each zstride (an anti-aliasing boxcar): the
         # smoothed rates still carry some high-frequency noise, which point samples would alias
-        if self.zstride > 1:
-            c = np.cumsum(np.pad(D, ((0, 0), (1, 0))), axis=1)
-            lo = np.clip(self._zidx - self.zstride // 2, 0, N)
-            hi = np.clip(self._zidx + (self.zstride + 1) // 2, 0, N)
-            self.Dz = (c[:, hi] - c[:, lo]) / (hi - lo)
-        else:
-            self.Dz = D[:, self._zidx]
+        zkey = ("Dz", tuple(measured), self.zstride, first)
+        if zkey not in cache:
+            if self.zstride > 1:
+                c = np.cumsum(np.pad(D, ((0, 0), (1, 0))), axis=1)
+                lo = np.clip(self._zidx - self.zstride // 2, 0, N)
+                hi = np.clip(self._zidx + (self.zstride + 1) // 2, 0, N)
+                Dz = (c[:, hi] - c[:, lo]) / (hi - lo)
+            else:
+                Dz = D[:, self._zidx]
+            Dz.flags.writeable = False
+            cache[zkey] = Dz
+        self.Dz = cache[zkey]
         self.z_cache = z_cache if z_cache is not None else {}
         if nz:
             h = prep.dt * self.zstride
@@ -272,36 +323,39 @@ class EquationError:
             za = ca.SX.sym("za", nz)
             dka = ca.SX.sym("dka", 3 * ns)
             dkb = ca.SX.sym("dkb", 3 * ns)
-            hs = h / m_sub
-            zc = za
-            interp = _hermite_interp(ns, h)
-
-            for s_ in range(m_sub):
-                a0, a1, a2 = s_ / m_sub, (s_ + 0.5) / m_sub, (s_ + 1.0) / m_sub
-                dA, dM, dB = interp(dka, dkb, a0), interp(dka, dkb, a1), interp(dka, dkb, a2)
-                k1 = fz(dA, zc, ps)
-                k2 = fz(dM, zc + hs / 2 * k1, ps)
-                k3 = fz(dM, zc + hs / 2 * k2, ps)
-                k4 = fz(dB, zc + hs * k3, ps)
-                zc = zc + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-            zstep = ca.Function("zstep", [za, dka, dkb, ps], [zc])
-            self._zstep = zstep
-            self._zacc_fn = None      # built (and maybe compiled) on first use: a shared
-            self._m_sub = m_sub       # trajectory from the cache may make it unnecessary
-            self._zstep_parts = (za, dka, dkb, ps, zc)
-            self._zsacc: dict[tuple, ca.Function] = {}
+            # one RK4 sub-step from the fraction a0 of the step to a2 (midpoint a1), step length h,
+            # sub-step length hs: the table of these constants (one column per sub-step) is the
+            # accumulator's, so that the sub-step's code is the same for every step length
+            cs = ca.SX.sym("c", 5)
+            a0, a1, a2, h_, hs_ = (cs[k] for k in range(5))
+            interp = _hermite_interp(ns)
+            dA, dM, dB = interp(dka, dkb, a0, h_), interp(dka, dkb, a1, h_), interp(dka, dkb, a2, h_)
+            k1 = fz(dA, za, ps)
+            k2 = fz(dM, za + hs_ / 2 * k1, ps)
+            k3 = fz(dM, za + hs_ / 2 * k2, ps)
+            k4 = fz(dB, za + hs_ * k3, ps)
+            zn = za + hs_ / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            self._zsub_table = np.array([[s_ / m_sub, (s_ + 0.5) / m_sub, (s_ + 1.0) / m_sub, h, h / m_sub]
+                                         for s_ in range(m_sub)]).T
             x0 = model.initial_state(ps)
             z0 = ca.vertcat(*[x0[i] for i in internal])
             self._z0 = ca.Function("z0", [ps], [z0, ca.jacobian(z0, ps)])
-            # the parameters the internal-state trajectory depends on (structurally)
-            cols = set(ca.jacobian(zc, ps).sparsity().get_col()) | set(ca.jacobian(z0, ps).sparsity().get_col())
+            # the parameters the internal-state trajectory depends on (structurally); the sub-step
+            # functions take only those (pz = p[z_dep]), so that another candidate model with the
+            # same internal states has the same sub-step (the same compiled code, see accumulate.py)
+            cols = set(ca.jacobian(zn, ps).sparsity().get_col()) | set(ca.jacobian(z0, ps).sparsity().get_col())
             self._z_dep = sorted(cols)
+            pz = ca.SX.sym("pz", len(self._z_dep))
+            zn = ca.substitute(zn, ps[self._z_dep], pz) if self._z_dep else zn
+            self._zsub = ca.Function("zsub", [za, dka, dkb, cs, pz], [zn])
+            self._zacc_fn = None      # built (and maybe compiled) on first use: a shared
+            self._m_sub = m_sub       # trajectory from the cache may make it unnecessary
+            self._zsub_parts = (za, dka, dkb, cs, pz, zn)
+            self._zsacc: dict[tuple, Accumulator] = {}
         known_idx = [i for i in range(model.nx) if i in sval]
         self._known_names = [snames[i] for i in known_idx]
-        self._xknown = ca.Function("xk", [dk, ps], [ca.vertcat(*[sval[i] for i in known_idx])]).map(n_eval)
+        self._xknown = ca.Function("xk", [dk, ps], [ca.vertcat(*[sval[i] for i in known_idx])])
         self.pnames = [p.name for p in model.parameters]
-        if self._B is not None:
-            self._Bmap = self._B.map(n_eval)
         self.W = None
         if self._B is not None:
             self.set_weights(self.torque_weights(np.array(model.parameter_values(), float)))
@@ -313,7 +367,7 @@ class EquationError:
         if self._B is None:
             return None
         nd = self.n_dyn
-        B = np.asarray(self._Bmap(self.Dsel, self._zsel(p), self._pm(p, 0)))
+        B = np.asarray(self._B.map(self.t_eval.size)(self._Dsel_dm, self._zsel(p), self._pm(p, 0)))
         B = B.reshape(nd, nd, -1, order="F")  # (nd*nd, n), each column a column-major B
         B = np.moveaxis(B, 2, 0)
         # pinv: a sample where a torque input is clamped (B singular) gets no torque residual there
@@ -341,41 +395,49 @@ class EquationError:
 
     # ------------------------------------------------------------------ evaluation
     MAX_EVAL = 4000       # evaluated samples at most (the stride grows for long logs)
-    JIT_MIN_WORK = 40000  # state-steps above which the accumulation is compiled to C (~1 s of gcc)
+    JIT_MIN_WORK = 40000  # state-steps × sub-steps above which the accumulation is compiled to C
 
-    def _compile(self, fun: ca.Function, work: int) -> ca.Function:
-        """Long accumulations are JIT-compiled (CasADi C code generation + gcc), ~5x faster than
-        CasADi's virtual machine; falls back to the VM if no compiler works."""
-        if work < self.JIT_MIN_WORK:
-            return fun
-        try:
-            a = [ca.MX.sym(f"i{k}", fun.size_in(k)) for k in range(fun.n_in())]
-            return ca.Function(fun.name() + "_jit", a, fun(*a),
-                               {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"]}})
-        except Exception:  # noqa: BLE001 - no working C compiler: the VM is correct, only slower
-            return fun
+    def _accumulator(self, sub: ca.Function, width: int) -> Accumulator:
+        """The RK4 sub-step accumulated over the integration grid: compiled to C for long
+        accumulations (``width`` states and sensitivities), CasADi's virtual machine otherwise."""
+        Nz = self._zidx.size
+        return Accumulator(sub, self.Dz[:, :-1], self.Dz[:, 1:], self._zsub_table,
+                           compile=Nz * self._m_sub * width >= self.JIT_MIN_WORK)
 
-    def _gJ(self, free: tuple[int, ...]) -> ca.Function:
+    def _gJ(self, free: tuple[int, ...]) -> _BufferedMap:
         """Residuals with their Jacobians to p[free] and to the internal states, per sample."""
         if free not in self._gJmaps:
             dk, zs, ps, rvec = self._g_parts
             f = ca.Function("gJ", [dk, zs, ps], [rvec, ca.jacobian(rvec, ps[list(free)]),
                                                  ca.jacobian(rvec, zs)])
-            self._gJmaps[free] = f.map(self.t_eval.size)
+            self._gJmaps[free] = _BufferedMap(f, self.t_eval.size, self.Dsel)
         return self._gJmaps[free]
 
-    def _zs_acc(self, free: tuple[int, ...]) -> ca.Function:
-        """Accumulation of the internal states with their sensitivities to p[free]."""
-        if free not in self._zsacc:
-            za, dka, dkb, ps, zc = self._zstep_parts
-            nf = len(free)
+    def _zs_acc(self, zfree: tuple[int, ...]) -> Accumulator:
+        """Accumulation of the internal states with their sensitivities to p[zfree] (indices
+        into the full parameter vector, each one of ``_z_dep``)."""
+        if zfree not in self._zsacc:
+            za, dka, dkb, cs, pz, zn = self._zsub_parts
+            loc = [self._z_dep.index(i) for i in zfree]
+            nf = len(zfree)
             Ssym = ca.SX.sym("S", self.nz, nf)
-            Sn = ca.mtimes(ca.jacobian(zc, za), Ssym) + ca.jacobian(zc, ps[list(free)])
-            f = ca.Function("zsstep", [ca.vertcat(za, ca.vec(Ssym)), dka, dkb, ps],
-                            [ca.vertcat(zc, ca.vec(Sn))])
-            Nz = self._zidx.size
-            self._zsacc[free] = self._compile(f.mapaccum("zsacc", Nz - 1), Nz * self._m_sub * self.nz * (1 + nf))
-        return self._zsacc[free]
+            Sn = ca.mtimes(ca.jacobian(zn, za), Ssym) + ca.jacobian(zn, pz[loc])
+            f = ca.Function("zssub", [ca.vertcat(za, ca.vec(Ssym)), dka, dkb, cs, pz],
+                            [ca.vertcat(zn, ca.vec(Sn))])
+            self._zsacc[zfree] = self._accumulator(f, self.nz * (1 + nf))
+        return self._zsacc[zfree]
+
+    @property
+    def _Dsel_dm(self) -> ca.DM:
+        """The evaluated samples' data as a CasADi matrix (for the rarely called maps; converted
+        once, on first use)."""
+        if self._dsel_dm is None:
+            self._dsel_dm = ca.DM(self.Dsel)
+        return self._dsel_dm
+
+    def _pz(self, p) -> np.ndarray:
+        """The parameters the internal-state steps take: p[z_dep]."""
+        return np.asarray(p, float)[self._z_dep]
 
     @staticmethod
     def _pm(p, n):
@@ -386,12 +448,12 @@ class EquationError:
         """RMS of the measured quantity each residual row compares with (the torque applied, the
         estimated acceleration, the measured output) on the masked samples: the scale against
         which a residual is small or large."""
-        R = np.asarray(self._refs.map(self.t_eval.size)(self.Dsel, self._pm(p, 0)))
+        R = np.asarray(self._refs.map(self.t_eval.size)(self._Dsel_dm, self._pm(p, 0)))
         return {s: float(np.sqrt(np.mean(R[i, mask] ** 2))) for i, s in enumerate(self.signals)}
 
     def known_states(self, p: np.ndarray) -> dict[str, np.ndarray]:
         """The states reconstructed from data, by name, on the evaluated samples."""
-        X = np.asarray(self._xknown(self.Dsel, self._pm(p, 0)))
+        X = np.asarray(self._xknown.map(self.t_eval.size)(self._Dsel_dm, self._pm(p, 0)))
         return {n: X[k] for k, n in enumerate(self._known_names)}
 
     def internal_states(self, p: np.ndarray) -> np.ndarray | None:
@@ -401,9 +463,8 @@ class EquationError:
             return None
         z0, _ = self._z0(p)
         if self._zacc_fn is None:
-            Nz = self._zidx.size
-            self._zacc_fn = self._compile(self._zstep.mapaccum("zacc", Nz - 1), Nz * self._m_sub * self.nz)
-        Z = np.asarray(self._zacc_fn(z0, self.Dz[:, :-1], self.Dz[:, 1:], self._pm(p, 0)))
+            self._zacc_fn = self._accumulator(self._zsub, self.nz)
+        Z = self._zacc_fn(z0, self._pz(p))
         return np.hstack([np.asarray(z0).reshape(-1, 1), Z])
 
     def _zkey(self, p) -> tuple:
@@ -430,7 +491,7 @@ class EquationError:
 
     def residuals(self, p: np.ndarray) -> np.ndarray:
         """Residual array (n_signals, n_eval) at the full parameter vector ``p``."""
-        r = np.asarray(self._gmap(self.Dsel, self._zsel(p), self._pm(p, self.t_eval.size)))
+        r, = self._gmap(self._zsel(p), p)
         return self._apply_w(r)
 
     def residuals_and_jacobian(self, p: np.ndarray, free: list[int] | None = None
@@ -452,8 +513,7 @@ class EquationError:
                 z0, dz0 = self._z0(p)
                 dz0 = np.asarray(dz0).reshape(self.nz, npar)[:, zfree]
                 zs0 = np.concatenate([np.asarray(z0).ravel(), dz0.ravel(order="F")])
-                acc = np.asarray(self._zs_acc(tuple(zfree))(zs0, self.Dz[:, :-1], self.Dz[:, 1:],
-                                                            self._pm(p, 0)))
+                acc = self._zs_acc(tuple(zfree))(zs0, self._pz(p))
                 acc = np.hstack([zs0.reshape(-1, 1), acc])[:, self._zpos]
                 Z = acc[: self.nz]
                 self._zstore(self._zkey(p), Z)
@@ -463,11 +523,10 @@ class EquationError:
                     S[:, free.index(i)] = Sz[:, c]
         else:
             Z = np.zeros((0, n))
-        r, Jp, Jz = self._gJ(tuple(free))(self.Dsel, Z, self._pm(p, n))
-        r = np.asarray(r)
-        J = np.asarray(Jp).reshape(self.nr, n, nf).transpose(1, 0, 2)
+        r, Jp, Jz = self._gJ(tuple(free))(Z, p)
+        J = Jp.reshape(self.nr, n, nf).transpose(1, 0, 2)
         if S is not None:
-            Jz = np.asarray(Jz).reshape(self.nr, n, self.nz).transpose(1, 0, 2)
+            Jz = Jz.reshape(self.nr, n, self.nz).transpose(1, 0, 2)
             J = J + np.einsum("kiz,zjk->kij", Jz, S)
         J = J.reshape(n * self.nr, nf)
         return self._apply_w(r), self._apply_w_jac(J)
@@ -507,7 +566,7 @@ class EquationError:
                 r = r.ravel(order="F") * wrow
                 jac = jac * wrow[:, None]
                 # a trial step into a region where the model blows up costs a lot, not an overflow
-                r = np.clip(np.nan_to_num(r, nan=1e6, posinf=1e6, neginf=-1e6), -1e6, 1e6)
+                r = clip_scaled(r)
                 jac = np.clip(np.nan_to_num(jac, nan=0.0, posinf=0.0, neginf=0.0), -1e12, 1e12)
                 cache[key] = (r[sel], jac[sel])
             return cache[key]
@@ -523,34 +582,46 @@ class EquationError:
     def cost(self, p: np.ndarray, scale: np.ndarray, mask: np.ndarray, loss: str = "soft_l1") -> float:
         """Sum of the robust loss of the scaled residuals on the masked samples."""
         r = (self.residuals(p)[:, mask] / scale[:, None]).ravel()
-        r = np.where(np.isfinite(r), r, 1e6)
-        return float(np.sum(robust_rho(r * r, loss)))
+        return float(np.sum(robust_rho(clip_scaled(r) ** 2, loss)))
 
 
-_HERMITE: dict[tuple[int, float], ca.Function] = {}
+_HERMITE: list[ca.Function] = []
 
 
-def _hermite_interp(ns: int, h: float) -> ca.Function:
-    """``interp(dka, dkb, a)``: the data vector (value, d1, d2 of ``ns`` signals) at the fraction
-    ``a`` of a step of length ``h`` between two samples: cubic Hermite for each value (from its
-    derivative) and each first derivative (from the second), the second derivative linear. A
-    linear interpolation's O(h²) error would swamp small differences of large signals, such as a
-    cable's stretch rate. One SX function per (ns, h), inlined into each RK4 sub-step's
+def _hermite_interp(ns: int) -> ca.Function:
+    """``interp(dka, dkb, a, h)``: the data vector (value, d1, d2 of ``ns`` signals) at the
+    fraction ``a`` of a step of length ``h`` between two samples: cubic Hermite for each value
+    (from its derivative) and each first derivative (from the second), the second derivative
+    linear. A linear interpolation's O(h²) error would swamp small differences of large signals,
+    such as a cable's stretch rate. One SX function per ``ns``, inlined into the RK4 sub-step's
     expression by CasADi (built once: building it in Python per sub-step cost most of a
     candidate model's set-up time)."""
-    key = (ns, float(h))
-    if key not in _HERMITE:
-        dka, dkb, a = ca.SX.sym("dka", 3 * ns), ca.SX.sym("dkb", 3 * ns), ca.SX.sym("a")
-        h00, h10 = 2 * a ** 3 - 3 * a ** 2 + 1, a ** 3 - 2 * a ** 2 + a
-        h01, h11 = -2 * a ** 3 + 3 * a ** 2, a ** 3 - a ** 2
-        v0, g0, c0 = dka[0::3], dka[1::3], dka[2::3]
-        v1, g1, c1 = dkb[0::3], dkb[1::3], dkb[2::3]
-        val = h00 * v0 + h10 * h * g0 + h01 * v1 + h11 * h * g1
-        der = h00 * g0 + h10 * h * c0 + h01 * g1 + h11 * h * c1
-        acc = (1 - a) * c0 + a * c1
-        out = ca.reshape(ca.horzcat(val, der, acc).T, 3 * ns, 1)
-        _HERMITE[key] = ca.Function("interp", [dka, dkb, a], [out])
-    return _HERMITE[key]
+    for f in _HERMITE:
+        if f.size1_in(0) == 3 * ns:
+            return f
+    dka, dkb = ca.SX.sym("dka", 3 * ns), ca.SX.sym("dkb", 3 * ns)
+    a, h = ca.SX.sym("a"), ca.SX.sym("h")
+    h00, h10 = 2 * a ** 3 - 3 * a ** 2 + 1, a ** 3 - 2 * a ** 2 + a
+    h01, h11 = -2 * a ** 3 + 3 * a ** 2, a ** 3 - a ** 2
+    v0, g0, c0 = dka[0::3], dka[1::3], dka[2::3]
+    v1, g1, c1 = dkb[0::3], dkb[1::3], dkb[2::3]
+    val = h00 * v0 + h10 * h * g0 + h01 * v1 + h11 * h * g1
+    der = h00 * g0 + h10 * h * c0 + h01 * g1 + h11 * h * c1
+    acc = (1 - a) * c0 + a * c1
+    out = ca.reshape(ca.horzcat(val, der, acc).T, 3 * ns, 1)
+    _HERMITE.append(ca.Function("interp", [dka, dkb, a, h], [out]))
+    return _HERMITE[-1]
+
+
+RESIDUAL_CLIP = 1e6   # scaled residuals beyond this many robust standard deviations count as this many
+
+
+def clip_scaled(r: np.ndarray) -> np.ndarray:
+    """Scaled residuals with NaN/±Inf and magnitudes beyond ``RESIDUAL_CLIP`` clipped to it: a
+    model evaluated where it blows up (a trial step, a wild start value) costs a lot, and its
+    cost neither overflows (the squares of 1e160 did, on the backlash case) nor turns NaN."""
+    r = np.nan_to_num(np.asarray(r, float), nan=RESIDUAL_CLIP, posinf=RESIDUAL_CLIP, neginf=-RESIDUAL_CLIP)
+    return np.clip(r, -RESIDUAL_CLIP, RESIDUAL_CLIP)
 
 
 def robust_rho(z: np.ndarray, loss: str) -> np.ndarray:
