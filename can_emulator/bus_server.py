@@ -93,8 +93,9 @@ class BusConfig:
     socket_dir: str | None = None
     lookahead: int = 2048           # lockstep: at most this many speculative frames (0 = off)
     busy_poll_us: int = 0           # realtime: after a datagram, poll without sleeping this long
-    keep_awake: bool = False        # keep every CPU from halting while the server runs (see
-                                    # can_emulator.keep_awake; burns idle CPU time)
+    keep_awake: bool | tuple = False  # keep CPUs from halting while the server runs (see
+                                    # can_emulator.keep_awake; burns idle CPU time): True = the
+                                    # server's own CPU if pinned, else every CPU; or CPU numbers
 
     def __post_init__(self):
         bp.check_channel(self.channel)
@@ -109,6 +110,19 @@ class BusConfig:
             raise ValueError(f"busy_poll_us {self.busy_poll_us!r}: integer µs in [0, 1e6]")
         if not isinstance(self.tx_latency, (int, float)) or not 0 <= self.tx_latency <= 1:
             raise ValueError(f"tx_latency {self.tx_latency!r}: seconds in [0, 1]")
+        if not isinstance(self.keep_awake, bool):
+            cpus = tuple(self.keep_awake)
+            usable = os.sched_getaffinity(0)
+            if not cpus or any(not isinstance(c, int) or c not in usable for c in cpus):
+                raise ValueError(f"keep_awake {self.keep_awake!r}: True, False or CPU numbers "
+                                 f"among {sorted(usable)}")
+            self.keep_awake = cpus
+
+    def keep_awake_cpus(self) -> set[int]:
+        """The CPUs kept from halting (see ``keep_awake``)."""
+        if self.keep_awake is True:
+            return {self.cpu} if self.cpu is not None else set(os.sched_getaffinity(0))
+        return set(self.keep_awake or ())
 
     def public(self) -> dict:
         return {"channel": self.channel, "bitrate": self.bitrate, "clock": self.clock,
@@ -319,7 +333,7 @@ class BusServer:
     # -- main loop ----------------------------------------------------------------------------------
     def serve_forever(self) -> None:
         if self.config.keep_awake:
-            self._keepers = keep_awake.start(os.sched_getaffinity(0))  # all CPUs we may use
+            self._keepers = keep_awake.start(self.config.keep_awake_cpus())
         if self.config.cpu is not None:
             try:
                 os.sched_setaffinity(0, {self.config.cpu})
@@ -1231,14 +1245,28 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--busy-poll-us", type=int, default=0,
                    help="realtime: after each datagram keep polling this long without sleeping "
                         "(µs; no wake-up delay for frames sent meanwhile; burns a CPU)")
-    p.add_argument("--keep-awake", action="store_true",
-                   help="keep every CPU from halting while the server runs (one SCHED_IDLE "
-                        "spinner per CPU: faster wake-ups on a VM; burns idle CPU time)")
+    p.add_argument("--keep-awake", nargs="?", const="server", default=None, metavar="CPUS",
+                   help="keep CPUs from halting while the server runs (a SCHED_IDLE spinner "
+                        "per CPU: faster wake-ups on a VM; burns idle CPU time): without a "
+                        "value the server's --cpu (every CPU if unpinned), 'all', or e.g. 0,1")
     p.add_argument("--socket-dir", default=None, help="directory of the sockets (default: see docs)")
     p.add_argument("--lookahead", type=int, default=2048,
                    help="lockstep: max speculative frames per round trip (0 = off; same results)")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
+
+
+def _keep_awake_arg(text: str | None):
+    if text is None:
+        return False
+    if text == "server":
+        return True
+    if text == "all":
+        return tuple(sorted(os.sched_getaffinity(0)))
+    try:
+        return tuple(int(c) for c in text.split(","))
+    except ValueError:
+        raise ValueError(f"--keep-awake {text!r}: no value, 'all' or CPU numbers like 0,1") from None
 
 
 def _load_faults(text: str | None) -> dict:
@@ -1265,7 +1293,7 @@ def main(argv: list[str] | None = None) -> int:
                            spin_us=args.spin_us, cpu=args.cpu, socket_dir=args.socket_dir,
                            lookahead=args.lookahead, rt_priority=args.rt_priority,
                            tx_latency=args.tx_latency, busy_poll_us=args.busy_poll_us,
-                           keep_awake=args.keep_awake)
+                           keep_awake=_keep_awake_arg(args.keep_awake))
         server = BusServer(config)
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"m03 can-bus: {exc}", file=sys.stderr)

@@ -42,6 +42,26 @@ def test_keep_awake_runs_one_idle_class_spinner_per_cpu_while_the_server_runs():
     assert all(p.poll() is not None for p in keepers)   # stopped with the server
 
 
+def test_keep_awake_of_a_pinned_server_keeps_its_own_cpu_or_the_cpus_named():
+    cpu = max(os.sched_getaffinity(0))
+    with bus_server(clock="realtime", keep_awake=True, cpu=cpu) as srv:
+        keepers = wait_until(lambda: list(srv._keepers), what="the CPU keeper")
+        assert len(keepers) == 1
+        wait_until(lambda: os.sched_getaffinity(keepers[0].pid) == {cpu}, what="keeper pinned")
+    cpus = tuple(sorted(os.sched_getaffinity(0)))
+    with bus_server(clock="realtime", keep_awake=cpus[:1]) as srv:
+        keepers = wait_until(lambda: list(srv._keepers), what="the CPU keeper")
+        assert len(keepers) == 1
+        wait_until(lambda: os.sched_getaffinity(keepers[0].pid) == {cpus[0]}, what="keeper pinned")
+
+
+def test_keep_awake_refuses_cpus_it_may_not_use():
+    from can_emulator.bus_server import BusConfig, main
+    with pytest.raises(ValueError, match="keep_awake"):
+        BusConfig(channel="x", keep_awake=(max(os.sched_getaffinity(0)) + 1,))
+    assert main(["--channel", "x", "--keep-awake", "zero"]) == 2
+
+
 def test_keepers_die_with_a_killed_server(tmp_path):
     """A server that is killed (no clean-up) leaves no spinning keeper behind."""
     srv = subprocess.Popen([sys.executable, "-m", "can_emulator.bus_server", "--channel", "ka",

@@ -8,7 +8,7 @@
    = (bus clock when ``recv`` returned it) - (its modelled end-of-frame timestamp). p50/p99 for
    several CPU placements, the last one the recommended realtime set-up of can_emulator/BUS.md
    (server pinned to CPU 0, members to CPU 1, all SCHED_FIFO 10, busy-poll windows of 300 µs,
-   ``--keep-awake``), and that set-up once more with real AK80-9 nodes (``m03 motors``' node
+   ``--keep-awake``: CPU 0 kept from halting), and that set-up once more with real AK80-9 nodes (``m03 motors``' node
    runner, tiny plants) answering instead of the echoing stand-in. Peer, same run: python-can ``virtual`` receive latency of the same
    traffic pattern between two threads (its timestamps are the send time).
 
@@ -476,7 +476,10 @@ def main(argv=None) -> int:
         placements += [("server cpu0, members cpu1", 0, 1, None, 0.0, 0, {}),
                        ("srv cpu0, members cpu1, FIFO", 0, 1, 10, 0.0, 0, {}),
                        ("srv0 mem1 FIFO busy-poll 300", 0, 1, 10, 0.0, 300, {}),
+                       # --keep-awake of a server pinned to cpu0: cpu0 kept from halting
                        ("srv0 mem1 FIFO keep-awake", 0, 1, 10, 0.0, 0, {"keep_awake": True}),
+                       ("srv0 mem1 FIFO poll300 keep-awake all", 0, 1, 10, 0.0, 300,
+                        {"keep_awake": "all"}),
                        # the recommended realtime set-up (can_emulator/BUS.md)
                        ("RECOMMENDED: srv0 mem1 FIFO poll300 keep-awake", 0, 1, 10, 0.0, 300,
                         {"keep_awake": True}),
