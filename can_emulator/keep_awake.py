@@ -7,6 +7,8 @@ idle, 14 µs and 24-36 µs with it kept busy (``can_emulator/BUS.md``). A keeper
 CPU, pinned there, under ``SCHED_IDLE``: it spins in user space, so the CPU never halts, and the
 scheduler preempts it at once for any other task (CFS or realtime), so it takes CPU time only
 when nothing else wants it. It does burn that time (opt-in), and it ends when its parent does.
+The server keeps only its own CPU awake unless told otherwise: with every vCPU kept busy the VM
+was preempted by its host more often (more replies missed their period, ``BUS.md``).
 
     python -m can_emulator.keep_awake CPU PARENT_PID
 """
