@@ -254,21 +254,22 @@ class AkNode:
 
     def next_deadline(self) -> float | None:
         """The earliest time at which :meth:`poll` has something to do."""
-        times = [self._thermal_due()]
+        # the runner asks every node twice per received frame: no temporary lists here
+        t = self._thermal_due()
         if self._pending:
-            times.append(self._pending[0][0])
+            p = self._pending[0][0]
+            t = p if t is None or p < t else t
         if self._zero_until is not None:
-            times.append(self._zero_until)
-        wd = self.config.active_watchdog
-        if (wd is not None and not self._limp
-                and self._last_command_time is not None and self.state == FirmwareState.MOTOR):
-            times.append(self._last_command_time + wd)
-        if self._next_status is not None:
-            times.append(self._next_status)
-        if self._next_profile is not None:
-            times.append(self._next_profile)
-        times = [t for t in times if t is not None]
-        return min(times) if times else None
+            t = self._zero_until if t is None or self._zero_until < t else t
+        if not self._limp and self._last_command_time is not None and self.state == FirmwareState.MOTOR:
+            wd = self.config.active_watchdog
+            if wd is not None:
+                w = self._last_command_time + wd
+                t = w if t is None or w < t else t
+        for d in (self._next_status, self._next_profile):
+            if d is not None and (t is None or d < t):
+                t = d
+        return t
 
     def _thermal_due(self) -> float | None:
         return None if self._thermal_time is None else self._thermal_time + self.config.thermal_period

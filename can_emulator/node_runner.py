@@ -43,12 +43,17 @@ class NodeRunner:
     def step(self) -> None:
         """One wait-and-dispatch round."""
         now = self.clock.now()
+        earliest = None
         for node in self.nodes:
-            node.poll(now)
-        deadlines = [d for d in (n.next_deadline() for n in self.nodes) if d is not None]
+            due = node.next_deadline()
+            if due is None or due <= now:     # due, or not started (no deadline yet): poll
+                node.poll(now)
+                due = node.next_deadline()
+            if due is not None and (earliest is None or due < earliest):
+                earliest = due
         timeout = self.max_wait
-        if deadlines:
-            timeout = min(timeout, max(0.0, min(deadlines) - self.clock.now()))
+        if earliest is not None:
+            timeout = min(timeout, max(0.0, earliest - self.clock.now()))
         msg = self.bus.recv(timeout)
         if msg is not None:
             self.frames_received += 1

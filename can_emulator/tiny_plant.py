@@ -32,6 +32,13 @@ BK_CYCLE_S = 25e-6
 """BK firmware control cycle (40 kHz)."""
 
 
+def mit_torque(kp: float, kd: float, p_des: float, v_des: float, q: float, dq: float,
+               t_ff: float, tau_max: float) -> float:
+    """The AK firmware's MIT law at the output, limited to the peak torque."""
+    tau = kp * (p_des - q) + kd * (v_des - dq) + t_ff
+    return min(max(tau, -tau_max), tau_max)
+
+
 class TinyPlant:
     """Rotor inertia + MIT law + torque limit. ``state()`` is (q, dq, tau) at ``time``."""
 
@@ -66,22 +73,8 @@ class TinyPlant:
     def _motor_torque(self, t_ff: float) -> float:
         if not self.enabled:
             return 0.0
-        tau = self.kp * (self.p_des - self.q) + self.kd * (self.v_des - self.dq) + t_ff
-        return min(max(tau, -self.tau_max), self.tau_max)
-
-    def _filter_step(self, h: float) -> float:
-        """Advance the t_ff filter by h s; returns the mean filtered t_ff the law saw over h."""
-        target = self.tau_ff if self.enabled else 0.0
-        if self.tff_filter_cycle is None:
-            self.tau_ff_filtered = target
-            return target
-        cycles = h / self.tff_filter_cycle
-        keep = BK_TFF_KEEP ** cycles
-        gap = self.tau_ff_filtered - target
-        # cycles k = 1..m see target + gap 0.9^k; their mean is gap 0.9 (1 - 0.9^m) / (m 0.1)
-        mean = target + gap * BK_TFF_KEEP * (1.0 - keep) / (cycles * (1.0 - BK_TFF_KEEP))
-        self.tau_ff_filtered = target + gap * keep
-        return mean
+        return mit_torque(self.kp, self.kd, self.p_des, self.v_des, self.q, self.dq, t_ff,
+                          self.tau_max)
 
     def advance_to(self, t: float) -> None:
         """Integrate up to time ``t`` (the node's clock); earlier times are ignored."""
@@ -92,13 +85,36 @@ class TinyPlant:
             return
         n = max(1, math.ceil(remaining / self.substep - 1e-9))
         h = remaining / n
+        # The t_ff filter over one sub-step of h s = h / 25 us firmware cycles (the same for every
+        # sub-step, so its factors are worked out once): the filtered value decays towards the
+        # target by keep = 0.9^cycles; cycles k = 1..m see target + gap 0.9^k, whose mean is
+        # target + gap 0.9 (1 - keep) / (m 0.1).
+        target = self.tau_ff if self.enabled else 0.0
+        filtered = self.tau_ff_filtered
+        if self.tff_filter_cycle is None:
+            filtered = target
+            keep = one_minus_keep = 0.0
+            cycles_new = 1.0
+        else:
+            cycles = h / self.tff_filter_cycle
+            keep = BK_TFF_KEEP ** cycles
+            one_minus_keep = 1.0 - keep
+            cycles_new = cycles * (1.0 - BK_TFF_KEEP)
+        enabled, kp, kd, p_des, v_des, tau_max = (self.enabled, self.kp, self.kd, self.p_des,
+                                                  self.v_des, self.tau_max)
+        damping, load, inertia = self.damping, self.load_torque, self.inertia
+        q, dq = self.q, self.dq
         for _ in range(n):
-            tau = self._motor_torque(self._filter_step(h))
-            acc = (tau - self.damping * self.dq + self.load_torque) / self.inertia
-            self.dq += h * acc
-            self.q += h * self.dq
+            gap = filtered - target
+            mean = target + gap * BK_TFF_KEEP * one_minus_keep / cycles_new
+            filtered = target + gap * keep
+            tau = mit_torque(kp, kd, p_des, v_des, q, dq, mean, tau_max) if enabled else 0.0
+            acc = (tau - damping * dq + load) / inertia
+            dq += h * acc
+            q += h * dq          # semi-implicit Euler: the new speed moves the angle
+        self.q, self.dq, self.tau_ff_filtered = q, dq, filtered
         self.time = t
-        self.tau = self._motor_torque(self.tau_ff_filtered)
+        self.tau = self._motor_torque(filtered)
 
     def state(self) -> tuple[float, float, float]:
         """(output angle rad, speed rad/s, motor torque N m) at ``self.time``."""
