@@ -399,7 +399,7 @@ def virtual_latency(seconds, rate):
 
 def realtime_jitter(seconds, rate, server_cpu, member_cpu, spin_us=200, rt=None, tx_latency=0.0,
                     busy_poll_us=0, motors_cpu="members", controller_busy_poll_us=None,
-                    roles=("motors", "controller"), **server_kw):
+                    roles=("motors", "controller"), motors_busy_poll_us=None, **server_kw):
     """Lateness of every delivered frame; ``motors_cpu`` (default: ``member_cpu``) places the
     emulated motors apart from the controller, ``controller_busy_poll_us`` gives the
     controller (the driver under test) its own busy-poll window; ``roles`` = ("akmotors",
@@ -410,7 +410,10 @@ def realtime_jitter(seconds, rate, server_cpu, member_cpu, spin_us=200, rt=None,
     ctl = {"seconds": seconds, "rate": rate}
     if controller_busy_poll_us is not None:
         ctl["busy_poll_us"] = controller_busy_poll_us
-    m, c = _run("realtime", [(roles[0], motors_cpu, {"seconds": seconds}),
+    mot = {"seconds": seconds}
+    if motors_busy_poll_us is not None:
+        mot["busy_poll_us"] = motors_busy_poll_us
+    m, c = _run("realtime", [(roles[0], motors_cpu, mot),
                              (roles[1], member_cpu, ctl)],
                 cpu=server_cpu, spin_us=spin_us, rt=rt, busy_poll_us=busy_poll_us, **server_kw)
     return (c["late"] + m["late"], c["missing"], c["refused"] + m["refused"], c["cycles"],
@@ -483,9 +486,12 @@ def main(argv=None) -> int:
                        # the recommended realtime set-up (can_emulator/BUS.md)
                        ("RECOMMENDED: srv0 mem1 FIFO poll300 keep-awake", 0, 1, 10, 0.0, 300,
                         {"keep_awake": True}),
-                       # the same with m03 motors' AK80-9 nodes (tiny plants) as the motors
+                       # the same with m03 motors' AK80-9 nodes (tiny plants) as the motors,
+                       # which run without a busy-poll window (BUS.md: they are busy, not
+                       # waiting; their spinning shares CPU 1 with the driver's)
                        ("RECOMMENDED, real AK80-9 nodes", 0, 1, 10, 0.0, 300,
-                        {"keep_awake": True, "roles": ("akmotors", "akcontroller")})]
+                        {"keep_awake": True, "roles": ("akmotors", "akcontroller"),
+                         "motors_busy_poll_us": 0})]
     for label, scpu, mcpu, rt, txl, bpoll, extra in placements:
         if rt and os.geteuid() != 0:
             print(f"  {label:30s}: skipped (SCHED_FIFO needs root)")
