@@ -8,45 +8,58 @@ import numpy as np
 import tomli_w
 
 from m03_plant.ident import run
-from m03_plant.ident.synth import MIT_QUANTA, Measurement, make_log, write_map
+from m03_plant.ident.synth import AK_NOISE, Measurement, ak_signal, make_log, write_map
 
 ENCODER_14BIT = 2 * np.pi / 2 ** 14  # a joint absolute encoder's quantum
 
-# what a rig measures: MIT-protocol quantisation on the motor signals (AK80-9 ranges), single-sample
-# spikes on the reported torque (as in the DFKI logs), a 14-bit joint encoder
-SP_SIGNALS = {"joint1.q": Measurement(MIT_QUANTA["rad"]), "joint1.dq": Measurement(MIT_QUANTA["rad/s"]),
-              "joint1.tau_cmd": Measurement(MIT_QUANTA["N*m"], spikes=10, spike_size=10.0)}
-DP_SIGNALS = {f"joint{j}.{s}": Measurement(MIT_QUANTA[u]) for j in (1, 2)
-              for s, u in (("q", "rad"), ("dq", "rad/s"))}
-DP_SIGNALS.update({f"joint{j}.tau_cmd": Measurement(MIT_QUANTA["N*m"], spikes=5, spike_size=5.0)
-                   for j in (1, 2)})
-JB_SIGNALS = {"knee.q": Measurement(MIT_QUANTA["rad"]), "knee.dq": Measurement(MIT_QUANTA["rad/s"]),
-              "knee.tau": Measurement(MIT_QUANTA["N*m"], spikes=5, spike_size=5.0),
-              "knee.q_joint": Measurement(ENCODER_14BIT), "knee.p_des": Measurement(),
+# what a rig measures: an AK drive's Gaussian noise (synth.AK_NOISE, the levels measured on the
+# project's real AK80-6 log: 2e-4 rad, 0.07 rad/s, 0.025 N*m), then the MIT-protocol quantisation
+# (AK80-9 ranges), single-sample spikes on the reported torque (as in the DFKI logs); a 14-bit
+# joint encoder with one quantum (3.8e-4 rad) of noise
+SP_SIGNALS = {"joint1.q": ak_signal("rad"), "joint1.dq": ak_signal("rad/s"),
+              "joint1.tau_cmd": ak_signal("N*m", spikes=10, spike_size=10.0)}
+DP_SIGNALS = {f"joint{j}.{s}": ak_signal(u) for j in (1, 2) for s, u in (("q", "rad"), ("dq", "rad/s"))}
+DP_SIGNALS.update({f"joint{j}.tau_cmd": ak_signal("N*m", spikes=5, spike_size=5.0) for j in (1, 2)})
+JB_SIGNALS = {"knee.q": ak_signal("rad"), "knee.dq": ak_signal("rad/s"),
+              "knee.tau": ak_signal("N*m", spikes=5, spike_size=5.0),
+              "knee.q_joint": Measurement(ENCODER_14BIT, AK_NOISE["rad"]), "knee.p_des": Measurement(),
               "knee.v_des": Measurement()}
 JB_CONSTANTS = {"knee.kp": 40.0, "knee.kd": 1.0, "knee.tau_ff": 0.0, "knee.enable": 1.0}
 
+# Rates are taken as the Savitzky-Golay derivative of the logged positions ([fit] derive), as the
+# shipped map of the real DFKI rig does: the drive's velocity estimate carries 0.07 rad/s of noise,
+# whose SG derivative (the acceleration) would dominate the torque residual (README: the sweep
+# with the velocity column as the state). The logged velocities stay in the log and the residual
+# (a consistency check no parameter changes, reported in notes).
 PLANTS = {
-    # plant: (signals, constants, free parameters of the declared model, log length s, log dt s)
-    "simple_pendulum": (SP_SIGNALS, None, ["link1_mass", "link1_inertia_com"], 10.0, 0.002),
-    "double_pendulum": (DP_SIGNALS, None, ["link1_com", "link2_com"], 10.0, 0.002),
-    "joint_bench": (JB_SIGNALS, JB_CONSTANTS, ["link_mass"], 6.0, 0.002),
+    # plant: (signals, constants, free parameters of the declared model, log length s, log dt s,
+    #         states derived from their positions, Savitzky-Golay window s or None: the default)
+    "simple_pendulum": (SP_SIGNALS, None, ["link1_mass", "link1_inertia_com"], 10.0, 0.002, ["dq.joint1"], None),
+    "double_pendulum": (DP_SIGNALS, None, ["link1_com", "link2_com"], 10.0, 0.002, ["dq.joint1", "dq.joint2"],
+                        None),
+    # joint bench: the cable stretch (motor angle / 3 - joint angle) carries both encoders' noise
+    # into the cable tension (stiffness ~1e5 N/m per strand); the 0.05 s default window leaves
+    # enough of it in the stretch rate that drives the hysteresis state for inertia_error to win
+    # (README, noise limits); 0.08 s still keeps the 2.7 Hz excitation
+    "joint_bench": (JB_SIGNALS, JB_CONSTANTS, ["link_mass"], 6.0, 0.002, ["dq.knee", "dq.knee.motor"], 0.08),
 }
 
 
 def make_case(folder: Path, plant: str, effects: list, seed: int = 1, t_end: float | None = None,
-              dt: float | None = None, free: list | None = None, max_steps: int | None = None
-              ) -> tuple[Path, Path]:
+              dt: float | None = None, free: list | None = None, max_steps: int | None = None,
+              derive: list | None = None, window_s: float | None = None) -> tuple[Path, Path]:
     """Write ``log.csv`` and ``map.toml`` for ``plant`` with the undeclared ``effects``
     [(effect, where, params)]. The map's [reference.model] is the truth (effects and their
     parameters), so the report also gives the oracle residual: what the true model leaves
     (noise, quantisation, filter distortion) on the same held-out data."""
-    signals, constants, free0, T, dt0 = PLANTS[plant]
+    signals, constants, free0, T, dt0, derive0, window0 = PLANTS[plant]
     folder.mkdir(parents=True, exist_ok=True)
     info = make_log(plant, effects, t_end or T, dt or dt0, folder / "log.csv", signals, seed=seed)
     mp = write_map(folder / "map.toml", info["model"], info["columns"], constants=constants,
                    fit={"free": free if free is not None else free0,
-                        **({"max_steps": max_steps} if max_steps else {})})
+                        "derive": derive if derive is not None else derive0,
+                        **({"max_steps": max_steps} if max_steps else {})},
+                   filter={"window_s": window_s or window0} if (window_s or window0) else None)
     doc = __import__("tomllib").loads(mp.read_text())
     doc["reference"] = {"source": "truth plant of the synthetic case", "law": "",
                         "model": {"effects": [[e, w] for e, w, _ in effects],

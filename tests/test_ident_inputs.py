@@ -199,6 +199,8 @@ unit = "s"
 "joint1.tau_cmd" = {{ column = "MotorState.torque", unit = "N*m" }}
 [fit]
 free = ["link1_mass", "link1_inertia_com"]
+# rates from the positions, as the synthetic cases (the logged velocity carries the AK noise)
+derive = ["dq.joint1"]
 [can]
 dbc = "rig.dbc"
 """)
@@ -297,7 +299,8 @@ def test_held_command_timing(tmp_path):
     free = ["link1_mass", "link1_inertia_com"]
     reps = {}
     for hold in ("sample", "zoh"):
-        mp = write_map(tmp_path / f"map_{hold}.toml", info["model"], info["columns"], fit={"free": free})
+        mp = write_map(tmp_path / f"map_{hold}.toml", info["model"], info["columns"],
+                       fit={"free": free, "derive": ["dq.joint1"]})   # rates from positions (noisy dq)
         doc = tomllib.loads(mp.read_text())
         doc["signals"]["joint1.tau_cmd"]["hold"] = hold
         mp.write_text(tomli_w.dumps(doc))
@@ -305,7 +308,12 @@ def test_held_command_timing(tmp_path):
     raw, held = (reps[h]["baseline"] for h in ("sample", "zoh"))
     assert held["holdout_rms"]["joint1.tau_cmd"] < 0.93 * raw["holdout_rms"]["joint1.tau_cmd"]
     truth = {pp.name: pp.value for pp in info["model"].parameters}
-    assert held["parameters"]["link1_inertia_com"]["value"] == pytest.approx(truth["link1_inertia_com"], rel=0.01)
+    # the inertia about the axis (what the log's accelerations identify; the COM inertia alone is
+    # 1.4 % of it, below what the AK noise lets a 10 s log resolve) and the mass, from the held fit
+    fit = {k: v["value"] for k, v in held["parameters"].items()}
+    axis = lambda p: p["link1_inertia_com"] + p["link1_mass"] * p["link1_com"] ** 2  # noqa: E731
+    assert axis(fit) == pytest.approx(axis(truth), rel=0.005)
+    assert fit["link1_mass"] == pytest.approx(truth["link1_mass"], rel=0.01)
     assert any("middle of their hold intervals: joint1.tau_cmd" in n for n in reps["zoh"]["notes"])
     assert any("taken as sampled at its time stamps" in n for n in reps["sample"]["notes"])
     assert reps["zoh"]["steps"] == []

@@ -26,7 +26,7 @@ import tomli_w
 from scipy.signal import savgol_filter
 
 from ..models import build
-from .synth import MIT_QUANTA, Measurement, make_log
+from .synth import AK_NOISE, Measurement, ak_signal, make_log
 
 SIDES = ("l", "r")
 ENCODER = 2 * np.pi / 2 ** 14
@@ -61,15 +61,16 @@ def squat_inputs(model, t: np.ndarray, gains: dict, depth: float = 0.35, period:
 
 
 def signals() -> dict[str, Measurement]:
-    """What the rig logs: base pose (motion capture / IMU), joint encoders, motor angles and torques
-    (MIT quantisation), the setpoints."""
-    sig = {f"base.{c}": Measurement(1e-4 if c != "pitch" else 1e-4) for c in ("x", "z", "pitch")}
+    """What the rig logs: base pose (motion capture: 0.1 mm / 0.1 mrad resolution and noise),
+    joint encoders (14 bit, the AK position noise), motor angles and torques (an AK drive's noise,
+    ``AK_NOISE``, then the MIT quantisation), the setpoints (exact: the controller's own)."""
+    sig = {f"base.{c}": Measurement(1e-4, 1e-4) for c in ("x", "z", "pitch")}
     for s in SIDES:
-        sig[f"hip_{s}.q"] = Measurement(MIT_QUANTA["rad"])
+        sig[f"hip_{s}.q"] = ak_signal("rad")
         for j in ("knee", "ankle"):
-            sig[f"{j}_{s}.q"] = Measurement(MIT_QUANTA["rad"])
-            sig[f"{j}_{s}.q_joint"] = Measurement(ENCODER)
-            sig[f"{j}_{s}.tau"] = Measurement(MIT_QUANTA["N*m"])
+            sig[f"{j}_{s}.q"] = ak_signal("rad")
+            sig[f"{j}_{s}.q_joint"] = Measurement(ENCODER, AK_NOISE["rad"])
+            sig[f"{j}_{s}.tau"] = ak_signal("N*m")
         for m in ("hip", "knee", "ankle"):
             sig[f"{m}_{s}.p_des"] = Measurement()
             sig[f"{m}_{s}.v_des"] = Measurement()

@@ -21,6 +21,16 @@ from ..simulate import simulate
 # over ±50 rad/s, t 12 bit over ±18 N·m
 MIT_QUANTA = {"rad": 25.0 / 65535, "rad/s": 100.0 / 4095, "N*m": 36.0 / 4095}
 
+# Gaussian measurement noise (standard deviation, before quantisation) of an AK-class drive's
+# reported signals, as measured on the project's real AK80-6 log (../shared/data/real/
+# dp_A0_20220815_sysid_trajectory_05.csv, 500 Hz, MIT mode): the spread of each signal about a
+# 21-sample cubic Savitzky–Golay smooth, both joints, robust (1.4826·MAD) / plain std —
+# position 1.9–2.2e-4 / 2.3–3.3e-4 rad (MIT quantisation alone gives 1.1e-4: the encoder is
+# noisier than the protocol's step), velocity 0.068–0.077 / 0.078–0.085 rad/s (the drive's speed
+# estimate from encoder differences: ~3 MIT velocity quanta), torque 0.020–0.027 / 0.037–0.039
+# N·m (the current sense, ~3 MIT torque quanta). Rounded: the levels every synthetic case uses.
+AK_NOISE = {"rad": 2e-4, "rad/s": 0.07, "N*m": 0.025}
+
 
 @dataclass
 class Measurement:
@@ -29,6 +39,12 @@ class Measurement:
     noise: float = 0.0
     spikes: int = 0
     spike_size: float = 0.0
+
+
+def ak_signal(unit: str, spikes: int = 0, spike_size: float = 0.0, noise_scale: float = 1.0) -> Measurement:
+    """A signal reported by an AK drive over MIT: ``AK_NOISE`` (× ``noise_scale``), then the MIT
+    quantisation of ``unit`` ("rad", "rad/s", "N*m"), then ``spikes`` single-sample spikes."""
+    return Measurement(MIT_QUANTA[unit], noise_scale * AK_NOISE[unit], spikes, spike_size)
 
 
 def multisine(t: np.ndarray, amps, freqs, phases=None) -> np.ndarray:
