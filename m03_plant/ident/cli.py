@@ -6,6 +6,7 @@ import json
 import sys
 
 from .errors import IdentError
+from .loop import MAX_STEPS
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -23,7 +24,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="output folder (report.json, report.md, figures)")
     ap.add_argument("--write-params", help="write the final model (parameters and added effects) to this "
                                            "parameter file, from which the plant/FMU can be rebuilt")
-    ap.add_argument("--max-steps", type=int, default=4, help="at most this many effects added (default 4)")
+    ap.add_argument("--max-steps", type=int, default=None,
+                    help=f"at most this many effects added (default: the map's [fit] max_steps, else "
+                         f"{MAX_STEPS}); when the cap ends the loop the report says so")
     ap.add_argument("--no-figures", action="store_true", help="skip the matplotlib figures")
     ap.add_argument("-q", "--quiet", action="store_true")
     a = ap.parse_args(argv)

@@ -7,7 +7,11 @@
   value over lags ±``max_lag_s``; the peak lag (a delay shows as a peak away from zero).
 - **autocorrelation** on the residual decimated to one sample per Savitzky–Golay window (the
   filter itself correlates neighbours within a window), with the Ljung–Box statistic over 10 lags
-  and its p-value (chi² with 10 degrees of freedom): white residual → p large.
+  and its p-value (chi² with 10 degrees of freedom): white residual → p large. With fewer than
+  ``3·LB_LAGS`` = 30 decimated samples (a short held-out set: e.g. 10 s of log with a 0.15 s
+  window leaves ~20) the test has no power: it gives **no verdict** (``p`` = None, ``tested`` =
+  False, a ``note`` saying why) instead of a "white" answer, and the ``structured`` verdict then
+  rests on the binned curves alone (the report says so).
 """
 from __future__ import annotations
 
@@ -51,16 +55,23 @@ def xcorr_peak(r: np.ndarray, s: np.ndarray, dt: float, max_lag_s: float = 0.2) 
 
 
 def ljung_box(r: np.ndarray, lags: int = LB_LAGS) -> dict:
-    """Ljung–Box whiteness test of ``r`` (already decimated to ~independent samples)."""
+    """Ljung–Box whiteness test of ``r`` (already decimated to ~independent samples):
+    {"acf", "q", "p", "n", "tested", "note"}. Fewer than ``3·lags`` samples (or a constant
+    residual): ``tested`` False, ``acf`` [], ``q`` and ``p`` None and a ``note`` — no verdict."""
     r = r[np.isfinite(r)]
-    n = r.size
+    n = int(r.size)
     if n < 3 * lags:
-        return {"acf": [], "q": 0.0, "p": 1.0}
+        return {"acf": [], "q": None, "p": None, "n": n, "tested": False,
+                "note": f"whiteness not tested: {n} decimated held-out samples (one per filter window), "
+                        f"the Ljung-Box test over {lags} lags needs at least {3 * lags}"}
     r = r - r.mean()
     v = np.dot(r, r)
+    if v <= 0:
+        return {"acf": [], "q": None, "p": None, "n": n, "tested": False,
+                "note": "whiteness not tested: the residual is constant"}
     acf = np.array([np.dot(r[k:], r[:-k]) / v for k in range(1, lags + 1)])
     q = float(n * (n + 2) * np.sum(acf ** 2 / (n - np.arange(1, lags + 1))))
-    return {"acf": acf.tolist(), "q": q, "p": float(chi2.sf(q, lags))}
+    return {"acf": acf.tolist(), "q": q, "p": float(chi2.sf(q, lags)), "n": n, "tested": True, "note": ""}
 
 
 def analyse(res: np.ndarray, mask: np.ndarray, t_eval: np.ndarray, signals: list[str],
@@ -70,7 +81,8 @@ def analyse(res: np.ndarray, mask: np.ndarray, t_eval: np.ndarray, signals: list
     ``regressors``: name -> series on the evaluated samples (states, inputs). Returns per signal
     the binned curves, cross-correlation peaks, Ljung–Box test and a ``structured`` verdict:
     structure explains ≥ 25 % of the variance (binned r2) or the decimated lag-1 autocorrelation
-    is ≥ 0.3 with Ljung–Box p < 0.01."""
+    is ≥ 0.3 with Ljung–Box p < 0.01 (binned r2 alone when the Ljung–Box test could not be run:
+    ``whiteness["tested"]`` False)."""
     out = {}
     dec = max(1, int(round(window_samples)))
     for i, name in enumerate(signals):
@@ -84,7 +96,8 @@ def analyse(res: np.ndarray, mask: np.ndarray, t_eval: np.ndarray, signals: list
         lb = ljung_box(np.concatenate([res[i, a2:b2][::dec] for a2, b2 in runs]) if runs else r)
         best_r2 = max((d["r2"] for d in vs.values()), default=0.0)
         acf1 = lb["acf"][0] if lb["acf"] else 0.0
-        structured = bool(best_r2 >= 0.25 or (acf1 >= 0.3 and lb["p"] < 0.01))
+        correlated = bool(lb["tested"] and acf1 >= 0.3 and lb["p"] < 0.01)
+        structured = bool(best_r2 >= 0.25 or correlated)
         out[name] = {"vs": vs, "lag": lag, "whiteness": lb, "best_r2": best_r2,
                      "best_regressor": max(vs, key=lambda k: vs[k]["r2"]) if vs else "",
                      "structured": structured}

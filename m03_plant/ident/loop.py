@@ -26,8 +26,11 @@ Choices (all repeated in the report):
   held-out RMS of at least one signal falls by ≥ ``min_gain`` (2 %) *and* the robust cost falls on
   at least ``MIN_WINS`` = 75 % of the held-out sub-blocks (each held-out block cut in
   ``SUB_BLOCKS`` = 4): an effect the data need pays throughout the log, not on one stretch. The
-  best paying candidate is added, everything refitted, and the round repeats until nothing pays
-  (or ``max_steps``).
+  best paying candidate is added, everything refitted, and the round repeats until nothing pays.
+  ``max_steps`` (default ``MAX_STEPS`` = 8: the library has 12 effects and a rig rarely lacks more
+  than a few; a cap only bounds the run time of pathological data) caps the effects added: when
+  the cap ends the loop, the last round still had a paying effect and whether more would pay was
+  not tested — ``stopped`` says ``"max_steps"`` and a note says so (report.json and report.md).
 * **Nesting** — an effect that generalises one already added at the same place (Stribeck over
   Coulomb friction) is tried as a replacement of it, not on top.
 * **Starts** — each candidate is fitted from the current parameters with the effect's parameters
@@ -56,6 +59,7 @@ N_RESCREEN = 8    # from round 2: candidates re-screened (the previous round's b
 SUB_BLOCKS = 4    # each held-out block is cut into this many for the consistency test
 MIN_WINS = 0.75   # fraction of held-out sub-blocks an effect must improve to pay
 SCREEN_SECONDS = 20.0  # longer logs: candidates are screened on this first part
+MAX_STEPS = 8     # default cap on the effects added (see the module docstring)
 
 
 @dataclass
@@ -120,7 +124,7 @@ class Loop:
     def __init__(self, build: Callable[[list], PlantModel], prep: Prepared, candidates: list[Candidate],
                  constants: dict, derive: tuple = (), start_values: dict | None = None,
                  free_names: list[str] | None = None, declared: list | None = None,
-                 max_steps: int = 4, log: Callable[[str], None] = lambda s: None,
+                 max_steps: int = MAX_STEPS, log: Callable[[str], None] = lambda s: None,
                  effect_info: Callable[[str, str], tuple[set, list]] = lambda e, w: (set(), [])):
         self.build = build
         self.prep = prep
@@ -136,6 +140,7 @@ class Loop:
         self.notes: list[str] = []
         self.steps: list[dict] = []
         self.tested: list[dict] = []
+        self.stopped = ""   # why the loop ended: "nothing_pays" or "max_steps"
 
     @property
     def W(self) -> np.ndarray | None:
@@ -378,12 +383,18 @@ class Loop:
                 final.append((sc, gain, wins, rec, st, free))
             paying = [r for r in final if r[0] <= BIC_PAYS and r[1] >= MIN_GAIN and r[2] >= MIN_WINS]
             if not paying:
+                self.stopped = "nothing_pays"
                 break
             sc, gain, wins, rec, st, free = min(paying, key=lambda r: r[0])
             self.steps.append({"effect": rec["effect"], "where": rec["where"], "replaces": rec["replaces"],
                                "parameters": rec["parameters"], "holdout_rms": st.holdout_rms,
                                "score": sc, "max_gain": gain, "block_wins": wins})
             cur, cur_free_names = st, free
+        else:
+            self.stopped = "max_steps"
+            self.notes.append(f"the loop stopped at its cap of max_steps = {self.max_steps} effect(s) added, not "
+                              f"because nothing paid: round {self.max_steps}'s best candidate paid, and whether "
+                              "more effects would pay was not tested (raise [fit] max_steps or --max-steps)")
         self.final = cur
         return self.summary()
 
@@ -395,7 +406,7 @@ class Loop:
                        self.prep.dt * fin.eq.stride)
         return {"start": self.start, "baseline": base, "final": fin, "steps": self.steps,
                 "tested": self.tested, "diagnostics": diag, "mask": self.mask, "scale": self.scale,
-                "notes": self.notes}
+                "notes": self.notes, "stopped": self.stopped}
 
     def _regressors(self, eq: EquationError) -> dict[str, np.ndarray]:
         """Measured states and inputs on the evaluated samples (for the diagnostics)."""

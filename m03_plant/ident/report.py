@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from . import fit as fit_mod
+from . import diagnostics as diag_mod
 from . import loop as loop_mod
 from . import preprocess as pre_mod
 
@@ -68,6 +69,12 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                      "B = d(acceleration)/d(torque input) of the baseline model at its start "
                      "parameters (the same map for every candidate): residual = torque the model "
                      "needs minus torque applied.")
+    untested = {s: d["whiteness"]["note"] for s, d in diag.items() if not d["whiteness"]["tested"]}
+    if untested:
+        notes.append("Residual whiteness (Ljung-Box) gives no verdict for "
+                     + "; ".join(f"{s}: {n}" for s, n in untested.items())
+                     + ". Their 'structured' verdict rests on the binned curves alone; a longer log "
+                       "(or a shorter [filter] window_s) gives the test enough samples.")
     if unexplained:
         notes.append("Not explained by the model and the library's effects: "
                      + (f"held-out residual large against the measured quantity for {', '.join(large)} "
@@ -106,6 +113,8 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
         "candidates": tested,
         "diagnostics": {s: {"best_regressor": d["best_regressor"], "best_r2": d["best_r2"],
                             "structured": d["structured"], "ljung_box_p": d["whiteness"]["p"],
+                            "ljung_box_tested": d["whiteness"]["tested"],
+                            "ljung_box_n": d["whiteness"]["n"],
                             "acf": d["whiteness"]["acf"],
                             "r2_vs": {k: v["r2"] for k, v in d["vs"].items()},
                             "lag_peak_s": {k: v["lag_s"] for k, v in d["lag"].items()},
@@ -114,6 +123,10 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
         "unexplained": bool(unexplained),
         "residual_to_measured_rms": ratio,
         "notes": notes,
+        # why the loop ended: "nothing_pays" (the rule) or "max_steps" (the cap; more
+        # effects might still pay)
+        "stopped": summary.get("stopped", ""),
+        "max_steps": loop.max_steps,
     }
     return _jsonable(rep)
 
@@ -172,6 +185,13 @@ def markdown(rep: dict) -> str:
                  + "; parameters " + ", ".join(f"`{n}` = {_fmt(v, rep['units']['parameters'].get(n, ''))}"
                                                for n, v in st["parameters"].items()))
     L.append("")
+    if rep.get("stopped") == "max_steps":
+        L.append(f"**The loop stopped at its cap** (max_steps = {rep['max_steps']}), not because nothing paid: "
+                 f"the last round's best effect still paid, and whether more would pay was not tested. "
+                 f"Rerun with a higher `[fit] max_steps` / `--max-steps`.")
+    else:
+        L.append("The loop stopped because no remaining candidate paid for itself.")
+    L.append("")
     L.append(f"Unexplained structure left: **{'yes' if rep['unexplained'] else 'no'}**.")
     L.append("")
     ref = rep.get("reference")
@@ -214,7 +234,11 @@ def markdown(rep: dict) -> str:
         r2 = ", ".join(f"{k} {v:.2f}" for k, v in d["r2_vs"].items())
         lag = ", ".join(f"{k} {1000 * v:.0f} ms (r = {d['lag_peak_corr'][k]:.2f})" for k, v in d["lag_peak_s"].items())
         L.append(f"- `{s}`: variance explained by binned means vs {r2}; cross-correlation peaks: {lag}; "
-                 f"Ljung-Box p = {d['ljung_box_p']:.3g} (decimated to one sample per filter window); "
+                 + (f"Ljung-Box p = {d['ljung_box_p']:.3g} (decimated to one sample per filter window, "
+                    f"{d['ljung_box_n']} samples); " if d["ljung_box_tested"] else
+                    f"Ljung-Box: no verdict ({d['ljung_box_n']} decimated samples, fewer than "
+                    f"{3 * diag_mod.LB_LAGS}); ")
+                 + 
                  f"{'structured' if d['structured'] else 'no clear structure'}.")
     L.append("")
     L += ["## Method", ""] + [f"- {n}" for n in rep["notes"]] + [""]

@@ -13,14 +13,14 @@ import numpy as np
 from . import data as data_mod
 from .errors import IdentError, MapError, PlantError
 from .fit import EquationError
-from .loop import Loop, holdout_mask, rms_by_signal
+from .loop import MAX_STEPS, Loop, holdout_mask, rms_by_signal
 from .plants import PlantSource
 from .preprocess import prepare
 from .report import build_report, write_outputs
 
 
 def run(plant: str, data: str | Path, columns: str | Path, params: str | Path | None = None,
-        out: str | Path | None = None, write_params: str | Path | None = None, max_steps: int = 4,
+        out: str | Path | None = None, write_params: str | Path | None = None, max_steps: int | None = None,
         figures: bool = True, log: Callable[[str], None] = lambda s: None) -> dict:
     """Fit ``plant`` to the log ``data`` read through the column map ``columns``, trace the
     residual to the effects that pay for themselves on held-out data, and report.
@@ -62,7 +62,7 @@ def run(plant: str, data: str | Path, columns: str | Path, params: str | Path | 
         cands = [c for c in cands if c.effect in allow]
     loop = Loop(src.build, prep, cands, cmap.constants, derive=derive, start_values={},
                 free_names=fit_opts.get("free"), declared=declared,
-                max_steps=int(fit_opts.get("max_steps", max_steps)), log=log,
+                max_steps=int(max_steps if max_steps is not None else fit_opts.get("max_steps", MAX_STEPS)), log=log,
                 effect_info=src.effect_info)
     summary = loop.run()
     rep = build_report(plant=str(plant), data=str(data), cmap=cmap, prep=prep, loop=loop,

@@ -1,0 +1,110 @@
+"""Diagnostics of the residual left by the loop, the ``unexplained`` verdict, the Ljung-Box test's
+no-verdict case on short held-out sets, and the loop cap's note.
+
+Independent references: white Gaussian noise and an AR(1) process with a known autocorrelation
+(the Ljung-Box p-value must call the first white and the second not); a log whose truth holds an
+effect the candidate set cannot express (the structure must be found against the regressor the
+effect depends on, and ``unexplained`` must be true); a log with two undeclared effects and a cap
+of one (the loop must say that the cap ended it)."""
+from __future__ import annotations
+
+import tomllib
+
+import numpy as np
+import tomli_w
+
+from ident_cases import make_case, run_case
+from m03_plant.ident import run
+from m03_plant.ident.diagnostics import LB_LAGS, analyse, ljung_box
+
+COULOMB = [("coulomb_friction", "joint1", {"fc": 0.15})]
+
+
+def test_ljung_box_white_vs_correlated_vs_too_short():
+    rng = np.random.default_rng(0)
+    white = rng.normal(size=400)
+    assert ljung_box(white)["tested"] and ljung_box(white)["p"] > 0.05
+    ar = np.zeros(400)
+    for k in range(1, ar.size):   # AR(1), lag-1 autocorrelation 0.7
+        ar[k] = 0.7 * ar[k - 1] + rng.normal()
+    lb = ljung_box(ar)
+    assert lb["p"] < 1e-6 and abs(lb["acf"][0] - 0.7) < 0.1
+    # too few samples: no verdict (not "white")
+    short = ljung_box(white[: 3 * LB_LAGS - 1])
+    assert short["tested"] is False and short["p"] is None and short["acf"] == []
+    assert f"needs at least {3 * LB_LAGS}" in short["note"]
+    assert ljung_box(np.zeros(100))["tested"] is False
+
+
+def test_analyse_finds_structure_against_its_regressor():
+    rng = np.random.default_rng(1)
+    n = 3000
+    t = np.arange(n) * 0.01
+    v = np.sin(0.7 * t) + 0.3 * np.sin(2.3 * t)
+    q = np.cos(0.4 * t)
+    mask = np.zeros(n, bool)
+    mask[::3] = True
+    friction_left = 0.1 * np.tanh(v / 0.02) + 0.02 * rng.normal(size=n)
+    d = analyse(friction_left[None], mask, t, ["tau"], {"v": v, "q": q}, 5, 0.01)["tau"]
+    assert d["structured"] and d["best_regressor"] == "v" and d["best_r2"] > 0.8
+    white = 0.02 * rng.normal(size=n)
+    d = analyse(white[None], mask, t, ["tau"], {"v": v, "q": q}, 1, 0.01)["tau"]
+    assert not d["structured"] and d["whiteness"]["tested"] and d["whiteness"]["p"] > 0.01
+
+
+def test_clean_case_leaves_a_white_residual(tmp_path):
+    rep = run_case(tmp_path, "simple_pendulum", COULOMB)
+    assert [s["effect"] for s in rep["steps"]] == ["coulomb_friction"]
+    d = rep["diagnostics"]["joint1.tau_cmd"]
+    assert d["ljung_box_tested"] and d["ljung_box_p"] > 0.01, d
+    assert not d["structured"] and d["best_r2"] < 0.1
+    assert rep["unexplained"] is False
+    assert rep["stopped"] == "nothing_pays"
+    assert "no remaining candidate paid" in (tmp_path / "out" / "report.md").read_text()
+
+
+def _restrict_candidates(mp, candidates):
+    doc = tomllib.loads(mp.read_text())
+    doc["fit"]["candidates"] = candidates
+    mp.write_text(tomli_w.dumps(doc))
+
+
+def test_effect_the_candidates_cannot_express_is_unexplained(tmp_path):
+    # Coulomb friction in the data, but neither it nor a friction law that contains it is a candidate
+    log, mp = make_case(tmp_path, "simple_pendulum", COULOMB)
+    _restrict_candidates(mp, ["torque_offset", "position_ripple", "time_delay"])
+    rep = run("simple_pendulum", log, mp, out=tmp_path / "out", figures=False)
+    assert not any(s["effect"].endswith("friction") for s in rep["steps"])
+    d = rep["diagnostics"]["joint1.tau_cmd"]
+    # the missing friction shows against the velocity ...
+    assert d["structured"] and d["best_regressor"] == "dq.joint1", d
+    assert d["r2_vs"]["dq.joint1"] > 0.25
+    # ... and the report says the model does not explain the data
+    assert rep["unexplained"] is True
+    assert any(n.startswith("Not explained") and "structure remains in joint1.tau_cmd" in n for n in rep["notes"])
+    assert "Unexplained structure left: **yes**" in (tmp_path / "out" / "report.md").read_text()
+
+
+def test_short_holdout_gives_no_whiteness_verdict(tmp_path):
+    # 4 s with a 0.15 s filter window: 1.2 s held out = 8 decimated samples, too few for Ljung-Box
+    rep = run_case(tmp_path, "simple_pendulum", COULOMB, t_end=4.0, window_s=0.15)
+    d = rep["diagnostics"]["joint1.tau_cmd"]
+    assert d["ljung_box_tested"] is False and d["ljung_box_p"] is None and d["acf"] == []
+    assert d["ljung_box_n"] < 3 * LB_LAGS
+    assert any("Ljung-Box) gives no verdict for joint1.tau_cmd" in n for n in rep["notes"])
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "Ljung-Box: no verdict" in md
+
+
+def test_loop_cap_is_reported(tmp_path):
+    # two undeclared effects, a cap of one: the loop adds one and must say the cap ended it
+    effects = COULOMB + [("torque_offset", "joint1", {"tau0": 0.25})]
+    rep = run_case(tmp_path, "simple_pendulum", effects, max_steps=1)
+    assert len(rep["steps"]) == 1
+    assert rep["stopped"] == "max_steps" and rep["max_steps"] == 1
+    assert any("stopped at its cap of max_steps = 1" in n for n in rep["notes"])
+    assert "The loop stopped at its cap" in (tmp_path / "out" / "report.md").read_text()
+    # uncapped, the loop finds both and stops because nothing else pays
+    rep2 = run_case(tmp_path / "uncapped", "simple_pendulum", effects)
+    assert {s["effect"] for s in rep2["steps"]} == {"coulomb_friction", "torque_offset"}
+    assert rep2["stopped"] == "nothing_pays"
