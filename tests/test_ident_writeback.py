@@ -63,3 +63,74 @@ def test_fmu_rebuilt_with_the_identified_effect(tmp_path):
     assert float(names["knee.cable_hysteresis.f_h"].start) == pytest.approx(
         rep["final"]["parameters"]["knee.cable_hysteresis.f_h"]["value"])
     assert any("cable_hysteresis" in n and n.startswith("state.") for n in names)
+
+
+@pytest.mark.slow
+def test_m03_effect_written_back_and_fmu_rebuilt(tmp_path):
+    """M03 (the paper's squat case): the loop's --write-params file declares the identified knee
+    cable hysteresis; `m03 build-fmu --model m03 --params FILE` builds the M03 FMU from it; the FMU
+    carries the effect's parameters and states, and an fmpy run along the same squat setpoints
+    differs from the nominal FMU's exactly as the effect implies. Reference for the last point:
+    the nominal FMU's knee cables follow Hooke's law (tension difference = 2 k r_j e, e the
+    elastic error), the identified FMU's depart from it by the hysteresis forces z_pos - z_neg,
+    each bounded by the identified f_h."""
+    import json
+
+    from fmpy import read_model_description, simulate_fmu
+
+    from m03_plant.fmu_build import main as build_fmu
+    from m03_plant.ident.paper import GAINS, make_squat_case, squat_inputs
+
+    log, mp, _ = make_squat_case(tmp_path / "case", "large")
+    pfile = tmp_path / "m03_identified.toml"
+    rc = main(["--plant", "m03", "--data", str(log), "--columns", str(mp), "--out", str(tmp_path / "out"),
+               "--write-params", str(pfile), "--no-figures", "-q"])
+    assert rc == 0
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    knees = [s["where"] for s in rep["steps"] if s["effect"] == "cable_hysteresis"]
+    assert knees, rep["steps"]
+    pf = load_params(pfile)
+    assert {(e[0], e[1]) for e in pf.effects} >= {("cable_hysteresis", w) for w in knees}
+    fin = {k: v["value"] for k, v in rep["final"]["parameters"].items()}
+
+    assert build_fmu(["--model", "m03", "--params", str(pfile), "--fmi", "2", "--out", str(tmp_path / "fmu_id")]) == 0
+    assert build_fmu(["--model", "m03", "--fmi", "2", "--out", str(tmp_path / "fmu_nom")]) == 0
+    fmu_id, fmu_nom = tmp_path / "fmu_id" / "m03_fmi2.fmu", tmp_path / "fmu_nom" / "m03_fmi2.fmu"
+    var = {v.name: v for v in read_model_description(str(fmu_id)).modelVariables}
+    nominal_vars = {v.name for v in read_model_description(str(fmu_nom)).modelVariables}
+    for w in knees:
+        for p in ("f_h", "sigma"):
+            name = f"{w}.cable_hysteresis.{p}"
+            assert float(var[name].start) == pytest.approx(fin[name]) and name not in nominal_vars
+        for strand in ("pos", "neg"):
+            assert f"state.z.{w}.{strand}.cable_hysteresis.f" in var
+
+    # the same squat setpoints into both FMUs (fmpy interpolates the inputs linearly)
+    model = build("m03")
+    P = {p.name: p.value for p in model.parameters}
+    dt, T = 0.002, 3.0
+    t = np.arange(int(round(T / dt)) + 1) * dt
+    u = squat_inputs(model, t, GAINS["large"], period=T)
+    u.update({f"{m}_{s}.tau_ff": np.zeros_like(t) for m in ("hip", "knee", "ankle") for s in "lr"})
+    sig = np.zeros(t.size, dtype=[("time", float)] + [(k, float) for k in u])
+    sig["time"] = t
+    for k, v in u.items():
+        sig[k] = v
+    r_j = P["knee_cable_ratio"] * P["motor_pulley_radius"]
+    k_strand = P["cable_EA"] / P["knee_cable_length"]
+    for w in knees:
+        outs = [f"{w}.cable.tension_pos", f"{w}.cable.tension_neg", f"{w}.cable.elastic_error"]
+        zs = [f"state.z.{w}.{s}.cable_hysteresis.f" for s in ("pos", "neg")]
+        nom = simulate_fmu(str(fmu_nom), stop_time=T, output_interval=dt, input=sig, output=outs)
+        ide = simulate_fmu(str(fmu_id), stop_time=T, output_interval=dt, input=sig, output=outs + zs)
+
+        def off_hooke(r):
+            return r[outs[0]] - r[outs[1]] - 2 * k_strand * r_j * r[outs[2]]
+
+        rms = lambda x: float(np.sqrt(np.mean(x ** 2)))  # noqa: E731
+        f_h = fin[f"{w}.cable_hysteresis.f_h"]
+        assert rms(off_hooke(nom)) < 0.01 * f_h                     # nominal: Hooke's law
+        z = ide[zs[0]] - ide[zs[1]]
+        assert rms(z) > 0.3 * f_h                                   # the effect acts on the squat
+        assert np.all(np.abs(ide[zs[0]]) <= 1.001 * f_h) and np.all(np.abs(ide[zs[1]]) <= 1.001 * f_h)
+        assert np.max(np.abs(off_hooke(ide) - z)) < 0.1 * rms(z)    # ... and is what departs from Hooke
