@@ -2,6 +2,8 @@
 misses an effect the nominal model does not declare (here: hysteresis of the knee cables over
 their pulleys). From squat–stand logs of a truth M03 the loop must find the effect, and the
 estimator rebuilt with the identified effect must track the knee encoder better than Hooke's law.
+The truth log comes from the M03 FMU built with the undeclared effect, driven by fmpy through
+the motors' MIT setpoint inputs (paper.truth_fmu, synth.fmu_outputs).
 Slow (the full M03 model: 13 acceleration rows, ~1–2 min)."""
 from __future__ import annotations
 

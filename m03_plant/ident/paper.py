@@ -2,9 +2,11 @@
 elastic error, e_k1* = tau_mk / (K r_mk), disagrees with the knee encoder at large gains.
 
 Here: squat–stand logs from a *truth* M03 whose knee cables have hysteresis (friction of the
-strands over the pulleys, ``cable_hysteresis``) that the nominal model does not declare, driven
-along a squat trajectory through the motors' MIT setpoint inputs (the framework's simulation of
-the same equations the FMU is generated from). The residual loop runs on the M03 model, finds the
+strands over the pulleys, ``cable_hysteresis``) that the nominal model does not declare: the
+M03 plant FMU built with that effect (``m03 build-fmu --model m03 --params truth.toml``), driven
+by fmpy along a squat trajectory through the motors' MIT setpoint inputs, as the issue asks
+(``truth="python"``: the framework's simulation of the same generated equations instead, no
+compiler needed). The residual loop runs on the M03 model, finds the
 effect, and the estimator is rebuilt with it. Its error against the knee encoder's
 e_k1 = m_kc/3 − j_kc is reported before and after.
 
@@ -77,24 +79,50 @@ def signals() -> dict[str, Measurement]:
     return sig
 
 
+def truth_fmu(folder: Path, effects: list) -> Path:
+    """The M03 FMU (FMI 2) with ``effects`` [(effect, where, params)] declared: a parameter file
+    (the packaged M03 parameters plus one [[effects]] table each) built by the project's FMU
+    builder, as ``m03 build-fmu --model m03 --params FILE --fmi 2 --out folder`` does."""
+    import tomllib
+
+    from ..fmu_build import build_all
+    from ..params import default_path
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    doc = tomllib.loads(default_path("m03").read_text())
+    doc["effects"] = [{"name": e, "where": w, "params": dict(p), "why": "truth of the synthetic squat case"}
+                      for e, w, p in effects]
+    pfile = folder / "m03_truth.toml"
+    pfile.write_text(tomli_w.dumps(doc))
+    return build_all(folder, ["m03"], [2], params=pfile, log=lambda s: None)[0]
+
+
 def make_squat_case(folder: Path, gains: str = "large", t_end: float = 5.0, dt: float = 0.002,
-                    truth: dict | None = None, seed: int = 3, cycles: int = 2) -> tuple[Path, Path, dict]:
-    """Write the truth squat–stand log and its column map; returns (log, map, make_log info)."""
+                    truth: dict | None = None, seed: int = 3, cycles: int = 2,
+                    plant: str = "fmu") -> tuple[Path, Path, dict]:
+    """Write the truth squat–stand log and its column map; returns (log, map, make_log info).
+    ``plant``: "fmu" (the truth M03 FMU through fmpy, built in ``folder/truth_fmu``) or "python"
+    (``m03_plant.simulate`` of the same model)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     truth = dict(TRUTH if truth is None else truth)
     effects = [("cable_hysteresis", f"knee_{s}", truth) for s in SIDES]
+    if plant not in ("fmu", "python"):
+        raise ValueError(f"plant must be 'fmu' or 'python', not {plant!r}")
+    fmu = truth_fmu(folder / "truth_fmu", effects) if plant == "fmu" else None
     nominal = build("m03")
     n = int(round(t_end / dt)) * 8
     t_fine = np.arange(n + 1) * (dt / 8)
     u = squat_inputs(nominal, t_fine, GAINS[gains], period=t_end / cycles)
-    info = make_log("m03", effects, t_end, dt, folder / "log.csv", signals(), seed=seed, inputs=u)
+    info = make_log("m03", effects, t_end, dt, folder / "log.csv", signals(), seed=seed, inputs=u, truth_fmu=fmu)
     units = {v.name: v.unit for v in (*info["model"].inputs, *info["model"].outputs)}
     consts = {}
     for s in SIDES:
         for m, g in (("hip", GAINS[gains]["hip"]), ("knee", GAINS[gains]["cable"]), ("ankle", GAINS[gains]["cable"])):
             consts.update({f"{m}_{s}.kp": g[0], f"{m}_{s}.kd": g[1], f"{m}_{s}.tau_ff": 0.0, f"{m}_{s}.enable": 1.0})
-    doc = {"description": f"M03 squat-stand, {gains} knee/ankle gains, truth: cable hysteresis at both knees",
+    doc = {"description": f"M03 squat-stand, {gains} knee/ankle gains, truth: cable hysteresis at both knees "
+                          f"({'the M03 FMU through fmpy' if fmu else 'm03_plant.simulate'})",
            "time": {"column": "time", "unit": "s"},
            "signals": {c: {"column": c, "unit": units[c] or "1"} for c in info["columns"] if c != "time"},
            "constants": consts,

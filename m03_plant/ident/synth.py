@@ -84,14 +84,37 @@ def measure(values: np.ndarray, m: Measurement, rng) -> np.ndarray:
     return v
 
 
+def fmu_outputs(fmu: str | Path, model, t: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """Outputs [len(t), n_outputs] of the plant FMU ``fmu`` (built from ``model``: same variable
+    names) simulated by fmpy with communication step ``t[1] - t[0]``, the input row ``U[k]``
+    applied over the step from ``t[k]`` (fmpy sets each input at the communication point; the
+    given samples are the points, so its interpolation returns them exactly)."""
+    from fmpy import simulate_fmu
+
+    names = [v.name for v in model.inputs]
+    sig = np.zeros(t.size, dtype=[("time", float)] + [(n, float) for n in names])
+    sig["time"] = t
+    for j, n in enumerate(names):
+        sig[n] = U[:, j]
+    outs = [v.name for v in model.outputs]
+    res = simulate_fmu(str(fmu), start_time=float(t[0]), stop_time=float(t[-1]), step_size=float(t[1] - t[0]),
+                       output_interval=float(t[1] - t[0]), input=sig, output=outs)
+    if res.size != t.size or np.max(np.abs(res["time"] - t)) > 1e-9 * max(1.0, t[-1]):
+        raise RuntimeError(f"FMU {fmu}: {res.size} output rows for {t.size} communication points")
+    return np.column_stack([res[n] for n in outs])
+
+
 def make_log(kind: str, effects: list[tuple[str, str, Mapping[str, float]]], t_end: float, dt: float,
              out_csv: str | Path, signals: Mapping[str, Measurement], seed: int = 0,
              params: Mapping[str, float] | None = None, inputs: Mapping[str, np.ndarray] | None = None,
-             substeps: int = 4, exc_scale: float = 1.0) -> dict:
+             substeps: int = 4, exc_scale: float = 1.0, truth_fmu: str | Path | None = None) -> dict:
     """Simulate the truth plant ``kind`` with ``effects`` = [(effect, where, params)] (``inputs``:
     arrays on the fine grid of ``t_end / (dt/8)`` steps, default ``excitation``) and write the
     measured ``signals`` (model outputs or inputs by name) to ``out_csv`` with a ``time`` column
-    (columns named like the signals). Returns {"model", "sim", "columns"}."""
+    (columns named like the signals). ``truth_fmu``: the plant FMU built with those effects
+    (``m03 build-fmu --params``); its outputs, simulated by fmpy through its setpoint inputs, are
+    what is measured instead of the framework's simulation (the same generated equations).
+    Returns {"model", "sim", "columns"} (``sim``: the framework simulation, None with an FMU)."""
     model = build(kind, params, [EffectSpec(e, w, dict(p)) for e, w, p in effects])
     # the truth runs on a grid `oversample` times finer than the log, so that its inputs are close
     # to continuous signals (a zero-order hold at the log rate would put a half-sample lag between
@@ -107,15 +130,21 @@ def make_log(kind: str, effects: list[tuple[str, str, Mapping[str, float]]], t_e
     # the simulation holds each input over a step: hold its value at the step's midpoint, so the
     # applied input has no half-step lag against the logged one (a centred zero-order hold)
     Uc = np.column_stack([np.interp(t + dts / 2, t, U[:, j]) for j in range(U.shape[1])]) if U.size else U
-    fine = simulate(model, t[-1], dts, inputs=Uc, substeps=max(1, substeps // 4))
     keep = slice(0, None, oversample)
-    sim = type(fine)(model, fine.time[keep], fine.states[keep], fine.outputs[keep], fine.inputs[keep],
-                     fine.parameters)
+    if truth_fmu is None:
+        fine = simulate(model, t[-1], dts, inputs=Uc, substeps=max(1, substeps // 4))
+        sim = type(fine)(model, fine.time[keep], fine.states[keep], fine.outputs[keep], fine.inputs[keep],
+                         fine.parameters)
+        t_log, Y = sim.time, sim.outputs
+    else:
+        sim = None
+        t_log, Y = t[keep], fmu_outputs(truth_fmu, model, t, Uc)[keep]
+    out_names = [v.name for v in model.outputs]
     rng = np.random.default_rng(seed + 1)
-    cols = {"time": sim.time}
+    cols = {"time": t_log}
     for name, m in signals.items():
-        if any(v.name == name for v in model.outputs):
-            raw = sim.y(name)
+        if name in out_names:
+            raw = np.asarray(Y)[:, out_names.index(name)]
         else:
             raw = U[keep, model.index("inputs", name)]     # the input at the logged instant
         cols[name] = measure(raw, m, rng)
