@@ -17,7 +17,9 @@ def test_squat_knee_error_estimator_before_after(tmp_path):
     res = run_case(tmp_path, "large")
     found = {tuple(f) for f in res["found"]}
     knees = [w for e, w in found if e == "cable_hysteresis"]
-    assert knees, f"cable hysteresis not found: {res['found']}"
+    # the truth has it at both knees, and the loop finds both (as the README says)
+    assert sorted(knees) == ["knee_l", "knee_r"], f"cable hysteresis found at {res['found']}"
+    assert res["stopped"] == "nothing_pays"   # not the map's cap (3)
     for w in knees:
         est = res["estimator_rms"][w]
         # Hooke's law is off by a sizeable fraction of the error it estimates ...

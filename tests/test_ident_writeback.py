@@ -81,7 +81,9 @@ def test_m03_effect_written_back_and_fmu_rebuilt(tmp_path):
     from m03_plant.fmu_build import main as build_fmu
     from m03_plant.ident.paper import GAINS, make_squat_case, squat_inputs
 
-    log, mp, _ = make_squat_case(tmp_path / "case", "large")
+    # the truth from the framework simulation (the FMU-driven truth is the paper test's; here the
+    # FMUs built are the nominal and the identified one)
+    log, mp, _ = make_squat_case(tmp_path / "case", "large", plant="python")
     pfile = tmp_path / "m03_identified.toml"
     rc = main(["--plant", "m03", "--data", str(log), "--columns", str(mp), "--out", str(tmp_path / "out"),
                "--write-params", str(pfile), "--no-figures", "-q"])

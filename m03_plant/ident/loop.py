@@ -392,7 +392,8 @@ class Loop:
             cur, cur_free_names = st, free
         else:
             self.stopped = "max_steps"
-            self.notes.append(f"the loop stopped at its cap of max_steps = {self.max_steps} effect(s) added, not "
+            self.notes.append("max_steps = 0: no candidate effect was tried" if self.max_steps <= 0 else
+                              f"the loop stopped at its cap of max_steps = {self.max_steps} effect(s) added, not "
                               f"because nothing paid: round {self.max_steps}'s best candidate paid, and whether "
                               "more effects would pay was not tested (raise [fit] max_steps or --max-steps)")
         self.final = cur

@@ -133,7 +133,7 @@ def make_squat_case(folder: Path, gains: str = "large", t_end: float = 5.0, dt: 
            # the declared model's parameters are taken as known (CAD and the paper); the loop
            # looks for what the cable drives lack
            "fit": {"free": [], "candidates": ["cable_hysteresis", "cable_stiffness_nonlinearity", "backlash"],
-                   "max_steps": 2},
+                   "max_steps": 3},
            "reference": {"source": "truth plant of the synthetic squat case", "law": "",
                          "model": {"effects": [[e, w] for e, w, _ in effects],
                                    "parameters": {f"{w}.{e}.{k}": float(v) for e, w, p in effects
@@ -185,7 +185,7 @@ def run_case(folder: Path, gains: str = "large", t_end: float = 5.0, log=lambda 
     rep = run("m03", lg, mp, out=folder / "ident", figures=False, log=log)
     params = {pp.name: pp.value for pp in info["model"].parameters}
     fin = {k: v["value"] for k, v in rep["final"]["parameters"].items()}
-    res = {"gains": gains, "found": [[s["effect"], s["where"]] for s in rep["steps"]],
+    res = {"gains": gains, "found": [[s["effect"], s["where"]] for s in rep["steps"]], "stopped": rep["stopped"],
            "holdout_rms_before": rep["baseline"]["holdout_rms"], "holdout_rms_after": rep["final"]["holdout_rms"],
            "estimator_rms": {}}
     for s in SIDES:
