@@ -21,7 +21,8 @@ continues. Logs are identical with and without it (tested); it only saves round 
 
 Socket path: ``<dir>/<channel>.sock`` where ``<dir>`` is ``$M03_CAN_DIR`` if set, else
 ``$XDG_RUNTIME_DIR/m03-can``, else ``/tmp/m03-can-<uid>``; the directory is created mode 0700, so
-only the owning user can join. There is never a network port.
+only the owning user can join, and one that exists but belongs to another user or is writable by
+others is refused (PermissionError naming it). There is never a network port.
 """
 from __future__ import annotations
 
@@ -89,6 +90,15 @@ def socket_dir(explicit: str | os.PathLike | None = None) -> Path:
     else:
         d = Path(f"/tmp/m03-can-{os.getuid()}")
     d.mkdir(mode=0o700, parents=True, exist_ok=True)
+    # a directory someone else owns or may write to could hold a planted socket (in /tmp anyone
+    # can create /tmp/m03-can-<uid> first): refuse it rather than join or serve through it
+    st = d.stat()
+    if st.st_uid != os.getuid():
+        raise PermissionError(f"bus socket directory {d} belongs to uid {st.st_uid}, not to this "
+                              f"user ({os.getuid()}): remove it or set M03_CAN_DIR")
+    if st.st_mode & 0o022:
+        raise PermissionError(f"bus socket directory {d} is writable by other users (mode "
+                              f"{st.st_mode & 0o777:o}): chmod 700 it or set M03_CAN_DIR")
     return d
 
 

@@ -126,7 +126,10 @@ class EmulatorBus(BusABC):
         if isinstance(bitrate, str):
             bitrate = int(bitrate)
         self.channel = bp.check_channel(str(channel))
-        self._path = bp.socket_path(self.channel, socket_dir)
+        try:
+            self._path = bp.socket_path(self.channel, socket_dir)
+        except PermissionError as exc:
+            raise CanInitializationError(str(exc)) from exc
         self._lock = threading.RLock()
         self._reply_cv = threading.Condition()
         self._replies: dict[int, dict] = {}

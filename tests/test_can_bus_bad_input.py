@@ -10,6 +10,7 @@ import socket
 import struct
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -124,6 +125,42 @@ def test_flood_from_one_member_is_bounded_and_counted():
         raw.close()
     assert ids == [0x100] + [0x300] * 5 + [0x500]
     assert stats["dropped"]["queue_full"] == 995
+
+
+def test_member_that_never_reads_loses_frames_counted_and_nobody_else_does():
+    # Realtime: a member that never calls recv() does not read its socket. Once the socket and
+    # the server's bounded backlog for it are full, its frames are dropped and counted
+    # (rx_overflow), as a full SocketCAN receive queue drops; the sender and the reading member
+    # see every frame and the server never blocks on the idle one. (The kernel queue of a
+    # member connection holds ~11,000 such datagrams here, the server's backlog 8,192 frames:
+    # 24,000 frames, ~1.6 s of bus time, overflow them.)
+    n = 24_000
+    frames = [msg(0x200 + (i % 16), bytes([i & 0xFF, i >> 8 & 0xFF])) for i in range(n)]
+    with bus_server(clock="realtime") as srv:
+        idle = join(srv, name="idle")                       # joins, then never reads
+        reader = join(srv, name="reader")
+        sender = join(srv, name="sender", tx_queue_len=n)
+        got = []
+
+        def read():
+            while len(got) < n and (m := reader.recv(5.0)) is not None:
+                got.append((m.arbitration_id, bytes(m.data)))
+
+        th = threading.Thread(target=read)
+        th.start()
+        for m in frames:
+            sender.send(m)
+        th.join(60)
+        stats = reader.bus_stats()
+        for b in (idle, reader, sender):
+            b.shutdown()
+    assert got == [(m.arbitration_id, bytes(m.data)) for m in frames]
+    idle_stats = next(m for m in stats["members"] if m["name"] == "idle")
+    dropped = stats["dropped"].get("rx_overflow", 0)
+    assert dropped > 0 and set(stats["dropped"]) == {"rx_overflow"}   # only the idle one's
+    assert idle_stats["rx_overflow"] == dropped
+    assert idle_stats["rx_frames"] + dropped == n                    # every frame accounted for
+    assert stats["frames"] == n
 
 
 def _spawn_doomed(srv, *extra):

@@ -396,3 +396,31 @@ def test_one_bus_object_shared_by_a_receiving_and_a_sending_thread():
         peer.shutdown()
     assert not errors, errors
     assert got == [0x20] * (n // 10)
+
+
+def test_wire_layout_equals_python_cans_socketcan_packing():
+    """The frames members send and receive are Linux `struct can_frame`s as python-can's own
+    socketcan interface packs and reads them (its build_can_frame / dissect_can_frame: an
+    independent implementation of <linux/can.h>). One deliberate difference: python-can writes
+    the DLC into len8_dlc as well, which the kernel ignores for DLC <= 8; we leave it 0."""
+    from can.interfaces.socketcan.socketcan import build_can_frame, dissect_can_frame
+    from can_emulator.can_frame import make_frame
+    from can_emulator.interface import _SEND_DATAGRAM, _wire_frame
+    rng = random.Random(8)
+    for _ in range(3000):
+        ext = rng.random() < 0.5
+        rtr = rng.random() < 0.2
+        ident = rng.randrange(1 << 29) if ext else rng.randrange(1 << 11)
+        dlc = rng.randrange(9)
+        data = b"" if rtr else bytes(rng.randrange(256) for _ in range(dlc))
+        m = can.Message(arbitration_id=ident, is_extended_id=ext, is_remote_frame=rtr, dlc=dlc,
+                        data=data)
+        theirs = build_can_frame(m)
+        sent = _SEND_DATAGRAM.pack(2, 0, 0, 0, 0, *_wire_frame(m))[16:]     # what send() writes
+        delivered = make_frame(ident, data, is_extended_id=ext, is_remote_frame=rtr,
+                               dlc=dlc).pack()                          # what receivers get
+        for ours in (sent, delivered):
+            assert len(ours) == len(theirs) == 16
+            assert ours[:7] + ours[8:] == theirs[:7] + theirs[8:], (m, ours.hex(), theirs.hex())
+            assert ours[7] == 0 and theirs[7] == dlc
+            assert dissect_can_frame(ours) == dissect_can_frame(theirs)

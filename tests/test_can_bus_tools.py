@@ -215,3 +215,22 @@ def test_m03_can_bus_rejects_bad_arguments(sockdir):
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and "probability" in r.stderr
     assert os.listdir(sockdir) == [] or all(not p.endswith(".sock") for p in os.listdir(sockdir))
+
+
+def test_socket_directory_of_another_user_or_writable_by_others_is_refused(tmp_path, monkeypatch):
+    """A pre-created socket directory that others may write to (or that another user owns) could
+    hold a planted socket: members and servers refuse it, naming it."""
+    from can_emulator import bus_protocol as bp
+    d = tmp_path / "shared"
+    d.mkdir(mode=0o700)
+    d.chmod(0o777)
+    monkeypatch.setenv("M03_CAN_DIR", str(d))
+    with pytest.raises(PermissionError, match="writable by other users"):
+        bp.socket_dir()
+    with pytest.raises(can.CanInitializationError, match=str(d)):
+        can.Bus(interface="can_emulator", channel=channel(), autostart=False)
+    d.chmod(0o700)
+    assert bp.socket_dir() == d
+    monkeypatch.setattr(os, "getuid", lambda: 12345)         # as if another user owned it
+    with pytest.raises(PermissionError, match="belongs to uid"):
+        bp.socket_dir()
