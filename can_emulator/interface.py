@@ -14,6 +14,9 @@ transmit queue; a full queue makes ``send`` raise ``CanOperationError`` with ENO
 ``name`` (shown in statistics; fault targets), ``bitrate``/``clock`` (checked against the running
 server; used to start one), and for an auto-started server ``start_members``, ``seed``, ``faults``,
 ``idle_exit``, ``stats_json``, ``socket_dir``, ``autostart``, ``cpu`` (pin this process).
+``rx_queue_len`` (default 8192): frames this member may leave unread (it sleeps, or only sends);
+further frames are dropped and counted in ``bus.rx_overflow`` (with a warning), as a SocketCAN
+socket with a full receive buffer drops them.
 ``restart_ms`` (default 0, as SocketCAN's ``restart-ms``): after a bus-off caused by error
 counters, restart this member's controller automatically that many ms later (0: it stays bus-off
 until :meth:`EmulatorBus.restart_controller`); a restarted controller is error-active again after
@@ -65,6 +68,7 @@ SPIN_NS = int(os.environ.get("M03_CAN_SPIN_US", "200")) * 1000  # realtime: busy
 _yield_cpu = getattr(os, "sched_yield", lambda: None)
 _ID_DLC = struct.Struct("=IB")   # the leading can_id and len of a struct can_frame
 _ID_FLAGS = CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG
+DEFAULT_RX_QUEUE_LEN = 8192   # frames a member may leave unread (cf. a SocketCAN socket's rcvbuf)
 _STATES = {"active": BusState.ACTIVE, "passive": BusState.PASSIVE, "bus_off": BusState.ERROR}
 
 
@@ -118,7 +122,7 @@ class EmulatorBus(BusABC):
                  connect_timeout: float = 10.0, cpu: int | None = None, fd: bool = False,
                  control_only: bool = False, rt_priority: int | None = None,
                  tx_latency: float | None = None, busy_poll_us: float = 0,
-                 restart_ms: float = 0, **kwargs):
+                 restart_ms: float = 0, rx_queue_len: int = DEFAULT_RX_QUEUE_LEN, **kwargs):
         if fd:
             raise CanInitializationError("can_emulator emulates classical CAN only (fd=True given)")
         if clock is not None and clock not in bp.CLOCKS:
@@ -134,7 +138,11 @@ class EmulatorBus(BusABC):
         self._reply_cv = threading.Condition()
         self._replies: dict[int, dict] = {}
         self._req_ids = itertools.count(1)
+        if not 1 <= int(rx_queue_len) <= 1 << 24:
+            raise ValueError(f"rx_queue_len {rx_queue_len!r}: 1 .. {1 << 24} frames")
         self._rx: deque = deque()
+        self.rx_queue_len = int(rx_queue_len)
+        self.rx_overflow = 0             # frames dropped here: this member's receive queue was full
         self._frames_received = 0
         self._woken = False
         self._now_ns = 0
@@ -280,6 +288,14 @@ class EmulatorBus(BusABC):
                 self._now_ns = t_ns
             if aux > self._done_hint:
                 self._done_hint = aux
+            if len(self._rx) >= self.rx_queue_len:
+                # a member that sleeps or only sends does not read: like a SocketCAN socket whose
+                # receive buffer is full, newer frames are dropped (counted), memory stays bounded
+                self.rx_overflow += 1
+                if self.rx_overflow == 1 or self.rx_overflow % 100_000 == 0:
+                    log.warning("%s: receive queue full (%d frames not read): %d frames dropped",
+                                self.channel_info, self.rx_queue_len, self.rx_overflow)
+                return
             self._rx.append((t_ns, flags, data[bp.HEADER_SIZE:end]))
             return
         if self.lockstep and t_ns > self._now_ns and kind != bp.REPLY:

@@ -424,3 +424,33 @@ def test_wire_layout_equals_python_cans_socketcan_packing():
             assert ours[:7] + ours[8:] == theirs[:7] + theirs[8:], (m, ours.hex(), theirs.hex())
             assert ours[7] == 0 and theirs[7] == dlc
             assert dissect_can_frame(ours) == dissect_can_frame(theirs)
+
+
+def test_unread_frames_are_bounded_by_the_receive_queue():
+    """A member that sleeps (or only sends) does not read; like a SocketCAN socket with a full
+    receive buffer it keeps the oldest rx_queue_len frames and drops, counting, the rest — its
+    memory stays bounded — and it receives normally once it reads again."""
+    frames = [msg(0x100 + (i % 8), bytes([i & 0xFF, i >> 8])) for i in range(1000)]
+
+    def sleeper(bus):
+        bus.clock.sleep(0.5)                          # the whole stream passes meanwhile
+        kept = [bytes(m.data) for m in iter(lambda: bus.recv(0), None)]
+        after = bus.recv(0.2)                         # the sender's last frame, sent later
+        return kept, bus.rx_overflow, after
+
+    def sender(bus):
+        for m in frames:
+            bus.send(m)
+        bus.clock.sleep(0.6)
+        bus.send(msg(0x7FF, b"late"))
+        bus.clock.sleep(0.1)
+
+    with bus_server() as srv:
+        (kept, dropped, after), _ = run_members(
+            srv, (sleeper, {"rx_queue_len": 100}), (sender, {"tx_queue_len": len(frames)}))
+    assert kept == [bytes(m.data) for m in frames[:100]]      # the oldest are kept, in order
+    assert dropped == 900
+    assert after is not None and bytes(after.data) == b"late"
+    with pytest.raises(ValueError, match="rx_queue_len"):
+        with bus_server() as srv:
+            join(srv, rx_queue_len=0)
