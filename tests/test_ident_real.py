@@ -41,12 +41,31 @@ def test_simple_pendulum_real_log(real_data_dir, tmp_path):
     rep, md = _run(real_data_dir, tmp_path, "simple_pendulum", "sp_sysid_pd_data_measured.csv")
     # the documented geometry's stiffness/inertia ratio (~20 1/s^2) vs the authors' table (~16):
     # the report states which one this log supports
-    row = {r["name"]: r for r in rep["reference"]["parameters"]}["m*cx*g/J"]
-    assert row["ours"] > 0
+    rows = {r["name"]: r for r in rep["reference"]["parameters"]}
+    # the rig's documented hardware (shared/data/real/README.md, from the authors' repository):
+    # 0.676 kg with its COM 0.45 m from the axis, AK80-6 rotor 6.07e-5 kg m^2 at gear ratio 6;
+    # a body with that mass and COM has J >= m cx^2 (+ the reflected rotor), so m cx g / J is at
+    # most 21.5 1/s^2. The authors' fitted table says 16.0; this log supports the geometry.
+    m_cx = 0.676 * 0.45
+    j_min = 0.676 * 0.45 ** 2 + 6.07e-5 * 6 ** 2
+    assert abs(rows["m*cx"]["ours"] / m_cx - 1) < 0.25
+    assert j_min <= rows["J"]["ours"] < 1.3 * j_min
+    ratio = rows["m*cx*g/J"]["ours"]
+    assert 18.0 < ratio <= 9.81 * m_cx / j_min * 1.01
+    assert abs(ratio - rows["m*cx*g/J"]["published"]) > 3.0 and rows["m*cx*g/J"]["agree"] is False
+    assert rep["steps"] == []                        # stiff PD, 3.9 s: no effect pays (README)
     assert rep["preprocessing"]["spikes_replaced"]["joint1.tau_cmd"] > 0   # the README's spikes
 
 
-@pytest.mark.slow
 def test_double_pendulum_real_log(real_data_dir, tmp_path):
     rep, md = _run(real_data_dir, tmp_path, "double_pendulum", "dp_A0_20220815_sysid_trajectory_05.csv")
-    assert len(rep["final"]["holdout_rms"]) == 2
+    # against the authors' own fitted parameters and model (their table, shipped with the log)
+    assert {(s["effect"], s["where"]) for s in rep["steps"]} == {("coulomb_friction", "joint1"),
+                                                                ("coulomb_friction", "joint2")}
+    rows = {r["name"]: r for r in rep["reference"]["parameters"]}
+    for name in ("I1", "m1*r1", "I2", "m2*r2"):
+        assert abs(rows[name]["ours"] / rows[name]["published"] - 1) < 0.15, rows[name]
+    for name in ("cf1", "cf2"):
+        assert abs(rows[name]["ours"] / rows[name]["published"] - 1) < 0.15, rows[name]
+    for sig, ours in rep["final"]["holdout_rms"].items():        # as good as their model
+        assert ours <= 1.02 * rep["reference"]["model_holdout_rms"][sig], sig
