@@ -143,10 +143,13 @@ def _send_stop(bus):
             bus.clock.sleep(0.001)
 
 
-def role_controller(a):
-    _pin(a.cpu)
-    bus = _bus(a.channel, a.dir, name="controller",
-               can_filters=[{"can_id": 0, "can_mask": 0x7FF, "extended": False}])
+def _poll_motors(bus, a, command, stale_reply) -> None:
+    """The realtime controller loop of both controller roles: every period, the six commands
+    ``command(k, j)`` (j = 1..6), then the six replies until just before the next period; a reply
+    for which ``stale_reply(m, k, t_cycle)`` holds belongs to an earlier cycle, already counted
+    missing there: how long it then waited for this loop to read it says nothing about the bus,
+    so it is skipped (without this, one missed reply put every later reading a cycle behind).
+    Prints the JSON result the orchestrator reads."""
     clock = bus.clock
     period = 1.0 / a.rate
     late, missing, refused, stale = [], 0, 0, 0
@@ -154,11 +157,10 @@ def role_controller(a):
     cycles = int(a.seconds * a.rate)
     for k in range(cycles):
         clock.sleep(t_next - clock.now())
+        t_cycle = clock.now()
         for j in range(1, 7):
-            p = (32768 + k + j) & 0xFFFF
             try:
-                bus.send(can.Message(arbitration_id=j, is_extended_id=False,
-                                     data=bytes([p >> 8, p & 0xFF, 0x80, 0, 0, 0, 8, 0])))
+                bus.send(can.Message(arbitration_id=j, is_extended_id=False, data=command(k, j)))
             except can.CanOperationError:
                 refused += 1
         t_next += period
@@ -168,19 +170,29 @@ def role_controller(a):
             if m is None:
                 missing += 6 - got
                 break
-            if _reply_cycle(m) != k & 0xFFFF:
-                # a reply of an earlier cycle, already counted missing there: how long it then
-                # waited for this loop to read it says nothing about the bus, so it is skipped
-                # (without this, one missed reply put every later reading a cycle behind)
+            if stale_reply(m, k, t_cycle):
                 stale += 1
                 continue
             late.append(clock.now() - m.timestamp)
             got += 1
     _send_stop(bus)
     print(json.dumps({"late": late, "missing": missing, "refused": refused, "cycles": cycles,
-                      "stale": stale}),
-          flush=True)
+                      "stale": stale}), flush=True)
     bus.shutdown()
+
+
+def role_controller(a):
+    """The controller for the echoing stand-in: its replies echo the command's position bytes,
+    which carry the cycle number."""
+    _pin(a.cpu)
+    bus = _bus(a.channel, a.dir, name="controller",
+               can_filters=[{"can_id": 0, "can_mask": 0x7FF, "extended": False}])
+
+    def command(k, j):
+        p = (32768 + k + j) & 0xFFFF
+        return bytes([p >> 8, p & 0xFF, 0x80, 0, 0, 0, 8, 0])
+
+    _poll_motors(bus, a, command, lambda m, k, _t: _reply_cycle(m) != k & 0xFFFF)
 
 
 def role_akmotors(a):
@@ -223,42 +235,13 @@ def role_akcontroller(a):
     _pin(a.cpu)
     bus = _bus(a.channel, a.dir, name="controller",
                can_filters=[{"can_id": 0, "can_mask": 0x7FF, "extended": False}])
-    clock = bus.clock
     for j in range(1, 7):
         bus.send(can.Message(arbitration_id=j, is_extended_id=False,
                              data=ak.special_frame(ak.Special.ENTER_MOTOR_MODE)))
     while bus.recv(0.05) is not None:
         pass
-    period = 1.0 / a.rate
-    late, missing, refused, stale = [], 0, 0, 0
-    t_next = clock.now() + 0.2
-    cycles = int(a.seconds * a.rate)
-    for k in range(cycles):
-        clock.sleep(t_next - clock.now())
-        t_cycle = clock.now()
-        for j in range(1, 7):
-            try:
-                bus.send(can.Message(arbitration_id=j, is_extended_id=False,
-                                     data=ak.pack_mit_command(0.01 * ((k + j) % 50), 0.0, 5.0,
-                                                              0.5, 0.0)))
-            except can.CanOperationError:
-                refused += 1
-        t_next += period
-        got = 0
-        while got < 6:
-            m = bus.recv(max(0.0, t_next - clock.now() - 50e-6))
-            if m is None:
-                missing += 6 - got
-                break
-            if m.timestamp < t_cycle:
-                stale += 1
-                continue
-            late.append(clock.now() - m.timestamp)
-            got += 1
-    _send_stop(bus)
-    print(json.dumps({"late": late, "missing": missing, "refused": refused, "cycles": cycles,
-                      "stale": stale}), flush=True)
-    bus.shutdown()
+    _poll_motors(bus, a, lambda k, j: ak.pack_mit_command(0.01 * ((k + j) % 50), 0.0, 5.0, 0.5, 0.0),
+                 lambda m, _k, t_cycle: m.timestamp < t_cycle)
 
 
 ROLES = {"sender": role_sender, "receiver": role_receiver, "motors": role_motors,
