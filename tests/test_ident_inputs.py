@@ -78,23 +78,25 @@ def test_map_names_unknown_signal(case, tmp_path):
     _expect(MapError, r"unknown signal 'joint9.q'.*the plant's signals are", tmp_path, "simple_pendulum", log, bad)
 
 
-def test_unknown_unit(case, tmp_path):
-    log, mp = case
+def _map_with_q_unit(mp, tmp_path, unit: str):
+    """The case's map with joint1.q's unit replaced by ``unit``."""
     bad = tmp_path / "map.toml"
     text = mp.read_text()
     i = text.index('[signals."joint1.q"]')
     j = text.index('unit = "rad"', i)
-    bad.write_text(text[:j] + 'unit = "furlong"' + text[j + len('unit = "rad"'):])
+    bad.write_text(text[:j] + f'unit = "{unit}"' + text[j + len('unit = "rad"'):])
+    return bad
+
+
+def test_unknown_unit(case, tmp_path):
+    log, mp = case
+    bad = _map_with_q_unit(mp, tmp_path, "furlong")
     _expect(MapError, r"unknown unit 'furlong'", tmp_path, "simple_pendulum", log, bad)
 
 
 def test_incompatible_unit(case, tmp_path):
     log, mp = case
-    bad = tmp_path / "map.toml"
-    text = mp.read_text()
-    i = text.index('[signals."joint1.q"]')
-    j = text.index('unit = "rad"', i)
-    bad.write_text(text[:j] + 'unit = "N*m"' + text[j + len('unit = "rad"'):])
+    bad = _map_with_q_unit(mp, tmp_path, "N*m")
     _expect(MapError, r"'N\*m' \(torque\) cannot be converted to 'rad' \(angle\)", tmp_path,
             "simple_pendulum", log, bad)
 
