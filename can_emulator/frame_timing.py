@@ -155,17 +155,17 @@ def _unstuffed_bits(arbitration_id: int, is_extended_id: bool, is_remote_frame: 
     return bits, nbits
 
 
-@lru_cache(maxsize=65536)
-def _frame_bits_cached(arbitration_id: int, is_extended_id: bool, is_remote_frame: bool,
-                       dlc: int, data: bytes) -> int:
+def exact_frame_bits(arbitration_id: int, is_extended_id: bool, is_remote_frame: bool,
+                     dlc: int, data: bytes) -> int:
+    """:func:`frame_bits` of an already validated frame (``data`` = its ``dlc`` data bytes, b""
+    for a remote frame), without the checks and uncached: the bus server's per-frame path, which
+    caches whole frames itself."""
     bits, nbits = _unstuffed_bits(arbitration_id, is_extended_id, is_remote_frame, dlc, data)
     crc = crc15(bits, nbits)
     return nbits + 15 + stuff_bits_of((bits << 15) | crc, nbits + 15) + TRAILER_BITS
 
 
-#: :func:`frame_bits` of an already validated frame (``data`` = its ``dlc`` data bytes, b"" for
-#: a remote frame) without the checks: the bus server's per-frame path (cached)
-exact_frame_bits = _frame_bits_cached
+_frame_bits_cached = lru_cache(maxsize=65536)(exact_frame_bits)
 
 
 def frame_bits(arbitration_id: int, data: bytes = b"", *, is_extended_id: bool = False,
