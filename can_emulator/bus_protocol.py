@@ -10,7 +10,8 @@ a dead member is seen as end-of-stream). Every datagram starts with a 16-byte he
     i64 time_ns  bus time in integer nanoseconds (NO_DEADLINE = none)
 
 followed by the payload: a 16-byte Linux ``struct can_frame`` for SEND / FRAME, UTF-8 JSON for
-HELLO / WELCOME / CTRL / REPLY / NOTICE, nothing for WAIT / WAKE / BYE / COMMIT. Host byte order, as SocketCAN.
+HELLO / WELCOME / CTRL / REPLY / NOTICE, nothing for WAIT / BYE / COMMIT; WAKE carries
+the frames delivered to a sleeping lockstep member (SPEC_ENTRY records, version 2). Host byte order, as SocketCAN.
 
 Lockstep lookahead (FRAME_WOKE / COMMIT): when a frame wakes exactly one member and nobody else can
 act before some later instant, the server appends to that FRAME the frames the member will receive
@@ -35,7 +36,7 @@ from pathlib import Path
 HEADER = struct.Struct("=BBHIq")
 HEADER_SIZE = HEADER.size  # 16
 NO_DEADLINE = (1 << 63) - 1
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2   # 2: WAKE carries the frames held while the member slept (lockstep)
 
 # member -> server
 HELLO = 1      # JSON: name, pid, recv_own, filters, err_mask, tx_queue_len, requested config
@@ -48,7 +49,8 @@ COMMIT = 6     # lockstep: aux = how many lookahead frames the member consumed
 # server -> member
 WELCOME = 16   # JSON: member id, server config, epoch
 FRAME = 17     # can_frame; time_ns = timestamp; flags FRAME_OWN; aux = member's tx frames done
-WAKE = 18      # lockstep: the wait's deadline was reached; time_ns = now
+WAKE = 18      # lockstep: the wait's deadline was reached; time_ns = now; aux = member's tx frames
+               # done; payload (version 2): SPEC_ENTRY records of the frames delivered meanwhile
 REPLY = 19     # JSON answer to CTRL; aux = request id
 NOTICE = 20    # JSON: asynchronous news for this member (state change, rejected datagram)
 SPEC_ENTRY = struct.Struct("=qB7x16s")   # lookahead frame: timestamp ns, FRAME flags, can_frame

@@ -289,18 +289,24 @@ class EmulatorBus(BusABC):
             if aux > self._done_hint:
                 self._done_hint = aux
             if len(self._rx) >= self.rx_queue_len:
-                # a member that sleeps or only sends does not read: like a SocketCAN socket whose
-                # receive buffer is full, newer frames are dropped (counted), memory stays bounded
-                self.rx_overflow += 1
-                if self.rx_overflow == 1 or self.rx_overflow % 100_000 == 0:
-                    log.warning("%s: receive queue full (%d frames not read): %d frames dropped",
-                                self.channel_info, self.rx_queue_len, self.rx_overflow)
+                self._overflow()
                 return
             self._rx.append((t_ns, flags, data[bp.HEADER_SIZE:end]))
             return
         if self.lockstep and t_ns > self._now_ns and kind != bp.REPLY:
             self._now_ns = t_ns
         if kind == bp.WAKE:
+            # (lockstep, version 2) the frames delivered while this member slept come with it
+            step = bp.SPEC_ENTRY.size
+            for i in range(bp.HEADER_SIZE, len(data) - step + 1, step):
+                f_ns, f_flags, raw = bp.SPEC_ENTRY.unpack_from(data, i)
+                self._frames_received += 1
+                if len(self._rx) >= self.rx_queue_len:
+                    self._overflow()
+                else:
+                    self._rx.append((f_ns, f_flags, raw))
+            if aux > self._done_hint:
+                self._done_hint = aux
             self._woken = True
         elif kind == bp.REPLY:
             with self._reply_cv:
@@ -315,6 +321,14 @@ class EmulatorBus(BusABC):
             if "error" in body:
                 self._errors.append(body["error"])
                 log.warning("%s: bus rejected a datagram: %s", self.channel_info, body["error"])
+
+    def _overflow(self) -> None:
+        # a member that sleeps or only sends does not read: like a SocketCAN socket whose
+        # receive buffer is full, newer frames are dropped (counted), memory stays bounded
+        self.rx_overflow += 1
+        if self.rx_overflow == 1 or self.rx_overflow % 100_000 == 0:
+            log.warning("%s: receive queue full (%d frames not read): %d frames dropped",
+                        self.channel_info, self.rx_queue_len, self.rx_overflow)
 
     def _out(self, data: bytes) -> None:
         """Send a datagram to the server, first reporting consumed lookahead frames (COMMIT)."""

@@ -1,0 +1,935 @@
+"""The bus model: one CAN medium in virtual or wall time, without any transport.
+
+It is the shared medium. Each member has a bounded FIFO transmit queue; whenever the bus is free,
+the heads of all queues arbitrate and the lowest arbitration field wins (standard vs extended
+compared bit by bit as on the wire; equal IDs by member name, then join order). The winner occupies the bus
+for its exact bit length (:mod:`can_emulator.frame_timing`); receivers get it stamped with its
+end-of-frame time (end of the 7-bit EOF field; the 3-bit intermission follows before the next
+SOF). Every frame goes to every other member whose acceptance filters pass it, to the sender only
+if it asked (``receive_own_messages``), as SocketCAN's raw sockets do.
+
+Clocks:
+
+- ``lockstep``: virtual time. Members tell the bus when they wait (``recv`` with a timeout,
+  ``clock.sleep``); time stands still while any member runs, and when all wait the bus jumps
+  to the next event (a delivery, an end of frame, the earliest wait deadline, a scheduled call).
+  Arbitration at an instant happens only once every member waits, so what they queued at that
+  instant competes. Nothing depends on OS scheduling: same traffic, same log.
+- ``realtime``: wall time (``time.monotonic_ns() - epoch``). Arbitration runs when the wall clock
+  reaches the bus-free instant; the winner is handed to receivers at once with its end-of-frame
+  timestamp and each member releases it at that time, so wake-up latency does not add to delivery.
+
+Members come in two kinds, both :class:`Member`: a socket member of the server
+(:mod:`can_emulator.bus_server`, a python-can bus object in another process) and an in-process
+:class:`LocalMember` (emulated nodes hosted by the co-simulation master): the model calls its
+``on_frame`` for every frame it receives and takes its frames through :meth:`BusModel.local_send`,
+so a frame between two in-process members never crosses a process boundary. In-process
+participants that are not CAN members (the FMU stepper) schedule themselves with
+:meth:`BusModel.call_at`. Transport hooks the server overrides: ``_hand_frame`` (deliver a
+frame to a socket member), ``_notify`` (asynchronous news), ``_wake`` (a lockstep wait ended),
+``_release`` (end of a lockstep pass), ``_disconnect`` (a member is removed).
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import logging
+import os
+import random
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from . import bus_protocol as bp
+from .bus_faults import Faults
+from .bus_stats import BusStats
+from .can_frame import (
+    CAN_ERR_BUSERROR, CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE,
+    CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_PROT, CAN_ERR_PROT_BIT, CAN_ERR_RESTARTED, CAN_MTU,
+    CAN_RTR_FLAG, CAN_SFF_MASK, Acceptance, Frame, FrameError,
+    error_frame, make_frame, unpack_frame,
+)
+from .frame_timing import ERROR_FRAME_BITS, arbitration_key, bits_to_ns, exact_frame_bits
+
+log = logging.getLogger("can_emulator.bus")
+
+DEFAULT_BITRATE = 1_000_000
+DEFAULT_TX_QUEUE_LEN = 10     # like a Linux CAN netdev's txqueuelen
+MAX_TX_QUEUE_LEN = 65536
+RX_BACKLOG_LIMIT = 8192       # frames waiting for a member that does not read, before drops
+EOF_TO_BUS_FREE_BITS = 3      # intermission after the end-of-frame field
+DECIDE_MARGIN_NS = 100_000    # realtime: time allowed for a sent frame to reach the server
+FRAME_CACHE_SIZE = 65536      # distinct frames whose FrameInfo is kept
+# Bus-off recovery (ISO 11898-1): a restarted controller is error-active again once it has seen
+# 128 occurrences of 11 consecutive recessive bits; every frame ends with 11 of them (ACK
+# delimiter, EOF, intermission), an idle bus gives one per 11 bit times.
+RECOVERY_OCCURRENCES = 128
+RECESSIVE_RUN_BITS = 11
+MAX_RESTART_MS = 60_000
+
+
+@dataclass
+class BusConfig:
+    """Server configuration (also what an auto-started server is given by the first member)."""
+
+    channel: str
+    bitrate: int = DEFAULT_BITRATE
+    clock: str = "realtime"
+    tx_queue_len: int = DEFAULT_TX_QUEUE_LEN
+    start_members: int = 0        # lockstep: virtual time stays at 0 until this many have joined
+    seed: int = 0
+    faults: dict = field(default_factory=dict)
+    idle_exit: float | None = None  # exit after this many wall seconds without members
+    stats_json: str | None = None   # write statistics here when the server stops
+    spin_us: int = 200
+    cpu: int | None = None          # pin the server process to this CPU
+    rt_priority: int | None = None  # realtime: run the server under SCHED_FIFO at this priority
+    tx_latency: float = 0.0         # s from send() until the frame can compete for the bus (the
+                                    # host-to-controller path of a real adapter); both clocks
+    socket_dir: str | None = None
+    lookahead: int = 2048           # lockstep: at most this many speculative frames (0 = off)
+    busy_poll_us: int = 0           # realtime: after a datagram, poll without sleeping this long
+    keep_awake: bool | tuple = False  # keep CPUs from halting while the server runs (see
+                                    # can_emulator.keep_awake; burns idle CPU time): True = the
+                                    # server's own CPU if pinned, else every CPU; or CPU numbers
+
+    def __post_init__(self):
+        bp.check_channel(self.channel)
+        if self.clock not in bp.CLOCKS:
+            raise ValueError(f"clock {self.clock!r}: one of {bp.CLOCKS}")
+        if not isinstance(self.bitrate, int) or not 1_000 <= self.bitrate <= 1_000_000:
+            raise ValueError(f"bitrate {self.bitrate!r}: classical CAN runs 1 kbit/s .. 1 Mbit/s")
+        if not 1 <= int(self.tx_queue_len) <= MAX_TX_QUEUE_LEN:
+            raise ValueError(f"tx_queue_len {self.tx_queue_len!r}: 1..{MAX_TX_QUEUE_LEN}")
+        Faults.from_dict(self.faults)  # validate early, with a clear message
+        if not isinstance(self.busy_poll_us, int) or not 0 <= self.busy_poll_us <= 1_000_000:
+            raise ValueError(f"busy_poll_us {self.busy_poll_us!r}: integer µs in [0, 1e6]")
+        if not isinstance(self.tx_latency, (int, float)) or not 0 <= self.tx_latency <= 1:
+            raise ValueError(f"tx_latency {self.tx_latency!r}: seconds in [0, 1]")
+        if not isinstance(self.keep_awake, bool):
+            cpus = tuple(self.keep_awake)
+            usable = os.sched_getaffinity(0)
+            if not cpus or any(not isinstance(c, int) or c not in usable for c in cpus):
+                raise ValueError(f"keep_awake {self.keep_awake!r}: True, False or CPU numbers "
+                                 f"among {sorted(usable)}")
+            self.keep_awake = cpus
+
+    def keep_awake_cpus(self) -> set[int]:
+        """The CPUs kept from halting (see ``keep_awake``)."""
+        if self.keep_awake is True:
+            return {self.cpu} if self.cpu is not None else set(os.sched_getaffinity(0))
+        return set(self.keep_awake or ())
+
+    def public(self) -> dict:
+        return {"channel": self.channel, "bitrate": self.bitrate, "clock": self.clock,
+                "tx_queue_len": self.tx_queue_len, "start_members": self.start_members,
+                "seed": self.seed, "tx_latency": self.tx_latency}
+
+
+class FrameInfo:
+    """What the bus needs of a frame, computed once (frames repeat: the server caches these by
+    their 16 wire bytes): its bit length, durations at the bus's bitrate, arbitration field."""
+
+    __slots__ = ("frame", "packed", "bits", "arb", "eof_ns", "dur_ns", "extended", "ident")
+
+    def __init__(self, frame: Frame, bitrate: int):
+        # (the per-frame path of every distinct frame: no detours through Frame's properties;
+        # the frame was validated when it was made)
+        self.frame = frame
+        can_id = frame.can_id
+        self.packed = frame.pack()
+        self.extended = extended = bool(can_id & CAN_EFF_FLAG)
+        remote = bool(can_id & CAN_RTR_FLAG)
+        self.ident = ident = can_id & (CAN_EFF_MASK if extended else CAN_SFF_MASK)
+        self.bits = bits = exact_frame_bits(ident, extended, remote, frame.dlc, frame.data)
+        self.arb = arbitration_key(ident, extended, remote)
+        half = bitrate // 2
+        self.eof_ns = ((bits - EOF_TO_BUS_FREE_BITS) * 1_000_000_000 + half) // bitrate  # SOF
+        self.dur_ns = (bits * 1_000_000_000 + half) // bitrate   # to end of EOF; to bus free
+
+
+class Pending:
+    """A frame in a transmit queue."""
+
+    __slots__ = ("frame", "info", "owner", "seq", "queued_ns", "bits", "key", "attempts")
+
+    def __init__(self, info: FrameInfo, owner, seq: int, queued_ns: int):
+        self.info = info
+        self.frame = info.frame
+        self.owner = owner
+        self.seq = seq
+        self.queued_ns = queued_ns
+        self.bits = info.bits
+        # equal arbitration fields (two nodes, same ID): member name, then join order, so that
+        # the outcome never depends on which process the OS ran first
+        self.key = (info.arb, owner.name, owner.id)
+        self.attempts = 0
+
+
+class Member:
+    """One participant of the bus: a transmit queue, acceptance filters, error state, counters.
+
+    What carries its frames (a socket, a Python callback) is the transport's business; the model
+    only asks ``connected`` (False once the transport is gone, while a leaving member's queue
+    still drains)."""
+
+    local = False
+
+    def __init__(self, mid: int):
+        self.id = mid
+        self.name = f"#{mid}"
+        self.pid = 0
+        self.joined = False
+        self.connected = True
+        self.control_only = False
+        self.leaving = False        # said BYE: its queue drains, then it is gone
+        self.recv_own = False
+        self.acceptance = Acceptance()
+        self.queue: deque[Pending] = deque()
+        self.tx_queue_len = DEFAULT_TX_QUEUE_LEN
+        self.on_wire = 0            # 1 while one of its frames is being transmitted
+        self.tx_done = 0            # frames of this member completed on the wire
+        self.tx_frames = 0
+        self.rx_frames = 0
+        self.rx_overflow = 0
+        self.dropped = 0
+        self.frames_sent = 0        # frames handed to its transport (lockstep wait bookkeeping)
+        self.waiting: tuple[int, bool] | None = None  # (deadline_ns, ends on a frame)
+        self.last_delivery_ns = 0
+        self.state = "active"       # active | passive | bus_off
+        self.tec = 0
+        self.rec = 0
+        self.spec: list[int] = []    # timestamps of the speculative frames last sent to it
+        self.spec_plan: list = []    # the bus events that lead to them (see _maybe_speculate)
+        self.restart_ms = 0.0       # automatic restart this long after bus-off (0: stays off)
+        self.recovery: list[int] | None = None  # restarted, recovering: [occurrences, run start ns]
+        self.restart_gen = 0        # invalidates scheduled restart/recovery events
+
+    def occupancy(self) -> int:
+        return len(self.queue) + self.on_wire
+
+    def info(self) -> dict:
+        return {"id": self.id, "name": self.name, "pid": self.pid, "state": self.state,
+                "tec": self.tec, "rec": self.rec, "tx_frames": self.tx_frames,
+                "tx_done": self.tx_done, "rx_frames": self.rx_frames,
+                "rx_overflow": self.rx_overflow, "dropped": self.dropped,
+                "queued": self.occupancy(), "tx_queue_len": self.tx_queue_len,
+                "receive_own_messages": self.recv_own, "local": self.local,
+                # lockstep: blocked in recv()/clock.sleep() with every frame sent to it taken
+                "waiting": self.waiting is not None}
+
+
+class LocalMember(Member):
+    """An in-process member (an emulated node hosted by the co-simulation master).
+
+    ``on_frame(t_ns, packed, flags)`` is called for every frame it receives (``packed`` = the
+    16-byte Linux ``struct can_frame``), ``on_notice(obj)`` for news about its controller (state
+    changes, a rejected frame). It sends with :meth:`BusModel.local_send`. It never blocks the
+    bus: in lockstep it counts as waiting on frames at every instant (its reactions happen inside
+    ``on_frame`` or inside a :meth:`BusModel.call_at` callback)."""
+
+    local = True
+
+    def __init__(self, mid: int, name: str, on_frame, on_notice=None, filters=None,
+                 err_mask: int = 0, tx_queue_len: int = DEFAULT_TX_QUEUE_LEN,
+                 recv_own: bool = False):
+        super().__init__(mid)
+        self.name = name
+        self.pid = os.getpid()
+        self.joined = True
+        self.on_frame = on_frame
+        self.on_notice = on_notice
+        self.recv_own = recv_own
+        self.acceptance = Acceptance(filters if filters is not None else [(0, 0)], err_mask)
+        if not 1 <= int(tx_queue_len) <= MAX_TX_QUEUE_LEN:
+            raise ValueError(f"tx_queue_len {tx_queue_len!r}: 1..{MAX_TX_QUEUE_LEN}")
+        self.tx_queue_len = int(tx_queue_len)
+        self.waiting = (bp.NO_DEADLINE, True)
+        self.rejected: str | None = None   # why the last local_send was refused
+
+
+class Babbler:
+    """The babbling-node fault: an always-ready transmitter outside any member."""
+
+    id = -1
+    name = "babbler"
+
+    def __init__(self, spec, bitrate: int):
+        self.frame = make_frame(spec.id, bytes.fromhex(spec.data), is_extended_id=spec.extended)
+        self.info = FrameInfo(self.frame, bitrate)
+        self.period_ns = int(round(spec.period * 1e9))
+        self.next_ns = int(round(spec.start * 1e9))
+        self.seq = 0
+        self.tx_done = 0
+        self.recv_own = False
+        self.state = "active"
+        self.tec = 0
+
+    def head(self) -> Pending:
+        p = Pending(self.info, self, self.seq, self.next_ns)
+        return p
+
+
+
+class BusModel:
+    """The medium of one channel, without transport: members, queues, arbitration, timing,
+    faults, error states, the lockstep event queue, statistics. :class:`BusServer
+    <can_emulator.bus_server.BusServer>` puts a socket transport around it; the co-simulation
+    master runs it with in-process members and no other process but the controller."""
+
+    def __init__(self, config: BusConfig):
+        self.config = config
+        self.lockstep = config.clock == "lockstep"
+        self.bitrate = config.bitrate
+        self.stats = BusStats(self.bitrate)
+        self.rng = random.Random(config.seed)
+        self.faults = Faults.from_dict(config.faults)
+        self.babbler = Babbler(self.faults.babble, self.bitrate) if self.faults.babble else None
+        self.epoch_ns = time.monotonic_ns()
+        self.tx_latency_ns = int(round(config.tx_latency * 1e9))
+        # realtime: a frame eligible at T was sent by T - tx_latency, so arbitration at T can be
+        # decided that much earlier (minus a margin for the datagram to arrive), which gives the
+        # receivers more lead before the end of frame; exact, not an approximation
+        self.decide_ahead_ns = 0 if self.lockstep else max(0, self.tx_latency_ns - DECIDE_MARGIN_NS)
+        self.vnow = 0                          # lockstep virtual time (ns)
+        self.busy_until = 0                    # bus free from this instant (ns)
+        self.by_id: dict[int, Member] = {}
+        self.next_member_id = 0
+        self.joined_ever = 0                   # members that joined over a transport
+        self.events: list = []                 # heap of (time_ns, seq, kind, data)
+        self.event_seq = 0
+        self._woken_pass: list[Member] = []   # lockstep: woken by a FRAME held for its lookahead
+        self._frame_cache: dict[bytes, FrameInfo] = {}   # by the 16 wire bytes (see FrameInfo)
+        self.frame_hooks: list = []            # called (info, sof_ns, eof_ns, owner) per frame done
+
+    def now(self) -> int:
+        return self.vnow if self.lockstep else time.monotonic_ns() - self.epoch_ns
+
+    # -- in-process participants ----------------------------------------------------------------------
+    def add_local_member(self, name: str, on_frame, **kwargs) -> LocalMember:
+        """Join an in-process member (see :class:`LocalMember`); returns it."""
+        m = LocalMember(self.next_member_id, name, on_frame, **kwargs)
+        self.next_member_id += 1
+        self.by_id[m.id] = m
+        if self._forced_off(m):
+            self._go_bus_off(m)
+        return m
+
+    def local_send(self, m: LocalMember, packed: bytes) -> bool:
+        """Queue a frame (16-byte ``struct can_frame``) of an in-process member now. False if it
+        was refused (full queue, bus-off, invalid frame): the reason is in ``m.rejected``."""
+        m.rejected = None
+        self._on_send(m, packed, 0)
+        return m.rejected is None
+
+    def call_at(self, t_ns: int, fn) -> None:
+        """Call ``fn(t_ns)`` when the bus reaches ``t_ns`` (lockstep: virtual time waits for it;
+        realtime: when the wall clock gets there). For in-process participants such as the
+        FMU stepper; calls at one instant run in the order they were scheduled."""
+        self._push_event(int(t_ns), "call", fn)
+
+    def _on_send(self, m: Member, payload: bytes, t_ns: int) -> None:
+        info = self._frame_cache.get(payload)
+        if info is None:
+            try:
+                info = FrameInfo(unpack_frame(payload), self.bitrate)
+            except FrameError as exc:
+                self._reject(m, "invalid_frame", f"frame rejected: {exc}")
+                return
+            if len(self._frame_cache) >= FRAME_CACHE_SIZE:
+                self._frame_cache.clear()
+            self._frame_cache[payload] = info
+        if m.state == "bus_off":
+            self._reject(m, "bus_off", "frame rejected: controller is bus-off")
+            return
+        if m.occupancy() >= m.tx_queue_len:
+            self._reject(m, "queue_full", f"frame rejected: transmit queue full "
+                                          f"({m.tx_queue_len} frames, ENOBUFS)")
+            return
+        now = self.now()
+        queued = (now if self.lockstep else min(max(t_ns, 0), now)) + self.tx_latency_ns
+        m.queue.append(Pending(info, m, m.tx_frames, queued))
+        m.tx_frames += 1
+
+    def _on_wait(self, m: Member, flags: int, seen: int, deadline: int) -> None:
+        if not self.lockstep:
+            self._wake(m, self.now())
+            return
+        on_frame = bool(flags & bp.WAIT_ON_FRAME)
+        if on_frame and seen != (m.frames_sent & 0xFFFFFFFF):
+            return  # a frame is already on its way to it: it will not block
+        m.waiting = (deadline, on_frame)
+
+    def _control(self, m: Member, op: str, req: dict):
+        if op == "stats":
+            return self.snapshot()
+        if op == "write_stats":
+            return self.write_stats(req["path"])
+        if op == "tx_status":
+            return {"queued": m.occupancy(), "tx_done": m.tx_done, "state": m.state,
+                    "tec": m.tec, "rec": m.rec}
+        if op == "set_filters":
+            m.acceptance.set([tuple(p) for p in req["filters"]], req.get("err_mask"))
+            return None
+        if op == "set_receive_own":
+            m.recv_own = bool(req["value"])
+            return None
+        if op == "members":
+            return [x.info() for x in self.by_id.values()]
+        if op == "set_faults":
+            return self.set_faults(req.get("faults", {}), req.get("seed"))
+        if op == "get_faults":
+            return self.faults.to_dict()
+        if op == "restart":
+            # as `ip link set canX type can restart`: only a bus-off controller can restart
+            if m.state != "bus_off":
+                return {"restarted": False, "reason": f"controller is {m.state}, not bus-off"}
+            if self._forced_off(m):
+                return {"restarted": False, "reason": "held bus-off by the fault set (remove it "
+                                                      "from faults' bus_off)"}
+            if m.recovery is None:
+                self._begin_recovery(m)
+            return {"restarted": True}
+        if op == "flush_tx":
+            n = len(m.queue)
+            m.queue.clear()
+            return n
+        if op == "shutdown":
+            self.stop()
+            return None
+        raise ValueError(f"unknown control op {op!r}")
+
+    # -- faults -------------------------------------------------------------------------------------
+    def set_faults(self, faults: dict, seed: int | None = None) -> dict:
+        """Replace the active faults (validated first); ``seed`` re-seeds the fault RNG."""
+        new = Faults.from_dict(faults)
+        old_off = set(self.faults.bus_off)
+        self.faults = new
+        if seed is not None:
+            self.rng = random.Random(seed)
+        if new.babble is None:
+            self.babbler = None
+        else:
+            self.babbler = Babbler(new.babble, self.bitrate)
+            self.babbler.next_ns = max(self.babbler.next_ns, self.now())
+        for mem in tuple(self.by_id.values()):   # going bus-off can remove a dead member
+            forced = mem.name in new.bus_off or f"#{mem.id}" in new.bus_off
+            was = mem.name in old_off or f"#{mem.id}" in old_off
+            if forced and mem.state != "bus_off":
+                self._go_bus_off(mem)
+            elif was and not forced and mem.state == "bus_off":
+                self._restart(mem)
+        return new.to_dict()
+
+    @property
+    def _recovering(self) -> bool:
+        """Whether any controller is counting its bus-off recovery sequence."""
+        return any(m.recovery is not None for m in self.by_id.values())
+
+    def _forced_off(self, m: Member) -> bool:
+        return m.name in self.faults.bus_off or f"#{m.id}" in self.faults.bus_off
+
+    def _go_bus_off(self, m: Member, t: int | None = None) -> None:
+        """Bus-off at ``t`` (default now; an error counter crosses 255 when the error is
+        signalled). The state notice goes out before the error frame, so a member that read
+        the error frame sees the new ``bus.state``."""
+        t = self.now() if t is None else t
+        m.state = "bus_off"
+        m.recovery = None
+        m.restart_gen += 1
+        if m.restart_ms and not self._forced_off(m):
+            # SocketCAN's restart-ms: the driver restarts the controller, which then recovers
+            self._push_event(t + int(round(m.restart_ms * 1e6)), "restart", (m, m.restart_gen))
+        n = len(m.queue)
+        if n:
+            self.stats.dropped["bus_off"] += n
+            m.dropped += n
+            m.queue.clear()
+        self._notify(m, {"state": "bus_off", "tec": m.tec, "rec": m.rec, "flushed": n})
+        self._deliver_error(m, error_frame(CAN_ERR_BUSOFF), t)
+        if m.leaving and not m.connected:
+            self._remove(m, "bus-off after it left")
+
+    def _begin_recovery(self, m: Member) -> None:
+        """The controller restarts: it counts runs of 11 recessive bits from now on (the tail of
+        a frame on the wire counts from its ACK delimiter)."""
+        eleven = bits_to_ns(RECESSIVE_RUN_BITS, self.bitrate)
+        m.recovery = [0, max(self.now(), self.busy_until - eleven)]
+        self._schedule_recovered(m)
+
+    def _schedule_recovered(self, m: Member) -> None:
+        occurrences, run_start = m.recovery
+        m.restart_gen += 1
+        t = run_start + (RECOVERY_OCCURRENCES - occurrences) * bits_to_ns(RECESSIVE_RUN_BITS,
+                                                                          self.bitrate)
+        self._push_event(t, "recovered", (m, m.restart_gen))
+
+    def _bus_activity(self, sof: int, end: int) -> None:
+        """A frame or error frame occupies the bus from ``sof`` to ``end`` (bus free): recovering
+        controllers count the recessive run it ends and start a new one at its last 11 bits."""
+        eleven = bits_to_ns(RECESSIVE_RUN_BITS, self.bitrate)
+        for m in self.by_id.values():
+            if m.recovery is not None:
+                occurrences, run_start = m.recovery
+                if sof > run_start:
+                    occurrences += (sof - run_start) // eleven
+                m.recovery = [occurrences, max(run_start, end - eleven)]
+                self._schedule_recovered(m)
+
+    def _on_recovery_event(self, kind: str, m: Member, gen: int) -> None:
+        if (gen != m.restart_gen or m.state != "bus_off" or self.by_id.get(m.id) is not m
+                or self._forced_off(m)):
+            return  # superseded: bus activity moved it, the member left, or a fault holds it
+        if kind == "restart":
+            self._begin_recovery(m)
+        else:
+            m.recovery = None
+            self._restart(m)
+
+    def _restart(self, m: Member) -> None:
+        m.state, m.tec, m.rec = "active", 0, 0
+        m.recovery = None
+        m.restart_gen += 1
+        self._notify(m, {"state": "active", "tec": 0, "rec": 0})
+        self._deliver_error(m, error_frame(CAN_ERR_RESTARTED), self.now())
+
+    def _update_error_state(self, m: Member, t: int | None = None) -> None:
+        """Apply fault confinement after the counters changed at ``t`` (default now)."""
+        if m.state == "bus_off":
+            return
+        if m.tec > 255:
+            self._go_bus_off(m, t)
+            return
+        new = "passive" if (m.tec >= 128 or m.rec >= 128) else "active"
+        if new != m.state:
+            m.state = new
+            self._notify(m, {"state": new, "tec": m.tec, "rec": m.rec})
+            if new == "passive":
+                detail = bytes([0, (CAN_ERR_CRTL_TX_PASSIVE if m.tec >= 128 else 0) |
+                                (CAN_ERR_CRTL_RX_PASSIVE if m.rec >= 128 else 0), 0, 0, 0, 0,
+                                m.tec & 0xFF, m.rec & 0xFF])
+                self._deliver_error(m, error_frame(CAN_ERR_CRTL, detail),
+                                    self.now() if t is None else t)
+
+    # -- the medium ---------------------------------------------------------------------------------
+    def _heads(self, upto_ns: int) -> list[Pending]:
+        heads = [m.queue[0] for m in self.by_id.values()
+                 if m.queue and m.queue[0].queued_ns <= upto_ns and not m.on_wire]
+        if self.babbler is not None and self.babbler.next_ns <= upto_ns:
+            heads.append(self.babbler.head())
+        return heads
+
+    def _earliest_ready(self) -> int | None:
+        t = None
+        for m in self.by_id.values():
+            if m.queue and not m.on_wire:
+                q = m.queue[0].queued_ns
+                t = q if t is None or q < t else t
+        if self.babbler is not None:
+            b = self.babbler.next_ns
+            t = b if t is None or b < t else t
+        return t
+
+    def _arbitrate(self, now: int) -> bool:
+        """Start the next frame if the bus is free at ``now`` (realtime: up to
+        ``decide_ahead_ns`` later, see __init__); True if one started."""
+        horizon = now + self.decide_ahead_ns
+        if self.busy_until > horizon:
+            return False
+        ready = self._earliest_ready()
+        if ready is None:
+            return False
+        sof = max(self.busy_until, ready)
+        if sof > horizon:
+            return False
+        heads = self._heads(sof)
+        winner = min(heads, key=lambda p: p.key)
+        self._transmit(winner, sof)
+        return True
+
+    def _transmit(self, p: Pending, sof: int) -> None:
+        frame, owner = p.frame, p.owner
+        faults = self.faults
+        hit = faults.applies_to(frame.arbitration_id)
+        br = self.bitrate
+        if hit and faults.corrupt and self.rng.random() < faults.corrupt:
+            # A bit error at a random bit of the frame (before the EOF); the error flag follows.
+            err_bit = self.rng.randrange(1, p.bits - 10)
+            t_err = sof + bits_to_ns(err_bit + 6, br)
+            self.busy_until = sof + bits_to_ns(err_bit + ERROR_FRAME_BITS, br)
+            if self._recovering:
+                self._bus_activity(sof, self.busy_until)
+            self.stats.busy_ns += self.busy_until - sof
+            self.stats.corrupted += 1
+            self.stats.error_frames += 1
+            self.stats.retransmissions += 1
+            p.attempts += 1
+            err = error_frame(CAN_ERR_PROT | CAN_ERR_BUSERROR, bytes([0, 0, CAN_ERR_PROT_BIT, 0, 0, 0,
+                                                                       0, 0]))
+            for m in list(self.by_id.values()):  # a failed delivery removes a member
+                if m.state == "bus_off":
+                    continue
+                if m is owner:
+                    m.tec += 8
+                else:
+                    m.rec = min(m.rec + 1, 255)
+                self._deliver_error(m, err, t_err)
+            if isinstance(owner, Member):
+                self._update_error_state(owner, t_err)
+            for m in list(self.by_id.values()):
+                if m is not owner:
+                    self._update_error_state(m, t_err)
+            if isinstance(owner, Babbler):
+                owner.next_ns = self.busy_until  # it retries like any controller
+            return
+        info = p.info
+        eof = sof + info.eof_ns
+        self.busy_until = sof + info.dur_ns
+        if self._recovering:
+            self._bus_activity(sof, self.busy_until)
+        lost = hit and faults.loss and self.rng.random() < faults.loss
+        extra = int(round(faults.latency * 1e9)) if hit else 0
+        jitter_ns = faults.jitter * 1e9 if hit else 0.0
+        if isinstance(owner, Babbler):
+            owner.seq += 1
+            owner.next_ns = (sof + owner.period_ns) if owner.period_ns else self.busy_until
+        else:
+            owner.queue.popleft()
+            owner.on_wire = 1
+        packed = info.packed
+        can_id = frame.can_id
+        if not self.lockstep:
+            # how long before its end of frame the server hands a frame out (realtime)
+            self.stats.send_lead.add(eof - self.now())
+        for m in list(self.by_id.values()):  # a delivery that fails removes its member
+            own = m is owner
+            if m.state == "bus_off" or (own and not m.recv_own) or (lost and not own):
+                continue
+            if not m.acceptance.accepts(can_id):
+                continue
+            t = eof + extra + (int(self.rng.random() * jitter_ns) if jitter_ns else 0)
+            if t < m.last_delivery_ns:
+                t = m.last_delivery_ns
+            m.last_delivery_ns = t
+            self._schedule_delivery(m, packed, t, bp.FRAME_OWN if own else 0)
+        if lost:
+            self.stats.lost += 1
+        self._push_event(eof, "complete", (p, sof, eof))
+
+    def _complete(self, p: Pending, sof: int, eof: int) -> None:
+        owner = p.owner
+        owner.tx_done += 1
+        if isinstance(owner, Member):
+            owner.on_wire = 0
+            if owner.leaving and not owner.queue and not owner.connected:
+                self._remove(owner, "left after its queue drained")
+            if owner.tec > 0:
+                owner.tec -= 1
+                self._update_error_state(owner)
+        for m in self.by_id.values():
+            if m is not owner and m.rec > 0:
+                m.rec -= 1
+        info = p.info
+        self.stats.frame_done(info.extended, info.ident, info.bits, info.dur_ns, eof - p.queued_ns)
+        for hook in self.frame_hooks:
+            hook(info, sof, eof, owner)
+
+    def _deliver_error(self, m: Member, frame: Frame, t: int) -> None:
+        if not m.acceptance.accepts(frame.can_id):
+            return
+        t = max(t, m.last_delivery_ns)
+        m.last_delivery_ns = t
+        self._schedule_delivery(m, frame.pack(), t, 0)
+
+    def _schedule_delivery(self, m: Member, packed: bytes, t: int, flags: int) -> None:
+        if (self.lockstep or m.local) and t > self.now():
+            # (realtime socket members get a frame at once and release it at its timestamp;
+            # an in-process member acts on it, so it must not have it before its end of frame)
+            self._push_event(t, "deliver", (m, packed, flags))
+        else:
+            self._deliver(m, packed, t, flags)
+
+    def _deliver(self, m: Member, packed: bytes, t: int, flags: int) -> None:
+        if not m.connected:
+            return  # it left
+        if m.local:
+            m.rx_frames += 1
+            self.stats.deliveries += 1
+            m.on_frame(t, packed, flags)
+            return
+        self._hand_frame(m, packed, t, flags)
+
+    def _push_event(self, t: int, kind: str, data) -> None:
+        self.event_seq += 1
+        heapq.heappush(self.events, (t, self.event_seq, kind, data))
+
+    # -- transport hooks (the socket server overrides them) ------------------------------------------
+    def _hand_frame(self, m: Member, packed: bytes, t: int, flags: int) -> None:
+        """Give a frame to a member of a transport (the model delivers local members itself)."""
+        raise NotImplementedError(f"member {m.name} has no transport")
+
+    def _notify(self, m: Member, obj: dict) -> None:
+        """Asynchronous news for a member (a state change, a rejected frame)."""
+        if m.local and m.on_notice is not None:
+            m.on_notice(obj)
+
+    def _wake(self, m: Member, now: int) -> None:
+        """A lockstep wait of a transport member ended at ``now`` (realtime: a WAIT answered)."""
+
+    def _release(self, m: Member, lookahead: bytes) -> None:
+        """End of a lockstep pass: a transport member woken by a frame gets it (with lookahead)."""
+
+    def _disconnect(self, m: Member) -> None:
+        """Close the member's transport (it is being removed)."""
+        m.connected = False
+
+    def _reject(self, m: Member, reason: str, what: str) -> None:
+        self.stats.dropped[reason] += 1
+        m.dropped += 1
+        log.info("bus %s: member %s: %s", self.config.channel, m.name, what)
+        if m.local:
+            m.rejected = what
+        self._notify(m, {"error": what, "reason": reason})
+
+    def _remove(self, m: Member, why: str) -> None:
+        """The member is gone. One that said BYE keeps its queued frames on the bus until they
+        are sent; one that just vanished (crashed, killed) loses them, counted."""
+        if m.connected:
+            self._disconnect(m)
+        if m.leaving and (m.queue or m.on_wire) and m.state != "bus_off":
+            m.waiting = (bp.NO_DEADLINE, False)  # can add nothing more: never waited for
+            return
+        if self.by_id.pop(m.id, None) is None:
+            return
+        n = len(m.queue)
+        if n:
+            self.stats.dropped["member_gone"] += n
+            m.dropped += n
+            m.queue.clear()
+        if m.joined:
+            log.info("bus %s: member %s left (%s), %d queued frames dropped",
+                     self.config.channel, m.name, why, n)
+
+    # -- scheduling ---------------------------------------------------------------------------------
+    def _may_advance(self) -> bool:
+        """Lockstep: may virtual time move? Only when every member waits."""
+        if len(self.by_id) == 0 or self.joined_ever < self.config.start_members:
+            return False
+        connected = False
+        for m in self.by_id.values():
+            if m.waiting is None:
+                return False
+            connected = connected or not m.leaving
+        return connected  # members that left cannot make time move on their own
+
+    def _due_now(self) -> bool:
+        now = self.now()
+        if self.events and self.events[0][0] <= now:
+            return True
+        if self.lockstep:
+            if any(m.waiting is not None and m.waiting[0] <= now for m in self.by_id.values()):
+                return True
+            if self._may_advance() and self.busy_until <= now:
+                ready = self._earliest_ready()
+                return ready is not None and ready <= now
+            return False
+        ready = self._earliest_ready()
+        return ready is not None and max(ready, self.busy_until) <= now + self.decide_ahead_ns
+
+    def _next_event(self) -> int | None:
+        """The next instant something happens by itself (ns), or None."""
+        t = self.events[0][0] if self.events else None
+        ready = self._earliest_ready()
+        if ready is not None:
+            a = max(ready, self.busy_until)
+            t = a if t is None or a < t else t
+        if self.lockstep:
+            for m in self.by_id.values():
+                if m.waiting is not None and m.waiting[0] != bp.NO_DEADLINE:
+                    d = m.waiting[0]
+                    t = d if t is None or d < t else t
+        return t
+
+    def _run_due(self, max_steps: int = 2000) -> None:
+        # bounded, so that the server keeps reading its sockets (and can be stopped) however
+        # busy the bus is
+        for _ in range(max_steps):
+            now = self.now()
+            progressed = False
+            while self.events and self.events[0][0] <= now:
+                _t, _seq, kind, data = heapq.heappop(self.events)
+                if kind == "deliver":
+                    m, packed, flags = data
+                    self._deliver(m, packed, _t, flags)
+                elif kind == "call":
+                    data(_t)
+                elif kind in ("restart", "recovered"):
+                    self._on_recovery_event(kind, *data)
+                else:
+                    self._complete(*data)
+                progressed = True
+            if self.lockstep:
+                for m in list(self.by_id.values()):
+                    if m.waiting is not None and m.waiting[0] <= now:
+                        m.waiting = None
+                        self._wake(m, now)
+                        progressed = True
+                if self._may_advance() and self._arbitrate(now):
+                    continue
+                if progressed:
+                    continue
+                if self._may_advance():
+                    t = self._next_event()
+                    if t is not None and t > now:
+                        self.vnow = t
+                        continue
+                self._maybe_speculate()
+                return
+            if self._arbitrate(now):
+                continue
+            if not progressed:
+                return
+
+    # -- lockstep lookahead --------------------------------------------------------------------------
+    def _maybe_speculate(self) -> None:
+        """Release the FRAMEs that woke members in this pass. The woken member gets appended to
+        it the frames it will receive next provided it only calls recv() (computed without
+        changing state), when it is the only one running and no fault draws random numbers."""
+        woken, self._woken_pass = self._woken_pass, []
+        if not woken:
+            return
+        runner = woken[0] if len(woken) == 1 else None
+        f = self.faults
+        if (not self.config.lookahead or self.babbler is not None or f.loss or f.corrupt
+                or f.latency or f.jitter or self._recovering
+                or any(kind != "complete" for _t, _s, kind, _d in self.events)):
+            runner = None
+        other_deadline = bp.NO_DEADLINE
+        if runner is not None:
+            for m in self.by_id.values():
+                if m is runner:
+                    continue
+                if m.waiting is None or not runner.connected:
+                    runner = None
+                    break
+                if m.waiting[0] < other_deadline:
+                    other_deadline = m.waiting[0]
+        for m in woken:
+            if m is not runner:
+                self._release(m, b"")
+        if runner is None:
+            return
+        members = list(self.by_id.values())
+        # members with frames still to plan, each with the index of its next one; nothing
+        # changes queues or member states while planning, so per (sender, ID) where a frame
+        # goes is the same every time: worked out once (routes)
+        active = [[m, 0] for m in members if m.queue]
+        routes = {}
+        bus_free = max(self.busy_until, self.vnow)
+        entries, times, plan = [], [], []
+        spec_pack = bp.SPEC_ENTRY.pack
+        limit = min(self.config.lookahead, bp.MAX_LOOKAHEAD)  # one datagram must carry them
+        while active and len(entries) < limit:
+            if len(active) == 1:
+                head = active[0]
+                best = head[0].queue[head[1]]
+                sof = bus_free if bus_free > best.queued_ns else best.queued_ns
+            else:
+                heads = [(h[0].queue[h[1]], h) for h in active]
+                ready = min(p.queued_ns for p, _h in heads)
+                sof = bus_free if bus_free > ready else ready
+                best, head = min(((p, h) for p, h in heads if p.queued_ns <= sof),
+                                 key=lambda ph: ph[0].key)
+            if sof >= other_deadline:
+                break
+            info = best.info
+            eof = sof + info.eof_ns
+            if eof >= other_deadline:
+                break
+            owner, can_id = best.owner, best.frame.can_id
+            route = routes.get((owner.id, can_id))
+            if route is None:
+                route = routes[(owner.id, can_id)] = self._spec_route(owner, can_id, runner)
+            to_runner, wakes_other, others = route
+            if wakes_other:
+                break
+            if to_runner:
+                entries.append(spec_pack(eof, bp.FRAME_OWN if owner is runner else 0, info.packed))
+                times.append(eof)
+            plan.append((best, sof, eof, to_runner, others))
+            head[1] += 1
+            if head[1] == len(owner.queue):
+                active.remove(head)
+            bus_free = sof + info.dur_ns
+        runner.spec = times
+        runner.spec_plan = plan
+        self._release(runner, b"".join(entries))
+
+    def _spec_route(self, owner, can_id: int, runner: Member) -> tuple[bool, bool, list]:
+        """Where a frame of ``owner`` with ``can_id`` goes while planning a lookahead:
+        (to the runner, wakes another member, the members that get it without waking)."""
+        to_runner, wakes_other, others = False, False, []
+        for m in self.by_id.values():
+            if m.state == "bus_off" or (m is owner and not m.recv_own):
+                continue
+            if not m.acceptance.accepts(can_id):
+                continue
+            if m is runner:
+                to_runner = True
+            elif m.waiting is not None and m.waiting[1] and not m.leaving:
+                wakes_other = True
+            else:
+                others.append(m)  # sleeping or gone: gets it without waking
+        return to_runner, wakes_other, others
+
+    def _commit(self, m: Member, used: int) -> None:
+        """The member consumed ``used`` speculative frames: apply the planned bus events up to
+        the last of them, exactly as the event loop would have (nobody else could act meanwhile)."""
+        plan, m.spec_plan = m.spec_plan, []
+        offered, m.spec = len(m.spec), []
+        if used == 0:
+            return
+        if used > offered or m.waiting is not None:
+            self._reject(m, "malformed", f"COMMIT of {used} frames, {offered} offered")
+            return
+        br = self.bitrate
+        for p, sof, eof, to_runner, others in plan:
+            owner = p.owner
+            if not owner.queue or owner.queue[0] is not p:
+                log.error("bus %s: lookahead plan of %s no longer matches the queues",
+                          self.config.channel, m.name)
+                return
+            owner.queue.popleft()
+            owner.on_wire = 1
+            self.busy_until = sof + p.info.dur_ns
+            self.vnow = eof
+            if others:
+                packed = p.info.packed
+                for o in others:
+                    self._deliver(o, packed, eof, bp.FRAME_OWN if o is owner else 0)
+            self._complete(p, sof, eof)
+            if to_runner:
+                m.rx_frames += 1
+                self.stats.deliveries += 1
+                used -= 1
+                if not used:
+                    return
+
+    # -- statistics ---------------------------------------------------------------------------------
+    def snapshot(self) -> dict:
+        snap = self.stats.snapshot(self.now(), [m.info() for m in self.by_id.values()])
+        snap["channel"] = self.config.channel
+        snap["clock"] = self.config.clock
+        snap["faults"] = self.faults.to_dict()
+        return snap
+
+    def write_stats(self, path) -> str:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps(self.snapshot(), indent=2, allow_nan=True))
+        tmp.replace(path)
+        return str(path)
+
