@@ -296,6 +296,12 @@ class BusModel:
         self.vnow = 0                          # lockstep virtual time (ns)
         self.busy_until = 0                    # bus free from this instant (ns)
         self.by_id: dict[int, Member] = {}
+        self.remote: dict[int, Member] = {}    # the members joined over a transport, by id
+        self._n_local = 0
+        self._queued: dict[Member, None] = {}  # members that may have queued frames (lazy)
+        self._routes: dict[tuple, list] = {}   # (sender id, can_id) -> receivers (see _route)
+        self._rec_nonzero = False              # some member's receive error counter is > 0
+        self._maybe_recovering = False         # some member may be counting bus-off recovery
         self.next_member_id = 0
         self.joined_ever = 0                   # members that joined over a transport
         self.events: list = []                 # heap of (time_ns, seq, kind, data)
@@ -312,7 +318,7 @@ class BusModel:
         """Join an in-process member (see :class:`LocalMember`); returns it."""
         m = LocalMember(self.next_member_id, name, on_frame, **kwargs)
         self.next_member_id += 1
-        self.by_id[m.id] = m
+        self._join(m)
         if self._forced_off(m):
             self._go_bus_off(m)
         return m
@@ -323,6 +329,14 @@ class BusModel:
         m.rejected = None
         self._on_send(m, packed, 0)
         return m.rejected is None
+
+    def _join(self, m: Member) -> None:
+        self.by_id[m.id] = m
+        if m.local:
+            self._n_local += 1
+        else:
+            self.remote[m.id] = m
+        self._routes.clear()
 
     def call_at(self, t_ns: int, fn) -> None:
         """Call ``fn(t_ns)`` when the bus reaches ``t_ns`` (lockstep: virtual time waits for it;
@@ -352,6 +366,7 @@ class BusModel:
         queued = (now if self.lockstep else min(max(t_ns, 0), now)) + self.tx_latency_ns
         m.queue.append(Pending(info, m, m.tx_frames, queued))
         m.tx_frames += 1
+        self._queued[m] = None
 
     def _on_wait(self, m: Member, flags: int, seen: int, deadline: int) -> None:
         if not self.lockstep:
@@ -372,9 +387,11 @@ class BusModel:
                     "tec": m.tec, "rec": m.rec}
         if op == "set_filters":
             m.acceptance.set([tuple(p) for p in req["filters"]], req.get("err_mask"))
+            self._routes.clear()
             return None
         if op == "set_receive_own":
             m.recv_own = bool(req["value"])
+            self._routes.clear()
             return None
         if op == "members":
             return [x.info() for x in self.by_id.values()]
@@ -426,7 +443,10 @@ class BusModel:
     @property
     def _recovering(self) -> bool:
         """Whether any controller is counting its bus-off recovery sequence."""
-        return any(m.recovery is not None for m in self.by_id.values())
+        if not self._maybe_recovering:   # (checked per frame: no member scan on the usual path)
+            return False
+        self._maybe_recovering = any(m.recovery is not None for m in self.by_id.values())
+        return self._maybe_recovering
 
     def _forced_off(self, m: Member) -> bool:
         return m.name in self.faults.bus_off or f"#{m.id}" in self.faults.bus_off
@@ -457,6 +477,7 @@ class BusModel:
         a frame on the wire counts from its ACK delimiter)."""
         eleven = bits_to_ns(RECESSIVE_RUN_BITS, self.bitrate)
         m.recovery = [0, max(self.now(), self.busy_until - eleven)]
+        self._maybe_recovering = True
         self._schedule_recovered(m)
 
     def _schedule_recovered(self, m: Member) -> None:
@@ -514,17 +535,28 @@ class BusModel:
                                     self.now() if t is None else t)
 
     # -- the medium ---------------------------------------------------------------------------------
+    def _senders(self) -> list[Member]:
+        """The members with frames queued (``_queued`` is kept lazily: pruned here)."""
+        queued = self._queued
+        out = []
+        for m in list(queued):
+            if m.queue and self.by_id.get(m.id) is m:
+                out.append(m)
+            else:
+                del queued[m]
+        return out
+
     def _heads(self, upto_ns: int) -> list[Pending]:
-        heads = [m.queue[0] for m in self.by_id.values()
-                 if m.queue and m.queue[0].queued_ns <= upto_ns and not m.on_wire]
+        heads = [m.queue[0] for m in self._senders()
+                 if m.queue[0].queued_ns <= upto_ns and not m.on_wire]
         if self.babbler is not None and self.babbler.next_ns <= upto_ns:
             heads.append(self.babbler.head())
         return heads
 
     def _earliest_ready(self) -> int | None:
         t = None
-        for m in self.by_id.values():
-            if m.queue and not m.on_wire:
+        for m in self._senders():
+            if not m.on_wire:
                 q = m.queue[0].queued_ns
                 t = q if t is None or q < t else t
         if self.babbler is not None:
@@ -575,6 +607,7 @@ class BusModel:
                     m.tec += 8
                 else:
                     m.rec = min(m.rec + 1, 255)
+                    self._rec_nonzero = True
                 self._deliver_error(m, err, t_err)
             if isinstance(owner, Member):
                 self._update_error_state(owner, t_err)
@@ -603,20 +636,42 @@ class BusModel:
         if not self.lockstep:
             # how long before its end of frame the server hands a frame out (realtime)
             self.stats.send_lead.add(eof - self.now())
-        for m in list(self.by_id.values()):  # a delivery that fails removes its member
-            own = m is owner
-            if m.state == "bus_off" or (own and not m.recv_own) or (lost and not own):
-                continue
-            if not m.acceptance.accepts(can_id):
+        route = self._routes.get((owner.id, can_id))
+        if route is None:
+            route = self._route(owner, can_id)
+        at_eof = []      # receivers served by the frame's own end-of-frame event
+        lockstep = self.lockstep
+        for m, flags in route:   # (a delivery that fails removes its member: route is a copy)
+            if m.state == "bus_off" or (lost and m is not owner):
                 continue
             t = eof + extra + (int(self.rng.random() * jitter_ns) if jitter_ns else 0)
             if t < m.last_delivery_ns:
                 t = m.last_delivery_ns
             m.last_delivery_ns = t
-            self._schedule_delivery(m, packed, t, bp.FRAME_OWN if own else 0)
+            if t == eof and (lockstep or m.local):
+                at_eof.append((m, flags))
+            else:
+                self._schedule_delivery(m, packed, t, flags)
         if lost:
             self.stats.lost += 1
-        self._push_event(eof, "complete", (p, sof, eof))
+        # one event delivers at the end of frame, then completes the frame (deliveries first,
+        # as separate events pushed before the completion would)
+        self._push_event(eof, "eof", (p, sof, eof, at_eof))
+
+    def _route(self, owner, can_id: int) -> list:
+        """Who receives a frame of ``owner`` with ``can_id``: [(member, FRAME flags)], by
+        acceptance filters and ``receive_own_messages`` (cached until membership or filters
+        change; bus-off and loss are checked per frame)."""
+        route = []
+        for m in self.by_id.values():
+            own = m is owner
+            if own and not m.recv_own:
+                continue
+            if not m.acceptance.accepts(can_id):
+                continue
+            route.append((m, bp.FRAME_OWN if own else 0))
+        self._routes[(owner.id, can_id)] = route
+        return route
 
     def _complete(self, p: Pending, sof: int, eof: int) -> None:
         owner = p.owner
@@ -628,9 +683,13 @@ class BusModel:
             if owner.tec > 0:
                 owner.tec -= 1
                 self._update_error_state(owner)
-        for m in self.by_id.values():
-            if m is not owner and m.rec > 0:
-                m.rec -= 1
+        if self._rec_nonzero:      # only after receive errors (corruption) is any REC above 0
+            self._rec_nonzero = False
+            for m in self.by_id.values():
+                if m is not owner and m.rec > 0:
+                    m.rec -= 1
+                if m.rec > 0:
+                    self._rec_nonzero = True
         info = p.info
         self.stats.frame_done(info.extended, info.ident, info.bits, info.dur_ns, eof - p.queued_ns)
         for hook in self.frame_hooks:
@@ -703,6 +762,10 @@ class BusModel:
             return
         if self.by_id.pop(m.id, None) is None:
             return
+        if m.local:
+            self._n_local -= 1
+        self.remote.pop(m.id, None)
+        self._routes.clear()
         n = len(m.queue)
         if n:
             self.stats.dropped["member_gone"] += n
@@ -717,8 +780,8 @@ class BusModel:
         """Lockstep: may virtual time move? Only when every member waits."""
         if len(self.by_id) == 0 or self.joined_ever < self.config.start_members:
             return False
-        connected = False
-        for m in self.by_id.values():
+        connected = self._n_local > 0     # in-process members always wait
+        for m in self.remote.values():
             if m.waiting is None:
                 return False
             connected = connected or not m.leaving
@@ -729,7 +792,7 @@ class BusModel:
         if self.events and self.events[0][0] <= now:
             return True
         if self.lockstep:
-            if any(m.waiting is not None and m.waiting[0] <= now for m in self.by_id.values()):
+            if any(m.waiting is not None and m.waiting[0] <= now for m in self.remote.values()):
                 return True
             if self._may_advance() and self.busy_until <= now:
                 ready = self._earliest_ready()
@@ -746,7 +809,7 @@ class BusModel:
             a = max(ready, self.busy_until)
             t = a if t is None or a < t else t
         if self.lockstep:
-            for m in self.by_id.values():
+            for m in self.remote.values():
                 if m.waiting is not None and m.waiting[0] != bp.NO_DEADLINE:
                     d = m.waiting[0]
                     t = d if t is None or d < t else t
@@ -763,6 +826,12 @@ class BusModel:
                 if kind == "deliver":
                     m, packed, flags = data
                     self._deliver(m, packed, _t, flags)
+                elif kind == "eof":
+                    p, sof, eof, receivers = data
+                    packed = p.info.packed
+                    for m, flags in receivers:
+                        self._deliver(m, packed, eof, flags)
+                    self._complete(p, sof, eof)
                 elif kind == "call":
                     data(_t)
                 elif kind in ("restart", "recovered"):
@@ -771,7 +840,7 @@ class BusModel:
                     self._complete(*data)
                 progressed = True
             if self.lockstep:
-                for m in list(self.by_id.values()):
+                for m in list(self.remote.values()):
                     if m.waiting is not None and m.waiting[0] <= now:
                         m.waiting = None
                         self._wake(m, now)
@@ -804,7 +873,8 @@ class BusModel:
         f = self.faults
         if (not self.config.lookahead or self.babbler is not None or f.loss or f.corrupt
                 or f.latency or f.jitter or self._recovering
-                or any(kind != "complete" for _t, _s, kind, _d in self.events)):
+                or any(kind != "complete" and not (kind == "eof" and not d[3])
+                       for _t, _s, kind, d in self.events)):
             runner = None
         other_deadline = bp.NO_DEADLINE
         if runner is not None:

@@ -338,7 +338,7 @@ class BusServer(BusModel):
                                             "tx_queue_len": 0, "state": "active"})
             m.control_only = True
             return
-        self.by_id[m.id] = m
+        self._join(m)
         self.joined_ever += 1
         forced_off = self._forced_off(m)
         self._send_ctrl(m, bp.WELCOME, {"member_id": m.id, "config": self.config.public(),

@@ -13,7 +13,7 @@ import can
 
 from .sensor_protocol import (  # noqa: F401  (re-exported)
     ACCEL_SCALE, ENCODER_BITS, ENCODER_COUNT, ENCODER_IDS, IMU_ACCEL_ID, IMU_ORIENTATION_ID,
-    PITCH_SCALE, RATE_SCALE, SensorReading, crc8_sae_j1850, pack_encoder, pack_imu_accel,
+    PITCH_SCALE, RATE_SCALE, SensorReading, crc8_sae_j1850, crc8_sae_j1850_bitwise, pack_encoder, pack_imu_accel,
     pack_imu_orientation, unpack_sensor,
 )
 

@@ -34,13 +34,37 @@ ENCODER_COUNT = 2 * math.pi / (1 << ENCODER_BITS)      # rad per count
 PITCH_SCALE, RATE_SCALE, ACCEL_SCALE = 1e-4, 1e-3, 1e-2
 
 
-def crc8_sae_j1850(data: bytes) -> int:
-    """CRC-8/SAE-J1850: poly 0x1D, init 0xFF, no reflection, xor-out 0xFF."""
+def crc8_sae_j1850_bitwise(data: bytes) -> int:
+    """CRC-8/SAE-J1850: poly 0x1D, init 0xFF, no reflection, xor-out 0xFF (bit by bit: the
+    definition; :func:`crc8_sae_j1850` is the same by table)."""
     crc = 0xFF
     for b in data:
         crc ^= b
         for _ in range(8):
             crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc ^ 0xFF
+
+
+def _crc_table() -> bytes:
+    table = bytearray(256)
+    for i in range(256):
+        crc = i
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table[i] = crc
+    return bytes(table)
+
+
+_CRC8_TABLE = _crc_table()
+
+
+def crc8_sae_j1850(data: bytes) -> int:
+    """CRC-8/SAE-J1850: poly 0x1D, init 0xFF, no reflection, xor-out 0xFF (table-driven; every
+    sensor frame carries one, so this is on the co-simulation's per-frame path)."""
+    crc = 0xFF
+    table = _CRC8_TABLE
+    for b in data:
+        crc = table[crc ^ b]
     return crc ^ 0xFF
 
 

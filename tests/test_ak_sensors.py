@@ -11,6 +11,16 @@ from can_emulator import sensor_nodes as sn
 def test_crc8_sae_j1850_catalogue_check_value():
     # Reveng CRC catalogue, CRC-8/SAE-J1850: check = 0x4B for b"123456789"
     assert sn.crc8_sae_j1850(b"123456789") == 0x4B
+    assert sn.crc8_sae_j1850_bitwise(b"123456789") == 0x4B
+
+
+def test_crc8_table_equals_bitwise_definition():
+    import random
+    rng = random.Random(5)
+    for n in range(0, 12):
+        for _ in range(200):
+            data = bytes(rng.randrange(256) for _ in range(n))
+            assert sn.crc8_sae_j1850(data) == sn.crc8_sae_j1850_bitwise(data)
 
 
 def run(node, until):

@@ -1,0 +1,667 @@
+"""The co-simulation master: a plant FMU behind emulated AK80-9 motors and sensor nodes on the
+bus, the controller in its own process, fmpy stepping the FMU.
+
+One process hosts the bus model, every emulated node and the FMU; only the controller's frames
+cross a process boundary (see :mod:`can_emulator.bus_model`). Time is the bus's: in lockstep the
+FMU steps are events on the virtual-time queue, so a run is deterministic (same wiring, same seed,
+same controller → byte-identical CAN log and signals); in realtime they are paced by the wall
+clock and their lateness is measured.
+
+Per master step ``h`` at ``t_k = k h``: the FMU steps from ``t_{k-1}`` to ``t_k`` with the
+command inputs latched at ``t_{k-1}`` (zero-order hold, as FMI Co-Simulation prescribes), its
+outputs become what the nodes report and the sensors sample until ``t_{k+1}``, and the commands
+the motors hold at ``t_k`` are latched for the next step. A motor command that arrives between two
+steps therefore acts from the next step on (at most ``h`` late), and a reply reports the state of
+the last step (at most ``h`` old); a finer master step shrinks both.
+
+Motors bound through MIT setpoints (``interface = "setpoint"``) hand the setpoints to the FMU,
+whose continuous dynamics contain the motor's MIT law (the right place for it: stiff gains stay
+stable inside the plant's integrator). For an FMU that takes a torque (``interface = "torque"``)
+the master evaluates the MIT law itself on the FMU's latest state every ``law_substep`` and
+writes the torque — an explicit, sampled law, which needs a small step for stiff gains.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+
+from . import bus_protocol as bp
+from .ak_node import AkNode, AkNodeConfig
+from .bus_server import BusConfig, BusServer
+from .bus_stats import Series
+from .can_frame import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG, filters_from_python_can
+from .fmu_port import FmuError, FmuPort
+from .sensor_nodes import ImuNode, JointEncoderNode
+from .tiny_plant import mit_torque
+
+log = logging.getLogger("can_emulator.cosim")
+
+_CAN_FRAME = struct.Struct("=IB3x8s")
+_MIT_COMMAND = ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")
+GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
+
+
+class CosimError(RuntimeError):
+    """The co-simulation could not start (bad set-up); nothing ran."""
+
+
+@dataclass
+class RunOptions:
+    """What one run does beyond its wiring."""
+    out: Path
+    duration: float
+    clock: str = "lockstep"
+    controller: list[str] | None = None   # command (placeholders filled), or None
+    external: bool = False                # wait for a controller started by hand
+    seed: int | None = None
+    progress: bool = True
+    stall_timeout: float = 30.0           # lockstep: wall s without virtual-time progress
+    controller_exit_timeout: float = 20.0  # wall s to wait for the controller after the end
+    figures: bool = True
+
+
+# --------------------------------------------------------------------------------------------
+# the nodes' side of the FMU
+# --------------------------------------------------------------------------------------------
+
+class MotorPort:
+    """The :class:`~can_emulator.ak_node.MotorPlant` of one motor, backed by the FMU.
+
+    ``set_command`` writes the motor's MIT setpoints into the master's command vector (SI at the
+    output shaft); ``state`` reads the FMU outputs of the last master step; ``advance_to`` does
+    nothing (the master steps the FMU on its own grid)."""
+
+    def __init__(self, master: "CoSimulation", binding, index: int):
+        self.master = master
+        self.binding = binding
+        self.index = index
+        self.setpoint = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # p_des v_des kp kd tau_ff enabled
+        self.law_tau = 0.0
+
+    def set_command(self, p_des, v_des, kp, kd, tau_ff, enabled) -> None:
+        self.setpoint = [p_des, v_des, kp, kd, tau_ff, 1.0 if enabled else 0.0]
+        self.master.command_changed(self)
+
+    def advance_to(self, t: float) -> None:
+        pass
+
+    def state(self) -> tuple[float, float, float]:
+        return self.master.motor_state(self)
+
+
+# --------------------------------------------------------------------------------------------
+# the master
+# --------------------------------------------------------------------------------------------
+
+class CoSimulation:
+    """One co-simulation run. ``run()`` returns the summary (also written to the run folder)."""
+
+    def __init__(self, bound, fmu_path: Path, options: RunOptions):
+        self.bound = bound
+        self.fmu_path = Path(fmu_path)
+        self.opt = options
+        if options.clock not in bp.CLOCKS:
+            raise CosimError(f"clock {options.clock!r}: one of {', '.join(bp.CLOCKS)}")
+        if not options.duration > 0:
+            raise CosimError(f"duration {options.duration!r}: must be positive")
+        self.h = float(bound.step)
+        self.h_ns = int(round(self.h * 1e9))
+        if self.h_ns <= 0:
+            raise CosimError(f"master step {bound.step!r} s: must be positive")
+        self.n_steps = int(round(options.duration / self.h))
+        self.end_reason: str | None = None
+        self.ended_early = False
+        self.problems: list[str] = []
+        self._frames: list = []
+        self._latency = Series()
+        self._step_late = Series()
+        self._last_cmd_eof: dict[int, int] = {}
+
+    # -- set-up ------------------------------------------------------------------------------------
+    def _build(self, sock_dir: str) -> None:
+        b = self.bound
+        busd = dict(b.bus)
+        busd["clock"] = self.opt.clock
+        if self.opt.seed is not None:
+            busd["seed"] = self.opt.seed
+        expects_member = bool(self.opt.controller) or self.opt.external
+        busd["start_members"] = 1 if expects_member else 0
+        busd["socket_dir"] = sock_dir
+        busd.setdefault("channel", "m03")
+        try:
+            self.config = BusConfig(**busd)
+        except (TypeError, ValueError) as exc:
+            raise CosimError(f"bus configuration: {exc}") from None
+        # the FMU: inputs = every command binding; outputs = what is recorded, reported, sampled
+        self.inputs = []           # (name, vr, type)
+        self.in_gain, self.in_bias = [], []
+        self.motors = []
+        for i, mb in enumerate(b.motors):
+            port = MotorPort(self, mb, i)
+            port.in_idx = {}
+            for q, vb in mb.command.items():
+                port.in_idx[q] = len(self.inputs)
+                self.inputs.append((vb.name, vb.vr, vb.type))
+                self.in_gain.append(vb.gain)
+                self.in_bias.append(vb.bias)
+            self.motors.append(port)
+        self.in_gain = np.array(self.in_gain, float)
+        self.in_bias = np.array(self.in_bias, float)
+        self.u_si = np.zeros(len(self.inputs))
+        out_names: list[str] = []
+        out_index: dict[str, int] = {}
+        self.outputs = []
+
+        def want(vb):
+            if vb.name not in out_index:
+                out_index[vb.name] = len(self.outputs)
+                self.outputs.append((vb.name, vb.vr, vb.type))
+                out_names.append(vb.name)
+            return out_index[vb.name]
+
+        for rec in b.record:
+            want(rec)
+        for port in self.motors:
+            port.state_idx = {q: (want(vb), vb.gain, vb.bias) for q, vb in port.binding.state.items()}
+        self.sensor_idx = []
+        for eb in b.encoders:
+            self.sensor_idx.append(want(eb.var))
+        if b.imu is not None:
+            self.imu_idx = [(want(vb), vb.gain, vb.bias) for vb in
+                            (b.imu.pitch, b.imu.rate, b.imu.ax, b.imu.az)]
+        self.out_names = out_names
+        self.y = np.zeros(len(self.outputs))
+        self.fmu = FmuPort(self.fmu_path, self.inputs, self.outputs, start=b.start, step=self.h,
+                           stop_time=self.n_steps * self.h,
+                           instance_name=Path(self.fmu_path).stem)
+        self.fmu.read(self.y)
+        self.server = BusServer(self.config)
+        self.model = self.server
+        self.model.frame_hooks.append(self._on_frame_done)
+        # nodes: each its own member of the bus (its own transmit queue, as a real node)
+        self.nodes = []
+        for port in self.motors:
+            mb = port.binding
+            try:
+                cfg = AkNodeConfig(motor_id=mb.can_id, **mb.node_options)
+            except (TypeError, ValueError) as exc:
+                raise CosimError(f"motor {mb.name}: {exc}") from None
+            node = AkNode(cfg, port)
+            port.node = node
+            port.tau_max = node.ranges.t_max
+            filters = filters_from_python_can([
+                {"can_id": mb.can_id, "can_mask": 0x7FF, "extended": False},
+                {"can_id": mb.can_id, "can_mask": 0xFF, "extended": True}])
+            self._add_node(mb.name, node, filters)
+        for eb, idx in zip(b.encoders, self.sensor_idx):
+            vb = eb.var
+            node = JointEncoderNode(eb.joint, self._reader(idx, vb.gain, vb.bias), period=eb.period,
+                                    phase=eb.phase)
+            self._add_node(f"encoder.{eb.joint}", node, [])
+        if b.imu is not None:
+            node = ImuNode(self._imu_read, period=b.imu.period, phase=b.imu.phase)
+            self._add_node("imu", node, [])
+        self.torque_ports = [p for p in self.motors if p.binding.interface == "torque"]
+        if self.torque_ports:
+            subs = {round(self.h / p.binding.law_substep) for p in self.torque_ports}
+            self.law_substeps = max(subs)
+        else:
+            self.law_substeps = 1
+
+    def _add_node(self, name: str, node, filters) -> None:
+        entry = {"node": node, "sched": None}
+
+        def on_frame(t_ns, packed, flags, entry=entry):
+            can_id, dlc, data = _CAN_FRAME.unpack(packed)
+            ext = bool(can_id & CAN_EFF_FLAG)
+            msg = can.Message(timestamp=t_ns * 1e-9,
+                              arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF),
+                              is_extended_id=ext, is_remote_frame=bool(can_id & CAN_RTR_FLAG),
+                              is_error_frame=bool(can_id & CAN_ERR_FLAG), dlc=min(dlc, 8),
+                              data=data[:min(dlc, 8)], check=False)
+            entry["node"].handle(msg, t_ns * 1e-9)
+            self._reschedule(entry)
+
+        member = self.model.add_local_member(name, on_frame, filters=filters, err_mask=0)
+        entry["member"] = member
+
+        def send(msg: can.Message, member=member):
+            can_id = msg.arbitration_id | (CAN_EFF_FLAG if msg.is_extended_id else 0)
+            if not self.model.local_send(member, _CAN_FRAME.pack(can_id, msg.dlc,
+                                                                 bytes(msg.data).ljust(8, b"\0"))):
+                raise can.CanOperationError(member.rejected)
+
+        node.attach(send)
+        self.nodes.append(entry)
+
+    def _reschedule(self, entry) -> None:
+        d = entry["node"].next_deadline()
+        if d is None:
+            return
+        d_ns = math.ceil(d * 1e9 - 1e-3)
+        now = self.model.now()
+        if d_ns <= now:
+            d_ns = now + 1   # due now: poll on the next instant (never loop at one instant)
+        if entry["sched"] is None or d_ns < entry["sched"]:
+            entry["sched"] = d_ns
+            self.model.call_at(d_ns, lambda t, entry=entry: self._node_due(entry, t))
+
+    def _node_due(self, entry, t_ns: int) -> None:
+        if entry["sched"] != t_ns:
+            return  # superseded by an earlier deadline
+        entry["sched"] = None
+        entry["node"].poll(t_ns * 1e-9)
+        self._reschedule(entry)
+
+    # -- what the nodes see ------------------------------------------------------------------------
+    def _reader(self, idx: int, gain: float, bias: float):
+        y = self.y
+        return lambda t: (y[idx] - bias) / gain
+
+    def _imu_read(self, t):
+        y = self.y
+        return tuple((y[i] - b) / g for i, g, b in self.imu_idx)
+
+    def motor_state(self, port: MotorPort):
+        y = self.y
+        si = port.state_idx
+        i, g, b = si["q"]
+        q = (y[i] - b) / g
+        i, g, b = si["dq"]
+        dq = (y[i] - b) / g
+        if "tau" in si:
+            i, g, b = si["tau"]
+            tau = (y[i] - b) / g
+        else:
+            tau = port.law_tau
+        return q, dq, tau
+
+    def command_changed(self, port: MotorPort) -> None:
+        if port.binding.interface == "setpoint":
+            u = self.u_si
+            for q, v in zip(_MIT_COMMAND, port.setpoint):
+                j = port.in_idx.get(q)
+                if j is not None:
+                    u[j] = v
+
+    # -- the FMU's step --------------------------------------------------------------------------
+    def _law(self) -> None:
+        """Torque-interface motors: the MIT law on the FMU's latest state (limited to the
+        motor's peak torque), written as the torque input."""
+        for port in self.torque_ports:
+            p_des, v_des, kp, kd, tau_ff, enabled = port.setpoint
+            q, dq, _tau = self.motor_state(port)
+            tau = mit_torque(kp, kd, p_des, v_des, q, dq, tau_ff, port.tau_max) if enabled else 0.0
+            port.law_tau = tau
+            self.u_si[port.in_idx["tau"]] = tau
+
+    def _latch_inputs(self) -> None:
+        self.fmu.set_inputs(self.in_gain * self.u_si + self.in_bias)
+
+    def _step(self, t_ns: int) -> None:
+        if not self.opt.clock == "lockstep":
+            self._step_late.add(max(0, self.model.now() - t_ns))
+        sub = self.law_substeps
+        h = self.h / sub
+        for _ in range(sub):
+            if self.torque_ports:
+                self._law()
+                self._latch_inputs()
+            self.fmu.step(h)
+            if sub > 1:
+                self.fmu.read(self.y)
+        if sub == 1:
+            self.fmu.read(self.y)
+        self.k += 1
+        self._record(t_ns)
+        if not self.torque_ports:
+            self._latch_inputs()
+        if self.k < self.n_steps and self.end_reason is None:
+            self.model.call_at(t_ns + self.h_ns, self._step)
+        else:
+            self.steps_done = True
+
+    def _record(self, t_ns: int) -> None:
+        row = self._chunk[self._row]
+        row[0] = t_ns * 1e-9
+        row[1:1 + len(self.y)] = self.y
+        row[1 + len(self.y):] = self.u_si
+        self._row += 1
+        if self._row == len(self._chunk):
+            self._flush_signals()
+
+    def _flush_signals(self) -> None:
+        if self._row:
+            self._chunk[:self._row].tofile(self._sig_file)
+            self._sig_file.flush()
+            self._rows_total += self._row
+            self._row = 0
+
+    # -- traffic ---------------------------------------------------------------------------------
+    def _on_frame_done(self, info, sof: int, eof: int, owner) -> None:
+        frame = info.frame
+        self._frames.append((eof, info.packed))
+        if not info.extended:
+            ident = info.ident
+            if ident in self._motor_ids:
+                self._last_cmd_eof[ident] = eof
+            elif ident == self._reply_id and frame.dlc >= 1:
+                mid = frame.data[0]
+                t0 = self._last_cmd_eof.pop(mid, None)
+                if t0 is not None:
+                    self._latency.add(eof - t0)
+        if len(self._frames) >= 20000:
+            self._flush_frames()
+
+    def _flush_frames(self) -> None:
+        w = self._can_writer
+        ch = self.config.channel
+        for eof, packed in self._frames:
+            can_id, dlc, data = _CAN_FRAME.unpack(packed)
+            ext = bool(can_id & CAN_EFF_FLAG)
+            w.on_message_received(can.Message(
+                timestamp=eof * 1e-9, arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF),
+                is_extended_id=ext, is_remote_frame=bool(can_id & CAN_RTR_FLAG), dlc=dlc,
+                data=data[:dlc], channel=ch, check=False))
+        self._frames.clear()
+
+    # -- the run ---------------------------------------------------------------------------------
+    def run(self) -> dict:
+        out = Path(self.opt.out)
+        _prepare_run_folder(out)
+        sock_dir = tempfile.mkdtemp(prefix="m03-cosim-")
+        t_wall0 = time.monotonic()
+        self.k = 0
+        self.steps_done = False
+        self._row = 0
+        self._rows_total = 0
+        self.participants: dict[str, dict] = {}
+        proc = None
+        ctrl_out = None
+        try:
+            self._build(sock_dir)
+            self._motor_ids = {p.binding.can_id for p in self.motors}
+            self._reply_id = 0
+            if self.motors:
+                self._reply_id = self.motors[0].node.config.reply_id
+            self.columns = ["time", *self.out_names, *[f"{n}" for n, _vr, _t in self.inputs]]
+            self._chunk = np.zeros((1000, len(self.columns)))
+            self._sig_file = open(out / "signals.f64", "wb")
+            (out / "signals.columns.json").write_text(json.dumps(self.columns))
+            self._can_file = open(out / "can.log", "w")
+            self._can_writer = can.CanutilsLogWriter(self._can_file, channel=self.config.channel)
+            self._record(0)
+            self._latch_inputs() if not self.torque_ports else None
+            self.model.call_at(self.h_ns, self._step)
+            for entry in self.nodes:     # start every node (first poll at t = 0)
+                self.model.call_at(0, lambda t, e=entry: (e["node"].poll(t * 1e-9),
+                                                          self._reschedule(e)))
+            self.server.begin()
+            if self.opt.controller:
+                ctrl_out = open(out / "controller.out", "w")
+                env = dict(os.environ, M03_CAN_DIR=sock_dir, PYTHONUNBUFFERED="1")
+                proc = subprocess.Popen(self.opt.controller, stdout=ctrl_out,
+                                        stderr=subprocess.STDOUT, env=env,
+                                        start_new_session=True)
+                self.participants["controller"] = {"command": self.opt.controller,
+                                                   "pid": proc.pid}
+            cpu0 = time.process_time()
+            self._loop(proc, t_wall0)
+            self.loop_cpu = time.process_time() - cpu0
+        except (FmuError, CosimError) as exc:
+            self._end(str(exc), early=True)
+        except KeyboardInterrupt:
+            self._end("interrupted (SIGINT)", early=True)
+        except Exception as exc:   # noqa: BLE001 - a failed run still writes what it has
+            log.exception("co-simulation failed")
+            self._end(f"master failed: {type(exc).__name__}: {exc}", early=True)
+        finally:
+            wall = time.monotonic() - t_wall0
+            self.loop_wall = getattr(self, "loop_wall", wall)
+            if proc is not None:
+                self.participants["controller"].update(_stop_process(
+                    proc, self.opt.controller_exit_timeout))
+            if ctrl_out is not None:
+                ctrl_out.close()
+            summary = self._finish(out, wall)
+            shutil.rmtree(sock_dir, ignore_errors=True)
+        return summary
+
+    def _loop(self, proc, t_wall0: float) -> None:
+        bar = _progress(self.opt.progress, self.opt.duration)
+        lockstep = self.opt.clock == "lockstep"
+        last_v, last_progress = -1, time.monotonic()
+        died_at = None
+        end_ns = self.n_steps * self.h_ns
+        next_check = 0.0
+        while True:
+            self.server.serve_once(max_block=0.02)
+            now_wall = time.monotonic()
+            if now_wall < next_check:
+                continue
+            next_check = now_wall + 0.01
+            t_ns = self.model.now()
+            if bar is not None:
+                bar.update(min(t_ns, end_ns) * 1e-9 - bar.n)
+            if proc is not None and died_at is None and proc.poll() is not None:
+                code = proc.returncode
+                if not self.steps_done:
+                    died_at = t_ns
+                    how = (f"killed by signal {signal.Signals(-code).name}" if code < 0
+                           else f"exited with code {code}")
+                    self._end(f"controller {how} at t = {t_ns * 1e-9:.4f} s", early=True,
+                              stop_steps=False)
+            if died_at is not None and (t_ns >= died_at + int(GRACE_AFTER_DEATH * 1e9)
+                                        or self.steps_done):
+                self.end_reason_steps = True
+                break
+            if self.steps_done and (proc is None or proc.poll() is not None):
+                break
+            if self.steps_done and proc is None and not self.opt.external:
+                break
+            if lockstep:
+                if t_ns != last_v:
+                    last_v, last_progress = t_ns, now_wall
+                elif now_wall - last_progress > self.opt.stall_timeout and not self.steps_done:
+                    who = [m.name for m in self.model.by_id.values()
+                           if not m.local and m.waiting is None]
+                    self._end(f"lockstep time stood still for {self.opt.stall_timeout:g} wall s: "
+                              f"member(s) {', '.join(who) or '?'} never waited (a program that "
+                              f"sleeps on the wall clock needs --clock realtime)", early=True)
+                    break
+                elif self.steps_done and now_wall - last_progress > self.opt.controller_exit_timeout:
+                    break
+            elif self.steps_done and self.opt.external:
+                break
+        self.loop_wall = time.monotonic() - t_wall0
+        if bar is not None:
+            bar.close()
+
+    def _end(self, reason: str, early: bool, stop_steps: bool = True) -> None:
+        if self.end_reason is None:
+            self.end_reason = reason
+            self.ended_early = early
+            log.warning("co-simulation: %s", reason)
+        if stop_steps:
+            self.steps_done = True
+
+    # -- the run folder --------------------------------------------------------------------------
+    def _finish(self, out: Path, wall: float) -> dict:
+        sim_t = getattr(self, "k", 0) * self.h
+        files = {}
+        if hasattr(self, "_sig_file"):
+            self._flush_signals()
+            self._sig_file.close()
+            files["signals"] = _write_signals_csv(out, self.columns)
+        if hasattr(self, "_can_writer"):
+            self._flush_frames()
+            self._can_writer.stop()
+            files["can_log"] = "can.log"
+        stats = None
+        if hasattr(self, "server"):
+            stats = self.server.snapshot()
+            (out / "bus_stats.json").write_text(json.dumps(stats, indent=1, allow_nan=True))
+            files["bus_stats"] = "bus_stats.json"
+            for entry in self.nodes:
+                node = entry["node"]
+                st = (node.stats.as_dict() if isinstance(node, AkNode) else
+                      {"frames_sent": node.frames_sent, "send_errors": node.send_errors})
+                self.participants.setdefault("nodes", {})[entry["member"].name] = st
+            self.server.close()
+        if hasattr(self, "fmu"):
+            self.participants["fmu"] = {"file": str(self.fmu_path), "status":
+                                        "failed" if self.end_reason and "FMU" in
+                                        (self.end_reason or "") else "ok",
+                                        "time": self.fmu.time, "log": self.fmu.log[-20:]}
+            self.fmu.close()
+        ctrl_log = out / "controller.csv"
+        summary = {
+            "status": "ended_early" if self.ended_early else "ok",
+            "ended_early": self.ended_early,
+            "reason": self.end_reason,
+            "clock": self.opt.clock,
+            "fmu": str(self.fmu_path),
+            "master_step_s": self.h,
+            "simulated_time_s": sim_t,
+            "wall_time_s": getattr(self, "loop_wall", wall),
+            "real_time_factor": (sim_t / self.loop_wall) if getattr(self, "loop_wall", 0) else None,
+            "master_cpu_time_s": getattr(self, "loop_cpu", None),
+            "frames": stats["frames"] if stats else 0,
+            "bus_load": stats.get("bus_load") if stats else None,
+            "latency_command_to_reply_s": self._latency.summary() | {"n": self._latency.n},
+            "participants": self.participants,
+            "files": files,
+        }
+        if self.opt.clock == "realtime":
+            summary["master_step_lateness_s"] = self._step_late.summary() | {"n": self._step_late.n}
+        if files.get("signals"):
+            summary["tracking"] = _tracking(out, self.motors)
+        if ctrl_log.exists():
+            files["controller_log"] = ctrl_log.name
+        if self.opt.figures and files.get("signals"):
+            try:
+                from .cosim_figures import write_figures
+                files["figures"] = write_figures(out, self)
+            except Exception as exc:   # noqa: BLE001 - figures must not lose the run
+                self.problems.append(f"figures: {type(exc).__name__}: {exc}")
+        if self.problems:
+            summary["problems"] = self.problems
+        (out / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=True,
+                                                     default=str))
+        return summary
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+# --------------------------------------------------------------------------------------------
+
+def _prepare_run_folder(out: Path) -> None:
+    """An empty folder, or a previous run folder (replaced); anything else is refused."""
+    if out.exists():
+        if not out.is_dir():
+            raise CosimError(f"--out {out}: exists and is not a folder")
+        contents = list(out.iterdir())
+        if contents and not (out / "summary.json").exists() and \
+                not (out / "signals.columns.json").exists():
+            raise CosimError(f"--out {out}: a non-empty folder that is not a run folder; "
+                             f"give a new or empty folder")
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+
+
+def _write_signals_csv(out: Path, columns: list[str]) -> str | None:
+    raw = out / "signals.f64"
+    data = np.fromfile(raw, dtype=np.float64)
+    if data.size % len(columns):
+        data = data[:data.size - data.size % len(columns)]
+    data = data.reshape(-1, len(columns))
+    np.save(out / "signals.npy", data)
+    np.savetxt(out / "signals.csv", data, delimiter=",", header=",".join(columns), comments="",
+               fmt="%.10g")
+    raw.unlink()
+    return "signals.csv"
+
+
+def load_signals(run: Path) -> dict[str, np.ndarray]:
+    """A run folder's signals by column name."""
+    run = Path(run)
+    columns = json.loads((run / "signals.columns.json").read_text())
+    data = np.load(run / "signals.npy")
+    return {c: data[:, i] for i, c in enumerate(columns)}
+
+
+def _tracking(out: Path, motors) -> dict:
+    """Per motor: commanded position vs the motor's angle (SI at the shaft), over the samples
+    in which the motor was enabled."""
+    sig = load_signals(out)
+    res = {}
+    for port in motors:
+        mb = port.binding
+        pv = mb.command.get("p_des")
+        qv = mb.state.get("q")
+        if pv is None or qv is None or pv.name not in sig or qv.name not in sig:
+            continue
+        p = sig[pv.name]          # recorded as SI (the master's command vector)
+        q = (sig[qv.name] - qv.bias) / qv.gain
+        en = mb.command.get("enable")
+        mask = sig[en.name] > 0.5 if en is not None and en.name in sig else np.ones(len(p), bool)
+        if not mask.any():
+            res[mb.name] = {"samples": 0}
+            continue
+        e = p[mask] - q[mask]
+        res[mb.name] = {"rms_rad": float(np.sqrt(np.mean(e * e))),
+                        "max_abs_rad": float(np.max(np.abs(e))), "samples": int(mask.sum())}
+    return res
+
+
+def _stop_process(proc: subprocess.Popen, timeout: float) -> dict:
+    """Wait for a participant process, then SIGTERM, then SIGKILL; its exit status."""
+    import resource
+    forced = None
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        forced = "SIGTERM"
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            forced = "SIGKILL"
+            proc.kill()
+            proc.wait()
+    code = proc.returncode
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    info = {"returncode": code,
+            "cpu_time_s": (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime),
+            "exit": (f"killed by signal {signal.Signals(-code).name}" if code < 0
+                     else f"exited with code {code}")}
+    if forced:
+        info["stopped_by_master"] = forced
+    return info
+
+
+def _progress(enabled: bool, total: float):
+    if not enabled:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    return tqdm(total=total, unit="sim s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} sim s "
+                                                       "[{elapsed}<{remaining}]",
+                file=sys.stderr)

@@ -1,0 +1,209 @@
+"""One Co-Simulation FMU driven through fmpy's low-level API, by value reference, on
+preallocated arrays (no per-name lookups or per-call allocations on the step path).
+
+The co-simulation master owns one :class:`FmuPort`: it writes the command variables the wiring
+binds (``set_inputs``), steps (``step``), and reads the outputs it records and the nodes report
+(``read``). FMI 2.0 and 3.0 are handled alike; a variable's FMI type decides which getter/setter
+carries it (Real/Float64, Integer/Int32, Boolean).
+"""
+from __future__ import annotations
+
+import ctypes
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+
+class FmuError(RuntimeError):
+    """An FMU call failed; the message names the call, the time and what the FMU logged."""
+
+
+_REAL = {"Real", "Float64", "Float32"}
+_INT = {"Integer", "Int32", "Int64", "Int16", "Int8", "UInt8", "UInt16", "UInt32", "UInt64",
+        "Enumeration"}
+
+
+class _Group:
+    """Variables of one FMI type in one direction: value references and a value buffer."""
+
+    def __init__(self, fmi3: bool, kind: str, vrs, dll, component, setter: bool):
+        self.n = len(vrs)
+        self.vr = (ctypes.c_uint32 * self.n)(*vrs)
+        if kind == "real":
+            self.ctype = ctypes.c_double
+            fname = "Float64" if fmi3 else "Real"
+        elif kind == "int":
+            self.ctype = ctypes.c_int32
+            fname = "Int32" if fmi3 else "Integer"
+        else:
+            self.ctype = ctypes.c_bool if fmi3 else ctypes.c_int32
+            fname = "Boolean"
+        self.buf = (self.ctype * self.n)()
+        self.view = np.ctypeslib.as_array(self.buf) if kind != "bool" or not fmi3 else None
+        prefix = "fmi3" if fmi3 else "fmi2"
+        fn = getattr(dll, f"{prefix}{'Set' if setter else 'Get'}{fname}")
+        fn.restype = ctypes.c_int
+        self.name = f"{prefix}{'Set' if setter else 'Get'}{fname}"
+        if fmi3:
+            self.call = lambda: fn(component, self.vr, ctypes.c_size_t(self.n), self.buf,
+                                   ctypes.c_size_t(self.n))
+        else:
+            self.call = lambda: fn(component, self.vr, ctypes.c_size_t(self.n), self.buf)
+
+
+class FmuPort:
+    """An instantiated, initialised FMU. ``inputs`` / ``outputs`` are lists of (name, vr, type);
+    values cross as float64 numpy arrays in those orders."""
+
+    def __init__(self, path: Path, inputs, outputs, start=(), step: float = 1e-3,
+                 start_time: float = 0.0, stop_time: float | None = None,
+                 instance_name: str = "cosim", logger=None):
+        from fmpy import extract, read_model_description
+        from fmpy.fmi2 import FMU2Slave
+        from fmpy.fmi3 import FMU3Slave
+
+        self.path = Path(path)
+        self.md = read_model_description(str(self.path))
+        if self.md.coSimulation is None:
+            raise FmuError(f"{self.path}: not a Co-Simulation FMU")
+        self.fmi3 = self.md.fmiVersion.startswith("3")
+        self._unzip = extract(str(self.path))
+        self.log: list[str] = []
+        cls = FMU3Slave if self.fmi3 else FMU2Slave
+        kwargs = dict(guid=self.md.guid, unzipDirectory=self._unzip,
+                      modelIdentifier=self.md.coSimulation.modelIdentifier,
+                      instanceName=instance_name)
+        self.slave = cls(**kwargs)
+        self._logger = logger
+
+        def log_message(*args):
+            # fmpy's callbacks pass (componentEnvironment, instanceName, status, category,
+            # message) for FMI 2 and a similar tuple for FMI 3; keep the text
+            text = args[-1]
+            if isinstance(text, bytes):
+                text = text.decode(errors="replace")
+            self.log.append(str(text))
+            if self._logger is not None:
+                self._logger(str(text))
+
+        if self.fmi3:
+            self.slave.instantiate(loggingOn=False, logMessage=log_message)
+        else:
+            from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                                   fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+            from fmpy.fmi2 import calloc, free
+            from fmpy.logging import addLoggerProxy
+            cb = fmi2CallbackFunctions()
+            cb.logger = fmi2CallbackLoggerTYPE(log_message)
+            cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+            cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+            addLoggerProxy(ctypes.byref(cb))
+            self._callbacks = cb          # must outlive the instance
+            self.slave.instantiate(loggingOn=False, callbacks=cb)
+        self.time = float(start_time)
+        self.step_size = float(step)
+        for vr, typ, value in start:
+            self._set_one(vr, typ, value)
+        if self.fmi3:
+            self.slave.enterInitializationMode(startTime=start_time, stopTime=stop_time)
+        else:
+            self.slave.setupExperiment(startTime=start_time, stopTime=stop_time)
+            self.slave.enterInitializationMode()
+        self.slave.exitInitializationMode()
+        dll, comp = self.slave.dll, self.slave.component
+        self._dostep = dll.fmi3DoStep if self.fmi3 else dll.fmi2DoStep
+        self._dostep.restype = ctypes.c_int
+        self._comp = comp
+        if self.fmi3:
+            self._b = [ctypes.c_bool() for _ in range(3)]
+            self._last = ctypes.c_double()
+        self.inputs = _split(inputs, self.fmi3, dll, comp, setter=True)
+        self.outputs = _split(outputs, self.fmi3, dll, comp, setter=False)
+        self.n_in = sum(len(idx) for idx, _g in self.inputs)
+        self.n_out = sum(len(idx) for idx, _g in self.outputs)
+
+    # -- per step --------------------------------------------------------------------------------
+    def set_inputs(self, values: np.ndarray) -> None:
+        """Write every input (the order given at construction)."""
+        for idx, g in self.inputs:
+            if g.view is not None:
+                g.view[:] = values[idx]
+            else:
+                for j, i in enumerate(idx):
+                    g.buf[j] = bool(values[i] > 0.5)
+            self._check(g.call(), g.name)
+
+    def read(self, out: np.ndarray) -> np.ndarray:
+        """Read every output into ``out`` (the order given at construction)."""
+        for idx, g in self.outputs:
+            self._check(g.call(), g.name)
+            if g.view is not None:
+                out[idx] = g.view
+            else:
+                out[idx] = [float(v) for v in g.buf]
+        return out
+
+    def step(self, h: float) -> None:
+        """One doStep of ``h`` seconds from the FMU's current time."""
+        if self.fmi3:
+            status = self._dostep(self._comp, ctypes.c_double(self.time), ctypes.c_double(h),
+                                  ctypes.c_bool(True), ctypes.byref(self._b[0]),
+                                  ctypes.byref(self._b[1]), ctypes.byref(self._b[2]),
+                                  ctypes.byref(self._last))
+        else:
+            status = self._dostep(self._comp, ctypes.c_double(self.time), ctypes.c_double(h),
+                                  ctypes.c_int(1))
+        self._check(status, "doStep", h)
+        self.time += h
+
+    def _check(self, status: int, what: str, h: float | None = None) -> None:
+        if status in (0, 1):      # OK, Warning
+            return
+        names = {2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
+        tail = f"; the FMU logged: {self.log[-1]}" if self.log else ""
+        step = f" of {h:g} s" if h is not None else ""
+        raise FmuError(f"{self.path.name}: {what}{step} at t = {self.time:.6f} s returned "
+                       f"{names.get(status, status)}{tail}")
+
+    def _set_one(self, vr: int, typ: str, value) -> None:
+        s = self.slave
+        if typ in _REAL:
+            (s.setFloat64 if self.fmi3 else s.setReal)([vr], [float(value)])
+        elif typ in _INT:
+            (s.setInt32 if self.fmi3 else s.setInteger)([vr], [int(value)])
+        elif typ == "Boolean":
+            s.setBoolean([vr], [bool(value)])
+        elif typ == "String":
+            s.setString([vr], [str(value)])
+        else:
+            raise FmuError(f"{self.path.name}: cannot set a variable of type {typ}")
+
+    def close(self) -> None:
+        """Terminate and free the instance (errors while terminating are ignored: the run's
+        data are already recorded), then remove the extracted files."""
+        try:
+            self.slave.terminate()
+        except Exception:   # noqa: BLE001 - a failed FMU may refuse terminate
+            pass
+        try:
+            self.slave.freeInstance()
+        except Exception:   # noqa: BLE001
+            pass
+        shutil.rmtree(self._unzip, ignore_errors=True)
+
+
+def _split(variables, fmi3: bool, dll, comp, setter: bool):
+    """Group (name, vr, type) by FMI type: [(indices into the value vector, _Group)]."""
+    kinds: dict[str, list[int]] = {}
+    for i, (_name, _vr, typ) in enumerate(variables):
+        kind = "real" if typ in _REAL else "int" if typ in _INT else "bool" if typ == "Boolean" \
+            else None
+        if kind is None:
+            raise FmuError(f"variable {_name!r} has FMI type {typ}, which cannot carry a number")
+        kinds.setdefault(kind, []).append(i)
+    groups = []
+    for kind, idx in kinds.items():
+        vrs = [variables[i][1] for i in idx]
+        groups.append((np.array(idx, dtype=np.intp), _Group(fmi3, kind, vrs, dll, comp, setter)))
+    return groups
