@@ -131,21 +131,35 @@ class CoSimulation:
         self._step_late = Series()
         self._last_cmd_eof: dict[int, int] = {}
 
-    # -- set-up ------------------------------------------------------------------------------------
-    def _build(self, sock_dir: str) -> None:
-        b = self.bound
-        busd = dict(b.bus)
+        self._check()
+
+    def _check(self) -> None:
+        """Everything that can be refused before anything starts (a one-line CosimError)."""
+        busd = {k: v for k, v in self.bound.bus.items() if v is not None}
         busd["clock"] = self.opt.clock
         if self.opt.seed is not None:
             busd["seed"] = self.opt.seed
         expects_member = bool(self.opt.controller) or self.opt.external
         busd["start_members"] = 1 if expects_member else 0
-        busd["socket_dir"] = sock_dir
         busd.setdefault("channel", "m03")
         try:
             self.config = BusConfig(**busd)
         except (TypeError, ValueError) as exc:
             raise CosimError(f"bus configuration: {exc}") from None
+        self.node_configs = []
+        for mb in self.bound.motors:
+            try:
+                self.node_configs.append(AkNodeConfig(**{"motor_id": mb.can_id,
+                                                         **mb.node_options}))
+            except (TypeError, ValueError) as exc:
+                raise CosimError(f"motor {mb.name}: {exc}") from None
+        if not self.fmu_path.is_file():
+            raise CosimError(f"FMU file not found: {self.fmu_path}")
+
+    # -- set-up ------------------------------------------------------------------------------------
+    def _build(self, sock_dir: str) -> None:
+        b = self.bound
+        self.config.socket_dir = sock_dir
         # the FMU: inputs = every command binding; outputs = what is recorded, reported, sampled
         self.inputs = []           # (name, vr, type)
         self.in_gain, self.in_bias = [], []
@@ -166,22 +180,26 @@ class CoSimulation:
         out_index: dict[str, int] = {}
         self.outputs = []
 
-        def want(vb):
-            if vb.name not in out_index:
-                out_index[vb.name] = len(self.outputs)
-                self.outputs.append((vb.name, vb.vr, vb.type))
-                out_names.append(vb.name)
-            return out_index[vb.name]
+        def want(name, vr, typ):
+            if name not in out_index:
+                out_index[name] = len(self.outputs)
+                self.outputs.append((name, vr, typ))
+                out_names.append(name)
+            return out_index[name]
 
-        for rec in b.record:
-            want(rec)
+        def want_vb(vb):
+            return want(vb.name, vb.vr, vb.type)
+
+        for name, vr, typ in b.record_vars:
+            want(name, vr, typ)
         for port in self.motors:
-            port.state_idx = {q: (want(vb), vb.gain, vb.bias) for q, vb in port.binding.state.items()}
+            port.state_idx = {q: (want_vb(vb), vb.gain, vb.bias)
+                              for q, vb in port.binding.state.items()}
         self.sensor_idx = []
         for eb in b.encoders:
-            self.sensor_idx.append(want(eb.var))
+            self.sensor_idx.append(want_vb(eb.var))
         if b.imu is not None:
-            self.imu_idx = [(want(vb), vb.gain, vb.bias) for vb in
+            self.imu_idx = [(want_vb(vb), vb.gain, vb.bias) for vb in
                             (b.imu.pitch, b.imu.rate, b.imu.ax, b.imu.az)]
         self.out_names = out_names
         self.y = np.zeros(len(self.outputs))
@@ -194,12 +212,8 @@ class CoSimulation:
         self.model.frame_hooks.append(self._on_frame_done)
         # nodes: each its own member of the bus (its own transmit queue, as a real node)
         self.nodes = []
-        for port in self.motors:
+        for port, cfg in zip(self.motors, self.node_configs):
             mb = port.binding
-            try:
-                cfg = AkNodeConfig(motor_id=mb.can_id, **mb.node_options)
-            except (TypeError, ValueError) as exc:
-                raise CosimError(f"motor {mb.name}: {exc}") from None
             node = AkNode(cfg, port)
             port.node = node
             port.tau_max = node.ranges.t_max
@@ -217,8 +231,8 @@ class CoSimulation:
             self._add_node("imu", node, [])
         self.torque_ports = [p for p in self.motors if p.binding.interface == "torque"]
         if self.torque_ports:
-            subs = {round(self.h / p.binding.law_substep) for p in self.torque_ports}
-            self.law_substeps = max(subs)
+            self.law_substeps = max(max(1, round(self.h / p.binding.law_substep))
+                                    for p in self.torque_ports)
         else:
             self.law_substeps = 1
 
@@ -619,6 +633,9 @@ def _tracking(out: Path, motors) -> dict:
         q = (sig[qv.name] - qv.bias) / qv.gain
         en = mb.command.get("enable")
         mask = sig[en.name] > 0.5 if en is not None and en.name in sig else np.ones(len(p), bool)
+        kp = mb.command.get("kp")
+        if kp is not None and kp.name in sig:
+            mask &= sig[kp.name] > 0   # a motor with zero stiffness is not tracking
         if not mask.any():
             res[mb.name] = {"samples": 0}
             continue
@@ -665,3 +682,103 @@ def _progress(enabled: bool, total: float):
     return tqdm(total=total, unit="sim s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} sim s "
                                                        "[{elapsed}<{remaining}]",
                 file=sys.stderr)
+
+
+# --------------------------------------------------------------------------------------------
+# command line: m03 cosim
+# --------------------------------------------------------------------------------------------
+
+def _parser():
+    import argparse
+    p = argparse.ArgumentParser(
+        prog="m03 cosim",
+        description="Co-simulate a plant FMU behind emulated AK80-9 motors and sensor nodes on "
+                    "the virtual CAN bus, with the controller in its own process (fmpy steps "
+                    "the FMU). Writes one run folder.")
+    p.add_argument("--wiring", required=True, help="wiring file (TOML; can_emulator/WIRING.md)")
+    p.add_argument("--out", required=True, type=Path, help="run folder to write")
+    p.add_argument("--clock", choices=bp.CLOCKS, default=None,
+                   help="lockstep (virtual time, deterministic) or realtime (wall clock); "
+                        "default: the wiring's [bus] clock, else lockstep")
+    p.add_argument("--duration", type=float, default=None,
+                   help="simulated seconds (default: the wiring's [fmu] stop_time, else 5)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the bus's fault generator "
+                                                          "(default: the wiring's)")
+    p.add_argument("--fmu", default=None, help="use this FMU file instead of the wiring's")
+    p.add_argument("--build-dir", default=None,
+                   help="where a wiring's [fmu] model is built (default $M03_FMU_DIR or build/fmu)")
+    p.add_argument("--external", action="store_true",
+                   help="start no controller: wait for one started by hand on the bus "
+                        "(interface can_emulator, the channel printed, M03_CAN_DIR printed)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-figures", action="store_true", help="no figures")
+    p.add_argument("--controller", nargs=argparse.REMAINDER, default=None, metavar="CMD",
+                   help="the controller's command line (the rest of the arguments; placeholders "
+                        "{channel} {interface} {duration} {log} {run} {seed} {python} {wiring}); "
+                        "default: the wiring's [controller] command")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``m03 cosim``: one co-simulation run (exit 0 when it ran to the end, 1 when it ended
+    early — the run folder says why — and 2 when it could not start)."""
+    from .wiring import WiringError, load_wiring
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="m03 cosim: %(message)s")
+    try:
+        wiring = load_wiring(args.wiring)
+        fmu = Path(args.fmu) if args.fmu else wiring.fmu_path(args.build_dir)
+        bound = wiring.bind(fmu_path=fmu)
+    except (WiringError, OSError) as exc:
+        print(f"m03 cosim: {exc}", file=sys.stderr)
+        return 2
+    clock = args.clock or bound.bus.get("clock") or "lockstep"
+    duration = args.duration if args.duration is not None else (bound.stop_time or 5.0)
+    out = args.out.resolve()
+    values = dict(channel=bound.bus.get("channel", "m03"), interface="can_emulator",
+                  duration=f"{duration:g}", log=str(out / "controller.csv"), run=str(out),
+                  seed=str(args.seed if args.seed is not None else bound.bus.get("seed", 0)))
+    controller = None
+    if not args.external:
+        try:
+            if args.controller:
+                controller = [part.format(**values, python=sys.executable,
+                                          wiring=str(bound.source)) for part in args.controller]
+            elif bound.controller.get("command"):
+                controller = bound.controller_command(**values)
+        except (KeyError, IndexError, ValueError) as exc:
+            print(f"m03 cosim: controller command: unknown placeholder {exc}", file=sys.stderr)
+            return 2
+    opts = RunOptions(out=out, duration=duration, clock=clock, controller=controller,
+                      external=args.external, seed=args.seed, progress=not args.no_progress,
+                      figures=not args.no_figures)
+    try:
+        sim = CoSimulation(bound, fmu, opts)
+        if args.external:
+            print(f"m03 cosim: waiting for a controller on channel {values['channel']} "
+                  f"(interface can_emulator); run it with M03_CAN_DIR set as printed below",
+                  file=sys.stderr, flush=True)
+        summary = sim.run()
+    except CosimError as exc:
+        print(f"m03 cosim: {exc}", file=sys.stderr)
+        return 2
+    print(_summary_text(summary, out))
+    return 0 if not summary["ended_early"] else 1
+
+
+def _summary_text(s: dict, out: Path) -> str:
+    lat = s.get("latency_command_to_reply_s") or {}
+    lines = [f"m03 cosim: {s['status']}" + (f" ({s['reason']})" if s.get("reason") else ""),
+             f"  simulated {s['simulated_time_s']:.3f} s in {s['wall_time_s']:.2f} s wall "
+             f"({s['real_time_factor'] or 0:.2f}x real time, {s['clock']})",
+             f"  {s['frames']} frames, bus load {100 * (s.get('bus_load') or 0):.1f} %, "
+             f"command->reply p50 {1e6 * (lat.get('p50') or 0):.0f} us, "
+             f"p99 {1e6 * (lat.get('p99') or 0):.0f} us"]
+    for name, t in (s.get("tracking") or {}).items():
+        if t.get("samples"):
+            lines.append(f"  {name}: tracking rms {t['rms_rad']:.2e} rad, max {t['max_abs_rad']:.2e}")
+    for name, p in (s.get("participants") or {}).items():
+        if isinstance(p, dict) and "exit" in p:
+            lines.append(f"  {name}: {p['exit']}")
+    lines.append(f"  run folder: {out}")
+    return "\n".join(lines)
