@@ -1,0 +1,163 @@
+"""``python -m m03_ctrl``: the robot's controller as its own process, speaking only CAN.
+
+Imports python-can, the standard library and the two stdlib-only codecs
+``can_emulator.ak_protocol`` and ``can_emulator.sensor_protocol`` — never the bus server, the
+emulator's python-can plugin (python-can itself loads it when ``--interface can_emulator`` is
+asked for), the nodes, fmpy or m03_plant. See m03_ctrl/README.md for options, log and exit codes.
+"""
+from __future__ import annotations
+
+import argparse
+import ast
+import json
+import math
+import sys
+
+from .config import ConfigError, load_config
+from .runner import EXIT_CODES, EXIT_ERROR, EXIT_USAGE, ControllerRun, write_summary
+
+PROG = "m03_ctrl"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):                       # one line, exit 2 (argparse's code too)
+        print(f"{PROG}: {message}", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE)
+
+
+def _kwarg(text: str) -> tuple[str, object]:
+    key, sep, value = text.partition("=")
+    if not sep or not key.isidentifier():
+        raise argparse.ArgumentTypeError(f"--bus-kwargs entry {text!r} is not key=value")
+    try:
+        v = ast.literal_eval(value)               # numbers, True/False/None, quoted strings
+    except (ValueError, SyntaxError):
+        v = value                                 # a bare word is a string
+    return key, v
+
+
+def _target(text: str) -> tuple[str | None, float]:
+    name, sep, value = text.rpartition("=")
+    try:
+        x = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--target {text!r}: RAD or JOINT=RAD") from None
+    if not math.isfinite(x):
+        raise argparse.ArgumentTypeError(f"--target {text!r}: not a finite angle")
+    return (name if sep else None), x
+
+
+def _positive(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (x > 0 and math.isfinite(x)):
+        raise argparse.ArgumentTypeError(f"{text!r} must be positive")
+    return x
+
+
+def build_parser() -> argparse.ArgumentParser:
+    codes = "; ".join(f"{k} {v}" for k, v in EXIT_CODES.items())
+    ap = _Parser(prog=f"python -m {PROG}", description=__doc__.split("\n\n")[0],
+                 epilog=f"exit codes: {codes}")
+    ap.add_argument("--interface", default="can_emulator",
+                    help="python-can interface (default can_emulator; socketcan, virtual, ...)")
+    ap.add_argument("--channel", default="m03", help="bus channel (default m03)")
+    ap.add_argument("--bus-kwargs", nargs="*", type=_kwarg, default=[], metavar="K=V",
+                    help="extra keyword arguments for can.Bus, e.g. receive_own_messages=True")
+    ap.add_argument("--config", default="m03",
+                    help="config file, or the name of a shipped one: m03 (default), joint_bench, "
+                         "single_motor")
+    ap.add_argument("--task", choices=["squat", "hold"], default="squat")
+    ap.add_argument("--target", action="append", type=_target, default=[], metavar="[JOINT=]RAD",
+                    help="hold: target joint angle (all joints, or JOINT=RAD; repeatable); "
+                         "default: hold the ready pose")
+    ap.add_argument("--move-time", type=_positive, default=1.0,
+                    help="hold: seconds to reach --target (one quintic, default 1)")
+    ap.add_argument("--period", type=_positive, default=None,
+                    help="control period s (default: the config's, 0.005)")
+    ap.add_argument("--duration", type=_positive, default=None,
+                    help="s of bus time, then exit motor mode and exit 0 (default: squat: its "
+                         "plan's length; hold: until SIGTERM/SIGINT)")
+    ap.add_argument("--missing-limit", type=int, default=None,
+                    help="periods a motor may stay silent before the safe action (default: "
+                         "the config's)")
+    ap.add_argument("--on-fault", choices=["safe", "continue"], default="safe",
+                    help="a motor fault: safe action for all (default) or only that motor limp")
+    ap.add_argument("--log", default=None, help="per-tick CSV log file")
+    ap.add_argument("--summary", default=None,
+                    help="counters JSON file (default: LOG.summary.json with --log); the same "
+                         "JSON is printed as the last line on stdout")
+    ap.add_argument("--debug-modules", default=None, metavar="FILE",
+                    help="write sorted(sys.modules) before opening the bus and at exit (JSON)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        print(f"{PROG}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    period = args.period if args.period is not None else cfg.period
+    missing_limit = args.missing_limit if args.missing_limit is not None else cfg.missing_limit
+    if missing_limit < 1:
+        print(f"{PROG}: --missing-limit must be at least 1", file=sys.stderr)
+        return EXIT_USAGE
+    from .control import JointPdController, hold_task, squat_task
+    kinds = {m.joint: m.kind for m in cfg.motors}
+    if args.task == "squat":
+        if args.target:
+            print(f"{PROG}: --target applies to --task hold only", file=sys.stderr)
+            return EXIT_USAGE
+        task, gains = squat_task(cfg.squat, kinds), cfg.gains["squat"]
+        duration = args.duration if args.duration is not None else task.duration
+    else:
+        targets = {}
+        for name, x in args.target:
+            if name is None:
+                targets.update({j: x for j in kinds})
+            elif name not in kinds:
+                print(f"{PROG}: --target joint {name!r} is not in config {cfg.path} "
+                      f"(joints: {', '.join(kinds)})", file=sys.stderr)
+                return EXIT_USAGE
+            else:
+                targets[name] = x
+        task, gains = hold_task(targets, args.move_time), cfg.gains["hold"]
+        duration = args.duration
+    summary_path = args.summary or (f"{args.log}.summary.json" if args.log else None)
+    for p in (args.log, summary_path, args.debug_modules):
+        if p:
+            try:
+                open(p, "a").close()
+            except OSError as exc:
+                print(f"{PROG}: cannot write {p}: {exc.strerror}", file=sys.stderr)
+                return EXIT_USAGE
+    modules_before = sorted(sys.modules)
+    import can
+    try:
+        bus = can.Bus(interface=args.interface, channel=args.channel, **dict(args.bus_kwargs))
+    except Exception as exc:                         # noqa: BLE001 - any backend's failure
+        print(f"{PROG}: cannot open {args.interface} channel {args.channel!r}: {exc}",
+              file=sys.stderr)
+        return EXIT_ERROR
+    try:
+        run = ControllerRun(bus, cfg, lambda jmap: JointPdController(jmap, task, gains),
+                            task.name, duration, period, missing_limit, args.on_fault, args.log)
+        code = run.run()
+    finally:
+        bus.shutdown()
+    summary = run.summary
+    summary["interface"], summary["channel"] = args.interface, args.channel
+    write_summary(summary, summary_path)
+    if args.debug_modules:
+        with open(args.debug_modules, "w") as f:
+            json.dump({"before_bus": modules_before, "at_exit": sorted(sys.modules)}, f)
+    print(json.dumps(summary, separators=(",", ":")), flush=True)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,185 @@
+"""An MIT-mode client for N AK-series motors on one python-can bus (standard library + python-can
++ the codec :mod:`can_emulator.ak_protocol`; nothing of the emulator).
+
+- Commands: 8-byte MIT frames to arbitration ID = motor ID, packed with each motor's own
+  :class:`~can_emulator.ak_protocol.MitRanges` (TCC's clamping encoder); a value outside the
+  range is clamped by the encoder and counted (``clamped``).
+- Replies: accepted on ``reply_id`` (0, BK's master ID) and matched on ``data[0]`` = motor ID, as
+  TMotorCANControl does; 8-byte (with temperature and error) and 6-byte (legacy) replies. The
+  position field wraps past the range (the firmware keeps the low 16 bits): the client unwraps
+  it by counting crossings, as TCC does.
+- Per motor the latest (q, dq, tau, temperature, error, stamp) and counters: replies, missed
+  periods (a period whose command got no reply by the next tick), the longest run of missed
+  periods, faults (error byte != 0), clamped commands, malformed replies.
+- Motor mode: :meth:`MitClient.enter` sends, to each motor that has not answered yet, a limp
+  command (zero gains, so a firmware that applies its last command on entering motor mode —
+  DFKI's "kick" — applies nothing) and FC, and repeats every retry interval; :meth:`exit_all`
+  sends FD to every motor.
+Time comes from the caller (the bus clock); frames are stamped with ``msg.timestamp`` converted
+to that clock by ``stamp_of``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import can
+
+from can_emulator import ak_protocol as ak
+
+LIMP = ak.MitCommand(0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+@dataclass
+class MotorState:
+    """Latest reply and counters of one motor (angles rad, speed rad/s, torque N m, degC)."""
+    name: str
+    can_id: int
+    q: float = math.nan
+    dq: float = math.nan
+    tau: float = math.nan
+    temperature: int | None = None
+    error: int | None = None
+    stamp: float | None = None          # bus time of the latest reply
+    replies: int = 0
+    missed: int = 0                     # periods without a reply to the period's command
+    missed_run: int = 0                 # current run of consecutive missed periods
+    max_missed_run: int = 0
+    faults: int = 0                     # replies that turned the error byte from 0 to != 0
+    fault_code: int = 0                 # latest non-zero error code
+    faulted: bool = False
+    clamped: int = 0
+    malformed: int = 0
+    answered_since_tick: bool = False
+    commanded: bool = False             # a command was sent in the period that just ended
+    _raw_p: float | None = None
+    _turns: int = 0
+
+    def as_dict(self) -> dict:
+        return {"id": self.can_id, "replies": self.replies, "missed": self.missed,
+                "max_missed_run": self.max_missed_run, "faults": self.faults,
+                "fault_code": self.fault_code, "clamped": self.clamped,
+                "malformed_replies": self.malformed, "temperature": self.temperature,
+                "error": self.error}
+
+
+class MitClient:
+    """MIT-mode client for ``motors`` (:class:`m03_ctrl.config.MotorSpec`, in order)."""
+
+    def __init__(self, bus: can.BusABC, motors, reply_id: int = ak.MASTER_ID,
+                 temperature_encoding: str = "raw", stamp_of=None):
+        self.bus = bus
+        self.motors = list(motors)
+        self.reply_id = reply_id
+        self.temperature_encoding = temperature_encoding
+        self.stamp_of = stamp_of or (lambda msg: msg.timestamp)
+        self.state = [MotorState(m.name, m.can_id) for m in self.motors]
+        self._by_id = {m.can_id: i for i, m in enumerate(self.motors)}
+        self.send_errors = 0
+        self.new_faults: list[int] = []     # motor indices that faulted since last taken
+
+    # --- frames out -------------------------------------------------------------------------
+    def _send(self, can_id: int, data: bytes) -> bool:
+        try:
+            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+            return True
+        except can.CanOperationError:
+            self.send_errors += 1
+            return False
+
+    def send_command(self, i: int, cmd: ak.MitCommand) -> bool:
+        """Pack and send ``cmd`` to motor i; counts a clamped (out-of-range) command."""
+        m, r = self.motors[i], self.motors[i].ranges
+        if not (r.p_min <= cmd.p_des <= r.p_max and r.v_min <= cmd.v_des <= r.v_max
+                and r.kp_min <= cmd.kp <= r.kp_max and r.kd_min <= cmd.kd <= r.kd_max
+                and r.t_min <= cmd.t_ff <= r.t_max):
+            self.state[i].clamped += 1
+        data = ak.pack_mit_command(cmd.p_des, cmd.v_des, cmd.kp, cmd.kd, cmd.t_ff, r)
+        self.state[i].commanded = True
+        return self._send(m.can_id, data)
+
+    def send_special(self, i: int, kind: ak.Special) -> bool:
+        return self._send(self.motors[i].can_id, ak.special_frame(kind))
+
+    # --- frames in --------------------------------------------------------------------------
+    def handle(self, msg: can.Message) -> bool:
+        """Take ``msg`` if it is a reply of one of our motors (True), else leave it (False)."""
+        if (msg.arbitration_id != self.reply_id or msg.is_extended_id or msg.is_remote_frame
+                or msg.is_error_frame or not msg.is_rx or len(msg.data) == 0):
+            return False
+        i = self._by_id.get(msg.data[0])
+        if i is None:
+            return False
+        s = self.state[i]
+        if len(msg.data) not in (6, 8):
+            s.malformed += 1
+            return True
+        rep = ak.unpack_mit_reply(msg.data, self.motors[i].ranges, self.temperature_encoding)
+        r = self.motors[i].ranges
+        if s._raw_p is not None:                  # unwrap the 16-bit position field
+            period = (r.p_max - r.p_min) * 65536 / 65535
+            if rep.position - s._raw_p > period / 2:
+                s._turns -= 1
+            elif s._raw_p - rep.position > period / 2:
+                s._turns += 1
+            s.q = rep.position + s._turns * period
+        else:
+            s.q = rep.position
+        s._raw_p = rep.position
+        s.dq, s.tau = rep.velocity, rep.torque
+        s.temperature, s.error = rep.temperature, rep.error
+        s.stamp = self.stamp_of(msg)
+        s.replies += 1
+        s.answered_since_tick = True
+        if rep.error:
+            s.fault_code = rep.error
+            if not s.faulted:
+                s.faulted = True
+                s.faults += 1
+                self.new_faults.append(i)
+        return True
+
+    def end_period(self) -> list[int]:
+        """At a tick: count a missed period for each motor commanded in the period that just
+        ended without a reply since. Returns the indices of motors that missed this one."""
+        missed = []
+        for i, s in enumerate(self.state):
+            if s.commanded and not s.answered_since_tick:
+                s.missed += 1
+                s.missed_run += 1
+                s.max_missed_run = max(s.max_missed_run, s.missed_run)
+                missed.append(i)
+            elif s.answered_since_tick:
+                s.missed_run = 0
+            s.answered_since_tick = False
+            s.commanded = False
+        return missed
+
+    def take_new_faults(self) -> list[int]:
+        out, self.new_faults = self.new_faults, []
+        return out
+
+    # --- motor mode ---------------------------------------------------------------------------
+    def enter(self, clock, drain, retries: int, interval: float) -> list[int]:
+        """Enter motor mode on every motor: (limp command + FC) to each motor that has not
+        answered yet, ``retries`` times, ``interval`` s apart on ``clock``; ``drain()`` hands
+        the frames received so far to :meth:`handle`. Returns the indices that never answered."""
+        waiting = list(range(len(self.motors)))
+        for _ in range(retries):
+            before = [s.replies for s in self.state]
+            for i in waiting:
+                self.send_command(i, LIMP)
+                self.send_special(i, ak.Special.ENTER_MOTOR_MODE)
+            clock.sleep(interval)
+            drain()
+            waiting = [i for i in waiting if self.state[i].replies == before[i]]
+            if not waiting:
+                break
+        for s in self.state:               # the start-up frames are no control period's
+            s.commanded = s.answered_since_tick = False
+        return waiting
+
+    def exit_all(self) -> None:
+        """FD (exit motor mode) to every motor."""
+        for i in range(len(self.motors)):
+            self.send_special(i, ak.Special.EXIT_MOTOR_MODE)

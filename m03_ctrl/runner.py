@@ -1,0 +1,328 @@
+"""The fixed-rate control loop of ``python -m m03_ctrl``.
+
+Each tick k at t_k = t0 + k * period on the bus clock (an absolute grid: no drift): drain every
+frame received (``bus.recv(timeout=0)`` until None) into the motor and sensor states, count the
+motors that did not answer the previous period's command, compute, send the N commands, write
+the log row, sleep on the clock until t_{k+1}. One wake-up per period, no blocking receive
+inside a period (the lockstep co-simulation's speed depends on it).
+
+Safety (documented in m03_ctrl/README.md):
+- a motor silent for more than ``missing_limit`` consecutive periods, or a motor fault (error
+  byte != 0, with ``on_fault = "safe"``), starts the SAFE action: every motor gets a damping
+  command (kp = 0, kd = the config's ``gains.safe``, v_des = 0, t_ff = 0) for ``safe_time``
+  seconds, so the robot sinks slowly instead of dropping, then the controller exits motor mode
+  and ends with exit code 4 (missing) or 5 (fault);
+- a faulted motor is commanded limp (all zero) from the reply that reports the fault on.
+- SIGTERM / SIGINT: the loop ends at the next tick, motor mode is exited, exit code 128 + signal.
+"""
+from __future__ import annotations
+
+import json
+import math
+import signal
+import sys
+import time
+
+import can
+
+from can_emulator import ak_protocol as ak
+
+from .control import ControlOutput, JointMap, JointPdController, RobotState
+from .log import TickLog
+from .mit_client import LIMP, MitClient
+from .sensors import SensorReader
+
+EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_NO_MOTOR, EXIT_MISSING, EXIT_FAULT = 0, 1, 2, 3, 4, 5
+EXIT_CODES = {
+    EXIT_OK: "ran to the end (duration or task end), exited motor mode",
+    EXIT_ERROR: "bus failure (cannot open, bus gone) or an unexpected error",
+    EXIT_USAGE: "bad command line or config file (one-line error on stderr)",
+    EXIT_NO_MOTOR: "a motor did not answer entering motor mode (named on stderr)",
+    EXIT_MISSING: "a motor stopped answering for more than --missing-limit periods: safe stop",
+    EXIT_FAULT: "a motor reported a fault (error byte != 0): safe stop",
+    128 + signal.SIGINT: "stopped by SIGINT after exiting motor mode",
+    128 + signal.SIGTERM: "stopped by SIGTERM after exiting motor mode",
+}
+
+
+class WallClock:
+    """Fallback clock on a bus without ``bus.clock``: monotonic wall time and time.sleep."""
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            time.sleep(seconds)
+
+
+def percentiles(xs: list[float]) -> dict:
+    """mean, p50, p99, max of ``xs`` (microseconds in, microseconds out); empty -> None."""
+    if not xs:
+        return {"n": 0, "mean": None, "p50": None, "p99": None, "max": None}
+    s = sorted(xs)
+
+    def p(q):
+        return s[min(len(s) - 1, max(0, math.ceil(q * len(s)) - 1))]
+    return {"n": len(s), "mean": sum(s) / len(s), "p50": p(0.5), "p99": p(0.99), "max": s[-1]}
+
+
+class _Stop:
+    """SIGTERM/SIGINT: the first sets a flag the loop checks each tick; a second one raises
+    KeyboardInterrupt at once (for a bus that no longer advances its clock)."""
+
+    def __init__(self):
+        self.signum = None
+        self._previous = {}
+
+    def install(self):
+        def handler(signum, frame):
+            if self.signum is not None:
+                raise KeyboardInterrupt(signal.Signals(signum).name)
+            self.signum = signum
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, handler)
+
+    def restore(self):
+        for sig, h in self._previous.items():
+            signal.signal(sig, h)
+
+
+class ControllerRun:
+    """One run of the controller on an open bus. ``run()`` returns the exit code; ``summary``
+    holds the counters afterwards."""
+
+    def __init__(self, bus, cfg, controller_factory, task_name: str, duration: float | None,
+                 period: float, missing_limit: int, on_fault: str, log_path, err=sys.stderr):
+        self.bus, self.cfg, self.err = bus, cfg, err
+        self.clock = getattr(bus, "clock", None)
+        self.bus_clock = self.clock is not None
+        if self.clock is None:
+            self.clock = WallClock()
+            offset = time.time() - time.monotonic()      # python-can stamps are epoch time
+            stamp_of = (lambda msg: msg.timestamp - offset)
+        else:
+            stamp_of = (lambda msg: msg.timestamp)
+        self.period, self.duration = period, duration
+        self.missing_limit, self.on_fault = missing_limit, on_fault
+        self.task_name = task_name
+        self.jmap = JointMap(cfg.motors)
+        self.client = MitClient(bus, cfg.motors, cfg.reply_id, cfg.temperature_encoding, stamp_of)
+        self.sensors = SensorReader(cfg.encoders, cfg.imu_ids, stamp_of)
+        self.controller = controller_factory(self.jmap)
+        self.estimate_names = [f"{m.joint}.e_k1_est" for m in cfg.motors if m.kind == "knee"]
+        self.log = TickLog(log_path, [m.name for m in cfg.motors], self.jmap.joints,
+                           list(cfg.encoders), cfg.imu_ids is not None, self.estimate_names)
+        self.stop = _Stop()
+        self.unknown_frames = 0
+        self.compute_us: list[float] = []
+        self.tick_us: list[float] = []
+        self.overruns = 0
+        self.periods = 0
+        self.events: list[dict] = []
+        self.summary: dict = {}
+        self.exit_acks: list[str] = []
+        self._safe_announced = False
+
+    # --- helpers ---------------------------------------------------------------------------
+    def _drain(self) -> int:
+        n = 0
+        while True:
+            msg = self.bus.recv(timeout=0)
+            if msg is None:
+                return n
+            n += 1
+            if not self.client.handle(msg) and not self.sensors.handle(msg):
+                self.unknown_frames += 1
+
+    def _state(self) -> RobotState:
+        st = self.client.state
+        q = [s.q for s in st]
+        dq = [s.dq for s in st]
+        return RobotState(q, dq, [s.tau for s in st], self.jmap.to_joint(q),
+                          self.jmap.to_joint_rate(dq), dict(self.sensors.encoder),
+                          dict(self.sensors.imu))
+
+    def _event(self, t: float, text: str) -> str:
+        self.events.append({"t": t, "event": text})
+        print(f"m03_ctrl: t={t:.4f} s: {text}", file=self.err, flush=True)
+        return text
+
+    def _safe_commands(self) -> list:
+        out = []
+        for m, s in zip(self.cfg.motors, self.client.state):
+            if s.faulted:
+                out.append(LIMP)
+            else:
+                p = s.q if math.isfinite(s.q) else 0.0
+                out.append(ak.MitCommand(p, 0.0, 0.0, self.cfg.safe_kd[m.kind], 0.0))
+        return out
+
+    # --- the run ---------------------------------------------------------------------------
+    def run(self) -> int:
+        self.stop.install()
+        try:
+            code = self._run()
+        except KeyboardInterrupt:
+            self._event(self.clock.now(), "second stop signal: exiting motor mode without waiting")
+            self.client.exit_all()
+            code = 128 + (self.stop.signum or signal.SIGINT)
+            self.reason = "interrupted"
+        except can.CanError as exc:
+            print(f"m03_ctrl: bus failure: {exc}", file=self.err, flush=True)
+            code, self.reason = EXIT_ERROR, f"bus failure: {exc}"
+            try:
+                self.client.exit_all()
+            except Exception:                       # noqa: BLE001 - the bus is gone anyway
+                pass
+        finally:
+            self.stop.restore()
+            self.log.close()
+        self.summary = self._summary(code)
+        return code
+
+    def _run(self) -> int:
+        cfg, client, clock = self.cfg, self.client, self.clock
+        silent = client.enter(clock, self._drain, cfg.enter_retries, cfg.enter_retry_interval)
+        if silent:
+            names = ", ".join(f"{cfg.motors[i].name} (CAN ID {cfg.motors[i].can_id})" for i in silent)
+            print(f"m03_ctrl: no reply entering motor mode from {names} after "
+                  f"{cfg.enter_retries} tries {cfg.enter_retry_interval:g} s apart",
+                  file=self.err, flush=True)
+            self.reason = f"no reply entering motor mode: {names}"
+            client.exit_all()
+            return EXIT_NO_MOTOR
+        t0 = clock.now()
+        state = self._state()
+        self.ready = dict(state.joint_q)
+        self.controller.start(0.0, state)
+        mode, code, safe_end = "run", EXIT_OK, None
+        self.reason = "duration reached"
+        k = 0
+        period = self.period
+        while True:
+            tk = t0 + k * period
+            w0 = time.perf_counter()
+            now = clock.now()
+            self._drain()
+            missed = client.end_period()
+            w1 = time.perf_counter()
+            t = tk - t0
+            events = []
+            if self.stop.signum is not None:
+                self.reason = f"stopped by {signal.Signals(self.stop.signum).name}"
+                code = 128 + self.stop.signum
+                break
+            for i in client.take_new_faults():
+                s = client.state[i]
+                try:
+                    name = ak.MitError(s.fault_code).name
+                except ValueError:
+                    name = "UNKNOWN"
+                events.append(self._event(t, f"fault {cfg.motors[i].name} code {s.fault_code} "
+                                             f"({name}): motor set limp"))
+                if self.on_fault == "safe" and mode == "run":
+                    mode, code, safe_end = "safe", EXIT_FAULT, t + cfg.safe_time
+                    self.reason = f"fault of {cfg.motors[i].name} (code {s.fault_code})"
+            for i in missed:
+                s = client.state[i]
+                if s.missed_run == self.missing_limit + 1:
+                    events.append(self._event(t, f"{cfg.motors[i].name} (CAN ID "
+                                                 f"{cfg.motors[i].can_id}) silent for "
+                                                 f"{s.missed_run} periods"))
+                    if mode == "run":
+                        mode, code, safe_end = "safe", EXIT_MISSING, t + cfg.safe_time
+                        self.reason = f"{cfg.motors[i].name} stopped answering"
+            if mode == "safe" and not self._safe_announced:
+                self._safe_announced = True
+                events.append(self._event(t, f"safe action: damping on all motors for "
+                                             f"{cfg.safe_time:g} s, then exit motor mode"))
+            if self.duration is not None and t >= self.duration - 1e-9 and mode == "run":
+                break
+            if mode == "safe" and t >= safe_end - 1e-9:
+                break
+            state = self._state()
+            if mode == "run":
+                out = self.controller.compute(t, state)
+                cmds = [LIMP if s.faulted else c for c, s in zip(out.commands, client.state)]
+            else:
+                out = ControlOutput(self._safe_commands(), {j: math.nan for j in self.jmap.joints},
+                                    {j: math.nan for j in self.jmap.joints})
+                cmds = out.commands
+            w2 = time.perf_counter()
+            for i, c in enumerate(cmds):
+                client.send_command(i, c)
+            self._log_row(tk, t, now - tk, mode, ";".join(events), state, cmds, out)
+            w3 = time.perf_counter()
+            self.compute_us.append((w2 - w1) * 1e6)
+            self.tick_us.append((w3 - w0) * 1e6)
+            self.periods += 1
+            k += 1
+            delay = t0 + k * period - clock.now()
+            if delay > 0:
+                clock.sleep(delay)
+            elif delay < 0:                  # realtime only: late; skip grid points passed
+                self.overruns += 1
+                k = max(k, math.floor((clock.now() - t0) / period + 1e-9) + 1)
+                clock.sleep(t0 + k * period - clock.now())
+        self._exit_motor_mode()
+        return code
+
+    def _exit_motor_mode(self) -> None:
+        before = [s.replies for s in self.client.state]
+        self.client.exit_all()
+        if self.cfg.exit_wait > 0:
+            self.clock.sleep(self.cfg.exit_wait)
+            self._drain()
+        self.exit_acks = [m.name for m, s, b in zip(self.cfg.motors, self.client.state, before)
+                          if s.replies > b]
+
+    def _log_row(self, tk, t, late, mode, event, state, cmds, out) -> None:
+        """One CSV row; ``tk`` the tick's bus time, ``t`` the time since the loop started."""
+        row = [tk, t, late, mode, event]
+        for s, c in zip(self.client.state, cmds):
+            age = None if s.stamp is None else (tk - s.stamp)
+            row += [s.q, s.dq, s.tau, s.temperature, s.error, age, c.p_des, c.v_des, c.kp, c.kd,
+                    c.t_ff]
+        for j in self.jmap.joints:
+            row += [out.q_ref.get(j, math.nan), out.dq_ref.get(j, math.nan), state.joint_q[j]]
+        for e in self.cfg.encoders:
+            st = self.sensors.encoder_stamp[e]
+            row += [self.sensors.encoder[e], None if st is None else tk - st]
+        if self.cfg.imu_ids is not None:
+            imu = self.sensors.imu
+            st = self.sensors.imu_stamp
+            row += [imu["pitch"], imu["pitch_rate"], imu["ax"], imu["az"],
+                    None if st is None else tk - st]
+        row += [out.estimates.get(n.replace("_est", ""), None) for n in self.estimate_names]
+        self.log.write(row)
+
+    def _summary(self, code: int) -> dict:
+        return {
+            "exit_code": code,
+            "exit_meaning": EXIT_CODES.get(code, ""),
+            "reason": getattr(self, "reason", ""),
+            "task": self.task_name,
+            "config": self.cfg.path,
+            "period_s": self.period,
+            "periods": self.periods,
+            "clock": "bus" if self.bus_clock else "wall",
+            "ready_pose": getattr(self, "ready", None),
+            "motors": {m.name: s.as_dict() for m, s in zip(self.cfg.motors, self.client.state)},
+            "exit_motor_mode_acknowledged": self.exit_acks,
+            "sensors": self.sensors.as_dict(),
+            "send_errors": self.client.send_errors,
+            "unknown_frames": self.unknown_frames,
+            "overruns": self.overruns,
+            "events": self.events,
+            "compute_us": percentiles(self.compute_us),
+            "tick_us": percentiles(self.tick_us),
+            "log_rows": self.log.rows,
+        }
+
+
+def write_summary(summary: dict, path) -> None:
+    if path:
+        with open(path, "w") as f:
+            json.dump(summary, f, indent=1)
+            f.write("\n")
