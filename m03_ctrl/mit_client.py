@@ -167,10 +167,12 @@ class MitClient:
         waiting = list(range(len(self.motors)))
         for _ in range(retries):
             before = [s.replies for s in self.state]
-            for i in waiting:
+            for i in waiting:            # (in two bursts: a transmit queue holds ~10 frames)
                 self.send_command(i, LIMP)
+            clock.sleep(interval / 2)
+            for i in waiting:
                 self.send_special(i, ak.Special.ENTER_MOTOR_MODE)
-            clock.sleep(interval)
+            clock.sleep(interval / 2)
             drain()
             waiting = [i for i in waiting if self.state[i].replies == before[i]]
             if not waiting:

@@ -21,6 +21,7 @@ import json
 import math
 import signal
 import sys
+import threading
 import time
 
 import can
@@ -76,6 +77,9 @@ class _Stop:
         self._previous = {}
 
     def install(self):
+        if threading.current_thread() is not threading.main_thread():
+            return                       # (signals reach the main thread only)
+
         def handler(signum, frame):
             if self.signum is not None:
                 raise KeyboardInterrupt(signal.Signals(signum).name)
