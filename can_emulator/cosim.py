@@ -475,6 +475,7 @@ class CoSimulation:
                 code = proc.returncode
                 if not self.steps_done:
                     died_at = t_ns
+                    self.config.start_members = 0   # time runs on without it (watchdogs)
                     how = (f"killed by signal {signal.Signals(-code).name}" if code < 0
                            else f"exited with code {code}")
                     self._end(f"controller {how} at t = {t_ns * 1e-9:.4f} s", early=True,
@@ -735,7 +736,7 @@ def main(argv: list[str] | None = None) -> int:
     clock = args.clock or bound.bus.get("clock") or "lockstep"
     duration = args.duration if args.duration is not None else (bound.stop_time or 5.0)
     out = args.out.resolve()
-    values = dict(channel=bound.bus.get("channel", "m03"), interface="can_emulator",
+    values = dict(channel=bound.bus.get("channel") or "m03", interface="can_emulator",
                   duration=f"{duration:g}", log=str(out / "controller.csv"), run=str(out),
                   seed=str(args.seed if args.seed is not None else bound.bus.get("seed", 0)))
     controller = None
