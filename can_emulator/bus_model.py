@@ -309,6 +309,7 @@ class BusModel:
         self._woken_pass: list[Member] = []   # lockstep: woken by a FRAME held for its lookahead
         self._frame_cache: dict[bytes, FrameInfo] = {}   # by the 16 wire bytes (see FrameInfo)
         self.frame_hooks: list = []            # called (info, sof_ns, eof_ns, owner) per frame done
+        self.leave_hooks: list = []            # called (member, why, now_ns) when a member is gone
 
     def now(self) -> int:
         return self.vnow if self.lockstep else time.monotonic_ns() - self.epoch_ns
@@ -774,6 +775,8 @@ class BusModel:
         if m.joined:
             log.info("bus %s: member %s left (%s), %d queued frames dropped",
                      self.config.channel, m.name, why, n)
+        for hook in self.leave_hooks:
+            hook(m, why, self.now())
 
     # -- scheduling ---------------------------------------------------------------------------------
     def _may_advance(self) -> bool:

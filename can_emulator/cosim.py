@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import json
 import logging
+import tomllib
+from array import array
 import math
 import os
 import shutil
@@ -72,6 +74,8 @@ class RunOptions:
     stall_timeout: float = 30.0           # lockstep: wall s without virtual-time progress
     controller_exit_timeout: float = 20.0  # wall s to wait for the controller after the end
     figures: bool = True
+    socket_dir: str | None = None         # where the bus socket goes (default: a private temp
+                                          # folder; with external, the usual bus_protocol folder)
 
 
 # --------------------------------------------------------------------------------------------
@@ -130,6 +134,9 @@ class CoSimulation:
         self._latency = Series()
         self._step_late = Series()
         self._last_cmd_eof: dict[int, int] = {}
+        self.timeline_t = array("q")     # every frame's end of frame (ns) and CAN ID, for figures
+        self.timeline_id = array("q")
+        self.figure_specs = _figure_specs(getattr(bound, "source", None))
 
         self._check()
 
@@ -210,6 +217,7 @@ class CoSimulation:
         self.server = BusServer(self.config)
         self.model = self.server
         self.model.frame_hooks.append(self._on_frame_done)
+        self.model.leave_hooks.append(self._on_member_gone)
         # nodes: each its own member of the bus (its own transmit queue, as a real node)
         self.nodes = []
         for port, cfg in zip(self.motors, self.node_configs):
@@ -278,6 +286,8 @@ class CoSimulation:
         if entry["sched"] != t_ns:
             return  # superseded by an earlier deadline
         entry["sched"] = None
+        if self.steps_done and not isinstance(entry["node"], AkNode):
+            return  # the plant stopped: sensors have nothing new to say (motors still answer)
         entry["node"].poll(t_ns * 1e-9)
         self._reschedule(entry)
 
@@ -344,7 +354,7 @@ class CoSimulation:
         self._record(t_ns)
         if not self.torque_ports:
             self._latch_inputs()
-        if self.k < self.n_steps and self.end_reason is None:
+        if self.k < self.n_steps and not self.steps_done:
             self.model.call_at(t_ns + self.h_ns, self._step)
         else:
             self.steps_done = True
@@ -365,10 +375,26 @@ class CoSimulation:
             self._rows_total += self._row
             self._row = 0
 
+    def _on_member_gone(self, m, why: str, now_ns: int) -> None:
+        """A member over the socket left: if it was the only one (the controller), note the bus
+        time; the run goes on for GRACE_AFTER_DEATH (the motors' watchdogs act meanwhile)
+        unless it left at the end."""
+        if m.local or self.model.remote or self.steps_done:
+            return
+        self.left_at_ns = now_ns
+        self.left_why = why
+        if self.k < self.n_steps:
+            self.model.call_at(now_ns + int(GRACE_AFTER_DEATH * 1e9), self._grace_over)
+
+    def _grace_over(self, t_ns: int) -> None:
+        self.steps_done = True
+
     # -- traffic ---------------------------------------------------------------------------------
     def _on_frame_done(self, info, sof: int, eof: int, owner) -> None:
         frame = info.frame
         self._frames.append((eof, info.packed))
+        self.timeline_t.append(eof)
+        self.timeline_id.append(info.ident)
         if not info.extended:
             ident = info.ident
             if ident in self._motor_ids:
@@ -393,11 +419,18 @@ class CoSimulation:
                 data=data[:dlc], channel=ch, check=False))
         self._frames.clear()
 
+    def latency_samples(self) -> array:
+        """The command->reply latencies (ns) kept for percentiles."""
+        return self._latency.sample
+
     # -- the run ---------------------------------------------------------------------------------
     def run(self) -> dict:
         out = Path(self.opt.out)
         _prepare_run_folder(out)
-        sock_dir = tempfile.mkdtemp(prefix="m03-cosim-")
+        own_dir = self.opt.socket_dir is None and not self.opt.external
+        sock_dir = (tempfile.mkdtemp(prefix="m03-cosim-") if own_dir else
+                    str(bp.socket_dir(self.opt.socket_dir)))
+        self.socket_path = Path(sock_dir) / f"{self.config.channel}.sock"
         t_wall0 = time.monotonic()
         self.k = 0
         self.steps_done = False
@@ -438,6 +471,8 @@ class CoSimulation:
             self.loop_cpu = time.process_time() - cpu0
         except (FmuError, CosimError) as exc:
             self._end(str(exc), early=True)
+        except RuntimeError as exc:      # e.g. a bus server already runs on the channel
+            self._end(f"could not start: {exc}", early=True)
         except KeyboardInterrupt:
             self._end("interrupted (SIGINT)", early=True)
         except Exception as exc:   # noqa: BLE001 - a failed run still writes what it has
@@ -452,7 +487,8 @@ class CoSimulation:
             if ctrl_out is not None:
                 ctrl_out.close()
             summary = self._finish(out, wall)
-            shutil.rmtree(sock_dir, ignore_errors=True)
+            if own_dir:
+                shutil.rmtree(sock_dir, ignore_errors=True)
         return summary
 
     def _loop(self, proc, t_wall0: float) -> None:
@@ -473,16 +509,19 @@ class CoSimulation:
                 bar.update(min(t_ns, end_ns) * 1e-9 - bar.n)
             if proc is not None and died_at is None and proc.poll() is not None:
                 code = proc.returncode
-                if not self.steps_done:
-                    died_at = t_ns
-                    self.config.start_members = 0   # time runs on without it (watchdogs)
+                died_at = getattr(self, "left_at_ns", t_ns)
+                if self.k < self.n_steps:
+                    if getattr(self, "left_at_ns", None) is None:
+                        # died before it joined: nothing will wait for it
+                        self.config.start_members = 0
+                        self.model.call_at(t_ns + int(GRACE_AFTER_DEATH * 1e9),
+                                           self._grace_over)
                     how = (f"killed by signal {signal.Signals(-code).name}" if code < 0
                            else f"exited with code {code}")
-                    self._end(f"controller {how} at t = {t_ns * 1e-9:.4f} s", early=True,
-                              stop_steps=False)
-            if died_at is not None and (t_ns >= died_at + int(GRACE_AFTER_DEATH * 1e9)
-                                        or self.steps_done):
-                self.end_reason_steps = True
+                    self._end(f"controller {how} at t = {died_at * 1e-9:.4f} s (bus time it "
+                              f"left the bus); simulated {GRACE_AFTER_DEATH:g} s more",
+                              early=True, stop_steps=False)
+            if died_at is not None and self.steps_done:
                 break
             if self.steps_done and (proc is None or proc.poll() is not None):
                 break
@@ -583,6 +622,20 @@ class CoSimulation:
 # --------------------------------------------------------------------------------------------
 # helpers
 # --------------------------------------------------------------------------------------------
+
+def _figure_specs(source) -> list[dict]:
+    """The wiring's ``[[figure]]`` tables: file, title, ylabel, signals (name patterns), derived
+    ({name: {a, b, scale}} = scale * (a - b))."""
+    if source is None or not Path(source).is_file():
+        return []
+    specs = tomllib.loads(Path(source).read_text(encoding="utf-8")).get("figure", [])
+    out = []
+    for i, spec in enumerate(specs):
+        if not isinstance(spec, dict) or not str(spec.get("file", "")).endswith(".png"):
+            raise CosimError(f"{source}: figure[{i}]: needs file = \"NAME.png\"")
+        out.append(spec)
+    return out
+
 
 def _prepare_run_folder(out: Path) -> None:
     """An empty folder, or a previous run folder (replaced); anything else is refused."""
@@ -711,6 +764,9 @@ def _parser():
     p.add_argument("--external", action="store_true",
                    help="start no controller: wait for one started by hand on the bus "
                         "(interface can_emulator, the channel printed, M03_CAN_DIR printed)")
+    p.add_argument("--socket-dir", default=None,
+                   help="folder of the bus socket (default: a private one; with --external the "
+                        "usual $M03_CAN_DIR / $XDG_RUNTIME_DIR/m03-can / /tmp/m03-can-UID)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-figures", action="store_true", help="no figures")
     p.add_argument("--controller", nargs=argparse.REMAINDER, default=None, metavar="CMD",
@@ -752,12 +808,13 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     opts = RunOptions(out=out, duration=duration, clock=clock, controller=controller,
                       external=args.external, seed=args.seed, progress=not args.no_progress,
-                      figures=not args.no_figures)
+                      figures=not args.no_figures, socket_dir=args.socket_dir)
     try:
         sim = CoSimulation(bound, fmu, opts)
         if args.external:
-            print(f"m03 cosim: waiting for a controller on channel {values['channel']} "
-                  f"(interface can_emulator); run it with M03_CAN_DIR set as printed below",
+            where = bp.socket_dir(args.socket_dir)
+            print(f"m03 cosim: waiting for a controller: can.Bus(interface='can_emulator', "
+                  f"channel='{sim.config.channel}') with M03_CAN_DIR={where}",
                   file=sys.stderr, flush=True)
         summary = sim.run()
     except CosimError as exc:

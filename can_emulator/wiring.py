@@ -323,7 +323,7 @@ class SensorSpec:
     phase: float
 
 
-_TOP_KEYS = ("fmu", "bus", "motor", "encoder", "imu", "controller", "record")
+_TOP_KEYS = ("fmu", "bus", "motor", "encoder", "imu", "controller", "record", "figure")
 _FMU_KEYS = ("path", "model", "fmi", "step", "stop_time", "start")
 _BUS_KEYS = ("channel", "bitrate", "clock", "tx_queue_len", "seed", "faults", "tx_latency")
 _MOTOR_KEYS = ("name", "can_id", "interface", "law_substep", "command", "state")

@@ -1,0 +1,201 @@
+"""The co-simulation master (`m03 cosim`): the M03 FMU behind emulated AK80-9 motors and sensor
+nodes, the controller (m03_ctrl) in its own process, lockstep and realtime.
+
+What is checked, each against something the master does not compute itself:
+- lockstep determinism: two runs, byte-identical CAN logs and signals;
+- the closed loop: the robot stays standing through the controller's squat (base height, pitch,
+  contact forces from the FMU), and every CAN frame's timing in the log equals the exact frame
+  length of its bytes (can-utils' exact rule in frame_timing) after its predecessor;
+- a controller that dies: the run folder keeps everything, summary.json says why, and every
+  motor goes limp (zero gains and torque in the FMU's inputs) within the watchdog time of its
+  last command (taken from the CAN log);
+- bad wiring or a missing FMU: a one-line error, exit 2, no run folder;
+- a controller that sleeps on the wall clock in lockstep: stopped time is detected and named.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from can_emulator.cosim import CoSimulation, RunOptions, load_signals
+from can_emulator.frame_timing import exact_frame_bits
+from can_emulator.wiring import load_wiring
+
+WIRINGS = Path(__file__).resolve().parents[1] / "can_emulator" / "wirings"
+
+
+@pytest.fixture(scope="module")
+def m03_fmu(fmu_files):
+    return fmu_files["m03_fmi3"]
+
+
+def _bound(fmu, name="m03.toml"):
+    return load_wiring(WIRINGS / name).bind(fmu_path=fmu)
+
+
+def _ctrl(*args):
+    return [sys.executable, "-m", "m03_ctrl", "--interface", "{interface}", "--channel",
+            "{channel}", *args]
+
+
+def _run(fmu, out, duration, controller, wiring="m03.toml", **kw):
+    bound = _bound(fmu, wiring)
+    values = dict(interface="can_emulator", channel=bound.bus.get("channel") or "m03",
+                  duration=f"{duration:g}", log=str(out / "controller.csv"))
+    cmd = [c.format(**values) for c in controller] if controller else None
+    opts = RunOptions(out=out, duration=duration, controller=cmd, progress=False, **kw)
+    return CoSimulation(bound, fmu, opts).run()
+
+
+def test_lockstep_is_deterministic_with_the_controller_in_its_own_process(m03_fmu, tmp_path):
+    ctrl = _ctrl("--config", "m03", "--task", "squat", "--duration", "{duration}",
+                 "--log", "{log}")
+    runs = []
+    for i in range(2):
+        s = _run(m03_fmu, tmp_path / f"run{i}", 0.6, ctrl, figures=False)
+        assert s["status"] == "ok", s["reason"]
+        assert s["participants"]["controller"]["returncode"] == 0
+        runs.append(tmp_path / f"run{i}")
+    a, b = runs
+    assert (a / "can.log").read_bytes() == (b / "can.log").read_bytes()
+    assert np.array_equal(np.load(a / "signals.npy"), np.load(b / "signals.npy"))
+    assert (a / "controller.csv").read_bytes() == (b / "controller.csv").read_bytes()
+    assert s["frames"] > 2000     # 6 commands + 6 replies per 5 ms period, sensors at 500 Hz
+
+
+def test_squat_stands_and_frames_take_their_exact_bit_time(m03_fmu, tmp_path):
+    out = tmp_path / "squat"
+    ctrl = _ctrl("--config", "m03", "--task", "squat", "--duration", "{duration}",
+                 "--log", "{log}")
+    s = _run(m03_fmu, out, 5.0, ctrl)
+    assert s["status"] == "ok", s["reason"]
+    sig = load_signals(out)
+    z, pitch = sig["base.z"], sig["base.pitch"]
+    assert z.min() > 0.8 * z[0] and abs(pitch).max() < 0.1          # standing, upright
+    knee = sig["knee_l.q_joint"]
+    assert knee.min() < knee[0] - 0.3                                 # it did squat ...
+    assert abs(knee[-1] - knee[0]) < 0.05                             # ... and came back up
+    feet = sum(sig[n] for n in sig if n.startswith("foot_") and n.endswith(".fn"))
+    assert feet[500:].min() > 0.5 * 15.6 * 9.81                       # both feet carry it
+    for name in ("tracking.png", "bus.png", "knee_errors.png", "cable_tensions.png"):
+        assert (out / name).stat().st_size > 10_000
+    # the CAN log read back by python-can: back-to-back frames are spaced by exactly their
+    # frame length (EOF to EOF = this frame's bits incl. 3 bits intermission of the last)
+    frames = list(can.LogReader(out / "can.log"))
+    assert len(frames) == s["frames"]
+    tight = 0
+    for prev, msg in zip(frames, frames[1:]):
+        bits = exact_frame_bits(msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame,
+                                msg.dlc, bytes(msg.data))
+        gap_ns = round((msg.timestamp - prev.timestamp) * 1e9)
+        assert gap_ns >= (bits - 0) * 1000 - 1, (prev, msg)       # never closer than its length
+        if gap_ns <= bits * 1000 + 1:
+            tight += 1
+    assert tight > len(frames) // 3       # command/reply bursts go back to back
+    lat = s["latency_command_to_reply_s"]
+    # a reply queued at the command's end of frame goes out 3 bits later: its own 8-byte frame
+    assert 1e-4 < lat["p50"] < 1.6e-4
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("simulated_time_s", "wall_time_s", "real_time_factor", "frames", "bus_load",
+                "latency_command_to_reply_s", "tracking", "participants"):
+        assert key in summary
+    assert summary["simulated_time_s"] == pytest.approx(5.0)
+
+
+DIE_AFTER = textwrap.dedent('''
+    import os, signal, sys, can
+    import can_emulator.ak_protocol as ak
+    bus = can.Bus(interface="can_emulator", channel=sys.argv[1])
+    clock = bus.clock
+    for i in range(1, 7):
+        bus.send(can.Message(arbitration_id=i, data=ak.special_frame(ak.Special.ENTER_MOTOR_MODE),
+                             is_extended_id=False))
+    pos = {}
+    k = 0
+    while True:
+        while (m := bus.recv(0)) is not None:
+            if m.arbitration_id == 0 and len(m.data) == 8:
+                r = ak.unpack_mit_reply(bytes(m.data))
+                pos.setdefault(r.motor_id, r.position)
+        if len(pos) == 6:
+            for i in range(1, 7):
+                bus.send(can.Message(arbitration_id=i, is_extended_id=False,
+                                     data=ak.pack_mit_command(pos[i], 0, 40, 1, 0)))
+        k += 1
+        if clock.now() >= float(sys.argv[2]):
+            os.kill(os.getpid(), signal.SIGKILL)      # dies without a word
+        clock.sleep(k * 0.005 - clock.now())
+''')
+
+
+def test_dead_controller_ends_the_run_and_the_motors_go_limp(m03_fmu, tmp_path):
+    script = tmp_path / "dies.py"
+    script.write_text(DIE_AFTER)
+    out = tmp_path / "dead"
+    s = _run(m03_fmu, out, 2.0, [sys.executable, str(script), "{channel}", "0.3"])
+    assert s["ended_early"] and s["status"] == "ended_early"
+    assert "controller killed by signal SIGKILL" in s["reason"]
+    assert s["participants"]["controller"]["returncode"] == -9
+    # everything up to then is in the folder
+    sig = load_signals(out)
+    assert sig["time"][-1] >= 0.3
+    frames = list(can.LogReader(out / "can.log"))
+    watchdog = 0.025
+    for i, name in enumerate(("hip_l", "knee_l", "ankle_l", "hip_r", "knee_r", "ankle_r"), 1):
+        last_cmd = max(f.timestamp for f in frames if f.arbitration_id == i)
+        assert 0.29 < last_cmd < 0.31
+        # the FMU's inputs (recorded per master step): gains and torque zero after the watchdog
+        t = sig["time"]
+        limp = (sig[f"{name}.kp"] == 0) & (sig[f"{name}.kd"] == 0) & (sig[f"{name}.tau_ff"] == 0)
+        before = t < last_cmd
+        assert not limp[before & (t > 0.1)].any()                 # it was holding
+        first_limp = t[(t > last_cmd) & limp][0]
+        # the node goes limp at last command + watchdog; the FMU input follows at the next step
+        assert last_cmd + watchdog <= first_limp <= last_cmd + watchdog + 0.001 + 1e-9
+        assert limp[t >= first_limp].all()
+        assert abs(sig[f"{name}.tau"][t >= first_limp + 0.001]).max() < 1e-9   # no torque
+
+
+def test_bad_wiring_is_one_line_and_makes_no_run_folder(m03_fmu, tmp_path):
+    src = (WIRINGS / "m03.toml").read_text()
+    cases = {
+        "unknown variable": src.replace('p_des = "knee_l.p_des"', 'p_des = "knee_l.p_dez"'),
+        "duplicate CAN ID": src.replace("can_id = 2", "can_id = 1", 1),
+        "missing FMU": src.replace('model = "m03"', 'path = "no_such.fmu"'),
+    }
+    for what, text in cases.items():
+        wiring = tmp_path / f"{what.replace(' ', '_')}.toml"
+        wiring.write_text(text)
+        out = tmp_path / f"out_{what.replace(' ', '_')}"
+        args = [sys.executable, "-m", "m03_plant.cli", "cosim", "--wiring", str(wiring),
+                "--out", str(out), "--duration", "0.1", "--no-progress"]
+        if what != "missing FMU":
+            args += ["--fmu", str(m03_fmu)]
+        r = subprocess.run(args, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2, (what, r.stdout, r.stderr)
+        lines = [ln for ln in r.stderr.strip().splitlines() if ln]
+        assert len(lines) == 1 and lines[0].startswith("m03 cosim:"), (what, r.stderr)
+        assert not out.exists(), what
+
+
+def test_a_wall_clock_controller_in_lockstep_is_named(m03_fmu, tmp_path):
+    script = tmp_path / "wall.py"
+    script.write_text(textwrap.dedent('''
+        import sys, time, can
+        bus = can.Bus(interface="can_emulator", channel=sys.argv[1], name="wall-clock-driver")
+        for _ in range(2000):
+            bus.recv(0)            # polls, never waits: lockstep time cannot move
+            time.sleep(0.005)
+    '''))
+    s = _run(m03_fmu, tmp_path / "stall", 1.0, [sys.executable, str(script), "{channel}"],
+             stall_timeout=2.0, controller_exit_timeout=1.0, figures=False)
+    assert s["ended_early"]
+    assert "wall-clock-driver" in s["reason"] and "realtime" in s["reason"]
