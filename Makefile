@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 FMU_DIR := build/fmu
 PYTEST_ARGS ?=
 
-.PHONY: setup fmu demo test test-all bench clean
+.PHONY: setup fmu demo demo-plant test test-all bench clean
 
 setup: $(STAMP)
 
@@ -21,8 +21,15 @@ $(STAMP): pyproject.toml
 fmu: setup
 	$(M03) build-fmu --out $(FMU_DIR)
 
+# The closed loop: the M03 FMU behind six emulated AK80-9s and the sensor nodes on the lockstep
+# bus, the controller (m03_ctrl, squat-stand) in its own process, fmpy stepping the FMU.
 demo: fmu
-	$(M03) demo --fmu-dir $(FMU_DIR) --out results/demo
+	$(M03) cosim --wiring can_emulator/wirings/m03.toml --fmu $(FMU_DIR)/m03_fmi3.fmu \
+	    --duration 6 --out results/demo
+
+# The plant alone, open loop (setpoint trajectories straight into the FMU, no bus).
+demo-plant: fmu
+	$(M03) demo --fmu-dir $(FMU_DIR) --out results/demo-plant
 
 test: fmu
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
