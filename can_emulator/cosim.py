@@ -379,7 +379,13 @@ class CoSimulation:
         """A member over the socket left: if it was the only one (the controller), note the bus
         time; the run goes on for GRACE_AFTER_DEATH (the motors' watchdogs act meanwhile)
         unless it left at the end."""
-        if m.local or self.model.remote or self.steps_done:
+        if m.local or self.model.remote:
+            return
+        if self.steps_done:
+            # the end: nothing may move the bus any more (in lockstep in-process members alone
+            # would let time run on)
+            self.config.start_members = 1 << 30
+            self.all_left = True
             return
         self.left_at_ns = now_ns
         self.left_why = why
@@ -522,6 +528,8 @@ class CoSimulation:
                               f"left the bus); simulated {GRACE_AFTER_DEATH:g} s more",
                               early=True, stop_steps=False)
             if died_at is not None and self.steps_done:
+                break
+            if getattr(self, "all_left", False):
                 break
             if self.steps_done and (proc is None or proc.poll() is not None):
                 break
