@@ -619,6 +619,10 @@ class _Parser:
             raise self.err(f"{where}.can_id", f"must be an integer, got {can_id!r}")
         if not 1 <= can_id <= 0x7FF:
             raise self.err(f"{where}.can_id", f"0x{can_id:X} not in 1..0x7FF (11-bit, 0 is the reply ID)")
+        sensors = {v: k for k, v in SENSOR_IDS.items()}
+        if can_id in sensors:
+            raise self.err(f"{where}.can_id", f"CAN ID 0x{can_id:X} is the {sensors[can_id]} sensor "
+                           f"frame's ID")
         interface = m.get("interface", "setpoint")
         if interface not in COMMAND_QUANTITIES:
             raise self.err(f"{where}.interface", f"{interface!r}: one of {', '.join(COMMAND_QUANTITIES)}")
@@ -710,9 +714,6 @@ class _Parser:
             if m.can_id in ids:
                 raise self.err(f"{m.key}.can_id", f"duplicate CAN ID 0x{m.can_id:X} "
                                f"(also {ids[m.can_id]})")
-            if m.can_id in sensors:
-                raise self.err(f"{m.key}.can_id", f"CAN ID 0x{m.can_id:X} is the {sensors[m.can_id]} "
-                               f"sensor frame's ID")
             if m.can_id in replies:
                 raise self.err(f"{m.key}.can_id", f"CAN ID 0x{m.can_id:X} is the reply ID of "
                                f"{replies[m.can_id].key}")
@@ -926,8 +927,10 @@ class _Binder:
         x = float(value)
         if unit is not None:
             declared = declared_unit(self.md, v)
-            src = self.unit_of(key, unit)
-            dst = self.unit_of(key, declared) if declared else Unit("", 1.0, 0.0, src.dims)
+            if not declared:
+                raise self.err(key, f"{name!r} declares no unit to convert {unit!r} to: give the "
+                               f"value in the FMU's own unit (a plain number)")
+            src, dst = self.unit_of(key, unit), self.unit_of(key, declared)
             if not _compatible(src.dims, dst.dims) and not _compatible(dst.dims, src.dims):
                 raise self.err(key, f"cannot convert {unit!r} ({_dims_text(src.dims)}) to {name!r}'s "
                                f"unit {declared!r} ({_dims_text(dst.dims)})")
@@ -974,3 +977,71 @@ def shipped_wiring(name: str) -> Path:
         known = sorted(q.stem for q in WIRINGS_DIR.glob("*.toml"))
         raise WiringError(p, "", f"no shipped wiring {name!r}; shipped: {', '.join(known)}")
     return p
+
+
+# ---------------------------------------------------------------------------------------------
+# m03 wiring check
+# ---------------------------------------------------------------------------------------------
+
+def describe(b: BoundWiring) -> str:
+    """A human-readable table of a bound wiring (what `m03 wiring check` prints)."""
+    def var(v: VarBinding) -> str:
+        conv = "" if (v.gain == 1.0 and v.bias == 0.0) else f"  fmu = {v.gain:.10g} * si + {v.bias:.10g}"
+        return f"{v.name} (vr {v.vr}, {v.type}{', ' + v.unit if v.unit else ''}){conv}"
+    lines = [f"FMU {b.fmu_path} (FMI {b.fmi_version}, {b.model_identifier}); step {b.step:g} s; "
+             f"stop {b.stop_time if b.stop_time is not None else 'from --duration'}",
+             f"bus {', '.join(f'{k}={v}' for k, v in b.bus.items() if k != 'faults')}"
+             + (f", faults {b.bus['faults']}" if b.bus.get("faults") else "")]
+    for vr, t, value in b.start:
+        lines.append(f"start vr {vr} ({t}) = {value!r}")
+    for m in b.motors:
+        law = f", law every {m.law_substep:g} s ({m.law_substeps}/step)" if m.interface == "torque" else ""
+        lines.append(f"motor {m.name}: CAN ID {m.can_id}, {m.interface}{law}, ranges {m.ranges.name}")
+        for role, group in (("command", m.command), ("state", m.state)):
+            for q, v in group.items():
+                lines.append(f"  {role} {q:7s} <- {var(v)}" if role == "state" else
+                             f"  {role} {q:7s} -> {var(v)}")
+    for e in b.encoders:
+        lines.append(f"encoder {e.joint} (0x{e.can_id:X}, every {e.period:g} s): {var(e.var)}")
+    if b.imu is not None:
+        lines.append(f"imu (0x{sp.IMU_ORIENTATION_ID:X}/0x{sp.IMU_ACCEL_ID:X}, every {b.imu.period:g} s)")
+        for q in ("pitch", "rate", "ax", "az"):
+            lines.append(f"  {q:5s} <- {var(getattr(b.imu, q))}")
+    if b.controller.get("command"):
+        lines.append(f"controller: {shlex.join(b.controller['command'])}")
+    lines.append(f"record: {len(b.record)} variables")
+    lines += [f"warning: {w}" for w in b.warnings]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``m03 wiring check FILE``: parse a wiring, find (or build) its FMU, resolve every name."""
+    import argparse
+    ap = argparse.ArgumentParser(prog="m03 wiring", description=main.__doc__)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("check", help="validate a wiring file against its FMU and print the binding")
+    c.add_argument("wiring", help="wiring file, or the name of a shipped one (m03, joint_bench, ...)")
+    c.add_argument("--fmu", help="bind against this FMU instead of the wiring's [fmu]")
+    c.add_argument("--build-dir", help="where [fmu] model = ... is built (default build/fmu)")
+    c.add_argument("--no-fmu", action="store_true", help="only parse and check the schema")
+    sub.add_parser("list", help="list the shipped wirings")
+    args = ap.parse_args(sys.argv[1:] if argv is None else argv)
+    if args.cmd == "list":
+        for p in sorted(WIRINGS_DIR.glob("*.toml")):
+            print(p)
+        return 0
+    try:
+        path = Path(args.wiring)
+        if not path.exists() and "/" not in args.wiring:
+            path = shipped_wiring(args.wiring)
+        w = load_wiring(path)
+        if args.no_fmu:
+            print(f"{path}: schema ok ({len(w.motors)} motors, {len(w.encoders)} encoders, "
+                  f"imu {'yes' if w.imu else 'no'})")
+            return 0
+        fmu = Path(args.fmu) if args.fmu else w.fmu_path(args.build_dir)
+        print(describe(w.bind(fmu_path=fmu)))
+    except WiringError as e:
+        print(f"m03 wiring: {e}", file=sys.stderr)
+        return 1
+    return 0
