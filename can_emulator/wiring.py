@@ -781,6 +781,12 @@ class _Binder:
             raise self.err("fmu.fmi", f"the wiring asks for FMI {w.fmi} but {self.fmu_name()} is "
                                       f"FMI {version}")
         stop = w.stop_time      # None: the master's --duration decides
+        de = md.defaultExperiment
+        if de is not None and de.stepSize:
+            ratio = w.step / float(de.stepSize)
+            if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+                self.warnings.append(f"fmu.step: {w.step:g} s is not a multiple of the FMU's "
+                                     f"default experiment step {float(de.stepSize):g} s")
         start = [self.start_value(n, v, u) for n, (v, u) in w.start.items()]
         motors = [self.motor(m) for m in w.motors]
         encoders = [self.sensor(e, sp.ENCODER_IDS[e.joint]) for e in w.encoders]
@@ -870,19 +876,19 @@ class _Binder:
         command = {q: self.binding(s, q, COMMAND_QUANTITIES[m.interface][q], "command")
                    for q, s in m.command.items()}
         state = {q: self.binding(s, q, STATE_QUANTITIES[q], "state") for q, s in m.state.items()}
-        if m.interface == "setpoint":
-            self.check_ranges(m, command)
+        self.check_ranges(m, command)
         n = 0 if m.law_substep is None else int(round(self.w.step / m.law_substep))
         return MotorBinding(m.name, m.can_id, dict(m.node_options), m.interface, m.law_substep,
                             command, state, n)
 
     def check_ranges(self, m: MotorSpec, command: dict):
         """The node's MIT ranges must fit the FMU's input bounds (the FMU rejects a value past
-        them); a node range narrower than the FMU's is legal but worth a warning."""
+        them); a node range narrower than the FMU's is legal but worth a warning. A torque
+        motor's law torque is limited to the torque range, so that range must fit ``tau``'s."""
         r = ak.mit_ranges(m.node_options.get("ranges", "AK80-9"))
         for q, lo, hi in (("p_des", r.p_min, r.p_max), ("v_des", r.v_min, r.v_max),
                           ("kp", r.kp_min, r.kp_max), ("kd", r.kd_min, r.kd_max),
-                          ("tau_ff", r.t_min, r.t_max)):
+                          ("tau_ff", r.t_min, r.t_max), ("tau", r.t_min, r.t_max)):
             b = command.get(q)
             if b is None:
                 continue

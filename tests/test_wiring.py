@@ -40,7 +40,7 @@ SYNTH_XML = """<?xml version="1.0" encoding="UTF-8"?>
     <ScalarVariable name="q" valueReference="7" causality="output" variability="continuous" initial="calculated"><Real declaredType="AngleFromTop"/></ScalarVariable>
     <ScalarVariable name="dq" valueReference="8" causality="output" variability="continuous" initial="calculated"><Real unit="krpm"/></ScalarVariable>
     <ScalarVariable name="tau" valueReference="9" causality="output" variability="continuous" initial="calculated"><Real unit="Nm"/></ScalarVariable>
-    <ScalarVariable name="current" valueReference="10" causality="input" variability="continuous"><Real unit="mA" start="0"/></ScalarVariable>
+    <ScalarVariable name="current" valueReference="10" causality="input" variability="continuous"><Real unit="mA" start="0" min="-30000" max="30000"/></ScalarVariable>
     <ScalarVariable name="mode" valueReference="11" causality="input" variability="discrete"><Integer start="0" min="0" max="3"/></ScalarVariable>
     <ScalarVariable name="label" valueReference="12" causality="parameter" variability="fixed"><String start="x"/></ScalarVariable>
     <ScalarVariable name="arm" valueReference="13" causality="parameter" variability="fixed"><Real unit="m" start="0.3" min="0.01"/></ScalarVariable>
@@ -440,6 +440,15 @@ def test_node_ranges_against_fmu_bounds(tmp_path, synth_md):
     narrow = SETPOINT_MOTOR.replace('can_id = 1', 'can_id = 1\nranges = { base = "AK80-9", t_min = -10.0, t_max = 10.0 }')
     b = load_wiring(write(tmp_path, fmu_head() + narrow)).bind(synth_md)
     assert any("tau_ff range [-10, 10]" in x and "narrower" in x for x in b.warnings)
+
+
+def test_torque_motor_law_range_against_fmu_bounds(tmp_path, synth_md):
+    # +-18 N m at 0.5 N m/A is +-36 A: past the FMU's +-30000 mA
+    msg = bind_error(tmp_path, str(_torque_wiring(tmp_path, '{ var = "current", torque_constant = 0.5 }')
+                                   .read_text()), synth_md)
+    assert "motor[m].ranges: the node's tau range [-18, 18] (AK80-9) exceeds 'current''s bounds [-15, 15] (SI)" in msg
+    b = load_wiring(_torque_wiring(tmp_path, '{ var = "current", torque_constant = 0.6 }')).bind(synth_md)
+    assert b.motors[0].command["tau"].si_bounds() == (pytest.approx(-18.0), pytest.approx(18.0))
 
 
 def test_fmi_version_and_start_values(tmp_path, synth_md):
