@@ -4,8 +4,10 @@ own names, degrees, rpm and a current input. Its wirings sit beside it:
 ``shaft_pendulum_fmi2.toml`` (units given in the wiring: pythonfmu declares none) and
 ``shaft_pendulum_fmi3.toml`` (units taken from the FMU's <UnitDefinitions>).
 
-``build_foreign_fmus(dest)`` builds both FMUs into ``dest`` and copies the wirings beside them
-(their ``[fmu] path`` is relative to the wiring file); it returns {"fmi2": wiring, "fmi3": wiring}.
+Their ``[controller]`` is ``hold_angle.py`` (python-can and the MIT codec only), holding the
+shaft at 1 rad. ``build_foreign_fmus(dest)`` builds both FMUs into ``dest`` and copies the
+wirings and the controller beside them (``[fmu] path`` and the controller's ``cwd`` are
+relative to the wiring file); it returns {"fmi2": wiring, "fmi3": wiring}.
 """
 from __future__ import annotations
 
@@ -32,6 +34,7 @@ def build_foreign_fmu(version: str, dest: Path) -> Path:
 def build_foreign_fmus(dest: Path) -> dict[str, Path]:
     """Both FMUs built into dest with their wirings copied beside them: {version: wiring path}."""
     out = {}
+    shutil.copy(HERE / "hold_angle.py", Path(dest) / "hold_angle.py")
     for version in SLAVES:
         build_foreign_fmu(version, dest)
         wiring = HERE / f"shaft_pendulum_{version}.toml"
