@@ -88,8 +88,10 @@ CONTROLLER_PLACEHOLDERS = ("channel", "interface", "duration", "log", "run", "se
 """Placeholders a ``[controller] command`` may use (``{python}`` = the master's interpreter,
 ``{wiring}`` = the wiring file's absolute path)."""
 
-_NUMERIC_TYPES = {"Real", "Float64", "Float32", "Integer", "Int8", "UInt8", "Int16", "UInt16",
-                  "Int32", "UInt32", "Int64", "UInt64", "Boolean", "Enumeration"}
+CARRIED_TYPES = {"2": {"Real", "Integer", "Enumeration", "Boolean"},
+                 "3": {"Float64", "Int32", "Boolean"}}
+"""FMI types a bound variable may have, per FMI major version: those the master's FMU port reads
+and writes (FMI 2 Real/Integer/Enumeration/Boolean; FMI 3 Float64/Int32/Boolean)."""
 
 
 @dataclass(frozen=True)
@@ -848,8 +850,12 @@ class _Binder:
 
     def binding(self, spec: VarSpec, quantity: str, dims, role: str) -> VarBinding:
         v = self.lookup(spec.key, spec.var)
-        if v.type not in _NUMERIC_TYPES:
-            raise self.err(spec.key, f"{spec.var!r} is a {v.type}, not a number")
+        carried = CARRIED_TYPES[str(self.md.fmiVersion)[0]]
+        if v.type not in carried:
+            raise self.err(spec.key, f"{spec.var!r} is a {v.type}: a bound variable must be one of "
+                           f"{', '.join(sorted(carried))}")
+        if getattr(v, "dimensions", None):
+            raise self.err(spec.key, f"{spec.var!r} is an array (shape {tuple(v.shape)}): bind a scalar")
         if role == "command":
             tunable = v.causality == "parameter" and v.variability == "tunable"
             if v.causality not in _COMMAND_CAUSALITY and not tunable:
@@ -912,12 +918,19 @@ class _Binder:
     def start_value(self, name, value, unit):
         key = f"fmu.start.{name}"
         v = self.lookup(key, name)
+        if getattr(v, "dimensions", None):
+            raise self.err(key, f"{name!r} is an array (shape {tuple(v.shape)}): start values are "
+                           f"for scalars")
         settable = v.causality in ("parameter", "input", "structuralParameter") or (
             v.initial in ("exact", "approx") and v.variability != "constant")
         if not settable or v.variability == "constant":
             raise self.err(key, f"{name!r} has causality {v.causality!r}, variability "
                            f"{v.variability!r}: it takes no start value")
         t = v.type
+        settable_types = CARRIED_TYPES[str(self.md.fmiVersion)[0]] | {"String"}
+        if t not in settable_types:
+            raise self.err(key, f"{name!r} is a {t}: a start value can be set on "
+                           f"{', '.join(sorted(settable_types))}")
         if t == "String":
             if not isinstance(value, str):
                 raise self.err(key, f"{name!r} is a String, got {value!r}")

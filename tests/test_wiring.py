@@ -424,7 +424,7 @@ def test_boolean_rules(tmp_path, synth_md):
                      .replace('kd = "kd"', 'kd = "enable"'), synth_md)
     assert "'enable' is a Boolean; only enable can be one" in msg
     msg = bind_error(tmp_path, fmu_head() + SETPOINT_MOTOR.replace('kd = "kd"', 'kd = "label"'), synth_md)
-    assert "'label' is a String, not a number" in msg
+    assert "'label' is a String: a bound variable must be one of Boolean, Enumeration, Integer, Real" in msg
 
 
 def test_one_variable_written_twice(tmp_path, synth_md):
@@ -498,3 +498,40 @@ def test_shipped_wirings_parse():
         load_wiring(shipped_wiring(n))
     with pytest.raises(WiringError, match="no shipped wiring 'm3'; shipped: example_user_fmu, joint_bench, m03"):
         shipped_wiring("m3")
+
+
+FMI3_XML = """<?xml version="1.0" encoding="UTF-8"?>
+<fmiModelDescription fmiVersion="3.0" modelName="arr" instantiationToken="{abc}">
+  <CoSimulation modelIdentifier="arr"/>
+  <ModelVariables>
+    <Float64 name="time" valueReference="0" causality="independent" variability="continuous"/>
+    <Float64 name="u" valueReference="1" causality="input" start="0 0"><Dimension start="2"/></Float64>
+    <Float32 name="f32" valueReference="2" causality="input" start="0"/>
+    <Int8 name="i8" valueReference="3" causality="input" start="0"/>
+    <Float64 name="y" valueReference="4" causality="output"/>
+    <Float64 name="dy" valueReference="5" causality="output"/>
+    <Float64 name="t" valueReference="6" causality="input" start="0"/>
+  </ModelVariables>
+  <ModelStructure><Output valueReference="4"/><Output valueReference="5"/></ModelStructure>
+</fmiModelDescription>
+"""
+
+
+def test_fmi3_types_and_arrays(tmp_path):
+    from fmpy import read_model_description
+    x = tmp_path / "md3.xml"
+    x.write_text(FMI3_XML)
+    md = read_model_description(str(x))
+    base = fmu_head() + '[[motor]]\nname = "m"\ncan_id = 1\ninterface = "torque"\n' \
+        '[motor.command]\ntau = "TAU"\n[motor.state]\nq = "y"\ndq = "dy"\n'
+    assert load_wiring(write(tmp_path, base.replace("TAU", "t"))).bind(md).motors[0].command["tau"].type == "Float64"
+    msg = bind_error(tmp_path, base.replace("TAU", "u"), md)
+    assert "motor[m].command.tau: 'u' is an array (shape (2,)): bind a scalar" in msg
+    msg = bind_error(tmp_path, base.replace("TAU", "f32"), md)
+    assert "'f32' is a Float32: a bound variable must be one of Boolean, Float64, Int32" in msg
+    msg = bind_error(tmp_path, base.replace("TAU", "i8"), md)
+    assert "'i8' is a Int8" in msg
+    msg = bind_error(tmp_path, fmu_head() + "[fmu.start]\nu = 1.0\n", md)
+    assert "fmu.start.u: 'u' is an array (shape (2,)): start values are for scalars" in msg
+    msg = bind_error(tmp_path, fmu_head() + "[fmu.start]\nf32 = 1.0\n", md)
+    assert "fmu.start.f32: 'f32' is a Float32: a start value can be set on Boolean, Float64, Int32, String" in msg
