@@ -255,3 +255,16 @@ def test_wiring_cli_check(fmu_files, foreign):
     r = subprocess.run([*m03, "wiring", "check", "example_user_fmu"], capture_output=True, text=True)
     assert r.returncode == 1 and "fmu.path: FMU file not found" in r.stderr
     assert r.stderr.count("\n") == 1
+
+
+def test_wiring_never_imports_the_plant(fmu_files, foreign):
+    """can_emulator knows FMUs only through fmpy: loading, building (a subprocess) and binding
+    leave m03_plant unimported."""
+    code = (f"import sys; from can_emulator.wiring import load_wiring, shipped_wiring\n"
+            f"w = load_wiring(shipped_wiring('m03'))\n"
+            f"w.bind(fmu_path=w.fmu_path({str(fmu_dir())!r}))\n"
+            f"load_wiring({str(foreign['fmi2'])!r}).bind()\n"
+            f"bad = sorted(m for m in sys.modules if m.startswith('m03_plant') or m == 'casadi')\n"
+            f"assert not bad, bad\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
