@@ -410,7 +410,10 @@ class Wiring:
                 raise self._err("fmu", f"cannot read the model description of {fmu_path}: {e}") from None
         elif isinstance(model_description, (str, os.PathLike)):
             fmu_path = Path(model_description)
-            model_description = read_model_description(str(fmu_path))
+            try:
+                model_description = read_model_description(str(fmu_path))
+            except Exception as e:
+                raise self._err("fmu", f"cannot read the model description of {fmu_path}: {e}") from None
         return _Binder(self, model_description, fmu_path).bind()
 
 
@@ -545,6 +548,8 @@ class _Parser:
         bus = {"channel": None, "bitrate": 1_000_000, "clock": "lockstep", "tx_queue_len": None,
                "seed": 0, "faults": {}, "tx_latency": 0.0}
         bus.update(table)
+        if not isinstance(bus["faults"], dict):
+            raise self.err("bus.faults", f"must be a table of faults, got {bus['faults']!r}")
         check = {k: v for k, v in bus.items() if v is not None}
         check.setdefault("channel", "wiring-check")
         from .bus_server import BusConfig

@@ -336,6 +336,12 @@ def test_bus_validated_as_busconfig(tmp_path):
     assert "bad channel name" in msg
     msg = load_error(tmp_path, fmu_head() + '[bus]\nfaults = { no_such_fault = 1 }\n')
     assert msg.startswith(str(tmp_path / "w.toml") + ": bus: ")
+    msg = load_error(tmp_path, fmu_head() + '[bus]\nfaults = { loss = 2.0 }\n')
+    assert "bus: fault loss=2.0: a probability in [0, 1]" in msg
+    msg = load_error(tmp_path, fmu_head() + '[bus]\nfaults = [1]\n')
+    assert "bus.faults: must be a table of faults" in msg
+    w = load_wiring(write(tmp_path, fmu_head() + '[bus]\nfaults = { loss = 0.01, ids = [1, 2] }\n'))
+    assert w.bus["faults"] == {"loss": 0.01, "ids": [1, 2]}
     msg = load_error(tmp_path, fmu_head() + '[bus]\nsped = 1\n')
     assert "bus.sped: unknown key; did you mean 'seed'?" in msg
     w = load_wiring(write(tmp_path, fmu_head() + '[bus]\nseed = 7\n'))
@@ -363,6 +369,15 @@ def test_fmu_path_missing_file(tmp_path):
     w = load_wiring(write(tmp_path, fmu_head()))
     with pytest.raises(WiringError, match=r"fmu\.path: FMU file not found: .*plant\.fmu"):
         w.fmu_path()
+
+
+def test_not_an_fmu(tmp_path):
+    (tmp_path / "plant.fmu").write_bytes(b"not a zip")
+    w = load_wiring(write(tmp_path, fmu_head()))
+    with pytest.raises(WiringError, match=r"fmu: cannot read the model description of .*plant\.fmu"):
+        w.bind()
+    with pytest.raises(WiringError, match=r"fmu: cannot read the model description"):
+        w.bind(tmp_path / "plant.fmu")
 
 
 def test_fmu_model_build_failure_is_one_line(tmp_path):
