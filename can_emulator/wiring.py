@@ -88,8 +88,10 @@ CONTROLLER_PLACEHOLDERS = ("channel", "interface", "duration", "log", "run", "se
 """Placeholders a ``[controller] command`` may use (``{python}`` = the master's interpreter,
 ``{wiring}`` = the wiring file's absolute path)."""
 
-_NUMERIC_TYPES = {"Real", "Float64", "Float32", "Integer", "Int8", "UInt8", "Int16", "UInt16",
-                  "Int32", "UInt32", "Int64", "UInt64", "Boolean", "Enumeration"}
+CARRIED_TYPES = {"2": {"Real", "Integer", "Enumeration", "Boolean"},
+                 "3": {"Float64", "Int32", "Boolean"}}
+"""FMI types a bound variable may have, per FMI major version: those the master's FMU port reads
+and writes (FMI 2 Real/Integer/Enumeration/Boolean; FMI 3 Float64/Int32/Boolean)."""
 
 
 @dataclass(frozen=True)
@@ -408,7 +410,10 @@ class Wiring:
                 raise self._err("fmu", f"cannot read the model description of {fmu_path}: {e}") from None
         elif isinstance(model_description, (str, os.PathLike)):
             fmu_path = Path(model_description)
-            model_description = read_model_description(str(fmu_path))
+            try:
+                model_description = read_model_description(str(fmu_path))
+            except Exception as e:
+                raise self._err("fmu", f"cannot read the model description of {fmu_path}: {e}") from None
         return _Binder(self, model_description, fmu_path).bind()
 
 
@@ -543,6 +548,8 @@ class _Parser:
         bus = {"channel": None, "bitrate": 1_000_000, "clock": "lockstep", "tx_queue_len": None,
                "seed": 0, "faults": {}, "tx_latency": 0.0}
         bus.update(table)
+        if not isinstance(bus["faults"], dict):
+            raise self.err("bus.faults", f"must be a table of faults, got {bus['faults']!r}")
         check = {k: v for k, v in bus.items() if v is not None}
         check.setdefault("channel", "wiring-check")
         from .bus_server import BusConfig
@@ -619,6 +626,10 @@ class _Parser:
             raise self.err(f"{where}.can_id", f"must be an integer, got {can_id!r}")
         if not 1 <= can_id <= 0x7FF:
             raise self.err(f"{where}.can_id", f"0x{can_id:X} not in 1..0x7FF (11-bit, 0 is the reply ID)")
+        sensors = {v: k for k, v in SENSOR_IDS.items()}
+        if can_id in sensors:
+            raise self.err(f"{where}.can_id", f"CAN ID 0x{can_id:X} is the {sensors[can_id]} sensor "
+                           f"frame's ID")
         interface = m.get("interface", "setpoint")
         if interface not in COMMAND_QUANTITIES:
             raise self.err(f"{where}.interface", f"{interface!r}: one of {', '.join(COMMAND_QUANTITIES)}")
@@ -710,9 +721,6 @@ class _Parser:
             if m.can_id in ids:
                 raise self.err(f"{m.key}.can_id", f"duplicate CAN ID 0x{m.can_id:X} "
                                f"(also {ids[m.can_id]})")
-            if m.can_id in sensors:
-                raise self.err(f"{m.key}.can_id", f"CAN ID 0x{m.can_id:X} is the {sensors[m.can_id]} "
-                               f"sensor frame's ID")
             if m.can_id in replies:
                 raise self.err(f"{m.key}.can_id", f"CAN ID 0x{m.can_id:X} is the reply ID of "
                                f"{replies[m.can_id].key}")
@@ -780,6 +788,12 @@ class _Binder:
             raise self.err("fmu.fmi", f"the wiring asks for FMI {w.fmi} but {self.fmu_name()} is "
                                       f"FMI {version}")
         stop = w.stop_time      # None: the master's --duration decides
+        de = md.defaultExperiment
+        if de is not None and de.stepSize:
+            ratio = w.step / float(de.stepSize)
+            if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+                self.warnings.append(f"fmu.step: {w.step:g} s is not a multiple of the FMU's "
+                                     f"default experiment step {float(de.stepSize):g} s")
         start = [self.start_value(n, v, u) for n, (v, u) in w.start.items()]
         motors = [self.motor(m) for m in w.motors]
         encoders = [self.sensor(e, sp.ENCODER_IDS[e.joint]) for e in w.encoders]
@@ -841,8 +855,12 @@ class _Binder:
 
     def binding(self, spec: VarSpec, quantity: str, dims, role: str) -> VarBinding:
         v = self.lookup(spec.key, spec.var)
-        if v.type not in _NUMERIC_TYPES:
-            raise self.err(spec.key, f"{spec.var!r} is a {v.type}, not a number")
+        carried = CARRIED_TYPES[str(self.md.fmiVersion)[0]]
+        if v.type not in carried:
+            raise self.err(spec.key, f"{spec.var!r} is a {v.type}: a bound variable must be one of "
+                           f"{', '.join(sorted(carried))}")
+        if getattr(v, "dimensions", None):
+            raise self.err(spec.key, f"{spec.var!r} is an array (shape {tuple(v.shape)}): bind a scalar")
         if role == "command":
             tunable = v.causality == "parameter" and v.variability == "tunable"
             if v.causality not in _COMMAND_CAUSALITY and not tunable:
@@ -869,19 +887,19 @@ class _Binder:
         command = {q: self.binding(s, q, COMMAND_QUANTITIES[m.interface][q], "command")
                    for q, s in m.command.items()}
         state = {q: self.binding(s, q, STATE_QUANTITIES[q], "state") for q, s in m.state.items()}
-        if m.interface == "setpoint":
-            self.check_ranges(m, command)
+        self.check_ranges(m, command)
         n = 0 if m.law_substep is None else int(round(self.w.step / m.law_substep))
         return MotorBinding(m.name, m.can_id, dict(m.node_options), m.interface, m.law_substep,
                             command, state, n)
 
     def check_ranges(self, m: MotorSpec, command: dict):
         """The node's MIT ranges must fit the FMU's input bounds (the FMU rejects a value past
-        them); a node range narrower than the FMU's is legal but worth a warning."""
+        them); a node range narrower than the FMU's is legal but worth a warning. A torque
+        motor's law torque is limited to the torque range, so that range must fit ``tau``'s."""
         r = ak.mit_ranges(m.node_options.get("ranges", "AK80-9"))
         for q, lo, hi in (("p_des", r.p_min, r.p_max), ("v_des", r.v_min, r.v_max),
                           ("kp", r.kp_min, r.kp_max), ("kd", r.kd_min, r.kd_max),
-                          ("tau_ff", r.t_min, r.t_max)):
+                          ("tau_ff", r.t_min, r.t_max), ("tau", r.t_min, r.t_max)):
             b = command.get(q)
             if b is None:
                 continue
@@ -905,12 +923,19 @@ class _Binder:
     def start_value(self, name, value, unit):
         key = f"fmu.start.{name}"
         v = self.lookup(key, name)
+        if getattr(v, "dimensions", None):
+            raise self.err(key, f"{name!r} is an array (shape {tuple(v.shape)}): start values are "
+                           f"for scalars")
         settable = v.causality in ("parameter", "input", "structuralParameter") or (
             v.initial in ("exact", "approx") and v.variability != "constant")
         if not settable or v.variability == "constant":
             raise self.err(key, f"{name!r} has causality {v.causality!r}, variability "
                            f"{v.variability!r}: it takes no start value")
         t = v.type
+        settable_types = CARRIED_TYPES[str(self.md.fmiVersion)[0]] | {"String"}
+        if t not in settable_types:
+            raise self.err(key, f"{name!r} is a {t}: a start value can be set on "
+                           f"{', '.join(sorted(settable_types))}")
         if t == "String":
             if not isinstance(value, str):
                 raise self.err(key, f"{name!r} is a String, got {value!r}")
@@ -926,8 +951,10 @@ class _Binder:
         x = float(value)
         if unit is not None:
             declared = declared_unit(self.md, v)
-            src = self.unit_of(key, unit)
-            dst = self.unit_of(key, declared) if declared else Unit("", 1.0, 0.0, src.dims)
+            if not declared:
+                raise self.err(key, f"{name!r} declares no unit to convert {unit!r} to: give the "
+                               f"value in the FMU's own unit (a plain number)")
+            src, dst = self.unit_of(key, unit), self.unit_of(key, declared)
             if not _compatible(src.dims, dst.dims) and not _compatible(dst.dims, src.dims):
                 raise self.err(key, f"cannot convert {unit!r} ({_dims_text(src.dims)}) to {name!r}'s "
                                f"unit {declared!r} ({_dims_text(dst.dims)})")
@@ -974,3 +1001,71 @@ def shipped_wiring(name: str) -> Path:
         known = sorted(q.stem for q in WIRINGS_DIR.glob("*.toml"))
         raise WiringError(p, "", f"no shipped wiring {name!r}; shipped: {', '.join(known)}")
     return p
+
+
+# ---------------------------------------------------------------------------------------------
+# m03 wiring check
+# ---------------------------------------------------------------------------------------------
+
+def describe(b: BoundWiring) -> str:
+    """A human-readable table of a bound wiring (what `m03 wiring check` prints)."""
+    def var(v: VarBinding) -> str:
+        conv = "" if (v.gain == 1.0 and v.bias == 0.0) else f"  fmu = {v.gain:.10g} * si + {v.bias:.10g}"
+        return f"{v.name} (vr {v.vr}, {v.type}{', ' + v.unit if v.unit else ''}){conv}"
+    lines = [f"FMU {b.fmu_path} (FMI {b.fmi_version}, {b.model_identifier}); step {b.step:g} s; "
+             f"stop {b.stop_time if b.stop_time is not None else 'from --duration'}",
+             f"bus {', '.join(f'{k}={v}' for k, v in b.bus.items() if k != 'faults')}"
+             + (f", faults {b.bus['faults']}" if b.bus.get("faults") else "")]
+    for vr, t, value in b.start:
+        lines.append(f"start vr {vr} ({t}) = {value!r}")
+    for m in b.motors:
+        law = f", law every {m.law_substep:g} s ({m.law_substeps}/step)" if m.interface == "torque" else ""
+        lines.append(f"motor {m.name}: CAN ID {m.can_id}, {m.interface}{law}, ranges {m.ranges.name}")
+        for role, group in (("command", m.command), ("state", m.state)):
+            for q, v in group.items():
+                lines.append(f"  {role} {q:7s} <- {var(v)}" if role == "state" else
+                             f"  {role} {q:7s} -> {var(v)}")
+    for e in b.encoders:
+        lines.append(f"encoder {e.joint} (0x{e.can_id:X}, every {e.period:g} s): {var(e.var)}")
+    if b.imu is not None:
+        lines.append(f"imu (0x{sp.IMU_ORIENTATION_ID:X}/0x{sp.IMU_ACCEL_ID:X}, every {b.imu.period:g} s)")
+        for q in ("pitch", "rate", "ax", "az"):
+            lines.append(f"  {q:5s} <- {var(getattr(b.imu, q))}")
+    if b.controller.get("command"):
+        lines.append(f"controller: {shlex.join(b.controller['command'])}")
+    lines.append(f"record: {len(b.record)} variables")
+    lines += [f"warning: {w}" for w in b.warnings]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``m03 wiring check FILE``: parse a wiring, find (or build) its FMU, resolve every name."""
+    import argparse
+    ap = argparse.ArgumentParser(prog="m03 wiring", description=main.__doc__)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("check", help="validate a wiring file against its FMU and print the binding")
+    c.add_argument("wiring", help="wiring file, or the name of a shipped one (m03, joint_bench, ...)")
+    c.add_argument("--fmu", help="bind against this FMU instead of the wiring's [fmu]")
+    c.add_argument("--build-dir", help="where [fmu] model = ... is built (default build/fmu)")
+    c.add_argument("--no-fmu", action="store_true", help="only parse and check the schema")
+    sub.add_parser("list", help="list the shipped wirings")
+    args = ap.parse_args(sys.argv[1:] if argv is None else argv)
+    if args.cmd == "list":
+        for p in sorted(WIRINGS_DIR.glob("*.toml")):
+            print(p)
+        return 0
+    try:
+        path = Path(args.wiring)
+        if not path.exists() and "/" not in args.wiring:
+            path = shipped_wiring(args.wiring)
+        w = load_wiring(path)
+        if args.no_fmu:
+            print(f"{path}: schema ok ({len(w.motors)} motors, {len(w.encoders)} encoders, "
+                  f"imu {'yes' if w.imu else 'no'})")
+            return 0
+        fmu = Path(args.fmu) if args.fmu else w.fmu_path(args.build_dir)
+        print(describe(w.bind(fmu_path=fmu)))
+    except WiringError as e:
+        print(f"m03 wiring: {e}", file=sys.stderr)
+        return 1
+    return 0
