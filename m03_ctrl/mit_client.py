@@ -105,7 +105,7 @@ class MitClient:
     def handle(self, msg: can.Message) -> bool:
         """Take ``msg`` if it is a reply of one of our motors (True), else leave it (False)."""
         if (msg.arbitration_id != self.reply_id or msg.is_extended_id or msg.is_remote_frame
-                or msg.is_error_frame or not msg.is_rx or len(msg.data) == 0):
+                or msg.is_error_frame or len(msg.data) == 0):
             return False
         i = self._by_id.get(msg.data[0])
         if i is None:

@@ -119,6 +119,7 @@ class ControllerRun:
                            list(cfg.encoders), cfg.imu_ids is not None, self.estimate_names)
         self.stop = _Stop()
         self.unknown_frames = 0
+        self.own_frames = 0
         self.compute_us: list[float] = []
         self.tick_us: list[float] = []
         self.overruns = 0
@@ -136,7 +137,9 @@ class ControllerRun:
             if msg is None:
                 return n
             n += 1
-            if not self.client.handle(msg) and not self.sensors.handle(msg):
+            if not msg.is_rx:                       # our own frame (receive_own_messages)
+                self.own_frames += 1
+            elif not self.client.handle(msg) and not self.sensors.handle(msg):
                 self.unknown_frames += 1
 
     def _state(self) -> RobotState:
@@ -256,7 +259,7 @@ class ControllerRun:
             w2 = time.perf_counter()
             for i, c in enumerate(cmds):
                 client.send_command(i, c)
-            self._log_row(tk, t, now - tk, mode, ";".join(events), state, cmds, out)
+            self._log_row(tk, t, round(now - tk, 9), mode, ";".join(events), state, cmds, out)
             w3 = time.perf_counter()
             self.compute_us.append((w2 - w1) * 1e6)
             self.tick_us.append((w3 - w0) * 1e6)
@@ -317,6 +320,7 @@ class ControllerRun:
             "sensors": self.sensors.as_dict(),
             "send_errors": self.client.send_errors,
             "unknown_frames": self.unknown_frames,
+            "own_frames": self.own_frames,
             "overruns": self.overruns,
             "events": self.events,
             "compute_us": percentiles(self.compute_us),

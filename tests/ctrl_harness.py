@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -58,21 +59,81 @@ def lockstep_bus():
         yield srv
 
 
-def run_controller(srv, nodes, args, log: Path | None, extra_nodes=(), timeout=300.0) -> Run:
-    """Serve ``nodes`` in a thread on ``srv`` and run the controller process to its end."""
+def run_controller(srv, nodes, args, log: Path | None, extra_nodes=(), during=None,
+                   timeout=300.0) -> Run:
+    """Serve ``nodes`` in a thread on ``srv`` and run the controller process to its end.
+    ``during(proc, runner, node_bus)`` runs (in this thread) while the process runs."""
     # one member for all nodes: 6 replies and 6 sensor frames can be due at once, more than
     # the default transmit queue of 10 frames holds
     node_bus = join(srv, name="nodes", tx_queue_len=64)
     runner = NodeRunner(node_bus, list(nodes) + list(extra_nodes)).start()
     env = dict(os.environ, M03_CAN_DIR=srv.config.socket_dir)
     cmd = controller_cmd(srv.config.channel, *args, *(["--log", str(log)] if log else []))
+    stopped = False
     try:
-        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout,
-                              cwd=ROOT)
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True, cwd=ROOT)
+        try:
+            if during is not None:
+                stopped = during(proc, runner, node_bus)
+            out, err = proc.communicate(timeout=timeout)
+        except BaseException:
+            proc.kill()
+            proc.communicate()
+            raise
     finally:
-        runner.stop()
-        node_bus.shutdown()
-    return Run(proc, log)
+        if not stopped:
+            runner.stop()
+            node_bus.shutdown()
+    return Run(subprocess.CompletedProcess(cmd, proc.returncode, out, err), log)
+
+
+def wait_rows(log: Path, n: int, proc, timeout: float = 120.0) -> None:
+    """Wait (wall clock, generously) until the controller's log has ``n`` data rows."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if log.exists() and log.read_text().count("\n") > n:
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"controller ended early: {proc.communicate()}")
+        time.sleep(0.02)
+    raise AssertionError(f"log {log} did not reach {n} rows")
+
+
+class At:
+    """A pseudo-node that calls ``action(now)`` once at bus time ``t`` (in the runner thread, so
+    lockstep runs stay deterministic)."""
+
+    def __init__(self, t: float, action):
+        self.t, self.action, self.done = t, action, False
+
+    def attach(self, send):
+        pass
+
+    def handle(self, msg, now):
+        pass
+
+    def next_deadline(self):
+        return None if self.done else self.t
+
+    def poll(self, now):
+        if not self.done and now >= self.t:
+            self.done = True
+            self.action(now)
+
+
+class Silenced:
+    """Wraps a node: from bus time ``t_off`` on it hears nothing (so it sends no replies)."""
+
+    def __init__(self, node, t_off: float):
+        self.node, self.t_off = node, t_off
+
+    def __getattr__(self, name):
+        return getattr(self.node, name)
+
+    def handle(self, msg, now):
+        if now < self.t_off:
+            self.node.handle(msg, now)
 
 
 def m03_sensor_nodes(plants):
