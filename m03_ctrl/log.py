@@ -4,6 +4,7 @@ give byte-identical files; nothing wall-clock-dependent goes in (compute times g
 summary JSON)."""
 from __future__ import annotations
 
+import csv
 import math
 
 MOTOR_FIELDS = ("q", "dq", "tau", "temp", "err", "age", "p_des", "v_des", "kp", "kd", "t_ff")
@@ -18,8 +19,8 @@ def _fmt(x) -> str:
 
 
 class TickLog:
-    """Columns: t (bus time of the tick), t_loop (since the loop's first tick), late (wake-up
-    minus tick time: 0 in lockstep), mode (run/safe), event; per motor ``<m>.q .. <m>.t_ff``; per joint
+    """Columns: t (bus time of the tick), t_loop (since the loop's first tick), late (time the
+    tick's inputs were read minus tick time: 0 in lockstep), mode (run/safe), event; per motor ``<m>.q .. <m>.t_ff``; per joint
     ``<j>.q_ref, <j>.dq_ref, <j>.q_motor`` (joint angle from the motor angles); per encoder
     ``enc.<e>, enc.<e>.age``; IMU ``imu.pitch, imu.pitch_rate, imu.ax, imu.az, imu.age``; the
     estimates ``<knee>.e_k1_est`` (the paper's Sec. 3 estimator: issue 9; empty until then)."""
@@ -37,14 +38,15 @@ class TickLog:
         self.columns = cols
         self._f = open(path, "w", newline="") if path else None
         if self._f:
-            self._f.write(",".join(cols) + "\n")
+            self._w = csv.writer(self._f, lineterminator="\n")   # quotes events with commas
+            self._w.writerow(cols)
             self._f.flush()
         self.rows = 0
 
     def write(self, values: list) -> None:
         if self._f is None:
             return
-        self._f.write(",".join(_fmt(v) for v in values) + "\n")
+        self._w.writerow([_fmt(v) for v in values])
         self._f.flush()
         self.rows += 1
 

@@ -210,8 +210,8 @@ class ControllerRun:
         while True:
             tk = t0 + k * period
             w0 = time.perf_counter()
-            now = clock.now()
             self._drain()
+            now = clock.now()                # the inputs' time (= tk in lockstep)
             missed = client.end_period()
             w1 = time.perf_counter()
             t = tk - t0
@@ -259,7 +259,7 @@ class ControllerRun:
             w2 = time.perf_counter()
             for i, c in enumerate(cmds):
                 client.send_command(i, c)
-            self._log_row(tk, t, round(now - tk, 9), mode, ";".join(events), state, cmds, out)
+            self._log_row(now, tk, t, mode, ";".join(events), state, cmds, out)
             w3 = time.perf_counter()
             self.compute_us.append((w2 - w1) * 1e6)
             self.tick_us.append((w3 - w0) * 1e6)
@@ -284,23 +284,24 @@ class ControllerRun:
         self.exit_acks = [m.name for m, s, b in zip(self.cfg.motors, self.client.state, before)
                           if s.replies > b]
 
-    def _log_row(self, tk, t, late, mode, event, state, cmds, out) -> None:
-        """One CSV row; ``tk`` the tick's bus time, ``t`` the time since the loop started."""
-        row = [tk, t, late, mode, event]
+    def _log_row(self, now, tk, t, mode, event, state, cmds, out) -> None:
+        """One CSV row; ``tk`` the tick's time on the clock, ``now`` when the tick woke (the
+        same in lockstep), ``t`` the time since the loop started; ages are ``now`` - stamp."""
+        row = [tk, t, round(now - tk, 9), mode, event]
         for s, c in zip(self.client.state, cmds):
-            age = None if s.stamp is None else (tk - s.stamp)
+            age = None if s.stamp is None else (now - s.stamp)
             row += [s.q, s.dq, s.tau, s.temperature, s.error, age, c.p_des, c.v_des, c.kp, c.kd,
                     c.t_ff]
         for j in self.jmap.joints:
             row += [out.q_ref.get(j, math.nan), out.dq_ref.get(j, math.nan), state.joint_q[j]]
         for e in self.cfg.encoders:
             st = self.sensors.encoder_stamp[e]
-            row += [self.sensors.encoder[e], None if st is None else tk - st]
+            row += [self.sensors.encoder[e], None if st is None else now - st]
         if self.cfg.imu_ids is not None:
             imu = self.sensors.imu
             st = self.sensors.imu_stamp
             row += [imu["pitch"], imu["pitch_rate"], imu["ax"], imu["az"],
-                    None if st is None else tk - st]
+                    None if st is None else now - st]
         row += [out.estimates.get(n.replace("_est", ""), None) for n in self.estimate_names]
         self.log.write(row)
 

@@ -6,6 +6,7 @@ fault, a motor that never answers, SIGTERM, the hold task, python-can's own virt
 clock), and the modules the controller process imports."""
 from __future__ import annotations
 
+import csv
 import json
 import math
 import signal
@@ -316,20 +317,33 @@ def test_python_can_virtual_bus_on_the_wall_clock(tmp_path, capsys):
     ch = f"v{uuid.uuid4().hex[:8]}"
     nodes, plants = motor_nodes([1], watchdog_timeout=None)
     node_bus = can.Bus(interface="virtual", channel=ch)
-    mods = tmp_path / "mods.json"
     log = tmp_path / "v.csv"
     with NodeRunner(node_bus, nodes):
         code = main(["--interface", "virtual", "--channel", ch, "--config", "single_motor",
                      "--task", "hold", "--target", "0.2", "--move-time", "0.2", "--duration",
-                     "0.6", "--missing-limit", "1000", "--log", str(log),
-                     "--debug-modules", str(mods)])
+                     "0.6", "--missing-limit", "1000", "--log", str(log)])
     node_bus.shutdown()
     out = capsys.readouterr().out
     s = json.loads(out.strip().splitlines()[-1])
     assert code == 0 and s["clock"] == "wall"
     assert s["motors"]["joint"]["replies"] > 50
     assert plants[1].q == pytest.approx(0.2, abs=0.01)
-    ages = [float(r.split(",")[10]) for r in log.read_text().splitlines()[1:]]
+    with open(log, newline="") as f:
+        ages = [float(r["joint.age"]) for r in csv.DictReader(f)]
     assert all(0 <= a < 0.5 for a in ages)          # stamps converted to the loop's clock
-    if "can_emulator.interface" not in set(json.loads(mods.read_text())["before_bus"]) | set(sys.modules):
-        assert "can_emulator.interface" not in json.loads(mods.read_text())["at_exit"]
+
+
+def test_on_a_foreign_interface_no_emulator_module_but_the_codecs_is_loaded(tmp_path):
+    """With python-can's virtual interface nobody answers (exit 3), but the process's modules
+    show what the controller itself imports: of can_emulator only the two codecs."""
+    import subprocess
+    import sys
+    mods = tmp_path / "mods.json"
+    res = subprocess.run([sys.executable, "-m", "m03_ctrl", "--interface", "virtual", "--channel",
+                          "nobody", "--config", "single_motor", "--debug-modules", str(mods)],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 3 and "joint (CAN ID 1)" in res.stderr
+    loaded = json.loads(mods.read_text())["at_exit"]
+    assert {m for m in loaded if m.startswith("can_emulator")} == {
+        "can_emulator", "can_emulator.ak_protocol", "can_emulator.sensor_protocol"}
+    assert not [m for m in loaded if m.startswith(("fmpy", "m03_plant", "casadi", "numpy"))]
