@@ -173,6 +173,7 @@ class JointPdController:
         self.jmap, self.task = jmap, task
         self.kp = [gains[m.kind].kp for m in jmap.motors]
         self.kd = [gains[m.kind].kd for m in jmap.motors]
+        self.hold_gains = list(zip(self.kp, self.kd))   # (kp, kd) per motor for entering motor mode
 
     def start(self, t: float, state: RobotState) -> None:
         self.task.start(t, dict(state.joint_q))

@@ -160,21 +160,43 @@ class MitClient:
         return out
 
     # --- motor mode ---------------------------------------------------------------------------
-    def enter(self, clock, drain, retries: int, interval: float) -> list[int]:
-        """Enter motor mode on every motor: (limp command + FC) to each motor that has not
-        answered yet, ``retries`` times, ``interval`` s apart on ``clock``; ``drain()`` hands
-        the frames received so far to :meth:`handle`. Returns the indices that never answered."""
+    def enter(self, clock, drain, retries: int, interval: float, hold=None,
+              poll: float = 0.001) -> list[int]:
+        """Enter motor mode on every motor; returns the indices that never answered.
+
+        Per attempt, to each motor that has not answered yet: a limp command (zero gains: a
+        firmware that applies its last command on entering motor mode — DFKI's "kick" — then
+        applies nothing stale); once it has answered (its reply gives the position) and if
+        ``hold`` gives its (kp, kd), a hold command at that position; then FC. Replies are
+        awaited up to ``interval`` s, looking every ``poll`` s on ``clock`` (``drain()`` hands
+        received frames to :meth:`handle`), ``retries`` times. With ``hold``, a firmware that
+        applies its last command on FC holds the motor from that instant (no limp gap before
+        the first control period: a standing robot does not sag)."""
+        def await_replies(idx, before):
+            t_end = clock.now() + interval
+            while True:
+                step = min(poll, t_end - clock.now())
+                if step <= 0:
+                    break
+                clock.sleep(step)
+                drain()
+                if all(self.state[i].replies > before[i] for i in idx):
+                    break
+            return [i for i in idx if self.state[i].replies == before[i]]
+
         waiting = list(range(len(self.motors)))
         for _ in range(retries):
             before = [s.replies for s in self.state]
-            for i in waiting:            # (in two bursts: a transmit queue holds ~10 frames)
-                self.send_command(i, LIMP)
-            clock.sleep(interval / 2)
             for i in waiting:
+                self.send_command(i, LIMP)
+            await_replies(waiting, before)
+            before = [s.replies for s in self.state]
+            for i in waiting:
+                s = self.state[i]
+                if hold is not None and s.replies and math.isfinite(s.q):
+                    self.send_command(i, ak.MitCommand(s.q, 0.0, hold[i][0], hold[i][1], 0.0))
                 self.send_special(i, ak.Special.ENTER_MOTOR_MODE)
-            clock.sleep(interval / 2)
-            drain()
-            waiting = [i for i in waiting if self.state[i].replies == before[i]]
+            waiting = await_replies(waiting, before)
             if not waiting:
                 break
         for s in self.state:               # the start-up frames are no control period's

@@ -190,11 +190,14 @@ class ControllerRun:
 
     def _run(self) -> int:
         cfg, client, clock = self.cfg, self.client, self.clock
-        silent = client.enter(clock, self._drain, cfg.enter_retries, cfg.enter_retry_interval)
+        hold = getattr(self.controller, "hold_gains", None)
+        silent = client.enter(clock, self._drain, cfg.enter_retries, cfg.enter_retry_interval,
+                              hold=hold)
         if silent:
             names = ", ".join(f"{cfg.motors[i].name} (CAN ID {cfg.motors[i].can_id})" for i in silent)
             print(f"m03_ctrl: no reply entering motor mode from {names} after "
-                  f"{cfg.enter_retries} tries {cfg.enter_retry_interval:g} s apart",
+                  f"{cfg.enter_retries} tries (each waiting {cfg.enter_retry_interval:g} s for "
+                  f"a reply to a limp command and to FC)",
                   file=self.err, flush=True)
             self.reason = f"no reply entering motor mode: {names}"
             client.exit_all()

@@ -119,22 +119,36 @@ class FakeClock:
 def test_enter_retries_and_names_the_silent_motor():
     bus = FakeBus()
     c = MitClient(bus, motors())
+    answered = []
 
-    def drain():                                   # only motor 1 answers, on the third try
-        fcs = [m for m in bus.sent if bytes(m.data) == ak.ENTER_MOTOR_MODE and m.arbitration_id == 1]
-        if len(fcs) >= 3:
-            c.handle(reply(1, 0.1, 0, 0, HIP))
+    def drain():                    # motor 1 answers every frame to it from its 5th frame on
+        to1 = [m for m in bus.sent if m.arbitration_id == 1]
+        while len(answered) < len(to1):
+            answered.append(1)
+            if len(to1) >= 5:
+                c.handle(reply(1, 0.1, 0, 0, HIP))
     clock = FakeClock()
-    silent = c.enter(clock, drain, retries=5, interval=0.02)
+    silent = c.enter(clock, drain, retries=5, interval=0.02, hold=[(60.0, 2.0), (30.0, 1.0)])
     assert silent == [1]
     fc_to = [m.arbitration_id for m in bus.sent if bytes(m.data) == ak.ENTER_MOTOR_MODE]
     assert fc_to.count(1) == 3 and fc_to.count(2) == 5
-    # before each FC a limp command (zero gains): a firmware that applies its last command on
-    # entering motor mode applies nothing
-    limp = [m for m in bus.sent if bytes(m.data) != ak.ENTER_MOTOR_MODE]
-    assert all(ak.unpack_mit_command(m.data, AK).kp == 0 and
-               ak.unpack_mit_command(m.data, AK).kd == 0 for m in limp)
-    assert clock.t == pytest.approx(5 * 0.02)
+    # motor 1: limp, FC (unanswered) twice; then limp (answered), hold at the replied position, FC
+    to1 = [bytes(m.data) for m in bus.sent if m.arbitration_id == 1]
+    assert len(to1) == 7 and to1[-1] == ak.ENTER_MOTOR_MODE
+    hold = ak.unpack_mit_command(to1[-2], HIP)
+    assert hold.p_des == pytest.approx(0.1, abs=2 * HIP.p_quantum)
+    assert (round(hold.kp), round(hold.kd, 1)) == (60, 2.0)
+    # every other command before an FC is limp (zero gains): a firmware that applies its last
+    # command on entering motor mode applies nothing stale
+    limp = [d for d in to1[:-2] if d != ak.ENTER_MOTOR_MODE]
+    limp += [bytes(m.data) for m in bus.sent if m.arbitration_id == 2
+             and bytes(m.data) != ak.ENTER_MOTOR_MODE]
+    assert len(limp) == 3 + 5
+    assert all(ak.unpack_mit_command(d, AK).kp == 0 and ak.unpack_mit_command(d, AK).kd == 0
+               for d in limp)
+    # motor 2 never answers: each attempt waits the interval after the limp command and after
+    # FC (polling every 1 ms), 5 attempts
+    assert clock.t == pytest.approx(5 * 2 * 0.02)
     c.exit_all()
     assert [bytes(m.data) for m in bus.sent[-2:]] == [ak.EXIT_MOTOR_MODE] * 2
 

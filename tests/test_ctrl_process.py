@@ -248,7 +248,7 @@ def test_a_motor_that_never_answers_is_named_exit_3(tmp_path):
     with lockstep_bus() as srv:
         run = run_controller(srv, nodes, [], tmp_path / "x.csv")
     assert run.code == 3
-    assert "no reply entering motor mode from ankle_r (CAN ID 6) after 10 tries 0.02 s apart" in run.err
+    assert "no reply entering motor mode from ankle_r (CAN ID 6) after 10 tries" in run.err
     assert run.summary["periods"] == 0
     assert all(n.state == FirmwareState.REST for n in nodes)   # the others were let go again
 
