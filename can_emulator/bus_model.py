@@ -310,6 +310,7 @@ class BusModel:
         self._frame_cache: dict[bytes, FrameInfo] = {}   # by the 16 wire bytes (see FrameInfo)
         self.frame_hooks: list = []            # called (info, sof_ns, eof_ns, owner) per frame done
         self.leave_hooks: list = []            # called (member, why, now_ns) when a member is gone
+        self.join_hooks: list = []             # called (member) when a transport member joins
 
     def now(self) -> int:
         return self.vnow if self.lockstep else time.monotonic_ns() - self.epoch_ns
@@ -338,6 +339,9 @@ class BusModel:
         else:
             self.remote[m.id] = m
         self._routes.clear()
+        if not m.local:
+            for hook in self.join_hooks:
+                hook(m)
 
     def call_at(self, t_ns: int, fn) -> None:
         """Call ``fn(t_ns)`` when the bus reaches ``t_ns`` (lockstep: virtual time waits for it;

@@ -68,6 +68,8 @@ class RunOptions:
     duration: float
     clock: str = "lockstep"
     controller: list[str] | None = None   # command (placeholders filled), or None
+    controller_cwd: str | None = None     # its working folder (default: the current one)
+    controller_env: dict = field(default_factory=dict)   # added to its environment
     external: bool = False                # wait for a controller started by hand
     seed: int | None = None
     progress: bool = True
@@ -218,6 +220,7 @@ class CoSimulation:
         self.model = self.server
         self.model.frame_hooks.append(self._on_frame_done)
         self.model.leave_hooks.append(self._on_member_gone)
+        self.model.join_hooks.append(self._on_member_joined)
         # nodes: each its own member of the bus (its own transmit queue, as a real node)
         self.nodes = []
         for port, cfg in zip(self.motors, self.node_configs):
@@ -375,12 +378,19 @@ class CoSimulation:
             self._rows_total += self._row
             self._row = 0
 
+    def _on_member_joined(self, m) -> None:
+        if self.t_joined is None:
+            self.t_joined = time.monotonic()      # the run's wall clock starts here (lockstep:
+            self.cpu_joined = time.process_time()  # before it, the controller was starting up)
+
     def _on_member_gone(self, m, why: str, now_ns: int) -> None:
         """A member over the socket left: if it was the only one (the controller), note the bus
         time; the run goes on for GRACE_AFTER_DEATH (the motors' watchdogs act meanwhile)
         unless it left at the end."""
         if m.local or self.model.remote:
             return
+        if self.opt.external and not self.steps_done:
+            return   # a driver started by hand may leave and come back: the run goes on
         if self.steps_done:
             # the end: nothing may move the bus any more (in lockstep in-process members alone
             # would let time run on)
@@ -440,6 +450,7 @@ class CoSimulation:
         t_wall0 = time.monotonic()
         self.k = 0
         self.steps_done = False
+        self.t_joined = self.cpu_joined = None
         self._row = 0
         self._rows_total = 0
         self.participants: dict[str, dict] = {}
@@ -466,15 +477,20 @@ class CoSimulation:
             self.server.begin()
             if self.opt.controller:
                 ctrl_out = open(out / "controller.out", "w")
-                env = dict(os.environ, M03_CAN_DIR=sock_dir, PYTHONUNBUFFERED="1")
-                proc = subprocess.Popen(self.opt.controller, stdout=ctrl_out,
-                                        stderr=subprocess.STDOUT, env=env,
-                                        start_new_session=True)
+                env = dict(os.environ, **self.opt.controller_env, M03_CAN_DIR=sock_dir,
+                           PYTHONUNBUFFERED="1")
+                try:
+                    proc = subprocess.Popen(self.opt.controller, stdout=ctrl_out,
+                                            stderr=subprocess.STDOUT, env=env,
+                                            cwd=self.opt.controller_cwd, start_new_session=True)
+                except OSError as exc:
+                    raise CosimError(f"cannot start the controller {self.opt.controller[0]!r}: "
+                                     f"{exc}") from None
                 self.participants["controller"] = {"command": self.opt.controller,
                                                    "pid": proc.pid}
             cpu0 = time.process_time()
             self._loop(proc, t_wall0)
-            self.loop_cpu = time.process_time() - cpu0
+            self.loop_cpu = time.process_time() - (self.cpu_joined or cpu0)
         except (FmuError, CosimError) as exc:
             self._end(str(exc), early=True)
         except RuntimeError as exc:      # e.g. a bus server already runs on the channel
@@ -549,7 +565,9 @@ class CoSimulation:
                     break
             elif self.steps_done and self.opt.external:
                 break
-        self.loop_wall = time.monotonic() - t_wall0
+        t_end = time.monotonic()
+        self.loop_wall = t_end - (self.t_joined or t_wall0)
+        self.startup_wall = (self.t_joined - t_wall0) if self.t_joined else 0.0
         if bar is not None:
             bar.close()
 
@@ -602,6 +620,7 @@ class CoSimulation:
             "wall_time_s": getattr(self, "loop_wall", wall),
             "real_time_factor": (sim_t / self.loop_wall) if getattr(self, "loop_wall", 0) else None,
             "master_cpu_time_s": getattr(self, "loop_cpu", None),
+            "startup_wall_time_s": getattr(self, "startup_wall", None),
             "frames": stats["frames"] if stats else 0,
             "bus_load": stats.get("bus_load") if stats else None,
             "latency_command_to_reply_s": self._latency.summary() | {"n": self._latency.n},
@@ -804,6 +823,7 @@ def main(argv: list[str] | None = None) -> int:
                   duration=f"{duration:g}", log=str(out / "controller.csv"), run=str(out),
                   seed=str(args.seed if args.seed is not None else bound.bus.get("seed", 0)))
     controller = None
+    ctrl_cwd, ctrl_env = None, {}
     if not args.external:
         try:
             if args.controller:
@@ -811,12 +831,15 @@ def main(argv: list[str] | None = None) -> int:
                                           wiring=str(bound.source)) for part in args.controller]
             elif bound.controller.get("command"):
                 controller = bound.controller_command(**values)
+                ctrl_cwd = bound.controller.get("cwd")
+                ctrl_env = bound.controller.get("env") or {}
         except (KeyError, IndexError, ValueError) as exc:
             print(f"m03 cosim: controller command: unknown placeholder {exc}", file=sys.stderr)
             return 2
     opts = RunOptions(out=out, duration=duration, clock=clock, controller=controller,
                       external=args.external, seed=args.seed, progress=not args.no_progress,
-                      figures=not args.no_figures, socket_dir=args.socket_dir)
+                      figures=not args.no_figures, socket_dir=args.socket_dir,
+                      controller_cwd=ctrl_cwd, controller_env=ctrl_env)
     try:
         sim = CoSimulation(bound, fmu, opts)
         if args.external:
