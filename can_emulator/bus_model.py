@@ -573,16 +573,36 @@ class BusModel:
         """Start the next frame if the bus is free at ``now`` (realtime: up to
         ``decide_ahead_ns`` later, see __init__); True if one started."""
         horizon = now + self.decide_ahead_ns
-        if self.busy_until > horizon:
+        busy_until = self.busy_until
+        if busy_until > horizon:
             return False
-        ready = self._earliest_ready()
+        # one pass over the senders: the earliest ready head decides the SOF, then every head
+        # ready by then competes (what _earliest_ready and _heads give, without two scans)
+        senders = self._senders()
+        babbler = self.babbler
+        ready = None
+        for m in senders:
+            if not m.on_wire:
+                q = m.queue[0].queued_ns
+                if ready is None or q < ready:
+                    ready = q
+        if babbler is not None and (ready is None or babbler.next_ns < ready):
+            ready = babbler.next_ns
         if ready is None:
             return False
-        sof = max(self.busy_until, ready)
+        sof = busy_until if busy_until > ready else ready
         if sof > horizon:
             return False
-        heads = self._heads(sof)
-        winner = min(heads, key=lambda p: p.key)
+        winner = None
+        for m in senders:
+            if not m.on_wire:
+                p = m.queue[0]
+                if p.queued_ns <= sof and (winner is None or p.key < winner.key):
+                    winner = p
+        if babbler is not None and babbler.next_ns <= sof:
+            p = babbler.head()
+            if winner is None or p.key < winner.key:
+                winner = p
         self._transmit(winner, sof)
         return True
 
@@ -825,6 +845,9 @@ class BusModel:
     def _run_due(self, max_steps: int = 2000) -> None:
         # bounded, so that the server keeps reading its sockets (and can be stopped) however
         # busy the bus is
+        if self.lockstep:
+            self._run_due_lockstep(max_steps)
+            return
         for _ in range(max_steps):
             now = self.now()
             progressed = False
@@ -867,6 +890,52 @@ class BusModel:
                 continue
             if not progressed:
                 return
+
+    def _run_due_lockstep(self, max_steps: int) -> None:
+        """Lockstep: run everything due, advance virtual time while every member waits."""
+        events = self.events
+        remote = self.remote
+        pop = heapq.heappop
+        for _ in range(max_steps):
+            now = self.vnow
+            progressed = False
+            while events and events[0][0] <= now:
+                t, _seq, kind, data = pop(events)
+                if kind == "eof":
+                    p, sof, eof, receivers = data
+                    packed = p.info.packed
+                    for m, flags in receivers:
+                        self._deliver(m, packed, eof, flags)
+                    self._complete(p, sof, eof)
+                elif kind == "call":
+                    data(t)
+                elif kind == "deliver":
+                    m, packed, flags = data
+                    self._deliver(m, packed, t, flags)
+                elif kind in ("restart", "recovered"):
+                    self._on_recovery_event(kind, *data)
+                else:
+                    self._complete(*data)
+                progressed = True
+            if remote:
+                for m in list(remote.values()):
+                    w = m.waiting
+                    if w is not None and w[0] <= now:
+                        m.waiting = None
+                        self._wake(m, now)
+                        progressed = True
+            advance = self._may_advance()
+            if advance and self.busy_until <= now and self._arbitrate(now):
+                continue
+            if progressed:
+                continue
+            if advance:
+                t = self._next_event()
+                if t is not None and t > now:
+                    self.vnow = t
+                    continue
+            self._maybe_speculate()   # (only at rest: nothing due, nothing to advance to)
+            return
 
     # -- lockstep lookahead --------------------------------------------------------------------------
     def _maybe_speculate(self) -> None:

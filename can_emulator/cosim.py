@@ -53,6 +53,7 @@ from .tiny_plant import mit_torque
 log = logging.getLogger("can_emulator.cosim")
 
 _CAN_FRAME = struct.Struct("=IB3x8s")
+_RAW_FRAME = struct.Struct("=q16s")   # can.frames records: end of frame (ns), struct can_frame
 _MIT_COMMAND = ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")
 GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
 
@@ -424,15 +425,13 @@ class CoSimulation:
             self._flush_frames()
 
     def _flush_frames(self) -> None:
-        w = self._can_writer
-        ch = self.config.channel
-        for eof, packed in self._frames:
-            can_id, dlc, data = _CAN_FRAME.unpack(packed)
-            ext = bool(can_id & CAN_EFF_FLAG)
-            w.on_message_received(can.Message(
-                timestamp=eof * 1e-9, arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF),
-                is_extended_id=ext, is_remote_frame=bool(can_id & CAN_RTR_FLAG), dlc=dlc,
-                data=data[:dlc], channel=ch, check=False))
+        """Append the frames so far to ``can.frames`` (raw: end of frame ns + struct can_frame,
+        24 bytes each; the run's own loop writes no text). ``can.log`` is made from it at the
+        end by python-can's writer."""
+        f = self._raw_can
+        pack = _RAW_FRAME.pack
+        f.write(b"".join(pack(eof, packed) for eof, packed in self._frames))
+        f.flush()
         self._frames.clear()
 
     def latency_samples(self) -> array:
@@ -466,8 +465,7 @@ class CoSimulation:
             self._chunk = np.zeros((1000, len(self.columns)))
             self._sig_file = open(out / "signals.f64", "wb")
             (out / "signals.columns.json").write_text(json.dumps(self.columns))
-            self._can_file = open(out / "can.log", "w")
-            self._can_writer = can.CanutilsLogWriter(self._can_file, channel=self.config.channel)
+            self._raw_can = open(out / "can.frames", "wb")
             self._record(0)
             self._latch_inputs() if not self.torque_ports else None
             self.model.call_at(self.h_ns, self._step)
@@ -587,10 +585,10 @@ class CoSimulation:
             self._flush_signals()
             self._sig_file.close()
             files["signals"] = _write_signals_csv(out, self.columns)
-        if hasattr(self, "_can_writer"):
+        if hasattr(self, "_raw_can"):
             self._flush_frames()
-            self._can_writer.stop()
-            files["can_log"] = "can.log"
+            self._raw_can.close()
+            files["can_log"] = _write_can_log(out, self.config.channel)
         stats = None
         if hasattr(self, "server"):
             stats = self.server.snapshot()
@@ -689,6 +687,25 @@ def _write_signals_csv(out: Path, columns: list[str]) -> str | None:
                fmt="%.10g")
     raw.unlink()
     return "signals.csv"
+
+
+def _write_can_log(out: Path, channel: str) -> str:
+    """``can.frames`` -> ``can.log`` (candump format) with python-can's writer; the raw file goes."""
+    raw = out / "can.frames"
+    data = raw.read_bytes()
+    n = len(data) // _RAW_FRAME.size
+    with open(out / "can.log", "w") as f:
+        w = can.CanutilsLogWriter(f, channel=channel)
+        for eof, packed in _RAW_FRAME.iter_unpack(data[:n * _RAW_FRAME.size]):
+            can_id, dlc, payload = _CAN_FRAME.unpack(packed)
+            ext = bool(can_id & CAN_EFF_FLAG)
+            w.on_message_received(can.Message(
+                timestamp=eof * 1e-9, arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF),
+                is_extended_id=ext, is_remote_frame=bool(can_id & CAN_RTR_FLAG), dlc=dlc,
+                data=payload[:dlc], channel=channel, check=False))
+        w.stop()
+    raw.unlink()
+    return "can.log"
 
 
 def load_signals(run: Path) -> dict[str, np.ndarray]:
