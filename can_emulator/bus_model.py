@@ -386,7 +386,7 @@ class BusModel:
         if op == "stats":
             return self.snapshot()
         if op == "write_stats":
-            return self.write_stats(req["path"])
+            return self.write_stats(self._stats_path(req["path"]))
         if op == "tx_status":
             return {"queued": m.occupancy(), "tx_done": m.tx_done, "state": m.state,
                     "tec": m.tec, "rec": m.rec}
@@ -1070,6 +1070,10 @@ class BusModel:
         snap["clock"] = self.config.clock
         snap["faults"] = self.faults.to_dict()
         return snap
+
+    def _stats_path(self, path) -> Path:
+        """Where a member may have the bus write its statistics (the server narrows this)."""
+        return Path(path)
 
     def write_stats(self, path) -> str:
         path = Path(path)

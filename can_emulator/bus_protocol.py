@@ -57,6 +57,8 @@ SPEC_ENTRY = struct.Struct("=qB7x16s")   # lookahead frame: timestamp ns, FRAME 
 MAX_DATAGRAM = 1 << 18   # bytes; members read into a buffer this big, the server never sends more
 MAX_LOOKAHEAD = (MAX_DATAGRAM - HEADER_SIZE - 16) // SPEC_ENTRY.size   # 8191 frames
 
+REPLY_MORE = 0x01      # REPLY: more pieces of this answer follow (concatenate the payloads)
+REPLY_CHUNK = 60000    # bytes of JSON per REPLY datagram
 WAIT_ON_FRAME = 0x01   # a frame delivered to the member ends the wait (recv); else only the deadline
 FRAME_OWN = 0x01       # this is the member's own frame echoed back (receive_own_messages)
 FRAME_WOKE = 0x02      # lockstep: this frame ended the member's recv wait; SPEC_ENTRY records

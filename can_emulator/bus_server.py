@@ -56,6 +56,7 @@ class SocketMember(Member):
         self.backlog_frames = 0
         self.deferred: list[bytes] | None = None  # lockstep: its waking FRAME and what follows
         self.held: list[bytes] = []   # lockstep, asleep: SPEC_ENTRY records for its WAKE
+        self.reset_seen = False       # its connection reported ECONNRESET (reading on to EOF)
 
 
 class BusServer(BusModel):
@@ -251,14 +252,30 @@ class BusServer(BusModel):
         # queue behind it and cannot compete) are read, not after them
         for _ in range(self._reads_per_round):
             try:
-                n = recv_into(buf)
+                n = recv_into(buf, len(buf), socket.MSG_TRUNC)   # n: the datagram's real size
             except (BlockingIOError, InterruptedError):
                 return
+            except ConnectionResetError:
+                # Linux says this first when the peer died with data unread, then hands over
+                # the datagrams it had sent, then end of stream: keep reading to the end
+                if m.reset_seen:
+                    n = 0
+                else:
+                    m.reset_seen = True
+                    continue
             except OSError:
                 n = 0
             if not n:
+                if not self._hung_up(m):
+                    self._reject(m, "malformed", "empty datagram (a datagram needs the 16-byte "
+                                                 "header)")
+                    continue
                 self._remove(m, "closed the connection")
                 return
+            if n > len(buf):
+                self._reject(m, "malformed", f"datagram of {n} bytes exceeds the {len(buf)}-byte "
+                                             f"limit (not read)")
+                continue
             if n == send_size and buf[0] == bp.SEND and m.joined and not m.control_only:
                 # the hot path: one frame (same checks as _handle, without its general dispatch)
                 if m.spec:
@@ -270,6 +287,15 @@ class BusServer(BusModel):
             self._handle(m, bytes(view[:n]))
             if m.fd not in members:
                 return
+
+    @staticmethod
+    def _hung_up(m: SocketMember) -> bool:
+        """After a 0-byte read: end of stream (the peer closed) rather than an empty datagram."""
+        if m.reset_seen:
+            return True
+        p = select.poll()
+        p.register(m.fd, select.POLLIN | select.POLLHUP | select.POLLRDHUP)
+        return any(ev & (select.POLLHUP | select.POLLRDHUP) for _fd, ev in p.poll(0))
 
     # -- messages from members ----------------------------------------------------------------------
     def _handle(self, m: Member, data: bytes) -> None:
@@ -356,7 +382,15 @@ class BusServer(BusModel):
             answer = {"ok": True, "result": result}
         except Exception as exc:  # a bad request must not take the bus down
             answer = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
-        self._send(m, bp.pack_json(bp.REPLY, answer, aux=req_id, time_ns=self.now()), control=True)
+        body = json.dumps(answer, separators=(",", ":")).encode()
+        # a reply of any size: in pieces of at most REPLY_CHUNK bytes, all but the last flagged
+        # REPLY_MORE (a member reads at most MAX_DATAGRAM per datagram)
+        now = self.now()
+        for i in range(0, max(len(body), 1), bp.REPLY_CHUNK):
+            piece = body[i:i + bp.REPLY_CHUNK]
+            more = bp.REPLY_MORE if i + bp.REPLY_CHUNK < len(body) else 0
+            self._send(m, bp.pack(bp.REPLY, piece, flags=more, aux=req_id, time_ns=now),
+                       control=True)
 
     # -- the model's transport hooks ------------------------------------------------------------------
     def _hand_frame(self, m: SocketMember, packed: bytes, t: int, flags: int) -> None:
@@ -415,6 +449,17 @@ class BusServer(BusModel):
                 pass
             if not self.members:
                 self._last_member_wall = time.monotonic()
+
+    def _stats_path(self, path) -> Path:
+        """Over the control channel the server writes only into its own socket folder (a member
+        must not make it write anywhere it can)."""
+        folder = self.path.parent.resolve()
+        target = Path(path)
+        target = (folder / target).resolve() if not target.is_absolute() else target.resolve()
+        if target.parent != folder:
+            raise ValueError(f"write_stats: {path} is outside the bus's folder {folder}; use "
+                             f"bus_stats() and write the file yourself")
+        return target
 
     def _send_ctrl(self, m: Member, kind: int, obj: dict) -> None:
         self._send(m, bp.pack_json(kind, obj, time_ns=self.now()), control=True)

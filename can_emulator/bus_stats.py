@@ -11,14 +11,17 @@ from array import array
 from collections import Counter
 
 SAMPLES = 1_000_000
+ID_SAMPLES = 20_000     # per-ID latency reservoir (per-ID percentiles; memory stays bounded)
+MAX_IDS = 4096          # IDs counted one by one; frames of further IDs go to "other"
 
 
 class Series:
     """Exact count/sum/min/max of integer nanoseconds plus a bounded sample for percentiles."""
 
-    __slots__ = ("n", "total", "lo", "hi", "sample", "_rng")
+    __slots__ = ("n", "total", "lo", "hi", "sample", "_rng", "cap")
 
-    def __init__(self):
+    def __init__(self, cap: int | None = None):
+        self.cap = SAMPLES if cap is None else cap   # (read at construction: tests patch it)
         self.n = 0
         self.total = 0
         self.lo = None
@@ -33,13 +36,13 @@ class Series:
             self.lo = v
         if self.hi is None or v > self.hi:
             self.hi = v
-        if len(self.sample) < SAMPLES:
+        if len(self.sample) < self.cap:
             self.sample.append(v)
         else:  # reservoir sampling (Vitter's algorithm R)
             if self._rng is None:
                 self._rng = random.Random(0)
             j = self._rng.randrange(self.n)
-            if j < SAMPLES:
+            if j < self.cap:
                 self.sample[j] = v
 
     def summary(self) -> dict:
@@ -66,7 +69,7 @@ class IdStats:
         self.count = 0
         self.bits = 0
         self.busy_ns = 0
-        self.latency = Series()
+        self.latency = Series(ID_SAMPLES)
 
 
 class BusStats:
@@ -87,9 +90,14 @@ class BusStats:
 
     def frame_done(self, extended: bool, arbitration_id: int, bits: int, busy_ns: int,
                    latency_ns: int) -> None:
-        s = self.per_id.get((extended, arbitration_id))
+        key = (extended, arbitration_id)
+        s = self.per_id.get(key)
         if s is None:
-            s = self.per_id[(extended, arbitration_id)] = IdStats()
+            if len(self.per_id) >= MAX_IDS:
+                key = (None, 0)              # the "other" bucket (bounded memory)
+                s = self.per_id.get(key)
+            if s is None:
+                s = self.per_id[key] = IdStats()
         s.count += 1
         s.bits += bits
         s.busy_ns += busy_ns
@@ -106,8 +114,10 @@ class BusStats:
     def snapshot(self, now_ns: int, members: list[dict] | None = None) -> dict:
         elapsed = now_ns * 1e-9
         per_id = {}
-        for (ext, ident), s in sorted(self.per_id.items(), key=lambda kv: (kv[0][0], kv[0][1])):
-            per_id[f"0x{ident:08X}" if ext else f"0x{ident:03X}"] = {
+        for (ext, ident), s in sorted(self.per_id.items(),
+                                      key=lambda kv: (kv[0][0] is None, bool(kv[0][0]), kv[0][1])):
+            name = "other" if ext is None else f"0x{ident:08X}" if ext else f"0x{ident:03X}"
+            per_id[name] = {
                 "extended": ext,
                 "count": s.count,
                 "bits": s.bits,

@@ -40,6 +40,7 @@ import errno
 import fcntl
 import itertools
 import json
+from pathlib import Path
 import logging
 import os
 import select
@@ -137,6 +138,7 @@ class EmulatorBus(BusABC):
         self._lock = threading.RLock()
         self._reply_cv = threading.Condition()
         self._replies: dict[int, dict] = {}
+        self._reply_parts: dict[int, list[bytes]] = {}
         self._req_ids = itertools.count(1)
         if not 1 <= int(rx_queue_len) <= 1 << 24:
             raise ValueError(f"rx_queue_len {rx_queue_len!r}: 1 .. {1 << 24} frames")
@@ -309,8 +311,15 @@ class EmulatorBus(BusABC):
                 self._done_hint = aux
             self._woken = True
         elif kind == bp.REPLY:
+            piece = data[bp.HEADER_SIZE:]
+            if flags & bp.REPLY_MORE:          # a large answer comes in pieces
+                self._reply_parts.setdefault(aux, []).append(piece)
+                return
+            parts = self._reply_parts.pop(aux, None)
+            if parts:
+                piece = b"".join(parts) + piece
             with self._reply_cv:
-                self._replies[aux] = json.loads(data[bp.HEADER_SIZE:])
+                self._replies[aux] = json.loads(piece)
                 self._reply_cv.notify_all()
         elif kind == bp.NOTICE:
             body = json.loads(data[bp.HEADER_SIZE:])
@@ -623,8 +632,14 @@ class EmulatorBus(BusABC):
         return self._request("stats")
 
     def write_bus_stats(self, path) -> str:
-        """Have the server write its statistics as JSON to ``path``; returns the path."""
-        return self._request("write_stats", path=os.fspath(os.path.abspath(path)))
+        """Write the server's statistics (:meth:`bus_stats`) as JSON to ``path``, from this
+        process (the server writes files only into its own socket folder); returns the path."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps(self.bus_stats(), indent=2, allow_nan=True))
+        tmp.replace(path)
+        return str(path)
 
     def set_faults(self, seed: int | None = None, **faults) -> dict:
         """Replace the bus's active faults (see :class:`can_emulator.bus_faults.Faults`)."""

@@ -32,6 +32,7 @@ class NodeRunner:
         self.bus = bus
         self.nodes = list(nodes)
         self.clock = clock if clock is not None else clock_of(bus)
+        self._bus_time = clock is None and getattr(bus, "clock", None) is not None
         self.max_wait = float(max_wait)
         self.frames_received = 0
         self.error: BaseException | None = None
@@ -57,7 +58,10 @@ class NodeRunner:
         msg = self.bus.recv(timeout)
         if msg is not None:
             self.frames_received += 1
-            now = self.clock.now()
+            # on the project's bus a frame's timestamp is its end of frame in bus time: the
+            # firmware acts (and times its watchdog) from then, not from when this process got
+            # to it (in realtime that can be milliseconds later); elsewhere the time it is handled
+            now = msg.timestamp if self._bus_time else self.clock.now()
             for node in self.nodes:
                 node.handle(msg, now)
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import os
 import signal
+import time
 import sys
 
 import can
@@ -84,6 +85,8 @@ def die(a) -> int:
     bus = open_bus(a, name="doomed", tx_queue_len=max(a.frames, 1))
     if a.wait_first:
         bus.recv(None)  # wait for any frame, then flood and die
+    if a.sleep_first:
+        time.sleep(a.sleep_first)  # frames sent meanwhile stay unread in its socket
     for i in range(a.frames):
         bus.send(can.Message(arbitration_id=0x400 + i, is_extended_id=False, data=b"\x55" * 8))
     os.kill(os.getpid(), signal.SIGKILL)
@@ -103,6 +106,7 @@ def main(argv=None) -> int:
     p.add_argument("--latency", type=float, default=0.0)
     p.add_argument("--frames", type=int, default=20)
     p.add_argument("--wait-first", action="store_true")
+    p.add_argument("--sleep-first", type=float, default=0.0)
     a = p.parse_args(argv)
     return {"responder": responder, "controller": controller, "listener": listener,
             "die": die}[a.role](a)

@@ -193,3 +193,49 @@ def test_motors_cli_process_serves_a_client_on_the_emulated_bus(stop_signal):
     assert proc.returncode == 0, err
     stats = json.loads(out.strip().splitlines()[-1])
     assert stats["motors"]["1"]["replies"] == 1 and stats["motors"]["2"]["replies"] == 1
+
+
+def test_node_acts_at_the_frames_bus_time_not_when_the_runner_got_to_it():
+    """On the project's bus (a bus with a ``clock``) the node times a command — and so its
+    watchdog — from the frame's end-of-frame timestamp: a runner that got to the frame 3 ms
+    late (realtime, a busy process) still goes limp 25 ms after the command ended."""
+    import can as _can
+    from can_emulator import ak_protocol as _ak
+    from can_emulator.ak_node import AkNode as _AkNode, AkNodeConfig as _Cfg
+    from can_emulator.node_runner import NodeRunner as _Runner
+    from can_emulator.tiny_plant import TinyPlant as _Tiny
+
+    class LateClock:
+        t = 0.0
+
+        def now(self):
+            return self.t
+
+        def sleep(self, s):
+            self.t += s
+
+    class FakeBus:
+        def __init__(self):
+            self.clock = LateClock()
+            self.queue = [_can.Message(timestamp=1.000, arbitration_id=1, is_extended_id=False,
+                                       data=_ak.ENTER_MOTOR_MODE),
+                          _can.Message(timestamp=1.010, arbitration_id=1, is_extended_id=False,
+                                       data=_ak.pack_mit_command(0.1, 0, 10, 1, 0))]
+
+        def recv(self, timeout=None):
+            if self.queue:
+                msg = self.queue.pop(0)
+                self.clock.t = msg.timestamp + 0.003      # handled 3 ms after its end of frame
+                return msg
+            self.clock.t += timeout or 0
+            return None
+
+        def send(self, msg):
+            pass
+
+    bus = FakeBus()
+    node = _AkNode(_Cfg(motor_id=1), _Tiny())
+    runner = _Runner(bus, [node])
+    runner.step()
+    runner.step()
+    assert node._last_command_time == pytest.approx(1.010)    # the frame's time, not 1.013

@@ -218,6 +218,67 @@ def test_member_dying_mid_send_realtime():
     assert [m.arbitration_id for m in received] == [0x400 + i for i in range(len(received))]
 
 
+def test_member_gone_with_unread_data_loses_no_sent_frame_uncounted(tmp_path):
+    """Linux reports ECONNRESET to the server for a dead peer that left data unread (here: its
+    WELCOME) before it hands over the datagrams that peer had sent: the server keeps reading to
+    the end of the stream, so every frame the member sent is on the bus or counted member_gone
+    (it used to take the error for the end and lose them silently)."""
+    from can_emulator import bus_protocol as bp
+    from can_emulator.bus_server import BusConfig, BusServer
+    srv = BusServer(BusConfig(channel="reset", clock="lockstep", socket_dir=str(tmp_path)))
+    try:
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        sock.connect(str(srv.path))
+        sock.send(bp.pack_json(bp.HELLO, {"version": bp.PROTOCOL_VERSION, "name": "doomed",
+                                          "tx_queue_len": 100}))
+        for _ in range(20):
+            srv.serve_once(max_block=0.05)
+            if any(m.name == "doomed" for m in srv.by_id.values()):
+                break
+        # it never reads the WELCOME, sends 50 frames and is gone before the server reads them
+        for i in range(50):
+            sock.send(bp.pack(bp.SEND, struct.pack("=IB3x8s", 0x400 + i, 1, b"\x55")))
+        sock.close()
+        for _ in range(20):
+            srv.serve_once(max_block=0.05)
+        stats = srv.snapshot()
+    finally:
+        srv.close()
+    assert not stats["members"]
+    assert stats["frames"] + stats["dropped"].get("member_gone", 0) == 50
+
+
+def test_empty_datagram_is_malformed_not_a_disconnect(tmp_path):
+    from can_emulator import bus_protocol as bp
+    from can_emulator.bus_server import BusConfig, BusServer
+    srv = BusServer(BusConfig(channel="empty", clock="lockstep", socket_dir=str(tmp_path)))
+    try:
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        sock.connect(str(srv.path))
+        sock.send(bp.pack_json(bp.HELLO, {"version": bp.PROTOCOL_VERSION, "name": "terse"}))
+        sock.send(b"")
+        sock.send(bp.pack(bp.SEND, struct.pack("=IB3x8s", 0x123, 1, b"\x01")))
+        for _ in range(10):
+            srv.serve_once(max_block=0.05)
+        stats = srv.snapshot()
+        notices = []
+        sock.setblocking(False)
+        while True:
+            try:
+                data = sock.recv(65536)
+            except BlockingIOError:
+                break
+            if data[0] == bp.NOTICE:
+                notices.append(json.loads(data[bp.HEADER_SIZE:]))
+        sock.close()
+    finally:
+        srv.close()
+    assert [m["name"] for m in stats["members"]] == ["terse"]     # still a member
+    assert stats["dropped"] == {"malformed": 1}
+    assert stats["members"][0]["queued"] == 1                     # its next frame was taken
+    assert any("empty datagram" in n.get("error", "") for n in notices)
+
+
 def test_receiver_gone_at_delivery_is_removed_and_the_bus_goes_on(tmp_path):
     """A member whose connection is found dead only when a frame is delivered to it (its end
     closed, the server has not read the hang-up yet) is removed; the frame still reaches the
@@ -265,3 +326,54 @@ def test_out_of_range_from_python_can_gets_clear_error_and_bus_unaffected():
         finally:
             a.shutdown()
             b.shutdown()
+
+
+def test_statistics_of_many_ids_are_bounded_and_readable(tmp_path, monkeypatch):
+    """6,000 distinct extended IDs: the per-ID table stops at MAX_IDS (the rest is "other"),
+    and bus_stats() answers however large the reply (in pieces), where it used to fail to parse
+    once ~1,500 IDs had been seen."""
+    from can_emulator import bus_stats
+    with bus_server() as srv:
+        def flood(bus):
+            for i in range(6000):
+                bus.send(can.Message(arbitration_id=0x100000 + i, is_extended_id=True,
+                                     data=b"\x01"))
+                bus.clock.sleep(0.0002)
+        run_members(srv, (flood, {"tx_queue_len": 64}))
+        ctl = join(srv, control_only=True)
+        stats = ctl.bus_stats()
+        ctl.shutdown()
+    assert stats["frames"] == 6000
+    assert len(stats["per_id"]) == bus_stats.MAX_IDS + 1
+    assert stats["per_id"]["other"]["count"] == 6000 - bus_stats.MAX_IDS
+    assert sum(v["count"] for v in stats["per_id"].values()) == 6000
+
+
+def test_oversized_datagram_and_stats_outside_the_folder_are_refused(tmp_path):
+    from can_emulator import bus_protocol as bp
+    from can_emulator.bus_server import BusConfig, BusServer
+    srv = BusServer(BusConfig(channel="big", clock="lockstep", socket_dir=str(tmp_path)))
+    try:
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        sock.connect(str(srv.path))
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+        sock.send(bp.pack(bp.HELLO, b" " * 100_000))      # 100 kB, over the 64 kB read buffer
+        sock.send(bp.pack_json(bp.HELLO, {"version": bp.PROTOCOL_VERSION, "name": "x"}))
+        sock.send(bp.pack_json(bp.CTRL, {"op": "write_stats", "path": "/tmp/elsewhere.json"},
+                               aux=7))
+        for _ in range(10):
+            srv.serve_once(max_block=0.05)
+        texts = []
+        sock.setblocking(False)
+        while True:
+            try:
+                data = sock.recv(1 << 18)
+            except BlockingIOError:
+                break
+            texts.append(data[bp.HEADER_SIZE:].decode(errors="replace"))
+        sock.close()
+    finally:
+        srv.close()
+    assert any("datagram of 100016 bytes exceeds" in t for t in texts), texts
+    assert any("outside the bus's folder" in t for t in texts), texts
+    assert not Path("/tmp/elsewhere.json").exists()
