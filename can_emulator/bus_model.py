@@ -383,10 +383,7 @@ class BusModel:
         while events and events[0][0] <= t and events[0][2] in ("complete", "eof"):
             _t, _seq, kind, data = heapq.heappop(events)
             if kind == "eof":
-                p, sof, eof, receivers = data
-                for m, flags in receivers:
-                    self._deliver(m, p.info.packed, eof, flags)
-                self._complete(p, sof, eof)
+                self._end_of_frame(*data)
             else:
                 self._complete(*data)
 
@@ -715,6 +712,13 @@ class BusModel:
         self._routes[(owner.id, can_id)] = route
         return route
 
+    def _end_of_frame(self, p: Pending, sof: int, eof: int, receivers: list) -> None:
+        """A frame's end-of-frame event: its receivers served by it get it, then it completes."""
+        packed = p.info.packed
+        for m, flags in receivers:
+            self._deliver(m, packed, eof, flags)
+        self._complete(p, sof, eof)
+
     def _complete(self, p: Pending, sof: int, eof: int) -> None:
         owner = p.owner
         owner.tx_done += 1
@@ -874,11 +878,7 @@ class BusModel:
                     m, packed, flags = data
                     self._deliver(m, packed, _t, flags)
                 elif kind == "eof":
-                    p, sof, eof, receivers = data
-                    packed = p.info.packed
-                    for m, flags in receivers:
-                        self._deliver(m, packed, eof, flags)
-                    self._complete(p, sof, eof)
+                    self._end_of_frame(*data)
                 elif kind == "call":
                     data(_t)
                 elif kind in ("restart", "recovered"):
@@ -919,11 +919,7 @@ class BusModel:
             while events and events[0][0] <= now:
                 t, _seq, kind, data = pop(events)
                 if kind == "eof":
-                    p, sof, eof, receivers = data
-                    packed = p.info.packed
-                    for m, flags in receivers:
-                        self._deliver(m, packed, eof, flags)
-                    self._complete(p, sof, eof)
+                    self._end_of_frame(*data)
                 elif kind == "call":
                     data(t)
                 elif kind == "deliver":
