@@ -66,10 +66,12 @@ def _plant_only(fmu: Path, seconds: float) -> float:
     return n / dt
 
 
-PARTS = (("bus model", ("bus_model.py",)), ("socket transport", ("bus_server.py", "socket")),
+PARTS = (("waiting for the controller", ("select.select", "select.poll", "poll' of")),
+         ("bus model", ("bus_model.py",)), ("socket transport", ("bus_server.py", "socket")),
          ("AK80-9 nodes", ("ak_node.py", "ak_protocol.py")), ("sensor nodes", ("sensor_",)),
          ("FMU calls", ("fmu_port.py",)), ("master glue", ("cosim.py",)),
-         ("python-can Message / log", ("message.py", "canutils.py")))
+         ("python-can Message / log", ("message.py", "canutils.py")),
+         ("numpy", ("numpy",)), ("figures / CSV at the end", ("matplotlib", "_npyio")))
 
 
 def _breakdown(prof: cProfile.Profile, sim_s: float) -> list[tuple[str, float]]:
