@@ -419,6 +419,10 @@ class EmulatorBus(BusABC):
             return self._recv_realtime(timeout), True
 
     def _recv_lockstep(self, timeout: float | None) -> Message | None:
+        if self._rx:
+            # while this member runs, virtual time stands still: nothing newer than what it
+            # already holds can reach it, so no socket read is needed to keep the order
+            return self._message(self._rx.popleft())
         if not self._spec:
             self._drain()  # (while it consumes lookahead frames nothing else can be sent to it)
         if self._rx:
