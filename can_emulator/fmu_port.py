@@ -103,14 +103,22 @@ class FmuPort:
             self.slave.instantiate(loggingOn=False, callbacks=cb)
         self.time = float(start_time)
         self.step_size = float(step)
-        for vr, typ, value in start:
-            self._set_one(vr, typ, value)
-        if self.fmi3:
-            self.slave.enterInitializationMode(startTime=start_time, stopTime=stop_time)
-        else:
-            self.slave.setupExperiment(startTime=start_time, stopTime=stop_time)
-            self.slave.enterInitializationMode()
-        self.slave.exitInitializationMode()
+        what = "setting the start values"
+        try:
+            for vr, typ, value in start:
+                self._set_one(vr, typ, value)
+            what = "initialisation"
+            if self.fmi3:
+                self.slave.enterInitializationMode(startTime=start_time, stopTime=stop_time)
+            else:
+                self.slave.setupExperiment(startTime=start_time, stopTime=stop_time)
+                self.slave.enterInitializationMode()
+            self.slave.exitInitializationMode()
+        except FmuError:
+            raise
+        except Exception as exc:   # fmpy raises its own exception type for a failed call
+            tail = f"; the FMU logged: {self.log[-1]}" if self.log else ""
+            raise FmuError(f"{self.path.name}: {what} failed ({exc}){tail}") from None
         dll, comp = self.slave.dll, self.slave.component
         self._dostep = dll.fmi3DoStep if self.fmi3 else dll.fmi2DoStep
         self._dostep.restype = ctypes.c_int

@@ -199,3 +199,19 @@ def test_a_wall_clock_controller_in_lockstep_is_named(m03_fmu, tmp_path):
              stall_timeout=2.0, controller_exit_timeout=1.0, figures=False)
     assert s["ended_early"]
     assert "wall-clock-driver" in s["reason"] and "realtime" in s["reason"]
+
+
+def test_an_fmu_that_refuses_its_start_values_ends_the_run_with_its_message(m03_fmu, tmp_path):
+    src = (WIRINGS / "m03.toml").read_text()
+    text = src.replace("[bus]", "[fmu.start]\ntotal_mass = 2.0\n\n[bus]", 1)
+    wiring = tmp_path / "bad_start.toml"
+    wiring.write_text(text)
+    out = tmp_path / "bad_start"
+    r = subprocess.run([sys.executable, "-m", "m03_plant.cli", "cosim", "--wiring", str(wiring),
+                        "--fmu", str(m03_fmu), "--out", str(out), "--duration", "0.2",
+                        "--no-progress", "--controller", sys.executable, "-c", "pass"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1, (r.stdout, r.stderr)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "ended_early"
+    assert "initialisation failed" in summary["reason"] and "m03_fmi3.fmu" in summary["reason"]
