@@ -631,6 +631,14 @@ class CoSimulation:
             summary["tracking"] = _tracking(out, self.motors)
         if ctrl_log.exists():
             files["controller_log"] = ctrl_log.name
+        ctrl_summary = out / "controller.csv.summary.json"   # m03_ctrl's own counters
+        if ctrl_summary.exists():
+            try:
+                cs = json.loads(ctrl_summary.read_text())
+                summary["controller"] = {k: cs[k] for k in ("periods", "compute_us", "overruns",
+                                                            "send_errors", "reason") if k in cs}
+            except (ValueError, OSError) as exc:
+                self.problems.append(f"controller summary: {exc}")
         if self.opt.figures and files.get("signals"):
             try:
                 from .cosim_figures import write_figures
