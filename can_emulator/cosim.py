@@ -367,7 +367,7 @@ class CoSimulation:
         row = self._chunk[self._row]
         row[0] = t_ns * 1e-9
         row[1:1 + len(self.y)] = self.y
-        row[1 + len(self.y):] = self.u_si
+        row[1 + len(self.y):] = self.in_gain * self.u_si + self.in_bias   # as the FMU gets them
         self._row += 1
         if self._row == len(self._chunk):
             self._flush_signals()
@@ -735,13 +735,14 @@ def _tracking(out: Path, motors) -> dict:
         qv = mb.state.get("q")
         if pv is None or qv is None or pv.name not in sig or qv.name not in sig:
             continue
-        p = sig[pv.name]          # recorded as SI (the master's command vector)
-        q = (sig[qv.name] - qv.bias) / qv.gain
+        p = pv.from_fmu(sig[pv.name])     # recorded as the FMU got it; SI at the shaft here
+        q = qv.from_fmu(sig[qv.name])
         en = mb.command.get("enable")
-        mask = sig[en.name] > 0.5 if en is not None and en.name in sig else np.ones(len(p), bool)
+        mask = (en.from_fmu(sig[en.name]) > 0.5 if en is not None and en.name in sig
+                else np.ones(len(p), bool))
         kp = mb.command.get("kp")
         if kp is not None and kp.name in sig:
-            mask &= sig[kp.name] > 0   # a motor with zero stiffness is not tracking
+            mask &= kp.from_fmu(sig[kp.name]) > 0   # zero stiffness: not tracking
         if not mask.any():
             res[mb.name] = {"samples": 0}
             continue
@@ -823,7 +824,8 @@ def _parser():
     p.add_argument("--no-figures", action="store_true", help="no figures")
     p.add_argument("--controller", nargs=argparse.REMAINDER, default=None, metavar="CMD",
                    help="the controller's command line (the rest of the arguments; placeholders "
-                        "{channel} {interface} {duration} {log} {run} {seed} {python} {wiring}); "
+                        "{channel} {interface} {duration} {log} {run} {seed} {python} {wiring} "
+                        "{wiring_dir}); "
                         "default: the wiring's [controller] command")
     return p
 
@@ -853,7 +855,9 @@ def main(argv: list[str] | None = None) -> int:
         try:
             if args.controller:
                 controller = [part.format(**values, python=sys.executable,
-                                          wiring=str(bound.source)) for part in args.controller]
+                                          wiring=str(bound.source),
+                                          wiring_dir=str(Path(bound.source).parent))
+                              for part in args.controller]
             elif bound.controller.get("command"):
                 controller = bound.controller_command(**values)
                 ctrl_cwd = bound.controller.get("cwd")

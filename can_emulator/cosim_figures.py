@@ -34,7 +34,8 @@ def write_figures(out: Path, sim) -> list[str]:
         for ax, port in zip(axes, ports):
             mb = port.binding
             q = mb.state["q"].from_fmu(sig[mb.state["q"].name])
-            ax.plot(t, sig[mb.command["p_des"].name], lw=1, label=f"{mb.name} p_des")
+            ax.plot(t, mb.command["p_des"].from_fmu(sig[mb.command["p_des"].name]), lw=1,
+                    label=f"{mb.name} p_des")
             ax.plot(t, q, lw=1, label=f"{mb.name} q")
             ax.set_ylabel("rad")
             ax.legend(fontsize=7, loc="upper right")
