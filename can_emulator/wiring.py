@@ -265,6 +265,25 @@ class BoundWiring:
     record_vars: list                       # [(name, vr, type)] of record
     warnings: list = field(default_factory=list)
 
+    def as_dict(self) -> dict:
+        """The bound wiring as plain JSON-ready data (for a run folder): paths as strings, MIT
+        ranges and thermal models as tables, every VarBinding with its vr, type, gain, bias."""
+        import dataclasses
+
+        def plain(x):
+            if dataclasses.is_dataclass(x) and not isinstance(x, type):
+                return {f.name: plain(getattr(x, f.name)) for f in fields(x)}
+            if isinstance(x, dict):
+                return {str(k): plain(v) for k, v in x.items()}
+            if isinstance(x, (list, tuple)):
+                return [plain(v) for v in x]
+            if isinstance(x, Path):
+                return str(x)
+            if isinstance(x, float) and not math.isfinite(x):
+                return None
+            return x
+        return plain(self)
+
     def motor(self, name: str) -> MotorBinding:
         for m in self.motors:
             if m.name == name:

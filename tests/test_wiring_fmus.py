@@ -66,6 +66,17 @@ def test_m03_wiring_binds_the_m03_fmu(fmu_files, version):
                        "squat", "--duration", "5.0", "--log", "ctl.log"]
 
 
+def test_bound_wiring_as_json(fmu_files):
+    import json
+    b = load_wiring(shipped_wiring("m03")).bind(fmu_path=fmu_files["m03_fmi3"])
+    d = json.loads(json.dumps(b.as_dict(), allow_nan=False))
+    assert d["fmi_version"] == "3.0" and d["fmu_path"] == str(fmu_files["m03_fmi3"])
+    hip = d["motors"][0]
+    assert hip["name"] == "hip_l" and hip["node_options"]["ranges"]["t_max"] == 83.0
+    assert hip["command"]["tau_ff"]["vr"] == b.motors[0].command["tau_ff"].vr
+    assert d["imu"]["pitch"]["name"] == "imu.pitch" and d["encoders"][0]["joint"] == "knee_l"
+
+
 @pytest.mark.parametrize("version", [2, 3])
 def test_joint_bench_wiring_binds(fmu_files, version):
     b = load_wiring(shipped_wiring("joint_bench")).bind(fmu_path=fmu_files[f"joint_bench_fmi{version}"])
