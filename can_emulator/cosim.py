@@ -1,0 +1,850 @@
+"""The co-simulation master: a plant FMU behind emulated AK80-9 motors and sensor nodes on the
+bus, the controller in its own process, fmpy stepping the FMU.
+
+One process hosts the bus model, every emulated node and the FMU; only the controller's frames
+cross a process boundary (see :mod:`can_emulator.bus_model`). Time is the bus's: in lockstep the
+FMU steps are events on the virtual-time queue, so a run is deterministic (same wiring, same seed,
+same controller → byte-identical CAN log and signals); in realtime they are paced by the wall
+clock and their lateness is measured.
+
+Per master step ``h`` at ``t_k = k h``: the FMU steps from ``t_{k-1}`` to ``t_k`` with the
+command inputs latched at ``t_{k-1}`` (zero-order hold, as FMI Co-Simulation prescribes), its
+outputs become what the nodes report and the sensors sample until ``t_{k+1}``, and the commands
+the motors hold at ``t_k`` are latched for the next step. A motor command that arrives between two
+steps therefore acts from the next step on (at most ``h`` late), and a reply reports the state of
+the last step (at most ``h`` old); a finer master step shrinks both.
+
+Motors bound through MIT setpoints (``interface = "setpoint"``) hand the setpoints to the FMU,
+whose continuous dynamics contain the motor's MIT law (the right place for it: stiff gains stay
+stable inside the plant's integrator). For an FMU that takes a torque (``interface = "torque"``)
+the master evaluates the MIT law itself on the FMU's latest state every ``law_substep`` and
+writes the torque — an explicit, sampled law, which needs a small step for stiff gains.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import tomllib
+from array import array
+import math
+import os
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+
+from . import bus_protocol as bp
+from .ak_node import AkNode, AkNodeConfig
+from .bus_server import BusConfig, BusServer
+from .bus_stats import Series
+from .can_frame import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG, filters_from_python_can
+from .fmu_port import FmuError, FmuPort
+from .sensor_nodes import ImuNode, JointEncoderNode
+from .tiny_plant import mit_torque
+
+log = logging.getLogger("can_emulator.cosim")
+
+_CAN_FRAME = struct.Struct("=IB3x8s")
+_MIT_COMMAND = ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")
+GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
+
+
+class CosimError(RuntimeError):
+    """The co-simulation could not start (bad set-up); nothing ran."""
+
+
+@dataclass
+class RunOptions:
+    """What one run does beyond its wiring."""
+    out: Path
+    duration: float
+    clock: str = "lockstep"
+    controller: list[str] | None = None   # command (placeholders filled), or None
+    external: bool = False                # wait for a controller started by hand
+    seed: int | None = None
+    progress: bool = True
+    stall_timeout: float = 30.0           # lockstep: wall s without virtual-time progress
+    controller_exit_timeout: float = 20.0  # wall s to wait for the controller after the end
+    figures: bool = True
+    socket_dir: str | None = None         # where the bus socket goes (default: a private temp
+                                          # folder; with external, the usual bus_protocol folder)
+
+
+# --------------------------------------------------------------------------------------------
+# the nodes' side of the FMU
+# --------------------------------------------------------------------------------------------
+
+class MotorPort:
+    """The :class:`~can_emulator.ak_node.MotorPlant` of one motor, backed by the FMU.
+
+    ``set_command`` writes the motor's MIT setpoints into the master's command vector (SI at the
+    output shaft); ``state`` reads the FMU outputs of the last master step; ``advance_to`` does
+    nothing (the master steps the FMU on its own grid)."""
+
+    def __init__(self, master: "CoSimulation", binding, index: int):
+        self.master = master
+        self.binding = binding
+        self.index = index
+        self.setpoint = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # p_des v_des kp kd tau_ff enabled
+        self.law_tau = 0.0
+
+    def set_command(self, p_des, v_des, kp, kd, tau_ff, enabled) -> None:
+        self.setpoint = [p_des, v_des, kp, kd, tau_ff, 1.0 if enabled else 0.0]
+        self.master.command_changed(self)
+
+    def advance_to(self, t: float) -> None:
+        pass
+
+    def state(self) -> tuple[float, float, float]:
+        return self.master.motor_state(self)
+
+
+# --------------------------------------------------------------------------------------------
+# the master
+# --------------------------------------------------------------------------------------------
+
+class CoSimulation:
+    """One co-simulation run. ``run()`` returns the summary (also written to the run folder)."""
+
+    def __init__(self, bound, fmu_path: Path, options: RunOptions):
+        self.bound = bound
+        self.fmu_path = Path(fmu_path)
+        self.opt = options
+        if options.clock not in bp.CLOCKS:
+            raise CosimError(f"clock {options.clock!r}: one of {', '.join(bp.CLOCKS)}")
+        if not options.duration > 0:
+            raise CosimError(f"duration {options.duration!r}: must be positive")
+        self.h = float(bound.step)
+        self.h_ns = int(round(self.h * 1e9))
+        if self.h_ns <= 0:
+            raise CosimError(f"master step {bound.step!r} s: must be positive")
+        self.n_steps = int(round(options.duration / self.h))
+        self.end_reason: str | None = None
+        self.ended_early = False
+        self.problems: list[str] = []
+        self._frames: list = []
+        self._latency = Series()
+        self._step_late = Series()
+        self._last_cmd_eof: dict[int, int] = {}
+        self.timeline_t = array("q")     # every frame's end of frame (ns) and CAN ID, for figures
+        self.timeline_id = array("q")
+        self.figure_specs = _figure_specs(getattr(bound, "source", None))
+
+        self._check()
+
+    def _check(self) -> None:
+        """Everything that can be refused before anything starts (a one-line CosimError)."""
+        busd = {k: v for k, v in self.bound.bus.items() if v is not None}
+        busd["clock"] = self.opt.clock
+        if self.opt.seed is not None:
+            busd["seed"] = self.opt.seed
+        expects_member = bool(self.opt.controller) or self.opt.external
+        busd["start_members"] = 1 if expects_member else 0
+        busd.setdefault("channel", "m03")
+        try:
+            self.config = BusConfig(**busd)
+        except (TypeError, ValueError) as exc:
+            raise CosimError(f"bus configuration: {exc}") from None
+        self.node_configs = []
+        for mb in self.bound.motors:
+            try:
+                self.node_configs.append(AkNodeConfig(**{"motor_id": mb.can_id,
+                                                         **mb.node_options}))
+            except (TypeError, ValueError) as exc:
+                raise CosimError(f"motor {mb.name}: {exc}") from None
+        if not self.fmu_path.is_file():
+            raise CosimError(f"FMU file not found: {self.fmu_path}")
+
+    # -- set-up ------------------------------------------------------------------------------------
+    def _build(self, sock_dir: str) -> None:
+        b = self.bound
+        self.config.socket_dir = sock_dir
+        # the FMU: inputs = every command binding; outputs = what is recorded, reported, sampled
+        self.inputs = []           # (name, vr, type)
+        self.in_gain, self.in_bias = [], []
+        self.motors = []
+        for i, mb in enumerate(b.motors):
+            port = MotorPort(self, mb, i)
+            port.in_idx = {}
+            for q, vb in mb.command.items():
+                port.in_idx[q] = len(self.inputs)
+                self.inputs.append((vb.name, vb.vr, vb.type))
+                self.in_gain.append(vb.gain)
+                self.in_bias.append(vb.bias)
+            self.motors.append(port)
+        self.in_gain = np.array(self.in_gain, float)
+        self.in_bias = np.array(self.in_bias, float)
+        self.u_si = np.zeros(len(self.inputs))
+        out_names: list[str] = []
+        out_index: dict[str, int] = {}
+        self.outputs = []
+
+        def want(name, vr, typ):
+            if name not in out_index:
+                out_index[name] = len(self.outputs)
+                self.outputs.append((name, vr, typ))
+                out_names.append(name)
+            return out_index[name]
+
+        def want_vb(vb):
+            return want(vb.name, vb.vr, vb.type)
+
+        for name, vr, typ in b.record_vars:
+            want(name, vr, typ)
+        for port in self.motors:
+            port.state_idx = {q: (want_vb(vb), vb.gain, vb.bias)
+                              for q, vb in port.binding.state.items()}
+        self.sensor_idx = []
+        for eb in b.encoders:
+            self.sensor_idx.append(want_vb(eb.var))
+        if b.imu is not None:
+            self.imu_idx = [(want_vb(vb), vb.gain, vb.bias) for vb in
+                            (b.imu.pitch, b.imu.rate, b.imu.ax, b.imu.az)]
+        self.out_names = out_names
+        self.y = np.zeros(len(self.outputs))
+        self.fmu = FmuPort(self.fmu_path, self.inputs, self.outputs, start=b.start, step=self.h,
+                           stop_time=self.n_steps * self.h,
+                           instance_name=Path(self.fmu_path).stem)
+        self.fmu.read(self.y)
+        self.server = BusServer(self.config)
+        self.model = self.server
+        self.model.frame_hooks.append(self._on_frame_done)
+        self.model.leave_hooks.append(self._on_member_gone)
+        # nodes: each its own member of the bus (its own transmit queue, as a real node)
+        self.nodes = []
+        for port, cfg in zip(self.motors, self.node_configs):
+            mb = port.binding
+            node = AkNode(cfg, port)
+            port.node = node
+            port.tau_max = node.ranges.t_max
+            filters = filters_from_python_can([
+                {"can_id": mb.can_id, "can_mask": 0x7FF, "extended": False},
+                {"can_id": mb.can_id, "can_mask": 0xFF, "extended": True}])
+            self._add_node(mb.name, node, filters)
+        for eb, idx in zip(b.encoders, self.sensor_idx):
+            vb = eb.var
+            node = JointEncoderNode(eb.joint, self._reader(idx, vb.gain, vb.bias), period=eb.period,
+                                    phase=eb.phase)
+            self._add_node(f"encoder.{eb.joint}", node, [])
+        if b.imu is not None:
+            node = ImuNode(self._imu_read, period=b.imu.period, phase=b.imu.phase)
+            self._add_node("imu", node, [])
+        self.torque_ports = [p for p in self.motors if p.binding.interface == "torque"]
+        if self.torque_ports:
+            self.law_substeps = max(max(1, round(self.h / p.binding.law_substep))
+                                    for p in self.torque_ports)
+        else:
+            self.law_substeps = 1
+
+    def _add_node(self, name: str, node, filters) -> None:
+        entry = {"node": node, "sched": None}
+
+        def on_frame(t_ns, packed, flags, entry=entry):
+            can_id, dlc, data = _CAN_FRAME.unpack(packed)
+            ext = bool(can_id & CAN_EFF_FLAG)
+            msg = can.Message(timestamp=t_ns * 1e-9,
+                              arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF),
+                              is_extended_id=ext, is_remote_frame=bool(can_id & CAN_RTR_FLAG),
+                              is_error_frame=bool(can_id & CAN_ERR_FLAG), dlc=min(dlc, 8),
+                              data=data[:min(dlc, 8)], check=False)
+            entry["node"].handle(msg, t_ns * 1e-9)
+            self._reschedule(entry)
+
+        member = self.model.add_local_member(name, on_frame, filters=filters, err_mask=0)
+        entry["member"] = member
+
+        def send(msg: can.Message, member=member):
+            can_id = msg.arbitration_id | (CAN_EFF_FLAG if msg.is_extended_id else 0)
+            if not self.model.local_send(member, _CAN_FRAME.pack(can_id, msg.dlc,
+                                                                 bytes(msg.data).ljust(8, b"\0"))):
+                raise can.CanOperationError(member.rejected)
+
+        node.attach(send)
+        self.nodes.append(entry)
+
+    def _reschedule(self, entry) -> None:
+        d = entry["node"].next_deadline()
+        if d is None:
+            return
+        d_ns = math.ceil(d * 1e9 - 1e-3)
+        now = self.model.now()
+        if d_ns <= now:
+            d_ns = now + 1   # due now: poll on the next instant (never loop at one instant)
+        if entry["sched"] is None or d_ns < entry["sched"]:
+            entry["sched"] = d_ns
+            self.model.call_at(d_ns, lambda t, entry=entry: self._node_due(entry, t))
+
+    def _node_due(self, entry, t_ns: int) -> None:
+        if entry["sched"] != t_ns:
+            return  # superseded by an earlier deadline
+        entry["sched"] = None
+        if self.steps_done and not isinstance(entry["node"], AkNode):
+            return  # the plant stopped: sensors have nothing new to say (motors still answer)
+        entry["node"].poll(t_ns * 1e-9)
+        self._reschedule(entry)
+
+    # -- what the nodes see ------------------------------------------------------------------------
+    def _reader(self, idx: int, gain: float, bias: float):
+        y = self.y
+        return lambda t: (y[idx] - bias) / gain
+
+    def _imu_read(self, t):
+        y = self.y
+        return tuple((y[i] - b) / g for i, g, b in self.imu_idx)
+
+    def motor_state(self, port: MotorPort):
+        y = self.y
+        si = port.state_idx
+        i, g, b = si["q"]
+        q = (y[i] - b) / g
+        i, g, b = si["dq"]
+        dq = (y[i] - b) / g
+        if "tau" in si:
+            i, g, b = si["tau"]
+            tau = (y[i] - b) / g
+        else:
+            tau = port.law_tau
+        return q, dq, tau
+
+    def command_changed(self, port: MotorPort) -> None:
+        if port.binding.interface == "setpoint":
+            u = self.u_si
+            for q, v in zip(_MIT_COMMAND, port.setpoint):
+                j = port.in_idx.get(q)
+                if j is not None:
+                    u[j] = v
+
+    # -- the FMU's step --------------------------------------------------------------------------
+    def _law(self) -> None:
+        """Torque-interface motors: the MIT law on the FMU's latest state (limited to the
+        motor's peak torque), written as the torque input."""
+        for port in self.torque_ports:
+            p_des, v_des, kp, kd, tau_ff, enabled = port.setpoint
+            q, dq, _tau = self.motor_state(port)
+            tau = mit_torque(kp, kd, p_des, v_des, q, dq, tau_ff, port.tau_max) if enabled else 0.0
+            port.law_tau = tau
+            self.u_si[port.in_idx["tau"]] = tau
+
+    def _latch_inputs(self) -> None:
+        self.fmu.set_inputs(self.in_gain * self.u_si + self.in_bias)
+
+    def _step(self, t_ns: int) -> None:
+        if not self.opt.clock == "lockstep":
+            self._step_late.add(max(0, self.model.now() - t_ns))
+        sub = self.law_substeps
+        h = self.h / sub
+        for _ in range(sub):
+            if self.torque_ports:
+                self._law()
+                self._latch_inputs()
+            self.fmu.step(h)
+            if sub > 1:
+                self.fmu.read(self.y)
+        if sub == 1:
+            self.fmu.read(self.y)
+        self.k += 1
+        self._record(t_ns)
+        if not self.torque_ports:
+            self._latch_inputs()
+        if self.k < self.n_steps and not self.steps_done:
+            self.model.call_at(t_ns + self.h_ns, self._step)
+        else:
+            self.steps_done = True
+
+    def _record(self, t_ns: int) -> None:
+        row = self._chunk[self._row]
+        row[0] = t_ns * 1e-9
+        row[1:1 + len(self.y)] = self.y
+        row[1 + len(self.y):] = self.u_si
+        self._row += 1
+        if self._row == len(self._chunk):
+            self._flush_signals()
+
+    def _flush_signals(self) -> None:
+        if self._row:
+            self._chunk[:self._row].tofile(self._sig_file)
+            self._sig_file.flush()
+            self._rows_total += self._row
+            self._row = 0
+
+    def _on_member_gone(self, m, why: str, now_ns: int) -> None:
+        """A member over the socket left: if it was the only one (the controller), note the bus
+        time; the run goes on for GRACE_AFTER_DEATH (the motors' watchdogs act meanwhile)
+        unless it left at the end."""
+        if m.local or self.model.remote:
+            return
+        if self.steps_done:
+            # the end: nothing may move the bus any more (in lockstep in-process members alone
+            # would let time run on)
+            self.config.start_members = 1 << 30
+            self.all_left = True
+            return
+        self.left_at_ns = now_ns
+        self.left_why = why
+        if self.k < self.n_steps:
+            self.model.call_at(now_ns + int(GRACE_AFTER_DEATH * 1e9), self._grace_over)
+
+    def _grace_over(self, t_ns: int) -> None:
+        self.steps_done = True
+
+    # -- traffic ---------------------------------------------------------------------------------
+    def _on_frame_done(self, info, sof: int, eof: int, owner) -> None:
+        frame = info.frame
+        self._frames.append((eof, info.packed))
+        self.timeline_t.append(eof)
+        self.timeline_id.append(info.ident)
+        if not info.extended:
+            ident = info.ident
+            if ident in self._motor_ids:
+                self._last_cmd_eof[ident] = eof
+            elif ident == self._reply_id and frame.dlc >= 1:
+                mid = frame.data[0]
+                t0 = self._last_cmd_eof.pop(mid, None)
+                if t0 is not None:
+                    self._latency.add(eof - t0)
+        if len(self._frames) >= 20000:
+            self._flush_frames()
+
+    def _flush_frames(self) -> None:
+        w = self._can_writer
+        ch = self.config.channel
+        for eof, packed in self._frames:
+            can_id, dlc, data = _CAN_FRAME.unpack(packed)
+            ext = bool(can_id & CAN_EFF_FLAG)
+            w.on_message_received(can.Message(
+                timestamp=eof * 1e-9, arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF),
+                is_extended_id=ext, is_remote_frame=bool(can_id & CAN_RTR_FLAG), dlc=dlc,
+                data=data[:dlc], channel=ch, check=False))
+        self._frames.clear()
+
+    def latency_samples(self) -> array:
+        """The command->reply latencies (ns) kept for percentiles."""
+        return self._latency.sample
+
+    # -- the run ---------------------------------------------------------------------------------
+    def run(self) -> dict:
+        out = Path(self.opt.out)
+        _prepare_run_folder(out)
+        own_dir = self.opt.socket_dir is None and not self.opt.external
+        sock_dir = (tempfile.mkdtemp(prefix="m03-cosim-") if own_dir else
+                    str(bp.socket_dir(self.opt.socket_dir)))
+        self.socket_path = Path(sock_dir) / f"{self.config.channel}.sock"
+        t_wall0 = time.monotonic()
+        self.k = 0
+        self.steps_done = False
+        self._row = 0
+        self._rows_total = 0
+        self.participants: dict[str, dict] = {}
+        proc = None
+        ctrl_out = None
+        try:
+            self._build(sock_dir)
+            self._motor_ids = {p.binding.can_id for p in self.motors}
+            self._reply_id = 0
+            if self.motors:
+                self._reply_id = self.motors[0].node.config.reply_id
+            self.columns = ["time", *self.out_names, *[f"{n}" for n, _vr, _t in self.inputs]]
+            self._chunk = np.zeros((1000, len(self.columns)))
+            self._sig_file = open(out / "signals.f64", "wb")
+            (out / "signals.columns.json").write_text(json.dumps(self.columns))
+            self._can_file = open(out / "can.log", "w")
+            self._can_writer = can.CanutilsLogWriter(self._can_file, channel=self.config.channel)
+            self._record(0)
+            self._latch_inputs() if not self.torque_ports else None
+            self.model.call_at(self.h_ns, self._step)
+            for entry in self.nodes:     # start every node (first poll at t = 0)
+                self.model.call_at(0, lambda t, e=entry: (e["node"].poll(t * 1e-9),
+                                                          self._reschedule(e)))
+            self.server.begin()
+            if self.opt.controller:
+                ctrl_out = open(out / "controller.out", "w")
+                env = dict(os.environ, M03_CAN_DIR=sock_dir, PYTHONUNBUFFERED="1")
+                proc = subprocess.Popen(self.opt.controller, stdout=ctrl_out,
+                                        stderr=subprocess.STDOUT, env=env,
+                                        start_new_session=True)
+                self.participants["controller"] = {"command": self.opt.controller,
+                                                   "pid": proc.pid}
+            cpu0 = time.process_time()
+            self._loop(proc, t_wall0)
+            self.loop_cpu = time.process_time() - cpu0
+        except (FmuError, CosimError) as exc:
+            self._end(str(exc), early=True)
+        except RuntimeError as exc:      # e.g. a bus server already runs on the channel
+            self._end(f"could not start: {exc}", early=True)
+        except KeyboardInterrupt:
+            self._end("interrupted (SIGINT)", early=True)
+        except Exception as exc:   # noqa: BLE001 - a failed run still writes what it has
+            log.exception("co-simulation failed")
+            self._end(f"master failed: {type(exc).__name__}: {exc}", early=True)
+        finally:
+            wall = time.monotonic() - t_wall0
+            self.loop_wall = getattr(self, "loop_wall", wall)
+            if proc is not None:
+                self.participants["controller"].update(_stop_process(
+                    proc, self.opt.controller_exit_timeout))
+            if ctrl_out is not None:
+                ctrl_out.close()
+            summary = self._finish(out, wall)
+            if own_dir:
+                shutil.rmtree(sock_dir, ignore_errors=True)
+        return summary
+
+    def _loop(self, proc, t_wall0: float) -> None:
+        bar = _progress(self.opt.progress, self.opt.duration)
+        lockstep = self.opt.clock == "lockstep"
+        last_v, last_progress = -1, time.monotonic()
+        died_at = None
+        end_ns = self.n_steps * self.h_ns
+        next_check = 0.0
+        while True:
+            self.server.serve_once(max_block=0.02)
+            now_wall = time.monotonic()
+            if now_wall < next_check:
+                continue
+            next_check = now_wall + 0.01
+            t_ns = self.model.now()
+            if bar is not None:
+                bar.update(min(t_ns, end_ns) * 1e-9 - bar.n)
+            if proc is not None and died_at is None and proc.poll() is not None:
+                code = proc.returncode
+                died_at = getattr(self, "left_at_ns", t_ns)
+                if self.k < self.n_steps:
+                    if getattr(self, "left_at_ns", None) is None:
+                        # died before it joined: nothing will wait for it
+                        self.config.start_members = 0
+                        self.model.call_at(t_ns + int(GRACE_AFTER_DEATH * 1e9),
+                                           self._grace_over)
+                    how = (f"killed by signal {signal.Signals(-code).name}" if code < 0
+                           else f"exited with code {code}")
+                    self._end(f"controller {how} at t = {died_at * 1e-9:.4f} s (bus time it "
+                              f"left the bus); simulated {GRACE_AFTER_DEATH:g} s more",
+                              early=True, stop_steps=False)
+            if died_at is not None and self.steps_done:
+                break
+            if getattr(self, "all_left", False):
+                break
+            if self.steps_done and (proc is None or proc.poll() is not None):
+                break
+            if self.steps_done and proc is None and not self.opt.external:
+                break
+            if lockstep:
+                if t_ns != last_v:
+                    last_v, last_progress = t_ns, now_wall
+                elif now_wall - last_progress > self.opt.stall_timeout and not self.steps_done:
+                    who = [m.name for m in self.model.by_id.values()
+                           if not m.local and m.waiting is None]
+                    self._end(f"lockstep time stood still for {self.opt.stall_timeout:g} wall s: "
+                              f"member(s) {', '.join(who) or '?'} never waited (a program that "
+                              f"sleeps on the wall clock needs --clock realtime)", early=True)
+                    break
+                elif self.steps_done and now_wall - last_progress > self.opt.controller_exit_timeout:
+                    break
+            elif self.steps_done and self.opt.external:
+                break
+        self.loop_wall = time.monotonic() - t_wall0
+        if bar is not None:
+            bar.close()
+
+    def _end(self, reason: str, early: bool, stop_steps: bool = True) -> None:
+        if self.end_reason is None:
+            self.end_reason = reason
+            self.ended_early = early
+            log.warning("co-simulation: %s", reason)
+        if stop_steps:
+            self.steps_done = True
+
+    # -- the run folder --------------------------------------------------------------------------
+    def _finish(self, out: Path, wall: float) -> dict:
+        sim_t = getattr(self, "k", 0) * self.h
+        files = {}
+        if hasattr(self, "_sig_file"):
+            self._flush_signals()
+            self._sig_file.close()
+            files["signals"] = _write_signals_csv(out, self.columns)
+        if hasattr(self, "_can_writer"):
+            self._flush_frames()
+            self._can_writer.stop()
+            files["can_log"] = "can.log"
+        stats = None
+        if hasattr(self, "server"):
+            stats = self.server.snapshot()
+            (out / "bus_stats.json").write_text(json.dumps(stats, indent=1, allow_nan=True))
+            files["bus_stats"] = "bus_stats.json"
+            for entry in self.nodes:
+                node = entry["node"]
+                st = (node.stats.as_dict() if isinstance(node, AkNode) else
+                      {"frames_sent": node.frames_sent, "send_errors": node.send_errors})
+                self.participants.setdefault("nodes", {})[entry["member"].name] = st
+            self.server.close()
+        if hasattr(self, "fmu"):
+            self.participants["fmu"] = {"file": str(self.fmu_path), "status":
+                                        "failed" if self.end_reason and "FMU" in
+                                        (self.end_reason or "") else "ok",
+                                        "time": self.fmu.time, "log": self.fmu.log[-20:]}
+            self.fmu.close()
+        ctrl_log = out / "controller.csv"
+        summary = {
+            "status": "ended_early" if self.ended_early else "ok",
+            "ended_early": self.ended_early,
+            "reason": self.end_reason,
+            "clock": self.opt.clock,
+            "fmu": str(self.fmu_path),
+            "master_step_s": self.h,
+            "simulated_time_s": sim_t,
+            "wall_time_s": getattr(self, "loop_wall", wall),
+            "real_time_factor": (sim_t / self.loop_wall) if getattr(self, "loop_wall", 0) else None,
+            "master_cpu_time_s": getattr(self, "loop_cpu", None),
+            "frames": stats["frames"] if stats else 0,
+            "bus_load": stats.get("bus_load") if stats else None,
+            "latency_command_to_reply_s": self._latency.summary() | {"n": self._latency.n},
+            "participants": self.participants,
+            "files": files,
+        }
+        if self.opt.clock == "realtime":
+            summary["master_step_lateness_s"] = self._step_late.summary() | {"n": self._step_late.n}
+        if files.get("signals"):
+            summary["tracking"] = _tracking(out, self.motors)
+        if ctrl_log.exists():
+            files["controller_log"] = ctrl_log.name
+        if self.opt.figures and files.get("signals"):
+            try:
+                from .cosim_figures import write_figures
+                files["figures"] = write_figures(out, self)
+            except Exception as exc:   # noqa: BLE001 - figures must not lose the run
+                self.problems.append(f"figures: {type(exc).__name__}: {exc}")
+        if self.problems:
+            summary["problems"] = self.problems
+        (out / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=True,
+                                                     default=str))
+        return summary
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+# --------------------------------------------------------------------------------------------
+
+def _figure_specs(source) -> list[dict]:
+    """The wiring's ``[[figure]]`` tables: file, title, ylabel, signals (name patterns), derived
+    ({name: {a, b, scale}} = scale * (a - b))."""
+    if source is None or not Path(source).is_file():
+        return []
+    specs = tomllib.loads(Path(source).read_text(encoding="utf-8")).get("figure", [])
+    out = []
+    for i, spec in enumerate(specs):
+        if not isinstance(spec, dict) or not str(spec.get("file", "")).endswith(".png"):
+            raise CosimError(f"{source}: figure[{i}]: needs file = \"NAME.png\"")
+        out.append(spec)
+    return out
+
+
+def _prepare_run_folder(out: Path) -> None:
+    """An empty folder, or a previous run folder (replaced); anything else is refused."""
+    if out.exists():
+        if not out.is_dir():
+            raise CosimError(f"--out {out}: exists and is not a folder")
+        contents = list(out.iterdir())
+        if contents and not (out / "summary.json").exists() and \
+                not (out / "signals.columns.json").exists():
+            raise CosimError(f"--out {out}: a non-empty folder that is not a run folder; "
+                             f"give a new or empty folder")
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+
+
+def _write_signals_csv(out: Path, columns: list[str]) -> str | None:
+    raw = out / "signals.f64"
+    data = np.fromfile(raw, dtype=np.float64)
+    if data.size % len(columns):
+        data = data[:data.size - data.size % len(columns)]
+    data = data.reshape(-1, len(columns))
+    np.save(out / "signals.npy", data)
+    np.savetxt(out / "signals.csv", data, delimiter=",", header=",".join(columns), comments="",
+               fmt="%.10g")
+    raw.unlink()
+    return "signals.csv"
+
+
+def load_signals(run: Path) -> dict[str, np.ndarray]:
+    """A run folder's signals by column name."""
+    run = Path(run)
+    columns = json.loads((run / "signals.columns.json").read_text())
+    data = np.load(run / "signals.npy")
+    return {c: data[:, i] for i, c in enumerate(columns)}
+
+
+def _tracking(out: Path, motors) -> dict:
+    """Per motor: commanded position vs the motor's angle (SI at the shaft), over the samples
+    in which the motor was enabled."""
+    sig = load_signals(out)
+    res = {}
+    for port in motors:
+        mb = port.binding
+        pv = mb.command.get("p_des")
+        qv = mb.state.get("q")
+        if pv is None or qv is None or pv.name not in sig or qv.name not in sig:
+            continue
+        p = sig[pv.name]          # recorded as SI (the master's command vector)
+        q = (sig[qv.name] - qv.bias) / qv.gain
+        en = mb.command.get("enable")
+        mask = sig[en.name] > 0.5 if en is not None and en.name in sig else np.ones(len(p), bool)
+        kp = mb.command.get("kp")
+        if kp is not None and kp.name in sig:
+            mask &= sig[kp.name] > 0   # a motor with zero stiffness is not tracking
+        if not mask.any():
+            res[mb.name] = {"samples": 0}
+            continue
+        e = p[mask] - q[mask]
+        res[mb.name] = {"rms_rad": float(np.sqrt(np.mean(e * e))),
+                        "max_abs_rad": float(np.max(np.abs(e))), "samples": int(mask.sum())}
+    return res
+
+
+def _stop_process(proc: subprocess.Popen, timeout: float) -> dict:
+    """Wait for a participant process, then SIGTERM, then SIGKILL; its exit status."""
+    import resource
+    forced = None
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        forced = "SIGTERM"
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            forced = "SIGKILL"
+            proc.kill()
+            proc.wait()
+    code = proc.returncode
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    info = {"returncode": code,
+            "cpu_time_s": (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime),
+            "exit": (f"killed by signal {signal.Signals(-code).name}" if code < 0
+                     else f"exited with code {code}")}
+    if forced:
+        info["stopped_by_master"] = forced
+    return info
+
+
+def _progress(enabled: bool, total: float):
+    if not enabled:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    return tqdm(total=total, unit="sim s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} sim s "
+                                                       "[{elapsed}<{remaining}]",
+                file=sys.stderr)
+
+
+# --------------------------------------------------------------------------------------------
+# command line: m03 cosim
+# --------------------------------------------------------------------------------------------
+
+def _parser():
+    import argparse
+    p = argparse.ArgumentParser(
+        prog="m03 cosim",
+        description="Co-simulate a plant FMU behind emulated AK80-9 motors and sensor nodes on "
+                    "the virtual CAN bus, with the controller in its own process (fmpy steps "
+                    "the FMU). Writes one run folder.")
+    p.add_argument("--wiring", required=True, help="wiring file (TOML; can_emulator/WIRING.md)")
+    p.add_argument("--out", required=True, type=Path, help="run folder to write")
+    p.add_argument("--clock", choices=bp.CLOCKS, default=None,
+                   help="lockstep (virtual time, deterministic) or realtime (wall clock); "
+                        "default: the wiring's [bus] clock, else lockstep")
+    p.add_argument("--duration", type=float, default=None,
+                   help="simulated seconds (default: the wiring's [fmu] stop_time, else 5)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the bus's fault generator "
+                                                          "(default: the wiring's)")
+    p.add_argument("--fmu", default=None, help="use this FMU file instead of the wiring's")
+    p.add_argument("--build-dir", default=None,
+                   help="where a wiring's [fmu] model is built (default $M03_FMU_DIR or build/fmu)")
+    p.add_argument("--external", action="store_true",
+                   help="start no controller: wait for one started by hand on the bus "
+                        "(interface can_emulator, the channel printed, M03_CAN_DIR printed)")
+    p.add_argument("--socket-dir", default=None,
+                   help="folder of the bus socket (default: a private one; with --external the "
+                        "usual $M03_CAN_DIR / $XDG_RUNTIME_DIR/m03-can / /tmp/m03-can-UID)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-figures", action="store_true", help="no figures")
+    p.add_argument("--controller", nargs=argparse.REMAINDER, default=None, metavar="CMD",
+                   help="the controller's command line (the rest of the arguments; placeholders "
+                        "{channel} {interface} {duration} {log} {run} {seed} {python} {wiring}); "
+                        "default: the wiring's [controller] command")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``m03 cosim``: one co-simulation run (exit 0 when it ran to the end, 1 when it ended
+    early — the run folder says why — and 2 when it could not start)."""
+    from .wiring import WiringError, load_wiring
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="m03 cosim: %(message)s")
+    try:
+        wiring = load_wiring(args.wiring)
+        fmu = Path(args.fmu) if args.fmu else wiring.fmu_path(args.build_dir)
+        bound = wiring.bind(fmu_path=fmu)
+    except (WiringError, OSError) as exc:
+        print(f"m03 cosim: {exc}", file=sys.stderr)
+        return 2
+    clock = args.clock or bound.bus.get("clock") or "lockstep"
+    duration = args.duration if args.duration is not None else (bound.stop_time or 5.0)
+    out = args.out.resolve()
+    values = dict(channel=bound.bus.get("channel") or "m03", interface="can_emulator",
+                  duration=f"{duration:g}", log=str(out / "controller.csv"), run=str(out),
+                  seed=str(args.seed if args.seed is not None else bound.bus.get("seed", 0)))
+    controller = None
+    if not args.external:
+        try:
+            if args.controller:
+                controller = [part.format(**values, python=sys.executable,
+                                          wiring=str(bound.source)) for part in args.controller]
+            elif bound.controller.get("command"):
+                controller = bound.controller_command(**values)
+        except (KeyError, IndexError, ValueError) as exc:
+            print(f"m03 cosim: controller command: unknown placeholder {exc}", file=sys.stderr)
+            return 2
+    opts = RunOptions(out=out, duration=duration, clock=clock, controller=controller,
+                      external=args.external, seed=args.seed, progress=not args.no_progress,
+                      figures=not args.no_figures, socket_dir=args.socket_dir)
+    try:
+        sim = CoSimulation(bound, fmu, opts)
+        if args.external:
+            where = bp.socket_dir(args.socket_dir)
+            print(f"m03 cosim: waiting for a controller: can.Bus(interface='can_emulator', "
+                  f"channel='{sim.config.channel}') with M03_CAN_DIR={where}",
+                  file=sys.stderr, flush=True)
+        summary = sim.run()
+    except CosimError as exc:
+        print(f"m03 cosim: {exc}", file=sys.stderr)
+        return 2
+    print(_summary_text(summary, out))
+    return 0 if not summary["ended_early"] else 1
+
+
+def _summary_text(s: dict, out: Path) -> str:
+    lat = s.get("latency_command_to_reply_s") or {}
+    lines = [f"m03 cosim: {s['status']}" + (f" ({s['reason']})" if s.get("reason") else ""),
+             f"  simulated {s['simulated_time_s']:.3f} s in {s['wall_time_s']:.2f} s wall "
+             f"({s['real_time_factor'] or 0:.2f}x real time, {s['clock']})",
+             f"  {s['frames']} frames, bus load {100 * (s.get('bus_load') or 0):.1f} %, "
+             f"command->reply p50 {1e6 * (lat.get('p50') or 0):.0f} us, "
+             f"p99 {1e6 * (lat.get('p99') or 0):.0f} us"]
+    for name, t in (s.get("tracking") or {}).items():
+        if t.get("samples"):
+            lines.append(f"  {name}: tracking rms {t['rms_rad']:.2e} rad, max {t['max_abs_rad']:.2e}")
+    for name, p in (s.get("participants") or {}).items():
+        if isinstance(p, dict) and "exit" in p:
+            lines.append(f"  {name}: {p['exit']}")
+    lines.append(f"  run folder: {out}")
+    return "\n".join(lines)
