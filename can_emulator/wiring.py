@@ -264,6 +264,7 @@ class BoundWiring:
     record: list                            # output names, in model-description order
     record_vars: list                       # [(name, vr, type)] of record
     warnings: list = field(default_factory=list)
+    figures: list = field(default_factory=list)   # [[figure]]: file, title, ylabel, signals, derived
 
     def as_dict(self) -> dict:
         """The bound wiring as plain JSON-ready data (for a run folder): paths as strings, MIT
@@ -353,6 +354,8 @@ _ENCODER_KEYS = ("joint", "var", "unit", "scale", "offset", "sign", "period", "p
 _IMU_KEYS = ("pitch", "rate", "ax", "az", "period", "phase")
 _CONTROLLER_KEYS = ("command", "cwd", "env")
 _RECORD_KEYS = ("outputs",)
+_FIGURE_KEYS = ("file", "title", "ylabel", "signals", "derived")
+_DERIVED_KEYS = ("a", "b", "scale")
 
 
 def _node_option_names() -> tuple[str, ...]:
@@ -382,6 +385,7 @@ class Wiring:
     imu: SensorSpec | None
     controller: dict
     record: list | None
+    figures: list = field(default_factory=list)   # [[figure]] tables (see WIRING.md)
 
     def _err(self, key: str, problem: str) -> WiringError:
         return WiringError(self.source, key, problem)
@@ -532,7 +536,44 @@ class _Parser:
             record = list(outs)
         return Wiring(self.source, d, file, model, fmi, step, stop, start,
                       self.bus(d.get("bus", {})), motors, encoders, imu,
-                      self.controller(d.get("controller")), record)
+                      self.controller(d.get("controller")), record,
+                      self.figures(d))
+
+    def figures(self, d) -> list:
+        figs = [self.figure(f, i) for i, f in enumerate(self.array(d, "figure"))]
+        names = [f["file"] for f in figs]
+        for i, n in enumerate(names):
+            if n in names[:i]:
+                raise self.err(f"figure[{i}].file", f"{n!r} is written by figure[{names.index(n)}] too")
+        return figs
+
+    def figure(self, f, i) -> dict:
+        where = f"figure[{i}]"
+        self.keys(f, _FIGURE_KEYS, where)
+        name = self.text(f, "file", where, required=True)
+        if not name.endswith(".png") or name != Path(name).name or name.startswith("."):
+            raise self.err(f"{where}.file", f"{name!r}: a plain file name ending .png (it is "
+                           f"written into the run folder)")
+        for k in ("title", "ylabel"):
+            if k in f and not isinstance(f[k], str):
+                raise self.err(f"{where}.{k}", f"must be a string, got {f[k]!r}")
+        signals = f.get("signals", [])
+        if not isinstance(signals, list) or not all(isinstance(x, str) and x for x in signals):
+            raise self.err(f"{where}.signals", "must be a list of signal names or patterns")
+        derived = f.get("derived", {})
+        if not isinstance(derived, dict):
+            raise self.err(f"{where}.derived", "must be a table name = { a =, b =, scale = }")
+        out = {}
+        for dname, dspec in derived.items():
+            dw = f"{where}.derived.{dname}"
+            self.keys(dspec, _DERIVED_KEYS, dw)
+            out[dname] = {"a": self.text(dspec, "a", dw, required=True),
+                          "b": self.text(dspec, "b", dw, required=True),
+                          "scale": self.number(dspec, "scale", dw, 1.0)}
+        if not signals and not out:
+            raise self.err(where, "needs signals = [...] or derived")
+        return {"file": name, "title": f.get("title", name), "ylabel": f.get("ylabel", ""),
+                "signals": list(signals), "derived": out}
 
     def array(self, d, key) -> list:
         v = d.get(key, [])
@@ -818,13 +859,17 @@ class _Binder:
         encoders = [self.sensor(e, sp.ENCODER_IDS[e.joint]) for e in w.encoders]
         imu = self.sensor(w.imu, None) if w.imu is not None else None
         record = self.record()
+        read = [v.name for m in motors for v in m.state.values()] + \
+            [v.name for e in encoders + ([imu] if imu else []) for v in e.bindings]
+        written = [v.name for m in motors for v in m.command.values()]
+        self.check_figures(list(dict.fromkeys([*record, *read, *written])))
         return BoundWiring(
             source=w.source, fmu_path=self.fmu_path, fmi_version=version,
             model_identifier=md.coSimulation.modelIdentifier, step=w.step, stop_time=stop,
             start=start, bus=dict(w.bus), controller=dict(w.controller), motors=motors,
             encoders=encoders, imu=imu, record=record,
             record_vars=[(n, self.vars[n].valueReference, self.vars[n].type) for n in record],
-            warnings=self.warnings)
+            warnings=self.warnings, figures=[dict(f) for f in w.figures])
 
     def fmu_name(self):
         return self.fmu_path.name if self.fmu_path else f"FMU {self.md.modelName!r}"
@@ -928,7 +973,7 @@ class _Binder:
                 raise self.err(f"{m.key}.ranges", f"the node's {q} range [{lo:g}, {hi:g}] "
                                f"({r.name}) exceeds {b.name!r}'s bounds [{flo:g}, {fhi:g}] (SI); "
                                f"give the motor a ranges table that fits")
-            if lo > flo + tol or hi < fhi - tol:
+            if (math.isfinite(flo) and lo > flo + tol) or (math.isfinite(fhi) and hi < fhi - tol):
                 self.warnings.append(f"{m.key}: the node's {q} range [{lo:g}, {hi:g}] ({r.name}) is "
                                      f"narrower than {b.name!r}'s [{flo:g}, {fhi:g}]")
 
@@ -986,6 +1031,26 @@ class _Binder:
         if (lo is not None and x < lo) or (hi is not None and x > hi):
             raise self.err(key, f"{x!r} outside {name!r}'s range [{lo}, {hi}]")
         return (int(v.valueReference), t, x)
+
+    def check_figures(self, names):
+        """Figure signals name recorded signals (patterns: fnmatch): the master records the
+        ``record`` outputs, every bound state and sensor variable and every command input. A
+        name that is none of them is an error with close names; a pattern matching none a
+        warning."""
+        import fnmatch
+        for i, f in enumerate(self.w.figures):
+            for pat in f["signals"]:
+                if any(c in pat for c in "*?["):
+                    if not fnmatch.filter(names, pat):
+                        self.warnings.append(f"figure[{i}].signals: {pat!r} matches no recorded signal")
+                elif pat not in names:
+                    raise self.err(f"figure[{i}].signals", f"{pat!r} is not a recorded signal"
+                                   f"{_suggest(pat, names)}")
+            for dname, d in f["derived"].items():
+                for k in ("a", "b"):
+                    if d[k] not in names:
+                        raise self.err(f"figure[{i}].derived.{dname}.{k}", f"{d[k]!r} is not a "
+                                       f"recorded signal{_suggest(d[k], names)}")
 
     def record(self) -> list:
         if self.w.record is None:
@@ -1053,6 +1118,8 @@ def describe(b: BoundWiring) -> str:
     if b.controller.get("command"):
         lines.append(f"controller: {shlex.join(b.controller['command'])}")
     lines.append(f"record: {len(b.record)} variables")
+    for f in b.figures:
+        lines.append(f"figure {f['file']}: {', '.join([*f['signals'], *f['derived']])}")
     lines += [f"warning: {w}" for w in b.warnings]
     return "\n".join(lines)
 

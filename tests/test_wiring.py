@@ -550,3 +550,35 @@ def test_fmi3_types_and_arrays(tmp_path):
     assert "fmu.start.u: 'u' is an array (shape (2,)): start values are for scalars" in msg
     msg = bind_error(tmp_path, fmu_head() + "[fmu.start]\nf32 = 1.0\n", md)
     assert "fmu.start.f32: 'f32' is a Float32: a start value can be set on Boolean, Float64, Int32, String" in msg
+
+
+def test_figure_schema(tmp_path):
+    ok = fmu_head() + '[[figure]]\nfile = "a.png"\nsignals = ["q*"]\n' \
+        'derived.err = { a = "p_des", b = "q", scale = 0.5 }\n'
+    (f,) = load_wiring(write(tmp_path, ok)).figures
+    assert f == {"file": "a.png", "title": "a.png", "ylabel": "", "signals": ["q*"],
+                 "derived": {"err": {"a": "p_des", "b": "q", "scale": 0.5}}}
+    for text, problem in [
+        ('file = "../x.png"\nsignals = ["q"]', "figure[0].file: '../x.png': a plain file name ending .png"),
+        ('file = "x.svg"\nsignals = ["q"]', "figure[0].file: 'x.svg': a plain file name ending .png"),
+        ('signals = ["q"]', "figure[0].file: missing (required)"),
+        ('file = "x.png"', "figure[0]: needs signals = [...] or derived"),
+        ('file = "x.png"\nsignal = ["q"]', "figure[0].signal: unknown key; did you mean 'signals'?"),
+        ('file = "x.png"\nderived.e = { a = "q" }', "figure[0].derived.e.b: missing (required)"),
+        ('file = "x.png"\nsignals = "q"', "figure[0].signals: must be a list"),
+    ]:
+        assert problem in load_error(tmp_path, fmu_head() + "[[figure]]\n" + text + "\n"), text
+    twice = fmu_head() + '[[figure]]\nfile = "a.png"\nsignals = ["q"]\n' * 2
+    assert "figure[1].file: 'a.png' is written by figure[0] too" in load_error(tmp_path, twice)
+
+
+def test_figure_signals_against_the_recorded_ones(tmp_path, synth_md):
+    def text(fig):
+        return fmu_head() + SETPOINT_MOTOR + "[[figure]]\nfile = \"f.png\"\n" + fig + "\n"
+    b = load_wiring(write(tmp_path, text('signals = ["q", "d*", "zz*"]\nderived.e = { a = "p_des", b = "q" }'))).bind(synth_md)
+    assert b.figures[0]["derived"]["e"] == {"a": "p_des", "b": "q", "scale": 1.0}
+    assert b.warnings == ["figure[0].signals: 'zz*' matches no recorded signal"]
+    msg = bind_error(tmp_path, text('signals = ["taw"]'), synth_md)
+    assert "figure[0].signals: 'taw' is not a recorded signal; did you mean 'tau'" in msg
+    msg = bind_error(tmp_path, text('derived.e = { a = "p_dez", b = "q" }'), synth_md)
+    assert "figure[0].derived.e.a: 'p_dez' is not a recorded signal; did you mean 'p_des'" in msg
