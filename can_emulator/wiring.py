@@ -84,9 +84,9 @@ IMU_QUANTITIES = {"pitch": ANGLE, "rate": RATE, "ax": ACCEL, "az": ACCEL}
 SENSOR_IDS = {**{f"encoder {j}": i for j, i in sp.ENCODER_IDS.items()},
               "imu orientation": sp.IMU_ORIENTATION_ID, "imu accel": sp.IMU_ACCEL_ID}
 CONTROLLER_PLACEHOLDERS = ("channel", "interface", "duration", "log", "run", "seed", "python",
-                           "wiring")
+                           "wiring", "wiring_dir")
 """Placeholders a ``[controller] command`` may use (``{python}`` = the master's interpreter,
-``{wiring}`` = the wiring file's absolute path)."""
+``{wiring}`` = the wiring file's absolute path, ``{wiring_dir}`` = its folder)."""
 
 CARRIED_TYPES = {"2": {"Real", "Integer", "Enumeration", "Boolean"},
                  "3": {"Float64", "Int32", "Boolean"}}
@@ -292,10 +292,12 @@ class BoundWiring:
         raise KeyError(name)
 
     def controller_command(self, **values) -> list[str]:
-        """The controller command with its placeholders filled (``python`` and ``wiring`` default
-        to this interpreter and the wiring file). KeyError names a placeholder without a value."""
+        """The controller command with its placeholders filled (``python``, ``wiring`` and
+        ``wiring_dir`` default to this interpreter, the wiring file and its folder). KeyError
+        names a placeholder without a value."""
         values.setdefault("python", sys.executable)
         values.setdefault("wiring", str(self.source))
+        values.setdefault("wiring_dir", str(Path(self.source).parent))
         return [part.format(**{k: str(v) for k, v in values.items()})
                 for part in self.controller["command"]]
 

@@ -163,8 +163,8 @@ def test_foreign_wiring_binds(foreign, version):
     assert dq.gain == pytest.approx(60 / (2 * math.pi), rel=1e-15)
     assert m.law_substeps == (4 if version == "fmi2" else 2)
     cmd = b.controller_command(channel="c", interface="can_emulator", duration=2, log="l.csv")
-    assert cmd[:2] == [sys.executable, "hold_angle.py"] and "--tau-ff" in cmd
-    assert (Path(b.controller["cwd"]) / "hold_angle.py").is_file()
+    assert cmd[0] == sys.executable and Path(cmd[1]) == foreign[version].parent / "hold_angle.py"
+    assert Path(cmd[1]).is_file() and "--tau-ff" in cmd
     if version == "fmi3":
         # its FMU declares deg: the start value given in rad lands as 30 deg
         assert b.start[0][1:] == ("Float64", pytest.approx(30.0, rel=1e-14))

@@ -6,8 +6,8 @@ own names, degrees, rpm and a current input. Its wirings sit beside it:
 
 Their ``[controller]`` is ``hold_angle.py`` (python-can and the MIT codec only), holding the
 shaft at 1 rad. ``build_foreign_fmus(dest)`` builds both FMUs into ``dest`` and copies the
-wirings and the controller beside them (``[fmu] path`` and the controller's ``cwd`` are
-relative to the wiring file); it returns {"fmi2": wiring, "fmi3": wiring}.
+wirings and the controller beside them (``[fmu] path`` is relative to the wiring file, the
+controller command names ``{wiring_dir}/hold_angle.py``); it returns {"fmi2": wiring, "fmi3": wiring}.
 """
 from __future__ import annotations
 
