@@ -363,6 +363,10 @@ class BusModel:
         if m.state == "bus_off":
             self._reject(m, "bus_off", "frame rejected: controller is bus-off")
             return
+        if m.occupancy() >= m.tx_queue_len and not self.lockstep:
+            # realtime: a frame sent after the end of one of this member's frames finds that slot
+            # free, even when this datagram is read before the loop has run the completion
+            self._complete_until(min(max(t_ns, 0), self.now()))
         if m.occupancy() >= m.tx_queue_len:
             self._reject(m, "queue_full", f"frame rejected: transmit queue full "
                                           f"({m.tx_queue_len} frames, ENOBUFS)")
@@ -372,6 +376,16 @@ class BusModel:
         m.queue.append(Pending(info, m, m.tx_frames, queued))
         m.tx_frames += 1
         self._queued[m] = None
+
+    def _complete_until(self, t: int) -> None:
+        """Run the frame completions due by ``t`` that head the event queue (realtime)."""
+        events = self.events
+        while events and events[0][0] <= t and events[0][2] in ("complete", "eof"):
+            _t, _seq, kind, data = heapq.heappop(events)
+            if kind == "eof":
+                self._end_of_frame(*data)
+            else:
+                self._complete(*data)
 
     def _on_wait(self, m: Member, flags: int, seen: int, deadline: int) -> None:
         if not self.lockstep:
@@ -698,6 +712,13 @@ class BusModel:
         self._routes[(owner.id, can_id)] = route
         return route
 
+    def _end_of_frame(self, p: Pending, sof: int, eof: int, receivers: list) -> None:
+        """A frame's end-of-frame event: its receivers served by it get it, then it completes."""
+        packed = p.info.packed
+        for m, flags in receivers:
+            self._deliver(m, packed, eof, flags)
+        self._complete(p, sof, eof)
+
     def _complete(self, p: Pending, sof: int, eof: int) -> None:
         owner = p.owner
         owner.tx_done += 1
@@ -857,11 +878,7 @@ class BusModel:
                     m, packed, flags = data
                     self._deliver(m, packed, _t, flags)
                 elif kind == "eof":
-                    p, sof, eof, receivers = data
-                    packed = p.info.packed
-                    for m, flags in receivers:
-                        self._deliver(m, packed, eof, flags)
-                    self._complete(p, sof, eof)
+                    self._end_of_frame(*data)
                 elif kind == "call":
                     data(_t)
                 elif kind in ("restart", "recovered"):
@@ -902,11 +919,7 @@ class BusModel:
             while events and events[0][0] <= now:
                 t, _seq, kind, data = pop(events)
                 if kind == "eof":
-                    p, sof, eof, receivers = data
-                    packed = p.info.packed
-                    for m, flags in receivers:
-                        self._deliver(m, packed, eof, flags)
-                    self._complete(p, sof, eof)
+                    self._end_of_frame(*data)
                 elif kind == "call":
                     data(t)
                 elif kind == "deliver":
