@@ -310,6 +310,7 @@ class BusModel:
         self._frame_cache: dict[bytes, FrameInfo] = {}   # by the 16 wire bytes (see FrameInfo)
         self.frame_hooks: list = []            # called (info, sof_ns, eof_ns, owner) per frame done
         self.leave_hooks: list = []            # called (member, why, now_ns) when a member is gone
+        self.join_hooks: list = []             # called (member) when a transport member joins
 
     def now(self) -> int:
         return self.vnow if self.lockstep else time.monotonic_ns() - self.epoch_ns
@@ -338,6 +339,9 @@ class BusModel:
         else:
             self.remote[m.id] = m
         self._routes.clear()
+        if not m.local:
+            for hook in self.join_hooks:
+                hook(m)
 
     def call_at(self, t_ns: int, fn) -> None:
         """Call ``fn(t_ns)`` when the bus reaches ``t_ns`` (lockstep: virtual time waits for it;
@@ -359,6 +363,10 @@ class BusModel:
         if m.state == "bus_off":
             self._reject(m, "bus_off", "frame rejected: controller is bus-off")
             return
+        if m.occupancy() >= m.tx_queue_len and not self.lockstep:
+            # realtime: a frame sent after the end of one of this member's frames finds that slot
+            # free, even when this datagram is read before the loop has run the completion
+            self._complete_until(min(max(t_ns, 0), self.now()))
         if m.occupancy() >= m.tx_queue_len:
             self._reject(m, "queue_full", f"frame rejected: transmit queue full "
                                           f"({m.tx_queue_len} frames, ENOBUFS)")
@@ -368,6 +376,16 @@ class BusModel:
         m.queue.append(Pending(info, m, m.tx_frames, queued))
         m.tx_frames += 1
         self._queued[m] = None
+
+    def _complete_until(self, t: int) -> None:
+        """Run the frame completions due by ``t`` that head the event queue (realtime)."""
+        events = self.events
+        while events and events[0][0] <= t and events[0][2] in ("complete", "eof"):
+            _t, _seq, kind, data = heapq.heappop(events)
+            if kind == "eof":
+                self._end_of_frame(*data)
+            else:
+                self._complete(*data)
 
     def _on_wait(self, m: Member, flags: int, seen: int, deadline: int) -> None:
         if not self.lockstep:
@@ -382,7 +400,7 @@ class BusModel:
         if op == "stats":
             return self.snapshot()
         if op == "write_stats":
-            return self.write_stats(req["path"])
+            return self.write_stats(self._stats_path(req["path"]))
         if op == "tx_status":
             return {"queued": m.occupancy(), "tx_done": m.tx_done, "state": m.state,
                     "tec": m.tec, "rec": m.rec}
@@ -569,16 +587,36 @@ class BusModel:
         """Start the next frame if the bus is free at ``now`` (realtime: up to
         ``decide_ahead_ns`` later, see __init__); True if one started."""
         horizon = now + self.decide_ahead_ns
-        if self.busy_until > horizon:
+        busy_until = self.busy_until
+        if busy_until > horizon:
             return False
-        ready = self._earliest_ready()
+        # one pass over the senders: the earliest ready head decides the SOF, then every head
+        # ready by then competes (what _earliest_ready and _heads give, without two scans)
+        senders = self._senders()
+        babbler = self.babbler
+        ready = None
+        for m in senders:
+            if not m.on_wire:
+                q = m.queue[0].queued_ns
+                if ready is None or q < ready:
+                    ready = q
+        if babbler is not None and (ready is None or babbler.next_ns < ready):
+            ready = babbler.next_ns
         if ready is None:
             return False
-        sof = max(self.busy_until, ready)
+        sof = busy_until if busy_until > ready else ready
         if sof > horizon:
             return False
-        heads = self._heads(sof)
-        winner = min(heads, key=lambda p: p.key)
+        winner = None
+        for m in senders:
+            if not m.on_wire:
+                p = m.queue[0]
+                if p.queued_ns <= sof and (winner is None or p.key < winner.key):
+                    winner = p
+        if babbler is not None and babbler.next_ns <= sof:
+            p = babbler.head()
+            if winner is None or p.key < winner.key:
+                winner = p
         self._transmit(winner, sof)
         return True
 
@@ -673,6 +711,13 @@ class BusModel:
             route.append((m, bp.FRAME_OWN if own else 0))
         self._routes[(owner.id, can_id)] = route
         return route
+
+    def _end_of_frame(self, p: Pending, sof: int, eof: int, receivers: list) -> None:
+        """A frame's end-of-frame event: its receivers served by it get it, then it completes."""
+        packed = p.info.packed
+        for m, flags in receivers:
+            self._deliver(m, packed, eof, flags)
+        self._complete(p, sof, eof)
 
     def _complete(self, p: Pending, sof: int, eof: int) -> None:
         owner = p.owner
@@ -821,6 +866,9 @@ class BusModel:
     def _run_due(self, max_steps: int = 2000) -> None:
         # bounded, so that the server keeps reading its sockets (and can be stopped) however
         # busy the bus is
+        if self.lockstep:
+            self._run_due_lockstep(max_steps)
+            return
         for _ in range(max_steps):
             now = self.now()
             progressed = False
@@ -830,11 +878,7 @@ class BusModel:
                     m, packed, flags = data
                     self._deliver(m, packed, _t, flags)
                 elif kind == "eof":
-                    p, sof, eof, receivers = data
-                    packed = p.info.packed
-                    for m, flags in receivers:
-                        self._deliver(m, packed, eof, flags)
-                    self._complete(p, sof, eof)
+                    self._end_of_frame(*data)
                 elif kind == "call":
                     data(_t)
                 elif kind in ("restart", "recovered"):
@@ -863,6 +907,48 @@ class BusModel:
                 continue
             if not progressed:
                 return
+
+    def _run_due_lockstep(self, max_steps: int) -> None:
+        """Lockstep: run everything due, advance virtual time while every member waits."""
+        events = self.events
+        remote = self.remote
+        pop = heapq.heappop
+        for _ in range(max_steps):
+            now = self.vnow
+            progressed = False
+            while events and events[0][0] <= now:
+                t, _seq, kind, data = pop(events)
+                if kind == "eof":
+                    self._end_of_frame(*data)
+                elif kind == "call":
+                    data(t)
+                elif kind == "deliver":
+                    m, packed, flags = data
+                    self._deliver(m, packed, t, flags)
+                elif kind in ("restart", "recovered"):
+                    self._on_recovery_event(kind, *data)
+                else:
+                    self._complete(*data)
+                progressed = True
+            if remote:
+                for m in list(remote.values()):
+                    w = m.waiting
+                    if w is not None and w[0] <= now:
+                        m.waiting = None
+                        self._wake(m, now)
+                        progressed = True
+            advance = self._may_advance()
+            if advance and self.busy_until <= now and self._arbitrate(now):
+                continue
+            if progressed:
+                continue
+            if advance:
+                t = self._next_event()
+                if t is not None and t > now:
+                    self.vnow = t
+                    continue
+            self._maybe_speculate()   # (only at rest: nothing due, nothing to advance to)
+            return
 
     # -- lockstep lookahead --------------------------------------------------------------------------
     def _maybe_speculate(self) -> None:
@@ -997,6 +1083,10 @@ class BusModel:
         snap["clock"] = self.config.clock
         snap["faults"] = self.faults.to_dict()
         return snap
+
+    def _stats_path(self, path) -> Path:
+        """Where a member may have the bus write its statistics (the server narrows this)."""
+        return Path(path)
 
     def write_stats(self, path) -> str:
         path = Path(path)

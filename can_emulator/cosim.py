@@ -53,6 +53,7 @@ from .tiny_plant import mit_torque
 log = logging.getLogger("can_emulator.cosim")
 
 _CAN_FRAME = struct.Struct("=IB3x8s")
+_RAW_FRAME = struct.Struct("=q16s")   # can.frames records: end of frame (ns), struct can_frame
 _MIT_COMMAND = ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")
 GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
 
@@ -68,6 +69,8 @@ class RunOptions:
     duration: float
     clock: str = "lockstep"
     controller: list[str] | None = None   # command (placeholders filled), or None
+    controller_cwd: str | None = None     # its working folder (default: the current one)
+    controller_env: dict = field(default_factory=dict)   # added to its environment
     external: bool = False                # wait for a controller started by hand
     seed: int | None = None
     progress: bool = True
@@ -218,6 +221,7 @@ class CoSimulation:
         self.model = self.server
         self.model.frame_hooks.append(self._on_frame_done)
         self.model.leave_hooks.append(self._on_member_gone)
+        self.model.join_hooks.append(self._on_member_joined)
         # nodes: each its own member of the bus (its own transmit queue, as a real node)
         self.nodes = []
         for port, cfg in zip(self.motors, self.node_configs):
@@ -375,12 +379,19 @@ class CoSimulation:
             self._rows_total += self._row
             self._row = 0
 
+    def _on_member_joined(self, m) -> None:
+        if self.t_joined is None:
+            self.t_joined = time.monotonic()      # the run's wall clock starts here (lockstep:
+            self.cpu_joined = time.process_time()  # before it, the controller was starting up)
+
     def _on_member_gone(self, m, why: str, now_ns: int) -> None:
         """A member over the socket left: if it was the only one (the controller), note the bus
         time; the run goes on for GRACE_AFTER_DEATH (the motors' watchdogs act meanwhile)
         unless it left at the end."""
         if m.local or self.model.remote:
             return
+        if self.opt.external and not self.steps_done:
+            return   # a driver started by hand may leave and come back: the run goes on
         if self.steps_done:
             # the end: nothing may move the bus any more (in lockstep in-process members alone
             # would let time run on)
@@ -414,15 +425,13 @@ class CoSimulation:
             self._flush_frames()
 
     def _flush_frames(self) -> None:
-        w = self._can_writer
-        ch = self.config.channel
-        for eof, packed in self._frames:
-            can_id, dlc, data = _CAN_FRAME.unpack(packed)
-            ext = bool(can_id & CAN_EFF_FLAG)
-            w.on_message_received(can.Message(
-                timestamp=eof * 1e-9, arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF),
-                is_extended_id=ext, is_remote_frame=bool(can_id & CAN_RTR_FLAG), dlc=dlc,
-                data=data[:dlc], channel=ch, check=False))
+        """Append the frames so far to ``can.frames`` (raw: end of frame ns + struct can_frame,
+        24 bytes each; the run's own loop writes no text). ``can.log`` is made from it at the
+        end by python-can's writer."""
+        f = self._raw_can
+        pack = _RAW_FRAME.pack
+        f.write(b"".join(pack(eof, packed) for eof, packed in self._frames))
+        f.flush()
         self._frames.clear()
 
     def latency_samples(self) -> array:
@@ -440,6 +449,7 @@ class CoSimulation:
         t_wall0 = time.monotonic()
         self.k = 0
         self.steps_done = False
+        self.t_joined = self.cpu_joined = None
         self._row = 0
         self._rows_total = 0
         self.participants: dict[str, dict] = {}
@@ -455,8 +465,7 @@ class CoSimulation:
             self._chunk = np.zeros((1000, len(self.columns)))
             self._sig_file = open(out / "signals.f64", "wb")
             (out / "signals.columns.json").write_text(json.dumps(self.columns))
-            self._can_file = open(out / "can.log", "w")
-            self._can_writer = can.CanutilsLogWriter(self._can_file, channel=self.config.channel)
+            self._raw_can = open(out / "can.frames", "wb")
             self._record(0)
             self._latch_inputs() if not self.torque_ports else None
             self.model.call_at(self.h_ns, self._step)
@@ -466,15 +475,20 @@ class CoSimulation:
             self.server.begin()
             if self.opt.controller:
                 ctrl_out = open(out / "controller.out", "w")
-                env = dict(os.environ, M03_CAN_DIR=sock_dir, PYTHONUNBUFFERED="1")
-                proc = subprocess.Popen(self.opt.controller, stdout=ctrl_out,
-                                        stderr=subprocess.STDOUT, env=env,
-                                        start_new_session=True)
+                env = dict(os.environ, **self.opt.controller_env, M03_CAN_DIR=sock_dir,
+                           PYTHONUNBUFFERED="1")
+                try:
+                    proc = subprocess.Popen(self.opt.controller, stdout=ctrl_out,
+                                            stderr=subprocess.STDOUT, env=env,
+                                            cwd=self.opt.controller_cwd, start_new_session=True)
+                except OSError as exc:
+                    raise CosimError(f"cannot start the controller {self.opt.controller[0]!r}: "
+                                     f"{exc}") from None
                 self.participants["controller"] = {"command": self.opt.controller,
                                                    "pid": proc.pid}
             cpu0 = time.process_time()
             self._loop(proc, t_wall0)
-            self.loop_cpu = time.process_time() - cpu0
+            self.loop_cpu = time.process_time() - (self.cpu_joined or cpu0)
         except (FmuError, CosimError) as exc:
             self._end(str(exc), early=True)
         except RuntimeError as exc:      # e.g. a bus server already runs on the channel
@@ -549,7 +563,9 @@ class CoSimulation:
                     break
             elif self.steps_done and self.opt.external:
                 break
-        self.loop_wall = time.monotonic() - t_wall0
+        t_end = time.monotonic()
+        self.loop_wall = t_end - (self.t_joined or t_wall0)
+        self.startup_wall = (self.t_joined - t_wall0) if self.t_joined else 0.0
         if bar is not None:
             bar.close()
 
@@ -569,10 +585,10 @@ class CoSimulation:
             self._flush_signals()
             self._sig_file.close()
             files["signals"] = _write_signals_csv(out, self.columns)
-        if hasattr(self, "_can_writer"):
+        if hasattr(self, "_raw_can"):
             self._flush_frames()
-            self._can_writer.stop()
-            files["can_log"] = "can.log"
+            self._raw_can.close()
+            files["can_log"] = _write_can_log(out, self.config.channel)
         stats = None
         if hasattr(self, "server"):
             stats = self.server.snapshot()
@@ -602,6 +618,7 @@ class CoSimulation:
             "wall_time_s": getattr(self, "loop_wall", wall),
             "real_time_factor": (sim_t / self.loop_wall) if getattr(self, "loop_wall", 0) else None,
             "master_cpu_time_s": getattr(self, "loop_cpu", None),
+            "startup_wall_time_s": getattr(self, "startup_wall", None),
             "frames": stats["frames"] if stats else 0,
             "bus_load": stats.get("bus_load") if stats else None,
             "latency_command_to_reply_s": self._latency.summary() | {"n": self._latency.n},
@@ -670,6 +687,25 @@ def _write_signals_csv(out: Path, columns: list[str]) -> str | None:
                fmt="%.10g")
     raw.unlink()
     return "signals.csv"
+
+
+def _write_can_log(out: Path, channel: str) -> str:
+    """``can.frames`` -> ``can.log`` (candump format) with python-can's writer; the raw file goes."""
+    raw = out / "can.frames"
+    data = raw.read_bytes()
+    n = len(data) // _RAW_FRAME.size
+    with open(out / "can.log", "w") as f:
+        w = can.CanutilsLogWriter(f, channel=channel)
+        for eof, packed in _RAW_FRAME.iter_unpack(data[:n * _RAW_FRAME.size]):
+            can_id, dlc, payload = _CAN_FRAME.unpack(packed)
+            ext = bool(can_id & CAN_EFF_FLAG)
+            w.on_message_received(can.Message(
+                timestamp=eof * 1e-9, arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF),
+                is_extended_id=ext, is_remote_frame=bool(can_id & CAN_RTR_FLAG), dlc=dlc,
+                data=payload[:dlc], channel=channel, check=False))
+        w.stop()
+    raw.unlink()
+    return "can.log"
 
 
 def load_signals(run: Path) -> dict[str, np.ndarray]:
@@ -804,6 +840,7 @@ def main(argv: list[str] | None = None) -> int:
                   duration=f"{duration:g}", log=str(out / "controller.csv"), run=str(out),
                   seed=str(args.seed if args.seed is not None else bound.bus.get("seed", 0)))
     controller = None
+    ctrl_cwd, ctrl_env = None, {}
     if not args.external:
         try:
             if args.controller:
@@ -811,12 +848,15 @@ def main(argv: list[str] | None = None) -> int:
                                           wiring=str(bound.source)) for part in args.controller]
             elif bound.controller.get("command"):
                 controller = bound.controller_command(**values)
+                ctrl_cwd = bound.controller.get("cwd")
+                ctrl_env = bound.controller.get("env") or {}
         except (KeyError, IndexError, ValueError) as exc:
             print(f"m03 cosim: controller command: unknown placeholder {exc}", file=sys.stderr)
             return 2
     opts = RunOptions(out=out, duration=duration, clock=clock, controller=controller,
                       external=args.external, seed=args.seed, progress=not args.no_progress,
-                      figures=not args.no_figures, socket_dir=args.socket_dir)
+                      figures=not args.no_figures, socket_dir=args.socket_dir,
+                      controller_cwd=ctrl_cwd, controller_env=ctrl_env)
     try:
         sim = CoSimulation(bound, fmu, opts)
         if args.external:
