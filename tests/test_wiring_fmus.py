@@ -66,6 +66,17 @@ def test_m03_wiring_binds_the_m03_fmu(fmu_files, version):
                        "squat", "--duration", "5.0", "--log", "ctl.log"]
 
 
+def test_bound_wiring_as_json(fmu_files):
+    import json
+    b = load_wiring(shipped_wiring("m03")).bind(fmu_path=fmu_files["m03_fmi3"])
+    d = json.loads(json.dumps(b.as_dict(), allow_nan=False))
+    assert d["fmi_version"] == "3.0" and d["fmu_path"] == str(fmu_files["m03_fmi3"])
+    hip = d["motors"][0]
+    assert hip["name"] == "hip_l" and hip["node_options"]["ranges"]["t_max"] == 83.0
+    assert hip["command"]["tau_ff"]["vr"] == b.motors[0].command["tau_ff"].vr
+    assert d["imu"]["pitch"]["name"] == "imu.pitch" and d["encoders"][0]["joint"] == "knee_l"
+
+
 @pytest.mark.parametrize("version", [2, 3])
 def test_joint_bench_wiring_binds(fmu_files, version):
     b = load_wiring(shipped_wiring("joint_bench")).bind(fmu_path=fmu_files[f"joint_bench_fmi{version}"])
@@ -152,8 +163,8 @@ def test_foreign_wiring_binds(foreign, version):
     assert dq.gain == pytest.approx(60 / (2 * math.pi), rel=1e-15)
     assert m.law_substeps == (4 if version == "fmi2" else 2)
     cmd = b.controller_command(channel="c", interface="can_emulator", duration=2, log="l.csv")
-    assert cmd[:2] == [sys.executable, "hold_angle.py"] and "--tau-ff" in cmd
-    assert (Path(b.controller["cwd"]) / "hold_angle.py").is_file()
+    assert cmd[0] == sys.executable and Path(cmd[1]) == foreign[version].parent / "hold_angle.py"
+    assert Path(cmd[1]).is_file() and "--tau-ff" in cmd
     if version == "fmi3":
         # its FMU declares deg: the start value given in rad lands as 30 deg
         assert b.start[0][1:] == ("Float64", pytest.approx(30.0, rel=1e-14))
