@@ -3,9 +3,7 @@
 - the joint-bench FMU behind one AK80-9, the controller (m03_ctrl, hold task) moving it to a
   target and holding it — checked on the FMU's own outputs (motor angle, joint encoder = motor/3
   up to the cable's stretch);
-- a torque-driven FMU this project did not generate (pythonfmu, FMI 2.0 and 3.0, its own names,
-  degrees, rpm and a current input), wired to one emulated motor whose MIT law the master
-  evaluates; a controller holds 1 rad — checked in the FMU's degrees;
+- (a torque-driven FMU this project did not generate: tests/test_wiring_foreign_cosim.py);
 - realtime: unmodified TMotorCANControl (redirected to our bus as tests/test_ak_tcc.py does)
   drives the joint bench's FMU-backed motor to a target through the master, which paces the FMU
   on the wall clock and reports how late its steps ran.
@@ -27,7 +25,6 @@ import pytest
 
 from can_emulator.cosim import CoSimulation, RunOptions, load_signals
 from can_emulator.wiring import load_wiring
-from foreign_fmu import build_foreign_fmus
 
 WIRINGS = Path(__file__).resolve().parents[1] / "can_emulator" / "wirings"
 
@@ -51,37 +48,6 @@ def test_joint_bench_behind_one_motor_holds_a_target(fmu_files, tmp_path):
     assert abs(sig["knee.q_joint"][late] - -0.4).max() < 0.02
     assert s["participants"]["nodes"]["knee"]["commands"] > 300
     assert s["participants"]["nodes"]["encoder.knee_l"]["frames_sent"] >= 999
-
-
-@pytest.fixture(scope="module")
-def foreign(tmp_path_factory):
-    pytest.importorskip("pythonfmu")
-    return build_foreign_fmus(tmp_path_factory.mktemp("foreign"))
-
-
-@pytest.mark.parametrize("version", ["fmi2", "fmi3"])
-def test_foreign_torque_fmu_holds_a_target_angle(foreign, version, tmp_path):
-    if version == "fmi3":
-        pytest.importorskip("pythonfmu3")
-    wiring = load_wiring(foreign[version])
-    fmu = wiring.fmu_path()
-    bound = wiring.bind(fmu_path=fmu)
-    out = tmp_path / version
-    values = dict(channel=bound.bus.get("channel") or "m03", interface="can_emulator",
-                  duration="2", log=str(out / "controller.csv"))
-    opts = RunOptions(out=out, duration=2.0, controller=bound.controller_command(**values),
-                      controller_cwd=bound.controller.get("cwd"), progress=False)
-    s = CoSimulation(bound, fmu, opts).run()
-    assert s["status"] == "ok", s["reason"]
-    sig = load_signals(out)
-    angle_deg = sig["shaft_angle_deg"]
-    assert angle_deg[0] == pytest.approx(30.0)           # its own start value, in degrees
-    late = sig["time"] > 1.5
-    assert abs(angle_deg[late] - math.degrees(1.0)).max() < 2.0    # held at 1 rad = 57.3 deg
-    # the master's MIT law (torque interface) wrote a current: torque / 0.8 N*m/A
-    cur = sig["drive_current"]
-    assert abs(cur[late]).max() > 0.5 and np.isfinite(cur).all()
-    assert s["participants"]["controller"]["returncode"] == 0
 
 
 # -- realtime, an unmodified driver -------------------------------------------------------------
