@@ -10,17 +10,12 @@
 """
 from __future__ import annotations
 
-import json
-import math
-import os
-import subprocess
 import sys
 import threading
 import time
 import warnings
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from can_emulator.cosim import CoSimulation, RunOptions, load_signals
