@@ -206,6 +206,7 @@ class Member:
         self.restart_ms = 0.0       # automatic restart this long after bus-off (0: stays off)
         self.recovery: list[int] | None = None  # restarted, recovering: [occurrences, run start ns]
         self.restart_gen = 0        # invalidates scheduled restart/recovery events
+        self.never_waited_warned = False
 
     def occupancy(self) -> int:
         return len(self.queue) + self.on_wire
@@ -368,8 +369,21 @@ class BusModel:
             # free, even when this datagram is read before the loop has run the completion
             self._complete_until(min(max(t_ns, 0), self.now()))
         if m.occupancy() >= m.tx_queue_len:
+            hint = ""
+            if self.lockstep and m.waiting is None and not m.local:
+                # time cannot move while it runs, so its queue cannot drain: a program that
+                # never waits (it sleeps on the wall clock, e.g. python -m can.player)
+                hint = (" — lockstep: virtual time stands still while this member runs; it must "
+                        "wait (recv with a timeout, bus.clock.sleep) for its frames to go out; a "
+                        "program that sleeps on the wall clock needs the realtime clock")
+                if not m.never_waited_warned:
+                    m.never_waited_warned = True
+                    log.warning("bus %s: member %s (pid %s) fills its transmit queue without "
+                                "ever waiting: lockstep time cannot move (use --clock realtime "
+                                "for programs that sleep on the wall clock)",
+                                self.config.channel, m.name, m.pid)
             self._reject(m, "queue_full", f"frame rejected: transmit queue full "
-                                          f"({m.tx_queue_len} frames, ENOBUFS)")
+                                          f"({m.tx_queue_len} frames, ENOBUFS){hint}")
             return
         now = self.now()
         queued = (now if self.lockstep else min(max(t_ns, 0), now)) + self.tx_latency_ns

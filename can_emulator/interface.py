@@ -511,10 +511,14 @@ class EmulatorBus(BusABC):
                 >= self.tx_queue_len):   # = self._inflight(), inlined: the per-frame hot path
             self._sync_tx_status()
             if self._inflight() >= self.tx_queue_len:
+                hint = ("; lockstep: virtual time stands still while this member runs, so its "
+                        "queue drains only while it waits (recv with a timeout, bus.clock.sleep) "
+                        "- a program that sleeps on the wall clock needs the realtime clock"
+                        if self.lockstep else "")
                 raise CanOperationError(
                     f"Failed to transmit: [Errno {errno.ENOBUFS}] No buffer space available: "
-                    f"transmit queue of {self.channel_info} is full ({self.tx_queue_len} frames)",
-                    error_code=errno.ENOBUFS)
+                    f"transmit queue of {self.channel_info} is full ({self.tx_queue_len} "
+                    f"frames){hint}", error_code=errno.ENOBUFS)
         stamp = 0 if self.lockstep else time.monotonic_ns() - self._epoch_ns
         try:
             datagram = _SEND_DATAGRAM.pack(bp.SEND, 0, 0, 0, stamp, *wire)

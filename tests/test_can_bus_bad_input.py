@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import can
+import pytest
 
 from can_bus_helpers import bus_server, join, msg, run_members, wait_until
 from can_emulator import bus_protocol as bp
@@ -377,3 +378,20 @@ def test_oversized_datagram_and_stats_outside_the_folder_are_refused(tmp_path):
     assert any("datagram of 100016 bytes exceeds" in t for t in texts), texts
     assert any("outside the bus's folder" in t for t in texts), texts
     assert not Path("/tmp/elsewhere.json").exists()
+
+
+def test_lockstep_member_that_never_waits_is_told_why_its_queue_is_full():
+    """python -m can.player in lockstep failed after 10 frames with a bare ENOBUFS: the refusal
+    now says that time cannot move while the member runs and which clock such a program needs."""
+    with bus_server() as srv:
+        other = join(srv)                         # a second member, waiting, so time could move
+        bus = join(srv, name="player-like")
+        with pytest.raises(can.CanOperationError) as err:
+            for i in range(50):
+                bus.send(msg(0x100 + i, b"\x01"))
+                time.sleep(0.001)                 # the wall clock, not bus.clock
+        bus.shutdown()
+        other.shutdown()
+    text = str(err.value)
+    assert "No buffer space available" in text and err.value.error_code == 105
+    assert "lockstep: virtual time stands still" in text and "realtime clock" in text

@@ -215,3 +215,33 @@ def test_an_fmu_that_refuses_its_start_values_ends_the_run_with_its_message(m03_
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "ended_early"
     assert "initialisation failed" in summary["reason"] and "m03_fmi3.fmu" in summary["reason"]
+
+
+def test_bus_faults_are_seeded_counted_and_survived(m03_fmu, tmp_path):
+    """2 % frame loss on the wiring's bus (seeded): two runs are byte-identical, every lost frame
+    is counted by the bus, the controller counts the replies it missed, and the robot stands."""
+    src = (WIRINGS / "m03.toml").read_text()
+    text = src.replace("seed = 0", 'seed = 11\nfaults = { loss = 0.02 }', 1)
+    assert text != src
+    wiring = tmp_path / "lossy.toml"
+    wiring.write_text(text)
+    bound = load_wiring(wiring).bind(fmu_path=m03_fmu)
+    runs = []
+    for i in range(2):
+        out = tmp_path / f"lossy{i}"
+        cmd = [sys.executable, "-m", "m03_ctrl", "--interface", "can_emulator", "--channel",
+               bound.bus.get("channel") or "m03", "--config", "m03", "--task", "squat",
+               "--duration", "1", "--log", str(out / "controller.csv")]
+        s = CoSimulation(bound, m03_fmu, RunOptions(out=out, duration=1.0, controller=cmd,
+                                                    progress=False, figures=False)).run()
+        assert s["status"] == "ok", s["reason"]
+        runs.append((out, s))
+    (a, sa), (b, _sb) = runs
+    assert (a / "can.log").read_bytes() == (b / "can.log").read_bytes()
+    stats = json.loads((a / "bus_stats.json").read_text())
+    assert 0.01 < stats["lost"] / stats["frames"] < 0.03
+    ctrl = json.loads((a / "controller.csv.summary.json").read_text())
+    missed = sum(m["missed"] for m in ctrl["motors"].values())
+    assert missed > 0
+    sig = load_signals(a)
+    assert sig["base.z"].min() > 0.8 * sig["base.z"][0]
