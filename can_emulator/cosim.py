@@ -450,6 +450,8 @@ class CoSimulation:
         self.k = 0
         self.steps_done = False
         self.t_joined = self.cpu_joined = None
+        self.left_at_ns = None       # bus time the controller's connection closed
+        self.all_left = False
         self._row = 0
         self._rows_total = 0
         self.participants: dict[str, dict] = {}
@@ -467,7 +469,8 @@ class CoSimulation:
             (out / "signals.columns.json").write_text(json.dumps(self.columns))
             self._raw_can = open(out / "can.frames", "wb")
             self._record(0)
-            self._latch_inputs() if not self.torque_ports else None
+            if not self.torque_ports:     # (torque inputs are latched by the law, per sub-step)
+                self._latch_inputs()
             self.model.call_at(self.h_ns, self._step)
             for entry in self.nodes:     # start every node (first poll at t = 0)
                 self.model.call_at(0, lambda t, e=entry: (e["node"].poll(t * 1e-9),
@@ -529,9 +532,9 @@ class CoSimulation:
                 bar.update(min(t_ns, end_ns) * 1e-9 - bar.n)
             if proc is not None and died_at is None and proc.poll() is not None:
                 code = proc.returncode
-                died_at = getattr(self, "left_at_ns", t_ns)
+                died_at = self.left_at_ns if self.left_at_ns is not None else t_ns
                 if self.k < self.n_steps:
-                    if getattr(self, "left_at_ns", None) is None:
+                    if self.left_at_ns is None:
                         # died before it joined: nothing will wait for it
                         self.config.start_members = 0
                         self.model.call_at(t_ns + int(GRACE_AFTER_DEATH * 1e9),
@@ -543,21 +546,25 @@ class CoSimulation:
                               early=True, stop_steps=False)
             if died_at is not None and self.steps_done:
                 break
-            if getattr(self, "all_left", False):
+            if self.all_left:
                 break
-            if self.steps_done and (proc is None or proc.poll() is not None):
-                break
-            if self.steps_done and proc is None and not self.opt.external:
+            if self.steps_done and not self.opt.external and (proc is None
+                                                              or proc.poll() is not None):
                 break
             if lockstep:
                 if t_ns != last_v:
                     last_v, last_progress = t_ns, now_wall
-                elif now_wall - last_progress > self.opt.stall_timeout and not self.steps_done:
+                elif (now_wall - last_progress > self.opt.stall_timeout and not self.steps_done
+                      and not (self.opt.external and self.t_joined is None)):
                     who = [m.name for m in self.model.by_id.values()
                            if not m.local and m.waiting is None]
+                    if self.t_joined is None:
+                        why = "the controller never joined the bus"
+                    else:
+                        why = (f"member(s) {', '.join(who) or '?'} never waited (a program that "
+                               f"sleeps on the wall clock needs --clock realtime)")
                     self._end(f"lockstep time stood still for {self.opt.stall_timeout:g} wall s: "
-                              f"member(s) {', '.join(who) or '?'} never waited (a program that "
-                              f"sleeps on the wall clock needs --clock realtime)", early=True)
+                              f"{why}", early=True)
                     break
                 elif self.steps_done and now_wall - last_progress > self.opt.controller_exit_timeout:
                     break
