@@ -23,6 +23,39 @@
 
 #include "config.h"
 
+/* Every external symbol of the glue that is not an FMI function carries the model's identifier
+ * (m03_glue_doStep, ...): a binary built from these sources without -fvisibility=hidden (fmpy's
+ * CMake project, another tool's build) then exports nothing a host could mistake for its own —
+ * a host defining its own doStep used to get fmi2DoStep = OK while this FMU never advanced. The
+ * FMI functions keep their standard names; the generated core's symbols carry the identifier
+ * already. */
+#define GLUE_CAT_(id, name) id##_glue_##name
+#define GLUE_CAT(id, name) GLUE_CAT_(id, name)
+#define GLUE(name) GLUE_CAT(MODEL_IDENTIFIER, name)
+#define instanceCreate          GLUE(instanceCreate)
+#define instanceFree            GLUE(instanceFree)
+#define instanceReset           GLUE(instanceReset)
+#define instanceSetDebugLogging GLUE(instanceSetDebugLogging)
+#define logMessage              GLUE(logMessage)
+#define checkState              GLUE(checkState)
+#define checkNotNull            GLUE(checkNotNull)
+#define getFloat64              GLUE(getFloat64)
+#define setFloat64              GLUE(setFloat64)
+#define setFloat64Array         GLUE(setFloat64Array)
+#define enterInitializationMode GLUE(enterInitializationMode)
+#define exitInitializationMode  GLUE(exitInitializationMode)
+#define snapshotCreate          GLUE(snapshotCreate)
+#define snapshotRestore         GLUE(snapshotRestore)
+#define snapshotSerializedSize  GLUE(snapshotSerializedSize)
+#define snapshotSerialize       GLUE(snapshotSerialize)
+#define snapshotDeserialize     GLUE(snapshotDeserialize)
+#define modelStep               GLUE(modelStep)
+#define firstNonFinite          GLUE(firstNonFinite)
+#define nameOf                  GLUE(nameOf)
+#define doStep                  GLUE(doStep)
+#define modelVariables          GLUE(modelVariables)
+#define modelDerived            GLUE(modelDerived)
+
 /* A fixed-size array must have at least one element in ISO C. */
 #define ARRAY_LEN(n) ((n) > 0 ? (n) : 1)
 

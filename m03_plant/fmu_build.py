@@ -274,6 +274,7 @@ def build_description_fmi3(gen: codegen.GeneratedModel) -> str:
     <SourceFileSet language="C99">
 {files}
     </SourceFileSet>
+    <Library name="m" description="the C math library (sin, cos, sqrt, ...): link it where it is separate from the C library (-lm on Linux)"/>
   </BuildConfiguration>
 </fmiBuildDescription>
 """

@@ -120,3 +120,46 @@ def test_sources_rebuild_with_fmpy(pendulum_fmus, tmp_path, version):
     a = simulate(pendulum_fmus[version], inputs, 0.5, 1e-3, outputs=["joint.q"])
     b = simulate(stripped, inputs, 0.5, 1e-3, outputs=["joint.q"])
     assert abs(a["joint.q"] - b["joint.q"]).max() < 1e-12
+
+
+@pytest.mark.parametrize("key", PROJECT_FMUS)
+def test_sources_rebuilt_without_visibility_flags_export_only_fmi_and_model_symbols(
+        fmu_files, key, tmp_path):
+    """Built from the shipped sources with plain ``gcc -shared`` (no -fvisibility=hidden, as
+    fmpy's CMake or another tool may build them), the binary exports only the FMI functions and
+    symbols carrying the model identifier — nothing a host could mistake for its own (a host with
+    its own ``doStep`` used to capture the FMU's calls). libm is a declared dependency: NEEDED in
+    the binary linked as the build description says."""
+    fmu = project_fmu(fmu_files, key)
+    md = read_model_description(str(fmu))
+    ident = md.coSimulation.modelIdentifier
+    version = md.fmiVersion[0]
+    src = tmp_path / "src"
+    with zipfile.ZipFile(fmu) as z:
+        z.extractall(tmp_path / "fmu")
+    shutil.copytree(tmp_path / "fmu" / "sources", src)
+    c_files = sorted(p.name for p in src.glob("*.c"))
+    if version == "3":
+        desc = (tmp_path / "fmu" / "sources" / "buildDescription.xml").read_text()
+        assert '<Library name="m"' in desc
+    objs = []
+    for c in c_files:
+        o = tmp_path / (c + ".o")
+        r = subprocess.run(["gcc", "-std=c99", "-O0", "-fPIC", "-c", str(src / c), "-o", str(o),
+                            "-I", str(src)], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        objs.append(str(o))
+    so = tmp_path / f"{ident}.so"
+    subprocess.run(["gcc", "-shared", "-o", str(so), *objs, "-lm"], check=True)
+    exported = [line.split()[-1] for line in subprocess.run(
+        ["nm", "-D", "--defined-only", str(so)], capture_output=True, text=True).stdout.splitlines()]
+    foreign = [n for n in exported if not (n.startswith(f"fmi{version}") or
+                                           n.startswith(f"{ident}_"))]
+    assert foreign == [], foreign
+    assert f"{ident}_glue_doStep" in exported and "doStep" not in exported
+    needed = subprocess.run(["readelf", "-d", str(so)], capture_output=True, text=True).stdout
+    assert "libm.so" in needed
+    # the shipped binary too
+    shipped = next(tmp_path.glob(f"fmu/binaries/*/{ident}.so"))
+    assert "libm.so" in subprocess.run(["readelf", "-d", str(shipped)], capture_output=True,
+                                       text=True).stdout
