@@ -447,15 +447,28 @@ Status exitInitializationMode(ModelInstance *comp) {
 /* ---- snapshots ------------------------------------------------------------------------------- */
 
 #define SNAPSHOT_MAGIC "M03FMUS"   /* 8 bytes with the terminating zero */
-#define SNAPSHOT_FORMAT 1u
+#define SNAPSHOT_FORMAT 2u         /* 2: with the CRC-32 of the data */
 #define TOKEN_BYTES 64
 
 typedef struct {
     char magic[8];
     uint32_t format;
     uint32_t dataSize;
+    uint32_t checksum;             /* CRC-32 (IEEE 802.3) of the InstanceData bytes that follow */
+    uint32_t reserved;
     char token[TOKEN_BYTES];
 } SnapshotHeader;
+
+/* CRC-32 as zlib computes it (reflected polynomial 0xEDB88320, init and xor-out 0xFFFFFFFF): a
+ * flipped bit anywhere in a serialized state is refused rather than simulated. */
+static uint32_t crc32(const uint8_t *p, size_t n) {
+    uint32_t crc = 0xFFFFFFFFu;
+    for (size_t i = 0; i < n; i++) {
+        crc ^= p[i];
+        for (int k = 0; k < 8; k++) crc = (crc >> 1) ^ (0xEDB88320u & (0u - (crc & 1u)));
+    }
+    return crc ^ 0xFFFFFFFFu;
+}
 
 InstanceData *snapshotCreate(ModelInstance *comp) {
     InstanceData *s = malloc(sizeof(InstanceData));
@@ -482,6 +495,7 @@ void snapshotSerialize(const InstanceData *snapshot, uint8_t *buffer) {
     memcpy(h.magic, SNAPSHOT_MAGIC, sizeof(h.magic));
     h.format = SNAPSHOT_FORMAT;
     h.dataSize = (uint32_t)sizeof(InstanceData);
+    h.checksum = crc32((const uint8_t *)snapshot, sizeof(InstanceData));
     strncpy(h.token, INSTANTIATION_TOKEN, TOKEN_BYTES - 1);
     memcpy(buffer, &h, sizeof(h));
     memcpy(buffer + sizeof(h), snapshot, sizeof(InstanceData));
@@ -507,6 +521,12 @@ Status snapshotDeserialize(ModelInstance *comp, const uint8_t *buffer, size_t si
         logMessage(comp, Error, LogError,
                    "deserializeFMUState: state belongs to model %s, this FMU is %s", h.token,
                    INSTANTIATION_TOKEN);
+        return Error;
+    }
+    if (crc32(buffer + sizeof(h), sizeof(InstanceData)) != h.checksum) {
+        logMessage(comp, Error, LogError,
+                   "deserializeFMUState: corrupt state (checksum mismatch: the bytes were "
+                   "changed after serialization)");
         return Error;
     }
     InstanceData data;

@@ -166,6 +166,30 @@ def test_corrupt_serialized_state(slave):
     slave.free_state(state)
 
 
+SNAPSHOT_HEADER = 88   # magic 8, format 4, data size 4, CRC-32 4, reserved 4, token 64
+SNAPSHOT_CRC_AT = 16
+
+
+def test_serialized_state_carries_a_checksum_and_a_flipped_bit_is_refused(slave):
+    """A flipped bit in a state variable used to be accepted (base.z of M03 off by 2^k): the
+    header carries the CRC-32 of the data (checked here against zlib's), and any change of the
+    bytes is refused with a message."""
+    import struct
+    import zlib
+    running(slave)
+    state = slave.get_state()
+    data = bytearray(slave.serialize(state))
+    assert struct.unpack_from("<I", data, SNAPSHOT_CRC_AT)[0] == zlib.crc32(data[SNAPSHOT_HEADER:])
+    q = slave.get("state.q.joint")
+    at = data.find(struct.pack("<d", q), SNAPSHOT_HEADER)
+    assert at > 0
+    data[at + 6] ^= 0x01                      # one bit of the joint angle's exponent/mantissa
+    with pytest.raises(Exception):
+        slave.deserialize(bytes(data))
+    assert "checksum mismatch" in slave.last_error()
+    slave.free_state(state)
+
+
 @pytest.mark.parametrize("bad", [-1.0, math.nan])
 def test_serialized_state_with_bad_parameter_refused(slave, bad):
     """A serialized state is outside data: a negative (or NaN) mass in it is refused like a set
@@ -178,6 +202,10 @@ def test_serialized_state_with_bad_parameter_refused(slave, bad):
     at = data.find(struct.pack("<d", 1.2345678901))
     assert at > 0 and data.count(struct.pack("<d", 1.2345678901)) == 1
     data[at:at + 8] = struct.pack("<d", bad)
+    # a crafted file: the checksum made to match (zlib's CRC-32 is the one the header carries),
+    # so the range check is what refuses it
+    import zlib
+    struct.pack_into("<I", data, SNAPSHOT_CRC_AT, zlib.crc32(data[SNAPSHOT_HEADER:]))
     with pytest.raises(Exception):
         slave.deserialize(bytes(data))
     assert "corrupt state: mass" in slave.last_error()
