@@ -304,13 +304,26 @@ Status setFloat64(ModelInstance *comp, const char *function, uint32_t vr, double
                    function, v->name, value);
         return Error;
     }
+    Status status = OK;
     if (value < v->min || value > v->max) {
-        logMessage(comp, Error, LogError,
-                   "%s: %s = %.17g is outside its range [%g, %g]; value not applied", function,
-                   v->name, value, v->min, v->max);
-        return Error;
+        if (v->storage != StoreInput) {
+            logMessage(comp, Error, LogError,
+                       "%s: %s = %.17g is outside its range [%g, %g]; value not applied",
+                       function, v->name, value, v->min, v->max);
+            return Error;
+        }
+        /* An input outside its range (the motors' MIT protocol ranges) is what a real motor
+         * can never receive: its encoding clamps. So does the FMU, with a Warning (an Error
+         * would stop an FMI 2 master for a command 1e-7 past the range). */
+        const double clamped = value < v->min ? v->min : v->max;
+        if (apply)
+            logMessage(comp, Warning, LogWarning,
+                       "%s: %s = %.17g is outside its range [%g, %g]; clamped to %g", function,
+                       v->name, value, v->min, v->max, clamped);
+        value = clamped;
+        status = Warning;
     }
-    if (!apply) return OK;
+    if (!apply) return status;
     switch (v->storage) {
         case StoreInput:     comp->d.u[v->index] = value; break;
         case StoreParameter: comp->d.p[v->index] = value; break;
@@ -320,15 +333,17 @@ Status setFloat64(ModelInstance *comp, const char *function, uint32_t vr, double
     if (v->storage != StoreInput && (s & StepMode))
         logMessage(comp, OK, LogEvents, "t = %.9g: %s set to %.17g", comp->d.time, v->name, value);
     comp->outputsValid = false;
-    return OK;
+    return status;
 }
 
 Status setFloat64Array(ModelInstance *comp, const char *function, const uint32_t vr[], size_t n,
                        const double values[]) {
+    for (size_t i = 0; i < n; i++)     /* all checked first: the call is all or nothing */
+        if (setFloat64(comp, function, vr[i], values[i], false) > Warning) return Error;
+    Status status = OK;
     for (size_t i = 0; i < n; i++)
-        if (setFloat64(comp, function, vr[i], values[i], false) != OK) return Error;
-    for (size_t i = 0; i < n; i++) setFloat64(comp, function, vr[i], values[i], true);
-    return OK;
+        if (setFloat64(comp, function, vr[i], values[i], true) == Warning) status = Warning;
+    return status;
 }
 
 /* ---- initialisation ---------------------------------------------------------------------- */

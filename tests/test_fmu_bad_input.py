@@ -35,11 +35,19 @@ def test_non_finite_input_rejected_and_old_value_kept(slave, bad):
     assert slave.do_step(0.0, 1e-3) == OK   # the instance is still usable
 
 
-def test_out_of_range_input_names_range(slave):
+def _warnings(slave) -> list[str]:
+    return [m for st, _c, m in slave.messages if st == WARNING]
+
+
+def test_out_of_range_input_is_clamped_with_a_warning_naming_its_range(slave):
+    """A real AK80-9 can receive only values inside the protocol's ranges (its encoding clamps):
+    a finite input outside its range is clamped with a Warning (an Error stopped FMI 2 masters,
+    fmpy at p_des = 12.5000001); NaN/Inf stay Errors (test above)."""
     running(slave)
-    assert slave.set("joint.kp", 1e6) == ERROR
-    msg = slave.last_error()
-    assert "joint.kp" in msg and "outside its range [0, 500]" in msg
+    assert slave.set("joint.kp", 1e6) == OK          # Warning: fmpy does not raise on it
+    msg = _warnings(slave)[-1]
+    assert "joint.kp" in msg and "outside its range [0, 500]" in msg and "clamped to 500" in msg
+    assert slave.get("joint.kp") == 500.0
 
 
 def test_set_is_atomic(slave):
@@ -400,18 +408,27 @@ def test_unphysical_derived_parameter_refused_at_initialisation(fmu_files, versi
 
 
 @pytest.mark.parametrize("version", VERSIONS)
-@pytest.mark.parametrize("name,bad,good", [("knee_l.kp", 600.0, 500.0), ("ankle_r.kd", 5.5, 5.0),
-                                           ("knee_r.tau_ff", -18.5, -18.0),
-                                           ("ankle_l.p_des", 13.0, 12.5),
-                                           ("knee_l.v_des", -51.0, -50.0),
-                                           ("hip_l.tau_ff", 84.0, 83.0), ("hip_r.kp", 501.0, 0.0)])
-def test_m03_motor_commands_outside_the_mit_protocol_refused(fmu_files, version, name, bad, good):
+@pytest.mark.parametrize("name,bad,limit", [("knee_l.kp", 600.0, 500.0), ("ankle_r.kd", 5.5, 5.0),
+                                            ("knee_r.tau_ff", -18.5, -18.0),
+                                            ("ankle_l.p_des", 12.5000001, 12.5),
+                                            ("knee_l.v_des", -51.0, -50.0),
+                                            ("hip_l.tau_ff", 84.0, 83.0), ("hip_r.kp", 501.0, 500.0)])
+def test_m03_motor_commands_outside_the_mit_protocol_are_clamped(fmu_files, version, name, bad,
+                                                                  limit):
     """The M03 FMU's motor inputs carry the AK80-9 MIT protocol ranges (hip: same protocol, its
-    83 N*m peak for tau_ff): a command the motor could not encode is refused, naming its range."""
+    83 N*m peak for tau_ff): a command the motor could not encode is clamped to the range, as
+    the motor's encoding does, with a Warning naming the range; the master goes on stepping."""
+    from fmpy.fmi1 import FMICallException
     key = f"m03_fmi{version}"
     with Slave(fmu_files[key]) as s:
         s.init()
-        assert s.set(name, good) == OK, s.last_error()
-        assert s.set(name, bad) == ERROR
-        assert name in s.last_error() and "outside its range" in s.last_error()
-        assert s.get(name) == good
+        vr = s.vr[name]
+        setter = s.fmu.setReal if version == 2 else s.fmu.setFloat64
+        setter([vr], [bad])                       # fmpy raises on Error, not on Warning
+        assert s.get(name) == limit
+        msg = _warnings(s)[-1]
+        assert name in msg and "outside its range" in msg and f"clamped to {limit:g}" in msg
+        assert s.do_step(0.0, 1e-3) == OK
+        with pytest.raises(FMICallException):
+            setter([vr], [math.inf])             # not finite: still an Error
+        assert s.get(name) == limit
