@@ -13,6 +13,23 @@
  * accumulate time in floating point). */
 #define TIME_TOLERANCE 1e-9
 
+/* A state beyond this magnitude is a diverging integration, not physics: the states are
+ * positions (m, rad) and velocities (m/s, rad/s) of a robot and its motors, effect states in the
+ * same units (N, rad). 1e6 is 1000 km, or 55 hours of a rotor spinning at the AK80-9's 50 rad/s
+ * limit, or a speed 2e4 times that limit: no run of these plants gets there, while a diverging
+ * one (a sub-step past the stability limit grows by orders of magnitude per step) passes it long
+ * before it overflows to inf — with solver.substep 0.05 s and a stiff end stop the base used to
+ * reach 3e9 m with status OK. A model may set its own bound in config.h. */
+#ifndef MODEL_STATE_BOUND
+#define MODEL_STATE_BOUND 1e6
+#endif
+
+static int firstBeyond(const double *v, size_t n, double bound) {
+    for (size_t i = 0; i < n; i++)
+        if (!(fabs(v[i]) <= bound)) return (int)i;
+    return -1;
+}
+
 Status doStep(ModelInstance *comp, const char *function, double currentTime, double h) {
     const double t0 = comp->d.time;
 
@@ -69,13 +86,15 @@ Status doStep(ModelInstance *comp, const char *function, double currentTime, dou
             comp->d.state = StepFailed;
             return Error;
         }
-        const int bad = firstNonFinite(xNext, NX);
+        const int bad = firstBeyond(xNext, NX, MODEL_STATE_BOUND);   /* NaN and inf too */
         if (bad >= 0) {
             logMessage(comp, Error, LogError,
-                       "%s: the state diverged: %s = %g after sub-step %llu at t = %.17g; "
+                       "%s: the state diverged: %s = %g after sub-step %llu at t = %.17g (%s); "
                        "state rolled back to t = %.17g (reduce solver.substep or check the "
                        "inputs and parameters)", function, nameOf(StoreState, (size_t)bad),
-                       xNext[bad], (unsigned long long)k, t0 + (double)(k + 1) * dt, t0);
+                       xNext[bad], (unsigned long long)k, t0 + (double)(k + 1) * dt,
+                       isfinite(xNext[bad]) ? "physically absurd: beyond " xstr(MODEL_STATE_BOUND)
+                                            : "not finite", t0);
             comp->d.state = StepFailed;
             return Error;
         }

@@ -153,6 +153,7 @@ def test_diverged_state_is_rolled_back_and_recoverable(slave):
     msg = slave.last_error()
     assert "diverged" in msg and ("state.q.joint =" in msg or "state.dq.joint =" in msg)
     assert "rolled back" in msg
+    assert "physically absurd: beyond 1e6" in msg      # caught while still finite
     assert all(math.isfinite(v) for v in slave.get(["state.q.joint", "state.dq.joint"]))
     assert slave.do_step(t, 1e-3) == ERROR
     assert "Step Failed" in slave.last_error()
@@ -432,3 +433,27 @@ def test_m03_motor_commands_outside_the_mit_protocol_are_clamped(fmu_files, vers
         with pytest.raises(FMICallException):
             setter([vr], [math.inf])             # not finite: still an Error
         assert s.get(name) == limit
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+def test_m03_divergence_is_caught_before_it_overflows(fmu_files, version):
+    """With solver.substep 0.05 s (100x the default) the M03 integration diverges; the base used
+    to fly to 3e9 m with status OK. A state beyond 1e6 (no run of these plants gets there) is a
+    divergence: Error naming the state, rolled back, still finite."""
+    with Slave(fmu_files[f"m03_fmi{version}"]) as s:
+        s.init()
+        assert s.set("solver.substep", 0.05) == OK, s.last_error()
+        status, t = OK, 0.0
+        for _ in range(400):
+            status = s.do_step(t, 0.05)
+            if status != OK:
+                break
+            t += 0.05
+            assert abs(s.get("base.z")) < 1e6
+        # (whether this scheme diverges at 0.05 s depends on the integrator; what must hold is
+        # that it never reports OK with an absurd state, and that a divergence is named)
+        if status != OK:
+            assert status == ERROR
+            msg = s.last_error()
+            assert "diverged" in msg and "rolled back" in msg, msg
+            assert all(math.isfinite(v) for v in s.get(["base.x", "base.z", "base.pitch"]))
