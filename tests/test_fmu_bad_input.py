@@ -35,11 +35,19 @@ def test_non_finite_input_rejected_and_old_value_kept(slave, bad):
     assert slave.do_step(0.0, 1e-3) == OK   # the instance is still usable
 
 
-def test_out_of_range_input_names_range(slave):
+def _warnings(slave) -> list[str]:
+    return [m for st, _c, m in slave.messages if st == WARNING]
+
+
+def test_out_of_range_input_is_clamped_with_a_warning_naming_its_range(slave):
+    """A real AK80-9 can receive only values inside the protocol's ranges (its encoding clamps):
+    a finite input outside its range is clamped with a Warning (an Error stopped FMI 2 masters,
+    fmpy at p_des = 12.5000001); NaN/Inf stay Errors (test above)."""
     running(slave)
-    assert slave.set("joint.kp", 1e6) == ERROR
-    msg = slave.last_error()
-    assert "joint.kp" in msg and "outside its range [0, 500]" in msg
+    assert slave.set("joint.kp", 1e6) == OK          # Warning: fmpy does not raise on it
+    msg = _warnings(slave)[-1]
+    assert "joint.kp" in msg and "outside its range [0, 500]" in msg and "clamped to 500" in msg
+    assert slave.get("joint.kp") == 500.0
 
 
 def test_set_is_atomic(slave):
@@ -145,6 +153,7 @@ def test_diverged_state_is_rolled_back_and_recoverable(slave):
     msg = slave.last_error()
     assert "diverged" in msg and ("state.q.joint =" in msg or "state.dq.joint =" in msg)
     assert "rolled back" in msg
+    assert "physically absurd: beyond 1e6" in msg      # caught while still finite
     assert all(math.isfinite(v) for v in slave.get(["state.q.joint", "state.dq.joint"]))
     assert slave.do_step(t, 1e-3) == ERROR
     assert "Step Failed" in slave.last_error()
@@ -166,6 +175,30 @@ def test_corrupt_serialized_state(slave):
     slave.free_state(state)
 
 
+SNAPSHOT_HEADER = 88   # magic 8, format 4, data size 4, CRC-32 4, reserved 4, token 64
+SNAPSHOT_CRC_AT = 16
+
+
+def test_serialized_state_carries_a_checksum_and_a_flipped_bit_is_refused(slave):
+    """A flipped bit in a state variable used to be accepted (base.z of M03 off by 2^k): the
+    header carries the CRC-32 of the data (checked here against zlib's), and any change of the
+    bytes is refused with a message."""
+    import struct
+    import zlib
+    running(slave)
+    state = slave.get_state()
+    data = bytearray(slave.serialize(state))
+    assert struct.unpack_from("<I", data, SNAPSHOT_CRC_AT)[0] == zlib.crc32(data[SNAPSHOT_HEADER:])
+    q = slave.get("state.q.joint")
+    at = data.find(struct.pack("<d", q), SNAPSHOT_HEADER)
+    assert at > 0
+    data[at + 6] ^= 0x01                      # one bit of the joint angle's exponent/mantissa
+    with pytest.raises(Exception):
+        slave.deserialize(bytes(data))
+    assert "checksum mismatch" in slave.last_error()
+    slave.free_state(state)
+
+
 @pytest.mark.parametrize("bad", [-1.0, math.nan])
 def test_serialized_state_with_bad_parameter_refused(slave, bad):
     """A serialized state is outside data: a negative (or NaN) mass in it is refused like a set
@@ -178,6 +211,10 @@ def test_serialized_state_with_bad_parameter_refused(slave, bad):
     at = data.find(struct.pack("<d", 1.2345678901))
     assert at > 0 and data.count(struct.pack("<d", 1.2345678901)) == 1
     data[at:at + 8] = struct.pack("<d", bad)
+    # a crafted file: the checksum made to match (zlib's CRC-32 is the one the header carries),
+    # so the range check is what refuses it
+    import zlib
+    struct.pack_into("<I", data, SNAPSHOT_CRC_AT, zlib.crc32(data[SNAPSHOT_HEADER:]))
     with pytest.raises(Exception):
         slave.deserialize(bytes(data))
     assert "corrupt state: mass" in slave.last_error()
@@ -372,18 +409,51 @@ def test_unphysical_derived_parameter_refused_at_initialisation(fmu_files, versi
 
 
 @pytest.mark.parametrize("version", VERSIONS)
-@pytest.mark.parametrize("name,bad,good", [("knee_l.kp", 600.0, 500.0), ("ankle_r.kd", 5.5, 5.0),
-                                           ("knee_r.tau_ff", -18.5, -18.0),
-                                           ("ankle_l.p_des", 13.0, 12.5),
-                                           ("knee_l.v_des", -51.0, -50.0),
-                                           ("hip_l.tau_ff", 84.0, 83.0), ("hip_r.kp", 501.0, 0.0)])
-def test_m03_motor_commands_outside_the_mit_protocol_refused(fmu_files, version, name, bad, good):
+@pytest.mark.parametrize("name,bad,limit", [("knee_l.kp", 600.0, 500.0), ("ankle_r.kd", 5.5, 5.0),
+                                            ("knee_r.tau_ff", -18.5, -18.0),
+                                            ("ankle_l.p_des", 12.5000001, 12.5),
+                                            ("knee_l.v_des", -51.0, -50.0),
+                                            ("hip_l.tau_ff", 84.0, 83.0), ("hip_r.kp", 501.0, 500.0)])
+def test_m03_motor_commands_outside_the_mit_protocol_are_clamped(fmu_files, version, name, bad,
+                                                                  limit):
     """The M03 FMU's motor inputs carry the AK80-9 MIT protocol ranges (hip: same protocol, its
-    83 N*m peak for tau_ff): a command the motor could not encode is refused, naming its range."""
+    83 N*m peak for tau_ff): a command the motor could not encode is clamped to the range, as
+    the motor's encoding does, with a Warning naming the range; the master goes on stepping."""
+    from fmpy.fmi1 import FMICallException
     key = f"m03_fmi{version}"
     with Slave(fmu_files[key]) as s:
         s.init()
-        assert s.set(name, good) == OK, s.last_error()
-        assert s.set(name, bad) == ERROR
-        assert name in s.last_error() and "outside its range" in s.last_error()
-        assert s.get(name) == good
+        vr = s.vr[name]
+        setter = s.fmu.setReal if version == 2 else s.fmu.setFloat64
+        setter([vr], [bad])                       # fmpy raises on Error, not on Warning
+        assert s.get(name) == limit
+        msg = _warnings(s)[-1]
+        assert name in msg and "outside its range" in msg and f"clamped to {limit:g}" in msg
+        assert s.do_step(0.0, 1e-3) == OK
+        with pytest.raises(FMICallException):
+            setter([vr], [math.inf])             # not finite: still an Error
+        assert s.get(name) == limit
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+def test_m03_divergence_is_caught_before_it_overflows(fmu_files, version):
+    """With solver.substep 0.05 s (100x the default) the M03 integration diverges; the base used
+    to fly to 3e9 m with status OK. A state beyond 1e6 (no run of these plants gets there) is a
+    divergence: Error naming the state, rolled back, still finite."""
+    with Slave(fmu_files[f"m03_fmi{version}"]) as s:
+        s.init()
+        assert s.set("solver.substep", 0.05) == OK, s.last_error()
+        status, t = OK, 0.0
+        for _ in range(400):
+            status = s.do_step(t, 0.05)
+            if status != OK:
+                break
+            t += 0.05
+            assert abs(s.get("base.z")) < 1e6
+        # (whether this scheme diverges at 0.05 s depends on the integrator; what must hold is
+        # that it never reports OK with an absurd state, and that a divergence is named)
+        if status != OK:
+            assert status == ERROR
+            msg = s.last_error()
+            assert "diverged" in msg and "rolled back" in msg, msg
+            assert all(math.isfinite(v) for v in s.get(["base.x", "base.z", "base.pitch"]))
