@@ -570,13 +570,11 @@ class BusModel:
     # -- the medium ---------------------------------------------------------------------------------
     def _senders(self) -> list[Member]:
         """The members with frames queued (``_queued`` is kept lazily: pruned here)."""
+        # (a member that is removed has its queue cleared, one that leaves keeps it until sent)
         queued = self._queued
-        out = []
-        for m in list(queued):
-            if m.queue and self.by_id.get(m.id) is m:
-                out.append(m)
-            else:
-                del queued[m]
+        out = [m for m in queued if m.queue]
+        if len(out) != len(queued):
+            self._queued = dict.fromkeys(out)
         return out
 
     def _heads(self, upto_ns: int) -> list[Pending]:
@@ -866,7 +864,7 @@ class BusModel:
     def _next_event(self) -> int | None:
         """The next instant something happens by itself (ns), or None."""
         t = self.events[0][0] if self.events else None
-        ready = self._earliest_ready()
+        ready = self._earliest_ready() if (self._queued or self.babbler is not None) else None
         if ready is not None:
             a = max(ready, self.busy_until)
             t = a if t is None or a < t else t
