@@ -33,7 +33,6 @@ frame to a socket member), ``_notify`` (asynchronous news), ``_wake`` (a lockste
 from __future__ import annotations
 
 import heapq
-import json
 import logging
 import os
 import random
@@ -44,10 +43,10 @@ from pathlib import Path
 
 from . import bus_protocol as bp
 from .bus_faults import Faults
-from .bus_stats import BusStats
+from .bus_stats import BusStats, write_json
 from .can_frame import (
     CAN_ERR_BUSERROR, CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE,
-    CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_PROT, CAN_ERR_PROT_BIT, CAN_ERR_RESTARTED, CAN_MTU,
+    CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_PROT, CAN_ERR_PROT_BIT, CAN_ERR_RESTARTED,
     CAN_RTR_FLAG, CAN_SFF_MASK, Acceptance, Frame, FrameError,
     error_frame, make_frame, unpack_frame,
 )
@@ -1101,10 +1100,5 @@ class BusModel:
         return Path(path)
 
     def write_stats(self, path) -> str:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(json.dumps(self.snapshot(), indent=2, allow_nan=True))
-        tmp.replace(path)
-        return str(path)
+        return write_json(path, self.snapshot())
 

@@ -6,9 +6,11 @@ bounded in long runs and the numbers stay reproducible.
 """
 from __future__ import annotations
 
+import json
 import random
 from array import array
 from collections import Counter
+from pathlib import Path
 
 SAMPLES = 1_000_000
 ID_SAMPLES = 20_000     # per-ID latency reservoir (per-ID percentiles; memory stays bounded)
@@ -141,3 +143,14 @@ class BusStats:
             "realtime_send_lead_s": self._lead(),
             "members": members or [],
         }
+
+
+def write_json(path, obj) -> str:
+    """Write ``obj`` as JSON to ``path`` atomically (a temporary file renamed into place, so a
+    reader never sees half a file); returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, allow_nan=True))
+    tmp.replace(path)
+    return str(path)

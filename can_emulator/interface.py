@@ -40,7 +40,6 @@ import errno
 import fcntl
 import itertools
 import json
-from pathlib import Path
 import logging
 import os
 import select
@@ -55,6 +54,7 @@ from collections import deque
 from can import BusABC, BusState, CanInitializationError, CanOperationError, Message
 
 from . import bus_protocol as bp
+from .bus_stats import write_json
 from .can_frame import (
     CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_FLAG, CAN_ERR_MASK, CAN_FRAME, CAN_RTR_FLAG,
     CAN_SFF_MASK, FrameError, filters_from_python_can, make_frame,
@@ -642,12 +642,7 @@ class EmulatorBus(BusABC):
     def write_bus_stats(self, path) -> str:
         """Write the server's statistics (:meth:`bus_stats`) as JSON to ``path``, from this
         process (the server writes files only into its own socket folder); returns the path."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(json.dumps(self.bus_stats(), indent=2, allow_nan=True))
-        tmp.replace(path)
-        return str(path)
+        return write_json(path, self.bus_stats())
 
     def set_faults(self, seed: int | None = None, **faults) -> dict:
         """Replace the bus's active faults (see :class:`can_emulator.bus_faults.Faults`)."""

@@ -15,7 +15,6 @@ What is checked, each against something the master does not compute itself:
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import textwrap
