@@ -41,23 +41,26 @@ class JointMap:
                 self.A[i][col[j]] += m.sign * m.ratio * c
         self.offset = [m.offset for m in self.motors]
         self.A_inv = _inverse(self.A)
+        # sparse rows (the routing couples at most a joint or two): the per-tick maps
+        self._fwd = [tuple((self.joints[c], a) for c, a in enumerate(row) if a != 0.0)
+                     for row in self.A]
+        self._inv = [(j, tuple((c, a) for c, a in enumerate(row) if a != 0.0))
+                     for j, row in zip(self.joints, self.A_inv)]
 
     def to_motor(self, q: dict) -> list[float]:
         """Motor angles for joint angles {joint: rad}."""
-        qv = [q[j] for j in self.joints]
-        return [o + sum(a * x for a, x in zip(row, qv)) for row, o in zip(self.A, self.offset)]
+        return [o + sum(a * q[j] for j, a in row) for row, o in zip(self._fwd, self.offset)]
 
     def to_motor_rate(self, dq: dict) -> list[float]:
-        dv = [dq[j] for j in self.joints]
-        return [sum(a * x for a, x in zip(row, dv)) for row in self.A]
+        return [sum(a * dq[j] for j, a in row) for row in self._fwd]
 
     def to_joint(self, m: list[float]) -> dict:
         """Joint angles from motor angles (the motor-side estimate: cable stretch ignored)."""
         d = [x - o for x, o in zip(m, self.offset)]
-        return {j: sum(a * x for a, x in zip(row, d)) for j, row in zip(self.joints, self.A_inv)}
+        return {j: sum(a * d[c] for c, a in row) for j, row in self._inv}
 
     def to_joint_rate(self, dm: list[float]) -> dict:
-        return {j: sum(a * x for a, x in zip(row, dm)) for j, row in zip(self.joints, self.A_inv)}
+        return {j: sum(a * dm[c] for c, a in row) for j, row in self._inv}
 
     def joint_stiffness(self, kp: list[float]) -> list[list[float]]:
         """A^T diag(kp) A: the joint-space stiffness (N m/rad) of motor-side gains kp."""

@@ -4,18 +4,18 @@ give byte-identical files; nothing wall-clock-dependent goes in (compute times g
 summary JSON)."""
 from __future__ import annotations
 
-import csv
-import math
 
 MOTOR_FIELDS = ("q", "dq", "tau", "temp", "err", "age", "p_des", "v_des", "kp", "kd", "t_ff")
 
 
 def _fmt(x) -> str:
+    """repr of a float/int (shortest exact: 'nan', 'inf' included), '' for None, a string
+    quoted as CSV does when it holds a comma or a quote."""
     if x is None:
         return ""
-    if isinstance(x, float):
-        return repr(x) if math.isfinite(x) else ("nan" if math.isnan(x) else repr(x))
-    return str(x)
+    if type(x) is str:
+        return '"' + x.replace('"', '""') + '"' if ("," in x or '"' in x) else x
+    return repr(x)
 
 
 class TickLog:
@@ -38,15 +38,15 @@ class TickLog:
         self.columns = cols
         self._f = open(path, "w", newline="") if path else None
         if self._f:
-            self._w = csv.writer(self._f, lineterminator="\n")   # quotes events with commas
-            self._w.writerow(cols)
+            self._f.write(",".join(cols) + "\n")
             self._f.flush()
         self.rows = 0
 
     def write(self, values: list) -> None:
+        """One row; values are floats, ints, None (empty) and short strings (mode, event)."""
         if self._f is None:
             return
-        self._w.writerow([_fmt(v) for v in values])
+        self._f.write(",".join([_fmt(v) for v in values]) + "\n")
         self._f.flush()
         self.rows += 1
 

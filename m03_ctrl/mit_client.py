@@ -76,6 +76,7 @@ class MitClient:
         self.state = [MotorState(m.name, m.can_id) for m in self.motors]
         self._by_id = {m.can_id: i for i, m in enumerate(self.motors)}
         self.send_errors = 0
+        self._packed: list = [None] * len(self.motors)     # (last command, its bytes) per motor
         self.new_faults: list[int] = []     # motor indices that faulted since last taken
 
     # --- frames out -------------------------------------------------------------------------
@@ -94,7 +95,12 @@ class MitClient:
                 and r.kp_min <= cmd.kp <= r.kp_max and r.kd_min <= cmd.kd <= r.kd_max
                 and r.t_min <= cmd.t_ff <= r.t_max):
             self.state[i].clamped += 1
-        data = ak.pack_mit_command(cmd.p_des, cmd.v_des, cmd.kp, cmd.kd, cmd.t_ff, r)
+        last = self._packed[i]
+        if last is not None and last[0] == cmd:            # held setpoints: packed once
+            data = last[1]
+        else:
+            data = ak.pack_mit_command(cmd.p_des, cmd.v_des, cmd.kp, cmd.kd, cmd.t_ff, r)
+            self._packed[i] = (cmd, data)
         self.state[i].commanded = True
         return self._send(m.can_id, data)
 

@@ -122,6 +122,7 @@ class ControllerRun:
         self.own_frames = 0
         self.compute_us: list[float] = []
         self.tick_us: list[float] = []
+        self.phase_us: dict[str, list[float]] = {"receive": [], "pack_send": [], "log": []}
         self.overruns = 0
         self.periods = 0
         self.events: list[dict] = []
@@ -262,10 +263,14 @@ class ControllerRun:
             w2 = time.perf_counter()
             for i, c in enumerate(cmds):
                 client.send_command(i, c)
-            self._log_row(now, tk, t, mode, ";".join(events), state, cmds, out)
             w3 = time.perf_counter()
+            self._log_row(now, tk, t, mode, ";".join(events), state, cmds, out)
+            w4 = time.perf_counter()
             self.compute_us.append((w2 - w1) * 1e6)
-            self.tick_us.append((w3 - w0) * 1e6)
+            self.phase_us["receive"].append((w1 - w0) * 1e6)
+            self.phase_us["pack_send"].append((w3 - w2) * 1e6)
+            self.phase_us["log"].append((w4 - w3) * 1e6)
+            self.tick_us.append((w4 - w0) * 1e6)
             self.periods += 1
             k += 1
             delay = t0 + k * period - clock.now()
@@ -329,6 +334,7 @@ class ControllerRun:
             "events": self.events,
             "compute_us": percentiles(self.compute_us),
             "tick_us": percentiles(self.tick_us),
+            "phase_us": {k: percentiles(v) for k, v in self.phase_us.items()},
             "log_rows": self.log.rows,
         }
 
