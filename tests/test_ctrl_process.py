@@ -151,7 +151,7 @@ def test_two_lockstep_runs_give_byte_identical_logs(tmp_path):
         assert run.code == 0, run.err
         logs.append((tmp_path / f"r{i}.csv").read_bytes())
         s = dict(run.summary)
-        for k in ("compute_us", "tick_us", "channel"):         # wall-clock measures, channel name
+        for k in ("compute_us", "tick_us", "phase_us", "channel"):   # wall-clock measures, name
             s.pop(k)
         summaries.append(s)
     assert len(logs[0]) > 100_000 and logs[0] == logs[1]
