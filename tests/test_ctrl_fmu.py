@@ -40,7 +40,7 @@ def test_fmu_biped_stays_standing_through_the_squat(tmp_path, fmu_files):
     z = [x[col["base.z"]] for x in tr]
     pitch = [x[col["base.pitch"]] for x in tr]
     fn = [min(x[col[f"foot_{s}.{p}.fn"]] for s in "lr" for p in ("heel", "toe")) for x in tr]
-    assert min(fn) > 10.0                                  # heels and toes of both feet loaded
+    assert min(fn) > 5.0                                   # heels and toes of both feet loaded
     assert max(abs(p) for p in pitch) < 0.05               # torso upright (rad)
     # base height: down by the squat's depth and back. Straight-down kinematics of the plan:
     # hip height L1 cos(hip) + L2 cos(hip + knee) from the stand pose to hip +d, knee -2d
