@@ -347,3 +347,25 @@ def test_on_a_foreign_interface_no_emulator_module_but_the_codecs_is_loaded(tmp_
     assert {m for m in loaded if m.startswith("can_emulator")} == {
         "can_emulator", "can_emulator.ak_protocol", "can_emulator.sensor_protocol"}
     assert not [m for m in loaded if m.startswith(("fmpy", "m03_plant", "casadi", "numpy"))]
+
+
+def test_realtime_emulated_bus_paces_on_its_wall_clock(tmp_path):
+    """The project's bus in realtime mode: bus.clock is wall time since the server started; the
+    loop keeps its grid (late ticks counted, never drifting) and holds the motor."""
+    from can_bus_helpers import bus_server
+    log = tmp_path / "rt.csv"
+    nodes, plants = motor_nodes([1])
+    with bus_server("realtime") as srv:
+        run = run_controller(srv, nodes, ["--config", "single_motor", "--task", "hold",
+                                          "--target", "0.3", "--move-time", "0.3", "--duration",
+                                          "1.0", "--missing-limit", "1000"], log)
+    assert run.code == 0, run.err
+    s = run.summary
+    assert s["clock"] == "bus" and s["motors"]["joint"]["replies"] > 20
+    t, late = run.col("t"), run.col("late")
+    t0 = t[0]
+    assert all(abs((x - t0) / 0.005 - round((x - t0) / 0.005)) < 1e-6 for x in t)   # on the grid
+    assert min(late) >= 0.0
+    last = round((t[-1] - t0) / 0.005)                  # grid index of the last tick: < 200
+    assert 150 <= last <= 199 and len(t) <= 200
+    assert plants[1].q == pytest.approx(0.3, abs=0.01)
