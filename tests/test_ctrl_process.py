@@ -369,3 +369,46 @@ def test_realtime_emulated_bus_paces_on_its_wall_clock(tmp_path):
     last = round((t[-1] - t0) / 0.005)                  # grid index of the last tick: < 200
     assert 150 <= last <= 199 and len(t) <= 200
     assert plants[1].q == pytest.approx(0.3, abs=0.01)
+
+
+def test_against_the_m03_motors_process_and_it_stopping(tmp_path):
+    """Three processes: the bus server (this test), `m03 motors` (six AK nodes, tiny plants) and
+    the controller. The motors process is stopped (SIGTERM) mid-run: the controller counts the
+    missing replies, runs the safe action with nobody answering, and exits 4 cleanly."""
+    import os
+    import subprocess
+    import sys
+
+    from can_bus_helpers import bus_server
+    from ctrl_harness import ROOT, controller_cmd
+    log = tmp_path / "cli.csv"
+    with bus_server("lockstep", start_members=2) as srv:
+        env = dict(os.environ, M03_CAN_DIR=srv.config.socket_dir)
+        motors = subprocess.Popen([sys.executable, "-m", "m03_plant.cli", "motors", "--channel",
+                                   srv.config.channel, "--ids", "1,2,3,4,5,6"], env=env,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        ctrl = subprocess.Popen(controller_cmd(srv.config.channel, "--duration", "20", "--log",
+                                               str(log)), env=env, cwd=ROOT,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            wait_rows(log, 200, ctrl)
+            motors.send_signal(signal.SIGTERM)
+            m_out, _ = motors.communicate(timeout=60)
+            out, err = ctrl.communicate(timeout=120)
+        finally:
+            for p in (motors, ctrl):
+                if p.poll() is None:
+                    p.kill()
+                    p.communicate()
+    assert motors.returncode == 0
+    nodes = json.loads(m_out.strip().splitlines()[-1])["motors"]
+    assert all(n["commands"] >= 200 for n in nodes.values())
+    assert ctrl.returncode == 4, err
+    s = json.loads(out.strip().splitlines()[-1])
+    assert all(s["motors"][n]["max_missed_run"] > 10 for n in NAMES)
+    assert s["periods"] >= 200 and s["exit_motor_mode_acknowledged"] == []
+    with open(log, newline="") as f:
+        rows = list(csv.DictReader(f))
+    first_safe = next(i for i, r in enumerate(rows) if r["mode"] == "safe")
+    # before the stop every motor answered every period
+    assert all(float(r["hip_l.age"]) <= 0.0051 for r in rows[1:first_safe - 11])
