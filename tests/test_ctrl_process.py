@@ -412,3 +412,24 @@ def test_against_the_m03_motors_process_and_it_stopping(tmp_path):
     first_safe = next(i for i, r in enumerate(rows) if r["mode"] == "safe")
     # before the stop every motor answered every period
     assert all(float(r["hip_l.age"]) <= 0.0051 for r in rows[1:first_safe - 11])
+
+
+@pytest.mark.parametrize("node_kw,config_line,temp", [
+    ({"reply_length": 6}, "", ""),                                       # legacy firmware
+    ({"temperature_encoding": "offset40"}, 'temperature_encoding = "offset40"', "25"),
+    ({}, "", "25"),
+])
+def test_reply_variants_end_to_end(tmp_path, node_kw, config_line, temp):
+    from m03_ctrl.config import CONFIG_DIR
+    cfg = tmp_path / "c.toml"
+    cfg.write_text((CONFIG_DIR / "single_motor.toml").read_text().replace(
+        "[controller]\n", f"[controller]\n{config_line}\n"))
+    nodes, plants = motor_nodes([1], **node_kw)
+    with lockstep_bus() as srv:
+        run = run_controller(srv, nodes, ["--config", str(cfg), "--task", "hold", "--target",
+                                          "0.5", "--duration", "1.5"], tmp_path / "v.csv")
+    assert run.code == 0, run.err
+    assert run.summary["motors"]["joint"]["missed"] == 0
+    assert {r["joint.temp"] for r in run.rows} == {temp}
+    assert {r["joint.err"] for r in run.rows} == ({""} if temp == "" else {"0"})
+    assert run.col("joint.q")[-1] == pytest.approx(0.5, abs=1e-3)
