@@ -15,7 +15,6 @@ here, and ``ControlOutput.estimates`` carries the joint-error estimate e_k1 into
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 from can_emulator.ak_protocol import MitCommand
@@ -189,7 +188,3 @@ class JointPdController:
         v = self.jmap.to_motor_rate(dq_ref)
         cmds = [MitCommand(pi, vi, kp, kd, 0.0) for pi, vi, kp, kd in zip(p, v, self.kp, self.kd)]
         return ControlOutput(cmds, q_ref, dq_ref, {})
-
-
-def finite_or_nan(x) -> float:
-    return x if x is not None and math.isfinite(x) else math.nan

@@ -28,7 +28,7 @@ import can
 
 from can_emulator import ak_protocol as ak
 
-from .control import ControlOutput, JointMap, JointPdController, RobotState
+from .control import ControlOutput, JointMap, RobotState
 from .log import TickLog
 from .mit_client import LIMP, MitClient
 from .sensors import SensorReader

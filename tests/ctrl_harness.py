@@ -12,7 +12,6 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-import can
 from can_bus_helpers import bus_server, join
 
 from can_emulator.ak_node import AkNode, AkNodeConfig
@@ -69,6 +68,8 @@ def run_controller(srv, nodes, args, log: Path | None, extra_nodes=(), during=No
     runner = NodeRunner(node_bus, list(nodes) + list(extra_nodes)).start()
     env = dict(os.environ, M03_CAN_DIR=srv.config.socket_dir)
     cmd = controller_cmd(srv.config.channel, *args, *(["--log", str(log)] if log else []))
+    if os.environ.get("M03_CTRL_PROFILE"):
+        cmd[1:3] = ["-m", "cProfile", "-o", os.environ["M03_CTRL_PROFILE"], "-m", "m03_ctrl"]
     stopped = False
     try:
         proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,

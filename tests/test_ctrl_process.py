@@ -10,7 +10,6 @@ import csv
 import json
 import math
 import signal
-import threading
 import uuid
 
 import can

@@ -28,7 +28,7 @@ sys.path.insert(0, str(HERE))
 
 from can_emulator import ak_protocol as ak  # noqa: E402
 from m03_ctrl.config import load_config  # noqa: E402
-from m03_ctrl.control import JointMap, JointPdController, squat_task  # noqa: E402
+from m03_ctrl.control import JointPdController, squat_task  # noqa: E402
 from m03_ctrl.mit_client import MitClient  # noqa: E402
 from m03_ctrl.runner import ControllerRun  # noqa: E402
 
