@@ -19,7 +19,7 @@ class FmuStepper:
     """One FMU shared by all motors: inputs set per motor, stepped at ``dt`` up to the latest
     requested bus time (bus time t maps to FMU time t - t_first)."""
 
-    def __init__(self, fmu_path, dt: float = 1e-3):
+    def __init__(self, fmu_path, dt: float = 1e-3, record=RECORD):
         md = read_model_description(str(fmu_path))
         self.vr = {v.name: v.valueReference for v in md.modelVariables}
         v3 = md.fmiVersion.startswith("3")
@@ -36,7 +36,7 @@ class FmuStepper:
             self.s.enterInitializationMode()
         self.s.exitInitializationMode()
         self.dt, self.t, self.t_first = dt, 0.0, None
-        self._rec_vr = [self.vr[n] for n in RECORD]
+        self._rec_vr = [self.vr[n] for n in record]
         self.trace: list[tuple] = []
 
     def set_command(self, motor, p, v, kp, kd, tau, enabled):

@@ -13,6 +13,7 @@ from ctrl_fmu_plant import RECORD, FmuMotorPlant, FmuStepper, fmu_sensor_nodes
 from ctrl_harness import lockstep_bus, run_controller
 
 from can_emulator.ak_node import AkNode, AkNodeConfig
+from can_emulator.sensor_nodes import JointEncoderNode
 from m03_ctrl.config import load_config
 from m03_plant.params import default_path, load_params
 
@@ -57,3 +58,53 @@ def test_fmu_biped_stays_standing_through_the_squat(tmp_path, fmu_files):
     # the knee followed its plan: the joint encoder's knee angle went down 2 d and back
     kj = [x[col["knee_l.q_joint"]] for x in tr]
     assert kj[i_bottom] - kj[int(0.9 / 1e-3)] == pytest.approx(-2 * d, abs=0.03)
+
+
+def test_joint_bench_fmu_held_at_a_target_through_its_cable(tmp_path, fmu_files):
+    """The joint-bench FMU (one AK80-9, 3:1 cable, 1 kg link) behind one node with the shipped
+    joint_bench config: the controller moves the joint to -0.4 rad and holds it. The joint (its
+    encoder output) settles where the gravity torque of the link balances the cable-reflected
+    motor stiffness: q = target - m g l sin(q) / (r^2 kp) (statics, the plant's own numbers)."""
+    fmu = fmu_files.get("joint_bench_fmi3")
+    if fmu is None:
+        pytest.fail("joint_bench_fmi3.fmu was not built")
+    cfg = load_config("joint_bench")
+    st = FmuStepper(fmu, record=("knee.q_joint", "knee.q", "knee.cable.tension_pos",
+                                 "knee.cable.tension_neg"))
+    m = cfg.motors[0]
+
+    def encoder(t):
+        st.advance_to(t)
+        return st.get(["knee.q_joint"])[0]
+    nodes = [AkNode(AkNodeConfig(motor_id=m.can_id, ranges=m.ranges), FmuMotorPlant(st, m.name))]
+    try:
+        with lockstep_bus() as srv:
+            run = run_controller(srv, nodes, ["--config", "joint_bench", "--task", "hold",
+                                              "--target", "-0.4", "--move-time", "0.5",
+                                              "--duration", "2.5"], tmp_path / "jb.csv",
+                                 [JointEncoderNode("knee_l", encoder)])     # frame 0x110
+    finally:
+        st.close()
+    assert run.code == 0, run.err
+    P = load_params(default_path("joint_bench"))
+    kp = cfg.gains["hold"]["knee"].kp
+    r, mass, l_com, g, ea, length, r_m = (P.value(k) for k in (
+        "knee_cable_ratio", "link_mass", "link_com", "gravity", "cable_EA", "knee_cable_length",
+        "motor_pulley_radius"))
+    # joint stiffness: the motor's kp through the r:1 cable (r^2 kp) in series with the two
+    # pretensioned strands (each EA/L at the joint pulley radius r r_m)
+    k_joint = 1.0 / (1.0 / (r * r * kp) + 1.0 / (2 * ea / length * (r * r_m) ** 2))
+    target = -0.4
+    q = target
+    for _ in range(50):                                   # fixed point of the statics
+        q = target - mass * g * l_com * math.sin(q) / k_joint
+    t_end = run.col("t")[-1] - st.t_first                 # the last tick (FD comes after it)
+    q_end = [x for x in st.trace if x[0] <= t_end][-1][1]
+    # The link hangs from the joint (COM below it): gravity pulls it back towards 0, so it
+    # settles 3.3 mrad short of the target; within the command's position quantum at the joint
+    assert abs(q_end - target) > 0.002
+    assert q_end == pytest.approx(q, abs=3 * m.ranges.p_quantum / r)
+    assert run.col("knee.q_ref")[-1] == pytest.approx(target)
+    assert run.col("knee.p_des")[-1] == pytest.approx(r * target)
+    # the controller's encoder column saw the FMU's joint encoder
+    assert run.col("enc.knee")[-1] == pytest.approx(q_end, abs=2e-3)
