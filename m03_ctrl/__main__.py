@@ -59,7 +59,9 @@ def _positive(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     codes = "; ".join(f"{k} {v}" for k, v in EXIT_CODES.items())
-    ap = _Parser(prog=f"python -m {PROG}", description=__doc__.split("\n\n")[0],
+    ap = _Parser(prog=f"python -m {PROG}",
+                 description="The controller of M03 as its own process, speaking only CAN "
+                             "through python-can (see m03_ctrl/README.md).",
                  epilog=f"exit codes: {codes}")
     ap.add_argument("--interface", default="can_emulator",
                     help="python-can interface (default can_emulator; socketcan, virtual, ...)")
@@ -69,7 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--config", default="m03",
                     help="config file, or the name of a shipped one: m03 (default), joint_bench, "
                          "single_motor")
-    ap.add_argument("--task", choices=["squat", "hold"], default="squat")
+    ap.add_argument("--task", choices=["squat", "hold"], default="squat",
+                    help="squat-stand from the ready pose (default), or hold a pose")
     ap.add_argument("--target", action="append", type=_target, default=[], metavar="[JOINT=]RAD",
                     help="hold: target joint angle (all joints, or JOINT=RAD; repeatable); "
                          "default: hold the ready pose")

@@ -23,6 +23,7 @@ import signal
 import sys
 import threading
 import time
+import traceback
 
 import can
 
@@ -176,12 +177,16 @@ class ControllerRun:
             self.client.exit_all()
             code = 128 + (self.stop.signum or signal.SIGINT)
             self.reason = "interrupted"
-        except can.CanError as exc:
-            print(f"m03_ctrl: bus failure: {exc}", file=self.err, flush=True)
-            code, self.reason = EXIT_ERROR, f"bus failure: {exc}"
+        except Exception as exc:                    # noqa: BLE001 - FD first, then report
+            bus_failure = isinstance(exc, can.CanError)
+            what = "bus failure" if bus_failure else f"internal error {type(exc).__name__}"
+            print(f"m03_ctrl: {what}: {exc}", file=self.err, flush=True)
+            if not bus_failure:
+                traceback.print_exc(file=self.err)
+            code, self.reason = EXIT_ERROR, f"{what}: {exc}"
             try:
                 self.client.exit_all()
-            except Exception:                       # noqa: BLE001 - the bus is gone anyway
+            except Exception:                       # noqa: BLE001 - the bus may be gone
                 pass
         finally:
             self.stop.restore()

@@ -1,0 +1,131 @@
+"""The control loop of m03_ctrl in process, on a scripted bus with a clock the test drives: the
+absolute grid under late ticks (realtime), an internal error (FD still sent, log kept, exit 1),
+a bus that fails (exit 1)."""
+from __future__ import annotations
+
+import csv
+import io
+
+import can
+import pytest
+
+from can_emulator import ak_protocol as ak
+from m03_ctrl.config import load_config
+from m03_ctrl.control import JointPdController, hold_task
+from m03_ctrl.runner import EXIT_ERROR, EXIT_OK, ControllerRun
+
+
+class ScriptedClock:
+    def __init__(self):
+        self.t = 100.0
+        self.extra = {}          # tick time -> extra seconds a tick takes (a late tick)
+
+    def now(self):
+        return self.t
+
+    def sleep(self, s):
+        if s > 0:
+            self.t += s
+
+
+class MotorBus:
+    """Answers every frame to a known motor ID at once with a reply at position q."""
+
+    def __init__(self, ids, clock, q=0.2):
+        self.clock, self.ids, self.q = clock, set(ids), q
+        self.sent: list[can.Message] = []
+        self.rx: list[can.Message] = []
+        self.fail_after = None
+
+    def send(self, msg, timeout=None):
+        if self.fail_after is not None and len(self.sent) >= self.fail_after:
+            raise can.CanOperationError("bus gone")
+        self.sent.append(msg)
+        if msg.arbitration_id in self.ids:
+            self.rx.append(can.Message(arbitration_id=0, is_extended_id=False,
+                                       timestamp=self.clock.now(),
+                                       data=ak.pack_mit_reply(msg.arbitration_id, self.q, 0, 0)))
+
+    def recv(self, timeout=None):
+        return self.rx.pop(0) if self.rx else None
+
+
+def make_run(tmp_path, factory=None, duration=0.1):
+    cfg = load_config("single_motor")
+    clock = ScriptedClock()
+    bus = MotorBus([1], clock)
+    bus.clock = clock
+    task = hold_task({}, 1.0)
+    factory = factory or (lambda jm: JointPdController(jm, task, cfg.gains["hold"]))
+    log = tmp_path / "log.csv"
+    run = ControllerRun(bus, cfg, factory, "hold", duration, cfg.period, 10, "safe", str(log),
+                        err=io.StringIO())
+    return run, bus, clock, log
+
+
+def rows(log):
+    with open(log, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_late_ticks_keep_the_absolute_grid(tmp_path):
+    run, bus, clock, log = make_run(tmp_path, duration=0.1)
+    real_compute = run.controller.compute
+    late = {3: 0.012, 7: 0.002}               # tick 3 takes 12 ms, tick 7 takes 2 ms
+
+    def compute(t, state):
+        k = round(t / 0.005)
+        clock.t += late.get(k, 0.0)
+        return real_compute(t, state)
+    run.controller.compute = compute
+    assert run.run() == EXIT_OK
+    t = [round(float(r["t_loop"]) / 0.005) for r in rows(log)]
+    # tick 3 ends at 0.027 s: grid points 4 and 5 (0.020, 0.025) are skipped, 6 runs at 0.030
+    assert t[:6] == [0, 1, 2, 3, 6, 7] and t[-1] == 19
+    assert run.summary["overruns"] == 1          # tick 7 ends at 0.037 < 0.040: on time
+    assert all(float(r["late"]) == 0.0 for r in rows(log))
+
+
+def test_internal_error_sends_fd_keeps_the_log_and_exits_1(tmp_path):
+    calls = []
+
+    class Broken(JointPdController):
+        def compute(self, t, state):
+            calls.append(t)
+            if len(calls) > 5:
+                raise ZeroDivisionError("bad law")
+            return super().compute(t, state)
+    cfg = load_config("single_motor")
+    run, bus, clock, log = make_run(
+        tmp_path, lambda jm: Broken(jm, hold_task({}, 1.0), cfg.gains["hold"]))
+    assert run.run() == EXIT_ERROR
+    assert bytes(bus.sent[-1].data) == ak.EXIT_MOTOR_MODE
+    assert len(rows(log)) == 5 and run.summary["log_rows"] == 5
+    assert "internal error ZeroDivisionError: bad law" in run.err.getvalue()
+    assert run.summary["reason"] == "internal error ZeroDivisionError: bad law"
+
+
+def test_bus_failure_exits_1_with_the_log_kept(tmp_path):
+    run, bus, clock, log = make_run(tmp_path, duration=1.0)
+    bus.fail_after = 12
+    real_send = bus.send
+
+    def send(msg, timeout=None):                 # a bus that goes away: every send raises
+        if len(bus.sent) >= bus.fail_after:
+            raise can.CanError("server gone")
+        real_send(msg)
+    bus.send = send
+    code = run.run()
+    assert code == EXIT_ERROR
+    assert "bus failure: server gone" in run.err.getvalue()
+    assert run.summary["log_rows"] == len(rows(log)) > 0
+
+
+@pytest.mark.parametrize("period", [0.005, 0.002])
+def test_period_option_sets_the_grid(tmp_path, period):
+    run, bus, clock, log = make_run(tmp_path, duration=0.05)
+    run.period = period
+    assert run.run() == EXIT_OK
+    t = [float(r["t"]) for r in rows(log)]
+    assert len(t) == round(0.05 / period)
+    assert all(b - a == pytest.approx(period) for a, b in zip(t, t[1:]))
