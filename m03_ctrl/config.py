@@ -81,7 +81,6 @@ class Config:
     gains: dict               # task -> {kind: Gains}
     safe_kd: dict             # kind -> kd
     squat: SquatPlan
-    sources: dict             # key -> where the number comes from (documentation only)
 
     @property
     def joints(self) -> list[str]:
@@ -176,7 +175,7 @@ def _str(table: dict, key: str, where: str, default=None) -> str:
 
 def _parse(raw: dict, path: str) -> Config:
     _only(raw, "top level", {"controller", "ranges", "motors", "encoders", "imu", "gains",
-                             "squat", "sources"})
+                             "squat"})
     c = _table(raw, "controller", "controller")
     _only(c, "controller", {"description", "period", "reply_id", "missing_limit", "safe_time",
                             "temperature_encoding", "enter_retries", "enter_retry_interval",
@@ -211,7 +210,6 @@ def _parse(raw: dict, path: str) -> Config:
         if cid in taken:
             raise ConfigError(f"[imu] id 0x{cid:x} is already {taken[cid]}")
     squat = _squat(_table(raw, "squat", "squat", required=False), motors)
-    sources = raw.get("sources", {})
     cfg = Config(
         path=path, description=_str(c, "description", "controller", ""), period=period,
         reply_id=reply_id,
@@ -223,7 +221,7 @@ def _parse(raw: dict, path: str) -> Config:
                                   lo_open=True),
         exit_wait=_num(c, "exit_wait", "controller", 0.02, lo=0.0, hi=10.0),
         motors=motors, encoders=encoders, imu_ids=imu_ids, gains=gains, safe_kd=safe_kd,
-        squat=squat, sources=sources if isinstance(sources, dict) else {})
+        squat=squat)
     from .control import JointMap                      # invertibility of the routing
     try:
         JointMap(cfg.motors)
