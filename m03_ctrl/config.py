@@ -79,7 +79,7 @@ class Config:
     encoders: dict            # name -> (can_id, joint or None)
     imu_ids: tuple[int, int] | None
     gains: dict               # task -> {kind: Gains}
-    safe_kd: dict             # kind -> kd
+    safe: dict                # kind -> Gains of the safe action (kp 0 = damping only)
     squat: SquatPlan
 
     @property
@@ -189,7 +189,7 @@ def _parse(raw: dict, path: str) -> Config:
 
     ranges = _ranges(_table(raw, "ranges", "ranges", required=False))
     motors = _motors(_table(raw, "motors", "motors"), ranges, reply_id)
-    gains, safe_kd = _gains(_table(raw, "gains", "gains"), motors)
+    gains, safe = _gains(_table(raw, "gains", "gains"), motors)
     encoders = _encoders(_table(raw, "encoders", "encoders", required=False), motors)
     imu = _table(raw, "imu", "imu", required=False)
     _only(imu, "imu", {"orientation_id", "accel_id", "source"})
@@ -220,7 +220,7 @@ def _parse(raw: dict, path: str) -> Config:
         enter_retry_interval=_num(c, "enter_retry_interval", "controller", 0.02, lo=0.0, hi=10.0,
                                   lo_open=True),
         exit_wait=_num(c, "exit_wait", "controller", 0.02, lo=0.0, hi=10.0),
-        motors=motors, encoders=encoders, imu_ids=imu_ids, gains=gains, safe_kd=safe_kd,
+        motors=motors, encoders=encoders, imu_ids=imu_ids, gains=gains, safe=safe,
         squat=squat)
     from .control import JointMap                      # invertibility of the routing
     try:
@@ -315,19 +315,20 @@ def _gains(table: dict, motors) -> tuple[dict, dict]:
     out.setdefault("squat", out["hold"])
     safe = _table(table, "safe", "gains.safe")
     _only(safe, "gains.safe", set(KINDS) | {"source"})
-    safe_kd = {}
+    safe_g = {}
     for kind in kinds:
         k = _table(safe, kind, f"gains.safe.{kind}")
-        _only(k, f"gains.safe.{kind}", {"kd"})
-        safe_kd[kind] = _num(k, "kd", f"gains.safe.{kind}", lo=0.0)
+        _only(k, f"gains.safe.{kind}", {"kp", "kd"})
+        safe_g[kind] = Gains(_num(k, "kp", f"gains.safe.{kind}", 0.0, lo=0.0),
+                             _num(k, "kd", f"gains.safe.{kind}", lo=0.0))
     for m in motors:
         r = m.ranges
-        for task, g in [*out.items(), ("safe", {k: Gains(0.0, v) for k, v in safe_kd.items()})]:
+        for task, g in [*out.items(), ("safe", safe_g)]:
             if not (g[m.kind].kp <= r.kp_max and g[m.kind].kd <= r.kd_max):
                 raise ConfigError(f"gains.{task}.{m.kind} (kp {g[m.kind].kp:g}, kd "
                                   f"{g[m.kind].kd:g}) exceed motor {m.name}'s {r.name} range "
                                   f"(kp <= {r.kp_max:g}, kd <= {r.kd_max:g})")
-    return out, safe_kd
+    return out, safe_g
 
 
 def _encoders(table: dict, motors) -> dict:

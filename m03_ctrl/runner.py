@@ -8,10 +8,10 @@ inside a period (the lockstep co-simulation's speed depends on it).
 
 Safety (documented in m03_ctrl/README.md):
 - a motor silent for more than ``missing_limit`` consecutive periods, or a motor fault (error
-  byte != 0, with ``on_fault = "safe"``), starts the SAFE action: every motor gets a damping
-  command (kp = 0, kd = the config's ``gains.safe``, v_des = 0, t_ff = 0) for ``safe_time``
-  seconds, so the robot sinks slowly instead of dropping, then the controller exits motor mode
-  and ends with exit code 4 (missing) or 5 (fault);
+  byte != 0, with ``on_fault = "safe"``), starts the SAFE action: every motor is held at its
+  position at that moment with the config's ``gains.safe`` (v_des = 0, t_ff = 0; kp = 0 makes
+  it damping only) for ``safe_time`` seconds, then the controller exits motor mode and ends
+  with exit code 4 (missing) or 5 (fault);
 - a faulted motor is commanded limp (all zero) from the reply that reports the fault on.
 - SIGTERM / SIGINT: the loop ends at the next tick, motor mode is exited, exit code 128 + signal.
 """
@@ -130,6 +130,7 @@ class ControllerRun:
         self.summary: dict = {}
         self.exit_acks: list[str] = []
         self._safe_announced = False
+        self._safe_p = None
 
     # --- helpers ---------------------------------------------------------------------------
     def _drain(self) -> int:
@@ -158,13 +159,14 @@ class ControllerRun:
         return text
 
     def _safe_commands(self) -> list:
+        """The safe action: each motor held at its position when the action began with the
+        config's ``gains.safe`` (kp = 0: damping only), v_des = t_ff = 0; a faulted one limp."""
+        if self._safe_p is None:
+            self._safe_p = [s.q if math.isfinite(s.q) else 0.0 for s in self.client.state]
         out = []
-        for m, s in zip(self.cfg.motors, self.client.state):
-            if s.faulted:
-                out.append(LIMP)
-            else:
-                p = s.q if math.isfinite(s.q) else 0.0
-                out.append(ak.MitCommand(p, 0.0, 0.0, self.cfg.safe_kd[m.kind], 0.0))
+        for m, s, p in zip(self.cfg.motors, self.client.state, self._safe_p):
+            g = self.cfg.safe[m.kind]
+            out.append(LIMP if s.faulted else ak.MitCommand(p, 0.0, g.kp, g.kd, 0.0))
         return out
 
     # --- the run ---------------------------------------------------------------------------
@@ -251,8 +253,9 @@ class ControllerRun:
                         self.reason = f"{cfg.motors[i].name} stopped answering"
             if mode == "safe" and not self._safe_announced:
                 self._safe_announced = True
-                events.append(self._event(t, f"safe action: damping on all motors for "
-                                             f"{cfg.safe_time:g} s, then exit motor mode"))
+                events.append(self._event(t, f"safe action: every motor held where it is "
+                                             f"(gains.safe) for {cfg.safe_time:g} s, then exit "
+                                             f"motor mode"))
             if self.duration is not None and t >= self.duration - 1e-9 and mode == "run":
                 break
             if mode == "safe" and t >= safe_end - 1e-9:

@@ -108,3 +108,33 @@ def test_joint_bench_fmu_held_at_a_target_through_its_cable(tmp_path, fmu_files)
     assert run.col("knee.p_des")[-1] == pytest.approx(r * target)
     # the controller's encoder column saw the FMU's joint encoder
     assert run.col("enc.knee")[-1] == pytest.approx(q_end, abs=2e-3)
+
+
+def test_fmu_biped_stays_up_through_the_safe_action_after_a_knee_fault(tmp_path, fmu_files):
+    """knee_l faults (over-current) at 1.5 s while standing: it goes limp, the controller holds
+    every other motor where it was (the safe action) for safe_time, then exits motor mode. Over
+    the safe action the robot stays up on its other joints."""
+    from ctrl_harness import At
+    fmu = fmu_files.get("m03_fmi3")
+    if fmu is None:
+        pytest.fail("m03_fmi3.fmu was not built")
+    cfg = load_config("m03")
+    st = FmuStepper(fmu)
+    nodes = [AkNode(AkNodeConfig(motor_id=m.can_id, ranges=m.ranges), FmuMotorPlant(st, m.name))
+             for m in cfg.motors]
+    fault = At(1.5, lambda now: nodes[1].inject_fault(2))
+    try:
+        with lockstep_bus() as srv:
+            run = run_controller(srv, nodes, ["--duration", "5"], tmp_path / "f.csv",
+                                 fmu_sensor_nodes(st) + [fault])
+    finally:
+        st.close()
+    assert run.code == 5, run.err
+    col = {n: i + 1 for i, n in enumerate(RECORD)}
+    safe = [float(r["t"]) - st.t_first for r in run.rows if r["mode"] == "safe"]
+    assert safe[-1] - safe[0] == pytest.approx(cfg.safe_time - cfg.period, abs=1e-6)
+    before = [x for x in st.trace if x[0] <= safe[0]][-1]
+    during = [x for x in st.trace if safe[0] <= x[0] <= safe[-1]]
+    z0 = before[col["base.z"]]
+    assert min(x[col["base.z"]] for x in during) > z0 - 0.02          # sinks less than 2 cm
+    assert max(abs(x[col["base.pitch"]]) for x in during) < 0.15      # and does not tip

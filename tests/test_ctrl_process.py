@@ -186,10 +186,12 @@ def test_a_silent_motor_is_counted_and_the_safe_action_runs(tmp_path):
     safe = run.rows[first_safe:]
     assert all(r["mode"] == "safe" for r in safe)
     assert len(safe) == pytest.approx(CFG.safe_time / CFG.period, abs=1)
-    for r in safe:                                               # damping only
+    for m in CFG.motors:                             # each held where it was, v_des = 0
+        assert len({r[f"{m.name}.p_des"] for r in safe}) == 1
+    for r in safe:
         for m in CFG.motors:
-            assert float(r[f"{m.name}.kp"]) == 0.0
-            assert float(r[f"{m.name}.kd"]) == CFG.safe_kd[m.kind]
+            assert float(r[f"{m.name}.kp"]) == CFG.safe[m.kind].kp
+            assert float(r[f"{m.name}.kd"]) == CFG.safe[m.kind].kd
             assert float(r[f"{m.name}.v_des"]) == 0.0 and float(r[f"{m.name}.t_ff"]) == 0.0
     assert s["exit_motor_mode_acknowledged"] == [n for n in NAMES if n != "knee_r"]
     assert all(n.state == FirmwareState.REST for i, n in enumerate(nodes) if i != 4)
@@ -234,7 +236,8 @@ def test_motor_fault_sets_it_limp(tmp_path, policy):
     if policy == "safe":
         assert run.code == 5 and s["reason"] == "fault of ankle_l (code 2)"
         assert all(r["mode"] == "safe" for r in after)
-        assert float(after[1]["hip_l.kp"]) == 0.0
+        assert float(after[1]["hip_l.kp"]) == CFG.safe["hip"].kp
+        assert float(after[1]["hip_l.v_des"]) == 0.0
     else:
         assert run.code == 0, run.err
         assert all(r["mode"] == "run" for r in after)
