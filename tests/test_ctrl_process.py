@@ -10,6 +10,7 @@ import csv
 import json
 import math
 import signal
+import time
 import uuid
 
 import can
@@ -435,3 +436,30 @@ def test_reply_variants_end_to_end(tmp_path, node_kw, config_line, temp):
     assert {r["joint.temp"] for r in run.rows} == {temp}
     assert {r["joint.err"] for r in run.rows} == ({""} if temp == "" else {"0"})
     assert run.col("joint.q")[-1] == pytest.approx(0.5, abs=1e-3)
+
+
+def test_a_killed_controller_leaves_a_complete_log_and_the_watchdogs_make_the_motors_limp(tmp_path):
+    """SIGKILL (no handler can run): every row written so far is complete on disk (flushed per
+    tick), and the motors, no longer commanded, go limp by their own CAN watchdog."""
+    log = tmp_path / "kill.csv"
+    nodes, plants = m03_nodes()
+
+    def kill(proc, runner, node_bus):
+        wait_rows(log, 80, proc)
+        proc.kill()
+        proc.wait()
+        t_kill = node_bus.clock.now()
+        end = t_kill + 0.1
+        while node_bus.clock.now() < end:       # let bus time run on with the nodes alone
+            time.sleep(0.01)
+        return False
+    with lockstep_bus() as srv:
+        run = run_controller(srv, nodes, ["--task", "hold"], log, m03_sensor_nodes(plants),
+                             during=kill)
+    assert run.code == -signal.SIGKILL
+    text = log.read_text()
+    assert text.endswith("\n")
+    with open(log, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) >= 80 and all(None not in r.values() and len(r) == len(rows[0]) for r in rows)
+    assert all(n.stats.watchdog_trips >= 1 for n in nodes)
