@@ -40,6 +40,7 @@ import errno
 import fcntl
 import itertools
 import json
+from pathlib import Path
 import logging
 import os
 import select
@@ -137,6 +138,7 @@ class EmulatorBus(BusABC):
         self._lock = threading.RLock()
         self._reply_cv = threading.Condition()
         self._replies: dict[int, dict] = {}
+        self._reply_parts: dict[int, list[bytes]] = {}
         self._req_ids = itertools.count(1)
         if not 1 <= int(rx_queue_len) <= 1 << 24:
             raise ValueError(f"rx_queue_len {rx_queue_len!r}: 1 .. {1 << 24} frames")
@@ -289,22 +291,35 @@ class EmulatorBus(BusABC):
             if aux > self._done_hint:
                 self._done_hint = aux
             if len(self._rx) >= self.rx_queue_len:
-                # a member that sleeps or only sends does not read: like a SocketCAN socket whose
-                # receive buffer is full, newer frames are dropped (counted), memory stays bounded
-                self.rx_overflow += 1
-                if self.rx_overflow == 1 or self.rx_overflow % 100_000 == 0:
-                    log.warning("%s: receive queue full (%d frames not read): %d frames dropped",
-                                self.channel_info, self.rx_queue_len, self.rx_overflow)
+                self._overflow()
                 return
             self._rx.append((t_ns, flags, data[bp.HEADER_SIZE:end]))
             return
         if self.lockstep and t_ns > self._now_ns and kind != bp.REPLY:
             self._now_ns = t_ns
         if kind == bp.WAKE:
+            # (lockstep, version 2) the frames delivered while this member slept come with it
+            step = bp.SPEC_ENTRY.size
+            for i in range(bp.HEADER_SIZE, len(data) - step + 1, step):
+                f_ns, f_flags, raw = bp.SPEC_ENTRY.unpack_from(data, i)
+                self._frames_received += 1
+                if len(self._rx) >= self.rx_queue_len:
+                    self._overflow()
+                else:
+                    self._rx.append((f_ns, f_flags, raw))
+            if aux > self._done_hint:
+                self._done_hint = aux
             self._woken = True
         elif kind == bp.REPLY:
+            piece = data[bp.HEADER_SIZE:]
+            if flags & bp.REPLY_MORE:          # a large answer comes in pieces
+                self._reply_parts.setdefault(aux, []).append(piece)
+                return
+            parts = self._reply_parts.pop(aux, None)
+            if parts:
+                piece = b"".join(parts) + piece
             with self._reply_cv:
-                self._replies[aux] = json.loads(data[bp.HEADER_SIZE:])
+                self._replies[aux] = json.loads(piece)
                 self._reply_cv.notify_all()
         elif kind == bp.NOTICE:
             body = json.loads(data[bp.HEADER_SIZE:])
@@ -315,6 +330,14 @@ class EmulatorBus(BusABC):
             if "error" in body:
                 self._errors.append(body["error"])
                 log.warning("%s: bus rejected a datagram: %s", self.channel_info, body["error"])
+
+    def _overflow(self) -> None:
+        # a member that sleeps or only sends does not read: like a SocketCAN socket whose
+        # receive buffer is full, newer frames are dropped (counted), memory stays bounded
+        self.rx_overflow += 1
+        if self.rx_overflow == 1 or self.rx_overflow % 100_000 == 0:
+            log.warning("%s: receive queue full (%d frames not read): %d frames dropped",
+                        self.channel_info, self.rx_queue_len, self.rx_overflow)
 
     def _out(self, data: bytes) -> None:
         """Send a datagram to the server, first reporting consumed lookahead frames (COMMIT)."""
@@ -609,8 +632,14 @@ class EmulatorBus(BusABC):
         return self._request("stats")
 
     def write_bus_stats(self, path) -> str:
-        """Have the server write its statistics as JSON to ``path``; returns the path."""
-        return self._request("write_stats", path=os.fspath(os.path.abspath(path)))
+        """Write the server's statistics (:meth:`bus_stats`) as JSON to ``path``, from this
+        process (the server writes files only into its own socket folder); returns the path."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps(self.bus_stats(), indent=2, allow_nan=True))
+        tmp.replace(path)
+        return str(path)
 
     def set_faults(self, seed: int | None = None, **faults) -> dict:
         """Replace the bus's active faults (see :class:`can_emulator.bus_faults.Faults`)."""
