@@ -73,6 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "single_motor")
     ap.add_argument("--task", choices=["squat", "hold"], default="squat",
                     help="squat-stand from the ready pose (default), or hold a pose")
+    ap.add_argument("--controller", default="pd",
+                    help="the control law (m03_ctrl.control.CONTROLLERS): pd = constant-gain "
+                         "joint PD of eqs. 1-2 (default)")
     ap.add_argument("--target", action="append", type=_target, default=[], metavar="[JOINT=]RAD",
                     help="hold: target joint angle (all joints, or JOINT=RAD; repeatable); "
                          "default: hold the ready pose")
@@ -109,7 +112,12 @@ def main(argv: list[str] | None = None) -> int:
     if missing_limit < 1:
         print(f"{PROG}: --missing-limit must be at least 1", file=sys.stderr)
         return EXIT_USAGE
-    from .control import JointPdController, hold_task, squat_task
+    from .control import CONTROLLERS, hold_task, squat_task
+    if args.controller not in CONTROLLERS:
+        print(f"{PROG}: --controller {args.controller!r}: one of {', '.join(CONTROLLERS)}",
+              file=sys.stderr)
+        return EXIT_USAGE
+    controller_cls = CONTROLLERS[args.controller]
     kinds = {m.joint: m.kind for m in cfg.motors}
     if args.task == "squat":
         if args.target:
@@ -147,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return EXIT_ERROR
     try:
-        run = ControllerRun(bus, cfg, lambda jmap: JointPdController(jmap, task, gains),
+        run = ControllerRun(bus, cfg, lambda jmap: controller_cls(jmap, task, gains),
                             task.name, duration, period, missing_limit, args.on_fault, args.log)
         code = run.run()
     finally:

@@ -188,3 +188,9 @@ class JointPdController:
         v = self.jmap.to_motor_rate(dq_ref)
         cmds = [MitCommand(pi, vi, kp, kd, 0.0) for pi, vi, kp, kd in zip(p, v, self.kp, self.kd)]
         return ControlOutput(cmds, q_ref, dq_ref, {})
+
+
+CONTROLLERS = {"pd": JointPdController}
+"""Controllers by the name ``--controller`` takes. Each is built as ``cls(jmap, task, gains)``
+and has ``start(t, state)``, ``compute(t, state) -> ControlOutput`` and optionally
+``hold_gains``; issue 9's virtual-leg controller registers here."""

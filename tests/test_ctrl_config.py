@@ -137,6 +137,7 @@ def test_cli_bad_config_is_one_line_and_exit_2(tmp_path):
     (["--target", "0.1"], "--target applies to --task hold only"),
     (["--bus-kwargs", "novalue"], "is not key=value"),
     (["--missing-limit", "0"], "--missing-limit must be at least 1"),
+    (["--controller", "virtual_leg"], "--controller 'virtual_leg': one of pd"),
 ])
 def test_cli_bad_options_exit_2(args, message):
     res = subprocess.run([sys.executable, "-m", "m03_ctrl", "--interface", "virtual",
