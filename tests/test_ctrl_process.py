@@ -10,7 +10,7 @@ import csv
 import json
 import math
 import signal
-import threading
+import time
 import uuid
 
 import can
@@ -151,7 +151,7 @@ def test_two_lockstep_runs_give_byte_identical_logs(tmp_path):
         assert run.code == 0, run.err
         logs.append((tmp_path / f"r{i}.csv").read_bytes())
         s = dict(run.summary)
-        for k in ("compute_us", "tick_us", "channel"):         # wall-clock measures, channel name
+        for k in ("compute_us", "tick_us", "phase_us", "channel"):   # wall-clock measures, name
             s.pop(k)
         summaries.append(s)
     assert len(logs[0]) > 100_000 and logs[0] == logs[1]
@@ -187,10 +187,12 @@ def test_a_silent_motor_is_counted_and_the_safe_action_runs(tmp_path):
     safe = run.rows[first_safe:]
     assert all(r["mode"] == "safe" for r in safe)
     assert len(safe) == pytest.approx(CFG.safe_time / CFG.period, abs=1)
-    for r in safe:                                               # damping only
+    for m in CFG.motors:                             # each held where it was, v_des = 0
+        assert len({r[f"{m.name}.p_des"] for r in safe}) == 1
+    for r in safe:
         for m in CFG.motors:
-            assert float(r[f"{m.name}.kp"]) == 0.0
-            assert float(r[f"{m.name}.kd"]) == CFG.safe_kd[m.kind]
+            assert float(r[f"{m.name}.kp"]) == CFG.safe[m.kind].kp
+            assert float(r[f"{m.name}.kd"]) == CFG.safe[m.kind].kd
             assert float(r[f"{m.name}.v_des"]) == 0.0 and float(r[f"{m.name}.t_ff"]) == 0.0
     assert s["exit_motor_mode_acknowledged"] == [n for n in NAMES if n != "knee_r"]
     assert all(n.state == FirmwareState.REST for i, n in enumerate(nodes) if i != 4)
@@ -235,7 +237,8 @@ def test_motor_fault_sets_it_limp(tmp_path, policy):
     if policy == "safe":
         assert run.code == 5 and s["reason"] == "fault of ankle_l (code 2)"
         assert all(r["mode"] == "safe" for r in after)
-        assert float(after[1]["hip_l.kp"]) == 0.0
+        assert float(after[1]["hip_l.kp"]) == CFG.safe["hip"].kp
+        assert float(after[1]["hip_l.v_des"]) == 0.0
     else:
         assert run.code == 0, run.err
         assert all(r["mode"] == "run" for r in after)
@@ -347,3 +350,116 @@ def test_on_a_foreign_interface_no_emulator_module_but_the_codecs_is_loaded(tmp_
     assert {m for m in loaded if m.startswith("can_emulator")} == {
         "can_emulator", "can_emulator.ak_protocol", "can_emulator.sensor_protocol"}
     assert not [m for m in loaded if m.startswith(("fmpy", "m03_plant", "casadi", "numpy"))]
+
+
+def test_realtime_emulated_bus_paces_on_its_wall_clock(tmp_path):
+    """The project's bus in realtime mode: bus.clock is wall time since the server started; the
+    loop keeps its grid (late ticks counted, never drifting) and holds the motor."""
+    from can_bus_helpers import bus_server
+    log = tmp_path / "rt.csv"
+    nodes, plants = motor_nodes([1])
+    with bus_server("realtime") as srv:
+        run = run_controller(srv, nodes, ["--config", "single_motor", "--task", "hold",
+                                          "--target", "0.3", "--move-time", "0.3", "--duration",
+                                          "1.0", "--missing-limit", "1000"], log)
+    assert run.code == 0, run.err
+    s = run.summary
+    assert s["clock"] == "bus" and s["motors"]["joint"]["replies"] > 20
+    t, late = run.col("t"), run.col("late")
+    t0 = t[0]
+    assert all(abs((x - t0) / 0.005 - round((x - t0) / 0.005)) < 1e-6 for x in t)   # on the grid
+    assert min(late) >= 0.0
+    last = round((t[-1] - t0) / 0.005)                  # grid index of the last tick: < 200
+    assert 150 <= last <= 199 and len(t) <= 200
+    assert plants[1].q == pytest.approx(0.3, abs=0.01)
+
+
+def test_against_the_m03_motors_process_and_it_stopping(tmp_path):
+    """Three processes: the bus server (this test), `m03 motors` (six AK nodes, tiny plants) and
+    the controller. The motors process is stopped (SIGTERM) mid-run: the controller counts the
+    missing replies, runs the safe action with nobody answering, and exits 4 cleanly."""
+    import os
+    import subprocess
+    import sys
+
+    from can_bus_helpers import bus_server
+    from ctrl_harness import ROOT, controller_cmd
+    log = tmp_path / "cli.csv"
+    with bus_server("lockstep", start_members=2) as srv:
+        env = dict(os.environ, M03_CAN_DIR=srv.config.socket_dir)
+        motors = subprocess.Popen([sys.executable, "-m", "m03_plant.cli", "motors", "--channel",
+                                   srv.config.channel, "--ids", "1,2,3,4,5,6"], env=env,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        ctrl = subprocess.Popen(controller_cmd(srv.config.channel, "--duration", "20", "--log",
+                                               str(log)), env=env, cwd=ROOT,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            wait_rows(log, 200, ctrl)
+            motors.send_signal(signal.SIGTERM)
+            m_out, _ = motors.communicate(timeout=60)
+            out, err = ctrl.communicate(timeout=120)
+        finally:
+            for p in (motors, ctrl):
+                if p.poll() is None:
+                    p.kill()
+                    p.communicate()
+    assert motors.returncode == 0
+    nodes = json.loads(m_out.strip().splitlines()[-1])["motors"]
+    assert all(n["commands"] >= 190 for n in nodes.values())     # (the last few may be in flight)
+    assert ctrl.returncode == 4, err
+    s = json.loads(out.strip().splitlines()[-1])
+    assert all(s["motors"][n]["max_missed_run"] > 10 for n in NAMES)
+    assert s["periods"] >= 200 and s["exit_motor_mode_acknowledged"] == []
+    with open(log, newline="") as f:
+        rows = list(csv.DictReader(f))
+    first_safe = next(i for i, r in enumerate(rows) if r["mode"] == "safe")
+    # before the stop every motor answered every period
+    assert all(float(r["hip_l.age"]) <= 0.0051 for r in rows[1:first_safe - 11])
+
+
+@pytest.mark.parametrize("node_kw,config_line,temp", [
+    ({"reply_length": 6}, "", ""),                                       # legacy firmware
+    ({"temperature_encoding": "offset40"}, 'temperature_encoding = "offset40"', "25"),
+    ({}, "", "25"),
+])
+def test_reply_variants_end_to_end(tmp_path, node_kw, config_line, temp):
+    from m03_ctrl.config import CONFIG_DIR
+    cfg = tmp_path / "c.toml"
+    cfg.write_text((CONFIG_DIR / "single_motor.toml").read_text().replace(
+        "[controller]\n", f"[controller]\n{config_line}\n"))
+    nodes, plants = motor_nodes([1], **node_kw)
+    with lockstep_bus() as srv:
+        run = run_controller(srv, nodes, ["--config", str(cfg), "--task", "hold", "--target",
+                                          "0.5", "--duration", "1.5"], tmp_path / "v.csv")
+    assert run.code == 0, run.err
+    assert run.summary["motors"]["joint"]["missed"] == 0
+    assert {r["joint.temp"] for r in run.rows} == {temp}
+    assert {r["joint.err"] for r in run.rows} == ({""} if temp == "" else {"0"})
+    assert run.col("joint.q")[-1] == pytest.approx(0.5, abs=1e-3)
+
+
+def test_a_killed_controller_leaves_a_complete_log_and_the_watchdogs_make_the_motors_limp(tmp_path):
+    """SIGKILL (no handler can run): every row written so far is complete on disk (flushed per
+    tick), and the motors, no longer commanded, go limp by their own CAN watchdog."""
+    log = tmp_path / "kill.csv"
+    nodes, plants = m03_nodes()
+
+    def kill(proc, runner, node_bus):
+        wait_rows(log, 80, proc)
+        proc.kill()
+        proc.wait()
+        t_kill = node_bus.clock.now()
+        end = t_kill + 0.1
+        while node_bus.clock.now() < end:       # let bus time run on with the nodes alone
+            time.sleep(0.01)
+        return False
+    with lockstep_bus() as srv:
+        run = run_controller(srv, nodes, ["--task", "hold"], log, m03_sensor_nodes(plants),
+                             during=kill)
+    assert run.code == -signal.SIGKILL
+    text = log.read_text()
+    assert text.endswith("\n")
+    with open(log, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) >= 80 and all(None not in r.values() and len(r) == len(rows[0]) for r in rows)
+    assert all(n.stats.watchdog_trips >= 1 for n in nodes)
