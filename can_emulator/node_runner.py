@@ -214,8 +214,12 @@ def motors_main(argv: list[str]) -> int:
             print(f"m03 motors: {problem}", file=sys.stderr)
         placement = {}
     try:
-        extra = ({"clock": args.clock, "name": "m03-motors", **placement}
-                 if args.interface == "can_emulator" else {})
+        # all the nodes share this one bus member, where on the robot each has its own CAN
+        # controller: give the member a transmit queue of 10 per node (a node's own queue) so a
+        # sensor burst coinciding with the motors' replies does not refuse a reply
+        nodes = len(pairs) + len(sensors)
+        extra = ({"clock": args.clock, "name": "m03-motors", "tx_queue_len": 10 * max(1, nodes),
+                  **placement} if args.interface == "can_emulator" else {})
         bus = can.Bus(interface=args.interface, channel=args.channel,
                       **{k: v for k, v in extra.items() if v is not None})
     except Exception as exc:                       # noqa: BLE001 - report any backend's failure

@@ -127,9 +127,11 @@ def test_squat_on_six_motors_tracks_within_the_computed_bound(tmp_path):
     assert max(abs(a - b) for a, b in zip(enc, qm)) < 0.01
     assert set(run.col("imu.az")) == {9.81}
     # the import rule: before the bus opens only the codecs of can_emulator are loaded; python-
-    # can itself then loads the emulator's plugin (interface + its wire format), nothing else
+    # can itself then loads the emulator's plugin (interface + its wire format + the statistics
+    # file writer), never the bus model, its server, the master or the nodes
     m = json.loads(mods.read_text())
-    forbidden = ("can_emulator.bus_server", "can_emulator.node_runner", "can_emulator.ak_node",
+    forbidden = ("can_emulator.bus_server", "can_emulator.bus_model", "can_emulator.cosim",
+                 "can_emulator.fmu_port", "can_emulator.node_runner", "can_emulator.ak_node",
                  "can_emulator.sensor_nodes", "can_emulator.tiny_plant", "can_emulator.clock",
                  "fmpy", "m03_plant", "casadi")
     for mod in m["at_exit"]:
@@ -138,7 +140,7 @@ def test_squat_on_six_motors_tracks_within_the_computed_bound(tmp_path):
     assert emu_before == {"can_emulator", "can_emulator.ak_protocol", "can_emulator.sensor_protocol"}
     emu_after = {x for x in m["at_exit"] if x.startswith("can_emulator")}
     assert emu_after - emu_before == {"can_emulator.interface", "can_emulator.bus_protocol",
-                                      "can_emulator.can_frame"}
+                                      "can_emulator.can_frame", "can_emulator.bus_stats"}
 
 
 def test_two_lockstep_runs_give_byte_identical_logs(tmp_path):
