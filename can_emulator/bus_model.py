@@ -33,7 +33,6 @@ frame to a socket member), ``_notify`` (asynchronous news), ``_wake`` (a lockste
 from __future__ import annotations
 
 import heapq
-import json
 import logging
 import os
 import random
@@ -44,10 +43,10 @@ from pathlib import Path
 
 from . import bus_protocol as bp
 from .bus_faults import Faults
-from .bus_stats import BusStats
+from .bus_stats import BusStats, write_json
 from .can_frame import (
     CAN_ERR_BUSERROR, CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE,
-    CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_PROT, CAN_ERR_PROT_BIT, CAN_ERR_RESTARTED, CAN_MTU,
+    CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_PROT, CAN_ERR_PROT_BIT, CAN_ERR_RESTARTED,
     CAN_RTR_FLAG, CAN_SFF_MASK, Acceptance, Frame, FrameError,
     error_frame, make_frame, unpack_frame,
 )
@@ -570,13 +569,11 @@ class BusModel:
     # -- the medium ---------------------------------------------------------------------------------
     def _senders(self) -> list[Member]:
         """The members with frames queued (``_queued`` is kept lazily: pruned here)."""
+        # (a member that is removed has its queue cleared, one that leaves keeps it until sent)
         queued = self._queued
-        out = []
-        for m in list(queued):
-            if m.queue and self.by_id.get(m.id) is m:
-                out.append(m)
-            else:
-                del queued[m]
+        out = [m for m in queued if m.queue]
+        if len(out) != len(queued):
+            self._queued = dict.fromkeys(out)
         return out
 
     def _heads(self, upto_ns: int) -> list[Pending]:
@@ -866,7 +863,7 @@ class BusModel:
     def _next_event(self) -> int | None:
         """The next instant something happens by itself (ns), or None."""
         t = self.events[0][0] if self.events else None
-        ready = self._earliest_ready()
+        ready = self._earliest_ready() if (self._queued or self.babbler is not None) else None
         if ready is not None:
             a = max(ready, self.busy_until)
             t = a if t is None or a < t else t
@@ -1103,10 +1100,5 @@ class BusModel:
         return Path(path)
 
     def write_stats(self, path) -> str:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(json.dumps(self.snapshot(), indent=2, allow_nan=True))
-        tmp.replace(path)
-        return str(path)
+        return write_json(path, self.snapshot())
 

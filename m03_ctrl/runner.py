@@ -8,10 +8,10 @@ inside a period (the lockstep co-simulation's speed depends on it).
 
 Safety (documented in m03_ctrl/README.md):
 - a motor silent for more than ``missing_limit`` consecutive periods, or a motor fault (error
-  byte != 0, with ``on_fault = "safe"``), starts the SAFE action: every motor gets a damping
-  command (kp = 0, kd = the config's ``gains.safe``, v_des = 0, t_ff = 0) for ``safe_time``
-  seconds, so the robot sinks slowly instead of dropping, then the controller exits motor mode
-  and ends with exit code 4 (missing) or 5 (fault);
+  byte != 0, with ``on_fault = "safe"``), starts the SAFE action: every motor is held at its
+  position at that moment with the config's ``gains.safe`` (v_des = 0, t_ff = 0; kp = 0 makes
+  it damping only) for ``safe_time`` seconds, then the controller exits motor mode and ends
+  with exit code 4 (missing) or 5 (fault);
 - a faulted motor is commanded limp (all zero) from the reply that reports the fault on.
 - SIGTERM / SIGINT: the loop ends at the next tick, motor mode is exited, exit code 128 + signal.
 """
@@ -23,12 +23,13 @@ import signal
 import sys
 import threading
 import time
+import traceback
 
 import can
 
 from can_emulator import ak_protocol as ak
 
-from .control import ControlOutput, JointMap, JointPdController, RobotState
+from .control import ControlOutput, JointMap, RobotState
 from .log import TickLog
 from .mit_client import LIMP, MitClient
 from .sensors import SensorReader
@@ -122,12 +123,14 @@ class ControllerRun:
         self.own_frames = 0
         self.compute_us: list[float] = []
         self.tick_us: list[float] = []
+        self.phase_us: dict[str, list[float]] = {"receive": [], "pack_send": [], "log": []}
         self.overruns = 0
         self.periods = 0
         self.events: list[dict] = []
         self.summary: dict = {}
         self.exit_acks: list[str] = []
         self._safe_announced = False
+        self._safe_p = None
 
     # --- helpers ---------------------------------------------------------------------------
     def _drain(self) -> int:
@@ -156,13 +159,14 @@ class ControllerRun:
         return text
 
     def _safe_commands(self) -> list:
+        """The safe action: each motor held at its position when the action began with the
+        config's ``gains.safe`` (kp = 0: damping only), v_des = t_ff = 0; a faulted one limp."""
+        if self._safe_p is None:
+            self._safe_p = [s.q if math.isfinite(s.q) else 0.0 for s in self.client.state]
         out = []
-        for m, s in zip(self.cfg.motors, self.client.state):
-            if s.faulted:
-                out.append(LIMP)
-            else:
-                p = s.q if math.isfinite(s.q) else 0.0
-                out.append(ak.MitCommand(p, 0.0, 0.0, self.cfg.safe_kd[m.kind], 0.0))
+        for m, s, p in zip(self.cfg.motors, self.client.state, self._safe_p):
+            g = self.cfg.safe[m.kind]
+            out.append(LIMP if s.faulted else ak.MitCommand(p, 0.0, g.kp, g.kd, 0.0))
         return out
 
     # --- the run ---------------------------------------------------------------------------
@@ -175,12 +179,16 @@ class ControllerRun:
             self.client.exit_all()
             code = 128 + (self.stop.signum or signal.SIGINT)
             self.reason = "interrupted"
-        except can.CanError as exc:
-            print(f"m03_ctrl: bus failure: {exc}", file=self.err, flush=True)
-            code, self.reason = EXIT_ERROR, f"bus failure: {exc}"
+        except Exception as exc:                    # noqa: BLE001 - FD first, then report
+            bus_failure = isinstance(exc, can.CanError)
+            what = "bus failure" if bus_failure else f"internal error {type(exc).__name__}"
+            print(f"m03_ctrl: {what}: {exc}", file=self.err, flush=True)
+            if not bus_failure:
+                traceback.print_exc(file=self.err)
+            code, self.reason = EXIT_ERROR, f"{what}: {exc}"
             try:
                 self.client.exit_all()
-            except Exception:                       # noqa: BLE001 - the bus is gone anyway
+            except Exception:                       # noqa: BLE001 - the bus may be gone
                 pass
         finally:
             self.stop.restore()
@@ -245,8 +253,9 @@ class ControllerRun:
                         self.reason = f"{cfg.motors[i].name} stopped answering"
             if mode == "safe" and not self._safe_announced:
                 self._safe_announced = True
-                events.append(self._event(t, f"safe action: damping on all motors for "
-                                             f"{cfg.safe_time:g} s, then exit motor mode"))
+                events.append(self._event(t, f"safe action: every motor held where it is "
+                                             f"(gains.safe) for {cfg.safe_time:g} s, then exit "
+                                             f"motor mode"))
             if self.duration is not None and t >= self.duration - 1e-9 and mode == "run":
                 break
             if mode == "safe" and t >= safe_end - 1e-9:
@@ -262,10 +271,14 @@ class ControllerRun:
             w2 = time.perf_counter()
             for i, c in enumerate(cmds):
                 client.send_command(i, c)
-            self._log_row(now, tk, t, mode, ";".join(events), state, cmds, out)
             w3 = time.perf_counter()
+            self._log_row(now, tk, t, mode, ";".join(events), state, cmds, out)
+            w4 = time.perf_counter()
             self.compute_us.append((w2 - w1) * 1e6)
-            self.tick_us.append((w3 - w0) * 1e6)
+            self.phase_us["receive"].append((w1 - w0) * 1e6)
+            self.phase_us["pack_send"].append((w3 - w2) * 1e6)
+            self.phase_us["log"].append((w4 - w3) * 1e6)
+            self.tick_us.append((w4 - w0) * 1e6)
             self.periods += 1
             k += 1
             delay = t0 + k * period - clock.now()
@@ -329,6 +342,7 @@ class ControllerRun:
             "events": self.events,
             "compute_us": percentiles(self.compute_us),
             "tick_us": percentiles(self.tick_us),
+            "phase_us": {k: percentiles(v) for k, v in self.phase_us.items()},
             "log_rows": self.log.rows,
         }
 
