@@ -46,6 +46,8 @@ CTRL = 4       # JSON request {"op": ..., ...}; aux = request id
 BYE = 5        # graceful leave: frames already queued still go out (as from a closed SocketCAN
                # socket); a connection that ends without BYE is a member that died: queue dropped
 COMMIT = 6     # lockstep: aux = how many lookahead frames the member consumed
+REPORT = 7     # aux = frames the member has dropped so far because its own receive queue was
+               # full (rx_overflow), so the server's statistics count them too
 # server -> member
 WELCOME = 16   # JSON: member id, server config, epoch
 FRAME = 17     # can_frame; time_ns = timestamp; flags FRAME_OWN; aux = member's tx frames done

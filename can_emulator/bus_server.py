@@ -57,6 +57,7 @@ class SocketMember(Member):
         self.deferred: list[bytes] | None = None  # lockstep: its waking FRAME and what follows
         self.held: list[bytes] = []   # lockstep, asleep: SPEC_ENTRY records for its WAKE
         self.reset_seen = False       # its connection reported ECONNRESET (reading on to EOF)
+        self.member_rx_overflow = 0   # drops the member reported (REPORT) so far
 
 
 class BusServer(BusModel):
@@ -326,6 +327,12 @@ class BusServer(BusModel):
             self._on_ctrl(m, aux, payload)
         elif kind == bp.BYE:
             m.leaving = True
+        elif kind == bp.REPORT:
+            # the member's own receive-queue drops: counted in the server's statistics too
+            if aux > m.member_rx_overflow:
+                self.stats.dropped["rx_overflow"] += aux - m.member_rx_overflow
+                m.rx_overflow += aux - m.member_rx_overflow
+                m.member_rx_overflow = aux
         else:
             self._reject(m, "malformed", f"unknown message type {kind}")
 

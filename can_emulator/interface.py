@@ -145,6 +145,7 @@ class EmulatorBus(BusABC):
         self._rx: deque = deque()
         self.rx_queue_len = int(rx_queue_len)
         self.rx_overflow = 0             # frames dropped here: this member's receive queue was full
+        self._overflow_unreported = False  # (reported with the next datagram: REPORT)
         self._frames_received = 0
         self._woken = False
         self._now_ns = 0
@@ -335,12 +336,17 @@ class EmulatorBus(BusABC):
         # a member that sleeps or only sends does not read: like a SocketCAN socket whose
         # receive buffer is full, newer frames are dropped (counted), memory stays bounded
         self.rx_overflow += 1
+        self._overflow_unreported = True
         if self.rx_overflow == 1 or self.rx_overflow % 100_000 == 0:
             log.warning("%s: receive queue full (%d frames not read): %d frames dropped",
                         self.channel_info, self.rx_queue_len, self.rx_overflow)
 
     def _out(self, data: bytes) -> None:
-        """Send a datagram to the server, first reporting consumed lookahead frames (COMMIT)."""
+        """Send a datagram to the server, first reporting consumed lookahead frames (COMMIT)
+        and frames its full receive queue dropped since the last report (REPORT)."""
+        if self._overflow_unreported:
+            self._overflow_unreported = False
+            self._sock.send(bp.pack(bp.REPORT, aux=self.rx_overflow))
         if self._spec_ok or self._spec:
             if self._spec_used:
                 self._sock.send(bp.pack(bp.COMMIT, aux=self._spec_used))

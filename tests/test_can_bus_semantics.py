@@ -448,8 +448,11 @@ def test_unread_frames_are_bounded_by_the_receive_queue():
     with bus_server() as srv:
         (kept, dropped, after), _ = run_members(
             srv, (sleeper, {"rx_queue_len": 100}), (sender, {"tx_queue_len": len(frames)}))
+        stats = srv.snapshot()
     assert kept == [bytes(m.data) for m in frames[:100]]      # the oldest are kept, in order
     assert dropped == 900
+    # the member reported its drops: the server's statistics count them too
+    assert stats["dropped"].get("rx_overflow") == 900
     assert after is not None and bytes(after.data) == b"late"
     with pytest.raises(ValueError, match="rx_queue_len"):
         with bus_server() as srv:
