@@ -562,6 +562,10 @@ class BusServer:
         if m.state == "bus_off":
             self._reject(m, "bus_off", "frame rejected: controller is bus-off")
             return
+        if m.occupancy() >= m.tx_queue_len and not self.lockstep:
+            # realtime: a frame sent after the end of one of this member's frames finds that slot
+            # free, even when this datagram is read before the loop has run the completion
+            self._complete_until(min(max(t_ns, 0), self.now()))
         if m.occupancy() >= m.tx_queue_len:
             self._reject(m, "queue_full", f"frame rejected: transmit queue full "
                                           f"({m.tx_queue_len} frames, ENOBUFS)")
@@ -570,6 +574,13 @@ class BusServer:
         queued = (now if self.lockstep else min(max(t_ns, 0), now)) + self.tx_latency_ns
         m.queue.append(Pending(info, m, m.tx_frames, queued))
         m.tx_frames += 1
+
+    def _complete_until(self, t: int) -> None:
+        """Run the frame completions due by ``t`` that head the event queue (realtime)."""
+        events = self.events
+        while events and events[0][0] <= t and events[0][2] == "complete":
+            _t, _seq, _kind, data = heapq.heappop(events)
+            self._complete(*data)
 
     def _on_wait(self, m: Member, flags: int, seen: int, deadline: int) -> None:
         if not self.lockstep:
