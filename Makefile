@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 FMU_DIR := build/fmu
 PYTEST_ARGS ?=
 
-.PHONY: setup fmu demo test test-all bench clean
+.PHONY: setup fmu shim can-utils demo test test-all bench clean
 
 setup: $(STAMP)
 
@@ -21,16 +21,29 @@ $(STAMP): pyproject.toml
 fmu: setup
 	$(M03) build-fmu --out $(FMU_DIR)
 
+# The SocketCAN LD_PRELOAD library (can_emulator/socketcan_shim), built next to its source.
+shim: setup
+	$(PY) -m can_emulator.shim build
+
+# can-utils (candump, cansend, cangen, canbusload) for the preload library's tests: installed when
+# missing and this runs as root with apt-get; otherwise those tests skip, naming the reason.
+can-utils:
+	@command -v candump >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    (apt-get update -qq && apt-get install -y -qq can-utils >/dev/null) || \
+	      echo "can-utils could not be installed: its tests will be skipped"; \
+	  else echo "can-utils not installed (needs root + apt-get): its tests will be skipped"; fi; }
+
 demo: fmu
 	$(M03) demo --fmu-dir $(FMU_DIR) --out results/demo
 
-test: fmu
+test: fmu shim can-utils
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
 
-test-all: fmu
+test-all: fmu shim can-utils
 	$(PY) -m pytest $(PYTEST_ARGS)
 
-bench: fmu
+bench: fmu shim
 	@set -e; for b in tests/bench/bench_*.py; do echo "== $$b"; $(PY) $$b --fmu-dir $(FMU_DIR); done
 
 clean:

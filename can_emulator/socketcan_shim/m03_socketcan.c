@@ -7,7 +7,10 @@
  * until its modelled end-of-frame time on the realtime clock (OS sleep, then a short yielding
  * spin) and then writes it into the socketpair, so the program's read/recv/recvmsg and its
  * poll/select/epoll see it exactly when a kernel socket would. Writes go straight to the server
- * (stamped with the send time) with SocketCAN's ENOBUFS when the transmit queue is full.
+ * (stamped with the send time) with SocketCAN's ENOBUFS when the transmit queue is full. The
+ * server sends the socket every frame, its own echoed: filters, the error mask and
+ * CAN_RAW_RECV_OWN_MSGS are applied here as the kernel applies them, and the own echoes tell
+ * exactly when a queued frame has left the queue (its end of frame), with no round trip.
  *
  * Every other socket, descriptor and call passes through untouched. Configuration (environment):
  *   M03_CAN_MAP        "can0=m03,can1=other": interface name -> bus channel (default "can0=m03")
@@ -97,7 +100,7 @@ static pthread_once_t g_once = PTHREAD_ONCE_INIT;
 static int g_ts_bus, g_quiet, g_spin_ns = 200000, g_busy_ns, g_txq;
 static int64_t g_wall_minus_mono;
 
-struct pending { int64_t t_ns; uint32_t flags; struct can_frame f; };
+struct pending { int64_t t_ns; uint32_t flags; int own; struct can_frame f; };
 
 struct ssock {
     int fd, pfd, srv, wake;
@@ -115,7 +118,9 @@ struct ssock {
     /* bus membership */
     int64_t epoch_ns;
     int tx_queue_len;
-    uint32_t done_hint, done_at_sync, queued_at_sync, sent_since_sync;
+    int inflight;                /* frames of this socket queued or on the wire */
+    int own_pending;             /* own echoes received, not yet at their end of frame */
+    int need_sync;               /* the server changed the queue (bus-off): ask it */
     int bus_off;
     volatile int dead;           /* the server went away */
     char dead_why[160];
@@ -126,6 +131,7 @@ struct ssock {
     struct pending *pend;
     int p_head, p_len;
     uint32_t drops;
+    uint64_t n_frames, n_own, n_released, n_delivered;
     /* program side */
     int64_t last_ts_ns;
     int have_last_ts;
@@ -455,17 +461,6 @@ static int srv_send(struct ssock *s, uint8_t type, uint32_t aux, int64_t t, cons
     return r < 0 ? -1 : 0;
 }
 
-static int filters_json(struct ssock *s, char *out, size_t n)
-{
-    size_t k = 0;
-    k += snprintf(out + k, n - k, "[");
-    for (int i = 0; i < s->nfilters && k < n; i++)
-        k += snprintf(out + k, n - k, "%s[%u,%u]", i ? "," : "", s->filters[i].can_id, s->filters[i].can_mask);
-    if (k < n)
-        k += snprintf(out + k, n - k, "]");
-    return k < n ? 0 : -1;
-}
-
 static int recv_own_effective(struct ssock *s) { return s->loopback && s->recv_own; }
 
 static void mark_dead(struct ssock *s, const char *why)
@@ -516,43 +511,54 @@ static char *request(struct ssock *s, const char *json_req)
     return r;
 }
 
-static int request_ok(struct ssock *s, const char *json_req)
+/* The server sends this socket every frame (its own echoed, error frames with every class): the
+ * socket's filters are applied here, as net/can/raw.c and af_can.c apply them, and its own
+ * echoes tell it exactly when its frames leave the transmit queue (at their end of frame). */
+static int filter_hit(const struct can_filter *f, canid_t id)
 {
-    char *r = request(s, json_req);
-    if (!r)
-        return -1;
-    int ok = strstr(r, "\"ok\":true") != NULL;
-    if (!ok)
-        warnx_("bus server refused %s: %s", json_req, r);
-    free(r);
-    if (!ok)
-        errno = EINVAL;
-    return ok ? 0 : -1;
+    canid_t mask = f->can_mask & ~CAN_ERR_FLAG;
+    int inv = !!(f->can_id & CAN_INV_FILTER);
+    if ((mask & CAN_EFF_FLAG) && !(f->can_id & CAN_EFF_FLAG))
+        mask &= CAN_SFF_MASK | CAN_EFF_FLAG | CAN_RTR_FLAG;   /* "SFF only" filters */
+    canid_t want = f->can_id & mask & ~CAN_INV_FILTER;
+    return ((id & mask) == want) != inv;
 }
 
-
-/* filters / error mask / own messages, as the server applies them (after bind; before bind
- * they go in HELLO) */
-static int push_options(struct ssock *s)
+static int accepts(struct ssock *s, canid_t id)   /* caller holds s->mu */
 {
-    char fj[MAX_FILTERS * 26 + 8];
-    char req[sizeof fj + 96];
-    if (filters_json(s, fj, sizeof fj) < 0) {
-        errno = EINVAL;
-        return -1;
+    if (id & CAN_ERR_FLAG)
+        return (id & s->err_mask & CAN_ERR_MASK) != 0;
+    if (s->join_filters && s->nfilters > 1) {
+        for (int i = 0; i < s->nfilters; i++)
+            if (!filter_hit(&s->filters[i], id))
+                return 0;
+        return 1;
     }
-    snprintf(req, sizeof req, "{\"op\":\"set_filters\",\"filters\":%s,\"err_mask\":%u}", fj, s->err_mask);
-    if (request_ok(s, req) < 0)
-        return -1;
-    snprintf(req, sizeof req, "{\"op\":\"set_receive_own\",\"value\":%s}", recv_own_effective(s) ? "true" : "false");
-    return request_ok(s, req);
+    for (int i = 0; i < s->nfilters; i++)
+        if (filter_hit(&s->filters[i], id))
+            return 1;
+    return 0;
 }
-
-static int newer(uint32_t a, uint32_t b) { return (int32_t)(a - b) > 0; }
 
 /* ---- the helper thread: server datagrams -> frames released at their end of frame ---------- */
 static void release(struct ssock *s, struct pending *p)
 {
+    pthread_mutex_lock(&s->mu);
+    int deliver;
+    if (p->own) {
+        if (s->inflight > 0)
+            s->inflight--;            /* its end of frame: the slot in the queue is free */
+        if (s->own_pending > 0)
+            s->own_pending--;
+        deliver = recv_own_effective(s) && accepts(s, p->f.can_id);
+    } else {
+        deliver = accepts(s, p->f.can_id);
+    }
+    pthread_mutex_unlock(&s->mu);
+    s->n_released++;
+    if (!deliver)
+        return;
+    s->n_delivered++;
     struct rec r;
     memset(&r, 0, sizeof r);
     r.f = p->f;
@@ -571,18 +577,30 @@ static void on_datagram(struct ssock *s, const char *buf, ssize_t n)
     struct hdr h;
     memcpy(&h, buf, HDR);
     if (h.type == FRAME && n >= HDR + (ssize_t)sizeof(struct can_frame)) {
-        pthread_mutex_lock(&s->mu);
-        if (newer(h.aux, s->done_hint))
-            s->done_hint = h.aux;
-        pthread_mutex_unlock(&s->mu);
+        int own = (h.flags & FRAME_OWN) != 0;
+        s->n_frames++;
+        s->n_own += own;
+        if (own) {
+            pthread_mutex_lock(&s->mu);
+            s->own_pending++;
+            pthread_mutex_unlock(&s->mu);
+        }
         if (s->p_len == PENDING_MAX) {
+            if (own) {
+                pthread_mutex_lock(&s->mu);
+                s->own_pending--;
+                if (s->inflight > 0)
+                    s->inflight--;
+                pthread_mutex_unlock(&s->mu);
+            }
             s->drops++;
             return;
         }
         struct pending *p = &s->pend[(s->p_head + s->p_len) % PENDING_MAX];
         s->p_len++;
         p->t_ns = h.time_ns;
-        p->flags = (h.flags & FRAME_OWN) ? (MSG_DONTROUTE | MSG_CONFIRM) : 0;
+        p->own = own;
+        p->flags = own ? (MSG_DONTROUTE | MSG_CONFIRM) : 0;
         memcpy(&p->f, buf + HDR, sizeof p->f);
         return;
     }
@@ -604,10 +622,20 @@ static void on_datagram(struct ssock *s, const char *buf, ssize_t n)
         }
         char state[32], err[200];
         pthread_mutex_lock(&s->mu);
-        if (json_str(body, "state", state, sizeof state) == 0)
-            s->bus_off = !strcmp(state, "bus_off");
-        if (json_str(body, "error", err, sizeof err) == 0)
-            snprintf(s->pending_error, sizeof s->pending_error, "%s", err);
+        if (json_str(body, "state", state, sizeof state) == 0) {
+            int off = !strcmp(state, "bus_off");
+            if (off != s->bus_off)
+                s->need_sync = 1;     /* bus-off flushed the queue; a restart starts afresh */
+            s->bus_off = off;
+        }
+        if (json_str(body, "error", err, sizeof err) == 0) {
+            char reason[32] = "";
+            json_str(body, "reason", reason, sizeof reason);
+            if (!strcmp(reason, "queue_full") || !strcmp(reason, "bus_off"))
+                s->need_sync = 1;     /* that frame never entered the queue */
+            if (strcmp(reason, "bus_off"))
+                snprintf(s->pending_error, sizeof s->pending_error, "%s", err);
+        }
         pthread_mutex_unlock(&s->mu);
         free(body);
     }
@@ -624,7 +652,7 @@ static void forward_raw_writes(struct ssock *s)
         if (n != sizeof f || f.len > 8 || (f.can_id & CAN_ERR_FLAG))
             continue;
         pthread_mutex_lock(&s->mu);
-        s->sent_since_sync++;
+        s->inflight++;
         pthread_mutex_unlock(&s->mu);
         srv_send(s, SEND, 0, mono_ns() - s->epoch_ns, &f, sizeof f);
     }
@@ -804,8 +832,7 @@ static int connect_bus(struct ssock *s, int idx)
         return -1;
     }
     s->srv = c;
-    char fj[MAX_FILTERS * 26 + 8], name[64], hello[sizeof fj + 400], q[32];
-    filters_json(s, fj, sizeof fj);
+    char name[64], hello[600], q[32];
     prog_name(name, sizeof name);
     if (g_txq)
         snprintf(q, sizeof q, "%d", g_txq);
@@ -814,8 +841,8 @@ static int connect_bus(struct ssock *s, int idx)
     snprintf(hello, sizeof hello,
              "{\"version\":%d,\"name\":\"%s:%d:%s\",\"pid\":%d,\"receive_own_messages\":%s,"
              "\"filters\":%s,\"err_mask\":%u,\"tx_queue_len\":%s,\"control_only\":false,\"restart_ms\":0}",
-             PROTOCOL_VERSION, name, (int)getpid(), ifc->name, (int)getpid(),
-             recv_own_effective(s) ? "true" : "false", fj, s->err_mask, q);
+             PROTOCOL_VERSION, name, (int)getpid(), ifc->name, (int)getpid(), "true", "[[0,0]]",
+             (unsigned)CAN_ERR_MASK, q);
     if (srv_send(s, HELLO, 0, 0, hello, strlen(hello)) < 0)
         goto lost;
     char *buf = malloc(65536);
@@ -976,6 +1003,12 @@ int close(int fd)
         r_close(s->srv);
         s->srv = -1;
     }
+    if (getenv("M03_CAN_DEBUG"))
+        dprintf(2, "m03-socketcan: fd %d: %llu frames from the server (%llu own), %llu released, "
+                "%llu to the program, %u dropped, %d pending, inflight %d\n", fd,
+                (unsigned long long)s->n_frames, (unsigned long long)s->n_own,
+                (unsigned long long)s->n_released, (unsigned long long)s->n_delivered, s->drops,
+                s->p_len, s->inflight);
     r_close(s->pfd);
     r_close(s->wake);
     free(s->pend);
@@ -1004,18 +1037,20 @@ static int sync_tx(struct ssock *s)
     if (!r)
         return -1;
     const char *res = json_top(r, "result");
-    long long queued, done;
+    long long queued;
     char st[32] = "";
-    if (!res || json_int(res, "queued", &queued) || json_int(res, "tx_done", &done)) {
+    if (!res || json_int(res, "queued", &queued)) {
         free(r);
         errno = EIO;
         return -1;
     }
     json_str(res, "state", st, sizeof st);
     pthread_mutex_lock(&s->mu);
-    s->queued_at_sync = (uint32_t)queued;
-    s->done_at_sync = s->done_hint = (uint32_t)done;
-    s->sent_since_sync = 0;
+    /* the on-wire frame's echo may be here already, pending: it is counted off at its release */
+    s->inflight = (int)queued - s->own_pending;
+    if (s->inflight < 0)
+        s->inflight = 0;
+    s->need_sync = 0;
     if (*st)
         s->bus_off = !strcmp(st, "bus_off");
     pthread_mutex_unlock(&s->mu);
@@ -1023,10 +1058,6 @@ static int sync_tx(struct ssock *s)
     return 0;
 }
 
-static uint32_t inflight(struct ssock *s)
-{
-    return s->queued_at_sync + s->sent_since_sync - (s->done_hint - s->done_at_sync);
-}
 
 static pthread_mutex_t g_tx = PTHREAD_MUTEX_INITIALIZER;   /* one sender at a time per process */
 
@@ -1093,28 +1124,26 @@ static ssize_t do_send(struct ssock *s, const void *buf, size_t len, int dest_if
         errno = e;
         return -1;
     }
-    int full = (int32_t)inflight(s) >= s->tx_queue_len || s->bus_off;
+    int sync = s->need_sync;
+    pthread_mutex_unlock(&s->mu);
+    if (sync && sync_tx(s) < 0) {
+        int e = errno;
+        pthread_mutex_unlock(&g_tx);
+        errno = e;
+        return -1;
+    }
+    pthread_mutex_lock(&s->mu);
+    int full = s->inflight >= s->tx_queue_len || s->bus_off;
     pthread_mutex_unlock(&s->mu);
     if (full) {
-        if (sync_tx(s) < 0) {
-            int e = errno;
-            pthread_mutex_unlock(&g_tx);
-            errno = e;
-            return -1;
-        }
-        pthread_mutex_lock(&s->mu);
-        full = (int32_t)inflight(s) >= s->tx_queue_len || s->bus_off;
-        pthread_mutex_unlock(&s->mu);
-        if (full) {
-            pthread_mutex_unlock(&g_tx);
-            errno = ENOBUFS;   /* a full transmit queue (or a bus-off controller), as SocketCAN */
-            return -1;
-        }
+        pthread_mutex_unlock(&g_tx);
+        errno = ENOBUFS;   /* a full transmit queue (or a bus-off controller), as SocketCAN */
+        return -1;
     }
     pthread_mutex_lock(&s->mu);
     int rc = srv_send(s, SEND, 0, mono_ns() - s->epoch_ns, &f, sizeof f);
     if (rc == 0)
-        s->sent_since_sync++;
+        s->inflight++;
     pthread_mutex_unlock(&s->mu);
     pthread_mutex_unlock(&g_tx);
     if (rc < 0) {
@@ -1411,16 +1440,11 @@ int setsockopt(int fd, int level, int opt, const void *val, socklen_t len)
                 return -1;
             }
             memcpy(nf, val, len);
+            pthread_mutex_lock(&s->mu);
             struct can_filter *old = s->filters;
-            int oldn = s->nfilters;
             s->filters = nf;
             s->nfilters = n;
-            if (s->ifindex && push_options(s) < 0) {
-                s->filters = old;
-                s->nfilters = oldn;
-                free(nf);
-                return -1;
-            }
+            pthread_mutex_unlock(&s->mu);
             free(old);
             return 0;
         }
@@ -1432,7 +1456,7 @@ int setsockopt(int fd, int level, int opt, const void *val, socklen_t len)
             }
             memcpy(&m, val, sizeof m);
             s->err_mask = m & CAN_ERR_MASK;
-            return s->ifindex ? push_options(s) : 0;
+            return 0;
         }
         case CAN_RAW_LOOPBACK:
         case CAN_RAW_RECV_OWN_MSGS:
@@ -1442,13 +1466,15 @@ int setsockopt(int fd, int level, int opt, const void *val, socklen_t len)
                 s->loopback = !!v;
             else
                 s->recv_own = !!v;
-            return s->ifindex ? push_options(s) : 0;
+            return 0;
         case CAN_RAW_FD_FRAMES:
         case CAN_RAW_XL_FRAMES:
             if (get_int(val, len, &v) < 0)
                 return -1;
             if (v) {
-                warnx_("CAN FD/XL frames refused: the emulated bus carries classical CAN only");
+                static int told;
+                if (!told++)
+                    warnx_("CAN FD/XL frames refused: the emulated bus carries classical CAN only");
                 errno = EOPNOTSUPP;
                 return -1;
             }
@@ -1456,12 +1482,7 @@ int setsockopt(int fd, int level, int opt, const void *val, socklen_t len)
         case CAN_RAW_JOIN_FILTERS:
             if (get_int(val, len, &v) < 0)
                 return -1;
-            if (v) {
-                warnx_("CAN_RAW_JOIN_FILTERS is not emulated (filters are OR-ed)");
-                errno = EOPNOTSUPP;
-                return -1;
-            }
-            s->join_filters = 0;
+            s->join_filters = !!v;
             return 0;
         default:
             errno = ENOPROTOOPT;
@@ -1547,7 +1568,7 @@ int getsockopt(int fd, int level, int opt, void *val, socklen_t *len)
         case CAN_RAW_LOOPBACK: v = s->loopback; break;
         case CAN_RAW_RECV_OWN_MSGS: v = s->recv_own; break;
         case CAN_RAW_FD_FRAMES: v = 0; break;
-        case CAN_RAW_JOIN_FILTERS: v = 0; break;
+        case CAN_RAW_JOIN_FILTERS: v = s->join_filters; break;
         default:
             errno = ENOPROTOOPT;
             return -1;
