@@ -983,6 +983,40 @@ int connect(int fd, const struct sockaddr *addr, socklen_t len)
     return r_connect(fd, addr, len);
 }
 
+/* Leave the bus so that frames still queued go out, as from a closed SocketCAN socket: BYE,
+ * then end our direction only, and wait until the server has read both (it closes its end).
+ * Closing outright could let the server see the connection fail (on a frame it sends us) before
+ * it has read the BYE, and drop the queue as a dead member's. ``reader``: this thread may read
+ * the connection (the helper thread has stopped); else wait for the helper to see the end. */
+static void leave(struct ssock *s, int reader)
+{
+    if (srv_send(s, BYE, 0, 0, NULL, 0) < 0)
+        return;
+    shutdown(s->srv, SHUT_WR);
+    int64_t end = mono_ns() + 2000000000LL;
+    if (!reader) {
+        struct timespec dl;
+        clock_gettime(CLOCK_REALTIME, &dl);
+        dl.tv_sec += 2;
+        pthread_mutex_lock(&s->mu);
+        while (!s->dead)
+            if (pthread_cond_timedwait(&s->cv, &s->mu, &dl) == ETIMEDOUT)
+                break;
+        pthread_mutex_unlock(&s->mu);
+        return;
+    }
+    char buf[4096];
+    for (;;) {
+        int64_t left = end - mono_ns();
+        struct pollfd p = { s->srv, POLLIN, 0 };
+        if (left <= 0 || poll(&p, 1, (int)(left / 1000000) + 1) <= 0)
+            return;
+        ssize_t n = r_recv(s->srv, buf, sizeof buf, MSG_DONTWAIT);
+        if (n == 0 || (n < 0 && errno != EAGAIN && errno != EINTR))
+            return;
+    }
+}
+
 int close(int fd)
 {
     init();
@@ -999,7 +1033,7 @@ int close(int fd)
     }
     if (s->srv >= 0) {
         if (!s->dead)
-            srv_send(s, BYE, 0, 0, NULL, 0);   /* queued frames still go out, as on SocketCAN */
+            leave(s, 1);
         r_close(s->srv);
         s->srv = -1;
     }
@@ -1025,8 +1059,8 @@ __attribute__((destructor)) static void at_exit_bye(void)
     pid_t me = getpid();
     for (int fd = 0; fd < MAX_FD; fd++) {
         struct ssock *s = __atomic_load_n(&g_socks[fd], __ATOMIC_ACQUIRE);
-        if (s && s->pid == me && s->srv >= 0 && !s->dead)
-            srv_send(s, BYE, 0, 0, NULL, 0);
+        if (s && s->pid == me && s->srv >= 0 && !s->dead && s->thr_started)
+            leave(s, 0);
     }
 }
 
