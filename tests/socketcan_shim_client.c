@@ -1,10 +1,10 @@
 /* A plain SocketCAN program (nothing project-specific in it) for the preload library's tests:
  *
  *   client mit IFACE CYCLES PERIOD_US NMOTORS   MIT-mode client: every period, a zero-torque
- *        impedance command to motors 1..NMOTORS (after one warm-up round), then replies read
- *        with SO_TIMESTAMPNS until all are back or the period ends; prints "reply CYCLE MOTOR
- *        TS_NS RECV_MONO_NS" per reply, then "sent N", "late N" (replies not back within their
- *        period: read in a later one) and "replies N" (every reply, up to 1 s after the end)
+ *        impedance command to motors 1..NMOTORS (after one warm-up round), then every reply
+ *        that comes (SO_TIMESTAMPNS) until the next period; prints "cycle K START_MONO_NS" per
+ *        period, "reply CYCLE MOTOR TS_NS RECV_MONO_NS" per reply, then "sent N" and
+ *        "replies N" (every reply, up to 1 s after the last period)
  *   client burst IFACE N close|kill             N frames 0x321 back to back, then close()
  *        (queued frames still go out) or SIGKILL (queued frames are lost); prints
  *        "accepted A enobufs E"
@@ -153,24 +153,23 @@ static int mit(const char *ifname, int cycles, int period_us, int nmotors)
         if (read(s, &junk, sizeof junk) == sizeof junk)
             got++;
     }
-    int64_t period = (int64_t)period_us * 1000, t0 = mono_ns() + period, sent = 0, late = 0, replies = 0;
+    int64_t period = (int64_t)period_us * 1000, t0 = mono_ns() + period, sent = 0, replies = 0;
     for (int k = 0; k < cycles; k++) {
         int64_t start = t0 + k * period;
         struct timespec ts = { start / 1000000000LL, start % 1000000000LL };
         clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL);
+        printf("cycle %d %lld\n", k, (long long)start);
         if (send_commands(s, nmotors) < 0)
             return 1;
         sent += nmotors;
-        int got = 0;
-        while (got < nmotors && read_reply(s, start + period, k))
-            got++;
-        replies += got;
-        late += nmotors - got;   /* not back within its period (read in a later one) */
+        /* everything that comes until the next period (a backlog after a stall drains too) */
+        while (read_reply(s, start + period, k))
+            replies++;
     }
     /* the rest: until every reply is in, or 1 s without one */
     while (replies < sent && read_reply(s, mono_ns() + 1000000000LL, cycles))
         replies++;
-    printf("sent %lld\nlate %lld\nreplies %lld\n", (long long)sent, (long long)late, (long long)replies);
+    printf("sent %lld\nreplies %lld\n", (long long)sent, (long long)replies);
     close(s);
     return 0;
 }

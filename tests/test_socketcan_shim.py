@@ -322,11 +322,11 @@ def test_c_mit_client_six_motors_500hz(motors_rig, client_bin):
     cycles = 250
     r = rig.run([client_bin, "mit", "can0", str(cycles), "2000", "6"], timeout=300)
     assert r.returncode == 0, r.stderr
-    lines = r.stdout.split("\n")
-    counts = dict(line.split() for line in lines if line.split()[:1] in (["sent"], ["late"], ["replies"]))
+    lines = r.stdout.splitlines()
+    counts = {x.split()[0]: int(x.split()[1]) for x in lines if x.split()[:1] in (["sent"], ["replies"])}
     replies = [tuple(int(x) for x in line.split()[1:]) for line in lines if line.startswith("reply ")]
-    assert int(counts["sent"]) == 6 * cycles
-    assert int(counts["replies"]) == 6 * cycles == len(replies)
+    assert counts["sent"] == 6 * cycles
+    assert counts["replies"] == 6 * cycles == len(replies)
     assert sorted(m for _k, m, _t, _r in replies) == sorted(list(range(1, 7)) * cycles)
     modelled = {(m.data[0], round(m.timestamp * 1e9)) for m in rig.obs.frames[n0:]
                 if m.arbitration_id == 0}
@@ -338,8 +338,7 @@ def test_c_mit_client_six_motors_500hz(motors_rig, client_bin):
     assert lateness[0] >= 0                      # never before its modelled end of frame
     p = lambda q: lateness[min(len(lateness) - 1, int(q * len(lateness)))] / 1000  # noqa: E731
     print(f"\nreply receipt - modelled EOF (us): p50 {p(0.5):.0f} p99 {p(0.99):.0f} "
-          f"max {lateness[-1] / 1000:.0f}; not back within the period: {counts['late']} of "
-          f"{6 * cycles}; load {open('/proc/loadavg').read().split()[0]}")
+          f"max {lateness[-1] / 1000:.0f}; load {open('/proc/loadavg').read().split()[0]}")
 
 
 # -- python-can's own socketcan interface, and TMotorCANControl ---------------------------------------
