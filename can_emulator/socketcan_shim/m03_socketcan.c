@@ -235,9 +235,12 @@ static int add_mapping(char *entry, const char *where)
     }
     *eq = 0;
     char *name = trim(entry), *chan = trim(eq + 1);
-    if (!*name || strlen(name) >= IFNAMSIZ || strchr(name, '/') || strchr(name, ' ')) {
-        snprintf(g_config_err, sizeof g_config_err, "%s: bad interface name '%s' (1-%d characters)",
-                 where, name, IFNAMSIZ - 1);
+    int bad = 0;
+    for (const char *c = name; *c; c++)
+        bad |= *c <= ' ' || *c == '/' || *c == '"' || *c == '\\' || *c == ',' || *c == '#' || *c == 0x7f;
+    if (!*name || strlen(name) >= IFNAMSIZ || bad) {
+        snprintf(g_config_err, sizeof g_config_err, "%s: bad interface name '%s' (1-%d characters, "
+                 "no blanks / \" \\ , #)", where, name, IFNAMSIZ - 1);
         return -1;
     }
     if (!valid_channel(chan)) {
@@ -330,8 +333,6 @@ static void init_config(void)
     g_busy_ns = env_int("M03_CAN_BUSY_POLL_US", 0, 0, 1000000) * 1000;
     g_txq = env_int("M03_CAN_TX_QUEUE_LEN", 0, 0, 100000);
     g_wall_minus_mono = wall_ns() - mono_ns();
-    if (g_config_bad)
-        warnx_("configuration: %s", g_config_err);
 }
 
 static void init(void) { pthread_once(&g_once, init_config); }
