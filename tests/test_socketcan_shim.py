@@ -161,6 +161,15 @@ class Rig:
         self.procs.append(p)
         return p
 
+    def watch(self, cmd, timestamps="bus", **extra) -> "Watched":
+        """A tool under the library whose stdout is read as it prints (line-buffered through
+        coreutils' stdbuf, which adds its own preload library after ours)."""
+        if shutil.which("stdbuf"):
+            cmd = ["stdbuf", "-oL", *cmd]
+        w = Watched(self.start(cmd, timestamps, **extra))
+        return w
+
+
     def run(self, cmd, timestamps="bus", timeout=120, **extra) -> subprocess.CompletedProcess:
         return subprocess.run(cmd, env=self.env(timestamps, **extra), capture_output=True,
                               text=True, timeout=timeout)
@@ -187,10 +196,33 @@ class Rig:
         shutil.rmtree(self.dir, ignore_errors=True)
 
 
-def stop(p: subprocess.Popen, sig=signal.SIGINT, timeout=60) -> tuple[str, str]:
-    """End a program as a user would (Ctrl-C) and return its output."""
-    p.send_signal(sig)
-    return p.communicate(timeout=timeout)
+class Watched:
+    def __init__(self, proc: subprocess.Popen):
+        self.proc = proc
+        self.lines: list[str] = []
+        self._t = threading.Thread(target=self._read, daemon=True)
+        self._t.start()
+
+    def _read(self):
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    def wait_for(self, pred, what: str, timeout: float = 60.0):
+        end = time.monotonic() + timeout
+        while not pred(list(self.lines)):
+            if self.proc.poll() is not None and not self._t.is_alive() and not pred(list(self.lines)):
+                raise AssertionError(f"{what}: the program ended ({self.proc.returncode}): "
+                                     f"{self.proc.stderr.read()}")
+            if time.monotonic() > end:
+                raise AssertionError(f"timed out waiting for {what}; output so far: {self.lines}")
+            time.sleep(0.01)
+
+    def stop(self) -> str:
+        """Ctrl-C; the whole output."""
+        self.proc.send_signal(signal.SIGINT)
+        self.proc.wait(60)
+        self._t.join(60)
+        return "\n".join(self.lines)
 
 
 @pytest.fixture(scope="module")
@@ -227,23 +259,29 @@ def is_reply(motor: int):
 def test_candump_cansend_motor_replies_with_modelled_timestamps(motors_rig):
     """`candump -t a can0` shows `cansend`'s zero command to motor 1 and 2 and their replies, with
     the bus's modelled end-of-frame times (bus time base: exactly the observer's; wall base: the
-    same instants, shifted by one constant); `candump can0,001:7FF` shows only ID 0x001."""
+    same instants, shifted by one constant); `candump can0,001:7FF,7FE:7FF` shows only those IDs.
+    A last frame on ID 0x7FE (no motor's) marks the end: each candump has printed everything
+    once it printed that one."""
     need("candump", "cansend")
     rig = motors_rig
     n0 = len(rig.obs.frames)
-    dumps = {"bus": rig.start(["candump", "-t", "a", "can0"], timestamps="bus"),
-             "wall": rig.start(["candump", "-t", "a", "can0"], timestamps="wall"),
-             "filtered": rig.start(["candump", "-t", "a", "can0,001:7FF"], timestamps="bus")}
+    dumps = {"bus": rig.watch(["candump", "-t", "a", "can0"], timestamps="bus"),
+             "wall": rig.watch(["candump", "-t", "a", "can0"], timestamps="wall"),
+             "filtered": rig.watch(["candump", "-t", "a", "can0,001:7FF,7FE:7FF"], timestamps="bus")}
     rig.wait_members(rig.base_members + 3)
     for motor in (1, 2):
         r = rig.run(["cansend", "can0", f"00{motor}#{ZERO_CMD}"])
         assert r.returncode == 0, r.stderr
         rig.obs.wait_for(is_reply(motor), f"reply of motor {motor}")
-    out = {k: stop(p)[0] for k, p in dumps.items()}
-    seen = [m for m in rig.obs.frames[n0:]]
-    expect = [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in seen]
+    assert rig.run(["cansend", "can0", "7FE#E0"]).returncode == 0
+    for name, w in dumps.items():
+        w.wait_for(lambda lines: any(" 7FE " in x for x in lines), f"candump ({name}) end mark")
+    out = {k: w.stop() for k, w in dumps.items()}
+    rig.obs.wait_for(lambda m: m.arbitration_id == 0x7FE, "the end mark")
+    expect = [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in rig.obs.frames[n0:]]
     assert [(i, d) for _t, i, d in expect] == [(1, bytes.fromhex(ZERO_CMD)), (0, expect[1][2]),
-                                               (2, bytes.fromhex(ZERO_CMD)), (0, expect[3][2])]
+                                               (2, bytes.fromhex(ZERO_CMD)), (0, expect[3][2]),
+                                               (0x7FE, b"\xe0")]
     assert expect[1][2][0] == 1 and expect[3][2][0] == 2        # replies name their motor
 
     bus = candump_lines(out["bus"])
@@ -259,7 +297,7 @@ def test_candump_cansend_motor_replies_with_modelled_timestamps(motors_rig):
     assert offsets[0] > 1e9                                     # on the wall clock's epoch
 
     filtered = candump_lines(out["filtered"])
-    assert [(i, d) for _t, _c, i, d in filtered] == [(1, bytes.fromhex(ZERO_CMD))]
+    assert [(i, d) for _t, _c, i, d in filtered] == [(1, bytes.fromhex(ZERO_CMD)), (0x7FE, b"\xe0")]
     assert abs(filtered[0][0] - expect[0][0]) < 1.5e-6
 
 
@@ -267,18 +305,21 @@ def test_cangen_rate_against_canbusload_and_bus_statistics(rig):
     """`cangen -g 1 -n 400` (a frame per ms); `canbusload -e can0@1000000` counts the same frames
     and the same stuffed bit total the bus server reports for that ID."""
     need("cangen", "canbusload")
-    load = rig.start(["canbusload", "-e", "can0@1000000"])
+    load = rig.watch(["canbusload", "-e", "can0@1000000"])
     rig.wait_members(rig.base_members + 1)
     n = 400
     r = rig.run(["cangen", "can0", "-g", "1", "-I", "123", "-L", "8", "-D", "i", "-n", str(n)])
     assert r.returncode == 0, r.stderr
     Rig._until(lambda: rig.obs.count(lambda m: m.arbitration_id == 0x123) >= n, "cangen's frames")
-    # canbusload reports once a second: let two more reports pass (counts, not durations, are
-    # compared: any number of reports may cover the traffic)
-    time.sleep(2.5)
-    out, _err = stop(load)
-    rows = [tuple(int(x) for x in m.groups()) for m in
-            re.finditer(r"can0@1000000\s+(\d+)\s+(\d+)\s+(\d+)\s+(\d+)%", out)]
+    row_re = re.compile(r"can0@1000000\s+(\d+)\s+(\d+)\s+(\d+)\s+(\d+)%")
+
+    def rows_of(lines):
+        return [tuple(int(x) for x in m.groups()) for m in map(row_re.search, lines) if m]
+    # canbusload reports once a second; wait (counts, not durations) until its reports hold
+    # every frame
+    load.wait_for(lambda lines: sum(f for f, *_ in rows_of(lines)) >= n, "canbusload's reports")
+    out = load.stop()
+    rows = rows_of(out.splitlines())
     assert rows, out
     stats = rig.stats()["per_id"]["0x123"]
     assert stats["count"] == n
@@ -296,13 +337,14 @@ def test_candump_error_frames_only_with_an_error_mask(rig):
     plain `candump` (no CAN_RAW_ERR_FILTER, the kernel's default) sees only the data frame."""
     need("candump", "cansend")
     rig.ctl.set_faults(corrupt=0.5, seed=3)
-    with_err = rig.start(["candump", "can0,#FFFFFFFF"])
-    plain = rig.start(["candump", "can0"])
+    with_err = rig.watch(["candump", "can0,#FFFFFFFF"])
+    plain = rig.watch(["candump", "can0"])
     rig.wait_members(rig.base_members + 2)
     assert rig.run(["cansend", "can0", "042#0102"]).returncode == 0
     rig.obs.wait_for(lambda m: m.arbitration_id == 0x42 and not m.is_error_frame, "the frame")
-    time.sleep(0.2)   # let the two candumps print (their frames are due already)
-    a, b = stop(with_err)[0], stop(plain)[0]
+    for w in (with_err, plain):
+        w.wait_for(lambda lines: any(" 042 " in x for x in lines), "candump printing the frame")
+    a, b = with_err.stop(), plain.stop()
     ids_a = [x[2] for x in candump_lines(a.replace("  can0", "(0.0) can0"))]
     ids_b = [x[2] for x in candump_lines(b.replace("  can0", "(0.0) can0"))]
     errors = rig.stats()["error_frames"]
