@@ -12,6 +12,8 @@
  *        result ("read -1 ENETDOWN"), then the result of a write
  *   client api IFACE                            API edge cases, one "name value" line each
  *   client recv IFACE N                         prints N frames with error-frame mask all
+ *   client epoll IFACE                          prints "ready", waits in epoll_wait for one
+ *        frame, reads it; prints "epoll frame ID SIZE stamp RC NS" (SIOCGSTAMPNS after it)
  */
 #define _GNU_SOURCE
 #include <errno.h>
@@ -22,6 +24,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/epoll.h>
 #include <sys/ioctl.h>
 #include <sys/socket.h>
 #include <sys/time.h>
@@ -291,6 +294,31 @@ static int recv_frames(const char *ifname, int n)
     return 0;
 }
 
+static int epoll_one(const char *ifname)
+{
+    int s = open_can(ifname);
+    int ep = epoll_create1(0);
+    struct epoll_event ev = { .events = EPOLLIN, .data.fd = s };
+    if (ep < 0 || epoll_ctl(ep, EPOLL_CTL_ADD, s, &ev) < 0) {
+        perror("epoll");
+        return 1;
+    }
+    printf("ready\n");
+    struct epoll_event got;
+    int n = epoll_wait(ep, &got, 1, 60000);
+    if (n != 1) {
+        printf("epoll_wait %d\n", n);
+        return 1;
+    }
+    struct can_frame f;
+    ssize_t r = read(s, &f, sizeof f);
+    struct timespec ts = { 0, 0 };
+    int rc = ioctl(s, SIOCGSTAMPNS, &ts);
+    printf("epoll frame %03X %zd stamp %d %lld\n", f.can_id, r, rc,
+           (long long)ts.tv_sec * 1000000000LL + ts.tv_nsec);
+    return 0;
+}
+
 int main(int argc, char **argv)
 {
     setvbuf(stdout, NULL, _IOLBF, 0);
@@ -302,6 +330,8 @@ int main(int argc, char **argv)
         return block(argv[2]);
     if (argc >= 3 && !strcmp(argv[1], "api"))
         return api(argv[2]);
+    if (argc >= 3 && !strcmp(argv[1], "epoll"))
+        return epoll_one(argv[2]);
     if (argc >= 4 && !strcmp(argv[1], "recv"))
         return recv_frames(argv[2], atoi(argv[3]));
     fprintf(stderr, "usage: see the comment at the top of %s\n", __FILE__);

@@ -495,6 +495,22 @@ def test_api_edges(rig, client_bin):
     assert "classical CAN only" in r.stderr
 
 
+def test_epoll_and_siocgstamp(rig, client_bin):
+    """A program waiting in epoll_wait wakes for a frame; SIOCGSTAMPNS after the read gives that
+    frame's modelled end of frame (bus time base: the observer's timestamp)."""
+    need("cansend")
+    waiter = rig.start([client_bin, "epoll", "can0"])
+    assert waiter.stdout.readline().strip() == "ready"
+    rig.wait_members(rig.base_members + 1)
+    assert rig.run(["cansend", "can0", "123#01"]).returncode == 0
+    out, err = waiter.communicate(timeout=60)
+    assert waiter.returncode == 0, out + err
+    _e, _f, ident, size, _s, rc, ns = out.split()
+    assert (ident, size, rc) == ("123", "16", "0")
+    frame = rig.obs.wait_for(lambda m: m.arbitration_id == 0x123, "the frame")[0]
+    assert abs(int(ns) - round(frame.timestamp * 1e9)) <= 2
+
+
 def test_dying_server_gives_enetdown_not_a_hang(rig, client_bin):
     """The bus server is killed: a program blocked in read() gets ENETDOWN, its next write
     ENETDOWN, poll() reports POLLHUP; candump ends with 'Network is down'; a new program cannot
