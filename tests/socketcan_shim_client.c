@@ -12,6 +12,8 @@
  *        result ("read -1 ENETDOWN"), then the result of a write
  *   client api IFACE                            API edge cases, one "name value" line each
  *   client recv IFACE N                         prints N frames with error-frame mask all
+ *   client vec IFACE                            own frames (CAN_RAW_RECV_OWN_MSGS) through writev/readv,
+ *        then sendmmsg/recvmmsg of two; prints "readv ID SIZE", "sendmmsg N", "recvmmsg ID FLAGS"
  *   client epoll IFACE                          prints "ready", waits in epoll_wait for one
  *        frame, reads it; prints "epoll frame ID SIZE stamp RC NS" (SIOCGSTAMPNS after it)
  */
@@ -28,6 +30,7 @@
 #include <sys/ioctl.h>
 #include <sys/socket.h>
 #include <sys/time.h>
+#include <sys/uio.h>
 #include <time.h>
 #include <unistd.h>
 #include <linux/can.h>
@@ -319,6 +322,54 @@ static int epoll_one(const char *ifname)
     return 0;
 }
 
+static int vec(const char *ifname)
+{
+    int s = open_can(ifname);
+    int on = 1;
+    setsockopt(s, SOL_CAN_RAW, CAN_RAW_RECV_OWN_MSGS, &on, sizeof on);
+    struct can_frame a = { .can_id = 0x111, .len = 2, .data = { 0xAB, 0xCD } }, back;
+    struct iovec head = { &a, 8 }, body = { (char *)&a + 8, 8 };
+    struct iovec two[2] = { head, body };
+    if (writev(s, two, 2) != sizeof a) {
+        perror("writev");
+        return 1;
+    }
+    struct iovec in[2] = { { &back, 4 }, { (char *)&back + 4, 12 } };
+    ssize_t n = readv(s, in, 2);
+    printf("readv %03X %zd %02X%02X\n", back.can_id, n, back.data[0], back.data[1]);
+    struct can_frame f[2] = { { .can_id = 0x112, .len = 1, .data = { 1 } },
+                              { .can_id = 0x113, .len = 1, .data = { 2 } } };
+    struct iovec io[2] = { { &f[0], sizeof f[0] }, { &f[1], sizeof f[1] } };
+    struct mmsghdr mm[2];
+    memset(mm, 0, sizeof mm);
+    for (int i = 0; i < 2; i++) {
+        mm[i].msg_hdr.msg_iov = &io[i];
+        mm[i].msg_hdr.msg_iovlen = 1;
+    }
+    printf("sendmmsg %d\n", sendmmsg(s, mm, 2, 0));
+    struct can_frame r[2];
+    struct iovec rio[2] = { { &r[0], sizeof r[0] }, { &r[1], sizeof r[1] } };
+    for (int got = 0; got < 2;) {
+        struct mmsghdr rm[2];
+        memset(rm, 0, sizeof rm);
+        for (int i = 0; i < 2 - got; i++) {
+            rm[i].msg_hdr.msg_iov = &rio[got + i];
+            rm[i].msg_hdr.msg_iovlen = 1;
+        }
+        int k = recvmmsg(s, rm, 2 - got, MSG_WAITFORONE, NULL);
+        if (k <= 0) {
+            perror("recvmmsg");
+            return 1;
+        }
+        for (int i = 0; i < k; i++)
+            printf("recvmmsg %03X %s\n", r[got + i].can_id,
+                   (rm[i].msg_hdr.msg_flags & MSG_CONFIRM) ? "own" : "other");
+        got += k;
+    }
+    close(s);
+    return 0;
+}
+
 int main(int argc, char **argv)
 {
     setvbuf(stdout, NULL, _IOLBF, 0);
@@ -330,6 +381,8 @@ int main(int argc, char **argv)
         return block(argv[2]);
     if (argc >= 3 && !strcmp(argv[1], "api"))
         return api(argv[2]);
+    if (argc >= 3 && !strcmp(argv[1], "vec"))
+        return vec(argv[2]);
     if (argc >= 3 && !strcmp(argv[1], "epoll"))
         return epoll_one(argv[2]);
     if (argc >= 4 && !strcmp(argv[1], "recv"))

@@ -511,6 +511,18 @@ def test_epoll_and_siocgstamp(rig, client_bin):
     assert abs(int(ns) - round(frame.timestamp * 1e9)) <= 2
 
 
+def test_vectored_and_batched_calls_with_own_messages(rig, client_bin):
+    """writev/readv and sendmmsg/recvmmsg reach the bus as write/recvmsg do; with
+    CAN_RAW_RECV_OWN_MSGS the socket reads its own frames back, flagged MSG_CONFIRM; the other
+    members see all three."""
+    r = rig.run([client_bin, "vec", "can0"])
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.splitlines() == ["readv 111 16 ABCD", "sendmmsg 2", "recvmmsg 112 own",
+                                     "recvmmsg 113 own"]
+    Rig._until(lambda: [m.arbitration_id for m in rig.obs.frames] == [0x111, 0x112, 0x113],
+               "the three frames on the bus")
+
+
 def test_dying_server_gives_enetdown_not_a_hang(rig, client_bin):
     """The bus server is killed: a program blocked in read() gets ENETDOWN, its next write
     ENETDOWN, poll() reports POLLHUP; candump ends with 'Network is down'; a new program cannot

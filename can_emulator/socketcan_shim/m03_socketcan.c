@@ -12,7 +12,10 @@
  * CAN_RAW_RECV_OWN_MSGS are applied here as the kernel applies them, and the own echoes tell
  * exactly when a queued frame has left the queue (its end of frame), with no round trip.
  *
- * Every other socket, descriptor and call passes through untouched. Configuration (environment):
+ * Interposed: socket bind connect close read write send recv sendto recvfrom sendmsg recvmsg
+ * readv writev sendmmsg recvmmsg setsockopt getsockopt getsockname ioctl if_nametoindex
+ * if_indextoname (and __read_chk __recv_chk __recvfrom_chk). Every other socket, descriptor and
+ * call passes through untouched. Configuration (environment):
  *   M03_CAN_MAP        "can0=m03,can1=other": interface name -> bus channel (default "can0=m03")
  *   M03_CAN_MAP_FILE   a file of "ifname = channel" lines (# comments), instead of M03_CAN_MAP
  *   M03_CAN_DIR        bus socket directory (else $XDG_RUNTIME_DIR/m03-can, else /tmp/m03-can-UID)
@@ -158,6 +161,10 @@ static int (*r_ioctl)(int, unsigned long, ...);
 static int (*r_getsockname)(int, struct sockaddr *, socklen_t *);
 static unsigned (*r_if_nametoindex)(const char *);
 static char *(*r_if_indextoname)(unsigned, char *);
+static ssize_t (*r_readv)(int, const struct iovec *, int);
+static ssize_t (*r_writev)(int, const struct iovec *, int);
+static int (*r_recvmmsg)(int, struct mmsghdr *, unsigned int, int, struct timespec *);
+static int (*r_sendmmsg)(int, struct mmsghdr *, unsigned int, int);
 static ssize_t (*r_read_chk)(int, void *, size_t, size_t);
 static ssize_t (*r_recv_chk)(int, void *, size_t, size_t, int);
 static ssize_t (*r_recvfrom_chk)(int, void *, size_t, size_t, int, struct sockaddr *, socklen_t *);
@@ -169,6 +176,7 @@ static void load_real(void)
     REAL(socket); REAL(bind); REAL(connect); REAL(close); REAL(read); REAL(write); REAL(send);
     REAL(recv); REAL(sendto); REAL(recvfrom); REAL(sendmsg); REAL(recvmsg); REAL(setsockopt);
     REAL(getsockopt); REAL(ioctl); REAL(getsockname); REAL(if_nametoindex); REAL(if_indextoname);
+    REAL(readv); REAL(writev); REAL(recvmmsg); REAL(sendmmsg);
     if (!r_read_chk) r_read_chk = dlsym(RTLD_NEXT, "__read_chk");
     if (!r_recv_chk) r_recv_chk = dlsym(RTLD_NEXT, "__recv_chk");
     if (!r_recvfrom_chk) r_recvfrom_chk = dlsym(RTLD_NEXT, "__recvfrom_chk");
@@ -1440,6 +1448,64 @@ ssize_t recvmsg(int fd, struct msghdr *msg, int flags)
     if (msg->msg_control)
         msg->msg_controllen = off;
     return (flags & MSG_TRUNC) ? (ssize_t)CAN_MTU : k;
+}
+
+ssize_t readv(int fd, const struct iovec *iov, int n)
+{
+    init();
+    struct ssock *s = lookup(fd);
+    if (!s)
+        return r_readv(fd, iov, n);
+    struct msghdr m = { .msg_iov = (struct iovec *)iov, .msg_iovlen = (size_t)(n < 0 ? 0 : n) };
+    return recvmsg(fd, &m, 0);
+}
+
+ssize_t writev(int fd, const struct iovec *iov, int n)
+{
+    init();
+    struct ssock *s = lookup(fd);
+    if (!s)
+        return r_writev(fd, iov, n);
+    struct msghdr m = { .msg_iov = (struct iovec *)iov, .msg_iovlen = (size_t)(n < 0 ? 0 : n) };
+    return sendmsg(fd, &m, 0);
+}
+
+int sendmmsg(int fd, struct mmsghdr *v, unsigned int n, int flags)
+{
+    init();
+    struct ssock *s = lookup(fd);
+    if (!s)
+        return r_sendmmsg(fd, v, n, flags);
+    unsigned int i;
+    for (i = 0; i < n; i++) {
+        ssize_t k = sendmsg(fd, &v[i].msg_hdr, flags);
+        if (k < 0)
+            return i ? (int)i : -1;   /* as the kernel: the count so far, else the error */
+        v[i].msg_len = (unsigned int)k;
+    }
+    return (int)i;
+}
+
+int recvmmsg(int fd, struct mmsghdr *v, unsigned int n, int flags, struct timespec *timeout)
+{
+    init();
+    struct ssock *s = lookup(fd);
+    if (!s)
+        return r_recvmmsg(fd, v, n, flags, timeout);
+    /* the first as asked (blocking unless MSG_DONTWAIT), the rest only if already there; with
+     * MSG_WAITFORONE that is the kernel's behaviour too; a timeout is not emulated */
+    unsigned int i;
+    for (i = 0; i < n; i++) {
+        int f = (flags & ~MSG_WAITFORONE) | (i ? MSG_DONTWAIT : 0);
+        ssize_t k = recvmsg(fd, &v[i].msg_hdr, f);
+        if (k < 0) {
+            if (i)
+                break;
+            return -1;
+        }
+        v[i].msg_len = (unsigned int)k;
+    }
+    return (int)i;
 }
 
 /* ---- socket options ------------------------------------------------------------------------ */
