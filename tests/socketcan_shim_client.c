@@ -13,7 +13,7 @@
  *   client api IFACE                            API edge cases, one "name value" line each
  *   client recv IFACE N                         prints N frames with error-frame mask all
  *   client vec IFACE                            own frames (CAN_RAW_RECV_OWN_MSGS) through writev/readv,
- *        then sendmmsg/recvmmsg of two; prints "readv ID SIZE", "sendmmsg N", "recvmmsg ID FLAGS"
+ *        then (on a dup of the socket, the original closed) sendmmsg/recvmmsg of two; prints "readv ID SIZE", "sendmmsg N", "recvmmsg ID FLAGS"
  *   client epoll IFACE                          prints "ready", waits in epoll_wait for one
  *        frame, reads it; prints "epoll frame ID SIZE stamp RC NS" (SIOCGSTAMPNS after it)
  */
@@ -337,6 +337,9 @@ static int vec(const char *ifname)
     struct iovec in[2] = { { &back, 4 }, { (char *)&back + 4, 12 } };
     ssize_t n = readv(s, in, 2);
     printf("readv %03X %zd %02X%02X\n", back.can_id, n, back.data[0], back.data[1]);
+    int d = dup(s);   /* the socket lives on in its copy */
+    close(s);
+    s = d;
     struct can_frame f[2] = { { .can_id = 0x112, .len = 1, .data = { 1 } },
                               { .can_id = 0x113, .len = 1, .data = { 2 } } };
     struct iovec io[2] = { { &f[0], sizeof f[0] }, { &f[1], sizeof f[1] } };

@@ -513,8 +513,8 @@ def test_epoll_and_siocgstamp(rig, client_bin):
 
 def test_vectored_and_batched_calls_with_own_messages(rig, client_bin):
     """writev/readv and sendmmsg/recvmmsg reach the bus as write/recvmsg do; with
-    CAN_RAW_RECV_OWN_MSGS the socket reads its own frames back, flagged MSG_CONFIRM; the other
-    members see all three."""
+    CAN_RAW_RECV_OWN_MSGS the socket reads its own frames back, flagged MSG_CONFIRM; a dup of the
+    socket stays on the bus after the original is closed; the other members see all three."""
     r = rig.run([client_bin, "vec", "can0"])
     assert r.returncode == 0, r.stdout + r.stderr
     assert r.stdout.splitlines() == ["readv 111 16 ABCD", "sendmmsg 2", "recvmmsg 112 own",

@@ -13,7 +13,7 @@
  * exactly when a queued frame has left the queue (its end of frame), with no round trip.
  *
  * Interposed: socket bind connect close read write send recv sendto recvfrom sendmsg recvmsg
- * readv writev sendmmsg recvmmsg setsockopt getsockopt getsockname ioctl if_nametoindex
+ * readv writev sendmmsg recvmmsg dup dup2 dup3 fcntl(F_DUPFD) setsockopt getsockopt getsockname ioctl if_nametoindex
  * if_indextoname (and __read_chk __recv_chk __recvfrom_chk). Every other socket, descriptor and
  * call passes through untouched. Configuration (environment):
  *   M03_CAN_MAP        "can0=m03,can1=other": interface name -> bus channel (default "can0=m03")
@@ -107,6 +107,7 @@ struct pending { int64_t t_ns; uint32_t flags; int own; struct can_frame f; };
 
 struct ssock {
     int fd, pfd, srv, wake;
+    int refs;                    /* descriptors of the program that are this socket (dup) */
     pid_t pid;
     pthread_t thr;
     int thr_started;
@@ -161,6 +162,11 @@ static int (*r_ioctl)(int, unsigned long, ...);
 static int (*r_getsockname)(int, struct sockaddr *, socklen_t *);
 static unsigned (*r_if_nametoindex)(const char *);
 static char *(*r_if_indextoname)(unsigned, char *);
+static int (*r_dup)(int);
+static int (*r_dup2)(int, int);
+static int (*r_dup3)(int, int, int);
+static int (*r_fcntl)(int, int, ...);
+static int (*r_fcntl64)(int, int, ...);
 static ssize_t (*r_readv)(int, const struct iovec *, int);
 static ssize_t (*r_writev)(int, const struct iovec *, int);
 static int (*r_recvmmsg)(int, struct mmsghdr *, unsigned int, int, struct timespec *);
@@ -176,7 +182,9 @@ static void load_real(void)
     REAL(socket); REAL(bind); REAL(connect); REAL(close); REAL(read); REAL(write); REAL(send);
     REAL(recv); REAL(sendto); REAL(recvfrom); REAL(sendmsg); REAL(recvmsg); REAL(setsockopt);
     REAL(getsockopt); REAL(ioctl); REAL(getsockname); REAL(if_nametoindex); REAL(if_indextoname);
-    REAL(readv); REAL(writev); REAL(recvmmsg); REAL(sendmmsg);
+    REAL(readv); REAL(writev); REAL(recvmmsg); REAL(sendmmsg); REAL(dup); REAL(dup2); REAL(dup3);
+    REAL(fcntl);
+    if (!r_fcntl64) r_fcntl64 = dlsym(RTLD_NEXT, "fcntl64");
     if (!r_read_chk) r_read_chk = dlsym(RTLD_NEXT, "__read_chk");
     if (!r_recv_chk) r_recv_chk = dlsym(RTLD_NEXT, "__recv_chk");
     if (!r_recvfrom_chk) r_recvfrom_chk = dlsym(RTLD_NEXT, "__recvfrom_chk");
@@ -799,6 +807,7 @@ int socket(int domain, int type, int protocol)
     if (r_setsockopt(sv[1], SOL_SOCKET, SO_SNDBUFFORCE, &big, sizeof big) < 0)
         r_setsockopt(sv[1], SOL_SOCKET, SO_SNDBUF, &big, sizeof big);
     s->fd = sv[0];
+    s->refs = 1;
     s->pfd = sv[1];
     s->srv = -1;
     s->wake = wake;
@@ -1026,15 +1035,108 @@ static void leave(struct ssock *s, int reader)
     }
 }
 
+static pthread_mutex_t g_refs = PTHREAD_MUTEX_INITIALIZER;
+
+static void teardown(struct ssock *s, int fd);
+
+/* fd no longer names s: the last descriptor of the socket leaves the bus */
+static void forget(int fd)
+{
+    struct ssock *s = (fd >= 0 && fd < MAX_FD) ? __atomic_load_n(&g_socks[fd], __ATOMIC_ACQUIRE) : NULL;
+    if (!s)
+        return;
+    __atomic_store_n(&g_socks[fd], NULL, __ATOMIC_RELEASE);
+    if (s->pid != getpid())
+        return;                 /* a forked child: the parent's helper thread is not ours */
+    pthread_mutex_lock(&g_refs);
+    int last = --s->refs == 0;
+    pthread_mutex_unlock(&g_refs);
+    if (last)
+        teardown(s, fd);
+}
+
+static int adopt(int oldfd, int newfd)
+{
+    struct ssock *s = lookup(oldfd);
+    if (!s || newfd < 0)
+        return newfd;
+    if (newfd >= MAX_FD) {
+        r_close(newfd);
+        errno = EMFILE;
+        return -1;
+    }
+    pthread_mutex_lock(&g_refs);
+    s->refs++;
+    pthread_mutex_unlock(&g_refs);
+    __atomic_store_n(&g_socks[newfd], s, __ATOMIC_RELEASE);
+    return newfd;
+}
+
+int dup(int fd)
+{
+    init();
+    return adopt(fd, r_dup(fd));
+}
+
+int dup2(int fd, int newfd)
+{
+    init();
+    if (fd == newfd)
+        return r_dup2(fd, newfd);
+    forget(newfd);              /* dup2 closes what newfd was */
+    return adopt(fd, r_dup2(fd, newfd));
+}
+
+int dup3(int fd, int newfd, int flags)
+{
+    init();
+    if (fd != newfd)
+        forget(newfd);
+    return adopt(fd, r_dup3(fd, newfd, flags));
+}
+
+static int fcntl_common(int (*real)(int, int, ...), int fd, int cmd, va_list ap)
+{
+    /* every fcntl argument is an int, a long or a pointer: pass one machine word on */
+    void *arg = va_arg(ap, void *);
+    int r = real(fd, cmd, arg);
+    if ((cmd == F_DUPFD || cmd == F_DUPFD_CLOEXEC) && r >= 0)
+        return adopt(fd, r);
+    return r;
+}
+
+int fcntl(int fd, int cmd, ...)
+{
+    init();
+    va_list ap;
+    va_start(ap, cmd);
+    int r = fcntl_common(r_fcntl, fd, cmd, ap);
+    va_end(ap);
+    return r;
+}
+
+int fcntl64(int fd, int cmd, ...)
+{
+    init();
+    va_list ap;
+    va_start(ap, cmd);
+    int r = fcntl_common(r_fcntl64 ? r_fcntl64 : r_fcntl, fd, cmd, ap);
+    va_end(ap);
+    return r;
+}
+
 int close(int fd)
 {
     init();
     struct ssock *s = (fd >= 0 && fd < MAX_FD) ? __atomic_load_n(&g_socks[fd], __ATOMIC_ACQUIRE) : NULL;
     if (!s)
         return r_close(fd);
-    __atomic_store_n(&g_socks[fd], NULL, __ATOMIC_RELEASE);
-    if (s->pid != getpid())
-        return r_close(fd);     /* a forked child: the parent's helper thread is not ours */
+    forget(fd);
+    return r_close(fd);
+}
+
+static void teardown(struct ssock *s, int fd)
+{
     if (s->thr_started) {
         uint64_t one = 1;
         if (r_write(s->wake, &one, sizeof one) < 0) { /* cannot happen: eventfd */ }
@@ -1058,7 +1160,6 @@ int close(int fd)
     s->pend = NULL;
     /* the struct itself stays allocated: another thread may still be inside a call on fd */
     s->dead = 1;
-    return r_close(fd);
 }
 
 __attribute__((destructor)) static void at_exit_bye(void)
@@ -1270,7 +1371,7 @@ static int64_t stamp_ns(struct ssock *s, int64_t t_bus)
     return g_ts_bus ? t_bus : t_bus + s->epoch_ns + g_wall_minus_mono;
 }
 
-static ssize_t do_recv(struct ssock *s, void *buf, size_t len, int flags, struct rec *r, int *trunc)
+static ssize_t do_recv(struct ssock *s, int fd, void *buf, size_t len, int flags, struct rec *r, int *trunc)
 {
     if (flags & MSG_ERRQUEUE) {
         errno = EAGAIN;
@@ -1278,7 +1379,7 @@ static ssize_t do_recv(struct ssock *s, void *buf, size_t len, int flags, struct
     }
     ssize_t n;
     for (;;) {
-        n = r_recv(s->fd, r, sizeof *r, flags & (MSG_DONTWAIT | MSG_PEEK));
+        n = r_recv(fd, r, sizeof *r, flags & (MSG_DONTWAIT | MSG_PEEK));
         if (n == 0 && !s->dead && !s->thr_started)
             continue;   /* cannot happen: the shim end is open until close() */
         break;
@@ -1312,7 +1413,7 @@ ssize_t read(int fd, void *buf, size_t n)
         return r_read(fd, buf, n);
     }
     struct rec r;
-    return do_recv(s, buf, n, 0, &r, NULL);
+    return do_recv(s, fd, buf, n, 0, &r, NULL);
 }
 
 ssize_t __read_chk(int fd, void *buf, size_t n, size_t buflen)
@@ -1324,7 +1425,7 @@ ssize_t __read_chk(int fd, void *buf, size_t n, size_t buflen)
         return r_read_chk(fd, buf, n, buflen);
     }
     struct rec r;
-    return do_recv(s, buf, n < buflen ? n : buflen, 0, &r, NULL);
+    return do_recv(s, fd, buf, n < buflen ? n : buflen, 0, &r, NULL);
 }
 
 ssize_t recv(int fd, void *buf, size_t n, int flags)
@@ -1334,7 +1435,7 @@ ssize_t recv(int fd, void *buf, size_t n, int flags)
     if (!s)
         return r_recv(fd, buf, n, flags);
     struct rec r;
-    return do_recv(s, buf, n, flags, &r, NULL);
+    return do_recv(s, fd, buf, n, flags, &r, NULL);
 }
 
 ssize_t __recv_chk(int fd, void *buf, size_t n, size_t buflen, int flags)
@@ -1344,7 +1445,7 @@ ssize_t __recv_chk(int fd, void *buf, size_t n, size_t buflen, int flags)
     if (!s)
         return r_recv_chk(fd, buf, n, buflen, flags);
     struct rec r;
-    return do_recv(s, buf, n < buflen ? n : buflen, flags, &r, NULL);
+    return do_recv(s, fd, buf, n < buflen ? n : buflen, flags, &r, NULL);
 }
 
 static void fill_addr(struct ssock *s, struct sockaddr *a, socklen_t *al)
@@ -1367,7 +1468,7 @@ ssize_t recvfrom(int fd, void *buf, size_t n, int flags, struct sockaddr *a, soc
     if (!s)
         return r_recvfrom(fd, buf, n, flags, a, al);
     struct rec r;
-    ssize_t k = do_recv(s, buf, n, flags, &r, NULL);
+    ssize_t k = do_recv(s, fd, buf, n, flags, &r, NULL);
     if (k >= 0)
         fill_addr(s, a, al);
     return k;
@@ -1380,7 +1481,7 @@ ssize_t __recvfrom_chk(int fd, void *buf, size_t n, size_t buflen, int flags, st
     if (!s)
         return r_recvfrom_chk(fd, buf, n, buflen, flags, a, al);
     struct rec r;
-    ssize_t k = do_recv(s, buf, n < buflen ? n : buflen, flags, &r, NULL);
+    ssize_t k = do_recv(s, fd, buf, n < buflen ? n : buflen, flags, &r, NULL);
     if (k >= 0)
         fill_addr(s, a, al);
     return k;
@@ -1413,7 +1514,7 @@ ssize_t recvmsg(int fd, struct msghdr *msg, int flags)
     size_t cap = 0;
     for (size_t i = 0; i < (size_t)msg->msg_iovlen; i++)
         cap += msg->msg_iov[i].iov_len;
-    ssize_t k = do_recv(s, frame, cap, flags & ~MSG_TRUNC, &r, &trunc);
+    ssize_t k = do_recv(s, fd, frame, cap, flags & ~MSG_TRUNC, &r, &trunc);
     if (k < 0)
         return -1;
     size_t done = 0;
