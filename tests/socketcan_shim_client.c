@@ -14,6 +14,8 @@
  *   client recv IFACE N                         prints N frames with error-frame mask all
  *   client vec IFACE                            own frames (CAN_RAW_RECV_OWN_MSGS) through writev/readv,
  *        then (on a dup of the socket, the original closed) sendmmsg/recvmmsg of two; prints "readv ID SIZE", "sendmmsg N", "recvmmsg ID FLAGS"
+ *   client busoff IFACE                         error mask all; prints "ready", then for each of two
+ *        error frames: "error ID" and the result of a write right after it ("write OK|ENOBUFS")
  *   client epoll IFACE                          prints "ready", waits in epoll_wait for one
  *        frame, reads it; prints "epoll frame ID SIZE stamp RC NS" (SIOCGSTAMPNS after it)
  */
@@ -373,6 +375,29 @@ static int vec(const char *ifname)
     return 0;
 }
 
+static int busoff(const char *ifname)
+{
+    int s = open_can(ifname);
+    can_err_mask_t m = CAN_ERR_MASK;
+    setsockopt(s, SOL_CAN_RAW, CAN_RAW_ERR_FILTER, &m, sizeof m);
+    printf("ready\n");
+    for (int i = 0; i < 2;) {
+        struct can_frame f;
+        if (read(s, &f, sizeof f) != sizeof f) {
+            perror("read");
+            return 1;
+        }
+        if (!(f.can_id & CAN_ERR_FLAG))
+            continue;
+        struct can_frame c = { .can_id = 0x0B0 + i, .len = 1, .data = { 1 } };
+        ssize_t n = write(s, &c, sizeof c);
+        printf("error %08X\nwrite %s\n", f.can_id, n == sizeof c ? "OK" : ename(errno));
+        i++;
+    }
+    close(s);
+    return 0;
+}
+
 int main(int argc, char **argv)
 {
     setvbuf(stdout, NULL, _IOLBF, 0);
@@ -384,6 +409,8 @@ int main(int argc, char **argv)
         return block(argv[2]);
     if (argc >= 3 && !strcmp(argv[1], "api"))
         return api(argv[2]);
+    if (argc >= 3 && !strcmp(argv[1], "busoff"))
+        return busoff(argv[2]);
     if (argc >= 3 && !strcmp(argv[1], "vec"))
         return vec(argv[2]);
     if (argc >= 3 && !strcmp(argv[1], "epoll"))

@@ -523,6 +523,24 @@ def test_vectored_and_batched_calls_with_own_messages(rig, client_bin):
                "the three frames on the bus")
 
 
+def test_bus_off_error_frame_and_enobufs_then_restart(rig, client_bin):
+    """The fault set holds the program's controller bus-off: it reads a CAN_ERR_BUSOFF error frame
+    and its next write fails with ENOBUFS (a stopped controller's queue); the fault removed, it
+    reads CAN_ERR_RESTARTED and writes again."""
+    prog = rig.start([client_bin, "busoff", "can0"])
+    assert prog.stdout.readline().strip() == "ready"
+    rig.wait_members(rig.base_members + 1)
+    me = [m for m in rig.members() if m["name"] != "observer"][0]
+    rig.ctl.set_faults(bus_off=[f"#{me['id']}"])
+    assert prog.stdout.readline().split() == ["error", "20000040"]       # CAN_ERR_BUSOFF
+    assert prog.stdout.readline().split() == ["write", "ENOBUFS"]
+    rig.ctl.set_faults()
+    out, err = prog.communicate(timeout=60)
+    assert out.split() == ["error", "20000100", "write", "OK"], out + err   # CAN_ERR_RESTARTED
+    rig.obs.wait_for(lambda m: m.arbitration_id == 0x0B1, "the write after the restart")
+    assert rig.obs.count(lambda m: m.arbitration_id == 0x0B0) == 0
+
+
 def test_dying_server_gives_enetdown_not_a_hang(rig, client_bin):
     """The bus server is killed: a program blocked in read() gets ENETDOWN, its next write
     ENETDOWN, poll() reports POLLHUP; candump ends with 'Network is down'; a new program cannot

@@ -649,8 +649,9 @@ static void on_datagram(struct ssock *s, const char *buf, ssize_t n)
             char reason[32] = "";
             json_str(body, "reason", reason, sizeof reason);
             if (!strcmp(reason, "queue_full") || !strcmp(reason, "bus_off"))
-                s->need_sync = 1;     /* that frame never entered the queue */
-            if (strcmp(reason, "bus_off"))
+                s->need_sync = 1;     /* that frame never entered the queue (the next write
+                                         learns the queue from the server) */
+            else
                 snprintf(s->pending_error, sizeof s->pending_error, "%s", err);
         }
         pthread_mutex_unlock(&s->mu);
@@ -1261,7 +1262,7 @@ static ssize_t do_send(struct ssock *s, const void *buf, size_t len, int dest_if
     }
     if (s->pending_error[0]) {
         warnx_("the bus rejected an earlier frame of this socket: %s", s->pending_error);
-        int e = strstr(s->pending_error, "bus-off") ? ENOBUFS : EINVAL;
+        int e = EINVAL;   /* a frame the server could not take (invalid, malformed) */
         s->pending_error[0] = 0;
         pthread_mutex_unlock(&s->mu);
         pthread_mutex_unlock(&g_tx);
