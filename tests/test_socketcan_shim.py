@@ -638,3 +638,16 @@ def test_socketcan_env_command(rig, tmp_path):
     r = subprocess.run([sys.executable, "-m", "can_emulator.shim", "--map", "can0"],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "not ifname=channel" in r.stderr
+
+
+def test_shim_helper_validates_maps():
+    assert shim.parse_map("can0=m03, can1 = b2") == {"can0": "m03", "can1": "b2"}
+    for bad, why in (("can0", "not ifname=channel"), ("can0=a,can0=b", "mapped twice"),
+                     ("ca n0=m03", "bad interface name"), ("can0=a/b", "bad channel name"),
+                     ("", "empty")):
+        with pytest.raises(ValueError, match=why):
+            shim.parse_map(bad)
+    with pytest.raises(ValueError, match="'wall' or 'bus'"):
+        shim.environment({"can0": "m03"}, timestamps="tai")
+    env = shim.environment({"can0": "m03"}, base={"LD_PRELOAD": "/x/other.so"}, busy_poll_us=300)
+    assert env["LD_PRELOAD"].endswith(" /x/other.so") and env["M03_CAN_BUSY_POLL_US"] == "300"
