@@ -80,6 +80,7 @@ enum { HELLO = 1, SEND = 2, WAIT = 3, CTRL = 4, BYE = 5, COMMIT = 6,
        WELCOME = 16, FRAME = 17, WAKE = 18, REPLY = 19, NOTICE = 20 };
 #define PROTOCOL_VERSION 1
 #define FRAME_OWN 0x01
+#define REPLY_MORE 0x01         /* REPLY: more pieces of this answer follow */
 #define HDR 16
 #define MAX_DGRAM (1 << 18)
 
@@ -131,6 +132,9 @@ struct ssock {
     char pending_error[256];     /* a NOTICE error: the next send fails with it */
     uint32_t next_req, reply_id;
     char *reply;                 /* JSON body of the REPLY with reply_id */
+    char *part;                  /* helper thread: the pieces so far of a REPLY in pieces */
+    size_t part_len;
+    uint32_t part_id;
     /* helper thread only */
     struct pending *pend;
     int p_head, p_len;
@@ -629,6 +633,28 @@ static void on_datagram(struct ssock *s, const char *buf, ssize_t n)
         memcpy(body, buf + HDR, len);
         body[len] = 0;
         if (h.type == REPLY) {
+            /* a large answer comes in pieces (flag REPLY_MORE on all but the last) */
+            if (s->part && s->part_id == h.aux) {
+                char *whole = malloc(s->part_len + len + 1);
+                if (!whole) {
+                    free(body);
+                    return;
+                }
+                memcpy(whole, s->part, s->part_len);
+                memcpy(whole + s->part_len, body, len + 1);
+                free(body);
+                free(s->part);
+                s->part = NULL;
+                body = whole;
+                len += s->part_len;
+            }
+            if (h.flags & REPLY_MORE) {
+                free(s->part);
+                s->part = body;
+                s->part_len = len;
+                s->part_id = h.aux;
+                return;
+            }
             pthread_mutex_lock(&s->mu);
             free(s->reply);
             s->reply = body;
