@@ -57,6 +57,8 @@ class SocketMember(Member):
         self.deferred: list[bytes] | None = None  # lockstep: its waking FRAME and what follows
         self.held: list[bytes] = []   # lockstep, asleep: SPEC_ENTRY records for its WAKE
         self.reset_seen = False       # its connection reported ECONNRESET (reading on to EOF)
+        self.send_failed = False      # a send to it failed: the peer is gone; its datagrams
+                                      # still unread are read to the end of stream, then removed
 
 
 class BusServer(BusModel):
@@ -465,7 +467,7 @@ class BusServer(BusModel):
         self._send(m, bp.pack_json(kind, obj, time_ns=self.now()), control=True)
 
     def _send(self, m: Member, data: bytes, control: bool = False) -> None:
-        if not m.connected or self.members.get(m.fd) is not m:
+        if not m.connected or m.send_failed or self.members.get(m.fd) is not m:
             return
         if m.deferred is not None:
             m.deferred.append(data)  # keeps the order behind its held waking FRAME
@@ -482,7 +484,15 @@ class BusServer(BusModel):
             if not control:
                 m.backlog_frames += 1
         except OSError:
-            self._remove(m, "connection lost")
+            self._send_failed(m)
+
+    def _send_failed(self, m: Member) -> None:
+        """The peer is gone (EPIPE/ECONNRESET on a send). Not removed yet: the datagrams it sent
+        before it died (frames, a BYE) are still to be read; the read loop reaches its end of
+        stream and removes it then, so each of its frames is sent or counted member_gone."""
+        m.send_failed = True
+        m.backlog.clear()
+        m.backlog_frames = 0
 
     def _flush_backlog(self, m: Member) -> None:
         while m.backlog:
@@ -492,7 +502,7 @@ class BusServer(BusModel):
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
-                self._remove(m, "connection lost")
+                self._send_failed(m)
                 return
             m.backlog.popleft()
             if data[0] == bp.FRAME:

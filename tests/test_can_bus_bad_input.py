@@ -282,8 +282,10 @@ def test_empty_datagram_is_malformed_not_a_disconnect(tmp_path):
 
 def test_receiver_gone_at_delivery_is_removed_and_the_bus_goes_on(tmp_path):
     """A member whose connection is found dead only when a frame is delivered to it (its end
-    closed, the server has not read the hang-up yet) is removed; the frame still reaches the
-    others and the server keeps running (it used to die of the member list changing mid-loop)."""
+    closed, the server has not read the hang-up yet) gets nothing more and is removed once the
+    server has read what it sent before it went (to its end of stream); the frame still reaches
+    the others and the server keeps running (it used to die of the member list changing
+    mid-loop)."""
     srv = BusServer(BusConfig(channel="gone", clock="realtime", socket_dir=str(tmp_path)))
     try:
         clients = [RawClient(srv) for _ in range(3)]
@@ -300,6 +302,8 @@ def test_receiver_gone_at_delivery_is_removed_and_the_bus_goes_on(tmp_path):
         sender.send_frame(0x123, 8)
         srv._read_member(by_name["m0"])  # only the sender's socket: the hang-up stays unread
         srv._run_due()                   # arbitrates and delivers: the doomed member's send fails
+        assert by_name["m1"].send_failed
+        srv._poll_sockets(0.05)          # reads its end of stream: removed
         assert [m.name for m in srv.by_id.values()] == ["m0", "m2"]
         while (got := survivor.sock.recv(65536))[0] != bp.FRAME:
             pass

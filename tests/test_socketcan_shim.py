@@ -564,8 +564,7 @@ def test_dying_server_gives_enetdown_not_a_hang(rig, client_bin):
 def test_close_mid_frame_sends_the_queue_kill_drops_it(rig, client_bin):
     """close() right after queueing 8 frames (the first still on the wire): all 8 go out, in
     order, as from a closed SocketCAN socket, none counted lost. SIGKILL right after queueing 10:
-    the member is gone and nothing beyond what was accepted appears (what the server had queued
-    is counted member_gone; datagrams it had not read yet are lost with the connection)."""
+    the member is gone; each accepted frame either reached the bus or is counted member_gone."""
     r = rig.run([client_bin, "burst", "can0", "8", "close"])
     assert r.returncode == 0 and r.stdout.split() == ["accepted", "8", "enobufs", "0"], r.stdout
     Rig._until(lambda: rig.obs.count(lambda m: m.arbitration_id == 0x321) == 8, "8 frames")
@@ -580,7 +579,7 @@ def test_close_mid_frame_sends_the_queue_kill_drops_it(rig, client_bin):
     time.sleep(0.1)   # anything it still had on the wire ends within ~0.2 ms
     got = [m.data[0] for m in rig.obs.frames if m.arbitration_id == 0x321][8:]
     gone = rig.stats()["dropped"].get("member_gone", 0)
-    assert got == list(range(len(got))) and len(got) + gone <= 10, (got, gone)
+    assert got == list(range(len(got))) and len(got) + gone == 10, (got, gone)
 
 
 def test_full_transmit_queue_gives_enobufs(rig, client_bin):
