@@ -35,6 +35,7 @@ class PlantBuilder:
         self.inputs: list[tuple[Variable, ca.SX]] = []
         self.outputs: list[tuple[Variable, ca.SX]] = []
         self._Q: ca.SX | None = None
+        self._Q_contact: ca.SX | None = None   # the ground contacts' share of _Q
         self._tau_drive: dict[str, ca.SX] = {}
         self.q = self.dq = self.ddq = None
         self._elastic = ca.SX(0)   # nominal cable and end-stop spring energy (effects not included)
@@ -104,6 +105,7 @@ class PlantBuilder:
         self.dq = ca.SX.sym("dq", n)
         self.ddq = ca.SX.sym("ddq", n)
         self._Q = ca.SX(n, 1)
+        self._Q_contact = ca.SX(n, 1)
         self.M, self.h = self.tree.mass_matrix_and_bias(self.q, self.dq)
         self.poses = self.tree.kinematics(self.q)
 
@@ -272,6 +274,7 @@ class PlantBuilder:
         fn, ft = blocks.contact_point_force(pt[1], v[0], v[1], stiffness, damping, friction, v_slip)
         J = ca.jacobian(pt, self.q)
         self._Q += J.T @ ca.vertcat(ft, fn)
+        self._Q_contact += J.T @ ca.vertcat(ft, fn)
         self.output(f"{name}.x", pt[0], "m", f"world x of contact point {name}")
         self.output(f"{name}.z", pt[1], "m", f"height of contact point {name} above the ground")
         self.output(f"{name}.fn", fn, "N", f"normal ground force at {name}")
@@ -378,6 +381,10 @@ class PlantBuilder:
                                        [-ca.substitute(self._Q - self.h, ca.vertcat(self.dq, u, z),
                                                        ca.vertcat(ca.DM.zeros(n), ca.DM.zeros(u.numel()), z))]),
             "generalized_force": ca.Function("generalized_force", [x, u, p], [self._Q]),
+            # the ground contacts' part of it (J^T [Ft; Fn] summed over the contact points): the
+            # integrator treats its velocity Jacobian (contact damping, regularised friction, the
+            # stiffest dissipative forces) by backward Euler (m03_plant.integrators)
+            "contact_force": ca.Function("contact_force", [x, u, p], [self._Q_contact]),
             # max |static residual| of initial_state(p); inf when no static solution was found
             # (initial_state then returns the guessed pose)
             "initial_residual": ca.Function("initial_residual", [p], [init_residual]),

@@ -36,14 +36,16 @@ from .framework import PlantModel
 #: The scheme generated into the FMU's step function (see ``m03_plant.integrators`` for the
 #: available ones) and its default internal step. Why: README.md, section "FMU solver", and
 #: ``tests/test_fmu_integrator_choice.py``. In short: the plants are stiff through
-#: velocity-proportional forces (regularised ground friction, contact and cable damping: real
-#: eigenvalues near -6.7e3/s for M03 standing, more when a user raises those tunable
-#: parameters), so explicit schemes live on a stability margin those parameters move; the
-#: semi-implicit Euler step is stable for such forces at any step, and at 0.5 ms it is more
-#: accurate than an order-1 peer (MuJoCo's Euler at 1 ms) and cheaper than RK4 run with a
-#: factor-2 stability margin. Its position update keeps the stiffest spring (contact,
-#: omega ~ 1.2e3 rad/s) stable up to 1.7 ms: 0.5 ms leaves a margin above 3.
-DEFAULT_SCHEME = "semi_implicit_euler"
+#: velocity-proportional forces (contact damping and regularised ground friction: real
+#: eigenvalues near -6.7e3/s for M03 standing, to -2.5e4/s in a fall, more when a user raises
+#: those tunable parameters), so explicit schemes live on a stability margin those parameters
+#: move. The semi-implicit Verlet step treats them by backward Euler (stable at any step), the
+#: motors' and cables' damping by the trapezoidal rule and the springs in the symplectic
+#: Verlet frame (second order there: at 0.5 ms its standing error is 5x below the former
+#: semi-implicit Euler's), and it needs no inverse mass matrix, so it costs about half a
+#: semi-implicit Euler step. Its position update keeps the stiffest spring (contact,
+#: omega ~ 1.2e3 rad/s) stable up to h < 2/omega = 1.7 ms: 0.5 ms leaves a margin above 3.
+DEFAULT_SCHEME = "semi_implicit_verlet"
 DEFAULT_SUBSTEP = 5e-4  # s: two sub-steps per 1 ms communication step
 
 #: The glue's own parameters (model.h ``SOLVER_*``), exposed after the model's parameters.

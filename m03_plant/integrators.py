@@ -21,6 +21,29 @@ regularised friction, contact damping — are what make these plants stiff (real
 order -1e3..-1e4/s), and the implicit velocity update is stable for them at any step, while the
 symplectic position update keeps stiff springs (contact, cables) stable up to h*omega < 2.
 Its Jacobian is only da/d(dq) (and dzdot/dz), so one M03 step costs about four ode evaluations.
+
+``semi_implicit_verlet`` (order 2 where the forces are smooth; the FMU's default) is Stormer-Verlet
+in drift-kick-drift form with a linearly implicit kick, for plants that also provide
+``functions["mass_matrix"]`` (q, p) -> M, ``["generalized_force"]`` (x, u, p) -> Q and
+``["bias"]`` (q, dq, p) -> h (so that the ode's acceleration is M^-1 (Q - h), as every
+``PlantBuilder`` plant), and optionally ``["contact_force"]`` (x, u, p) -> Q_c, the ground
+contacts' part of Q:
+
+    q_m = q + h/2 dq                                       (drift)
+    (M - h (D_c + D_o / 2)) (dq+ - dq) = h (Q - h_bias)    (kick; everything at q_m, dq)
+    q+ = q_m + h/2 dq+                                     (drift)
+    z+ = z + (I - h dzdot/dz)^-1 h zdot                    (effect states, at q_m, dq)
+
+with D_c = dQ_c/d(dq) and D_o = d(Q - Q_c)/d(dq). The contacts' damping and regularised friction
+(the stiffest forces: real eigenvalues to -2.5e4/s in an M03 fall) get backward Euler (L-stable:
+such modes are damped, not rung at the step rate); the motors', cables' and end stops' damping
+the trapezoidal rule (second order, A-stable); Coriolis/centrifugal forces and all springs stay
+explicit, in the symplectic Verlet frame (stable for h * omega < 2). Without a contact function
+all of D is treated by backward Euler. No inverse mass matrix and no Jacobian through it: the
+13x13 system is solved by sparse elimination without pivoting (``sparse_solve``: M is positive
+definite and dissipative forces only add to K's symmetric part), so one M03 step costs about two
+ode evaluations. A model with only an ode gets the kick from its acceleration a and
+(I - h da/d(dq)), all backward Euler, solved densely.
 """
 from __future__ import annotations
 
@@ -28,7 +51,7 @@ import casadi as ca
 
 from .framework import PlantModel
 
-METHODS = ("euler", "midpoint", "rk4", "semi_implicit_euler")
+METHODS = ("euler", "midpoint", "rk4", "semi_implicit_euler", "semi_implicit_verlet")
 
 
 def _one_step(f, x, u, p, h, method):
@@ -74,6 +97,85 @@ def _semi_implicit_euler(model, x, u, p, h):
     return ca.vertcat(q + h * dq_next, dq_next, z_next)
 
 
+#: The kick's weight on each part of the velocity Jacobian (see the module docstring): backward
+#: Euler on the ground contacts (L-stable for their stiff damping and regularised friction), the
+#: trapezoidal rule on every other velocity-dependent generalised force (second order).
+THETA_CONTACT = 1.0
+THETA_OTHER = 0.5
+
+
+def sparse_solve(A: ca.SX, b: ca.SX) -> ca.SX:
+    """x = A^-1 b for a square SX matrix with structural zeros, by Gaussian elimination without
+    pivoting, last row/column first (a tree's children before its parents, so that a tree-shaped
+    or block-arrow matrix fills in nothing outside its pattern); only structurally non-zero
+    entries are touched. For matrices whose symmetric part is positive definite (a mass matrix
+    plus h times dissipative terms) every pivot is positive; a zero pivot gives inf/NaN, which
+    the FMU's divergence check reports."""
+    n = A.size1()
+    if A.size2() != n or b.numel() != n:
+        raise ValueError(f"sparse_solve: need a square matrix and a matching vector, got "
+                         f"{A.size1()}x{A.size2()} and {b.numel()}")
+    rows: dict[int, dict[int, ca.SX]] = {i: {} for i in range(n)}
+    for r, c in zip(*A.sparsity().get_triplet()):
+        rows[r][c] = A[r, c]
+    rhs = [b[i] for i in range(n)]
+    inv_pivot: dict[int, ca.SX] = {}
+    for k in range(n - 1, -1, -1):
+        if k not in rows[k]:
+            raise ValueError(f"sparse_solve: structurally zero pivot at row {k}")
+        inv = 1.0 / rows[k][k]
+        inv_pivot[k] = inv
+        tail = {j: v for j, v in rows[k].items() if j < k}
+        for i in range(k - 1, -1, -1):
+            if k not in rows[i]:
+                continue
+            f = rows[i].pop(k) * inv
+            for j, v in tail.items():
+                rows[i][j] = rows[i][j] - f * v if j in rows[i] else -f * v
+            rhs[i] = rhs[i] - f * rhs[k]
+    x: list[ca.SX | None] = [None] * n
+    for k in range(n):                     # rows[k] now holds only columns j <= k
+        acc = rhs[k]
+        for j, v in rows[k].items():
+            if j != k:
+                acc = acc - v * x[j]
+        x[k] = acc * inv_pivot[k]
+    return ca.vertcat(*x)
+
+
+def _semi_implicit_verlet(model, x, u, p, h):
+    nq = mechanical_layout(model)
+    fns = model.functions
+    q, dq, z = x[:nq], x[nq:2 * nq], x[2 * nq:]
+    # the kick is evaluated at (q_m, dq): symbols first, so that D is the velocity Jacobian at
+    # fixed position (not through q_m = q + h/2 dq), then substituted
+    qs, vs = ca.SX.sym("q_m", nq), ca.SX.sym("v", nq)
+    xs = ca.vertcat(qs, vs, z)
+    if all(k in fns for k in ("mass_matrix", "generalized_force", "bias")):
+        M = ca.SX(fns["mass_matrix"](qs, p))
+        Q = ca.SX(fns["generalized_force"](xs, u, p))
+        r = Q - ca.SX(fns["bias"](qs, vs, p))
+        if "contact_force" in fns:
+            Qc = ca.SX(fns["contact_force"](xs, u, p))
+            D = THETA_CONTACT * ca.jacobian(Qc, vs) + THETA_OTHER * ca.jacobian(Q - Qc, vs)
+        else:
+            D = THETA_CONTACT * ca.jacobian(Q, vs)
+        dv = sparse_solve(M - h * D, h * r)
+    else:   # only an ode: its acceleration and velocity Jacobian, backward Euler, dense solve
+        a = model.ode(xs, u, p)[nq:2 * nq]
+        dv = ca.solve(ca.SX.eye(nq) - h * THETA_CONTACT * ca.jacobian(a, vs), h * a)
+    nz = z.numel()
+    if nz:   # effect states: linearly implicit Euler, as in semi_implicit_euler
+        zdot = model.ode(xs, u, p)[2 * nq:]
+        dz = ca.solve(ca.SX.eye(nz) - h * ca.jacobian(zdot, z), h * zdot)
+        dv, dz = ca.substitute([dv, dz], [ca.vertcat(qs, vs)], [ca.vertcat(q + 0.5 * h * dq, dq)])
+    else:
+        dv = ca.substitute(dv, ca.vertcat(qs, vs), ca.vertcat(q + 0.5 * h * dq, dq))
+        dz = z
+    dq_next = dq + dv
+    return ca.vertcat(q + 0.5 * h * (dq + dq_next), dq_next, z + dz if nz else z)
+
+
 def make_step_function(model: PlantModel, method: str = "rk4", substeps: int = 1) -> ca.Function:
     """casadi.Function (x, u, p, h) -> x_next: ``substeps`` steps of ``method`` of size h/substeps."""
     if method not in METHODS:
@@ -88,6 +190,8 @@ def make_step_function(model: PlantModel, method: str = "rk4", substeps: int = 1
     hs = ca.SX.sym("hs")
     if method == "semi_implicit_euler":
         xn1 = _semi_implicit_euler(model, x, u, p, hs)
+    elif method == "semi_implicit_verlet":
+        xn1 = _semi_implicit_verlet(model, x, u, p, hs)
     else:
         xn1 = _one_step(model.ode, x, u, p, hs, method)
     inner = ca.Function("substep", [x, u, p, hs], [xn1])
