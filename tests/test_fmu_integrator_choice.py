@@ -1,15 +1,18 @@
-"""Why the FMU integrates with semi-implicit Euler at 0.5 ms sub-steps (codegen.DEFAULT_SCHEME /
+"""Why the FMU integrates with semi-implicit Verlet at 0.5 ms sub-steps (codegen.DEFAULT_SCHEME /
 DEFAULT_SUBSTEP): the facts behind the choice, each checked on the M03 model standing with its
 motors holding (Python-side, with m03_plant.simulate and the same step functions the FMU runs).
 
 1. The plant is stiff through velocity-proportional forces: its stiffest eigenvalues are real
    (damping-like, not oscillatory) and live in the velocity block, at a few thousand per second.
 2. Those eigenvalues scale with tunable parameters (contact damping here): an explicit scheme
-   sized for the defaults goes unstable when a user raises them, the semi-implicit velocity
-   update does not (it is unconditionally stable for such forces).
-3. The semi-implicit Euler error is first order and, at the default sub-step, below MuJoCo's own
-   1 ms error on the same standing phase (8e-4 rad in tests/bench/bench_fmu.py).
-4. Cost: it is cheaper per millisecond than RK4 run with a factor-2 stability margin.
+   sized for the defaults goes unstable when a user raises them, the linearly implicit kick does
+   not (backward Euler on the contacts' velocity Jacobian is stable for such forces at any step).
+3. Its standing error is first order (the contacts' backward Euler) but, at the default
+   sub-step, several times below the semi-implicit Euler step it replaced and below MuJoCo's own
+   1 ms error on the same phase (8e-4 rad in tests/bench/bench_fmu.py); where no contact acts
+   (the joint bench) it is second order.
+4. Cost: it is cheaper per millisecond than RK4 run with a factor-2 stability margin, and about
+   half a semi-implicit Euler step.
 The reference is RK4 at 20 us (50 sub-steps per ms), whose own error is below 1e-10 here.
 """
 from __future__ import annotations
@@ -73,7 +76,7 @@ def test_stiffness_is_velocity_proportional(m03):
     assert RK4_REAL_AXIS_LIMIT / abs(lam.real) < 2 * 2.5e-4
 
 
-def test_semi_implicit_euler_stays_stable_where_explicit_fails(m03):
+def test_default_scheme_stays_stable_where_explicit_fails(m03):
     from m03_plant.simulate import simulate
     model, inputs, p, x0, u = m03
     cd = model.parameters[model.index("parameters", "contact_damping")]
@@ -92,14 +95,40 @@ def test_default_scheme_is_first_order_and_accurate(m03, reference):
     from m03_plant.simulate import simulate
     model, inputs, *_ = m03
     nq = model.nx // 2
-    errs = []
+    errs, old = [], []
     for substeps in (1, 2, 4):
         r = simulate(model, T, H, inputs=inputs, method=DEFAULT_SCHEME, substeps=substeps)
         errs.append(np.abs(r.states[:, :nq] - reference.states[:, :nq]).max())
+        r = simulate(model, T, H, inputs=inputs, method="semi_implicit_euler", substeps=substeps)
+        old.append(np.abs(r.states[:, :nq] - reference.states[:, :nq]).max())
     ratios = [errs[0] / errs[1], errs[1] / errs[2]]
     assert all(1.6 < r < 2.4 for r in ratios), (errs, ratios)
-    default = errs[[1, 2, 4].index(math.ceil(H / DEFAULT_SUBSTEP))]
-    assert default < 2e-4, errs
+    k = [1, 2, 4].index(math.ceil(H / DEFAULT_SUBSTEP))
+    assert errs[k] < 5e-5, errs
+    assert errs[k] < old[k] / 3, (errs, old)      # measured: 5.7x below semi-implicit Euler
+
+
+def test_default_scheme_is_second_order_without_contact():
+    """The joint bench (fixed base, motor + cable, no ground contact): the kick's trapezoidal
+    damping and the Verlet drifts make the scheme second order (error / 4 per halving), where
+    semi-implicit Euler stays first order."""
+    from m03_plant import models
+    from m03_plant.simulate import hold_inputs, simulate
+    bench = models.build("joint_bench")
+    p = np.array(bench.parameter_values())
+    x0 = np.array(bench.initial_state(p)).ravel()
+    u = hold_inputs(bench, x0, p, kp=30.0, kd=0.5)
+    u[bench.index("inputs", "knee.p_des")] += 0.3          # a step: the cable rings, then settles
+    ref = simulate(bench, 0.1, H, inputs=u, method="rk4", substeps=100)
+    nq = bench.nx // 2
+
+    def err(method, substeps):
+        r = simulate(bench, 0.1, H, inputs=u, method=method, substeps=substeps)
+        return np.abs(r.states[:, :nq] - ref.states[:, :nq]).max()
+    e = [err(DEFAULT_SCHEME, n) for n in (2, 4, 8)]
+    assert all(3.3 < a / b < 4.7 for a, b in zip(e, e[1:])), e
+    old = [err("semi_implicit_euler", n) for n in (2, 4)]
+    assert 1.6 < old[0] / old[1] < 2.4 and e[0] < old[0] / 5, (e, old)
 
 
 def test_default_scheme_is_cheaper_than_rk4_with_margin(m03):
@@ -107,6 +136,7 @@ def test_default_scheme_is_cheaper_than_rk4_with_margin(m03):
     lam, _ = stiffest(model, x0, u, p)
     h_rk4 = RK4_REAL_AXIS_LIMIT / abs(lam.real) / 2          # factor-2 stability margin
     rk4_cost = math.ceil(H / h_rk4) * make_step_function(model, "rk4").n_instructions()
-    sie_cost = math.ceil(H / DEFAULT_SUBSTEP) * \
-        make_step_function(model, DEFAULT_SCHEME).n_instructions()
-    assert sie_cost < rk4_cost, (sie_cost, rk4_cost)
+    step_cost = make_step_function(model, DEFAULT_SCHEME).n_instructions()
+    sie_cost = make_step_function(model, "semi_implicit_euler").n_instructions()
+    assert math.ceil(H / DEFAULT_SUBSTEP) * step_cost < rk4_cost, (step_cost, rk4_cost)
+    assert step_cost < 0.8 * sie_cost, (step_cost, sie_cost)

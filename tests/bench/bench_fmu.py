@@ -15,6 +15,10 @@ full state each step. Both run single-threaded; the best of several repetitions 
 trajectory error is against a fine-step run of the same simulator (FMU: solver.substep = 10 us;
 MuJoCo: timestep = 10 us), not against each other.
 
+The bare generated dynamics evaluation xdot = ode(x, u, p) (CasADi C with the FMU core's options,
+same -O2, timed by tests/bench/ode_eval_driver.c at the standing state) is measured too, so that
+the FMU step can be stated as a multiple of it (how close the step is to that limit).
+
 Usage: python tests/bench/bench_fmu.py --fmu-dir build/fmu
 """
 from __future__ import annotations
@@ -35,7 +39,7 @@ sys.path.insert(0, str(ROOT))
 T_FALL = 1.0
 T_END = 2.0
 H = 1e-3
-REPEATS = 5
+REPEATS = 15
 
 
 def compile_driver(tmp: Path) -> Path:
@@ -44,6 +48,40 @@ def compile_driver(tmp: Path) -> Path:
     subprocess.run([CC, "-O2", "-std=c99", "-I", str(fmi_header_dir()),
                     str(HERE / "fmu_step_driver.c"), "-o", str(exe), "-ldl"], check=True)
     return exe
+
+
+def run_ode(model, tmp: Path, x0, u, repeats: int = REPEATS, n: int = 200000) -> float:
+    """Seconds per bare generated ode evaluation (best of ``repeats``)."""
+    import casadi as ca
+    from m03_plant.fmu_build import CC
+    x, uu, p = (ca.SX.sym(k, m) for k, m in (("x", model.nx), ("u", model.nu), ("p", model.np)))
+    f = ca.Function("ode", [x, uu, p], [model.ode(x, uu, p)], {"cse": True})
+    d = tmp / "ode"
+    d.mkdir(exist_ok=True)
+    cg = ca.CodeGenerator("ode_core.c", {"with_header": True, "with_export": False,
+                                         "casadi_real": "double", "casadi_int": "long long int"})
+    cg.add(f)
+    cg.generate(str(d) + "/")
+    exe = d / "ode_eval_driver"
+    subprocess.run([CC, "-O2", "-std=c99", f"-DNX={model.nx}", f"-DNU={model.nu}",
+                    f"-DNP={model.np}", "-I", str(d), str(HERE / "ode_eval_driver.c"),
+                    str(d / "ode_core.c"), "-o", str(exe), "-lm"], check=True)
+    inp = d / "in.bin"
+    inp.write_bytes(np.concatenate([x0, u, model.parameter_values()]).astype(float).tobytes())
+    best = float("inf")
+    for _ in range(repeats):
+        r = subprocess.run([str(exe), str(inp), str(n)], capture_output=True, text=True, check=True)
+        best = min(best, float(r.stdout.split()[1]))
+    return best * 1e-9
+
+
+def hold_vector(model, motors, q0, gains):
+    """The input vector of the benchmark's standing phase (p_des, kp, kd, enable per motor)."""
+    u = np.array([v.start for v in model.inputs], dtype=float)
+    for m, q, (kp, kd) in zip(motors, q0, gains):
+        for k, v in (("p_des", q), ("kp", kp), ("kd", kd), ("enable", 1.0)):
+            u[model.index("inputs", f"{m}.{k}")] = v
+    return u
 
 
 def stand_setpoints(model):
@@ -86,6 +124,14 @@ def run_fmu(driver: Path, fmu: Path, substep: float, motors, q0, gains, unzip: P
         best = min(best, float(r.stdout.split()[1]))
     X = np.fromfile(out).reshape(n + 1, len(states))
     return best * 1e-9, X
+
+
+def fmu_scheme(fmu: Path) -> str:
+    """The scheme named in the FMU's description ("... Fixed-step <scheme> solver ...")."""
+    from fmpy import read_model_description
+    desc = read_model_description(str(fmu)).description or ""
+    words = desc.split("Fixed-step ", 1)
+    return words[1].split()[0] if len(words) > 1 else "?"
 
 
 def run_mujoco(model_name: str, timestep: float, motors, q0, gains, x0, repeats: int = 1):
@@ -184,6 +230,8 @@ def main(argv=None) -> int:
                 best[sub] = min(best[sub], sec)
         fmu_rows = [(sub, best[sub], errors(traj[sub][:, :nq], X_ref[:, :nq], k_fall))
                     for sub in subs]
+        ode_sec = run_ode(model, tmp, x0, hold_vector(model, motors, q0, gains))
+    scheme = fmu_scheme(fmu)
     mj_err = errors(mj_q, mj_ref, k_fall)
 
     print(f"M03, 1 ms communication step, {T_END:g} s (stand, motors off at {T_FALL:g} s); "
@@ -192,10 +240,13 @@ def main(argv=None) -> int:
           f"({mj_sec * 1e6:6.2f} us/step)  err stand {mj_err['stand']:.2e}  "
           f"fall(1-1.5 s) {mj_err['fall']:.2e}  all {mj_err['all']:.2e}  min base.z {mj_q[:, 1].min():.3f} m")
     for sub, sec, err in fmu_rows:
-        print(f"  FMU doStep, semi-implicit Euler, sub-step {sub * 1e3:g} ms: {1 / sec:10.0f} "
+        n_sub = int(np.ceil(H / sub - 1e-12))
+        print(f"  FMU doStep, {scheme}, sub-step {sub * 1e3:g} ms: {1 / sec:10.0f} "
               f"steps/s ({sec * 1e6:6.2f} us/step)  err stand {err['stand']:.2e}  "
               f"fall(1-1.5 s) {err['fall']:.2e}  all {err['all']:.2e}  min base.z "
-              f"{traj[sub][:, 1].min():.3f} m  ratio FMU/MuJoCo {mj_sec / sec:.2f}x")
+              f"{traj[sub][:, 1].min():.3f} m  ratio FMU/MuJoCo {mj_sec / sec:.2f}x  "
+              f"doStep = {sec / ode_sec:.1f} ode evaluations ({sec / n_sub / ode_sec:.1f} per sub-step)")
+    print(f"  bare generated ode evaluation (CasADi C, -O2): {ode_sec * 1e6:.3f} us")
     return 0
 
 
