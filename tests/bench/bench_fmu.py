@@ -10,7 +10,8 @@ here (tests/bench/fmu_step_driver.c) that dlopens the FMI 2 binary and loops fmi
 all 26 states (as locals) with fmi2GetReal after each step — what a master reading its outputs
 does. MuJoCo is driven by ``mujoco.rollout`` (its C loop over mj_step), which also records the
 full state each step. Both run single-threaded; the best of several repetitions is reported
-(the machine is shared). The two models differ in their contact and cable formulations
+(the machine is shared), as the CPU time of the benchmarking process (less disturbed by other
+processes on a loaded machine than the wall clock, which is printed in brackets). The two models differ in their contact and cable formulations
 (MuJoCo's soft constraints vs our penalty contact and slack-capable strands), so each
 trajectory error is against a fine-step run of the same simulator (FMU: solver.substep = 10 us;
 MuJoCo: timestep = 10 us), not against each other.
@@ -51,7 +52,7 @@ def compile_driver(tmp: Path) -> Path:
 
 
 def run_ode(model, tmp: Path, x0, u, repeats: int = REPEATS, n: int = 200000) -> float:
-    """Seconds per bare generated ode evaluation (best of ``repeats``)."""
+    """Seconds per bare generated ode evaluation, [wall, CPU] (each the best of ``repeats``)."""
     import casadi as ca
     from m03_plant.fmu_build import CC
     x, uu, p = (ca.SX.sym(k, m) for k, m in (("x", model.nx), ("u", model.nu), ("p", model.np)))
@@ -68,10 +69,11 @@ def run_ode(model, tmp: Path, x0, u, repeats: int = REPEATS, n: int = 200000) ->
                     str(d / "ode_core.c"), "-o", str(exe), "-lm"], check=True)
     inp = d / "in.bin"
     inp.write_bytes(np.concatenate([x0, u, model.parameter_values()]).astype(float).tobytes())
-    best = float("inf")
+    best = np.array([np.inf, np.inf])
     for _ in range(repeats):
         r = subprocess.run([str(exe), str(inp), str(n)], capture_output=True, text=True, check=True)
-        best = min(best, float(r.stdout.split()[1]))
+        w = r.stdout.split()
+        best = np.minimum(best, [float(w[1]), float(w[3])])
     return best * 1e-9
 
 
@@ -114,14 +116,15 @@ def run_fmu(driver: Path, fmu: Path, substep: float, motors, q0, gains, unzip: P
                  f"{k_fall}:{vr[m + '.enable']}=0"]
     lib = unzip / "binaries" / "linux64" / f"{md.coSimulation.modelIdentifier}.so"
     out = unzip / f"traj_{substep:g}.bin"
-    best = float("inf")
+    best = np.array([np.inf, np.inf])
     for _ in range(repeats):
         r = subprocess.run([str(driver), str(lib), md.guid, repr(H), str(n),
                             ",".join(str(v.valueReference) for v in states), str(out), *sets],
                            capture_output=True, text=True)
         if r.returncode != 0:
             raise RuntimeError(f"FMU driver failed: {r.stderr.strip()}")
-        best = min(best, float(r.stdout.split()[1]))
+        w = r.stdout.split()
+        best = np.minimum(best, [float(w[1]), float(w[3])])
     X = np.fromfile(out).reshape(n + 1, len(states))
     return best * 1e-9, X
 
@@ -170,20 +173,22 @@ def run_mujoco(model_name: str, timestep: float, motors, q0, gains, x0, repeats:
         s2, _ = rollout.rollout(m_fall, d, s1[0, -1], u_fall)
         return np.vstack([state0[None], s1[0], s2[0]])
 
-    best = float("inf")
+    best = np.array([np.inf, np.inf])          # [wall, CPU] seconds per step
     states = None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         states = both_phases()
-        best = min(best, (time.perf_counter() - t0) / (n_stand + n_fall))
+        best = np.minimum(best, [(time.perf_counter() - t0) / (n_stand + n_fall),
+                                 (time.process_time() - c0) / (n_stand + n_fall)])
     if timestep >= 1e-4:
         # rollout's per-call overhead can exceed a plain mj_step loop's: keep MuJoCo's best.
         for _ in range(repeats):
             mujoco.mj_setState(m, d, state0, spec)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for _ in range(n_stand):
                 mujoco.mj_step(m, d)
-            best = min(best, (time.perf_counter() - t0) / n_stand)
+            best = np.minimum(best, [(time.perf_counter() - t0) / n_stand,
+                                     (time.process_time() - c0) / n_stand])
     # FULLPHYSICS state: [time, qpos, qvel, act, ...]
     return best, states[:, 1:1 + nq], states[:, 1 + nq:1 + nq + m.nv]
 
@@ -219,15 +224,15 @@ def main(argv=None) -> int:
         mj_ref = mj_q_fine[::100]
         # Interleaved repetitions, best of each: the machine is shared and its load drifts.
         subs = (1e-3, 5e-4)
-        best = {s: float("inf") for s in subs}
-        mj_sec = float("inf")
+        best = {s: np.array([np.inf, np.inf]) for s in subs}
+        mj_sec = np.array([np.inf, np.inf])
         traj = {}
         for _ in range(REPEATS):
             sec, mj_q, _ = run_mujoco("m03", H, motors, q0, gains, x0)
-            mj_sec = min(mj_sec, sec)
+            mj_sec = np.minimum(mj_sec, sec)
             for sub in subs:
                 sec, traj[sub] = run_fmu(driver, fmu, sub, motors, q0, gains, unzip)
-                best[sub] = min(best[sub], sec)
+                best[sub] = np.minimum(best[sub], sec)
         fmu_rows = [(sub, best[sub], errors(traj[sub][:, :nq], X_ref[:, :nq], k_fall))
                     for sub in subs]
         ode_sec = run_ode(model, tmp, x0, hold_vector(model, motors, q0, gains))
@@ -235,18 +240,22 @@ def main(argv=None) -> int:
     mj_err = errors(mj_q, mj_ref, k_fall)
 
     print(f"M03, 1 ms communication step, {T_END:g} s (stand, motors off at {T_FALL:g} s); "
-          f"best of {REPEATS}; max |q error| over 13 coordinates vs own 10-us reference")
-    print(f"  MuJoCo {mujoco_version()} Euler (best of rollout / mj_step loop): {1 / mj_sec:10.0f} steps/s "
-          f"({mj_sec * 1e6:6.2f} us/step)  err stand {mj_err['stand']:.2e}  "
-          f"fall(1-1.5 s) {mj_err['fall']:.2e}  all {mj_err['all']:.2e}  min base.z {mj_q[:, 1].min():.3f} m")
+          f"best of {REPEATS}; times as CPU time of the benchmarking process (wall clock in "
+          f"brackets); max |q error| over 13 coordinates vs own 10-us reference")
+    print(f"  MuJoCo {mujoco_version()} Euler (best of rollout / mj_step loop): "
+          f"{1 / mj_sec[1]:8.0f} steps/s ({mj_sec[1] * 1e6:6.2f} us/step [{mj_sec[0] * 1e6:6.2f}])  "
+          f"err stand {mj_err['stand']:.2e}  fall(1-1.5 s) {mj_err['fall']:.2e}  "
+          f"all {mj_err['all']:.2e}  min base.z {mj_q[:, 1].min():.3f} m")
     for sub, sec, err in fmu_rows:
         n_sub = int(np.ceil(H / sub - 1e-12))
-        print(f"  FMU doStep, {scheme}, sub-step {sub * 1e3:g} ms: {1 / sec:10.0f} "
-              f"steps/s ({sec * 1e6:6.2f} us/step)  err stand {err['stand']:.2e}  "
+        print(f"  FMU doStep, {scheme}, sub-step {sub * 1e3:g} ms: {1 / sec[1]:8.0f} steps/s "
+              f"({sec[1] * 1e6:6.2f} us/step [{sec[0] * 1e6:6.2f}])  err stand {err['stand']:.2e}  "
               f"fall(1-1.5 s) {err['fall']:.2e}  all {err['all']:.2e}  min base.z "
-              f"{traj[sub][:, 1].min():.3f} m  ratio FMU/MuJoCo {mj_sec / sec:.2f}x  "
-              f"doStep = {sec / ode_sec:.1f} ode evaluations ({sec / n_sub / ode_sec:.1f} per sub-step)")
-    print(f"  bare generated ode evaluation (CasADi C, -O2): {ode_sec * 1e6:.3f} us")
+              f"{traj[sub][:, 1].min():.3f} m  ratio FMU/MuJoCo {mj_sec[1] / sec[1]:.2f}x "
+              f"[{mj_sec[0] / sec[0]:.2f}x]  doStep = {sec[1] / ode_sec[1]:.1f} ode evaluations "
+              f"({sec[1] / n_sub / ode_sec[1]:.1f} per sub-step)")
+    print(f"  bare generated ode evaluation (CasADi C, -O2): {ode_sec[1] * 1e6:.3f} us "
+          f"[{ode_sec[0] * 1e6:.3f}]")
     return 0
 
 

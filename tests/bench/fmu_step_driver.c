@@ -7,7 +7,9 @@
  * OUT_VRS: comma-separated value references recorded after every step (fmi2GetReal, as a master
  * reading its outputs would) and written to OUT_FILE as raw float64 rows, after the timed loop.
  * k:vr=value sets a Real before step k (k = 0: before initialisation ends, i.e. parameters).
- * Prints "ns_per_step <t>" measured with CLOCK_MONOTONIC over the whole stepping loop.
+ * Prints "ns_per_step <t> cpu_ns_per_step <c>": CLOCK_MONOTONIC (wall) and
+ * CLOCK_PROCESS_CPUTIME_ID (this process's CPU time, less disturbed by a loaded machine) over the
+ * whole stepping loop.
  */
 #define _POSIX_C_SOURCE 200809L
 #include <dlfcn.h>
@@ -71,7 +73,8 @@ int main(int argc, char **argv) {
     if (fmi2EnterInitializationMode(c) != fmi2OK || fmi2ExitInitializationMode(c) != fmi2OK) return 3;
     if (nOut && fmi2GetReal(c, out, nOut, rec) != fmi2OK) return 3;
 
-    struct timespec t0, t1;
+    struct timespec t0, t1, c0, c1;
+    clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &c0);
     clock_gettime(CLOCK_MONOTONIC, &t0);
     for (long k = 0; k < n; k++) {
         for (int i = 0; i < nSet; i++)
@@ -83,8 +86,10 @@ int main(int argc, char **argv) {
         if (nOut) fmi2GetReal(c, out, nOut, rec + (size_t)(k + 1) * nOut);
     }
     clock_gettime(CLOCK_MONOTONIC, &t1);
+    clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &c1);
     const double ns = ((double)(t1.tv_sec - t0.tv_sec) * 1e9 + (double)(t1.tv_nsec - t0.tv_nsec)) / (double)n;
-    printf("ns_per_step %.3f\n", ns);
+    const double cpu = ((double)(c1.tv_sec - c0.tv_sec) * 1e9 + (double)(c1.tv_nsec - c0.tv_nsec)) / (double)n;
+    printf("ns_per_step %.3f cpu_ns_per_step %.3f\n", ns, cpu);
 
     FILE *f = fopen(argv[6], "wb");
     if (!f) return 5;

@@ -5,8 +5,9 @@
  *
  *   ode_eval_driver IN_FILE N        IN_FILE: raw float64 x[NX], u[NU], p[NP]
  *
- * Prints "ns_per_eval <t>" (CLOCK_MONOTONIC over N evaluations at the same point; the result
- * is summed so that no call can be dropped) and the checksum.
+ * Prints "ns_per_eval <t> cpu_ns_per_eval <c> checksum <s>": CLOCK_MONOTONIC and
+ * CLOCK_PROCESS_CPUTIME_ID over N evaluations at the same point (the result is summed so that no
+ * call can be dropped).
  */
 #define _POSIX_C_SOURCE 200809L
 #include <stdio.h>
@@ -31,14 +32,17 @@ int main(int argc, char **argv) {
     casadi_real *w = malloc(sizeof(casadi_real) * (size_t)(sz_w + 1));
     arg[0] = x; arg[1] = u; arg[2] = p; res[0] = xdot;
     double sum = 0;
-    struct timespec t0, t1;
+    struct timespec t0, t1, c0, c1;
+    clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &c0);
     clock_gettime(CLOCK_MONOTONIC, &t0);
     for (long k = 0; k < n; k++) {
         if (ode(arg, res, iw, w, 0) != 0) return 3;
         sum += xdot[NX - 1];
     }
     clock_gettime(CLOCK_MONOTONIC, &t1);
-    printf("ns_per_eval %.3f checksum %.6g\n",
-           ((double)(t1.tv_sec - t0.tv_sec) * 1e9 + (double)(t1.tv_nsec - t0.tv_nsec)) / (double)n, sum);
+    clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &c1);
+    printf("ns_per_eval %.3f cpu_ns_per_eval %.3f checksum %.6g\n",
+           ((double)(t1.tv_sec - t0.tv_sec) * 1e9 + (double)(t1.tv_nsec - t0.tv_nsec)) / (double)n,
+           ((double)(c1.tv_sec - c0.tv_sec) * 1e9 + (double)(c1.tv_nsec - c0.tv_nsec)) / (double)n, sum);
     return 0;
 }
