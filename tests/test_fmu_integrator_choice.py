@@ -140,3 +140,38 @@ def test_default_scheme_is_cheaper_than_rk4_with_margin(m03):
     sie_cost = make_step_function(model, "semi_implicit_euler").n_instructions()
     assert math.ceil(H / DEFAULT_SUBSTEP) * step_cost < rk4_cost, (step_cost, rk4_cost)
     assert step_cost < 0.8 * sie_cost, (step_cost, sie_cost)
+
+
+def test_default_step_is_its_definition(m03):
+    """One step of the generated scheme against the formula in m03_plant.integrators evaluated
+    independently with numpy: M, Q, the contacts' Q_c and h from the model's functions at the
+    drift point, the velocity Jacobians by central finite differences (not CasADi's AD), the
+    kick by numpy's pivoting LU — at a standing state given random velocities (feet in
+    contact and sliding, so that every term of the kick acts)."""
+    model, _, p, x0, u = m03
+    nq = len(model.coordinates)
+    rng = np.random.default_rng(3)
+    x = x0.copy()
+    x[nq:2 * nq] = 0.05 * rng.standard_normal(nq)
+    h = DEFAULT_SUBSTEP
+    q, v = x[:nq], x[nq:2 * nq]
+    qm = q + 0.5 * h * v
+    f = model.functions
+    num = lambda F, *a: np.array(F(*a)).ravel()                       # noqa: E731
+    Q = lambda vv: num(f["generalized_force"], np.concatenate([qm, vv]), u, p)   # noqa: E731
+    Qc = lambda vv: num(f["contact_force"], np.concatenate([qm, vv]), u, p)      # noqa: E731
+    eps = 1e-6
+    D_c, D_o = np.zeros((nq, nq)), np.zeros((nq, nq))
+    for j in range(nq):
+        e = np.zeros(nq)
+        e[j] = eps
+        dc = (Qc(v + e) - Qc(v - e)) / (2 * eps)
+        D_c[:, j], D_o[:, j] = dc, (Q(v + e) - Q(v - e)) / (2 * eps) - dc
+    assert np.abs(D_c).max() > 1e3                                  # the contacts really act
+    M = np.array(f["mass_matrix"](qm, p))
+    r = Q(v) - num(f["bias"], qm, v, p)
+    v_next = v + np.linalg.solve(M - h * (D_c + 0.5 * D_o), h * r)
+    expected = np.concatenate([qm + 0.5 * h * v_next, v_next])
+    got = np.array(make_step_function(model, DEFAULT_SCHEME)(x, u, p, h)).ravel()
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-9 * (1 + np.abs(expected).max()))
+    assert np.abs(got[nq:] - v).max() > 1e-4                        # a step that moved

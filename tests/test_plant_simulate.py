@@ -93,3 +93,32 @@ def test_jit_step_function_gives_the_same_trajectory(dp):
     a = simulate(dp, 0.5, 0.01, inputs=u, substeps=2)
     b = simulate(dp, 0.5, 0.01, inputs=u, step_function=jit_step_function(dp, "rk4", 2))
     np.testing.assert_allclose(b.states, a.states, rtol=0, atol=1e-13)
+
+
+def test_sparse_solve_matches_a_dense_solver():
+    """integrators.sparse_solve (pivot-free elimination over the structural non-zeros, the
+    FMU kick's solver) against numpy's LU with pivoting, on a block-arrow pattern like M03's
+    kick matrix (a 3-coordinate base coupled to two 5-coordinate legs) with a positive definite
+    symmetric part and a non-symmetric perturbation; a structurally zero pivot is refused."""
+    from m03_plant.integrators import sparse_solve
+    n, legs = 13, ((3, 8), (8, 13))
+    mask = np.zeros((n, n), bool)
+    mask[:3, :3] = True
+    for a, b in legs:
+        mask[a:b, a:b] = mask[:3, a:b] = mask[a:b, :3] = True
+    rng = np.random.default_rng(7)
+    rows, cols = np.nonzero(mask)
+    sp = ca.Sparsity.triplet(n, n, rows.tolist(), cols.tolist())
+    nz_rows, nz_cols = (np.array(a) for a in sp.get_triplet())   # CasADi's non-zero order
+    A = ca.SX.sym("A", sp)
+    b = ca.SX.sym("b", n)
+    f = ca.Function("f", [A, b], [sparse_solve(A, b)])
+    for _ in range(5):
+        L = rng.standard_normal((n, n)) * mask
+        K = L @ L.T * mask + n * np.eye(n) + 0.3 * rng.standard_normal((n, n)) * mask
+        rhs = rng.standard_normal(n)
+        x = np.array(f(ca.DM(sp, K[nz_rows, nz_cols]), rhs)).ravel()
+        np.testing.assert_allclose(x, np.linalg.solve(K, rhs), rtol=1e-12, atol=1e-12)
+    Z = ca.SX.sym("Z", ca.Sparsity.triplet(2, 2, [0, 1], [1, 0]))
+    with pytest.raises(ValueError, match="structurally zero pivot"):
+        sparse_solve(Z, ca.SX.sym("c", 2))
