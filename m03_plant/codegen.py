@@ -41,7 +41,7 @@ from .framework import PlantModel
 #: those tunable parameters), so explicit schemes live on a stability margin those parameters
 #: move. The semi-implicit Verlet step treats them by backward Euler (stable at any step), the
 #: motors' and cables' damping by the trapezoidal rule and the springs in the symplectic
-#: Verlet frame (second order there: at 0.5 ms its standing error is 5x below the former
+#: Verlet frame (second order there: at 0.5 ms its standing error is about 6x below the
 #: semi-implicit Euler's), and it needs no inverse mass matrix, so it costs about half a
 #: semi-implicit Euler step. Its position update keeps the stiffest spring (contact,
 #: omega ~ 1.2e3 rad/s) stable up to h < 2/omega = 1.7 ms: 0.5 ms leaves a margin above 3.
