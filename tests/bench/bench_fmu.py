@@ -20,7 +20,12 @@ The bare generated dynamics evaluation xdot = ode(x, u, p) (CasADi C with the FM
 same -O2, timed by tests/bench/ode_eval_driver.c at the standing state) is measured too, so that
 the FMU step can be stated as a multiple of it (how close the step is to that limit).
 
-Usage: python tests/bench/bench_fmu.py --fmu-dir build/fmu
+``--callgrind`` adds a load-independent cross-check: valgrind (callgrind) machine-instruction
+counts per 1 ms step on the standing phase, the FMU's doStep + 26 state reads (driver above) and
+MuJoCo's step (``mujoco.rollout`` in a child Python), each as the difference of a 1500- and a
+500-step run (so start-up cancels); takes a few minutes.
+
+Usage: python tests/bench/bench_fmu.py --fmu-dir build/fmu [--callgrind]
 """
 from __future__ import annotations
 
@@ -193,6 +198,64 @@ def run_mujoco(model_name: str, timestep: float, motors, q0, gains, x0, repeats:
     return best, states[:, 1:1 + nq], states[:, 1 + nq:1 + nq + m.nv]
 
 
+def _callgrind_refs(cmd: list[str]) -> int:
+    """Instructions executed by ``cmd`` under valgrind's callgrind (its "I refs" total)."""
+    r = subprocess.run(["valgrind", "--tool=callgrind", "--callgrind-out-file=/dev/null", *cmd],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"callgrind of {cmd[0]} failed: {r.stderr.strip()[-400:]}")
+    for line in r.stderr.splitlines():
+        if "refs:" in line:
+            return int(line.split()[-1].replace(",", ""))
+    raise RuntimeError(f"no instruction count in callgrind's output for {cmd[0]}")
+
+
+def callgrind_per_step(driver: Path, fmu: Path, motors, q0, gains, unzip: Path,
+                       counts=(500, 1500)) -> tuple[float, float]:
+    """(FMU, MuJoCo) machine instructions per 1 ms step, standing with the motors holding."""
+    from fmpy import read_model_description
+    md = read_model_description(str(fmu))
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    states = ",".join(str(v.valueReference) for v in md.modelVariables if v.name.startswith("state."))
+    sets = [f"0:{vr['solver.substep']}={read_start(md, 'solver.substep')!r}"]
+    for m, q, (kp, kd) in zip(motors, q0, gains):
+        sets += [f"0:{vr[m + '.p_des']}={q!r}", f"0:{vr[m + '.kp']}={kp!r}",
+                 f"0:{vr[m + '.kd']}={kd!r}", f"0:{vr[m + '.enable']}=1"]
+    lib = unzip / "binaries" / "linux64" / f"{md.coSimulation.modelIdentifier}.so"
+    fmu_refs = [_callgrind_refs([str(driver), str(lib), md.guid, repr(H), str(n), states,
+                                 str(unzip / "cg.bin"), *sets]) for n in counts]
+    mj_refs = [_callgrind_refs([sys.executable, str(Path(__file__).resolve()), "--mujoco-rollout",
+                                str(n)]) for n in counts]
+    dn = counts[1] - counts[0]
+    return (fmu_refs[1] - fmu_refs[0]) / dn, (mj_refs[1] - mj_refs[0]) / dn
+
+
+def read_start(md, name: str) -> float:
+    return float(next(v.start for v in md.modelVariables if v.name == name))
+
+
+def mujoco_rollout_only(n: int) -> None:
+    """``n`` MuJoCo steps of the benchmark's standing phase in one ``rollout`` call (the child
+    process that ``--callgrind`` counts)."""
+    import mujoco
+    from mujoco import rollout
+    from m03_plant import mjcf, models
+    motors, q0, gains, x0 = stand_setpoints(models.build("m03"))
+    m = mujoco.MjModel.from_xml_string(mjcf.generate("m03", timestep=H))
+    d = mujoco.MjData(m)
+    d.qpos[:] = x0[:m.nq]
+    mujoco.mj_forward(m, d)
+    for a, q, (kp, kd) in zip([m.actuator(name).id for name in motors], q0, gains):
+        d.ctrl[a] = q
+        m.actuator_gainprm[a, 0] = kp
+        m.actuator_biasprm[a, 1] = -kp
+        m.actuator_biasprm[a, 2] = -kd
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    s0 = np.empty(mujoco.mj_stateSize(m, spec))
+    mujoco.mj_getState(m, d, s0, spec)
+    rollout.rollout(m, d, s0, np.tile(d.ctrl.copy(), (n, 1)))
+
+
 def errors(q, q_ref, k_fall):
     """Max |q error| over the standing phase, the first 0.5 s of the fall (before the chaotic
     tumbling after the first impacts, where any two simulations part ways), and the whole run."""
@@ -205,7 +268,13 @@ def errors(q, q_ref, k_fall):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--fmu-dir", type=Path, default=ROOT / "build" / "fmu")
+    ap.add_argument("--callgrind", action="store_true",
+                    help="also count machine instructions per step with valgrind (minutes)")
+    ap.add_argument("--mujoco-rollout", type=int, default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    if a.mujoco_rollout is not None:
+        mujoco_rollout_only(a.mujoco_rollout)
+        return 0
     fmu = a.fmu_dir / "m03_fmi2.fmu"
     if not fmu.is_file():
         print(f"bench_fmu: {fmu} missing; run `make fmu`", file=sys.stderr)
@@ -236,6 +305,7 @@ def main(argv=None) -> int:
         fmu_rows = [(sub, best[sub], errors(traj[sub][:, :nq], X_ref[:, :nq], k_fall))
                     for sub in subs]
         ode_sec = run_ode(model, tmp, x0, hold_vector(model, motors, q0, gains))
+        cg = callgrind_per_step(driver, fmu, motors, q0, gains, unzip) if a.callgrind else None
     scheme = fmu_scheme(fmu)
     mj_err = errors(mj_q, mj_ref, k_fall)
 
@@ -256,6 +326,9 @@ def main(argv=None) -> int:
               f"({sec[1] / n_sub / ode_sec[1]:.1f} per sub-step)")
     print(f"  bare generated ode evaluation (CasADi C, -O2): {ode_sec[1] * 1e6:.3f} us "
           f"[{ode_sec[0] * 1e6:.3f}]")
+    if cg is not None:
+        print(f"  callgrind, standing, default solver.substep: FMU doStep + 26 reads {cg[0]:.0f} "
+              f"instructions, MuJoCo step {cg[1]:.0f}: ratio {cg[1] / cg[0]:.2f}x")
     return 0
 
 
