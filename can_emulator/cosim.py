@@ -793,9 +793,9 @@ def _progress(enabled: bool, total: float):
         from tqdm import tqdm
     except ImportError:
         return None
-    return tqdm(total=total, unit="sim s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} sim s "
-                                                       "[{elapsed}<{remaining}]",
-                file=sys.stderr)
+    # disable=None: no bar when stderr is not a terminal (CI logs, pipes)
+    return tqdm(total=total, unit="sim s", disable=None, mininterval=0.5, file=sys.stderr,
+                bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} sim s [{elapsed}<{remaining}]")
 
 
 # --------------------------------------------------------------------------------------------
