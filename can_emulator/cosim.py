@@ -452,6 +452,7 @@ class CoSimulation:
         self.t_joined = self.cpu_joined = None
         self.left_at_ns = None       # bus time the controller's connection closed
         self.all_left = False
+        self.loop_wall = self.loop_cpu = self.startup_wall = None   # set by the loop
         self._row = 0
         self._rows_total = 0
         self.participants: dict[str, dict] = {}
@@ -503,7 +504,8 @@ class CoSimulation:
             self._end(f"master failed: {type(exc).__name__}: {exc}", early=True)
         finally:
             wall = time.monotonic() - t_wall0
-            self.loop_wall = getattr(self, "loop_wall", wall)
+            if self.loop_wall is None:   # the loop never ran (or failed): the whole attempt
+                self.loop_wall = wall
             if proc is not None:
                 self.participants["controller"].update(_stop_process(
                     proc, self.opt.controller_exit_timeout))
@@ -586,7 +588,7 @@ class CoSimulation:
 
     # -- the run folder --------------------------------------------------------------------------
     def _finish(self, out: Path, wall: float) -> dict:
-        sim_t = getattr(self, "k", 0) * self.h
+        sim_t = self.k * self.h
         files = {}
         if hasattr(self, "_sig_file"):
             self._flush_signals()
@@ -622,10 +624,10 @@ class CoSimulation:
             "fmu": str(self.fmu_path),
             "master_step_s": self.h,
             "simulated_time_s": sim_t,
-            "wall_time_s": getattr(self, "loop_wall", wall),
-            "real_time_factor": (sim_t / self.loop_wall) if getattr(self, "loop_wall", 0) else None,
-            "master_cpu_time_s": getattr(self, "loop_cpu", None),
-            "startup_wall_time_s": getattr(self, "startup_wall", None),
+            "wall_time_s": self.loop_wall,
+            "real_time_factor": (sim_t / self.loop_wall) if self.loop_wall else None,
+            "master_cpu_time_s": self.loop_cpu,
+            "startup_wall_time_s": self.startup_wall,
             "frames": stats["frames"] if stats else 0,
             "bus_load": stats.get("bus_load") if stats else None,
             "latency_command_to_reply_s": self._latency.summary() | {"n": self._latency.n},
