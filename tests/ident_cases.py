@@ -83,3 +83,45 @@ def excess_explained(rep: dict) -> tuple[str, float]:
     s = max(base, key=lambda k: base[k] / max(orc[k], 1e-12))
     ex = base[s] - orc[s]
     return s, (base[s] - fin[s]) / ex if ex > 0 else 1.0
+
+
+def sp_signals(noise_scale: float = 1.0) -> dict:
+    """The simple pendulum's measured signals with the AK noise scaled by ``noise_scale``."""
+    return {"joint1.q": ak_signal("rad", noise_scale=noise_scale),
+            "joint1.dq": ak_signal("rad/s", noise_scale=noise_scale),
+            "joint1.tau_cmd": ak_signal("N*m", spikes=10, spike_size=10.0, noise_scale=noise_scale)}
+
+
+# the issue's window cases: 500 Hz simple-pendulum logs, one undeclared effect each
+WINDOW_EFFECTS = {
+    "stribeck": ("stribeck_friction", "joint1", {"fc": 0.05, "fs": 0.4, "vs": 0.6}),
+    "delay": ("time_delay", "joint1", {"T": 0.012}),
+    "offset": ("torque_offset", "joint1", {"tau0": 0.11}),
+}
+
+
+def window_case(folder: Path, effect: str, noise_scale: float, t_end: float, window_s, seed: int = 1) -> dict:
+    """One run of the window sweep: the simple pendulum with the undeclared ``WINDOW_EFFECTS``
+    entry, AK noise × ``noise_scale``, ``t_end`` s at 500 Hz, filter window ``window_s`` (s, or
+    "auto"). Returns the held-out torque RMS of the fitted declared model, the final model and
+    the oracle (truth model through the same preprocessing), the effects added, the window."""
+    import tomllib
+
+    e, w, p = WINDOW_EFFECTS[effect]
+    folder.mkdir(parents=True, exist_ok=True)
+    sig = sp_signals(noise_scale)
+    orig = PLANTS["simple_pendulum"]
+    PLANTS["simple_pendulum"] = (sig, *orig[1:])
+    try:
+        log, mp = make_case(folder, "simple_pendulum", [(e, w, p)], seed=seed, t_end=t_end,
+                            window_s=None if window_s == "auto" else float(window_s))
+    finally:
+        PLANTS["simple_pendulum"] = orig
+    doc = tomllib.loads(mp.read_text())
+    assert window_s != "auto" or "window_s" not in doc.get("filter", {})
+    rep = run("simple_pendulum", log, mp, out=None, figures=False)
+    s = "joint1.tau_cmd"
+    return {"base": rep["baseline"]["holdout_rms"][s], "final": rep["final"]["holdout_rms"][s],
+            "oracle": rep["reference"]["model_holdout_rms"][s],
+            "added": [(st["effect"], st["where"]) for st in rep["steps"]],
+            "window_s": rep["preprocessing"]["savgol_window"] * rep["preprocessing"]["dt"]}

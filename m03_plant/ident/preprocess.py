@@ -8,22 +8,37 @@
 2. **Resampling** to a uniform grid at the median sampling interval of the time base, over the span
    every signal covers, by linear interpolation (non-uniform and multi-rate logs allowed).
 3. **Smoothing and derivatives** by Savitzky–Golay filtering (``scipy.signal.savgol_filter``,
-   polynomial order ``polyorder`` = 3, window ``window_s`` = 0.05 s, ``mode='interp'``): zero
-   phase, and the *same* filter on every signal, so states, inputs and estimated derivatives carry
-   the same (small) filter distortion and no relative delay. First and second derivatives come from
-   the same fit. Quantisation (e.g. the MIT protocol's 3.8e-4 rad) is noise this filter averages out.
+   polynomial order ``polyorder`` = 3, ``mode='interp'``): zero phase, and the *same* filter on
+   every signal, so states, inputs and estimated derivatives carry the same (small) filter
+   distortion and no relative delay. First and second derivatives come from the same fit.
+   Quantisation (e.g. the MIT protocol's 3.8e-4 rad) is noise this filter averages out.
+4. **The window is chosen from the data** (``window_s = "auto"``, the default; a number in
+   ``[filter] window_s`` overrides it) by :func:`choose_window`: for each signal whose derivative
+   enters the residual (a position differentiated twice for an acceleration, a rate once) the mean
+   squared error of that derivative is predicted for every candidate window as
+   ``bias² + variance``: the variance is ``σ²·Σc_k²`` (the filter's noise gain, ``c`` its
+   coefficients, ``σ`` the signal's white-noise level estimated from its third differences,
+   ``1.4826·MAD(Δ³x)/√20``), the bias is ``M_j(w)²·mean(x⁽ʲ⁾²)`` (``M_j`` the filter's first
+   non-vanishing moment ``Σc_k(kΔt)ʲ/j!``: j = 4 for a second derivative, 5 for a first, of the
+   cubic filter), with ``mean(x⁽ʲ⁾²)`` estimated from the data by a pilot Savitzky–Golay
+   derivative (order j+1) at the narrowest window whose noise share is below a fifth, minus that
+   noise share. The window minimising the sum of the signals' relative errors (each divided by
+   its derivative's mean square) is chosen — the classic plug-in bandwidth of local polynomial
+   regression (Fan & Gijbels 1996, ch. 4; Ruppert, Sheather & Wand 1995). Every number of the
+   choice goes to the report.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.ndimage import median_filter
-from scipy.signal import savgol_filter
+from scipy.signal import savgol_coeffs, savgol_filter
 
 from .errors import DataError
 
-DEFAULTS = {"window_s": 0.05, "polyorder": 3, "spike_sigma": 4.0, "spike_halfwidth": 3,
+DEFAULTS = {"window_s": "auto", "polyorder": 3, "spike_sigma": 4.0, "spike_halfwidth": 3,
             "despike": True, "min_samples": 200, "min_windows": 20}
 
 
@@ -40,6 +55,7 @@ class Prepared:
     d2: dict[str, np.ndarray]
     spikes: dict[str, int] = field(default_factory=dict)
     settings: dict = field(default_factory=dict)
+    window_choice: dict = field(default_factory=dict)
 
 
 def quantum(v: np.ndarray) -> float:
@@ -75,13 +91,117 @@ def hampel(v: np.ndarray, halfwidth: int, n_sigma: float) -> tuple[np.ndarray, i
     return out, int(spikes.sum())
 
 
-def prepare(series: dict[str, tuple[np.ndarray, np.ndarray]], settings: dict | None = None) -> Prepared:
-    """Despike, resample and smooth; DataError if the common span is too short for the filter."""
+FALLBACK_WINDOW_S = 0.05   # without signals to choose for (no derivative enters the residual)
+PILOT_NOISE_SHARE = 0.2    # pilot derivative: narrowest window whose noise share is below this
+MAX_WINDOW_S = 1.0         # candidate windows up to this (and to a 25th of the log)
+
+
+def noise_sigma(v: np.ndarray) -> float:
+    """White-noise standard deviation of a uniformly sampled signal from its third differences
+    (variance 20·σ² for white noise; a smooth signal's own third difference is small at rig
+    sampling rates): 1.4826·MAD(Δ³v)/√20, robust to the spikes that escape despiking."""
+    d3 = np.diff(np.asarray(v, float), 3)
+    if d3.size < 10:
+        return 0.0
+    return float(1.4826 * np.median(np.abs(d3 - np.median(d3))) / math.sqrt(20.0))
+
+
+def _coeffs(w: int, order: int, deriv: int, dt: float) -> np.ndarray:
+    return savgol_coeffs(w, order, deriv=deriv, delta=dt, use="dot")
+
+
+def _moment(c: np.ndarray, dt: float, order: int, deriv: int) -> tuple[int, float]:
+    """The filter's first non-vanishing moment beyond its order, (j, Σ c_k (k dt)^j / j!): a
+    centred window's coefficients are even or odd in k as ``deriv`` is, so the moments of the
+    other parity vanish: j = order+1 when order+1-deriv is even, else order+2."""
+    h = (c.size - 1) // 2
+    k = np.arange(-h, h + 1) * dt
+    j = order + 1 if (order + 1 - deriv) % 2 == 0 else order + 2
+    return j, float(np.sum(c * k ** j)) / math.factorial(j)
+
+
+def _windows(n: int, dt: float, polyorder: int) -> list[int]:
+    lo = max(polyorder + 2, 5) | 1
+    hi = max(lo, min(n // 25, int(round(MAX_WINDOW_S / dt))) | 1)
+    ws = sorted({int(round(x)) | 1 for x in np.geomspace(lo, hi, 40)})
+    return [w for w in ws if lo <= w <= hi]
+
+
+def _pilot_power(v: np.ndarray, dt: float, j: int, sigma: float, windows: list[int]) -> dict:
+    """mean((x^(j))²) of the noise-free signal: a Savitzky–Golay j-th derivative (order j+1) at
+    the narrowest window whose noise share (σ²·Σc²) is below PILOT_NOISE_SHARE of its mean
+    square, minus that share."""
+    order = j + 1
+    out = {"deriv": j, "window": None, "power": 0.0}
+    for w in windows:
+        if w <= order + 1:
+            continue
+        c = _coeffs(w, order, j, dt)
+        e = savgol_filter(v, w, order, deriv=j, delta=dt, mode="interp")[w:-w]
+        if e.size < 10:
+            break
+        ms = float(np.mean(e ** 2))
+        noise = sigma ** 2 * float(np.sum(c ** 2))
+        if ms > 0 and noise <= PILOT_NOISE_SHARE * ms:
+            out.update(window=w, power=ms - noise, noise_share=noise / ms)
+            return out
+    return out
+
+
+def choose_window(grid_values: dict[str, np.ndarray], dt: float, targets: dict[str, int],
+                  polyorder: int = 3) -> tuple[int, dict]:
+    """The Savitzky–Golay window (samples) minimising the predicted mean squared error of the
+    derivatives ``targets`` = {signal: derivative order} (rule in the module docstring), and
+    every number of the choice."""
+    n = min(v.size for v in grid_values.values())
+    ws = _windows(n, dt, polyorder)
+    per = {}
+    total = np.zeros(len(ws))
+    for name, nu in targets.items():
+        v = grid_values[name]
+        sigma = noise_sigma(v)
+        j, _ = _moment(_coeffs(ws[-1], polyorder, nu, dt), dt, polyorder, nu)
+        pilot = _pilot_power(v, dt, j, sigma, ws)
+        ref = _pilot_power(v, dt, nu, sigma, ws)   # the derivative's own mean square (the scale)
+        mse = []
+        for w in ws:
+            c = _coeffs(w, polyorder, nu, dt)
+            _, m = _moment(c, dt, polyorder, nu)
+            mse.append(m ** 2 * pilot["power"] + sigma ** 2 * float(np.sum(c ** 2)))
+        mse = np.array(mse)
+        scale = ref["power"] if ref["power"] > 0 else max(float(np.max(mse)), 1e-300)
+        total += mse / scale
+        k = int(np.argmin(mse))
+        per[name] = {"derivative": nu, "noise_sigma": sigma, "bias_derivative": j,
+                     "bias_derivative_ms": pilot["power"], "pilot_window": pilot["window"],
+                     "derivative_ms": ref["power"], "best_window": ws[k],
+                     "best_window_s": ws[k] * dt, "predicted_rel_rms": math.sqrt(mse[k] / scale)}
+    k = int(np.argmin(total))
+    w = ws[k]
+    info = {"rule": "plug-in: minimise the predicted bias^2 + variance of the derivatives entering "
+                    "the residual (preprocess.choose_window)",
+            "window": w, "window_s": w * dt, "signals": per,
+            "candidates_s": [x * dt for x in ws],
+            "predicted_rel_rms": [math.sqrt(max(t, 0.0) / max(len(targets), 1)) for t in total]}
+    return w, info
+
+
+def prepare(series: dict[str, tuple[np.ndarray, np.ndarray]], settings: dict | None = None,
+            targets: dict[str, int] | None = None) -> Prepared:
+    """Despike, resample and smooth; DataError if the common span is too short for the filter.
+
+    ``targets`` = {signal: derivative order}: the derivatives that enter the residual, for which
+    the window is chosen when ``window_s`` is "auto" (without targets: FALLBACK_WINDOW_S)."""
     s = dict(DEFAULTS)
     s.update(settings or {})
     unknown = set(s) - set(DEFAULTS)
     if unknown:
         raise DataError(f"unknown [filter] setting(s) {sorted(unknown)}; known: {sorted(DEFAULTS)}")
+    auto = isinstance(s["window_s"], str)
+    if auto and s["window_s"] != "auto":
+        raise DataError(f"[filter] window_s = {s['window_s']!r}: give a number of seconds or \"auto\"")
+    if not auto and not (isinstance(s["window_s"], (int, float)) and s["window_s"] > 0):
+        raise DataError(f"[filter] window_s = {s['window_s']!r}: must be a positive number of seconds")
     spikes = {}
     clean = {}
     for name, (t, v) in series.items():
@@ -96,18 +216,29 @@ def prepare(series: dict[str, tuple[np.ndarray, np.ndarray]], settings: dict | N
         raise DataError("log too short: the mapped signals share no common time span")
     dt = float(min(dts))
     n = int(np.floor((t1 - t0) / dt + 1e-9)) + 1
-    window = int(round(s["window_s"] / dt)) | 1
+    grid = t0 + dt * np.arange(n)
+    raw = {name: np.interp(grid, t, v) for name, (t, v) in clean.items()}
+    choice: dict = {}
+    if not auto:
+        window = int(round(s["window_s"] / dt)) | 1
+        choice = {"rule": "[filter] window_s (override)", "window_s": float(s["window_s"])}
+    elif targets and n >= 25 * (max(int(s["polyorder"]) + 2, 5) | 1):
+        bad = [k for k in targets if k not in raw]
+        if bad:
+            raise DataError(f"window choice: signal(s) {bad} not in the log's mapped signals")
+        window, choice = choose_window(raw, dt, targets, int(s["polyorder"]))
+    else:
+        window = int(round(FALLBACK_WINDOW_S / dt)) | 1
+        choice = {"rule": f"no derivative to choose for: fixed {FALLBACK_WINDOW_S} s", "window_s": FALLBACK_WINDOW_S}
     window = max(window, int(s["polyorder"]) + 2 | 1)
     need = max(int(s["min_samples"]), int(s["min_windows"]) * window)
     if n < need:
         raise DataError(f"log too short: {n} samples at dt = {dt:.4g} s ({(n - 1) * dt:.3g} s) on the "
                         f"common time base; need at least {need} (= max(min_samples, min_windows x "
                         f"Savitzky-Golay window of {window} samples))")
-    grid = t0 + dt * np.arange(n)
     value, d1, d2 = {}, {}, {}
-    for name, (t, v) in clean.items():
-        vg = np.interp(grid, t, v)
+    for name, vg in raw.items():
         value[name] = savgol_filter(vg, window, int(s["polyorder"]), deriv=0, mode="interp")
         d1[name] = savgol_filter(vg, window, int(s["polyorder"]), deriv=1, delta=dt, mode="interp")
         d2[name] = savgol_filter(vg, window, int(s["polyorder"]), deriv=2, delta=dt, mode="interp")
-    return Prepared(grid - t0, dt, window, int(s["polyorder"]), value, d1, d2, spikes, s)
+    return Prepared(grid - t0, dt, window, int(s["polyorder"]), value, d1, d2, spikes, s, choice)

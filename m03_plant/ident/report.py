@@ -52,6 +52,7 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
         f"Resampled to a uniform grid, dt = {prep.dt:.6g} s, by linear interpolation; Savitzky-Golay "
         f"smoothing and derivatives (order {prep.polyorder}, window {prep.window} samples = "
         f"{prep.window * prep.dt:.4g} s) applied identically to every signal.",
+        "Filter window: " + _window_note(prep.window_choice, prep.dt),
         f"Formulation: equation error on the plant's own ode (see m03_plant.ident.fit); states from "
         f"data: " + ", ".join(f"{k} <- {v.kind}{' ' + v.source if v.source else ''}"
                               for k, v in eq.sources.items()) + ".",
@@ -97,6 +98,7 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
         "preprocessing": {"dt": prep.dt, "n_samples": int(prep.t.size), "duration": float(prep.t[-1]),
                           "savgol_window": prep.window, "savgol_polyorder": prep.polyorder,
                           "spikes_replaced": prep.spikes, "settings": prep.settings,
+                          "window_choice": prep.window_choice,
                           "residual_stride": eq.stride},
         "holdout": {"scheme": "10 time blocks, blocks 2,5,8 held out",
                     "n_eval_fit": int((~summary["mask"]).sum()), "n_eval_holdout": int(summary["mask"].sum())},
@@ -129,6 +131,19 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
         "max_steps": loop.max_steps,
     }
     return _jsonable(rep)
+
+
+def _window_note(ch: dict, dt: float) -> str:
+    """Why the Savitzky-Golay window is what it is (preprocess.choose_window), in one sentence."""
+    if "signals" not in ch:
+        return ch.get("rule", "") + "."
+    parts = [f"{k}: derivative {v['derivative']}, noise sigma {v['noise_sigma']:.3g}, mean square of its "
+             f"{v['bias_derivative']}th derivative {v['bias_derivative_ms']:.3g} (pilot window "
+             f"{v['pilot_window']} samples), alone best at {v['best_window_s']:.4g} s "
+             f"(predicted relative RMS error {v['predicted_rel_rms']:.3g})" for k, v in ch["signals"].items()]
+    return (f"{ch['window_s']:.4g} s chosen from the data ({ch['rule']}; candidates "
+            f"{ch['candidates_s'][0]:.3g}..{ch['candidates_s'][-1]:.3g} s; [filter] window_s overrides): "
+            + "; ".join(parts) + ".")
 
 
 def _jsonable(o):

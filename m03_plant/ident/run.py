@@ -15,7 +15,7 @@ from .errors import IdentError, MapError, PlantError
 from .fit import EquationError
 from .loop import MAX_STEPS, Loop, holdout_mask, rms_by_signal
 from .plants import PlantSource
-from .preprocess import prepare
+from .preprocess import FALLBACK_WINDOW_S, prepare
 from .report import build_report, write_outputs
 
 
@@ -45,14 +45,19 @@ def run(plant: str, data: str | Path, columns: str | Path, params: str | Path | 
     known = {v.name: v.unit for v in (*base_model.states, *base_model.inputs, *base_model.outputs)}
     data_mod.check_signals(cmap, known)
     log_ = data_mod.read_log(data, cmap, known)
-    prep = prepare(log_.series, cmap.filter)
     fit_opts = dict(cmap.fit)
     unknown = set(fit_opts) - {"free", "derive", "effects", "max_steps", "candidates"}
     if unknown:
         raise MapError(f"column map {cmap.path}: unknown [fit] key(s) {sorted(unknown)}; known: "
                        f"free, derive, effects, max_steps, candidates")
     derive = tuple(fit_opts.get("derive", ()))
-    eq_probe = EquationError(base_model, prep, cmap.constants, derive)
+    # which derivatives of which signals enter the residual decides the filter window (chosen from
+    # the data unless the map's [filter] window_s overrides it): a probe on a fixed window
+    probe_settings = {**cmap.filter, "window_s": cmap.filter.get("window_s", FALLBACK_WINDOW_S)}
+    if probe_settings["window_s"] == "auto":
+        probe_settings["window_s"] = FALLBACK_WINDOW_S
+    eq_probe = EquationError(base_model, prepare(log_.series, probe_settings), cmap.constants, derive)
+    prep = prepare(log_.series, cmap.filter, derivative_targets(eq_probe))
     measured_coords = None
     if getattr(base_model, "coordinates", ()):
         measured_coords = {c for c in base_model.coordinates if f"dq.{c}" in eq_probe.dyn_states}
@@ -86,6 +91,22 @@ def run(plant: str, data: str | Path, columns: str | Path, params: str | Path | 
             shutil.rmtree(tmp, ignore_errors=True)
             raise
     return rep
+
+
+def derivative_targets(eq: EquationError) -> dict[str, int]:
+    """{measured signal: derivative order} of the derivatives the residual's acceleration rows use:
+    a state derived from its position (kinematic) needs the position's second derivative, a state
+    read from a column or an output its first."""
+    out: dict[str, int] = {}
+    for s in eq.dyn_states:
+        src = eq.sources[s]
+        if src.kind == "kinematic":
+            pos = eq.sources.get(src.source)
+            if pos is not None and pos.kind in ("column", "output"):
+                out[pos.source] = max(out.get(pos.source, 0), 2)
+        elif src.kind in ("column", "output"):
+            out[src.source] = max(out.get(src.source, 0), 1)
+    return out
 
 
 def _reference(cmap, src: PlantSource, loop: Loop, prep) -> dict:
