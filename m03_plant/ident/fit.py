@@ -237,6 +237,7 @@ class EquationError:
             names += [f"der({snames[j]})" for j in dyn]
             runits += [_per_second(sunit[j]) for j in dyn]
         rows.append(acc)
+        null_rows = [-sd1[j] for j in dyn]   # the model that predicts nothing (uncertainty.py)
         self.parameter_free_outputs = []
         for k, on in enumerate(onames):
             if on in val and on not in used_outputs and on not in exclude_outputs:
@@ -246,6 +247,7 @@ class EquationError:
                     # check of the data that no parameter can change
                     self.parameter_free_outputs.append(on)
                 rows.append(rk)
+                null_rows.append(-val[on])
                 refs.append(val[on])
                 names.append(on)
                 runits.append(model.outputs[k].unit)
@@ -255,6 +257,7 @@ class EquationError:
         self.signals = names
         self.signal_units = runits
         self._refs = ca.Function("refs", [dk, ps], [ca.vertcat(*refs)])
+        self._null = ca.Function("null_model", [dk, ps], [ca.vertcat(*null_rows)])
         rvec = ca.vertcat(*rows)
         g = ca.Function("g", [dk, zs, ps], [rvec])
         self.nr = rvec.numel()
@@ -450,6 +453,14 @@ class EquationError:
         which a residual is small or large."""
         R = np.asarray(self._refs.map(self.t_eval.size)(self._Dsel_dm, self._pm(p, 0)))
         return {s: float(np.sqrt(np.mean(R[i, mask] ** 2))) for i, s in enumerate(self.signals)}
+
+    def null_residuals(self, p: np.ndarray | None = None) -> np.ndarray:
+        """The residual of a model that predicts nothing (zero acceleration, zero outputs), with
+        the fixed acceleration-to-torque map: (n_signals, n_eval). ``p`` (default: the model's
+        nominal values) only enters where a state is read through an output's gain."""
+        p = np.array(self.model.parameter_values(), float) if p is None else p
+        R = np.asarray(self._null.map(self.t_eval.size)(self._Dsel_dm, self._pm(p, 0)))
+        return self._apply_w(R)
 
     def known_states(self, p: np.ndarray) -> dict[str, np.ndarray]:
         """The states reconstructed from data, by name, on the evaluated samples."""

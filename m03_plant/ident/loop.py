@@ -334,6 +334,29 @@ class Loop:
                                         "error": f"{type(e).__name__}: {e}"})
                     continue
                 fixed, starts = self.effect_info(c.effect, c.where)
+                replaced = [r for r in c.replaces if tuple(r) in have]
+                if replaced:
+                    # a generalisation starts from the effect it replaces: its parameters of the
+                    # same name take their fitted values (Stribeck's fc from Coulomb's fc)
+                    curp = cur.params()
+                    copied = {f"{c.where}.{c.effect}.{n.rsplit('.', 1)[1]}": v
+                              for (re_, rw) in replaced for n, v in curp.items()
+                              if n.startswith(f"{rw}.{re_}.")}
+                    copied = {k: v for k, v in copied.items()
+                              if k in {pp.name for pp in cand_model.parameters} and k.rsplit(".", 1)[1] not in fixed
+                              and k not in fixed}
+                    if copied:
+                        # and its other parameters of the same unit equal to a copied one (the
+                        # nested case: Stribeck with fs = fc is Coulomb friction)
+                        units_ = {pp.name: pp.unit for pp in cand_model.parameters}
+                        nested = dict(copied)
+                        for pp in cand_model.parameters:
+                            if (pp.name.startswith(f"{c.where}.{c.effect}.") and pp.name not in copied
+                                    and pp.name not in fixed):
+                                same = [v for k, v in copied.items() if units_[k] == pp.unit]
+                                if same:
+                                    nested[pp.name] = same[0]
+                        starts = [nested] + [{**s_, **copied} for s_ in starts] + [copied]
                 new_names = [pp.name for pp in cand_model.parameters
                              if pp.name not in model_names and pp.name not in fixed]
                 removed = model_names - {pp.name for pp in cand_model.parameters}
@@ -405,7 +428,16 @@ class Loop:
         regs = self._regressors(fin.eq)
         diag = analyse(res, self.mask, fin.eq.t_eval, fin.eq.signals, regs, self.prep.window / fin.eq.stride,
                        self.prep.dt * fin.eq.stride)
+        from .uncertainty import null_holdout_rms, parameter_uncertainty
+
+        self._n_eff(fin)
+        tau = float(np.mean(fin.info["tau"])) if fin.info.get("tau") else 1.0
+        unc = {k: parameter_uncertainty(st, self.scale, ~self.mask, tau if st is fin else
+                                        float(np.mean(self._n_eff(st) and st.info["tau"])))
+               for k, st in (("baseline", base), ("final", fin))}
+        null = null_holdout_rms(fin.eq, self.mask)
         return {"start": self.start, "baseline": base, "final": fin, "steps": self.steps,
+                "uncertainty": unc, "null_holdout_rms": null,
                 "tested": self.tested, "diagnostics": diag, "mask": self.mask, "scale": self.scale,
                 "notes": self.notes, "stopped": self.stopped}
 

@@ -11,6 +11,7 @@ from . import fit as fit_mod
 from . import diagnostics as diag_mod
 from . import loop as loop_mod
 from . import preprocess as pre_mod
+from . import uncertainty as unc_mod
 
 UNEXPLAINED_RATIO = 0.25
 SCORE_DOC = ("held-out BIC difference n_eff*ln(C_new/C_cur) + dk*ln(n_eff) (dimensionless; n_eff: "
@@ -20,9 +21,12 @@ SCORE_DOC = ("held-out BIC difference n_eff*ln(C_new/C_cur) + dk*ln(n_eff) (dime
              f"{loop_mod.MIN_WINS:.0%} of the held-out sub-blocks ({loop_mod.SUB_BLOCKS} per block)")
 
 
-def _param_table(stage) -> dict:
-    return {pp.name: {"value": float(v), "unit": pp.unit, "free": i in stage.free}
-            for i, (pp, v) in enumerate(zip(stage.model.parameters, stage.p))}
+def _param_table(stage, unc: dict | None = None) -> dict:
+    out = {pp.name: {"value": float(v), "unit": pp.unit, "free": i in stage.free}
+           for i, (pp, v) in enumerate(zip(stage.model.parameters, stage.p))}
+    for n in (unc or {}).get("names", []):
+        out[n].update(std=unc["std"][n], rel_std=unc["rel_std"][n], flags=list(unc["flags"][n]))
+    return out
 
 
 def build_report(plant, data, cmap, prep, loop, summary, source, params=None) -> dict:
@@ -35,7 +39,15 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
     meas = eq.measured_rms(fin.p, summary["mask"])
     ratio = {s: (fin.holdout_rms[s] / meas[s]) if meas[s] > 0 else 0.0 for s in eq.signals}
     large = [s for s in eq.signals if ratio[s] > UNEXPLAINED_RATIO]
-    unexplained = any(d["structured"] for d in diag.values()) or bool(large)
+    # against the model that predicts nothing (no fitted parameter in it: uncertainty.py)
+    null = summary["null_holdout_rms"]
+    null_ratio = {s: (fin.holdout_rms[s] / null[s]) if null[s] > 0 else 0.0 for s in eq.signals}
+    no_skill = [s for s in eq.signals if null_ratio[s] > unc_mod.NULL_RATIO_MAX]
+    unc = summary["uncertainty"]["final"]
+    flagged = {n: [f for f in fl if f in ("at_bound", "unidentifiable")] for n, fl in unc["flags"].items()}
+    flagged = {n: f for n, f in flagged.items() if f}
+    unexplained = (any(d["structured"] for d in diag.values()) or bool(large) or bool(no_skill)
+                   or bool(flagged))
     effects_tested = sorted({c.effect for c in loop.candidates})
     notes = list(summary["notes"])
     notes += [
@@ -76,10 +88,19 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                      + "; ".join(f"{s}: {n}" for s, n in untested.items())
                      + ". Their 'structured' verdict rests on the binned curves alone; a longer log "
                        "(or a shorter [filter] window_s) gives the test enough samples.")
+    notes.append("Parameter uncertainty: Gauss-Newton covariance on the training samples, inflated by "
+                 f"the residual's autocorrelation time ({unc['tau_samples']:.3g} evaluated samples); a free "
+                 f"parameter is flagged at_bound within {unc_mod.BOUND_TOL:g} of its span from a bound, "
+                 f"unidentifiable when its standard deviation exceeds {unc_mod.REL_STD_MAX:g} x its value "
+                 "or it lies on a singular direction; a flagged fit is never called explained.")
     if unexplained:
         notes.append("Not explained by the model and the library's effects: "
                      + (f"held-out residual large against the measured quantity for {', '.join(large)} "
                         f"(RMS ratio > {UNEXPLAINED_RATIO}); " if large else "")
+                     + (f"held-out residual not below {unc_mod.NULL_RATIO_MAX:g} x that of the model "
+                        f"predicting nothing for {', '.join(no_skill)}; " if no_skill else "")
+                     + ("parameters " + ", ".join(f"{n} ({', '.join(f)})" for n, f in flagged.items())
+                        + "; " if flagged else "")
                      + ("structure remains in " + ", ".join(s for s, d in diag.items() if d["structured"])
                         + " (see diagnostics)" if any(d["structured"] for d in diag.values()) else ""))
     tested = []
@@ -104,10 +125,13 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                     "n_eval_fit": int((~summary["mask"]).sum()), "n_eval_holdout": int(summary["mask"].sum())},
         "state_sources": {k: {"kind": v.kind, "source": v.source} for k, v in eq.sources.items()},
         "start": {"rms": start.rms, "holdout_rms": start.holdout_rms},
-        "baseline": {"rms": base.rms, "holdout_rms": base.holdout_rms, "parameters": _param_table(base),
+        "baseline": {"rms": base.rms, "holdout_rms": base.holdout_rms,
+                     "parameters": _param_table(base, summary["uncertainty"]["baseline"]),
+                     "correlation": summary["uncertainty"]["baseline"]["correlation"],
                      "effects": [list(e) for e in base.effects], "fit": _jsonable(base.info)},
         "steps": summary["steps"],
-        "final": {"rms": fin.rms, "holdout_rms": fin.holdout_rms, "parameters": _param_table(fin),
+        "final": {"rms": fin.rms, "holdout_rms": fin.holdout_rms, "parameters": _param_table(fin, unc),
+                  "correlation": unc["correlation"], "parameter_flags": flagged,
                   "effects": [list(e) for e in fin.effects], "fit": _jsonable(fin.info),
                   "holdout_rms_change": {s: (fin.holdout_rms[s] / base.holdout_rms[s] - 1.0)
                                          if base.holdout_rms[s] > 0 else 0.0 for s in fin.holdout_rms}},
@@ -124,6 +148,8 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                         for s, d in diag.items()},
         "unexplained": bool(unexplained),
         "residual_to_measured_rms": ratio,
+        "null_holdout_rms": null,
+        "holdout_to_null_rms": null_ratio,
         "notes": notes,
         # why the loop ended: "nothing_pays" (the issue's rule) or "max_steps" (the cap; more
         # effects might still pay)
@@ -208,6 +234,17 @@ def markdown(rep: dict) -> str:
         L.append("The loop stopped because no remaining candidate paid for itself.")
     L.append("")
     L.append(f"Unexplained structure left: **{'yes' if rep['unexplained'] else 'no'}**.")
+    L.append("")
+    L += ["## Fitted parameters (final model, free ones)", "",
+          "| parameter | value | std | unit | flags |", "|---|---|---|---|---|"]
+    for n, row in rep["final"]["parameters"].items():
+        if row.get("free"):
+            L.append(f"| {n} | {row['value']:.6g} | {row.get('std', float('nan')):.3g} | {row['unit']} | "
+                     f"{', '.join(row.get('flags', [])) or '-'} |")
+    L.append("")
+    L.append("Held-out RMS against the model that predicts nothing (no fitted parameter in it): "
+             + ", ".join(f"{s} {rep['final']['holdout_rms'][s]:.4g} / {rep['null_holdout_rms'][s]:.4g}"
+                         for s in su) + ".")
     L.append("")
     ref = rep.get("reference")
     if ref:

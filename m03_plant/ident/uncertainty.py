@@ -1,0 +1,95 @@
+"""Parameter uncertainty, correlation and flags of a fitted stage, and the held-out comparison with
+the parameter-free null model — what decides whether a fit may be called *explained*.
+
+* **Covariance** — Gauss–Newton at the fitted parameters on the training samples:
+  ``cov = s²·(JᵀJ)⁻¹·τ`` with ``J`` the Jacobian of the residuals divided by their robust scale
+  (so every signal counts by its own noise), ``s²`` the mean square of those scaled residuals
+  (``n − k`` degrees of freedom) and ``τ`` the residuals' integrated autocorrelation time (in
+  evaluated samples, at least one filter window: neighbouring samples are not independent, and a
+  covariance that counted them as such would be too small by that factor). Standard deviations
+  and the correlation matrix of the free parameters are reported.
+* **Flags** (per free parameter): ``at_bound`` — within ``BOUND_TOL`` of the span (relative) of a
+  bound of the model, where the covariance above means nothing; ``unidentifiable`` — a standard
+  deviation larger than ``REL_STD_MAX`` × |value| (the data do not fix even its order of
+  magnitude) or a singular direction of JᵀJ (a singular value below ``RANK_TOL`` of the largest);
+  ``correlated`` — |correlation| above ``CORR_MAX`` with another free parameter (then only a
+  combination of the two is determined: reported, not an error).
+* **Null model** — the held-out RMS a model that predicts nothing leaves: for an acceleration row,
+  the measured acceleration itself (through the same fixed acceleration-to-torque map), for an
+  output row the measured output. Neither depends on any fitted parameter, so the ratio
+  ``holdout_rms / null_rms`` cannot be lowered by a fit that makes the model's response vanish
+  (an inertia growing without bound, a torque constant falling to zero); a residual that is not
+  clearly below the null's (``NULL_RATIO_MAX``) is not explained.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+BOUND_TOL = 1e-6
+REL_STD_MAX = 1.0
+RANK_TOL = 1e-8
+CORR_MAX = 0.99
+NULL_RATIO_MAX = 0.9
+
+
+def parameter_uncertainty(st, scale: np.ndarray, train: np.ndarray, tau: float) -> dict:
+    """{"std": {name: σ}, "correlation": {"names": [...], "matrix": [[...]]}, "flags": {name: [...]},
+    "tau_samples": τ} of the free parameters of stage ``st``."""
+    eq, p = st.eq, st.p
+    free = list(st.free)
+    names = [st.model.parameters[i].name for i in free]
+    out = {"names": names, "std": {}, "rel_std": {}, "flags": {n: [] for n in names},
+           "correlation": {"names": names, "matrix": []}, "tau_samples": float(tau)}
+    for i, n in zip(free, names):
+        pp = st.model.parameters[i]
+        lo = -np.inf if pp.min is None else pp.min
+        hi = np.inf if pp.max is None else pp.max
+        span = (hi - lo) if np.isfinite(hi - lo) else max(abs(p[i]), 1.0)
+        tol = BOUND_TOL * span + 1e-300
+        if (np.isfinite(lo) and p[i] - lo <= tol) or (np.isfinite(hi) and hi - p[i] <= tol):
+            out["flags"][n].append("at_bound")
+    if not free:
+        return out
+    r, J = eq.residuals_and_jacobian(p, free)
+    n_eval = eq.t_eval.size
+    J = J.reshape(n_eval, eq.nr, -1)[train] / scale[None, :, None]
+    J = np.nan_to_num(J.reshape(-1, len(free)))
+    rs = (r[:, train] / scale[:, None]).T.ravel()
+    rs = rs[np.isfinite(rs)]
+    dof = max(rs.size - len(free), 1)
+    s2 = float(np.sum(rs ** 2) / dof)
+    # column scaling so that the singular values compare parameters of any unit
+    mag = np.array([max(abs(p[i]), 1e-12) for i in free])
+    Js = J * mag[None, :]
+    U, sv, Vt = np.linalg.svd(Js, full_matrices=False)
+    sing = sv < RANK_TOL * max(sv.max(), 1e-300) if sv.size else np.zeros(0, bool)
+    svi = np.where(sing, 0.0, 1.0 / np.where(sv > 0, sv, 1.0) ** 2)
+    cov_s = (Vt.T * svi) @ Vt * s2 * max(tau, 1.0)
+    cov = cov_s * mag[:, None] * mag[None, :]
+    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    for k in np.flatnonzero(sing):
+        # parameters carrying the singular direction
+        for j in np.flatnonzero(np.abs(Vt[k]) > 0.3):
+            out["flags"][names[j]].append("unidentifiable")
+            std[j] = np.inf
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(std, std)
+    corr = np.where(np.isfinite(corr), corr, np.nan)
+    for j, n in enumerate(names):
+        v = float(p[free[j]])
+        out["std"][n] = float(std[j])
+        out["rel_std"][n] = float(std[j] / abs(v)) if v != 0 else float("inf")
+        if "unidentifiable" not in out["flags"][n] and std[j] > REL_STD_MAX * abs(v):
+            out["flags"][n].append("unidentifiable")
+        others = [names[k] for k in range(len(names)) if k != j and abs(corr[j, k]) > CORR_MAX]
+        if others:
+            out["flags"][n].append("correlated with " + ", ".join(others))
+    out["correlation"]["matrix"] = [[None if not np.isfinite(x) else float(x) for x in row] for row in corr]
+    return out
+
+
+def null_holdout_rms(eq, mask: np.ndarray) -> dict[str, float]:
+    """Held-out RMS per signal of the model that predicts nothing (module docstring): no fitted
+    parameter enters it."""
+    R = np.asarray(eq.null_residuals())
+    return {s: float(np.sqrt(np.mean(R[i, mask] ** 2))) for i, s in enumerate(eq.signals)}
