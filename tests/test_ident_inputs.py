@@ -11,6 +11,7 @@ import pytest
 from ident_cases import make_case
 from m03_plant.ident import DataError, MapError, PlantError, run
 from m03_plant.ident.data import load_map, read_log
+from m03_plant.ident.errors import DataWarning
 
 
 @pytest.fixture(scope="module")
@@ -39,6 +40,27 @@ def test_missing_column(case, tmp_path):
     log, mp = case
     bad = _edit_csv(log, tmp_path / "log.csv", lambda L: [L[0].replace("joint1.tau_cmd", "torque_x")] + L[1:])
     _expect(DataError, r"column 'joint1.tau_cmd' .*not found", tmp_path, "simple_pendulum", bad, mp)
+    # the error lists every column of the file, also those the map does not read
+    header = bad.read_text().splitlines()[0].split(",")
+    with pytest.raises(DataError) as ei:
+        run("simple_pendulum", bad, mp, figures=False)
+    assert f"the file's {len(header)} columns: {', '.join(header)}" in str(ei.value)
+
+
+def test_trailing_unnamed_field_is_read_with_a_warning(case, tmp_path):
+    # rows ending in a delimiter (an unnamed last column): read with a warning, the same result
+    log, mp = case
+    ref = run("simple_pendulum", log, mp, figures=False, max_steps=0)
+    for k, fn in enumerate((lambda L: [L[0]] + [x + "," for x in L[1:]],
+                            lambda L: [L[0] + ","] + [x + ",0.5" for x in L[1:]])):
+        extra = _edit_csv(log, tmp_path / f"extra{k}.csv", fn)
+        with pytest.warns(DataWarning, match="unnamed"):
+            rep = run("simple_pendulum", extra, mp, figures=False, max_steps=0)
+        assert rep["baseline"]["holdout_rms"] == ref["baseline"]["holdout_rms"]
+        assert any("unnamed" in n for n in rep["notes"])
+    # a row with two fields too many is still refused, naming the row
+    bad = _edit_csv(log, tmp_path / "bad.csv", lambda L: L[:5] + [L[5] + ",1,2"] + L[6:])
+    _expect(DataError, r"data row 5 has", tmp_path, "simple_pendulum", bad, mp)
 
 
 def test_non_monotonic_time(case, tmp_path):

@@ -51,6 +51,7 @@ time base by :mod:`m03_plant.ident.preprocess`.
 from __future__ import annotations
 
 import csv
+import warnings
 import math
 import re
 import tomllib
@@ -60,7 +61,7 @@ from pathlib import Path
 import numpy as np
 
 from . import units
-from .errors import DataError, MapError
+from .errors import DataError, DataWarning, MapError
 
 CAN_SUFFIXES = (".log", ".asc", ".blf", ".trc", ".mf4")
 
@@ -164,21 +165,24 @@ def read_log(path: str | Path, cmap: ColumnMap, model_units: dict[str, str]) -> 
     path = Path(path)
     if not path.exists():
         raise DataError(f"log {path} not found")
+    notes: list[str] = []
     if path.suffix.lower() in CAN_SUFFIXES:
-        table = _read_can(path, cmap)
+        table, all_columns = _read_can(path, cmap)
     else:
-        table = _read_csv(path, cmap)
+        table, all_columns = _read_csv(path, cmap, notes)
     series = {}
+    missing = [s for s in cmap.signals if s.column not in table]
+    if missing:
+        raise DataError(f"log {path}: column{'s' if len(missing) > 1 else ''} " + ", ".join(f"{s.column!r} (for signal {s.signal!r})"
+                                                              for s in missing)
+                        + f" not found; the file's {len(all_columns)} columns: {', '.join(all_columns)}")
     for s in cmap.signals:
-        if s.column not in table:
-            raise DataError(f"log {path}: column {s.column!r} (for signal {s.signal!r}) not found; "
-                            f"columns: {', '.join(sorted(table)[:40])}")
         t, v = table[s.column]
         k = units.to_model(s.unit, model_units[s.signal], what=f"signal {s.signal!r}")
         if s.hold == "zoh":
             t = hold_centres(t)
         series[s.signal] = (t, v * k)
-    return Log(str(path), series)
+    return Log(str(path), series, notes)
 
 
 def hold_centres(t: np.ndarray) -> np.ndarray:
@@ -203,18 +207,38 @@ def _check_time(path: Path, name: str, t: np.ndarray) -> None:
                         f"{i + 2} ({float(t[i])!r} -> {float(t[i + 1])!r}); {bad.size} such place(s)")
 
 
-def _read_csv(path: Path, cmap: ColumnMap) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def _read_csv(path: Path, cmap: ColumnMap, notes: list[str]
+              ) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], list[str]]:
+    """The mapped columns {name: (t, v)} and every column name of the file. A trailing unnamed
+    field (rows ending in a delimiter, or an empty last header name) is read with a warning (also
+    in ``notes``), not refused."""
     text = path.read_text()
     lines = text.splitlines()
     if len(lines) < 2:
         raise DataError(f"log {path}: no data rows")
     dialect = csv.Sniffer().sniff(lines[0], delimiters=",;\t")
     header = [h.strip() for h in next(csv.reader([lines[0]], dialect))]
+    rows = list(csv.reader(lines[1:], dialect))
+    width = len(header)
+    if header and header[-1] == "":
+        header = header[:-1]
+        notes.append(f"log {path.name}: its header ends with an unnamed column; that column is ignored")
+    extra = sum(1 for row in rows if len(row) == len(header) + 1)
+    if extra:
+        # rows with one field more than the named columns (a trailing delimiter, or an unnamed
+        # last column): the extra field is not read
+        for k, row in enumerate(rows):
+            if len(row) == len(header) + 1:
+                rows[k] = row[:-1]
+        notes.append(f"log {path.name}: {extra} data row(s) have one trailing field more than the "
+                     f"{len(header)} named columns (an unnamed last column); that field is ignored")
+    if len(header) != width or extra:
+        warnings.warn(notes[-1], DataWarning, stacklevel=3)
     if cmap.time_column not in header:
-        raise DataError(f"log {path}: time column {cmap.time_column!r} not found; columns: {', '.join(header)}")
+        raise DataError(f"log {path}: time column {cmap.time_column!r} not found; the file's "
+                        f"{len(header)} columns: {', '.join(header)}")
     wanted = {cmap.time_column} | {s.column for s in cmap.signals}
     idx = {h: i for i, h in enumerate(header) if h in wanted}
-    rows = list(csv.reader(lines[1:], dialect))
     data = _columns_fast(rows, len(header), idx)
     if data is None:
         data = _columns_checked(path, rows, header, idx)
@@ -226,7 +250,7 @@ def _read_csv(path: Path, cmap: ColumnMap) -> dict[str, tuple[np.ndarray, np.nda
         if bad.size:
             raise DataError(f"log {path}: column {h!r} has NaN/Inf at data row {bad[0] + 1} "
                             f"({bad.size} value(s)); clean or cut the log")
-    return {h: (t, v) for h, v in data.items()}
+    return {h: (t, v) for h, v in data.items()}, header
 
 
 def _columns_fast(rows: list[list[str]], width: int, idx: dict[str, int]) -> dict[str, np.ndarray] | None:
@@ -286,6 +310,7 @@ def _read_can(path: Path, cmap: ColumnMap) -> dict[str, tuple[np.ndarray, np.nda
             selected.setdefault(mm.group(1), []).append((mm.group(2), value, mm.group(4), col))
     cols: dict[str, tuple[list, list]] = {}
     n_frames = 0
+    seen: set[str] = set()
     try:
         reader = can.LogReader(str(path))
         for msg in reader:
@@ -306,6 +331,7 @@ def _read_can(path: Path, cmap: ColumnMap) -> dict[str, tuple[np.ndarray, np.nda
                 prefix = f"{m.name}[{','.join(str(int(dec[k])) for k in muxes)}]"
             for sig, val in dec.items():
                 key = f"{prefix}.{sig}"
+                seen.add(key)
                 if key in wanted:
                     tl, vl = cols.setdefault(key, ([], []))
                     tl.append(float(msg.timestamp))
@@ -333,4 +359,4 @@ def _read_can(path: Path, cmap: ColumnMap) -> dict[str, tuple[np.ndarray, np.nda
         v = v[::-1][last]
         _check_time(path, key, t)
         out[key] = (t, v)
-    return out
+    return out, sorted(seen)

@@ -16,3 +16,7 @@ class DataError(IdentError):
 
 class PlantError(IdentError):
     """The plant cannot be loaded or does not fit the data (unknown name, bad model file)."""
+
+
+class DataWarning(UserWarning):
+    """Something in a log was read with an assumption (e.g. an unnamed trailing field ignored)."""

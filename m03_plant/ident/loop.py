@@ -51,7 +51,8 @@ from .diagnostics import analyse
 from .fit import EquationError, clip_scaled, robust_rho
 from .preprocess import Prepared
 
-BIC_PAYS = -6.0
+BIC_PAYS = -6.0   # the previous rule's threshold: the score is still reported and ranks
+ALPHA = 0.01      # family-wise false-add level of a round's test (Bonferroni over its candidates)
 MIN_GAIN = 0.02
 SCREEN_NFEV = 6   # least-squares evaluations per candidate in the screening pass
 N_REFINE = 3      # candidates of a round fitted to convergence (the best of the screening)
@@ -252,12 +253,41 @@ class Loop:
         wins = [np.sum(cn[b]) < np.sum(cc[b]) for b in blocks]
         return float(np.mean(wins)) if wins else 0.0
 
+    def _block_test(self, new: Stage, cur: Stage, k_tested: int) -> dict:
+        """The decision test (module docstring, "Pays"): per held-out sub-block the log ratio of
+        the candidate's robust cost to the current model's, a one-sided paired t-test of their
+        mean < 0 across the sub-blocks, Bonferroni-corrected for the ``k_tested`` candidates the
+        round compared."""
+        from scipy.stats import t as student_t
+
+        rn = new.eq.residuals(new.p) / self.scale[:, None]
+        rc = cur.eq.residuals(cur.p) / self.scale[:, None]
+        cn = np.sum(robust_rho(clip_scaled(rn) ** 2, "soft_l1"), axis=0)
+        cc = np.sum(robust_rho(clip_scaled(rc) ** 2, "soft_l1"), axis=0)
+        blocks = _holdout_blocks(self.mask, SUB_BLOCKS)
+        d = np.array([math.log(max(np.sum(cn[b]), 1e-300) / max(np.sum(cc[b]), 1e-300)) for b in blocks])
+        out = {"block_log_ratio": [float(x) for x in d], "k_tested": int(k_tested)}
+        if d.size < 3:
+            out.update(t_stat=0.0, p_value=1.0, p_adjusted=1.0)
+            return out
+        sd = float(np.std(d, ddof=1))
+        tstat = float(np.mean(d) / (sd / math.sqrt(d.size))) if sd > 0 else (-np.inf if np.mean(d) < 0 else np.inf)
+        pval = float(student_t.cdf(tstat, d.size - 1))
+        out.update(t_stat=tstat, p_value=pval, p_adjusted=min(1.0, pval * max(1, k_tested)))
+        return out
+
     def _score(self, new: Stage, cur: Stage, dk: int | None = None) -> float:
         n = self._n_eff(cur)
         dk = len(new.free) - len(cur.free) if dk is None else dk
         if new.hold_cost <= 0 or cur.hold_cost <= 0:
             return 0.0
         return float(n * math.log(new.hold_cost / cur.hold_cost) + dk * math.log(n))
+
+    @staticmethod
+    def pays(rec: dict) -> bool:
+        """The decision rule on a refined candidate's record (module docstring, "Pays")."""
+        return (rec.get("p_adjusted", 1.0) <= ALPHA and rec.get("max_gain", 0.0) >= MIN_GAIN
+                and rec.get("block_wins", 0.0) >= MIN_WINS)
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> dict:
@@ -312,6 +342,7 @@ class Loop:
             results = []
             cur_s = cur if self.scr is self.full else self._restage(cur, self.scr)
             todo = [c for c in self.candidates if (c.effect, c.where) not in have]
+            n_compared = len(todo)   # the round's test corrects for every candidate it compares
             if prev_rank is not None:
                 # an added effect changes the scores of the others little except for the ones that
                 # competed with it: re-screen only the previous round's best few (and the effects
@@ -397,21 +428,24 @@ class Loop:
                 gain = max((1.0 - st.holdout_rms[s] / cur.holdout_rms[s]) if cur.holdout_rms[s] > 0 else 0.0
                            for s in cur.holdout_rms)
                 wins = self._block_wins(st, cur)
+                test = self._block_test(st, cur, n_compared)
                 rec.update({"screen": False, "score": sc, "holdout_rms": st.holdout_rms, "max_gain": gain,
-                            "block_wins": wins, "n_eff": self._n_eff(cur),
+                            "block_wins": wins, "n_eff": self._n_eff(cur), **test,
                             "parameters": {n: float(st.p[[pp.name for pp in st.model.parameters].index(n)])
                                            for n in new_names}})
                 self.log(f"  round {step + 1}: refined {rec['effect']}@{rec['where']}: score {sc:.1f}, "
                          f"gain {gain:.1%}, held-out sub-blocks improved {wins:.0%}")
                 final.append((sc, gain, wins, rec, st, free))
-            paying = [r for r in final if r[0] <= BIC_PAYS and r[1] >= MIN_GAIN and r[2] >= MIN_WINS]
+            paying = [r for r in final if self.pays(r[3])]
             if not paying:
                 self.stopped = "nothing_pays"
                 break
             sc, gain, wins, rec, st, free = min(paying, key=lambda r: r[0])
             self.steps.append({"effect": rec["effect"], "where": rec["where"], "replaces": rec["replaces"],
                                "parameters": rec["parameters"], "holdout_rms": st.holdout_rms,
-                               "score": sc, "max_gain": gain, "block_wins": wins})
+                               "score": sc, "max_gain": gain, "block_wins": wins,
+                               "p_value": rec["p_value"], "p_adjusted": rec["p_adjusted"],
+                               "t_stat": rec["t_stat"]})
             cur, cur_free_names = st, free
         else:
             self.stopped = "max_steps"

@@ -17,8 +17,8 @@
    enters the residual (a position differentiated twice for an acceleration, a rate once) the mean
    squared error of that derivative is predicted for every candidate window as
    ``bias² + variance``: the variance is ``σ²·Σc_k²`` (the filter's noise gain, ``c`` its
-   coefficients, ``σ`` the signal's white-noise level estimated from its third differences,
-   ``1.4826·MAD(Δ³x)/√20``), the bias is ``M_j(w)²·mean(x⁽ʲ⁾²)`` (``M_j`` the filter's first
+   coefficients, ``σ`` the signal's noise level, its spread about a 21-sample cubic smooth:
+   :func:`noise_sigma`), the bias is ``M_j(w)²·mean(x⁽ʲ⁾²)`` (``M_j`` the filter's first
    non-vanishing moment ``Σc_k(kΔt)ʲ/j!``: j = 4 for a second derivative, 5 for a first, of the
    cubic filter), with ``mean(x⁽ʲ⁾²)`` estimated from the data by a pilot Savitzky–Golay
    derivative (order j+1) at the narrowest window whose noise share is below a fifth, minus that
@@ -93,17 +93,31 @@ def hampel(v: np.ndarray, halfwidth: int, n_sigma: float) -> tuple[np.ndarray, i
 
 FALLBACK_WINDOW_S = 0.05   # without signals to choose for (no derivative enters the residual)
 PILOT_NOISE_SHARE = 0.2    # pilot derivative: narrowest window whose noise share is below this
+PILOT_RATIO = 2            # the bias derivative's pilot window: at least this x the chosen window
+PILOT_ITER = 6
 MAX_WINDOW_S = 1.0         # candidate windows up to this (and to a 25th of the log)
 
 
+NOISE_WINDOW = 21   # samples of the cubic smooth the noise is measured about
+
+
 def noise_sigma(v: np.ndarray) -> float:
-    """White-noise standard deviation of a uniformly sampled signal from its third differences
-    (variance 20·σ² for white noise; a smooth signal's own third difference is small at rig
-    sampling rates): 1.4826·MAD(Δ³v)/√20, robust to the spikes that escape despiking."""
-    d3 = np.diff(np.asarray(v, float), 3)
-    if d3.size < 10:
+    """Noise standard deviation of a uniformly sampled signal: the RMS of its deviation from a
+    cubic Savitzky–Golay smooth over ``NOISE_WINDOW`` samples (the largest 1 % left out: spikes
+    that escape despiking), divided by √(1 − c₀) (the share of white noise such a smooth leaves,
+    c₀ its centre coefficient). Measured about a smooth rather than from differences: an encoder's
+    quantisation of a slowly moving signal is a staircase, correlated over many samples, whose
+    differences are mostly zero (DFKI logs: third differences say 6e-5 rad, the spread about the
+    smooth 2e-4 rad)."""
+    v = np.asarray(v, float)
+    w = NOISE_WINDOW
+    if v.size < 3 * w:
         return 0.0
-    return float(1.4826 * np.median(np.abs(d3 - np.median(d3))) / math.sqrt(20.0))
+    e = (v - savgol_filter(v, w, 3, mode="interp"))[w:-w]
+    a = np.abs(e)
+    keep = a <= np.percentile(a, 99)
+    c0 = float(savgol_coeffs(w, 3, use="dot")[w // 2])
+    return float(np.sqrt(np.mean(e[keep] ** 2) / (1.0 - c0)))
 
 
 def _coeffs(w: int, order: int, deriv: int, dt: float) -> np.ndarray:
@@ -127,14 +141,14 @@ def _windows(n: int, dt: float, polyorder: int) -> list[int]:
     return [w for w in ws if lo <= w <= hi]
 
 
-def _pilot_power(v: np.ndarray, dt: float, j: int, sigma: float, windows: list[int]) -> dict:
+def _pilot_power(v: np.ndarray, dt: float, j: int, sigma: float, windows: list[int], min_window: int = 0) -> dict:
     """mean((x^(j))²) of the noise-free signal: a Savitzky–Golay j-th derivative (order j+1) at
-    the narrowest window whose noise share (σ²·Σc²) is below PILOT_NOISE_SHARE of its mean
-    square, minus that share."""
+    the narrowest window, not below ``min_window``, whose noise share (σ²·Σc²) is below
+    PILOT_NOISE_SHARE of its mean square, minus that share."""
     order = j + 1
     out = {"deriv": j, "window": None, "power": 0.0}
     for w in windows:
-        if w <= order + 1:
+        if w <= order + 1 or w < min_window:
             continue
         c = _coeffs(w, order, j, dt)
         e = savgol_filter(v, w, order, deriv=j, delta=dt, mode="interp")[w:-w]
@@ -148,39 +162,51 @@ def _pilot_power(v: np.ndarray, dt: float, j: int, sigma: float, windows: list[i
     return out
 
 
+def _mse_curve(v: np.ndarray, dt: float, nu: int, polyorder: int, ws: list[int], min_pilot: int) -> dict:
+    sigma = noise_sigma(v)
+    j, _ = _moment(_coeffs(ws[-1], polyorder, nu, dt), dt, polyorder, nu)
+    pilot = _pilot_power(v, dt, j, sigma, ws, min_pilot)
+    ref = _pilot_power(v, dt, nu, sigma, ws)   # the derivative's own mean square (the scale)
+    mse = []
+    for w in ws:
+        c = _coeffs(w, polyorder, nu, dt)
+        _, m = _moment(c, dt, polyorder, nu)
+        mse.append(m ** 2 * pilot["power"] + sigma ** 2 * float(np.sum(c ** 2)))
+    mse = np.array(mse)
+    scale = ref["power"] if ref["power"] > 0 else max(float(np.max(mse)), 1e-300)
+    return {"sigma": sigma, "j": j, "pilot": pilot, "ref": ref, "mse": mse, "scale": scale}
+
+
 def choose_window(grid_values: dict[str, np.ndarray], dt: float, targets: dict[str, int],
                   polyorder: int = 3) -> tuple[int, dict]:
     """The Savitzky–Golay window (samples) minimising the predicted mean squared error of the
     derivatives ``targets`` = {signal: derivative order} (rule in the module docstring), and
-    every number of the choice."""
+    every number of the choice. The pilot of the bias derivative is at least ``PILOT_RATIO`` ×
+    the window chosen, iterated to a fixed point (at most ``PILOT_ITER`` rounds): a pilot
+    narrower than the window it serves sees the noise's (an encoder staircase's) own high
+    derivatives as the signal's and drives the choice down."""
     n = min(v.size for v in grid_values.values())
     ws = _windows(n, dt, polyorder)
+    w, history = 0, []
+    for _ in range(PILOT_ITER):
+        curves = {name: _mse_curve(grid_values[name], dt, nu, polyorder, ws, PILOT_RATIO * w)
+                  for name, nu in targets.items()}
+        total = sum(c["mse"] / c["scale"] for c in curves.values())
+        w_new = ws[int(np.argmin(total))]
+        history.append(w_new)
+        if w_new == w:
+            break
+        w = w_new
     per = {}
-    total = np.zeros(len(ws))
-    for name, nu in targets.items():
-        v = grid_values[name]
-        sigma = noise_sigma(v)
-        j, _ = _moment(_coeffs(ws[-1], polyorder, nu, dt), dt, polyorder, nu)
-        pilot = _pilot_power(v, dt, j, sigma, ws)
-        ref = _pilot_power(v, dt, nu, sigma, ws)   # the derivative's own mean square (the scale)
-        mse = []
-        for w in ws:
-            c = _coeffs(w, polyorder, nu, dt)
-            _, m = _moment(c, dt, polyorder, nu)
-            mse.append(m ** 2 * pilot["power"] + sigma ** 2 * float(np.sum(c ** 2)))
-        mse = np.array(mse)
-        scale = ref["power"] if ref["power"] > 0 else max(float(np.max(mse)), 1e-300)
-        total += mse / scale
-        k = int(np.argmin(mse))
-        per[name] = {"derivative": nu, "noise_sigma": sigma, "bias_derivative": j,
-                     "bias_derivative_ms": pilot["power"], "pilot_window": pilot["window"],
-                     "derivative_ms": ref["power"], "best_window": ws[k],
-                     "best_window_s": ws[k] * dt, "predicted_rel_rms": math.sqrt(mse[k] / scale)}
-    k = int(np.argmin(total))
-    w = ws[k]
+    for name, c in curves.items():
+        k = int(np.argmin(c["mse"]))
+        per[name] = {"derivative": targets[name], "noise_sigma": c["sigma"], "bias_derivative": c["j"],
+                     "bias_derivative_ms": c["pilot"]["power"], "pilot_window": c["pilot"]["window"],
+                     "derivative_ms": c["ref"]["power"], "best_window": ws[k],
+                     "best_window_s": ws[k] * dt, "predicted_rel_rms": math.sqrt(c["mse"][k] / c["scale"])}
     info = {"rule": "plug-in: minimise the predicted bias^2 + variance of the derivatives entering "
                     "the residual (preprocess.choose_window)",
-            "window": w, "window_s": w * dt, "signals": per,
+            "window": w, "window_s": w * dt, "signals": per, "iterations": history,
             "candidates_s": [x * dt for x in ws],
             "predicted_rel_rms": [math.sqrt(max(t, 0.0) / max(len(targets), 1)) for t in total]}
     return w, info
@@ -226,7 +252,13 @@ def prepare(series: dict[str, tuple[np.ndarray, np.ndarray]], settings: dict | N
         bad = [k for k in targets if k not in raw]
         if bad:
             raise DataError(f"window choice: signal(s) {bad} not in the log's mapped signals")
-        window, choice = choose_window(raw, dt, targets, int(s["polyorder"]))
+        # each signal on the grid's step but its own phase: a resampling between its samples (a
+        # held column's shifted stamps) would average its noise and put kinks into its derivatives
+        own = {}
+        for k in targets:
+            tk, vk = clean[k]
+            own[k] = np.interp(tk[0] + dt * np.arange(int(np.floor((tk[-1] - tk[0]) / dt + 1e-9)) + 1), tk, vk)
+        window, choice = choose_window(own, dt, targets, int(s["polyorder"]))
     else:
         window = int(round(FALLBACK_WINDOW_S / dt)) | 1
         choice = {"rule": f"no derivative to choose for: fixed {FALLBACK_WINDOW_S} s", "window_s": FALLBACK_WINDOW_S}
