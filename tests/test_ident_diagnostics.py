@@ -57,7 +57,9 @@ def test_clean_case_leaves_a_white_residual(tmp_path):
     assert [s["effect"] for s in rep["steps"]] == ["coulomb_friction"]
     d = rep["diagnostics"]["joint1.tau_cmd"]
     assert d["ljung_box_tested"] and d["ljung_box_p"] > 0.01, d
-    assert not d["structured"] and d["best_r2"] < 0.1
+    # the binned r2 corrected for the residual's effective sample count (a smooth residual's bin
+    # means explain (bins - 1) / n_eff of its variance by chance)
+    assert not d["structured"] and d["best_r2_adjusted"] < 0.1 and d["best_r2"] < 0.25
     assert rep["unexplained"] is False
     assert rep["stopped"] == "nothing_pays"
     assert "no remaining candidate paid" in (tmp_path / "out" / "report.md").read_text()
@@ -77,7 +79,8 @@ def test_effect_the_candidates_cannot_express_is_unexplained(tmp_path):
     assert not any(s["effect"].endswith("friction") for s in rep["steps"])
     d = rep["diagnostics"]["joint1.tau_cmd"]
     # the missing friction shows against the velocity ...
-    assert d["structured"] and d["best_regressor"] == "dq.joint1", d
+    # (the rate state derived from the position or the logged velocity: the same quantity)
+    assert d["structured"] and d["best_regressor"] in ("dq.joint1", "joint1.dq"), d
     assert d["r2_vs"]["dq.joint1"] > 0.25
     # ... and the report says the model does not explain the data
     assert rep["unexplained"] is True

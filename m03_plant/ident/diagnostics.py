@@ -20,14 +20,29 @@ from scipy.stats import chi2
 
 N_BINS = 12
 LB_LAGS = 10
+R2_STRUCTURED = 0.25   # adjusted binned r2 from which a residual is structured ...
+P_STRUCTURED = 0.01    # ... when its F-test (with the effective sample count) is this significant
+
+
+def _adjusted(r2: float, n_eff: float, n_bins: int = N_BINS) -> dict:
+    """The binned r2 corrected for chance with ``n_eff`` independent samples — adjusted r2
+    ``1 - (1 - r2)(n - 1)/(n - B)`` — and the F-test p-value of the B-1 bin means."""
+    from scipy.stats import f as f_dist
+
+    k = n_bins - 1
+    if n_eff <= n_bins + 1:
+        return {"r2_adjusted": 0.0, "p": 1.0}
+    adj = 1.0 - (1.0 - r2) * (n_eff - 1.0) / (n_eff - n_bins)
+    F = (r2 / k) / max((1.0 - r2) / (n_eff - n_bins), 1e-300)
+    return {"r2_adjusted": float(max(adj, 0.0)), "p": float(f_dist.sf(F, k, n_eff - n_bins))}
 
 
 def binned(r: np.ndarray, s: np.ndarray, n_bins: int = N_BINS) -> dict:
     """Binned means of ``r`` against ``s`` and the variance fraction they explain."""
     ok = np.isfinite(r) & np.isfinite(s)
     r, s = r[ok], s[ok]
-    if r.size < 4 * n_bins or np.ptp(s) == 0:
-        return {"centres": [], "means": [], "r2": 0.0}
+    if r.size < 4 * n_bins or np.ptp(s) == 0 or not ok.all():
+        return {"centres": [], "means": [], "r2": 0.0, "fitted": np.zeros(ok.size)}
     edges = np.quantile(s, np.linspace(0, 1, n_bins + 1))
     idx = np.clip(np.searchsorted(edges, s, side="right") - 1, 0, n_bins - 1)
     means = np.array([r[idx == b].mean() if np.any(idx == b) else 0.0 for b in range(n_bins)])
@@ -35,7 +50,7 @@ def binned(r: np.ndarray, s: np.ndarray, n_bins: int = N_BINS) -> dict:
     fitted = means[idx]
     var = np.var(r)
     r2 = float(1.0 - np.var(r - fitted) / var) if var > 0 else 0.0
-    return {"centres": centres.tolist(), "means": means.tolist(), "r2": max(0.0, r2)}
+    return {"centres": centres.tolist(), "means": means.tolist(), "r2": max(0.0, r2), "fitted": fitted}
 
 
 def xcorr_peak(r: np.ndarray, s: np.ndarray, dt: float, max_lag_s: float = 0.2) -> dict:
@@ -80,7 +95,8 @@ def analyse(res: np.ndarray, mask: np.ndarray, t_eval: np.ndarray, signals: list
 
     ``regressors``: name -> series on the evaluated samples (states, inputs). Returns per signal
     the binned curves, cross-correlation peaks, Ljung–Box test and a ``structured`` verdict:
-    structure explains ≥ 25 % of the variance (binned r2) or the decimated lag-1 autocorrelation
+    structure explains ≥ 25 % of the variance (binned r2 adjusted for the residual's effective
+    sample count, and significant by an F-test at 1 %) or the decimated lag-1 autocorrelation
     is ≥ 0.3 with Ljung–Box p < 0.01 (binned r2 alone when the Ljung–Box test could not be run:
     ``whiteness["tested"]`` False)."""
     out = {}
@@ -95,12 +111,28 @@ def analyse(res: np.ndarray, mask: np.ndarray, t_eval: np.ndarray, signals: list
         lag = {k: xcorr_peak(rr, v[a:b], dt_eval) for k, v in regressors.items()}
         lb = ljung_box(np.concatenate([res[i, a2:b2][::dec] for a2, b2 in runs]) if runs else r)
         best_r2 = max((d["r2"] for d in vs.values()), default=0.0)
+        # the binned curve of a residual with few independent samples explains a share of its
+        # variance by chance alone: (bins - 1) / n_eff for a residual without structure, n_eff =
+        # held-out samples / its integrated autocorrelation time (at least one filter window)
+        # (the correlation time of what the curve leaves: a residual that holds the curve is
+        # correlated because of it)
+        n_eff = float(mask.sum())
+        for k, d in vs.items():
+            e = np.zeros_like(res[i])
+            e[mask] = r - d.pop("fitted", 0.0)
+            tau = max(float(window_samples), _autocorr_time(e, mask))
+            d["n_eff"] = max(float(mask.sum()) / tau, 1.0)
+            d.update(_adjusted(d["r2"], d["n_eff"]))
+            n_eff = min(n_eff, d["n_eff"])
+        best = max(vs, key=lambda k: vs[k]["r2_adjusted"]) if vs else ""
+        best_adj = vs[best]["r2_adjusted"] if vs else 0.0
+        best_p = vs[best]["p"] if vs else 1.0
         acf1 = lb["acf"][0] if lb["acf"] else 0.0
         correlated = bool(lb["tested"] and acf1 >= 0.3 and lb["p"] < 0.01)
-        structured = bool(best_r2 >= 0.25 or correlated)
+        structured = bool((best_adj >= R2_STRUCTURED and best_p < P_STRUCTURED) or correlated)
         out[name] = {"vs": vs, "lag": lag, "whiteness": lb, "best_r2": best_r2,
-                     "best_regressor": max(vs, key=lambda k: vs[k]["r2"]) if vs else "",
-                     "structured": structured}
+                     "best_r2_adjusted": best_adj, "best_r2_p": best_p, "n_eff": n_eff,
+                     "best_regressor": best, "structured": structured}
     return out
 
 
@@ -108,3 +140,42 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     m = np.concatenate([[False], mask, [False]]).astype(int)
     d = np.diff(m)
     return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)))
+
+
+def _holdout_blocks(mask: np.ndarray, sub: int) -> list[np.ndarray]:
+    """Indices of the held-out samples, by contiguous held-out block, each cut into ``sub``."""
+    idx = np.flatnonzero(mask)
+    if idx.size == 0:
+        return []
+    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+    return [b for run in runs for b in np.array_split(run, sub) if b.size]
+
+
+def _autocorr_time(r: np.ndarray, mask: np.ndarray) -> float:
+    """Integrated autocorrelation time (in samples) of ``r`` on the held-out blocks:
+    1 + 2·Σρ_k, the autocorrelation averaged over the blocks and summed up to its first
+    non-positive lag (Geyer's initial positive sequence, simplified). A residual that still
+    holds a slow structure (a misfit) has a long correlation time: it carries fewer independent
+    observations than samples, and a small relative improvement of a long log counts less."""
+    acc, cnt = None, None
+    for b in _holdout_blocks(mask, 1):
+        x = r[b]
+        x = x[np.isfinite(x)]
+        if x.size < 8:
+            continue
+        x = x - x.mean()
+        n = x.size
+        F = np.fft.rfft(x, 2 * n)
+        a = np.fft.irfft(F * np.conj(F))[:n]
+        if acc is None or a.size < acc.size:
+            acc = a if acc is None else acc[: a.size] + a
+            cnt = 1 if cnt is None else cnt + 1
+        else:
+            acc = acc + a[: acc.size]
+            cnt += 1
+    if acc is None or acc[0] <= 0:
+        return 1.0
+    rho = acc / acc[0]
+    neg = np.flatnonzero(rho[1:] <= 0)
+    k = int(neg[0]) + 1 if neg.size else rho.size
+    return float(max(1.0, 1.0 + 2.0 * np.sum(rho[1:k])))

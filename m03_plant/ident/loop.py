@@ -47,12 +47,12 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..framework import PlantModel
-from .diagnostics import analyse
+from .diagnostics import _autocorr_time, _holdout_blocks, analyse
 from .fit import EquationError, clip_scaled, robust_rho
 from .preprocess import Prepared
 
 BIC_PAYS = -6.0   # the previous rule's threshold: the score is still reported and ranks
-ALPHA = 0.01      # family-wise false-add level of a round's test (Bonferroni over its candidates)
+ALPHA = 0.05      # family-wise false-add level of a round's test (Bonferroni over its candidates)
 MIN_GAIN = 0.02
 SCREEN_NFEV = 6   # least-squares evaluations per candidate in the screening pass
 N_REFINE = 3      # candidates of a round fitted to convergence (the best of the screening)
@@ -255,10 +255,10 @@ class Loop:
 
     def _block_test(self, new: Stage, cur: Stage, k_tested: int) -> dict:
         """The decision test (module docstring, "Pays"): per held-out sub-block the log ratio of
-        the candidate's robust cost to the current model's, a one-sided paired t-test of their
-        mean < 0 across the sub-blocks, Bonferroni-corrected for the ``k_tested`` candidates the
-        round compared."""
-        from scipy.stats import t as student_t
+        the candidate's robust cost to the current model's; a one-sided Wilcoxon signed-rank test
+        that they lie below zero (exact null distribution), Bonferroni-corrected for the
+        ``k_tested`` candidates the round compared."""
+        from scipy.stats import wilcoxon
 
         rn = new.eq.residuals(new.p) / self.scale[:, None]
         rc = cur.eq.residuals(cur.p) / self.scale[:, None]
@@ -267,13 +267,11 @@ class Loop:
         blocks = _holdout_blocks(self.mask, SUB_BLOCKS)
         d = np.array([math.log(max(np.sum(cn[b]), 1e-300) / max(np.sum(cc[b]), 1e-300)) for b in blocks])
         out = {"block_log_ratio": [float(x) for x in d], "k_tested": int(k_tested)}
-        if d.size < 3:
-            out.update(t_stat=0.0, p_value=1.0, p_adjusted=1.0)
+        if d.size < 3 or not np.any(d != 0):
+            out.update(p_value=1.0, p_adjusted=1.0)
             return out
-        sd = float(np.std(d, ddof=1))
-        tstat = float(np.mean(d) / (sd / math.sqrt(d.size))) if sd > 0 else (-np.inf if np.mean(d) < 0 else np.inf)
-        pval = float(student_t.cdf(tstat, d.size - 1))
-        out.update(t_stat=tstat, p_value=pval, p_adjusted=min(1.0, pval * max(1, k_tested)))
+        pval = float(wilcoxon(d, alternative="less").pvalue)   # exact for these sizes
+        out.update(p_value=pval, p_adjusted=min(1.0, pval * max(1, k_tested)))
         return out
 
     def _score(self, new: Stage, cur: Stage, dk: int | None = None) -> float:
@@ -444,8 +442,7 @@ class Loop:
             self.steps.append({"effect": rec["effect"], "where": rec["where"], "replaces": rec["replaces"],
                                "parameters": rec["parameters"], "holdout_rms": st.holdout_rms,
                                "score": sc, "max_gain": gain, "block_wins": wins,
-                               "p_value": rec["p_value"], "p_adjusted": rec["p_adjusted"],
-                               "t_stat": rec["t_stat"]})
+                               "p_value": rec["p_value"], "p_adjusted": rec["p_adjusted"]})
             cur, cur_free_names = st, free
         else:
             self.stopped = "max_steps"
@@ -522,42 +519,3 @@ def identifiable(eq: EquationError, p: np.ndarray, scale: np.ndarray, mask: np.n
     free = [names[cand[k]] for k in sorted(keep)]
     dropped = [nm for nm in names if nm not in free]
     return free, dropped
-
-
-def _holdout_blocks(mask: np.ndarray, sub: int) -> list[np.ndarray]:
-    """Indices of the held-out samples, by contiguous held-out block, each cut into ``sub``."""
-    idx = np.flatnonzero(mask)
-    if idx.size == 0:
-        return []
-    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
-    return [b for run in runs for b in np.array_split(run, sub) if b.size]
-
-
-def _autocorr_time(r: np.ndarray, mask: np.ndarray) -> float:
-    """Integrated autocorrelation time (in samples) of ``r`` on the held-out blocks:
-    1 + 2·Σρ_k, the autocorrelation averaged over the blocks and summed up to its first
-    non-positive lag (Geyer's initial positive sequence, simplified). A residual that still
-    holds a slow structure (a misfit) has a long correlation time: it carries fewer independent
-    observations than samples, and a small relative improvement of a long log counts less."""
-    acc, cnt = None, None
-    for b in _holdout_blocks(mask, 1):
-        x = r[b]
-        x = x[np.isfinite(x)]
-        if x.size < 8:
-            continue
-        x = x - x.mean()
-        n = x.size
-        F = np.fft.rfft(x, 2 * n)
-        a = np.fft.irfft(F * np.conj(F))[:n]
-        if acc is None or a.size < acc.size:
-            acc = a if acc is None else acc[: a.size] + a
-            cnt = 1 if cnt is None else cnt + 1
-        else:
-            acc = acc + a[: acc.size]
-            cnt += 1
-    if acc is None or acc[0] <= 0:
-        return 1.0
-    rho = acc / acc[0]
-    neg = np.flatnonzero(rho[1:] <= 0)
-    k = int(neg[0]) + 1 if neg.size else rho.size
-    return float(max(1.0, 1.0 + 2.0 * np.sum(rho[1:k])))

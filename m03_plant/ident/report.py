@@ -46,8 +46,10 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
     unc = summary["uncertainty"]["final"]
     flagged = {n: [f for f in fl if f in ("at_bound", "unidentifiable")] for n, fl in unc["flags"].items()}
     flagged = {n: f for n, f in flagged.items() if f}
-    unexplained = (any(d["structured"] for d in diag.values()) or bool(large) or bool(no_skill)
-                   or bool(flagged))
+    # a residual large against the measured quantity is reported (``large``) but does not by
+    # itself make a fit unexplained: at a noise floor (a small torque measured with the drive's
+    # noise) the true model leaves a large ratio too; what is missing shows as structure
+    unexplained = any(d["structured"] for d in diag.values()) or bool(no_skill) or bool(flagged)
     effects_tested = sorted({c.effect for c in loop.candidates})
     notes = list(summary["notes"])
     notes += [
@@ -88,6 +90,10 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                      + "; ".join(f"{s}: {n}" for s, n in untested.items())
                      + ". Their 'structured' verdict rests on the binned curves alone; a longer log "
                        "(or a shorter [filter] window_s) gives the test enough samples.")
+    if large:
+        notes.append(f"Held-out residual large against the measured quantity for {', '.join(large)} "
+                     f"(RMS ratio > {UNEXPLAINED_RATIO}): the model leaves a large share of it, structure "
+                     "or noise (the diagnostics tell which).")
     notes.append("Parameter uncertainty: Gauss-Newton covariance on the training samples, inflated by "
                  f"the residual's autocorrelation time ({unc['tau_samples']:.3g} evaluated samples); a free "
                  f"parameter is flagged at_bound within {unc_mod.BOUND_TOL:g} of its span from a bound, "
@@ -95,8 +101,6 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                  "or it lies on a singular direction; a flagged fit is never called explained.")
     if unexplained:
         notes.append("Not explained by the model and the library's effects: "
-                     + (f"held-out residual large against the measured quantity for {', '.join(large)} "
-                        f"(RMS ratio > {UNEXPLAINED_RATIO}); " if large else "")
                      + (f"held-out residual not below {unc_mod.NULL_RATIO_MAX:g} x that of the model "
                         f"predicting nothing for {', '.join(no_skill)}; " if no_skill else "")
                      + ("parameters " + ", ".join(f"{n} ({', '.join(f)})" for n, f in flagged.items())
@@ -138,6 +142,8 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
         "effects_tested": effects_tested,
         "candidates": tested,
         "diagnostics": {s: {"best_regressor": d["best_regressor"], "best_r2": d["best_r2"],
+                            "best_r2_adjusted": d["best_r2_adjusted"], "best_r2_p": d["best_r2_p"],
+                            "n_eff": d["n_eff"],
                             "structured": d["structured"], "ljung_box_p": d["whiteness"]["p"],
                             "ljung_box_tested": d["whiteness"]["tested"],
                             "ljung_box_n": d["whiteness"]["n"],
