@@ -151,6 +151,23 @@ class PlantBuilder:
         return J @ self.ddq + ca.jacobian(J @ self.dq, self.q) @ self.dq
 
     # --- drives ----------------------------------------------------------------------------
+    def actuator(self, name: str, coord: str, tau_cmd, tau_peak=None, kind: str = "user") -> ca.SX:
+        """A user's own drive: the torque expression ``tau_cmd`` (SX in the builder's inputs,
+        parameters and states — e.g. ``Kt*GR*i`` for a current-driven motor) delivered to
+        coordinate ``coord`` through the ``actuator`` effect hook at ``name`` (so the actuator
+        effects — time delay, torque-constant saturation — and the load-dependent friction of
+        ``coord`` apply to it, and ``m03 ident`` lists ``name`` as a candidate place). Returns the
+        delivered torque (after the hook's effects); its outputs are the caller's to define
+        (``output``). The framework's ``mit_motor`` and ``torque_motor`` are built on it."""
+        if self._Q is None:
+            raise ValueError(f"{self.name}: actuator {name!r} before start_dynamics()")
+        if name in self.hook_points["actuator"]:
+            raise ValueError(f"{self.name}: actuator {name!r} defined twice")
+        tau = self._deliver(name, coord, tau_cmd)
+        if kind == "user":
+            self.motors.append(dict(name=name, coordinate=coord, kind=kind, tau_peak=tau_peak))
+        return tau
+
     def _deliver(self, motor: str, coord: str, tau_cmd):
         self.hook_points["actuator"].append(motor)
         q, dq = self.qc(coord), self.dqc(coord)

@@ -20,6 +20,12 @@ from scipy.stats import chi2
 
 N_BINS = 12
 LB_LAGS = 10
+# a residual correlated from one filter window to the next counts as structure from this lag-1
+# autocorrelation on (with Ljung-Box p < 0.01): the MSE-optimal window (preprocess) leaves the
+# derivative's bias as large as its noise, a smooth error that follows the motion; with its
+# leading term fitted out, the truth model's residual keeps lag-1 correlations of 0.2-0.35 on the
+# synthetic logs (dynamometer example: 0.33), an effect the model lacks gives 0.5 and more
+ACF_STRUCTURED = 0.5
 R2_STRUCTURED = 0.25   # adjusted binned r2 from which a residual is structured ...
 P_STRUCTURED = 0.01    # ... when its F-test (with the effective sample count) is this significant
 
@@ -90,14 +96,15 @@ def ljung_box(r: np.ndarray, lags: int = LB_LAGS) -> dict:
 
 
 def analyse(res: np.ndarray, mask: np.ndarray, t_eval: np.ndarray, signals: list[str],
-            regressors: dict[str, np.ndarray], window_samples: int, dt_eval: float) -> dict:
+            regressors: dict[str, np.ndarray], window_samples: int, dt_eval: float,
+            filter_bias: np.ndarray | None = None) -> dict:
     """Structure left in each residual row on the masked (held-out) samples.
 
     ``regressors``: name -> series on the evaluated samples (states, inputs). Returns per signal
     the binned curves, cross-correlation peaks, Ljung–Box test and a ``structured`` verdict:
     structure explains ≥ 25 % of the variance (binned r2 adjusted for the residual's effective
     sample count, and significant by an F-test at 1 %) or the decimated lag-1 autocorrelation
-    is ≥ 0.3 with Ljung–Box p < 0.01 (binned r2 alone when the Ljung–Box test could not be run:
+    (after fitting out the filter's predicted bias) is ≥ ``ACF_STRUCTURED`` with Ljung–Box p < 0.01 (binned r2 alone when the Ljung–Box test could not be run:
     ``whiteness["tested"]`` False)."""
     out = {}
     dec = max(1, int(round(window_samples)))
@@ -109,7 +116,20 @@ def analyse(res: np.ndarray, mask: np.ndarray, t_eval: np.ndarray, signals: list
         a, b = max(runs, key=lambda ab: ab[1] - ab[0]) if runs else (0, 0)
         rr = res[i, a:b]
         lag = {k: xcorr_peak(rr, v[a:b], dt_eval) for k, v in regressors.items()}
-        lb = ljung_box(np.concatenate([res[i, a2:b2][::dec] for a2, b2 in runs]) if runs else r)
+        # the Savitzky-Golay derivative's own bias (preprocess: M_j(w) x^(j), the price of the
+        # window's noise reduction) is smooth and follows the motion: its share is fitted out
+        # before the whiteness test, so a residual correlated only by it is not "structured"
+        ri = res[i]
+        bias_share = 0.0
+        if filter_bias is not None and np.any(filter_bias[i]):
+            bvec = filter_bias[i]
+            den = float(np.dot(bvec[mask], bvec[mask]))
+            if den > 0:
+                beta = float(np.dot(ri[mask], bvec[mask]) / den)
+                var = float(np.var(ri[mask]))
+                ri = ri - beta * bvec
+                bias_share = max(0.0, 1.0 - float(np.var(ri[mask])) / var) if var > 0 else 0.0
+        lb = ljung_box(np.concatenate([ri[a2:b2][::dec] for a2, b2 in runs]) if runs else ri[mask])
         best_r2 = max((d["r2"] for d in vs.values()), default=0.0)
         # the binned curve of a residual with few independent samples explains a share of its
         # variance by chance alone: (bins - 1) / n_eff for a residual without structure, n_eff =
@@ -128,10 +148,11 @@ def analyse(res: np.ndarray, mask: np.ndarray, t_eval: np.ndarray, signals: list
         best_adj = vs[best]["r2_adjusted"] if vs else 0.0
         best_p = vs[best]["p"] if vs else 1.0
         acf1 = lb["acf"][0] if lb["acf"] else 0.0
-        correlated = bool(lb["tested"] and acf1 >= 0.3 and lb["p"] < 0.01)
+        correlated = bool(lb["tested"] and acf1 >= ACF_STRUCTURED and lb["p"] < 0.01)
         structured = bool((best_adj >= R2_STRUCTURED and best_p < P_STRUCTURED) or correlated)
         out[name] = {"vs": vs, "lag": lag, "whiteness": lb, "best_r2": best_r2,
                      "best_r2_adjusted": best_adj, "best_r2_p": best_p, "n_eff": n_eff,
+                     "filter_bias_share": bias_share,
                      "best_regressor": best, "structured": structured}
     return out
 

@@ -458,7 +458,7 @@ class Loop:
         res = fin.eq.residuals(fin.p)
         regs = self._regressors(fin.eq)
         diag = analyse(res, self.mask, fin.eq.t_eval, fin.eq.signals, regs, self.prep.window / fin.eq.stride,
-                       self.prep.dt * fin.eq.stride)
+                       self.prep.dt * fin.eq.stride, filter_bias=self._filter_bias(fin.eq))
         from .uncertainty import null_holdout_rms, parameter_uncertainty
 
         self._n_eff(fin)
@@ -471,6 +471,29 @@ class Loop:
                 "uncertainty": unc, "null_holdout_rms": null,
                 "tested": self.tested, "diagnostics": diag, "mask": self.mask, "scale": self.scale,
                 "notes": self.notes, "stopped": self.stopped}
+
+    def _filter_bias(self, eq: EquationError) -> np.ndarray | None:
+        """The predicted Savitzky-Golay bias of the derivatives in the acceleration rows, in
+        residual units (preprocess.derivative_bias, through the fixed torque map)."""
+        from .preprocess import derivative_bias
+
+        B = np.zeros((eq.nr, eq.t_eval.size))
+        any_ = False
+        for k, s in enumerate(eq.dyn_states):
+            src = eq.sources[s]
+            sig, nu = None, 0
+            if src.kind == "kinematic":
+                pos = eq.sources.get(src.source)
+                if pos is not None and pos.kind in ("column", "output"):
+                    sig, nu = pos.source, 2
+            elif src.kind in ("column", "output"):
+                sig, nu = src.source, 1
+            if sig is None or sig not in self.prep.value:
+                continue
+            # residual = model - measured derivative: the measured one's bias enters with a minus
+            B[k] = -derivative_bias(self.prep, sig, nu)[eq.eval_idx]
+            any_ = True
+        return eq._apply_w(B) if any_ else None
 
     def _regressors(self, eq: EquationError) -> dict[str, np.ndarray]:
         """Measured states and inputs on the evaluated samples (for the diagnostics)."""

@@ -274,3 +274,16 @@ def prepare(series: dict[str, tuple[np.ndarray, np.ndarray]], settings: dict | N
         d1[name] = savgol_filter(vg, window, int(s["polyorder"]), deriv=1, delta=dt, mode="interp")
         d2[name] = savgol_filter(vg, window, int(s["polyorder"]), deriv=2, delta=dt, mode="interp")
     return Prepared(grid - t0, dt, window, int(s["polyorder"]), value, d1, d2, spikes, s, choice)
+
+
+def derivative_bias(prep: Prepared, name: str, nu: int) -> np.ndarray:
+    """The leading bias of the Savitzky–Golay ``nu``-th derivative of signal ``name`` on the grid:
+    ``M_j(w)·x⁽ʲ⁾`` (module docstring, 4.), with ``x⁽ʲ⁾`` a pilot derivative (order j+1) of the
+    smoothed signal over twice the window."""
+    w, order = prep.window, prep.polyorder
+    j, m = _moment(_coeffs(w, order, nu, prep.dt), prep.dt, order, nu)
+    pw = max(2 * w + 1, j + 3) | 1
+    v = prep.value[name]
+    if v.size <= pw:
+        return np.zeros_like(v)
+    return m * savgol_filter(v, pw, j + 1, deriv=j, delta=prep.dt, mode="interp")

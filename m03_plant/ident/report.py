@@ -143,7 +143,7 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
         "candidates": tested,
         "diagnostics": {s: {"best_regressor": d["best_regressor"], "best_r2": d["best_r2"],
                             "best_r2_adjusted": d["best_r2_adjusted"], "best_r2_p": d["best_r2_p"],
-                            "n_eff": d["n_eff"],
+                            "n_eff": d["n_eff"], "filter_bias_share": d["filter_bias_share"],
                             "structured": d["structured"], "ljung_box_p": d["whiteness"]["p"],
                             "ljung_box_tested": d["whiteness"]["tested"],
                             "ljung_box_n": d["whiteness"]["n"],

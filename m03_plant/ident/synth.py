@@ -108,14 +108,18 @@ def make_log(kind: str, effects: list[tuple[str, str, Mapping[str, float]]], t_e
              out_csv: str | Path, signals: Mapping[str, Measurement], seed: int = 0,
              params: Mapping[str, float] | None = None, inputs: Mapping[str, np.ndarray] | None = None,
              substeps: int = 4, exc_scale: float = 1.0, truth_fmu: str | Path | None = None) -> dict:
-    """Simulate the truth plant ``kind`` with ``effects`` = [(effect, where, params)] (``inputs``:
-    arrays on the fine grid of ``t_end / (dt/8)`` steps, default ``excitation``) and write the
+    """Simulate the truth plant ``kind`` (a framework plant's name, or a user model's
+    ``build(params, effects)``) with ``effects`` = [(effect, where, params)] (``inputs``: arrays
+    on the fine grid of ``t_end / (dt/8)`` steps, or a function of that grid returning them;
+    default ``excitation``) and write the
     measured ``signals`` (model outputs or inputs by name) to ``out_csv`` with a ``time`` column
     (columns named like the signals). ``truth_fmu``: the plant FMU built with those effects
     (``m03 build-fmu --params``); its outputs, simulated by fmpy through its setpoint inputs, are
     what is measured instead of the framework's simulation (the same generated equations).
     Returns {"model", "sim", "columns"} (``sim``: the framework simulation, None with an FMU)."""
-    model = build(kind, params, [EffectSpec(e, w, dict(p)) for e, w, p in effects])
+    specs = [EffectSpec(e, w, dict(p)) for e, w, p in effects]
+    # a framework plant by name, or a user's build(params, effects) (then ``inputs`` is needed)
+    model = build(kind, params, specs) if isinstance(kind, str) else kind(params, specs)
     # the truth runs on a grid `oversample` times finer than the log, so that its inputs are close
     # to continuous signals (a zero-order hold at the log rate would put a half-sample lag between
     # the logged and the applied inputs), and the log keeps every `oversample`-th sample
@@ -123,6 +127,8 @@ def make_log(kind: str, effects: list[tuple[str, str, Mapping[str, float]]], t_e
     dts = dt / oversample
     n = int(round(t_end / dt)) * oversample
     t = np.arange(n + 1) * dts
+    if callable(inputs):
+        inputs = inputs(t)
     u = inputs if inputs is not None else excitation(kind, t, seed, exc_scale)
     U = np.tile([v.start for v in model.inputs], (t.size, 1)).astype(float)
     for k, v in u.items():
