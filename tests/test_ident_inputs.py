@@ -350,3 +350,54 @@ def test_unknown_hold_is_an_error(case, tmp_path):
     bad = tmp_path / "map.toml"
     bad.write_text(text[:i] + '[signals."joint1.tau_cmd"]\nhold = "foh"' + text[i + len('[signals."joint1.tau_cmd"]'):])
     _expect(MapError, r"joint1.tau_cmd.*hold = 'foh'.*'sample', 'zoh'", tmp_path, "simple_pendulum", log, bad)
+
+
+def test_base_parameter_set_is_re_expressed(tmp_path):
+    """A published identified set of a double pendulum (DFKI design B.0, model_1.0: I2 = 0.0798
+    < m2 r2^2 = 0.1037) is consistent only as base parameters. The loop accepts it as the declared
+    model, re-expressed in physical parameters with the same base parameters (I1 + m2 l1^2,
+    m1 r1 + m2 l1, I2, m2 r2) and the same dynamics: checked against a second re-expression
+    (link 2's mass raised further by hand), which must give the same accelerations."""
+    import casadi as ca
+    import tomli_w
+    import tomllib
+
+    from m03_plant.ident.plants import PlantSource
+    from m03_plant.models import build
+    from m03_plant.params import ParameterError, default_path
+
+    pub = {"link1_inertia_joint": 0.047501752876886474, "link2_inertia_joint": 0.07977851452810676,
+           "link1_length": 0.3, "link2_length": 0.4, "link1_mass": 0.6870144235621288,
+           "link2_mass": 0.6018697747980919, "link1_com": 0.3, "link2_com": 0.4150911636151641}
+    doc = tomllib.loads(default_path("double_pendulum").read_text())
+    for k, v in pub.items():
+        doc["parameters"][k]["value"] = v
+    f = tmp_path / "published.toml"
+    f.write_text(tomli_w.dumps(doc))
+    with pytest.raises(ParameterError, match="inertia_com"):
+        build("double_pendulum", str(f))
+    with pytest.warns(UserWarning, match="base parameters"):
+        src = PlantSource("double_pendulum", str(f))
+    assert any("re-expressed in equivalent physical parameters" in n for n in src.notes)
+    eq = {**pub, **src.equivalent}
+    base = lambda p: (p["link1_inertia_joint"] + p["link2_mass"] * p["link1_length"] ** 2,  # noqa: E731
+                      p["link1_mass"] * p["link1_com"] + p["link2_mass"] * p["link1_length"],
+                      p["link2_inertia_joint"], p["link2_mass"] * p["link2_com"])
+    np.testing.assert_allclose(base(eq), base(pub), rtol=1e-12)
+    # a second physical set with the same base parameters: link 2 heavier still, link 1 absorbs it
+    m2 = 1.3 * eq["link2_mass"]
+    d = m2 - pub["link2_mass"]
+    alt = {**pub, "link2_mass": m2, "link2_com": pub["link2_mass"] * pub["link2_com"] / m2,
+           "link1_inertia_joint": pub["link1_inertia_joint"] - d * 0.09}
+    alt["link1_com"] = (pub["link1_mass"] * pub["link1_com"] - d * 0.3) / pub["link1_mass"]
+    m1 = 1.5 * (pub["link1_mass"] * alt["link1_com"]) ** 2 / alt["link1_inertia_joint"]
+    alt.update(link1_mass=m1, link1_com=pub["link1_mass"] * alt["link1_com"] / m1)
+    np.testing.assert_allclose(base(alt), base(pub), rtol=1e-12)
+    m_a, m_b = src.build([]), build("double_pendulum", {**{k: v for k, v in alt.items()}})
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        x = rng.normal(size=m_a.nx)
+        u = rng.normal(size=m_a.nu)
+        fa = np.array(ca.DM(m_a.ode(x, u, m_a.parameter_values()))).ravel()
+        fb = np.array(ca.DM(m_b.ode(x, u, m_b.parameter_values()))).ravel()
+        np.testing.assert_allclose(fa, fb, rtol=1e-9, atol=1e-12)

@@ -29,6 +29,8 @@ class PlantSource:
         self.params = params
         self._cache: dict[tuple, PlantModel] = {}
         self._restrict = None
+        self.notes: list[str] = []
+        self.equivalent: dict[str, float] = {}
         if plant.endswith(".py") or Path(plant).is_file():
             path = Path(plant)
             if not path.is_file():
@@ -53,6 +55,58 @@ class PlantSource:
                                  f"or give a model file (.py)")
             self._builder = lambda effects: models.build(plant, params, effects)
             self.name = plant
+            if plant == "double_pendulum" and params is not None:
+                self._base_parameters(params)
+
+    def _base_parameters(self, params) -> None:
+        """A double-pendulum set that is consistent only as base parameters (identified sets often
+        are: I2 < m2*r2^2, so the derived inertia about link 2's COM is negative) is re-expressed
+        in equivalent physical parameters: the dynamics depend on the masses, COM distances and
+        inertias only through I1 + m2*l1^2, m1*r1 + m2*l1, I2 and m2*r2 (DESIGN: the planar
+        tree's mass matrix and gravity), so link 2's mass is raised to m2' = (m2*r2)^2 / I2 (its
+        COM inertia becomes 0) with r2' = m2*r2/m2', and link 1's I1 and r1 absorb the change
+        (I1' = I1 - (m2' - m2)*l1^2, r1' = r1 - (m2' - m2)*l1/m1); link 1 the same way when it
+        is the one inconsistent. The same dynamics, a physical parameter set; a note and a
+        warning say what was changed."""
+        import warnings
+
+        from .. import models
+        from ..params import ParameterError, resolve_params
+
+        try:
+            models.build("double_pendulum", params)
+            return
+        except ParameterError as e:
+            if "inertia_com" not in str(e):
+                return
+            why = str(e)
+        pf = resolve_params("double_pendulum", params)
+        v = pf.values()
+        m1, r1, I1, l1 = v["link1_mass"], v["link1_com"], v["link1_inertia_joint"], v["link1_length"]
+        m2, r2, I2 = v["link2_mass"], v["link2_com"], v["link2_inertia_joint"]
+        new = {}
+        if I2 < m2 * r2 ** 2 and I2 > 0:
+            m2n = (m2 * r2) ** 2 / I2 * (1 + 1e-9)   # COM inertia ~0, not below
+            new.update(link2_mass=m2n, link2_com=m2 * r2 / m2n)
+            I1 = I1 - (m2n - m2) * l1 ** 2
+            r1 = r1 - (m2n - m2) * l1 / m1
+            new.update(link1_inertia_joint=I1, link1_com=r1)
+        if I1 < m1 * r1 ** 2 and I1 > 0:
+            m1n = (m1 * r1) ** 2 / I1 * (1 + 1e-9)
+            new.update(link1_mass=m1n, link1_com=m1 * r1 / m1n)
+        try:
+            pf2 = pf.with_overrides(new, origin=f"{pf.path} (re-expressed)")
+            models.build("double_pendulum", pf2)
+        except (ParameterError, KeyError, ValueError):
+            return   # not a base-parameter case this re-expression fixes: the build reports it
+        msg = (f"parameter set {pf.path} is consistent only as base parameters ({why.split(': ')[-1]}); "
+               "re-expressed in equivalent physical parameters with the same dynamics (I1 + m2 l1^2, "
+               "m1 r1 + m2 l1, I2, m2 r2 unchanged): "
+               + ", ".join(f"{k} {v[k]:.6g} -> {x:.6g}" for k, x in new.items()))
+        warnings.warn(msg, UserWarning, stacklevel=3)
+        self.notes.append(msg)
+        self.equivalent = new
+        self._builder = lambda effects: models.build("double_pendulum", pf2, effects)
 
     def build(self, effects) -> PlantModel:
         """The plant with ``effects`` = [(effect, where), ...] switched on (cached)."""

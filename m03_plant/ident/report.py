@@ -245,7 +245,9 @@ def markdown(rep: dict) -> str:
           "| parameter | value | std | unit | flags |", "|---|---|---|---|---|"]
     for n, row in rep["final"]["parameters"].items():
         if row.get("free"):
-            L.append(f"| {n} | {row['value']:.6g} | {row.get('std', float('nan')):.3g} | {row['unit']} | "
+            std = row.get("std")
+            std = "-" if std is None else (f"{std:.3g}" if math.isfinite(std) else "inf")
+            L.append(f"| {n} | {row['value']:.6g} | {std} | {row['unit']} | "
                      f"{', '.join(row.get('flags', [])) or '-'} |")
     L.append("")
     L.append("Held-out RMS against the model that predicts nothing (no fitted parameter in it): "

@@ -69,7 +69,7 @@ def run(plant: str, data: str | Path, columns: str | Path, params: str | Path | 
                 free_names=fit_opts.get("free"), declared=declared,
                 max_steps=int(max_steps if max_steps is not None else fit_opts.get("max_steps", MAX_STEPS)), log=log,
                 effect_info=src.effect_info)
-    loop.notes.extend(log_.notes)
+    loop.notes.extend(src.notes + log_.notes)
     summary = loop.run()
     rep = build_report(plant=str(plant), data=str(data), cmap=cmap, prep=prep, loop=loop,
                        summary=summary, source=src, params=None if params is None else str(params))
