@@ -39,7 +39,7 @@ from scipy.signal import savgol_coeffs, savgol_filter
 from .errors import DataError
 
 DEFAULTS = {"window_s": "auto", "polyorder": 3, "spike_sigma": 4.0, "spike_halfwidth": 3,
-            "despike": True, "min_samples": 200, "min_windows": 20}
+            "despike": True, "min_samples": 200, "min_windows": 20, "bias_correction": True}
 
 
 @dataclass
@@ -269,11 +269,25 @@ def prepare(series: dict[str, tuple[np.ndarray, np.ndarray]], settings: dict | N
                         f"common time base; need at least {need} (= max(min_samples, min_windows x "
                         f"Savitzky-Golay window of {window} samples))")
     value, d1, d2 = {}, {}, {}
+    po = int(s["polyorder"])
     for name, vg in raw.items():
-        value[name] = savgol_filter(vg, window, int(s["polyorder"]), deriv=0, mode="interp")
-        d1[name] = savgol_filter(vg, window, int(s["polyorder"]), deriv=1, delta=dt, mode="interp")
-        d2[name] = savgol_filter(vg, window, int(s["polyorder"]), deriv=2, delta=dt, mode="interp")
-    return Prepared(grid - t0, dt, window, int(s["polyorder"]), value, d1, d2, spikes, s, choice)
+        value[name] = savgol_filter(vg, window, po, deriv=0, mode="interp")
+        d1[name] = savgol_filter(vg, window, po, deriv=1, delta=dt, mode="interp")
+        d2[name] = savgol_filter(vg, window, po, deriv=2, delta=dt, mode="interp")
+        if s["bias_correction"]:
+            # the leading bias M_j(w) x^(j) of each estimate subtracted, x^(j) from a pilot over
+            # twice the window: the same correction on every signal
+            for nu, arr in ((0, value[name]), (1, d1[name]), (2, d2[name])):
+                arr -= _bias(vg, dt, window, po, nu)
+    return Prepared(grid - t0, dt, window, po, value, d1, d2, spikes, s, choice)
+
+
+def _bias(v: np.ndarray, dt: float, w: int, order: int, nu: int) -> np.ndarray:
+    j, m = _moment(_coeffs(w, order, nu, dt), dt, order, nu)
+    pw = max(2 * w + 1, j + 3) | 1
+    if v.size <= pw:
+        return np.zeros_like(v)
+    return m * savgol_filter(v, pw, j + 1, deriv=j, delta=dt, mode="interp")
 
 
 def derivative_bias(prep: Prepared, name: str, nu: int) -> np.ndarray:
