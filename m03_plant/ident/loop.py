@@ -52,7 +52,7 @@ from .fit import EquationError, clip_scaled, robust_rho
 from .preprocess import Prepared
 
 BIC_PAYS = -6.0   # the previous rule's threshold: the score is still reported and ranks
-ALPHA = 0.05      # family-wise false-add level of a round's test (Bonferroni over its candidates)
+ALPHA = 0.1       # family-wise false-add level of a round's test (Bonferroni over its candidates)
 MIN_GAIN = 0.02
 SCREEN_NFEV = 6   # least-squares evaluations per candidate in the screening pass
 N_REFINE = 3      # candidates of a round fitted to convergence (the best of the screening)
@@ -254,24 +254,33 @@ class Loop:
         return float(np.mean(wins)) if wins else 0.0
 
     def _block_test(self, new: Stage, cur: Stage, k_tested: int) -> dict:
-        """The decision test (module docstring, "Pays"): per held-out sub-block the log ratio of
-        the candidate's robust cost to the current model's; a one-sided Wilcoxon signed-rank test
-        that they lie below zero (exact null distribution), Bonferroni-corrected for the
-        ``k_tested`` candidates the round compared."""
-        from scipy.stats import wilcoxon
+        """The decision test (module docstring, "Pays"): the Diebold-Mariano test of equal
+        held-out accuracy — per held-out sample the difference ``d`` of the robust loss of the
+        scaled residuals (candidate minus current model, summed over signals); its mean against
+        its long-run standard error ``sqrt(var(d)·τ_d / n)`` (τ_d the integrated autocorrelation
+        time of ``d`` over the held-out blocks: neighbouring samples are not independent); one-
+        sided p = Φ(DM), Bonferroni-corrected for the ``k_tested`` candidates the round compared.
+        Also the per-sub-block log cost ratios (reported; ``block_wins`` counts them)."""
+        from scipy.stats import norm
 
         rn = new.eq.residuals(new.p) / self.scale[:, None]
         rc = cur.eq.residuals(cur.p) / self.scale[:, None]
         cn = np.sum(robust_rho(clip_scaled(rn) ** 2, "soft_l1"), axis=0)
         cc = np.sum(robust_rho(clip_scaled(rc) ** 2, "soft_l1"), axis=0)
         blocks = _holdout_blocks(self.mask, SUB_BLOCKS)
-        d = np.array([math.log(max(np.sum(cn[b]), 1e-300) / max(np.sum(cc[b]), 1e-300)) for b in blocks])
-        out = {"block_log_ratio": [float(x) for x in d], "k_tested": int(k_tested)}
-        if d.size < 3 or not np.any(d != 0):
-            out.update(p_value=1.0, p_adjusted=1.0)
+        ratios = [math.log(max(np.sum(cn[b]), 1e-300) / max(np.sum(cc[b]), 1e-300)) for b in blocks]
+        out = {"block_log_ratio": [float(x) for x in ratios], "k_tested": int(k_tested)}
+        d = cn - cc
+        dm = d[self.mask]
+        n = dm.size
+        var = float(np.var(dm))
+        if n < 10 or var <= 0:
+            out.update(dm_stat=0.0, p_value=1.0, p_adjusted=1.0)
             return out
-        pval = float(wilcoxon(d, alternative="less").pvalue)   # exact for these sizes
-        out.update(p_value=pval, p_adjusted=min(1.0, pval * max(1, k_tested)))
+        tau = _autocorr_time(d, self.mask)
+        stat = float(np.mean(dm) / math.sqrt(var * tau / n))
+        pval = float(norm.cdf(stat))
+        out.update(dm_stat=stat, dm_tau=float(tau), p_value=pval, p_adjusted=min(1.0, pval * max(1, k_tested)))
         return out
 
     def _score(self, new: Stage, cur: Stage, dk: int | None = None) -> float:
@@ -284,8 +293,7 @@ class Loop:
     @staticmethod
     def pays(rec: dict) -> bool:
         """The decision rule on a refined candidate's record (module docstring, "Pays")."""
-        return (rec.get("p_adjusted", 1.0) <= ALPHA and rec.get("max_gain", 0.0) >= MIN_GAIN
-                and rec.get("block_wins", 0.0) >= MIN_WINS)
+        return rec.get("p_adjusted", 1.0) <= ALPHA and rec.get("max_gain", 0.0) >= MIN_GAIN
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> dict:
