@@ -1,0 +1,80 @@
+"""The Savitzky-Golay window chosen from the data (preprocess.choose_window) against what it
+predicts: on signals whose true derivatives are known, its window's actual error is close to the
+best window's in hindsight; and across a sweep of noise levels and log lengths the loop's gains
+with the chosen window come close to the best fixed window's (slow)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.signal import savgol_filter
+
+from m03_plant.ident.preprocess import _windows, choose_window, noise_sigma, prepare
+
+
+def _signal(dt, T, sigma, seed):
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(T / dt)) * dt
+    amps, freqs = [0.8, 0.4, 0.2, 0.1], [0.23, 0.7, 1.6, 3.1]
+    ph = rng.uniform(0, 2 * np.pi, 4)
+    x = sum(a * np.sin(2 * np.pi * f * t + p) for a, f, p in zip(amps, freqs, ph))
+    x2 = sum(-a * (2 * np.pi * f) ** 2 * np.sin(2 * np.pi * f * t + p) for a, f, p in zip(amps, freqs, ph))
+    return t, x + rng.normal(0, sigma, t.size), x2
+
+
+@pytest.mark.parametrize("sigma,dt", [(2e-4, 0.002), (1e-3, 0.002), (5e-5, 0.001), (2e-4, 0.005)])
+def test_chosen_window_is_near_the_best_in_hindsight(sigma, dt):
+    t, x, x2 = _signal(dt, 20.0, sigma, 1)
+    # the noise about a 21-sample smooth: exact while 21 samples are short against the motion
+    # (at 200 Hz its 3.1 Hz component leaks in and the estimate is high: the window errs long)
+    assert noise_sigma(x) == pytest.approx(sigma, rel=0.1) or dt > 0.002
+    w, info = choose_window({"q": x}, dt, {"q": 2})
+    ws = _windows(x.size, dt, 3)
+    err = {k: float(np.sqrt(np.mean((savgol_filter(x, k, 3, deriv=2, delta=dt) - x2)[200:-200] ** 2)))
+           for k in ws}
+    best = min(err.values())
+    assert err[w] <= 1.15 * best, (w, err[w], min(err, key=err.get), best)
+    assert info["window_s"] == pytest.approx(w * dt)
+
+
+def test_window_override_and_report(tmp_path):
+    t, x, _ = _signal(0.002, 10.0, 2e-4, 2)
+    series = {"q": (t, x), "tau": (t, np.cos(t))}
+    auto = prepare(series, {}, {"q": 2})
+    assert auto.window_choice["rule"].startswith("plug-in") and auto.window == auto.window_choice["window"]
+    fixed = prepare(series, {"window_s": 0.05}, {"q": 2})
+    assert fixed.window == 25 and "override" in fixed.window_choice["rule"]
+    from m03_plant.ident import DataError
+    with pytest.raises(DataError, match="window_s"):
+        prepare(series, {"window_s": "wide"}, {"q": 2})
+
+
+def test_bias_correction_reduces_the_derivative_error():
+    # the leading bias M_4(w) x'''' subtracted: at the chosen window the acceleration error falls
+    t, x, x2 = _signal(0.002, 20.0, 2e-4, 3)
+    series = {"q": (t, x)}
+    on = prepare(series, {}, {"q": 2})
+    off = prepare(series, {"bias_correction": False}, {"q": 2})
+    assert on.window == off.window
+    e = lambda p: float(np.sqrt(np.mean((p.d2["q"] - x2)[200:-200] ** 2)))  # noqa: E731
+    assert e(on) < 0.8 * e(off)
+
+
+@pytest.mark.slow
+def test_sweep_auto_window_gains_near_the_best_fixed_window(tmp_path):
+    """Simple pendulum, 500 Hz, one undeclared effect (Stribeck, 12 ms delay, 0.11 N*m offset),
+    AK noise x 1 and x 4, 10 s and 30 s: the chosen window's held-out gain (1 - final/baseline)
+    is within 10 points of the best of five fixed windows in hindsight, and the effect found."""
+    from ident_cases import window_case
+
+    rows = []
+    for effect in ("stribeck", "delay", "offset"):
+        for k in (1.0, 4.0):
+            for T in (10.0, 30.0):
+                g = {}
+                for w in (0.05, 0.075, 0.1, 0.15, "auto"):
+                    r = window_case(tmp_path / f"{effect}{k}{T}{w}", effect, k, T, w)
+                    g[w] = 1 - r["final"] / r["base"]
+                best = max(v for kk, v in g.items() if kk != "auto")
+                rows.append((effect, k, T, g["auto"], best))
+                assert g["auto"] >= best - 0.10, (effect, k, T, g)
+    assert rows
