@@ -8,6 +8,7 @@ from importlib.resources import files
 import pytest
 
 from m03_plant.ident.cli import main
+from m03_plant.ident import run
 
 MAPS = files("m03_plant.ident") / "maps"
 
@@ -69,3 +70,60 @@ def test_double_pendulum_real_log(real_data_dir, tmp_path):
         assert abs(rows[name]["ours"] / rows[name]["published"] - 1) < 0.15, rows[name]
     for sig, ours in rep["final"]["holdout_rms"].items():        # as good as their model
         assert ours <= 1.02 * rep["reference"]["model_holdout_rms"][sig], sig
+
+
+# More recorded trajectories of the same double-pendulum rig (design A.0, 2022-08-15 system
+# identification runs 00-05, 11-13 of the DFKI repository; ~1.9 MB each, BSD-3-Clause, not
+# shipped). Fetch them with
+#   git clone --depth 1 https://github.com/dfki-ric-underactuated-lab/double_pendulum
+#   export M03_DFKI_DP_SYSID=$PWD/double_pendulum/data/experiment_records/design_A.0/20220815/sys_id
+# The tests below skip when the variable is unset.
+def _dfki_logs():
+    import os
+    from pathlib import Path
+
+    d = os.environ.get("M03_DFKI_DP_SYSID")
+    if not d or not Path(d).is_dir():
+        return []
+    return sorted(p for p in Path(d).glob("trajectory_*.csv") if p.stat().st_size > 100_000)
+
+
+FRICTION = {"coulomb_friction", "viscous_friction", "stribeck_friction", "load_dependent_friction"}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("log", _dfki_logs() or [None], ids=lambda p: p.stem if p else "absent")
+def test_more_real_double_pendulum_logs(log, tmp_path):
+    """Every log of the rig: the loop adds only friction laws (the rig's authors model friction
+    and nothing else), never a spurious structural effect; its final held-out error is within 5 %
+    of the authors' own model on the same blocks, at both joints."""
+    if log is None:
+        pytest.skip("M03_DFKI_DP_SYSID not set (see the comment above)")
+    rep = run("double_pendulum", log, MAPS / "double_pendulum.toml", figures=False)
+    added = {s["effect"] for s in rep["steps"]}
+    assert added <= FRICTION, rep["steps"]
+    for sig, ours in rep["final"]["holdout_rms"].items():
+        assert ours <= 1.05 * rep["reference"]["model_holdout_rms"][sig], (sig, ours)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("log", _dfki_logs() or [None], ids=lambda p: p.stem if p else "absent")
+def test_real_log_with_an_added_torque_offset(log, tmp_path):
+    """The same logs with a constant 0.16 N*m added to joint 2's reported torque (an offset the
+    declared model lacks, large against that joint's torque residual): torque_offset at joint 2
+    is added, with tau0 near -0.16 N*m."""
+    if log is None:
+        pytest.skip("M03_DFKI_DP_SYSID not set (see the comment above)")
+    lines = log.read_text().splitlines()
+    k = lines[0].split(",").index("tau_meas2")
+    out = [lines[0]]
+    for row in lines[1:]:
+        c = row.split(",")
+        c[k] = repr(float(c[k]) + 0.16)
+        out.append(",".join(c))
+    f = tmp_path / log.name
+    f.write_text("\n".join(out) + "\n")
+    rep = run("double_pendulum", f, MAPS / "double_pendulum.toml", figures=False)
+    steps = {(s["effect"], s["where"]): s for s in rep["steps"]}
+    assert ("torque_offset", "joint2") in steps, rep["steps"]
+    assert rep["final"]["parameters"]["joint2.torque_offset.tau0"]["value"] == pytest.approx(-0.16, abs=0.05)
