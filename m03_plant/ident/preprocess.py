@@ -197,6 +197,13 @@ def choose_window(grid_values: dict[str, np.ndarray], dt: float, targets: dict[s
         if w_new == w:
             break
         w = w_new
+    unresolved = [name for name, c in curves.items() if not c["pilot"]["window"]]
+    if unresolved:
+        # no pilot window separates the bias derivative from the noise (motion with content in the
+        # noise band, e.g. a stiff controller's chattering): the predicted error would have no
+        # bias term and run to the widest window; fall back to the fixed window instead
+        w = max(int(round(FALLBACK_WINDOW_S / dt)) | 1, polyorder + 2 | 1)
+        history.append(w)
     per = {}
     for name, c in curves.items():
         k = int(np.argmin(c["mse"]))
@@ -204,8 +211,13 @@ def choose_window(grid_values: dict[str, np.ndarray], dt: float, targets: dict[s
                      "bias_derivative_ms": c["pilot"]["power"], "pilot_window": c["pilot"]["window"],
                      "derivative_ms": c["ref"]["power"], "best_window": ws[k],
                      "best_window_s": ws[k] * dt, "predicted_rel_rms": math.sqrt(c["mse"][k] / c["scale"])}
-    info = {"rule": "plug-in: minimise the predicted bias^2 + variance of the derivatives entering "
-                    "the residual (preprocess.choose_window)",
+    rule = ("plug-in: minimise the predicted bias^2 + variance of the derivatives entering the residual "
+            "(preprocess.choose_window)")
+    if unresolved:
+        rule = (f"fallback to {FALLBACK_WINDOW_S} s: no pilot window separates the high derivative of "
+                f"{', '.join(unresolved)} from its noise (noise share above {PILOT_NOISE_SHARE} at every "
+                "window), so the bias cannot be predicted")
+    info = {"rule": rule,
             "window": w, "window_s": w * dt, "signals": per, "iterations": history,
             "candidates_s": [x * dt for x in ws],
             "predicted_rel_rms": [math.sqrt(max(t, 0.0) / max(len(targets), 1)) for t in total]}
