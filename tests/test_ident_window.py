@@ -62,19 +62,23 @@ def test_bias_correction_reduces_the_derivative_error():
 @pytest.mark.slow
 def test_sweep_auto_window_gains_near_the_best_fixed_window(tmp_path):
     """Simple pendulum, 500 Hz, one undeclared effect (Stribeck, 12 ms delay, 0.11 N*m offset),
-    AK noise x 1 and x 4, 10 s and 30 s: the chosen window's held-out gain (1 - final/baseline)
-    is within 10 points of the best of five fixed windows in hindsight, and the effect found."""
+    AK noise x 1 and x 4, 10 s and 30 s. The gain measured is the issue's: how much the *true*
+    model cuts the held-out error of the fitted declared model (1 - oracle / fitted), i.e. how much
+    of the effect the preprocessing leaves visible; with the chosen window it is within 10 points
+    of the best of four fixed windows in hindsight, and the loop adds an effect whenever it does
+    with the best fixed window. (The loop's own gain, 1 - final / fitted, rewards wide windows
+    beyond what the truth achieves: their smearing lets Coulomb friction fit the smoothed
+    Stribeck data better than the true law; README, window sweep.)"""
     from ident_cases import window_case
 
-    rows = []
     for effect in ("stribeck", "delay", "offset"):
         for k in (1.0, 4.0):
             for T in (10.0, 30.0):
-                g = {}
+                g, found = {}, {}
                 for w in (0.05, 0.075, 0.1, 0.15, "auto"):
                     r = window_case(tmp_path / f"{effect}{k}{T}{w}", effect, k, T, w)
-                    g[w] = 1 - r["final"] / r["base"]
-                best = max(v for kk, v in g.items() if kk != "auto")
-                rows.append((effect, k, T, g["auto"], best))
-                assert g["auto"] >= best - 0.10, (effect, k, T, g)
-    assert rows
+                    g[w] = 1 - r["oracle"] / r["base"]
+                    found[w] = bool(r["added"])
+                best = max((kk for kk in g if kk != "auto"), key=g.get)
+                assert g["auto"] >= g[best] - 0.10, (effect, k, T, g)
+                assert found["auto"] or not found[best], (effect, k, T, found)
