@@ -11,6 +11,7 @@ from __future__ import annotations
 import tomllib
 
 import numpy as np
+import pytest
 import tomli_w
 
 from ident_cases import make_case, run_case
@@ -111,3 +112,33 @@ def test_loop_cap_is_reported(tmp_path):
     rep2 = run_case(tmp_path / "uncapped", "simple_pendulum", effects)
     assert {s["effect"] for s in rep2["steps"]} == {"coulomb_friction", "torque_offset"}
     assert rep2["stopped"] == "nothing_pays"
+
+
+@pytest.mark.slow
+def test_calibration_no_false_adds_on_effect_free_logs(tmp_path):
+    """The decision rule's false-add rate on effect-free logs (simple pendulum, 12 seeds, AK
+    noise): nothing added on any (README, calibration: 0 of 28 across three plants), and the
+    truth model's residual is never called unexplained."""
+    adds, flagged = [], []
+    for seed in range(1, 13):
+        rep = run_case(tmp_path / f"s{seed}", "simple_pendulum", [], seed=seed)
+        adds += [(seed, s["effect"]) for s in rep["steps"]]
+        flagged += [seed] if rep["unexplained"] else []
+    assert adds == [] and flagged == [], (adds, flagged)
+
+
+@pytest.mark.slow
+def test_parameter_std_matches_the_spread_over_seeds(tmp_path):
+    """The reported standard deviation of the identified Coulomb level against the spread of the
+    estimates over eight noise seeds of the same case (an independent measure of it): within a
+    factor of two."""
+    import numpy as np
+
+    vals, stds = [], []
+    for seed in range(1, 9):
+        rep = run_case(tmp_path / f"s{seed}", "simple_pendulum", COULOMB, seed=seed, max_steps=1)
+        row = rep["final"]["parameters"]["joint1.coulomb_friction.fc"]
+        vals.append(row["value"])
+        stds.append(row["std"])
+    spread = float(np.std(vals, ddof=1))
+    assert 0.5 <= float(np.median(stds)) / spread <= 2.0, (vals, stds)
