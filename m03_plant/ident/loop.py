@@ -22,15 +22,23 @@ Choices (all repeated in the report):
   just added) are re-screened; the others keep their previous round's score. A log longer than
   1.5 × ``SCREEN_SECONDS`` (20 s) is screened on its first 20 s only (its own held-out blocks by
   the same rule): screening only ranks, the best candidates are refitted and scored on all data.
-* **Pays** — ``score ≤ −6`` (Kass & Raftery's "strong" evidence, ΔBIC > 6) *and* the
-  held-out RMS of at least one signal falls by ≥ ``min_gain`` (2 %) *and* the robust cost falls on
-  at least ``MIN_WINS`` = 75 % of the held-out sub-blocks (each held-out block cut in
-  ``SUB_BLOCKS`` = 4): an effect the data need pays throughout the log, not on one stretch. The
-  best paying candidate is added, everything refitted, and the round repeats until nothing pays.
-  ``max_steps`` (default ``MAX_STEPS`` = 8: the library has 12 effects and a rig rarely lacks more
-  than a few; a cap only bounds the run time of pathological data) caps the effects added: when
-  the cap ends the loop, the last round still had a paying effect and whether more would pay was
-  not tested — ``stopped`` says ``"max_steps"`` and a note says so (report.json and report.md).
+* **Pays** — the Diebold–Mariano test of equal held-out accuracy (Diebold & Mariano 1995): per
+  held-out sample the difference ``d`` of the robust loss of the scaled residuals, candidate minus
+  current model, summed over signals; ``DM = mean(d) / sqrt(var(d)·τ_d / n)`` with ``τ_d`` the
+  integrated autocorrelation time of ``d`` over the held-out blocks (the long-run variance:
+  smoothed samples are not independent); one-sided ``p = Φ(DM)``, multiplied by the number of
+  candidates the round compared (Bonferroni) and compared with ``ALPHA`` = 0.1 (family-wise);
+  and the held-out RMS of at least one signal falls by ≥ ``min_gain`` (2 %). The score (above)
+  ranks: among the paying candidates the lowest score is added, everything refitted, and the
+  round repeats until nothing pays. Why not the score itself (the previous rule, ``score ≤ −6``
+  with 75 % of the held-out sub-blocks improved): a parameter penalty on *held-out* data counts
+  the parameters twice, and its ``n_eff`` comes from the current residual, which the missing
+  effect itself makes correlated — a real offset scored −4.3 … −5.5. The per-sub-block
+  comparisons are reported (``block_wins``, ``block_log_ratio``, ``SUB_BLOCKS`` per held-out
+  block). ``max_steps`` (default ``MAX_STEPS`` = 8: the library has 12 effects and a rig rarely
+  lacks more than a few; a cap only bounds the run time of pathological data) caps the effects
+  added: when the cap ends the loop, the last round still had a paying effect and whether more
+  would pay was not tested — ``stopped`` says ``"max_steps"`` and a note says so.
 * **Nesting** — an effect that generalises one already added at the same place (Stribeck over
   Coulomb friction) is tried as a replacement of it, not on top.
 * **Starts** — each candidate is fitted from the current parameters with the effect's parameters
@@ -51,14 +59,12 @@ from .diagnostics import _autocorr_time, _holdout_blocks, analyse
 from .fit import EquationError, clip_scaled, robust_rho
 from .preprocess import Prepared
 
-BIC_PAYS = -6.0   # the previous rule's threshold: the score is still reported and ranks
 ALPHA = 0.1       # family-wise false-add level of a round's test (Bonferroni over its candidates)
 MIN_GAIN = 0.02
 SCREEN_NFEV = 6   # least-squares evaluations per candidate in the screening pass
 N_REFINE = 3      # candidates of a round fitted to convergence (the best of the screening)
 N_RESCREEN = 8    # from round 2: candidates re-screened (the previous round's best by score)
 SUB_BLOCKS = 4    # each held-out block is cut into this many for the consistency test
-MIN_WINS = 0.75   # fraction of held-out sub-blocks an effect must improve to pay
 SCREEN_SECONDS = 20.0  # longer logs: candidates are screened on this first part
 MAX_STEPS = 8     # default cap on the effects added (see the module docstring)
 

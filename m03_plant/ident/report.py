@@ -16,9 +16,11 @@ from . import uncertainty as unc_mod
 UNEXPLAINED_RATIO = 0.25
 SCORE_DOC = ("held-out BIC difference n_eff*ln(C_new/C_cur) + dk*ln(n_eff) (dimensionless; n_eff: "
              "held-out samples / the residual's integrated autocorrelation time, at least one filter "
-             f"window, summed over signals); an effect pays when score <= {loop_mod.BIC_PAYS}, it lowers "
-             f"some signal's held-out RMS by >= {loop_mod.MIN_GAIN:.0%} and the held-out cost falls on >= "
-             f"{loop_mod.MIN_WINS:.0%} of the held-out sub-blocks ({loop_mod.SUB_BLOCKS} per block)")
+             "window, summed over signals): ranks the candidates. An effect pays when the Diebold-Mariano "
+             "test of held-out accuracy (per-sample robust-loss difference, long-run variance from its "
+             f"autocorrelation time; one-sided, Bonferroni over the round's candidates) gives p <= "
+             f"{loop_mod.ALPHA} and it lowers some signal's held-out RMS by >= {loop_mod.MIN_GAIN:.0%}; "
+             "among the paying ones the lowest score is added")
 
 
 def _param_table(stage, unc: dict | None = None) -> dict:
@@ -227,7 +229,8 @@ def markdown(rep: dict) -> str:
                  "its parameters (score rule below).")
     for k, st in enumerate(rep["steps"], 1):
         rp = f" (replacing {', '.join('@'.join(r) for r in st['replaces'])})" if st.get("replaces") else ""
-        L.append(f"{k}. **{st['effect']}** at `{st['where']}`{rp}: score {st['score']:.1f}; held-out RMS "
+        L.append(f"{k}. **{st['effect']}** at `{st['where']}`{rp}: score {st['score']:.1f}, test p "
+                 f"{st.get('p_adjusted', float('nan')):.3g} (Bonferroni-adjusted); held-out RMS "
                  + ", ".join(f"{s} {_fmt(v, su[s])}" for s, v in st["holdout_rms"].items())
                  + "; parameters " + ", ".join(f"`{n}` = {_fmt(v, rep['units']['parameters'].get(n, ''))}"
                                                for n, v in st["parameters"].items()))
@@ -400,9 +403,9 @@ def _figures(folder: Path, summary, loop, prep) -> list[str]:
             lab = [f"{c['effect']}@{c['where']}" for c in cs]
             sc = [max(c["score"], -1e4) for c in cs]
             ax = axs[k, 0]
-            ax.barh(lab, sc, color=["C2" if v <= loop_mod.BIC_PAYS else "C7" for v in sc])
-            ax.axvline(loop_mod.BIC_PAYS, color="k", lw=0.8, ls="--")
-            ax.set_title(f"round {r}: held-out BIC score (<= {loop_mod.BIC_PAYS} pays)", fontsize=9)
+            ax.barh(lab, sc, color=["C2" if loop_mod.Loop.pays(c) else "C7" for c in cs])
+            ax.set_title(f"round {r}: held-out BIC score (ranks; green: the decision test pays, "
+                         f"p <= {loop_mod.ALPHA} after Bonferroni)", fontsize=9)
             ax.tick_params(labelsize=7)
         fig.subplots_adjust(hspace=0.45, wspace=0.3)
         fig.savefig(folder / "candidate_scores.png", dpi=80)
