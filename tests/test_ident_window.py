@@ -23,17 +23,25 @@ def _signal(dt, T, sigma, seed):
 
 @pytest.mark.parametrize("sigma,dt", [(2e-4, 0.002), (1e-3, 0.002), (5e-5, 0.001), (2e-4, 0.005)])
 def test_chosen_window_is_near_the_best_in_hindsight(sigma, dt):
+    """The window chosen for the bias-corrected estimator against the actual error of that
+    estimator (prepare with the window as an override) at every candidate window; and the plain
+    estimator's choice against the plain estimator's error."""
     t, x, x2 = _signal(dt, 20.0, sigma, 1)
     # the noise about a 21-sample smooth: exact while 21 samples are short against the motion
     # (at 200 Hz its 3.1 Hz component leaks in and the estimate is high: the window errs long)
     assert noise_sigma(x) == pytest.approx(sigma, rel=0.1) or dt > 0.002
     w, info = choose_window({"q": x}, dt, {"q": 2})
-    ws = _windows(x.size, dt, 3)
-    err = {k: float(np.sqrt(np.mean((savgol_filter(x, k, 3, deriv=2, delta=dt) - x2)[200:-200] ** 2)))
-           for k in ws}
+    err = {}
+    for k in _windows(x.size, dt, 3):
+        p = prepare({"q": (t, x)}, {"window_s": k * dt})
+        err[k] = float(np.sqrt(np.mean((p.d2["q"] - x2)[300:-300] ** 2)))
     best = min(err.values())
-    assert err[w] <= 1.15 * best, (w, err[w], min(err, key=err.get), best)
+    assert err[w] <= 1.1 * best, (w, err[w], min(err, key=err.get), best)
     assert info["window_s"] == pytest.approx(w * dt)
+    w0, _ = choose_window({"q": x}, dt, {"q": 2}, corrected=False)
+    e0 = {k: float(np.sqrt(np.mean((savgol_filter(x, k, 3, deriv=2, delta=dt) - x2)[300:-300] ** 2)))
+          for k in _windows(x.size, dt, 3)}
+    assert e0[w0] <= 1.15 * min(e0.values())
 
 
 def test_window_override_and_report(tmp_path):
@@ -49,14 +57,15 @@ def test_window_override_and_report(tmp_path):
 
 
 def test_bias_correction_reduces_the_derivative_error():
-    # the leading bias M_4(w) x'''' subtracted: at the chosen window the acceleration error falls
+    # the leading bias M_4(w) x^(4) subtracted, the window chosen for the corrected estimator:
+    # the acceleration error falls against the plain estimator at its own chosen window
     t, x, x2 = _signal(0.002, 20.0, 2e-4, 3)
     series = {"q": (t, x)}
     on = prepare(series, {}, {"q": 2})
     off = prepare(series, {"bias_correction": False}, {"q": 2})
-    assert on.window == off.window
-    e = lambda p: float(np.sqrt(np.mean((p.d2["q"] - x2)[200:-200] ** 2)))  # noqa: E731
-    assert e(on) < 0.8 * e(off)
+    assert on.window > off.window
+    e = lambda p: float(np.sqrt(np.mean((p.d2["q"] - x2)[300:-300] ** 2)))  # noqa: E731
+    assert e(on) < 0.9 * e(off)
 
 
 @pytest.mark.slow

@@ -162,23 +162,51 @@ def _pilot_power(v: np.ndarray, dt: float, j: int, sigma: float, windows: list[i
     return out
 
 
-def _mse_curve(v: np.ndarray, dt: float, nu: int, polyorder: int, ws: list[int], min_pilot: int) -> dict:
+def corrected_coeffs(w: int, order: int, nu: int, dt: float) -> tuple[np.ndarray, int]:
+    """The bias-corrected estimator as one linear filter: the Savitzky–Golay ``nu``-th
+    derivative's coefficients minus M_j(w) × the pilot's j-th derivative coefficients (order j+1,
+    2w+1 samples: ``_bias``), centred on the pilot's length; and the pilot's length."""
+    j, m = _moment(_coeffs(w, order, nu, dt), dt, order, nu)
+    pw = max(2 * w + 1, j + 3) | 1
+    c = np.zeros(pw)
+    h = (pw - w) // 2
+    c[h:h + w] = _coeffs(w, order, nu, dt)
+    return c - m * _coeffs(pw, j + 1, j, dt), pw
+
+
+def _moment_of(c: np.ndarray, dt: float, j: int) -> float:
+    h = (c.size - 1) // 2
+    k = np.arange(-h, h + 1) * dt
+    return float(np.sum(c * k ** j)) / math.factorial(j)
+
+
+def _mse_curve(v: np.ndarray, dt: float, nu: int, polyorder: int, ws: list[int], min_pilot: int,
+               corrected: bool = True) -> dict:
+    """Predicted mean squared error of the ``nu``-th derivative for every window ``ws``: of the
+    plain Savitzky–Golay estimate (bias M_j·x⁽ʲ⁾), or with ``corrected`` of the bias-corrected one
+    (``corrected_coeffs``: its leading bias is the next moment of the same parity, j+2, times
+    x⁽ʲ⁺²⁾, and its variance the combined filter's noise gain)."""
     sigma = noise_sigma(v)
     j, _ = _moment(_coeffs(ws[-1], polyorder, nu, dt), dt, polyorder, nu)
-    pilot = _pilot_power(v, dt, j, sigma, ws, min_pilot)
+    jb = j + 2 if corrected else j
+    pilot = _pilot_power(v, dt, jb, sigma, ws, min_pilot)
     ref = _pilot_power(v, dt, nu, sigma, ws)   # the derivative's own mean square (the scale)
     mse = []
     for w in ws:
-        c = _coeffs(w, polyorder, nu, dt)
-        _, m = _moment(c, dt, polyorder, nu)
+        if corrected:
+            c, _ = corrected_coeffs(w, polyorder, nu, dt)
+            m = _moment_of(c, dt, jb)
+        else:
+            c = _coeffs(w, polyorder, nu, dt)
+            _, m = _moment(c, dt, polyorder, nu)
         mse.append(m ** 2 * pilot["power"] + sigma ** 2 * float(np.sum(c ** 2)))
     mse = np.array(mse)
     scale = ref["power"] if ref["power"] > 0 else max(float(np.max(mse)), 1e-300)
-    return {"sigma": sigma, "j": j, "pilot": pilot, "ref": ref, "mse": mse, "scale": scale}
+    return {"sigma": sigma, "j": jb, "pilot": pilot, "ref": ref, "mse": mse, "scale": scale}
 
 
 def choose_window(grid_values: dict[str, np.ndarray], dt: float, targets: dict[str, int],
-                  polyorder: int = 3) -> tuple[int, dict]:
+                  polyorder: int = 3, corrected: bool = True) -> tuple[int, dict]:
     """The Savitzky–Golay window (samples) minimising the predicted mean squared error of the
     derivatives ``targets`` = {signal: derivative order} (rule in the module docstring), and
     every number of the choice. The pilot of the bias derivative is at least ``PILOT_RATIO`` ×
@@ -189,7 +217,7 @@ def choose_window(grid_values: dict[str, np.ndarray], dt: float, targets: dict[s
     ws = _windows(n, dt, polyorder)
     w, history = 0, []
     for _ in range(PILOT_ITER):
-        curves = {name: _mse_curve(grid_values[name], dt, nu, polyorder, ws, PILOT_RATIO * w)
+        curves = {name: _mse_curve(grid_values[name], dt, nu, polyorder, ws, PILOT_RATIO * w, corrected)
                   for name, nu in targets.items()}
         total = sum(c["mse"] / c["scale"] for c in curves.values())
         w_new = ws[int(np.argmin(total))]
@@ -270,7 +298,7 @@ def prepare(series: dict[str, tuple[np.ndarray, np.ndarray]], settings: dict | N
         for k in targets:
             tk, vk = clean[k]
             own[k] = np.interp(tk[0] + dt * np.arange(int(np.floor((tk[-1] - tk[0]) / dt + 1e-9)) + 1), tk, vk)
-        window, choice = choose_window(own, dt, targets, int(s["polyorder"]))
+        window, choice = choose_window(own, dt, targets, int(s["polyorder"]), bool(s["bias_correction"]))
     else:
         window = int(round(FALLBACK_WINDOW_S / dt)) | 1
         choice = {"rule": f"no derivative to choose for: fixed {FALLBACK_WINDOW_S} s", "window_s": FALLBACK_WINDOW_S}
