@@ -13,19 +13,22 @@
    distortion and no relative delay. First and second derivatives come from the same fit.
    Quantisation (e.g. the MIT protocol's 3.8e-4 rad) is noise this filter averages out.
 4. **The window is chosen from the data** (``window_s = "auto"``, the default; a number in
-   ``[filter] window_s`` overrides it) by :func:`choose_window`: for each signal whose derivative
-   enters the residual (a position differentiated twice for an acceleration, a rate once) the mean
-   squared error of that derivative is predicted for every candidate window as
-   ``bias² + variance``: the variance is ``σ²·Σc_k²`` (the filter's noise gain, ``c`` its
-   coefficients, ``σ`` the signal's noise level, its spread about a 21-sample cubic smooth:
-   :func:`noise_sigma`), the bias is ``M_j(w)²·mean(x⁽ʲ⁾²)`` (``M_j`` the filter's first
-   non-vanishing moment ``Σc_k(kΔt)ʲ/j!``: j = 4 for a second derivative, 5 for a first, of the
-   cubic filter), with ``mean(x⁽ʲ⁾²)`` estimated from the data by a pilot Savitzky–Golay
-   derivative (order j+1) at the narrowest window whose noise share is below a fifth, minus that
-   noise share. The window minimising the sum of the signals' relative errors (each divided by
-   its derivative's mean square) is chosen — the classic plug-in bandwidth of local polynomial
-   regression (Fan & Gijbels 1996, ch. 4; Ruppert, Sheather & Wand 1995). Every number of the
-   choice goes to the report.
+   ``[filter] window_s`` overrides it) by :func:`choose_window`, for the estimator actually used:
+   with ``bias_correction`` (default on) the leading bias ``M_j(w)·x⁽ʲ⁾`` of every value and
+   derivative is subtracted (``M_j`` the filter's first non-vanishing moment ``Σc_k(kΔt)ʲ/j!``,
+   j = 4 for a second derivative, 5 for a first, of the cubic filter; ``x⁽ʲ⁾`` a pilot
+   derivative of order j+1 over 2w+1 samples), which makes the estimate one linear filter
+   (:func:`corrected_coeffs`). For each signal whose derivative enters the residual (a position
+   differentiated twice, a rate once) its mean squared error is predicted for every candidate
+   window as ``σ²·Σc²`` (the combined filter's noise gain; ``σ`` from :func:`noise_sigma`) plus
+   ``m²·mean(x⁽ᵐ⁾²)`` (its next non-vanishing moment, order j+2, and that derivative's mean
+   square from a pilot Savitzky–Golay derivative at the narrowest window, at least
+   ``PILOT_RATIO`` × the chosen one, whose noise share is below a fifth, minus that share;
+   iterated to a fixed point). The window minimising the sum of the signals' relative errors (each
+   divided by its derivative's mean square) is chosen — the plug-in bandwidth of local polynomial
+   regression (Fan & Gijbels 1996, ch. 4; Ruppert, Sheather & Wand 1995). Without a pilot window
+   that separates the high derivative from the noise the choice falls back to
+   ``FALLBACK_WINDOW_S``. Every number of the choice goes to the report.
 """
 from __future__ import annotations
 
