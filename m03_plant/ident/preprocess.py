@@ -338,24 +338,3 @@ def derivative_bias(prep: Prepared, name: str, nu: int) -> np.ndarray:
     ``name`` left after preprocessing (its pilot on the prepared, already corrected signal: the
     next-order remainder when the correction is on, the whole leading bias when it is off)."""
     return _bias(prep.value[name], prep.dt, prep.window, prep.polyorder, nu)
-
-
-def _bias(v: np.ndarray, dt: float, w: int, order: int, nu: int) -> np.ndarray:
-    j, m = _moment(_coeffs(w, order, nu, dt), dt, order, nu)
-    pw = max(2 * w + 1, j + 3) | 1
-    if v.size <= pw:
-        return np.zeros_like(v)
-    return m * savgol_filter(v, pw, j + 1, deriv=j, delta=dt, mode="interp")
-
-
-def derivative_bias(prep: Prepared, name: str, nu: int) -> np.ndarray:
-    """The leading bias of the Savitzky–Golay ``nu``-th derivative of signal ``name`` on the grid:
-    ``M_j(w)·x⁽ʲ⁾`` (module docstring, 4.), with ``x⁽ʲ⁾`` a pilot derivative (order j+1) of the
-    smoothed signal over twice the window."""
-    w, order = prep.window, prep.polyorder
-    j, m = _moment(_coeffs(w, order, nu, prep.dt), prep.dt, order, nu)
-    pw = max(2 * w + 1, j + 3) | 1
-    v = prep.value[name]
-    if v.size <= pw:
-        return np.zeros_like(v)
-    return m * savgol_filter(v, pw, j + 1, deriv=j, delta=prep.dt, mode="interp")
