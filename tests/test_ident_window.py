@@ -30,18 +30,23 @@ def test_chosen_window_is_near_the_best_in_hindsight(sigma, dt):
     # the noise about a 21-sample smooth: exact while 21 samples are short against the motion
     # (at 200 Hz its 3.1 Hz component leaks in and the estimate is high: the window errs long)
     assert noise_sigma(x) == pytest.approx(sigma, rel=0.1) or dt > 0.002
+    # the default: the plain estimator's predicted error, against its actual error
     w, info = choose_window({"q": x}, dt, {"q": 2})
+    e0 = {k: float(np.sqrt(np.mean((savgol_filter(x, k, 3, deriv=2, delta=dt) - x2)[300:-300] ** 2)))
+          for k in _windows(x.size, dt, 3)}
+    assert e0[w] <= 1.15 * min(e0.values()), (w, min(e0, key=e0.get))
+    assert info["window_s"] == pytest.approx(w * dt)
+    # corrected=True: the bias-corrected estimator's predicted error, against its actual error
+    w1, _ = choose_window({"q": x}, dt, {"q": 2}, corrected=True)
     err = {}
     for k in _windows(x.size, dt, 3):
         p = prepare({"q": (t, x)}, {"window_s": k * dt})
         err[k] = float(np.sqrt(np.mean((p.d2["q"] - x2)[300:-300] ** 2)))
-    best = min(err.values())
-    assert err[w] <= 1.1 * best, (w, err[w], min(err, key=err.get), best)
-    assert info["window_s"] == pytest.approx(w * dt)
-    w0, _ = choose_window({"q": x}, dt, {"q": 2}, corrected=False)
-    e0 = {k: float(np.sqrt(np.mean((savgol_filter(x, k, 3, deriv=2, delta=dt) - x2)[300:-300] ** 2)))
-          for k in _windows(x.size, dt, 3)}
-    assert e0[w0] <= 1.15 * min(e0.values())
+    assert err[w1] <= 1.1 * min(err.values()), (w1, min(err, key=err.get))
+    # the default's window, corrected, is better than uncorrected — at 500 Hz and more; at 200 Hz
+    # (13-sample window) the correction's pilot over 27 samples spans 0.135 s and costs more than
+    # it removes (0.90 vs 0.83 rad/s^2): a limit of the correction on coarse logs (README)
+    assert err[w] < e0[w] or dt > 0.002
 
 
 def test_window_override_and_report(tmp_path):
@@ -57,13 +62,12 @@ def test_window_override_and_report(tmp_path):
 
 
 def test_bias_correction_reduces_the_derivative_error():
-    # the leading bias M_4(w) x^(4) subtracted, the window chosen for the corrected estimator:
-    # the acceleration error falls against the plain estimator at its own chosen window
+    # the leading bias M_4(w) x^(4) subtracted at the chosen window: the acceleration error falls
     t, x, x2 = _signal(0.002, 20.0, 2e-4, 3)
     series = {"q": (t, x)}
     on = prepare(series, {}, {"q": 2})
     off = prepare(series, {"bias_correction": False}, {"q": 2})
-    assert on.window > off.window
+    assert on.window == off.window
     e = lambda p: float(np.sqrt(np.mean((p.d2["q"] - x2)[300:-300] ** 2)))  # noqa: E731
     assert e(on) < 0.9 * e(off)
 

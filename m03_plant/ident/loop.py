@@ -296,6 +296,31 @@ class Loop:
             return 0.0
         return float(n * math.log(new.hold_cost / cur.hold_cost) + dk * math.log(n))
 
+    def _parsimonious(self, paying: list) -> tuple:
+        """The paying candidate to add: the lowest score, unless it generalises another paying
+        candidate at the same place (Stribeck over Coulomb friction) and does not beat it by the
+        same test (Diebold-Mariano against the nested model, one comparison, p <= ALPHA, and >= 2 %
+        lower held-out RMS on some signal): then the nested, simpler one. A smoothed velocity
+        reversal lets a generalisation fit the filter's distortion of a discontinuous law; the
+        decision between the two is the data's, not the score's margin."""
+        paying = sorted(paying, key=lambda r: r[0])
+        best = paying[0]
+        by_key = {(c.effect, c.where): c for c in self.candidates}
+        cand = by_key.get((best[3]["effect"], best[3]["where"]))
+        nested = [r for r in paying[1:] if cand is not None
+                  and (r[3]["effect"], r[3]["where"]) in set(map(tuple, cand.replaces))]
+        for r in nested:
+            test = self._block_test(best[4], r[4], 1)
+            gain = max((1.0 - best[4].holdout_rms[s] / r[4].holdout_rms[s]) if r[4].holdout_rms[s] > 0 else 0.0
+                       for s in r[4].holdout_rms)
+            best[3]["vs_nested"] = {"effect": r[3]["effect"], "p_value": test["p_value"], "max_gain": gain}
+            if not (test["p_value"] <= ALPHA and gain >= MIN_GAIN):
+                self.notes.append(f"round {len(self.steps) + 1}: {best[3]['effect']}@{best[3]['where']} scored best "
+                                  f"but does not beat the simpler {r[3]['effect']} it generalises (p "
+                                  f"{test['p_value']:.3g}, held-out gain {gain:.1%}): {r[3]['effect']} added")
+                return r
+        return best
+
     @staticmethod
     def pays(rec: dict) -> bool:
         """The decision rule on a refined candidate's record (module docstring, "Pays")."""
@@ -452,7 +477,7 @@ class Loop:
             if not paying:
                 self.stopped = "nothing_pays"
                 break
-            sc, gain, wins, rec, st, free = min(paying, key=lambda r: r[0])
+            sc, gain, wins, rec, st, free = self._parsimonious(paying)
             self.steps.append({"effect": rec["effect"], "where": rec["where"], "replaces": rec["replaces"],
                                "parameters": rec["parameters"], "holdout_rms": st.holdout_rms,
                                "score": sc, "max_gain": gain, "block_wins": wins,

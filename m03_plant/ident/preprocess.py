@@ -13,22 +13,22 @@
    distortion and no relative delay. First and second derivatives come from the same fit.
    Quantisation (e.g. the MIT protocol's 3.8e-4 rad) is noise this filter averages out.
 4. **The window is chosen from the data** (``window_s = "auto"``, the default; a number in
-   ``[filter] window_s`` overrides it) by :func:`choose_window`, for the estimator actually used:
-   with ``bias_correction`` (default on) the leading bias ``M_j(w)·x⁽ʲ⁾`` of every value and
-   derivative is subtracted (``M_j`` the filter's first non-vanishing moment ``Σc_k(kΔt)ʲ/j!``,
-   j = 4 for a second derivative, 5 for a first, of the cubic filter; ``x⁽ʲ⁾`` a pilot
-   derivative of order j+1 over 2w+1 samples), which makes the estimate one linear filter
-   (:func:`corrected_coeffs`). For each signal whose derivative enters the residual (a position
-   differentiated twice, a rate once) its mean squared error is predicted for every candidate
-   window as ``σ²·Σc²`` (the combined filter's noise gain; ``σ`` from :func:`noise_sigma`) plus
-   ``m²·mean(x⁽ᵐ⁾²)`` (its next non-vanishing moment, order j+2, and that derivative's mean
-   square from a pilot Savitzky–Golay derivative at the narrowest window, at least
-   ``PILOT_RATIO`` × the chosen one, whose noise share is below a fifth, minus that share;
-   iterated to a fixed point). The window minimising the sum of the signals' relative errors (each
-   divided by its derivative's mean square) is chosen — the plug-in bandwidth of local polynomial
-   regression (Fan & Gijbels 1996, ch. 4; Ruppert, Sheather & Wand 1995). Without a pilot window
-   that separates the high derivative from the noise the choice falls back to
-   ``FALLBACK_WINDOW_S``. Every number of the choice goes to the report.
+   ``[filter] window_s`` overrides it) by :func:`choose_window`: for each signal whose derivative
+   enters the residual (a position differentiated twice, a rate once) the mean squared error of
+   the plain Savitzky–Golay estimate is predicted for every candidate window as ``σ²·Σc²`` (the
+   filter's noise gain; ``σ`` from :func:`noise_sigma`) plus ``M_j(w)²·mean(x⁽ʲ⁾²)`` (``M_j`` the
+   filter's first non-vanishing moment ``Σc_k(kΔt)ʲ/j!``: j = 4 for a second derivative, 5 for a
+   first, of the cubic filter; ``mean(x⁽ʲ⁾²)`` from a pilot derivative of order j+1 at the
+   narrowest window, at least ``PILOT_RATIO`` × the chosen one, whose noise share is below a
+   fifth, minus that share; iterated to a fixed point). The window minimising the sum of the
+   signals' relative errors is chosen — the plug-in bandwidth of local polynomial regression (Fan
+   & Gijbels 1996, ch. 4; Ruppert, Sheather & Wand 1995). Without a pilot window that separates
+   the high derivative from the noise the choice falls back to ``FALLBACK_WINDOW_S``. Then, with
+   ``bias_correction`` (default on), the leading bias ``M_j(w)·x⁽ʲ⁾`` of every value and
+   derivative is subtracted (pilot of order j+1 over 2w+1 samples). ``choose_window(...,
+   corrected=True)`` predicts the corrected estimator's error instead (:func:`corrected_coeffs`:
+   one linear filter, its next moment j+2) and picks wider windows; it is not the default (see
+   ``prepare``). Every number of the choice goes to the report.
 """
 from __future__ import annotations
 
@@ -209,7 +209,7 @@ def _mse_curve(v: np.ndarray, dt: float, nu: int, polyorder: int, ws: list[int],
 
 
 def choose_window(grid_values: dict[str, np.ndarray], dt: float, targets: dict[str, int],
-                  polyorder: int = 3, corrected: bool = True) -> tuple[int, dict]:
+                  polyorder: int = 3, corrected: bool = False) -> tuple[int, dict]:
     """The Savitzky–Golay window (samples) minimising the predicted mean squared error of the
     derivatives ``targets`` = {signal: derivative order} (rule in the module docstring), and
     every number of the choice. The pilot of the bias derivative is at least ``PILOT_RATIO`` ×
@@ -301,7 +301,11 @@ def prepare(series: dict[str, tuple[np.ndarray, np.ndarray]], settings: dict | N
         for k in targets:
             tk, vk = clean[k]
             own[k] = np.interp(tk[0] + dt * np.arange(int(np.floor((tk[-1] - tk[0]) / dt + 1e-9)) + 1), tk, vk)
-        window, choice = choose_window(own, dt, targets, int(s["polyorder"]), bool(s["bias_correction"]))
+        # chosen for the plain estimator (corrected=False), then corrected: choosing for the
+        # corrected one widens the window (0.09 -> 0.13 s on the simple-pendulum cases) until the
+        # smoothing of a friction law's velocity reversal, a discontinuity no bias expansion
+        # describes, lets a wrong friction law fit better than the true one (README)
+        window, choice = choose_window(own, dt, targets, int(s["polyorder"]), corrected=False)
     else:
         window = int(round(FALLBACK_WINDOW_S / dt)) | 1
         choice = {"rule": f"no derivative to choose for: fixed {FALLBACK_WINDOW_S} s", "window_s": FALLBACK_WINDOW_S}
