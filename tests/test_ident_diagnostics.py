@@ -136,7 +136,13 @@ def test_parameter_std_matches_the_spread_over_seeds(tmp_path):
 
     vals, stds = [], []
     for seed in range(1, 9):
-        rep = run_case(tmp_path / f"s{seed}", "simple_pendulum", COULOMB, seed=seed, max_steps=1)
+        # the truth model declared (Coulomb friction in [fit] effects, its level free), no search
+        log, mp = make_case(tmp_path / f"s{seed}", "simple_pendulum", COULOMB, seed=seed)
+        doc = tomllib.loads(mp.read_text())
+        doc["fit"]["effects"] = [["coulomb_friction", "joint1"]]
+        doc["fit"]["free"] = doc["fit"]["free"] + ["joint1.coulomb_friction.fc"]
+        mp.write_text(tomli_w.dumps(doc))
+        rep = run("simple_pendulum", log, mp, figures=False, max_steps=0)
         row = rep["final"]["parameters"]["joint1.coulomb_friction.fc"]
         vals.append(row["value"])
         stds.append(row["std"])

@@ -96,8 +96,9 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
         notes.append(f"Held-out residual large against the measured quantity for {', '.join(large)} "
                      f"(RMS ratio > {UNEXPLAINED_RATIO}): the model leaves a large share of it, structure "
                      "or noise (the diagnostics tell which).")
-    notes.append("Parameter uncertainty: Gauss-Newton covariance on the training samples, inflated by "
-                 f"the residual's autocorrelation time ({unc['tau_samples']:.3g} evaluated samples); a free "
+    notes.append("Parameter uncertainty: Newey-West sandwich covariance on the training samples (scores "
+                 f"correlated up to 3 x the residual's autocorrelation time, {unc['tau_samples']:.3g} evaluated "
+                 "samples); a free "
                  f"parameter is flagged at_bound within {unc_mod.BOUND_TOL:g} of its span from a bound, "
                  f"unidentifiable when its standard deviation exceeds {unc_mod.REL_STD_MAX:g} x its value "
                  "or it lies on a singular direction; a flagged fit is never called explained.")

@@ -1,13 +1,14 @@
 """Parameter uncertainty, correlation and flags of a fitted stage, and the held-out comparison with
 the parameter-free null model — what decides whether a fit may be called *explained*.
 
-* **Covariance** — Gauss–Newton at the fitted parameters on the training samples:
-  ``cov = s²·(JᵀJ)⁻¹·τ`` with ``J`` the Jacobian of the residuals divided by their robust scale
-  (so every signal counts by its own noise), ``s²`` the mean square of those scaled residuals
-  (``n − k`` degrees of freedom) and ``τ`` the residuals' integrated autocorrelation time (in
-  evaluated samples, at least one filter window: neighbouring samples are not independent, and a
-  covariance that counted them as such would be too small by that factor). Standard deviations
-  and the correlation matrix of the free parameters are reported.
+* **Covariance** — the sandwich (heteroscedasticity- and autocorrelation-consistent, Newey &
+  West 1987) at the fitted parameters on the training samples: ``cov = (JᵀJ)⁻¹·S·(JᵀJ)⁻¹`` with
+  ``J`` the Jacobian of the residuals divided by their robust scale and ``S`` the long-run
+  covariance of the per-sample scores ``g_t = J_tᵀ r_t`` (Bartlett weights up to lag 3τ, τ the
+  residual's integrated autocorrelation time in evaluated samples, at least one filter window:
+  neighbouring samples are not independent). Standard deviations and the correlation matrix of
+  the free parameters are reported; checked against the spread of the estimates over noise seeds
+  (``test_parameter_std_matches_the_spread_over_seeds``).
 * **Flags** (per free parameter): ``at_bound`` — within ``BOUND_TOL`` of the span (relative) of a
   bound of the model, where the covariance above means nothing; ``unidentifiable`` — a standard
   deviation larger than ``REL_STD_MAX`` × |value| (the data do not fix even its order of
@@ -52,19 +53,24 @@ def parameter_uncertainty(st, scale: np.ndarray, train: np.ndarray, tau: float) 
         return out
     r, J = eq.residuals_and_jacobian(p, free)
     n_eval = eq.t_eval.size
-    J = J.reshape(n_eval, eq.nr, -1)[train] / scale[None, :, None]
-    J = np.nan_to_num(J.reshape(-1, len(free)))
-    rs = (r[:, train] / scale[:, None]).T.ravel()
-    rs = rs[np.isfinite(rs)]
-    dof = max(rs.size - len(free), 1)
-    s2 = float(np.sum(rs ** 2) / dof)
+    J3 = np.nan_to_num(J.reshape(n_eval, eq.nr, -1)[train] / scale[None, :, None])   # (n, nr, k)
+    R = np.nan_to_num((r[:, train] / scale[:, None]).T)                              # (n, nr)
     # column scaling so that the singular values compare parameters of any unit
     mag = np.array([max(abs(p[i]), 1e-12) for i in free])
-    Js = J * mag[None, :]
+    Js = J3.reshape(-1, len(free)) * mag[None, :]
     U, sv, Vt = np.linalg.svd(Js, full_matrices=False)
     sing = sv < RANK_TOL * max(sv.max(), 1e-300) if sv.size else np.zeros(0, bool)
     svi = np.where(sing, 0.0, 1.0 / np.where(sv > 0, sv, 1.0) ** 2)
-    cov_s = (Vt.T * svi) @ Vt * s2 * max(tau, 1.0)
+    H_inv = (Vt.T * svi) @ Vt                          # (J^T J)^-1 in the scaled parameters
+    # Newey-West sandwich: the scores g_t = J_t^T r_t per evaluated sample, their long-run
+    # covariance with Bartlett weights up to lag L = 3 tau (the residual's correlation time)
+    G = np.einsum("tsk,ts->tk", J3 * mag[None, None, :], R)
+    L = int(min(max(1, round(3 * max(tau, 1.0))), G.shape[0] // 4))
+    S = G.T @ G
+    for k in range(1, L + 1):
+        Gk = G[k:].T @ G[:-k]
+        S += (1.0 - k / (L + 1.0)) * (Gk + Gk.T)
+    cov_s = H_inv @ S @ H_inv
     cov = cov_s * mag[:, None] * mag[None, :]
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     for k in np.flatnonzero(sing):
