@@ -37,10 +37,11 @@ PLANTS = {
     "simple_pendulum": (SP_SIGNALS, None, ["link1_mass", "link1_inertia_com"], 10.0, 0.002, ["dq.joint1"], None),
     "double_pendulum": (DP_SIGNALS, None, ["link1_com", "link2_com"], 10.0, 0.002, ["dq.joint1", "dq.joint2"],
                         None),
-    # joint bench: the cable stretch (motor angle / 3 - joint angle) carries both encoders' noise
-    # into the cable tension (stiffness ~1e5 N/m per strand); the 0.05 s default window leaves
-    # enough of it in the stretch rate that drives the hysteresis state for inertia_error to win
-    # (README, noise limits); 0.08 s still keeps the 2.7 Hz excitation
+    # joint bench: a [filter] window_s override of 0.08 s. The cable stretch (motor angle / 3 -
+    # joint angle) carries both encoders' noise into the cable tension (stiffness ~1e5 N/m per
+    # strand), which the window choice (it weighs the accelerations only) does not see: with the
+    # chosen 0.062 s the 6 s case's hysteresis was not found (README, residual loop); 0.08 s still
+    # keeps the 2.7 Hz excitation
     "joint_bench": (JB_SIGNALS, JB_CONSTANTS, ["link_mass"], 6.0, 0.002, ["dq.knee", "dq.knee.motor"], 0.08),
 }
 

@@ -12,7 +12,7 @@ log carries an AK drive's measured noise (synth.AK_NOISE: 2e-4 rad, 0.07 rad/s, 
 the MIT quantisation, and torque spikes; with that floor four magnitudes were raised so that the
 effect still stands out of it (before noise: SP time_delay T 0.01 s, position_ripple a 0.05/0.02,
 Stribeck fs 0.25, DP torque_offset 0.08 N*m, bench cable_stiffness_nonlinearity c 2e4), and the
-bench's 4 ms time delay is no longer found (xfail, README "noise limits").
+bench's 4 ms time delay is no longer found (xfail, README "Residual loop").
 The sweep over every effect and several joints is `slow`; the default run covers each hook kind
 (generalised force, actuator with internal states, transmission with internal states) and the
 negative case.
