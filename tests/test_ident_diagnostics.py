@@ -11,6 +11,7 @@ from __future__ import annotations
 import tomllib
 
 import numpy as np
+import pytest
 import tomli_w
 
 from ident_cases import make_case, run_case
@@ -57,7 +58,9 @@ def test_clean_case_leaves_a_white_residual(tmp_path):
     assert [s["effect"] for s in rep["steps"]] == ["coulomb_friction"]
     d = rep["diagnostics"]["joint1.tau_cmd"]
     assert d["ljung_box_tested"] and d["ljung_box_p"] > 0.01, d
-    assert not d["structured"] and d["best_r2"] < 0.1
+    # the binned r2 corrected for the residual's effective sample count (a smooth residual's bin
+    # means explain (bins - 1) / n_eff of its variance by chance)
+    assert not d["structured"] and d["best_r2_adjusted"] < 0.1 and d["best_r2"] < 0.25
     assert rep["unexplained"] is False
     assert rep["stopped"] == "nothing_pays"
     assert "no remaining candidate paid" in (tmp_path / "out" / "report.md").read_text()
@@ -77,7 +80,8 @@ def test_effect_the_candidates_cannot_express_is_unexplained(tmp_path):
     assert not any(s["effect"].endswith("friction") for s in rep["steps"])
     d = rep["diagnostics"]["joint1.tau_cmd"]
     # the missing friction shows against the velocity ...
-    assert d["structured"] and d["best_regressor"] == "dq.joint1", d
+    # (the rate state derived from the position or the logged velocity: the same quantity)
+    assert d["structured"] and d["best_regressor"] in ("dq.joint1", "joint1.dq"), d
     assert d["r2_vs"]["dq.joint1"] > 0.25
     # ... and the report says the model does not explain the data
     assert rep["unexplained"] is True
@@ -108,3 +112,39 @@ def test_loop_cap_is_reported(tmp_path):
     rep2 = run_case(tmp_path / "uncapped", "simple_pendulum", effects)
     assert {s["effect"] for s in rep2["steps"]} == {"coulomb_friction", "torque_offset"}
     assert rep2["stopped"] == "nothing_pays"
+
+
+@pytest.mark.slow
+def test_calibration_no_false_adds_on_effect_free_logs(tmp_path):
+    """The decision rule's false-add rate on effect-free logs (simple pendulum, 12 seeds, AK
+    noise): nothing added on any (README, calibration: 0 of 28 across three plants), and the
+    truth model's residual is never called unexplained."""
+    adds, flagged = [], []
+    for seed in range(1, 13):
+        rep = run_case(tmp_path / f"s{seed}", "simple_pendulum", [], seed=seed)
+        adds += [(seed, s["effect"]) for s in rep["steps"]]
+        flagged += [seed] if rep["unexplained"] else []
+    assert adds == [] and flagged == [], (adds, flagged)
+
+
+@pytest.mark.slow
+def test_parameter_std_matches_the_spread_over_seeds(tmp_path):
+    """The reported standard deviation of the identified Coulomb level against the spread of the
+    estimates over eight noise seeds of the same case (an independent measure of it): within a
+    factor of two."""
+    import numpy as np
+
+    vals, stds = [], []
+    for seed in range(1, 9):
+        # the truth model declared (Coulomb friction in [fit] effects, its level free), no search
+        log, mp = make_case(tmp_path / f"s{seed}", "simple_pendulum", COULOMB, seed=seed)
+        doc = tomllib.loads(mp.read_text())
+        doc["fit"]["effects"] = [["coulomb_friction", "joint1"]]
+        doc["fit"]["free"] = doc["fit"]["free"] + ["joint1.coulomb_friction.fc"]
+        mp.write_text(tomli_w.dumps(doc))
+        rep = run("simple_pendulum", log, mp, figures=False, max_steps=0)
+        row = rep["final"]["parameters"]["joint1.coulomb_friction.fc"]
+        vals.append(row["value"])
+        stds.append(row["std"])
+    spread = float(np.std(vals, ddof=1))
+    assert 0.5 <= float(np.median(stds)) / spread <= 2.0, (vals, stds)

@@ -22,15 +22,23 @@ Choices (all repeated in the report):
   just added) are re-screened; the others keep their previous round's score. A log longer than
   1.5 × ``SCREEN_SECONDS`` (20 s) is screened on its first 20 s only (its own held-out blocks by
   the same rule): screening only ranks, the best candidates are refitted and scored on all data.
-* **Pays** — ``score ≤ −6`` (Kass & Raftery's "strong" evidence, ΔBIC > 6) *and* the
-  held-out RMS of at least one signal falls by ≥ ``min_gain`` (2 %) *and* the robust cost falls on
-  at least ``MIN_WINS`` = 75 % of the held-out sub-blocks (each held-out block cut in
-  ``SUB_BLOCKS`` = 4): an effect the data need pays throughout the log, not on one stretch. The
-  best paying candidate is added, everything refitted, and the round repeats until nothing pays.
-  ``max_steps`` (default ``MAX_STEPS`` = 8: the library has 12 effects and a rig rarely lacks more
-  than a few; a cap only bounds the run time of pathological data) caps the effects added: when
-  the cap ends the loop, the last round still had a paying effect and whether more would pay was
-  not tested — ``stopped`` says ``"max_steps"`` and a note says so (report.json and report.md).
+* **Pays** — the Diebold–Mariano test of equal held-out accuracy (Diebold & Mariano 1995): per
+  held-out sample the difference ``d`` of the robust loss of the scaled residuals, candidate minus
+  current model, summed over signals; ``DM = mean(d) / sqrt(var(d)·τ_d / n)`` with ``τ_d`` the
+  integrated autocorrelation time of ``d`` over the held-out blocks (the long-run variance:
+  smoothed samples are not independent); one-sided ``p = Φ(DM)``, multiplied by the number of
+  candidates the round compared (Bonferroni) and compared with ``ALPHA`` = 0.1 (family-wise);
+  and the held-out RMS of at least one signal falls by ≥ ``min_gain`` (2 %). The score (above)
+  ranks: among the paying candidates the lowest score is added, everything refitted, and the
+  round repeats until nothing pays. Why not the score itself (the previous rule, ``score ≤ −6``
+  with 75 % of the held-out sub-blocks improved): a parameter penalty on *held-out* data counts
+  the parameters twice, and its ``n_eff`` comes from the current residual, which the missing
+  effect itself makes correlated — a real offset scored −4.3 … −5.5. The per-sub-block
+  comparisons are reported (``block_wins``, ``block_log_ratio``, ``SUB_BLOCKS`` per held-out
+  block). ``max_steps`` (default ``MAX_STEPS`` = 8: the library has 12 effects and a rig rarely
+  lacks more than a few; a cap only bounds the run time of pathological data) caps the effects
+  added: when the cap ends the loop, the last round still had a paying effect and whether more
+  would pay was not tested — ``stopped`` says ``"max_steps"`` and a note says so.
 * **Nesting** — an effect that generalises one already added at the same place (Stribeck over
   Coulomb friction) is tried as a replacement of it, not on top.
 * **Starts** — each candidate is fitted from the current parameters with the effect's parameters
@@ -47,17 +55,16 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..framework import PlantModel
-from .diagnostics import analyse
+from .diagnostics import _autocorr_time, _holdout_blocks, analyse
 from .fit import EquationError, clip_scaled, robust_rho
 from .preprocess import Prepared
 
-BIC_PAYS = -6.0
+ALPHA = 0.1       # family-wise false-add level of a round's test (Bonferroni over its candidates)
 MIN_GAIN = 0.02
 SCREEN_NFEV = 6   # least-squares evaluations per candidate in the screening pass
 N_REFINE = 3      # candidates of a round fitted to convergence (the best of the screening)
 N_RESCREEN = 8    # from round 2: candidates re-screened (the previous round's best by score)
 SUB_BLOCKS = 4    # each held-out block is cut into this many for the consistency test
-MIN_WINS = 0.75   # fraction of held-out sub-blocks an effect must improve to pay
 SCREEN_SECONDS = 20.0  # longer logs: candidates are screened on this first part
 MAX_STEPS = 8     # default cap on the effects added (see the module docstring)
 
@@ -252,12 +259,72 @@ class Loop:
         wins = [np.sum(cn[b]) < np.sum(cc[b]) for b in blocks]
         return float(np.mean(wins)) if wins else 0.0
 
+    def _block_test(self, new: Stage, cur: Stage, k_tested: int) -> dict:
+        """The decision test (module docstring, "Pays"): the Diebold-Mariano test of equal
+        held-out accuracy — per held-out sample the difference ``d`` of the robust loss of the
+        scaled residuals (candidate minus current model, summed over signals); its mean against
+        its long-run standard error ``sqrt(var(d)·τ_d / n)`` (τ_d the integrated autocorrelation
+        time of ``d`` over the held-out blocks: neighbouring samples are not independent); one-
+        sided p = Φ(DM), Bonferroni-corrected for the ``k_tested`` candidates the round compared.
+        Also the per-sub-block log cost ratios (reported; ``block_wins`` counts them)."""
+        from scipy.stats import norm
+
+        rn = new.eq.residuals(new.p) / self.scale[:, None]
+        rc = cur.eq.residuals(cur.p) / self.scale[:, None]
+        cn = np.sum(robust_rho(clip_scaled(rn) ** 2, "soft_l1"), axis=0)
+        cc = np.sum(robust_rho(clip_scaled(rc) ** 2, "soft_l1"), axis=0)
+        blocks = _holdout_blocks(self.mask, SUB_BLOCKS)
+        ratios = [math.log(max(np.sum(cn[b]), 1e-300) / max(np.sum(cc[b]), 1e-300)) for b in blocks]
+        out = {"block_log_ratio": [float(x) for x in ratios], "k_tested": int(k_tested)}
+        d = cn - cc
+        dm = d[self.mask]
+        n = dm.size
+        var = float(np.var(dm))
+        if n < 10 or var <= 0:
+            out.update(dm_stat=0.0, p_value=1.0, p_adjusted=1.0)
+            return out
+        tau = _autocorr_time(d, self.mask)
+        stat = float(np.mean(dm) / math.sqrt(var * tau / n))
+        pval = float(norm.cdf(stat))
+        out.update(dm_stat=stat, dm_tau=float(tau), p_value=pval, p_adjusted=min(1.0, pval * max(1, k_tested)))
+        return out
+
     def _score(self, new: Stage, cur: Stage, dk: int | None = None) -> float:
         n = self._n_eff(cur)
         dk = len(new.free) - len(cur.free) if dk is None else dk
         if new.hold_cost <= 0 or cur.hold_cost <= 0:
             return 0.0
         return float(n * math.log(new.hold_cost / cur.hold_cost) + dk * math.log(n))
+
+    def _parsimonious(self, paying: list) -> tuple:
+        """The paying candidate to add: the lowest score, unless it generalises another paying
+        candidate at the same place (Stribeck over Coulomb friction) and does not beat it by the
+        same test (Diebold-Mariano against the nested model, one comparison, p <= ALPHA, and >= 2 %
+        lower held-out RMS on some signal): then the nested, simpler one. A smoothed velocity
+        reversal lets a generalisation fit the filter's distortion of a discontinuous law; the
+        decision between the two is the data's, not the score's margin."""
+        paying = sorted(paying, key=lambda r: r[0])
+        best = paying[0]
+        by_key = {(c.effect, c.where): c for c in self.candidates}
+        cand = by_key.get((best[3]["effect"], best[3]["where"]))
+        nested = [r for r in paying[1:] if cand is not None
+                  and (r[3]["effect"], r[3]["where"]) in set(map(tuple, cand.replaces))]
+        for r in nested:
+            test = self._block_test(best[4], r[4], 1)
+            gain = max((1.0 - best[4].holdout_rms[s] / r[4].holdout_rms[s]) if r[4].holdout_rms[s] > 0 else 0.0
+                       for s in r[4].holdout_rms)
+            best[3]["vs_nested"] = {"effect": r[3]["effect"], "p_value": test["p_value"], "max_gain": gain}
+            if not (test["p_value"] <= ALPHA and gain >= MIN_GAIN):
+                self.notes.append(f"round {len(self.steps) + 1}: {best[3]['effect']}@{best[3]['where']} scored best "
+                                  f"but does not beat the simpler {r[3]['effect']} it generalises (p "
+                                  f"{test['p_value']:.3g}, held-out gain {gain:.1%}): {r[3]['effect']} added")
+                return r
+        return best
+
+    @staticmethod
+    def pays(rec: dict) -> bool:
+        """The decision rule on a refined candidate's record (module docstring, "Pays")."""
+        return rec.get("p_adjusted", 1.0) <= ALPHA and rec.get("max_gain", 0.0) >= MIN_GAIN
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> dict:
@@ -312,6 +379,7 @@ class Loop:
             results = []
             cur_s = cur if self.scr is self.full else self._restage(cur, self.scr)
             todo = [c for c in self.candidates if (c.effect, c.where) not in have]
+            n_compared = len(todo)   # the round's test corrects for every candidate it compares
             if prev_rank is not None:
                 # an added effect changes the scores of the others little except for the ones that
                 # competed with it: re-screen only the previous round's best few (and the effects
@@ -334,6 +402,29 @@ class Loop:
                                         "error": f"{type(e).__name__}: {e}"})
                     continue
                 fixed, starts = self.effect_info(c.effect, c.where)
+                replaced = [r for r in c.replaces if tuple(r) in have]
+                if replaced:
+                    # a generalisation starts from the effect it replaces: its parameters of the
+                    # same name take their fitted values (Stribeck's fc from Coulomb's fc)
+                    curp = cur.params()
+                    copied = {f"{c.where}.{c.effect}.{n.rsplit('.', 1)[1]}": v
+                              for (re_, rw) in replaced for n, v in curp.items()
+                              if n.startswith(f"{rw}.{re_}.")}
+                    copied = {k: v for k, v in copied.items()
+                              if k in {pp.name for pp in cand_model.parameters} and k.rsplit(".", 1)[1] not in fixed
+                              and k not in fixed}
+                    if copied:
+                        # and its other parameters of the same unit equal to a copied one (the
+                        # nested case: Stribeck with fs = fc is Coulomb friction)
+                        units_ = {pp.name: pp.unit for pp in cand_model.parameters}
+                        nested = dict(copied)
+                        for pp in cand_model.parameters:
+                            if (pp.name.startswith(f"{c.where}.{c.effect}.") and pp.name not in copied
+                                    and pp.name not in fixed):
+                                same = [v for k, v in copied.items() if units_[k] == pp.unit]
+                                if same:
+                                    nested[pp.name] = same[0]
+                        starts = [nested] + [{**s_, **copied} for s_ in starts] + [copied]
                 new_names = [pp.name for pp in cand_model.parameters
                              if pp.name not in model_names and pp.name not in fixed]
                 removed = model_names - {pp.name for pp in cand_model.parameters}
@@ -374,21 +465,23 @@ class Loop:
                 gain = max((1.0 - st.holdout_rms[s] / cur.holdout_rms[s]) if cur.holdout_rms[s] > 0 else 0.0
                            for s in cur.holdout_rms)
                 wins = self._block_wins(st, cur)
+                test = self._block_test(st, cur, n_compared)
                 rec.update({"screen": False, "score": sc, "holdout_rms": st.holdout_rms, "max_gain": gain,
-                            "block_wins": wins, "n_eff": self._n_eff(cur),
+                            "block_wins": wins, "n_eff": self._n_eff(cur), **test,
                             "parameters": {n: float(st.p[[pp.name for pp in st.model.parameters].index(n)])
                                            for n in new_names}})
                 self.log(f"  round {step + 1}: refined {rec['effect']}@{rec['where']}: score {sc:.1f}, "
                          f"gain {gain:.1%}, held-out sub-blocks improved {wins:.0%}")
                 final.append((sc, gain, wins, rec, st, free))
-            paying = [r for r in final if r[0] <= BIC_PAYS and r[1] >= MIN_GAIN and r[2] >= MIN_WINS]
+            paying = [r for r in final if self.pays(r[3])]
             if not paying:
                 self.stopped = "nothing_pays"
                 break
-            sc, gain, wins, rec, st, free = min(paying, key=lambda r: r[0])
+            sc, gain, wins, rec, st, free = self._parsimonious(paying)
             self.steps.append({"effect": rec["effect"], "where": rec["where"], "replaces": rec["replaces"],
                                "parameters": rec["parameters"], "holdout_rms": st.holdout_rms,
-                               "score": sc, "max_gain": gain, "block_wins": wins})
+                               "score": sc, "max_gain": gain, "block_wins": wins,
+                               "p_value": rec["p_value"], "p_adjusted": rec["p_adjusted"]})
             cur, cur_free_names = st, free
         else:
             self.stopped = "max_steps"
@@ -404,10 +497,42 @@ class Loop:
         res = fin.eq.residuals(fin.p)
         regs = self._regressors(fin.eq)
         diag = analyse(res, self.mask, fin.eq.t_eval, fin.eq.signals, regs, self.prep.window / fin.eq.stride,
-                       self.prep.dt * fin.eq.stride)
+                       self.prep.dt * fin.eq.stride, filter_bias=self._filter_bias(fin.eq))
+        from .uncertainty import null_holdout_rms, parameter_uncertainty
+
+        self._n_eff(fin)
+        tau = float(np.mean(fin.info["tau"])) if fin.info.get("tau") else 1.0
+        unc = {k: parameter_uncertainty(st, self.scale, ~self.mask, tau if st is fin else
+                                        float(np.mean(self._n_eff(st) and st.info["tau"])))
+               for k, st in (("baseline", base), ("final", fin))}
+        null = null_holdout_rms(fin.eq, self.mask)
         return {"start": self.start, "baseline": base, "final": fin, "steps": self.steps,
+                "uncertainty": unc, "null_holdout_rms": null,
                 "tested": self.tested, "diagnostics": diag, "mask": self.mask, "scale": self.scale,
                 "notes": self.notes, "stopped": self.stopped}
+
+    def _filter_bias(self, eq: EquationError) -> np.ndarray | None:
+        """The predicted Savitzky-Golay bias of the derivatives in the acceleration rows, in
+        residual units (preprocess.derivative_bias, through the fixed torque map)."""
+        from .preprocess import derivative_bias
+
+        B = np.zeros((eq.nr, eq.t_eval.size))
+        any_ = False
+        for k, s in enumerate(eq.dyn_states):
+            src = eq.sources[s]
+            sig, nu = None, 0
+            if src.kind == "kinematic":
+                pos = eq.sources.get(src.source)
+                if pos is not None and pos.kind in ("column", "output"):
+                    sig, nu = pos.source, 2
+            elif src.kind in ("column", "output"):
+                sig, nu = src.source, 1
+            if sig is None or sig not in self.prep.value:
+                continue
+            # residual = model - measured derivative: the measured one's bias enters with a minus
+            B[k] = -derivative_bias(self.prep, sig, nu)[eq.eval_idx]
+            any_ = True
+        return eq._apply_w(B) if any_ else None
 
     def _regressors(self, eq: EquationError) -> dict[str, np.ndarray]:
         """Measured states and inputs on the evaluated samples (for the diagnostics)."""
@@ -456,42 +581,3 @@ def identifiable(eq: EquationError, p: np.ndarray, scale: np.ndarray, mask: np.n
     free = [names[cand[k]] for k in sorted(keep)]
     dropped = [nm for nm in names if nm not in free]
     return free, dropped
-
-
-def _holdout_blocks(mask: np.ndarray, sub: int) -> list[np.ndarray]:
-    """Indices of the held-out samples, by contiguous held-out block, each cut into ``sub``."""
-    idx = np.flatnonzero(mask)
-    if idx.size == 0:
-        return []
-    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
-    return [b for run in runs for b in np.array_split(run, sub) if b.size]
-
-
-def _autocorr_time(r: np.ndarray, mask: np.ndarray) -> float:
-    """Integrated autocorrelation time (in samples) of ``r`` on the held-out blocks:
-    1 + 2·Σρ_k, the autocorrelation averaged over the blocks and summed up to its first
-    non-positive lag (Geyer's initial positive sequence, simplified). A residual that still
-    holds a slow structure (a misfit) has a long correlation time: it carries fewer independent
-    observations than samples, and a small relative improvement of a long log counts less."""
-    acc, cnt = None, None
-    for b in _holdout_blocks(mask, 1):
-        x = r[b]
-        x = x[np.isfinite(x)]
-        if x.size < 8:
-            continue
-        x = x - x.mean()
-        n = x.size
-        F = np.fft.rfft(x, 2 * n)
-        a = np.fft.irfft(F * np.conj(F))[:n]
-        if acc is None or a.size < acc.size:
-            acc = a if acc is None else acc[: a.size] + a
-            cnt = 1 if cnt is None else cnt + 1
-        else:
-            acc = acc + a[: acc.size]
-            cnt += 1
-    if acc is None or acc[0] <= 0:
-        return 1.0
-    rho = acc / acc[0]
-    neg = np.flatnonzero(rho[1:] <= 0)
-    k = int(neg[0]) + 1 if neg.size else rho.size
-    return float(max(1.0, 1.0 + 2.0 * np.sum(rho[1:k])))
