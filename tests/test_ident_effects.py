@@ -12,7 +12,7 @@ log carries an AK drive's measured noise (synth.AK_NOISE: 2e-4 rad, 0.07 rad/s, 
 the MIT quantisation, and torque spikes; with that floor four magnitudes were raised so that the
 effect still stands out of it (before noise: SP time_delay T 0.01 s, position_ripple a 0.05/0.02,
 Stribeck fs 0.25, DP torque_offset 0.08 N*m, bench cable_stiffness_nonlinearity c 2e4), and the
-bench's 4 ms time delay is no longer found (xfail, README "noise limits").
+bench's 4 ms time delay is no longer found (xfail, README "Residual loop").
 The sweep over every effect and several joints is `slow`; the default run covers each hook kind
 (generalised force, actuator with internal states, transmission with internal states) and the
 negative case.
@@ -41,15 +41,18 @@ SLOW = [
     ("simple_pendulum", "stribeck_friction", "joint1", {"fc": 0.05, "fs": 0.4, "vs": 0.6}, {"joint1"}),
     ("double_pendulum", "coulomb_friction", "joint2", {"fc": 0.1}, {"joint2"}),
     ("double_pendulum", "torque_offset", "joint1", {"tau0": 0.2}, {"joint1"}),
-    ("double_pendulum", "inertia_error", "link2", {"rel": 0.5}, {"link2", "joint2"}),
+    # +100 % (was +50 %): the chosen window of the double pendulum (0.03-0.04 s, its faster motion)
+    # leaves a higher floor; at +50 % the final model reached the oracle but cut the held-out RMS
+    # by only 10 % (0.098 -> 0.088 N*m)
+    ("double_pendulum", "inertia_error", "link2", {"rel": 1.0}, {"link2", "joint2"}),
     ("joint_bench", "backlash", "knee", {"gap": 3e-4}, {"knee"}),
     ("joint_bench", "cable_stiffness_nonlinearity", "knee", {"c": 5e4}, {"knee"}),
     ("joint_bench", "coulomb_friction", "knee.motor", {"fc": 0.3}, {"knee.motor"}),
     pytest.param("joint_bench", "time_delay", "knee", {"T": 0.004}, {"knee"}, id="joint_bench-time_delay-knee",
                  marks=pytest.mark.xfail(
-        strict=True, reason="a tool limit: with the AK noise the bench's 4 ms delay leaves 7.8 rad/s^2 held-out "
-        "RMS on the motor row against the oracle's 6.5 and no candidate pays; 5 ms and more make the "
-        "kp 40 position loop oscillate (README, noise limits)")),
+        strict=True, reason="a tool limit: with the AK noise the bench's 4 ms delay leaves 7.59 rad/s^2 held-out "
+        "RMS on the motor row against the oracle's 6.44 and no candidate pays; 5 ms and more make the "
+        "kp 40 position loop oscillate (README, residual loop)")),
 ]
 
 

@@ -11,6 +11,7 @@ import pytest
 from ident_cases import make_case
 from m03_plant.ident import DataError, MapError, PlantError, run
 from m03_plant.ident.data import load_map, read_log
+from m03_plant.ident.errors import DataWarning
 
 
 @pytest.fixture(scope="module")
@@ -39,6 +40,27 @@ def test_missing_column(case, tmp_path):
     log, mp = case
     bad = _edit_csv(log, tmp_path / "log.csv", lambda L: [L[0].replace("joint1.tau_cmd", "torque_x")] + L[1:])
     _expect(DataError, r"column 'joint1.tau_cmd' .*not found", tmp_path, "simple_pendulum", bad, mp)
+    # the error lists every column of the file, also those the map does not read
+    header = bad.read_text().splitlines()[0].split(",")
+    with pytest.raises(DataError) as ei:
+        run("simple_pendulum", bad, mp, figures=False)
+    assert f"the file's {len(header)} columns: {', '.join(header)}" in str(ei.value)
+
+
+def test_trailing_unnamed_field_is_read_with_a_warning(case, tmp_path):
+    # rows ending in a delimiter (an unnamed last column): read with a warning, the same result
+    log, mp = case
+    ref = run("simple_pendulum", log, mp, figures=False, max_steps=0)
+    for k, fn in enumerate((lambda L: [L[0]] + [x + "," for x in L[1:]],
+                            lambda L: [L[0] + ","] + [x + ",0.5" for x in L[1:]])):
+        extra = _edit_csv(log, tmp_path / f"extra{k}.csv", fn)
+        with pytest.warns(DataWarning, match="unnamed"):
+            rep = run("simple_pendulum", extra, mp, figures=False, max_steps=0)
+        assert rep["baseline"]["holdout_rms"] == ref["baseline"]["holdout_rms"]
+        assert any("unnamed" in n for n in rep["notes"])
+    # a row with two fields too many is still refused, naming the row
+    bad = _edit_csv(log, tmp_path / "bad.csv", lambda L: L[:5] + [L[5] + ",1,2"] + L[6:])
+    _expect(DataError, r"data row 5 has", tmp_path, "simple_pendulum", bad, mp)
 
 
 def test_non_monotonic_time(case, tmp_path):
@@ -328,3 +350,54 @@ def test_unknown_hold_is_an_error(case, tmp_path):
     bad = tmp_path / "map.toml"
     bad.write_text(text[:i] + '[signals."joint1.tau_cmd"]\nhold = "foh"' + text[i + len('[signals."joint1.tau_cmd"]'):])
     _expect(MapError, r"joint1.tau_cmd.*hold = 'foh'.*'sample', 'zoh'", tmp_path, "simple_pendulum", log, bad)
+
+
+def test_base_parameter_set_is_re_expressed(tmp_path):
+    """A published identified set of a double pendulum (DFKI design B.0, model_1.0: I2 = 0.0798
+    < m2 r2^2 = 0.1037) is consistent only as base parameters. The loop accepts it as the declared
+    model, re-expressed in physical parameters with the same base parameters (I1 + m2 l1^2,
+    m1 r1 + m2 l1, I2, m2 r2) and the same dynamics: checked against a second re-expression
+    (link 2's mass raised further by hand), which must give the same accelerations."""
+    import casadi as ca
+    import tomli_w
+    import tomllib
+
+    from m03_plant.ident.plants import PlantSource
+    from m03_plant.models import build
+    from m03_plant.params import ParameterError, default_path
+
+    pub = {"link1_inertia_joint": 0.047501752876886474, "link2_inertia_joint": 0.07977851452810676,
+           "link1_length": 0.3, "link2_length": 0.4, "link1_mass": 0.6870144235621288,
+           "link2_mass": 0.6018697747980919, "link1_com": 0.3, "link2_com": 0.4150911636151641}
+    doc = tomllib.loads(default_path("double_pendulum").read_text())
+    for k, v in pub.items():
+        doc["parameters"][k]["value"] = v
+    f = tmp_path / "published.toml"
+    f.write_text(tomli_w.dumps(doc))
+    with pytest.raises(ParameterError, match="inertia_com"):
+        build("double_pendulum", str(f))
+    with pytest.warns(UserWarning, match="base parameters"):
+        src = PlantSource("double_pendulum", str(f))
+    assert any("re-expressed in equivalent physical parameters" in n for n in src.notes)
+    eq = {**pub, **src.equivalent}
+    base = lambda p: (p["link1_inertia_joint"] + p["link2_mass"] * p["link1_length"] ** 2,  # noqa: E731
+                      p["link1_mass"] * p["link1_com"] + p["link2_mass"] * p["link1_length"],
+                      p["link2_inertia_joint"], p["link2_mass"] * p["link2_com"])
+    np.testing.assert_allclose(base(eq), base(pub), rtol=1e-12)
+    # a second physical set with the same base parameters: link 2 heavier still, link 1 absorbs it
+    m2 = 1.3 * eq["link2_mass"]
+    d = m2 - pub["link2_mass"]
+    alt = {**pub, "link2_mass": m2, "link2_com": pub["link2_mass"] * pub["link2_com"] / m2,
+           "link1_inertia_joint": pub["link1_inertia_joint"] - d * 0.09}
+    alt["link1_com"] = (pub["link1_mass"] * pub["link1_com"] - d * 0.3) / pub["link1_mass"]
+    m1 = 1.5 * (pub["link1_mass"] * alt["link1_com"]) ** 2 / alt["link1_inertia_joint"]
+    alt.update(link1_mass=m1, link1_com=pub["link1_mass"] * alt["link1_com"] / m1)
+    np.testing.assert_allclose(base(alt), base(pub), rtol=1e-12)
+    m_a, m_b = src.build([]), build("double_pendulum", {**{k: v for k, v in alt.items()}})
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        x = rng.normal(size=m_a.nx)
+        u = rng.normal(size=m_a.nu)
+        fa = np.array(ca.DM(m_a.ode(x, u, m_a.parameter_values()))).ravel()
+        fb = np.array(ca.DM(m_b.ode(x, u, m_b.parameter_values()))).ravel()
+        np.testing.assert_allclose(fa, fb, rtol=1e-9, atol=1e-12)

@@ -11,18 +11,24 @@ from . import fit as fit_mod
 from . import diagnostics as diag_mod
 from . import loop as loop_mod
 from . import preprocess as pre_mod
+from . import uncertainty as unc_mod
 
 UNEXPLAINED_RATIO = 0.25
 SCORE_DOC = ("held-out BIC difference n_eff*ln(C_new/C_cur) + dk*ln(n_eff) (dimensionless; n_eff: "
              "held-out samples / the residual's integrated autocorrelation time, at least one filter "
-             f"window, summed over signals); an effect pays when score <= {loop_mod.BIC_PAYS}, it lowers "
-             f"some signal's held-out RMS by >= {loop_mod.MIN_GAIN:.0%} and the held-out cost falls on >= "
-             f"{loop_mod.MIN_WINS:.0%} of the held-out sub-blocks ({loop_mod.SUB_BLOCKS} per block)")
+             "window, summed over signals): ranks the candidates. An effect pays when the Diebold-Mariano "
+             "test of held-out accuracy (per-sample robust-loss difference, long-run variance from its "
+             f"autocorrelation time; one-sided, Bonferroni over the round's candidates) gives p <= "
+             f"{loop_mod.ALPHA} and it lowers some signal's held-out RMS by >= {loop_mod.MIN_GAIN:.0%}; "
+             "among the paying ones the lowest score is added")
 
 
-def _param_table(stage) -> dict:
-    return {pp.name: {"value": float(v), "unit": pp.unit, "free": i in stage.free}
-            for i, (pp, v) in enumerate(zip(stage.model.parameters, stage.p))}
+def _param_table(stage, unc: dict | None = None) -> dict:
+    out = {pp.name: {"value": float(v), "unit": pp.unit, "free": i in stage.free}
+           for i, (pp, v) in enumerate(zip(stage.model.parameters, stage.p))}
+    for n in (unc or {}).get("names", []):
+        out[n].update(std=unc["std"][n], rel_std=unc["rel_std"][n], flags=list(unc["flags"][n]))
+    return out
 
 
 def build_report(plant, data, cmap, prep, loop, summary, source, params=None) -> dict:
@@ -35,7 +41,17 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
     meas = eq.measured_rms(fin.p, summary["mask"])
     ratio = {s: (fin.holdout_rms[s] / meas[s]) if meas[s] > 0 else 0.0 for s in eq.signals}
     large = [s for s in eq.signals if ratio[s] > UNEXPLAINED_RATIO]
-    unexplained = any(d["structured"] for d in diag.values()) or bool(large)
+    # against the model that predicts nothing (no fitted parameter in it: uncertainty.py)
+    null = summary["null_holdout_rms"]
+    null_ratio = {s: (fin.holdout_rms[s] / null[s]) if null[s] > 0 else 0.0 for s in eq.signals}
+    no_skill = [s for s in eq.signals if null_ratio[s] > unc_mod.NULL_RATIO_MAX]
+    unc = summary["uncertainty"]["final"]
+    flagged = {n: [f for f in fl if f in ("at_bound", "unidentifiable")] for n, fl in unc["flags"].items()}
+    flagged = {n: f for n, f in flagged.items() if f}
+    # a residual large against the measured quantity is reported (``large``) but does not by
+    # itself make a fit unexplained: at a noise floor (a small torque measured with the drive's
+    # noise) the true model leaves a large ratio too; what is missing shows as structure
+    unexplained = any(d["structured"] for d in diag.values()) or bool(no_skill) or bool(flagged)
     effects_tested = sorted({c.effect for c in loop.candidates})
     notes = list(summary["notes"])
     notes += [
@@ -52,6 +68,7 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
         f"Resampled to a uniform grid, dt = {prep.dt:.6g} s, by linear interpolation; Savitzky-Golay "
         f"smoothing and derivatives (order {prep.polyorder}, window {prep.window} samples = "
         f"{prep.window * prep.dt:.4g} s) applied identically to every signal.",
+        "Filter window: " + _window_note(prep.window_choice, prep.dt),
         f"Formulation: equation error on the plant's own ode (see m03_plant.ident.fit); states from "
         f"data: " + ", ".join(f"{k} <- {v.kind}{' ' + v.source if v.source else ''}"
                               for k, v in eq.sources.items()) + ".",
@@ -75,10 +92,22 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                      + "; ".join(f"{s}: {n}" for s, n in untested.items())
                      + ". Their 'structured' verdict rests on the binned curves alone; a longer log "
                        "(or a shorter [filter] window_s) gives the test enough samples.")
+    if large:
+        notes.append(f"Held-out residual large against the measured quantity for {', '.join(large)} "
+                     f"(RMS ratio > {UNEXPLAINED_RATIO}): the model leaves a large share of it, structure "
+                     "or noise (the diagnostics tell which).")
+    notes.append("Parameter uncertainty: Newey-West sandwich covariance on the training samples (scores "
+                 f"correlated up to 3 x the residual's autocorrelation time, {unc['tau_samples']:.3g} evaluated "
+                 "samples); a free "
+                 f"parameter is flagged at_bound within {unc_mod.BOUND_TOL:g} of its span from a bound, "
+                 f"unidentifiable when its standard deviation exceeds {unc_mod.REL_STD_MAX:g} x its value "
+                 "or it lies on a singular direction; a flagged fit is never called explained.")
     if unexplained:
         notes.append("Not explained by the model and the library's effects: "
-                     + (f"held-out residual large against the measured quantity for {', '.join(large)} "
-                        f"(RMS ratio > {UNEXPLAINED_RATIO}); " if large else "")
+                     + (f"held-out residual not below {unc_mod.NULL_RATIO_MAX:g} x that of the model "
+                        f"predicting nothing for {', '.join(no_skill)}; " if no_skill else "")
+                     + ("parameters " + ", ".join(f"{n} ({', '.join(f)})" for n, f in flagged.items())
+                        + "; " if flagged else "")
                      + ("structure remains in " + ", ".join(s for s, d in diag.items() if d["structured"])
                         + " (see diagnostics)" if any(d["structured"] for d in diag.values()) else ""))
     tested = []
@@ -97,21 +126,27 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
         "preprocessing": {"dt": prep.dt, "n_samples": int(prep.t.size), "duration": float(prep.t[-1]),
                           "savgol_window": prep.window, "savgol_polyorder": prep.polyorder,
                           "spikes_replaced": prep.spikes, "settings": prep.settings,
+                          "window_choice": prep.window_choice,
                           "residual_stride": eq.stride},
         "holdout": {"scheme": "10 time blocks, blocks 2,5,8 held out",
                     "n_eval_fit": int((~summary["mask"]).sum()), "n_eval_holdout": int(summary["mask"].sum())},
         "state_sources": {k: {"kind": v.kind, "source": v.source} for k, v in eq.sources.items()},
         "start": {"rms": start.rms, "holdout_rms": start.holdout_rms},
-        "baseline": {"rms": base.rms, "holdout_rms": base.holdout_rms, "parameters": _param_table(base),
+        "baseline": {"rms": base.rms, "holdout_rms": base.holdout_rms,
+                     "parameters": _param_table(base, summary["uncertainty"]["baseline"]),
+                     "correlation": summary["uncertainty"]["baseline"]["correlation"],
                      "effects": [list(e) for e in base.effects], "fit": _jsonable(base.info)},
         "steps": summary["steps"],
-        "final": {"rms": fin.rms, "holdout_rms": fin.holdout_rms, "parameters": _param_table(fin),
+        "final": {"rms": fin.rms, "holdout_rms": fin.holdout_rms, "parameters": _param_table(fin, unc),
+                  "correlation": unc["correlation"], "parameter_flags": flagged,
                   "effects": [list(e) for e in fin.effects], "fit": _jsonable(fin.info),
                   "holdout_rms_change": {s: (fin.holdout_rms[s] / base.holdout_rms[s] - 1.0)
                                          if base.holdout_rms[s] > 0 else 0.0 for s in fin.holdout_rms}},
         "effects_tested": effects_tested,
         "candidates": tested,
         "diagnostics": {s: {"best_regressor": d["best_regressor"], "best_r2": d["best_r2"],
+                            "best_r2_adjusted": d["best_r2_adjusted"], "best_r2_p": d["best_r2_p"],
+                            "n_eff": d["n_eff"], "filter_bias_share": d["filter_bias_share"],
                             "structured": d["structured"], "ljung_box_p": d["whiteness"]["p"],
                             "ljung_box_tested": d["whiteness"]["tested"],
                             "ljung_box_n": d["whiteness"]["n"],
@@ -122,6 +157,8 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                         for s, d in diag.items()},
         "unexplained": bool(unexplained),
         "residual_to_measured_rms": ratio,
+        "null_holdout_rms": null,
+        "holdout_to_null_rms": null_ratio,
         "notes": notes,
         # why the loop ended: "nothing_pays" (the issue's rule) or "max_steps" (the cap; more
         # effects might still pay)
@@ -129,6 +166,19 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
         "max_steps": loop.max_steps,
     }
     return _jsonable(rep)
+
+
+def _window_note(ch: dict, dt: float) -> str:
+    """Why the Savitzky-Golay window is what it is (preprocess.choose_window), in one sentence."""
+    if "signals" not in ch:
+        return ch.get("rule", "") + "."
+    parts = [f"{k}: derivative {v['derivative']}, noise sigma {v['noise_sigma']:.3g}, mean square of its "
+             f"{v['bias_derivative']}th derivative {v['bias_derivative_ms']:.3g} (pilot window "
+             f"{v['pilot_window']} samples), alone best at {v['best_window_s']:.4g} s "
+             f"(predicted relative RMS error {v['predicted_rel_rms']:.3g})" for k, v in ch["signals"].items()]
+    return (f"{ch['window_s']:.4g} s chosen from the data ({ch['rule']}; candidates "
+            f"{ch['candidates_s'][0]:.3g}..{ch['candidates_s'][-1]:.3g} s; [filter] window_s overrides): "
+            + "; ".join(parts) + ".")
 
 
 def _jsonable(o):
@@ -180,7 +230,8 @@ def markdown(rep: dict) -> str:
                  "its parameters (score rule below).")
     for k, st in enumerate(rep["steps"], 1):
         rp = f" (replacing {', '.join('@'.join(r) for r in st['replaces'])})" if st.get("replaces") else ""
-        L.append(f"{k}. **{st['effect']}** at `{st['where']}`{rp}: score {st['score']:.1f}; held-out RMS "
+        L.append(f"{k}. **{st['effect']}** at `{st['where']}`{rp}: score {st['score']:.1f}, test p "
+                 f"{st.get('p_adjusted', float('nan')):.3g} (Bonferroni-adjusted); held-out RMS "
                  + ", ".join(f"{s} {_fmt(v, su[s])}" for s, v in st["holdout_rms"].items())
                  + "; parameters " + ", ".join(f"`{n}` = {_fmt(v, rep['units']['parameters'].get(n, ''))}"
                                                for n, v in st["parameters"].items()))
@@ -193,6 +244,19 @@ def markdown(rep: dict) -> str:
         L.append("The loop stopped because no remaining candidate paid for itself.")
     L.append("")
     L.append(f"Unexplained structure left: **{'yes' if rep['unexplained'] else 'no'}**.")
+    L.append("")
+    L += ["## Fitted parameters (final model, free ones)", "",
+          "| parameter | value | std | unit | flags |", "|---|---|---|---|---|"]
+    for n, row in rep["final"]["parameters"].items():
+        if row.get("free"):
+            std = row.get("std")
+            std = "-" if std is None else (f"{std:.3g}" if math.isfinite(std) else "inf")
+            L.append(f"| {n} | {row['value']:.6g} | {std} | {row['unit']} | "
+                     f"{', '.join(row.get('flags', [])) or '-'} |")
+    L.append("")
+    L.append("Held-out RMS against the model that predicts nothing (no fitted parameter in it): "
+             + ", ".join(f"{s} {rep['final']['holdout_rms'][s]:.4g} / {rep['null_holdout_rms'][s]:.4g}"
+                         for s in su) + ".")
     L.append("")
     ref = rep.get("reference")
     if ref:
@@ -340,9 +404,9 @@ def _figures(folder: Path, summary, loop, prep) -> list[str]:
             lab = [f"{c['effect']}@{c['where']}" for c in cs]
             sc = [max(c["score"], -1e4) for c in cs]
             ax = axs[k, 0]
-            ax.barh(lab, sc, color=["C2" if v <= loop_mod.BIC_PAYS else "C7" for v in sc])
-            ax.axvline(loop_mod.BIC_PAYS, color="k", lw=0.8, ls="--")
-            ax.set_title(f"round {r}: held-out BIC score (<= {loop_mod.BIC_PAYS} pays)", fontsize=9)
+            ax.barh(lab, sc, color=["C2" if loop_mod.Loop.pays(c) else "C7" for c in cs])
+            ax.set_title(f"round {r}: held-out BIC score (ranks; green: the decision test pays, "
+                         f"p <= {loop_mod.ALPHA} after Bonferroni)", fontsize=9)
             ax.tick_params(labelsize=7)
         fig.subplots_adjust(hspace=0.45, wspace=0.3)
         fig.savefig(folder / "candidate_scores.png", dpi=80)
