@@ -67,26 +67,11 @@ def bench_controller_period(seconds: float) -> float:
 
 
 def bench_tcc_six_motors(seconds: float) -> float | None:
-    try:
-        from TMotorCANControl import mit_can
-    except ImportError:
-        return None
-
-    class Codec:
-        debug = False
-
-        def send_MIT_message(self, motor_id, data):
-            self.last = data
-    c = Codec()
-    reply = ak.pack_mit_reply(1, 0.5, 0.0, 0.0)
-    n, end = 0, time.perf_counter() + seconds
-    while time.perf_counter() < end:
-        for _ in range(100):
-            for i in range(6):
-                mit_can.CAN_Manager.MIT_controller(c, 1, "AK80-9", 0.5 + i, 0.0, 20.0, 1.0, 0.0)
-                mit_can.CAN_Manager.parse_MIT_message(c, reply, "AK80-9")
-        n += 100
-    return n / seconds
+    """The peer: TMotorCANControl's own pack + parse, per control period of six motors (its
+    per-command rate from bench_aknode, over six)."""
+    from bench_aknode import bench_tcc_client_path
+    per_command = bench_tcc_client_path(seconds)
+    return None if per_command is None else per_command / 6
 
 
 def bench_process_squat() -> dict:
