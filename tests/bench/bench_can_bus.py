@@ -311,13 +311,18 @@ def _run(clock, roles, cpu=None, rt=None, busy_poll_us=0, **server_kw):
                 time.sleep(0.3)   # let it join before the next starts
         return [_result(p) for p in procs]
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-            p.wait()
-        srv.terminate()
-        srv.wait(10)
-        shutil.rmtree(d, ignore_errors=True)
+        stop_all(procs, srv, d)
+
+
+def stop_all(procs, srv, d) -> None:
+    """End a benchmark's member processes, then its bus server, and remove its socket folder."""
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+        p.wait()
+    srv.terminate()
+    srv.wait(10)
+    shutil.rmtree(d, ignore_errors=True)
 
 
 def lockstep_throughput(frames, cpu=None):

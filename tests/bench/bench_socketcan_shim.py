@@ -102,13 +102,7 @@ def c_client_row(client, seconds, rate, recommended: bool, real_nodes: bool) -> 
                 "max": max(late) * 1e6, "min": min(late) * 1e6, "replies": counts["replies"],
                 "sent": counts["sent"], "not_back_within_period": missed}
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-            p.wait()
-        srv.terminate()
-        srv.wait(10)
-        shutil.rmtree(d, ignore_errors=True)
+        bcb.stop_all(procs, srv, d)
 
 
 def python_peer_row(seconds, rate) -> dict:
