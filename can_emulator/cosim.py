@@ -840,8 +840,10 @@ def _parser():
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``m03 cosim``: one co-simulation run (exit 0 when it ran to the end, 1 when it ended
-    early — the run folder says why — and 2 when it could not start)."""
+    """``m03 cosim``: one co-simulation run: an FMU behind emulated CAN nodes, the controller in its own process.
+
+    Exit 0 when it ran to the end, 1 when it ended early (the run folder says why), 2 when it
+    could not start."""
     from .wiring import WiringError, load_wiring
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="m03 cosim: %(message)s")

@@ -135,6 +135,7 @@ def environment(mapping: dict[str, str] | None = None, *, timestamps: str | None
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``m03 socketcan-env``: the environment that runs an unmodified SocketCAN program on the emulated bus."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["build"]:
         try:

@@ -2,10 +2,15 @@
 
 Subcommands are found through the ``m03.commands`` entry-point group (see pyproject.toml), so the
 plant, the emulator and the controller each own their commands and no package imports another's.
-Each entry point names a function ``main(argv: list[str]) -> int``.
+Each entry point names a function ``main(argv: list[str]) -> int`` whose docstring opens with
+````m03 NAME``: one-line description`` — what ``m03 --help`` lists. The descriptions are read from
+the source (``ast``), not by importing the commands, so ``m03 --help`` stays instant and works
+even when one command's dependencies are broken.
 """
 from __future__ import annotations
 
+import ast
+import importlib.util
 import sys
 from importlib.metadata import entry_points
 
@@ -14,13 +19,32 @@ def _commands() -> dict:
     return {ep.name: ep for ep in entry_points(group="m03.commands")}
 
 
+def describe(ep) -> str:
+    """The one-line description of command `ep`: the first line of its function's docstring,
+    without the ````m03 NAME``:`` prefix; "" when the source or the docstring is missing."""
+    try:
+        spec = importlib.util.find_spec(ep.module)
+        with open(spec.origin, encoding="utf-8") as fh:
+            tree = ast.parse(fh.read())
+    except (ImportError, AttributeError, TypeError, OSError, SyntaxError, ValueError):
+        return ""
+    for node in tree.body:
+        if isinstance(node, ast.FunctionDef) and node.name == ep.attr:
+            line = (ast.get_docstring(node) or "").strip().split("\n")[0]
+            if line.startswith(f"``m03 {ep.name}") and "``:" in line:   # ``m03 NAME [ARGS]``: ...
+                line = line.split("``:", 1)[1].strip()
+            return line
+    return ""
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     commands = _commands()
     if not argv or argv[0] in ("-h", "--help"):
         print("usage: m03 <command> [options]\n\ncommands:")
+        width = max((len(n) for n in commands), default=0)
         for name in sorted(commands):
-            print(f"  {name}")
+            print(f"  {name:<{width}}  {describe(commands[name])}".rstrip())
         print("\n`m03 <command> --help` for a command's options.")
         return 0 if argv else 2
     name, rest = argv[0], argv[1:]

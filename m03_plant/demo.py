@@ -209,6 +209,7 @@ def write_results(signals: dict, pvals: dict, out: Path, fmu: Path) -> dict:
 
 
 def main(argv: list[str]) -> int:
+    """``m03 demo``: the plant FMU alone, open loop (setpoint trajectories straight into the FMU, no bus)."""
     ap = argparse.ArgumentParser(prog="m03 demo", description=__doc__.split("\n\n")[0])
     ap.add_argument("--fmu-dir", type=Path, required=True, help="folder with the built FMUs")
     ap.add_argument("--out", type=Path, required=True, help="results folder")

@@ -512,6 +512,7 @@ def build_all(out_dir: Path | str, names=DEFAULT_MODELS, fmi_versions=FMI_VERSIO
 
 
 def main(argv: list[str]) -> int:
+    """``m03 build-fmu``: generate C from the CasADi models and build the FMI 2.0/3.0 Co-Simulation FMUs."""
     ap = argparse.ArgumentParser(prog="m03 build-fmu",
                                  description="Generate C from the CasADi models and build FMI 2.0 "
                                              "and FMI 3.0 Co-Simulation FMUs.")

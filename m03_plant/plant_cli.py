@@ -133,6 +133,7 @@ def _stiffness(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``m03 plant``: look at a plant model: variables and parameters (info), its MuJoCo model (mjcf), stiffness."""
     ap = argparse.ArgumentParser(prog="m03 plant", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
 

@@ -10,6 +10,7 @@ from .loop import MAX_STEPS
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``m03 ident``: fit a plant to a measured log and trace the residual to the effect the model lacks."""
     ap = argparse.ArgumentParser(
         prog="m03 ident",
         description="Fit a plant to a measured log, trace the held-out residual to the effect(s) of the "
