@@ -158,7 +158,8 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
     return (fmi2Status)setFloat64Array(comp, FUNCTION, vr, nvr, value);
 }
 
-/* This model has only Real variables: any value reference of another type is an error. */
+/* This model has only Real and Boolean variables: any value reference of another type is an
+ * error. */
 #define NO_VARIABLES_OF_TYPE(fn, type, mask, valueType)                                        \
     fmi2Status fn(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, valueType value[]) { \
         BEGIN(#fn, mask);                                                                      \
@@ -170,10 +171,42 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
     }
 
 NO_VARIABLES_OF_TYPE(fmi2GetInteger, "Integer", MASK_GetReal, fmi2Integer)
-NO_VARIABLES_OF_TYPE(fmi2GetBoolean, "Boolean", MASK_GetReal, fmi2Boolean)
 NO_VARIABLES_OF_TYPE(fmi2GetString, "String", MASK_GetReal, fmi2String)
 NO_VARIABLES_OF_TYPE(fmi2SetInteger, "Integer", MASK_SetReal, const fmi2Integer)
-NO_VARIABLES_OF_TYPE(fmi2SetBoolean, "Boolean", MASK_SetReal, const fmi2Boolean)
+
+/* Booleans (the motors' enable): fmi2Boolean is an int, any non-zero value is true. */
+fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                          fmi2Boolean value[]) {
+    BEGIN("fmi2GetBoolean", MASK_GetReal);
+    if (nvr == 0) return fmi2OK;
+    REQUIRE_NOT_NULL(vr);
+    REQUIRE_NOT_NULL(value);
+    for (size_t i = 0; i < nvr; i++) {
+        bool b = false;
+        if (getBoolean(comp, FUNCTION, vr[i], &b) != OK) return fmi2Error;
+        value[i] = b ? fmi2True : fmi2False;
+    }
+    return fmi2OK;
+}
+
+/* At most this many values per call (the values are converted into a local array first). */
+#define MAX_BOOLEANS_PER_CALL 256
+
+fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                          const fmi2Boolean value[]) {
+    BEGIN("fmi2SetBoolean", MASK_SetReal);
+    if (nvr == 0) return fmi2OK;
+    REQUIRE_NOT_NULL(vr);
+    REQUIRE_NOT_NULL(value);
+    if (nvr > MAX_BOOLEANS_PER_CALL) {
+        logMessage(comp, Error, LogError, "%s: %zu values in one call (at most %d)", FUNCTION,
+                   nvr, MAX_BOOLEANS_PER_CALL);
+        return fmi2Error;
+    }
+    bool b[MAX_BOOLEANS_PER_CALL];
+    for (size_t i = 0; i < nvr; i++) b[i] = value[i] != fmi2False;
+    return (fmi2Status)setBooleanArray(comp, FUNCTION, vr, nvr, b);
+}
 NO_VARIABLES_OF_TYPE(fmi2SetString, "String", MASK_SetReal, const fmi2String)
 
 /* ---- FMU state ------------------------------------------------------------------------------- */

@@ -205,7 +205,31 @@ fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference valueR
     return (fmi3Status)setFloat64Array(comp, FUNCTION, valueReferences, nValueReferences, values);
 }
 
-/* This model has only Float64 variables: any value reference of another type is an error. */
+/* Booleans (the motors' enable). */
+fmi3Status fmi3GetBoolean(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                          size_t nValueReferences, fmi3Boolean values[], size_t nValues) {
+    BEGIN("fmi3GetBoolean", MASK_GetFloat64);
+    REQUIRE_SCALARS();
+    if (nValueReferences == 0) return fmi3OK;
+    REQUIRE_NOT_NULL(valueReferences);
+    REQUIRE_NOT_NULL(values);
+    for (size_t i = 0; i < nValueReferences; i++)
+        if (getBoolean(comp, FUNCTION, valueReferences[i], &values[i]) != OK) return fmi3Error;
+    return fmi3OK;
+}
+
+fmi3Status fmi3SetBoolean(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                          size_t nValueReferences, const fmi3Boolean values[], size_t nValues) {
+    BEGIN("fmi3SetBoolean", MASK_SetFloat64);
+    REQUIRE_SCALARS();
+    if (nValueReferences == 0) return fmi3OK;
+    REQUIRE_NOT_NULL(valueReferences);
+    REQUIRE_NOT_NULL(values);
+    return (fmi3Status)setBooleanArray(comp, FUNCTION, valueReferences, nValueReferences, values);
+}
+
+/* This model has only Float64 and Boolean variables: any value reference of another type is an
+ * error. */
 #define NO_VARIABLES_OF_TYPE(fn, type, mask, valueType)                                        \
     fmi3Status fn(fmi3Instance instance, const fmi3ValueReference valueReferences[],           \
                   size_t nValueReferences, valueType values[], size_t nValues) {               \
@@ -226,7 +250,6 @@ NO_VARIABLES_OF_TYPE(fmi3GetInt32, "Int32", MASK_GetFloat64, fmi3Int32)
 NO_VARIABLES_OF_TYPE(fmi3GetUInt32, "UInt32", MASK_GetFloat64, fmi3UInt32)
 NO_VARIABLES_OF_TYPE(fmi3GetInt64, "Int64", MASK_GetFloat64, fmi3Int64)
 NO_VARIABLES_OF_TYPE(fmi3GetUInt64, "UInt64", MASK_GetFloat64, fmi3UInt64)
-NO_VARIABLES_OF_TYPE(fmi3GetBoolean, "Boolean", MASK_GetFloat64, fmi3Boolean)
 NO_VARIABLES_OF_TYPE(fmi3GetString, "String", MASK_GetFloat64, fmi3String)
 NO_VARIABLES_OF_TYPE(fmi3SetFloat32, "Float32", MASK_SetFloat64, const fmi3Float32)
 NO_VARIABLES_OF_TYPE(fmi3SetInt8, "Int8", MASK_SetFloat64, const fmi3Int8)
@@ -237,7 +260,6 @@ NO_VARIABLES_OF_TYPE(fmi3SetInt32, "Int32", MASK_SetFloat64, const fmi3Int32)
 NO_VARIABLES_OF_TYPE(fmi3SetUInt32, "UInt32", MASK_SetFloat64, const fmi3UInt32)
 NO_VARIABLES_OF_TYPE(fmi3SetInt64, "Int64", MASK_SetFloat64, const fmi3Int64)
 NO_VARIABLES_OF_TYPE(fmi3SetUInt64, "UInt64", MASK_SetFloat64, const fmi3UInt64)
-NO_VARIABLES_OF_TYPE(fmi3SetBoolean, "Boolean", MASK_SetFloat64, const fmi3Boolean)
 NO_VARIABLES_OF_TYPE(fmi3SetString, "String", MASK_SetFloat64, const fmi3String)
 
 fmi3Status fmi3GetBinary(fmi3Instance instance, const fmi3ValueReference valueReferences[],

@@ -229,16 +229,38 @@ static Status updateOutputs(ModelInstance *comp) {
 
 /* ---- value access ---------------------------------------------------------------------------- */
 
-static Status checkValueReference(ModelInstance *comp, const char *function, uint32_t vr) {
-    if (vr < N_VARIABLES) return OK;
-    logMessage(comp, Error, LogError,
-               "%s: unknown value reference %u (this model has 0..%u, all Float64)", function,
-               (unsigned)vr, (unsigned)(N_VARIABLES - 1));
-    return Error;
+static const char *typeName(VariableType type) {
+    return type == TypeBoolean ? "Boolean" : "Float64";
+}
+
+/* Error (logged) unless vr is a value reference of this model of the given type. */
+static Status checkValueReference(ModelInstance *comp, const char *function, uint32_t vr,
+                                  VariableType type) {
+    if (vr >= N_VARIABLES) {
+        logMessage(comp, Error, LogError,
+                   "%s: unknown value reference %u (this model has 0..%u)", function,
+                   (unsigned)vr, (unsigned)(N_VARIABLES - 1));
+        return Error;
+    }
+    if (modelVariables[vr].type != type) {
+        logMessage(comp, Error, LogError,
+                   "%s: variable %s (vr %u) is a %s, not a %s: use the %s functions", function,
+                   modelVariables[vr].name, (unsigned)vr, typeName(modelVariables[vr].type),
+                   typeName(type), typeName(modelVariables[vr].type));
+        return Error;
+    }
+    return OK;
+}
+
+Status getBoolean(ModelInstance *comp, const char *function, uint32_t vr, bool *value) {
+    if (checkValueReference(comp, function, vr, TypeBoolean) != OK) return Error;
+    const VariableInfo *v = &modelVariables[vr];
+    *value = v->storage == StoreInput && comp->d.u[v->index] > 0.5;
+    return OK;
 }
 
 Status getFloat64(ModelInstance *comp, const char *function, uint32_t vr, double *value) {
-    if (checkValueReference(comp, function, vr) != OK) return Error;
+    if (checkValueReference(comp, function, vr, TypeFloat64) != OK) return Error;
     const VariableInfo *v = &modelVariables[vr];
     switch (v->storage) {
         case StoreTime:      *value = comp->d.time; return OK;
@@ -262,9 +284,9 @@ Status getFloat64(ModelInstance *comp, const char *function, uint32_t vr, double
     return Error;
 }
 
-Status setFloat64(ModelInstance *comp, const char *function, uint32_t vr, double value,
-                  bool apply) {
-    if (checkValueReference(comp, function, vr) != OK) return Error;
+static Status setValue(ModelInstance *comp, const char *function, uint32_t vr, double value,
+                       bool apply, VariableType type) {
+    if (checkValueReference(comp, function, vr, type) != OK) return Error;
     const VariableInfo *v = &modelVariables[vr];
     const ModelState s = comp->d.state;
 
@@ -286,6 +308,12 @@ Status setFloat64(ModelInstance *comp, const char *function, uint32_t vr, double
             break;
         case StoreParameter:
         case StoreSolver:
+            if (v->variability == Constant) {
+                logMessage(comp, Error, LogError,
+                           "%s: %s (vr %u) is a constant of this FMU (the value it was built "
+                           "with) and cannot be set", function, v->name, (unsigned)vr);
+                return Error;
+            }
             if (v->variability == Fixed && !(s & (Instantiated | InitializationMode))) {
                 logMessage(comp, Error, LogError,
                            "%s: parameter %s is fixed: set it before initialisation ends "
@@ -334,6 +362,21 @@ Status setFloat64(ModelInstance *comp, const char *function, uint32_t vr, double
         logMessage(comp, OK, LogEvents, "t = %.9g: %s set to %.17g", comp->d.time, v->name, value);
     comp->outputsValid = false;
     return status;
+}
+
+Status setFloat64(ModelInstance *comp, const char *function, uint32_t vr, double value,
+                  bool apply) {
+    return setValue(comp, function, vr, value, apply, TypeFloat64);
+}
+
+Status setBooleanArray(ModelInstance *comp, const char *function, const uint32_t vr[], size_t n,
+                       const bool values[]) {
+    for (size_t i = 0; i < n; i++)     /* all checked first: the call is all or nothing */
+        if (setValue(comp, function, vr[i], values[i] ? 1.0 : 0.0, false, TypeBoolean) != OK)
+            return Error;
+    for (size_t i = 0; i < n; i++)
+        setValue(comp, function, vr[i], values[i] ? 1.0 : 0.0, true, TypeBoolean);
+    return OK;
 }
 
 Status setFloat64Array(ModelInstance *comp, const char *function, const uint32_t vr[], size_t n,
@@ -565,6 +608,18 @@ Status snapshotDeserialize(ModelInstance *comp, const uint8_t *buffer, size_t si
             case StoreParameter: value = data.p[v->index]; break;
             case StoreSolver:    value = data.solver[v->index]; break;
             default: continue;
+        }
+        if (v->type == TypeBoolean && !(value == 0.0 || value == 1.0)) {
+            logMessage(comp, Error, LogError,
+                       "deserializeFMUState: corrupt state: the Boolean %s = %.17g is not 0 or 1",
+                       v->name, value);
+            return Error;
+        }
+        if (v->variability == Constant && !(value == v->start)) {
+            logMessage(comp, Error, LogError,
+                       "deserializeFMUState: corrupt state: the constant %s = %.17g differs "
+                       "from this FMU's %.17g", v->name, value, v->start);
+            return Error;
         }
         if (!isfinite(value) || value < v->min || value > v->max) {
             logMessage(comp, Error, LogError,

@@ -11,8 +11,8 @@
  * The glue is FMI-version agnostic except for fmi2Functions.c / fmi3Functions.c, which translate
  * the two standards' calls into the functions declared here.
  *
- * Every value is a 64-bit float (FMI 2 Real / FMI 3 Float64): plant signals, parameters and the
- * solver's own parameter alike.
+ * Every value is stored as a 64-bit float: plant signals, parameters and the solver's own
+ * parameter are FMI 2 Real / FMI 3 Float64; a motor's enable is an FMI Boolean held as 0 or 1.
  */
 #ifndef M03_MODEL_H
 #define M03_MODEL_H
@@ -42,6 +42,8 @@
 #define getFloat64              GLUE(getFloat64)
 #define setFloat64              GLUE(setFloat64)
 #define setFloat64Array         GLUE(setFloat64Array)
+#define getBoolean              GLUE(getBoolean)
+#define setBooleanArray         GLUE(setBooleanArray)
 #define enterInitializationMode GLUE(enterInitializationMode)
 #define exitInitializationMode  GLUE(exitInitializationMode)
 #define snapshotCreate          GLUE(snapshotCreate)
@@ -86,9 +88,15 @@ typedef enum {
     StoreState       /* x[index], read-only */
 } Storage;
 
-typedef enum { Continuous, Fixed, Tunable } Variability;
+/* Constant: a value the model was built with (e.g. the MIT protocol ranges, which are the
+ * inputs' min/max); never settable. */
+typedef enum { Continuous, Fixed, Tunable, Constant } Variability;
 
 enum { SOLVER_SUBSTEP = 0, N_SOLVER_PARAMETERS };
+
+/* The FMI type of a variable. A Boolean (a motor's enable) is stored like any input as a
+ * double, 0 or 1, and read and written only through the Boolean functions. */
+typedef enum { TypeFloat64, TypeBoolean } VariableType;
 
 typedef struct {
     const char *name;
@@ -98,6 +106,7 @@ typedef struct {
     double start;
     double min;   /* -INFINITY when unbounded */
     double max;   /* +INFINITY when unbounded */
+    VariableType type;
 } VariableInfo;
 
 /* Indexed by value reference; generated (model_variables.c). */
@@ -197,6 +206,11 @@ Status setFloat64(ModelInstance *comp, const char *function, uint32_t vr, double
 /* Sets n values atomically: all are checked first, none is applied if one is rejected. */
 Status setFloat64Array(ModelInstance *comp, const char *function, const uint32_t vr[], size_t n,
                        const double values[]);
+/* The same for Boolean variables (Error naming the variable for a value reference of another
+ * type, and Float64 access to a Boolean is an Error too). */
+Status getBoolean(ModelInstance *comp, const char *function, uint32_t vr, bool *value);
+Status setBooleanArray(ModelInstance *comp, const char *function, const uint32_t vr[], size_t n,
+                       const bool values[]);
 
 Status enterInitializationMode(ModelInstance *comp, double startTime, bool stopTimeDefined,
                                double stopTime);

@@ -66,14 +66,15 @@ class FmuVariable:
     name: str
     storage: Storage
     index: int                 # position in x, u, p, y or the solver array
-    causality: str             # FMI: independent, input, parameter, output, local
-    variability: str           # FMI: continuous, fixed, tunable
+    causality: str             # FMI: independent, input, parameter, calculatedParameter, output, local
+    variability: str           # FMI: continuous, fixed, tunable, constant
     initial: str | None        # FMI: exact, calculated or None (not allowed for the causality)
     start: float | None
     min: float | None
     max: float | None
     unit: str
     description: str
+    type: str = "Float64"      # FMI type: Float64 (FMI 2 Real) or Boolean
 
 
 @dataclass(frozen=True)
@@ -98,27 +99,58 @@ def state_variable_name(state_name: str) -> str:
 def fmu_variables(model: PlantModel, substep: float = DEFAULT_SUBSTEP) -> tuple[FmuVariable, ...]:
     """The FMU's variables in value-reference order: time, inputs, parameters, solver
     parameters, outputs, states. ValueError naming the problem on duplicate names or
-    non-finite start values."""
+    non-finite start values.
+
+    - The MIT motors' inputs start at the hold command (``m03_plant.hold.hold_inputs``: p_des at
+      the initial angle, hold gains, the load's feed-forward, enabled), so the default
+      experiment — start values alone — stands.
+    - A parameter of variability ``constant`` (read when the model is built, e.g. the MIT
+      protocol ranges that are the inputs' min/max) is a local constant: FMI lets a parameter be
+      only fixed or tunable, and one an importer could set would pretend to change something.
+    - An output that depends on the parameters alone (e.g. ``mass.total``) is a calculated
+      parameter, fixed or, if it depends on a tunable parameter, tunable.
+    """
+    from .hold import hold_inputs
     out: list[FmuVariable] = []
+    hold = hold_inputs(model)
+    p_only = _parameter_only_outputs(model)
+    tunable = {p.name for p in model.parameters if p.variability == "tunable"}
 
     def add(**kw):
         out.append(FmuVariable(vr=len(out), **kw))
 
     add(name="time", storage="time", index=0, causality="independent", variability="continuous",
         initial=None, start=None, min=None, max=None, unit="s", description="simulation time")
+    booleans = boolean_inputs(model)
     for i, v in enumerate(model.inputs):
+        start = hold.get(v.name, v.start)
+        text = v.description + (" (start value: the hold command, m03_plant.hold)"
+                                if v.name in hold else "")
+        if v.name in booleans:
+            add(name=v.name, storage="input", index=i, causality="input", variability="discrete",
+                initial=None, start=1.0 if start > 0.5 else 0.0, min=0.0, max=1.0, unit="",
+                description=text, type="Boolean")
+            continue
         add(name=v.name, storage="input", index=i, causality="input", variability="continuous",
-            initial=None, start=v.start, min=v.min, max=v.max, unit=v.unit,
-            description=v.description)
+            initial=None, start=start, min=v.min, max=v.max, unit=v.unit, description=text)
     for i, p in enumerate(model.parameters):
-        add(name=p.name, storage="parameter", index=i, causality="parameter",
-            variability=p.variability, initial="exact", start=p.value, min=p.min, max=p.max,
-            unit=p.unit, description=_with_source(p.description, p.source))
+        constant = p.variability == "constant"
+        add(name=p.name, storage="parameter", index=i,
+            causality="local" if constant else "parameter", variability=p.variability,
+            initial="exact", start=p.value, min=p.min, max=p.max, unit=p.unit,
+            description=_with_source(p.description, p.source)
+            + (" (a constant of this FMU: the value it was built with)" if constant else ""))
     add(name=SOLVER_SUBSTEP_NAME, storage="solver", index=0, causality="parameter",
         variability="tunable", initial="exact", start=substep, min=1e-9, max=1.0, unit="s",
         description="largest internal fixed step of the solver; each doStep takes "
                     "ceil(h / solver.substep) equal sub-steps")
     for i, v in enumerate(model.outputs):
+        if v.name in p_only:
+            add(name=v.name, storage="output", index=i, causality="calculatedParameter",
+                variability="tunable" if p_only[v.name] & tunable else "fixed",
+                initial="calculated", start=None, min=None, max=None, unit=v.unit,
+                description=v.description)
+            continue
         add(name=v.name, storage="output", index=i, causality="output", variability="continuous",
             initial="calculated", start=None, min=None, max=None, unit=v.unit,
             description=v.description)
@@ -144,6 +176,31 @@ def fmu_variables(model: PlantModel, substep: float = DEFAULT_SUBSTEP) -> tuple[
             raise ValueError(f"model {model.name!r}: start {v.start} of {v.name} is outside "
                              f"[{v.min}, {v.max}]")
     return tuple(out)
+
+
+def boolean_inputs(model: PlantModel) -> set[str]:
+    """Inputs that are FMI Booleans: the MIT motors' ``enable`` (the model takes it as a number,
+    on above 0.5; the FMU as true/false, stored as 1/0)."""
+    names = {v.name for v in model.inputs}
+    return {f"{m}.enable" for m, (kind, _) in model.motors.items()
+            if kind == "mit" and f"{m}.enable" in names}
+
+
+def _parameter_only_outputs(model: PlantModel) -> dict[str, set[str]]:
+    """Outputs that depend on neither the state nor the inputs -> the parameters they read."""
+    x = ca.SX.sym("x", model.nx)
+    u = ca.SX.sym("u", model.nu)
+    p = ca.SX.sym("p", model.np)
+    y = model.output_fn(x, u, p)
+    if not isinstance(y, ca.SX):
+        y = ca.SX(y)
+    out = {}
+    for k, v in enumerate(model.outputs):
+        e = y[k]
+        if not ca.depends_on(e, ca.vertcat(x, u)):
+            out[v.name] = {par.name for i, par in enumerate(model.parameters)
+                           if ca.depends_on(e, p[i])}
+    return out
 
 
 def _with_source(description: str, source: str) -> str:
@@ -334,14 +391,15 @@ def generate_sources(model: PlantModel, out_dir: Path | str, *, scheme: str = DE
 
     rows = []
     for v in variables:
-        variability = {"fixed": "Fixed", "tunable": "Tunable"}.get(v.variability, "Continuous")
+        variability = {"fixed": "Fixed", "tunable": "Tunable",
+                       "constant": "Constant"}.get(v.variability, "Continuous")
         rows.append(f"    {{{_c_string(v.name)}, {_C_STORAGE[v.storage]}, {variability}, {v.index}, "
                     f"{_c_double(v.start, '0.0')}, {_c_double(v.min, '-INFINITY')}, "
-                    f"{_c_double(v.max, 'INFINITY')}}},  /* vr {v.vr} */")
+                    f"{_c_double(v.max, 'INFINITY')}, Type{v.type}}},  /* vr {v.vr} */")
     table = (f"/* Generated by m03_plant.codegen for model {ident}: do not edit. */\n"
              "#include <math.h>\n\n#include \"model.h\"\n\n"
              "const VariableInfo modelVariables[N_VARIABLES] = {\n"
-             "    /* name, storage, variability, index, start, min, max */\n"
+             "    /* name, storage, variability, index, start, min, max, type */\n"
              + "\n".join(rows) + "\n};\n"
              + _derived_table(model))
     (out_dir / "model_variables.c").write_text(table)

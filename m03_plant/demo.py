@@ -21,10 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-#: Hold gains on the motor output shaft: hip motors carry the torso directly; the AK80-9 knee
-#: and ankle motors act through the 3:1 cables, so they need less stiffness for the same joint
-#: stiffness (ratio^2 times more at the joint).
-HOLD_GAINS = {"hip": (60.0, 2.0), "knee": (30.0, 1.0), "ankle": (30.0, 1.0)}
+from .hold import HOLD_GAINS  # the hold gains (also in the FMUs' start values)
+
 DT = 1e-3
 
 
@@ -116,12 +114,18 @@ def run(fmu: Path, t_end: float = 5.0) -> tuple[dict[str, np.ndarray], dict]:
     t = np.arange(int(round(t_end / DT)) + 1) * DT
     u = setpoint_inputs(lambda n: get([vr[n]])[0], inputs, pvals, t)
     in_names = list(u)
-    in_vrs = [vr[n] for n in in_names]
+    boolean = {v.name for v in md.modelVariables if v.type == "Boolean"}   # the motors' enable
+    real_idx = [i for i, n in enumerate(in_names) if n not in boolean]
+    bool_idx = [i for i, n in enumerate(in_names) if n in boolean]
+    real_vrs = [vr[in_names[i]] for i in real_idx]
+    bool_vrs = [vr[in_names[i]] for i in bool_idx]
     U = np.array([u[n] for n in in_names]).T
     out_vrs = [vr[n] for n in outputs]
     Y = np.empty((len(t), len(outputs)))
     for k, tk in enumerate(t):
-        put(in_vrs, list(U[k]))
+        put(real_vrs, list(U[k, real_idx]))
+        if bool_vrs:
+            s.setBoolean(bool_vrs, [bool(x > 0.5) for x in U[k, bool_idx]])
         Y[k] = get(out_vrs)
         if k + 1 < len(t):
             s.doStep(currentCommunicationPoint=tk, communicationStepSize=DT)

@@ -129,6 +129,8 @@ def _variable_attrs(v: codegen.FmuVariable) -> str:
 
 
 def _value_attrs(v: codegen.FmuVariable) -> str:
+    if v.type == "Boolean":
+        return "" if v.start is None else f' start="{"true" if v.start > 0.5 else "false"}"'
     a = ""
     if v.unit:
         a += f" unit={quoteattr(v.unit)}"
@@ -150,6 +152,59 @@ def _tool() -> str:
     return f"m03_plant.fmu_build (CasADi {ca.__version__})"
 
 
+#: Who the FMUs come from (modelDescription ``author``, ``copyright``); the version and licence
+#: are the installed package's (pyproject.toml).
+AUTHOR = "M03 co-simulation team"
+_DISTRIBUTION = "m03-cosim"
+
+
+def _package_version_license() -> tuple[str, str]:
+    """(version, licence) of the m03-cosim distribution; ("0+unknown", "see the sources") when
+    the package is not installed (a bare source tree)."""
+    from importlib import metadata
+    try:
+        md = metadata.metadata(_DISTRIBUTION)
+    except metadata.PackageNotFoundError:
+        return "0+unknown", "see the sources"
+    lic = md.get("License-Expression") or md.get("License") or "see the sources"
+    return md["Version"], lic
+
+
+def generation_date() -> str:
+    """The modelDescription's ``generationDateAndTime`` (ISO 8601, UTC): deterministic, so equal
+    inputs give byte-identical FMUs. ``SOURCE_DATE_EPOCH`` (the reproducible-builds convention)
+    when set; else the committer date of the clone's HEAD commit (the sources an FMU is
+    generated from); else the newest modification time of the model package's and glue's
+    files (a source tree without git)."""
+    import datetime as dt
+    epoch = os.environ.get("SOURCE_DATE_EPOCH")
+    if epoch is None:
+        try:
+            r = subprocess.run(["git", "-C", str(PACKAGE_DIR), "log", "-1", "--format=%ct"],
+                               capture_output=True, text=True, timeout=10)
+            if r.returncode == 0 and r.stdout.strip().isdigit():
+                epoch = r.stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            pass
+    if epoch is None:
+        files = [*PACKAGE_DIR.rglob("*.py"), *PACKAGE_DIR.rglob("*.toml"), *GLUE_DIR.glob("*.[ch]")]
+        epoch = str(int(max(f.stat().st_mtime for f in files)))
+    try:
+        t = dt.datetime.fromtimestamp(int(epoch), dt.timezone.utc)
+    except (ValueError, OverflowError, OSError) as e:
+        raise BuildError(f"SOURCE_DATE_EPOCH={epoch!r} is not a Unix time in seconds ({e})") from None
+    return t.strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def _header_attrs() -> str:
+    """version, author, license, copyright and generationDateAndTime of fmiModelDescription (the
+    same attributes in FMI 2.0 and 3.0)."""
+    version, lic = _package_version_license()
+    return (f"\n  version={quoteattr(version)}\n  author={quoteattr(AUTHOR)}"
+            f"\n  copyright={quoteattr(AUTHOR)}\n  license={quoteattr(lic)}"
+            f"\n  generationDateAndTime=\"{generation_date()}\"")
+
+
 def model_description_fmi2(model: PlantModel, gen: codegen.GeneratedModel) -> str:
     """FMI 2.0 Co-Simulation modelDescription.xml text.
 
@@ -163,9 +218,11 @@ def model_description_fmi2(model: PlantModel, gen: codegen.GeneratedModel) -> st
     mv = []
     for v in listed:
         mv.append(f"    <!-- {position[v.name]} -->\n    <ScalarVariable {_variable_attrs(v)}>"
-                  f"<Real{_value_attrs(v)}/></ScalarVariable>")
+                  f"<{'Real' if v.type == 'Float64' else v.type}{_value_attrs(v)}/></ScalarVariable>")
     outputs, initial = [], []
     for v in listed:
+        if v.causality == "calculatedParameter":   # initial unknowns too (FMI 2.0, 2.2.8)
+            initial.append(f'      <Unknown index="{position[v.name]}"/>')
         if v.causality != "output":
             continue
         deps = " ".join(str(position[d]) for d in gen.output_dependencies[v.name])
@@ -179,7 +236,7 @@ def model_description_fmi2(model: PlantModel, gen: codegen.GeneratedModel) -> st
   modelName={quoteattr(model.name)}
   guid="{gen.token}"
   description={quoteattr(_description(model, gen))}
-  generationTool={quoteattr(_tool())}
+  generationTool={quoteattr(_tool())}{_header_attrs()}
   variableNamingConvention="structured"
   numberOfEventIndicators="0">
   <CoSimulation
@@ -220,9 +277,11 @@ def model_description_fmi2(model: PlantModel, gen: codegen.GeneratedModel) -> st
 def model_description_fmi3(model: PlantModel, gen: codegen.GeneratedModel) -> str:
     """FMI 3.0 Co-Simulation modelDescription.xml text."""
     v_by_name = {v.name: v for v in gen.variables}
-    mv = [f"    <Float64 {_variable_attrs(v)}{_value_attrs(v)}/>" for v in gen.variables]
+    mv = [f"    <{v.type} {_variable_attrs(v)}{_value_attrs(v)}/>" for v in gen.variables]
     outputs, initial = [], []
     for v in gen.variables:
+        if v.causality == "calculatedParameter":   # initial unknowns too (FMI 3.0, 2.4.8)
+            initial.append(f'    <InitialUnknown valueReference="{v.vr}"/>')
         if v.causality != "output":
             continue
         deps = " ".join(str(v_by_name[d].vr) for d in gen.output_dependencies[v.name])
@@ -236,7 +295,7 @@ def model_description_fmi3(model: PlantModel, gen: codegen.GeneratedModel) -> st
   modelName={quoteattr(model.name)}
   instantiationToken="{gen.token}"
   description={quoteattr(_description(model, gen))}
-  generationTool={quoteattr(_tool())}
+  generationTool={quoteattr(_tool())}{_header_attrs()}
   variableNamingConvention="structured">
   <CoSimulation
     modelIdentifier="{gen.identifier}"
@@ -249,7 +308,8 @@ def model_description_fmi3(model: PlantModel, gen: codegen.GeneratedModel) -> st
     maxOutputDerivativeOrder="0"
     hasEventMode="false"
     providesIntermediateUpdate="false"
-    canReturnEarlyAfterIntermediateUpdate="false"/>
+    canReturnEarlyAfterIntermediateUpdate="false"
+    fixedInternalStepSize="{_num(gen.substep)}"/>
 {_unit_definitions(gen.variables)}
   <LogCategories>
 {cats}

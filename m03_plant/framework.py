@@ -36,8 +36,11 @@ class Parameter:
     """A named model parameter with its provenance.
 
     ``source`` cites the paper's place for a value taken from it, or says why an assumed value was
-    chosen. ``variability`` follows FMI: ``fixed`` (settable before initialisation only) or
-    ``tunable`` (settable between steps, where that is physically safe).
+    chosen. ``variability`` follows FMI: ``fixed`` (settable before initialisation only),
+    ``tunable`` (settable between steps, where that is physically safe) or ``constant`` (read
+    when the model is built, e.g. the MIT protocol ranges that become the inputs' min/max: a
+    structural choice, so the FMU exposes it as a constant an importer cannot change; another
+    value means building the model again).
     """
     name: str
     value: float
@@ -46,7 +49,7 @@ class Parameter:
     source: str = ""
     min: float | None = None
     max: float | None = None
-    variability: Literal["fixed", "tunable"] = "fixed"
+    variability: Literal["fixed", "tunable", "constant"] = "fixed"
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ File layout (``m03_plant/params/<model>.toml``)::
     description = "..."                # optional
     min = 0.0                          # bounds (checked against the value); -inf / inf =
     max = 1.0                          # unbounded on that side, stated (packaged files give both)
-    variability = "fixed"              # optional: "fixed" (default) or "tunable" (FMI meaning)
+    variability = "fixed"              # optional: "fixed" (default), "tunable" or "constant" (FMI meaning)
 
 Every problem is a ``ParameterError`` whose message names the file and the key.
 """
@@ -112,8 +112,9 @@ def load_params(path: str | Path) -> ParamFile:
             raise ParameterError(f"{where}: needs exactly one of 'source' (the paper's place) "
                                  f"or 'why' (reasoning for an assumed value)")
         variability = entry.get("variability", "fixed")
-        if variability not in ("fixed", "tunable"):
-            raise ParameterError(f"{where}: variability must be 'fixed' or 'tunable', got {variability!r}")
+        if variability not in ("fixed", "tunable", "constant"):
+            raise ParameterError(f"{where}: variability must be 'fixed', 'tunable' or 'constant', "
+                                 f"got {variability!r}")
         prov = f"Paper: {entry['source']}" if "source" in entry else f"Assumed: {entry['why']}"
         p = Parameter(
             name=name,

@@ -40,8 +40,9 @@ class FmuStepper:
         self.trace: list[tuple] = []
 
     def set_command(self, motor, p, v, kp, kd, tau, enabled):
-        names = [f"{motor}.{k}" for k in ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")]
-        self._set([self.vr[n] for n in names], [p, v, kp, kd, tau, 1.0 if enabled else 0.0])
+        names = [f"{motor}.{k}" for k in ("p_des", "v_des", "kp", "kd", "tau_ff")]
+        self._set([self.vr[n] for n in names], [p, v, kp, kd, tau])
+        self.s.setBoolean([self.vr[f"{motor}.enable"]], [bool(enabled)])   # an FMI Boolean
 
     def advance_to(self, t_bus: float) -> None:
         if self.t_first is None:

@@ -86,10 +86,22 @@ class Slave:
         assert self.call("exitInitializationMode") == OK, self.last_error()
 
     def set(self, name: str | list[str], value) -> int:
+        """Sets by name; Boolean variables (the motors' enable) through setBoolean with
+        value > 0.5, the others as Real/Float64. Returns the worst status."""
         names = [name] if isinstance(name, str) else list(name)
         values = [value] if isinstance(name, str) else list(value)
-        vrs = [self.vr[n] for n in names]
-        return self.set_vr(vrs, values)
+        boolean = [i for i, n in enumerate(names) if self.variables[n].type == "Boolean"]
+        real = [i for i in range(len(names)) if i not in set(boolean)]
+        status = OK
+        if boolean:
+            status = self.call("setBoolean", [self.vr[names[i]] for i in boolean],
+                               [bool(values[i] > 0.5) for i in boolean])
+            if status > WARNING:
+                return status
+        if real or not boolean:
+            status = max(status, self.set_vr([self.vr[names[i]] for i in real],
+                                             [values[i] for i in real]))
+        return status
 
     def set_vr(self, vrs, values) -> int:
         if self.version == 2:
@@ -97,8 +109,23 @@ class Slave:
         return self.call("setFloat64", vrs, values)
 
     def get(self, name: str | list[str]):
+        """Gets by name; a Boolean comes back as 1.0 or 0.0."""
         names = [name] if isinstance(name, str) else list(name)
-        vals = self.get_vr([self.vr[n] for n in names])
+        if any(self.variables[n].type == "Boolean" for n in names):
+            vals = []
+            for n in names:
+                if self.variables[n].type != "Boolean":
+                    v = self.get_vr([self.vr[n]])
+                    vals.append(None if v is None else v[0])
+                    continue
+                try:
+                    vals.append(float(self.fmu.getBoolean([self.vr[n]])[0]))
+                except FMICallException:
+                    vals.append(None)
+            if None in vals:
+                return None
+        else:
+            vals = self.get_vr([self.vr[n] for n in names])
         if vals is None:
             return None
         return vals[0] if isinstance(name, str) else vals

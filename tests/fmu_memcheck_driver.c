@@ -8,9 +8,10 @@
  *   a step that fails, reset and re-run (must reproduce the first run bit-exactly), terminate and
  *   read after it, free.
  *
- *   fmu_memcheck_driver 2|3 LIB TOKEN NVARS NSTEPS SUBSTEP_VR
+ *   fmu_memcheck_driver 2|3 LIB TOKEN NVARS NSTEPS SUBSTEP_VR [BOOLEAN_VRS]
  *
- * NVARS: number of value references (0..NVARS-1, all Real/Float64). SUBSTEP_VR: value reference
+ * NVARS: number of value references (0..NVARS-1, Real/Float64 except BOOLEAN_VRS, a
+ * comma-separated list of the Boolean ones, which get Boolean calls). SUBSTEP_VR: value reference
  * of solver.substep, raised to 1 s to make a step diverge (rollback path; "diverged: yes" in the
  * output when it did). Exit status 0 when every
  * call returned the status the FMI standard and the FMU's documentation promise, 1 otherwise
@@ -29,6 +30,14 @@
 static int failures = 0;
 static unsigned long messages = 0;
 static int diverged = 0;   /* the 1 s sub-step run diverged (and was recovered from) */
+static unsigned nBool = 0;          /* the Boolean value references (BOOLEAN_VRS) */
+static unsigned boolVr[256];
+
+static int isBoolean(unsigned vr) {
+    for (unsigned i = 0; i < nBool; i++)
+        if (boolVr[i] == vr) return 1;
+    return 0;
+}
 
 #define CHECK(cond)                                                                   \
     do {                                                                              \
@@ -77,7 +86,12 @@ static int run2(void *lib, const char *token, unsigned nvars, int nsteps,
     fmi2CallbackFunctions cb = {logger2, calloc, free, NULL, NULL};
     double *a = calloc(nvars, sizeof(double)), *b = calloc(nvars, sizeof(double));
     fmi2ValueReference *vr = calloc(nvars, sizeof(fmi2ValueReference));
-    for (unsigned i = 0; i < nvars; i++) vr[i] = i;
+    unsigned nAll = nvars;
+    nvars = 0;
+    for (unsigned i = 0; i < nAll; i++)
+        if (!isBoolean(i)) vr[nvars++] = i;
+    LOAD(fmi2GetBooleanTYPE, fmi2GetBoolean)
+    LOAD(fmi2SetBooleanTYPE, fmi2SetBoolean)
 
     fmi2Component c = fmi2Instantiate("memcheck", fmi2CoSimulation, token, NULL, &cb, fmi2False,
                                       fmi2True);
@@ -97,6 +111,14 @@ static int run2(void *lib, const char *token, unsigned nvars, int nsteps,
     CHECK(fmi2EnterInitializationMode(c) == fmi2OK);
     CHECK(fmi2GetReal(c, vr, nvars, a) <= fmi2Warning);              /* consistent start */
     CHECK(fmi2ExitInitializationMode(c) == fmi2OK);
+    if (nBool) {                                                     /* the Boolean inputs */
+        fmi2Boolean flags[256];
+        CHECK(fmi2GetBoolean(c, boolVr, nBool, flags) == fmi2OK);
+        CHECK(fmi2SetBoolean(c, boolVr, nBool, flags) == fmi2OK);
+        CHECK(fmi2GetReal(c, boolVr, 1, a) == fmi2Error);           /* a Boolean, not a Real */
+        CHECK(fmi2GetBoolean(c, vr, 1, flags) == fmi2Error);        /* a Real, not a Boolean */
+        CHECK(fmi2SetBoolean(c, NULL, 1, flags) == fmi2Error);
+    }
 
     fmi2FMUstate s0 = NULL, s1 = NULL;
     CHECK(fmi2GetFMUstate(c, &s0) == fmi2OK);
@@ -194,7 +216,11 @@ static int run3(void *lib, const char *token, unsigned nvars, int nsteps,
 
     double *a = calloc(nvars, sizeof(double)), *b = calloc(nvars, sizeof(double));
     fmi3ValueReference *vr = calloc(nvars, sizeof(fmi3ValueReference));
-    for (unsigned i = 0; i < nvars; i++) vr[i] = i;
+    unsigned nAll = nvars;
+    nvars = 0;
+    for (unsigned i = 0; i < nAll; i++)
+        if (!isBoolean(i)) vr[nvars++] = i;
+    LOAD(fmi3SetBooleanTYPE, fmi3SetBoolean)
     fmi3Boolean ev, term, early;
     fmi3Float64 last;
 
@@ -209,7 +235,14 @@ static int run3(void *lib, const char *token, unsigned nvars, int nsteps,
     CHECK(fmi3GetFloat64(c, vr, 1, a, 2) == fmi3Error);              /* nValues mismatch */
     CHECK(fmi3SetFloat64(c, NULL, 1, a, 1) == fmi3Error);
     fmi3Boolean flag;
-    CHECK(fmi3GetBoolean(c, vr, 1, &flag, 1) == fmi3Error);          /* no Boolean variables */
+    CHECK(fmi3GetBoolean(c, vr, 1, &flag, 1) == fmi3Error);          /* not a Boolean variable */
+    if (nBool) {                                                     /* the Boolean inputs */
+        fmi3Boolean flags[256];
+        CHECK(fmi3GetBoolean(c, boolVr, nBool, flags, nBool) == fmi3OK);
+        CHECK(fmi3SetBoolean(c, boolVr, nBool, flags, nBool) == fmi3OK);
+        CHECK(fmi3SetBoolean(c, boolVr, nBool, flags, nBool + 1) == fmi3Error);
+        CHECK(fmi3GetFloat64(c, boolVr, 1, a, 1) == fmi3Error);
+    }
     for (unsigned i = 0; i < nvars; i++) {
         double bad[3] = {NAN, -INFINITY, INFINITY};
         for (int k = 0; k < 3; k++) fmi3SetFloat64(c, &vr[i], 1, &bad[k], 1);
@@ -287,10 +320,13 @@ static int run3(void *lib, const char *token, unsigned nvars, int nsteps,
 }
 
 int main(int argc, char **argv) {
-    if (argc != 7) {
-        fprintf(stderr, "usage: %s 2|3 LIB TOKEN NVARS NSTEPS SUBSTEP_VR\n", argv[0]);
+    if (argc != 7 && argc != 8) {
+        fprintf(stderr, "usage: %s 2|3 LIB TOKEN NVARS NSTEPS SUBSTEP_VR [BOOLEAN_VRS]\n", argv[0]);
         return 2;
     }
+    if (argc == 8)
+        for (char *tok = strtok(argv[7], ","); tok && nBool < 256; tok = strtok(NULL, ","))
+            boolVr[nBool++] = (unsigned)strtoul(tok, NULL, 10);
     void *lib = dlopen(argv[2], RTLD_NOW | RTLD_LOCAL);
     if (!lib) { fprintf(stderr, "%s\n", dlerror()); return 2; }
     const unsigned nvars = (unsigned)atoi(argv[4]);

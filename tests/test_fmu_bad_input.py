@@ -457,3 +457,42 @@ def test_m03_divergence_is_caught_before_it_overflows(fmu_files, version):
             msg = s.last_error()
             assert "diverged" in msg and "rolled back" in msg, msg
             assert all(math.isfinite(v) for v in s.get(["base.x", "base.z", "base.pitch"]))
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_m03_build_time_constants_cannot_be_set(fmu_files, version):
+    """The MIT protocol ranges are read when the model is built (they are the inputs' min/max):
+    the FMU declares them local constants and refuses to set them in every state, so no
+    importer can pretend to change them."""
+    key = f"m03_fmi{version}"
+    if key not in fmu_files:
+        pytest.skip(f"{key}: model not in the registry yet")
+    with Slave(fmu_files[key]) as s:
+        for name in ("ak80_mit_p_max", "hip_mit_t_max"):
+            v = s.variables[name]
+            assert (v.causality, v.variability, v.initial) == ("local", "constant", "exact")
+            assert s.set(name, float(v.start)) == ERROR
+            assert "is a constant of this FMU" in s.last_error() and name in s.last_error()
+        s.init()
+        assert s.get("ak80_mit_p_max") == 12.5
+        assert s.set("ak80_mit_p_max", 10.0) == ERROR
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_m03_enable_is_a_boolean(fmu_files, version):
+    """``m.enable`` is an FMI Boolean: set through the Boolean functions, and a Real/Float64
+    access to it is an Error naming the type (and the reverse)."""
+    key = f"m03_fmi{version}"
+    if key not in fmu_files:
+        pytest.skip(f"{key}: model not in the registry yet")
+    with Slave(fmu_files[key]) as s:
+        s.init()
+        assert s.get("knee_l.enable") == 1.0
+        assert s.set("knee_l.enable", 0.0) == OK and s.get("knee_l.enable") == 0.0
+        assert s.set_vr([s.vr["knee_l.enable"]], [1.0]) == ERROR
+        assert "knee_l.enable" in s.last_error() and "is a Boolean, not a Float64" in s.last_error()
+        assert s.call("setBoolean", [s.vr["knee_l.kp"]], [True]) == ERROR
+        assert "is a Float64, not a Boolean" in s.last_error()
+        assert s.get("knee_l.enable") == 0.0   # nothing applied
+        assert s.do_step(0.0, 1e-3) == OK
+        assert s.get("knee_l.tau") == 0.0      # off: no torque

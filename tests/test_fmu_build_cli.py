@@ -77,9 +77,9 @@ def test_params_file_with_effect_builds_an_fmu_that_carries_it(tmp_path):
     assert names["knee.coulomb_friction.fc"].start == "0.8"
     assert "knee.coulomb_friction.fc" not in {
         v.name for v in read_model_description(str(fmu_plain)).modelVariables}
-    # a free swing of the link (motor disabled): Coulomb friction at the joint slows it
+    # a free swing of the link (motor disabled: its start value is the hold command): Coulomb friction at the joint slows it
     runs = [simulate_fmu(str(f), stop_time=1.0, output_interval=1e-3, output=["knee.q_joint"],
-                         start_values={"initial_joint_angle": -1.0})
+                         start_values={"initial_joint_angle": -1.0, "knee.enable": False})
             for f in (fmu_plain, fmu_rubbed)]
     swing = [float(abs(r["knee.q_joint"] - r["knee.q_joint"][0]).max()) for r in runs]
     assert swing[1] < 0.9 * swing[0], swing

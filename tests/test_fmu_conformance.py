@@ -86,6 +86,44 @@ def test_fmu_layout_and_description(pendulum_fmus, version):
     assert outs["joint.q"].dependencies == []
 
 
+@pytest.mark.parametrize("version", [2, 3])
+def test_m03_description_metadata(fmu_files, version):
+    """version, author, license and generation date on fmiModelDescription (the same attributes
+    in FMI 2.0 and 3.0; the XML schema check is fmpy's validation above), ``mass.total`` a
+    calculated parameter listed among the initial unknowns, and FMI 3's
+    ``fixedInternalStepSize`` = the solver's sub-step (``solver.substep``'s start)."""
+    import datetime as dt
+    import xml.etree.ElementTree as ET
+    from importlib import metadata
+    path = project_fmu(fmu_files, f"m03_fmi{version}")
+    root = ET.fromstring(zipfile.ZipFile(path).read("modelDescription.xml"))
+    assert root.get("version") == metadata.version("m03-cosim")
+    assert root.get("author") and root.get("copyright")
+    assert root.get("license") == "BSD-3-Clause"
+    when = dt.datetime.strptime(root.get("generationDateAndTime"), "%Y-%m-%dT%H:%M:%SZ")
+    assert dt.datetime(2024, 1, 1) < when < dt.datetime.now() + dt.timedelta(days=1)
+    md = read_model_description(str(path))
+    by_name = {v.name: v for v in md.modelVariables}
+    mass = by_name["mass.total"]
+    assert (mass.causality, mass.variability, mass.initial) == ("calculatedParameter", "fixed",
+                                                                "calculated")
+    assert mass not in [u.variable for u in md.outputs]
+    assert mass in [u.variable for u in md.initialUnknowns]
+    if version == 3:
+        cs = root.find("CoSimulation")
+        assert float(cs.get("fixedInternalStepSize")) == float(by_name["solver.substep"].start)
+
+
+def test_generation_date_is_deterministic(monkeypatch):
+    """The generation date comes from SOURCE_DATE_EPOCH when set (reproducible builds), else the
+    clone's HEAD commit: two builds of the same sources carry the same date."""
+    from m03_plant.fmu_build import generation_date
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1781827200")
+    assert generation_date() == "2026-06-19T00:00:00Z"
+    monkeypatch.delenv("SOURCE_DATE_EPOCH")
+    assert generation_date() == generation_date()
+
+
 def test_reproducible_build(pendulum_fmus, tmp_path):
     """Same model, same tools: byte-identical .fmu (deterministic code, token and zip)."""
     from fmu_test_models import casadi_rk4_step, mit_pendulum

@@ -41,10 +41,11 @@ def memcheck(driver: Path, fmu: Path, tmp_path: Path, steps: int) -> str:
     lib = d / "binaries" / platform / f"{md.coSimulation.modelIdentifier}.so"
     n_vars = max(v.valueReference for v in md.modelVariables) + 1
     substep_vr = next(v.valueReference for v in md.modelVariables if v.name == "solver.substep")
+    booleans = [str(v.valueReference) for v in md.modelVariables if v.type == "Boolean"]
     r = subprocess.run(["valgrind", "-q", "--error-exitcode=99", "--leak-check=full",
                         "--errors-for-leak-kinds=definite,indirect,possible",
                         str(driver), version, str(lib), token, str(n_vars), str(steps),
-                        str(substep_vr)],
+                        str(substep_vr), *([",".join(booleans)] if booleans else [])],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, f"exit {r.returncode}:\n{r.stdout}\n{r.stderr[-4000:]}"
     assert "checks failed: 0" in r.stdout

@@ -29,7 +29,8 @@ def project_fmu(fmu_files, key):
 
 def hold_inputs(fmu_path, squat_depth=0.0):
     """Inputs that hold every motor at its start angle with the demo's gains (read from the FMU
-    after initialisation), as {name: constant}."""
+    after initialisation) and no feed-forward, as {name: constant} (every MIT input given, so
+    the FMU's start values, the hold command, play no part)."""
     from m03_plant.demo import HOLD_GAINS, motors_of
     with Slave(fmu_path, logging_on=False) as s:
         s.init()
@@ -38,7 +39,7 @@ def hold_inputs(fmu_path, squat_depth=0.0):
         for m in motors_of(names):
             kp, kd = HOLD_GAINS[next((k for k in HOLD_GAINS if m.startswith(k)), "knee")]
             out.update({f"{m}.p_des": s.get(f"{m}.q"), f"{m}.kp": kp, f"{m}.kd": kd,
-                        f"{m}.enable": 1.0})
+                        f"{m}.enable": 1.0, f"{m}.v_des": 0.0, f"{m}.tau_ff": 0.0})
     return out
 
 
@@ -103,7 +104,10 @@ def test_libcosim_matches_fmpy(pendulum_fmus, fmu_files):
         vr = {(v.name.decode() if isinstance(v.name, bytes) else v.name): v.reference
               for v in ex.slave_variables(idx)}
         for k, v in inputs.items():
-            assert ex.real_initial_value(idx, vr[k], float(v))
+            if k.endswith(".enable") and path != pendulum_fmus[2]:   # an FMI Boolean in M03
+                assert ex.boolean_initial_value(idx, vr[k], bool(v > 0.5))
+            else:
+                assert ex.real_initial_value(idx, vr[k], float(v))
         obs = CosimObserver.create_time_series()
         ex.add_observer(obs)
         for o in outs:
@@ -285,3 +289,55 @@ def test_parameters_take_effect(fmu_files):
         tau_before = plain.get("knee_l.tau")
         assert plain.set("ak80_peak_torque", 0.5) == OK
         assert abs(plain.get("knee_l.tau")) <= 0.5 + 1e-12 < abs(tau_before)
+
+
+M03_MOTORS = ("hip_l", "knee_l", "ankle_l", "hip_r", "knee_r", "ankle_r")
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_default_experiment_stands(fmu_files, version):
+    """The default experiment alone — fmpy's ``simulate_fmu`` with no input and no start value
+    given, for the modelDescription's stop time — stands: the motors' inputs start at the hold
+    command (p_des at the start pose, hold gains, the load's feed-forward, enabled). The same
+    FMU with the motors switched off falls, so the bound is not trivially met."""
+    from fmpy import read_model_description, simulate_fmu
+    f = project_fmu(fmu_files, f"m03_fmi{version}")
+    md = read_model_description(str(f))
+    starts = {v.name: v.start for v in md.modelVariables}
+    for m in M03_MOTORS:   # the hold setpoints are exposed as the inputs' start values
+        assert str(starts[f"{m}.enable"]).lower() == "true"
+        assert float(starts[f"{m}.kp"]) > 0 and float(starts[f"{m}.kd"]) > 0
+    assert abs(float(starts["knee_l.tau_ff"])) > 0.1     # the knee carries load at the start pose
+    out = ["base.z", "base.pitch", "foot_l.heel.fn", "foot_r.toe.fn"]
+    r = simulate_fmu(str(f), output=out)
+    assert r["time"][-1] == pytest.approx(float(md.defaultExperiment.stopTime))
+    z, pitch = r["base.z"], r["base.pitch"]
+    assert np.abs(z - z[0]).max() < 1e-3, "base height moved more than 1 mm"
+    assert np.abs(pitch - pitch[0]).max() < 1e-3 and np.abs(pitch).max() < 0.02
+    assert r["foot_l.heel.fn"].min() > 0 and r["foot_r.toe.fn"].min() > 0
+    off = simulate_fmu(str(f), output=["base.z"],
+                       start_values={f"{m}.enable": False for m in M03_MOTORS})
+    assert off["base.z"].min() < z[0] - 0.1, "with the motors off the robot should fall"
+
+
+def test_default_experiment_stands_in_libcosim(fmu_files):
+    """A second importer (OSP libcosim, FMI 2) with no initial value set: the robot stands."""
+    from libcosimpy.CosimEnums import CosimVariableType
+    from libcosimpy.CosimExecution import CosimExecution
+    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+    from libcosimpy.CosimObserver import CosimObserver
+    from libcosimpy.CosimSlave import CosimLocalSlave
+    log_output_level(CosimLogLevel.ERROR)
+    path = project_fmu(fmu_files, "m03_fmi2")
+    ex = CosimExecution.from_step_size(step_size=int(round(H * 1e9)))
+    idx = ex.add_local_slave(CosimLocalSlave(fmu_path=str(path), instance_name="plant"))
+    vr = {(v.name.decode() if isinstance(v.name, bytes) else v.name): v.reference
+          for v in ex.slave_variables(idx)}
+    obs = CosimObserver.create_time_series()
+    ex.add_observer(obs)
+    obs.start_time_series(idx, vr["base.z"], CosimVariableType.REAL)
+    n = 1000
+    assert ex.simulate_until(int(round(n * H * 1e9)))
+    _, _, z = obs.time_series_real_samples(idx, vr["base.z"], from_step=0, sample_count=n)
+    z = np.asarray(z)
+    assert np.abs(z - z[0]).max() < 1e-3

@@ -117,8 +117,9 @@ def run_fmu(driver: Path, fmu: Path, substep: float, motors, q0, gains, unzip: P
     sets = [f"0:{vr['solver.substep']}={substep!r}"]
     for m, q, (kp, kd) in zip(motors, q0, gains):
         sets += [f"0:{vr[m + '.p_des']}={q!r}", f"0:{vr[m + '.kp']}={kp!r}",
-                 f"0:{vr[m + '.kd']}={kd!r}", f"0:{vr[m + '.enable']}=1",
-                 f"{k_fall}:{vr[m + '.enable']}=0"]
+                 f"0:{vr[m + '.kd']}={kd!r}", f"0:b{vr[m + '.enable']}=1",
+                 f"0:{vr[m + '.tau_ff']}=0",   # the reference's feed-forward (not the FMU's start)
+                 f"{k_fall}:b{vr[m + '.enable']}=0"]
     lib = unzip / "binaries" / "linux64" / f"{md.coSimulation.modelIdentifier}.so"
     out = unzip / f"traj_{substep:g}.bin"
     best = np.array([np.inf, np.inf])
@@ -220,7 +221,8 @@ def callgrind_per_step(driver: Path, fmu: Path, motors, q0, gains, unzip: Path,
     sets = [f"0:{vr['solver.substep']}={read_start(md, 'solver.substep')!r}"]
     for m, q, (kp, kd) in zip(motors, q0, gains):
         sets += [f"0:{vr[m + '.p_des']}={q!r}", f"0:{vr[m + '.kp']}={kp!r}",
-                 f"0:{vr[m + '.kd']}={kd!r}", f"0:{vr[m + '.enable']}=1"]
+                 f"0:{vr[m + '.kd']}={kd!r}", f"0:b{vr[m + '.enable']}=1",
+                 f"0:{vr[m + '.tau_ff']}=0"]
     lib = unzip / "binaries" / "linux64" / f"{md.coSimulation.modelIdentifier}.so"
     fmu_refs = [_callgrind_refs([str(driver), str(lib), md.guid, repr(H), str(n), states,
                                  str(unzip / "cg.bin"), *sets]) for n in counts]

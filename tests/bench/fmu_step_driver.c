@@ -6,7 +6,8 @@
  *
  * OUT_VRS: comma-separated value references recorded after every step (fmi2GetReal, as a master
  * reading its outputs would) and written to OUT_FILE as raw float64 rows, after the timed loop.
- * k:vr=value sets a Real before step k (k = 0: before initialisation ends, i.e. parameters).
+ * k:vr=value sets a Real before step k (k = 0: before initialisation ends, i.e. parameters);
+ * k:bVR=value sets a Boolean (value != 0: true), e.g. a motor's enable.
  * Prints "ns_per_step <t> cpu_ns_per_step <c>": CLOCK_MONOTONIC (wall) and
  * CLOCK_PROCESS_CPUTIME_ID (this process's CPU time, less disturbed by a loaded machine) over the
  * whole stepping loop.
@@ -20,12 +21,19 @@
 
 #include "fmi2Functions.h"
 
-typedef struct { long step; fmi2ValueReference vr; double value; } Setting;
+typedef struct { long step; fmi2ValueReference vr; double value; int boolean; } Setting;
 
 static void logger(fmi2ComponentEnvironment env, fmi2String name, fmi2Status status,
                    fmi2String category, fmi2String message, ...) {
     (void)env; (void)name; (void)category;
     if (status >= fmi2Error) fprintf(stderr, "FMU: %s\n", message);
+}
+
+static fmi2Status apply(fmi2SetRealTYPE *setReal, fmi2SetBooleanTYPE *setBoolean, fmi2Component c,
+                        const Setting *s) {
+    if (!s->boolean) return setReal(c, &s->vr, 1, &s->value);
+    const fmi2Boolean b = s->value != 0 ? fmi2True : fmi2False;
+    return setBoolean(c, &s->vr, 1, &b);
 }
 
 #define LOAD(T, name) T name = (T)dlsym(lib, #name); if (!name) { fprintf(stderr, "missing " #name "\n"); return 2; }
@@ -42,6 +50,7 @@ int main(int argc, char **argv) {
     LOAD(fmi2EnterInitializationModeTYPE *, fmi2EnterInitializationMode)
     LOAD(fmi2ExitInitializationModeTYPE *, fmi2ExitInitializationMode)
     LOAD(fmi2SetRealTYPE *, fmi2SetReal)
+    LOAD(fmi2SetBooleanTYPE *, fmi2SetBoolean)
     LOAD(fmi2GetRealTYPE *, fmi2GetReal)
     LOAD(fmi2DoStepTYPE *, fmi2DoStep)
     LOAD(fmi2FreeInstanceTYPE *, fmi2FreeInstance)
@@ -56,7 +65,9 @@ int main(int argc, char **argv) {
     Setting *set = calloc((size_t)(nSet > 0 ? nSet : 1), sizeof(Setting));
     for (int i = 0; i < nSet; i++) {
         unsigned vr;
-        if (sscanf(argv[7 + i], "%ld:%u=%lf", &set[i].step, &vr, &set[i].value) != 3) {
+        if (sscanf(argv[7 + i], "%ld:b%u=%lf", &set[i].step, &vr, &set[i].value) == 3) {
+            set[i].boolean = 1;
+        } else if (sscanf(argv[7 + i], "%ld:%u=%lf", &set[i].step, &vr, &set[i].value) != 3) {
             fprintf(stderr, "bad setting %s\n", argv[7 + i]);
             return 2;
         }
@@ -68,7 +79,7 @@ int main(int argc, char **argv) {
     fmi2Component c = fmi2Instantiate("bench", fmi2CoSimulation, argv[2], "", &cb, fmi2False, fmi2False);
     if (!c) return 3;
     for (int i = 0; i < nSet; i++)
-        if (set[i].step == 0 && fmi2SetReal(c, &set[i].vr, 1, &set[i].value) != fmi2OK) return 3;
+        if (set[i].step == 0 && apply(fmi2SetReal, fmi2SetBoolean, c, &set[i]) != fmi2OK) return 3;
     if (fmi2SetupExperiment(c, fmi2False, 0, 0, fmi2False, 0) != fmi2OK) return 3;
     if (fmi2EnterInitializationMode(c) != fmi2OK || fmi2ExitInitializationMode(c) != fmi2OK) return 3;
     if (nOut && fmi2GetReal(c, out, nOut, rec) != fmi2OK) return 3;
@@ -78,7 +89,7 @@ int main(int argc, char **argv) {
     clock_gettime(CLOCK_MONOTONIC, &t0);
     for (long k = 0; k < n; k++) {
         for (int i = 0; i < nSet; i++)
-            if (set[i].step == k && k > 0) fmi2SetReal(c, &set[i].vr, 1, &set[i].value);
+            if (set[i].step == k && k > 0) apply(fmi2SetReal, fmi2SetBoolean, c, &set[i]);
         if (fmi2DoStep(c, (double)k * h, h, fmi2True) != fmi2OK) {
             fprintf(stderr, "doStep failed at step %ld\n", k);
             return 4;
