@@ -570,15 +570,16 @@ class _Resolver:
         header = (f"# The wiring of sweep run {name!r} ({self.p.source.name}), derived from\n"
                   f"# {w.source}: start values, bus faults and the controller command of the "
                   f"run.\n")
-        run.wiring_text = header + tomli_w.dumps(_plain(data))
-        run.spec_hash = _run_hash(run)
+        body = tomli_w.dumps(_plain(data))
+        run.wiring_text = header + body
+        run.spec_hash = _run_hash(run, body)
         return run
 
     @staticmethod
     def where(e, orig: dict, name: str) -> str:
         """The spec key behind a wiring error on a derived wiring."""
         key = getattr(e, "key", "") or ""
-        m = re.match(r"^fmu\.start\.([^.]+)", key)
+        m = re.match(r"^fmu\.start\.(.+)$", key)
         if m and f"start.{m.group(1)}" in orig:
             return orig[f"start.{m.group(1)}"]
         if key.startswith("bus"):
@@ -637,10 +638,11 @@ def _file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _run_hash(run: RunSpec) -> str:
+def _run_hash(run: RunSpec, wiring_body: str) -> str:
     """What decides a run's result: its derived wiring, the FMU's content, duration, clock,
-    seed, figures. (The controller's and the package's code are not in it: ``--force``.)"""
-    body = {"version": SPEC_VERSION, "wiring": run.wiring_text, "fmu_sha256": run.fmu_sha256,
+    seed, figures — not the spec's file name nor the run's name. (The controller's and the
+    package's code are not in it: ``--force``.)"""
+    body = {"version": SPEC_VERSION, "wiring": wiring_body, "fmu_sha256": run.fmu_sha256,
             "duration": run.duration, "clock": run.clock, "seed": run.seed,
             "figures": run.figures}
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()[:16]

@@ -1,0 +1,261 @@
+"""m03 sweep: the spec (checked before anything runs), and a sweep of short joint-bench runs on a
+LocalCluster with two workers — one made to fail, a re-run that skips the complete ones, a
+changed parameter that re-runs only its run, the same run on two workers byte-identical."""
+from __future__ import annotations
+
+import csv
+import json
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from can_emulator import sweep as sw
+from can_emulator.sweep import SpecError, load_spec
+
+DURATION = 0.3
+
+
+def _spec(tmp_path: Path, body: str, name="sweep.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(textwrap.dedent(body))
+    return p
+
+
+@pytest.fixture(scope="module")
+def jb_fmu(fmu_files) -> Path:
+    if "joint_bench_fmi3" not in fmu_files:
+        pytest.fail("joint_bench_fmi3.fmu not built (make fmu)")
+    return fmu_files["joint_bench_fmi3"]
+
+
+def _base(fmu: Path, extra: str = "") -> str:
+    return (f'[base]\nwiring = "joint_bench"\nfmu = "{fmu}"\nduration = {DURATION}\n'
+            f'figures = false\nargs = {{ move-time = 0.2 }}\n{extra}\n')
+
+
+# ----------------------------------------------------------------------------------------------
+# the spec (no cluster)
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("body, key, problem", [
+    ('[grid]\nstart.cable_dampin = [1.0]', "grid.start.cable_dampin[0]",
+     "unknown FMU variable 'cable_dampin'; did you mean 'cable_damping'"),
+    ('[grid]\nbogus = [1]', "grid.bogus", "unknown parameter 'bogus'"),
+    ('[grid]\n"start.cable_damping" = []', "grid.start.cable_damping", "non-empty list"),
+    ('[grid]\nfaults.loss = [0.0, 2.0]', "grid.faults.loss[1]", "a probability in [0, 1]"),
+    ('[grid]\nseed = [-1]', "grid.seed[0]", "integer >= 0"),
+    ('[[run]]\nname = "a b"', "run[0].name", "letters, digits"),
+    ('[[run]]\nname = "x"\n[[run]]\nname = "x"', "run", "given twice"),
+    ('[[run]]\nnam = "x"', "run[0].nam", "unknown key; did you mean 'name'"),
+    ('[run]\nname = "x"', "run", "write [[run]]"),
+    ('[[run]]\nname = "x"\nclock = "fast"', "run[0].clock", "lockstep, realtime"),
+    ('[[run]]\nname = "x"\nstart = { "knee.q" = 0.1 }', 'run[0].start.knee.q', "knee.q"),
+    ('[[figure]]\nfile = "f.png"\nx = "start.nope"\ny = "frames"', "figure[0].x",
+     "not a parameter of the runs"),
+    ('[grid]\nseed = [0, 1]\n[[figure]]\nfile = "f.png"\nx = "seed"\ny = "tracking.kne.rms_rad"',
+     "figure[0].y", "did you mean 'tracking.knee.rms_rad'"),
+    ('[sweep]\nworkrs = 2', "sweep.workrs", "did you mean 'workers'"),
+])
+def test_spec_errors_name_the_key(tmp_path, jb_fmu, body, key, problem):
+    p = _spec(tmp_path, _base(jb_fmu) + body)
+    with pytest.raises(SpecError) as e:
+        load_spec(p)
+    msg = str(e.value)
+    assert "\n" not in msg
+    assert msg.startswith(f"{p}: {key}: "), msg
+    assert problem in msg, msg
+
+
+def test_spec_missing_files(tmp_path, jb_fmu):
+    p = _spec(tmp_path, '[base]\nwiring = "nowhere.toml"\n')
+    with pytest.raises(SpecError, match=r"base.wiring: wiring file not found: .*nowhere.toml"):
+        load_spec(p)
+    p = _spec(tmp_path, '[base]\nwiring = "joint_bench"\nfmu = "missing.fmu"\n')
+    with pytest.raises(SpecError, match=r"base.fmu: FMU file not found: .*missing.fmu"):
+        load_spec(p)
+    with pytest.raises(SpecError, match="sweep spec not found"):
+        load_spec(tmp_path / "none.toml")
+    p = _spec(tmp_path, '[base\nwiring = "x"\n')
+    with pytest.raises(SpecError, match="not valid TOML"):
+        load_spec(p)
+
+
+def test_cli_bad_spec_exit_2_runs_nothing(tmp_path, jb_fmu, capsys):
+    p = _spec(tmp_path, _base(jb_fmu) + '[grid]\nstart.cable_dampin = [1.0]')
+    out = tmp_path / "out"
+    assert sw.main([str(p), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "grid.start.cable_dampin[0]" in err[0]
+    assert not out.exists()
+
+
+def test_expansion_names_and_commands(tmp_path, jb_fmu):
+    p = _spec(tmp_path, _base(jb_fmu, 'start = { cable_pretension = 250.0 }') + """
+        [[run]]
+        name = "lo"
+        args.target = "0.2"
+        [[run]]
+        name = "hi"
+        args = { target = ["knee_l=0.4"], verbose = true, quiet = false }
+        [grid]
+        "start.cable_damping" = [50, 100.5]
+        seed = [3]
+        """)
+    s = load_spec(p)
+    assert [r.name for r in s.runs] == ["lo_cable_damping-50_seed-3", "lo_cable_damping-100.5_seed-3",
+                                        "hi_cable_damping-50_seed-3", "hi_cable_damping-100.5_seed-3"]
+    assert s.swept == ["args.target", "start.cable_damping", "seed", "args.verbose", "args.quiet"]
+    r = s.runs[3]
+    assert r.params == {"args.target": ["knee_l=0.4"], "args.verbose": True, "args.quiet": False,
+                        "start.cable_damping": 100.5, "seed": 3}
+    assert r.start == {"cable_pretension": 250.0, "cable_damping": 100.5}
+    # the wiring's command, then the base's arguments, then the run's (false left out)
+    assert r.command[-5:] == ["--move-time", "0.2", "--target", "knee_l=0.4", "--verbose"]
+    assert "--quiet" not in r.command
+    args = r.cosim_args(Path("w.toml"), Path("o"))
+    assert args[args.index("--seed") + 1] == "3"
+    assert args[args.index("--duration") + 1] == repr(DURATION)
+    # the derived wiring is a wiring m03 cosim reads, with the run's start values
+    from can_emulator.wiring import load_wiring
+    wf = tmp_path / "w.toml"
+    wf.write_text(r.wiring_text)
+    w = load_wiring(wf)
+    assert w.start["cable_damping"] == (100.5, None)
+    assert w.controller["command"] == r.command
+    # grid alone: names are the slugs; no runs, no grid: "base"
+    s = load_spec(_spec(tmp_path, _base(jb_fmu) + '[grid.faults]\nloss = [0.0, 0.01]\n', "g.toml"))
+    assert [r.name for r in s.runs] == ["loss-0", "loss-0.01"]
+    assert s.runs[1].faults["loss"] == 0.01
+    assert [r.name for r in load_spec(_spec(tmp_path, _base(jb_fmu), "b.toml")).runs] == ["base"]
+
+
+def test_hash_changes_only_for_the_changed_run(tmp_path, jb_fmu):
+    body = _base(jb_fmu) + '[[run]]\nname = "a"\nstart.cable_damping = DAMP\n[[run]]\nname = "b"\n'
+    a = load_spec(_spec(tmp_path, body.replace("DAMP", "50.0"), "a.toml"))
+    b = load_spec(_spec(tmp_path, body.replace("DAMP", "60.0"), "b.toml"))
+    assert a.run("a").spec_hash != b.run("a").spec_hash
+    assert a.run("b").spec_hash == b.run("b").spec_hash
+    c = load_spec(_spec(tmp_path, body.replace("DAMP", "50.0").replace(
+        f"duration = {DURATION}", "duration = 0.4"), "c.toml"))
+    assert c.run("b").spec_hash != a.run("b").spec_hash
+
+
+def test_worker_without_the_files_records_the_run_failed(tmp_path, jb_fmu):
+    s = load_spec(_spec(tmp_path, _base(jb_fmu)))
+    task = sw.make_task(s, s.runs[0], tmp_path / "out")
+    task["needs"].append(str(tmp_path / "not-on-this-worker.fmu"))
+    m = sw.execute_run(task)
+    assert m["status"] == "failed" and "not-on-this-worker.fmu not found" in m["error"]
+    assert sw.read_marker(tmp_path / "out" / "runs" / "base")["error"] == m["error"]
+
+
+# ----------------------------------------------------------------------------------------------
+# a sweep on a LocalCluster with two workers
+# ----------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def client():
+    from distributed import Client, LocalCluster
+    import dask
+    with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
+        cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                               dashboard_address=None, silence_logs=40)
+    c = Client(cluster)
+    yield c
+    c.close()
+    cluster.close()
+
+
+SWEEP_RUNS = """
+[[run]]
+name = "hold"
+args.target = "0.3"
+[[run]]
+name = "hold_again"          # the same run under another name: byte-identical results
+args.target = "0.3"
+[[run]]
+name = "soft"
+args.target = "0.3"
+start.cable_damping = {damping}
+[[run]]
+name = "broken"              # the controller refuses its config: the run ends early
+args.config = "no_such_config"
+"""
+
+
+def _rows(out: Path) -> dict:
+    with open(out / "summary.csv") as f:
+        return {r["name"]: r for r in csv.DictReader(f)}
+
+
+def _mtimes(out: Path, names) -> dict:
+    return {n: ((out / "runs" / n / sw.MARKER).stat().st_mtime_ns,
+                (out / "runs" / n / "can.log").stat().st_mtime_ns) for n in names}
+
+
+def test_sweep_on_local_cluster(tmp_path, jb_fmu, client):
+    out = tmp_path / "sweep"
+    spec = _spec(tmp_path, _base(jb_fmu) + SWEEP_RUNS.format(damping=20.0))
+    s = load_spec(spec)
+    res = sw.run_sweep(s, out, client=client, progress=False, log=lambda _s: None)
+    assert sorted(res.ran) == ["broken", "hold", "hold_again", "soft"] and res.skipped == []
+    rows = _rows(out)
+    assert list(rows) == ["hold", "hold_again", "soft", "broken"]
+    for n in ("hold", "hold_again", "soft"):
+        r = rows[n]
+        assert r["status"] == "ok", r
+        assert float(r["simulated_time_s"]) == pytest.approx(DURATION)
+        assert float(r["tracking.knee.rms_rad"]) > 0 and float(r["real_time_factor"]) > 0
+        assert r["error"] == ""
+        assert (out / "runs" / n / "summary.json").is_file()
+    # the failed run: its error in the table, in its run folder, and in summary.md
+    b = rows["broken"]
+    assert b["status"] == "ended_early"
+    assert "controller exited with code" in b["error"]
+    assert "no_such_config" in (out / "runs" / "broken" / "controller.out").read_text()
+    assert sw.read_marker(out / "runs" / "broken")["error"] == b["error"]
+    md = (out / "summary.md").read_text()
+    assert "| broken |" in md and "## Runs not ok" in md and b["error"].split(";")[0] in md
+    assert rows["soft"]["start.cable_damping"] == "20"
+    assert set(res.failed) == {"broken"}
+    # determinism: the same run twice, run concurrently on two workers, byte-identical
+    ha, hb, so = (out / "runs" / n for n in ("hold", "hold_again", "soft"))
+    workers = {rows["hold"]["worker"], rows["hold_again"]["worker"]}
+    assert (ha / "can.log").read_bytes() == (hb / "can.log").read_bytes(), workers
+    assert np.array_equal(np.load(ha / "signals.npy"), np.load(hb / "signals.npy"))
+    # ... and the comparison can fail: the softer cable moves differently
+    assert not np.array_equal(np.load(ha / "signals.npy"), np.load(so / "signals.npy"))
+    # the run folder repeats the run: its wiring and command are recorded
+    m = sw.read_marker(ha)
+    assert m["cosim_command"][:2] == ["m03", "cosim"] and (ha / "sweep_wiring.toml").is_file()
+    figs = list((out / "figures").glob("*.png"))
+    assert figs, "default figures across runs"
+
+    # the same spec again: the complete runs are skipped (their folders untouched), the failed
+    # one runs again
+    before = _mtimes(out, ["hold", "hold_again", "soft"])
+    res2 = sw.run_sweep(load_spec(spec), out, client=client, progress=False, log=lambda _s: None)
+    assert res2.ran == ["broken"] and sorted(res2.skipped) == ["hold", "hold_again", "soft"]
+    assert _mtimes(out, ["hold", "hold_again", "soft"]) == before
+    assert _rows(out)["hold"]["status"] == "ok" and _rows(out)["broken"]["status"] == "ended_early"
+
+    # a changed parameter re-runs only that run (and the failed one)
+    spec.write_text(_base(jb_fmu) + SWEEP_RUNS.format(damping=40.0))
+    before = _mtimes(out, ["hold", "hold_again"])
+    soft_before = json.loads((so / "summary.json").read_text())["tracking"]
+    res3 = sw.run_sweep(load_spec(spec), out, client=client, progress=False, log=lambda _s: None)
+    assert sorted(res3.ran) == ["broken", "soft"]
+    assert _mtimes(out, ["hold", "hold_again"]) == before
+    rows = _rows(out)
+    assert rows["soft"]["status"] == "ok" and rows["soft"]["start.cable_damping"] == "40"
+    assert json.loads((so / "summary.json").read_text())["tracking"] != soft_before
+    assert sw.read_marker(so)["spec_hash"] == load_spec(spec).run("soft").spec_hash
+
+
+def test_cli_list(tmp_path, jb_fmu, capsys):
+    spec = _spec(tmp_path, _base(jb_fmu) + '[grid]\nseed = [0, 1]\n')
+    assert sw.main([str(spec), "--out", str(tmp_path / "o"), "--list"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert [ln.split("\t")[:2] for ln in lines] == [["seed-0", "to run"], ["seed-1", "to run"]]
