@@ -736,7 +736,7 @@ def execute_run(task: dict) -> dict:
     run_dir = out / "runs" / name
     t0 = time.time()
     marker = {"name": name, "spec_hash": task["spec_hash"], "params": task["params"],
-              "status": "failed", "error": None, "returncode": None,
+              "token": task.get("token"), "status": "failed", "error": None, "returncode": None,
               "worker": task.get("worker") or _worker_address(), "host": socket.gethostname(),
               "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t0))}
     for f in task["needs"]:
@@ -747,6 +747,12 @@ def execute_run(task: dict) -> dict:
             return _record_failure(run_dir, marker, t0)
     fd = _lock(out, name)
     try:
+        prev = read_marker(run_dir)
+        if prev and (prev.get("token") == task.get("token") or (
+                not task.get("force") and prev.get("spec_hash") == task["spec_hash"]
+                and prev.get("status") == "ok")):
+            return prev     # another attempt of this task (Dask recomputes a result it lost
+                            # with a dead worker) or of this run already finished it
         problem = _clear_run_folder(run_dir)
         if problem:
             marker["error"] = problem
@@ -850,8 +856,9 @@ def is_complete(run: RunSpec, out: Path) -> bool:
     return bool(m) and m.get("spec_hash") == run.spec_hash and m.get("status") == "ok"
 
 
-def make_task(sweep: Sweep, run: RunSpec, out: Path) -> dict:
-    """What a worker needs for one run (plain data: it travels to the worker)."""
+def make_task(sweep: Sweep, run: RunSpec, out: Path, force: bool = False) -> dict:
+    """What a worker needs for one run (plain data: it travels to the worker). ``token`` names
+    this submission: an attempt that finds its own token in the marker does not run again."""
     head = run.cosim_args(Path("-"), Path("-"))
     # --wiring and --out are the worker's to add
     head = [a for i, a in enumerate(head) if a not in ("--wiring", "--out") and
@@ -859,7 +866,8 @@ def make_task(sweep: Sweep, run: RunSpec, out: Path) -> dict:
     needs = [str(run.fmu), str(run.wiring)]
     return {"name": run.name, "out": str(Path(out).resolve()), "spec_hash": run.spec_hash,
             "params": run.params, "wiring_text": run.wiring_text, "cosim_args_head": head,
-            "cwd": str(sweep.source.parent), "run_timeout": sweep.run_timeout, "needs": needs}
+            "cwd": str(sweep.source.parent), "run_timeout": sweep.run_timeout, "needs": needs,
+            "force": force, "token": os.urandom(8).hex()}
 
 
 # --------------------------------------------------------------------------------------------
@@ -922,7 +930,8 @@ def run_sweep(sweep: Sweep, out, scheduler: str | None = None, workers: int | No
         log(f"m03 sweep: {len(skipped)} run(s) already complete in {out}, not run again: "
             f"{', '.join(r.name for r in skipped[:8])}{' ...' if len(skipped) > 8 else ''}")
     if todo:
-        _dispatch(sweep, todo, out, scheduler, workers or sweep.workers, progress, client, log)
+        _dispatch(sweep, todo, out, scheduler, workers or sweep.workers, progress, client, log,
+                  force)
     rows = [summary_row(r, out) for r in sweep.runs]
     write_table(sweep, rows, out)
     try:
@@ -932,7 +941,7 @@ def run_sweep(sweep: Sweep, out, scheduler: str | None = None, workers: int | No
     return SweepResult(out, rows, [r.name for r in todo], [r.name for r in skipped])
 
 
-def _dispatch(sweep, todo, out, scheduler, workers, progress, client, log) -> None:
+def _dispatch(sweep, todo, out, scheduler, workers, progress, client, log, force) -> None:
     from distributed import as_completed
     own = client is None
     cluster = None
@@ -944,7 +953,7 @@ def _dispatch(sweep, todo, out, scheduler, workers, progress, client, log) -> No
         log(f"m03 sweep: {len(todo)} run(s) on {where} (dask {_dask_version()})")
         futures = {}
         for r in todo:
-            f = client.submit(execute_run, make_task(sweep, r, out), pure=False,
+            f = client.submit(execute_run, make_task(sweep, r, out, force), pure=False,
                               key=f"m03-run-{r.name}-{os.urandom(4).hex()}")
             futures[f] = r
         if progress:
@@ -952,12 +961,13 @@ def _dispatch(sweep, todo, out, scheduler, workers, progress, client, log) -> No
             bar = tqdm(total=len(futures), unit="run", disable=None, file=sys.stderr,
                        desc="m03 sweep")
         done = 0
-        for f in as_completed(futures):
-            r = futures[f]
+        for f in as_completed(list(futures)):
+            r = futures.pop(f)
             try:
                 m = f.result()
             except Exception as e:   # noqa: BLE001 - e.g. KilledWorker: the worker died
-                m = _client_failure(r, out, f"{type(e).__name__}: {e}")
+                m = _client_failure(r, out, _task_error(e))
+            f.release()   # done: a worker dying later must not make Dask recompute it
             done += 1
             line = (f"[{done}/{len(futures)}] {r.name}: {m.get('status')}"
                     + (f" ({m['error']})" if m.get("error") else "")
@@ -974,6 +984,16 @@ def _dispatch(sweep, todo, out, scheduler, workers, progress, client, log) -> No
             client.close()
             if cluster is not None:
                 cluster.close()
+
+
+def _task_error(e: BaseException) -> str:
+    """A Dask task's exception as one line (KilledWorker's text runs over several)."""
+    text = " ".join(str(e).split())
+    first = text.split(". ")[0]
+    if type(e).__name__ == "KilledWorker":
+        m = re.search(r"last worker that attempt\w* to run the task was (\S+)", text)
+        first += f" (the last one: {m.group(1).rstrip('.')})" if m else ""
+    return f"{type(e).__name__}: {first}"
 
 
 def _client_failure(run: RunSpec, out: Path, error: str) -> dict:

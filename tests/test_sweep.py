@@ -259,3 +259,29 @@ def test_cli_list(tmp_path, jb_fmu, capsys):
     assert sw.main([str(spec), "--out", str(tmp_path / "o"), "--list"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert [ln.split("\t")[:2] for ln in lines] == [["seed-0", "to run"], ["seed-1", "to run"]]
+
+
+@pytest.mark.slow
+def test_a_worker_dying_is_recorded_and_the_others_complete(tmp_path, jb_fmu, client):
+    """A run whose controller kills its Dask worker (the co-simulation's parent): Dask gives up
+    on it after its second worker died too (allowed-failures 1); the run is recorded failed
+    with the error, the other run completes."""
+    killer = ('["{python}", "-c", "import os, psutil; '
+              'psutil.Process(os.getppid()).parent().kill()"]')
+    spec = _spec(tmp_path, _base(jb_fmu) + f"""
+        [[run]]
+        name = "killer"
+        command = {killer}
+        [[run]]
+        name = "fine"
+        args.target = "0.3"
+        """)
+    out = tmp_path / "sweep"
+    res = sw.run_sweep(load_spec(spec), out, client=client, progress=False, log=lambda _s: None)
+    rows = _rows(out)
+    assert rows["fine"]["status"] == "ok", rows["fine"]
+    assert rows["killer"]["status"] == "failed"
+    assert "KilledWorker" in rows["killer"]["error"]
+    assert sw.read_marker(out / "runs" / "killer")["error"] == rows["killer"]["error"]
+    assert res.failed == ["killer"]
+    client.wait_for_workers(2, timeout=60)    # the nanny restarted them
