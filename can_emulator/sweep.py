@@ -264,6 +264,11 @@ class _SpecParser:
 
         resolver = _Resolver(self, build_dir, check_fmu)
         runs = [resolver.run(n, base_params, params, origins) for n, params, origins in expanded]
+        known = known_columns(runs)
+        if check_fmu and metric not in known and not metric.startswith(("controller.",
+                                                                        "participants.")):
+            raise self.err("sweep.metric", f"{metric!r} is not a column of the summary table"
+                                           f"{_suggest(metric, known)}")
         figures = [self.figure(f, i, swept, runs) for i, f in enumerate(self.array(d, "figure"))]
         files = [f.file for f in figures]
         for i, f in enumerate(files):

@@ -57,6 +57,7 @@ def _base(fmu: Path, extra: str = "") -> str:
     ('[grid]\nseed = [0, 1]\n[[figure]]\nfile = "f.png"\nx = "seed"\ny = "tracking.kne.rms_rad"',
      "figure[0].y", "did you mean 'tracking.knee.rms_rad'"),
     ('[sweep]\nworkrs = 2', "sweep.workrs", "did you mean 'workers'"),
+    ('[sweep]\nmetric = "real_time_factr"', "sweep.metric", "did you mean 'real_time_factor'"),
 ])
 def test_spec_errors_name_the_key(tmp_path, jb_fmu, body, key, problem):
     p = _spec(tmp_path, _base(jb_fmu) + body)
@@ -252,6 +253,34 @@ def test_sweep_on_local_cluster(tmp_path, jb_fmu, client):
     assert rows["soft"]["status"] == "ok" and rows["soft"]["start.cable_damping"] == "40"
     assert json.loads((so / "summary.json").read_text())["tracking"] != soft_before
     assert sw.read_marker(so)["spec_hash"] == load_spec(spec).run("soft").spec_hash
+
+
+def test_cli_on_an_existing_scheduler(tmp_path, jb_fmu, client, capsys):
+    """`m03 sweep --scheduler ADDRESS`: the runs go to that cluster (here the module's
+    LocalCluster, reached by its address like any remote one)."""
+    spec = _spec(tmp_path, _base(jb_fmu) + '[grid]\nseed = [5]\n')
+    out = tmp_path / "out"
+    addr = client.scheduler.address
+    assert sw.main([str(spec), "--out", str(out), "--scheduler", addr, "--no-progress"]) == 0
+    cap = capsys.readouterr()
+    assert f"1 run(s) on {addr}" in cap.err and "1/1 runs ok" in cap.out
+    m = sw.read_marker(out / "runs" / "seed-5")
+    assert m["status"] == "ok" and m["worker"] in client.scheduler_info()["workers"]
+    assert "--seed" in m["cosim_command"] and "5" in m["cosim_command"]
+    # again: nothing to run, the same table
+    assert sw.main([str(spec), "--out", str(out), "--scheduler", addr, "--no-progress"]) == 0
+    assert "(0 run now, 1 already complete)" in capsys.readouterr().out
+
+
+def test_run_timeout_stops_the_run(tmp_path, jb_fmu):
+    """A run over [sweep] run_timeout is stopped (SIGINT: m03 cosim writes what it has) and
+    recorded failed (run in this process, as a worker runs it)."""
+    spec = _spec(tmp_path, '[sweep]\nrun_timeout = 0.5\n' + _base(jb_fmu).replace(
+        f"duration = {DURATION}", "duration = 30"))
+    s = load_spec(spec)
+    m = sw.execute_run(sw.make_task(s, s.runs[0], tmp_path / "out"))
+    assert m["status"] == "failed" and m["error"].startswith("stopped after run_timeout = 0.5 wall s")
+    assert sw.read_marker(tmp_path / "out" / "runs" / "base")["error"] == m["error"]
 
 
 def test_cli_list(tmp_path, jb_fmu, capsys):
