@@ -314,3 +314,29 @@ def test_a_worker_dying_is_recorded_and_the_others_complete(tmp_path, jb_fmu, cl
     assert sw.read_marker(out / "runs" / "killer")["error"] == rows["killer"]["error"]
     assert res.failed == ["killer"]
     client.wait_for_workers(2, timeout=60)    # the nanny restarted them
+
+
+@pytest.mark.slow
+def test_recorded_command_repeats_the_run_outside_dask(tmp_path, jb_fmu, client):
+    """The command in a run's sweep_run.json, run by hand (`m03 cosim`, no Dask, another
+    folder), gives the same CAN log and signals byte for byte."""
+    import shutil
+    import subprocess
+    import sys
+    spec = _spec(tmp_path, _base(jb_fmu, 'start = { cable_damping = 70.0 }') +
+                 '[grid]\nseed = [2]\nfaults.loss = [0.05]\n')
+    out = tmp_path / "sweep"
+    res = sw.run_sweep(load_spec(spec), out, client=client, progress=False, log=lambda _s: None)
+    assert not res.failed
+    name = res.rows[0]["name"]
+    cmd = sw.read_marker(out / "runs" / name)["cosim_command"]
+    again = tmp_path / "again"
+    cmd[cmd.index("--out") + 1] = str(again)
+    m03 = Path(sys.executable).with_name("m03")
+    exe = [str(m03)] if m03.is_file() else [shutil.which("m03")]
+    r = subprocess.run([*exe, *cmd[1:]], cwd=tmp_path, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    a, b = out / "runs" / name, again
+    assert (a / "can.log").read_bytes() == (b / "can.log").read_bytes()
+    assert np.array_equal(np.load(a / "signals.npy"), np.load(b / "signals.npy"))
+    assert json.loads((a / "bus_stats.json").read_text())["lost"] > 0   # the seeded fault acted
