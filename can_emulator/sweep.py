@@ -868,7 +868,7 @@ def make_task(sweep: Sweep, run: RunSpec, out: Path, force: bool = False) -> dic
     # --wiring and --out are the worker's to add
     head = [a for i, a in enumerate(head) if a not in ("--wiring", "--out") and
             (i == 0 or head[i - 1] not in ("--wiring", "--out"))]
-    needs = [str(run.fmu), str(run.wiring)]
+    needs = [str(run.fmu), str(run.wiring), str(sweep.source.parent)]
     return {"name": run.name, "out": str(Path(out).resolve()), "spec_hash": run.spec_hash,
             "params": run.params, "wiring_text": run.wiring_text, "cosim_args_head": head,
             "cwd": str(sweep.source.parent), "run_timeout": sweep.run_timeout, "needs": needs,
@@ -934,10 +934,11 @@ def run_sweep(sweep: Sweep, out, scheduler: str | None = None, workers: int | No
     if skipped:
         log(f"m03 sweep: {len(skipped)} run(s) already complete in {out}, not run again: "
             f"{', '.join(r.name for r in skipped[:8])}{' ...' if len(skipped) > 8 else ''}")
+    results = {}
     if todo:
-        _dispatch(sweep, todo, out, scheduler, workers or sweep.workers, progress, client, log,
-                  force)
-    rows = [summary_row(r, out) for r in sweep.runs]
+        results = _dispatch(sweep, todo, out, scheduler, workers or sweep.workers, progress,
+                            client, log, force)
+    rows = [summary_row(r, out, results.get(r.name)) for r in sweep.runs]
     write_table(sweep, rows, out)
     try:
         write_sweep_figures(sweep, rows, out)
@@ -946,8 +947,10 @@ def run_sweep(sweep: Sweep, out, scheduler: str | None = None, workers: int | No
     return SweepResult(out, rows, [r.name for r in todo], [r.name for r in skipped])
 
 
-def _dispatch(sweep, todo, out, scheduler, workers, progress, client, log, force) -> None:
+def _dispatch(sweep, todo, out, scheduler, workers, progress, client, log, force) -> dict:
+    """Submit the runs, follow them as they complete; {name: marker} of every run."""
     from distributed import as_completed
+    results = {}
     own = client is None
     cluster = None
     if own:
@@ -973,6 +976,7 @@ def _dispatch(sweep, todo, out, scheduler, workers, progress, client, log, force
             except Exception as e:   # noqa: BLE001 - e.g. KilledWorker: the worker died
                 m = _client_failure(r, out, _task_error(e))
             f.release()   # done: a worker dying later must not make Dask recompute it
+            results[r.name] = m
             done += 1
             line = (f"[{done}/{len(futures)}] {r.name}: {m.get('status')}"
                     + (f" ({m['error']})" if m.get("error") else "")
@@ -989,6 +993,7 @@ def _dispatch(sweep, todo, out, scheduler, workers, progress, client, log, force
             client.close()
             if cluster is not None:
                 cluster.close()
+    return results
 
 
 def _task_error(e: BaseException) -> str:
@@ -1043,14 +1048,16 @@ def _flatten(d: dict, prefix: str, out: dict, skip=()) -> None:
             out[key] = v
 
 
-def summary_row(run: RunSpec, out: Path) -> dict:
+def summary_row(run: RunSpec, out: Path, result: dict | None = None) -> dict:
     """One run's row: name, parameters, status, error and the scalars of its summary.json
-    (``tracking.<motor>.rms_rad`` ..., the mean of the motors' RMS as ``tracking_rms_mean_rad``)."""
+    (``tracking.<motor>.rms_rad`` ..., the mean of the motors' RMS as ``tracking_rms_mean_rad``).
+    ``result``: the marker its task returned, for a run that could write none (its folder was
+    not a run folder)."""
     run_dir = Path(out) / "runs" / run.name
     row = {"name": run.name}
     for k, v in run.params.items():
         row[k] = v if isinstance(v, (int, float, str, bool)) else json.dumps(v, sort_keys=True)
-    m = read_marker(run_dir)
+    m = read_marker(run_dir) or result
     if m is None:
         row.update(status="not run", error=None)
         return row

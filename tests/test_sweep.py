@@ -340,3 +340,16 @@ def test_recorded_command_repeats_the_run_outside_dask(tmp_path, jb_fmu, client)
     assert (a / "can.log").read_bytes() == (b / "can.log").read_bytes()
     assert np.array_equal(np.load(a / "signals.npy"), np.load(b / "signals.npy"))
     assert json.loads((a / "bus_stats.json").read_text())["lost"] > 0   # the seeded fault acted
+
+
+def test_a_foreign_folder_in_the_way_is_not_touched(tmp_path, jb_fmu):
+    s = load_spec(_spec(tmp_path, _base(jb_fmu)))
+    out = tmp_path / "out"
+    mine = out / "runs" / "base" / "my_notes.txt"
+    mine.parent.mkdir(parents=True)
+    mine.write_text("keep me")
+    m = sw.execute_run(sw.make_task(s, s.runs[0], out))
+    assert m["status"] == "failed" and "not a run folder" in m["error"]
+    assert mine.read_text() == "keep me" and sw.read_marker(mine.parent) is None
+    row = sw.summary_row(s.runs[0], out, m)
+    assert row["status"] == "failed" and row["error"] == m["error"]
