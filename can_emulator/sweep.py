@@ -898,7 +898,7 @@ def _cluster(scheduler: str | None, workers: int):
     from distributed import Client, LocalCluster
     if scheduler:
         try:
-            return Client(scheduler, timeout="30s"), None
+            return Client(scheduler, timeout="20s"), None
         except (OSError, TimeoutError) as e:
             raise SpecError(scheduler, "", f"cannot reach the Dask scheduler: {e}") from None
     with dask.config.set({"distributed.scheduler.allowed-failures": 1,
@@ -914,6 +914,11 @@ def run_sweep(sweep: Sweep, out, scheduler: str | None = None, workers: int | No
     """Run every run of ``sweep`` not already complete in ``out`` (``force``: all; ``only``: the
     named ones) on Dask, then write the table and the figures across all runs."""
     out = Path(out).resolve()
+    if out.exists() and not out.is_dir():
+        raise SpecError(out, "--out", "exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not (out / "sweep.json").exists():
+        raise SpecError(out, "--out", "a non-empty folder that is not a sweep folder (no "
+                                      "sweep.json); give a new or empty folder")
     out.mkdir(parents=True, exist_ok=True)
     log = log or (lambda s: print(s, file=sys.stderr, flush=True))
     if only:

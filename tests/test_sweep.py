@@ -353,3 +353,16 @@ def test_a_foreign_folder_in_the_way_is_not_touched(tmp_path, jb_fmu):
     assert mine.read_text() == "keep me" and sw.read_marker(mine.parent) is None
     row = sw.summary_row(s.runs[0], out, m)
     assert row["status"] == "failed" and row["error"] == m["error"]
+
+
+def test_out_must_be_a_sweep_folder(tmp_path, jb_fmu, capsys):
+    spec = _spec(tmp_path, _base(jb_fmu))
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "summary.csv").write_text("not mine")
+    assert sw.main([str(spec), "--out", str(other)]) == 2
+    assert "not a sweep folder" in capsys.readouterr().err
+    assert (other / "summary.csv").read_text() == "not mine"
+    (tmp_path / "afile").write_text("")
+    assert sw.main([str(spec), "--out", str(tmp_path / "afile")]) == 2
+    assert "exists and is not a folder" in capsys.readouterr().err
