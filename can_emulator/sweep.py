@@ -679,7 +679,10 @@ def known_columns(runs) -> list[str]:
 # one run, in a Dask worker
 # --------------------------------------------------------------------------------------------
 
-_COSIM_MAIN = "import sys; from can_emulator.cosim import main; sys.exit(main(sys.argv[1:]))"
+# m03 cosim; SIGINT (run_timeout, the worker's death) raises KeyboardInterrupt in it even where
+# the worker was started with SIGINT ignored (a background job of a non-interactive shell)
+_COSIM_MAIN = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+               "from can_emulator.cosim import main; sys.exit(main(sys.argv[1:]))")
 # the run's environment beyond the worker's: one BLAS/OpenMP thread (numpy's reductions then do
 # not depend on the worker's thread settings) and a fixed hash seed
 RUN_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
@@ -687,15 +690,27 @@ RUN_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS
 STOP_GRACE = 30.0   # wall s between SIGINT and SIGKILL when a run overstays run_timeout
 
 
-def _die_with_parent() -> None:
-    """In the run's process before exec: SIGINT when the worker dies (Linux prctl
-    PR_SET_PDEATHSIG), so a dead worker leaves no run behind."""
+def _prctl():
+    """libc's prctl, looked up in the parent (the child between fork and exec only calls it)."""
     try:
         import ctypes
-        import signal
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGINT), 0, 0, 0)
-    except Exception:   # noqa: BLE001 - not Linux: the run then outlives a killed worker
-        pass
+        return ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+
+_PRCTL = _prctl() if sys.platform.startswith("linux") else None
+if _PRCTL is not None:   # prctl(PR_SET_PDEATHSIG = 1, SIGINT = 2): unsigned long arguments
+    import ctypes as _ct
+    _PDEATHSIG_ARGS = (_ct.c_int(1), *(_ct.c_ulong(v) for v in (2, 0, 0, 0)))
+
+
+def _die_with_parent() -> None:
+    """In the run's process before exec: SIGINT when the worker dies (Linux prctl
+    PR_SET_PDEATHSIG = 1), so a dead worker leaves no run behind; elsewhere nothing (the run
+    then outlives a killed worker; the run lock still keeps a second attempt waiting)."""
+    if _PRCTL is not None:
+        _PRCTL(*_PDEATHSIG_ARGS)
 
 
 def _write_json_atomic(path: Path, obj) -> None:
@@ -775,7 +790,7 @@ def execute_run(task: dict) -> dict:
         try:
             proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                     cwd=task["cwd"], env=env, pass_fds=(fd,),
-                                    preexec_fn=_die_with_parent, text=True)
+                                    preexec_fn=_die_with_parent if _PRCTL else None, text=True)
         except OSError as e:
             marker["error"] = f"cannot start m03 cosim: {e}"
             return _record_failure(run_dir, marker, t0)

@@ -366,3 +366,35 @@ def test_out_must_be_a_sweep_folder(tmp_path, jb_fmu, capsys):
     (tmp_path / "afile").write_text("")
     assert sw.main([str(spec), "--out", str(tmp_path / "afile")]) == 2
     assert "exists and is not a folder" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(sw._PRCTL is None, reason="PR_SET_PDEATHSIG is Linux only")
+def test_a_run_process_gets_sigint_when_its_worker_dies(tmp_path):
+    """The run's process is started like a worker starts m03 cosim (the same preexec, the same
+    SIGINT handler line); SIGKILL on its parent makes it see KeyboardInterrupt."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    flag, ready = tmp_path / "got_sigint", tmp_path / "ready"
+    child = (f"{sw._COSIM_MAIN.split('from can_emulator')[0]}import time\n"
+             f"open({str(ready)!r}, 'w').write('1')\n"
+             f"try:\n    time.sleep(60)\nexcept KeyboardInterrupt:\n"
+             f"    open({str(flag)!r}, 'w').write('1')\n")
+    parent = (f"import subprocess, sys, time\nfrom can_emulator import sweep\n"
+              f"p = subprocess.Popen([sys.executable, '-c', {child!r}], "
+              f"preexec_fn=sweep._die_with_parent)\nprint(p.pid, flush=True)\ntime.sleep(60)\n")
+    par = subprocess.Popen([sys.executable, "-c", parent], stdout=subprocess.PIPE, text=True)
+    pid = int(par.stdout.readline())
+    deadline = time.monotonic() + 60
+    while not ready.exists() and time.monotonic() < deadline:   # its handler is set
+        time.sleep(0.05)
+    par.send_signal(signal.SIGKILL)
+    par.wait()
+    deadline = time.monotonic() + 30
+    while not flag.exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    alive = subprocess.run(["kill", "-0", str(pid)], capture_output=True).returncode == 0
+    if alive:
+        subprocess.run(["kill", str(pid)])
+    assert flag.exists(), "the orphaned run process did not get SIGINT"
