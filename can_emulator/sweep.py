@@ -1297,6 +1297,10 @@ def main(argv: list[str] | None = None) -> int:
     except SpecError as e:
         print(f"m03 sweep: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"m03 sweep: interrupted; the finished runs' folders in {args.out} are kept "
+              f"(the same command runs the rest and writes the table)", file=sys.stderr)
+        return 130
     n = len(res.rows)
     print(f"m03 sweep: {n - len(res.failed)}/{n} runs ok ({len(res.ran)} run now, "
           f"{len(res.skipped)} already complete); table {res.out / 'summary.md'}")
