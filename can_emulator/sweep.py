@@ -222,16 +222,17 @@ class _SpecParser:
             if rname is not None:
                 self.check_name(rname, f"{where}.name")
             p = self.params(r, where, exclude=("name",))
-            explicit.append((rname, p, {k: f"{where}.{k}" for k in p}))
+            explicit.append((rname, p, {k: f"{where}.{k}" for k in p}, where))
         grid = self.grid(d.get("grid", {}))
 
         # expand: every explicit run (or the base alone) times the grid
-        seeds = explicit or [(None, {}, {})]
+        seeds = explicit or [(None, {}, {}, "grid" if grid else "base")]
         keys = list(grid)
         combos = list(itertools.product(*(grid[k] for k in keys))) if keys else [()]
         slug_keys = self.slug_keys(keys)
         expanded = []
-        for rname, p, orig in seeds:
+        name_from = []
+        for rname, p, orig, where in seeds:
             for combo in combos:
                 params = dict(p)
                 origins = dict(orig)
@@ -249,13 +250,13 @@ class _SpecParser:
                 else:
                     run_name = f"{rname}_{slug}" if slug else rname
                 expanded.append((run_name, params, origins))
+                name_from.append(f"{where}.name" if rname is not None else where)
         names = [n for n, _, _ in expanded]
         for i, n in enumerate(names):
             if n in names[:i]:
                 first = names.index(n)
-                raise self.err(expanded[i][2].get("name", "run"),
-                               f"run name {n!r} given twice (runs {first} and {i} of the "
-                               f"expansion): give the runs distinct names")
+                raise self.err(name_from[i], f"run name {n!r} given twice (also by "
+                                             f"{name_from[first]}): give the runs distinct names")
         swept = []
         for _, params, _ in expanded:
             for k in params:

@@ -47,7 +47,7 @@ def _base(fmu: Path, extra: str = "") -> str:
     ('[grid]\nfaults.loss = [0.0, 2.0]', "grid.faults.loss[1]", "a probability in [0, 1]"),
     ('[grid]\nseed = [-1]', "grid.seed[0]", "integer >= 0"),
     ('[[run]]\nname = "a b"', "run[0].name", "letters, digits"),
-    ('[[run]]\nname = "x"\n[[run]]\nname = "x"', "run", "given twice"),
+    ('[[run]]\nname = "x"\n[[run]]\nname = "x"', "run[1].name", "given twice (also by run[0].name)"),
     ('[[run]]\nnam = "x"', "run[0].nam", "unknown key; did you mean 'name'"),
     ('[run]\nname = "x"', "run", "write [[run]]"),
     ('[[run]]\nname = "x"\nclock = "fast"', "run[0].clock", "lockstep, realtime"),
