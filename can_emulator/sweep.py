@@ -989,7 +989,7 @@ def _dispatch(sweep, todo, out, scheduler, workers, progress, client, log, force
             from tqdm import tqdm
             bar = tqdm(total=len(futures), unit="run", disable=None, file=sys.stderr,
                        desc="m03 sweep")
-        done = 0
+        done, total = 0, len(futures)
         for f in as_completed(list(futures)):
             r = futures.pop(f)
             try:
@@ -999,7 +999,7 @@ def _dispatch(sweep, todo, out, scheduler, workers, progress, client, log, force
             f.release()   # done: a worker dying later must not make Dask recompute it
             results[r.name] = m
             done += 1
-            line = (f"[{done}/{len(futures)}] {r.name}: {m.get('status')}"
+            line = (f"[{done}/{total}] {r.name}: {m.get('status')}"
                     + (f" ({m['error']})" if m.get("error") else "")
                     + (f", {m['run_wall_s']:.1f} s" if m.get("run_wall_s") else ""))
             if bar is not None and not bar.disable:
