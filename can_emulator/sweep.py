@@ -1033,13 +1033,19 @@ def _client_failure(run: RunSpec, out: Path, error: str) -> dict:
     run_dir = out / "runs" / run.name
     marker = {"name": run.name, "spec_hash": run.spec_hash, "params": run.params,
               "status": "failed", "error": error, "returncode": None, "worker": None}
-    fd = _lock(out, run.name)
+    try:
+        fd = _lock(out, run.name)
+    except OSError as e:
+        marker["error"] += f" (its run folder could not be written: {e})"
+        return marker
     try:
         prev = read_marker(run_dir)
         if prev and prev.get("spec_hash") == run.spec_hash and prev.get("status") == "ok":
             return prev       # an attempt finished after all
         run_dir.mkdir(parents=True, exist_ok=True)
         _write_json_atomic(run_dir / MARKER, marker)
+    except OSError as e:
+        marker["error"] += f" (its run folder could not be written: {e})"
     finally:
         os.close(fd)
     return marker

@@ -183,6 +183,10 @@ start.cable_damping = {damping}
 [[run]]
 name = "broken"              # the controller refuses its config: the run ends early
 args.config = "no_such_config"
+[[figure]]
+file = "knee_rms.png"
+x = "start.cable_damping"
+y = "tracking.knee.rms_rad"
 """
 
 
@@ -231,8 +235,7 @@ def test_sweep_on_local_cluster(tmp_path, jb_fmu, client):
     # the run folder repeats the run: its wiring and command are recorded
     m = sw.read_marker(ha)
     assert m["cosim_command"][:2] == ["m03", "cosim"] and (ha / "sweep_wiring.toml").is_file()
-    figs = list((out / "figures").glob("*.png"))
-    assert figs, "default figures across runs"
+    assert [p.name for p in (out / "figures").glob("*.png")] == ["knee_rms.png"]
 
     # the same spec again: the complete runs are skipped (their folders untouched), the failed
     # one runs again
@@ -398,3 +401,15 @@ def test_a_run_process_gets_sigint_when_its_worker_dies(tmp_path):
     if alive:
         subprocess.run(["kill", str(pid)])
     assert flag.exists(), "the orphaned run process did not get SIGINT"
+
+
+def test_default_figures_one_per_parameter_that_varies(tmp_path, jb_fmu):
+    s = load_spec(_spec(tmp_path, _base(jb_fmu) + '[grid]\nseed = [0, 1]\nargs.target = ["0.3"]\n'))
+    rows = [{"name": r.name, **r.params, "status": "ok", sw.DEFAULT_METRIC: 0.1 * (i + 1)}
+            for i, r in enumerate(s.runs)]
+    rows.append({"name": "x", "seed": 9, "args.target": "0.3", "status": "failed"})
+    figs = sw.default_figures(s, rows)
+    assert [(f.x, f.y, f.file) for f in figs] == [
+        ("seed", sw.DEFAULT_METRIC, f"{sw.DEFAULT_METRIC}_vs_seed.png")]
+    assert sw.write_sweep_figures(s, rows, tmp_path) == [f"figures/{figs[0].file}"]
+    assert (tmp_path / "figures" / figs[0].file).stat().st_size > 1000
