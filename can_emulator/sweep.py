@@ -93,6 +93,7 @@ class RunSpec:
     fmu_sha256: str = ""
     spec_hash: str = ""          # decides whether a run folder is this run's, complete
     motors: list = field(default_factory=list)   # the wiring's motor names
+    base: dict = field(default_factory=dict)     # the spec's [base] parameters
 
     def cosim_args(self, wiring_file: Path, out: Path) -> list[str]:
         """The ``m03 cosim`` arguments of this run."""
@@ -550,11 +551,11 @@ class _Resolver:
             raise self.p.err(self.where(e, orig, name), str(e)) from None
         duration = eff.get("duration", w.stop_time or DEFAULT_DURATION)
         clock = eff.get("clock", dw.bus.get("clock") or "lockstep")
-        seed = eff.get("seed")
+        seed = eff.get("seed", dw.bus.get("seed"))    # given to m03 cosim either way
         run = RunSpec(name=name, params=params, origins=origins, wiring=w.source, fmu=fmu,
                       duration=float(duration), clock=clock, seed=seed,
                       figures=eff.get("figures", True), command=command, start=start,
-                      faults=faults)
+                      faults=faults, base=dict(base))
         if self.check_fmu:
             from fmpy import read_model_description
             if fmu not in self._mds:
@@ -959,7 +960,7 @@ def run_sweep(sweep: Sweep, out, scheduler: str | None = None, workers: int | No
     if todo:
         results = _dispatch(sweep, todo, out, scheduler, workers or sweep.workers, progress,
                             client, log, force)
-    rows = [summary_row(r, out, results.get(r.name)) for r in sweep.runs]
+    rows = [summary_row(r, out, results.get(r.name), sweep.swept) for r in sweep.runs]
     write_table(sweep, rows, out)
     try:
         write_sweep_figures(sweep, rows, out)
@@ -1075,15 +1076,35 @@ def _flatten(d: dict, prefix: str, out: dict, skip=()) -> None:
             out[key] = v
 
 
-def summary_row(run: RunSpec, out: Path, result: dict | None = None) -> dict:
-    """One run's row: name, parameters, status, error and the scalars of its summary.json
-    (``tracking.<motor>.rms_rad`` ..., the mean of the motors' RMS as ``tracking_rms_mean_rad``).
-    ``result``: the marker its task returned, for a run that could write none (its folder was
-    not a run folder)."""
+def effective_param(run: RunSpec, path: str):
+    """The value a run has for a parameter, set by it or not: its own, the base's, or the
+    wiring's (start values, faults); None where only the FMU or the program knows it."""
+    if path in run.params:
+        return run.params[path]
+    head, _, sub = path.partition(".")
+    if head == "start":
+        return run.start.get(sub)
+    if head == "faults":
+        return run.faults.get(sub)
+    if head in ("wiring", "fmu"):
+        return str(getattr(run, head))
+    if head in ("duration", "clock", "seed", "figures", "command"):
+        return getattr(run, head)
+    return run.base.get(path)
+
+
+def summary_row(run: RunSpec, out: Path, result: dict | None = None, swept=None) -> dict:
+    """One run's row: name, parameters (``swept``: these, each with the value the run has,
+    set by it or not; default: the run's own), status, error and the scalars of its
+    summary.json (``tracking.<motor>.rms_rad`` ..., the mean of the motors' RMS as
+    ``tracking_rms_mean_rad``). ``result``: the marker its task returned, for a run that could
+    write none (its folder was not a run folder)."""
     run_dir = Path(out) / "runs" / run.name
     row = {"name": run.name}
-    for k, v in run.params.items():
-        row[k] = v if isinstance(v, (int, float, str, bool)) else json.dumps(v, sort_keys=True)
+    for k in (swept if swept is not None else run.params):
+        v = effective_param(run, k)
+        row[k] = v if isinstance(v, (int, float, str, bool)) or v is None else \
+            json.dumps(v, sort_keys=True)
     m = read_marker(run_dir) or result
     if m is None:
         row.update(status="not run", error=None)

@@ -413,3 +413,17 @@ def test_default_figures_one_per_parameter_that_varies(tmp_path, jb_fmu):
         ("seed", sw.DEFAULT_METRIC, f"{sw.DEFAULT_METRIC}_vs_seed.png")]
     assert sw.write_sweep_figures(s, rows, tmp_path) == [f"figures/{figs[0].file}"]
     assert (tmp_path / "figures" / figs[0].file).stat().st_size > 1000
+
+
+def test_table_shows_the_value_each_run_has(tmp_path, jb_fmu):
+    """A parameter a run does not set shows the value it has all the same (the base's, the
+    wiring's), not a blank."""
+    s = load_spec(_spec(tmp_path, _base(jb_fmu, 'start = { cable_damping = 80.0 }') +
+                        '[[run]]\nname = "a"\n[[run]]\nname = "b"\nstart.cable_damping = 20.0\n'
+                        'args.move-time = 0.5\nseed = 4\n'))
+    rows = {r.name: sw.summary_row(r, tmp_path / "nothing", None, s.swept) for r in s.runs}
+    assert s.swept == ["start.cable_damping", "args.move-time", "seed"]
+    assert rows["a"]["start.cable_damping"] == 80.0 and rows["b"]["start.cable_damping"] == 20.0
+    assert rows["a"]["args.move-time"] == 0.2 and rows["b"]["args.move-time"] == 0.5
+    assert rows["a"]["seed"] == 0 and rows["b"]["seed"] == 4      # a: the wiring's bus seed
+    assert rows["a"]["status"] == "not run"
