@@ -1302,8 +1302,10 @@ def _parser():
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``m03 sweep``: exit 0 when every run is ok, 1 when some are not (the table says why), 2
-    when the spec is bad (one line on stderr; nothing run)."""
+    """``m03 sweep``: independent co-simulations from a sweep spec on Dask, one table across the runs.
+
+    Exit 0 when every run is ok, 1 when some are not (the table says why), 2 when the spec is
+    bad (one line on stderr; nothing run), 130 when interrupted."""
     args = _parser().parse_args(argv)
     if args.workers is not None and args.workers < 1:
         print(f"m03 sweep: --workers {args.workers}: must be >= 1", file=sys.stderr)
