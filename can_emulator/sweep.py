@@ -1251,7 +1251,8 @@ def write_sweep_figures(sweep: Sweep, rows: list, out: Path) -> list[str]:
             ax.plot([p[0] for p in pts], [p[1] for p in pts], "o" if varies else "o-",
                     label=(f"{fs.group} = {g}" if fs.group else None))
         if categorical:
-            ax.set_xticks(range(len(cats)), cats, rotation=30, ha="right")
+            labels = [c if len(c) <= 24 else c[:21] + "..." for c in cats]
+            ax.set_xticks(range(len(cats)), labels, rotation=30, ha="right")
         ax.set_xlabel(fs.xlabel or fs.x)
         ax.set_ylabel(fs.ylabel or fs.y)
         if fs.logx and not categorical:
