@@ -10,8 +10,12 @@ a dead member is seen as end-of-stream). Every datagram starts with a 16-byte he
     i64 time_ns  bus time in integer nanoseconds (NO_DEADLINE = none)
 
 followed by the payload: a 16-byte Linux ``struct can_frame`` for SEND / FRAME, UTF-8 JSON for
-HELLO / WELCOME / CTRL / REPLY / NOTICE, nothing for WAIT / BYE / COMMIT; WAKE carries
-the frames delivered to a sleeping lockstep member (SPEC_ENTRY records, version 2). Host byte order, as SocketCAN.
+HELLO / WELCOME / CTRL / REPLY / NOTICE, nothing for BYE / COMMIT; WAKE carries
+the frames delivered to a sleeping lockstep member (SPEC_ENTRY records, version 2). A WAIT carries
+nothing, or with WAIT_SENDS (version 3, lockstep) the ``struct can_frame`` records the member sent
+since its last wait, queued in order before the wait begins: virtual time cannot move while a
+member runs, so this is what one SEND per frame would have done, in one datagram per period.
+Host byte order, as SocketCAN.
 
 Lockstep lookahead (FRAME_WOKE / COMMIT): when a frame wakes exactly one member and nobody else can
 act before some later instant, the server appends to that FRAME the frames the member will receive
@@ -36,12 +40,14 @@ from pathlib import Path
 HEADER = struct.Struct("=BBHIq")
 HEADER_SIZE = HEADER.size  # 16
 NO_DEADLINE = (1 << 63) - 1
-PROTOCOL_VERSION = 2   # 2: WAKE carries the frames held while the member slept (lockstep)
+PROTOCOL_VERSION = 3   # 2: WAKE carries the frames held while the member slept (lockstep)
+                       # 3: WAIT may carry the frames sent since the last wait (WAIT_SENDS)
 
 # member -> server
 HELLO = 1      # JSON: name, pid, recv_own, filters, err_mask, tx_queue_len, requested config
 SEND = 2       # can_frame; time_ns = sender's bus time (realtime) ; aux = sender's tx sequence
-WAIT = 3       # lockstep: flags WAIT_ON_FRAME; time_ns = deadline; aux = frames received so far
+WAIT = 3       # lockstep: flags WAIT_ON_FRAME, WAIT_SENDS; time_ns = deadline; aux = frames
+               # received so far; payload: with WAIT_SENDS, can_frames to queue first
 CTRL = 4       # JSON request {"op": ..., ...}; aux = request id
 BYE = 5        # graceful leave: frames already queued still go out (as from a closed SocketCAN
                # socket); a connection that ends without BYE is a member that died: queue dropped
@@ -62,6 +68,7 @@ MAX_LOOKAHEAD = (MAX_DATAGRAM - HEADER_SIZE - 16) // SPEC_ENTRY.size   # 8191 fr
 REPLY_MORE = 0x01      # REPLY: more pieces of this answer follow (concatenate the payloads)
 REPLY_CHUNK = 60000    # bytes of JSON per REPLY datagram
 WAIT_ON_FRAME = 0x01   # a frame delivered to the member ends the wait (recv); else only the deadline
+WAIT_SENDS = 0x02      # (version 3) the payload holds can_frames sent before this wait, in order
 FRAME_OWN = 0x01       # this is the member's own frame echoed back (receive_own_messages)
 FRAME_WOKE = 0x02      # lockstep: this frame ended the member's recv wait; SPEC_ENTRY records
                        # (its lookahead, possibly none) follow the can_frame in the datagram

@@ -41,7 +41,8 @@ from .can_frame import CAN_MTU
 log = logging.getLogger("can_emulator.bus")
 
 _TIME_AT = struct.Struct("=q").unpack_from   # the header's time_ns field, at offset 8
-SUPPORTED_VERSIONS = (1, 2)   # 2: frames held during a lockstep sleep come with the WAKE
+SUPPORTED_VERSIONS = (1, 2, 3)   # 2: frames held during a lockstep sleep come with the WAKE;
+                                 # 3: a WAIT may carry the frames sent before it (WAIT_SENDS)
 
 
 class SocketMember(Member):
@@ -324,6 +325,15 @@ class BusServer(BusModel):
         elif kind == bp.SEND:
             self._on_send(m, payload, t_ns)
         elif kind == bp.WAIT:
+            if flags & bp.WAIT_SENDS:
+                if len(payload) % CAN_MTU:
+                    self._reject(m, "malformed", f"WAIT with {len(payload)} bytes of frames (a "
+                                                 f"multiple of {CAN_MTU} expected)")
+                    return
+                for i in range(0, len(payload), CAN_MTU):   # as one SEND each, in order
+                    self._on_send(m, payload[i:i + CAN_MTU], 0)
+                    if m.fd not in self.members:
+                        return           # its rejection could not be delivered: gone
             self._on_wait(m, flags, aux, t_ns)
         elif kind == bp.CTRL:
             self._on_ctrl(m, aux, payload)

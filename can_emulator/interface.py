@@ -21,6 +21,12 @@ socket with a full receive buffer drops them.
 counters, restart this member's controller automatically that many ms later (0: it stays bus-off
 until :meth:`EmulatorBus.restart_controller`); a restarted controller is error-active again after
 the ISO 11898-1 recovery sequence of 128 × 11 recessive bits on the bus.
+``batch_sends`` (lockstep, default True): the frames a member sends go to the server together
+with its next wait (``recv`` that blocks, ``bus.clock.sleep``, a control request, ``shutdown``) in
+one datagram; virtual time cannot move while the member runs, so the bus sees exactly what one
+datagram per frame gives (same timestamps, same log), without a server wake-up per frame. A
+member killed before it waits again takes those frames with it (the server never had them: not
+counted ``member_gone``); ``batch_sends=False`` hands each frame over in ``send``.
 ``rt_priority`` (realtime: put this process under SCHED_FIFO; measured to cut delivery lateness
 on a loaded machine by an order of magnitude, see the benchmark). ``busy_poll_us`` (realtime,
 default 0): each ``recv`` polls the socket without sleeping for this long before it blocks, so a
@@ -123,7 +129,8 @@ class EmulatorBus(BusABC):
                  connect_timeout: float = 10.0, cpu: int | None = None, fd: bool = False,
                  control_only: bool = False, rt_priority: int | None = None,
                  tx_latency: float | None = None, busy_poll_us: float = 0,
-                 restart_ms: float = 0, rx_queue_len: int = DEFAULT_RX_QUEUE_LEN, **kwargs):
+                 restart_ms: float = 0, rx_queue_len: int = DEFAULT_RX_QUEUE_LEN,
+                 batch_sends: bool = True, **kwargs):
         if fd:
             raise CanInitializationError("can_emulator emulates classical CAN only (fd=True given)")
         if clock is not None and clock not in bp.CLOCKS:
@@ -158,6 +165,9 @@ class EmulatorBus(BusABC):
         self._spec: deque = deque()      # lockstep lookahead frames (see bus_protocol)
         self._spec_used = 0
         self._spec_ok = False            # the last waking FRAME's lookahead may be used
+        self._txbuf: list[bytes] = []    # lockstep: can_frames sent since the last wait (they
+                                         # go to the server with the next WAIT: WAIT_SENDS)
+        self._batch = bool(batch_sends)
         self._recv_own = bool(receive_own_messages)
         if not 0 <= busy_poll_us <= 1e6:
             raise ValueError(f"busy_poll_us {busy_poll_us!r}: 0 .. 1e6 microseconds")
@@ -353,6 +363,16 @@ class EmulatorBus(BusABC):
             self._spec_used = 0
             self._spec.clear()
             self._spec_ok = False
+        if self._txbuf:
+            frames, self._txbuf = self._txbuf, []
+            if data[0] == bp.WAIT:
+                # virtual time stood still since these were sent: queueing them with the wait
+                # is what one SEND each would have done, in one datagram
+                data = (bytes((bp.WAIT, data[1] | bp.WAIT_SENDS)) + data[2:bp.HEADER_SIZE]
+                        + b"".join(frames))
+            else:
+                for f in frames:
+                    self._sock.send(_SEND_HEADER + f)
         self._sock.send(data)
 
     def _drain(self) -> None:
@@ -525,6 +545,16 @@ class EmulatorBus(BusABC):
                     f"Failed to transmit: [Errno {errno.ENOBUFS}] No buffer space available: "
                     f"transmit queue of {self.channel_info} is full ({self.tx_queue_len} "
                     f"frames){hint}", error_code=errno.ENOBUFS)
+        if (self._batch and self.lockstep and not (self._spec_ok or self._spec)
+                and self._lock.acquire(False)):
+            # (the hot path of a lockstep member: held until its next wait, see _out; a frame
+            # sent by another thread while this one waits in recv() goes out at once below)
+            try:
+                self._txbuf.append(_CAN_FRAME_PACK(*wire))
+            finally:
+                self._lock.release()
+            self._tx_sent_since_sync += 1
+            return
         stamp = 0 if self.lockstep else time.monotonic_ns() - self._epoch_ns
         try:
             datagram = _SEND_DATAGRAM.pack(bp.SEND, 0, 0, 0, stamp, *wire)
@@ -691,6 +721,8 @@ class EmulatorBus(BusABC):
 
 
 _SEND_DATAGRAM = struct.Struct("=BBHIq" + CAN_FRAME.format.lstrip("="))  # header + can_frame
+_SEND_HEADER = bp.pack(bp.SEND)
+_CAN_FRAME_PACK = CAN_FRAME.pack
 
 
 def _wire_frame(msg: Message) -> tuple:

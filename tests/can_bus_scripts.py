@@ -82,7 +82,8 @@ def listener(a) -> int:
 
 
 def die(a) -> int:
-    bus = open_bus(a, name="doomed", tx_queue_len=max(a.frames, 1))
+    bus = open_bus(a, name="doomed", tx_queue_len=max(a.frames, 1),
+                   batch_sends=not a.no_batch)
     if a.wait_first:
         bus.recv(None)  # wait for any frame, then flood and die
     if a.sleep_first:
@@ -107,6 +108,7 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=20)
     p.add_argument("--wait-first", action="store_true")
     p.add_argument("--sleep-first", type=float, default=0.0)
+    p.add_argument("--no-batch", action="store_true")   # lockstep: each send() its own datagram
     a = p.parse_args(argv)
     return {"responder": responder, "controller": controller, "listener": listener,
             "die": die}[a.role](a)

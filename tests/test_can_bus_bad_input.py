@@ -172,7 +172,7 @@ def _spawn_doomed(srv, *extra):
 def test_member_dying_with_frames_queued_lockstep():
     with bus_server() as srv:
         ctl = join(srv, control_only=True)
-        p = _spawn_doomed(srv)
+        p = _spawn_doomed(srv, "--no-batch")   # every send() reaches the server at once
         assert p.wait(30) == -9
         # the server sees the dead member's end of stream in its own time (possibly after
         # serving a stats request in the same select round): poll
@@ -194,6 +194,35 @@ def test_member_dying_with_frames_queued_lockstep():
     # it was running (time stood still) when it died: all 20 frames were still queued
     assert stats["dropped"] == {"member_gone": 20}
     assert stats["frames"] == 0
+    assert b.arbitration_id == 0x10 and a.arbitration_id == 0x11
+
+
+def test_member_dying_with_batched_frames_lockstep():
+    """With batch_sends (the lockstep default) frames sent since the last wait travel with the
+    next wait: a member killed before it waits again never had them on the bus (and they are not
+    counted: the server never saw them); the bus goes on for the others."""
+    with bus_server() as srv:
+        ctl = join(srv, control_only=True)
+        p = _spawn_doomed(srv)
+        assert p.wait(30) == -9
+        wait_until(lambda: len(ctl.members()) == 0, what="the dead member to be removed")
+        stats = ctl.bus_stats()
+
+        def rx(bus):
+            bus.send(msg(0x10, b"\x01"))
+            return bus.recv(0.01)
+
+        def tx(bus):
+            m = bus.recv(0.01)
+            bus.send(msg(0x11, b"\x02"))
+            bus.clock.sleep(0.001)
+            return m
+
+        a, b = run_members(srv, (rx, {}), (tx, {}))
+        after = ctl.bus_stats()
+        ctl.shutdown()
+    assert stats["frames"] == 0 and not stats["dropped"]
+    assert after["frames"] == 2
     assert b.arbitration_id == 0x10 and a.arbitration_id == 0x11
 
 
