@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 FMU_DIR := build/fmu
 PYTEST_ARGS ?=
 
-.PHONY: setup fmu shim can-utils demo demo-plant test test-all bench clean
+.PHONY: setup fmu shim native can-utils demo demo-plant test test-all bench clean
 
 setup: $(STAMP)
 
@@ -20,6 +20,10 @@ $(STAMP): pyproject.toml
 # Generates C from the CasADi models and builds the FMI 2.0 and 3.0 Co-Simulation FMUs.
 fmu: setup
 	$(M03) build-fmu --out $(FMU_DIR)
+
+# The bus's compiled per-frame code (exact frame length: CRC-15, bit stuffing), next to its source.
+native: setup
+	$(PY) -m can_emulator.native build
 
 # The SocketCAN LD_PRELOAD library (can_emulator/socketcan_shim), built next to its source.
 shim: setup
@@ -36,7 +40,7 @@ can-utils:
 
 # The closed loop: the M03 FMU behind six emulated AK80-9s and the sensor nodes on the lockstep
 # bus, the controller (m03_ctrl, squat-stand) in its own process, fmpy stepping the FMU.
-demo: fmu
+demo: fmu native
 	$(M03) cosim --wiring can_emulator/wirings/m03.toml --fmu $(FMU_DIR)/m03_fmi3.fmu \
 	    --duration 6 --out results/demo
 
@@ -44,13 +48,13 @@ demo: fmu
 demo-plant: fmu
 	$(M03) demo --fmu-dir $(FMU_DIR) --out results/demo-plant
 
-test: fmu shim can-utils
+test: fmu shim native can-utils
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
 
-test-all: fmu shim can-utils
+test-all: fmu shim native can-utils
 	$(PY) -m pytest $(PYTEST_ARGS)
 
-bench: fmu shim
+bench: fmu shim native
 	@set -e; for b in tests/bench/bench_*.py; do echo "== $$b"; $(PY) $$b --fmu-dir $(FMU_DIR); done
 
 clean:

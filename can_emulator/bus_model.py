@@ -47,12 +47,15 @@ from .bus_stats import BusStats, write_json
 from .can_frame import (
     CAN_ERR_BUSERROR, CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE,
     CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_PROT, CAN_ERR_PROT_BIT, CAN_ERR_RESTARTED,
-    CAN_RTR_FLAG, CAN_SFF_MASK, Acceptance, Frame, FrameError,
+    CAN_FRAME, CAN_MTU, CAN_RTR_FLAG, CAN_SFF_MASK, Acceptance, Frame, FrameError,
     error_frame, make_frame, unpack_frame,
 )
-from .frame_timing import ERROR_FRAME_BITS, arbitration_key, bits_to_ns, exact_frame_bits
+from .frame_timing import (
+    ERROR_FRAME_BITS, arbitration_key, bits_to_ns, can_frame_bits, exact_frame_bits,
+)
 
 log = logging.getLogger("can_emulator.bus")
+_CAN_FRAME_UNPACK = CAN_FRAME.unpack
 
 DEFAULT_BITRATE = 1_000_000
 DEFAULT_TX_QUEUE_LEN = 10     # like a Linux CAN netdev's txqueuelen
@@ -133,20 +136,34 @@ class FrameInfo:
 
     __slots__ = ("frame", "packed", "bits", "arb", "eof_ns", "dur_ns", "extended", "ident")
 
-    def __init__(self, frame: Frame, bitrate: int):
+    def __init__(self, frame: Frame, bitrate: int, bits: int | None = None):
         # (the per-frame path of every distinct frame: no detours through Frame's properties;
-        # the frame was validated when it was made)
+        # the frame was validated when it was made; ``bits`` when already known)
         self.frame = frame
         can_id = frame.can_id
         self.packed = frame.pack()
         self.extended = extended = bool(can_id & CAN_EFF_FLAG)
         remote = bool(can_id & CAN_RTR_FLAG)
         self.ident = ident = can_id & (CAN_EFF_MASK if extended else CAN_SFF_MASK)
-        self.bits = bits = exact_frame_bits(ident, extended, remote, frame.dlc, frame.data)
+        if bits is None:
+            bits = exact_frame_bits(ident, extended, remote, frame.dlc, frame.data)
+        self.bits = bits
         self.arb = arbitration_key(ident, extended, remote)
         half = bitrate // 2
         self.eof_ns = ((bits - EOF_TO_BUS_FREE_BITS) * 1_000_000_000 + half) // bitrate  # SOF
         self.dur_ns = (bits * 1_000_000_000 + half) // bitrate   # to end of EOF; to bus free
+
+
+def _frame_info(payload: bytes, bitrate: int) -> FrameInfo:
+    """The FrameInfo of a member's 16-byte ``struct can_frame``; FrameError naming what is wrong
+    with a frame the bus cannot carry. Validation and length in one compiled call."""
+    bits = can_frame_bits(payload) if len(payload) == CAN_MTU else -1
+    if bits < 0:
+        unpack_frame(payload)   # raises the precise FrameError
+        raise FrameError(f"invalid struct can_frame {payload.hex()}")
+    can_id, length, _pad, _res0, _len8, data = _CAN_FRAME_UNPACK(payload)
+    frame = Frame(can_id, length, b"" if can_id & CAN_RTR_FLAG else data[:length])
+    return FrameInfo(frame, bitrate, bits)
 
 
 class Pending:
@@ -353,7 +370,7 @@ class BusModel:
         info = self._frame_cache.get(payload)
         if info is None:
             try:
-                info = FrameInfo(unpack_frame(payload), self.bitrate)
+                info = _frame_info(payload, self.bitrate)
             except FrameError as exc:
                 self._reject(m, "invalid_frame", f"frame rejected: {exc}")
                 return

@@ -11,12 +11,38 @@ agreed with this module on 50,000 further random frames (not recorded here).
 """
 from __future__ import annotations
 
+import re
+import struct
+
 import pytest
 
 from can_emulator.frame_timing import (
-    ERROR_FRAME_BITS, arbitration_key, bits_to_ns, crc15, frame_bits, frame_duration,
-    stuff_bit_count, stuff_bits_of,
+    ERROR_FRAME_BITS, arbitration_key, bits_to_ns, can_frame_bits, crc15, frame_bits,
+    frame_duration, stuff_bits_of,
 )
+
+_RUNS = re.compile(r"0+|1+")
+
+
+def stuff_bit_count(bitstring: str) -> int:
+    """Reference (pure Python, by runs): stuff bits a transmitter inserts into ``bitstring``.
+
+    After five consecutive equal bits one opposite bit is inserted; that stuff bit starts the
+    next run, so a run that ends exactly with a stuff bit lends one bit to the following run.
+    A run of five that ends on the last bit still gets its stuff bit (as on the wire, where the
+    CRC delimiter follows it). The package computes this in C (can_emulator/native)."""
+    stuffed = 0
+    carry = 0  # 1 when the previous run ended with a stuff bit (of this run's value)
+    for run in _RUNS.finditer(bitstring):
+        length = run.end() - run.start()
+        first = 5 - carry  # original bits of this run until the first stuff bit
+        if length >= first:
+            extra = length - first
+            stuffed += 1 + extra // 5
+            carry = 1 if extra % 5 == 0 else 0
+        else:
+            carry = 0
+    return stuffed
 
 # (arbitration ID, extended, data hex, exact bits incl. 3-bit intermission)
 FACTS_VECTORS = [
@@ -108,8 +134,8 @@ def test_stuffing_rule():
     assert stuff_bit_count("0" * 9) == 1
 
 
-def test_bytewise_stuffing_equals_the_run_rule():
-    """The byte-table automaton used per frame counts what the run rule counts, on random and
+def test_compiled_stuffing_equals_the_run_rule():
+    """The compiled stuff-bit counter counts what the run rule counts, on random and
     run-heavy streams of every length a classical frame can have (and short ones)."""
     import random
     rng = random.Random(11)
@@ -190,3 +216,23 @@ def test_arbitration_order_matches_wire_bits():
     assert std < arbitration_key(0x100, False, True)
     assert arbitration_key(0x0FF << 18 | 0x3FFFF, True) < std
     assert arbitration_key(0x000, False) < arbitration_key(0x001, False)
+
+
+def test_packed_frames_equal_a_bit_serial_transmitter_and_invalid_ones_are_refused():
+    """The bus's per-frame entry (a member's 16-byte struct can_frame, compiled) gives the
+    bit-serial transmitter's length for random frames, whatever the bytes beyond the DLC, and
+    refuses what the bus must refuse."""
+    import random
+    rng = random.Random(7)
+    for _ in range(3000):
+        ext, rtr = rng.random() < 0.5, rng.random() < 0.1
+        ident, dlc = rng.randrange(1 << 29 if ext else 1 << 11), rng.randrange(9)
+        raw = bytes(rng.choice((0, 0xFF, 0x0F, 0xF0, rng.randrange(256))) for _ in range(8))
+        can_id = ident | (0x80000000 if ext else 0) | (0x40000000 if rtr else 0)
+        packed = struct.pack("=IBBBB8s", can_id, dlc, 0, 0, 0, raw)
+        assert can_frame_bits(packed) == _frame_bits_iso(ident, ext, rtr, dlc, raw[:dlc]), \
+            (hex(can_id), dlc, raw.hex())
+    assert can_frame_bits(struct.pack("=IB3x8s", 0x20000001, 1, b"")) == -1   # error flag
+    assert can_frame_bits(struct.pack("=IB3x8s", 0x123, 9, b"")) == -2        # length > 8
+    assert can_frame_bits(struct.pack("=IB3x8s", 0x800, 1, b"")) == -3        # 12-bit ID, SFF
+    assert can_frame_bits(struct.pack("=IB3x8s", 0x80000000 | 0x1FFFFFFF, 0, b"")) == 74

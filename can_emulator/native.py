@@ -1,0 +1,112 @@
+"""The emulator's compiled per-frame code (``native/m03_frame.c``), loaded through ctypes.
+
+The exact frame length (CRC-15 and bit stuffing of every new payload) is on the bus's per-frame
+path; it is computed by this small C library, the only implementation the package runs
+(``can_emulator.frame_timing`` calls it). ``make`` builds it with the system C compiler
+(``python -m can_emulator.native build``, part of ``make setup``'s targets ``fmu``/``test``/
+``demo``/``bench``); on import a missing or stale library is built on demand, and without a C
+compiler the import fails naming what to install. The library goes next to its source, else into
+the user's cache directory (``$XDG_CACHE_HOME/m03-native``).
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+SOURCE = Path(__file__).with_name("native") / "m03_frame.c"
+LIB_NAME = "libm03frame.so"
+CFLAGS = ["-O2", "-Wall", "-Wextra", "-fPIC", "-shared"]
+
+
+class NativeBuildError(ImportError):
+    """The compiled library is missing and could not be built (no C compiler, or it failed)."""
+
+
+def _candidates() -> list[Path]:
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "m03-native"
+    return [SOURCE.with_name(LIB_NAME), cache / LIB_NAME]
+
+
+def _fresh(lib: Path) -> bool:
+    return lib.is_file() and lib.stat().st_mtime >= SOURCE.stat().st_mtime
+
+
+def build(cc: str | None = None) -> Path:
+    """Compile the library (next to its source, else the user's cache) and return its path."""
+    cc = cc or os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if not cc:
+        raise NativeBuildError("can_emulator needs its compiled frame-timing library "
+                               f"({LIB_NAME}) and there is no C compiler (cc/gcc) on PATH to "
+                               "build it: install one (e.g. `apt-get install gcc`), then run "
+                               "`make` or `python -m can_emulator.native build`")
+    last = None
+    for lib in _candidates():
+        try:
+            lib.parent.mkdir(parents=True, exist_ok=True)
+            # build under a temporary name, then rename: a process loading it never sees half a
+            # file, and concurrent builds (parallel test processes) do not collide
+            fd, tmp = tempfile.mkstemp(dir=lib.parent, prefix=".m03frame-", suffix=".so")
+            os.close(fd)
+        except OSError as exc:
+            last = f"{lib.parent}: {exc}"
+            continue
+        cmd = [cc, *CFLAGS, "-o", tmp, str(SOURCE)]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            os.unlink(tmp)
+            raise NativeBuildError(f"building {lib} failed ({shlex.join(cmd)}):\n{proc.stderr}")
+        os.chmod(tmp, 0o755)
+        os.replace(tmp, lib)
+        return lib
+    raise NativeBuildError(f"no writable place for {LIB_NAME}: {last}")
+
+
+def library_path() -> Path:
+    """Path of the built library (built first when missing or older than its source)."""
+    for lib in _candidates():
+        if _fresh(lib):
+            return lib
+    return build()
+
+
+def _load() -> ctypes.CDLL:
+    lib = ctypes.CDLL(str(library_path()))
+    u8p = ctypes.c_char_p
+    for name, args in (("m03_frame_bits", [ctypes.c_uint32, ctypes.c_int, ctypes.c_int,
+                                           ctypes.c_int, u8p]),
+                       ("m03_can_frame_bits", [u8p]),
+                       ("m03_crc15", [u8p, ctypes.c_int]),
+                       ("m03_stuff_bits", [u8p, ctypes.c_int])):
+        fn = getattr(lib, name)
+        fn.argtypes = args
+        fn.restype = ctypes.c_int
+    return lib
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv != ["build"]:
+        print("usage: python -m can_emulator.native build", file=sys.stderr)
+        return 2
+    try:
+        print(library_path())
+    except NativeBuildError as exc:
+        print(f"can_emulator.native: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
+LIB = _load()
+frame_bits = LIB.m03_frame_bits            # (ident, ext, rtr, dlc, data) -> bits
+can_frame_bits = LIB.m03_can_frame_bits    # (16-byte struct can_frame) -> bits, or < 0: invalid
+crc15_bytes = LIB.m03_crc15                # (big-endian bytes, nbits) -> CRC-15
+stuff_bits_bytes = LIB.m03_stuff_bits      # (big-endian bytes, nbits) -> stuff bits

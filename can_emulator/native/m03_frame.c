@@ -1,0 +1,128 @@
+/* The emulator's per-frame arithmetic in C, called through ctypes (can_emulator/native.py):
+ * the exact length on the wire of a classical CAN 2.0A/2.0B frame (CRC-15 over SOF..data, bit
+ * stuffing of SOF..CRC, unstuffed trailer), as can_emulator/frame_timing.py documents it.
+ * This is the only implementation the package runs; tests/test_can_bus_timing.py checks it
+ * against can-utils' canframelen.c vectors and a bit-serial ISO 11898-1 transmitter in Python.
+ *
+ * Frame bits, MSB first, before stuffing:
+ *   standard: SOF(0) ID(11) RTR IDE(0) r0(0) DLC(4) data(8*n)            19 + 8n bits
+ *   extended: SOF(0) base(11) SRR(1) IDE(1) ext(18) RTR r1(0) r0(0) DLC(4) data(8*n)  39 + 8n
+ * then CRC-15 (poly 0x4599, init 0); stuffing: after five equal bits one opposite bit, which
+ * counts towards the next run; trailer: CRC delimiter, ACK slot, ACK delimiter, EOF(7),
+ * intermission(3) = 13 bits, never stuffed. A remote frame carries no data field. */
+#include <stdint.h>
+#include <string.h>
+
+#define TRAILER_BITS 13
+
+typedef struct {
+    uint8_t bits[20];   /* at most 39 + 64 + 15 = 118 bits */
+    int n;
+} bitbuf;
+
+static void put(bitbuf *b, uint32_t value, int nbits) {
+    for (int i = nbits - 1; i >= 0; i--) {
+        int bit = (value >> i) & 1;
+        if (bit) b->bits[b->n >> 3] |= (uint8_t)(0x80 >> (b->n & 7));
+        b->n++;
+    }
+}
+
+static int get(const bitbuf *b, int i) { return (b->bits[i >> 3] >> (7 - (i & 7))) & 1; }
+
+/* CRC-15 of bits [0, n) of b, bit-serially (the transmitter's shift register). */
+static uint32_t crc15_bits(const bitbuf *b, int n) {
+    uint32_t crc = 0;
+    for (int i = 0; i < n; i++) {
+        uint32_t next = (uint32_t)get(b, i) ^ ((crc >> 14) & 1);
+        crc = (crc << 1) & 0x7FFF;
+        if (next) crc ^= 0x4599;
+    }
+    return crc;
+}
+
+/* Stuff bits a transmitter inserts into bits [0, n) of b (a run of five that ends on the last
+ * bit still gets its stuff bit, as on the wire where the CRC delimiter follows). */
+static int stuff_count(const bitbuf *b, int n) {
+    int stuffed = 0, run = 0, last = -1;
+    for (int i = 0; i < n; i++) {
+        int bit = get(b, i);
+        run = (bit == last) ? run + 1 : 1;
+        last = bit;
+        if (run == 5) {
+            stuffed++;
+            last = !bit;      /* the stuff bit starts the next run */
+            run = 1;
+        }
+    }
+    return stuffed;
+}
+
+/* Exact bits of a validated frame: ident (11 or 29 bits), ext, rtr, dlc 0..8, data (dlc bytes,
+ * ignored for a remote frame). */
+int m03_frame_bits(uint32_t ident, int ext, int rtr, int dlc, const uint8_t *data) {
+    bitbuf b;
+    memset(&b, 0, sizeof b);
+    rtr = rtr ? 1 : 0;
+    if (ext) {
+        put(&b, 0, 1);
+        put(&b, (ident >> 18) & 0x7FF, 11);
+        put(&b, 3, 2);                 /* SRR, IDE */
+        put(&b, ident & 0x3FFFF, 18);
+        put(&b, (uint32_t)rtr, 1);
+        put(&b, 0, 2);                 /* r1, r0 */
+    } else {
+        put(&b, 0, 1);
+        put(&b, ident & 0x7FF, 11);
+        put(&b, (uint32_t)rtr, 1);
+        put(&b, 0, 2);                 /* IDE, r0 */
+    }
+    put(&b, (uint32_t)dlc & 0xF, 4);
+    if (!rtr)
+        for (int i = 0; i < dlc; i++) put(&b, data[i], 8);
+    int n = b.n;
+    put(&b, crc15_bits(&b, n), 15);
+    return b.n + stuff_count(&b, b.n) + TRAILER_BITS;
+}
+
+/* The same for a member's 16-byte Linux struct can_frame (host byte order), validated as the
+ * bus validates what members send: >= 0 the frame's bits; -1 CAN_ERR_FLAG set (members may not
+ * send error frames), -2 length above 8, -3 identifier out of range for its format. */
+int m03_can_frame_bits(const uint8_t *frame) {
+    uint32_t can_id;
+    memcpy(&can_id, frame, 4);
+    int len = frame[4];
+    if (can_id & 0x20000000u) return -1;
+    if (len > 8) return -2;
+    int ext = (can_id & 0x80000000u) != 0;
+    int rtr = (can_id & 0x40000000u) != 0;
+    uint32_t ident = can_id & 0x1FFFFFFFu;
+    if (!ext && ident > 0x7FF) return -3;
+    return m03_frame_bits(ident, ext, rtr, len, frame + 8);
+}
+
+/* CRC-15 and stuff-bit count of the nbits least significant bits of a big-endian byte string
+ * (left-padded to whole bytes), for tests and frame_timing's helpers. */
+static void load(bitbuf *b, const uint8_t *bytes, int nbits) {
+    int nbytes = (nbits + 7) / 8, skip = nbytes * 8 - nbits;
+    memset(b, 0, sizeof *b);
+    for (int i = 0; i < nbits; i++) {
+        int k = skip + i;
+        if ((bytes[k >> 3] >> (7 - (k & 7))) & 1) b->bits[i >> 3] |= (uint8_t)(0x80 >> (i & 7));
+    }
+    b->n = nbits;
+}
+
+int m03_crc15(const uint8_t *bytes, int nbits) {
+    bitbuf b;
+    if (nbits < 0 || nbits > (int)sizeof b.bits * 8) return -1;
+    load(&b, bytes, nbits);
+    return (int)crc15_bits(&b, nbits);
+}
+
+int m03_stuff_bits(const uint8_t *bytes, int nbits) {
+    bitbuf b;
+    if (nbits < 0 || nbits > (int)sizeof b.bits * 8) return -1;
+    load(&b, bytes, nbits);
+    return stuff_count(&b, nbits);
+}
