@@ -222,6 +222,7 @@ class AkNode:
         self.plant = plant
         self.ranges = ak.mit_ranges(config.ranges)
         self._send = send
+        self._send_frame = None
         self.stats = NodeStats()
         self.state = FirmwareState.MOTOR if config.mode == "servo" else FirmwareState.REST
         self.error = ak.MitError.NONE
@@ -241,14 +242,28 @@ class AkNode:
 
     # --- wiring ----------------------------------------------------------------------------------
 
-    def attach(self, send: Callable[[can.Message], None]) -> None:
+    def attach(self, send: Callable[[can.Message], None],
+               send_frame: Callable[[int, bytes, bool], None] | None = None) -> None:
+        """``send(msg)`` puts a frame on the bus; a host may also give ``send_frame(arbitration_id,
+        data, is_extended_id)``, the same without a ``can.Message`` per frame (the master's
+        in-process path). Both raise ``can.CanError`` when the frame cannot be sent."""
         self._send = send
+        self._send_frame = send_frame
 
     def _emit(self, msg: can.Message) -> None:
         try:
             self._send(msg)
         except can.CanError:
             self.stats.send_errors += 1     # e.g. a full transmit queue (ENOBUFS): count, go on
+
+    def _emit_reply(self, snap) -> None:
+        if self._send_frame is None:
+            self._emit(self._reply_message(snap))
+            return
+        try:
+            self._send_frame(self.config.reply_id, self._reply_data(snap), False)
+        except can.CanError:
+            self.stats.send_errors += 1
 
     # --- time ------------------------------------------------------------------------------------
 
@@ -306,7 +321,7 @@ class AkNode:
             self._advance_profile(now)
         while self._pending and self._pending[0][0] <= now:
             _, payload = self._pending.popleft()
-            self._emit(self._reply_message(payload if payload is not None else self._snapshot()))
+            self._emit_reply(payload if payload is not None else self._snapshot())
         if self._next_status is not None and now >= self._next_status:
             self._emit(self._status_message())
             self.stats.status_frames += 1
@@ -461,16 +476,19 @@ class AkNode:
         if self.config.processing_latency > 0:
             self._pending.append((now + self.config.processing_latency, before))
         else:
-            self._emit(self._reply_message(before if before is not None else self._snapshot()))
+            self._emit_reply(before if before is not None else self._snapshot())
 
-    def _reply_message(self, snap) -> can.Message:
+    def _reply_data(self, snap) -> bytes:
         # The measurement may be from before the command; the error byte is the firmware's flag
         # when the reply is packed (after a special frame such as FD has been processed).
         q, dq, tau, temp = snap
-        data = ak.pack_mit_reply(self.config.motor_id, q, dq, tau, self.ranges, temperature=temp,
+        return ak.pack_mit_reply(self.config.motor_id, q, dq, tau, self.ranges, temperature=temp,
                                  error=int(self.error), length=self.config.reply_length,
                                  temperature_encoding=self.config.temperature_encoding)
-        return can.Message(arbitration_id=self.config.reply_id, data=data, is_extended_id=False)
+
+    def _reply_message(self, snap) -> can.Message:
+        return can.Message(arbitration_id=self.config.reply_id, data=self._reply_data(snap),
+                           is_extended_id=False)
 
     def _status_message(self) -> can.Message:
         q, dq, tau, temp = self._snapshot()

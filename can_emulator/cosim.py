@@ -53,6 +53,25 @@ from .tiny_plant import mit_torque
 log = logging.getLogger("can_emulator.cosim")
 
 _CAN_FRAME = struct.Struct("=IB3x8s")
+
+
+class _RxFrame:
+    """A received frame as the in-process nodes read it (the ``can.Message`` attributes they
+    use), without building a ``can.Message`` per frame."""
+
+    __slots__ = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
+                 "is_error_frame", "dlc", "data")
+    is_fd = False
+    is_rx = True
+
+    def __init__(self, timestamp: float, can_id: int, dlc: int, data: bytes):
+        self.timestamp = timestamp
+        ext = self.is_extended_id = bool(can_id & CAN_EFF_FLAG)
+        self.arbitration_id = can_id & (0x1FFFFFFF if ext else 0x7FF)
+        self.is_remote_frame = bool(can_id & CAN_RTR_FLAG)
+        self.is_error_frame = bool(can_id & CAN_ERR_FLAG)
+        self.dlc = dlc
+        self.data = data
 _RAW_FRAME = struct.Struct("=q16s")   # can.frames records: end of frame (ns), struct can_frame
 _MIT_COMMAND = ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")
 GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
@@ -253,25 +272,24 @@ class CoSimulation:
 
         def on_frame(t_ns, packed, flags, entry=entry):
             can_id, dlc, data = _CAN_FRAME.unpack(packed)
-            ext = bool(can_id & CAN_EFF_FLAG)
-            msg = can.Message(timestamp=t_ns * 1e-9,
-                              arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF),
-                              is_extended_id=ext, is_remote_frame=bool(can_id & CAN_RTR_FLAG),
-                              is_error_frame=bool(can_id & CAN_ERR_FLAG), dlc=min(dlc, 8),
-                              data=data[:min(dlc, 8)], check=False)
-            entry["node"].handle(msg, t_ns * 1e-9)
+            dlc = min(dlc, 8)
+            entry["node"].handle(_RxFrame(t_ns * 1e-9, can_id, dlc, data[:dlc]), t_ns * 1e-9)
             self._reschedule(entry)
 
         member = self.model.add_local_member(name, on_frame, filters=filters, err_mask=0)
         entry["member"] = member
+        local_send = self.model.local_send
+        pack = _CAN_FRAME.pack
 
-        def send(msg: can.Message, member=member):
-            can_id = msg.arbitration_id | (CAN_EFF_FLAG if msg.is_extended_id else 0)
-            if not self.model.local_send(member, _CAN_FRAME.pack(can_id, msg.dlc,
-                                                                 bytes(msg.data).ljust(8, b"\0"))):
+        def send_frame(arbitration_id: int, data: bytes, extended: bool, member=member):
+            can_id = arbitration_id | CAN_EFF_FLAG if extended else arbitration_id
+            if not local_send(member, pack(can_id, len(data), data)):
                 raise can.CanOperationError(member.rejected)
 
-        node.attach(send)
+        def send(msg: can.Message):
+            send_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
+
+        node.attach(send, send_frame)
         self.nodes.append(entry)
 
     def _reschedule(self, entry) -> None:

@@ -26,13 +26,17 @@ class _PeriodicNode:
             raise ValueError(f"sensor period must be positive, got {period!r}")
         self.period, self.phase = float(period), float(phase)
         self._send = send
+        self._send_frame = None
         self._next: float | None = None
         self.counter = 0
         self.frames_sent = 0
         self.send_errors = 0
 
-    def attach(self, send) -> None:
+    def attach(self, send, send_frame=None) -> None:
+        """``send(msg)`` puts a frame on the bus; ``send_frame(arbitration_id, data,
+        is_extended_id)`` (optional) the same without a ``can.Message`` per frame."""
         self._send = send
+        self._send_frame = send_frame
 
     def handle(self, msg, now: float) -> None:      # sensors listen to nothing
         pass
@@ -46,9 +50,13 @@ class _PeriodicNode:
             self._next = self._start
         if now < self._next:
             return
+        send_frame = self._send_frame
         for arb, data in self._frames(now):
             try:
-                self._send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+                if send_frame is not None:
+                    send_frame(arb, data, False)
+                else:
+                    self._send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
                 self.frames_sent += 1
             except can.CanError:
                 self.send_errors += 1
