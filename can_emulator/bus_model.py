@@ -938,9 +938,13 @@ class BusModel:
 
     def _run_due_lockstep(self, max_steps: int) -> None:
         """Lockstep: run everything due, advance virtual time while every member waits."""
+        # (the per-frame path: _may_advance and _next_event inlined; one pass per instant)
         events = self.events
         remote = self.remote
+        by_id = self.by_id
+        config = self.config
         pop = heapq.heappop
+        no_deadline = bp.NO_DEADLINE
         for _ in range(max_steps):
             now = self.vnow
             progressed = False
@@ -958,20 +962,47 @@ class BusModel:
                 else:
                     self._complete(*data)
                 progressed = True
+            # may virtual time move (_may_advance)? and the earliest remote deadline
+            advance = bool(by_id) and self.joined_ever >= config.start_members
+            connected = self._n_local > 0
+            deadline = no_deadline
             if remote:
-                for m in list(remote.values()):
+                for m in remote.values():
                     w = m.waiting
-                    if w is not None and w[0] <= now:
-                        m.waiting = None
-                        self._wake(m, now)
+                    if w is None:
+                        advance = False
+                    elif w[0] <= now:
+                        for m in list(remote.values()):
+                            w = m.waiting
+                            if w is not None and w[0] <= now:
+                                m.waiting = None
+                                self._wake(m, now)
                         progressed = True
-            advance = self._may_advance()
+                        advance = False     # (recomputed on the next pass)
+                        break
+                    else:
+                        if w[0] < deadline:
+                            deadline = w[0]
+                        connected = connected or not m.leaving
+            advance = advance and connected
             if advance and self.busy_until <= now and self._arbitrate(now):
-                continue
+                if (events and events[0][0] <= now) or self.faults.corrupt:
+                    continue
+                # a frame started (the bus is busy) and nothing is due at this instant, nor can
+                # membership or waits have changed (only a corrupted frame's error handling
+                # could): the next pass would only advance to the next event; do it here
+                progressed = False
             if progressed:
                 continue
             if advance:
-                t = self._next_event()
+                t = events[0][0] if events else None
+                if self._queued or self.babbler is not None:
+                    ready = self._earliest_ready()
+                    if ready is not None:
+                        a = ready if ready > self.busy_until else self.busy_until
+                        t = a if t is None or a < t else t
+                if deadline != no_deadline and (t is None or deadline < t):
+                    t = deadline
                 if t is not None and t > now:
                     self.vnow = t
                     continue
