@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import json
 import os
 import pstats
 import sys
@@ -99,6 +100,8 @@ def main(argv=None) -> int:
     load = os.getloadavg()
     with tempfile.TemporaryDirectory() as d:
         s, _ = _cosim(fmu, Path(d) / "run", a.seconds)
+        tick_file = Path(d) / "run" / "controller.csv.summary.json"
+        tick = json.loads(tick_file.read_text()) if tick_file.is_file() else None
         plant_sps = _plant_only(fmu, a.seconds)
         s2, prof = _cosim(fmu, Path(d) / "prof", min(2.0, a.seconds), profile=True)
     rtf = s["real_time_factor"]
@@ -114,6 +117,16 @@ def main(argv=None) -> int:
     periods = a.seconds / 0.005
     print(f"per 5 ms control period: {1e6 * s['wall_time_s'] / periods:.0f} us wall, master "
           f"{1e6 * s['master_cpu_time_s'] / periods:.0f} us CPU")
+    print(f"CPU per simulated second (less sensitive to load than wall time): master "
+          f"{s['master_cpu_time_s'] / a.seconds:.3f} s, controller "
+          f"{ctrl.get('cpu_time_s', float('nan')) / a.seconds:.3f} s (incl. its start-up)")
+    if tick:
+        ph = tick["phase_us"]
+        print(f"controller tick (its own summary, mean wall us per tick): "
+              f"{tick['tick_us']['mean']:.0f} = receive {ph['receive']['mean']:.0f} + compute "
+              f"{tick['compute_us']['mean']:.0f} + pack/send {ph['pack_send']['mean']:.0f} + log "
+              f"{ph['log']['mean']:.0f}; busy {tick['tick_us']['mean'] * 200e-6:.3f} s per "
+              f"simulated second")
     print(f"where the master's time goes (cProfile of {s2['simulated_time_s']:g} s, own time per "
           f"simulated second, inflated by the profiler):")
     for name, sec in _breakdown(prof, s2["simulated_time_s"]):
