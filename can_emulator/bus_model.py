@@ -380,11 +380,11 @@ class BusModel:
         if m.state == "bus_off":
             self._reject(m, "bus_off", "frame rejected: controller is bus-off")
             return
-        if m.occupancy() >= m.tx_queue_len and not self.lockstep:
+        if len(m.queue) + m.on_wire >= m.tx_queue_len and not self.lockstep:
             # realtime: a frame sent after the end of one of this member's frames finds that slot
             # free, even when this datagram is read before the loop has run the completion
             self._complete_until(min(max(t_ns, 0), self.now()))
-        if m.occupancy() >= m.tx_queue_len:
+        if len(m.queue) + m.on_wire >= m.tx_queue_len:   # (= m.occupancy(), inlined)
             hint = ""
             if self.lockstep and m.waiting is None and not m.local:
                 # time cannot move while it runs, so its queue cannot drain: a program that
@@ -602,8 +602,8 @@ class BusModel:
 
     def _earliest_ready(self) -> int | None:
         t = None
-        for m in self._senders():
-            if not m.on_wire:
+        for m in self._queued:    # (no pruning here: _arbitrate's _senders() does it)
+            if m.queue and not m.on_wire:
                 q = m.queue[0].queued_ns
                 t = q if t is None or q < t else t
         if self.babbler is not None:
