@@ -56,6 +56,7 @@ from .frame_timing import (
 
 log = logging.getLogger("can_emulator.bus")
 _CAN_FRAME_UNPACK = CAN_FRAME.unpack
+_CAN_FRAME_PACK = CAN_FRAME.pack
 
 DEFAULT_BITRATE = 1_000_000
 DEFAULT_TX_QUEUE_LEN = 10     # like a Linux CAN netdev's txqueuelen
@@ -132,26 +133,43 @@ class BusConfig:
 
 class FrameInfo:
     """What the bus needs of a frame, computed once (frames repeat: the server caches these by
-    their 16 wire bytes): its bit length, durations at the bus's bitrate, arbitration field."""
+    their 16 wire bytes): its bit length, durations at the bus's bitrate, arbitration field.
+    ``frame`` (the :class:`Frame`) is made when asked for."""
 
-    __slots__ = ("frame", "packed", "bits", "arb", "eof_ns", "dur_ns", "extended", "ident")
+    __slots__ = ("_frame", "can_id", "dlc", "data", "packed", "bits", "arb", "eof_ns", "dur_ns",
+                 "extended", "ident")
 
     def __init__(self, frame: Frame, bitrate: int, bits: int | None = None):
-        # (the per-frame path of every distinct frame: no detours through Frame's properties;
-        # the frame was validated when it was made; ``bits`` when already known)
-        self.frame = frame
-        can_id = frame.can_id
-        self.packed = frame.pack()
+        self._set(frame.can_id, frame.dlc, frame.data, frame.pack(), bitrate, bits)
+        self._frame = frame
+
+    def _set(self, can_id: int, dlc: int, data: bytes, packed: bytes, bitrate: int,
+             bits: int | None) -> None:
+        # (the per-frame path of every distinct frame; the frame is valid; ``bits`` if known)
+        self._frame = None
+        self.can_id = can_id
+        self.dlc = dlc
+        self.data = data
+        self.packed = packed
         self.extended = extended = bool(can_id & CAN_EFF_FLAG)
         remote = bool(can_id & CAN_RTR_FLAG)
         self.ident = ident = can_id & (CAN_EFF_MASK if extended else CAN_SFF_MASK)
         if bits is None:
-            bits = exact_frame_bits(ident, extended, remote, frame.dlc, frame.data)
+            bits = exact_frame_bits(ident, extended, remote, dlc, data)
         self.bits = bits
         self.arb = arbitration_key(ident, extended, remote)
         half = bitrate // 2
         self.eof_ns = ((bits - EOF_TO_BUS_FREE_BITS) * 1_000_000_000 + half) // bitrate  # SOF
         self.dur_ns = (bits * 1_000_000_000 + half) // bitrate   # to end of EOF; to bus free
+
+    @property
+    def frame(self) -> Frame:
+        if self._frame is None:
+            self._frame = Frame(self.can_id, self.dlc, self.data)
+        return self._frame
+
+
+_new_info = FrameInfo.__new__
 
 
 def _frame_info(payload: bytes, bitrate: int) -> FrameInfo:
@@ -162,18 +180,20 @@ def _frame_info(payload: bytes, bitrate: int) -> FrameInfo:
         unpack_frame(payload)   # raises the precise FrameError
         raise FrameError(f"invalid struct can_frame {payload.hex()}")
     can_id, length, _pad, _res0, _len8, data = _CAN_FRAME_UNPACK(payload)
-    frame = Frame(can_id, length, b"" if can_id & CAN_RTR_FLAG else data[:length])
-    return FrameInfo(frame, bitrate, bits)
+    data = b"" if can_id & CAN_RTR_FLAG else data[:length]
+    info = _new_info(FrameInfo)
+    # the canonical 16 bytes (pad bytes and data past the length zeroed), as Frame.pack gives
+    info._set(can_id, length, data, _CAN_FRAME_PACK(can_id, length, 0, 0, 0, data), bitrate, bits)
+    return info
 
 
 class Pending:
     """A frame in a transmit queue."""
 
-    __slots__ = ("frame", "info", "owner", "seq", "queued_ns", "bits", "key", "attempts")
+    __slots__ = ("info", "owner", "seq", "queued_ns", "bits", "key", "attempts")
 
     def __init__(self, info: FrameInfo, owner, seq: int, queued_ns: int):
         self.info = info
-        self.frame = info.frame
         self.owner = owner
         self.seq = seq
         self.queued_ns = queued_ns
@@ -182,6 +202,10 @@ class Pending:
         # the outcome never depends on which process the OS ran first
         self.key = (info.arb, owner.name, owner.id)
         self.attempts = 0
+
+    @property
+    def frame(self) -> Frame:
+        return self.info.frame
 
 
 class Member:
@@ -649,9 +673,11 @@ class BusModel:
         return True
 
     def _transmit(self, p: Pending, sof: int) -> None:
-        frame, owner = p.frame, p.owner
+        info, owner = p.info, p.owner
         faults = self.faults
-        hit = faults.applies_to(frame.arbitration_id)
+        # (no frame fault active, the usual case: nothing below draws a random number then)
+        hit = ((faults.corrupt or faults.loss or faults.latency or faults.jitter)
+               and faults.applies_to(info.ident))
         br = self.bitrate
         if hit and faults.corrupt and self.rng.random() < faults.corrupt:
             # A bit error at a random bit of the frame (before the EOF); the error flag follows.
@@ -684,7 +710,6 @@ class BusModel:
             if isinstance(owner, Babbler):
                 owner.next_ns = self.busy_until  # it retries like any controller
             return
-        info = p.info
         eof = sof + info.eof_ns
         self.busy_until = sof + info.dur_ns
         if self._recovering:
@@ -699,7 +724,7 @@ class BusModel:
             owner.queue.popleft()
             owner.on_wire = 1
         packed = info.packed
-        can_id = frame.can_id
+        can_id = info.can_id
         if not self.lockstep:
             # how long before its end of frame the server hands a frame out (realtime)
             self.stats.send_lead.add(eof - self.now())
@@ -723,7 +748,8 @@ class BusModel:
             self.stats.lost += 1
         # one event delivers at the end of frame, then completes the frame (deliveries first,
         # as separate events pushed before the completion would)
-        self._push_event(eof, "eof", (p, sof, eof, at_eof))
+        self.event_seq += 1
+        heapq.heappush(self.events, (eof, self.event_seq, "eof", (p, sof, eof, at_eof)))
 
     def _route(self, owner, can_id: int) -> list:
         """Who receives a frame of ``owner`` with ``can_id``: [(member, FRAME flags)], by
@@ -1066,7 +1092,7 @@ class BusModel:
             eof = sof + info.eof_ns
             if eof >= other_deadline:
                 break
-            owner, can_id = best.owner, best.frame.can_id
+            owner, can_id = best.owner, best.info.can_id
             route = routes.get((owner.id, can_id))
             if route is None:
                 route = routes[(owner.id, can_id)] = self._spec_route(owner, can_id, runner)

@@ -426,7 +426,6 @@ class CoSimulation:
 
     # -- traffic ---------------------------------------------------------------------------------
     def _on_frame_done(self, info, sof: int, eof: int, owner) -> None:
-        frame = info.frame
         self._frames.append((eof, info.packed))
         self.timeline_t.append(eof)
         self.timeline_id.append(info.ident)
@@ -434,8 +433,8 @@ class CoSimulation:
             ident = info.ident
             if ident in self._motor_ids:
                 self._last_cmd_eof[ident] = eof
-            elif ident == self._reply_id and frame.dlc >= 1:
-                mid = frame.data[0]
+            elif ident == self._reply_id and info.dlc >= 1:
+                mid = info.data[0]
                 t0 = self._last_cmd_eof.pop(mid, None)
                 if t0 is not None:
                     self._latency.add(eof - t0)
