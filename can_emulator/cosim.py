@@ -202,6 +202,9 @@ class CoSimulation:
                 self.in_gain.append(vb.gain)
                 self.in_bias.append(vb.bias)
             self.motors.append(port)
+        # every input in the FMU's own unit already (gain 1, bias 0: the usual wiring): the
+        # command vector goes to the FMU as it is (no arithmetic per step)
+        self.in_identity = all(g == 1.0 for g in self.in_gain) and all(b == 0.0 for b in self.in_bias)
         self.in_gain = np.array(self.in_gain, float)
         self.in_bias = np.array(self.in_bias, float)
         self.u_si = np.zeros(len(self.inputs))
@@ -338,11 +341,14 @@ class CoSimulation:
 
     def command_changed(self, port: MotorPort) -> None:
         if port.binding.interface == "setpoint":
+            slots = port.__dict__.get("cmd_slots")
+            if slots is None:    # (setpoint field k -> input j, worked out once)
+                slots = port.cmd_slots = [(k, port.in_idx[q]) for k, q in enumerate(_MIT_COMMAND)
+                                          if q in port.in_idx]
             u = self.u_si
-            for q, v in zip(_MIT_COMMAND, port.setpoint):
-                j = port.in_idx.get(q)
-                if j is not None:
-                    u[j] = v
+            sp = port.setpoint
+            for k, j in slots:
+                u[j] = sp[k]
 
     # -- the FMU's step --------------------------------------------------------------------------
     def _law(self) -> None:
@@ -355,8 +361,14 @@ class CoSimulation:
             port.law_tau = tau
             self.u_si[port.in_idx["tau"]] = tau
 
+    def _fmu_inputs(self) -> np.ndarray:
+        """The command vector in the FMU's units."""
+        if self.in_identity:
+            return self.u_si
+        return self.in_gain * self.u_si + self.in_bias
+
     def _latch_inputs(self) -> None:
-        self.fmu.set_inputs(self.in_gain * self.u_si + self.in_bias)
+        self.fmu.set_inputs(self._fmu_inputs())
 
     def _step(self, t_ns: int) -> None:
         if not self.opt.clock == "lockstep":
@@ -385,7 +397,7 @@ class CoSimulation:
         row = self._chunk[self._row]
         row[0] = t_ns * 1e-9
         row[1:1 + len(self.y)] = self.y
-        row[1 + len(self.y):] = self.in_gain * self.u_si + self.in_bias   # as the FMU gets them
+        row[1 + len(self.y):] = self._fmu_inputs()   # as the FMU gets them
         self._row += 1
         if self._row == len(self._chunk):
             self._flush_signals()

@@ -128,8 +128,8 @@ class FmuPort:
             self._last = ctypes.c_double()
         self.inputs = _split(inputs, self.fmi3, dll, comp, setter=True)
         self.outputs = _split(outputs, self.fmi3, dll, comp, setter=False)
-        self.n_in = sum(len(idx) for idx, _g in self.inputs)
-        self.n_out = sum(len(idx) for idx, _g in self.outputs)
+        self.n_in = sum(g.n for _idx, g in self.inputs)
+        self.n_out = sum(g.n for _idx, g in self.outputs)
 
     # -- per step --------------------------------------------------------------------------------
     def set_inputs(self, values: np.ndarray) -> None:
@@ -138,8 +138,8 @@ class FmuPort:
             if g.view is not None:
                 g.view[:] = values[idx]
             else:
-                for j, i in enumerate(idx):
-                    g.buf[j] = bool(values[i] > 0.5)
+                for j, v in enumerate(values[idx]):
+                    g.buf[j] = bool(v > 0.5)
             self._check(g.call(), g.name)
 
     def read(self, out: np.ndarray) -> np.ndarray:
@@ -213,5 +213,8 @@ def _split(variables, fmi3: bool, dll, comp, setter: bool):
     groups = []
     for kind, idx in kinds.items():
         vrs = [variables[i][1] for i in idx]
-        groups.append((np.array(idx, dtype=np.intp), _Group(fmi3, kind, vrs, dll, comp, setter)))
+        # a contiguous run of indices as a slice (a view, not a gather: the per-step path)
+        sel = (slice(idx[0], idx[-1] + 1) if idx == list(range(idx[0], idx[-1] + 1))
+               else np.array(idx, dtype=np.intp))
+        groups.append((sel, _Group(fmi3, kind, vrs, dll, comp, setter)))
     return groups
