@@ -6,18 +6,22 @@
    the controller joining to the end), with the master's and the controller's CPU time.
 2. The peer, in the same run: the plant-only fmpy loop — the same FMU, the same 1 ms step, the
    same inputs written and every output read per step through fmpy's low-level API, no bus.
-3. Where the master's time goes: a cProfile of a shorter co-simulation, summed by part (bus model,
-   nodes, FMU calls, recording, the socket to the controller), per simulated second.
+3. Where the master's CPU time goes: a second, shorter co-simulation sampled every 0.2 ms of the
+   master's CPU time (``ITIMER_PROF``; unlike cProfile it does not inflate small calls), each
+   sample given to the innermost frame of a known part (bus model incl. its compiled frame
+   length, socket transport, AK80-9 nodes, sensor nodes, FMU calls, master glue), as CPU ms per
+   simulated second. (Linux counts ITIMER_PROF in scheduler ticks: a few hundred samples per
+   run, a few % of resolution.) The controller process reports its own tick phases (its summary
+   JSON).
 
 Usage: python tests/bench/bench_cosim.py [--fmu-dir DIR] [--seconds S]
 """
 from __future__ import annotations
 
 import argparse
-import cProfile
 import json
 import os
-import pstats
+import signal
 import sys
 import tempfile
 import time
@@ -32,20 +36,55 @@ from can_emulator.wiring import load_wiring
 WIRING = Path(__file__).resolve().parents[2] / "can_emulator" / "wirings" / "m03.toml"
 
 
-def _cosim(fmu: Path, out: Path, seconds: float, profile: bool = False):
+def _cosim(fmu: Path, out: Path, seconds: float, sample: bool = False):
     bound = load_wiring(WIRING).bind(fmu_path=fmu)
     values = dict(channel=bound.bus.get("channel") or "m03", interface="can_emulator",
                   duration=f"{seconds:g}", log=str(out / "controller.csv"), run=str(out), seed="0")
     opts = RunOptions(out=out, duration=seconds, controller=bound.controller_command(**values),
                       progress=False, figures=False)
     sim = CoSimulation(bound, fmu, opts)
-    if not profile:
+    if not sample:
         return sim.run(), None
-    prof = cProfile.Profile()
-    prof.enable()
-    s = sim.run()
-    prof.disable()
-    return s, prof
+    sampler = _Sampler()
+    loop = sim._loop
+
+    def sampled_loop(*args):
+        with sampler:
+            return loop(*args)
+    sim._loop = sampled_loop
+    return sim.run(), sampler
+
+
+class _Sampler:
+    """CPU-time sampling of this process (SIGPROF every ``interval`` s of its CPU time): per
+    sample the innermost frame that belongs to a part of PARTS names the part."""
+
+    def __init__(self, interval: float = 1e-3):
+        self.interval = interval
+        self.counts = {name: 0 for name, _keys in PARTS}
+        self.counts["other"] = 0
+        self.n = 0
+
+    def _on_signal(self, _sig, frame):
+        self.n += 1
+        f = frame
+        while f is not None:
+            fname = f.f_code.co_filename
+            for name, keys in PARTS:
+                if any(fname.endswith(k) for k in keys):
+                    self.counts[name] += 1
+                    return
+            f = f.f_back
+        self.counts["other"] += 1
+
+    def __enter__(self):
+        self._old = signal.signal(signal.SIGPROF, self._on_signal)
+        signal.setitimer(signal.ITIMER_PROF, self.interval, self.interval)
+        return self
+
+    def __exit__(self, *exc):
+        signal.setitimer(signal.ITIMER_PROF, 0, 0)
+        signal.signal(signal.SIGPROF, self._old)
 
 
 def _plant_only(fmu: Path, seconds: float) -> float:
@@ -67,28 +106,20 @@ def _plant_only(fmu: Path, seconds: float) -> float:
     return n / dt
 
 
-PARTS = (("waiting for the controller", ("select.select", "select.poll", "poll' of")),
-         ("bus model", ("bus_model.py",)), ("socket transport", ("bus_server.py", "socket")),
-         ("AK80-9 nodes", ("ak_node.py", "ak_protocol.py")), ("sensor nodes", ("sensor_",)),
-         ("FMU calls", ("fmu_port.py",)), ("master glue", ("cosim.py",)),
-         ("python-can Message / log", ("message.py", "canutils.py")),
-         ("numpy", ("numpy",)), ("figures / CSV at the end", ("matplotlib", "_npyio")))
+PARTS = (("bus model (incl. compiled frame length)",
+          ("bus_model.py", "frame_timing.py", "native.py", "can_frame.py", "bus_stats.py",
+           "bus_faults.py")),
+         ("socket transport", ("bus_server.py", "bus_protocol.py", "selectors.py")),
+         ("AK80-9 nodes", ("ak_node.py", "ak_protocol.py")),
+         ("sensor nodes", ("sensor_nodes.py", "sensor_protocol.py")),
+         ("FMU calls", ("fmu_port.py",)),
+         ("master glue (cosim.py: steps, recording, scheduling)", ("cosim.py",)))
 
 
-def _breakdown(prof: cProfile.Profile, sim_s: float) -> list[tuple[str, float]]:
-    st = pstats.Stats(prof)
-    totals = {name: 0.0 for name, _ in PARTS}
-    other = 0.0
-    for (fname, _line, func), (_cc, _nc, tt, _ct, _callers) in st.stats.items():
-        for name, keys in PARTS:
-            if any(k in fname or k in func for k in keys):
-                totals[name] += tt
-                break
-        else:
-            other += tt
-    rows = [(k, v / sim_s) for k, v in totals.items()]
-    rows.append(("other", other / sim_s))
-    return rows
+def _breakdown(sampler: _Sampler, cpu_per_sim_s: float) -> list[tuple[str, float, float]]:
+    """(part, share of the samples, CPU s per simulated second)."""
+    n = max(sampler.n, 1)
+    return [(k, v / n, v / n * cpu_per_sim_s) for k, v in sampler.counts.items()]
 
 
 def main(argv=None) -> int:
@@ -103,7 +134,7 @@ def main(argv=None) -> int:
         tick_file = Path(d) / "run" / "controller.csv.summary.json"
         tick = json.loads(tick_file.read_text()) if tick_file.is_file() else None
         plant_sps = _plant_only(fmu, a.seconds)
-        s2, prof = _cosim(fmu, Path(d) / "prof", min(2.0, a.seconds), profile=True)
+        s2, sampler = _cosim(fmu, Path(d) / "prof", min(3.0, a.seconds), sample=True)
     rtf = s["real_time_factor"]
     ctrl = s["participants"]["controller"]
     print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
@@ -127,10 +158,12 @@ def main(argv=None) -> int:
               f"{tick['compute_us']['mean']:.0f} + pack/send {ph['pack_send']['mean']:.0f} + log "
               f"{ph['log']['mean']:.0f}; busy {tick['tick_us']['mean'] * 200e-6:.3f} s per "
               f"simulated second")
-    print(f"where the master's time goes (cProfile of {s2['simulated_time_s']:g} s, own time per "
-          f"simulated second, inflated by the profiler):")
-    for name, sec in _breakdown(prof, s2["simulated_time_s"]):
-        print(f"  {name:28s} {1e3 * sec:8.1f} ms")
+    cpu2 = s2["master_cpu_time_s"] / s2["simulated_time_s"]
+    print(f"where the master's CPU time goes ({sampler.n} CPU-time samples of a "
+          f"{s2['simulated_time_s']:g} s run, master CPU {cpu2:.3f} s per simulated second; "
+          f"per part CPU ms per simulated second):")
+    for name, share, sec in _breakdown(sampler, cpu2):
+        print(f"  {name:55s} {100 * share:5.1f} %  {1e3 * sec:7.1f} ms")
     return 0
 
 
