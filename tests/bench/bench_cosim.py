@@ -6,7 +6,7 @@
    the controller joining to the end), with the master's and the controller's CPU time.
 2. The peer, in the same run: the plant-only fmpy loop — the same FMU, the same 1 ms step, the
    same inputs written and every output read per step through fmpy's low-level API, no bus.
-3. Where the master's CPU time goes: a second, shorter co-simulation sampled every 0.2 ms of the
+3. Where the master's CPU time goes: a second, shorter co-simulation sampled every ms of the
    master's CPU time (``ITIMER_PROF``; unlike cProfile it does not inflate small calls), each
    sample given to the innermost frame of a known part (bus model incl. its compiled frame
    length, socket transport, AK80-9 nodes, sensor nodes, FMU calls, master glue), as CPU ms per
