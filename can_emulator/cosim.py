@@ -510,6 +510,7 @@ class CoSimulation:
                 ctrl_out = open(out / "controller.out", "w")
                 env = dict(os.environ, **self.opt.controller_env, M03_CAN_DIR=sock_dir,
                            PYTHONUNBUFFERED="1")
+                env["CAN_CONFIG"] = _with_batch_sends(env.get("CAN_CONFIG"))
                 try:
                     proc = subprocess.Popen(self.opt.controller, stdout=ctrl_out,
                                             stderr=subprocess.STDOUT, env=env,
@@ -693,6 +694,22 @@ class CoSimulation:
 # --------------------------------------------------------------------------------------------
 # helpers
 # --------------------------------------------------------------------------------------------
+
+def _with_batch_sends(can_config: str | None) -> str:
+    """python-can's ``CAN_CONFIG`` (JSON of extra ``can.Bus`` arguments, merged by ``can.Bus``)
+    for the controller: lockstep sends batched into its waits (``batch_sends``, see
+    :mod:`can_emulator.interface`: one datagram per control period instead of one per frame)
+    unless it says otherwise. An unreadable CAN_CONFIG is passed on as it is (python-can reports
+    it)."""
+    try:
+        cfg = json.loads(can_config) if can_config else {}
+    except ValueError:
+        return can_config
+    if not isinstance(cfg, dict):
+        return can_config
+    cfg.setdefault("batch_sends", True)
+    return json.dumps(cfg)
+
 
 def _figure_specs(source) -> list[dict]:
     """The wiring's ``[[figure]]`` tables: file, title, ylabel, signals (name patterns), derived

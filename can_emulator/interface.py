@@ -21,12 +21,14 @@ socket with a full receive buffer drops them.
 counters, restart this member's controller automatically that many ms later (0: it stays bus-off
 until :meth:`EmulatorBus.restart_controller`); a restarted controller is error-active again after
 the ISO 11898-1 recovery sequence of 128 × 11 recessive bits on the bus.
-``batch_sends`` (lockstep, default True): the frames a member sends go to the server together
+``batch_sends`` (lockstep, default False): the frames a member sends go to the server together
 with its next wait (``recv`` that blocks, ``bus.clock.sleep``, a control request, ``shutdown``) in
 one datagram; virtual time cannot move while the member runs, so the bus sees exactly what one
-datagram per frame gives (same timestamps, same log), without a server wake-up per frame. A
-member killed before it waits again takes those frames with it (the server never had them: not
-counted ``member_gone``); ``batch_sends=False`` hands each frame over in ``send``.
+datagram per frame gives (same timestamps, same log), without a server wake-up per frame. The
+price: a member killed before it waits again takes those frames with it (the server never had
+them, so they are not counted ``member_gone``); by default each frame reaches the server in
+``send``. The co-simulation master turns it on for the controller it starts (python-can's
+``CAN_CONFIG`` environment variable, which ``can.Bus`` merges into its arguments).
 ``rt_priority`` (realtime: put this process under SCHED_FIFO; measured to cut delivery lateness
 on a loaded machine by an order of magnitude, see the benchmark). ``busy_poll_us`` (realtime,
 default 0): each ``recv`` polls the socket without sleeping for this long before it blocks, so a
@@ -130,7 +132,7 @@ class EmulatorBus(BusABC):
                  control_only: bool = False, rt_priority: int | None = None,
                  tx_latency: float | None = None, busy_poll_us: float = 0,
                  restart_ms: float = 0, rx_queue_len: int = DEFAULT_RX_QUEUE_LEN,
-                 batch_sends: bool = True, **kwargs):
+                 batch_sends: bool = False, **kwargs):
         if fd:
             raise CanInitializationError("can_emulator emulates classical CAN only (fd=True given)")
         if clock is not None and clock not in bp.CLOCKS:

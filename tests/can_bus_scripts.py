@@ -82,8 +82,7 @@ def listener(a) -> int:
 
 
 def die(a) -> int:
-    bus = open_bus(a, name="doomed", tx_queue_len=max(a.frames, 1),
-                   batch_sends=not a.no_batch)
+    bus = open_bus(a, name="doomed", tx_queue_len=max(a.frames, 1), batch_sends=a.batch)
     if a.wait_first:
         bus.recv(None)  # wait for any frame, then flood and die
     if a.sleep_first:
@@ -108,7 +107,7 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=20)
     p.add_argument("--wait-first", action="store_true")
     p.add_argument("--sleep-first", type=float, default=0.0)
-    p.add_argument("--no-batch", action="store_true")   # lockstep: each send() its own datagram
+    p.add_argument("--batch", action="store_true")   # lockstep: sends travel with the next wait
     a = p.parse_args(argv)
     return {"responder": responder, "controller": controller, "listener": listener,
             "die": die}[a.role](a)

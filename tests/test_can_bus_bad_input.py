@@ -172,7 +172,7 @@ def _spawn_doomed(srv, *extra):
 def test_member_dying_with_frames_queued_lockstep():
     with bus_server() as srv:
         ctl = join(srv, control_only=True)
-        p = _spawn_doomed(srv, "--no-batch")   # every send() reaches the server at once
+        p = _spawn_doomed(srv)
         assert p.wait(30) == -9
         # the server sees the dead member's end of stream in its own time (possibly after
         # serving a stats request in the same select round): poll
@@ -198,12 +198,12 @@ def test_member_dying_with_frames_queued_lockstep():
 
 
 def test_member_dying_with_batched_frames_lockstep():
-    """With batch_sends (the lockstep default) frames sent since the last wait travel with the
-    next wait: a member killed before it waits again never had them on the bus (and they are not
-    counted: the server never saw them); the bus goes on for the others."""
+    """With batch_sends=True frames sent since the last wait travel with the next wait: a member
+    killed before it waits again never had them on the bus (and they are not counted: the server
+    never saw them); the bus goes on for the others."""
     with bus_server() as srv:
         ctl = join(srv, control_only=True)
-        p = _spawn_doomed(srv)
+        p = _spawn_doomed(srv, "--batch")
         assert p.wait(30) == -9
         wait_until(lambda: len(ctl.members()) == 0, what="the dead member to be removed")
         stats = ctl.bus_stats()

@@ -457,3 +457,38 @@ def test_unread_frames_are_bounded_by_the_receive_queue():
     with pytest.raises(ValueError, match="rx_queue_len"):
         with bus_server() as srv:
             join(srv, rx_queue_len=0)
+
+
+def test_batched_sends_travel_with_the_next_wait_and_change_nothing_else():
+    """``batch_sends=True`` (lockstep): frames sent go to the server with the member's next wait,
+    one datagram; the server has none of them before that wait, and what the bus does with them
+    (order, end-of-frame timestamps, data) is exactly what one datagram per frame gives."""
+    results = {}
+    for batch in (False, True):
+        with bus_server() as srv:
+            ctl = join(srv, control_only=True)
+            seen = {}
+
+            def tx(bus):
+                for i in range(3):
+                    bus.send(msg(0x22 - i, bytes([i]) * (i + 1)))
+                seen["before_wait"] = next(m["tx_frames"] for m in ctl.members()
+                                           if m["name"] == "tx")
+                bus.clock.sleep(0.001)
+                return next(m["tx_frames"] for m in ctl.members() if m["name"] == "tx")
+
+            def rx(bus):
+                out = []
+                while (m := bus.recv(0.002)) is not None:
+                    out.append((m.timestamp, m.arbitration_id, bytes(m.data)))
+                return out
+
+            after, got = run_members(srv, (tx, {"name": "tx", "batch_sends": batch}),
+                                     (rx, {"name": "rx"}))
+            ctl.shutdown()
+        results[batch] = (seen["before_wait"], after, got)
+    assert results[True][0] == 0            # nothing reached the server before the wait
+    assert results[True][1] == results[False][1] == 3
+    # (one member's queue is FIFO: no arbitration among its own frames)
+    assert len(results[True][2]) == 3 and [g[1] for g in results[True][2]] == [0x22, 0x21, 0x20]
+    assert results[True][2] == results[False][2]

@@ -244,3 +244,26 @@ def test_bus_faults_are_seeded_counted_and_survived(m03_fmu, tmp_path):
     assert missed > 0
     sig = load_signals(a)
     assert sig["base.z"].min() > 0.8 * sig["base.z"][0]
+
+
+def test_controller_gets_batched_sends_through_python_cans_can_config():
+    """The master starts its controller with python-can's CAN_CONFIG asking for batch_sends
+    (lockstep sends travel with the next wait); a setting the user gave is kept."""
+    from can_emulator.cosim import _with_batch_sends
+    assert json.loads(_with_batch_sends(None)) == {"batch_sends": True}
+    assert json.loads(_with_batch_sends('{"bitrate": 500000}')) == {"bitrate": 500000,
+                                                                    "batch_sends": True}
+    assert json.loads(_with_batch_sends('{"batch_sends": false}')) == {"batch_sends": False}
+    assert _with_batch_sends("not json") == "not json"
+    import can.util
+    import os
+    old = os.environ.get("CAN_CONFIG")
+    os.environ["CAN_CONFIG"] = _with_batch_sends(None)
+    try:   # what can.Bus(interface=..., channel=...) in the controller is given
+        assert can.util.load_config(config={"interface": "can_emulator",
+                                            "channel": "m03"})["batch_sends"] is True
+    finally:
+        if old is None:
+            del os.environ["CAN_CONFIG"]
+        else:
+            os.environ["CAN_CONFIG"] = old
