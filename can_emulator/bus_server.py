@@ -10,6 +10,9 @@ hosts in-process members too (the co-simulation master) runs the same server and
 Lockstep batching: a member asleep in ``clock.sleep`` (a wait that no frame ends) cannot look at
 its frames before it wakes, so they are held and handed over together with the WAKE, in one
 datagram (protocol version 2; a version-1 client gets them one datagram each, as they happen).
+The other way (version 3), a member that asked for ``batch_sends`` hands over the frames it sent
+while it ran together with its next WAIT (``WAIT_SENDS``): one datagram per control period
+instead of one per frame, queued as the separate SENDs would have been (time stood still).
 
 The server never blocks on a member: a member that does not read loses frames (counted per member
 as ``rx_overflow``), as a SocketCAN socket with a full receive buffer does.
