@@ -57,7 +57,12 @@ def build(cc: str | None = None) -> Path:
             last = f"{lib.parent}: {exc}"
             continue
         cmd = [cc, *CFLAGS, "-o", tmp, str(SOURCE)]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+        except OSError as exc:
+            os.unlink(tmp)
+            raise NativeBuildError(f"cannot run the C compiler {cc!r} to build {LIB_NAME} "
+                                   f"({exc}): install one or set CC, then run `make`") from None
         if proc.returncode != 0:
             os.unlink(tmp)
             raise NativeBuildError(f"building {lib} failed ({shlex.join(cmd)}):\n{proc.stderr}")

@@ -236,3 +236,13 @@ def test_packed_frames_equal_a_bit_serial_transmitter_and_invalid_ones_are_refus
     assert can_frame_bits(struct.pack("=IB3x8s", 0x123, 9, b"")) == -2        # length > 8
     assert can_frame_bits(struct.pack("=IB3x8s", 0x800, 1, b"")) == -3        # 12-bit ID, SFF
     assert can_frame_bits(struct.pack("=IB3x8s", 0x80000000 | 0x1FFFFFFF, 0, b"")) == 74
+
+
+def test_missing_c_compiler_is_a_clear_error(monkeypatch):
+    """The compiled frame length cannot be built without a C compiler: the error says so and
+    what to do (the library already built is left alone)."""
+    from can_emulator import native
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    with pytest.raises(native.NativeBuildError, match="C compiler.*make"):
+        native.build()
+    assert native.library_path().is_file()
