@@ -47,12 +47,16 @@ from .bus_stats import BusStats, write_json
 from .can_frame import (
     CAN_ERR_BUSERROR, CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE,
     CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_PROT, CAN_ERR_PROT_BIT, CAN_ERR_RESTARTED,
-    CAN_RTR_FLAG, CAN_SFF_MASK, Acceptance, Frame, FrameError,
+    CAN_FRAME, CAN_MTU, CAN_RTR_FLAG, CAN_SFF_MASK, Acceptance, Frame, FrameError,
     error_frame, make_frame, unpack_frame,
 )
-from .frame_timing import ERROR_FRAME_BITS, arbitration_key, bits_to_ns, exact_frame_bits
+from .frame_timing import (
+    ERROR_FRAME_BITS, arbitration_key, bits_to_ns, can_frame_bits, exact_frame_bits,
+)
 
 log = logging.getLogger("can_emulator.bus")
+_CAN_FRAME_UNPACK = CAN_FRAME.unpack
+_CAN_FRAME_PACK = CAN_FRAME.pack
 
 DEFAULT_BITRATE = 1_000_000
 DEFAULT_TX_QUEUE_LEN = 10     # like a Linux CAN netdev's txqueuelen
@@ -129,34 +133,67 @@ class BusConfig:
 
 class FrameInfo:
     """What the bus needs of a frame, computed once (frames repeat: the server caches these by
-    their 16 wire bytes): its bit length, durations at the bus's bitrate, arbitration field."""
+    their 16 wire bytes): its bit length, durations at the bus's bitrate, arbitration field.
+    ``frame`` (the :class:`Frame`) is made when asked for."""
 
-    __slots__ = ("frame", "packed", "bits", "arb", "eof_ns", "dur_ns", "extended", "ident")
+    __slots__ = ("_frame", "can_id", "dlc", "data", "packed", "bits", "arb", "eof_ns", "dur_ns",
+                 "extended", "ident")
 
-    def __init__(self, frame: Frame, bitrate: int):
-        # (the per-frame path of every distinct frame: no detours through Frame's properties;
-        # the frame was validated when it was made)
-        self.frame = frame
-        can_id = frame.can_id
-        self.packed = frame.pack()
+    def __init__(self, frame: Frame, bitrate: int, bits: int | None = None):
+        self._set(frame.can_id, frame.dlc, frame.data, frame.pack(), bitrate, bits)
+        self._frame = frame
+
+    def _set(self, can_id: int, dlc: int, data: bytes, packed: bytes, bitrate: int,
+             bits: int | None) -> None:
+        # (the per-frame path of every distinct frame; the frame is valid; ``bits`` if known)
+        self._frame = None
+        self.can_id = can_id
+        self.dlc = dlc
+        self.data = data
+        self.packed = packed
         self.extended = extended = bool(can_id & CAN_EFF_FLAG)
         remote = bool(can_id & CAN_RTR_FLAG)
         self.ident = ident = can_id & (CAN_EFF_MASK if extended else CAN_SFF_MASK)
-        self.bits = bits = exact_frame_bits(ident, extended, remote, frame.dlc, frame.data)
+        if bits is None:
+            bits = exact_frame_bits(ident, extended, remote, dlc, data)
+        self.bits = bits
         self.arb = arbitration_key(ident, extended, remote)
         half = bitrate // 2
         self.eof_ns = ((bits - EOF_TO_BUS_FREE_BITS) * 1_000_000_000 + half) // bitrate  # SOF
         self.dur_ns = (bits * 1_000_000_000 + half) // bitrate   # to end of EOF; to bus free
 
+    @property
+    def frame(self) -> Frame:
+        if self._frame is None:
+            self._frame = Frame(self.can_id, self.dlc, self.data)
+        return self._frame
+
+
+_new_info = FrameInfo.__new__
+
+
+def _frame_info(payload: bytes, bitrate: int) -> FrameInfo:
+    """The FrameInfo of a member's 16-byte ``struct can_frame``; FrameError naming what is wrong
+    with a frame the bus cannot carry. Validation and length in one compiled call."""
+    bits = can_frame_bits(payload) if len(payload) == CAN_MTU else -1
+    if bits < 0:
+        unpack_frame(payload)   # raises the precise FrameError
+        raise FrameError(f"invalid struct can_frame {payload.hex()}")
+    can_id, length, _pad, _res0, _len8, data = _CAN_FRAME_UNPACK(payload)
+    data = b"" if can_id & CAN_RTR_FLAG else data[:length]
+    info = _new_info(FrameInfo)
+    # the canonical 16 bytes (pad bytes and data past the length zeroed), as Frame.pack gives
+    info._set(can_id, length, data, _CAN_FRAME_PACK(can_id, length, 0, 0, 0, data), bitrate, bits)
+    return info
+
 
 class Pending:
     """A frame in a transmit queue."""
 
-    __slots__ = ("frame", "info", "owner", "seq", "queued_ns", "bits", "key", "attempts")
+    __slots__ = ("info", "owner", "seq", "queued_ns", "bits", "key", "attempts")
 
     def __init__(self, info: FrameInfo, owner, seq: int, queued_ns: int):
         self.info = info
-        self.frame = info.frame
         self.owner = owner
         self.seq = seq
         self.queued_ns = queued_ns
@@ -165,6 +202,10 @@ class Pending:
         # the outcome never depends on which process the OS ran first
         self.key = (info.arb, owner.name, owner.id)
         self.attempts = 0
+
+    @property
+    def frame(self) -> Frame:
+        return self.info.frame
 
 
 class Member:
@@ -353,7 +394,7 @@ class BusModel:
         info = self._frame_cache.get(payload)
         if info is None:
             try:
-                info = FrameInfo(unpack_frame(payload), self.bitrate)
+                info = _frame_info(payload, self.bitrate)
             except FrameError as exc:
                 self._reject(m, "invalid_frame", f"frame rejected: {exc}")
                 return
@@ -363,11 +404,11 @@ class BusModel:
         if m.state == "bus_off":
             self._reject(m, "bus_off", "frame rejected: controller is bus-off")
             return
-        if m.occupancy() >= m.tx_queue_len and not self.lockstep:
+        if len(m.queue) + m.on_wire >= m.tx_queue_len and not self.lockstep:
             # realtime: a frame sent after the end of one of this member's frames finds that slot
             # free, even when this datagram is read before the loop has run the completion
             self._complete_until(min(max(t_ns, 0), self.now()))
-        if m.occupancy() >= m.tx_queue_len:
+        if len(m.queue) + m.on_wire >= m.tx_queue_len:   # (= m.occupancy(), inlined)
             hint = ""
             if self.lockstep and m.waiting is None and not m.local:
                 # time cannot move while it runs, so its queue cannot drain: a program that
@@ -585,8 +626,8 @@ class BusModel:
 
     def _earliest_ready(self) -> int | None:
         t = None
-        for m in self._senders():
-            if not m.on_wire:
+        for m in self._queued:    # (no pruning here: _arbitrate's _senders() does it)
+            if m.queue and not m.on_wire:
                 q = m.queue[0].queued_ns
                 t = q if t is None or q < t else t
         if self.babbler is not None:
@@ -632,9 +673,11 @@ class BusModel:
         return True
 
     def _transmit(self, p: Pending, sof: int) -> None:
-        frame, owner = p.frame, p.owner
+        info, owner = p.info, p.owner
         faults = self.faults
-        hit = faults.applies_to(frame.arbitration_id)
+        # (no frame fault active, the usual case: nothing below draws a random number then)
+        hit = ((faults.corrupt or faults.loss or faults.latency or faults.jitter)
+               and faults.applies_to(info.ident))
         br = self.bitrate
         if hit and faults.corrupt and self.rng.random() < faults.corrupt:
             # A bit error at a random bit of the frame (before the EOF); the error flag follows.
@@ -667,7 +710,6 @@ class BusModel:
             if isinstance(owner, Babbler):
                 owner.next_ns = self.busy_until  # it retries like any controller
             return
-        info = p.info
         eof = sof + info.eof_ns
         self.busy_until = sof + info.dur_ns
         if self._recovering:
@@ -682,7 +724,7 @@ class BusModel:
             owner.queue.popleft()
             owner.on_wire = 1
         packed = info.packed
-        can_id = frame.can_id
+        can_id = info.can_id
         if not self.lockstep:
             # how long before its end of frame the server hands a frame out (realtime)
             self.stats.send_lead.add(eof - self.now())
@@ -706,7 +748,8 @@ class BusModel:
             self.stats.lost += 1
         # one event delivers at the end of frame, then completes the frame (deliveries first,
         # as separate events pushed before the completion would)
-        self._push_event(eof, "eof", (p, sof, eof, at_eof))
+        self.event_seq += 1
+        heapq.heappush(self.events, (eof, self.event_seq, "eof", (p, sof, eof, at_eof)))
 
     def _route(self, owner, can_id: int) -> list:
         """Who receives a frame of ``owner`` with ``can_id``: [(member, FRAME flags)], by
@@ -921,9 +964,13 @@ class BusModel:
 
     def _run_due_lockstep(self, max_steps: int) -> None:
         """Lockstep: run everything due, advance virtual time while every member waits."""
+        # (the per-frame path: _may_advance and _next_event inlined; one pass per instant)
         events = self.events
         remote = self.remote
+        by_id = self.by_id
+        config = self.config
         pop = heapq.heappop
+        no_deadline = bp.NO_DEADLINE
         for _ in range(max_steps):
             now = self.vnow
             progressed = False
@@ -941,20 +988,47 @@ class BusModel:
                 else:
                     self._complete(*data)
                 progressed = True
+            # may virtual time move (_may_advance)? and the earliest remote deadline
+            advance = bool(by_id) and self.joined_ever >= config.start_members
+            connected = self._n_local > 0
+            deadline = no_deadline
             if remote:
-                for m in list(remote.values()):
+                for m in remote.values():
                     w = m.waiting
-                    if w is not None and w[0] <= now:
-                        m.waiting = None
-                        self._wake(m, now)
+                    if w is None:
+                        advance = False
+                    elif w[0] <= now:
+                        for m in list(remote.values()):
+                            w = m.waiting
+                            if w is not None and w[0] <= now:
+                                m.waiting = None
+                                self._wake(m, now)
                         progressed = True
-            advance = self._may_advance()
+                        advance = False     # (recomputed on the next pass)
+                        break
+                    else:
+                        if w[0] < deadline:
+                            deadline = w[0]
+                        connected = connected or not m.leaving
+            advance = advance and connected
             if advance and self.busy_until <= now and self._arbitrate(now):
-                continue
+                if (events and events[0][0] <= now) or self.faults.corrupt:
+                    continue
+                # a frame started (the bus is busy) and nothing is due at this instant, nor can
+                # membership or waits have changed (only a corrupted frame's error handling
+                # could): the next pass would only advance to the next event; do it here
+                progressed = False
             if progressed:
                 continue
             if advance:
-                t = self._next_event()
+                t = events[0][0] if events else None
+                if self._queued or self.babbler is not None:
+                    ready = self._earliest_ready()
+                    if ready is not None:
+                        a = ready if ready > self.busy_until else self.busy_until
+                        t = a if t is None or a < t else t
+                if deadline != no_deadline and (t is None or deadline < t):
+                    t = deadline
                 if t is not None and t > now:
                     self.vnow = t
                     continue
@@ -1018,7 +1092,7 @@ class BusModel:
             eof = sof + info.eof_ns
             if eof >= other_deadline:
                 break
-            owner, can_id = best.owner, best.frame.can_id
+            owner, can_id = best.owner, best.info.can_id
             route = routes.get((owner.id, can_id))
             if route is None:
                 route = routes[(owner.id, can_id)] = self._spec_route(owner, can_id, runner)

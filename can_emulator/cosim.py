@@ -53,6 +53,25 @@ from .tiny_plant import mit_torque
 log = logging.getLogger("can_emulator.cosim")
 
 _CAN_FRAME = struct.Struct("=IB3x8s")
+
+
+class _RxFrame:
+    """A received frame as the in-process nodes read it (the ``can.Message`` attributes they
+    use), without building a ``can.Message`` per frame."""
+
+    __slots__ = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
+                 "is_error_frame", "dlc", "data")
+    is_fd = False
+    is_rx = True
+
+    def __init__(self, timestamp: float, can_id: int, dlc: int, data: bytes):
+        self.timestamp = timestamp
+        ext = self.is_extended_id = bool(can_id & CAN_EFF_FLAG)
+        self.arbitration_id = can_id & (0x1FFFFFFF if ext else 0x7FF)
+        self.is_remote_frame = bool(can_id & CAN_RTR_FLAG)
+        self.is_error_frame = bool(can_id & CAN_ERR_FLAG)
+        self.dlc = dlc
+        self.data = data
 _RAW_FRAME = struct.Struct("=q16s")   # can.frames records: end of frame (ns), struct can_frame
 _MIT_COMMAND = ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")
 GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
@@ -183,6 +202,9 @@ class CoSimulation:
                 self.in_gain.append(vb.gain)
                 self.in_bias.append(vb.bias)
             self.motors.append(port)
+        # every input in the FMU's own unit already (gain 1, bias 0: the usual wiring): the
+        # command vector goes to the FMU as it is (no arithmetic per step)
+        self.in_identity = all(g == 1.0 for g in self.in_gain) and all(b == 0.0 for b in self.in_bias)
         self.in_gain = np.array(self.in_gain, float)
         self.in_bias = np.array(self.in_bias, float)
         self.u_si = np.zeros(len(self.inputs))
@@ -253,25 +275,24 @@ class CoSimulation:
 
         def on_frame(t_ns, packed, flags, entry=entry):
             can_id, dlc, data = _CAN_FRAME.unpack(packed)
-            ext = bool(can_id & CAN_EFF_FLAG)
-            msg = can.Message(timestamp=t_ns * 1e-9,
-                              arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF),
-                              is_extended_id=ext, is_remote_frame=bool(can_id & CAN_RTR_FLAG),
-                              is_error_frame=bool(can_id & CAN_ERR_FLAG), dlc=min(dlc, 8),
-                              data=data[:min(dlc, 8)], check=False)
-            entry["node"].handle(msg, t_ns * 1e-9)
+            dlc = min(dlc, 8)
+            entry["node"].handle(_RxFrame(t_ns * 1e-9, can_id, dlc, data[:dlc]), t_ns * 1e-9)
             self._reschedule(entry)
 
         member = self.model.add_local_member(name, on_frame, filters=filters, err_mask=0)
         entry["member"] = member
+        local_send = self.model.local_send
+        pack = _CAN_FRAME.pack
 
-        def send(msg: can.Message, member=member):
-            can_id = msg.arbitration_id | (CAN_EFF_FLAG if msg.is_extended_id else 0)
-            if not self.model.local_send(member, _CAN_FRAME.pack(can_id, msg.dlc,
-                                                                 bytes(msg.data).ljust(8, b"\0"))):
+        def send_frame(arbitration_id: int, data: bytes, extended: bool, member=member):
+            can_id = arbitration_id | CAN_EFF_FLAG if extended else arbitration_id
+            if not local_send(member, pack(can_id, len(data), data)):
                 raise can.CanOperationError(member.rejected)
 
-        node.attach(send)
+        def send(msg: can.Message):
+            send_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
+
+        node.attach(send, send_frame)
         self.nodes.append(entry)
 
     def _reschedule(self, entry) -> None:
@@ -320,11 +341,14 @@ class CoSimulation:
 
     def command_changed(self, port: MotorPort) -> None:
         if port.binding.interface == "setpoint":
+            slots = port.__dict__.get("cmd_slots")
+            if slots is None:    # (setpoint field k -> input j, worked out once)
+                slots = port.cmd_slots = [(k, port.in_idx[q]) for k, q in enumerate(_MIT_COMMAND)
+                                          if q in port.in_idx]
             u = self.u_si
-            for q, v in zip(_MIT_COMMAND, port.setpoint):
-                j = port.in_idx.get(q)
-                if j is not None:
-                    u[j] = v
+            sp = port.setpoint
+            for k, j in slots:
+                u[j] = sp[k]
 
     # -- the FMU's step --------------------------------------------------------------------------
     def _law(self) -> None:
@@ -337,8 +361,14 @@ class CoSimulation:
             port.law_tau = tau
             self.u_si[port.in_idx["tau"]] = tau
 
+    def _fmu_inputs(self) -> np.ndarray:
+        """The command vector in the FMU's units."""
+        if self.in_identity:
+            return self.u_si
+        return self.in_gain * self.u_si + self.in_bias
+
     def _latch_inputs(self) -> None:
-        self.fmu.set_inputs(self.in_gain * self.u_si + self.in_bias)
+        self.fmu.set_inputs(self._fmu_inputs())
 
     def _step(self, t_ns: int) -> None:
         if not self.opt.clock == "lockstep":
@@ -367,7 +397,7 @@ class CoSimulation:
         row = self._chunk[self._row]
         row[0] = t_ns * 1e-9
         row[1:1 + len(self.y)] = self.y
-        row[1 + len(self.y):] = self.in_gain * self.u_si + self.in_bias   # as the FMU gets them
+        row[1 + len(self.y):] = self._fmu_inputs()   # as the FMU gets them
         self._row += 1
         if self._row == len(self._chunk):
             self._flush_signals()
@@ -408,7 +438,6 @@ class CoSimulation:
 
     # -- traffic ---------------------------------------------------------------------------------
     def _on_frame_done(self, info, sof: int, eof: int, owner) -> None:
-        frame = info.frame
         self._frames.append((eof, info.packed))
         self.timeline_t.append(eof)
         self.timeline_id.append(info.ident)
@@ -416,8 +445,8 @@ class CoSimulation:
             ident = info.ident
             if ident in self._motor_ids:
                 self._last_cmd_eof[ident] = eof
-            elif ident == self._reply_id and frame.dlc >= 1:
-                mid = frame.data[0]
+            elif ident == self._reply_id and info.dlc >= 1:
+                mid = info.data[0]
                 t0 = self._last_cmd_eof.pop(mid, None)
                 if t0 is not None:
                     self._latency.add(eof - t0)
@@ -481,6 +510,7 @@ class CoSimulation:
                 ctrl_out = open(out / "controller.out", "w")
                 env = dict(os.environ, **self.opt.controller_env, M03_CAN_DIR=sock_dir,
                            PYTHONUNBUFFERED="1")
+                env["CAN_CONFIG"] = _with_batch_sends(env.get("CAN_CONFIG"))
                 try:
                     proc = subprocess.Popen(self.opt.controller, stdout=ctrl_out,
                                             stderr=subprocess.STDOUT, env=env,
@@ -664,6 +694,22 @@ class CoSimulation:
 # --------------------------------------------------------------------------------------------
 # helpers
 # --------------------------------------------------------------------------------------------
+
+def _with_batch_sends(can_config: str | None) -> str:
+    """python-can's ``CAN_CONFIG`` (JSON of extra ``can.Bus`` arguments, merged by ``can.Bus``)
+    for the controller: lockstep sends batched into its waits (``batch_sends``, see
+    :mod:`can_emulator.interface`: one datagram per control period instead of one per frame)
+    unless it says otherwise. An unreadable CAN_CONFIG is passed on as it is (python-can reports
+    it)."""
+    try:
+        cfg = json.loads(can_config) if can_config else {}
+    except ValueError:
+        return can_config
+    if not isinstance(cfg, dict):
+        return can_config
+    cfg.setdefault("batch_sends", True)
+    return json.dumps(cfg)
+
 
 def _figure_specs(source) -> list[dict]:
     """The wiring's ``[[figure]]`` tables: file, title, ylabel, signals (name patterns), derived
