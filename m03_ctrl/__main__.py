@@ -71,8 +71,16 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--config", default="m03",
                     help="config file, or the name of a shipped one: m03 (default), joint_bench, "
                          "single_motor")
-    ap.add_argument("--task", choices=["squat", "hold"], default="squat",
-                    help="squat-stand from the ready pose (default), or hold a pose")
+    ap.add_argument("--task", choices=["squat", "hold", "walk"], default="squat",
+                    help="squat-stand from the ready pose (default), hold a pose, or walk "
+                         "(m03_ctrl/walking.py)")
+    ap.add_argument("--velocity", type=float, default=0.15,
+                    help="walk: desired COM velocity m/s (default 0.15; negative walks backward)")
+    ap.add_argument("--steps", type=int, default=20, help="walk: number of steps (default 20)")
+    ap.add_argument("--back-and-forth", action="store_true",
+                    help="walk: the first half of the steps forward, the second half backward")
+    ap.add_argument("--walk-config", default=None,
+                    help="walk: gait/geometry file (default m03_ctrl/configs/walk.toml)")
     ap.add_argument("--controller", default="pd",
                     help="the control law (m03_ctrl.control.CONTROLLERS): pd = constant-gain "
                          "joint PD of eqs. 1-2 (default)")
@@ -119,7 +127,28 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     controller_cls = CONTROLLERS[args.controller]
     kinds = {m.joint: m.kind for m in cfg.motors}
-    if args.task == "squat":
+    walk = None
+    if args.task != "walk" and (args.back_and_forth or args.walk_config):
+        print(f"{PROG}: --back-and-forth/--walk-config apply to --task walk only", file=sys.stderr)
+        return EXIT_USAGE
+    if args.task == "walk":
+        from .walking import load_walk_config, planned_duration, velocity_profile
+        if args.target:
+            print(f"{PROG}: --target applies to --task hold only", file=sys.stderr)
+            return EXIT_USAGE
+        if not (math.isfinite(args.velocity) and abs(args.velocity) <= 0.5) or args.steps < 1:
+            print(f"{PROG}: --velocity must be within +-0.5 m/s and --steps at least 1",
+                  file=sys.stderr)
+            return EXIT_USAGE
+        try:
+            wcfg = load_walk_config(args.walk_config)
+        except ConfigError as exc:
+            print(f"{PROG}: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+        walk = (wcfg, velocity_profile(args.velocity, args.steps, args.back_and_forth))
+        task = None
+        duration = args.duration if args.duration is not None else planned_duration(wcfg, args.steps)
+    elif args.task == "squat":
         if args.target:
             print(f"{PROG}: --target applies to --task hold only", file=sys.stderr)
             return EXIT_USAGE
@@ -154,12 +183,27 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROG}: cannot open {args.interface} channel {args.channel!r}: {exc}",
               file=sys.stderr)
         return EXIT_ERROR
+    if walk is not None:
+        from .walking import WalkingController
+        walk_log = (args.log[:-4] if args.log.endswith(".csv") else args.log) + ".walk.csv" \
+            if args.log else None
+        factory = (lambda jmap: WalkingController(jmap, walk[0], walk[1], period, walk_log,
+                                                    sys.stderr))
+        task_name = "walk"
+    else:
+        factory, task_name = (lambda jmap: controller_cls(jmap, task, gains)), task.name
+    run = None
     try:
-        run = ControllerRun(bus, cfg, lambda jmap: controller_cls(jmap, task, gains),
-                            task.name, duration, period, missing_limit, args.on_fault, args.log)
+        run = ControllerRun(bus, cfg, factory, task_name, duration, period, missing_limit,
+                            args.on_fault, args.log)
         code = run.run()
+    except ConfigError as exc:                       # the walking controller's joint check
+        print(f"{PROG}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     finally:
         bus.shutdown()
+        if hasattr(getattr(run, "controller", None), "close"):
+            run.controller.close()
     summary = run.summary
     summary["interface"], summary["channel"] = args.interface, args.channel
     write_summary(summary, summary_path)

@@ -44,7 +44,7 @@ _GAIT_KEYS = {
     "zmp_offset": (-0.05, 0.15), "zmp_min": (-0.05, 0.15), "zmp_max": (-0.05, 0.15),
     "n_capture": (1, 50), "max_step": (0.0, 0.4), "dcm_feedback": (0.0, 5.0),
     "pitch_gain": (-5.0, 5.0), "pitch_rate_gain": (-2.0, 2.0), "swing_pitch_comp": (0.0, 2.0),
-    "touchdown_height": (0.0, 0.05), "t_final": (0.0, 30.0),
+    "touchdown_height": (-0.05, 0.05), "t_final": (0.0, 30.0),
 }
 
 
@@ -136,11 +136,18 @@ def velocity_profile(velocity: float, steps: int, back_and_forth: bool) -> list[
     return [velocity] * half + [-velocity] * (steps - half)
 
 
+def planned_duration(cfg: WalkConfig, steps: int) -> float:
+    """Settle, ready move, the steps, the final double support, and 0.5 s of holding."""
+    g = cfg.gait
+    return g["t_settle"] + g["t_ready"] + steps * (g["t_ds"] + g["t_ss"]) + g["t_final"] + 0.5
+
+
 class WalkingController:
     """The walking controller; ``profile`` is the desired velocity of each step."""
 
     def __init__(self, jmap, cfg: WalkConfig, profile: list[float], period: float = 0.005,
-                 log_path=None):
+                 log_path=None, err=None):
+        self.err = err
         self.jmap, self.cfg, self.profile = jmap, cfg, list(profile)
         self.geo, self.mm, self.g = cfg.geo, cfg.masses, cfg.gait
         self.period = period
@@ -252,12 +259,15 @@ class WalkingController:
         self._last_dq_ref = {}
         self.u = math.nan
         self.offset_b = 0.0
-        T = self.g["t_ds"] + self.g["t_ss"]
-        self.duration = (self.g["t_settle"] + self.g["t_ready"] + len(self.profile) * T
-                         + self.g["t_final"] + 0.5)
+        self.duration = planned_duration(self.cfg, len(self.profile))
+
+    def _event(self, t, text):
+        self.events.append((t, text))
+        if self.err is not None:
+            print(f"m03_ctrl walk: t={t:.3f} s: {text}", file=self.err, flush=True)
 
     def _to(self, t, phase, why=""):
-        self.events.append((t, f"{self.phase}->{phase}" + (f" ({why})" if why else "")))
+        self._event(t, f"{self.phase}->{phase}" + (f" ({why})" if why else ""))
         self.phase, self._phase_t = phase, t
 
     def _begin_step(self, t, xi_ref):
@@ -315,7 +325,7 @@ class WalkingController:
         self.steps_done += 1
         self.stance = sw
         self.swing_plan = None
-        self.events.append((t, f"touchdown {sw} at {self.foot_x[sw]:+.4f} m ({why})"))
+        self._event(t, f"touchdown {sw} at {self.foot_x[sw]:+.4f} m ({why})")
 
     @property
     def swing(self):
