@@ -98,26 +98,22 @@ class MassModel:
         return self.torso[0] + 2 * (self.thigh[0] + self.shank[0] + self.foot[0])
 
 
-def _rot(a, x, z):
-    c, s = math.cos(a), math.sin(a)
-    return c * x - s * z, s * x + c * z
-
-
 def com_offset(geo: LegGeometry, mm: MassModel, pitch: float, legs):
     """Centre of mass relative to the hip axis (world axes) for the torso at ``pitch`` and
-    ``legs`` = [(hip, knee, ankle), (hip, knee, ankle)]."""
-    m = mm.torso[0]
-    x, z = _rot(pitch, mm.torso[1], mm.torso[2])
-    sx, sz = m * x, m * z
+    ``legs`` = [(hip, knee, ankle), (hip, knee, ankle)] (each part's COM rotated with its link)."""
+    (mt, tx, tz), (m1, x1, z1), (m2, x2, z2), (m3, x3, z3) = mm.torso, mm.thigh, mm.shank, mm.foot
+    c, s = math.cos(pitch), math.sin(pitch)
+    sx, sz = mt * (c * tx - s * tz), mt * (s * tx + c * tz)
+    L1, L2 = geo.thigh, geo.shank
     for hip, knee, ankle in legs:
         a1 = pitch + hip
         a2 = a1 + knee
         a3 = a2 + ankle
-        kx, kz, ax, az, _ = fk_leg(geo, pitch, hip, knee, ankle)
-        for (mi, cx, cz), a, ox, oz in ((mm.thigh, a1, 0.0, 0.0), (mm.shank, a2, kx, kz),
-                                        (mm.foot, a3, ax, az)):
-            px, pz = _rot(a, cx, cz)
-            sx += mi * (ox + px)
-            sz += mi * (oz + pz)
-            m += mi
+        c1, s1, c2, s2, c3, s3 = (math.cos(a1), math.sin(a1), math.cos(a2), math.sin(a2),
+                                  math.cos(a3), math.sin(a3))
+        kx, kz = L1 * s1, -L1 * c1
+        ax, az = kx + L2 * s2, kz - L2 * c2
+        sx += m1 * (c1 * x1 - s1 * z1) + m2 * (kx + c2 * x2 - s2 * z2) + m3 * (ax + c3 * x3 - s3 * z3)
+        sz += m1 * (s1 * x1 + c1 * z1) + m2 * (kz + s2 * x2 + c2 * z2) + m3 * (az + s3 * x3 + c3 * z3)
+    m = mm.total
     return sx / m, sz / m

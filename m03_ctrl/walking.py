@@ -164,6 +164,7 @@ class WalkingController:
         self.step = -1
         self.events: list[tuple[float, str]] = []
         self._log = open(log_path, "w") if log_path else None
+        self._rows, self._logged_phase = 0, None
         if self._log:
             self._log.write(",".join(LOG_COLUMNS) + "\n")
         self.duration = None
@@ -243,7 +244,7 @@ class WalkingController:
         self.com_z = self.g["hip_height"] + cz
         self.w = dcm.omega(self.com_z)
         self._hip_x_ref = hip_x
-        self._com_off = cx
+        self._com_off, self._com_off_valid = cx, False
         x0 = hip_x + cx
         self._seg = (x0, 0.0, x0, 0.0)
         self._ready_plan = {j: Quintic.between(self.ready[j], self.posture[j], self.g["t_ready"])
@@ -383,8 +384,10 @@ class WalkingController:
             x_ref, v_ref, _ = self._lipm(t)
             legs_ref = self._legs(self._last_q_ref)
             cx, _ = com_offset(self.geo, self.mm, 0.0, [legs_ref["l"], legs_ref["r"]])
-            self._com_off = cx
+            dcx = (cx - self._com_off) / self.period if self._com_off_valid else 0.0
+            self._com_off, self._com_off_valid = cx, True
             hx = x_ref - cx
+            v_hip = v_ref - dcx
             self._hip_x_ref = hx
             h = self.g["hip_height"] - self.geo.ankle_height
             dpitch = self.g["pitch_gain"] * self._pitch_f + self.g["pitch_rate_gain"] * rate
@@ -399,7 +402,7 @@ class WalkingController:
                 else:
                     try:
                         qq = list(ik_leg(self.geo, self.foot_x[sd] - hx, -h))
-                        dd = list(joint_rates(self.geo, 0.0, qq, (-v_ref, 0.0, 0.0)))
+                        dd = list(joint_rates(self.geo, 0.0, qq, (-v_hip, 0.0, 0.0)))
                     except Unreachable:
                         qq = [self._last_q_ref[n] for n in names]
                         dd = [0.0, 0.0, 0.0]
@@ -412,13 +415,17 @@ class WalkingController:
         v = self.jmap.to_motor_rate(dq_ref)
         cmds = [MitCommand(pi, vi, kp, kd, 0.0) for pi, vi, kp, kd in zip(p, v, self.kp, self.kd)]
         if self._log:
-            self._log.write(",".join(repr(x) if not isinstance(x, str) else x for x in (
-                t, self.phase, self.stance, self.step, self.steps_done, x_ref, v_ref, xi_ref,
-                x_est, self._dx_est, xi_est, hip_x, hip_z, z_est, pitch, self.u,
-                self.xi_end_des, self.next_foot if self.next_foot is not None else math.nan,
-                self.foot_x["l"], self.foot_x["r"],
-                self.profile[self.step] if 0 <= self.step < len(self.profile) else 0.0)) + "\n")
-            self._log.flush()
+            nf = self.next_foot if self.next_foot is not None else math.nan
+            v_des = self.profile[self.step] if 0 <= self.step < len(self.profile) else 0.0
+            self._log.write(f"{t!r},{self.phase},{self.stance},{self.step},{self.steps_done},"
+                            + ",".join(map(repr, (
+                                x_ref, v_ref, xi_ref, x_est, self._dx_est, xi_est, hip_x, hip_z,
+                                z_est, pitch, self.u, self.xi_end_des, nf, self.foot_x["l"],
+                                self.foot_x["r"], v_des))) + "\n")
+            self._rows += 1
+            if self._rows % LOG_FLUSH_ROWS == 0 or self.phase != self._logged_phase:
+                self._log.flush()
+                self._logged_phase = self.phase
         return ControlOutput(cmds, q_ref, dq_ref, {})
 
     def _after_touchdown(self, t, xi_ref, xi_fb):
@@ -442,6 +449,7 @@ class WalkingController:
             self._log = None
 
 
+LOG_FLUSH_ROWS = 20     # the walking log is flushed every 20 rows (100 ms) and at each phase change
 LOG_COLUMNS = ("t", "phase", "stance", "step", "steps_done", "x_com_ref", "dx_com_ref", "xi_ref",
                "x_com_est", "dx_com_est", "xi_est", "hip_x_est", "hip_z_est", "com_z_est",
                "pitch", "cop_ref", "xi_end_des", "next_foot", "foot_x_l", "foot_x_r", "v_des")
