@@ -55,3 +55,18 @@ bench: fmu shim
 
 clean:
 	rm -rf build results
+
+# Walking experiments (m03_ctrl/walking.py, m03_ctrl/README.md "Walking"): 20 steps forward at
+# 0.15 m/s and 20 steps back-and-forth, each a run folder; the claims (steps from the FMU's
+# contacts, COM velocity at the steps' ends, leg errors) and Figures 12-13 by m03_ctrl.walk_report.
+.PHONY: walk
+WALK_CTRL := {python} -m m03_ctrl --interface {interface} --channel {channel} --task walk \
+    --steps 20 --velocity 0.15 --duration {duration} --log {log}
+walk: fmu
+	$(M03) cosim --wiring can_emulator/wirings/m03.toml --fmu $(FMU_DIR)/m03_fmi3.fmu \
+	    --duration 13 --out results/walk_forward --controller $(WALK_CTRL)
+	$(M03) cosim --wiring can_emulator/wirings/m03.toml --fmu $(FMU_DIR)/m03_fmi3.fmu \
+	    --duration 13 --out results/walk_back_and_forth --controller $(WALK_CTRL) --back-and-forth
+	$(PY) -m m03_ctrl.walk_report results/walk_forward results/walk_back_and_forth \
+	    > results/walk_claims.json
+	@echo "walking claims: results/walk_claims.json"
