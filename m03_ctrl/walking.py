@@ -297,13 +297,22 @@ class WalkingController:
         foot = min(max(foot, a - ms), a + ms)
         self.next_foot = foot
         sw = self.swing
+        h = self.g["hip_height"] - self.geo.ankle_height
         # swing leg: joint quintics lift-off -> apex -> touchdown (eqs. 8-10), the end states
         # from the IK and eq. (7) at the planned hip (the LIPM reference of this step)
         x_mid, v_mid, _ = self._lipm(t + t_left / 2)
         x_end, v_end, _ = self._lipm(t + t_left)
         off = self._com_off
-        h = self.g["hip_height"] - self.geo.ankle_height
         x0 = self.foot_x[sw]
+        # keep the touchdown inside the leg's reach at the planned hip (90 % of the horizontal
+        # reach at this hip height): a clamped step is logged, the walk goes on
+        reach = 0.9 * math.sqrt(max(0.0, (0.999 * (self.geo.thigh + self.geo.shank)) ** 2
+                                    - (h + 0.002) ** 2))
+        hip_end = x_end - off
+        if abs(foot - hip_end) > reach:
+            foot = hip_end + math.copysign(reach, foot - hip_end)
+            self._event(t, f"footstep clamped to the leg's reach: {foot:+.4f} m")
+            self.next_foot = foot
         ax_mid = (x0 + foot) / 2 - (x_mid - off)
         q_mid = ik_leg(self.geo, ax_mid, -h + self.g["clearance"])
         vx_rel_mid = 1.5 * (foot - x0) / t_left - v_mid       # quintic-like peak foot speed
