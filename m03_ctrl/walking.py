@@ -258,6 +258,7 @@ class WalkingController:
         self.xi_end_des = math.nan
         self._last_q_ref = dict(self.ready)
         self._last_dq_ref = {}
+        self._land_bias = 0.0
         self.u = math.nan
         self.offset_b = 0.0
         self.duration = planned_duration(self.cfg, len(self.profile))
@@ -288,7 +289,7 @@ class WalkingController:
         self._new_segment(t, u)
         self._to(t, DOUBLE, f"step {k}, stance {self.stance}, cop {u - a:+.4f} m")
 
-    def _lift(self, t, xi_fb):
+    def _lift(self, t, xi_fb, hip_z):
         """Double support -> lifting the swing leg: the next footstep from the DCM offset."""
         a = self.foot_x[self.stance]
         t_left = self.g["t_ss"]
@@ -300,7 +301,6 @@ class WalkingController:
         h = self.g["hip_height"] - self.geo.ankle_height
         # swing leg: joint quintics lift-off -> apex -> touchdown (eqs. 8-10), the end states
         # from the IK and eq. (7) at the planned hip (the LIPM reference of this step)
-        x_mid, v_mid, _ = self._lipm(t + t_left / 2)
         x_end, v_end, _ = self._lipm(t + t_left)
         off = self._com_off
         x0 = self.foot_x[sw]
@@ -313,29 +313,48 @@ class WalkingController:
             foot = hip_end + math.copysign(reach, foot - hip_end)
             self._event(t, f"footstep clamped to the leg's reach: {foot:+.4f} m")
             self.next_foot = foot
-        ax_mid = (x0 + foot) / 2 - (x_mid - off)
-        q_mid = ik_leg(self.geo, ax_mid, -h + self.g["clearance"])
-        vx_rel_mid = 1.5 * (foot - x0) / t_left - v_mid       # quintic-like peak foot speed
-        dq_mid = joint_rates(self.geo, 0.0, q_mid, (vx_rel_mid, 0.0, 0.0))
-        q_end = ik_leg(self.geo, foot - (x_end - off), -h - 0.002)
-        dq_end = joint_rates(self.geo, 0.0, q_end, (-v_end, -0.05, 0.0))
+        # via points of the sole (fraction of the swing, fraction of the way, height above the
+        # floor, world foot velocity x, z): the apex, a pre-landing point (the foot stays up
+        # until late, so the descent and the contact come at the planned time), touchdown
+        # aim corrected by the landing overshoot (along the step) learnt from the previous
+        # touchdowns: the foot lands a few mm beyond its IK target (joint sag, the contact)
+        self._step_sign = 1.0 if foot >= x0 else -1.0
+        c, d = self.g["clearance"], foot - self._step_sign * self._land_bias - x0
+        vias = [(0.5, 0.5, c, 1.5 * d / t_left, 0.0),
+                (0.8, 0.95, c / 3, 0.25 * d / t_left, -(c / 3) / (0.2 * t_left)),
+                (1.0, 1.0, 0.0, 0.0, -0.05)]
+        # heights from the measured hip (the stance leg's sag under the robot's weight lowers it
+        # below hip_height by several mm: a swing planned from hip_height lands early)
+        h_sw = min(h, hip_z - self.geo.ankle_height)
         names = [f"{j}_{sw}" for j in ("hip", "knee", "ankle")]
-        q0 = [self._last_q_ref[n] for n in names]
-        dq0 = [self._last_dq_ref.get(n, 0.0) for n in names]
-        self.swing_plan = [(Quintic.between(q0[i], q_mid[i], t_left / 2, v0=dq0[i], v1=dq_mid[i]),
-                            Quintic.between(q_mid[i], q_end[i], t_left / 2, v0=dq_mid[i],
-                                            v1=dq_end[i])) for i in range(3)]
+        qa = [self._last_q_ref[n] for n in names]
+        va = [self._last_dq_ref.get(n, 0.0) for n in names]
+        sa = 0.0
+        segs = []
+        for sf, xf, zf, vx, vz in vias:
+            xh, vh, _ = self._lipm(t + sf * t_left)
+            hip = xh - off
+            qb = ik_leg(self.geo, x0 + xf * d - hip, -h_sw + zf)
+            vb = joint_rates(self.geo, 0.0, qb, (vx - vh, vz, 0.0))
+            dur = (sf - sa) * t_left
+            segs.append([Quintic.between(qa[i], qb[i], dur, v0=va[i], v1=vb[i]) for i in range(3)])
+            qa, va, sa = qb, vb, sf
+        self.swing_plan = segs
         self._to(t, SINGLE, f"lift {sw}, next foot {foot:+.4f} m")
 
     def _touchdown(self, t, legs, pitch, why):
         sw = self.swing
         ax_sw = fk_leg(self.geo, pitch, *legs[sw])[2]
         ax_st = fk_leg(self.geo, pitch, *legs[self.stance])[2]
-        self.foot_x[sw] = self.foot_x[self.stance] - ax_st + ax_sw
+        measured = self.foot_x[self.stance] - ax_st + ax_sw
+        self.foot_x[sw] = measured        # odometry: the landed foot where the kinematics put it
+        if self.next_foot is not None:
+            self._land_bias += LAND_BIAS_GAIN * (measured - self.next_foot) * self._step_sign
         self.steps_done += 1
         self.stance = sw
         self.swing_plan = None
-        self._event(t, f"touchdown {sw} at {self.foot_x[sw]:+.4f} m ({why})")
+        self._event(t, f"touchdown {sw} at {measured:+.4f} m, planned {self.next_foot:+.4f} m "
+                       f"({why})")
 
     @property
     def swing(self):
@@ -368,7 +387,7 @@ class WalkingController:
                 self._to(t, FINAL)
         elif self.phase == DOUBLE and s >= self.g["t_ds"] - 1e-9:
             if self.step < len(self.profile):
-                self._lift(t, xi_fb)
+                self._lift(t, xi_fb, hip_z)
         elif self.phase == SINGLE:
             sole = min(self._sole_height(legs, pitch, hip_z))
             if s >= self.g["t_ss"] - 1e-9:
@@ -403,8 +422,12 @@ class WalkingController:
             for sd in SIDES:
                 names = [f"{j}_{sd}" for j in ("hip", "knee", "ankle")]
                 if self.phase == SINGLE and sd == self.swing:
-                    vals = [(seg0.eval(s) if s < seg0.duration else seg1.eval(s - seg0.duration))
-                            for seg0, seg1 in self.swing_plan]
+                    r = s
+                    for seg in self.swing_plan:
+                        if r < seg[0].duration or seg is self.swing_plan[-1]:
+                            break
+                        r -= seg[0].duration
+                    vals = [qs.eval(r) for qs in seg]
                     qq = [v[0] for v in vals]
                     dd = [v[1] for v in vals]
                     qq[0] -= self.g["swing_pitch_comp"] * self._pitch_f
@@ -458,6 +481,7 @@ class WalkingController:
             self._log = None
 
 
+LAND_BIAS_GAIN = 0.5    # per touchdown: overshoot += gain * (landed - planned) along the step
 LOG_FLUSH_ROWS = 20     # the walking log is flushed every 20 rows (100 ms) and at each phase change
 LOG_COLUMNS = ("t", "phase", "stance", "step", "steps_done", "x_com_ref", "dx_com_ref", "xi_ref",
                "x_com_est", "dx_com_est", "xi_est", "hip_x_est", "hip_z_est", "com_z_est",
