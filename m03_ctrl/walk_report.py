@@ -129,6 +129,23 @@ def walking_claims(run_dir, figures: bool = True) -> dict:
         pos[s] = (target, actual)
     pos_err = max(float(np.nanmax(np.abs(pos[s][0][walking] - pos[s][1][walking])))
                   if walking.any() else math.nan for s in "lr")
+    # the controller's estimate against the FMU's truth while walking; the FMU's contact
+    # before each of the controller's touchdowns (same foot)
+    est = {}
+    if walking.any():
+        ex = np.asarray(wlk["x_com_est"][:n])[walking] - at("com.x", t_bus[walking])
+        ev = np.asarray(wlk["dx_com_est"][:n])[walking] - at("com.dx", t_bus[walking])
+        ez = np.asarray(wlk["hip_z_est"][:n])[walking] - at("base.z", t_bus[walking])
+        est = {"com_x_error_mean_m": float(np.mean(ex)), "com_x_error_std_m": float(np.std(ex)),
+               "com_dx_error_mean_m_s": float(np.mean(ev)),
+               "com_dx_error_std_m_s": float(np.std(ev)),
+               "hip_z_error_mean_m": float(np.mean(ez)), "hip_z_error_std_m": float(np.std(ez))}
+    stance_after = np.asarray(wlk["stance"][:n])[ends] if len(ends) else []
+    lead = []
+    for te, s in zip(t_end, stance_after):
+        prior = td[s][td[s] <= te + 1e-9]
+        if len(prior):
+            lead.append(float(te - prior[-1]))
     csum = {}
     sp = run / "controller.csv.summary.json"
     if sp.exists():
@@ -156,6 +173,10 @@ def walking_claims(run_dir, figures: bool = True) -> dict:
             "max_abs": float(np.max(np.abs(v_mean - v_des))) if len(ends) else None},
         "virtual_leg_error_bound_m": err_bound,
         "ankle_position_error_bound_m": pos_err,
+        "estimate_vs_fmu": est,
+        "fmu_contact_before_touchdown_s": {
+            "min": min(lead) if lead else None, "max": max(lead) if lead else None,
+            "mean": sum(lead) / len(lead) if lead else None},
         "controller_compute_us": csum,
         "lateral": "v_y = 0.05 m/s of the paper is outside the sagittal model (no lateral "
                    "dynamics: hip roll/yaw locked); not reproduced",
