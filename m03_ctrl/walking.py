@@ -313,6 +313,26 @@ class WalkingController:
             foot = hip_end + math.copysign(reach, foot - hip_end)
             self._event(t, f"footstep clamped to the leg's reach: {foot:+.4f} m")
             self.next_foot = foot
+        try:
+            self.swing_plan = self._swing_plan(t, foot, x0, h, hip_z, off, t_left)
+        except Unreachable as exc:
+            # a via point beyond the leg's reach: step next to the stance foot instead
+            self._event(t, f"swing to {foot:+.4f} m unreachable ({exc}); stepping beside the "
+                           f"stance foot")
+            foot = self.next_foot = self.foot_x[self.stance]
+            try:
+                self.swing_plan = self._swing_plan(t, foot, x0, h, hip_z, off, t_left)
+            except Unreachable:
+                # nothing reachable (the robot is falling): the swing leg holds its reference
+                self._event(t, "no reachable footstep: the swing leg holds its pose")
+                names = [f"{j}_{sw}" for j in ("hip", "knee", "ankle")]
+                self.swing_plan = [[Quintic.between(self._last_q_ref[n], self._last_q_ref[n],
+                                                    t_left) for n in names]]
+        self._to(t, SINGLE, f"lift {sw}, next foot {foot:+.4f} m")
+
+    def _swing_plan(self, t, foot, x0, h, hip_z, off, t_left):
+        """Joint quintics of the swing leg through the sole's via points (see _lift)."""
+        sw = self.swing
         # via points of the sole (fraction of the swing, fraction of the way, height above the
         # floor, world foot velocity x, z): the apex, a pre-landing point (the foot stays up
         # until late, so the descent and the contact come at the planned time), touchdown
@@ -339,8 +359,7 @@ class WalkingController:
             dur = (sf - sa) * t_left
             segs.append([Quintic.between(qa[i], qb[i], dur, v0=va[i], v1=vb[i]) for i in range(3)])
             qa, va, sa = qb, vb, sf
-        self.swing_plan = segs
-        self._to(t, SINGLE, f"lift {sw}, next foot {foot:+.4f} m")
+        return segs
 
     def _touchdown(self, t, legs, pitch, why):
         sw = self.swing
