@@ -2,22 +2,25 @@
 quintic swing trajectories and the locomotion state machine, as a controller of
 :mod:`m03_ctrl.control`'s extension point (``start(t, state)``, ``compute(t, state)``).
 
-State machine (Figure 6, ``Phase``): SETTLE (hold the ready pose) -> READY (joint quintic from
+State machine (Figure 6, ``PHASES``): SETTLE (hold the ready pose) -> READY (joint quintic from
 the ready state to the walking posture, eqs. 8-10) -> per step DOUBLE support (both feet down,
 COP on the new stance foot) -> SINGLE support = lifting the other leg (the next footstep is
-chosen at this transition from the measured DCM and the capture recursion's DCM offset; the
-swing leg follows joint quintics through an apex to the IK of the footstep, end velocities by
-eq. (7)) -> touchdown (planned time, or early when the estimated swing sole reaches the floor)
--> DOUBLE ... -> after the last step FINAL double support (DCM captured) -> HOLD.
+chosen at this transition: the DCM predicted at the end of the step by eq. (6) minus the
+capture recursion's DCM offset; the swing leg follows joint quintics through via points to the
+IK of the footstep, their joint velocities by eq. (7)) -> touchdown (planned time, or early
+when the estimated swing sole is in the floor) -> DOUBLE ... -> after the last step FINAL double
+support (DCM captured) -> HOLD.
 
 The reference is an LIPM (x'' = w^2 (x - u), closed form per constant-COP segment); the COP of
-each step is modulated inside the stance foot so that the DCM reaches the recursion's end-of-step
-value. The hip is placed so that the estimated COM (link masses, joint angles) follows the LIPM's
-COM; every leg on the floor follows by inverse kinematics (foot flat, torso upright) with the
-torso-pitch feedback through its hip. Estimate: hip angles from the motors, knee and ankle from
-the joint encoders (motor side if an encoder is missing), torso pitch from the IMU; the hip's
-position from the stance foot (assumed flat and fixed, world x by odometry over touchdowns), the
-COM from the mass model, its velocity by a filtered difference. Standard library only.
+each step is modulated inside the stance foot so that the reference DCM reaches the
+recursion's end-of-step value. The hip is placed so that the COM of the mass model follows the
+LIPM's COM; every leg on the floor follows by inverse kinematics (foot flat, torso upright).
+Estimate: hip angles from the motors, knee and ankle from the joint encoders (motor side if an
+encoder is missing), torso pitch from the IMU; the hip's position from the stance foot (world x
+by odometry over touchdowns), the COM from the mass model, its velocity by a filtered
+difference. The measured DCM enters the footstep only with ``dcm_feedback`` > 0 and the pitch
+only with ``pitch_gain``/``swing_pitch_comp`` > 0 (both off: m03_ctrl/README.md, Walking, says
+why). Standard library only.
 """
 from __future__ import annotations
 
