@@ -107,3 +107,21 @@ def test_the_walking_controller_needs_the_biped_joints():
     bench = load_config("joint_bench")
     with pytest.raises(ConfigError, match="walking needs the joints"):
         WalkingController(JointMap(bench.motors), WCFG, [0.1], 0.005)
+
+
+def test_walk_command_line_errors_exit_2_before_the_bus(tmp_path):
+    import subprocess
+    import sys
+    bad = tmp_path / "walk.toml"
+    bad.write_text(open(WCFG.path).read().replace("t_ss = 0.4", "t_ss = -1"))
+    cases = [(["--task", "squat", "--back-and-forth"], "apply to --task walk only"),
+             (["--task", "walk", "--velocity", "2"], "--velocity must be within"),
+             (["--task", "walk", "--steps", "0"], "--steps at least 1"),
+             (["--task", "walk", "--walk-config", str(bad)], "gait.t_ss = -1")]
+    for args, msg in cases:
+        # a channel nobody serves: the error must come before the bus is opened
+        r = subprocess.run([sys.executable, "-m", "m03_ctrl", "--interface", "virtual",
+                            "--channel", "walk-test", *args], capture_output=True, text=True,
+                           timeout=60)
+        assert r.returncode == 2, (args, r.stderr)
+        assert msg in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
