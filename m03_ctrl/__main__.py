@@ -80,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--back-and-forth", action="store_true",
                     help="walk: the first half of the steps forward, the second half backward")
     ap.add_argument("--walk-config", default=None,
-                    help="walk: gait/geometry file (default m03_ctrl/configs/walk.toml)")
+                    help="walk: gait/geometry file (default m03_ctrl/gaits/walk.toml)")
     ap.add_argument("--controller", default="pd",
                     help="the control law (m03_ctrl.control.CONTROLLERS): pd = constant-gain "
                          "joint PD of eqs. 1-2 (default)")

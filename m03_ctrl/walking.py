@@ -61,8 +61,8 @@ class WalkConfig:
 
 
 def load_walk_config(path=None) -> WalkConfig:
-    """configs/walk.toml or ``path``; every key checked, one-line :class:`ConfigError`."""
-    p = Path(path) if path else Path(__file__).with_name("configs") / "walk.toml"
+    """gaits/walk.toml or ``path``; every key checked, one-line :class:`ConfigError`."""
+    p = Path(path) if path else Path(__file__).with_name("gaits") / "walk.toml"
     try:
         raw = tomllib.loads(p.read_text())
     except OSError as exc:

@@ -131,7 +131,7 @@ def test_cli_bad_config_is_one_line_and_exit_2(tmp_path):
 
 @pytest.mark.parametrize("args,message", [
     (["--period", "0"], "must be positive"),
-    (["--task", "walk"], "invalid choice"),
+    (["--task", "dance"], "invalid choice"),
     (["--target", "abc", "--task", "hold"], "RAD or JOINT=RAD"),
     (["--task", "hold", "--target", "elbow=1"], "--target joint 'elbow' is not in config"),
     (["--target", "0.1"], "--target applies to --task hold only"),
