@@ -76,6 +76,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--controller", default="pd",
                     help="the control law (m03_ctrl.control.CONTROLLERS): pd = constant-gain "
                          "joint PD of eqs. 1-2 (default)")
+    ap.add_argument("--gain-k", type=float, default=None, metavar="K",
+                    help="paper_pd: K_k of eq. 2; virtual_leg: K_l of eq. 22 (paper units, the "
+                         "config's [paper] maps them to SI; default its K)")
+    ap.add_argument("--gain-d", type=float, default=None, metavar="D",
+                    help="paper_pd: D_k; virtual_leg: D_l (paper units; default the config's D)")
     ap.add_argument("--target", action="append", type=_target, default=[], metavar="[JOINT=]RAD",
                     help="hold: target joint angle (all joints, or JOINT=RAD; repeatable); "
                          "default: hold the ready pose")
@@ -112,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     if missing_limit < 1:
         print(f"{PROG}: --missing-limit must be at least 1", file=sys.stderr)
         return EXIT_USAGE
-    from .control import CONTROLLERS, hold_task, squat_task
+    from .control import CONTROLLERS, JointMap, hold_task, squat_task
     if args.controller not in CONTROLLERS:
         print(f"{PROG}: --controller {args.controller!r}: one of {', '.join(CONTROLLERS)}",
               file=sys.stderr)
@@ -138,6 +143,26 @@ def main(argv: list[str] | None = None) -> int:
                 targets[name] = x
         task, gains = hold_task(targets, args.move_time), cfg.gains["hold"]
         duration = args.duration
+    for name in ("gain_k", "gain_d"):
+        x = getattr(args, name)
+        if x is not None and not (math.isfinite(x) and x >= 0):
+            print(f"{PROG}: --{name.replace('_', '-')} {x!r}: a finite gain >= 0", file=sys.stderr)
+            return EXIT_USAGE
+    if getattr(controller_cls, "needs_config", False):
+        try:
+            controller_cls(JointMap(cfg.motors), task, gains, cfg, K=args.gain_k, D=args.gain_d)
+        except ValueError as exc:
+            print(f"{PROG}: --controller {args.controller}: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+
+        def factory(jmap):
+            return controller_cls(jmap, task, gains, cfg, K=args.gain_k, D=args.gain_d)
+    elif args.gain_k is not None or args.gain_d is not None:
+        print(f"{PROG}: --gain-k/--gain-d apply to paper_pd and virtual_leg", file=sys.stderr)
+        return EXIT_USAGE
+    else:
+        def factory(jmap):
+            return controller_cls(jmap, task, gains)
     summary_path = args.summary or (f"{args.log}.summary.json" if args.log else None)
     for p in (args.log, summary_path, args.debug_modules):
         if p:
@@ -155,13 +180,15 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return EXIT_ERROR
     try:
-        run = ControllerRun(bus, cfg, lambda jmap: controller_cls(jmap, task, gains),
-                            task.name, duration, period, missing_limit, args.on_fault, args.log)
+        run = ControllerRun(bus, cfg, factory, task.name, duration, period, missing_limit, args.on_fault, args.log)
         code = run.run()
     finally:
         bus.shutdown()
     summary = run.summary
     summary["interface"], summary["channel"] = args.interface, args.channel
+    summary["controller"] = {"name": args.controller,
+                             "gain_k": getattr(run.controller, "K", None),
+                             "gain_d": getattr(run.controller, "D", None)}
     write_summary(summary, summary_path)
     if args.debug_modules:
         with open(args.debug_modules, "w") as f:

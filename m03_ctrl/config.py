@@ -64,6 +64,48 @@ class SquatPlan:
 
 
 @dataclass(frozen=True)
+class CableParams:
+    """The cable loops of the knee/ankle drives (the Sec. 3 estimator's Hooke's law): motor
+    pulley radius (m), strand axial stiffness EA (N), pretension (N), free strand length per
+    motor kind (m). Strand stiffness = EA / length; joint pulley radius = ratio * motor pulley."""
+    motor_pulley_radius: float
+    EA: float
+    pretension: float
+    length: dict              # kind -> m
+
+
+@dataclass(frozen=True)
+class PaperGains:
+    """How the paper's dimensionless gains (Sec. 5: K = 2 / 1, D = 2 / 1) become SI.
+
+    eqs. (1)-(2): joint stiffness K_k * k_unit (N*m/rad), damping D_k * d_unit (N*m*s/rad);
+    eq. (22): K_l * k_unit / W_ref^2 (N/m per unit along the virtual leg) and D_l * d_unit /
+    W_ref^2, W_ref = -l sin(knee_ref / 2): both laws have the same joint gains at knee_ref."""
+    k_unit: float
+    d_unit: float
+    leg_length: float
+    knee_ref: float
+    knee_damping: str         # "velocity" (the paper: -D * dj_kc) or "error" (D * (dj_kt - dj_kc))
+    K: float                  # default gains when the command line gives none
+    D: float
+
+    @property
+    def w_ref(self) -> float:
+        return -self.leg_length * math.sin(self.knee_ref / 2.0)
+
+
+@dataclass(frozen=True)
+class BalanceGains:
+    """The torso-pitch loop through the hips (m03_ctrl/README.md, Balance): hip reference +=
+    kp * e + ki * integral(e) (rad per rad, 1/s) and hip rate reference += kd * pitch rate, with
+    e = IMU pitch - its value at the start; the integral clamped to +-i_limit rad."""
+    kp: float
+    ki: float
+    kd: float
+    i_limit: float
+
+
+@dataclass(frozen=True)
 class Config:
     path: str
     description: str
@@ -81,6 +123,9 @@ class Config:
     gains: dict               # task -> {kind: Gains}
     safe: dict                # kind -> Gains of the safe action (kp 0 = damping only)
     squat: SquatPlan
+    cables: CableParams | None = None
+    paper: PaperGains | None = None
+    balance: BalanceGains | None = None
 
     @property
     def joints(self) -> list[str]:
@@ -175,7 +220,7 @@ def _str(table: dict, key: str, where: str, default=None) -> str:
 
 def _parse(raw: dict, path: str) -> Config:
     _only(raw, "top level", {"controller", "ranges", "motors", "encoders", "imu", "gains",
-                             "squat"})
+                             "squat", "cables", "paper", "balance"})
     c = _table(raw, "controller", "controller")
     _only(c, "controller", {"description", "period", "reply_id", "missing_limit", "safe_time",
                             "temperature_encoding", "enter_retries", "enter_retry_interval",
@@ -221,7 +266,9 @@ def _parse(raw: dict, path: str) -> Config:
                                   lo_open=True),
         exit_wait=_num(c, "exit_wait", "controller", 0.02, lo=0.0, hi=10.0),
         motors=motors, encoders=encoders, imu_ids=imu_ids, gains=gains, safe=safe,
-        squat=squat)
+        squat=squat, cables=_cables(_table(raw, "cables", "cables", required=False), motors),
+        paper=_paper(_table(raw, "paper", "paper", required=False)),
+        balance=_balance(_table(raw, "balance", "balance", required=False)))
     from .control import JointMap                      # invertibility of the routing
     try:
         JointMap(cfg.motors)
@@ -367,3 +414,54 @@ def _squat(table: dict, motors) -> SquatPlan:
         up=_num(table, "up", "squat", 1.5, lo=0.0, hi=3600.0, lo_open=True),
         final_stand=_num(table, "final_stand", "squat", 1.0, lo=0.0, hi=3600.0),
         direction=direction)
+
+
+def _cables(table: dict, motors) -> CableParams | None:
+    if not table:
+        return None
+    _only(table, "cables", {"motor_pulley_radius", "EA", "pretension", "length", "source"})
+    length = table.get("length")
+    if not isinstance(length, dict):
+        raise ConfigError("cables.length must be a table {kind = m}")
+    _only(length, "cables.length", {"knee", "ankle"})
+    kinds = {m.kind for m in motors} & {"knee", "ankle"}
+    missing = sorted(kinds - set(length))
+    if missing:
+        raise ConfigError(f"cables.length gives no length for {', '.join(missing)}")
+    return CableParams(
+        motor_pulley_radius=_num(table, "motor_pulley_radius", "cables", lo=0.0, lo_open=True),
+        EA=_num(table, "EA", "cables", lo=0.0, lo_open=True),
+        pretension=_num(table, "pretension", "cables", lo=0.0),
+        length={k: _num(length, k, "cables.length", lo=0.0, lo_open=True) for k in length})
+
+
+def _paper(table: dict) -> PaperGains | None:
+    if not table:
+        return None
+    _only(table, "paper", {"k_unit", "d_unit", "leg_length", "knee_ref", "knee_damping", "K", "D",
+                           "source"})
+    damping = _str(table, "knee_damping", "paper", "velocity")
+    if damping not in ("velocity", "error"):
+        raise ConfigError(f"paper.knee_damping {damping!r}: one of velocity, error")
+    g = PaperGains(
+        k_unit=_num(table, "k_unit", "paper", lo=0.0, lo_open=True),
+        d_unit=_num(table, "d_unit", "paper", lo=0.0),
+        leg_length=_num(table, "leg_length", "paper", lo=0.0, lo_open=True),
+        knee_ref=_num(table, "knee_ref", "paper", lo=-math.pi, hi=math.pi),
+        knee_damping=damping,
+        K=_num(table, "K", "paper", 2.0, lo=0.0), D=_num(table, "D", "paper", 2.0, lo=0.0))
+    if abs(g.w_ref) < 1e-3:
+        raise ConfigError(f"paper.knee_ref = {g.knee_ref:g} rad: W = -l sin(knee_ref/2) = "
+                          f"{g.w_ref:.2e} m; a straight knee leaves the virtual leg's gain W^2 "
+                          "at 0 (choose a bent reference pose)")
+    return g
+
+
+def _balance(table: dict) -> BalanceGains | None:
+    if not table:
+        return None
+    _only(table, "balance", {"kp", "ki", "kd", "i_limit", "source"})
+    return BalanceGains(kp=_num(table, "kp", "balance", lo=0.0, hi=2.0),
+                        ki=_num(table, "ki", "balance", 0.0, lo=0.0),
+                        kd=_num(table, "kd", "balance", 0.0, lo=0.0),
+                        i_limit=_num(table, "i_limit", "balance", 0.2, lo=0.0))

@@ -15,6 +15,7 @@ here, and ``ControlOutput.estimates`` carries the joint-error estimate e_k1 into
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from can_emulator.ak_protocol import MitCommand
@@ -190,7 +191,165 @@ class JointPdController:
         return ControlOutput(cmds, q_ref, dq_ref, {})
 
 
-CONTROLLERS = {"pd": JointPdController}
+def virtual_leg_gains(K_l: float, D_l: float, l: float, j_kt: float, j_kc: float):
+    """Eq. (22)'s joint gains: (K_l W^2, D_l W W') with W = -l sin(j_kt/2), W' = -l sin(j_kc/2).
+
+    tau = K_l W^2 (j_kt - j_kc) - D_l W W' dj_kc is the knee torque of the virtual-leg force
+    F = K_l (l_v - l'_v) - D_l dl'_v (eq. 20) through tau = F W (eq. 19), linearised in the
+    error (sin(e) ~ e). SI: K_l in N/m, D_l in N*s/m, l in m -> N*m/rad, N*m*s/rad."""
+    w = -l * math.sin(j_kt / 2.0)
+    w_c = -l * math.sin(j_kc / 2.0)
+    return K_l * w * w, D_l * w * w_c
+
+
+class PaperController:
+    """The paper's knee controllers with the Sec. 3 estimator, and the balance a sagittal robot
+    needs to squat (m03_ctrl/README.md, "The paper's controllers").
+
+    ``law = "pd"``: eqs. (1)-(2), constant joint gains K_k k_unit, D_k d_unit; ``law =
+    "virtual_leg"``: eq. (22), joint gains K_l W^2, D_l W W' (K_l = K k_unit / W_ref^2).
+    Per knee, through the motor's MIT law (r = the 3:1 cable):
+    kp = K_joint / r^2, kd = D_joint / r^2, p_des = r (j_kt + e_k1), v_des = 0 (the paper's
+    damping of dj_kc; ``knee_damping = "error"``: r dj_kt), t_ff = 0 — so the motor's torque is
+    r kp (e_k1 + e_k2) - r kd dm/r, eq. (2) / (22) with e_k1 from Hooke's law.
+    Ankles: eq. (1) with the config's constant gains and e_a1, the motor target taking the
+    knee's estimated angle (m_a = r (j_at + c j_kc)) so the ankle loop adds no knee stiffness
+    through the cable over the knee pulley. Hips: the torso-pitch loop of [balance] on top of
+    the plan (constant gains of the config)."""
+
+    estimate_suffixes = ("e1", "e2")
+
+    def __init__(self, jmap: JointMap, task: Task, gains: dict, cfg, law: str,
+                 K: float | None = None, D: float | None = None):
+        from .estimator import CableSpec, JointErrorEstimator
+        if cfg.cables is None or cfg.paper is None:
+            raise ValueError(f"controller {law!r} needs the config's [cables] and [paper] tables "
+                             f"({cfg.path} has {'no [cables]' if cfg.cables is None else 'no [paper]'})")
+        if law not in ("pd", "virtual_leg"):
+            raise ValueError(f"unknown knee law {law!r}")
+        self.jmap, self.task, self.law, self.cfg = jmap, task, law, cfg
+        self.paper = cfg.paper
+        self.K = cfg.paper.K if K is None else float(K)
+        self.D = cfg.paper.D if D is None else float(D)
+        c = cfg.cables
+        cables = {m.name: CableSpec(c.motor_pulley_radius, m.ratio * c.motor_pulley_radius,
+                                    c.EA / c.length[m.kind], c.pretension)
+                  for m in jmap.motors if m.kind in ("knee", "ankle")}
+        self.estimator = JointErrorEstimator(jmap, cables)
+        self.estimate_names = [f"{n}_est" for n in self.estimator.names]
+        self.kp = [gains[m.kind].kp for m in jmap.motors]
+        self.kd = [gains[m.kind].kd for m in jmap.motors]
+        self.hold_gains = list(zip(self.kp, self.kd))
+        self.kinds = [m.kind for m in jmap.motors]
+        self.ratio = [m.sign * m.ratio for m in jmap.motors]
+        self.coupling = [m.coupling for m in jmap.motors]
+        self.balance = cfg.balance
+        self.pitch0 = None
+        self.i_pitch = 0.0
+        self.t_last = None
+        w2 = self.paper.w_ref ** 2
+        # SI gains: eqs. (1)-(2) at the joint; eq. (22) along the virtual leg
+        if law == "pd":
+            self.K_si, self.D_si = self.K * self.paper.k_unit, self.D * self.paper.d_unit
+        else:
+            self.K_si, self.D_si = self.K * self.paper.k_unit / w2, self.D * self.paper.d_unit / w2
+        # entering motor mode: the knees hold with this case's gains at the ready pose
+        k0, d0 = self.K * self.paper.k_unit, self.D * self.paper.d_unit
+        self.hold_gains = [(k0 / (r * r), d0 / (r * r)) if kind == "knee" else g
+                           for g, kind, r in zip(self.hold_gains, self.kinds, self.ratio)]
+
+    def joint_estimate(self, state: RobotState) -> dict:
+        """Joint angles from the motor angles minus the cable stretch of the Sec. 3 estimator
+        (the motor-side angles ``state.joint_q`` ignore it): q = A^-1 (m - offset - r e_1)."""
+        self.estimator.estimate(state, dict(state.joint_q))
+        m = [q - r * e for q, r, e in zip(state.motor_q, self.ratio, self.estimator.e1)]
+        return self.jmap.to_joint(m)
+
+    def start(self, t: float, state: RobotState) -> None:
+        self.task.start(t, self.joint_estimate(state))      # the ready pose: where the joints are
+        p = state.imu.get("pitch", math.nan) if state.imu else math.nan
+        self.pitch0 = p if math.isfinite(p) else None
+        self.t_last = t
+
+    def knee_gains(self, j_kt: float, j_kc: float) -> tuple[float, float]:
+        """(stiffness N*m/rad, damping N*m*s/rad) at the knee joint for this tick."""
+        if self.law == "pd":
+            return self.K_si, self.D_si
+        return virtual_leg_gains(self.K_si, self.D_si, self.paper.leg_length, j_kt, j_kc)
+
+    def _balance(self, t: float, state: RobotState) -> tuple[float, float]:
+        """(hip angle correction, hip rate correction) from the torso pitch."""
+        b = self.balance
+        imu = state.imu or {}
+        p, rate = imu.get("pitch", math.nan), imu.get("pitch_rate", math.nan)
+        dt = 0.0 if self.t_last is None else max(0.0, t - self.t_last)
+        self.t_last = t
+        if b is None or not math.isfinite(p):
+            return 0.0, 0.0
+        if self.pitch0 is None:
+            self.pitch0 = p
+        e = p - self.pitch0
+        self.i_pitch = min(b.i_limit, max(-b.i_limit, self.i_pitch + b.ki * e * dt))
+        return b.kp * e + self.i_pitch, (b.kd * rate if math.isfinite(rate) else 0.0)
+
+    def compute(self, t: float, state: RobotState) -> ControlOutput:
+        ref = self.task.reference(t)
+        q_ref = {j: r[0] for j, r in ref.items()}
+        dq_ref = {j: r[1] for j, r in ref.items()}
+        est = self.estimator.estimate(state, q_ref)
+        e1 = self.estimator.e1
+        dhip, dhip_rate = self._balance(t, state)
+        # the knees' angles as the controller estimates them: motor side minus the cable stretch
+        j_c = {}
+        for i, m in enumerate(self.jmap.motors):
+            if self.kinds[i] == "knee":
+                j_c[m.joint] = state.joint_q[m.joint] - e1[i]
+        q_cmd, dq_cmd = dict(q_ref), dict(dq_ref)
+        for i, m in enumerate(self.jmap.motors):
+            if self.kinds[i] == "hip":
+                q_cmd[m.joint] = q_ref[m.joint] + dhip
+                dq_cmd[m.joint] = dq_ref[m.joint] + dhip_rate
+        cmds = []
+        for i, m in enumerate(self.jmap.motors):
+            r, kind = self.ratio[i], self.kinds[i]
+            if kind == "hip":
+                p = self.jmap.offset[i] + r * q_cmd[m.joint]
+                v = r * dq_cmd[m.joint]
+                cmds.append(MitCommand(p, v, self.kp[i], self.kd[i], 0.0))
+            elif kind == "knee":
+                j_kt = q_ref[m.joint]
+                k_j, d_j = self.knee_gains(j_kt, j_c[m.joint])
+                p = self.jmap.offset[i] + r * (j_kt + e1[i])
+                v = r * dq_ref[m.joint] if self.paper.knee_damping == "error" else 0.0
+                cmds.append(MitCommand(p, v, k_j / (r * r), d_j / (r * r), 0.0))
+            else:                        # ankle: eq. (1), target on the knee's estimated angle
+                q_sum = q_ref[m.joint] + sum(c * j_c.get(j, state.joint_q[j]) for j, c in self.coupling[i])
+                dq_sum = dq_ref[m.joint] + sum(c * state.joint_dq[j] for j, c in self.coupling[i])
+                p = self.jmap.offset[i] + r * (q_sum + e1[i])
+                cmds.append(MitCommand(p, r * dq_sum, self.kp[i], self.kd[i], 0.0))
+        return ControlOutput(cmds, q_ref, dq_ref, est)
+
+
+PaperController.needs_config = True
+
+
+class PaperPdController(PaperController):
+    """Eqs. (1)-(2) with the estimator: ``--controller paper_pd --gain-k K --gain-d D``."""
+
+    def __init__(self, jmap, task, gains, cfg, K=None, D=None):
+        super().__init__(jmap, task, gains, cfg, "pd", K, D)
+
+
+class VirtualLegController(PaperController):
+    """Eq. (22), the virtual-leg correction: ``--controller virtual_leg --gain-k K_l --gain-d D_l``."""
+
+    def __init__(self, jmap, task, gains, cfg, K=None, D=None):
+        super().__init__(jmap, task, gains, cfg, "virtual_leg", K, D)
+
+
+CONTROLLERS = {"pd": JointPdController, "paper_pd": PaperPdController,
+               "virtual_leg": VirtualLegController}
 """Controllers by the name ``--controller`` takes. Each is built as ``cls(jmap, task, gains)``
-and has ``start(t, state)``, ``compute(t, state) -> ControlOutput`` and optionally
-``hold_gains``; issue 9's virtual-leg controller registers here."""
+(a class with ``needs_config`` as ``cls(jmap, task, gains, cfg, K=, D=)``) and has
+``start(t, state)``, ``compute(t, state) -> ControlOutput``, optionally ``hold_gains`` and
+``estimate_names`` (the log's estimate columns)."""

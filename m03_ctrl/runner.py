@@ -115,7 +115,8 @@ class ControllerRun:
         self.client = MitClient(bus, cfg.motors, cfg.reply_id, cfg.temperature_encoding, stamp_of)
         self.sensors = SensorReader(cfg.encoders, cfg.imu_ids, stamp_of)
         self.controller = controller_factory(self.jmap)
-        self.estimate_names = [f"{m.joint}.e_k1_est" for m in cfg.motors if m.kind == "knee"]
+        self.estimate_names = (getattr(self.controller, "estimate_names", None)
+                               or [f"{m.joint}.e_k1_est" for m in cfg.motors if m.kind == "knee"])
         self.log = TickLog(log_path, [m.name for m in cfg.motors], self.jmap.joints,
                            list(cfg.encoders), cfg.imu_ids is not None, self.estimate_names)
         self.stop = _Stop()
