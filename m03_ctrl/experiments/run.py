@@ -5,7 +5,9 @@ Dask: ``python -m m03_ctrl.experiments.run m03_ctrl/experiments/squat.toml --out
 Each run is an ``m03 cosim`` subprocess (the master, the nodes and the FMU in it, the controller
 in its own process) into ``OUT/<name>/``; its wiring is the spec's base wiring with the run's
 ``start`` values added to ``[fmu.start]`` and its ``args`` appended to the controller command
-(``--NAME VALUE``), written to ``OUT/_wirings/<name>.toml`` first. Only the parts of the spec
+(``--NAME VALUE``), written to ``OUT/_wirings/<name>.toml`` first; after the run,
+``OUT/<name>/experiment.json`` records its name and parameters (``start.*``, ``args.*``: the
+``params`` of ``m03 sweep``'s ``sweep_run.json``), which ``m03 report`` reads. Only the parts of the spec
 format this list uses are read: ``[base] wiring / duration / seed / args / start``, ``[[run]]
 name / args / start``; anything else is refused with its key named. ``m03 sweep SPEC --out DIR``
 runs the same spec in parallel on dask.distributed.
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import subprocess
 import sys
 import tomllib
@@ -135,6 +138,11 @@ def main(argv=None) -> int:
             cmd += ["--fmu", a.fmu]
         print(f"== {r['name']}: {' '.join(cmd)}", flush=True)
         rc = subprocess.call(cmd)
+        params = {**{f"start.{k}": v for k, v in start.items()},
+                  **{f"args.{k}": v for k, v in args.items()}}
+        if (a.out / r["name"]).is_dir():     # what the run was given, beside what it recorded
+            (a.out / r["name"] / "experiment.json").write_text(json.dumps(
+                {"name": r["name"], "spec": str(a.spec), "params": params, "returncode": rc}, indent=1))
         if rc != 0:
             failed.append(r["name"])
             print(f"== {r['name']}: m03 cosim exit {rc} (recorded; the others go on)", flush=True)
