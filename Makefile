@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 FMU_DIR := build/fmu
 PYTEST_ARGS ?=
 
-.PHONY: setup fmu shim can-utils demo demo-plant test test-all bench clean
+.PHONY: setup fmu shim can-utils demo demo-plant report test test-all bench clean
 
 setup: $(STAMP)
 
@@ -35,10 +35,18 @@ can-utils:
 	  else echo "can-utils not installed (needs root + apt-get): its tests will be skipped"; fi; }
 
 # The closed loop: the M03 FMU behind six emulated AK80-9s and the sensor nodes on the lockstep
-# bus, the controller (m03_ctrl, squat-stand) in its own process, fmpy stepping the FMU.
+# bus, the controller (m03_ctrl) in its own process, fmpy stepping the FMU: the paper's squat-stand
+# Case 3 (virtual leg, K_l = D_l = 2) with the 3 kg payload (m03_ctrl/experiments/squat.toml).
 demo: fmu
-	$(M03) cosim --wiring can_emulator/wirings/m03.toml --fmu $(FMU_DIR)/m03_fmi3.fmu \
-	    --duration 6 --out results/demo
+	$(PY) -m m03_ctrl.experiments.run m03_ctrl/experiments/squat.toml --only case3_payload \
+	    --flat --fmu $(FMU_DIR)/m03_fmi3.fmu --out results/demo
+
+# Section 5's squat-stand experiments (4 cases x without/with the payload, one after another),
+# then the reproduction report (results/report/report.md).
+report: fmu
+	$(PY) -m m03_ctrl.experiments.run m03_ctrl/experiments/squat.toml \
+	    --fmu $(FMU_DIR)/m03_fmi3.fmu --out results/squat
+	$(M03) report results/squat --out results/report
 
 # The plant alone, open loop (setpoint trajectories straight into the FMU, no bus).
 demo-plant: fmu

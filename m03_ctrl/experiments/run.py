@@ -3,11 +3,12 @@ Dask: ``python -m m03_ctrl.experiments.run m03_ctrl/experiments/squat.toml --out
 [--only NAME ...] [--fmu FILE] [--duration S]``.
 
 Each run is an ``m03 cosim`` subprocess (the master, the nodes and the FMU in it, the controller
-in its own process) into ``OUT/<name>/``; its wiring is the spec's base wiring with the run's
-``start`` values added to ``[fmu.start]`` and its ``args`` appended to the controller command
-(``--NAME VALUE``), written to ``OUT/_wirings/<name>.toml`` first; after the run,
-``OUT/<name>/experiment.json`` records its name and parameters (``start.*``, ``args.*``: the
-``params`` of ``m03 sweep``'s ``sweep_run.json``), which ``m03 report`` reads. Only the parts of the spec
+in its own process) into ``OUT/<name>/`` (``--flat``: OUT itself); its wiring is the spec's base
+wiring with the run's ``start`` values added to ``[fmu.start]`` and its ``args`` appended to the
+controller command (``--NAME VALUE``). After the run the folder gets that wiring
+(``experiment_wiring.toml``) and ``experiment.json``: the run's name and parameters
+(``start.*``, ``args.*``: the ``params`` of ``m03 sweep``'s ``sweep_run.json``), which
+``m03 report`` reads. A failed run is recorded and the others go on (exit status 1 at the end). Only the parts of the spec
 format this list uses are read: ``[base] wiring / duration / seed / args / start``, ``[[run]]
 name / args / start``; anything else is refused with its key named. ``m03 sweep SPEC --out DIR``
 runs the same spec in parallel on dask.distributed.
@@ -21,6 +22,7 @@ import argparse
 import importlib.util
 import json
 import subprocess
+import tempfile
 import sys
 import tomllib
 from pathlib import Path
@@ -106,6 +108,8 @@ def main(argv=None) -> int:
     ap.add_argument("--only", nargs="*", default=None, help="run only these names")
     ap.add_argument("--fmu", default=None, help="the FMU (default: the wiring's model, built by m03 cosim)")
     ap.add_argument("--duration", type=float, default=None, help="override the base duration")
+    ap.add_argument("--flat", action="store_true",
+                    help="with one run (--only NAME): OUT is its run folder (make demo)")
     ap.add_argument("--m03", default=str(Path(sys.executable).with_name("m03")),
                     help="the m03 command (default: next to this interpreter)")
     a = ap.parse_args(argv)
@@ -121,28 +125,34 @@ def main(argv=None) -> int:
             print(f"m03_ctrl.experiments.run: --only {sorted(unknown)}: not in {a.spec}", file=sys.stderr)
             return 2
         runs = [r for r in runs if r["name"] in a.only]
+    if a.flat and len(runs) != 1:
+        print("m03_ctrl.experiments.run: --flat needs exactly one run (--only NAME)", file=sys.stderr)
+        return 2
     a.out.mkdir(parents=True, exist_ok=True)
-    wdir = a.out / "_wirings"
-    wdir.mkdir(exist_ok=True)
     failed = []
     for r in runs:
         start = {**base.get("start", {}), **r.get("start", {})}
         args = {**base.get("args", {}), **r.get("args", {})}
-        w = wdir / f"{r['name']}.toml"
-        w.write_text(derived_wiring(src, start, args))
-        cmd = [a.m03, "cosim", "--wiring", str(w), "--out", str(a.out / r["name"]),
-               "--duration", str(a.duration or base.get("duration", 6.0)), "--no-progress"]
-        if "seed" in base:
-            cmd += ["--seed", str(base["seed"])]
-        if a.fmu:
-            cmd += ["--fmu", a.fmu]
-        print(f"== {r['name']}: {' '.join(cmd)}", flush=True)
-        rc = subprocess.call(cmd)
+        run_dir = a.out if a.flat else a.out / r["name"]
+        with tempfile.TemporaryDirectory(prefix="m03_experiment_") as tmp:
+            w = Path(tmp) / f"{r['name']}.toml"
+            text = derived_wiring(src, start, args)
+            w.write_text(text)
+            cmd = [a.m03, "cosim", "--wiring", str(w), "--out", str(run_dir),
+                   "--duration", str(a.duration or base.get("duration", 6.0)), "--no-progress"]
+            if "seed" in base:
+                cmd += ["--seed", str(base["seed"])]
+            if a.fmu:
+                cmd += ["--fmu", a.fmu]
+            print(f"== {r['name']}: {' '.join(cmd)}", flush=True)
+            rc = subprocess.call(cmd)
         params = {**{f"start.{k}": v for k, v in start.items()},
                   **{f"args.{k}": v for k, v in args.items()}}
-        if (a.out / r["name"]).is_dir():     # what the run was given, beside what it recorded
-            (a.out / r["name"] / "experiment.json").write_text(json.dumps(
+        if run_dir.is_dir() and (run_dir / "summary.json").exists():
+            # what the run was given, beside what it recorded
+            (run_dir / "experiment.json").write_text(json.dumps(
                 {"name": r["name"], "spec": str(a.spec), "params": params, "returncode": rc}, indent=1))
+            (run_dir / "experiment_wiring.toml").write_text(text)
         if rc != 0:
             failed.append(r["name"])
             print(f"== {r['name']}: m03 cosim exit {rc} (recorded; the others go on)", flush=True)
