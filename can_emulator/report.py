@@ -466,6 +466,13 @@ def claims(runs: list[Run]) -> list[dict]:
 # figures and the report
 # --------------------------------------------------------------------------------------------
 
+def _legend(axes) -> None:
+    for ax in axes.flat:
+        if ax.lines:
+            ax.legend(fontsize=8)
+            return
+
+
 def _figures(cells: dict, out: Path) -> list[str]:
     import matplotlib
     matplotlib.use("Agg")
@@ -486,7 +493,7 @@ def _figures(cells: dict, out: Path) -> list[str]:
         ax.set_ylabel("knee_l error (rad)")
     for ax in axes[-1]:
         ax.set_xlabel("t (s)")
-    axes[0][0].legend(fontsize=8)
+    _legend(axes)
     fig.suptitle("Fig. 8: knee errors during the squat (e_k1 elastic, e_k2 motor execution)")
     fig.subplots_adjust(left=0.06, right=0.98, bottom=0.1, top=0.88, wspace=0.08, hspace=0.25)
     fig.savefig(out / "fig8_knee_errors.png", dpi=80)
@@ -505,7 +512,7 @@ def _figures(cells: dict, out: Path) -> list[str]:
         ax.grid(alpha=0.3)
     for ax in axes[:, 0]:
         ax.set_ylabel("knee_l e_k1 (rad)")
-    axes[0][0].legend(fontsize=8)
+    _legend(axes)
     fig.suptitle("Fig. 9: estimated vs real knee elastic error")
     fig.subplots_adjust(left=0.06, right=0.98, bottom=0.1, top=0.88, wspace=0.08, hspace=0.25)
     fig.savefig(out / "fig9_estimate.png", dpi=80)
@@ -526,7 +533,7 @@ def _figures(cells: dict, out: Path) -> list[str]:
             ax.set_xlabel("t (s)")
             ax.grid(alpha=0.3)
         axes[0][0].set_ylabel("knee_l angle (rad)")
-        axes[0][0].legend(fontsize=8)
+        _legend(axes)
         fig.suptitle(f"Fig. {num}: knee positions {'with' if ld else 'without'} the extra load")
         fig.subplots_adjust(left=0.06, right=0.98, bottom=0.1, top=0.88, wspace=0.08, hspace=0.25)
         fig.savefig(out / name, dpi=80)

@@ -137,7 +137,11 @@ def test_cli_bad_config_is_one_line_and_exit_2(tmp_path):
     (["--target", "0.1"], "--target applies to --task hold only"),
     (["--bus-kwargs", "novalue"], "is not key=value"),
     (["--missing-limit", "0"], "--missing-limit must be at least 1"),
-    (["--controller", "virtual_leg"], "--controller 'virtual_leg': one of pd"),
+    (["--controller", "no_such_law"], "--controller 'no_such_law': one of pd, paper_pd, virtual_leg"),
+    (["--controller", "virtual_leg", "--config", "joint_bench"],
+     "needs the config's [cables] and [paper] tables"),
+    (["--gain-k", "2"], "--gain-k/--gain-d apply to paper_pd and virtual_leg"),
+    (["--controller", "paper_pd", "--gain-d", "nan"], "a finite gain >= 0"),
 ])
 def test_cli_bad_options_exit_2(args, message):
     res = subprocess.run([sys.executable, "-m", "m03_ctrl", "--interface", "virtual",

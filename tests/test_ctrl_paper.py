@@ -204,7 +204,9 @@ def test_estimator_against_the_fmus_true_cable_stretch(short_run):
     t = log["t"]
     e = log["knee_l.e_k1_est"] + log["knee_l.e_k2_est"]
     true_err = log["knee_l.q_ref"] - np.interp(t - log["knee_l.age"], sig["time"], sig["knee_l.q_joint"])
-    ok = np.isfinite(e)
+    # (from 50 ms on: the first replies carry the torque of entering motor mode, before the
+    # first command, while the ready pose is taken where the joints are: e_k1 + e_k2 = 0)
+    ok = np.isfinite(e) & (log["t_loop"] >= 0.05)
     assert np.max(np.abs(e[ok] - true_err[ok])) < 3e-3
     assert np.sqrt(np.mean((e[ok] - true_err[ok]) ** 2)) < 0.1 * np.sqrt(np.mean(true_err[ok] ** 2))
 
