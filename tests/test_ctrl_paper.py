@@ -245,3 +245,24 @@ def test_report_on_a_short_real_run(short_run, tmp_path):
     assert list(verdicts.values()).count("not assessed") >= 4     # one cell: no pairs, no walks
     assert (tmp_path / "rep/report.md").read_text().count("Verdict") == 6
     assert (tmp_path / "rep/fig9_estimate.png").stat().st_size > 1000
+
+
+@pytest.mark.slow
+def test_section5_squat_runs_and_their_report(fmu_files, tmp_path):
+    """The eight runs of experiments/squat.toml (about 8 x 40 s here) and m03 report on them:
+    every run ends normally with all foot contacts loaded and the torso within 0.05 rad; the
+    verdicts are the ones m03_ctrl/README.md reports (correction, payload, estimator: agree;
+    convergence within 1 deg: 6 of 8 runs, the two K = 1 runs with the payload 1.1 deg off)."""
+    from can_emulator.report import build_report
+    r = subprocess.run([sys.executable, "-m", "m03_ctrl.experiments.run",
+                        str(ROOT / "m03_ctrl/experiments/squat.toml"), "--out", str(tmp_path / "runs"),
+                        "--fmu", str(fmu_files["m03_fmi3"])], capture_output=True, text=True, timeout=3000)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    res = build_report(tmp_path / "runs", tmp_path / "report")
+    runs = [x for x in res["runs"] if x["case"]]
+    assert len(runs) == 8 and all(x["status"] == "ok" for x in runs)
+    for x in runs:
+        assert x["metrics"]["foot_fn_min"] > 1.0 and x["metrics"]["pitch_dev_max"] < 0.05, x
+    v = [c["verdict"] for c in res["claims"]]
+    assert v[:3] == ["agrees", "agrees", "agrees"]
+    assert v[3] in ("agrees", "partly") and v[4:] == ["not assessed", "not assessed"]
