@@ -82,8 +82,12 @@ def find_runs(root: Path) -> list[Path]:
     root = Path(root)
     if not root.is_dir():
         raise ReportError(f"{root}: not a folder of run folders")
+    # a run folder: summary.json beside what a run records (a sweep's own top-level files are not)
     found = sorted({p.parent for p in root.glob("**/summary.json")
-                    if len(p.relative_to(root).parts) <= 4})
+                    if len(p.relative_to(root).parts) <= 4
+                    and any((p.parent / f).exists() for f in ("signals.columns.json", "signals.csv",
+                                                               "controller.csv", "sweep_run.json",
+                                                               "experiment.json"))})
     if not found:
         raise ReportError(f"{root}: no run folder (a folder with summary.json) below it")
     return found
@@ -366,11 +370,21 @@ def claims(runs: list[Run]) -> list[dict]:
                          f"{_fmt(b.metrics['e_k1_rms'])} vs {_fmt(a.metrics['e_k1_rms'])}, e_k2 "
                          f"RMS {_fmt(b.metrics['e_k2_rms'])} vs {_fmt(a.metrics['e_k2_rms'])}; "
                          f"max {_fmt(b.metrics['err_max'])} vs {_fmt(a.metrics['err_max'])}")
+    d1 = [(cells[(c, ld)].metrics["e_k1_rms"] / cells[(b, ld)].metrics["e_k1_rms"] - 1,
+           cells[(c, ld)].metrics["e_k2_rms"] / cells[(b, ld)].metrics["e_k2_rms"] - 1)
+          for b, c in ((1, 3), (2, 4)) for ld in loads if (b, ld) in cells and (c, ld) in cells]
+    note1 = ""
+    if d1:
+        note1 = (f"Where the change is: e_k1 (cable stretch) {np.mean([x[0] for x in d1]) * 100:+.1f} % "
+                 f"on average, e_k2 (motor execution) {np.mean([x[1] for x in d1]) * 100:+.1f} %. The "
+                 "stretch is set by the load the strands carry, whatever the law; the laws differ in "
+                 "their stiffness, and the virtual leg's K_l W^2 grows as the knee bends (its unit is "
+                 "set so both laws are equal at the ready pose: m03_ctrl/README.md).")
     out.append({"claim": "The joint-angle correction (virtual leg, eq. 22) reduces the knee errors "
                          "e_k1, e_k2 (Fig. 8).",
                 "criterion": "knee error RMS (FMU joint angle against the target, both knees, over "
                              "the controller's run) lower with the correction at the same K, D and load",
-                "verdict": _verdict(flags), "evidence": lines})
+                "verdict": _verdict(flags), "evidence": lines, "note": note1})
     # 2. payload has a small effect
     flags, lines = [], []
     for case in (1, 2, 3, 4):
@@ -401,12 +415,25 @@ def claims(runs: list[Run]) -> list[dict]:
                          f"{b.metrics['est_rel'] * 100:.1f} % vs {a.metrics['est_rel'] * 100:.1f} %); "
                          f"against the encoder's m/3 - j {_fmt(b.metrics.get('est_vs_encoder_rms'))} "
                          f"vs {_fmt(a.metrics.get('est_vs_encoder_rms'))}")
+    enc = [(cells[(s_, ld)].metrics.get("est_vs_encoder_rms"), cells[(b_, ld)].metrics.get("est_vs_encoder_rms"))
+           for b_, s_ in ((1, 2), (3, 4)) for ld in loads if (b_, ld) in cells and (s_, ld) in cells]
+    enc = [e for e in enc if e[0] is not None and e[1] is not None]
+    note3 = ""
+    if enc:
+        better = sum(a < b for a, b in enc)
+        note3 = (f"Against the joint encoder (m/3 - encoder, the paper's measurement) the estimate is "
+                 f"better at small gains in {better} of {len(enc)} pairs; that comparison is dominated by "
+                 "the encoder frame's and the motor reply's different sample instants during motion "
+                 "(the reply is most of a period old, the encoder frame about 1.5 ms) and by both "
+                 "sensors' quantisation, not by the estimator. Hooke's law leaves "
+                 "out the strands' damping and the pulley's inertia, which carry more of the torque "
+                 "when larger gains make larger torque steps at each 200 Hz command.")
     out.append({"claim": "The error estimator (Sec. 3) fits the real knee error better with small "
                          "PD parameters than with large ones (Fig. 9).",
                 "criterion": "RMS of e_k1 estimated (Hooke's law on the motor's reported torque) "
                              "minus the FMU's true cable stretch at the reply's time lower at "
                              "gains 1 than at gains 2",
-                "verdict": _verdict(flags), "evidence": lines})
+                "verdict": _verdict(flags), "evidence": lines, "note": note3})
     # 4. knee angles converge in all cases
     flags, lines = [], []
     for (case, ld), r in sorted(cells.items()):
@@ -416,10 +443,17 @@ def claims(runs: list[Run]) -> list[dict]:
         lines.append(f"Case {case} {lbl(ld)}: final knee error {_fmt(fe)} "
                      f"({math.degrees(fe):.2f} deg), spread {_fmt(sp)} over the last "
                      f"{FINAL_WINDOW:g} s; max during the squat {_fmt(r.metrics['err_max'])}")
+    missed = [r for (case, ld), r in cells.items()
+              if not (abs(r.metrics["final_err"]) < CONVERGED_RAD and r.metrics["final_spread"] < SETTLED_RAD)]
+    note4 = ""
+    if missed and all(r.metrics["final_spread"] < SETTLED_RAD for r in missed):
+        note4 = ("The runs that miss do settle, to a steady offset: the error that makes the knee's "
+                 "stiffness carry the load, since neither eq. (2) nor eq. (22) has integral action or "
+                 "a gravity feed-forward; it is larger at the small gains and with the payload.")
     out.append({"claim": "The knee angles converge to their targets in all cases (Figs. 10-11).",
                 "criterion": f"|mean knee error| over the final {FINAL_WINDOW:g} s below 1 deg "
                              f"and its standard deviation below {SETTLED_RAD * 1e3:g} mrad",
-                "verdict": _verdict(flags), "evidence": lines})
+                "verdict": _verdict(flags), "evidence": lines, "note": note4})
     # 5., 6. walking
     walks = [r for r in runs if r.task == "walk" and r.metrics]
     if not walks:
@@ -584,6 +618,8 @@ def _markdown(result: dict, runs: list[Run], cells: dict) -> str:
         L += [f"### {c['claim']}", "", f"**Verdict: {c['verdict']}.**"
               + (f" Criterion: {c['criterion']}." if c["criterion"] else ""), ""]
         L += [f"- {e}" for e in c["evidence"]] + [""]
+        if c.get("note"):
+            L += [c["note"], ""]
     L += ["## Runs", "",
           "| run | case | controller | K | D | payload kg | status | knee err RMS | max | e_k1 RMS "
           "| e_k2 RMS | est. err RMS | final err | pitch dev max | min foot fn N | compute µs mean/p99 |",

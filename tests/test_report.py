@@ -172,9 +172,12 @@ def test_bad_input(tmp_path, capsys):
     make_squat_set(tmp_path / "runs")
     (tmp_path / "runs/broken").mkdir()
     (tmp_path / "runs/broken/summary.json").write_text("{not json")
+    (tmp_path / "runs/broken/controller.csv").write_text("t,mode\n")
+    (tmp_path / "runs/summary.json").write_text("{}")        # e.g. a sweep's own: not a run
     assert main([str(tmp_path / "runs"), "--out", str(tmp_path / "r"), "--no-figures"]) == 0
     md = (tmp_path / "r/report.md").read_text()
     assert "broken: summary.json" in md and md.count("**Verdict: agrees.**") == 4
+    assert "(9 runs)" in md
 
 
 def test_the_report_reads_files_only():
