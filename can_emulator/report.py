@@ -135,10 +135,11 @@ def load_run(path: Path, root: Path) -> Run:
     try:
         summary = json.loads((path / "summary.json").read_text())
     except (OSError, ValueError) as exc:
-        run = Run(str(path.relative_to(root)), path, {})
+        run = Run(str(path.relative_to(root)) if path != root else path.name, path, {})
         run.problems.append(f"summary.json: {exc}")
         return run
-    run = Run(str(path.relative_to(root)) or path.name, path, summary)
+    rel = str(path.relative_to(root))
+    run = Run(path.name if rel == "." else rel, path, summary)
     try:
         run.signals = _read_signals(path)
     except (OSError, ValueError) as exc:
@@ -454,6 +455,10 @@ def claims(runs: list[Run]) -> list[dict]:
                 "criterion": f"|mean knee error| over the final {FINAL_WINDOW:g} s below 1 deg "
                              f"and its standard deviation below {SETTLED_RAD * 1e3:g} mrad",
                 "verdict": _verdict(flags), "evidence": lines, "note": note4})
+    for c in out:
+        if not c["evidence"]:
+            c["evidence"] = ["the runs given hold no pair of squat runs for this comparison "
+                             "(the table below lists what was found)"]
     # 5., 6. walking
     walks = [r for r in runs if r.task == "walk" and r.metrics]
     if not walks:
