@@ -266,3 +266,20 @@ def test_section5_squat_runs_and_their_report(fmu_files, tmp_path):
     v = [c["verdict"] for c in res["claims"]]
     assert v[:3] == ["agrees", "agrees", "agrees"]
     assert v[3] in ("agrees", "partly") and v[4:] == ["not assessed", "not assessed"]
+
+
+def test_experiment_runner_derives_the_wiring_and_refuses_what_it_does_not_read(tmp_path):
+    from can_emulator.wiring import load_wiring, shipped_wiring
+    from m03_ctrl.experiments.run import derived_wiring, main
+    text = derived_wiring(shipped_wiring("m03"), {"payload_mass": 3.0},
+                          {"controller": "virtual_leg", "gain-k": 1})
+    (tmp_path / "w.toml").write_text(text)
+    w = load_wiring(tmp_path / "w.toml")                  # the emulator's own checks pass
+    assert w.data["fmu"]["start"] == {"payload_mass": 3.0}
+    assert w.data["controller"]["command"][-4:] == ["--controller", "virtual_leg", "--gain-k", "1"]
+    spec = tmp_path / "s.toml"
+    spec.write_text('[base]\nwiring = "m03"\n[grid]\n"start.payload_mass" = [0, 3]\n')
+    assert main([str(spec), "--out", str(tmp_path / "o")]) == 2
+    spec.write_text('[base]\nwiring = "m03"\n[[run]]\nname = "a"\n')
+    assert main([str(spec), "--out", str(tmp_path / "o"), "--only", "b"]) == 2
+    assert main([str(ROOT / "m03_ctrl/experiments/squat.toml"), "--out", str(tmp_path / "o"), "--flat"]) == 2
