@@ -656,6 +656,9 @@ def _markdown(result: dict, runs: list[Run], cells: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``m03 report``: the paper's Section 5 claims checked against run folders (markdown, PNG, JSON).
+
+    Exit status 0 written, 2 bad input (no run folder, unreadable RUNS_DIR)."""
     ap = argparse.ArgumentParser(prog="m03 report", description=__doc__.split("\n\n")[0])
     ap.add_argument("runs_dir", type=Path, help="a folder of run folders (m03 cosim / m03 sweep)")
     ap.add_argument("--out", type=Path, required=True, help="report folder (report.md, PNGs, claims.json)")
