@@ -210,7 +210,7 @@ def _maxabs(x) -> float:
 
 def knee_series(run: Run, knee: str) -> dict:
     """Time series of one knee on the FMU's time grid, within the controller's run:
-    target j_kt (the log's q_ref held), true joint angle (FMU ``q_joint``), e_k1 true (FMU
+    target j_kt (the log's q_ref, linearly between ticks), true joint angle (FMU ``q_joint``), e_k1 true (FMU
     ``cable.elastic_error``), e_k2 = j_kt - m/3 (motor angle of the FMU), and on the controller's
     ticks e_k1_est against the FMU's e_k1 when the reply was made (t - age) and against the
     encoder's (q_motor - enc)."""
@@ -222,7 +222,9 @@ def knee_series(run: Run, knee: str) -> dict:
     ts = s["time"]
     inside = (ts >= t_log[0]) & (ts <= t_log[-1] + 1e-9)
     ts = ts[inside]
-    j_t = zoh(t_log, q_ref, ts)
+    # the target is a smooth plan sampled each tick: read it between ticks by linear
+    # interpolation (a hold would add a sawtooth of velocity x period to every error)
+    j_t = np.interp(ts, t_log, q_ref)
     j = s[f"{knee}.q_joint"][inside]
     ratio = 3.0
     motor = s[f"{knee}.q"][inside]
