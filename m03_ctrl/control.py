@@ -243,6 +243,8 @@ class PaperController:
         self.kinds = [m.kind for m in jmap.motors]
         self.ratio = [m.sign * m.ratio for m in jmap.motors]
         self.coupling = [m.coupling for m in jmap.motors]
+        self.joints = [m.joint for m in jmap.motors]
+        self._knees = [i for i, k in enumerate(self.kinds) if k == "knee"]
         self.balance = cfg.balance
         self.pitch0 = None
         self.i_pitch = 0.0
@@ -299,34 +301,26 @@ class PaperController:
         est = self.estimator.estimate(state, q_ref)
         e1 = self.estimator.e1
         dhip, dhip_rate = self._balance(t, state)
+        jq, off = state.joint_q, self.jmap.offset
         # the knees' angles as the controller estimates them: motor side minus the cable stretch
-        j_c = {}
-        for i, m in enumerate(self.jmap.motors):
-            if self.kinds[i] == "knee":
-                j_c[m.joint] = state.joint_q[m.joint] - e1[i]
-        q_cmd, dq_cmd = dict(q_ref), dict(dq_ref)
-        for i, m in enumerate(self.jmap.motors):
-            if self.kinds[i] == "hip":
-                q_cmd[m.joint] = q_ref[m.joint] + dhip
-                dq_cmd[m.joint] = dq_ref[m.joint] + dhip_rate
+        j_c = {self.joints[i]: jq[self.joints[i]] - e1[i] for i in self._knees}
+        error_damping = self.paper.knee_damping == "error"
         cmds = []
-        for i, m in enumerate(self.jmap.motors):
-            r, kind = self.ratio[i], self.kinds[i]
+        for i, (j, r, kind) in enumerate(zip(self.joints, self.ratio, self.kinds)):
             if kind == "hip":
-                p = self.jmap.offset[i] + r * q_cmd[m.joint]
-                v = r * dq_cmd[m.joint]
-                cmds.append(MitCommand(p, v, self.kp[i], self.kd[i], 0.0))
+                cmds.append(MitCommand(off[i] + r * (q_ref[j] + dhip), r * (dq_ref[j] + dhip_rate),
+                                       self.kp[i], self.kd[i], 0.0))
             elif kind == "knee":
-                j_kt = q_ref[m.joint]
-                k_j, d_j = self.knee_gains(j_kt, j_c[m.joint])
-                p = self.jmap.offset[i] + r * (j_kt + e1[i])
-                v = r * dq_ref[m.joint] if self.paper.knee_damping == "error" else 0.0
-                cmds.append(MitCommand(p, v, k_j / (r * r), d_j / (r * r), 0.0))
+                j_kt = q_ref[j]
+                k_j, d_j = self.knee_gains(j_kt, j_c[j])
+                cmds.append(MitCommand(off[i] + r * (j_kt + e1[i]),
+                                       r * dq_ref[j] if error_damping else 0.0,
+                                       k_j / (r * r), d_j / (r * r), 0.0))
             else:                        # ankle: eq. (1), target on the knee's estimated angle
-                q_sum = q_ref[m.joint] + sum(c * j_c.get(j, state.joint_q[j]) for j, c in self.coupling[i])
-                dq_sum = dq_ref[m.joint] + sum(c * state.joint_dq[j] for j, c in self.coupling[i])
-                p = self.jmap.offset[i] + r * (q_sum + e1[i])
-                cmds.append(MitCommand(p, r * dq_sum, self.kp[i], self.kd[i], 0.0))
+                q_sum = q_ref[j] + sum(c * j_c.get(k, jq[k]) for k, c in self.coupling[i])
+                dq_sum = dq_ref[j] + sum(c * state.joint_dq[k] for k, c in self.coupling[i])
+                cmds.append(MitCommand(off[i] + r * (q_sum + e1[i]), r * dq_sum, self.kp[i],
+                                       self.kd[i], 0.0))
         return ControlOutput(cmds, q_ref, dq_ref, est)
 
 

@@ -83,9 +83,10 @@ class JointErrorEstimator:
             self.names += [f"{j}.{n1}", f"{j}.{n2}"]
 
     def estimate(self, state, q_ref: dict) -> dict:
-        m_target = self.jmap.to_motor(q_ref)
+        fwd, off = self.jmap._fwd, self.jmap.offset
         out = {}
         for i, j, kind, r, cable in self.index:
+            m_target = off[i] + sum(a * q_ref[jj] for jj, a in fwd[i])    # JointMap.to_motor's row
             tau, m = state.motor_tau[i], state.motor_q[i]
             n1, n2 = ERROR_NAMES.get(kind, ("e1", "e2"))
             if tau is None or m is None or not (math.isfinite(tau) and math.isfinite(m)):
@@ -93,7 +94,7 @@ class JointErrorEstimator:
             else:
                 # e_1 = m / (sign r) - j: a motor counted the other way (sign -1) flips it
                 e1 = math.copysign(1.0, r) * cable.elastic_error(tau)
-                e2 = (m_target[i] - m) / r
+                e2 = (m_target - m) / r
             self.e1[i] = e1 if math.isfinite(e1) else 0.0
             out[f"{j}.{n1}"] = e1
             out[f"{j}.{n2}"] = e2
