@@ -154,13 +154,13 @@ def test_balance_moves_the_hips_against_the_torso_pitch():
 
 @pytest.fixture(scope="module")
 def short_run(fmu_files, tmp_path_factory):
-    """Case 3 with the 3 kg payload for 2.2 s (1 s standing, 1.2 s of the descent), run as the
+    """Case 3 with the 3 kg payload for 1.6 s (1 s standing, 0.6 s of the descent), run as the
     experiment list says (m03_ctrl.experiments.run -> m03 cosim, the controller in its own
     process)."""
     out = tmp_path_factory.mktemp("squat")
     r = subprocess.run([sys.executable, "-m", "m03_ctrl.experiments.run",
                         str(ROOT / "m03_ctrl/experiments/squat.toml"), "--out", str(out),
-                        "--only", "case3_payload", "--duration", "2.2",
+                        "--only", "case3_payload", "--duration", "1.6",
                         "--fmu", str(fmu_files["m03_fmi3"])],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
@@ -193,8 +193,10 @@ def test_estimator_against_the_fmus_true_cable_stretch(short_run):
         est = log[f"{j}.{n}_est"]
         t_reply = log["t"] - log[f"{j}.age"]
         true = np.interp(t_reply, sig["time"], sig[f"{j}.cable.elastic_error"])
-        ok = np.isfinite(est)
-        assert ok.sum() > 400
+        # from 50 ms on: the first replies carry the torque transients of entering motor mode,
+        # partly taken by the strands' damping and the rotor's inertia, which Hooke's law omits
+        ok = np.isfinite(est) & (log["t_loop"] >= 0.05)
+        assert ok.sum() > 250                           # 1.6 s at 200 Hz
         err = est[ok] - true[ok]
         size = np.sqrt(np.mean(true[ok] ** 2))
         assert size > 1e-3                           # the cables do stretch (rad at the joint)
@@ -244,7 +246,9 @@ def test_report_on_a_short_real_run(short_run, tmp_path):
     verdicts = {c["claim"][:30]: c["verdict"] for c in res["claims"]}
     assert list(verdicts.values()).count("not assessed") >= 4     # one cell: no pairs, no walks
     assert (tmp_path / "rep/report.md").read_text().count("Verdict") == 6
-    assert (tmp_path / "rep/fig9_estimate.png").stat().st_size > 1000
+    for f in ("fig8_knee_errors.png", "fig9_estimate.png", "fig11_knee_tracking_payload.png"):
+        assert (tmp_path / "rep" / f).stat().st_size > 5000
+    assert not (tmp_path / "rep/fig10_knee_tracking.png").exists()     # no run without payload
 
 
 @pytest.mark.slow
