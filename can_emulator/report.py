@@ -15,10 +15,11 @@ Runs are recognised by what they record, not by their folder names:
   ``mass.total`` against the lightest squat run.
 Squat cases: Case 1 = paper_pd K 2 D 2, Case 2 = paper_pd 1/1, Case 3 = virtual_leg 2/2,
 Case 4 = virtual_leg 1/1 (Sec. 5). Walking runs: controller task ``walk``; their claims use the
-FMU's joint angles against the controller log's ``<joint>.q_ref``, the FMU's ``com.dx`` and, when
-the controller logs them, ``walk.vx_des`` (the desired COM velocity at the step's end) and
-``walk.step`` (the step index); without those columns the velocity claim is reported as not
-assessable.
+FMU's joint angles against the controller log's ``<joint>.q_ref``, the FMU's ``com.dx`` against
+the desired COM velocity at each step's end: the DCM plan's ``dx_com_ref`` at the last tick of
+each ``step`` of the walking controller's own log ``controller.walk.csv`` (or, from another
+controller, ``walk.vx_des`` / ``walk.step`` columns of ``controller.csv``); without them the
+velocity claim is reported as not assessable.
 
 Every claim of Section 5 gets a verdict (``agrees`` / ``partly`` / ``disagrees`` / ``not
 assessed``) with the numbers behind it and the criterion used, written into the report.
@@ -117,10 +118,10 @@ def _read_log(path: Path) -> dict:
     out = {}
     for i, c in enumerate(cols):
         vals = [row[i] for row in rows]
-        if c in ("mode", "event"):
-            out[c] = np.array(vals, dtype=object)
-        else:
+        try:
             out[c] = np.array([float(v) if v != "" else np.nan for v in vals])
+        except ValueError:                                      # a text column (mode, phase…)
+            out[c] = np.array(vals, dtype=object)
     return out
 
 
@@ -313,7 +314,25 @@ def walk_metrics(run: Run) -> dict:
         m["leg_err_last_third"] = float(np.nanmax(e[2 * n // 3:]))
     if "base.z" in s:
         m["base_z_min"] = float(np.min(s["base.z"][inside]))
-    if "walk.vx_des" in g and "walk.step" in g and "com.dx" in s:
+    walk_f = run.path / "controller.walk.csv"           # the walking controller's own log
+    w = None
+    if walk_f.exists():
+        try:
+            w = _read_log(walk_f)
+        except (OSError, ValueError, StopIteration) as exc:
+            run.problems.append(f"controller.walk.csv: {exc}")
+    if w is not None and "step" in w and "dx_com_ref" in w and "com.dx" in s:
+        # desired at a step's end = the DCM plan's COM velocity there (the LIPM's velocity is
+        # not constant within a step; its mean over a step is the commanded v_des)
+        step = np.asarray(w["step"], dtype=float)
+        ends = np.nonzero(np.diff(step) > 0)[0]          # last tick of each step
+        ends = ends[step[ends] >= 0]                      # not the settle/ready phases
+        vdes = np.asarray(w["dx_com_ref"], dtype=float)[ends]
+        vcom = np.interp(np.asarray(w["t"], dtype=float)[ends], ts, s["com.dx"])
+        m["steps"] = int(len(ends))
+        m["vel_err_at_step_end"] = [float(x) for x in (vcom - vdes)]
+        m["vel_err_max"] = _maxabs(vcom - vdes)
+    elif "walk.vx_des" in g and "walk.step" in g and "com.dx" in s:
         step = g["walk.step"]
         ends = np.nonzero(np.diff(step) > 0)[0]          # last tick of each step
         vdes = g["walk.vx_des"][ends]

@@ -184,3 +184,25 @@ def test_the_report_reads_files_only():
             "'can_emulator.cosim', 'can_emulator.interface', 'm03_plant', 'fmpy'))]; print(bad)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_walking_velocity_from_the_walking_controllers_own_log(tmp_path):
+    """The walking controller (m03_ctrl.walking) logs its plan in controller.walk.csv (text
+    columns phase/stance beside numbers): the desired velocity at a step's end is the plan's
+    dx_com_ref at the last tick of each step; settle/ready (step -1) do not count."""
+    make_squat_set(tmp_path / "runs")
+    tl = np.round(np.arange(0, T + DT_LOG / 2, DT_LOG), 9)
+    ts = np.round(np.arange(0, T + DT_SIG / 2, DT_SIG), 9)
+    folder = tmp_path / "runs" / "walk_plan"
+    make_run(folder, "pd", 2.0, 0.0, 0.0, 0.0, task="walk",
+             extra_log={"hip_l.q_ref": np.zeros_like(tl)},
+             extra_sig={"hip_l.q": np.zeros_like(ts), "com.dx": 0.2 + 0.03 * (ts > 2.0)})
+    step = np.where(tl < 0.5, -1, np.floor((tl - 0.5) / 0.5))
+    with open(folder / "controller.walk.csv", "w") as f:
+        f.write("t,phase,stance,step,dx_com_ref,v_des\n")
+        for t, k in zip(tl, step):
+            f.write(f"{t},{'ready' if k < 0 else 'single'},l,{int(k)},0.2,0.15\n")
+    res = build_report(tmp_path / "runs", tmp_path / "rep", figures=False)
+    ev = " ".join(res["claims"][5]["evidence"])
+    n_steps = int(step.max())               # the last step has no end inside the log
+    assert f"walk_plan: {n_steps} steps" in ev and "max 0.03 m/s" in ev, ev
