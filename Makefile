@@ -45,12 +45,13 @@ demo: fmu native
 	$(PY) -m m03_ctrl.experiments.run m03_ctrl/experiments/squat.toml --only case3_payload \
 	    --flat --fmu $(FMU_DIR)/m03_fmi3.fmu --out results/demo
 
-# Section 5's squat-stand experiments (4 cases x without/with the payload, one after another),
-# then the reproduction report (results/report/report.md).
+# Section 5 reproduced: the squat-stand experiments (4 cases x without/with the payload) and the
+# walking experiments as sweeps on a Dask LocalCluster, then the reproduction report
+# (results/report/report.md + figures).
 report: fmu native
-	$(PY) -m m03_ctrl.experiments.run m03_ctrl/experiments/squat.toml \
-	    --fmu $(FMU_DIR)/m03_fmi3.fmu --out results/squat
-	$(M03) report results/squat --out results/report
+	$(M03) sweep m03_ctrl/experiments/squat.toml --out results/section5/squat
+	$(M03) sweep m03_ctrl/experiments/walk.toml --out results/section5/walk
+	$(M03) report results/section5 --out results/report
 
 # The plant alone, open loop (setpoint trajectories straight into the FMU, no bus).
 demo-plant: fmu
