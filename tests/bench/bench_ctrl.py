@@ -28,7 +28,7 @@ sys.path.insert(0, str(HERE))
 
 from can_emulator import ak_protocol as ak  # noqa: E402
 from m03_ctrl.config import load_config  # noqa: E402
-from m03_ctrl.control import JointPdController, squat_task  # noqa: E402
+from m03_ctrl.control import CONTROLLERS, squat_task  # noqa: E402
 from m03_ctrl.mit_client import MitClient  # noqa: E402
 from m03_ctrl.runner import ControllerRun  # noqa: E402
 
@@ -38,13 +38,21 @@ class _NullBus:
         pass
 
 
-def bench_controller_period(seconds: float) -> float:
+def _law(name: str, cfg, kinds):
+    """A factory for control law `name` of control.CONTROLLERS on the squat task."""
+    cls = CONTROLLERS[name]
+    task, gains = squat_task(cfg.squat, kinds), cfg.gains["squat"]
+    if getattr(cls, "needs_config", False):
+        return lambda jm: cls(jm, task, gains, cfg)
+    return lambda jm: cls(jm, task, gains)
+
+
+def bench_controller_period(seconds: float, law: str = "pd") -> float:
     """Control periods per second of the in-process work (parse 6, compute, pack 6)."""
     cfg = load_config("m03")
     kinds = {m.joint: m.kind for m in cfg.motors}
-    run = ControllerRun(_NullBus(), cfg, lambda jm: JointPdController(
-        jm, squat_task(cfg.squat, kinds), cfg.gains["squat"]), "squat", None, cfg.period, 10,
-        "safe", None)
+    run = ControllerRun(_NullBus(), cfg, _law(law, cfg, kinds), "squat", None, cfg.period, 10,
+                        "safe", None)
     client: MitClient = run.client
     replies = [can.Message(arbitration_id=0, is_extended_id=False,
                            data=ak.pack_mit_reply(m.can_id, 0.1, 0.0, 1.0, m.ranges))
@@ -80,7 +88,8 @@ def bench_process_squat() -> dict:
     nodes, plants = motor_nodes(range(1, 7), {m.can_id: m.ranges for m in cfg.motors})
     with tempfile.TemporaryDirectory() as d, lockstep_bus() as srv:
         w0 = time.perf_counter()
-        run = run_controller(srv, nodes, ["--task", "squat"], Path(d) / "log.csv",
+        run = run_controller(srv, nodes, ["--task", "squat", "--controller", "virtual_leg"],
+                             Path(d) / "log.csv",
                              m03_sensor_nodes(plants))
         wall = time.perf_counter() - w0
     if run.code != 0:
@@ -98,16 +107,17 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     with open("/proc/loadavg") as f:
         print(f"load average: {f.read().split()[0]}")
-    ours = bench_controller_period(args.seconds)
     peer = bench_tcc_six_motors(args.seconds)
-    print(f"m03_ctrl in process (parse 6 replies, squat PD, pack 6 commands): {ours:,.0f} periods/s "
-          f"= {1e6 / ours:.0f} us per period")
     if peer:
-        print(f"peer TMotorCANControl pack+parse for 6 motors: {peer:,.0f} periods/s; ratio "
-              f"{ours / peer:.2f}")
+        print(f"peer TMotorCANControl pack+parse for 6 motors: {peer:,.0f} periods/s")
+    for law in CONTROLLERS:
+        ours = bench_controller_period(args.seconds, law)
+        print(f"m03_ctrl in process, --controller {law} (parse 6 replies, squat, pack 6 commands): "
+              f"{ours:,.0f} periods/s = {1e6 / ours:.0f} us per period"
+              + (f"; ratio to the peer {ours / peer:.2f}" if peer else ""))
     s = bench_process_squat()
     c, t = s["compute_us"], s["tick_us"]
-    print(f"controller process, lockstep squat: {s['simulated_s']:.2f} s simulated in "
+    print(f"controller process (virtual_leg, the demo's law), lockstep squat: {s['simulated_s']:.2f} s simulated in "
           f"{s['wall_s']:.2f} s wall = x{s['simulated_s'] / s['wall_s']:.2f} real time; own compute "
           f"per period mean {c['mean']:.0f} us, p99 {c['p99']:.0f} us; whole tick (receive, "
           f"compute, send, log) mean {t['mean']:.0f} us, p99 {t['p99']:.0f} us")
