@@ -7,7 +7,7 @@ the packages. Untagged and ``text`` blocks are not code (diagrams, synopses, fil
 A block runs in a scratch copy of the clone: a directory holding a symlink to each top-level
 entry of the repository (so relative paths such as ``build/fmu/m03_fmi3.fmu`` resolve and
 ``results/`` is written into the scratch directory), with ``../shared`` beside it when the
-repository has it, and the virtualenv's ``bin`` first on PATH (``m03``, ``python``). Processes a
+repository has it, and the virtualenv's ``bin`` first on PATH (``m03``, ``python``) and a private bus socket folder (``M03_CAN_DIR``). Processes a
 block starts in the background (``cmd &``) must still be running (or have exited 0) two seconds
 after the block's last foreground command; they are then stopped.
 
@@ -125,6 +125,7 @@ def test_doc_block_runs(block: Block, tmp_path):
     env = dict(os.environ)
     env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
     env["MPLBACKEND"] = "Agg"
+    env["M03_CAN_DIR"] = str(tmp_path / "can")   # a private bus socket folder per block
     if block.tag == "python":
         cmd = [sys.executable, "-c", block.code]
     else:
