@@ -10,6 +10,9 @@ hosts in-process members too (the co-simulation master) runs the same server and
 Lockstep batching: a member asleep in ``clock.sleep`` (a wait that no frame ends) cannot look at
 its frames before it wakes, so they are held and handed over together with the WAKE, in one
 datagram (protocol version 2; a version-1 client gets them one datagram each, as they happen).
+The other way (version 3), a member that asked for ``batch_sends`` hands over the frames it sent
+while it ran together with its next WAIT (``WAIT_SENDS``): one datagram per control period
+instead of one per frame, queued as the separate SENDs would have been (time stood still).
 
 The server never blocks on a member: a member that does not read loses frames (counted per member
 as ``rx_overflow``), as a SocketCAN socket with a full receive buffer does.
@@ -41,7 +44,8 @@ from .can_frame import CAN_MTU
 log = logging.getLogger("can_emulator.bus")
 
 _TIME_AT = struct.Struct("=q").unpack_from   # the header's time_ns field, at offset 8
-SUPPORTED_VERSIONS = (1, 2)   # 2: frames held during a lockstep sleep come with the WAKE
+SUPPORTED_VERSIONS = (1, 2, 3)   # 2: frames held during a lockstep sleep come with the WAKE;
+                                 # 3: a WAIT may carry the frames sent before it (WAIT_SENDS)
 
 
 class SocketMember(Member):
@@ -324,6 +328,15 @@ class BusServer(BusModel):
         elif kind == bp.SEND:
             self._on_send(m, payload, t_ns)
         elif kind == bp.WAIT:
+            if flags & bp.WAIT_SENDS:
+                if len(payload) % CAN_MTU:
+                    self._reject(m, "malformed", f"WAIT with {len(payload)} bytes of frames (a "
+                                                 f"multiple of {CAN_MTU} expected)")
+                    return
+                for i in range(0, len(payload), CAN_MTU):   # as one SEND each, in order
+                    self._on_send(m, payload[i:i + CAN_MTU], 0)
+                    if m.fd not in self.members:
+                        return           # its rejection could not be delivered: gone
             self._on_wait(m, flags, aux, t_ns)
         elif kind == bp.CTRL:
             self._on_ctrl(m, aux, payload)
