@@ -18,6 +18,9 @@ A comment on the line before a block's fence changes how it is run:
     <!-- doc-test: needs-vcan -->             run only where a kernel vcan0 exists
     <!-- doc-test: stand-in NAME=PATH -->     the scratch directory's NAME is the repo's PATH (a
                                               user's program the block names, e.g. ./my_driver)
+    <!-- doc-test: serves -->                 the block serves until stopped (a server in the
+                                              foreground): it passes when still running after
+                                              SERVE_S seconds, or when it exited 0 before
 """
 from __future__ import annotations
 
@@ -39,6 +42,7 @@ RUN_TAGS = SHELL_TAGS | {"python"}
 ANNOTATION = re.compile(r"<!--\s*doc-test:\s*(?P<kind>[a-z-]+)\s*(?P<arg>.*?)\s*-->")
 FENCE = re.compile(r"^(?P<indent>\s*)(?P<fence>```+|~~~+)\s*(?P<tag>[\w+-]*)")
 TIMEOUT_S = 240
+SERVE_S = 8
 
 
 @dataclass
@@ -141,10 +145,15 @@ def test_doc_block_runs(block: Block, tmp_path):
     with open(out_path, "w") as out_f, open(err_path, "w") as err_f:
         proc = subprocess.Popen(cmd, cwd=work, env=env, stdout=out_f, stderr=err_f, text=True,
                                 start_new_session=True)
+        serves = "serves" in kinds
         try:
-            proc.wait(timeout=TIMEOUT_S)
+            proc.wait(timeout=SERVE_S if serves else TIMEOUT_S)
         except subprocess.TimeoutExpired:
-            proc.kill()
+            if not serves:
+                proc.kill()
+            else:
+                os.killpg(proc.pid, 15)
+                proc.returncode_if_serving = 0
             proc.wait()
         finally:
             try:
@@ -152,6 +161,8 @@ def test_doc_block_runs(block: Block, tmp_path):
             except ProcessLookupError:
                 pass
     out, err = out_path.read_text()[-3000:], err_path.read_text()[-3000:]
+    if getattr(proc, "returncode_if_serving", None) == 0:
+        return                                 # still serving when stopped: it started fine
     assert proc.returncode == 0, (f"{block.id} exited {proc.returncode} (-9: did not finish in "
                                   f"{TIMEOUT_S} s)\n--- stdout\n{out}\n--- stderr\n{err}")
 
@@ -159,7 +170,7 @@ def test_doc_block_runs(block: Block, tmp_path):
 def test_every_annotation_is_known_and_skips_say_why():
     for block in ALL_BLOCKS:
         for kind, arg in block.annotations:
-            assert kind in {"skip", "slow", "needs-vcan", "stand-in"}, f"{block.id}: {kind}"
+            assert kind in {"skip", "slow", "needs-vcan", "stand-in", "serves"}, f"{block.id}: {kind}"
             if kind == "skip":
                 assert arg, f"{block.id}: a doc-test skip needs its reason"
             if kind == "stand-in":
