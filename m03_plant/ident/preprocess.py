@@ -306,6 +306,8 @@ def prepare(series: dict[str, tuple[np.ndarray, np.ndarray]], settings: dict | N
         # smoothing of a friction law's velocity reversal, a discontinuity no bias expansion
         # describes, lets a wrong friction law fit better than the true one (README)
         window, choice = choose_window(own, dt, targets, int(s["polyorder"]), corrected=False)
+        if s["bias_correction"] and choice["rule"].startswith("plug-in"):
+            window, choice = _widen_if_smooth(own, dt, targets, int(s["polyorder"]), window, choice)
     else:
         window = int(round(FALLBACK_WINDOW_S / dt)) | 1
         choice = {"rule": f"no derivative to choose for: fixed {FALLBACK_WINDOW_S} s", "window_s": FALLBACK_WINDOW_S}
@@ -327,6 +329,90 @@ def prepare(series: dict[str, tuple[np.ndarray, np.ndarray]], settings: dict | N
             for nu, arr in ((0, value[name]), (1, d1[name]), (2, d2[name])):
                 arr -= _bias(vg, dt, window, po, nu)
     return Prepared(grid - t0, dt, window, po, value, d1, d2, spikes, s, choice)
+
+
+JUMP_P = 0.01       # reversal jump test: one-sided level (per signal) of "a discontinuity"
+JUMP_POLY = 4       # the local polynomial the jump is measured against
+JUMP_MIN_REVERSALS = 3
+
+
+def reversal_jump_test(v: np.ndarray, dt: float, w: int, nu: int = 2) -> dict:
+    """Does the ``nu``-th derivative of ``v`` jump where ``v``'s rate reverses (the signature of a
+    friction law discontinuous in the velocity: Coulomb, Stribeck, load-dependent friction)?
+
+    At every reversal of the rate (sign change of a Savitzky–Golay first derivative over 2w+1
+    samples; reversals closer than ``w`` samples to the previous one or to an end are skipped), a
+    local least-squares fit of ``v`` over the ``2w+2`` samples around the crossing time t_r by a
+    polynomial of degree ``JUMP_POLY`` plus a one-sided term ``(t − t_r)₊^nu / nu!``: its
+    coefficient is the jump of the ``nu``-th derivative at t_r, signed by the direction of the
+    reversal (a friction torque opposing the motion makes the acceleration jump by +2·f/J when the
+    velocity goes from + to −). The signed jumps' mean against its empirical standard error
+    (Student t, one-sided; the spread of the jumps, not a noise model: local misfit of the
+    polynomial widens it). A smooth motion gives t ≈ N(0, 1); returns {n, mean, t, p}."""
+    from scipy.stats import t as student_t
+
+    h = int(w)
+    if v.size <= 4 * h + 4:
+        return {"derivative": int(nu), "n": 0, "half_width": h, "mean": 0.0, "t": 0.0, "p": 1.0, "testable": False}
+    d1 = savgol_filter(v, 2 * h + 1, 3, deriv=1, delta=dt, mode="interp")
+    sg = np.sign(d1)
+    idx = np.nonzero(sg[:-1] * sg[1:] < 0)[0]
+    est, last = [], -10 ** 9
+    for r in idx:
+        near = r - last < h
+        last = r
+        if near or r - h < 0 or r + 1 + h >= v.size:
+            continue
+        tr = r + d1[r] / (d1[r] - d1[r + 1])
+        k = np.arange(r - h, r + h + 2)
+        u = (k - tr) * dt
+        B = np.column_stack([u ** i for i in range(JUMP_POLY + 1)]
+                            + [np.where(u > 0, u, 0.0) ** nu / math.factorial(nu)])
+        c, *_ = np.linalg.lstsq(B, v[k], rcond=None)
+        est.append(float(c[-1]) * (1.0 if d1[r] > 0 else -1.0))
+    e = np.array(est)
+    out = {"derivative": int(nu), "n": int(e.size), "half_width": h}
+    if e.size < JUMP_MIN_REVERSALS or float(np.std(e, ddof=1)) <= 0:
+        out.update(mean=float(e.mean()) if e.size else 0.0, t=0.0, p=1.0, testable=False)
+        return out
+    tstat = float(e.mean() / (np.std(e, ddof=1) / math.sqrt(e.size)))
+    out.update(mean=float(e.mean()), t=tstat, p=float(student_t.sf(tstat, e.size - 1)), testable=True)
+    return out
+
+
+def _widen_if_smooth(own: dict, dt: float, targets: dict, polyorder: int, w_plain: int, plain: dict
+                     ) -> tuple[int, dict]:
+    """The window for the estimator actually used (bias-corrected) unless a derivative jumps.
+
+    The plain choice minimises the *uncorrected* estimate's error; with the leading bias
+    subtracted the estimate's error keeps falling to wider windows (the corrected estimator's own
+    plug-in, ``choose_window(corrected=True)``). That wider window is taken when no target signal
+    shows a derivative jump at its rate reversals (:func:`reversal_jump_test`, tested at the plain
+    window, one-sided p < ``JUMP_P`` on any signal keeps it, as does a signal with fewer than
+    ``JUMP_MIN_REVERSALS`` testable reversals): a discontinuity is what no bias expansion
+    describes, and smoothing a friction law's reversal over a wide window lets a wrong friction
+    law fit better than the true one (README, window choice)."""
+    tests = {name: reversal_jump_test(own[name], dt, w_plain, nu) for name, nu in targets.items()}
+    info = dict(plain)
+    info["plain_window"], info["plain_window_s"] = w_plain, w_plain * dt
+    info["jump_test"] = tests
+    jumps = [n for n, t in tests.items() if not t["testable"] or t["p"] < JUMP_P]
+    if jumps:
+        info["rule"] = (plain["rule"] + "; kept for the plain estimator: "
+                        + ", ".join(f"{n} {'jumps at its reversals (p ' + format(tests[n]['p'], '.2g') + ')' if tests[n]['testable'] else 'has too few reversals to test'}"
+                                    for n in jumps))
+        return w_plain, info
+    w_c, corr = choose_window(own, dt, targets, polyorder, corrected=True)
+    if not corr["rule"].startswith("plug-in") or w_c <= w_plain:
+        info["rule"] = plain["rule"] + "; no derivative jump, the corrected estimator's choice is not wider: kept"
+        return w_plain, info
+    corr["plain_window"], corr["plain_window_s"] = w_plain, w_plain * dt
+    corr["plain_choice"] = {k: plain[k] for k in ("window_s", "signals", "iterations")}
+    corr["jump_test"] = tests
+    corr["rule"] = ("plug-in for the bias-corrected estimator (preprocess.choose_window(corrected=True)): no "
+                    "target's derivative jumps at its rate reversals (preprocess.reversal_jump_test, p >= "
+                    f"{JUMP_P}), so the window minimises the error of the estimate actually used")
+    return w_c, corr
 
 
 def _bias(v: np.ndarray, dt: float, w: int, order: int, nu: int) -> np.ndarray:
