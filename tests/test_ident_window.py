@@ -43,10 +43,9 @@ def test_chosen_window_is_near_the_best_in_hindsight(sigma, dt):
         p = prepare({"q": (t, x)}, {"window_s": k * dt})
         err[k] = float(np.sqrt(np.mean((p.d2["q"] - x2)[300:-300] ** 2)))
     assert err[w1] <= 1.1 * min(err.values()), (w1, min(err, key=err.get))
-    # the default's window, corrected, is better than uncorrected — at 500 Hz and more; at 200 Hz
-    # (13-sample window) the correction's pilot over 27 samples spans 0.135 s and costs more than
-    # it removes (0.90 vs 0.83 rad/s^2): a limit of the correction on coarse logs (README)
-    assert err[w] < e0[w] or dt > 0.002
+    # the default's window, corrected, is better than uncorrected, at 200 Hz too (there the
+    # despiker used to replace 6 % of this spike-free signal's samples: 0.90 vs 0.83 rad/s^2)
+    assert err[w] < 0.9 * e0[w]
 
 
 def test_window_override_and_report(tmp_path):
@@ -65,11 +64,49 @@ def test_bias_correction_reduces_the_derivative_error():
     # the leading bias M_4(w) x^(4) subtracted at the chosen window: the acceleration error falls
     t, x, x2 = _signal(0.002, 20.0, 2e-4, 3)
     series = {"q": (t, x)}
-    on = prepare(series, {}, {"q": 2})
     off = prepare(series, {"bias_correction": False}, {"q": 2})
-    assert on.window == off.window
+    on = prepare(series, {"window_s": off.window * off.dt}, {"q": 2})
     e = lambda p: float(np.sqrt(np.mean((p.d2["q"] - x2)[300:-300] ** 2)))  # noqa: E731
     assert e(on) < 0.9 * e(off)
+    # the default (correction on, smooth signal: no derivative jump at the reversals) widens the
+    # window to the corrected estimator's choice, whose actual error is lower still
+    auto = prepare(series, {}, {"q": 2})
+    assert auto.window > off.window and auto.window_choice["jump_test"]["q"]["p"] >= 0.01
+    assert auto.window_choice["plain_window"] == off.window
+    assert e(auto) < e(on)
+
+
+def _coulomb_log(dt, T, sigma, seed, fc=0.15):
+    """A pendulum with Coulomb friction under a multisine torque, integrated finely: its
+    acceleration jumps by 2 fc / J at every velocity reversal."""
+    from scipy.integrate import solve_ivp
+
+    rng = np.random.default_rng(seed)
+    ph = rng.uniform(0, 2 * np.pi, 3)
+    J, mgl = 0.15, 3.0
+    tau = lambda t: 1.2 * np.sin(2 * np.pi * 0.3 * t + ph[0]) + 0.6 * np.sin(2 * np.pi * 0.9 * t + ph[1]) \
+        + 0.4 * np.sin(2 * np.pi * 2.1 * t + ph[2])  # noqa: E731
+    f = lambda t, y: [y[1], (tau(t) - mgl * np.sin(y[0]) - fc * np.tanh(y[1] / 1e-3)) / J]  # noqa: E731
+    t = np.arange(int(T / dt)) * dt
+    sol = solve_ivp(f, (0, t[-1]), [0.0, 0.0], t_eval=t, method="LSODA", rtol=1e-9, atol=1e-11, max_step=dt)
+    return t, sol.y[0] + rng.normal(0, sigma, t.size)
+
+
+@pytest.mark.parametrize("fc", [0.0, 0.15])
+def test_reversal_jump_test_sees_a_friction_step(fc):
+    """The jump test behind the window's widening: a Coulomb step in the acceleration at the
+    velocity reversals is found (and the plain window kept); without friction it is not."""
+    from m03_plant.ident.preprocess import reversal_jump_test
+
+    t, x = _coulomb_log(0.002, 20.0, 2e-4, 4, fc)
+    res = reversal_jump_test(x, 0.002, 45, 2)
+    assert res["testable"] and res["n"] >= 8
+    if fc:
+        assert res["p"] < 0.01 and res["mean"] == pytest.approx(2 * fc / 0.15, rel=0.35)
+        p = prepare({"q": (t, x)}, {}, {"q": 2})
+        assert p.window == p.window_choice["plain_window"] and "jumps" in p.window_choice["rule"]
+    else:
+        assert res["p"] > 0.01
 
 
 @pytest.mark.slow

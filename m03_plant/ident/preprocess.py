@@ -142,7 +142,16 @@ def noise_sigma(v: np.ndarray) -> float:
 
 
 def _coeffs(w: int, order: int, deriv: int, dt: float) -> np.ndarray:
-    return savgol_coeffs(w, order, deriv=deriv, delta=dt, use="dot")
+    """Savitzky–Golay coefficients (``use="dot"`` order) of the ``deriv``-th derivative at the
+    centre, from a least-squares fit on the abscissa scaled to [-1, 1]: ``savgol_coeffs`` fits on
+    integer positions, whose Vandermonde matrix is ill-conditioned for high orders over long windows
+    (order 7, 183 samples: coefficients of a 6th derivative summing to 2e8 instead of 0 at 500 Hz,
+    a pilot power 1e13 × too large, and a window choice collapsed to 17 samples)."""
+    h = (w - 1) // 2
+    x = np.arange(-h, h + 1) / max(h, 1)
+    V = np.vander(x, order + 1, increasing=True)
+    c = np.linalg.pinv(V)[deriv] * math.factorial(deriv) / (max(h, 1) * dt) ** deriv
+    return c
 
 
 def _moment(c: np.ndarray, dt: float, order: int, deriv: int) -> tuple[int, float]:
@@ -172,7 +181,7 @@ def _pilot_power(v: np.ndarray, dt: float, j: int, sigma: float, windows: list[i
         if w <= order + 1 or w < min_window:
             continue
         c = _coeffs(w, order, j, dt)
-        e = savgol_filter(v, w, order, deriv=j, delta=dt, mode="interp")[w:-w]
+        e = np.correlate(v, c, mode="valid")[w // 2 + 1:-(w // 2 + 1) or None]
         if e.size < 10:
             break
         ms = float(np.mean(e ** 2))
