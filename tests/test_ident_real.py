@@ -133,3 +133,42 @@ def test_real_log_with_an_added_torque_offset(log, tmp_path):
     steps = {(s["effect"], s["where"]): s for s in rep["steps"]}
     assert ("torque_offset", "joint2") in steps, rep["steps"]
     assert rep["final"]["parameters"]["joint2.torque_offset.tau0"]["value"] == pytest.approx(-0.16, abs=0.05)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("offset", [0.15, 0.18])
+def test_issue_case_shipped_log_with_a_torque_offset(real_data_dir, offset):
+    """The issue's own case: the real 10 s, 500 Hz double-pendulum log (the shipped
+    trajectory_05) with a constant torque offset of 0.15-0.18 N*m at joint 2 that the declared
+    model lacks (large against that joint's torque residual, ~0.2 N*m). Adding torque_offset
+    lowers the held-out cost on every held-out sub-block, and the loop adds it, with tau0 near
+    -offset (README, real logs: the numbers)."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    tmp = Path(tempfile.mkdtemp(prefix="m03_issue_offset_"))
+    try:
+        log = real_data_dir / "dp_A0_20220815_sysid_trajectory_05.csv"
+        lines = log.read_text().splitlines()
+        k = lines[0].split(",").index("tau_meas2")
+        out = [lines[0]]
+        for row in lines[1:]:
+            c = row.split(",")
+            c[k] = repr(float(c[k]) + offset)
+            out.append(",".join(c))
+        f = tmp / log.name
+        f.write_text("\n".join(out) + "\n")
+        rep = run("double_pendulum", f, MAPS / "double_pendulum.toml", figures=False)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    steps = [(s["effect"], s["where"]) for s in rep["steps"]]
+    assert ("torque_offset", "joint2") in steps, rep["steps"]
+    k = steps.index(("torque_offset", "joint2"))
+    rec = [c for c in rep["candidates"] if c["round"] == k + 1 and c["effect"] == "torque_offset"
+           and c["where"] == "joint2" and not c.get("screen", True)]
+    assert rec and all(r < 0 for r in rec[0]["block_log_ratio"]), rec
+    assert rep["final"]["parameters"]["joint2.torque_offset.tau0"]["value"] == pytest.approx(-offset, abs=0.05)
+    # and the final model is as good as the authors' own on the joint the offset is not at
+    ratio = rep["final"]["holdout_rms"]["joint1.tau_cmd"] / rep["reference"]["model_holdout_rms"]["joint1.tau_cmd"]
+    assert ratio <= 1.05, ratio

@@ -114,10 +114,10 @@ def test_sweep_auto_window_gains_near_the_best_fixed_window(tmp_path):
     """Simple pendulum, 500 Hz, one undeclared effect (Stribeck, 12 ms delay, 0.11 N*m offset),
     AK noise x 1 and x 4, 10 s and 30 s. The gain measured is the issue's: how much the *true*
     model cuts the held-out error of the fitted declared model (1 - oracle / fitted), i.e. how much
-    of the effect the preprocessing leaves visible. For the friction the chosen window is within
-    10 points of the best of four fixed windows in hindsight; for the delay and the offset, whose
-    signatures are smooth, wider windows keep gaining and the chosen one is up to 20 points below
-    the best (README, window sweep) — asserted: better than the previous fixed 0.05 s by 20 points.
+    of the effect the preprocessing leaves visible. The chosen window against the best of four
+    fixed windows in hindsight: for the delay and the offset (no derivative jump: the window of the
+    bias-corrected estimator) within 5 points (measured: -1 ... +5), for the friction (the jump
+    test keeps the plain estimator's window) within 10 (measured: -7 ... +2; README, window sweep).
     The loop adds an effect whenever it does with the best fixed window. (The loop's own gain,
     1 - final / fitted, rewards wide windows beyond what the truth achieves: their smearing lets
     Coulomb friction fit the smoothed Stribeck data better than the true law.)"""
@@ -132,8 +132,5 @@ def test_sweep_auto_window_gains_near_the_best_fixed_window(tmp_path):
                     g[w] = 1 - r["oracle"] / r["base"]
                     found[w] = bool(r["added"])
                 best = max((kk for kk in g if kk != "auto"), key=g.get)
-                if effect in ("delay", "offset"):
-                    assert g["auto"] >= g[0.05] + 0.20, (effect, k, T, g)
-                else:
-                    assert g["auto"] >= g[best] - 0.10, (effect, k, T, g)
+                assert g["auto"] >= g[best] - (0.05 if effect in ("delay", "offset") else 0.10), (effect, k, T, g)
                 assert found["auto"] or not found[best], (effect, k, T, found)
