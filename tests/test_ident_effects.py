@@ -50,9 +50,9 @@ SLOW = [
     ("joint_bench", "coulomb_friction", "knee.motor", {"fc": 0.3}, {"knee.motor"}),
     pytest.param("joint_bench", "time_delay", "knee", {"T": 0.004}, {"knee"}, id="joint_bench-time_delay-knee",
                  marks=pytest.mark.xfail(
-        strict=True, reason="a tool limit: with the AK noise the bench's 4 ms delay leaves 7.59 rad/s^2 held-out "
-        "RMS on the motor row against the oracle's 6.44 and no candidate pays; 5 ms and more make the "
-        "kp 40 position loop oscillate (README, residual loop)")),
+        strict=True, reason="a tool limit: with the AK noise the bench's 4 ms delay leaves 7.55 rad/s^2 held-out "
+        "RMS on the motor row against the oracle's 6.41 and no candidate pays (the bench keeps its 0.08 s "
+        "window override); 5 ms and more make the kp 40 position loop oscillate (README, residual loop)")),
 ]
 
 
