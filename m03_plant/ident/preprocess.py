@@ -30,8 +30,11 @@
    ``bias_correction`` (default on), the leading bias ``M_j(w)·x⁽ʲ⁾`` of every value and
    derivative is subtracted (pilot of order j+1 over 2w+1 samples). ``choose_window(...,
    corrected=True)`` predicts the corrected estimator's error instead (:func:`corrected_coeffs`:
-   one linear filter, its next moment j+2) and picks wider windows; it is not the default (see
-   ``prepare``). Every number of the choice goes to the report.
+   one linear filter, its next moment j+2) and picks wider windows: ``prepare`` takes that
+   window when the correction is on and no target's derivative jumps at its rate reversals
+   (:func:`reversal_jump_test`; a friction law's discontinuity is what no bias expansion
+   describes), else the plain choice (:func:`_widen_if_smooth`). Every number of the choice goes
+   to the report.
 """
 from __future__ import annotations
 
@@ -328,10 +331,10 @@ def prepare(series: dict[str, tuple[np.ndarray, np.ndarray]], settings: dict | N
         for k in targets:
             tk, vk = clean[k]
             own[k] = np.interp(tk[0] + dt * np.arange(int(np.floor((tk[-1] - tk[0]) / dt + 1e-9)) + 1), tk, vk)
-        # chosen for the plain estimator (corrected=False), then corrected: choosing for the
-        # corrected one widens the window (0.09 -> 0.13 s on the simple-pendulum cases) until the
-        # smoothing of a friction law's velocity reversal, a discontinuity no bias expansion
-        # describes, lets a wrong friction law fit better than the true one (README)
+        # chosen for the plain estimator (corrected=False); with the bias correction on and no
+        # derivative jump at the reversals, for the corrected one (wider: 0.09 -> 0.13 s on the
+        # simple-pendulum cases); with a jump (a friction law's velocity reversal, which a wide
+        # window smooths until a wrong friction law fits better than the true one) the plain one
         window, choice = choose_window(own, dt, targets, int(s["polyorder"]), corrected=False)
         if s["bias_correction"] and choice["rule"].startswith("plug-in"):
             window, choice = _widen_if_smooth(own, dt, targets, int(s["polyorder"]), window, choice)
