@@ -5,9 +5,8 @@
    ``spike_halfwidth`` = 3 samples each side) away from the window median *and* more than 3 of the
    signal's quantisation steps away (so quantised flat stretches, where MAD = 0, are not flagged);
    a spike is replaced by the window median. The threshold is never below ``spike_sigma`` × the
-   signal's noise (:func:`noise_sigma`): a 7-sample MAD is itself noisy; and the sample must also be
-   that far (× the predictor's noise gain) from the cubic through its neighbours (itself left
-   out): a median is off by the signal's curvature. Counts go to the report.
+   signal's robust noise (1.4826·MAD about a 21-sample cubic smooth): a 7-sample MAD is itself
+   noisy. Counts go to the report.
 2. **Resampling** to a uniform grid at the median sampling interval of the time base, over the span
    every signal covers, by linear interpolation (non-uniform and multi-rate logs allowed).
 3. **Smoothing and derivatives** by Savitzky–Golay filtering (``scipy.signal.savgol_filter``,
@@ -86,6 +85,18 @@ def quantum(v: np.ndarray) -> float:
     return 0.0
 
 
+def _robust_noise(v: np.ndarray) -> float:
+    """The despiker's noise floor: 1.4826 x the median absolute deviation of ``v`` about a cubic
+    Savitzky–Golay smooth over NOISE_WINDOW samples (corrected like :func:`noise_sigma`), robust
+    to spikes however many (the DFKI simple pendulum's torque has more than 1 % spiky samples)."""
+    w = NOISE_WINDOW
+    if v.size < 3 * w:
+        return 0.0
+    e = (v - savgol_filter(v, w, 3, mode="interp"))[w:-w]
+    c0 = float(savgol_coeffs(w, 3, use="dot")[w // 2])
+    return float(1.4826 * np.median(np.abs(e - np.median(e))) / math.sqrt(1.0 - c0))
+
+
 def hampel(v: np.ndarray, halfwidth: int, n_sigma: float) -> tuple[np.ndarray, int]:
     """Despiked copy of ``v`` and the number of replaced samples (rule in the module docstring)."""
     w = 2 * halfwidth + 1
@@ -94,22 +105,12 @@ def hampel(v: np.ndarray, halfwidth: int, n_sigma: float) -> tuple[np.ndarray, i
     med = median_filter(v, size=w, mode="nearest")
     mad = median_filter(np.abs(v - med), size=w, mode="nearest")
     # floors: 3 quantisation steps (a quantised flat stretch has MAD = 0) and n_sigma x the
-    # signal's own noise (noise_sigma): the MAD of 7 samples is a noisy estimate of the spread —
-    # without that floor a spike-free signal with continuous noise lost 5.5 % (500 Hz) to 6 %
-    # (200 Hz) of its samples to the median, which cost more derivative accuracy than the bias
-    # correction gains (test_ident_window)
-    thr = np.maximum(np.maximum(n_sigma * 1.4826 * mad, 3.0 * quantum(v)), n_sigma * noise_sigma(v))
-    # and away from its neighbours' cubic (the cubic through the halfwidth samples each side,
-    # the sample itself left out): the median of a curved stretch is off by the curvature, which
-    # at 200 Hz exceeds the noise (a spike-free 200 Hz multisine lost 6 % of its samples)
-    k = np.arange(-halfwidth, halfwidth + 1)
-    nb = k != 0
-    A = np.vander(k[nb].astype(float), 4, increasing=True)
-    wl = np.zeros(w)
-    wl[nb] = np.linalg.pinv(A)[0]
-    loo = np.convolve(np.pad(v, halfwidth, mode="edge"), wl[::-1], mode="valid")
-    loo_thr = thr * math.sqrt(1.0 + float(np.sum(wl ** 2)))
-    spikes = (np.abs(v - med) > np.maximum(thr, 1e-12)) & (np.abs(v - loo) > np.maximum(loo_thr, 1e-12))
+    # signal's own robust noise (_robust_noise): the MAD of 7 samples is a noisy estimate of the
+    # spread — without that floor a spike-free signal with continuous noise lost 5.5 % (500 Hz)
+    # of its samples to the median, which cost more derivative accuracy than the bias correction
+    # gains (test_ident_window)
+    thr = np.maximum(np.maximum(n_sigma * 1.4826 * mad, 3.0 * quantum(v)), n_sigma * _robust_noise(v))
+    spikes = np.abs(v - med) > np.maximum(thr, 1e-12)
     out = v.copy()
     out[spikes] = med[spikes]
     return out, int(spikes.sum())
