@@ -43,8 +43,9 @@ def test_chosen_window_is_near_the_best_in_hindsight(sigma, dt):
         p = prepare({"q": (t, x)}, {"window_s": k * dt})
         err[k] = float(np.sqrt(np.mean((p.d2["q"] - x2)[300:-300] ** 2)))
     assert err[w1] <= 1.1 * min(err.values()), (w1, min(err, key=err.get))
-    # the default's window, corrected, is better than uncorrected, at 200 Hz too (there the
-    # despiker used to replace 6 % of this spike-free signal's samples: 0.90 vs 0.83 rad/s^2)
+    # the default's window, corrected and despiked, is better than uncorrected and undespiked, at
+    # 200 Hz too (0.69 vs 0.83 rad/s^2; the despiker used to replace 6 % of this spike-free
+    # signal's samples, now 1.5 %: 0.90 vs 0.83)
     assert err[w] < e0[w]
 
 
