@@ -78,19 +78,31 @@ def test_bias_correction_reduces_the_derivative_error():
 
 
 def _coulomb_log(dt, T, sigma, seed, fc=0.15):
-    """A pendulum with Coulomb friction under a multisine torque, integrated finely: its
-    acceleration jumps by 2 fc / J at every velocity reversal."""
-    from scipy.integrate import solve_ivp
-
+    """A pendulum with Coulomb friction (regularised over 5 mrad/s) under a multisine torque,
+    integrated by RK4 at dt/8: its acceleration jumps by 2 fc / J at every velocity reversal."""
     rng = np.random.default_rng(seed)
     ph = rng.uniform(0, 2 * np.pi, 3)
-    J, mgl = 0.15, 3.0
-    tau = lambda t: 1.2 * np.sin(2 * np.pi * 0.3 * t + ph[0]) + 0.6 * np.sin(2 * np.pi * 0.9 * t + ph[1]) \
-        + 0.4 * np.sin(2 * np.pi * 2.1 * t + ph[2])  # noqa: E731
-    f = lambda t, y: [y[1], (tau(t) - mgl * np.sin(y[0]) - fc * np.tanh(y[1] / 1e-3)) / J]  # noqa: E731
-    t = np.arange(int(T / dt)) * dt
-    sol = solve_ivp(f, (0, t[-1]), [0.0, 0.0], t_eval=t, method="LSODA", rtol=1e-9, atol=1e-11, max_step=dt)
-    return t, sol.y[0] + rng.normal(0, sigma, t.size)
+    J, mgl, h = 0.15, 3.0, dt / 8
+
+    def f(t, q, v):
+        tau = (1.2 * np.sin(2 * np.pi * 0.3 * t + ph[0]) + 0.6 * np.sin(2 * np.pi * 0.9 * t + ph[1])
+               + 0.4 * np.sin(2 * np.pi * 2.1 * t + ph[2]))
+        return v, (tau - mgl * np.sin(q) - fc * np.tanh(v / 5e-3)) / J
+
+    n = int(T / dt)
+    out = np.empty(n)
+    q = v = 0.0
+    for i in range(n * 8):
+        if i % 8 == 0:
+            out[i // 8] = q
+        t = i * h
+        k1 = f(t, q, v)
+        k2 = f(t + h / 2, q + h / 2 * k1[0], v + h / 2 * k1[1])
+        k3 = f(t + h / 2, q + h / 2 * k2[0], v + h / 2 * k2[1])
+        k4 = f(t + h, q + h * k3[0], v + h * k3[1])
+        q += h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        v += h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+    return np.arange(n) * dt, out + rng.normal(0, sigma, n)
 
 
 @pytest.mark.parametrize("fc", [0.0, 0.15])
