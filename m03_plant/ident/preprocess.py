@@ -4,7 +4,9 @@
    than ``spike_sigma`` (default 4) robust standard deviations (1.4826·MAD over a centred window of
    ``spike_halfwidth`` = 3 samples each side) away from the window median *and* more than 3 of the
    signal's quantisation steps away (so quantised flat stretches, where MAD = 0, are not flagged);
-   a spike is replaced by the window median. Counts go to the report.
+   a spike is replaced by the window median. The threshold is never below ``spike_sigma`` × the
+   signal's robust noise (1.4826·MAD about a 21-sample cubic smooth): a 7-sample MAD is itself
+   noisy. Counts go to the report.
 2. **Resampling** to a uniform grid at the median sampling interval of the time base, over the span
    every signal covers, by linear interpolation (non-uniform and multi-rate logs allowed).
 3. **Smoothing and derivatives** by Savitzky–Golay filtering (``scipy.signal.savgol_filter``,
@@ -27,8 +29,11 @@
    ``bias_correction`` (default on), the leading bias ``M_j(w)·x⁽ʲ⁾`` of every value and
    derivative is subtracted (pilot of order j+1 over 2w+1 samples). ``choose_window(...,
    corrected=True)`` predicts the corrected estimator's error instead (:func:`corrected_coeffs`:
-   one linear filter, its next moment j+2) and picks wider windows; it is not the default (see
-   ``prepare``). Every number of the choice goes to the report.
+   one linear filter, its next moment j+2) and picks wider windows: ``prepare`` takes that
+   window when the correction is on and no target's derivative jumps at its rate reversals
+   (:func:`reversal_jump_test`; a friction law's discontinuity is what no bias expansion
+   describes), else the plain choice (:func:`_widen_if_smooth`). Every number of the choice goes
+   to the report.
 """
 from __future__ import annotations
 
@@ -80,6 +85,18 @@ def quantum(v: np.ndarray) -> float:
     return 0.0
 
 
+def _robust_noise(v: np.ndarray) -> float:
+    """The despiker's noise floor: 1.4826 x the median absolute deviation of ``v`` about a cubic
+    Savitzky–Golay smooth over NOISE_WINDOW samples (corrected like :func:`noise_sigma`), robust
+    to spikes however many (the DFKI simple pendulum's torque has more than 1 % spiky samples)."""
+    w = NOISE_WINDOW
+    if v.size < 3 * w:
+        return 0.0
+    e = (v - savgol_filter(v, w, 3, mode="interp"))[w:-w]
+    c0 = float(savgol_coeffs(w, 3, use="dot")[w // 2])
+    return float(1.4826 * np.median(np.abs(e - np.median(e))) / math.sqrt(1.0 - c0))
+
+
 def hampel(v: np.ndarray, halfwidth: int, n_sigma: float) -> tuple[np.ndarray, int]:
     """Despiked copy of ``v`` and the number of replaced samples (rule in the module docstring)."""
     w = 2 * halfwidth + 1
@@ -87,7 +104,12 @@ def hampel(v: np.ndarray, halfwidth: int, n_sigma: float) -> tuple[np.ndarray, i
         return v.copy(), 0
     med = median_filter(v, size=w, mode="nearest")
     mad = median_filter(np.abs(v - med), size=w, mode="nearest")
-    thr = np.maximum(n_sigma * 1.4826 * mad, 3.0 * quantum(v))
+    # floors: 3 quantisation steps (a quantised flat stretch has MAD = 0) and n_sigma x the
+    # signal's own robust noise (_robust_noise): the MAD of 7 samples is a noisy estimate of the
+    # spread — without that floor a spike-free signal with continuous noise lost 5.5 % (500 Hz)
+    # of its samples to the median, which cost more derivative accuracy than the bias correction
+    # gains (test_ident_window)
+    thr = np.maximum(np.maximum(n_sigma * 1.4826 * mad, 3.0 * quantum(v)), n_sigma * _robust_noise(v))
     spikes = np.abs(v - med) > np.maximum(thr, 1e-12)
     out = v.copy()
     out[spikes] = med[spikes]
@@ -124,7 +146,16 @@ def noise_sigma(v: np.ndarray) -> float:
 
 
 def _coeffs(w: int, order: int, deriv: int, dt: float) -> np.ndarray:
-    return savgol_coeffs(w, order, deriv=deriv, delta=dt, use="dot")
+    """Savitzky–Golay coefficients (``use="dot"`` order) of the ``deriv``-th derivative at the
+    centre, from a least-squares fit on the abscissa scaled to [-1, 1]: ``savgol_coeffs`` fits on
+    integer positions, whose Vandermonde matrix is ill-conditioned for high orders over long windows
+    (order 7, 183 samples: coefficients of a 6th derivative summing to 2e8 instead of 0 at 500 Hz,
+    a pilot power 1e13 × too large, and a window choice collapsed to 17 samples)."""
+    h = (w - 1) // 2
+    x = np.arange(-h, h + 1) / max(h, 1)
+    V = np.vander(x, order + 1, increasing=True)
+    c = np.linalg.pinv(V)[deriv] * math.factorial(deriv) / (max(h, 1) * dt) ** deriv
+    return c
 
 
 def _moment(c: np.ndarray, dt: float, order: int, deriv: int) -> tuple[int, float]:
@@ -154,7 +185,7 @@ def _pilot_power(v: np.ndarray, dt: float, j: int, sigma: float, windows: list[i
         if w <= order + 1 or w < min_window:
             continue
         c = _coeffs(w, order, j, dt)
-        e = savgol_filter(v, w, order, deriv=j, delta=dt, mode="interp")[w:-w]
+        e = np.correlate(v, c, mode="valid")[w // 2 + 1:-(w // 2 + 1) or None]
         if e.size < 10:
             break
         ms = float(np.mean(e ** 2))
@@ -301,11 +332,13 @@ def prepare(series: dict[str, tuple[np.ndarray, np.ndarray]], settings: dict | N
         for k in targets:
             tk, vk = clean[k]
             own[k] = np.interp(tk[0] + dt * np.arange(int(np.floor((tk[-1] - tk[0]) / dt + 1e-9)) + 1), tk, vk)
-        # chosen for the plain estimator (corrected=False), then corrected: choosing for the
-        # corrected one widens the window (0.09 -> 0.13 s on the simple-pendulum cases) until the
-        # smoothing of a friction law's velocity reversal, a discontinuity no bias expansion
-        # describes, lets a wrong friction law fit better than the true one (README)
+        # chosen for the plain estimator (corrected=False); with the bias correction on and no
+        # derivative jump at the reversals, for the corrected one (wider: 0.09 -> 0.13 s on the
+        # simple-pendulum cases); with a jump (a friction law's velocity reversal, which a wide
+        # window smooths until a wrong friction law fits better than the true one) the plain one
         window, choice = choose_window(own, dt, targets, int(s["polyorder"]), corrected=False)
+        if s["bias_correction"] and choice["rule"].startswith("plug-in"):
+            window, choice = _widen_if_smooth(own, dt, targets, int(s["polyorder"]), window, choice)
     else:
         window = int(round(FALLBACK_WINDOW_S / dt)) | 1
         choice = {"rule": f"no derivative to choose for: fixed {FALLBACK_WINDOW_S} s", "window_s": FALLBACK_WINDOW_S}
@@ -327,6 +360,90 @@ def prepare(series: dict[str, tuple[np.ndarray, np.ndarray]], settings: dict | N
             for nu, arr in ((0, value[name]), (1, d1[name]), (2, d2[name])):
                 arr -= _bias(vg, dt, window, po, nu)
     return Prepared(grid - t0, dt, window, po, value, d1, d2, spikes, s, choice)
+
+
+JUMP_P = 0.01       # reversal jump test: one-sided level (per signal) of "a discontinuity"
+JUMP_POLY = 4       # the local polynomial the jump is measured against
+JUMP_MIN_REVERSALS = 3
+
+
+def reversal_jump_test(v: np.ndarray, dt: float, w: int, nu: int = 2) -> dict:
+    """Does the ``nu``-th derivative of ``v`` jump where ``v``'s rate reverses (the signature of a
+    friction law discontinuous in the velocity: Coulomb, Stribeck, load-dependent friction)?
+
+    At every reversal of the rate (sign change of a Savitzky–Golay first derivative over 2w+1
+    samples; reversals closer than ``w`` samples to the previous one or to an end are skipped), a
+    local least-squares fit of ``v`` over the ``2w+2`` samples around the crossing time t_r by a
+    polynomial of degree ``JUMP_POLY`` plus a one-sided term ``(t − t_r)₊^nu / nu!``: its
+    coefficient is the jump of the ``nu``-th derivative at t_r, signed by the direction of the
+    reversal (a friction torque opposing the motion makes the acceleration jump by +2·f/J when the
+    velocity goes from + to −). The signed jumps' mean against its empirical standard error
+    (Student t, one-sided; the spread of the jumps, not a noise model: local misfit of the
+    polynomial widens it). A smooth motion gives t ≈ N(0, 1); returns {n, mean, t, p}."""
+    from scipy.stats import t as student_t
+
+    h = int(w)
+    if v.size <= 4 * h + 4:
+        return {"derivative": int(nu), "n": 0, "half_width": h, "mean": 0.0, "t": 0.0, "p": 1.0, "testable": False}
+    d1 = savgol_filter(v, 2 * h + 1, 3, deriv=1, delta=dt, mode="interp")
+    sg = np.sign(d1)
+    idx = np.nonzero(sg[:-1] * sg[1:] < 0)[0]
+    est, last = [], -10 ** 9
+    for r in idx:
+        near = r - last < h
+        last = r
+        if near or r - h < 0 or r + 1 + h >= v.size:
+            continue
+        tr = r + d1[r] / (d1[r] - d1[r + 1])
+        k = np.arange(r - h, r + h + 2)
+        u = (k - tr) * dt
+        B = np.column_stack([u ** i for i in range(JUMP_POLY + 1)]
+                            + [np.where(u > 0, u, 0.0) ** nu / math.factorial(nu)])
+        c, *_ = np.linalg.lstsq(B, v[k], rcond=None)
+        est.append(float(c[-1]) * (1.0 if d1[r] > 0 else -1.0))
+    e = np.array(est)
+    out = {"derivative": int(nu), "n": int(e.size), "half_width": h}
+    if e.size < JUMP_MIN_REVERSALS or float(np.std(e, ddof=1)) <= 0:
+        out.update(mean=float(e.mean()) if e.size else 0.0, t=0.0, p=1.0, testable=False)
+        return out
+    tstat = float(e.mean() / (np.std(e, ddof=1) / math.sqrt(e.size)))
+    out.update(mean=float(e.mean()), t=tstat, p=float(student_t.sf(tstat, e.size - 1)), testable=True)
+    return out
+
+
+def _widen_if_smooth(own: dict, dt: float, targets: dict, polyorder: int, w_plain: int, plain: dict
+                     ) -> tuple[int, dict]:
+    """The window for the estimator actually used (bias-corrected) unless a derivative jumps.
+
+    The plain choice minimises the *uncorrected* estimate's error; with the leading bias
+    subtracted the estimate's error keeps falling to wider windows (the corrected estimator's own
+    plug-in, ``choose_window(corrected=True)``). That wider window is taken when no target signal
+    shows a derivative jump at its rate reversals (:func:`reversal_jump_test`, tested at the plain
+    window, one-sided p < ``JUMP_P`` on any signal keeps it, as does a signal with fewer than
+    ``JUMP_MIN_REVERSALS`` testable reversals): a discontinuity is what no bias expansion
+    describes, and smoothing a friction law's reversal over a wide window lets a wrong friction
+    law fit better than the true one (README, window choice)."""
+    tests = {name: reversal_jump_test(own[name], dt, w_plain, nu) for name, nu in targets.items()}
+    info = dict(plain)
+    info["plain_window"], info["plain_window_s"] = w_plain, w_plain * dt
+    info["jump_test"] = tests
+    jumps = [n for n, t in tests.items() if not t["testable"] or t["p"] < JUMP_P]
+    if jumps:
+        info["rule"] = (plain["rule"] + "; kept for the plain estimator: "
+                        + ", ".join(f"{n} {'jumps at its reversals (p ' + format(tests[n]['p'], '.2g') + ')' if tests[n]['testable'] else 'has too few reversals to test'}"
+                                    for n in jumps))
+        return w_plain, info
+    w_c, corr = choose_window(own, dt, targets, polyorder, corrected=True)
+    if not corr["rule"].startswith("plug-in") or w_c <= w_plain:
+        info["rule"] = plain["rule"] + "; no derivative jump, the corrected estimator's choice is not wider: kept"
+        return w_plain, info
+    corr["plain_window"], corr["plain_window_s"] = w_plain, w_plain * dt
+    corr["plain_choice"] = {k: plain[k] for k in ("window_s", "signals", "iterations")}
+    corr["jump_test"] = tests
+    corr["rule"] = ("plug-in for the bias-corrected estimator (preprocess.choose_window(corrected=True)): no "
+                    "target's derivative jumps at its rate reversals (preprocess.reversal_jump_test, p >= "
+                    f"{JUMP_P}), so the window minimises the error of the estimate actually used")
+    return w_c, corr
 
 
 def _bias(v: np.ndarray, dt: float, w: int, order: int, nu: int) -> np.ndarray:
