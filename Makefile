@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 FMU_DIR := build/fmu
 PYTEST_ARGS ?=
 
-.PHONY: setup fmu shim can-utils demo demo-plant test test-all bench clean
+.PHONY: setup fmu shim can-utils demo demo-plant test test-all bench reliability clean
 
 setup: $(STAMP)
 
@@ -52,6 +52,11 @@ test-all: fmu shim can-utils
 
 bench: fmu shim
 	@set -e; for b in tests/bench/bench_*.py; do echo "== $$b"; $(PY) $$b --fmu-dir $(FMU_DIR); done
+
+# Reliability figures: a 1-hour simulated lockstep squat co-simulation with the master's and the
+# controller's memory sampled (about an hour of wall time), then the fault campaign.
+reliability: fmu
+	nice $(PY) tests/reliability/long_run.py --fmu-dir $(FMU_DIR) --out results/reliability
 
 clean:
 	rm -rf build results

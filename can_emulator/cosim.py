@@ -56,6 +56,8 @@ _CAN_FRAME = struct.Struct("=IB3x8s")
 _RAW_FRAME = struct.Struct("=q16s")   # can.frames records: end of frame (ns), struct can_frame
 _MIT_COMMAND = ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")
 GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
+TIMELINE_FRAMES = 200_000  # frames kept for the bus timeline figure (the first ones; bounded)
+_CHUNK_ROWS = 100_000      # rows / frames converted at a time when the run folder is written
 
 
 class CosimError(RuntimeError):
@@ -79,6 +81,7 @@ class RunOptions:
     figures: bool = True
     socket_dir: str | None = None         # where the bus socket goes (default: a private temp
                                           # folder; with external, the usual bus_protocol folder)
+    record_every: int = 1                 # signals: one row every N master steps (long runs)
 
 
 # --------------------------------------------------------------------------------------------
@@ -125,6 +128,8 @@ class CoSimulation:
             raise CosimError(f"clock {options.clock!r}: one of {', '.join(bp.CLOCKS)}")
         if not options.duration > 0:
             raise CosimError(f"duration {options.duration!r}: must be positive")
+        if not (isinstance(options.record_every, int) and options.record_every >= 1):
+            raise CosimError(f"record_every {options.record_every!r}: must be an integer >= 1")
         self.h = float(bound.step)
         self.h_ns = int(round(self.h * 1e9))
         if self.h_ns <= 0:
@@ -137,8 +142,8 @@ class CoSimulation:
         self._latency = Series()
         self._step_late = Series()
         self._last_cmd_eof: dict[int, int] = {}
-        self.timeline_t = array("q")     # every frame's end of frame (ns) and CAN ID, for figures
-        self.timeline_id = array("q")
+        self.timeline_t = array("q")     # the first TIMELINE_FRAMES frames' end of frame (ns)
+        self.timeline_id = array("q")    # and CAN ID, for the bus figure
         self.figure_specs = _figure_specs(getattr(bound, "source", None))
 
         self._check()
@@ -355,7 +360,8 @@ class CoSimulation:
         if sub == 1:
             self.fmu.read(self.y)
         self.k += 1
-        self._record(t_ns)
+        if self.k % self.opt.record_every == 0:
+            self._record(t_ns)
         if not self.torque_ports:
             self._latch_inputs()
         if self.k < self.n_steps and not self.steps_done:
@@ -410,8 +416,9 @@ class CoSimulation:
     def _on_frame_done(self, info, sof: int, eof: int, owner) -> None:
         frame = info.frame
         self._frames.append((eof, info.packed))
-        self.timeline_t.append(eof)
-        self.timeline_id.append(info.ident)
+        if len(self.timeline_t) < TIMELINE_FRAMES:
+            self.timeline_t.append(eof)
+            self.timeline_id.append(info.ident)
         if not info.extended:
             ident = info.ident
             if ident in self._motor_ids:
@@ -694,14 +701,25 @@ def _prepare_run_folder(out: Path) -> None:
 
 
 def _write_signals_csv(out: Path, columns: list[str]) -> str | None:
+    """``signals.f64`` (raw rows) -> ``signals.npy`` and ``signals.csv``, a chunk of rows at a
+    time (memory stays bounded however long the run)."""
     raw = out / "signals.f64"
-    data = np.fromfile(raw, dtype=np.float64)
-    if data.size % len(columns):
-        data = data[:data.size - data.size % len(columns)]
-    data = data.reshape(-1, len(columns))
-    np.save(out / "signals.npy", data)
-    np.savetxt(out / "signals.csv", data, delimiter=",", header=",".join(columns), comments="",
-               fmt="%.10g")
+    rows = raw.stat().st_size // (8 * len(columns))
+    shape = (rows, len(columns))
+    npy = np.lib.format.open_memmap(out / "signals.npy", mode="w+", dtype=np.float64,
+                                    shape=shape)
+    if rows:
+        data = np.memmap(raw, dtype=np.float64, mode="r", shape=shape)
+    with open(out / "signals.csv", "w") as f:
+        f.write(",".join(columns) + "\n")
+        for i in range(0, rows, _CHUNK_ROWS):
+            block = np.array(data[i:i + _CHUNK_ROWS])
+            npy[i:i + len(block)] = block
+            np.savetxt(f, block, delimiter=",", fmt="%.10g")
+    npy.flush()
+    del npy
+    if rows:
+        del data
     raw.unlink()
     return "signals.csv"
 
@@ -709,17 +727,20 @@ def _write_signals_csv(out: Path, columns: list[str]) -> str | None:
 def _write_can_log(out: Path, channel: str) -> str:
     """``can.frames`` -> ``can.log`` (candump format) with python-can's writer; the raw file goes."""
     raw = out / "can.frames"
-    data = raw.read_bytes()
-    n = len(data) // _RAW_FRAME.size
-    with open(out / "can.log", "w") as f:
+    with open(raw, "rb") as src, open(out / "can.log", "w") as f:
         w = can.CanutilsLogWriter(f, channel=channel)
-        for eof, packed in _RAW_FRAME.iter_unpack(data[:n * _RAW_FRAME.size]):
-            can_id, dlc, payload = _CAN_FRAME.unpack(packed)
-            ext = bool(can_id & CAN_EFF_FLAG)
-            w.on_message_received(can.Message(
-                timestamp=eof * 1e-9, arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF),
-                is_extended_id=ext, is_remote_frame=bool(can_id & CAN_RTR_FLAG), dlc=dlc,
-                data=payload[:dlc], channel=channel, check=False))
+        while True:   # a chunk at a time: memory stays bounded however long the run
+            data = src.read(_CHUNK_ROWS * _RAW_FRAME.size)
+            n = len(data) // _RAW_FRAME.size
+            if not n:
+                break
+            for eof, packed in _RAW_FRAME.iter_unpack(data[:n * _RAW_FRAME.size]):
+                can_id, dlc, payload = _CAN_FRAME.unpack(packed)
+                ext = bool(can_id & CAN_EFF_FLAG)
+                w.on_message_received(can.Message(
+                    timestamp=eof * 1e-9, arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF),
+                    is_extended_id=ext, is_remote_frame=bool(can_id & CAN_RTR_FLAG), dlc=dlc,
+                    data=payload[:dlc], channel=channel, check=False))
         w.stop()
     raw.unlink()
     return "can.log"
@@ -831,6 +852,8 @@ def _parser():
                         "usual $M03_CAN_DIR / $XDG_RUNTIME_DIR/m03-can / /tmp/m03-can-UID)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-figures", action="store_true", help="no figures")
+    p.add_argument("--record-every", type=int, default=1, metavar="N",
+                   help="signals: one row every N master steps (default 1; long runs)")
     p.add_argument("--controller", nargs=argparse.REMAINDER, default=None, metavar="CMD",
                    help="the controller's command line (the rest of the arguments; placeholders "
                         "{channel} {interface} {duration} {log} {run} {seed} {python} {wiring} "
@@ -877,7 +900,8 @@ def main(argv: list[str] | None = None) -> int:
     opts = RunOptions(out=out, duration=duration, clock=clock, controller=controller,
                       external=args.external, seed=args.seed, progress=not args.no_progress,
                       figures=not args.no_figures, socket_dir=args.socket_dir,
-                      controller_cwd=ctrl_cwd, controller_env=ctrl_env)
+                      controller_cwd=ctrl_cwd, controller_env=ctrl_env,
+                      record_every=args.record_every)
     try:
         sim = CoSimulation(bound, fmu, opts)
         if args.external:

@@ -53,7 +53,9 @@ def write_figures(out: Path, sim) -> list[str]:
         ax1.scatter(tt, ids, s=1, marker="|")
         ax1.set_xlabel("end of frame [s]")
         ax1.set_ylabel("CAN ID")
-        ax1.set_title(f"Bus timeline ({len(tt)} frames)")
+        from .cosim import TIMELINE_FRAMES
+        first = "the first " if len(tt) >= TIMELINE_FRAMES else ""
+        ax1.set_title(f"Bus timeline ({first}{len(tt)} frames)")
         ax1.grid(True, alpha=0.3)
         lat = np.frombuffer(sim.latency_samples(), dtype=np.int64) * 1e-6
         if lat.size:

@@ -164,6 +164,7 @@ class EmulatorBus(BusABC):
         self._busy_poll_ns = int(busy_poll_us * 1000)
         self.control_only = bool(control_only)
         self._sock = None
+        self._ready = None               # fileno(): the ReadyFd (realtime), made on first use
         if cpu is not None:
             os.sched_setaffinity(0, {int(cpu)})
 
@@ -410,9 +411,36 @@ class EmulatorBus(BusABC):
         its end-of-frame time, not earlier. Filters are applied by the server.
         """
         msg, _ = self._recv_internal(timeout)
+        if self._ready is not None:
+            self._arm_ready()
         if msg is not None:
             log.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
         return msg
+
+    def fileno(self) -> int:
+        """A descriptor readable exactly when :meth:`recv` has a frame (or the socket has data
+        to read), for ``select``/``asyncio`` (python-can's ``Notifier(bus, ..., loop=loop)`` then
+        needs no thread). Realtime only: in lockstep a member that waits in an event loop
+        does not wait on the bus clock, so time would stand still; there this raises
+        ``NotImplementedError`` and python-can's ``Notifier`` falls back to its reader thread,
+        whose ``recv(timeout)`` is a lockstep wait."""
+        if self.lockstep:
+            raise NotImplementedError(
+                f"{self.channel_info}: fileno() is for the realtime clock; in lockstep a member "
+                f"must wait in recv() or bus.clock.sleep() (python-can's Notifier then uses its "
+                f"reader thread)")
+        if self._is_shutdown:
+            raise CanOperationError(f"{self.channel_info} is shut down")
+        if self._ready is None:
+            from .ready_fd import ReadyFd
+            self._ready = ReadyFd(self._sock.fileno())
+            self._arm_ready()
+        return self._ready.fileno()
+
+    def _arm_ready(self) -> None:
+        """fileno(): readable when the first queued frame falls due (or now, if it is)."""
+        rx = self._rx
+        self._ready.arm(rx[0][0] + self._epoch_ns if rx else None)
 
     def _recv_internal(self, timeout: float | None):
         if self._is_shutdown:
@@ -508,6 +536,8 @@ class EmulatorBus(BusABC):
                 self._drain()
             finally:
                 self._lock.release()
+            if self._ready is not None:   # (frames it read: re-arm fileno())
+                self._arm_ready()
         if self._errors:
             raise CanOperationError(f"{self.channel_info}: bus rejected an earlier frame: "
                                     f"{self._errors.popleft()}")
@@ -558,6 +588,13 @@ class EmulatorBus(BusABC):
 
     def _request(self, op: str, timeout: float = 10.0, **args):
         """Send a control request and return its result (raises CanOperationError on error)."""
+        try:
+            return self._request_inner(op, timeout, args)
+        finally:
+            if self._ready is not None:   # (it may have read frames: re-arm fileno())
+                self._arm_ready()
+
+    def _request_inner(self, op: str, timeout: float, args: dict):
         req_id = next(self._req_ids)
         self._out(bp.pack_json(bp.CTRL, {"op": op, **args}, aux=req_id))
         end = time.monotonic() + timeout
@@ -630,6 +667,8 @@ class EmulatorBus(BusABC):
         if self._is_shutdown:
             return
         super().shutdown()
+        if self._ready is not None:
+            self._ready.close()
         if self._sock is not None:
             try:
                 self._out(bp.pack(bp.BYE))  # frames still queued go out, as on SocketCAN

@@ -265,6 +265,7 @@ class BoundWiring:
     record_vars: list                       # [(name, vr, type)] of record
     warnings: list = field(default_factory=list)
     figures: list = field(default_factory=list)   # [[figure]]: file, title, ylabel, signals, derived
+    faults: list = field(default_factory=list)    # [[fault]] tables (bus_faults.parse_schedule)
 
     def as_dict(self) -> dict:
         """The bound wiring as plain JSON-ready data (for a run folder): paths as strings, MIT
@@ -347,7 +348,7 @@ class SensorSpec:
     phase: float
 
 
-_TOP_KEYS = ("fmu", "bus", "motor", "encoder", "imu", "controller", "record", "figure")
+_TOP_KEYS = ("fmu", "bus", "motor", "encoder", "imu", "controller", "record", "figure", "fault")
 _FMU_KEYS = ("path", "model", "fmi", "step", "stop_time", "start")
 _BUS_KEYS = ("channel", "bitrate", "clock", "tx_queue_len", "seed", "faults", "tx_latency")
 _MOTOR_KEYS = ("name", "can_id", "interface", "law_substep", "command", "state")
@@ -388,6 +389,7 @@ class Wiring:
     controller: dict
     record: list | None
     figures: list = field(default_factory=list)   # [[figure]] tables (see WIRING.md)
+    faults: list = field(default_factory=list)    # [[fault]] tables, checked (see WIRING.md)
 
     def _err(self, key: str, problem: str) -> WiringError:
         return WiringError(self.source, key, problem)
@@ -539,7 +541,23 @@ class _Parser:
         return Wiring(self.source, d, file, model, fmi, step, stop, start,
                       self.bus(d.get("bus", {})), motors, encoders, imu,
                       self.controller(d.get("controller")), record,
-                      self.figures(d))
+                      self.figures(d), self.faults(d, motors))
+
+    def faults(self, d, motors) -> list:
+        """[[fault]]: the schedule's schema (bus_faults.parse_schedule); motor names known."""
+        from .bus_faults import parse_schedule
+        tables = self.array(d, "fault")
+        try:
+            events = parse_schedule(tables)
+        except ValueError as exc:
+            raise self.err("", str(exc)) from None      # (names fault[i].key itself)
+        names = [m.name for m in motors]
+        for i, e in enumerate(tables):
+            if "motor" in e and e["motor"] not in names:
+                raise self.err(f"fault[{i}].motor", f"no motor {e['motor']!r} (motors: "
+                                                    f"{', '.join(names) or 'none'})")
+        del events
+        return [dict(t) for t in tables]
 
     def figures(self, d) -> list:
         figs = [self.figure(f, i) for i, f in enumerate(self.array(d, "figure"))]
@@ -871,7 +889,8 @@ class _Binder:
             start=start, bus=dict(w.bus), controller=dict(w.controller), motors=motors,
             encoders=encoders, imu=imu, record=record,
             record_vars=[(n, self.vars[n].valueReference, self.vars[n].type) for n in record],
-            warnings=self.warnings, figures=[dict(f) for f in w.figures])
+            warnings=self.warnings, figures=[dict(f) for f in w.figures],
+            faults=[dict(f) for f in w.faults])
 
     def fmu_name(self):
         return self.fmu_path.name if self.fmu_path else f"FMU {self.md.modelName!r}"

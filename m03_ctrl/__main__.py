@@ -73,6 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "single_motor")
     ap.add_argument("--task", choices=["squat", "hold"], default="squat",
                     help="squat-stand from the ready pose (default), or hold a pose")
+    ap.add_argument("--repeat", action="store_true",
+                    help="squat: repeat the squat-stand cycle until --duration (or SIGTERM)")
     ap.add_argument("--controller", default="pd",
                     help="the control law (m03_ctrl.control.CONTROLLERS): pd = constant-gain "
                          "joint PD of eqs. 1-2 (default)")
@@ -123,9 +125,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.target:
             print(f"{PROG}: --target applies to --task hold only", file=sys.stderr)
             return EXIT_USAGE
-        task, gains = squat_task(cfg.squat, kinds), cfg.gains["squat"]
+        task, gains = squat_task(cfg.squat, kinds, args.repeat), cfg.gains["squat"]
         duration = args.duration if args.duration is not None else task.duration
     else:
+        if args.repeat:
+            print(f"{PROG}: --repeat applies to --task squat only", file=sys.stderr)
+            return EXIT_USAGE
         targets = {}
         for name, x in args.target:
             if name is None:

@@ -128,9 +128,10 @@ class Task:
 class PlanTask(Task):
     """A :class:`PiecewiseQuintic` plan built from the ready pose at start."""
 
-    def __init__(self, name: str, build, duration: float | None):
+    def __init__(self, name: str, build, duration: float | None, periodic: bool = False):
         self.name, self._build, self.duration = name, build, duration
-        self.plan: PiecewiseQuintic | None = None
+        self.periodic = periodic          # the plan starts and ends at rest in the same pose:
+        self.plan: PiecewiseQuintic | None = None   # repeated back to back, no end
         self.t0 = 0.0
 
     def start(self, t0: float, ready: dict) -> None:
@@ -138,18 +139,21 @@ class PlanTask(Task):
         self.plan = self._build(ready)
 
     def reference(self, t: float) -> dict:
+        if self.periodic:
+            return self.plan.eval((t - self.t0) % self.plan.duration)
         return self.plan.eval(t - self.t0)
 
 
-def squat_task(plan, kinds: dict) -> PlanTask:
+def squat_task(plan, kinds: dict, repeat: bool = False) -> PlanTask:
     """Stand, down (quintic), hold, up (quintic), stand: every joint moves by
     ``plan.depth * plan.direction[kind]`` from the ready pose (hip +d, knee -2d, ankle +d keeps
-    the torso upright and the feet flat: the demo's mapping, m03_plant/demo.py)."""
+    the torso upright and the feet flat: the demo's mapping, m03_plant/demo.py). ``repeat``:
+    the cycle again and again (no end of its own), for long runs."""
     def build(ready):
         low = {j: q + plan.depth * plan.direction[kinds[j]] for j, q in ready.items()}
         return PiecewiseQuintic(ready, [(plan.stand, {}), (plan.down, low), (plan.hold, {}),
                                         (plan.up, dict(ready)), (plan.final_stand, {})])
-    return PlanTask("squat", build, plan.duration)
+    return PlanTask("squat", build, None if repeat else plan.duration, periodic=repeat)
 
 
 def hold_task(targets: dict | None, move_time: float) -> PlanTask:
