@@ -193,6 +193,7 @@ class Member:
         self.tx_frames = 0
         self.rx_frames = 0
         self.rx_overflow = 0
+        self.rx_bus_off = 0         # frames it did not receive because it was bus-off
         self.dropped = 0
         self.frames_sent = 0        # frames handed to its transport (lockstep wait bookkeeping)
         self.waiting: tuple[int, bool] | None = None  # (deadline_ns, ends on a frame)
@@ -214,7 +215,8 @@ class Member:
         return {"id": self.id, "name": self.name, "pid": self.pid, "state": self.state,
                 "tec": self.tec, "rec": self.rec, "tx_frames": self.tx_frames,
                 "tx_done": self.tx_done, "rx_frames": self.rx_frames,
-                "rx_overflow": self.rx_overflow, "dropped": self.dropped,
+                "rx_overflow": self.rx_overflow, "rx_bus_off": self.rx_bus_off,
+                "dropped": self.dropped,
                 "queued": self.occupancy(), "tx_queue_len": self.tx_queue_len,
                 "receive_own_messages": self.recv_own, "local": self.local,
                 # lockstep: blocked in recv()/clock.sleep() with every frame sent to it taken
@@ -692,7 +694,11 @@ class BusModel:
         at_eof = []      # receivers served by the frame's own end-of-frame event
         lockstep = self.lockstep
         for m, flags in route:   # (a delivery that fails removes its member: route is a copy)
-            if m.state == "bus_off" or (lost and m is not owner):
+            if m.state == "bus_off":
+                m.rx_bus_off += 1            # a bus-off controller receives nothing: counted
+                self.stats.dropped["rx_bus_off"] += 1
+                continue
+            if lost and m is not owner:
                 continue
             t = eof + extra + (int(self.rng.random() * jitter_ns) if jitter_ns else 0)
             if t < m.last_delivery_ns:
@@ -1022,13 +1028,13 @@ class BusModel:
             route = routes.get((owner.id, can_id))
             if route is None:
                 route = routes[(owner.id, can_id)] = self._spec_route(owner, can_id, runner)
-            to_runner, wakes_other, others = route
+            to_runner, wakes_other, others, off = route
             if wakes_other:
                 break
             if to_runner:
                 entries.append(spec_pack(eof, bp.FRAME_OWN if owner is runner else 0, info.packed))
                 times.append(eof)
-            plan.append((best, sof, eof, to_runner, others))
+            plan.append((best, sof, eof, to_runner, others, off))
             head[1] += 1
             if head[1] == len(owner.queue):
                 active.remove(head)
@@ -1037,14 +1043,18 @@ class BusModel:
         runner.spec_plan = plan
         self._release(runner, b"".join(entries))
 
-    def _spec_route(self, owner, can_id: int, runner: Member) -> tuple[bool, bool, list]:
+    def _spec_route(self, owner, can_id: int, runner: Member) -> tuple[bool, bool, list, list]:
         """Where a frame of ``owner`` with ``can_id`` goes while planning a lookahead:
-        (to the runner, wakes another member, the members that get it without waking)."""
-        to_runner, wakes_other, others = False, False, []
+        (to the runner, wakes another member, the members that get it without waking, the
+        bus-off members that would have got it)."""
+        to_runner, wakes_other, others, off = False, False, [], []
         for m in self.by_id.values():
-            if m.state == "bus_off" or (m is owner and not m.recv_own):
+            if m is owner and not m.recv_own:
                 continue
             if not m.acceptance.accepts(can_id):
+                continue
+            if m.state == "bus_off":
+                off.append(m)
                 continue
             if m is runner:
                 to_runner = True
@@ -1052,7 +1062,7 @@ class BusModel:
                 wakes_other = True
             else:
                 others.append(m)  # sleeping or gone: gets it without waking
-        return to_runner, wakes_other, others
+        return to_runner, wakes_other, others, off
 
     def _commit(self, m: Member, used: int) -> None:
         """The member consumed ``used`` speculative frames: apply the planned bus events up to
@@ -1065,7 +1075,7 @@ class BusModel:
             self._reject(m, "malformed", f"COMMIT of {used} frames, {offered} offered")
             return
         br = self.bitrate
-        for p, sof, eof, to_runner, others in plan:
+        for p, sof, eof, to_runner, others, off in plan:
             owner = p.owner
             if not owner.queue or owner.queue[0] is not p:
                 log.error("bus %s: lookahead plan of %s no longer matches the queues",
@@ -1079,6 +1089,9 @@ class BusModel:
                 packed = p.info.packed
                 for o in others:
                     self._deliver(o, packed, eof, bp.FRAME_OWN if o is owner else 0)
+            for o in off:
+                o.rx_bus_off += 1
+                self.stats.dropped["rx_bus_off"] += 1
             self._complete(p, sof, eof)
             if to_runner:
                 m.rx_frames += 1

@@ -43,6 +43,7 @@ import numpy as np
 
 from . import bus_protocol as bp
 from .ak_node import AkNode, AkNodeConfig
+from .bus_faults import faults_at, parse_schedule
 from .bus_server import BusConfig, BusServer
 from .bus_stats import Series
 from .can_frame import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG, filters_from_python_can
@@ -82,6 +83,8 @@ class RunOptions:
     socket_dir: str | None = None         # where the bus socket goes (default: a private temp
                                           # folder; with external, the usual bus_protocol folder)
     record_every: int = 1                 # signals: one row every N master steps (long runs)
+    faults: list = field(default_factory=list)   # fault tables in bus time, after the wiring's
+                                                 # [[fault]] ones (bus_faults.FaultEvent)
 
 
 # --------------------------------------------------------------------------------------------
@@ -170,6 +173,39 @@ class CoSimulation:
                 raise CosimError(f"motor {mb.name}: {exc}") from None
         if not self.fmu_path.is_file():
             raise CosimError(f"FMU file not found: {self.fmu_path}")
+        self._check_faults()
+
+    def _check_faults(self) -> None:
+        """The fault schedule: the wiring's [[fault]] tables, then RunOptions.faults (indices
+        count over both), with every name, time and participant it needs known."""
+        tables = list(getattr(self.bound, "faults", None) or []) + list(self.opt.faults or [])
+        try:
+            self.fault_events = parse_schedule(tables)
+        except ValueError as exc:
+            raise CosimError(f"fault schedule: {exc}") from None
+        b = self.bound
+        members = [m.name for m in b.motors] + [f"encoder.{e.joint}" for e in b.encoders] + \
+            (["imu"] if b.imu is not None else []) + ["controller"]
+        motors = [m.name for m in b.motors]
+        end = self.n_steps * self.h
+        for e in self.fault_events:
+            what = e.describe()
+            if e.at >= end:
+                raise CosimError(f"fault schedule: {what}: not before the end of the run "
+                                 f"({end:g} s)")
+            unknown = [n for n in e.bus_off if n not in members and not n.startswith("#")]
+            if unknown:
+                raise CosimError(f"fault schedule: {what}: no bus member {unknown[0]!r} "
+                                 f"(members: {', '.join(members)})")
+            if e.kind == "motor" and e.motor not in motors:
+                raise CosimError(f"fault schedule: {what}: no motor {e.motor!r} (motors: "
+                                 f"{', '.join(motors) or 'none'})")
+            if e.kind == "kill" and not self.opt.controller:
+                raise CosimError(f"fault schedule: {what}: needs a controller the master "
+                                 f"starts (a --controller command or the wiring's, not "
+                                 f"--external)")
+            if "controller" in e.bus_off and not (self.opt.controller or self.opt.external):
+                raise CosimError(f"fault schedule: {what}: there is no controller")
 
     # -- set-up ------------------------------------------------------------------------------------
     def _build(self, sock_dir: str) -> None:
@@ -412,6 +448,52 @@ class CoSimulation:
     def _grace_over(self, t_ns: int) -> None:
         self.steps_done = True
 
+    # -- scheduled faults (bus time) ------------------------------------------------------------------
+    def _schedule_faults(self) -> None:
+        """Every fault of the schedule as an event on the bus's clock: the bus's fault set is
+        recomputed at each window's start and end (bus_faults.faults_at over the wiring's
+        [bus] faults), motor faults and the controller's kill happen at their time."""
+        evs = self.fault_events
+        times = sorted({e.at for e in evs if e.kind == "bus"}
+                       | {e.until for e in evs if e.kind == "bus" and e.until is not None})
+        for t in times:
+            self.model.call_at(_ns(t), lambda t_ns, t=t: self._apply_bus_faults(t, t_ns))
+        for e in evs:
+            if e.kind != "bus":
+                self.model.call_at(_ns(e.at), lambda t_ns, e=e: self._fire(e, t_ns))
+
+    def _apply_bus_faults(self, t: float, t_ns: int) -> None:
+        if self.steps_done:
+            return
+        active = faults_at(self.bound.bus.get("faults") or {}, self.fault_events, t)
+        if "controller" in active.get("bus_off", []):   # the member(s) over the socket
+            off = [n for n in active["bus_off"] if n != "controller"]
+            off += [f"#{m.id}" for m in self.model.by_id.values() if not m.local]
+            active["bus_off"] = off
+        self.model.set_faults(active)
+        self.fault_log.append({"t": t_ns * 1e-9, "event": "bus faults", "active": active})
+        log.info("t = %.6f s: bus faults now %s", t_ns * 1e-9, active)
+
+    def _fire(self, e, t_ns: int) -> None:
+        if self.steps_done:
+            return
+        entry = {"t": t_ns * 1e-9, "event": e.describe()}
+        if e.kind == "motor":
+            port = next(p for p in self.motors if p.binding.name == e.motor)
+            port.node.inject_fault(e.motor_fault)
+            for n in self.nodes:
+                if n["node"] is port.node:
+                    self._reschedule(n)
+        elif e.kind == "kill":
+            proc = self._proc
+            if proc is None or proc.poll() is not None:
+                entry["note"] = "the controller had already ended"
+            else:
+                os.kill(proc.pid, getattr(signal, e.signal))
+                entry["pid"] = proc.pid
+        self.fault_log.append(entry)
+        log.info("t = %.6f s: %s", t_ns * 1e-9, entry["event"])
+
     # -- traffic ---------------------------------------------------------------------------------
     def _on_frame_done(self, info, sof: int, eof: int, owner) -> None:
         frame = info.frame
@@ -463,6 +545,8 @@ class CoSimulation:
         self._row = 0
         self._rows_total = 0
         self.participants: dict[str, dict] = {}
+        self.fault_log: list[dict] = []   # the scheduled faults as they happened (bus time)
+        self._proc = None
         proc = None
         ctrl_out = None
         try:
@@ -480,6 +564,7 @@ class CoSimulation:
             if not self.torque_ports:     # (torque inputs are latched by the law, per sub-step)
                 self._latch_inputs()
             self.model.call_at(self.h_ns, self._step)
+            self._schedule_faults()
             for entry in self.nodes:     # start every node (first poll at t = 0)
                 self.model.call_at(0, lambda t, e=entry: (e["node"].poll(t * 1e-9),
                                                           self._reschedule(e)))
@@ -497,6 +582,7 @@ class CoSimulation:
                                      f"{exc}") from None
                 self.participants["controller"] = {"command": self.opt.controller,
                                                    "pid": proc.pid}
+                self._proc = proc
             cpu0 = time.process_time()
             self._loop(proc, t_wall0)
             self.loop_cpu = time.process_time() - (self.cpu_joined or cpu0)
@@ -641,6 +727,9 @@ class CoSimulation:
             "participants": self.participants,
             "files": files,
         }
+        if getattr(self, "fault_events", None):
+            summary["faults"] = {"schedule": [e.describe() for e in self.fault_events],
+                                 "applied": getattr(self, "fault_log", [])}
         if self.opt.clock == "realtime":
             summary["master_step_lateness_s"] = self._step_late.summary() | {"n": self._step_late.n}
         if files.get("signals"):
@@ -671,6 +760,10 @@ class CoSimulation:
 # --------------------------------------------------------------------------------------------
 # helpers
 # --------------------------------------------------------------------------------------------
+
+def _ns(t: float) -> int:
+    return int(round(t * 1e9))
+
 
 def _figure_specs(source) -> list[dict]:
     """The wiring's ``[[figure]]`` tables: file, title, ylabel, signals (name patterns), derived
@@ -852,6 +945,12 @@ def _parser():
                         "usual $M03_CAN_DIR / $XDG_RUNTIME_DIR/m03-can / /tmp/m03-can-UID)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-figures", action="store_true", help="no figures")
+    p.add_argument("--fault", action="append", default=[], metavar="TABLE",
+                   help="a scheduled fault as an inline TOML table, e.g. '{at = 2, until = 2.5, "
+                        "loss = 0.1}', '{at = 3, bus_off = [\"knee_r\"], until = 3.1}', "
+                        "'{at = 1, motor = \"knee_l\", motor_fault = \"over_temperature\"}', "
+                        "'{at = 4, kill_controller = \"SIGKILL\"}' (repeatable; after the "
+                        "wiring's [[fault]] tables; can_emulator/COSIM.md)")
     p.add_argument("--record-every", type=int, default=1, metavar="N",
                    help="signals: one row every N master steps (default 1; long runs)")
     p.add_argument("--controller", nargs=argparse.REMAINDER, default=None, metavar="CMD",
@@ -875,6 +974,14 @@ def main(argv: list[str] | None = None) -> int:
     except (WiringError, OSError) as exc:
         print(f"m03 cosim: {exc}", file=sys.stderr)
         return 2
+    faults = []
+    for text in args.fault:
+        try:
+            faults.append(tomllib.loads(f"fault = {text}")["fault"])
+        except tomllib.TOMLDecodeError as exc:
+            print(f"m03 cosim: --fault {text!r}: not an inline TOML table ({exc})",
+                  file=sys.stderr)
+            return 2
     clock = args.clock or bound.bus.get("clock") or "lockstep"
     duration = args.duration if args.duration is not None else (bound.stop_time or 5.0)
     out = args.out.resolve()
@@ -901,7 +1008,7 @@ def main(argv: list[str] | None = None) -> int:
                       external=args.external, seed=args.seed, progress=not args.no_progress,
                       figures=not args.no_figures, socket_dir=args.socket_dir,
                       controller_cwd=ctrl_cwd, controller_env=ctrl_env,
-                      record_every=args.record_every)
+                      record_every=args.record_every, faults=faults)
     try:
         sim = CoSimulation(bound, fmu, opts)
         if args.external:

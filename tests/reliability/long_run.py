@@ -15,6 +15,8 @@ standard error and the growth over the fitted span; the run's summary is ``summa
 
 Usage: python tests/reliability/long_run.py [--duration S] [--sample-every S] [--warmup S]
                                             [--out DIR] [--fmu-dir DIR]
+       python tests/reliability/long_run.py --analyse RUN [--warmup S]   (the figures from a
+       run folder's memory.jsonl, also of a run still going or cut short)
 (`make reliability` = the full hour; run it under ``nice``: about one wall hour per simulated hour.)
 """
 from __future__ import annotations
@@ -93,6 +95,30 @@ def memory_figures(samples: list[dict], warmup: float) -> dict:
     return res
 
 
+def load_samples(run_dir: Path) -> list[dict]:
+    """The samples of a run folder's ``memory.jsonl`` (a last line cut by a kill is skipped)."""
+    out = []
+    for line in (Path(run_dir) / "memory.jsonl").read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except ValueError:
+            pass
+    return out
+
+
+def _print_memory(m: dict) -> None:
+    for who in ("master", "controller"):
+        r = m.get(who, {})
+        if "slope_kib_per_h" in r:
+            print(f"  {who}: RSS {r['rss_after_warmup_mib']:.1f} -> {r['rss_last_mib']:.1f} MiB "
+                  f"(max {r['rss_max_mib']:.1f}); slope over {r['fit_from_s']:g}-"
+                  f"{r['fit_to_s']:g} s: {r['slope_kib_per_h']:.0f} +- "
+                  f"{r['slope_stderr_kib_per_h']:.0f} KiB per simulated hour "
+                  f"({r['samples']} samples)")
+        else:
+            print(f"  {who}: {r}")
+
+
 def run(duration: float, sample_every: float, warmup: float, out: Path, fmu: Path,
         record_every: int = 100, seed: int = 0) -> dict:
     """One long run; returns {"summary": ..., "memory": ...} (also written to ``out``)."""
@@ -150,7 +176,22 @@ def main(argv=None) -> int:
                                                                          ROOT / "build" / "fmu")))
     ap.add_argument("--record-every", type=int, default=100,
                     help="signals: a row every N master steps (default 100: 0.1 s)")
+    ap.add_argument("--analyse", type=Path, default=None, metavar="RUN",
+                    help="only compute the figures from RUN/memory.jsonl")
     args = ap.parse_args(argv)
+    if args.analyse is not None:
+        samples = load_samples(args.analyse)
+        if not samples:
+            print(f"long_run: no samples in {args.analyse / 'memory.jsonl'}", file=sys.stderr)
+            return 2
+        span = samples[-1]["t"]
+        warmup = args.warmup if args.warmup is not None else span / 4
+        m = memory_figures(samples, warmup)
+        print(f"long_run: {len(samples)} samples to {span:g} s simulated "
+              f"({samples[-1]['wall_s']:.0f} s wall); load average now "
+              f"{' '.join(Path('/proc/loadavg').read_text().split()[:3])}")
+        _print_memory(m)
+        return 0
     warmup = args.warmup if args.warmup is not None else args.duration / 4
     fmu = args.fmu_dir / "m03_fmi3.fmu"
     if not fmu.is_file():
@@ -161,15 +202,7 @@ def main(argv=None) -> int:
     print(f"long_run: {s['status']}" + (f" ({s['reason']})" if s.get("reason") else ""))
     print(f"  simulated {s['simulated_time_s']:.1f} s in {s['wall_time_s']:.1f} s wall, "
           f"{s['frames']} frames; load average at the end {' '.join(m['loadavg'])}")
-    for who in ("master", "controller"):
-        r = m.get(who, {})
-        if "slope_kib_per_h" in r:
-            print(f"  {who}: RSS {r['rss_after_warmup_mib']:.1f} -> {r['rss_last_mib']:.1f} MiB "
-                  f"(max {r['rss_max_mib']:.1f}); slope after {m['warmup_s']:g} s: "
-                  f"{r['slope_kib_per_h']:.0f} +- {r['slope_stderr_kib_per_h']:.0f} KiB per "
-                  f"simulated hour ({r['samples']} samples)")
-        else:
-            print(f"  {who}: {r}")
+    _print_memory(m)
     print(f"  run folder: {args.out}")
     return 0 if s["status"] == "ok" else 1
 
