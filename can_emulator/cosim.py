@@ -471,13 +471,13 @@ class CoSimulation:
             off += [f"#{m.id}" for m in self.model.by_id.values() if not m.local]
             active["bus_off"] = off
         self.model.set_faults(active)
-        self.fault_log.append({"t": t_ns * 1e-9, "event": "bus faults", "active": active})
+        self.fault_log.append({"t": t_ns / 1e9, "event": "bus faults", "active": active})
         log.info("t = %.6f s: bus faults now %s", t_ns * 1e-9, active)
 
     def _fire(self, e, t_ns: int) -> None:
         if self.steps_done:
             return
-        entry = {"t": t_ns * 1e-9, "event": e.describe()}
+        entry = {"t": t_ns / 1e9, "event": e.describe()}
         if e.kind == "motor":
             port = next(p for p in self.motors if p.binding.name == e.motor)
             port.node.inject_fault(e.motor_fault)

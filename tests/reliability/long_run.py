@@ -144,7 +144,7 @@ def run(duration: float, sample_every: float, warmup: float, out: Path, fmu: Pat
 
         def _sample(self, t_ns):
             pid = self.participants.get("controller", {}).get("pid")
-            s = {"t": t_ns * 1e-9, "wall_s": time.monotonic() - wall0,
+            s = {"t": t_ns / 1e9, "wall_s": time.monotonic() - wall0,
                  "master_rss_kib": rss_kib(), "controller_rss_kib": rss_kib(pid) if pid else None}
             samples.append(s)
             self._mem.write(json.dumps(s) + "\n")
