@@ -1,0 +1,89 @@
+"""The reliability figures' own machinery (tests/reliability/): the memory slope and its
+uncertainty against two independent least-squares implementations, and a shorter (slow)
+version of the long squat co-simulation with its memory sampled on the bus clock.
+
+The full figures (`make reliability`: one simulated hour, then the fault campaign) are in
+can_emulator/COSIM.md, "Measured figures"; the fault campaign itself is checked in
+test_cosim_faults.py."""
+from __future__ import annotations
+
+import json
+import random
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests" / "reliability"))
+import long_run  # noqa: E402
+
+
+def test_slope_and_its_standard_error_agree_with_numpy_and_scipy():
+    rng = random.Random(3)
+    t = [30.0 * i for i in range(40)]
+    y = [50_000 + 0.7 * x + rng.gauss(0, 40) for x in t]
+    f = long_run.fit_slope(t, y)
+    b, a = np.polyfit(t, y, 1)
+    ref = stats.linregress(t, y)
+    assert f["slope"] == pytest.approx(b, rel=1e-9) == pytest.approx(ref.slope, rel=1e-9)
+    assert f["intercept"] == pytest.approx(a, rel=1e-9)
+    assert f["stderr"] == pytest.approx(ref.stderr, rel=1e-9)
+    assert abs(f["slope"] - 0.7) < 4 * f["stderr"]        # the true slope, within its error
+    with pytest.raises(ValueError, match="at least 2"):
+        long_run.fit_slope([1.0], [2.0])
+    with pytest.raises(ValueError, match="same time"):
+        long_run.fit_slope([1.0, 1.0], [2.0, 3.0])
+
+
+def test_memory_figures_leave_out_the_warm_up_and_report_per_hour():
+    # 1 KiB per simulated second after a jump during the warm-up
+    samples = [{"t": float(s), "wall_s": s / 2, "master_rss_kib": (9000 if s < 100 else 20000) + s,
+                "controller_rss_kib": 3000} for s in range(0, 400, 10)]
+    m = long_run.memory_figures(samples, warmup=100)
+    assert m["master"]["fit_from_s"] == 100 and m["master"]["samples"] == 30
+    assert m["master"]["slope_kib_per_h"] == pytest.approx(3600.0)
+    assert m["master"]["slope_stderr_kib_per_h"] == pytest.approx(0.0, abs=1e-6)
+    assert m["master"]["growth_over_fit_kib"] == pytest.approx(290.0)
+    assert m["controller"]["slope_kib_per_h"] == pytest.approx(0.0, abs=1e-9)
+    assert long_run.memory_figures(samples[:3], warmup=100)["master"]["samples"] == 0
+
+
+def test_analyse_reads_a_run_cut_short(tmp_path, capsys):
+    lines = [json.dumps({"t": 10.0 * i, "wall_s": 1.0 * i, "master_rss_kib": 1000 + i,
+                         "controller_rss_kib": 500}) for i in range(8)]
+    (tmp_path / "memory.jsonl").write_text("\n".join(lines) + '\n{"t": 80.0, "wall')  # cut
+    assert long_run.main(["--analyse", str(tmp_path), "--warmup", "20"]) == 0
+    out = capsys.readouterr().out
+    assert "8 samples to 70 s simulated" in out and "master: RSS" in out
+
+
+@pytest.fixture(scope="module")
+def short_run(fmu_files, tmp_path_factory):
+    out = tmp_path_factory.mktemp("reliability") / "run"
+    return long_run.run(150.0, 10.0, 60.0, out, fmu_files["m03_fmi3"])
+
+
+@pytest.mark.slow
+def test_short_long_run_master_memory_is_flat(short_run):
+    """150 simulated s of repeated squats (27 cycles of 5.5 s): the run ends normally and the
+    master's resident memory after the first minute grows by less than 3 MiB per simulated
+    minute. (The bounded buffers still filling then — the command->reply latency reservoir and
+    the per-ID ones — account for about 1 MiB/min; an unbounded per-frame record, as the bus
+    figure's frame timeline was, adds 5 MiB/min.)"""
+    s, m = short_run["summary"], short_run["memory"]
+    assert s["status"] == "ok", s["reason"]
+    assert s["simulated_time_s"] == pytest.approx(150.0)
+    assert m["master"]["samples"] >= 9
+    assert m["master"]["slope_kib_per_h"] / 60 < 3 * 1024
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="m03_ctrl/runner.py appends five per-tick timing lists "
+                                       "(compute_us, tick_us, phase_us) for its summary's "
+                                       "percentiles: ~150 MiB per simulated hour at 200 Hz")
+def test_short_long_run_controller_memory_is_flat(short_run):
+    m = short_run["memory"]
+    assert m["controller"]["slope_kib_per_h"] / 60 < 0.5 * 1024
