@@ -57,6 +57,7 @@ bench: fmu shim
 # controller's memory sampled (about an hour of wall time), then the fault campaign.
 reliability: fmu
 	nice $(PY) tests/reliability/long_run.py --fmu-dir $(FMU_DIR) --out results/reliability
+	nice $(PY) tests/reliability/fault_campaign.py --fmu-dir $(FMU_DIR) --out results/fault_campaign
 
 clean:
 	rm -rf build results
