@@ -87,3 +87,37 @@ def test_short_long_run_master_memory_is_flat(short_run):
 def test_short_long_run_controller_memory_is_flat(short_run):
     m = short_run["memory"]
     assert m["controller"]["slope_kib_per_h"] / 60 < 0.5 * 1024
+
+
+def test_the_repeated_squat_is_the_squat_again_and_again():
+    """m03_ctrl --task squat --repeat (the long run's controller): the reference after k cycles
+    is the first cycle's, continuous across the cycle boundary (each cycle starts and ends at
+    rest in the ready pose); without --repeat the plan ends and holds its last pose."""
+    from m03_ctrl.config import load_config
+    from m03_ctrl.control import squat_task
+    cfg = load_config("m03")
+    kinds = {m.joint: m.kind for m in cfg.motors}
+    ready = {j: 0.1 * i for i, j in enumerate(kinds)}
+    once, rep = squat_task(cfg.squat, kinds), squat_task(cfg.squat, kinds, repeat=True)
+    assert once.duration == pytest.approx(5.5) and rep.duration is None
+    once.start(2.0, ready)
+    rep.start(2.0, ready)
+    T = once.plan.duration
+    for t in (2.0, 3.1, 4.75, 6.0, 7.4):
+        for k in (1, 7, 650):                      # 650 cycles: an hour
+            a, b = once.reference(t), rep.reference(t + k * T)
+            for j in kinds:
+                assert b[j] == pytest.approx(a[j], abs=1e-9)
+    for j in kinds:                                # at the boundary: the ready pose, at rest
+        end, start = rep.reference(2.0 + T - 1e-9)[j], rep.reference(2.0 + T + 1e-9)[j]
+        assert end[0] == pytest.approx(ready[j], abs=1e-9) == start[0]
+        assert abs(end[1]) < 1e-6 and abs(start[1]) < 1e-6
+    # without repeat, after the plan: its last pose held
+    assert once.reference(2.0 + 3 * T)[next(iter(kinds))][0] == pytest.approx(0.0)
+
+
+def test_repeat_is_for_the_squat_only():
+    import subprocess
+    r = subprocess.run([sys.executable, "-m", "m03_ctrl", "--task", "hold", "--repeat"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--repeat applies to --task squat only" in r.stderr
