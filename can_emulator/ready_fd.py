@@ -67,6 +67,8 @@ class ReadyFd:
 
     def arm(self, due_ns: int | None) -> None:
         """Readable from monotonic time ``due_ns`` on (None: only when the socket is)."""
+        if self.timer_fd < 0:
+            return                  # closed (the bus was shut down)
         try:                        # consume an expiry already signalled
             os.read(self.timer_fd, 8)
         except BlockingIOError:
