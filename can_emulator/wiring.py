@@ -548,7 +548,7 @@ class _Parser:
         from .bus_faults import parse_schedule
         tables = self.array(d, "fault")
         try:
-            events = parse_schedule(tables)
+            parse_schedule(tables)
         except ValueError as exc:
             raise self.err("", str(exc)) from None      # (names fault[i].key itself)
         names = [m.name for m in motors]
@@ -556,7 +556,6 @@ class _Parser:
             if "motor" in e and e["motor"] not in names:
                 raise self.err(f"fault[{i}].motor", f"no motor {e['motor']!r} (motors: "
                                                     f"{', '.join(names) or 'none'})")
-        del events
         return [dict(t) for t in tables]
 
     def figures(self, d) -> list:
