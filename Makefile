@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 FMU_DIR := build/fmu
 PYTEST_ARGS ?=
 
-.PHONY: setup fmu shim native can-utils demo demo-plant report walk test test-all bench clean
+.PHONY: setup fmu shim native can-utils demo demo-plant report walk test test-all bench reliability clean
 
 setup: $(STAMP)
 
@@ -65,6 +65,12 @@ test-all: fmu shim native can-utils
 
 bench: fmu shim native
 	@set -e; for b in tests/bench/bench_*.py; do echo "== $$b"; $(PY) $$b --fmu-dir $(FMU_DIR); done
+
+# Reliability figures: a 1-hour simulated lockstep squat co-simulation with the master's and the
+# controller's memory sampled (about an hour of wall time), then the fault campaign.
+reliability: fmu native
+	nice $(PY) tests/reliability/long_run.py --fmu-dir $(FMU_DIR) --out results/reliability
+	nice $(PY) tests/reliability/fault_campaign.py --fmu-dir $(FMU_DIR) --out results/fault_campaign
 
 clean:
 	rm -rf build results

@@ -43,6 +43,7 @@ import numpy as np
 
 from . import bus_protocol as bp
 from .ak_node import AkNode, AkNodeConfig
+from .bus_faults import faults_at, parse_schedule
 from .bus_server import BusConfig, BusServer
 from .bus_stats import Series
 from .can_frame import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG, filters_from_python_can
@@ -75,6 +76,8 @@ class _RxFrame:
 _RAW_FRAME = struct.Struct("=q16s")   # can.frames records: end of frame (ns), struct can_frame
 _MIT_COMMAND = ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")
 GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
+TIMELINE_FRAMES = 200_000  # frames kept for the bus timeline figure (the first ones; bounded)
+_CHUNK_ROWS = 100_000      # rows / frames converted at a time when the run folder is written
 
 
 class CosimError(RuntimeError):
@@ -98,6 +101,9 @@ class RunOptions:
     figures: bool = True
     socket_dir: str | None = None         # where the bus socket goes (default: a private temp
                                           # folder; with external, the usual bus_protocol folder)
+    record_every: int = 1                 # signals: one row every N master steps (long runs)
+    faults: list = field(default_factory=list)   # fault tables in bus time, after the wiring's
+                                                 # [[fault]] ones (bus_faults.FaultEvent)
 
 
 # --------------------------------------------------------------------------------------------
@@ -144,6 +150,8 @@ class CoSimulation:
             raise CosimError(f"clock {options.clock!r}: one of {', '.join(bp.CLOCKS)}")
         if not options.duration > 0:
             raise CosimError(f"duration {options.duration!r}: must be positive")
+        if not (isinstance(options.record_every, int) and options.record_every >= 1):
+            raise CosimError(f"record_every {options.record_every!r}: must be an integer >= 1")
         self.h = float(bound.step)
         self.h_ns = int(round(self.h * 1e9))
         if self.h_ns <= 0:
@@ -156,8 +164,8 @@ class CoSimulation:
         self._latency = Series()
         self._step_late = Series()
         self._last_cmd_eof: dict[int, int] = {}
-        self.timeline_t = array("q")     # every frame's end of frame (ns) and CAN ID, for figures
-        self.timeline_id = array("q")
+        self.timeline_t = array("q")     # the first TIMELINE_FRAMES frames' end of frame (ns)
+        self.timeline_id = array("q")    # and CAN ID, for the bus figure
         self.figure_specs = _figure_specs(getattr(bound, "source", None))
 
         self._check()
@@ -184,6 +192,39 @@ class CoSimulation:
                 raise CosimError(f"motor {mb.name}: {exc}") from None
         if not self.fmu_path.is_file():
             raise CosimError(f"FMU file not found: {self.fmu_path}")
+        self._check_faults()
+
+    def _check_faults(self) -> None:
+        """The fault schedule: the wiring's [[fault]] tables, then RunOptions.faults (indices
+        count over both), with every name, time and participant it needs known."""
+        tables = list(getattr(self.bound, "faults", None) or []) + list(self.opt.faults or [])
+        try:
+            self.fault_events = parse_schedule(tables)
+        except ValueError as exc:
+            raise CosimError(f"fault schedule: {exc}") from None
+        b = self.bound
+        members = [m.name for m in b.motors] + [f"encoder.{e.joint}" for e in b.encoders] + \
+            (["imu"] if b.imu is not None else []) + ["controller"]
+        motors = [m.name for m in b.motors]
+        end = self.n_steps * self.h
+        for e in self.fault_events:
+            what = e.describe()
+            if e.at >= end:
+                raise CosimError(f"fault schedule: {what}: not before the end of the run "
+                                 f"({end:g} s)")
+            unknown = [n for n in e.bus_off if n not in members and not n.startswith("#")]
+            if unknown:
+                raise CosimError(f"fault schedule: {what}: no bus member {unknown[0]!r} "
+                                 f"(members: {', '.join(members)})")
+            if e.kind == "motor" and e.motor not in motors:
+                raise CosimError(f"fault schedule: {what}: no motor {e.motor!r} (motors: "
+                                 f"{', '.join(motors) or 'none'})")
+            if e.kind == "kill" and not self.opt.controller:
+                raise CosimError(f"fault schedule: {what}: needs a controller the master "
+                                 f"starts (a --controller command or the wiring's, not "
+                                 f"--external)")
+            if "controller" in e.bus_off and not (self.opt.controller or self.opt.external):
+                raise CosimError(f"fault schedule: {what}: there is no controller")
 
     # -- set-up ------------------------------------------------------------------------------------
     def _build(self, sock_dir: str) -> None:
@@ -385,7 +426,8 @@ class CoSimulation:
         if sub == 1:
             self.fmu.read(self.y)
         self.k += 1
-        self._record(t_ns)
+        if self.k % self.opt.record_every == 0:
+            self._record(t_ns)
         if not self.torque_ports:
             self._latch_inputs()
         if self.k < self.n_steps and not self.steps_done:
@@ -436,11 +478,58 @@ class CoSimulation:
     def _grace_over(self, t_ns: int) -> None:
         self.steps_done = True
 
+    # -- scheduled faults (bus time) ------------------------------------------------------------------
+    def _schedule_faults(self) -> None:
+        """Every fault of the schedule as an event on the bus's clock: the bus's fault set is
+        recomputed at each window's start and end (bus_faults.faults_at over the wiring's
+        [bus] faults), motor faults and the controller's kill happen at their time."""
+        evs = self.fault_events
+        times = sorted({e.at for e in evs if e.kind == "bus"}
+                       | {e.until for e in evs if e.kind == "bus" and e.until is not None})
+        for t in times:
+            self.model.call_at(_ns(t), lambda t_ns, t=t: self._apply_bus_faults(t, t_ns))
+        for e in evs:
+            if e.kind != "bus":
+                self.model.call_at(_ns(e.at), lambda t_ns, e=e: self._fire(e, t_ns))
+
+    def _apply_bus_faults(self, t: float, t_ns: int) -> None:
+        if self.steps_done:
+            return
+        active = faults_at(self.bound.bus.get("faults") or {}, self.fault_events, t)
+        if "controller" in active.get("bus_off", []):   # the member(s) over the socket
+            off = [n for n in active["bus_off"] if n != "controller"]
+            off += [f"#{m.id}" for m in self.model.by_id.values() if not m.local]
+            active["bus_off"] = off
+        self.model.set_faults(active)
+        self.fault_log.append({"t": t_ns / 1e9, "event": "bus faults", "active": active})
+        log.info("t = %.6f s: bus faults now %s", t_ns * 1e-9, active)
+
+    def _fire(self, e, t_ns: int) -> None:
+        if self.steps_done:
+            return
+        entry = {"t": t_ns / 1e9, "event": e.describe()}
+        if e.kind == "motor":
+            port = next(p for p in self.motors if p.binding.name == e.motor)
+            port.node.inject_fault(e.motor_fault)
+            for n in self.nodes:
+                if n["node"] is port.node:
+                    self._reschedule(n)
+        elif e.kind == "kill":
+            proc = self._proc
+            if proc is None or proc.poll() is not None:
+                entry["note"] = "the controller had already ended"
+            else:
+                os.kill(proc.pid, getattr(signal, e.signal))
+                entry["pid"] = proc.pid
+        self.fault_log.append(entry)
+        log.info("t = %.6f s: %s", t_ns * 1e-9, entry["event"])
+
     # -- traffic ---------------------------------------------------------------------------------
     def _on_frame_done(self, info, sof: int, eof: int, owner) -> None:
         self._frames.append((eof, info.packed))
-        self.timeline_t.append(eof)
-        self.timeline_id.append(info.ident)
+        if len(self.timeline_t) < TIMELINE_FRAMES:
+            self.timeline_t.append(eof)
+            self.timeline_id.append(info.ident)
         if not info.extended:
             ident = info.ident
             if ident in self._motor_ids:
@@ -485,6 +574,8 @@ class CoSimulation:
         self._row = 0
         self._rows_total = 0
         self.participants: dict[str, dict] = {}
+        self.fault_log: list[dict] = []   # the scheduled faults as they happened (bus time)
+        self._proc = None
         proc = None
         ctrl_out = None
         try:
@@ -502,6 +593,7 @@ class CoSimulation:
             if not self.torque_ports:     # (torque inputs are latched by the law, per sub-step)
                 self._latch_inputs()
             self.model.call_at(self.h_ns, self._step)
+            self._schedule_faults()
             for entry in self.nodes:     # start every node (first poll at t = 0)
                 self.model.call_at(0, lambda t, e=entry: (e["node"].poll(t * 1e-9),
                                                           self._reschedule(e)))
@@ -520,6 +612,7 @@ class CoSimulation:
                                      f"{exc}") from None
                 self.participants["controller"] = {"command": self.opt.controller,
                                                    "pid": proc.pid}
+                self._proc = proc
             cpu0 = time.process_time()
             self._loop(proc, t_wall0)
             self.loop_cpu = time.process_time() - (self.cpu_joined or cpu0)
@@ -664,6 +757,9 @@ class CoSimulation:
             "participants": self.participants,
             "files": files,
         }
+        if getattr(self, "fault_events", None):
+            summary["faults"] = {"schedule": [e.describe() for e in self.fault_events],
+                                 "applied": getattr(self, "fault_log", [])}
         if self.opt.clock == "realtime":
             summary["master_step_lateness_s"] = self._step_late.summary() | {"n": self._step_late.n}
         if files.get("signals"):
@@ -711,6 +807,10 @@ def _with_batch_sends(can_config: str | None) -> str:
     return json.dumps(cfg)
 
 
+def _ns(t: float) -> int:
+    return int(round(t * 1e9))
+
+
 def _figure_specs(source) -> list[dict]:
     """The wiring's ``[[figure]]`` tables: file, title, ylabel, signals (name patterns), derived
     ({name: {a, b, scale}} = scale * (a - b))."""
@@ -740,14 +840,25 @@ def _prepare_run_folder(out: Path) -> None:
 
 
 def _write_signals_csv(out: Path, columns: list[str]) -> str | None:
+    """``signals.f64`` (raw rows) -> ``signals.npy`` and ``signals.csv``, a chunk of rows at a
+    time (memory stays bounded however long the run)."""
     raw = out / "signals.f64"
-    data = np.fromfile(raw, dtype=np.float64)
-    if data.size % len(columns):
-        data = data[:data.size - data.size % len(columns)]
-    data = data.reshape(-1, len(columns))
-    np.save(out / "signals.npy", data)
-    np.savetxt(out / "signals.csv", data, delimiter=",", header=",".join(columns), comments="",
-               fmt="%.10g")
+    rows = raw.stat().st_size // (8 * len(columns))
+    shape = (rows, len(columns))
+    npy = np.lib.format.open_memmap(out / "signals.npy", mode="w+", dtype=np.float64,
+                                    shape=shape)
+    if rows:
+        data = np.memmap(raw, dtype=np.float64, mode="r", shape=shape)
+    with open(out / "signals.csv", "w") as f:
+        f.write(",".join(columns) + "\n")
+        for i in range(0, rows, _CHUNK_ROWS):
+            block = np.array(data[i:i + _CHUNK_ROWS])
+            npy[i:i + len(block)] = block
+            np.savetxt(f, block, delimiter=",", fmt="%.10g")
+    npy.flush()
+    del npy
+    if rows:
+        del data
     raw.unlink()
     return "signals.csv"
 
@@ -755,17 +866,20 @@ def _write_signals_csv(out: Path, columns: list[str]) -> str | None:
 def _write_can_log(out: Path, channel: str) -> str:
     """``can.frames`` -> ``can.log`` (candump format) with python-can's writer; the raw file goes."""
     raw = out / "can.frames"
-    data = raw.read_bytes()
-    n = len(data) // _RAW_FRAME.size
-    with open(out / "can.log", "w") as f:
+    with open(raw, "rb") as src, open(out / "can.log", "w") as f:
         w = can.CanutilsLogWriter(f, channel=channel)
-        for eof, packed in _RAW_FRAME.iter_unpack(data[:n * _RAW_FRAME.size]):
-            can_id, dlc, payload = _CAN_FRAME.unpack(packed)
-            ext = bool(can_id & CAN_EFF_FLAG)
-            w.on_message_received(can.Message(
-                timestamp=eof * 1e-9, arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF),
-                is_extended_id=ext, is_remote_frame=bool(can_id & CAN_RTR_FLAG), dlc=dlc,
-                data=payload[:dlc], channel=channel, check=False))
+        while True:   # a chunk at a time: memory stays bounded however long the run
+            data = src.read(_CHUNK_ROWS * _RAW_FRAME.size)
+            n = len(data) // _RAW_FRAME.size
+            if not n:
+                break
+            for eof, packed in _RAW_FRAME.iter_unpack(data[:n * _RAW_FRAME.size]):
+                can_id, dlc, payload = _CAN_FRAME.unpack(packed)
+                ext = bool(can_id & CAN_EFF_FLAG)
+                w.on_message_received(can.Message(
+                    timestamp=eof * 1e-9, arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF),
+                    is_extended_id=ext, is_remote_frame=bool(can_id & CAN_RTR_FLAG), dlc=dlc,
+                    data=payload[:dlc], channel=channel, check=False))
         w.stop()
     raw.unlink()
     return "can.log"
@@ -877,6 +991,14 @@ def _parser():
                         "usual $M03_CAN_DIR / $XDG_RUNTIME_DIR/m03-can / /tmp/m03-can-UID)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-figures", action="store_true", help="no figures")
+    p.add_argument("--fault", action="append", default=[], metavar="TABLE",
+                   help="a scheduled fault as an inline TOML table, e.g. '{at = 2, until = 2.5, "
+                        "loss = 0.1}', '{at = 3, bus_off = [\"knee_r\"], until = 3.1}', "
+                        "'{at = 1, motor = \"knee_l\", motor_fault = \"over_temperature\"}', "
+                        "'{at = 4, kill_controller = \"SIGKILL\"}' (repeatable; after the "
+                        "wiring's [[fault]] tables; can_emulator/COSIM.md)")
+    p.add_argument("--record-every", type=int, default=1, metavar="N",
+                   help="signals: one row every N master steps (default 1; long runs)")
     p.add_argument("--controller", nargs=argparse.REMAINDER, default=None, metavar="CMD",
                    help="the controller's command line (the rest of the arguments; placeholders "
                         "{channel} {interface} {duration} {log} {run} {seed} {python} {wiring} "
@@ -900,6 +1022,14 @@ def main(argv: list[str] | None = None) -> int:
     except (WiringError, OSError) as exc:
         print(f"m03 cosim: {exc}", file=sys.stderr)
         return 2
+    faults = []
+    for text in args.fault:
+        try:
+            faults.append(tomllib.loads(f"fault = {text}")["fault"])
+        except tomllib.TOMLDecodeError as exc:
+            print(f"m03 cosim: --fault {text!r}: not an inline TOML table ({exc})",
+                  file=sys.stderr)
+            return 2
     clock = args.clock or bound.bus.get("clock") or "lockstep"
     duration = args.duration if args.duration is not None else (bound.stop_time or 5.0)
     out = args.out.resolve()
@@ -925,7 +1055,8 @@ def main(argv: list[str] | None = None) -> int:
     opts = RunOptions(out=out, duration=duration, clock=clock, controller=controller,
                       external=args.external, seed=args.seed, progress=not args.no_progress,
                       figures=not args.no_figures, socket_dir=args.socket_dir,
-                      controller_cwd=ctrl_cwd, controller_env=ctrl_env)
+                      controller_cwd=ctrl_cwd, controller_env=ctrl_env,
+                      record_every=args.record_every, faults=faults)
     try:
         sim = CoSimulation(bound, fmu, opts)
         if args.external:

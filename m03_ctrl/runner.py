@@ -58,15 +58,39 @@ class WallClock:
             time.sleep(seconds)
 
 
-def percentiles(xs: list[float]) -> dict:
-    """mean, p50, p99, max of ``xs`` (microseconds in, microseconds out); empty -> None."""
-    if not xs:
-        return {"n": 0, "mean": None, "p50": None, "p99": None, "max": None}
-    s = sorted(xs)
+class TimingStats:
+    """Running statistics of one per-tick wall-clock measure (µs), in bounded memory: exact count,
+    mean and max; p50/p99 from a histogram of 1 %-wide logarithmic bins (each percentile is the
+    geometric centre of its bin: within 0.5 % of the exact value). A long run (hours of ticks) keeps
+    a few thousand counters at most, not a list per tick."""
 
-    def p(q):
-        return s[min(len(s) - 1, max(0, math.ceil(q * len(s)) - 1))]
-    return {"n": len(s), "mean": sum(s) / len(s), "p50": p(0.5), "p99": p(0.99), "max": s[-1]}
+    _RES = math.log(1.01)
+
+    def __init__(self):
+        self.n, self.total, self.max = 0, 0.0, None
+        self.bins: dict[int, int] = {}
+
+    def append(self, x: float) -> None:
+        self.n += 1
+        self.total += x
+        self.max = x if self.max is None or x > self.max else self.max
+        k = math.floor(math.log(max(x, 1e-3)) / self._RES)
+        self.bins[k] = self.bins.get(k, 0) + 1
+
+    def _quantile(self, q: float) -> float:
+        rank, seen = max(1, math.ceil(q * self.n)), 0
+        for k in sorted(self.bins):
+            seen += self.bins[k]
+            if seen >= rank:
+                return min(math.exp((k + 0.5) * self._RES), self.max)
+        return self.max
+
+    def summary(self) -> dict:
+        """mean, p50, p99, max (µs); an empty measure gives None for each."""
+        if not self.n:
+            return {"n": 0, "mean": None, "p50": None, "p99": None, "max": None}
+        return {"n": self.n, "mean": self.total / self.n, "p50": self._quantile(0.5),
+                "p99": self._quantile(0.99), "max": self.max}
 
 
 class _Stop:
@@ -122,9 +146,9 @@ class ControllerRun:
         self.stop = _Stop()
         self.unknown_frames = 0
         self.own_frames = 0
-        self.compute_us: list[float] = []
-        self.tick_us: list[float] = []
-        self.phase_us: dict[str, list[float]] = {"receive": [], "pack_send": [], "log": []}
+        self.compute_us = TimingStats()
+        self.tick_us = TimingStats()
+        self.phase_us = {"receive": TimingStats(), "pack_send": TimingStats(), "log": TimingStats()}
         self.overruns = 0
         self.periods = 0
         self.events: list[dict] = []
@@ -341,9 +365,9 @@ class ControllerRun:
             "own_frames": self.own_frames,
             "overruns": self.overruns,
             "events": self.events,
-            "compute_us": percentiles(self.compute_us),
-            "tick_us": percentiles(self.tick_us),
-            "phase_us": {k: percentiles(v) for k, v in self.phase_us.items()},
+            "compute_us": self.compute_us.summary(),
+            "tick_us": self.tick_us.summary(),
+            "phase_us": {k: v.summary() for k, v in self.phase_us.items()},
             "log_rows": self.log.rows,
         }
 

@@ -129,3 +129,25 @@ def test_period_option_sets_the_grid(tmp_path, period):
     t = [float(r["t"]) for r in rows(log)]
     assert len(t) == round(0.05 / period)
     assert all(b - a == pytest.approx(period) for a, b in zip(t, t[1:]))
+
+
+def test_timing_stats_are_bounded_and_match_exact_percentiles():
+    """The per-tick timing statistics keep counters, not samples: 200,000 ticks (11 simulated
+    minutes at 200 Hz) leave at most a few hundred bins, and p50/p99 are within 0.5 % of the
+    exact order statistics of the same samples; mean, max and n are exact."""
+    import math
+    import random
+    from m03_ctrl.runner import TimingStats
+    rng = random.Random(7)
+    xs = [rng.lognormvariate(math.log(150.0), 0.6) for _ in range(200_000)]
+    st = TimingStats()
+    for x in xs:
+        st.append(x)
+    s, exact = st.summary(), sorted(xs)
+    assert s["n"] == len(xs) and s["max"] == exact[-1]
+    assert s["mean"] == pytest.approx(sum(xs) / len(xs), rel=1e-12)
+    for q, key in ((0.5, "p50"), (0.99, "p99")):
+        ref = exact[math.ceil(q * len(xs)) - 1]
+        assert s[key] == pytest.approx(ref, rel=0.006), key
+    assert len(st.bins) < 1000
+    assert TimingStats().summary() == {"n": 0, "mean": None, "p50": None, "p99": None, "max": None}
