@@ -8,7 +8,7 @@ import math
 import random
 
 import pytest
-from ctrl_fmu_plant import FmuStepper
+from fmpy import simulate_fmu
 
 from m03_ctrl.config import ConfigError, load_config
 from m03_ctrl.control import JointMap
@@ -89,19 +89,19 @@ def fmu_poses(fmu_files):
     names = ["base.x", "base.z", "base.pitch", "com.x", "com.z"] + \
         [f"{j}_{s}.q_joint" if j != "hip" else f"hip_{s}.q" for s in "lr" for j in ("hip", "knee", "ankle")] + \
         [f"foot_{s}.{p}.{c}" for s in "lr" for p in ("heel", "toe") for c in ("x", "z")]
-    fm = FmuStepper(fmu_files["m03_fmi3"], record=("base.z",))
-    out = [dict(zip(names, fm.get(names)))]
     target = {"hip_l": 0.35, "knee_l": -0.7, "ankle_l": 0.35, "hip_r": 0.15, "knee_r": -0.3,
               "ankle_r": 0.15}
     motor = jm.to_motor(target)
-    for i, m in enumerate(cfg.motors):
-        fm.set_command(m.name, motor[i], 0.0, 60.0 if m.kind == "hip" else 30.0,
-                       2.0 if m.kind == "hip" else 1.0, 0.0, True)
-    fm.advance_to(0.0)
-    fm.advance_to(0.4)
-    out.append(dict(zip(names, fm.get(names))))
-    fm.close()
-    return out
+    start = {}
+    for i, m in enumerate(cfg.motors):           # the motors' MIT inputs, held from t = 0
+        hip = m.kind == "hip"
+        start.update({f"{m.name}.p_des": motor[i], f"{m.name}.v_des": 0.0,
+                      f"{m.name}.kp": 60.0 if hip else 30.0, f"{m.name}.kd": 2.0 if hip else 1.0,
+                      f"{m.name}.tau_ff": 0.0, f"{m.name}.enable": True})
+    res = simulate_fmu(str(fmu_files["m03_fmi3"]), start_time=0.0, stop_time=0.4, step_size=1e-3,
+                       output_interval=1e-3, start_values=start, output=names)
+    # the first row: the initial state (the outputs before any step); the last: after 0.4 s
+    return [{n: float(res[n][0]) for n in names}, {n: float(res[n][-1]) for n in names}]
 
 
 def test_fk_and_com_match_the_fmu_at_two_poses(fmu_poses):
