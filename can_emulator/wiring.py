@@ -845,6 +845,7 @@ class _Parser:
 
 _COMMAND_CAUSALITY = ("input",)
 _STATE_CAUSALITY = ("output", "local")
+_RECORD_CAUSALITY = ("output", "calculatedParameter", "local")
 
 
 class _Binder:
@@ -1073,13 +1074,15 @@ class _Binder:
                                        f"recorded signal{_suggest(d[k], names)}")
 
     def record(self) -> list:
+        # calculated parameters (e.g. M03's mass.total) are readable after initialisation like
+        # outputs: recorded too, so a run folder shows what a start value made of them
         if self.w.record is None:
-            return [v.name for v in self.md.modelVariables if v.causality == "output"]
+            return [v.name for v in self.md.modelVariables if v.causality in _RECORD_CAUSALITY]
         for n in self.w.record:
             v = self.lookup("record.outputs", n)
-            if v.causality not in _STATE_CAUSALITY:
+            if v.causality not in _RECORD_CAUSALITY:
                 raise self.err("record.outputs", f"{n!r} has causality {v.causality!r}: record "
-                               f"outputs or locals")
+                               f"outputs, calculated parameters or locals")
         return list(self.w.record)
 
 

@@ -493,7 +493,7 @@ def test_record_rules(tmp_path, synth_md):
     msg = bind_error(tmp_path, fmu_head() + '[record]\noutputs = ["q", "taw"]\n', synth_md)
     assert "record.outputs: unknown FMU variable 'taw'; did you mean 'tau'?" in msg
     msg = bind_error(tmp_path, fmu_head() + '[record]\noutputs = ["p_des"]\n', synth_md)
-    assert "'p_des' has causality 'input': record outputs or locals" in msg
+    assert "'p_des' has causality 'input': record outputs, calculated parameters or locals" in msg
 
 
 def test_no_cosimulation_interface(tmp_path):
