@@ -42,7 +42,12 @@ def _record_traffic(path):
     ch = f"dbc-{uuid.uuid4().hex[:8]}"
     node_bus, client, rec = (can.Bus(interface="virtual", channel=ch) for _ in range(3))
     logger = can.Logger(str(path))
-    notifier = can.Notifier(rec, [logger])
+    replies = []                 # 8-byte MIT replies seen by the recorder: wait for all of them
+
+    def count(m):
+        if not m.is_extended_id and m.arbitration_id == 0 and m.dlc == 8:
+            replies.append(1)
+    notifier = can.Notifier(rec, [logger, count])
     mit_nodes = [AkNode(AkNodeConfig(motor_id=i, watchdog_timeout=None), TinyPlant()) for i in range(1, 5)]
     legacy = AkNode(AkNodeConfig(motor_id=5, reply_length=6, watchdog_timeout=None), TinyPlant())
     servo = AkNode(AkNodeConfig(motor_id=6, mode="servo", servo_status_period=0.01), TinyPlant())
@@ -67,6 +72,11 @@ def _record_traffic(path):
             arb, data = ak.pack_servo_command(mode, 6, *args)
             client.send(can.Message(arbitration_id=arb, data=data, is_extended_id=True))
             time.sleep(0.03)
+        # every MIT node answers its enter and its 25 commands (4 x 26): wait for them rather
+        # than for a fixed time, so a loaded machine records the same traffic
+        deadline = time.monotonic() + 20.0
+        while len(replies) < 4 * 26 and time.monotonic() < deadline:
+            time.sleep(0.01)
         time.sleep(0.05)
     finally:
         runner.stop()
