@@ -1077,7 +1077,8 @@ class _Binder:
         # calculated parameters (e.g. M03's mass.total) are readable after initialisation like
         # outputs: recorded too, so a run folder shows what a start value made of them
         if self.w.record is None:
-            return [v.name for v in self.md.modelVariables if v.causality in _RECORD_CAUSALITY]
+            return [v.name for v in self.md.modelVariables
+                    if v.causality in ("output", "calculatedParameter")]
         for n in self.w.record:
             v = self.lookup("record.outputs", n)
             if v.causality not in _RECORD_CAUSALITY:

@@ -59,7 +59,9 @@ def test_m03_wiring_binds_the_m03_fmu(fmu_files, version):
     assert [(e.joint, e.var.name, e.can_id) for e in b.encoders] == [
         (j, f"{j}.q_joint", sp.ENCODER_IDS[j]) for j in ("knee_l", "ankle_l", "knee_r", "ankle_r")]
     assert [v.name for v in b.imu.bindings] == ["imu.pitch", "imu.pitch_rate", "imu.ax", "imu.az"]
-    assert b.record == [v.name for v in md.modelVariables if v.causality == "output"]
+    assert b.record == [v.name for v in md.modelVariables               # outputs, mass.total
+                        if v.causality in ("output", "calculatedParameter")]
+    assert "mass.total" in b.record
     cmd = b.controller_command(interface="can_emulator", channel="c1", duration=5.0, log="ctl.log")
     assert cmd[:3] == [sys.executable, "-m", "m03_ctrl"]
     assert cmd[3:] == ["--interface", "can_emulator", "--channel", "c1", "--config", "m03", "--task",
