@@ -11,17 +11,13 @@ the user's cache directory (``$XDG_CACHE_HOME/m03-native``).
 from __future__ import annotations
 
 import ctypes
-import os
-import shlex
-import shutil
-import subprocess
 import sys
-import tempfile
 from pathlib import Path
+
+from . import c_library
 
 SOURCE = Path(__file__).with_name("native") / "m03_frame.c"
 LIB_NAME = "libm03frame.so"
-CFLAGS = ["-O2", "-Wall", "-Wextra", "-fPIC", "-shared"]
 
 
 class NativeBuildError(ImportError):
@@ -29,53 +25,24 @@ class NativeBuildError(ImportError):
 
 
 def _candidates() -> list[Path]:
-    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "m03-native"
-    return [SOURCE.with_name(LIB_NAME), cache / LIB_NAME]
-
-
-def _fresh(lib: Path) -> bool:
-    return lib.is_file() and lib.stat().st_mtime >= SOURCE.stat().st_mtime
+    return c_library.candidates(SOURCE, LIB_NAME, "m03-native")
 
 
 def build(cc: str | None = None) -> Path:
     """Compile the library (next to its source, else the user's cache) and return its path."""
-    cc = cc or os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    cc = c_library.compiler(cc)
     if not cc:
         raise NativeBuildError("can_emulator needs its compiled frame-timing library "
                                f"({LIB_NAME}) and there is no C compiler (cc/gcc) on PATH to "
                                "build it: install one (e.g. `apt-get install gcc`), then run "
                                "`make` or `python -m can_emulator.native build`")
-    last = None
-    for lib in _candidates():
-        try:
-            lib.parent.mkdir(parents=True, exist_ok=True)
-            # build under a temporary name, then rename: a process loading it never sees half a
-            # file, and concurrent builds (parallel test processes) do not collide
-            fd, tmp = tempfile.mkstemp(dir=lib.parent, prefix=".m03frame-", suffix=".so")
-            os.close(fd)
-        except OSError as exc:
-            last = f"{lib.parent}: {exc}"
-            continue
-        cmd = [cc, *CFLAGS, "-o", tmp, str(SOURCE)]
-        try:
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-        except OSError as exc:
-            os.unlink(tmp)
-            raise NativeBuildError(f"cannot run the C compiler {cc!r} to build {LIB_NAME} "
-                                   f"({exc}): install one or set CC, then run `make`") from None
-        if proc.returncode != 0:
-            os.unlink(tmp)
-            raise NativeBuildError(f"building {lib} failed ({shlex.join(cmd)}):\n{proc.stderr}")
-        os.chmod(tmp, 0o755)
-        os.replace(tmp, lib)
-        return lib
-    raise NativeBuildError(f"no writable place for {LIB_NAME}: {last}")
+    return c_library.compile_library(cc, SOURCE, _candidates(), [], NativeBuildError)
 
 
 def library_path() -> Path:
     """Path of the built library (built first when missing or older than its source)."""
     for lib in _candidates():
-        if _fresh(lib):
+        if c_library.fresh(lib, SOURCE):
             return lib
     return build()
 

@@ -18,17 +18,15 @@ import argparse
 import os
 import re
 import shlex
-import shutil
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 from .bus_protocol import check_channel
+from . import c_library
 
 SOURCE = Path(__file__).with_name("socketcan_shim") / "m03_socketcan.c"
 LIB_NAME = "libm03socketcan.so"
-CFLAGS = ["-O2", "-Wall", "-Wextra", "-fPIC", "-shared"]
 LIBS = ["-ldl", "-lpthread"]
 _IFNAME_RE = re.compile(r"^[^\s/=,#]{1,15}$")
 
@@ -38,47 +36,24 @@ class ShimBuildError(RuntimeError):
 
 
 def _candidates() -> list[Path]:
-    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "m03-socketcan"
-    return [SOURCE.with_name(LIB_NAME), cache / LIB_NAME]
-
-
-def _fresh(lib: Path) -> bool:
-    return lib.is_file() and lib.stat().st_mtime >= SOURCE.stat().st_mtime
+    return c_library.candidates(SOURCE, LIB_NAME, "m03-socketcan")
 
 
 def build(out: Path | None = None, cc: str | None = None) -> Path:
     """Compile the library into ``out`` (default: next to its source, else the user's cache
     directory) and return its path. Raises :class:`ShimBuildError` naming the problem."""
-    cc = cc or os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    cc = c_library.compiler(cc)
     if not cc:
         raise ShimBuildError("no C compiler (cc/gcc) on PATH: install one (e.g. `apt-get install "
                              "gcc`) to build the SocketCAN preload library")
     targets = [Path(out)] if out else _candidates()
-    last = None
-    for lib in targets:
-        try:
-            lib.parent.mkdir(parents=True, exist_ok=True)
-            # build under a temporary name, then rename: a program loading it never sees half a file
-            fd, tmp = tempfile.mkstemp(dir=lib.parent, prefix=".m03socketcan-", suffix=".so")
-            os.close(fd)
-        except OSError as exc:
-            last = f"{lib.parent}: {exc}"
-            continue
-        cmd = [cc, *CFLAGS, "-o", tmp, str(SOURCE), *LIBS]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0:
-            os.unlink(tmp)
-            raise ShimBuildError(f"building {lib} failed ({shlex.join(cmd)}):\n{proc.stderr}")
-        os.chmod(tmp, 0o755)
-        os.replace(tmp, lib)
-        return lib
-    raise ShimBuildError(f"no writable place for {LIB_NAME}: {last}")
+    return c_library.compile_library(cc, SOURCE, targets, LIBS, ShimBuildError)
 
 
 def library_path(build_if_missing: bool = True) -> Path:
     """Path of the built library (rebuilt when its source is newer)."""
     for lib in _candidates():
-        if _fresh(lib):
+        if c_library.fresh(lib, SOURCE):
             return lib
     if not build_if_missing:
         raise ShimBuildError(f"{LIB_NAME} is not built: run `python -m can_emulator.shim build`")
