@@ -284,12 +284,8 @@ class _SpecParser:
         return q if q.is_absolute() else (self.dir / q).resolve()
 
     def array(self, d, key) -> list:
-        v = d.get(key, [])
-        if isinstance(v, dict):
-            raise self.err(key, f"must be an array of tables: write [[{key}]], not [{key}]")
-        if not isinstance(v, list) or not all(isinstance(x, dict) for x in v):
-            raise self.err(key, f"must be an array of tables [[{key}]]")
-        return v
+        from .wiring import table_array
+        return table_array(d, key, self.err)
 
     def check_name(self, name, where) -> None:
         if not isinstance(name, str) or not _NAME_RE.match(name):

@@ -366,6 +366,17 @@ def _node_option_names() -> tuple[str, ...]:
     return tuple(f.name for f in fields(AkNodeConfig) if f.name != "motor_id")
 
 
+def table_array(d: dict, key: str, err) -> list:
+    """``d[key]`` as a TOML array of tables (``[[key]]``; absent: empty); ``err(key, message)``
+    makes the exception for anything else (the wiring's and the sweep spec's parsers)."""
+    v = d.get(key, [])
+    if isinstance(v, dict):
+        raise err(key, f"must be an array of tables: write [[{key}]], not [{key}]")
+    if not isinstance(v, list) or not all(isinstance(x, dict) for x in v):
+        raise err(key, f"must be an array of tables [[{key}]]")
+    return v
+
+
 def _suggest(name: str, candidates) -> str:
     close = difflib.get_close_matches(name, list(candidates), n=3, cutoff=0.6)
     return f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
@@ -595,12 +606,7 @@ class _Parser:
                 "signals": list(signals), "derived": out}
 
     def array(self, d, key) -> list:
-        v = d.get(key, [])
-        if isinstance(v, dict):
-            raise self.err(key, f"must be an array of tables: write [[{key}]], not [{key}]")
-        if not isinstance(v, list) or not all(isinstance(x, dict) for x in v):
-            raise self.err(key, f"must be an array of tables [[{key}]]")
-        return v
+        return table_array(d, key, self.err)
 
     def start(self, table) -> dict:
         self.keys(table, (), "fmu.start", extra=tuple(table) if isinstance(table, dict) else ())
