@@ -107,7 +107,7 @@ def _scratch_clone(tmp_path: Path, block: Block) -> Path:
         if entry.name in {"results", ".git"}:
             continue
         (work / entry.name).symlink_to(entry)
-    shared = ROOT.parent / "shared"
+    shared = Path(os.environ.get("M03_SHARED", ROOT.parent / "shared"))   # as conftest.py
     if shared.exists():
         (tmp_path / "shared").symlink_to(shared)
     for kind, arg in block.annotations:
