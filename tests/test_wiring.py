@@ -515,6 +515,24 @@ def test_shipped_wirings_parse():
         shipped_wiring("m3")
 
 
+def test_shipped_motor_nodes_deliver_their_range_without_tripping():
+    """A node's over-current trip sits above the current of its MIT range's peak torque, so the
+    law's clamp, not a latched fault, bounds the torque (the AK80-9 default: 25 A against
+    17.4 A for 18 N*m; the M03 hip: 83 N*m needs 80 A)."""
+    from can_emulator import ak_protocol as ak
+    from can_emulator.ak_node import AkNodeConfig
+    seen = 0
+    for n in ("example_user_fmu", "joint_bench", "m03"):
+        for m in load_wiring(shipped_wiring(n)).motors:
+            cfg = AkNodeConfig(**m.node_options)
+            if cfg.overcurrent_a is None:
+                continue
+            peak = max(abs(ak.mit_ranges(cfg.ranges).t_min), abs(ak.mit_ranges(cfg.ranges).t_max))
+            assert cfg.overcurrent_a * cfg.torque_per_amp > peak, (n, m.name, cfg.overcurrent_a, peak)
+            seen += 1
+    assert seen >= 8
+
+
 FMI3_XML = """<?xml version="1.0" encoding="UTF-8"?>
 <fmiModelDescription fmiVersion="3.0" modelName="arr" instantiationToken="{abc}">
   <CoSimulation modelIdentifier="arr"/>
