@@ -9,6 +9,7 @@ in ``m03_ctrl/README.md`` and commented in both files.
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -136,13 +137,16 @@ class Config:
 
 
 def resolve_config_path(name_or_path: str) -> Path:
-    """A path as given, or the name of a shipped config (``m03``, ``joint_bench``)."""
-    p = Path(name_or_path)
-    if p.suffix != ".toml" and not p.exists():
-        shipped = CONFIG_DIR / f"{name_or_path}.toml"
-        if shipped.exists():
+    """The shipped config of that name (``m03``, ``joint_bench``, ...) when the argument is a
+    bare name (no path separator, no ``.toml`` ending), whatever the working directory holds;
+    otherwise the path as given (``./m03`` or ``my.toml`` for a file of one's own)."""
+    s = str(name_or_path)
+    is_path = os.sep in s or (os.altsep is not None and os.altsep in s) or s.endswith(".toml")
+    if not is_path:
+        shipped = CONFIG_DIR / f"{s}.toml"
+        if shipped.is_file():
             return shipped
-    return p
+    return Path(s)
 
 
 def load_config(name_or_path: str) -> Config:

@@ -3,7 +3,9 @@ parameter file and model (the controller keeps its own copy, it never imports m0
 test is what keeps the two in step), and every bad file is a one-line error with exit code 2."""
 from __future__ import annotations
 
+import os
 import subprocess
+from pathlib import Path
 import sys
 
 import pytest
@@ -154,3 +156,32 @@ def test_cli_unopenable_bus_exit_1():
     res = subprocess.run([sys.executable, "-m", "m03_ctrl", "--interface", "no_such_interface",
                           "--channel", "x"], capture_output=True, text=True)
     assert res.returncode == 1 and "cannot open no_such_interface channel 'x'" in res.stderr
+
+
+def test_a_shipped_name_is_the_shipped_config_whatever_the_working_directory_holds(tmp_path,
+                                                                                  monkeypatch):
+    """``--config m03`` is the shipped m03 config even where the working directory has a folder
+    or a file named ``m03``; a path (a separator, or a .toml ending) is the file given."""
+    from m03_ctrl.config import CONFIG_DIR, resolve_config_path
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "m03").mkdir()                       # e.g. a results folder named m03
+    (tmp_path / "joint_bench").write_text("not a config")
+    assert resolve_config_path("m03") == CONFIG_DIR / "m03.toml"
+    assert load_config("m03").path == str(CONFIG_DIR / "m03.toml")
+    assert load_config("joint_bench").path == str(CONFIG_DIR / "joint_bench.toml")
+    # the command line too (its error after loading the config names the file it loaded)
+    res = subprocess.run([sys.executable, "-m", "m03_ctrl", "--config", "m03", "--interface",
+                          "virtual", "--channel", "x", "--task", "hold", "--target", "elbow=1"],
+                         capture_output=True, text=True, cwd=tmp_path,
+                         env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    assert res.returncode == 2, res.stderr
+    assert f"is not in config {CONFIG_DIR / 'm03.toml'}" in res.stderr
+    # a path is taken as given, never replaced by a shipped config of the same stem
+    with pytest.raises(ConfigError) as ei:
+        load_config("m03" + os.sep)                 # "m03/" is a path: the folder
+    assert "cannot read" in str(ei.value)
+    (tmp_path / "m03.toml").write_text(BASE)
+    assert load_config("m03.toml").path == "m03.toml"
+    with pytest.raises(ConfigError) as ei:
+        load_config("./joint_bench")
+    assert "joint_bench" in str(ei.value) and "not valid TOML" in str(ei.value)
