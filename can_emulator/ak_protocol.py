@@ -29,6 +29,7 @@ Servo mode (extended 29-bit IDs, ID = (mode << 8) | node ID, big-endian integers
 """
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from dataclasses import dataclass
@@ -121,12 +122,17 @@ def float_to_uint_bk(x: float, x_min: float, x_max: float, bits: int) -> int:
     return int((x - x_min) * ((1 << bits) - 1) / (x_max - x_min))
 
 
-def float_to_uint_tcc(x: float, x_min: float, x_max: float, bits: int) -> int:
-    """TMotorCANControl encoder: clamp x to [min, max - 2*span/2^bits], then ``int((x-min)*2^bits/span)``."""
+def _tcc_params(x_min: float, x_max: float, bits: int) -> tuple[float, float, float, int]:
+    """(lower clamp, upper clamp, counts per unit, top count) of :func:`float_to_uint_tcc`."""
     span = x_max - x_min
     ratio = (1 << bits) / span
-    x = min(max(x, x_min), x_max - 2.0 / ratio)
-    return min(max(int((x - x_min) * ratio), 0), int(span * ratio))
+    return x_min, x_max - 2.0 / ratio, ratio, int(span * ratio)
+
+
+def float_to_uint_tcc(x: float, x_min: float, x_max: float, bits: int) -> int:
+    """TMotorCANControl encoder: clamp x to [min, max - 2*span/2^bits], then ``int((x-min)*2^bits/span)``."""
+    lo, hi, ratio, top = _tcc_params(x_min, x_max, bits)
+    return min(max(int((min(max(x, lo), hi) - lo) * ratio), 0), top)
 
 
 def wrap_uint(u: int, bits: int) -> int:
@@ -188,7 +194,45 @@ def unpack_mit_raw(data: bytes) -> tuple[int, int, int, int, int]:
 def pack_mit_command(p_des: float, v_des: float, kp: float, kd: float, t_ff: float,
                      ranges: "str | MitRanges" = "AK80-9", convention: str = "tcc") -> bytes:
     """The 8 data bytes of an MIT command. Out-of-range values are clamped (both conventions)."""
-    r = mit_ranges(ranges)
+    return mit_command_packer(ranges, convention)(p_des, v_des, kp, kd, t_ff)
+
+
+@functools.lru_cache(maxsize=64)
+def _packer(r: MitRanges, convention: str):
+    if convention != "tcc":
+        return functools.partial(_pack_mit_command, ranges=r, convention=convention)
+    (p0, p1, pr, pt), (v0, v1, vr, vt), (kp0, kp1, kpr, kpt), (kd0, kd1, kdr, kdt), \
+        (t0, t1, tr, tt) = (_tcc_params(r.p_min, r.p_max, P_BITS),
+                            _tcc_params(r.v_min, r.v_max, V_BITS),
+                            _tcc_params(r.kp_min, r.kp_max, KP_BITS),
+                            _tcc_params(r.kd_min, r.kd_max, KD_BITS),
+                            _tcc_params(r.t_min, r.t_max, T_BITS))
+    isfinite = math.isfinite
+
+    def pack(p_des, v_des, kp, kd, t_ff):
+        # float_to_uint_tcc per field on precomputed parameters, then pack_mit_raw, inlined
+        p_des, v_des, kp, kd, t_ff = float(p_des), float(v_des), float(kp), float(kd), float(t_ff)
+        if not (isfinite(p_des) and isfinite(v_des) and isfinite(kp) and isfinite(kd)
+                and isfinite(t_ff)):
+            return _pack_mit_command(p_des, v_des, kp, kd, t_ff, r, "tcc")   # (raises)
+        p = min(max(int((min(max(p_des, p0), p1) - p0) * pr), 0), pt)
+        v = min(max(int((min(max(v_des, v0), v1) - v0) * vr), 0), vt)
+        k = min(max(int((min(max(kp, kp0), kp1) - kp0) * kpr), 0), kpt)
+        d = min(max(int((min(max(kd, kd0), kd1) - kd0) * kdr), 0), kdt)
+        t = min(max(int((min(max(t_ff, t0), t1) - t0) * tr), 0), tt)
+        return bytes(((p >> 8) & 0xFF, p & 0xFF, (v >> 4) & 0xFF, ((v & 0xF) << 4) | ((k >> 8) & 0xF),
+                      k & 0xFF, (d >> 4) & 0xFF, ((d & 0xF) << 4) | ((t >> 8) & 0xF), t & 0xFF))
+    return pack
+
+
+def mit_command_packer(ranges: "str | MitRanges" = "AK80-9", convention: str = "tcc"):
+    """``pack(p_des, v_des, kp, kd, t_ff) -> bytes``: :func:`pack_mit_command` for one motor's
+    ranges, its per-field scales computed once (a client's per-command path)."""
+    return _packer(mit_ranges(ranges), convention)
+
+
+def _pack_mit_command(p_des, v_des, kp, kd, t_ff, ranges, convention) -> bytes:
+    r = ranges
     vals = [_finite(n, x) for n, x in
             (("p_des", p_des), ("v_des", v_des), ("kp", kp), ("kd", kd), ("t_ff", t_ff))]
     return pack_mit_raw(
@@ -314,18 +358,37 @@ def pack_mit_reply(motor_id: int, position: float, velocity: float, torque: floa
 def unpack_mit_reply(data: bytes, ranges: "str | MitRanges" = "AK80-9",
                      temperature_encoding: str = "raw") -> MitReply:
     """Decode a 6- or 8-byte MIT reply."""
-    r = mit_ranges(ranges)
-    d = bytes(data)
-    if len(d) not in (6, 8):
-        raise ValueError(f"MIT reply must have 6 or 8 data bytes, got {len(d)}")
-    p = (d[1] << 8) | d[2]
-    v = (d[3] << 4) | (d[4] >> 4)
-    t = ((d[4] & 0xF) << 8) | d[5]
-    temp = decode_temperature(d[6], temperature_encoding) if len(d) == 8 else None
-    err = d[7] if len(d) == 8 else None
-    return MitReply(d[0], uint_to_float(p, r.p_min, r.p_max, P_BITS),
-                    uint_to_float(v, r.v_min, r.v_max, V_BITS),
-                    uint_to_float(t, r.t_min, r.t_max, T_BITS), temp, err)
+    return MitReply(*mit_reply_decoder(ranges, temperature_encoding)(data))
+
+
+@functools.lru_cache(maxsize=64)
+def _reply_decoder(r: MitRanges, temperature_encoding: str):
+    offset = TEMPERATURE_OFFSETS.get(temperature_encoding)
+    # uint_to_float per field: u * span / (2^bits - 1) + min, the span and divisor computed once
+    p0, ps, pd = r.p_min, r.p_max - r.p_min, (1 << P_BITS) - 1
+    v0, vs, vd = r.v_min, r.v_max - r.v_min, (1 << V_BITS) - 1
+    t0, ts, td = r.t_min, r.t_max - r.t_min, (1 << T_BITS) - 1
+
+    def decode(d):
+        n = len(d)
+        if n == 8:
+            temp = d[6] - (offset if offset is not None else _temperature_offset(temperature_encoding))
+            err = d[7]
+        elif n == 6:
+            temp = err = None
+        else:
+            raise ValueError(f"MIT reply must have 6 or 8 data bytes, got {n}")
+        d4 = d[4]
+        return (d[0], ((d[1] << 8) | d[2]) * ps / pd + p0, ((d[3] << 4) | (d4 >> 4)) * vs / vd + v0,
+                (((d4 & 0xF) << 8) | d[5]) * ts / td + t0, temp, err)
+    return decode
+
+
+def mit_reply_decoder(ranges: "str | MitRanges" = "AK80-9", temperature_encoding: str = "raw"):
+    """``decode(data) -> (motor_id, position, velocity, torque, temperature, error)``:
+    :func:`unpack_mit_reply`'s fields as a tuple, for one motor's ranges (the scales computed
+    once: a client's per-reply path); ValueError for a length other than 6 or 8."""
+    return _reply_decoder(mit_ranges(ranges), temperature_encoding)
 
 
 # ---------------------------------------------------------------------------------------------

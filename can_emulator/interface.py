@@ -314,13 +314,19 @@ class EmulatorBus(BusABC):
         if kind == bp.WAKE:
             # (lockstep, version 2) the frames delivered while this member slept come with it
             step = bp.SPEC_ENTRY.size
-            for i in range(bp.HEADER_SIZE, len(data) - step + 1, step):
-                f_ns, f_flags, raw = bp.SPEC_ENTRY.unpack_from(data, i)
-                self._frames_received += 1
-                if len(self._rx) >= self.rx_queue_len:
-                    self._overflow()
+            n = (len(data) - bp.HEADER_SIZE) // step
+            if n:
+                entries = bp.SPEC_ENTRY.iter_unpack(data[bp.HEADER_SIZE:bp.HEADER_SIZE + n * step])
+                self._frames_received += n
+                rx = self._rx
+                if len(rx) + n <= self.rx_queue_len:
+                    rx.extend(entries)          # (the usual case: one C call for the period)
                 else:
-                    self._rx.append((f_ns, f_flags, raw))
+                    for entry in entries:
+                        if len(rx) >= self.rx_queue_len:
+                            self._overflow()
+                        else:
+                            rx.append(entry)
             if aux > self._done_hint:
                 self._done_hint = aux
             self._woken = True
@@ -432,6 +438,17 @@ class EmulatorBus(BusABC):
         Lockstep: virtual time (waiting lets the bus advance). Realtime: a frame is returned at
         its end-of-frame time, not earlier. Filters are applied by the server.
         """
+        rx = self._rx
+        if rx and self.lockstep and not self._is_shutdown and self._lock.acquire(False):
+            # the lockstep hot path (a controller draining what its wake-up brought): as
+            # _recv_lockstep, which hands out held frames without reading the socket
+            try:
+                msg = self._message(rx.popleft()) if rx else None
+            finally:
+                self._lock.release()
+            if msg is not None:
+                log.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
+                return msg
         msg, _ = self._recv_internal(timeout)
         if self._ready is not None:
             self._arm_ready()

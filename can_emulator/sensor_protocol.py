@@ -114,22 +114,53 @@ _NAMES = {v: k for k, v in ENCODER_IDS.items()}
 
 def unpack_sensor(can_id: int, data: bytes) -> SensorReading:
     """Decode any sensor frame; ValueError for a foreign ID or a wrong length."""
-    d = bytes(data)
-    if can_id in _NAMES:
-        if len(d) != 4:
-            raise ValueError(f"encoder frame 0x{can_id:x} needs 4 bytes, got {len(d)}")
-        counts, counter = struct.unpack("<hB", d[:3])
-        return SensorReading(_NAMES[can_id], {"angle": counts * ENCODER_COUNT}, counter,
-                             _crc(can_id, d[:3]) == d[3])
-    if can_id in (IMU_ORIENTATION_ID, IMU_ACCEL_ID):
-        if len(d) != 6:
-            raise ValueError(f"IMU frame 0x{can_id:x} needs 6 bytes, got {len(d)}")
-        a, b, counter = struct.unpack("<hhB", d[:5])
-        if can_id == IMU_ORIENTATION_ID:
-            name, values = "imu_orientation", {"pitch": a * PITCH_SCALE, "pitch_rate": b * RATE_SCALE}
-        else:
-            name, values = "imu_accel", {"ax": a * ACCEL_SCALE, "az": b * ACCEL_SCALE}
-        return SensorReading(name, values, counter, _crc(can_id, d[:5]) == d[5])
-    raise ValueError(f"0x{can_id:x} is not a sensor frame ID")
+    kind, a, b, counter, crc_ok = unpack_sensor_fields(can_id, data)
+    if kind == ENCODER:
+        return SensorReading(_NAMES[can_id], {"angle": a}, counter, crc_ok)
+    if kind == IMU_ORIENTATION:
+        return SensorReading("imu_orientation", {"pitch": a, "pitch_rate": b}, counter, crc_ok)
+    return SensorReading("imu_accel", {"ax": a, "az": b}, counter, crc_ok)
 
 
+ENCODER, IMU_ORIENTATION, IMU_ACCEL = 0, 1, 2      # unpack_sensor_fields' kinds
+
+
+def _id_crc_state(can_id: int) -> int:
+    """The CRC register after the frame's two ID bytes (every frame's CRC starts with them)."""
+    crc = 0xFF
+    for b in struct.pack("<H", can_id):
+        crc = _CRC8_TABLE[crc ^ b]
+    return crc
+
+
+_ID_CRC = {cid: _id_crc_state(cid) for cid in (*ENCODER_IDS.values(), IMU_ORIENTATION_ID,
+                                                IMU_ACCEL_ID)}
+_LAYOUT = {**{cid: (ENCODER, 4) for cid in ENCODER_IDS.values()},
+           IMU_ORIENTATION_ID: (IMU_ORIENTATION, 6), IMU_ACCEL_ID: (IMU_ACCEL, 6)}
+_I16 = struct.Struct("<h")
+_I16_PAIR = struct.Struct("<hh")
+
+
+def unpack_sensor_fields(can_id: int, data) -> tuple:
+    """:func:`unpack_sensor` as plain values, for a reader's per-frame path:
+    ``(kind, a, b, counter, crc_ok)`` with kind ENCODER (a = angle rad, b = None),
+    IMU_ORIENTATION (pitch, pitch_rate) or IMU_ACCEL (ax, az); ValueError for a foreign ID or
+    a wrong length."""
+    layout = _LAYOUT.get(can_id)
+    if layout is None:
+        raise ValueError(f"0x{can_id:x} is not a sensor frame ID")
+    kind, n = layout
+    if len(data) != n:
+        what = "encoder" if kind == ENCODER else "IMU"
+        raise ValueError(f"{what} frame 0x{can_id:x} needs {n} bytes, got {len(data)}")
+    table = _CRC8_TABLE
+    crc = _ID_CRC[can_id]
+    for i in range(n - 1):
+        crc = table[crc ^ data[i]]
+    crc_ok = (crc ^ 0xFF) == data[n - 1]
+    if kind == ENCODER:
+        return kind, _I16.unpack_from(data)[0] * ENCODER_COUNT, None, data[2], crc_ok
+    a, b = _I16_PAIR.unpack_from(data)
+    if kind == IMU_ORIENTATION:
+        return kind, a * PITCH_SCALE, b * RATE_SCALE, data[4], crc_ok
+    return kind, a * ACCEL_SCALE, b * ACCEL_SCALE, data[4], crc_ok

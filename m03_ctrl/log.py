@@ -5,6 +5,7 @@ summary JSON)."""
 from __future__ import annotations
 
 
+_TEXT_CACHE_MAX = 1 << 16     # entries; the cache starts afresh past this (bounded memory)
 MOTOR_FIELDS = ("q", "dq", "tau", "temp", "err", "age", "p_des", "v_des", "kp", "kd", "t_ff")
 
 
@@ -16,6 +17,42 @@ def _fmt(x) -> str:
     if type(x) is str:
         return '"' + x.replace('"', '""') + '"' if ("," in x or '"' in x) else x
     return repr(x)
+
+
+class _Uncached(dict):
+    """A value of a type without its own cache: formatted on every lookup."""
+
+    def __missing__(self, v):
+        return _fmt(v)
+
+
+class _FloatText(dict):
+    """float -> its text, remembered except for zeros (0.0 == -0.0 as dict keys) and NaN."""
+
+    def __missing__(self, v):
+        s = _fmt(v)
+        if v and v == v:
+            self[v] = s
+        return s
+
+
+class _ExactText(dict):
+    """int / str / None -> its text (no two values of one such type compare equal)."""
+
+    def __missing__(self, v):
+        s = self[v] = _fmt(v)
+        return s
+
+
+class _TextCaches(dict):
+    """type -> the cache of its values' texts, one per type, so that values of different types
+    that compare equal (0 == 0.0, 25 == 25.0, True == 1) never share a text."""
+
+    def __missing__(self, t):
+        return _UNCACHED
+
+
+_UNCACHED = _Uncached()
 
 
 class TickLog:
@@ -41,12 +78,26 @@ class TickLog:
             self._f.write(",".join(cols) + "\n")
             self._f.flush()
         self.rows = 0
+        self._text = _TextCaches({float: _FloatText(), int: _ExactText(), str: _ExactText(),
+                                  type(None): _ExactText()})   # (format_row)
+
+    def format_row(self, values: list) -> str:
+        """The row's text (without the newline): ``_fmt`` of each value, taken from a per-type
+        cache where that is exact (``repr`` of a float is most of a row's cost, and most of a
+        row's values recur from tick to tick: the replies' quantised angles, speeds and
+        torques, gains, ages). The lookups run in C (``map``); only new values reach Python."""
+        caches = self._text
+        if sum(map(len, caches.values())) > _TEXT_CACHE_MAX:
+            for c in caches.values():
+                c.clear()
+        return ",".join(map(dict.__getitem__, map(caches.__getitem__, map(type, values)),
+                            values))
 
     def write(self, values: list) -> None:
         """One row; values are floats, ints, None (empty) and short strings (mode, event)."""
         if self._f is None:
             return
-        self._f.write(",".join([_fmt(v) for v in values]) + "\n")
+        self._f.write(self.format_row(values) + "\n")
         self._f.flush()
         self.rows += 1
 

@@ -77,12 +77,19 @@ class MitClient:
         self._by_id = {m.can_id: i for i, m in enumerate(self.motors)}
         self.send_errors = 0
         self._packed: list = [None] * len(self.motors)     # (last command, its bytes) per motor
+        # per motor: the codec with its scales computed once (the per-frame paths)
+        self._pack = [ak.mit_command_packer(m.ranges) for m in self.motors]
+        self._decode = [ak.mit_reply_decoder(m.ranges, temperature_encoding) for m in self.motors]
+        # the unwrap period of the 16-bit position field
+        self._p_period = [(m.ranges.p_max - m.ranges.p_min) * 65536 / 65535 for m in self.motors]
         self.new_faults: list[int] = []     # motor indices that faulted since last taken
 
     # --- frames out -------------------------------------------------------------------------
     def _send(self, can_id: int, data: bytes) -> bool:
         try:
-            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+            # (python-can's own positional order: timestamp, arbitration_id, is_extended_id,
+            # is_remote_frame, is_error_frame, channel, dlc, data; dlc from the data)
+            self.bus.send(can.Message(0.0, can_id, False, False, False, None, None, data))
             return True
         except can.CanOperationError:
             self.send_errors += 1
@@ -99,7 +106,7 @@ class MitClient:
         if last is not None and last[0] == cmd:            # held setpoints: packed once
             data = last[1]
         else:
-            data = ak.pack_mit_command(cmd.p_des, cmd.v_des, cmd.kp, cmd.kd, cmd.t_ff, r)
+            data = self._pack[i](cmd.p_des, cmd.v_des, cmd.kp, cmd.kd, cmd.t_ff)
             self._packed[i] = (cmd, data)
         self.state[i].commanded = True
         return self._send(m.can_id, data)
@@ -110,35 +117,35 @@ class MitClient:
     # --- frames in --------------------------------------------------------------------------
     def handle(self, msg: can.Message) -> bool:
         """Take ``msg`` if it is a reply of one of our motors (True), else leave it (False)."""
+        data = msg.data
         if (msg.arbitration_id != self.reply_id or msg.is_extended_id or msg.is_remote_frame
-                or msg.is_error_frame or len(msg.data) == 0):
+                or msg.is_error_frame or len(data) == 0):
             return False
-        i = self._by_id.get(msg.data[0])
+        i = self._by_id.get(data[0])
         if i is None:
             return False
         s = self.state[i]
-        if len(msg.data) not in (6, 8):
+        if len(data) not in (6, 8):
             s.malformed += 1
             return True
-        rep = ak.unpack_mit_reply(msg.data, self.motors[i].ranges, self.temperature_encoding)
-        r = self.motors[i].ranges
-        if s._raw_p is not None:                  # unwrap the 16-bit position field
-            period = (r.p_max - r.p_min) * 65536 / 65535
-            if rep.position - s._raw_p > period / 2:
+        _id, position, s.dq, s.tau, s.temperature, error = self._decode[i](data)
+        s.error = error
+        raw = s._raw_p
+        if raw is not None:                       # unwrap the 16-bit position field
+            period = self._p_period[i]
+            if position - raw > period / 2:
                 s._turns -= 1
-            elif s._raw_p - rep.position > period / 2:
+            elif raw - position > period / 2:
                 s._turns += 1
-            s.q = rep.position + s._turns * period
+            s.q = position + s._turns * period
         else:
-            s.q = rep.position
-        s._raw_p = rep.position
-        s.dq, s.tau = rep.velocity, rep.torque
-        s.temperature, s.error = rep.temperature, rep.error
+            s.q = position
+        s._raw_p = position
         s.stamp = self.stamp_of(msg)
         s.replies += 1
         s.answered_since_tick = True
-        if rep.error:
-            s.fault_code = rep.error
+        if error:
+            s.fault_code = error
             if not s.faulted:
                 s.faulted = True
                 s.faults += 1

@@ -35,28 +35,34 @@ class SensorReader:
                                                         and cid not in self._imu_ids):
             return False
         try:
-            r = sp.unpack_sensor(cid, bytes(msg.data))
+            kind, a, b, counter, crc_ok = sp.unpack_sensor_fields(cid, msg.data)
         except ValueError:
             self.malformed += 1
             return True
         self.frames += 1
-        if not r.crc_ok:
+        if not crc_ok:
             self.crc_errors += 1
             return True
         last = self._last_counter.get(cid)
         if last is not None:
-            if r.counter == last:
+            if counter == last:
                 self.repeats += 1
             else:
-                self.counter_gaps += (r.counter - last - 1) & 0xFF
-        self._last_counter[cid] = r.counter
+                self.counter_gaps += (counter - last - 1) & 0xFF
+        self._last_counter[cid] = counter
         stamp = self.stamp_of(msg)
-        if cid in self._enc_by_id:
-            name = self._enc_by_id[cid]
-            self.encoder[name] = r.values["angle"]
+        name = self._enc_by_id.get(cid)
+        if name is not None:
+            self.encoder[name] = a
             self.encoder_stamp[name] = stamp
         else:
-            self.imu.update(r.values)
+            imu = self.imu
+            if kind == sp.IMU_ORIENTATION:
+                imu["pitch"], imu["pitch_rate"] = a, b
+            elif kind == sp.IMU_ACCEL:
+                imu["ax"], imu["az"] = a, b
+            else:                       # (an encoder's frame under an IMU id of the config)
+                imu["angle"] = a
             self.imu_stamp = stamp
         return True
 
