@@ -20,6 +20,7 @@ to that clock by ``stamp_of``.
 """
 from __future__ import annotations
 
+import errno
 import math
 from dataclasses import dataclass
 
@@ -28,6 +29,7 @@ import can
 from can_emulator import ak_protocol as ak
 
 LIMP = ak.MitCommand(0.0, 0.0, 0.0, 0.0, 0.0)
+PACE_WAITS = 50     # waits for room in a full transmit queue per frame (start-up, FD), see _send
 
 
 @dataclass
@@ -85,17 +87,28 @@ class MitClient:
         self.new_faults: list[int] = []     # motor indices that faulted since last taken
 
     # --- frames out -------------------------------------------------------------------------
-    def _send(self, can_id: int, data: bytes) -> bool:
-        try:
-            # (python-can's own positional order: timestamp, arbitration_id, is_extended_id,
-            # is_remote_frame, is_error_frame, channel, dlc, data; dlc from the data)
-            self.bus.send(can.Message(0.0, can_id, False, False, False, None, None, data))
-            return True
-        except can.CanOperationError:
-            self.send_errors += 1
-            return False
+    def _send(self, can_id: int, data: bytes, pace=None) -> bool:
+        """Send one frame; False (counted in ``send_errors``) when the bus refuses it. With
+        ``pace`` (a callable that waits a little on the bus clock and reads what came), a full
+        transmit queue (ENOBUFS) is waited out, up to ``PACE_WAITS`` times, instead of losing
+        the frame: start-up and FD send a burst of frames to all motors at once, more than a
+        CAN interface's default queue of 10 holds."""
+        # (python-can's own positional order: timestamp, arbitration_id, is_extended_id,
+        # is_remote_frame, is_error_frame, channel, dlc, data; dlc from the data)
+        msg = can.Message(0.0, can_id, False, False, False, None, None, data)
+        waits = 0
+        while True:
+            try:
+                self.bus.send(msg)
+                return True
+            except can.CanOperationError as exc:
+                if pace is None or exc.error_code != errno.ENOBUFS or waits >= PACE_WAITS:
+                    self.send_errors += 1
+                    return False
+                waits += 1
+                pace()
 
-    def send_command(self, i: int, cmd: ak.MitCommand) -> bool:
+    def send_command(self, i: int, cmd: ak.MitCommand, pace=None) -> bool:
         """Pack and send ``cmd`` to motor i; counts a clamped (out-of-range) command."""
         m, r = self.motors[i], self.motors[i].ranges
         if not (r.p_min <= cmd.p_des <= r.p_max and r.v_min <= cmd.v_des <= r.v_max
@@ -109,10 +122,10 @@ class MitClient:
             data = self._pack[i](cmd.p_des, cmd.v_des, cmd.kp, cmd.kd, cmd.t_ff)
             self._packed[i] = (cmd, data)
         self.state[i].commanded = True
-        return self._send(m.can_id, data)
+        return self._send(m.can_id, data, pace)
 
-    def send_special(self, i: int, kind: ak.Special) -> bool:
-        return self._send(self.motors[i].can_id, ak.special_frame(kind))
+    def send_special(self, i: int, kind: ak.Special, pace=None) -> bool:
+        return self._send(self.motors[i].can_id, ak.special_frame(kind), pace)
 
     # --- frames in --------------------------------------------------------------------------
     def handle(self, msg: can.Message) -> bool:
@@ -197,18 +210,23 @@ class MitClient:
                     break
             return [i for i in idx if self.state[i].replies == before[i]]
 
+        def pace():                  # a full transmit queue: let the bus carry some frames
+            clock.sleep(poll)
+            drain()
+
         waiting = list(range(len(self.motors)))
         for _ in range(retries):
             before = [s.replies for s in self.state]
             for i in waiting:
-                self.send_command(i, LIMP)
+                self.send_command(i, LIMP, pace)
             await_replies(waiting, before)
             before = [s.replies for s in self.state]
             for i in waiting:
                 s = self.state[i]
                 if hold is not None and s.replies and math.isfinite(s.q):
-                    self.send_command(i, ak.MitCommand(s.q, 0.0, hold[i][0], hold[i][1], 0.0))
-                self.send_special(i, ak.Special.ENTER_MOTOR_MODE)
+                    self.send_command(i, ak.MitCommand(s.q, 0.0, hold[i][0], hold[i][1], 0.0),
+                                      pace)
+                self.send_special(i, ak.Special.ENTER_MOTOR_MODE, pace)
             waiting = await_replies(waiting, before)
             if not waiting:
                 break
@@ -216,7 +234,7 @@ class MitClient:
             s.commanded = s.answered_since_tick = False
         return waiting
 
-    def exit_all(self) -> None:
-        """FD (exit motor mode) to every motor."""
+    def exit_all(self, pace=None) -> None:
+        """FD (exit motor mode) to every motor (``pace``: see :meth:`_send`)."""
         for i in range(len(self.motors)):
-            self.send_special(i, ak.Special.EXIT_MOTOR_MODE)
+            self.send_special(i, ak.Special.EXIT_MOTOR_MODE, pace)

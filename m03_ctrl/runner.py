@@ -318,7 +318,11 @@ class ControllerRun:
 
     def _exit_motor_mode(self) -> None:
         before = [s.replies for s in self.client.state]
-        self.client.exit_all()
+
+        def pace():
+            self.clock.sleep(0.001)
+            self._drain()
+        self.client.exit_all(pace)
         if self.cfg.exit_wait > 0:
             self.clock.sleep(self.cfg.exit_wait)
             self._drain()

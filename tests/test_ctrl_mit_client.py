@@ -175,3 +175,62 @@ def test_sensor_reader_counts_crc_and_counter_errors():
     assert r.as_dict() == {"frames": 6, "crc_errors": 1, "counter_gaps": 3, "repeats": 1,
                            "malformed": 1}
     assert not r.handle(can.Message(arbitration_id=0x200, is_extended_id=False, data=b"\x00"))
+
+
+class QueueBus:
+    """A bus with a transmit queue of ``limit`` frames that empties by ``per_ms`` frames per
+    millisecond of its clock (ENOBUFS when full, as SocketCAN and the emulator raise), and
+    motors that answer every command and FC/FD they are sent."""
+
+    def __init__(self, clock, client_ref, limit=10, per_ms=8):
+        self.clock, self.client_ref, self.limit, self.per_ms = clock, client_ref, limit, per_ms
+        self.queue: list = []
+        self.sent: list = []
+        self.refused = 0
+        self._t = 0.0
+
+    def send(self, msg, timeout=None):
+        self.carry()
+        if len(self.queue) >= self.limit:
+            self.refused += 1
+            raise can.CanOperationError("Failed to transmit: [Errno 105] No buffer space available",
+                                        error_code=105)
+        self.queue.append(msg)
+
+    def carry(self):
+        n = int(round((self.clock.t - self._t) * 1000 * self.per_ms))
+        if n:
+            self._t = self.clock.t
+            for msg in self.queue[:n]:
+                self.sent.append(msg)
+                self.client_ref[0].handle(reply(msg.arbitration_id, 0.1, 0, 0, AK))
+            del self.queue[:n]
+
+
+def test_a_full_transmit_queue_is_waited_out_at_start_up_and_fd():
+    """Entering motor mode sends limp, hold and FC to six motors (12 frames at once after the
+    first replies), more than a CAN interface's default transmit queue of 10: the client waits
+    on the bus clock for room instead of losing frames (send_errors stays 0, every motor gets
+    its FC in the first attempt); FD to all likewise. Without pacing the same burst loses
+    frames (counted)."""
+    import errno
+    assert errno.ENOBUFS == 105
+    six = [MotorSpec(f"m{i}", i, "knee", AK, f"j{i}", ratio=3.0) for i in range(1, 7)]
+    clock, ref = FakeClock(), [None]
+    bus = QueueBus(clock, ref)
+    c = ref[0] = MitClient(bus, six)
+    silent = c.enter(clock, bus.carry, retries=3, interval=0.02, hold=[(30.0, 1.0)] * 6)
+    assert silent == [] and c.send_errors == 0 and bus.refused > 0     # it was full, and waited
+    fc_to = [m.arbitration_id for m in bus.sent + bus.queue if bytes(m.data) == ak.ENTER_MOTOR_MODE]
+    assert fc_to == [1, 2, 3, 4, 5, 6]                                  # one attempt each
+    clock.sleep(0.01)
+    bus.carry()
+    bus.queue[:] = [can.Message(arbitration_id=9, data=b"")] * 8       # someone filled it
+    c.exit_all(lambda: (clock.sleep(0.001), bus.carry()))
+    clock.sleep(0.01)
+    bus.carry()
+    assert c.send_errors == 0
+    assert [m.arbitration_id for m in bus.sent if bytes(m.data) == ak.EXIT_MOTOR_MODE] == [1, 2, 3, 4, 5, 6]
+    bus.queue[:] = [can.Message(arbitration_id=9, data=b"")] * 8
+    c.exit_all()                                                        # no pacing: 4 lost
+    assert c.send_errors == 4

@@ -98,6 +98,7 @@ def test_squat_on_six_motors_tracks_within_the_computed_bound(tmp_path):
         assert m["replies"] >= 1100
     assert s["sensors"]["frames"] > 0 and s["sensors"]["crc_errors"] == 0
     assert s["compute_us"]["n"] == 1100 and s["compute_us"]["p99"] > 0
+    assert s["send_errors"] == 0          # start-up's burst waited for room in the tx queue
     # the grid: ticks exactly one period apart in bus time, no lateness in lockstep
     t = run.col("t")
     assert all(abs((b - a) - 0.005) < 1e-9 for a, b in zip(t, t[1:]))
