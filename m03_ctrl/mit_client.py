@@ -82,6 +82,8 @@ class MitClient:
         # per motor: the codec with its scales computed once (the per-frame paths)
         self._pack = [ak.mit_command_packer(m.ranges) for m in self.motors]
         self._decode = [ak.mit_reply_decoder(m.ranges, temperature_encoding) for m in self.motors]
+        self._limits = [(r.p_min, r.p_max, r.v_min, r.v_max, r.kp_min, r.kp_max, r.kd_min,
+                         r.kd_max, r.t_min, r.t_max) for r in (m.ranges for m in self.motors)]
         # the unwrap period of the 16-bit position field
         self._p_period = [(m.ranges.p_max - m.ranges.p_min) * 65536 / 65535 for m in self.motors]
         self.new_faults: list[int] = []     # motor indices that faulted since last taken
@@ -110,19 +112,19 @@ class MitClient:
 
     def send_command(self, i: int, cmd: ak.MitCommand, pace=None) -> bool:
         """Pack and send ``cmd`` to motor i; counts a clamped (out-of-range) command."""
-        m, r = self.motors[i], self.motors[i].ranges
-        if not (r.p_min <= cmd.p_des <= r.p_max and r.v_min <= cmd.v_des <= r.v_max
-                and r.kp_min <= cmd.kp <= r.kp_max and r.kd_min <= cmd.kd <= r.kd_max
-                and r.t_min <= cmd.t_ff <= r.t_max):
+        p, v, kp, kd, t = cmd.p_des, cmd.v_des, cmd.kp, cmd.kd, cmd.t_ff
+        p0, p1, v0, v1, kp0, kp1, kd0, kd1, t0, t1 = self._limits[i]
+        if not (p0 <= p <= p1 and v0 <= v <= v1 and kp0 <= kp <= kp1 and kd0 <= kd <= kd1
+                and t0 <= t <= t1):
             self.state[i].clamped += 1
         last = self._packed[i]
-        if last is not None and last[0] == cmd:            # held setpoints: packed once
+        if last is not None and (last[0] is cmd or last[0] == cmd):   # held setpoints: packed once
             data = last[1]
         else:
-            data = self._pack[i](cmd.p_des, cmd.v_des, cmd.kp, cmd.kd, cmd.t_ff)
+            data = self._pack[i](p, v, kp, kd, t)
             self._packed[i] = (cmd, data)
         self.state[i].commanded = True
-        return self._send(m.can_id, data, pace)
+        return self._send(self.motors[i].can_id, data, pace)
 
     def send_special(self, i: int, kind: ak.Special, pace=None) -> bool:
         return self._send(self.motors[i].can_id, ak.special_frame(kind), pace)

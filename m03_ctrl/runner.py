@@ -160,14 +160,15 @@ class ControllerRun:
     # --- helpers ---------------------------------------------------------------------------
     def _drain(self) -> int:
         n = 0
+        recv, motor, sensor = self.bus.recv, self.client.handle, self.sensors.handle
         while True:
-            msg = self.bus.recv(timeout=0)
+            msg = recv(0)
             if msg is None:
                 return n
             n += 1
             if not msg.is_rx:                       # our own frame (receive_own_messages)
                 self.own_frames += 1
-            elif not self.client.handle(msg) and not self.sensors.handle(msg):
+            elif not motor(msg) and not sensor(msg):
                 self.unknown_frames += 1
 
     def _state(self) -> RobotState:

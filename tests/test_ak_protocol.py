@@ -266,3 +266,38 @@ def test_codecs_import_nothing_heavy():
             "print(bad); sys.exit(1 if bad else 0)")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert res.returncode == 0, res.stdout + res.stderr
+
+
+def test_the_per_motor_codecs_equal_the_field_by_field_definition():
+    """mit_command_packer / mit_reply_decoder (the scales computed once: a client's per-frame
+    path, which pack_mit_command / unpack_mit_reply use) give exactly what the per-field
+    definitions give: float_to_uint_tcc per field + pack_mit_raw, uint_to_float per field —
+    on every range set, at the clamps, signed zeros, subnormals and far outside the range."""
+    import random
+    rng = random.Random(20261217)
+    for r in ak.MIT_RANGES.values():
+        pack, decode = ak.mit_command_packer(r), ak.mit_reply_decoder(r, "offset40")
+        fields = [(r.p_min, r.p_max, ak.P_BITS), (r.v_min, r.v_max, ak.V_BITS),
+                  (r.kp_min, r.kp_max, ak.KP_BITS), (r.kd_min, r.kd_max, ak.KD_BITS),
+                  (r.t_min, r.t_max, ak.T_BITS)]
+        special = [0.0, -0.0, 5e-324, -5e-324, 1e300, -1e300, 3]
+        for _ in range(3000):
+            cmd = []
+            for lo, hi, _bits in fields:
+                pick = rng.random()
+                cmd.append(rng.choice(special + [lo, hi, hi - 1e-12, lo + 1e-12]) if pick < 0.3
+                           else rng.uniform(lo - 0.2 * (hi - lo), hi + 0.2 * (hi - lo)))
+            expected = ak.pack_mit_raw(*(ak.float_to_uint_tcc(float(x), lo, hi, bits)
+                                         for x, (lo, hi, bits) in zip(cmd, fields)))
+            assert pack(*cmd) == expected == ak.pack_mit_command(*cmd, r), cmd
+            data = bytes(rng.randrange(256) for _ in range(rng.choice((6, 8))))
+            got = decode(bytearray(data))
+            p, v, t = (data[1] << 8) | data[2], (data[3] << 4) | (data[4] >> 4), ((data[4] & 0xF) << 8) | data[5]
+            assert got[:4] == (data[0], ak.uint_to_float(p, r.p_min, r.p_max, ak.P_BITS),
+                               ak.uint_to_float(v, r.v_min, r.v_max, ak.V_BITS),
+                               ak.uint_to_float(t, r.t_min, r.t_max, ak.T_BITS))
+            assert got[4:] == ((data[6] - 40, data[7]) if len(data) == 8 else (None, None))
+        with pytest.raises(ValueError, match="kd must be a finite number"):
+            pack(0.0, 0.0, 0.0, float("nan"), 0.0)
+        with pytest.raises(ValueError, match="6 or 8 data bytes, got 7"):
+            decode(bytes(7))

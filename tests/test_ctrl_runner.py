@@ -4,6 +4,7 @@ a bus that fails (exit 1)."""
 from __future__ import annotations
 
 import csv
+import math
 import io
 
 import can
@@ -151,3 +152,22 @@ def test_timing_stats_are_bounded_and_match_exact_percentiles():
         assert s[key] == pytest.approx(ref, rel=0.006), key
     assert len(st.bins) < 1000
     assert TimingStats().summary() == {"n": 0, "mean": None, "p50": None, "p99": None, "max": None}
+
+
+def test_the_logs_text_cache_gives_exactly_the_plain_format():
+    """TickLog.format_row's cached texts equal the plain ``_fmt`` of every value, whatever the
+    order values of different types or signs that compare equal come in (0 == 0.0 == -0.0 ==
+    False, 25 == 25.0, 1 == True, NaN), and after the cache has started afresh."""
+    import random
+    from m03_ctrl import log as logmod
+    rng = random.Random(7)
+    pool = [0.0, -0.0, 0, False, True, 1, 1.0, -1.0, 25, 25.0, 2.5, -2.5, math.nan, float("nan"),
+            math.inf, -math.inf, 5e-324, 1e300, 2 ** 70, None, "", "run", "a,b", 'say "x"',
+            0.1 + 0.2, 0.30000000000000004, 12.0]
+    tl = logmod.TickLog(None, [], [], [], False, [])
+    for n in range(2000):
+        row = [rng.choice(pool) if rng.random() < 0.7 else rng.uniform(-1, 1) for _ in range(30)]
+        assert tl.format_row(row) == ",".join(logmod._fmt(v) for v in row), row
+        if n == 1000:
+            old, logmod._TEXT_CACHE_MAX = logmod._TEXT_CACHE_MAX, 50      # start afresh often
+    logmod._TEXT_CACHE_MAX = old
