@@ -153,13 +153,12 @@ def unpack_sensor_fields(can_id: int, data) -> tuple:
     if len(data) != n:
         what = "encoder" if kind == ENCODER else "IMU"
         raise ValueError(f"{what} frame 0x{can_id:x} needs {n} bytes, got {len(data)}")
-    table = _CRC8_TABLE
-    crc = _ID_CRC[can_id]
-    for i in range(n - 1):
-        crc = table[crc ^ data[i]]
-    crc_ok = (crc ^ 0xFF) == data[n - 1]
+    t = _CRC8_TABLE                  # (crc8_sae_j1850 over the ID bytes and the body, unrolled)
     if kind == ENCODER:
+        crc_ok = t[t[t[_ID_CRC[can_id] ^ data[0]] ^ data[1]] ^ data[2]] ^ 0xFF == data[3]
         return kind, _I16.unpack_from(data)[0] * ENCODER_COUNT, None, data[2], crc_ok
+    crc_ok = (t[t[t[t[t[_ID_CRC[can_id] ^ data[0]] ^ data[1]] ^ data[2]] ^ data[3]] ^ data[4]]
+              ^ 0xFF) == data[5]
     a, b = _I16_PAIR.unpack_from(data)
     if kind == IMU_ORIENTATION:
         return kind, a * PITCH_SCALE, b * RATE_SCALE, data[4], crc_ok

@@ -6,6 +6,7 @@ import math
 import pytest
 
 from can_emulator import sensor_nodes as sn
+from can_emulator import sensor_protocol as sp
 
 
 def test_crc8_sae_j1850_catalogue_check_value():
@@ -89,3 +90,28 @@ def test_bad_sensor_input():
         sn.unpack_sensor(0x300, b"\x00" * 4)
     with pytest.raises(ValueError, match="period"):
         sn.ImuNode(lambda t: (0, 0, 0, 0), period=0.0)
+
+
+def test_unpack_sensor_fields_crc_and_values_equal_the_definition():
+    """The per-frame decoder (CRC continued from each ID's precomputed register, unrolled)
+    against the plain definition: CRC-8/SAE-J1850 over the two little-endian ID bytes and the
+    body, values = raw integers times the scales; random bodies (most CRCs wrong) and packed frames."""
+    import random
+    import struct as st
+    rng = random.Random(11)
+    ids = {**{cid: 4 for cid in sp.ENCODER_IDS.values()}, sp.IMU_ORIENTATION_ID: 6, sp.IMU_ACCEL_ID: 6}
+    for _ in range(5000):
+        cid = rng.choice(list(ids))
+        n = ids[cid]
+        body = bytes(rng.randrange(256) for _ in range(n - 1))
+        last = sp.crc8_sae_j1850(st.pack("<H", cid) + body) if rng.random() < 0.5 else rng.randrange(256)
+        data = bytearray(body + bytes((last,)))
+        kind, a, b, counter, crc_ok = sp.unpack_sensor_fields(cid, data)
+        assert crc_ok == (sp.crc8_sae_j1850(st.pack("<H", cid) + body) == last)
+        if n == 4:
+            assert (kind, a, b, counter) == (sp.ENCODER, st.unpack("<h", body[:2])[0] * sp.ENCODER_COUNT, None, body[2])
+        else:
+            x, y = st.unpack("<hh", body[:4])
+            sa, sb = ((sp.PITCH_SCALE, sp.RATE_SCALE) if cid == sp.IMU_ORIENTATION_ID
+                      else (sp.ACCEL_SCALE, sp.ACCEL_SCALE))
+            assert (a, b, counter) == (x * sa, y * sb, body[4])
