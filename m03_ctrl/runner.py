@@ -156,6 +156,7 @@ class ControllerRun:
         self.exit_acks: list[str] = []
         self._safe_announced = False
         self._safe_p = None
+        self.loop_cpu_s = 0.0            # process CPU time of the control loop (its own, all of it)
 
     # --- helpers ---------------------------------------------------------------------------
     def _drain(self) -> int:
@@ -242,8 +243,18 @@ class ControllerRun:
         self.controller.start(0.0, state)
         mode, code, safe_end = "run", EXIT_OK, None
         self.reason = "duration reached"
-        k = 0
         period = self.period
+        cpu0 = time.process_time()
+        try:
+            code = self._loop(t0, mode, code, safe_end, period)
+        finally:
+            self.loop_cpu_s = time.process_time() - cpu0
+        self._exit_motor_mode()
+        return code
+
+    def _loop(self, t0, mode, code, safe_end, period) -> int:
+        cfg, client, clock = self.cfg, self.client, self.clock
+        k = 0
         while True:
             tk = t0 + k * period
             w0 = time.perf_counter()
@@ -314,7 +325,6 @@ class ControllerRun:
                 self.overruns += 1
                 k = max(k, math.floor((clock.now() - t0) / period + 1e-9) + 1)
                 clock.sleep(t0 + k * period - clock.now())
-        self._exit_motor_mode()
         return code
 
     def _exit_motor_mode(self) -> None:
@@ -372,6 +382,7 @@ class ControllerRun:
             "events": self.events,
             "compute_us": self.compute_us.summary(),
             "tick_us": self.tick_us.summary(),
+            "cpu_us_per_period": (1e6 * self.loop_cpu_s / self.periods if self.periods else None),
             "phase_us": {k: v.summary() for k, v in self.phase_us.items()},
             "log_rows": self.log.rows,
         }

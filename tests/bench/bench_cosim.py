@@ -158,6 +158,9 @@ def main(argv=None) -> int:
               f"{tick['compute_us']['mean']:.0f} + pack/send {ph['pack_send']['mean']:.0f} + log "
               f"{ph['log']['mean']:.0f}; busy {tick['tick_us']['mean'] * 200e-6:.3f} s per "
               f"simulated second")
+        if tick.get("cpu_us_per_period") is not None:
+            print(f"controller CPU per period (its process, the whole loop incl. its socket "
+                  f"calls; less sensitive to load than wall time): {tick['cpu_us_per_period']:.0f} us")
     cpu2 = s2["master_cpu_time_s"] / s2["simulated_time_s"]
     print(f"where the master's CPU time goes ({sampler.n} CPU-time samples of a "
           f"{s2['simulated_time_s']:g} s run, master CPU {cpu2:.3f} s per simulated second; "

@@ -123,6 +123,9 @@ def main(argv=None) -> int:
           f"compute, send, log) mean {t['mean']:.0f} us, p99 {t['p99']:.0f} us")
     print("  phases (mean/p99 us): " + json.dumps({k: [round(v['mean']), round(v['p99'])]
                                                    for k, v in s["phase_us"].items()}))
+    if s.get("cpu_us_per_period") is not None:
+        print(f"  controller process CPU per period (the whole loop, incl. its socket calls): "
+              f"{s['cpu_us_per_period']:.0f} us")
     with open("/proc/loadavg") as f:
         print(f"load average: {f.read().split()[0]}")
     return 0
