@@ -568,9 +568,13 @@ class EmulatorBus(BusABC):
         if self.control_only:
             raise CanOperationError(f"{self.channel_info} is a control-only connection")
         wire = _wire_frame(msg)
+        batched = self._batch and self.lockstep and not (self._spec_ok or self._spec)
         # the lock first: the poll object may not be used by two threads at once (a thread
-        # blocked in recv() holds the lock and reads the socket itself)
-        if self._lock.acquire(blocking=False):
+        # blocked in recv() holds the lock and reads the socket itself). A batching lockstep
+        # member has nothing to read here: virtual time stands still while it runs and its
+        # frames so far are still with it, so the server has had nothing to answer since the
+        # wake-up (a notice comes with the next wait's answer, as it would on SocketCAN)
+        if not batched and self._lock.acquire(blocking=False):
             try:
                 self._drain()
             finally:
@@ -594,8 +598,7 @@ class EmulatorBus(BusABC):
                     f"Failed to transmit: [Errno {errno.ENOBUFS}] No buffer space available: "
                     f"transmit queue of {self.channel_info} is full ({self.tx_queue_len} "
                     f"frames){hint}", error_code=errno.ENOBUFS)
-        if (self._batch and self.lockstep and not (self._spec_ok or self._spec)
-                and self._lock.acquire(False)):
+        if batched and self._lock.acquire(False):
             # (the hot path of a lockstep member: held until its next wait, see _out; a frame
             # sent by another thread while this one waits in recv() goes out at once below)
             try:

@@ -52,7 +52,7 @@ def test_campaign_faults_happen_at_their_bus_times(campaign):
     assert code == 1 and s["status"] == "ended_early"
     assert "controller killed by signal SIGKILL" in s["reason"]
     applied = s["faults"]["applied"]
-    assert [round(e["t"], 9) for e in applied] == [0.6, 1.1, 1.3, 1.8, 2.0, 2.06, 2.5]
+    assert [round(e["t"], 9) for e in applied] == [0.6, 1.1, 1.3, 1.8, *fc.BUS_OFF[:2], 2.5]
     assert applied[0]["active"] == {"loss": 0.1, "ids": [1, 2, 3, 4, 5, 6]}
     assert applied[1]["active"] == {} and applied[3]["active"] == {}
     assert applied[4]["active"] == {"bus_off": ["knee_r"]}

@@ -6,8 +6,10 @@ One `m03 cosim` run of the `make demo` wiring (lockstep, squat) with a fault sch
 - frame loss: 10 % of the motor commands (IDs 1-6) lost from 0.6 s to 1.1 s;
 - corrupted frames: 5 % of all frames hit by a bit error from 1.3 s to 1.8 s (error frames,
   automatic retransmission);
-- bus-off: the knee_r node held bus-off from 2.0 s to 2.06 s (longer than the AK80-9's 25 ms
-  watchdog, shorter than the controller's missing limit), then restarted;
+- bus-off: the knee_r node held bus-off from 2.001 s to 2.061 s (longer than the AK80-9's 25 ms
+  watchdog, shorter than the controller's missing limit), then restarted; the start falls while
+  the command of the 2.0 s control tick to knee_r is on the wire (the controller's ticks lie on
+  the 5 ms grid of bus time), so its reply cannot be sent (a counted send error);
 - the controller killed (SIGKILL) at 2.5 s.
 
 :func:`account` then checks the run folder three independent ways: the CAN log read by
@@ -34,7 +36,7 @@ WIRING = ROOT / "can_emulator" / "wirings" / "m03.toml"
 MOTORS = ("hip_l", "knee_l", "ankle_l", "hip_r", "knee_r", "ankle_r")   # CAN IDs 1..6
 LOSS = (0.6, 1.1, 0.1)
 CORRUPT = (1.3, 1.8, 0.05)
-BUS_OFF = (2.0, 2.06, "knee_r")
+BUS_OFF = (2.001, 2.061, "knee_r")
 KILL = 2.5
 DURATION = 3.0
 WATCHDOG = 0.025      # AkNodeConfig.watchdog_timeout (the wiring keeps the default)
