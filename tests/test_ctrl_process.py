@@ -99,6 +99,7 @@ def test_squat_on_six_motors_tracks_within_the_computed_bound(tmp_path):
     assert s["sensors"]["frames"] > 0 and s["sensors"]["crc_errors"] == 0
     assert s["compute_us"]["n"] == 1100 and s["compute_us"]["p99"] > 0
     assert s["send_errors"] == 0          # start-up's burst waited for room in the tx queue
+    assert 0 < s["cpu_us_per_period"] < 1e6 * s["period_s"] * 100      # measured, finite
     # the grid: ticks exactly one period apart in bus time, no lateness in lockstep
     t = run.col("t")
     assert all(abs((b - a) - 0.005) < 1e-9 for a, b in zip(t, t[1:]))
@@ -154,7 +155,7 @@ def test_two_lockstep_runs_give_byte_identical_logs(tmp_path):
         assert run.code == 0, run.err
         logs.append((tmp_path / f"r{i}.csv").read_bytes())
         s = dict(run.summary)
-        for k in ("compute_us", "tick_us", "phase_us", "channel"):   # wall-clock measures, name
+        for k in ("compute_us", "tick_us", "phase_us", "cpu_us_per_period", "channel"):   # timings, name
             s.pop(k)
         summaries.append(s)
     assert len(logs[0]) > 100_000 and logs[0] == logs[1]
