@@ -447,7 +447,8 @@ class EmulatorBus(BusABC):
             finally:
                 self._lock.release()
             if msg is not None:
-                log.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
+                if log.isEnabledFor(self.RECV_LOGGING_LEVEL):   # (log.log's own test, one call less)
+                    log.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
                 return msg
         msg, _ = self._recv_internal(timeout)
         if self._ready is not None:
