@@ -314,13 +314,19 @@ class EmulatorBus(BusABC):
         if kind == bp.WAKE:
             # (lockstep, version 2) the frames delivered while this member slept come with it
             step = bp.SPEC_ENTRY.size
-            for i in range(bp.HEADER_SIZE, len(data) - step + 1, step):
-                f_ns, f_flags, raw = bp.SPEC_ENTRY.unpack_from(data, i)
-                self._frames_received += 1
-                if len(self._rx) >= self.rx_queue_len:
-                    self._overflow()
+            n = (len(data) - bp.HEADER_SIZE) // step
+            if n:
+                entries = bp.SPEC_ENTRY.iter_unpack(data[bp.HEADER_SIZE:bp.HEADER_SIZE + n * step])
+                self._frames_received += n
+                rx = self._rx
+                if len(rx) + n <= self.rx_queue_len:
+                    rx.extend(entries)          # (the usual case: one C call for the period)
                 else:
-                    self._rx.append((f_ns, f_flags, raw))
+                    for entry in entries:
+                        if len(rx) >= self.rx_queue_len:
+                            self._overflow()
+                        else:
+                            rx.append(entry)
             if aux > self._done_hint:
                 self._done_hint = aux
             self._woken = True
@@ -432,6 +438,18 @@ class EmulatorBus(BusABC):
         Lockstep: virtual time (waiting lets the bus advance). Realtime: a frame is returned at
         its end-of-frame time, not earlier. Filters are applied by the server.
         """
+        rx = self._rx
+        if rx and self.lockstep and not self._is_shutdown and self._lock.acquire(False):
+            # the lockstep hot path (a controller draining what its wake-up brought): as
+            # _recv_lockstep, which hands out held frames without reading the socket
+            try:
+                msg = self._message(rx.popleft()) if rx else None
+            finally:
+                self._lock.release()
+            if msg is not None:
+                if log.isEnabledFor(self.RECV_LOGGING_LEVEL):   # (log.log's own test, one call less)
+                    log.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
+                return msg
         msg, _ = self._recv_internal(timeout)
         if self._ready is not None:
             self._arm_ready()
@@ -551,9 +569,13 @@ class EmulatorBus(BusABC):
         if self.control_only:
             raise CanOperationError(f"{self.channel_info} is a control-only connection")
         wire = _wire_frame(msg)
+        batched = self._batch and self.lockstep and not (self._spec_ok or self._spec)
         # the lock first: the poll object may not be used by two threads at once (a thread
-        # blocked in recv() holds the lock and reads the socket itself)
-        if self._lock.acquire(blocking=False):
+        # blocked in recv() holds the lock and reads the socket itself). A batching lockstep
+        # member has nothing to read here: virtual time stands still while it runs and its
+        # frames so far are still with it, so the server has had nothing to answer since the
+        # wake-up (a notice comes with the next wait's answer, as it would on SocketCAN)
+        if not batched and self._lock.acquire(blocking=False):
             try:
                 self._drain()
             finally:
@@ -577,8 +599,7 @@ class EmulatorBus(BusABC):
                     f"Failed to transmit: [Errno {errno.ENOBUFS}] No buffer space available: "
                     f"transmit queue of {self.channel_info} is full ({self.tx_queue_len} "
                     f"frames){hint}", error_code=errno.ENOBUFS)
-        if (self._batch and self.lockstep and not (self._spec_ok or self._spec)
-                and self._lock.acquire(False)):
+        if batched and self._lock.acquire(False):
             # (the hot path of a lockstep member: held until its next wait, see _out; a frame
             # sent by another thread while this one waits in recv() goes out at once below)
             try:

@@ -20,6 +20,7 @@ to that clock by ``stamp_of``.
 """
 from __future__ import annotations
 
+import errno
 import math
 from dataclasses import dataclass
 
@@ -28,6 +29,7 @@ import can
 from can_emulator import ak_protocol as ak
 
 LIMP = ak.MitCommand(0.0, 0.0, 0.0, 0.0, 0.0)
+PACE_WAITS = 50     # waits for room in a full transmit queue per frame (start-up, FD), see _send
 
 
 @dataclass
@@ -77,68 +79,88 @@ class MitClient:
         self._by_id = {m.can_id: i for i, m in enumerate(self.motors)}
         self.send_errors = 0
         self._packed: list = [None] * len(self.motors)     # (last command, its bytes) per motor
+        # per motor: the codec with its scales computed once (the per-frame paths)
+        self._pack = [ak.mit_command_packer(m.ranges) for m in self.motors]
+        self._decode = [ak.mit_reply_decoder(m.ranges, temperature_encoding) for m in self.motors]
+        self._limits = [(r.p_min, r.p_max, r.v_min, r.v_max, r.kp_min, r.kp_max, r.kd_min,
+                         r.kd_max, r.t_min, r.t_max) for r in (m.ranges for m in self.motors)]
+        # the unwrap period of the 16-bit position field
+        self._p_period = [(m.ranges.p_max - m.ranges.p_min) * 65536 / 65535 for m in self.motors]
         self.new_faults: list[int] = []     # motor indices that faulted since last taken
 
     # --- frames out -------------------------------------------------------------------------
-    def _send(self, can_id: int, data: bytes) -> bool:
-        try:
-            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
-            return True
-        except can.CanOperationError:
-            self.send_errors += 1
-            return False
+    def _send(self, can_id: int, data: bytes, pace=None) -> bool:
+        """Send one frame; False (counted in ``send_errors``) when the bus refuses it. With
+        ``pace`` (a callable that waits a little on the bus clock and reads what came), a full
+        transmit queue (ENOBUFS) is waited out, up to ``PACE_WAITS`` times, instead of losing
+        the frame: start-up and FD send a burst of frames to all motors at once, more than a
+        CAN interface's default queue of 10 holds."""
+        # (python-can's own positional order: timestamp, arbitration_id, is_extended_id,
+        # is_remote_frame, is_error_frame, channel, dlc, data; dlc from the data)
+        msg = can.Message(0.0, can_id, False, False, False, None, None, data)
+        waits = 0
+        while True:
+            try:
+                self.bus.send(msg)
+                return True
+            except can.CanOperationError as exc:
+                if pace is None or exc.error_code != errno.ENOBUFS or waits >= PACE_WAITS:
+                    self.send_errors += 1
+                    return False
+                waits += 1
+                pace()
 
-    def send_command(self, i: int, cmd: ak.MitCommand) -> bool:
+    def send_command(self, i: int, cmd: ak.MitCommand, pace=None) -> bool:
         """Pack and send ``cmd`` to motor i; counts a clamped (out-of-range) command."""
-        m, r = self.motors[i], self.motors[i].ranges
-        if not (r.p_min <= cmd.p_des <= r.p_max and r.v_min <= cmd.v_des <= r.v_max
-                and r.kp_min <= cmd.kp <= r.kp_max and r.kd_min <= cmd.kd <= r.kd_max
-                and r.t_min <= cmd.t_ff <= r.t_max):
+        p, v, kp, kd, t = cmd.p_des, cmd.v_des, cmd.kp, cmd.kd, cmd.t_ff
+        p0, p1, v0, v1, kp0, kp1, kd0, kd1, t0, t1 = self._limits[i]
+        if not (p0 <= p <= p1 and v0 <= v <= v1 and kp0 <= kp <= kp1 and kd0 <= kd <= kd1
+                and t0 <= t <= t1):
             self.state[i].clamped += 1
         last = self._packed[i]
-        if last is not None and last[0] == cmd:            # held setpoints: packed once
+        if last is not None and (last[0] is cmd or last[0] == cmd):   # held setpoints: packed once
             data = last[1]
         else:
-            data = ak.pack_mit_command(cmd.p_des, cmd.v_des, cmd.kp, cmd.kd, cmd.t_ff, r)
+            data = self._pack[i](p, v, kp, kd, t)
             self._packed[i] = (cmd, data)
         self.state[i].commanded = True
-        return self._send(m.can_id, data)
+        return self._send(self.motors[i].can_id, data, pace)
 
-    def send_special(self, i: int, kind: ak.Special) -> bool:
-        return self._send(self.motors[i].can_id, ak.special_frame(kind))
+    def send_special(self, i: int, kind: ak.Special, pace=None) -> bool:
+        return self._send(self.motors[i].can_id, ak.special_frame(kind), pace)
 
     # --- frames in --------------------------------------------------------------------------
     def handle(self, msg: can.Message) -> bool:
         """Take ``msg`` if it is a reply of one of our motors (True), else leave it (False)."""
+        data = msg.data
         if (msg.arbitration_id != self.reply_id or msg.is_extended_id or msg.is_remote_frame
-                or msg.is_error_frame or len(msg.data) == 0):
+                or msg.is_error_frame or len(data) == 0):
             return False
-        i = self._by_id.get(msg.data[0])
+        i = self._by_id.get(data[0])
         if i is None:
             return False
         s = self.state[i]
-        if len(msg.data) not in (6, 8):
+        if len(data) not in (6, 8):
             s.malformed += 1
             return True
-        rep = ak.unpack_mit_reply(msg.data, self.motors[i].ranges, self.temperature_encoding)
-        r = self.motors[i].ranges
-        if s._raw_p is not None:                  # unwrap the 16-bit position field
-            period = (r.p_max - r.p_min) * 65536 / 65535
-            if rep.position - s._raw_p > period / 2:
+        _id, position, s.dq, s.tau, s.temperature, error = self._decode[i](data)
+        s.error = error
+        raw = s._raw_p
+        if raw is not None:                       # unwrap the 16-bit position field
+            period = self._p_period[i]
+            if position - raw > period / 2:
                 s._turns -= 1
-            elif s._raw_p - rep.position > period / 2:
+            elif raw - position > period / 2:
                 s._turns += 1
-            s.q = rep.position + s._turns * period
+            s.q = position + s._turns * period
         else:
-            s.q = rep.position
-        s._raw_p = rep.position
-        s.dq, s.tau = rep.velocity, rep.torque
-        s.temperature, s.error = rep.temperature, rep.error
+            s.q = position
+        s._raw_p = position
         s.stamp = self.stamp_of(msg)
         s.replies += 1
         s.answered_since_tick = True
-        if rep.error:
-            s.fault_code = rep.error
+        if error:
+            s.fault_code = error
             if not s.faulted:
                 s.faulted = True
                 s.faults += 1
@@ -190,18 +212,23 @@ class MitClient:
                     break
             return [i for i in idx if self.state[i].replies == before[i]]
 
+        def pace():                  # a full transmit queue: let the bus carry some frames
+            clock.sleep(poll)
+            drain()
+
         waiting = list(range(len(self.motors)))
         for _ in range(retries):
             before = [s.replies for s in self.state]
             for i in waiting:
-                self.send_command(i, LIMP)
+                self.send_command(i, LIMP, pace)
             await_replies(waiting, before)
             before = [s.replies for s in self.state]
             for i in waiting:
                 s = self.state[i]
                 if hold is not None and s.replies and math.isfinite(s.q):
-                    self.send_command(i, ak.MitCommand(s.q, 0.0, hold[i][0], hold[i][1], 0.0))
-                self.send_special(i, ak.Special.ENTER_MOTOR_MODE)
+                    self.send_command(i, ak.MitCommand(s.q, 0.0, hold[i][0], hold[i][1], 0.0),
+                                      pace)
+                self.send_special(i, ak.Special.ENTER_MOTOR_MODE, pace)
             waiting = await_replies(waiting, before)
             if not waiting:
                 break
@@ -209,7 +236,7 @@ class MitClient:
             s.commanded = s.answered_since_tick = False
         return waiting
 
-    def exit_all(self) -> None:
-        """FD (exit motor mode) to every motor."""
+    def exit_all(self, pace=None) -> None:
+        """FD (exit motor mode) to every motor (``pace``: see :meth:`_send`)."""
         for i in range(len(self.motors)):
-            self.send_special(i, ak.Special.EXIT_MOTOR_MODE)
+            self.send_special(i, ak.Special.EXIT_MOTOR_MODE, pace)
