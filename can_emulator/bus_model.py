@@ -170,20 +170,54 @@ class FrameInfo:
 
 
 _new_info = FrameInfo.__new__
+_DURATIONS: dict[int, dict[int, tuple[int, int]]] = {}   # bitrate -> bits -> (eof_ns, dur_ns)
+
+
+def _durations(bitrate: int, bits: int) -> tuple[int, int]:
+    """(SOF to end of EOF, SOF to bus free) in ns of a frame of ``bits`` bit times (as
+    FrameInfo._set computes them; a frame has at most a few hundred bits, so this is small)."""
+    half = bitrate // 2
+    d = ((bits - EOF_TO_BUS_FREE_BITS) * 1_000_000_000 + half) // bitrate, \
+        (bits * 1_000_000_000 + half) // bitrate
+    _DURATIONS.setdefault(bitrate, {})[bits] = d
+    return d
 
 
 def _frame_info(payload: bytes, bitrate: int) -> FrameInfo:
     """The FrameInfo of a member's 16-byte ``struct can_frame``; FrameError naming what is wrong
-    with a frame the bus cannot carry. Validation and length in one compiled call."""
+    with a frame the bus cannot carry. Validation and length in one compiled call; the rest is
+    FrameInfo._set inlined (this runs for every frame whose bytes the cache has not seen)."""
     bits = can_frame_bits(payload) if len(payload) == CAN_MTU else -1
     if bits < 0:
         unpack_frame(payload)   # raises the precise FrameError
         raise FrameError(f"invalid struct can_frame {payload.hex()}")
     can_id, length, _pad, _res0, _len8, data = _CAN_FRAME_UNPACK(payload)
-    data = b"" if can_id & CAN_RTR_FLAG else data[:length]
     info = _new_info(FrameInfo)
+    info._frame = None
+    info.can_id = can_id
+    info.dlc = length
+    if can_id & CAN_RTR_FLAG:
+        data = b""
+        rtr = 1
+    else:
+        data = data[:length]
+        rtr = 0
+    info.data = data
     # the canonical 16 bytes (pad bytes and data past the length zeroed), as Frame.pack gives
-    info._set(can_id, length, data, _CAN_FRAME_PACK(can_id, length, 0, 0, 0, data), bitrate, bits)
+    info.packed = _CAN_FRAME_PACK(can_id, length, 0, 0, 0, data)
+    info.bits = bits
+    if can_id & CAN_EFF_FLAG:
+        info.extended = True
+        info.ident = ident = can_id & CAN_EFF_MASK
+        # arbitration_key(ident, True, rtr), inlined
+        info.arb = (((((ident >> 18) & 0x7FF) << 2) | 0b11) << 19) | ((ident & 0x3FFFF) << 1) | rtr
+    else:
+        info.extended = False
+        info.ident = ident = can_id & CAN_SFF_MASK
+        info.arb = ((ident << 2) | (rtr << 1)) << 19      # arbitration_key(ident, False, rtr)
+    d = _DURATIONS.get(bitrate)
+    d = d.get(bits) if d is not None else None
+    info.eof_ns, info.dur_ns = d if d is not None else _durations(bitrate, bits)
     return info
 
 

@@ -40,16 +40,22 @@ class _Group:
             self.ctype = ctypes.c_bool if fmi3 else ctypes.c_int32
             fname = "Boolean"
         self.buf = (self.ctype * self.n)()
-        self.view = np.ctypeslib.as_array(self.buf) if kind != "bool" or not fmi3 else None
+        # a numpy view of the buffer (FMI 3 Booleans too: one byte each, numpy's bool)
+        self.view = np.ctypeslib.as_array(self.buf) if kind != "bool" or not fmi3 else \
+            np.frombuffer(self.buf, dtype=np.bool_)
+        self.is_bool = kind == "bool" and fmi3   # (FMI 2 Booleans are int32: as the integers)
         prefix = "fmi3" if fmi3 else "fmi2"
         fn = getattr(dll, f"{prefix}{'Set' if setter else 'Get'}{fname}")
         fn.restype = ctypes.c_int
         self.name = f"{prefix}{'Set' if setter else 'Get'}{fname}"
-        if fmi3:
-            self.call = lambda: fn(component, self.vr, ctypes.c_size_t(self.n), self.buf,
-                                   ctypes.c_size_t(self.n))
-        else:
-            self.call = lambda: fn(component, self.vr, ctypes.c_size_t(self.n), self.buf)
+        # every argument made once: a call is one ctypes call, no conversions
+        n = ctypes.c_size_t(self.n)
+        self.args = (component, self.vr, n, self.buf, n) if fmi3 else \
+            (component, self.vr, n, self.buf)
+        self.fn = fn
+
+    def call(self) -> int:
+        return self.fn(*self.args)
 
 
 class FmuPort:
@@ -123,46 +129,59 @@ class FmuPort:
         self._dostep = dll.fmi3DoStep if self.fmi3 else dll.fmi2DoStep
         self._dostep.restype = ctypes.c_int
         self._comp = comp
+        # doStep's arguments made once (the time and step are updated in place)
+        self._t_arg = ctypes.c_double(self.time)
+        self._h_arg = ctypes.c_double(self.step_size)
         if self.fmi3:
             self._b = [ctypes.c_bool() for _ in range(3)]
             self._last = ctypes.c_double()
+            self._step_args = (comp, self._t_arg, self._h_arg, ctypes.c_bool(True),
+                               *(ctypes.byref(b) for b in self._b), ctypes.byref(self._last))
+        else:
+            self._step_args = (comp, self._t_arg, self._h_arg, ctypes.c_int(1))
         self.inputs = _split(inputs, self.fmi3, dll, comp, setter=True)
         self.outputs = _split(outputs, self.fmi3, dll, comp, setter=False)
+        # per input group: a gather buffer when its indices are not one slice
+        self._in = [(sel, g, None if isinstance(sel, slice) else np.empty(g.n))
+                    for sel, g in self.inputs]
         self.n_in = sum(g.n for _idx, g in self.inputs)
         self.n_out = sum(g.n for _idx, g in self.outputs)
 
     # -- per step --------------------------------------------------------------------------------
     def set_inputs(self, values: np.ndarray) -> None:
         """Write every input (the order given at construction)."""
-        for idx, g in self.inputs:
-            if g.view is not None:
-                g.view[:] = values[idx]
+        check = self._check
+        for sel, g, tmp in self._in:
+            if tmp is not None:          # (indices that are not one slice: gathered first)
+                np.take(values, sel, out=tmp)
+                src = tmp
             else:
-                for j, v in enumerate(values[idx]):
-                    g.buf[j] = bool(v > 0.5)
-            self._check(g.call(), g.name)
+                src = values[sel]
+            if g.is_bool:                # an FMI 3 Boolean is true for a value above 0.5
+                np.greater(src, 0.5, out=g.view)
+            else:
+                g.view[:] = src
+            status = g.fn(*g.args)
+            if status & ~1:       # not OK (0) or Warning (1)
+                check(status, g.name)
 
     def read(self, out: np.ndarray) -> np.ndarray:
         """Read every output into ``out`` (the order given at construction)."""
-        for idx, g in self.outputs:
-            self._check(g.call(), g.name)
-            if g.view is not None:
-                out[idx] = g.view
-            else:
-                out[idx] = [float(v) for v in g.buf]
+        for sel, g in self.outputs:
+            status = g.fn(*g.args)
+            if status & ~1:       # not OK (0) or Warning (1)
+                self._check(status, g.name)
+            out[sel] = g.view
         return out
 
     def step(self, h: float) -> None:
         """One doStep of ``h`` seconds from the FMU's current time."""
-        if self.fmi3:
-            status = self._dostep(self._comp, ctypes.c_double(self.time), ctypes.c_double(h),
-                                  ctypes.c_bool(True), ctypes.byref(self._b[0]),
-                                  ctypes.byref(self._b[1]), ctypes.byref(self._b[2]),
-                                  ctypes.byref(self._last))
-        else:
-            status = self._dostep(self._comp, ctypes.c_double(self.time), ctypes.c_double(h),
-                                  ctypes.c_int(1))
-        self._check(status, "doStep", h)
+        self._t_arg.value = self.time
+        if h != self._h_arg.value:
+            self._h_arg.value = h
+        status = self._dostep(*self._step_args)
+        if status & ~1:           # not OK (0) or Warning (1)
+            self._check(status, "doStep", h)
         self.time += h
 
     def _check(self, status: int, what: str, h: float | None = None) -> None:
