@@ -279,7 +279,7 @@ class CoSimulation:
         self.fmu = FmuPort(self.fmu_path, self.inputs, self.outputs, start=b.start, step=self.h,
                            stop_time=self.n_steps * self.h,
                            instance_name=Path(self.fmu_path).stem)
-        self.fmu.read(self.y)
+        self._read_outputs()
         self.server = BusServer(self.config)
         self.model = self.server
         self.model.frame_hooks.append(self._on_frame_done)
@@ -358,16 +358,23 @@ class CoSimulation:
         self._reschedule(entry)
 
     # -- what the nodes see ------------------------------------------------------------------------
+    def _read_outputs(self) -> None:
+        """The FMU's outputs into ``y`` (numpy, for the signals) and ``yl`` (the same as Python
+        floats, for the nodes: plain float arithmetic per frame, no numpy scalars)."""
+        self.fmu.read(self.y)
+        self.yl = self.y.tolist()
+
     def _reader(self, idx: int, gain: float, bias: float):
-        y = self.y
-        return lambda t: (y[idx] - bias) / gain
+        if gain == 1.0 and bias == 0.0:
+            return lambda t: self.yl[idx]     # ((y - 0) / 1 is y exactly)
+        return lambda t: (self.yl[idx] - bias) / gain
 
     def _imu_read(self, t):
-        y = self.y
+        y = self.yl
         return tuple((y[i] - b) / g for i, g, b in self.imu_idx)
 
     def motor_state(self, port: MotorPort):
-        y = self.y
+        y = self.yl
         si = port.state_idx
         i, g, b = si["q"]
         q = (y[i] - b) / g
@@ -422,9 +429,9 @@ class CoSimulation:
                 self._latch_inputs()
             self.fmu.step(h)
             if sub > 1:
-                self.fmu.read(self.y)
+                self._read_outputs()
         if sub == 1:
-            self.fmu.read(self.y)
+            self._read_outputs()
         self.k += 1
         if self.k % self.opt.record_every == 0:
             self._record(t_ns)

@@ -51,7 +51,7 @@ class _PeriodicNode:
         if now < self._next:
             return
         send_frame = self._send_frame
-        for arb, data in self._frames(now):
+        for arb, data in self._frames(now):     # (a tuple of (ID, data): one or two frames)
             try:
                 if send_frame is not None:
                     send_frame(arb, data, False)
@@ -65,7 +65,7 @@ class _PeriodicNode:
         self._k = max(self._k + 1, math.floor((now - self._start) / self.period + 1e-9) + 1)
         self._next = self._start + self._k * self.period
 
-    def _frames(self, t: float):
+    def _frames(self, t: float) -> tuple:
         raise NotImplementedError
 
 
@@ -80,7 +80,7 @@ class JointEncoderNode(_PeriodicNode):
         self.joint, self.can_id, self.read_angle = joint, ENCODER_IDS[joint], read_angle
 
     def _frames(self, t):
-        yield self.can_id, pack_encoder(self.can_id, self.read_angle(t), self.counter)
+        return ((self.can_id, pack_encoder(self.can_id, self.read_angle(t), self.counter)),)
 
 
 class ImuNode(_PeriodicNode):
@@ -93,5 +93,5 @@ class ImuNode(_PeriodicNode):
 
     def _frames(self, t):
         pitch, rate, ax, az = self.read(t)
-        yield IMU_ORIENTATION_ID, pack_imu_orientation(pitch, rate, self.counter)
-        yield IMU_ACCEL_ID, pack_imu_accel(ax, az, self.counter)
+        return ((IMU_ORIENTATION_ID, pack_imu_orientation(pitch, rate, self.counter)),
+                (IMU_ACCEL_ID, pack_imu_accel(ax, az, self.counter)))

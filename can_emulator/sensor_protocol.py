@@ -76,19 +76,40 @@ def _i16(x: float, scale: float) -> int:
     return min(max(int(round(x / scale)), -32768), 32767)
 
 
+_ID_CRC: dict[int, int] = {}   # CRC register after an ID's two bytes (the packers start there)
+
+
+def _id_crc(can_id: int) -> int:
+    c = _ID_CRC.get(can_id)
+    if c is None:
+        c = 0xFF
+        for b in struct.pack("<H", can_id):
+            c = _CRC8_TABLE[c ^ b]
+        _ID_CRC[can_id] = c
+    return c
+
+
 def pack_encoder(can_id: int, angle: float, counter: int) -> bytes:
     """4 data bytes for an encoder reading (rad; wrapped to [-pi, pi), quantised to 14 bits)."""
     wrapped = (angle + math.pi) % (2 * math.pi) - math.pi
     counts = int(round(wrapped / ENCODER_COUNT))
     if counts >= 1 << (ENCODER_BITS - 1):
         counts -= 1 << ENCODER_BITS
-    body = struct.pack("<hB", counts, counter & 0xFF)
-    return body + bytes((_crc(can_id, body),))
+    # struct "<hB" and the CRC over the ID bytes and that body, by hand (every sensor frame's
+    # path in a co-simulation; tests/test_ak_sensors.py checks it against the definition)
+    lo, hi, cnt = counts & 0xFF, (counts >> 8) & 0xFF, counter & 0xFF
+    t = _CRC8_TABLE
+    return bytes((lo, hi, cnt, t[t[t[_id_crc(can_id) ^ lo] ^ hi] ^ cnt] ^ 0xFF))
 
 
 def _pack_pair(can_id: int, a: float, b: float, scale_a: float, scale_b: float, counter: int) -> bytes:
-    body = struct.pack("<hhB", _i16(a, scale_a), _i16(b, scale_b), counter & 0xFF)
-    return body + bytes((_crc(can_id, body),))
+    a, b = _i16(a, scale_a), _i16(b, scale_b)          # struct "<hhB" and the CRC, by hand
+    body = (a & 0xFF, (a >> 8) & 0xFF, b & 0xFF, (b >> 8) & 0xFF, counter & 0xFF)
+    t = _CRC8_TABLE
+    c = _id_crc(can_id)
+    for x in body:
+        c = t[c ^ x]
+    return bytes((*body, c ^ 0xFF))
 
 
 def pack_imu_orientation(pitch: float, pitch_rate: float, counter: int) -> bytes:
