@@ -141,26 +141,28 @@ class FmuPort:
             self._step_args = (comp, self._t_arg, self._h_arg, ctypes.c_int(1))
         self.inputs = _split(inputs, self.fmi3, dll, comp, setter=True)
         self.outputs = _split(outputs, self.fmi3, dll, comp, setter=False)
-        # per input group: a gather buffer when its indices are not one slice
-        self._in = [(sel, g, None if isinstance(sel, slice) else np.empty(g.n))
+        # per input group: its indices into the value vector and how a value is converted
+        n_in = len(inputs)
+        self._in = [(g, list(range(n_in))[sel] if isinstance(sel, slice) else sel.tolist(),
+                     bool if g.is_bool else None if g.ctype is ctypes.c_double else int)
                     for sel, g in self.inputs]
         self.n_in = sum(g.n for _idx, g in self.inputs)
         self.n_out = sum(g.n for _idx, g in self.outputs)
 
     # -- per step --------------------------------------------------------------------------------
-    def set_inputs(self, values: np.ndarray) -> None:
-        """Write every input (the order given at construction)."""
+    def set_inputs(self, values) -> None:
+        """Write every input (the order given at construction); ``values`` a float64 array or
+        a sequence of floats."""
+        vals = values.tolist() if isinstance(values, np.ndarray) else values
         check = self._check
-        for sel, g, tmp in self._in:
-            if tmp is not None:          # (indices that are not one slice: gathered first)
-                np.take(values, sel, out=tmp)
-                src = tmp
-            else:
-                src = values[sel]
-            if g.is_bool:                # an FMI 3 Boolean is true for a value above 0.5
-                np.greater(src, 0.5, out=g.view)
-            else:
-                g.view[:] = src
+        for g, idx, conv in self._in:
+            # (a list into the ctypes buffer: cheaper than numpy for a few dozen values)
+            if conv is None:
+                g.buf[:] = [vals[i] for i in idx]
+            elif conv is bool:    # an FMI 3 Boolean is true for a value above 0.5
+                g.buf[:] = [vals[i] > 0.5 for i in idx]
+            else:                 # integers (and FMI 2 Booleans): truncated, as a C cast
+                g.buf[:] = [int(vals[i]) for i in idx]
             status = g.fn(*g.args)
             if status & ~1:       # not OK (0) or Warning (1)
                 check(status, g.name)
