@@ -461,8 +461,10 @@ class BusModel:
             self._reject(m, "queue_full", f"frame rejected: transmit queue full "
                                           f"({m.tx_queue_len} frames, ENOBUFS){hint}")
             return
-        now = self.now()
-        queued = (now if self.lockstep else min(max(t_ns, 0), now)) + self.tx_latency_ns
+        if self.lockstep:
+            queued = self.vnow + self.tx_latency_ns
+        else:
+            queued = min(max(t_ns, 0), self.now()) + self.tx_latency_ns
         m.queue.append(Pending(info, m, m.tx_frames, queued))
         m.tx_frames += 1
         self._queued[m] = None
@@ -679,15 +681,22 @@ class BusModel:
         if busy_until > horizon:
             return False
         # one pass over the senders: the earliest ready head decides the SOF, then every head
-        # ready by then competes (what _earliest_ready and _heads give, without two scans)
-        senders = self._senders()
+        # ready by then competes (what _earliest_ready and _heads give, without two scans);
+        # members whose queue emptied are pruned from _queued (kept lazily)
+        queued = self._queued
         babbler = self.babbler
         ready = None
-        for m in senders:
-            if not m.on_wire:
-                q = m.queue[0].queued_ns
-                if ready is None or q < ready:
-                    ready = q
+        stale = False
+        for m in queued:
+            q = m.queue
+            if not q:
+                stale = True
+            elif not m.on_wire:
+                t = q[0].queued_ns
+                if ready is None or t < ready:
+                    ready = t
+        if stale:
+            self._queued = queued = {m: None for m in queued if m.queue}
         if babbler is not None and (ready is None or babbler.next_ns < ready):
             ready = babbler.next_ns
         if ready is None:
@@ -696,7 +705,7 @@ class BusModel:
         if sof > horizon:
             return False
         winner = None
-        for m in senders:
+        for m in queued:
             if not m.on_wire:
                 p = m.queue[0]
                 if p.queued_ns <= sof and (winner is None or p.key < winner.key):
@@ -748,7 +757,7 @@ class BusModel:
             return
         eof = sof + info.eof_ns
         self.busy_until = sof + info.dur_ns
-        if self._recovering:
+        if self._maybe_recovering and self._recovering:
             self._bus_activity(sof, self.busy_until)
         lost = hit and faults.loss and self.rng.random() < faults.loss
         extra = int(round(faults.latency * 1e9)) if hit else 0
@@ -757,8 +766,11 @@ class BusModel:
             owner.seq += 1
             owner.next_ns = (sof + owner.period_ns) if owner.period_ns else self.busy_until
         else:
-            owner.queue.popleft()
+            q = owner.queue
+            q.popleft()
             owner.on_wire = 1
+            if not q:
+                self._queued.pop(owner, None)   # (re-added by its next send)
         packed = info.packed
         can_id = info.can_id
         if not self.lockstep:
@@ -843,7 +855,7 @@ class BusModel:
         self._schedule_delivery(m, frame.pack(), t, 0)
 
     def _schedule_delivery(self, m: Member, packed: bytes, t: int, flags: int) -> None:
-        if (self.lockstep or m.local) and t > self.now():
+        if (self.lockstep or m.local) and t > (self.vnow if self.lockstep else self.now()):
             # (realtime socket members get a frame at once and release it at its timestamp;
             # an in-process member acts on it, so it must not have it before its end of frame)
             self._push_event(t, "deliver", (m, packed, flags))
@@ -1062,7 +1074,10 @@ class BusModel:
                 continue
             if advance:
                 t = events[0][0] if events else None
-                if self._queued or self.babbler is not None:
+                # (a head starts at max(ready, busy_until) >= busy_until: an event due by then,
+                # such as the end of the frame on the wire, comes first whatever is ready)
+                if (self._queued or self.babbler is not None) and (
+                        t is None or t > self.busy_until):
                     ready = self._earliest_ready()
                     if ready is not None:
                         a = ready if ready > self.busy_until else self.busy_until

@@ -103,7 +103,17 @@ class BusStats:
         s.count += 1
         s.bits += bits
         s.busy_ns += busy_ns
-        s.latency.add(latency_ns)
+        lat = s.latency
+        if lat.n and len(lat.sample) < lat.cap:   # Series.add inlined (every frame)
+            lat.n += 1
+            lat.total += latency_ns
+            if latency_ns < lat.lo:
+                lat.lo = latency_ns
+            elif latency_ns > lat.hi:
+                lat.hi = latency_ns
+            lat.sample.append(latency_ns)
+        else:
+            lat.add(latency_ns)
         self.busy_ns += busy_ns
         self.frames += 1
 
