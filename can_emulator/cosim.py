@@ -22,6 +22,7 @@ writes the torque — an explicit, sampled law, which needs a small step for sti
 """
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import tomllib
@@ -346,7 +347,10 @@ class CoSimulation:
             d_ns = now + 1   # due now: poll on the next instant (never loop at one instant)
         if entry["sched"] is None or d_ns < entry["sched"]:
             entry["sched"] = d_ns
-            self.model.call_at(d_ns, lambda t, entry=entry: self._node_due(entry, t))
+            due = entry.get("due")
+            if due is None:    # (one callable per node, made once)
+                due = entry["due"] = lambda t, entry=entry: self._node_due(entry, t)
+            self.model.call_at(d_ns, due)
 
     def _node_due(self, entry, t_ns: int) -> None:
         if entry["sched"] != t_ns:
@@ -621,7 +625,15 @@ class CoSimulation:
                                                    "pid": proc.pid}
                 self._proc = proc
             cpu0 = time.process_time()
-            self._loop(proc, t_wall0)
+            # what the set-up made (FMU, nodes, imports) is kept out of the cyclic garbage
+            # collector's scans while the loop runs (~5 % of the loop's CPU otherwise, a full
+            # collection pausing it for tens of ms); unfrozen after it
+            gc.collect()
+            gc.freeze()
+            try:
+                self._loop(proc, t_wall0)
+            finally:
+                gc.unfreeze()
             self.loop_cpu = time.process_time() - (self.cpu_joined or cpu0)
         except (FmuError, CosimError) as exc:
             self._end(str(exc), early=True)
