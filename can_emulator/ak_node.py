@@ -221,6 +221,7 @@ class AkNode:
         self.config = config
         self.plant = plant
         self.ranges = ak.mit_ranges(config.ranges)
+        self._codec = ak.MitCodec.of(self.ranges)   # its per-frame arithmetic, made once
         self._send = send
         self._send_frame = None
         self.stats = NodeStats()
@@ -405,7 +406,7 @@ class AkNode:
             # BK's receive interrupt unpacks an ordinary command in every state and only then
             # resets the CAN timeout (special frames do not); it acts in motor mode only
             self._last_command_time = now
-            cmd = ak.unpack_mit_command(data, self.ranges)
+            cmd = self._codec.command(data)          # ak.unpack_mit_command
             self._last_mit = cmd
         if special is ak.Special.SET_ZERO:
             if self.state == FirmwareState.FAULT:
@@ -482,9 +483,9 @@ class AkNode:
         # The measurement may be from before the command; the error byte is the firmware's flag
         # when the reply is packed (after a special frame such as FD has been processed).
         q, dq, tau, temp = snap
-        return ak.pack_mit_reply(self.config.motor_id, q, dq, tau, self.ranges, temperature=temp,
-                                 error=int(self.error), length=self.config.reply_length,
-                                 temperature_encoding=self.config.temperature_encoding)
+        cfg = self.config     # (ak.pack_mit_reply with this node's ranges)
+        return self._codec.reply(cfg.motor_id, q, dq, tau, temp, int(self.error), cfg.reply_length,
+                                 cfg.temperature_encoding)
 
     def _reply_message(self, snap) -> can.Message:
         return can.Message(arbitration_id=self.config.reply_id, data=self._reply_data(snap),

@@ -202,13 +202,69 @@ def pack_mit_command(p_des: float, v_des: float, kp: float, kd: float, t_ff: flo
 
 def unpack_mit_command(data: bytes, ranges: "str | MitRanges" = "AK80-9") -> MitCommand:
     """Decode 8 command bytes as the firmware does (``uint_to_float`` per field)."""
-    r = mit_ranges(ranges)
-    p, v, kp, kd, t = unpack_mit_raw(data)
-    return MitCommand(uint_to_float(p, r.p_min, r.p_max, P_BITS),
-                      uint_to_float(v, r.v_min, r.v_max, V_BITS),
-                      uint_to_float(kp, r.kp_min, r.kp_max, KP_BITS),
-                      uint_to_float(kd, r.kd_min, r.kd_max, KD_BITS),
-                      uint_to_float(t, r.t_min, r.t_max, T_BITS))
+    return MitCodec.of(mit_ranges(ranges)).command(data)
+
+
+_P_N, _V_N, _KP_N, _KD_N, _T_N = ((1 << b) - 1 for b in (P_BITS, V_BITS, KP_BITS, KD_BITS, T_BITS))
+
+
+class MitCodec:
+    """The per-frame arithmetic of one range set with its constants computed once: the same
+    expressions as :func:`uint_to_float` and :func:`float_to_uint_bk` (``u * span / n + min``,
+    ``int((x - min) * n / span)``, span = max - min, n = 2^bits - 1), so the same numbers — the
+    path :func:`unpack_mit_command` and :func:`pack_mit_reply` take, and the emulated motor's."""
+
+    __slots__ = ("ranges", "p_min", "p_span", "v_min", "v_span", "kp_min", "kp_span", "kd_min",
+                 "kd_span", "t_min", "t_span")
+    _cache: dict = {}
+
+    def __init__(self, r: MitRanges):
+        self.ranges = r
+        self.p_min, self.p_span = r.p_min, r.p_max - r.p_min
+        self.v_min, self.v_span = r.v_min, r.v_max - r.v_min
+        self.kp_min, self.kp_span = r.kp_min, r.kp_max - r.kp_min
+        self.kd_min, self.kd_span = r.kd_min, r.kd_max - r.kd_min
+        self.t_min, self.t_span = r.t_min, r.t_max - r.t_min
+
+    @classmethod
+    def of(cls, r: MitRanges) -> "MitCodec":
+        c = cls._cache.get(r)
+        if c is None:
+            c = cls._cache[r] = cls(r)
+        return c
+
+    def command(self, data: bytes) -> MitCommand:
+        """:func:`unpack_mit_command`."""
+        d = bytes(data)
+        if len(d) != 8:
+            raise ValueError(f"MIT command needs 8 data bytes, got {len(d)}")
+        return MitCommand(((d[0] << 8) | d[1]) * self.p_span / _P_N + self.p_min,
+                          ((d[2] << 4) | (d[3] >> 4)) * self.v_span / _V_N + self.v_min,
+                          (((d[3] & 0xF) << 8) | d[4]) * self.kp_span / _KP_N + self.kp_min,
+                          ((d[5] << 4) | (d[6] >> 4)) * self.kd_span / _KD_N + self.kd_min,
+                          (((d[6] & 0xF) << 8) | d[7]) * self.t_span / _T_N + self.t_min)
+
+    def reply(self, motor_id: int, position: float, velocity: float, torque: float,
+              temperature: float = 25.0, error: int = 0, length: int = 8,
+              temperature_encoding: str = "raw") -> bytes:
+        """:func:`pack_mit_reply`."""
+        if not 0 <= int(motor_id) <= 0xFF:
+            raise ValueError(f"motor_id must be 0..255, got {motor_id!r}")
+        if length not in (6, 8):
+            raise ValueError(f"MIT reply length must be 6 or 8, got {length!r}")
+        position = _finite("position", position)
+        velocity = _finite("velocity", velocity)
+        torque = _finite("torque", torque)
+        # float_to_uint_bk, then wrap_uint (the low bits, as the frame keeps them)
+        p = int((position - self.p_min) * _P_N / self.p_span) & _P_N
+        v = int((velocity - self.v_min) * _V_N / self.v_span) & _V_N
+        t = int((torque - self.t_min) * _T_N / self.t_span) & _T_N
+        if length == 6:
+            return bytes((int(motor_id), p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (t >> 8),
+                          t & 0xFF))
+        return bytes((int(motor_id), p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (t >> 8),
+                      t & 0xFF, encode_temperature(temperature, temperature_encoding),
+                      int(error) & 0xFF))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -297,18 +353,8 @@ def pack_mit_reply(motor_id: int, position: float, velocity: float, torque: floa
 
     ``length`` 8 (with temperature and error bytes) or 6 (legacy firmware).
     """
-    r = mit_ranges(ranges)
-    if not 0 <= int(motor_id) <= 0xFF:
-        raise ValueError(f"motor_id must be 0..255, got {motor_id!r}")
-    if length not in (6, 8):
-        raise ValueError(f"MIT reply length must be 6 or 8, got {length!r}")
-    p = wrap_uint(float_to_uint_bk(_finite("position", position), r.p_min, r.p_max, P_BITS), P_BITS)
-    v = wrap_uint(float_to_uint_bk(_finite("velocity", velocity), r.v_min, r.v_max, V_BITS), V_BITS)
-    t = wrap_uint(float_to_uint_bk(_finite("torque", torque), r.t_min, r.t_max, T_BITS), T_BITS)
-    head = bytes((int(motor_id), p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (t >> 8), t & 0xFF))
-    if length == 6:
-        return head
-    return head + bytes((encode_temperature(temperature, temperature_encoding), int(error) & 0xFF))
+    return MitCodec.of(mit_ranges(ranges)).reply(motor_id, position, velocity, torque, temperature,
+                                                 error, length, temperature_encoding)
 
 
 def unpack_mit_reply(data: bytes, ranges: "str | MitRanges" = "AK80-9",
