@@ -30,6 +30,7 @@ Servo mode (extended 29-bit IDs, ID = (mode << 8) | node ID, big-endian integers
 from __future__ import annotations
 
 import math
+from math import isfinite
 import struct
 from dataclasses import dataclass
 from enum import IntEnum
@@ -252,9 +253,11 @@ class MitCodec:
             raise ValueError(f"motor_id must be 0..255, got {motor_id!r}")
         if length not in (6, 8):
             raise ValueError(f"MIT reply length must be 6 or 8, got {length!r}")
-        position = _finite("position", position)
-        velocity = _finite("velocity", velocity)
-        torque = _finite("torque", torque)
+        position, velocity, torque = float(position), float(velocity), float(torque)
+        if not (isfinite(position) and isfinite(velocity) and isfinite(torque)):
+            _finite("position", position)        # (raises, naming the first one that is not)
+            _finite("velocity", velocity)
+            _finite("torque", torque)
         # float_to_uint_bk, then wrap_uint (the low bits, as the frame keeps them)
         p = int((position - self.p_min) * _P_N / self.p_span) & _P_N
         v = int((velocity - self.v_min) * _V_N / self.v_span) & _V_N
@@ -262,9 +265,15 @@ class MitCodec:
         if length == 6:
             return bytes((int(motor_id), p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (t >> 8),
                           t & 0xFF))
+        off = TEMPERATURE_OFFSETS.get(temperature_encoding)
+        if off is not None:
+            temperature = float(temperature)
+        if off is None or not isfinite(temperature):
+            temp = encode_temperature(temperature, temperature_encoding)   # (raises)
+        else:
+            temp = min(max(int(round(temperature)) + off, 0), 255)      # encode_temperature
         return bytes((int(motor_id), p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (t >> 8),
-                      t & 0xFF, encode_temperature(temperature, temperature_encoding),
-                      int(error) & 0xFF))
+                      t & 0xFF, temp, int(error) & 0xFF))
 
 
 # ---------------------------------------------------------------------------------------------
