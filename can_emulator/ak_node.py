@@ -387,7 +387,7 @@ class AkNode:
         return (msg.arbitration_id >> 8) in _SERVO_PACKETS
 
     def _handle_mit(self, msg: can.Message, now: float) -> None:
-        if not self._addressed_mit(msg):
+        if msg.is_extended_id or msg.arbitration_id != self.config.motor_id:  # _addressed_mit
             if self._addressed_servo(msg):
                 self.stats.wrong_mode += 1
             return
@@ -400,7 +400,8 @@ class AkNode:
             self.stats.dropped_while_zeroing += 1
             return
         data = bytes(msg.data)
-        special = ak.parse_special(data)
+        # (a special frame ends in 0xFC..0xFE: an ordinary command is known without the call)
+        special = ak.parse_special(data) if 0xFC <= data[7] <= 0xFE else None
         before = self._snapshot() if self.config.reply_state == "before" else None
         if special is None and self.state != FirmwareState.FAULT:
             # BK's receive interrupt unpacks an ordinary command in every state and only then
