@@ -431,11 +431,8 @@ class CoSimulation:
             if self.torque_ports:
                 self._law()
                 self._latch_inputs()
-            self.fmu.step(h)
-            if sub > 1:
-                self._read_outputs()
-        if sub == 1:
-            self._read_outputs()
+            self.fmu.step_read(h, self.y)     # (doStep, then every output into y)
+            self.yl = self.y.tolist()
         self.k += 1
         if self.k % self.opt.record_every == 0:
             self._record(t_ns)

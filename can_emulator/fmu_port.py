@@ -58,6 +58,61 @@ class _Group:
         return self.fn(*self.args)
 
 
+class _CGroup(ctypes.Structure):     # m03_group of native/m03_frame.c
+    _fields_ = [("fn", ctypes.c_void_p), ("vr", ctypes.c_void_p), ("n", ctypes.c_size_t),
+                ("buf", ctypes.c_void_p), ("idx", ctypes.c_void_p), ("kind", ctypes.c_int)]
+
+
+class _CFmu(ctypes.Structure):       # m03_fmu of native/m03_frame.c
+    _fields_ = [("fmi3", ctypes.c_int), ("instance", ctypes.c_void_p), ("do_step", ctypes.c_void_p),
+                ("n_in", ctypes.c_int), ("n_out", ctypes.c_int), ("inputs", ctypes.c_void_p),
+                ("outputs", ctypes.c_void_p), ("flags", ctypes.c_bool * 3), ("last", ctypes.c_double)]
+
+
+class _Native:
+    """The per-step calls of one FmuPort in the compiled library (``native/m03_frame.c``): the
+    same FMI functions on the same buffers, one ctypes call per input latch and per step."""
+
+    def __init__(self, port: "FmuPort"):
+        from . import native
+        self.set_inputs = native.fmu_set_inputs
+        self.step_read = native.fmu_step_read
+        self._keep = []
+        self.inputs_ok = all(g.ctype is ctypes.c_double or g.is_bool for _s, g in port.inputs)
+
+        def groups(pairs, n_total):
+            arr = (_CGroup * max(len(pairs), 1))()
+            for k, (sel, g) in enumerate(pairs):
+                idx = list(range(n_total))[sel] if isinstance(sel, slice) else sel.tolist()
+                ia = (ctypes.c_int64 * len(idx))(*idx)
+                self._keep.append(ia)
+                arr[k] = _CGroup(ctypes.cast(g.fn, ctypes.c_void_p).value, ctypes.addressof(g.vr),
+                                 g.n, ctypes.addressof(g.buf), ctypes.addressof(ia),
+                                 0 if g.ctype is ctypes.c_double else 1 if g.is_bool else 2)
+            self._keep.append(arr)
+            return ctypes.addressof(arr)
+
+        inst = port._comp.value if isinstance(port._comp, ctypes.c_void_p) else port._comp
+        self.fmu = _CFmu(1 if port.fmi3 else 0, inst, ctypes.cast(port._dostep, ctypes.c_void_p).value,
+                         len(port.inputs), len(port.outputs), groups(port.inputs, port.n_in),
+                         groups(port.outputs, port.n_out))
+        self.ref = ctypes.addressof(self.fmu)
+        self.failed = ctypes.c_int(0)
+        self.failed_ref = ctypes.addressof(self.failed)
+        self._last = [(None, 0), (None, 0)]  # per direction: the last array given, its address
+
+    def address(self, a: np.ndarray, n: int, direction: int) -> int | None:
+        """The data address of a float64 vector of n values (None: not usable as it is)."""
+        last, addr = self._last[direction]
+        if a is last:
+            return addr
+        if (type(a) is not np.ndarray or a.dtype != np.float64 or a.shape != (n,)
+                or not a.flags.c_contiguous):
+            return None
+        self._last[direction] = (a, a.ctypes.data)
+        return self._last[direction][1]
+
+
 class FmuPort:
     """An instantiated, initialised FMU. ``inputs`` / ``outputs`` are lists of (name, vr, type);
     values cross as float64 numpy arrays in those orders."""
@@ -148,11 +203,20 @@ class FmuPort:
                     for sel, g in self.inputs]
         self.n_in = sum(g.n for _idx, g in self.inputs)
         self.n_out = sum(g.n for _idx, g in self.outputs)
+        self._native = _Native(self)
 
     # -- per step --------------------------------------------------------------------------------
     def set_inputs(self, values) -> None:
         """Write every input (the order given at construction); ``values`` a float64 array or
         a sequence of floats."""
+        nat = self._native
+        if nat.inputs_ok:
+            addr = nat.address(values, self.n_in, 0)
+            if addr is not None:       # the compiled path: one call for every group
+                status = nat.set_inputs(nat.ref, addr, nat.failed_ref)
+                if status:
+                    self._check(status, self.inputs[nat.failed.value][1].name)
+                return
         vals = values.tolist() if isinstance(values, np.ndarray) else values
         check = self._check
         for g, idx, conv in self._in:
@@ -185,6 +249,24 @@ class FmuPort:
         if status & ~1:           # not OK (0) or Warning (1)
             self._check(status, "doStep", h)
         self.time += h
+
+    def step_read(self, h: float, out: np.ndarray) -> np.ndarray:
+        """:meth:`step`, then :meth:`read` into ``out``: the same calls, compiled (one ctypes
+        call) when ``out`` is a float64 vector of the outputs."""
+        nat = self._native
+        addr = nat.address(out, self.n_out, 1)
+        if addr is None:
+            self.step(h)
+            return self.read(out)
+        status = nat.step_read(nat.ref, self.time, h, addr, nat.failed_ref)
+        if status:
+            k = nat.failed.value
+            if k < 0:
+                self._check(status, "doStep", h)
+            self.time += h     # (the step was made; a getter failed)
+            self._check(status, self.outputs[k][1].name)
+        self.time += h
+        return out
 
     def _check(self, status: int, what: str, h: float | None = None) -> None:
         if status in (0, 1):      # OK, Warning

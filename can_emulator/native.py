@@ -2,7 +2,8 @@
 
 The exact frame length (CRC-15 and bit stuffing of every new payload) is on the bus's per-frame
 path; it is computed by this small C library, the only implementation the package runs
-(``can_emulator.frame_timing`` calls it). ``make`` builds it with the system C compiler
+(``can_emulator.frame_timing`` calls it); the co-simulation master's per-step FMI calls are there
+too (``can_emulator.fmu_port``). ``make`` builds it with the system C compiler
 (``python -m can_emulator.native build``, part of ``make setup``'s targets ``fmu``/``test``/
 ``demo``/``bench``); on import a missing or stale library is built on demand, and without a C
 compiler the import fails naming what to install. The library goes next to its source, else into
@@ -58,6 +59,12 @@ def _load() -> ctypes.CDLL:
         fn = getattr(lib, name)
         fn.argtypes = args
         fn.restype = ctypes.c_int
+    vp = ctypes.c_void_p
+    for name, args in (("m03_fmu_set_inputs", [vp, vp, vp]),
+                       ("m03_fmu_step_read", [vp, ctypes.c_double, ctypes.c_double, vp, vp])):
+        fn = getattr(lib, name)     # (the structure and the arrays: fmu_port.py's _Native)
+        fn.argtypes = args
+        fn.restype = ctypes.c_int
     return lib
 
 
@@ -82,3 +89,5 @@ frame_bits = LIB.m03_frame_bits            # (ident, ext, rtr, dlc, data) -> bit
 can_frame_bits = LIB.m03_can_frame_bits    # (16-byte struct can_frame) -> bits, or < 0: invalid
 crc15_bytes = LIB.m03_crc15                # (big-endian bytes, nbits) -> CRC-15
 stuff_bits_bytes = LIB.m03_stuff_bits      # (big-endian bytes, nbits) -> stuff bits
+fmu_set_inputs = LIB.m03_fmu_set_inputs   # (m03_fmu*, double* u, int* failed) -> status
+fmu_step_read = LIB.m03_fmu_step_read     # (m03_fmu*, double t, double h, double* y, int* failed)

@@ -126,3 +126,92 @@ int m03_stuff_bits(const uint8_t *bytes, int nbits) {
     load(&b, bytes, nbits);
     return stuff_count(&b, nbits);
 }
+
+/* ------------------------------------------------------------------------------------------
+ * The co-simulation master's per-step FMI calls (can_emulator/fmu_port.py): latching the
+ * inputs is one call here (every input group gathered from the master's value vector and set),
+ * a step is one call (doStep, then every output group read and scattered into the output
+ * vector), instead of one ctypes call and a Python conversion per FMI function. The FMI
+ * functions are the FMU's own, passed in as pointers; the calls and their order are those
+ * fmu_port.py's Python path makes (FmuPort.set_inputs, step, read).
+ * ------------------------------------------------------------------------------------------ */
+#include <stdbool.h>
+#include <stddef.h>
+
+enum { M03_F64 = 0, M03_BOOL3 = 1, M03_I32 = 2 };
+
+typedef struct {
+    void *fn;              /* fmi3Set/GetFloat64, fmi3Set/GetBoolean, fmi3GetInt32 (or fmi2 ...) */
+    const uint32_t *vr;
+    size_t n;
+    void *buf;             /* n values: double, bool (FMI 3 Boolean) or int32 */
+    const int64_t *idx;    /* the n positions in the master's value vector */
+    int kind;
+} m03_group;
+
+typedef struct {
+    int fmi3;
+    void *instance;
+    void *do_step;
+    int n_in, n_out;
+    m03_group *in, *out;
+    bool flags[3];         /* FMI 3 doStep: eventHandlingNeeded, terminateSimulation, earlyReturn */
+    double last;           /* lastSuccessfulTime */
+} m03_fmu;
+
+typedef int (*set_get3_t)(void *, const uint32_t *, size_t, void *, size_t);
+typedef int (*set_get2_t)(void *, const uint32_t *, size_t, void *);
+typedef int (*do_step3_t)(void *, double, double, bool, bool *, bool *, bool *, double *);
+typedef int (*do_step2_t)(void *, double, double, int);
+
+static int call_group(const m03_fmu *f, const m03_group *g) {
+    return f->fmi3 ? ((set_get3_t)g->fn)(f->instance, g->vr, g->n, g->buf, g->n)
+                   : ((set_get2_t)g->fn)(f->instance, g->vr, g->n, g->buf);
+}
+
+/* Set every input group from u (float64 groups copied, FMI 3 Booleans true above 0.5; integer
+ * groups are not handled here). Returns the status of the first call that is not OK/Warning
+ * (its group in *failed), else 0. */
+int m03_fmu_set_inputs(const m03_fmu *f, const double *u, int *failed) {
+    for (int k = 0; k < f->n_in; k++) {
+        const m03_group *g = &f->in[k];
+        if (g->kind == M03_F64) {
+            double *b = (double *)g->buf;
+            for (size_t j = 0; j < g->n; j++) b[j] = u[g->idx[j]];
+        } else if (g->kind == M03_BOOL3) {
+            bool *b = (bool *)g->buf;
+            for (size_t j = 0; j < g->n; j++) b[j] = u[g->idx[j]] > 0.5;
+        } else {
+            *failed = k;
+            return -1;
+        }
+        int s = call_group(f, g);
+        if (s != 0 && s != 1) { *failed = k; return s; }
+    }
+    return 0;
+}
+
+/* doStep from t by h, then read every output group into y. A failing doStep: *failed = -1;
+ * a failing getter: its group. Returns that status, else 0. */
+int m03_fmu_step_read(m03_fmu *f, double t, double h, double *y, int *failed) {
+    int s = f->fmi3 ? ((do_step3_t)f->do_step)(f->instance, t, h, true, &f->flags[0], &f->flags[1],
+                                               &f->flags[2], &f->last)
+                    : ((do_step2_t)f->do_step)(f->instance, t, h, 1);
+    if (s != 0 && s != 1) { *failed = -1; return s; }
+    for (int k = 0; k < f->n_out; k++) {
+        const m03_group *g = &f->out[k];
+        s = call_group(f, g);
+        if (s != 0 && s != 1) { *failed = k; return s; }
+        if (g->kind == M03_F64) {
+            const double *b = (const double *)g->buf;
+            for (size_t j = 0; j < g->n; j++) y[g->idx[j]] = b[j];
+        } else if (g->kind == M03_BOOL3) {
+            const bool *b = (const bool *)g->buf;
+            for (size_t j = 0; j < g->n; j++) y[g->idx[j]] = b[j] ? 1.0 : 0.0;
+        } else {
+            const int32_t *b = (const int32_t *)g->buf;
+            for (size_t j = 0; j < g->n; j++) y[g->idx[j]] = (double)b[j];
+        }
+    }
+    return 0;
+}

@@ -5,7 +5,8 @@
    1 ms master step, bit-exact frame timing. Its real-time factor (simulated s per wall s, from
    the controller joining to the end), with the master's and the controller's CPU time.
 2. The peer, in the same run: the plant-only fmpy loop — the same FMU, the same 1 ms step, the
-   same inputs written and every output read per step through fmpy's low-level API, no bus.
+   same inputs written and every output read per step through the master's own FmuPort calls
+   (fmpy's FMI functions by value reference, called from the compiled per-step path), no bus.
 3. Where the master's CPU time goes: a second, shorter co-simulation sampled every ms of the
    master's CPU time (``ITIMER_PROF``; unlike cProfile it does not inflate small calls), each
    sample given to the innermost frame of a known part (bus model incl. its compiled frame
@@ -99,8 +100,7 @@ def _plant_only(fmu: Path, seconds: float) -> float:
     t0 = time.perf_counter()
     for _ in range(n):
         port.set_inputs(u)
-        port.step(1e-3)
-        port.read(y)
+        port.step_read(1e-3, y)     # (the master's calls: compiled, one ctypes call each)
     dt = time.perf_counter() - t0
     port.close()
     return n / dt
