@@ -822,7 +822,12 @@ class BusModel:
         """A frame's end-of-frame event: its receivers served by it get it, then it completes."""
         packed = p.info.packed
         for m, flags in receivers:
-            self._deliver(m, packed, eof, flags)
+            if m.local and m.connected:     # (_deliver, inlined for in-process members)
+                m.rx_frames += 1
+                self.stats.deliveries += 1
+                m.on_frame(eof, packed, flags)
+            else:
+                self._deliver(m, packed, eof, flags)
         self._complete(p, sof, eof)
 
     def _complete(self, p: Pending, sof: int, eof: int) -> None:
