@@ -221,6 +221,7 @@ class AkNode:
         self.config = config
         self.plant = plant
         self.ranges = ak.mit_ranges(config.ranges)
+        self._codec = ak.MitCodec.of(self.ranges)   # its per-frame arithmetic, made once
         self._send = send
         self._send_frame = None
         self.stats = NodeStats()
@@ -386,7 +387,7 @@ class AkNode:
         return (msg.arbitration_id >> 8) in _SERVO_PACKETS
 
     def _handle_mit(self, msg: can.Message, now: float) -> None:
-        if not self._addressed_mit(msg):
+        if msg.is_extended_id or msg.arbitration_id != self.config.motor_id:  # _addressed_mit
             if self._addressed_servo(msg):
                 self.stats.wrong_mode += 1
             return
@@ -399,13 +400,14 @@ class AkNode:
             self.stats.dropped_while_zeroing += 1
             return
         data = bytes(msg.data)
-        special = ak.parse_special(data)
+        # (a special frame ends in 0xFC..0xFE: an ordinary command is known without the call)
+        special = ak.parse_special(data) if 0xFC <= data[7] <= 0xFE else None
         before = self._snapshot() if self.config.reply_state == "before" else None
         if special is None and self.state != FirmwareState.FAULT:
             # BK's receive interrupt unpacks an ordinary command in every state and only then
             # resets the CAN timeout (special frames do not); it acts in motor mode only
             self._last_command_time = now
-            cmd = ak.unpack_mit_command(data, self.ranges)
+            cmd = self._codec.command(data)          # ak.unpack_mit_command
             self._last_mit = cmd
         if special is ak.Special.SET_ZERO:
             if self.state == FirmwareState.FAULT:
@@ -482,9 +484,9 @@ class AkNode:
         # The measurement may be from before the command; the error byte is the firmware's flag
         # when the reply is packed (after a special frame such as FD has been processed).
         q, dq, tau, temp = snap
-        return ak.pack_mit_reply(self.config.motor_id, q, dq, tau, self.ranges, temperature=temp,
-                                 error=int(self.error), length=self.config.reply_length,
-                                 temperature_encoding=self.config.temperature_encoding)
+        cfg = self.config     # (ak.pack_mit_reply with this node's ranges)
+        return self._codec.reply(cfg.motor_id, q, dq, tau, temp, int(self.error), cfg.reply_length,
+                                 cfg.temperature_encoding)
 
     def _reply_message(self, snap) -> can.Message:
         return can.Message(arbitration_id=self.config.reply_id, data=self._reply_data(snap),

@@ -170,20 +170,54 @@ class FrameInfo:
 
 
 _new_info = FrameInfo.__new__
+_DURATIONS: dict[int, dict[int, tuple[int, int]]] = {}   # bitrate -> bits -> (eof_ns, dur_ns)
+
+
+def _durations(bitrate: int, bits: int) -> tuple[int, int]:
+    """(SOF to end of EOF, SOF to bus free) in ns of a frame of ``bits`` bit times (as
+    FrameInfo._set computes them; a frame has at most a few hundred bits, so this is small)."""
+    half = bitrate // 2
+    d = ((bits - EOF_TO_BUS_FREE_BITS) * 1_000_000_000 + half) // bitrate, \
+        (bits * 1_000_000_000 + half) // bitrate
+    _DURATIONS.setdefault(bitrate, {})[bits] = d
+    return d
 
 
 def _frame_info(payload: bytes, bitrate: int) -> FrameInfo:
     """The FrameInfo of a member's 16-byte ``struct can_frame``; FrameError naming what is wrong
-    with a frame the bus cannot carry. Validation and length in one compiled call."""
+    with a frame the bus cannot carry. Validation and length in one compiled call; the rest is
+    FrameInfo._set inlined (this runs for every frame whose bytes the cache has not seen)."""
     bits = can_frame_bits(payload) if len(payload) == CAN_MTU else -1
     if bits < 0:
         unpack_frame(payload)   # raises the precise FrameError
         raise FrameError(f"invalid struct can_frame {payload.hex()}")
     can_id, length, _pad, _res0, _len8, data = _CAN_FRAME_UNPACK(payload)
-    data = b"" if can_id & CAN_RTR_FLAG else data[:length]
     info = _new_info(FrameInfo)
+    info._frame = None
+    info.can_id = can_id
+    info.dlc = length
+    if can_id & CAN_RTR_FLAG:
+        data = b""
+        rtr = 1
+    else:
+        data = data[:length]
+        rtr = 0
+    info.data = data
     # the canonical 16 bytes (pad bytes and data past the length zeroed), as Frame.pack gives
-    info._set(can_id, length, data, _CAN_FRAME_PACK(can_id, length, 0, 0, 0, data), bitrate, bits)
+    info.packed = _CAN_FRAME_PACK(can_id, length, 0, 0, 0, data)
+    info.bits = bits
+    if can_id & CAN_EFF_FLAG:
+        info.extended = True
+        info.ident = ident = can_id & CAN_EFF_MASK
+        # arbitration_key(ident, True, rtr), inlined
+        info.arb = (((((ident >> 18) & 0x7FF) << 2) | 0b11) << 19) | ((ident & 0x3FFFF) << 1) | rtr
+    else:
+        info.extended = False
+        info.ident = ident = can_id & CAN_SFF_MASK
+        info.arb = ((ident << 2) | (rtr << 1)) << 19      # arbitration_key(ident, False, rtr)
+    d = _DURATIONS.get(bitrate)
+    d = d.get(bits) if d is not None else None
+    info.eof_ns, info.dur_ns = d if d is not None else _durations(bitrate, bits)
     return info
 
 
@@ -427,8 +461,10 @@ class BusModel:
             self._reject(m, "queue_full", f"frame rejected: transmit queue full "
                                           f"({m.tx_queue_len} frames, ENOBUFS){hint}")
             return
-        now = self.now()
-        queued = (now if self.lockstep else min(max(t_ns, 0), now)) + self.tx_latency_ns
+        if self.lockstep:
+            queued = self.vnow + self.tx_latency_ns
+        else:
+            queued = min(max(t_ns, 0), self.now()) + self.tx_latency_ns
         m.queue.append(Pending(info, m, m.tx_frames, queued))
         m.tx_frames += 1
         self._queued[m] = None
@@ -645,15 +681,22 @@ class BusModel:
         if busy_until > horizon:
             return False
         # one pass over the senders: the earliest ready head decides the SOF, then every head
-        # ready by then competes (what _earliest_ready and _heads give, without two scans)
-        senders = self._senders()
+        # ready by then competes (what _earliest_ready and _heads give, without two scans);
+        # members whose queue emptied are pruned from _queued (kept lazily)
+        queued = self._queued
         babbler = self.babbler
         ready = None
-        for m in senders:
-            if not m.on_wire:
-                q = m.queue[0].queued_ns
-                if ready is None or q < ready:
-                    ready = q
+        stale = False
+        for m in queued:
+            q = m.queue
+            if not q:
+                stale = True
+            elif not m.on_wire:
+                t = q[0].queued_ns
+                if ready is None or t < ready:
+                    ready = t
+        if stale:
+            self._queued = queued = {m: None for m in queued if m.queue}
         if babbler is not None and (ready is None or babbler.next_ns < ready):
             ready = babbler.next_ns
         if ready is None:
@@ -662,7 +705,7 @@ class BusModel:
         if sof > horizon:
             return False
         winner = None
-        for m in senders:
+        for m in queued:
             if not m.on_wire:
                 p = m.queue[0]
                 if p.queued_ns <= sof and (winner is None or p.key < winner.key):
@@ -714,7 +757,7 @@ class BusModel:
             return
         eof = sof + info.eof_ns
         self.busy_until = sof + info.dur_ns
-        if self._recovering:
+        if self._maybe_recovering and self._recovering:
             self._bus_activity(sof, self.busy_until)
         lost = hit and faults.loss and self.rng.random() < faults.loss
         extra = int(round(faults.latency * 1e9)) if hit else 0
@@ -723,8 +766,11 @@ class BusModel:
             owner.seq += 1
             owner.next_ns = (sof + owner.period_ns) if owner.period_ns else self.busy_until
         else:
-            owner.queue.popleft()
+            q = owner.queue
+            q.popleft()
             owner.on_wire = 1
+            if not q:
+                self._queued.pop(owner, None)   # (re-added by its next send)
         packed = info.packed
         can_id = info.can_id
         if not self.lockstep:
@@ -776,7 +822,12 @@ class BusModel:
         """A frame's end-of-frame event: its receivers served by it get it, then it completes."""
         packed = p.info.packed
         for m, flags in receivers:
-            self._deliver(m, packed, eof, flags)
+            if m.local and m.connected:     # (_deliver, inlined for in-process members)
+                m.rx_frames += 1
+                self.stats.deliveries += 1
+                m.on_frame(eof, packed, flags)
+            else:
+                self._deliver(m, packed, eof, flags)
         self._complete(p, sof, eof)
 
     def _complete(self, p: Pending, sof: int, eof: int) -> None:
@@ -809,7 +860,7 @@ class BusModel:
         self._schedule_delivery(m, frame.pack(), t, 0)
 
     def _schedule_delivery(self, m: Member, packed: bytes, t: int, flags: int) -> None:
-        if (self.lockstep or m.local) and t > self.now():
+        if (self.lockstep or m.local) and t > (self.vnow if self.lockstep else self.now()):
             # (realtime socket members get a frame at once and release it at its timestamp;
             # an in-process member acts on it, so it must not have it before its end of frame)
             self._push_event(t, "deliver", (m, packed, flags))
@@ -1028,7 +1079,10 @@ class BusModel:
                 continue
             if advance:
                 t = events[0][0] if events else None
-                if self._queued or self.babbler is not None:
+                # (a head starts at max(ready, busy_until) >= busy_until: an event due by then,
+                # such as the end of the frame on the wire, comes first whatever is ready)
+                if (self._queued or self.babbler is not None) and (
+                        t is None or t > self.busy_until):
                     ready = self._earliest_ready()
                     if ready is not None:
                         a = ready if ready > self.busy_until else self.busy_until

@@ -22,6 +22,7 @@ writes the torque — an explicit, sampled law, which needs a small step for sti
 """
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import tomllib
@@ -279,7 +280,7 @@ class CoSimulation:
         self.fmu = FmuPort(self.fmu_path, self.inputs, self.outputs, start=b.start, step=self.h,
                            stop_time=self.n_steps * self.h,
                            instance_name=Path(self.fmu_path).stem)
-        self.fmu.read(self.y)
+        self._read_outputs()
         self.server = BusServer(self.config)
         self.model = self.server
         self.model.frame_hooks.append(self._on_frame_done)
@@ -346,7 +347,10 @@ class CoSimulation:
             d_ns = now + 1   # due now: poll on the next instant (never loop at one instant)
         if entry["sched"] is None or d_ns < entry["sched"]:
             entry["sched"] = d_ns
-            self.model.call_at(d_ns, lambda t, entry=entry: self._node_due(entry, t))
+            due = entry.get("due")
+            if due is None:    # (one callable per node, made once)
+                due = entry["due"] = lambda t, entry=entry: self._node_due(entry, t)
+            self.model.call_at(d_ns, due)
 
     def _node_due(self, entry, t_ns: int) -> None:
         if entry["sched"] != t_ns:
@@ -358,16 +362,23 @@ class CoSimulation:
         self._reschedule(entry)
 
     # -- what the nodes see ------------------------------------------------------------------------
+    def _read_outputs(self) -> None:
+        """The FMU's outputs into ``y`` (numpy, for the signals) and ``yl`` (the same as Python
+        floats, for the nodes: plain float arithmetic per frame, no numpy scalars)."""
+        self.fmu.read(self.y)
+        self.yl = self.y.tolist()
+
     def _reader(self, idx: int, gain: float, bias: float):
-        y = self.y
-        return lambda t: (y[idx] - bias) / gain
+        if gain == 1.0 and bias == 0.0:
+            return lambda t: self.yl[idx]     # ((y - 0) / 1 is y exactly)
+        return lambda t: (self.yl[idx] - bias) / gain
 
     def _imu_read(self, t):
-        y = self.y
+        y = self.yl
         return tuple((y[i] - b) / g for i, g, b in self.imu_idx)
 
     def motor_state(self, port: MotorPort):
-        y = self.y
+        y = self.yl
         si = port.state_idx
         i, g, b = si["q"]
         q = (y[i] - b) / g
@@ -420,11 +431,8 @@ class CoSimulation:
             if self.torque_ports:
                 self._law()
                 self._latch_inputs()
-            self.fmu.step(h)
-            if sub > 1:
-                self.fmu.read(self.y)
-        if sub == 1:
-            self.fmu.read(self.y)
+            self.fmu.step_read(h, self.y)     # (doStep, then every output into y)
+            self.yl = self.y.tolist()
         self.k += 1
         if self.k % self.opt.record_every == 0:
             self._record(t_ns)
@@ -614,7 +622,15 @@ class CoSimulation:
                                                    "pid": proc.pid}
                 self._proc = proc
             cpu0 = time.process_time()
-            self._loop(proc, t_wall0)
+            # what the set-up made (FMU, nodes, imports) is kept out of the cyclic garbage
+            # collector's scans while the loop runs (~5 % of the loop's CPU otherwise, a full
+            # collection pausing it for tens of ms); unfrozen after it
+            gc.collect()
+            gc.freeze()
+            try:
+                self._loop(proc, t_wall0)
+            finally:
+                gc.unfreeze()
             self.loop_cpu = time.process_time() - (self.cpu_joined or cpu0)
         except (FmuError, CosimError) as exc:
             self._end(str(exc), early=True)
