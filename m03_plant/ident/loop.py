@@ -132,7 +132,8 @@ class Loop:
                  constants: dict, derive: tuple = (), start_values: dict | None = None,
                  free_names: list[str] | None = None, declared: list | None = None,
                  max_steps: int = MAX_STEPS, log: Callable[[str], None] = lambda s: None,
-                 effect_info: Callable[[str, str], tuple[set, list]] = lambda e, w: (set(), [])):
+                 effect_info: Callable[[str, str], tuple[set, list]] = lambda e, w: (set(), []),
+                 inverse_dynamics: bool = False):
         self.build = build
         self.prep = prep
         self.candidates = candidates
@@ -148,6 +149,9 @@ class Loop:
         self.steps: list[dict] = []
         self.tested: list[dict] = []
         self.stopped = ""   # why the loop ended: "nothing_pays" or "max_steps"
+        # torque residual at each model's own parameters (fit.use_inverse_dynamics; map [fit]
+        # residual = "inverse_dynamics"), not the default fixed start map (README: why not default)
+        self.inverse_dynamics = bool(inverse_dynamics)
 
     @property
     def W(self) -> np.ndarray | None:
@@ -163,6 +167,7 @@ class Loop:
                            data_cache=data.arrays)
         if data.W is not None:
             eq.set_weights(data.W)
+            eq.use_inverse_dynamics(self.inverse_dynamics)
         return eq
 
     def _screen_data(self, base_model: PlantModel, p0: np.ndarray) -> "_Data":
@@ -344,6 +349,8 @@ class Loop:
         # the acceleration-to-torque weighting and the residual scale, fixed from here on
         self.full.W = eq0.torque_weights(p0) if eq0.W is not None else None
         eq0.set_weights(self.full.W)
+        if self.full.W is not None:
+            eq0.use_inverse_dynamics(self.inverse_dynamics)
         r0 = eq0.residuals(p0)
         self.scale = _robust_scale(r0[:, ~self.mask])
         if self.free_names is None:
