@@ -26,6 +26,7 @@ def _eq(tmp_path, plant, truth, effects, t_end=2.0):
     p0 = np.array(model.parameter_values(), float)
     eq.set_weights(eq.torque_weights(p0))
     eq.use_inverse_dynamics()
+    assert eq.inverse_dynamics      # the plant has torque inputs: the option is in force
     return eq, model, p0
 
 
@@ -71,8 +72,9 @@ def test_inverse_dynamics_residual_is_the_torque_that_reproduces_the_acceleratio
 @pytest.mark.parametrize("plant,truth,effects,vary", [
     ("double_pendulum", [("torque_offset", "joint2", {"tau0": 0.1})], [("torque_offset", "joint2")],
      ["link1_inertia_joint", "link2_inertia_joint", "link1_com", "link2_com", "joint2.torque_offset.tau0"]),
-    ("joint_bench", [("cable_hysteresis", "knee", {"f_h": 40.0, "sigma": 3e5})],
-     [("cable_hysteresis", "knee"), ("time_delay", "knee")], None),
+    # internal states (the delay's Padé states, integrated along the data, with sensitivities)
+    ("double_pendulum", [("time_delay", "joint1", {"T": 0.01})], [("time_delay", "joint1")],
+     ["link1_inertia_joint", "link2_inertia_joint", "link2_com", "joint1.time_delay.T"]),
 ])
 def test_inverse_dynamics_jacobian_matches_finite_differences(tmp_path, plant, truth, effects, vary):
     eq, model, p0 = _eq(tmp_path, plant, truth, effects)
