@@ -76,8 +76,13 @@ def test_inverse_dynamics_residual_is_the_torque_that_reproduces_the_acceleratio
     ("double_pendulum", [("time_delay", "joint1", {"T": 0.01})], [("time_delay", "joint1")],
      ["link1_inertia_joint", "link2_inertia_joint", "link2_com", "joint1.time_delay.T"]),
 ])
-def test_inverse_dynamics_jacobian_matches_finite_differences(tmp_path, plant, truth, effects, vary):
+@pytest.mark.parametrize("eiv", [False, True], ids=["inverse_dynamics", "errors_in_variables"])
+def test_inverse_dynamics_jacobian_matches_finite_differences(tmp_path, plant, truth, effects, vary, eiv):
     eq, model, p0 = _eq(tmp_path, plant, truth, effects)
+    if eiv:
+        # acceleration noise variances (rad/s²)², torque-type variances (N·m)², reference spreads
+        eq.use_errors_in_variables(np.array([4.0, 9.0]), np.array([0.01, 0.004]), np.array([0.3, 0.1]))
+        assert eq.eiv is not None
     names = [pp.name for pp in model.parameters]
     free = [names.index(n) for n in vary] if vary else \
         [i for i, pp in enumerate(model.parameters) if pp.min is None or pp.max is None or pp.max > pp.min][:8]
@@ -86,6 +91,17 @@ def test_inverse_dynamics_jacobian_matches_finite_differences(tmp_path, plant, t
     p[free] += 1e-3
     r, J = eq.residuals_and_jacobian(p, free)
     np.testing.assert_allclose(r, eq.residuals(p), rtol=1e-10, atol=1e-12)
+    if eiv:
+        # a second evaluation: the plain inverse-dynamics residual times ref_j / √(tv_j + Σ_i W_ji² av_i)
+        av, tv, ref = eq.eiv
+        W = eq.torque_weights(p)
+        eq.use_inverse_dynamics(False)
+        eq.use_inverse_dynamics(True)
+        plain = eq.residuals(p)[: eq.n_dyn]
+        sd = np.sqrt(tv[:, None] + np.einsum("kji,i->jk", W ** 2, av))
+        np.testing.assert_allclose(r[: eq.n_dyn], plain * ref[:, None] / sd, rtol=1e-10, atol=1e-12)
+        assert np.abs(r[: eq.n_dyn] - plain).max() > 1e-3 * np.abs(plain).max()
+        eq.use_errors_in_variables(av, tv, ref)
     for c, i in enumerate(free):
         h = 1e-6 * max(1.0, abs(p[i]))
         pp_, pm_ = p.copy(), p.copy()

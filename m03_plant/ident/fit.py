@@ -362,6 +362,7 @@ class EquationError:
         self.pnames = [p.name for p in model.parameters]
         self.W = None
         self.inverse_dynamics = False
+        self.eiv = None
         self._BJmaps: dict[tuple, _BufferedMap] = {}
         if self._B is not None:
             self.set_weights(self.torque_weights(np.array(model.parameter_values(), float)))
@@ -391,6 +392,29 @@ class EquationError:
         so a fit that scales the mass matrix up by k shrinks the whole residual by 1/k: inertias
         absorb a constant torque (README, real logs). Needs torque inputs (``self.W`` set)."""
         self.inverse_dynamics = bool(on) and self._B is not None
+        if not self.inverse_dynamics:
+            self.eiv = None
+
+    def use_errors_in_variables(self, acc_var: np.ndarray, tau_var: np.ndarray, ref: np.ndarray) -> None:
+        """Inverse-dynamics residual divided by its own predicted spread, the profile likelihood of
+        the errors-in-variables model (Deming regression, generalised; Fuller 1987, *Measurement
+        Error Models* §1.3): the torque error r = M(p)·q̈ + h − τ of joint j has variance
+        ``tau_var_j + Σ_i W_ji(p)² acc_var_i`` (``acc_var``: the acceleration estimate's noise
+        variance per acceleration row; ``tau_var``: the torque-type part, noise and equation error;
+        W = −B(p)⁻¹). Each row is scaled by ``ref_j`` / that spread (``ref``: its value at the
+        start, fixed, so the residual stays in N·m and costs compare between models). Neither
+        shrinking nor growing the mass matrix lowers this cost by itself: the fixed start map's
+        cost falls as 1/k² when the inertias scale by k (acceleration noise alone), the plain
+        inverse-dynamics cost as the inertias vanish (torque noise alone)."""
+        self.use_inverse_dynamics()
+        if self.inverse_dynamics:
+            self.eiv = (np.asarray(acc_var, float), np.asarray(tau_var, float), np.asarray(ref, float))
+
+    def _eiv_factor(self, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(ref/s per sample and row (n, nd), s (n, nd))."""
+        av, tv, ref = self.eiv
+        s = np.sqrt(tv[None, :] + np.einsum("kji,i->kj", W ** 2, av))
+        return ref[None, :] / s, s
 
     def _B_and_jac(self, free: tuple[int, ...]) -> _BufferedMap:
         if free not in self._BJmaps:
@@ -528,7 +552,10 @@ class EquationError:
         r, = self._gmap(self._zsel(p), p)
         if self.inverse_dynamics:
             r = r.copy()
-            r[: self.n_dyn] = np.einsum("kij,jk->ik", self.torque_weights(p), r[: self.n_dyn])
+            W = self.torque_weights(p)
+            r[: self.n_dyn] = np.einsum("kij,jk->ik", W, r[: self.n_dyn])
+            if self.eiv is not None:
+                r[: self.n_dyn] *= self._eiv_factor(W)[0].T
             return r
         return self._apply_w(r)
 
@@ -584,6 +611,13 @@ class EquationError:
             J3 = J.copy()
             inner = J3[:, :nd] + np.einsum("kijf,jk->kif", dB, rt)
             J3[:, :nd] = np.einsum("kij,kjf->kif", W, inner)
+            if self.eiv is not None:
+                # out = f·rt, f = ref/s, s² = tv + Σ W² av: d out = f·(d rt − rt·ds/s), ds = Σ W dW av / s
+                fac, sd = self._eiv_factor(W)
+                dW = np.einsum("kia,kabf,kbj->kijf", W, dB, W)
+                ds = np.einsum("kji,kjif,i->kjf", W, dW, self.eiv[0]) / sd[:, :, None]
+                J3[:, :nd] = fac[:, :, None] * (J3[:, :nd] - rt.T[:, :, None] * ds / sd[:, :, None])
+                r[:nd] = rt * fac.T
             return r, J3.reshape(n * self.nr, nf)
         J = J.reshape(n * self.nr, nf)
         return self._apply_w(r), self._apply_w_jac(J)
