@@ -17,7 +17,6 @@ The column map (MAP.toml) says which log column is which model signal and in wha
     [fit]                    # optional: what to fit and how (see m03_plant.ident.loop)
     free = ["link_mass"]     # parameters to fit; default: the identifiable ones
     derive = ["joint.dq"]    # states taken as the derivative of their position, not from a column
-    residual = "start_map"   # or "inverse_dynamics": torque residual at each model's own parameters
 
     [filter]                 # optional: preprocessing (see m03_plant.ident.preprocess)
     window_s = 0.05

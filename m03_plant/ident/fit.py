@@ -227,7 +227,6 @@ class EquationError:
             Bsym = ca.jacobian(ca.vertcat(*[f[j] for j in dyn]), us[torque_inputs])
             B = ca.substitute(Bsym, ca.vertcat(xs, us), ca.vertcat(xexpr, u))
             self._B = ca.Function("B", [dk, zs, ps], [ca.densify(ca.vec(B))])
-            self._B_parts = (dk, zs, ps, ca.densify(ca.vec(B)))
             names += [inames[k] for k in torque_inputs]
             runits += [model.inputs[k].unit for k in torque_inputs]
         if self._B is not None:
@@ -361,9 +360,6 @@ class EquationError:
         self._xknown = ca.Function("xk", [dk, ps], [ca.vertcat(*[sval[i] for i in known_idx])])
         self.pnames = [p.name for p in model.parameters]
         self.W = None
-        self.inverse_dynamics = False
-        self.eiv = None
-        self._BJmaps: dict[tuple, _BufferedMap] = {}
         if self._B is not None:
             self.set_weights(self.torque_weights(np.array(model.parameter_values(), float)))
 
@@ -377,56 +373,13 @@ class EquationError:
         B = np.asarray(self._B.map(self.t_eval.size)(self._Dsel_dm, self._zsel(p), self._pm(p, 0)))
         B = B.reshape(nd, nd, -1, order="F")  # (nd*nd, n), each column a column-major B
         B = np.moveaxis(B, 2, 0)
-        return self._neg_pinv(B)
+        # pinv: a sample where a torque input is clamped (B singular) gets no torque residual there
+        return -np.linalg.pinv(B, rcond=1e-9)
 
     def set_weights(self, W: np.ndarray | None) -> None:
         """Fix the acceleration-to-torque map (kept from the baseline fit, so that every candidate
         model's residual is the same quantity and costs compare)."""
         self.W = W
-
-    def use_inverse_dynamics(self, on: bool = True) -> None:
-        """Map the acceleration residual by ``−B(p)⁻¹`` at the parameters being evaluated, not by
-        the fixed map: the residual is then the inverse-dynamics torque error
-        ``M(p)·q̈ + h(q, q̇; p) − τ`` (for a plant affine in its torques), in N·m at every
-        parameter vector. With the fixed map the residual is ``M₀·M(p)⁻¹`` times that torque error,
-        so a fit that scales the mass matrix up by k shrinks the whole residual by 1/k: inertias
-        absorb a constant torque (README, real logs). Needs torque inputs (``self.W`` set)."""
-        self.inverse_dynamics = bool(on) and self._B is not None
-        if not self.inverse_dynamics:
-            self.eiv = None
-
-    def use_errors_in_variables(self, acc_var: np.ndarray, tau_var: np.ndarray, ref: np.ndarray) -> None:
-        """Inverse-dynamics residual divided by its own predicted spread, the profile likelihood of
-        the errors-in-variables model (Deming regression, generalised; Fuller 1987, *Measurement
-        Error Models* §1.3): the torque error r = M(p)·q̈ + h − τ of joint j has variance
-        ``tau_var_j + Σ_i W_ji(p)² acc_var_i`` (``acc_var``: the acceleration estimate's noise
-        variance per acceleration row; ``tau_var``: the torque-type part, noise and equation error;
-        W = −B(p)⁻¹). Each row is scaled by ``ref_j`` / that spread (``ref``: its value at the
-        start, fixed, so the residual stays in N·m and costs compare between models). Neither
-        shrinking nor growing the mass matrix lowers this cost by itself: the fixed start map's
-        cost falls as 1/k² when the inertias scale by k (acceleration noise alone), the plain
-        inverse-dynamics cost as the inertias vanish (torque noise alone)."""
-        self.use_inverse_dynamics()
-        if self.inverse_dynamics:
-            self.eiv = (np.asarray(acc_var, float), np.asarray(tau_var, float), np.asarray(ref, float))
-
-    def _eiv_factor(self, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(ref/s per sample and row (n, nd), s (n, nd))."""
-        av, tv, ref = self.eiv
-        s = np.sqrt(tv[None, :] + np.einsum("kji,i->kj", W ** 2, av))
-        return ref[None, :] / s, s
-
-    def _B_and_jac(self, free: tuple[int, ...]) -> _BufferedMap:
-        if free not in self._BJmaps:
-            dk, zs, ps, vb = self._B_parts
-            f = ca.Function("BJ", [dk, zs, ps], [vb, ca.jacobian(vb, ps[list(free)]), ca.jacobian(vb, zs)])
-            self._BJmaps[free] = _BufferedMap(f, self.t_eval.size, self.Dsel)
-        return self._BJmaps[free]
-
-    @staticmethod
-    def _neg_pinv(B: np.ndarray) -> np.ndarray:
-        # pinv: a sample where a torque input is clamped (B singular) gets no torque residual there
-        return -np.linalg.pinv(B, rcond=1e-9)
 
     def _apply_w(self, r: np.ndarray) -> np.ndarray:
         if self.W is None:
@@ -550,13 +503,6 @@ class EquationError:
     def residuals(self, p: np.ndarray) -> np.ndarray:
         """Residual array (n_signals, n_eval) at the full parameter vector ``p``."""
         r, = self._gmap(self._zsel(p), p)
-        if self.inverse_dynamics:
-            r = r.copy()
-            W = self.torque_weights(p)
-            r[: self.n_dyn] = np.einsum("kij,jk->ik", W, r[: self.n_dyn])
-            if self.eiv is not None:
-                r[: self.n_dyn] *= self._eiv_factor(W)[0].T
-            return r
         return self._apply_w(r)
 
     def residuals_and_jacobian(self, p: np.ndarray, free: list[int] | None = None
@@ -593,32 +539,6 @@ class EquationError:
         if S is not None:
             Jz = Jz.reshape(self.nr, n, self.nz).transpose(1, 0, 2)
             J = J + np.einsum("kiz,zjk->kij", Jz, S)
-        if self.inverse_dynamics:
-            # r_τ = W a with W = −B⁻¹ at p: dr_τ = W·(da + dB·r_τ)  (dW = W·dB·W)
-            nd = self.n_dyn
-            vb, Bp, Bz = self._B_and_jac(tuple(free))(Z, p)
-            Bk = np.moveaxis(vb.reshape(nd, nd, n, order="F"), 2, 0)
-            W = self._neg_pinv(Bk)
-            dB = Bp.reshape(nd * nd, n, nf).transpose(1, 0, 2)
-            if S is not None and self.nz:
-                Bz = Bz.reshape(nd * nd, n, self.nz).transpose(1, 0, 2)
-                dB = dB + np.einsum("kbz,zjk->kbj", Bz, S)
-            # vec(B) is column-major (entry (i, j) at i + nd·j): reshaped (n, j, i, f), swapped to (n, i, j, f)
-            dB = dB.reshape(n, nd, nd, nf).swapaxes(1, 2)
-            r = r.copy()
-            rt = np.einsum("kij,jk->ik", W, r[:nd])
-            r[:nd] = rt
-            J3 = J.copy()
-            inner = J3[:, :nd] + np.einsum("kijf,jk->kif", dB, rt)
-            J3[:, :nd] = np.einsum("kij,kjf->kif", W, inner)
-            if self.eiv is not None:
-                # out = f·rt, f = ref/s, s² = tv + Σ W² av: d out = f·(d rt − rt·ds/s), ds = Σ W dW av / s
-                fac, sd = self._eiv_factor(W)
-                dW = np.einsum("kia,kabf,kbj->kijf", W, dB, W)
-                ds = np.einsum("kji,kjif,i->kjf", W, dW, self.eiv[0]) / sd[:, :, None]
-                J3[:, :nd] = fac[:, :, None] * (J3[:, :nd] - rt.T[:, :, None] * ds / sd[:, :, None])
-                r[:nd] = rt * fac.T
-            return r, J3.reshape(n * self.nr, nf)
         J = J.reshape(n * self.nr, nf)
         return self._apply_w(r), self._apply_w_jac(J)
 

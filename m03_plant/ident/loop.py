@@ -132,8 +132,7 @@ class Loop:
                  constants: dict, derive: tuple = (), start_values: dict | None = None,
                  free_names: list[str] | None = None, declared: list | None = None,
                  max_steps: int = MAX_STEPS, log: Callable[[str], None] = lambda s: None,
-                 effect_info: Callable[[str, str], tuple[set, list]] = lambda e, w: (set(), []),
-                 inverse_dynamics: bool = False, errors_in_variables: bool = False):
+                 effect_info: Callable[[str, str], tuple[set, list]] = lambda e, w: (set(), [])):
         self.build = build
         self.prep = prep
         self.candidates = candidates
@@ -149,11 +148,6 @@ class Loop:
         self.steps: list[dict] = []
         self.tested: list[dict] = []
         self.stopped = ""   # why the loop ended: "nothing_pays" or "max_steps"
-        # torque residual at each model's own parameters (fit.use_inverse_dynamics; map [fit]
-        # residual = "inverse_dynamics"), not the default fixed start map (README: why not default)
-        self.inverse_dynamics = bool(inverse_dynamics) or bool(errors_in_variables)
-        self.errors_in_variables = bool(errors_in_variables)
-        self.eiv = None     # (acceleration noise variances, torque-type variances, reference spread)
 
     @property
     def W(self) -> np.ndarray | None:
@@ -169,9 +163,6 @@ class Loop:
                            data_cache=data.arrays)
         if data.W is not None:
             eq.set_weights(data.W)
-            eq.use_inverse_dynamics(self.inverse_dynamics)
-            if self.eiv is not None:
-                eq.use_errors_in_variables(*self.eiv)
         return eq
 
     def _screen_data(self, base_model: PlantModel, p0: np.ndarray) -> "_Data":
@@ -353,10 +344,6 @@ class Loop:
         # the acceleration-to-torque weighting and the residual scale, fixed from here on
         self.full.W = eq0.torque_weights(p0) if eq0.W is not None else None
         eq0.set_weights(self.full.W)
-        if self.full.W is not None:
-            eq0.use_inverse_dynamics(self.inverse_dynamics)
-            if self.errors_in_variables:
-                self._set_eiv(eq0, p0)
         r0 = eq0.residuals(p0)
         self.scale = _robust_scale(r0[:, ~self.mask])
         if self.free_names is None:
@@ -381,9 +368,6 @@ class Loop:
         base = self._fit_stage(self.declared, self.start_values, free_names, [])
         # rescale on the fitted baseline's training residuals and refit once, so that the scale is
         # the model's, not the start values'
-        if self.eiv is not None:
-            # the torque-type variance from the fitted baseline, not the start values
-            self._set_eiv(self._eq(base.model), base.p)
         self.scale = _robust_scale(base.eq.residuals(base.p)[:, ~self.mask])
         base = self._fit_stage(self.declared, base.params(), free_names, [])
         self.baseline = base
@@ -526,45 +510,6 @@ class Loop:
                 "uncertainty": unc, "null_holdout_rms": null,
                 "tested": self.tested, "diagnostics": diag, "mask": self.mask, "scale": self.scale,
                 "notes": self.notes, "stopped": self.stopped}
-
-    def _acc_noise_var(self, eq: EquationError) -> np.ndarray:
-        """The white-noise variance of each acceleration row's measured derivative."""
-        out = np.zeros(eq.n_dyn)
-        for k, s in enumerate(eq.dyn_states):
-            sig, nu = self._derivative_source(eq, s)
-            if sig is not None and sig in self.prep.value:
-                out[k] = self.prep.derivative_noise(sig, nu) ** 2
-        return out
-
-    def _set_eiv(self, eq: EquationError, p: np.ndarray) -> None:
-        """Fix the errors-in-variables weighting (fit.use_errors_in_variables) from the
-        inverse-dynamics residual at ``p`` on the training samples: its robust variance per row
-        minus the part the acceleration noise predicts is the torque-type variance (at least a
-        tenth of the total)."""
-        av = self._acc_noise_var(eq)
-        eq.eiv = None
-        eq.use_inverse_dynamics()
-        W = eq.torque_weights(p)
-        r = eq.residuals(p)[: eq.n_dyn, ~self.mask]
-        tot = _robust_scale(r) ** 2
-        accpart = np.mean(np.einsum("kji,i->kj", W ** 2, av)[~self.mask], axis=0)
-        tv = np.maximum(tot - accpart, 0.1 * tot)
-        ref = np.sqrt(tv + accpart)
-        self.eiv = (av, tv, ref)
-        eq.use_errors_in_variables(*self.eiv)
-        self.notes.append("errors-in-variables weighting: acceleration noise σ "
-                          + ", ".join(f"{s} {np.sqrt(a):.3g}" for s, a in zip(eq.dyn_states, av))
-                          + "; torque-type σ " + ", ".join(f"{s} {np.sqrt(t):.3g}" for s, t in zip(eq.signals, tv)))
-
-    def _derivative_source(self, eq: EquationError, s: str) -> tuple[str | None, int]:
-        src = eq.sources[s]
-        if src.kind == "kinematic":
-            pos = eq.sources.get(src.source)
-            if pos is not None and pos.kind in ("column", "output"):
-                return pos.source, 2
-        elif src.kind in ("column", "output"):
-            return src.source, 1
-        return None, 0
 
     def _filter_bias(self, eq: EquationError) -> np.ndarray | None:
         """The predicted Savitzky-Golay bias of the derivatives in the acceleration rows, in

@@ -64,17 +64,6 @@ class Prepared:
     spikes: dict[str, int] = field(default_factory=dict)
     settings: dict = field(default_factory=dict)
     window_choice: dict = field(default_factory=dict)
-    noise: dict[str, float] = field(default_factory=dict)   # each raw signal's noise σ (noise_sigma)
-
-    def derivative_noise(self, name: str, nu: int) -> float:
-        """Standard deviation of the white-noise part of the ``nu``-th derivative estimate of
-        signal ``name``: σ·√Σc² with c the coefficients of the estimator actually used (the
-        bias-corrected one when the correction is on)."""
-        if self.settings.get("bias_correction"):
-            c, _ = corrected_coeffs(self.window, self.polyorder, nu, self.dt)
-        else:
-            c = _coeffs(self.window, self.polyorder, nu, self.dt)
-        return float(self.noise.get(name, 0.0) * np.sqrt(np.sum(c ** 2)))
 
 
 def quantum(v: np.ndarray) -> float:
@@ -370,8 +359,7 @@ def prepare(series: dict[str, tuple[np.ndarray, np.ndarray]], settings: dict | N
             # twice the window: the same correction on every signal
             for nu, arr in ((0, value[name]), (1, d1[name]), (2, d2[name])):
                 arr -= _bias(vg, dt, window, po, nu)
-    noise = {name: noise_sigma(vg) for name, vg in raw.items()}
-    return Prepared(grid - t0, dt, window, po, value, d1, d2, spikes, s, choice, noise)
+    return Prepared(grid - t0, dt, window, po, value, d1, d2, spikes, s, choice)
 
 
 JUMP_P = 0.01       # reversal jump test: one-sided level (per signal) of "a discontinuity"

@@ -46,16 +46,10 @@ def run(plant: str, data: str | Path, columns: str | Path, params: str | Path | 
     data_mod.check_signals(cmap, known)
     log_ = data_mod.read_log(data, cmap, known)
     fit_opts = dict(cmap.fit)
-    unknown = set(fit_opts) - {"free", "derive", "effects", "max_steps", "candidates", "residual"}
+    unknown = set(fit_opts) - {"free", "derive", "effects", "max_steps", "candidates"}
     if unknown:
         raise MapError(f"column map {cmap.path}: unknown [fit] key(s) {sorted(unknown)}; known: "
-                       f"free, derive, effects, max_steps, candidates, residual")
-    residual = fit_opts.get("residual", "start_map")
-    if residual not in ("start_map", "inverse_dynamics", "errors_in_variables"):
-        raise MapError(f"column map {cmap.path}: [fit] residual = {residual!r}; known: \"start_map\" "
-                       f"(default: the acceleration error mapped to torque by the start parameters' "
-                       f"inertia), \"inverse_dynamics\" (mapped at each model's own parameters) or "
-                       f"\"errors_in_variables\" (that, divided by its predicted spread)")
+                       f"free, derive, effects, max_steps, candidates")
     derive = tuple(fit_opts.get("derive", ()))
     # which derivatives of which signals enter the residual decides the filter window (chosen from
     # the data unless the map's [filter] window_s overrides it): a probe on a fixed window
@@ -74,8 +68,7 @@ def run(plant: str, data: str | Path, columns: str | Path, params: str | Path | 
     loop = Loop(src.build, prep, cands, cmap.constants, derive=derive, start_values={},
                 free_names=fit_opts.get("free"), declared=declared,
                 max_steps=int(max_steps if max_steps is not None else fit_opts.get("max_steps", MAX_STEPS)), log=log,
-                effect_info=src.effect_info, inverse_dynamics=residual == "inverse_dynamics",
-                errors_in_variables=residual == "errors_in_variables")
+                effect_info=src.effect_info)
     loop.notes.extend(src.notes + log_.notes)
     summary = loop.run()
     rep = build_report(plant=str(plant), data=str(data), cmap=cmap, prep=prep, loop=loop,
@@ -151,10 +144,6 @@ def _reference(cmap, src: PlantSource, loop: Loop, prep) -> dict:
         eq = EquationError(m, prep, cmap.constants, loop.derive, exclude_outputs=loop.exclude_outputs,
                            data_cache=loop.full.arrays)
         eq.set_weights(loop.W)
-        if loop.W is not None:
-            eq.use_inverse_dynamics(loop.inverse_dynamics)
-            if loop.eiv is not None:
-                eq.use_errors_in_variables(*loop.eiv)
         names = [pp.name for pp in m.parameters]
         vals = dict(model.get("parameters", {}))
         bad = [k for k in vals if k not in names]
