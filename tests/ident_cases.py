@@ -37,11 +37,11 @@ PLANTS = {
     "simple_pendulum": (SP_SIGNALS, None, ["link1_mass", "link1_inertia_com"], 10.0, 0.002, ["dq.joint1"], None),
     "double_pendulum": (DP_SIGNALS, None, ["link1_com", "link2_com"], 10.0, 0.002, ["dq.joint1", "dq.joint2"],
                         None),
-    # joint bench: a [filter] window_s override of 0.08 s. The cable stretch (motor angle / 3 -
-    # joint angle) carries both encoders' noise into the cable tension (stiffness ~1e5 N/m per
-    # strand), which the window choice (it weighs the accelerations only) does not see: with the
-    # chosen 0.062 s the 6 s case's hysteresis was not found (README, residual loop); 0.08 s still
-    # keeps the 2.7 Hz excitation
+    # joint bench: a [filter] window_s override of 0.08 s. The automatic choice (0.098 s for the
+    # bias-corrected estimator, 0.058 s where the jump test finds friction) finds the truth on five
+    # of the six bench cases (the 4 ms delay too, which the override misses), but names torque_constant_saturation for the cable-stiffness
+    # nonlinearity, fitting the smoothed data better than the truth (README, residual loop: the
+    # comparison); 0.08 s still keeps the 2.7 Hz excitation
     "joint_bench": (JB_SIGNALS, JB_CONSTANTS, ["link_mass"], 6.0, 0.002, ["dq.knee", "dq.knee.motor"], 0.08),
 }
 

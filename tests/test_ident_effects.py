@@ -50,9 +50,10 @@ SLOW = [
     ("joint_bench", "coulomb_friction", "knee.motor", {"fc": 0.3}, {"knee.motor"}),
     pytest.param("joint_bench", "time_delay", "knee", {"T": 0.004}, {"knee"}, id="joint_bench-time_delay-knee",
                  marks=pytest.mark.xfail(
-        strict=True, reason="a tool limit: with the AK noise the bench's 4 ms delay leaves 7.55 rad/s^2 held-out "
-        "RMS on the motor row against the oracle's 6.41 and no candidate pays (the bench keeps its 0.08 s "
-        "window override); 5 ms and more make the kp 40 position loop oscillate (README, residual loop)")),
+        strict=True, reason="a limit of the case: with the bench's 0.08 s override the 4 ms delay leaves 7.59 "
+        "rad/s^2 held-out RMS on the motor row against the oracle's 6.44 and no candidate pays; with the automatic "
+        "window (0.098 s) it is found (7.32 -> 5.80, oracle 5.81) but the cut is 21 % < MIN_CUT, and the truth "
+        "model's own cut is 20.7 %; 5 ms and more make the kp 40 position loop oscillate (README, residual loop)")),
 ]
 
 

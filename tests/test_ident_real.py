@@ -110,9 +110,10 @@ def test_more_real_double_pendulum_logs(log, tmp_path):
 
 
 @pytest.mark.xfail(strict=False, reason="a tool limit (README, real logs): a 0.16 N*m offset added at joint 2 "
-                   "is found on 4 of the 9 logs; on 03, 12, 13 the declared model's inertial parameters scale up "
-                   "and absorb most of it (the residual maps the acceleration error by the start inertia), on 00 "
-                   "and 02 a friction or saturation law is added instead")
+                   "is found on 4 of the 9 logs; on 00, 03, 12, 13 the declared model's inertial parameters scale "
+                   "up 3.4-54x and absorb it (the residual maps the acceleration error by the start inertia; joint 1 "
+                   "is not driven on 12 and 13), on 02 a saturation law is added instead; an inverse-dynamics "
+                   "residual was measured and collapses link 1's inertia instead")
 @pytest.mark.slow
 @pytest.mark.parametrize("log", _dfki_logs() or [None], ids=lambda p: p.stem if p else "absent")
 def test_real_log_with_an_added_torque_offset(log, tmp_path):
