@@ -42,6 +42,7 @@ RUN_TAGS = SHELL_TAGS | {"python"}
 ANNOTATION = re.compile(r"<!--\s*doc-test:\s*(?P<kind>[a-z-]+)\s*(?P<arg>.*?)\s*-->")
 FENCE = re.compile(r"^(?P<indent>\s*)(?P<fence>```+|~~~+)\s*(?P<tag>[\w+-]*)")
 TIMEOUT_S = 240
+SLOW_TIMEOUT_S = 1800     # a `slow` block runs experiments (make report: ~7 min at load 6)
 SERVE_S = 8
 
 
@@ -146,8 +147,9 @@ def test_doc_block_runs(block: Block, tmp_path):
         proc = subprocess.Popen(cmd, cwd=work, env=env, stdout=out_f, stderr=err_f, text=True,
                                 start_new_session=True)
         serves = "serves" in kinds
+        limit = SERVE_S if serves else SLOW_TIMEOUT_S if "slow" in kinds else TIMEOUT_S
         try:
-            proc.wait(timeout=SERVE_S if serves else TIMEOUT_S)
+            proc.wait(timeout=limit)
         except subprocess.TimeoutExpired:
             if not serves:
                 proc.kill()
@@ -164,7 +166,7 @@ def test_doc_block_runs(block: Block, tmp_path):
     if getattr(proc, "returncode_if_serving", None) == 0:
         return                                 # still serving when stopped: it started fine
     assert proc.returncode == 0, (f"{block.id} exited {proc.returncode} (-9: did not finish in "
-                                  f"{TIMEOUT_S} s)\n--- stdout\n{out}\n--- stderr\n{err}")
+                                  f"{limit} s)\n--- stdout\n{out}\n--- stderr\n{err}")
 
 
 def test_every_annotation_is_known_and_skips_say_why():
