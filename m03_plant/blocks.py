@@ -5,14 +5,58 @@ motor inner law and limits, cable strand tension, point contact, composite inert
 """
 from __future__ import annotations
 
+import math
+
 import casadi as ca
 
 
 def mit_torque(p_des, v_des, kp, kd, tau_ff, q, dq):
     """AK-series MIT-mode inner law on the output-shaft side: kp(p_des - q) + kd(v_des - dq) + tau_ff.
 
-    The real motor runs it at 40 kHz; here it is part of the continuous dynamics."""
+    The real motor runs it at 40 kHz; here it is part of the continuous dynamics. ``tau_ff`` is
+    the feed-forward the law uses: in the builder's MIT motor the firmware-filtered one."""
     return kp * (p_des - q) + kd * (v_des - dq) + tau_ff
+
+
+#: BK's AK-series firmware (docs/ak_series_can.md): every control cycle of 25 us (40 kHz) the
+#: feed-forward torque the MIT law uses is filtered, ``f <- 0.9 f + 0.1 t_ff``.
+BK_TFF_KEEP = 0.9
+BK_CYCLE_S = 25e-6
+#: its time constant, -25 us / ln 0.9 = 237 us (the continuous limit ``tff_filter_rate`` uses)
+BK_TFF_TIME_CONSTANT = -BK_CYCLE_S / math.log(BK_TFF_KEEP)
+
+
+def tff_filter_target(tau_ff, enable):
+    """What the firmware's t_ff filter tends to: t_ff while enabled, 0 while disabled (no torque
+    loop runs then; the filter starts from 0 when the motor is enabled again, an assumption)."""
+    return ca.if_else(enable > 0.5, tau_ff, 0.0)
+
+
+def tff_filter_update(f, tau_ff, enable, h):
+    """The firmware's t_ff filter over a span of ``h`` seconds with the inputs held: the exact
+    discrete update (f_next, f_mean). ``h`` spans c = h / 25 us control cycles; cycle k = 1..c
+    runs the law with f_k = target + gap 0.9^k (gap = f - target), so
+
+        f_next = target + gap 0.9^c,
+        f_mean = target + gap 0.9 (1 - 0.9^c) / (0.1 c)   (the mean of f_1..f_c),
+
+    and h * f_mean is the impulse the firmware's law gets from the feed-forward, cycle by cycle.
+    A fraction of a cycle (h not a multiple of 25 us) is counted as that fraction of the
+    continuous extension 0.9^c: the impulse from the start of a held command is then the
+    firmware's at every whole cycle, however the span is cut into sub-steps (as the emulator's
+    tiny plant does). Disabled: the filter is reset, f_next = f_mean = 0."""
+    target = tff_filter_target(tau_ff, enable)
+    gap = ca.if_else(enable > 0.5, f, 0.0) - target
+    cycles = h / BK_CYCLE_S
+    keep = BK_TFF_KEEP ** cycles
+    mean = target + gap * BK_TFF_KEEP * (1.0 - keep) / (cycles * (1.0 - BK_TFF_KEEP))
+    return target + gap * keep, mean
+
+
+def tff_filter_rate(f, tau_ff, enable):
+    """df/dt of the filter's continuous limit (time constant 237 us), for consumers of the
+    plant's ``ode`` alone; the integrators (and so the FMU) use ``tff_filter_update``."""
+    return (tff_filter_target(tau_ff, enable) - f) / BK_TFF_TIME_CONSTANT
 
 
 def torque_speed_envelope(tau, dq, tau_peak, speed_no_load, speed_full_torque):

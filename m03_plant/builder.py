@@ -8,8 +8,10 @@ Every model (m03, joint_bench, simple_pendulum, double_pendulum) is a short scri
    (for accelerometers) ``ddq``;
 3. ``build(...)`` → PlantModel with ode / output_fn / initial_state and the test functions.
 
-State vector x = [q; dq; z]: q the generalised coordinates (names ``q.<coord>``), dq their rates
-(``dq.<coord>``), z the effect states (``z.<site>.<effect>.<state>``).
+State vector x = [q; dq; z; d]: q the generalised coordinates (names ``q.<coord>``), dq their rates
+(``dq.<coord>``), z the effect states (``z.<site>.<effect>.<state>``), d the discrete states
+(``d.<motor>.tau_ff_filtered``: each MIT motor's firmware t_ff filter, updated exactly per
+sub-step by the integrators; see ``PlantModel.discrete``).
 Dynamics: M(q) ddq = Q - h(q, dq), Q = drives + cables + contacts + effect forces.
 """
 from __future__ import annotations
@@ -45,6 +47,10 @@ class PlantBuilder:
         self.contacts: list[dict] = []
         self.stops: list[dict] = []
         self.derived: list[tuple[DerivedQuantity, ca.SX]] = []
+        # discrete states: (variable, symbol, value after a span h, value held over it, the
+        # continuous limit of its rate); h is this symbol
+        self._h_discrete = ca.SX.sym("h_discrete")
+        self._discrete: list[tuple[Variable, ca.SX, ca.SX, ca.SX, ca.SX]] = []
 
     # --- parameters ----------------------------------------------------------------------
     def p(self, name: str) -> ca.SX:
@@ -184,6 +190,11 @@ class PlantBuilder:
 
         Inputs ``motor.{p_des,v_des,kp,kd,tau_ff,enable}``; outputs ``motor.{q,dq,tau}`` (output
         shaft angle, rate, and the torque the motor reports = commanded torque after limits).
+        The law uses the feed-forward as BK's firmware filters it (every 25 us cycle
+        f <- 0.9 f + 0.1 t_ff, ``blocks.tff_filter_update``): f is the discrete state
+        ``d.<motor>.tau_ff_filtered``, 0 at the start and reset to 0 while the motor is disabled;
+        over a sub-step the law takes the mean of f over the sub-step's cycles, and the reported
+        torque ``motor.tau`` uses f's current value.
         ``protocol``: prefix of the file parameters ``<protocol>_mit_{p,v,kp,kd,t}_max`` giving the
         command ranges of the motor's MIT protocol (p_des, v_des, tau_ff in +-max, kp and kd in
         0..max); they become the inputs' min/max, so an FMU refuses a command the motor could
@@ -215,7 +226,13 @@ class PlantBuilder:
                                       "the torque-speed envelope falls from peak torque to 0 "
                                       "between them", strict=False)
         q, dq = self.qc(coord), self.dqc(coord)
-        tau = blocks.motor_torque(u["p_des"], u["v_des"], u["kp"], u["kd"], u["tau_ff"],
+        f = self.discrete_state(
+            f"d.{motor}.tau_ff_filtered", "N*m",
+            f"{describe} feed-forward torque as the motor's firmware filters it (f <- 0.9 f + 0.1 "
+            "tau_ff every 25 us cycle; 0 while disabled), what its MIT law uses",
+            lambda f, h: blocks.tff_filter_update(f, u["tau_ff"], u["enable"], h),
+            lambda f: blocks.tff_filter_rate(f, u["tau_ff"], u["enable"]))
+        tau = blocks.motor_torque(u["p_des"], u["v_des"], u["kp"], u["kd"], f,
                                   u["enable"], q, dq, tau_peak, speed_no_load, speed_full_torque)
         self._deliver(motor, coord, tau)
         self.motors.append(dict(name=motor, coordinate=coord, kind="mit", tau_peak=tau_peak))
@@ -223,6 +240,20 @@ class PlantBuilder:
         self.output(f"{motor}.dq", dq, "rad/s", f"{describe} motor output-shaft speed")
         self.output(f"{motor}.tau", tau, "N*m", f"{describe} torque the motor reports (commanded, limited)")
         return tau
+
+    def discrete_state(self, name: str, unit: str, description: str, update, rate) -> ca.SX:
+        """A state updated per sub-step rather than continuously (``PlantModel.discrete``):
+        returns its symbol for use in the model. ``update(d, h)`` -> (d after a span of h s with
+        the inputs held, the value the continuous dynamics see over that span), SX in the
+        builder's inputs, parameters and states; ``rate(d)`` -> the continuous limit of dd/dt
+        (the ode's row, for consumers of the ode alone). It starts at 0."""
+        if any(v.name == name for v, *_ in self._discrete):
+            raise ValueError(f"{self.name}: discrete state {name!r} defined twice")
+        d = ca.SX.sym(name)
+        d_next, d_held = update(d, self._h_discrete)
+        self._discrete.append((Variable(name, unit, description), d, ca.SX(d_next),
+                               ca.SX(d_held), ca.SX(rate(d))))
+        return d
 
     def torque_motor(self, motor: str, coord: str, tau_peak, describe: str = "") -> ca.SX:
         """A torque-driven motor (input ``motor.tau_cmd``), clamped to +-tau_peak.
@@ -339,12 +370,15 @@ class PlantBuilder:
         n = self.tree.nq
         z = ca.vertcat(*self.effects.x_syms) if self.effects.x_syms else ca.SX(0, 1)
         zdot = ca.vertcat(*self.effects.xdot) if self.effects.xdot else ca.SX(0, 1)
+        disc = self._discrete
+        d = ca.vertcat(*[e[1] for e in disc]) if disc else ca.SX(0, 1)
+        nd = d.numel()
         u = ca.vertcat(*[s for _, s in self.inputs]) if self.inputs else ca.SX(0, 1)
         params = [self.pf.parameters[k] for k in self.pf.parameters] + list(self.effects.parameters)
         p = ca.vertcat(*[self._psym[k] for k in self.pf.parameters], *self.effects.p_syms)
-        x = ca.vertcat(self.q, self.dq, z)
+        x = ca.vertcat(self.q, self.dq, z, d)
         ddq = self.tree.solve_mass_matrix(self.M, self._Q - self.h)
-        xdot = ca.vertcat(self.dq, ddq, zdot)
+        xdot = ca.vertcat(self.dq, ddq, zdot, *[e[4] for e in disc])
         ode = ca.Function("ode", [x, u, p], [xdot], ["x", "u", "p"], ["xdot"])
         y = ca.vertcat(*[e for _, e in self.outputs]) if self.outputs else ca.SX(0, 1)
         y = ca.substitute(y, self.ddq, ddq)
@@ -354,8 +388,9 @@ class PlantBuilder:
         pose = dict(initial_pose or {})
         q0 = ca.vertcat(*[ca.SX(pose.get(c, 0.0)) for c in self.tree.coordinates])
         z0 = ca.DM([s.start for s in self.effects.states]) if self.effects.states else ca.DM(0, 1)
-        residual_all = ca.substitute(self._Q - self.h, ca.vertcat(self.dq, u, z),
-                                     ca.vertcat(ca.DM.zeros(n), ca.DM.zeros(u.numel()), z0))
+        residual_all = ca.substitute(self._Q - self.h, ca.vertcat(self.dq, u, z, d),
+                                     ca.vertcat(ca.DM.zeros(n), ca.DM.zeros(u.numel()), z0,
+                                                ca.DM.zeros(nd)))
         if len(solve_for) != len(balance):
             raise ValueError(f"{self.name}: solve_for and balance must have the same length")
         if solve_for:
@@ -383,7 +418,7 @@ class PlantBuilder:
             yk = ca.if_else(r_end < 1e-6, yk, y_guess)
             for k, i in enumerate(ui):
                 q0[i] = yk[k]
-        x0 = ca.vertcat(q0, ca.DM.zeros(n), z0)
+        x0 = ca.vertcat(q0, ca.DM.zeros(n), z0, ca.DM.zeros(nd))
         initial_state = ca.Function("initial_state", [p], [x0], ["p"], ["x0"])
         if not solve_for:
             init_residual = ca.SX(0)
@@ -407,11 +442,16 @@ class PlantBuilder:
             "initial_residual": ca.Function("initial_residual", [p], [init_residual]),
             "derived": derived_fn,
         }
+        if disc:
+            functions["discrete_update"] = ca.Function(
+                "discrete_update", [x, u, p, self._h_discrete],
+                [ca.vertcat(*[e[2] for e in disc]), ca.vertcat(*[e[3] for e in disc])],
+                ["x", "u", "p", "h"], ["d_next", "d_held"])
         states = tuple([Variable(f"q.{c}", self.tree.coordinate_unit(c), self._coordinate_text(c))
                         for c in self.tree.coordinates]
                        + [Variable(f"dq.{c}", self.tree.coordinate_unit(c) + "/s",
                                    f"rate of {self._coordinate_text(c)}") for c in self.tree.coordinates]
-                       + self.effects.states)
+                       + self.effects.states + [e[0] for e in disc])
         return PlantModel(
             name=self.name, description=self.description, states=states,
             inputs=tuple(v for v, _ in self.inputs), parameters=tuple(params),
@@ -421,7 +461,8 @@ class PlantBuilder:
             hook_points={h: tuple(dict.fromkeys(v)) for h, v in self.hook_points.items()},
             functions=functions,
             motors={m["name"]: (m["kind"], m["coordinate"]) for m in self.motors},
-            derived=tuple(d for d, _ in self.derived))
+            derived=tuple(q for q, _ in self.derived),
+            discrete=tuple(e[0].name for e in disc))
 
     def _check_derived(self, derived_fn: ca.Function) -> None:
         values = [float(v) for v in ca.DM(derived_fn(self.parameter_values())).full().ravel()]

@@ -11,6 +11,15 @@ Contract (kept stable; extend, do not break):
 - ``initial_state``: casadi.Function  (p[np]) -> x0[nx]   (a consistent start, e.g. standing)
 All three are SX-based and code-generatable; the order of entries in x, u, p, y is the order of
 ``states``, ``inputs``, ``parameters``, ``outputs``.
+
+Discrete states (optional): ``discrete`` names the last states of x that the plant updates per
+sub-step, not continuously (a firmware's filter running on its own clock, far faster and stiffer
+than any sub-step). ``functions["discrete_update"]`` (x[nx], u[nu], p[np], h) -> (d_next[nd],
+d_held[nd]) gives their exact update over a span h with u held, and the value the continuous
+dynamics see during that span (e.g. the filter's mean over its cycles). The integrators
+(``m03_plant.integrators``) advance the continuous states with d_held in place of d and then
+set d to d_next; the ``ode``'s rows for them are a continuous limit, for consumers of the ode
+alone (they are never integrated by a scheme).
 """
 from __future__ import annotations
 
@@ -98,6 +107,8 @@ class PlantModel:
     motors: Mapping[str, tuple[str, str]] = field(default_factory=dict)
     # derived quantities that must stay positive (functions["derived"] evaluates them)
     derived: tuple[DerivedQuantity, ...] = field(default_factory=tuple)
+    # names of the discrete states: the last len(discrete) of ``states`` (see the module docstring)
+    discrete: tuple[str, ...] = field(default_factory=tuple)
 
     @property
     def nx(self) -> int:

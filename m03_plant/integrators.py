@@ -44,12 +44,21 @@ all of D is treated by backward Euler. No inverse mass matrix and no Jacobian th
 definite and dissipative forces only add to K's symmetric part), so one M03 step costs about two
 ode evaluations. A model with only an ode gets the kick from its acceleration a and
 (I - h da/d(dq)), all backward Euler, solved densely.
+
+Discrete states (``PlantModel.discrete``, e.g. the MIT motors' firmware t_ff filters, far
+stiffer than any sub-step) are never integrated by a scheme: every scheme's sub-step of size h
+first takes ``functions["discrete_update"](x, u, p, h)`` -> (d_next, d_held), advances the
+continuous states with d held at d_held (for the scheme they are extra inputs, held like u), and
+ends with d = d_next. The update is the exact one over the sub-step, so the result does not
+depend on the scheme's stability for them.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import casadi as ca
 
-from .framework import PlantModel
+from .framework import PlantModel, Variable
 
 METHODS = ("euler", "midpoint", "rk4", "semi_implicit_euler", "semi_implicit_verlet")
 
@@ -176,6 +185,52 @@ def _semi_implicit_verlet(model, x, u, p, h):
     return ca.vertcat(q + 0.5 * h * (dq + dq_next), dq_next, z + dz if nz else z)
 
 
+def n_discrete(model: PlantModel) -> int:
+    """Number of discrete states (the last entries of x); ValueError naming the model if
+    ``discrete`` does not name the last states or ``functions["discrete_update"]`` is missing."""
+    nd = len(model.discrete)
+    if nd == 0:
+        return 0
+    last = tuple(v.name for v in model.states[model.nx - nd:])
+    if last != tuple(model.discrete):
+        raise ValueError(f"{model.name}: discrete states {list(model.discrete)} must be the last "
+                         f"states; the last {nd} are {list(last)}")
+    if "discrete_update" not in model.functions:
+        raise ValueError(f"{model.name}: discrete states need functions['discrete_update']")
+    return nd
+
+
+def continuous_view(model: PlantModel) -> PlantModel:
+    """The model's continuous part, for a scheme's sub-step: states x[:nc] (without the discrete
+    ones), inputs [u; d_held] (the discrete states' held values after the model's inputs), the
+    ode's rows and the state-dependent functions (``generalized_force``, ``contact_force``)
+    evaluated with d = d_held. The model itself when it has no discrete states."""
+    nd = n_discrete(model)
+    if nd == 0:
+        return model
+    nc, nu = model.nx - nd, model.nu
+    xc, ue, p = ca.SX.sym("xc", nc), ca.SX.sym("ue", nu + nd), ca.SX.sym("p", model.np)
+    x, u = ca.vertcat(xc, ue[nu:]), ue[:nu]
+    fns = dict(model.functions)
+    for k in ("generalized_force", "contact_force"):
+        if k in fns:
+            fns[k] = ca.Function(k, [xc, ue, p], [fns[k](x, u, p)])
+    fns.pop("discrete_update")
+    ode = ca.Function("ode", [xc, ue, p], [model.ode(x, u, p)[:nc]], ["x", "u", "p"], ["xdot"])
+    held = tuple(Variable(f"{v.name}.held", v.unit, f"held value of {v.name}")
+                 for v in model.states[nc:])
+    return dataclasses.replace(model, states=model.states[:nc], inputs=model.inputs + held,
+                               ode=ode, functions=fns, discrete=())
+
+
+def _scheme_step(model, x, u, p, h, method):
+    if method == "semi_implicit_euler":
+        return _semi_implicit_euler(model, x, u, p, h)
+    if method == "semi_implicit_verlet":
+        return _semi_implicit_verlet(model, x, u, p, h)
+    return _one_step(model.ode, x, u, p, h, method)
+
+
 def make_step_function(model: PlantModel, method: str = "rk4", substeps: int = 1) -> ca.Function:
     """casadi.Function (x, u, p, h) -> x_next: ``substeps`` steps of ``method`` of size h/substeps."""
     if method not in METHODS:
@@ -188,12 +243,15 @@ def make_step_function(model: PlantModel, method: str = "rk4", substeps: int = 1
     h = ca.SX.sym("h")
     # one internal step as its own Function keeps the graph small for many substeps
     hs = ca.SX.sym("hs")
-    if method == "semi_implicit_euler":
-        xn1 = _semi_implicit_euler(model, x, u, p, hs)
-    elif method == "semi_implicit_verlet":
-        xn1 = _semi_implicit_verlet(model, x, u, p, hs)
+    nd = n_discrete(model)
+    if nd:
+        nc = model.nx - nd
+        d_next, d_held = model.functions["discrete_update"](x, u, p, hs)
+        xc_next = _scheme_step(continuous_view(model), x[:nc], ca.vertcat(u, d_held), p, hs,
+                               method)
+        xn1 = ca.vertcat(xc_next, d_next)
     else:
-        xn1 = _one_step(model.ode, x, u, p, hs, method)
+        xn1 = _scheme_step(model, x, u, p, hs, method)
     inner = ca.Function("substep", [x, u, p, hs], [xn1])
     xn = x
     for _ in range(int(substeps)):
