@@ -74,6 +74,22 @@ def hold_inputs(model: PlantModel, x, p=None, kp: float = 40.0, kd: float = 1.0,
     return u
 
 
+def settle_discrete(model: PlantModel, x, u, p=None, hold: float = 1.0) -> np.ndarray:
+    """``x`` with its discrete states (``PlantModel.discrete``) where ``hold`` seconds of the
+    held input ``u`` leave them (``functions["discrete_update"]``), the rest unchanged. For the
+    MIT motors' t_ff filters that is exactly the commanded feed-forward (0.9^40000 = 0): the
+    state of a motor that has been running that command for a while, e.g. to evaluate the law
+    at ``x`` with ``u``'s tau_ff, or to start a hold at rest (``initial_state`` has the filters at
+    0: motors just enabled)."""
+    x = np.array(x, dtype=float).reshape(-1)
+    nd = len(model.discrete)
+    if nd:
+        p = np.array(model.parameter_values() if p is None else p, dtype=float)
+        d_next, _ = model.functions["discrete_update"](x, np.asarray(u, float).reshape(-1), p, hold)
+        x[model.nx - nd:] = np.array(d_next).ravel()
+    return x
+
+
 def _input_matrix(model, t, inputs) -> np.ndarray:
     n = len(t)
     if inputs is None:

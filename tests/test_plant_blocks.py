@@ -13,7 +13,7 @@ from plant_reference import pinocchio_model, to_pinocchio
 
 from m03_plant.mjcf import describe
 from m03_plant.models import build
-from m03_plant.simulate import simulate
+from m03_plant.simulate import settle_discrete, simulate
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +45,7 @@ def test_mit_law_limits_and_enable(bench):
                    kd=rng.uniform(0, 5), tau_ff=rng.uniform(-20, 20))
         law = cmd["kp"] * (cmd["p_des"] - th) + cmd["kd"] * (cmd["v_des"] - w) + cmd["tau_ff"]
         expected = _envelope(law, w, 18.0, pv["ak80_no_load_speed"], pv["ak80_full_torque_speed"])
-        x = [th / 3, th, 0.0, w]                                   # joint, motor, rates
+        x = [th / 3, th, 0.0, w, cmd["tau_ff"]]   # joint, motor, rates, the settled t_ff filter
         y_on = np.array(plant.output_fn(x, _u(plant, enable=1, **cmd), p)).ravel()
         y_off = np.array(plant.output_fn(x, _u(plant, enable=0, **cmd), p)).ravel()
         assert y_on[i_tau] == pytest.approx(expected, abs=1e-12)
@@ -57,7 +57,7 @@ def test_torque_speed_envelope_shape(bench):
     plant, p, pv = bench
     i_tau = plant.index("outputs", "knee.tau")
     w0, wf = pv["ak80_no_load_speed"], pv["ak80_full_torque_speed"]
-    tau = lambda w, ff: float(np.array(plant.output_fn([0, 0, 0, w], _u(plant, enable=1, tau_ff=ff), p)).ravel()[i_tau])  # noqa: E731
+    tau = lambda w, ff: float(np.array(plant.output_fn([0, 0, 0, w, ff], _u(plant, enable=1, tau_ff=ff), p)).ravel()[i_tau])  # noqa: E731
     assert tau(0.0, 100) == 18.0 and tau(wf, 100) == 18.0
     assert tau((w0 + wf) / 2, 100) == pytest.approx(9.0)          # halfway down the voltage line
     assert tau(w0, 100) == 0.0 and tau(w0 + 5, 100) == 0.0         # no motoring beyond no-load speed
@@ -72,6 +72,7 @@ def test_hip_motor_uses_table1_limits():
     u = np.zeros(plant.nu)
     u[plant.index("inputs", "hip_l.tau_ff")] = 500.0
     u[plant.index("inputs", "hip_l.enable")] = 1.0
+    x = settle_discrete(plant, x, u, p)                   # the t_ff filter at the command
     y = np.array(plant.output_fn(x, u, p)).ravel()
     assert y[plant.index("outputs", "hip_l.tau")] == 83.0
     x[len(plant.coordinates) + plant.coordinates.index("hip_l")] = 67 * 2 * np.pi / 60   # 67 rpm

@@ -138,7 +138,7 @@ def test_transmission_hook_changes_tension_and_the_strand_still_cannot_push():
     u = np.zeros(plant.nu)
     for stretch_rad, shift in ((0.0, 100.0), (0.5, 1e4)):
         pi = np.array(p); pi[-1] = shift
-        x = [0.0, stretch_rad, 0.0, 0.0]
+        x = [0.0, stretch_rad, 0.0, 0.0, 0.0]          # the t_ff filter at 0 (motor off)
         y0 = np.array(base.output_fn(x, u, p0)).ravel()
         y = np.array(plant.output_fn(x, u, pi)).ravel()
         for s in ("pos", "neg"):

@@ -101,12 +101,12 @@ def test_m03_in_flight_trajectory_equals_mujoco():
 def test_joint_bench_trajectory_equals_mujoco():
     bench_over = {k: v for k, v in NO_ENVELOPE.items() if k.startswith("ak80")}
     plant = build("joint_bench", bench_over)
-    x0 = np.array([1.0, 2.99, 0.0, 0.0])                      # link raised, motor lagging
+    x0 = np.array([1.0, 2.99, 0.0, 0.0, 0.0])   # link raised, motor lagging; t_ff filter (t_ff = 0)
     u = {"knee.p_des": 3.0, "knee.kp": 20.0, "knee.kd": 0.3, "knee.enable": 1.0}
     res = simulate(plant, 0.5, 1e-3, inputs=u, x0=x0, substeps=10)
     assert min(res.y("knee.cable.tension_pos").min(), res.y("knee.cable.tension_neg").min()) > 0
     xml = generate("joint_bench", bench_over, kp=20.0, kd=0.3, timestep=1e-4, integrator="RK4")
-    traj, _ = _mujoco_rollout(xml, x0[:2], x0[2:], {"knee": 3.0}, 0.5, 1e-4, 10)
+    traj, _ = _mujoco_rollout(xml, x0[:2], x0[2:4], {"knee": 3.0}, 0.5, 1e-4, 10)
     err = np.abs(traj - res.states[:, :2]).max()
     moved = np.abs(traj[-1] - traj[0]).max()
     print(f"joint bench vs MuJoCo RK4: max |q - q_mujoco| = {err:.2e} (motion {moved:.3f})")

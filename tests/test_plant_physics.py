@@ -23,7 +23,7 @@ from plant_reference import pinocchio_model, to_pinocchio
 from m03_plant.integrators import make_step_function
 from m03_plant.mjcf import describe
 from m03_plant.models import build
-from m03_plant.simulate import simulate
+from m03_plant.simulate import settle_discrete, simulate
 
 SIDES = ("l", "r")
 
@@ -98,6 +98,7 @@ def standing(request):
 def test_initial_state_is_static_on_flat_feet(standing):
     params, plant, p, x0 = standing
     u = _hold_inputs(plant, x0, p)
+    x0 = settle_discrete(plant, x0, u, p)          # the t_ff filters at the hold feed-forward
     assert np.abs(np.array(plant.ode(x0, u, p))).max() < 1e-8
     y = dict(zip([v.name for v in plant.outputs], np.array(plant.output_fn(x0, u, p)).ravel()))
     weight = (15.6 + params["payload_mass"]) * 9.81
@@ -136,6 +137,7 @@ def test_joint_torques_equal_gravity_load_from_pinocchio(standing):
     pin.computeJointJacobians(model, data, q)
     pin.updateFramePlacements(model, data)
     u = _hold_inputs(plant, x0, p)
+    x0 = settle_discrete(plant, x0, u, p)          # the t_ff filters at the hold feed-forward
     y = dict(zip([v.name for v in plant.outputs], np.array(plant.output_fn(x0, u, p)).ravel()))
     tau_load = g.copy()                                        # torque the drives must supply
     for c in d["contacts"]:
@@ -167,8 +169,10 @@ def test_robot_stays_put_with_joints_held():
     plant = build("m03")
     p = np.array(plant.parameter_values())
     x0 = np.array(plant.initial_state(p)).ravel()
-    res = simulate(plant, 0.3, 1e-3, inputs=_hold_inputs(plant, x0, p)[None, :].repeat(301, 0),
-                   x0=x0, params=p, substeps=4)
+    u = _hold_inputs(plant, x0, p)
+    x0 = settle_discrete(plant, x0, u, p)          # motors holding already: filters settled
+    res = simulate(plant, 0.3, 1e-3, inputs=u[None, :].repeat(301, 0), x0=x0, params=p,
+                   substeps=4)
     assert np.abs(res.states - x0).max() < 1e-7
 
 
@@ -183,13 +187,16 @@ def _equilibrium(plant, p, u, x_guess):
     q = ca.SX(x_guess[:n])
     for k, i in enumerate(free):
         q[i] = y[k]
-    x = ca.vertcat(q, ca.DM.zeros(plant.nx - n))
+    x_guess = settle_discrete(plant, x_guess, u, p)     # the t_ff filters at the command
+    tail = np.array(x_guess[n:])
+    tail[:n] = 0.0                                      # at rest
+    x = ca.vertcat(q, ca.DM(tail))
     res = plant.functions["generalized_force"](x, u, p) - plant.functions["bias"](q, ca.DM.zeros(n), p)
     solver = ca.rootfinder("eq", "newton", ca.Function("r", [y], [res[free]]), {"abstol": 1e-12})
     sol = np.array(solver(x_guess[free])).ravel()
     xe = np.array(x_guess, dtype=float)
     xe[free] = sol
-    xe[n:] = 0.0
+    xe[n:] = tail
     return xe
 
 
@@ -288,5 +295,6 @@ def test_initial_state_solves_statics_with_library_effects_on():
     assert float(plant.functions["initial_residual"](p)) < 1e-8
     x0 = np.array(plant.initial_state(p)).ravel()
     u = _hold_inputs(plant, x0, p)
+    x0 = settle_discrete(plant, x0, u, p)          # the t_ff filters at the hold feed-forward
     n = len(plant.coordinates)
     assert np.abs(np.array(plant.ode(x0, u, p)).ravel()[n:2 * n]).max() < 1e-7

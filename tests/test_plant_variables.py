@@ -33,7 +33,11 @@ def test_every_state_has_its_si_unit_and_a_description(plant):
         if v.name in expected:
             assert v.unit == expected[v.name], (v.name, v.unit)
         else:
-            assert v.name.startswith("z.") and v.unit, (v.name, v.unit)
+            assert v.name.startswith(("z.", "d.")) and v.unit, (v.name, v.unit)
+    # the MIT motors' firmware t_ff filters: one discrete state per MIT motor, in N*m, last
+    mit = [m for m, (kind, _) in plant.motors.items() if kind == "mit"]
+    assert plant.discrete == tuple(f"d.{m}.tau_ff_filtered" for m in mit)
+    assert all(plant.states[plant.index("states", n)].unit == "N*m" for n in plant.discrete)
     fmu_states = [v for v in fmu_variables(plant) if v.storage == "state"]
     assert len(fmu_states) == plant.nx
     assert all(f.unit == s.unit and f.unit for f, s in zip(fmu_states, plant.states))
