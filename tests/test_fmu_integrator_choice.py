@@ -70,7 +70,7 @@ def test_stiffness_is_velocity_proportional(m03):
     model, _, p, x0, u = m03
     lam, vec = stiffest(model, x0, u, p)
     assert abs(lam.imag) < 1e-6 * abs(lam) and lam.real < -2000
-    nq = model.nx // 2
+    nq = len(model.coordinates)
     assert np.linalg.norm(vec[nq:]) > 0.99 * np.linalg.norm(vec)   # a velocity mode
     # RK4 must stay below 2.785/|lambda| (~0.4 ms here) and sits near that edge at 0.25 ms
     assert RK4_REAL_AXIS_LIMIT / abs(lam.real) < 2 * 2.5e-4
@@ -82,7 +82,7 @@ def test_default_scheme_stays_stable_where_explicit_fails(m03):
     cd = model.parameters[model.index("parameters", "contact_damping")]
     assert cd.variability == "tunable"
     stiffer = {"contact_damping": 4 * cd.value}
-    nq = model.nx // 2
+    nq = len(model.coordinates)
     euler = simulate(model, T, H, inputs=inputs, params=stiffer, method="euler", substeps=4)
     sie = simulate(model, T, H, inputs=inputs, params=stiffer, method=DEFAULT_SCHEME,
                    substeps=math.ceil(H / DEFAULT_SUBSTEP))
@@ -94,7 +94,7 @@ def test_default_scheme_stays_stable_where_explicit_fails(m03):
 def test_default_scheme_is_first_order_and_accurate(m03, reference):
     from m03_plant.simulate import simulate
     model, inputs, *_ = m03
-    nq = model.nx // 2
+    nq = len(model.coordinates)
     errs, old = [], []
     for substeps in (1, 2, 4):
         r = simulate(model, T, H, inputs=inputs, method=DEFAULT_SCHEME, substeps=substeps)
@@ -120,7 +120,7 @@ def test_default_scheme_is_second_order_without_contact():
     u = hold_inputs(bench, x0, p, kp=30.0, kd=0.5)
     u[bench.index("inputs", "knee.p_des")] += 0.3          # a step: the cable rings, then settles
     ref = simulate(bench, 0.1, H, inputs=u, method="rk4", substeps=100)
-    nq = bench.nx // 2
+    nq = len(bench.coordinates)
 
     def err(method, substeps):
         r = simulate(bench, 0.1, H, inputs=u, method=method, substeps=substeps)
@@ -154,12 +154,18 @@ def test_default_step_is_its_definition(m03):
     x = x0.copy()
     x[nq:2 * nq] = 0.05 * rng.standard_normal(nq)
     h = DEFAULT_SUBSTEP
-    q, v = x[:nq], x[nq:2 * nq]
+    q, v, d = x[:nq], x[nq:2 * nq], x[2 * nq:]
     qm = q + 0.5 * h * v
     f = model.functions
     num = lambda F, *a: np.array(F(*a)).ravel()                       # noqa: E731
-    Q = lambda vv: num(f["generalized_force"], np.concatenate([qm, vv]), u, p)   # noqa: E731
-    Qc = lambda vv: num(f["contact_force"], np.concatenate([qm, vv]), u, p)      # noqa: E731
+    # the rest of x is the motors' t_ff filters; the mechanics see their held values over the
+    # sub-step, here (t_ff = 0 from 0) the filters themselves, which stay put
+    d_next, d_held = (np.array(g).ravel() for g in f["discrete_update"](x, u, p, h))
+    assert len(d) == len(model.discrete) == 6
+    np.testing.assert_array_equal(d_held, d)
+    np.testing.assert_array_equal(d_next, d)
+    Q = lambda vv: num(f["generalized_force"], np.concatenate([qm, vv, d]), u, p)   # noqa: E731
+    Qc = lambda vv: num(f["contact_force"], np.concatenate([qm, vv, d]), u, p)      # noqa: E731
     eps = 1e-6
     D_c, D_o = np.zeros((nq, nq)), np.zeros((nq, nq))
     for j in range(nq):
@@ -171,7 +177,7 @@ def test_default_step_is_its_definition(m03):
     M = np.array(f["mass_matrix"](qm, p))
     r = Q(v) - num(f["bias"], qm, v, p)
     v_next = v + np.linalg.solve(M - h * (D_c + 0.5 * D_o), h * r)
-    expected = np.concatenate([qm + 0.5 * h * v_next, v_next])
+    expected = np.concatenate([qm + 0.5 * h * v_next, v_next, d])
     got = np.array(make_step_function(model, DEFAULT_SCHEME)(x, u, p, h)).ravel()
     np.testing.assert_allclose(got, expected, rtol=0, atol=1e-9 * (1 + np.abs(expected).max()))
-    assert np.abs(got[nq:] - v).max() > 1e-4                        # a step that moved
+    assert np.abs(got[nq:2 * nq] - v).max() > 1e-4                # a step that moved

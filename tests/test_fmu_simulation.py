@@ -191,15 +191,15 @@ def test_fmpy_high_level_simulate_fmu(pendulum_fmus, version):
 
 def test_model_with_effect_states(tmp_path):
     """A plant with effect states (the joint bench with a 1 ms Pade torque delay: two extra
-    states, eigenvalues near -6/T = -6e3/s) builds unchanged glue, stays stable at the default
-    sub-step, and matches the CasADi simulation."""
+    states, eigenvalues near -6/T = -6e3/s, besides the motor's t_ff filter) builds unchanged
+    glue, stays stable at the default sub-step, and matches the CasADi simulation."""
     from m03_plant import models
     from m03_plant.codegen import DEFAULT_SCHEME, DEFAULT_SUBSTEP, state_variable_name
     from m03_plant.effects import EffectSpec
     from m03_plant.fmu_build import build_fmu
     from m03_plant.simulate import simulate as casadi_simulate
     plant = models.build("joint_bench", effects=[EffectSpec("time_delay", "knee", {"T": 1e-3})])
-    assert plant.nx == 6
+    assert plant.nx == 7
     path = build_fmu(plant, 3, tmp_path)
     inputs = hold_inputs(path)
     inputs["knee.tau_ff"] = 0.5
@@ -209,7 +209,8 @@ def test_model_with_effect_states(tmp_path):
     for v in plant.states:
         np.testing.assert_allclose(a[state_variable_name(v.name)], ref.x(v.name), rtol=0,
                                    atol=1e-9, err_msg=v.name)
-    delay_states = [v.name for v in plant.states[4:]]
+    delay_states = [v.name for v in plant.states if v.name.startswith("z.")]
+    assert len(delay_states) == 2
     peak = max(np.abs(a[state_variable_name(n)]).max() for n in delay_states)
     assert 0.01 < peak < 1e3     # excited, and bounded (an explicit update diverges here)
 
