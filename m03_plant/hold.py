@@ -3,8 +3,9 @@
 ``hold_inputs(model)`` gives, for every MIT motor of a ``PlantModel``, ``p_des`` = the motor's
 angle in ``initial_state(p)``, ``v_des`` = 0, the hold gains ``HOLD_GAINS``, ``tau_ff`` = the
 torque the drive must supply there (``functions["hold_torque"]`` at the motor's coordinate) and
-``enable`` = 1. At the initial state this command is an exact equilibrium (the law's feedback
-terms vanish, the feed-forward carries the load); the gains hold it against disturbances.
+``enable`` = 1. At the initial state this command is an equilibrium (the law's feedback terms
+vanish, the feed-forward carries the load) once the motors' t_ff filters, which start at 0, have
+passed the feed-forward (a few hundred microseconds); the gains hold it against disturbances.
 
 The FMUs carry these values as the start values of the motors' inputs (``m03_plant.codegen``),
 so an importer's default experiment — start values alone, no input set — stands. They are
