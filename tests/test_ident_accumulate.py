@@ -46,7 +46,9 @@ def _pair(eq, sub, width_states):
 
 def test_compiled_trajectory_matches_the_virtual_machine(bench_eq):
     eq, p, _ = bench_eq
-    assert eq.nz == 4 and eq._m_sub > 1
+    # internal: Dahl hysteresis (2), Padé delay (2) and the motor's firmware t_ff filter
+    assert eq.nz == 5 and eq._m_sub > 1
+    assert "d.knee.tau_ff_filtered" in eq.internal
     comp, vm = _pair(eq, eq._zsub, eq.nz)
     if not comp.compiled:
         pytest.skip("no working C compiler here")
