@@ -119,10 +119,13 @@ def _stiffness(args) -> int:
     u = hold_inputs(m, x0, p, kp=args.kp, kd=args.kd)
     x = ca.SX.sym("x", m.nx)
     A = np.array(ca.Function("A", [x], [ca.jacobian(m.ode(x, u, p), x)])(x0))
-    ev = np.linalg.eigvals(A)
+    nc = m.nx - len(m.discrete)       # the discrete states (t_ff filters): no scheme integrates them
+    ev = np.linalg.eigvals(A[:nc, :nc])
     ev = ev[np.argsort(-np.abs(ev))]
     print(f"{m.name}: eigenvalues of d(xdot)/dx at the initial state, motors holding "
-          f"(kp={args.kp}, kd={args.kd}); largest |lambda| first:")
+          f"(kp={args.kp}, kd={args.kd}); largest |lambda| first"
+          + (f" (continuous states only: the {len(m.discrete)} discrete ones are updated exactly "
+             "per sub-step)" if m.discrete else "") + ":")
     for e in ev[:8]:
         print(f"  {e.real:12.1f} {e.imag:+12.1f}j")
     for scheme in STABILITY:
