@@ -160,7 +160,11 @@ def test_dead_controller_ends_the_run_and_the_motors_go_limp(m03_fmu, tmp_path):
         # the node goes limp at last command + watchdog; the FMU input follows at the next step
         assert last_cmd + watchdog <= first_limp <= last_cmd + watchdog + 0.001 + 1e-9
         assert limp[t >= first_limp].all()
-        assert abs(sig[f"{name}.tau"][t >= first_limp + 0.001]).max() < 1e-9   # no torque
+        # no torque, once the last (quantised, ~0.004 N m) feed-forward has decayed through the
+        # firmware's t_ff filter: x 0.9^40 per 1 ms step (40 cycles of 25 us)
+        after = sig[f"{name}.tau"][t >= first_limp + 0.001]
+        assert after[1:6] == pytest.approx(after[:5] * 0.9 ** 40, rel=1e-9, abs=1e-15)
+        assert abs(sig[f"{name}.tau"][t >= first_limp + 0.004]).max() < 1e-9
 
 
 def test_bad_wiring_is_one_line_and_makes_no_run_folder(m03_fmu, tmp_path):
