@@ -797,7 +797,7 @@ class BusModel:
             else:
                 self._schedule_delivery(m, packed, t, flags)
         if lost:
-            self.stats.lost += 1
+            self.stats.frame_lost(info.extended, info.ident)
         # one event delivers at the end of frame, then completes the frame (deliveries first,
         # as separate events pushed before the completion would)
         self.event_seq += 1

@@ -65,13 +65,14 @@ def _percentile(sorted_ns: list[int], q: float) -> float:
 
 
 class IdStats:
-    __slots__ = ("count", "bits", "busy_ns", "latency")
+    __slots__ = ("count", "bits", "busy_ns", "latency", "lost")
 
     def __init__(self):
         self.count = 0
         self.bits = 0
         self.busy_ns = 0
         self.latency = Series(ID_SAMPLES)
+        self.lost = 0               # of ``count``: on the wire, delivered to no receiver
 
 
 class BusStats:
@@ -92,14 +93,7 @@ class BusStats:
 
     def frame_done(self, extended: bool, arbitration_id: int, bits: int, busy_ns: int,
                    latency_ns: int) -> None:
-        key = (extended, arbitration_id)
-        s = self.per_id.get(key)
-        if s is None:
-            if len(self.per_id) >= MAX_IDS:
-                key = (None, 0)              # the "other" bucket (bounded memory)
-                s = self.per_id.get(key)
-            if s is None:
-                s = self.per_id[key] = IdStats()
+        s = self.per_id.get((extended, arbitration_id)) or self._id_stats(extended, arbitration_id)
         s.count += 1
         s.bits += bits
         s.busy_ns += busy_ns
@@ -117,6 +111,23 @@ class BusStats:
         self.busy_ns += busy_ns
         self.frames += 1
 
+    def _id_stats(self, extended: bool, arbitration_id: int) -> IdStats:
+        """The statistics of an ID, made on its first frame; past MAX_IDS distinct IDs the
+        "other" bucket's (bounded memory)."""
+        key = (extended, arbitration_id)
+        if key not in self.per_id and len(self.per_id) >= MAX_IDS:
+            key = (None, 0)
+        s = self.per_id.get(key)
+        if s is None:
+            s = self.per_id[key] = IdStats()
+        return s
+
+    def frame_lost(self, extended: bool, arbitration_id: int) -> None:
+        """A frame on the wire that the loss fault kept from every receiver (it still completes:
+        :meth:`frame_done` counts it on the wire)."""
+        self.lost += 1
+        (self.per_id.get((extended, arbitration_id)) or self._id_stats(extended, arbitration_id)).lost += 1
+
     def _lead(self) -> dict:
         d = self.send_lead.summary()
         s = sorted(self.send_lead.sample)
@@ -132,6 +143,7 @@ class BusStats:
             per_id[name] = {
                 "extended": ext,
                 "count": s.count,
+                "lost": s.lost,
                 "bits": s.bits,
                 "load": (s.busy_ns * 1e-9 / elapsed) if elapsed > 0 else 0.0,
                 "latency_s": s.latency.summary(),

@@ -48,7 +48,12 @@ def test_loss_seeded_and_counted():
     got, echoes, stats = run({"loss": 0.3}, seed=3)
     lost = N - len(got)
     assert 15 <= lost <= 45                      # binomial(100, 0.3), far from the tails
-    assert stats["lost"] == lost
+    assert stats["lost"] == lost == sum(v["lost"] for v in stats["per_id"].values())
+    for i in range(7):                           # per ID: its frames sent minus those received
+        ident = 0x100 + i
+        sent = sum(1 for m in FRAMES if m.arbitration_id == ident)
+        received = sum(1 for m in got if m.arbitration_id == ident)
+        assert stats["per_id"][f"0x{ident:03X}"]["lost"] == sent - received
     assert len(echoes) == N                      # the sender saw every frame go out
     again, _, _ = run({"loss": 0.3}, seed=3)
     other, _, _ = run({"loss": 0.3}, seed=4)
@@ -60,6 +65,9 @@ def test_loss_restricted_to_ids():
     got, _, stats = run({"loss": 1.0, "ids": [0x100]})
     assert all(m.arbitration_id != 0x100 for m in got)
     assert len(got) == N - sum(1 for m in FRAMES if m.arbitration_id == 0x100) == N - stats["lost"]
+    # per ID: every frame of 0x100 lost, none of the others
+    assert stats["per_id"]["0x100"]["lost"] == stats["per_id"]["0x100"]["count"] == stats["lost"]
+    assert all(v["lost"] == 0 for k, v in stats["per_id"].items() if k != "0x100")
 
 
 def test_corruption_gives_error_frames_and_retransmission():
