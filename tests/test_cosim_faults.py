@@ -71,6 +71,10 @@ def test_campaign_every_frame_is_counted(campaign):
     assert a["frames_on_wire"] == a["bus_frames"] and a["per_id_counts_agree"]
     # commands on the wire = received by their nodes + lost + not received while bus-off
     assert a["unaccounted_commands"] == 0
+    # ... per motor too, with the bus's per-ID lost counts (they sum to its total)
+    assert all(p["unaccounted"] == 0 for p in a["per_motor"].values()), a["per_motor"]
+    assert sum(p["lost"] for p in a["per_motor"].values()) == a["lost"]
+    assert sum(p["lost"] > 0 for p in a["per_motor"].values()) >= 4    # 10 % of ~100 each
     # each received command was answered; a reply a bus-off node could not send is counted
     assert a["replies_sent"] == a["commands_received"]
     assert a["unaccounted_replies"] == 0 and a["reply_send_errors"] >= 1

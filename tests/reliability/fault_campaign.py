@@ -15,7 +15,8 @@ One `m03 cosim` run of the `make demo` wiring (lockstep, squat) with a fault sch
 :func:`account` then checks the run folder three independent ways: the CAN log read by
 python-can's ``LogReader`` (every frame on the wire), the bus's statistics (lost, corrupted,
 retransmitted, not received while bus-off) and the nodes' own counters (commands received,
-replies sent, send errors) — frames on the wire = frames received + frames counted lost. And
+replies sent, send errors) — frames on the wire = frames received + frames counted lost, in
+total and per motor (the bus counts lost frames per ID). And
 :func:`limp` checks, from the signals the FMU got, that every motor went limp (kp = kd = t_ff = 0)
 within the watchdog + one master step of the last command it received, after the bus-off and
 after the kill.
@@ -71,10 +72,14 @@ def account(run: Path) -> dict:
     nodes = summary["participants"]["nodes"]
     on_wire = collections.Counter(m.arbitration_id for m in can.LogReader(str(run / "can.log")))
     members = {m["name"]: m for m in stats["members"]}
+    per_id = stats["per_id"]
     per_motor = {}
     for i, name in enumerate(MOTORS, start=1):
+        lost = per_id[f"0x{i:03X}"]["lost"]
         per_motor[name] = {"commands_on_wire": on_wire[i], "received": nodes[name]["received"],
-                           "not_received_bus_off": members[name]["rx_bus_off"],
+                           "lost": lost, "not_received_bus_off": members[name]["rx_bus_off"],
+                           "unaccounted": on_wire[i] - nodes[name]["received"] - lost
+                           - members[name]["rx_bus_off"],
                            "replies": nodes[name]["replies"],
                            "reply_send_errors": nodes[name]["send_errors"],
                            "watchdog_trips": nodes[name]["watchdog_trips"]}
@@ -84,8 +89,7 @@ def account(run: Path) -> dict:
     reply_errors = sum(p["reply_send_errors"] for p in per_motor.values())
     return {
         "frames_on_wire": sum(on_wire.values()), "bus_frames": stats["frames"],
-        "per_id_counts_agree": all(stats["per_id"][f"0x{i:03x}"]["count"] == n
-                                   for i, n in on_wire.items()),
+        "per_id_counts_agree": all(per_id[f"0x{i:03X}"]["count"] == n for i, n in on_wire.items()),
         "commands_on_wire": cmds, "commands_received": received,
         "lost": stats["lost"], "not_received_bus_off": stats["dropped"].get("rx_bus_off", 0),
         "unaccounted_commands": cmds - received - stats["lost"]
