@@ -24,6 +24,11 @@ _INT = {"Integer", "Int32", "Int64", "Int16", "Int8", "UInt8", "UInt16", "UInt32
         "Enumeration"}
 
 
+def _fmi2_boolean(value: float, _i: int) -> int:
+    """An FMI 2 Boolean (fmi2Boolean, an int): true for a value above 0.5, as FMI 3's."""
+    return 1 if value > 0.5 else 0
+
+
 class _Group:
     """Variables of one FMI type in one direction: value references and a value buffer."""
 
@@ -44,6 +49,7 @@ class _Group:
         self.view = np.ctypeslib.as_array(self.buf) if kind != "bool" or not fmi3 else \
             np.frombuffer(self.buf, dtype=np.bool_)
         self.is_bool = kind == "bool" and fmi3   # (FMI 2 Booleans are int32: as the integers)
+        self.bool_var = kind == "bool"
         prefix = "fmi3" if fmi3 else "fmi2"
         fn = getattr(dll, f"{prefix}{'Set' if setter else 'Get'}{fname}")
         fn.restype = ctypes.c_int
@@ -106,8 +112,10 @@ class _Native:
         last, addr = self._last[direction]
         if a is last:
             return addr
+        flags = getattr(a, "flags", None)
         if (type(a) is not np.ndarray or a.dtype != np.float64 or a.shape != (n,)
-                or not a.flags.c_contiguous):
+                or not (flags.c_contiguous and flags.aligned)
+                or (direction == 1 and not flags.writeable)):   # (outputs are written into)
             return None
         self._last[direction] = (a, a.ctypes.data)
         return self._last[direction][1]
@@ -198,8 +206,10 @@ class FmuPort:
         self.outputs = _split(outputs, self.fmi3, dll, comp, setter=False)
         # per input group: its indices into the value vector and how a value is converted
         n_in = len(inputs)
+        self._in_names = [name for name, _vr, _typ in inputs]
         self._in = [(g, list(range(n_in))[sel] if isinstance(sel, slice) else sel.tolist(),
-                     bool if g.is_bool else None if g.ctype is ctypes.c_double else int)
+                     bool if g.is_bool else None if g.ctype is ctypes.c_double
+                     else _fmi2_boolean if g.bool_var else self._int32)
                     for sel, g in self.inputs]
         self.n_in = sum(g.n for _idx, g in self.inputs)
         self.n_out = sum(g.n for _idx, g in self.outputs)
@@ -225,11 +235,20 @@ class FmuPort:
                 g.buf[:] = [vals[i] for i in idx]
             elif conv is bool:    # an FMI 3 Boolean is true for a value above 0.5
                 g.buf[:] = [vals[i] > 0.5 for i in idx]
-            else:                 # integers (and FMI 2 Booleans): truncated, as a C cast
-                g.buf[:] = [int(vals[i]) for i in idx]
+            else:                 # FMI 2 Booleans (int32) the same; integers rounded, checked
+                g.buf[:] = [conv(vals[i], i) for i in idx]
             status = g.fn(*g.args)
             if status & ~1:       # not OK (0) or Warning (1)
                 check(status, g.name)
+
+    def _int32(self, value: float, i: int) -> int:
+        """An integer input's value: the nearest whole number (a scaled quantity such as
+        0.7 / 0.1 = 6.999999999999999 is meant as 7); NaN, infinities and values outside Int32
+        are an error naming the variable, not a wrapped or saturated number."""
+        if not -2147483648.5 < value < 2147483647.5:       # (False for NaN too)
+            raise FmuError(f"{self.path.name}: input {self._in_names[i]} = {value!r} at "
+                           f"t = {self.time:.6f} s is not an Int32 value")
+        return round(value)
 
     def read(self, out: np.ndarray) -> np.ndarray:
         """Read every output into ``out`` (the order given at construction)."""

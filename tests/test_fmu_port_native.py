@@ -78,3 +78,44 @@ def test_failing_call_is_named(fmu_files):
         assert "fmi3SetFloat64" in messages[-1]
         p.close()
     assert messages[0] == messages[1]
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_booleans_true_above_one_half_in_both_versions(fmu_files, version):
+    """An FMI 2 Boolean is an int32 (the Python path), an FMI 3 one a bool (the compiled path):
+    both are true for a value above 0.5, so 0.7 enables the motor in either version."""
+    fmu = fmu_files.get(f"m03_fmi{version}")
+    if fmu is None:
+        pytest.fail(f"m03_fmi{version}.fmu was not built")
+    (port, _other), inputs, _outputs = _ports(fmu)
+    bools = [j for j, (_n, _vr, t) in enumerate(inputs) if t == "Boolean"]
+    u = np.zeros(len(inputs))
+    for value, expected in ((0.7, 1), (0.3, 0), (1.0, 1), (0.5, 0)):
+        u[bools] = value
+        port.set_inputs(u)
+        (group,) = [g for _sel, g in port.inputs if g.bool_var]
+        assert [int(b) for b in group.buf] == [expected] * len(bools), (version, value)
+
+
+def test_integer_inputs_rounded_and_checked(fmu_files):
+    """Integer inputs get the nearest whole number (a scaled 0.7 / 0.1 is 7, not 6); NaN, an
+    infinity or a value outside Int32 is an FmuError naming the variable, never a wrapped
+    number. (The M03 FMU has no integer input: the conversion is called as the input loop
+    calls it, for the first input's name.)"""
+    (port, _other), inputs, _outputs = _ports(fmu_files["m03_fmi2"])
+    assert port._int32(0.7 / 0.1, 0) == 7 and port._int32(-2.6, 0) == -3
+    assert port._int32(2147483647.0, 0) == 2147483647
+    for bad in (float("nan"), float("inf"), -float("inf"), 2.0 ** 40, 1e10, -2147483649.0):
+        with pytest.raises(FmuError, match=rf"input {inputs[0][0]} = .* is not an Int32 value"):
+            port._int32(bad, 0)
+
+
+def test_read_only_output_vector_is_refused_not_written(fmu_files):
+    """The compiled step writes into the output vector: one that is read-only goes the Python
+    way, which refuses it as numpy does, and its bytes stay as they were."""
+    (port, _other), _inputs, outputs = _ports(fmu_files["m03_fmi3"])
+    y = np.frombuffer(bytes(8 * len(outputs)), dtype=np.float64)
+    assert not y.flags.writeable
+    with pytest.raises(ValueError, match="read-only"):
+        port.step_read(1e-3, y)
+    assert not y.any()
