@@ -49,7 +49,10 @@ def tff_filter_update(f, tau_ff, enable, h):
     gap = ca.if_else(enable > 0.5, f, 0.0) - target
     cycles = h / BK_CYCLE_S
     keep = BK_TFF_KEEP ** cycles
-    mean = target + gap * BK_TFF_KEEP * (1.0 - keep) / (cycles * (1.0 - BK_TFF_KEEP))
+    # (at h = 0 the mean is its limit for c -> 0, 0.9 (-ln 0.9) / 0.1, not 0/0)
+    share = ca.if_else(cycles > 0, (1.0 - keep) / (cycles * (1.0 - BK_TFF_KEEP)),
+                       -math.log(BK_TFF_KEEP) / (1.0 - BK_TFF_KEEP))
+    mean = target + gap * BK_TFF_KEEP * share
     return target + gap * keep, mean
 
 

@@ -133,6 +133,24 @@ def test_the_law_runs_on_the_held_mean_within_a_sub_step(bench, scheme):
     assert abs(np.array(step(xu, u, p, h)).ravel()[j] - got[j]) > 1e-3
 
 
+def test_a_zero_span_leaves_the_filter_and_the_state_as_they_are(bench):
+    """h = 0: f_next = f, the held value is the short-span limit (finite, continuous with a
+    span of a nanosecond), and a step of 0 s returns the state unchanged (no 0/0)."""
+    f_next, f_held = _update(bench, 1.0, 3.0, True, 0.0)
+    assert f_next == 1.0
+    near = _update(bench, 1.0, 3.0, True, 1e-9)[1]
+    assert math.isfinite(f_held) and f_held == pytest.approx(near, abs=1e-4)
+    assert f_held == pytest.approx(3.0 - 2.0 * 0.9 * -math.log(0.9) / 0.1, rel=1e-12)
+    assert _update(bench, 1.0, 3.0, False, 0.0) == (0.0, 0.0)
+    step = make_step_function(bench, DEFAULT_SCHEME, 1)
+    x = np.zeros(bench.nx)
+    x[bench.index("states", FILTER)] = 0.5
+    u = np.array([v.start for v in bench.inputs], dtype=float)
+    u[bench.index("inputs", "knee.enable")] = 1.0
+    x_next = np.array(step(x, u, bench.parameter_values(), 0.0)).ravel()
+    assert np.all(np.isfinite(x_next)) and np.array_equal(x_next, x)
+
+
 def test_every_mit_motor_has_a_filter_starting_at_zero():
     m03 = build("m03")
     mit = [m for m, (kind, _) in m03.motors.items() if kind == "mit"]
