@@ -213,8 +213,8 @@ class ControllerRun:
             if not bus_failure:
                 traceback.print_exc(file=self.err)
             code, self.reason = EXIT_ERROR, f"{what}: {exc}"
-            try:
-                self.client.exit_all()
+            try:            # a working bus: FD waits for queue room as on a normal exit
+                self.client.exit_all() if bus_failure else self._exit_motor_mode()
             except Exception:                       # noqa: BLE001 - the bus may be gone
                 pass
         finally:
@@ -235,7 +235,7 @@ class ControllerRun:
                   f"a reply to a limp command and to FC)",
                   file=self.err, flush=True)
             self.reason = f"no reply entering motor mode: {names}"
-            client.exit_all()
+            self._exit_motor_mode()       # (those that did answer leave motor mode too)
             return EXIT_NO_MOTOR
         t0 = clock.now()
         state = self._state()

@@ -165,9 +165,12 @@ def test_the_logs_text_cache_gives_exactly_the_plain_format():
             math.inf, -math.inf, 5e-324, 1e300, 2 ** 70, None, "", "run", "a,b", 'say "x"',
             0.1 + 0.2, 0.30000000000000004, 12.0]
     tl = logmod.TickLog(None, [], [], [], False, [])
-    for n in range(2000):
-        row = [rng.choice(pool) if rng.random() < 0.7 else rng.uniform(-1, 1) for _ in range(30)]
-        assert tl.format_row(row) == ",".join(logmod._fmt(v) for v in row), row
-        if n == 1000:
-            old, logmod._TEXT_CACHE_MAX = logmod._TEXT_CACHE_MAX, 50      # start afresh often
-    logmod._TEXT_CACHE_MAX = old
+    old = logmod._TEXT_CACHE_MAX
+    try:
+        for n in range(2000):
+            row = [rng.choice(pool) if rng.random() < 0.7 else rng.uniform(-1, 1) for _ in range(30)]
+            assert tl.format_row(row) == ",".join(logmod._fmt(v) for v in row), row
+            if n == 1000:
+                logmod._TEXT_CACHE_MAX = 50      # from here the cache starts afresh often
+    finally:
+        logmod._TEXT_CACHE_MAX = old
