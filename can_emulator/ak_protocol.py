@@ -287,6 +287,8 @@ class MitCodec:
     def of(cls, r: MitRanges) -> "MitCodec":
         c = cls._cache.get(r)
         if c is None:
+            if len(cls._cache) >= 64:     # (bounded, as the client side's lru_caches)
+                cls._cache.clear()
             c = cls._cache[r] = cls(r)
         return c
 

@@ -76,10 +76,11 @@ def _i16(x: float, scale: float) -> int:
     return min(max(int(round(x / scale)), -32768), 32767)
 
 
-_ID_CRC: dict[int, int] = {}   # CRC register after an ID's two bytes (the packers start there)
+_ID_CRC: dict[int, int] = {}   # CRC register after an ID's two bytes (every frame's CRC starts there)
 
 
 def _id_crc(can_id: int) -> int:
+    """The CRC register after the frame's two ID bytes, made once per ID."""
     c = _ID_CRC.get(can_id)
     if c is None:
         c = 0xFF
@@ -134,7 +135,10 @@ _NAMES = {v: k for k, v in ENCODER_IDS.items()}
 
 
 def unpack_sensor(can_id: int, data: bytes) -> SensorReading:
-    """Decode any sensor frame; ValueError for a foreign ID or a wrong length."""
+    """Decode any sensor frame (bytes, or any iterable of byte values); ValueError for a foreign
+    ID or a wrong length."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        data = bytes(data)
     kind, a, b, counter, crc_ok = unpack_sensor_fields(can_id, data)
     if kind == ENCODER:
         return SensorReading(_NAMES[can_id], {"angle": a}, counter, crc_ok)
@@ -146,16 +150,8 @@ def unpack_sensor(can_id: int, data: bytes) -> SensorReading:
 ENCODER, IMU_ORIENTATION, IMU_ACCEL = 0, 1, 2      # unpack_sensor_fields' kinds
 
 
-def _id_crc_state(can_id: int) -> int:
-    """The CRC register after the frame's two ID bytes (every frame's CRC starts with them)."""
-    crc = 0xFF
-    for b in struct.pack("<H", can_id):
-        crc = _CRC8_TABLE[crc ^ b]
-    return crc
-
-
-_ID_CRC = {cid: _id_crc_state(cid) for cid in (*ENCODER_IDS.values(), IMU_ORIENTATION_ID,
-                                                IMU_ACCEL_ID)}
+for _cid in (*ENCODER_IDS.values(), IMU_ORIENTATION_ID, IMU_ACCEL_ID):
+    _id_crc(_cid)        # the shipped IDs' CRC registers made now (the receive path reads them)
 _LAYOUT = {**{cid: (ENCODER, 4) for cid in ENCODER_IDS.values()},
            IMU_ORIENTATION_ID: (IMU_ORIENTATION, 6), IMU_ACCEL_ID: (IMU_ACCEL, 6)}
 _I16 = struct.Struct("<h")

@@ -268,10 +268,21 @@ def test_codecs_import_nothing_heavy():
     assert res.returncode == 0, res.stdout + res.stderr
 
 
+def tcc_float_to_uint(x: float, lo: float, hi: float, bits: int) -> int:
+    """TMotorCANControl's encoder, restated here apart from the module's code (which both the
+    fast packer and float_to_uint_tcc share): clamp to [lo, hi - 2 span / 2^bits], scale by
+    2^bits / span, truncate, keep inside 0 .. span * 2^bits / span."""
+    span = hi - lo
+    counts_per_unit = (1 << bits) / span
+    x = min(max(x, lo), hi - 2.0 / counts_per_unit)
+    return min(max(int((x - lo) * counts_per_unit), 0), int(span * counts_per_unit))
+
+
 def test_the_per_motor_codecs_equal_the_field_by_field_definition():
     """mit_command_packer / mit_reply_decoder (the scales computed once: a client's per-frame
     path, which pack_mit_command / unpack_mit_reply use) give exactly what the per-field
-    definitions give: float_to_uint_tcc per field + pack_mit_raw, uint_to_float per field —
+    definitions give: TMotorCANControl's encoder per field (restated in this test) + pack_mit_raw,
+    uint_to_float per field —
     on every range set, at the clamps, signed zeros, subnormals and far outside the range."""
     import random
     rng = random.Random(20261217)
@@ -287,7 +298,7 @@ def test_the_per_motor_codecs_equal_the_field_by_field_definition():
                 pick = rng.random()
                 cmd.append(rng.choice(special + [lo, hi, hi - 1e-12, lo + 1e-12]) if pick < 0.3
                            else rng.uniform(lo - 0.2 * (hi - lo), hi + 0.2 * (hi - lo)))
-            expected = ak.pack_mit_raw(*(ak.float_to_uint_tcc(float(x), lo, hi, bits)
+            expected = ak.pack_mit_raw(*(tcc_float_to_uint(float(x), lo, hi, bits)
                                          for x, (lo, hi, bits) in zip(cmd, fields)))
             assert pack(*cmd) == expected == ak.pack_mit_command(*cmd, r), cmd
             data = bytes(rng.randrange(256) for _ in range(rng.choice((6, 8))))
