@@ -7,7 +7,7 @@ Numbers measured on the project machine are in README.md ("FMU benchmark").
 
 Fairness: no Python in either per-step path. The FMU is driven by a small C program compiled
 here (tests/bench/fmu_step_driver.c) that dlopens the FMI 2 binary and loops fmi2DoStep, reading
-all 26 states (as locals) with fmi2GetReal after each step — what a master reading its outputs
+all its states (the FMU's state.* variables) with fmi2GetReal after each step — what a master reading its outputs
 does. MuJoCo is driven by ``mujoco.rollout`` (its C loop over mj_step), which also records the
 full state each step. Both run single-threaded; the best of several repetitions is reported
 (the machine is shared), as the CPU time of the benchmarking process (less disturbed by other
@@ -21,7 +21,7 @@ same -O2, timed by tests/bench/ode_eval_driver.c at the standing state) is measu
 the FMU step can be stated as a multiple of it (how close the step is to that limit).
 
 ``--callgrind`` adds a load-independent cross-check: valgrind (callgrind) machine-instruction
-counts per 1 ms step on the standing phase, the FMU's doStep + 26 state reads (driver above) and
+counts per 1 ms step on the standing phase, the FMU's doStep + its state reads (driver above) and
 MuJoCo's step (``mujoco.rollout`` in a child Python), each as the difference of a 1500- and a
 500-step run (so start-up cancels); takes a few minutes.
 
@@ -329,7 +329,7 @@ def main(argv=None) -> int:
     print(f"  bare generated ode evaluation (CasADi C, -O2): {ode_sec[1] * 1e6:.3f} us "
           f"[{ode_sec[0] * 1e6:.3f}]")
     if cg is not None:
-        print(f"  callgrind, standing, default solver.substep: FMU doStep + 26 reads {cg[0]:.0f} "
+        print(f"  callgrind, standing, default solver.substep: FMU doStep + state reads {cg[0]:.0f} "
               f"instructions, MuJoCo step {cg[1]:.0f}: ratio {cg[1] / cg[0]:.2f}x")
     return 0
 
