@@ -130,10 +130,18 @@ def _tcc_params(x_min: float, x_max: float, bits: int) -> tuple[float, float, fl
     return x_min, x_max - 2.0 / ratio, ratio, int(span * ratio)
 
 
+def _tcc_count(x: float, lo: float, hi: float, ratio: float, top: int) -> int:
+    """:func:`float_to_uint_tcc` on its precomputed :func:`_tcc_params`. (The clamps as
+    comparisons: max(x, lo) is lo exactly when x < lo, min(y, hi) is hi exactly when y > hi —
+    the same values as min/max, without two calls per clamp.)"""
+    x = lo if x < lo else (hi if x > hi else x)
+    c = int((x - lo) * ratio)
+    return 0 if c < 0 else (top if c > top else c)
+
+
 def float_to_uint_tcc(x: float, x_min: float, x_max: float, bits: int) -> int:
     """TMotorCANControl encoder: clamp x to [min, max - 2*span/2^bits], then ``int((x-min)*2^bits/span)``."""
-    lo, hi, ratio, top = _tcc_params(x_min, x_max, bits)
-    return min(max(int((min(max(x, lo), hi) - lo) * ratio), 0), top)
+    return _tcc_count(x, *_tcc_params(x_min, x_max, bits))
 
 
 def wrap_uint(u: int, bits: int) -> int:
@@ -208,7 +216,7 @@ def _packer(r: MitRanges, convention: str):
                             _tcc_params(r.kp_min, r.kp_max, KP_BITS),
                             _tcc_params(r.kd_min, r.kd_max, KD_BITS),
                             _tcc_params(r.t_min, r.t_max, T_BITS))
-    isfinite = math.isfinite
+    isfinite, count = math.isfinite, _tcc_count
 
     def pack(p_des, v_des, kp, kd, t_ff):
         # float_to_uint_tcc per field on precomputed parameters, then pack_mit_raw, inlined
@@ -216,23 +224,11 @@ def _packer(r: MitRanges, convention: str):
         if not (isfinite(p_des) and isfinite(v_des) and isfinite(kp) and isfinite(kd)
                 and isfinite(t_ff)):
             return _pack_mit_command(p_des, v_des, kp, kd, t_ff, r, "tcc")   # (raises)
-        # (min(max(x, lo), hi) as comparisons: max(x, lo) is lo exactly when x < lo, min(y, hi)
-        # is hi exactly when y > hi; the same values, without two calls per clamp)
-        x = p0 if p_des < p0 else (p1 if p_des > p1 else p_des)
-        p = int((x - p0) * pr)
-        p = 0 if p < 0 else (pt if p > pt else p)
-        x = v0 if v_des < v0 else (v1 if v_des > v1 else v_des)
-        v = int((x - v0) * vr)
-        v = 0 if v < 0 else (vt if v > vt else v)
-        x = kp0 if kp < kp0 else (kp1 if kp > kp1 else kp)
-        k = int((x - kp0) * kpr)
-        k = 0 if k < 0 else (kpt if k > kpt else k)
-        x = kd0 if kd < kd0 else (kd1 if kd > kd1 else kd)
-        d = int((x - kd0) * kdr)
-        d = 0 if d < 0 else (kdt if d > kdt else d)
-        x = t0 if t_ff < t0 else (t1 if t_ff > t1 else t_ff)
-        t = int((x - t0) * tr)
-        t = 0 if t < 0 else (tt if t > tt else t)
+        p = count(p_des, p0, p1, pr, pt)
+        v = count(v_des, v0, v1, vr, vt)
+        k = count(kp, kp0, kp1, kpr, kpt)
+        d = count(kd, kd0, kd1, kdr, kdt)
+        t = count(t_ff, t0, t1, tr, tt)
         return bytes(((p >> 8) & 0xFF, p & 0xFF, (v >> 4) & 0xFF, ((v & 0xF) << 4) | ((k >> 8) & 0xF),
                       k & 0xFF, (d >> 4) & 0xFF, ((d & 0xF) << 4) | ((t >> 8) & 0xF), t & 0xFF))
     return pack
