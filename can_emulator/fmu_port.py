@@ -112,11 +112,11 @@ class _Native:
         last, addr = self._last[direction]
         if a is last:
             return addr
-        flags = getattr(a, "flags", None)
-        if (type(a) is not np.ndarray or a.dtype != np.float64 or a.shape != (n,)
-                or not (flags.c_contiguous and flags.aligned)
-                or (direction == 1 and not flags.writeable)):   # (outputs are written into)
+        if type(a) is not np.ndarray or a.dtype != np.float64 or a.shape != (n,):
             return None
+        flags = a.flags
+        if not (flags.c_contiguous and flags.aligned) or (direction == 1 and not flags.writeable):
+            return None                                    # (outputs are written into)
         self._last[direction] = (a, a.ctypes.data)
         return self._last[direction][1]
 

@@ -533,6 +533,17 @@ def _legend(axes) -> None:
             return
 
 
+def _save_panel_figure(plt, fig, axes, title: str, out: Path, name: str) -> str:
+    """A 2 x 4 panel figure finished the one way all of the report's are: legend, title,
+    margins, written at 80 dpi, closed; returns its file name."""
+    _legend(axes)
+    fig.suptitle(title)
+    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.1, top=0.88, wspace=0.08, hspace=0.25)
+    fig.savefig(out / name, dpi=80)
+    plt.close(fig)
+    return name
+
+
 def _figures(cells: dict, out: Path) -> list[str]:
     import matplotlib
     matplotlib.use("Agg")
@@ -553,12 +564,9 @@ def _figures(cells: dict, out: Path) -> list[str]:
         ax.set_ylabel("knee_l error (rad)")
     for ax in axes[-1]:
         ax.set_xlabel("t (s)")
-    _legend(axes)
-    fig.suptitle("Fig. 8: knee errors during the squat (e_k1 elastic, e_k2 motor execution)")
-    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.1, top=0.88, wspace=0.08, hspace=0.25)
-    fig.savefig(out / "fig8_knee_errors.png", dpi=80)
-    plt.close(fig)
-    files.append("fig8_knee_errors.png")
+    files.append(_save_panel_figure(
+        plt, fig, axes, "Fig. 8: knee errors during the squat (e_k1 elastic, e_k2 motor execution)",
+        out, "fig8_knee_errors.png"))
     # Fig. 9: estimate vs real
     fig, axes = plt.subplots(2, 4, figsize=(16, 6.5), sharex=True, sharey=True, squeeze=False)
     for (case, ld), k in series.items():
@@ -572,12 +580,8 @@ def _figures(cells: dict, out: Path) -> list[str]:
         ax.grid(alpha=0.3)
     for ax in axes[:, 0]:
         ax.set_ylabel("knee_l e_k1 (rad)")
-    _legend(axes)
-    fig.suptitle("Fig. 9: estimated vs real knee elastic error")
-    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.1, top=0.88, wspace=0.08, hspace=0.25)
-    fig.savefig(out / "fig9_estimate.png", dpi=80)
-    plt.close(fig)
-    files.append("fig9_estimate.png")
+    files.append(_save_panel_figure(plt, fig, axes, "Fig. 9: estimated vs real knee elastic error",
+                                    out, "fig9_estimate.png"))
     # Figs. 10-11: knee tracking
     for ld, name, num in ((False, "fig10_knee_tracking.png", 10), (True, "fig11_knee_tracking_payload.png", 11)):
         keys = [key for key in series if key[1] == ld]
@@ -593,12 +597,9 @@ def _figures(cells: dict, out: Path) -> list[str]:
             ax.set_xlabel("t (s)")
             ax.grid(alpha=0.3)
         axes[0][0].set_ylabel("knee_l angle (rad)")
-        _legend(axes)
-        fig.suptitle(f"Fig. {num}: knee positions {'with' if ld else 'without'} the extra load")
-        fig.subplots_adjust(left=0.06, right=0.98, bottom=0.1, top=0.88, wspace=0.08, hspace=0.25)
-        fig.savefig(out / name, dpi=80)
-        plt.close(fig)
-        files.append(name)
+        files.append(_save_panel_figure(
+            plt, fig, axes, f"Fig. {num}: knee positions {'with' if ld else 'without'} the extra load",
+            out, name))
     return files
 
 

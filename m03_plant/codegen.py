@@ -186,14 +186,18 @@ def boolean_inputs(model: PlantModel) -> set[str]:
             if kind == "mit" and f"{m}.enable" in names}
 
 
-def _parameter_only_outputs(model: PlantModel) -> dict[str, set[str]]:
-    """Outputs that depend on neither the state nor the inputs -> the parameters they read."""
+def _symbolic_outputs(model: PlantModel):
+    """(x, u, p, y): the model's outputs as one SX expression in fresh symbols."""
     x = ca.SX.sym("x", model.nx)
     u = ca.SX.sym("u", model.nu)
     p = ca.SX.sym("p", model.np)
     y = model.output_fn(x, u, p)
-    if not isinstance(y, ca.SX):
-        y = ca.SX(y)
+    return x, u, p, y if isinstance(y, ca.SX) else ca.SX(y)
+
+
+def _parameter_only_outputs(model: PlantModel) -> dict[str, set[str]]:
+    """Outputs that depend on neither the state nor the inputs -> the parameters they read."""
+    x, u, p, y = _symbolic_outputs(model)
     out = {}
     for k, v in enumerate(model.outputs):
         e = y[k]
@@ -220,12 +224,7 @@ def default_step_function(model: PlantModel, scheme: str = DEFAULT_SCHEME) -> ca
 def output_dependencies(model: PlantModel) -> dict[str, tuple[str, ...]]:
     """For each output, the inputs it depends on structurally (direct feedthrough), from the
     sparsity of d output_fn / d u. Outputs that depend only on the state map to ()."""
-    x = ca.SX.sym("x", model.nx)
-    u = ca.SX.sym("u", model.nu)
-    p = ca.SX.sym("p", model.np)
-    y = model.output_fn(x, u, p)
-    if not isinstance(y, ca.SX):
-        y = ca.SX(y)
+    x, u, p, y = _symbolic_outputs(model)
     jac = ca.jacobian(y, u).sparsity()
     deps: dict[str, list[str]] = {v.name: [] for v in model.outputs}
     for row, col in zip(*jac.get_triplet()):

@@ -169,6 +169,21 @@ def _spawn_doomed(srv, *extra):
                              "--dir", srv.config.socket_dir, "--frames", "20", *extra])
 
 
+def _exchange_one_frame_each(srv):
+    """Two fresh members send one frame each and receive the other's: the bus goes on."""
+    def rx(bus):
+        bus.send(msg(0x10, b"\x01"))
+        return bus.recv(0.01)
+
+    def tx(bus):
+        m = bus.recv(0.01)
+        bus.send(msg(0x11, b"\x02"))
+        bus.clock.sleep(0.001)
+        return m
+
+    return run_members(srv, (rx, {}), (tx, {}))
+
+
 def test_member_dying_with_frames_queued_lockstep():
     with bus_server() as srv:
         ctl = join(srv, control_only=True)
@@ -179,17 +194,7 @@ def test_member_dying_with_frames_queued_lockstep():
         stats = wait_until(lambda: (s := ctl.bus_stats())["dropped"] and s,
                            what="the dead member's queue to be counted")
 
-        def rx(bus):
-            bus.send(msg(0x10, b"\x01"))
-            return bus.recv(0.01)
-
-        def tx(bus):
-            m = bus.recv(0.01)
-            bus.send(msg(0x11, b"\x02"))
-            bus.clock.sleep(0.001)
-            return m
-
-        a, b = run_members(srv, (rx, {}), (tx, {}))
+        a, b = _exchange_one_frame_each(srv)
         ctl.shutdown()
     # it was running (time stood still) when it died: all 20 frames were still queued
     assert stats["dropped"] == {"member_gone": 20}
@@ -208,17 +213,7 @@ def test_member_dying_with_batched_frames_lockstep():
         wait_until(lambda: len(ctl.members()) == 0, what="the dead member to be removed")
         stats = ctl.bus_stats()
 
-        def rx(bus):
-            bus.send(msg(0x10, b"\x01"))
-            return bus.recv(0.01)
-
-        def tx(bus):
-            m = bus.recv(0.01)
-            bus.send(msg(0x11, b"\x02"))
-            bus.clock.sleep(0.001)
-            return m
-
-        a, b = run_members(srv, (rx, {}), (tx, {}))
+        a, b = _exchange_one_frame_each(srv)
         after = ctl.bus_stats()
         ctl.shutdown()
     assert stats["frames"] == 0 and not stats["dropped"]
