@@ -19,12 +19,22 @@ def fmu_dir() -> Path:
     return Path(os.environ.get("M03_FMU_DIR", ROOT / "build" / "fmu"))
 
 
+def need_shared(path: Path, what: str) -> Path:
+    """``path`` inside the shared folder, or, when it is missing, a message naming it: a failure
+    where the shared folder is required (``M03_REQUIRE_SHARED=1``, set by .ci/run), else a skip
+    (a clone of its own, without the steering repository's shared/ beside it)."""
+    if not path.exists():
+        msg = (f"{what} not found at {path} (set M03_SHARED to the shared folder, or put it "
+               f"beside the clone as ../shared)")
+        if os.environ.get("M03_REQUIRE_SHARED"):
+            pytest.fail(msg)
+        pytest.skip(msg)
+    return path
+
+
 @pytest.fixture(scope="session")
 def real_data_dir() -> Path:
-    d = shared_dir() / "data" / "real"
-    if not d.is_dir():
-        pytest.fail(f"real data folder not found at {d} (set M03_SHARED)")
-    return d
+    return need_shared(shared_dir() / "data" / "real", "real data folder")
 
 
 @pytest.fixture(scope="session")

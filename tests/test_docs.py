@@ -33,6 +33,8 @@ from pathlib import Path
 
 import pytest
 
+from conftest import need_shared, shared_dir
+
 ROOT = Path(__file__).resolve().parents[1]
 PAGES = sorted([ROOT / "README.md"] + [
     p for d in ("can_emulator", "m03_plant", "m03_ctrl", "fmu_src", "tests")
@@ -108,7 +110,9 @@ def _scratch_clone(tmp_path: Path, block: Block) -> Path:
         if entry.name in {"results", ".git"}:
             continue
         (work / entry.name).symlink_to(entry)
-    shared = Path(os.environ.get("M03_SHARED", ROOT.parent / "shared"))   # as conftest.py
+    shared = shared_dir()
+    if "../shared" in block.code:
+        need_shared(shared, f"{block.id} uses ../shared: the shared folder")
     if shared.exists():
         (tmp_path / "shared").symlink_to(shared)
     for kind, arg in block.annotations:

@@ -62,8 +62,8 @@ def test_mit_inputs_carry_the_protocol_ranges(name):
     """Every MIT input has the AK80-9 protocol's range (hip motors: the same protocol, tau_ff up
     to their own 83 N*m peak of Table 1); the descriptions say where the range comes from and
     that enable is on above 0.5."""
-    from conftest import shared_dir
-    ranges = _ak80_protocol_ranges(shared_dir())
+    from conftest import need_shared, shared_dir
+    ranges = _ak80_protocol_ranges(need_shared(shared_dir(), "shared folder (docs/ak_series_can.md)"))
     plant = build(name)
     motors = [m for m, (kind, _) in plant.motors.items() if kind == "mit"]
     assert len(motors) == (6 if name == "m03" else 1)
