@@ -75,10 +75,41 @@ SPIN_NS = int(os.environ.get("M03_CAN_SPIN_US", "200")) * 1000  # realtime: busy
 # keep every other process of its priority off its CPU until it blocks (measured: members on
 # one CPU then delayed each other by a whole burst of frames, 0.3-0.7 ms at p99).
 _yield_cpu = getattr(os, "sched_yield", lambda: None)
-_ID_DLC = struct.Struct("=IB")   # the leading can_id and len of a struct can_frame
+# a received frame as held in the receive queue: (timestamp ns, FRAME flags, can_id with its
+# flags, len, the 8 data bytes) - a SPEC_ENTRY (timestamp, flags, can_frame) unpacked in one call
+_ENTRY = struct.Struct("=qB7xIB3x8s")
+_FRAME_FIELDS = struct.Struct("=IB3x8s")    # a struct can_frame's can_id, len and data
+assert _ENTRY.size == bp.SPEC_ENTRY.size and _FRAME_FIELDS.size == CAN_FRAME.size
 _ID_FLAGS = CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG
 DEFAULT_RX_QUEUE_LEN = 8192   # frames a member may leave unread (cf. a SocketCAN socket's rcvbuf)
 _STATES = {"active": BusState.ACTIVE, "passive": BusState.PASSIVE, "bus_off": BusState.ERROR}
+_new_message = object.__new__
+_MESSAGE_SLOTS = frozenset({"timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
+                            "is_error_frame", "channel", "dlc", "data", "is_fd", "is_rx",
+                            "bitrate_switch", "error_state_indicator"})
+
+
+def _fast_message_ok() -> bool:
+    """Whether the installed python-can's Message is what the receive path's direct slot stores
+    assume (python-can 4.x): a slotted class whose data attributes are exactly _MESSAGE_SLOTS,
+    so that storing each of them gives the object its constructor would build (checked here on
+    a sample, attribute by attribute). Otherwise the receive path calls the constructor."""
+    slots = set(getattr(Message, "__slots__", ())) - {"__weakref__"}
+    if slots != _MESSAGE_SLOTS or hasattr(Message(), "__dict__"):
+        return False
+    ref = Message(1.5, 0x123, False, False, False, "ch", 3, bytearray(b"abc"), False, True)
+    msg = _new_message(Message)
+    for name, value in (("timestamp", 1.5), ("arbitration_id", 0x123), ("is_extended_id", False),
+                        ("is_remote_frame", False), ("is_error_frame", False), ("channel", "ch"),
+                        ("is_fd", False), ("bitrate_switch", False),
+                        ("error_state_indicator", False), ("is_rx", True),
+                        ("data", bytearray(b"abc")), ("dlc", 3)):
+        setattr(msg, name, value)
+    return all(getattr(msg, a) == getattr(ref, a) and type(getattr(msg, a)) is
+               type(getattr(ref, a)) for a in _MESSAGE_SLOTS) and msg.equals(ref)
+
+
+_FAST_MESSAGE = _fast_message_ok()
 
 
 class ServerGone(CanOperationError):
@@ -298,7 +329,7 @@ class EmulatorBus(BusABC):
                 self._spec_ok = True
                 self._spec.clear()
                 step = bp.SPEC_ENTRY.size
-                self._spec.extend(bp.SPEC_ENTRY.unpack_from(data, i)
+                self._spec.extend(_ENTRY.unpack_from(data, i)
                                   for i in range(end, len(data) - step + 1, step))
             if self.lockstep and t_ns > self._now_ns:
                 self._now_ns = t_ns
@@ -307,7 +338,7 @@ class EmulatorBus(BusABC):
             if len(self._rx) >= self.rx_queue_len:
                 self._overflow()
                 return
-            self._rx.append((t_ns, flags, data[bp.HEADER_SIZE:end]))
+            self._rx.append((t_ns, flags, *_FRAME_FIELDS.unpack_from(data, bp.HEADER_SIZE)))
             return
         if self.lockstep and t_ns > self._now_ns and kind != bp.REPLY:
             self._now_ns = t_ns
@@ -316,7 +347,7 @@ class EmulatorBus(BusABC):
             step = bp.SPEC_ENTRY.size
             n = (len(data) - bp.HEADER_SIZE) // step
             if n:
-                entries = bp.SPEC_ENTRY.iter_unpack(data[bp.HEADER_SIZE:bp.HEADER_SIZE + n * step])
+                entries = _ENTRY.iter_unpack(data[bp.HEADER_SIZE:bp.HEADER_SIZE + n * step])
                 self._frames_received += n
                 rx = self._rx
                 if len(rx) + n <= self.rx_queue_len:
@@ -412,15 +443,27 @@ class EmulatorBus(BusABC):
         return True
 
     def _message(self, item) -> Message:
-        t_ns, flags, raw = item
-        can_id, dlc = _ID_DLC.unpack_from(raw)
+        """The python-can Message of an rx entry (t_ns, flags, can_id with flags, len, data)."""
+        t_ns, flags, can_id, dlc, data = item
         if dlc > 8:
             dlc = 8
         if not can_id & _ID_FLAGS:
-            # the common case (a data frame, standard ID), per frame: python-can's Message built
-            # with positional arguments, its own field order (about half the cost of keywords)
+            # the common case (a data frame, standard ID), per frame
+            if _FAST_MESSAGE:
+                # what Message(timestamp, can_id, False, False, False, channel, dlc, data,
+                # False, is_rx) gives, its slots stored directly (see _fast_message_ok)
+                msg = _new_message(Message)
+                msg.timestamp = t_ns * 1e-9
+                msg.arbitration_id = can_id
+                msg.is_extended_id = msg.is_remote_frame = msg.is_error_frame = False
+                msg.channel = self.channel
+                msg.is_fd = msg.bitrate_switch = msg.error_state_indicator = False
+                msg.is_rx = not flags & bp.FRAME_OWN
+                msg.data = bytearray(data if dlc == 8 else data[:dlc])
+                msg.dlc = dlc
+                return msg
             return Message(t_ns * 1e-9, can_id, False, False, False, self.channel, dlc,
-                           bytearray(raw[8:8 + dlc]), False, not flags & bp.FRAME_OWN)
+                           bytearray(data[:dlc]), False, not flags & bp.FRAME_OWN)
         is_error = bool(can_id & CAN_ERR_FLAG)
         ext = bool(can_id & CAN_EFF_FLAG)
         rtr = bool(can_id & CAN_RTR_FLAG)
@@ -428,7 +471,7 @@ class EmulatorBus(BusABC):
                        arbitration_id=can_id & (CAN_ERR_MASK if is_error else
                                                 (CAN_EFF_MASK if ext else CAN_SFF_MASK)),
                        is_extended_id=ext, is_remote_frame=rtr, is_error_frame=is_error,
-                       dlc=dlc, data=None if rtr else raw[8:8 + dlc], channel=self.channel,
+                       dlc=dlc, data=None if rtr else data[:dlc], channel=self.channel,
                        is_rx=not (flags & bp.FRAME_OWN), check=False)
 
     # -- python-can API -----------------------------------------------------------------------------
@@ -506,10 +549,10 @@ class EmulatorBus(BusABC):
         deadline = bp.NO_DEADLINE if timeout is None else self._now_ns + max(1, round(timeout * 1e9))
         if self._spec and self._spec[0][0] <= deadline:
             # what the server would deliver next, since this member did nothing but wait
-            t_ns, flags, raw = self._spec.popleft()
+            entry = self._spec.popleft()
             self._spec_used += 1
-            self._now_ns = t_ns
-            return self._message((t_ns, flags, raw))
+            self._now_ns = entry[0]
+            return self._message(entry)
         self._woken = False
         self._out(bp.pack(bp.WAIT, flags=bp.WAIT_ON_FRAME,
                           aux=self._frames_received & 0xFFFFFFFF, time_ns=deadline))

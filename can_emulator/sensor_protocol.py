@@ -180,3 +180,37 @@ def unpack_sensor_fields(can_id: int, data) -> tuple:
     if kind == IMU_ORIENTATION:
         return kind, a * PITCH_SCALE, b * RATE_SCALE, data[4], crc_ok
     return kind, a * ACCEL_SCALE, b * ACCEL_SCALE, data[4], crc_ok
+
+
+def sensor_decoder(can_id: int):
+    """``decode(data) -> (kind, a, b, counter, crc_ok)``: :func:`unpack_sensor_fields` for one
+    frame ID, its layout and the CRC register after its ID bytes looked up once (a reader's
+    per-frame path); the same values, the same ValueError for a wrong length, and for an ID that
+    is not a sensor frame's a decoder that raises that ValueError on every frame."""
+    layout = _LAYOUT.get(can_id)
+    if layout is None:
+        def foreign(data):
+            raise ValueError(f"0x{can_id:x} is not a sensor frame ID")
+        return foreign
+    kind, n = layout
+    t, c0 = _CRC8_TABLE, _ID_CRC[can_id]
+    if kind == ENCODER:
+        unpack, count = _I16.unpack_from, ENCODER_COUNT
+
+        def decode_encoder(data):
+            if len(data) != 4:
+                raise ValueError(f"encoder frame 0x{can_id:x} needs 4 bytes, got {len(data)}")
+            return (kind, unpack(data)[0] * count, None, data[2],
+                    t[t[t[c0 ^ data[0]] ^ data[1]] ^ data[2]] ^ 0xFF == data[3])
+        return decode_encoder
+    unpack_pair = _I16_PAIR.unpack_from
+    sa, sb = (PITCH_SCALE, RATE_SCALE) if kind == IMU_ORIENTATION else (ACCEL_SCALE, ACCEL_SCALE)
+
+    def decode_imu(data):
+        if len(data) != 6:
+            raise ValueError(f"IMU frame 0x{can_id:x} needs 6 bytes, got {len(data)}")
+        a, b = unpack_pair(data)
+        return (kind, a * sa, b * sb, data[4],
+                (t[t[t[t[t[c0 ^ data[0]] ^ data[1]] ^ data[2]] ^ data[3]] ^ data[4]] ^ 0xFF)
+                == data[5])
+    return decode_imu

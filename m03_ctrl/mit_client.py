@@ -69,12 +69,15 @@ class MitClient:
     """MIT-mode client for ``motors`` (:class:`m03_ctrl.config.MotorSpec`, in order)."""
 
     def __init__(self, bus: can.BusABC, motors, reply_id: int = ak.MASTER_ID,
-                 temperature_encoding: str = "raw", stamp_of=None):
+                 temperature_encoding: str = "raw", stamp_of=None, stamp_offset: float = 0.0):
+        """A reply's stamp is ``stamp_of(msg)`` if given, else ``msg.timestamp - stamp_offset``
+        (the same number without a call per frame)."""
         self.bus = bus
         self.motors = list(motors)
         self.reply_id = reply_id
         self.temperature_encoding = temperature_encoding
-        self.stamp_of = stamp_of or (lambda msg: msg.timestamp)
+        self.stamp_of = stamp_of
+        self._stamp_offset = stamp_offset
         self.state = [MotorState(m.name, m.can_id) for m in self.motors]
         self._by_id = {m.can_id: i for i, m in enumerate(self.motors)}
         self.send_errors = 0
@@ -156,7 +159,8 @@ class MitClient:
         else:
             s.q = position
         s._raw_p = position
-        s.stamp = self.stamp_of(msg)
+        s.stamp = (msg.timestamp - self._stamp_offset if self.stamp_of is None
+                   else self.stamp_of(msg))
         s.replies += 1
         s.answered_since_tick = True
         if error:

@@ -126,18 +126,23 @@ class ControllerRun:
         self.bus, self.cfg, self.err = bus, cfg, err
         self.clock = getattr(bus, "clock", None)
         self.bus_clock = self.clock is not None
+        offset = 0.0                                     # frame stamp = msg.timestamp - offset
         if self.clock is None:
             self.clock = WallClock()
             offset = time.time() - time.monotonic()      # python-can stamps are epoch time
-            stamp_of = (lambda msg: msg.timestamp - offset)
-        else:
-            stamp_of = (lambda msg: msg.timestamp)
         self.period, self.duration = period, duration
         self.missing_limit, self.on_fault = missing_limit, on_fault
         self.task_name = task_name
         self.jmap = JointMap(cfg.motors)
-        self.client = MitClient(bus, cfg.motors, cfg.reply_id, cfg.temperature_encoding, stamp_of)
-        self.sensors = SensorReader(cfg.encoders, cfg.imu_ids, stamp_of)
+        self.client = MitClient(bus, cfg.motors, cfg.reply_id, cfg.temperature_encoding,
+                                stamp_offset=offset)
+        self.sensors = SensorReader(cfg.encoders, cfg.imu_ids, stamp_offset=offset)
+        # frames routed by their ID: the motors' replies, each sensor frame (as handing every
+        # frame to the client, then to the sensor reader, would)
+        self._route = self.sensors.handlers()
+        motor, sensor = self.client.handle, self.sensors.handle
+        self._route[cfg.reply_id] = (motor if cfg.reply_id not in self._route else
+                                     (lambda msg: motor(msg) or sensor(msg)))
         self.controller = controller_factory(self.jmap)
         self.estimate_names = (getattr(self.controller, "estimate_names", None)
                                or [f"{m.joint}.e_k1_est" for m in cfg.motors if m.kind == "knee"])
@@ -161,7 +166,7 @@ class ControllerRun:
     # --- helpers ---------------------------------------------------------------------------
     def _drain(self) -> int:
         n = 0
-        recv, motor, sensor = self.bus.recv, self.client.handle, self.sensors.handle
+        recv, route = self.bus.recv, self._route.get
         while True:
             msg = recv(0)
             if msg is None:
@@ -169,8 +174,10 @@ class ControllerRun:
             n += 1
             if not msg.is_rx:                       # our own frame (receive_own_messages)
                 self.own_frames += 1
-            elif not motor(msg) and not sensor(msg):
-                self.unknown_frames += 1
+            else:
+                h = route(msg.arbitration_id)
+                if h is None or not h(msg):
+                    self.unknown_frames += 1
 
     def _state(self) -> RobotState:
         st = self.client.state

@@ -12,9 +12,12 @@ from can_emulator import sensor_protocol as sp
 
 
 class SensorReader:
-    def __init__(self, encoders: dict, imu_ids: tuple[int, int] | None, stamp_of=None):
-        """``encoders``: {name: (can_id, joint or None)}; ``imu_ids``: (orientation, accel) or None."""
-        self.stamp_of = stamp_of or (lambda msg: msg.timestamp)
+    def __init__(self, encoders: dict, imu_ids: tuple[int, int] | None, stamp_of=None,
+                 stamp_offset: float = 0.0):
+        """``encoders``: {name: (can_id, joint or None)}; ``imu_ids``: (orientation, accel) or
+        None. A frame's stamp is ``stamp_of(msg)`` if given, else ``msg.timestamp -
+        stamp_offset`` (the same number, without a call per frame)."""
+        self.stamp_of = stamp_of
         self.encoder_names = list(encoders)
         self._enc_by_id = {cid: name for name, (cid, _j) in encoders.items()}
         self._imu_ids = set(imu_ids or ())
@@ -28,43 +31,60 @@ class SensorReader:
         self.counter_gaps = 0          # frames missing according to the rolling counter
         self.repeats = 0               # frames with the previous frame's counter
         self.malformed = 0
+        # per frame ID its handler: the codec's decoder for that ID and where the values go
+        self._handlers = {cid: self._handler(cid, stamp_offset)
+                          for cid in (*self._enc_by_id, *self._imu_ids)}
+
+    def _handler(self, cid: int, stamp_offset: float):
+        decode = sp.sensor_decoder(cid)
+        last_counter, stamp_of = self._last_counter, self.stamp_of
+        name = self._enc_by_id.get(cid)
+        encoder, encoder_stamp, imu = self.encoder, self.encoder_stamp, self.imu
+        ORIENTATION, ACCEL = sp.IMU_ORIENTATION, sp.IMU_ACCEL
+
+        def handle(msg) -> bool:
+            if msg.is_extended_id or msg.is_error_frame:
+                return False
+            try:
+                kind, a, b, counter, crc_ok = decode(msg.data)
+            except ValueError:
+                self.malformed += 1
+                return True
+            self.frames += 1
+            if not crc_ok:
+                self.crc_errors += 1
+                return True
+            last = last_counter.get(cid)
+            if last is not None:
+                if counter == last:
+                    self.repeats += 1
+                else:
+                    self.counter_gaps += (counter - last - 1) & 0xFF
+            last_counter[cid] = counter
+            stamp = msg.timestamp - stamp_offset if stamp_of is None else stamp_of(msg)
+            if name is not None:
+                encoder[name] = a
+                encoder_stamp[name] = stamp
+            else:
+                if kind == ORIENTATION:
+                    imu["pitch"], imu["pitch_rate"] = a, b
+                elif kind == ACCEL:
+                    imu["ax"], imu["az"] = a, b
+                else:                   # (an encoder's frame under an IMU id of the config)
+                    imu["angle"] = a
+                self.imu_stamp = stamp
+            return True
+        return handle
+
+    def handlers(self) -> dict:
+        """{frame ID: handler(msg) -> bool}: :meth:`handle` for the frames of one ID (for a
+        reader that routes frames by their ID itself)."""
+        return dict(self._handlers)
 
     def handle(self, msg: can.Message) -> bool:
-        cid = msg.arbitration_id
-        if msg.is_extended_id or msg.is_error_frame or (cid not in self._enc_by_id
-                                                        and cid not in self._imu_ids):
-            return False
-        try:
-            kind, a, b, counter, crc_ok = sp.unpack_sensor_fields(cid, msg.data)
-        except ValueError:
-            self.malformed += 1
-            return True
-        self.frames += 1
-        if not crc_ok:
-            self.crc_errors += 1
-            return True
-        last = self._last_counter.get(cid)
-        if last is not None:
-            if counter == last:
-                self.repeats += 1
-            else:
-                self.counter_gaps += (counter - last - 1) & 0xFF
-        self._last_counter[cid] = counter
-        stamp = self.stamp_of(msg)
-        name = self._enc_by_id.get(cid)
-        if name is not None:
-            self.encoder[name] = a
-            self.encoder_stamp[name] = stamp
-        else:
-            imu = self.imu
-            if kind == sp.IMU_ORIENTATION:
-                imu["pitch"], imu["pitch_rate"] = a, b
-            elif kind == sp.IMU_ACCEL:
-                imu["ax"], imu["az"] = a, b
-            else:                       # (an encoder's frame under an IMU id of the config)
-                imu["angle"] = a
-            self.imu_stamp = stamp
-        return True
+        """Take ``msg`` if it is one of the configured sensor frames (True), else False."""
+        h = self._handlers.get(msg.arbitration_id)
+        return False if h is None else h(msg)
 
     def as_dict(self) -> dict:
         return {"frames": self.frames, "crc_errors": self.crc_errors,

@@ -324,6 +324,7 @@ def test_received_message_fields_match_python_cans_own_constructor():
     frame: data and remote frames, standard and extended IDs, error frames, short DLCs, own frames."""
     from can_emulator import bus_protocol as bp
     from can_emulator.can_frame import (CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_FRAME, CAN_RTR_FLAG)
+    from can_emulator.interface import _ENTRY
 
     class Member:
         channel = "m03"
@@ -345,14 +346,18 @@ def test_received_message_fields_match_python_cans_own_constructor():
             dlc = 8
         own = rng.random() < 0.3
         t_ns = rng.randrange(1 << 40)
-        got = EmulatorBus._message(Member(), (t_ns, bp.FRAME_OWN if own else 0,
-                                              CAN_FRAME.pack(can_id, dlc, 0, 0, 0, data)))
+        # the receive queue's entry as the member unpacks it from a WAKE's SPEC_ENTRY record
+        entry = _ENTRY.unpack(bp.SPEC_ENTRY.pack(t_ns, bp.FRAME_OWN if own else 0,
+                                                 CAN_FRAME.pack(can_id, dlc, 0, 0, 0, data)))
+        got = EmulatorBus._message(Member(), entry)
         rtr = "rtr" in kind
         want = can.Message(timestamp=t_ns * 1e-9, arbitration_id=ident, is_extended_id=ext,
                            is_remote_frame=rtr, is_error_frame=kind == "err", dlc=dlc,
                            data=None if rtr else data[:dlc], channel="m03", is_rx=not own)
         for f in fields:
             assert getattr(got, f) == getattr(want, f), (kind, f, getattr(got, f), getattr(want, f))
+            assert type(getattr(got, f)) is type(getattr(want, f)), (kind, f)
+        assert type(got) is can.Message and got.equals(want)
         assert type(got.data) is bytearray
 
 
