@@ -1,10 +1,26 @@
-"""The controller's per-tick CSV log, flushed every tick (a crash loses at most the tick being
-written). Floats are written with ``repr`` (shortest exact round trip), so two lockstep runs
-give byte-identical files; nothing wall-clock-dependent goes in (compute times go to the
-summary JSON)."""
+"""The controller's per-tick CSV log. Floats are written with ``repr`` (shortest exact round
+trip), so two lockstep runs give byte-identical files; nothing wall-clock-dependent goes in
+(compute times go to the summary JSON).
+
+The CSV text is made by a writer process (forked when the log opens; POSIX): each tick the
+controller hands it the row's values in one ``marshal`` record through a pipe (one write per
+tick, a few µs, instead of formatting some hundred floats itself, ~0.1 ms on the co-simulation's
+machine), and the writer formats and appends the rows, flushing whatever it has read. So the
+file grows while the controller runs, a few rows behind at most; the controller's exit waits
+for the writer (every row on disk when the controller has exited); a controller that is killed
+(SIGKILL, no handler runs) still gets every row it handed over written, the writer reading the
+pipe to its end. Where ``os.fork`` is missing (or ``writer="inline"``) the controller formats and
+writes each row itself, flushed every tick: the same bytes.
+"""
 from __future__ import annotations
 
+import marshal
+import os
+import signal
+import sys
+import time
 
+_POLL_S = 0.01               # the writer process looks for new rows this often
 _TEXT_CACHE_MAX = 1 << 16     # entries; the cache starts afresh past this (bounded memory)
 MOTOR_FIELDS = ("q", "dq", "tau", "temp", "err", "age", "p_des", "v_des", "kp", "kd", "t_ff")
 
@@ -60,9 +76,13 @@ class TickLog:
     tick's inputs were read minus tick time: 0 in lockstep), mode (run/safe), event; per motor ``<m>.q .. <m>.t_ff``; per joint
     ``<j>.q_ref, <j>.dq_ref, <j>.q_motor`` (joint angle from the motor angles); per encoder
     ``enc.<e>, enc.<e>.age``; IMU ``imu.pitch, imu.pitch_rate, imu.ax, imu.az, imu.age``; the
-    estimates ``<knee>.e_k1_est`` (the paper's Sec. 3 estimator: issue 9; empty until then)."""
+    estimates ``<knee>.e_k1_est`` (the paper's Sec. 3 estimator: issue 9; empty until then).
 
-    def __init__(self, path, motors, joints, encoders, imu: bool, estimate_names):
+    ``writer``: ``"process"`` (the default where ``os.fork`` exists: see the module docstring)
+    or ``"inline"``."""
+
+    def __init__(self, path, motors, joints, encoders, imu: bool, estimate_names,
+                 writer: str | None = None):
         self.motors, self.joints, self.encoders = list(motors), list(joints), list(encoders)
         self.imu, self.estimate_names = imu, list(estimate_names)
         cols = ["t", "t_loop", "late", "mode", "event"]
@@ -73,6 +93,11 @@ class TickLog:
             cols += ["imu.pitch", "imu.pitch_rate", "imu.ax", "imu.az", "imu.age"]
         cols += list(self.estimate_names)
         self.columns = cols
+        if writer is None:
+            writer = "process" if hasattr(os, "fork") else "inline"
+        if writer not in ("process", "inline"):
+            raise ValueError(f"TickLog writer {writer!r}: 'process' or 'inline'")
+        self.path = path
         self._f = open(path, "w", newline="") if path else None
         if self._f:
             self._f.write(",".join(cols) + "\n")
@@ -80,6 +105,9 @@ class TickLog:
         self.rows = 0
         self._text = _TextCaches({float: _FloatText(), int: _ExactText(), str: _ExactText(),
                                   type(None): _ExactText()})   # (format_row)
+        self._pipe = self._pid = None
+        if self._f and writer == "process":
+            self._start_writer()
 
     def format_row(self, values: list) -> str:
         """The row's text (without the newline): ``_fmt`` of each value, taken from a per-type
@@ -95,6 +123,22 @@ class TickLog:
 
     def write(self, values: list) -> None:
         """One row; values are floats, ints, None (empty) and short strings (mode, event)."""
+        if self._pipe is not None:
+            try:
+                rec = marshal.dumps(values, 2)     # (version 2: no refs, ~3x faster)
+            except ValueError:                  # a value marshal cannot carry: its text
+                rec = marshal.dumps(self.format_row(values), 2)
+            rec = len(rec).to_bytes(4, "little") + rec
+            try:
+                while rec:
+                    rec = rec[os.write(self._pipe, rec):]
+            except OSError as exc:
+                os.close(self._pipe)
+                self._pipe = None
+                raise OSError(exc.errno, f"the log writer of {self.path} is gone "
+                                         f"({self._reap()}; see stderr)") from exc
+            self.rows += 1
+            return
         if self._f is None:
             return
         self._f.write(self.format_row(values) + "\n")
@@ -102,6 +146,107 @@ class TickLog:
         self.rows += 1
 
     def close(self) -> None:
+        """Close the log; with a writer process, wait until it has written every row (an
+        OSError if it failed: its message went to stderr)."""
+        if self._pipe is not None:
+            os.close(self._pipe)
+            self._pipe = None
+            status = self._reap()
+            if status != "exited 0":
+                raise OSError(f"the log writer of {self.path} failed ({status}); see stderr")
         if self._f is not None:
             self._f.close()
             self._f = None
+
+    # --- the writer process ------------------------------------------------------------------
+    def _start_writer(self) -> None:
+        r, w = os.pipe()
+        try:                                    # room for many rows: the writer may lag a little
+            import fcntl
+            fcntl.fcntl(w, getattr(fcntl, "F_SETPIPE_SZ", 1031), 1 << 20)
+        except OSError:
+            pass
+        pid = os.fork()
+        if pid == 0:                            # the writer: never returns
+            code = 1
+            try:
+                os.close(w)
+                code = self._writer_main(r)
+            except BaseException as exc:        # noqa: BLE001 - report, then leave
+                try:
+                    print(f"m03_ctrl: log writer: {self.path}: {type(exc).__name__}: {exc}",
+                          file=sys.stderr, flush=True)
+                except BaseException:           # noqa: BLE001
+                    pass
+            finally:
+                os._exit(code)
+        os.close(r)
+        self._pipe, self._pid = w, pid
+        self._f.close()                         # (the writer has its own copy of the file)
+        self._f = None
+
+    def _writer_main(self, r: int) -> int:
+        """Read length-prefixed marshal records from ``r`` until its end; append their rows."""
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)  # (the controller ends it by closing the pipe)
+        null = os.open(os.devnull, os.O_RDWR)  # stdin, stdout: nothing (stderr: the controller's)
+        os.dup2(null, 0)
+        os.dup2(null, 1)
+        os.close(null)
+        lo = 3                                  # every other descriptor closed (the bus's socket:
+        for fd in sorted({r, self._f.fileno()}):  # the bus sees the controller leave when it does)
+            os.closerange(lo, fd)
+            lo = fd + 1
+        os.closerange(lo, max(os.sysconf("SC_OPEN_MAX"), lo + 1))
+        try:                                    # not on a CPU the controller pinned itself to,
+            if _AFFINITY:                       # nor at its realtime priority
+                os.sched_setaffinity(0, _AFFINITY)
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except (AttributeError, OSError):
+            pass
+        f, fmt, loads = self._f, self.format_row, marshal.loads
+        os.set_blocking(r, False)
+        buf = b""
+        while True:
+            # not blocked in read() but sleeping between polls: a write by the controller then
+            # wakes no process (measured: 2-3 us per row instead of ~30 on a woken reader)
+            try:
+                chunk = os.read(r, 1 << 20)
+            except BlockingIOError:
+                time.sleep(_POLL_S)
+                continue
+            if not chunk:
+                break                           # the controller closed the pipe (or died)
+            buf += chunk
+            lines, pos, n = [], 0, len(buf)
+            while n - pos >= 4:
+                size = int.from_bytes(buf[pos:pos + 4], "little")
+                if n - pos - 4 < size:
+                    break
+                rec = loads(buf[pos + 4:pos + 4 + size])
+                lines.append(rec if type(rec) is str else fmt(rec))
+                pos += 4 + size
+            buf = buf[pos:]
+            if lines:
+                f.write("\n".join(lines) + "\n")
+                f.flush()
+        f.close()                               # (a torn last record of a killed controller: dropped)
+        return 0
+
+    def _reap(self) -> str:
+        if self._pid is None:
+            return "not started"
+        try:
+            _pid, st = os.waitpid(self._pid, 0)
+        except ChildProcessError:
+            return "already reaped"
+        self._pid = None
+        if os.WIFSIGNALED(st):
+            return f"killed by signal {signal.Signals(os.WTERMSIG(st)).name}"
+        return f"exited {os.WEXITSTATUS(st)}"
+
+
+try:
+    _AFFINITY = os.sched_getaffinity(0)         # before the bus may pin the controller (cpu=)
+except (AttributeError, OSError):
+    _AFFINITY = None

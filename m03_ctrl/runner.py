@@ -148,6 +148,8 @@ class ControllerRun:
                                or [f"{m.joint}.e_k1_est" for m in cfg.motors if m.kind == "knee"])
         self.log = TickLog(log_path, [m.name for m in cfg.motors], self.jmap.joints,
                            list(cfg.encoders), cfg.imu_ids is not None, self.estimate_names)
+        self._log_encoders = list(cfg.encoders)
+        self._estimate_keys = [n.replace("_est", "") for n in self.estimate_names]
         self.stop = _Stop()
         self.unknown_frames = 0
         self.own_frames = 0
@@ -206,6 +208,7 @@ class ControllerRun:
     # --- the run ---------------------------------------------------------------------------
     def run(self) -> int:
         self.stop.install()
+        code = EXIT_ERROR
         try:
             code = self._run()
         except KeyboardInterrupt:
@@ -226,7 +229,12 @@ class ControllerRun:
                 pass
         finally:
             self.stop.restore()
-            self.log.close()
+            try:
+                self.log.close()                 # (waits for the log's writer process)
+            except OSError as exc:
+                print(f"m03_ctrl: log: {exc}", file=self.err, flush=True)
+                code = EXIT_ERROR if code == EXIT_OK else code
+                self.reason = f"log: {exc}"
         self.summary = self._summary(code)
         return code
 
@@ -351,21 +359,27 @@ class ControllerRun:
         """One CSV row; ``tk`` the tick's time on the clock, ``now`` when the tick woke (the
         same in lockstep), ``t`` the time since the loop started; ages are ``now`` - stamp."""
         row = [tk, t, round(now - tk, 9), mode, event]
+        put = row.extend
         for s, c in zip(self.client.state, cmds):
-            age = None if s.stamp is None else (now - s.stamp)
-            row += [s.q, s.dq, s.tau, s.temperature, s.error, age, c.p_des, c.v_des, c.kp, c.kd,
-                    c.t_ff]
+            st = s.stamp
+            put((s.q, s.dq, s.tau, s.temperature, s.error, None if st is None else now - st,
+                 c.p_des, c.v_des, c.kp, c.kd, c.t_ff))
+        q_ref, dq_ref, q_motor, nan = out.q_ref.get, out.dq_ref.get, state.joint_q, math.nan
         for j in self.jmap.joints:
-            row += [out.q_ref.get(j, math.nan), out.dq_ref.get(j, math.nan), state.joint_q[j]]
-        for e in self.cfg.encoders:
-            st = self.sensors.encoder_stamp[e]
-            row += [self.sensors.encoder[e], None if st is None else now - st]
+            put((q_ref(j, nan), dq_ref(j, nan), q_motor[j]))
+        sensors = self.sensors
+        if self._log_encoders:
+            enc, enc_stamp = sensors.encoder, sensors.encoder_stamp
+            for e in self._log_encoders:
+                st = enc_stamp[e]
+                put((enc[e], None if st is None else now - st))
         if self.cfg.imu_ids is not None:
-            imu = self.sensors.imu
-            st = self.sensors.imu_stamp
-            row += [imu["pitch"], imu["pitch_rate"], imu["ax"], imu["az"],
-                    None if st is None else now - st]
-        row += [out.estimates.get(n.replace("_est", ""), None) for n in self.estimate_names]
+            imu = sensors.imu
+            st = sensors.imu_stamp
+            put((imu["pitch"], imu["pitch_rate"], imu["ax"], imu["az"],
+                 None if st is None else now - st))
+        estimate = out.estimates.get
+        put([estimate(k) for k in self._estimate_keys])
         self.log.write(row)
 
     def _summary(self, code: int) -> dict:
