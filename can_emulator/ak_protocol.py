@@ -170,7 +170,7 @@ def _encode(x: float, lo: float, hi: float, bits: int, convention: str) -> int:
 # MIT command
 # ---------------------------------------------------------------------------------------------
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class MitCommand:
     """An MIT-mode setpoint: tau = kp (p_des - q) + kd (v_des - dq) + t_ff, in output-side units."""
     p_des: float
@@ -178,6 +178,13 @@ class MitCommand:
     kp: float
     kd: float
     t_ff: float
+
+    def __init__(self, p_des: float, v_des: float, kp: float, kd: float, t_ff: float):
+        # the dataclass's frozen __init__ stores each field through object.__setattr__; its
+        # instance dict directly is the same object at about half the cost (a controller makes
+        # six per period)
+        d = self.__dict__
+        d["p_des"], d["v_des"], d["kp"], d["kd"], d["t_ff"] = p_des, v_des, kp, kd, t_ff
 
 
 def pack_mit_raw(p: int, v: int, kp: int, kd: int, t: int) -> bytes:

@@ -46,21 +46,65 @@ class JointMap:
                      for row in self.A]
         self._inv = [(j, tuple((c, a) for c, a in enumerate(row) if a != 0.0))
                      for j, row in zip(self.joints, self.A_inv)]
+        self._compile_maps()
 
     def to_motor(self, q: dict) -> list[float]:
-        """Motor angles for joint angles {joint: rad}."""
-        return [o + sum(a * q[j] for j, a in row) for row, o in zip(self._fwd, self.offset)]
+        """Motor angles for joint angles {joint: rad}: offset_i + sum_j A_ij q_j."""
+        return self._to_motor(q)
 
     def to_motor_rate(self, dq: dict) -> list[float]:
-        return [sum(a * dq[j] for j, a in row) for row in self._fwd]
+        """Motor speeds for joint speeds: sum_j A_ij dq_j."""
+        return self._to_motor_rate(dq)
 
     def to_joint(self, m: list[float]) -> dict:
-        """Joint angles from motor angles (the motor-side estimate: cable stretch ignored)."""
-        d = [x - o for x, o in zip(m, self.offset)]
-        return {j: sum(a * d[c] for c, a in row) for j, row in self._inv}
+        """Joint angles from motor angles (the motor-side estimate: cable stretch ignored):
+        sum_i A^-1_ji (m_i - offset_i)."""
+        return self._to_joint(m)
 
     def to_joint_rate(self, dm: list[float]) -> dict:
-        return {j: sum(a * dm[c] for c, a in row) for j, row in self._inv}
+        """Joint speeds from motor speeds: sum_i A^-1_ji dm_i."""
+        return self._to_joint_rate(dm)
+
+    def _compile_maps(self) -> None:
+        """The four maps as straight-line functions of this routing's non-zero coefficients
+        (the per-tick path: a handful of multiply-adds each, no loop). Every sum is taken left
+        to right from 0.0 over the row's non-zero terms in column order (what ``sum()`` of
+        the products does, up to Python 3.11; a routing row has one or two terms)."""
+        ns = {"offset": self.offset}
+        n = len(self.joints)
+        for c, j in enumerate(self.joints):
+            ns[f"j{c}"] = j
+        for r, row in enumerate(self.A):
+            for c, a in enumerate(row):
+                ns[f"a{r}_{c}"] = a
+        for r, row in enumerate(self.A_inv):
+            for c, a in enumerate(row):
+                ns[f"b{r}_{c}"] = a
+        for i in range(n):
+            ns[f"o{i}"] = self.offset[i]
+
+        def total(terms):
+            return " + ".join(["0.0", *terms]) if terms else "0"
+        fwd = [total([f"a{r}_{c} * x[j{c}]" for c, a in enumerate(row) if a != 0.0])
+               for r, row in enumerate(self.A)]
+        inv_m = [total([f"b{r}_{c} * d{c}" for c, a in enumerate(row) if a != 0.0])
+                 for r, row in enumerate(self.A_inv)]
+        inv_r = [total([f"b{r}_{c} * x[{c}]" for c, a in enumerate(row) if a != 0.0])
+                 for r, row in enumerate(self.A_inv)]
+        src = "\n".join([
+            "def to_motor(x):",
+            "    return [" + ", ".join(f"o{r} + ({e})" for r, e in enumerate(fwd)) + "]",
+            "def to_motor_rate(x):",
+            "    return [" + ", ".join(fwd) + "]",
+            "def to_joint(x):",
+            *[f"    d{c} = x[{c}] - o{c}" for c in range(n)],
+            "    return {" + ", ".join(f"j{r}: {e}" for r, e in enumerate(inv_m)) + "}",
+            "def to_joint_rate(x):",
+            "    return {" + ", ".join(f"j{r}: {e}" for r, e in enumerate(inv_r)) + "}",
+        ])
+        exec(compile(src, f"<JointMap of {', '.join(self.joints)}>", "exec"), ns)
+        self._to_motor, self._to_motor_rate = ns["to_motor"], ns["to_motor_rate"]
+        self._to_joint, self._to_joint_rate = ns["to_joint"], ns["to_joint_rate"]
 
     def joint_stiffness(self, kp: list[float]) -> list[list[float]]:
         """A^T diag(kp) A: the joint-space stiffness (N m/rad) of motor-side gains kp."""
@@ -144,6 +188,23 @@ class PlanTask(Task):
             return self.plan.eval((t - self.t0) % self.plan.duration)
         return self.plan.eval(t - self.t0)
 
+    def reference_qv(self, t: float) -> tuple[dict, dict]:
+        """({joint: q}, {joint: dq}) of :meth:`reference` (see :func:`reference_qv`)."""
+        if self.periodic:
+            return self.plan.eval_qv((t - self.t0) % self.plan.duration)
+        return self.plan.eval_qv(t - self.t0)
+
+
+def reference_qv(task: Task, t: float) -> tuple[dict, dict]:
+    """The joint angle and velocity references of ``task`` at t as two dicts: the task's own
+    ``reference_qv`` where it has one (the same numbers without the accelerations), else from
+    its ``reference``."""
+    fast = getattr(task, "reference_qv", None)
+    if fast is not None:
+        return fast(t)
+    ref = task.reference(t)
+    return {j: r[0] for j, r in ref.items()}, {j: r[1] for j, r in ref.items()}
+
 
 def squat_task(plan, kinds: dict, repeat: bool = False) -> PlanTask:
     """Stand, down (quintic), hold, up (quintic), stand: every joint moves by
@@ -186,9 +247,7 @@ class JointPdController:
         self.task.start(t, dict(state.joint_q))
 
     def compute(self, t: float, state: RobotState) -> ControlOutput:
-        ref = self.task.reference(t)
-        q_ref = {j: r[0] for j, r in ref.items()}
-        dq_ref = {j: r[1] for j, r in ref.items()}
+        q_ref, dq_ref = reference_qv(self.task, t)
         p = self.jmap.to_motor(q_ref)
         v = self.jmap.to_motor_rate(dq_ref)
         cmds = [MitCommand(pi, vi, kp, kd, 0.0) for pi, vi, kp, kd in zip(p, v, self.kp, self.kd)]
@@ -299,9 +358,7 @@ class PaperController:
         return b.kp * e + self.i_pitch, (b.kd * rate if math.isfinite(rate) else 0.0)
 
     def compute(self, t: float, state: RobotState) -> ControlOutput:
-        ref = self.task.reference(t)
-        q_ref = {j: r[0] for j, r in ref.items()}
-        dq_ref = {j: r[1] for j, r in ref.items()}
+        q_ref, dq_ref = reference_qv(self.task, t)
         est = self.estimator.estimate(state, q_ref)
         e1 = self.estimator.e1
         dhip, dhip_rate = self._balance(t, state)

@@ -73,6 +73,9 @@ class PiecewiseQuintic:
             self.times.append(self.times[-1] + float(duration))
             pose = end
         self.final = pose
+        # per segment (duration, ((joint, coefficients), ...)): eval_qv's per-tick path
+        self._qv = [(float(d), tuple((j, seg[j].c) for j in self.joints))
+                    for (d, _targets), seg in zip(segments, self._segs)]
 
     @property
     def duration(self) -> float:
@@ -85,3 +88,20 @@ class PiecewiseQuintic:
         i = max(0, bisect.bisect_right(self.times, t) - 1)
         seg, t0 = self._segs[i], self.times[i]
         return {j: seg[j].eval(t - t0) for j in self.joints}
+
+    def eval_qv(self, t: float) -> tuple[dict[str, float], dict[str, float]]:
+        """({joint: angle}, {joint: velocity}) at time t: the first two entries of
+        :meth:`eval`'s tuples (the same operations), without the accelerations (a controller's
+        per-tick path)."""
+        if not self._segs or t >= self.duration:
+            return dict(self.final), dict.fromkeys(self.final, 0.0)
+        i = max(0, bisect.bisect_right(self.times, t) - 1)
+        duration, coefs = self._qv[i]
+        t = t - self.times[i]
+        t = 0.0 if 0.0 > t else t               # = min(max(t, 0.0), duration), as Quintic.eval
+        t = duration if duration < t else t
+        q, v = {}, {}
+        for j, (c0, c1, c2, c3, c4, c5) in coefs:
+            q[j] = c0 + t * (c1 + t * (c2 + t * (c3 + t * (c4 + t * c5))))
+            v[j] = c1 + t * (2 * c2 + t * (3 * c3 + t * (4 * c4 + t * 5 * c5)))
+        return q, v
