@@ -224,18 +224,28 @@ def _packer(r: MitRanges, convention: str):
                             _tcc_params(r.kd_min, r.kd_max, KD_BITS),
                             _tcc_params(r.t_min, r.t_max, T_BITS))
     isfinite, count = math.isfinite, _tcc_count
+    tail = (None, 0, 0, 0)     # (kp, kd, t_ff) last packed and their counts: gains and t_ff
+                               # often stay the same from one command to the next
 
     def pack(p_des, v_des, kp, kd, t_ff):
         # float_to_uint_tcc per field on precomputed parameters, then pack_mit_raw, inlined
-        p_des, v_des, kp, kd, t_ff = float(p_des), float(v_des), float(kp), float(kd), float(t_ff)
-        if not (isfinite(p_des) and isfinite(v_des) and isfinite(kp) and isfinite(kd)
-                and isfinite(t_ff)):
+        nonlocal tail
+        p_des, v_des = float(p_des), float(v_des)
+        last = tail                              # (one read: another thread may replace it)
+        if last[0] == (kp, kd, t_ff):            # (only finite values are ever kept there)
+            _, k, d, t = last
+        else:
+            kp, kd, t_ff = float(kp), float(kd), float(t_ff)
+            if not (isfinite(kp) and isfinite(kd) and isfinite(t_ff)):
+                return _pack_mit_command(p_des, v_des, kp, kd, t_ff, r, "tcc")   # (raises)
+            k = count(kp, kp0, kp1, kpr, kpt)
+            d = count(kd, kd0, kd1, kdr, kdt)
+            t = count(t_ff, t0, t1, tr, tt)
+            tail = ((kp, kd, t_ff), k, d, t)
+        if not (isfinite(p_des) and isfinite(v_des)):
             return _pack_mit_command(p_des, v_des, kp, kd, t_ff, r, "tcc")   # (raises)
         p = count(p_des, p0, p1, pr, pt)
         v = count(v_des, v0, v1, vr, vt)
-        k = count(kp, kp0, kp1, kpr, kpt)
-        d = count(kd, kd0, kd1, kdr, kdt)
-        t = count(t_ff, t0, t1, tr, tt)
         return bytes(((p >> 8) & 0xFF, p & 0xFF, (v >> 4) & 0xFF, ((v & 0xF) << 4) | ((k >> 8) & 0xF),
                       k & 0xFF, (d >> 4) & 0xFF, ((d & 0xF) << 4) | ((t >> 8) & 0xF), t & 0xFF))
     return pack

@@ -611,8 +611,23 @@ class EmulatorBus(BusABC):
             raise CanOperationError(f"{self.channel_info} is shut down")
         if self.control_only:
             raise CanOperationError(f"{self.channel_info} is a control-only connection")
-        wire = _wire_frame(msg)
         batched = self._batch and self.lockstep and not (self._spec_ok or self._spec)
+        if (batched and not self._errors and self._state != "bus_off" and
+                self._queued_at_sync + self._tx_sent_since_sync - self._done_hint
+                + self._done_at_sync < self.tx_queue_len and self._lock.acquire(False)):
+            # the hot path of a batching lockstep member (as below: the frame's bytes packed
+            # now, held until its next wait), a standard-ID data frame checked as _wire_frame
+            try:
+                ident, data, dlc = msg.arbitration_id, msg.data, msg.dlc
+                if (not (msg.is_fd or msg.is_error_frame or msg.is_remote_frame
+                         or msg.is_extended_id) and type(ident) is int and type(dlc) is int
+                        and 0 <= dlc <= 8 and len(data) == dlc and 0 <= ident <= CAN_SFF_MASK):
+                    self._txbuf.append(_CAN_FRAME_PACK(ident, dlc, 0, 0, 0, data))
+                    self._tx_sent_since_sync += 1
+                    return
+            finally:
+                self._lock.release()
+        wire = _wire_frame(msg)
         # the lock first: the poll object may not be used by two threads at once (a thread
         # blocked in recv() holds the lock and reads the socket itself). A batching lockstep
         # member has nothing to read here: virtual time stands still while it runs and its

@@ -82,6 +82,10 @@ class MitClient:
         self._by_id = {m.can_id: i for i, m in enumerate(self.motors)}
         self.send_errors = 0
         self._packed: list = [None] * len(self.motors)     # (last command, its bytes) per motor
+        # per motor one Message for its commands, its data replaced in place before each send
+        # (the bus copies a frame's bytes when it is sent; python-can's interfaces do)
+        self._cmd_msgs = [can.Message(0.0, m.can_id, False, False, False, None, None,
+                                      bytearray(8)) for m in self.motors]
         # per motor: the codec with its scales computed once (the per-frame paths)
         self._pack = [ak.mit_command_packer(m.ranges) for m in self.motors]
         self._decode = [ak.mit_reply_decoder(m.ranges, temperature_encoding) for m in self.motors]
@@ -100,7 +104,9 @@ class MitClient:
         CAN interface's default queue of 10 holds."""
         # (python-can's own positional order: timestamp, arbitration_id, is_extended_id,
         # is_remote_frame, is_error_frame, channel, dlc, data; dlc from the data)
-        msg = can.Message(0.0, can_id, False, False, False, None, None, data)
+        return self._send_msg(can.Message(0.0, can_id, False, False, False, None, None, data), pace)
+
+    def _send_msg(self, msg: can.Message, pace=None) -> bool:
         waits = 0
         while True:
             try:
@@ -121,13 +127,19 @@ class MitClient:
                 and t0 <= t <= t1):
             self.state[i].clamped += 1
         last = self._packed[i]
-        if last is not None and (last[0] is cmd or last[0] == cmd):   # held setpoints: packed once
+        values = (p, v, kp, kd, t)
+        if last is not None and last[0] == values:        # held setpoints: packed once
             data = last[1]
         else:
             data = self._pack[i](p, v, kp, kd, t)
-            self._packed[i] = (cmd, data)
+            self._packed[i] = (values, data)
         self.state[i].commanded = True
-        return self._send(self.motors[i].can_id, data, pace)
+        msg = self._cmd_msgs[i]
+        if len(data) == 8:
+            msg.data[:] = data
+        else:                                   # (a codec giving another length: a new frame)
+            return self._send(self.motors[i].can_id, data, pace)
+        return self._send_msg(msg, pace)
 
     def send_special(self, i: int, kind: ak.Special, pace=None) -> bool:
         return self._send(self.motors[i].can_id, ak.special_frame(kind), pace)

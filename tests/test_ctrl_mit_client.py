@@ -3,6 +3,7 @@
 16-bit range, missed periods, faults, clamping, sensor CRC/counter errors."""
 from __future__ import annotations
 
+import copy
 import can
 import pytest
 
@@ -21,7 +22,7 @@ class FakeBus:
         self.sent: list[can.Message] = []
 
     def send(self, msg, timeout=None):
-        self.sent.append(msg)
+        self.sent.append(copy.deepcopy(msg))   # (a bus takes the frame's bytes as they are now)
 
 
 def motors():
@@ -195,7 +196,7 @@ class QueueBus:
             self.refused += 1
             raise can.CanOperationError("Failed to transmit: [Errno 105] No buffer space available",
                                         error_code=105)
-        self.queue.append(msg)
+        self.queue.append(copy.deepcopy(msg))   # (a bus takes the frame's bytes as they are now)
 
     def carry(self):
         n = int(round((self.clock.t - self._t) * 1000 * self.per_ms))

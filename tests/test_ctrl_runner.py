@@ -3,6 +3,7 @@ absolute grid under late ticks (realtime), an internal error (FD still sent, log
 a bus that fails (exit 1)."""
 from __future__ import annotations
 
+import copy
 import csv
 import math
 import io
@@ -41,7 +42,7 @@ class MotorBus:
     def send(self, msg, timeout=None):
         if self.fail_after is not None and len(self.sent) >= self.fail_after:
             raise can.CanOperationError("bus gone")
-        self.sent.append(msg)
+        self.sent.append(copy.deepcopy(msg))   # (a bus takes the frame's bytes as they are now)
         if msg.arbitration_id in self.ids:
             self.rx.append(can.Message(arbitration_id=0, is_extended_id=False,
                                        timestamp=self.clock.now(),
