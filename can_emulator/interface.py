@@ -201,6 +201,7 @@ class EmulatorBus(BusABC):
         self._txbuf: list[bytes] = []    # lockstep: can_frames sent since the last wait (they
                                          # go to the server with the next WAIT: WAIT_SENDS)
         self._batch = bool(batch_sends)
+        self._log_recv = log.isEnabledFor(self.RECV_LOGGING_LEVEL)
         self._recv_own = bool(receive_own_messages)
         if not 0 <= busy_poll_us <= 1e6:
             raise ValueError(f"busy_poll_us {busy_poll_us!r}: 0 .. 1e6 microseconds")
@@ -343,7 +344,10 @@ class EmulatorBus(BusABC):
         if self.lockstep and t_ns > self._now_ns and kind != bp.REPLY:
             self._now_ns = t_ns
         if kind == bp.WAKE:
-            # (lockstep, version 2) the frames delivered while this member slept come with it
+            # (lockstep, version 2) the frames delivered while this member slept come with it;
+            # whether recv logs each frame (python-can's level-9 "Received" line) is looked up
+            # here, once per wake-up, not per frame
+            self._log_recv = log.isEnabledFor(self.RECV_LOGGING_LEVEL)
             step = bp.SPEC_ENTRY.size
             n = (len(data) - bp.HEADER_SIZE) // step
             if n:
@@ -486,11 +490,27 @@ class EmulatorBus(BusABC):
             # the lockstep hot path (a controller draining what its wake-up brought): as
             # _recv_lockstep, which hands out held frames without reading the socket
             try:
-                msg = self._message(rx.popleft()) if rx else None
+                if not rx:
+                    msg = None
+                else:
+                    entry = rx.popleft()
+                    t_ns, flags, can_id, dlc, data = entry
+                    if can_id & _ID_FLAGS or dlc > 8 or not _FAST_MESSAGE:
+                        msg = self._message(entry)
+                    else:                   # _message's fast path, inlined (the usual frame)
+                        msg = _new_message(Message)
+                        msg.timestamp = t_ns * 1e-9
+                        msg.arbitration_id = can_id
+                        msg.is_extended_id = msg.is_remote_frame = msg.is_error_frame = False
+                        msg.channel = self.channel
+                        msg.is_fd = msg.bitrate_switch = msg.error_state_indicator = False
+                        msg.is_rx = not flags & bp.FRAME_OWN
+                        msg.data = bytearray(data if dlc == 8 else data[:dlc])
+                        msg.dlc = dlc
             finally:
                 self._lock.release()
             if msg is not None:
-                if log.isEnabledFor(self.RECV_LOGGING_LEVEL):   # (log.log's own test, one call less)
+                if self._log_recv:          # (python-can's "Received" debug line; see _dispatch)
                     log.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
                 return msg
         msg, _ = self._recv_internal(timeout)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import operator
 import signal
 import sys
 import threading
@@ -45,6 +46,9 @@ EXIT_CODES = {
     128 + signal.SIGINT: "stopped by SIGINT after exiting motor mode",
     128 + signal.SIGTERM: "stopped by SIGTERM after exiting motor mode",
 }
+
+
+_Q, _DQ, _TAU = (operator.attrgetter(a) for a in ("q", "dq", "tau"))
 
 
 class WallClock:
@@ -183,9 +187,9 @@ class ControllerRun:
 
     def _state(self) -> RobotState:
         st = self.client.state
-        q = [s.q for s in st]
-        dq = [s.dq for s in st]
-        return RobotState(q, dq, [s.tau for s in st], self.jmap.to_joint(q),
+        q = list(map(_Q, st))
+        dq = list(map(_DQ, st))
+        return RobotState(q, dq, list(map(_TAU, st)), self.jmap.to_joint(q),
                           self.jmap.to_joint_rate(dq), dict(self.sensors.encoder),
                           dict(self.sensors.imu))
 

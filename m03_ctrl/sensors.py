@@ -36,13 +36,17 @@ class SensorReader:
                           for cid in (*self._enc_by_id, *self._imu_ids)}
 
     def _handler(self, cid: int, stamp_offset: float):
+        """The handler of frame ID ``cid``: decode (the codec's decoder for that ID), count,
+        keep the value and its stamp."""
         decode = sp.sensor_decoder(cid)
         last_counter, stamp_of = self._last_counter, self.stamp_of
         name = self._enc_by_id.get(cid)
         encoder, encoder_stamp, imu = self.encoder, self.encoder_stamp, self.imu
         ORIENTATION, ACCEL = sp.IMU_ORIENTATION, sp.IMU_ACCEL
+        last = None                     # this ID's previous counter (also in _last_counter)
 
         def handle(msg) -> bool:
+            nonlocal last
             if msg.is_extended_id or msg.is_error_frame:
                 return False
             try:
@@ -54,13 +58,12 @@ class SensorReader:
             if not crc_ok:
                 self.crc_errors += 1
                 return True
-            last = last_counter.get(cid)
             if last is not None:
                 if counter == last:
                     self.repeats += 1
                 else:
                     self.counter_gaps += (counter - last - 1) & 0xFF
-            last_counter[cid] = counter
+            last = last_counter[cid] = counter
             stamp = msg.timestamp - stamp_offset if stamp_of is None else stamp_of(msg)
             if name is not None:
                 encoder[name] = a
