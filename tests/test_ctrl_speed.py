@@ -1,0 +1,401 @@
+"""The controller's fast paths give what the plain definitions give: python-can Messages built by
+the plugin's slot stores, the per-ID sensor decoder, the MIT packer's cached gains, a reused
+command Message, JointMap's compiled maps, the quintic plan's angle/speed evaluation, the log's
+writer process — and the whole controller, on a fixed input sequence, the same log and frames as
+before this work (digests of commit 07b3794's output, below)."""
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import random
+import signal
+import struct
+import sys
+import tempfile
+from collections import deque
+from pathlib import Path
+
+import can
+import pytest
+
+from can_emulator import ak_protocol as ak
+from can_emulator import interface as itf
+from can_emulator import sensor_protocol as sp
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+
+# --- the plugin's Message construction ----------------------------------------------------------
+
+def test_the_fast_message_guard_accepts_the_installed_python_can_and_refuses_another_layout(
+        monkeypatch):
+    assert itf._fast_message_ok(), f"python-can {can.__version__}: fast path off"
+
+    class Wider(can.Message):        # a python-can whose Message has a slot more
+        __slots__ = ("extra",)
+    monkeypatch.setattr(itf, "Message", Wider)
+    assert not itf._fast_message_ok()
+
+
+def test_received_messages_equal_constructed_ones_on_a_lockstep_bus():
+    """Frames through a real server: every field (value and type) as python-can's keyword
+    constructor gives it, for every DLC and for remote and extended frames."""
+    from can_bus_helpers import bus_server, run_members
+    rng = random.Random(3)
+    sent = []
+    for k in range(60):
+        dlc = k % 9
+        ext = k % 7 == 3
+        rtr = k % 11 == 5
+        ident = rng.randrange(1 << 29) if ext else rng.randrange(1 << 11)
+        sent.append(can.Message(arbitration_id=ident, is_extended_id=ext, is_remote_frame=rtr,
+                                dlc=dlc, data=None if rtr else bytes(rng.randrange(256)
+                                                                     for _ in range(dlc))))
+    def sender(bus):
+        for k in range(0, len(sent), 8):     # (a transmit queue of 10)
+            for m in sent[k:k + 8]:
+                bus.send(m)
+            bus.clock.sleep(0.002)
+
+    def receiver(bus):
+        return [bus.recv(1.0) for _ in sent]
+    with bus_server("lockstep", start_members=2) as srv:
+        _, got = run_members(srv, (sender, {"batch_sends": True}), (receiver, {}))
+    fields = [f for f in can.Message.__slots__ if f != "__weakref__"]
+    for g, m in zip(got, sent):
+        want = can.Message(timestamp=g.timestamp, arbitration_id=m.arbitration_id,
+                           is_extended_id=m.is_extended_id, is_remote_frame=m.is_remote_frame,
+                           dlc=m.dlc, data=None if m.is_remote_frame else m.data,
+                           channel=g.channel, is_rx=True)
+        assert type(g) is can.Message
+        for f in fields:
+            assert getattr(g, f) == getattr(want, f) and type(getattr(g, f)) is type(
+                getattr(want, f)), f
+
+
+def test_a_reused_message_sent_twice_with_new_data_gives_two_frames():
+    """The controller reuses one Message per motor and replaces its data in place: the plugin
+    takes the bytes at send(), batched or not."""
+    from can_bus_helpers import bus_server, run_members
+
+    def sender(bus):
+        msg = can.Message(arbitration_id=5, is_extended_id=False, data=bytes(8))
+        for k in range(3):
+            msg.data[:] = bytes([k + 1] * 8)
+            bus.send(msg)
+        msg.data[:] = bytes([9] * 8)          # after the last send: must not leak out
+        bus.clock.sleep(0.01)
+
+    def receiver(bus):
+        return [bytes(bus.recv(1.0).data) for _ in range(3)]
+    for batch in (True, False):
+        with bus_server("lockstep", start_members=2) as srv:
+            _, got = run_members(srv, (sender, {"batch_sends": batch}), (receiver, {}))
+        assert got == [bytes([k + 1] * 8) for k in range(3)], batch
+
+
+# --- codecs -------------------------------------------------------------------------------------
+
+def test_the_per_id_sensor_decoder_equals_unpack_sensor_fields():
+    rng = random.Random(17)
+    ids = [*sp.ENCODER_IDS.values(), sp.IMU_ORIENTATION_ID, sp.IMU_ACCEL_ID]
+    dec = {cid: sp.sensor_decoder(cid) for cid in ids + [0x300]}
+    for _ in range(4000):
+        cid = rng.choice(ids + [0x300])
+        n = rng.choice([4, 6, 6, 4, 3, 8, 0])
+        body = bytes(rng.randrange(256) for _ in range(max(n - 1, 0)))
+        data = bytearray(body + (bytes((sp.crc8_sae_j1850(struct.pack("<H", cid) + body),))
+                                 if n and rng.random() < 0.5 else bytes((rng.randrange(256),) * (n > 0))))
+        try:
+            want = sp.unpack_sensor_fields(cid, data)
+        except ValueError as exc:
+            with pytest.raises(ValueError, match=str(exc).split(" got")[0].replace("(", r"\(")):
+                dec[cid](data)
+            continue
+        assert dec[cid](data) == want
+
+
+def test_the_mit_packer_with_held_gains_equals_the_reference_encoder():
+    """Commands whose gains and t_ff repeat (the packer keeps their counts), change, are ints,
+    -0.0, out of range; a non-finite value raises whatever was cached."""
+    rng = random.Random(23)
+    for r in (ak.MIT_RANGES["AK80-9"], ak.MitRanges("hip", -12.5, 12.5, -50, 50, 0, 500, 0, 5, -83, 83)):
+        pack = ak._packer(r, "tcc")          # (fresh cache state per ranges is not assumed)
+        gains = [(30.0, 1.0, 0.0), (30, 1, 0), (0.0, -0.0, -0.0), (600.0, 7.0, 99.0),
+                 (12.5, 0.25, -3.0)]
+        for _ in range(3000):
+            kp, kd, t = rng.choice(gains) if rng.random() < 0.8 else (
+                rng.uniform(-10, 600), rng.uniform(-1, 6), rng.uniform(-30, 30))
+            p, v = rng.uniform(-15, 15), rng.uniform(-60, 60)
+            want = ak.pack_mit_raw(*(ak.float_to_uint_tcc(float(x), lo, hi, bits) for x, lo, hi, bits in (
+                (p, r.p_min, r.p_max, ak.P_BITS), (v, r.v_min, r.v_max, ak.V_BITS),
+                (kp, r.kp_min, r.kp_max, ak.KP_BITS), (kd, r.kd_min, r.kd_max, ak.KD_BITS),
+                (t, r.t_min, r.t_max, ak.T_BITS))))
+            assert pack(p, v, kp, kd, t) == want
+        pack(0.1, 0.0, 30.0, 1.0, 0.0)
+        for bad in ((math.nan, 0.0, 30.0, 1.0, 0.0), (0.0, math.inf, 30.0, 1.0, 0.0),
+                    (0.0, 0.0, math.nan, 1.0, 0.0)):
+            with pytest.raises(ValueError):
+                pack(*bad)
+
+
+def test_mit_command_is_still_a_frozen_dataclass():
+    import dataclasses
+    c = ak.MitCommand(0.1, 0.2, 30.0, 1.0, 0.0)
+    assert c == ak.MitCommand(0.1, 0.2, 30.0, 1.0, 0.0) and hash(c) == hash(
+        ak.MitCommand(0.1, 0.2, 30.0, 1.0, 0.0))
+    assert dataclasses.replace(c, kp=5.0).kp == 5.0 and repr(c).startswith("MitCommand(p_des=0.1")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        c.kp = 1.0
+    assert [f.name for f in dataclasses.fields(c)] == ["p_des", "v_des", "kp", "kd", "t_ff"]
+
+
+# --- control --------------------------------------------------------------------------------------
+
+def _routing(rng):
+    from m03_ctrl.config import MotorSpec
+    joints = [f"j{i}" for i in range(6)]
+    motors = []
+    for i, j in enumerate(joints):
+        coupling = ((joints[i - 1], rng.choice([1.0, -0.5, 2.0])),) if i % 3 == 2 else ()
+        motors.append(MotorSpec(f"m{i}", i + 1, "knee", ak.MIT_RANGES["AK80-9"], j,
+                                ratio=rng.choice([1.0, 3.0, 9.0]), sign=rng.choice([1.0, -1.0]),
+                                offset=rng.choice([0.0, 0.25, -1.5]), coupling=coupling))
+    return motors
+
+
+def test_the_compiled_joint_maps_equal_the_matrix_sums():
+    """Each map against its definition, sum() over the non-zero terms of A (A^-1) in column
+    order, bit for bit; M03's routing and random ones with couplings, signs and offsets."""
+    from m03_ctrl.config import load_config
+    from m03_ctrl.control import JointMap
+    rng = random.Random(5)
+    for motors in [load_config("m03").motors] + [_routing(rng) for _ in range(20)]:
+        jm = JointMap(motors)
+        for _ in range(50):
+            q = {j: rng.uniform(-2, 2) for j in jm.joints}
+            m = [rng.uniform(-5, 5) for _ in jm.joints]
+            assert jm.to_motor(q) == [o + sum(a * q[j] for j, a in row)
+                                      for row, o in zip(jm._fwd, jm.offset)]
+            assert jm.to_motor_rate(q) == [sum(a * q[j] for j, a in row) for row in jm._fwd]
+            d = [x - o for x, o in zip(m, jm.offset)]
+            assert jm.to_joint(m) == {j: sum(a * d[c] for c, a in row) for j, row in jm._inv}
+            assert jm.to_joint_rate(m) == {j: sum(a * m[c] for c, a in row) for j, row in jm._inv}
+            assert all(math.copysign(1, x) == math.copysign(1, y) for x, y in
+                       zip(jm.to_motor_rate({j: -0.0 for j in jm.joints}),
+                           [sum(a * -0.0 for _j, a in row) for row in jm._fwd]))
+
+
+def test_the_plans_angle_and_speed_evaluation_equals_eval():
+    from m03_ctrl.trajectory import PiecewiseQuintic
+    rng = random.Random(9)
+    for _ in range(20):
+        start = {f"j{i}": rng.uniform(-1, 1) for i in range(6)}
+        segs = [(rng.uniform(0.1, 2.0), {j: rng.uniform(-1, 1) for j in start
+                                         if rng.random() < 0.7}) for _ in range(rng.randrange(0, 5))]
+        plan = PiecewiseQuintic(start, segs)
+        for t in [-1.0, -0.0, 0.0, plan.duration, plan.duration + 1] + [
+                rng.uniform(-0.5, plan.duration + 0.5) for _ in range(300)] + list(plan.times):
+            full = plan.eval(t)
+            q, v = plan.eval_qv(t)
+            assert q == {j: x[0] for j, x in full.items()} and v == {j: x[1] for j, x in full.items()}
+
+
+# --- the log --------------------------------------------------------------------------------------
+
+def _rows(rng, n):
+    class Odd:                           # a value marshal cannot carry: written by its repr
+        def __repr__(self):
+            return "Odd(1, 2)"
+    out = []
+    for k in range(n):
+        row = [k * 0.005, rng.random(), None, "run" if k % 7 else "safe",
+               'a "quoted", event' if k % 13 == 0 else "", 25, 0, True, -0.0, math.nan,
+               math.inf, 10 ** 20]
+        row += [rng.choice([0.1, 0.25, 1 / 3]) for _ in range(20)] + [rng.random() for _ in range(30)]
+        if k == 17:
+            row.append(Odd())
+        out.append(row)
+    return out
+
+
+def test_the_writer_process_writes_what_the_inline_writer_writes(tmp_path):
+    from m03_ctrl.log import TickLog
+    rows = _rows(random.Random(2), 400)
+    texts = []
+    for writer in ("inline", "process"):
+        path = tmp_path / f"{writer}.csv"
+        log = TickLog(path, ["m"], ["j"], ["e"], True, ["j.e_k1_est"], writer=writer)
+        for r in rows:
+            log.write(r)
+        log.close()
+        assert log.rows == len(rows)
+        texts.append(path.read_bytes())
+    assert texts[0] == texts[1]
+    assert texts[0].count(b"\n") == len(rows) + 1 and b'"a ""quoted"", event"' in texts[0]
+
+
+def test_a_killed_process_keeps_every_row_it_handed_to_the_writer(tmp_path):
+    """SIGKILL of the writing process right after its rows: the writer, reading the pipe to its
+    end, still writes them all (a process forked here stands for the controller)."""
+    from m03_ctrl.log import TickLog
+    path = tmp_path / "k.csv"
+    rows = _rows(random.Random(4), 300)
+    pid = os.fork()
+    if pid == 0:
+        try:
+            log = TickLog(path, ["m"], ["j"], ["e"], True, ["j.e_k1_est"], writer="process")
+            for r in rows:
+                log.write(r)
+        finally:
+            os.kill(os.getpid(), signal.SIGKILL)
+    _, st = os.waitpid(pid, 0)
+    assert os.WIFSIGNALED(st) and os.WTERMSIG(st) == signal.SIGKILL
+    ref = tmp_path / "ref.csv"
+    log = TickLog(ref, ["m"], ["j"], ["e"], True, ["j.e_k1_est"], writer="inline")
+    for r in rows:
+        log.write(r)
+    log.close()
+    import time
+    deadline = time.monotonic() + 30
+    while path.read_bytes() != ref.read_bytes() and time.monotonic() < deadline:
+        time.sleep(0.02)                 # (the writer finishes on its own after the kill)
+    assert path.read_bytes() == ref.read_bytes()
+
+
+def test_a_writer_that_fails_is_a_clear_error(tmp_path):
+    from m03_ctrl.log import TickLog
+    log = TickLog(tmp_path / "w.csv", ["m"], ["j"], [], False, [], writer="process")
+    os.kill(log._pid, signal.SIGKILL)
+    with pytest.raises(OSError, match="log writer .* (gone|failed)"):
+        for r in _rows(random.Random(1), 20000):     # (fills the pipe if it has not broken)
+            log.write(r)
+        log.close()
+    log.close()                          # (closing again: nothing left to report)
+
+
+# --- the whole controller on a fixed input sequence -----------------------------------------------
+
+class ScriptBus(can.BusABC):
+    """Replies of six motors every 5 ms, four encoders and the IMU every 2 ms, on a bus clock,
+    whatever the controller sends (recorded); a CRC error, a counter gap and a malformed reply
+    on the way, and a motor fault at 1.2 s for the fault run."""
+
+    def __init__(self, fault: bool):
+        from m03_ctrl.config import load_config
+        cfg = load_config("m03")
+        frames = []
+        rng = random.Random(31)
+        for k in range(1, 400):          # 2 s of traffic at 5 ms
+            t = k * 0.005
+            for i, m in enumerate(cfg.motors):
+                q = 0.2 * (i - 2.5) + 0.05 * math.sin(3.0 * t + i) + rng.uniform(-1e-3, 1e-3)
+                err = 2 if fault and i == 1 and t >= 1.2 else 0
+                data = ak.pack_mit_reply(m.can_id, q, 0.4 * math.cos(3.0 * t + i),
+                                         1.5 * math.sin(2.0 * t) + i, m.ranges, error=err)
+                if k == 150 and i == 3:
+                    data = data[:5]      # malformed
+                frames.append((t - 0.004 + 1.2e-4 * i, 0, data))
+        for k in range(1, 1000):
+            t = k * 0.002 + 3e-5
+            for n, (name, cid) in enumerate(sp.ENCODER_IDS.items()):
+                data = sp.pack_encoder(cid, 0.3 * math.sin(t + n), k)
+                if k == 300 and n == 1:
+                    data = data[:3] + bytes((data[3] ^ 1,))   # CRC error
+                if not (k == 400 and n == 2):                  # counter gap
+                    frames.append((t + 1e-5 * n, cid, data))
+            frames.append((t + 5e-5, sp.IMU_ORIENTATION_ID,
+                           sp.pack_imu_orientation(0.02 * math.sin(t), 0.01 * math.cos(t), k)))
+            frames.append((t + 6e-5, sp.IMU_ACCEL_ID, sp.pack_imu_accel(0.1, 9.81, k)))
+        frames.sort(key=lambda f: f[0])
+        self.frames = deque(frames)
+        self.rx = deque()
+        self.now = 0.0
+        self.sent = []
+        bus = self
+
+        class Clock:
+            def now(self):
+                return bus.now
+
+            def sleep(self, s):
+                if s > 0:
+                    bus.now += s
+                    while bus.frames and bus.frames[0][0] <= bus.now:
+                        bus.rx.append(bus.frames.popleft())
+        self.clock = Clock()
+        super().__init__(channel="script")
+
+    def _recv_internal(self, timeout):
+        if self.rx:
+            t, cid, data = self.rx.popleft()
+            return can.Message(timestamp=t, arbitration_id=cid, is_extended_id=False,
+                               data=data), True
+        return None, True
+
+    def send(self, msg, timeout=None):
+        self.sent.append((round(self.now, 9), msg.arbitration_id, bytes(msg.data)))
+
+
+def run_script(controller: str, task: str = "squat", fault: bool = False, checks=None) -> str:
+    """SHA-256 of the controller's CSV log and the frames it sent for the fixed sequence
+    (``checks``: a dict that gets the exit code, the log's text and the summary)."""
+    from m03_ctrl.config import load_config
+    from m03_ctrl.control import CONTROLLERS, JointMap, hold_task, squat_task
+    from m03_ctrl.runner import ControllerRun
+    cfg = load_config("m03")
+    kinds = {m.joint: m.kind for m in cfg.motors}
+    if task == "squat":
+        plan, gains = squat_task(cfg.squat, kinds), cfg.gains["squat"]
+    else:
+        plan, gains = hold_task({j: 0.1 for j in kinds}, 0.5), cfg.gains["hold"]
+    cls = CONTROLLERS[controller]
+    factory = ((lambda jm: cls(jm, plan, gains, cfg)) if getattr(cls, "needs_config", False)
+               else (lambda jm: cls(jm, plan, gains)))
+    JointMap(cfg.motors)
+    bus = ScriptBus(fault)
+    with tempfile.TemporaryDirectory() as d:
+        log = Path(d) / "c.csv"
+        run = ControllerRun(bus, cfg, factory, task, 1.8, cfg.period, 10, "safe", str(log),
+                            err=open(os.devnull, "w"))
+        code = run.run()
+        bus.shutdown()
+        text = log.read_bytes()
+    if checks is not None:
+        checks.update(code=code, text=text.decode(), summary=run.summary, sent=bus.sent)
+    h = hashlib.sha256(text)
+    h.update(repr((code, bus.sent)).encode())
+    return h.hexdigest()
+
+
+# SHA-256 of run_script's log and frames, computed with the code of commit 07b3794 (before the
+# controller's fast paths: `python tests/test_ctrl_speed.py` prints them for the code at hand)
+GOLDEN = {
+    ("pd", "squat", False): "8cc240df6ecac0c0eb3eefb01e4e234a9a0a8cd6a064697a097b6d84caa0b495",
+    ("paper_pd", "squat", False): "ff15c20fb4613d511b7247e09bb84fd49396e486d807b957f92da47b41cd1580",
+    ("virtual_leg", "squat", False): "a1b1b268b2b696c35ee78bb15adeeec88edc83d63d92e7be8421b2dd7c2b5027",
+    ("pd", "hold", False): "1857ab391d6b4811a8ec8ab145c3090b4a317b598acf23942c6599cca2446ead",
+    ("virtual_leg", "squat", True): "686551840976c2e63e6b1016495219df12e3adc2fcf375c1d7b37ce4a486187e",
+}
+
+
+@pytest.mark.parametrize("case", list(GOLDEN))
+def test_the_controller_gives_the_logs_and_frames_of_the_code_before_its_fast_paths(case):
+    got = {}
+    assert run_script(*case, checks=got) == GOLDEN[case]
+    # (what the digest covers: a run through the plan, the counters' paths, the safe action)
+    s, rows = got["summary"], got["text"].splitlines()
+    assert len(rows) > 300 and len(got["sent"]) > 6 * 300
+    assert s["sensors"]["crc_errors"] == 1 and s["sensors"]["counter_gaps"] == 2   # (+ the dropped one)
+    assert s["motors"]["hip_r"]["malformed_replies"] == 1
+    if case[2]:
+        assert got["code"] == 5 and any(",safe," in r for r in rows)
+    else:
+        assert got["code"] == 0 and not any(",safe," in r for r in rows)
+
+
+if __name__ == "__main__":
+    for case in GOLDEN:
+        print(f"    {case!r}: {run_script(*case)!r},")
