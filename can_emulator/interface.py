@@ -560,6 +560,12 @@ class EmulatorBus(BusABC):
             # while this member runs, virtual time stands still: nothing newer than what it
             # already holds can reach it, so no socket read is needed to keep the order
             return self._message(self._rx.popleft())
+        if timeout is not None and timeout <= 0 and self._batch and not (self._spec_ok
+                                                                         or self._spec):
+            # a batching member polling (recv(0)) with nothing held: nothing can be in its
+            # socket either (as in send: since its wake-up it has sent nothing to the server,
+            # and virtual time stands still while it runs), so no poll() system call
+            return None
         if not self._spec:
             self._drain()  # (while it consumes lookahead frames nothing else can be sent to it)
         if self._rx:

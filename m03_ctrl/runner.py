@@ -17,6 +17,7 @@ Safety (documented in m03_ctrl/README.md):
 """
 from __future__ import annotations
 
+import gc
 import json
 import math
 import operator
@@ -263,6 +264,7 @@ class ControllerRun:
         mode, code, safe_end = "run", EXIT_OK, None
         self.reason = "duration reached"
         period = self.period
+        gc.freeze()     # what start-up made lives to the end: not scanned again by the collector
         cpu0 = time.process_time()
         try:
             code = self._loop(t0, mode, code, safe_end, period)
