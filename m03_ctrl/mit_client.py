@@ -3,7 +3,9 @@
 
 - Commands: 8-byte MIT frames to arbitration ID = motor ID, packed with each motor's own
   :class:`~can_emulator.ak_protocol.MitRanges` (TCC's clamping encoder); a value outside the
-  range is clamped by the encoder and counted (``clamped``).
+  range is clamped by the encoder and counted (``clamped``). One ``can.Message`` per motor
+  carries its commands, its data replaced in place before each ``send`` (a bus takes the
+  frame's bytes at ``send``, as python-can's interfaces do).
 - Replies: accepted on ``reply_id`` (0, BK's master ID) and matched on ``data[0]`` = motor ID, as
   TMotorCANControl does; 8-byte (with temperature and error) and 6-byte (legacy) replies. The
   position field wraps past the range (the firmware keeps the low 16 bits): the client unwraps

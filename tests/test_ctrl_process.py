@@ -443,8 +443,9 @@ def test_reply_variants_end_to_end(tmp_path, node_kw, config_line, temp):
 
 
 def test_a_killed_controller_leaves_a_complete_log_and_the_watchdogs_make_the_motors_limp(tmp_path):
-    """SIGKILL (no handler can run): every row written so far is complete on disk (flushed per
-    tick), and the motors, no longer commanded, go limp by their own CAN watchdog."""
+    """SIGKILL (no handler can run): every row written so far is complete on disk (each handed
+    to the log's writer process as it is made), and the motors, no longer commanded, go limp by
+    their own CAN watchdog."""
     log = tmp_path / "kill.csv"
     nodes, plants = m03_nodes()
 
