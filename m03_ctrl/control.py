@@ -189,7 +189,10 @@ class PlanTask(Task):
         return self.plan.eval(t - self.t0)
 
     def reference_qv(self, t: float) -> tuple[dict, dict]:
-        """({joint: q}, {joint: dq}) of :meth:`reference` (see :func:`reference_qv`)."""
+        """({joint: q}, {joint: dq}) of :meth:`reference` (see :func:`reference_qv`); from
+        ``reference`` itself where a subclass or the instance replaced it."""
+        if type(self).reference is not PlanTask.reference or "reference" in self.__dict__:
+            return _qv_of(self.reference(t))
         if self.periodic:
             return self.plan.eval_qv((t - self.t0) % self.plan.duration)
         return self.plan.eval_qv(t - self.t0)
@@ -202,7 +205,10 @@ def reference_qv(task: Task, t: float) -> tuple[dict, dict]:
     fast = getattr(task, "reference_qv", None)
     if fast is not None:
         return fast(t)
-    ref = task.reference(t)
+    return _qv_of(task.reference(t))
+
+
+def _qv_of(ref: dict) -> tuple[dict, dict]:
     return {j: r[0] for j, r in ref.items()}, {j: r[1] for j, r in ref.items()}
 
 

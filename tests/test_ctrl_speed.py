@@ -203,6 +203,25 @@ def test_the_plans_angle_and_speed_evaluation_equals_eval():
             assert q == {j: x[0] for j, x in full.items()} and v == {j: x[1] for j, x in full.items()}
 
 
+def test_reference_qv_follows_a_replaced_reference():
+    """A task whose ``reference`` a subclass or the instance replaced: the controllers' angle and
+    speed references come from that reference, not from the plan underneath."""
+    from m03_ctrl.control import PlanTask, hold_task, reference_qv
+    task = hold_task({"a": 0.5}, 1.0)
+    task.start(0.0, {"a": 0.0})
+    q, v = reference_qv(task, 0.5)
+    assert (q, v) == ({"a": task.reference(0.5)["a"][0]}, {"a": task.reference(0.5)["a"][1]})
+    task.reference = lambda t: {"a": (7.0, 8.0, 9.0)}
+    assert reference_qv(task, 0.5) == ({"a": 7.0}, {"a": 8.0})
+
+    class Shifted(PlanTask):
+        def reference(self, t):
+            return {j: (x[0] + 1.0, x[1], x[2]) for j, x in super().reference(t).items()}
+    sub = Shifted("s", lambda ready: hold_task({"a": 0.5}, 1.0)._build(ready), None)
+    sub.start(0.0, {"a": 0.0})
+    assert reference_qv(sub, 0.5)[0] == {"a": task.plan.eval(0.5)["a"][0] + 1.0}
+
+
 # --- the log --------------------------------------------------------------------------------------
 
 def _rows(rng, n):
