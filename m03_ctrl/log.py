@@ -79,7 +79,8 @@ class TickLog:
     estimates ``<knee>.e_k1_est`` (the paper's Sec. 3 estimator: issue 9; empty until then).
 
     ``writer``: ``"process"`` (the default where ``os.fork`` exists: see the module docstring)
-    or ``"inline"``."""
+    or ``"inline"``; unset, ``$M03_CTRL_LOG_WRITER`` chooses (for measuring one against the
+    other)."""
 
     def __init__(self, path, motors, joints, encoders, imu: bool, estimate_names,
                  writer: str | None = None):
@@ -94,7 +95,8 @@ class TickLog:
         cols += list(self.estimate_names)
         self.columns = cols
         if writer is None:
-            writer = "process" if hasattr(os, "fork") else "inline"
+            writer = os.environ.get("M03_CTRL_LOG_WRITER") or (
+                "process" if hasattr(os, "fork") else "inline")
         if writer not in ("process", "inline"):
             raise ValueError(f"TickLog writer {writer!r}: 'process' or 'inline'")
         self.path = path
