@@ -3,7 +3,9 @@
 
 - Commands: 8-byte MIT frames to arbitration ID = motor ID, packed with each motor's own
   :class:`~can_emulator.ak_protocol.MitRanges` (TCC's clamping encoder); a value outside the
-  range is clamped by the encoder and counted (``clamped``).
+  range is clamped by the encoder and counted (``clamped``). One ``can.Message`` per motor
+  carries its commands, its data replaced in place before each ``send`` (a bus takes the
+  frame's bytes at ``send``, as python-can's interfaces do).
 - Replies: accepted on ``reply_id`` (0, BK's master ID) and matched on ``data[0]`` = motor ID, as
   TMotorCANControl does; 8-byte (with temperature and error) and 6-byte (legacy) replies. The
   position field wraps past the range (the firmware keeps the low 16 bits): the client unwraps
@@ -69,16 +71,23 @@ class MitClient:
     """MIT-mode client for ``motors`` (:class:`m03_ctrl.config.MotorSpec`, in order)."""
 
     def __init__(self, bus: can.BusABC, motors, reply_id: int = ak.MASTER_ID,
-                 temperature_encoding: str = "raw", stamp_of=None):
+                 temperature_encoding: str = "raw", stamp_of=None, stamp_offset: float = 0.0):
+        """A reply's stamp is ``stamp_of(msg)`` if given, else ``msg.timestamp - stamp_offset``
+        (the same number without a call per frame)."""
         self.bus = bus
         self.motors = list(motors)
         self.reply_id = reply_id
         self.temperature_encoding = temperature_encoding
-        self.stamp_of = stamp_of or (lambda msg: msg.timestamp)
+        self.stamp_of = stamp_of
+        self._stamp_offset = stamp_offset
         self.state = [MotorState(m.name, m.can_id) for m in self.motors]
         self._by_id = {m.can_id: i for i, m in enumerate(self.motors)}
         self.send_errors = 0
         self._packed: list = [None] * len(self.motors)     # (last command, its bytes) per motor
+        # per motor one Message for its commands, its data replaced in place before each send
+        # (the bus copies a frame's bytes when it is sent; python-can's interfaces do)
+        self._cmd_msgs = [can.Message(0.0, m.can_id, False, False, False, None, None,
+                                      bytearray(8)) for m in self.motors]
         # per motor: the codec with its scales computed once (the per-frame paths)
         self._pack = [ak.mit_command_packer(m.ranges) for m in self.motors]
         self._decode = [ak.mit_reply_decoder(m.ranges, temperature_encoding) for m in self.motors]
@@ -97,7 +106,9 @@ class MitClient:
         CAN interface's default queue of 10 holds."""
         # (python-can's own positional order: timestamp, arbitration_id, is_extended_id,
         # is_remote_frame, is_error_frame, channel, dlc, data; dlc from the data)
-        msg = can.Message(0.0, can_id, False, False, False, None, None, data)
+        return self._send_msg(can.Message(0.0, can_id, False, False, False, None, None, data), pace)
+
+    def _send_msg(self, msg: can.Message, pace=None) -> bool:
         waits = 0
         while True:
             try:
@@ -118,13 +129,19 @@ class MitClient:
                 and t0 <= t <= t1):
             self.state[i].clamped += 1
         last = self._packed[i]
-        if last is not None and (last[0] is cmd or last[0] == cmd):   # held setpoints: packed once
+        values = (p, v, kp, kd, t)
+        if last is not None and last[0] == values:        # held setpoints: packed once
             data = last[1]
         else:
             data = self._pack[i](p, v, kp, kd, t)
-            self._packed[i] = (cmd, data)
+            self._packed[i] = (values, data)
         self.state[i].commanded = True
-        return self._send(self.motors[i].can_id, data, pace)
+        msg = self._cmd_msgs[i]
+        if len(data) == 8:
+            msg.data[:] = data
+        else:                                   # (a codec giving another length: a new frame)
+            return self._send(self.motors[i].can_id, data, pace)
+        return self._send_msg(msg, pace)
 
     def send_special(self, i: int, kind: ak.Special, pace=None) -> bool:
         return self._send(self.motors[i].can_id, ak.special_frame(kind), pace)
@@ -156,7 +173,8 @@ class MitClient:
         else:
             s.q = position
         s._raw_p = position
-        s.stamp = self.stamp_of(msg)
+        s.stamp = (msg.timestamp - self._stamp_offset if self.stamp_of is None
+                   else self.stamp_of(msg))
         s.replies += 1
         s.answered_since_tick = True
         if error:

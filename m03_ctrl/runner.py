@@ -17,8 +17,10 @@ Safety (documented in m03_ctrl/README.md):
 """
 from __future__ import annotations
 
+import gc
 import json
 import math
+import operator
 import signal
 import sys
 import threading
@@ -45,6 +47,9 @@ EXIT_CODES = {
     128 + signal.SIGINT: "stopped by SIGINT after exiting motor mode",
     128 + signal.SIGTERM: "stopped by SIGTERM after exiting motor mode",
 }
+
+
+_Q, _DQ, _TAU = (operator.attrgetter(a) for a in ("q", "dq", "tau"))
 
 
 class WallClock:
@@ -126,23 +131,30 @@ class ControllerRun:
         self.bus, self.cfg, self.err = bus, cfg, err
         self.clock = getattr(bus, "clock", None)
         self.bus_clock = self.clock is not None
+        offset = 0.0                                     # frame stamp = msg.timestamp - offset
         if self.clock is None:
             self.clock = WallClock()
             offset = time.time() - time.monotonic()      # python-can stamps are epoch time
-            stamp_of = (lambda msg: msg.timestamp - offset)
-        else:
-            stamp_of = (lambda msg: msg.timestamp)
         self.period, self.duration = period, duration
         self.missing_limit, self.on_fault = missing_limit, on_fault
         self.task_name = task_name
         self.jmap = JointMap(cfg.motors)
-        self.client = MitClient(bus, cfg.motors, cfg.reply_id, cfg.temperature_encoding, stamp_of)
-        self.sensors = SensorReader(cfg.encoders, cfg.imu_ids, stamp_of)
+        self.client = MitClient(bus, cfg.motors, cfg.reply_id, cfg.temperature_encoding,
+                                stamp_offset=offset)
+        self.sensors = SensorReader(cfg.encoders, cfg.imu_ids, stamp_offset=offset)
+        # frames routed by their ID: the motors' replies, each sensor frame (as handing every
+        # frame to the client, then to the sensor reader, would)
+        self._route = self.sensors.handlers()
+        motor, sensor = self.client.handle, self.sensors.handle
+        self._route[cfg.reply_id] = (motor if cfg.reply_id not in self._route else
+                                     (lambda msg: motor(msg) or sensor(msg)))
         self.controller = controller_factory(self.jmap)
         self.estimate_names = (getattr(self.controller, "estimate_names", None)
                                or [f"{m.joint}.e_k1_est" for m in cfg.motors if m.kind == "knee"])
         self.log = TickLog(log_path, [m.name for m in cfg.motors], self.jmap.joints,
                            list(cfg.encoders), cfg.imu_ids is not None, self.estimate_names)
+        self._log_encoders = list(cfg.encoders)
+        self._estimate_keys = [n.replace("_est", "") for n in self.estimate_names]
         self.stop = _Stop()
         self.unknown_frames = 0
         self.own_frames = 0
@@ -161,7 +173,7 @@ class ControllerRun:
     # --- helpers ---------------------------------------------------------------------------
     def _drain(self) -> int:
         n = 0
-        recv, motor, sensor = self.bus.recv, self.client.handle, self.sensors.handle
+        recv, route = self.bus.recv, self._route.get
         while True:
             msg = recv(0)
             if msg is None:
@@ -169,14 +181,16 @@ class ControllerRun:
             n += 1
             if not msg.is_rx:                       # our own frame (receive_own_messages)
                 self.own_frames += 1
-            elif not motor(msg) and not sensor(msg):
-                self.unknown_frames += 1
+            else:
+                h = route(msg.arbitration_id)
+                if h is None or not h(msg):
+                    self.unknown_frames += 1
 
     def _state(self) -> RobotState:
         st = self.client.state
-        q = [s.q for s in st]
-        dq = [s.dq for s in st]
-        return RobotState(q, dq, [s.tau for s in st], self.jmap.to_joint(q),
+        q = list(map(_Q, st))
+        dq = list(map(_DQ, st))
+        return RobotState(q, dq, list(map(_TAU, st)), self.jmap.to_joint(q),
                           self.jmap.to_joint_rate(dq), dict(self.sensors.encoder),
                           dict(self.sensors.imu))
 
@@ -199,6 +213,7 @@ class ControllerRun:
     # --- the run ---------------------------------------------------------------------------
     def run(self) -> int:
         self.stop.install()
+        code = EXIT_ERROR
         try:
             code = self._run()
         except KeyboardInterrupt:
@@ -219,7 +234,12 @@ class ControllerRun:
                 pass
         finally:
             self.stop.restore()
-            self.log.close()
+            try:
+                self.log.close()                 # (waits for the log's writer process)
+            except OSError as exc:
+                print(f"m03_ctrl: log: {exc}", file=self.err, flush=True)
+                code = EXIT_ERROR if code == EXIT_OK else code
+                self.reason = f"log: {exc}"
         self.summary = self._summary(code)
         return code
 
@@ -244,6 +264,7 @@ class ControllerRun:
         mode, code, safe_end = "run", EXIT_OK, None
         self.reason = "duration reached"
         period = self.period
+        gc.freeze()     # what start-up made lives to the end: not scanned again by the collector
         cpu0 = time.process_time()
         try:
             code = self._loop(t0, mode, code, safe_end, period)
@@ -344,21 +365,27 @@ class ControllerRun:
         """One CSV row; ``tk`` the tick's time on the clock, ``now`` when the tick woke (the
         same in lockstep), ``t`` the time since the loop started; ages are ``now`` - stamp."""
         row = [tk, t, round(now - tk, 9), mode, event]
+        put = row.extend
         for s, c in zip(self.client.state, cmds):
-            age = None if s.stamp is None else (now - s.stamp)
-            row += [s.q, s.dq, s.tau, s.temperature, s.error, age, c.p_des, c.v_des, c.kp, c.kd,
-                    c.t_ff]
+            st = s.stamp
+            put((s.q, s.dq, s.tau, s.temperature, s.error, None if st is None else now - st,
+                 c.p_des, c.v_des, c.kp, c.kd, c.t_ff))
+        q_ref, dq_ref, q_motor, nan = out.q_ref.get, out.dq_ref.get, state.joint_q, math.nan
         for j in self.jmap.joints:
-            row += [out.q_ref.get(j, math.nan), out.dq_ref.get(j, math.nan), state.joint_q[j]]
-        for e in self.cfg.encoders:
-            st = self.sensors.encoder_stamp[e]
-            row += [self.sensors.encoder[e], None if st is None else now - st]
+            put((q_ref(j, nan), dq_ref(j, nan), q_motor[j]))
+        sensors = self.sensors
+        if self._log_encoders:
+            enc, enc_stamp = sensors.encoder, sensors.encoder_stamp
+            for e in self._log_encoders:
+                st = enc_stamp[e]
+                put((enc[e], None if st is None else now - st))
         if self.cfg.imu_ids is not None:
-            imu = self.sensors.imu
-            st = self.sensors.imu_stamp
-            row += [imu["pitch"], imu["pitch_rate"], imu["ax"], imu["az"],
-                    None if st is None else now - st]
-        row += [out.estimates.get(n.replace("_est", ""), None) for n in self.estimate_names]
+            imu = sensors.imu
+            st = sensors.imu_stamp
+            put((imu["pitch"], imu["pitch_rate"], imu["ax"], imu["az"],
+                 None if st is None else now - st))
+        estimate = out.estimates.get
+        put([estimate(k) for k in self._estimate_keys])
         self.log.write(row)
 
     def _summary(self, code: int) -> dict:
