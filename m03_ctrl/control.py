@@ -46,65 +46,44 @@ class JointMap:
                      for row in self.A]
         self._inv = [(j, tuple((c, a) for c, a in enumerate(row) if a != 0.0))
                      for j, row in zip(self.joints, self.A_inv)]
-        self._compile_maps()
 
+    # (the per-tick path: plain loops over each row's non-zero terms, summed left to right
+    # from 0.0 in column order — the same floats as ``sum()`` of the products)
     def to_motor(self, q: dict) -> list[float]:
         """Motor angles for joint angles {joint: rad}: offset_i + sum_j A_ij q_j."""
-        return self._to_motor(q)
+        out = []
+        for row, o in zip(self._fwd, self.offset):
+            s = 0.0
+            for j, a in row:
+                s += a * q[j]
+            out.append(o + s)
+        return out
 
     def to_motor_rate(self, dq: dict) -> list[float]:
         """Motor speeds for joint speeds: sum_j A_ij dq_j."""
-        return self._to_motor_rate(dq)
+        out = []
+        for row in self._fwd:
+            s = 0.0
+            for j, a in row:
+                s += a * dq[j]
+            out.append(s)
+        return out
 
     def to_joint(self, m: list[float]) -> dict:
         """Joint angles from motor angles (the motor-side estimate: cable stretch ignored):
         sum_i A^-1_ji (m_i - offset_i)."""
-        return self._to_joint(m)
+        d = [x - o for x, o in zip(m, self.offset)]
+        return self.to_joint_rate(d)
 
     def to_joint_rate(self, dm: list[float]) -> dict:
         """Joint speeds from motor speeds: sum_i A^-1_ji dm_i."""
-        return self._to_joint_rate(dm)
-
-    def _compile_maps(self) -> None:
-        """The four maps as straight-line functions of this routing's non-zero coefficients
-        (the per-tick path: a handful of multiply-adds each, no loop). Every sum is taken left
-        to right from 0.0 over the row's non-zero terms in column order (what ``sum()`` of
-        the products does, up to Python 3.11; a routing row has one or two terms)."""
-        ns = {"offset": self.offset}
-        n = len(self.joints)
-        for c, j in enumerate(self.joints):
-            ns[f"j{c}"] = j
-        for r, row in enumerate(self.A):
-            for c, a in enumerate(row):
-                ns[f"a{r}_{c}"] = a
-        for r, row in enumerate(self.A_inv):
-            for c, a in enumerate(row):
-                ns[f"b{r}_{c}"] = a
-        for i in range(n):
-            ns[f"o{i}"] = self.offset[i]
-
-        def total(terms):
-            return " + ".join(["0.0", *terms]) if terms else "0"
-        fwd = [total([f"a{r}_{c} * x[j{c}]" for c, a in enumerate(row) if a != 0.0])
-               for r, row in enumerate(self.A)]
-        inv_m = [total([f"b{r}_{c} * d{c}" for c, a in enumerate(row) if a != 0.0])
-                 for r, row in enumerate(self.A_inv)]
-        inv_r = [total([f"b{r}_{c} * x[{c}]" for c, a in enumerate(row) if a != 0.0])
-                 for r, row in enumerate(self.A_inv)]
-        src = "\n".join([
-            "def to_motor(x):",
-            "    return [" + ", ".join(f"o{r} + ({e})" for r, e in enumerate(fwd)) + "]",
-            "def to_motor_rate(x):",
-            "    return [" + ", ".join(fwd) + "]",
-            "def to_joint(x):",
-            *[f"    d{c} = x[{c}] - o{c}" for c in range(n)],
-            "    return {" + ", ".join(f"j{r}: {e}" for r, e in enumerate(inv_m)) + "}",
-            "def to_joint_rate(x):",
-            "    return {" + ", ".join(f"j{r}: {e}" for r, e in enumerate(inv_r)) + "}",
-        ])
-        exec(compile(src, f"<JointMap of {', '.join(self.joints)}>", "exec"), ns)
-        self._to_motor, self._to_motor_rate = ns["to_motor"], ns["to_motor_rate"]
-        self._to_joint, self._to_joint_rate = ns["to_joint"], ns["to_joint_rate"]
+        out = {}
+        for j, row in self._inv:
+            s = 0.0
+            for c, a in row:
+                s += a * dm[c]
+            out[j] = s
+        return out
 
     def joint_stiffness(self, kp: list[float]) -> list[list[float]]:
         """A^T diag(kp) A: the joint-space stiffness (N m/rad) of motor-side gains kp."""

@@ -1,6 +1,6 @@
 """The controller's fast paths give what the plain definitions give: python-can Messages built by
 the plugin's slot stores, the per-ID sensor decoder, the MIT packer's cached gains, a reused
-command Message, JointMap's compiled maps, the quintic plan's angle/speed evaluation, the log's
+command Message, JointMap's loops (the same floats as the sum() they replaced), the quintic plan's angle/speed evaluation, the log's
 writer process — and the whole controller, on a fixed input sequence, the same log and frames as
 before this work (digests of commit 07b3794's output, below)."""
 from __future__ import annotations
@@ -166,8 +166,8 @@ def _routing(rng):
     return motors
 
 
-def test_the_compiled_joint_maps_equal_the_matrix_sums():
-    """Each map against its definition, sum() over the non-zero terms of A (A^-1) in column
+def test_the_joint_maps_equal_the_matrix_sums():
+    """Each map against the sum() over the non-zero terms of A (A^-1) in column
     order, bit for bit; M03's routing and random ones with couplings, signs and offsets."""
     from m03_ctrl.config import load_config
     from m03_ctrl.control import JointMap
