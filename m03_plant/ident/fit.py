@@ -38,6 +38,7 @@ simulation drift, which matters for chaotic rigs such as the double pendulum):
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import casadi as ca
@@ -547,14 +548,22 @@ class EquationError:
         return self.residuals_and_jacobian(p, free)[1]
 
     def fit(self, p0: np.ndarray, free: list[int], scale: np.ndarray, mask: np.ndarray,
-            loss: str = "soft_l1", max_nfev: int = 60) -> tuple[np.ndarray, dict]:
+            loss: str = "soft_l1", max_nfev: int = 60, prior=None) -> tuple[np.ndarray, dict]:
         """Fit ``p[free]`` from ``p0`` on the samples where ``mask`` (n_eval bool) is True.
 
-        ``scale`` (n_signals): the residuals' robust scale; they are divided by it.
-        Returns the full parameter vector and a summary (cost, nfev, status, message)."""
+        ``scale`` (n_signals): the residuals' robust scale; they are divided by it. ``prior``
+        (a :class:`m03_plant.ident.prior.Prior`, optional): Gaussian priors on named free
+        parameters, appended as residuals ``√κ·(θ−μ)/σ`` with a quadratic loss (MAP).
+        Returns the full parameter vector and a summary (cost: the data's robust cost plus the
+        prior's, ``prior_cost``, nfev, status, message)."""
         p0 = np.asarray(p0, float).copy()
+        names = [pp.name for pp in self.model.parameters]
+        pk, pmu, psd = (prior.arrays(names, list(free)) if prior else
+                        (np.zeros(0, int), np.zeros(0), np.zeros(0)))
+        pw = math.sqrt(prior.weight) if prior else 1.0
         if not free:
-            return p0, {"nfev": 0, "status": "nothing free", "cost": self.cost(p0, scale, mask, loss)}
+            return p0, {"nfev": 0, "status": "nothing free", "cost": self.cost(p0, scale, mask, loss),
+                        "prior_cost": 0.0}
         wrow = np.tile(1.0 / scale, self.t_eval.size)
         sel = np.repeat(mask, self.nr)
         lo = np.array([self.model.parameters[i].min if self.model.parameters[i].min is not None else -np.inf
@@ -579,21 +588,57 @@ class EquationError:
                 # a trial step into a region where the model blows up costs a lot, not an overflow
                 r = clip_scaled(r)
                 jac = np.clip(np.nan_to_num(jac, nan=0.0, posinf=0.0, neginf=0.0), -1e12, 1e12)
-                cache[key] = (r[sel], jac[sel])
+                r, jac = r[sel], jac[sel]
+                if pk.size:
+                    # the prior's rows: sqrt(kappa)*(theta - mu)/sigma, one per parameter with a prior
+                    jp = np.zeros((pk.size, len(free)))
+                    jp[np.arange(pk.size), pk] = pw / psd
+                    r = np.concatenate([r, pw * (th[pk] - pmu) / psd])
+                    jac = np.vstack([jac, jp])
+                cache[key] = (r, jac)
             return cache[key]
 
+        n_data = int(sel.sum())
+        lossf = loss if not pk.size else _mixed_loss(loss, n_data)
         sol = least_squares(lambda th: ev(th)[0], th0, jac=lambda th: ev(th)[1], bounds=(lo, hi),
-                            loss=loss, f_scale=1.0, x_scale="jac", method="trf", max_nfev=max_nfev,
+                            loss=lossf, f_scale=1.0, x_scale="jac", method="trf", max_nfev=max_nfev,
                             xtol=1e-10, ftol=1e-10, gtol=1e-10)
         p = p0.copy()
         p[free] = sol.x
+        pc = float(prior.weight * np.sum(((sol.x[pk] - pmu) / psd) ** 2)) if pk.size else 0.0
         return p, {"nfev": int(sol.nfev), "status": int(sol.status), "message": sol.message,
-                   "cost": self.cost(p, scale, mask, loss)}
+                   "cost": self.cost(p, scale, mask, loss) + pc, "prior_cost": pc}
 
     def cost(self, p: np.ndarray, scale: np.ndarray, mask: np.ndarray, loss: str = "soft_l1") -> float:
         """Sum of the robust loss of the scaled residuals on the masked samples."""
         r = (self.residuals(p)[:, mask] / scale[:, None]).ravel()
         return float(np.sum(robust_rho(clip_scaled(r) ** 2, loss)))
+
+
+def _mixed_loss(loss: str, n_data: int):
+    """least_squares' loss as a callable: ``loss`` on the first ``n_data`` residuals (the data),
+    quadratic on the rest (a Gaussian prior's rows)."""
+    def rho(z):
+        out = np.empty((3, z.size))
+        zd = z[:n_data]
+        out[0, :n_data] = robust_rho(zd, loss)
+        if loss == "linear":
+            out[1, :n_data], out[2, :n_data] = 1.0, 0.0
+        elif loss == "soft_l1":
+            t = 1.0 + zd
+            out[1, :n_data], out[2, :n_data] = t ** -0.5, -0.5 * t ** -1.5
+        elif loss == "huber":
+            small = zd <= 1.0
+            out[1, :n_data] = np.where(small, 1.0, zd ** -0.5)
+            out[2, :n_data] = np.where(small, 0.0, -0.5 * zd ** -1.5)
+        elif loss == "cauchy":
+            t = 1.0 + zd
+            out[1, :n_data], out[2, :n_data] = 1.0 / t, -1.0 / t ** 2
+        else:
+            raise ValueError(f"unknown loss {loss!r}")
+        out[0, n_data:], out[1, n_data:], out[2, n_data:] = z[n_data:], 1.0, 0.0
+        return out
+    return rho
 
 
 _HERMITE: list[ca.Function] = []

@@ -132,8 +132,11 @@ class Loop:
                  constants: dict, derive: tuple = (), start_values: dict | None = None,
                  free_names: list[str] | None = None, declared: list | None = None,
                  max_steps: int = MAX_STEPS, log: Callable[[str], None] = lambda s: None,
-                 effect_info: Callable[[str, str], tuple[set, list]] = lambda e, w: (set(), [])):
+                 effect_info: Callable[[str, str], tuple[set, list]] = lambda e, w: (set(), []),
+                 prior=None):
         self.build = build
+        self.prior = prior if prior else None   # declared knowledge (prior.py); weighted after the baseline
+        self._prior_on = None                    # the prior the fits use (None: the data-only baseline)
         self.prep = prep
         self.candidates = candidates
         self.constants = constants
@@ -215,12 +218,12 @@ class Loop:
         # several starts: a few iterations each, then the best one to convergence
         for p0 in starts:
             p, info = eq.fit(p0, free, self.scale, ~mask,
-                             max_nfev=min(4, max_nfev) if len(starts) > 1 else max_nfev)
+                             max_nfev=min(4, max_nfev) if len(starts) > 1 else max_nfev, prior=self._prior_on)
             if best is None or info["cost"] < best[1]["cost"]:
                 best = (p, info)
         p, info = best
         if len(starts) > 1:
-            p, info = eq.fit(p, free, self.scale, ~mask, max_nfev=max_nfev)
+            p, info = eq.fit(p, free, self.scale, ~mask, max_nfev=max_nfev, prior=self._prior_on)
         res = eq.residuals(p)
         return Stage(list(effects), model, eq, p, free, info["cost"], eq.cost(p, self.scale, mask),
                      rms_by_signal(res, mask, eq.signals), rms_by_signal(res, ~mask, eq.signals),
@@ -348,6 +351,12 @@ class Loop:
         self.scale = _robust_scale(r0[:, ~self.mask])
         if self.free_names is None:
             free_names, dropped = identifiable(eq0, p0, self.scale, ~self.mask)
+            if self.prior:
+                # a parameter with a declared prior is determined (by the prior where the data
+                # leave it free): fitted
+                names = [pp.name for pp in base_model.parameters]
+                free_names = [n for n in names if n in set(free_names) | set(self.prior.mean)]
+                dropped = [n for n in dropped if n not in free_names]
             self.notes.append("free parameters chosen by rank-revealing QR of the scaled residual "
                               f"Jacobian (identifiable from this log): {', '.join(free_names) or 'none'}"
                               + (f"; kept at their start values (not identifiable or constants): "
@@ -369,7 +378,28 @@ class Loop:
         # rescale on the fitted baseline's training residuals and refit once, so that the scale is
         # the model's, not the start values'
         self.scale = _robust_scale(base.eq.residuals(base.p)[:, ~self.mask])
-        base = self._fit_stage(self.declared, base.params(), free_names, [])
+        if self.prior:
+            # the prior's weight: the data's variance inflation at the data-only baseline (prior.py),
+            # fixed from here on; the refit starts from the start values and from the data-only fit
+            from .uncertainty import parameter_uncertainty
+
+            self._n_eff(base)
+            unc0 = parameter_uncertainty(base, self.scale, ~self.mask, float(np.mean(base.info["tau"])))
+            self.prior.weight = unc0["inflation"]
+            self._prior_on = self.prior
+            self.data_only_baseline = {"parameters": base.free_params(), "std": unc0["std"],
+                                       "flags": unc0["flags"], "holdout_rms": base.holdout_rms}
+            used = [n for n in self.prior.mean if n in {pp.name for pp in base.model.parameters}
+                    and n in free_names]
+            self.notes.append(
+                "declared priors (map [fit.prior]) on " + (", ".join(used) or "no free parameter")
+                + f": Gaussian, in the fits only (MAP), weighted by the data's variance inflation "
+                f"kappa = {self.prior.weight:.3g} (sandwich / naive variance at the data-only baseline); "
+                "the held-out error never contains them. Data-only baseline: "
+                + ", ".join(f"{n} {v:.4g}" for n, v in base.free_params().items()))
+            base = self._fit_stage(self.declared, self.start_values, free_names, [], [base.params()])
+        else:
+            base = self._fit_stage(self.declared, base.params(), free_names, [])
         self.baseline = base
         cur = base
         cur_free_names = list(free_names)
@@ -503,10 +533,14 @@ class Loop:
         self._n_eff(fin)
         tau = float(np.mean(fin.info["tau"])) if fin.info.get("tau") else 1.0
         unc = {k: parameter_uncertainty(st, self.scale, ~self.mask, tau if st is fin else
-                                        float(np.mean(self._n_eff(st) and st.info["tau"])))
+                                        float(np.mean(self._n_eff(st) and st.info["tau"])),
+                                        prior=self._prior_on)
                for k, st in (("baseline", base), ("final", fin))}
         null = null_holdout_rms(fin.eq, self.mask)
         return {"start": self.start, "baseline": base, "final": fin, "steps": self.steps,
+                "prior": None if self._prior_on is None else {
+                    "declared": self._prior_on.table(), "weight": self._prior_on.weight,
+                    "data_only_baseline": self.data_only_baseline},
                 "uncertainty": unc, "null_holdout_rms": null,
                 "tested": self.tested, "diagnostics": diag, "mask": self.mask, "scale": self.scale,
                 "notes": self.notes, "stopped": self.stopped}

@@ -12,6 +12,7 @@ from . import diagnostics as diag_mod
 from . import loop as loop_mod
 from . import preprocess as pre_mod
 from . import uncertainty as unc_mod
+from . import prior as prior_mod
 
 UNEXPLAINED_RATIO = 0.25
 SCORE_DOC = ("held-out BIC difference n_eff*ln(C_new/C_cur) + dk*ln(n_eff) (dimensionless; n_eff: "
@@ -28,6 +29,8 @@ def _param_table(stage, unc: dict | None = None) -> dict:
            for i, (pp, v) in enumerate(zip(stage.model.parameters, stage.p))}
     for n in (unc or {}).get("names", []):
         out[n].update(std=unc["std"][n], rel_std=unc["rel_std"][n], flags=list(unc["flags"][n]))
+        if n in unc.get("prior", {}):
+            out[n]["prior"] = dict(unc["prior"][n])
     return out
 
 
@@ -46,7 +49,8 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
     null_ratio = {s: (fin.holdout_rms[s] / null[s]) if null[s] > 0 else 0.0 for s in eq.signals}
     no_skill = [s for s in eq.signals if null_ratio[s] > unc_mod.NULL_RATIO_MAX]
     unc = summary["uncertainty"]["final"]
-    flagged = {n: [f for f in fl if f in ("at_bound", "unidentifiable")] for n, fl in unc["flags"].items()}
+    flagged = {n: [f for f in fl if f in ("at_bound", "unidentifiable", "prior_conflict")]
+               for n, fl in unc["flags"].items()}
     flagged = {n: f for n, f in flagged.items() if f}
     # a residual large against the measured quantity is reported (``large``) but does not by
     # itself make a fit unexplained: at a noise floor (a small torque measured with the drive's
@@ -102,6 +106,14 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                  f"parameter is flagged at_bound within {unc_mod.BOUND_TOL:g} of its span from a bound, "
                  f"unidentifiable when its standard deviation exceeds {unc_mod.REL_STD_MAX:g} x its value "
                  "or it lies on a singular direction; a flagged fit is never called explained.")
+    if summary.get("prior"):
+        notes.append("Priors (map [fit.prior]): Gaussian on the named parameters, used by the fits "
+                     "(MAP: the prior's residuals sqrt(kappa)*(value - prior)/std appended, kappa = "
+                     f"{summary['prior']['weight']:.3g} the data's variance inflation); never in the held-out "
+                     "error. Reported per parameter: prior, posterior and their std, the data's own std, the "
+                     "prior's share 1 - var_post/var_data and z = (posterior - prior)/prior std; "
+                     f"|z| > {prior_mod.CONFLICT_Z:g} flags prior_conflict (the data pull it against what was "
+                     "declared).")
     if unexplained:
         notes.append("Not explained by the model and the library's effects: "
                      + (f"held-out residual not below {unc_mod.NULL_RATIO_MAX:g} x that of the model "
@@ -137,6 +149,7 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                      "correlation": summary["uncertainty"]["baseline"]["correlation"],
                      "effects": [list(e) for e in base.effects], "fit": _jsonable(base.info)},
         "steps": summary["steps"],
+        "prior": summary.get("prior"),
         "final": {"rms": fin.rms, "holdout_rms": fin.holdout_rms, "parameters": _param_table(fin, unc),
                   "correlation": unc["correlation"], "parameter_flags": flagged,
                   "effects": [list(e) for e in fin.effects], "fit": _jsonable(fin.info),
@@ -254,6 +267,17 @@ def markdown(rep: dict) -> str:
             L.append(f"| {n} | {row['value']:.6g} | {std} | {row['unit']} | "
                      f"{', '.join(row.get('flags', [])) or '-'} |")
     L.append("")
+    pri = [(n, row["prior"]) for n, row in rep["final"]["parameters"].items() if row.get("prior")]
+    if pri:
+        L += ["## Declared priors (final model)", "",
+              "| parameter | prior | prior std | posterior | posterior std | data's own std | prior's share | z | source |",
+              "|---|---|---|---|---|---|---|---|---|"]
+        for n, q in pri:
+            ds = f"{q['data_std']:.3g}" if math.isfinite(q["data_std"]) else "inf"
+            L.append(f"| {n} | {q['value']:.6g} | {q['std']:.3g} | {q['posterior']:.6g} | {q['posterior_std']:.3g} | "
+                     f"{ds} | {q['share']:.2f} | {q['z']:+.2f}{' **conflict**' if abs(q['z']) > prior_mod.CONFLICT_Z else ''} | "
+                     f"{q.get('source') or '-'} |")
+        L.append("")
     L.append("Held-out RMS against the model that predicts nothing (no fitted parameter in it): "
              + ", ".join(f"{s} {rep['final']['holdout_rms'][s]:.4g} / {rep['null_holdout_rms'][s]:.4g}"
                          for s in su) + ".")

@@ -16,6 +16,7 @@ from .fit import EquationError
 from .loop import MAX_STEPS, Loop, holdout_mask, rms_by_signal
 from .plants import PlantSource
 from .preprocess import FALLBACK_WINDOW_S, prepare
+from .prior import parse_prior
 from .report import build_report, write_outputs
 
 
@@ -46,10 +47,10 @@ def run(plant: str, data: str | Path, columns: str | Path, params: str | Path | 
     data_mod.check_signals(cmap, known)
     log_ = data_mod.read_log(data, cmap, known)
     fit_opts = dict(cmap.fit)
-    unknown = set(fit_opts) - {"free", "derive", "effects", "max_steps", "candidates"}
+    unknown = set(fit_opts) - {"free", "derive", "effects", "max_steps", "candidates", "prior"}
     if unknown:
         raise MapError(f"column map {cmap.path}: unknown [fit] key(s) {sorted(unknown)}; known: "
-                       f"free, derive, effects, max_steps, candidates")
+                       f"free, derive, effects, max_steps, candidates, prior")
     derive = tuple(fit_opts.get("derive", ()))
     # which derivatives of which signals enter the residual decides the filter window (chosen from
     # the data unless the map's [filter] window_s overrides it): a probe on a fixed window
@@ -65,7 +66,15 @@ def run(plant: str, data: str | Path, columns: str | Path, params: str | Path | 
     if "candidates" in fit_opts:
         allow = set(fit_opts["candidates"])
         cands = [c for c in cands if c.effect in allow]
-    loop = Loop(src.build, prep, cands, cmap.constants, derive=derive, start_values={},
+    prior = parse_prior(fit_opts.get("prior"), {pp.name: (pp.value, pp.unit) for pp in base_model.parameters},
+                        cmap.path, tuple(f"{c.where}.{c.effect}." for c in cands))
+    if prior and fit_opts.get("free") is not None:
+        loose = [n for n in prior.mean if n in {pp.name for pp in base_model.parameters}
+                 and n not in fit_opts["free"]]
+        if loose:
+            raise MapError(f"column map {cmap.path}: [fit.prior] names {loose}, not in [fit] free "
+                           f"{list(fit_opts['free'])}: a prior applies to a fitted parameter")
+    loop = Loop(src.build, prep, cands, cmap.constants, derive=derive, start_values={}, prior=prior,
                 free_names=fit_opts.get("free"), declared=declared,
                 max_steps=int(max_steps if max_steps is not None else fit_opts.get("max_steps", MAX_STEPS)), log=log,
                 effect_info=src.effect_info)

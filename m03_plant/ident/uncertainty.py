@@ -33,14 +33,23 @@ CORR_MAX = 0.99
 NULL_RATIO_MAX = 0.9
 
 
-def parameter_uncertainty(st, scale: np.ndarray, train: np.ndarray, tau: float) -> dict:
+def parameter_uncertainty(st, scale: np.ndarray, train: np.ndarray, tau: float, prior=None) -> dict:
     """{"std": {name: σ}, "correlation": {"names": [...], "matrix": [[...]]}, "flags": {name: [...]},
-    "tau_samples": τ} of the free parameters of stage ``st``."""
+    "tau_samples": τ, "inflation": κ} of the free parameters of stage ``st``. With ``prior`` (a
+    :class:`m03_plant.ident.prior.Prior`): the posterior's std and correlation (precision = the
+    sandwich's data precision + the prior's), the data's own std (``std_data``) and per prior
+    parameter ``prior`` = {value, std, posterior, posterior_std, data_std, share, z}; ``|z|`` >
+    ``prior.CONFLICT_Z`` flags ``prior_conflict``. ``inflation``: the median over the free
+    parameters of the sandwich variance ÷ the naive Gauss–Newton variance (the data's variance
+    inflation κ, module ``prior``)."""
+    from .prior import CONFLICT_Z
+
     eq, p = st.eq, st.p
     free = list(st.free)
     names = [st.model.parameters[i].name for i in free]
     out = {"names": names, "std": {}, "rel_std": {}, "flags": {n: [] for n in names},
-           "correlation": {"names": names, "matrix": []}, "tau_samples": float(tau)}
+           "correlation": {"names": names, "matrix": []}, "tau_samples": float(tau),
+           "inflation": 1.0}
     for i, n in zip(free, names):
         pp = st.model.parameters[i]
         lo = -np.inf if pp.min is None else pp.min
@@ -71,12 +80,48 @@ def parameter_uncertainty(st, scale: np.ndarray, train: np.ndarray, tau: float) 
         Gk = G[k:].T @ G[:-k]
         S += (1.0 - k / (L + 1.0)) * (Gk + Gk.T)
     cov_s = H_inv @ S @ H_inv
+    naive = np.diag(H_inv)
+    ok = (naive > 0) & (np.diag(cov_s) > 0)
+    if ok.any():
+        out["inflation"] = float(max(1.0, np.median(np.diag(cov_s)[ok] / naive[ok])))
     cov = cov_s * mag[:, None] * mag[None, :]
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     for k in np.flatnonzero(sing):
+        std[[j for j in np.flatnonzero(np.abs(Vt[k]) > 0.3)]] = np.inf
+    ks, mu, sd = prior.arrays([pp.name for pp in st.model.parameters], free) if prior else ([], [], [])
+    if len(ks):
+        # the posterior: data precision (the sandwich's, nothing on its singular directions) plus
+        # the prior's, in the scaled parameters
+        std_data = std.copy()
+        lam = np.linalg.pinv(cov_s, rcond=1e-12, hermitian=True)
+        lam[ks, ks] += (mag[ks] / sd) ** 2
+        w, V = np.linalg.eigh(0.5 * (lam + lam.T))
+        sing_post = w <= 1e-12 * max(w.max(), 1e-300)
+        wi = np.where(sing_post, 0.0, 1.0 / np.where(w > 0, w, 1.0))
+        cov_s = (V * wi) @ V.T
+        cov = cov_s * mag[:, None] * mag[None, :]
+        std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        sing_dirs = [V[:, k] for k in np.flatnonzero(sing_post)]
+        out["std_data"] = {n: float(std_data[j]) for j, n in enumerate(names)}
+        out["prior"] = {}
+        for k, m_, s_ in zip(ks, mu, sd):
+            n = names[k]
+            v = float(p[free[k]])
+            share = 1.0 - (std[k] ** 2 / std_data[k] ** 2) if np.isfinite(std_data[k]) and std_data[k] > 0 else 1.0
+            z = (v - m_) / s_
+            out["prior"][n] = {"value": float(m_), "std": float(s_), "posterior": v,
+                               "posterior_std": float(std[k]), "data_std": float(std_data[k]),
+                               "share": float(min(max(share, 0.0), 1.0)), "z": float(z),
+                               "source": prior.source.get(n, "")}
+            if abs(z) > CONFLICT_Z:
+                out["flags"][n].append("prior_conflict")
+    else:
+        sing_dirs = [Vt[k] for k in np.flatnonzero(sing)]
+    for vec in sing_dirs:
         # parameters carrying the singular direction
-        for j in np.flatnonzero(np.abs(Vt[k]) > 0.3):
-            out["flags"][names[j]].append("unidentifiable")
+        for j in np.flatnonzero(np.abs(vec) > 0.3):
+            if "unidentifiable" not in out["flags"][names[j]]:
+                out["flags"][names[j]].append("unidentifiable")
             std[j] = np.inf
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(std, std)

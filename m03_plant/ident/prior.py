@@ -1,0 +1,119 @@
+"""Declared knowledge of parameters: a Gaussian prior per parameter (value ± std), from the map's
+``[fit.prior]`` table::
+
+    [fit.prior]
+    link1_inertia_joint = { value = 0.05347, std = 0.0107, source = "..." }
+    link1_com = { rel_std = 0.1 }      # value: the plant's declared value; std = 10 % of it
+
+* ``value`` — the prior mean (default: the parameter's value in the plant / parameter file);
+  ``std`` or ``rel_std`` (× |value|), one of them, > 0; ``unit`` (default: the parameter's own unit; one
+  of the unit table's, converted through it); ``source`` — where the knowledge comes from (reported).
+* **Use (MAP)** — the fit minimises the data's robust cost plus ``κ·Σ((θ−μ)/σ)²`` over the
+  free parameters that carry a prior (prior residuals appended to the least-squares problem,
+  with a quadratic loss: a Gaussian prior). ``κ`` is the data's variance inflation: the scaled
+  residuals of neighbouring (smoothed) samples are not independent, so their cost counts each
+  independent observation ``κ`` times; ``κ`` = the median over the free parameters of the Newey–West
+  sandwich variance ÷ the naive Gauss–Newton variance at the data-only baseline fit (at least 1).
+  With it the MAP's curvature is the data's precision (as the sandwich estimates it) plus the
+  prior's, the same combination the reported posterior covariance uses.
+* **The held-out metric never contains the prior** (measured-signal units only): a prior cannot
+  buy held-out error. It enters only the fits and the reported uncertainty.
+* **Reported** per prior parameter: prior value and std, posterior value and std, the data's own
+  std (the sandwich without the prior; inf where the data alone leave it free), the prior's
+  *share* ``1 − var_post/var_data`` (0: the data alone fix it, 1: the prior alone does), and
+  ``z = (posterior − prior)/prior std``. ``|z| > CONFLICT_Z`` flags ``prior_conflict``: the data
+  pull the parameter hard against what was declared — a wrong declared value is shown, not
+  hidden; a flagged fit is never called explained.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import units
+from .errors import MapError
+
+CONFLICT_Z = 3.0
+
+
+@dataclass
+class Prior:
+    """Gaussian priors by parameter name: ``mean``, ``std`` (model units), ``source`` texts."""
+    mean: dict[str, float] = field(default_factory=dict)
+    std: dict[str, float] = field(default_factory=dict)
+    source: dict[str, str] = field(default_factory=dict)
+    weight: float = 1.0     # κ (module docstring), set by the loop from the data-only baseline
+
+    def __bool__(self) -> bool:
+        return bool(self.mean)
+
+    def arrays(self, names: list[str], free: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(positions k in ``free`` whose parameter has a prior, their means, their stds)."""
+        ks = [k for k, i in enumerate(free) if names[i] in self.mean]
+        mu = np.array([self.mean[names[free[k]]] for k in ks], float)
+        sd = np.array([self.std[names[free[k]]] for k in ks], float)
+        return np.array(ks, int), mu, sd
+
+    def table(self) -> dict:
+        return {n: {"value": self.mean[n], "std": self.std[n], "source": self.source.get(n, "")}
+                for n in self.mean}
+
+
+def parse_prior(raw, params: dict[str, tuple[float, str]], path: str,
+                effect_prefixes: tuple[str, ...] = ()) -> Prior:
+    """The map's ``[fit.prior]`` table. ``params``: {name: (declared value, unit)} of the declared
+    model; ``effect_prefixes``: ``"where.effect."`` of the candidate effects (a prior may name a
+    candidate's parameter; it applies when that effect is in the model). MapError for bad input."""
+    out = Prior()
+    if raw is None:
+        return out
+    if not isinstance(raw, dict):
+        raise MapError(f"column map {path}: [fit] prior must be a table of parameter = {{ value, std }}")
+    for name, entry in raw.items():
+        where = f"column map {path}: [fit.prior] {name!r}"
+        if not isinstance(entry, dict):
+            raise MapError(f"{where}: expected {{ value = ..., std = ... }} (or rel_std), got {entry!r}")
+        bad = set(entry) - {"value", "std", "rel_std", "unit", "source"}
+        if bad:
+            raise MapError(f"{where}: unknown key(s) {sorted(bad)}; known: value, std, rel_std, unit, source")
+        if name in params:
+            declared, unit = params[name]
+        elif any(name.startswith(p) for p in effect_prefixes):
+            declared, unit = None, entry.get("unit", "")
+        else:
+            raise MapError(f"{where}: not a parameter of the declared model nor of a candidate effect; "
+                           f"parameters: {', '.join(sorted(params))}")
+        f = 1.0
+        if "unit" in entry:
+            if not isinstance(entry["unit"], str):
+                raise MapError(f"{where}: unit must be a text")
+            f = float(units.to_model(entry["unit"], unit, what=f"prior {name!r}"))
+        if "value" in entry:
+            v = entry["value"]
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+                raise MapError(f"{where}: value must be a finite number, got {v!r}")
+            mean = f * float(v)
+        elif declared is not None:
+            mean = float(declared)
+        else:
+            raise MapError(f"{where}: a candidate effect's parameter needs an explicit value")
+        if ("std" in entry) == ("rel_std" in entry):
+            raise MapError(f"{where}: give exactly one of std, rel_std")
+        s = entry.get("std", entry.get("rel_std"))
+        if not isinstance(s, (int, float)) or isinstance(s, bool) or not math.isfinite(s) or s <= 0:
+            raise MapError(f"{where}: {'std' if 'std' in entry else 'rel_std'} must be a positive finite "
+                           f"number, got {s!r}")
+        if "std" in entry:
+            sd = f * float(s)
+        else:
+            sd = float(s) * abs(mean)
+            if sd <= 0:
+                raise MapError(f"{where}: rel_std of a zero value gives no std; give std")
+        out.mean[name], out.std[name] = mean, sd
+        src = entry.get("source", "")
+        if not isinstance(src, str):
+            raise MapError(f"{where}: source must be a text")
+        out.source[name] = src
+    return out
