@@ -384,8 +384,9 @@ class Loop:
             from .uncertainty import parameter_uncertainty
 
             self._n_eff(base)
-            unc0 = parameter_uncertainty(base, self.scale, ~self.mask, float(np.mean(base.info["tau"])))
-            self.prior.weight = unc0["inflation"]
+            tau0 = float(np.mean(base.info["tau"]))
+            unc0 = parameter_uncertainty(base, self.scale, ~self.mask, tau0)
+            self.prior.weight = tau0
             self._prior_on = self.prior
             self.data_only_baseline = {"parameters": base.free_params(), "std": unc0["std"],
                                        "flags": unc0["flags"], "holdout_rms": base.holdout_rms}
@@ -393,8 +394,9 @@ class Loop:
                     and n in free_names]
             self.notes.append(
                 "declared priors (map [fit.prior]) on " + (", ".join(used) or "no free parameter")
-                + f": Gaussian, in the fits only (MAP), weighted by the data's variance inflation "
-                f"kappa = {self.prior.weight:.3g} (sandwich / naive variance at the data-only baseline); "
+                + f": Gaussian, in the fits only (MAP), weighted by kappa = {self.prior.weight:.3g}, the "
+                "data-only baseline residual's integrated autocorrelation time in evaluated samples (the "
+                "data's cost counts each independent observation kappa times); "
                 "the held-out error never contains them. Data-only baseline: "
                 + ", ".join(f"{n} {v:.4g}" for n, v in base.free_params().items()))
             base = self._fit_stage(self.declared, self.start_values, free_names, [], [base.params()])

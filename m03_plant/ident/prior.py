@@ -10,12 +10,16 @@
   of the unit table's, converted through it); ``source`` — where the knowledge comes from (reported).
 * **Use (MAP)** — the fit minimises the data's robust cost plus ``κ·Σ((θ−μ)/σ)²`` over the
   free parameters that carry a prior (prior residuals appended to the least-squares problem,
-  with a quadratic loss: a Gaussian prior). ``κ`` is the data's variance inflation: the scaled
-  residuals of neighbouring (smoothed) samples are not independent, so their cost counts each
-  independent observation ``κ`` times; ``κ`` = the median over the free parameters of the Newey–West
-  sandwich variance ÷ the naive Gauss–Newton variance at the data-only baseline fit (at least 1).
-  With it the MAP's curvature is the data's precision (as the sandwich estimates it) plus the
-  prior's, the same combination the reported posterior covariance uses.
+  with a quadratic loss: a Gaussian prior). ``κ`` is the data's redundancy: the scaled residuals
+  of neighbouring (smoothed) samples are not independent, so their cost counts each independent
+  observation ``κ`` times; ``κ`` = the integrated autocorrelation time of the data-only baseline
+  fit's residual in evaluated samples (mean over the signals, at least one filter window: the
+  ``n_eff`` of the loop), fixed for every later fit. It is taken from the residual, not from the
+  fitted parameters' sandwich, because it must be defined where the data leave a direction free
+  (a fit running off along it has no meaningful sandwich). With it the MAP's curvature
+  approximates the data's precision plus the prior's, the combination the reported posterior
+  covariance uses (there the data's precision is the Newey–West sandwich's). Measured ``κ``: 5.0–5.25 on
+  the DFKI double-pendulum logs (the sandwich's own variance inflation there: 4.3–7.8).
 * **The held-out metric never contains the prior** (measured-signal units only): a prior cannot
   buy held-out error. It enters only the fits and the reported uncertainty.
 * **Reported** per prior parameter: prior value and std, posterior value and std, the data's own

@@ -1,0 +1,129 @@
+"""Declared priors ([fit.prior], m03_plant/ident/prior.py): a Gaussian prior fixes what the data
+leave free, is reported with the data's own std and its share, never enters the held-out error,
+and a prior the data contradict is flagged (prior_conflict), never hidden."""
+from __future__ import annotations
+
+import tomllib
+
+import numpy as np
+import pytest
+import tomli_w
+
+from m03_plant.ident import run
+from m03_plant.ident.errors import MapError
+from m03_plant.ident.synth import make_log, measure, write_map
+from m03_plant.models import build
+from m03_plant.simulate import simulate
+
+from ident_cases import SP_SIGNALS
+
+FREE = ["link1_mass", "link1_inertia_com"]
+TRUTH = {"link1_mass": 0.8, "link1_inertia_com": 0.004}   # the plant's declared values: 0.676, 0.002
+
+
+def _with_fit(mp, **fit):
+    doc = tomllib.loads(mp.read_text())
+    doc.setdefault("fit", {}).update(fit)
+    mp.write_text(tomli_w.dumps(doc))
+    return mp
+
+
+def _free_swing_log(folder):
+    """A simple pendulum swinging freely from 1.2 rad (no torque: the reported torque is the
+    drive's noise about zero), 10 s at 500 Hz, AK noise. Its motion fixes only
+    m·g·c / (I_com + m·c² + J_rotor·GR²): a one-parameter family of (mass, I_com) fits it equally."""
+    model = build("simple_pendulum", TRUTH)
+    x0 = np.array(model.initial_state(model.parameter_values())).ravel()
+    x0[[v.name for v in model.states].index("q.joint1")] = 1.2
+    dt = 0.002
+    sim = simulate(model, 10.0, dt / 8, x0=x0, substeps=1)
+    keep = slice(0, None, 8)
+    rng = np.random.default_rng(5)
+    outs = [v.name for v in model.outputs]
+    cols = {"time": sim.time[keep]}
+    for name, m in SP_SIGNALS.items():
+        raw = (sim.outputs[keep][:, outs.index(name)] if name in outs
+               else sim.inputs[keep][:, [v.name for v in model.inputs].index(name)])
+        cols[name] = measure(np.asarray(raw, float), m, rng)
+    folder.mkdir(parents=True, exist_ok=True)
+    log = folder / "log.csv"
+    np.savetxt(log, np.column_stack(list(cols.values())), delimiter=",", header=",".join(cols), comments="")
+    mp = write_map(folder / "map.toml", model, list(cols), fit={"free": FREE, "derive": ["dq.joint1"]})
+    return log, mp
+
+
+@pytest.mark.slow
+def test_prior_fixes_a_scale_the_data_leave_free(tmp_path):
+    log, mp = _free_swing_log(tmp_path / "swing")
+    omega2 = 9.81 * TRUTH["link1_mass"] * 0.45 / (TRUTH["link1_inertia_com"] + TRUTH["link1_mass"] * 0.45 ** 2
+                                                  + 6.07e-5 * 36)
+    # the data alone: the scale is not determined -> flagged, never explained
+    rep0 = run("simple_pendulum", log, mp, figures=False)
+    P0 = rep0["baseline"]["parameters"]
+    assert any("unidentifiable" in P0[n]["flags"] for n in FREE), {n: P0[n] for n in FREE}
+    assert rep0["unexplained"] is True
+    # the mass declared (known by weighing: 0.8 kg +- 3 %): it fixes the scale, the data the ratio
+    _with_fit(mp, prior={"link1_mass": {"value": 0.8, "std": 0.024, "source": "weighed"}})
+    rep = run("simple_pendulum", log, mp, figures=False)
+    P = rep["baseline"]["parameters"]
+    m, ic = P["link1_mass"]["value"], P["link1_inertia_com"]["value"]
+    assert m == pytest.approx(0.8, rel=0.03)
+    assert 9.81 * m * 0.45 / (ic + m * 0.45 ** 2 + 6.07e-5 * 36) == pytest.approx(omega2, rel=0.01)
+    assert ic == pytest.approx(TRUTH["link1_inertia_com"], abs=0.003)
+    q = P["link1_mass"]["prior"]
+    assert q["share"] > 0.95                  # the prior, not the data, fixes the mass
+    assert q["posterior_std"] <= 1.01 * 0.024 and abs(q["z"]) < 1
+    assert not any(f in ("unidentifiable", "prior_conflict") for n in FREE for f in P[n]["flags"])
+    assert rep["prior"]["declared"]["link1_mass"]["source"] == "weighed"
+    # the held-out error is in measured-signal units and has no prior in it: the same residual
+    # function of the parameters as without the prior (the null model is untouched)
+    assert rep["null_holdout_rms"] == rep0["null_holdout_rms"]
+
+
+def _driven_case(tmp_path, prior):
+    info = make_log("simple_pendulum", [], 10.0, 0.002, tmp_path / "log.csv", SP_SIGNALS, seed=3, params=TRUTH)
+    mp = write_map(tmp_path / "map.toml", info["model"], info["columns"],
+                   fit={"free": FREE, "derive": ["dq.joint1"], "prior": prior})
+    return run("simple_pendulum", tmp_path / "log.csv", mp, figures=False)
+
+
+@pytest.mark.slow
+def test_a_prior_the_data_contradict_is_flagged(tmp_path):
+    """A driven log fixes the mass well; a declared 0.6 ± 0.03 kg (truth 0.8) is pulled hard
+    against: flagged prior_conflict, the fit not called explained; the right declaration is not
+    flagged. Nothing is added for the priors' sake (no effect in the truth)."""
+    wrong = _driven_case(tmp_path / "wrong", {"link1_mass": {"value": 0.6, "std": 0.03}})
+    P = wrong["final"]["parameters"]["link1_mass"]
+    assert "prior_conflict" in P["flags"] and abs(P["prior"]["z"]) > 3, P
+    assert P["prior"]["share"] < 0.5                       # the data dominate
+    assert "link1_mass" in wrong["final"]["parameter_flags"] and wrong["unexplained"] is True
+    assert "**conflict**" in _md(wrong)
+    right = _driven_case(tmp_path / "right", {"link1_mass": {"value": 0.8, "std": 0.03}})
+    P = right["final"]["parameters"]["link1_mass"]
+    assert "prior_conflict" not in P["flags"] and abs(P["prior"]["z"]) < 3
+    assert P["value"] == pytest.approx(0.8, rel=0.05)
+    assert wrong["steps"] == [] and right["steps"] == []
+
+
+def _md(rep):
+    from m03_plant.ident.report import markdown
+    return markdown(rep)
+
+
+@pytest.mark.parametrize("entry, msg", [
+    ({"link1_mass": {"value": 0.8}}, "exactly one of std, rel_std"),
+    ({"link1_mass": {"std": 0.1, "rel_std": 0.1}}, "exactly one of std, rel_std"),
+    ({"link1_mass": {"std": -0.1}}, "positive finite"),
+    ({"link1_mass": {"std": 0.1, "value": "heavy"}}, "finite number"),
+    ({"link1_mass": {"std": 0.1, "mean": 0.8}}, "unknown key"),
+    ({"no_such": {"std": 0.1}}, "not a parameter"),
+    ({"link1_com": {"std": 0.1}}, "not in [fit] free"),
+    ({"link1_mass": 0.8}, "expected"),
+])
+def test_bad_prior_is_refused_naming_it(tmp_path, entry, msg):
+    info = make_log("simple_pendulum", [], 1.0, 0.002, tmp_path / "log.csv", SP_SIGNALS, seed=3)
+    mp = write_map(tmp_path / "map.toml", info["model"], info["columns"],
+                   fit={"free": FREE, "derive": ["dq.joint1"], "prior": entry})
+    with pytest.raises(MapError, match=msg.replace("[", r"\[").replace("]", r"\]")):
+        run("simple_pendulum", tmp_path / "log.csv", mp, out=tmp_path / "out", figures=False)
+    assert not (tmp_path / "out").exists()
