@@ -48,18 +48,21 @@ PLANTS = {
 
 def make_case(folder: Path, plant: str, effects: list, seed: int = 1, t_end: float | None = None,
               dt: float | None = None, free: list | None = None, max_steps: int | None = None,
-              derive: list | None = None, window_s: float | None = None) -> tuple[Path, Path]:
+              derive: list | None = None, window_s: float | None = None,
+              prior: dict | None = None) -> tuple[Path, Path]:
     """Write ``log.csv`` and ``map.toml`` for ``plant`` with the undeclared ``effects``
     [(effect, where, params)]. The map's [reference.model] is the truth (effects and their
     parameters), so the report also gives the oracle residual: what the true model leaves
-    (noise, quantisation, filter distortion) on the same held-out data."""
+    (noise, quantisation, filter distortion) on the same held-out data. ``prior``: the map's
+    ``[fit.prior]`` (only when the case declares it; the cases' default maps have none)."""
     signals, constants, free0, T, dt0, derive0, window0 = PLANTS[plant]
     folder.mkdir(parents=True, exist_ok=True)
     info = make_log(plant, effects, t_end or T, dt or dt0, folder / "log.csv", signals, seed=seed)
     mp = write_map(folder / "map.toml", info["model"], info["columns"], constants=constants,
                    fit={"free": free if free is not None else free0,
                         "derive": derive if derive is not None else derive0,
-                        **({"max_steps": max_steps} if max_steps else {})},
+                        **({"max_steps": max_steps} if max_steps else {}),
+                        **({"prior": prior} if prior else {})},
                    filter={"window_s": window_s or window0} if (window_s or window0) else None)
     doc = __import__("tomllib").loads(mp.read_text())
     doc["reference"] = {"source": "truth plant of the synthetic case", "law": "",
@@ -91,6 +94,15 @@ def sp_signals(noise_scale: float = 1.0) -> dict:
     return {"joint1.q": ak_signal("rad", noise_scale=noise_scale),
             "joint1.dq": ak_signal("rad/s", noise_scale=noise_scale),
             "joint1.tau_cmd": ak_signal("N*m", spikes=10, spike_size=10.0, noise_scale=noise_scale)}
+
+
+# what a careful user of each synthetic rig would declare about its free parameters (the plant's
+# declared values are the truth's): +-10 % on a COM distance or a mass, +-20 % on an inertia
+CASE_PRIORS = {
+    "simple_pendulum": {"link1_mass": {"rel_std": 0.1}, "link1_inertia_com": {"rel_std": 0.2}},
+    "double_pendulum": {"link1_com": {"rel_std": 0.1}, "link2_com": {"rel_std": 0.1}},
+    "joint_bench": {"link_mass": {"rel_std": 0.1}},
+}
 
 
 # the issue's window cases: 500 Hz simple-pendulum logs, one undeclared effect each

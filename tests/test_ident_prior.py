@@ -81,6 +81,7 @@ def test_prior_fixes_a_scale_the_data_leave_free(tmp_path):
 
 
 def _driven_case(tmp_path, prior):
+    tmp_path.mkdir(parents=True, exist_ok=True)
     info = make_log("simple_pendulum", [], 10.0, 0.002, tmp_path / "log.csv", SP_SIGNALS, seed=3, params=TRUTH)
     mp = write_map(tmp_path / "map.toml", info["model"], info["columns"],
                    fit={"free": FREE, "derive": ["dq.joint1"], "prior": prior})
@@ -127,3 +128,23 @@ def test_bad_prior_is_refused_naming_it(tmp_path, entry, msg):
     with pytest.raises(MapError, match=msg.replace("[", r"\[").replace("]", r"\]")):
         run("simple_pendulum", tmp_path / "log.csv", mp, out=tmp_path / "out", figures=False)
     assert not (tmp_path / "out").exists()
+
+
+def test_synthetic_cases_get_priors_only_where_declared(tmp_path):
+    """The cases' maps carry no prior unless the case declares one (tests/ident_cases.py
+    CASE_PRIORS): without, the report has no prior; with the careful user's priors (+-10 % masses
+    and COM distances, +-20 % inertias, around the truth's values) an effect-free log still adds
+    nothing and flags nothing, and a one-effect log still finds its effect."""
+    from ident_cases import CASE_PRIORS, make_case, run_case
+
+    _, mp = make_case(tmp_path / "plain", "simple_pendulum", [], seed=2)
+    assert "prior" not in tomllib.loads(mp.read_text())["fit"]
+    free = run_case(tmp_path / "free", "simple_pendulum", [], seed=2, prior=CASE_PRIORS["simple_pendulum"])
+    assert free["steps"] == [] and free["unexplained"] is False, (free["steps"], free["final"]["parameter_flags"])
+    rows = free["final"]["parameters"]
+    assert {n for n in rows if rows[n].get("prior")} == set(CASE_PRIORS["simple_pendulum"])
+    assert all(abs(rows[n]["prior"]["z"]) < 3 for n in CASE_PRIORS["simple_pendulum"])
+    one = run_case(tmp_path / "one", "simple_pendulum", [("coulomb_friction", "joint1", {"fc": 0.15})],
+                   prior=CASE_PRIORS["simple_pendulum"])
+    assert [(s["effect"], s["where"]) for s in one["steps"]] == [("coulomb_friction", "joint1")]
+    assert one["final"]["parameters"]["joint1.coulomb_friction.fc"]["value"] == pytest.approx(0.15, rel=0.2)

@@ -17,6 +17,8 @@ The column map (MAP.toml) says which log column is which model signal and in wha
     [fit]                    # optional: what to fit and how (see m03_plant.ident.loop)
     free = ["link_mass"]     # parameters to fit; default: the identifiable ones
     derive = ["joint.dq"]    # states taken as the derivative of their position, not from a column
+    [fit.prior]              # optional: declared knowledge, Gaussian (m03_plant.ident.prior)
+    link_mass = { value = 0.8, std = 0.02, source = "weighed" }   # or rel_std = 0.025
 
     [filter]                 # optional: preprocessing (see m03_plant.ident.preprocess)
     window_s = 0.05

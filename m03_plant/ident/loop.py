@@ -327,7 +327,8 @@ class Loop:
     @staticmethod
     def pays(rec: dict) -> bool:
         """The decision rule on a refined candidate's record (module docstring, "Pays")."""
-        return rec.get("p_adjusted", 1.0) <= ALPHA and rec.get("max_gain", 0.0) >= MIN_GAIN
+        return (rec.get("p_adjusted", 1.0) <= ALPHA and rec.get("max_gain", 0.0) >= MIN_GAIN
+                and not rec.get("prior_conflict"))
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> dict:
@@ -502,6 +503,18 @@ class Loop:
                             "block_wins": wins, "n_eff": self._n_eff(cur), **test,
                             "parameters": {n: float(st.p[[pp.name for pp in st.model.parameters].index(n)])
                                            for n in new_names}})
+                if self._prior_on is not None:
+                    # the candidate's own parameters against their declared priors: an effect whose
+                    # fitted values contradict what was declared is reported, never added
+                    from .prior import CONFLICT_Z
+
+                    zs = {n: (v - self._prior_on.mean[n]) / self._prior_on.std[n]
+                          for n, v in rec["parameters"].items() if n in self._prior_on.mean}
+                    if zs:
+                        rec["prior_z"] = zs
+                    bad = {n: z for n, z in zs.items() if abs(z) > CONFLICT_Z}
+                    if bad:
+                        rec["prior_conflict"] = bad
                 self.log(f"  round {step + 1}: refined {rec['effect']}@{rec['where']}: score {sc:.1f}, "
                          f"gain {gain:.1%}, held-out sub-blocks improved {wins:.0%}")
                 final.append((sc, gain, wins, rec, st, free))
