@@ -50,6 +50,7 @@ from . import units
 from .accumulate import Accumulator
 from .errors import DataError, MapError
 from .preprocess import Prepared
+from .prior import prior_rows
 
 
 @dataclass
@@ -558,8 +559,8 @@ class EquationError:
         prior's, ``prior_cost``, nfev, status, message)."""
         p0 = np.asarray(p0, float).copy()
         names = [pp.name for pp in self.model.parameters]
-        pk, pmu, psd = (prior.arrays(names, list(free)) if prior else
-                        (np.zeros(0, int), np.zeros(0), np.zeros(0)))
+        pk, pmu, psd, plg = (prior.arrays(names, list(free)) if prior else
+                             (np.zeros(0, int), np.zeros(0), np.zeros(0), np.zeros(0, bool)))
         pw = math.sqrt(prior.weight) if prior else 1.0
         if not free:
             return p0, {"nfev": 0, "status": "nothing free", "cost": self.cost(p0, scale, mask, loss),
@@ -591,9 +592,10 @@ class EquationError:
                 r, jac = r[sel], jac[sel]
                 if pk.size:
                     # the prior's rows: sqrt(kappa)*(theta - mu)/sigma, one per parameter with a prior
+                    rp, dp = prior_rows(th[pk], pmu, psd, plg)
                     jp = np.zeros((pk.size, len(free)))
-                    jp[np.arange(pk.size), pk] = pw / psd
-                    r = np.concatenate([r, pw * (th[pk] - pmu) / psd])
+                    jp[np.arange(pk.size), pk] = pw * dp
+                    r = np.concatenate([r, pw * rp])
                     jac = np.vstack([jac, jp])
                 cache[key] = (r, jac)
             return cache[key]
@@ -605,7 +607,7 @@ class EquationError:
                             xtol=1e-10, ftol=1e-10, gtol=1e-10)
         p = p0.copy()
         p[free] = sol.x
-        pc = float(prior.weight * np.sum(((sol.x[pk] - pmu) / psd) ** 2)) if pk.size else 0.0
+        pc = float(prior.weight * np.sum(prior_rows(sol.x[pk], pmu, psd, plg)[0] ** 2)) if pk.size else 0.0
         return p, {"nfev": int(sol.nfev), "status": int(sol.status), "message": sol.message,
                    "cost": self.cost(p, scale, mask, loss) + pc, "prior_cost": pc}
 

@@ -508,8 +508,8 @@ class Loop:
                     # fitted values contradict what was declared is reported, never added
                     from .prior import CONFLICT_Z
 
-                    zs = {n: (v - self._prior_on.mean[n]) / self._prior_on.std[n]
-                          for n, v in rec["parameters"].items() if n in self._prior_on.mean}
+                    zs = {n: self._prior_on.z(n, v) for n, v in rec["parameters"].items()
+                          if n in self._prior_on.mean}
                     if zs:
                         rec["prior_z"] = zs
                     bad = {n: z for n, z in zs.items() if abs(z) > CONFLICT_Z}

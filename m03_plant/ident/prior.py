@@ -6,7 +6,8 @@
     link1_com = { rel_std = 0.1 }      # value: the plant's declared value; std = 10 % of it
 
 * ``value`` — the prior mean (default: the parameter's value in the plant / parameter file);
-  ``std`` or ``rel_std`` (× |value|), one of them, > 0; ``unit`` (default: the parameter's own unit; one
+  ``std`` or ``rel_std`` (× |value|), or ``log_std`` (a log-normal prior: ln(θ/value) has that
+  std; for a positive scale known to a factor, such as a saturation level), one of them, > 0; ``unit`` (default: the parameter's own unit; one
   of the unit table's, converted through it); ``source`` — where the knowledge comes from (reported).
 * **Use (MAP)** — the fit minimises the data's robust cost plus ``κ·Σ((θ−μ)/σ)²`` over the
   free parameters that carry a prior (prior residuals appended to the least-squares problem,
@@ -25,7 +26,7 @@
 * **Reported** per prior parameter: prior value and std, posterior value and std, the data's own
   std (the sandwich without the prior; inf where the data alone leave it free), the prior's
   *share* ``1 − var_post/var_data`` (0: the data alone fix it, 1: the prior alone does), and
-  ``z = (posterior − prior)/prior std``. ``|z| > CONFLICT_Z`` flags ``prior_conflict``: the data
+  ``z = (posterior − prior)/prior std`` (``ln(posterior/prior)/log_std`` for a log prior). ``|z| > CONFLICT_Z`` flags ``prior_conflict``: the data
   pull the parameter hard against what was declared — a wrong declared value is shown, not
   hidden; a flagged fit is never called explained.
 """
@@ -48,21 +49,39 @@ class Prior:
     mean: dict[str, float] = field(default_factory=dict)
     std: dict[str, float] = field(default_factory=dict)
     source: dict[str, str] = field(default_factory=dict)
+    log: set = field(default_factory=set)   # names whose prior is on ln(value) (log_std)
     weight: float = 1.0     # κ (module docstring), set by the loop from the data-only baseline
 
     def __bool__(self) -> bool:
         return bool(self.mean)
 
-    def arrays(self, names: list[str], free: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(positions k in ``free`` whose parameter has a prior, their means, their stds)."""
+    def arrays(self, names: list[str], free: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(positions k in ``free`` whose parameter has a prior, their means, their stds, whether
+        the prior is on the logarithm)."""
         ks = [k for k, i in enumerate(free) if names[i] in self.mean]
         mu = np.array([self.mean[names[free[k]]] for k in ks], float)
         sd = np.array([self.std[names[free[k]]] for k in ks], float)
-        return np.array(ks, int), mu, sd
+        lg = np.array([names[free[k]] in self.log for k in ks], bool)
+        return np.array(ks, int), mu, sd, lg
+
+    def z(self, name: str, v: float) -> float:
+        """(value − prior)/std, or ln(value/prior)/log_std for a log prior."""
+        if name in self.log:
+            return math.log(max(v, 1e-300) / self.mean[name]) / self.std[name]
+        return (v - self.mean[name]) / self.std[name]
 
     def table(self) -> dict:
-        return {n: {"value": self.mean[n], "std": self.std[n], "source": self.source.get(n, "")}
-                for n in self.mean}
+        return {n: {"value": self.mean[n], ("log_std" if n in self.log else "std"): self.std[n],
+                    "source": self.source.get(n, "")} for n in self.mean}
+
+
+def prior_rows(th: np.ndarray, mu: np.ndarray, sd: np.ndarray, lg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The prior's standardised residuals and their derivatives d/dθ (diagonal) at ``th``."""
+    th = np.asarray(th, float)
+    pos = np.maximum(th, 1e-300)
+    r = np.where(lg, np.log(pos / np.where(lg, mu, 1.0)) / sd, (th - mu) / sd)
+    d = np.where(lg, 1.0 / (sd * pos), 1.0 / sd)
+    return r, d
 
 
 def parse_prior(raw, params: dict[str, tuple[float, str]], path: str,
@@ -79,9 +98,10 @@ def parse_prior(raw, params: dict[str, tuple[float, str]], path: str,
         where = f"column map {path}: [fit.prior] {name!r}"
         if not isinstance(entry, dict):
             raise MapError(f"{where}: expected {{ value = ..., std = ... }} (or rel_std), got {entry!r}")
-        bad = set(entry) - {"value", "std", "rel_std", "unit", "source"}
+        bad = set(entry) - {"value", "std", "rel_std", "log_std", "unit", "source"}
         if bad:
-            raise MapError(f"{where}: unknown key(s) {sorted(bad)}; known: value, std, rel_std, unit, source")
+            raise MapError(f"{where}: unknown key(s) {sorted(bad)}; known: value, std, rel_std, log_std, "
+                           f"unit, source")
         if name in params:
             declared, unit = params[name]
         elif any(name.startswith(p) for p in effect_prefixes):
@@ -103,13 +123,18 @@ def parse_prior(raw, params: dict[str, tuple[float, str]], path: str,
             mean = float(declared)
         else:
             raise MapError(f"{where}: a candidate effect's parameter needs an explicit value")
-        if ("std" in entry) == ("rel_std" in entry):
-            raise MapError(f"{where}: give exactly one of std, rel_std")
-        s = entry.get("std", entry.get("rel_std"))
+        kinds = [k for k in ("std", "rel_std", "log_std") if k in entry]
+        if len(kinds) != 1:
+            raise MapError(f"{where}: give exactly one of std, rel_std, log_std")
+        s = entry[kinds[0]]
         if not isinstance(s, (int, float)) or isinstance(s, bool) or not math.isfinite(s) or s <= 0:
-            raise MapError(f"{where}: {'std' if 'std' in entry else 'rel_std'} must be a positive finite "
-                           f"number, got {s!r}")
-        if "std" in entry:
+            raise MapError(f"{where}: {kinds[0]} must be a positive finite number, got {s!r}")
+        if kinds[0] == "log_std":
+            if mean <= 0:
+                raise MapError(f"{where}: a log_std prior needs a positive value, got {mean!r}")
+            sd = float(s)
+            out.log.add(name)
+        elif "std" in entry:
             sd = f * float(s)
         else:
             sd = float(s) * abs(mean)

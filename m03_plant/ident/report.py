@@ -274,7 +274,8 @@ def markdown(rep: dict) -> str:
               "|---|---|---|---|---|---|---|---|---|"]
         for n, q in pri:
             ds = f"{q['data_std']:.3g}" if math.isfinite(q["data_std"]) else "inf"
-            L.append(f"| {n} | {q['value']:.6g} | {q['std']:.3g} | {q['posterior']:.6g} | {q['posterior_std']:.3g} | "
+            psd = f"{q['std']:.3g}" if "std" in q else f"×/÷ e^{q['log_std']:.3g}"
+            L.append(f"| {n} | {q['value']:.6g} | {psd} | {q['posterior']:.6g} | {q['posterior_std']:.3g} | "
                      f"{ds} | {q['share']:.2f} | {q['z']:+.2f}{' **conflict**' if abs(q['z']) > prior_mod.CONFLICT_Z else ''} | "
                      f"{q.get('source') or '-'} |")
         L.append("")

@@ -88,13 +88,16 @@ def parameter_uncertainty(st, scale: np.ndarray, train: np.ndarray, tau: float, 
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     for k in np.flatnonzero(sing):
         std[[j for j in np.flatnonzero(np.abs(Vt[k]) > 0.3)]] = np.inf
-    ks, mu, sd = prior.arrays([pp.name for pp in st.model.parameters], free) if prior else ([], [], [])
+    ks, mu, sd, lg = (prior.arrays([pp.name for pp in st.model.parameters], free) if prior
+                      else ([], [], [], []))
     if len(ks):
+        # a log prior's local std in the parameter itself (delta method at the fitted value)
+        sd_lin = np.where(lg, sd * np.abs(p[np.array(free)[ks]]), sd)
         # the posterior: data precision (the sandwich's, nothing on its singular directions) plus
         # the prior's, in the scaled parameters
         std_data = std.copy()
         lam = np.linalg.pinv(cov_s, rcond=1e-12, hermitian=True)
-        lam[ks, ks] += (mag[ks] / sd) ** 2
+        lam[ks, ks] += (mag[ks] / sd_lin) ** 2
         w, V = np.linalg.eigh(0.5 * (lam + lam.T))
         sing_post = w <= 1e-12 * max(w.max(), 1e-300)
         wi = np.where(sing_post, 0.0, 1.0 / np.where(w > 0, w, 1.0))
@@ -104,12 +107,12 @@ def parameter_uncertainty(st, scale: np.ndarray, train: np.ndarray, tau: float, 
         sing_dirs = [V[:, k] for k in np.flatnonzero(sing_post)]
         out["std_data"] = {n: float(std_data[j]) for j, n in enumerate(names)}
         out["prior"] = {}
-        for k, m_, s_ in zip(ks, mu, sd):
+        for k, m_, s_, l_ in zip(ks, mu, sd, lg):
             n = names[k]
             v = float(p[free[k]])
             share = 1.0 - (std[k] ** 2 / std_data[k] ** 2) if np.isfinite(std_data[k]) and std_data[k] > 0 else 1.0
-            z = (v - m_) / s_
-            out["prior"][n] = {"value": float(m_), "std": float(s_), "posterior": v,
+            z = prior.z(n, v)
+            out["prior"][n] = {"value": float(m_), ("log_std" if l_ else "std"): float(s_), "posterior": v,
                                "posterior_std": float(std[k]), "data_std": float(std_data[k]),
                                "share": float(min(max(share, 0.0), 1.0)), "z": float(z),
                                "source": prior.source.get(n, "")}
