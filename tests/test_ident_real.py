@@ -58,8 +58,48 @@ def test_simple_pendulum_real_log(real_data_dir, tmp_path):
     assert rep["preprocessing"]["spikes_replaced"]["joint1.tau_cmd"] > 0   # the README's spikes
 
 
+def _map_without_declared_friction(tmp_path):
+    """The shipped double-pendulum map without its declared friction (effects, their free
+    parameters and priors): the declared model is the multibody model with the documented
+    geometry priors only, and the loop has to find the friction itself."""
+    import tomllib
+
+    import tomli_w
+
+    doc = tomllib.loads((MAPS / "double_pendulum.toml").read_text())
+    fit = doc["fit"]
+    fit.pop("effects")
+    fit["free"] = [n for n in fit["free"] if ".coulomb_friction." not in n]
+    fit["prior"] = {n: v for n, v in fit["prior"].items() if ".coulomb_friction." not in n}
+    out = tmp_path / "double_pendulum_no_friction.toml"
+    out.write_text(tomli_w.dumps(doc))
+    return out
+
+
 def test_double_pendulum_real_log(real_data_dir, tmp_path):
+    """The shipped map declares what the rig's documentation states (geometry priors, the
+    authors' Coulomb friction with priors): the fit agrees with their table and is as good as
+    their model; the loop adds nothing but friction and no prior is contradicted."""
     rep, md = _run(real_data_dir, tmp_path, "double_pendulum", "dp_A0_20220815_sysid_trajectory_05.csv")
+    assert {s["effect"] for s in rep["steps"]} <= FRICTION, rep["steps"]
+    assert "## Declared priors (final model)" in md
+    for n, row in rep["final"]["parameters"].items():
+        if row.get("prior"):
+            assert "prior_conflict" not in row["flags"] and 0.0 <= row["prior"]["share"] <= 1.0, (n, row)
+    rows = {r["name"]: r for r in rep["reference"]["parameters"]}
+    for name in ("I1", "m1*r1", "I2", "m2*r2", "cf1", "cf2"):
+        assert abs(rows[name]["ours"] / rows[name]["published"] - 1) < 0.15, rows[name]
+    for sig, ours in rep["final"]["holdout_rms"].items():        # as good as their model
+        assert ours <= 1.02 * rep["reference"]["model_holdout_rms"][sig], sig
+
+
+def test_double_pendulum_real_log_finds_the_documented_friction(real_data_dir, tmp_path):
+    """Without the friction declared, the loop finds it: Coulomb friction at both joints, levels
+    and geometry within 15 % of the authors' table, as good as their model."""
+    from m03_plant.ident import run as run_
+
+    rep = run_("double_pendulum", real_data_dir / "dp_A0_20220815_sysid_trajectory_05.csv",
+               _map_without_declared_friction(tmp_path), figures=False)
     # against the authors' own fitted parameters and model (their table, shipped with the log)
     assert {(s["effect"], s["where"]) for s in rep["steps"]} == {("coulomb_friction", "joint1"),
                                                                 ("coulomb_friction", "joint2")}
