@@ -52,7 +52,6 @@ def _free_swing_log(folder):
     return log, mp
 
 
-@pytest.mark.slow
 def test_prior_fixes_a_scale_the_data_leave_free(tmp_path):
     log, mp = _free_swing_log(tmp_path / "swing")
     omega2 = 9.81 * TRUTH["link1_mass"] * 0.45 / (TRUTH["link1_inertia_com"] + TRUTH["link1_mass"] * 0.45 ** 2
@@ -88,7 +87,6 @@ def _driven_case(tmp_path, prior):
     return run("simple_pendulum", tmp_path / "log.csv", mp, figures=False)
 
 
-@pytest.mark.slow
 def test_a_prior_the_data_contradict_is_flagged(tmp_path):
     """A driven log fixes the mass well; a declared 0.6 ± 0.03 kg (truth 0.8) is pulled hard
     against: flagged prior_conflict, the fit not called explained; the right declaration is not

@@ -131,50 +131,46 @@ def _dfki_logs():
 FRICTION = {"coulomb_friction", "viscous_friction", "stribeck_friction", "load_dependent_friction"}
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("log", _dfki_logs() or [None], ids=lambda p: p.stem if p else "absent")
-def test_more_real_double_pendulum_logs(log, tmp_path):
-    """Every log of the rig: the loop adds only friction laws (the rig's authors model friction
-    and nothing else), never a spurious structural effect; its final held-out error is as good as
-    the authors' own model on the same blocks: within 5 % averaged over the joints, within 12 %
-    at each (measured: 8 of the 9 logs within 4 % at both joints; trajectory_11, 6 s, 10.6 %
-    above theirs at joint 1 and 18 % below at joint 2)."""
-    if log is None:
-        pytest.skip("M03_DFKI_DP_SYSID not set (see the comment above)")
-    rep = run("double_pendulum", log, MAPS / "double_pendulum.toml", figures=False)
-    added = {s["effect"] for s in rep["steps"]}
-    assert added <= FRICTION, rep["steps"]
-    ratios = {sig: ours / rep["reference"]["model_holdout_rms"][sig]
-              for sig, ours in rep["final"]["holdout_rms"].items()}
-    assert max(ratios.values()) <= 1.12 and sum(ratios.values()) / len(ratios) <= 1.05, ratios
-
-
-@pytest.mark.xfail(strict=False, reason="a tool limit (README, real logs): a 0.16 N*m offset added at joint 2 "
-                   "is found on 4 of the 9 logs; on 00, 03, 12, 13 the declared model's inertial parameters scale "
-                   "up 3.4-54x and absorb it (the residual maps the acceleration error by the start inertia; joint 1 "
-                   "is not driven on 12 and 13), on 02 a saturation law is added instead; an inverse-dynamics "
-                   "residual was measured and collapses link 1's inertia instead")
-@pytest.mark.slow
-@pytest.mark.parametrize("log", _dfki_logs() or [None], ids=lambda p: p.stem if p else "absent")
-def test_real_log_with_an_added_torque_offset(log, tmp_path):
-    """The same logs with a constant 0.16 N*m added to joint 2's reported torque (an offset the
-    declared model lacks, large against that joint's torque residual): torque_offset at joint 2
-    is added, with tau0 near -0.16 N*m."""
-    if log is None:
-        pytest.skip("M03_DFKI_DP_SYSID not set (see the comment above)")
+def _with_offset(log, tmp_path, offset):
+    """The log with a constant ``offset`` N*m added to joint 2's reported torque."""
     lines = log.read_text().splitlines()
     k = lines[0].split(",").index("tau_meas2")
     out = [lines[0]]
     for row in lines[1:]:
         c = row.split(",")
-        c[k] = repr(float(c[k]) + 0.16)
+        c[k] = repr(float(c[k]) + offset)
         out.append(",".join(c))
     f = tmp_path / log.name
     f.write_text("\n".join(out) + "\n")
-    rep = run("double_pendulum", f, MAPS / "double_pendulum.toml", figures=False)
-    steps = {(s["effect"], s["where"]): s for s in rep["steps"]}
-    assert ("torque_offset", "joint2") in steps, rep["steps"]
-    assert rep["final"]["parameters"]["joint2.torque_offset.tau0"]["value"] == pytest.approx(-0.16, abs=0.05)
+    return f
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("log", _dfki_logs() or [None], ids=lambda p: p.stem if p else "absent")
+def test_more_real_double_pendulum_logs(log, tmp_path):
+    """Every log of the rig through the shipped map (the documented model declared: geometry and
+    friction priors). As recorded: nothing but friction or a torque offset is added, no prior is
+    contradicted, and the final held-out error is as good as the authors' own model on the same
+    blocks (within 5 % averaged over the joints, 12 % at each). With a constant 0.16 N*m added
+    to joint 2's reported torque (an offset the declared model lacks): torque_offset@joint2 is
+    added, and its tau0 moves by -0.16 +- 0.05 N*m from the log's own (0 where none is added;
+    trajectory_02 has one of +0.063 N*m). README, real logs: the numbers."""
+    if log is None:
+        pytest.skip("M03_DFKI_DP_SYSID not set (see the comment above)")
+    rep = run("double_pendulum", log, MAPS / "double_pendulum.toml", figures=False)
+    added = {s["effect"] for s in rep["steps"]}
+    assert added <= FRICTION | {"torque_offset"}, rep["steps"]
+    assert not any("prior_conflict" in f for f in rep["final"]["parameter_flags"].values()), \
+        rep["final"]["parameter_flags"]
+    ratios = {sig: ours / rep["reference"]["model_holdout_rms"][sig]
+              for sig, ours in rep["final"]["holdout_rms"].items()}
+    assert max(ratios.values()) <= 1.12 and sum(ratios.values()) / len(ratios) <= 1.05, ratios
+    own = rep["final"]["parameters"].get("joint2.torque_offset.tau0", {}).get("value", 0.0)
+    off = run("double_pendulum", _with_offset(log, tmp_path, 0.16), MAPS / "double_pendulum.toml", figures=False)
+    steps = {(s["effect"], s["where"]) for s in off["steps"]}
+    assert ("torque_offset", "joint2") in steps, off["steps"]
+    tau0 = off["final"]["parameters"]["joint2.torque_offset.tau0"]["value"]
+    assert tau0 - own == pytest.approx(-0.16, abs=0.05), (tau0, own)
 
 
 @pytest.mark.slow
