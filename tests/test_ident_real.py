@@ -205,8 +205,7 @@ def test_issue_case_shipped_log_with_a_torque_offset(real_data_dir, offset):
     k = steps.index(("torque_offset", "joint2"))
     rec = [c for c in rep["candidates"] if c["round"] == k + 1 and c["effect"] == "torque_offset"
            and c["where"] == "joint2" and not c.get("screen", True)]
-    # better on most held-out sub-blocks (measured with 0.16 N*m: 9 of 12, p_adjusted 6.2e-4; the
-    # issue's "every sub-block, 15-34 %" was measured with the first round's fixed 0.05 s window)
+    # better on most held-out sub-blocks (measured with 0.16 N*m: 12 of 12, p_adjusted 1.4e-10)
     assert rec and sum(r < 0 for r in rec[0]["block_log_ratio"]) >= 8, rec
     assert rec[0]["p_adjusted"] <= 0.01, rec
     assert rep["final"]["parameters"]["joint2.torque_offset.tau0"]["value"] == pytest.approx(-offset, abs=0.05)

@@ -21,7 +21,9 @@ simulation drift, which matters for chaotic rigs such as the double pendulum):
 * **Fit.** ``scipy.optimize.least_squares`` (trust-region reflective, parameter bounds from the
   model) on the residuals divided by their robust scale (1.4826·MAD of the starting residuals, kept
   fixed for all candidates so that costs compare), with the ``soft_l1`` loss: spikes that escape
-  despiking cost linearly, not quadratically. Jacobians are exact (CasADi AD).
+  despiking cost linearly, not quadratically. Jacobians are exact (CasADi AD). Declared priors
+  (``prior.py``, the map's ``[fit.prior]``) add one quadratic residual per free parameter that has
+  one (MAP); the held-out cost (``cost``) never contains them.
 * Residuals are evaluated every ``stride`` samples of the uniform grid (stride ≈ SG window / 5,
   larger for long logs so that at most ``MAX_EVAL`` samples are evaluated): the smoothed signals
   carry nothing above the filter's bandwidth, so a denser evaluation repeats correlated samples
