@@ -118,6 +118,9 @@ def _md(rep):
     ({"no_such": {"std": 0.1}}, "not a parameter"),
     ({"link1_com": {"std": 0.1}}, "not in [fit] free"),
     ({"link1_mass": 0.8}, "expected"),
+    ({"link1_mass": {"value": -0.8, "log_std": 0.5}}, "positive value"),
+    ({"link1_mass": {"std": 0.1, "log_std": 0.5}}, "exactly one of"),
+    ({"joint1.time_delay.T": {"std": 0.01}}, "needs an explicit value"),
 ])
 def test_bad_prior_is_refused_naming_it(tmp_path, entry, msg):
     info = make_log("simple_pendulum", [], 1.0, 0.002, tmp_path / "log.csv", SP_SIGNALS, seed=3)
@@ -146,3 +149,26 @@ def test_synthetic_cases_get_priors_only_where_declared(tmp_path):
                    prior=CASE_PRIORS["simple_pendulum"])
     assert [(s["effect"], s["where"]) for s in one["steps"]] == [("coulomb_friction", "joint1")]
     assert one["final"]["parameters"]["joint1.coulomb_friction.fc"]["value"] == pytest.approx(0.15, rel=0.2)
+
+
+def test_a_candidate_contradicting_its_prior_is_never_added(tmp_path):
+    """A log with a torque-constant saturation at 1.2 N*m; the map declares the drive's
+    saturation level near 30 N*m (log-normal, a factor 2.2): the candidate's fitted level (1.3)
+    conflicts with it (|z| > 3); it would pay, so it is reported — prior_conflict in its record,
+    a note, refused_prior_conflict — never added, and the fit is not called explained. Declared
+    loosely enough to allow it (a factor 50), it is found as without a prior."""
+    from ident_cases import run_case
+
+    eff = [("torque_constant_saturation", "joint1", {"tau_sat": 1.2})]
+    name = "joint1.torque_constant_saturation.tau_sat"
+    tight = run_case(tmp_path / "tight", "simple_pendulum", eff, prior={name: {"value": 30.0, "log_std": 0.8}})
+    assert ("torque_constant_saturation", "joint1") not in {(s["effect"], s["where"]) for s in tight["steps"]}
+    rec = [c for c in tight["candidates"] if c["effect"] == "torque_constant_saturation" and not c.get("screen", True)]
+    assert rec and all(c.get("prior_conflict", {}).get(name, 0) < -3 for c in rec), rec
+    assert "torque_constant_saturation@joint1" in tight["refused_prior_conflict"]
+    assert tight["unexplained"] is True
+    assert any("prior-data conflict" in n for n in tight["notes"])
+    loose = run_case(tmp_path / "loose", "simple_pendulum", eff, prior={name: {"value": 30.0, "log_std": 4.0}})
+    assert loose["steps"][0]["effect"] == "torque_constant_saturation", loose["steps"]
+    assert loose["final"]["parameters"][name]["value"] == pytest.approx(1.2, rel=0.2)
+    assert loose["refused_prior_conflict"] == []

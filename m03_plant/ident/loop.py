@@ -151,6 +151,7 @@ class Loop:
         self.steps: list[dict] = []
         self.tested: list[dict] = []
         self.stopped = ""   # why the loop ended: "nothing_pays" or "max_steps"
+        self.refused: list[dict] = []   # candidates that paid but contradict their declared prior
 
     @property
     def W(self) -> np.ndarray | None:
@@ -518,6 +519,17 @@ class Loop:
                 self.log(f"  round {step + 1}: refined {rec['effect']}@{rec['where']}: score {sc:.1f}, "
                          f"gain {gain:.1%}, held-out sub-blocks improved {wins:.0%}")
                 final.append((sc, gain, wins, rec, st, free))
+            for r in final:
+                if r[3].get("prior_conflict") and self.pays({**r[3], "prior_conflict": None}):
+                    # it would pay: the data and the declared knowledge disagree (reported; the fit
+                    # is never called explained)
+                    self.refused.append(r[3])
+                    self.notes.append(
+                        f"round {step + 1}: {r[3]['effect']}@{r[3]['where']} pays on held-out data (p adjusted "
+                        f"{r[3]['p_adjusted']:.3g}, gain {r[3]['max_gain']:.1%}) but its fitted "
+                        + ", ".join(f"{n} is {z:+.1f} prior std from its declared prior" for n, z in
+                                    r[3]["prior_conflict"].items())
+                        + ": not added (prior-data conflict); check the declared prior or the data")
             paying = [r for r in final if self.pays(r[3])]
             if not paying:
                 self.stopped = "nothing_pays"
@@ -558,7 +570,7 @@ class Loop:
                     "data_only_baseline": self.data_only_baseline},
                 "uncertainty": unc, "null_holdout_rms": null,
                 "tested": self.tested, "diagnostics": diag, "mask": self.mask, "scale": self.scale,
-                "notes": self.notes, "stopped": self.stopped}
+                "notes": self.notes, "stopped": self.stopped, "refused": self.refused}
 
     def _filter_bias(self, eq: EquationError) -> np.ndarray | None:
         """The predicted Savitzky-Golay bias of the derivatives in the acceleration rows, in

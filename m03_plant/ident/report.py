@@ -55,7 +55,9 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
     # a residual large against the measured quantity is reported (``large``) but does not by
     # itself make a fit unexplained: at a noise floor (a small torque measured with the drive's
     # noise) the true model leaves a large ratio too; what is missing shows as structure
-    unexplained = any(d["structured"] for d in diag.values()) or bool(no_skill) or bool(flagged)
+    refused = [f"{r['effect']}@{r['where']}" for r in summary.get("refused", [])]
+    unexplained = (any(d["structured"] for d in diag.values()) or bool(no_skill) or bool(flagged)
+                   or bool(refused))
     effects_tested = sorted({c.effect for c in loop.candidates})
     notes = list(summary["notes"])
     notes += [
@@ -120,6 +122,8 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                         f"predicting nothing for {', '.join(no_skill)}; " if no_skill else "")
                      + ("parameters " + ", ".join(f"{n} ({', '.join(f)})" for n, f in flagged.items())
                         + "; " if flagged else "")
+                     + ("candidates that pay but contradict their declared priors: " + ", ".join(refused)
+                        + "; " if refused else "")
                      + ("structure remains in " + ", ".join(s for s, d in diag.items() if d["structured"])
                         + " (see diagnostics)" if any(d["structured"] for d in diag.values()) else ""))
     tested = []
@@ -169,6 +173,7 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                             "lag_peak_corr": {k: v["corr"] for k, v in d["lag"].items()}}
                         for s, d in diag.items()},
         "unexplained": bool(unexplained),
+        "refused_prior_conflict": refused,
         "residual_to_measured_rms": ratio,
         "null_holdout_rms": null,
         "holdout_to_null_rms": null_ratio,
