@@ -156,7 +156,7 @@ def test_a_candidate_contradicting_its_prior_is_never_added(tmp_path):
     saturation level near 30 N*m (log-normal, a factor 2.2): the candidate's fitted level (1.3)
     conflicts with it (|z| > 3); it would pay, so it is reported — prior_conflict in its record,
     a note, refused_prior_conflict — never added, and the fit is not called explained. Declared
-    loosely enough to allow it (a factor 50), it is found as without a prior."""
+    loosely enough to allow it (a factor 55), it is found as without a prior."""
     from ident_cases import run_case
 
     eff = [("torque_constant_saturation", "joint1", {"tau_sat": 1.2})]

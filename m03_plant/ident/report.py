@@ -109,13 +109,14 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                  f"unidentifiable when its standard deviation exceeds {unc_mod.REL_STD_MAX:g} x its value "
                  "or it lies on a singular direction; a flagged fit is never called explained.")
     if summary.get("prior"):
-        notes.append("Priors (map [fit.prior]): Gaussian on the named parameters, used by the fits "
-                     "(MAP: the prior's residuals sqrt(kappa)*(value - prior)/std appended, kappa = "
-                     f"{summary['prior']['weight']:.3g} the data's variance inflation); never in the held-out "
-                     "error. Reported per parameter: prior, posterior and their std, the data's own std, the "
-                     "prior's share 1 - var_post/var_data and z = (posterior - prior)/prior std; "
+        notes.append("Priors (map [fit.prior]): Gaussian (log-normal for log_std) on the named parameters, "
+                     "used by the fits (MAP: the prior's residuals sqrt(kappa)*(value - prior)/std appended, "
+                     f"kappa = {summary['prior']['weight']:.3g}, the data-only baseline residual's "
+                     "autocorrelation time in evaluated samples); never in the held-out error. Reported per "
+                     "parameter: prior, posterior and their std, the data's own std, the prior's share "
+                     "1 - var_post/var_data and z = (posterior - prior)/prior std; "
                      f"|z| > {prior_mod.CONFLICT_Z:g} flags prior_conflict (the data pull it against what was "
-                     "declared).")
+                     "declared); a candidate whose own parameters conflict is never added.")
     if unexplained:
         notes.append("Not explained by the model and the library's effects: "
                      + (f"held-out residual not below {unc_mod.NULL_RATIO_MAX:g} x that of the model "
