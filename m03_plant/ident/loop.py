@@ -381,7 +381,7 @@ class Loop:
         # the model's, not the start values'
         self.scale = _robust_scale(base.eq.residuals(base.p)[:, ~self.mask])
         if self.prior:
-            # the prior's weight: the data's variance inflation at the data-only baseline (prior.py),
+            # the prior's weight: the data-only baseline residual's autocorrelation time (prior.py),
             # fixed from here on; the refit starts from the start values and from the data-only fit
             from .uncertainty import parameter_uncertainty
 

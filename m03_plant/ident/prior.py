@@ -19,8 +19,8 @@
   fitted parameters' sandwich, because it must be defined where the data leave a direction free
   (a fit running off along it has no meaningful sandwich). With it the MAP's curvature
   approximates the data's precision plus the prior's, the combination the reported posterior
-  covariance uses (there the data's precision is the Newey–West sandwich's). Measured ``κ``: 5.0–5.25 on
-  the DFKI double-pendulum logs (the sandwich's own variance inflation there: 4.3–7.8).
+  covariance uses (there the data's precision is the Newey–West sandwich's). Measured ``κ``: 5.0–5.8 on
+  the nine DFKI double-pendulum logs.
 * **The held-out metric never contains the prior** (measured-signal units only): a prior cannot
   buy held-out error. It enters only the fits and the reported uncertainty.
 * **Reported** per prior parameter: prior value and std, posterior value and std, the data's own

@@ -40,8 +40,8 @@ def parameter_uncertainty(st, scale: np.ndarray, train: np.ndarray, tau: float, 
     sandwich's data precision + the prior's), the data's own std (``std_data``) and per prior
     parameter ``prior`` = {value, std, posterior, posterior_std, data_std, share, z}; ``|z|`` >
     ``prior.CONFLICT_Z`` flags ``prior_conflict``. ``inflation``: the median over the free
-    parameters of the sandwich variance ÷ the naive Gauss–Newton variance (the data's variance
-    inflation κ, module ``prior``)."""
+    parameters of the sandwich variance ÷ the naive Gauss–Newton variance (reported only: the
+    priors' weight κ is the residual's autocorrelation time, module ``prior``)."""
     from .prior import CONFLICT_Z
 
     eq, p = st.eq, st.p
