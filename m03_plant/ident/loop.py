@@ -132,8 +132,11 @@ class Loop:
                  constants: dict, derive: tuple = (), start_values: dict | None = None,
                  free_names: list[str] | None = None, declared: list | None = None,
                  max_steps: int = MAX_STEPS, log: Callable[[str], None] = lambda s: None,
-                 effect_info: Callable[[str, str], tuple[set, list]] = lambda e, w: (set(), [])):
+                 effect_info: Callable[[str, str], tuple[set, list]] = lambda e, w: (set(), []),
+                 prior=None):
         self.build = build
+        self.prior = prior if prior else None   # declared knowledge (prior.py); weighted after the baseline
+        self._prior_on = None                    # the prior the fits use (None: the data-only baseline)
         self.prep = prep
         self.candidates = candidates
         self.constants = constants
@@ -148,6 +151,7 @@ class Loop:
         self.steps: list[dict] = []
         self.tested: list[dict] = []
         self.stopped = ""   # why the loop ended: "nothing_pays" or "max_steps"
+        self.refused: list[dict] = []   # candidates that paid but contradict their declared prior
 
     @property
     def W(self) -> np.ndarray | None:
@@ -215,12 +219,12 @@ class Loop:
         # several starts: a few iterations each, then the best one to convergence
         for p0 in starts:
             p, info = eq.fit(p0, free, self.scale, ~mask,
-                             max_nfev=min(4, max_nfev) if len(starts) > 1 else max_nfev)
+                             max_nfev=min(4, max_nfev) if len(starts) > 1 else max_nfev, prior=self._prior_on)
             if best is None or info["cost"] < best[1]["cost"]:
                 best = (p, info)
         p, info = best
         if len(starts) > 1:
-            p, info = eq.fit(p, free, self.scale, ~mask, max_nfev=max_nfev)
+            p, info = eq.fit(p, free, self.scale, ~mask, max_nfev=max_nfev, prior=self._prior_on)
         res = eq.residuals(p)
         return Stage(list(effects), model, eq, p, free, info["cost"], eq.cost(p, self.scale, mask),
                      rms_by_signal(res, mask, eq.signals), rms_by_signal(res, ~mask, eq.signals),
@@ -324,7 +328,8 @@ class Loop:
     @staticmethod
     def pays(rec: dict) -> bool:
         """The decision rule on a refined candidate's record (module docstring, "Pays")."""
-        return rec.get("p_adjusted", 1.0) <= ALPHA and rec.get("max_gain", 0.0) >= MIN_GAIN
+        return (rec.get("p_adjusted", 1.0) <= ALPHA and rec.get("max_gain", 0.0) >= MIN_GAIN
+                and not rec.get("prior_conflict"))
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> dict:
@@ -348,6 +353,12 @@ class Loop:
         self.scale = _robust_scale(r0[:, ~self.mask])
         if self.free_names is None:
             free_names, dropped = identifiable(eq0, p0, self.scale, ~self.mask)
+            if self.prior:
+                # a parameter with a declared prior is determined (by the prior where the data
+                # leave it free): fitted
+                names = [pp.name for pp in base_model.parameters]
+                free_names = [n for n in names if n in set(free_names) | set(self.prior.mean)]
+                dropped = [n for n in dropped if n not in free_names]
             self.notes.append("free parameters chosen by rank-revealing QR of the scaled residual "
                               f"Jacobian (identifiable from this log): {', '.join(free_names) or 'none'}"
                               + (f"; kept at their start values (not identifiable or constants): "
@@ -369,7 +380,30 @@ class Loop:
         # rescale on the fitted baseline's training residuals and refit once, so that the scale is
         # the model's, not the start values'
         self.scale = _robust_scale(base.eq.residuals(base.p)[:, ~self.mask])
-        base = self._fit_stage(self.declared, base.params(), free_names, [])
+        if self.prior:
+            # the prior's weight: the data-only baseline residual's autocorrelation time (prior.py),
+            # fixed from here on; the refit starts from the start values and from the data-only fit
+            from .uncertainty import parameter_uncertainty
+
+            self._n_eff(base)
+            tau0 = float(np.mean(base.info["tau"]))
+            unc0 = parameter_uncertainty(base, self.scale, ~self.mask, tau0)
+            self.prior.weight = tau0
+            self._prior_on = self.prior
+            self.data_only_baseline = {"parameters": base.free_params(), "std": unc0["std"],
+                                       "flags": unc0["flags"], "holdout_rms": base.holdout_rms}
+            used = [n for n in self.prior.mean if n in {pp.name for pp in base.model.parameters}
+                    and n in free_names]
+            self.notes.append(
+                "declared priors (map [fit.prior]) on " + (", ".join(used) or "no free parameter")
+                + f": Gaussian, in the fits only (MAP), weighted by kappa = {self.prior.weight:.3g}, the "
+                "data-only baseline residual's integrated autocorrelation time in evaluated samples (the "
+                "data's cost counts each independent observation kappa times); "
+                "the held-out error never contains them. Data-only baseline: "
+                + ", ".join(f"{n} {v:.4g}" for n, v in base.free_params().items()))
+            base = self._fit_stage(self.declared, self.start_values, free_names, [], [base.params()])
+        else:
+            base = self._fit_stage(self.declared, base.params(), free_names, [])
         self.baseline = base
         cur = base
         cur_free_names = list(free_names)
@@ -470,9 +504,32 @@ class Loop:
                             "block_wins": wins, "n_eff": self._n_eff(cur), **test,
                             "parameters": {n: float(st.p[[pp.name for pp in st.model.parameters].index(n)])
                                            for n in new_names}})
+                if self._prior_on is not None:
+                    # the candidate's own parameters against their declared priors: an effect whose
+                    # fitted values contradict what was declared is reported, never added
+                    from .prior import CONFLICT_Z
+
+                    zs = {n: self._prior_on.z(n, v) for n, v in rec["parameters"].items()
+                          if n in self._prior_on.mean}
+                    if zs:
+                        rec["prior_z"] = zs
+                    bad = {n: z for n, z in zs.items() if abs(z) > CONFLICT_Z}
+                    if bad:
+                        rec["prior_conflict"] = bad
                 self.log(f"  round {step + 1}: refined {rec['effect']}@{rec['where']}: score {sc:.1f}, "
                          f"gain {gain:.1%}, held-out sub-blocks improved {wins:.0%}")
                 final.append((sc, gain, wins, rec, st, free))
+            for r in final:
+                if r[3].get("prior_conflict") and self.pays({**r[3], "prior_conflict": None}):
+                    # it would pay: the data and the declared knowledge disagree (reported; the fit
+                    # is never called explained)
+                    self.refused.append(r[3])
+                    self.notes.append(
+                        f"round {step + 1}: {r[3]['effect']}@{r[3]['where']} pays on held-out data (p adjusted "
+                        f"{r[3]['p_adjusted']:.3g}, gain {r[3]['max_gain']:.1%}) but its fitted "
+                        + ", ".join(f"{n} is {z:+.1f} prior std from its declared prior" for n, z in
+                                    r[3]["prior_conflict"].items())
+                        + ": not added (prior-data conflict); check the declared prior or the data")
             paying = [r for r in final if self.pays(r[3])]
             if not paying:
                 self.stopped = "nothing_pays"
@@ -503,13 +560,17 @@ class Loop:
         self._n_eff(fin)
         tau = float(np.mean(fin.info["tau"])) if fin.info.get("tau") else 1.0
         unc = {k: parameter_uncertainty(st, self.scale, ~self.mask, tau if st is fin else
-                                        float(np.mean(self._n_eff(st) and st.info["tau"])))
+                                        float(np.mean(self._n_eff(st) and st.info["tau"])),
+                                        prior=self._prior_on)
                for k, st in (("baseline", base), ("final", fin))}
         null = null_holdout_rms(fin.eq, self.mask)
         return {"start": self.start, "baseline": base, "final": fin, "steps": self.steps,
+                "prior": None if self._prior_on is None else {
+                    "declared": self._prior_on.table(), "weight": self._prior_on.weight,
+                    "data_only_baseline": self.data_only_baseline},
                 "uncertainty": unc, "null_holdout_rms": null,
                 "tested": self.tested, "diagnostics": diag, "mask": self.mask, "scale": self.scale,
-                "notes": self.notes, "stopped": self.stopped}
+                "notes": self.notes, "stopped": self.stopped, "refused": self.refused}
 
     def _filter_bias(self, eq: EquationError) -> np.ndarray | None:
         """The predicted Savitzky-Golay bias of the derivatives in the acceleration rows, in
