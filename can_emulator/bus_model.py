@@ -1021,13 +1021,18 @@ class BusModel:
 
     def _run_due_lockstep(self, max_steps: int) -> None:
         """Lockstep: run everything due, advance virtual time while every member waits."""
-        # (the per-frame path: _may_advance and _next_event inlined; one pass per instant)
+        # (the per-frame path: _may_advance and _next_event inlined. A pass runs what is due at
+        # one instant; when nothing else can happen before the next instant (no event, no
+        # remote deadline), time moves on inside the pass and a frame that can start there is
+        # arbitrated at once, as a pass at that instant would: a frame costs one pass, its
+        # end-of-frame event, instead of three)
         events = self.events
         remote = self.remote
         by_id = self.by_id
         config = self.config
         pop = heapq.heappop
         no_deadline = bp.NO_DEADLINE
+        arbitrate = self._arbitrate
         for _ in range(max_steps):
             now = self.vnow
             progressed = False
@@ -1067,17 +1072,24 @@ class BusModel:
                         if w[0] < deadline:
                             deadline = w[0]
                         connected = connected or not m.leaving
+                else:
+                    progressed = False      # (no wake: what the events did is seen above)
+            else:
+                progressed = False
+            # (progressed now means: a wait ended; the next pass sees that member running)
             advance = advance and connected
-            if advance and self.busy_until <= now and self._arbitrate(now):
+            if advance and self.busy_until <= now and arbitrate(now):
                 if (events and events[0][0] <= now) or self.faults.corrupt:
                     continue
-                # a frame started (the bus is busy) and nothing is due at this instant, nor can
-                # membership or waits have changed (only a corrupted frame's error handling
-                # could): the next pass would only advance to the next event; do it here
-                progressed = False
-            if progressed:
+            if progressed or (events and events[0][0] <= now):
                 continue
-            if advance:
+            if not advance:
+                self._maybe_speculate()
+                return
+            # nothing more at this instant: on to the next one (the earliest event, frame start
+            # or remote deadline); while nothing but a frame start is due there, arbitrate it
+            # here (a pass there would find nothing else to do)
+            while True:
                 t = events[0][0] if events else None
                 # (a head starts at max(ready, busy_until) >= busy_until: an event due by then,
                 # such as the end of the frame on the wire, comes first whatever is ready)
@@ -1089,11 +1101,16 @@ class BusModel:
                         t = a if t is None or a < t else t
                 if deadline != no_deadline and (t is None or deadline < t):
                     t = deadline
-                if t is not None and t > now:
-                    self.vnow = t
-                    continue
-            self._maybe_speculate()   # (only at rest: nothing due, nothing to advance to)
-            return
+                if t is None or t <= now:
+                    self._maybe_speculate()   # (only at rest: nothing due, nothing to advance to)
+                    return
+                self.vnow = now = t
+                if (events and events[0][0] <= now) or deadline <= now:
+                    break                     # a full pass at this instant
+                if not (self.busy_until <= now and arbitrate(now)):
+                    break                     # (cannot happen: t was a frame start; to be safe)
+                if self.faults.corrupt or (events and events[0][0] <= now):
+                    break
 
     # -- lockstep lookahead --------------------------------------------------------------------------
     def _maybe_speculate(self) -> None:
