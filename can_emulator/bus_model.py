@@ -185,27 +185,32 @@ def _durations(bitrate: int, bits: int) -> tuple[int, int]:
 
 def _frame_info(payload: bytes, bitrate: int) -> FrameInfo:
     """The FrameInfo of a member's 16-byte ``struct can_frame``; FrameError naming what is wrong
-    with a frame the bus cannot carry. Validation and length in one compiled call; the rest is
-    FrameInfo._set inlined (this runs for every frame whose bytes the cache has not seen)."""
+    with a frame the bus cannot carry. Validation and length in one compiled call (this runs for
+    every frame whose bytes the cache has not seen)."""
     bits = can_frame_bits(payload) if len(payload) == CAN_MTU else -1
     if bits < 0:
         unpack_frame(payload)   # raises the precise FrameError
         raise FrameError(f"invalid struct can_frame {payload.hex()}")
     can_id, length, _pad, _res0, _len8, data = _CAN_FRAME_UNPACK(payload)
+    data = b"" if can_id & CAN_RTR_FLAG else data[:length]
+    # the canonical 16 bytes (pad bytes and data past the length zeroed), as Frame.pack gives
+    return _info_of(can_id, length, data, bits, bitrate,
+                    _CAN_FRAME_PACK(can_id, length, 0, 0, 0, data))
+
+
+def _info_of(can_id: int, length: int, data: bytes, bits: int, bitrate: int,
+             packed: bytes) -> FrameInfo:
+    """The FrameInfo of a valid frame of ``bits`` bit times (``data``: its ``length`` bytes, b""
+    for a remote frame; ``packed``: its canonical 16 bytes): FrameInfo._set inlined, the
+    per-frame path of every new frame."""
     info = _new_info(FrameInfo)
     info._frame = None
     info.can_id = can_id
     info.dlc = length
-    if can_id & CAN_RTR_FLAG:
-        data = b""
-        rtr = 1
-    else:
-        data = data[:length]
-        rtr = 0
     info.data = data
-    # the canonical 16 bytes (pad bytes and data past the length zeroed), as Frame.pack gives
-    info.packed = _CAN_FRAME_PACK(can_id, length, 0, 0, 0, data)
+    info.packed = packed
     info.bits = bits
+    rtr = 1 if can_id & CAN_RTR_FLAG else 0
     if can_id & CAN_EFF_FLAG:
         info.extended = True
         info.ident = ident = can_id & CAN_EFF_MASK
@@ -426,6 +431,32 @@ class BusModel:
         FMU stepper; calls at one instant run in the order they were scheduled."""
         self._push_event(int(t_ns), "call", fn)
 
+    def local_send_frame(self, m: LocalMember, ident: int, data: bytes,
+                         extended: bool = False) -> bool:
+        """:meth:`local_send` of a data frame given as its identifier and data bytes, for an
+        in-process producer (the nodes: their frames change every time, sensor counters and
+        CRCs, replies, so the wire-bytes cache of :meth:`_on_send` would miss): its FrameInfo is
+        made from them directly, the exact length by the same compiled code. A frame the bus
+        cannot carry (ID out of range, more than 8 bytes) is refused as :meth:`local_send`
+        refuses it."""
+        m.rejected = None
+        n = len(data)
+        can_id = ident | CAN_EFF_FLAG if extended else ident
+        if n <= 8 and type(data) is bytes and 0 <= ident <= (CAN_EFF_MASK if extended
+                                                             else CAN_SFF_MASK):
+            packed = _CAN_FRAME_PACK(can_id, n, 0, 0, 0, data)
+            # (the compiled length of the 16 bytes: one ctypes argument, the cheapest call)
+            self._enqueue(m, _info_of(can_id, n, data, can_frame_bits(packed), self.bitrate,
+                                      packed), 0)
+        else:
+            try:   # (the precise reason, as make_frame gives it)
+                packed = make_frame(ident, data, is_extended_id=extended).pack()
+            except (FrameError, TypeError) as exc:
+                self._reject(m, "invalid_frame", f"frame rejected: {exc}")
+            else:
+                self._on_send(m, packed, 0)
+        return m.rejected is None
+
     def _on_send(self, m: Member, payload: bytes, t_ns: int) -> None:
         info = self._frame_cache.get(payload)
         if info is None:
@@ -437,6 +468,11 @@ class BusModel:
             if len(self._frame_cache) >= FRAME_CACHE_SIZE:
                 self._frame_cache.clear()
             self._frame_cache[payload] = info
+        self._enqueue(m, info, t_ns)
+
+    def _enqueue(self, m: Member, info: FrameInfo, t_ns: int) -> None:
+        """Queue a valid frame of ``m`` sent at ``t_ns`` (realtime), or refuse it (bus-off, full
+        queue)."""
         if m.state == "bus_off":
             self._reject(m, "bus_off", "frame rejected: controller is bus-off")
             return

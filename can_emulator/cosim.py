@@ -323,12 +323,10 @@ class CoSimulation:
 
         member = self.model.add_local_member(name, on_frame, filters=filters, err_mask=0)
         entry["member"] = member
-        local_send = self.model.local_send
-        pack = _CAN_FRAME.pack
+        local_send_frame = self.model.local_send_frame
 
         def send_frame(arbitration_id: int, data: bytes, extended: bool, member=member):
-            can_id = arbitration_id | CAN_EFF_FLAG if extended else arbitration_id
-            if not local_send(member, pack(can_id, len(data), data)):
+            if not local_send_frame(member, arbitration_id, data, extended):
                 raise can.CanOperationError(member.rejected)
 
         def send(msg: can.Message):

@@ -1,0 +1,93 @@
+"""In-process members of the bus model (the co-simulation's nodes): their send paths, timing and
+bad input, checked against the frame-timing definition and the generic 16-byte path."""
+from __future__ import annotations
+
+import itertools
+import random
+
+import pytest
+
+from can_emulator.bus_model import BusConfig, BusModel, _frame_info
+from can_emulator.can_frame import CAN_EFF_FLAG, CAN_FRAME
+from can_emulator.frame_timing import frame_bits
+
+
+def _model(**kw) -> BusModel:
+    return BusModel(BusConfig(channel="t", clock="lockstep", **kw))
+
+
+def _run(model: BusModel) -> None:
+    for _ in range(100):
+        model._run_due(100000)
+        if not model.events:
+            return
+
+
+def test_local_send_frame_gives_the_generic_paths_frame_info():
+    rng = random.Random(3)
+    for _ in range(300):
+        ext = rng.random() < 0.3
+        ident = rng.randrange(1 << 29) if ext else rng.randrange(1 << 11)
+        data = bytes(rng.randrange(256) for _ in range(rng.randrange(9)))
+        model = _model()
+        m = model.add_local_member("a", lambda *a: None)
+        assert model.local_send_frame(m, ident, data, ext)
+        got = m.queue[0].info
+        want = _frame_info(CAN_FRAME.pack(ident | (CAN_EFF_FLAG if ext else 0), len(data), 0, 0,
+                                          0, data), model.bitrate)
+        for attr in ("can_id", "dlc", "data", "packed", "bits", "arb", "eof_ns", "dur_ns",
+                     "extended", "ident"):
+            assert getattr(got, attr) == getattr(want, attr), attr
+        assert got.bits == frame_bits(ident, data, is_extended_id=ext)
+
+
+def test_local_members_exchange_at_exact_frame_times():
+    """Two in-process members answer each other: every end of frame is the previous one plus
+    the intermission and the frame's own bits (frame_timing's definition), as on the wire."""
+    model = _model()
+    got = []
+    counter = itertools.count()
+
+    def on_b(t, packed, flags):
+        got.append((t, packed))
+        k = next(counter)
+        if k < 50:
+            model.local_send_frame(b, 0x7F0, bytes((k, k ^ 0x5A, 0xFF)))
+
+    def on_a(t, packed, flags):
+        got.append((t, packed))
+        k = next(counter)
+        if k < 50:
+            model.local_send_frame(a, 0x10, bytes((k, 0, 0, 0, 0, k)))
+
+    a = model.add_local_member("a", on_a, filters=[(0x7F0, 0x7FF)])
+    b = model.add_local_member("b", on_b, filters=[(0x10, 0x7FF)])
+    model.local_send_frame(a, 0x10, bytes(6))
+    _run(model)
+    assert len(got) == 51 and model.stats.frames == 51
+    eof = -3_000                # (the bus is free at 0)
+    for t, packed in got:
+        can_id, dlc, _p, _r, _l, data = CAN_FRAME.unpack(packed)
+        bits = frame_bits(can_id & 0x7FF, data[:dlc])
+        eof += 3_000 + (bits - 3) * 1_000      # 1 Mbit/s: a bit is 1000 ns
+        assert t == eof
+    assert model.stats.dropped.get("invalid_frame", 0) == 0
+
+
+@pytest.mark.parametrize("ident, data, ext, words", [
+    (0x800, b"\x01", False, "out of range"),
+    (1 << 29, b"", True, "out of range"),
+    (0x10, bytes(9), False, "8"),
+    (-1, b"", False, "out of range"),
+])
+def test_local_send_frame_refuses_what_the_bus_cannot_carry(ident, data, ext, words):
+    model = _model()
+    seen = []
+    a = model.add_local_member("a", lambda *x: None)
+    model.add_local_member("b", lambda t, p, f: seen.append(p))
+    assert not model.local_send_frame(a, ident, data, ext)
+    assert words in a.rejected and "rejected" in a.rejected
+    assert model.stats.dropped["invalid_frame"] == 1 and a.dropped == 1 and not a.queue
+    assert model.local_send_frame(a, 0x20, b"\x07")          # the bus goes on
+    _run(model)
+    assert len(seen) == 1 and model.stats.frames == 1
