@@ -817,21 +817,38 @@ class BusModel:
             route = self._route(owner, can_id)
         at_eof = []      # receivers served by the frame's own end-of-frame event
         lockstep = self.lockstep
-        for m, flags in route:   # (a delivery that fails removes its member: route is a copy)
-            if m.state == "bus_off":
-                m.rx_bus_off += 1            # a bus-off controller receives nothing: counted
-                self.stats.dropped["rx_bus_off"] += 1
-                continue
-            if lost and m is not owner:
-                continue
-            t = eof + extra + (int(self.rng.random() * jitter_ns) if jitter_ns else 0)
-            if t < m.last_delivery_ns:
-                t = m.last_delivery_ns
-            m.last_delivery_ns = t
-            if t == eof and (lockstep or m.local):
-                at_eof.append((m, flags))
-            else:
-                self._schedule_delivery(m, packed, t, flags)
+        if hit:
+            for m, flags in route:   # (a delivery that fails removes its member: route is a copy)
+                if m.state == "bus_off":
+                    m.rx_bus_off += 1            # a bus-off controller receives nothing: counted
+                    self.stats.dropped["rx_bus_off"] += 1
+                    continue
+                if lost and m is not owner:
+                    continue
+                t = eof + extra + (int(self.rng.random() * jitter_ns) if jitter_ns else 0)
+                if t < m.last_delivery_ns:
+                    t = m.last_delivery_ns
+                m.last_delivery_ns = t
+                if t == eof and (lockstep or m.local):
+                    at_eof.append((m, flags))
+                else:
+                    self._schedule_delivery(m, packed, t, flags)
+        else:
+            # no frame fault: the same with no loss, latency or jitter (every receiver at the
+            # end of frame, or after a delivery of its own still to come)
+            for r in route:
+                m = r[0]
+                if m.state == "bus_off":
+                    m.rx_bus_off += 1
+                    self.stats.dropped["rx_bus_off"] += 1
+                elif m.last_delivery_ns > eof:
+                    self._schedule_delivery(m, packed, m.last_delivery_ns, r[1])
+                else:
+                    m.last_delivery_ns = eof
+                    if lockstep or m.local:
+                        at_eof.append(r)
+                    else:
+                        self._schedule_delivery(m, packed, eof, r[1])
         if lost:
             self.stats.frame_lost(info.extended, info.ident)
         # one event delivers at the end of frame, then completes the frame (deliveries first,
@@ -884,7 +901,8 @@ class BusModel:
                 if m.rec > 0:
                     self._rec_nonzero = True
         info = p.info
-        self.stats.frame_done(info.extended, info.ident, info.bits, info.dur_ns, eof - p.queued_ns)
+        self.stats.frame_done(info.can_id, info.extended, info.ident, info.bits, info.dur_ns,
+                              eof - p.queued_ns)
         for hook in self.frame_hooks:
             hook(info, sof, eof, owner)
 

@@ -81,6 +81,7 @@ class BusStats:
     def __init__(self, bitrate: int):
         self.bitrate = bitrate
         self.per_id: dict[tuple[bool, int], IdStats] = {}
+        self._slots: dict[int, IdStats] = {}   # by struct can_frame ID: per_id's, looked up per frame
         self.busy_ns = 0            # data frames + error frames
         self.frames = 0             # data/remote frames completed on the wire
         self.lost = 0
@@ -91,9 +92,13 @@ class BusStats:
         self.dropped: Counter[str] = Counter()
         self.send_lead = Series()  # realtime: EOF minus the wall time the frame was sent
 
-    def frame_done(self, extended: bool, arbitration_id: int, bits: int, busy_ns: int,
-                   latency_ns: int) -> None:
-        s = self.per_id.get((extended, arbitration_id)) or self._id_stats(extended, arbitration_id)
+    def frame_done(self, can_id: int, extended: bool, arbitration_id: int, bits: int,
+                   busy_ns: int, latency_ns: int) -> None:
+        """A frame completed on the wire (``can_id``: its struct can_frame ID with the flags,
+        which keys its statistics' slot; ``extended`` and ``arbitration_id`` name it)."""
+        s = self._slots.get(can_id)
+        if s is None:
+            s = self._slots[can_id] = self._id_stats(extended, arbitration_id)
         s.count += 1
         s.bits += bits
         s.busy_ns += busy_ns

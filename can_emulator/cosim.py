@@ -49,7 +49,7 @@ from .bus_server import BusConfig, BusServer
 from .bus_stats import Series
 from .can_frame import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG, filters_from_python_can
 from .fmu_port import FmuError, FmuPort
-from .sensor_nodes import ImuNode, JointEncoderNode
+from .sensor_nodes import ImuNode, JointEncoderNode, _PeriodicNode
 from .tiny_plant import mit_torque
 
 log = logging.getLogger("can_emulator.cosim")
@@ -305,6 +305,20 @@ class CoSimulation:
         if b.imu is not None:
             node = ImuNode(self._imu_read, period=b.imu.period, phase=b.imu.phase)
             self._add_node("imu", node, [])
+        # periodic sensor nodes on one time grid (the same period and phase: they always poll
+        # at the same instants) are polled by one bus event per instant, in their wiring order
+        self.sensor_groups = []
+        grids = {}
+        for entry in self.nodes:
+            node = entry["node"]
+            if isinstance(node, _PeriodicNode):
+                group = grids.get((node.period, node.phase))
+                if group is None:
+                    group = grids[(node.period, node.phase)] = {"nodes": []}
+                    group["due"] = lambda t, group=group: self._group_due(group, t)
+                    self.sensor_groups.append(group)
+                group["nodes"].append(node)
+                entry["group"] = group
         self.torque_ports = [p for p in self.motors if p.binding.interface == "torque"]
         if self.torque_ports:
             self.law_substeps = max(max(1, round(self.h / p.binding.law_substep))
@@ -358,6 +372,22 @@ class CoSimulation:
             return  # the plant stopped: sensors have nothing new to say (motors still answer)
         entry["node"].poll(t_ns * 1e-9)
         self._reschedule(entry)
+
+    def _group_due(self, group, t_ns: int) -> None:
+        """Poll a group of sensor nodes on one grid, then schedule the group's next instant (as
+        :meth:`_node_due` and :meth:`_reschedule` do for one node)."""
+        if self.steps_done and t_ns:
+            return  # the plant stopped: sensors have nothing new to say
+        now = t_ns * 1e-9
+        nodes = group["nodes"]
+        for node in nodes:
+            node.poll(now)
+        d = min(node.next_deadline() for node in nodes)
+        d_ns = math.ceil(d * 1e9 - 1e-3)
+        now_ns = self.model.now()
+        if d_ns <= now_ns:
+            d_ns = now_ns + 1   # due now: poll on the next instant (never loop at one instant)
+        self.model.call_at(d_ns, group["due"])
 
     # -- what the nodes see ------------------------------------------------------------------------
     def _read_outputs(self) -> None:
@@ -601,8 +631,12 @@ class CoSimulation:
             self.model.call_at(self.h_ns, self._step)
             self._schedule_faults()
             for entry in self.nodes:     # start every node (first poll at t = 0)
-                self.model.call_at(0, lambda t, e=entry: (e["node"].poll(t * 1e-9),
-                                                          self._reschedule(e)))
+                group = entry.get("group")
+                if group is None:
+                    self.model.call_at(0, lambda t, e=entry: (e["node"].poll(t * 1e-9),
+                                                              self._reschedule(e)))
+                elif group["nodes"][0] is entry["node"]:
+                    self.model.call_at(0, group["due"])
             self.server.begin()
             if self.opt.controller:
                 ctrl_out = open(out / "controller.out", "w")
