@@ -446,8 +446,15 @@ class BusModel:
                                                              else CAN_SFF_MASK):
             packed = _CAN_FRAME_PACK(can_id, n, 0, 0, 0, data)
             # (the compiled length of the 16 bytes: one ctypes argument, the cheapest call)
-            self._enqueue(m, _info_of(can_id, n, data, can_frame_bits(packed), self.bitrate,
-                                      packed), 0)
+            info = _info_of(can_id, n, data, can_frame_bits(packed), self.bitrate, packed)
+            q = m.queue
+            if self.lockstep and m.state != "bus_off" and len(q) + m.on_wire < m.tx_queue_len:
+                # (_enqueue's lockstep path for a frame it accepts, inlined: every node frame)
+                q.append(Pending(info, m, m.tx_frames, self.vnow + self.tx_latency_ns))
+                m.tx_frames += 1
+                self._queued[m] = None
+                return True
+            self._enqueue(m, info, 0)
         else:
             try:   # (the precise reason, as make_frame gives it)
                 packed = make_frame(ident, data, is_extended_id=extended).pack()

@@ -276,7 +276,14 @@ class CoSimulation:
             self.imu_idx = [(want_vb(vb), vb.gain, vb.bias) for vb in
                             (b.imu.pitch, b.imu.rate, b.imu.ax, b.imu.az)]
         self.out_names = out_names
-        self.y = np.zeros(len(self.outputs))
+        # one signals row: time, outputs, inputs as the FMU gets them; y (the outputs, written
+        # by the FMU's step) and, with identity units, the command vector are views into it,
+        # so a row is recorded in one copy
+        ny = len(self.outputs)
+        self._rowbuf = np.zeros(1 + ny + len(self.inputs))
+        self.y = self._rowbuf[1:1 + ny]
+        if self.in_identity:
+            self.u_si = self._rowbuf[1 + ny:]
         self.fmu = FmuPort(self.fmu_path, self.inputs, self.outputs, start=b.start, step=self.h,
                            stop_time=self.n_steps * self.h,
                            instance_name=Path(self.fmu_path).stem)
@@ -472,10 +479,11 @@ class CoSimulation:
             self.steps_done = True
 
     def _record(self, t_ns: int) -> None:
-        row = self._chunk[self._row]
-        row[0] = t_ns * 1e-9
-        row[1:1 + len(self.y)] = self.y
-        row[1 + len(self.y):] = self._fmu_inputs()   # as the FMU gets them
+        buf = self._rowbuf
+        buf[0] = t_ns * 1e-9
+        if not self.in_identity:
+            buf[1 + len(self.y):] = self._fmu_inputs()   # as the FMU gets them
+        self._chunk[self._row] = buf
         self._row += 1
         if self._row == len(self._chunk):
             self._flush_signals()
@@ -563,9 +571,6 @@ class CoSimulation:
     # -- traffic ---------------------------------------------------------------------------------
     def _on_frame_done(self, info, sof: int, eof: int, owner) -> None:
         self._frames.append((eof, info.packed))
-        if len(self.timeline_t) < TIMELINE_FRAMES:
-            self.timeline_t.append(eof)
-            self.timeline_id.append(info.ident)
         if not info.extended:
             ident = info.ident
             if ident in self._motor_ids:
@@ -584,6 +589,11 @@ class CoSimulation:
         end by python-can's writer."""
         f = self._raw_can
         pack = _RAW_FRAME.pack
+        room = TIMELINE_FRAMES - len(self.timeline_t)
+        if room > 0:   # the bus figure's frames (end of frame, ID), the first TIMELINE_FRAMES
+            first = self._frames[:room]
+            self.timeline_t.extend([eof for eof, _packed in first])
+            self.timeline_id.extend([_frame_ident(packed) for _eof, packed in first])
         f.write(b"".join(pack(eof, packed) for eof, packed in self._frames))
         f.flush()
         self._frames.clear()
@@ -853,6 +863,12 @@ def _with_batch_sends(can_config: str | None) -> str:
         return can_config
     cfg.setdefault("batch_sends", True)
     return json.dumps(cfg)
+
+
+def _frame_ident(packed: bytes) -> int:
+    """The arbitration ID of a 16-byte struct can_frame."""
+    can_id = _CAN_FRAME.unpack(packed)[0]
+    return can_id & (0x1FFFFFFF if can_id & CAN_EFF_FLAG else 0x7FF)
 
 
 def _ns(t: float) -> int:
