@@ -222,6 +222,7 @@ class AkNode:
         self.plant = plant
         self.ranges = ak.mit_ranges(config.ranges)
         self._codec = ak.MitCodec.of(self.ranges)   # its per-frame arithmetic, made once
+        self._watchdog = config.active_watchdog     # (the mode's CAN timeout: fixed by config)
         self._send = send
         self._send_frame = None
         self.stats = NodeStats()
@@ -278,7 +279,7 @@ class AkNode:
         if self._zero_until is not None:
             t = self._zero_until if t is None or self._zero_until < t else t
         if not self._limp and self._last_command_time is not None and self.state == FirmwareState.MOTOR:
-            wd = self.config.active_watchdog
+            wd = self._watchdog
             if wd is not None:
                 w = self._last_command_time + wd
                 t = w if t is None or w < t else t
@@ -311,7 +312,7 @@ class AkNode:
         if self._zero_until is not None and now >= self._zero_until:
             self._finish_zeroing(now)
         cfg = self.config
-        wd = cfg.active_watchdog
+        wd = self._watchdog
         if (wd is not None and not self._limp and self.state == FirmwareState.MOTOR
                 and self._last_command_time is not None and now >= self._last_command_time + wd):
             self._go_limp(enabled=True)

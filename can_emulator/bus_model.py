@@ -882,12 +882,14 @@ class BusModel:
         """A frame's end-of-frame event: its receivers served by it get it, then it completes."""
         packed = p.info.packed
         for m, flags in receivers:
-            if m.local and m.connected:     # (_deliver, inlined for in-process members)
+            if not m.connected:             # (_deliver, inlined)
+                continue                    # it left
+            if m.local:
                 m.rx_frames += 1
                 self.stats.deliveries += 1
                 m.on_frame(eof, packed, flags)
             else:
-                self._deliver(m, packed, eof, flags)
+                self._hand_frame(m, packed, eof, flags)
         self._complete(p, sof, eof)
 
     def _complete(self, p: Pending, sof: int, eof: int) -> None:
