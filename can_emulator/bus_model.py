@@ -1156,11 +1156,22 @@ class BusModel:
                 t = events[0][0] if events else None
                 # (a head starts at max(ready, busy_until) >= busy_until: an event due by then,
                 # such as the end of the frame on the wire, comes first whatever is ready)
-                if (self._queued or self.babbler is not None) and (
-                        t is None or t > self.busy_until):
+                bu = self.busy_until
+                if (self._queued or self.babbler is not None) and (t is None or t > bu):
+                    if now < bu < deadline:
+                        # nothing is due before the bus is free: a frame ready by then starts
+                        # there (the instant it would be arbitrated at; none ready: time does
+                        # not move, the earliest ready head is looked for below)
+                        self.vnow = bu
+                        if arbitrate(bu):
+                            now = bu
+                            if self.faults.corrupt or (events and events[0][0] <= now):
+                                break
+                            continue
+                        self.vnow = now
                     ready = self._earliest_ready()
                     if ready is not None:
-                        a = ready if ready > self.busy_until else self.busy_until
+                        a = ready if ready > bu else bu
                         t = a if t is None or a < t else t
                 if deadline != no_deadline and (t is None or deadline < t):
                     t = deadline
