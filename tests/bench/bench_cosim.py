@@ -15,14 +15,22 @@
    run, a few % of resolution.) The controller process reports its own tick phases (its summary
    JSON).
 
-Usage: python tests/bench/bench_cosim.py [--fmu-dir DIR] [--seconds S]
+``--callgrind`` instead counts the master's machine instructions per control period (valgrind's
+callgrind, load-independent: this machine's wall and CPU times move by tens of % with the other
+jobs on it): the demo co-simulation with the master under callgrind, its counters zeroed when the
+loop starts and dumped when it ends (``callgrind_control``), the controller outside valgrind
+(lockstep: the run is the same however slow the master is).
+
+Usage: python tests/bench/bench_cosim.py [--fmu-dir DIR] [--seconds S] [--callgrind]
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import re
 import signal
+import subprocess
 import sys
 import tempfile
 import time
@@ -116,6 +124,52 @@ PARTS = (("bus model (incl. compiled frame length)",
          ("master glue (cosim.py: steps, recording, scheduling)", ("cosim.py",)))
 
 
+def _callgrind_inner(fmu: Path, seconds: float) -> None:
+    """(Run under callgrind by :func:`_callgrind`.) The co-simulation, its loop alone counted."""
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "run"
+        bound = load_wiring(WIRING).bind(fmu_path=fmu)
+        values = dict(channel=bound.bus.get("channel") or "m03", interface="can_emulator",
+                      duration=f"{seconds:g}", log=str(out / "controller.csv"), run=str(out),
+                      seed="0")
+        sim = CoSimulation(bound, fmu, RunOptions(
+            out=out, duration=seconds, controller=bound.controller_command(**values),
+            progress=False, figures=False))
+        loop = sim._loop
+
+        def counted_loop(*args):
+            me = str(os.getpid())
+            subprocess.run(["callgrind_control", "-z", me], capture_output=True, check=True)
+            try:
+                return loop(*args)
+            finally:
+                subprocess.run(["callgrind_control", "-d", "loop", me], capture_output=True,
+                               check=True)
+        sim._loop = counted_loop
+        s = sim.run()
+        print(json.dumps({"frames": s["frames"], "simulated_time_s": s["simulated_time_s"]}))
+
+
+def _callgrind(fmu: Path, seconds: float) -> tuple[int, dict]:
+    """Machine instructions of the master's loop (callgrind) and the run's frames and time."""
+    with tempfile.TemporaryDirectory() as d:
+        base = Path(d) / "cg"
+        r = subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={base}.%p",
+                            sys.executable, str(Path(__file__).resolve()), "--fmu-dir",
+                            str(fmu.parent), "--seconds", str(seconds), "--_callgrind-inner"],
+                           capture_output=True, text=True)
+        if r.returncode != 0:
+            raise RuntimeError(f"callgrind run failed: {r.stderr.strip()[-600:]}")
+        run = json.loads(r.stdout.strip().splitlines()[-1])
+        for dump in Path(d).glob("cg.*.*"):      # the dump at the loop's end: "<base>.<pid>.1"
+            text = dump.read_text(errors="replace")
+            if "Trigger: dump loop" in text:
+                m = re.search(r"^summary:\s*(\d+)", text, re.M)
+                if m:
+                    return int(m.group(1)), run
+        raise RuntimeError("no callgrind dump of the loop (is callgrind_control installed?)")
+
+
 def _breakdown(sampler: _Sampler, cpu_per_sim_s: float) -> list[tuple[str, float, float]]:
     """(part, share of the samples, CPU s per simulated second)."""
     n = max(sampler.n, 1)
@@ -126,8 +180,22 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fmu-dir", default="build/fmu")
     ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--callgrind", action="store_true",
+                    help="count the master's instructions per control period instead (valgrind)")
+    ap.add_argument("--_callgrind-inner", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     fmu = Path(a.fmu_dir) / "m03_fmi3.fmu"
+    if a._callgrind_inner:
+        _callgrind_inner(fmu, a.seconds)
+        return 0
+    if a.callgrind:
+        seconds = min(a.seconds, 0.4)     # (under valgrind the master runs ~50x slower)
+        refs, run = _callgrind(fmu, seconds)
+        periods = run["simulated_time_s"] / 0.005
+        print(f"master loop under callgrind ({run['simulated_time_s']:g} s simulated, "
+              f"{run['frames']} frames): {refs / periods / 1e6:.3f} M instructions per 5 ms "
+              f"period ({refs / run['frames'] / 1e3:.1f} k per frame, all parts)")
+        return 0
     load = os.getloadavg()
     with tempfile.TemporaryDirectory() as d:
         s, _ = _cosim(fmu, Path(d) / "run", a.seconds)
