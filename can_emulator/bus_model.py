@@ -22,7 +22,8 @@ Clocks:
 Members come in two kinds, both :class:`Member`: a socket member of the server
 (:mod:`can_emulator.bus_server`, a python-can bus object in another process) and an in-process
 :class:`LocalMember` (emulated nodes hosted by the co-simulation master): the model calls its
-``on_frame`` for every frame it receives and takes its frames through :meth:`BusModel.local_send`,
+``on_frame`` for every frame it receives and takes its frames through :meth:`BusModel.local_send`
+(16 wire bytes) or :meth:`BusModel.local_send_frame` (ID and data, the nodes' path),
 so a frame between two in-process members never crosses a process boundary. In-process
 participants that are not CAN members (the FMU stepper) schedule themselves with
 :meth:`BusModel.call_at`. Transport hooks the server overrides: ``_hand_frame`` (deliver a
