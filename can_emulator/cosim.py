@@ -521,6 +521,10 @@ class CoSimulation:
 
     def _grace_over(self, t_ns: int) -> None:
         self.steps_done = True
+        # the end: nothing may move the bus any more, as at a normal end (else lockstep time
+        # would run on with the in-process members alone until the loop looks, and the bus's
+        # statistics would cover however far it got)
+        self.config.start_members = 1 << 30
 
     # -- scheduled faults (bus time) ------------------------------------------------------------------
     def _schedule_faults(self) -> None:

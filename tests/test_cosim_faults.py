@@ -60,6 +60,10 @@ def test_campaign_faults_happen_at_their_bus_times(campaign):
     left = float(s["reason"].split("at t = ")[1].split(" s")[0])
     assert 2.5 <= left < 2.5 + 0.0051
     assert s["simulated_time_s"] == pytest.approx(left + 0.1, abs=STEP + 1e-9)
+    # the bus stops with the run: its statistics cover the run's time, not bus time run on
+    # after the end
+    stats = json.loads((out / "bus_stats.json").read_text())
+    assert stats["time_s"] == pytest.approx(s["simulated_time_s"], abs=STEP + 1e-9)
 
 
 def test_campaign_every_frame_is_counted(campaign):
