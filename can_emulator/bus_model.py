@@ -412,7 +412,8 @@ class BusModel:
         """Queue a frame (16-byte ``struct can_frame``) of an in-process member now. False if it
         was refused (full queue, bus-off, invalid frame): the reason is in ``m.rejected``."""
         m.rejected = None
-        self._on_send(m, packed, 0)
+        # (realtime: sent now; lockstep ignores the send time)
+        self._on_send(m, packed, 0 if self.lockstep else self.now())
         return m.rejected is None
 
     def _join(self, m: Member) -> None:
@@ -455,14 +456,14 @@ class BusModel:
                 m.tx_frames += 1
                 self._queued[m] = None
                 return True
-            self._enqueue(m, info, 0)
+            self._enqueue(m, info, 0 if self.lockstep else self.now())
         else:
             try:   # (the precise reason, as make_frame gives it)
                 packed = make_frame(ident, data, is_extended_id=extended).pack()
             except (FrameError, TypeError) as exc:
                 self._reject(m, "invalid_frame", f"frame rejected: {exc}")
             else:
-                self._on_send(m, packed, 0)
+                self._on_send(m, packed, 0 if self.lockstep else self.now())
         return m.rejected is None
 
     def _on_send(self, m: Member, payload: bytes, t_ns: int) -> None:

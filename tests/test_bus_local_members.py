@@ -91,3 +91,24 @@ def test_local_send_frame_refuses_what_the_bus_cannot_carry(ident, data, ext, wo
     assert model.local_send_frame(a, 0x20, b"\x07")          # the bus goes on
     _run(model)
     assert len(seen) == 1 and model.stats.frames == 1
+
+
+@pytest.mark.parametrize("generic", [False, True])
+def test_realtime_local_frame_starts_when_sent(generic):
+    """Realtime: an in-process member's frame onto an idle bus starts when it is sent (its end
+    of frame at least its duration after the send), not at the bus's last free instant."""
+    model = BusModel(BusConfig(channel="t", clock="realtime"))
+    got = []
+    a = model.add_local_member("a", lambda *x: None)
+    model.add_local_member("b", lambda t, p, f: got.append(t))
+    while model.now() < 20_000_000:          # the bus idle for 20 ms of its clock
+        pass
+    sent = model.now()
+    if generic:
+        assert model.local_send(a, CAN_FRAME.pack(0x10, 2, 0, 0, 0, b"\x01\x02"))
+    else:
+        assert model.local_send_frame(a, 0x10, b"\x01\x02")
+    while not got:
+        model._run_due()
+    bits = frame_bits(0x10, b"\x01\x02")
+    assert got[0] >= sent + (bits - 3) * 1_000
