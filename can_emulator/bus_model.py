@@ -22,7 +22,8 @@ Clocks:
 Members come in two kinds, both :class:`Member`: a socket member of the server
 (:mod:`can_emulator.bus_server`, a python-can bus object in another process) and an in-process
 :class:`LocalMember` (emulated nodes hosted by the co-simulation master): the model calls its
-``on_frame`` for every frame it receives and takes its frames through :meth:`BusModel.local_send`,
+``on_frame`` for every frame it receives and takes its frames through :meth:`BusModel.local_send`
+(16 wire bytes) or :meth:`BusModel.local_send_frame` (ID and data, the nodes' path),
 so a frame between two in-process members never crosses a process boundary. In-process
 participants that are not CAN members (the FMU stepper) schedule themselves with
 :meth:`BusModel.call_at`. Transport hooks the server overrides: ``_hand_frame`` (deliver a
@@ -185,27 +186,32 @@ def _durations(bitrate: int, bits: int) -> tuple[int, int]:
 
 def _frame_info(payload: bytes, bitrate: int) -> FrameInfo:
     """The FrameInfo of a member's 16-byte ``struct can_frame``; FrameError naming what is wrong
-    with a frame the bus cannot carry. Validation and length in one compiled call; the rest is
-    FrameInfo._set inlined (this runs for every frame whose bytes the cache has not seen)."""
+    with a frame the bus cannot carry. Validation and length in one compiled call (this runs for
+    every frame whose bytes the cache has not seen)."""
     bits = can_frame_bits(payload) if len(payload) == CAN_MTU else -1
     if bits < 0:
         unpack_frame(payload)   # raises the precise FrameError
         raise FrameError(f"invalid struct can_frame {payload.hex()}")
     can_id, length, _pad, _res0, _len8, data = _CAN_FRAME_UNPACK(payload)
+    data = b"" if can_id & CAN_RTR_FLAG else data[:length]
+    # the canonical 16 bytes (pad bytes and data past the length zeroed), as Frame.pack gives
+    return _info_of(can_id, length, data, bits, bitrate,
+                    _CAN_FRAME_PACK(can_id, length, 0, 0, 0, data))
+
+
+def _info_of(can_id: int, length: int, data: bytes, bits: int, bitrate: int,
+             packed: bytes) -> FrameInfo:
+    """The FrameInfo of a valid frame of ``bits`` bit times (``data``: its ``length`` bytes, b""
+    for a remote frame; ``packed``: its canonical 16 bytes): FrameInfo._set inlined, the
+    per-frame path of every new frame."""
     info = _new_info(FrameInfo)
     info._frame = None
     info.can_id = can_id
     info.dlc = length
-    if can_id & CAN_RTR_FLAG:
-        data = b""
-        rtr = 1
-    else:
-        data = data[:length]
-        rtr = 0
     info.data = data
-    # the canonical 16 bytes (pad bytes and data past the length zeroed), as Frame.pack gives
-    info.packed = _CAN_FRAME_PACK(can_id, length, 0, 0, 0, data)
+    info.packed = packed
     info.bits = bits
+    rtr = 1 if can_id & CAN_RTR_FLAG else 0
     if can_id & CAN_EFF_FLAG:
         info.extended = True
         info.ident = ident = can_id & CAN_EFF_MASK
@@ -406,7 +412,8 @@ class BusModel:
         """Queue a frame (16-byte ``struct can_frame``) of an in-process member now. False if it
         was refused (full queue, bus-off, invalid frame): the reason is in ``m.rejected``."""
         m.rejected = None
-        self._on_send(m, packed, 0)
+        # (realtime: sent now; lockstep ignores the send time)
+        self._on_send(m, packed, 0 if self.lockstep else self.now())
         return m.rejected is None
 
     def _join(self, m: Member) -> None:
@@ -426,6 +433,39 @@ class BusModel:
         FMU stepper; calls at one instant run in the order they were scheduled."""
         self._push_event(int(t_ns), "call", fn)
 
+    def local_send_frame(self, m: LocalMember, ident: int, data: bytes,
+                         extended: bool = False) -> bool:
+        """:meth:`local_send` of a data frame given as its identifier and data bytes, for an
+        in-process producer (the nodes: their frames change every time, sensor counters and
+        CRCs, replies, so the wire-bytes cache of :meth:`_on_send` would miss): its FrameInfo is
+        made from them directly, the exact length by the same compiled code. A frame the bus
+        cannot carry (ID out of range, more than 8 bytes) is refused as :meth:`local_send`
+        refuses it."""
+        m.rejected = None
+        n = len(data)
+        can_id = ident | CAN_EFF_FLAG if extended else ident
+        if n <= 8 and type(data) is bytes and 0 <= ident <= (CAN_EFF_MASK if extended
+                                                             else CAN_SFF_MASK):
+            packed = _CAN_FRAME_PACK(can_id, n, 0, 0, 0, data)
+            # (the compiled length of the 16 bytes: one ctypes argument, the cheapest call)
+            info = _info_of(can_id, n, data, can_frame_bits(packed), self.bitrate, packed)
+            q = m.queue
+            if self.lockstep and m.state != "bus_off" and len(q) + m.on_wire < m.tx_queue_len:
+                # (_enqueue's lockstep path for a frame it accepts, inlined: every node frame)
+                q.append(Pending(info, m, m.tx_frames, self.vnow + self.tx_latency_ns))
+                m.tx_frames += 1
+                self._queued[m] = None
+                return True
+            self._enqueue(m, info, 0 if self.lockstep else self.now())
+        else:
+            try:   # (the precise reason, as make_frame gives it)
+                packed = make_frame(ident, data, is_extended_id=extended).pack()
+            except (FrameError, TypeError) as exc:
+                self._reject(m, "invalid_frame", f"frame rejected: {exc}")
+            else:
+                self._on_send(m, packed, 0 if self.lockstep else self.now())
+        return m.rejected is None
+
     def _on_send(self, m: Member, payload: bytes, t_ns: int) -> None:
         info = self._frame_cache.get(payload)
         if info is None:
@@ -437,6 +477,11 @@ class BusModel:
             if len(self._frame_cache) >= FRAME_CACHE_SIZE:
                 self._frame_cache.clear()
             self._frame_cache[payload] = info
+        self._enqueue(m, info, t_ns)
+
+    def _enqueue(self, m: Member, info: FrameInfo, t_ns: int) -> None:
+        """Queue a valid frame of ``m`` sent at ``t_ns`` (realtime), or refuse it (bus-off, full
+        queue)."""
         if m.state == "bus_off":
             self._reject(m, "bus_off", "frame rejected: controller is bus-off")
             return
@@ -781,21 +826,38 @@ class BusModel:
             route = self._route(owner, can_id)
         at_eof = []      # receivers served by the frame's own end-of-frame event
         lockstep = self.lockstep
-        for m, flags in route:   # (a delivery that fails removes its member: route is a copy)
-            if m.state == "bus_off":
-                m.rx_bus_off += 1            # a bus-off controller receives nothing: counted
-                self.stats.dropped["rx_bus_off"] += 1
-                continue
-            if lost and m is not owner:
-                continue
-            t = eof + extra + (int(self.rng.random() * jitter_ns) if jitter_ns else 0)
-            if t < m.last_delivery_ns:
-                t = m.last_delivery_ns
-            m.last_delivery_ns = t
-            if t == eof and (lockstep or m.local):
-                at_eof.append((m, flags))
-            else:
-                self._schedule_delivery(m, packed, t, flags)
+        if hit:
+            for m, flags in route:   # (a delivery that fails removes its member: route is a copy)
+                if m.state == "bus_off":
+                    m.rx_bus_off += 1            # a bus-off controller receives nothing: counted
+                    self.stats.dropped["rx_bus_off"] += 1
+                    continue
+                if lost and m is not owner:
+                    continue
+                t = eof + extra + (int(self.rng.random() * jitter_ns) if jitter_ns else 0)
+                if t < m.last_delivery_ns:
+                    t = m.last_delivery_ns
+                m.last_delivery_ns = t
+                if t == eof and (lockstep or m.local):
+                    at_eof.append((m, flags))
+                else:
+                    self._schedule_delivery(m, packed, t, flags)
+        else:
+            # no frame fault: the same with no loss, latency or jitter (every receiver at the
+            # end of frame, or after a delivery of its own still to come)
+            for r in route:
+                m = r[0]
+                if m.state == "bus_off":
+                    m.rx_bus_off += 1
+                    self.stats.dropped["rx_bus_off"] += 1
+                elif m.last_delivery_ns > eof:
+                    self._schedule_delivery(m, packed, m.last_delivery_ns, r[1])
+                else:
+                    m.last_delivery_ns = eof
+                    if lockstep or m.local:
+                        at_eof.append(r)
+                    else:
+                        self._schedule_delivery(m, packed, eof, r[1])
         if lost:
             self.stats.frame_lost(info.extended, info.ident)
         # one event delivers at the end of frame, then completes the frame (deliveries first,
@@ -822,12 +884,14 @@ class BusModel:
         """A frame's end-of-frame event: its receivers served by it get it, then it completes."""
         packed = p.info.packed
         for m, flags in receivers:
-            if m.local and m.connected:     # (_deliver, inlined for in-process members)
+            if not m.connected:             # (_deliver, inlined)
+                continue                    # it left
+            if m.local:
                 m.rx_frames += 1
                 self.stats.deliveries += 1
                 m.on_frame(eof, packed, flags)
             else:
-                self._deliver(m, packed, eof, flags)
+                self._hand_frame(m, packed, eof, flags)
         self._complete(p, sof, eof)
 
     def _complete(self, p: Pending, sof: int, eof: int) -> None:
@@ -848,7 +912,8 @@ class BusModel:
                 if m.rec > 0:
                     self._rec_nonzero = True
         info = p.info
-        self.stats.frame_done(info.extended, info.ident, info.bits, info.dur_ns, eof - p.queued_ns)
+        self.stats.frame_done(info.can_id, info.extended, info.ident, info.bits, info.dur_ns,
+                              eof - p.queued_ns)
         for hook in self.frame_hooks:
             hook(info, sof, eof, owner)
 
@@ -1021,13 +1086,18 @@ class BusModel:
 
     def _run_due_lockstep(self, max_steps: int) -> None:
         """Lockstep: run everything due, advance virtual time while every member waits."""
-        # (the per-frame path: _may_advance and _next_event inlined; one pass per instant)
+        # (the per-frame path: _may_advance and _next_event inlined. A pass runs what is due at
+        # one instant; when nothing else can happen before the next instant (no event, no
+        # remote deadline), time moves on inside the pass and a frame that can start there is
+        # arbitrated at once, as a pass at that instant would: a frame costs one pass, its
+        # end-of-frame event, instead of three)
         events = self.events
         remote = self.remote
         by_id = self.by_id
         config = self.config
         pop = heapq.heappop
         no_deadline = bp.NO_DEADLINE
+        arbitrate = self._arbitrate
         for _ in range(max_steps):
             now = self.vnow
             progressed = False
@@ -1067,33 +1137,56 @@ class BusModel:
                         if w[0] < deadline:
                             deadline = w[0]
                         connected = connected or not m.leaving
+                else:
+                    progressed = False      # (no wake: what the events did is seen above)
+            else:
+                progressed = False
+            # (progressed now means: a wait ended; the next pass sees that member running)
             advance = advance and connected
-            if advance and self.busy_until <= now and self._arbitrate(now):
+            if advance and self.busy_until <= now and arbitrate(now):
                 if (events and events[0][0] <= now) or self.faults.corrupt:
                     continue
-                # a frame started (the bus is busy) and nothing is due at this instant, nor can
-                # membership or waits have changed (only a corrupted frame's error handling
-                # could): the next pass would only advance to the next event; do it here
-                progressed = False
-            if progressed:
+            if progressed or (events and events[0][0] <= now):
                 continue
-            if advance:
+            if not advance:
+                self._maybe_speculate()
+                return
+            # nothing more at this instant: on to the next one (the earliest event, frame start
+            # or remote deadline); while nothing but a frame start is due there, arbitrate it
+            # here (a pass there would find nothing else to do)
+            while True:
                 t = events[0][0] if events else None
                 # (a head starts at max(ready, busy_until) >= busy_until: an event due by then,
                 # such as the end of the frame on the wire, comes first whatever is ready)
-                if (self._queued or self.babbler is not None) and (
-                        t is None or t > self.busy_until):
+                bu = self.busy_until
+                if (self._queued or self.babbler is not None) and (t is None or t > bu):
+                    if now < bu < deadline:
+                        # nothing is due before the bus is free: a frame ready by then starts
+                        # there (the instant it would be arbitrated at; none ready: time does
+                        # not move, the earliest ready head is looked for below)
+                        self.vnow = bu
+                        if arbitrate(bu):
+                            now = bu
+                            if self.faults.corrupt or (events and events[0][0] <= now):
+                                break
+                            continue
+                        self.vnow = now
                     ready = self._earliest_ready()
                     if ready is not None:
-                        a = ready if ready > self.busy_until else self.busy_until
+                        a = ready if ready > bu else bu
                         t = a if t is None or a < t else t
                 if deadline != no_deadline and (t is None or deadline < t):
                     t = deadline
-                if t is not None and t > now:
-                    self.vnow = t
-                    continue
-            self._maybe_speculate()   # (only at rest: nothing due, nothing to advance to)
-            return
+                if t is None or t <= now:
+                    self._maybe_speculate()   # (only at rest: nothing due, nothing to advance to)
+                    return
+                self.vnow = now = t
+                if (events and events[0][0] <= now) or deadline <= now:
+                    break                     # a full pass at this instant
+                if not (self.busy_until <= now and arbitrate(now)):
+                    break                     # (cannot happen: t was a frame start; to be safe)
+                if self.faults.corrupt or (events and events[0][0] <= now):
+                    break
 
     # -- lockstep lookahead --------------------------------------------------------------------------
     def _maybe_speculate(self) -> None:

@@ -49,7 +49,7 @@ from .bus_server import BusConfig, BusServer
 from .bus_stats import Series
 from .can_frame import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG, filters_from_python_can
 from .fmu_port import FmuError, FmuPort
-from .sensor_nodes import ImuNode, JointEncoderNode
+from .sensor_nodes import ImuNode, JointEncoderNode, _PeriodicNode
 from .tiny_plant import mit_torque
 
 log = logging.getLogger("can_emulator.cosim")
@@ -276,7 +276,14 @@ class CoSimulation:
             self.imu_idx = [(want_vb(vb), vb.gain, vb.bias) for vb in
                             (b.imu.pitch, b.imu.rate, b.imu.ax, b.imu.az)]
         self.out_names = out_names
-        self.y = np.zeros(len(self.outputs))
+        # one signals row: time, outputs, inputs as the FMU gets them; y (the outputs, written
+        # by the FMU's step) and, with identity units, the command vector are views into it,
+        # so a row is recorded in one copy
+        ny = len(self.outputs)
+        self._rowbuf = np.zeros(1 + ny + len(self.inputs))
+        self.y = self._rowbuf[1:1 + ny]
+        if self.in_identity:
+            self.u_si = self._rowbuf[1 + ny:]
         self.fmu = FmuPort(self.fmu_path, self.inputs, self.outputs, start=b.start, step=self.h,
                            stop_time=self.n_steps * self.h,
                            instance_name=Path(self.fmu_path).stem)
@@ -305,6 +312,20 @@ class CoSimulation:
         if b.imu is not None:
             node = ImuNode(self._imu_read, period=b.imu.period, phase=b.imu.phase)
             self._add_node("imu", node, [])
+        # periodic sensor nodes on one time grid (the same period and phase: they always poll
+        # at the same instants) are polled by one bus event per instant, in their wiring order
+        self.sensor_groups = []
+        grids = {}
+        for entry in self.nodes:
+            node = entry["node"]
+            if isinstance(node, _PeriodicNode):
+                group = grids.get((node.period, node.phase))
+                if group is None:
+                    group = grids[(node.period, node.phase)] = {"nodes": []}
+                    group["due"] = lambda t, group=group: self._group_due(group, t)
+                    self.sensor_groups.append(group)
+                group["nodes"].append(node)
+                entry["group"] = group
         self.torque_ports = [p for p in self.motors if p.binding.interface == "torque"]
         if self.torque_ports:
             self.law_substeps = max(max(1, round(self.h / p.binding.law_substep))
@@ -323,12 +344,10 @@ class CoSimulation:
 
         member = self.model.add_local_member(name, on_frame, filters=filters, err_mask=0)
         entry["member"] = member
-        local_send = self.model.local_send
-        pack = _CAN_FRAME.pack
+        local_send_frame = self.model.local_send_frame
 
         def send_frame(arbitration_id: int, data: bytes, extended: bool, member=member):
-            can_id = arbitration_id | CAN_EFF_FLAG if extended else arbitration_id
-            if not local_send(member, pack(can_id, len(data), data)):
+            if not local_send_frame(member, arbitration_id, data, extended):
                 raise can.CanOperationError(member.rejected)
 
         def send(msg: can.Message):
@@ -360,6 +379,22 @@ class CoSimulation:
             return  # the plant stopped: sensors have nothing new to say (motors still answer)
         entry["node"].poll(t_ns * 1e-9)
         self._reschedule(entry)
+
+    def _group_due(self, group, t_ns: int) -> None:
+        """Poll a group of sensor nodes on one grid, then schedule the group's next instant (as
+        :meth:`_node_due` and :meth:`_reschedule` do for one node)."""
+        if self.steps_done and t_ns:
+            return  # the plant stopped: sensors have nothing new to say
+        now = t_ns * 1e-9
+        nodes = group["nodes"]
+        for node in nodes:
+            node.poll(now)
+        d = min(node.next_deadline() for node in nodes)
+        d_ns = math.ceil(d * 1e9 - 1e-3)
+        now_ns = self.model.now()
+        if d_ns <= now_ns:
+            d_ns = now_ns + 1   # due now: poll on the next instant (never loop at one instant)
+        self.model.call_at(d_ns, group["due"])
 
     # -- what the nodes see ------------------------------------------------------------------------
     def _read_outputs(self) -> None:
@@ -444,10 +479,11 @@ class CoSimulation:
             self.steps_done = True
 
     def _record(self, t_ns: int) -> None:
-        row = self._chunk[self._row]
-        row[0] = t_ns * 1e-9
-        row[1:1 + len(self.y)] = self.y
-        row[1 + len(self.y):] = self._fmu_inputs()   # as the FMU gets them
+        buf = self._rowbuf
+        buf[0] = t_ns * 1e-9
+        if not self.in_identity:
+            buf[1 + len(self.y):] = self._fmu_inputs()   # as the FMU gets them
+        self._chunk[self._row] = buf
         self._row += 1
         if self._row == len(self._chunk):
             self._flush_signals()
@@ -485,6 +521,10 @@ class CoSimulation:
 
     def _grace_over(self, t_ns: int) -> None:
         self.steps_done = True
+        # the end: nothing may move the bus any more, as at a normal end (else lockstep time
+        # would run on with the in-process members alone until the loop looks, and the bus's
+        # statistics would cover however far it got)
+        self.config.start_members = 1 << 30
 
     # -- scheduled faults (bus time) ------------------------------------------------------------------
     def _schedule_faults(self) -> None:
@@ -535,9 +575,6 @@ class CoSimulation:
     # -- traffic ---------------------------------------------------------------------------------
     def _on_frame_done(self, info, sof: int, eof: int, owner) -> None:
         self._frames.append((eof, info.packed))
-        if len(self.timeline_t) < TIMELINE_FRAMES:
-            self.timeline_t.append(eof)
-            self.timeline_id.append(info.ident)
         if not info.extended:
             ident = info.ident
             if ident in self._motor_ids:
@@ -556,6 +593,11 @@ class CoSimulation:
         end by python-can's writer."""
         f = self._raw_can
         pack = _RAW_FRAME.pack
+        room = TIMELINE_FRAMES - len(self.timeline_t)
+        if room > 0:   # the bus figure's frames (end of frame, ID), the first TIMELINE_FRAMES
+            first = self._frames[:room]
+            self.timeline_t.extend([eof for eof, _packed in first])
+            self.timeline_id.extend([_frame_ident(packed) for _eof, packed in first])
         f.write(b"".join(pack(eof, packed) for eof, packed in self._frames))
         f.flush()
         self._frames.clear()
@@ -603,8 +645,12 @@ class CoSimulation:
             self.model.call_at(self.h_ns, self._step)
             self._schedule_faults()
             for entry in self.nodes:     # start every node (first poll at t = 0)
-                self.model.call_at(0, lambda t, e=entry: (e["node"].poll(t * 1e-9),
-                                                          self._reschedule(e)))
+                group = entry.get("group")
+                if group is None:
+                    self.model.call_at(0, lambda t, e=entry: (e["node"].poll(t * 1e-9),
+                                                              self._reschedule(e)))
+                elif group["nodes"][0] is entry["node"]:
+                    self.model.call_at(0, group["due"])
             self.server.begin()
             if self.opt.controller:
                 ctrl_out = open(out / "controller.out", "w")
@@ -821,6 +867,12 @@ def _with_batch_sends(can_config: str | None) -> str:
         return can_config
     cfg.setdefault("batch_sends", True)
     return json.dumps(cfg)
+
+
+def _frame_ident(packed: bytes) -> int:
+    """The arbitration ID of a 16-byte struct can_frame."""
+    can_id = _CAN_FRAME.unpack(packed)[0]
+    return can_id & (0x1FFFFFFF if can_id & CAN_EFF_FLAG else 0x7FF)
 
 
 def _ns(t: float) -> int:
