@@ -493,20 +493,7 @@ class EmulatorBus(BusABC):
                 if not rx:
                     msg = None
                 else:
-                    entry = rx.popleft()
-                    t_ns, flags, can_id, dlc, data = entry
-                    if can_id & _ID_FLAGS or dlc > 8 or not _FAST_MESSAGE:
-                        msg = self._message(entry)
-                    else:                   # _message's fast path, inlined (the usual frame)
-                        msg = _new_message(Message)
-                        msg.timestamp = t_ns * 1e-9
-                        msg.arbitration_id = can_id
-                        msg.is_extended_id = msg.is_remote_frame = msg.is_error_frame = False
-                        msg.channel = self.channel
-                        msg.is_fd = msg.bitrate_switch = msg.error_state_indicator = False
-                        msg.is_rx = not flags & bp.FRAME_OWN
-                        msg.data = bytearray(data if dlc == 8 else data[:dlc])
-                        msg.dlc = dlc
+                    msg = self._message(rx.popleft())
             finally:
                 self._lock.release()
             if msg is not None:

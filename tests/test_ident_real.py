@@ -191,15 +191,7 @@ def test_issue_case_shipped_log_with_a_torque_offset(real_data_dir, offset):
     tmp = Path(tempfile.mkdtemp(prefix="m03_issue_offset_"))
     try:
         log = real_data_dir / "dp_A0_20220815_sysid_trajectory_05.csv"
-        lines = log.read_text().splitlines()
-        k = lines[0].split(",").index("tau_meas2")
-        out = [lines[0]]
-        for row in lines[1:]:
-            c = row.split(",")
-            c[k] = repr(float(c[k]) + offset)
-            out.append(",".join(c))
-        f = tmp / log.name
-        f.write_text("\n".join(out) + "\n")
+        f = _with_offset(log, tmp, offset)
         rep = run("double_pendulum", f, MAPS / "double_pendulum.toml", figures=False)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
