@@ -657,6 +657,9 @@ class CoSimulation:
                 env = dict(os.environ, **self.opt.controller_env, M03_CAN_DIR=sock_dir,
                            PYTHONUNBUFFERED="1")
                 env["CAN_CONFIG"] = _with_batch_sends(env.get("CAN_CONFIG"))
+                # (the children's CPU counted from here: poll() in the loop may reap the
+                # controller before _stop_process looks)
+                children_cpu0 = _children_cpu()
                 try:
                     proc = subprocess.Popen(self.opt.controller, stdout=ctrl_out,
                                             stderr=subprocess.STDOUT, env=env,
@@ -693,7 +696,7 @@ class CoSimulation:
                 self.loop_wall = wall
             if proc is not None:
                 self.participants["controller"].update(_stop_process(
-                    proc, self.opt.controller_exit_timeout))
+                    proc, self.opt.controller_exit_timeout, children_cpu0))
             if ctrl_out is not None:
                 ctrl_out.close()
             summary = self._finish(out, wall)
@@ -989,11 +992,19 @@ def _tracking(out: Path, motors) -> dict:
     return res
 
 
-def _stop_process(proc: subprocess.Popen, timeout: float) -> dict:
-    """Wait for a participant process, then SIGTERM, then SIGKILL; its exit status."""
+def _children_cpu() -> float:
+    """CPU seconds (user + system) of this process's children reaped so far."""
     import resource
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _stop_process(proc: subprocess.Popen, timeout: float, children_cpu0: float) -> dict:
+    """Wait for a participant process, then SIGTERM, then SIGKILL; its exit status and its CPU
+    time (with its own reaped children's, e.g. the controller's log writer): the children's CPU
+    since ``children_cpu0``, taken just before it was started (the master starts no other
+    process meanwhile)."""
     forced = None
-    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     try:
         proc.wait(timeout)
     except subprocess.TimeoutExpired:
@@ -1006,9 +1017,8 @@ def _stop_process(proc: subprocess.Popen, timeout: float) -> dict:
             proc.kill()
             proc.wait()
     code = proc.returncode
-    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     info = {"returncode": code,
-            "cpu_time_s": (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime),
+            "cpu_time_s": _children_cpu() - children_cpu0,
             "exit": (f"killed by signal {signal.Signals(-code).name}" if code < 0
                      else f"exited with code {code}")}
     if forced:

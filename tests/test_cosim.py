@@ -271,3 +271,22 @@ def test_controller_gets_batched_sends_through_python_cans_can_config():
             del os.environ["CAN_CONFIG"]
         else:
             os.environ["CAN_CONFIG"] = old
+
+
+@pytest.mark.parametrize("reaped_first", [False, True])
+def test_a_participants_cpu_time_is_counted_even_when_the_loop_reaped_it(reaped_first):
+    """The summary's participant CPU: a child that burns ~0.3 s of CPU is counted whether
+    _stop_process reaps it or the loop's poll() already did (which once gave 0.00 s)."""
+    import time
+
+    from can_emulator.cosim import _children_cpu, _stop_process
+    cpu0 = _children_cpu()
+    proc = subprocess.Popen([sys.executable, "-c",
+                             "import time\nt = time.process_time()\n"
+                             "while time.process_time() - t < 0.3: pass"])
+    if reaped_first:
+        while proc.poll() is None:
+            time.sleep(0.01)
+    info = _stop_process(proc, 60, cpu0)
+    assert info["returncode"] == 0 and info["exit"] == "exited with code 0"
+    assert info["cpu_time_s"] >= 0.25, info
