@@ -52,7 +52,7 @@ from .can_frame import (
     error_frame, make_frame, unpack_frame,
 )
 from .frame_timing import (
-    ERROR_FRAME_BITS, arbitration_key, bits_to_ns, can_frame_bits, exact_frame_bits,
+    ERROR_FRAME_BITS, arbitration_key, bits_to_ns, can_frame_bits,
 )
 
 log = logging.getLogger("can_emulator.bus")
@@ -141,27 +141,10 @@ class FrameInfo:
                  "extended", "ident")
 
     def __init__(self, frame: Frame, bitrate: int, bits: int | None = None):
-        self._set(frame.can_id, frame.dlc, frame.data, frame.pack(), bitrate, bits)
+        packed = frame.pack()
+        _fill(self, frame.can_id, frame.dlc, frame.data,
+              can_frame_bits(packed) if bits is None else bits, bitrate, packed)
         self._frame = frame
-
-    def _set(self, can_id: int, dlc: int, data: bytes, packed: bytes, bitrate: int,
-             bits: int | None) -> None:
-        # (the per-frame path of every distinct frame; the frame is valid; ``bits`` if known)
-        self._frame = None
-        self.can_id = can_id
-        self.dlc = dlc
-        self.data = data
-        self.packed = packed
-        self.extended = extended = bool(can_id & CAN_EFF_FLAG)
-        remote = bool(can_id & CAN_RTR_FLAG)
-        self.ident = ident = can_id & (CAN_EFF_MASK if extended else CAN_SFF_MASK)
-        if bits is None:
-            bits = exact_frame_bits(ident, extended, remote, dlc, data)
-        self.bits = bits
-        self.arb = arbitration_key(ident, extended, remote)
-        half = bitrate // 2
-        self.eof_ns = ((bits - EOF_TO_BUS_FREE_BITS) * 1_000_000_000 + half) // bitrate  # SOF
-        self.dur_ns = (bits * 1_000_000_000 + half) // bitrate   # to end of EOF; to bus free
 
     @property
     def frame(self) -> Frame:
@@ -172,16 +155,54 @@ class FrameInfo:
 
 _new_info = FrameInfo.__new__
 _DURATIONS: dict[int, dict[int, tuple[int, int]]] = {}   # bitrate -> bits -> (eof_ns, dur_ns)
+_ID_FIELDS: dict[int, tuple[bool, int, int]] = {}   # can_id -> (extended, ident, arbitration key)
 
 
 def _durations(bitrate: int, bits: int) -> tuple[int, int]:
-    """(SOF to end of EOF, SOF to bus free) in ns of a frame of ``bits`` bit times (as
-    FrameInfo._set computes them; a frame has at most a few hundred bits, so this is small)."""
+    """(SOF to end of EOF, SOF to bus free) in ns of a frame of ``bits`` bit times (the end of
+    frame is EOF_TO_BUS_FREE_BITS before the bus is free); cached (a frame has at most a few
+    hundred bits)."""
     half = bitrate // 2
     d = ((bits - EOF_TO_BUS_FREE_BITS) * 1_000_000_000 + half) // bitrate, \
         (bits * 1_000_000_000 + half) // bitrate
     _DURATIONS.setdefault(bitrate, {})[bits] = d
     return d
+
+
+def _id_fields(can_id: int) -> tuple[bool, int, int]:
+    """(extended, identifier, arbitration key) of a CAN ID with its flags; cached (bounded)."""
+    extended = bool(can_id & CAN_EFF_FLAG)
+    ident = can_id & (CAN_EFF_MASK if extended else CAN_SFF_MASK)
+    if len(_ID_FIELDS) >= FRAME_CACHE_SIZE:
+        _ID_FIELDS.clear()
+    f = _ID_FIELDS[can_id] = (extended, ident,
+                              arbitration_key(ident, extended, bool(can_id & CAN_RTR_FLAG)))
+    return f
+
+
+def _fill(info: FrameInfo, can_id: int, length: int, data: bytes, bits: int, bitrate: int,
+          packed: bytes) -> None:
+    """Set the fields of a FrameInfo of a valid frame of ``bits`` bit times (``data``: its
+    ``length`` bytes, b"" for a remote frame; ``packed``: its canonical 16 bytes)."""
+    info._frame = None
+    info.can_id = can_id
+    info.dlc = length
+    info.data = data
+    info.packed = packed
+    info.bits = bits
+    f = _ID_FIELDS.get(can_id)
+    info.extended, info.ident, info.arb = f if f is not None else _id_fields(can_id)
+    d = _DURATIONS.get(bitrate)
+    d = d.get(bits) if d is not None else None
+    info.eof_ns, info.dur_ns = d if d is not None else _durations(bitrate, bits)
+
+
+def _info_of(can_id: int, length: int, data: bytes, bits: int, bitrate: int,
+             packed: bytes) -> FrameInfo:
+    """A new FrameInfo (see :func:`_fill`): the per-frame path of every new frame."""
+    info = _new_info(FrameInfo)
+    _fill(info, can_id, length, data, bits, bitrate, packed)
+    return info
 
 
 def _frame_info(payload: bytes, bitrate: int) -> FrameInfo:
@@ -197,34 +218,6 @@ def _frame_info(payload: bytes, bitrate: int) -> FrameInfo:
     # the canonical 16 bytes (pad bytes and data past the length zeroed), as Frame.pack gives
     return _info_of(can_id, length, data, bits, bitrate,
                     _CAN_FRAME_PACK(can_id, length, 0, 0, 0, data))
-
-
-def _info_of(can_id: int, length: int, data: bytes, bits: int, bitrate: int,
-             packed: bytes) -> FrameInfo:
-    """The FrameInfo of a valid frame of ``bits`` bit times (``data``: its ``length`` bytes, b""
-    for a remote frame; ``packed``: its canonical 16 bytes): FrameInfo._set inlined, the
-    per-frame path of every new frame."""
-    info = _new_info(FrameInfo)
-    info._frame = None
-    info.can_id = can_id
-    info.dlc = length
-    info.data = data
-    info.packed = packed
-    info.bits = bits
-    rtr = 1 if can_id & CAN_RTR_FLAG else 0
-    if can_id & CAN_EFF_FLAG:
-        info.extended = True
-        info.ident = ident = can_id & CAN_EFF_MASK
-        # arbitration_key(ident, True, rtr), inlined
-        info.arb = (((((ident >> 18) & 0x7FF) << 2) | 0b11) << 19) | ((ident & 0x3FFFF) << 1) | rtr
-    else:
-        info.extended = False
-        info.ident = ident = can_id & CAN_SFF_MASK
-        info.arb = ((ident << 2) | (rtr << 1)) << 19      # arbitration_key(ident, False, rtr)
-    d = _DURATIONS.get(bitrate)
-    d = d.get(bits) if d is not None else None
-    info.eof_ns, info.dur_ns = d if d is not None else _durations(bitrate, bits)
-    return info
 
 
 class Pending:
@@ -449,13 +442,6 @@ class BusModel:
             packed = _CAN_FRAME_PACK(can_id, n, 0, 0, 0, data)
             # (the compiled length of the 16 bytes: one ctypes argument, the cheapest call)
             info = _info_of(can_id, n, data, can_frame_bits(packed), self.bitrate, packed)
-            q = m.queue
-            if self.lockstep and m.state != "bus_off" and len(q) + m.on_wire < m.tx_queue_len:
-                # (_enqueue's lockstep path for a frame it accepts, inlined: every node frame)
-                q.append(Pending(info, m, m.tx_frames, self.vnow + self.tx_latency_ns))
-                m.tx_frames += 1
-                self._queued[m] = None
-                return True
             self._enqueue(m, info, 0 if self.lockstep else self.now())
         else:
             try:   # (the precise reason, as make_frame gives it)
@@ -826,38 +812,23 @@ class BusModel:
             route = self._route(owner, can_id)
         at_eof = []      # receivers served by the frame's own end-of-frame event
         lockstep = self.lockstep
-        if hit:
-            for m, flags in route:   # (a delivery that fails removes its member: route is a copy)
-                if m.state == "bus_off":
-                    m.rx_bus_off += 1            # a bus-off controller receives nothing: counted
-                    self.stats.dropped["rx_bus_off"] += 1
-                    continue
+        for m, flags in route:   # (a delivery that fails removes its member: route is a copy)
+            if m.state == "bus_off":
+                m.rx_bus_off += 1            # a bus-off controller receives nothing: counted
+                self.stats.dropped["rx_bus_off"] += 1
+                continue
+            t = eof
+            if hit:
                 if lost and m is not owner:
                     continue
-                t = eof + extra + (int(self.rng.random() * jitter_ns) if jitter_ns else 0)
-                if t < m.last_delivery_ns:
-                    t = m.last_delivery_ns
-                m.last_delivery_ns = t
-                if t == eof and (lockstep or m.local):
-                    at_eof.append((m, flags))
-                else:
-                    self._schedule_delivery(m, packed, t, flags)
-        else:
-            # no frame fault: the same with no loss, latency or jitter (every receiver at the
-            # end of frame, or after a delivery of its own still to come)
-            for r in route:
-                m = r[0]
-                if m.state == "bus_off":
-                    m.rx_bus_off += 1
-                    self.stats.dropped["rx_bus_off"] += 1
-                elif m.last_delivery_ns > eof:
-                    self._schedule_delivery(m, packed, m.last_delivery_ns, r[1])
-                else:
-                    m.last_delivery_ns = eof
-                    if lockstep or m.local:
-                        at_eof.append(r)
-                    else:
-                        self._schedule_delivery(m, packed, eof, r[1])
+                t += extra + (int(self.rng.random() * jitter_ns) if jitter_ns else 0)
+            if t < m.last_delivery_ns:
+                t = m.last_delivery_ns       # (after a delivery of its own still to come)
+            m.last_delivery_ns = t
+            if t == eof and (lockstep or m.local):
+                at_eof.append((m, flags))
+            else:
+                self._schedule_delivery(m, packed, t, flags)
         if lost:
             self.stats.frame_lost(info.extended, info.ident)
         # one event delivers at the end of frame, then completes the frame (deliveries first,
