@@ -68,10 +68,6 @@ def crc8_sae_j1850(data: bytes) -> int:
     return crc ^ 0xFF
 
 
-def _crc(can_id: int, body: bytes) -> int:
-    return crc8_sae_j1850(struct.pack("<H", can_id) + body)
-
-
 def _i16(x: float, scale: float) -> int:
     return min(max(int(round(x / scale)), -32768), 32767)
 
@@ -156,37 +152,28 @@ _LAYOUT = {**{cid: (ENCODER, 4) for cid in ENCODER_IDS.values()},
            IMU_ORIENTATION_ID: (IMU_ORIENTATION, 6), IMU_ACCEL_ID: (IMU_ACCEL, 6)}
 _I16 = struct.Struct("<h")
 _I16_PAIR = struct.Struct("<hh")
+_DECODERS: dict = {}            # frame ID -> its sensor_decoder (the sensor IDs only)
 
 
 def unpack_sensor_fields(can_id: int, data) -> tuple:
     """:func:`unpack_sensor` as plain values, for a reader's per-frame path:
     ``(kind, a, b, counter, crc_ok)`` with kind ENCODER (a = angle rad, b = None),
     IMU_ORIENTATION (pitch, pitch_rate) or IMU_ACCEL (ax, az); ValueError for a foreign ID or
-    a wrong length."""
-    layout = _LAYOUT.get(can_id)
-    if layout is None:
-        raise ValueError(f"0x{can_id:x} is not a sensor frame ID")
-    kind, n = layout
-    if len(data) != n:
-        what = "encoder" if kind == ENCODER else "IMU"
-        raise ValueError(f"{what} frame 0x{can_id:x} needs {n} bytes, got {len(data)}")
-    t = _CRC8_TABLE                  # (crc8_sae_j1850 over the ID bytes and the body, unrolled)
-    if kind == ENCODER:
-        crc_ok = t[t[t[_ID_CRC[can_id] ^ data[0]] ^ data[1]] ^ data[2]] ^ 0xFF == data[3]
-        return kind, _I16.unpack_from(data)[0] * ENCODER_COUNT, None, data[2], crc_ok
-    crc_ok = (t[t[t[t[t[_ID_CRC[can_id] ^ data[0]] ^ data[1]] ^ data[2]] ^ data[3]] ^ data[4]]
-              ^ 0xFF) == data[5]
-    a, b = _I16_PAIR.unpack_from(data)
-    if kind == IMU_ORIENTATION:
-        return kind, a * PITCH_SCALE, b * RATE_SCALE, data[4], crc_ok
-    return kind, a * ACCEL_SCALE, b * ACCEL_SCALE, data[4], crc_ok
+    a wrong length (the ID's :func:`sensor_decoder`)."""
+    decode = _DECODERS.get(can_id)
+    if decode is None:
+        if can_id not in _LAYOUT:
+            raise ValueError(f"0x{can_id:x} is not a sensor frame ID")
+        decode = _DECODERS[can_id] = sensor_decoder(can_id)
+    return decode(data)
 
 
 def sensor_decoder(can_id: int):
-    """``decode(data) -> (kind, a, b, counter, crc_ok)``: :func:`unpack_sensor_fields` for one
-    frame ID, its layout and the CRC register after its ID bytes looked up once (a reader's
-    per-frame path); the same values, the same ValueError for a wrong length, and for an ID that
-    is not a sensor frame's a decoder that raises that ValueError on every frame."""
+    """``decode(data) -> (kind, a, b, counter, crc_ok)`` of one frame ID (the fields as
+    :func:`unpack_sensor_fields` gives them, which calls it), its layout and the CRC register
+    after its ID bytes looked up once (a reader's per-frame path); ValueError for a wrong length,
+    and for an ID that is not a sensor frame's a decoder that raises that ValueError on every
+    frame. (crc8_sae_j1850 over the ID bytes and the body, unrolled.)"""
     layout = _LAYOUT.get(can_id)
     if layout is None:
         def foreign(data):
