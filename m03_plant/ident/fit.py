@@ -622,24 +622,12 @@ class EquationError:
 def _mixed_loss(loss: str, n_data: int):
     """least_squares' loss as a callable: ``loss`` on the first ``n_data`` residuals (the data),
     quadratic on the rest (a Gaussian prior's rows)."""
+    rho0, rho1, rho2 = _loss(loss)
+
     def rho(z):
         out = np.empty((3, z.size))
         zd = z[:n_data]
-        out[0, :n_data] = robust_rho(zd, loss)
-        if loss == "linear":
-            out[1, :n_data], out[2, :n_data] = 1.0, 0.0
-        elif loss == "soft_l1":
-            t = 1.0 + zd
-            out[1, :n_data], out[2, :n_data] = t ** -0.5, -0.5 * t ** -1.5
-        elif loss == "huber":
-            small = zd <= 1.0
-            out[1, :n_data] = np.where(small, 1.0, zd ** -0.5)
-            out[2, :n_data] = np.where(small, 0.0, -0.5 * zd ** -1.5)
-        elif loss == "cauchy":
-            t = 1.0 + zd
-            out[1, :n_data], out[2, :n_data] = 1.0 / t, -1.0 / t ** 2
-        else:
-            raise ValueError(f"unknown loss {loss!r}")
+        out[0, :n_data], out[1, :n_data], out[2, :n_data] = rho0(zd), rho1(zd), rho2(zd)
         out[0, n_data:], out[1, n_data:], out[2, n_data:] = z[n_data:], 1.0, 0.0
         return out
     return rho
@@ -684,17 +672,29 @@ def clip_scaled(r: np.ndarray) -> np.ndarray:
     return np.clip(r, -RESIDUAL_CLIP, RESIDUAL_CLIP)
 
 
+# scipy.optimize.least_squares' loss functions of z = r² (f_scale = 1): rho(z), rho'(z), rho''(z)
+_LOSSES = {
+    "linear": (lambda z: z, lambda z: 1.0, lambda z: 0.0),
+    "soft_l1": (lambda z: 2.0 * (np.sqrt(1.0 + z) - 1.0), lambda z: (1.0 + z) ** -0.5,
+                lambda z: -0.5 * (1.0 + z) ** -1.5),
+    "huber": (lambda z: np.where(z <= 1.0, z, 2.0 * np.sqrt(z) - 1.0),
+              lambda z: np.where(z <= 1.0, 1.0, z ** -0.5),
+              lambda z: np.where(z <= 1.0, 0.0, -0.5 * z ** -1.5)),
+    "cauchy": (lambda z: np.log1p(z), lambda z: 1.0 / (1.0 + z), lambda z: -1.0 / (1.0 + z) ** 2),
+}
+
+
+def _loss(loss: str):
+    """(rho, rho', rho'') of a least_squares loss name; ValueError for an unknown one."""
+    try:
+        return _LOSSES[loss]
+    except KeyError:
+        raise ValueError(f"unknown loss {loss!r}") from None
+
+
 def robust_rho(z: np.ndarray, loss: str) -> np.ndarray:
     """scipy.optimize.least_squares' loss functions rho(z), z = r² (f_scale = 1)."""
-    if loss == "linear":
-        return z
-    if loss == "soft_l1":
-        return 2.0 * (np.sqrt(1.0 + z) - 1.0)
-    if loss == "huber":
-        return np.where(z <= 1.0, z, 2.0 * np.sqrt(z) - 1.0)
-    if loss == "cauchy":
-        return np.log1p(z)
-    raise ValueError(f"unknown loss {loss!r}")
+    return _loss(loss)[0](z)
 
 
 def n_unit(unit: str) -> str:

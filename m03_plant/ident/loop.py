@@ -58,6 +58,7 @@ from ..framework import PlantModel
 from .diagnostics import _autocorr_time, _holdout_blocks, analyse
 from .fit import EquationError, clip_scaled, robust_rho
 from .preprocess import Prepared
+from .prior import CONFLICT_Z
 
 ALPHA = 0.1       # family-wise false-add level of a round's test (Bonferroni over its candidates)
 MIN_GAIN = 0.02
@@ -326,10 +327,14 @@ class Loop:
         return best
 
     @staticmethod
+    def pays_on_data(rec: dict) -> bool:
+        """The held-out test of a refined candidate's record (module docstring, "Pays")."""
+        return rec.get("p_adjusted", 1.0) <= ALPHA and rec.get("max_gain", 0.0) >= MIN_GAIN
+
+    @staticmethod
     def pays(rec: dict) -> bool:
-        """The decision rule on a refined candidate's record (module docstring, "Pays")."""
-        return (rec.get("p_adjusted", 1.0) <= ALPHA and rec.get("max_gain", 0.0) >= MIN_GAIN
-                and not rec.get("prior_conflict"))
+        """The decision rule: it pays on the data and contradicts no declared prior."""
+        return Loop.pays_on_data(rec) and not rec.get("prior_conflict")
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> dict:
@@ -357,7 +362,8 @@ class Loop:
                 # a parameter with a declared prior is determined (by the prior where the data
                 # leave it free): fitted
                 names = [pp.name for pp in base_model.parameters]
-                free_names = [n for n in names if n in set(free_names) | set(self.prior.mean)]
+                fitted = set(free_names) | set(self.prior.mean)
+                free_names = [n for n in names if n in fitted]
                 dropped = [n for n in dropped if n not in free_names]
             self.notes.append("free parameters chosen by rank-revealing QR of the scaled residual "
                               f"Jacobian (identifiable from this log): {', '.join(free_names) or 'none'}"
@@ -392,8 +398,7 @@ class Loop:
             self._prior_on = self.prior
             self.data_only_baseline = {"parameters": base.free_params(), "std": unc0["std"],
                                        "flags": unc0["flags"], "holdout_rms": base.holdout_rms}
-            used = [n for n in self.prior.mean if n in {pp.name for pp in base.model.parameters}
-                    and n in free_names]
+            used = [n for n in self.prior.mean if n in free_names]   # (free: the model's names)
             self.notes.append(
                 "declared priors (map [fit.prior]) on " + (", ".join(used) or "no free parameter")
                 + f": Gaussian, in the fits only (MAP), weighted by kappa = {self.prior.weight:.3g}, the "
@@ -507,8 +512,6 @@ class Loop:
                 if self._prior_on is not None:
                     # the candidate's own parameters against their declared priors: an effect whose
                     # fitted values contradict what was declared is reported, never added
-                    from .prior import CONFLICT_Z
-
                     zs = {n: self._prior_on.z(n, v) for n, v in rec["parameters"].items()
                           if n in self._prior_on.mean}
                     if zs:
@@ -520,7 +523,7 @@ class Loop:
                          f"gain {gain:.1%}, held-out sub-blocks improved {wins:.0%}")
                 final.append((sc, gain, wins, rec, st, free))
             for r in final:
-                if r[3].get("prior_conflict") and self.pays({**r[3], "prior_conflict": None}):
+                if r[3].get("prior_conflict") and self.pays_on_data(r[3]):
                     # it would pay: the data and the declared knowledge disagree (reported; the fit
                     # is never called explained)
                     self.refused.append(r[3])

@@ -273,16 +273,17 @@ def markdown(rep: dict) -> str:
             L.append(f"| {n} | {row['value']:.6g} | {std} | {row['unit']} | "
                      f"{', '.join(row.get('flags', [])) or '-'} |")
     L.append("")
-    pri = [(n, row["prior"]) for n, row in rep["final"]["parameters"].items() if row.get("prior")]
+    pri = [(n, row["prior"], "prior_conflict" in row.get("flags", []))
+           for n, row in rep["final"]["parameters"].items() if row.get("prior")]
     if pri:
         L += ["## Declared priors (final model)", "",
               "| parameter | prior | prior std | posterior | posterior std | data's own std | prior's share | z | source |",
               "|---|---|---|---|---|---|---|---|---|"]
-        for n, q in pri:
+        for n, q, conflict in pri:
             ds = f"{q['data_std']:.3g}" if math.isfinite(q["data_std"]) else "inf"
             psd = f"{q['std']:.3g}" if "std" in q else f"×/÷ e^{q['log_std']:.3g}"
             L.append(f"| {n} | {q['value']:.6g} | {psd} | {q['posterior']:.6g} | {q['posterior_std']:.3g} | "
-                     f"{ds} | {q['share']:.2f} | {q['z']:+.2f}{' **conflict**' if abs(q['z']) > prior_mod.CONFLICT_Z else ''} | "
+                     f"{ds} | {q['share']:.2f} | {q['z']:+.2f}{' **conflict**' if conflict else ''} | "
                      f"{q.get('source') or '-'} |")
         L.append("")
     L.append("Held-out RMS against the model that predicts nothing (no fitted parameter in it): "

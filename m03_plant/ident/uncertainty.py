@@ -35,21 +35,18 @@ NULL_RATIO_MAX = 0.9
 
 def parameter_uncertainty(st, scale: np.ndarray, train: np.ndarray, tau: float, prior=None) -> dict:
     """{"std": {name: σ}, "correlation": {"names": [...], "matrix": [[...]]}, "flags": {name: [...]},
-    "tau_samples": τ, "inflation": κ} of the free parameters of stage ``st``. With ``prior`` (a
+    "tau_samples": τ} of the free parameters of stage ``st``. With ``prior`` (a
     :class:`m03_plant.ident.prior.Prior`): the posterior's std and correlation (precision = the
-    sandwich's data precision + the prior's), the data's own std (``std_data``) and per prior
-    parameter ``prior`` = {value, std, posterior, posterior_std, data_std, share, z}; ``|z|`` >
-    ``prior.CONFLICT_Z`` flags ``prior_conflict``. ``inflation``: the median over the free
-    parameters of the sandwich variance ÷ the naive Gauss–Newton variance (reported only: the
-    priors' weight κ is the residual's autocorrelation time, module ``prior``)."""
+    sandwich's data precision + the prior's) and per prior parameter ``prior`` = {value, std,
+    posterior, posterior_std, data_std (the data's own), share, z}; ``|z|`` >
+    ``prior.CONFLICT_Z`` flags ``prior_conflict``."""
     from .prior import CONFLICT_Z
 
     eq, p = st.eq, st.p
     free = list(st.free)
     names = [st.model.parameters[i].name for i in free]
     out = {"names": names, "std": {}, "rel_std": {}, "flags": {n: [] for n in names},
-           "correlation": {"names": names, "matrix": []}, "tau_samples": float(tau),
-           "inflation": 1.0}
+           "correlation": {"names": names, "matrix": []}, "tau_samples": float(tau)}
     for i, n in zip(free, names):
         pp = st.model.parameters[i]
         lo = -np.inf if pp.min is None else pp.min
@@ -80,14 +77,8 @@ def parameter_uncertainty(st, scale: np.ndarray, train: np.ndarray, tau: float, 
         Gk = G[k:].T @ G[:-k]
         S += (1.0 - k / (L + 1.0)) * (Gk + Gk.T)
     cov_s = H_inv @ S @ H_inv
-    naive = np.diag(H_inv)
-    ok = (naive > 0) & (np.diag(cov_s) > 0)
-    if ok.any():
-        out["inflation"] = float(max(1.0, np.median(np.diag(cov_s)[ok] / naive[ok])))
     cov = cov_s * mag[:, None] * mag[None, :]
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    for k in np.flatnonzero(sing):
-        std[[j for j in np.flatnonzero(np.abs(Vt[k]) > 0.3)]] = np.inf
     ks, mu, sd, lg = (prior.arrays([pp.name for pp in st.model.parameters], free) if prior
                       else ([], [], [], []))
     if len(ks):
@@ -95,7 +86,9 @@ def parameter_uncertainty(st, scale: np.ndarray, train: np.ndarray, tau: float, 
         sd_lin = np.where(lg, sd * np.abs(p[np.array(free)[ks]]), sd)
         # the posterior: data precision (the sandwich's, nothing on its singular directions) plus
         # the prior's, in the scaled parameters
-        std_data = std.copy()
+        std_data = std.copy()     # (infinite along the data's singular directions)
+        for k in np.flatnonzero(sing):
+            std_data[np.abs(Vt[k]) > 0.3] = np.inf
         lam = np.linalg.pinv(cov_s, rcond=1e-12, hermitian=True)
         lam[ks, ks] += (mag[ks] / sd_lin) ** 2
         w, V = np.linalg.eigh(0.5 * (lam + lam.T))
@@ -105,7 +98,6 @@ def parameter_uncertainty(st, scale: np.ndarray, train: np.ndarray, tau: float, 
         cov = cov_s * mag[:, None] * mag[None, :]
         std = np.sqrt(np.maximum(np.diag(cov), 0.0))
         sing_dirs = [V[:, k] for k in np.flatnonzero(sing_post)]
-        out["std_data"] = {n: float(std_data[j]) for j, n in enumerate(names)}
         out["prior"] = {}
         for k, m_, s_, l_ in zip(ks, mu, sd, lg):
             n = names[k]
