@@ -246,9 +246,10 @@ class AkNode:
 
     def attach(self, send: Callable[[can.Message], None],
                send_frame: Callable[[int, bytes, bool], None] | None = None) -> None:
-        """``send(msg)`` puts a frame on the bus; a host may also give ``send_frame(arbitration_id,
-        data, is_extended_id)``, the same without a ``can.Message`` per frame (the master's
-        in-process path). Both raise ``can.CanError`` when the frame cannot be sent."""
+        """``send(msg)`` puts a frame on the bus (``can.CanError`` when it cannot be sent); a
+        host may also give ``send_frame(arbitration_id, data, is_extended_id)``, the same without
+        a ``can.Message`` per frame (the master's in-process path), returning False when the
+        frame was refused."""
         self._send = send
         self._send_frame = send_frame
 
@@ -262,9 +263,7 @@ class AkNode:
         if self._send_frame is None:
             self._emit(self._reply_message(snap))
             return
-        try:
-            self._send_frame(self.config.reply_id, self._reply_data(snap), False)
-        except can.CanError:
+        if not self._send_frame(self.config.reply_id, self._reply_data(snap), False):
             self.stats.send_errors += 1
 
     # --- time ------------------------------------------------------------------------------------

@@ -133,18 +133,35 @@ class BusConfig:
 
 
 class FrameInfo:
-    """What the bus needs of a frame, computed once (frames repeat: the server caches these by
-    their 16 wire bytes): its bit length, durations at the bus's bitrate, arbitration field.
-    ``frame`` (the :class:`Frame`) is made when asked for."""
+    """What the bus needs of a valid frame, computed once (frames repeat: the server caches these
+    by their 16 wire bytes): its bit length, durations at the bus's bitrate, arbitration field.
+    Made from the frame's struct can_frame ID (with its flags), its ``length`` data bytes
+    (b"" for a remote frame), its exact length in ``bits`` and its canonical 16 bytes
+    ``packed`` (:meth:`of_frame` from a :class:`Frame`). ``frame`` is made when asked for."""
 
     __slots__ = ("_frame", "can_id", "dlc", "data", "packed", "bits", "arb", "eof_ns", "dur_ns",
                  "extended", "ident")
 
-    def __init__(self, frame: Frame, bitrate: int, bits: int | None = None):
+    def __init__(self, can_id: int, length: int, data: bytes, bits: int, bitrate: int,
+                 packed: bytes):
+        self._frame = None
+        self.can_id = can_id
+        self.dlc = length
+        self.data = data
+        self.packed = packed
+        self.bits = bits
+        f = _ID_FIELDS.get(can_id)
+        self.extended, self.ident, self.arb = f if f is not None else _id_fields(can_id)
+        d = _DURATIONS.get(bitrate)
+        d = d.get(bits) if d is not None else None
+        self.eof_ns, self.dur_ns = d if d is not None else _durations(bitrate, bits)
+
+    @classmethod
+    def of_frame(cls, frame: Frame, bitrate: int) -> "FrameInfo":
         packed = frame.pack()
-        _fill(self, frame.can_id, frame.dlc, frame.data,
-              can_frame_bits(packed) if bits is None else bits, bitrate, packed)
-        self._frame = frame
+        info = cls(frame.can_id, frame.dlc, frame.data, can_frame_bits(packed), bitrate, packed)
+        info._frame = frame
+        return info
 
     @property
     def frame(self) -> Frame:
@@ -153,7 +170,6 @@ class FrameInfo:
         return self._frame
 
 
-_new_info = FrameInfo.__new__
 _DURATIONS: dict[int, dict[int, tuple[int, int]]] = {}   # bitrate -> bits -> (eof_ns, dur_ns)
 _ID_FIELDS: dict[int, tuple[bool, int, int]] = {}   # can_id -> (extended, ident, arbitration key)
 
@@ -180,31 +196,6 @@ def _id_fields(can_id: int) -> tuple[bool, int, int]:
     return f
 
 
-def _fill(info: FrameInfo, can_id: int, length: int, data: bytes, bits: int, bitrate: int,
-          packed: bytes) -> None:
-    """Set the fields of a FrameInfo of a valid frame of ``bits`` bit times (``data``: its
-    ``length`` bytes, b"" for a remote frame; ``packed``: its canonical 16 bytes)."""
-    info._frame = None
-    info.can_id = can_id
-    info.dlc = length
-    info.data = data
-    info.packed = packed
-    info.bits = bits
-    f = _ID_FIELDS.get(can_id)
-    info.extended, info.ident, info.arb = f if f is not None else _id_fields(can_id)
-    d = _DURATIONS.get(bitrate)
-    d = d.get(bits) if d is not None else None
-    info.eof_ns, info.dur_ns = d if d is not None else _durations(bitrate, bits)
-
-
-def _info_of(can_id: int, length: int, data: bytes, bits: int, bitrate: int,
-             packed: bytes) -> FrameInfo:
-    """A new FrameInfo (see :func:`_fill`): the per-frame path of every new frame."""
-    info = _new_info(FrameInfo)
-    _fill(info, can_id, length, data, bits, bitrate, packed)
-    return info
-
-
 def _frame_info(payload: bytes, bitrate: int) -> FrameInfo:
     """The FrameInfo of a member's 16-byte ``struct can_frame``; FrameError naming what is wrong
     with a frame the bus cannot carry. Validation and length in one compiled call (this runs for
@@ -216,25 +207,27 @@ def _frame_info(payload: bytes, bitrate: int) -> FrameInfo:
     can_id, length, _pad, _res0, _len8, data = _CAN_FRAME_UNPACK(payload)
     data = b"" if can_id & CAN_RTR_FLAG else data[:length]
     # the canonical 16 bytes (pad bytes and data past the length zeroed), as Frame.pack gives
-    return _info_of(can_id, length, data, bits, bitrate,
-                    _CAN_FRAME_PACK(can_id, length, 0, 0, 0, data))
+    return FrameInfo(can_id, length, data, bits, bitrate,
+                     _CAN_FRAME_PACK(can_id, length, 0, 0, 0, data))
+
+
+def _frame_faults(faults: Faults) -> bool:
+    """Whether a fault acts on the frames themselves (a random draw per frame it applies to)."""
+    return bool(faults.corrupt or faults.loss or faults.latency or faults.jitter)
 
 
 class Pending:
-    """A frame in a transmit queue."""
+    """A frame in a transmit queue: from ``queued_ns`` on it may compete for the bus."""
 
-    __slots__ = ("info", "owner", "seq", "queued_ns", "bits", "key", "attempts")
+    __slots__ = ("info", "owner", "queued_ns", "key")
 
-    def __init__(self, info: FrameInfo, owner, seq: int, queued_ns: int):
+    def __init__(self, info: FrameInfo, owner, queued_ns: int):
         self.info = info
         self.owner = owner
-        self.seq = seq
         self.queued_ns = queued_ns
-        self.bits = info.bits
         # equal arbitration fields (two nodes, same ID): member name, then join order, so that
         # the outcome never depends on which process the OS ran first
         self.key = (info.arb, owner.name, owner.id)
-        self.attempts = 0
 
     @property
     def frame(self) -> Frame:
@@ -334,7 +327,7 @@ class Babbler:
 
     def __init__(self, spec, bitrate: int):
         self.frame = make_frame(spec.id, bytes.fromhex(spec.data), is_extended_id=spec.extended)
-        self.info = FrameInfo(self.frame, bitrate)
+        self.info = FrameInfo.of_frame(self.frame, bitrate)
         self.period_ns = int(round(spec.period * 1e9))
         self.next_ns = int(round(spec.start * 1e9))
         self.seq = 0
@@ -344,8 +337,7 @@ class Babbler:
         self.tec = 0
 
     def head(self) -> Pending:
-        p = Pending(self.info, self, self.seq, self.next_ns)
-        return p
+        return Pending(self.info, self, self.next_ns)
 
 
 
@@ -362,6 +354,7 @@ class BusModel:
         self.stats = BusStats(self.bitrate)
         self.rng = random.Random(config.seed)
         self.faults = Faults.from_dict(config.faults)
+        self._frame_faults = _frame_faults(self.faults)   # (checked per frame)
         self.babbler = Babbler(self.faults.babble, self.bitrate) if self.faults.babble else None
         self.epoch_ns = time.monotonic_ns()
         self.tx_latency_ns = int(round(config.tx_latency * 1e9))
@@ -441,7 +434,7 @@ class BusModel:
                                                              else CAN_SFF_MASK):
             packed = _CAN_FRAME_PACK(can_id, n, 0, 0, 0, data)
             # (the compiled length of the 16 bytes: one ctypes argument, the cheapest call)
-            info = _info_of(can_id, n, data, can_frame_bits(packed), self.bitrate, packed)
+            info = FrameInfo(can_id, n, data, can_frame_bits(packed), self.bitrate, packed)
             self._enqueue(m, info, 0 if self.lockstep else self.now())
         else:
             try:   # (the precise reason, as make_frame gives it)
@@ -471,32 +464,34 @@ class BusModel:
         if m.state == "bus_off":
             self._reject(m, "bus_off", "frame rejected: controller is bus-off")
             return
-        if len(m.queue) + m.on_wire >= m.tx_queue_len and not self.lockstep:
-            # realtime: a frame sent after the end of one of this member's frames finds that slot
-            # free, even when this datagram is read before the loop has run the completion
-            self._complete_until(min(max(t_ns, 0), self.now()))
-        if len(m.queue) + m.on_wire >= m.tx_queue_len:   # (= m.occupancy(), inlined)
-            hint = ""
-            if self.lockstep and m.waiting is None and not m.local:
-                # time cannot move while it runs, so its queue cannot drain: a program that
-                # never waits (it sleeps on the wall clock, e.g. python -m can.player)
-                hint = (" — lockstep: virtual time stands still while this member runs; it must "
-                        "wait (recv with a timeout, bus.clock.sleep) for its frames to go out; a "
-                        "program that sleeps on the wall clock needs the realtime clock")
-                if not m.never_waited_warned:
-                    m.never_waited_warned = True
-                    log.warning("bus %s: member %s (pid %s) fills its transmit queue without "
-                                "ever waiting: lockstep time cannot move (use --clock realtime "
-                                "for programs that sleep on the wall clock)",
-                                self.config.channel, m.name, m.pid)
-            self._reject(m, "queue_full", f"frame rejected: transmit queue full "
-                                          f"({m.tx_queue_len} frames, ENOBUFS){hint}")
-            return
+        queue = m.queue
+        if len(queue) + m.on_wire >= m.tx_queue_len:   # (= m.occupancy(), inlined)
+            if not self.lockstep:
+                # realtime: a frame sent after the end of one of this member's frames finds that
+                # slot free, even when this datagram is read before the loop has run the completion
+                self._complete_until(min(max(t_ns, 0), self.now()))
+            if len(queue) + m.on_wire >= m.tx_queue_len:
+                hint = ""
+                if self.lockstep and m.waiting is None and not m.local:
+                    # time cannot move while it runs, so its queue cannot drain: a program that
+                    # never waits (it sleeps on the wall clock, e.g. python -m can.player)
+                    hint = (" — lockstep: virtual time stands still while this member runs; it must "
+                            "wait (recv with a timeout, bus.clock.sleep) for its frames to go out; a "
+                            "program that sleeps on the wall clock needs the realtime clock")
+                    if not m.never_waited_warned:
+                        m.never_waited_warned = True
+                        log.warning("bus %s: member %s (pid %s) fills its transmit queue without "
+                                    "ever waiting: lockstep time cannot move (use --clock realtime "
+                                    "for programs that sleep on the wall clock)",
+                                    self.config.channel, m.name, m.pid)
+                self._reject(m, "queue_full", f"frame rejected: transmit queue full "
+                                              f"({m.tx_queue_len} frames, ENOBUFS){hint}")
+                return
         if self.lockstep:
             queued = self.vnow + self.tx_latency_ns
         else:
             queued = min(max(t_ns, 0), self.now()) + self.tx_latency_ns
-        m.queue.append(Pending(info, m, m.tx_frames, queued))
+        queue.append(Pending(info, m, queued))
         m.tx_frames += 1
         self._queued[m] = None
 
@@ -566,6 +561,7 @@ class BusModel:
         new = Faults.from_dict(faults)
         old_off = set(self.faults.bus_off)
         self.faults = new
+        self._frame_faults = _frame_faults(new)
         if seed is not None:
             self.rng = random.Random(seed)
         if new.babble is None:
@@ -752,12 +748,11 @@ class BusModel:
         info, owner = p.info, p.owner
         faults = self.faults
         # (no frame fault active, the usual case: nothing below draws a random number then)
-        hit = ((faults.corrupt or faults.loss or faults.latency or faults.jitter)
-               and faults.applies_to(info.ident))
+        hit = self._frame_faults and faults.applies_to(info.ident)
         br = self.bitrate
         if hit and faults.corrupt and self.rng.random() < faults.corrupt:
             # A bit error at a random bit of the frame (before the EOF); the error flag follows.
-            err_bit = self.rng.randrange(1, p.bits - 10)
+            err_bit = self.rng.randrange(1, info.bits - 10)
             t_err = sof + bits_to_ns(err_bit + 6, br)
             self.busy_until = sof + bits_to_ns(err_bit + ERROR_FRAME_BITS, br)
             if self._recovering:
@@ -766,7 +761,6 @@ class BusModel:
             self.stats.corrupted += 1
             self.stats.error_frames += 1
             self.stats.retransmissions += 1
-            p.attempts += 1
             err = error_frame(CAN_ERR_PROT | CAN_ERR_BUSERROR, bytes([0, 0, CAN_ERR_PROT_BIT, 0, 0, 0,
                                                                        0, 0]))
             for m in list(self.by_id.values()):  # a failed delivery removes a member
@@ -812,7 +806,8 @@ class BusModel:
             route = self._route(owner, can_id)
         at_eof = []      # receivers served by the frame's own end-of-frame event
         lockstep = self.lockstep
-        for m, flags in route:   # (a delivery that fails removes its member: route is a copy)
+        for entry in route:   # (a delivery that fails removes its member: route is a copy)
+            m = entry[0]
             if m.state == "bus_off":
                 m.rx_bus_off += 1            # a bus-off controller receives nothing: counted
                 self.stats.dropped["rx_bus_off"] += 1
@@ -826,9 +821,9 @@ class BusModel:
                 t = m.last_delivery_ns       # (after a delivery of its own still to come)
             m.last_delivery_ns = t
             if t == eof and (lockstep or m.local):
-                at_eof.append((m, flags))
+                at_eof.append(entry)
             else:
-                self._schedule_delivery(m, packed, t, flags)
+                self._schedule_delivery(m, packed, t, entry[1])
         if lost:
             self.stats.frame_lost(info.extended, info.ident)
         # one event delivers at the end of frame, then completes the frame (deliveries first,
@@ -883,8 +878,7 @@ class BusModel:
                 if m.rec > 0:
                     self._rec_nonzero = True
         info = p.info
-        self.stats.frame_done(info.can_id, info.extended, info.ident, info.bits, info.dur_ns,
-                              eof - p.queued_ns)
+        self.stats.frame_done(info, eof - p.queued_ns)
         for hook in self.frame_hooks:
             hook(info, sof, eof, owner)
 

@@ -92,15 +92,16 @@ class BusStats:
         self.dropped: Counter[str] = Counter()
         self.send_lead = Series()  # realtime: EOF minus the wall time the frame was sent
 
-    def frame_done(self, can_id: int, extended: bool, arbitration_id: int, bits: int,
-                   busy_ns: int, latency_ns: int) -> None:
-        """A frame completed on the wire (``can_id``: its struct can_frame ID with the flags,
-        which keys its statistics' slot; ``extended`` and ``arbitration_id`` name it)."""
-        s = self._slots.get(can_id)
+    def frame_done(self, info, latency_ns: int) -> None:
+        """A frame completed on the wire: ``info`` its :class:`~can_emulator.bus_model.FrameInfo`
+        (its ``can_id``, the struct can_frame ID with the flags, keys its statistics' slot;
+        ``extended`` and ``ident`` name it; ``bits`` and ``dur_ns`` are counted)."""
+        s = self._slots.get(info.can_id)
         if s is None:
-            s = self._slots[can_id] = self._id_stats(extended, arbitration_id)
+            s = self._slots[info.can_id] = self._id_stats(info.extended, info.ident)
+        busy_ns = info.dur_ns
         s.count += 1
-        s.bits += bits
+        s.bits += info.bits
         s.busy_ns += busy_ns
         lat = s.latency
         if lat.n and len(lat.sample) < lat.cap:   # Series.add inlined (every frame)

@@ -22,6 +22,7 @@ writes the torque — an explicit, sampled law, which needs a small step for sti
 """
 from __future__ import annotations
 
+import functools
 import gc
 import json
 import logging
@@ -76,6 +77,7 @@ class _RxFrame:
         self.data = data
 _RAW_FRAME = struct.Struct("=q16s")   # can.frames records: end of frame (ns), struct can_frame
 _MIT_COMMAND = ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")
+_REPLY = -1               # (see _latency_role)
 GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
 TIMELINE_FRAMES = 200_000  # frames kept for the bus timeline figure (the first ones; bounded)
 _CHUNK_ROWS = 100_000      # rows / frames converted at a time when the run folder is written
@@ -344,14 +346,13 @@ class CoSimulation:
 
         member = self.model.add_local_member(name, on_frame, filters=filters, err_mask=0)
         entry["member"] = member
-        local_send_frame = self.model.local_send_frame
-
-        def send_frame(arbitration_id: int, data: bytes, extended: bool, member=member):
-            if not local_send_frame(member, arbitration_id, data, extended):
-                raise can.CanOperationError(member.rejected)
+        # the nodes' frames: (arbitration_id, data, extended) -> False when refused (the reason
+        # in member.rejected); a partial, so the call goes straight to the bus model
+        send_frame = functools.partial(self.model.local_send_frame, member)
 
         def send(msg: can.Message):
-            send_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
+            if not send_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id):
+                raise can.CanOperationError(member.rejected)
 
         node.attach(send, send_frame)
         self.nodes.append(entry)
@@ -575,13 +576,12 @@ class CoSimulation:
     # -- traffic ---------------------------------------------------------------------------------
     def _on_frame_done(self, info, sof: int, eof: int, owner) -> None:
         self._frames.append((eof, info.packed))
-        if not info.extended:
-            ident = info.ident
-            if ident in self._motor_ids:
-                self._last_cmd_eof[ident] = eof
-            elif ident == self._reply_id and info.dlc >= 1:
-                mid = info.data[0]
-                t0 = self._last_cmd_eof.pop(mid, None)
+        role = self._latency_role.get(info.can_id)
+        if role is not None:
+            if role != _REPLY:
+                self._last_cmd_eof[role] = eof      # a command to motor ``role``
+            elif info.data:                         # a reply: its first byte names the motor
+                t0 = self._last_cmd_eof.pop(info.data[0], None)
                 if t0 is not None:
                     self._latency.add(eof - t0)
         if len(self._frames) >= 20000:
@@ -630,10 +630,16 @@ class CoSimulation:
         ctrl_out = None
         try:
             self._build(sock_dir)
-            self._motor_ids = {p.binding.can_id for p in self.motors}
-            self._reply_id = 0
+            # the command->reply latency: by a frame's struct can_frame ID (standard frames, data
+            # or remote), a motor's command (its ID) or a reply (_REPLY); other frames are not
+            # looked at
+            self._latency_role = {}
             if self.motors:
-                self._reply_id = self.motors[0].node.config.reply_id
+                reply_id = self.motors[0].node.config.reply_id
+                self._latency_role[reply_id] = self._latency_role[reply_id | CAN_RTR_FLAG] = _REPLY
+            for p in self.motors:
+                i = p.binding.can_id
+                self._latency_role[i] = self._latency_role[i | CAN_RTR_FLAG] = i
             self.columns = ["time", *self.out_names, *[f"{n}" for n, _vr, _t in self.inputs]]
             self._chunk = np.zeros((1000, len(self.columns)))
             self._sig_file = open(out / "signals.f64", "wb")

@@ -33,8 +33,9 @@ class _PeriodicNode:
         self.send_errors = 0
 
     def attach(self, send, send_frame=None) -> None:
-        """``send(msg)`` puts a frame on the bus; ``send_frame(arbitration_id, data,
-        is_extended_id)`` (optional) the same without a ``can.Message`` per frame."""
+        """``send(msg)`` puts a frame on the bus (``can.CanError`` when it cannot);
+        ``send_frame(arbitration_id, data, is_extended_id)`` (optional) the same without a
+        ``can.Message`` per frame, returning False when the frame was refused."""
         self._send = send
         self._send_frame = send_frame
 
@@ -52,13 +53,17 @@ class _PeriodicNode:
             return
         send_frame = self._send_frame
         for arb, data in self._frames(now):     # (a tuple of (ID, data): one or two frames)
-            try:
-                if send_frame is not None:
-                    send_frame(arb, data, False)
-                else:
+            if send_frame is not None:
+                sent = send_frame(arb, data, False)
+            else:
+                try:
                     self._send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+                    sent = True
+                except can.CanError:
+                    sent = False
+            if sent:
                 self.frames_sent += 1
-            except can.CanError:
+            else:
                 self.send_errors += 1
         self.counter = (self.counter + 1) & 0xFF
         # on a fixed grid start + k * period (no drift); samples missed by a late wake are skipped
