@@ -48,6 +48,7 @@ from typing import Callable, Protocol
 import can
 
 from . import ak_protocol as ak
+from .can_frame import CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_FLAG, CAN_RTR_FLAG
 
 
 class MotorPlant(Protocol):
@@ -374,32 +375,48 @@ class AkNode:
         if msg.is_error_frame:
             return
         if self.config.mode == "mit":
-            self._handle_mit(msg, now)
+            can_id = (msg.arbitration_id | (CAN_EFF_FLAG if msg.is_extended_id else 0)
+                      | (CAN_RTR_FLAG if msg.is_remote_frame else 0))
+            self._handle_mit(can_id, msg.dlc, bytes(msg.data), getattr(msg, "is_fd", False), now)
         else:
             self._handle_servo(msg, now)
+
+    def handle_frame(self, can_id: int, data: bytes, now: float) -> None:
+        """:meth:`handle` of a classical frame given as its struct can_frame ID (with the
+        EFF/RTR/ERR flags) and its data bytes, without a ``can.Message`` (the master's
+        in-process path)."""
+        if can_id & CAN_ERR_FLAG:
+            return
+        if self.config.mode == "mit":
+            self._handle_mit(can_id, len(data), data, False, now)
+        else:
+            ext = bool(can_id & CAN_EFF_FLAG)
+            self._handle_servo(can.Message(
+                timestamp=now, arbitration_id=can_id & CAN_EFF_MASK, is_extended_id=ext,
+                is_remote_frame=bool(can_id & CAN_RTR_FLAG), dlc=len(data), data=data), now)
 
     def _addressed_mit(self, msg: can.Message) -> bool:
         return not msg.is_extended_id and msg.arbitration_id == self.config.motor_id
 
-    def _addressed_servo(self, msg: can.Message) -> bool:
-        if not msg.is_extended_id or (msg.arbitration_id & 0xFF) != self.config.motor_id:
+    def _addressed_servo(self, extended: bool, arbitration_id: int) -> bool:
+        if not extended or (arbitration_id & 0xFF) != self.config.motor_id:
             return False
-        return (msg.arbitration_id >> 8) in _SERVO_PACKETS
+        return (arbitration_id >> 8) in _SERVO_PACKETS
 
-    def _handle_mit(self, msg: can.Message, now: float) -> None:
-        if msg.is_extended_id or msg.arbitration_id != self.config.motor_id:  # _addressed_mit
-            if self._addressed_servo(msg):
+    def _handle_mit(self, can_id: int, dlc: int, data: bytes, fd: bool, now: float) -> None:
+        """A frame in MIT mode: ``can_id`` its struct can_frame ID with the EFF/RTR flags."""
+        if can_id & ~CAN_RTR_FLAG != self.config.motor_id:   # (not a standard frame to us)
+            if can_id & CAN_EFF_FLAG and self._addressed_servo(True, can_id & CAN_EFF_MASK):
                 self.stats.wrong_mode += 1
             return
         self.stats.received += 1
         self._service(now)                    # plant, timers and thermal state up to now
-        if msg.is_remote_frame or getattr(msg, "is_fd", False) or msg.dlc != 8 or len(msg.data) != 8:
+        if can_id & CAN_RTR_FLAG or fd or dlc != 8 or len(data) != 8:
             self.stats.malformed += 1
             return
         if self.state == FirmwareState.ZEROING:
             self.stats.dropped_while_zeroing += 1
             return
-        data = bytes(msg.data)
         # (a special frame ends in 0xFC..0xFE: an ordinary command is known without the call)
         special = ak.parse_special(data) if 0xFC <= data[7] <= 0xFE else None
         before = self._snapshot() if self.config.reply_state == "before" else None
@@ -507,7 +524,7 @@ class AkNode:
         if self._addressed_mit(msg):
             self.stats.wrong_mode += 1
             return
-        if not self._addressed_servo(msg):
+        if not self._addressed_servo(msg.is_extended_id, msg.arbitration_id):
             return
         self.stats.received += 1
         self._service(now)

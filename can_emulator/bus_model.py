@@ -707,40 +707,45 @@ class BusModel:
         busy_until = self.busy_until
         if busy_until > horizon:
             return False
-        # one pass over the senders: the earliest ready head decides the SOF, then every head
-        # ready by then competes (what _earliest_ready and _heads give, without two scans);
-        # members whose queue emptied are pruned from _queued (kept lazily)
+        # one pass over the senders. Usually some head was ready by the instant the bus is free
+        # (queued while the last frame was on the wire): those compete there. Otherwise the
+        # earliest ready heads compete at their instant. Members whose queue emptied are pruned
+        # from _queued (kept lazily)
         queued = self._queued
-        babbler = self.babbler
-        ready = None
+        winner = None        # the best head ready by busy_until
+        first = None         # (none is) the best of the earliest ready heads, ready at first_t
+        first_t = 0
         stale = False
         for m in queued:
             q = m.queue
             if not q:
                 stale = True
             elif not m.on_wire:
-                t = q[0].queued_ns
-                if ready is None or t < ready:
-                    ready = t
+                p = q[0]
+                t = p.queued_ns
+                if t <= busy_until:
+                    if winner is None or p.key < winner.key:
+                        winner = p
+                elif winner is None and (first is None or t < first_t
+                                         or (t == first_t and p.key < first.key)):
+                    first, first_t = p, t
         if stale:
-            self._queued = queued = {m: None for m in queued if m.queue}
-        if babbler is not None and (ready is None or babbler.next_ns < ready):
-            ready = babbler.next_ns
-        if ready is None:
-            return False
-        sof = busy_until if busy_until > ready else ready
-        if sof > horizon:
-            return False
-        winner = None
-        for m in queued:
-            if not m.on_wire:
-                p = m.queue[0]
-                if p.queued_ns <= sof and (winner is None or p.key < winner.key):
+            self._queued = {m: None for m in queued if m.queue}
+        if winner is None:
+            winner, sof = first, first_t
+        else:
+            sof = busy_until
+        babbler = self.babbler
+        if babbler is not None:     # ready at next_ns, it starts once the bus is free
+            b = babbler.next_ns if babbler.next_ns > busy_until else busy_until
+            if winner is None or b < sof:
+                winner, sof = babbler.head(), b
+            elif b == sof:
+                p = babbler.head()
+                if p.key < winner.key:
                     winner = p
-        if babbler is not None and babbler.next_ns <= sof:
-            p = babbler.head()
-            if winner is None or p.key < winner.key:
-                winner = p
+        if winner is None or sof > horizon:
+            return False
         self._transmit(winner, sof)
         return True
 

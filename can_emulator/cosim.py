@@ -48,7 +48,7 @@ from .ak_node import AkNode, AkNodeConfig
 from .bus_faults import faults_at, parse_schedule
 from .bus_server import BusConfig, BusServer
 from .bus_stats import Series
-from .can_frame import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG, filters_from_python_can
+from .can_frame import CAN_EFF_FLAG, CAN_RTR_FLAG, filters_from_python_can
 from .fmu_port import FmuError, FmuPort
 from .sensor_nodes import ImuNode, JointEncoderNode, _PeriodicNode
 from .tiny_plant import mit_torque
@@ -56,25 +56,6 @@ from .tiny_plant import mit_torque
 log = logging.getLogger("can_emulator.cosim")
 
 _CAN_FRAME = struct.Struct("=IB3x8s")
-
-
-class _RxFrame:
-    """A received frame as the in-process nodes read it (the ``can.Message`` attributes they
-    use), without building a ``can.Message`` per frame."""
-
-    __slots__ = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
-                 "is_error_frame", "dlc", "data")
-    is_fd = False
-    is_rx = True
-
-    def __init__(self, timestamp: float, can_id: int, dlc: int, data: bytes):
-        self.timestamp = timestamp
-        ext = self.is_extended_id = bool(can_id & CAN_EFF_FLAG)
-        self.arbitration_id = can_id & (0x1FFFFFFF if ext else 0x7FF)
-        self.is_remote_frame = bool(can_id & CAN_RTR_FLAG)
-        self.is_error_frame = bool(can_id & CAN_ERR_FLAG)
-        self.dlc = dlc
-        self.data = data
 _RAW_FRAME = struct.Struct("=q16s")   # can.frames records: end of frame (ns), struct can_frame
 _MIT_COMMAND = ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")
 _REPLY = -1               # (see _latency_role)
@@ -340,8 +321,7 @@ class CoSimulation:
 
         def on_frame(t_ns, packed, flags, entry=entry):
             can_id, dlc, data = _CAN_FRAME.unpack(packed)
-            dlc = min(dlc, 8)
-            entry["node"].handle(_RxFrame(t_ns * 1e-9, can_id, dlc, data[:dlc]), t_ns * 1e-9)
+            entry["node"].handle_frame(can_id, data[:dlc], t_ns * 1e-9)   # (dlc <= 8 on the bus)
             self._reschedule(entry)
 
         member = self.model.add_local_member(name, on_frame, filters=filters, err_mask=0)

@@ -42,6 +42,9 @@ class _PeriodicNode:
     def handle(self, msg, now: float) -> None:      # sensors listen to nothing
         pass
 
+    def handle_frame(self, can_id: int, data: bytes, now: float) -> None:
+        pass
+
     def next_deadline(self) -> float | None:
         return self._next
 
