@@ -231,7 +231,8 @@ class AkNode:
         self.error = ak.MitError.NONE
         self.temperature = config.thermal.ambient_c
         self.zero_offset = 0.0              # plant angle that reads as 0
-        self._last_mit: ak.MitCommand | None = None
+        # the last ordinary command (p_des, v_des, kp, kd, t_ff), as MitCodec.command_fields
+        self._last_mit: tuple[float, float, float, float, float] | None = None
         self._last_command_time: float | None = None
         self._limp = True
         self._pending: deque[tuple[float, object]] = deque()   # (due, payload or snapshot)
@@ -272,7 +273,7 @@ class AkNode:
     def next_deadline(self) -> float | None:
         """The earliest time at which :meth:`poll` has something to do."""
         # the runner asks every node twice per received frame: no temporary lists here
-        t = self._thermal_due()
+        t = None if self._thermal_time is None else self._thermal_time + self.config.thermal_period
         if self._pending:
             p = self._pending[0][0]
             t = p if t is None or p < t else t
@@ -283,13 +284,13 @@ class AkNode:
             if wd is not None:
                 w = self._last_command_time + wd
                 t = w if t is None or w < t else t
-        for d in (self._next_status, self._next_profile):
-            if d is not None and (t is None or d < t):
-                t = d
+        d = self._next_status
+        if d is not None and (t is None or d < t):
+            t = d
+        d = self._next_profile
+        if d is not None and (t is None or d < t):
+            t = d
         return t
-
-    def _thermal_due(self) -> float | None:
-        return None if self._thermal_time is None else self._thermal_time + self.config.thermal_period
 
     def poll(self, now: float) -> None:
         """Do everything due by ``now``: thermal update, watchdog, end of zeroing, profile, frames.
@@ -424,7 +425,7 @@ class AkNode:
             # BK's receive interrupt unpacks an ordinary command in every state and only then
             # resets the CAN timeout (special frames do not); it acts in motor mode only
             self._last_command_time = now
-            cmd = self._codec.command(data)          # ak.unpack_mit_command
+            cmd = self._codec.command_fields(data)   # ak.unpack_mit_command's fields
             self._last_mit = cmd
         if special is ak.Special.SET_ZERO:
             if self.state == FirmwareState.FAULT:
@@ -464,8 +465,9 @@ class AkNode:
             return self.temperature < self.config.thermal.clear_below_c
         return True
 
-    def _apply_mit(self, cmd: ak.MitCommand) -> None:
-        self.plant.set_command(cmd.p_des + self.zero_offset, cmd.v_des, cmd.kp, cmd.kd, cmd.t_ff, True)
+    def _apply_mit(self, cmd: tuple[float, float, float, float, float]) -> None:
+        p_des, v_des, kp, kd, t_ff = cmd
+        self.plant.set_command(p_des + self.zero_offset, v_des, kp, kd, t_ff, True)
         self._limp = False
 
     def _start_zeroing(self, now: float) -> None:

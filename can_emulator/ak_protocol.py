@@ -307,14 +307,19 @@ class MitCodec:
 
     def command(self, data: bytes) -> MitCommand:
         """:func:`unpack_mit_command`."""
+        return MitCommand(*self.command_fields(data))
+
+    def command_fields(self, data: bytes) -> tuple[float, float, float, float, float]:
+        """:meth:`command` as the tuple (p_des, v_des, kp, kd, t_ff), without the object (the
+        emulated motor's path, once per command)."""
         d = bytes(data)
         if len(d) != 8:
             raise ValueError(f"MIT command needs 8 data bytes, got {len(d)}")
-        return MitCommand(((d[0] << 8) | d[1]) * self.p_span / _P_N + self.p_min,
-                          ((d[2] << 4) | (d[3] >> 4)) * self.v_span / _V_N + self.v_min,
-                          (((d[3] & 0xF) << 8) | d[4]) * self.kp_span / _KP_N + self.kp_min,
-                          ((d[5] << 4) | (d[6] >> 4)) * self.kd_span / _KD_N + self.kd_min,
-                          (((d[6] & 0xF) << 8) | d[7]) * self.t_span / _T_N + self.t_min)
+        return (((d[0] << 8) | d[1]) * self.p_span / _P_N + self.p_min,
+                ((d[2] << 4) | (d[3] >> 4)) * self.v_span / _V_N + self.v_min,
+                (((d[3] & 0xF) << 8) | d[4]) * self.kp_span / _KP_N + self.kp_min,
+                ((d[5] << 4) | (d[6] >> 4)) * self.kd_span / _KD_N + self.kd_min,
+                (((d[6] & 0xF) << 8) | d[7]) * self.t_span / _T_N + self.t_min)
 
     def reply(self, motor_id: int, position: float, velocity: float, torque: float,
               temperature: float = 25.0, error: int = 0, length: int = 8,

@@ -107,16 +107,34 @@ class MotorPort:
         self.index = index
         self.setpoint = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # p_des v_des kp kd tau_ff enabled
         self.law_tau = 0.0
+        self.in_idx: dict[str, int] = {}      # command quantity -> its input (set by the master)
+        self.cmd_slots: list[tuple[int, int]] = []   # setpoint interface: (setpoint field, input)
+        self.state_idx: dict = {}             # state quantity -> (output, gain, bias)
 
     def set_command(self, p_des, v_des, kp, kd, tau_ff, enabled) -> None:
-        self.setpoint = [p_des, v_des, kp, kd, tau_ff, 1.0 if enabled else 0.0]
-        self.master.command_changed(self)
+        sp = self.setpoint = [p_des, v_des, kp, kd, tau_ff, 1.0 if enabled else 0.0]
+        u = self.master.u_si    # (setpoint interface: the fields go to their inputs at once)
+        for k, j in self.cmd_slots:
+            u[j] = sp[k]
 
     def advance_to(self, t: float) -> None:
         pass
 
     def state(self) -> tuple[float, float, float]:
-        return self.master.motor_state(self)
+        """(q, dq, tau) in SI from the FMU's outputs of the last master step (torque interface
+        without a torque output: the law's last torque)."""
+        y = self.master.yl
+        si = self.state_idx
+        i, g, b = si["q"]
+        q = (y[i] - b) / g
+        i, g, b = si["dq"]
+        dq = (y[i] - b) / g
+        if "tau" in si:
+            i, g, b = si["tau"]
+            tau = (y[i] - b) / g
+        else:
+            tau = self.law_tau
+        return q, dq, tau
 
 
 # --------------------------------------------------------------------------------------------
@@ -220,12 +238,14 @@ class CoSimulation:
         self.motors = []
         for i, mb in enumerate(b.motors):
             port = MotorPort(self, mb, i)
-            port.in_idx = {}
             for q, vb in mb.command.items():
                 port.in_idx[q] = len(self.inputs)
                 self.inputs.append((vb.name, vb.vr, vb.type))
                 self.in_gain.append(vb.gain)
                 self.in_bias.append(vb.bias)
+            if mb.interface == "setpoint":
+                port.cmd_slots = [(k, port.in_idx[q]) for k, q in enumerate(_MIT_COMMAND)
+                                  if q in port.in_idx]
             self.motors.append(port)
         # every input in the FMU's own unit already (gain 1, bias 0: the usual wiring): the
         # command vector goes to the FMU as it is (no arithmetic per step)
@@ -393,38 +413,13 @@ class CoSimulation:
         y = self.yl
         return tuple((y[i] - b) / g for i, g, b in self.imu_idx)
 
-    def motor_state(self, port: MotorPort):
-        y = self.yl
-        si = port.state_idx
-        i, g, b = si["q"]
-        q = (y[i] - b) / g
-        i, g, b = si["dq"]
-        dq = (y[i] - b) / g
-        if "tau" in si:
-            i, g, b = si["tau"]
-            tau = (y[i] - b) / g
-        else:
-            tau = port.law_tau
-        return q, dq, tau
-
-    def command_changed(self, port: MotorPort) -> None:
-        if port.binding.interface == "setpoint":
-            slots = port.__dict__.get("cmd_slots")
-            if slots is None:    # (setpoint field k -> input j, worked out once)
-                slots = port.cmd_slots = [(k, port.in_idx[q]) for k, q in enumerate(_MIT_COMMAND)
-                                          if q in port.in_idx]
-            u = self.u_si
-            sp = port.setpoint
-            for k, j in slots:
-                u[j] = sp[k]
-
     # -- the FMU's step --------------------------------------------------------------------------
     def _law(self) -> None:
         """Torque-interface motors: the MIT law on the FMU's latest state (limited to the
         motor's peak torque), written as the torque input."""
         for port in self.torque_ports:
             p_des, v_des, kp, kd, tau_ff, enabled = port.setpoint
-            q, dq, _tau = self.motor_state(port)
+            q, dq, _tau = port.state()
             tau = mit_torque(kp, kd, p_des, v_des, q, dq, tau_ff, port.tau_max) if enabled else 0.0
             port.law_tau = tau
             self.u_si[port.in_idx["tau"]] = tau
