@@ -217,9 +217,11 @@ def _frame_faults(faults: Faults) -> bool:
 
 
 class Pending:
-    """A frame in a transmit queue: from ``queued_ns`` on it may compete for the bus."""
+    """A frame in a transmit queue: from ``queued_ns`` on it may compete for the bus. On the
+    wire (:meth:`BusModel._transmit`) it also carries its ``sof``, ``eof`` and the
+    ``receivers`` its end-of-frame event serves."""
 
-    __slots__ = ("info", "owner", "queued_ns", "key")
+    __slots__ = ("info", "owner", "queued_ns", "key", "sof", "eof", "receivers")
 
     def __init__(self, info: FrameInfo, owner, queued_ns: int):
         self.info = info
@@ -253,6 +255,7 @@ class Member:
         self.leaving = False        # said BYE: its queue drains, then it is gone
         self.recv_own = False
         self.acceptance = Acceptance()
+        self.routes: dict[int, list] = {}   # its frames' receivers by can_id (BusModel._route)
         self.queue: deque[Pending] = deque()
         self.tx_queue_len = DEFAULT_TX_QUEUE_LEN
         self.on_wire = 0            # 1 while one of its frames is being transmitted
@@ -333,6 +336,7 @@ class Babbler:
         self.seq = 0
         self.tx_done = 0
         self.recv_own = False
+        self.routes: dict[int, list] = {}
         self.state = "active"
         self.tec = 0
 
@@ -368,7 +372,6 @@ class BusModel:
         self.remote: dict[int, Member] = {}    # the members joined over a transport, by id
         self._n_local = 0
         self._queued: dict[Member, None] = {}  # members that may have queued frames (lazy)
-        self._routes: dict[tuple, list] = {}   # (sender id, can_id) -> receivers (see _route)
         self._rec_nonzero = False              # some member's receive error counter is > 0
         self._maybe_recovering = False         # some member may be counting bus-off recovery
         self.next_member_id = 0
@@ -408,10 +411,18 @@ class BusModel:
             self._n_local += 1
         else:
             self.remote[m.id] = m
-        self._routes.clear()
+        self._routes_changed()
         if not m.local:
             for hook in self.join_hooks:
                 hook(m)
+
+    def _routes_changed(self) -> None:
+        """Membership, filters or receive-own changed: every sender's routes are worked out
+        again (on their next frames)."""
+        for m in self.by_id.values():
+            m.routes.clear()
+        if self.babbler is not None:
+            self.babbler.routes.clear()
 
     def call_at(self, t_ns: int, fn) -> None:
         """Call ``fn(t_ns)`` when the bus reaches ``t_ns`` (lockstep: virtual time waits for it;
@@ -501,7 +512,7 @@ class BusModel:
         while events and events[0][0] <= t and events[0][2] in ("complete", "eof"):
             _t, _seq, kind, data = heapq.heappop(events)
             if kind == "eof":
-                self._end_of_frame(*data)
+                self._end_of_frame(data)
             else:
                 self._complete(*data)
 
@@ -524,11 +535,11 @@ class BusModel:
                     "tec": m.tec, "rec": m.rec}
         if op == "set_filters":
             m.acceptance.set([tuple(p) for p in req["filters"]], req.get("err_mask"))
-            self._routes.clear()
+            self._routes_changed()
             return None
         if op == "set_receive_own":
             m.recv_own = bool(req["value"])
-            self._routes.clear()
+            self._routes_changed()
             return None
         if op == "members":
             return [x.info() for x in self.by_id.values()]
@@ -789,9 +800,12 @@ class BusModel:
         self.busy_until = sof + info.dur_ns
         if self._maybe_recovering and self._recovering:
             self._bus_activity(sof, self.busy_until)
-        lost = hit and faults.loss and self.rng.random() < faults.loss
-        extra = int(round(faults.latency * 1e9)) if hit else 0
-        jitter_ns = faults.jitter * 1e9 if hit else 0.0
+        if hit:
+            lost = faults.loss and self.rng.random() < faults.loss
+            extra = int(round(faults.latency * 1e9))
+            jitter_ns = faults.jitter * 1e9
+        else:
+            lost = False
         if isinstance(owner, Babbler):
             owner.seq += 1
             owner.next_ns = (sof + owner.period_ns) if owner.period_ns else self.busy_until
@@ -806,7 +820,7 @@ class BusModel:
         if not self.lockstep:
             # how long before its end of frame the server hands a frame out (realtime)
             self.stats.send_lead.add(eof - self.now())
-        route = self._routes.get((owner.id, can_id))
+        route = owner.routes.get(can_id)
         if route is None:
             route = self._route(owner, can_id)
         at_eof = []      # receivers served by the frame's own end-of-frame event
@@ -833,8 +847,9 @@ class BusModel:
             self.stats.frame_lost(info.extended, info.ident)
         # one event delivers at the end of frame, then completes the frame (deliveries first,
         # as separate events pushed before the completion would)
+        p.sof, p.eof, p.receivers = sof, eof, at_eof
         self.event_seq += 1
-        heapq.heappush(self.events, (eof, self.event_seq, "eof", (p, sof, eof, at_eof)))
+        heapq.heappush(self.events, (eof, self.event_seq, "eof", p))
 
     def _route(self, owner, can_id: int) -> list:
         """Who receives a frame of ``owner`` with ``can_id``: [(member, FRAME flags)], by
@@ -848,13 +863,14 @@ class BusModel:
             if not m.acceptance.accepts(can_id):
                 continue
             route.append((m, bp.FRAME_OWN if own else 0))
-        self._routes[(owner.id, can_id)] = route
+        owner.routes[can_id] = route
         return route
 
-    def _end_of_frame(self, p: Pending, sof: int, eof: int, receivers: list) -> None:
+    def _end_of_frame(self, p: Pending) -> None:
         """A frame's end-of-frame event: its receivers served by it get it, then it completes."""
         packed = p.info.packed
-        for m, flags in receivers:
+        eof = p.eof
+        for m, flags in p.receivers:
             if not m.connected:             # (_deliver, inlined)
                 continue                    # it left
             if m.local:
@@ -863,7 +879,7 @@ class BusModel:
                 m.on_frame(eof, packed, flags)
             else:
                 self._hand_frame(m, packed, eof, flags)
-        self._complete(p, sof, eof)
+        self._complete(p, p.sof, eof)
 
     def _complete(self, p: Pending, sof: int, eof: int) -> None:
         owner = p.owner
@@ -957,7 +973,7 @@ class BusModel:
         if m.local:
             self._n_local -= 1
         self.remote.pop(m.id, None)
-        self._routes.clear()
+        self._routes_changed()
         n = len(m.queue)
         if n:
             self.stats.dropped["member_gone"] += n
@@ -1024,7 +1040,7 @@ class BusModel:
                     m, packed, flags = data
                     self._deliver(m, packed, _t, flags)
                 elif kind == "eof":
-                    self._end_of_frame(*data)
+                    self._end_of_frame(data)
                 elif kind == "call":
                     data(_t)
                 elif kind in ("restart", "recovered"):
@@ -1074,7 +1090,7 @@ class BusModel:
             while events and events[0][0] <= now:
                 t, _seq, kind, data = pop(events)
                 if kind == "eof":
-                    self._end_of_frame(*data)
+                    self._end_of_frame(data)
                 elif kind == "call":
                     data(t)
                 elif kind == "deliver":
@@ -1170,7 +1186,7 @@ class BusModel:
         f = self.faults
         if (not self.config.lookahead or self.babbler is not None or f.loss or f.corrupt
                 or f.latency or f.jitter or self._recovering
-                or any(kind != "complete" and not (kind == "eof" and not d[3])
+                or any(kind != "complete" and not (kind == "eof" and not d.receivers)
                        for _t, _s, kind, d in self.events)):
             runner = None
         other_deadline = bp.NO_DEADLINE
