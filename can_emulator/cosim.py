@@ -387,10 +387,12 @@ class CoSimulation:
         if self.steps_done and t_ns:
             return  # the plant stopped: sensors have nothing new to say
         now = t_ns * 1e-9
-        nodes = group["nodes"]
-        for node in nodes:
+        d = None     # the group's next instant: the earliest of its nodes' (all the same)
+        for node in group["nodes"]:
             node.poll(now)
-        d = min(node.next_deadline() for node in nodes)
+            n = node.next_deadline()
+            if d is None or n < d:
+                d = n
         d_ns = math.ceil(d * 1e9 - 1e-3)
         now_ns = self.model.now()
         if d_ns <= now_ns:
@@ -411,7 +413,8 @@ class CoSimulation:
 
     def _imu_read(self, t):
         y = self.yl
-        return tuple((y[i] - b) / g for i, g, b in self.imu_idx)
+        (i0, g0, b0), (i1, g1, b1), (i2, g2, b2), (i3, g3, b3) = self.imu_idx
+        return (y[i0] - b0) / g0, (y[i1] - b1) / g1, (y[i2] - b2) / g2, (y[i3] - b3) / g3
 
     # -- the FMU's step --------------------------------------------------------------------------
     def _law(self) -> None:

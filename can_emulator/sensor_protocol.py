@@ -96,14 +96,19 @@ def pack_encoder(can_id: int, angle: float, counter: int) -> bytes:
     # path in a co-simulation; tests/test_ak_sensors.py checks it against the definition)
     lo, hi, cnt = counts & 0xFF, (counts >> 8) & 0xFF, counter & 0xFF
     t = _CRC8_TABLE
-    return bytes((lo, hi, cnt, t[t[t[_id_crc(can_id) ^ lo] ^ hi] ^ cnt] ^ 0xFF))
+    c = _ID_CRC.get(can_id)
+    if c is None:
+        c = _id_crc(can_id)
+    return bytes((lo, hi, cnt, t[t[t[c ^ lo] ^ hi] ^ cnt] ^ 0xFF))
 
 
 def _pack_pair(can_id: int, a: float, b: float, scale_a: float, scale_b: float, counter: int) -> bytes:
     a, b = _i16(a, scale_a), _i16(b, scale_b)          # struct "<hhB" and the CRC, by hand
     body = (a & 0xFF, (a >> 8) & 0xFF, b & 0xFF, (b >> 8) & 0xFF, counter & 0xFF)
     t = _CRC8_TABLE
-    c = _id_crc(can_id)
+    c = _ID_CRC.get(can_id)
+    if c is None:
+        c = _id_crc(can_id)
     for x in body:
         c = t[c ^ x]
     return bytes((*body, c ^ 0xFF))

@@ -14,75 +14,71 @@
 #include <string.h>
 
 #define TRAILER_BITS 13
+#define MAX_HELPER_BITS 160   /* the test helpers take at most 20 bytes (a frame: <= 118 bits) */
 
+/* The transmitter, one bit at a time: the CRC-15 shift register over the bits it is fed, and
+ * the stuff bits it inserts (after five equal bits one opposite bit, which counts towards the
+ * next run; a run of five that ends on the last bit still gets its stuff bit, as on the wire
+ * where the CRC delimiter follows). Each frame's bits pass through once, in order. */
 typedef struct {
-    uint8_t bits[20];   /* at most 39 + 64 + 15 = 118 bits */
-    int n;
-} bitbuf;
+    uint32_t crc;
+    int run, last, stuffed;
+} tx;
 
-static void put(bitbuf *b, uint32_t value, int nbits) {
+static inline void crc_bit(tx *t, int bit) {
+    uint32_t next = (uint32_t)bit ^ ((t->crc >> 14) & 1);
+    t->crc = (t->crc << 1) & 0x7FFF;
+    if (next) t->crc ^= 0x4599;
+}
+
+static inline void stuff_bit(tx *t, int bit) {
+    t->run = (bit == t->last) ? t->run + 1 : 1;
+    t->last = bit;
+    if (t->run == 5) {
+        t->stuffed++;
+        t->last = !bit;      /* the stuff bit starts the next run */
+        t->run = 1;
+    }
+}
+
+/* nbits of value, MSB first, into the CRC and the stuffing. */
+static void put(tx *t, uint32_t value, int nbits) {
     for (int i = nbits - 1; i >= 0; i--) {
-        int bit = (value >> i) & 1;
-        if (bit) b->bits[b->n >> 3] |= (uint8_t)(0x80 >> (b->n & 7));
-        b->n++;
+        int bit = (int)((value >> i) & 1);
+        crc_bit(t, bit);
+        stuff_bit(t, bit);
     }
-}
-
-static int get(const bitbuf *b, int i) { return (b->bits[i >> 3] >> (7 - (i & 7))) & 1; }
-
-/* CRC-15 of bits [0, n) of b, bit-serially (the transmitter's shift register). */
-static uint32_t crc15_bits(const bitbuf *b, int n) {
-    uint32_t crc = 0;
-    for (int i = 0; i < n; i++) {
-        uint32_t next = (uint32_t)get(b, i) ^ ((crc >> 14) & 1);
-        crc = (crc << 1) & 0x7FFF;
-        if (next) crc ^= 0x4599;
-    }
-    return crc;
-}
-
-/* Stuff bits a transmitter inserts into bits [0, n) of b (a run of five that ends on the last
- * bit still gets its stuff bit, as on the wire where the CRC delimiter follows). */
-static int stuff_count(const bitbuf *b, int n) {
-    int stuffed = 0, run = 0, last = -1;
-    for (int i = 0; i < n; i++) {
-        int bit = get(b, i);
-        run = (bit == last) ? run + 1 : 1;
-        last = bit;
-        if (run == 5) {
-            stuffed++;
-            last = !bit;      /* the stuff bit starts the next run */
-            run = 1;
-        }
-    }
-    return stuffed;
 }
 
 /* Exact bits of a validated frame: ident (11 or 29 bits), ext, rtr, dlc 0..8, data (dlc bytes,
  * ignored for a remote frame). */
 int m03_frame_bits(uint32_t ident, int ext, int rtr, int dlc, const uint8_t *data) {
-    bitbuf b;
-    memset(&b, 0, sizeof b);
+    tx t = {0, 0, -1, 0};
+    int n;
     rtr = rtr ? 1 : 0;
     if (ext) {
-        put(&b, 0, 1);
-        put(&b, (ident >> 18) & 0x7FF, 11);
-        put(&b, 3, 2);                 /* SRR, IDE */
-        put(&b, ident & 0x3FFFF, 18);
-        put(&b, (uint32_t)rtr, 1);
-        put(&b, 0, 2);                 /* r1, r0 */
+        put(&t, 0, 1);
+        put(&t, (ident >> 18) & 0x7FF, 11);
+        put(&t, 3, 2);                 /* SRR, IDE */
+        put(&t, ident & 0x3FFFF, 18);
+        put(&t, (uint32_t)rtr, 1);
+        put(&t, 0, 2);                 /* r1, r0 */
+        n = 39;
     } else {
-        put(&b, 0, 1);
-        put(&b, ident & 0x7FF, 11);
-        put(&b, (uint32_t)rtr, 1);
-        put(&b, 0, 2);                 /* IDE, r0 */
+        put(&t, 0, 1);
+        put(&t, ident & 0x7FF, 11);
+        put(&t, (uint32_t)rtr, 1);
+        put(&t, 0, 2);                 /* IDE, r0 */
+        n = 19;
     }
-    put(&b, (uint32_t)dlc & 0xF, 4);
-    if (!rtr)
-        for (int i = 0; i < dlc; i++) put(&b, data[i], 8);
-    int n = b.n;
-    put(&b, crc15_bits(&b, n), 15);
-    return b.n + stuff_count(&b, b.n) + TRAILER_BITS;
+    put(&t, (uint32_t)dlc & 0xF, 4);
+    if (!rtr) {
+        for (int i = 0; i < dlc; i++) put(&t, data[i], 8);
+        n += 8 * dlc;
+    }
+    uint32_t crc = t.crc;
+    for (int i = 14; i >= 0; i--) stuff_bit(&t, (int)((crc >> i) & 1));   /* the CRC field */
+    return n + 15 + t.stuffed + TRAILER_BITS;
 }
 
 /* The same for a member's 16-byte Linux struct can_frame (host byte order), validated as the
@@ -102,29 +98,24 @@ int m03_can_frame_bits(const uint8_t *frame) {
 }
 
 /* CRC-15 and stuff-bit count of the nbits least significant bits of a big-endian byte string
- * (left-padded to whole bytes), for tests and frame_timing's helpers. */
-static void load(bitbuf *b, const uint8_t *bytes, int nbits) {
-    int nbytes = (nbits + 7) / 8, skip = nbytes * 8 - nbits;
-    memset(b, 0, sizeof *b);
-    for (int i = 0; i < nbits; i++) {
-        int k = skip + i;
-        if ((bytes[k >> 3] >> (7 - (k & 7))) & 1) b->bits[i >> 3] |= (uint8_t)(0x80 >> (i & 7));
-    }
-    b->n = nbits;
+ * (left-padded to whole bytes), for tests and frame_timing's helpers: the same transmitter. */
+static int bit_at(const uint8_t *bytes, int nbits, int i) {
+    int k = ((nbits + 7) / 8) * 8 - nbits + i;
+    return (bytes[k >> 3] >> (7 - (k & 7))) & 1;
 }
 
 int m03_crc15(const uint8_t *bytes, int nbits) {
-    bitbuf b;
-    if (nbits < 0 || nbits > (int)sizeof b.bits * 8) return -1;
-    load(&b, bytes, nbits);
-    return (int)crc15_bits(&b, nbits);
+    tx t = {0, 0, -1, 0};
+    if (nbits < 0 || nbits > MAX_HELPER_BITS) return -1;
+    for (int i = 0; i < nbits; i++) crc_bit(&t, bit_at(bytes, nbits, i));
+    return (int)t.crc;
 }
 
 int m03_stuff_bits(const uint8_t *bytes, int nbits) {
-    bitbuf b;
-    if (nbits < 0 || nbits > (int)sizeof b.bits * 8) return -1;
-    load(&b, bytes, nbits);
-    return stuff_count(&b, nbits);
+    tx t = {0, 0, -1, 0};
+    if (nbits < 0 || nbits > MAX_HELPER_BITS) return -1;
+    for (int i = 0; i < nbits; i++) stuff_bit(&t, bit_at(bytes, nbits, i));
+    return t.stuffed;
 }
 
 /* ------------------------------------------------------------------------------------------
