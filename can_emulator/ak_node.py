@@ -79,6 +79,13 @@ class FirmwareState(str, Enum):
     FAULT = "fault"
 
 
+# The members the per-command path compares with, as module names: reading a member off its Enum
+# class goes through EnumType.__getattr__ (~0.3 us each here, several per command)
+_MOTOR, _ZEROING, _FAULT = FirmwareState.MOTOR, FirmwareState.ZEROING, FirmwareState.FAULT
+_SET_ZERO, _ENTER_MOTOR_MODE, _EXIT_MOTOR_MODE = (ak.Special.SET_ZERO, ak.Special.ENTER_MOTOR_MODE,
+                                                  ak.Special.EXIT_MOTOR_MODE)
+
+
 @dataclass(frozen=True)
 class ThermalModel:
     """Winding temperature, first order: C dT/dt = 1.5 R i_q^2 - (T - T_amb) / R_th.
@@ -279,7 +286,7 @@ class AkNode:
             t = p if t is None or p < t else t
         if self._zero_until is not None:
             t = self._zero_until if t is None or self._zero_until < t else t
-        if not self._limp and self._last_command_time is not None and self.state == FirmwareState.MOTOR:
+        if not self._limp and self._last_command_time is not None and self.state == _MOTOR:
             wd = self._watchdog
             if wd is not None:
                 w = self._last_command_time + wd
@@ -314,7 +321,7 @@ class AkNode:
             self._finish_zeroing(now)
         cfg = self.config
         wd = self._watchdog
-        if (wd is not None and not self._limp and self.state == FirmwareState.MOTOR
+        if (wd is not None and not self._limp and self.state == _MOTOR
                 and self._last_command_time is not None and now >= self._last_command_time + wd):
             self._go_limp(enabled=True)
             self._last_mit = None             # BK zero_commands: the remembered command is zero
@@ -345,7 +352,7 @@ class AkNode:
         self._thermal_time = now
         i = self.current_a()
         self.temperature = self.config.thermal.step(self.temperature, i, dt)
-        if self.state == FirmwareState.FAULT:
+        if self.state == _FAULT:
             return
         if self.temperature >= self.config.thermal.over_temperature_c:
             self._fault(ak.MitError.OVER_TEMPERATURE)
@@ -415,44 +422,44 @@ class AkNode:
         if can_id & CAN_RTR_FLAG or fd or dlc != 8 or len(data) != 8:
             self.stats.malformed += 1
             return
-        if self.state == FirmwareState.ZEROING:
+        if self.state == _ZEROING:
             self.stats.dropped_while_zeroing += 1
             return
         # (a special frame ends in 0xFC..0xFE: an ordinary command is known without the call)
         special = ak.parse_special(data) if 0xFC <= data[7] <= 0xFE else None
         before = self._snapshot() if self.config.reply_state == "before" else None
-        if special is None and self.state != FirmwareState.FAULT:
+        if special is None and self.state != _FAULT:
             # BK's receive interrupt unpacks an ordinary command in every state and only then
             # resets the CAN timeout (special frames do not); it acts in motor mode only
             self._last_command_time = now
             cmd = self._codec.command_fields(data)   # ak.unpack_mit_command's fields
             self._last_mit = cmd
-        if special is ak.Special.SET_ZERO:
-            if self.state == FirmwareState.FAULT:
+        if special is _SET_ZERO:
+            if self.state == _FAULT:
                 self.stats.ignored_in_fault += 1
             else:
                 self._start_zeroing(now)
                 return                        # the reply comes when zeroing is done
-        elif special is ak.Special.ENTER_MOTOR_MODE:
-            if self.state == FirmwareState.FAULT:
+        elif special is _ENTER_MOTOR_MODE:
+            if self.state == _FAULT:
                 self.stats.ignored_in_fault += 1
             else:
-                self.state = FirmwareState.MOTOR
+                self.state = _MOTOR
                 if self.config.remember_last_command and self._last_mit is not None:
                     self._apply_mit(self._last_mit)
                 else:
                     self._go_limp(enabled=True)
-        elif special is ak.Special.EXIT_MOTOR_MODE:
-            if self.state == FirmwareState.FAULT and not self._fault_clearable():
+        elif special is _EXIT_MOTOR_MODE:
+            if self.state == _FAULT and not self._fault_clearable():
                 self.stats.ignored_in_fault += 1
             else:
                 self.state = FirmwareState.REST
                 self.error = ak.MitError.NONE
                 self._go_limp(enabled=False)
-        elif self.state == FirmwareState.MOTOR:
+        elif self.state == _MOTOR:
             self._apply_mit(cmd)
             self.stats.commands += 1
-        elif self.state == FirmwareState.FAULT:
+        elif self.state == _FAULT:
             self.stats.ignored_in_fault += 1
         else:
             self.stats.ignored_in_rest += 1
