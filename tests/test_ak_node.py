@@ -541,3 +541,63 @@ def test_random_frames_never_crash_the_node(mode):
     else:
         assert s.received == s.commands + s.malformed + s.ignored_in_fault
         assert s.wrong_mode > 0
+
+
+def test_handle_frame_equals_handle_of_the_same_message():
+    """The master's path (AkNode.handle_frame: struct can_frame ID with its flags, data bytes)
+    against handle(can.Message) on a twin node: the same frames out, the same counters and state
+    for a random mix of commands, special frames, remote frames, wrong lengths, servo-mode and
+    foreign extended frames, other IDs and error frames."""
+    import random
+
+    import can
+
+    from can_emulator.can_frame import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG
+    rng = random.Random(5)
+    a, b = Harness(motor_id=3), Harness(motor_id=3)
+    for k in range(600):
+        kind = rng.randrange(9)
+        ident, ext, rtr, err = 3, False, False, False
+        data = ak.pack_mit_command(rng.uniform(-1, 1), 0.0, rng.uniform(0, 50), 1.0, 0.0, R)
+        if kind == 1:
+            data = rng.choice([ak.ENTER_MOTOR_MODE] * 4 + [ak.EXIT_MOTOR_MODE, ak.SET_ZERO])
+        elif kind == 2:
+            rtr, data = True, b""
+        elif kind == 3:
+            data = data[:rng.randrange(8)]
+        elif kind == 4:
+            ident, ext = (rng.choice([0, 1, 2, 3, 4, 5, 6]) << 8) | 3, True     # servo packets
+        elif kind == 5:
+            ident, ext = rng.randrange(1 << 29), True
+        elif kind == 6:
+            ident = rng.choice([1, 2, 4, 0x7FF])
+        elif kind == 7:
+            err = True
+        a.t = b.t = k * 1e-3
+        n = len(b.sent)
+        a.node.handle(can.Message(arbitration_id=ident, data=data, is_extended_id=ext,
+                                  is_remote_frame=rtr, is_error_frame=err,
+                                  dlc=8 if rtr else len(data)), a.t)
+        can_id = (ident | (CAN_EFF_FLAG if ext else 0) | (CAN_RTR_FLAG if rtr else 0)
+                  | (CAN_ERR_FLAG if err else 0))
+        b.node.handle_frame(can_id, bytes(8) if rtr else data, b.t)
+        assert [(m.arbitration_id, bytes(m.data)) for m in a.sent[n:]] == \
+            [(m.arbitration_id, bytes(m.data)) for m in b.sent[n:]], k
+        assert a.node.stats.as_dict() == b.node.stats.as_dict(), k
+        assert (a.node.state, a.node.error) == (b.node.state, b.node.error), k
+        a.advance(a.t + 5e-4)
+        b.advance(b.t + 5e-4)
+    st = a.node.stats.as_dict()
+    assert min(st["commands"], st["wrong_mode"], st["malformed"]) > 10, st
+
+
+def test_a_refused_send_frame_counts_as_a_send_error():
+    """The master's send_frame returns False for a frame the bus refused (full queue,
+    bus-off): the node counts it in send_errors, as a send that raised can.CanError."""
+    refused = []
+    h = Harness(motor_id=2)
+    h.node.attach(h._capture, lambda arb, data, ext: refused.append((arb, data)) and False)
+    h.enter()
+    h.command(p=0.5, kp=10)
+    assert len(refused) == 2 and h.sent == []
+    assert h.node.stats.send_errors == 2

@@ -312,3 +312,17 @@ def test_the_per_motor_codecs_equal_the_field_by_field_definition():
             pack(0.0, 0.0, 0.0, float("nan"), 0.0)
         with pytest.raises(ValueError, match="6 or 8 data bytes, got 7"):
             decode(bytes(7))
+
+
+def test_command_fields_are_the_commands_fields():
+    """MitCodec.command_fields (the emulated motor's path) gives the fields of command()'s
+    MitCommand, exactly."""
+    rng = random.Random(2)
+    for name in ("AK80-9", "AK80-9-DFKI-V2"):
+        codec = ak.MitCodec.of(ak.mit_ranges(name))
+        for _ in range(300):
+            data = bytes(rng.randrange(256) for _ in range(8))
+            c = codec.command(data)
+            assert codec.command_fields(data) == (c.p_des, c.v_des, c.kp, c.kd, c.t_ff)
+    with pytest.raises(ValueError, match="8 data bytes"):
+        codec.command_fields(b"\x00" * 7)

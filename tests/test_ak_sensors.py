@@ -115,3 +115,15 @@ def test_unpack_sensor_fields_crc_and_values_equal_the_definition():
             sa, sb = ((sp.PITCH_SCALE, sp.RATE_SCALE) if cid == sp.IMU_ORIENTATION_ID
                       else (sp.ACCEL_SCALE, sp.ACCEL_SCALE))
             assert (a, b, counter) == (x * sa, y * sb, body[4])
+
+
+def test_sensor_node_counts_refused_send_frames():
+    """send_frame returning False (the bus refused the frame) is a send error, True a frame
+    sent: an IMU sends two frames per sample."""
+    from can_emulator.sensor_nodes import ImuNode
+    answers = iter([True, False, False, True])
+    node = ImuNode(lambda t: (0.1, 0.2, 0.3, 9.8), period=0.002)
+    node.attach(None, lambda arb, data, ext: next(answers))
+    node.poll(0.0)
+    node.poll(0.002)
+    assert (node.frames_sent, node.send_errors) == (2, 2)

@@ -112,3 +112,56 @@ def test_realtime_local_frame_starts_when_sent(generic):
         model._run_due()
     bits = frame_bits(0x10, b"\x01\x02")
     assert got[0] >= sent + (bits - 3) * 1_000
+
+
+def test_arbitration_picks_as_the_definition_does():
+    """_arbitrate's one pass against the rule written out: the start of frame is the later of
+    the bus-free instant and the earliest ready head (the babbler's next frame counts as a
+    head), and of the heads ready by then the smallest arbitration key wins; nothing starts
+    when that instant is past the horizon. Heads ready before, at and after the bus-free instant,
+    ties in time, equal IDs (member name order) and a babbler, at random."""
+    from can_emulator.bus_model import Babbler, FrameInfo, Pending
+    from can_emulator.bus_faults import Babble
+    rng = random.Random(11)
+    for case in range(400):
+        model = _model()
+        members = [model.add_local_member(rng.choice("abcd") + str(k), lambda *a: None)
+                   for k in range(rng.randrange(1, 6))]
+        busy = rng.choice([0, 1000, 5000])
+        model.busy_until = busy
+        heads = []
+        for m in members:
+            for _ in range(rng.randrange(0, 3)):
+                ident = rng.choice([0x10, 0x11, 0x120, 0x7FF])
+                packed = CAN_FRAME.pack(ident, 1, 0, 0, 0, b"\x01")
+                info = _frame_info(packed, model.bitrate)
+                p = Pending(info, m, rng.choice([0, 999, 1000, 1001, 5000, 7000]))
+                m.queue.append(p)
+                model._queued[m] = None
+            if m.queue and rng.random() < 0.2:
+                m.on_wire = 1          # (its head cannot compete while one of its frames is out)
+            elif m.queue:
+                heads.append(m.queue[0])
+        if rng.random() < 0.3:
+            model.babbler = Babbler(Babble(id=0x300, data="00", period=0.0,
+                                           start=rng.choice([0, 2e-6, 6e-6])), model.bitrate)
+        got = []
+        model._transmit = lambda p, sof: got.append((p, sof))
+        now = rng.choice([busy, busy + 500, 8000])
+        started = model._arbitrate(now)
+        # the rule
+        cands = list(heads)
+        if model.babbler is not None:
+            cands.append(model.babbler.head())
+        want = None
+        if cands and busy <= now:
+            sof = max(busy, min(p.queued_ns for p in cands))
+            if sof <= now:
+                win = min((p for p in cands if p.queued_ns <= sof), key=lambda p: p.key)
+                want = (win.owner, win.info.can_id, sof)
+        if want is None:
+            assert not started and not got, case
+        else:
+            assert started and len(got) == 1, case
+            p, sof = got[0]
+            assert (p.owner, p.info.can_id, sof) == want, case
