@@ -48,6 +48,7 @@ from typing import Callable, Protocol
 import can
 
 from . import ak_protocol as ak
+from .can_frame import CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_FLAG, CAN_RTR_FLAG
 
 
 class MotorPlant(Protocol):
@@ -76,6 +77,13 @@ class FirmwareState(str, Enum):
     MOTOR = "motor"
     ZEROING = "zeroing"
     FAULT = "fault"
+
+
+# The members the per-command path compares with, as module names: reading a member off its Enum
+# class goes through EnumType.__getattr__ (~0.3 us each here, several per command)
+_MOTOR, _ZEROING, _FAULT = FirmwareState.MOTOR, FirmwareState.ZEROING, FirmwareState.FAULT
+_SET_ZERO, _ENTER_MOTOR_MODE, _EXIT_MOTOR_MODE = (ak.Special.SET_ZERO, ak.Special.ENTER_MOTOR_MODE,
+                                                  ak.Special.EXIT_MOTOR_MODE)
 
 
 @dataclass(frozen=True)
@@ -230,7 +238,8 @@ class AkNode:
         self.error = ak.MitError.NONE
         self.temperature = config.thermal.ambient_c
         self.zero_offset = 0.0              # plant angle that reads as 0
-        self._last_mit: ak.MitCommand | None = None
+        # the last ordinary command (p_des, v_des, kp, kd, t_ff), as MitCodec.command_fields
+        self._last_mit: tuple[float, float, float, float, float] | None = None
         self._last_command_time: float | None = None
         self._limp = True
         self._pending: deque[tuple[float, object]] = deque()   # (due, payload or snapshot)
@@ -246,9 +255,10 @@ class AkNode:
 
     def attach(self, send: Callable[[can.Message], None],
                send_frame: Callable[[int, bytes, bool], None] | None = None) -> None:
-        """``send(msg)`` puts a frame on the bus; a host may also give ``send_frame(arbitration_id,
-        data, is_extended_id)``, the same without a ``can.Message`` per frame (the master's
-        in-process path). Both raise ``can.CanError`` when the frame cannot be sent."""
+        """``send(msg)`` puts a frame on the bus (``can.CanError`` when it cannot be sent); a
+        host may also give ``send_frame(arbitration_id, data, is_extended_id)``, the same without
+        a ``can.Message`` per frame (the master's in-process path), returning False when the
+        frame was refused."""
         self._send = send
         self._send_frame = send_frame
 
@@ -262,9 +272,7 @@ class AkNode:
         if self._send_frame is None:
             self._emit(self._reply_message(snap))
             return
-        try:
-            self._send_frame(self.config.reply_id, self._reply_data(snap), False)
-        except can.CanError:
+        if not self._send_frame(self.config.reply_id, self._reply_data(snap), False):
             self.stats.send_errors += 1
 
     # --- time ------------------------------------------------------------------------------------
@@ -272,24 +280,24 @@ class AkNode:
     def next_deadline(self) -> float | None:
         """The earliest time at which :meth:`poll` has something to do."""
         # the runner asks every node twice per received frame: no temporary lists here
-        t = self._thermal_due()
+        t = None if self._thermal_time is None else self._thermal_time + self.config.thermal_period
         if self._pending:
             p = self._pending[0][0]
             t = p if t is None or p < t else t
         if self._zero_until is not None:
             t = self._zero_until if t is None or self._zero_until < t else t
-        if not self._limp and self._last_command_time is not None and self.state == FirmwareState.MOTOR:
+        if not self._limp and self._last_command_time is not None and self.state == _MOTOR:
             wd = self._watchdog
             if wd is not None:
                 w = self._last_command_time + wd
                 t = w if t is None or w < t else t
-        for d in (self._next_status, self._next_profile):
-            if d is not None and (t is None or d < t):
-                t = d
+        d = self._next_status
+        if d is not None and (t is None or d < t):
+            t = d
+        d = self._next_profile
+        if d is not None and (t is None or d < t):
+            t = d
         return t
-
-    def _thermal_due(self) -> float | None:
-        return None if self._thermal_time is None else self._thermal_time + self.config.thermal_period
 
     def poll(self, now: float) -> None:
         """Do everything due by ``now``: thermal update, watchdog, end of zeroing, profile, frames.
@@ -313,7 +321,7 @@ class AkNode:
             self._finish_zeroing(now)
         cfg = self.config
         wd = self._watchdog
-        if (wd is not None and not self._limp and self.state == FirmwareState.MOTOR
+        if (wd is not None and not self._limp and self.state == _MOTOR
                 and self._last_command_time is not None and now >= self._last_command_time + wd):
             self._go_limp(enabled=True)
             self._last_mit = None             # BK zero_commands: the remembered command is zero
@@ -344,7 +352,7 @@ class AkNode:
         self._thermal_time = now
         i = self.current_a()
         self.temperature = self.config.thermal.step(self.temperature, i, dt)
-        if self.state == FirmwareState.FAULT:
+        if self.state == _FAULT:
             return
         if self.temperature >= self.config.thermal.over_temperature_c:
             self._fault(ak.MitError.OVER_TEMPERATURE)
@@ -375,67 +383,83 @@ class AkNode:
         if msg.is_error_frame:
             return
         if self.config.mode == "mit":
-            self._handle_mit(msg, now)
+            can_id = (msg.arbitration_id | (CAN_EFF_FLAG if msg.is_extended_id else 0)
+                      | (CAN_RTR_FLAG if msg.is_remote_frame else 0))
+            self._handle_mit(can_id, msg.dlc, bytes(msg.data), getattr(msg, "is_fd", False), now)
         else:
             self._handle_servo(msg, now)
+
+    def handle_frame(self, can_id: int, data: bytes, now: float) -> None:
+        """:meth:`handle` of a classical frame given as its struct can_frame ID (with the
+        EFF/RTR/ERR flags) and its data bytes, without a ``can.Message`` (the master's
+        in-process path)."""
+        if can_id & CAN_ERR_FLAG:
+            return
+        if self.config.mode == "mit":
+            self._handle_mit(can_id, len(data), data, False, now)
+        else:
+            ext = bool(can_id & CAN_EFF_FLAG)
+            self._handle_servo(can.Message(
+                timestamp=now, arbitration_id=can_id & CAN_EFF_MASK, is_extended_id=ext,
+                is_remote_frame=bool(can_id & CAN_RTR_FLAG), dlc=len(data), data=data), now)
 
     def _addressed_mit(self, msg: can.Message) -> bool:
         return not msg.is_extended_id and msg.arbitration_id == self.config.motor_id
 
-    def _addressed_servo(self, msg: can.Message) -> bool:
-        if not msg.is_extended_id or (msg.arbitration_id & 0xFF) != self.config.motor_id:
+    def _addressed_servo(self, extended: bool, arbitration_id: int) -> bool:
+        if not extended or (arbitration_id & 0xFF) != self.config.motor_id:
             return False
-        return (msg.arbitration_id >> 8) in _SERVO_PACKETS
+        return (arbitration_id >> 8) in _SERVO_PACKETS
 
-    def _handle_mit(self, msg: can.Message, now: float) -> None:
-        if msg.is_extended_id or msg.arbitration_id != self.config.motor_id:  # _addressed_mit
-            if self._addressed_servo(msg):
+    def _handle_mit(self, can_id: int, dlc: int, data: bytes, fd: bool, now: float) -> None:
+        """A frame in MIT mode: ``can_id`` its struct can_frame ID with the EFF/RTR flags."""
+        if can_id & ~CAN_RTR_FLAG != self.config.motor_id:   # (not a standard frame to us)
+            if can_id & CAN_EFF_FLAG and self._addressed_servo(True, can_id & CAN_EFF_MASK):
                 self.stats.wrong_mode += 1
             return
         self.stats.received += 1
         self._service(now)                    # plant, timers and thermal state up to now
-        if msg.is_remote_frame or getattr(msg, "is_fd", False) or msg.dlc != 8 or len(msg.data) != 8:
+        if can_id & CAN_RTR_FLAG or fd or dlc != 8 or len(data) != 8:
             self.stats.malformed += 1
             return
-        if self.state == FirmwareState.ZEROING:
+        if self.state == _ZEROING:
             self.stats.dropped_while_zeroing += 1
             return
-        data = bytes(msg.data)
         # (a special frame ends in 0xFC..0xFE: an ordinary command is known without the call)
         special = ak.parse_special(data) if 0xFC <= data[7] <= 0xFE else None
         before = self._snapshot() if self.config.reply_state == "before" else None
-        if special is None and self.state != FirmwareState.FAULT:
+        if special is None and self.state != _FAULT:
             # BK's receive interrupt unpacks an ordinary command in every state and only then
             # resets the CAN timeout (special frames do not); it acts in motor mode only
             self._last_command_time = now
-            cmd = self._codec.command(data)          # ak.unpack_mit_command
+            cmd = self._codec.command_fields(data)   # ak.unpack_mit_command's fields
             self._last_mit = cmd
-        if special is ak.Special.SET_ZERO:
-            if self.state == FirmwareState.FAULT:
+        if special is _SET_ZERO:
+            if self.state == _FAULT:
                 self.stats.ignored_in_fault += 1
             else:
                 self._start_zeroing(now)
                 return                        # the reply comes when zeroing is done
-        elif special is ak.Special.ENTER_MOTOR_MODE:
-            if self.state == FirmwareState.FAULT:
+        elif special is _ENTER_MOTOR_MODE:
+            if self.state == _FAULT:
                 self.stats.ignored_in_fault += 1
             else:
-                self.state = FirmwareState.MOTOR
+                self.state = _MOTOR
                 if self.config.remember_last_command and self._last_mit is not None:
                     self._apply_mit(self._last_mit)
                 else:
                     self._go_limp(enabled=True)
-        elif special is ak.Special.EXIT_MOTOR_MODE:
-            if self.state == FirmwareState.FAULT and not self._fault_clearable():
+        elif special is _EXIT_MOTOR_MODE:
+            if self.state == _FAULT and not self._fault_clearable():
                 self.stats.ignored_in_fault += 1
             else:
                 self.state = FirmwareState.REST
                 self.error = ak.MitError.NONE
                 self._go_limp(enabled=False)
-        elif self.state == FirmwareState.MOTOR:
+        elif self.state == _MOTOR:
             self._apply_mit(cmd)
             self.stats.commands += 1
-        elif self.state == FirmwareState.FAULT:
+        elif self.state == _FAULT:
             self.stats.ignored_in_fault += 1
         else:
             self.stats.ignored_in_rest += 1
@@ -448,8 +472,9 @@ class AkNode:
             return self.temperature < self.config.thermal.clear_below_c
         return True
 
-    def _apply_mit(self, cmd: ak.MitCommand) -> None:
-        self.plant.set_command(cmd.p_des + self.zero_offset, cmd.v_des, cmd.kp, cmd.kd, cmd.t_ff, True)
+    def _apply_mit(self, cmd: tuple[float, float, float, float, float]) -> None:
+        p_des, v_des, kp, kd, t_ff = cmd
+        self.plant.set_command(p_des + self.zero_offset, v_des, kp, kd, t_ff, True)
         self._limp = False
 
     def _start_zeroing(self, now: float) -> None:
@@ -508,7 +533,7 @@ class AkNode:
         if self._addressed_mit(msg):
             self.stats.wrong_mode += 1
             return
-        if not self._addressed_servo(msg):
+        if not self._addressed_servo(msg.is_extended_id, msg.arbitration_id):
             return
         self.stats.received += 1
         self._service(now)

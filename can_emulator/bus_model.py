@@ -133,18 +133,35 @@ class BusConfig:
 
 
 class FrameInfo:
-    """What the bus needs of a frame, computed once (frames repeat: the server caches these by
-    their 16 wire bytes): its bit length, durations at the bus's bitrate, arbitration field.
-    ``frame`` (the :class:`Frame`) is made when asked for."""
+    """What the bus needs of a valid frame, computed once (frames repeat: the server caches these
+    by their 16 wire bytes): its bit length, durations at the bus's bitrate, arbitration field.
+    Made from the frame's struct can_frame ID (with its flags), its ``length`` data bytes
+    (b"" for a remote frame), its exact length in ``bits`` and its canonical 16 bytes
+    ``packed`` (:meth:`of_frame` from a :class:`Frame`). ``frame`` is made when asked for."""
 
     __slots__ = ("_frame", "can_id", "dlc", "data", "packed", "bits", "arb", "eof_ns", "dur_ns",
                  "extended", "ident")
 
-    def __init__(self, frame: Frame, bitrate: int, bits: int | None = None):
+    def __init__(self, can_id: int, length: int, data: bytes, bits: int, bitrate: int,
+                 packed: bytes):
+        self._frame = None
+        self.can_id = can_id
+        self.dlc = length
+        self.data = data
+        self.packed = packed
+        self.bits = bits
+        f = _ID_FIELDS.get(can_id)
+        self.extended, self.ident, self.arb = f if f is not None else _id_fields(can_id)
+        d = _DURATIONS.get(bitrate)
+        d = d.get(bits) if d is not None else None
+        self.eof_ns, self.dur_ns = d if d is not None else _durations(bitrate, bits)
+
+    @classmethod
+    def of_frame(cls, frame: Frame, bitrate: int) -> "FrameInfo":
         packed = frame.pack()
-        _fill(self, frame.can_id, frame.dlc, frame.data,
-              can_frame_bits(packed) if bits is None else bits, bitrate, packed)
-        self._frame = frame
+        info = cls(frame.can_id, frame.dlc, frame.data, can_frame_bits(packed), bitrate, packed)
+        info._frame = frame
+        return info
 
     @property
     def frame(self) -> Frame:
@@ -153,7 +170,6 @@ class FrameInfo:
         return self._frame
 
 
-_new_info = FrameInfo.__new__
 _DURATIONS: dict[int, dict[int, tuple[int, int]]] = {}   # bitrate -> bits -> (eof_ns, dur_ns)
 _ID_FIELDS: dict[int, tuple[bool, int, int]] = {}   # can_id -> (extended, ident, arbitration key)
 
@@ -180,31 +196,6 @@ def _id_fields(can_id: int) -> tuple[bool, int, int]:
     return f
 
 
-def _fill(info: FrameInfo, can_id: int, length: int, data: bytes, bits: int, bitrate: int,
-          packed: bytes) -> None:
-    """Set the fields of a FrameInfo of a valid frame of ``bits`` bit times (``data``: its
-    ``length`` bytes, b"" for a remote frame; ``packed``: its canonical 16 bytes)."""
-    info._frame = None
-    info.can_id = can_id
-    info.dlc = length
-    info.data = data
-    info.packed = packed
-    info.bits = bits
-    f = _ID_FIELDS.get(can_id)
-    info.extended, info.ident, info.arb = f if f is not None else _id_fields(can_id)
-    d = _DURATIONS.get(bitrate)
-    d = d.get(bits) if d is not None else None
-    info.eof_ns, info.dur_ns = d if d is not None else _durations(bitrate, bits)
-
-
-def _info_of(can_id: int, length: int, data: bytes, bits: int, bitrate: int,
-             packed: bytes) -> FrameInfo:
-    """A new FrameInfo (see :func:`_fill`): the per-frame path of every new frame."""
-    info = _new_info(FrameInfo)
-    _fill(info, can_id, length, data, bits, bitrate, packed)
-    return info
-
-
 def _frame_info(payload: bytes, bitrate: int) -> FrameInfo:
     """The FrameInfo of a member's 16-byte ``struct can_frame``; FrameError naming what is wrong
     with a frame the bus cannot carry. Validation and length in one compiled call (this runs for
@@ -216,25 +207,29 @@ def _frame_info(payload: bytes, bitrate: int) -> FrameInfo:
     can_id, length, _pad, _res0, _len8, data = _CAN_FRAME_UNPACK(payload)
     data = b"" if can_id & CAN_RTR_FLAG else data[:length]
     # the canonical 16 bytes (pad bytes and data past the length zeroed), as Frame.pack gives
-    return _info_of(can_id, length, data, bits, bitrate,
-                    _CAN_FRAME_PACK(can_id, length, 0, 0, 0, data))
+    return FrameInfo(can_id, length, data, bits, bitrate,
+                     _CAN_FRAME_PACK(can_id, length, 0, 0, 0, data))
+
+
+def _frame_faults(faults: Faults) -> bool:
+    """Whether a fault acts on the frames themselves (a random draw per frame it applies to)."""
+    return bool(faults.corrupt or faults.loss or faults.latency or faults.jitter)
 
 
 class Pending:
-    """A frame in a transmit queue."""
+    """A frame in a transmit queue: from ``queued_ns`` on it may compete for the bus. On the
+    wire (:meth:`BusModel._transmit`) it also carries its ``sof``, ``eof`` and the
+    ``receivers`` its end-of-frame event serves."""
 
-    __slots__ = ("info", "owner", "seq", "queued_ns", "bits", "key", "attempts")
+    __slots__ = ("info", "owner", "queued_ns", "key", "sof", "eof", "receivers")
 
-    def __init__(self, info: FrameInfo, owner, seq: int, queued_ns: int):
+    def __init__(self, info: FrameInfo, owner, queued_ns: int):
         self.info = info
         self.owner = owner
-        self.seq = seq
         self.queued_ns = queued_ns
-        self.bits = info.bits
         # equal arbitration fields (two nodes, same ID): member name, then join order, so that
         # the outcome never depends on which process the OS ran first
         self.key = (info.arb, owner.name, owner.id)
-        self.attempts = 0
 
     @property
     def frame(self) -> Frame:
@@ -260,6 +255,7 @@ class Member:
         self.leaving = False        # said BYE: its queue drains, then it is gone
         self.recv_own = False
         self.acceptance = Acceptance()
+        self.routes: dict[int, list] = {}   # its frames' receivers by can_id (BusModel._route)
         self.queue: deque[Pending] = deque()
         self.tx_queue_len = DEFAULT_TX_QUEUE_LEN
         self.on_wire = 0            # 1 while one of its frames is being transmitted
@@ -334,18 +330,18 @@ class Babbler:
 
     def __init__(self, spec, bitrate: int):
         self.frame = make_frame(spec.id, bytes.fromhex(spec.data), is_extended_id=spec.extended)
-        self.info = FrameInfo(self.frame, bitrate)
+        self.info = FrameInfo.of_frame(self.frame, bitrate)
         self.period_ns = int(round(spec.period * 1e9))
         self.next_ns = int(round(spec.start * 1e9))
         self.seq = 0
         self.tx_done = 0
         self.recv_own = False
+        self.routes: dict[int, list] = {}
         self.state = "active"
         self.tec = 0
 
     def head(self) -> Pending:
-        p = Pending(self.info, self, self.seq, self.next_ns)
-        return p
+        return Pending(self.info, self, self.next_ns)
 
 
 
@@ -362,6 +358,7 @@ class BusModel:
         self.stats = BusStats(self.bitrate)
         self.rng = random.Random(config.seed)
         self.faults = Faults.from_dict(config.faults)
+        self._frame_faults = _frame_faults(self.faults)   # (checked per frame)
         self.babbler = Babbler(self.faults.babble, self.bitrate) if self.faults.babble else None
         self.epoch_ns = time.monotonic_ns()
         self.tx_latency_ns = int(round(config.tx_latency * 1e9))
@@ -375,7 +372,6 @@ class BusModel:
         self.remote: dict[int, Member] = {}    # the members joined over a transport, by id
         self._n_local = 0
         self._queued: dict[Member, None] = {}  # members that may have queued frames (lazy)
-        self._routes: dict[tuple, list] = {}   # (sender id, can_id) -> receivers (see _route)
         self._rec_nonzero = False              # some member's receive error counter is > 0
         self._maybe_recovering = False         # some member may be counting bus-off recovery
         self.next_member_id = 0
@@ -415,10 +411,18 @@ class BusModel:
             self._n_local += 1
         else:
             self.remote[m.id] = m
-        self._routes.clear()
+        self._routes_changed()
         if not m.local:
             for hook in self.join_hooks:
                 hook(m)
+
+    def _routes_changed(self) -> None:
+        """Membership, filters or receive-own changed: every sender's routes are worked out
+        again (on their next frames)."""
+        for m in self.by_id.values():
+            m.routes.clear()
+        if self.babbler is not None:
+            self.babbler.routes.clear()
 
     def call_at(self, t_ns: int, fn) -> None:
         """Call ``fn(t_ns)`` when the bus reaches ``t_ns`` (lockstep: virtual time waits for it;
@@ -441,7 +445,7 @@ class BusModel:
                                                              else CAN_SFF_MASK):
             packed = _CAN_FRAME_PACK(can_id, n, 0, 0, 0, data)
             # (the compiled length of the 16 bytes: one ctypes argument, the cheapest call)
-            info = _info_of(can_id, n, data, can_frame_bits(packed), self.bitrate, packed)
+            info = FrameInfo(can_id, n, data, can_frame_bits(packed), self.bitrate, packed)
             self._enqueue(m, info, 0 if self.lockstep else self.now())
         else:
             try:   # (the precise reason, as make_frame gives it)
@@ -471,32 +475,34 @@ class BusModel:
         if m.state == "bus_off":
             self._reject(m, "bus_off", "frame rejected: controller is bus-off")
             return
-        if len(m.queue) + m.on_wire >= m.tx_queue_len and not self.lockstep:
-            # realtime: a frame sent after the end of one of this member's frames finds that slot
-            # free, even when this datagram is read before the loop has run the completion
-            self._complete_until(min(max(t_ns, 0), self.now()))
-        if len(m.queue) + m.on_wire >= m.tx_queue_len:   # (= m.occupancy(), inlined)
-            hint = ""
-            if self.lockstep and m.waiting is None and not m.local:
-                # time cannot move while it runs, so its queue cannot drain: a program that
-                # never waits (it sleeps on the wall clock, e.g. python -m can.player)
-                hint = (" — lockstep: virtual time stands still while this member runs; it must "
-                        "wait (recv with a timeout, bus.clock.sleep) for its frames to go out; a "
-                        "program that sleeps on the wall clock needs the realtime clock")
-                if not m.never_waited_warned:
-                    m.never_waited_warned = True
-                    log.warning("bus %s: member %s (pid %s) fills its transmit queue without "
-                                "ever waiting: lockstep time cannot move (use --clock realtime "
-                                "for programs that sleep on the wall clock)",
-                                self.config.channel, m.name, m.pid)
-            self._reject(m, "queue_full", f"frame rejected: transmit queue full "
-                                          f"({m.tx_queue_len} frames, ENOBUFS){hint}")
-            return
+        queue = m.queue
+        if len(queue) + m.on_wire >= m.tx_queue_len:   # (= m.occupancy(), inlined)
+            if not self.lockstep:
+                # realtime: a frame sent after the end of one of this member's frames finds that
+                # slot free, even when this datagram is read before the loop has run the completion
+                self._complete_until(min(max(t_ns, 0), self.now()))
+            if len(queue) + m.on_wire >= m.tx_queue_len:
+                hint = ""
+                if self.lockstep and m.waiting is None and not m.local:
+                    # time cannot move while it runs, so its queue cannot drain: a program that
+                    # never waits (it sleeps on the wall clock, e.g. python -m can.player)
+                    hint = (" — lockstep: virtual time stands still while this member runs; it must "
+                            "wait (recv with a timeout, bus.clock.sleep) for its frames to go out; a "
+                            "program that sleeps on the wall clock needs the realtime clock")
+                    if not m.never_waited_warned:
+                        m.never_waited_warned = True
+                        log.warning("bus %s: member %s (pid %s) fills its transmit queue without "
+                                    "ever waiting: lockstep time cannot move (use --clock realtime "
+                                    "for programs that sleep on the wall clock)",
+                                    self.config.channel, m.name, m.pid)
+                self._reject(m, "queue_full", f"frame rejected: transmit queue full "
+                                              f"({m.tx_queue_len} frames, ENOBUFS){hint}")
+                return
         if self.lockstep:
             queued = self.vnow + self.tx_latency_ns
         else:
             queued = min(max(t_ns, 0), self.now()) + self.tx_latency_ns
-        m.queue.append(Pending(info, m, m.tx_frames, queued))
+        queue.append(Pending(info, m, queued))
         m.tx_frames += 1
         self._queued[m] = None
 
@@ -506,7 +512,7 @@ class BusModel:
         while events and events[0][0] <= t and events[0][2] in ("complete", "eof"):
             _t, _seq, kind, data = heapq.heappop(events)
             if kind == "eof":
-                self._end_of_frame(*data)
+                self._end_of_frame(data)
             else:
                 self._complete(*data)
 
@@ -529,11 +535,11 @@ class BusModel:
                     "tec": m.tec, "rec": m.rec}
         if op == "set_filters":
             m.acceptance.set([tuple(p) for p in req["filters"]], req.get("err_mask"))
-            self._routes.clear()
+            self._routes_changed()
             return None
         if op == "set_receive_own":
             m.recv_own = bool(req["value"])
-            self._routes.clear()
+            self._routes_changed()
             return None
         if op == "members":
             return [x.info() for x in self.by_id.values()]
@@ -566,6 +572,7 @@ class BusModel:
         new = Faults.from_dict(faults)
         old_off = set(self.faults.bus_off)
         self.faults = new
+        self._frame_faults = _frame_faults(new)
         if seed is not None:
             self.rng = random.Random(seed)
         if new.babble is None:
@@ -711,40 +718,45 @@ class BusModel:
         busy_until = self.busy_until
         if busy_until > horizon:
             return False
-        # one pass over the senders: the earliest ready head decides the SOF, then every head
-        # ready by then competes (what _earliest_ready and _heads give, without two scans);
-        # members whose queue emptied are pruned from _queued (kept lazily)
+        # one pass over the senders. Usually some head was ready by the instant the bus is free
+        # (queued while the last frame was on the wire): those compete there. Otherwise the
+        # earliest ready heads compete at their instant. Members whose queue emptied are pruned
+        # from _queued (kept lazily)
         queued = self._queued
-        babbler = self.babbler
-        ready = None
+        winner = None        # the best head ready by busy_until
+        first = None         # (none is) the best of the earliest ready heads, ready at first_t
+        first_t = 0
         stale = False
         for m in queued:
             q = m.queue
             if not q:
                 stale = True
             elif not m.on_wire:
-                t = q[0].queued_ns
-                if ready is None or t < ready:
-                    ready = t
+                p = q[0]
+                t = p.queued_ns
+                if t <= busy_until:
+                    if winner is None or p.key < winner.key:
+                        winner = p
+                elif winner is None and (first is None or t < first_t
+                                         or (t == first_t and p.key < first.key)):
+                    first, first_t = p, t
         if stale:
-            self._queued = queued = {m: None for m in queued if m.queue}
-        if babbler is not None and (ready is None or babbler.next_ns < ready):
-            ready = babbler.next_ns
-        if ready is None:
-            return False
-        sof = busy_until if busy_until > ready else ready
-        if sof > horizon:
-            return False
-        winner = None
-        for m in queued:
-            if not m.on_wire:
-                p = m.queue[0]
-                if p.queued_ns <= sof and (winner is None or p.key < winner.key):
+            self._queued = {m: None for m in queued if m.queue}
+        if winner is None:
+            winner, sof = first, first_t
+        else:
+            sof = busy_until
+        babbler = self.babbler
+        if babbler is not None:     # ready at next_ns, it starts once the bus is free
+            b = babbler.next_ns if babbler.next_ns > busy_until else busy_until
+            if winner is None or b < sof:
+                winner, sof = babbler.head(), b
+            elif b == sof:
+                p = babbler.head()
+                if p.key < winner.key:
                     winner = p
-        if babbler is not None and babbler.next_ns <= sof:
-            p = babbler.head()
-            if winner is None or p.key < winner.key:
-                winner = p
+        if winner is None or sof > horizon:
+            return False
         self._transmit(winner, sof)
         return True
 
@@ -752,12 +764,11 @@ class BusModel:
         info, owner = p.info, p.owner
         faults = self.faults
         # (no frame fault active, the usual case: nothing below draws a random number then)
-        hit = ((faults.corrupt or faults.loss or faults.latency or faults.jitter)
-               and faults.applies_to(info.ident))
+        hit = self._frame_faults and faults.applies_to(info.ident)
         br = self.bitrate
         if hit and faults.corrupt and self.rng.random() < faults.corrupt:
             # A bit error at a random bit of the frame (before the EOF); the error flag follows.
-            err_bit = self.rng.randrange(1, p.bits - 10)
+            err_bit = self.rng.randrange(1, info.bits - 10)
             t_err = sof + bits_to_ns(err_bit + 6, br)
             self.busy_until = sof + bits_to_ns(err_bit + ERROR_FRAME_BITS, br)
             if self._recovering:
@@ -766,7 +777,6 @@ class BusModel:
             self.stats.corrupted += 1
             self.stats.error_frames += 1
             self.stats.retransmissions += 1
-            p.attempts += 1
             err = error_frame(CAN_ERR_PROT | CAN_ERR_BUSERROR, bytes([0, 0, CAN_ERR_PROT_BIT, 0, 0, 0,
                                                                        0, 0]))
             for m in list(self.by_id.values()):  # a failed delivery removes a member
@@ -790,9 +800,12 @@ class BusModel:
         self.busy_until = sof + info.dur_ns
         if self._maybe_recovering and self._recovering:
             self._bus_activity(sof, self.busy_until)
-        lost = hit and faults.loss and self.rng.random() < faults.loss
-        extra = int(round(faults.latency * 1e9)) if hit else 0
-        jitter_ns = faults.jitter * 1e9 if hit else 0.0
+        if hit:
+            lost = faults.loss and self.rng.random() < faults.loss
+            extra = int(round(faults.latency * 1e9))
+            jitter_ns = faults.jitter * 1e9
+        else:
+            lost = False
         if isinstance(owner, Babbler):
             owner.seq += 1
             owner.next_ns = (sof + owner.period_ns) if owner.period_ns else self.busy_until
@@ -807,12 +820,13 @@ class BusModel:
         if not self.lockstep:
             # how long before its end of frame the server hands a frame out (realtime)
             self.stats.send_lead.add(eof - self.now())
-        route = self._routes.get((owner.id, can_id))
+        route = owner.routes.get(can_id)
         if route is None:
             route = self._route(owner, can_id)
         at_eof = []      # receivers served by the frame's own end-of-frame event
         lockstep = self.lockstep
-        for m, flags in route:   # (a delivery that fails removes its member: route is a copy)
+        for entry in route:   # (a delivery that fails removes its member: route is a copy)
+            m = entry[0]
             if m.state == "bus_off":
                 m.rx_bus_off += 1            # a bus-off controller receives nothing: counted
                 self.stats.dropped["rx_bus_off"] += 1
@@ -826,15 +840,16 @@ class BusModel:
                 t = m.last_delivery_ns       # (after a delivery of its own still to come)
             m.last_delivery_ns = t
             if t == eof and (lockstep or m.local):
-                at_eof.append((m, flags))
+                at_eof.append(entry)
             else:
-                self._schedule_delivery(m, packed, t, flags)
+                self._schedule_delivery(m, packed, t, entry[1])
         if lost:
             self.stats.frame_lost(info.extended, info.ident)
         # one event delivers at the end of frame, then completes the frame (deliveries first,
         # as separate events pushed before the completion would)
+        p.sof, p.eof, p.receivers = sof, eof, at_eof
         self.event_seq += 1
-        heapq.heappush(self.events, (eof, self.event_seq, "eof", (p, sof, eof, at_eof)))
+        heapq.heappush(self.events, (eof, self.event_seq, "eof", p))
 
     def _route(self, owner, can_id: int) -> list:
         """Who receives a frame of ``owner`` with ``can_id``: [(member, FRAME flags)], by
@@ -848,13 +863,14 @@ class BusModel:
             if not m.acceptance.accepts(can_id):
                 continue
             route.append((m, bp.FRAME_OWN if own else 0))
-        self._routes[(owner.id, can_id)] = route
+        owner.routes[can_id] = route
         return route
 
-    def _end_of_frame(self, p: Pending, sof: int, eof: int, receivers: list) -> None:
+    def _end_of_frame(self, p: Pending) -> None:
         """A frame's end-of-frame event: its receivers served by it get it, then it completes."""
         packed = p.info.packed
-        for m, flags in receivers:
+        eof = p.eof
+        for m, flags in p.receivers:
             if not m.connected:             # (_deliver, inlined)
                 continue                    # it left
             if m.local:
@@ -863,7 +879,7 @@ class BusModel:
                 m.on_frame(eof, packed, flags)
             else:
                 self._hand_frame(m, packed, eof, flags)
-        self._complete(p, sof, eof)
+        self._complete(p, p.sof, eof)
 
     def _complete(self, p: Pending, sof: int, eof: int) -> None:
         owner = p.owner
@@ -883,8 +899,7 @@ class BusModel:
                 if m.rec > 0:
                     self._rec_nonzero = True
         info = p.info
-        self.stats.frame_done(info.can_id, info.extended, info.ident, info.bits, info.dur_ns,
-                              eof - p.queued_ns)
+        self.stats.frame_done(info, eof - p.queued_ns)
         for hook in self.frame_hooks:
             hook(info, sof, eof, owner)
 
@@ -958,7 +973,7 @@ class BusModel:
         if m.local:
             self._n_local -= 1
         self.remote.pop(m.id, None)
-        self._routes.clear()
+        self._routes_changed()
         n = len(m.queue)
         if n:
             self.stats.dropped["member_gone"] += n
@@ -1025,7 +1040,7 @@ class BusModel:
                     m, packed, flags = data
                     self._deliver(m, packed, _t, flags)
                 elif kind == "eof":
-                    self._end_of_frame(*data)
+                    self._end_of_frame(data)
                 elif kind == "call":
                     data(_t)
                 elif kind in ("restart", "recovered"):
@@ -1075,7 +1090,7 @@ class BusModel:
             while events and events[0][0] <= now:
                 t, _seq, kind, data = pop(events)
                 if kind == "eof":
-                    self._end_of_frame(*data)
+                    self._end_of_frame(data)
                 elif kind == "call":
                     data(t)
                 elif kind == "deliver":
@@ -1171,7 +1186,7 @@ class BusModel:
         f = self.faults
         if (not self.config.lookahead or self.babbler is not None or f.loss or f.corrupt
                 or f.latency or f.jitter or self._recovering
-                or any(kind != "complete" and not (kind == "eof" and not d[3])
+                or any(kind != "complete" and not (kind == "eof" and not d.receivers)
                        for _t, _s, kind, d in self.events)):
             runner = None
         other_deadline = bp.NO_DEADLINE

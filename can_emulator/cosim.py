@@ -22,6 +22,7 @@ writes the torque — an explicit, sampled law, which needs a small step for sti
 """
 from __future__ import annotations
 
+import functools
 import gc
 import json
 import logging
@@ -47,7 +48,7 @@ from .ak_node import AkNode, AkNodeConfig
 from .bus_faults import faults_at, parse_schedule
 from .bus_server import BusConfig, BusServer
 from .bus_stats import Series
-from .can_frame import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG, filters_from_python_can
+from .can_frame import CAN_EFF_FLAG, CAN_RTR_FLAG, filters_from_python_can
 from .fmu_port import FmuError, FmuPort
 from .sensor_nodes import ImuNode, JointEncoderNode, _PeriodicNode
 from .tiny_plant import mit_torque
@@ -55,27 +56,9 @@ from .tiny_plant import mit_torque
 log = logging.getLogger("can_emulator.cosim")
 
 _CAN_FRAME = struct.Struct("=IB3x8s")
-
-
-class _RxFrame:
-    """A received frame as the in-process nodes read it (the ``can.Message`` attributes they
-    use), without building a ``can.Message`` per frame."""
-
-    __slots__ = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
-                 "is_error_frame", "dlc", "data")
-    is_fd = False
-    is_rx = True
-
-    def __init__(self, timestamp: float, can_id: int, dlc: int, data: bytes):
-        self.timestamp = timestamp
-        ext = self.is_extended_id = bool(can_id & CAN_EFF_FLAG)
-        self.arbitration_id = can_id & (0x1FFFFFFF if ext else 0x7FF)
-        self.is_remote_frame = bool(can_id & CAN_RTR_FLAG)
-        self.is_error_frame = bool(can_id & CAN_ERR_FLAG)
-        self.dlc = dlc
-        self.data = data
 _RAW_FRAME = struct.Struct("=q16s")   # can.frames records: end of frame (ns), struct can_frame
 _MIT_COMMAND = ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")
+_REPLY = -1               # (see _latency_role)
 GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
 TIMELINE_FRAMES = 200_000  # frames kept for the bus timeline figure (the first ones; bounded)
 _CHUNK_ROWS = 100_000      # rows / frames converted at a time when the run folder is written
@@ -124,16 +107,34 @@ class MotorPort:
         self.index = index
         self.setpoint = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # p_des v_des kp kd tau_ff enabled
         self.law_tau = 0.0
+        self.in_idx: dict[str, int] = {}      # command quantity -> its input (set by the master)
+        self.cmd_slots: list[tuple[int, int]] = []   # setpoint interface: (setpoint field, input)
+        self.state_idx: dict = {}             # state quantity -> (output, gain, bias)
 
     def set_command(self, p_des, v_des, kp, kd, tau_ff, enabled) -> None:
-        self.setpoint = [p_des, v_des, kp, kd, tau_ff, 1.0 if enabled else 0.0]
-        self.master.command_changed(self)
+        sp = self.setpoint = [p_des, v_des, kp, kd, tau_ff, 1.0 if enabled else 0.0]
+        u = self.master.u_si    # (setpoint interface: the fields go to their inputs at once)
+        for k, j in self.cmd_slots:
+            u[j] = sp[k]
 
     def advance_to(self, t: float) -> None:
         pass
 
     def state(self) -> tuple[float, float, float]:
-        return self.master.motor_state(self)
+        """(q, dq, tau) in SI from the FMU's outputs of the last master step (torque interface
+        without a torque output: the law's last torque)."""
+        y = self.master.yl
+        si = self.state_idx
+        i, g, b = si["q"]
+        q = (y[i] - b) / g
+        i, g, b = si["dq"]
+        dq = (y[i] - b) / g
+        if "tau" in si:
+            i, g, b = si["tau"]
+            tau = (y[i] - b) / g
+        else:
+            tau = self.law_tau
+        return q, dq, tau
 
 
 # --------------------------------------------------------------------------------------------
@@ -237,12 +238,14 @@ class CoSimulation:
         self.motors = []
         for i, mb in enumerate(b.motors):
             port = MotorPort(self, mb, i)
-            port.in_idx = {}
             for q, vb in mb.command.items():
                 port.in_idx[q] = len(self.inputs)
                 self.inputs.append((vb.name, vb.vr, vb.type))
                 self.in_gain.append(vb.gain)
                 self.in_bias.append(vb.bias)
+            if mb.interface == "setpoint":
+                port.cmd_slots = [(k, port.in_idx[q]) for k, q in enumerate(_MIT_COMMAND)
+                                  if q in port.in_idx]
             self.motors.append(port)
         # every input in the FMU's own unit already (gain 1, bias 0: the usual wiring): the
         # command vector goes to the FMU as it is (no arithmetic per step)
@@ -338,20 +341,18 @@ class CoSimulation:
 
         def on_frame(t_ns, packed, flags, entry=entry):
             can_id, dlc, data = _CAN_FRAME.unpack(packed)
-            dlc = min(dlc, 8)
-            entry["node"].handle(_RxFrame(t_ns * 1e-9, can_id, dlc, data[:dlc]), t_ns * 1e-9)
+            entry["node"].handle_frame(can_id, data[:dlc], t_ns * 1e-9)   # (dlc <= 8 on the bus)
             self._reschedule(entry)
 
         member = self.model.add_local_member(name, on_frame, filters=filters, err_mask=0)
         entry["member"] = member
-        local_send_frame = self.model.local_send_frame
-
-        def send_frame(arbitration_id: int, data: bytes, extended: bool, member=member):
-            if not local_send_frame(member, arbitration_id, data, extended):
-                raise can.CanOperationError(member.rejected)
+        # the nodes' frames: (arbitration_id, data, extended) -> False when refused (the reason
+        # in member.rejected); a partial, so the call goes straight to the bus model
+        send_frame = functools.partial(self.model.local_send_frame, member)
 
         def send(msg: can.Message):
-            send_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
+            if not send_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id):
+                raise can.CanOperationError(member.rejected)
 
         node.attach(send, send_frame)
         self.nodes.append(entry)
@@ -386,10 +387,12 @@ class CoSimulation:
         if self.steps_done and t_ns:
             return  # the plant stopped: sensors have nothing new to say
         now = t_ns * 1e-9
-        nodes = group["nodes"]
-        for node in nodes:
+        d = None     # the group's next instant: the earliest of its nodes' (all the same)
+        for node in group["nodes"]:
             node.poll(now)
-        d = min(node.next_deadline() for node in nodes)
+            n = node.next_deadline()
+            if d is None or n < d:
+                d = n
         d_ns = math.ceil(d * 1e9 - 1e-3)
         now_ns = self.model.now()
         if d_ns <= now_ns:
@@ -410,32 +413,8 @@ class CoSimulation:
 
     def _imu_read(self, t):
         y = self.yl
-        return tuple((y[i] - b) / g for i, g, b in self.imu_idx)
-
-    def motor_state(self, port: MotorPort):
-        y = self.yl
-        si = port.state_idx
-        i, g, b = si["q"]
-        q = (y[i] - b) / g
-        i, g, b = si["dq"]
-        dq = (y[i] - b) / g
-        if "tau" in si:
-            i, g, b = si["tau"]
-            tau = (y[i] - b) / g
-        else:
-            tau = port.law_tau
-        return q, dq, tau
-
-    def command_changed(self, port: MotorPort) -> None:
-        if port.binding.interface == "setpoint":
-            slots = port.__dict__.get("cmd_slots")
-            if slots is None:    # (setpoint field k -> input j, worked out once)
-                slots = port.cmd_slots = [(k, port.in_idx[q]) for k, q in enumerate(_MIT_COMMAND)
-                                          if q in port.in_idx]
-            u = self.u_si
-            sp = port.setpoint
-            for k, j in slots:
-                u[j] = sp[k]
+        (i0, g0, b0), (i1, g1, b1), (i2, g2, b2), (i3, g3, b3) = self.imu_idx
+        return (y[i0] - b0) / g0, (y[i1] - b1) / g1, (y[i2] - b2) / g2, (y[i3] - b3) / g3
 
     # -- the FMU's step --------------------------------------------------------------------------
     def _law(self) -> None:
@@ -443,7 +422,7 @@ class CoSimulation:
         motor's peak torque), written as the torque input."""
         for port in self.torque_ports:
             p_des, v_des, kp, kd, tau_ff, enabled = port.setpoint
-            q, dq, _tau = self.motor_state(port)
+            q, dq, _tau = port.state()
             tau = mit_torque(kp, kd, p_des, v_des, q, dq, tau_ff, port.tau_max) if enabled else 0.0
             port.law_tau = tau
             self.u_si[port.in_idx["tau"]] = tau
@@ -575,13 +554,12 @@ class CoSimulation:
     # -- traffic ---------------------------------------------------------------------------------
     def _on_frame_done(self, info, sof: int, eof: int, owner) -> None:
         self._frames.append((eof, info.packed))
-        if not info.extended:
-            ident = info.ident
-            if ident in self._motor_ids:
-                self._last_cmd_eof[ident] = eof
-            elif ident == self._reply_id and info.dlc >= 1:
-                mid = info.data[0]
-                t0 = self._last_cmd_eof.pop(mid, None)
+        role = self._latency_role.get(info.can_id)
+        if role is not None:
+            if role != _REPLY:
+                self._last_cmd_eof[role] = eof      # a command to motor ``role``
+            elif info.data:                         # a reply: its first byte names the motor
+                t0 = self._last_cmd_eof.pop(info.data[0], None)
                 if t0 is not None:
                     self._latency.add(eof - t0)
         if len(self._frames) >= 20000:
@@ -630,10 +608,16 @@ class CoSimulation:
         ctrl_out = None
         try:
             self._build(sock_dir)
-            self._motor_ids = {p.binding.can_id for p in self.motors}
-            self._reply_id = 0
+            # the command->reply latency: by a frame's struct can_frame ID (standard frames, data
+            # or remote), a motor's command (its ID) or a reply (_REPLY); other frames are not
+            # looked at
+            self._latency_role = {}
             if self.motors:
-                self._reply_id = self.motors[0].node.config.reply_id
+                reply_id = self.motors[0].node.config.reply_id
+                self._latency_role[reply_id] = self._latency_role[reply_id | CAN_RTR_FLAG] = _REPLY
+            for p in self.motors:
+                i = p.binding.can_id
+                self._latency_role[i] = self._latency_role[i | CAN_RTR_FLAG] = i
             self.columns = ["time", *self.out_names, *[f"{n}" for n, _vr, _t in self.inputs]]
             self._chunk = np.zeros((1000, len(self.columns)))
             self._sig_file = open(out / "signals.f64", "wb")
