@@ -195,9 +195,10 @@ class Loop:
         return np.array([values.get(pp.name, pp.value) for pp in model.parameters], float)
 
     def _fit_stage(self, effects: list, values: dict, free_names: list[str], new_names: list[str],
-                   extra_starts: Sequence[dict] = (), max_nfev: int = 60, data: "_Data | None" = None
-                   ) -> Stage:
+                   extra_starts: Sequence[dict] = (), max_nfev: int = 60, data: "_Data | None" = None,
+                   prior="current") -> Stage:
         data = data or self.full
+        prior = self._prior_on if isinstance(prior, str) else prior   # "current": the loop's
         mask = data.mask
         model = self.build(effects)
         eq = self._eq(model, data)
@@ -220,12 +221,12 @@ class Loop:
         # several starts: a few iterations each, then the best one to convergence
         for p0 in starts:
             p, info = eq.fit(p0, free, self.scale, ~mask,
-                             max_nfev=min(4, max_nfev) if len(starts) > 1 else max_nfev, prior=self._prior_on)
+                             max_nfev=min(4, max_nfev) if len(starts) > 1 else max_nfev, prior=prior)
             if best is None or info["cost"] < best[1]["cost"]:
                 best = (p, info)
         p, info = best
         if len(starts) > 1:
-            p, info = eq.fit(p, free, self.scale, ~mask, max_nfev=max_nfev, prior=self._prior_on)
+            p, info = eq.fit(p, free, self.scale, ~mask, max_nfev=max_nfev, prior=prior)
         res = eq.residuals(p)
         return Stage(list(effects), model, eq, p, free, info["cost"], eq.cost(p, self.scale, mask),
                      rms_by_signal(res, mask, eq.signals), rms_by_signal(res, ~mask, eq.signals),
@@ -326,6 +327,80 @@ class Loop:
                 return r
         return best
 
+    def _prior_data_check(self, rec: dict, pn: list, st_d: Stage, effects: list, free: list,
+                          new_names: list, cur: Stage, n_compared: int) -> None:
+        """The prior-data conflict check of a candidate (prior.py, "Conflict"): its fit with the
+        data alone speaking for its own parameters ``pn`` (the other declarations kept), refined
+        from the data-only screening ``st_d``; its held-out test against the current model (the
+        round's Bonferroni count), and per parameter the data-only value and std against the prior.
+        Sets ``rec["data_only"]`` and, when it pays on held-out data and some
+        ``|z_data| > CONFLICT_Z``, adds those to ``rec["prior_conflict"]``."""
+        from .uncertainty import parameter_uncertainty
+
+        dprior = self._prior_on.without(pn) or None
+        try:
+            st = self._fit_stage(effects, st_d.params(), free, new_names, (), max_nfev=60, prior=dprior)
+        except Exception as e:  # noqa: BLE001 - reported, the candidate stays as fitted
+            rec["data_only"] = {"error": f"refinement failed: {type(e).__name__}: {e}"}
+            return
+        gain = max((1.0 - st.holdout_rms[s] / cur.holdout_rms[s]) if cur.holdout_rms[s] > 0 else 0.0
+                   for s in cur.holdout_rms)
+        test = self._block_test(st, cur, n_compared)
+        self._n_eff(cur)
+        unc = parameter_uncertainty(st, self.scale, ~self.mask, float(np.mean(cur.info["tau"])), prior=dprior)
+        names = [pp.name for pp in st.model.parameters]
+        vals = {n: float(st.p[names.index(n)]) for n in pn}
+        z = {n: self._prior_on.data_z(n, vals[n], unc["std"][n]) for n in pn}
+        d = {"parameters": vals, "std": {n: unc["std"][n] for n in pn}, "z": z, "max_gain": gain,
+             "p_value": test.get("p_value", 1.0), "p_adjusted": test.get("p_adjusted", 1.0)}
+        d["pays"] = self.pays_on_data(d)
+        bad = {n: v for n, v in z.items() if abs(v) > CONFLICT_Z}
+        d["conflict"] = bool(bad) and d["pays"]
+        rec["data_only"] = d
+        if d["conflict"]:
+            rec["prior_conflict"] = {**rec.get("prior_conflict", {}), **bad}
+        self.log(f"  round {rec['round']}: {rec['effect']}@{rec['where']} without its prior: "
+                 + ", ".join(f"{n} {vals[n]:.4g} (z {z[n]:+.1f})" for n in pn)
+                 + f", p adjusted {d['p_adjusted']:.3g}, gain {gain:.1%}")
+
+    def _conflict_note(self, round_: int, rec: dict) -> str:
+        d = rec["data_only"]
+        return (f"round {round_}: {rec['effect']}@{rec['where']} pays on held-out data with the data alone "
+                f"fixing its parameters (p adjusted {d['p_adjusted']:.3g}, gain {d['max_gain']:.1%}), at "
+                + ", ".join(f"{n} = {v:.4g} ± {d['std'][n]:.2g}, z {d['z'][n]:+.1f} against its declared "
+                            f"{self._prior_on.mean[n]:.4g}" for n, v in d["parameters"].items()
+                            if abs(d["z"][n]) > CONFLICT_Z)
+                + ": not added (prior-data conflict); check the declared prior or the data")
+
+    def _final_prior_check(self, st: Stage) -> dict:
+        """The prior-data conflict check of the final fit (prior.py, "Conflict"): each of its
+        parameters that carries a prior refitted with the data alone speaking for it (its own
+        prior dropped, the other declarations kept; from the final fit and from the start values),
+        and per parameter {data_only, data_only_std, z_data}. Empty without priors."""
+        from .uncertainty import parameter_uncertainty
+
+        if self._prior_on is None:
+            return {}
+        names = [st.model.parameters[i].name for i in st.free]
+        pn = [n for n in names if n in self._prior_on.mean]
+        self._n_eff(st)
+        tau = float(np.mean(st.info["tau"]))
+        out = {}
+        for n in pn:
+            dprior = self._prior_on.without([n]) or None
+            try:
+                st_d = self._fit_stage(st.effects, st.params(), names, [], [self.start_values], prior=dprior)
+            except Exception as e:  # noqa: BLE001 - reported, the fit stands as it is
+                out[n] = {"data_only_error": f"{type(e).__name__}: {e}"}
+                continue
+            unc = parameter_uncertainty(st_d, self.scale, ~self.mask, tau, prior=dprior)
+            v = float(st_d.p[[pp.name for pp in st_d.model.parameters].index(n)])
+            sd = unc["std"][n]
+            out[n] = {"data_only": v, "data_only_std": float(sd), "z_data": float(self._prior_on.data_z(n, v, sd)),
+                      "data_only_flags": list(unc["flags"][n])}
+            self.log(f"final fit, {n} without its prior: {v:.4g} ± {sd:.2g} (z {out[n]['z_data']:+.1f})")
+        return out
+
     @staticmethod
     def pays_on_data(rec: dict) -> bool:
         """The held-out test of a refined candidate's record (module docstring, "Pays")."""
@@ -416,6 +491,7 @@ class Loop:
         for step in range(self.max_steps):
             have = set(map(tuple, cur.effects))
             results = []
+            checks: dict = {}   # id(rec) -> (prior names, data-only screen score, its stage)
             cur_s = cur if self.scr is self.full else self._restage(cur, self.scr)
             todo = [c for c in self.candidates if (c.effect, c.where) not in have]
             n_compared = len(todo)   # the round's test corrects for every candidate it compares
@@ -490,8 +566,21 @@ class Loop:
                 self.tested.append(rec)
                 self.log(f"  round {step + 1}: {c.effect}@{c.where}: score {sc:.1f}, gain {gain:.1%}")
                 results.append((sc, gain, rec, st, free, effects, new_names, starts))
+                pn = [n for n in new_names if self._prior_on is not None and n in self._prior_on.mean]
+                if pn:
+                    # the same candidate with the data alone speaking for its own parameters (the
+                    # prior-data conflict check below): a prior that outweighs the data would hide
+                    # what the data say about them
+                    try:
+                        st_d = self._fit_stage(effects, cur.params(), screen_free, new_names, starts,
+                                               max_nfev=SCREEN_NFEV, data=self.scr,
+                                               prior=self._prior_on.without(pn) or None)
+                        checks[id(rec)] = (pn, self._score(st_d, cur_s, len(free) - len(cur.free)), st_d)
+                    except Exception as e:  # noqa: BLE001 - reported, the candidate stays as fitted
+                        rec["data_only"] = {"error": f"{type(e).__name__}: {e}"}
             # the best few of the screening are fitted to convergence; only those can be added
             results.sort(key=lambda r: r[0])
+            thr = results[min(N_REFINE, len(results)) - 1][0] if results else -math.inf
             prev_rank = [(r[2]["effect"], r[2]["where"]) for r in results]
             final = []
             for sc, gain, rec, st, free, effects, new_names, starts in results[:N_REFINE]:
@@ -522,8 +611,27 @@ class Loop:
                 self.log(f"  round {step + 1}: refined {rec['effect']}@{rec['where']}: score {sc:.1f}, "
                          f"gain {gain:.1%}, held-out sub-blocks improved {wins:.0%}")
                 final.append((sc, gain, wins, rec, st, free))
+            refined = {id(r[3]) for r in final}
+            for sc, gain, rec, st, free, effects, new_names, starts in results:
+                if id(rec) not in checks:
+                    continue
+                pn, sc_d, st_d = checks[id(rec)]
+                if (id(rec) in refined and self.pays_on_data(rec)) or sc_d <= thr:
+                    # it would be added, or would be refined without its prior: check it
+                    self._prior_data_check(rec, pn, st_d, effects, free, new_names, cur, n_compared)
+                    d = rec.get("data_only", {})
+                    if d.get("conflict") and d.get("pays") and id(rec) not in refined:
+                        # never refined with its prior (held at the declaration, it scored low):
+                        # refused all the same — the data alone want it, far from what was declared
+                        self.refused.append(rec)
+                        self.notes.append(self._conflict_note(step + 1, rec))
             for r in final:
-                if r[3].get("prior_conflict") and self.pays_on_data(r[3]):
+                if r[3].get("prior_conflict") and (self.pays_on_data(r[3]) or
+                                                   r[3].get("data_only", {}).get("pays")):
+                    if r[3].get("data_only", {}).get("conflict"):
+                        self.refused.append(r[3])
+                        self.notes.append(self._conflict_note(step + 1, r[3]))
+                        continue
                     # it would pay: the data and the declared knowledge disagree (reported; the fit
                     # is never called explained)
                     self.refused.append(r[3])
@@ -550,6 +658,7 @@ class Loop:
                               f"because nothing paid: round {self.max_steps}'s best candidate paid, and whether "
                               "more effects would pay was not tested (raise [fit] max_steps or --max-steps)")
         self.final = cur
+        self.final_check = self._final_prior_check(cur)
         return self.summary()
 
     def summary(self) -> dict:
@@ -566,6 +675,14 @@ class Loop:
                                         float(np.mean(self._n_eff(st) and st.info["tau"])),
                                         prior=self._prior_on)
                for k, st in (("baseline", base), ("final", fin))}
+        for n, q in getattr(self, "final_check", {}).items():
+            # the prior-data conflict check (prior.py): the data-only value against the prior
+            row = unc["final"].get("prior", {}).get(n)
+            if row is None or "z_data" not in q:
+                continue
+            row.update(q)
+            if abs(q["z_data"]) > CONFLICT_Z and "prior_conflict" not in unc["final"]["flags"][n]:
+                unc["final"]["flags"][n].append("prior_conflict")
         null = null_holdout_rms(fin.eq, self.mask)
         return {"start": self.start, "baseline": base, "final": fin, "steps": self.steps,
                 "prior": None if self._prior_on is None else {

@@ -70,6 +70,28 @@ class Prior:
             return math.log(max(v, 1e-300) / self.mean[name]) / self.std[name]
         return (v - self.mean[name]) / self.std[name]
 
+    def without(self, names) -> "Prior":
+        """The same declarations less ``names`` (same κ): the fit that lets the data alone speak
+        for those parameters (the prior-data conflict check, module docstring)."""
+        drop = set(names)
+        keep = [n for n in self.mean if n not in drop]
+        return Prior({n: self.mean[n] for n in keep}, {n: self.std[n] for n in keep},
+                     {n: self.source[n] for n in keep if n in self.source}, {n for n in self.log if n not in drop},
+                     self.weight)
+
+    def data_z(self, name: str, v: float, std: float) -> float:
+        """The prior-data conflict statistic of ``name``: the data-only estimate ``v`` (std
+        ``std``, inf where the data leave it free) against the prior, in units of the difference's
+        std: ``(v − μ)/√(std² + σ²)``; for a log prior ``ln(v/μ)/√((std/v)² + σ²)`` (the data's std
+        carried to the logarithm by the delta method). 0 where the data leave it free."""
+        if not (math.isfinite(v) and math.isfinite(std)):
+            return 0.0
+        if name in self.log:
+            if v <= 0:
+                return -math.inf
+            return math.log(v / self.mean[name]) / math.hypot(std / v, self.std[name])
+        return (v - self.mean[name]) / math.hypot(std, self.std[name])
+
     def table(self) -> dict:
         return {n: {"value": self.mean[n], ("log_std" if n in self.log else "std"): self.std[n],
                     "source": self.source.get(n, "")} for n in self.mean}
