@@ -425,11 +425,6 @@ class Loop:
             eq0 = self._eq(base_model)
         self.mask = holdout_mask(eq0.t_eval.size)
         self.full.mask = self.mask
-        if self.prior:
-            # a declared model's parameter with a prior starts at the prior's value (the MAP's
-            # natural start; a start value given explicitly wins)
-            pnames = {pp.name for pp in base_model.parameters}
-            self.start_values = {**{n: v for n, v in self.prior.mean.items() if n in pnames}, **self.start_values}
         p0 = self._p_from(base_model, self.start_values)
         # the acceleration-to-torque weighting and the residual scale, fixed from here on
         self.full.W = eq0.torque_weights(p0) if eq0.W is not None else None
@@ -462,6 +457,12 @@ class Loop:
                            eq0.cost(p0, self.scale, self.mask), rms_by_signal(r0, self.mask, eq0.signals),
                            rms_by_signal(r0, ~self.mask, eq0.signals), {}, self.mask)
         self.scr = self._screen_data(base_model, p0)
+        if self.prior:
+            # a declared model's parameter with a prior starts at the prior's value (the MAP's
+            # natural start; a start value given explicitly wins); the torque map and the residual scale
+            # above stay those of the declared values, whatever is declared
+            pnames = {pp.name for pp in base_model.parameters}
+            self.start_values = {**{n: v for n, v in self.prior.mean.items() if n in pnames}, **self.start_values}
         base = self._fit_stage(self.declared, self.start_values, free_names, [])
         # rescale on the fitted baseline's training residuals and refit once, so that the scale is
         # the model's, not the start values'

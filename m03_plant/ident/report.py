@@ -114,9 +114,13 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                      f"kappa = {summary['prior']['weight']:.3g}, the data-only baseline residual's "
                      "autocorrelation time in evaluated samples); never in the held-out error. Reported per "
                      "parameter: prior, posterior and their std, the data's own std, the prior's share "
-                     "1 - var_post/var_data and z = (posterior - prior)/prior std; "
-                     f"|z| > {prior_mod.CONFLICT_Z:g} flags prior_conflict (the data pull it against what was "
-                     "declared); a candidate whose own parameters conflict is never added.")
+                     "1 - var_post/var_data and z = (posterior - prior)/prior std; and the prior-data "
+                     "conflict test: the final fit refitted with that parameter's own prior dropped (the other "
+                     "declarations kept), z_data = (data-only value - prior)/sqrt(its std^2 + prior std^2) "
+                     "(on the logarithm for log_std; 0 where the data leave it free). "
+                     f"|z| or |z_data| > {prior_mod.CONFLICT_Z:g} flags prior_conflict (the data contradict what "
+                     "was declared); a candidate carrying a prior is also fitted with the data alone for its "
+                     "parameters, and when that fit pays on held-out data and conflicts it is never added.")
     if unexplained:
         notes.append("Not explained by the model and the library's effects: "
                      + (f"held-out residual not below {unc_mod.NULL_RATIO_MAX:g} x that of the model "
@@ -277,13 +281,20 @@ def markdown(rep: dict) -> str:
            for n, row in rep["final"]["parameters"].items() if row.get("prior")]
     if pri:
         L += ["## Declared priors (final model)", "",
-              "| parameter | prior | prior std | posterior | posterior std | data's own std | prior's share | z | source |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              "| parameter | prior | prior std | posterior | posterior std | data's own std | prior's share | z "
+              "| without its prior (± std) | z prior vs data | source |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
         for n, q, conflict in pri:
             ds = f"{q['data_std']:.3g}" if math.isfinite(q["data_std"]) else "inf"
             psd = f"{q['std']:.3g}" if "std" in q else f"×/÷ e^{q['log_std']:.3g}"
+            if "data_only" in q:
+                dsd = q["data_only_std"]
+                wo = f"{q['data_only']:.6g} ± {dsd:.3g}" if math.isfinite(dsd) else f"{q['data_only']:.6g} ± inf"
+                zd = f"{q['z_data']:+.2f}"
+            else:
+                wo, zd = "-", "-"
             L.append(f"| {n} | {q['value']:.6g} | {psd} | {q['posterior']:.6g} | {q['posterior_std']:.3g} | "
-                     f"{ds} | {q['share']:.2f} | {q['z']:+.2f}{' **conflict**' if conflict else ''} | "
+                     f"{ds} | {q['share']:.2f} | {q['z']:+.2f} | {wo} | {zd}{' **conflict**' if conflict else ''} | "
                      f"{q.get('source') or '-'} |")
         L.append("")
     L.append("Held-out RMS against the model that predicts nothing (no fitted parameter in it): "
