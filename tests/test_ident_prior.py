@@ -172,3 +172,62 @@ def test_a_candidate_contradicting_its_prior_is_never_added(tmp_path):
     assert loose["steps"][0]["effect"] == "torque_constant_saturation", loose["steps"]
     assert loose["final"]["parameters"][name]["value"] == pytest.approx(1.2, rel=0.2)
     assert loose["refused_prior_conflict"] == []
+
+
+def test_a_prior_that_outweighs_the_data_still_shows_its_conflict(tmp_path):
+    """The blind spot of a posterior check: a 1.2 N*m saturation declared 30 N*m within a factor
+    1.35 (log_std 0.3) holds the MAP at the declaration (tau_sat ~ 29.7, z ~ 0: no conflict
+    visible there). The prior-data check fits the candidate with the data alone for its level:
+    1.2 N*m, far from the declaration against both stds (z_data < -3), and that fit pays on
+    held-out data — so it is refused as a prior-data conflict, a note says so, and the fit is not
+    called explained."""
+    from ident_cases import run_case
+
+    eff = [("torque_constant_saturation", "joint1", {"tau_sat": 1.2})]
+    name = "joint1.torque_constant_saturation.tau_sat"
+    rep = run_case(tmp_path, "simple_pendulum", eff, prior={name: {"value": 30.0, "log_std": 0.3}})
+    assert ("torque_constant_saturation", "joint1") not in {(s["effect"], s["where"]) for s in rep["steps"]}
+    recs = [c for c in rep["candidates"] if c["effect"] == "torque_constant_saturation" and c.get("data_only")]
+    assert recs, rep["candidates"]
+    for c in recs:
+        d = c["data_only"]
+        assert d["parameters"][name] == pytest.approx(1.2, rel=0.1), d
+        assert d["z"][name] < -3 and d["pays"] and d["conflict"], d
+    # the MAP itself stays near the declaration: the posterior alone shows nothing
+    held = [c for c in recs if not c.get("screen", True)]
+    assert held and all(abs(c["prior_z"][name]) < 1 for c in held), held
+    assert "torque_constant_saturation@joint1" in rep["refused_prior_conflict"]
+    assert rep["unexplained"] is True
+    assert any("prior-data conflict" in n and "data alone" in n for n in rep["notes"]), rep["notes"]
+
+
+def test_a_wrong_inertia_declaration_the_data_see_is_flagged_on_it(real_data_dir, tmp_path):
+    """The shipped DFKI log (trajectory 05) with link 1's inertia declared half the authors' value
+    and tight (0.0267 +- 5 %). The data fix it within ~0.0033 kg*m2 (the shipped map gives 0.0531),
+    but the tight prior holds the posterior near the declaration (0.030, z ~ +2.5: the posterior
+    check does not flag the inertia). Refitted without its own prior (the other declarations
+    kept) it is near the authors' 0.0535, z_data > 3: flagged prior_conflict, not explained. The
+    right declaration (the shipped map) flags nothing. No search (max_steps 0): the declared fit only."""
+    import tomllib
+
+    import tomli_w
+
+    from test_ident_real import MAPS
+
+    doc = tomllib.loads((MAPS / "double_pendulum.toml").read_text())
+    log = real_data_dir / "dp_A0_20220815_sysid_trajectory_05.csv"
+    right = run("double_pendulum", log, MAPS / "double_pendulum.toml", figures=False, max_steps=0)
+    for n, row in right["final"]["parameters"].items():
+        if row.get("prior"):
+            assert abs(row["prior"]["z_data"]) < 3 and "prior_conflict" not in row["flags"], (n, row)
+    doc["fit"]["prior"]["link1_inertia_joint"] = {"value": 0.05347 / 2, "rel_std": 0.05}
+    mp = tmp_path / "half.toml"
+    mp.write_text(tomli_w.dumps(doc))
+    rep = run("double_pendulum", log, mp, figures=False, max_steps=0)
+    row = rep["final"]["parameters"]["link1_inertia_joint"]
+    q = row["prior"]
+    assert abs(q["z"]) < 3, q                           # the posterior check alone is blind here
+    assert q["data_only"] == pytest.approx(0.05347, rel=0.1), q
+    assert q["z_data"] > 3 and "prior_conflict" in row["flags"], q
+    assert rep["unexplained"] is True
+    assert "**conflict**" in _md(rep)
