@@ -29,6 +29,24 @@
   ``z = (posterior − prior)/prior std`` (``ln(posterior/prior)/log_std`` for a log prior). ``|z| > CONFLICT_Z`` flags ``prior_conflict``: the data
   pull the parameter hard against what was declared — a wrong declared value is shown, not
   hidden; a flagged fit is never called explained.
+* **Conflict: prior against data, not prior against posterior.** A prior tight enough to
+  outweigh the data holds the posterior at the declaration, so ``z`` alone cannot see a conflict
+  there (in a linear-Gaussian model ``z = z_data·σ/√(σ² + σ_d²)`` ≤ ``z_data``). The check is the
+  standard prior-data conflict test for a Gaussian model (the prior predictive of the data-only
+  estimate, Box 1980; Evans & Moshonov 2006): the parameter is refitted with **its own prior
+  dropped and every other declaration kept**, and ``z_data = (θ_data − μ)/√(σ_data² + σ²)``
+  (``ln(θ_data/μ)/√((σ_data/θ_data)² + σ²)`` for a log prior) — N(0, 1) when prior and data
+  agree; 0 where the data leave the parameter free (σ_data inf). Leave-one-out rather than all
+  priors dropped at once: a log that fixes only a ratio (a pendulum swinging freely fixes
+  m·g·c/J) leaves every parameter free when all are dropped, so no declaration could ever
+  conflict, while the mass declared makes the inertia's declaration testable. ``|z_data| >
+  CONFLICT_Z`` flags ``prior_conflict``. Where: each parameter with a prior of the **final fit**
+  (one refit per parameter, from the final fit and from the start values), and each **candidate**
+  carrying a prior — screened a second time with the data alone for its own parameters, and
+  refined so when it would be added or its data-only screening ranks among the round's refined
+  candidates; when that fit pays on held-out data (the loop's test) and ``|z_data| > CONFLICT_Z``
+  it is refused (``refused_prior_conflict``, a note) and the fit is not called explained. Not on
+  every fit of the search: the loop's time stays that of the MAP search plus these few fits.
 """
 from __future__ import annotations
 

@@ -56,8 +56,13 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
     # itself make a fit unexplained: at a noise floor (a small torque measured with the drive's
     # noise) the true model leaves a large ratio too; what is missing shows as structure
     refused = [f"{r['effect']}@{r['where']}" for r in summary.get("refused", [])]
+    # a refusal makes the fit unexplained when it is against the final model: in the loop's last
+    # round (the one that found nothing more to add); an earlier round's refusal was against a model
+    # that still lacked an effect added since, and the last round tested its best candidates again
+    last = len(summary["steps"]) + 1
+    refused_final = [f"{r['effect']}@{r['where']}" for r in summary.get("refused", []) if r.get("round") == last]
     unexplained = (any(d["structured"] for d in diag.values()) or bool(no_skill) or bool(flagged)
-                   or bool(refused))
+                   or bool(refused_final))
     effects_tested = sorted({c.effect for c in loop.candidates})
     notes = list(summary["notes"])
     notes += [
@@ -127,8 +132,8 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                         f"predicting nothing for {', '.join(no_skill)}; " if no_skill else "")
                      + ("parameters " + ", ".join(f"{n} ({', '.join(f)})" for n, f in flagged.items())
                         + "; " if flagged else "")
-                     + ("candidates that pay but contradict their declared priors: " + ", ".join(refused)
-                        + "; " if refused else "")
+                     + ("candidates that pay against the final model but contradict their declared priors: "
+                        + ", ".join(refused_final) + "; " if refused_final else "")
                      + ("structure remains in " + ", ".join(s for s, d in diag.items() if d["structured"])
                         + " (see diagnostics)" if any(d["structured"] for d in diag.values()) else ""))
     tested = []
@@ -179,6 +184,7 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                         for s, d in diag.items()},
         "unexplained": bool(unexplained),
         "refused_prior_conflict": refused,
+        "refused_prior_conflict_final": refused_final,
         "residual_to_measured_rms": ratio,
         "null_holdout_rms": null,
         "holdout_to_null_rms": null_ratio,
