@@ -13,9 +13,9 @@ from m03_plant.ident import run
 MAPS = files("m03_plant.ident") / "maps"
 
 
-def _run(real_data_dir, tmp_path, plant, log):
+def _run(real_data_dir, tmp_path, plant, log, map_name=None):
     out = tmp_path / "out"
-    rc = main(["--plant", plant, "--data", str(real_data_dir / log), "--columns", str(MAPS / f"{plant}.toml"),
+    rc = main(["--plant", plant, "--data", str(real_data_dir / log), "--columns", str(MAPS / f"{map_name or plant}.toml"),
                "--out", str(out), "-q"])
     assert rc == 0
     rep = json.loads((out / "report.json").read_text())
@@ -76,17 +76,28 @@ def _map_without_declared_friction(tmp_path):
     return out
 
 
-def test_double_pendulum_real_log(real_data_dir, tmp_path):
+@pytest.mark.parametrize("map_name", ["double_pendulum", "double_pendulum_cad"])
+def test_double_pendulum_real_log(real_data_dir, tmp_path, map_name):
     """The shipped map declares what the rig's documentation states (geometry priors, the
     authors' Coulomb friction with priors): the fit agrees with their table and is as good as
-    their model; the loop adds nothing but friction and no prior is contradicted."""
-    rep, md = _run(real_data_dir, tmp_path, "double_pendulum", "dp_A0_20220815_sysid_trajectory_05.csv")
+    their model; the loop adds nothing but friction and no prior is contradicted — tested
+    against the data, too (z_data). The same with the CAD-like map (inertias: point masses at the
+    documented COMs, 0.0503 / 0.0204 kg*m2 +-40 %, not the authors' 0.0535 / 0.0239): the data,
+    not the prior's centre, bring the inertias within 15 % of the authors' table."""
+    rep, md = _run(real_data_dir, tmp_path, "double_pendulum", "dp_A0_20220815_sysid_trajectory_05.csv", map_name)
     assert {s["effect"] for s in rep["steps"]} <= FRICTION, rep["steps"]
     assert "## Declared priors (final model)" in md
     for n, row in rep["final"]["parameters"].items():
         if row.get("prior"):
             assert "prior_conflict" not in row["flags"] and 0.0 <= row["prior"]["share"] <= 1.0, (n, row)
+            assert abs(row["prior"]["z_data"]) < 3, (n, row)
+    assert "| z prior vs data |" in md
     rows = {r["name"]: r for r in rep["reference"]["parameters"]}
+    if map_name == "double_pendulum_cad":
+        # the CAD centre is 6 % (I1) and 15 % (I2) below the authors' table: the fit moves off it
+        prior = rep["final"]["parameters"]["link2_inertia_joint"]["prior"]
+        assert prior["value"] == pytest.approx(0.02041, rel=1e-3)
+        assert rows["I2"]["ours"] > 1.1 * prior["value"], rows["I2"]
     for name in ("I1", "m1*r1", "I2", "m2*r2", "cf1", "cf2"):
         assert abs(rows[name]["ours"] / rows[name]["published"] - 1) < 0.15, rows[name]
     for sig, ours in rep["final"]["holdout_rms"].items():        # as good as their model
@@ -146,19 +157,22 @@ def _with_offset(log, tmp_path, offset):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("map_name", ["double_pendulum", "double_pendulum_cad"])
 @pytest.mark.parametrize("log", _dfki_logs() or [None], ids=lambda p: p.stem if p else "absent")
-def test_more_real_double_pendulum_logs(log, tmp_path):
+def test_more_real_double_pendulum_logs(log, tmp_path, map_name):
     """Every log of the rig through the shipped map (the documented model declared: geometry and
     friction priors). As recorded: nothing but friction or a torque offset is added, no prior is
     contradicted, and the final held-out error is as good as the authors' own model on the same
     blocks (within 5 % averaged over the joints, 12 % at each). With a constant 0.16 N*m added
     to joint 2's reported torque (an offset the declared model lacks): torque_offset@joint2 is
     added, and its tau0 moves by -0.16 N*m from the log's own (0 where none is added;
-    trajectory_02 has one of +0.063 N*m) within 0.05 N*m or three of its reported std.
+    trajectory_02 has one of +0.063 N*m) within 0.05 N*m or three of its reported std. Both
+    maps: the documented model and the CAD-like inertias (double_pendulum_cad.toml).
     README, real logs: the numbers."""
     if log is None:
         pytest.skip("M03_DFKI_DP_SYSID not set (see the comment above)")
-    rep = run("double_pendulum", log, MAPS / "double_pendulum.toml", figures=False)
+    mp = MAPS / f"{map_name}.toml"
+    rep = run("double_pendulum", log, mp, figures=False)
     added = {s["effect"] for s in rep["steps"]}
     assert added <= FRICTION | {"torque_offset"}, rep["steps"]
     assert not any("prior_conflict" in f for f in rep["final"]["parameter_flags"].values()), \
@@ -167,13 +181,17 @@ def test_more_real_double_pendulum_logs(log, tmp_path):
               for sig, ours in rep["final"]["holdout_rms"].items()}
     assert max(ratios.values()) <= 1.12 and sum(ratios.values()) / len(ratios) <= 1.05, ratios
     own = rep["final"]["parameters"].get("joint2.torque_offset.tau0", {}).get("value", 0.0)
-    off = run("double_pendulum", _with_offset(log, tmp_path, 0.16), MAPS / "double_pendulum.toml", figures=False)
+    off = run("double_pendulum", _with_offset(log, tmp_path, 0.16), mp, figures=False)
     steps = {(s["effect"], s["where"]) for s in off["steps"]}
     assert ("torque_offset", "joint2") in steps, off["steps"]
     found = off["final"]["parameters"]["joint2.torque_offset.tau0"]
     # within 0.05 N*m, or three of the fit's own standard deviations where it reports more
     tol = max(0.05, 3 * found.get("std", 0.0))
     assert found["value"] - own == pytest.approx(-0.16, abs=tol), (found, own)
+    # a saturation standing in for the offset may be refused in round 1 (a prior-data conflict:
+    # ~0.2-0.35 N*m against the declared 32 N*m), never against the final model
+    assert off["refused_prior_conflict_final"] == [], off["refused_prior_conflict"]
+    assert not any("prior_conflict" in f for f in off["final"]["parameter_flags"].values())
 
 
 @pytest.mark.slow
