@@ -39,6 +39,13 @@ Choices (all repeated in the report):
   lacks more than a few; a cap only bounds the run time of pathological data) caps the effects
   added: when the cap ends the loop, the last round still had a paying effect and whether more
   would pay was not tested — ``stopped`` says ``"max_steps"`` and a note says so.
+* **Declared priors** (``prior.py``) — a candidate whose fitted parameters contradict their
+  declared prior is never added: by the posterior's z, and by the prior-data test (a candidate
+  carrying a prior is screened a second time with the data alone for its own parameters and,
+  when it would be added or that screening ranks among the refined, refitted so; when that fit
+  pays and ``|z_data| > CONFLICT_Z`` it is refused). Refusals are reported (``refused``); the
+  last round's make the fit unexplained. The final fit's prior parameters are each refitted
+  without their own prior (``_final_prior_check``).
 * **Nesting** — an effect that generalises one already added at the same place (Stribeck over
   Coulomb friction) is tried as a replacement of it, not on top.
 * **Starts** — each candidate is fitted from the current parameters with the effect's parameters
