@@ -56,8 +56,13 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
     # itself make a fit unexplained: at a noise floor (a small torque measured with the drive's
     # noise) the true model leaves a large ratio too; what is missing shows as structure
     refused = [f"{r['effect']}@{r['where']}" for r in summary.get("refused", [])]
+    # a refusal makes the fit unexplained when it is against the final model: in the loop's last
+    # round (the one that found nothing more to add); an earlier round's refusal was against a model
+    # that still lacked an effect added since, and the last round tested its best candidates again
+    last = len(summary["steps"]) + 1
+    refused_final = [f"{r['effect']}@{r['where']}" for r in summary.get("refused", []) if r.get("round") == last]
     unexplained = (any(d["structured"] for d in diag.values()) or bool(no_skill) or bool(flagged)
-                   or bool(refused))
+                   or bool(refused_final))
     effects_tested = sorted({c.effect for c in loop.candidates})
     notes = list(summary["notes"])
     notes += [
@@ -114,17 +119,21 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                      f"kappa = {summary['prior']['weight']:.3g}, the data-only baseline residual's "
                      "autocorrelation time in evaluated samples); never in the held-out error. Reported per "
                      "parameter: prior, posterior and their std, the data's own std, the prior's share "
-                     "1 - var_post/var_data and z = (posterior - prior)/prior std; "
-                     f"|z| > {prior_mod.CONFLICT_Z:g} flags prior_conflict (the data pull it against what was "
-                     "declared); a candidate whose own parameters conflict is never added.")
+                     "1 - var_post/var_data and z = (posterior - prior)/prior std; and the prior-data "
+                     "conflict test: the final fit refitted with that parameter's own prior dropped (the other "
+                     "declarations kept), z_data = (data-only value - prior)/sqrt(its std^2 + prior std^2) "
+                     "(on the logarithm for log_std; 0 where the data leave it free). "
+                     f"|z| or |z_data| > {prior_mod.CONFLICT_Z:g} flags prior_conflict (the data contradict what "
+                     "was declared); a candidate carrying a prior is also fitted with the data alone for its "
+                     "parameters, and when that fit pays on held-out data and conflicts it is never added.")
     if unexplained:
         notes.append("Not explained by the model and the library's effects: "
                      + (f"held-out residual not below {unc_mod.NULL_RATIO_MAX:g} x that of the model "
                         f"predicting nothing for {', '.join(no_skill)}; " if no_skill else "")
                      + ("parameters " + ", ".join(f"{n} ({', '.join(f)})" for n, f in flagged.items())
                         + "; " if flagged else "")
-                     + ("candidates that pay but contradict their declared priors: " + ", ".join(refused)
-                        + "; " if refused else "")
+                     + ("candidates that pay against the final model but contradict their declared priors: "
+                        + ", ".join(refused_final) + "; " if refused_final else "")
                      + ("structure remains in " + ", ".join(s for s, d in diag.items() if d["structured"])
                         + " (see diagnostics)" if any(d["structured"] for d in diag.values()) else ""))
     tested = []
@@ -175,6 +184,7 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                         for s, d in diag.items()},
         "unexplained": bool(unexplained),
         "refused_prior_conflict": refused,
+        "refused_prior_conflict_final": refused_final,
         "residual_to_measured_rms": ratio,
         "null_holdout_rms": null,
         "holdout_to_null_rms": null_ratio,
@@ -277,13 +287,20 @@ def markdown(rep: dict) -> str:
            for n, row in rep["final"]["parameters"].items() if row.get("prior")]
     if pri:
         L += ["## Declared priors (final model)", "",
-              "| parameter | prior | prior std | posterior | posterior std | data's own std | prior's share | z | source |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              "| parameter | prior | prior std | posterior | posterior std | data's own std | prior's share | z "
+              "| without its prior (± std) | z prior vs data | source |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
         for n, q, conflict in pri:
             ds = f"{q['data_std']:.3g}" if math.isfinite(q["data_std"]) else "inf"
             psd = f"{q['std']:.3g}" if "std" in q else f"×/÷ e^{q['log_std']:.3g}"
+            if "data_only" in q:
+                dsd = q["data_only_std"]
+                wo = f"{q['data_only']:.6g} ± {dsd:.3g}" if math.isfinite(dsd) else f"{q['data_only']:.6g} ± inf"
+                zd = f"{q['z_data']:+.2f}"
+            else:
+                wo, zd = "-", "-"
             L.append(f"| {n} | {q['value']:.6g} | {psd} | {q['posterior']:.6g} | {q['posterior_std']:.3g} | "
-                     f"{ds} | {q['share']:.2f} | {q['z']:+.2f}{' **conflict**' if conflict else ''} | "
+                     f"{ds} | {q['share']:.2f} | {q['z']:+.2f} | {wo} | {zd}{' **conflict**' if conflict else ''} | "
                      f"{q.get('source') or '-'} |")
         L.append("")
     L.append("Held-out RMS against the model that predicts nothing (no fitted parameter in it): "
