@@ -626,8 +626,11 @@ class CoSimulation:
         self.participants: dict[str, dict] = {}
         self.fault_log: list[dict] = []   # the scheduled faults as they happened (bus time)
         self._proc = None
+        self._stats_at_end = None    # bus statistics taken when the bus had to close early
         proc = None
         ctrl_out = None
+        loop_left = False            # the loop ended by itself (not by an exception)
+        handlers = _interrupt_on_signals()
         try:
             self._build(sock_dir)
             self._motor_ids = {p.binding.can_id for p in self.motors}
@@ -678,6 +681,7 @@ class CoSimulation:
             gc.freeze()
             try:
                 self._loop(proc, t_wall0)
+                loop_left = True
             finally:
                 gc.unfreeze()
             self.loop_cpu = time.process_time() - (self.cpu_joined or cpu0)
@@ -685,23 +689,36 @@ class CoSimulation:
             self._end(str(exc), early=True)
         except RuntimeError as exc:      # e.g. a bus server already runs on the channel
             self._end(f"could not start: {exc}", early=True)
-        except KeyboardInterrupt:
-            self._end("interrupted (SIGINT)", early=True)
+        except KeyboardInterrupt as exc:   # SIGINT, or SIGTERM / SIGHUP (_interrupt_on_signals)
+            self._end(f"interrupted ({getattr(exc, 'signal_name', 'SIGINT')})", early=True)
         except Exception as exc:   # noqa: BLE001 - a failed run still writes what it has
             log.exception("co-simulation failed")
             self._end(f"master failed: {type(exc).__name__}: {exc}", early=True)
         finally:
-            wall = time.monotonic() - t_wall0
-            if self.loop_wall is None:   # the loop never ran (or failed): the whole attempt
-                self.loop_wall = wall
-            if proc is not None:
-                self.participants["controller"].update(_stop_process(
-                    proc, self.opt.controller_exit_timeout, children_cpu0))
-            if ctrl_out is not None:
-                ctrl_out.close()
-            summary = self._finish(out, wall)
-            if own_dir:
-                shutil.rmtree(sock_dir, ignore_errors=True)
+            # from here on a further SIGINT/SIGTERM/SIGHUP must not cut the run folder short
+            _defer_signals(handlers)
+            try:
+                wall = time.monotonic() - t_wall0
+                if self.loop_wall is None:   # the loop never ran (or failed): the whole attempt
+                    self.loop_wall = wall
+                if proc is not None:
+                    timeout = self.opt.controller_exit_timeout
+                    if not loop_left and proc.poll() is None and hasattr(self, "server"):
+                        # nobody serves the bus any more, so the controller cannot finish on
+                        # its own: its connection is closed (a wait it is in returns) and it
+                        # gets a moment to exit before SIGTERM
+                        self._stats_at_end = self.server.snapshot()
+                        self.server.close()   # (once: it closes file descriptors)
+                        timeout = 2.0
+                    self.participants["controller"].update(_stop_process(
+                        proc, timeout, children_cpu0))
+                if ctrl_out is not None:
+                    ctrl_out.close()
+                summary = self._finish(out, wall)
+                if own_dir:
+                    shutil.rmtree(sock_dir, ignore_errors=True)
+            finally:
+                _restore_signals(handlers)
         return summary
 
     def _loop(self, proc, t_wall0: float) -> None:
@@ -788,7 +805,7 @@ class CoSimulation:
             files["can_log"] = _write_can_log(out, self.config.channel)
         stats = None
         if hasattr(self, "server"):
-            stats = self.server.snapshot()
+            stats = getattr(self, "_stats_at_end", None) or self.server.snapshot()
             (out / "bus_stats.json").write_text(json.dumps(stats, indent=1, allow_nan=True))
             files["bus_stats"] = "bus_stats.json"
             for entry in self.nodes:
@@ -796,7 +813,8 @@ class CoSimulation:
                 st = (node.stats.as_dict() if isinstance(node, AkNode) else
                       {"frames_sent": node.frames_sent, "send_errors": node.send_errors})
                 self.participants.setdefault("nodes", {})[entry["member"].name] = st
-            self.server.close()
+            if getattr(self, "_stats_at_end", None) is None:
+                self.server.close()
         if hasattr(self, "fmu"):
             self.participants["fmu"] = {"file": str(self.fmu_path), "status":
                                         "failed" if self.end_reason and "FMU" in
@@ -992,6 +1010,53 @@ def _tracking(out: Path, motors) -> dict:
     return res
 
 
+class _Interrupted(KeyboardInterrupt):
+    """SIGTERM or SIGHUP to the master: the run ends as on Ctrl-C (its folder written)."""
+
+    def __init__(self, signal_name: str):
+        super().__init__(signal_name)
+        self.signal_name = signal_name
+
+
+_END_SIGNALS = ("SIGINT", "SIGTERM", "SIGHUP")
+
+
+def _interrupt_on_signals() -> dict | None:
+    """While a run loops, SIGTERM and SIGHUP (``timeout``, a CI job cancelled, a closed
+    terminal) end it as SIGINT does: the run folder is still written. Only in the main thread
+    (Python lets only it set handlers); the previous handlers are returned for
+    ``_restore_signals``."""
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    def raise_interrupt(signum, _frame):
+        raise _Interrupted(signal.Signals(signum).name)
+    previous = {}
+    for name in _END_SIGNALS[1:]:
+        previous[name] = signal.signal(getattr(signal, name), raise_interrupt)
+    previous["SIGINT"] = signal.getsignal(signal.SIGINT)
+    return previous
+
+
+def _defer_signals(handlers: dict | None) -> None:
+    """While the run folder is written: a further SIGINT/SIGTERM/SIGHUP only says so (SIGKILL
+    still abandons it)."""
+    if handlers is None:
+        return
+    def note(signum, _frame):
+        print(f"m03 cosim: {signal.Signals(signum).name}: still writing the run folder (it keeps "
+              f"what was recorded; SIGKILL abandons it)", file=sys.stderr, flush=True)
+    for name in _END_SIGNALS:
+        signal.signal(getattr(signal, name), note)
+
+
+def _restore_signals(handlers: dict | None) -> None:
+    if handlers is None:
+        return
+    for name, handler in handlers.items():
+        signal.signal(getattr(signal, name), handler if handler is not None else signal.SIG_DFL)
+
+
 def _children_cpu() -> float:
     """CPU seconds (user + system) of this process's children reaped so far."""
     import resource
@@ -1146,7 +1211,10 @@ def main(argv: list[str] | None = None) -> int:
     except CosimError as exc:
         print(f"m03 cosim: {exc}", file=sys.stderr)
         return 2
-    print(_summary_text(summary, out))
+    try:
+        print(_summary_text(summary, out))
+    except KeyboardInterrupt:   # a late Ctrl-C: the run folder is written already
+        pass
     return 0 if not summary["ended_early"] else 1
 
 
@@ -1155,12 +1223,14 @@ def _summary_text(s: dict, out: Path) -> str:
     lines = [f"m03 cosim: {s['status']}" + (f" ({s['reason']})" if s.get("reason") else ""),
              f"  simulated {s['simulated_time_s']:.3f} s in {s['wall_time_s']:.2f} s wall "
              f"({s['real_time_factor'] or 0:.2f}x real time, {s['clock']})",
-             f"  {s['frames']} frames, bus load {100 * (s.get('bus_load') or 0):.1f} %, "
-             f"command->reply p50 {1e6 * (lat.get('p50') or 0):.0f} us, "
-             f"p99 {1e6 * (lat.get('p99') or 0):.0f} us"]
+             f"  {s['frames']} frames, bus load {100 * (s.get('bus_load') or 0):.1f} %, " +
+             (f"command->reply p50 {1e6 * lat['p50']:.0f} us, p99 {1e6 * lat['p99']:.0f} us"
+              if lat.get("n") else "no motor replied to a command (wrong CAN IDs?)")]
     for name, t in (s.get("tracking") or {}).items():
         if t.get("samples"):
             lines.append(f"  {name}: tracking rms {t['rms_rad']:.2e} rad, max {t['max_abs_rad']:.2e}")
+        else:
+            lines.append(f"  {name}: never enabled with kp > 0 (no tracking samples)")
     for name, p in (s.get("participants") or {}).items():
         if isinstance(p, dict) and "exit" in p:
             lines.append(f"  {name}: {p['exit']}")

@@ -1,0 +1,28 @@
+"""The summary lines `m03 cosim` prints for a run in which no motor ever answered — the usual
+newcomer's mistake of a controller commanding another CAN ID than the wiring's — say so instead
+of "command->reply p50 nan us" and a silent motor list."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from can_emulator.cosim import CoSimulation, RunOptions, _summary_text
+from can_emulator.wiring import load_wiring
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_a_run_without_replies_says_so(fmu_files, tmp_path):
+    fmu = fmu_files["joint_bench_fmi3"]
+    bound = load_wiring(ROOT / "can_emulator" / "wirings" / "joint_bench.toml").bind(fmu_path=fmu)
+    out = tmp_path / "run"
+    ctrl = [sys.executable, str(ROOT / "tests" / "foreign_fmu" / "hold_angle.py"), "--channel",
+            bound.bus.get("channel") or "m03", "--duration", "0.1", "--log",
+            str(out / "controller.csv"), "--id", "9"]          # the wiring's motor is ID 1
+    summary = CoSimulation(bound, fmu, RunOptions(out=out, duration=0.1, controller=ctrl,
+                                                  progress=False, figures=False)).run()
+    assert summary["latency_command_to_reply_s"]["n"] == 0
+    text = _summary_text(summary, out)
+    assert "nan" not in text, text
+    assert "no motor replied to a command" in text, text
+    assert "knee: never enabled with kp > 0" in text, text
