@@ -199,3 +199,43 @@ def test_relative_links_resolve(page: Path):
               if "://" not in m["target"] and not m["target"].startswith("mailto:")
               and not (page.parent / m["target"]).exists()]
     assert not broken, f"{page.relative_to(ROOT)}: broken links {broken}"
+
+
+# -- option names in prose and blocks ------------------------------------------------------------
+M03_OPTION = re.compile(r"(?<![\w-])(--[a-z][a-z0-9-]*)")
+
+
+def _m03_help_options(command: list[str]) -> set[str]:
+    out = subprocess.run([sys.executable, "-m", "m03_plant.cli", *command, "--help"],
+                         capture_output=True, text=True, cwd=ROOT).stdout
+    return set(M03_OPTION.findall(out))
+
+
+def test_every_m03_option_the_docs_name_exists():
+    """Each ``--option`` written after ``m03 <command>`` on a line of the docs (code blocks,
+    inline code, synopses; ``\\`` continuations joined) is an option of that command's
+    ``--help``: a renamed or removed option cannot stay in a page no block runs. What follows
+    ``--controller`` or `` -- `` is another program's command line."""
+    from importlib.metadata import entry_points
+    names = sorted((ep.name for ep in entry_points(group="m03.commands")), key=len, reverse=True)
+    usage = re.compile(r"\bm03 (" + "|".join(map(re.escape, names)) + r")\b([^`|;&\n]*)")
+    helps: dict[tuple[str, ...], set[str]] = {}
+    wrong = []
+    for page in PAGES:
+        text = re.sub(r"\\\n\s*", " ", page.read_text(encoding="utf-8"))
+        for line in text.splitlines():
+            for m in usage.finditer(line):
+                command, rest = [m[1]], m[2]
+                sub = re.match(r"\s*(check|list)\b", rest) if m[1] == "wiring" else None
+                if sub:
+                    command.append(sub[1])
+                rest = re.split(r" -- |--controller\b", rest)[0]
+                for option in M03_OPTION.findall(rest):
+                    key = tuple(command)
+                    if key not in helps:
+                        helps[key] = _m03_help_options(command)
+                    if option not in helps[key]:
+                        wrong.append(f"{page.relative_to(ROOT)}: m03 {' '.join(command)} "
+                                     f"{option}: not in its --help ({line.strip()[:100]})")
+    assert helps, "no m03 command line found in the docs"
+    assert not wrong, "\n".join(wrong)
