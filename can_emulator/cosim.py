@@ -655,6 +655,11 @@ class CoSimulation:
                 elif group["nodes"][0] is entry["node"]:
                     self.model.call_at(0, group["due"])
             self.server.begin()
+            if self.opt.external:    # (only now: the socket listens, a driver can bind)
+                print(f"m03 cosim: waiting for a controller: can.Bus(interface='can_emulator', "
+                      f"channel='{self.config.channel}') with M03_CAN_DIR={sock_dir}" +
+                      (" (realtime: the bus clock and the FMU run from now on)"
+                       if self.opt.clock == "realtime" else ""), file=sys.stderr, flush=True)
             if self.opt.controller:
                 ctrl_out = open(out / "controller.out", "w")
                 env = dict(os.environ, **self.opt.controller_env, M03_CAN_DIR=sock_dir,
@@ -698,6 +703,9 @@ class CoSimulation:
             # from here on a further SIGINT/SIGTERM/SIGHUP must not cut the run folder short
             _defer_signals(handlers)
             try:
+                if self.opt.external and self.t_joined is None and hasattr(self, "server"):
+                    # (realtime runs the plant whether or not a driver came)
+                    self._end("no controller joined the bus (--external)", early=True)
                 wall = time.monotonic() - t_wall0
                 if self.loop_wall is None:   # the loop never ran (or failed): the whole attempt
                     self.loop_wall = wall
@@ -755,6 +763,9 @@ class CoSimulation:
                 break
             if self.all_left:
                 break
+            if self.steps_done and self.opt.external and not any(
+                    not m.local for m in self.model.by_id.values()):
+                break        # the driver left before the end (else lockstep time runs on)
             if self.steps_done and not self.opt.external and (proc is None
                                                               or proc.poll() is not None):
                 break
@@ -1202,11 +1213,6 @@ def main(argv: list[str] | None = None) -> int:
                       record_every=args.record_every, faults=faults)
     try:
         sim = CoSimulation(bound, fmu, opts)
-        if args.external:
-            where = bp.socket_dir(args.socket_dir)
-            print(f"m03 cosim: waiting for a controller: can.Bus(interface='can_emulator', "
-                  f"channel='{sim.config.channel}') with M03_CAN_DIR={where}",
-                  file=sys.stderr, flush=True)
         summary = sim.run()
     except CosimError as exc:
         print(f"m03 cosim: {exc}", file=sys.stderr)
