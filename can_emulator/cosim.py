@@ -697,8 +697,13 @@ class CoSimulation:
         except KeyboardInterrupt as exc:   # SIGINT, or SIGTERM / SIGHUP (_interrupt_on_signals)
             self._end(f"interrupted ({getattr(exc, 'signal_name', 'SIGINT')})", early=True)
         except Exception as exc:   # noqa: BLE001 - a failed run still writes what it has
-            log.exception("co-simulation failed")
-            self._end(f"master failed: {type(exc).__name__}: {exc}", early=True)
+            bad = self._non_finite_outputs()
+            if bad:   # the FMU's doing (a NaN no node can encode), not the master's: no traceback
+                self._end(f"the FMU's output(s) {bad} at t = {self.k * self.h:.6f} s "
+                          f"({type(exc).__name__}: {exc})", early=True)
+            else:
+                log.exception("co-simulation failed")
+                self._end(f"master failed: {type(exc).__name__}: {exc}", early=True)
         finally:
             # from here on a further SIGINT/SIGTERM/SIGHUP must not cut the run folder short
             _defer_signals(handlers)
@@ -728,6 +733,16 @@ class CoSimulation:
             finally:
                 _restore_signals(handlers)
         return summary
+
+    def _non_finite_outputs(self) -> str:
+        """The FMU outputs that are NaN or infinite now, named ('' when none, or before the FMU
+        ran)."""
+        y = getattr(self, "y", None)
+        if y is None or not hasattr(self, "out_names"):
+            return ""
+        bad = [f"{self.out_names[i]} = {float(y[i])!r}" for i in np.flatnonzero(~np.isfinite(y))]
+        return (", ".join(bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "") +
+                " not finite") if bad else ""
 
     def _loop(self, proc, t_wall0: float) -> None:
         bar = _progress(self.opt.progress, self.opt.duration)
