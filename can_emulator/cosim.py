@@ -1057,10 +1057,10 @@ def _interrupt_on_signals() -> dict | None:
         return None
     def raise_interrupt(signum, _frame):
         raise _Interrupted(signal.Signals(signum).name)
-    previous = {}
+    previous = {name: signal.getsignal(getattr(signal, name)) for name in _END_SIGNALS}
     for name in _END_SIGNALS[1:]:
-        previous[name] = signal.signal(getattr(signal, name), raise_interrupt)
-    previous["SIGINT"] = signal.getsignal(signal.SIGINT)
+        if previous[name] == signal.SIG_DFL:   # (an ignored one stays ignored: nohup)
+            signal.signal(getattr(signal, name), raise_interrupt)
     return previous
 
 
@@ -1073,7 +1073,8 @@ def _defer_signals(handlers: dict | None) -> None:
         print(f"m03 cosim: {signal.Signals(signum).name}: still writing the run folder (it keeps "
               f"what was recorded; SIGKILL abandons it)", file=sys.stderr, flush=True)
     for name in _END_SIGNALS:
-        signal.signal(getattr(signal, name), note)
+        if handlers[name] != signal.SIG_IGN:
+            signal.signal(getattr(signal, name), note)
 
 
 def _restore_signals(handlers: dict | None) -> None:

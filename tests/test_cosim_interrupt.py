@@ -23,14 +23,14 @@ ROOT = Path(__file__).resolve().parents[1]
 WIRING = ROOT / "can_emulator" / "wirings" / "joint_bench.toml"
 
 
-def _start(fmu: Path, out: Path) -> subprocess.Popen:
+def _start(fmu: Path, out: Path, hup=signal.SIG_DFL) -> subprocess.Popen:
     cmd = [str(Path(sys.executable).parent / "m03"), "cosim", "--wiring", str(WIRING), "--fmu",
            str(fmu), "--duration", "600", "--out", str(out), "--no-progress", "--no-figures"]
     # default dispositions: a background job of a shell would otherwise ignore SIGINT
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, preexec_fn=lambda: (
                                 signal.signal(signal.SIGINT, signal.SIG_DFL),
-                                signal.signal(signal.SIGHUP, signal.SIG_DFL)))
+                                signal.signal(signal.SIGHUP, hup)))
 
 
 def _wait_running(proc: subprocess.Popen, out: Path) -> None:
@@ -44,8 +44,9 @@ def _wait_running(proc: subprocess.Popen, out: Path) -> None:
     pytest.fail("the run never recorded a signals row")
 
 
-def _interrupted(fmu: Path, out: Path, signals: list[signal.Signals]) -> tuple[int, str, dict]:
-    proc = _start(fmu, out)
+def _interrupted(fmu: Path, out: Path, signals: list[signal.Signals],
+                 hup=signal.SIG_DFL) -> tuple[int, str, dict]:
+    proc = _start(fmu, out, hup)
     try:
         _wait_running(proc, out)
         for sig in signals:                    # (a second one while the folder is written)
@@ -102,3 +103,12 @@ def test_the_python_api_leaves_the_callers_handlers_as_they_were(fmu_files, tmp_
                                       figures=False)).run()
     assert summary["status"] == "ok", summary["reason"]
     assert {s: signal.getsignal(s) for s in before} == before
+
+
+def test_an_ignored_sighup_stays_ignored(fmu_files, tmp_path):
+    """`nohup m03 cosim ...`: SIGHUP ignored by the caller is not turned into an interrupt."""
+    out = tmp_path / "run"
+    code, stderr, summary = _interrupted(fmu_files["joint_bench_fmi3"], out,
+                                         [signal.SIGHUP, signal.SIGTERM], hup=signal.SIG_IGN)
+    assert code == 1, stderr
+    _folder_complete(out, summary, "interrupted (SIGTERM)")
