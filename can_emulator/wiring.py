@@ -620,8 +620,9 @@ class _Parser:
                     raise self.err(where, "a table needs value = ...")
                 unit = self.text(v, "unit", where)
                 v = v["value"]
-            if not isinstance(v, (bool, int, float, str)) or (
-                    isinstance(v, float) and not math.isfinite(v)):
+            if isinstance(v, float) and not math.isfinite(v):
+                raise self.err(where, f"must be a finite number, got {v!r}")
+            if not isinstance(v, (bool, int, float, str)):
                 raise self.err(where, f"must be a number, boolean or string, got {v!r}")
             if unit is not None and (isinstance(v, (bool, str))):
                 raise self.err(where, "a unit needs a numeric value")

@@ -363,6 +363,9 @@ def test_start_schema(tmp_path):
     assert "fmu.start.arm.units: unknown key; did you mean 'unit'?" in msg
     msg = load_error(tmp_path, fmu_head() + '[fmu.start]\narm = [1, 2]\n')
     assert "fmu.start.arm: must be a number, boolean or string" in msg
+    for text in ("nan", "inf", "{ value = -inf, unit = \"m\" }"):   # a number, not finite
+        msg = load_error(tmp_path, fmu_head() + f'[fmu.start]\narm = {text}\n')
+        assert "fmu.start.arm: must be a finite number, got" in msg, msg
 
 
 def test_fmu_path_missing_file(tmp_path):
