@@ -361,7 +361,8 @@ class BusServer(BusModel):
             m.recv_own = bool(hello.get("receive_own_messages", False))
             m.acceptance.set([tuple(p) for p in hello.get("filters", [[0, 0]])],
                              int(hello.get("err_mask", 0x1FFFFFFF)))
-            qlen = int(hello.get("tx_queue_len") or self.config.tx_queue_len)
+            qlen = hello.get("tx_queue_len")     # absent or null: the server's default
+            qlen = self.config.tx_queue_len if qlen is None else int(qlen)
             if not 1 <= qlen <= MAX_TX_QUEUE_LEN:
                 raise ValueError(f"tx_queue_len {qlen}: 1..{MAX_TX_QUEUE_LEN}")
             m.tx_queue_len = qlen

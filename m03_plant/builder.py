@@ -211,8 +211,8 @@ class PlantBuilder:
                 ("kd", "N*m*s/rad", 0.0, rng["kd"], "velocity gain"),
                 ("tau_ff", "N*m", *sym(rng["t"]), "feed-forward torque"),
                 ("enable", "1", 0.0, 1.0,
-                 "enable: on (the motor drives) when enable > 0.5, off (zero torque) otherwise; a "
-                 "Float64 in the FMU, send 0 or 1"))
+                 "enable: on (the motor drives) when enable > 0.5, off (zero torque) otherwise; "
+                 "an FMI Boolean in the FMU (true 1, false 0)"))
         where = f" ({protocol}_mit_* parameters)" if protocol is not None else ""
         u = {k: self.input(f"{motor}.{k}", unit, f"{describe} MIT {text}"
                            + (f", range [{lo:g}, {hi:g}] of the motor's MIT protocol{where}"

@@ -98,6 +98,19 @@ def test_malformed_datagrams_are_counted_and_named():
     assert stats["dropped"] == {"invalid_frame": 4, "malformed": 4}
 
 
+def test_hello_with_tx_queue_len_zero_is_refused_not_defaulted():
+    # 0 is no queue length a member can have: refused naming it (it once became the default)
+    with bus_server() as srv:
+        raw = RawClient(srv)
+        h = {"version": bp.PROTOCOL_VERSION, "name": "raw", "pid": 0, "tx_queue_len": 0}
+        raw.sock.send(bp.pack_json(bp.HELLO, h))
+        assert "tx_queue_len 0" in raw.expect(bp.NOTICE)["error"]
+        raw.close()
+        ok = RawClient(srv)                  # absent: the server's own default
+        assert ok.hello() is not None
+        ok.close()
+
+
 def test_flood_from_one_member_is_bounded_and_counted():
     # A raw member ignores its queue bound and floods 1000 frames (lockstep: time stands still
     # while it floods, so exactly tx_queue_len are accepted), then waits forever. Time starts

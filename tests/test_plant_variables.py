@@ -61,7 +61,7 @@ def _ak80_protocol_ranges(shared_dir) -> dict[str, tuple[float, float]]:
 def test_mit_inputs_carry_the_protocol_ranges(name):
     """Every MIT input has the AK80-9 protocol's range (hip motors: the same protocol, tau_ff up
     to their own 83 N*m peak of Table 1); the descriptions say where the range comes from and
-    that enable is on above 0.5."""
+    that enable is on above 0.5 and an FMI Boolean in the FMU."""
     from conftest import need_shared, shared_dir
     ranges = _ak80_protocol_ranges(need_shared(shared_dir(), "shared folder (docs/ak_series_can.md)"))
     plant = build(name)
@@ -75,6 +75,7 @@ def test_mit_inputs_carry_the_protocol_ranges(name):
             assert (v.min, v.max) == (lo, hi), (v.name, v.min, v.max)
             assert lo <= v.start <= hi
             if k == "enable":
-                assert "> 0.5" in v.description and "0 or 1" in v.description, v.description
+                # (the model takes a number; the FMU exposes it as an FMI Boolean)
+                assert "> 0.5" in v.description and "FMI Boolean" in v.description, v.description
             else:
                 assert "MIT protocol" in v.description, v.description
