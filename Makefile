@@ -4,22 +4,36 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 M03    := $(VENV)/bin/m03
 STAMP  := $(VENV)/.installed
+TEST_STAMP := $(VENV)/.installed-test
 FMU_DIR := build/fmu
 PYTEST_ARGS ?=
 
-.PHONY: setup fmu shim native can-utils demo demo-plant report walk test test-all bench reliability clean
+.PHONY: setup test-setup fmu demo-fmu shim native can-utils demo demo-plant report walk test test-all bench reliability clean
 
+# The package and its dependencies. (--no-compile: no .pyc of every installed module up front —
+# what is imported compiles on first use — which is ~10 s of a fresh machine's set-up here.)
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet --no-compile -e .
+	touch $@
+
+# ... and the test-only peers (MuJoCo, Pinocchio, libcosim, TMotorCANControl, pythonfmu...):
+# the tests and benchmarks need them, the co-simulation does not.
+test-setup: $(TEST_STAMP)
+
+$(TEST_STAMP): $(STAMP)
+	$(PY) -m pip install --quiet --no-compile -e '.[test]'
 	touch $@
 
 # Generates C from the CasADi models and builds the FMI 2.0 and 3.0 Co-Simulation FMUs.
 fmu: setup
 	$(M03) build-fmu --out $(FMU_DIR)
+
+# The one FMU the demo runs (build-fmu skips what is up to date, so `make fmu` adds the rest).
+demo-fmu: setup
+	$(M03) build-fmu --out $(FMU_DIR) --model m03 --fmi 3
 
 # The bus's compiled per-frame code (exact frame length: CRC-15, bit stuffing), next to its source.
 native: setup
@@ -41,7 +55,7 @@ can-utils:
 # The closed loop: the M03 FMU behind six emulated AK80-9s and the sensor nodes on the lockstep
 # bus, the controller (m03_ctrl) in its own process, fmpy stepping the FMU: the paper's squat-stand
 # Case 3 (virtual leg, K_l = D_l = 2) with the 3 kg payload (m03_ctrl/experiments/squat.toml).
-demo: fmu native
+demo: demo-fmu native
 	$(PY) -m m03_ctrl.experiments.run m03_ctrl/experiments/squat.toml --only case3_payload \
 	    --flat --fmu $(FMU_DIR)/m03_fmi3.fmu --out results/demo
 
@@ -57,18 +71,18 @@ report: fmu native
 demo-plant: fmu
 	$(M03) demo --fmu-dir $(FMU_DIR) --out results/demo-plant
 
-test: fmu shim native can-utils
+test: test-setup fmu shim native can-utils
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
 
-test-all: fmu shim native can-utils
+test-all: test-setup fmu shim native can-utils
 	$(PY) -m pytest $(PYTEST_ARGS)
 
-bench: fmu shim native
+bench: test-setup fmu shim native
 	@set -e; for b in tests/bench/bench_*.py; do echo "== $$b"; $(PY) $$b --fmu-dir $(FMU_DIR); done
 
 # Reliability figures: a 1-hour simulated lockstep squat co-simulation with the master's and the
 # controller's memory sampled (about an hour of wall time), then the fault campaign.
-reliability: fmu native
+reliability: test-setup fmu native
 	nice $(PY) tests/reliability/long_run.py --fmu-dir $(FMU_DIR) --out results/reliability
 	nice $(PY) tests/reliability/fault_campaign.py --fmu-dir $(FMU_DIR) --out results/fault_campaign
 
