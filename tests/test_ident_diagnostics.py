@@ -148,3 +148,37 @@ def test_parameter_std_matches_the_spread_over_seeds(tmp_path):
         stds.append(row["std"])
     spread = float(np.std(vals, ddof=1))
     assert 0.5 <= float(np.median(stds)) / spread <= 2.0, (vals, stds)
+
+
+def test_a_column_in_degrees_declared_as_rad_is_named_not_left_to_the_effects(tmp_path):
+    """Angles logged in degrees under a map that says rad: no effect can explain the error, so
+    the report (and the CLI) says to check the map's units instead of only 'unexplained'."""
+    import csv
+    from pathlib import Path
+    import json
+    import math
+    import subprocess
+    import sys
+    log, mp = make_case(tmp_path / "deg", "simple_pendulum", [], seed=3)
+    rows = list(csv.reader(open(log)))
+    hdr = rows[0]
+    ang = [hdr.index("joint1.q"), hdr.index("joint1.dq")]
+    with open(log, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(hdr)
+        for r in rows[1:]:
+            w.writerow([repr(math.degrees(float(v))) if i in ang else v for i, v in enumerate(r)])
+    rep = run("simple_pendulum", log, mp, out=tmp_path / "out", figures=False)
+    assert rep["unexplained"]
+    assert rep["implausible_error"]["joint1.tau_cmd"] > 10, rep["implausible_error"]
+    assert any("Check the map's [signals] units" in n for n in rep["notes"])
+    # the same log as recorded (rad): nothing implausible
+    log2, mp2 = make_case(tmp_path / "rad", "simple_pendulum", [], seed=3)
+    rep2 = run("simple_pendulum", log2, mp2, out=tmp_path / "out2", figures=False)
+    assert rep2["implausible_error"] == {}
+    m03 = str(Path(sys.executable).with_name("m03"))
+    cli = subprocess.run([m03, "ident", "--plant", "simple_pendulum", "--data", str(log),
+                          "--columns", str(mp), "--out", str(tmp_path / "out3"), "--no-figures", "-q"],
+                         capture_output=True, text=True)
+    assert cli.returncode == 0, cli.stderr
+    assert "warning" in json.loads(cli.stdout) and "m03 ident: warning" in cli.stderr

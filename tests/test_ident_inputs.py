@@ -2,6 +2,7 @@
 report; the log readers (CSV, non-uniform time, unit conversion, python-can logs via a DBC)."""
 from __future__ import annotations
 
+import re
 import shutil
 from pathlib import Path
 
@@ -113,14 +114,16 @@ def _map_with_q_unit(mp, tmp_path, unit: str):
 def test_unknown_unit(case, tmp_path):
     log, mp = case
     bad = _map_with_q_unit(mp, tmp_path, "furlong")
-    _expect(MapError, r"unknown unit 'furlong'", tmp_path, "simple_pendulum", log, bad)
+    # the map file and the signal are named, not only the unit
+    _expect(MapError, rf"column map {re.escape(str(bad))}: signal 'joint1.q': unknown unit 'furlong'",
+            tmp_path, "simple_pendulum", log, bad)
 
 
 def test_incompatible_unit(case, tmp_path):
     log, mp = case
     bad = _map_with_q_unit(mp, tmp_path, "N*m")
-    _expect(MapError, r"'N\*m' \(torque\) cannot be converted to 'rad' \(angle\)", tmp_path,
-            "simple_pendulum", log, bad)
+    _expect(MapError, rf"column map {re.escape(str(bad))}: signal 'joint1.q': unit 'N\*m' \(torque\) "
+            r"cannot be converted to 'rad' \(angle\)", tmp_path, "simple_pendulum", log, bad)
 
 
 def test_unknown_plant_and_bad_model_file(case, tmp_path):

@@ -44,5 +44,9 @@ def main(argv: list[str] | None = None) -> int:
                "baseline_holdout_rms": rep["baseline"]["holdout_rms"],
                "final_holdout_rms": rep["final"]["holdout_rms"], "unexplained": rep["unexplained"],
                "report": f"{a.out}/report.md"}
+    if rep.get("implausible_error"):
+        from .report import implausible_note
+        summary["warning"] = implausible_note(rep["implausible_error"])
+        print(f"m03 ident: warning: {summary['warning']}", file=sys.stderr)
     print(json.dumps(summary, indent=2))
     return 0

@@ -121,7 +121,11 @@ def load_map(path: str | Path) -> ColumnMap:
     if "time" not in raw or "column" not in raw.get("time", {}):
         raise MapError(f"column map {path}: needs [time] with 'column' (and 'unit', default s)")
     time_unit = raw["time"].get("unit", "s")
-    if units.dimension(time_unit) != "time":
+    try:
+        time_dim = units.dimension(time_unit)
+    except MapError as e:
+        raise MapError(f"column map {path}: [time]: {e}") from None
+    if time_dim != "time":
         raise MapError(f"column map {path}: time unit {time_unit!r} is not a unit of time")
     sigs = []
     for name, entry in raw.get("signals", {}).items():
@@ -131,7 +135,10 @@ def load_map(path: str | Path) -> ColumnMap:
             raise MapError(f"column map {path}: signal {name!r} needs a 'column' (and a 'unit')")
         if "unit" not in entry:
             raise MapError(f"column map {path}: signal {name!r} has no 'unit'")
-        units.canonical(entry["unit"])  # unknown unit -> MapError naming it
+        try:
+            units.canonical(entry["unit"])
+        except MapError as e:   # (the unit module names the unit; the map and signal are said here)
+            raise MapError(f"column map {path}: signal {name!r}: {e}") from None
         hold = entry.get("hold", "sample")
         if hold not in HOLDS:
             raise MapError(f"column map {path}: signal {name!r}: hold = {hold!r}; known: "
@@ -155,7 +162,7 @@ def check_signals(cmap: ColumnMap, known: dict[str, str]) -> None:
         if s.signal not in known:
             raise MapError(f"column map {cmap.path}: unknown signal {s.signal!r} (column {s.column!r}); "
                            f"the plant's signals are: {', '.join(sorted(known))}")
-        units.to_model(s.unit, known[s.signal], what=f"signal {s.signal!r}")
+        units.to_model(s.unit, known[s.signal], what=f"column map {cmap.path}: signal {s.signal!r}")
     for k in cmap.constants:
         if k not in known:
             raise MapError(f"column map {cmap.path}: [constants] names unknown signal {k!r}; "

@@ -15,6 +15,10 @@ from . import uncertainty as unc_mod
 from . import prior as prior_mod
 
 UNEXPLAINED_RATIO = 0.25
+#: A held-out error this many times the measured quantity's own RMS is no missing effect: a model
+#: of the right plant never leaves more than the signal itself plus its noise. What does it is a
+#: column whose declared unit, scale or sign is not the log's (degrees declared as rad, mA as A).
+IMPLAUSIBLE_RATIO = 10.0
 SCORE_DOC = ("held-out BIC difference n_eff*ln(C_new/C_cur) + dk*ln(n_eff) (dimensionless; n_eff: "
              "held-out samples / the residual's integrated autocorrelation time, at least one filter "
              "window, summed over signals): ranks the candidates. An effect pays when the Diebold-Mariano "
@@ -23,6 +27,14 @@ SCORE_DOC = ("held-out BIC difference n_eff*ln(C_new/C_cur) + dk*ln(n_eff) (dime
              f"{loop_mod.ALPHA} and it lowers some signal's held-out RMS by >= {loop_mod.MIN_GAIN:.0%}; "
              "among the paying ones the lowest score is added")
 
+
+def implausible_note(implausible: dict) -> str:
+    """The report's (and the CLI's) warning for held-out errors of ``IMPLAUSIBLE_RATIO`` times the
+    measured quantity or more ({signal: ratio})."""
+    return ("Held-out error " + ", ".join(f"{s} {r:.3g}x" for s, r in implausible.items())
+            + " the measured quantity's own RMS: no missing effect does that. Check the map's "
+              "[signals] units, scales and signs against the log (degrees declared as rad, a "
+              "current declared as a torque, a reversed axis) before reading anything else here.")
 
 def _param_table(stage, unc: dict | None = None) -> dict:
     out = {pp.name: {"value": float(v), "unit": pp.unit, "free": i in stage.free}
@@ -44,6 +56,7 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
     meas = eq.measured_rms(fin.p, summary["mask"])
     ratio = {s: (fin.holdout_rms[s] / meas[s]) if meas[s] > 0 else 0.0 for s in eq.signals}
     large = [s for s in eq.signals if ratio[s] > UNEXPLAINED_RATIO]
+    implausible = {s: ratio[s] for s in eq.signals if ratio[s] > IMPLAUSIBLE_RATIO}
     # against the model that predicts nothing (no fitted parameter in it: uncertainty.py)
     null = summary["null_holdout_rms"]
     null_ratio = {s: (fin.holdout_rms[s] / null[s]) if null[s] > 0 else 0.0 for s in eq.signals}
@@ -107,6 +120,8 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
         notes.append(f"Held-out residual large against the measured quantity for {', '.join(large)} "
                      f"(RMS ratio > {UNEXPLAINED_RATIO}): the model leaves a large share of it, structure "
                      "or noise (the diagnostics tell which).")
+    if implausible:    # first: it makes the rest of the report moot
+        notes.insert(0, implausible_note(implausible))
     notes.append("Parameter uncertainty: Newey-West sandwich covariance on the training samples (scores "
                  f"correlated up to 3 x the residual's autocorrelation time, {unc['tau_samples']:.3g} evaluated "
                  "samples); a free "
@@ -189,6 +204,7 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
         "null_holdout_rms": null,
         "holdout_to_null_rms": null_ratio,
         "notes": notes,
+        "implausible_error": implausible,
         # why the loop ended: "nothing_pays" (the issue's rule) or "max_steps" (the cap; more
         # effects might still pay)
         "stopped": summary.get("stopped", ""),
