@@ -815,7 +815,7 @@ class CoSimulation:
             files["can_log"] = _write_can_log(out, self.config.channel)
         stats = None
         if hasattr(self, "server"):
-            stats = getattr(self, "_stats_at_end", None) or self.server.snapshot()
+            stats = self._stats_at_end or self.server.snapshot()
             (out / "bus_stats.json").write_text(json.dumps(stats, indent=1, allow_nan=True))
             files["bus_stats"] = "bus_stats.json"
             for entry in self.nodes:
@@ -823,7 +823,7 @@ class CoSimulation:
                 st = (node.stats.as_dict() if isinstance(node, AkNode) else
                       {"frames_sent": node.frames_sent, "send_errors": node.send_errors})
                 self.participants.setdefault("nodes", {})[entry["member"].name] = st
-            if getattr(self, "_stats_at_end", None) is None:
+            if self._stats_at_end is None:
                 self.server.close()
         if hasattr(self, "fmu"):
             self.participants["fmu"] = {"file": str(self.fmu_path), "status":
