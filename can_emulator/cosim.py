@@ -60,7 +60,6 @@ _RAW_FRAME = struct.Struct("=q16s")   # can.frames records: end of frame (ns), s
 _MIT_COMMAND = ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")
 _REPLY = -1               # (see _latency_role)
 GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
-TIMELINE_FRAMES = 200_000  # frames kept for the bus timeline figure (the first ones; bounded)
 _CHUNK_ROWS = 100_000      # rows / frames converted at a time when the run folder is written
 
 
@@ -166,8 +165,6 @@ class CoSimulation:
         self._latency = Series()
         self._step_late = Series()
         self._last_cmd_eof: dict[int, int] = {}
-        self.timeline_t = array("q")     # the first TIMELINE_FRAMES frames' end of frame (ns)
-        self.timeline_id = array("q")    # and CAN ID, for the bus figure
         self.figure_specs = _figure_specs(getattr(bound, "source", None))
 
         self._check()
@@ -571,11 +568,6 @@ class CoSimulation:
         end by python-can's writer."""
         f = self._raw_can
         pack = _RAW_FRAME.pack
-        room = TIMELINE_FRAMES - len(self.timeline_t)
-        if room > 0:   # the bus figure's frames (end of frame, ID), the first TIMELINE_FRAMES
-            first = self._frames[:room]
-            self.timeline_t.extend([eof for eof, _packed in first])
-            self.timeline_id.extend([_frame_ident(packed) for _eof, packed in first])
         f.write(b"".join(pack(eof, packed) for eof, packed in self._frames))
         f.flush()
         self._frames.clear()
@@ -898,12 +890,6 @@ def _with_batch_sends(can_config: str | None) -> str:
         return can_config
     cfg.setdefault("batch_sends", True)
     return json.dumps(cfg)
-
-
-def _frame_ident(packed: bytes) -> int:
-    """The arbitration ID of a 16-byte struct can_frame."""
-    can_id = _CAN_FRAME.unpack(packed)[0]
-    return can_id & (0x1FFFFFFF if can_id & CAN_EFF_FLAG else 0x7FF)
 
 
 def _ns(t: float) -> int:

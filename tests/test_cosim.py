@@ -99,6 +99,17 @@ def test_squat_stands_and_frames_take_their_exact_bit_time(m03_fmu, tmp_path):
         if gap_ns <= bits * 1000 + 1:
             tight += 1
     assert tight > len(frames) // 3       # command/reply bursts go back to back
+    # the bus figure reads the log back the same way: frame starts from the exact bit lengths
+    # never overlap the previous frame (its end of frame + 3 bits intermission), and the load
+    # of every control period adds up to the bus's own busy time (bus_stats.json)
+    from can_emulator.cosim_figures import FIGURE_FRAMES, load_per_window, read_frame_times
+    sof, eof, _ids, _keys = read_frame_times(out / "can.log", 1_000_000, {})
+    assert len(eof) == s["frames"] < FIGURE_FRAMES
+    assert (sof[1:] >= eof[:-1] + 3e-6 - 1e-9).all()
+    _starts, load = load_per_window(sof, eof, 1_000_000, 0.005)
+    assert ((load >= 0) & (load <= 1 + 1e-9)).all() and load.max() > 0.5
+    busy_s = json.loads((out / "bus_stats.json").read_text())["busy_s"]
+    assert load.sum() * 0.005 == pytest.approx(busy_s, rel=1e-9, abs=1e-9)
     lat = s["latency_command_to_reply_s"]
     # a reply queued at the command's end of frame goes out 3 bits later: its own 8-byte frame
     assert 1e-4 < lat["p50"] < 1.6e-4

@@ -123,18 +123,17 @@ def test_repeat_is_for_the_squat_only():
     assert r.returncode == 2 and "--repeat applies to --task squat only" in r.stderr
 
 
-def test_long_run_recording_is_decimated_and_the_timeline_bounded(fmu_files, tmp_path,
-                                                                  monkeypatch):
+def test_long_run_recording_is_decimated_and_the_bus_figure_bounded(fmu_files, tmp_path,
+                                                                     monkeypatch):
     """--record-every N keeps one signals row every N master steps (the same values as a full
-    recording at those steps); the bus figure keeps only the first TIMELINE_FRAMES frames;
-    the chunked writers give the same signals and the whole CAN log."""
+    recording at those steps); the bus figure reads only the first FIGURE_FRAMES frames of the
+    log; the chunked writers give the same signals and the whole CAN log."""
     import can
     from can_emulator import cosim
     from can_emulator.cosim import CoSimulation, CosimError, RunOptions, load_signals
     from can_emulator.wiring import load_wiring
     fmu = fmu_files["m03_fmi3"]
     bound = load_wiring(ROOT / "can_emulator" / "wirings" / "m03.toml").bind(fmu_path=fmu)
-    monkeypatch.setattr(cosim, "TIMELINE_FRAMES", 500)
     monkeypatch.setattr(cosim, "_CHUNK_ROWS", 7)          # several chunks per file
     runs = {}
     for n in (1, 10):
@@ -153,7 +152,9 @@ def test_long_run_recording_is_decimated_and_the_timeline_bounded(fmu_files, tmp
     csv_rows = np.loadtxt(runs[10][3] / "signals.csv", delimiter=",", skiprows=1)
     assert np.allclose(csv_rows, np.load(runs[10][3] / "signals.npy"), rtol=1e-9, atol=1e-12)
     s, sim, out = runs[1][1], runs[1][2], runs[1][3]
-    assert s["frames"] > 500 and len(sim.timeline_t) == 500
+    from can_emulator.cosim_figures import read_frame_times
+    assert s["frames"] > 500
+    assert len(read_frame_times(out / "can.log", 1_000_000, {}, limit=500)[1]) == 500
     assert len(list(can.LogReader(str(out / "can.log")))) == s["frames"]
     with pytest.raises(CosimError, match="record_every"):
         CoSimulation(bound, fmu, RunOptions(out=tmp_path / "bad", duration=0.3, record_every=0))
