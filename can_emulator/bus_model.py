@@ -61,7 +61,7 @@ _CAN_FRAME_PACK = CAN_FRAME.pack
 
 DEFAULT_BITRATE = 1_000_000
 DEFAULT_TX_QUEUE_LEN = 10     # like a Linux CAN netdev's txqueuelen
-MAX_TX_QUEUE_LEN = 65536
+MAX_TX_QUEUE_LEN = bp.MAX_TX_QUEUE_LEN
 RX_BACKLOG_LIMIT = 8192       # frames waiting for a member that does not read, before drops
 EOF_TO_BUS_FREE_BITS = 3      # intermission after the end-of-frame field
 DECIDE_MARGIN_NS = 100_000    # realtime: time allowed for a sent frame to reach the server

@@ -40,6 +40,7 @@ from pathlib import Path
 HEADER = struct.Struct("=BBHIq")
 HEADER_SIZE = HEADER.size  # 16
 NO_DEADLINE = (1 << 63) - 1
+MAX_TX_QUEUE_LEN = 1 << 16   # frames: the largest transmit queue a member may ask for
 PROTOCOL_VERSION = 3   # 2: WAKE carries the frames held while the member slept (lockstep)
                        # 3: WAIT may carry the frames sent since the last wait (WAIT_SENDS)
 
@@ -141,3 +142,20 @@ def set_realtime_priority(priority: int | None) -> str | None:
     except (OSError, AttributeError, ValueError) as exc:
         return f"cannot set SCHED_FIFO priority {priority}: {exc}"
     return None
+
+
+def whole_number(name: str, value, lo: int, hi: int, what: str) -> int | None:
+    """A whole-number option (an int or its decimal string, as config files and environment
+    variables give it) checked where it is given, so that the error names it; None stays None
+    (the default applies)."""
+    if value is None:
+        return None
+    try:
+        if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
+            raise ValueError
+        number = int(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} {value!r}: a whole number {lo} .. {hi} ({what})") from None
+    if not lo <= number <= hi:
+        raise ValueError(f"{name} {value!r}: {lo} .. {hi} ({what})")
+    return number

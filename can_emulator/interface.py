@@ -150,23 +150,6 @@ class RealtimeClock:
             _yield_cpu()
 
 
-def _whole(name: str, value, lo: int, hi: int, what: str) -> int | None:
-    """A whole-number option (an int or its decimal string, as config files give it), checked
-    here so that the error names it (a bad value used to reach the auto-started server and
-    come back as "could not start the bus server")."""
-    if value is None:
-        return None
-    try:
-        if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
-            raise ValueError
-        number = int(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} {value!r}: a whole number {lo} .. {hi} ({what})") from None
-    if not lo <= number <= hi:
-        raise ValueError(f"{name} {value!r}: {lo} .. {hi} ({what})")
-    return number
-
-
 class EmulatorBus(BusABC):
     """One member of the emulated CAN bus of ``channel`` (see the module docstring)."""
 
@@ -185,9 +168,10 @@ class EmulatorBus(BusABC):
             raise CanInitializationError("can_emulator emulates classical CAN only (fd=True given)")
         if clock is not None and clock not in bp.CLOCKS:
             raise ValueError(f"clock {clock!r}: one of {bp.CLOCKS}")
-        bitrate = _whole("bitrate", bitrate, 1_000, 1_000_000, "classical CAN runs 1 kbit/s .. "
-                         "1 Mbit/s")
-        tx_queue_len = _whole("tx_queue_len", tx_queue_len, 1, 1 << 16, "frames")
+        bitrate = bp.whole_number("bitrate", bitrate, 1_000, 1_000_000,
+                                  "classical CAN runs 1 kbit/s .. 1 Mbit/s")
+        tx_queue_len = bp.whole_number("tx_queue_len", tx_queue_len, 1, bp.MAX_TX_QUEUE_LEN,
+                                       "frames")
         self.channel = bp.check_channel(str(channel))
         try:
             self._path = bp.socket_path(self.channel, socket_dir)

@@ -22,7 +22,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from .bus_protocol import check_channel
+from .bus_protocol import MAX_TX_QUEUE_LEN, check_channel, whole_number
 from . import c_library
 
 SOURCE = Path(__file__).with_name("socketcan_shim") / "m03_socketcan.c"
@@ -102,10 +102,16 @@ def environment(mapping: dict[str, str] | None = None, *, timestamps: str | None
         env["M03_CAN_TIMESTAMPS"] = timestamps
     if socket_dir is not None:
         env["M03_CAN_DIR"] = os.fspath(socket_dir)
-    for key, value in (("M03_CAN_SPIN_US", spin_us), ("M03_CAN_BUSY_POLL_US", busy_poll_us),
-                       ("M03_CAN_TX_QUEUE_LEN", tx_queue_len)):
+    # the ranges the library accepts (it refuses any other value at socket()): tx_queue_len
+    # unset means the server's default, so an explicit 0 is an error here as at the server
+    for key, name, value, lo, hi, what in (
+            ("M03_CAN_SPIN_US", "spin_us", spin_us, 0, 100_000, "us"),
+            ("M03_CAN_BUSY_POLL_US", "busy_poll_us", busy_poll_us, 0, 1_000_000, "us"),
+            ("M03_CAN_TX_QUEUE_LEN", "tx_queue_len", tx_queue_len, 1, MAX_TX_QUEUE_LEN,
+             "frames; leave it out for the server's default")):
+        value = whole_number(name, value, lo, hi, what)
         if value is not None:
-            env[key] = str(int(value))
+            env[key] = str(value)
     return env
 
 
@@ -132,7 +138,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="SO_TIMESTAMP base: wall clock (default, as the kernel) or bus time")
     ap.add_argument("--socket-dir", default=None, help="bus socket directory (M03_CAN_DIR)")
     ap.add_argument("--busy-poll-us", type=int, default=None)
-    ap.add_argument("--tx-queue-len", type=int, default=None)
+    ap.add_argument("--tx-queue-len", type=int, default=None,
+                    help=f"the socket's transmit queue, 1..{MAX_TX_QUEUE_LEN} frames (default: "
+                         f"the server's)")
     args = ap.parse_args(argv)
     try:
         env = environment(parse_map(args.map), timestamps=args.timestamps,

@@ -616,6 +616,38 @@ def test_bad_configuration_is_named(rig):
     assert r.returncode != 0 and "M03_CAN_TIMESTAMPS" in r.stderr
 
 
+def test_a_transmit_queue_length_the_server_would_refuse_is_the_librarys_error(rig, client_bin):
+    """M03_CAN_TX_QUEUE_LEN=0 is refused at socket(), naming it (it meant "the server's
+    default", while the server and the python-can interface refuse an explicit 0), as is one
+    past the server's largest; unset, the server's default applies."""
+    from can_emulator.bus_protocol import MAX_TX_QUEUE_LEN
+    for bad in ("0", str(MAX_TX_QUEUE_LEN + 1), "-3", "ten"):
+        r = rig.run([client_bin, "burst", "can0", "1", "close"], M03_CAN_TX_QUEUE_LEN=bad)
+        assert r.returncode != 0, (bad, r.stdout)
+        assert f"M03_CAN_TX_QUEUE_LEN={bad}: an integer 1..{MAX_TX_QUEUE_LEN}" in r.stderr, \
+            (bad, r.stderr)
+    for good in ("1", str(MAX_TX_QUEUE_LEN), ""):
+        r = rig.run([client_bin, "burst", "can0", "1", "close"], M03_CAN_TX_QUEUE_LEN=good)
+        assert r.returncode == 0, (good, r.stderr)
+
+
+def test_the_helper_refuses_what_the_library_refuses(capsys):
+    """shim.environment and `m03 socketcan-env` check the numbers as the library does (0 was
+    passed on as "the server's default"; 2.5 became 2)."""
+    from can_emulator.bus_protocol import MAX_TX_QUEUE_LEN
+    for kw, why in (({"tx_queue_len": 0}, "tx_queue_len 0: 1 .. "),
+                    ({"tx_queue_len": MAX_TX_QUEUE_LEN + 1}, "tx_queue_len"),
+                    ({"tx_queue_len": 2.5}, "tx_queue_len 2.5: a whole number"),
+                    ({"busy_poll_us": -1}, "busy_poll_us -1"),
+                    ({"spin_us": 10 ** 6}, "spin_us")):
+        with pytest.raises(ValueError, match=why):
+            shim.environment({"can0": "m03"}, **kw)
+    assert shim.environment({"can0": "m03"}, tx_queue_len=4)["M03_CAN_TX_QUEUE_LEN"] == "4"
+    assert "M03_CAN_TX_QUEUE_LEN" not in shim.environment({"can0": "m03"})
+    assert shim.main(["--tx-queue-len", "0"]) == 2
+    assert "tx_queue_len 0" in capsys.readouterr().err
+
+
 def test_socketcan_env_command(rig, tmp_path):
     """`m03 socketcan-env` prints the variables and runs a program in them; a config file maps
     names too; a bad map is refused with the reason."""

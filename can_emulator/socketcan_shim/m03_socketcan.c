@@ -23,7 +23,7 @@
  *                      the bus server started: the bus's own modelled timestamps)
  *   M03_CAN_SPIN_US    busy-poll this long before a frame is due (default 200)
  *   M03_CAN_BUSY_POLL_US  keep polling the server this long after each datagram (default 0)
- *   M03_CAN_TX_QUEUE_LEN  this socket's transmit queue (default: the server's)
+ *   M03_CAN_TX_QUEUE_LEN  this socket's transmit queue, 1..65536 frames (unset: the server's default)
  *   M03_CAN_QUIET=1    no diagnostics on stderr
  * Scheduling and CPU placement are inherited: run the program under `chrt -f 10 taskset -c 1`.
  */
@@ -351,7 +351,9 @@ static void init_config(void)
     g_ts_bus = ts && !strcmp(ts, "bus");
     g_spin_ns = env_int("M03_CAN_SPIN_US", 200, 0, 100000) * 1000;
     g_busy_ns = env_int("M03_CAN_BUSY_POLL_US", 0, 0, 1000000) * 1000;
-    g_txq = env_int("M03_CAN_TX_QUEUE_LEN", 0, 0, 100000);
+    /* 0 = unset (the HELLO says null: the server's default); an explicit 0 is refused, as the
+     * server and the python-can interface refuse it (65536: bus_protocol.MAX_TX_QUEUE_LEN) */
+    g_txq = env_int("M03_CAN_TX_QUEUE_LEN", 0, 1, 65536);
     g_wall_minus_mono = wall_ns() - mono_ns();
 }
 
