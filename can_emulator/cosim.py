@@ -157,7 +157,7 @@ class CoSimulation:
         self.h_ns = int(round(self.h * 1e9))
         if self.h_ns <= 0:
             raise CosimError(f"master step {bound.step!r} s: must be positive")
-        self.n_steps = int(round(options.duration / self.h))
+        self.n_steps = _whole_steps(options.duration, self.h)
         self.end_reason: str | None = None
         self.ended_early = False
         self.problems: list[str] = []
@@ -892,6 +892,21 @@ def _with_batch_sends(can_config: str | None) -> str:
     return json.dumps(cfg)
 
 
+def _whole_steps(duration: float, h: float) -> int:
+    """The number of master steps of ``duration``: it must be a whole number of steps ``h``
+    (to float noise, e.g. 6.0 s of 0.001 s steps), else the run would end at another time than
+    the one asked for (a CosimError naming the two nearest durations that are)."""
+    steps = duration / h
+    n = round(steps)
+    if n >= 1 and math.isclose(n * h, duration, rel_tol=1e-9, abs_tol=0.0):
+        return n
+    below, above = max(1, math.floor(steps)) * h, max(1, math.ceil(steps)) * h
+    nearest = (f"{below:.12g} s" if math.isclose(below, above) else
+               f"{below:.12g} s or {above:.12g} s")
+    raise CosimError(f"duration {duration:g} s: not a whole number of master steps "
+                     f"({h:g} s, the wiring's [fmu] step): {steps:.6g} steps; give {nearest}")
+
+
 def _ns(t: float) -> int:
     return int(round(t * 1e9))
 
@@ -1117,7 +1132,9 @@ def _parser():
                    help="lockstep (virtual time, deterministic) or realtime (wall clock); "
                         "default: the wiring's [bus] clock, else lockstep")
     p.add_argument("--duration", type=float, default=None,
-                   help="simulated seconds (default: the wiring's [fmu] stop_time, else 5)")
+                   help="simulated seconds, a whole number of master steps (the wiring's "
+                        "[fmu] step; another is refused); default: the wiring's [fmu] "
+                        "stop_time, else 5")
     p.add_argument("--seed", type=int, default=None, help="seed of the bus's fault generator "
                                                           "(default: the wiring's)")
     p.add_argument("--fmu", default=None, help="use this FMU file instead of the wiring's")

@@ -24,7 +24,7 @@ import can
 import numpy as np
 import pytest
 
-from can_emulator.cosim import CoSimulation, RunOptions, load_signals
+from can_emulator.cosim import CoSimulation, CosimError, RunOptions, load_signals
 from can_emulator.frame_timing import exact_frame_bits
 from can_emulator.wiring import load_wiring
 
@@ -198,6 +198,30 @@ def test_bad_wiring_is_one_line_and_makes_no_run_folder(m03_fmu, tmp_path):
         lines = [ln for ln in r.stderr.strip().splitlines() if ln]
         assert len(lines) == 1 and lines[0].startswith("m03 cosim:"), (what, r.stderr)
         assert not out.exists(), what
+
+
+def test_a_duration_that_is_not_a_whole_number_of_steps_is_refused(m03_fmu, tmp_path):
+    """--duration 0.0105 with the wiring's 1 ms step: one line naming it and the nearest whole
+    durations, exit 2, no run folder (it was rounded to 10 or 11 steps without a word); float
+    noise is not refused (6.0 s, 0.1 + 0.2 s of 1 ms steps)."""
+    out = tmp_path / "odd"
+    r = subprocess.run([sys.executable, "-m", "m03_plant.cli", "cosim", "--wiring",
+                        str(WIRINGS / "m03.toml"), "--fmu", str(m03_fmu), "--out", str(out),
+                        "--duration", "0.0105", "--no-progress", "--controller",
+                        sys.executable, "-c", "pass"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert lines == ["m03 cosim: duration 0.0105 s: not a whole number of master steps (0.001 s, "
+                     "the wiring's [fmu] step): 10.5 steps; give 0.01 s or 0.011 s"], r.stderr
+    assert not out.exists()
+    bound = _bound(m03_fmu)
+    for duration, steps in ((6.0, 6000), (0.1 + 0.2, 300), (0.001, 1)):
+        sim = CoSimulation(bound, m03_fmu, RunOptions(out=tmp_path / "x", duration=duration))
+        assert sim.n_steps == steps
+    for duration in (0.0004, 6.0000001, 2.5e-3 + 1e-4):
+        with pytest.raises(CosimError, match=f"duration {duration:g} s: not a whole number"):
+            CoSimulation(bound, m03_fmu, RunOptions(out=tmp_path / "x", duration=duration))
 
 
 def test_a_wall_clock_controller_in_lockstep_is_named(m03_fmu, tmp_path):
