@@ -421,8 +421,20 @@ class CoSimulation:
             p_des, v_des, kp, kd, tau_ff, enabled = port.setpoint
             q, dq, _tau = port.state()
             tau = mit_torque(kp, kd, p_des, v_des, q, dq, tau_ff, port.tau_max) if enabled else 0.0
+            if tau != tau:   # NaN: from q or dq (the torque limit keeps any other value finite)
+                raise FmuError(self._nan_state(port, q, dq))
             port.law_tau = tau
             self.u_si[port.in_idx["tau"]] = tau
+
+    def _nan_state(self, port: MotorPort, q: float, dq: float) -> str:
+        """Why the MIT law of a torque-interface motor has no torque to write: the FMU output(s)
+        its q / dq come from, the motor, the FMU time of those outputs."""
+        mb = port.binding
+        bad = [f"{mb.state[k].name} = {v!r} (its {k})" for k, v in (("q", q), ("dq", dq))
+               if not math.isfinite(v)] or [f"q = {q!r}, dq = {dq!r}"]
+        return (f"the FMU's output {' and '.join(bad)} at t = {self.fmu.time:.6f} s: motor "
+                f"{mb.name}'s MIT law (torque interface) would write a NaN torque into "
+                f"{mb.command['tau'].name}; the run ended before it")
 
     def _fmu_inputs(self) -> np.ndarray:
         """The command vector in the FMU's units."""
