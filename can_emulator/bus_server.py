@@ -161,6 +161,15 @@ class BusServer(BusModel):
             if problem:
                 log.warning("bus %s: %s", self.config.channel, problem)
 
+    def restart_clock(self) -> None:
+        """Realtime: bus time 0 is now (a co-simulation whose plant starts when its driver
+        joins: called from a join hook, so the WELCOME carries the new epoch). Only on a bus on
+        which nothing has happened yet: no event scheduled, no frame sent."""
+        if self.lockstep or self.events or self.stats.frames or self.busy_until:
+            raise RuntimeError("restart_clock: only on a realtime bus on which nothing happened")
+        self.epoch_ns = time.monotonic_ns()
+        self._poll_until = 0
+
     def serve_once(self, max_block: float | None = None) -> None:
         """One round: wait for sockets (at most until the next bus event, and at most
         ``max_block`` s), read them, run what is due."""

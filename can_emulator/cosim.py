@@ -77,6 +77,9 @@ class RunOptions:
     controller_cwd: str | None = None     # its working folder (default: the current one)
     controller_env: dict = field(default_factory=dict)   # added to its environment
     external: bool = False                # wait for a controller started by hand
+    join_timeout: float = 120.0           # external: wall s to wait for it, then end early
+    start_now: bool = False               # realtime external: the plant starts at once, not
+                                          # when the driver joins
     seed: int | None = None
     progress: bool = True
     stall_timeout: float = 30.0           # lockstep: wall s without virtual-time progress
@@ -151,6 +154,11 @@ class CoSimulation:
             raise CosimError(f"clock {options.clock!r}: one of {', '.join(bp.CLOCKS)}")
         if not options.duration > 0:
             raise CosimError(f"duration {options.duration!r}: must be positive")
+        if not options.join_timeout > 0:
+            raise CosimError(f"join timeout {options.join_timeout!r}: must be positive")
+        if options.start_now and not (options.external and options.clock == "realtime"):
+            raise CosimError("--start-now: only for a realtime --external run (lockstep time and "
+                             "a started controller's run begin when it joins)")
         if not (isinstance(options.record_every, int) and options.record_every >= 1):
             raise CosimError(f"record_every {options.record_every!r}: must be an integer >= 1")
         self.h = float(bound.step)
@@ -191,6 +199,12 @@ class CoSimulation:
                 raise CosimError(f"motor {mb.name}: {exc}") from None
         if not self.fmu_path.is_file():
             raise CosimError(f"FMU file not found: {self.fmu_path}")
+        if (self.opt.external and self.opt.clock == "realtime" and not self.opt.start_now
+                and (self.bound.bus.get("faults") or {}).get("babble")):
+            # (it would babble while the bus waits for the driver, before bus time 0)
+            raise CosimError("bus configuration: a babbler in [bus] faults of a realtime "
+                             "--external run that starts when the driver joins: schedule it "
+                             "as a [[fault]] window (bus time from the join) or give --start-now")
         self._check_faults()
 
     def _check_faults(self) -> None:
@@ -483,10 +497,33 @@ class CoSimulation:
             self._rows_total += self._row
             self._row = 0
 
+    def _start_plant(self) -> None:
+        """The first events on the bus's clock: the FMU's first step, the fault schedule, every
+        node's first poll at t = 0."""
+        if not self.torque_ports:     # (torque inputs are latched by the law, per sub-step)
+            self._latch_inputs()
+        self.model.call_at(self.h_ns, self._step)
+        self._schedule_faults()
+        for entry in self.nodes:     # start every node (first poll at t = 0)
+            group = entry.get("group")
+            if group is None:
+                self.model.call_at(0, lambda t, e=entry: (e["node"].poll(t * 1e-9),
+                                                          self._reschedule(e)))
+            elif group["nodes"][0] is entry["node"]:
+                self.model.call_at(0, group["due"])
+        self.plant_started = True
+
     def _on_member_joined(self, m) -> None:
         if self.t_joined is None:
             self.t_joined = time.monotonic()      # the run's wall clock starts here (lockstep:
             self.cpu_joined = time.process_time()  # before it, the controller was starting up)
+            if self.start_on_join:
+                # (a join hook runs before the member's WELCOME: it gets the new epoch)
+                self.server.restart_clock()
+                self._start_plant()
+            if self.opt.external:
+                print(f"m03 cosim: {m.name} (pid {m.pid or '?'}) joined: the run starts",
+                      file=sys.stderr, flush=True)
 
     def _on_member_gone(self, m, why: str, now_ns: int) -> None:
         """A member over the socket left: if it was the only one (the controller), note the bus
@@ -609,6 +646,9 @@ class CoSimulation:
         self.fault_log: list[dict] = []   # the scheduled faults as they happened (bus time)
         self._proc = None
         self._stats_at_end = None    # bus statistics taken when the bus had to close early
+        self.start_on_join = False   # realtime --external: the plant starts at the join
+        self.plant_started = False   # its first events are on the bus's clock
+        self.t_listening = None      # wall time the socket listened (external: the wait)
         proc = None
         ctrl_out = None
         loop_left = False            # the loop ended by itself (not by an exception)
@@ -631,23 +671,22 @@ class CoSimulation:
             (out / "signals.columns.json").write_text(json.dumps(self.columns))
             self._raw_can = open(out / "can.frames", "wb")
             self._record(0)
-            if not self.torque_ports:     # (torque inputs are latched by the law, per sub-step)
-                self._latch_inputs()
-            self.model.call_at(self.h_ns, self._step)
-            self._schedule_faults()
-            for entry in self.nodes:     # start every node (first poll at t = 0)
-                group = entry.get("group")
-                if group is None:
-                    self.model.call_at(0, lambda t, e=entry: (e["node"].poll(t * 1e-9),
-                                                              self._reschedule(e)))
-                elif group["nodes"][0] is entry["node"]:
-                    self.model.call_at(0, group["due"])
+            # realtime --external: the bus clock and the plant start when the driver joins
+            # (_on_member_joined); otherwise now (lockstep time stays at 0 until it joins)
+            self.start_on_join = (self.opt.external and self.opt.clock == "realtime"
+                                  and not self.opt.start_now)
+            if not self.start_on_join:
+                self._start_plant()
             self.server.begin()
             if self.opt.external:    # (only now: the socket listens, a driver can bind)
+                when = ("the bus clock and the plant run from now on" if self.opt.start_now
+                        else "the bus clock and the plant start when it joins"
+                        if self.start_on_join else "time starts when it joins")
                 print(f"m03 cosim: waiting for a controller: can.Bus(interface='can_emulator', "
-                      f"channel='{self.config.channel}') with M03_CAN_DIR={sock_dir}" +
-                      (" (realtime: the bus clock and the FMU run from now on)"
-                       if self.opt.clock == "realtime" else ""), file=sys.stderr, flush=True)
+                      f"channel='{self.config.channel}') with M03_CAN_DIR={sock_dir} "
+                      f"({self.opt.clock}: {when}; at most {self.opt.join_timeout:g} s)",
+                      file=sys.stderr, flush=True)
+            self.t_listening = time.monotonic()
             if self.opt.controller:
                 ctrl_out = open(out / "controller.out", "w")
                 env = dict(os.environ, **self.opt.controller_env, M03_CAN_DIR=sock_dir,
@@ -697,7 +736,7 @@ class CoSimulation:
             _defer_signals(handlers)
             try:
                 if self.opt.external and self.t_joined is None and hasattr(self, "server"):
-                    # (realtime runs the plant whether or not a driver came)
+                    # (realtime --start-now runs the plant whether or not a driver came)
                     self._end("no controller joined the bus (--external)", early=True)
                 wall = time.monotonic() - t_wall0
                 if self.loop_wall is None:   # the loop never ran (or failed): the whole attempt
@@ -745,7 +784,12 @@ class CoSimulation:
             if now_wall < next_check:
                 continue
             next_check = now_wall + 0.01
-            t_ns = self.model.now()
+            t_ns = self.model.now() if self.plant_started else 0
+            if (self.opt.external and self.t_joined is None
+                    and now_wall - self.t_listening > self.opt.join_timeout):
+                self._end(f"no controller joined the bus within {self.opt.join_timeout:g} s "
+                          f"(--external)", early=True)
+                break
             if bar is not None:
                 bar.update(min(t_ns, end_ns) * 1e-9 - bar.n)
             if proc is not None and died_at is None and proc.poll() is not None:
@@ -1154,7 +1198,15 @@ def _parser():
                    help="where a wiring's [fmu] model is built (default $M03_FMU_DIR or build/fmu)")
     p.add_argument("--external", action="store_true",
                    help="start no controller: wait for one started by hand on the bus "
-                        "(interface can_emulator, the channel printed, M03_CAN_DIR printed)")
+                        "(interface can_emulator, the channel printed, M03_CAN_DIR printed); "
+                        "time starts when it joins (see --start-now, --join-timeout)")
+    p.add_argument("--join-timeout", type=float, default=120.0, metavar="S",
+                   help="--external: wall seconds to wait for the driver to join; then the run "
+                        "ends early saying so (default 120)")
+    p.add_argument("--start-now", action="store_true",
+                   help="realtime --external: start the bus clock and the plant at once, so a "
+                        "driver joins a running plant (default: they start when it joins, at "
+                        "bus time 0)")
     p.add_argument("--socket-dir", default=None,
                    help="folder of the bus socket (default: a private one; with --external the "
                         "usual $M03_CAN_DIR / $XDG_RUNTIME_DIR/m03-can / /tmp/m03-can-UID)")
@@ -1222,7 +1274,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"m03 cosim: controller command: unknown placeholder {exc}", file=sys.stderr)
             return 2
     opts = RunOptions(out=out, duration=duration, clock=clock, controller=controller,
-                      external=args.external, seed=args.seed, progress=not args.no_progress,
+                      external=args.external, join_timeout=args.join_timeout,
+                      start_now=args.start_now, seed=args.seed, progress=not args.no_progress,
                       figures=not args.no_figures, socket_dir=args.socket_dir,
                       controller_cwd=ctrl_cwd, controller_env=ctrl_env,
                       record_every=args.record_every, faults=faults)

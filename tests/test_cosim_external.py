@@ -5,17 +5,24 @@
   then got "no bus server").
 - A driver that leaves before the end: the run finishes its steps and ends (it waited for the
   driver for ever: lockstep time ran on with the in-process nodes alone).
-- A run nobody joined does not claim success: in realtime the plant runs from the start whether
-  or not a driver came, and such a run ended "ok" with the motors never commanded.
+- Realtime: the bus clock and the plant start when the driver joins (they ran from the server's
+  start, so a driver always missed the start, and one that came later than the run's duration
+  found no server); `--start-now` keeps them running from the start.
+- A run nobody joined does not claim success: it ends at `--join-timeout` (lockstep waited for
+  ever), and a realtime `--start-now` run whose plant ran without a driver says so.
 """
 from __future__ import annotations
 
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import can
+import pytest
+
+from can_emulator import ak_protocol as ak
 
 ROOT = Path(__file__).resolve().parents[1]
 WIRING = ROOT / "can_emulator" / "wirings" / "joint_bench.toml"
@@ -53,15 +60,112 @@ def test_a_driver_started_on_the_waiting_line_joins_and_may_leave_early(fmu_file
     assert summary["status"] == "ok", summary["reason"]
 
 
-def test_a_realtime_run_nobody_joined_says_so(fmu_files, tmp_path):
+def _wait_line(proc: subprocess.Popen) -> str:
+    line = proc.stderr.readline()
+    assert "waiting for a controller" in line, line
+    return line
+
+
+def _finish(proc: subprocess.Popen, timeout: float = 120) -> str:
+    try:
+        _stdout, stderr = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return stderr
+
+
+def test_a_realtime_driver_that_joins_late_still_sees_the_plant_start(fmu_files, tmp_path):
+    """The driver joins 1.5 wall s after the waiting line, in a 0.5 s run: bus time is ~0 when
+    it joins, its commands from then on move the motor, and the run is complete."""
+    sock_dir = tmp_path / "can"
+    sock_dir.mkdir(mode=0o700)
+    out = tmp_path / "run"
+    proc = _cosim(fmu_files["joint_bench_fmi3"], out, sock_dir, "--duration", "0.5", "--clock",
+                  "realtime")
+    try:
+        assert "the bus clock and the plant start when it joins" in _wait_line(proc)
+        time.sleep(1.5)
+        bus = can.Bus(interface="can_emulator", channel="m03", socket_dir=str(sock_dir),
+                      autostart=False)
+        replies = 0
+        try:
+            t_join = bus.clock.now()
+            bus.send(can.Message(arbitration_id=1, data=ak.ENTER_MOTOR_MODE,
+                                 is_extended_id=False))
+            next_t = t_join
+            while bus.clock.now() < 0.45:    # a wall-clock driver, 200 Hz
+                if bus.clock.now() >= next_t:
+                    bus.send(can.Message(arbitration_id=1, is_extended_id=False,
+                                         data=ak.pack_mit_command(0.2, 0.0, 20.0, 0.5, 0.0)))
+                    next_t += 0.005
+                m = bus.recv(0.001)
+                if m is not None and m.arbitration_id == 0 and m.data[:1] == b"\x01":
+                    replies += 1
+        finally:
+            bus.shutdown()
+        stderr = _finish(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, stderr
+    assert "joined: the run starts" in stderr, stderr
+    assert 0.0 <= t_join < 0.2, t_join            # (was >= 1.5 s: the plant ran meanwhile)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "ok", summary["reason"]
+    assert summary["startup_wall_time_s"] >= 1.5
+    assert replies >= 50 and summary["latency_command_to_reply_s"]["n"] >= 50
+    frames = list(can.LogReader(out / "can.log"))
+    first_cmd = next(m.timestamp for m in frames if m.arbitration_id == 1)
+    assert 0.0 <= frames[0].timestamp <= first_cmd < 0.2, (frames[0].timestamp, first_cmd)
+    assert summary["tracking"]["knee"]["samples"] > 0
+
+
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_a_run_nobody_joined_ends_at_the_join_timeout(fmu_files, tmp_path, clock):
     sock_dir = tmp_path / "can"
     sock_dir.mkdir(mode=0o700)
     out = tmp_path / "run"
     proc = _cosim(fmu_files["joint_bench_fmi3"], out, sock_dir, "--duration", "0.3", "--clock",
-                  "realtime")
-    _stdout, stderr = proc.communicate(timeout=120)
+                  clock, "--join-timeout", "1")
+    assert "at most 1 s" in _wait_line(proc)
+    stderr = _finish(proc)
+    assert proc.returncode == 1, stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "ended_early", summary
+    assert summary["reason"] == "no controller joined the bus within 1 s (--external)"
+    assert summary["simulated_time_s"] == 0.0 and summary["frames"] == 0   # nothing ran
+    assert (out / "signals.csv").exists() and (out / "can.log").exists()
+
+
+def test_a_realtime_start_now_run_nobody_joined_says_so(fmu_files, tmp_path):
+    """--start-now: the plant runs from the start whether or not a driver came; such a run does
+    not end "ok" with the motors never commanded."""
+    sock_dir = tmp_path / "can"
+    sock_dir.mkdir(mode=0o700)
+    out = tmp_path / "run"
+    proc = _cosim(fmu_files["joint_bench_fmi3"], out, sock_dir, "--duration", "0.3", "--clock",
+                  "realtime", "--start-now")
+    assert "the bus clock and the plant run from now on" in _wait_line(proc)
+    stderr = _finish(proc)
     summary = json.loads((out / "summary.json").read_text())
     assert proc.returncode == 1, stderr
     assert summary["status"] == "ended_early", summary
     assert summary["reason"] == "no controller joined the bus (--external)", summary["reason"]
-    assert (out / "signals.csv").exists()          # what the plant did is still there
+    assert abs(summary["simulated_time_s"] - 0.3) < 1e-9   # what the plant did is still there
+    assert (out / "signals.csv").exists()
+
+
+def test_start_now_is_only_for_a_realtime_external_run(fmu_files, tmp_path):
+    sock_dir = tmp_path / "can"
+    sock_dir.mkdir(mode=0o700)
+    proc = _cosim(fmu_files["joint_bench_fmi3"], tmp_path / "run", sock_dir, "--duration",
+                  "0.3", "--start-now")
+    stderr = _finish(proc)
+    assert proc.returncode == 2, stderr
+    assert stderr.strip().splitlines() == [
+        "m03 cosim: --start-now: only for a realtime --external run (lockstep time and a started "
+        "controller's run begin when it joins)"], stderr
+    assert not (tmp_path / "run").exists()
