@@ -169,3 +169,21 @@ def test_start_now_is_only_for_a_realtime_external_run(fmu_files, tmp_path):
         "m03 cosim: --start-now: only for a realtime --external run (lockstep time and a started "
         "controller's run begin when it joins)"], stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_a_bus_babbler_with_the_realtime_wait_is_refused(fmu_files, tmp_path):
+    """A [bus] babbler would babble while the realtime bus waits for the driver (before bus
+    time 0): refused before anything starts, pointing at a [[fault]] window or --start-now."""
+    wiring = tmp_path / "babble.toml"
+    wiring.write_text(WIRING.read_text().replace(
+        "seed = 0", 'seed = 0\nfaults = { babble = { id = 5, data = "00", period = 0.01 } }', 1))
+    sock_dir = tmp_path / "can"
+    sock_dir.mkdir(mode=0o700)
+    r = subprocess.run([M03, "cosim", "--wiring", str(wiring), "--fmu",
+                        str(fmu_files["joint_bench_fmi3"]), "--out", str(tmp_path / "run"),
+                        "--external", "--socket-dir", str(sock_dir), "--clock", "realtime",
+                        "--duration", "0.3", "--no-progress"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert "a babbler in [bus] faults" in r.stderr and "--start-now" in r.stderr, r.stderr
+    assert not (tmp_path / "run").exists()
