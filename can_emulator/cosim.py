@@ -61,6 +61,7 @@ _MIT_COMMAND = ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")
 _REPLY = -1               # (see _latency_role)
 GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
 _CHUNK_ROWS = 100_000      # rows / frames converted at a time when the run folder is written
+STARTED = "started.json"   # what the master knew at the start, for --recover (removed at the end)
 
 
 class CosimError(RuntimeError):
@@ -669,6 +670,7 @@ class CoSimulation:
             self._chunk = np.zeros((1000, len(self.columns)))
             self._sig_file = open(out / "signals.f64", "wb")
             (out / "signals.columns.json").write_text(json.dumps(self.columns))
+            (out / STARTED).write_text(json.dumps(self._started(), indent=1))
             self._raw_can = open(out / "can.frames", "wb")
             self._record(0)
             # realtime --external: the bus clock and the plant start when the driver joins
@@ -760,6 +762,16 @@ class CoSimulation:
             finally:
                 _restore_signals(handlers)
         return summary
+
+    def _started(self) -> dict:
+        """What ``m03 cosim --recover`` needs from a run whose master died before it wrote the
+        folder (the raw files do not say it)."""
+        return {"clock": self.opt.clock, "channel": self.config.channel,
+                "fmu": str(self.fmu_path), "wiring": str(getattr(self.bound, "source", "")),
+                "master_step_s": self.h, "duration_s": self.n_steps * self.h,
+                "record_every": self.opt.record_every, "seed": self.config.seed,
+                "controller": ("external" if self.opt.external else self.opt.controller),
+                "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
     def _non_finite_outputs(self) -> str:
         """The FMU outputs that are NaN or infinite now, named ('' when none, or before the FMU
@@ -925,6 +937,7 @@ class CoSimulation:
             summary["problems"] = self.problems
         (out / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=True,
                                                      default=str))
+        (out / STARTED).unlink(missing_ok=True)    # (summary.json says all it said)
         return summary
 
 
@@ -1039,6 +1052,79 @@ def _write_can_log(out: Path, channel: str) -> str:
         w.stop()
     raw.unlink()
     return "can.log"
+
+
+def recover(run: Path) -> dict:
+    """Make the run folder's products from the raw files a master left when it died before it
+    could write them (SIGKILL, a crash inside an FMU): ``signals.f64`` -> ``signals.csv`` /
+    ``.npy``, ``can.frames`` -> ``can.log``, and a ``summary.json`` of what can be known from
+    them (``recovered``, ``ended_early``, the end unknown). Returns that summary; CosimError
+    when the folder is not a run folder or has nothing to recover."""
+    run = Path(run)
+    if not (run / "signals.columns.json").is_file():
+        raise CosimError(f"--recover {run}: not a run folder (no signals.columns.json)")
+    if (run / "summary.json").exists():
+        raise CosimError(f"--recover {run}: a complete run folder (summary.json is there); "
+                         f"nothing to recover")
+    columns = json.loads((run / "signals.columns.json").read_text())
+    started_file = run / STARTED
+    started = json.loads(started_file.read_text()) if started_file.is_file() else {}
+    files = {}
+    if (run / "signals.f64").exists():
+        files["signals"] = _write_signals_csv(run, columns)
+    elif (run / "signals.npy").exists():   # (died while writing the folder, after that file)
+        files["signals"] = "signals.csv"
+    channel = started.get("channel") or "m03"
+    if (run / "can.frames").exists():
+        files["can_log"] = _write_can_log(run, channel)
+    elif (run / "can.log").exists():
+        files["can_log"] = "can.log"
+    if not files:
+        raise CosimError(f"--recover {run}: neither signals.f64 nor can.frames is there")
+    rows = np.load(run / "signals.npy", mmap_mode="r") if files.get("signals") else None
+    frames, last_frame = 0, None
+    if files.get("can_log"):
+        with open(run / "can.log") as f:
+            for line in f:
+                frames += 1
+                last_frame = line
+    for key, name in (("controller_log", "controller.csv"), ("controller_out", "controller.out")):
+        if (run / name).exists():
+            files[key] = name
+    summary = {
+        "status": "ended_early",
+        "ended_early": True,
+        "recovered": True,
+        "reason": "recovered from the raw files (m03 cosim --recover): the master ended "
+                  "without writing its run folder (killed or crashed); how the run ended is "
+                  "unknown",
+        "clock": started.get("clock"),
+        "fmu": started.get("fmu"),
+        "master_step_s": started.get("master_step_s"),
+        "planned_duration_s": started.get("duration_s"),
+        # the last row on disk (rows reach the disk 1000 at a time, frames 20000 at a time)
+        "simulated_time_s": float(rows[-1, 0]) if rows is not None and len(rows) else 0.0,
+        "signal_rows": int(len(rows)) if rows is not None else 0,
+        "frames": frames,
+        "last_frame_s": float(last_frame.split(")")[0].lstrip("(")) if last_frame else None,
+        "started": started or None,
+        "unknown": ["wall and CPU time", "bus statistics (bus_stats.json)", "latencies",
+                    "participants' exits", "figures"],
+        "files": files,
+    }
+    del rows
+    if files.get("signals"):
+        try:   # tracking needs the motors' bindings: the wiring and FMU the run started with
+            from types import SimpleNamespace
+            from .wiring import load_wiring
+            bound = load_wiring(started["wiring"]).bind(fmu_path=started["fmu"])
+            summary["tracking"] = _tracking(run, [SimpleNamespace(binding=mb)
+                                                  for mb in bound.motors])
+        except Exception as exc:   # noqa: BLE001 - moved or changed since: tracking unknown
+            summary["unknown"].append(f"tracking ({type(exc).__name__}: {exc})")
+    (run / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=True, default=str))
+    started_file.unlink(missing_ok=True)
+    return summary
 
 
 def load_signals(run: Path) -> dict[str, np.ndarray]:
@@ -1179,11 +1265,16 @@ def _parser():
     import argparse
     p = argparse.ArgumentParser(
         prog="m03 cosim",
+        usage="m03 cosim --wiring WIRING --out RUN [options]\n       m03 cosim --recover RUN",
         description="Co-simulate a plant FMU behind emulated AK80-9 motors and sensor nodes on "
                     "the virtual CAN bus, with the controller in its own process (fmpy steps "
                     "the FMU). Writes one run folder.")
-    p.add_argument("--wiring", required=True, help="wiring file (TOML; can_emulator/WIRING.md)")
-    p.add_argument("--out", required=True, type=Path, help="run folder to write")
+    p.add_argument("--wiring", help="wiring file (TOML; can_emulator/WIRING.md); required")
+    p.add_argument("--out", type=Path, help="run folder to write; required")
+    p.add_argument("--recover", type=Path, metavar="RUN",
+                   help="instead of a run: make the run folder RUN of a master that died (killed, "
+                        "crashed) from its raw files: signals, CAN log, a summary.json marked "
+                        "recovered")
     p.add_argument("--clock", choices=bp.CLOCKS, default=None,
                    help="lockstep (virtual time, deterministic) or realtime (wall clock); "
                         "default: the wiring's [bus] clock, else lockstep")
@@ -1234,8 +1325,17 @@ def main(argv: list[str] | None = None) -> int:
     Exit 0 when it ran to the end, 1 when it ended early (the run folder says why), 2 when it
     could not start."""
     from .wiring import WiringError, load_wiring
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="m03 cosim: %(message)s")
+    if args.recover is not None:
+        if args.wiring or args.out:
+            parser.error("--recover RUN: the run folder is RUN (no --wiring, no --out)")
+        return _recover_main(args.recover)
+    missing = [flag for flag, value in (("--wiring", args.wiring), ("--out", args.out))
+               if value is None]
+    if missing:
+        parser.error(f"the following arguments are required: {', '.join(missing)}")
     try:
         wiring = load_wiring(args.wiring)
         fmu = Path(args.fmu) if args.fmu else wiring.fmu_path(args.build_dir)
@@ -1290,6 +1390,20 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:   # a late Ctrl-C: the run folder is written already
         pass
     return 0 if not summary["ended_early"] else 1
+
+
+def _recover_main(run: Path) -> int:
+    """``m03 cosim --recover RUN``: exit 0 when the folder was made, 2 when there was nothing to
+    make it from."""
+    try:
+        s = recover(run)
+    except (CosimError, OSError, ValueError) as exc:
+        print(f"m03 cosim: {exc}", file=sys.stderr)
+        return 2
+    print(f"m03 cosim: recovered {run}: {s['signal_rows']} signal rows to t = "
+          f"{s['simulated_time_s']:.3f} s, {s['frames']} frames in can.log; summary.json "
+          f"marked recovered (how the run ended is unknown)")
+    return 0
 
 
 def _summary_text(s: dict, out: Path) -> str:

@@ -1,0 +1,119 @@
+"""`m03 cosim --recover RUN`: the run folder of a master that was SIGKILLed (or crashed inside an
+FMU) made from the raw files it left (`signals.f64`, `can.frames`, COSIM.md).
+
+Checked against an independent complete run: the lockstep co-simulation is deterministic, so
+the killed run's recovered signals and CAN log must be, row for row and line for line, the start
+of a complete run's with the same wiring and seed (the shipped joint bench with its m03_ctrl
+hold, whose commands do not depend on the run's duration). The recovered CAN log is read with
+python-can's own reader; the summary is marked recovered and ended early.
+"""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from can_emulator.cosim import load_signals
+
+ROOT = Path(__file__).resolve().parents[1]
+WIRING = ROOT / "can_emulator" / "wirings" / "joint_bench.toml"
+M03 = str(Path(sys.executable).parent / "m03")
+
+
+def _cosim(fmu: Path, out: Path, duration: float) -> list[str]:
+    return [M03, "cosim", "--wiring", str(WIRING), "--fmu", str(fmu), "--duration",
+            f"{duration:g}", "--out", str(out), "--no-progress", "--no-figures"]
+
+
+def _killed_run(fmu: Path, out: Path) -> None:
+    """A 600 s run SIGKILLed once both raw files hold something (frames reach the disk 20000
+    at a time: ~22 s of the bench's bus time)."""
+    proc = subprocess.Popen(_cosim(fmu, out, 600), cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        for _ in range(1800):                     # up to 3 min at a heavy load
+            if all((out / f).exists() and (out / f).stat().st_size > 0
+                   for f in ("signals.f64", "can.frames")):
+                break
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.1)
+        else:
+            pytest.fail("the run never flushed its raw files")
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    assert not (out / "summary.json").exists() and not (out / "can.log").exists()
+
+
+def test_a_sigkilled_master_is_recovered_as_the_start_of_a_complete_run(fmu_files, tmp_path):
+    fmu = fmu_files["joint_bench_fmi3"]
+    killed = tmp_path / "killed"
+    _killed_run(fmu, killed)
+    time.sleep(0.5)     # the orphaned controller sees the bus gone and exits (m03_ctrl: code 1)
+    for raw, cut in (("signals.f64", 13), ("can.frames", 10)):   # as if killed mid-write: a
+        with open(killed / raw, "ab") as f:                       # part of a row / a record
+            f.write(b"\x7f" * cut)
+    r = subprocess.run([M03, "cosim", "--recover", str(killed)], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith(f"m03 cosim: recovered {killed}: "), r.stdout
+    names = {p.name for p in killed.iterdir()}
+    assert {"signals.csv", "signals.npy", "can.log", "summary.json", "controller.csv"} <= names
+    assert not names & {"signals.f64", "can.frames", "started.json"}, names
+
+    complete = tmp_path / "complete"
+    r = subprocess.run(_cosim(fmu, complete, 40), cwd=ROOT, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+
+    got, want = np.load(killed / "signals.npy"), np.load(complete / "signals.npy")
+    assert 20000 <= len(got) < len(want), (len(got), len(want))
+    assert np.array_equal(got, want[:len(got)])
+    assert (killed / "signals.columns.json").read_text() == \
+        (complete / "signals.columns.json").read_text()
+    csv_lines = (killed / "signals.csv").read_text().splitlines()
+    assert csv_lines == (complete / "signals.csv").read_text().splitlines()[:len(csv_lines)]
+    assert np.allclose(load_signals(killed)["time"], np.arange(len(got)) * 1e-3, atol=1e-12)
+
+    log = (killed / "can.log").read_text().splitlines()
+    assert len(log) >= 20000 and len(log) % 20000 == 0, len(log)   # whole flushes of frames
+    assert log == (complete / "can.log").read_text().splitlines()[:len(log)]
+    frames = list(can.LogReader(killed / "can.log"))              # python-can reads it
+    assert len(frames) == len(log) and frames[0].channel == "m03"
+
+    s = json.loads((killed / "summary.json").read_text())
+    assert s["recovered"] is True and s["ended_early"] is True and s["status"] == "ended_early"
+    assert "how the run ended is unknown" in s["reason"]
+    assert s["clock"] == "lockstep" and s["master_step_s"] == 0.001
+    assert s["planned_duration_s"] == 600.0 and s["signal_rows"] == len(got)
+    assert s["simulated_time_s"] == got[-1, 0] and s["frames"] == len(log)
+    assert s["last_frame_s"] == pytest.approx(frames[-1].timestamp, abs=1e-6)
+    assert s["tracking"]["knee"]["samples"] > 0
+
+    # once recovered, it is a complete run folder: nothing more to recover
+    r = subprocess.run([M03, "cosim", "--recover", str(killed)], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and "nothing to recover" in r.stderr, r.stderr
+
+
+def test_recover_refuses_what_is_not_a_run_folder(tmp_path):
+    (tmp_path / "notes.txt").write_text("x")
+    r = subprocess.run([M03, "cosim", "--recover", str(tmp_path)], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip() == f"m03 cosim: --recover {tmp_path}: not a run folder (no " \
+                               f"signals.columns.json)"
+    r = subprocess.run([M03, "cosim", "--recover", str(tmp_path), "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "no --wiring, no --out" in r.stderr, r.stderr
