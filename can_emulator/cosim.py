@@ -156,7 +156,7 @@ class CoSimulation:
         if not options.duration > 0:
             raise CosimError(f"duration {options.duration!r}: must be positive")
         if not options.join_timeout > 0:
-            raise CosimError(f"join timeout {options.join_timeout!r}: must be positive")
+            raise CosimError(f"join_timeout {options.join_timeout!r}: must be positive")
         if options.start_now and not (options.external and options.clock == "realtime"):
             raise CosimError("--start-now: only for a realtime --external run (lockstep time and "
                              "a started controller's run begin when it joins)")
@@ -686,7 +686,9 @@ class CoSimulation:
                         if self.start_on_join else "time starts when it joins")
                 print(f"m03 cosim: waiting for a controller: can.Bus(interface='can_emulator', "
                       f"channel='{self.config.channel}') with M03_CAN_DIR={sock_dir} "
-                      f"({self.opt.clock}: {when}; at most {self.opt.join_timeout:g} s)",
+                      f"({self.opt.clock}: {when}; " + (
+                          "no time limit)" if math.isinf(self.opt.join_timeout) else
+                          f"at most {self.opt.join_timeout:g} s)"),
                       file=sys.stderr, flush=True)
             self.t_listening = time.monotonic()
             if self.opt.controller:
@@ -1293,7 +1295,7 @@ def _parser():
                         "time starts when it joins (see --start-now, --join-timeout)")
     p.add_argument("--join-timeout", type=float, default=120.0, metavar="S",
                    help="--external: wall seconds to wait for the driver to join; then the run "
-                        "ends early saying so (default 120)")
+                        "ends early saying so (default 120; inf: no limit)")
     p.add_argument("--start-now", action="store_true",
                    help="realtime --external: start the bus clock and the plant at once, so a "
                         "driver joins a running plant (default: they start when it joins, at "
