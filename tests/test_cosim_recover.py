@@ -76,6 +76,7 @@ def test_a_sigkilled_master_is_recovered_as_the_start_of_a_complete_run(fmu_file
     r = subprocess.run(_cosim(fmu, complete, 40), cwd=ROOT, capture_output=True, text=True,
                        timeout=600)
     assert r.returncode == 0, r.stderr
+    assert not (complete / "started.json").exists()    # (a complete run has summary.json)
 
     got, want = np.load(killed / "signals.npy"), np.load(complete / "signals.npy")
     assert 20000 <= len(got) < len(want), (len(got), len(want))
