@@ -773,7 +773,8 @@ class CoSimulation:
                 "master_step_s": self.h, "duration_s": self.n_steps * self.h,
                 "record_every": self.opt.record_every, "seed": self.config.seed,
                 "controller": ("external" if self.opt.external else self.opt.controller),
-                "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+                "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "master_pid": os.getpid(), "master_start_ticks": _start_ticks(os.getpid())}
 
     def _non_finite_outputs(self) -> str:
         """The FMU outputs that are NaN or infinite now, named ('' when none, or before the FMU
@@ -1071,6 +1072,11 @@ def recover(run: Path) -> dict:
     columns = json.loads((run / "signals.columns.json").read_text())
     started_file = run / STARTED
     started = json.loads(started_file.read_text()) if started_file.is_file() else {}
+    pid = started.get("master_pid")
+    if pid and started.get("master_start_ticks") is not None and \
+            _start_ticks(pid) == started["master_start_ticks"]:
+        raise CosimError(f"--recover {run}: its master (pid {pid}) still runs; it writes the "
+                         f"folder itself when it ends")
     files = {}
     if (run / "signals.f64").exists():
         files["signals"] = _write_signals_csv(run, columns)
@@ -1127,6 +1133,16 @@ def recover(run: Path) -> dict:
     (run / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=True, default=str))
     started_file.unlink(missing_ok=True)
     return summary
+
+
+def _start_ticks(pid: int) -> int | None:
+    """When process ``pid`` started (Linux: clock ticks since boot, /proc/PID/stat field 22),
+    which tells it from a later process given the same pid; None when unknown or gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        return int(stat.rsplit(")", 1)[1].split()[19])
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def load_signals(run: Path) -> dict[str, np.ndarray]:

@@ -10,6 +10,7 @@ python-can's own reader; the summary is marked recovered and ended early.
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -118,3 +119,19 @@ def test_recover_refuses_what_is_not_a_run_folder(tmp_path):
     r = subprocess.run([M03, "cosim", "--recover", str(tmp_path), "--out", str(tmp_path)],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "no --wiring, no --out" in r.stderr, r.stderr
+
+
+def test_recover_refuses_a_folder_whose_master_still_runs(tmp_path):
+    """Converting the raw files under a live master would race its own writing."""
+    from can_emulator.cosim import CosimError, _start_ticks, recover
+    (tmp_path / "signals.columns.json").write_text('["time"]')
+    (tmp_path / "signals.f64").write_bytes(np.zeros(3).tobytes())
+    (tmp_path / "started.json").write_text(json.dumps(
+        {"master_pid": os.getpid(), "master_start_ticks": _start_ticks(os.getpid())}))
+    with pytest.raises(CosimError, match=rf"its master \(pid {os.getpid()}\) still runs"):
+        recover(tmp_path)
+    assert (tmp_path / "signals.f64").exists() and not (tmp_path / "summary.json").exists()
+    # the same pid, another process (the master died, its pid was given again): recovered
+    (tmp_path / "started.json").write_text(json.dumps(
+        {"master_pid": os.getpid(), "master_start_ticks": _start_ticks(os.getpid()) - 1}))
+    assert recover(tmp_path)["signal_rows"] == 3
