@@ -61,6 +61,7 @@ _MIT_COMMAND = ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")
 _REPLY = -1               # (see _latency_role)
 GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
 _CHUNK_ROWS = 100_000      # rows / frames converted at a time when the run folder is written
+STARTED = "started.json"   # what the master knew at the start, for --recover (removed at the end)
 
 
 class CosimError(RuntimeError):
@@ -77,6 +78,9 @@ class RunOptions:
     controller_cwd: str | None = None     # its working folder (default: the current one)
     controller_env: dict = field(default_factory=dict)   # added to its environment
     external: bool = False                # wait for a controller started by hand
+    join_timeout: float = 120.0           # external: wall s to wait for it, then end early
+    start_now: bool = False               # realtime external: the plant starts at once, not
+                                          # when the driver joins
     seed: int | None = None
     progress: bool = True
     stall_timeout: float = 30.0           # lockstep: wall s without virtual-time progress
@@ -151,13 +155,18 @@ class CoSimulation:
             raise CosimError(f"clock {options.clock!r}: one of {', '.join(bp.CLOCKS)}")
         if not options.duration > 0:
             raise CosimError(f"duration {options.duration!r}: must be positive")
+        if not options.join_timeout > 0:
+            raise CosimError(f"join_timeout {options.join_timeout!r}: must be positive")
+        if options.start_now and not (options.external and options.clock == "realtime"):
+            raise CosimError("--start-now: only for a realtime --external run (lockstep time and "
+                             "a started controller's run begin when it joins)")
         if not (isinstance(options.record_every, int) and options.record_every >= 1):
             raise CosimError(f"record_every {options.record_every!r}: must be an integer >= 1")
         self.h = float(bound.step)
         self.h_ns = int(round(self.h * 1e9))
         if self.h_ns <= 0:
             raise CosimError(f"master step {bound.step!r} s: must be positive")
-        self.n_steps = int(round(options.duration / self.h))
+        self.n_steps = _whole_steps(options.duration, self.h)
         self.end_reason: str | None = None
         self.ended_early = False
         self.problems: list[str] = []
@@ -191,6 +200,12 @@ class CoSimulation:
                 raise CosimError(f"motor {mb.name}: {exc}") from None
         if not self.fmu_path.is_file():
             raise CosimError(f"FMU file not found: {self.fmu_path}")
+        if (self.opt.external and self.opt.clock == "realtime" and not self.opt.start_now
+                and (self.bound.bus.get("faults") or {}).get("babble")):
+            # (it would babble while the bus waits for the driver, before bus time 0)
+            raise CosimError("bus configuration: a babbler in [bus] faults of a realtime "
+                             "--external run that starts when the driver joins: schedule it "
+                             "as a [[fault]] window (bus time from the join) or give --start-now")
         self._check_faults()
 
     def _check_faults(self) -> None:
@@ -421,8 +436,20 @@ class CoSimulation:
             p_des, v_des, kp, kd, tau_ff, enabled = port.setpoint
             q, dq, _tau = port.state()
             tau = mit_torque(kp, kd, p_des, v_des, q, dq, tau_ff, port.tau_max) if enabled else 0.0
+            if tau != tau:   # NaN: from q or dq (the torque limit keeps any other value finite)
+                raise FmuError(self._nan_state(port, q, dq))
             port.law_tau = tau
             self.u_si[port.in_idx["tau"]] = tau
+
+    def _nan_state(self, port: MotorPort, q: float, dq: float) -> str:
+        """Why the MIT law of a torque-interface motor has no torque to write: the FMU output(s)
+        its q / dq come from, the motor, the FMU time of those outputs."""
+        mb = port.binding
+        bad = [f"{mb.state[k].name} = {v!r} (its {k})" for k, v in (("q", q), ("dq", dq))
+               if not math.isfinite(v)] or [f"q = {q!r}, dq = {dq!r}"]
+        return (f"the FMU's output {' and '.join(bad)} at t = {self.fmu.time:.6f} s: motor "
+                f"{mb.name}'s MIT law (torque interface) would write a NaN torque into "
+                f"{mb.command['tau'].name}; the run ended before it")
 
     def _fmu_inputs(self) -> np.ndarray:
         """The command vector in the FMU's units."""
@@ -471,10 +498,33 @@ class CoSimulation:
             self._rows_total += self._row
             self._row = 0
 
+    def _start_plant(self) -> None:
+        """The first events on the bus's clock: the FMU's first step, the fault schedule, every
+        node's first poll at t = 0."""
+        if not self.torque_ports:     # (torque inputs are latched by the law, per sub-step)
+            self._latch_inputs()
+        self.model.call_at(self.h_ns, self._step)
+        self._schedule_faults()
+        for entry in self.nodes:     # start every node (first poll at t = 0)
+            group = entry.get("group")
+            if group is None:
+                self.model.call_at(0, lambda t, e=entry: (e["node"].poll(t * 1e-9),
+                                                          self._reschedule(e)))
+            elif group["nodes"][0] is entry["node"]:
+                self.model.call_at(0, group["due"])
+        self.plant_started = True
+
     def _on_member_joined(self, m) -> None:
         if self.t_joined is None:
             self.t_joined = time.monotonic()      # the run's wall clock starts here (lockstep:
             self.cpu_joined = time.process_time()  # before it, the controller was starting up)
+            if self.start_on_join:
+                # (a join hook runs before the member's WELCOME: it gets the new epoch)
+                self.server.restart_clock()
+                self._start_plant()
+            if self.opt.external:
+                print(f"m03 cosim: {m.name} (pid {m.pid or '?'}) joined: the run starts",
+                      file=sys.stderr, flush=True)
 
     def _on_member_gone(self, m, why: str, now_ns: int) -> None:
         """A member over the socket left: if it was the only one (the controller), note the bus
@@ -597,6 +647,9 @@ class CoSimulation:
         self.fault_log: list[dict] = []   # the scheduled faults as they happened (bus time)
         self._proc = None
         self._stats_at_end = None    # bus statistics taken when the bus had to close early
+        self.start_on_join = False   # realtime --external: the plant starts at the join
+        self.plant_started = False   # its first events are on the bus's clock
+        self.t_listening = None      # wall time the socket listened (external: the wait)
         proc = None
         ctrl_out = None
         loop_left = False            # the loop ended by itself (not by an exception)
@@ -617,25 +670,27 @@ class CoSimulation:
             self._chunk = np.zeros((1000, len(self.columns)))
             self._sig_file = open(out / "signals.f64", "wb")
             (out / "signals.columns.json").write_text(json.dumps(self.columns))
+            (out / STARTED).write_text(json.dumps(self._started(), indent=1))
             self._raw_can = open(out / "can.frames", "wb")
             self._record(0)
-            if not self.torque_ports:     # (torque inputs are latched by the law, per sub-step)
-                self._latch_inputs()
-            self.model.call_at(self.h_ns, self._step)
-            self._schedule_faults()
-            for entry in self.nodes:     # start every node (first poll at t = 0)
-                group = entry.get("group")
-                if group is None:
-                    self.model.call_at(0, lambda t, e=entry: (e["node"].poll(t * 1e-9),
-                                                              self._reschedule(e)))
-                elif group["nodes"][0] is entry["node"]:
-                    self.model.call_at(0, group["due"])
+            # realtime --external: the bus clock and the plant start when the driver joins
+            # (_on_member_joined); otherwise now (lockstep time stays at 0 until it joins)
+            self.start_on_join = (self.opt.external and self.opt.clock == "realtime"
+                                  and not self.opt.start_now)
+            if not self.start_on_join:
+                self._start_plant()
             self.server.begin()
             if self.opt.external:    # (only now: the socket listens, a driver can bind)
+                when = ("the bus clock and the plant run from now on" if self.opt.start_now
+                        else "the bus clock and the plant start when it joins"
+                        if self.start_on_join else "time starts when it joins")
                 print(f"m03 cosim: waiting for a controller: can.Bus(interface='can_emulator', "
-                      f"channel='{self.config.channel}') with M03_CAN_DIR={sock_dir}" +
-                      (" (realtime: the bus clock and the FMU run from now on)"
-                       if self.opt.clock == "realtime" else ""), file=sys.stderr, flush=True)
+                      f"channel='{self.config.channel}') with M03_CAN_DIR={sock_dir} "
+                      f"({self.opt.clock}: {when}; " + (
+                          "no time limit)" if math.isinf(self.opt.join_timeout) else
+                          f"at most {self.opt.join_timeout:g} s)"),
+                      file=sys.stderr, flush=True)
+            self.t_listening = time.monotonic()
             if self.opt.controller:
                 ctrl_out = open(out / "controller.out", "w")
                 env = dict(os.environ, **self.opt.controller_env, M03_CAN_DIR=sock_dir,
@@ -685,7 +740,7 @@ class CoSimulation:
             _defer_signals(handlers)
             try:
                 if self.opt.external and self.t_joined is None and hasattr(self, "server"):
-                    # (realtime runs the plant whether or not a driver came)
+                    # (realtime --start-now runs the plant whether or not a driver came)
                     self._end("no controller joined the bus (--external)", early=True)
                 wall = time.monotonic() - t_wall0
                 if self.loop_wall is None:   # the loop never ran (or failed): the whole attempt
@@ -710,6 +765,17 @@ class CoSimulation:
                 _restore_signals(handlers)
         return summary
 
+    def _started(self) -> dict:
+        """What ``m03 cosim --recover`` needs from a run whose master died before it wrote the
+        folder (the raw files do not say it)."""
+        return {"clock": self.opt.clock, "channel": self.config.channel,
+                "fmu": str(self.fmu_path), "wiring": str(getattr(self.bound, "source", "")),
+                "master_step_s": self.h, "duration_s": self.n_steps * self.h,
+                "record_every": self.opt.record_every, "seed": self.config.seed,
+                "controller": ("external" if self.opt.external else self.opt.controller),
+                "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "master_pid": os.getpid(), "master_start_ticks": _start_ticks(os.getpid())}
+
     def _non_finite_outputs(self) -> str:
         """The FMU outputs that are NaN or infinite now, named ('' when none, or before the FMU
         ran)."""
@@ -733,7 +799,12 @@ class CoSimulation:
             if now_wall < next_check:
                 continue
             next_check = now_wall + 0.01
-            t_ns = self.model.now()
+            t_ns = self.model.now() if self.plant_started else 0
+            if (self.opt.external and self.t_joined is None
+                    and now_wall - self.t_listening > self.opt.join_timeout):
+                self._end(f"no controller joined the bus within {self.opt.join_timeout:g} s "
+                          f"(--external)", early=True)
+                break
             if bar is not None:
                 bar.update(min(t_ns, end_ns) * 1e-9 - bar.n)
             if proc is not None and died_at is None and proc.poll() is not None:
@@ -869,6 +940,7 @@ class CoSimulation:
             summary["problems"] = self.problems
         (out / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=True,
                                                      default=str))
+        (out / STARTED).unlink(missing_ok=True)    # (summary.json says all it said)
         return summary
 
 
@@ -890,6 +962,21 @@ def _with_batch_sends(can_config: str | None) -> str:
         return can_config
     cfg.setdefault("batch_sends", True)
     return json.dumps(cfg)
+
+
+def _whole_steps(duration: float, h: float) -> int:
+    """The number of master steps of ``duration``: it must be a whole number of steps ``h``
+    (to float noise, e.g. 6.0 s of 0.001 s steps), else the run would end at another time than
+    the one asked for (a CosimError naming the two nearest durations that are)."""
+    steps = duration / h
+    n = round(steps)
+    if n >= 1 and math.isclose(n * h, duration, rel_tol=1e-9, abs_tol=0.0):
+        return n
+    below, above = max(1, math.floor(steps)) * h, max(1, math.ceil(steps)) * h
+    nearest = (f"{below:.12g} s" if math.isclose(below, above) else
+               f"{below:.12g} s or {above:.12g} s")
+    raise CosimError(f"duration {duration:g} s: not a whole number of master steps "
+                     f"({h:g} s, the wiring's [fmu] step): {steps:.6g} steps; give {nearest}")
 
 
 def _ns(t: float) -> int:
@@ -968,6 +1055,94 @@ def _write_can_log(out: Path, channel: str) -> str:
         w.stop()
     raw.unlink()
     return "can.log"
+
+
+def recover(run: Path) -> dict:
+    """Make the run folder's products from the raw files a master left when it died before it
+    could write them (SIGKILL, a crash inside an FMU): ``signals.f64`` -> ``signals.csv`` /
+    ``.npy``, ``can.frames`` -> ``can.log``, and a ``summary.json`` of what can be known from
+    them (``recovered``, ``ended_early``, the end unknown). Returns that summary; CosimError
+    when the folder is not a run folder or has nothing to recover."""
+    run = Path(run)
+    if not (run / "signals.columns.json").is_file():
+        raise CosimError(f"--recover {run}: not a run folder (no signals.columns.json)")
+    if (run / "summary.json").exists():
+        raise CosimError(f"--recover {run}: a complete run folder (summary.json is there); "
+                         f"nothing to recover")
+    columns = json.loads((run / "signals.columns.json").read_text())
+    started_file = run / STARTED
+    started = json.loads(started_file.read_text()) if started_file.is_file() else {}
+    pid = started.get("master_pid")
+    if pid and started.get("master_start_ticks") is not None and \
+            _start_ticks(pid) == started["master_start_ticks"]:
+        raise CosimError(f"--recover {run}: its master (pid {pid}) still runs; it writes the "
+                         f"folder itself when it ends")
+    files = {}
+    if (run / "signals.f64").exists():
+        files["signals"] = _write_signals_csv(run, columns)
+    elif (run / "signals.npy").exists():   # (died while writing the folder, after that file)
+        files["signals"] = "signals.csv"
+    channel = started.get("channel") or "m03"
+    if (run / "can.frames").exists():
+        files["can_log"] = _write_can_log(run, channel)
+    elif (run / "can.log").exists():
+        files["can_log"] = "can.log"
+    if not files:
+        raise CosimError(f"--recover {run}: neither signals.f64 nor can.frames is there")
+    rows = np.load(run / "signals.npy", mmap_mode="r") if files.get("signals") else None
+    frames, last_frame = 0, None
+    if files.get("can_log"):
+        with open(run / "can.log") as f:
+            for line in f:
+                frames += 1
+                last_frame = line
+    for key, name in (("controller_log", "controller.csv"), ("controller_out", "controller.out")):
+        if (run / name).exists():
+            files[key] = name
+    summary = {
+        "status": "ended_early",
+        "ended_early": True,
+        "recovered": True,
+        "reason": "recovered from the raw files (m03 cosim --recover): the master ended "
+                  "without writing its run folder (killed or crashed); how the run ended is "
+                  "unknown",
+        "clock": started.get("clock"),
+        "fmu": started.get("fmu"),
+        "master_step_s": started.get("master_step_s"),
+        "planned_duration_s": started.get("duration_s"),
+        # the last row on disk (rows reach the disk 1000 at a time, frames 20000 at a time)
+        "simulated_time_s": float(rows[-1, 0]) if rows is not None and len(rows) else 0.0,
+        "signal_rows": int(len(rows)) if rows is not None else 0,
+        "frames": frames,
+        "last_frame_s": float(last_frame.split(")")[0].lstrip("(")) if last_frame else None,
+        "started": started or None,
+        "unknown": ["wall and CPU time", "bus statistics (bus_stats.json)", "latencies",
+                    "participants' exits", "figures"],
+        "files": files,
+    }
+    del rows
+    if files.get("signals"):
+        try:   # tracking needs the motors' bindings: the wiring and FMU the run started with
+            from types import SimpleNamespace
+            from .wiring import load_wiring
+            bound = load_wiring(started["wiring"]).bind(fmu_path=started["fmu"])
+            summary["tracking"] = _tracking(run, [SimpleNamespace(binding=mb)
+                                                  for mb in bound.motors])
+        except Exception as exc:   # noqa: BLE001 - moved or changed since: tracking unknown
+            summary["unknown"].append(f"tracking ({type(exc).__name__}: {exc})")
+    (run / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=True, default=str))
+    started_file.unlink(missing_ok=True)
+    return summary
+
+
+def _start_ticks(pid: int) -> int | None:
+    """When process ``pid`` started (Linux: clock ticks since boot, /proc/PID/stat field 22),
+    which tells it from a later process given the same pid; None when unknown or gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        return int(stat.rsplit(")", 1)[1].split()[19])
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def load_signals(run: Path) -> dict[str, np.ndarray]:
@@ -1108,16 +1283,23 @@ def _parser():
     import argparse
     p = argparse.ArgumentParser(
         prog="m03 cosim",
+        usage="m03 cosim --wiring WIRING --out RUN [options]\n       m03 cosim --recover RUN",
         description="Co-simulate a plant FMU behind emulated AK80-9 motors and sensor nodes on "
                     "the virtual CAN bus, with the controller in its own process (fmpy steps "
                     "the FMU). Writes one run folder.")
-    p.add_argument("--wiring", required=True, help="wiring file (TOML; can_emulator/WIRING.md)")
-    p.add_argument("--out", required=True, type=Path, help="run folder to write")
+    p.add_argument("--wiring", help="wiring file (TOML; can_emulator/WIRING.md); required")
+    p.add_argument("--out", type=Path, help="run folder to write; required")
+    p.add_argument("--recover", type=Path, metavar="RUN",
+                   help="instead of a run: make the run folder RUN of a master that died (killed, "
+                        "crashed) from its raw files: signals, CAN log, a summary.json marked "
+                        "recovered")
     p.add_argument("--clock", choices=bp.CLOCKS, default=None,
                    help="lockstep (virtual time, deterministic) or realtime (wall clock); "
                         "default: the wiring's [bus] clock, else lockstep")
     p.add_argument("--duration", type=float, default=None,
-                   help="simulated seconds (default: the wiring's [fmu] stop_time, else 5)")
+                   help="simulated seconds, a whole number of master steps (the wiring's "
+                        "[fmu] step; another is refused); default: the wiring's [fmu] "
+                        "stop_time, else 5")
     p.add_argument("--seed", type=int, default=None, help="seed of the bus's fault generator "
                                                           "(default: the wiring's)")
     p.add_argument("--fmu", default=None, help="use this FMU file instead of the wiring's")
@@ -1125,7 +1307,15 @@ def _parser():
                    help="where a wiring's [fmu] model is built (default $M03_FMU_DIR or build/fmu)")
     p.add_argument("--external", action="store_true",
                    help="start no controller: wait for one started by hand on the bus "
-                        "(interface can_emulator, the channel printed, M03_CAN_DIR printed)")
+                        "(interface can_emulator, the channel printed, M03_CAN_DIR printed); "
+                        "time starts when it joins (see --start-now, --join-timeout)")
+    p.add_argument("--join-timeout", type=float, default=120.0, metavar="S",
+                   help="--external: wall seconds to wait for the driver to join; then the run "
+                        "ends early saying so (default 120; inf: no limit)")
+    p.add_argument("--start-now", action="store_true",
+                   help="realtime --external: start the bus clock and the plant at once, so a "
+                        "driver joins a running plant (default: they start when it joins, at "
+                        "bus time 0)")
     p.add_argument("--socket-dir", default=None,
                    help="folder of the bus socket (default: a private one; with --external the "
                         "usual $M03_CAN_DIR / $XDG_RUNTIME_DIR/m03-can / /tmp/m03-can-UID)")
@@ -1153,8 +1343,17 @@ def main(argv: list[str] | None = None) -> int:
     Exit 0 when it ran to the end, 1 when it ended early (the run folder says why), 2 when it
     could not start."""
     from .wiring import WiringError, load_wiring
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="m03 cosim: %(message)s")
+    if args.recover is not None:
+        if args.wiring or args.out:
+            parser.error("--recover RUN: the run folder is RUN (no --wiring, no --out)")
+        return _recover_main(args.recover)
+    missing = [flag for flag, value in (("--wiring", args.wiring), ("--out", args.out))
+               if value is None]
+    if missing:
+        parser.error(f"the following arguments are required: {', '.join(missing)}")
     try:
         wiring = load_wiring(args.wiring)
         fmu = Path(args.fmu) if args.fmu else wiring.fmu_path(args.build_dir)
@@ -1193,7 +1392,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"m03 cosim: controller command: unknown placeholder {exc}", file=sys.stderr)
             return 2
     opts = RunOptions(out=out, duration=duration, clock=clock, controller=controller,
-                      external=args.external, seed=args.seed, progress=not args.no_progress,
+                      external=args.external, join_timeout=args.join_timeout,
+                      start_now=args.start_now, seed=args.seed, progress=not args.no_progress,
                       figures=not args.no_figures, socket_dir=args.socket_dir,
                       controller_cwd=ctrl_cwd, controller_env=ctrl_env,
                       record_every=args.record_every, faults=faults)
@@ -1208,6 +1408,20 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:   # a late Ctrl-C: the run folder is written already
         pass
     return 0 if not summary["ended_early"] else 1
+
+
+def _recover_main(run: Path) -> int:
+    """``m03 cosim --recover RUN``: exit 0 when the folder was made, 2 when there was nothing to
+    make it from."""
+    try:
+        s = recover(run)
+    except (CosimError, OSError, ValueError) as exc:
+        print(f"m03 cosim: {exc}", file=sys.stderr)
+        return 2
+    print(f"m03 cosim: recovered {run}: {s['signal_rows']} signal rows to t = "
+          f"{s['simulated_time_s']:.3f} s, {s['frames']} frames in can.log; summary.json "
+          f"marked recovered (how the run ended is unknown)")
+    return 0
 
 
 def _summary_text(s: dict, out: Path) -> str:
