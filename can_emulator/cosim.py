@@ -627,7 +627,14 @@ class CoSimulation:
         return self._latency.sample
 
     # -- the run ---------------------------------------------------------------------------------
-    def run(self) -> dict:
+    def run(self, late_signals: str = "restore") -> dict:
+        """Run to the end (or until it ends early), write the run folder, return the summary.
+        Meanwhile SIGINT, SIGTERM and SIGHUP end the run (the folder is still written) and,
+        while it is written, are only noted. Afterwards ``late_signals`` "restore" gives the
+        caller's handlers back; "ignore" (``m03 cosim``, a process that only has the summary to
+        print) ignores them from then on, so a late one cannot kill it once the folder exists."""
+        if late_signals not in ("restore", "ignore"):
+            raise ValueError(f"late_signals {late_signals!r}: 'restore' or 'ignore'")
         out = Path(self.opt.out)
         _prepare_run_folder(out)
         own_dir = self.opt.socket_dir is None and not self.opt.external
@@ -762,7 +769,7 @@ class CoSimulation:
                 if own_dir:
                     shutil.rmtree(sock_dir, ignore_errors=True)
             finally:
-                _restore_signals(handlers)
+                _restore_signals(handlers, ignore=late_signals == "ignore")
         return summary
 
     def _started(self) -> dict:
@@ -1222,10 +1229,13 @@ def _defer_signals(handlers: dict | None) -> None:
             signal.signal(getattr(signal, name), note)
 
 
-def _restore_signals(handlers: dict | None) -> None:
+def _restore_signals(handlers: dict | None, ignore: bool = False) -> None:
+    """The handlers from before the run back (``ignore``: SIG_IGN instead)."""
     if handlers is None:
         return
     for name, handler in handlers.items():
+        if ignore:
+            handler = signal.SIG_IGN
         signal.signal(getattr(signal, name), handler if handler is not None else signal.SIG_DFL)
 
 
@@ -1399,14 +1409,11 @@ def main(argv: list[str] | None = None) -> int:
                       record_every=args.record_every, faults=faults)
     try:
         sim = CoSimulation(bound, fmu, opts)
-        summary = sim.run()
+        summary = sim.run(late_signals="ignore")
     except CosimError as exc:
         print(f"m03 cosim: {exc}", file=sys.stderr)
         return 2
-    try:
-        print(_summary_text(summary, out))
-    except KeyboardInterrupt:   # a late Ctrl-C: the run folder is written already
-        pass
+    print(_summary_text(summary, out))
     return 0 if not summary["ended_early"] else 1
 
 

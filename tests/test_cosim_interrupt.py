@@ -45,13 +45,13 @@ def _wait_running(proc: subprocess.Popen, out: Path) -> None:
 
 
 def _interrupted(fmu: Path, out: Path, signals: list[signal.Signals],
-                 hup=signal.SIG_DFL) -> tuple[int, str, dict]:
+                 hup=signal.SIG_DFL, gap: float = 0.05) -> tuple[int, str, dict]:
     proc = _start(fmu, out, hup)
     try:
         _wait_running(proc, out)
-        for sig in signals:                    # (a second one while the folder is written)
+        for sig in signals:                    # (further ones while the folder is written)
             proc.send_signal(sig)
-            time.sleep(0.05)
+            time.sleep(gap)
         _stdout, stderr = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
@@ -85,9 +85,12 @@ def test_sigterm_and_sighup_write_the_run_folder(fmu_files, tmp_path, sig):
 
 
 def test_a_second_ctrl_c_does_not_cut_the_run_folder_short(fmu_files, tmp_path):
+    """Ctrl-C held down: one every 10 ms for 0.3 s, so that some come while the folder is
+    written (tens of ms here) and some after it is (the master then only prints its summary:
+    they change nothing, its exit code is still the run's)."""
     out = tmp_path / "run"
     code, stderr, summary = _interrupted(fmu_files["joint_bench_fmi3"], out,
-                                         [signal.SIGINT, signal.SIGINT])
+                                         [signal.SIGINT] * 30, gap=0.01)
     assert code == 1, stderr
     assert "Traceback" not in stderr, stderr
     _folder_complete(out, summary, "interrupted (SIGINT)")
