@@ -78,9 +78,10 @@ class RunOptions:
     controller_cwd: str | None = None     # its working folder (default: the current one)
     controller_env: dict = field(default_factory=dict)   # added to its environment
     external: bool = False                # wait for a controller started by hand
-    join_timeout: float = 120.0           # external: wall s to wait for it, then end early
-    start_now: bool = False               # realtime external: the plant starts at once, not
-                                          # when the driver joins
+    join_timeout: float = 120.0           # wall s to wait for the controller to join (external,
+                                          # or realtime: the plant waits for it), then end early
+    start_now: bool = False               # realtime: the plant starts at once, not when the
+                                          # controller joins
     seed: int | None = None
     progress: bool = True
     stall_timeout: float = 30.0           # lockstep: wall s without virtual-time progress
@@ -157,9 +158,10 @@ class CoSimulation:
             raise CosimError(f"duration {options.duration!r}: must be positive")
         if not options.join_timeout > 0:
             raise CosimError(f"join_timeout {options.join_timeout!r}: must be positive")
-        if options.start_now and not (options.external and options.clock == "realtime"):
-            raise CosimError("--start-now: only for a realtime --external run (lockstep time and "
-                             "a started controller's run begin when it joins)")
+        if options.start_now and not (options.clock == "realtime"
+                                      and (options.external or options.controller)):
+            raise CosimError("--start-now: only for a realtime run with a controller (lockstep "
+                             "time begins when it joins; without a controller nothing waits)")
         if not (isinstance(options.record_every, int) and options.record_every >= 1):
             raise CosimError(f"record_every {options.record_every!r}: must be an integer >= 1")
         self.h = float(bound.step)
@@ -200,13 +202,19 @@ class CoSimulation:
                 raise CosimError(f"motor {mb.name}: {exc}") from None
         if not self.fmu_path.is_file():
             raise CosimError(f"FMU file not found: {self.fmu_path}")
-        if (self.opt.external and self.opt.clock == "realtime" and not self.opt.start_now
-                and (self.bound.bus.get("faults") or {}).get("babble")):
-            # (it would babble while the bus waits for the driver, before bus time 0)
-            raise CosimError("bus configuration: a babbler in [bus] faults of a realtime "
-                             "--external run that starts when the driver joins: schedule it "
-                             "as a [[fault]] window (bus time from the join) or give --start-now")
+        if self._starts_on_join() and (self.bound.bus.get("faults") or {}).get("babble"):
+            # (it would babble while the bus waits for the controller, before bus time 0)
+            raise CosimError("bus configuration: a babbler in [bus] faults of a realtime run "
+                             "that starts when its controller joins: schedule it as a "
+                             "[[fault]] window (bus time from the join) or give --start-now")
         self._check_faults()
+
+    def _starts_on_join(self) -> bool:
+        """Realtime with a controller (started by the master or by hand): the bus clock and the
+        plant start when it joins (bus time 0 is its join, so it sees the plant's first step),
+        unless --start-now."""
+        return (self.opt.clock == "realtime" and not self.opt.start_now
+                and bool(self.opt.external or self.opt.controller))
 
     def _check_faults(self) -> None:
         """The fault schedule: the wiring's [[fault]] tables, then RunOptions.faults (indices
@@ -654,7 +662,7 @@ class CoSimulation:
         self.fault_log: list[dict] = []   # the scheduled faults as they happened (bus time)
         self._proc = None
         self._stats_at_end = None    # bus statistics taken when the bus had to close early
-        self.start_on_join = False   # realtime --external: the plant starts at the join
+        self.start_on_join = False   # realtime with a controller: the plant starts at the join
         self.plant_started = False   # its first events are on the bus's clock
         self.t_listening = None      # wall time the socket listened (external: the wait)
         proc = None
@@ -680,10 +688,9 @@ class CoSimulation:
             (out / STARTED).write_text(json.dumps(self._started(), indent=1))
             self._raw_can = open(out / "can.frames", "wb")
             self._record(0)
-            # realtime --external: the bus clock and the plant start when the driver joins
+            # realtime with a controller: the bus clock and the plant start when it joins
             # (_on_member_joined); otherwise now (lockstep time stays at 0 until it joins)
-            self.start_on_join = (self.opt.external and self.opt.clock == "realtime"
-                                  and not self.opt.start_now)
+            self.start_on_join = self._starts_on_join()
             if not self.start_on_join:
                 self._start_plant()
             self.server.begin()
@@ -807,10 +814,10 @@ class CoSimulation:
                 continue
             next_check = now_wall + 0.01
             t_ns = self.model.now() if self.plant_started else 0
-            if (self.opt.external and self.t_joined is None
+            if ((self.opt.external or self.start_on_join) and self.t_joined is None
                     and now_wall - self.t_listening > self.opt.join_timeout):
-                self._end(f"no controller joined the bus within {self.opt.join_timeout:g} s "
-                          f"(--external)", early=True)
+                self._end(f"no controller joined the bus within {self.opt.join_timeout:g} s" +
+                          (" (--external)" if self.opt.external else ""), early=True)
                 break
             if bar is not None:
                 bar.update(min(t_ns, end_ns) * 1e-9 - bar.n)
@@ -1320,12 +1327,13 @@ def _parser():
                         "(interface can_emulator, the channel printed, M03_CAN_DIR printed); "
                         "time starts when it joins (see --start-now, --join-timeout)")
     p.add_argument("--join-timeout", type=float, default=120.0, metavar="S",
-                   help="--external: wall seconds to wait for the driver to join; then the run "
-                        "ends early saying so (default 120; inf: no limit)")
+                   help="--external, or realtime (the plant waits for the controller): wall "
+                        "seconds to wait for it to join; then the run ends early saying so "
+                        "(default 120; inf: no limit)")
     p.add_argument("--start-now", action="store_true",
-                   help="realtime --external: start the bus clock and the plant at once, so a "
-                        "driver joins a running plant (default: they start when it joins, at "
-                        "bus time 0)")
+                   help="realtime: start the bus clock and the plant at once, so the "
+                        "controller joins a running plant (default: they start when it joins, "
+                        "at bus time 0)")
     p.add_argument("--socket-dir", default=None,
                    help="folder of the bus socket (default: a private one; with --external the "
                         "usual $M03_CAN_DIR / $XDG_RUNTIME_DIR/m03-can / /tmp/m03-can-UID)")

@@ -158,7 +158,7 @@ def test_a_realtime_start_now_run_nobody_joined_says_so(fmu_files, tmp_path):
     assert (out / "signals.csv").exists()
 
 
-def test_start_now_is_only_for_a_realtime_external_run(fmu_files, tmp_path):
+def test_start_now_is_only_for_a_realtime_run_with_a_controller(fmu_files, tmp_path):
     sock_dir = tmp_path / "can"
     sock_dir.mkdir(mode=0o700)
     proc = _cosim(fmu_files["joint_bench_fmi3"], tmp_path / "run", sock_dir, "--duration",
@@ -166,9 +166,29 @@ def test_start_now_is_only_for_a_realtime_external_run(fmu_files, tmp_path):
     stderr = _finish(proc)
     assert proc.returncode == 2, stderr
     assert stderr.strip().splitlines() == [
-        "m03 cosim: --start-now: only for a realtime --external run (lockstep time and a started "
-        "controller's run begin when it joins)"], stderr
+        "m03 cosim: --start-now: only for a realtime run with a controller (lockstep time "
+        "begins when it joins; without a controller nothing waits)"], stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_a_realtime_controller_started_by_the_master_sees_the_plant_from_its_start(
+        fmu_files, tmp_path):
+    """Not only a driver started by hand: the wiring's own controller (m03_ctrl, a Python
+    process whose start-up takes a few hundred ms) joins at bus time 0 too, so its first
+    command is on the bus within milliseconds; with --start-now the plant runs while it starts."""
+    first = {}
+    for mode in ("wait", "start-now"):
+        out = tmp_path / mode
+        r = subprocess.run([M03, "cosim", "--wiring", str(WIRING), "--fmu",
+                            str(fmu_files["joint_bench_fmi3"]), "--out", str(out), "--clock",
+                            "realtime", "--duration", "0.5", "--no-progress", "--no-figures",
+                            *(["--start-now"] if mode == "start-now" else [])],
+                           cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stdout + r.stderr
+        first[mode] = next(m.timestamp for m in can.LogReader(str(out / "can.log"))
+                           if m.arbitration_id == 1)     # the controller's first command
+    assert first["wait"] < 0.02, first
+    assert first["start-now"] > first["wait"] + 0.05, first
 
 
 def test_a_bus_babbler_with_the_realtime_wait_is_refused(fmu_files, tmp_path):
