@@ -29,6 +29,7 @@ import logging
 import tomllib
 from array import array
 import math
+import operator
 import os
 import shutil
 import signal
@@ -108,14 +109,31 @@ class MotorPort:
         self.setpoint = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # p_des v_des kp kd tau_ff enabled
         self.law_tau = 0.0
         self.in_idx: dict[str, int] = {}      # command quantity -> its input (set by the master)
-        self.cmd_slots: list[tuple[int, int]] = []   # setpoint interface: (setpoint field, input)
         self.state_idx: dict = {}             # state quantity -> (output, gain, bias)
+        self._write_inputs = None             # setpoint interface: (setpoint) -> its inputs
+        self._state_of = None                 # SI outputs: (outputs) -> (q, dq, tau)
+
+    def bind_vectors(self, u: np.ndarray) -> None:
+        """(The master, once its vectors are made.) Where ``set_command`` writes (setpoint
+        interface: the fields go to their inputs in ``u`` at once) and how ``state`` reads."""
+        if self.binding.interface == "setpoint":
+            # the motor's inputs are one run of ``u`` (the master adds them in a row): the
+            # setpoint's fields picked in their order and packed into it in one call
+            order = sorted(self.in_idx, key=self.in_idx.get)
+            fields = operator.itemgetter(*(_MIT_COMMAND.index(q) for q in order))
+            pack_into = struct.Struct(f"={len(order)}d").pack_into
+            offset = self.in_idx[order[0]] * u.itemsize
+            self._write_inputs = lambda sp: pack_into(u, offset, *fields(sp))
+        si = self.state_idx
+        if "tau" in si and all(g == 1.0 and b == 0.0 for _i, g, b in si.values()):
+            # ((y - 0) / 1 is y exactly)
+            self._state_of = operator.itemgetter(si["q"][0], si["dq"][0], si["tau"][0])
 
     def set_command(self, p_des, v_des, kp, kd, tau_ff, enabled) -> None:
         sp = self.setpoint = [p_des, v_des, kp, kd, tau_ff, 1.0 if enabled else 0.0]
-        u = self.master.u_si    # (setpoint interface: the fields go to their inputs at once)
-        for k, j in self.cmd_slots:
-            u[j] = sp[k]
+        if self._write_inputs is not None:
+            self._write_inputs(sp)
+            self.master.commands_changed = True
 
     def advance_to(self, t: float) -> None:
         pass
@@ -123,6 +141,8 @@ class MotorPort:
     def state(self) -> tuple[float, float, float]:
         """(q, dq, tau) in SI from the FMU's outputs of the last master step (torque interface
         without a torque output: the law's last torque)."""
+        if self._state_of is not None:
+            return self._state_of(self.master.yl)
         y = self.master.yl
         si = self.state_idx
         i, g, b = si["q"]
@@ -243,9 +263,6 @@ class CoSimulation:
                 self.inputs.append((vb.name, vb.vr, vb.type))
                 self.in_gain.append(vb.gain)
                 self.in_bias.append(vb.bias)
-            if mb.interface == "setpoint":
-                port.cmd_slots = [(k, port.in_idx[q]) for k, q in enumerate(_MIT_COMMAND)
-                                  if q in port.in_idx]
             self.motors.append(port)
         # every input in the FMU's own unit already (gain 1, bias 0: the usual wiring): the
         # command vector goes to the FMU as it is (no arithmetic per step)
@@ -253,6 +270,7 @@ class CoSimulation:
         self.in_gain = np.array(self.in_gain, float)
         self.in_bias = np.array(self.in_bias, float)
         self.u_si = np.zeros(len(self.inputs))
+        self.commands_changed = True   # u_si holds values the FMU has not been given yet
         out_names: list[str] = []
         out_index: dict[str, int] = {}
         self.outputs = []
@@ -287,6 +305,8 @@ class CoSimulation:
         self.y = self._rowbuf[1:1 + ny]
         if self.in_identity:
             self.u_si = self._rowbuf[1 + ny:]
+        for port in self.motors:
+            port.bind_vectors(self.u_si)
         self.fmu = FmuPort(self.fmu_path, self.inputs, self.outputs, start=b.start, step=self.h,
                            stop_time=self.n_steps * self.h,
                            instance_name=Path(self.fmu_path).stem)
@@ -401,10 +421,11 @@ class CoSimulation:
 
     # -- what the nodes see ------------------------------------------------------------------------
     def _read_outputs(self) -> None:
-        """The FMU's outputs into ``y`` (numpy, for the signals) and ``yl`` (the same as Python
-        floats, for the nodes: plain float arithmetic per frame, no numpy scalars)."""
+        """The FMU's outputs into ``y`` (numpy, for the signals; ``yl`` reads the same memory
+        as Python floats, for the nodes: plain float arithmetic per frame, no numpy scalars,
+        and only the few values a frame needs are made floats, not every output per step)."""
         self.fmu.read(self.y)
-        self.yl = self.y.tolist()
+        self.yl = memoryview(self.y)
 
     def _reader(self, idx: int, gain: float, bias: float):
         if gain == 1.0 and bias == 0.0:
@@ -435,6 +456,7 @@ class CoSimulation:
 
     def _latch_inputs(self) -> None:
         self.fmu.set_inputs(self._fmu_inputs())
+        self.commands_changed = False
 
     def _step(self, t_ns: int) -> None:
         if not self.opt.clock == "lockstep":
@@ -445,12 +467,13 @@ class CoSimulation:
             if self.torque_ports:
                 self._law()
                 self._latch_inputs()
-            self.fmu.step_read(h, self.y)     # (doStep, then every output into y)
-            self.yl = self.y.tolist()
+            self.fmu.step_read(h, self.y)     # (doStep, then every output into y: yl reads it)
         self.k += 1
         if self.k % self.opt.record_every == 0:
             self._record(t_ns)
-        if not self.torque_ports:
+        if not self.torque_ports and self.commands_changed:
+            # (the FMU keeps an input's value until it is set again: a vector no command changed
+            # since the last latch is not written again, ~4 steps in 5 at a 200 Hz controller)
             self._latch_inputs()
         if self.k < self.n_steps and not self.steps_done:
             self.model.call_at(t_ns + self.h_ns, self._step)

@@ -250,6 +250,75 @@ def test_bus_faults_are_seeded_counted_and_survived(m03_fmu, tmp_path):
     assert sig["base.z"].min() > 0.8 * sig["base.z"][0]
 
 
+def test_the_fmu_is_given_its_inputs_when_a_command_changed_them(m03_fmu, tmp_path,
+                                                                 monkeypatch):
+    """The command vector goes to the FMU at a step only when a motor's command changed it since
+    the last latch (an FMU input holds its value until it is set again): after every step the
+    FMU's inputs, read back from it, are the vector the master holds, and with the 200 Hz
+    controller most of the 1 ms steps write nothing (every step did: 300 writes in 0.3 s)."""
+    from can_emulator.fmu_port import FmuPort
+    writes = []
+    set_inputs = FmuPort.set_inputs
+
+    def counted(port, values):
+        writes.append(port.time)
+        set_inputs(port, values)
+    monkeypatch.setattr(FmuPort, "set_inputs", counted)
+    bound = _bound(m03_fmu)
+    out = tmp_path / "latch"
+    cmd = [sys.executable, "-m", "m03_ctrl", "--interface", "can_emulator", "--channel",
+           bound.bus.get("channel") or "m03", "--config", "m03", "--task", "squat",
+           "--duration", "0.3", "--log", str(out / "controller.csv")]
+    sim = CoSimulation(bound, m03_fmu, RunOptions(out=out, duration=0.3, controller=cmd,
+                                                  progress=False, figures=False))
+    mismatches, steps = [], []
+    step = sim._step
+
+    def checked_step(t_ns):
+        step(t_ns)
+        idx = [i for i, (_n, _vr, typ) in enumerate(sim.inputs) if typ == "Float64"]
+        held = sim.fmu.slave.getFloat64([sim.inputs[i][1] for i in idx])
+        want = [float(sim.u_si[i]) for i in idx]
+        steps.append(t_ns)
+        if held != want:
+            mismatches.append((t_ns, held, want))
+    sim._step = checked_step
+    s = sim.run()
+    assert s["status"] == "ok", s["reason"]
+    assert len(steps) == 300 and not mismatches, mismatches[:1]
+    # the controller's 60 periods change the setpoints (the squat moves p_des): each period's
+    # six commands arrive within one or two steps, and nothing else writes the inputs
+    assert 60 <= len(writes) <= 2 * 60 + 2, len(writes)
+
+
+def test_a_motor_port_writes_each_setpoint_field_to_its_own_input_in_any_order():
+    """A motor's command inputs are one run of the master's vector, in the wiring's order: each
+    setpoint field lands on its own input (nothing else written), and the state reads the
+    FMU's outputs in SI (an identity unit as they are, another through its gain and bias)."""
+    import types
+
+    from can_emulator.cosim import MotorPort
+    master = types.SimpleNamespace(commands_changed=False, yl=[0.0] * 8)
+    port = MotorPort(master, types.SimpleNamespace(interface="setpoint"), 0)
+    order = ["kd", "enable", "p_des", "tau_ff", "v_des", "kp"]
+    port.in_idx = {q: 3 + i for i, q in enumerate(order)}
+    port.state_idx = {"q": (5, 1.0, 0.0), "dq": (2, 1.0, 0.0), "tau": (7, 1.0, 0.0)}
+    u = np.full(12, -1.0)
+    port.bind_vectors(u)
+    port.set_command(0.5, -1.5, 30.0, 0.7, 2.25, True)
+    want = dict(p_des=0.5, v_des=-1.5, kp=30.0, kd=0.7, tau_ff=2.25, enable=1.0)
+    assert [u[port.in_idx[q]] for q in order] == [want[q] for q in order]
+    assert (u[:3] == -1.0).all() and (u[9:] == -1.0).all() and master.commands_changed
+    port.set_command(0.5, -1.5, 30.0, 0.7, 2.25, False)
+    assert u[port.in_idx["enable"]] == 0.0
+    master.yl = [0.0, 0.0, -2.5, 0.0, 0.0, 1.25, 0.0, 7.0]
+    assert port.state() == (1.25, -2.5, 7.0)
+    scaled = MotorPort(master, types.SimpleNamespace(interface="torque"), 1)
+    scaled.state_idx = {"q": (5, 2.0, 1.0), "dq": (2, 1.0, 0.0), "tau": (7, 1.0, 0.0)}
+    scaled.bind_vectors(u)
+    assert scaled.state() == ((1.25 - 1.0) / 2.0, -2.5, 7.0)
+
+
 def test_controller_gets_batched_sends_through_python_cans_can_config():
     """The master starts its controller with python-can's CAN_CONFIG asking for batch_sends
     (lockstep sends travel with the next wait); a setting the user gave is kept."""
