@@ -50,6 +50,8 @@ EXIT_CODES = {
 
 
 _Q, _DQ, _TAU = (operator.attrgetter(a) for a in ("q", "dq", "tau"))
+_LOG_BIN = math.log(1.01)           # TimingStats' bin width (1 %, logarithmic)
+_floor, _log = math.floor, math.log
 
 
 class WallClock:
@@ -69,8 +71,6 @@ class TimingStats:
     geometric centre of its bin: within 0.5 % of the exact value). A long run (hours of ticks) keeps
     a few thousand counters at most, not a list per tick."""
 
-    _RES = math.log(1.01)
-
     def __init__(self):
         self.n, self.total, self.max = 0, 0.0, None
         self.bins: dict[int, int] = {}
@@ -78,16 +78,18 @@ class TimingStats:
     def append(self, x: float) -> None:
         self.n += 1
         self.total += x
-        self.max = x if self.max is None or x > self.max else self.max
-        k = math.floor(math.log(max(x, 1e-3)) / self._RES)
-        self.bins[k] = self.bins.get(k, 0) + 1
+        if self.max is None or x > self.max:
+            self.max = x
+        k = _floor(_log(x if x > 1e-3 else 1e-3) / _LOG_BIN)
+        bins = self.bins
+        bins[k] = bins.get(k, 0) + 1
 
     def _quantile(self, q: float) -> float:
         rank, seen = max(1, math.ceil(q * self.n)), 0
         for k in sorted(self.bins):
             seen += self.bins[k]
             if seen >= rank:
-                return min(math.exp((k + 0.5) * self._RES), self.max)
+                return min(math.exp((k + 0.5) * _LOG_BIN), self.max)
         return self.max
 
     def summary(self) -> dict:
@@ -171,14 +173,10 @@ class ControllerRun:
         self.loop_cpu_s = 0.0            # process CPU time of the control loop (its own, all of it)
 
     # --- helpers ---------------------------------------------------------------------------
-    def _drain(self) -> int:
-        n = 0
+    def _drain(self) -> None:
+        """Hand every frame received so far (``recv(0)`` until None) to its handler by ID."""
         recv, route = self.bus.recv, self._route.get
-        while True:
-            msg = recv(0)
-            if msg is None:
-                return n
-            n += 1
+        while (msg := recv(0)) is not None:
             if not msg.is_rx:                       # our own frame (receive_own_messages)
                 self.own_frames += 1
             else:
@@ -289,7 +287,7 @@ class ControllerRun:
                 self.reason = f"stopped by {signal.Signals(self.stop.signum).name}"
                 code = 128 + self.stop.signum
                 break
-            for i in client.take_new_faults():
+            for i in (client.take_new_faults() if client.new_faults else ()):
                 s = client.state[i]
                 try:
                     name = ak.MitError(s.fault_code).name
