@@ -95,6 +95,10 @@ class MitClient:
                          r.kd_max, r.t_min, r.t_max) for r in (m.ranges for m in self.motors)]
         # the unwrap period of the 16-bit position field
         self._p_period = [(m.ranges.p_max - m.ranges.p_min) * 65536 / 65535 for m in self.motors]
+        # per motor what handle() needs of a reply, in one tuple: its state, decoder, and the
+        # unwrap period and half period
+        self._reply_path = [(s, d, p, p / 2) for s, d, p in zip(self.state, self._decode,
+                                                               self._p_period)]
         self.new_faults: list[int] = []     # motor indices that faulted since last taken
 
     # --- frames out -------------------------------------------------------------------------
@@ -151,23 +155,23 @@ class MitClient:
         """Take ``msg`` if it is a reply of one of our motors (True), else leave it (False)."""
         data = msg.data
         if (msg.arbitration_id != self.reply_id or msg.is_extended_id or msg.is_remote_frame
-                or msg.is_error_frame or len(data) == 0):
+                or msg.is_error_frame or not data):
             return False
         i = self._by_id.get(data[0])
         if i is None:
             return False
-        s = self.state[i]
-        if len(data) not in (6, 8):
+        s, decode, period, half = self._reply_path[i]
+        n = len(data)
+        if n != 8 and n != 6:
             s.malformed += 1
             return True
-        _id, position, s.dq, s.tau, s.temperature, error = self._decode[i](data)
+        _id, position, s.dq, s.tau, s.temperature, error = decode(data)
         s.error = error
         raw = s._raw_p
         if raw is not None:                       # unwrap the 16-bit position field
-            period = self._p_period[i]
-            if position - raw > period / 2:
+            if position - raw > half:
                 s._turns -= 1
-            elif raw - position > period / 2:
+            elif raw - position > half:
                 s._turns += 1
             s.q = position + s._turns * period
         else:
