@@ -58,7 +58,7 @@ class SensorReader:
             if not crc_ok:
                 self.crc_errors += 1
                 return True
-            if last is not None:
+            if last is not None and counter != (last + 1) & 0xFF:   # (the next one: no gap)
                 if counter == last:
                     self.repeats += 1
                 else:
