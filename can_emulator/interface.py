@@ -84,6 +84,9 @@ _ID_FLAGS = CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG
 DEFAULT_RX_QUEUE_LEN = 8192   # frames a member may leave unread (cf. a SocketCAN socket's rcvbuf)
 _STATES = {"active": BusState.ACTIVE, "passive": BusState.PASSIVE, "bus_off": BusState.ERROR}
 _new_message = object.__new__
+# (bytearray + bytes is a new bytearray of the bytes, at half the cost of bytearray(bytes): no
+# argument parsing. This one is never handed out, so never changed.)
+_NO_BYTES = bytearray()
 _MESSAGE_SLOTS = frozenset({"timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
                             "is_error_frame", "channel", "dlc", "data", "is_fd", "is_rx",
                             "bitrate_switch", "error_state_indicator"})
@@ -481,7 +484,7 @@ class EmulatorBus(BusABC):
                 msg.channel = self.channel
                 msg.is_fd = msg.bitrate_switch = msg.error_state_indicator = False
                 msg.is_rx = not flags & bp.FRAME_OWN
-                msg.data = bytearray(data if dlc == 8 else data[:dlc])
+                msg.data = _NO_BYTES + (data if dlc == 8 else data[:dlc])
                 msg.dlc = dlc
                 return msg
             return Message(t_ns * 1e-9, can_id, False, False, False, self.channel, dlc,

@@ -75,6 +75,23 @@ def test_received_messages_equal_constructed_ones_on_a_lockstep_bus():
                 getattr(want, f)), f
 
 
+def test_each_received_message_has_its_own_data():
+    """The plugin builds a Message's bytearray from a shared empty one (bytearray + bytes):
+    every received frame, empty ones included, gets a bytearray of its own, so changing one
+    changes no other and leaves no trace in the next frames."""
+    bus = itf.EmulatorBus.__new__(itf.EmulatorBus)
+    bus.channel = "m03"
+    entries = [(1000 * k, 0, 0x10 + k, dlc, bytes(range(k, k + 8))) for k, dlc in
+               enumerate((0, 8, 0, 3, 8))]
+    got = [bus._message(e) for e in entries]
+    for m in got:
+        m.data.extend(b"\xff")
+    again = [bus._message(e) for e in entries]
+    assert [bytes(m.data) for m in again] == [e[4][:e[3]] for e in entries]
+    assert len({id(m.data) for m in got + again}) == len(got + again)
+    assert itf._NO_BYTES == bytearray()
+
+
 def test_a_reused_message_sent_twice_with_new_data_gives_two_frames():
     """The controller reuses one Message per motor and replaces its data in place: the plugin
     takes the bytes at send(), batched or not."""
