@@ -402,7 +402,14 @@ class EmulatorBus(BusABC):
 
     def _out(self, data: bytes) -> None:
         """Send a datagram to the server, first reporting consumed lookahead frames (COMMIT)
-        and frames its full receive queue dropped since the last report (REPORT)."""
+        and frames its full receive queue dropped since the last report (REPORT). A server that
+        closed the connection (stopped, died) is ServerGone, python-can's CanOperationError."""
+        try:
+            self._out_datagrams(data)
+        except (BrokenPipeError, ConnectionResetError) as exc:
+            raise ServerGone(f"bus server of channel {self.channel!r} went away ({exc})") from exc
+
+    def _out_datagrams(self, data: bytes) -> None:
         if self._overflow_unreported:
             self._overflow_unreported = False
             self._sock.send(bp.pack(bp.REPORT, aux=self.rx_overflow))
@@ -801,7 +808,7 @@ class EmulatorBus(BusABC):
         if self._sock is not None:
             try:
                 self._out(bp.pack(bp.BYE))  # frames still queued go out, as on SocketCAN
-            except OSError:
+            except (OSError, ServerGone):
                 pass
             try:
                 self._sock.close()

@@ -436,3 +436,23 @@ def test_lockstep_member_that_never_waits_is_told_why_its_queue_is_full():
     text = str(err.value)
     assert "No buffer space available" in text and err.value.error_code == 105
     assert "lockstep: virtual time stands still" in text and "realtime clock" in text
+
+
+@pytest.mark.parametrize("first", ["sleep", "recv", "send"])
+def test_a_member_whose_server_is_gone_gets_a_can_error_from_every_call(first):
+    """The server stopped (or died) under a lockstep member: its next clock.sleep, recv or send
+    raises python-can's CanOperationError naming that (a sleep or a recv whose WAIT hit the
+    closed socket let a raw BrokenPipeError through, which a controller reports as an internal
+    error), the calls after it too, and shutdown is quiet."""
+    calls = {"sleep": lambda b: b.clock.sleep(0.01), "recv": lambda b: b.recv(0.01),
+             "send": lambda b: b.send(msg(1, b"\x01"))}
+    with bus_server() as srv:
+        bus = join(srv)
+        try:
+            srv.stop()
+            assert wait_until(lambda: not srv.members, 10), "the server did not close"
+            for name in [first, *[n for n in calls if n != first]]:
+                with pytest.raises(can.CanOperationError, match="went away|send failed"):
+                    calls[name](bus)
+        finally:
+            bus.shutdown()
