@@ -1,7 +1,8 @@
 """The SocketCAN preload library: unmodified SocketCAN programs on the emulated bus.
 
 ``socketcan_shim/m03_socketcan.c`` is an ``LD_PRELOAD`` library that turns ``socket(PF_CAN,
-SOCK_RAW, CAN_RAW)`` into a member of a realtime bus server (see ``socketcan_shim/README.md``).
+SOCK_RAW, CAN_RAW)`` into a member of a realtime bus server (its reference: "The preload
+library" in ``can_emulator/TEST_YOUR_DRIVER.md``: environment, what a program sees, limits).
 This module builds it (on demand, with the system C compiler), finds it and prints or applies the
 environment that loads it::
 

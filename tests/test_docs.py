@@ -239,3 +239,26 @@ def test_every_m03_option_the_docs_name_exists():
                                      f"{option}: not in its --help ({line.strip()[:100]})")
     assert helps, "no m03 command line found in the docs"
     assert not wrong, "\n".join(wrong)
+
+
+# -- documents the code names ----------------------------------------------------------------------
+DOC_NAME = re.compile(r"(?<![\w./-])((?:[\w-]+/)*(?:[A-Z][\w-]*|docs/[\w-]+)\.md)\b")
+
+
+def test_every_doc_the_packages_name_exists():
+    """A Markdown page named in the packages' sources (``BUS.md``, ``can_emulator/COSIM.md``,
+    ``docs/…`` of the shared folder; lower-case names such as ``report.md`` are files a run
+    writes) exists beside the module, in its package, at the repository's root or in the
+    shared folder."""
+    shared = shared_dir()
+    missing = []
+    for package in ("can_emulator", "m03_plant", "m03_ctrl"):
+        for src in sorted((ROOT / package).rglob("*.py")):
+            for m in DOC_NAME.finditer(src.read_text(encoding="utf-8")):
+                name = m[1]
+                if name.startswith("docs/") and not shared.exists():
+                    continue          # (a clone without the shared folder beside it)
+                if not any((base / name).exists()
+                           for base in (src.parent, ROOT / package, ROOT, shared)):
+                    missing.append(f"{src.relative_to(ROOT)}: {name}")
+    assert not missing, "documents named but not found:\n" + "\n".join(missing)
