@@ -376,7 +376,8 @@ class BusModel:
         self._maybe_recovering = False         # some member may be counting bus-off recovery
         self.next_member_id = 0
         self.joined_ever = 0                   # members that joined over a transport
-        self.events: list = []                 # heap of (time_ns, seq, kind, data)
+        self.events: list = []                 # heap of (time_ns, seq, kind, data); kinds:
+        #   "eof" (a frame's end), "deliver", "call", "restart"/"recovered" (bus-off recovery)
         self.event_seq = 0
         self._woken_pass: list[Member] = []   # lockstep: woken by a FRAME held for its lookahead
         self._frame_cache: dict[bytes, FrameInfo] = {}   # by the 16 wire bytes (see FrameInfo)
@@ -507,14 +508,10 @@ class BusModel:
         self._queued[m] = None
 
     def _complete_until(self, t: int) -> None:
-        """Run the frame completions due by ``t`` that head the event queue (realtime)."""
+        """Run the end-of-frame events due by ``t`` that head the event queue (realtime)."""
         events = self.events
-        while events and events[0][0] <= t and events[0][2] in ("complete", "eof"):
-            _t, _seq, kind, data = heapq.heappop(events)
-            if kind == "eof":
-                self._end_of_frame(data)
-            else:
-                self._complete(*data)
+        while events and events[0][0] <= t and events[0][2] == "eof":
+            self._end_of_frame(heapq.heappop(events)[3])
 
     def _on_wait(self, m: Member, flags: int, seen: int, deadline: int) -> None:
         if not self.lockstep:
@@ -1043,28 +1040,9 @@ class BusModel:
                     self._end_of_frame(data)
                 elif kind == "call":
                     data(_t)
-                elif kind in ("restart", "recovered"):
+                else:                       # "restart", "recovered"
                     self._on_recovery_event(kind, *data)
-                else:
-                    self._complete(*data)
                 progressed = True
-            if self.lockstep:
-                for m in list(self.remote.values()):
-                    if m.waiting is not None and m.waiting[0] <= now:
-                        m.waiting = None
-                        self._wake(m, now)
-                        progressed = True
-                if self._may_advance() and self._arbitrate(now):
-                    continue
-                if progressed:
-                    continue
-                if self._may_advance():
-                    t = self._next_event()
-                    if t is not None and t > now:
-                        self.vnow = t
-                        continue
-                self._maybe_speculate()
-                return
             if self._arbitrate(now):
                 continue
             if not progressed:
@@ -1096,10 +1074,8 @@ class BusModel:
                 elif kind == "deliver":
                     m, packed, flags = data
                     self._deliver(m, packed, t, flags)
-                elif kind in ("restart", "recovered"):
+                else:                       # "restart", "recovered"
                     self._on_recovery_event(kind, *data)
-                else:
-                    self._complete(*data)
                 progressed = True
             # may virtual time move (_may_advance)? and the earliest remote deadline
             advance = bool(by_id) and self.joined_ever >= config.start_members
@@ -1186,8 +1162,7 @@ class BusModel:
         f = self.faults
         if (not self.config.lookahead or self.babbler is not None or f.loss or f.corrupt
                 or f.latency or f.jitter or self._recovering
-                or any(kind != "complete" and not (kind == "eof" and not d.receivers)
-                       for _t, _s, kind, d in self.events)):
+                or any(kind != "eof" or d.receivers for _t, _s, kind, d in self.events)):
             runner = None
         other_deadline = bp.NO_DEADLINE
         if runner is not None:
