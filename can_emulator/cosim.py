@@ -929,7 +929,7 @@ class CoSimulation:
             self.participants["fmu"] = {"file": str(self.fmu_path), "status":
                                         "failed" if self.end_reason and "FMU" in
                                         (self.end_reason or "") else "ok",
-                                        "time": self.fmu.time, "log": self.fmu.log[-20:]}
+                                        "time": self.fmu.time, "log": self.fmu.log.summary()}
             self.fmu.close()
         ctrl_log = out / "controller.csv"
         summary = {
@@ -1478,5 +1478,12 @@ def _summary_text(s: dict, out: Path) -> str:
     for name, p in (s.get("participants") or {}).items():
         if isinstance(p, dict) and "exit" in p:
             lines.append(f"  {name}: {p['exit']}")
+    fmu_log = ((s.get("participants") or {}).get("fmu") or {}).get("log") or {}
+    if fmu_log.get("messages"):
+        top = fmu_log["kinds"][0]
+        lines.append(f"  FMU: logged {fmu_log['messages']} message(s), most often ({top['count']}) "
+                     f"{top['status']} {top['message'][:80]!r}" +
+                     (f"; {fmu_log['not_kept']} not kept (counted by kind in summary.json)"
+                      if fmu_log["not_kept"] else ""))
     lines.append(f"  run folder: {out}")
     return "\n".join(lines)

@@ -9,7 +9,9 @@ carries it (Real/Float64, Integer/Int32, Boolean).
 from __future__ import annotations
 
 import ctypes
+import re
 import shutil
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +29,72 @@ _INT = {"Integer", "Int32", "Int64", "Int16", "Int8", "UInt8", "UInt16", "UInt32
 def _fmi2_boolean(value: float, _i: int) -> int:
     """An FMI 2 Boolean (fmi2Boolean, an int): true for a value above 0.5, as FMI 3's."""
     return 1 if value > 0.5 else 0
+
+
+_NUMBER = re.compile(r"(?<![\w.])[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?(?![\w])|"
+                     r"(?<![\w.])[-+]?(?:nan|inf|infinity)(?![\w])", re.IGNORECASE)
+_STATUS = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
+
+
+class FmuLog:
+    """What an FMU logged, in bounded memory however long the run: the first ``FIRST`` and the
+    last ``LAST`` messages as they were, and a count of every message by its kind — status,
+    category and the text with its numbers written ``#`` (``t = #: knee.p_des = # is outside its
+    range [#, #]``), so an FMU that warns every step costs one counter, not a message a step.
+    At most ``KINDS`` kinds are counted one by one (the rest together, as ``other kinds``) and a
+    message is kept to ``MAX_CHARS`` characters."""
+
+    FIRST = 10
+    LAST = 20
+    KINDS = 100
+    MAX_CHARS = 2000
+
+    def __init__(self):
+        self.n = 0                                  # messages logged
+        self.first: list[str] = []
+        self._last: deque[str] = deque(maxlen=self.LAST)
+        self.kinds: dict[tuple[str, str, str], int] = {}
+        self.other_kinds = 0                        # messages of kinds beyond KINDS
+
+    def add(self, status: int, category: str, text: str) -> None:
+        if len(text) > self.MAX_CHARS:
+            text = f"{text[:self.MAX_CHARS]}… ({len(text)} characters)"
+        self.n += 1
+        if len(self.first) < self.FIRST:
+            self.first.append(text)
+        else:
+            self._last.append(text)
+        key = (_STATUS.get(status, str(status)), category, _NUMBER.sub("#", text))
+        count = self.kinds.get(key)
+        if count is not None:
+            self.kinds[key] = count + 1
+        elif len(self.kinds) < self.KINDS:
+            self.kinds[key] = 1
+        else:
+            self.other_kinds += 1
+
+    def __len__(self) -> int:
+        return self.n
+
+    @property
+    def last(self) -> str | None:
+        """The latest message (None: nothing logged)."""
+        return self._last[-1] if self._last else self.first[-1] if self.first else None
+
+    def tail(self) -> str:
+        """'; the FMU logged: <latest message>' for an error message ('' when it logged none)."""
+        return f"; the FMU logged: {self.last}" if self.n else ""
+
+    def summary(self) -> dict:
+        """For summary.json: how many messages, how many of them not kept, the kept ones, and
+        the count of each kind (most frequent first)."""
+        kinds = [{"status": st, "category": cat, "message": msg, "count": c}
+                 for (st, cat, msg), c in sorted(self.kinds.items(), key=lambda kv: -kv[1])]
+        if self.other_kinds:
+            kinds.append({"status": None, "category": None, "message": "other kinds",
+                          "count": self.other_kinds})
+        return {"messages": self.n, "not_kept": self.n - len(self.first) - len(self._last),
+                "first": list(self.first), "last": list(self._last), "kinds": kinds}
 
 
 class _Group:
@@ -138,7 +206,7 @@ class FmuPort:
             raise FmuError(f"{self.path}: not a Co-Simulation FMU")
         self.fmi3 = self.md.fmiVersion.startswith("3")
         self._unzip = extract(str(self.path))
-        self.log: list[str] = []
+        self.log = FmuLog()
         cls = FMU3Slave if self.fmi3 else FMU2Slave
         kwargs = dict(guid=self.md.guid, unzipDirectory=self._unzip,
                       modelIdentifier=self.md.coSimulation.modelIdentifier,
@@ -148,13 +216,13 @@ class FmuPort:
 
         def log_message(*args):
             # fmpy's callbacks pass (componentEnvironment, instanceName, status, category,
-            # message) for FMI 2 and a similar tuple for FMI 3; keep the text
-            text = args[-1]
-            if isinstance(text, bytes):
-                text = text.decode(errors="replace")
-            self.log.append(str(text))
+            # message) for FMI 2 and (instanceEnvironment, status, category, message) for FMI 3
+            status, category, text = args[-3:]
+            text, category = (str(v.decode(errors="replace") if isinstance(v, bytes) else v)
+                              for v in (text, category))
+            self.log.add(status, category, text)
             if self._logger is not None:
-                self._logger(str(text))
+                self._logger(text)
 
         if self.fmi3:
             self.slave.instantiate(loggingOn=False, logMessage=log_message)
@@ -186,8 +254,7 @@ class FmuPort:
         except FmuError:
             raise
         except Exception as exc:   # fmpy raises its own exception type for a failed call
-            tail = f"; the FMU logged: {self.log[-1]}" if self.log else ""
-            raise FmuError(f"{self.path.name}: {what} failed ({exc}){tail}") from None
+            raise FmuError(f"{self.path.name}: {what} failed ({exc}){self.log.tail()}") from None
         dll, comp = self.slave.dll, self.slave.component
         self._dostep = dll.fmi3DoStep if self.fmi3 else dll.fmi2DoStep
         self._dostep.restype = ctypes.c_int
@@ -290,11 +357,9 @@ class FmuPort:
     def _check(self, status: int, what: str, h: float | None = None) -> None:
         if status in (0, 1):      # OK, Warning
             return
-        names = {2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
-        tail = f"; the FMU logged: {self.log[-1]}" if self.log else ""
         step = f" of {h:g} s" if h is not None else ""
         raise FmuError(f"{self.path.name}: {what}{step} at t = {self.time:.6f} s returned "
-                       f"{names.get(status, status)}{tail}")
+                       f"{_STATUS.get(status, status)}{self.log.tail()}")
 
     def _set_one(self, vr: int, typ: str, value) -> None:
         s = self.slave
