@@ -63,6 +63,11 @@ _REPLY = -1               # (see _latency_role)
 GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
 _CHUNK_ROWS = 100_000      # rows / frames converted at a time when the run folder is written
 STARTED = "started.json"   # what the master knew at the start, for --recover (removed at the end)
+# the raw signals and frames reach the disk every SIGNAL_ROWS rows and RAW_FRAMES frames (the
+# memory they take), and at least every FLUSH_WALL_S s of wall time (what a SIGKILLed master loses)
+SIGNAL_ROWS = 1000
+RAW_FRAMES = 20000
+FLUSH_WALL_S = 1.0
 
 
 class CosimError(RuntimeError):
@@ -640,13 +645,15 @@ class CoSimulation:
                 t0 = self._last_cmd_eof.pop(info.data[0], None)
                 if t0 is not None:
                     self._latency.add(eof - t0)
-        if len(self._frames) >= 20000:
+        if len(self._frames) >= RAW_FRAMES:
             self._flush_frames()
 
     def _flush_frames(self) -> None:
         """Append the frames so far to ``can.frames`` (raw: end of frame ns + struct can_frame,
         24 bytes each; the run's own loop writes no text). ``can.log`` is made from it at the
         end by python-can's writer."""
+        if not self._frames:
+            return
         f = self._raw_can
         pack = _RAW_FRAME.pack
         f.write(b"".join(pack(eof, packed) for eof, packed in self._frames))
@@ -705,7 +712,7 @@ class CoSimulation:
                 i = p.binding.can_id
                 self._latency_role[i] = self._latency_role[i | CAN_RTR_FLAG] = i
             self.columns = ["time", *self.out_names, *[f"{n}" for n, _vr, _t in self.inputs]]
-            self._chunk = np.zeros((1000, len(self.columns)))
+            self._chunk = np.zeros((SIGNAL_ROWS, len(self.columns)))
             self._sig_file = open(out / "signals.f64", "wb")
             (out / "signals.columns.json").write_text(json.dumps(self.columns))
             (out / STARTED).write_text(json.dumps(self._started(), indent=1))
@@ -830,12 +837,19 @@ class CoSimulation:
         died_at = None
         end_ns = self.n_steps * self.h_ns
         next_check = 0.0
+        next_flush = time.monotonic() + FLUSH_WALL_S
         while True:
             self.server.serve_once(max_block=0.02)
             now_wall = time.monotonic()
             if now_wall < next_check:
                 continue
             next_check = now_wall + 0.01
+            if now_wall >= next_flush:
+                # (a run of few frames or rows would otherwise keep them in memory for many
+                # seconds: lost to a SIGKILL)
+                self._flush_signals()
+                self._flush_frames()
+                next_flush = now_wall + FLUSH_WALL_S
             t_ns = self.model.now() if self.plant_started else 0
             if ((self.opt.external or self.start_on_join) and self.t_joined is None
                     and now_wall - self.t_listening > self.opt.join_timeout):
@@ -1147,7 +1161,7 @@ def recover(run: Path) -> dict:
         "fmu": started.get("fmu"),
         "master_step_s": started.get("master_step_s"),
         "planned_duration_s": started.get("duration_s"),
-        # the last row on disk (rows reach the disk 1000 at a time, frames 20000 at a time)
+        # the last row on disk (see SIGNAL_ROWS: at most ~FLUSH_WALL_S of wall time old)
         "simulated_time_s": float(rows[-1, 0]) if rows is not None and len(rows) else 0.0,
         "signal_rows": int(len(rows)) if rows is not None else 0,
         "frames": frames,

@@ -28,14 +28,13 @@ WIRING = ROOT / "can_emulator" / "wirings" / "joint_bench.toml"
 M03 = str(Path(sys.executable).parent / "m03")
 
 
-def _cosim(fmu: Path, out: Path, duration: float) -> list[str]:
+def _cosim(fmu: Path, out: Path, duration: float, *options: str) -> list[str]:
     return [M03, "cosim", "--wiring", str(WIRING), "--fmu", str(fmu), "--duration",
-            f"{duration:g}", "--out", str(out), "--no-progress", "--no-figures"]
+            f"{duration:g}", "--out", str(out), "--no-progress", "--no-figures", *options]
 
 
 def _killed_run(fmu: Path, out: Path) -> None:
-    """A 600 s run SIGKILLed once both raw files hold something (frames reach the disk 20000
-    at a time: ~22 s of the bench's bus time)."""
+    """A 600 s run SIGKILLed once both raw files hold something."""
     proc = subprocess.Popen(_cosim(fmu, out, 600), cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
     try:
@@ -80,7 +79,7 @@ def test_a_sigkilled_master_is_recovered_as_the_start_of_a_complete_run(fmu_file
     assert not (complete / "started.json").exists()    # (a complete run has summary.json)
 
     got, want = np.load(killed / "signals.npy"), np.load(complete / "signals.npy")
-    assert 20000 <= len(got) < len(want), (len(got), len(want))
+    assert 0 < len(got) < len(want), (len(got), len(want))
     assert np.array_equal(got, want[:len(got)])
     assert (killed / "signals.columns.json").read_text() == \
         (complete / "signals.columns.json").read_text()
@@ -89,7 +88,7 @@ def test_a_sigkilled_master_is_recovered_as_the_start_of_a_complete_run(fmu_file
     assert np.allclose(load_signals(killed)["time"], np.arange(len(got)) * 1e-3, atol=1e-12)
 
     log = (killed / "can.log").read_text().splitlines()
-    assert len(log) >= 20000 and len(log) % 20000 == 0, len(log)   # whole flushes of frames
+    assert len(log) > 0          # (the record cut short at its end left out)
     assert log == (complete / "can.log").read_text().splitlines()[:len(log)]
     frames = list(can.LogReader(killed / "can.log"))              # python-can reads it
     assert len(frames) == len(log) and frames[0].channel == "m03"
@@ -107,6 +106,61 @@ def test_a_sigkilled_master_is_recovered_as_the_start_of_a_complete_run(fmu_file
     r = subprocess.run([M03, "cosim", "--recover", str(killed)], capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 2 and "nothing to recover" in r.stderr, r.stderr
+
+
+def _last_row_time(raw: Path, n_columns: int) -> float | None:
+    """The time of the last whole row of a run's raw signals.f64 (None: no row yet)."""
+    size = raw.stat().st_size if raw.exists() else 0
+    rows = size // (8 * n_columns)
+    if not rows:
+        return None
+    with open(raw, "rb") as f:
+        f.seek((rows - 1) * 8 * n_columns)
+        return float(np.frombuffer(f.read(8), dtype=np.float64)[0])
+
+
+def test_a_master_sigkilled_seconds_into_a_run_of_few_frames_leaves_its_frames(fmu_files,
+                                                                               tmp_path):
+    """The joint bench in realtime puts ~900 frames a second on the bus, far fewer than the
+    20000 the master collects before it writes them: the master writes what it has at least
+    every second of wall time too. Killed 1.5 s after its signals showed the plant running,
+    the recovered can.log holds the frames up to that time and later (the old master wrote
+    none: its first 20000 frames would have taken ~22 s)."""
+    fmu = fmu_files["joint_bench_fmi3"]
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(_cosim(fmu, out, 600, "--clock", "realtime"), cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        seen = None                          # bus time of the last signals row on disk
+        for _ in range(1200):                # up to 2 min at a heavy load
+            if (out / "signals.columns.json").exists():
+                n_columns = len(json.loads((out / "signals.columns.json").read_text()))
+                seen = _last_row_time(out / "signals.f64", n_columns)
+                if seen is not None and seen > 0.2:
+                    break
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.1)
+        else:
+            pytest.fail("the plant never ran (no signals row after t = 0.2 s on disk)")
+        time.sleep(1.5)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    time.sleep(0.5)     # the orphaned controller sees the bus gone and exits
+    r = subprocess.run([M03, "cosim", "--recover", str(out)], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    frames = list(can.LogReader(out / "can.log"))
+    assert frames, "the recovered can.log is empty"
+    s = json.loads((out / "summary.json").read_text())
+    assert s["frames"] == len(frames) and s["clock"] == "realtime"
+    # written at least once after the row seen: its frames are no older than that row
+    assert frames[-1].timestamp > seen, (frames[-1].timestamp, seen)
+    assert s["simulated_time_s"] > seen
 
 
 def test_recover_refuses_what_is_not_a_run_folder(tmp_path):
