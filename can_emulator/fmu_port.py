@@ -31,16 +31,19 @@ def _fmi2_boolean(value: float, _i: int) -> int:
     return 1 if value > 0.5 else 0
 
 
-_NUMBER = re.compile(r"(?<![\w.])[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?(?![\w])|"
-                     r"(?<![\w.])[-+]?(?:nan|inf|infinity)(?![\w])", re.IGNORECASE)
+# a number standing alone (not the 3 of fmi3SetFloat64): decimal, exponent, nan, inf, infinity;
+# (the look-ahead first: the look-behind is then tried only where a number may start)
+_NUMBER = re.compile(r"(?=[-+.\dnNiI])(?<![\w.])[-+]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+                     r"|[nN][aA][nN]|[iI][nN][fF](?:[iI][nN][iI][tT][yY])?)(?![\w])")
 _STATUS = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
 
 
 class FmuLog:
     """What an FMU logged, in bounded memory however long the run: the first ``FIRST`` and the
     last ``LAST`` messages as they were, and a count of every message by its kind — status,
-    category and the text with its numbers written ``#`` (``t = #: knee.p_des = # is outside its
-    range [#, #]``), so an FMU that warns every step costs one counter, not a message a step.
+    category and the text with its numbers written ``#`` (``fmi3SetFloat64: knee.kp = # is
+    outside its range [#, #]; clamped to #``), so an FMU that warns every step costs a counter,
+    not a message a step.
     At most ``KINDS`` kinds are counted one by one (the rest together, as ``other kinds``) and a
     message is kept to ``MAX_CHARS`` characters."""
 
