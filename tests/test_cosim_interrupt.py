@@ -5,7 +5,7 @@ The controller, which cannot finish on a bus nobody serves any more, is not left
 SIGTERM/SIGKILL: its connection is closed and it exits on its own (m03_ctrl: code 1, "bus gone").
 
 Each run is the shipped joint-bench wiring (its m03_ctrl hold) for 600 s of bus time; the signal
-is sent once the master has flushed its first rows of signals to disk (the loop is running).
+is sent once the master has flushed 1000 rows of signals to disk (the controller runs).
 """
 from __future__ import annotations
 
@@ -34,9 +34,12 @@ def _start(fmu: Path, out: Path, hup=signal.SIG_DFL) -> subprocess.Popen:
 
 
 def _wait_running(proc: subprocess.Popen, out: Path) -> None:
-    raw = out / "signals.f64"
+    raw, columns = out / "signals.f64", out / "signals.columns.json"
     for _ in range(1200):                     # up to 2 min at a heavy load
-        if raw.exists() and raw.stat().st_size > 0:
+        # (the master also writes what it has every second: row 0 alone, while the controller
+        # may still be starting)
+        if columns.exists() and raw.exists() and \
+                raw.stat().st_size >= 1000 * 8 * len(json.loads(columns.read_text())):
             return
         assert proc.poll() is None, proc.communicate()
         time.sleep(0.1)
