@@ -26,10 +26,12 @@ WIRING = ROOT / "can_emulator" / "wirings" / "joint_bench.toml"
 def _start(fmu: Path, out: Path, hup=signal.SIG_DFL) -> subprocess.Popen:
     cmd = [str(Path(sys.executable).parent / "m03"), "cosim", "--wiring", str(WIRING), "--fmu",
            str(fmu), "--duration", "600", "--out", str(out), "--no-progress", "--no-figures"]
-    # default dispositions: a background job of a shell would otherwise ignore SIGINT
+    # default dispositions: a background job of a shell would otherwise ignore SIGINT (and a
+    # test session whose earlier test ignored SIGTERM would pass that on)
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, preexec_fn=lambda: (
                                 signal.signal(signal.SIGINT, signal.SIG_DFL),
+                                signal.signal(signal.SIGTERM, signal.SIG_DFL),
                                 signal.signal(signal.SIGHUP, hup)))
 
 

@@ -29,6 +29,7 @@ import argparse
 import collections
 import json
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -60,7 +61,16 @@ def run_campaign(out: Path, fmu: Path) -> int:
             "--out", str(out), "--no-progress", "--no-figures"]
     for f in schedule():
         argv += ["--fault", f]
-    return main(argv)
+    # (m03 cosim ignores SIGINT/SIGTERM/SIGHUP once its run folder is written: a process that
+    # only prints its summary. Called in a test session, the session's handlers are restored,
+    # or its later children would inherit the ignored ones)
+    ends = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+    before = {s: signal.getsignal(s) for s in ends}
+    try:
+        return main(argv)
+    finally:
+        for s, handler in before.items():
+            signal.signal(s, handler)
 
 
 def account(run: Path) -> dict:
