@@ -256,8 +256,10 @@ def test_every_doc_the_packages_name_exists():
         for src in sorted((ROOT / package).rglob("*.py")):
             for m in DOC_NAME.finditer(src.read_text(encoding="utf-8")):
                 name = m[1]
-                if name.startswith("docs/") and not shared.exists():
-                    continue          # (a clone without the shared folder beside it)
+                top = name.split("/")[0]
+                if ("/" in name and not shared.exists() and not (ROOT / top).exists()
+                        and not (ROOT / package / top).exists()):
+                    continue          # (the shared folder's docs/, data/: not beside this clone)
                 if not any((base / name).exists()
                            for base in (src.parent, ROOT / package, ROOT, shared)):
                     missing.append(f"{src.relative_to(ROOT)}: {name}")
