@@ -55,9 +55,10 @@ can-utils:
 # The closed loop: the M03 FMU behind six emulated AK80-9s and the sensor nodes on the lockstep
 # bus, the controller (m03_ctrl) in its own process, fmpy stepping the FMU: the paper's squat-stand
 # Case 3 (virtual leg, K_l = D_l = 2) with the 3 kg payload (m03_ctrl/experiments/squat.toml).
+# --cpu auto: master and controller on one CPU (lockstep runs them in turn; see COSIM.md).
 demo: demo-fmu native
 	$(PY) -m m03_ctrl.experiments.run m03_ctrl/experiments/squat.toml --only case3_payload \
-	    --flat --fmu $(FMU_DIR)/m03_fmi3.fmu --out results/demo
+	    --flat --fmu $(FMU_DIR)/m03_fmi3.fmu --cpu auto --out results/demo
 
 # Section 5 reproduced: the squat-stand experiments (4 cases x without/with the payload) and the
 # walking experiments as sweeps on a Dask LocalCluster, then the reproduction report

@@ -96,6 +96,9 @@ class RunOptions:
     socket_dir: str | None = None         # where the bus socket goes (default: a private temp
                                           # folder; with external, the usual bus_protocol folder)
     record_every: int = 1                 # signals: one row every N master steps (long runs)
+    cpu: int | None = None                # the master and the controller it starts on this one
+                                          # CPU (see CoSimulation.run); None: where the OS puts
+                                          # them
     faults: list = field(default_factory=list)   # fault tables in bus time, after the wiring's
                                                  # [[fault]] ones (bus_faults.FaultEvent)
 
@@ -187,6 +190,11 @@ class CoSimulation:
                                       and (options.external or options.controller)):
             raise CosimError("--start-now: only for a realtime run with a controller (lockstep "
                              "time begins when it joins; without a controller nothing waits)")
+        if options.cpu is not None:
+            usable = sorted(os.sched_getaffinity(0))
+            if isinstance(options.cpu, bool) or options.cpu not in usable:
+                raise CosimError(f"cpu {options.cpu!r}: one of the CPUs this process may use, "
+                                 f"{usable}")
         if not (isinstance(options.record_every, int) and options.record_every >= 1):
             raise CosimError(f"record_every {options.record_every!r}: must be an integer >= 1")
         self.h = float(bound.step)
@@ -670,9 +678,26 @@ class CoSimulation:
         Meanwhile SIGINT, SIGTERM and SIGHUP end the run (the folder is still written) and,
         while it is written, are only noted. Afterwards ``late_signals`` "restore" gives the
         caller's handlers back; "ignore" (``m03 cosim``, a process that only has the summary to
-        print) ignores them from then on, so a late one cannot kill it once the folder exists."""
+        print) ignores them from then on, so a late one cannot kill it once the folder exists.
+
+        ``RunOptions.cpu``: the master runs on that CPU for the run (its affinity is given back
+        after it) and the controller it starts inherits it. In lockstep the two run one after
+        the other, never at once, so one CPU loses no parallelism, and each hand-over is then a
+        switch on that CPU instead of a wake-up of another, idle one (on a VM a halted vCPU's
+        wake-up goes through the hypervisor: tests/bench/README.md)."""
         if late_signals not in ("restore", "ignore"):
             raise ValueError(f"late_signals {late_signals!r}: 'restore' or 'ignore'")
+        affinity = None
+        if self.opt.cpu is not None:
+            affinity = os.sched_getaffinity(0)
+            os.sched_setaffinity(0, {self.opt.cpu})
+        try:
+            return self._run(late_signals)
+        finally:
+            if affinity is not None:
+                os.sched_setaffinity(0, affinity)
+
+    def _run(self, late_signals: str) -> dict:
         out = Path(self.opt.out)
         _prepare_run_folder(out)
         own_dir = self.opt.socket_dir is None and not self.opt.external
@@ -957,6 +982,7 @@ class CoSimulation:
             "wall_time_s": self.loop_wall,
             "real_time_factor": (sim_t / self.loop_wall) if self.loop_wall else None,
             "master_cpu_time_s": self.loop_cpu,
+            "cpu": self.opt.cpu,
             "startup_wall_time_s": self.startup_wall,
             "frames": stats["frames"] if stats else 0,
             "bus_load": stats.get("bus_load") if stats else None,
@@ -1382,6 +1408,10 @@ def _parser():
                         "'{at = 1, motor = \"knee_l\", motor_fault = \"over_temperature\"}', "
                         "'{at = 4, kill_controller = \"SIGKILL\"}' (repeatable; after the "
                         "wiring's [[fault]] tables; can_emulator/COSIM.md)")
+    p.add_argument("--cpu", default=None, metavar="N|auto",
+                   help="run the master and the controller it starts on CPU N (auto: the "
+                        "lowest this process may use): lockstep runs them one after the other, "
+                        "so one CPU loses nothing and saves each hand-over a cross-CPU wake-up")
     p.add_argument("--record-every", type=int, default=1, metavar="N",
                    help="signals: one row every N master steps (default 1; long runs)")
     p.add_argument("--controller", nargs=argparse.REMAINDER, default=None, metavar="CMD",
@@ -1425,6 +1455,13 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
             return 2
     clock = args.clock or bound.bus.get("clock") or "lockstep"
+    cpu = None
+    if args.cpu is not None:
+        try:
+            cpu = min(os.sched_getaffinity(0)) if args.cpu == "auto" else int(args.cpu)
+        except ValueError:
+            print(f"m03 cosim: --cpu {args.cpu!r}: a CPU number or auto", file=sys.stderr)
+            return 2
     duration = args.duration if args.duration is not None else (bound.stop_time or 5.0)
     out = args.out.resolve()
     values = dict(channel=bound.bus.get("channel") or "m03", interface="can_emulator",
@@ -1451,7 +1488,7 @@ def main(argv: list[str] | None = None) -> int:
                       start_now=args.start_now, seed=args.seed, progress=not args.no_progress,
                       figures=not args.no_figures, socket_dir=args.socket_dir,
                       controller_cwd=ctrl_cwd, controller_env=ctrl_env,
-                      record_every=args.record_every, faults=faults)
+                      record_every=args.record_every, faults=faults, cpu=cpu)
     try:
         sim = CoSimulation(bound, fmu, opts)
         summary = sim.run(late_signals="ignore")

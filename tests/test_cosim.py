@@ -15,6 +15,7 @@ What is checked, each against something the master does not compute itself:
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import textwrap
@@ -58,8 +59,9 @@ def test_lockstep_is_deterministic_with_the_controller_in_its_own_process(m03_fm
     ctrl = _ctrl("--config", "m03", "--task", "squat", "--duration", "{duration}",
                  "--log", "{log}")
     runs = []
-    for i in range(2):
-        s = _run(m03_fmu, tmp_path / f"run{i}", 0.6, ctrl, figures=False)
+    for i in range(2):     # (the second with master and controller on one CPU: --cpu)
+        s = _run(m03_fmu, tmp_path / f"run{i}", 0.6, ctrl, figures=False,
+                 cpu=min(os.sched_getaffinity(0)) if i else None)
         assert s["status"] == "ok", s["reason"]
         assert s["participants"]["controller"]["returncode"] == 0
         runs.append(tmp_path / f"run{i}")
@@ -68,6 +70,27 @@ def test_lockstep_is_deterministic_with_the_controller_in_its_own_process(m03_fm
     assert np.array_equal(np.load(a / "signals.npy"), np.load(b / "signals.npy"))
     assert (a / "controller.csv").read_bytes() == (b / "controller.csv").read_bytes()
     assert s["frames"] > 2000     # 6 commands + 6 replies per 5 ms period, sensors at 500 Hz
+
+
+def test_cpu_puts_the_master_and_the_controller_it_starts_on_that_cpu(m03_fmu, tmp_path):
+    """RunOptions.cpu / --cpu: the controller inherits the one-CPU affinity, the summary says
+    which, the caller's affinity is given back; a CPU this process may not use is a CosimError
+    before anything starts."""
+    before = os.sched_getaffinity(0)
+    cpu = max(before)
+    probe = [sys.executable, "-c", "import os, sys; open(sys.argv[1], 'w').write(repr(sorted("
+             "os.sched_getaffinity(0))))", str(tmp_path / "affinity.txt")]
+    s = _run(m03_fmu, tmp_path / "run", 0.05, probe, figures=False, cpu=cpu)
+    assert (tmp_path / "affinity.txt").read_text() == repr([cpu])
+    assert s["cpu"] == cpu
+    assert os.sched_getaffinity(0) == before
+    with pytest.raises(CosimError, match="cpu 4096: one of the CPUs this process may use"):
+        _run(m03_fmu, tmp_path / "bad", 0.05, None, cpu=4096)
+    assert not (tmp_path / "bad").exists()
+    r = subprocess.run([str(Path(sys.executable).parent / "m03"), "cosim", "--wiring",
+                        str(WIRINGS / "m03.toml"), "--fmu", str(m03_fmu), "--out",
+                        str(tmp_path / "cli"), "--cpu", "first"], capture_output=True, text=True)
+    assert r.returncode == 2 and "--cpu 'first': a CPU number or auto" in r.stderr, r.stderr
 
 
 def test_squat_stands_and_frames_take_their_exact_bit_time(m03_fmu, tmp_path):

@@ -110,6 +110,8 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=None, help="override the base duration")
     ap.add_argument("--flat", action="store_true",
                     help="with one run (--only NAME): OUT is its run folder (make demo)")
+    ap.add_argument("--cpu", default=None, metavar="N|auto",
+                    help="m03 cosim --cpu: the master and the controller on that one CPU")
     ap.add_argument("--m03", default=str(Path(sys.executable).with_name("m03")),
                     help="the m03 command (default: next to this interpreter)")
     a = ap.parse_args(argv)
@@ -144,6 +146,8 @@ def main(argv=None) -> int:
                 cmd += ["--seed", str(base["seed"])]
             if a.fmu:
                 cmd += ["--fmu", a.fmu]
+            if a.cpu is not None:
+                cmd += ["--cpu", a.cpu]
             print(f"== {r['name']}: {' '.join(cmd)}", flush=True)
             rc = subprocess.call(cmd)
         params = {**{f"start.{k}": v for k, v in start.items()},

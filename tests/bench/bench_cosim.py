@@ -3,7 +3,9 @@
 1. The demo co-simulation: the M03 FMU behind six emulated AK80-9s, four joint encoders and the
    IMU (500 Hz) on the lockstep bus, ``python -m m03_ctrl`` (squat, 200 Hz) in its own process,
    1 ms master step, bit-exact frame timing. Its real-time factor (simulated s per wall s, from
-   the controller joining to the end), with the master's and the controller's CPU time.
+   the controller joining to the end), with the master's and the controller's CPU time; placed
+   as `make demo` places it (master and controller on one CPU, ``--cpu auto``), and once more
+   where the OS puts them.
 2. The peer, in the same run: the plant-only fmpy loop — the same FMU, the same 1 ms step, the
    same inputs written and every output read per step through the master's own FmuPort calls
    (fmpy's FMI functions by value reference, called from the compiled per-step path), no bus.
@@ -45,12 +47,12 @@ from can_emulator.wiring import load_wiring
 WIRING = Path(__file__).resolve().parents[2] / "can_emulator" / "wirings" / "m03.toml"
 
 
-def _cosim(fmu: Path, out: Path, seconds: float, sample: bool = False):
+def _cosim(fmu: Path, out: Path, seconds: float, sample: bool = False, cpu: int | None = None):
     bound = load_wiring(WIRING).bind(fmu_path=fmu)
     values = dict(channel=bound.bus.get("channel") or "m03", interface="can_emulator",
                   duration=f"{seconds:g}", log=str(out / "controller.csv"), run=str(out), seed="0")
     opts = RunOptions(out=out, duration=seconds, controller=bound.controller_command(**values),
-                      progress=False, figures=False)
+                      progress=False, figures=False, cpu=cpu)
     sim = CoSimulation(bound, fmu, opts)
     if not sample:
         return sim.run(), None
@@ -198,10 +200,11 @@ def main(argv=None) -> int:
         return 0
     load = os.getloadavg()
     with tempfile.TemporaryDirectory() as d:
-        s, _ = _cosim(fmu, Path(d) / "run", a.seconds)
+        s, _ = _cosim(fmu, Path(d) / "run", a.seconds, cpu=min(os.sched_getaffinity(0)))
         tick_file = Path(d) / "run" / "controller.csv.summary.json"
         tick = json.loads(tick_file.read_text()) if tick_file.is_file() else None
         plant_sps = _plant_only(fmu, a.seconds)
+        s_free, _ = _cosim(fmu, Path(d) / "free", a.seconds)
         s2, sampler = _cosim(fmu, Path(d) / "prof", min(3.0, a.seconds), sample=True)
     rtf = s["real_time_factor"]
     ctrl = s["participants"]["controller"]
@@ -209,7 +212,10 @@ def main(argv=None) -> int:
     print(f"co-simulation (lockstep, 6 motors + 5 sensor nodes, controller process at 200 Hz): "
           f"{a.seconds:g} s simulated in {s['wall_time_s']:.2f} s = {rtf:.2f}x real time "
           f"({s['frames']} frames; master CPU {s['master_cpu_time_s']:.2f} s, controller CPU "
-          f"{ctrl.get('cpu_time_s', float('nan')):.2f} s incl. its start-up)")
+          f"{ctrl.get('cpu_time_s', float('nan')):.2f} s incl. its start-up; master and "
+          f"controller on CPU {s['cpu']}, as make demo runs them)")
+    print(f"the same where the OS puts them (no --cpu): {s_free['wall_time_s']:.2f} s = "
+          f"{s_free['real_time_factor']:.2f}x real time")
     print(f"plant-only fmpy loop, same FMU and step: {plant_sps:.0f} steps/s = "
           f"{plant_sps * 1e-3:.1f}x real time")
     print(f"ratio co-simulation / plant alone: {rtf / (plant_sps * 1e-3):.3f}")
