@@ -44,3 +44,18 @@ def fmu_files() -> dict[str, Path]:
     from m03_plant.fmu_build import build_all
     build_all(fmu_dir(), required=False, log=lambda *_: None)
     return {p.stem: p for p in sorted(fmu_dir().glob("*_fmi[23].fmu"))}
+
+
+@pytest.fixture
+def fmu_input_writes(monkeypatch) -> list[float]:
+    """The FMU time of every ``FmuPort.set_inputs`` call (the master writing its command vector
+    into the FMU) while the test runs."""
+    from can_emulator.fmu_port import FmuPort
+    writes = []
+    set_inputs = FmuPort.set_inputs
+
+    def counted(port, values):
+        writes.append(port.time)
+        set_inputs(port, values)
+    monkeypatch.setattr(FmuPort, "set_inputs", counted)
+    return writes

@@ -309,19 +309,12 @@ def test_bus_faults_are_seeded_counted_and_survived(m03_fmu, tmp_path):
 
 
 def test_the_fmu_is_given_its_inputs_when_a_command_changed_them(m03_fmu, tmp_path,
-                                                                 monkeypatch):
+                                                                 fmu_input_writes):
     """The command vector goes to the FMU at a step only when a motor's command changed it since
     the last latch (an FMU input holds its value until it is set again): after every step the
     FMU's inputs, read back from it, are the vector the master holds, and with the 200 Hz
     controller most of the 1 ms steps write nothing (every step did: 300 writes in 0.3 s)."""
-    from can_emulator.fmu_port import FmuPort
-    writes = []
-    set_inputs = FmuPort.set_inputs
-
-    def counted(port, values):
-        writes.append(port.time)
-        set_inputs(port, values)
-    monkeypatch.setattr(FmuPort, "set_inputs", counted)
+    writes = fmu_input_writes
     bound = _bound(m03_fmu)
     out = tmp_path / "latch"
     cmd = [sys.executable, "-m", "m03_ctrl", "--interface", "can_emulator", "--channel",

@@ -83,7 +83,7 @@ def test_the_kinds_counted_one_by_one_and_a_kept_message_are_bounded():
 
 
 def test_the_run_summary_counts_what_the_fmu_logged_and_says_what_was_not_kept(
-        fmu_files, tmp_path, monkeypatch):
+        fmu_files, tmp_path, monkeypatch, fmu_input_writes):
     """A joint-bench run whose wiring puts the motor's kp 600 above what the controller sends
     (the FMU clamps it to 500 and warns at each of the 200 Hz latches; the wiring's range check,
     which refuses such a binding, is switched off to get there): summary.json holds the count,
@@ -103,13 +103,7 @@ def test_the_run_summary_counts_what_the_fmu_logged_and_says_what_was_not_kept(
         init(port, *a, **kw)                # always logs its warnings
         port.slave.setDebugLogging(True, ["logStatusWarning"])
     monkeypatch.setattr(FmuPort, "__init__", with_warnings)
-    writes = []
-    set_inputs = FmuPort.set_inputs
-
-    def counted(port, values):
-        writes.append(port.time)
-        set_inputs(port, values)
-    monkeypatch.setattr(FmuPort, "set_inputs", counted)
+    writes = fmu_input_writes
     bound = load_wiring(wiring).bind(fmu_path=fmu)
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "m03_ctrl", "--interface", "can_emulator", "--channel",
