@@ -12,9 +12,10 @@ run:
    ``_recv_internal`` hands out a ready, already-filtered ``Message`` (what any python-can
    interface costs at the least), times the frames the controller receives per period (from the
    wiring: one reply per motor and every sensor frame);
-4. the two cross-process wake-ups of a lockstep period (master -> controller -> master): a
+4. the two cross-process hand-overs of a lockstep period (master -> controller -> master): a
    blocking ping-pong between two Python processes over a SOCK_SEQPACKET socketpair, the bus's
-   transport.
+   transport, both on one CPU as ``make demo`` places them (``m03 cosim --cpu auto``); the same
+   where the OS puts them is printed beside it.
 
 The bus model, the AK80-9 and sensor nodes, the socket protocol and the master's glue are not in
 the sum: the floor is what is left were they free. It is printed next to the wall time per period
@@ -72,9 +73,13 @@ def pycan_recv_us(n: int = 200_000) -> float:
         bus.shutdown()
 
 
-def round_trip_us(n: int = 20_000) -> float:
-    """Microseconds per blocking ping-pong between two processes (two wake-ups)."""
+def round_trip_us(n: int = 20_000, cpu: int | None = None) -> float:
+    """Microseconds per blocking ping-pong between two processes (two wake-ups), both on ``cpu``
+    when given (the child inherits the affinity set before the fork)."""
     a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    affinity = os.sched_getaffinity(0)
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})
     pid = os.fork()
     if pid == 0:                # the echoing side: what the controller is to the master
         a.close()
@@ -100,6 +105,7 @@ def round_trip_us(n: int = 20_000) -> float:
     finally:
         a.close()
         os.waitpid(pid, 0)
+        os.sched_setaffinity(0, affinity)
 
 
 def frames_to_controller(wiring: Path, fmu: Path) -> float:
@@ -126,12 +132,13 @@ def main(argv=None) -> int:
     ctrl = 1e6 / bench_controller_period(a.seconds, "virtual_leg")
     n_rx = frames_to_controller(WIRING, fmu)
     recv = pycan_recv_us()
-    rt = round_trip_us()
+    rt = round_trip_us(cpu=min(os.sched_getaffinity(0)))
+    rt_free = round_trip_us()
     parts = [(f"plant: {steps} FMU steps with inputs and outputs (FmuPort)", plant),
              ("controller's own work in process (parse 6, virtual_leg law, pack 6)", ctrl),
              (f"python-can {version('python-can')} BusABC.recv, {n_rx:g} frames x {recv:.2f} us",
               n_rx * recv),
-             ("two cross-process wake-ups (blocking ping-pong, SOCK_SEQPACKET)", rt)]
+             ("two cross-process hand-overs (blocking ping-pong, SOCK_SEQPACKET, one CPU)", rt)]
     floor = sum(us for _name, us in parts)
     print(f"floor of one {CONTROL_PERIOD * 1e3:g} ms control period of the demo "
           "(bus model, nodes, transport and glue at zero cost):")
@@ -139,6 +146,7 @@ def main(argv=None) -> int:
         print(f"  {name:<76s} {us:7.1f} us")
     print(f"  {'sum':<76s} {floor:7.1f} us  -> at most {CONTROL_PERIOD * 1e6 / floor:.1f}x "
           "real time")
+    print(f"  (the two hand-overs where the OS puts the processes, unpinned: {rt_free:.1f} us)")
     for goal in (20, 100):
         budget = CONTROL_PERIOD * 1e6 / goal
         print(f"goal {goal}x: {budget:.0f} us per period; the floor takes {floor / budget:.0%} "
