@@ -102,13 +102,10 @@ def frame_labels(sim) -> dict:
     return labels
 
 
-def _command_period(times: np.ndarray, ids: np.ndarray, labels: dict) -> float | None:
+def _command_period(times: np.ndarray, ids: np.ndarray, command_id: int | None) -> float | None:
     """The controller's period (s): the median interval between commands to the first motor
     (None without commands)."""
-    commands = [k[0] for k, v in labels.items() if k[1] is None and v.endswith(" command")]
-    if not commands:
-        return None
-    t = times[ids == commands[0]]
+    t = times[ids == command_id] if command_id is not None else times[:0]
     if len(t) < 3:
         return None
     return float(np.median(np.diff(t)))
@@ -166,12 +163,14 @@ def bus_figure(out: Path, can_log: Path, bitrate: int, labels: dict, latency_ns:
     if not len(eof):
         return None
     truncated = len(eof) >= FIGURE_FRAMES
-    period = _command_period(eof, ids, labels) or 0.005
+    # the first motor's command ID (labels keep the wiring's order)
+    first_command = next((k[0] for k, v in labels.items()
+                          if k[1] is None and v.endswith(" command")), None)
+    period = _command_period(eof, ids, first_command) or 0.005
     fig, (ax1, ax2, ax3) = _figure(rows=3, height=3.0)
     # one control period frame by frame: the one that starts with the first motor's command
     # nearest the middle of the run (a quiet stretch does not show the traffic the run is about)
-    commands = [k[0] for k, v in labels.items() if k[1] is None and v.endswith(" command")]
-    starts = sof[ids == commands[0]] if commands else sof
+    starts = sof[ids == first_command] if first_command is not None else sof
     if not len(starts):
         starts = sof
     t0 = float(starts[max(0, np.searchsorted(starts, 0.5 * (sof[0] + eof[-1])) - 1)])

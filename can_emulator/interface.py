@@ -405,31 +405,28 @@ class EmulatorBus(BusABC):
         and frames its full receive queue dropped since the last report (REPORT). A server that
         closed the connection (stopped, died) is ServerGone, python-can's CanOperationError."""
         try:
-            self._out_datagrams(data)
+            if self._overflow_unreported:
+                self._overflow_unreported = False
+                self._sock.send(bp.pack(bp.REPORT, aux=self.rx_overflow))
+            if self._spec_ok or self._spec:
+                if self._spec_used:
+                    self._sock.send(bp.pack(bp.COMMIT, aux=self._spec_used))
+                self._spec_used = 0
+                self._spec.clear()
+                self._spec_ok = False
+            if self._txbuf:
+                frames, self._txbuf = self._txbuf, []
+                if data[0] == bp.WAIT:
+                    # virtual time stood still since these were sent: queueing them with the wait
+                    # is what one SEND each would have done, in one datagram
+                    data = (bytes((bp.WAIT, data[1] | bp.WAIT_SENDS)) + data[2:bp.HEADER_SIZE]
+                            + b"".join(frames))
+                else:
+                    for f in frames:
+                        self._sock.send(_SEND_HEADER + f)
+            self._sock.send(data)
         except (BrokenPipeError, ConnectionResetError) as exc:
             raise ServerGone(f"bus server of channel {self.channel!r} went away ({exc})") from exc
-
-    def _out_datagrams(self, data: bytes) -> None:
-        if self._overflow_unreported:
-            self._overflow_unreported = False
-            self._sock.send(bp.pack(bp.REPORT, aux=self.rx_overflow))
-        if self._spec_ok or self._spec:
-            if self._spec_used:
-                self._sock.send(bp.pack(bp.COMMIT, aux=self._spec_used))
-            self._spec_used = 0
-            self._spec.clear()
-            self._spec_ok = False
-        if self._txbuf:
-            frames, self._txbuf = self._txbuf, []
-            if data[0] == bp.WAIT:
-                # virtual time stood still since these were sent: queueing them with the wait
-                # is what one SEND each would have done, in one datagram
-                data = (bytes((bp.WAIT, data[1] | bp.WAIT_SENDS)) + data[2:bp.HEADER_SIZE]
-                        + b"".join(frames))
-            else:
-                for f in frames:
-                    self._sock.send(_SEND_HEADER + f)
-        self._sock.send(data)
 
     def _drain(self) -> None:
         """Read everything already in the socket, without blocking (caller holds the lock)."""
