@@ -50,7 +50,7 @@ from .bus_faults import faults_at, parse_schedule
 from .bus_server import BusConfig, BusServer
 from .bus_stats import Series
 from .can_frame import CAN_EFF_FLAG, CAN_RTR_FLAG, filters_from_python_can
-from .fmu_port import FmuError, FmuPort
+from .fmu_port import LOG_FILE_HEADER, FmuError, FmuPort
 from .sensor_nodes import ImuNode, JointEncoderNode, _PeriodicNode
 from .tiny_plant import mit_torque
 
@@ -342,7 +342,8 @@ class CoSimulation:
             port.bind_vectors(self.u_si)
         self.fmu = FmuPort(self.fmu_path, self.inputs, self.outputs, start=b.start, step=self.h,
                            stop_time=self.n_steps * self.h,
-                           instance_name=Path(self.fmu_path).stem)
+                           instance_name=Path(self.fmu_path).stem,
+                           log_categories=b.fmu_log, log_file=self._fmu_log)
         self._read_outputs()
         self.server = BusServer(self.config)
         self.model = self.server
@@ -720,11 +721,16 @@ class CoSimulation:
         self.start_on_join = False   # realtime with a controller: the plant starts at the join
         self.plant_started = False   # its first events are on the bus's clock
         self.t_listening = None      # wall time the socket listened (external: the wait)
+        self._fmu_log = None         # fmu.log, open while the FMU may log
         proc = None
         ctrl_out = None
         loop_left = False            # the loop ended by itself (not by an exception)
         handlers = _interrupt_on_signals()
         try:
+            # every message the FMU logs, a line each as it comes (line-buffered: each reaches
+            # the OS at once, so a master that dies in the FMU keeps them)
+            self._fmu_log = open(out / "fmu.log", "w", buffering=1, encoding="utf-8")
+            self._fmu_log.write(LOG_FILE_HEADER)
             self._build(sock_dir)
             # the command->reply latency: by a frame's struct can_frame ID (standard frames, data
             # or remote), a motor's command (its ID) or a reply (_REPLY); other frames are not
@@ -965,11 +971,20 @@ class CoSimulation:
             if self._stats_at_end is None:
                 self.server.close()
         if hasattr(self, "fmu"):
+            self.fmu.close()         # (what it logs while it terminates is in both logs)
+            fmu_log = self.bound.fmu_log
             self.participants["fmu"] = {"file": str(self.fmu_path), "status":
                                         "failed" if self.end_reason and "FMU" in
                                         (self.end_reason or "") else "ok",
-                                        "time": self.fmu.time, "log": self.fmu.log.summary()}
-            self.fmu.close()
+                                        "time": self.fmu.time,
+                                        "log_categories": "all" if fmu_log == [] else fmu_log,
+                                        "log": self.fmu.log.summary()}
+            if self.fmu.log_file_error:
+                self.problems.append(f"fmu.log: {self.fmu.log_file_error}; the messages after "
+                                     f"it are not in it (only counted in summary.json)")
+        if self._fmu_log is not None:
+            self._fmu_log.close()
+            files["fmu_log"] = "fmu.log"
         ctrl_log = out / "controller.csv"
         summary = {
             "status": "ended_early" if self.ended_early else "ok",
@@ -1173,7 +1188,8 @@ def recover(run: Path) -> dict:
             for line in f:
                 frames += 1
                 last_frame = line
-    for key, name in (("controller_log", "controller.csv"), ("controller_out", "controller.out")):
+    for key, name in (("controller_log", "controller.csv"), ("controller_out", "controller.out"),
+                      ("fmu_log", "fmu.log")):
         if (run / name).exists():
             files[key] = name
     summary = {
@@ -1383,6 +1399,10 @@ def _parser():
     p.add_argument("--seed", type=int, default=None, help="seed of the bus's fault generator "
                                                           "(default: the wiring's)")
     p.add_argument("--fmu", default=None, help="use this FMU file instead of the wiring's")
+    p.add_argument("--fmu-log", nargs="?", const="", default=None, metavar="CATEGORIES",
+                   help="switch the FMU's debug logging on for this run: every category it "
+                        "declares, or the comma-separated CATEGORIES (instead of the wiring's "
+                        "[fmu] log); its messages go to fmu.log in the run folder")
     p.add_argument("--build-dir", default=None,
                    help="where a wiring's [fmu] model is built (default $M03_FMU_DIR or build/fmu)")
     p.add_argument("--external", action="store_true",
@@ -1427,7 +1447,7 @@ def main(argv: list[str] | None = None) -> int:
 
     Exit 0 when it ran to the end, 1 when it ended early (the run folder says why), 2 when it
     could not start."""
-    from .wiring import WiringError, load_wiring
+    from .wiring import WiringError, load_wiring, log_categories, log_request
     parser = _parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="m03 cosim: %(message)s")
@@ -1446,6 +1466,14 @@ def main(argv: list[str] | None = None) -> int:
     except (WiringError, OSError) as exc:
         print(f"m03 cosim: {exc}", file=sys.stderr)
         return 2
+    if args.fmu_log is not None:
+        try:
+            request = log_request([c.strip() for c in args.fmu_log.split(",")]
+                                  if args.fmu_log else True)
+            bound.fmu_log = log_categories(request, bound.log_categories, fmu.name)
+        except ValueError as exc:
+            print(f"m03 cosim: --fmu-log {args.fmu_log}: {exc}", file=sys.stderr)
+            return 2
     faults = []
     for text in args.fault:
         try:

@@ -5,6 +5,19 @@ The co-simulation master owns one :class:`FmuPort`: it writes the command variab
 binds (``set_inputs``), steps (``step``), and reads the outputs it records and the nodes report
 (``read``). FMI 2.0 and 3.0 are handled alike; a variable's FMI type decides which getter/setter
 carries it (Real/Float64, Integer/Int32, Boolean).
+
+What the FMU logs reaches :class:`FmuLog` (bounded, for the summary and error messages) and,
+given a ``log_file``, that file, a line per message as it comes (:meth:`FmuPort.log_line`).
+Its debug logging (``log_categories``) is switched the same way in both versions, before the
+start values are set: every category is the instance made with ``loggingOn`` true and
+``fmi2SetDebugLogging`` / ``fmi3SetDebugLogging`` (true, nCategories = 0, a NULL list: both
+standards read it as every category, FMI 3 requires the NULL); some categories are the instance
+made with ``loggingOn`` false, every category switched off (false, 0, NULL) and those named
+switched on (true, n, names): FMI 3's sequence for "only these", as its call switches only the
+categories named, and the same in FMI 2, which leaves that open. (fmpy's ``setDebugLogging``
+would pass an empty array for none: the function is called directly.) The versions differ in
+the messages: FMI 2's logger gets a printf format (fmpy's native proxy expands it first) and a
+NULL category from an FMU that declares none (written as ``''``); FMI 3's gets the text.
 """
 from __future__ import annotations
 
@@ -36,6 +49,9 @@ def _fmi2_boolean(value: float, _i: int) -> int:
 _NUMBER = re.compile(r"(?=[-+.\dnNiI])(?<![\w.])[-+]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
                      r"|[nN][aA][nN]|[iI][nN][fF](?:[iI][nN][iI][tT][yY])?)(?![\w])")
 _STATUS = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
+# a message's line in the log file: its tabs, line breaks and backslashes written as escapes
+_ESCAPES = str.maketrans({"\\": "\\\\", "\t": "\\t", "\n": "\\n", "\r": "\\r"})
+LOG_FILE_HEADER = "time\tstatus\tcategory\tmessage\n"
 
 
 class FmuLog:
@@ -194,11 +210,18 @@ class _Native:
 
 class FmuPort:
     """An instantiated, initialised FMU. ``inputs`` / ``outputs`` are lists of (name, vr, type);
-    values cross as float64 numpy arrays in those orders."""
+    values cross as float64 numpy arrays in those orders.
+
+    ``log_categories``: the FMU's debug logging, None off (it logs what it logs regardless,
+    usually its errors), [] every category, or those named (checked against the model
+    description beforehand: :func:`can_emulator.wiring.log_categories`). ``log_file``: an open
+    text file that gets :meth:`log_line` of every message, written through at once (opened
+    line-buffered, a master that crashes in the FMU keeps every message before)."""
 
     def __init__(self, path: Path, inputs, outputs, start=(), step: float = 1e-3,
                  start_time: float = 0.0, stop_time: float | None = None,
-                 instance_name: str = "cosim", logger=None):
+                 instance_name: str = "cosim", log_categories: list[str] | None = None,
+                 log_file=None):
         from fmpy import extract, read_model_description
         from fmpy.fmi2 import FMU2Slave
         from fmpy.fmi3 import FMU3Slave
@@ -215,20 +238,26 @@ class FmuPort:
                       modelIdentifier=self.md.coSimulation.modelIdentifier,
                       instanceName=instance_name)
         self.slave = cls(**kwargs)
-        self._logger = logger
+        self.time = float(start_time)       # (the time of the messages logged from here on)
+        self.log_file = log_file
+        self.log_file_error: str | None = None   # why log_file stopped being written
 
         def log_message(*args):
             # fmpy's callbacks pass (componentEnvironment, instanceName, status, category,
             # message) for FMI 2 and (instanceEnvironment, status, category, message) for FMI 3
             status, category, text = args[-3:]
-            text, category = (str(v.decode(errors="replace") if isinstance(v, bytes) else v)
-                              for v in (text, category))
+            text, category = ("" if v is None else v.decode(errors="replace")
+                              if isinstance(v, bytes) else str(v) for v in (text, category))
             self.log.add(status, category, text)
-            if self._logger is not None:
-                self._logger(text)
+            if self.log_file is not None:
+                try:
+                    self.log_file.write(self.log_line(status, category, text))
+                except (OSError, ValueError) as exc:   # (disk full; a file closed too early)
+                    self.log_file, self.log_file_error = None, f"{type(exc).__name__}: {exc}"
 
+        logging_on = log_categories == []     # every category from the start (see above)
         if self.fmi3:
-            self.slave.instantiate(loggingOn=False, logMessage=log_message)
+            self.slave.instantiate(loggingOn=logging_on, logMessage=log_message)
         else:
             from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                                    fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
@@ -240,11 +269,13 @@ class FmuPort:
             cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
             addLoggerProxy(ctypes.byref(cb))
             self._callbacks = cb          # must outlive the instance
-            self.slave.instantiate(loggingOn=False, callbacks=cb)
-        self.time = float(start_time)
+            self.slave.instantiate(loggingOn=logging_on, callbacks=cb)
         self.step_size = float(step)
-        what = "setting the start values"
+        what = "switching its debug logging on"
         try:
+            if log_categories is not None:
+                self._set_debug_logging(log_categories)
+            what = "setting the start values"
             for vr, typ, value in start:
                 self._set_one(vr, typ, value)
             what = "initialisation"
@@ -363,6 +394,26 @@ class FmuPort:
         step = f" of {h:g} s" if h is not None else ""
         raise FmuError(f"{self.path.name}: {what}{step} at t = {self.time:.6f} s returned "
                        f"{_STATUS.get(status, status)}{self.log.tail()}")
+
+    def _set_debug_logging(self, categories: list[str]) -> None:
+        """Debug logging on for ``categories`` only (every one off, then those on), or for every
+        category when none are named (nCategories = 0, categories NULL): see the module's
+        docstring."""
+        s = self.slave
+        set_debug_logging = s.fmi3SetDebugLogging if self.fmi3 else s.fmi2SetDebugLogging
+        if categories:
+            set_debug_logging(s.component, False, 0, None)
+            names = (ctypes.c_char_p * len(categories))(*(c.encode() for c in categories))
+            set_debug_logging(s.component, True, len(categories), names)
+        else:
+            set_debug_logging(s.component, True, 0, None)
+
+    def log_line(self, status: int, category: str, text: str) -> str:
+        """One message as a line of the log file: the FMU's time (the communication point the
+        call started from: a doStep's start), status, category and text, tab-separated, the
+        text's tabs and line breaks escaped (see LOG_FILE_HEADER)."""
+        return (f"{self.time:.9f}\t{_STATUS.get(status, status)}\t{category.translate(_ESCAPES)}"
+                f"\t{text.translate(_ESCAPES)}\n")
 
     def _set_one(self, vr: int, typ: str, value) -> None:
         s = self.slave

@@ -266,6 +266,8 @@ class BoundWiring:
     warnings: list = field(default_factory=list)
     figures: list = field(default_factory=list)   # [[figure]]: file, title, ylabel, signals, derived
     faults: list = field(default_factory=list)    # [[fault]] tables (bus_faults.parse_schedule)
+    log_categories: list = field(default_factory=list)   # the FMU's declared <LogCategories>
+    fmu_log: list | None = None             # [fmu] log: None off; [] every category; or these
 
     def as_dict(self) -> dict:
         """The bound wiring as plain JSON-ready data (for a run folder): paths as strings, MIT
@@ -349,7 +351,7 @@ class SensorSpec:
 
 
 _TOP_KEYS = ("fmu", "bus", "motor", "encoder", "imu", "controller", "record", "figure", "fault")
-_FMU_KEYS = ("path", "model", "fmi", "step", "stop_time", "start")
+_FMU_KEYS = ("path", "model", "fmi", "step", "stop_time", "start", "log")
 _BUS_KEYS = ("channel", "bitrate", "clock", "tx_queue_len", "seed", "faults", "tx_latency")
 _MOTOR_KEYS = ("name", "can_id", "interface", "law_substep", "command", "state")
 _VAR_KEYS = ("var", "unit", "scale", "offset", "sign", "torque_constant")
@@ -401,6 +403,7 @@ class Wiring:
     record: list | None
     figures: list = field(default_factory=list)   # [[figure]] tables (see WIRING.md)
     faults: list = field(default_factory=list)    # [[fault]] tables, checked (see WIRING.md)
+    fmu_log: bool | list = False  # [fmu] log: false, true (every category) or category names
 
     def _err(self, key: str, problem: str) -> WiringError:
         return WiringError(self.source, key, problem)
@@ -469,6 +472,39 @@ def load_wiring(path: str | os.PathLike) -> Wiring:
     return _Parser(source, data).parse()
 
 
+def log_request(value) -> bool | list[str]:
+    """``[fmu] log`` (or ``m03 cosim --fmu-log``) checked without the FMU: false, true, or a
+    non-empty list of distinct category names. ValueError says what is wrong."""
+    if isinstance(value, bool):
+        return value
+    if not isinstance(value, list) or not value or \
+            not all(isinstance(c, str) and c.strip() for c in value):
+        raise ValueError(f"true, false or a non-empty list of log category names, got {value!r}")
+    twice = sorted({c for c in value if value.count(c) > 1})
+    if twice:
+        raise ValueError(f"log category {twice[0]!r} is named twice")
+    return list(value)
+
+
+def log_categories(request: bool | list[str], declared: list[str], fmu_name: str) -> list | None:
+    """What the master asks of the FMU for a checked :func:`log_request`: None (logging off),
+    [] (every category: FMI's nCategories = 0, also for an FMU that declares none) or the
+    categories named, each one the FMU declares in its <LogCategories> (ValueError names the
+    first that is not, and lists the declared ones)."""
+    if request is False:
+        return None
+    if request is True:
+        return []
+    if not declared:
+        raise ValueError(f"{fmu_name} declares no log categories (no <LogCategories>), so none "
+                         f"can be named: give log = true (all its messages) or false")
+    for c in request:
+        if c not in declared:
+            raise ValueError(f"{fmu_name} declares no log category {c!r}{_suggest(c, declared)} "
+                             f"(it declares: {', '.join(declared)})")
+    return list(request)
+
+
 # ---------------------------------------------------------------------------------------------
 # Parsing (schema)
 # ---------------------------------------------------------------------------------------------
@@ -531,6 +567,10 @@ class _Parser:
         step = self.number(fmu, "step", "fmu", positive=True, required=True)
         stop = self.number(fmu, "stop_time", "fmu", positive=True)
         start = self.start(fmu.get("start", {}))
+        try:
+            fmu_log = log_request(fmu.get("log", False))
+        except ValueError as e:
+            raise self.err("fmu.log", str(e)) from None
         file = None
         if path is not None:
             file = Path(path) if Path(path).is_absolute() else (self.source.parent / path).resolve()
@@ -552,7 +592,7 @@ class _Parser:
         return Wiring(self.source, d, file, model, fmi, step, stop, start,
                       self.bus(d.get("bus", {})), motors, encoders, imu,
                       self.controller(d.get("controller")), record,
-                      self.figures(d), self.faults(d, motors))
+                      self.figures(d), self.faults(d, motors), fmu_log)
 
     def faults(self, d, motors) -> list:
         """[[fault]]: the schedule's schema (bus_faults.parse_schedule); motor names known."""
@@ -890,6 +930,11 @@ class _Binder:
             [v.name for e in encoders + ([imu] if imu else []) for v in e.bindings]
         written = [v.name for m in motors for v in m.command.values()]
         self.check_figures(list(dict.fromkeys([*record, *read, *written])))
+        declared = [c.name for c in md.logCategories]
+        try:
+            fmu_log = log_categories(w.fmu_log, declared, self.fmu_name())
+        except ValueError as e:
+            raise self.err("fmu.log", str(e)) from None
         return BoundWiring(
             source=w.source, fmu_path=self.fmu_path, fmi_version=version,
             model_identifier=md.coSimulation.modelIdentifier, step=w.step, stop_time=stop,
@@ -897,7 +942,7 @@ class _Binder:
             encoders=encoders, imu=imu, record=record,
             record_vars=[(n, self.vars[n].valueReference, self.vars[n].type) for n in record],
             warnings=self.warnings, figures=[dict(f) for f in w.figures],
-            faults=[dict(f) for f in w.faults])
+            faults=[dict(f) for f in w.faults], log_categories=declared, fmu_log=fmu_log)
 
     def fmu_name(self):
         return self.fmu_path.name if self.fmu_path else f"FMU {self.md.modelName!r}"
@@ -1149,6 +1194,9 @@ def describe(b: BoundWiring) -> str:
     if b.controller.get("command"):
         lines.append(f"controller: {shlex.join(b.controller['command'])}")
     lines.append(f"record: {len(b.record)} variables")
+    lines.append("fmu log: " + ("off" if b.fmu_log is None else ", ".join(b.fmu_log) or
+                                "every category") +
+                 f" (the FMU declares: {', '.join(b.log_categories) or 'no categories'})")
     for f in b.figures:
         lines.append(f"figure {f['file']}: {', '.join([*f['signals'], *f['derived']])}")
     lines += [f"warning: {w}" for w in b.warnings]

@@ -1,13 +1,14 @@
 """What the master keeps of an FMU's log messages (FmuPort.log, summary.json's
 ``participants.fmu.log``): bounded however long the run, every message counted by its kind, the
 first and the last few kept as they were, and an FMU error still quoting the FMU's latest
-message.
+message; every one of them in the run folder's ``fmu.log``.
 
 The messages are the M03 FMU glue's own (fmu_src/instance.c): with its warning category on, an
 input outside its range is clamped with a Warning naming the value, once per write.
 """
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 
@@ -25,8 +26,8 @@ def _port(fmu):
     bound = load_wiring(WIRINGS_DIR / "joint_bench.toml").bind(fmu_path=fmu)
     inputs = [(vb.name, vb.vr, vb.type) for mb in bound.motors for vb in mb.command.values()]
     outputs = list(bound.record_vars)
-    port = FmuPort(fmu, inputs, outputs, step=1e-3, stop_time=100.0)
-    port.slave.setDebugLogging(True, ["logStatusWarning"])
+    port = FmuPort(fmu, inputs, outputs, step=1e-3, stop_time=100.0,
+                   log_categories=["logStatusWarning"])
     kp = next(i for i, (name, _vr, _t) in enumerate(inputs) if name == "knee.kp")
     return port, np.zeros(len(inputs)), np.zeros(len(outputs)), kp
 
@@ -86,23 +87,18 @@ def test_the_run_summary_counts_what_the_fmu_logged_and_says_what_was_not_kept(
         fmu_files, tmp_path, monkeypatch, fmu_input_writes):
     """A joint-bench run whose wiring puts the motor's kp 600 above what the controller sends
     (the FMU clamps it to 500 and warns at each of the 200 Hz latches; the wiring's range check,
-    which refuses such a binding, is switched off to get there): summary.json holds the count,
-    the first and last messages and the count by kind, and the printed summary says how many
-    were not kept."""
+    which refuses such a binding, is switched off to get there), the FMU's warnings on (``[fmu]
+    log``): summary.json holds the count, the first and last messages and the count by kind,
+    the printed summary says how many were not kept, and fmu.log has every one of them."""
     from can_emulator import wiring as wiring_module
     monkeypatch.setattr(wiring_module._Binder, "check_ranges", lambda *_a: None)
     fmu = fmu_files["joint_bench_fmi3"]
     src = (WIRINGS_DIR / "joint_bench.toml").read_text()
     text = src.replace('kp = "knee.kp"', 'kp = { var = "knee.kp", offset = 600 }', 1)
-    assert text != src
+    text = text.replace("\n[bus]\n", '\nlog = ["logStatusWarning"]\n[bus]\n', 1)
+    assert text.count("offset = 600") == 1 and text.count("logStatusWarning") == 1
     wiring = tmp_path / "kp_offset.toml"
     wiring.write_text(text)
-    init = FmuPort.__init__
-
-    def with_warnings(port, *a, **kw):      # the FMU's warning category on, as an FMU that
-        init(port, *a, **kw)                # always logs its warnings
-        port.slave.setDebugLogging(True, ["logStatusWarning"])
-    monkeypatch.setattr(FmuPort, "__init__", with_warnings)
     writes = fmu_input_writes
     bound = load_wiring(wiring).bind(fmu_path=fmu)
     out = tmp_path / "run"
@@ -126,3 +122,11 @@ def test_the_run_summary_counts_what_the_fmu_logged_and_says_what_was_not_kept(
                     f"({clamped[0]['count']}) Warning 'fmi3SetFloat64: knee.kp = # is outside "
                     f"its range [#, #]; clamped to #'; {log['not_kept']} not kept (counted by "
                     f"kind in summary.json)"], line
+    # fmu.log: every warning, at the FMU time of the write, with its value
+    lines = (out / "fmu.log").read_text().splitlines()
+    assert lines[0] == "time\tstatus\tcategory\tmessage"
+    want = [f"{t:.9f}\tWarning\tlogStatusWarning\tfmi3SetFloat64: knee.kp = " for t in writes]
+    assert [ln[:len(w)] for ln, w in zip(lines[1:], want)] == want
+    assert len(lines) == 1 + len(writes)
+    assert all(re.fullmatch(r"[^\t]+ = \d+(\.\d+)? is outside its range \[0, 500\]; clamped to "
+                            r"500", ln.split("\t")[3]) for ln in lines[1:])

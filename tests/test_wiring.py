@@ -603,3 +603,49 @@ def test_figure_signals_against_the_recorded_ones(tmp_path, synth_md):
     assert "figure[0].signals: 'taw' is not a recorded signal; did you mean 'tau'" in msg
     msg = bind_error(tmp_path, text('derived.e = { a = "p_dez", b = "q" }'), synth_md)
     assert "figure[0].derived.e.a: 'p_dez' is not a recorded signal; did you mean 'p_des'" in msg
+
+
+# ---------------------------------------------------------------------------------------------
+# [fmu] log: the FMU's debug logging
+# ---------------------------------------------------------------------------------------------
+
+def test_fmu_log_schema(tmp_path):
+    assert load_wiring(write(tmp_path, fmu_head())).fmu_log is False        # default: off
+    assert load_wiring(write(tmp_path, fmu_head("log = true"))).fmu_log is True
+    assert load_wiring(write(tmp_path, fmu_head('log = ["a", "b"]'))).fmu_log == ["a", "b"]
+    for bad in ('"logEvents"', "[]", '["a", ""]', "[1]", "1"):
+        msg = load_error(tmp_path, fmu_head(f"log = {bad}"))
+        assert "fmu.log: true, false or a non-empty list of log category names, got" in msg, msg
+    msg = load_error(tmp_path, fmu_head('log = ["a", "b", "a"]'))
+    assert msg.endswith("fmu.log: log category 'a' is named twice"), msg
+
+
+@pytest.fixture(scope="module")
+def synth_md_with_categories(tmp_path_factory):
+    """synth with <LogCategories> logEvents and logSolver (synth_md declares none)."""
+    from fmpy import read_model_description
+    xml = SYNTH_XML.replace("</TypeDefinitions>", '</TypeDefinitions>\n  <LogCategories>'
+                            '<Category name="logEvents"/><Category name="logSolver"/>'
+                            '</LogCategories>', 1)
+    assert xml != SYNTH_XML
+    p = tmp_path_factory.mktemp("synth_log") / "modelDescription.xml"
+    p.write_text(xml)
+    return read_model_description(str(p))
+
+
+def test_fmu_log_categories_against_the_fmus(tmp_path, synth_md, synth_md_with_categories):
+    def bound(log, md):
+        return load_wiring(write(tmp_path, fmu_head(log) + SETPOINT_MOTOR)).bind(md)
+    md = synth_md_with_categories
+    assert bound("", md).fmu_log is None and bound("log = false", md).fmu_log is None
+    assert bound("log = true", md).fmu_log == []                # every category
+    assert bound('log = ["logSolver"]', md).fmu_log == ["logSolver"]
+    assert bound("", md).log_categories == ["logEvents", "logSolver"]
+    msg = bind_error(tmp_path, fmu_head('log = ["logEvents", "logSolvr"]') + SETPOINT_MOTOR, md)
+    assert msg.endswith("fmu.log: FMU 'synth' declares no log category 'logSolvr'; did you mean "
+                        "'logSolver'? (it declares: logEvents, logSolver)"), msg
+    # an FMU that declares none: true is loggingOn with no list (FMI: all); a list is an error
+    assert bound("log = true", synth_md).fmu_log == []
+    msg = bind_error(tmp_path, fmu_head('log = ["logEvents"]') + SETPOINT_MOTOR, synth_md)
+    assert msg.endswith("fmu.log: FMU 'synth' declares no log categories (no <LogCategories>), "
+                        "so none can be named: give log = true (all its messages) or false"), msg
