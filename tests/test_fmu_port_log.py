@@ -83,30 +83,38 @@ def test_the_kinds_counted_one_by_one_and_a_kept_message_are_bounded():
     assert empty.last is None and empty.tail() == "" and empty.summary()["kinds"] == []
 
 
-def test_the_run_summary_counts_what_the_fmu_logged_and_says_what_was_not_kept(
-        fmu_files, tmp_path, monkeypatch, fmu_input_writes):
-    """A joint-bench run whose wiring puts the motor's kp 600 above what the controller sends
-    (the FMU clamps it to 500 and warns at each of the 200 Hz latches; the wiring's range check,
-    which refuses such a binding, is switched off to get there), the FMU's warnings on (``[fmu]
-    log``): summary.json holds the count, the first and last messages and the count by kind,
-    the printed summary says how many were not kept, and fmu.log has every one of them."""
+def _kp_offset_run(fmu, tmp_path, monkeypatch, log: str):
+    """A 1 s joint-bench run (its m03_ctrl hold) whose wiring puts the motor's kp 600 above what
+    the controller sends (the FMU clamps it to 500 and warns at each of the 200 Hz latches; the
+    wiring's range check, which refuses such a binding, is switched off to get there), with
+    ``log`` in its [fmu] table: (summary, run folder)."""
     from can_emulator import wiring as wiring_module
     monkeypatch.setattr(wiring_module._Binder, "check_ranges", lambda *_a: None)
-    fmu = fmu_files["joint_bench_fmi3"]
     src = (WIRINGS_DIR / "joint_bench.toml").read_text()
     text = src.replace('kp = "knee.kp"', 'kp = { var = "knee.kp", offset = 600 }', 1)
-    text = text.replace("\n[bus]\n", '\nlog = ["logStatusWarning"]\n[bus]\n', 1)
-    assert text.count("offset = 600") == 1 and text.count("logStatusWarning") == 1
+    text = text.replace("\n[bus]\n", f"\n{log}\n[bus]\n", 1)
+    assert text.count("offset = 600") == 1 and text.count(log) == 1
     wiring = tmp_path / "kp_offset.toml"
     wiring.write_text(text)
-    writes = fmu_input_writes
     bound = load_wiring(wiring).bind(fmu_path=fmu)
-    out = tmp_path / "run"
+    out = tmp_path / log.split()[-1].strip('[]"')
     cmd = [sys.executable, "-m", "m03_ctrl", "--interface", "can_emulator", "--channel",
            bound.bus.get("channel") or "m03", "--config", "joint_bench", "--task", "hold",
            "--duration", "1", "--log", str(out / "controller.csv")]
     s = CoSimulation(bound, fmu, RunOptions(out=out, duration=1.0, controller=cmd,
                                             progress=False, figures=False)).run()
+    assert s["status"] == "ok", s["reason"]
+    return s, out
+
+
+def test_the_run_summary_counts_what_the_fmu_logged_and_says_what_was_not_kept(
+        fmu_files, tmp_path, monkeypatch, fmu_input_writes):
+    """The FMU warning at every write with its warnings on (``[fmu] log``): summary.json holds
+    the count, the first and last messages and the count by kind, the printed summary says how
+    many were not kept, and fmu.log has every one of them."""
+    writes = fmu_input_writes
+    s, out = _kp_offset_run(fmu_files["joint_bench_fmi3"], tmp_path, monkeypatch,
+                            'log = ["logStatusWarning"]')
     assert s["status"] == "ok", s["reason"]
     log = s["participants"]["fmu"]["log"]
     clamped = [k for k in log["kinds"] if k["message"] ==
@@ -130,3 +138,15 @@ def test_the_run_summary_counts_what_the_fmu_logged_and_says_what_was_not_kept(
     assert len(lines) == 1 + len(writes)
     assert all(re.fullmatch(r"[^\t]+ = \d+(\.\d+)? is outside its range \[0, 500\]; clamped to "
                             r"500", ln.split("\t")[3]) for ln in lines[1:])
+
+
+def test_the_fmus_debug_logging_changes_no_recorded_byte(fmu_files, tmp_path, monkeypatch):
+    """The same chatty run with the FMU's logging on and off: byte-identical CAN log, signals
+    and controller log (lockstep); only fmu.log differs."""
+    fmu = fmu_files["joint_bench_fmi3"]
+    _s, on = _kp_offset_run(fmu, tmp_path, monkeypatch, "log = true")
+    _s, off = _kp_offset_run(fmu, tmp_path, monkeypatch, "log = false")
+    for name in ("can.log", "signals.npy", "signals.csv", "controller.csv"):
+        assert (on / name).read_bytes() == (off / name).read_bytes(), name
+    assert (on / "fmu.log").read_text().count("\n") > 150
+    assert (off / "fmu.log").read_text() == "time\tstatus\tcategory\tmessage\n"
