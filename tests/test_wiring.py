@@ -11,8 +11,8 @@ import pytest
 
 from can_emulator import ak_protocol as ak
 from can_emulator.ak_node import AkNodeConfig
-from can_emulator.wiring import (WIRINGS_DIR, WiringError, affine_vectors, load_wiring,
-                                 parse_unit, shipped_wiring)
+from can_emulator.wiring import (WIRINGS_DIR, WiringError, affine_vectors, describe,
+                                 load_wiring, parse_unit, shipped_wiring)
 
 # An FMI 2.0 model description of a setpoint motor with units of its own: an angle type measured
 # from the top (SI = pi/180 * v - pi: offset), kilo-rpm, mA, "Nm", a Boolean enable.
@@ -646,6 +646,10 @@ def test_fmu_log_categories_against_the_fmus(tmp_path, synth_md, synth_md_with_c
                         "'logSolver'? (it declares: logEvents, logSolver)"), msg
     # an FMU that declares none: true is loggingOn with no list (FMI: all); a list is an error
     assert bound("log = true", synth_md).fmu_log == []
+    assert "fmu log: logSolver (the FMU declares: logEvents, logSolver)" in \
+        describe(bound('log = ["logSolver"]', md)).splitlines()    # (m03 wiring check)
+    assert "fmu log: every category (the FMU declares: no categories)" in \
+        describe(bound("log = true", synth_md)).splitlines()
     msg = bind_error(tmp_path, fmu_head('log = ["logEvents"]') + SETPOINT_MOTOR, synth_md)
     assert msg.endswith("fmu.log: FMU 'synth' declares no log categories (no <LogCategories>), "
                         "so none can be named: give log = true (all its messages) or false"), msg
