@@ -8,16 +8,9 @@ carries it (Real/Float64, Integer/Int32, Boolean).
 
 What the FMU logs reaches :class:`FmuLog` (bounded, for the summary and error messages) and,
 given a ``log_file``, that file, a line per message as it comes (:meth:`FmuPort.log_line`).
-Its debug logging (``log_categories``) is switched the same way in both versions, before the
-start values are set: every category is the instance made with ``loggingOn`` true and
-``fmi2SetDebugLogging`` / ``fmi3SetDebugLogging`` (true, nCategories = 0, a NULL list: both
-standards read it as every category, FMI 3 requires the NULL); some categories are the instance
-made with ``loggingOn`` false, every category switched off (false, 0, NULL) and those named
-switched on (true, n, names): FMI 3's sequence for "only these", as its call switches only the
-categories named, and the same in FMI 2, which leaves that open. (fmpy's ``setDebugLogging``
-would pass an empty array for none: the function is called directly.) The versions differ in
-the messages: FMI 2's logger gets a printf format (fmpy's native proxy expands it first) and a
-NULL category from an FMU that declares none (written as ``''``); FMI 3's gets the text.
+Its debug logging (``log_categories``) is switched on before the start values are set, the
+same way in FMI 2 and 3 (``_set_debug_logging``; can_emulator/WIRING.md, "The FMU's log", says
+how the two standards differ).
 """
 from __future__ import annotations
 
@@ -396,9 +389,13 @@ class FmuPort:
                        f"{_STATUS.get(status, status)}{self.log.tail()}")
 
     def _set_debug_logging(self, categories: list[str]) -> None:
-        """Debug logging on for ``categories`` only (every one off, then those on), or for every
-        category when none are named (nCategories = 0, categories NULL): see the module's
-        docstring."""
+        """Debug logging on for ``categories`` only, or for every category when none are named
+        (the instance was made with ``loggingOn`` false, or true for every category).
+
+        Only these: every category off, then those on (FMI 3's sequence: its call switches only
+        the categories it names; FMI 2 leaves that open, and the same sequence is valid there).
+        Every category: nCategories = 0 with a NULL list, which FMI 3 requires (fmpy's
+        ``setDebugLogging`` would pass an empty array, so its wrapped function is called)."""
         s = self.slave
         set_debug_logging = s.fmi3SetDebugLogging if self.fmi3 else s.fmi2SetDebugLogging
         if categories:
