@@ -29,6 +29,13 @@ participants that are not CAN members (the FMU stepper) schedule themselves with
 :meth:`BusModel.call_at`. Transport hooks the server overrides: ``_hand_frame`` (deliver a
 frame to a socket member), ``_notify`` (asynchronous news), ``_wake`` (a lockstep wait ended),
 ``_release`` (end of a lockstep pass), ``_disconnect`` (a member is removed).
+
+This module is plain Python that Cython compiles (pure Python mode, :mod:`can_emulator.compiled`):
+the classes on the per-frame path are ``cython.cclass`` extension types with typed attributes and
+the hot methods declare their locals' types, so that compiled their attribute reads and integer
+arithmetic are C. Interpreted (no compiled build, or ``M03_INTERPRETED=1``) it runs the same code
+and gives the same results (tested), only slower. Typed integers are 64-bit: bus times are ns
+below ``bus_protocol.NO_DEADLINE`` (2^63 - 1).
 """
 
 from __future__ import annotations
@@ -41,6 +48,8 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import cython
 
 from . import bus_protocol as bp
 from .bus_faults import Faults
@@ -132,6 +141,7 @@ class BusConfig:
                 "seed": self.seed, "tx_latency": self.tx_latency}
 
 
+@cython.cclass
 class FrameInfo:
     """What the bus needs of a valid frame, computed once (frames repeat: the server caches these
     by their 16 wire bytes): its bit length, durations at the bus's bitrate, arbitration field.
@@ -139,8 +149,17 @@ class FrameInfo:
     (b"" for a remote frame), its exact length in ``bits`` and its canonical 16 bytes
     ``packed`` (:meth:`of_frame` from a :class:`Frame`). ``frame`` is made when asked for."""
 
-    __slots__ = ("_frame", "can_id", "dlc", "data", "packed", "bits", "arb", "eof_ns", "dur_ns",
-                 "extended", "ident")
+    _frame = cython.declare(object, visibility="public")
+    can_id = cython.declare(cython.longlong, visibility="public")
+    dlc = cython.declare(cython.int, visibility="public")
+    data = cython.declare(bytes, visibility="public")
+    packed = cython.declare(bytes, visibility="public")
+    bits = cython.declare(cython.int, visibility="public")
+    arb = cython.declare(cython.longlong, visibility="public")
+    eof_ns = cython.declare(cython.longlong, visibility="public")
+    dur_ns = cython.declare(cython.longlong, visibility="public")
+    extended = cython.declare(cython.bint, visibility="public")
+    ident = cython.declare(cython.longlong, visibility="public")
 
     def __init__(self, can_id: int, length: int, data: bytes, bits: int, bitrate: int,
                  packed: bytes):
@@ -157,7 +176,7 @@ class FrameInfo:
         self.eof_ns, self.dur_ns = d if d is not None else _durations(bitrate, bits)
 
     @classmethod
-    def of_frame(cls, frame: Frame, bitrate: int) -> "FrameInfo":
+    def of_frame(cls, frame: Frame, bitrate: int) -> FrameInfo:
         packed = frame.pack()
         info = cls(frame.can_id, frame.dlc, frame.data, can_frame_bits(packed), bitrate, packed)
         info._frame = frame
@@ -216,12 +235,19 @@ def _frame_faults(faults: Faults) -> bool:
     return bool(faults.corrupt or faults.loss or faults.latency or faults.jitter)
 
 
+@cython.cclass
 class Pending:
     """A frame in a transmit queue: from ``queued_ns`` on it may compete for the bus. On the
     wire (:meth:`BusModel._transmit`) it also carries its ``sof``, ``eof`` and the
     ``receivers`` its end-of-frame event serves."""
 
-    __slots__ = ("info", "owner", "queued_ns", "key", "sof", "eof", "receivers")
+    info = cython.declare(FrameInfo, visibility="public")
+    owner = cython.declare(object, visibility="public")
+    queued_ns = cython.declare(cython.longlong, visibility="public")
+    key = cython.declare(tuple, visibility="public")
+    sof = cython.declare(cython.longlong, visibility="public")
+    eof = cython.declare(cython.longlong, visibility="public")
+    receivers = cython.declare(list, visibility="public")
 
     def __init__(self, info: FrameInfo, owner, queued_ns: int):
         self.info = info
@@ -236,6 +262,7 @@ class Pending:
         return self.info.frame
 
 
+@cython.cclass
 class Member:
     """One participant of the bus: a transmit queue, acceptance filters, error state, counters.
 
@@ -243,9 +270,42 @@ class Member:
     only asks ``connected`` (False once the transport is gone, while a leaving member's queue
     still drains)."""
 
-    local = False
+    id = cython.declare(cython.int, visibility="public")
+    name = cython.declare(object, visibility="public")
+    pid = cython.declare(object, visibility="public")
+    joined = cython.declare(cython.bint, visibility="public")
+    connected = cython.declare(cython.bint, visibility="public")
+    control_only = cython.declare(cython.bint, visibility="public")
+    leaving = cython.declare(cython.bint, visibility="public")
+    recv_own = cython.declare(cython.bint, visibility="public")
+    acceptance = cython.declare(object, visibility="public")
+    routes = cython.declare(dict, visibility="public")
+    queue = cython.declare(object, visibility="public")
+    tx_queue_len = cython.declare(cython.int, visibility="public")
+    on_wire = cython.declare(cython.int, visibility="public")
+    tx_done = cython.declare(cython.longlong, visibility="public")
+    tx_frames = cython.declare(cython.longlong, visibility="public")
+    rx_frames = cython.declare(cython.longlong, visibility="public")
+    rx_overflow = cython.declare(cython.longlong, visibility="public")
+    rx_bus_off = cython.declare(cython.longlong, visibility="public")
+    dropped = cython.declare(cython.longlong, visibility="public")
+    frames_sent = cython.declare(cython.longlong, visibility="public")
+    waiting = cython.declare(object, visibility="public")
+    last_delivery_ns = cython.declare(cython.longlong, visibility="public")
+    state = cython.declare(object, visibility="public")
+    tec = cython.declare(cython.int, visibility="public")
+    rec = cython.declare(cython.int, visibility="public")
+    spec = cython.declare(object, visibility="public")
+    spec_plan = cython.declare(object, visibility="public")
+    restart_ms = cython.declare(cython.double, visibility="public")
+    recovery = cython.declare(object, visibility="public")
+    restart_gen = cython.declare(cython.longlong, visibility="public")
+    never_waited_warned = cython.declare(cython.bint, visibility="public")
+    local = cython.declare(cython.bint, visibility="public")   # an in-process member
+    __dict__: dict
 
     def __init__(self, mid: int):
+        self.local = False
         self.id = mid
         self.name = f"#{mid}"
         self.pid = 0
@@ -293,6 +353,7 @@ class Member:
                 "waiting": self.waiting is not None}
 
 
+@cython.cclass
 class LocalMember(Member):
     """An in-process member (an emulated node hosted by the co-simulation master).
 
@@ -302,12 +363,15 @@ class LocalMember(Member):
     bus: in lockstep it counts as waiting on frames at every instant (its reactions happen inside
     ``on_frame`` or inside a :meth:`BusModel.call_at` callback)."""
 
-    local = True
+    on_frame = cython.declare(object, visibility="public")
+    on_notice = cython.declare(object, visibility="public")
+    rejected = cython.declare(object, visibility="public")
 
     def __init__(self, mid: int, name: str, on_frame, on_notice=None, filters=None,
                  err_mask: int = 0, tx_queue_len: int = DEFAULT_TX_QUEUE_LEN,
                  recv_own: bool = False):
         super().__init__(mid)
+        self.local = True
         self.name = name
         self.pid = os.getpid()
         self.joined = True
@@ -345,11 +409,42 @@ class Babbler:
 
 
 
+@cython.cclass
 class BusModel:
     """The medium of one channel, without transport: members, queues, arbitration, timing,
     faults, error states, the lockstep event queue, statistics. :class:`BusServer
     <can_emulator.bus_server.BusServer>` puts a socket transport around it; the co-simulation
     master runs it with in-process members and no other process but the controller."""
+
+    config = cython.declare(object, visibility="public")
+    lockstep = cython.declare(cython.bint, visibility="public")
+    bitrate = cython.declare(cython.longlong, visibility="public")
+    stats = cython.declare(object, visibility="public")
+    rng = cython.declare(object, visibility="public")
+    faults = cython.declare(object, visibility="public")
+    _frame_faults = cython.declare(cython.bint, visibility="public")
+    babbler = cython.declare(object, visibility="public")
+    epoch_ns = cython.declare(cython.longlong, visibility="public")
+    tx_latency_ns = cython.declare(cython.longlong, visibility="public")
+    decide_ahead_ns = cython.declare(cython.longlong, visibility="public")
+    vnow = cython.declare(cython.longlong, visibility="public")
+    busy_until = cython.declare(cython.longlong, visibility="public")
+    by_id = cython.declare(dict, visibility="public")
+    remote = cython.declare(dict, visibility="public")
+    _n_local = cython.declare(cython.int, visibility="public")
+    _queued = cython.declare(dict, visibility="public")
+    _rec_nonzero = cython.declare(cython.bint, visibility="public")
+    _maybe_recovering = cython.declare(cython.bint, visibility="public")
+    next_member_id = cython.declare(cython.int, visibility="public")
+    joined_ever = cython.declare(cython.int, visibility="public")
+    events = cython.declare(list, visibility="public")
+    event_seq = cython.declare(cython.longlong, visibility="public")
+    _woken_pass = cython.declare(list, visibility="public")
+    _frame_cache = cython.declare(dict, visibility="public")
+    frame_hooks = cython.declare(list, visibility="public")
+    leave_hooks = cython.declare(list, visibility="public")
+    join_hooks = cython.declare(list, visibility="public")
+    __dict__: dict
 
     def __init__(self, config: BusConfig):
         self.config = config
@@ -431,6 +526,7 @@ class BusModel:
         FMU stepper; calls at one instant run in the order they were scheduled."""
         self._push_event(int(t_ns), "call", fn)
 
+    @cython.locals(m=LocalMember, n=cython.Py_ssize_t, info=FrameInfo)
     def local_send_frame(self, m: LocalMember, ident: int, data: bytes,
                          extended: bool = False) -> bool:
         """:meth:`local_send` of a data frame given as its identifier and data bytes, for an
@@ -470,6 +566,7 @@ class BusModel:
             self._frame_cache[payload] = info
         self._enqueue(m, info, t_ns)
 
+    @cython.locals(m=Member, info=FrameInfo, t_ns=cython.longlong, queued=cython.longlong)
     def _enqueue(self, m: Member, info: FrameInfo, t_ns: int) -> None:
         """Queue a valid frame of ``m`` sent at ``t_ns`` (realtime), or refuse it (bus-off, full
         queue)."""
@@ -697,6 +794,7 @@ class BusModel:
             heads.append(self.babbler.head())
         return heads
 
+    @cython.locals(m=Member)
     def _earliest_ready(self) -> int | None:
         t = None
         for m in self._queued:    # (no pruning here: _arbitrate's _senders() does it)
@@ -708,6 +806,10 @@ class BusModel:
             t = b if t is None or b < t else t
         return t
 
+    @cython.locals(now=cython.longlong, horizon=cython.longlong, busy_until=cython.longlong,
+                   first_t=cython.longlong, t=cython.longlong, sof=cython.longlong,
+                   b=cython.longlong, m=Member, p=Pending, winner=Pending, first=Pending,
+                   stale=cython.bint)
     def _arbitrate(self, now: int) -> bool:
         """Start the next frame if the bus is free at ``now`` (realtime: up to
         ``decide_ahead_ns`` later, see __init__); True if one started."""
@@ -757,6 +859,9 @@ class BusModel:
         self._transmit(winner, sof)
         return True
 
+    @cython.locals(p=Pending, sof=cython.longlong, info=FrameInfo, eof=cython.longlong,
+                   t=cython.longlong, m=Member, om=Member, lockstep=cython.bint,
+                   hit=cython.bint, lost=cython.bint, br=cython.longlong)
     def _transmit(self, p: Pending, sof: int) -> None:
         info, owner = p.info, p.owner
         faults = self.faults
@@ -863,6 +968,7 @@ class BusModel:
         owner.routes[can_id] = route
         return route
 
+    @cython.locals(p=Pending, m=Member, eof=cython.longlong)
     def _end_of_frame(self, p: Pending) -> None:
         """A frame's end-of-frame event: its receivers served by it get it, then it completes."""
         packed = p.info.packed
@@ -878,6 +984,7 @@ class BusModel:
                 self._hand_frame(m, packed, eof, flags)
         self._complete(p, p.sof, eof)
 
+    @cython.locals(p=Pending, sof=cython.longlong, eof=cython.longlong, om=Member, m=Member)
     def _complete(self, p: Pending, sof: int, eof: int) -> None:
         owner = p.owner
         owner.tx_done += 1
@@ -915,6 +1022,7 @@ class BusModel:
         else:
             self._deliver(m, packed, t, flags)
 
+    @cython.locals(m=Member)
     def _deliver(self, m: Member, packed: bytes, t: int, flags: int) -> None:
         if not m.connected:
             return  # it left
@@ -1048,6 +1156,8 @@ class BusModel:
             if not progressed:
                 return
 
+    @cython.locals(now=cython.longlong, t=object, bu=cython.longlong, deadline=cython.longlong,
+                   advance=cython.bint, connected=cython.bint, progressed=cython.bint, m=Member)
     def _run_due_lockstep(self, max_steps: int) -> None:
         """Lockstep: run everything due, advance virtual time while every member waits."""
         # (the per-frame path: _may_advance and _next_event inlined. A pass runs what is due at

@@ -1,6 +1,7 @@
 """Building the package's small C shared libraries at run time (the frame-timing library of
-:mod:`can_emulator.native`, the SocketCAN preload library of :mod:`can_emulator.shim`): one
-source file, compiled next to it or, where that is not writable, into the user's cache."""
+:mod:`can_emulator.native`, the SocketCAN preload library of :mod:`can_emulator.shim`, the
+Cython-generated C of :mod:`can_emulator.compiled`): one source file, compiled next to it or,
+where that is not writable, into the user's cache."""
 from __future__ import annotations
 
 import os
@@ -29,7 +30,7 @@ def fresh(lib: Path, source: Path) -> bool:
 
 
 def compile_library(cc: str, source: Path, targets: list[Path], libs: list[str],
-                    error: type[Exception]) -> Path:
+                    error: type[Exception], cflags: list[str] = CFLAGS) -> Path:
     """Compile `source` into the first writable target and return it; `error` names the problem."""
     last = None
     for lib in targets:
@@ -42,7 +43,7 @@ def compile_library(cc: str, source: Path, targets: list[Path], libs: list[str],
         except OSError as exc:
             last = f"{lib.parent}: {exc}"
             continue
-        cmd = [cc, *CFLAGS, "-o", tmp, str(source), *libs]
+        cmd = [cc, *cflags, "-o", tmp, str(source), *libs]
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True)
         except OSError as exc:

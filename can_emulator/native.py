@@ -5,8 +5,9 @@ path; it is computed by this small C library, the only implementation the packag
 (``can_emulator.frame_timing`` calls it); the co-simulation master's per-step FMI calls are there
 too (``can_emulator.fmu_port``). ``make`` builds it with the system C compiler
 (``python -m can_emulator.native build``, part of ``make setup``'s targets ``fmu``/``test``/
-``demo``/``bench``); on import a missing or stale library is built on demand, and without a C
-compiler the import fails naming what to install. The library goes next to its source, else into
+``demo``/``bench``, which also builds the Cython-compiled modules of
+:mod:`can_emulator.compiled`); on import a missing or stale library is built on demand, and
+without a C compiler the import fails naming what to install. The library goes next to its source, else into
 the user's cache directory (``$XDG_CACHE_HOME/m03-native``).
 """
 from __future__ import annotations
@@ -73,9 +74,12 @@ def main(argv: list[str] | None = None) -> int:
     if argv != ["build"]:
         print("usage: python -m can_emulator.native build", file=sys.stderr)
         return 2
+    from . import compiled
     try:
         print(library_path())
-    except NativeBuildError as exc:
+        for path in compiled.build_all():     # the Cython-compiled modules (compiled.py)
+            print(path)
+    except (NativeBuildError, compiled.CompiledBuildError) as exc:
         print(f"can_emulator.native: {exc}", file=sys.stderr)
         return 1
     return 0

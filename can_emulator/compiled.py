@@ -1,0 +1,137 @@
+"""The emulator's modules that run compiled: plain Python that Cython compiles (pure Python mode).
+
+A module listed in :data:`MODULES` is ordinary Python — the one definition of its code, which runs
+as it is under the interpreter — with Cython's declarations (``cython.cclass``, ``cython.declare``,
+``cython.locals``) on its per-frame path. Built, it is a C extension module doing the same thing
+with C attribute reads and C integer arithmetic there (what it saves: tests/bench/README.md).
+
+- ``make`` builds them (``python -m can_emulator.native build``, which also builds the frame-timing
+  library) into ``can_emulator/native/`` (else the user's cache, ``$XDG_CACHE_HOME/m03-native``),
+  each named after the SHA-256 of its source: a build is used only for the exact source it was
+  made from, so an edited module never runs stale compiled code.
+- On import a module whose build is missing is built on demand (Cython and a C compiler, ~20 s);
+  when that cannot be done it runs interpreted, with a warning naming why.
+- ``M03_INTERPRETED=1`` runs them interpreted (debugging; the test that compiled and interpreted
+  runs give byte-identical co-simulation logs).
+
+:func:`install` (called by the package's ``__init__``) puts the finder that serves the builds in
+front of Python's own; the rest is imported when a listed module is, so importing the package
+stays cheap (a controller imports only the protocol codecs from it).
+"""
+from __future__ import annotations
+
+import importlib.abc
+import os
+import sys
+from pathlib import Path
+
+PACKAGE = __name__.rpartition(".")[0]            # "can_emulator"
+HERE = Path(__file__).resolve().parent
+NATIVE_DIR = HERE / "native"
+MODULES = ("bus_model",)                         # compiled, by their name in the package
+ENV_INTERPRETED = "M03_INTERPRETED"
+CFLAGS = ["-O2", "-fPIC", "-shared", "-w"]       # (Cython's generated C warns by design: -w)
+
+
+class CompiledBuildError(ImportError):
+    """A compiled module could not be built (no Cython, no C compiler, or the build failed)."""
+
+
+def source(name: str) -> Path:
+    return HERE / f"{name}.py"
+
+
+def build_name(name: str) -> str:
+    """The file name of ``name``'s build for its current source (and this Python's ABI)."""
+    import hashlib
+    import importlib.machinery
+    digest = hashlib.sha256(source(name).read_bytes()).hexdigest()[:16]
+    return f"{name}.{digest}{importlib.machinery.EXTENSION_SUFFIXES[0]}"
+
+
+def _candidates(name: str) -> list[Path]:
+    from . import c_library
+    lib = build_name(name)
+    return c_library.candidates(NATIVE_DIR / lib, lib, "m03-native")
+
+
+def find_build(name: str) -> Path | None:
+    """The build of ``name`` made from its current source, or None."""
+    for path in _candidates(name):
+        if path.is_file():
+            return path
+    return None
+
+
+def build(name: str, cc: str | None = None) -> Path:
+    """Compile ``name`` (Cython to C, then the C compiler) and return the build's path."""
+    import importlib.machinery
+    import sysconfig
+    import tempfile
+
+    from . import c_library
+    cc = c_library.compiler(cc)
+    if not cc:
+        raise CompiledBuildError(f"no C compiler (cc/gcc) on PATH to build {PACKAGE}.{name}: "
+                                 "install one (e.g. `apt-get install gcc`), then run `make`")
+    try:
+        from Cython.Build import cythonize
+    except ImportError as exc:
+        raise CompiledBuildError(f"building {PACKAGE}.{name} needs Cython ({exc}): "
+                                 "`pip install cython`, then run `make`") from None
+    targets = _candidates(name)
+    with tempfile.TemporaryDirectory(prefix="m03-cython-") as tmp:
+        try:
+            (ext,) = cythonize(str(source(name)), build_dir=tmp, quiet=True, force=True,
+                               language_level=3)
+        except Exception as exc:   # Cython reports its own errors on stderr; name the module
+            raise CompiledBuildError(f"Cython could not compile {source(name)} ({exc})") from None
+        include = sysconfig.get_paths()["include"]
+        lib = c_library.compile_library(cc, Path(ext.sources[0]), targets, [],
+                                        CompiledBuildError, cflags=[*CFLAGS, f"-I{include}"])
+    for old in lib.parent.glob(f"{name}.*{importlib.machinery.EXTENSION_SUFFIXES[0]}"):
+        if old != lib:           # builds of earlier sources of this module
+            old.unlink(missing_ok=True)
+    return lib
+
+
+def build_all() -> list[Path]:
+    return [find_build(name) or build(name) for name in MODULES]
+
+
+def status() -> dict[str, str]:
+    """How each listed module runs in this process: its build's path, or "interpreted"."""
+    out = {}
+    for name in MODULES:
+        mod = sys.modules.get(f"{PACKAGE}.{name}")
+        origin = getattr(mod, "__file__", None) or ""
+        out[name] = origin if origin.endswith(".so") else "interpreted"
+    return out
+
+
+class _Finder(importlib.abc.MetaPathFinder):
+    """Serves a listed module from its build (built on demand), else leaves it to the source."""
+
+    def find_spec(self, fullname, path=None, target=None):
+        pkg, _, name = fullname.rpartition(".")
+        if pkg != PACKAGE or name not in MODULES or os.environ.get(ENV_INTERPRETED):
+            return None
+        lib = find_build(name)
+        if lib is None:
+            try:
+                lib = build(name)
+            except CompiledBuildError as exc:
+                import warnings
+                warnings.warn(f"{fullname} runs interpreted (slower, same results): {exc}",
+                              RuntimeWarning, stacklevel=2)
+                return None
+        import importlib.util
+        return importlib.util.spec_from_file_location(fullname, lib)
+
+
+_FINDER = _Finder()
+
+
+def install() -> None:
+    if _FINDER not in sys.meta_path:
+        sys.meta_path.insert(0, _FINDER)
