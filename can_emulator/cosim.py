@@ -45,6 +45,7 @@ import can
 import numpy as np
 
 from . import bus_protocol as bp
+from . import compiled
 from .ak_node import AkNode, AkNodeConfig
 from .bus_faults import faults_at, parse_schedule
 from .bus_server import BusConfig, BusServer
@@ -983,6 +984,7 @@ class CoSimulation:
             "real_time_factor": (sim_t / self.loop_wall) if self.loop_wall else None,
             "master_cpu_time_s": self.loop_cpu,
             "cpu": self.opt.cpu,
+            "compiled": compiled.status(),
             "startup_wall_time_s": self.startup_wall,
             "frames": stats["frames"] if stats else 0,
             "bus_load": stats.get("bus_load") if stats else None,

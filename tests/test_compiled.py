@@ -1,0 +1,101 @@
+"""The Cython-compiled modules (can_emulator.compiled): the build is what runs, a build serves
+only the exact source it was made from, a module that cannot be built runs interpreted with a
+warning, and a co-simulation gives byte-identical logs compiled and interpreted — on a bus with
+loss, latency jitter and corruption too (the typed fault paths of the bus model).
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from can_emulator import compiled
+
+WIRINGS = Path(__file__).resolve().parents[1] / "can_emulator" / "wirings"
+
+
+def test_the_bus_model_runs_its_build():
+    import can_emulator.bus_model as bus_model
+    assert Path(bus_model.__file__).name == compiled.build_name("bus_model")
+    assert compiled.status()["bus_model"] == bus_model.__file__
+    # its per-frame classes are extension types: no instance dict, attributes typed in C
+    info = bus_model.FrameInfo(0x123, 0, b"", 47, 1_000_000, bytes(16))
+    assert not hasattr(info, "__dict__")
+    with pytest.raises(TypeError):
+        info.eof_ns = "late"
+
+
+def test_a_build_serves_only_the_source_it_was_made_from(tmp_path, monkeypatch):
+    built = compiled.find_build("bus_model")
+    assert built is not None and built.name == compiled.build_name("bus_model")
+    edited = tmp_path / "bus_model.py"
+    edited.write_bytes(compiled.source("bus_model").read_bytes() + b"\n# one line more\n")
+    monkeypatch.setattr(compiled, "source", lambda name: edited)
+    assert compiled.build_name("bus_model") != built.name
+    assert compiled.find_build("bus_model") is None        # the old build is not served
+
+
+def test_without_a_build_the_module_runs_interpreted_and_says_why(monkeypatch):
+    monkeypatch.setattr(compiled, "find_build", lambda name: None)
+
+    def cannot(name, cc=None):
+        raise compiled.CompiledBuildError("no C compiler (stand-in)")
+    monkeypatch.setattr(compiled, "build", cannot)
+    with pytest.warns(RuntimeWarning, match=r"can_emulator\.bus_model runs interpreted .*"
+                                            r"no C compiler \(stand-in\)"):
+        assert compiled._FINDER.find_spec("can_emulator.bus_model") is None
+    monkeypatch.undo()
+    monkeypatch.setenv(compiled.ENV_INTERPRETED, "1")
+    assert compiled._FINDER.find_spec("can_emulator.bus_model") is None
+    monkeypatch.delenv(compiled.ENV_INTERPRETED)
+    spec = compiled._FINDER.find_spec("can_emulator.bus_model")
+    assert spec is not None and Path(spec.origin) == compiled.find_build("bus_model")
+    assert compiled._FINDER.find_spec("can_emulator.bus_server") is None   # not listed
+
+
+@pytest.mark.parametrize("faults", [None, "{ loss = 0.03, corrupt = 0.01, jitter = 2e-5 }"],
+                         ids=["clean", "lossy"])
+def test_compiled_and_interpreted_runs_give_identical_logs(fmu_files, tmp_path, faults):
+    wiring = WIRINGS / "m03.toml"
+    if faults:
+        src = wiring.read_text()
+        text = src.replace("seed = 0", f"seed = 5\nfaults = {faults}", 1)
+        assert text != src
+        wiring = tmp_path / "faulty.toml"
+        wiring.write_text(text)
+    runs = {}
+    for mode in ("compiled", "interpreted"):
+        out = tmp_path / mode
+        env = dict(os.environ)
+        env.pop(compiled.ENV_INTERPRETED, None)
+        if mode == "interpreted":
+            env[compiled.ENV_INTERPRETED] = "1"
+        r = subprocess.run([sys.executable, "-m", "m03_plant.cli", "cosim", "--wiring",
+                            str(wiring), "--fmu", str(fmu_files["m03_fmi3"]), "--duration", "0.6",
+                            "--no-progress", "--no-figures", "--out", str(out)],
+                           capture_output=True, text=True, env=env, timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+        summary = json.loads((out / "summary.json").read_text())
+        runs[mode] = (out, summary)
+    (a, sa), (b, sb) = runs["compiled"], runs["interpreted"]
+    assert sa["compiled"]["bus_model"].endswith(".so")
+    assert sb["compiled"]["bus_model"] == "interpreted"
+    for name in ("can.log", "signals.npy", "controller.csv"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    stats = _without_pids(json.loads((a / "bus_stats.json").read_text()))
+    assert stats == _without_pids(json.loads((b / "bus_stats.json").read_text()))
+    if faults:
+        assert stats["lost"] > 0 and stats["corrupted"] > 0
+
+
+def _without_pids(obj):
+    """The bus statistics without the member processes' ids (which differ from run to run)."""
+    if isinstance(obj, dict):
+        return {k: _without_pids(v) for k, v in obj.items() if k != "pid"}
+    if isinstance(obj, list):
+        return [_without_pids(v) for v in obj]
+    return obj
