@@ -35,7 +35,8 @@ fmu: setup
 demo-fmu: setup
 	$(M03) build-fmu --out $(FMU_DIR) --model m03 --fmi 3
 
-# The bus's compiled per-frame code (exact frame length: CRC-15, bit stuffing), next to its source.
+# The bus's compiled per-frame code: the exact frame length (CRC-15, bit stuffing) in C, and the
+# Cython-compiled bus model (can_emulator/compiled.py), next to their sources.
 native: setup
 	$(PY) -m can_emulator.native build
 
