@@ -178,7 +178,7 @@ class FrameInfo:
     @classmethod
     def of_frame(cls, frame: Frame, bitrate: int) -> FrameInfo:
         packed = frame.pack()
-        info = cls(frame.can_id, frame.dlc, frame.data, can_frame_bits(packed), bitrate, packed)
+        info = cls(frame.can_id, frame.dlc, frame.data, _can_frame_bits(packed), bitrate, packed)
         info._frame = frame
         return info
 
@@ -215,11 +215,21 @@ def _id_fields(can_id: int) -> tuple[bool, int, int]:
     return f
 
 
+@cython.cfunc
+@cython.inline
+def _can_frame_bits(packed: bytes) -> cython.int:
+    """frame_timing.can_frame_bits; compiled, the same C function called directly (a ctypes call
+    costs more than the function)."""
+    if cython.compiled:
+        return m03_can_frame_bits(packed)  # noqa: F821 (declared in bus_model.pxd)
+    return can_frame_bits(packed)
+
+
 def _frame_info(payload: bytes, bitrate: int) -> FrameInfo:
     """The FrameInfo of a member's 16-byte ``struct can_frame``; FrameError naming what is wrong
     with a frame the bus cannot carry. Validation and length in one compiled call (this runs for
     every frame whose bytes the cache has not seen)."""
-    bits = can_frame_bits(payload) if len(payload) == CAN_MTU else -1
+    bits = _can_frame_bits(payload) if len(payload) == CAN_MTU else -1
     if bits < 0:
         unpack_frame(payload)   # raises the precise FrameError
         raise FrameError(f"invalid struct can_frame {payload.hex()}")
@@ -542,7 +552,7 @@ class BusModel:
                                                              else CAN_SFF_MASK):
             packed = _CAN_FRAME_PACK(can_id, n, 0, 0, 0, data)
             # (the compiled length of the 16 bytes: one ctypes argument, the cheapest call)
-            info = FrameInfo(can_id, n, data, can_frame_bits(packed), self.bitrate, packed)
+            info = FrameInfo(can_id, n, data, _can_frame_bits(packed), self.bitrate, packed)
             self._enqueue(m, info, 0 if self.lockstep else self.now())
         else:
             try:   # (the precise reason, as make_frame gives it)

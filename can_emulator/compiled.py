@@ -7,8 +7,9 @@ with C attribute reads and C integer arithmetic there (what it saves: tests/benc
 
 - ``make`` builds them (``python -m can_emulator.native build``, which also builds the frame-timing
   library) into ``can_emulator/native/`` (else the user's cache, ``$XDG_CACHE_HOME/m03-native``),
-  each named after the SHA-256 of its source: a build is used only for the exact source it was
-  made from, so an edited module never runs stale compiled code.
+  each named after the SHA-256 of its sources (the .py, its .pxd, the C it calls directly): a
+  build is used only for the exact sources it was made from, so an edited module never runs
+  stale compiled code.
 - On import a module whose build is missing is built on demand (Cython and a C compiler, ~20 s);
   when that cannot be done it runs interpreted, with a warning naming why.
 - ``M03_INTERPRETED=1`` runs them interpreted (debugging; the test that compiled and interpreted
@@ -28,7 +29,9 @@ from pathlib import Path
 PACKAGE = __name__.rpartition(".")[0]            # "can_emulator"
 HERE = Path(__file__).resolve().parent
 NATIVE_DIR = HERE / "native"
-MODULES = ("bus_model",)                         # compiled, by their name in the package
+# compiled, by their name in the package: (module, what its build is made from besides its .py:
+# its .pxd of C declarations and the C source that declares)
+MODULES = {"bus_model": ("bus_model.pxd", "native/m03_frame.c")}
 ENV_INTERPRETED = "M03_INTERPRETED"
 CFLAGS = ["-O2", "-fPIC", "-shared", "-w"]       # (Cython's generated C warns by design: -w)
 
@@ -42,10 +45,13 @@ def source(name: str) -> Path:
 
 
 def build_name(name: str) -> str:
-    """The file name of ``name``'s build for its current source (and this Python's ABI)."""
+    """The file name of ``name``'s build for its current sources (and this Python's ABI)."""
     import hashlib
     import importlib.machinery
-    digest = hashlib.sha256(source(name).read_bytes()).hexdigest()[:16]
+    h = hashlib.sha256(source(name).read_bytes())
+    for dep in MODULES[name]:
+        h.update((HERE / dep).read_bytes())
+    digest = h.hexdigest()[:16]
     return f"{name}.{digest}{importlib.machinery.EXTENSION_SUFFIXES[0]}"
 
 
@@ -88,7 +94,8 @@ def build(name: str, cc: str | None = None) -> Path:
             raise CompiledBuildError(f"Cython could not compile {source(name)} ({exc})") from None
         include = sysconfig.get_paths()["include"]
         lib = c_library.compile_library(cc, Path(ext.sources[0]), targets, [],
-                                        CompiledBuildError, cflags=[*CFLAGS, f"-I{include}"])
+                                        CompiledBuildError,
+                                        cflags=[*CFLAGS, f"-I{include}", f"-I{HERE}"])
     for old in lib.parent.glob(f"{name}.*{importlib.machinery.EXTENSION_SUFFIXES[0]}"):
         if old != lib:           # builds of earlier sources of this module
             old.unlink(missing_ok=True)

@@ -29,14 +29,27 @@ def test_the_bus_model_runs_its_build():
         info.eof_ns = "late"
 
 
-def test_a_build_serves_only_the_source_it_was_made_from(tmp_path, monkeypatch):
+def test_a_build_serves_only_the_sources_it_was_made_from(tmp_path, monkeypatch):
     built = compiled.find_build("bus_model")
     assert built is not None and built.name == compiled.build_name("bus_model")
-    edited = tmp_path / "bus_model.py"
-    edited.write_bytes(compiled.source("bus_model").read_bytes() + b"\n# one line more\n")
-    monkeypatch.setattr(compiled, "source", lambda name: edited)
-    assert compiled.build_name("bus_model") != built.name
-    assert compiled.find_build("bus_model") is None        # the old build is not served
+    # a copy of the package's sources: the module, its .pxd, the C it calls directly
+    files = ["bus_model.py", *compiled.MODULES["bus_model"]]
+    assert "bus_model.pxd" in files and "native/m03_frame.c" in files
+    for rel in files:
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_bytes((compiled.HERE / rel).read_bytes())
+    monkeypatch.setattr(compiled, "HERE", tmp_path)
+    monkeypatch.setattr(compiled, "source", lambda name: tmp_path / f"{name}.py")
+    assert compiled.build_name("bus_model") == built.name       # the same sources, the same name
+    names = {built.name}
+    for rel in files:                                            # any one of them edited
+        with open(tmp_path / rel, "ab") as f:
+            f.write(b"\n")
+        names.add(compiled.build_name("bus_model"))
+    assert len(names) == 1 + len(files)
+    monkeypatch.setattr(compiled, "NATIVE_DIR", tmp_path / "native")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    assert compiled.find_build("bus_model") is None              # the old build is not served
 
 
 def test_without_a_build_the_module_runs_interpreted_and_says_why(monkeypatch):
