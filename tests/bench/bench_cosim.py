@@ -11,9 +11,10 @@
    (fmpy's FMI functions by value reference, called from the compiled per-step path), no bus.
 3. Where the master's CPU time goes: a second, shorter co-simulation sampled every ms of the
    master's CPU time (``ITIMER_PROF``; unlike cProfile it does not inflate small calls), each
-   sample given to the innermost frame of a known part (bus model incl. its compiled frame
+   sample given to the innermost Python frame of a known part (bus model incl. its compiled frame
    length, socket transport, AK80-9 nodes, sensor nodes, FMU calls, master glue), as CPU ms per
-   simulated second. (Linux counts ITIMER_PROF in scheduler ticks: a few hundred samples per
+   simulated second; a module compiled by Cython (``can_emulator.compiled``) has no Python
+   frames, so its time counts in the part that called it. (Linux counts ITIMER_PROF in scheduler ticks: a few hundred samples per
    run, a few % of resolution.) The controller process reports its own tick phases (its summary
    JSON).
 
@@ -149,7 +150,8 @@ def _callgrind_inner(fmu: Path, seconds: float) -> None:
                                check=True)
         sim._loop = counted_loop
         s = sim.run()
-        print(json.dumps({"frames": s["frames"], "simulated_time_s": s["simulated_time_s"]}))
+        print(json.dumps({"frames": s["frames"], "simulated_time_s": s["simulated_time_s"],
+                          "compiled": {k: Path(v).name for k, v in s["compiled"].items()}}))
 
 
 def _callgrind(fmu: Path, seconds: float) -> tuple[int, dict]:
@@ -196,7 +198,8 @@ def main(argv=None) -> int:
         periods = run["simulated_time_s"] / 0.005
         print(f"master loop under callgrind ({run['simulated_time_s']:g} s simulated, "
               f"{run['frames']} frames): {refs / periods / 1e6:.3f} M instructions per 5 ms "
-              f"period ({refs / run['frames'] / 1e3:.1f} k per frame, all parts)")
+              f"period ({refs / run['frames'] / 1e3:.1f} k per frame, all parts; compiled "
+              f"modules: {run['compiled']})")
         return 0
     load = os.getloadavg()
     with tempfile.TemporaryDirectory() as d:
@@ -239,6 +242,10 @@ def main(argv=None) -> int:
     print(f"where the master's CPU time goes ({sampler.n} CPU-time samples of a "
           f"{s2['simulated_time_s']:g} s run, master CPU {cpu2:.3f} s per simulated second; "
           f"per part CPU ms per simulated second):")
+    built = [name for name, how in s2["compiled"].items() if how != "interpreted"]
+    if built:     # (a sample sees Python frames only: compiled code counts where it was called)
+        print(f"  (compiled by Cython: {', '.join(built)}; their time counts in the part that "
+              f"called them, e.g. the master glue's loop)")
     for name, share, sec in _breakdown(sampler, cpu2):
         print(f"  {name:55s} {100 * share:5.1f} %  {1e3 * sec:7.1f} ms")
     return 0
