@@ -88,8 +88,10 @@ def build(name: str, cc: str | None = None) -> Path:
     targets = _candidates(name)
     with tempfile.TemporaryDirectory(prefix="m03-cython-") as tmp:
         try:
+            # (warn.unreachable off: a module's `if cython.compiled:` branches are that by design)
             (ext,) = cythonize(str(source(name)), build_dir=tmp, quiet=True, force=True,
-                               language_level=3)
+                               language_level=3,
+                               compiler_directives={"warn.unreachable": False})
         except Exception as exc:   # Cython reports its own errors on stderr; name the module
             raise CompiledBuildError(f"Cython could not compile {source(name)} ({exc})") from None
         include = sysconfig.get_paths()["include"]
