@@ -1,4 +1,101 @@
-# Declarations for the compiled build of bus_model.py (can_emulator/compiled.py): the exact frame
-# length, native/m03_frame.c, called directly instead of through ctypes.
+# The compiled build of bus_model.py (can_emulator/compiled.py): the C layout of its classes on
+# the per-frame path (the .py declares its hot methods' local types), and the C it calls directly.
+from can_emulator.bus_stats cimport BusStats
+
+
 cdef extern from "native/m03_frame.c":
     int m03_can_frame_bits(const unsigned char *frame)
+
+
+cdef class FrameInfo:
+    cdef public object _frame
+    cdef public long long can_id
+    cdef public int dlc
+    cdef public bytes data
+    cdef public bytes packed
+    cdef public int bits
+    cdef public long long arb
+    cdef public long long eof_ns
+    cdef public long long dur_ns
+    cdef public bint extended
+    cdef public long long ident
+
+cdef class Pending:
+    cdef public FrameInfo info
+    cdef public object owner
+    cdef public long long queued_ns
+    cdef public tuple key
+    cdef public long long sof
+    cdef public long long eof
+    cdef public list receivers
+
+cdef class Member:
+    cdef public int id
+    cdef public object name
+    cdef public object pid
+    cdef public bint joined
+    cdef public bint connected
+    cdef public bint control_only
+    cdef public bint leaving
+    cdef public bint recv_own
+    cdef public object acceptance
+    cdef public dict routes
+    cdef public object queue
+    cdef public int tx_queue_len
+    cdef public int on_wire
+    cdef public long long tx_done
+    cdef public long long tx_frames
+    cdef public long long rx_frames
+    cdef public long long rx_overflow
+    cdef public long long rx_bus_off
+    cdef public long long dropped
+    cdef public long long frames_sent
+    cdef public object waiting
+    cdef public long long last_delivery_ns
+    cdef public object state
+    cdef public int tec
+    cdef public int rec
+    cdef public object spec
+    cdef public object spec_plan
+    cdef public double restart_ms
+    cdef public object recovery
+    cdef public long long restart_gen
+    cdef public bint never_waited_warned
+    cdef public bint local   # an in-process member
+    cdef dict __dict__           # (transport subclasses and tests add attributes)
+
+cdef class LocalMember(Member):
+    cdef public object on_frame
+    cdef public object on_notice
+    cdef public object rejected
+
+cdef class BusModel:
+    cdef public object config
+    cdef public bint lockstep
+    cdef public long long bitrate
+    cdef public BusStats stats
+    cdef public object rng
+    cdef public object faults
+    cdef public bint _frame_faults
+    cdef public object babbler
+    cdef public long long epoch_ns
+    cdef public long long tx_latency_ns
+    cdef public long long decide_ahead_ns
+    cdef public long long vnow
+    cdef public long long busy_until
+    cdef public dict by_id
+    cdef public dict remote
+    cdef public int _n_local
+    cdef public dict _queued
+    cdef public bint _rec_nonzero
+    cdef public bint _maybe_recovering
+    cdef public int next_member_id
+    cdef public int joined_ever
+    cdef public list events
+    cdef public long long event_seq
+    cdef public list _woken_pass
+    cdef public dict _frame_cache
+    cdef public list frame_hooks
+    cdef public list leave_hooks
+    cdef public list join_hooks
+    cdef dict __dict__           # (transport subclasses and tests add attributes)

@@ -31,11 +31,11 @@ frame to a socket member), ``_notify`` (asynchronous news), ``_wake`` (a lockste
 ``_release`` (end of a lockstep pass), ``_disconnect`` (a member is removed).
 
 This module is plain Python that Cython compiles (pure Python mode, :mod:`can_emulator.compiled`):
-the classes on the per-frame path are ``cython.cclass`` extension types with typed attributes and
-the hot methods declare their locals' types, so that compiled their attribute reads and integer
-arithmetic are C. Interpreted (no compiled build, or ``M03_INTERPRETED=1``) it runs the same code
-and gives the same results (tested), only slower. Typed integers are 64-bit: bus times are ns
-below ``bus_protocol.NO_DEADLINE`` (2^63 - 1).
+``bus_model.pxd`` makes the classes on the per-frame path extension types with typed attributes,
+the hot methods declare their locals' types (``cython.locals``), so that compiled their
+attribute reads and integer arithmetic are C. Interpreted (no compiled build, or
+``M03_INTERPRETED=1``) it runs the same code and gives the same results (tested), only slower.
+Typed integers are 64-bit: bus times are ns below ``bus_protocol.NO_DEADLINE`` (2^63 - 1).
 """
 
 from __future__ import annotations
@@ -141,7 +141,6 @@ class BusConfig:
                 "seed": self.seed, "tx_latency": self.tx_latency}
 
 
-@cython.cclass
 class FrameInfo:
     """What the bus needs of a valid frame, computed once (frames repeat: the server caches these
     by their 16 wire bytes): its bit length, durations at the bus's bitrate, arbitration field.
@@ -149,17 +148,6 @@ class FrameInfo:
     (b"" for a remote frame), its exact length in ``bits`` and its canonical 16 bytes
     ``packed`` (:meth:`of_frame` from a :class:`Frame`). ``frame`` is made when asked for."""
 
-    _frame = cython.declare(object, visibility="public")
-    can_id = cython.declare(cython.longlong, visibility="public")
-    dlc = cython.declare(cython.int, visibility="public")
-    data = cython.declare(bytes, visibility="public")
-    packed = cython.declare(bytes, visibility="public")
-    bits = cython.declare(cython.int, visibility="public")
-    arb = cython.declare(cython.longlong, visibility="public")
-    eof_ns = cython.declare(cython.longlong, visibility="public")
-    dur_ns = cython.declare(cython.longlong, visibility="public")
-    extended = cython.declare(cython.bint, visibility="public")
-    ident = cython.declare(cython.longlong, visibility="public")
 
     def __init__(self, can_id: int, length: int, data: bytes, bits: int, bitrate: int,
                  packed: bytes):
@@ -245,19 +233,11 @@ def _frame_faults(faults: Faults) -> bool:
     return bool(faults.corrupt or faults.loss or faults.latency or faults.jitter)
 
 
-@cython.cclass
 class Pending:
     """A frame in a transmit queue: from ``queued_ns`` on it may compete for the bus. On the
     wire (:meth:`BusModel._transmit`) it also carries its ``sof``, ``eof`` and the
     ``receivers`` its end-of-frame event serves."""
 
-    info = cython.declare(FrameInfo, visibility="public")
-    owner = cython.declare(object, visibility="public")
-    queued_ns = cython.declare(cython.longlong, visibility="public")
-    key = cython.declare(tuple, visibility="public")
-    sof = cython.declare(cython.longlong, visibility="public")
-    eof = cython.declare(cython.longlong, visibility="public")
-    receivers = cython.declare(list, visibility="public")
 
     def __init__(self, info: FrameInfo, owner, queued_ns: int):
         self.info = info
@@ -272,7 +252,6 @@ class Pending:
         return self.info.frame
 
 
-@cython.cclass
 class Member:
     """One participant of the bus: a transmit queue, acceptance filters, error state, counters.
 
@@ -280,39 +259,6 @@ class Member:
     only asks ``connected`` (False once the transport is gone, while a leaving member's queue
     still drains)."""
 
-    id = cython.declare(cython.int, visibility="public")
-    name = cython.declare(object, visibility="public")
-    pid = cython.declare(object, visibility="public")
-    joined = cython.declare(cython.bint, visibility="public")
-    connected = cython.declare(cython.bint, visibility="public")
-    control_only = cython.declare(cython.bint, visibility="public")
-    leaving = cython.declare(cython.bint, visibility="public")
-    recv_own = cython.declare(cython.bint, visibility="public")
-    acceptance = cython.declare(object, visibility="public")
-    routes = cython.declare(dict, visibility="public")
-    queue = cython.declare(object, visibility="public")
-    tx_queue_len = cython.declare(cython.int, visibility="public")
-    on_wire = cython.declare(cython.int, visibility="public")
-    tx_done = cython.declare(cython.longlong, visibility="public")
-    tx_frames = cython.declare(cython.longlong, visibility="public")
-    rx_frames = cython.declare(cython.longlong, visibility="public")
-    rx_overflow = cython.declare(cython.longlong, visibility="public")
-    rx_bus_off = cython.declare(cython.longlong, visibility="public")
-    dropped = cython.declare(cython.longlong, visibility="public")
-    frames_sent = cython.declare(cython.longlong, visibility="public")
-    waiting = cython.declare(object, visibility="public")
-    last_delivery_ns = cython.declare(cython.longlong, visibility="public")
-    state = cython.declare(object, visibility="public")
-    tec = cython.declare(cython.int, visibility="public")
-    rec = cython.declare(cython.int, visibility="public")
-    spec = cython.declare(object, visibility="public")
-    spec_plan = cython.declare(object, visibility="public")
-    restart_ms = cython.declare(cython.double, visibility="public")
-    recovery = cython.declare(object, visibility="public")
-    restart_gen = cython.declare(cython.longlong, visibility="public")
-    never_waited_warned = cython.declare(cython.bint, visibility="public")
-    local = cython.declare(cython.bint, visibility="public")   # an in-process member
-    __dict__: dict
 
     def __init__(self, mid: int):
         self.local = False
@@ -363,7 +309,6 @@ class Member:
                 "waiting": self.waiting is not None}
 
 
-@cython.cclass
 class LocalMember(Member):
     """An in-process member (an emulated node hosted by the co-simulation master).
 
@@ -373,9 +318,6 @@ class LocalMember(Member):
     bus: in lockstep it counts as waiting on frames at every instant (its reactions happen inside
     ``on_frame`` or inside a :meth:`BusModel.call_at` callback)."""
 
-    on_frame = cython.declare(object, visibility="public")
-    on_notice = cython.declare(object, visibility="public")
-    rejected = cython.declare(object, visibility="public")
 
     def __init__(self, mid: int, name: str, on_frame, on_notice=None, filters=None,
                  err_mask: int = 0, tx_queue_len: int = DEFAULT_TX_QUEUE_LEN,
@@ -419,42 +361,12 @@ class Babbler:
 
 
 
-@cython.cclass
 class BusModel:
     """The medium of one channel, without transport: members, queues, arbitration, timing,
     faults, error states, the lockstep event queue, statistics. :class:`BusServer
     <can_emulator.bus_server.BusServer>` puts a socket transport around it; the co-simulation
     master runs it with in-process members and no other process but the controller."""
 
-    config = cython.declare(object, visibility="public")
-    lockstep = cython.declare(cython.bint, visibility="public")
-    bitrate = cython.declare(cython.longlong, visibility="public")
-    stats = cython.declare(object, visibility="public")
-    rng = cython.declare(object, visibility="public")
-    faults = cython.declare(object, visibility="public")
-    _frame_faults = cython.declare(cython.bint, visibility="public")
-    babbler = cython.declare(object, visibility="public")
-    epoch_ns = cython.declare(cython.longlong, visibility="public")
-    tx_latency_ns = cython.declare(cython.longlong, visibility="public")
-    decide_ahead_ns = cython.declare(cython.longlong, visibility="public")
-    vnow = cython.declare(cython.longlong, visibility="public")
-    busy_until = cython.declare(cython.longlong, visibility="public")
-    by_id = cython.declare(dict, visibility="public")
-    remote = cython.declare(dict, visibility="public")
-    _n_local = cython.declare(cython.int, visibility="public")
-    _queued = cython.declare(dict, visibility="public")
-    _rec_nonzero = cython.declare(cython.bint, visibility="public")
-    _maybe_recovering = cython.declare(cython.bint, visibility="public")
-    next_member_id = cython.declare(cython.int, visibility="public")
-    joined_ever = cython.declare(cython.int, visibility="public")
-    events = cython.declare(list, visibility="public")
-    event_seq = cython.declare(cython.longlong, visibility="public")
-    _woken_pass = cython.declare(list, visibility="public")
-    _frame_cache = cython.declare(dict, visibility="public")
-    frame_hooks = cython.declare(list, visibility="public")
-    leave_hooks = cython.declare(list, visibility="public")
-    join_hooks = cython.declare(list, visibility="public")
-    __dict__: dict
 
     def __init__(self, config: BusConfig):
         self.config = config
@@ -1013,7 +925,8 @@ class BusModel:
                 if m.rec > 0:
                     self._rec_nonzero = True
         info = p.info
-        self.stats.frame_done(info, eof - p.queued_ns)
+        self.stats.frame_done(info.can_id, info.extended, info.ident, info.bits, info.dur_ns,
+                              eof - p.queued_ns)
         for hook in self.frame_hooks:
             hook(info, sof, eof, owner)
 

@@ -1,5 +1,8 @@
 """Bus statistics: load, per-ID counts and queue-to-end-of-frame latency, drops by reason.
 
+Plain Python that runs compiled by Cython (:mod:`can_emulator.compiled`; the classes' C layout is
+declared in ``bus_stats.pxd``); interpreted it gives the same numbers.
+
 Counts, sums, minima and maxima are exact; percentiles come from at most SAMPLES values per
 series (a uniform reservoir sample with a fixed seed once a series is longer), so memory stays
 bounded in long runs and the numbers stay reproducible.
@@ -31,7 +34,7 @@ class Series:
         self.sample = array("q")
         self._rng = None
 
-    def add(self, v: int) -> None:
+    def add(self, v):              # (v: int; C types in bus_stats.pxd)
         self.n += 1
         self.total += v
         if self.lo is None or v < self.lo:
@@ -80,8 +83,8 @@ class BusStats:
 
     def __init__(self, bitrate: int):
         self.bitrate = bitrate
-        self.per_id: dict[tuple[bool, int], IdStats] = {}
-        self._slots: dict[int, IdStats] = {}   # by struct can_frame ID: per_id's, looked up per frame
+        self.per_id = {}            # (extended, ID) -> IdStats
+        self._slots = {}            # struct can_frame ID -> per_id's IdStats (looked up per frame)
         self.busy_ns = 0            # data frames + error frames
         self.frames = 0             # data/remote frames completed on the wire
         self.lost = 0
@@ -89,32 +92,22 @@ class BusStats:
         self.error_frames = 0
         self.retransmissions = 0
         self.deliveries = 0
-        self.dropped: Counter[str] = Counter()
+        self.dropped = Counter()    # frames not carried, by reason
         self.send_lead = Series()  # realtime: EOF minus the wall time the frame was sent
 
-    def frame_done(self, info, latency_ns: int) -> None:
-        """A frame completed on the wire: ``info`` its :class:`~can_emulator.bus_model.FrameInfo`
-        (its ``can_id``, the struct can_frame ID with the flags, keys its statistics' slot;
-        ``extended`` and ``ident`` name it; ``bits`` and ``dur_ns`` are counted)."""
-        s = self._slots.get(info.can_id)
+    def frame_done(self, can_id, extended, ident, bits, dur_ns, latency_ns):   # (bus_stats.pxd)
+        """A frame completed on the wire: ``can_id`` its struct can_frame ID with the flags
+        (keys its statistics' slot), ``extended`` and ``ident`` name it, its length in ``bits``
+        and ``dur_ns`` (SOF to bus free) are counted, and the latency from its queueing to its
+        end of frame."""
+        s = self._slots.get(can_id)
         if s is None:
-            s = self._slots[info.can_id] = self._id_stats(info.extended, info.ident)
-        busy_ns = info.dur_ns
+            s = self._slots[can_id] = self._id_stats(extended, ident)
         s.count += 1
-        s.bits += info.bits
-        s.busy_ns += busy_ns
-        lat = s.latency
-        if lat.n and len(lat.sample) < lat.cap:   # Series.add inlined (every frame)
-            lat.n += 1
-            lat.total += latency_ns
-            if latency_ns < lat.lo:
-                lat.lo = latency_ns
-            elif latency_ns > lat.hi:
-                lat.hi = latency_ns
-            lat.sample.append(latency_ns)
-        else:
-            lat.add(latency_ns)
-        self.busy_ns += busy_ns
+        s.bits += bits
+        s.busy_ns += dur_ns
+        s.latency.add(latency_ns)
+        self.busy_ns += dur_ns
         self.frames += 1
 
     def _id_stats(self, extended: bool, arbitration_id: int) -> IdStats:

@@ -1,9 +1,10 @@
 """The emulator's modules that run compiled: plain Python that Cython compiles (pure Python mode).
 
 A module listed in :data:`MODULES` is ordinary Python — the one definition of its code, which runs
-as it is under the interpreter — with Cython's declarations (``cython.cclass``, ``cython.declare``,
-``cython.locals``) on its per-frame path. Built, it is a C extension module doing the same thing
-with C attribute reads and C integer arithmetic there (what it saves: tests/bench/README.md).
+as it is under the interpreter — with Cython's declarations for its per-frame path: its ``.pxd``
+gives its classes a C layout (typed attributes), ``cython.locals`` types the hot methods' locals.
+Built, it is a C extension module doing the same thing with C attribute reads and C integer
+arithmetic there (what it saves: tests/bench/README.md).
 
 - ``make`` builds them (``python -m can_emulator.native build``, which also builds the frame-timing
   library) into ``can_emulator/native/`` (else the user's cache, ``$XDG_CACHE_HOME/m03-native``),
@@ -31,7 +32,8 @@ HERE = Path(__file__).resolve().parent
 NATIVE_DIR = HERE / "native"
 # compiled, by their name in the package: (module, what its build is made from besides its .py:
 # its .pxd of C declarations and the C source that declares)
-MODULES = {"bus_model": ("bus_model.pxd", "native/m03_frame.c")}
+MODULES = {"bus_model": ("bus_model.pxd", "native/m03_frame.c", "bus_stats.pxd"),
+           "bus_stats": ("bus_stats.pxd",)}
 ENV_INTERPRETED = "M03_INTERPRETED"
 CFLAGS = ["-O2", "-fPIC", "-shared", "-w"]       # (Cython's generated C warns by design: -w)
 

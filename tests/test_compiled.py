@@ -5,6 +5,7 @@ loss, latency jitter and corruption too (the typed fault paths of the bus model)
 """
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import subprocess
@@ -18,15 +19,26 @@ from can_emulator import compiled
 WIRINGS = Path(__file__).resolve().parents[1] / "can_emulator" / "wirings"
 
 
-def test_the_bus_model_runs_its_build():
-    import can_emulator.bus_model as bus_model
-    assert Path(bus_model.__file__).name == compiled.build_name("bus_model")
-    assert compiled.status()["bus_model"] == bus_model.__file__
-    # its per-frame classes are extension types: no instance dict, attributes typed in C
+@pytest.mark.parametrize("name", sorted(compiled.MODULES))
+def test_each_listed_module_runs_its_build(name):
+    module = importlib.import_module(f"can_emulator.{name}")
+    assert Path(module.__file__).name == compiled.build_name(name)
+    assert compiled.status()[name] == module.__file__
+
+
+def test_the_per_frame_classes_are_extension_types():
+    """No instance dict, attributes typed in C (what makes the compiled build fast)."""
+    from can_emulator import bus_model, bus_stats
     info = bus_model.FrameInfo(0x123, 0, b"", 47, 1_000_000, bytes(16))
-    assert not hasattr(info, "__dict__")
+    stats = bus_stats.BusStats(1_000_000)
+    for obj in (info, stats, bus_stats.Series()):
+        assert not hasattr(obj, "__dict__"), type(obj)
     with pytest.raises(TypeError):
         info.eof_ns = "late"
+    with pytest.raises(TypeError):
+        stats.frames = "many"
+    stats.frame_done(0x123, False, 0x123, 47, 47_000, 5_000)
+    assert (stats.frames, stats.busy_ns, stats.per_id[(False, 0x123)].latency.n) == (1, 47_000, 1)
 
 
 def test_a_build_serves_only_the_sources_it_was_made_from(tmp_path, monkeypatch):
@@ -34,7 +46,7 @@ def test_a_build_serves_only_the_sources_it_was_made_from(tmp_path, monkeypatch)
     assert built is not None and built.name == compiled.build_name("bus_model")
     # a copy of the package's sources: the module, its .pxd, the C it calls directly
     files = ["bus_model.py", *compiled.MODULES["bus_model"]]
-    assert "bus_model.pxd" in files and "native/m03_frame.c" in files
+    assert {"bus_model.pxd", "native/m03_frame.c", "bus_stats.pxd"} <= set(files)
     for rel in files:
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / rel).write_bytes((compiled.HERE / rel).read_bytes())

@@ -1,0 +1,24 @@
+# Declarations for the compiled build of bus_stats.py (can_emulator/compiled.py): its classes as
+# extension types with C counters, and frame_done a C method the compiled bus model calls per
+# frame (bus_model.py cimports BusStats).
+
+cdef class Series:
+    cdef public long long n
+    cdef public object total, lo, hi, sample, _rng
+    cdef public Py_ssize_t cap
+    cpdef add(self, long long v)
+
+
+cdef class IdStats:
+    cdef public long long count, bits, busy_ns, lost
+    cdef public Series latency
+
+
+cdef class BusStats:
+    cdef public long long bitrate, busy_ns, frames, lost, corrupted, error_frames
+    cdef public long long retransmissions, deliveries
+    cdef public dict per_id, _slots
+    cdef public object dropped
+    cdef public Series send_lead
+    cpdef frame_done(self, long long can_id, bint extended, long long ident, long long bits,
+                     long long dur_ns, long long latency_ns)
