@@ -100,9 +100,12 @@ def build(name: str, cc: str | None = None) -> Path:
         lib = c_library.compile_library(cc, Path(ext.sources[0]), targets, [],
                                         CompiledBuildError,
                                         cflags=[*CFLAGS, f"-I{include}", f"-I{HERE}"])
-    for old in lib.parent.glob(f"{name}.*{importlib.machinery.EXTENSION_SUFFIXES[0]}"):
-        if old != lib:           # builds of earlier sources of this module
-            old.unlink(missing_ok=True)
+    if lib.parent == NATIVE_DIR:
+        # the builds of this module's earlier sources go (only from the checkout's own folder:
+        # the user's cache may be shared by installs of other versions)
+        for old in lib.parent.glob(f"{name}.*{importlib.machinery.EXTENSION_SUFFIXES[0]}"):
+            if old != lib:
+                old.unlink(missing_ok=True)
     return lib
 
 
@@ -129,6 +132,8 @@ class _Finder(importlib.abc.MetaPathFinder):
             return None
         lib = find_build(name)
         if lib is None:
+            print(f"{fullname}: compiling it with Cython for its current source (once, ~20 s; "
+                  f"`make` does it ahead)", file=sys.stderr, flush=True)
             try:
                 lib = build(name)
             except CompiledBuildError as exc:
