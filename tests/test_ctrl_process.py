@@ -144,7 +144,8 @@ def test_squat_on_six_motors_tracks_within_the_computed_bound(tmp_path):
     #                                                          finder; it loads none of the modules)
     emu_after = {x for x in m["at_exit"] if x.startswith("can_emulator")}
     assert emu_after - emu_before == {"can_emulator.interface", "can_emulator.bus_protocol",
-                                      "can_emulator.can_frame", "can_emulator.bus_stats"}
+                                      "can_emulator.can_frame", "can_emulator.bus_stats",
+                                      "can_emulator.c_library"}   # (where bus_stats' build is)
 
 
 def test_two_lockstep_runs_give_byte_identical_logs(tmp_path):
