@@ -1,9 +1,10 @@
 """The emulator's modules that run compiled: plain Python that Cython compiles (pure Python mode).
 
 A module listed in :data:`MODULES` is ordinary Python — the one definition of its code, which runs
-as it is under the interpreter — with Cython's declarations (``cython.cclass``, ``cython.declare``,
-``cython.locals``) on its per-frame path. Built, it is a C extension module doing the same thing
-with C attribute reads and C integer arithmetic there (what it saves: tests/bench/README.md).
+as it is under the interpreter — with Cython's declarations for its per-frame path: its ``.pxd``
+gives its classes a C layout (typed attributes), ``cython.locals`` types the hot methods' locals.
+Built, it is a C extension module doing the same thing with C attribute reads and C integer
+arithmetic there (what it saves: tests/bench/README.md).
 
 - ``make`` builds them (``python -m can_emulator.native build``, which also builds the frame-timing
   library) into ``can_emulator/native/`` (else the user's cache, ``$XDG_CACHE_HOME/m03-native``),
@@ -31,7 +32,8 @@ HERE = Path(__file__).resolve().parent
 NATIVE_DIR = HERE / "native"
 # compiled, by their name in the package: (module, what its build is made from besides its .py:
 # its .pxd of C declarations and the C source that declares)
-MODULES = {"bus_model": ("bus_model.pxd", "native/m03_frame.c")}
+MODULES = {"bus_model": ("bus_model.pxd", "native/m03_frame.c", "bus_stats.pxd"),
+           "bus_stats": ("bus_stats.pxd",)}
 ENV_INTERPRETED = "M03_INTERPRETED"
 CFLAGS = ["-O2", "-fPIC", "-shared", "-w"]       # (Cython's generated C warns by design: -w)
 
@@ -98,9 +100,12 @@ def build(name: str, cc: str | None = None) -> Path:
         lib = c_library.compile_library(cc, Path(ext.sources[0]), targets, [],
                                         CompiledBuildError,
                                         cflags=[*CFLAGS, f"-I{include}", f"-I{HERE}"])
-    for old in lib.parent.glob(f"{name}.*{importlib.machinery.EXTENSION_SUFFIXES[0]}"):
-        if old != lib:           # builds of earlier sources of this module
-            old.unlink(missing_ok=True)
+    if lib.parent == NATIVE_DIR:
+        # the builds of this module's earlier sources go (only from the checkout's own folder:
+        # the user's cache may be shared by installs of other versions)
+        for old in lib.parent.glob(f"{name}.*{importlib.machinery.EXTENSION_SUFFIXES[0]}"):
+            if old != lib:
+                old.unlink(missing_ok=True)
     return lib
 
 
@@ -127,6 +132,8 @@ class _Finder(importlib.abc.MetaPathFinder):
             return None
         lib = find_build(name)
         if lib is None:
+            print(f"{fullname}: compiling it with Cython for its current source (once, ~20 s; "
+                  f"`make` does it ahead)", file=sys.stderr, flush=True)
             try:
                 lib = build(name)
             except CompiledBuildError as exc:
