@@ -8,7 +8,7 @@ arithmetic there (what it saves: tests/bench/README.md).
 
 - ``make`` builds them (``python -m can_emulator.native build``, which also builds the frame-timing
   library) into ``can_emulator/native/`` (else the user's cache, ``$XDG_CACHE_HOME/m03-native``),
-  each named after the SHA-256 of its sources (the .py, its .pxd, the C it calls directly): a
+  each named after the SHA-256 of its sources (the .py, the .pxd files, the C it includes): a
   build is used only for the exact sources it was made from, so an edited module never runs
   stale compiled code.
 - On import a module whose build is missing is built on demand (Cython and a C compiler, ~20 s);
@@ -30,8 +30,8 @@ from pathlib import Path
 PACKAGE = __name__.rpartition(".")[0]            # "can_emulator"
 HERE = Path(__file__).resolve().parent
 NATIVE_DIR = HERE / "native"
-# compiled, by their name in the package: (module, what its build is made from besides its .py:
-# its .pxd of C declarations and the C source that declares)
+# the compiled modules, by their name in the package, each with what its build is made from
+# besides its .py: its .pxd, the .pxd files it cimports, the C source it includes
 MODULES = {"bus_model": ("bus_model.pxd", "native/m03_frame.c", "bus_stats.pxd"),
            "bus_stats": ("bus_stats.pxd",)}
 ENV_INTERPRETED = "M03_INTERPRETED"
