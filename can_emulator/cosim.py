@@ -1091,14 +1091,25 @@ def _figure_specs(source) -> list[dict]:
     return out
 
 
+def _is_run_folder(out: Path) -> bool:
+    """A run's folder: its summary or its signal columns, or (a master killed while the FMU
+    initialised) only the master's fmu.log."""
+    if (out / "summary.json").exists() or (out / "signals.columns.json").exists():
+        return True
+    try:
+        with open(out / "fmu.log", encoding="utf-8", errors="replace") as f:
+            return f.readline() == LOG_FILE_HEADER
+    except OSError:
+        return False
+
+
 def _prepare_run_folder(out: Path) -> None:
     """An empty folder, or a previous run folder (replaced); anything else is refused."""
     if out.exists():
         if not out.is_dir():
             raise CosimError(f"--out {out}: exists and is not a folder")
         contents = list(out.iterdir())
-        if contents and not (out / "summary.json").exists() and \
-                not (out / "signals.columns.json").exists():
+        if contents and not _is_run_folder(out):
             raise CosimError(f"--out {out}: a non-empty folder that is not a run folder; "
                              f"give a new or empty folder")
         shutil.rmtree(out)

@@ -225,3 +225,19 @@ def test_a_sigkilled_master_leaves_fmu_log_and_recover_keeps_it(talkers, tmp_pat
     summary = json.loads((out / "summary.json").read_text())
     assert summary["recovered"] and summary["files"]["fmu_log"] == "fmu.log"
     assert (out / "fmu.log").read_text(encoding="utf-8") == text
+
+
+def test_a_folder_a_master_left_with_only_its_fmu_log_is_a_run_folder(tmp_path):
+    """A master killed while the FMU initialised leaves fmu.log alone: the next run with that
+    --out replaces it; an fmu.log that is not the master's (another header) is not replaced."""
+    from can_emulator.cosim import CosimError, _prepare_run_folder
+    from can_emulator.fmu_port import LOG_FILE_HEADER
+    ours, theirs = tmp_path / "killed", tmp_path / "theirs"
+    for folder, header in ((ours, LOG_FILE_HEADER), (theirs, "my own notes\n")):
+        folder.mkdir()
+        (folder / "fmu.log").write_text(header + "0.000000000\tOK\tlogEvents\tinitialising\n")
+    _prepare_run_folder(ours)
+    assert ours.is_dir() and not any(ours.iterdir())
+    with pytest.raises(CosimError, match="a non-empty folder that is not a run folder"):
+        _prepare_run_folder(theirs)
+    assert (theirs / "fmu.log").read_text().startswith("my own notes")
