@@ -45,6 +45,10 @@ _STATUS = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pend
 # a message's line in the log file: its tabs, line breaks and backslashes written as escapes
 _ESCAPES = str.maketrans({"\\": "\\\\", "\t": "\\t", "\n": "\\n", "\r": "\\r"})
 LOG_FILE_HEADER = "time\tstatus\tcategory\tmessage\n"
+# FMI 2.0 (2.1.5): a message names a variable as #<type><value reference># (r Real, i Integer or
+# Enumeration, b Boolean, s String), the environment writes its name there; ## is one #
+_FMI2_VARIABLE_REF = re.compile(r"##|#([ribs])(\d+)#")
+_FMI2_REF_TYPE = {"Real": "r", "Integer": "i", "Enumeration": "i", "Boolean": "b", "String": "s"}
 
 
 class FmuLog:
@@ -226,6 +230,7 @@ class FmuPort:
         self.fmi3 = self.md.fmiVersion.startswith("3")
         self._unzip = extract(str(self.path))
         self.log = FmuLog()
+        self._ref_names: dict | None = None   # FMI 2 log messages' variable references
         cls = FMU3Slave if self.fmi3 else FMU2Slave
         kwargs = dict(guid=self.md.guid, unzipDirectory=self._unzip,
                       modelIdentifier=self.md.coSimulation.modelIdentifier,
@@ -241,6 +246,8 @@ class FmuPort:
             status, category, text = args[-3:]
             text, category = ("" if v is None else v.decode(errors="replace")
                               if isinstance(v, bytes) else str(v) for v in (text, category))
+            if not self.fmi3 and "#" in text:
+                text = self._fmi2_variable_names(text)
             self.log.add(status, category, text)
             if self.log_file is not None:
                 try:
@@ -308,6 +315,20 @@ class FmuPort:
         self.n_in = sum(g.n for _idx, g in self.inputs)
         self.n_out = sum(g.n for _idx, g in self.outputs)
         self._native = _Native(self)
+
+    def _fmi2_variable_names(self, text: str) -> str:
+        """An FMI 2 message with its variable references (#r12#) written as the variables'
+        names (a reference to no variable is left as it is)."""
+        names = self._ref_names
+        if names is None:     # (made at the first such message)
+            names = self._ref_names = {(_FMI2_REF_TYPE.get(v.type), v.valueReference): v.name
+                                       for v in self.md.modelVariables}
+
+        def name(m: re.Match) -> str:
+            if m.group(0) == "##":
+                return "#"
+            return names.get((m.group(1), int(m.group(2))), m.group(0))
+        return _FMI2_VARIABLE_REF.sub(name, text)
 
     # -- per step --------------------------------------------------------------------------------
     def set_inputs(self, values) -> None:

@@ -241,3 +241,19 @@ def test_a_folder_a_master_left_with_only_its_fmu_log_is_a_run_folder(tmp_path):
     with pytest.raises(CosimError, match="a non-empty folder that is not a run folder"):
         _prepare_run_folder(theirs)
     assert (theirs / "fmu.log").read_text().startswith("my own notes")
+
+
+def test_fmi2_variable_references_in_a_message_are_written_as_names(talkers):
+    """FMI 2.0 (2.1.5): #<type><value reference># names a variable, ## is one #; a reference
+    to no variable stays as it is. (FMI 3 has no such convention: its text is kept.)"""
+    from fmpy import read_model_description
+    from can_emulator.fmu_port import FmuPort
+    fmu = next(talkers["fmi2"].glob("*.fmu"))
+    x = next(v for v in read_model_description(str(fmu)).modelVariables if v.name == "x")
+    port = FmuPort(fmu, [], [("x", x.valueReference, "Real")], step=1e-3, stop_time=1.0)
+    try:
+        vr = x.valueReference
+        assert port._fmi2_variable_names(f"x = #r{vr}# (## 2), #i{vr}#, #r{vr + 99}#") == \
+            f"x = x (# 2), #i{vr}#, #r{vr + 99}#"
+    finally:
+        port.close()
