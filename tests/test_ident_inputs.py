@@ -64,6 +64,27 @@ def test_trailing_unnamed_field_is_read_with_a_warning(case, tmp_path):
     _expect(DataError, r"data row 5 has", tmp_path, "simple_pendulum", bad, mp)
 
 
+def test_utf8_byte_order_mark_is_read_and_other_encodings_named(case, tmp_path):
+    # a spreadsheet's "CSV UTF-8" export starts with a byte-order mark: the same log, not a
+    # missing first column; a file in another encoding is a DataError naming the line, not a
+    # UnicodeDecodeError
+    log, mp = case
+    cm = load_map(mp)
+    model_units = {"joint1.q": "rad", "joint1.dq": "rad/s", "joint1.tau_cmd": "N*m"}
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + log.read_bytes())
+    plain, marked = read_log(log, cm, model_units), read_log(bom, cm, model_units)
+    assert plain.series.keys() == marked.series.keys()
+    for name, (t, v) in plain.series.items():
+        assert np.array_equal(t, marked.series[name][0]) and np.array_equal(v, marked.series[name][1])
+    latin1 = tmp_path / "latin1.csv"
+    lines = log.read_text().splitlines()
+    lines[3] = lines[3] + "\xb0"          # a degree sign written by a Latin-1 tool
+    latin1.write_bytes("\n".join(lines).encode("latin-1") + b"\n")
+    _expect(DataError, r"not UTF-8 text \(byte 0xb0 on line 4\)", tmp_path, "simple_pendulum",
+            latin1, mp)
+
+
 def test_non_monotonic_time(case, tmp_path):
     log, mp = case
 

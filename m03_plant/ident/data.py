@@ -220,8 +220,16 @@ def _read_csv(path: Path, cmap: ColumnMap, notes: list[str]
               ) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], list[str]]:
     """The mapped columns {name: (t, v)} and every column name of the file. A trailing unnamed
     field (rows ending in a delimiter, or an empty last header name) is read with a warning (also
-    in ``notes``), not refused."""
-    text = path.read_text()
+    in ``notes``), not refused. The file is UTF-8, with or without the byte-order mark that
+    spreadsheet programs write ("CSV UTF-8"): read as plain UTF-8 the mark would be part of the
+    first column's name, which then matches nothing."""
+    raw = path.read_bytes()
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = raw[:e.start].count(b"\n") + 1
+        raise DataError(f"log {path}: not UTF-8 text (byte 0x{raw[e.start]:02x} on line {line}); "
+                        f"save it as UTF-8") from None
     lines = text.splitlines()
     if len(lines) < 2:
         raise DataError(f"log {path}: no data rows")
