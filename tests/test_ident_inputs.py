@@ -115,6 +115,22 @@ def test_too_short_log(case, tmp_path):
     _expect(DataError, r"log too short: 59 samples", tmp_path, "simple_pendulum", bad, mp)
 
 
+def test_time_in_ms_declared_as_s_shows_its_sample_interval(case, tmp_path):
+    # the time column in ms under a map that says s: a 4 s sample interval, which the error
+    # names (it said only "1 residual samples after dropping the filter edges")
+    log, mp = case
+
+    def to_ms(L):
+        rows = [r.split(",") for r in L[1:]]
+        t = L[0].split(",").index("time")
+        for r in rows:
+            r[t] = repr(float(r[t]) * 1000.0)
+        return [L[0]] + [",".join(r) for r in rows]
+    bad = _edit_csv(log, tmp_path / "log.csv", to_ms)
+    _expect(DataError, r"log too short: .* at dt = 4 s, .*check the map's \[time\] unit",
+            tmp_path, "simple_pendulum", bad, mp)
+
+
 def test_map_names_unknown_signal(case, tmp_path):
     log, mp = case
     bad = tmp_path / "map.toml"

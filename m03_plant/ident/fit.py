@@ -283,7 +283,12 @@ class EquationError:
                        if stride is None else int(stride))
         idx = np.arange(self.edge, N - self.edge, self.stride)
         if idx.size < 20:
-            raise DataError(f"log too short: {idx.size} residual samples after dropping the filter edges")
+            # the time base in the message: a wrong [time] unit (ms declared as s) shows as a
+            # sample interval and filter edges of seconds, which nothing else would name
+            raise DataError(f"log too short: {idx.size} residual samples after dropping the filter "
+                            f"edges (need 20): {N} samples at dt = {prep.dt:.4g} s, {self.edge} "
+                            f"samples = {self.edge * prep.dt:.4g} s dropped at each end; check the "
+                            f"map's [time] unit against the log")
         self.eval_idx = idx
         self.t_eval = prep.t[idx]
 
