@@ -1536,7 +1536,7 @@ def main(argv: list[str] | None = None) -> int:
     except CosimError as exc:
         print(f"m03 cosim: {exc}", file=sys.stderr)
         return 2
-    print(_summary_text(summary, out))
+    print(_summary_text(summary, out, no_controller=controller is None and not args.external))
     return 0 if not summary["ended_early"] else 1
 
 
@@ -1554,14 +1554,21 @@ def _recover_main(run: Path) -> int:
     return 0
 
 
-def _summary_text(s: dict, out: Path) -> str:
+def _summary_text(s: dict, out: Path, no_controller: bool = False) -> str:
+    """The lines `m03 cosim` prints; ``no_controller``: the run was given no controller (no
+    command, not ``--external``), so silent motors are no sign of wrong CAN IDs."""
     lat = s.get("latency_command_to_reply_s") or {}
+    if lat.get("n"):
+        replies = f"command->reply p50 {1e6 * lat['p50']:.0f} us, p99 {1e6 * lat['p99']:.0f} us"
+    elif no_controller:
+        replies = ("no controller was given (--controller CMD, the wiring's [controller] "
+                   "command, or --external): nothing commanded the motors")
+    else:
+        replies = "no motor replied to a command (wrong CAN IDs?)"
     lines = [f"m03 cosim: {s['status']}" + (f" ({s['reason']})" if s.get("reason") else ""),
              f"  simulated {s['simulated_time_s']:.3f} s in {s['wall_time_s']:.2f} s wall "
              f"({s['real_time_factor'] or 0:.2f}x real time, {s['clock']})",
-             f"  {s['frames']} frames, bus load {100 * (s.get('bus_load') or 0):.1f} %, " +
-             (f"command->reply p50 {1e6 * lat['p50']:.0f} us, p99 {1e6 * lat['p99']:.0f} us"
-              if lat.get("n") else "no motor replied to a command (wrong CAN IDs?)")]
+             f"  {s['frames']} frames, bus load {100 * (s.get('bus_load') or 0):.1f} %, {replies}"]
     for name, t in (s.get("tracking") or {}).items():
         if t.get("samples"):
             lines.append(f"  {name}: tracking rms {t['rms_rad']:.2e} rad, max {t['max_abs_rad']:.2e}")

@@ -1,6 +1,7 @@
 """The summary lines `m03 cosim` prints for a run in which no motor ever answered — the usual
 newcomer's mistake of a controller commanding another CAN ID than the wiring's — say so instead
-of "command->reply p50 nan us" and a silent motor list."""
+of "command->reply p50 nan us" and a silent motor list; a run given no controller at all says
+that instead."""
 from __future__ import annotations
 
 import sys
@@ -26,3 +27,21 @@ def test_a_run_without_replies_says_so(fmu_files, tmp_path):
     assert "nan" not in text, text
     assert "no motor replied to a command" in text, text
     assert "knee: never enabled with kp > 0" in text, text
+
+
+def test_a_run_given_no_controller_says_so_not_wrong_can_ids(fmu_files, tmp_path, capsys):
+    # a wiring without [controller] (the commented-out template), no --controller, no
+    # --external: the run is the plant with idle motors, and the summary names that instead of
+    # guessing at wrong CAN IDs
+    from can_emulator.cosim import main
+    text = (ROOT / "can_emulator" / "wirings" / "joint_bench.toml").read_text()
+    head, rest = text.split("[controller]", 1)
+    wiring = tmp_path / "no_controller.toml"
+    wiring.write_text(head + rest[rest.index("\n["):])          # the [controller] table dropped
+    assert main(["--wiring", str(wiring), "--fmu", str(fmu_files["joint_bench_fmi3"]),
+                 "--duration", "0.05", "--out", str(tmp_path / "run"), "--no-progress",
+                 "--no-figures"]) == 0
+    out = capsys.readouterr().out
+    assert "no controller was given (--controller CMD, the wiring's [controller] command, or " \
+           "--external)" in out, out
+    assert "wrong CAN IDs" not in out, out
