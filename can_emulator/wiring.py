@@ -750,12 +750,13 @@ class _Parser:
         can_id = m.get("can_id")
         if isinstance(can_id, bool) or not isinstance(can_id, int):
             raise self.err(f"{where}.can_id", f"must be an integer, got {can_id!r}")
-        if not 1 <= can_id <= 0x7FF:
-            raise self.err(f"{where}.can_id", f"0x{can_id:X} not in 1..0x7FF (11-bit, 0 is the reply ID)")
         sensors = {v: k for k, v in SENSOR_IDS.items()}
         if can_id in sensors:
             raise self.err(f"{where}.can_id", f"CAN ID 0x{can_id:X} is the {sensors[can_id]} sensor "
                            f"frame's ID")
+        if not 1 <= can_id <= 0xFF:   # (AkNodeConfig's motor_id rule, named by the wiring's key)
+            raise self.err(f"{where}.can_id", f"{can_id} (0x{can_id:X}) not in 1..255: the AK80-9's "
+                           f"CAN ID is one byte (0 is the reply ID)")
         interface = m.get("interface", "setpoint")
         if interface not in COMMAND_QUANTITIES:
             raise self.err(f"{where}.interface", f"{interface!r}: one of {', '.join(COMMAND_QUANTITIES)}")

@@ -239,8 +239,6 @@ def test_unknown_node_option_lists_valid_ones(tmp_path):
 def test_node_options_validated_by_aknodeconfig(tmp_path):
     msg = load_error(tmp_path, fmu_head() + SETPOINT_MOTOR.replace('can_id = 1', 'can_id = 1\nreply_length = 7'))
     assert "motor[m]: AkNodeConfig: reply_length 7 is not 6 or 8" in msg
-    msg = load_error(tmp_path, fmu_head() + SETPOINT_MOTOR.replace('can_id = 1', 'can_id = 300'))
-    assert "motor_id 300 not in 1..255" in msg
     msg = load_error(tmp_path, fmu_head() + SETPOINT_MOTOR.replace('can_id = 1', 'can_id = 1\nranges = "AK99"'))
     assert "motor[m].ranges: unknown MIT range set 'AK99'" in msg
 
@@ -261,8 +259,9 @@ def test_node_options_reach_aknodeconfig(tmp_path):
     ((1, 1), "duplicate CAN ID 0x1"),
     ((1, 0x110), "CAN ID 0x110 is the encoder knee_l sensor frame's ID"),
     ((1, 0x121), "CAN ID 0x121 is the imu accel sensor frame's ID"),
-    ((1, 0), "0x0 not in 1..0x7FF"),
-    ((1, 0x800), "0x800 not in 1..0x7FF"),
+    ((1, 0), "motor[m1].can_id: 0 (0x0) not in 1..255"),
+    ((1, 300), "motor[m1].can_id: 300 (0x12C) not in 1..255: the AK80-9's CAN ID is one byte"),
+    ((1, 0x800), "motor[m1].can_id: 2048 (0x800) not in 1..255"),
 ])
 def test_can_id_rules(tmp_path, ids, problem):
     text = fmu_head() + "".join(SETPOINT_MOTOR.replace('name = "m"', f'name = "m{i}"')
