@@ -1554,6 +1554,18 @@ def _recover_main(run: Path) -> int:
     return 0
 
 
+def _last_line(path: Path) -> str:
+    """The last non-blank line of a text file ("" when there is none): the one a failed
+    controller's traceback or error message ends with."""
+    try:
+        with open(path, "rb") as fh:
+            fh.seek(max(0, fh.seek(0, os.SEEK_END) - 4096))
+            tail = fh.read().decode("utf-8", "replace")
+    except OSError:
+        return ""
+    return next((ln.strip() for ln in reversed(tail.splitlines()) if ln.strip()), "")
+
+
 def _summary_text(s: dict, out: Path, no_controller: bool = False) -> str:
     """The lines `m03 cosim` prints; ``no_controller``: the run was given no controller (no
     command, not ``--external``), so silent motors are no sign of wrong CAN IDs."""
@@ -1576,7 +1588,10 @@ def _summary_text(s: dict, out: Path, no_controller: bool = False) -> str:
             lines.append(f"  {name}: never enabled with kp > 0 (no tracking samples)")
     for name, p in (s.get("participants") or {}).items():
         if isinstance(p, dict) and "exit" in p:
-            lines.append(f"  {name}: {p['exit']}")
+            failed = p["exit"].startswith("exited with code") and p["exit"] != "exited with code 0"
+            last = _last_line(out / "controller.out") if name == "controller" and failed else ""
+            lines.append(f"  {name}: {p['exit']}" +
+                         (f"; controller.out ends: {last[:200]!r}" if last else ""))
     fmu_log = ((s.get("participants") or {}).get("fmu") or {}).get("log") or {}
     if fmu_log.get("messages"):
         top = fmu_log["kinds"][0]

@@ -45,3 +45,19 @@ def test_a_run_given_no_controller_says_so_not_wrong_can_ids(fmu_files, tmp_path
     assert "no controller was given (--controller CMD, the wiring's [controller] command, or " \
            "--external)" in out, out
     assert "wrong CAN IDs" not in out, out
+
+
+def test_a_controller_that_fails_has_its_last_output_line_printed(fmu_files, tmp_path):
+    # a controller exiting with an error: its reason is in controller.out, whose last line the
+    # summary quotes (the summary said only "exited with code 2")
+    fmu = fmu_files["joint_bench_fmi3"]
+    bound = load_wiring(ROOT / "can_emulator" / "wirings" / "joint_bench.toml").bind(fmu_path=fmu)
+    out = tmp_path / "run"
+    ctrl = [sys.executable, "-c", "import sys; print('starting'); "
+            "sys.exit('my_ctrl: no such motor config: knee9')"]
+    summary = CoSimulation(bound, fmu, RunOptions(out=out, duration=0.2, controller=ctrl,
+                                                  progress=False, figures=False)).run()
+    assert summary["participants"]["controller"]["exit"] == "exited with code 1"
+    text = _summary_text(summary, out)
+    assert ("controller: exited with code 1; controller.out ends: "
+            "'my_ctrl: no such motor config: knee9'") in text, text
