@@ -86,7 +86,8 @@ def test_effect_the_candidates_cannot_express_is_unexplained(tmp_path):
     # ... and the report says the model does not explain the data
     assert rep["unexplained"] is True
     assert any(n.startswith("Not explained") and "structure remains in joint1.tau_cmd" in n for n in rep["notes"])
-    assert "Unexplained structure left: **yes**" in (tmp_path / "out" / "report.md").read_text()
+    assert any(b.startswith("structure remains in joint1.tau_cmd") for b in rep["unexplained_because"])
+    assert "Unexplained: **yes** (" in (tmp_path / "out" / "report.md").read_text()
 
 
 def test_short_holdout_gives_no_whiteness_verdict(tmp_path):
@@ -182,3 +183,51 @@ def test_a_column_in_degrees_declared_as_rad_is_named_not_left_to_the_effects(tm
                          capture_output=True, text=True)
     assert cli.returncode == 0, cli.stderr
     assert "warning" in json.loads(cli.stdout) and "m03 ident: warning" in cli.stderr
+
+
+def _quadratic_drag_log(path):
+    """A simple pendulum (the plant's documented parameters) with aerodynamic drag c|w|w, which
+    is no effect of the library, in a user's own layout: time in ms, the angle in degrees,
+    semicolons. 10 s at 500 Hz, RK4 at 0.2 ms, the AK noise on angle and torque."""
+    m, r, i_com, i_rotor, gr, g, c = 0.676, 0.45, 0.002, 6.07e-5, 6, 9.81, 0.05
+    inertia = i_com + m * r * r + i_rotor * gr * gr
+    h, sub = 2e-4, 10
+    t = np.arange(int(round(10.0 / h)) + 1) * h
+    tau = (1.2 * np.sin(2 * np.pi * 0.7 * t) + 0.8 * np.sin(2 * np.pi * 1.9 * t + 1)
+           + 0.5 * np.sin(2 * np.pi * 3.1 * t + 2))
+
+    def f(x, u):
+        return np.array([x[1], (u - m * g * r * np.sin(x[0]) - c * abs(x[1]) * x[1]) / inertia])
+    x, q = np.zeros(2), np.empty(t.size)
+    for k in range(t.size):
+        q[k] = x[0]
+        k1 = f(x, tau[k]); k2 = f(x + h / 2 * k1, tau[k]); k3 = f(x + h / 2 * k2, tau[k])
+        k4 = f(x + h * k3, tau[k])
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    rng = np.random.default_rng(1)
+    q, tau, t = q[::sub], tau[::sub], t[::sub]
+    q_deg = np.degrees(q + rng.normal(0, 2e-4, q.size))
+    tau_m = tau + rng.normal(0, 0.025, tau.size)
+    path.write_text("t_ms;angle_deg;motor_torque\n" + "".join(
+        f"{a * 1000:.3f};{b:.6f};{c_:.6f}\n" for a, b, c_ in zip(t, q_deg, tau_m)))
+    return path
+
+
+def test_report_headline_says_why_a_fit_is_unexplained(tmp_path):
+    # an effect outside the library (quadratic drag): whatever stands in for it, the report's
+    # headline gives the reasons the fit is not explained, the same as report.json's list; it
+    # said "Unexplained structure left: yes" also when the only reason was a flagged parameter
+    # and the diagnostics saw no structure
+    log = _quadratic_drag_log(tmp_path / "mylog.csv")
+    mp = tmp_path / "mymap.toml"
+    mp.write_text('[time]\ncolumn = "t_ms"\nunit = "ms"\n[signals]\n'
+                  '"joint1.q" = { column = "angle_deg", unit = "deg" }\n'
+                  '"joint1.tau_cmd" = { column = "motor_torque", unit = "N*m" }\n'
+                  '[fit]\nfree = ["link1_mass", "link1_inertia_com"]\nderive = ["dq.joint1"]\n')
+    rep = run("simple_pendulum", log, mp, out=tmp_path / "out", figures=False)
+    assert rep["unexplained"] is True and rep["unexplained_because"]
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert f"Unexplained: **yes** ({'; '.join(rep['unexplained_because'])})." in md
+    structured = [s for s, d in rep["diagnostics"].items() if d["structured"]]
+    assert any(b.startswith("structure remains") for b in rep["unexplained_because"]) == bool(structured)
+    assert "Unexplained structure left" not in md

@@ -141,16 +141,22 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                      f"|z| or |z_data| > {prior_mod.CONFLICT_Z:g} flags prior_conflict (the data contradict what "
                      "was declared); a candidate carrying a prior is also fitted with the data alone for its "
                      "parameters, and when that fit pays on held-out data and conflicts it is never added.")
+    # why the fit is not called explained, each reason once: the notes and report.md's headline
+    # give the same list (a flagged parameter is no structure in the residual)
+    because = []
     if unexplained:
-        notes.append("Not explained by the model and the library's effects: "
-                     + (f"held-out residual not below {unc_mod.NULL_RATIO_MAX:g} x that of the model "
-                        f"predicting nothing for {', '.join(no_skill)}; " if no_skill else "")
-                     + ("parameters " + ", ".join(f"{n} ({', '.join(f)})" for n, f in flagged.items())
-                        + "; " if flagged else "")
-                     + ("candidates that pay against the final model but contradict their declared priors: "
-                        + ", ".join(refused_final) + "; " if refused_final else "")
-                     + ("structure remains in " + ", ".join(s for s, d in diag.items() if d["structured"])
-                        + " (see diagnostics)" if any(d["structured"] for d in diag.values()) else ""))
+        if no_skill:
+            because.append(f"held-out residual not below {unc_mod.NULL_RATIO_MAX:g} x that of the "
+                           f"model predicting nothing for {', '.join(no_skill)}")
+        if flagged:
+            because.append("parameters " + ", ".join(f"{n} ({', '.join(f)})" for n, f in flagged.items()))
+        if refused_final:
+            because.append("candidates that pay against the final model but contradict their declared "
+                           "priors: " + ", ".join(refused_final))
+        if any(d["structured"] for d in diag.values()):
+            because.append("structure remains in " + ", ".join(s for s, d in diag.items() if d["structured"])
+                           + " (see diagnostics)")
+        notes.append("Not explained by the model and the library's effects: " + "; ".join(because))
     tested = []
     for t in summary["tested"]:
         tested.append({k: v for k, v in t.items()})
@@ -198,6 +204,7 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
                             "lag_peak_corr": {k: v["corr"] for k, v in d["lag"].items()}}
                         for s, d in diag.items()},
         "unexplained": bool(unexplained),
+        "unexplained_because": because,
         "refused_prior_conflict": refused,
         "refused_prior_conflict_final": refused_final,
         "residual_to_measured_rms": ratio,
@@ -288,7 +295,8 @@ def markdown(rep: dict) -> str:
     else:
         L.append("The loop stopped because no remaining candidate paid for itself.")
     L.append("")
-    L.append(f"Unexplained structure left: **{'yes' if rep['unexplained'] else 'no'}**.")
+    L.append(f"Unexplained: **yes** ({'; '.join(rep['unexplained_because'])})." if rep["unexplained"]
+             else "Unexplained: **no**.")
     L.append("")
     L += ["## Fitted parameters (final model, free ones)", "",
           "| parameter | value | std | unit | flags |", "|---|---|---|---|---|"]
