@@ -5,9 +5,11 @@ Independent references: white Gaussian noise and an AR(1) process with a known a
 (the Ljung-Box p-value must call the first white and the second not); a log whose truth holds an
 effect the candidate set cannot express (the structure must be found against the regressor the
 effect depends on, and ``unexplained`` must be true); a log with two undeclared effects and a cap
-of one (the loop must say that the cap ended it)."""
+of one (the loop must say that the cap ended it); a log with an effect outside the library (the
+report's headline and `m03 ident`'s summary must say why the fit is unexplained)."""
 from __future__ import annotations
 
+import json
 import tomllib
 
 import numpy as np
@@ -213,7 +215,7 @@ def _quadratic_drag_log(path):
     return path
 
 
-def test_report_headline_says_why_a_fit_is_unexplained(tmp_path):
+def test_report_headline_says_why_a_fit_is_unexplained(tmp_path, capsys):
     # an effect outside the library (quadratic drag): whatever stands in for it, the report's
     # headline gives the reasons the fit is not explained, the same as report.json's list; it
     # said "Unexplained structure left: yes" also when the only reason was a flagged parameter
@@ -224,8 +226,13 @@ def test_report_headline_says_why_a_fit_is_unexplained(tmp_path):
                   '"joint1.q" = { column = "angle_deg", unit = "deg" }\n'
                   '"joint1.tau_cmd" = { column = "motor_torque", unit = "N*m" }\n'
                   '[fit]\nfree = ["link1_mass", "link1_inertia_com"]\nderive = ["dq.joint1"]\n')
-    rep = run("simple_pendulum", log, mp, out=tmp_path / "out", figures=False)
+    from m03_plant.ident.cli import main
+    assert main(["--plant", "simple_pendulum", "--data", str(log), "--columns", str(mp),
+                 "--out", str(tmp_path / "out"), "--no-figures", "-q"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
     assert rep["unexplained"] is True and rep["unexplained_because"]
+    assert printed["unexplained_because"] == rep["unexplained_because"]     # m03 ident's summary
     md = (tmp_path / "out" / "report.md").read_text()
     assert f"Unexplained: **yes** ({'; '.join(rep['unexplained_because'])})." in md
     structured = [s for s, d in rep["diagnostics"].items() if d["structured"]]

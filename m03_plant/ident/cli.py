@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = {"effects_added": [f"{s['effect']}@{s['where']}" for s in rep["steps"]],
                "baseline_holdout_rms": rep["baseline"]["holdout_rms"],
                "final_holdout_rms": rep["final"]["holdout_rms"], "unexplained": rep["unexplained"],
-               "report": f"{a.out}/report.md"}
+               "unexplained_because": rep["unexplained_because"], "report": f"{a.out}/report.md"}
     if rep.get("implausible_error"):
         from .report import implausible_note
         summary["warning"] = implausible_note(rep["implausible_error"])
