@@ -1396,7 +1396,8 @@ def _parser():
         description="Co-simulate a plant FMU behind emulated AK80-9 motors and sensor nodes on "
                     "the virtual CAN bus, with the controller in its own process (fmpy steps "
                     "the FMU). Writes one run folder.")
-    p.add_argument("--wiring", help="wiring file (TOML; can_emulator/WIRING.md); required")
+    p.add_argument("--wiring", help="wiring file (TOML; can_emulator/WIRING.md), or the name of a "
+                                    "shipped one (m03, joint_bench, ...); required")
     p.add_argument("--out", type=Path, help="run folder to write; required")
     p.add_argument("--recover", type=Path, metavar="RUN",
                    help="instead of a run: make the run folder RUN of a master that died (killed, "
@@ -1460,7 +1461,7 @@ def main(argv: list[str] | None = None) -> int:
 
     Exit 0 when it ran to the end, 1 when it ended early (the run folder says why), 2 when it
     could not start."""
-    from .wiring import WiringError, load_wiring, log_categories, log_request
+    from .wiring import WiringError, find_wiring, load_wiring, log_categories, log_request
     parser = _parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="m03 cosim: %(message)s")
@@ -1473,7 +1474,7 @@ def main(argv: list[str] | None = None) -> int:
     if missing:
         parser.error(f"the following arguments are required: {', '.join(missing)}")
     try:
-        wiring = load_wiring(args.wiring)
+        wiring = load_wiring(find_wiring(args.wiring))
         fmu = Path(args.fmu) if args.fmu else wiring.fmu_path(args.build_dir)
         bound = wiring.bind(fmu_path=fmu)
     except (WiringError, OSError) as exc:

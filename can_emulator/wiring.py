@@ -1164,6 +1164,19 @@ def shipped_wiring(name: str) -> Path:
     return p
 
 
+def find_wiring(ref: str | os.PathLike) -> Path:
+    """The wiring file ``ref`` names: a path, or the name of a shipped wiring (``m03``,
+    ``joint_bench``, ...) when no such file exists and ``ref`` is a plain name."""
+    path = Path(ref)
+    if path.exists():
+        return path
+    shipped = WIRINGS_DIR / f"{path.name}.toml"
+    if len(path.parts) == 1 and path.suffix != ".toml" and shipped.is_file():
+        return shipped
+    known = sorted(q.stem for q in WIRINGS_DIR.glob("*.toml"))
+    raise WiringError(path, "", f"wiring file not found (shipped wirings, by name: {', '.join(known)})")
+
+
 # ---------------------------------------------------------------------------------------------
 # m03 wiring check
 # ---------------------------------------------------------------------------------------------
@@ -1221,9 +1234,7 @@ def main(argv: list[str] | None = None) -> int:
             print(p)
         return 0
     try:
-        path = Path(args.wiring)
-        if not path.exists() and "/" not in args.wiring:
-            path = shipped_wiring(args.wiring)
+        path = find_wiring(args.wiring)
         w = load_wiring(path)
         if args.no_fmu:
             print(f"{path}: schema ok ({len(w.motors)} motors, {len(w.encoders)} encoders, "

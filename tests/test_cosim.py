@@ -223,6 +223,21 @@ def test_bad_wiring_is_one_line_and_makes_no_run_folder(m03_fmu, tmp_path):
         assert not out.exists(), what
 
 
+def test_a_shipped_wiring_is_given_by_name_as_to_m03_wiring(fmu_files, tmp_path, capsys):
+    # `m03 wiring check joint_bench` took the name, `m03 cosim --wiring joint_bench` said "wiring
+    # file not found"; a name that is neither lists the shipped ones
+    from can_emulator.cosim import main
+    fmu = str(fmu_files["joint_bench_fmi3"])
+    assert main(["--wiring", "joint_bench", "--fmu", fmu, "--duration", "0.01", "--out",
+                 str(tmp_path / "run"), "--no-progress", "--no-figures"]) == 0
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["status"] == "ok"
+    capsys.readouterr()
+    assert main(["--wiring", "joint_bnch", "--fmu", fmu, "--out", str(tmp_path / "run2")]) == 2
+    assert ("m03 cosim: joint_bnch: wiring file not found (shipped wirings, by name: "
+            "example_user_fmu, joint_bench, m03)") in capsys.readouterr().err
+    assert not (tmp_path / "run2").exists()
+
+
 def test_a_duration_that_is_not_a_whole_number_of_steps_is_refused(m03_fmu, tmp_path):
     """--duration 0.0105 with the wiring's 1 ms step: one line naming it and the nearest whole
     durations, exit 2, no run folder (it was rounded to 10 or 11 steps without a word); float
