@@ -34,6 +34,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import socket
 import struct
 from pathlib import Path
 
@@ -119,6 +120,19 @@ def socket_dir(explicit: str | os.PathLike | None = None) -> Path:
 def socket_path(channel: str, directory: str | os.PathLike | None = None) -> Path:
     """Path of the Unix socket of ``channel``'s bus server."""
     return socket_dir(directory) / f"{check_channel(channel)}.sock"
+
+
+def server_listens(path: str | os.PathLike) -> bool:
+    """Whether a bus server listens on the socket ``path`` (a connection is accepted); a
+    socket file nobody listens on is a stale one of a server that is gone."""
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        probe.connect(str(path))
+    except OSError:
+        return False
+    finally:
+        probe.close()
+    return True
 
 
 def reduce_timer_slack() -> None:

@@ -87,15 +87,10 @@ class BusServer(BusModel):
     def _listen(self) -> socket.socket:
         path = str(self.path)
         if self.path.exists():
-            probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-            try:
-                probe.connect(path)
-            except OSError:
-                self.path.unlink()  # stale socket of a server that is gone
-            else:
-                probe.close()
+            if bp.server_listens(path):
                 raise RuntimeError(f"a bus server already runs on channel {self.config.channel!r} "
                                    f"({path})")
+            self.path.unlink()  # stale socket of a server that is gone
         # Bound and listening under a temporary name first, then published under the real one:
         # a member connecting between bind() and listen() would be refused. link() (not
         # rename) so that a server that raced us to the name is never clobbered.

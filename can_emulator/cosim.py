@@ -701,10 +701,17 @@ class CoSimulation:
 
     def _run(self, late_signals: str) -> dict:
         out = Path(self.opt.out)
-        _prepare_run_folder(out)
         own_dir = self.opt.socket_dir is None and not self.opt.external
-        sock_dir = (tempfile.mkdtemp(prefix="m03-cosim-") if own_dir else
-                    str(bp.socket_dir(self.opt.socket_dir)))
+        sock_dir = None if own_dir else str(bp.socket_dir(self.opt.socket_dir))
+        if sock_dir is not None:   # a shared socket folder: a channel taken is refused up front
+            taken = Path(sock_dir) / f"{self.config.channel}.sock"
+            if bp.server_listens(taken):
+                raise CosimError(f"a bus server already runs on channel {self.config.channel!r} "
+                                 f"({taken}): another run, m03 can-bus or m03 motors; stop it, "
+                                 f"or give another --socket-dir or [bus] channel")
+        _prepare_run_folder(out)
+        if sock_dir is None:
+            sock_dir = tempfile.mkdtemp(prefix="m03-cosim-")
         self.socket_path = Path(sock_dir) / f"{self.config.channel}.sock"
         t_wall0 = time.monotonic()
         self.k = 0

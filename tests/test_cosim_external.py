@@ -10,6 +10,9 @@
   found no server); `--start-now` keeps them running from the start.
 - A run nobody joined does not claim success: it ends at `--join-timeout` (lockstep waited for
   ever), and a realtime `--start-now` run whose plant ran without a driver says so.
+- A channel another server already serves in that socket folder (`m03 motors` left running) is
+  refused before anything starts: exit 2, one line, no run folder (it was a run folder "ended
+  early: could not start", exit 1, that blamed wrong CAN IDs).
 """
 from __future__ import annotations
 
@@ -206,4 +209,25 @@ def test_a_bus_babbler_with_the_realtime_wait_is_refused(fmu_files, tmp_path):
                        timeout=120)
     assert r.returncode == 2, r.stderr
     assert "a babbler in [bus] faults" in r.stderr and "--start-now" in r.stderr, r.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_channel_already_served_is_refused_before_anything_starts(fmu_files, tmp_path, capsys):
+    import socket
+
+    from can_emulator.cosim import main
+    sock_dir = tmp_path / "can"
+    sock_dir.mkdir(mode=0o700)
+    other = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)   # another server's socket
+    other.bind(str(sock_dir / "m03.sock"))
+    other.listen(4)
+    try:
+        code = main(["--wiring", str(WIRING), "--fmu", str(fmu_files["joint_bench_fmi3"]),
+                     "--out", str(tmp_path / "run"), "--external", "--socket-dir", str(sock_dir),
+                     "--join-timeout", "1", "--no-progress", "--no-figures"])
+    finally:
+        other.close()
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert f"m03 cosim: a bus server already runs on channel 'm03' ({sock_dir / 'm03.sock'})" in err
     assert not (tmp_path / "run").exists()
