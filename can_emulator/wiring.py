@@ -915,6 +915,8 @@ class _Binder:
         if w.fmi is not None and not version.startswith(f"{w.fmi}."):
             raise self.err("fmu.fmi", f"the wiring asks for FMI {w.fmi} but {self.fmu_name()} is "
                                       f"FMI {version}")
+        if self.fmu_path is not None:
+            self.check_platform()
         stop = w.stop_time      # None: the master's --duration decides
         de = md.defaultExperiment
         if de is not None and de.stepSize:
@@ -944,6 +946,19 @@ class _Binder:
             record_vars=[(n, self.vars[n].valueReference, self.vars[n].type) for n in record],
             warnings=self.warnings, figures=[dict(f) for f in w.figures],
             faults=[dict(f) for f in w.faults], log_categories=declared, fmu_log=fmu_log)
+
+    def check_platform(self):
+        """The FMU file carries a binary for this machine (else fmpy fails only at
+        instantiation, after the run has started)."""
+        import fmpy
+        platforms = fmpy.supported_platforms(str(self.fmu_path))
+        if fmpy.platform in platforms:
+            return
+        binaries = [p for p in platforms if p != "c-code"]
+        raise self.err("fmu", f"{self.fmu_name()} has no binary for this platform ({fmpy.platform}"
+                              f"); it has: {', '.join(binaries) or 'no binary'}" +
+                       ("; its C sources must be compiled for this platform first (e.g. "
+                        "fmpy.build.build_platform_binary)" if "c-code" in platforms else ""))
 
     def fmu_name(self):
         return self.fmu_path.name if self.fmu_path else f"FMU {self.md.modelName!r}"

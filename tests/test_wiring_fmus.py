@@ -102,6 +102,31 @@ def test_fmi_version_mismatch_against_the_project_fmu(fmu_files, foreign):
         w.bind(fmu_path=fmu_files["joint_bench_fmi2"])
 
 
+@pytest.mark.parametrize("version", [2, 3])
+def test_an_fmu_without_a_binary_for_this_platform_is_refused_when_bound(fmu_files, tmp_path,
+                                                                          version):
+    # the project's FMU as another machine's build: a Windows binary instead of this one.
+    # fmpy read the model description and failed only when the run instantiated it (a traceback
+    # and an "ended early" run folder naming a temporary path)
+    import zipfile
+    src = fmu_files[f"joint_bench_fmi{version}"]
+    here = "linux64" if version == 2 else "x86_64-linux"
+    there = "win64" if version == 2 else "x86_64-windows"
+    moved = tmp_path / src.name
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(moved, "w") as zout:
+        for item in zin.infolist():
+            name = item.filename
+            if name.startswith(f"binaries/{here}/"):
+                name = name.replace(f"binaries/{here}/", f"binaries/{there}/").replace(".so", ".dll")
+            zout.writestr(name, zin.read(item.filename))
+    w = load_wiring(shipped_wiring("joint_bench"))
+    with pytest.raises(WiringError, match=rf"fmu: {src.name} has no binary for this platform "
+                                          rf"\(linux64\); it has: win64; its C sources must "
+                                          rf"be compiled"):
+        w.bind(fmu_path=moved)
+    w.bind(fmu_path=src)      # (the FMU as built binds)
+
+
 def test_m03_wiring_errors_against_the_real_fmu(tmp_path, fmu_files):
     """Edits of the shipped M03 wiring: each gives its one-line error against the real FMU."""
     text = shipped_wiring("m03").read_text()
