@@ -1564,14 +1564,17 @@ def _recover_main(run: Path) -> int:
 
 def _last_line(path: Path) -> str:
     """The last non-blank line of a text file ("" when there is none): the one a failed
-    controller's traceback or error message ends with."""
+    controller's traceback or error message ends with. python-can's "... was not properly shut
+    down" (printed at exit after any crash that skipped ``bus.shutdown()``) is passed over: the
+    line before it says why."""
     try:
         with open(path, "rb") as fh:
             fh.seek(max(0, fh.seek(0, os.SEEK_END) - 4096))
             tail = fh.read().decode("utf-8", "replace")
     except OSError:
         return ""
-    return next((ln.strip() for ln in reversed(tail.splitlines()) if ln.strip()), "")
+    return next((ln.strip() for ln in reversed(tail.splitlines())
+                 if ln.strip() and not ln.strip().endswith("was not properly shut down")), "")
 
 
 def _summary_text(s: dict, out: Path, no_controller: bool = False) -> str:

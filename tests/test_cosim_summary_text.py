@@ -53,7 +53,10 @@ def test_a_controller_that_fails_has_its_last_output_line_printed(fmu_files, tmp
     fmu = fmu_files["joint_bench_fmi3"]
     bound = load_wiring(ROOT / "can_emulator" / "wirings" / "joint_bench.toml").bind(fmu_path=fmu)
     out = tmp_path / "run"
-    ctrl = [sys.executable, "-c", "import sys; print('starting'); "
+    # (python-can prints "EmulatorBus was not properly shut down" at exit after a crash that
+    # skipped shutdown(): not the cause, passed over)
+    ctrl = [sys.executable, "-c", "import sys, can; print('starting'); "
+            "bus = can.Bus(interface='can_emulator', channel='m03'); "
             "sys.exit('my_ctrl: no such motor config: knee9')"]
     summary = CoSimulation(bound, fmu, RunOptions(out=out, duration=0.2, controller=ctrl,
                                                   progress=False, figures=False)).run()
