@@ -234,6 +234,7 @@ class FmuPort:
         self.time = float(start_time)       # (the time of the messages logged from here on)
         self.log_file = log_file
         self.log_file_error: str | None = None   # why log_file stopped being written
+        self.debug_logging = log_categories is not None
 
         def log_message(*args):
             # fmpy's callbacks pass (componentEnvironment, instanceName, status, category,
@@ -281,7 +282,7 @@ class FmuPort:
         except FmuError:
             raise
         except Exception as exc:   # fmpy raises its own exception type for a failed call
-            raise FmuError(f"{self.path.name}: {what} failed ({exc}){self.log.tail()}") from None
+            raise FmuError(f"{self.path.name}: {what} failed ({exc}){self._logged()}") from None
         dll, comp = self.slave.dll, self.slave.component
         self._dostep = dll.fmi3DoStep if self.fmi3 else dll.fmi2DoStep
         self._dostep.restype = ctypes.c_int
@@ -386,7 +387,16 @@ class FmuPort:
             return
         step = f" of {h:g} s" if h is not None else ""
         raise FmuError(f"{self.path.name}: {what}{step} at t = {self.time:.6f} s returned "
-                       f"{_STATUS.get(status, status)}{self.log.tail()}")
+                       f"{_STATUS.get(status, status)}{self._logged()}")
+
+    def _logged(self) -> str:
+        """What a failed call's error adds: the FMU's latest message, or, when it logged none
+        with its debug logging off, how to switch it on (some FMUs, pythonfmu's among them, log
+        even their errors only then)."""
+        if self.log.n or self.debug_logging:
+            return self.log.tail()
+        return ("; the FMU logged nothing (its debug logging was off: the wiring's [fmu] log = "
+                "true, or m03 cosim --fmu-log, switches it on)")
 
     def _set_debug_logging(self, categories: list[str]) -> None:
         """Debug logging on for ``categories`` only, or for every category when none are named

@@ -150,3 +150,35 @@ def test_the_fmus_debug_logging_changes_no_recorded_byte(fmu_files, tmp_path, mo
         assert (on / name).read_bytes() == (off / name).read_bytes(), name
     assert (on / "fmu.log").read_text().count("\n") > 150
     assert (off / "fmu.log").read_text() == "time\tstatus\tcategory\tmessage\n"
+
+
+def test_a_failed_call_of_an_fmu_that_logged_nothing_says_how_to_see_why(tmp_path):
+    # a pythonfmu FMU whose doStep raises: it logs the exception only with its debug logging on,
+    # so the run ended "doStep ... returned Fatal" and nothing else; it now says how to switch
+    # the logging on, and with it on the reason quotes the FMU's message
+    builder = pytest.importorskip("pythonfmu.builder").FmuBuilder
+    (tmp_path / "fails.py").write_text(
+        "from pythonfmu import Fmi2Causality, Fmi2Slave, Real\n"
+        "class Fails(Fmi2Slave):\n"
+        "    def __init__(self, **kw):\n"
+        "        super().__init__(**kw)\n"
+        "        self.u = self.y = 0.0\n"
+        "        self.register_variable(Real('u', causality=Fmi2Causality.input))\n"
+        "        self.register_variable(Real('y', causality=Fmi2Causality.output))\n"
+        "    def do_step(self, t, dt):\n"
+        "        if t >= 0.005:\n"
+        "            raise RuntimeError('solver diverged')\n"
+        "        return True\n")
+    fmu = Path(builder.build_FMU(tmp_path / "fails.py", dest=tmp_path))
+    reasons = {}
+    for categories in (None, []):
+        port = FmuPort(fmu, [("u", 0, "Real")], [("y", 1, "Real")], step=1e-3,
+                       log_categories=categories)
+        with pytest.raises(FmuError) as ei:
+            for _ in range(10):
+                port.step(1e-3)
+        reasons[categories is None] = str(ei.value)
+    assert reasons[True] == ("Fails.fmu: doStep of 0.001 s at t = 0.005000 s returned Fatal; the "
+                             "FMU logged nothing (its debug logging was off: the wiring's [fmu] "
+                             "log = true, or m03 cosim --fmu-log, switches it on)"), reasons
+    assert "the FMU logged:" in reasons[False] and "solver diverged" in reasons[False], reasons
