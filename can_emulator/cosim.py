@@ -62,6 +62,10 @@ _RAW_FRAME = struct.Struct("=q16s")   # can.frames records: end of frame (ns), s
 _MIT_COMMAND = ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")
 _REPLY = -1               # (see _latency_role)
 GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
+# s of bus time a controller may stay on the bus after the last step (it is given {duration}):
+# one still there then is disconnected, so that a controller or driver that outstays the run
+# cannot keep the master running and recording past its end
+LEAVE_AFTER_END = 0.1
 _CHUNK_ROWS = 100_000      # rows / frames converted at a time when the run folder is written
 STARTED = "started.json"   # what the master knew at the start, for --recover (removed at the end)
 # the raw signals and frames reach the disk every SIGNAL_ROWS rows and RAW_FRAMES frames (the
@@ -525,6 +529,8 @@ class CoSimulation:
         if self.k < self.n_steps and not self.steps_done:
             self.model.call_at(t_ns + self.h_ns, self._step)
         else:
+            if self.k >= self.n_steps and not self.steps_done:
+                self.model.call_at(t_ns + int(LEAVE_AFTER_END * 1e9), self._leave_time_over)
             self.steps_done = True
 
     def _record(self, t_ns: int) -> None:
@@ -571,11 +577,20 @@ class CoSimulation:
             if self.opt.external:
                 print(f"m03 cosim: {m.name} (pid {m.pid or '?'}) joined: the run starts",
                       file=sys.stderr, flush=True)
+        if self.opt.external:   # who drove the run: summary.json's participants.drivers
+            self._drivers[m.id] = {"name": m.name, "pid": m.pid,
+                                   "joined_s": self.model.now() * 1e-9}
+            self.participants.setdefault("drivers", []).append(self._drivers[m.id])
 
     def _on_member_gone(self, m, why: str, now_ns: int) -> None:
         """A member over the socket left: if it was the only one (the controller), note the bus
         time; the run goes on for GRACE_AFTER_DEATH (the motors' watchdogs act meanwhile)
         unless it left at the end."""
+        if m.id in self._drivers:
+            info = m.info()
+            self._drivers.pop(m.id).update(
+                left_s=now_ns * 1e-9, left=why,
+                **{k: info[k] for k in ("tx_frames", "rx_frames", "rx_overflow", "dropped")})
         if m.local or self.model.remote:
             return
         if self.opt.external and not self.steps_done:
@@ -590,6 +605,14 @@ class CoSimulation:
         self.left_why = why
         if self.k < self.n_steps:
             self.model.call_at(now_ns + int(GRACE_AFTER_DEATH * 1e9), self._grace_over)
+
+    def _leave_time_over(self, t_ns: int) -> None:
+        """LEAVE_AFTER_END after the last step: who is still on the bus over the socket is
+        disconnected (the loop ends, the server closes) and named in the summary."""
+        stayed = [m.name for m in self.model.by_id.values() if not m.local]
+        if stayed:
+            self.outstayed = stayed
+            self.config.start_members = 1 << 30   # (lockstep: time stops here)
 
     def _grace_over(self, t_ns: int) -> None:
         self.steps_done = True
@@ -719,10 +742,12 @@ class CoSimulation:
         self.t_joined = self.cpu_joined = None
         self.left_at_ns = None       # bus time the controller's connection closed
         self.all_left = False
+        self.outstayed: list[str] = []   # still on the bus LEAVE_AFTER_END after the end
         self.loop_wall = self.loop_cpu = self.startup_wall = None   # set by the loop
         self._row = 0
         self._rows_total = 0
-        self.participants: dict[str, dict] = {}
+        self.participants: dict[str, dict | list] = {}
+        self._drivers: dict[int, dict] = {}   # --external: the record of each driver on the bus
         self.fault_log: list[dict] = []   # the scheduled faults as they happened (bus time)
         self._proc = None
         self._stats_at_end = None    # bus statistics taken when the bus had to close early
@@ -830,7 +855,8 @@ class CoSimulation:
                     self.loop_wall = wall
                 if proc is not None:
                     timeout = self.opt.controller_exit_timeout
-                    if not loop_left and proc.poll() is None and hasattr(self, "server"):
+                    if ((not loop_left or self.outstayed) and proc.poll() is None
+                            and hasattr(self, "server")):
                         # nobody serves the bus any more, so the controller cannot finish on
                         # its own: its connection is closed (a wait it is in returns) and it
                         # gets a moment to exit before SIGTERM
@@ -913,7 +939,7 @@ class CoSimulation:
                               early=True, stop_steps=False)
             if died_at is not None and self.steps_done:
                 break
-            if self.all_left:
+            if self.all_left or self.outstayed:
                 break
             if self.steps_done and self.opt.external and not any(
                     not m.local for m in self.model.by_id.values()):
@@ -1019,6 +1045,8 @@ class CoSimulation:
                                  "applied": getattr(self, "fault_log", [])}
         if self.opt.clock == "realtime":
             summary["master_step_lateness_s"] = self._step_late.summary() | {"n": self._step_late.n}
+        if self.outstayed:
+            summary["disconnected_after_end"] = self.outstayed
         if files.get("signals"):
             summary["tracking"] = _tracking(out, self.motors)
         if ctrl_log.exists():
@@ -1597,6 +1625,8 @@ def _summary_text(s: dict, out: Path, no_controller: bool = False) -> str:
             lines.append(f"  {name}: tracking rms {t['rms_rad']:.2e} rad, max {t['max_abs_rad']:.2e}")
         else:
             lines.append(f"  {name}: never enabled with kp > 0 (no tracking samples)")
+    for name in s.get("disconnected_after_end") or ():
+        lines.append(f"  {name}: still on the bus {LEAVE_AFTER_END:g} s after the end: disconnected")
     for name, p in (s.get("participants") or {}).items():
         if isinstance(p, dict) and "exit" in p:
             failed = p["exit"].startswith("exited with code") and p["exit"] != "exited with code 0"

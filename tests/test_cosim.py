@@ -238,6 +238,24 @@ def test_a_shipped_wiring_is_given_by_name_as_to_m03_wiring(fmu_files, tmp_path,
     assert not (tmp_path / "run2").exists()
 
 
+def test_a_controller_that_outstays_the_run_is_disconnected(fmu_files, tmp_path):
+    # a controller that ignores {duration}: 0.1 s of bus time after the last step its
+    # connection is closed (in lockstep it kept the master running and recording, a 0.05 s run
+    # until the controller's own 5 s)
+    fmu = fmu_files["joint_bench_fmi3"]
+    bound = load_wiring(WIRINGS / "joint_bench.toml").bind(fmu_path=fmu)
+    out = tmp_path / "run"
+    hold = Path(__file__).with_name("foreign_fmu") / "hold_angle.py"
+    ctrl = [sys.executable, str(hold), "--channel", bound.bus.get("channel") or "m03",
+            "--duration", "5", "--log", str(out / "controller.csv")]
+    summary = CoSimulation(bound, fmu, RunOptions(out=out, duration=0.05, controller=ctrl,
+                                                  progress=False, figures=False)).run()
+    assert summary["status"] == "ok", summary["reason"]
+    assert len(summary["disconnected_after_end"]) == 1
+    assert summary["participants"]["controller"]["exit"] != "exited with code 0"
+    assert list(can.LogReader(out / "can.log"))[-1].timestamp <= 0.15
+
+
 def test_a_duration_that_is_not_a_whole_number_of_steps_is_refused(m03_fmu, tmp_path):
     """--duration 0.0105 with the wiring's 1 ms step: one line naming it and the nearest whole
     durations, exit 2, no run folder (it was rounded to 10 or 11 steps without a word); float

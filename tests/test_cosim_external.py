@@ -10,6 +10,9 @@
   found no server); `--start-now` keeps them running from the start.
 - A run nobody joined does not claim success: it ends at `--join-timeout` (lockstep waited for
   ever), and a realtime `--start-now` run whose plant ran without a driver says so.
+- Who drove the run is in summary.json (`participants.drivers`: name, pid, bus times of the join
+  and the leave, frame counters); a driver still on the bus 0.1 s after the end is disconnected
+  (in lockstep it kept the master running, and recording, for as long as it ran).
 - A channel another server already serves in that socket folder (`m03 motors` left running) is
   refused before anything starts: exit 2, one line, no run folder (it was a run folder "ended
   early: could not start", exit 1, that blamed wrong CAN IDs).
@@ -231,3 +234,38 @@ def test_a_channel_already_served_is_refused_before_anything_starts(fmu_files, t
     assert code == 2, err
     assert f"m03 cosim: a bus server already runs on channel 'm03' ({sock_dir / 'm03.sock'})" in err
     assert not (tmp_path / "run").exists()
+
+
+def test_a_driver_is_recorded_and_one_that_outstays_the_run_is_disconnected(fmu_files, tmp_path):
+    sock_dir = tmp_path / "can"
+    sock_dir.mkdir(mode=0o700)
+    out = tmp_path / "run"
+    proc = _cosim(fmu_files["joint_bench_fmi3"], out, sock_dir, "--duration", "0.05")
+    t = None
+    try:
+        _wait_line(proc)
+        bus = can.Bus(interface="can_emulator", channel="m03", socket_dir=str(sock_dir),
+                      autostart=False)
+        try:
+            bus.send(can.Message(arbitration_id=1, data=ak.ENTER_MOTOR_MODE, is_extended_id=False))
+            while (t := bus.clock.now()) < 5.0:     # a lockstep driver meant for a longer run
+                bus.recv(0.005)
+        except can.CanOperationError:              # the server stopped under it
+            pass
+        finally:
+            bus.shutdown()
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, stderr
+    assert t is not None and t < 0.2, t             # (it ran on to 5 s of bus time)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "ok", summary["reason"]
+    [name] = summary["disconnected_after_end"]
+    assert f"{name}: still on the bus 0.1 s after the end: disconnected" in stdout, stdout
+    [driver] = summary["participants"]["drivers"]
+    assert driver["name"] == name and driver["joined_s"] == 0.0
+    assert driver["left_s"] == pytest.approx(0.15) and driver["tx_frames"] == 1
+    assert list(can.LogReader(out / "can.log"))[-1].timestamp <= 0.15
