@@ -193,6 +193,18 @@ def test_failed_run_keeps_previous_report(case, tmp_path):
     assert (out / "report.json").read_text() == "{\"previous\": true}"
 
 
+def test_the_mit_gains_units_are_in_the_unit_table():
+    # the joint bench's and M03's setpoint inputs kp, kd are in N*m/rad and N*m*s/rad (what
+    # `m03 plant info` prints); a map giving a logged gain that unit, or the project DBC's
+    # spelling, was refused as "unknown unit 'N*m/rad'"
+    from m03_plant.ident import units
+    assert units.factor("N*m/rad", "N*m/rad") == 1.0
+    assert units.factor("Nm/rad", "N*m/rad") == 1.0 and units.factor("Nm.s/rad", "N*m*s/rad") == 1.0
+    assert units.factor("N*m/deg", "N*m/rad") == pytest.approx(180.0 / np.pi)
+    with pytest.raises(MapError, match="'N\\*m/rad' \\(rotational_stiffness\\) cannot be converted"):
+        units.factor("N*m/rad", "N*m*s/rad", what="knee.kd")
+
+
 def test_units_and_non_uniform_time(case, tmp_path):
     """Degrees and milliseconds in the log, jittered sampling: read and converted."""
     log, mp = case

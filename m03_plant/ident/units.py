@@ -26,8 +26,11 @@ _UNITS: dict[str, tuple[str, float]] = {
     "rad/s2": ("angular_acceleration", 1.0), "rad/s^2": ("angular_acceleration", 1.0),
     "deg/s2": ("angular_acceleration", math.pi / 180.0),
     "deg/s^2": ("angular_acceleration", math.pi / 180.0),
-    # torque
+    # torque; the MIT gains (a motor's kp, kd: the joint bench's and M03's setpoint inputs)
     "N*m": ("torque", 1.0), "mN*m": ("torque", 1e-3),
+    "N*m/rad": ("rotational_stiffness", 1.0), "N*m/deg": ("rotational_stiffness", 180.0 / math.pi),
+    "N*m*s/rad": ("rotational_damping", 1.0),
+    "N*m*s/deg": ("rotational_damping", 180.0 / math.pi),
     # length, velocity, acceleration, force, mass
     "m": ("length", 1.0), "mm": ("length", 1e-3), "cm": ("length", 1e-2),
     "m/s": ("velocity", 1.0), "mm/s": ("velocity", 1e-3),
@@ -42,7 +45,10 @@ _UNITS: dict[str, tuple[str, float]] = {
 
 _ALIASES = {"N.m": "N*m", "Nm": "N*m", "N·m": "N*m", "N m": "N*m", "mNm": "mN*m", "mN.m": "mN*m",
             "mN·m": "mN*m", "sec": "s", "rad/sec": "rad/s", "°": "deg", "°/s": "deg/s",
-            "rad/s²": "rad/s2", "m/s²": "m/s2", "1/1": "1"}
+            "rad/s²": "rad/s2", "m/s²": "m/s2", "1/1": "1",
+            # (the project's DBC writes the gains' units so)
+            "Nm/rad": "N*m/rad", "N.m/rad": "N*m/rad", "Nm.s/rad": "N*m*s/rad",
+            "N.m.s/rad": "N*m*s/rad", "Nm*s/rad": "N*m*s/rad"}
 
 
 def canonical(unit: str) -> str:
