@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import re
 import shutil
+import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
+import tomli_w
 
 from ident_cases import make_case
 from m03_plant.ident import DataError, MapError, PlantError, run
@@ -203,6 +205,36 @@ def test_the_mit_gains_units_are_in_the_unit_table():
     assert units.factor("N*m/deg", "N*m/rad") == pytest.approx(180.0 / np.pi)
     with pytest.raises(MapError, match="'N\\*m/rad' \\(rotational_stiffness\\) cannot be converted"):
         units.factor("N*m/rad", "N*m*s/rad", what="knee.kd")
+
+
+def test_a_logged_tau_ff_through_the_mit_filter_keeps_the_acceleration_residual(tmp_path):
+    # the joint bench from its motor's signals alone (a CAN log of the motor: angle, commands):
+    # tau_ff reaches the motor's acceleration only through the MIT law's t_ff filter state.
+    # Mapped from a log column (as a user logs the commands) instead of given as a constant,
+    # B = d(acceleration)/d(tau_ff) was structurally 0 and -pinv(B) mapped every residual to 0:
+    # "held-out RMS 0" against the null model's 0, nothing tested, "Unexplained: no"
+    log, mp = make_case(tmp_path / "case", "joint_bench", [])
+    doc = tomllib.loads(mp.read_text())
+    for joint_side in ("knee.q_joint", "knee.tau"):
+        doc["signals"].pop(joint_side)
+    doc["fit"]["derive"] = ["dq.knee.motor"]
+    motor_only = tmp_path / "motor_only.toml"
+    motor_only.write_text(tomli_w.dumps(doc))
+    ref = run("joint_bench", log, motor_only, figures=False, max_steps=0)
+    logged = _edit_csv(log, tmp_path / "logged.csv",
+                       lambda L: [L[0] + ",tau_ff_log"] + [x + ",0.0" for x in L[1:]])
+    del doc["constants"]["knee.tau_ff"]
+    doc["signals"]["knee.tau_ff"] = {"column": "tau_ff_log", "unit": "N*m"}
+    mapped = tmp_path / "mapped.toml"
+    mapped.write_text(tomli_w.dumps(doc))
+    rep = run("joint_bench", logged, mapped, figures=False, max_steps=0)
+    # the same residual rows and errors as with tau_ff given as the constant it is
+    held, held_ref = rep["baseline"]["holdout_rms"], ref["baseline"]["holdout_rms"]
+    assert list(held) == list(held_ref) and "knee.tau_ff" not in held, held
+    assert held["der(dq.knee.motor)"] > 0 and rep["null_holdout_rms"]["der(dq.knee.motor)"] > 0
+    assert held == pytest.approx(held_ref, rel=1e-6)
+    assert any("knee.tau_ff reach the acceleration rows only through the model's states" in n
+               for n in rep["notes"]), rep["notes"]
 
 
 def test_units_and_non_uniform_time(case, tmp_path):

@@ -14,7 +14,8 @@ simulation drift, which matters for chaotic rigs such as the double pendulum):
 * **Residuals.** For each known state with a non-kinematic ode row (the acceleration rows):
   ``r = ode_j(x, u, p) − ẋ_j`` with ``ẋ_j`` the Savitzky–Golay derivative of the data (unit: the
   state's unit per second, e.g. rad/s²). When the plant has torque inputs (unit N·m) that enter
-  those rows through a square, invertible ``B = ∂ode/∂u``, the residual is mapped to input units,
+  those rows through a square, structurally invertible ``B = ∂ode/∂u`` (not only through states,
+  as a motor's filtered t_ff does), the residual is mapped to input units,
   ``r_τ = −B⁻¹ r`` (the torque the model would have needed minus the torque applied): the classic
   inverse-dynamics residual in N·m. For every measured output not used to reconstruct a state
   (e.g. a motor's reported torque): ``r = output_fn_k(x, u, p) − y_k``.
@@ -226,9 +227,16 @@ class EquationError:
         torque_inputs = [k for k, v in enumerate(model.inputs)
                          if n_unit(v.unit) == "torque" and v.name in val]
         self._B = None
-        if dyn and len(torque_inputs) == len(dyn):
+        # torque inputs that reach the acceleration rows only through states (the motor's t_ff
+        # filter of the MIT law): B is structurally singular, -B^-1 would map every residual to 0
+        self.torque_map_skipped: list[str] = []
+        Bsym = (ca.jacobian(ca.vertcat(*[f[j] for j in dyn]), us[torque_inputs])
+                if dyn and len(torque_inputs) == len(dyn) else None)
+        if Bsym is not None and ca.sprank(Bsym) < len(dyn):
+            self.torque_map_skipped = [inames[k] for k in torque_inputs]
+            Bsym = None
+        if Bsym is not None:
             # B is evaluated numerically per sample (it may hold the torque clamp's branches)
-            Bsym = ca.jacobian(ca.vertcat(*[f[j] for j in dyn]), us[torque_inputs])
             B = ca.substitute(Bsym, ca.vertcat(xs, us), ca.vertcat(xexpr, u))
             self._B = ca.Function("B", [dk, zs, ps], [ca.densify(ca.vec(B))])
             names += [inames[k] for k in torque_inputs]

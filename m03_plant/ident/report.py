@@ -105,6 +105,11 @@ def build_report(plant, data, cmap, prep, loop, summary, source, params=None) ->
         + ", ".join(f"{s} {v:.4g} {sig_units[s]}" for s, v in zip(eq.signals, summary["scale"])) + ".",
         "Score: " + SCORE_DOC + ".",
     ]
+    if eq.torque_map_skipped:
+        notes.append(f"The torque input(s) {', '.join(eq.torque_map_skipped)} reach the acceleration "
+                     "rows only through the model's states (B = d(acceleration)/d(torque input) is "
+                     "structurally singular, e.g. through the MIT law's t_ff filter): the residuals "
+                     "stay in the acceleration rows' units.")
     if eq.W is not None:
         notes.append("Acceleration residuals are mapped to the torque inputs' units by -B^-1, "
                      "B = d(acceleration)/d(torque input) of the baseline model at its start "
