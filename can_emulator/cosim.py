@@ -62,6 +62,10 @@ _RAW_FRAME = struct.Struct("=q16s")   # can.frames records: end of frame (ns), s
 _MIT_COMMAND = ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")
 _REPLY = -1               # (see _latency_role)
 GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
+# s of bus time a controller may stay on the bus after the last step (it is given {duration}):
+# one still there then is disconnected, so that a controller or driver that outstays the run
+# cannot keep the master running and recording past its end
+LEAVE_AFTER_END = 0.1
 _CHUNK_ROWS = 100_000      # rows / frames converted at a time when the run folder is written
 STARTED = "started.json"   # what the master knew at the start, for --recover (removed at the end)
 # the raw signals and frames reach the disk every SIGNAL_ROWS rows and RAW_FRAMES frames (the
@@ -525,6 +529,8 @@ class CoSimulation:
         if self.k < self.n_steps and not self.steps_done:
             self.model.call_at(t_ns + self.h_ns, self._step)
         else:
+            if self.k >= self.n_steps and not self.steps_done:
+                self.model.call_at(t_ns + int(LEAVE_AFTER_END * 1e9), self._leave_time_over)
             self.steps_done = True
 
     def _record(self, t_ns: int) -> None:
@@ -571,11 +577,20 @@ class CoSimulation:
             if self.opt.external:
                 print(f"m03 cosim: {m.name} (pid {m.pid or '?'}) joined: the run starts",
                       file=sys.stderr, flush=True)
+        if self.opt.external:   # who drove the run: summary.json's participants.drivers
+            self._drivers[m.id] = {"name": m.name, "pid": m.pid,
+                                   "joined_s": self.model.now() * 1e-9}
+            self.participants.setdefault("drivers", []).append(self._drivers[m.id])
 
     def _on_member_gone(self, m, why: str, now_ns: int) -> None:
         """A member over the socket left: if it was the only one (the controller), note the bus
         time; the run goes on for GRACE_AFTER_DEATH (the motors' watchdogs act meanwhile)
         unless it left at the end."""
+        if m.id in self._drivers:
+            info = m.info()
+            self._drivers.pop(m.id).update(
+                left_s=now_ns * 1e-9, left=why,
+                **{k: info[k] for k in ("tx_frames", "rx_frames", "rx_overflow", "dropped")})
         if m.local or self.model.remote:
             return
         if self.opt.external and not self.steps_done:
@@ -590,6 +605,14 @@ class CoSimulation:
         self.left_why = why
         if self.k < self.n_steps:
             self.model.call_at(now_ns + int(GRACE_AFTER_DEATH * 1e9), self._grace_over)
+
+    def _leave_time_over(self, t_ns: int) -> None:
+        """LEAVE_AFTER_END after the last step: who is still on the bus over the socket is
+        disconnected (the loop ends, the server closes) and named in the summary."""
+        stayed = [m.name for m in self.model.by_id.values() if not m.local]
+        if stayed:
+            self.outstayed = stayed
+            self.config.start_members = 1 << 30   # (lockstep: time stops here)
 
     def _grace_over(self, t_ns: int) -> None:
         self.steps_done = True
@@ -701,10 +724,17 @@ class CoSimulation:
 
     def _run(self, late_signals: str) -> dict:
         out = Path(self.opt.out)
-        _prepare_run_folder(out)
         own_dir = self.opt.socket_dir is None and not self.opt.external
-        sock_dir = (tempfile.mkdtemp(prefix="m03-cosim-") if own_dir else
-                    str(bp.socket_dir(self.opt.socket_dir)))
+        sock_dir = None if own_dir else str(bp.socket_dir(self.opt.socket_dir))
+        if sock_dir is not None:   # a shared socket folder: a channel taken is refused up front
+            taken = Path(sock_dir) / f"{self.config.channel}.sock"
+            if bp.server_listens(taken):
+                raise CosimError(f"a bus server already runs on channel {self.config.channel!r} "
+                                 f"({taken}): another run, m03 can-bus or m03 motors; stop it, "
+                                 f"or give another --socket-dir or [bus] channel")
+        _prepare_run_folder(out)
+        if sock_dir is None:
+            sock_dir = tempfile.mkdtemp(prefix="m03-cosim-")
         self.socket_path = Path(sock_dir) / f"{self.config.channel}.sock"
         t_wall0 = time.monotonic()
         self.k = 0
@@ -712,10 +742,12 @@ class CoSimulation:
         self.t_joined = self.cpu_joined = None
         self.left_at_ns = None       # bus time the controller's connection closed
         self.all_left = False
+        self.outstayed: list[str] = []   # still on the bus LEAVE_AFTER_END after the end
         self.loop_wall = self.loop_cpu = self.startup_wall = None   # set by the loop
         self._row = 0
         self._rows_total = 0
-        self.participants: dict[str, dict] = {}
+        self.participants: dict[str, dict | list] = {}
+        self._drivers: dict[int, dict] = {}   # --external: the record of each driver on the bus
         self.fault_log: list[dict] = []   # the scheduled faults as they happened (bus time)
         self._proc = None
         self._stats_at_end = None    # bus statistics taken when the bus had to close early
@@ -823,7 +855,8 @@ class CoSimulation:
                     self.loop_wall = wall
                 if proc is not None:
                     timeout = self.opt.controller_exit_timeout
-                    if not loop_left and proc.poll() is None and hasattr(self, "server"):
+                    if ((not loop_left or self.outstayed) and proc.poll() is None
+                            and hasattr(self, "server")):
                         # nobody serves the bus any more, so the controller cannot finish on
                         # its own: its connection is closed (a wait it is in returns) and it
                         # gets a moment to exit before SIGTERM
@@ -906,7 +939,7 @@ class CoSimulation:
                               early=True, stop_steps=False)
             if died_at is not None and self.steps_done:
                 break
-            if self.all_left:
+            if self.all_left or self.outstayed:
                 break
             if self.steps_done and self.opt.external and not any(
                     not m.local for m in self.model.by_id.values()):
@@ -1012,6 +1045,8 @@ class CoSimulation:
                                  "applied": getattr(self, "fault_log", [])}
         if self.opt.clock == "realtime":
             summary["master_step_lateness_s"] = self._step_late.summary() | {"n": self._step_late.n}
+        if self.outstayed:
+            summary["disconnected_after_end"] = self.outstayed
         if files.get("signals"):
             summary["tracking"] = _tracking(out, self.motors)
         if ctrl_log.exists():
@@ -1396,7 +1431,8 @@ def _parser():
         description="Co-simulate a plant FMU behind emulated AK80-9 motors and sensor nodes on "
                     "the virtual CAN bus, with the controller in its own process (fmpy steps "
                     "the FMU). Writes one run folder.")
-    p.add_argument("--wiring", help="wiring file (TOML; can_emulator/WIRING.md); required")
+    p.add_argument("--wiring", help="wiring file (TOML; can_emulator/WIRING.md), or the name of a "
+                                    "shipped one (m03, joint_bench, ...); required")
     p.add_argument("--out", type=Path, help="run folder to write; required")
     p.add_argument("--recover", type=Path, metavar="RUN",
                    help="instead of a run: make the run folder RUN of a master that died (killed, "
@@ -1460,7 +1496,7 @@ def main(argv: list[str] | None = None) -> int:
 
     Exit 0 when it ran to the end, 1 when it ended early (the run folder says why), 2 when it
     could not start."""
-    from .wiring import WiringError, load_wiring, log_categories, log_request
+    from .wiring import WiringError, find_wiring, load_wiring, log_categories, log_request
     parser = _parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="m03 cosim: %(message)s")
@@ -1473,7 +1509,7 @@ def main(argv: list[str] | None = None) -> int:
     if missing:
         parser.error(f"the following arguments are required: {', '.join(missing)}")
     try:
-        wiring = load_wiring(args.wiring)
+        wiring = load_wiring(find_wiring(args.wiring))
         fmu = Path(args.fmu) if args.fmu else wiring.fmu_path(args.build_dir)
         bound = wiring.bind(fmu_path=fmu)
     except (WiringError, OSError) as exc:
@@ -1536,7 +1572,7 @@ def main(argv: list[str] | None = None) -> int:
     except CosimError as exc:
         print(f"m03 cosim: {exc}", file=sys.stderr)
         return 2
-    print(_summary_text(summary, out))
+    print(_summary_text(summary, out, no_controller=controller is None and not args.external))
     return 0 if not summary["ended_early"] else 1
 
 
@@ -1554,22 +1590,49 @@ def _recover_main(run: Path) -> int:
     return 0
 
 
-def _summary_text(s: dict, out: Path) -> str:
+def _last_line(path: Path) -> str:
+    """The last non-blank line of a text file ("" when there is none): the one a failed
+    controller's traceback or error message ends with. python-can's "... was not properly shut
+    down" (printed at exit after any crash that skipped ``bus.shutdown()``) is passed over: the
+    line before it says why."""
+    try:
+        with open(path, "rb") as fh:
+            fh.seek(max(0, fh.seek(0, os.SEEK_END) - 4096))
+            tail = fh.read().decode("utf-8", "replace")
+    except OSError:
+        return ""
+    return next((ln.strip() for ln in reversed(tail.splitlines())
+                 if ln.strip() and not ln.strip().endswith("was not properly shut down")), "")
+
+
+def _summary_text(s: dict, out: Path, no_controller: bool = False) -> str:
+    """The lines `m03 cosim` prints; ``no_controller``: the run was given no controller (no
+    command, not ``--external``), so silent motors are no sign of wrong CAN IDs."""
     lat = s.get("latency_command_to_reply_s") or {}
+    if lat.get("n"):
+        replies = f"command->reply p50 {1e6 * lat['p50']:.0f} us, p99 {1e6 * lat['p99']:.0f} us"
+    elif no_controller:
+        replies = ("no controller was given (--controller CMD, the wiring's [controller] "
+                   "command, or --external): nothing commanded the motors")
+    else:
+        replies = "no motor replied to a command (wrong CAN IDs?)"
     lines = [f"m03 cosim: {s['status']}" + (f" ({s['reason']})" if s.get("reason") else ""),
              f"  simulated {s['simulated_time_s']:.3f} s in {s['wall_time_s']:.2f} s wall "
              f"({s['real_time_factor'] or 0:.2f}x real time, {s['clock']})",
-             f"  {s['frames']} frames, bus load {100 * (s.get('bus_load') or 0):.1f} %, " +
-             (f"command->reply p50 {1e6 * lat['p50']:.0f} us, p99 {1e6 * lat['p99']:.0f} us"
-              if lat.get("n") else "no motor replied to a command (wrong CAN IDs?)")]
+             f"  {s['frames']} frames, bus load {100 * (s.get('bus_load') or 0):.1f} %, {replies}"]
     for name, t in (s.get("tracking") or {}).items():
         if t.get("samples"):
             lines.append(f"  {name}: tracking rms {t['rms_rad']:.2e} rad, max {t['max_abs_rad']:.2e}")
         else:
             lines.append(f"  {name}: never enabled with kp > 0 (no tracking samples)")
+    for name in s.get("disconnected_after_end") or ():
+        lines.append(f"  {name}: still on the bus {LEAVE_AFTER_END:g} s after the end: disconnected")
     for name, p in (s.get("participants") or {}).items():
         if isinstance(p, dict) and "exit" in p:
-            lines.append(f"  {name}: {p['exit']}")
+            failed = p["exit"].startswith("exited with code") and p["exit"] != "exited with code 0"
+            last = _last_line(out / "controller.out") if name == "controller" and failed else ""
+            lines.append(f"  {name}: {p['exit']}" +
+                         (f"; controller.out ends: {last[:200]!r}" if last else ""))
     fmu_log = ((s.get("participants") or {}).get("fmu") or {}).get("log") or {}
     if fmu_log.get("messages"):
         top = fmu_log["kinds"][0]

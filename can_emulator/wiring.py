@@ -750,12 +750,13 @@ class _Parser:
         can_id = m.get("can_id")
         if isinstance(can_id, bool) or not isinstance(can_id, int):
             raise self.err(f"{where}.can_id", f"must be an integer, got {can_id!r}")
-        if not 1 <= can_id <= 0x7FF:
-            raise self.err(f"{where}.can_id", f"0x{can_id:X} not in 1..0x7FF (11-bit, 0 is the reply ID)")
         sensors = {v: k for k, v in SENSOR_IDS.items()}
         if can_id in sensors:
             raise self.err(f"{where}.can_id", f"CAN ID 0x{can_id:X} is the {sensors[can_id]} sensor "
                            f"frame's ID")
+        if not 1 <= can_id <= 0xFF:   # (AkNodeConfig's motor_id rule, named by the wiring's key)
+            raise self.err(f"{where}.can_id", f"{can_id} (0x{can_id:X}) not in 1..255: the AK80-9's "
+                           f"CAN ID is one byte (0 is the reply ID)")
         interface = m.get("interface", "setpoint")
         if interface not in COMMAND_QUANTITIES:
             raise self.err(f"{where}.interface", f"{interface!r}: one of {', '.join(COMMAND_QUANTITIES)}")
@@ -914,6 +915,8 @@ class _Binder:
         if w.fmi is not None and not version.startswith(f"{w.fmi}."):
             raise self.err("fmu.fmi", f"the wiring asks for FMI {w.fmi} but {self.fmu_name()} is "
                                       f"FMI {version}")
+        if self.fmu_path is not None:
+            self.check_platform()
         stop = w.stop_time      # None: the master's --duration decides
         de = md.defaultExperiment
         if de is not None and de.stepSize:
@@ -943,6 +946,19 @@ class _Binder:
             record_vars=[(n, self.vars[n].valueReference, self.vars[n].type) for n in record],
             warnings=self.warnings, figures=[dict(f) for f in w.figures],
             faults=[dict(f) for f in w.faults], log_categories=declared, fmu_log=fmu_log)
+
+    def check_platform(self):
+        """The FMU file carries a binary for this machine (else fmpy fails only at
+        instantiation, after the run has started)."""
+        import fmpy
+        platforms = fmpy.supported_platforms(str(self.fmu_path))
+        if fmpy.platform in platforms:
+            return
+        binaries = [p for p in platforms if p != "c-code"]
+        raise self.err("fmu", f"{self.fmu_name()} has no binary for this platform ({fmpy.platform}"
+                              f"); it has: {', '.join(binaries) or 'no binary'}" +
+                       ("; its C sources must be compiled for this platform first (e.g. "
+                        "fmpy.build.build_platform_binary)" if "c-code" in platforms else ""))
 
     def fmu_name(self):
         return self.fmu_path.name if self.fmu_path else f"FMU {self.md.modelName!r}"
@@ -1163,6 +1179,19 @@ def shipped_wiring(name: str) -> Path:
     return p
 
 
+def find_wiring(ref: str | os.PathLike) -> Path:
+    """The wiring file ``ref`` names: a path, or the name of a shipped wiring (``m03``,
+    ``joint_bench``, ...) when no such file exists and ``ref`` is a plain name."""
+    path = Path(ref)
+    if path.exists():
+        return path
+    shipped = WIRINGS_DIR / f"{path.name}.toml"
+    if len(path.parts) == 1 and path.suffix != ".toml" and shipped.is_file():
+        return shipped
+    known = sorted(q.stem for q in WIRINGS_DIR.glob("*.toml"))
+    raise WiringError(path, "", f"wiring file not found (shipped wirings, by name: {', '.join(known)})")
+
+
 # ---------------------------------------------------------------------------------------------
 # m03 wiring check
 # ---------------------------------------------------------------------------------------------
@@ -1220,9 +1249,7 @@ def main(argv: list[str] | None = None) -> int:
             print(p)
         return 0
     try:
-        path = Path(args.wiring)
-        if not path.exists() and "/" not in args.wiring:
-            path = shipped_wiring(args.wiring)
+        path = find_wiring(args.wiring)
         w = load_wiring(path)
         if args.no_fmu:
             print(f"{path}: schema ok ({len(w.motors)} motors, {len(w.encoders)} encoders, "

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import re
 import shutil
+import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
+import tomli_w
 
 from ident_cases import make_case
 from m03_plant.ident import DataError, MapError, PlantError, run
@@ -64,6 +66,27 @@ def test_trailing_unnamed_field_is_read_with_a_warning(case, tmp_path):
     _expect(DataError, r"data row 5 has", tmp_path, "simple_pendulum", bad, mp)
 
 
+def test_utf8_byte_order_mark_is_read_and_other_encodings_named(case, tmp_path):
+    # a spreadsheet's "CSV UTF-8" export starts with a byte-order mark: the same log, not a
+    # missing first column; a file in another encoding is a DataError naming the line, not a
+    # UnicodeDecodeError
+    log, mp = case
+    cm = load_map(mp)
+    model_units = {"joint1.q": "rad", "joint1.dq": "rad/s", "joint1.tau_cmd": "N*m"}
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + log.read_bytes())
+    plain, marked = read_log(log, cm, model_units), read_log(bom, cm, model_units)
+    assert plain.series.keys() == marked.series.keys()
+    for name, (t, v) in plain.series.items():
+        assert np.array_equal(t, marked.series[name][0]) and np.array_equal(v, marked.series[name][1])
+    latin1 = tmp_path / "latin1.csv"
+    lines = log.read_text().splitlines()
+    lines[3] = lines[3] + "\xb0"          # a degree sign written by a Latin-1 tool
+    latin1.write_bytes("\n".join(lines).encode("latin-1") + b"\n")
+    _expect(DataError, r"not UTF-8 text \(byte 0xb0 on line 4\)", tmp_path, "simple_pendulum",
+            latin1, mp)
+
+
 def test_non_monotonic_time(case, tmp_path):
     log, mp = case
 
@@ -92,6 +115,22 @@ def test_too_short_log(case, tmp_path):
     log, mp = case
     bad = _edit_csv(log, tmp_path / "log.csv", lambda L: L[:60])
     _expect(DataError, r"log too short: 59 samples", tmp_path, "simple_pendulum", bad, mp)
+
+
+def test_time_in_ms_declared_as_s_shows_its_sample_interval(case, tmp_path):
+    # the time column in ms under a map that says s: a 4 s sample interval, which the error
+    # names (it said only "1 residual samples after dropping the filter edges")
+    log, mp = case
+
+    def to_ms(L):
+        rows = [r.split(",") for r in L[1:]]
+        t = L[0].split(",").index("time")
+        for r in rows:
+            r[t] = repr(float(r[t]) * 1000.0)
+        return [L[0]] + [",".join(r) for r in rows]
+    bad = _edit_csv(log, tmp_path / "log.csv", to_ms)
+    _expect(DataError, r"log too short: .* at dt = 4 s, .*check the map's \[time\] unit",
+            tmp_path, "simple_pendulum", bad, mp)
 
 
 def test_map_names_unknown_signal(case, tmp_path):
@@ -154,6 +193,48 @@ def test_failed_run_keeps_previous_report(case, tmp_path):
     with pytest.raises(DataError):
         run("simple_pendulum", bad, mp, out=out, figures=False)
     assert (out / "report.json").read_text() == "{\"previous\": true}"
+
+
+def test_the_mit_gains_units_are_in_the_unit_table():
+    # the joint bench's and M03's setpoint inputs kp, kd are in N*m/rad and N*m*s/rad (what
+    # `m03 plant info` prints); a map giving a logged gain that unit, or the project DBC's
+    # spelling, was refused as "unknown unit 'N*m/rad'"
+    from m03_plant.ident import units
+    assert units.factor("N*m/rad", "N*m/rad") == 1.0
+    assert units.factor("Nm/rad", "N*m/rad") == 1.0 and units.factor("Nm.s/rad", "N*m*s/rad") == 1.0
+    assert units.factor("N*m/deg", "N*m/rad") == pytest.approx(180.0 / np.pi)
+    with pytest.raises(MapError, match="'N\\*m/rad' \\(rotational_stiffness\\) cannot be converted"):
+        units.factor("N*m/rad", "N*m*s/rad", what="knee.kd")
+
+
+def test_a_logged_tau_ff_through_the_mit_filter_keeps_the_acceleration_residual(tmp_path):
+    # the joint bench from its motor's signals alone (a CAN log of the motor: angle, commands):
+    # tau_ff reaches the motor's acceleration only through the MIT law's t_ff filter state.
+    # Mapped from a log column (as a user logs the commands) instead of given as a constant,
+    # B = d(acceleration)/d(tau_ff) was structurally 0 and -pinv(B) mapped every residual to 0:
+    # "held-out RMS 0" against the null model's 0, nothing tested, "Unexplained: no"
+    log, mp = make_case(tmp_path / "case", "joint_bench", [])
+    doc = tomllib.loads(mp.read_text())
+    for joint_side in ("knee.q_joint", "knee.tau"):
+        doc["signals"].pop(joint_side)
+    doc["fit"]["derive"] = ["dq.knee.motor"]
+    motor_only = tmp_path / "motor_only.toml"
+    motor_only.write_text(tomli_w.dumps(doc))
+    ref = run("joint_bench", log, motor_only, figures=False, max_steps=0)
+    logged = _edit_csv(log, tmp_path / "logged.csv",
+                       lambda L: [L[0] + ",tau_ff_log"] + [x + ",0.0" for x in L[1:]])
+    del doc["constants"]["knee.tau_ff"]
+    doc["signals"]["knee.tau_ff"] = {"column": "tau_ff_log", "unit": "N*m"}
+    mapped = tmp_path / "mapped.toml"
+    mapped.write_text(tomli_w.dumps(doc))
+    rep = run("joint_bench", logged, mapped, figures=False, max_steps=0)
+    # the same residual rows and errors as with tau_ff given as the constant it is
+    held, held_ref = rep["baseline"]["holdout_rms"], ref["baseline"]["holdout_rms"]
+    assert list(held) == list(held_ref) and "knee.tau_ff" not in held, held
+    assert held["der(dq.knee.motor)"] > 0 and rep["null_holdout_rms"]["der(dq.knee.motor)"] > 0
+    assert held == pytest.approx(held_ref, rel=1e-6)
+    assert any("knee.tau_ff reach the acceleration rows only through the model's states" in n
+               for n in rep["notes"]), rep["notes"]
 
 
 def test_units_and_non_uniform_time(case, tmp_path):
