@@ -9,12 +9,22 @@
    tiny-plant AK nodes with the stand-in sensors: simulated s per wall s ("x real time") and the
    controller's own measured compute and tick time per period (its summary JSON).
 
-Usage: python tests/bench/bench_ctrl.py [--fmu-dir DIR (ignored)] [--seconds S]
+``--callgrind`` instead counts the controller process's machine instructions per control period in
+the co-simulation (valgrind's callgrind, load-independent): the demo co-simulation (``m03.toml``,
+the master in this process, outside valgrind) with ``python -m m03_ctrl`` under callgrind
+(``PYTHONHASHSEED=0``: the same instructions run to run), once for 3 s and once for 1 s of bus
+time; the difference over the 400 periods between them is the loop's own cost per period
+(start-up and exit cancel out). The controller's log writer process (forked, traced by valgrind
+too) is counted apart. Lockstep: the run is the same however slow valgrind makes the controller.
+
+Usage: python tests/bench/bench_ctrl.py [--fmu-dir DIR] [--seconds S] [--callgrind]
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
 import sys
 import tempfile
 import time
@@ -100,11 +110,69 @@ def bench_process_squat() -> dict:
     return s
 
 
+def _callgrind_cosim(fmu: Path, seconds: float, d: Path) -> dict:
+    """The demo co-simulation of ``seconds`` with the controller under callgrind: its
+    instructions (the process the master started, the log writer it forked apart) and periods."""
+    from can_emulator.cosim import CoSimulation, RunOptions
+    from can_emulator.wiring import load_wiring
+    wiring = HERE.parents[1] / "can_emulator" / "wirings" / "m03.toml"
+    out = d / f"run{seconds:g}"
+    bound = load_wiring(wiring).bind(fmu_path=fmu)
+    values = dict(channel=bound.bus.get("channel") or "m03", interface="can_emulator",
+                  duration=f"{seconds:g}", log=str(out / "controller.csv"), run=str(out), seed="0")
+    cg = d / f"cg{seconds:g}"
+    cg.mkdir()
+    cmd = ["valgrind", "--tool=callgrind", f"--callgrind-out-file={cg}/out.%p",
+           f"--log-file={cg}/log.%p", *bound.controller_command(**values)]
+    sim = CoSimulation(bound, fmu, RunOptions(out=out, duration=seconds, controller=cmd,
+                                              controller_env={"PYTHONHASHSEED": "0"},
+                                              progress=False, figures=False,
+                                              stall_timeout=600.0,
+                                              controller_exit_timeout=600.0))
+    sim.run()
+    summary = json.loads((out / "controller.csv.summary.json").read_text())
+    counts = {"controller": None, "writer": 0}
+    for log in cg.glob("log.*"):
+        pid = log.name.split(".")[1]
+        parent = re.search(r"Parent PID: (\d+)", log.read_text())
+        total = re.search(r"^summary:\s*(\d+)", (cg / f"out.{pid}").read_text(), re.M)
+        if parent is None or total is None:
+            raise RuntimeError(f"callgrind of the controller: no count in {cg}")
+        if int(parent.group(1)) == os.getpid():        # started by the master: the controller
+            counts["controller"] = int(total.group(1))
+        else:                                           # forked by it: the log's writer
+            counts["writer"] += int(total.group(1))
+    if counts["controller"] is None:
+        raise RuntimeError(f"callgrind of the controller: no dump of the controller in {cg}")
+    return {**counts, "periods": summary["periods"]}
+
+
+def callgrind_per_period(fmu: Path) -> dict:
+    """Instructions per control period of the controller process (and of its log writer): the
+    3 s run minus the 1 s run, over the periods between them."""
+    with tempfile.TemporaryDirectory() as d:
+        short, long = (_callgrind_cosim(fmu, s, Path(d)) for s in (1.0, 3.0))
+    n = long["periods"] - short["periods"]
+    return {"periods": n, "controller": (long["controller"] - short["controller"]) / n,
+            "writer": (long["writer"] - short["writer"]) / n}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--fmu-dir", default=None, help="ignored (common bench interface)")
+    ap.add_argument("--fmu-dir", default="build/fmu", help="(--callgrind) the FMUs' folder")
     ap.add_argument("--seconds", type=float, default=1.0)
+    ap.add_argument("--callgrind", action="store_true",
+                    help="count the controller process's instructions per period in the "
+                         "co-simulation instead (valgrind)")
     args = ap.parse_args(argv)
+    if args.callgrind:
+        with open("/proc/loadavg") as f:
+            print(f"load average: {f.read().split()[0]}")
+        r = callgrind_per_period(Path(args.fmu_dir) / "m03_fmi3.fmu")
+        print(f"controller process under callgrind (demo co-simulation, 3 s - 1 s = "
+              f"{r['periods']} periods): {r['controller'] / 1e3:.1f} k instructions per period "
+              f"(its log writer process {r['writer'] / 1e3:.1f} k)")
+        return 0
     with open("/proc/loadavg") as f:
         print(f"load average: {f.read().split()[0]}")
     peer = bench_tcc_six_motors(args.seconds)
