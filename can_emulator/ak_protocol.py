@@ -452,22 +452,27 @@ def unpack_mit_reply(data: bytes, ranges: "str | MitRanges" = "AK80-9",
 def _reply_decoder(r: MitRanges, temperature_encoding: str):
     offset = TEMPERATURE_OFFSETS.get(temperature_encoding)
     # uint_to_float per field: u * span / (2^bits - 1) + min, the span and divisor computed once
-    p0, ps, pd = r.p_min, r.p_max - r.p_min, (1 << P_BITS) - 1
-    v0, vs, vd = r.v_min, r.v_max - r.v_min, (1 << V_BITS) - 1
-    t0, ts, td = r.t_min, r.t_max - r.t_min, (1 << T_BITS) - 1
+    # (the divisor as a float: the same quotient, without converting the int on every reply)
+    p0, ps, pd = r.p_min, r.p_max - r.p_min, float((1 << P_BITS) - 1)
+    v0, vs, vd = r.v_min, r.v_max - r.v_min, float((1 << V_BITS) - 1)
+    t0, ts, td = r.t_min, r.t_max - r.t_min, float((1 << T_BITS) - 1)
 
     def decode(d):
+        # the bytes taken by one unpacking, not indexed one by one (each index of a bytearray
+        # is a generic subscript; this is every reply's path)
         n = len(d)
         if n == 8:
-            temp = d[6] - (offset if offset is not None else _temperature_offset(temperature_encoding))
-            err = d[7]
+            motor, p_hi, p_lo, v_hi, vt, t_lo, temp, err = d
+            temp -= offset if offset is not None else _temperature_offset(temperature_encoding)
         elif n == 6:
+            motor, p_hi, p_lo, v_hi, vt, t_lo = d
             temp = err = None
         else:
             raise ValueError(f"MIT reply must have 6 or 8 data bytes, got {n}")
-        d4 = d[4]
-        return (d[0], ((d[1] << 8) | d[2]) * ps / pd + p0, ((d[3] << 4) | (d4 >> 4)) * vs / vd + v0,
-                (((d4 & 0xF) << 8) | d[5]) * ts / td + t0, temp, err)
+        # (bytes combined by * and +: the interpreter's specialised small-int paths; << and |
+        # are its generic ones. The same integers.)
+        return (motor, (p_hi * 256 + p_lo) * ps / pd + p0, (v_hi * 16 + (vt >> 4)) * vs / vd + v0,
+                ((vt & 0xF) * 256 + t_lo) * ts / td + t0, temp, err)
     return decode
 
 

@@ -45,14 +45,16 @@ def crc8_sae_j1850_bitwise(data: bytes) -> int:
     return crc ^ 0xFF
 
 
-def _crc_table() -> bytes:
-    table = bytearray(256)
+def _crc_table() -> tuple[int, ...]:
+    """The CRC's table as a tuple (indexing a tuple by an int is one of the interpreter's
+    specialised fast paths; indexing bytes is its generic one): every sensor frame's path."""
+    table = []
     for i in range(256):
         crc = i
         for _ in range(8):
             crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-        table[i] = crc
-    return bytes(table)
+        table.append(crc)
+    return tuple(table)
 
 
 _CRC8_TABLE = _crc_table()
@@ -192,8 +194,9 @@ def sensor_decoder(can_id: int):
         def decode_encoder(data):
             if len(data) != 4:
                 raise ValueError(f"encoder frame 0x{can_id:x} needs 4 bytes, got {len(data)}")
-            return (kind, unpack(data)[0] * count, None, data[2],
-                    t[t[t[c0 ^ data[0]] ^ data[1]] ^ data[2]] ^ 0xFF == data[3])
+            b0, b1, counter, crc = data         # (one unpacking, not four generic subscripts)
+            return (kind, unpack(data)[0] * count, None, counter,
+                    t[t[t[c0 ^ b0] ^ b1] ^ counter] ^ 0xFF == crc)
         return decode_encoder
     unpack_pair = _I16_PAIR.unpack_from
     sa, sb = (PITCH_SCALE, RATE_SCALE) if kind == IMU_ORIENTATION else (ACCEL_SCALE, ACCEL_SCALE)
@@ -201,8 +204,8 @@ def sensor_decoder(can_id: int):
     def decode_imu(data):
         if len(data) != 6:
             raise ValueError(f"IMU frame 0x{can_id:x} needs 6 bytes, got {len(data)}")
+        b0, b1, b2, b3, counter, crc = data
         a, b = unpack_pair(data)
-        return (kind, a * sa, b * sb, data[4],
-                (t[t[t[t[t[c0 ^ data[0]] ^ data[1]] ^ data[2]] ^ data[3]] ^ data[4]] ^ 0xFF)
-                == data[5])
+        return (kind, a * sa, b * sb, counter,
+                (t[t[t[t[t[c0 ^ b0] ^ b1] ^ b2] ^ b3] ^ counter] ^ 0xFF) == crc)
     return decode_imu

@@ -1,5 +1,5 @@
 """The controller's fast paths give what the plain definitions give: python-can Messages built by
-the plugin's slot stores, the per-ID sensor decoder, the MIT packer's cached gains, a reused
+the plugin's slot stores, the per-ID sensor decoder and the MIT reply decoder (against the frames' definitions), the MIT packer's cached gains, a reused
 command Message, JointMap's loops (the same floats as the sum() they replaced), the quintic plan's angle/speed evaluation, the log's
 writer process — and the whole controller, on a fixed input sequence, the same log and frames as
 before this work (digests of commit 07b3794's output, below)."""
@@ -132,6 +132,46 @@ def test_the_per_id_sensor_decoder_equals_unpack_sensor_fields():
                 dec[cid](data)
             continue
         assert dec[cid](data) == want
+
+
+def test_the_sensor_decoders_equal_the_frame_definitions():
+    """Each decoder against the module docstring's layout, field by field: little-endian int16
+    values times their scale, the counter byte, and the CRC-8 bit by bit over the ID's two bytes
+    and the body."""
+    rng = random.Random(18)
+    layouts = {**{cid: ("<h", (sp.ENCODER_COUNT,)) for cid in sp.ENCODER_IDS.values()},
+               sp.IMU_ORIENTATION_ID: ("<hh", (sp.PITCH_SCALE, sp.RATE_SCALE)),
+               sp.IMU_ACCEL_ID: ("<hh", (sp.ACCEL_SCALE, sp.ACCEL_SCALE))}
+    for cid, (fmt, scales) in layouts.items():
+        decode = sp.sensor_decoder(cid)
+        n = struct.calcsize(fmt) + 2
+        for k in range(1500):
+            body = bytes(rng.randrange(256) for _ in range(n - 1))
+            good = sp.crc8_sae_j1850_bitwise(struct.pack("<H", cid) + body)
+            data = bytearray(body + bytes((good if k % 2 else rng.randrange(256),)))
+            values = [v * sc for v, sc in zip(struct.unpack_from(fmt, data), scales)]
+            kind, a, b, counter, crc_ok = decode(data)
+            assert [a, b][:len(values)] == values and (b is None) == (len(values) == 1)
+            assert counter == data[-2] and crc_ok == (data[-1] == good)
+
+
+def test_the_mit_reply_decoder_equals_uint_to_float_per_field():
+    rng = random.Random(19)
+    for ranges in (ak.MIT_RANGES["AK80-9"], ak.MitRanges("odd", -12.5, 12.0, -50.0, 45.5, 0.0, 500.0,
+                                                         0.0, 5.0, -83, 80)):
+        for enc in ("raw", "offset40"):
+            decode = ak.mit_reply_decoder(ranges, enc)
+            for _ in range(2000):
+                d = bytearray(rng.randrange(256) for _ in range(rng.choice((8, 6))))
+                want = (d[0], ak.uint_to_float((d[1] << 8) | d[2], ranges.p_min, ranges.p_max, 16),
+                        ak.uint_to_float((d[3] << 4) | (d[4] >> 4), ranges.v_min, ranges.v_max, 12),
+                        ak.uint_to_float(((d[4] & 0xF) << 8) | d[5], ranges.t_min, ranges.t_max, 12),
+                        ak.decode_temperature(d[6], enc) if len(d) == 8 else None,
+                        d[7] if len(d) == 8 else None)
+                assert decode(d) == want
+            for n in (0, 5, 7, 9):
+                with pytest.raises(ValueError, match="6 or 8 data bytes"):
+                    decode(bytearray(n))
 
 
 def test_the_mit_packer_with_held_gains_equals_the_reference_encoder():
