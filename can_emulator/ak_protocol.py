@@ -223,17 +223,22 @@ def _packer(r: MitRanges, convention: str):
                             _tcc_params(r.kp_min, r.kp_max, KP_BITS),
                             _tcc_params(r.kd_min, r.kd_max, KD_BITS),
                             _tcc_params(r.t_min, r.t_max, T_BITS))
-    isfinite, count = math.isfinite, _tcc_count
-    tail = (None, 0, 0, 0)     # (kp, kd, t_ff) last packed and their counts: gains and t_ff
-                               # often stay the same from one command to the next
+    isfinite, count, words = math.isfinite, _tcc_count, _MIT_WORDS.pack
+    tail = (None, 0, 0, 0)     # (kp, kd, t_ff) last packed and what their counts put in the
+                               # frame: gains and t_ff often stay the same from one command to
+                               # the next
 
     def pack(p_des, v_des, kp, kd, t_ff):
-        # float_to_uint_tcc per field on precomputed parameters, then pack_mit_raw, inlined
+        # float_to_uint_tcc per field on precomputed parameters, then pack_mit_raw's layout as
+        # four big-endian 16-bit words: p (16 bits); v (12) and kp's high 4; kp's low 8 and kd's
+        # high 8; kd's low 4 and t (12) — the same bytes, with one struct call and the cached
+        # words, where a byte at a time takes 17 shifts and masks (the interpreter's generic
+        # int paths; * and + on small ints are its specialised ones)
         nonlocal tail
         p_des, v_des = float(p_des), float(v_des)
         last = tail                              # (one read: another thread may replace it)
         if last[0] == (kp, kd, t_ff):            # (only finite values are ever kept there)
-            _, k, d, t = last
+            _, k_hi, w2, w3 = last
         else:
             kp, kd, t_ff = float(kp), float(kd), float(t_ff)
             if not (isfinite(kp) and isfinite(kd) and isfinite(t_ff)):
@@ -241,14 +246,17 @@ def _packer(r: MitRanges, convention: str):
             k = count(kp, kp0, kp1, kpr, kpt)
             d = count(kd, kd0, kd1, kdr, kdt)
             t = count(t_ff, t0, t1, tr, tt)
-            tail = ((kp, kd, t_ff), k, d, t)
+            k_hi, w2, w3 = (k >> 8) & 0xF, (k & 0xFF) << 8 | (d >> 4) & 0xFF, (d & 0xF) << 12 | t & 0xFFF
+            tail = ((kp, kd, t_ff), k_hi, w2, w3)
         if not (isfinite(p_des) and isfinite(v_des)):
             return _pack_mit_command(p_des, v_des, kp, kd, t_ff, r, "tcc")   # (raises)
         p = count(p_des, p0, p1, pr, pt)
         v = count(v_des, v0, v1, vr, vt)
-        return bytes(((p >> 8) & 0xFF, p & 0xFF, (v >> 4) & 0xFF, ((v & 0xF) << 4) | ((k >> 8) & 0xF),
-                      k & 0xFF, (d >> 4) & 0xFF, ((d & 0xF) << 4) | ((t >> 8) & 0xF), t & 0xFF))
+        return words(p & 0xFFFF, (v & 0xFFF) * 16 + k_hi, w2, w3)
     return pack
+
+
+_MIT_WORDS = struct.Struct(">4H")     # an MIT command's 8 bytes as four 16-bit words
 
 
 def mit_command_packer(ranges: "str | MitRanges" = "AK80-9", convention: str = "tcc"):
