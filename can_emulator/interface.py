@@ -81,6 +81,11 @@ _ENTRY = struct.Struct("=qB7xIB3x8s")
 _FRAME_FIELDS = struct.Struct("=IB3x8s")    # a struct can_frame's can_id, len and data
 assert _ENTRY.size == bp.SPEC_ENTRY.size and _FRAME_FIELDS.size == CAN_FRAME.size
 _ID_FLAGS = CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG
+# (the receive path's two bit tests as a comparison and a table lookup, the interpreter's
+# specialised paths where & on ints is its generic one: can_id is 32 bits unsigned with the
+# flags its top three, so "no flag" is "below the lowest flag"; flags is one byte)
+assert _ID_FLAGS == 0xE0000000 and CAN_ERR_FLAG == 0x20000000
+_IS_RX = tuple(not f & bp.FRAME_OWN for f in range(256))   # flags -> Message.is_rx
 DEFAULT_RX_QUEUE_LEN = 8192   # frames a member may leave unread (cf. a SocketCAN socket's rcvbuf)
 _STATES = {"active": BusState.ACTIVE, "passive": BusState.PASSIVE, "bus_off": BusState.ERROR}
 _new_message = object.__new__
@@ -460,7 +465,7 @@ class EmulatorBus(BusABC):
         t_ns, flags, can_id, dlc, data = item
         if dlc > 8:
             dlc = 8
-        if not can_id & _ID_FLAGS:
+        if can_id < CAN_ERR_FLAG:                # (= not can_id & _ID_FLAGS)
             # the common case (a data frame, standard ID), per frame
             if _FAST_MESSAGE:
                 # what Message(timestamp, can_id, False, False, False, channel, dlc, data,
@@ -471,7 +476,7 @@ class EmulatorBus(BusABC):
                 msg.is_extended_id = msg.is_remote_frame = msg.is_error_frame = False
                 msg.channel = self.channel
                 msg.is_fd = msg.bitrate_switch = msg.error_state_indicator = False
-                msg.is_rx = not flags & bp.FRAME_OWN
+                msg.is_rx = _IS_RX[flags]
                 msg.data = _NO_BYTES + (data if dlc == 8 else data[:dlc])
                 msg.dlc = dlc
                 return msg
