@@ -223,17 +223,22 @@ def _packer(r: MitRanges, convention: str):
                             _tcc_params(r.kp_min, r.kp_max, KP_BITS),
                             _tcc_params(r.kd_min, r.kd_max, KD_BITS),
                             _tcc_params(r.t_min, r.t_max, T_BITS))
-    isfinite, count = math.isfinite, _tcc_count
-    tail = (None, 0, 0, 0)     # (kp, kd, t_ff) last packed and their counts: gains and t_ff
-                               # often stay the same from one command to the next
+    isfinite, count, words = math.isfinite, _tcc_count, _MIT_WORDS.pack
+    tail = (None, 0, 0, 0)     # (kp, kd, t_ff) last packed and what their counts put in the
+                               # frame: gains and t_ff often stay the same from one command to
+                               # the next
 
     def pack(p_des, v_des, kp, kd, t_ff):
-        # float_to_uint_tcc per field on precomputed parameters, then pack_mit_raw, inlined
+        # float_to_uint_tcc per field on precomputed parameters, then pack_mit_raw's layout as
+        # four big-endian 16-bit words: p (16 bits); v (12) and kp's high 4; kp's low 8 and kd's
+        # high 8; kd's low 4 and t (12) — the same bytes, with one struct call and the cached
+        # words, where a byte at a time takes 17 shifts and masks (the interpreter's generic
+        # int paths; * and + on small ints are its specialised ones)
         nonlocal tail
         p_des, v_des = float(p_des), float(v_des)
         last = tail                              # (one read: another thread may replace it)
         if last[0] == (kp, kd, t_ff):            # (only finite values are ever kept there)
-            _, k, d, t = last
+            _, k_hi, w2, w3 = last
         else:
             kp, kd, t_ff = float(kp), float(kd), float(t_ff)
             if not (isfinite(kp) and isfinite(kd) and isfinite(t_ff)):
@@ -241,14 +246,17 @@ def _packer(r: MitRanges, convention: str):
             k = count(kp, kp0, kp1, kpr, kpt)
             d = count(kd, kd0, kd1, kdr, kdt)
             t = count(t_ff, t0, t1, tr, tt)
-            tail = ((kp, kd, t_ff), k, d, t)
+            k_hi, w2, w3 = (k >> 8) & 0xF, (k & 0xFF) << 8 | (d >> 4) & 0xFF, (d & 0xF) << 12 | t & 0xFFF
+            tail = ((kp, kd, t_ff), k_hi, w2, w3)
         if not (isfinite(p_des) and isfinite(v_des)):
             return _pack_mit_command(p_des, v_des, kp, kd, t_ff, r, "tcc")   # (raises)
         p = count(p_des, p0, p1, pr, pt)
         v = count(v_des, v0, v1, vr, vt)
-        return bytes(((p >> 8) & 0xFF, p & 0xFF, (v >> 4) & 0xFF, ((v & 0xF) << 4) | ((k >> 8) & 0xF),
-                      k & 0xFF, (d >> 4) & 0xFF, ((d & 0xF) << 4) | ((t >> 8) & 0xF), t & 0xFF))
+        return words(p & 0xFFFF, (v & 0xFFF) * 16 + k_hi, w2, w3)
     return pack
+
+
+_MIT_WORDS = struct.Struct(">4H")     # an MIT command's 8 bytes as four 16-bit words
 
 
 def mit_command_packer(ranges: "str | MitRanges" = "AK80-9", convention: str = "tcc"):
@@ -452,22 +460,27 @@ def unpack_mit_reply(data: bytes, ranges: "str | MitRanges" = "AK80-9",
 def _reply_decoder(r: MitRanges, temperature_encoding: str):
     offset = TEMPERATURE_OFFSETS.get(temperature_encoding)
     # uint_to_float per field: u * span / (2^bits - 1) + min, the span and divisor computed once
-    p0, ps, pd = r.p_min, r.p_max - r.p_min, (1 << P_BITS) - 1
-    v0, vs, vd = r.v_min, r.v_max - r.v_min, (1 << V_BITS) - 1
-    t0, ts, td = r.t_min, r.t_max - r.t_min, (1 << T_BITS) - 1
+    # (the divisor as a float: the same quotient, without converting the int on every reply)
+    p0, ps, pd = r.p_min, r.p_max - r.p_min, float((1 << P_BITS) - 1)
+    v0, vs, vd = r.v_min, r.v_max - r.v_min, float((1 << V_BITS) - 1)
+    t0, ts, td = r.t_min, r.t_max - r.t_min, float((1 << T_BITS) - 1)
 
     def decode(d):
+        # the bytes taken by one unpacking, not indexed one by one (each index of a bytearray
+        # is a generic subscript; this is every reply's path)
         n = len(d)
         if n == 8:
-            temp = d[6] - (offset if offset is not None else _temperature_offset(temperature_encoding))
-            err = d[7]
+            motor, p_hi, p_lo, v_hi, vt, t_lo, temp, err = d
+            temp -= offset if offset is not None else _temperature_offset(temperature_encoding)
         elif n == 6:
+            motor, p_hi, p_lo, v_hi, vt, t_lo = d
             temp = err = None
         else:
             raise ValueError(f"MIT reply must have 6 or 8 data bytes, got {n}")
-        d4 = d[4]
-        return (d[0], ((d[1] << 8) | d[2]) * ps / pd + p0, ((d[3] << 4) | (d4 >> 4)) * vs / vd + v0,
-                (((d4 & 0xF) << 8) | d[5]) * ts / td + t0, temp, err)
+        # (bytes combined by * and +: the interpreter's specialised small-int paths; << and |
+        # are its generic ones. The same integers.)
+        return (motor, (p_hi * 256 + p_lo) * ps / pd + p0, (v_hi * 16 + (vt >> 4)) * vs / vd + v0,
+                ((vt & 0xF) * 256 + t_lo) * ts / td + t0, temp, err)
     return decode
 
 
