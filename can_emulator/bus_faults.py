@@ -6,7 +6,17 @@ so in lockstep mode the same traffic and the same seed give the same faults.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, fields
+
+# The longest fault time (s): bus times are int64 nanoseconds (below 2^63 ns, ~292 years), so a
+# delay or a start beyond this could not be scheduled (and nan or inf not at all)
+MAX_FAULT_TIME_S = 1e9
+
+
+def _fault_time(v) -> bool:
+    """Whether ``v`` is a fault time in seconds: a finite number in [0, MAX_FAULT_TIME_S]."""
+    return isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= MAX_FAULT_TIME_S
 
 
 @dataclass
@@ -33,8 +43,10 @@ class Babble:
             raise ValueError(f"babble data {self.data!r} is not hex") from exc
         if len(payload) > 8:
             raise ValueError("babble data longer than 8 bytes")
-        if self.period < 0 or self.start < 0:
-            raise ValueError("babble period and start must be >= 0")
+        for name in ("period", "start"):
+            v = getattr(self, name)
+            if not _fault_time(v):
+                raise ValueError(f"babble {name} {v!r}: seconds in [0, {MAX_FAULT_TIME_S:g}]")
 
 
 @dataclass
@@ -69,8 +81,8 @@ class Faults:
                 raise ValueError(f"fault {name}={p!r}: a probability in [0, 1]")
         for name in ("latency", "jitter"):
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or v < 0:
-                raise ValueError(f"fault {name}={v!r}: seconds >= 0")
+            if not _fault_time(v):
+                raise ValueError(f"fault {name}={v!r}: seconds in [0, {MAX_FAULT_TIME_S:g}]")
         if self.ids is not None:
             self.ids = [int(i) for i in self.ids]
         self.bus_off = [str(n) for n in self.bus_off]

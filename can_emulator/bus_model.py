@@ -445,8 +445,12 @@ class BusModel:
     def call_at(self, t_ns: int, fn) -> None:
         """Call ``fn(t_ns)`` when the bus reaches ``t_ns`` (lockstep: virtual time waits for it;
         realtime: when the wall clock gets there). For in-process participants such as the
-        FMU stepper; calls at one instant run in the order they were scheduled."""
-        self._push_event(int(t_ns), "call", fn)
+        FMU stepper; calls at one instant run in the order they were scheduled. ``t_ns`` past
+        the bus's time range (int64 ns) is a ValueError."""
+        t = int(t_ns)
+        if t >= bp.NO_DEADLINE:
+            raise ValueError(f"call_at({t_ns!r}): bus times are integer ns below 2^63 - 1")
+        self._push_event(t, "call", fn)
 
     @cython.locals(m=LocalMember, n=cython.Py_ssize_t, info=FrameInfo)
     def local_send_frame(self, m: LocalMember, ident: int, data: bytes,

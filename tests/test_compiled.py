@@ -124,3 +124,57 @@ def _without_pids(obj):
     if isinstance(obj, list):
         return [_without_pids(v) for v in obj]
     return obj
+
+
+def _in_both_modes(script: str) -> dict[str, str]:
+    """What ``script`` prints run compiled and interpreted (each in a fresh process; it fails
+    unless the mode is the one asked for)."""
+    check = ("from can_emulator import compiled as _c, bus_model as _bm\n"
+             "assert (_bm.__file__.endswith('.so')) == ({mode!r} == 'compiled'), _c.status()\n")
+    out = {}
+    for mode in ("compiled", "interpreted"):
+        env = dict(os.environ)
+        env.pop(compiled.ENV_INTERPRETED, None)
+        if mode == "interpreted":
+            env[compiled.ENV_INTERPRETED] = "1"
+        r = subprocess.run([sys.executable, "-c", check.format(mode=mode) + script],
+                           capture_output=True, text=True, env=env, timeout=120)
+        assert r.returncode == 0, r.stderr[-2000:]
+        out[mode] = r.stdout
+    return out
+
+
+_TRY = '''
+from can_emulator.bus_model import BusConfig, BusModel
+def show(label, fn):
+    try:
+        print(label, repr(fn()))
+    except Exception as exc:
+        print(label, type(exc).__name__, exc)
+'''
+
+
+def test_times_past_the_bus_range_are_refused_in_both_modes():
+    """Bus times are int64 ns: a fault time or a call_at past that range is a ValueError naming
+    it when the bus is set up (compiled it was an OverflowError in the middle of the run,
+    interpreted virtual time ran past NO_DEADLINE)."""
+    out = _in_both_modes(_TRY + '''
+for faults in ({"babble": {"id": 0x7FF, "start": 1e10}}, {"babble": {"id": 1, "period": 1e10}},
+               {"latency": 1e10}, {"jitter": float("nan")}, {"latency": float("inf")}):
+    show(faults, lambda: BusModel(BusConfig("vcan0", clock="lockstep", faults=faults)).vnow)
+model = BusModel(BusConfig("vcan0", clock="lockstep"))
+model.add_local_member("a", lambda *f: None)
+show("call_at", lambda: model.call_at(1 << 64, print))
+model.call_at(10**18, lambda t: print("called at", t))
+model._run_due(10)
+''')
+    assert out["compiled"] == out["interpreted"]
+    lines = out["compiled"].splitlines()
+    assert [line.split(" ValueError ")[1] for line in lines[:6]] == [
+        "babble start 10000000000.0: seconds in [0, 1e+09]",
+        "babble period 10000000000.0: seconds in [0, 1e+09]",
+        "fault latency=10000000000.0: seconds in [0, 1e+09]",
+        "fault jitter=nan: seconds in [0, 1e+09]",
+        "fault latency=inf: seconds in [0, 1e+09]",
+        "call_at(18446744073709551616): bus times are integer ns below 2^63 - 1"]
+    assert lines[6:] == [f"called at {10**18}"]
