@@ -205,7 +205,9 @@ def _id_fields(can_id: int) -> tuple[bool, int, int]:
 
 @cython.cfunc
 @cython.inline
-def _can_frame_bits(packed: bytes) -> cython.int:
+@cython.returns(cython.int)
+@cython.locals(packed=bytes)
+def _can_frame_bits(packed: bytes) -> int:
     """frame_timing.can_frame_bits; compiled, the same C function called directly (a ctypes call
     costs more than the function)."""
     if cython.compiled:
@@ -239,6 +241,7 @@ class Pending:
     ``receivers`` its end-of-frame event serves."""
 
 
+    @cython.locals(info=FrameInfo)
     def __init__(self, info: FrameInfo, owner, queued_ns: int):
         self.info = info
         self.owner = owner
@@ -329,7 +332,7 @@ class LocalMember(Member):
         self.joined = True
         self.on_frame = on_frame
         self.on_notice = on_notice
-        self.recv_own = recv_own
+        self.recv_own = bool(recv_own)   # (compiled, a C truth value: the same either way)
         self.acceptance = Acceptance(filters if filters is not None else [(0, 0)], err_mask)
         if not 1 <= int(tx_queue_len) <= MAX_TX_QUEUE_LEN:
             raise ValueError(f"tx_queue_len {tx_queue_len!r}: 1..{MAX_TX_QUEUE_LEN}")
@@ -459,13 +462,16 @@ class BusModel:
         in-process producer (the nodes: their frames change every time, sensor counters and
         CRCs, replies, so the wire-bytes cache of :meth:`_on_send` would miss): its FrameInfo is
         made from them directly, the exact length by the same compiled code. A frame the bus
-        cannot carry (ID out of range, more than 8 bytes) is refused as :meth:`local_send`
-        refuses it."""
+        cannot carry (ID not an int or out of range, more than 8 bytes) is refused as
+        :meth:`local_send` refuses it; ``data`` may be any bytes-like object (as for
+        :func:`~can_emulator.can_frame.make_frame`)."""
+        if m is None:   # (compiled, ``m`` is typed: an attribute of None would be read as C)
+            raise TypeError("local_send_frame: the member is None, not a LocalMember")
         m.rejected = None
         n = len(data)
         can_id = ident | CAN_EFF_FLAG if extended else ident
-        if n <= 8 and type(data) is bytes and 0 <= ident <= (CAN_EFF_MASK if extended
-                                                             else CAN_SFF_MASK):
+        if (n <= 8 and type(data) is bytes and type(ident) is int
+                and 0 <= ident <= (CAN_EFF_MASK if extended else CAN_SFF_MASK)):
             packed = _CAN_FRAME_PACK(can_id, n, 0, 0, 0, data)
             # (the compiled length of the 16 bytes: one ctypes argument, the cheapest call)
             info = FrameInfo(can_id, n, data, _can_frame_bits(packed), self.bitrate, packed)
@@ -536,6 +542,7 @@ class BusModel:
         while events and events[0][0] <= t and events[0][2] == "eof":
             self._end_of_frame(heapq.heappop(events)[3])
 
+    @cython.locals(m=Member)
     def _on_wait(self, m: Member, flags: int, seen: int, deadline: int) -> None:
         if not self.lockstep:
             self._wake(m, self.now())
@@ -941,6 +948,7 @@ class BusModel:
         m.last_delivery_ns = t
         self._schedule_delivery(m, frame.pack(), t, 0)
 
+    @cython.locals(m=Member)
     def _schedule_delivery(self, m: Member, packed: bytes, t: int, flags: int) -> None:
         if (self.lockstep or m.local) and t > (self.vnow if self.lockstep else self.now()):
             # (realtime socket members get a frame at once and release it at its timestamp;

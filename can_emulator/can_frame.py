@@ -87,7 +87,9 @@ def make_frame(arbitration_id: int, data: bytes = b"", *, is_extended_id: bool =
     if dlc is None:
         dlc = len(data)
     limit = CAN_EFF_MASK if is_extended_id else CAN_SFF_MASK
-    if not isinstance(arbitration_id, int) or not 0 <= arbitration_id <= limit:
+    if not isinstance(arbitration_id, int):
+        raise FrameError(f"arbitration ID {arbitration_id!r} is not an int")
+    if not 0 <= arbitration_id <= limit:
         kind = "extended 29-bit" if is_extended_id else "standard 11-bit"
         raise FrameError(f"arbitration ID {arbitration_id!r} out of range 0..0x{limit:X} "
                          f"for a {kind} frame")

@@ -2,15 +2,17 @@
 
 A module listed in :data:`MODULES` is ordinary Python — the one definition of its code, which runs
 as it is under the interpreter — with Cython's declarations for its per-frame path: its ``.pxd``
-gives its classes a C layout (typed attributes), ``cython.locals`` types the hot methods' locals.
+gives its classes a C layout (typed attributes), ``cython.locals`` types the hot methods' locals;
+annotations are not C types (:data:`DIRECTIVES`), so a call behaves as it does interpreted.
 Built, it is a C extension module doing the same thing with C attribute reads and C integer
 arithmetic there (what it saves: tests/bench/README.md).
 
 - ``make`` builds them (``python -m can_emulator.native build``, which also builds the frame-timing
   library) into ``can_emulator/native/`` (else the user's cache, ``$XDG_CACHE_HOME/m03-native``),
-  each named after the SHA-256 of its sources (the .py, its .pxd, the C it calls directly): a
-  build is used only for the exact sources it was made from, so an edited module never runs
-  stale compiled code.
+  each named after the SHA-256 of its sources (the .py, its .pxd, the C it calls directly, the
+  .pxd files it cimports) and of how they are compiled (Cython's directives, the C flags): a
+  build is used only for the exact sources and options it was made from, so an edited module
+  never runs stale compiled code.
 - On import a module whose build is missing is built on demand (Cython and a C compiler, ~20 s);
   when that cannot be done it runs interpreted, with a warning naming why.
 - ``M03_INTERPRETED=1`` runs them interpreted (debugging; the test that compiled and interpreted
@@ -36,6 +38,13 @@ MODULES = {"bus_model": ("bus_model.pxd", "native/m03_frame.c", "bus_stats.pxd")
            "bus_stats": ("bus_stats.pxd",)}
 ENV_INTERPRETED = "M03_INTERPRETED"
 CFLAGS = ["-O2", "-fPIC", "-shared", "-w"]       # (Cython's generated C warns by design: -w)
+# How Cython compiles them. annotation_typing off: the C types are the .pxd's and the
+# cython.locals' only; an annotation is documentation, as it is interpreted (Cython would
+# otherwise convert a float passed for `x: int` to an int, refuse a bytearray for `x: bytes`,
+# make `x: bool` a C truth value). warn.unreachable off: a module's `if cython.compiled:`
+# branches are that by design.
+DIRECTIVES = {"annotation_typing": False, "warn.unreachable": False}
+LANGUAGE_LEVEL = 3
 
 
 class CompiledBuildError(ImportError):
@@ -50,7 +59,9 @@ def build_name(name: str) -> str:
     """The file name of ``name``'s build for its current sources (and this Python's ABI)."""
     import hashlib
     import importlib.machinery
-    h = hashlib.sha256(source(name).read_bytes())
+    # (how it is built too: a build made with other directives or flags is another build)
+    h = hashlib.sha256(repr((sorted(DIRECTIVES.items()), LANGUAGE_LEVEL, CFLAGS)).encode())
+    h.update(source(name).read_bytes())
     for dep in MODULES[name]:
         h.update((HERE / dep).read_bytes())
     digest = h.hexdigest()[:16]
@@ -90,10 +101,8 @@ def build(name: str, cc: str | None = None) -> Path:
     targets = _candidates(name)
     with tempfile.TemporaryDirectory(prefix="m03-cython-") as tmp:
         try:
-            # (warn.unreachable off: a module's `if cython.compiled:` branches are that by design)
             (ext,) = cythonize(str(source(name)), build_dir=tmp, quiet=True, force=True,
-                               language_level=3,
-                               compiler_directives={"warn.unreachable": False})
+                               language_level=LANGUAGE_LEVEL, compiler_directives=DIRECTIVES)
         except Exception as exc:   # Cython reports its own errors on stderr; name the module
             raise CompiledBuildError(f"Cython could not compile {source(name)} ({exc})") from None
         include = sysconfig.get_paths()["include"]

@@ -154,6 +154,30 @@ def show(label, fn):
 '''
 
 
+def test_arguments_are_taken_as_they_are_interpreted():
+    """Annotations are not C types compiled: a float ID is refused (not cut to an int), a
+    bytearray is data (not a TypeError), a receive-own flag is a bool, in both modes."""
+    out = _in_both_modes(_TRY + '''
+model = BusModel(BusConfig("vcan0", clock="lockstep"))
+a = model.add_local_member("a", lambda *f: None)
+for ident, data in ((16.5, b"\\x01"), (16.0, b"\\x01"), (0x10, bytearray(b"\\x02")),
+                    (True, b"\\x03"), (0x7FF, memoryview(b"\\x04"))):
+    show(f"send {ident!r} {type(data).__name__}",
+         lambda: (model.local_send_frame(a, ident, data), a.rejected))
+print("queued", [(p.info.can_id, p.info.data) for p in a.queue])
+show("recv_own", lambda: model.add_local_member("b", print, recv_own="no").info()[
+    "receive_own_messages"])
+''')
+    assert out["compiled"] == out["interpreted"]
+    lines = out["compiled"].splitlines()
+    assert lines[0] == "send 16.5 bytes (False, 'frame rejected: arbitration ID 16.5 is not an int')"
+    assert lines[1].startswith("send 16.0 bytes (False, 'frame rejected: arbitration ID 16.0 ")
+    assert lines[2:5] == ["send 16 bytearray (True, None)", "send True bytes (True, None)",
+                          "send 2047 memoryview (True, None)"]
+    assert lines[5] == "queued [(16, b'\\x02'), (1, b'\\x03'), (2047, b'\\x04')]"
+    assert lines[6] == "recv_own True"
+
+
 def test_times_past_the_bus_range_are_refused_in_both_modes():
     """Bus times are int64 ns: a fault time or a call_at past that range is a ValueError naming
     it when the bus is set up (compiled it was an OverflowError in the middle of the run,
@@ -178,3 +202,25 @@ model._run_due(10)
         "fault latency=inf: seconds in [0, 1e+09]",
         "call_at(18446744073709551616): bus times are integer ns below 2^63 - 1"]
     assert lines[6:] == [f"called at {10**18}"]
+
+
+def test_a_build_is_named_after_how_it_is_compiled_too(monkeypatch):
+    """Other Cython directives or C flags make another build: one made with the old ones is not
+    served."""
+    names = {compiled.build_name("bus_model")}
+    monkeypatch.setattr(compiled, "DIRECTIVES", {**compiled.DIRECTIVES, "cdivision": True})
+    names.add(compiled.build_name("bus_model"))
+    monkeypatch.setattr(compiled, "CFLAGS", [*compiled.CFLAGS, "-O3"])
+    names.add(compiled.build_name("bus_model"))
+    assert len(names) == 3
+
+
+def test_a_none_member_is_a_type_error_not_a_crash():
+    """local_send_frame's member is typed compiled: None was read and written as one (the
+    process crashed); both modes say what is wrong."""
+    out = _in_both_modes(_TRY + '''
+model = BusModel(BusConfig("vcan0", clock="lockstep"))
+show("none", lambda: model.local_send_frame(None, 1, b""))
+''')
+    assert out["compiled"] == out["interpreted"] == (
+        "none TypeError local_send_frame: the member is None, not a LocalMember\n")
