@@ -12,7 +12,8 @@ arithmetic there (what it saves: tests/bench/README.md).
   each named after the SHA-256 of its sources (the .py, its .pxd, the C it calls directly, the
   .pxd files it cimports) and of how they are compiled (Cython's directives, the C flags): a
   build is used only for the exact sources and options it was made from, so an edited module
-  never runs stale compiled code.
+  never runs stale compiled code. A module whose build cimports another listed module runs
+  compiled only with that one compiled too (else interpreted, with a warning).
 - On import a module whose build is missing is built on demand (Cython and a C compiler, ~20 s);
   when that cannot be done it runs interpreted, with a warning naming why.
 - ``M03_INTERPRETED=1`` runs them interpreted (debugging; the test that compiled and interpreted
@@ -25,6 +26,7 @@ stays cheap (a controller imports only the protocol codecs from it).
 from __future__ import annotations
 
 import importlib.abc
+import importlib.util
 import os
 import sys
 from pathlib import Path
@@ -122,14 +124,22 @@ def build_all() -> list[Path]:
     return [find_build(name) or build(name) for name in MODULES]
 
 
+def _cimports(name: str) -> list[str]:
+    """The listed modules whose C declarations (.pxd) ``name``'s build uses: it runs only with
+    their builds (it checks their extension types' C layout on import)."""
+    return [dep[:-len(".pxd")] for dep in MODULES[name]
+            if dep.endswith(".pxd") and dep[:-len(".pxd")] in MODULES and dep != f"{name}.pxd"]
+
+
+def _origin(mod) -> str:
+    """A loaded module's build path, or "interpreted"."""
+    origin = getattr(mod, "__file__", None) or ""
+    return origin if origin.endswith(".so") else "interpreted"
+
+
 def status() -> dict[str, str]:
     """How each listed module runs in this process: its build's path, or "interpreted"."""
-    out = {}
-    for name in MODULES:
-        mod = sys.modules.get(f"{PACKAGE}.{name}")
-        origin = getattr(mod, "__file__", None) or ""
-        out[name] = origin if origin.endswith(".so") else "interpreted"
-    return out
+    return {name: _origin(sys.modules.get(f"{PACKAGE}.{name}")) for name in MODULES}
 
 
 class _Finder(importlib.abc.MetaPathFinder):
@@ -139,6 +149,13 @@ class _Finder(importlib.abc.MetaPathFinder):
         pkg, _, name = fullname.rpartition(".")
         if pkg != PACKAGE or name not in MODULES or os.environ.get(ENV_INTERPRETED):
             return None
+        import warnings
+        for dep in _cimports(name):
+            if _origin(importlib.import_module(f"{PACKAGE}.{dep}")) == "interpreted":
+                warnings.warn(f"{fullname} runs interpreted (slower, same results): its build "
+                              f"needs {PACKAGE}.{dep} compiled, which runs interpreted",
+                              RuntimeWarning, stacklevel=2)
+                return None
         lib = find_build(name)
         if lib is None:
             print(f"{fullname}: compiling it with Cython for its current source (once, ~20 s; "
@@ -146,11 +163,9 @@ class _Finder(importlib.abc.MetaPathFinder):
             try:
                 lib = build(name)
             except CompiledBuildError as exc:
-                import warnings
                 warnings.warn(f"{fullname} runs interpreted (slower, same results): {exc}",
                               RuntimeWarning, stacklevel=2)
                 return None
-        import importlib.util
         return importlib.util.spec_from_file_location(fullname, lib)
 
 

@@ -215,6 +215,41 @@ def test_a_build_is_named_after_how_it_is_compiled_too(monkeypatch):
     assert len(names) == 3
 
 
+def test_the_bus_model_runs_interpreted_when_the_bus_stats_it_cimports_does(tmp_path):
+    """bus_model's build checks bus_stats' extension types on import: with bus_stats interpreted
+    (its build missing and impossible) bus_model runs interpreted too, with a warning naming
+    why, and the bus works."""
+    script = '''
+import warnings
+from can_emulator import compiled
+real_find = compiled.find_build
+compiled.find_build = lambda name: None if name == "bus_stats" else real_find(name)
+def cannot(name, cc=None):
+    raise compiled.CompiledBuildError("no C compiler (stand-in)")
+compiled.build = cannot
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    from can_emulator.bus_model import BusConfig, BusModel
+print(compiled.status())
+for w in caught:
+    print(w.message)
+model = BusModel(BusConfig("vcan0", clock="lockstep"))
+a = model.add_local_member("a", lambda *f: None)
+print(model.local_send_frame(a, 1, b""))
+'''
+    env = dict(os.environ)
+    env.pop(compiled.ENV_INTERPRETED, None)
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    lines = r.stdout.splitlines()
+    assert lines[0] == "{'bus_model': 'interpreted', 'bus_stats': 'interpreted'}"
+    assert "can_emulator.bus_stats runs interpreted (slower, same results): no C compiler" in lines[1]
+    assert lines[2] == ("can_emulator.bus_model runs interpreted (slower, same results): its "
+                        "build needs can_emulator.bus_stats compiled, which runs interpreted")
+    assert lines[3:] == ["True"]
+
+
 def test_a_none_member_is_a_type_error_not_a_crash():
     """local_send_frame's member is typed compiled: None was read and written as one (the
     process crashed); both modes say what is wrong."""
