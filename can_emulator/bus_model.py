@@ -149,6 +149,7 @@ class FrameInfo:
     ``packed`` (:meth:`of_frame` from a :class:`Frame`). ``frame`` is made when asked for."""
 
 
+    @cython.locals(data=bytes, packed=bytes)   # (their attributes' types: no conversion)
     def __init__(self, can_id: int, length: int, data: bytes, bits: int, bitrate: int,
                  packed: bytes):
         self._frame = None
@@ -455,7 +456,7 @@ class BusModel:
             raise ValueError(f"call_at({t_ns!r}): bus times are integer ns below 2^63 - 1")
         self._push_event(t, "call", fn)
 
-    @cython.locals(m=LocalMember, n=cython.Py_ssize_t, info=FrameInfo)
+    @cython.locals(m=LocalMember, n=cython.Py_ssize_t, info=FrameInfo, extended=cython.bint)
     def local_send_frame(self, m: LocalMember, ident: int, data: bytes,
                          extended: bool = False) -> bool:
         """:meth:`local_send` of a data frame given as its identifier and data bytes, for an
