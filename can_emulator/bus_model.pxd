@@ -63,6 +63,7 @@ cdef class Member:
     cdef public bint never_waited_warned
     cdef public bint local   # an in-process member
     cdef dict __dict__           # (transport subclasses and tests add attributes)
+    cdef object __weakref__      # (weak references to it work, as interpreted)
 
 cdef class LocalMember(Member):
     cdef public object on_frame
@@ -99,3 +100,4 @@ cdef class BusModel:
     cdef public list leave_hooks
     cdef public list join_hooks
     cdef dict __dict__           # (transport subclasses and tests add attributes)
+    cdef object __weakref__      # (weak references to it work, as interpreted)

@@ -259,3 +259,13 @@ show("none", lambda: model.local_send_frame(None, 1, b""))
 ''')
     assert out["compiled"] == out["interpreted"] == (
         "none TypeError local_send_frame: the member is None, not a LocalMember\n")
+
+
+def test_members_and_the_bus_take_weak_references_in_both_modes():
+    out = _in_both_modes(_TRY + '''
+import weakref
+model = BusModel(BusConfig("vcan0", clock="lockstep"))
+a = model.add_local_member("a", lambda *f: None)
+show("weakrefs", lambda: (weakref.ref(model)() is model, weakref.ref(a)() is a))
+''')
+    assert out["compiled"] == out["interpreted"] == "weakrefs (True, True)\n"
