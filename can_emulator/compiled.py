@@ -2,15 +2,18 @@
 
 A module listed in :data:`MODULES` is ordinary Python — the one definition of its code, which runs
 as it is under the interpreter — with Cython's declarations for its per-frame path: its ``.pxd``
-gives its classes a C layout (typed attributes), ``cython.locals`` types the hot methods' locals.
+gives its classes a C layout (typed attributes), ``cython.locals`` types the hot methods' locals;
+annotations are not C types (:data:`DIRECTIVES`), so a call behaves as it does interpreted.
 Built, it is a C extension module doing the same thing with C attribute reads and C integer
 arithmetic there (what it saves: tests/bench/README.md).
 
 - ``make`` builds them (``python -m can_emulator.native build``, which also builds the frame-timing
   library) into ``can_emulator/native/`` (else the user's cache, ``$XDG_CACHE_HOME/m03-native``),
-  each named after the SHA-256 of its sources (the .py, the .pxd files, the C it includes): a
-  build is used only for the exact sources it was made from, so an edited module never runs
-  stale compiled code.
+  each named after the SHA-256 of its sources (the .py, its .pxd, the C it includes, the .pxd
+  files it cimports) and of how they are compiled (Cython's directives, the C flags): a
+  build is used only for the exact sources and options it was made from, so an edited module
+  never runs stale compiled code. A module whose build cimports another listed module runs
+  compiled only with that one compiled too (else interpreted, with a warning).
 - On import a module whose build is missing is built on demand (Cython and a C compiler, ~20 s);
   when that cannot be done it runs interpreted, with a warning naming why.
 - ``M03_INTERPRETED=1`` runs them interpreted (debugging; the test that compiled and interpreted
@@ -23,6 +26,7 @@ stays cheap (a controller imports only the protocol codecs from it).
 from __future__ import annotations
 
 import importlib.abc
+import importlib.util
 import os
 import sys
 from pathlib import Path
@@ -36,6 +40,13 @@ MODULES = {"bus_model": ("bus_model.pxd", "native/m03_frame.c", "bus_stats.pxd")
            "bus_stats": ("bus_stats.pxd",)}
 ENV_INTERPRETED = "M03_INTERPRETED"
 CFLAGS = ["-O2", "-fPIC", "-shared", "-w"]       # (Cython's generated C warns by design: -w)
+# How Cython compiles them. annotation_typing off: the C types are the .pxd's and the
+# cython.locals' only; an annotation is documentation, as it is interpreted (Cython would
+# otherwise convert a float passed for `x: int` to an int, refuse a bytearray for `x: bytes`,
+# make `x: bool` a C truth value). warn.unreachable off: a module's `if cython.compiled:`
+# branches are that by design.
+DIRECTIVES = {"annotation_typing": False, "warn.unreachable": False}
+LANGUAGE_LEVEL = 3
 
 
 class CompiledBuildError(ImportError):
@@ -50,7 +61,9 @@ def build_name(name: str) -> str:
     """The file name of ``name``'s build for its current sources (and this Python's ABI)."""
     import hashlib
     import importlib.machinery
-    h = hashlib.sha256(source(name).read_bytes())
+    # (how it is built too: a build made with other directives or flags is another build)
+    h = hashlib.sha256(repr((sorted(DIRECTIVES.items()), LANGUAGE_LEVEL, CFLAGS)).encode())
+    h.update(source(name).read_bytes())
     for dep in MODULES[name]:
         h.update((HERE / dep).read_bytes())
     digest = h.hexdigest()[:16]
@@ -90,10 +103,8 @@ def build(name: str, cc: str | None = None) -> Path:
     targets = _candidates(name)
     with tempfile.TemporaryDirectory(prefix="m03-cython-") as tmp:
         try:
-            # (warn.unreachable off: a module's `if cython.compiled:` branches are that by design)
             (ext,) = cythonize(str(source(name)), build_dir=tmp, quiet=True, force=True,
-                               language_level=3,
-                               compiler_directives={"warn.unreachable": False})
+                               language_level=LANGUAGE_LEVEL, compiler_directives=DIRECTIVES)
         except Exception as exc:   # Cython reports its own errors on stderr; name the module
             raise CompiledBuildError(f"Cython could not compile {source(name)} ({exc})") from None
         include = sysconfig.get_paths()["include"]
@@ -113,14 +124,22 @@ def build_all() -> list[Path]:
     return [find_build(name) or build(name) for name in MODULES]
 
 
+def _cimports(name: str) -> list[str]:
+    """The listed modules whose C declarations (.pxd) ``name``'s build uses: it runs only with
+    their builds (it checks their extension types' C layout on import)."""
+    return [dep[:-len(".pxd")] for dep in MODULES[name]
+            if dep.endswith(".pxd") and dep[:-len(".pxd")] in MODULES and dep != f"{name}.pxd"]
+
+
+def _origin(mod) -> str:
+    """A loaded module's build path, or "interpreted"."""
+    origin = getattr(mod, "__file__", None) or ""
+    return origin if origin.endswith(".so") else "interpreted"
+
+
 def status() -> dict[str, str]:
     """How each listed module runs in this process: its build's path, or "interpreted"."""
-    out = {}
-    for name in MODULES:
-        mod = sys.modules.get(f"{PACKAGE}.{name}")
-        origin = getattr(mod, "__file__", None) or ""
-        out[name] = origin if origin.endswith(".so") else "interpreted"
-    return out
+    return {name: _origin(sys.modules.get(f"{PACKAGE}.{name}")) for name in MODULES}
 
 
 class _Finder(importlib.abc.MetaPathFinder):
@@ -130,6 +149,13 @@ class _Finder(importlib.abc.MetaPathFinder):
         pkg, _, name = fullname.rpartition(".")
         if pkg != PACKAGE or name not in MODULES or os.environ.get(ENV_INTERPRETED):
             return None
+        import warnings
+        for dep in _cimports(name):
+            if _origin(importlib.import_module(f"{PACKAGE}.{dep}")) == "interpreted":
+                warnings.warn(f"{fullname} runs interpreted (slower, same results): its build "
+                              f"needs {PACKAGE}.{dep} compiled, which runs interpreted",
+                              RuntimeWarning, stacklevel=2)
+                return None
         lib = find_build(name)
         if lib is None:
             print(f"{fullname}: compiling it with Cython for its current source (once, ~20 s; "
@@ -137,11 +163,9 @@ class _Finder(importlib.abc.MetaPathFinder):
             try:
                 lib = build(name)
             except CompiledBuildError as exc:
-                import warnings
                 warnings.warn(f"{fullname} runs interpreted (slower, same results): {exc}",
                               RuntimeWarning, stacklevel=2)
                 return None
-        import importlib.util
         return importlib.util.spec_from_file_location(fullname, lib)
 
 

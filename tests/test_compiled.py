@@ -124,3 +124,148 @@ def _without_pids(obj):
     if isinstance(obj, list):
         return [_without_pids(v) for v in obj]
     return obj
+
+
+def _in_both_modes(script: str) -> dict[str, str]:
+    """What ``script`` prints run compiled and interpreted (each in a fresh process; it fails
+    unless the mode is the one asked for)."""
+    check = ("from can_emulator import compiled as _c, bus_model as _bm\n"
+             "assert (_bm.__file__.endswith('.so')) == ({mode!r} == 'compiled'), _c.status()\n")
+    out = {}
+    for mode in ("compiled", "interpreted"):
+        env = dict(os.environ)
+        env.pop(compiled.ENV_INTERPRETED, None)
+        if mode == "interpreted":
+            env[compiled.ENV_INTERPRETED] = "1"
+        r = subprocess.run([sys.executable, "-c", check.format(mode=mode) + script],
+                           capture_output=True, text=True, env=env, timeout=120)
+        assert r.returncode == 0, r.stderr[-2000:]
+        out[mode] = r.stdout
+    return out
+
+
+_TRY = '''
+from can_emulator.bus_model import BusConfig, BusModel
+def show(label, fn):
+    try:
+        print(label, repr(fn()))
+    except Exception as exc:
+        print(label, type(exc).__name__, exc)
+'''
+
+
+def test_arguments_are_taken_as_they_are_interpreted():
+    """Annotations are not C types compiled: a float ID is refused (not cut to an int), a
+    bytearray is data (not a TypeError), a receive-own flag is a bool, in both modes."""
+    out = _in_both_modes(_TRY + '''
+model = BusModel(BusConfig("vcan0", clock="lockstep"))
+a = model.add_local_member("a", lambda *f: None)
+for ident, data in ((16.5, b"\\x01"), (16.0, b"\\x01"), (0x10, bytearray(b"\\x02")),
+                    (True, b"\\x03"), (0x7FF, memoryview(b"\\x04"))):
+    show(f"send {ident!r} {type(data).__name__}",
+         lambda: (model.local_send_frame(a, ident, data), a.rejected))
+print("queued", [(p.info.can_id, p.info.data) for p in a.queue])
+show("recv_own", lambda: model.add_local_member("b", print, recv_own="no").info()[
+    "receive_own_messages"])
+''')
+    assert out["compiled"] == out["interpreted"]
+    lines = out["compiled"].splitlines()
+    assert lines[0] == "send 16.5 bytes (False, 'frame rejected: arbitration ID 16.5 is not an int')"
+    assert lines[1].startswith("send 16.0 bytes (False, 'frame rejected: arbitration ID 16.0 ")
+    assert lines[2:5] == ["send 16 bytearray (True, None)", "send True bytes (True, None)",
+                          "send 2047 memoryview (True, None)"]
+    assert lines[5] == "queued [(16, b'\\x02'), (1, b'\\x03'), (2047, b'\\x04')]"
+    assert lines[6] == "recv_own True"
+
+
+def test_times_past_the_bus_range_are_refused_in_both_modes():
+    """Bus times are int64 ns: a fault time or a call_at past that range is a ValueError naming
+    it when the bus is set up (compiled it was an OverflowError in the middle of the run,
+    interpreted virtual time ran past NO_DEADLINE)."""
+    out = _in_both_modes(_TRY + '''
+for faults in ({"babble": {"id": 0x7FF, "start": 1e10}}, {"babble": {"id": 1, "period": 1e10}},
+               {"latency": 1e10}, {"jitter": float("nan")}, {"latency": float("inf")}):
+    show(faults, lambda: BusModel(BusConfig("vcan0", clock="lockstep", faults=faults)).vnow)
+model = BusModel(BusConfig("vcan0", clock="lockstep"))
+model.add_local_member("a", lambda *f: None)
+show("call_at", lambda: model.call_at(1 << 64, print))
+model.call_at(10**18, lambda t: print("called at", t))
+model._run_due(10)
+''')
+    assert out["compiled"] == out["interpreted"]
+    lines = out["compiled"].splitlines()
+    assert [line.split(" ValueError ")[1] for line in lines[:6]] == [
+        "babble start 10000000000.0: seconds in [0, 1e+09]",
+        "babble period 10000000000.0: seconds in [0, 1e+09]",
+        "fault latency=10000000000.0: seconds in [0, 1e+09]",
+        "fault jitter=nan: seconds in [0, 1e+09]",
+        "fault latency=inf: seconds in [0, 1e+09]",
+        "call_at(18446744073709551616): bus times are integer ns below 2^63 - 1"]
+    assert lines[6:] == [f"called at {10**18}"]
+
+
+def test_a_build_is_named_after_how_it_is_compiled_too(monkeypatch):
+    """Other Cython directives or C flags make another build: one made with the old ones is not
+    served."""
+    names = {compiled.build_name("bus_model")}
+    monkeypatch.setattr(compiled, "DIRECTIVES", {**compiled.DIRECTIVES, "cdivision": True})
+    names.add(compiled.build_name("bus_model"))
+    monkeypatch.setattr(compiled, "CFLAGS", [*compiled.CFLAGS, "-O3"])
+    names.add(compiled.build_name("bus_model"))
+    assert len(names) == 3
+
+
+def test_the_bus_model_runs_interpreted_when_the_bus_stats_it_cimports_does(tmp_path):
+    """bus_model's build checks bus_stats' extension types on import: with bus_stats interpreted
+    (its build missing and impossible) bus_model runs interpreted too, with a warning naming
+    why, and the bus works."""
+    script = '''
+import warnings
+from can_emulator import compiled
+real_find = compiled.find_build
+compiled.find_build = lambda name: None if name == "bus_stats" else real_find(name)
+def cannot(name, cc=None):
+    raise compiled.CompiledBuildError("no C compiler (stand-in)")
+compiled.build = cannot
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    from can_emulator.bus_model import BusConfig, BusModel
+print(compiled.status())
+for w in caught:
+    print(w.message)
+model = BusModel(BusConfig("vcan0", clock="lockstep"))
+a = model.add_local_member("a", lambda *f: None)
+print(model.local_send_frame(a, 1, b""))
+'''
+    env = dict(os.environ)
+    env.pop(compiled.ENV_INTERPRETED, None)
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    lines = r.stdout.splitlines()
+    assert lines[0] == "{'bus_model': 'interpreted', 'bus_stats': 'interpreted'}"
+    assert "can_emulator.bus_stats runs interpreted (slower, same results): no C compiler" in lines[1]
+    assert lines[2] == ("can_emulator.bus_model runs interpreted (slower, same results): its "
+                        "build needs can_emulator.bus_stats compiled, which runs interpreted")
+    assert lines[3:] == ["True"]
+
+
+def test_a_none_member_is_a_type_error_not_a_crash():
+    """local_send_frame's member is typed compiled: None was read and written as one (the
+    process crashed); both modes say what is wrong."""
+    out = _in_both_modes(_TRY + '''
+model = BusModel(BusConfig("vcan0", clock="lockstep"))
+show("none", lambda: model.local_send_frame(None, 1, b""))
+''')
+    assert out["compiled"] == out["interpreted"] == (
+        "none TypeError local_send_frame: the member is None, not a LocalMember\n")
+
+
+def test_members_and_the_bus_take_weak_references_in_both_modes():
+    out = _in_both_modes(_TRY + '''
+import weakref
+model = BusModel(BusConfig("vcan0", clock="lockstep"))
+a = model.add_local_member("a", lambda *f: None)
+show("weakrefs", lambda: (weakref.ref(model)() is model, weakref.ref(a)() is a))
+''')
+    assert out["compiled"] == out["interpreted"] == "weakrefs (True, True)\n"
