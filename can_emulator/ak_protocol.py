@@ -1,6 +1,7 @@
 """The AK-series (CubeMars / T-Motor) CAN protocol: the one codec both sides of the bus use.
 
-Pure Python, standard library only (no numpy, no emulator), so a controller can import it cheaply.
+Pure Python, standard library only (no numpy, no emulator), so a controller can import it cheaply;
+where it is built, the same code runs compiled by Cython (:mod:`can_emulator.compiled`).
 Every fact below is from ``docs/ak_series_can.md`` in the steering repository, which names its
 sources: MAN = CubeMars AK Series Actuator Driver Manual V1.0.8, TCC = TMotorCANControl 1.2.6,
 BK = Ben Katz's motorcontrol firmware, DFKI = mini-cheetah-tmotor-python-can.

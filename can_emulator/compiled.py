@@ -37,7 +37,8 @@ NATIVE_DIR = HERE / "native"
 # the compiled modules, by their name in the package, each with what its build is made from
 # besides its .py: its .pxd, the .pxd files it cimports, the C source it includes
 MODULES = {"bus_model": ("bus_model.pxd", "native/m03_frame.c", "bus_stats.pxd"),
-           "bus_stats": ("bus_stats.pxd",)}
+           "bus_stats": ("bus_stats.pxd",),
+           "ak_protocol": (), "sensor_protocol": ()}   # (the codecs: no .pxd, compiled as written)
 ENV_INTERPRETED = "M03_INTERPRETED"
 CFLAGS = ["-O2", "-fPIC", "-shared", "-w"]       # (Cython's generated C warns by design: -w)
 # How Cython compiles them. annotation_typing off: the C types are the .pxd's and the
@@ -121,7 +122,10 @@ def build(name: str, cc: str | None = None) -> Path:
 
 
 def build_all() -> list[Path]:
-    return [find_build(name) or build(name) for name in MODULES]
+    """Every listed module's build (made where missing, on all CPUs: each is a C compile)."""
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+        return list(pool.map(lambda name: find_build(name) or build(name), MODULES))
 
 
 def _cimports(name: str) -> list[str]:
@@ -138,8 +142,9 @@ def _origin(mod) -> str:
 
 
 def status() -> dict[str, str]:
-    """How each listed module runs in this process: its build's path, or "interpreted"."""
-    return {name: _origin(sys.modules.get(f"{PACKAGE}.{name}")) for name in MODULES}
+    """How each listed module this process imported runs: its build's path, or "interpreted"."""
+    return {name: _origin(sys.modules[f"{PACKAGE}.{name}"]) for name in MODULES
+            if f"{PACKAGE}.{name}" in sys.modules}
 
 
 class _Finder(importlib.abc.MetaPathFinder):

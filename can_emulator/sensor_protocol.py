@@ -1,7 +1,8 @@
 """Frames of M03's sensor nodes: absolute joint encoders (knee, ankle, per leg) and a torso IMU.
 
 The frames are ours (no standard exists for them); they are described in ``m03.dbc`` and packed
-and unpacked here with the standard library only, so a controller can import this module.
+and unpacked here with the standard library only, so a controller can import this module (where
+it is built, the same code runs compiled by Cython: :mod:`can_emulator.compiled`).
 The nodes that send them are in :mod:`can_emulator.sensor_nodes`.
 All sensor frames are standard 11-bit IDs, little-endian (Intel) integers, with a rolling
 8-bit counter and a CRC-8/SAE-J1850 (poly 0x1D, init 0xFF, xor-out 0xFF, check("123456789") =
@@ -105,8 +106,8 @@ def pack_encoder(can_id: int, angle: float, counter: int) -> bytes:
 
 
 def _pack_pair(can_id: int, a: float, b: float, scale_a: float, scale_b: float, counter: int) -> bytes:
-    a, b = _i16(a, scale_a), _i16(b, scale_b)          # struct "<hhB" and the CRC, by hand
-    body = (a & 0xFF, (a >> 8) & 0xFF, b & 0xFF, (b >> 8) & 0xFF, counter & 0xFF)
+    ia, ib = _i16(a, scale_a), _i16(b, scale_b)        # struct "<hhB" and the CRC, by hand
+    body = (ia & 0xFF, (ia >> 8) & 0xFF, ib & 0xFF, (ib >> 8) & 0xFF, counter & 0xFF)
     t = _CRC8_TABLE
     c = _ID_CRC.get(can_id)
     if c is None:

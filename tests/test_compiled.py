@@ -41,6 +41,25 @@ def test_the_per_frame_classes_are_extension_types():
     assert (stats.frames, stats.busy_ns, stats.per_id[(False, 0x123)].latency.n) == (1, 47_000, 1)
 
 
+def test_the_compiled_codecs_take_what_the_interpreted_ones_take():
+    """The codecs, compiled as written (annotations type nothing): a bytearray (python-can's
+    Message.data), numpy numbers and an IntEnum are taken as Python takes them."""
+    import numpy as np
+    from can_emulator import ak_protocol as ak
+    from can_emulator import sensor_protocol as sp
+    assert all(compiled.status()[n].endswith(".so") for n in ("ak_protocol", "sensor_protocol"))
+    cmd = ak.pack_mit_command(1.0, 0.5, 10.0, 1.0, 0.2)
+    assert vars(ak.unpack_mit_command(bytearray(cmd))) == vars(ak.unpack_mit_command(cmd))
+    reply = ak.pack_mit_reply(np.int64(3), np.float64(0.1), 0.2, 0.3, temperature=np.int64(30),
+                              error=ak.MitError.OVER_CURRENT)
+    assert reply == ak.pack_mit_reply(3, 0.1, 0.2, 0.3, temperature=30, error=int(
+        ak.MitError.OVER_CURRENT))
+    knee = sp.ENCODER_IDS["knee_l"]
+    frame = sp.pack_encoder(knee, 0.3, 7)
+    assert sp.pack_encoder(np.int64(knee), np.float32(0.3).item(), np.int64(7)) == frame
+    assert sp.unpack_sensor(knee, bytearray(frame)) == sp.unpack_sensor(knee, frame)
+
+
 def test_a_build_serves_only_the_sources_it_was_made_from(tmp_path, monkeypatch):
     built = compiled.find_build("bus_model")
     assert built is not None and built.name == compiled.build_name("bus_model")

@@ -139,13 +139,12 @@ def test_squat_on_six_motors_tracks_within_the_computed_bound(tmp_path):
     for mod in m["at_exit"]:
         assert not mod.startswith(forbidden), mod
     emu_before = {x for x in m["before_bus"] if x.startswith("can_emulator")}
-    assert emu_before == {"can_emulator", "can_emulator.compiled", "can_emulator.ak_protocol",
-                          "can_emulator.sensor_protocol"}   # (compiled: the package's import
-    #                                                          finder; it loads none of the modules)
+    assert emu_before == {"can_emulator", "can_emulator.compiled", "can_emulator.c_library",
+                          "can_emulator.ak_protocol", "can_emulator.sensor_protocol"}
+    # (compiled, c_library: the package's import finder and where it finds the codecs' builds)
     emu_after = {x for x in m["at_exit"] if x.startswith("can_emulator")}
     assert emu_after - emu_before == {"can_emulator.interface", "can_emulator.bus_protocol",
-                                      "can_emulator.can_frame", "can_emulator.bus_stats",
-                                      "can_emulator.c_library"}   # (where bus_stats' build is)
+                                      "can_emulator.can_frame", "can_emulator.bus_stats"}
 
 
 def test_two_lockstep_runs_give_byte_identical_logs(tmp_path):
@@ -346,7 +345,7 @@ def test_python_can_virtual_bus_on_the_wall_clock(tmp_path, capsys):
 def test_on_a_foreign_interface_no_emulator_module_but_the_codecs_is_loaded(tmp_path):
     """With python-can's virtual interface nobody answers (exit 3), but the process's modules
     show what the controller itself imports: of can_emulator only the two codecs (and the
-    package's import finder)."""
+    package's import finder with its library helper)."""
     import subprocess
     import sys
     mods = tmp_path / "mods.json"
@@ -356,8 +355,8 @@ def test_on_a_foreign_interface_no_emulator_module_but_the_codecs_is_loaded(tmp_
     assert res.returncode == 3 and "joint (CAN ID 1)" in res.stderr
     loaded = json.loads(mods.read_text())["at_exit"]
     assert {m for m in loaded if m.startswith("can_emulator")} == {
-        "can_emulator", "can_emulator.compiled", "can_emulator.ak_protocol",
-        "can_emulator.sensor_protocol"}
+        "can_emulator", "can_emulator.compiled", "can_emulator.c_library",
+        "can_emulator.ak_protocol", "can_emulator.sensor_protocol"}
     assert not [m for m in loaded if m.startswith(("fmpy", "m03_plant", "casadi", "numpy"))]
 
 
