@@ -12,7 +12,8 @@ arithmetic there (what it saves: tests/bench/README.md).
   each named after the SHA-256 of its sources (the .py, its .pxd, the C it includes, the .pxd
   files it cimports) and of how they are compiled (Cython's directives, the C flags): a
   build is used only for the exact sources and options it was made from, so an edited module
-  never runs stale compiled code. A module whose build cimports another listed module runs
+  never runs stale compiled code (the newest few builds of other sources stay, for a checkout
+  that switches branches). A module whose build cimports another listed module runs
   compiled only with that one compiled too (else interpreted, with a warning).
 - On import a module whose build is missing is built on demand (Cython and a C compiler, ~20 s);
   when that cannot be done it runs interpreted, with a warning naming why.
@@ -40,6 +41,7 @@ MODULES = {"bus_model": ("bus_model.pxd", "native/m03_frame.c", "bus_stats.pxd")
            "bus_stats": ("bus_stats.pxd",),
            "ak_protocol": (), "sensor_protocol": ()}   # (the codecs: no .pxd, compiled as written)
 ENV_INTERPRETED = "M03_INTERPRETED"
+KEEP_BUILDS = 4                                  # per module, in the checkout's native/
 CFLAGS = ["-O2", "-fPIC", "-shared", "-w"]       # (Cython's generated C warns by design: -w)
 # How Cython compiles them. annotation_typing off: the C types are the .pxd's and the
 # cython.locals' only; an annotation is documentation, as it is interpreted (Cython would
@@ -112,13 +114,26 @@ def build(name: str, cc: str | None = None) -> Path:
         lib = c_library.compile_library(cc, Path(ext.sources[0]), targets, [],
                                         CompiledBuildError,
                                         cflags=[*CFLAGS, f"-I{include}", f"-I{HERE}"])
-    if lib.parent == NATIVE_DIR:
-        # the builds of this module's earlier sources go (only from the checkout's own folder:
-        # the user's cache may be shared by installs of other versions)
-        for old in lib.parent.glob(f"{name}.*{importlib.machinery.EXTENSION_SUFFIXES[0]}"):
-            if old != lib:
-                old.unlink(missing_ok=True)
+    if lib.parent == NATIVE_DIR:   # (not the user's cache: installs of others may share it)
+        prune(NATIVE_DIR, name, keep=lib)
     return lib
+
+
+def prune(folder: Path, name: str, keep: Path) -> None:
+    """Remove ``name``'s builds in ``folder`` but ``keep`` and the KEEP_BUILDS newest (a checkout
+    that goes back and forth between branches does not rebuild at every switch)."""
+    import importlib.machinery
+
+    def age(path: Path) -> float:
+        try:
+            return path.stat().st_mtime
+        except OSError:          # (removed meanwhile by another build)
+            return 0.0
+    builds = sorted(folder.glob(f"{name}.*{importlib.machinery.EXTENSION_SUFFIXES[0]}"),
+                    key=age, reverse=True)
+    for old in builds[KEEP_BUILDS:]:
+        if old != keep:
+            old.unlink(missing_ok=True)
 
 
 def build_all() -> list[Path]:

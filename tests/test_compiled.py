@@ -288,3 +288,22 @@ a = model.add_local_member("a", lambda *f: None)
 show("weakrefs", lambda: (weakref.ref(model)() is model, weakref.ref(a)() is a))
 ''')
     assert out["compiled"] == out["interpreted"] == "weakrefs (True, True)\n"
+
+
+def test_a_new_build_keeps_the_newest_builds_of_other_sources(tmp_path):
+    """A checkout switching between branches keeps their builds (KEEP_BUILDS per module, the
+    newest); older ones and nothing of another module go."""
+    import importlib.machinery
+    suffix = importlib.machinery.EXTENSION_SUFFIXES[0]
+    paths = []
+    for i in range(compiled.KEEP_BUILDS + 3):
+        p = tmp_path / f"bus_model.{i:016x}{suffix}"
+        p.write_bytes(b"")
+        os.utime(p, (1000 + i, 1000 + i))
+        paths.append(p)
+    other = tmp_path / f"bus_stats.{0:016x}{suffix}"
+    other.write_bytes(b"")
+    compiled.prune(tmp_path, "bus_model", keep=paths[0])      # the oldest is the new one here
+    left = sorted(p.name for p in tmp_path.iterdir())
+    newest = [p.name for p in paths[-compiled.KEEP_BUILDS:]]
+    assert left == sorted([paths[0].name, *newest, other.name])
