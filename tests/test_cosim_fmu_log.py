@@ -11,17 +11,16 @@ from __future__ import annotations
 
 import json
 import re
-import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import pytest
 
 from can_emulator.cosim import CoSimulation, RunOptions
 from can_emulator.wiring import WIRINGS_DIR, load_wiring
+from process_helpers import sigkill_when
 
 M03 = str(Path(sys.executable).parent / "m03")
 HEADER = "time\tstatus\tcategory\tmessage\n"      # fmu.log's first line (COSIM.md)
@@ -199,20 +198,8 @@ def test_a_sigkilled_master_leaves_fmu_log_and_recover_keeps_it(talkers, tmp_pat
     proc = subprocess.Popen([M03, "cosim", "--wiring", str(wiring), "--duration", "600",
                              "--no-progress", "--no-figures", "--out", str(out)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        for _ in range(1800):                  # (3 min at a heavy load)
-            if (out / "fmu.log").exists() and (out / "fmu.log").stat().st_size > 2000:
-                break
-            assert proc.poll() is None
-            time.sleep(0.1)
-        else:
-            pytest.fail("the run logged nothing")
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    sigkill_when(proc, lambda: (out / "fmu.log").exists() and (out / "fmu.log").stat().st_size
+                 > 2000, "the run logged nothing", tries=1800)   # (3 min at a heavy load)
     assert not (out / "summary.json").exists()
     text = (out / "fmu.log").read_text(encoding="utf-8")
     lines = _log_lines(out)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -22,6 +21,7 @@ import numpy as np
 import pytest
 
 from can_emulator.cosim import load_signals
+from process_helpers import sigkill_when
 
 ROOT = Path(__file__).resolve().parents[1]
 WIRING = ROOT / "can_emulator" / "wirings" / "joint_bench.toml"
@@ -33,32 +33,11 @@ def _cosim(fmu: Path, out: Path, duration: float, *options: str) -> list[str]:
             f"{duration:g}", "--out", str(out), "--no-progress", "--no-figures", *options]
 
 
-def _sigkill_when(proc: subprocess.Popen, ready, what: str, tries: int, after: float = 0.0):
-    """SIGKILL the master ``after`` s once ``ready()`` (polled every 0.1 s, ``tries`` times; then
-    the test fails saying ``what``); it must die of that signal."""
-    try:
-        for _ in range(tries):
-            if ready():
-                break
-            assert proc.poll() is None, proc.communicate()
-            time.sleep(0.1)
-        else:
-            pytest.fail(what)
-        time.sleep(after)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == -signal.SIGKILL
-
-
 def _killed_run(fmu: Path, out: Path) -> None:
     """A 600 s run SIGKILLed once both raw files hold something."""
     proc = subprocess.Popen(_cosim(fmu, out, 600), cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
-    _sigkill_when(proc, lambda: all((out / f).exists() and (out / f).stat().st_size > 0
+    sigkill_when(proc, lambda: all((out / f).exists() and (out / f).stat().st_size > 0
                                     for f in ("signals.f64", "can.frames")),
                   "the run never flushed its raw files", tries=1800)   # 3 min at a heavy load
     assert not (out / "summary.json").exists() and not (out / "can.log").exists()
@@ -145,7 +124,7 @@ def test_a_master_sigkilled_seconds_into_a_run_of_few_frames_leaves_its_frames(f
             n_columns = len(json.loads((out / "signals.columns.json").read_text()))
             last.append(_last_row_time(out / "signals.f64", n_columns))
         return bool(last) and last[-1] is not None and last[-1] > 0.2
-    _sigkill_when(proc, plant_ran, "the plant never ran (no signals row after t = 0.2 s on disk)",
+    sigkill_when(proc, plant_ran, "the plant never ran (no signals row after t = 0.2 s on disk)",
                   tries=1200, after=1.5)                                 # 2 min at a heavy load
     seen = last[-1]
     time.sleep(0.5)     # the orphaned controller sees the bus gone and exits
