@@ -794,7 +794,7 @@ class BusModel:
         return True
 
     @cython.locals(p=Pending, sof=cython.longlong, info=FrameInfo, eof=cython.longlong,
-                   t=cython.longlong, m=Member, om=Member, lockstep=cython.bint,
+                   t=cython.longlong, m=Member, lockstep=cython.bint,
                    hit=cython.bint, lost=cython.bint, br=cython.longlong)
     def _transmit(self, p: Pending, sof: int) -> None:
         info, owner = p.info, p.owner
@@ -918,7 +918,7 @@ class BusModel:
                 self._hand_frame(m, packed, eof, flags)
         self._complete(p, p.sof, eof)
 
-    @cython.locals(p=Pending, sof=cython.longlong, eof=cython.longlong, om=Member, m=Member)
+    @cython.locals(p=Pending, sof=cython.longlong, eof=cython.longlong, m=Member)
     def _complete(self, p: Pending, sof: int, eof: int) -> None:
         owner = p.owner
         owner.tx_done += 1
