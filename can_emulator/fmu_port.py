@@ -51,6 +51,59 @@ _FMI2_VARIABLE_REF = re.compile(r"##|#([ribs])(\d+)#")
 _FMI2_REF_TYPE = {"Real": "r", "Integer": "i", "Enumeration": "i", "Boolean": "b", "String": "s"}
 
 
+class _Fmi2Logging:
+    """The FMI 2 logger callback of every FmuPort in this process, one for all, alive as long as
+    the process: each port's callbacks carry its own ``componentEnvironment``, by which a message
+    reaches its port.
+
+    Why one: FMI 2's logger is variadic (printf), which ctypes cannot receive, so messages go
+    through fmpy's native proxy (``fmpy.logging.addLoggerProxy``), and that proxy keeps ONE
+    target for the whole process (its last registration). A callback per port would get every
+    FMI 2 FMU's messages once registered last, and leave the proxy pointing at freed memory once
+    its port is gone — the next message of any FMU in the process would crash it. A message with
+    no port's environment (a plain fmpy FMU2Slave's) goes to fmpy's own printer, as it would
+    without us."""
+
+    def __init__(self):
+        from fmpy.fmi2 import fmi2CallbackLoggerTYPE, printLogMessage
+        self._ports: dict[int, object] = {}     # componentEnvironment -> weakref to the port
+        self._next = 1
+        self._fmpy_printer = printLogMessage
+
+        def dispatch(env, instance_name, status, category, message):
+            ref = self._ports.get(env or 0)
+            port = ref() if ref is not None else None
+            if port is None:
+                self._fmpy_printer(env, instance_name, status, category, message)
+            else:
+                port._on_message(status, category, message)
+        self._logger = fmi2CallbackLoggerTYPE(dispatch)
+
+    def callbacks(self, port) -> tuple[object, int]:
+        """A new callbacks structure for ``port`` (it must outlive the FMU instance) and its
+        environment id (for :meth:`forget`)."""
+        import weakref
+
+        from fmpy.fmi2 import (calloc, fmi2CallbackAllocateMemoryTYPE,
+                               fmi2CallbackFreeMemoryTYPE, fmi2CallbackFunctions, free)
+        from fmpy.logging import addLoggerProxy
+        env, self._next = self._next, self._next + 1
+        cb = fmi2CallbackFunctions()
+        cb.logger = self._logger
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        addLoggerProxy(ctypes.byref(cb))    # (the proxy's one target: always this logger)
+        cb.componentEnvironment = env
+        self._ports[env] = weakref.ref(port)
+        return cb, env
+
+    def forget(self, env: int) -> None:
+        self._ports.pop(env, None)
+
+
+_FMI2_LOGGING: _Fmi2Logging | None = None     # made with the first FMI 2 port
+
+
 class FmuLog:
     """What an FMU logged, in bounded memory however long the run: the first ``FIRST`` and the
     last ``LAST`` messages as they were, and a count of every message by its kind — status,
@@ -241,36 +294,19 @@ class FmuPort:
         self.log_file_error: str | None = None   # why log_file stopped being written
         self.debug_logging = log_categories is not None
 
-        def log_message(*args):
-            # fmpy's callbacks pass (componentEnvironment, instanceName, status, category,
-            # message) for FMI 2 and (instanceEnvironment, status, category, message) for FMI 3
-            status, category, text = args[-3:]
-            text, category = ("" if v is None else v.decode(errors="replace")
-                              if isinstance(v, bytes) else str(v) for v in (text, category))
-            if not self.fmi3 and "#" in text:
-                text = self._fmi2_variable_names(text)
-            self.log.add(status, category, text)
-            if self.log_file is not None:
-                try:
-                    self.log_file.write(self.log_line(status, category, text))
-                except (OSError, ValueError) as exc:   # (disk full; a file closed too early)
-                    self.log_file, self.log_file_error = None, f"{type(exc).__name__}: {exc}"
-
         logging_on = log_categories == []     # every category from the start (see above)
+        self._fmi2_env = None
         if self.fmi3:
-            self.slave.instantiate(loggingOn=logging_on, logMessage=log_message)
+            # (fmpy passes (instanceEnvironment, status, category, message))
+            self.slave.instantiate(loggingOn=logging_on,
+                                   logMessage=lambda _env, *msg: self._on_message(*msg))
         else:
-            from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
-                                   fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
-            from fmpy.fmi2 import calloc, free
-            from fmpy.logging import addLoggerProxy
-            cb = fmi2CallbackFunctions()
-            cb.logger = fmi2CallbackLoggerTYPE(log_message)
-            cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-            cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-            addLoggerProxy(ctypes.byref(cb))
-            self._callbacks = cb          # must outlive the instance
-            self.slave.instantiate(loggingOn=logging_on, callbacks=cb)
+            global _FMI2_LOGGING
+            if _FMI2_LOGGING is None:
+                _FMI2_LOGGING = _Fmi2Logging()
+            # (the structure must outlive the instance: kept by the port)
+            self._callbacks, self._fmi2_env = _FMI2_LOGGING.callbacks(self)
+            self.slave.instantiate(loggingOn=logging_on, callbacks=self._callbacks)
         self.step_size = float(step)
         what = "switching its debug logging on"
         try:
@@ -316,6 +352,19 @@ class FmuPort:
         self.n_in = sum(g.n for _idx, g in self.inputs)
         self.n_out = sum(g.n for _idx, g in self.outputs)
         self._native = _Native(self)
+
+    def _on_message(self, status, category, text) -> None:
+        """A message the FMU logged: into the port's bounded log and its log file."""
+        text, category = ("" if v is None else v.decode(errors="replace")
+                          if isinstance(v, bytes) else str(v) for v in (text, category))
+        if not self.fmi3 and "#" in text:
+            text = self._fmi2_variable_names(text)
+        self.log.add(status, category, text)
+        if self.log_file is not None:
+            try:
+                self.log_file.write(self.log_line(status, category, text))
+            except (OSError, ValueError) as exc:   # (disk full; a file closed too early)
+                self.log_file, self.log_file_error = None, f"{type(exc).__name__}: {exc}"
 
     def _fmi2_variable_names(self, text: str) -> str:
         """An FMI 2 message with its variable references (#r12#) written as the variables'
@@ -467,6 +516,8 @@ class FmuPort:
             self.slave.freeInstance()
         except Exception:   # noqa: BLE001
             pass
+        if self._fmi2_env is not None:
+            _FMI2_LOGGING.forget(self._fmi2_env)   # (its messages, if any come, go to fmpy's)
         shutil.rmtree(self._unzip, ignore_errors=True)
 
 

@@ -16,6 +16,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from can_emulator.cosim import CoSimulation, RunOptions
@@ -244,3 +245,45 @@ def test_fmi2_variable_references_in_a_message_are_written_as_names(talkers):
             f"x = x (# 2), #i{vr}#, #r{vr + 99}#"
     finally:
         port.close()
+
+
+def test_fmi2_messages_reach_their_own_port_and_outlive_it(talkers, fmu_files):
+    """fmpy's FMI 2 logger proxy keeps one target per process: two ports alive get each their
+    own messages; a port gone leaves nothing dangling — a plain fmpy FMU2Slave instantiated
+    afterwards still has its message printed by fmpy (it crashed the process: the proxy pointed
+    at the freed callback of a closed port)."""
+    from can_emulator.fmu_port import FmuPort
+    fmu = next(talkers["fmi2"].glob("*.fmu"))
+    a, b = (FmuPort(fmu, [], [], step=1e-3, stop_time=1.0, instance_name=n,
+                    log_categories=["logTalk"]) for n in ("a", "b"))
+    try:
+        a.step_read(1e-3, np.zeros(0))
+        a.step_read(1e-3, np.zeros(0))
+        b.step_read(1e-3, np.zeros(0))
+        talk = lambda port: [text for text in port.log.first if text.startswith("step from")]
+        assert len(talk(a)) == 2 and len(talk(b)) == 1
+    finally:
+        a.close()
+        b.close()
+    script = textwrap.dedent('''
+        import gc, sys
+        from fmpy import extract, read_model_description
+        from fmpy.fmi2 import FMU2Slave
+        from can_emulator.fmu_port import FmuPort
+        FmuPort(sys.argv[1], [], [], step=1e-3, stop_time=1.0).close()
+        gc.collect()
+        junk = [bytearray(64) for _ in range(200000)]     # (reuse the freed memory)
+        md = read_model_description(sys.argv[1])
+        s = FMU2Slave(guid="{00000000-0000-0000-0000-000000000000}",
+                      unzipDirectory=extract(sys.argv[1]),
+                      modelIdentifier=md.coSimulation.modelIdentifier, instanceName="plain")
+        try:
+            s.instantiate()
+        except Exception as exc:
+            print("refused:", exc)
+        ''')
+    r = subprocess.run([sys.executable, "-c", script, str(fmu_files["joint_bench_fmi2"])],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, (r.returncode, r.stderr[-1500:])
+    assert "refused: Failed to instantiate" in r.stdout
+    assert "guid" in r.stdout.lower(), r.stdout      # the FMU's own message, printed by fmpy
