@@ -39,7 +39,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 
-from bench_cosim import WIRING, _plant_only  # noqa: E402
+from bench_cosim import _plant_only, demo_wiring  # noqa: E402
 from bench_ctrl import bench_controller_period  # noqa: E402
 from can_emulator.wiring import load_wiring  # noqa: E402
 
@@ -127,10 +127,10 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     fmu = Path(a.fmu_dir) / "m03_fmi3.fmu"
     print("load average", " ".join(open("/proc/loadavg").read().split()[:3]))
-    steps = round(CONTROL_PERIOD / load_wiring(WIRING).bind(fmu_path=fmu).step)
+    steps = round(CONTROL_PERIOD / load_wiring(demo_wiring()).bind(fmu_path=fmu).step)
     plant = steps / _plant_only(fmu, a.seconds) * 1e6
     ctrl = 1e6 / bench_controller_period(a.seconds, "virtual_leg")
-    n_rx = frames_to_controller(WIRING, fmu)
+    n_rx = frames_to_controller(demo_wiring(), fmu)
     recv = pycan_recv_us()
     rt = round_trip_us(cpu=min(os.sched_getaffinity(0)))
     rt_free = round_trip_us()

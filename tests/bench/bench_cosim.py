@@ -2,7 +2,8 @@
 
 1. The demo co-simulation: the M03 FMU behind six emulated AK80-9s, four joint encoders and the
    IMU (500 Hz) on the lockstep bus, ``python -m m03_ctrl`` (squat, 200 Hz) in its own process,
-   1 ms master step, bit-exact frame timing. Its real-time factor (simulated s per wall s, from
+   1 ms master step, bit-exact frame timing: `make demo`'s run (the Case 3 squat, ``virtual_leg``
+   with the 3 kg payload; :func:`demo_wiring`). Its real-time factor (simulated s per wall s, from
    the controller joining to the end), with the master's and the controller's CPU time; placed
    as `make demo` places it (master and controller on one CPU, ``--cpu auto``), and once more
    where the OS puts them.
@@ -29,9 +30,12 @@ Usage: python tests/bench/bench_cosim.py [--fmu-dir DIR] [--seconds S] [--callgr
 from __future__ import annotations
 
 import argparse
+import atexit
+import functools
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -45,11 +49,31 @@ from can_emulator.cosim import CoSimulation, RunOptions
 from can_emulator.fmu_port import FmuPort
 from can_emulator.wiring import load_wiring
 
-WIRING = Path(__file__).resolve().parents[2] / "can_emulator" / "wirings" / "m03.toml"
+ROOT = Path(__file__).resolve().parents[2]
+DEMO_SPEC = ROOT / "m03_ctrl" / "experiments" / "squat.toml"
+DEMO_RUN = "case3_payload"        # the run `make demo` makes (Makefile: --only case3_payload)
+
+
+@functools.lru_cache(maxsize=None)
+def demo_wiring() -> Path:
+    """The wiring of `make demo`'s run: the experiment spec's base wiring with the run's start
+    values (the 3 kg payload) and controller arguments (virtual_leg, its gains), as
+    m03_ctrl.experiments.run derives it, in a file that lasts as long as this process."""
+    from m03_ctrl.experiments import run as experiments
+    base, runs = experiments.load(DEMO_SPEC)
+    (demo,) = [r for r in runs if r["name"] == DEMO_RUN]
+    text = experiments.derived_wiring(experiments.wiring_path(base["wiring"], DEMO_SPEC),
+                                      {**base.get("start", {}), **demo.get("start", {})},
+                                      {**base.get("args", {}), **demo.get("args", {})})
+    folder = Path(tempfile.mkdtemp(prefix="m03-bench-"))
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    path = folder / f"{DEMO_RUN}.toml"
+    path.write_text(text)
+    return path
 
 
 def _cosim(fmu: Path, out: Path, seconds: float, sample: bool = False, cpu: int | None = None):
-    bound = load_wiring(WIRING).bind(fmu_path=fmu)
+    bound = load_wiring(demo_wiring()).bind(fmu_path=fmu)
     values = dict(channel=bound.bus.get("channel") or "m03", interface="can_emulator",
                   duration=f"{seconds:g}", log=str(out / "controller.csv"), run=str(out), seed="0")
     opts = RunOptions(out=out, duration=seconds, controller=bound.controller_command(**values),
@@ -101,7 +125,7 @@ class _Sampler:
 
 def _plant_only(fmu: Path, seconds: float) -> float:
     """Steps per wall second of the plain fmpy loop over the same FMU and variables."""
-    bound = load_wiring(WIRING).bind(fmu_path=fmu)
+    bound = load_wiring(demo_wiring()).bind(fmu_path=fmu)
     inputs = [(vb.name, vb.vr, vb.type) for mb in bound.motors for vb in mb.command.values()]
     port = FmuPort(fmu, inputs, bound.record_vars, step=1e-3, stop_time=seconds + 1)
     y = np.zeros(len(bound.record_vars))
@@ -131,7 +155,7 @@ def _callgrind_inner(fmu: Path, seconds: float) -> None:
     """(Run under callgrind by :func:`_callgrind`.) The co-simulation, its loop alone counted."""
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "run"
-        bound = load_wiring(WIRING).bind(fmu_path=fmu)
+        bound = load_wiring(demo_wiring()).bind(fmu_path=fmu)
         values = dict(channel=bound.bus.get("channel") or "m03", interface="can_emulator",
                       duration=f"{seconds:g}", log=str(out / "controller.csv"), run=str(out),
                       seed="0")
