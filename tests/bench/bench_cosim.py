@@ -175,7 +175,7 @@ def _callgrind_inner(fmu: Path, seconds: float) -> None:
         sim._loop = counted_loop
         s = sim.run()
         print(json.dumps({"frames": s["frames"], "simulated_time_s": s["simulated_time_s"],
-                          "compiled": {k: Path(v).name for k, v in s["compiled"].items()}}))
+                          "compiled": {k: Path(v).name for k, v in s.get("compiled", {}).items()}}))
 
 
 def _callgrind(fmu: Path, seconds: float) -> tuple[int, dict]:
@@ -266,7 +266,7 @@ def main(argv=None) -> int:
     print(f"where the master's CPU time goes ({sampler.n} CPU-time samples of a "
           f"{s2['simulated_time_s']:g} s run, master CPU {cpu2:.3f} s per simulated second; "
           f"per part CPU ms per simulated second):")
-    built = [name for name, how in s2["compiled"].items() if how != "interpreted"]
+    built = [name for name, how in s2.get("compiled", {}).items() if how != "interpreted"]
     if built:     # (a sample sees Python frames only: compiled code counts where it was called)
         print(f"  (compiled by Cython: {', '.join(built)}; their time counts in the part that "
               f"called them, e.g. the master glue's loop)")
