@@ -101,3 +101,4 @@ cdef class BusModel:
     cdef public list join_hooks
     cdef dict __dict__           # (transport subclasses and tests add attributes)
     cdef object __weakref__      # (weak references to it work, as interpreted)
+    cpdef _hand_frame(self, object m, bytes packed, long long t, int flags)

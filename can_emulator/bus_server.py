@@ -33,6 +33,8 @@ import time
 from collections import deque
 from pathlib import Path
 
+import cython
+
 from . import bus_protocol as bp
 from . import keep_awake
 from .bus_model import (  # noqa: F401  (BusConfig and the constants are re-exported)
@@ -420,7 +422,9 @@ class BusServer(BusModel):
                        control=True)
 
     # -- the model's transport hooks ------------------------------------------------------------------
-    def _hand_frame(self, m: SocketMember, packed: bytes, t: int, flags: int) -> None:
+    @cython.locals(m=SocketMember)
+    def _hand_frame(self, member, packed, t, flags):   # (C types in bus_server.pxd)
+        m = cython.cast(SocketMember, member)            # (the model calls it for these only)
         if m.backlog_frames + len(m.held) >= RX_BACKLOG_LIMIT:
             m.rx_overflow += 1
             self.stats.dropped["rx_overflow"] += 1

@@ -27,6 +27,7 @@ stays cheap (a controller imports only the protocol codecs from it).
 from __future__ import annotations
 
 import importlib.abc
+import importlib.machinery
 import importlib.util
 import os
 import sys
@@ -39,7 +40,8 @@ NATIVE_DIR = HERE / "native"
 # besides its .py: its .pxd, the .pxd files it cimports, the C source it includes
 MODULES = {"bus_model": ("bus_model.pxd", "native/m03_frame.c", "bus_stats.pxd"),
            "bus_stats": ("bus_stats.pxd",),
-           "ak_protocol": (), "sensor_protocol": ()}   # (the codecs: no .pxd, compiled as written)
+           "ak_protocol": (), "sensor_protocol": (),   # (the codecs: no .pxd, compiled as written)
+           "bus_server": ("bus_server.pxd", "bus_model.pxd", "bus_stats.pxd")}
 ENV_INTERPRETED = "M03_INTERPRETED"
 KEEP_BUILDS = 4                                  # per module, in the checkout's native/
 CFLAGS = ["-O2", "-fPIC", "-shared", "-w"]       # (Cython's generated C warns by design: -w)
@@ -186,7 +188,23 @@ class _Finder(importlib.abc.MetaPathFinder):
                 warnings.warn(f"{fullname} runs interpreted (slower, same results): {exc}",
                               RuntimeWarning, stacklevel=2)
                 return None
-        return importlib.util.spec_from_file_location(fullname, lib)
+        return importlib.util.spec_from_file_location(
+            fullname, lib, loader=_BuildLoader(fullname, str(lib), source(name)))
+
+
+class _BuildLoader(importlib.machinery.ExtensionFileLoader):
+    """Loads a build; ``python -m`` of a listed module (which runs its code as ``__main__``, and
+    an extension module has no code to run) gets the code of its source, as it always did."""
+
+    def __init__(self, fullname: str, path: str, py: Path):
+        super().__init__(fullname, path)
+        self._py = py
+
+    def get_code(self, fullname):
+        return compile(self._py.read_bytes(), str(self._py), "exec")
+
+    def get_source(self, fullname):      # (for tools that read a module's source: m03 --help)
+        return self._py.read_text(encoding="utf-8")
 
 
 _FINDER = _Finder()

@@ -24,8 +24,12 @@ def describe(ep) -> str:
     without the ````m03 NAME``:`` prefix; "" when the source or the docstring is missing."""
     try:
         spec = importlib.util.find_spec(ep.module)
-        with open(spec.origin, encoding="utf-8") as fh:
-            tree = ast.parse(fh.read())
+        # (the loader's source: a module may be loaded from a compiled build)
+        text = spec.loader.get_source(ep.module) if hasattr(spec.loader, "get_source") else None
+        if text is None:
+            with open(spec.origin, encoding="utf-8") as fh:
+                text = fh.read()
+        tree = ast.parse(text)
     except (ImportError, AttributeError, TypeError, OSError, SyntaxError, ValueError):
         return ""
     for node in tree.body:

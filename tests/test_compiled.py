@@ -84,6 +84,7 @@ def test_a_build_serves_only_the_sources_it_was_made_from(tmp_path, monkeypatch)
 
 
 def test_without_a_build_the_module_runs_interpreted_and_says_why(monkeypatch):
+    import can_emulator.bus_stats  # noqa: F401  (compiled, as bus_model's build needs it)
     monkeypatch.setattr(compiled, "find_build", lambda name: None)
 
     def cannot(name, cc=None):
@@ -98,7 +99,7 @@ def test_without_a_build_the_module_runs_interpreted_and_says_why(monkeypatch):
     monkeypatch.delenv(compiled.ENV_INTERPRETED)
     spec = compiled._FINDER.find_spec("can_emulator.bus_model")
     assert spec is not None and Path(spec.origin) == compiled.find_build("bus_model")
-    assert compiled._FINDER.find_spec("can_emulator.bus_server") is None   # not listed
+    assert compiled._FINDER.find_spec("can_emulator.cosim") is None   # not listed
 
 
 @pytest.mark.parametrize("faults", [None, "{ loss = 0.03, corrupt = 0.01, jitter = 2e-5 }"],
@@ -307,3 +308,15 @@ def test_a_new_build_keeps_the_newest_builds_of_other_sources(tmp_path):
     left = sorted(p.name for p in tmp_path.iterdir())
     newest = [p.name for p in paths[-compiled.KEEP_BUILDS:]]
     assert left == sorted([paths[0].name, *newest, other.name])
+
+
+def test_python_m_runs_a_compiled_modules_source():
+    """`python -m can_emulator.bus_server` (the bus server's documented command) runs its code
+    as __main__ with the module compiled: runpy gets the source's code from the build's loader
+    (an extension module has none; it failed with 'No code object available')."""
+    assert "bus_server" in compiled.MODULES
+    env = dict(os.environ)
+    env.pop(compiled.ENV_INTERPRETED, None)
+    r = subprocess.run([sys.executable, "-m", "can_emulator.bus_server", "--help"],
+                       capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 0 and r.stdout.startswith("usage: m03 can-bus"), r.stderr[-800:]

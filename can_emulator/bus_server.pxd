@@ -1,0 +1,14 @@
+# The compiled build of bus_server.py (can_emulator/compiled.py): the C layout of its socket
+# member and the per-frame transport hook, a C method of the compiled bus model's class.
+from can_emulator.bus_model cimport BusModel, Member
+
+
+cdef class SocketMember(Member):
+    cdef public object sock, backlog, deferred, held
+    cdef public int fd, version
+    cdef public long long backlog_frames, member_rx_overflow
+    cdef public bint reset_seen, send_failed
+
+
+cdef class BusServer(BusModel):
+    cpdef _hand_frame(self, object m, bytes packed, long long t, int flags)
