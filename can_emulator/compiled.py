@@ -41,7 +41,8 @@ NATIVE_DIR = HERE / "native"
 MODULES = {"bus_model": ("bus_model.pxd", "native/m03_frame.c", "bus_stats.pxd"),
            "bus_stats": ("bus_stats.pxd",),
            "ak_protocol": (), "sensor_protocol": (),   # (the codecs: no .pxd, compiled as written)
-           "bus_server": ("bus_server.pxd", "bus_model.pxd", "bus_stats.pxd")}
+           "bus_server": ("bus_server.pxd", "bus_model.pxd", "bus_stats.pxd",
+                          "native/m03_frame.c")}   # (bus_model.pxd's C comes with its cimport)
 ENV_INTERPRETED = "M03_INTERPRETED"
 KEEP_BUILDS = 4                                  # per module, in the checkout's native/
 CFLAGS = ["-O2", "-fPIC", "-shared", "-w"]       # (Cython's generated C warns by design: -w)
