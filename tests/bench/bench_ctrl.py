@@ -10,8 +10,8 @@
    controller's own measured compute and tick time per period (its summary JSON).
 
 ``--callgrind`` instead counts the controller process's machine instructions per control period in
-the co-simulation (valgrind's callgrind, load-independent): the demo co-simulation (``m03.toml``,
-the master in this process, outside valgrind) with ``python -m m03_ctrl`` under callgrind
+the co-simulation (valgrind's callgrind, load-independent): `make demo`'s co-simulation (its
+``case3_payload`` wiring, the master in this process, outside valgrind) with ``python -m m03_ctrl`` under callgrind
 (``PYTHONHASHSEED=0``: the same instructions run to run), once for 3 s and once for 1 s of bus
 time; the difference over the 400 periods between them is the loop's own cost per period
 (start-up and exit cancel out). The controller's log writer process (forked, traced by valgrind
@@ -113,11 +113,12 @@ def bench_process_squat() -> dict:
 def _callgrind_cosim(fmu: Path, seconds: float, d: Path) -> dict:
     """The demo co-simulation of ``seconds`` with the controller under callgrind: its
     instructions (the process the master started, the log writer it forked apart) and periods."""
+    from bench_cosim import demo_wiring     # (make demo's run: virtual_leg, the 3 kg payload)
+
     from can_emulator.cosim import CoSimulation, RunOptions
     from can_emulator.wiring import load_wiring
-    wiring = HERE.parents[1] / "can_emulator" / "wirings" / "m03.toml"
     out = d / f"run{seconds:g}"
-    bound = load_wiring(wiring).bind(fmu_path=fmu)
+    bound = load_wiring(demo_wiring()).bind(fmu_path=fmu)
     values = dict(channel=bound.bus.get("channel") or "m03", interface="can_emulator",
                   duration=f"{seconds:g}", log=str(out / "controller.csv"), run=str(out), seed="0")
     cg = d / f"cg{seconds:g}"
