@@ -43,6 +43,7 @@ MODULES = {"bus_model": ("bus_model.pxd", "native/m03_frame.c", "bus_stats.pxd")
            "ak_protocol": (), "sensor_protocol": (),   # (the codecs: no .pxd, compiled as written)
            "bus_server": ("bus_server.pxd", "bus_model.pxd", "bus_stats.pxd",
                           "native/m03_frame.c")}   # (bus_model.pxd's C comes with its cimport)
+SUFFIX = importlib.machinery.EXTENSION_SUFFIXES[0]   # a build's file ending (this Python's ABI)
 ENV_INTERPRETED = "M03_INTERPRETED"
 KEEP_BUILDS = 4                                  # per module, in the checkout's native/
 CFLAGS = ["-O2", "-fPIC", "-shared", "-w"]       # (Cython's generated C warns by design: -w)
@@ -66,14 +67,13 @@ def source(name: str) -> Path:
 def build_name(name: str) -> str:
     """The file name of ``name``'s build for its current sources (and this Python's ABI)."""
     import hashlib
-    import importlib.machinery
     # (how it is built too: a build made with other directives or flags is another build)
     h = hashlib.sha256(repr((sorted(DIRECTIVES.items()), LANGUAGE_LEVEL, CFLAGS)).encode())
     h.update(source(name).read_bytes())
     for dep in MODULES[name]:
         h.update((HERE / dep).read_bytes())
     digest = h.hexdigest()[:16]
-    return f"{name}.{digest}{importlib.machinery.EXTENSION_SUFFIXES[0]}"
+    return f"{name}.{digest}{SUFFIX}"
 
 
 def _candidates(name: str) -> list[Path]:
@@ -92,7 +92,6 @@ def find_build(name: str) -> Path | None:
 
 def build(name: str, cc: str | None = None) -> Path:
     """Compile ``name`` (Cython to C, then the C compiler) and return the build's path."""
-    import importlib.machinery
     import sysconfig
     import tempfile
 
@@ -125,14 +124,12 @@ def build(name: str, cc: str | None = None) -> Path:
 def prune(folder: Path, name: str, keep: Path) -> None:
     """Remove ``name``'s builds in ``folder`` but ``keep`` and the KEEP_BUILDS newest (a checkout
     that goes back and forth between branches does not rebuild at every switch)."""
-    import importlib.machinery
-
     def age(path: Path) -> float:
         try:
             return path.stat().st_mtime
         except OSError:          # (removed meanwhile by another build)
             return 0.0
-    builds = sorted(folder.glob(f"{name}.*{importlib.machinery.EXTENSION_SUFFIXES[0]}"),
+    builds = sorted(folder.glob(f"{name}.*{SUFFIX}"),
                     key=age, reverse=True)
     for old in builds[KEEP_BUILDS:]:
         if old != keep:
@@ -156,7 +153,7 @@ def _cimports(name: str) -> list[str]:
 def _origin(mod) -> str:
     """A loaded module's build path, or "interpreted"."""
     origin = getattr(mod, "__file__", None) or ""
-    return origin if origin.endswith(".so") else "interpreted"
+    return origin if origin.endswith(SUFFIX) else "interpreted"
 
 
 def status() -> dict[str, str]:
@@ -194,18 +191,20 @@ class _Finder(importlib.abc.MetaPathFinder):
 
 
 class _BuildLoader(importlib.machinery.ExtensionFileLoader):
-    """Loads a build; ``python -m`` of a listed module (which runs its code as ``__main__``, and
-    an extension module has no code to run) gets the code of its source, as it always did."""
+    """Loads a build; its code and source are those of its .py, by Python's own source loader:
+    ``python -m`` of a listed module (which runs its code as ``__main__``; an extension module
+    has none) runs the source as it always did, and tools that read a module's source
+    (``m03 --help``) get it."""
 
     def __init__(self, fullname: str, path: str, py: Path):
         super().__init__(fullname, path)
-        self._py = py
+        self._source = importlib.machinery.SourceFileLoader(fullname, str(py))
 
     def get_code(self, fullname):
-        return compile(self._py.read_bytes(), str(self._py), "exec")
+        return self._source.get_code(fullname)
 
-    def get_source(self, fullname):      # (for tools that read a module's source: m03 --help)
-        return self._py.read_text(encoding="utf-8")
+    def get_source(self, fullname):
+        return self._source.get_source(fullname)
 
 
 _FINDER = _Finder()

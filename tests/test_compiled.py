@@ -294,8 +294,7 @@ show("weakrefs", lambda: (weakref.ref(model)() is model, weakref.ref(a)() is a))
 def test_a_new_build_keeps_the_newest_builds_of_other_sources(tmp_path):
     """A checkout switching between branches keeps their builds (KEEP_BUILDS per module, the
     newest); older ones and nothing of another module go."""
-    import importlib.machinery
-    suffix = importlib.machinery.EXTENSION_SUFFIXES[0]
+    suffix = compiled.SUFFIX
     paths = []
     for i in range(compiled.KEEP_BUILDS + 3):
         p = tmp_path / f"bus_model.{i:016x}{suffix}"
