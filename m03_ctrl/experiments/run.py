@@ -101,6 +101,21 @@ def derived_wiring(src: Path, start: dict, args: dict) -> str:
             f"arguments of the run\n" + tomli_w.dumps(data))
 
 
+def run_parameters(base: dict, run: dict) -> tuple[dict, dict]:
+    """A run's start values and controller arguments: the base's, the run's over them."""
+    return ({**base.get("start", {}), **run.get("start", {})},
+            {**base.get("args", {}), **run.get("args", {})})
+
+
+def run_wiring(spec: Path, name: str) -> str:
+    """The wiring the run ``name`` of ``spec`` is made with (the text main writes for it)."""
+    base, runs = load(spec)
+    run = next((r for r in runs if r["name"] == name), None)
+    if run is None:
+        raise SpecError(f"{spec}: no run named {name!r}")
+    return derived_wiring(wiring_path(base.get("wiring", "m03"), spec), *run_parameters(base, run))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m m03_ctrl.experiments.run", description=__doc__.split("\n\n")[0])
     ap.add_argument("spec", type=Path)
@@ -133,8 +148,7 @@ def main(argv=None) -> int:
     a.out.mkdir(parents=True, exist_ok=True)
     failed = []
     for r in runs:
-        start = {**base.get("start", {}), **r.get("start", {})}
-        args = {**base.get("args", {}), **r.get("args", {})}
+        start, args = run_parameters(base, r)
         run_dir = a.out if a.flat else a.out / r["name"]
         with tempfile.TemporaryDirectory(prefix="m03_experiment_") as tmp:
             w = Path(tmp) / f"{r['name']}.toml"

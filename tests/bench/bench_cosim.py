@@ -59,12 +59,8 @@ def demo_wiring() -> Path:
     """The wiring of `make demo`'s run: the experiment spec's base wiring with the run's start
     values (the 3 kg payload) and controller arguments (virtual_leg, its gains), as
     m03_ctrl.experiments.run derives it, in a file that lasts as long as this process."""
-    from m03_ctrl.experiments import run as experiments
-    base, runs = experiments.load(DEMO_SPEC)
-    (demo,) = [r for r in runs if r["name"] == DEMO_RUN]
-    text = experiments.derived_wiring(experiments.wiring_path(base["wiring"], DEMO_SPEC),
-                                      {**base.get("start", {}), **demo.get("start", {})},
-                                      {**base.get("args", {}), **demo.get("args", {})})
+    from m03_ctrl.experiments.run import run_wiring
+    text = run_wiring(DEMO_SPEC, DEMO_RUN)
     folder = Path(tempfile.mkdtemp(prefix="m03-bench-"))
     atexit.register(shutil.rmtree, folder, ignore_errors=True)
     path = folder / f"{DEMO_RUN}.toml"
