@@ -200,9 +200,8 @@ class TickLog:
             os.closerange(lo, fd)
             lo = fd + 1
         os.closerange(lo, max(os.sysconf("SC_OPEN_MAX"), lo + 1))
-        try:                                    # not on a CPU the controller pinned itself to,
-            if _AFFINITY:                       # nor at its realtime priority
-                os.sched_setaffinity(0, _AFFINITY)
+        _leave_controller_cpus()
+        try:                                    # nor at its realtime priority
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         except (AttributeError, OSError):
             pass
@@ -246,6 +245,29 @@ class TickLog:
         if os.WIFSIGNALED(st):
             return f"killed by signal {signal.Signals(os.WTERMSIG(st)).name}"
         return f"exited {os.WEXITSTATUS(st)}"
+
+
+def _leave_controller_cpus() -> None:
+    """(The writer process.) Run on CPUs the controller is not pinned to, where there are any.
+
+    A controller pinned to a CPU (the bus's ``cpu`` option, or the master's ``--cpu`` that it
+    inherits: in lockstep master and controller take turns on that CPU) would otherwise share
+    it with the writer, whose formatting then delays the co-simulation. The CPUs are this
+    machine's less the controller's; the kernel keeps of them those a cpuset allows, and where
+    none is left (a one-CPU machine or cpuset) the writer shares the controller's."""
+    try:
+        pinned = os.sched_getaffinity(0)
+        others = set(range(os.cpu_count() or 1)) - pinned
+        if others:
+            try:
+                os.sched_setaffinity(0, others)
+                return
+            except OSError:                     # (none of them in this process's cpuset)
+                pass
+        if _AFFINITY:                           # the CPUs the controller had before any pin
+            os.sched_setaffinity(0, _AFFINITY)
+    except (AttributeError, OSError):
+        pass
 
 
 try:

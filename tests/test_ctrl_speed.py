@@ -341,6 +341,48 @@ def test_a_killed_process_keeps_every_row_it_handed_to_the_writer(tmp_path):
     assert path.read_bytes() == ref.read_bytes()
 
 
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs two CPUs this process may use")
+def test_the_writer_of_a_pinned_controller_runs_on_the_other_cpus(tmp_path):
+    """A controller pinned to one CPU (as the master's --cpu pins it in lockstep): its log's
+    writer process runs on the CPUs the test may use but that one; a controller with every CPU
+    of the machine: on all of them."""
+    from m03_ctrl.log import TickLog
+    usable = os.sched_getaffinity(0)
+    cpu = min(usable)
+
+    def writer_cpus(pin):
+        r, w = os.pipe()
+        pid = os.fork()
+        if pid == 0:                          # (the controller, pinned or not)
+            code = 1
+            try:
+                if pin:
+                    os.sched_setaffinity(0, {cpu})
+                log = TickLog(tmp_path / f"{pin}.csv", ["m"], ["j"], [], False, [],
+                              writer="process")
+                import time
+                deadline = time.monotonic() + 10
+                while (os.sched_getaffinity(log._pid) == os.sched_getaffinity(0) and pin
+                       and time.monotonic() < deadline):
+                    time.sleep(0.01)          # (until the writer has set its own)
+                os.write(w, repr(sorted(os.sched_getaffinity(log._pid))).encode())
+                log.close()
+                code = 0
+            finally:
+                os._exit(code)
+        os.close(w)
+        got = os.read(r, 4096)
+        os.close(r)
+        _, st = os.waitpid(pid, 0)
+        assert os.WIFEXITED(st) and os.WEXITSTATUS(st) == 0
+        return set(eval(got))
+
+    assert writer_cpus(True) == usable - {cpu}
+    if usable == set(range(os.cpu_count())):    # (no CPU outside this process's set)
+        assert writer_cpus(False) == usable
+
+
 def test_a_writer_that_fails_is_a_clear_error(tmp_path):
     from m03_ctrl.log import TickLog
     log = TickLog(tmp_path / "w.csv", ["m"], ["j"], [], False, [], writer="process")
