@@ -102,3 +102,15 @@ cdef class BusModel:
     cdef dict __dict__           # (transport subclasses and tests add attributes)
     cdef object __weakref__      # (weak references to it work, as interpreted)
     cpdef _hand_frame(self, object m, bytes packed, long long t, int flags)
+    # the per-frame path's calls between the model's own methods: C calls (a Python subclass's
+    # or an instance's override is still called, as Cython's cpdef dispatch looks it up)
+    cpdef _enqueue(self, Member m, FrameInfo info, long long t_ns)
+    cpdef _on_send(self, Member m, object payload, object t_ns)
+    cpdef bint _arbitrate(self, long long now) except? -1
+    cpdef _earliest_ready(self)
+    cpdef _transmit(self, Pending p, long long sof)
+    cpdef _end_of_frame(self, Pending p)
+    cpdef _complete(self, Pending p, long long sof, long long eof)
+    cpdef _schedule_delivery(self, Member m, object packed, object t, object flags)
+    cpdef _deliver(self, Member m, object packed, object t, object flags)
+    cpdef _push_event(self, object t, object kind, object data)
