@@ -104,6 +104,8 @@ cdef class BusModel:
     cpdef _hand_frame(self, object m, bytes packed, long long t, int flags)
     # the per-frame path's calls between the model's own methods: C calls (a Python subclass's
     # or an instance's override is still called, as Cython's cpdef dispatch looks it up)
+    cpdef bint local_send_frame(self, LocalMember m, object ident, object data,
+                                object extended=*) except? -1
     cpdef _enqueue(self, Member m, FrameInfo info, long long t_ns)
     cpdef _on_send(self, Member m, object payload, object t_ns)
     cpdef bint _arbitrate(self, long long now) except? -1
@@ -114,3 +116,8 @@ cdef class BusModel:
     cpdef _schedule_delivery(self, Member m, object packed, object t, object flags)
     cpdef _deliver(self, Member m, object packed, object t, object flags)
     cpdef _push_event(self, object t, object kind, object data)
+
+cdef class LocalPort:
+    cdef public BusModel model
+    cdef public LocalMember member
+    cpdef bint send_frame(self, object ident, object data, object extended=*) except? -1

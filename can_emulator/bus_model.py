@@ -456,7 +456,7 @@ class BusModel:
             raise ValueError(f"call_at({t_ns!r}): bus times are integer ns below 2^63 - 1")
         self._push_event(t, "call", fn)
 
-    @cython.locals(m=LocalMember, n=cython.Py_ssize_t, info=FrameInfo, extended=cython.bint)
+    @cython.locals(n=cython.Py_ssize_t, info=FrameInfo)
     def local_send_frame(self, m: LocalMember, ident: int, data: bytes,
                          extended: bool = False) -> bool:
         """:meth:`local_send` of a data frame given as its identifier and data bytes, for an
@@ -1343,3 +1343,17 @@ class BusModel:
     def write_stats(self, path) -> str:
         return write_json(path, self.snapshot())
 
+
+
+class LocalPort:
+    """An in-process member's door to the bus for its data frames: ``send_frame(ident, data,
+    extended=False)`` is :meth:`BusModel.local_send_frame` of that member (False when refused,
+    the reason in ``member.rejected``). Compiled, it is a C method, so a compiled node that holds
+    its port typed sends with a C call."""
+
+    def __init__(self, model: BusModel, member: LocalMember):
+        self.model = model
+        self.member = member
+
+    def send_frame(self, ident: int, data: bytes, extended: bool = False) -> bool:
+        return self.model.local_send_frame(self.member, ident, data, extended)

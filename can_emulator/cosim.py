@@ -22,7 +22,6 @@ writes the torque — an explicit, sampled law, which needs a small step for sti
 """
 from __future__ import annotations
 
-import functools
 import gc
 import json
 import logging
@@ -48,6 +47,7 @@ from . import bus_protocol as bp
 from . import compiled
 from .ak_node import AkNode, AkNodeConfig
 from .bus_faults import faults_at, parse_schedule
+from .bus_model import LocalPort
 from .bus_server import BusConfig, BusServer
 from .bus_stats import Series
 from .can_frame import CAN_EFF_FLAG, CAN_RTR_FLAG, filters_from_python_can
@@ -406,8 +406,8 @@ class CoSimulation:
         member = self.model.add_local_member(name, on_frame, filters=filters, err_mask=0)
         entry["member"] = member
         # the nodes' frames: (arbitration_id, data, extended) -> False when refused (the reason
-        # in member.rejected); a partial, so the call goes straight to the bus model
-        send_frame = functools.partial(self.model.local_send_frame, member)
+        # in member.rejected), through the member's port (a C method of the compiled bus model)
+        send_frame = LocalPort(self.model, member).send_frame
 
         def send(msg: can.Message):
             if not send_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id):

@@ -165,3 +165,23 @@ def test_arbitration_picks_as_the_definition_does():
             assert started and len(got) == 1, case
             p, sof = got[0]
             assert (p.owner, p.info.can_id, sof) == want, case
+
+
+def test_a_local_port_sends_as_local_send_frame_does():
+    """LocalPort.send_frame is local_send_frame of its member: the frame goes out (received
+    by another member as sent), an invalid one is refused with the member's reason."""
+    from can_emulator.bus_model import LocalPort
+    model = _model()
+    got = []
+    a = model.add_local_member("a", lambda *args: None)
+    model.add_local_member("b", lambda t, packed, flags: got.append(packed))
+    port = LocalPort(model, a)
+    assert port.model is model and port.member is a
+    assert port.send_frame(0x123, b"\x01\x02")
+    assert port.send_frame(0x1ABCDE, b"\x03", True)
+    while len(got) < 2:
+        model._run_due()
+    assert got == [CAN_FRAME.pack(0x123, 2, 0, 0, 0, b"\x01\x02"),
+                   CAN_FRAME.pack(0x1ABCDE | CAN_EFF_FLAG, 1, 0, 0, 0, b"\x03")]
+    assert not port.send_frame(0x800, b"")              # (11-bit ID out of range)
+    assert a.rejected.startswith("frame rejected: arbitration ID 2048 out of range")
