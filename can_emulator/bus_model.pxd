@@ -1,6 +1,6 @@
 # The compiled build of bus_model.py (can_emulator/compiled.py): the C layout of its classes on
 # the per-frame path (the .py declares its hot methods' local types), and the C it calls directly.
-from can_emulator.bus_stats cimport BusStats
+from can_emulator.bus_stats cimport BusStats, FrameRecord
 
 
 cdef extern from "native/m03_frame.c":

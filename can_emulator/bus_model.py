@@ -53,7 +53,7 @@ import cython
 
 from . import bus_protocol as bp
 from .bus_faults import Faults
-from .bus_stats import BusStats, write_json
+from .bus_stats import BusStats, FrameRecord, write_json
 from .can_frame import (
     CAN_ERR_BUSERROR, CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE,
     CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_PROT, CAN_ERR_PROT_BIT, CAN_ERR_RESTARTED,
@@ -940,7 +940,10 @@ class BusModel:
         self.stats.frame_done(info.can_id, info.extended, info.ident, info.bits, info.dur_ns,
                               eof - p.queued_ns)
         for hook in self.frame_hooks:
-            hook(info, sof, eof, owner)
+            if type(hook) is FrameRecord:    # (the same as its call; compiled, a C call)
+                cython.cast(FrameRecord, hook).frame_done(info.can_id, info.data, info.packed, eof)
+            else:
+                hook(info, sof, eof, owner)
 
     def _deliver_error(self, m: Member, frame: Frame, t: int) -> None:
         if not m.acceptance.accepts(frame.can_id):

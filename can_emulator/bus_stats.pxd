@@ -22,3 +22,12 @@ cdef class BusStats:
     cdef public Series send_lead
     cpdef frame_done(self, long long can_id, bint extended, long long ident, long long bits,
                      long long dur_ns, long long latency_ns)
+
+
+cdef class FrameRecord:
+    cdef public list frames
+    cdef public Series latency
+    cdef public dict roles, last_command_eof
+    cdef public Py_ssize_t full
+    cdef public object on_full
+    cpdef frame_done(self, long long can_id, bytes data, bytes packed, long long eof)

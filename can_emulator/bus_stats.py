@@ -166,6 +166,46 @@ class BusStats:
         }
 
 
+REPLY = -1      # FrameRecord role of a reply ID: its first data byte names the motor
+
+
+class FrameRecord:
+    """Every completed frame, in order, and the command->reply latency of motors.
+
+    A frame hook of the bus model (``model.frame_hooks``; compiled, the model calls
+    :meth:`frame_done` in C): ``frames`` holds each frame's (end of frame ns, struct can_frame)
+    until ``on_full(frames)`` is called with ``full`` of them (it empties the list: e.g. writes
+    them out) or the owner takes them. ``roles`` maps a struct can_frame ID to a motor's number
+    (a command to that motor) or :data:`REPLY` (a reply, whose first data byte is the motor's
+    number); ``latency`` gets, per reply, its end of frame minus that of the latest command to
+    its motor not yet answered. Other IDs are only recorded."""
+
+    def __init__(self, roles: dict, full: int, on_full):
+        self.frames = []
+        self.latency = Series()
+        self.roles = dict(roles)
+        self.last_command_eof = {}       # motor -> end of frame of its latest unanswered command
+        self.full = int(full)
+        self.on_full = on_full
+
+    def __call__(self, info, sof, eof, owner) -> None:
+        """The frame hook's call (``hook(info, sof_ns, eof_ns, owner)``)."""
+        self.frame_done(info.can_id, info.data, info.packed, eof)
+
+    def frame_done(self, can_id, data, packed, eof):    # (C types in bus_stats.pxd)
+        self.frames.append((eof, packed))
+        role = self.roles.get(can_id)
+        if role is not None:
+            if role != REPLY:
+                self.last_command_eof[role] = eof      # a command to motor ``role``
+            elif data:                                 # a reply: its first byte names the motor
+                t0 = self.last_command_eof.pop(data[0], None)
+                if t0 is not None:
+                    self.latency.add(eof - t0)
+        if len(self.frames) >= self.full:
+            self.on_full(self.frames)
+
+
 def write_json(path, obj) -> str:
     """Write ``obj`` as JSON to ``path`` atomically (a temporary file renamed into place, so a
     reader never sees half a file); returns the path."""

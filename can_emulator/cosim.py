@@ -49,7 +49,7 @@ from .ak_node import AkNode, AkNodeConfig
 from .bus_faults import faults_at, parse_schedule
 from .bus_model import LocalPort
 from .bus_server import BusConfig, BusServer
-from .bus_stats import Series
+from .bus_stats import REPLY, FrameRecord, Series
 from .can_frame import CAN_EFF_FLAG, CAN_RTR_FLAG, filters_from_python_can
 from .fmu_port import LOG_FILE_HEADER, FmuError, FmuPort
 from .sensor_nodes import ImuNode, JointEncoderNode, _PeriodicNode
@@ -60,7 +60,6 @@ log = logging.getLogger("can_emulator.cosim")
 _CAN_FRAME = struct.Struct("=IB3x8s")
 _RAW_FRAME = struct.Struct("=q16s")   # can.frames records: end of frame (ns), struct can_frame
 _MIT_COMMAND = ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")
-_REPLY = -1               # (see _latency_role)
 GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
 # s of bus time a controller may stay on the bus after the last step (it is given {duration}):
 # one still there then is disconnected, so that a controller or driver that outstays the run
@@ -210,10 +209,8 @@ class CoSimulation:
         self.end_reason: str | None = None
         self.ended_early = False
         self.problems: list[str] = []
-        self._frames: list = []
-        self._latency = Series()
+        self._frame_record = None           # (made with the run folder: _run)
         self._step_late = Series()
-        self._last_cmd_eof: dict[int, int] = {}
         self.figure_specs = _figure_specs(getattr(bound, "source", None))
 
         self._check()
@@ -352,7 +349,6 @@ class CoSimulation:
         self._read_outputs()
         self.server = BusServer(self.config)
         self.model = self.server
-        self.model.frame_hooks.append(self._on_frame_done)
         self.model.leave_hooks.append(self._on_member_gone)
         self.model.join_hooks.append(self._on_member_joined)
         # nodes: each its own member of the bus (its own transmit queue, as a real node)
@@ -668,34 +664,29 @@ class CoSimulation:
         log.info("t = %.6f s: %s", t_ns * 1e-9, entry["event"])
 
     # -- traffic ---------------------------------------------------------------------------------
-    def _on_frame_done(self, info, sof: int, eof: int, owner) -> None:
-        self._frames.append((eof, info.packed))
-        role = self._latency_role.get(info.can_id)
-        if role is not None:
-            if role != _REPLY:
-                self._last_cmd_eof[role] = eof      # a command to motor ``role``
-            elif info.data:                         # a reply: its first byte names the motor
-                t0 = self._last_cmd_eof.pop(info.data[0], None)
-                if t0 is not None:
-                    self._latency.add(eof - t0)
-        if len(self._frames) >= RAW_FRAMES:
-            self._flush_frames()
-
     def _flush_frames(self) -> None:
-        """Append the frames so far to ``can.frames`` (raw: end of frame ns + struct can_frame,
-        24 bytes each; the run's own loop writes no text). ``can.log`` is made from it at the
-        end by python-can's writer."""
-        if not self._frames:
+        """Append the frames recorded so far to ``can.frames`` (raw: end of frame ns + struct
+        can_frame, 24 bytes each; the run's own loop writes no text). ``can.log`` is made from it
+        at the end by python-can's writer."""
+        if self._frame_record is not None:
+            self._write_frames(self._frame_record.frames)
+
+    def _write_frames(self, frames: list) -> None:
+        if not frames:
             return
         f = self._raw_can
         pack = _RAW_FRAME.pack
-        f.write(b"".join(pack(eof, packed) for eof, packed in self._frames))
+        f.write(b"".join(pack(eof, packed) for eof, packed in frames))
         f.flush()
-        self._frames.clear()
+        frames.clear()
+
+    def _latency(self) -> Series:
+        """The command->reply latencies (ns): the frame record's (none before the run began)."""
+        return self._frame_record.latency if self._frame_record is not None else Series()
 
     def latency_samples(self) -> array:
         """The command->reply latencies (ns) kept for percentiles."""
-        return self._latency.sample
+        return self._latency().sample
 
     # -- the run ---------------------------------------------------------------------------------
     def run(self, late_signals: str = "restore") -> dict:
@@ -765,16 +756,18 @@ class CoSimulation:
             self._fmu_log = open(out / "fmu.log", "w", buffering=1, encoding="utf-8")
             self._fmu_log.write(LOG_FILE_HEADER)
             self._build(sock_dir)
-            # the command->reply latency: by a frame's struct can_frame ID (standard frames, data
-            # or remote), a motor's command (its ID) or a reply (_REPLY); other frames are not
-            # looked at
-            self._latency_role = {}
+            # every frame for can.frames, and the command->reply latency: by a frame's struct
+            # can_frame ID (standard frames, data or remote), a motor's command (its ID) or a
+            # reply (REPLY); other frames are only recorded
+            roles = {}
             if self.motors:
                 reply_id = self.motors[0].node.config.reply_id
-                self._latency_role[reply_id] = self._latency_role[reply_id | CAN_RTR_FLAG] = _REPLY
+                roles[reply_id] = roles[reply_id | CAN_RTR_FLAG] = REPLY
             for p in self.motors:
                 i = p.binding.can_id
-                self._latency_role[i] = self._latency_role[i | CAN_RTR_FLAG] = i
+                roles[i] = roles[i | CAN_RTR_FLAG] = i
+            self._frame_record = FrameRecord(roles, RAW_FRAMES, self._write_frames)
+            self.model.frame_hooks.append(self._frame_record)
             self.columns = ["time", *self.out_names, *[f"{n}" for n, _vr, _t in self.inputs]]
             self._chunk = np.zeros((SIGNAL_ROWS, len(self.columns)))
             self._sig_file = open(out / "signals.f64", "wb")
@@ -1020,6 +1013,7 @@ class CoSimulation:
             self._fmu_log.close()
             files["fmu_log"] = "fmu.log"
         ctrl_log = out / "controller.csv"
+        latency = self._latency()
         summary = {
             "status": "ended_early" if self.ended_early else "ok",
             "ended_early": self.ended_early,
@@ -1036,7 +1030,7 @@ class CoSimulation:
             "startup_wall_time_s": self.startup_wall,
             "frames": stats["frames"] if stats else 0,
             "bus_load": stats.get("bus_load") if stats else None,
-            "latency_command_to_reply_s": self._latency.summary() | {"n": self._latency.n},
+            "latency_command_to_reply_s": latency.summary() | {"n": latency.n},
             "participants": self.participants,
             "files": files,
         }

@@ -185,3 +185,40 @@ def test_a_local_port_sends_as_local_send_frame_does():
                    CAN_FRAME.pack(0x1ABCDE | CAN_EFF_FLAG, 1, 0, 0, 0, b"\x03")]
     assert not port.send_frame(0x800, b"")              # (11-bit ID out of range)
     assert a.rejected.startswith("frame rejected: arbitration ID 2048 out of range")
+
+
+def test_a_frame_record_keeps_every_frame_and_the_command_to_reply_latency():
+    """FrameRecord as a frame hook (the compiled model calls it in C): every frame's end of
+    frame and struct can_frame in order, as a plain Python hook sees them; per reply (its first
+    byte the motor) its end of frame minus its motor's latest unanswered command's; a reply with
+    no such command, or a second one, adds nothing; ``on_full`` gets the frames each time
+    ``full`` of them are held and empties them."""
+    from can_emulator.bus_stats import REPLY, FrameRecord
+    model = _model()
+    seen = []
+    model.frame_hooks.append(lambda info, sof, eof, owner: seen.append((eof, info.packed)))
+    written = []
+
+    def on_full(frames):
+        written.append(list(frames))
+        frames.clear()
+    record = FrameRecord({0x001: 1, 0x002: 2, 0x000: REPLY}, 3, on_full)
+    model.frame_hooks.append(record)
+    ctrl = model.add_local_member("ctrl", lambda *a: None)
+    motors = model.add_local_member("motors", lambda *a: None)
+    sends = [(ctrl, 0x001, b"\x00" * 8), (motors, 0x000, b"\x01" + b"\x00" * 5),   # 1, answered
+             (motors, 0x000, b"\x01" + b"\x00" * 5),                            # again: nothing
+             (ctrl, 0x002, b"\x00" * 8), (ctrl, 0x002, b"\x00" * 8),             # 2, twice
+             (motors, 0x000, b"\x02" + b"\x00" * 5),                            # the latest one
+             (motors, 0x000, b""),                                              # no motor byte
+             (motors, 0x123, b"\x01")]                                          # not looked at
+    for m, ident, data in sends:
+        n = len(seen)
+        assert model.local_send_frame(m, ident, data)
+        while len(seen) == n:            # (one frame at a time: their order is the sends')
+            model._run_due()
+    assert len(seen) == len(sends)
+    assert written == [seen[0:3], seen[3:6]] and record.frames == seen[6:]
+    eof = [e for e, _p in seen]
+    assert sorted(record.latency.sample) == sorted([eof[1] - eof[0], eof[5] - eof[4]])
+    assert record.latency.n == 2 and record.last_command_eof == {}
