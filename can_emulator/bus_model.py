@@ -794,8 +794,8 @@ class BusModel:
         return True
 
     @cython.locals(p=Pending, sof=cython.longlong, info=FrameInfo, eof=cython.longlong,
-                   t=cython.longlong, m=Member, lockstep=cython.bint,
-                   hit=cython.bint, lost=cython.bint, br=cython.longlong)
+                   t=cython.longlong, m=Member, sender=Member, routes=dict,
+                   lockstep=cython.bint, hit=cython.bint, lost=cython.bint, br=cython.longlong)
     def _transmit(self, p: Pending, sof: int) -> None:
         info, owner = p.info, p.owner
         faults = self.faults
@@ -845,18 +845,21 @@ class BusModel:
         if isinstance(owner, Babbler):
             owner.seq += 1
             owner.next_ns = (sof + owner.period_ns) if owner.period_ns else self.busy_until
+            routes = owner.routes
         else:
-            q = owner.queue
+            sender = owner                      # (a Member: compiled, its C attributes)
+            q = sender.queue
             q.popleft()
-            owner.on_wire = 1
+            sender.on_wire = 1
             if not q:
-                self._queued.pop(owner, None)   # (re-added by its next send)
+                self._queued.pop(sender, None)   # (re-added by its next send)
+            routes = sender.routes
         packed = info.packed
         can_id = info.can_id
         if not self.lockstep:
             # how long before its end of frame the server hands a frame out (realtime)
             self.stats.send_lead.add(eof - self.now())
-        route = owner.routes.get(can_id)
+        route = routes.get(can_id)
         if route is None:
             route = self._route(owner, can_id)
         at_eof = []      # receivers served by the frame's own end-of-frame event
@@ -918,17 +921,20 @@ class BusModel:
                 self._hand_frame(m, packed, eof, flags)
         self._complete(p, p.sof, eof)
 
-    @cython.locals(p=Pending, sof=cython.longlong, eof=cython.longlong, m=Member)
+    @cython.locals(p=Pending, sof=cython.longlong, eof=cython.longlong, m=Member, sender=Member)
     def _complete(self, p: Pending, sof: int, eof: int) -> None:
         owner = p.owner
-        owner.tx_done += 1
         if isinstance(owner, Member):
-            owner.on_wire = 0
-            if owner.leaving and not owner.queue and not owner.connected:
-                self._remove(owner, "left after its queue drained")
-            if owner.tec > 0:
-                owner.tec -= 1
-                self._update_error_state(owner)
+            sender = owner                      # (compiled, its C attributes)
+            sender.tx_done += 1
+            sender.on_wire = 0
+            if sender.leaving and not sender.queue and not sender.connected:
+                self._remove(sender, "left after its queue drained")
+            if sender.tec > 0:
+                sender.tec -= 1
+                self._update_error_state(sender)
+        else:
+            owner.tx_done += 1
         if self._rec_nonzero:      # only after receive errors (corruption) is any REC above 0
             self._rec_nonzero = False
             for m in self.by_id.values():

@@ -15,6 +15,8 @@ from array import array
 from collections import Counter
 from pathlib import Path
 
+import cython
+
 SAMPLES = 1_000_000
 ID_SAMPLES = 20_000     # per-ID latency reservoir (per-ID percentiles; memory stays bounded)
 MAX_IDS = 4096          # IDs counted one by one; frames of further IDs go to "other"
@@ -95,6 +97,7 @@ class BusStats:
         self.dropped = Counter()    # frames not carried, by reason
         self.send_lead = Series()  # realtime: EOF minus the wall time the frame was sent
 
+    @cython.locals(s=IdStats)
     def frame_done(self, can_id, extended, ident, bits, dur_ns, latency_ns):   # (bus_stats.pxd)
         """A frame completed on the wire: ``can_id`` its struct can_frame ID with the flags
         (keys its statistics' slot), ``extended`` and ``ident`` name it, its length in ``bits``
