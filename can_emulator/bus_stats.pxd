@@ -3,8 +3,8 @@
 # frame (bus_model.py cimports BusStats).
 
 cdef class Series:
-    cdef public long long n
-    cdef public object total, lo, hi, sample, _rng
+    cdef public long long n, total, lo, hi
+    cdef public object sample, _rng
     cdef public Py_ssize_t cap
     cpdef add(self, long long v)
 

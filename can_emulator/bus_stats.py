@@ -30,18 +30,18 @@ class Series:
     def __init__(self, cap: int | None = None):
         self.cap = SAMPLES if cap is None else cap   # (read at construction: tests patch it)
         self.n = 0
-        self.total = 0
-        self.lo = None
-        self.hi = None
+        self.total = 0              # (of int64 ns: exact far past any run's sum)
+        self.lo = 0                 # (lo and hi: meaningful once n > 0)
+        self.hi = 0
         self.sample = array("q")
         self._rng = None
 
     def add(self, v):              # (v: int; C types in bus_stats.pxd)
         self.n += 1
         self.total += v
-        if self.lo is None or v < self.lo:
+        if self.n == 1 or v < self.lo:
             self.lo = v
-        if self.hi is None or v > self.hi:
+        if self.n == 1 or v > self.hi:
             self.hi = v
         if len(self.sample) < self.cap:
             self.sample.append(v)

@@ -256,6 +256,23 @@ def test_latency_statistics_stay_bounded_and_exact_where_promised(monkeypatch):
     assert d["p50"] == pytest.approx(statistics.median(values) * 1e-9, rel=0.05)  # sampled
 
 
+def test_series_min_max_mean_from_the_first_value_on_and_nan_when_empty():
+    """A series' extremes are its values' from the first one on (negative ones too: a realtime
+    lateness can be), its mean the exact sum over the count; an empty series has none."""
+    import math
+    from can_emulator import bus_stats
+    empty = bus_stats.Series().summary()
+    assert all(math.isnan(empty[k]) for k in ("min", "mean", "p50", "p99", "max"))
+    s = bus_stats.Series()
+    s.add(-5)
+    assert (s.summary()["min"], s.summary()["max"]) == (-5 * 1e-9, -5 * 1e-9)
+    for v in (7, -12, 3, 2**40):
+        s.add(v)
+    d = s.summary()
+    assert (d["min"], d["max"], s.n) == (-12 * 1e-9, 2**40 * 1e-9, 5)
+    assert d["mean"] == (-5 + 7 - 12 + 3 + 2**40) / 5 * 1e-9
+
+
 def test_tx_latency_delays_eligibility_in_the_model():
     # A frame competes for the bus tx_latency after send(): its EOF moves by exactly that much.
     f = msg(0x20, MIT_ZERO)
