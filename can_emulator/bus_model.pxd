@@ -77,7 +77,7 @@ cdef class BusModel:
     cdef public BusStats stats
     cdef public object rng
     cdef public object faults
-    cdef public bint _frame_faults
+    cdef public bint _frame_faults, _corrupt
     cdef public object babbler
     cdef public long long epoch_ns
     cdef public long long tx_latency_ns

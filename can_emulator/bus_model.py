@@ -236,6 +236,19 @@ def _frame_faults(faults: Faults) -> bool:
     return bool(faults.corrupt or faults.loss or faults.latency or faults.jitter)
 
 
+@cython.cfunc
+@cython.inline
+@cython.returns(cython.bint)
+@cython.locals(events=list, now=cython.longlong, t=cython.longlong)
+def _due_by(events: list, now: int) -> bool:
+    """Whether the event queue's earliest event is due by ``now`` (compiled: in C integers,
+    no Python int made for ``now`` per test)."""
+    if not events:
+        return False
+    t = events[0][0]
+    return t <= now
+
+
 class Pending:
     """A frame in a transmit queue: from ``queued_ns`` on it may compete for the bus. On the
     wire (:meth:`BusModel._transmit`) it also carries its ``sof``, ``eof`` and the
@@ -380,6 +393,7 @@ class BusModel:
         self.rng = random.Random(config.seed)
         self.faults = Faults.from_dict(config.faults)
         self._frame_faults = _frame_faults(self.faults)   # (checked per frame)
+        self._corrupt = bool(self.faults.corrupt)          # (checked per lockstep pass)
         self.babbler = Babbler(self.faults.babble, self.bitrate) if self.faults.babble else None
         self.epoch_ns = time.monotonic_ns()
         self.tx_latency_ns = int(round(config.tx_latency * 1e9))
@@ -601,6 +615,7 @@ class BusModel:
         old_off = set(self.faults.bus_off)
         self.faults = new
         self._frame_faults = _frame_faults(new)
+        self._corrupt = bool(new.corrupt)
         if seed is not None:
             self.rng = random.Random(seed)
         if new.babble is None:
@@ -1116,11 +1131,10 @@ class BusModel:
         config = self.config
         pop = heapq.heappop
         no_deadline = bp.NO_DEADLINE
-        arbitrate = self._arbitrate
         for _ in range(max_steps):
             now = self.vnow
             progressed = False
-            while events and events[0][0] <= now:
+            while _due_by(events, now):
                 t, _seq, kind, data = pop(events)
                 if kind == "eof":
                     self._end_of_frame(data)
@@ -1160,10 +1174,10 @@ class BusModel:
                 progressed = False
             # (progressed now means: a wait ended; the next pass sees that member running)
             advance = advance and connected
-            if advance and self.busy_until <= now and arbitrate(now):
-                if (events and events[0][0] <= now) or self.faults.corrupt:
+            if advance and self.busy_until <= now and self._arbitrate(now):
+                if _due_by(events, now) or self._corrupt:
                     continue
-            if progressed or (events and events[0][0] <= now):
+            if progressed or _due_by(events, now):
                 continue
             if not advance:
                 self._maybe_speculate()
@@ -1182,9 +1196,9 @@ class BusModel:
                         # there (the instant it would be arbitrated at; none ready: time does
                         # not move, the earliest ready head is looked for below)
                         self.vnow = bu
-                        if arbitrate(bu):
+                        if self._arbitrate(bu):
                             now = bu
-                            if self.faults.corrupt or (events and events[0][0] <= now):
+                            if self._corrupt or _due_by(events, now):
                                 break
                             continue
                         self.vnow = now
@@ -1198,11 +1212,11 @@ class BusModel:
                     self._maybe_speculate()   # (only at rest: nothing due, nothing to advance to)
                     return
                 self.vnow = now = t
-                if (events and events[0][0] <= now) or deadline <= now:
+                if _due_by(events, now) or deadline <= now:
                     break                     # a full pass at this instant
-                if not (self.busy_until <= now and arbitrate(now)):
+                if not (self.busy_until <= now and self._arbitrate(now)):
                     break                     # (cannot happen: t was a frame start; to be safe)
-                if self.faults.corrupt or (events and events[0][0] <= now):
+                if self._corrupt or _due_by(events, now):
                     break
 
     # -- lockstep lookahead --------------------------------------------------------------------------
