@@ -40,7 +40,7 @@ Typed integers are 64-bit: bus times are ns below ``bus_protocol.NO_DEADLINE`` (
 
 from __future__ import annotations
 
-import heapq
+from heapq import heappop, heappush
 import logging
 import os
 import random
@@ -555,7 +555,7 @@ class BusModel:
         """Run the end-of-frame events due by ``t`` that head the event queue (realtime)."""
         events = self.events
         while events and events[0][0] <= t and events[0][2] == "eof":
-            self._end_of_frame(heapq.heappop(events)[3])
+            self._end_of_frame(heappop(events)[3])
 
     @cython.locals(m=Member)
     def _on_wait(self, m: Member, flags: int, seen: int, deadline: int) -> None:
@@ -857,7 +857,7 @@ class BusModel:
             jitter_ns = faults.jitter * 1e9
         else:
             lost = False
-        if isinstance(owner, Babbler):
+        if not isinstance(owner, Member):     # the babbler (compiled: a C type test)
             owner.seq += 1
             owner.next_ns = (sof + owner.period_ns) if owner.period_ns else self.busy_until
             routes = owner.routes
@@ -903,7 +903,7 @@ class BusModel:
         # as separate events pushed before the completion would)
         p.sof, p.eof, p.receivers = sof, eof, at_eof
         self.event_seq += 1
-        heapq.heappush(self.events, (eof, self.event_seq, "eof", p))
+        heappush(self.events, (eof, self.event_seq, "eof", p))
 
     def _route(self, owner, can_id: int) -> list:
         """Who receives a frame of ``owner`` with ``can_id``: [(member, FRAME flags)], by
@@ -995,7 +995,7 @@ class BusModel:
 
     def _push_event(self, t: int, kind: str, data) -> None:
         self.event_seq += 1
-        heapq.heappush(self.events, (t, self.event_seq, kind, data))
+        heappush(self.events, (t, self.event_seq, kind, data))
 
     # -- transport hooks (the socket server overrides them) ------------------------------------------
     def _hand_frame(self, m: Member, packed: bytes, t: int, flags: int) -> None:
@@ -1100,7 +1100,7 @@ class BusModel:
             now = self.now()
             progressed = False
             while self.events and self.events[0][0] <= now:
-                _t, _seq, kind, data = heapq.heappop(self.events)
+                _t, _seq, kind, data = heappop(self.events)
                 if kind == "deliver":
                     m, packed, flags = data
                     self._deliver(m, packed, _t, flags)
@@ -1129,7 +1129,7 @@ class BusModel:
         remote = self.remote
         by_id = self.by_id
         config = self.config
-        pop = heapq.heappop
+        pop = heappop
         no_deadline = bp.NO_DEADLINE
         for _ in range(max_steps):
             now = self.vnow
