@@ -269,6 +269,20 @@ class Pending:
         return self.info.frame
 
 
+@cython.cfunc
+@cython.inline
+@cython.returns(cython.bint)
+@cython.locals(p=Pending, q=Pending, a=cython.longlong, b=cython.longlong)
+def _wins(p: Pending, q: Pending) -> bool:
+    """Whether ``p`` wins arbitration against ``q``: ``p.key < q.key``, its first field (the
+    arbitration field) compared alone unless it ties (compiled, in C: ties are rare)."""
+    a = p.info.arb
+    b = q.info.arb
+    if a != b:
+        return a < b
+    return p.key < q.key
+
+
 class Member:
     """One participant of the bus: a transmit queue, acceptance filters, error state, counters.
 
@@ -783,10 +797,10 @@ class BusModel:
                 p = q[0]
                 t = p.queued_ns
                 if t <= busy_until:
-                    if winner is None or p.key < winner.key:
+                    if winner is None or _wins(p, winner):
                         winner = p
                 elif winner is None and (first is None or t < first_t
-                                         or (t == first_t and p.key < first.key)):
+                                         or (t == first_t and _wins(p, first))):
                     first, first_t = p, t
         if stale:
             self._queued = {m: None for m in queued if m.queue}
@@ -801,7 +815,7 @@ class BusModel:
                 winner, sof = babbler.head(), b
             elif b == sof:
                 p = babbler.head()
-                if p.key < winner.key:
+                if _wins(p, winner):
                     winner = p
         if winner is None or sof > horizon:
             return False
