@@ -52,7 +52,8 @@ from .bus_server import BusConfig, BusServer
 from .bus_stats import Series
 from .can_frame import CAN_EFF_FLAG, CAN_RTR_FLAG, filters_from_python_can
 from .fmu_port import LOG_FILE_HEADER, FmuError, FmuPort
-from .sensor_nodes import ImuNode, JointEncoderNode, _PeriodicNode
+from .sensor_nodes import (ImuNode, ImuOutputs, JointEncoderNode, PlantOutput, _PeriodicNode,
+                           group_by_grid)
 from .tiny_plant import mit_torque
 
 log = logging.getLogger("can_emulator.cosim")
@@ -368,26 +369,20 @@ class CoSimulation:
             self._add_node(mb.name, node, filters)
         for eb, idx in zip(b.encoders, self.sensor_idx):
             vb = eb.var
-            node = JointEncoderNode(eb.joint, self._reader(idx, vb.gain, vb.bias), period=eb.period,
-                                    phase=eb.phase)
+            node = JointEncoderNode(eb.joint, PlantOutput(self.y, idx, vb.gain, vb.bias),
+                                    period=eb.period, phase=eb.phase)
             self._add_node(f"encoder.{eb.joint}", node, [])
         if b.imu is not None:
-            node = ImuNode(self._imu_read, period=b.imu.period, phase=b.imu.phase)
+            node = ImuNode(ImuOutputs(*(PlantOutput(self.y, i, g, bias)
+                                        for i, g, bias in self.imu_idx)),
+                           period=b.imu.period, phase=b.imu.phase)
             self._add_node("imu", node, [])
         # periodic sensor nodes on one time grid (the same period and phase: they always poll
         # at the same instants) are polled by one bus event per instant, in their wiring order
-        self.sensor_groups = []
-        grids = {}
+        self.sensor_groups = group_by_grid(self.model, [entry["node"] for entry in self.nodes])
+        group_of = {id(node): group for group in self.sensor_groups for node in group.nodes}
         for entry in self.nodes:
-            node = entry["node"]
-            if isinstance(node, _PeriodicNode):
-                group = grids.get((node.period, node.phase))
-                if group is None:
-                    group = grids[(node.period, node.phase)] = {"nodes": []}
-                    group["due"] = lambda t, group=group: self._group_due(group, t)
-                    self.sensor_groups.append(group)
-                group["nodes"].append(node)
-                entry["group"] = group
+            entry["group"] = group_of.get(id(entry["node"]))
         self.torque_ports = [p for p in self.motors if p.binding.interface == "torque"]
         if self.torque_ports:
             self.law_substeps = max(max(1, round(self.h / p.binding.law_substep))
@@ -407,13 +402,17 @@ class CoSimulation:
         entry["member"] = member
         # the nodes' frames: (arbitration_id, data, extended) -> False when refused (the reason
         # in member.rejected), through the member's port (a C method of the compiled bus model)
-        send_frame = LocalPort(self.model, member).send_frame
+        port = LocalPort(self.model, member)
+        send_frame = port.send_frame
 
         def send(msg: can.Message):
             if not send_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id):
                 raise can.CanOperationError(member.rejected)
 
-        node.attach(send, send_frame)
+        if isinstance(node, _PeriodicNode):
+            node.attach(send, send_frame, port)
+        else:   # (AkNode.attach takes no port yet)
+            node.attach(send, send_frame)
         self.nodes.append(entry)
 
     def _reschedule(self, entry) -> None:
@@ -440,41 +439,14 @@ class CoSimulation:
         entry["node"].poll(t_ns * 1e-9)
         self._reschedule(entry)
 
-    def _group_due(self, group, t_ns: int) -> None:
-        """Poll a group of sensor nodes on one grid, then schedule the group's next instant (as
-        :meth:`_node_due` and :meth:`_reschedule` do for one node)."""
-        if self.steps_done and t_ns:
-            return  # the plant stopped: sensors have nothing new to say
-        now = t_ns * 1e-9
-        d = None     # the group's next instant: the earliest of its nodes' (all the same)
-        for node in group["nodes"]:
-            node.poll(now)
-            n = node.next_deadline()
-            if d is None or n < d:
-                d = n
-        d_ns = math.ceil(d * 1e9 - 1e-3)
-        now_ns = self.model.now()
-        if d_ns <= now_ns:
-            d_ns = now_ns + 1   # due now: poll on the next instant (never loop at one instant)
-        self.model.call_at(d_ns, group["due"])
-
     # -- what the nodes see ------------------------------------------------------------------------
     def _read_outputs(self) -> None:
         """The FMU's outputs into ``y`` (numpy, for the signals; ``yl`` reads the same memory
-        as Python floats, for the nodes: plain float arithmetic per frame, no numpy scalars,
-        and only the few values a frame needs are made floats, not every output per step)."""
+        as Python floats, for the motors: plain float arithmetic per frame, no numpy scalars,
+        and only the few values a frame needs are made floats, not every output per step; the
+        sensors read ``y`` through their PlantOutput readers)."""
         self.fmu.read(self.y)
         self.yl = memoryview(self.y)
-
-    def _reader(self, idx: int, gain: float, bias: float):
-        if gain == 1.0 and bias == 0.0:
-            return lambda t: self.yl[idx]     # ((y - 0) / 1 is y exactly)
-        return lambda t: (self.yl[idx] - bias) / gain
-
-    def _imu_read(self, t):
-        y = self.yl
-        (i0, g0, b0), (i1, g1, b1), (i2, g2, b2), (i3, g3, b3) = self.imu_idx
-        return (y[i0] - b0) / g0, (y[i1] - b1) / g1, (y[i2] - b2) / g2, (y[i3] - b3) / g3
 
     # -- the FMU's step --------------------------------------------------------------------------
     def _law(self) -> None:
@@ -531,7 +503,7 @@ class CoSimulation:
         else:
             if self.k >= self.n_steps and not self.steps_done:
                 self.model.call_at(t_ns + int(LEAVE_AFTER_END * 1e9), self._leave_time_over)
-            self.steps_done = True
+            self._stop_steps()
 
     def _record(self, t_ns: int) -> None:
         buf = self._rowbuf
@@ -562,8 +534,8 @@ class CoSimulation:
             if group is None:
                 self.model.call_at(0, lambda t, e=entry: (e["node"].poll(t * 1e-9),
                                                           self._reschedule(e)))
-            elif group["nodes"][0] is entry["node"]:
-                self.model.call_at(0, group["due"])
+            elif group.nodes[0] is entry["node"]:
+                group.start()
         self.plant_started = True
 
     def _on_member_joined(self, m) -> None:
@@ -615,7 +587,7 @@ class CoSimulation:
             self.config.start_members = 1 << 30   # (lockstep: time stops here)
 
     def _grace_over(self, t_ns: int) -> None:
-        self.steps_done = True
+        self._stop_steps()
         # the end: nothing may move the bus any more, as at a normal end (else lockstep time
         # would run on with the in-process members alone until the loop looks, and the bus's
         # statistics would cover however far it got)
@@ -739,6 +711,7 @@ class CoSimulation:
         t_wall0 = time.monotonic()
         self.k = 0
         self.steps_done = False
+        self.sensor_groups = []      # (made with the nodes; told when the plant stops)
         self.t_joined = self.cpu_joined = None
         self.left_at_ns = None       # bus time the controller's connection closed
         self.all_left = False
@@ -978,7 +951,13 @@ class CoSimulation:
             self.ended_early = early
             log.warning("co-simulation: %s", reason)
         if stop_steps:
-            self.steps_done = True
+            self._stop_steps()
+
+    def _stop_steps(self) -> None:
+        """The plant takes no more steps: the sensors stop sending (the motors still answer)."""
+        self.steps_done = True
+        for group in self.sensor_groups:
+            group.plant_stopped()
 
     # -- the run folder --------------------------------------------------------------------------
     def _finish(self, out: Path, wall: float) -> dict:

@@ -127,3 +127,197 @@ def test_sensor_node_counts_refused_send_frames():
     node.poll(0.0)
     node.poll(0.002)
     assert (node.frames_sent, node.send_errors) == (2, 2)
+
+
+# -- the co-simulation's readers of the plant's outputs, ports and group (compiled or not) --------
+
+def _reference_reader(yl, idx, gain, bias):
+    """The master's reader before PlantOutput (cosim.py's ``_reader``): the reference."""
+    if gain == 1.0 and bias == 0.0:
+        return lambda t: yl[idx]
+    return lambda t: (yl[idx] - bias) / gain
+
+
+def _bits(x: float) -> bytes:
+    import struct
+    return struct.pack("<d", x)
+
+
+def test_a_plant_output_reads_exactly_what_the_masters_lambda_read():
+    """The very same float (bit for bit: -0.0, infinities, NaN, subnormals too) as the
+    lambdas it replaces, with gain and bias or without, from the vector as it is updated in
+    place."""
+    import random
+
+    import numpy as np
+    rng = random.Random(2)
+    y = np.zeros(6)
+    yl = memoryview(y)
+    cases = [(1.0, 0.0), (2.5, 0.1), (-3.0, 1e-3), (1.0, 0.5), (0.3, 0.0), (1 / 3, -2.0),
+             (1e-7, 1e7)]
+    readers = [(sn.PlantOutput(y, i % 6, g, b), _reference_reader(yl, i % 6, g, b))
+               for i, (g, b) in enumerate(cases)]
+    specials = [0.0, -0.0, math.inf, -math.inf, math.nan, 5e-324, -1e308]
+    for _ in range(3000):
+        y[:] = [rng.uniform(-1, 1) * 10.0 ** rng.randint(-8, 8) for _ in range(6)]   # in place
+        y[rng.randrange(6)] = rng.choice(specials)
+        for out, ref in readers:
+            got = out(rng.random())
+            assert type(got) is float and _bits(got) == _bits(ref(0.0))
+            assert _bits(out.value()) == _bits(got)
+
+
+def test_nodes_read_by_plant_outputs_send_what_the_lambdas_sent():
+    """An encoder and the IMU read through PlantOutput / ImuOutputs send the same frames as
+    with the master's former lambdas; a Python callable set later is read as before."""
+    import numpy as np
+    y = np.zeros(5)
+    yl = memoryview(y)
+    enc_ref = sn.JointEncoderNode("knee_r", _reference_reader(yl, 0, 0.5, 0.25))
+    enc = sn.JointEncoderNode("knee_r", sn.PlantOutput(y, 0, 0.5, 0.25))
+    imu_idx = [(1, 1.0, 0.0), (2, -2.0, 0.0), (3, 1.0, 0.3), (4, 9.81, -1.0)]
+
+    def imu_read(t):
+        (i0, g0, b0), (i1, g1, b1), (i2, g2, b2), (i3, g3, b3) = imu_idx
+        return ((yl[i0] - b0) / g0, (yl[i1] - b1) / g1, (yl[i2] - b2) / g2,
+                (yl[i3] - b3) / g3)
+    imu_ref = sn.ImuNode(imu_read)
+    imu = sn.ImuNode(sn.ImuOutputs(*(sn.PlantOutput(y, i, g, b) for i, g, b in imu_idx)))
+    sent = {n: [] for n in (enc_ref, enc, imu_ref, imu)}
+    for node, out in sent.items():
+        node.attach(None, lambda arb, data, ext, out=out: out.append((arb, data, ext)) or True)
+    for k in range(400):
+        t = 0.002 * k
+        y[:] = [3.0 * math.sin(7 * t + j) for j in range(5)]
+        for node in sent:
+            node.poll(t)
+    assert len(sent[enc]) == 400 and len(sent[imu]) == 800
+    assert sent[enc] == sent[enc_ref] and sent[imu] == sent[imu_ref]
+    enc.read_angle = lambda t: 1.0          # a Python callable again: read through the call
+    enc.poll(0.8)
+    assert sp.unpack_sensor(0x112, sent[enc][-1][1]).values["angle"] == pytest.approx(1.0, abs=4e-4)
+    assert enc.read_angle(0.0) == 1.0
+
+
+def test_plant_output_bad_input():
+    import numpy as np
+    with pytest.raises(TypeError, match="1-D float64"):
+        sn.PlantOutput(np.zeros(3, dtype=np.int64), 0)
+    with pytest.raises(TypeError, match="1-D float64"):
+        sn.PlantOutput(np.zeros((2, 2)), 0)
+    with pytest.raises(IndexError, match="index 3 outside the 3 outputs"):
+        sn.PlantOutput(np.zeros(3), 3)
+    with pytest.raises(TypeError, match="ImuOutputs.ax must be a PlantOutput"):
+        out = sn.PlantOutput(np.zeros(3), 0)
+        sn.ImuOutputs(out, out, lambda t: 0.0, out)
+
+
+def _bus():
+    from can_emulator.bus_model import BusConfig, BusModel
+    return BusModel(BusConfig(channel="t", clock="lockstep"))
+
+
+def test_a_node_attached_to_a_local_port_sends_through_it():
+    """The third argument of attach, the member's LocalPort: frames go to that member's queue
+    (not through send or send_frame), a refused one (full queue) is a send error."""
+    from can_emulator.bus_model import LocalPort
+    model = _bus()
+    member = model.add_local_member("encoder.knee_l", lambda *a: None, tx_queue_len=1)
+    node = sn.JointEncoderNode("knee_l", lambda t: 0.5)
+    unused = []
+    node.attach(unused.append, lambda *a: unused.append(a), LocalPort(model, member))
+    node.poll(0.0)
+    node.poll(0.002)                                  # the queue holds one frame: refused
+    assert [p.info.data for p in member.queue] == [sp.pack_encoder(0x110, 0.5, 0)]
+    assert (node.frames_sent, node.send_errors, unused) == (1, 1, [])
+
+
+class _WatchedEncoder(sn.JointEncoderNode):
+    """An encoder whose polls are counted per bus instant (a Python override of the compiled
+    poll, which the group still calls): a group polling it again and again at one instant fails."""
+
+    def __init__(self, model, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.model, self.polls_at = model, {}
+
+    def poll(self, now):
+        t_ns = self.model.now()
+        self.polls_at[t_ns] = self.polls_at.get(t_ns, 0) + 1
+        assert self.polls_at[t_ns] <= 2, f"polled again and again at {t_ns} ns"
+        super().poll(now)
+
+
+def _polled_times(period=0.002, phase=0.0, stop_at=None, until_ns=20_000_000):
+    """Bus times (ns) at which a SensorGroup of an encoder and the IMU read its sensors, run
+    on a lockstep bus model up to ``until_ns``; the group told the plant stopped at the first
+    reading past ``stop_at`` ns (if given)."""
+    model = _bus()
+    readings = []
+    group = sn.SensorGroup(model, period, phase)
+
+    def read_angle(t):
+        t_ns = model.now()
+        readings.append(t_ns)
+        if stop_at is not None and t_ns > stop_at:
+            group.plant_stopped()
+        return 0.0
+    nodes = [_WatchedEncoder(model, "ankle_l", read_angle, period=period, phase=phase),
+             sn.ImuNode(lambda t: (0.0, 0.0, 0.0, 9.81), period=period, phase=phase)]
+    for i, node in enumerate(nodes):
+        member = model.add_local_member(f"s{i}", lambda *a: None)
+        node.attach(None, lambda arb, data, ext, m=member: model.local_send_frame(m, arb, data, ext))
+        group.add(node)
+    group.start()
+    while model.events and min(model.events)[0] <= until_ns:
+        model._run_due(1)        # (one instant a pass, at most)
+    return readings, nodes, model
+
+
+def test_the_sensor_group_polls_its_nodes_on_their_grid():
+    readings, nodes, _model = _polled_times()
+    assert readings == [2_000_000 * k for k in range(11)]       # t = 0, 2 ms, ..., 20 ms
+    assert [n.frames_sent for n in nodes] == [11, 22]
+    # an instant off the ns grid: the first ns at or after it (ceil(d * 1e9 - 1e-3))
+    phase = 1e-4 / 3
+    readings, _nodes, _model = _polled_times(phase=phase, until_ns=6_000_000)
+    assert readings == [math.ceil((phase + 0.002 * k) * 1e9 - 1e-3) for k in range(3)]
+
+
+def test_the_sensor_group_never_polls_twice_at_one_instant():
+    """A grid instant a hair past a ns (1 ns + 1 ulp): polled at 1 ns its node is not due yet,
+    so the next poll is at now + 1 ns, not again at 1 ns."""
+    readings, nodes, _model = _polled_times(phase=1.0000000000000003e-09, until_ns=10)
+    assert readings == [2] and nodes[0].polls_at == {0: 1, 1: 1, 2: 1}
+
+
+def test_the_sensor_group_stops_when_told_the_plant_stopped():
+    """Told the plant stopped, the group polls nothing more and schedules nothing (the poll
+    at t = 0 still happens: the plant's first outputs are there before its first step)."""
+    polls, nodes, model = _polled_times(stop_at=5_000_000)
+    assert polls == [0, 2_000_000, 4_000_000, 6_000_000]         # told during the 6 ms poll
+    assert [n.frames_sent for n in nodes] == [4, 8]
+    assert not any(kind == "call" for _t, _s, kind, _d in model.events)
+    model = _bus()
+    group = sn.SensorGroup(model, 0.002, 0.0)
+    node = sn.JointEncoderNode("knee_l", lambda t: 0.0)
+    member = model.add_local_member("s", lambda *a: None)
+    node.attach(None, lambda arb, data, ext: model.local_send_frame(member, arb, data, ext))
+    group.add(node)
+    group.plant_stopped()
+    group.start()
+    for _ in range(5):
+        model._run_due(50)
+    assert node.frames_sent == 1
+
+
+def test_a_sensor_group_takes_only_nodes_of_its_grid():
+    model = _bus()
+    group = sn.SensorGroup(model, 0.002, 0.0)
+    with pytest.raises(ValueError, match="period 0.004"):
+        group.add(sn.ImuNode(lambda t: (0, 0, 0, 0), period=0.004))
+    with pytest.raises(TypeError, match="periodic sensor nodes"):
+        group.add(object())
+    nodes = [sn.JointEncoderNode("knee_l", lambda t: 0.0), sn.ImuNode(lambda t: (0, 0, 0, 0)),
+             sn.JointEncoderNode("knee_r", lambda t: 0.0, phase=0.001), object()]
+    groups = sn.group_by_grid(model, nodes)
+    assert [g.nodes for g in groups] == [nodes[:2], nodes[2:3]]

@@ -41,6 +41,30 @@ def test_the_per_frame_classes_are_extension_types():
     assert (stats.frames, stats.busy_ns, stats.per_id[(False, 0x123)].latency.n) == (1, 47_000, 1)
 
 
+def test_the_sensor_nodes_readers_and_group_are_extension_types():
+    """A sensor frame's path compiled: the readers, the nodes and their group without an
+    instance dict, their attributes typed in C (the port a LocalPort, the group's model a
+    BusModel: what makes the calls between them C calls)."""
+    import numpy as np
+
+    from can_emulator import bus_model
+    from can_emulator import sensor_nodes as sn
+    out = sn.PlantOutput(np.zeros(3), 1, 2.0, 0.5)
+    model = bus_model.BusModel(bus_model.BusConfig(channel="t", clock="lockstep"))
+    enc, imu = sn.JointEncoderNode("knee_l", out), sn.ImuNode(sn.ImuOutputs(out, out, out, out))
+    group = sn.SensorGroup(model, 0.002, 0.0)
+    for obj in (out, imu.read, enc, imu, group):
+        assert not hasattr(obj, "__dict__"), type(obj)
+    with pytest.raises(TypeError):
+        enc.counter = "one"
+    with pytest.raises(TypeError):
+        enc.attach(None, None, object())          # a LocalPort (or None)
+    with pytest.raises(TypeError):
+        group.model = object()
+    with pytest.raises(TypeError):
+        out.gain = "two"
+
+
 def test_the_compiled_codecs_take_what_the_interpreted_ones_take():
     """The codecs, compiled as written (annotations type nothing): a bytearray (python-can's
     Message.data), numpy numbers and an IntEnum are taken as Python takes them."""
@@ -127,8 +151,9 @@ def test_compiled_and_interpreted_runs_give_identical_logs(fmu_files, tmp_path, 
         summary = json.loads((out / "summary.json").read_text())
         runs[mode] = (out, summary)
     (a, sa), (b, sb) = runs["compiled"], runs["interpreted"]
-    assert sa["compiled"]["bus_model"].endswith(".so")
-    assert sb["compiled"]["bus_model"] == "interpreted"
+    for name in ("bus_model", "sensor_nodes"):
+        assert sa["compiled"][name].endswith(".so")
+        assert sb["compiled"][name] == "interpreted"
     for name in ("can.log", "signals.npy", "controller.csv"):
         assert (a / name).read_bytes() == (b / name).read_bytes(), name
     stats = _without_pids(json.loads((a / "bus_stats.json").read_text()))
