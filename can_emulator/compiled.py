@@ -40,11 +40,12 @@ NATIVE_DIR = HERE / "native"
 # besides its .py: its .pxd, the .pxd files it cimports, the C source it includes
 MODULES = {"bus_model": ("bus_model.pxd", "native/m03_frame.c", "bus_stats.pxd"),
            "bus_stats": ("bus_stats.pxd",),
-           "ak_protocol": (), "sensor_protocol": (),   # (the codecs: no .pxd, compiled as written)
+           "ak_protocol": (),   # (compiled as written: no .pxd)
+           "sensor_protocol": ("sensor_protocol.pxd",),   # (its packers C functions)
            "bus_server": ("bus_server.pxd", "bus_model.pxd", "bus_stats.pxd",
                           "native/m03_frame.c"),   # (bus_model.pxd's C comes with its cimport)
-           "sensor_nodes": ("sensor_nodes.pxd", "bus_model.pxd", "bus_stats.pxd",
-                            "native/m03_frame.c")}
+           "sensor_nodes": ("sensor_nodes.pxd", "sensor_protocol.pxd", "bus_model.pxd",
+                            "bus_stats.pxd", "native/m03_frame.c")}
 SUFFIX = importlib.machinery.EXTENSION_SUFFIXES[0]   # a build's file ending (this Python's ABI)
 ENV_INTERPRETED = "M03_INTERPRETED"
 KEEP_BUILDS = 4                                  # per module, in the checkout's native/

@@ -2,6 +2,7 @@
 # the nodes and their group, and the C methods of a sensor frame's path (the group's bus event
 # -> each node's poll -> its reader -> its LocalPort, the bus model's C method).
 from can_emulator.bus_model cimport BusModel, LocalPort
+from can_emulator.sensor_protocol cimport pack_encoder, pack_imu_accel, pack_imu_orientation
 
 
 cdef class PlantOutput:

@@ -166,6 +166,7 @@ class JointEncoderNode(_PeriodicNode):
         self._read_angle = read_angle
         self._output = read_angle if isinstance(read_angle, PlantOutput) else None
 
+    @cython.locals(angle=cython.double)
     def _sample(self, t: float) -> None:
         if self._output is not None:
             angle = self._output.value()
@@ -192,7 +193,9 @@ class ImuNode(_PeriodicNode):
         self._read = read
         self._outputs = read if isinstance(read, ImuOutputs) else None
 
+    @cython.locals(pitch=cython.double, rate=cython.double, ax=cython.double, az=cython.double)
     def _sample(self, t: float) -> None:
+        # (compiled, the readings C doubles: taken as the codec's C double arguments take them)
         out = self._outputs
         if out is not None:
             pitch, rate = out.pitch.value(), out.rate.value()

@@ -2,7 +2,10 @@
 
 The frames are ours (no standard exists for them); they are described in ``m03.dbc`` and packed
 and unpacked here with the standard library only, so a controller can import this module (where
-it is built, the same code runs compiled by Cython: :mod:`can_emulator.compiled`).
+it is built, the same code runs compiled by Cython: :mod:`can_emulator.compiled`; the packers,
+on every sensor frame's path of a co-simulation, are C functions there, declared in
+``sensor_protocol.pxd``, that the compiled sensor nodes call directly, their float and integer
+arithmetic C; the results are the same, tested against the definition in both modes).
 The nodes that send them are in :mod:`can_emulator.sensor_nodes`.
 All sensor frames are standard 11-bit IDs, little-endian (Intel) integers, with a rolling
 8-bit counter and a CRC-8/SAE-J1850 (poly 0x1D, init 0xFF, xor-out 0xFF, check("123456789") =
@@ -25,6 +28,8 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass
+
+import cython
 
 ENCODER_IDS = {"knee_l": 0x110, "ankle_l": 0x111, "knee_r": 0x112, "ankle_r": 0x113}
 IMU_ORIENTATION_ID = 0x120
@@ -71,8 +76,36 @@ def crc8_sae_j1850(data: bytes) -> int:
     return crc ^ 0xFF
 
 
+def _as_double(x) -> float:
+    """A reading as the packers' C double arguments take it compiled (``PyFloat_AsDouble``: a
+    number's value as a float, a numpy float32 widened, so the arithmetic is double's; text
+    or None a TypeError), done interpreted: ``ldexp(x, 0)`` takes its argument so and
+    returns it as it is."""
+    return math.ldexp(x, 0)
+
+
+@cython.cfunc
+@cython.inline
+@cython.locals(x=cython.double)
+@cython.returns(cython.double)
+def _round(x: float) -> float:
+    """``round(x)`` of a float, as a float (half to even; ValueError for a NaN, OverflowError
+    for an infinity, as ``round``). Compiled, a finite x is rounded by C's ``rint``: IEEE
+    round to nearest, ties to even, the same value as ``round`` gives."""
+    if x - x != 0.0:         # (NaN or an infinity: x - x is 0 for every finite x)
+        return round(x)      # (raises what round raises)
+    if cython.compiled:
+        return rint(x)  # noqa: F821 (declared in sensor_protocol.pxd)
+    return float(round(x))
+
+
+@cython.cfunc
+@cython.locals(x=cython.double, scale=cython.double)
+@cython.returns(cython.int)
 def _i16(x: float, scale: float) -> int:
-    return min(max(int(round(x / scale)), -32768), 32767)
+    """x in counts of ``scale``, saturated to an int16 (``min(max(round(x / scale), -32768),
+    32767)``, clamped before it is made an int: the same for every finite value)."""
+    return int(min(max(_round(x / scale), -32768.0), 32767.0))
 
 
 _ID_CRC: dict[int, int] = {}   # CRC register after an ID's two bytes (every frame's CRC starts there)
@@ -89,39 +122,70 @@ def _id_crc(can_id: int) -> int:
     return c
 
 
+_PI, _TWO_PI = math.pi, 2 * math.pi
+_HALF_TURN, _TURN = 1 << (ENCODER_BITS - 1), 1 << ENCODER_BITS      # in counts
+# the frames' bytes from their values (one C call, no tuple of them made first)
+_BYTES4, _BYTES6 = struct.Struct("4B").pack, struct.Struct("6B").pack
+
+
+@cython.locals(pi=cython.double, two_pi=cython.double, count=cython.double,
+               wrapped=cython.double, counts=cython.int, half_turn=cython.int, turn=cython.int,
+               lo=cython.int, hi=cython.int, cnt=cython.int, c=cython.int, t=tuple, ids=dict)
 def pack_encoder(can_id: int, angle: float, counter: int) -> bytes:
-    """4 data bytes for an encoder reading (rad; wrapped to [-pi, pi), quantised to 14 bits)."""
-    wrapped = (angle + math.pi) % (2 * math.pi) - math.pi
-    counts = int(round(wrapped / ENCODER_COUNT))
-    if counts >= 1 << (ENCODER_BITS - 1):
-        counts -= 1 << ENCODER_BITS
+    """4 data bytes for an encoder reading (rad; wrapped to [-pi, pi), quantised to 14 bits).
+    The reading is taken as a C double is (:func:`_as_double`)."""
+    if not cython.compiled:
+        angle = _as_double(angle)
+    pi, two_pi, count = _PI, _TWO_PI, ENCODER_COUNT
+    wrapped = (angle + pi) % two_pi - pi
+    counts = int(_round(wrapped / count))
+    half_turn, turn = _HALF_TURN, _TURN
+    if counts >= half_turn:
+        counts -= turn
     # struct "<hB" and the CRC over the ID bytes and that body, by hand (every sensor frame's
-    # path in a co-simulation; tests/test_ak_sensors.py checks it against the definition)
+    # path in a co-simulation; tests/test_ak_sensors.py checks it against the definition);
+    # compiled, the arithmetic is C on C ints (a table entry read once into each register)
     lo, hi, cnt = counts & 0xFF, (counts >> 8) & 0xFF, counter & 0xFF
     t = _CRC8_TABLE
-    c = _ID_CRC.get(can_id)
-    if c is None:
-        c = _id_crc(can_id)
-    return bytes((lo, hi, cnt, t[t[t[c ^ lo] ^ hi] ^ cnt] ^ 0xFF))
+    ids = _ID_CRC
+    got = ids.get(can_id)
+    c = got if got is not None else _id_crc(can_id)
+    c = t[c ^ lo]
+    c = t[c ^ hi]
+    c = t[c ^ cnt]
+    return _BYTES4(lo, hi, cnt, c ^ 0xFF)
 
 
+@cython.cfunc
+@cython.locals(a=cython.double, b=cython.double, scale_a=cython.double, scale_b=cython.double,
+               ia=cython.int, ib=cython.int, b0=cython.int, b1=cython.int, b2=cython.int,
+               b3=cython.int, cnt=cython.int, c=cython.int, t=tuple, ids=dict)
 def _pack_pair(can_id: int, a: float, b: float, scale_a: float, scale_b: float, counter: int) -> bytes:
     ia, ib = _i16(a, scale_a), _i16(b, scale_b)        # struct "<hhB" and the CRC, by hand
-    body = (ia & 0xFF, (ia >> 8) & 0xFF, ib & 0xFF, (ib >> 8) & 0xFF, counter & 0xFF)
+    b0, b1, b2, b3, cnt = ia & 0xFF, (ia >> 8) & 0xFF, ib & 0xFF, (ib >> 8) & 0xFF, counter & 0xFF
     t = _CRC8_TABLE
-    c = _ID_CRC.get(can_id)
-    if c is None:
-        c = _id_crc(can_id)
-    for x in body:
-        c = t[c ^ x]
-    return bytes((*body, c ^ 0xFF))
+    ids = _ID_CRC
+    got = ids.get(can_id)
+    c = got if got is not None else _id_crc(can_id)
+    c = t[c ^ b0]
+    c = t[c ^ b1]
+    c = t[c ^ b2]
+    c = t[c ^ b3]
+    c = t[c ^ cnt]
+    return _BYTES6(b0, b1, b2, b3, cnt, c ^ 0xFF)
 
 
 def pack_imu_orientation(pitch: float, pitch_rate: float, counter: int) -> bytes:
+    """6 data bytes for the IMU's pitch (rad) and pitch rate (rad/s), taken as C doubles are."""
+    if not cython.compiled:
+        pitch, pitch_rate = _as_double(pitch), _as_double(pitch_rate)
     return _pack_pair(IMU_ORIENTATION_ID, pitch, pitch_rate, PITCH_SCALE, RATE_SCALE, counter)
 
 
 def pack_imu_accel(ax: float, az: float, counter: int) -> bytes:
+    """6 data bytes for the IMU's ax and az (m/s^2), taken as C doubles are."""
+    if not cython.compiled:
+        ax, az = _as_double(ax), _as_double(az)
     return _pack_pair(IMU_ACCEL_ID, ax, az, ACCEL_SCALE, ACCEL_SCALE, counter)
 
 

@@ -321,3 +321,74 @@ def test_a_sensor_group_takes_only_nodes_of_its_grid():
              sn.JointEncoderNode("knee_r", lambda t: 0.0, phase=0.001), object()]
     groups = sn.group_by_grid(model, nodes)
     assert [g.nodes for g in groups] == [nodes[:2], nodes[2:3]]
+
+
+# -- the packers against their definition (struct, the bitwise CRC, Python's round) -------------
+
+def _definition_encoder(can_id, angle, counter):
+    import struct
+    wrapped = (angle + math.pi) % (2 * math.pi) - math.pi
+    counts = int(round(wrapped / sp.ENCODER_COUNT))
+    if counts >= 1 << (sp.ENCODER_BITS - 1):
+        counts -= 1 << sp.ENCODER_BITS
+    body = struct.pack("<hB", counts, counter & 0xFF)
+    return body + bytes((sp.crc8_sae_j1850_bitwise(struct.pack("<H", can_id) + body),))
+
+
+def _definition_pair(can_id, a, b, scale_a, scale_b, counter):
+    import struct
+    ia, ib = (min(max(int(round(v / s)), -32768), 32767) for v, s in ((a, scale_a), (b, scale_b)))
+    body = struct.pack("<hhB", ia, ib, counter & 0xFF)
+    return body + bytes((sp.crc8_sae_j1850_bitwise(struct.pack("<H", can_id) + body),))
+
+
+def _packers_and_definitions():
+    return [(lambda v, c: sp.pack_encoder(0x111, v, c),
+             lambda v, c: _definition_encoder(0x111, v, c)),
+            (lambda v, c: sp.pack_imu_orientation(v, -3 * v, c),
+             lambda v, c: _definition_pair(0x120, v, -3 * v, sp.PITCH_SCALE, sp.RATE_SCALE, c)),
+            (lambda v, c: sp.pack_imu_accel(v / 7, v, c),
+             lambda v, c: _definition_pair(0x121, v / 7, v, sp.ACCEL_SCALE, sp.ACCEL_SCALE, c))]
+
+
+def test_the_packers_give_the_frames_of_their_definition():
+    """Random readings, readings exactly halfway between two counts (rounded to even, as
+    Python's round), -0.0, the wrap, saturation, counters past 255; NaN and infinities refused
+    as the definition refuses them (round's ValueError / OverflowError)."""
+    import random
+    rng = random.Random(8)
+    scales = (sp.PITCH_SCALE, sp.RATE_SCALE, sp.ACCEL_SCALE)
+    values = [rng.uniform(-1, 1) * 10.0 ** rng.randint(-6, 4) for _ in range(20000)]
+    values += [(k + 0.5) * s for k in range(-400, 400) for s in scales]
+    values += [(k + 0.5) * sp.ENCODER_COUNT for k in range(-8300, 8300, 3)]
+    values += [0.0, -0.0, math.pi, -math.pi, 2 * math.pi, 1e300, -1e300, 5e-324, 3.2767, -3.2768,
+               327.67, 327.675, 32.7675, -32.7685]
+    ties = sum((v / s) % 1 == 0.5 for v in values for s in scales)
+    assert ties > 1000          # (the halfway cases are there: round half to even matters)
+    for v in values:
+        counter = rng.randrange(1000)
+        for pack, definition in _packers_and_definitions():
+            assert pack(v, counter) == definition(v, counter), (v, counter)
+    for bad in (math.nan, math.inf, -math.inf):
+        for pack, definition in _packers_and_definitions():
+            with pytest.raises((ValueError, OverflowError)) as want:
+                definition(bad, 0)
+            with pytest.raises(want.type, match=str(want.value)):
+                pack(bad, 0)
+
+
+def test_the_packers_take_a_numpy_float32_as_its_value():
+    """A float32 reading is quantised from its value in double arithmetic, as every reading
+    (numpy's own float32 arithmetic would round differently now and then)."""
+    import random
+
+    import numpy as np
+    rng = random.Random(4)
+    for _ in range(20000):
+        x = np.float32(rng.uniform(-300, 300))
+        assert sp.pack_encoder(0x110, x, 1) == sp.pack_encoder(0x110, float(x), 1)
+        assert sp.pack_imu_accel(x, x, 1) == sp.pack_imu_accel(float(x), float(x), 1)
+        assert (sp.pack_imu_orientation(x / 100, x, 1)
+                == sp.pack_imu_orientation(float(x / 100), float(x), 1))
+    with pytest.raises(TypeError, match="must be real number, not str"):
+        sp.pack_encoder(0x110, "0.5", 1)

@@ -223,6 +223,32 @@ show("recv_own", lambda: model.add_local_member("b", print, recv_own="no").info(
     assert lines[6] == "recv_own True"
 
 
+def test_the_sensor_packers_take_readings_as_they_are_interpreted():
+    """The sensor packers' readings are C doubles compiled (sensor_protocol.pxd): a number of
+    any kind (numpy float32 and ints, bool, Fraction, Decimal, -0.0, out of range) gives the
+    same frame in both modes, text, None or a list the same TypeError, NaN and infinities the
+    same error as round's."""
+    out = _in_both_modes('''
+import decimal, fractions, os
+import numpy as np
+from can_emulator import sensor_protocol as sp
+assert sp.__file__.endswith(".so") != bool(os.environ.get("M03_INTERPRETED")), sp.__file__
+for x in (np.float32(-9.4085), np.float64(0.3), 3, True, np.int64(-2), fractions.Fraction(1, 3),
+          decimal.Decimal("0.25"), -0.0, 1e300, float("nan"), float("inf"), "0.5", None, [1.0]):
+    for name, pack in (("encoder", lambda: sp.pack_encoder(0x110, x, 1)),
+                       ("accel", lambda: sp.pack_imu_accel(x, 0.5, 2)),
+                       ("orientation", lambda: sp.pack_imu_orientation(0.5, x, 3))):
+        try:
+            got = pack()
+        except Exception as exc:
+            got = f"{type(exc).__name__}: {exc}"
+        print(repr(x), name, got)
+''')
+    assert out["compiled"] == out["interpreted"]
+    assert "'0.5' encoder TypeError: must be real number, not str" in out["compiled"]
+    assert "inf accel OverflowError: cannot convert float infinity to integer" in out["compiled"]
+
+
 def test_times_past_the_bus_range_are_refused_in_both_modes():
     """Bus times are int64 ns: a fault time or a call_at past that range is a ValueError naming
     it when the bus is set up (compiled it was an OverflowError in the middle of the run,
