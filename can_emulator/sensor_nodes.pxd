@@ -5,6 +5,11 @@ from can_emulator.bus_model cimport BusModel, LocalPort
 from can_emulator.sensor_protocol cimport pack_encoder, pack_imu_accel, pack_imu_orientation
 
 
+cdef extern from "math.h":
+    double floor(double x)
+    double ceil(double x)
+
+
 cdef class PlantOutput:
     cdef double[:] y             # (the output vector, read in C)
     cdef public Py_ssize_t index

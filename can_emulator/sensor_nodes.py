@@ -33,6 +33,32 @@ from .sensor_protocol import (  # noqa: F401  (re-exported)
 )
 
 
+_C_EXACT = 2.0 ** 62     # a float's floor / ceil below it in magnitude is a C long long exactly
+
+
+@cython.cfunc
+@cython.inline
+@cython.locals(x=cython.double)
+@cython.returns(cython.longlong)
+def _floor(x: float) -> int:
+    """``math.floor(x)``; compiled, C's floor where the result is a C long long (else
+    ``math.floor`` as it is: its ValueError / OverflowError for a NaN or an infinity)."""
+    if cython.compiled and -_C_EXACT < x < _C_EXACT:
+        return cython.cast(cython.longlong, floor(x))  # noqa: F821 (sensor_nodes.pxd)
+    return math.floor(x)
+
+
+@cython.cfunc
+@cython.inline
+@cython.locals(x=cython.double)
+@cython.returns(cython.longlong)
+def _ceil(x: float) -> int:
+    """``math.ceil(x)``, as :func:`_floor`."""
+    if cython.compiled and -_C_EXACT < x < _C_EXACT:
+        return cython.cast(cython.longlong, ceil(x))  # noqa: F821 (sensor_nodes.pxd)
+    return math.ceil(x)
+
+
 class PlantOutput:
     """One value of a plant's output vector as a sensor reads it: ``(y[index] - bias) / gain``
     (just ``y[index]`` for gain 1 and bias 0), ``y`` a 1-D float64 buffer (the master's numpy
@@ -121,7 +147,7 @@ class _PeriodicNode:
         self._sample(now)
         self.counter = (self.counter + 1) & 0xFF
         # on a fixed grid start + k * period (no drift); samples missed by a late wake are skipped
-        self._k = max(self._k + 1, math.floor((now - self._start) / self.period + 1e-9) + 1)
+        self._k = max(self._k + 1, _floor((now - self._start) / self.period + 1e-9) + 1)
         self._next = self._start + self._k * self.period
 
     def _sample(self, t: float) -> None:
@@ -253,7 +279,7 @@ class SensorGroup:
             n = node._next
             if first or n < d:
                 d, first = n, False
-        d_ns = math.ceil(d * 1e9 - 1e-3)
+        d_ns = _ceil(d * 1e9 - 1e-3)
         now_ns = self.model.now()
         if d_ns <= now_ns:
             d_ns = now_ns + 1   # due now: poll on the next instant (never loop at one instant)
