@@ -116,6 +116,9 @@ cdef class BusModel:
     cpdef _schedule_delivery(self, Member m, object packed, object t, object flags)
     cpdef _deliver(self, Member m, object packed, object t, object flags)
     cpdef _push_event(self, object t, object kind, object data)
+    # what an in-process participant (the compiled sensor group, at each of its events) asks
+    cpdef long long now(self) except? -1
+    cpdef call_at(self, object t_ns, object fn)
 
 cdef class LocalPort:
     cdef public BusModel model
