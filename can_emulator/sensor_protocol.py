@@ -25,11 +25,10 @@ Values past a field's range saturate at its limit. Default rate 500 Hz (``period
 """
 from __future__ import annotations
 
+import importlib.machinery
 import math
 import struct
 from dataclasses import dataclass
-
-import cython
 
 ENCODER_IDS = {"knee_l": 0x110, "ankle_l": 0x111, "knee_r": 0x112, "ankle_r": 0x113}
 IMU_ORIENTATION_ID = 0x120
@@ -76,6 +75,12 @@ def crc8_sae_j1850(data: bytes) -> int:
     return crc ^ 0xFF
 
 
+# whether this module runs as its compiled build, an extension module (what Cython's
+# ``cython.compiled`` says, told without importing Cython: the codec stays standard library
+# only); its C declarations, the packers' argument and local types, are in sensor_protocol.pxd
+_COMPILED = __file__.endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES))
+
+
 def _as_double(x) -> float:
     """A reading as the packers' C double arguments take it compiled (``PyFloat_AsDouble``: a
     number's value as a float, a numpy float32 widened, so the arithmetic is double's; text
@@ -84,24 +89,17 @@ def _as_double(x) -> float:
     return math.ldexp(x, 0)
 
 
-@cython.cfunc
-@cython.inline
-@cython.locals(x=cython.double)
-@cython.returns(cython.double)
 def _round(x: float) -> float:
     """``round(x)`` of a float, as a float (half to even; ValueError for a NaN, OverflowError
     for an infinity, as ``round``). Compiled, a finite x is rounded by C's ``rint``: IEEE
     round to nearest, ties to even, the same value as ``round`` gives."""
     if x - x != 0.0:         # (NaN or an infinity: x - x is 0 for every finite x)
         return round(x)      # (raises what round raises)
-    if cython.compiled:
+    if _COMPILED:
         return rint(x)  # noqa: F821 (declared in sensor_protocol.pxd)
     return float(round(x))
 
 
-@cython.cfunc
-@cython.locals(x=cython.double, scale=cython.double)
-@cython.returns(cython.int)
 def _i16(x: float, scale: float) -> int:
     """x in counts of ``scale``, saturated to an int16 (``min(max(round(x / scale), -32768),
     32767)``, clamped before it is made an int: the same for every finite value)."""
@@ -128,13 +126,10 @@ _HALF_TURN, _TURN = 1 << (ENCODER_BITS - 1), 1 << ENCODER_BITS      # in counts
 _BYTES4, _BYTES6 = struct.Struct("4B").pack, struct.Struct("6B").pack
 
 
-@cython.locals(pi=cython.double, two_pi=cython.double, count=cython.double,
-               wrapped=cython.double, counts=cython.int, half_turn=cython.int, turn=cython.int,
-               lo=cython.int, hi=cython.int, cnt=cython.int, c=cython.int, t=tuple, ids=dict)
 def pack_encoder(can_id: int, angle: float, counter: int) -> bytes:
     """4 data bytes for an encoder reading (rad; wrapped to [-pi, pi), quantised to 14 bits).
     The reading is taken as a C double is (:func:`_as_double`)."""
-    if not cython.compiled:
+    if not _COMPILED:
         angle = _as_double(angle)
     pi, two_pi, count = _PI, _TWO_PI, ENCODER_COUNT
     wrapped = (angle + pi) % two_pi - pi
@@ -156,10 +151,6 @@ def pack_encoder(can_id: int, angle: float, counter: int) -> bytes:
     return _BYTES4(lo, hi, cnt, c ^ 0xFF)
 
 
-@cython.cfunc
-@cython.locals(a=cython.double, b=cython.double, scale_a=cython.double, scale_b=cython.double,
-               ia=cython.int, ib=cython.int, b0=cython.int, b1=cython.int, b2=cython.int,
-               b3=cython.int, cnt=cython.int, c=cython.int, t=tuple, ids=dict)
 def _pack_pair(can_id: int, a: float, b: float, scale_a: float, scale_b: float, counter: int) -> bytes:
     ia, ib = _i16(a, scale_a), _i16(b, scale_b)        # struct "<hhB" and the CRC, by hand
     b0, b1, b2, b3, cnt = ia & 0xFF, (ia >> 8) & 0xFF, ib & 0xFF, (ib >> 8) & 0xFF, counter & 0xFF
@@ -177,14 +168,14 @@ def _pack_pair(can_id: int, a: float, b: float, scale_a: float, scale_b: float, 
 
 def pack_imu_orientation(pitch: float, pitch_rate: float, counter: int) -> bytes:
     """6 data bytes for the IMU's pitch (rad) and pitch rate (rad/s), taken as C doubles are."""
-    if not cython.compiled:
+    if not _COMPILED:
         pitch, pitch_rate = _as_double(pitch), _as_double(pitch_rate)
     return _pack_pair(IMU_ORIENTATION_ID, pitch, pitch_rate, PITCH_SCALE, RATE_SCALE, counter)
 
 
 def pack_imu_accel(ax: float, az: float, counter: int) -> bytes:
     """6 data bytes for the IMU's ax and az (m/s^2), taken as C doubles are."""
-    if not cython.compiled:
+    if not _COMPILED:
         ax, az = _as_double(ax), _as_double(az)
     return _pack_pair(IMU_ACCEL_ID, ax, az, ACCEL_SCALE, ACCEL_SCALE, counter)
 

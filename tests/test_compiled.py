@@ -370,3 +370,26 @@ def test_python_m_runs_a_compiled_modules_source():
     r = subprocess.run([sys.executable, "-m", "can_emulator.bus_server", "--help"],
                        capture_output=True, text=True, env=env, timeout=120)
     assert r.returncode == 0 and r.stdout.startswith("usage: m03 can-bus"), r.stderr[-800:]
+
+
+def test_the_codecs_run_without_cython():
+    """The controller's codecs are standard library only: interpreted (no build, no Cython
+    installed) they import and pack and unpack frames without the cython module."""
+    script = '''
+import importlib.abc, sys
+class NoCython(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("cython", "Cython"):
+            raise ImportError(f"no {name} here")
+sys.meta_path.insert(0, NoCython())
+from can_emulator import ak_protocol, sensor_protocol as sp
+frame = sp.pack_encoder(0x110, 0.5, 7)
+assert sp.unpack_sensor(0x110, frame).crc_ok
+assert sp.unpack_sensor(0x121, sp.pack_imu_accel(1.5, -9.81, 7)).values["ax"] == 1.5
+assert not any(m.split(".")[0] in ("cython", "Cython") for m in sys.modules)
+print("ok")
+'''
+    env = dict(os.environ, **{compiled.ENV_INTERPRETED: "1"})
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env,
+                       timeout=120)
+    assert r.returncode == 0 and r.stdout == "ok\n", r.stderr[-2000:]
