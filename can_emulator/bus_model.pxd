@@ -29,6 +29,10 @@ cdef class Pending:
     cdef public long long eof
     cdef public list receivers
 
+cdef class Event:
+    cdef public long long t, seq
+    cdef public object kind, data
+
 cdef class Member:
     cdef public int id
     cdef public object name

@@ -236,17 +236,39 @@ def _frame_faults(faults: Faults) -> bool:
     return bool(faults.corrupt or faults.loss or faults.latency or faults.jitter)
 
 
+class Event:
+    """An entry of the bus's event queue (a heap): at ``t`` (ns) ``kind`` — "eof" (a frame's
+    end of frame, ``data`` its Pending), "call" (``data(t)``), "deliver" (``data`` = (member,
+    packed, flags)), "restart" or "recovered" — ordered by time, then by ``seq``, the order
+    they were pushed in. Compiled, the heap's comparisons are C (no tuple compared field by
+    field as Python objects)."""
+
+    def __init__(self, t: int, seq: int, kind: str, data):
+        self.t = t
+        self.seq = seq
+        self.kind = kind
+        self.data = data
+
+    @cython.locals(o="Event")
+    def __lt__(self, other: "Event") -> bool:
+        o = other
+        return self.t < o.t or (self.t == o.t and self.seq < o.seq)
+
+    def __repr__(self) -> str:
+        return f"Event(t={self.t}, seq={self.seq}, kind={self.kind!r})"
+
+
 @cython.cfunc
 @cython.inline
 @cython.returns(cython.bint)
-@cython.locals(events=list, now=cython.longlong, t=cython.longlong)
+@cython.locals(events=list, now=cython.longlong, e=Event)
 def _due_by(events: list, now: int) -> bool:
     """Whether the event queue's earliest event is due by ``now`` (compiled: in C integers,
     no Python int made for ``now`` per test)."""
     if not events:
         return False
-    t = events[0][0]
-    return t <= now
+    e = events[0]
+    return e.t <= now
 
 
 class Pending:
@@ -568,8 +590,8 @@ class BusModel:
     def _complete_until(self, t: int) -> None:
         """Run the end-of-frame events due by ``t`` that head the event queue (realtime)."""
         events = self.events
-        while events and events[0][0] <= t and events[0][2] == "eof":
-            self._end_of_frame(heappop(events)[3])
+        while events and events[0].t <= t and events[0].kind == "eof":
+            self._end_of_frame(heappop(events).data)
 
     @cython.locals(m=Member)
     def _on_wait(self, m: Member, flags: int, seen: int, deadline: int) -> None:
@@ -917,7 +939,7 @@ class BusModel:
         # as separate events pushed before the completion would)
         p.sof, p.eof, p.receivers = sof, eof, at_eof
         self.event_seq += 1
-        heappush(self.events, (eof, self.event_seq, "eof", p))
+        heappush(self.events, Event(eof, self.event_seq, "eof", p))
 
     def _route(self, owner, can_id: int) -> list:
         """Who receives a frame of ``owner`` with ``can_id``: [(member, FRAME flags)], by
@@ -1009,7 +1031,7 @@ class BusModel:
 
     def _push_event(self, t: int, kind: str, data) -> None:
         self.event_seq += 1
-        heappush(self.events, (t, self.event_seq, kind, data))
+        heappush(self.events, Event(t, self.event_seq, kind, data))
 
     # -- transport hooks (the socket server overrides them) ------------------------------------------
     def _hand_frame(self, m: Member, packed: bytes, t: int, flags: int) -> None:
@@ -1078,7 +1100,7 @@ class BusModel:
 
     def _due_now(self) -> bool:
         now = self.now()
-        if self.events and self.events[0][0] <= now:
+        if self.events and self.events[0].t <= now:
             return True
         if self.lockstep:
             if any(m.waiting is not None and m.waiting[0] <= now for m in self.remote.values()):
@@ -1092,7 +1114,7 @@ class BusModel:
 
     def _next_event(self) -> int | None:
         """The next instant something happens by itself (ns), or None."""
-        t = self.events[0][0] if self.events else None
+        t = self.events[0].t if self.events else None
         ready = self._earliest_ready() if (self._queued or self.babbler is not None) else None
         if ready is not None:
             a = max(ready, self.busy_until)
@@ -1113,8 +1135,9 @@ class BusModel:
         for _ in range(max_steps):
             now = self.now()
             progressed = False
-            while self.events and self.events[0][0] <= now:
-                _t, _seq, kind, data = heappop(self.events)
+            while self.events and self.events[0].t <= now:
+                e = heappop(self.events)
+                _t, kind, data = e.t, e.kind, e.data
                 if kind == "deliver":
                     m, packed, flags = data
                     self._deliver(m, packed, _t, flags)
@@ -1131,7 +1154,8 @@ class BusModel:
                 return
 
     @cython.locals(now=cython.longlong, t=object, bu=cython.longlong, deadline=cython.longlong,
-                   advance=cython.bint, connected=cython.bint, progressed=cython.bint, m=Member)
+                   advance=cython.bint, connected=cython.bint, progressed=cython.bint, m=Member,
+                   e=Event)
     def _run_due_lockstep(self, max_steps: int) -> None:
         """Lockstep: run everything due, advance virtual time while every member waits."""
         # (the per-frame path: _may_advance and _next_event inlined. A pass runs what is due at
@@ -1149,7 +1173,8 @@ class BusModel:
             now = self.vnow
             progressed = False
             while _due_by(events, now):
-                t, _seq, kind, data = pop(events)
+                e = pop(events)
+                t, kind, data = e.t, e.kind, e.data
                 if kind == "eof":
                     self._end_of_frame(data)
                 elif kind == "call":
@@ -1200,7 +1225,7 @@ class BusModel:
             # or remote deadline); while nothing but a frame start is due there, arbitrate it
             # here (a pass there would find nothing else to do)
             while True:
-                t = events[0][0] if events else None
+                t = events[0].t if events else None
                 # (a head starts at max(ready, busy_until) >= busy_until: an event due by then,
                 # such as the end of the frame on the wire, comes first whatever is ready)
                 bu = self.busy_until
@@ -1245,7 +1270,7 @@ class BusModel:
         f = self.faults
         if (not self.config.lookahead or self.babbler is not None or f.loss or f.corrupt
                 or f.latency or f.jitter or self._recovering
-                or any(kind != "eof" or d.receivers for _t, _s, kind, d in self.events)):
+                or any(e.kind != "eof" or e.data.receivers for e in self.events)):
             runner = None
         other_deadline = bp.NO_DEADLINE
         if runner is not None:

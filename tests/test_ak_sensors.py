@@ -268,7 +268,7 @@ def _polled_times(period=0.002, phase=0.0, stop_at=None, until_ns=20_000_000):
         node.attach(None, lambda arb, data, ext, m=member: model.local_send_frame(m, arb, data, ext))
         group.add(node)
     group.start()
-    while model.events and min(model.events)[0] <= until_ns:
+    while model.events and min(model.events).t <= until_ns:
         model._run_due(1)        # (one instant a pass, at most)
     return readings, nodes, model
 
@@ -296,7 +296,7 @@ def test_the_sensor_group_stops_when_told_the_plant_stopped():
     polls, nodes, model = _polled_times(stop_at=5_000_000)
     assert polls == [0, 2_000_000, 4_000_000, 6_000_000]         # told during the 6 ms poll
     assert [n.frames_sent for n in nodes] == [4, 8]
-    assert not any(kind == "call" for _t, _s, kind, _d in model.events)
+    assert not any(e.kind == "call" for e in model.events)
     model = _bus()
     group = sn.SensorGroup(model, 0.002, 0.0)
     node = sn.JointEncoderNode("knee_l", lambda t: 0.0)

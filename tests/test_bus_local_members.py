@@ -222,3 +222,19 @@ def test_a_frame_record_keeps_every_frame_and_the_command_to_reply_latency():
     eof = [e for e, _p in seen]
     assert sorted(record.latency.sample) == sorted([eof[1] - eof[0], eof[5] - eof[4]])
     assert record.latency.n == 2 and record.last_command_eof == {}
+
+
+def test_the_event_queue_pops_by_time_then_by_push_order():
+    """Events (the bus's heap entries) come out by time, events at one instant in the order
+    they were pushed, whatever the order of their times when pushed."""
+    from heapq import heappop, heappush
+    from can_emulator.bus_model import Event
+    rng = random.Random(5)
+    heap, pushed = [], []
+    for seq in range(2000):
+        e = Event(rng.choice([0, 5, 5, 7, 2**62, rng.randrange(10**9)]), seq, "call", None)
+        heappush(heap, e)
+        pushed.append(e)
+    out = [heappop(heap) for _ in pushed]
+    assert [(e.t, e.seq) for e in out] == sorted((e.t, e.seq) for e in pushed)
+    assert not Event(5, 1, "eof", None) < Event(5, 1, "eof", None)
