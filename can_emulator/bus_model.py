@@ -149,7 +149,8 @@ class FrameInfo:
     ``packed`` (:meth:`of_frame` from a :class:`Frame`). ``frame`` is made when asked for."""
 
 
-    @cython.locals(data=bytes, packed=bytes)   # (their attributes' types: no conversion)
+    @cython.locals(data=bytes, packed=bytes,   # (their attributes' types: no conversion)
+                   id_fields=dict, durations=dict, by_bits=dict)   # (the caches: C lookups)
     def __init__(self, can_id: int, length: int, data: bytes, bits: int, bitrate: int,
                  packed: bytes):
         self._frame = None
@@ -158,10 +159,12 @@ class FrameInfo:
         self.data = data
         self.packed = packed
         self.bits = bits
-        f = _ID_FIELDS.get(can_id)
+        id_fields = _ID_FIELDS
+        f = id_fields.get(can_id)
         self.extended, self.ident, self.arb = f if f is not None else _id_fields(can_id)
-        d = _DURATIONS.get(bitrate)
-        d = d.get(bits) if d is not None else None
+        durations = _DURATIONS
+        by_bits = durations.get(bitrate)
+        d = by_bits.get(bits) if by_bits is not None else None
         self.eof_ns, self.dur_ns = d if d is not None else _durations(bitrate, bits)
 
     @classmethod
