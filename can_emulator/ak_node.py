@@ -36,19 +36,37 @@ set-origin and position+speed (trapezoidal profile); a status frame 0x2900 | ID 
 ignored in servo mode and servo frames in MIT mode. In servo mode a fault is cleared by the next command once
 its cause is gone (over-temperature: cooled below ``clear_below_c``), an assumption.
 How each servo command becomes MIT-law setpoints is documented at :meth:`AkNode._servo_setpoint`.
+
+In the co-simulation master each motor node is an in-process member of the bus model
+(:class:`AkNodeHost`) driving the FMU's vectors (:class:`ArrayPlant`). The module is plain Python
+that Cython compiles (pure Python mode, :mod:`can_emulator.compiled`): ``ak_node.pxd`` makes
+those classes, the node and its counters extension types with typed attributes and the MIT
+command path's methods C methods, so that a command's path from the bus model's delivery to the
+reply queued is C calls (six commands and their replies per control period, and every poll).
+Interpreted (``M03_INTERPRETED=1``) it runs the same code with byte-identical results (tested).
 """
 from __future__ import annotations
 
 import math
+import struct
+import sys
 from collections import deque
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Callable, Protocol
 
 import can
+import cython
 
 from . import ak_protocol as ak
+from .bus_model import BusModel, FrameReceiver, LocalPort
 from .can_frame import CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_FLAG, CAN_RTR_FLAG
+
+# the CAN ID flags the per-frame path tests, as C constants compiled
+_EFF = cython.declare(cython.longlong, CAN_EFF_FLAG)
+_EFF_MASK = cython.declare(cython.longlong, CAN_EFF_MASK)
+_ERR = cython.declare(cython.longlong, CAN_ERR_FLAG)
+_RTR = cython.declare(cython.longlong, CAN_RTR_FLAG)
 
 
 class MotorPlant(Protocol):
@@ -70,6 +88,122 @@ class MotorPlant(Protocol):
     def advance_to(self, t: float) -> None: ...
 
     def state(self) -> tuple[float, float, float]: ...
+
+
+SETPOINT_FIELDS = ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")
+"""The MIT setpoint's fields, as :class:`ArrayPlant` names its inputs (enable: 1.0 or 0.0)."""
+
+
+class PlantInputs:
+    """The float64 input vector of a plant stepped by somebody else, which :class:`ArrayPlant`
+    write their setpoints into, and whether one did since the stepper last took it
+    (``changed``: the stepper clears it)."""
+
+    def __init__(self, u):
+        self.u = u                # (a numpy array or any float64 buffer: written in place)
+        self._u = memoryview(u)
+        self.changed = True
+
+
+class ArrayPlant:
+    """The :class:`MotorPlant` of a plant that somebody else steps (the co-simulation master's
+    FMU): ``set_command`` writes the setpoint's fields into their inputs of a :class:`PlantInputs`
+    vector, ``state`` reads (q, dq, tau) in SI from a float64 output vector, each ``(y[i] - bias)
+    / gain``, the torque the ``law_tau`` the stepper wrote where the plant has no torque output;
+    ``advance_to`` does nothing. The latest setpoint stays in its fields (``setpoint``: as a list,
+    enable 1.0 or 0.0) for a stepper that evaluates the law itself.
+
+    Compiled (ak_node.pxd) it is an extension type whose methods a node calls with C calls: the
+    master's motors, the path every command takes. Any other plant goes through Python calls."""
+
+    def __init__(self):
+        self.p_des = self.v_des = self.kp = self.kd = self.tau_ff = 0.0
+        self.enabled = False
+        self.law_tau = 0.0
+        self._inputs = None
+        self._u_p = self._u_v = self._u_kp = self._u_kd = self._u_tau = self._u_en = -1
+        self._y = None
+        self._q = self._dq = self._tau = -1
+        self._q_gain = self._dq_gain = self._tau_gain = 1.0
+        self._q_bias = self._dq_bias = self._tau_bias = 0.0
+
+    def bind_inputs(self, inputs: PlantInputs, index: dict) -> None:
+        """Where ``set_command`` writes: ``index`` maps setpoint fields (:data:`SETPOINT_FIELDS`)
+        to their positions in ``inputs.u`` (a field without one is not written)."""
+        unknown = set(index) - set(SETPOINT_FIELDS)
+        if unknown:
+            raise ValueError(f"ArrayPlant inputs: no setpoint field {sorted(unknown)[0]!r} "
+                             f"(fields: {', '.join(SETPOINT_FIELDS)})")
+        n = len(inputs.u)
+        for name, i in index.items():
+            if not 0 <= i < n:
+                raise ValueError(f"ArrayPlant inputs: {name} at {i!r}, outside the vector's "
+                                 f"{n} entries")
+        self._inputs = inputs
+        self._u_p, self._u_v, self._u_kp, self._u_kd, self._u_tau, self._u_en = (
+            index.get(name, -1) for name in SETPOINT_FIELDS)
+
+    def bind_outputs(self, y, q: tuple, dq: tuple, tau: tuple | None) -> None:
+        """Where ``state`` reads: ``q``, ``dq``, ``tau`` are (index in ``y``, gain, bias); ``tau``
+        None: the torque is ``law_tau``."""
+        n = len(y)
+        for name, where in (("q", q), ("dq", dq), ("tau", tau)):
+            if where is not None and not 0 <= where[0] < n:
+                raise ValueError(f"ArrayPlant outputs: {name} at {where[0]!r}, outside the "
+                                 f"vector's {n} entries")
+        self._y = memoryview(y)   # (read in place: the stepper writes y at every step)
+        self._q, self._q_gain, self._q_bias = q
+        self._dq, self._dq_gain, self._dq_bias = dq
+        if tau is not None:
+            self._tau, self._tau_gain, self._tau_bias = tau
+        else:
+            self._tau = -1
+
+    @property
+    def setpoint(self) -> list:
+        """The latest setpoint: [p_des, v_des, kp, kd, tau_ff, enable 1.0 or 0.0]."""
+        return [self.p_des, self.v_des, self.kp, self.kd, self.tau_ff,
+                1.0 if self.enabled else 0.0]
+
+    @cython.locals(inputs=PlantInputs, u=cython.double[:])
+    def set_command(self, p_des, v_des, kp, kd, tau_ff, enabled) -> None:
+        self.p_des, self.v_des, self.kp, self.kd, self.tau_ff = p_des, v_des, kp, kd, tau_ff
+        self.enabled = enabled
+        inputs = self._inputs
+        if inputs is None:
+            return
+        u = inputs._u
+        # (float(): a memoryview's "d" items take floats only, as the C doubles compiled are)
+        if self._u_p >= 0:
+            u[self._u_p] = float(p_des)
+        if self._u_v >= 0:
+            u[self._u_v] = float(v_des)
+        if self._u_kp >= 0:
+            u[self._u_kp] = float(kp)
+        if self._u_kd >= 0:
+            u[self._u_kd] = float(kd)
+        if self._u_tau >= 0:
+            u[self._u_tau] = float(tau_ff)
+        if self._u_en >= 0:
+            u[self._u_en] = 1.0 if enabled else 0.0
+        inputs.changed = True
+
+    def advance_to(self, t) -> None:
+        pass
+
+    @cython.locals(y=cython.double[:])
+    def state(self) -> tuple:
+        """(q, dq, tau) in SI from the output vector as it is now."""
+        y = self._y
+        if y is None:
+            raise RuntimeError("ArrayPlant.state: no output vector bound (bind_outputs)")
+        q = (y[self._q] - self._q_bias) / self._q_gain
+        dq = (y[self._dq] - self._dq_bias) / self._dq_gain
+        if self._tau >= 0:
+            tau = (y[self._tau] - self._tau_bias) / self._tau_gain
+        else:
+            tau = self.law_tau
+        return q, dq, tau
 
 
 class FirmwareState(str, Enum):
@@ -193,24 +327,39 @@ class AkNodeConfig:
         return self.torque_constant * self.gear_ratio
 
 
-@dataclass
 class NodeStats:
-    """Counters a node keeps; nothing it drops goes uncounted."""
-    received: int = 0            # frames addressed to this node
-    commands: int = 0            # MIT or servo commands applied
-    replies: int = 0
-    status_frames: int = 0
-    malformed: int = 0           # wrong DLC / remote / FD frames to our ID
-    wrong_mode: int = 0          # MIT frames in servo mode or servo frames in MIT mode
-    ignored_in_rest: int = 0
-    ignored_in_fault: int = 0
-    dropped_while_zeroing: int = 0
-    watchdog_trips: int = 0
-    faults: int = 0
-    send_errors: int = 0
+    """Counters a node keeps; nothing it drops goes uncounted (C integers compiled)."""
+    FIELDS = (
+        "received",               # frames addressed to this node
+        "commands",               # MIT or servo commands applied
+        "replies",
+        "status_frames",
+        "malformed",              # wrong DLC / remote / FD frames to our ID
+        "wrong_mode",             # MIT frames in servo mode or servo frames in MIT mode
+        "ignored_in_rest",
+        "ignored_in_fault",
+        "dropped_while_zeroing",
+        "watchdog_trips",
+        "faults",
+        "send_errors",
+    )
+
+    def __init__(self, **counts):
+        for name in NodeStats.FIELDS:
+            setattr(self, name, counts.pop(name, 0))
+        if counts:
+            raise TypeError(f"NodeStats: no counter {sorted(counts)[0]!r}")
 
     def as_dict(self) -> dict:
-        return dict(self.__dict__)
+        return {name: getattr(self, name) for name in NodeStats.FIELDS}
+
+    def __eq__(self, other):
+        if not isinstance(other, NodeStats):
+            return NotImplemented
+        return self.as_dict() == other.as_dict()
+
+    def __repr__(self) -> str:
+        return "NodeStats(" + ", ".join(f"{k}={v}" for k, v in self.as_dict().items()) + ")"
 
 
 _SERVO_PACKETS = frozenset(m.value for m in ak.ServoMode)
@@ -222,17 +371,36 @@ class AkNode:
 
     ``send`` is where the node's frames go (``bus.send`` normally). Time is whatever clock the
     runner passes in (``clock_of(bus).now()``).
+
+    Compiled (ak_node.pxd) it is an extension type: the MIT command path (``handle_frame`` ->
+    ``_handle_mit`` -> plant -> reply -> ``LocalPort.send_frame``) and the timers (``poll``,
+    ``next_deadline``) are C methods calling each other, an :class:`ArrayPlant` and a
+    :class:`~can_emulator.bus_model.LocalPort` with C calls; the config values that path reads
+    are cached in C fields (AkNodeConfig is frozen). Other plants and ``send`` callables are
+    called as Python objects, as are the servo, zeroing and fault paths.
     """
 
     def __init__(self, config: AkNodeConfig, plant: MotorPlant,
                  send: Callable[[can.Message], None] | None = None):
         self.config = config
         self.plant = plant
+        self._array_plant = plant if isinstance(plant, ArrayPlant) else None
         self.ranges = ak.mit_ranges(config.ranges)
         self._codec = ak.MitCodec.of(self.ranges)   # its per-frame arithmetic, made once
         self._watchdog = config.active_watchdog     # (the mode's CAN timeout: fixed by config)
+        self._mit = config.mode == "mit"
+        self._motor_id = config.motor_id
+        self._reply_id = config.reply_id
+        self._reply_length = config.reply_length
+        self._temperature_encoding = config.temperature_encoding
+        self._reply_before = config.reply_state == "before"
+        self._reply_in_rest = config.reply_in_rest
+        self._remember_last_command = config.remember_last_command
+        self._processing_latency = config.processing_latency
+        self._thermal_period = config.thermal_period
         self._send = send
         self._send_frame = None
+        self._port = None
         self.stats = NodeStats()
         self.state = FirmwareState.MOTOR if config.mode == "servo" else FirmwareState.REST
         self.error = ak.MitError.NONE
@@ -249,18 +417,45 @@ class AkNode:
         self._next_status: float | None = None
         self._profile = None                # servo trapezoid in progress
         self._next_profile: float | None = None
-        self.plant.set_command(0.0, 0.0, 0.0, 0.0, 0.0, False)
+        self._status_start = self._status_count = None   # servo status grid (first service)
+        self._plant_set(0.0, 0.0, 0.0, 0.0, 0.0, False)
+
+    # --- the plant (an ArrayPlant with C calls compiled, any other MotorPlant as it is) ----------
+
+    def _plant_set(self, p_des, v_des, kp, kd, tau_ff, enabled) -> None:
+        if self._array_plant is not None:
+            self._array_plant.set_command(p_des, v_des, kp, kd, tau_ff, enabled)
+        else:
+            self.plant.set_command(p_des, v_des, kp, kd, tau_ff, enabled)
+
+    def _plant_state(self) -> tuple:
+        if self._array_plant is not None:
+            return self._array_plant.state()
+        return self.plant.state()
+
+    def _plant_advance(self, now) -> None:
+        if self._array_plant is not None:
+            self._array_plant.advance_to(now)
+        else:
+            self.plant.advance_to(now)
 
     # --- wiring ----------------------------------------------------------------------------------
 
     def attach(self, send: Callable[[can.Message], None],
-               send_frame: Callable[[int, bytes, bool], None] | None = None) -> None:
+               send_frame: Callable[[int, bytes, bool], None] | None = None,
+               port: LocalPort | None = None) -> None:
         """``send(msg)`` puts a frame on the bus (``can.CanError`` when it cannot be sent); a
         host may also give ``send_frame(arbitration_id, data, is_extended_id)``, the same without
         a ``can.Message`` per frame (the master's in-process path), returning False when the
-        frame was refused."""
+        frame was refused, and the in-process member's ``port``
+        (:class:`~can_emulator.bus_model.LocalPort`, whose ``send_frame`` that is): replies then
+        go through it, a C call compiled."""
+        if port is not None and not isinstance(port, LocalPort):
+            raise TypeError(f"AkNode.attach: port must be a LocalPort or None, not "
+                            f"{type(port).__name__}")
         self._send = send
         self._send_frame = send_frame
+        self._port = port
 
     def _emit(self, msg: can.Message) -> None:
         try:
@@ -269,10 +464,14 @@ class AkNode:
             self.stats.send_errors += 1     # e.g. a full transmit queue (ENOBUFS): count, go on
 
     def _emit_reply(self, snap) -> None:
-        if self._send_frame is None:
+        if self._port is not None:
+            sent = self._port.send_frame(self._reply_id, self._reply_data(snap), False)
+        elif self._send_frame is not None:
+            sent = self._send_frame(self._reply_id, self._reply_data(snap), False)
+        else:
             self._emit(self._reply_message(snap))
             return
-        if not self._send_frame(self.config.reply_id, self._reply_data(snap), False):
+        if not sent:
             self.stats.send_errors += 1
 
     # --- time ------------------------------------------------------------------------------------
@@ -280,7 +479,7 @@ class AkNode:
     def next_deadline(self) -> float | None:
         """The earliest time at which :meth:`poll` has something to do."""
         # the runner asks every node twice per received frame: no temporary lists here
-        t = None if self._thermal_time is None else self._thermal_time + self.config.thermal_period
+        t = None if self._thermal_time is None else self._thermal_time + self._thermal_period
         if self._pending:
             p = self._pending[0][0]
             t = p if t is None or p < t else t
@@ -309,13 +508,13 @@ class AkNode:
         self._service(now)
 
     def _service(self, now: float) -> None:
-        self.plant.advance_to(now)
+        self._plant_advance(now)
         if self._thermal_time is None:
             self._thermal_time = now
-            if self.config.mode == "servo" and self.config.servo_status_period:
+            if not self._mit and self.config.servo_status_period:
                 self._status_start, self._status_count = now, 1
                 self._next_status = now + self.config.servo_status_period
-        if now >= self._thermal_time + self.config.thermal_period:
+        if now >= self._thermal_time + self._thermal_period:
             self._update_thermal(now)
         if self._zero_until is not None and now >= self._zero_until:
             self._finish_zeroing(now)
@@ -345,7 +544,7 @@ class AkNode:
 
     def current_a(self) -> float:
         """The q-axis current the plant's torque implies."""
-        return self.plant.state()[2] / self.config.torque_per_amp
+        return self._plant_state()[2] / self.config.torque_per_amp
 
     def _update_thermal(self, now: float) -> None:
         dt = now - self._thermal_time
@@ -373,7 +572,7 @@ class AkNode:
         self._go_limp(enabled=False)
 
     def _go_limp(self, enabled: bool) -> None:
-        self.plant.set_command(0.0, 0.0, 0.0, 0.0, 0.0, enabled)
+        self._plant_set(0.0, 0.0, 0.0, 0.0, 0.0, enabled)
         self._limp = True
 
     # --- frames in -------------------------------------------------------------------------------
@@ -382,7 +581,7 @@ class AkNode:
         """React to one received frame (anything: foreign, malformed, error frames are fine)."""
         if msg.is_error_frame:
             return
-        if self.config.mode == "mit":
+        if self._mit:
             can_id = (msg.arbitration_id | (CAN_EFF_FLAG if msg.is_extended_id else 0)
                       | (CAN_RTR_FLAG if msg.is_remote_frame else 0))
             self._handle_mit(can_id, msg.dlc, bytes(msg.data), getattr(msg, "is_fd", False), now)
@@ -393,15 +592,16 @@ class AkNode:
         """:meth:`handle` of a classical frame given as its struct can_frame ID (with the
         EFF/RTR/ERR flags) and its data bytes, without a ``can.Message`` (the master's
         in-process path)."""
-        if can_id & CAN_ERR_FLAG:
+        if can_id & _ERR:
             return
-        if self.config.mode == "mit":
-            self._handle_mit(can_id, len(data), data, False, now)
+        if self._mit:
+            self._handle_mit(can_id, len(data), data if type(data) is bytes else bytes(data),
+                             False, now)
         else:
-            ext = bool(can_id & CAN_EFF_FLAG)
+            ext = bool(can_id & _EFF)
             self._handle_servo(can.Message(
-                timestamp=now, arbitration_id=can_id & CAN_EFF_MASK, is_extended_id=ext,
-                is_remote_frame=bool(can_id & CAN_RTR_FLAG), dlc=len(data), data=data), now)
+                timestamp=now, arbitration_id=can_id & _EFF_MASK, is_extended_id=ext,
+                is_remote_frame=bool(can_id & _RTR), dlc=len(data), data=data), now)
 
     def _addressed_mit(self, msg: can.Message) -> bool:
         return not msg.is_extended_id and msg.arbitration_id == self.config.motor_id
@@ -413,13 +613,13 @@ class AkNode:
 
     def _handle_mit(self, can_id: int, dlc: int, data: bytes, fd: bool, now: float) -> None:
         """A frame in MIT mode: ``can_id`` its struct can_frame ID with the EFF/RTR flags."""
-        if can_id & ~CAN_RTR_FLAG != self.config.motor_id:   # (not a standard frame to us)
-            if can_id & CAN_EFF_FLAG and self._addressed_servo(True, can_id & CAN_EFF_MASK):
+        if can_id & ~_RTR != self._motor_id:   # (not a standard frame to us)
+            if can_id & _EFF and self._addressed_servo(True, can_id & _EFF_MASK):
                 self.stats.wrong_mode += 1
             return
         self.stats.received += 1
         self._service(now)                    # plant, timers and thermal state up to now
-        if can_id & CAN_RTR_FLAG or fd or dlc != 8 or len(data) != 8:
+        if can_id & _RTR or fd or dlc != 8 or len(data) != 8:
             self.stats.malformed += 1
             return
         if self.state == _ZEROING:
@@ -427,7 +627,7 @@ class AkNode:
             return
         # (a special frame ends in 0xFC..0xFE: an ordinary command is known without the call)
         special = ak.parse_special(data) if 0xFC <= data[7] <= 0xFE else None
-        before = self._snapshot() if self.config.reply_state == "before" else None
+        before = self._snapshot() if self._reply_before else None
         if special is None and self.state != _FAULT:
             # BK's receive interrupt unpacks an ordinary command in every state and only then
             # resets the CAN timeout (special frames do not); it acts in motor mode only
@@ -445,7 +645,7 @@ class AkNode:
                 self.stats.ignored_in_fault += 1
             else:
                 self.state = _MOTOR
-                if self.config.remember_last_command and self._last_mit is not None:
+                if self._remember_last_command and self._last_mit is not None:
                     self._apply_mit(self._last_mit)
                 else:
                     self._go_limp(enabled=True)
@@ -463,7 +663,7 @@ class AkNode:
             self.stats.ignored_in_fault += 1
         else:
             self.stats.ignored_in_rest += 1
-            if not self.config.reply_in_rest:
+            if not self._reply_in_rest:
                 return
         self._queue_reply(now, before)
 
@@ -474,7 +674,7 @@ class AkNode:
 
     def _apply_mit(self, cmd: tuple[float, float, float, float, float]) -> None:
         p_des, v_des, kp, kd, t_ff = cmd
-        self.plant.set_command(p_des + self.zero_offset, v_des, kp, kd, t_ff, True)
+        self._plant_set(p_des + self.zero_offset, v_des, kp, kd, t_ff, True)
         self._limp = False
 
     def _start_zeroing(self, now: float) -> None:
@@ -485,7 +685,7 @@ class AkNode:
 
     def _finish_zeroing(self, now: float) -> None:
         self._zero_until = None
-        self.zero_offset = self.plant.state()[0]
+        self.zero_offset = self._plant_state()[0]
         self.state = self._zero_return_state
         self._last_mit = None
         self._go_limp(enabled=self.state == FirmwareState.MOTOR)
@@ -496,13 +696,13 @@ class AkNode:
 
     def _snapshot(self) -> tuple[float, float, float, float]:
         """What the motor measures now: (angle from its zero, speed, torque, temperature)."""
-        q, dq, tau = self.plant.state()
+        q, dq, tau = self._plant_state()
         return q - self.zero_offset, dq, tau, self.temperature
 
     def _queue_reply(self, now: float, before) -> None:
         self.stats.replies += 1
-        if self.config.processing_latency > 0:
-            self._pending.append((now + self.config.processing_latency, before))
+        if self._processing_latency > 0:
+            self._pending.append((now + self._processing_latency, before))
         else:
             self._emit_reply(before if before is not None else self._snapshot())
 
@@ -510,12 +710,12 @@ class AkNode:
         # The measurement may be from before the command; the error byte is the firmware's flag
         # when the reply is packed (after a special frame such as FD has been processed).
         q, dq, tau, temp = snap
-        cfg = self.config     # (ak.pack_mit_reply with this node's ranges)
-        return self._codec.reply(cfg.motor_id, q, dq, tau, temp, int(self.error), cfg.reply_length,
-                                 cfg.temperature_encoding)
+        # (ak.pack_mit_reply with this node's ranges)
+        return self._codec.reply(self._motor_id, q, dq, tau, temp, int(self.error),
+                                 self._reply_length, self._temperature_encoding)
 
     def _reply_message(self, snap) -> can.Message:
-        return can.Message(arbitration_id=self.config.reply_id, data=self._reply_data(snap),
+        return can.Message(arbitration_id=self._reply_id, data=self._reply_data(snap),
                            is_extended_id=False)
 
     def _status_message(self) -> can.Message:
@@ -572,22 +772,22 @@ class AkNode:
         cfg = self.config
         self._profile = self._next_profile = None
         self._limp = False
-        q_now = self.plant.state()[0]
+        q_now = self._plant_state()[0]
         mode = cmd.mode
         if mode == ak.ServoMode.DUTY:
             d = min(max(cmd.value, -0.95), 0.95)
             r = cfg.thermal.resistance_ohm
             kd = cfg.torque_per_amp ** 2 / r
-            self.plant.set_command(0.0, 0.0, 0.0, kd, cfg.torque_per_amp * d * cfg.bus_voltage / r, True)
+            self._plant_set(0.0, 0.0, 0.0, kd, cfg.torque_per_amp * d * cfg.bus_voltage / r, True)
         elif mode == ak.ServoMode.CURRENT:
             i = min(max(cmd.value, -cfg.servo_current_limit_a), cfg.servo_current_limit_a)
-            self.plant.set_command(0.0, 0.0, 0.0, 0.0, cfg.torque_per_amp * i, True)
+            self._plant_set(0.0, 0.0, 0.0, 0.0, cfg.torque_per_amp * i, True)
         elif mode == ak.ServoMode.CURRENT_BRAKE:
-            self.plant.set_command(q_now, 0.0, cfg.servo_position_kp, cfg.servo_position_kd, 0.0, True)
+            self._plant_set(q_now, 0.0, cfg.servo_position_kp, cfg.servo_position_kd, 0.0, True)
         elif mode == ak.ServoMode.RPM:
             erpm = min(max(cmd.value, -cfg.servo_speed_limit_erpm), cfg.servo_speed_limit_erpm)
             v = ak.output_speed_from_erpm(erpm, cfg.pole_pairs, cfg.gear_ratio)
-            self.plant.set_command(0.0, v, 0.0, cfg.servo_speed_kd, 0.0, True)
+            self._plant_set(0.0, v, 0.0, cfg.servo_speed_kd, 0.0, True)
         elif mode == ak.ServoMode.SET_ORIGIN:
             self.zero_offset = 0.0 if int(cmd.value) == 2 else q_now
             self._go_limp(enabled=True)
@@ -604,7 +804,7 @@ class AkNode:
     def _advance_profile(self, now: float) -> None:
         prof = self._profile
         p, v = prof.at(now)
-        self.plant.set_command(p, v, self.config.servo_position_kp, self.config.servo_position_kd,
+        self._plant_set(p, v, self.config.servo_position_kp, self.config.servo_position_kd,
                                0.0, True)
         if now >= prof.t_end:
             self._profile = self._next_profile = None
@@ -645,3 +845,87 @@ class TrapezoidProfile:
             r = self.t_end - self.t0 - s
             d, v = abs(self.p1 - self.p0) - 0.5 * a * r * r, a * r
         return self.p0 + self.sign * d, self.sign * v
+
+
+# ---------------------------------------------------------------------------------------------
+# an AkNode in the process of the bus model (the co-simulation master's motors)
+# ---------------------------------------------------------------------------------------------
+
+_CAN_FRAME = struct.Struct("=IB3x8s")             # struct can_frame: ID, length, data
+_LITTLE_ENDIAN = cython.declare(cython.bint, sys.byteorder == "little")
+# bus times are int64 ns: a deadline whose ns are not below this is outside them
+_NS_LIMIT = cython.declare(cython.double, 9.2e18)
+
+
+class AkNodeHost(FrameReceiver):
+    """An :class:`AkNode` as an in-process member of a :class:`~can_emulator.bus_model.BusModel`:
+    its frame receiver (the member's ``on_frame``) and its timer on the bus's clock.
+
+    - ``receive(t_ns, packed, flags)``: the frame (its struct can_frame) to the node's
+      ``handle_frame`` at its time in s (``t_ns * 1e-9``), then :meth:`reschedule`.
+    - :meth:`reschedule`: the node's next deadline as a bus call event at ``ceil(d * 1e9 - 1e-3)``
+      ns (the ns a deadline a rounding error past a whole ns still falls on), at least one ns
+      after the bus's present (never a loop at one instant), unless an earlier one is pending.
+    - :meth:`due` (the event): a superseded instant does nothing; else the node's ``poll``, then
+      :meth:`reschedule`. :meth:`start`: the first poll, whenever it is called.
+
+    Compiled (ak_node.pxd), the model calls ``receive`` with a C call and the whole path — the
+    node's command handling, its reply through its LocalPort, the rescheduling — is C calls; the
+    bus's call event is one Python call into :meth:`due` (a bound method made once)."""
+
+    def __init__(self, node: AkNode, model: BusModel):
+        if not isinstance(node, AkNode) or not isinstance(model, BusModel):
+            raise TypeError(f"AkNodeHost(node, model) needs an AkNode and a BusModel, got "
+                            f"{type(node).__name__} and {type(model).__name__}")
+        self.node = node
+        self.model = model
+        self._scheduled = False    # a poll is pending at _sched_ns
+        self._sched_ns = 0
+        self._due = self.due       # (the event's callable, made once)
+
+    @cython.locals(packed=bytes, can_id=cython.longlong, dlc=cython.int)
+    def receive(self, t_ns, packed, flags):
+        if _LITTLE_ENDIAN:     # (the struct's ID in native order: read in C, no unpack call)
+            can_id = (packed[0] | (packed[1] << 8) | (packed[2] << 16)
+                      | (cython.cast(cython.longlong, packed[3]) << 24))
+            dlc = packed[4]
+            data = packed[8:8 + dlc]                 # (dlc <= 8 on the bus)
+        else:
+            can_id, dlc, data = _CAN_FRAME.unpack(packed)
+            data = data[:dlc]
+        self.node.handle_frame(can_id, data, t_ns * 1e-9)
+        self.reschedule()
+
+    @cython.locals(x=cython.double, d_ns=cython.longlong, now=cython.longlong)
+    def reschedule(self) -> None:
+        """Schedule the node's next poll (see the class)."""
+        d = self.node.next_deadline()
+        if d is None:
+            return
+        x = d * 1e9 - 1e-3
+        if not -_NS_LIMIT < x < _NS_LIMIT:
+            raise ValueError(f"motor {self.node.config.motor_id}: its next deadline {d!r} s is "
+                             f"outside the bus's time range")
+        d_ns = cython.cast(cython.longlong, x)    # math.ceil(x), in C compiled
+        if d_ns < x:
+            d_ns += 1
+        now = self.model.now()
+        if d_ns <= now:
+            d_ns = now + 1   # due now: poll on the next instant (never loop at one instant)
+        if not self._scheduled or d_ns < self._sched_ns:
+            self._scheduled = True
+            self._sched_ns = d_ns
+            self.model.call_at(d_ns, self._due)
+
+    def due(self, t_ns) -> None:
+        """The bus's call event at ``t_ns``: the node's poll there, unless superseded."""
+        if not self._scheduled or self._sched_ns != t_ns:
+            return  # superseded by an earlier deadline
+        self._scheduled = False
+        self.node.poll(t_ns * 1e-9)
+        self.reschedule()
+
+    def start(self, t_ns) -> None:
+        """The node's first poll, at ``t_ns`` (a bus call event), then its next one scheduled."""
+        self.node.poll(t_ns * 1e-9)
+        self.reschedule()

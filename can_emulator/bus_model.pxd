@@ -65,7 +65,11 @@ cdef class Member:
     cdef dict __dict__           # (transport subclasses and tests add attributes)
     cdef object __weakref__      # (weak references to it work, as interpreted)
 
+cdef class FrameReceiver:
+    cpdef receive(self, long long t_ns, bytes packed, int flags)
+
 cdef class LocalMember(Member):
+    cdef public FrameReceiver receiver
     cdef public object on_frame
     cdef public object on_notice
     cdef public object rejected
@@ -102,6 +106,9 @@ cdef class BusModel:
     cdef dict __dict__           # (transport subclasses and tests add attributes)
     cdef object __weakref__      # (weak references to it work, as interpreted)
     cpdef _hand_frame(self, object m, bytes packed, long long t, int flags)
+    # (what in-process participants call: C calls from a compiled one that holds the model typed)
+    cpdef long long now(self) except? -1
+    cpdef call_at(self, object t_ns, object fn)
     # the per-frame path's calls between the model's own methods: C calls (a Python subclass's
     # or an instance's override is still called, as Cython's cpdef dispatch looks it up)
     cpdef bint local_send_frame(self, LocalMember m, object ident, object data,

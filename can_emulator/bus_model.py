@@ -22,7 +22,8 @@ Clocks:
 Members come in two kinds, both :class:`Member`: a socket member of the server
 (:mod:`can_emulator.bus_server`, a python-can bus object in another process) and an in-process
 :class:`LocalMember` (emulated nodes hosted by the co-simulation master): the model calls its
-``on_frame`` for every frame it receives and takes its frames through :meth:`BusModel.local_send`
+``on_frame`` for every frame it receives (a :class:`FrameReceiver`'s ``receive``, compiled a C
+call) and takes its frames through :meth:`BusModel.local_send`
 (16 wire bytes) or :meth:`BusModel.local_send_frame` (ID and data, the nodes' path),
 so a frame between two in-process members never crosses a process boundary. In-process
 participants that are not CAN members (the FMU stepper) schedule themselves with
@@ -313,14 +314,26 @@ class Member:
                 "waiting": self.waiting is not None}
 
 
+class FrameReceiver:
+    """What an in-process member may give instead of an ``on_frame`` callable: an object whose
+    ``receive(t_ns, packed, flags)`` takes each frame the member receives. A compiled subclass
+    (one whose module cimports this class from bus_model.pxd) is called by the compiled model
+    with a C call, without the boxing of a Python call per frame (the master's motor nodes,
+    :class:`~can_emulator.ak_node.AkNodeHost`)."""
+
+    def receive(self, t_ns: int, packed: bytes, flags: int) -> None:
+        raise NotImplementedError(f"{type(self).__name__}.receive")
+
+
 class LocalMember(Member):
     """An in-process member (an emulated node hosted by the co-simulation master).
 
     ``on_frame(t_ns, packed, flags)`` is called for every frame it receives (``packed`` = the
     16-byte Linux ``struct can_frame``), ``on_notice(obj)`` for news about its controller (state
-    changes, a rejected frame). It sends with :meth:`BusModel.local_send`. It never blocks the
-    bus: in lockstep it counts as waiting on frames at every instant (its reactions happen inside
-    ``on_frame`` or inside a :meth:`BusModel.call_at` callback)."""
+    changes, a rejected frame); ``on_frame`` may be a :class:`FrameReceiver` (``receiver``;
+    ``on_frame`` is then its ``receive``). It sends with :meth:`BusModel.local_send`. It never
+    blocks the bus: in lockstep it counts as waiting on frames at every instant (its reactions
+    happen inside ``on_frame`` or inside a :meth:`BusModel.call_at` callback)."""
 
 
     def __init__(self, mid: int, name: str, on_frame, on_notice=None, filters=None,
@@ -331,7 +344,8 @@ class LocalMember(Member):
         self.name = name
         self.pid = os.getpid()
         self.joined = True
-        self.on_frame = on_frame
+        self.receiver = on_frame if isinstance(on_frame, FrameReceiver) else None
+        self.on_frame = on_frame.receive if self.receiver is not None else on_frame
         self.on_notice = on_notice
         self.recv_own = bool(recv_own)   # (compiled, a C truth value: the same either way)
         self.acceptance = Acceptance(filters if filters is not None else [(0, 0)], err_mask)
@@ -902,7 +916,7 @@ class BusModel:
         owner.routes[can_id] = route
         return route
 
-    @cython.locals(p=Pending, m=Member, eof=cython.longlong)
+    @cython.locals(p=Pending, m=Member, eof=cython.longlong, receiver=FrameReceiver)
     def _end_of_frame(self, p: Pending) -> None:
         """A frame's end-of-frame event: its receivers served by it get it, then it completes."""
         packed = p.info.packed
@@ -913,7 +927,11 @@ class BusModel:
             if m.local:
                 m.rx_frames += 1
                 self.stats.deliveries += 1
-                m.on_frame(eof, packed, flags)
+                receiver = cython.cast(LocalMember, m).receiver
+                if receiver is not None:
+                    receiver.receive(eof, packed, flags)
+                else:
+                    m.on_frame(eof, packed, flags)
             else:
                 self._hand_frame(m, packed, eof, flags)
         self._complete(p, p.sof, eof)
@@ -958,14 +976,18 @@ class BusModel:
         else:
             self._deliver(m, packed, t, flags)
 
-    @cython.locals(m=Member)
+    @cython.locals(m=Member, receiver=FrameReceiver)
     def _deliver(self, m: Member, packed: bytes, t: int, flags: int) -> None:
         if not m.connected:
             return  # it left
         if m.local:
             m.rx_frames += 1
             self.stats.deliveries += 1
-            m.on_frame(t, packed, flags)
+            receiver = cython.cast(LocalMember, m).receiver
+            if receiver is not None:
+                receiver.receive(t, packed, flags)
+            else:
+                m.on_frame(t, packed, flags)
             return
         self._hand_frame(m, packed, t, flags)
 

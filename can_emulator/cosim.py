@@ -45,7 +45,7 @@ import numpy as np
 
 from . import bus_protocol as bp
 from . import compiled
-from .ak_node import AkNode, AkNodeConfig
+from .ak_node import AkNode, AkNodeConfig, AkNodeHost, ArrayPlant, PlantInputs
 from .bus_faults import faults_at, parse_schedule
 from .bus_model import LocalPort
 from .bus_server import BusConfig, BusServer
@@ -59,7 +59,6 @@ log = logging.getLogger("can_emulator.cosim")
 
 _CAN_FRAME = struct.Struct("=IB3x8s")
 _RAW_FRAME = struct.Struct("=q16s")   # can.frames records: end of frame (ns), struct can_frame
-_MIT_COMMAND = ("p_des", "v_des", "kp", "kd", "tau_ff", "enable")
 _REPLY = -1               # (see _latency_role)
 GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
 # s of bus time a controller may stay on the bus after the last step (it is given {duration}):
@@ -113,65 +112,29 @@ class RunOptions:
 # --------------------------------------------------------------------------------------------
 
 class MotorPort:
-    """The :class:`~can_emulator.ak_node.MotorPlant` of one motor, backed by the FMU.
+    """One motor of the master: its binding, its node and its ``plant``, the node's
+    :class:`~can_emulator.ak_node.MotorPlant`: an :class:`~can_emulator.ak_node.ArrayPlant` on
+    the master's vectors (compiled, the node calls it with C calls). Its ``set_command`` writes
+    the motor's MIT setpoints into the master's command vector (SI at the output shaft; the
+    torque interface: into the plant's setpoint only, which ``_law`` evaluates), its ``state``
+    reads the FMU outputs of the last master step (the torque interface without a torque output:
+    the law's last torque, ``law_tau``), its ``advance_to`` does nothing (the master steps the
+    FMU on its own grid)."""
 
-    ``set_command`` writes the motor's MIT setpoints into the master's command vector (SI at the
-    output shaft); ``state`` reads the FMU outputs of the last master step; ``advance_to`` does
-    nothing (the master steps the FMU on its own grid)."""
-
-    def __init__(self, master: "CoSimulation", binding, index: int):
-        self.master = master
+    def __init__(self, binding, index: int):
         self.binding = binding
         self.index = index
-        self.setpoint = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # p_des v_des kp kd tau_ff enabled
-        self.law_tau = 0.0
+        self.plant = ArrayPlant()
         self.in_idx: dict[str, int] = {}      # command quantity -> its input (set by the master)
         self.state_idx: dict = {}             # state quantity -> (output, gain, bias)
-        self._write_inputs = None             # setpoint interface: (setpoint) -> its inputs
-        self._state_of = None                 # SI outputs: (outputs) -> (q, dq, tau)
 
-    def bind_vectors(self, u: np.ndarray) -> None:
-        """(The master, once its vectors are made.) Where ``set_command`` writes (setpoint
-        interface: the fields go to their inputs in ``u`` at once) and how ``state`` reads."""
+    def bind_vectors(self, inputs: PlantInputs, y: np.ndarray) -> None:
+        """(The master, once its vectors are made.) Where the plant writes (setpoint interface:
+        each field to its input in ``inputs.u``) and reads (``y``, the outputs of the last step)."""
         if self.binding.interface == "setpoint":
-            # the motor's inputs are one run of ``u`` (the master adds them in a row): the
-            # setpoint's fields picked in their order and packed into it in one call
-            order = sorted(self.in_idx, key=self.in_idx.get)
-            fields = operator.itemgetter(*(_MIT_COMMAND.index(q) for q in order))
-            pack_into = struct.Struct(f"={len(order)}d").pack_into
-            offset = self.in_idx[order[0]] * u.itemsize
-            self._write_inputs = lambda sp: pack_into(u, offset, *fields(sp))
+            self.plant.bind_inputs(inputs, self.in_idx)
         si = self.state_idx
-        if "tau" in si and all(g == 1.0 and b == 0.0 for _i, g, b in si.values()):
-            # ((y - 0) / 1 is y exactly)
-            self._state_of = operator.itemgetter(si["q"][0], si["dq"][0], si["tau"][0])
-
-    def set_command(self, p_des, v_des, kp, kd, tau_ff, enabled) -> None:
-        sp = self.setpoint = [p_des, v_des, kp, kd, tau_ff, 1.0 if enabled else 0.0]
-        if self._write_inputs is not None:
-            self._write_inputs(sp)
-            self.master.commands_changed = True
-
-    def advance_to(self, t: float) -> None:
-        pass
-
-    def state(self) -> tuple[float, float, float]:
-        """(q, dq, tau) in SI from the FMU's outputs of the last master step (torque interface
-        without a torque output: the law's last torque)."""
-        if self._state_of is not None:
-            return self._state_of(self.master.yl)
-        y = self.master.yl
-        si = self.state_idx
-        i, g, b = si["q"]
-        q = (y[i] - b) / g
-        i, g, b = si["dq"]
-        dq = (y[i] - b) / g
-        if "tau" in si:
-            i, g, b = si["tau"]
-            tau = (y[i] - b) / g
-        else:
-            tau = self.law_tau
-        return q, dq, tau
+        self.plant.bind_outputs(y, si["q"], si["dq"], si.get("tau"))
 
 
 # --------------------------------------------------------------------------------------------
@@ -295,7 +258,7 @@ class CoSimulation:
         self.in_gain, self.in_bias = [], []
         self.motors = []
         for i, mb in enumerate(b.motors):
-            port = MotorPort(self, mb, i)
+            port = MotorPort(mb, i)
             for q, vb in mb.command.items():
                 port.in_idx[q] = len(self.inputs)
                 self.inputs.append((vb.name, vb.vr, vb.type))
@@ -308,7 +271,6 @@ class CoSimulation:
         self.in_gain = np.array(self.in_gain, float)
         self.in_bias = np.array(self.in_bias, float)
         self.u_si = np.zeros(len(self.inputs))
-        self.commands_changed = True   # u_si holds values the FMU has not been given yet
         out_names: list[str] = []
         out_index: dict[str, int] = {}
         self.outputs = []
@@ -343,8 +305,11 @@ class CoSimulation:
         self.y = self._rowbuf[1:1 + ny]
         if self.in_identity:
             self.u_si = self._rowbuf[1 + ny:]
+        # the vector the motors' plants write (changed: it holds values the FMU has not been
+        # given yet)
+        self.commands = PlantInputs(self.u_si)
         for port in self.motors:
-            port.bind_vectors(self.u_si)
+            port.bind_vectors(self.commands, self.y)
         self.fmu = FmuPort(self.fmu_path, self.inputs, self.outputs, start=b.start, step=self.h,
                            stop_time=self.n_steps * self.h,
                            instance_name=Path(self.fmu_path).stem,
@@ -359,7 +324,7 @@ class CoSimulation:
         self.nodes = []
         for port, cfg in zip(self.motors, self.node_configs):
             mb = port.binding
-            node = AkNode(cfg, port)
+            node = AkNode(cfg, port.plant)
             port.node = node
             port.tau_max = node.ranges.t_max
             filters = filters_from_python_can([
@@ -397,26 +362,36 @@ class CoSimulation:
 
     def _add_node(self, name: str, node, filters) -> None:
         entry = {"node": node, "sched": None}
-
-        def on_frame(t_ns, packed, flags, entry=entry):
-            can_id, dlc, data = _CAN_FRAME.unpack(packed)
-            entry["node"].handle_frame(can_id, data[:dlc], t_ns * 1e-9)   # (dlc <= 8 on the bus)
-            self._reschedule(entry)
-
+        if isinstance(node, AkNode):
+            # a motor: its host receives its frames (the compiled model calls it in C) and
+            # keeps its polls scheduled (the rules of _on_node_frame and _reschedule)
+            host = entry["host"] = AkNodeHost(node, self.model)
+            on_frame = host
+        else:
+            on_frame = lambda t_ns, packed, flags: self._on_node_frame(entry, t_ns, packed)  # noqa: E731
         member = self.model.add_local_member(name, on_frame, filters=filters, err_mask=0)
         entry["member"] = member
         # the nodes' frames: (arbitration_id, data, extended) -> False when refused (the reason
         # in member.rejected), through the member's port (a C method of the compiled bus model)
-        send_frame = LocalPort(self.model, member).send_frame
+        port = LocalPort(self.model, member)
 
         def send(msg: can.Message):
-            if not send_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id):
+            if not port.send_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id):
                 raise can.CanOperationError(member.rejected)
 
-        node.attach(send, send_frame)
+        node.attach(send, port.send_frame, port)
         self.nodes.append(entry)
 
+    def _on_node_frame(self, entry, t_ns: int, packed: bytes) -> None:
+        can_id, dlc, data = _CAN_FRAME.unpack(packed)
+        entry["node"].handle_frame(can_id, data[:dlc], t_ns * 1e-9)   # (dlc <= 8 on the bus)
+        self._reschedule(entry)
+
     def _reschedule(self, entry) -> None:
+        host = entry.get("host")
+        if host is not None:
+            host.reschedule()
+            return
         d = entry["node"].next_deadline()
         if d is None:
             return
@@ -481,12 +456,13 @@ class CoSimulation:
         """Torque-interface motors: the MIT law on the FMU's latest state (limited to the
         motor's peak torque), written as the torque input."""
         for port in self.torque_ports:
-            p_des, v_des, kp, kd, tau_ff, enabled = port.setpoint
-            q, dq, _tau = port.state()
+            plant = port.plant
+            p_des, v_des, kp, kd, tau_ff, enabled = plant.setpoint
+            q, dq, _tau = plant.state()
             tau = mit_torque(kp, kd, p_des, v_des, q, dq, tau_ff, port.tau_max) if enabled else 0.0
             if tau != tau:   # NaN: from q or dq (the torque limit keeps any other value finite)
                 raise FmuError(self._nan_state(port, q, dq))
-            port.law_tau = tau
+            plant.law_tau = tau
             self.u_si[port.in_idx["tau"]] = tau
 
     def _nan_state(self, port: MotorPort, q: float, dq: float) -> str:
@@ -507,7 +483,7 @@ class CoSimulation:
 
     def _latch_inputs(self) -> None:
         self.fmu.set_inputs(self._fmu_inputs())
-        self.commands_changed = False
+        self.commands.changed = False
 
     def _step(self, t_ns: int) -> None:
         if not self.opt.clock == "lockstep":
@@ -522,7 +498,7 @@ class CoSimulation:
         self.k += 1
         if self.k % self.opt.record_every == 0:
             self._record(t_ns)
-        if not self.torque_ports and self.commands_changed:
+        if not self.torque_ports and self.commands.changed:
             # (the FMU keeps an input's value until it is set again: a vector no command changed
             # since the last latch is not written again, ~4 steps in 5 at a 200 Hz controller)
             self._latch_inputs()
@@ -559,7 +535,9 @@ class CoSimulation:
         self._schedule_faults()
         for entry in self.nodes:     # start every node (first poll at t = 0)
             group = entry.get("group")
-            if group is None:
+            if "host" in entry:
+                self.model.call_at(0, entry["host"].start)
+            elif group is None:
                 self.model.call_at(0, lambda t, e=entry: (e["node"].poll(t * 1e-9),
                                                           self._reschedule(e)))
             elif group["nodes"][0] is entry["node"]:

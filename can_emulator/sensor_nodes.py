@@ -32,10 +32,12 @@ class _PeriodicNode:
         self.frames_sent = 0
         self.send_errors = 0
 
-    def attach(self, send, send_frame=None) -> None:
+    def attach(self, send, send_frame=None, port=None) -> None:
         """``send(msg)`` puts a frame on the bus (``can.CanError`` when it cannot);
         ``send_frame(arbitration_id, data, is_extended_id)`` (optional) the same without a
-        ``can.Message`` per frame, returning False when the frame was refused."""
+        ``can.Message`` per frame, returning False when the frame was refused. ``port`` (the
+        in-process member's LocalPort, given by the master as to every node) is not used here:
+        the frames go through ``send_frame``."""
         self._send = send
         self._send_frame = send_frame
 

@@ -185,3 +185,37 @@ def test_a_local_port_sends_as_local_send_frame_does():
                    CAN_FRAME.pack(0x1ABCDE | CAN_EFF_FLAG, 1, 0, 0, 0, b"\x03")]
     assert not port.send_frame(0x800, b"")              # (11-bit ID out of range)
     assert a.rejected.startswith("frame rejected: arbitration ID 2048 out of range")
+
+
+def test_a_frame_receiver_member_gets_what_a_callable_member_gets():
+    """An in-process member given a FrameReceiver (a Python subclass here: the compiled model's
+    C call finds its override) is handed every frame through ``receive``, at the same times and
+    with the same bytes and flags as a member given a callable, at the end of frame and, with
+    jitter, by the model's later delivery events."""
+    from can_emulator.bus_model import FrameReceiver
+
+    class Receiver(FrameReceiver):
+        def __init__(self):
+            self.got = []
+
+        def receive(self, t_ns, packed, flags):
+            self.got.append((t_ns, packed, flags))
+
+    for faults in ({}, {"jitter": 2e-5}):
+        runs = []
+        for as_receiver in (True, False):      # (twin buses: the same random draws)
+            model = _model(seed=1)
+            model.set_faults(faults)
+            receiver, called = Receiver(), []
+            r = model.add_local_member("r", receiver if as_receiver else
+                                       lambda *frame: called.append(frame))
+            if as_receiver:
+                assert r.receiver is receiver and r.on_frame == receiver.receive
+            a = model.add_local_member("a", lambda *f: None)
+            for k in range(40):
+                model.local_send_frame(a, 0x100 + k % 3, bytes((k,)) * (k % 9))
+                _run(model)
+            runs.append(receiver.got if as_receiver else called)
+        assert len(runs[0]) == 40 and runs[0] == runs[1]
+    with pytest.raises(NotImplementedError, match="FrameReceiver.receive"):
+        FrameReceiver().receive(0, bytes(16), 0)

@@ -41,6 +41,30 @@ def test_the_per_frame_classes_are_extension_types():
     assert (stats.frames, stats.busy_ns, stats.per_id[(False, 0x123)].latency.n) == (1, 47_000, 1)
 
 
+def test_the_motor_nodes_classes_are_extension_types():
+    """AkNode, its counters, the array-backed plant, its input vector and the in-process host
+    are extension types of the build with C-typed attributes, and the bus model's in-process
+    member holds its receiver typed (what makes their calls to each other C calls)."""
+    import numpy as np
+
+    from can_emulator import ak_node, bus_model
+    assert compiled.status()["ak_node"].endswith(".so")
+    model = bus_model.BusModel(bus_model.BusConfig("t", clock="lockstep"))
+    plant = ak_node.ArrayPlant()
+    plant.bind_outputs(np.zeros(3), (0, 1.0, 0.0), (1, 1.0, 0.0), (2, 1.0, 0.0))
+    node = ak_node.AkNode(ak_node.AkNodeConfig(), plant)
+    host = ak_node.AkNodeHost(node, model)
+    member = model.add_local_member("motor", host)
+    for obj in (node, node.stats, plant, ak_node.PlantInputs(np.zeros(2)), host):
+        assert not hasattr(obj, "__dict__"), type(obj)
+    for obj, attr, bad in ((node.stats, "received", "many"), (plant, "kp", "stiff"),
+                           (node, "temperature", "hot"), (host, "node", plant),
+                           (member, "receiver", print)):
+        with pytest.raises(TypeError):
+            setattr(obj, attr, bad)
+    assert member.receiver is host
+
+
 def test_the_compiled_codecs_take_what_the_interpreted_ones_take():
     """The codecs, compiled as written (annotations type nothing): a bytearray (python-can's
     Message.data), numpy numbers and an IntEnum are taken as Python takes them."""
@@ -110,6 +134,8 @@ def test_compiled_and_interpreted_runs_give_identical_logs(fmu_files, tmp_path, 
         src = wiring.read_text()
         text = src.replace("seed = 0", f"seed = 5\nfaults = {faults}", 1)
         assert text != src
+        # and a motor fault (the node's fault path; the controller stops safely on it)
+        text += '\n[[fault]]\nat = 0.45\nmotor = "knee_l"\nmotor_fault = "over_current"\n'
         wiring = tmp_path / "faulty.toml"
         wiring.write_text(text)
     runs = {}
@@ -127,8 +153,8 @@ def test_compiled_and_interpreted_runs_give_identical_logs(fmu_files, tmp_path, 
         summary = json.loads((out / "summary.json").read_text())
         runs[mode] = (out, summary)
     (a, sa), (b, sb) = runs["compiled"], runs["interpreted"]
-    assert sa["compiled"]["bus_model"].endswith(".so")
-    assert sb["compiled"]["bus_model"] == "interpreted"
+    for name in ("bus_model", "ak_node"):
+        assert sa["compiled"][name].endswith(".so") and sb["compiled"][name] == "interpreted"
     for name in ("can.log", "signals.npy", "controller.csv"):
         assert (a / name).read_bytes() == (b / name).read_bytes(), name
     stats = _without_pids(json.loads((a / "bus_stats.json").read_text()))
@@ -140,7 +166,11 @@ def test_compiled_and_interpreted_runs_give_identical_logs(fmu_files, tmp_path, 
 def _without_pids(obj):
     """The bus statistics without the member processes' ids (which differ from run to run)."""
     if isinstance(obj, dict):
-        return {k: _without_pids(v) for k, v in obj.items() if k != "pid"}
+        out = {k: _without_pids(v) for k, v in obj.items() if k != "pid"}
+        pid = f":{obj.get('pid')}"
+        if isinstance(out.get("name"), str) and out["name"].endswith(pid):
+            out["name"] = out["name"][:-len(pid)]   # (a python-can member's default name)
+        return out
     if isinstance(obj, list):
         return [_without_pids(v) for v in obj]
     return obj

@@ -381,26 +381,38 @@ def test_a_motor_port_writes_each_setpoint_field_to_its_own_input_in_any_order()
     FMU's outputs in SI (an identity unit as they are, another through its gain and bias)."""
     import types
 
+    from can_emulator.ak_node import PlantInputs
     from can_emulator.cosim import MotorPort
-    master = types.SimpleNamespace(commands_changed=False, yl=[0.0] * 8)
-    port = MotorPort(master, types.SimpleNamespace(interface="setpoint"), 0)
+    u = np.full(12, -1.0)
+    y = np.zeros(8)
+    inputs = PlantInputs(u)
+    inputs.changed = False
+    port = MotorPort(types.SimpleNamespace(interface="setpoint"), 0)
     order = ["kd", "enable", "p_des", "tau_ff", "v_des", "kp"]
     port.in_idx = {q: 3 + i for i, q in enumerate(order)}
     port.state_idx = {"q": (5, 1.0, 0.0), "dq": (2, 1.0, 0.0), "tau": (7, 1.0, 0.0)}
-    u = np.full(12, -1.0)
-    port.bind_vectors(u)
-    port.set_command(0.5, -1.5, 30.0, 0.7, 2.25, True)
+    port.bind_vectors(inputs, y)
+    port.plant.set_command(0.5, -1.5, 30.0, 0.7, 2.25, True)
     want = dict(p_des=0.5, v_des=-1.5, kp=30.0, kd=0.7, tau_ff=2.25, enable=1.0)
     assert [u[port.in_idx[q]] for q in order] == [want[q] for q in order]
-    assert (u[:3] == -1.0).all() and (u[9:] == -1.0).all() and master.commands_changed
-    port.set_command(0.5, -1.5, 30.0, 0.7, 2.25, False)
+    assert (u[:3] == -1.0).all() and (u[9:] == -1.0).all() and inputs.changed
+    port.plant.set_command(0.5, -1.5, 30.0, 0.7, 2.25, False)
     assert u[port.in_idx["enable"]] == 0.0
-    master.yl = [0.0, 0.0, -2.5, 0.0, 0.0, 1.25, 0.0, 7.0]
-    assert port.state() == (1.25, -2.5, 7.0)
-    scaled = MotorPort(master, types.SimpleNamespace(interface="torque"), 1)
+    y[:] = [0.0, 0.0, -2.5, 0.0, 0.0, 1.25, 0.0, 7.0]      # (the FMU writes y in place)
+    assert port.plant.state() == (1.25, -2.5, 7.0)
+    scaled = MotorPort(types.SimpleNamespace(interface="torque"), 1)
     scaled.state_idx = {"q": (5, 2.0, 1.0), "dq": (2, 1.0, 0.0), "tau": (7, 1.0, 0.0)}
-    scaled.bind_vectors(u)
-    assert scaled.state() == ((1.25 - 1.0) / 2.0, -2.5, 7.0)
+    scaled.bind_vectors(inputs, y)
+    assert scaled.plant.state() == ((1.25 - 1.0) / 2.0, -2.5, 7.0)
+    inputs.changed = False
+    scaled.plant.set_command(0.1, 0.2, 3.0, 0.4, 0.5, True)   # (torque interface: _law's)
+    assert scaled.plant.setpoint == [0.1, 0.2, 3.0, 0.4, 0.5, 1.0] and not inputs.changed
+    assert (u[:3] == -1.0).all() and (u[9:] == -1.0).all()
+    no_tau = MotorPort(types.SimpleNamespace(interface="torque"), 2)
+    no_tau.state_idx = {"q": (5, 1.0, 0.0), "dq": (2, 1.0, 0.0)}
+    no_tau.bind_vectors(inputs, y)
+    no_tau.plant.law_tau = -3.5
+    assert no_tau.plant.state() == (1.25, -2.5, -3.5)
 
 
 def test_controller_gets_batched_sends_through_python_cans_can_config():
