@@ -1,6 +1,7 @@
 # The compiled build of ak_node.py (can_emulator/compiled.py): the C layout of the node, its
 # counters, the array-backed plant and the in-process host, and the MIT command path's methods as
 # C methods, so that a frame from the bus model to the reply queued is C calls throughout.
+from can_emulator.ak_protocol cimport MitCodec
 from can_emulator.bus_model cimport BusModel, FrameReceiver, LocalPort
 
 
@@ -31,7 +32,8 @@ cdef class NodeStats:
 
 
 cdef class AkNode:
-    cdef public object config, plant, ranges, _codec, _watchdog, _send, _send_frame
+    cdef public object config, plant, ranges, _watchdog, _send, _send_frame
+    cdef public MitCodec _codec
     cdef public NodeStats stats
     cdef public object state, error
     cdef public double temperature, zero_offset

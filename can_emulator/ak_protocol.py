@@ -1,7 +1,8 @@
 """The AK-series (CubeMars / T-Motor) CAN protocol: the one codec both sides of the bus use.
 
 Pure Python, standard library only (no numpy, no emulator), so a controller can import it cheaply;
-where it is built, the same code runs compiled by Cython (:mod:`can_emulator.compiled`).
+where it is built, the same code runs compiled by Cython (:mod:`can_emulator.compiled`;
+``ak_protocol.pxd`` declares :class:`MitCodec`, the emulated motor's per-frame arithmetic).
 Every fact below is from ``docs/ak_series_can.md`` in the steering repository, which names its
 sources: MAN = CubeMars AK Series Actuator Driver Manual V1.0.8, TCC = TMotorCANControl 1.2.6,
 BK = Ben Katz's motorcontrol firmware, DFKI = mini-cheetah-tmotor-python-can.
@@ -291,11 +292,11 @@ class MitCodec:
     """The per-frame arithmetic of one range set with its constants computed once: the same
     expressions as :func:`uint_to_float` and :func:`float_to_uint_bk` (``u * span / n + min``,
     ``int((x - min) * n / span)``, span = max - min, n = 2^bits - 1), so the same numbers — the
-    path :func:`unpack_mit_command` and :func:`pack_mit_reply` take, and the emulated motor's."""
+    path :func:`unpack_mit_command` and :func:`pack_mit_reply` take, and the emulated motor's.
+    Compiled (ak_protocol.pxd) the constants are C doubles (a range's ints converted exactly, as
+    Python's mixed arithmetic converts them) and a compiled caller calls its methods in C."""
 
-    __slots__ = ("ranges", "p_min", "p_span", "v_min", "v_span", "kp_min", "kp_span", "kd_min",
-                 "kd_span", "t_min", "t_span")
-    _cache: dict = {}
+    _cache = {}
 
     def __init__(self, r: MitRanges):
         self.ranges = r
@@ -338,15 +339,15 @@ class MitCodec:
             raise ValueError(f"motor_id must be 0..255, got {motor_id!r}")
         if length not in (6, 8):
             raise ValueError(f"MIT reply length must be 6 or 8, got {length!r}")
-        position, velocity, torque = float(position), float(velocity), float(torque)
-        if not (isfinite(position) and isfinite(velocity) and isfinite(torque)):
-            _finite("position", position)        # (raises, naming the first one that is not)
-            _finite("velocity", velocity)
-            _finite("torque", torque)
+        x_p, x_v, x_t = float(position), float(velocity), float(torque)
+        if not (isfinite(x_p) and isfinite(x_v) and isfinite(x_t)):
+            _finite("position", x_p)             # (raises, naming the first one that is not)
+            _finite("velocity", x_v)
+            _finite("torque", x_t)
         # float_to_uint_bk, then wrap_uint (the low bits, as the frame keeps them)
-        p = int((position - self.p_min) * _P_N / self.p_span) & _P_N
-        v = int((velocity - self.v_min) * _V_N / self.v_span) & _V_N
-        t = int((torque - self.t_min) * _T_N / self.t_span) & _T_N
+        p = int((x_p - self.p_min) * _P_N / self.p_span) & _P_N
+        v = int((x_v - self.v_min) * _V_N / self.v_span) & _V_N
+        t = int((x_t - self.t_min) * _T_N / self.t_span) & _T_N
         if length == 6:
             return bytes((int(motor_id), p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (t >> 8),
                           t & 0xFF))

@@ -41,6 +41,49 @@ def test_the_per_frame_classes_are_extension_types():
     assert (stats.frames, stats.busy_ns, stats.per_id[(False, 0x123)].latency.n) == (1, 47_000, 1)
 
 
+def test_the_mit_codec_computes_compiled_what_it_computes_interpreted():
+    """MitCodec (declared in ak_protocol.pxd: C double constants, C methods) against the same
+    source interpreted: commands decoded and replies packed for float and integer range bounds,
+    numpy and integer inputs, values far outside the range (the low bits wrap), the largest
+    finite float, an IntEnum error, both temperature encodings, and the errors for what it
+    refuses (non-finite values, a bad length or motor ID)."""
+    out = _in_both_modes('''
+import random
+import numpy as np
+from can_emulator import ak_protocol as ak
+import os
+assert ak.__file__.endswith(".so") == (os.environ.get("M03_INTERPRETED") != "1")
+codecs = [ak.MitCodec(ak.mit_ranges("AK80-9")), ak.MitCodec(ak.mit_ranges("AK80-9-DFKI-V2")),
+          ak.MitCodec(ak.MitRanges("ints", -12, 13, -45, 45, 0, 500, 0, 5, -18, 18))]
+rng = random.Random(7)
+def show(fn):
+    try:
+        print(repr(fn()))
+    except Exception as exc:
+        print(type(exc).__name__, exc)
+for c in codecs:
+    for _ in range(300):
+        data = bytes(rng.randrange(256) for _ in range(8))
+        show(lambda: c.command_fields(data))
+    show(lambda: c.command_fields(bytearray(8)))
+    show(lambda: c.command_fields(b"\\x01" * 7))
+    values = [rng.uniform(-100, 100) for _ in range(200)] + [1e6, -1e17, 3e18, -9.3e18, 1e300,
+              1.7976931348623157e308, np.float64(0.25), 7, -0.0]
+    for x in values:
+        show(lambda: c.reply(3, x, -x / 3, x / 7, 31.6, ak.MitError.OVER_CURRENT))
+        show(lambda: c.reply(np.int64(5), 0.5, x, 1.0, x, 0, 8, "offset40"))
+        show(lambda: c.reply(7, x, 0.0, -x, 25.0, 0, 6))
+    for bad in (float("nan"), float("inf"), "1.5"):
+        show(lambda: c.reply(1, bad, 0.0, 0.0))
+    show(lambda: c.reply(256, 0.0, 0.0, 0.0))
+    show(lambda: c.reply(1, 0.0, 0.0, 0.0, length=7))
+    show(lambda: c.reply(1, 0.0, 0.0, 0.0, temperature=float("nan")))
+''')
+    assert out["compiled"] == out["interpreted"]
+    lines = out["compiled"].splitlines()
+    assert len(lines) == 3 * (302 + 3 * 209 + 6) and sum("Error" in ln for ln in lines) > 12
+
+
 def test_the_motor_nodes_classes_are_extension_types():
     """AkNode, its counters, the array-backed plant, its input vector and the in-process host
     are extension types of the build with C-typed attributes, and the bus model's in-process
