@@ -28,7 +28,6 @@ import logging
 import tomllib
 from array import array
 import math
-import operator
 import os
 import shutil
 import signal
