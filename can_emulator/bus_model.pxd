@@ -1,6 +1,6 @@
 # The compiled build of bus_model.py (can_emulator/compiled.py): the C layout of its classes on
 # the per-frame path (the .py declares its hot methods' local types), and the C it calls directly.
-from can_emulator.bus_stats cimport BusStats
+from can_emulator.bus_stats cimport BusStats, FrameRecord
 
 
 cdef extern from "native/m03_frame.c":
@@ -81,7 +81,7 @@ cdef class BusModel:
     cdef public BusStats stats
     cdef public object rng
     cdef public object faults
-    cdef public bint _frame_faults
+    cdef public bint _frame_faults, _corrupt
     cdef public object babbler
     cdef public long long epoch_ns
     cdef public long long tx_latency_ns
@@ -106,9 +106,6 @@ cdef class BusModel:
     cdef dict __dict__           # (transport subclasses and tests add attributes)
     cdef object __weakref__      # (weak references to it work, as interpreted)
     cpdef _hand_frame(self, object m, bytes packed, long long t, int flags)
-    # (what in-process participants call: C calls from a compiled one that holds the model typed)
-    cpdef long long now(self) except? -1
-    cpdef call_at(self, object t_ns, object fn)
     # the per-frame path's calls between the model's own methods: C calls (a Python subclass's
     # or an instance's override is still called, as Cython's cpdef dispatch looks it up)
     cpdef bint local_send_frame(self, LocalMember m, object ident, object data,
@@ -123,6 +120,9 @@ cdef class BusModel:
     cpdef _schedule_delivery(self, Member m, object packed, object t, object flags)
     cpdef _deliver(self, Member m, object packed, object t, object flags)
     cpdef _push_event(self, object t, object kind, object data)
+    # what an in-process participant (the compiled sensor group, a motor's host) asks
+    cpdef long long now(self) except? -1
+    cpdef call_at(self, object t_ns, object fn)
 
 cdef class LocalPort:
     cdef public BusModel model

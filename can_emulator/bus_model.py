@@ -41,7 +41,7 @@ Typed integers are 64-bit: bus times are ns below ``bus_protocol.NO_DEADLINE`` (
 
 from __future__ import annotations
 
-import heapq
+from heapq import heappop, heappush
 import logging
 import os
 import random
@@ -54,7 +54,7 @@ import cython
 
 from . import bus_protocol as bp
 from .bus_faults import Faults
-from .bus_stats import BusStats, write_json
+from .bus_stats import BusStats, FrameRecord, write_json
 from .can_frame import (
     CAN_ERR_BUSERROR, CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE,
     CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_PROT, CAN_ERR_PROT_BIT, CAN_ERR_RESTARTED,
@@ -237,6 +237,19 @@ def _frame_faults(faults: Faults) -> bool:
     return bool(faults.corrupt or faults.loss or faults.latency or faults.jitter)
 
 
+@cython.cfunc
+@cython.inline
+@cython.returns(cython.bint)
+@cython.locals(events=list, now=cython.longlong, t=cython.longlong)
+def _due_by(events: list, now: int) -> bool:
+    """Whether the event queue's earliest event is due by ``now`` (compiled: in C integers,
+    no Python int made for ``now`` per test)."""
+    if not events:
+        return False
+    t = events[0][0]
+    return t <= now
+
+
 class Pending:
     """A frame in a transmit queue: from ``queued_ns`` on it may compete for the bus. On the
     wire (:meth:`BusModel._transmit`) it also carries its ``sof``, ``eof`` and the
@@ -255,6 +268,20 @@ class Pending:
     @property
     def frame(self) -> Frame:
         return self.info.frame
+
+
+@cython.cfunc
+@cython.inline
+@cython.returns(cython.bint)
+@cython.locals(p=Pending, q=Pending, a=cython.longlong, b=cython.longlong)
+def _wins(p: Pending, q: Pending) -> bool:
+    """Whether ``p`` wins arbitration against ``q``: ``p.key < q.key``, its first field (the
+    arbitration field) compared alone unless it ties (compiled, in C: ties are rare)."""
+    a = p.info.arb
+    b = q.info.arb
+    if a != b:
+        return a < b
+    return p.key < q.key
 
 
 class Member:
@@ -394,6 +421,7 @@ class BusModel:
         self.rng = random.Random(config.seed)
         self.faults = Faults.from_dict(config.faults)
         self._frame_faults = _frame_faults(self.faults)   # (checked per frame)
+        self._corrupt = bool(self.faults.corrupt)          # (checked per lockstep pass)
         self.babbler = Babbler(self.faults.babble, self.bitrate) if self.faults.babble else None
         self.epoch_ns = time.monotonic_ns()
         self.tx_latency_ns = int(round(config.tx_latency * 1e9))
@@ -555,7 +583,7 @@ class BusModel:
         """Run the end-of-frame events due by ``t`` that head the event queue (realtime)."""
         events = self.events
         while events and events[0][0] <= t and events[0][2] == "eof":
-            self._end_of_frame(heapq.heappop(events)[3])
+            self._end_of_frame(heappop(events)[3])
 
     @cython.locals(m=Member)
     def _on_wait(self, m: Member, flags: int, seen: int, deadline: int) -> None:
@@ -615,6 +643,7 @@ class BusModel:
         old_off = set(self.faults.bus_off)
         self.faults = new
         self._frame_faults = _frame_faults(new)
+        self._corrupt = bool(new.corrupt)
         if seed is not None:
             self.rng = random.Random(seed)
         if new.babble is None:
@@ -782,10 +811,10 @@ class BusModel:
                 p = q[0]
                 t = p.queued_ns
                 if t <= busy_until:
-                    if winner is None or p.key < winner.key:
+                    if winner is None or _wins(p, winner):
                         winner = p
                 elif winner is None and (first is None or t < first_t
-                                         or (t == first_t and p.key < first.key)):
+                                         or (t == first_t and _wins(p, first))):
                     first, first_t = p, t
         if stale:
             self._queued = {m: None for m in queued if m.queue}
@@ -800,7 +829,7 @@ class BusModel:
                 winner, sof = babbler.head(), b
             elif b == sof:
                 p = babbler.head()
-                if p.key < winner.key:
+                if _wins(p, winner):
                     winner = p
         if winner is None or sof > horizon:
             return False
@@ -808,8 +837,8 @@ class BusModel:
         return True
 
     @cython.locals(p=Pending, sof=cython.longlong, info=FrameInfo, eof=cython.longlong,
-                   t=cython.longlong, m=Member, lockstep=cython.bint,
-                   hit=cython.bint, lost=cython.bint, br=cython.longlong)
+                   t=cython.longlong, m=Member, sender=Member, routes=dict,
+                   lockstep=cython.bint, hit=cython.bint, lost=cython.bint, br=cython.longlong)
     def _transmit(self, p: Pending, sof: int) -> None:
         info, owner = p.info, p.owner
         faults = self.faults
@@ -856,21 +885,24 @@ class BusModel:
             jitter_ns = faults.jitter * 1e9
         else:
             lost = False
-        if isinstance(owner, Babbler):
+        if not isinstance(owner, Member):     # the babbler (compiled: a C type test)
             owner.seq += 1
             owner.next_ns = (sof + owner.period_ns) if owner.period_ns else self.busy_until
+            routes = owner.routes
         else:
-            q = owner.queue
+            sender = owner                      # (a Member: compiled, its C attributes)
+            q = sender.queue
             q.popleft()
-            owner.on_wire = 1
+            sender.on_wire = 1
             if not q:
-                self._queued.pop(owner, None)   # (re-added by its next send)
+                self._queued.pop(sender, None)   # (re-added by its next send)
+            routes = sender.routes
         packed = info.packed
         can_id = info.can_id
         if not self.lockstep:
             # how long before its end of frame the server hands a frame out (realtime)
             self.stats.send_lead.add(eof - self.now())
-        route = owner.routes.get(can_id)
+        route = routes.get(can_id)
         if route is None:
             route = self._route(owner, can_id)
         at_eof = []      # receivers served by the frame's own end-of-frame event
@@ -899,7 +931,7 @@ class BusModel:
         # as separate events pushed before the completion would)
         p.sof, p.eof, p.receivers = sof, eof, at_eof
         self.event_seq += 1
-        heapq.heappush(self.events, (eof, self.event_seq, "eof", p))
+        heappush(self.events, (eof, self.event_seq, "eof", p))
 
     def _route(self, owner, can_id: int) -> list:
         """Who receives a frame of ``owner`` with ``can_id``: [(member, FRAME flags)], by
@@ -936,17 +968,20 @@ class BusModel:
                 self._hand_frame(m, packed, eof, flags)
         self._complete(p, p.sof, eof)
 
-    @cython.locals(p=Pending, sof=cython.longlong, eof=cython.longlong, m=Member)
+    @cython.locals(p=Pending, sof=cython.longlong, eof=cython.longlong, m=Member, sender=Member)
     def _complete(self, p: Pending, sof: int, eof: int) -> None:
         owner = p.owner
-        owner.tx_done += 1
         if isinstance(owner, Member):
-            owner.on_wire = 0
-            if owner.leaving and not owner.queue and not owner.connected:
-                self._remove(owner, "left after its queue drained")
-            if owner.tec > 0:
-                owner.tec -= 1
-                self._update_error_state(owner)
+            sender = owner                      # (compiled, its C attributes)
+            sender.tx_done += 1
+            sender.on_wire = 0
+            if sender.leaving and not sender.queue and not sender.connected:
+                self._remove(sender, "left after its queue drained")
+            if sender.tec > 0:
+                sender.tec -= 1
+                self._update_error_state(sender)
+        else:
+            owner.tx_done += 1
         if self._rec_nonzero:      # only after receive errors (corruption) is any REC above 0
             self._rec_nonzero = False
             for m in self.by_id.values():
@@ -958,7 +993,10 @@ class BusModel:
         self.stats.frame_done(info.can_id, info.extended, info.ident, info.bits, info.dur_ns,
                               eof - p.queued_ns)
         for hook in self.frame_hooks:
-            hook(info, sof, eof, owner)
+            if type(hook) is FrameRecord:    # (the same as its call; compiled, a C call)
+                cython.cast(FrameRecord, hook).frame_done(info.can_id, info.data, info.packed, eof)
+            else:
+                hook(info, sof, eof, owner)
 
     def _deliver_error(self, m: Member, frame: Frame, t: int) -> None:
         if not m.acceptance.accepts(frame.can_id):
@@ -993,7 +1031,7 @@ class BusModel:
 
     def _push_event(self, t: int, kind: str, data) -> None:
         self.event_seq += 1
-        heapq.heappush(self.events, (t, self.event_seq, kind, data))
+        heappush(self.events, (t, self.event_seq, kind, data))
 
     # -- transport hooks (the socket server overrides them) ------------------------------------------
     def _hand_frame(self, m: Member, packed: bytes, t: int, flags: int) -> None:
@@ -1098,7 +1136,7 @@ class BusModel:
             now = self.now()
             progressed = False
             while self.events and self.events[0][0] <= now:
-                _t, _seq, kind, data = heapq.heappop(self.events)
+                _t, _seq, kind, data = heappop(self.events)
                 if kind == "deliver":
                     m, packed, flags = data
                     self._deliver(m, packed, _t, flags)
@@ -1127,13 +1165,12 @@ class BusModel:
         remote = self.remote
         by_id = self.by_id
         config = self.config
-        pop = heapq.heappop
+        pop = heappop
         no_deadline = bp.NO_DEADLINE
-        arbitrate = self._arbitrate
         for _ in range(max_steps):
             now = self.vnow
             progressed = False
-            while events and events[0][0] <= now:
+            while _due_by(events, now):
                 t, _seq, kind, data = pop(events)
                 if kind == "eof":
                     self._end_of_frame(data)
@@ -1173,10 +1210,10 @@ class BusModel:
                 progressed = False
             # (progressed now means: a wait ended; the next pass sees that member running)
             advance = advance and connected
-            if advance and self.busy_until <= now and arbitrate(now):
-                if (events and events[0][0] <= now) or self.faults.corrupt:
+            if advance and self.busy_until <= now and self._arbitrate(now):
+                if _due_by(events, now) or self._corrupt:
                     continue
-            if progressed or (events and events[0][0] <= now):
+            if progressed or _due_by(events, now):
                 continue
             if not advance:
                 self._maybe_speculate()
@@ -1195,9 +1232,9 @@ class BusModel:
                         # there (the instant it would be arbitrated at; none ready: time does
                         # not move, the earliest ready head is looked for below)
                         self.vnow = bu
-                        if arbitrate(bu):
+                        if self._arbitrate(bu):
                             now = bu
-                            if self.faults.corrupt or (events and events[0][0] <= now):
+                            if self._corrupt or _due_by(events, now):
                                 break
                             continue
                         self.vnow = now
@@ -1211,11 +1248,11 @@ class BusModel:
                     self._maybe_speculate()   # (only at rest: nothing due, nothing to advance to)
                     return
                 self.vnow = now = t
-                if (events and events[0][0] <= now) or deadline <= now:
+                if _due_by(events, now) or deadline <= now:
                     break                     # a full pass at this instant
-                if not (self.busy_until <= now and arbitrate(now)):
+                if not (self.busy_until <= now and self._arbitrate(now)):
                     break                     # (cannot happen: t was a frame start; to be safe)
-                if self.faults.corrupt or (events and events[0][0] <= now):
+                if self._corrupt or _due_by(events, now):
                     break
 
     # -- lockstep lookahead --------------------------------------------------------------------------

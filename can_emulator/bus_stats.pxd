@@ -3,8 +3,8 @@
 # frame (bus_model.py cimports BusStats).
 
 cdef class Series:
-    cdef public long long n
-    cdef public object total, lo, hi, sample, _rng
+    cdef public long long n, total, lo, hi
+    cdef public object sample, _rng
     cdef public Py_ssize_t cap
     cpdef add(self, long long v)
 
@@ -22,3 +22,12 @@ cdef class BusStats:
     cdef public Series send_lead
     cpdef frame_done(self, long long can_id, bint extended, long long ident, long long bits,
                      long long dur_ns, long long latency_ns)
+
+
+cdef class FrameRecord:
+    cdef public list frames
+    cdef public Series latency
+    cdef public dict roles, last_command_eof
+    cdef public Py_ssize_t full
+    cdef public object on_full
+    cpdef frame_done(self, long long can_id, bytes data, bytes packed, long long eof)

@@ -15,6 +15,8 @@ from array import array
 from collections import Counter
 from pathlib import Path
 
+import cython
+
 SAMPLES = 1_000_000
 ID_SAMPLES = 20_000     # per-ID latency reservoir (per-ID percentiles; memory stays bounded)
 MAX_IDS = 4096          # IDs counted one by one; frames of further IDs go to "other"
@@ -28,18 +30,18 @@ class Series:
     def __init__(self, cap: int | None = None):
         self.cap = SAMPLES if cap is None else cap   # (read at construction: tests patch it)
         self.n = 0
-        self.total = 0
-        self.lo = None
-        self.hi = None
+        self.total = 0              # (of int64 ns: exact far past any run's sum)
+        self.lo = 0                 # (lo and hi: meaningful once n > 0)
+        self.hi = 0
         self.sample = array("q")
         self._rng = None
 
     def add(self, v):              # (v: int; C types in bus_stats.pxd)
         self.n += 1
         self.total += v
-        if self.lo is None or v < self.lo:
+        if self.n == 1 or v < self.lo:
             self.lo = v
-        if self.hi is None or v > self.hi:
+        if self.n == 1 or v > self.hi:
             self.hi = v
         if len(self.sample) < self.cap:
             self.sample.append(v)
@@ -95,6 +97,7 @@ class BusStats:
         self.dropped = Counter()    # frames not carried, by reason
         self.send_lead = Series()  # realtime: EOF minus the wall time the frame was sent
 
+    @cython.locals(s=IdStats)
     def frame_done(self, can_id, extended, ident, bits, dur_ns, latency_ns):   # (bus_stats.pxd)
         """A frame completed on the wire: ``can_id`` its struct can_frame ID with the flags
         (keys its statistics' slot), ``extended`` and ``ident`` name it, its length in ``bits``
@@ -164,6 +167,46 @@ class BusStats:
             "realtime_send_lead_s": self._lead(),
             "members": members or [],
         }
+
+
+REPLY = -1      # FrameRecord role of a reply ID: its first data byte names the motor
+
+
+class FrameRecord:
+    """Every completed frame, in order, and the command->reply latency of motors.
+
+    A frame hook of the bus model (``model.frame_hooks``; compiled, the model calls
+    :meth:`frame_done` in C): ``frames`` holds each frame's (end of frame ns, struct can_frame)
+    until ``on_full(frames)`` is called with ``full`` of them (it empties the list: e.g. writes
+    them out) or the owner takes them. ``roles`` maps a struct can_frame ID to a motor's number
+    (a command to that motor) or :data:`REPLY` (a reply, whose first data byte is the motor's
+    number); ``latency`` gets, per reply, its end of frame minus that of the latest command to
+    its motor not yet answered. Other IDs are only recorded."""
+
+    def __init__(self, roles: dict, full: int, on_full):
+        self.frames = []
+        self.latency = Series()
+        self.roles = dict(roles)
+        self.last_command_eof = {}       # motor -> end of frame of its latest unanswered command
+        self.full = int(full)
+        self.on_full = on_full
+
+    def __call__(self, info, sof, eof, owner) -> None:
+        """The frame hook's call (``hook(info, sof_ns, eof_ns, owner)``)."""
+        self.frame_done(info.can_id, info.data, info.packed, eof)
+
+    def frame_done(self, can_id, data, packed, eof):    # (C types in bus_stats.pxd)
+        self.frames.append((eof, packed))
+        role = self.roles.get(can_id)
+        if role is not None:
+            if role != REPLY:
+                self.last_command_eof[role] = eof      # a command to motor ``role``
+            elif data:                                 # a reply: its first byte names the motor
+                t0 = self.last_command_eof.pop(data[0], None)
+                if t0 is not None:
+                    self.latency.add(eof - t0)
+        if len(self.frames) >= self.full:
+            self.on_full(self.frames)
 
 
 def write_json(path, obj) -> str:

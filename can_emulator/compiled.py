@@ -41,9 +41,11 @@ NATIVE_DIR = HERE / "native"
 MODULES = {"bus_model": ("bus_model.pxd", "native/m03_frame.c", "bus_stats.pxd"),
            "bus_stats": ("bus_stats.pxd",),
            "ak_protocol": ("ak_protocol.pxd",),   # (the codec: MitCodec declared, the rest as written)
-           "sensor_protocol": (),                  # (the sensor codec: compiled as written)
+           "sensor_protocol": ("sensor_protocol.pxd",),   # (its packers C functions)
            "bus_server": ("bus_server.pxd", "bus_model.pxd", "bus_stats.pxd",
                           "native/m03_frame.c"),   # (bus_model.pxd's C comes with its cimport)
+           "sensor_nodes": ("sensor_nodes.pxd", "sensor_protocol.pxd", "bus_model.pxd",
+                            "bus_stats.pxd", "native/m03_frame.c"),
            "ak_node": ("ak_node.pxd", "ak_protocol.pxd", "bus_model.pxd", "bus_stats.pxd",
                        "native/m03_frame.c")}
 SUFFIX = importlib.machinery.EXTENSION_SUFFIXES[0]   # a build's file ending (this Python's ABI)

@@ -48,17 +48,16 @@ from .ak_node import AkNode, AkNodeConfig, AkNodeHost, ArrayPlant, PlantInputs
 from .bus_faults import faults_at, parse_schedule
 from .bus_model import LocalPort
 from .bus_server import BusConfig, BusServer
-from .bus_stats import Series
+from .bus_stats import REPLY, FrameRecord, Series
 from .can_frame import CAN_EFF_FLAG, CAN_RTR_FLAG, filters_from_python_can
 from .fmu_port import LOG_FILE_HEADER, FmuError, FmuPort
-from .sensor_nodes import ImuNode, JointEncoderNode, _PeriodicNode
+from .sensor_nodes import ImuNode, ImuOutputs, JointEncoderNode, PlantOutput, group_by_grid
 from .tiny_plant import mit_torque
 
 log = logging.getLogger("can_emulator.cosim")
 
 _CAN_FRAME = struct.Struct("=IB3x8s")
 _RAW_FRAME = struct.Struct("=q16s")   # can.frames records: end of frame (ns), struct can_frame
-_REPLY = -1               # (see _latency_role)
 GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
 # s of bus time a controller may stay on the bus after the last step (it is given {duration}):
 # one still there then is disconnected, so that a controller or driver that outstays the run
@@ -172,10 +171,8 @@ class CoSimulation:
         self.end_reason: str | None = None
         self.ended_early = False
         self.problems: list[str] = []
-        self._frames: list = []
-        self._latency = Series()
+        self._frame_record = None           # (made with the run folder: _run)
         self._step_late = Series()
-        self._last_cmd_eof: dict[int, int] = {}
         self.figure_specs = _figure_specs(getattr(bound, "source", None))
 
         self._check()
@@ -316,7 +313,6 @@ class CoSimulation:
         self._read_outputs()
         self.server = BusServer(self.config)
         self.model = self.server
-        self.model.frame_hooks.append(self._on_frame_done)
         self.model.leave_hooks.append(self._on_member_gone)
         self.model.join_hooks.append(self._on_member_joined)
         # nodes: each its own member of the bus (its own transmit queue, as a real node)
@@ -332,26 +328,20 @@ class CoSimulation:
             self._add_node(mb.name, node, filters)
         for eb, idx in zip(b.encoders, self.sensor_idx):
             vb = eb.var
-            node = JointEncoderNode(eb.joint, self._reader(idx, vb.gain, vb.bias), period=eb.period,
-                                    phase=eb.phase)
+            node = JointEncoderNode(eb.joint, PlantOutput(self.y, idx, vb.gain, vb.bias),
+                                    period=eb.period, phase=eb.phase)
             self._add_node(f"encoder.{eb.joint}", node, [])
         if b.imu is not None:
-            node = ImuNode(self._imu_read, period=b.imu.period, phase=b.imu.phase)
+            node = ImuNode(ImuOutputs(*(PlantOutput(self.y, i, g, bias)
+                                        for i, g, bias in self.imu_idx)),
+                           period=b.imu.period, phase=b.imu.phase)
             self._add_node("imu", node, [])
         # periodic sensor nodes on one time grid (the same period and phase: they always poll
         # at the same instants) are polled by one bus event per instant, in their wiring order
-        self.sensor_groups = []
-        grids = {}
+        self.sensor_groups = group_by_grid(self.model, [entry["node"] for entry in self.nodes])
+        group_of = {id(node): group for group in self.sensor_groups for node in group.nodes}
         for entry in self.nodes:
-            node = entry["node"]
-            if isinstance(node, _PeriodicNode):
-                group = grids.get((node.period, node.phase))
-                if group is None:
-                    group = grids[(node.period, node.phase)] = {"nodes": []}
-                    group["due"] = lambda t, group=group: self._group_due(group, t)
-                    self.sensor_groups.append(group)
-                group["nodes"].append(node)
-                entry["group"] = group
+            entry["group"] = group_of.get(id(entry["node"]))
         self.torque_ports = [p for p in self.motors if p.binding.interface == "torque"]
         if self.torque_ports:
             self.law_substeps = max(max(1, round(self.h / p.binding.law_substep))
@@ -414,41 +404,14 @@ class CoSimulation:
         entry["node"].poll(t_ns * 1e-9)
         self._reschedule(entry)
 
-    def _group_due(self, group, t_ns: int) -> None:
-        """Poll a group of sensor nodes on one grid, then schedule the group's next instant (as
-        :meth:`_node_due` and :meth:`_reschedule` do for one node)."""
-        if self.steps_done and t_ns:
-            return  # the plant stopped: sensors have nothing new to say
-        now = t_ns * 1e-9
-        d = None     # the group's next instant: the earliest of its nodes' (all the same)
-        for node in group["nodes"]:
-            node.poll(now)
-            n = node.next_deadline()
-            if d is None or n < d:
-                d = n
-        d_ns = math.ceil(d * 1e9 - 1e-3)
-        now_ns = self.model.now()
-        if d_ns <= now_ns:
-            d_ns = now_ns + 1   # due now: poll on the next instant (never loop at one instant)
-        self.model.call_at(d_ns, group["due"])
-
     # -- what the nodes see ------------------------------------------------------------------------
     def _read_outputs(self) -> None:
         """The FMU's outputs into ``y`` (numpy, for the signals; ``yl`` reads the same memory
-        as Python floats, for the nodes: plain float arithmetic per frame, no numpy scalars,
-        and only the few values a frame needs are made floats, not every output per step)."""
+        as Python floats, for the motors: plain float arithmetic per frame, no numpy scalars,
+        and only the few values a frame needs are made floats, not every output per step; the
+        sensors read ``y`` through their PlantOutput readers)."""
         self.fmu.read(self.y)
         self.yl = memoryview(self.y)
-
-    def _reader(self, idx: int, gain: float, bias: float):
-        if gain == 1.0 and bias == 0.0:
-            return lambda t: self.yl[idx]     # ((y - 0) / 1 is y exactly)
-        return lambda t: (self.yl[idx] - bias) / gain
-
-    def _imu_read(self, t):
-        y = self.yl
-        (i0, g0, b0), (i1, g1, b1), (i2, g2, b2), (i3, g3, b3) = self.imu_idx
-        return (y[i0] - b0) / g0, (y[i1] - b1) / g1, (y[i2] - b2) / g2, (y[i3] - b3) / g3
 
     # -- the FMU's step --------------------------------------------------------------------------
     def _law(self) -> None:
@@ -506,7 +469,7 @@ class CoSimulation:
         else:
             if self.k >= self.n_steps and not self.steps_done:
                 self.model.call_at(t_ns + int(LEAVE_AFTER_END * 1e9), self._leave_time_over)
-            self.steps_done = True
+            self._stop_steps()
 
     def _record(self, t_ns: int) -> None:
         buf = self._rowbuf
@@ -539,8 +502,8 @@ class CoSimulation:
             elif group is None:
                 self.model.call_at(0, lambda t, e=entry: (e["node"].poll(t * 1e-9),
                                                           self._reschedule(e)))
-            elif group["nodes"][0] is entry["node"]:
-                self.model.call_at(0, group["due"])
+            elif group.nodes[0] is entry["node"]:
+                group.start()
         self.plant_started = True
 
     def _on_member_joined(self, m) -> None:
@@ -592,7 +555,7 @@ class CoSimulation:
             self.config.start_members = 1 << 30   # (lockstep: time stops here)
 
     def _grace_over(self, t_ns: int) -> None:
-        self.steps_done = True
+        self._stop_steps()
         # the end: nothing may move the bus any more, as at a normal end (else lockstep time
         # would run on with the in-process members alone until the loop looks, and the bus's
         # statistics would cover however far it got)
@@ -645,34 +608,29 @@ class CoSimulation:
         log.info("t = %.6f s: %s", t_ns * 1e-9, entry["event"])
 
     # -- traffic ---------------------------------------------------------------------------------
-    def _on_frame_done(self, info, sof: int, eof: int, owner) -> None:
-        self._frames.append((eof, info.packed))
-        role = self._latency_role.get(info.can_id)
-        if role is not None:
-            if role != _REPLY:
-                self._last_cmd_eof[role] = eof      # a command to motor ``role``
-            elif info.data:                         # a reply: its first byte names the motor
-                t0 = self._last_cmd_eof.pop(info.data[0], None)
-                if t0 is not None:
-                    self._latency.add(eof - t0)
-        if len(self._frames) >= RAW_FRAMES:
-            self._flush_frames()
-
     def _flush_frames(self) -> None:
-        """Append the frames so far to ``can.frames`` (raw: end of frame ns + struct can_frame,
-        24 bytes each; the run's own loop writes no text). ``can.log`` is made from it at the
-        end by python-can's writer."""
-        if not self._frames:
+        """Append the frames recorded so far to ``can.frames`` (raw: end of frame ns + struct
+        can_frame, 24 bytes each; the run's own loop writes no text). ``can.log`` is made from it
+        at the end by python-can's writer."""
+        if self._frame_record is not None:
+            self._write_frames(self._frame_record.frames)
+
+    def _write_frames(self, frames: list) -> None:
+        if not frames:
             return
         f = self._raw_can
         pack = _RAW_FRAME.pack
-        f.write(b"".join(pack(eof, packed) for eof, packed in self._frames))
+        f.write(b"".join(pack(eof, packed) for eof, packed in frames))
         f.flush()
-        self._frames.clear()
+        frames.clear()
+
+    def _latency(self) -> Series:
+        """The command->reply latencies (ns): the frame record's (none before the run began)."""
+        return self._frame_record.latency if self._frame_record is not None else Series()
 
     def latency_samples(self) -> array:
         """The command->reply latencies (ns) kept for percentiles."""
-        return self._latency.sample
+        return self._latency().sample
 
     # -- the run ---------------------------------------------------------------------------------
     def run(self, late_signals: str = "restore") -> dict:
@@ -716,6 +674,7 @@ class CoSimulation:
         t_wall0 = time.monotonic()
         self.k = 0
         self.steps_done = False
+        self.sensor_groups = []      # (made with the nodes; told when the plant stops)
         self.t_joined = self.cpu_joined = None
         self.left_at_ns = None       # bus time the controller's connection closed
         self.all_left = False
@@ -742,16 +701,18 @@ class CoSimulation:
             self._fmu_log = open(out / "fmu.log", "w", buffering=1, encoding="utf-8")
             self._fmu_log.write(LOG_FILE_HEADER)
             self._build(sock_dir)
-            # the command->reply latency: by a frame's struct can_frame ID (standard frames, data
-            # or remote), a motor's command (its ID) or a reply (_REPLY); other frames are not
-            # looked at
-            self._latency_role = {}
+            # every frame for can.frames, and the command->reply latency: by a frame's struct
+            # can_frame ID (standard frames, data or remote), a motor's command (its ID) or a
+            # reply (REPLY); other frames are only recorded
+            roles = {}
             if self.motors:
                 reply_id = self.motors[0].node.config.reply_id
-                self._latency_role[reply_id] = self._latency_role[reply_id | CAN_RTR_FLAG] = _REPLY
+                roles[reply_id] = roles[reply_id | CAN_RTR_FLAG] = REPLY
             for p in self.motors:
                 i = p.binding.can_id
-                self._latency_role[i] = self._latency_role[i | CAN_RTR_FLAG] = i
+                roles[i] = roles[i | CAN_RTR_FLAG] = i
+            self._frame_record = FrameRecord(roles, RAW_FRAMES, self._write_frames)
+            self.model.frame_hooks.append(self._frame_record)
             self.columns = ["time", *self.out_names, *[f"{n}" for n, _vr, _t in self.inputs]]
             self._chunk = np.zeros((SIGNAL_ROWS, len(self.columns)))
             self._sig_file = open(out / "signals.f64", "wb")
@@ -955,7 +916,13 @@ class CoSimulation:
             self.ended_early = early
             log.warning("co-simulation: %s", reason)
         if stop_steps:
-            self.steps_done = True
+            self._stop_steps()
+
+    def _stop_steps(self) -> None:
+        """The plant takes no more steps: the sensors stop sending (the motors still answer)."""
+        self.steps_done = True
+        for group in self.sensor_groups:
+            group.plant_stopped()
 
     # -- the run folder --------------------------------------------------------------------------
     def _finish(self, out: Path, wall: float) -> dict:
@@ -997,6 +964,7 @@ class CoSimulation:
             self._fmu_log.close()
             files["fmu_log"] = "fmu.log"
         ctrl_log = out / "controller.csv"
+        latency = self._latency()
         summary = {
             "status": "ended_early" if self.ended_early else "ok",
             "ended_early": self.ended_early,
@@ -1013,7 +981,7 @@ class CoSimulation:
             "startup_wall_time_s": self.startup_wall,
             "frames": stats["frames"] if stats else 0,
             "bus_load": stats.get("bus_load") if stats else None,
-            "latency_command_to_reply_s": self._latency.summary() | {"n": self._latency.n},
+            "latency_command_to_reply_s": latency.summary() | {"n": latency.n},
             "participants": self.participants,
             "files": files,
         }

@@ -108,6 +108,30 @@ def test_the_motor_nodes_classes_are_extension_types():
     assert member.receiver is host
 
 
+def test_the_sensor_nodes_readers_and_group_are_extension_types():
+    """A sensor frame's path compiled: the readers, the nodes and their group without an
+    instance dict, their attributes typed in C (the port a LocalPort, the group's model a
+    BusModel: what makes the calls between them C calls)."""
+    import numpy as np
+
+    from can_emulator import bus_model
+    from can_emulator import sensor_nodes as sn
+    out = sn.PlantOutput(np.zeros(3), 1, 2.0, 0.5)
+    model = bus_model.BusModel(bus_model.BusConfig(channel="t", clock="lockstep"))
+    enc, imu = sn.JointEncoderNode("knee_l", out), sn.ImuNode(sn.ImuOutputs(out, out, out, out))
+    group = sn.SensorGroup(model, 0.002, 0.0)
+    for obj in (out, imu.read, enc, imu, group):
+        assert not hasattr(obj, "__dict__"), type(obj)
+    with pytest.raises(TypeError):
+        enc.counter = "one"
+    with pytest.raises(TypeError):
+        enc.attach(None, None, object())          # a LocalPort (or None)
+    with pytest.raises(TypeError):
+        group.model = object()
+    with pytest.raises(TypeError):
+        out.gain = "two"
+
+
 def test_the_compiled_codecs_take_what_the_interpreted_ones_take():
     """The codecs, compiled as written (annotations type nothing): a bytearray (python-can's
     Message.data), numpy numbers and an IntEnum are taken as Python takes them."""
@@ -196,8 +220,9 @@ def test_compiled_and_interpreted_runs_give_identical_logs(fmu_files, tmp_path, 
         summary = json.loads((out / "summary.json").read_text())
         runs[mode] = (out, summary)
     (a, sa), (b, sb) = runs["compiled"], runs["interpreted"]
-    for name in ("bus_model", "ak_node"):
-        assert sa["compiled"][name].endswith(".so") and sb["compiled"][name] == "interpreted"
+    for name in ("bus_model", "sensor_nodes", "ak_node"):
+        assert sa["compiled"][name].endswith(".so")
+        assert sb["compiled"][name] == "interpreted"
     for name in ("can.log", "signals.npy", "controller.csv"):
         assert (a / name).read_bytes() == (b / name).read_bytes(), name
     stats = _without_pids(json.loads((a / "bus_stats.json").read_text()))
@@ -269,6 +294,32 @@ show("recv_own", lambda: model.add_local_member("b", print, recv_own="no").info(
                           "send 2047 memoryview (True, None)"]
     assert lines[5] == "queued [(16, b'\\x02'), (1, b'\\x03'), (2047, b'\\x04')]"
     assert lines[6] == "recv_own True"
+
+
+def test_the_sensor_packers_take_readings_as_they_are_interpreted():
+    """The sensor packers' readings are C doubles compiled (sensor_protocol.pxd): a number of
+    any kind (numpy float32 and ints, bool, Fraction, Decimal, -0.0, out of range) gives the
+    same frame in both modes, text, None or a list the same TypeError, NaN and infinities the
+    same error as round's."""
+    out = _in_both_modes('''
+import decimal, fractions, os
+import numpy as np
+from can_emulator import sensor_protocol as sp
+assert sp.__file__.endswith(".so") != bool(os.environ.get("M03_INTERPRETED")), sp.__file__
+for x in (np.float32(-9.4085), np.float64(0.3), 3, True, np.int64(-2), fractions.Fraction(1, 3),
+          decimal.Decimal("0.25"), -0.0, 1e300, float("nan"), float("inf"), "0.5", None, [1.0]):
+    for name, pack in (("encoder", lambda: sp.pack_encoder(0x110, x, 1)),
+                       ("accel", lambda: sp.pack_imu_accel(x, 0.5, 2)),
+                       ("orientation", lambda: sp.pack_imu_orientation(0.5, x, 3))):
+        try:
+            got = pack()
+        except Exception as exc:
+            got = f"{type(exc).__name__}: {exc}"
+        print(repr(x), name, got)
+''')
+    assert out["compiled"] == out["interpreted"]
+    assert "'0.5' encoder TypeError: must be real number, not str" in out["compiled"]
+    assert "inf accel OverflowError: cannot convert float infinity to integer" in out["compiled"]
 
 
 def test_times_past_the_bus_range_are_refused_in_both_modes():
@@ -392,3 +443,26 @@ def test_python_m_runs_a_compiled_modules_source():
     r = subprocess.run([sys.executable, "-m", "can_emulator.bus_server", "--help"],
                        capture_output=True, text=True, env=env, timeout=120)
     assert r.returncode == 0 and r.stdout.startswith("usage: m03 can-bus"), r.stderr[-800:]
+
+
+def test_the_codecs_run_without_cython():
+    """The controller's codecs are standard library only: interpreted (no build, no Cython
+    installed) they import and pack and unpack frames without the cython module."""
+    script = '''
+import importlib.abc, sys
+class NoCython(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("cython", "Cython"):
+            raise ImportError(f"no {name} here")
+sys.meta_path.insert(0, NoCython())
+from can_emulator import ak_protocol, sensor_protocol as sp
+frame = sp.pack_encoder(0x110, 0.5, 7)
+assert sp.unpack_sensor(0x110, frame).crc_ok
+assert sp.unpack_sensor(0x121, sp.pack_imu_accel(1.5, -9.81, 7)).values["ax"] == 1.5
+assert not any(m.split(".")[0] in ("cython", "Cython") for m in sys.modules)
+print("ok")
+'''
+    env = dict(os.environ, **{compiled.ENV_INTERPRETED: "1"})
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env,
+                       timeout=120)
+    assert r.returncode == 0 and r.stdout == "ok\n", r.stderr[-2000:]
