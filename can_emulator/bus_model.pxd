@@ -69,7 +69,11 @@ cdef class Member:
     cdef dict __dict__           # (transport subclasses and tests add attributes)
     cdef object __weakref__      # (weak references to it work, as interpreted)
 
+cdef class FrameReceiver:
+    cpdef receive(self, long long t_ns, bytes packed, int flags)
+
 cdef class LocalMember(Member):
+    cdef public FrameReceiver receiver
     cdef public object on_frame
     cdef public object on_notice
     cdef public object rejected
@@ -120,7 +124,7 @@ cdef class BusModel:
     cpdef _schedule_delivery(self, Member m, object packed, object t, object flags)
     cpdef _deliver(self, Member m, object packed, object t, object flags)
     cpdef _push_event(self, object t, object kind, object data)
-    # what an in-process participant (the compiled sensor group, at each of its events) asks
+    # what an in-process participant (the compiled sensor group, a motor's host) asks
     cpdef long long now(self) except? -1
     cpdef call_at(self, object t_ns, object fn)
 

@@ -41,6 +41,73 @@ def test_the_per_frame_classes_are_extension_types():
     assert (stats.frames, stats.busy_ns, stats.per_id[(False, 0x123)].latency.n) == (1, 47_000, 1)
 
 
+def test_the_mit_codec_computes_compiled_what_it_computes_interpreted():
+    """MitCodec (declared in ak_protocol.pxd: C double constants, C methods) against the same
+    source interpreted: commands decoded and replies packed for float and integer range bounds,
+    numpy and integer inputs, values far outside the range (the low bits wrap), the largest
+    finite float, an IntEnum error, both temperature encodings, and the errors for what it
+    refuses (non-finite values, a bad length or motor ID)."""
+    out = _in_both_modes('''
+import random
+import numpy as np
+from can_emulator import ak_protocol as ak
+import os
+assert ak.__file__.endswith(".so") == (os.environ.get("M03_INTERPRETED") != "1")
+codecs = [ak.MitCodec(ak.mit_ranges("AK80-9")), ak.MitCodec(ak.mit_ranges("AK80-9-DFKI-V2")),
+          ak.MitCodec(ak.MitRanges("ints", -12, 13, -45, 45, 0, 500, 0, 5, -18, 18))]
+rng = random.Random(7)
+def show(fn):
+    try:
+        print(repr(fn()))
+    except Exception as exc:
+        print(type(exc).__name__, exc)
+for c in codecs:
+    for _ in range(300):
+        data = bytes(rng.randrange(256) for _ in range(8))
+        show(lambda: c.command_fields(data))
+    show(lambda: c.command_fields(bytearray(8)))
+    show(lambda: c.command_fields(b"\\x01" * 7))
+    values = [rng.uniform(-100, 100) for _ in range(200)] + [1e6, -1e17, 3e18, -9.3e18, 1e300,
+              1.7976931348623157e308, np.float64(0.25), 7, -0.0]
+    for x in values:
+        show(lambda: c.reply(3, x, -x / 3, x / 7, 31.6, ak.MitError.OVER_CURRENT))
+        show(lambda: c.reply(np.int64(5), 0.5, x, 1.0, x, 0, 8, "offset40"))
+        show(lambda: c.reply(7, x, 0.0, -x, 25.0, 0, 6))
+    for bad in (float("nan"), float("inf"), "1.5"):
+        show(lambda: c.reply(1, bad, 0.0, 0.0))
+    show(lambda: c.reply(256, 0.0, 0.0, 0.0))
+    show(lambda: c.reply(1, 0.0, 0.0, 0.0, length=7))
+    show(lambda: c.reply(1, 0.0, 0.0, 0.0, temperature=float("nan")))
+''')
+    assert out["compiled"] == out["interpreted"]
+    lines = out["compiled"].splitlines()
+    assert len(lines) == 3 * (302 + 3 * 209 + 6) and sum("Error" in ln for ln in lines) > 12
+
+
+def test_the_motor_nodes_classes_are_extension_types():
+    """AkNode, its counters, the array-backed plant, its input vector and the in-process host
+    are extension types of the build with C-typed attributes, and the bus model's in-process
+    member holds its receiver typed (what makes their calls to each other C calls)."""
+    import numpy as np
+
+    from can_emulator import ak_node, bus_model
+    assert compiled.status()["ak_node"].endswith(".so")
+    model = bus_model.BusModel(bus_model.BusConfig("t", clock="lockstep"))
+    plant = ak_node.ArrayPlant()
+    plant.bind_outputs(np.zeros(3), (0, 1.0, 0.0), (1, 1.0, 0.0), (2, 1.0, 0.0))
+    node = ak_node.AkNode(ak_node.AkNodeConfig(), plant)
+    host = ak_node.AkNodeHost(node, model)
+    member = model.add_local_member("motor", host)
+    for obj in (node, node.stats, plant, ak_node.PlantInputs(np.zeros(2)), host):
+        assert not hasattr(obj, "__dict__"), type(obj)
+    for obj, attr, bad in ((node.stats, "received", "many"), (plant, "kp", "stiff"),
+                           (node, "temperature", "hot"), (host, "node", plant),
+                           (member, "receiver", print)):
+        with pytest.raises(TypeError):
+            setattr(obj, attr, bad)
+    assert member.receiver is host
+
+
 def test_the_sensor_nodes_readers_and_group_are_extension_types():
     """A sensor frame's path compiled: the readers, the nodes and their group without an
     instance dict, their attributes typed in C (the port a LocalPort, the group's model a
@@ -134,6 +201,8 @@ def test_compiled_and_interpreted_runs_give_identical_logs(fmu_files, tmp_path, 
         src = wiring.read_text()
         text = src.replace("seed = 0", f"seed = 5\nfaults = {faults}", 1)
         assert text != src
+        # and a motor fault (the node's fault path; the controller stops safely on it)
+        text += '\n[[fault]]\nat = 0.45\nmotor = "knee_l"\nmotor_fault = "over_current"\n'
         wiring = tmp_path / "faulty.toml"
         wiring.write_text(text)
     runs = {}
@@ -151,7 +220,7 @@ def test_compiled_and_interpreted_runs_give_identical_logs(fmu_files, tmp_path, 
         summary = json.loads((out / "summary.json").read_text())
         runs[mode] = (out, summary)
     (a, sa), (b, sb) = runs["compiled"], runs["interpreted"]
-    for name in ("bus_model", "sensor_nodes"):
+    for name in ("bus_model", "sensor_nodes", "ak_node"):
         assert sa["compiled"][name].endswith(".so")
         assert sb["compiled"][name] == "interpreted"
     for name in ("can.log", "signals.npy", "controller.csv"):
@@ -165,7 +234,11 @@ def test_compiled_and_interpreted_runs_give_identical_logs(fmu_files, tmp_path, 
 def _without_pids(obj):
     """The bus statistics without the member processes' ids (which differ from run to run)."""
     if isinstance(obj, dict):
-        return {k: _without_pids(v) for k, v in obj.items() if k != "pid"}
+        out = {k: _without_pids(v) for k, v in obj.items() if k != "pid"}
+        pid = f":{obj.get('pid')}"
+        if isinstance(out.get("name"), str) and out["name"].endswith(pid):
+            out["name"] = out["name"][:-len(pid)]   # (a python-can member's default name)
+        return out
     if isinstance(obj, list):
         return [_without_pids(v) for v in obj]
     return obj
