@@ -24,7 +24,6 @@ cdef class Pending:
     cdef public FrameInfo info
     cdef public object owner
     cdef public long long queued_ns
-    cdef public tuple key
     cdef public long long sof
     cdef public long long eof
     cdef public list receivers

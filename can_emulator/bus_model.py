@@ -286,9 +286,14 @@ class Pending:
         self.info = info
         self.owner = owner
         self.queued_ns = queued_ns
-        # equal arbitration fields (two nodes, same ID): member name, then join order, so that
-        # the outcome never depends on which process the OS ran first
-        self.key = (info.arb, owner.name, owner.id)
+
+    @property
+    def key(self) -> tuple:
+        """Its arbitration order, smaller wins: the arbitration field, then (equal fields: two
+        nodes, same ID) member name, then join order, so that the outcome never depends on
+        which process the OS ran first. (Made when asked for: only a tie needs more than
+        the field, see :func:`_wins`.)"""
+        return (self.info.arb, self.owner.name, self.owner.id)
 
     @property
     def frame(self) -> Frame:
