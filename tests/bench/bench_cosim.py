@@ -10,22 +10,21 @@
 2. The peer, in the same run: the plant-only fmpy loop — the same FMU, the same 1 ms step, the
    same inputs written and every output read per step through the master's own FmuPort calls
    (fmpy's FMI functions by value reference, called from the compiled per-step path), no bus.
-3. Where the master's CPU time goes: a second, shorter co-simulation sampled every ms of the
-   master's CPU time (``ITIMER_PROF``; unlike cProfile it does not inflate small calls), each
-   sample given to the innermost Python frame of a known part (bus model incl. its compiled frame
-   length, socket transport, AK80-9 nodes, sensor nodes, FMU calls, master glue), as CPU ms per
-   simulated second; a module compiled by Cython (``can_emulator.compiled``) has no Python
-   frames, so its time counts in the part that called it. (Linux counts ITIMER_PROF in scheduler ticks: a few hundred samples per
-   run, a few % of resolution.) The controller process reports its own tick phases (its summary
-   JSON).
+3. The controller process reports its own tick phases (its summary JSON).
+4. Where valgrind is installed (``--no-callgrind`` skips it), what ``--callgrind`` prints.
 
-``--callgrind`` instead counts the master's machine instructions per control period (valgrind's
+``--callgrind`` alone counts the master's machine instructions per control period (valgrind's
 callgrind, load-independent: this machine's wall and CPU times move by tens of % with the other
 jobs on it): the demo co-simulation with the master under callgrind, its counters zeroed when the
 loop starts and dumped when it ends (``callgrind_control``), the controller outside valgrind
-(lockstep: the run is the same however slow the master is).
+(lockstep: the run is the same however slow the master is). It also says where they go: the
+dump's inclusive count of each part's compiled entry point (the per-frame path is compiled by
+Cython, ``can_emulator.compiled``, so a Python-level profile sees none of it), per period —
+the FMU's steps, the sensor nodes' polls, the AK80-9 nodes' commands and timer polls, the bus
+model's arbitration and its frames' completion, the socket transport both ways — and the rest
+(the lockstep loop itself, the master's Python: FMU step glue and recording, event dispatch).
 
-Usage: python tests/bench/bench_cosim.py [--fmu-dir DIR] [--seconds S] [--callgrind]
+Usage: python tests/bench/bench_cosim.py [--fmu-dir DIR] [--seconds S] [--callgrind | --no-callgrind]
 """
 from __future__ import annotations
 
@@ -36,7 +35,6 @@ import json
 import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -68,55 +66,13 @@ def demo_wiring() -> Path:
     return path
 
 
-def _cosim(fmu: Path, out: Path, seconds: float, sample: bool = False, cpu: int | None = None):
+def _cosim(fmu: Path, out: Path, seconds: float, cpu: int | None = None) -> dict:
     bound = load_wiring(demo_wiring()).bind(fmu_path=fmu)
     values = dict(channel=bound.bus.get("channel") or "m03", interface="can_emulator",
                   duration=f"{seconds:g}", log=str(out / "controller.csv"), run=str(out), seed="0")
     opts = RunOptions(out=out, duration=seconds, controller=bound.controller_command(**values),
                       progress=False, figures=False, cpu=cpu)
-    sim = CoSimulation(bound, fmu, opts)
-    if not sample:
-        return sim.run(), None
-    sampler = _Sampler()
-    loop = sim._loop
-
-    def sampled_loop(*args):
-        with sampler:
-            return loop(*args)
-    sim._loop = sampled_loop
-    return sim.run(), sampler
-
-
-class _Sampler:
-    """CPU-time sampling of this process (SIGPROF every ``interval`` s of its CPU time): per
-    sample the innermost frame that belongs to a part of PARTS names the part."""
-
-    def __init__(self, interval: float = 1e-3):
-        self.interval = interval
-        self.counts = {name: 0 for name, _keys in PARTS}
-        self.counts["other"] = 0
-        self.n = 0
-
-    def _on_signal(self, _sig, frame):
-        self.n += 1
-        f = frame
-        while f is not None:
-            fname = f.f_code.co_filename
-            for name, keys in PARTS:
-                if any(fname.endswith(k) for k in keys):
-                    self.counts[name] += 1
-                    return
-            f = f.f_back
-        self.counts["other"] += 1
-
-    def __enter__(self):
-        self._old = signal.signal(signal.SIGPROF, self._on_signal)
-        signal.setitimer(signal.ITIMER_PROF, self.interval, self.interval)
-        return self
-
-    def __exit__(self, *exc):
-        signal.setitimer(signal.ITIMER_PROF, 0, 0)
-        signal.signal(signal.SIGPROF, self._old)
+    return CoSimulation(bound, fmu, opts).run()
 
 
 def _plant_only(fmu: Path, seconds: float) -> float:
@@ -137,14 +93,62 @@ def _plant_only(fmu: Path, seconds: float) -> float:
     return n / dt
 
 
-PARTS = (("bus model (incl. compiled frame length)",
-          ("bus_model.py", "frame_timing.py", "native.py", "can_frame.py", "bus_stats.py",
-           "bus_faults.py")),
-         ("socket transport", ("bus_server.py", "bus_protocol.py", "selectors.py")),
-         ("AK80-9 nodes", ("ak_node.py", "ak_protocol.py")),
-         ("sensor nodes", ("sensor_nodes.py", "sensor_protocol.py")),
-         ("FMU calls", ("fmu_port.py",)),
-         ("master glue (cosim.py: steps, recording, scheduling)", ("cosim.py",)))
+# where the master's instructions go: each part by its compiled entry points (a class's method
+# as Cython names its C function and its Python wrapper; the largest inclusive count of those
+# is the part's), or by FMI functions (summed); the parts do not nest in one another
+CG_PARTS = (
+    ("FMU steps (doStep, getters and setters)",
+     ("fmi3DoStep", "fmi3GetFloat64", "fmi3SetFloat64", "fmi3SetBoolean",
+      "fmi2DoStep", "fmi2GetReal", "fmi2SetReal", "fmi2SetBoolean"), ()),
+    ("sensor nodes' polls (SensorGroup.poll_at, with their frames' local sends)", (),
+     (("SensorGroup", "poll_at"),)),
+    ("AK80-9 nodes' commands, delivery to reply queued (AkNodeHost.receive)", (),
+     (("AkNodeHost", "receive"),)),
+    ("AK80-9 nodes' timer polls (AkNodeHost.due)", (), (("AkNodeHost", "due"),)),
+    ("bus model: arbitration and transmission (BusModel._arbitrate)", (),
+     (("BusModel", "_arbitrate"),)),
+    ("bus model: frames completed: statistics, frame record (BusModel._complete)", (),
+     (("BusModel", "_complete"),)),
+    ("socket transport in: the controller's datagrams (BusServer._poll_sockets)", (),
+     (("BusServer", "_poll_sockets"),)),
+    ("socket transport out: frames and wake-ups (BusServer._hand_frame, ._wake)", (),
+     (("BusServer", "_hand_frame"), ("BusServer", "_wake"))),
+)
+# (in the parts above, not apart: a local node's frame queued, BusModel.local_send_frame)
+CG_NESTED = (("(within the sensor and AK80-9 parts) nodes' frames queued (local_send_frame)",
+              (("BusModel", "local_send_frame"),)),)
+
+
+def _inclusive(dump: Path) -> dict[str, int]:
+    """Function name -> inclusive instructions, from callgrind_annotate."""
+    out = subprocess.run(["callgrind_annotate", "--inclusive=yes", "--threshold=100", str(dump)],
+                         capture_output=True, text=True, check=True).stdout
+    incl = {}
+    for m in re.finditer(r"^\s*([\d,]+) \([ \d.]+%\)\s+\S*?:(\S+)", out, re.M):
+        name, n = m.group(2), int(m.group(1).replace(",", ""))
+        incl[name] = max(n, incl.get(name, 0))
+    return incl
+
+
+def _method_count(incl: dict[str, int], cls: str, method: str) -> int:
+    """The largest inclusive count among the C functions Cython made of ``cls.method`` (its C
+    method, its Python wrapper: ``...<cls>_<n><method>``)."""
+    pat = re.compile(r"\d" + re.escape(cls) + r"_\d*" + re.escape(method) + "$")
+    return max((n for name, n in incl.items() if pat.search(name)), default=0)
+
+
+def _breakdown(dump: Path, total: int) -> list[tuple[str, int]]:
+    """(part, inclusive instructions) per CG_PARTS, the rest, and CG_NESTED."""
+    incl = _inclusive(dump)
+    rows = []
+    for name, fmi, methods in CG_PARTS:
+        n = sum(incl.get(f, 0) for f in fmi) + sum(_method_count(incl, c, m) for c, m in methods)
+        rows.append((name, n))
+    rows.append(("the rest: lockstep loop, the master's Python (FMU step glue, recording), "
+                 "event dispatch", total - sum(n for _name, n in rows)))
+    for name, methods in CG_NESTED:
+        rows.append((name, sum(_method_count(incl, c, m) for c, m in methods)))
+    return rows
 
 
 def _callgrind_inner(fmu: Path, seconds: float) -> None:
@@ -174,8 +178,9 @@ def _callgrind_inner(fmu: Path, seconds: float) -> None:
                           "compiled": {k: Path(v).name for k, v in s.get("compiled", {}).items()}}))
 
 
-def _callgrind(fmu: Path, seconds: float) -> tuple[int, dict]:
-    """Machine instructions of the master's loop (callgrind) and the run's frames and time."""
+def _callgrind(fmu: Path, seconds: float) -> tuple[int, dict, list]:
+    """Machine instructions of the master's loop (callgrind), the run's frames and time, and
+    where the instructions went (:func:`_breakdown`)."""
     with tempfile.TemporaryDirectory() as d:
         base = Path(d) / "cg"
         r = subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={base}.%p",
@@ -190,14 +195,22 @@ def _callgrind(fmu: Path, seconds: float) -> tuple[int, dict]:
             if "Trigger: dump loop" in text:
                 m = re.search(r"^summary:\s*(\d+)", text, re.M)
                 if m:
-                    return int(m.group(1)), run
+                    total = int(m.group(1))
+                    return total, run, _breakdown(dump, total)
         raise RuntimeError("no callgrind dump of the loop (is callgrind_control installed?)")
 
 
-def _breakdown(sampler: _Sampler, cpu_per_sim_s: float) -> list[tuple[str, float, float]]:
-    """(part, share of the samples, CPU s per simulated second)."""
-    n = max(sampler.n, 1)
-    return [(k, v / n, v / n * cpu_per_sim_s) for k, v in sampler.counts.items()]
+
+
+def _print_callgrind(refs: int, run: dict, parts: list) -> None:
+    periods = run["simulated_time_s"] / 0.005
+    print(f"master loop under callgrind ({run['simulated_time_s']:g} s simulated, "
+          f"{run['frames']} frames): {refs / periods / 1e6:.3f} M instructions per 5 ms "
+          f"period ({refs / run['frames'] / 1e3:.1f} k per frame, all parts; compiled "
+          f"modules: {run['compiled']})")
+    print("where they go (inclusive instructions per 5 ms period):")
+    for name, n in parts:
+        print(f"  {name:92s} {n / periods / 1e3:7.1f} k  {100 * n / refs:5.1f} %")
 
 
 def main(argv=None) -> int:
@@ -206,6 +219,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--callgrind", action="store_true",
                     help="count the master's instructions per control period instead (valgrind)")
+    ap.add_argument("--no-callgrind", action="store_true",
+                    help="without the instruction count and breakdown after the timed runs")
     ap.add_argument("--_callgrind-inner", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     fmu = Path(a.fmu_dir) / "m03_fmi3.fmu"
@@ -214,21 +229,15 @@ def main(argv=None) -> int:
         return 0
     if a.callgrind:
         seconds = min(a.seconds, 0.4)     # (under valgrind the master runs ~50x slower)
-        refs, run = _callgrind(fmu, seconds)
-        periods = run["simulated_time_s"] / 0.005
-        print(f"master loop under callgrind ({run['simulated_time_s']:g} s simulated, "
-              f"{run['frames']} frames): {refs / periods / 1e6:.3f} M instructions per 5 ms "
-              f"period ({refs / run['frames'] / 1e3:.1f} k per frame, all parts; compiled "
-              f"modules: {run['compiled']})")
+        _print_callgrind(*_callgrind(fmu, seconds))
         return 0
     load = os.getloadavg()
     with tempfile.TemporaryDirectory() as d:
-        s, _ = _cosim(fmu, Path(d) / "run", a.seconds, cpu=min(os.sched_getaffinity(0)))
+        s = _cosim(fmu, Path(d) / "run", a.seconds, cpu=min(os.sched_getaffinity(0)))
         tick_file = Path(d) / "run" / "controller.csv.summary.json"
         tick = json.loads(tick_file.read_text()) if tick_file.is_file() else None
         plant_sps = _plant_only(fmu, a.seconds)
-        s_free, _ = _cosim(fmu, Path(d) / "free", a.seconds)
-        s2, sampler = _cosim(fmu, Path(d) / "prof", min(3.0, a.seconds), sample=True)
+        s_free = _cosim(fmu, Path(d) / "free", a.seconds)
     rtf = s["real_time_factor"]
     ctrl = s["participants"]["controller"]
     print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
@@ -258,16 +267,12 @@ def main(argv=None) -> int:
         if tick.get("cpu_us_per_period") is not None:
             print(f"controller CPU per period (its process, the whole loop incl. its socket "
                   f"calls; less sensitive to load than wall time): {tick['cpu_us_per_period']:.0f} us")
-    cpu2 = s2["master_cpu_time_s"] / s2["simulated_time_s"]
-    print(f"where the master's CPU time goes ({sampler.n} CPU-time samples of a "
-          f"{s2['simulated_time_s']:g} s run, master CPU {cpu2:.3f} s per simulated second; "
-          f"per part CPU ms per simulated second):")
-    built = [name for name, how in s2.get("compiled", {}).items() if how != "interpreted"]
-    if built:     # (a sample sees Python frames only: compiled code counts where it was called)
-        print(f"  (compiled by Cython: {', '.join(built)}; their time counts in the part that "
-              f"called them, e.g. the master glue's loop)")
-    for name, share, sec in _breakdown(sampler, cpu2):
-        print(f"  {name:55s} {100 * share:5.1f} %  {1e3 * sec:7.1f} ms")
+    # where the master's time goes: by instructions (compiled code has no Python frames for a
+    # sampling profile to see)
+    if a.no_callgrind or not (shutil.which("valgrind") and shutil.which("callgrind_control")):
+        print("where the master's instructions go: --callgrind (needs valgrind)")
+    else:
+        _print_callgrind(*_callgrind(fmu, min(a.seconds, 0.4)))
     return 0
 
 
