@@ -1185,7 +1185,8 @@ class BusModel:
 
     @cython.locals(now=cython.longlong, t=object, bu=cython.longlong, deadline=cython.longlong,
                    advance=cython.bint, connected=cython.bint, progressed=cython.bint, m=Member,
-                   e=Event)
+                   e=Event, _pass=cython.Py_ssize_t, wt=cython.longlong, t_next=cython.longlong,
+                   a=cython.longlong, no_deadline=cython.longlong)
     def _run_due_lockstep(self, max_steps: int) -> None:
         """Lockstep: run everything due, advance virtual time while every member waits."""
         # (the per-frame path: _may_advance and _next_event inlined. A pass runs what is due at
@@ -1199,7 +1200,7 @@ class BusModel:
         config = self.config
         pop = heappop
         no_deadline = bp.NO_DEADLINE
-        for _ in range(max_steps):
+        for _pass in range(max_steps):
             now = self.vnow
             progressed = False
             while _due_by(events, now):
@@ -1224,7 +1225,9 @@ class BusModel:
                     w = m.waiting
                     if w is None:
                         advance = False
-                    elif w[0] <= now:
+                        continue
+                    wt = w[0]
+                    if wt <= now:
                         for m in list(remote.values()):
                             w = m.waiting
                             if w is not None and w[0] <= now:
@@ -1234,8 +1237,8 @@ class BusModel:
                         advance = False     # (recomputed on the next pass)
                         break
                     else:
-                        if w[0] < deadline:
-                            deadline = w[0]
+                        if wt < deadline:
+                            deadline = wt
                         connected = connected or not m.leaving
                 else:
                     progressed = False      # (no wake: what the events did is seen above)
@@ -1255,11 +1258,12 @@ class BusModel:
             # or remote deadline); while nothing but a frame start is due there, arbitrate it
             # here (a pass there would find nothing else to do)
             while True:
-                t = events[0].t if events else None
+                # (the next instant: NO_DEADLINE while none is known, which no event reaches)
+                t_next = events[0].t if events else no_deadline
                 # (a head starts at max(ready, busy_until) >= busy_until: an event due by then,
                 # such as the end of the frame on the wire, comes first whatever is ready)
                 bu = self.busy_until
-                if (self._queued or self.babbler is not None) and (t is None or t > bu):
+                if (self._queued or self.babbler is not None) and t_next > bu:
                     if now < bu < deadline:
                         # nothing is due before the bus is free: a frame ready by then starts
                         # there (the instant it would be arbitrated at; none ready: time does
@@ -1273,14 +1277,17 @@ class BusModel:
                         self.vnow = now
                     ready = self._earliest_ready()
                     if ready is not None:
-                        a = ready if ready > bu else bu
-                        t = a if t is None or a < t else t
-                if deadline != no_deadline and (t is None or deadline < t):
-                    t = deadline
-                if t is None or t <= now:
+                        a = ready
+                        if a < bu:
+                            a = bu
+                        if a < t_next:
+                            t_next = a
+                if deadline < t_next:
+                    t_next = deadline
+                if t_next == no_deadline or t_next <= now:
                     self._maybe_speculate()   # (only at rest: nothing due, nothing to advance to)
                     return
-                self.vnow = now = t
+                self.vnow = now = t_next
                 if _due_by(events, now) or deadline <= now:
                     break                     # a full pass at this instant
                 if not (self.busy_until <= now and self._arbitrate(now)):
