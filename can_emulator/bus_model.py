@@ -469,7 +469,7 @@ class BusModel:
         self._maybe_recovering = False         # some member may be counting bus-off recovery
         self.next_member_id = 0
         self.joined_ever = 0                   # members that joined over a transport
-        self.events: list = []                 # heap of (time_ns, seq, kind, data); kinds:
+        self.events: list = []                 # heap of Event (time_ns, seq, kind, data); kinds:
         #   "eof" (a frame's end), "deliver", "call", "restart"/"recovered" (bus-off recovery)
         self.event_seq = 0
         self._woken_pass: list[Member] = []   # lockstep: woken by a FRAME held for its lookahead
@@ -524,8 +524,9 @@ class BusModel:
         FMU stepper; calls at one instant run in the order they were scheduled. ``t_ns`` past
         the bus's time range (int64 ns) is a ValueError."""
         t = int(t_ns)
-        if t >= bp.NO_DEADLINE:
-            raise ValueError(f"call_at({t_ns!r}): bus times are integer ns below 2^63 - 1")
+        if not -bp.NO_DEADLINE <= t < bp.NO_DEADLINE:
+            raise ValueError(f"call_at({t_ns!r}): bus times are integer ns of magnitude below "
+                             f"2^63 - 1")
         self._push_event(t, "call", fn)
 
     @cython.locals(n=cython.Py_ssize_t, info=FrameInfo)

@@ -51,7 +51,10 @@ MODULES = {"bus_model": ("bus_model.pxd", "native/m03_frame.c", "bus_stats.pxd")
 SUFFIX = importlib.machinery.EXTENSION_SUFFIXES[0]   # a build's file ending (this Python's ABI)
 ENV_INTERPRETED = "M03_INTERPRETED"
 KEEP_BUILDS = 4                                  # per module, in the checkout's native/
-CFLAGS = ["-O2", "-fPIC", "-shared", "-w"]       # (Cython's generated C warns by design: -w)
+# (Cython's generated C warns by design: -w. -ffp-contract=off: no a*b+c fused into one FMA
+# rounding, which some targets' GCC does by default, so that C double arithmetic rounds as
+# Python's does: the compiled and interpreted runs give the same bits)
+CFLAGS = ["-O2", "-fPIC", "-shared", "-w", "-ffp-contract=off"]
 # How Cython compiles them. annotation_typing off: the C types are the .pxd's and the
 # cython.locals' only; an annotation is documentation, as it is interpreted (Cython would
 # otherwise convert a float passed for `x: int` to an int, refuse a bytearray for `x: bytes`,

@@ -172,6 +172,7 @@ class CoSimulation:
         self.ended_early = False
         self.problems: list[str] = []
         self._frame_record = None           # (made with the run folder: _run)
+        self._unpinned_cpus: set[int] = set()   # (run: the CPUs left to the controller's log)
         self._step_late = Series()
         self.figure_specs = _figure_specs(getattr(bound, "source", None))
 
@@ -406,12 +407,10 @@ class CoSimulation:
 
     # -- what the nodes see ------------------------------------------------------------------------
     def _read_outputs(self) -> None:
-        """The FMU's outputs into ``y`` (numpy, for the signals; ``yl`` reads the same memory
-        as Python floats, for the motors: plain float arithmetic per frame, no numpy scalars,
-        and only the few values a frame needs are made floats, not every output per step; the
-        sensors read ``y`` through their PlantOutput readers)."""
+        """The FMU's outputs into ``y`` (numpy, for the signals; the motors read it through
+        their ArrayPlant, the sensors through their PlantOutput readers: a value read only when
+        a frame needs it)."""
         self.fmu.read(self.y)
-        self.yl = memoryview(self.y)
 
     # -- the FMU's step --------------------------------------------------------------------------
     def _law(self) -> None:
@@ -456,7 +455,7 @@ class CoSimulation:
             if self.torque_ports:
                 self._law()
                 self._latch_inputs()
-            self.fmu.step_read(h, self.y)     # (doStep, then every output into y: yl reads it)
+            self.fmu.step_read(h, self.y)     # (doStep, then every output into y, in place)
         self.k += 1
         if self.k % self.opt.record_every == 0:
             self._record(t_ns)
@@ -648,9 +647,11 @@ class CoSimulation:
         if late_signals not in ("restore", "ignore"):
             raise ValueError(f"late_signals {late_signals!r}: 'restore' or 'ignore'")
         affinity = None
+        self._unpinned_cpus = set()      # the CPUs the master had but the one it runs on
         if self.opt.cpu is not None:
             affinity = os.sched_getaffinity(0)
             os.sched_setaffinity(0, {self.opt.cpu})
+            self._unpinned_cpus = affinity - {self.opt.cpu}
         try:
             return self._run(late_signals)
         finally:
@@ -741,6 +742,10 @@ class CoSimulation:
                 ctrl_out = open(out / "controller.out", "w")
                 env = dict(os.environ, **self.opt.controller_env, M03_CAN_DIR=sock_dir,
                            PYTHONUNBUFFERED="1")
+                if self._unpinned_cpus:
+                    # (it inherits the master's CPU; its log's writer process takes the others
+                    # the master had: m03_ctrl/log.py)
+                    env["M03_CTRL_LOG_CPUS"] = ",".join(map(str, sorted(self._unpinned_cpus)))
                 env["CAN_CONFIG"] = _with_batch_sends(env.get("CAN_CONFIG"))
                 # (the children's CPU counted from here: poll() in the loop may reap the
                 # controller before _stop_process looks)

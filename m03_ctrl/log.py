@@ -20,6 +20,7 @@ import signal
 import sys
 import time
 
+ENV_LOG_CPUS = "M03_CTRL_LOG_CPUS"   # the CPUs its writer process is to run on (the master's)
 _POLL_S = 0.01               # the writer process looks for new rows this often
 _TEXT_CACHE_MAX = 1 << 16     # entries; the cache starts afresh past this (bounded memory)
 MOTOR_FIELDS = ("q", "dq", "tau", "temp", "err", "age", "p_des", "v_des", "kp", "kd", "t_ff")
@@ -248,23 +249,23 @@ class TickLog:
 
 
 def _leave_controller_cpus() -> None:
-    """(The writer process.) Run on CPUs the controller is not pinned to, where there are any.
+    """(The writer process.) Not on the CPU a controller was pinned to, where it can help it.
 
-    A controller pinned to a CPU (the bus's ``cpu`` option, or the master's ``--cpu`` that it
-    inherits: in lockstep master and controller take turns on that CPU) would otherwise share
-    it with the writer, whose formatting then delays the co-simulation. The CPUs are this
-    machine's less the controller's; the kernel keeps of them those a cpuset allows, and where
-    none is left (a one-CPU machine or cpuset) the writer shares the controller's."""
+    A controller pinned to a CPU would otherwise share it with the writer, whose formatting then
+    delays it: pinned by the bus's ``cpu`` option, the writer takes the CPUs the controller had
+    before (:data:`_AFFINITY`); started by a master that runs on one CPU (``m03 cosim --cpu``:
+    in lockstep master and controller take turns on it, and the controller inherits it), the
+    CPUs the master had but that one, which it names in ``$M03_CTRL_LOG_CPUS`` (comma-separated
+    numbers). Where neither can be set, the writer stays where it is."""
     try:
-        pinned = os.sched_getaffinity(0)
-        others = set(range(os.cpu_count() or 1)) - pinned
-        if others:
+        named = os.environ.get(ENV_LOG_CPUS)
+        if named:
             try:
-                os.sched_setaffinity(0, others)
+                os.sched_setaffinity(0, {int(c) for c in named.split(",")})
                 return
-            except OSError:                     # (none of them in this process's cpuset)
+            except (ValueError, OSError):       # (not CPU numbers, or none of them usable)
                 pass
-        if _AFFINITY:                           # the CPUs the controller had before any pin
+        if _AFFINITY:
             os.sched_setaffinity(0, _AFFINITY)
     except (AttributeError, OSError):
         pass

@@ -333,19 +333,21 @@ for faults in ({"babble": {"id": 0x7FF, "start": 1e10}}, {"babble": {"id": 1, "p
 model = BusModel(BusConfig("vcan0", clock="lockstep"))
 model.add_local_member("a", lambda *f: None)
 show("call_at", lambda: model.call_at(1 << 64, print))
+show("call_at", lambda: model.call_at(-(1 << 64), print))
 model.call_at(10**18, lambda t: print("called at", t))
 model._run_due(10)
 ''')
     assert out["compiled"] == out["interpreted"]
     lines = out["compiled"].splitlines()
-    assert [line.split(" ValueError ")[1] for line in lines[:6]] == [
+    assert [line.split(" ValueError ")[1] for line in lines[:7]] == [
         "babble start 10000000000.0: seconds in [0, 1e+09]",
         "babble period 10000000000.0: seconds in [0, 1e+09]",
         "fault latency=10000000000.0: seconds in [0, 1e+09]",
         "fault jitter=nan: seconds in [0, 1e+09]",
         "fault latency=inf: seconds in [0, 1e+09]",
-        "call_at(18446744073709551616): bus times are integer ns below 2^63 - 1"]
-    assert lines[6:] == [f"called at {10**18}"]
+        "call_at(18446744073709551616): bus times are integer ns of magnitude below 2^63 - 1",
+        "call_at(-18446744073709551616): bus times are integer ns of magnitude below 2^63 - 1"]
+    assert lines[7:] == [f"called at {10**18}"]
 
 
 def test_a_build_is_named_after_how_it_is_compiled_too(monkeypatch):

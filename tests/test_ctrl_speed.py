@@ -343,44 +343,70 @@ def test_a_killed_process_keeps_every_row_it_handed_to_the_writer(tmp_path):
 
 @pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
                     reason="needs two CPUs this process may use")
-def test_the_writer_of_a_pinned_controller_runs_on_the_other_cpus(tmp_path):
-    """A controller pinned to one CPU (as the master's --cpu pins it in lockstep): its log's
-    writer process runs on the CPUs the test may use but that one; a controller with every CPU
-    of the machine: on all of them."""
-    from m03_ctrl.log import TickLog
+@pytest.mark.parametrize("named", [True, False])
+def test_the_writer_leaves_the_cpu_its_controller_was_pinned_to(tmp_path, monkeypatch, named):
+    """A controller pinned to one CPU: its log's writer process runs on the CPUs the master
+    names in $M03_CTRL_LOG_CPUS (what m03 cosim --cpu does), else on those the controller had
+    when the log module was imported (a pin by the bus's cpu option comes after)."""
+    from m03_ctrl import log as ctrl_log
     usable = os.sched_getaffinity(0)
     cpu = min(usable)
+    others = usable - {cpu}
+    if named:
+        monkeypatch.setenv(ctrl_log.ENV_LOG_CPUS, ",".join(map(str, sorted(others))))
+    else:
+        monkeypatch.delenv(ctrl_log.ENV_LOG_CPUS, raising=False)
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:                              # (the controller, pinned)
+        code = 1
+        try:
+            os.sched_setaffinity(0, {cpu})
+            log = ctrl_log.TickLog(tmp_path / "p.csv", ["m"], ["j"], [], False, [],
+                                   writer="process")
+            import time
+            deadline = time.monotonic() + 10
+            while os.sched_getaffinity(log._pid) == {cpu} and time.monotonic() < deadline:
+                time.sleep(0.01)              # (until the writer has set its own)
+            os.write(w, repr(sorted(os.sched_getaffinity(log._pid))).encode())
+            log.close()
+            code = 0
+        finally:
+            os._exit(code)
+    os.close(w)
+    got = os.read(r, 4096)
+    os.close(r)
+    _, st = os.waitpid(pid, 0)
+    assert os.WIFEXITED(st) and os.WEXITSTATUS(st) == 0
+    assert set(eval(got)) == (others if named else ctrl_log._AFFINITY)
 
-    def writer_cpus(pin):
-        r, w = os.pipe()
-        pid = os.fork()
-        if pid == 0:                          # (the controller, pinned or not)
-            code = 1
-            try:
-                if pin:
-                    os.sched_setaffinity(0, {cpu})
-                log = TickLog(tmp_path / f"{pin}.csv", ["m"], ["j"], [], False, [],
-                              writer="process")
-                import time
-                deadline = time.monotonic() + 10
-                while (os.sched_getaffinity(log._pid) == os.sched_getaffinity(0) and pin
-                       and time.monotonic() < deadline):
-                    time.sleep(0.01)          # (until the writer has set its own)
-                os.write(w, repr(sorted(os.sched_getaffinity(log._pid))).encode())
-                log.close()
-                code = 0
-            finally:
-                os._exit(code)
-        os.close(w)
-        got = os.read(r, 4096)
-        os.close(r)
-        _, st = os.waitpid(pid, 0)
-        assert os.WIFEXITED(st) and os.WEXITSTATUS(st) == 0
-        return set(eval(got))
 
-    assert writer_cpus(True) == usable - {cpu}
-    if usable == set(range(os.cpu_count())):    # (no CPU outside this process's set)
-        assert writer_cpus(False) == usable
+def test_the_master_names_the_other_cpus_for_the_controllers_log(tmp_path):
+    """m03 cosim --cpu N: the controller it starts gets $M03_CTRL_LOG_CPUS, the CPUs the master
+    had but N; without --cpu, none."""
+    import json
+    import sys
+    from can_emulator.cosim import CoSimulation, RunOptions
+    from can_emulator.wiring import load_wiring
+    from pathlib import Path
+    wiring = Path(__file__).resolve().parents[1] / "can_emulator" / "wirings" / "m03.toml"
+    fmu = Path(__file__).resolve().parents[1] / "build" / "fmu" / "m03_fmi3.fmu"
+    if not fmu.is_file():
+        pytest.skip(f"{fmu} not built (make fmu)")
+    usable = os.sched_getaffinity(0)
+    for cpu in (min(usable), None):
+        out = tmp_path / f"run{cpu}"
+        env_file = tmp_path / f"env{cpu}.json"
+        script = ("import json, os, sys; json.dump(os.environ.get('M03_CTRL_LOG_CPUS'), "
+                  f"open({str(env_file)!r}, 'w'))")
+        bound = load_wiring(wiring).bind(fmu_path=fmu)
+        CoSimulation(bound, fmu, RunOptions(out=out, duration=0.01, controller=[sys.executable,
+                     "-c", script], progress=False, figures=False, cpu=cpu)).run()
+        named = json.loads(env_file.read_text())
+        if cpu is None:
+            assert named is None
+        else:
+            assert named == (",".join(map(str, sorted(usable - {cpu}))) or None)
 
 
 def test_a_writer_that_fails_is_a_clear_error(tmp_path):
