@@ -181,8 +181,11 @@ def test_a_realtime_controller_started_by_the_master_sees_the_plant_from_its_sta
         fmu_files, tmp_path):
     """Not only a driver started by hand: the wiring's own controller (m03_ctrl, a Python
     process whose start-up takes a few hundred ms) joins at bus time 0 too, so its first
-    command is on the bus within milliseconds; with --start-now the plant runs while it starts."""
-    first = {}
+    command is on the bus long before a start-up's worth of bus time has passed; with
+    --start-now the plant runs while it starts, so its first command comes about a start-up
+    later. (Both against the run's own start-up time, as the machine gives it: realtime bus
+    time is wall time.)"""
+    first, startup = {}, {}
     for mode in ("wait", "start-now"):
         out = tmp_path / mode
         r = subprocess.run([M03, "cosim", "--wiring", str(WIRING), "--fmu",
@@ -193,8 +196,10 @@ def test_a_realtime_controller_started_by_the_master_sees_the_plant_from_its_sta
         assert r.returncode == 0, r.stdout + r.stderr
         first[mode] = next(m.timestamp for m in can.LogReader(str(out / "can.log"))
                            if m.arbitration_id == 1)     # the controller's first command
-    assert first["wait"] < 0.02, first
-    assert first["start-now"] > first["wait"] + 0.05, first
+        startup[mode] = json.loads((out / "summary.json").read_text())["startup_wall_time_s"]
+    assert startup["wait"] > 0.05 and startup["start-now"] > 0.05, startup
+    assert first["wait"] < 0.5 * startup["wait"], (first, startup)
+    assert first["start-now"] > 0.5 * startup["start-now"], (first, startup)
 
 
 def test_a_bus_babbler_with_the_realtime_wait_is_refused(fmu_files, tmp_path):
