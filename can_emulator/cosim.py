@@ -51,7 +51,8 @@ from .bus_server import BusConfig, BusServer
 from .bus_stats import REPLY, FrameRecord, Series
 from .can_frame import CAN_EFF_FLAG, CAN_RTR_FLAG, filters_from_python_can
 from .fmu_port import LOG_FILE_HEADER, FmuError, FmuPort
-from .sensor_nodes import ImuNode, ImuOutputs, JointEncoderNode, PlantOutput, group_by_grid
+from .sensor_nodes import (ImuNode, ImuOutputs, JointEncoderNode, PlantOutput, _PeriodicNode,
+                           group_by_grid)
 from .tiny_plant import mit_torque
 
 log = logging.getLogger("can_emulator.cosim")
@@ -351,14 +352,18 @@ class CoSimulation:
             self.law_substeps = 1
 
     def _add_node(self, name: str, node, filters) -> None:
-        entry = {"node": node, "sched": None}
+        """A node of the master on the bus: a motor with its host, which receives its frames
+        (the compiled model calls it in C) and keeps its polls scheduled; or a periodic sensor,
+        which listens to nothing (no filter) and is polled by its time grid's group."""
+        entry = {"node": node}
         if isinstance(node, AkNode):
-            # a motor: its host receives its frames (the compiled model calls it in C) and
-            # keeps its polls scheduled (the rules of _on_node_frame and _reschedule)
             host = entry["host"] = AkNodeHost(node, self.model)
             on_frame = host
+        elif isinstance(node, _PeriodicNode) and not filters:
+            on_frame = _listens_to_nothing
         else:
-            on_frame = lambda t_ns, packed, flags: self._on_node_frame(entry, t_ns, packed)  # noqa: E731
+            raise CosimError(f"node {name}: the master hosts AkNode motors and periodic sensor "
+                             f"nodes without filters, not {type(node).__name__}")
         member = self.model.add_local_member(name, on_frame, filters=filters, err_mask=0)
         entry["member"] = member
         # the nodes' frames: (arbitration_id, data, extended) -> False when refused (the reason
@@ -371,39 +376,6 @@ class CoSimulation:
 
         node.attach(send, port.send_frame, port)
         self.nodes.append(entry)
-
-    def _on_node_frame(self, entry, t_ns: int, packed: bytes) -> None:
-        can_id, dlc, data = _CAN_FRAME.unpack(packed)
-        entry["node"].handle_frame(can_id, data[:dlc], t_ns * 1e-9)   # (dlc <= 8 on the bus)
-        self._reschedule(entry)
-
-    def _reschedule(self, entry) -> None:
-        host = entry.get("host")
-        if host is not None:
-            host.reschedule()
-            return
-        d = entry["node"].next_deadline()
-        if d is None:
-            return
-        d_ns = math.ceil(d * 1e9 - 1e-3)
-        now = self.model.now()
-        if d_ns <= now:
-            d_ns = now + 1   # due now: poll on the next instant (never loop at one instant)
-        if entry["sched"] is None or d_ns < entry["sched"]:
-            entry["sched"] = d_ns
-            due = entry.get("due")
-            if due is None:    # (one callable per node, made once)
-                due = entry["due"] = lambda t, entry=entry: self._node_due(entry, t)
-            self.model.call_at(d_ns, due)
-
-    def _node_due(self, entry, t_ns: int) -> None:
-        if entry["sched"] != t_ns:
-            return  # superseded by an earlier deadline
-        entry["sched"] = None
-        if self.steps_done and not isinstance(entry["node"], AkNode):
-            return  # the plant stopped: sensors have nothing new to say (motors still answer)
-        entry["node"].poll(t_ns * 1e-9)
-        self._reschedule(entry)
 
     # -- what the nodes see ------------------------------------------------------------------------
     def _read_outputs(self) -> None:
@@ -498,9 +470,6 @@ class CoSimulation:
             group = entry.get("group")
             if "host" in entry:
                 self.model.call_at(0, entry["host"].start)
-            elif group is None:
-                self.model.call_at(0, lambda t, e=entry: (e["node"].poll(t * 1e-9),
-                                                          self._reschedule(e)))
             elif group.nodes[0] is entry["node"]:
                 group.start()
         self.plant_started = True
@@ -595,7 +564,7 @@ class CoSimulation:
             port.node.inject_fault(e.motor_fault)
             for n in self.nodes:
                 if n["node"] is port.node:
-                    self._reschedule(n)
+                    n["host"].reschedule()
         elif e.kind == "kill":
             proc = self._proc
             if proc is None or proc.poll() is not None:
@@ -1026,6 +995,10 @@ class CoSimulation:
 # --------------------------------------------------------------------------------------------
 # helpers
 # --------------------------------------------------------------------------------------------
+
+def _listens_to_nothing(t_ns: int, packed: bytes, flags: int) -> None:
+    """The frame handler of a member that no frame reaches (no acceptance filter)."""
+
 
 def _with_batch_sends(can_config: str | None) -> str:
     """python-can's ``CAN_CONFIG`` (JSON of extra ``can.Bus`` arguments, merged by ``can.Bus``)

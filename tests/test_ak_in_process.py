@@ -1,8 +1,9 @@
 """An AkNode hosted in the bus model's process (the co-simulation master's motors): the
 array-backed plant (ArrayPlant, the master's FMU vectors) against a Python plant doing the same,
 the node's replies through its LocalPort against a send_frame callable, and AkNodeHost's frame
-delivery and poll scheduling against the master's generic rules (cosim.CoSimulation's
-_on_node_frame / _reschedule / _node_due, written out here)."""
+delivery and poll scheduling against its rules written out here in Python (a frame handled,
+then the next deadline at ceil(d * 1e9 - 1e-3) ns, at least now + 1 ns; a superseded poll does
+nothing)."""
 from __future__ import annotations
 
 import math
@@ -167,8 +168,7 @@ class _SchedulingModel(BusModel):
 
 
 def _generic_member(model: BusModel, node: AkNode, name: str):
-    """The master's generic path for a node (cosim.CoSimulation._on_node_frame, _reschedule,
-    _node_due): what AkNodeHost must do, in Python."""
+    """A node behind Python closures on a bus member: what AkNodeHost must do, in Python."""
     entry = {"sched": None}
 
     def reschedule():
