@@ -7,16 +7,17 @@ cimport cython
 cdef extern from "math.h":
     double rint(double x)
 
+@cython.locals(ids=dict)
+cdef int _id_crc(object can_id) except? -1
 cdef double _round(double x) except? -1
 cdef int _i16(double x, double scale) except? -1
 
-@cython.locals(ia=int, ib=int, b0=int, b1=int, b2=int, b3=int, cnt=int, c=int, t=tuple,
-               ids=dict)
+@cython.locals(ia=int, ib=int, b0=int, b1=int, b2=int, b3=int, cnt=int, c=int, t=tuple)
 cdef bytes _pack_pair(object can_id, double a, double b, double scale_a, double scale_b,
                       object counter)
 
 @cython.locals(pi=double, two_pi=double, count=double, wrapped=double, counts=int,
-               half_turn=int, turn=int, lo=int, hi=int, cnt=int, c=int, t=tuple, ids=dict)
+               half_turn=int, turn=int, lo=int, hi=int, cnt=int, c=int, t=tuple)
 cpdef bytes pack_encoder(object can_id, double angle, object counter)
 cpdef bytes pack_imu_orientation(double pitch, double pitch_rate, object counter)
 cpdef bytes pack_imu_accel(double ax, double az, object counter)

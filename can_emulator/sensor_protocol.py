@@ -110,13 +110,15 @@ _ID_CRC: dict[int, int] = {}   # CRC register after an ID's two bytes (every fra
 
 
 def _id_crc(can_id: int) -> int:
-    """The CRC register after the frame's two ID bytes, made once per ID."""
-    c = _ID_CRC.get(can_id)
+    """The CRC register after the frame's two ID bytes, made once per ID (compiled, a C
+    function the packers call per frame: sensor_protocol.pxd)."""
+    ids = _ID_CRC
+    c = ids.get(can_id)
     if c is None:
         c = 0xFF
         for b in struct.pack("<H", can_id):
             c = _CRC8_TABLE[c ^ b]
-        _ID_CRC[can_id] = c
+        ids[can_id] = c
     return c
 
 
@@ -142,9 +144,7 @@ def pack_encoder(can_id: int, angle: float, counter: int) -> bytes:
     # compiled, the arithmetic is C on C ints (a table entry read once into each register)
     lo, hi, cnt = counts & 0xFF, (counts >> 8) & 0xFF, counter & 0xFF
     t = _CRC8_TABLE
-    ids = _ID_CRC
-    got = ids.get(can_id)
-    c = got if got is not None else _id_crc(can_id)
+    c = _id_crc(can_id)
     c = t[c ^ lo]
     c = t[c ^ hi]
     c = t[c ^ cnt]
@@ -155,9 +155,7 @@ def _pack_pair(can_id: int, a: float, b: float, scale_a: float, scale_b: float, 
     ia, ib = _i16(a, scale_a), _i16(b, scale_b)        # struct "<hhB" and the CRC, by hand
     b0, b1, b2, b3, cnt = ia & 0xFF, (ia >> 8) & 0xFF, ib & 0xFF, (ib >> 8) & 0xFF, counter & 0xFF
     t = _CRC8_TABLE
-    ids = _ID_CRC
-    got = ids.get(can_id)
-    c = got if got is not None else _id_crc(can_id)
+    c = _id_crc(can_id)
     c = t[c ^ b0]
     c = t[c ^ b1]
     c = t[c ^ b2]
