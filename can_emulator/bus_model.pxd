@@ -1,10 +1,14 @@
 # The compiled build of bus_model.py (can_emulator/compiled.py): the C layout of its classes on
 # the per-frame path (the .py declares its hot methods' local types), and the C it calls directly.
+from cpython.bytes cimport PyBytes_AS_STRING, PyBytes_FromStringAndSize
+from libc.stdint cimport uint32_t
+
 from can_emulator.bus_stats cimport BusStats, FrameRecord
 
 
 cdef extern from "native/m03_frame.c":
     int m03_can_frame_bits(const unsigned char *frame)
+    int m03_pack_can_frame(void *out, uint32_t can_id, const unsigned char *data, int len)
 
 
 cdef class FrameInfo:
@@ -19,6 +23,8 @@ cdef class FrameInfo:
     cdef public long long dur_ns
     cdef public bint extended
     cdef public long long ident
+    cdef _init(self, object can_id, object length, bytes data, object bits, object bitrate,
+               bytes packed)
 
 cdef class Pending:
     cdef public FrameInfo info
@@ -27,10 +33,12 @@ cdef class Pending:
     cdef public long long sof
     cdef public long long eof
     cdef public list receivers
+    cdef _init(self, FrameInfo info, object owner, long long queued_ns)
 
 cdef class Event:
     cdef public long long t, seq
     cdef public object kind, data
+    cdef _init(self, long long t, long long seq, object kind, object data)
 
 cdef class Member:
     cdef public int id

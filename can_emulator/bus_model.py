@@ -76,6 +76,7 @@ RX_BACKLOG_LIMIT = 8192       # frames waiting for a member that does not read, 
 EOF_TO_BUS_FREE_BITS = 3      # intermission after the end-of-frame field
 DECIDE_MARGIN_NS = 100_000    # realtime: time allowed for a sent frame to reach the server
 FRAME_CACHE_SIZE = 65536      # distinct frames whose FrameInfo is kept
+_TIME_MIN, _TIME_END = -bp.NO_DEADLINE, bp.NO_DEADLINE   # the times call_at takes: [min, end)
 # Bus-off recovery (ISO 11898-1): a restarted controller is error-active again once it has seen
 # 128 occurrences of 11 consecutive recessive bits; every frame ends with 11 of them (ACK
 # delimiter, EOF, intermission), an idle bus gives one per 11 bit times.
@@ -150,10 +151,14 @@ class FrameInfo:
     ``packed`` (:meth:`of_frame` from a :class:`Frame`). ``frame`` is made when asked for."""
 
 
-    @cython.locals(data=bytes, packed=bytes,   # (their attributes' types: no conversion)
-                   id_fields=dict, durations=dict, by_bits=dict)   # (the caches: C lookups)
     def __init__(self, can_id: int, length: int, data: bytes, bits: int, bitrate: int,
                  packed: bytes):
+        self._init(can_id, length, data, bits, bitrate, packed)
+
+    @cython.locals(id_fields=dict, durations=dict, by_bits=dict)   # (the caches: C lookups)
+    def _init(self, can_id: int, length: int, data: bytes, bits: int, bitrate: int,
+              packed: bytes) -> None:
+        """__init__'s body (:func:`_local_frame_info` makes a FrameInfo without a Python call)."""
         self._frame = None
         self.can_id = can_id
         self.dlc = length
@@ -220,6 +225,25 @@ def _can_frame_bits(packed: bytes) -> int:
     return can_frame_bits(packed)
 
 
+@cython.cfunc
+@cython.locals(can_id=cython.longlong, n=cython.int, data=bytes, packed=bytes, bits=cython.int,
+               info=FrameInfo)
+def _local_frame_info(can_id: int, n: int, data: bytes, bitrate: int) -> FrameInfo:
+    """The FrameInfo of a data frame of ``n`` <= 8 bytes ``data`` with struct can_frame ID
+    ``can_id`` (valid: :meth:`BusModel.local_send_frame` checked it); compiled, its 16 bytes and
+    length by one C call and the object made without a Python call (a node's every frame is new:
+    its counters, CRCs and readings change)."""
+    if cython.compiled:
+        packed = PyBytes_FromStringAndSize(cython.NULL, 16)  # noqa: F821 (bus_model.pxd)
+        bits = m03_pack_can_frame(PyBytes_AS_STRING(packed), can_id, data, n)  # noqa: F821
+    else:
+        packed = _CAN_FRAME_PACK(can_id, n, 0, 0, 0, data)
+        bits = _can_frame_bits(packed)
+    info = FrameInfo.__new__(FrameInfo)
+    info._init(can_id, n, data, bits, bitrate, packed)
+    return info
+
+
 def _frame_info(payload: bytes, bitrate: int) -> FrameInfo:
     """The FrameInfo of a member's 16-byte ``struct can_frame``; FrameError naming what is wrong
     with a frame the bus cannot carry. Validation and length in one compiled call (this runs for
@@ -248,6 +272,10 @@ class Event:
     field as Python objects)."""
 
     def __init__(self, t: int, seq: int, kind: str, data):
+        self._init(t, seq, kind, data)
+
+    def _init(self, t: int, seq: int, kind: str, data) -> None:
+        """__init__'s body (:func:`_new_event` makes an Event without a Python call)."""
         self.t = t
         self.seq = seq
         self.kind = kind
@@ -275,14 +303,89 @@ def _due_by(events: list, now: int) -> bool:
     return e.t <= now
 
 
+# The event queue is a binary heap of Events in a list, heapq's algorithm and layout. Compiled,
+# the push and pop below are that algorithm in C with the Events' (t, seq) compared as C integers
+# (heapq compares through Event.__lt__, a Python call per comparison, and is itself a Python
+# call); interpreted, they are heapq's own. Either keeps a valid heap, so the two can be mixed.
+@cython.cfunc
+@cython.locals(events=list, e=Event, parent=Event, pos=cython.Py_ssize_t,
+               up=cython.Py_ssize_t)
+def _heap_push(events: list, e: Event) -> None:
+    if not cython.compiled:
+        heappush(events, e)
+        return
+    events.append(e)
+    pos = len(events) - 1
+    while pos > 0:                      # (heapq's _siftdown from the root)
+        up = (pos - 1) >> 1
+        parent = events[up]
+        if not (e.t < parent.t or (e.t == parent.t and e.seq < parent.seq)):
+            break
+        events[pos] = parent
+        pos = up
+    events[pos] = e
+
+
+@cython.cfunc
+@cython.locals(events=list, last=Event, top=Event, a=Event, b=Event, child=Event,
+               pos=cython.Py_ssize_t, end=cython.Py_ssize_t, c=cython.Py_ssize_t)
+def _heap_pop(events: list) -> Event:
+    if not cython.compiled:
+        return heappop(events)
+    last = events.pop()                 # (IndexError on an empty queue, as heappop)
+    if not events:
+        return last
+    top = events[0]
+    # heapq's _siftup: the smaller child moves up until a leaf, then last sifts down from there
+    end = len(events)
+    pos = 0
+    c = 1
+    while c < end:
+        if c + 1 < end:
+            a, b = events[c], events[c + 1]
+            if not (a.t < b.t or (a.t == b.t and a.seq < b.seq)):
+                c += 1
+        events[pos] = events[c]
+        pos = c
+        c = 2 * pos + 1
+    while pos > 0:
+        c = (pos - 1) >> 1
+        child = events[c]
+        if not (last.t < child.t or (last.t == child.t and last.seq < child.seq)):
+            break
+        events[pos] = child
+        pos = c
+    events[pos] = last
+    return top
+
+
+@cython.cfunc
+@cython.locals(e=Event, t=cython.longlong, seq=cython.longlong)
+def _new_event(t: int, seq: int, kind: str, data) -> Event:
+    e = Event.__new__(Event)
+    e._init(t, seq, kind, data)
+    return e
+
+
+@cython.cfunc
+@cython.locals(p="Pending", queued_ns=cython.longlong)
+def _new_pending(info: FrameInfo, owner, queued_ns: int) -> "Pending":
+    p = Pending.__new__(Pending)
+    p._init(info, owner, queued_ns)
+    return p
+
+
 class Pending:
     """A frame in a transmit queue: from ``queued_ns`` on it may compete for the bus. On the
     wire (:meth:`BusModel._transmit`) it also carries its ``sof``, ``eof`` and the
     ``receivers`` its end-of-frame event serves."""
 
 
-    @cython.locals(info=FrameInfo)
     def __init__(self, info: FrameInfo, owner, queued_ns: int):
+        self._init(info, owner, queued_ns)
+
+    def _init(self, info: FrameInfo, owner, queued_ns: int) -> None:
+        """__init__'s body (:func:`_new_pending` makes a Pending without a Python call)."""
         self.info = info
         self.owner = owner
         self.queued_ns = queued_ns
@@ -524,7 +627,7 @@ class BusModel:
         FMU stepper; calls at one instant run in the order they were scheduled. ``t_ns`` past
         the bus's time range (int64 ns) is a ValueError."""
         t = int(t_ns)
-        if not -bp.NO_DEADLINE <= t < bp.NO_DEADLINE:
+        if not _TIME_MIN <= t < _TIME_END:
             raise ValueError(f"call_at({t_ns!r}): bus times are integer ns of magnitude below "
                              f"2^63 - 1")
         self._push_event(t, "call", fn)
@@ -546,10 +649,8 @@ class BusModel:
         can_id = ident | CAN_EFF_FLAG if extended else ident
         if (n <= 8 and type(data) is bytes and type(ident) is int
                 and 0 <= ident <= (CAN_EFF_MASK if extended else CAN_SFF_MASK)):
-            packed = _CAN_FRAME_PACK(can_id, n, 0, 0, 0, data)
-            # (the compiled length of the 16 bytes: one ctypes argument, the cheapest call)
-            info = FrameInfo(can_id, n, data, _can_frame_bits(packed), self.bitrate, packed)
-            self._enqueue(m, info, 0 if self.lockstep else self.now())
+            self._enqueue(m, _local_frame_info(can_id, n, data, self.bitrate),
+                          0 if self.lockstep else self.now())
         else:
             try:   # (the precise reason, as make_frame gives it)
                 packed = make_frame(ident, data, is_extended_id=extended).pack()
@@ -606,7 +707,7 @@ class BusModel:
             queued = self.vnow + self.tx_latency_ns
         else:
             queued = min(max(t_ns, 0), self.now()) + self.tx_latency_ns
-        queue.append(Pending(info, m, queued))
+        queue.append(_new_pending(info, m, queued))
         m.tx_frames += 1
         self._queued[m] = None
 
@@ -614,7 +715,7 @@ class BusModel:
         """Run the end-of-frame events due by ``t`` that head the event queue (realtime)."""
         events = self.events
         while events and events[0].t <= t and events[0].kind == "eof":
-            self._end_of_frame(heappop(events).data)
+            self._end_of_frame(_heap_pop(events).data)
 
     @cython.locals(m=Member)
     def _on_wait(self, m: Member, flags: int, seen: int, deadline: int) -> None:
@@ -962,7 +1063,7 @@ class BusModel:
         # as separate events pushed before the completion would)
         p.sof, p.eof, p.receivers = sof, eof, at_eof
         self.event_seq += 1
-        heappush(self.events, Event(eof, self.event_seq, "eof", p))
+        _heap_push(self.events, _new_event(eof, self.event_seq, "eof", p))
 
     def _route(self, owner, can_id: int) -> list:
         """Who receives a frame of ``owner`` with ``can_id``: [(member, FRAME flags)], by
@@ -1062,7 +1163,7 @@ class BusModel:
 
     def _push_event(self, t: int, kind: str, data) -> None:
         self.event_seq += 1
-        heappush(self.events, Event(t, self.event_seq, kind, data))
+        _heap_push(self.events, _new_event(t, self.event_seq, kind, data))
 
     # -- transport hooks (the socket server overrides them) ------------------------------------------
     def _hand_frame(self, m: Member, packed: bytes, t: int, flags: int) -> None:
@@ -1167,7 +1268,7 @@ class BusModel:
             now = self.now()
             progressed = False
             while self.events and self.events[0].t <= now:
-                e = heappop(self.events)
+                e = _heap_pop(self.events)
                 _t, kind, data = e.t, e.kind, e.data
                 if kind == "deliver":
                     m, packed, flags = data
@@ -1199,13 +1300,12 @@ class BusModel:
         remote = self.remote
         by_id = self.by_id
         config = self.config
-        pop = heappop
         no_deadline = bp.NO_DEADLINE
         for _pass in range(max_steps):
             now = self.vnow
             progressed = False
             while _due_by(events, now):
-                e = pop(events)
+                e = _heap_pop(events)
                 t, kind, data = e.t, e.kind, e.data
                 if kind == "eof":
                     self._end_of_frame(data)

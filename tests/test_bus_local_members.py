@@ -258,6 +258,41 @@ def test_a_frame_record_keeps_every_frame_and_the_command_to_reply_latency():
     assert record.latency.n == 2 and record.last_command_eof == {}
 
 
+def test_the_bus_model_runs_its_calls_by_time_then_in_the_order_they_were_scheduled():
+    """The model's own event queue (compiled: its heap push and pop in C, interpreted:
+    heapq's), with calls scheduled from calls and some events pushed by heapq itself in
+    between (the two keep the same heap): every call runs once, by time, and calls at one
+    instant in the order they were scheduled."""
+    from heapq import heappush
+    from can_emulator.bus_model import Event
+    model = _model()
+    model.add_local_member("a", lambda *a: None)
+    rng = random.Random(7)
+    ran, scheduled = [], []
+
+    def call_for(k):
+        def call(t):
+            ran.append((t, k))
+            if rng.random() < 0.3:
+                schedule(t + rng.choice([0, 0, 3, 10**6]))
+        return call
+
+    def schedule(t):
+        k = len(scheduled)
+        scheduled.append(t)
+        if rng.random() < 0.1:
+            model.event_seq += 1
+            heappush(model.events, Event(t, model.event_seq, "call", call_for(k)))
+        else:
+            model.call_at(t, call_for(k))
+
+    for _ in range(3000):
+        schedule(rng.choice([0, 5, 5, 7, 2**40, rng.randrange(10**9)]))
+    _run(model)
+    assert len(ran) == len(scheduled) > 3500
+    assert ran == sorted(ran) and sorted(t for t, _k in ran) == sorted(scheduled)
+
+
 def test_the_event_queue_pops_by_time_then_by_push_order():
     """Events (the bus's heap entries) come out by time, events at one instant in the order
     they were pushed, whatever the order of their times when pushed."""

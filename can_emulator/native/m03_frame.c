@@ -97,6 +97,19 @@ int m03_can_frame_bits(const uint8_t *frame) {
     return m03_frame_bits(ident, ext, rtr, len, frame + 8);
 }
 
+/* A data frame's canonical 16-byte struct can_frame (host byte order; pad, reserved bytes and
+ * data past len zeroed, as can_frame.CAN_FRAME packs it) into out, and its exact bits as
+ * m03_can_frame_bits gives them (< 0: invalid). For the bus model's in-process senders: one C
+ * call instead of a struct pack and a length call. */
+int m03_pack_can_frame(void *out, uint32_t can_id, const uint8_t *data, int len) {
+    uint8_t *frame = (uint8_t *)out;
+    memset(frame, 0, 16);
+    memcpy(frame, &can_id, 4);
+    frame[4] = (uint8_t)len;
+    if (len >= 0 && len <= 8) memcpy(frame + 8, data, (size_t)len);
+    return m03_can_frame_bits(frame);
+}
+
 /* CRC-15 and stuff-bit count of the nbits least significant bits of a big-endian byte string
  * (left-padded to whole bytes), for tests and frame_timing's helpers: the same transmitter. */
 static int bit_at(const uint8_t *bytes, int nbits, int i) {
