@@ -41,44 +41,88 @@ static inline void stuff_bit(tx *t, int bit) {
     }
 }
 
-/* nbits of value, MSB first, into the CRC and the stuffing. */
-static void put(tx *t, uint32_t value, int nbits) {
-    for (int i = nbits - 1; i >= 0; i--) {
-        int bit = (int)((value >> i) & 1);
-        crc_bit(t, bit);
-        stuff_bit(t, bit);
+/* The same transmitter a byte at a time (the per-frame path: ~10x fewer steps than a bit at a
+ * time), by tables that the bit-serial functions above fill: crc_table[x] is the register's
+ * feedback after 8 bits with x in its top 8 bits; stuff_table[s][b] the stuff bits the 8 bits
+ * of b add from stuffing state s (0: nothing sent yet; 1 + 4*last + run-1 otherwise), with the
+ * state after them. A frame's bits are gathered into whole bytes first (bit_writer). */
+static uint16_t crc_table[256];
+static uint8_t stuff_table[9][256];     /* (stuff bits << 4) | next state */
+static volatile int tables_ready;       /* (filled once; a second filler writes the same) */
+
+static int stuff_state(const tx *t) { return t->last < 0 ? 0 : 1 + 4 * t->last + t->run - 1; }
+
+static void fill_tables(void) {
+    for (int x = 0; x < 256; x++) {
+        tx t = {(uint32_t)x << 7, 0, -1, 0};
+        for (int i = 0; i < 8; i++) crc_bit(&t, 0);
+        crc_table[x] = (uint16_t)t.crc;
     }
+    for (int s = 0; s < 9; s++) {
+        for (int b = 0; b < 256; b++) {
+            tx t = {0, s == 0 ? 0 : (s - 1) % 4 + 1, s == 0 ? -1 : (s - 1) / 4, 0};
+            for (int i = 7; i >= 0; i--) stuff_bit(&t, (b >> i) & 1);
+            stuff_table[s][b] = (uint8_t)((t.stuffed << 4) | stuff_state(&t));
+        }
+    }
+    tables_ready = 1;
+}
+
+typedef struct {
+    uint8_t bytes[16];     /* a classical frame's SOF..CRC: at most 39 + 64 + 15 = 118 bits */
+    int n;                 /* whole bytes written */
+    uint32_t acc;          /* the bits not yet a whole byte (nacc < 8 of them, low bits) */
+    int nacc;
+} bit_writer;
+
+static void write_bits(bit_writer *w, uint32_t value, int nbits) {   /* nbits <= 24 */
+    w->acc = (w->acc << nbits) | (value & ((1u << nbits) - 1));
+    w->nacc += nbits;
+    while (w->nacc >= 8) {
+        w->nacc -= 8;
+        w->bytes[w->n++] = (uint8_t)(w->acc >> w->nacc);
+    }
+    w->acc &= (1u << w->nacc) - 1;
 }
 
 /* Exact bits of a validated frame: ident (11 or 29 bits), ext, rtr, dlc 0..8, data (dlc bytes,
  * ignored for a remote frame). */
 int m03_frame_bits(uint32_t ident, int ext, int rtr, int dlc, const uint8_t *data) {
-    tx t = {0, 0, -1, 0};
+    bit_writer w = {{0}, 0, 0, 0};
     int n;
+    if (!tables_ready) fill_tables();
     rtr = rtr ? 1 : 0;
-    if (ext) {
-        put(&t, 0, 1);
-        put(&t, (ident >> 18) & 0x7FF, 11);
-        put(&t, 3, 2);                 /* SRR, IDE */
-        put(&t, ident & 0x3FFFF, 18);
-        put(&t, (uint32_t)rtr, 1);
-        put(&t, 0, 2);                 /* r1, r0 */
+    if (ext) {   /* SOF(0), base ID, SRR(1), IDE(1), extension, RTR, r1(0), r0(0) */
+        write_bits(&w, (ident >> 18) & 0x7FF, 12);
+        write_bits(&w, 3, 2);
+        write_bits(&w, ident & 0x3FFFF, 18);
+        write_bits(&w, (uint32_t)rtr << 2, 3);
         n = 39;
-    } else {
-        put(&t, 0, 1);
-        put(&t, ident & 0x7FF, 11);
-        put(&t, (uint32_t)rtr, 1);
-        put(&t, 0, 2);                 /* IDE, r0 */
+    } else {     /* SOF(0), ID, RTR, IDE(0), r0(0) */
+        write_bits(&w, ((ident & 0x7FF) << 3) | ((uint32_t)rtr << 2), 15);
         n = 19;
     }
-    put(&t, (uint32_t)dlc & 0xF, 4);
+    write_bits(&w, (uint32_t)dlc & 0xF, 4);
     if (!rtr) {
-        for (int i = 0; i < dlc; i++) put(&t, data[i], 8);
+        for (int i = 0; i < dlc; i++) write_bits(&w, data[i], 8);
         n += 8 * dlc;
     }
-    uint32_t crc = t.crc;
-    for (int i = 14; i >= 0; i--) stuff_bit(&t, (int)((crc >> i) & 1));   /* the CRC field */
-    return n + 15 + t.stuffed + TRAILER_BITS;
+    /* the CRC over SOF..data: the whole bytes by the table, the rest (< 8 bits) bit by bit */
+    tx t = {0, 0, -1, 0};
+    for (int i = 0; i < w.n; i++)
+        t.crc = ((t.crc << 8) & 0x7FFF) ^ crc_table[((t.crc >> 7) ^ w.bytes[i]) & 0xFF];
+    for (int i = w.nacc - 1; i >= 0; i--) crc_bit(&t, (int)((w.acc >> i) & 1));
+    write_bits(&w, t.crc, 15);
+    /* the stuffing of SOF..CRC the same way */
+    int state = 0, stuffed = 0;
+    for (int i = 0; i < w.n; i++) {
+        const uint8_t e = stuff_table[state][w.bytes[i]];
+        stuffed += e >> 4;
+        state = e & 0xF;
+    }
+    tx s = {0, state == 0 ? 0 : (state - 1) % 4 + 1, state == 0 ? -1 : (state - 1) / 4, 0};
+    for (int i = w.nacc - 1; i >= 0; i--) stuff_bit(&s, (int)((w.acc >> i) & 1));
+    return n + 15 + stuffed + s.stuffed + TRAILER_BITS;
 }
 
 /* The same for a member's 16-byte Linux struct can_frame (host byte order), validated as the
