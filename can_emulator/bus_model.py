@@ -308,6 +308,8 @@ def _due_by(events: list, now: int) -> bool:
 # (heapq compares through Event.__lt__, a Python call per comparison, and is itself a Python
 # call); interpreted, they are heapq's own. Either keeps a valid heap, so the two can be mixed.
 @cython.cfunc
+@cython.boundscheck(False)   # (the sifts' indices are within the list by construction)
+@cython.wraparound(False)
 @cython.locals(events=list, e=Event, parent=Event, pos=cython.Py_ssize_t,
                up=cython.Py_ssize_t)
 def _heap_push(events: list, e: Event) -> None:
@@ -327,6 +329,8 @@ def _heap_push(events: list, e: Event) -> None:
 
 
 @cython.cfunc
+@cython.boundscheck(False)
+@cython.wraparound(False)
 @cython.locals(events=list, last=Event, top=Event, a=Event, b=Event, child=Event,
                pos=cython.Py_ssize_t, end=cython.Py_ssize_t, c=cython.Py_ssize_t)
 def _heap_pop(events: list) -> Event:
@@ -1360,7 +1364,11 @@ class BusModel:
             # here (a pass there would find nothing else to do)
             while True:
                 # (the next instant: NO_DEADLINE while none is known, which no event reaches)
-                t_next = events[0].t if events else no_deadline
+                if events:
+                    e = events[0]
+                    t_next = e.t
+                else:
+                    t_next = no_deadline
                 # (a head starts at max(ready, busy_until) >= busy_until: an event due by then,
                 # such as the end of the frame on the wire, comes first whatever is ready)
                 bu = self.busy_until
