@@ -2,9 +2,13 @@
 # extension types with C counters, and frame_done a C method the compiled bus model calls per
 # frame (bus_model.py cimports BusStats).
 
+cimport cpython.array as carray
+
+
 cdef class Series:
     cdef public long long n, total, lo, hi
-    cdef public object sample, _rng
+    cdef public carray.array sample
+    cdef public object _rng
     cdef public Py_ssize_t cap
     cpdef add(self, long long v)
 

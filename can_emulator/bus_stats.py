@@ -36,6 +36,7 @@ class Series:
         self.sample = array("q")
         self._rng = None
 
+    @cython.locals(k=cython.Py_ssize_t)
     def add(self, v):              # (v: int; C types in bus_stats.pxd)
         self.n += 1
         self.total += v
@@ -43,8 +44,13 @@ class Series:
             self.lo = v
         if self.n == 1 or v > self.hi:
             self.hi = v
-        if len(self.sample) < self.cap:
-            self.sample.append(v)
+        k = len(self.sample)
+        if k < self.cap:
+            if cython.compiled:   # (the append in C: no method call, no int object)
+                carray.resize_smart(self.sample, k + 1)  # noqa: F821 (bus_stats.pxd)
+                self.sample.data.as_longlongs[k] = v
+            else:
+                self.sample.append(v)
         else:  # reservoir sampling (Vitter's algorithm R)
             if self._rng is None:
                 self._rng = random.Random(0)
