@@ -46,6 +46,8 @@ from .can_frame import CAN_MTU
 log = logging.getLogger("can_emulator.bus")
 
 _TIME_AT = struct.Struct("=q").unpack_from   # the header's time_ns field, at offset 8
+_HEADER_PACK = bp.HEADER.pack                 # (bound once: a frame handed out packs one of them)
+_SPEC_ENTRY_PACK = bp.SPEC_ENTRY.pack
 SUPPORTED_VERSIONS = (1, 2, 3)   # 2: frames held during a lockstep sleep come with the WAKE;
                                  # 3: a WAIT may carry the frames sent before it (WAIT_SENDS)
 
@@ -444,9 +446,9 @@ class BusServer(BusModel):
                     return
             elif m.version >= 2 and m.deferred is None:
                 # asleep: nothing can look at it before the WAKE, which carries it
-                m.held.append(bp.SPEC_ENTRY.pack(t, flags, packed))
+                m.held.append(_SPEC_ENTRY_PACK(t, flags, packed))
                 return
-        self._send(m, bp.HEADER.pack(bp.FRAME, flags, 0, m.tx_done & 0xFFFFFFFF, t) + packed)
+        self._send(m, _HEADER_PACK(bp.FRAME, flags, 0, m.tx_done & 0xFFFFFFFF, t) + packed)
 
     def _notify(self, m: Member, obj: dict) -> None:
         if m.local:
