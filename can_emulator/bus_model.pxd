@@ -9,6 +9,7 @@ from can_emulator.bus_stats cimport BusStats, FrameRecord
 cdef extern from "native/m03_frame.c":
     int m03_can_frame_bits(const unsigned char *frame)
     int m03_pack_can_frame(void *out, uint32_t can_id, const unsigned char *data, int len)
+    int m03_canonical_frame(const unsigned char *frame, void *out, uint32_t *can_id, int *len)
 
 
 cdef class FrameInfo:

@@ -244,10 +244,22 @@ def _local_frame_info(can_id: int, n: int, data: bytes, bitrate: int) -> FrameIn
     return info
 
 
+@cython.ccall
+@cython.locals(packed=bytes, bits=cython.int, can_id=cython.uint, n=cython.int, info=FrameInfo)
 def _frame_info(payload: bytes, bitrate: int) -> FrameInfo:
     """The FrameInfo of a member's 16-byte ``struct can_frame``; FrameError naming what is wrong
-    with a frame the bus cannot carry. Validation and length in one compiled call (this runs for
-    every frame whose bytes the cache has not seen)."""
+    with a frame the bus cannot carry. Compiled, a valid frame's validation, canonical bytes and
+    length are one C call (this runs for every frame whose bytes the cache has not seen: a
+    controller's commands, whose setpoints change)."""
+    if cython.compiled and type(payload) is bytes and len(payload) == CAN_MTU:
+        packed = PyBytes_FromStringAndSize(cython.NULL, 16)  # noqa: F821 (bus_model.pxd)
+        bits = m03_canonical_frame(payload, PyBytes_AS_STRING(packed),  # noqa: F821
+                                   cython.address(can_id), cython.address(n))
+        if bits >= 0:
+            info = FrameInfo.__new__(FrameInfo)
+            info._init(can_id, n, b"" if can_id & CAN_RTR_FLAG else packed[8:8 + n], bits,
+                       bitrate, packed)
+            return info
     bits = _can_frame_bits(payload) if len(payload) == CAN_MTU else -1
     if bits < 0:
         unpack_frame(payload)   # raises the precise FrameError

@@ -41,6 +41,37 @@ def test_local_send_frame_gives_the_generic_paths_frame_info():
         assert got.bits == frame_bits(ident, data, is_extended_id=ext)
 
 
+def test_a_members_struct_can_frame_gives_the_frame_info_its_definition_gives():
+    """A member's 16 bytes, whatever its pad bytes, its data past the length and a remote
+    frame's data bytes: the FrameInfo of the canonical frame (those zeroed), its length and
+    timing by the frame-timing definitions; what the bus cannot carry is a FrameError."""
+    from can_emulator.can_frame import CAN_RTR_FLAG, FrameError
+    from can_emulator.frame_timing import arbitration_key
+    rng = random.Random(8)
+    bitrate = 500_000
+    for _ in range(3000):
+        ext, rtr = rng.random() < 0.4, rng.random() < 0.2
+        ident, dlc = rng.randrange(1 << 29 if ext else 1 << 11), rng.randrange(9)
+        raw_data = bytes(rng.randrange(256) for _ in range(8))
+        can_id = ident | (CAN_EFF_FLAG if ext else 0) | (CAN_RTR_FLAG if rtr else 0)
+        pads = [rng.choice([0, rng.randrange(256)]) for _ in range(3)]
+        info = _frame_info(CAN_FRAME.pack(can_id, dlc, *pads, raw_data), bitrate)
+        data = b"" if rtr else raw_data[:dlc]
+        bits = frame_bits(ident, data, is_extended_id=ext, is_remote_frame=rtr, dlc=dlc)
+        assert (info.can_id, info.dlc, info.data, info.bits, info.extended, info.ident) == \
+            (can_id, dlc, data, bits, ext, ident)
+        assert info.packed == CAN_FRAME.pack(can_id, dlc, 0, 0, 0, data)
+        assert info.arb == arbitration_key(ident, ext, rtr)
+        assert info.dur_ns == (bits * 10**9 + bitrate // 2) // bitrate
+        assert info.eof_ns == ((bits - 3) * 10**9 + bitrate // 2) // bitrate
+    for payload, why in ((CAN_FRAME.pack(0x123, 9, 0, 0, 0, b""), "9"),
+                         (CAN_FRAME.pack(0x800, 1, 0, 0, 0, b""), "out of range"),
+                         (CAN_FRAME.pack(0x20000001, 1, 0, 0, 0, b""), "error"),
+                         (CAN_FRAME.pack(0x123, 1, 0, 0, 0, b"")[:15], "16 bytes")):
+        with pytest.raises(FrameError, match=why):
+            _frame_info(payload, bitrate)
+
+
 def test_local_members_exchange_at_exact_frame_times():
     """Two in-process members answer each other: every end of frame is the previous one plus
     the intermission and the frame's own bits (frame_timing's definition), as on the wire."""

@@ -141,17 +141,25 @@ int m03_can_frame_bits(const uint8_t *frame) {
     return m03_frame_bits(ident, ext, rtr, len, frame + 8);
 }
 
-/* A data frame's canonical 16-byte struct can_frame (host byte order; pad, reserved bytes and
- * data past len zeroed, as can_frame.CAN_FRAME packs it) into out, and its exact bits as
- * m03_can_frame_bits gives them (< 0: invalid). For the bus model's in-process senders: one C
- * call instead of a struct pack and a length call. */
+/* A frame's canonical 16-byte struct can_frame (host byte order; pad and reserved bytes, data
+ * past len and a remote frame's data zeroed, as can_frame.CAN_FRAME packs the bus's frames)
+ * into out, and its exact bits as m03_can_frame_bits gives them (< 0: invalid). For the bus
+ * model's hot paths: one C call instead of a struct pack and a length call. */
 int m03_pack_can_frame(void *out, uint32_t can_id, const uint8_t *data, int len) {
     uint8_t *frame = (uint8_t *)out;
     memset(frame, 0, 16);
     memcpy(frame, &can_id, 4);
     frame[4] = (uint8_t)len;
-    if (len >= 0 && len <= 8) memcpy(frame + 8, data, (size_t)len);
+    if (len >= 0 && len <= 8 && !(can_id & 0x40000000u)) memcpy(frame + 8, data, (size_t)len);
     return m03_can_frame_bits(frame);
+}
+
+/* A member's 16-byte struct can_frame as the bus keeps it: its canonical 16 bytes into out, its
+ * ID and length, and its bits (< 0: invalid), as m03_can_frame_bits gives them. */
+int m03_canonical_frame(const uint8_t *frame, void *out, uint32_t *can_id, int *len) {
+    memcpy(can_id, frame, 4);
+    *len = frame[4];
+    return m03_pack_can_frame(out, *can_id, frame + 8, frame[4]);
 }
 
 /* CRC-15 and stuff-bit count of the nbits least significant bits of a big-endian byte string
