@@ -155,7 +155,9 @@ class FrameInfo:
                  packed: bytes):
         self._init(can_id, length, data, bits, bitrate, packed)
 
-    @cython.locals(id_fields=dict, durations=dict, by_bits=dict)   # (the caches: C lookups)
+    @cython.locals(id_fields=dict,    # (the cache: a C lookup)
+                   b=cython.longlong, rate=cython.longlong, tail=cython.longlong,
+                   half=cython.longlong)
     def _init(self, can_id: int, length: int, data: bytes, bits: int, bitrate: int,
               packed: bytes) -> None:
         """__init__'s body (:func:`_local_frame_info` makes a FrameInfo without a Python call)."""
@@ -168,10 +170,12 @@ class FrameInfo:
         id_fields = _ID_FIELDS
         f = id_fields.get(can_id)
         self.extended, self.ident, self.arb = f if f is not None else _id_fields(can_id)
-        durations = _DURATIONS
-        by_bits = durations.get(bitrate)
-        d = by_bits.get(bits) if by_bits is not None else None
-        self.eof_ns, self.dur_ns = d if d is not None else _durations(bitrate, bits)
+        # SOF to end of EOF and SOF to bus free (EOF_TO_BUS_FREE_BITS later), in ns, rounded
+        # (64-bit compiled: a frame's bits times 10^9 stays far below 2^63)
+        b, rate, tail = bits, bitrate, EOF_TO_BUS_FREE_BITS
+        half = rate // 2
+        self.eof_ns = ((b - tail) * 1_000_000_000 + half) // rate
+        self.dur_ns = (b * 1_000_000_000 + half) // rate
 
     @classmethod
     def of_frame(cls, frame: Frame, bitrate: int) -> FrameInfo:
@@ -187,19 +191,7 @@ class FrameInfo:
         return self._frame
 
 
-_DURATIONS: dict[int, dict[int, tuple[int, int]]] = {}   # bitrate -> bits -> (eof_ns, dur_ns)
 _ID_FIELDS: dict[int, tuple[bool, int, int]] = {}   # can_id -> (extended, ident, arbitration key)
-
-
-def _durations(bitrate: int, bits: int) -> tuple[int, int]:
-    """(SOF to end of EOF, SOF to bus free) in ns of a frame of ``bits`` bit times (the end of
-    frame is EOF_TO_BUS_FREE_BITS before the bus is free); cached (a frame has at most a few
-    hundred bits)."""
-    half = bitrate // 2
-    d = ((bits - EOF_TO_BUS_FREE_BITS) * 1_000_000_000 + half) // bitrate, \
-        (bits * 1_000_000_000 + half) // bitrate
-    _DURATIONS.setdefault(bitrate, {})[bits] = d
-    return d
 
 
 def _id_fields(can_id: int) -> tuple[bool, int, int]:
