@@ -68,6 +68,9 @@ from .frame_timing import (
 log = logging.getLogger("can_emulator.bus")
 _CAN_FRAME_UNPACK = CAN_FRAME.unpack
 _CAN_FRAME_PACK = CAN_FRAME.pack
+# a transmit queue's two per-frame operations as the type's own methods (compiled, a call of
+# the method descriptor skips the method lookup that q.popleft() makes on the deque each time)
+_QUEUE_APPEND, _QUEUE_POPLEFT = deque.append, deque.popleft
 
 DEFAULT_BITRATE = 1_000_000
 DEFAULT_TX_QUEUE_LEN = 10     # like a Linux CAN netdev's txqueuelen
@@ -715,7 +718,7 @@ class BusModel:
             queued = self.vnow + self.tx_latency_ns
         else:
             queued = min(max(t_ns, 0), self.now()) + self.tx_latency_ns
-        queue.append(_new_pending(info, m, queued))
+        _QUEUE_APPEND(queue, _new_pending(info, m, queued))
         m.tx_frames += 1
         self._queued[m] = None
 
@@ -1032,7 +1035,7 @@ class BusModel:
         else:
             sender = owner                      # (a Member: compiled, its C attributes)
             q = sender.queue
-            q.popleft()
+            _QUEUE_POPLEFT(q)
             sender.on_wire = 1
             if not q:
                 self._queued.pop(sender, None)   # (re-added by its next send)
