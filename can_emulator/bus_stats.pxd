@@ -3,6 +3,9 @@
 # frame (bus_model.py cimports BusStats).
 
 cimport cpython.array as carray
+from cpython.bytearray cimport PyByteArray_AS_STRING, PyByteArray_Resize
+from cpython.bytes cimport PyBytes_AS_STRING
+from libc.string cimport memcpy
 
 
 cdef class Series:
@@ -29,7 +32,7 @@ cdef class BusStats:
 
 
 cdef class FrameRecord:
-    cdef public list frames
+    cdef public bytearray records
     cdef public Series latency
     cdef public dict roles, last_command_eof
     cdef public Py_ssize_t full

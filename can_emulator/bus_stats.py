@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import random
+import struct
 from array import array
 from collections import Counter
 from pathlib import Path
@@ -176,21 +177,25 @@ class BusStats:
 
 
 REPLY = -1      # FrameRecord role of a reply ID: its first data byte names the motor
+# A FrameRecord's record of a frame (the co-simulation's can.frames): its end of frame in ns and
+# its struct can_frame, 24 bytes in the host's byte order
+RECORD = struct.Struct("=q16s")
+_RECORD_PACK = RECORD.pack
 
 
 class FrameRecord:
     """Every completed frame, in order, and the command->reply latency of motors.
 
     A frame hook of the bus model (``model.frame_hooks``; compiled, the model calls
-    :meth:`frame_done` in C): ``frames`` holds each frame's (end of frame ns, struct can_frame)
-    until ``on_full(frames)`` is called with ``full`` of them (it empties the list: e.g. writes
-    them out) or the owner takes them. ``roles`` maps a struct can_frame ID to a motor's number
+    :meth:`frame_done` in C): ``records`` holds each frame's :data:`RECORD` (end of frame ns,
+    struct can_frame), in order, until ``on_full(records)`` is called with ``full`` of them (it
+    empties the bytearray: e.g. writes it out) or the owner takes them. ``roles`` maps a struct can_frame ID to a motor's number
     (a command to that motor) or :data:`REPLY` (a reply, whose first data byte is the motor's
     number); ``latency`` gets, per reply, its end of frame minus that of the latest command to
     its motor not yet answered. Other IDs are only recorded."""
 
     def __init__(self, roles: dict, full: int, on_full):
-        self.frames = []
+        self.records = bytearray()
         self.latency = Series()
         self.roles = dict(roles)
         self.last_command_eof = {}       # motor -> end of frame of its latest unanswered command
@@ -201,8 +206,16 @@ class FrameRecord:
         """The frame hook's call (``hook(info, sof_ns, eof_ns, owner)``)."""
         self.frame_done(info.can_id, info.data, info.packed, eof)
 
+    @cython.locals(n=cython.Py_ssize_t, at=cython.p_char)
     def frame_done(self, can_id, data, packed, eof):    # (C types in bus_stats.pxd)
-        self.frames.append((eof, packed))
+        n = len(self.records)
+        if cython.compiled and len(packed) == 16:   # (the record written in place: no objects)
+            PyByteArray_Resize(self.records, n + 24)  # noqa: F821 (bus_stats.pxd)
+            at = PyByteArray_AS_STRING(self.records) + n  # noqa: F821
+            memcpy(at, cython.address(eof), 8)  # noqa: F821
+            memcpy(at + 8, PyBytes_AS_STRING(packed), 16)  # noqa: F821
+        else:
+            self.records += _RECORD_PACK(eof, packed)
         role = self.roles.get(can_id)
         if role is not None:
             if role != REPLY:
@@ -211,8 +224,8 @@ class FrameRecord:
                 t0 = self.last_command_eof.pop(data[0], None)
                 if t0 is not None:
                     self.latency.add(eof - t0)
-        if len(self.frames) >= self.full:
-            self.on_full(self.frames)
+        if n + 24 >= self.full * 24:
+            self.on_full(self.records)
 
 
 def write_json(path, obj) -> str:

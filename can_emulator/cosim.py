@@ -48,7 +48,7 @@ from .ak_node import AkNode, AkNodeConfig, AkNodeHost, ArrayPlant, PlantInputs
 from .bus_faults import faults_at, parse_schedule
 from .bus_model import LocalPort
 from .bus_server import BusConfig, BusServer
-from .bus_stats import REPLY, FrameRecord, Series
+from .bus_stats import RECORD, REPLY, FrameRecord, Series
 from .can_frame import CAN_EFF_FLAG, CAN_RTR_FLAG, filters_from_python_can
 from .fmu_port import LOG_FILE_HEADER, FmuError, FmuPort
 from .sensor_nodes import (ImuNode, ImuOutputs, JointEncoderNode, PlantOutput, _PeriodicNode,
@@ -58,7 +58,6 @@ from .tiny_plant import mit_torque
 log = logging.getLogger("can_emulator.cosim")
 
 _CAN_FRAME = struct.Struct("=IB3x8s")
-_RAW_FRAME = struct.Struct("=q16s")   # can.frames records: end of frame (ns), struct can_frame
 GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (watchdogs, limp)
 # s of bus time a controller may stay on the bus after the last step (it is given {duration}):
 # one still there then is disconnected, so that a controller or driver that outstays the run
@@ -581,16 +580,14 @@ class CoSimulation:
         can_frame, 24 bytes each; the run's own loop writes no text). ``can.log`` is made from it
         at the end by python-can's writer."""
         if self._frame_record is not None:
-            self._write_frames(self._frame_record.frames)
+            self._write_frames(self._frame_record.records)
 
-    def _write_frames(self, frames: list) -> None:
-        if not frames:
+    def _write_frames(self, records: bytearray) -> None:
+        if not records:
             return
-        f = self._raw_can
-        pack = _RAW_FRAME.pack
-        f.write(b"".join(pack(eof, packed) for eof, packed in frames))
-        f.flush()
-        frames.clear()
+        self._raw_can.write(records)
+        self._raw_can.flush()
+        records.clear()
 
     def _latency(self) -> Series:
         """The command->reply latencies (ns): the frame record's (none before the run began)."""
@@ -1104,11 +1101,11 @@ def _write_can_log(out: Path, channel: str) -> str:
     with open(raw, "rb") as src, open(out / "can.log", "w") as f:
         w = can.CanutilsLogWriter(f, channel=channel)
         while True:   # a chunk at a time: memory stays bounded however long the run
-            data = src.read(_CHUNK_ROWS * _RAW_FRAME.size)
-            n = len(data) // _RAW_FRAME.size
+            data = src.read(_CHUNK_ROWS * RECORD.size)
+            n = len(data) // RECORD.size
             if not n:
                 break
-            for eof, packed in _RAW_FRAME.iter_unpack(data[:n * _RAW_FRAME.size]):
+            for eof, packed in RECORD.iter_unpack(data[:n * RECORD.size]):
                 can_id, dlc, payload = _CAN_FRAME.unpack(packed)
                 ext = bool(can_id & CAN_EFF_FLAG)
                 w.on_message_received(can.Message(

@@ -254,19 +254,20 @@ def test_a_frame_receiver_member_gets_what_a_callable_member_gets():
 
 def test_a_frame_record_keeps_every_frame_and_the_command_to_reply_latency():
     """FrameRecord as a frame hook (the compiled model calls it in C): every frame's end of
-    frame and struct can_frame in order, as a plain Python hook sees them; per reply (its first
-    byte the motor) its end of frame minus its motor's latest unanswered command's; a reply with
-    no such command, or a second one, adds nothing; ``on_full`` gets the frames each time
-    ``full`` of them are held and empties them."""
-    from can_emulator.bus_stats import REPLY, FrameRecord
+    frame and struct can_frame in order (24-byte records), as a plain Python hook sees them; per
+    reply (its first byte the motor) its end of frame minus its motor's latest unanswered
+    command's; a reply with no such command, or a second one, adds nothing; ``on_full`` gets the
+    records each time ``full`` of them are held and empties them."""
+    from can_emulator.bus_stats import RECORD, REPLY, FrameRecord
     model = _model()
     seen = []
     model.frame_hooks.append(lambda info, sof, eof, owner: seen.append((eof, info.packed)))
     written = []
 
-    def on_full(frames):
-        written.append(list(frames))
-        frames.clear()
+    def on_full(records):
+        assert len(records) == 3 * RECORD.size
+        written.append(list(RECORD.iter_unpack(records)))
+        records.clear()
     record = FrameRecord({0x001: 1, 0x002: 2, 0x000: REPLY}, 3, on_full)
     model.frame_hooks.append(record)
     ctrl = model.add_local_member("ctrl", lambda *a: None)
@@ -283,7 +284,7 @@ def test_a_frame_record_keeps_every_frame_and_the_command_to_reply_latency():
         while len(seen) == n:            # (one frame at a time: their order is the sends')
             model._run_due()
     assert len(seen) == len(sends)
-    assert written == [seen[0:3], seen[3:6]] and record.frames == seen[6:]
+    assert written == [seen[0:3], seen[3:6]] and list(RECORD.iter_unpack(record.records)) == seen[6:]
     eof = [e for e, _p in seen]
     assert sorted(record.latency.sample) == sorted([eof[1] - eof[0], eof[5] - eof[4]])
     assert record.latency.n == 2 and record.last_command_eof == {}
