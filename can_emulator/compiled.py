@@ -47,7 +47,9 @@ MODULES = {"bus_model": ("bus_model.pxd", "native/m03_frame.c", "bus_stats.pxd")
            "sensor_nodes": ("sensor_nodes.pxd", "sensor_protocol.pxd", "bus_model.pxd",
                             "bus_stats.pxd", "native/m03_frame.c"),
            "ak_node": ("ak_node.pxd", "ak_protocol.pxd", "bus_model.pxd", "bus_stats.pxd",
-                       "native/m03_frame.c")}
+                       "native/m03_frame.c"),
+           "fmu_stepper": ("fmu_stepper.pxd", "ak_node.pxd", "ak_protocol.pxd", "bus_model.pxd",
+                           "bus_stats.pxd", "native/m03_frame.c")}
 SUFFIX = importlib.machinery.EXTENSION_SUFFIXES[0]   # a build's file ending (this Python's ABI)
 ENV_INTERPRETED = "M03_INTERPRETED"
 KEEP_BUILDS = 4                                  # per module, in the checkout's native/

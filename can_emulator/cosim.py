@@ -51,6 +51,7 @@ from .bus_server import BusConfig, BusServer
 from .bus_stats import REPLY, FrameRecord, Series
 from .can_frame import CAN_EFF_FLAG, CAN_RTR_FLAG, filters_from_python_can
 from .fmu_port import LOG_FILE_HEADER, FmuError, FmuPort
+from .fmu_stepper import FmuStepper
 from .sensor_nodes import (ImuNode, ImuOutputs, JointEncoderNode, PlantOutput, _PeriodicNode,
                            group_by_grid)
 from .tiny_plant import mit_torque
@@ -414,57 +415,55 @@ class CoSimulation:
             return self.u_si
         return self.in_gain * self.u_si + self.in_bias
 
-    def _latch_inputs(self) -> None:
-        self.fmu.set_inputs(self._fmu_inputs())
-        self.commands.changed = False
+    @property
+    def k(self) -> int:
+        """The FMU steps made (the stepper's count)."""
+        return self.stepper.k
 
-    def _step(self, t_ns: int) -> None:
-        if not self.opt.clock == "lockstep":
-            self._step_late.add(max(0, self.model.now() - t_ns))
-        sub = self.law_substeps
-        h = self.h / sub
-        for _ in range(sub):
-            if self.torque_ports:
-                self._law()
-                self._latch_inputs()
-            self.fmu.step_read(h, self.y)     # (doStep, then every output into y, in place)
-        self.k += 1
-        if self.k % self.opt.record_every == 0:
-            self._record(t_ns)
-        if not self.torque_ports and self.commands.changed:
-            # (the FMU keeps an input's value until it is set again: a vector no command changed
-            # since the last latch is not written again, ~4 steps in 5 at a 200 Hz controller)
-            self._latch_inputs()
-        if self.k < self.n_steps and not self.steps_done:
-            self.model.call_at(t_ns + self.h_ns, self._step)
-        else:
-            if self.k >= self.n_steps and not self.steps_done:
-                self.model.call_at(t_ns + int(LEAVE_AFTER_END * 1e9), self._leave_time_over)
-            self._stop_steps()
+    @property
+    def steps_done(self) -> bool:
+        """The plant takes no more steps (:meth:`_stop_steps`)."""
+        return self.stepper.done
 
-    def _record(self, t_ns: int) -> None:
-        buf = self._rowbuf
-        buf[0] = t_ns * 1e-9
-        if not self.in_identity:
-            buf[1 + len(self.y):] = self._fmu_inputs()   # as the FMU gets them
-        self._chunk[self._row] = buf
-        self._row += 1
-        if self._row == len(self._chunk):
-            self._flush_signals()
+    def _attach_stepper(self) -> None:
+        """The FMU, the bus and the vectors to the stepper (fmu_stepper.py: each master step is
+        its bus event; what is here are its rare paths). Its signals rows go into a chunk of
+        SIGNAL_ROWS rows, written by _flush_signals."""
+        chunk = np.zeros((SIGNAL_ROWS, len(self._rowbuf)))
+        self.stepper.attach(
+            self.fmu, self.model, self.commands, self._rowbuf, self.y, chunk,
+            fmu_inputs=self._fmu_inputs,
+            row_inputs=None if self.in_identity else self._inputs_into_row,
+            law=self._law if self.torque_ports else None, substeps=self.law_substeps,
+            step_late=None if self.opt.clock == "lockstep" else self._step_late,
+            flush=self._flush_signals, last_step=self._after_last_step)
+
+    def _inputs_into_row(self) -> None:
+        """The signals row's inputs as the FMU gets them (inputs through units: not the
+        command vector itself)."""
+        self._rowbuf[1 + len(self.y):] = self._fmu_inputs()
+
+    def _after_last_step(self, t_ns: int) -> None:
+        """The stepper's last step (the run's last, or one the plant stopped at): after the
+        run's last, the time left to leave is scheduled; no step follows."""
+        if self.k >= self.n_steps and not self.steps_done:
+            self.model.call_at(t_ns + int(LEAVE_AFTER_END * 1e9), self._leave_time_over)
+        self._stop_steps()
 
     def _flush_signals(self) -> None:
-        if self._row:
-            self._chunk[:self._row].tofile(self._sig_file)
+        st = self.stepper
+        if st.row:
+            st.chunk[:st.row].tofile(self._sig_file)
             self._sig_file.flush()
-            self._rows_total += self._row
-            self._row = 0
+            self._rows_total += st.row
+            st.row = 0
 
     def _start_plant(self) -> None:
         """The first events on the bus's clock: the FMU's first step, the fault schedule, every
         node's first poll at t = 0."""
         if not self.torque_ports:     # (torque inputs are latched by the law, per sub-step)
-            self._latch_inputs()
-        self.model.call_at(self.h_ns, self._step)
+            self.stepper.latch()
+        self.model.call_at(self.h_ns, self.stepper.step)
         self._schedule_faults()
         for entry in self.nodes:     # start every node (first poll at t = 0)
             group = entry.get("group")
@@ -642,15 +641,13 @@ class CoSimulation:
             sock_dir = tempfile.mkdtemp(prefix="m03-cosim-")
         self.socket_path = Path(sock_dir) / f"{self.config.channel}.sock"
         t_wall0 = time.monotonic()
-        self.k = 0
-        self.steps_done = False
+        self.stepper = FmuStepper(self.n_steps, self.h, self.h_ns, self.opt.record_every)
         self.sensor_groups = []      # (made with the nodes; told when the plant stops)
         self.t_joined = self.cpu_joined = None
         self.left_at_ns = None       # bus time the controller's connection closed
         self.all_left = False
         self.outstayed: list[str] = []   # still on the bus LEAVE_AFTER_END after the end
         self.loop_wall = self.loop_cpu = self.startup_wall = None   # set by the loop
-        self._row = 0
         self._rows_total = 0
         self.participants: dict[str, dict | list] = {}
         self._drivers: dict[int, dict] = {}   # --external: the record of each driver on the bus
@@ -684,12 +681,12 @@ class CoSimulation:
             self._frame_record = FrameRecord(roles, RAW_FRAMES, self._write_frames)
             self.model.frame_hooks.append(self._frame_record)
             self.columns = ["time", *self.out_names, *[f"{n}" for n, _vr, _t in self.inputs]]
-            self._chunk = np.zeros((SIGNAL_ROWS, len(self.columns)))
+            self._attach_stepper()
             self._sig_file = open(out / "signals.f64", "wb")
             (out / "signals.columns.json").write_text(json.dumps(self.columns))
             (out / STARTED).write_text(json.dumps(self._started(), indent=1))
             self._raw_can = open(out / "can.frames", "wb")
-            self._record(0)
+            self.stepper.record(0)
             # realtime with a controller: the bus clock and the plant start when it joins
             # (_on_member_joined); otherwise now (lockstep time stays at 0 until it joins)
             self.start_on_join = self._starts_on_join()
@@ -894,7 +891,7 @@ class CoSimulation:
 
     def _stop_steps(self) -> None:
         """The plant takes no more steps: the sensors stop sending (the motors still answer)."""
-        self.steps_done = True
+        self.stepper.done = True
         for group in self.sensor_groups:
             group.plant_stopped()
 

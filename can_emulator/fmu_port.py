@@ -390,7 +390,7 @@ class FmuPort:
             if addr is not None:       # the compiled path: one call for every group
                 status = nat.set_inputs(nat.ref, addr, nat.failed_ref)
                 if status:
-                    self._check(status, self.inputs[nat.failed.value][1].name)
+                    self.raise_set_inputs_error(status, nat.failed.value)
                 return
         vals = values.tolist() if isinstance(values, np.ndarray) else values
         check = self._check
@@ -444,13 +444,23 @@ class FmuPort:
             return self.read(out)
         status = nat.step_read(nat.ref, self.time, h, addr, nat.failed_ref)
         if status:
-            k = nat.failed.value
-            if k < 0:
-                self._check(status, "doStep", h)
-            self.time += h     # (the step was made; a getter failed)
-            self._check(status, self.outputs[k][1].name)
+            self.raise_step_error(status, h, nat.failed.value)
         self.time += h
         return out
+
+    def raise_step_error(self, status: int, h: float, failed: int) -> None:
+        """The FmuError of the native step of ``h`` s that returned ``status`` (not OK or
+        Warning): its doStep failed (``failed`` < 0), or the getter of output group ``failed``
+        after the step was made (the error's time is then the step's end)."""
+        if failed < 0:
+            self._check(status, "doStep", h)
+        self.time += h
+        self._check(status, self.outputs[failed][1].name)
+
+    def raise_set_inputs_error(self, status: int, failed: int) -> None:
+        """The FmuError of the native input latch that returned ``status``: the setter of input
+        group ``failed``."""
+        self._check(status, self.inputs[failed][1].name)
 
     def _check(self, status: int, what: str, h: float | None = None) -> None:
         if status in (0, 1):      # OK, Warning

@@ -48,14 +48,15 @@ def fmu_files() -> dict[str, Path]:
 
 @pytest.fixture
 def fmu_input_writes(monkeypatch) -> list[float]:
-    """The FMU time of every ``FmuPort.set_inputs`` call (the master writing its command vector
-    into the FMU) while the test runs."""
-    from can_emulator.fmu_port import FmuPort
+    """The FMU time of every input latch of the co-simulation master's stepper (its command
+    vector written into the FMU: ``FmuStepper.latch``, compiled or interpreted) while the test
+    runs."""
+    from can_emulator import cosim
     writes = []
-    set_inputs = FmuPort.set_inputs
 
-    def counted(port, values):
-        writes.append(port.time)
-        set_inputs(port, values)
-    monkeypatch.setattr(FmuPort, "set_inputs", counted)
+    class Counted(cosim.FmuStepper):
+        def latch(self):
+            writes.append(self.port.time)
+            super().latch()
+    monkeypatch.setattr(cosim, "FmuStepper", Counted)
     return writes

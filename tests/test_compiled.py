@@ -220,7 +220,7 @@ def test_compiled_and_interpreted_runs_give_identical_logs(fmu_files, tmp_path, 
         summary = json.loads((out / "summary.json").read_text())
         runs[mode] = (out, summary)
     (a, sa), (b, sb) = runs["compiled"], runs["interpreted"]
-    for name in ("bus_model", "sensor_nodes", "ak_node"):
+    for name in ("bus_model", "sensor_nodes", "ak_node", "fmu_stepper"):
         assert sa["compiled"][name].endswith(".so")
         assert sb["compiled"][name] == "interpreted"
     for name in ("can.log", "signals.npy", "controller.csv"):
@@ -468,3 +468,80 @@ print("ok")
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env,
                        timeout=120)
     assert r.returncode == 0 and r.stdout == "ok\n", r.stderr[-2000:]
+
+
+def test_the_fmu_stepper_steps_records_latches_and_fails_alike_in_both_modes(fmu_files):
+    """FmuStepper (the master's step event, fmu_stepper.pxd: the native FMI calls made in C)
+    against an FmuPort stepped through its own calls: the same rows (time, outputs, inputs) in
+    the chunk, flushed when full, the next step scheduled and after the last ``last_step``; the
+    latch writes the command vector; a failing doStep, getter and setter are the FmuPort's
+    errors naming the call and the time — compiled and interpreted alike."""
+    out = _in_both_modes(f'''
+import numpy as np
+from can_emulator.ak_node import PlantInputs
+from can_emulator.bus_model import BusConfig, BusModel
+from can_emulator.fmu_port import FmuError, FmuPort
+from can_emulator.fmu_stepper import FmuStepper
+from can_emulator.wiring import WIRINGS_DIR, load_wiring
+fmu = {str(fmu_files["m03_fmi3"])!r}
+bound = load_wiring(WIRINGS_DIR / "m03.toml").bind(fmu_path=fmu)
+inputs = [(vb.name, vb.vr, vb.type) for mb in bound.motors for vb in mb.command.values()]
+outputs = list(bound.record_vars)
+
+def stepper(outputs, h=1e-3, n_steps=6):
+    port = FmuPort(fmu, inputs, outputs, step=1e-3, stop_time=1.0)
+    row = np.zeros(1 + len(outputs) + len(inputs))
+    y, u = row[1:1 + len(outputs)], row[1 + len(outputs):]
+    chunk = np.zeros((4, len(row)))
+    model = BusModel(BusConfig("stepper"))
+    st = FmuStepper(n_steps, h, round(h * 1e9), 1)
+    flushed = []
+    st.attach(port, model, PlantInputs(u), row, y, chunk, fmu_inputs=lambda: u,
+              flush=lambda: (flushed.append(chunk[:st.row].copy()), setattr(st, "row", 0)),
+              last_step=lambda t_ns: print("last step at", t_ns))
+    return st, port, u, model, flushed
+
+def show(fn):
+    try:
+        fn()
+    except FmuError as exc:
+        print(type(exc).__name__, str(exc).split(";")[0])
+
+st, port, u, model, flushed = stepper(outputs)
+ref = FmuPort(fmu, inputs, outputs, step=1e-3, stop_time=1.0)
+u[:] = [0.5 if typ == "Boolean" else 0.01 * (j + 1) for j, (_n, _vr, typ) in enumerate(inputs)]
+ref.set_inputs(u)
+st.latch()                 # (as the master does before the first step)
+print("latched", st.commands.changed)
+st.commands.changed = True
+want = []
+for k in range(1, 7):
+    st.step(k * 1_000_000)
+    want.append(np.concatenate([[k * 1e-3], ref.step_read(1e-3, np.zeros(len(outputs))), u]))
+    print(k, st.k, st.row, port.time == ref.time, len(model.events), st.commands.changed)
+rows = np.concatenate(flushed + [st.chunk[:st.row]])
+print("rows as FmuPort's", rows.tobytes() == np.array(want).tobytes(), len(flushed))
+u[0] = float("nan")
+show(st.latch)
+st, port, u, model, flushed = stepper(outputs + [("bogus", 10**6, "Float64")])
+show(lambda: st.step(1_000_000))
+print("time after the failed getter", port.time, st.k)
+st, port, u, model, flushed = stepper(outputs, h=1e6)        # (the FMU refuses it)
+show(lambda: st.step(10**15))
+print("time after the failed doStep", port.time, st.k)
+''')
+    assert out["compiled"] == out["interpreted"]
+    lines = out["compiled"].splitlines()
+    # a latch clears ``changed``; a step latches the vector when a command changed it; each
+    # step schedules the next one, the last calls last_step instead
+    assert lines[:8] == ["latched False", "1 1 1 True 1 False", "2 2 2 True 2 False", "3 3 3 True 3 False",
+                         "4 4 0 True 4 False", "5 5 1 True 5 False", "last step at 6000000",
+                         "6 6 2 True 5 False"], lines
+    assert lines[8] == "rows as FmuPort's True 1"
+    assert lines[9].startswith("FmuError m03_fmi3.fmu: fmi3SetFloat64 at t = 0.006000 s returned "
+                               "Error"), lines[9]
+    assert lines[10:] == [
+        "FmuError m03_fmi3.fmu: fmi3GetFloat64 at t = 0.001000 s returned Error",
+        "time after the failed getter 0.001 0",
+        "FmuError m03_fmi3.fmu: doStep of 1e+06 s at t = 0.000000 s returned Error",
+        "time after the failed doStep 0.0 0"], lines[10:]

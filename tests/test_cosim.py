@@ -342,12 +342,26 @@ def test_bus_faults_are_seeded_counted_and_survived(m03_fmu, tmp_path):
 
 
 def test_the_fmu_is_given_its_inputs_when_a_command_changed_them(m03_fmu, tmp_path,
-                                                                 fmu_input_writes):
+                                                                 monkeypatch, fmu_input_writes):
     """The command vector goes to the FMU at a step only when a motor's command changed it since
     the last latch (an FMU input holds its value until it is set again): after every step the
     FMU's inputs, read back from it, are the vector the master holds, and with the 200 Hz
-    controller most of the 1 ms steps write nothing (every step did: 300 writes in 0.3 s)."""
+    controller most of the 1 ms steps write nothing (every step did: 300 writes in 0.3 s).
+    The steps are the stepper's (a subclass sees them, compiled or interpreted)."""
+    from can_emulator import cosim
     writes = fmu_input_writes
+    mismatches, steps = [], []
+
+    class Checked(cosim.FmuStepper):
+        def step(self, t_ns):
+            super().step(t_ns)
+            idx = [i for i, (_n, _vr, typ) in enumerate(sim.inputs) if typ == "Float64"]
+            held = sim.fmu.slave.getFloat64([sim.inputs[i][1] for i in idx])
+            want = [float(sim.u_si[i]) for i in idx]
+            steps.append(t_ns)
+            if held != want:
+                mismatches.append((t_ns, held, want))
+    monkeypatch.setattr(cosim, "FmuStepper", Checked)
     bound = _bound(m03_fmu)
     out = tmp_path / "latch"
     cmd = [sys.executable, "-m", "m03_ctrl", "--interface", "can_emulator", "--channel",
@@ -355,18 +369,6 @@ def test_the_fmu_is_given_its_inputs_when_a_command_changed_them(m03_fmu, tmp_pa
            "--duration", "0.3", "--log", str(out / "controller.csv")]
     sim = CoSimulation(bound, m03_fmu, RunOptions(out=out, duration=0.3, controller=cmd,
                                                   progress=False, figures=False))
-    mismatches, steps = [], []
-    step = sim._step
-
-    def checked_step(t_ns):
-        step(t_ns)
-        idx = [i for i, (_n, _vr, typ) in enumerate(sim.inputs) if typ == "Float64"]
-        held = sim.fmu.slave.getFloat64([sim.inputs[i][1] for i in idx])
-        want = [float(sim.u_si[i]) for i in idx]
-        steps.append(t_ns)
-        if held != want:
-            mismatches.append((t_ns, held, want))
-    sim._step = checked_step
     s = sim.run()
     assert s["status"] == "ok", s["reason"]
     assert len(steps) == 300 and not mismatches, mismatches[:1]

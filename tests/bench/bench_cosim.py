@@ -116,7 +116,9 @@ CG_PARTS = (
 )
 # (in the parts above, not apart: a local node's frame queued, BusModel.local_send_frame)
 CG_NESTED = (("(within the sensor and AK80-9 parts) nodes' frames queued (local_send_frame)",
-              (("BusModel", "local_send_frame"),)),)
+              (("BusModel", "local_send_frame"),)),
+             ("(the FMU part and its glue in the rest) the master's steps (FmuStepper.step)",
+              (("FmuStepper", "step"),)))
 
 
 def _inclusive(dump: Path) -> dict[str, int]:
@@ -144,8 +146,8 @@ def _breakdown(dump: Path, total: int) -> list[tuple[str, int]]:
     for name, fmi, methods in CG_PARTS:
         n = sum(incl.get(f, 0) for f in fmi) + sum(_method_count(incl, c, m) for c, m in methods)
         rows.append((name, n))
-    rows.append(("the rest: lockstep loop, the master's Python (FMU step glue, recording), "
-                 "event dispatch", total - sum(n for _name, n in rows)))
+    rows.append(("the rest: lockstep loop, event dispatch, the FMU step's glue, the master's "
+                 "Python", total - sum(n for _name, n in rows)))
     for name, methods in CG_NESTED:
         rows.append((name, sum(_method_count(incl, c, m) for c, m in methods)))
     return rows
