@@ -140,13 +140,7 @@ fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
     if (nvr == 0) return fmi2OK;
     REQUIRE_NOT_NULL(vr);
     REQUIRE_NOT_NULL(value);
-    Status status = OK;
-    for (size_t i = 0; i < nvr; i++) {
-        const Status s = getFloat64(comp, FUNCTION, vr[i], &value[i]);
-        if (s > Warning) return (fmi2Status)s;
-        if (s > status) status = s;
-    }
-    return (fmi2Status)status;
+    return (fmi2Status)getFloat64Array(comp, FUNCTION, vr, nvr, value);
 }
 
 fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,

@@ -186,13 +186,7 @@ fmi3Status fmi3GetFloat64(fmi3Instance instance, const fmi3ValueReference valueR
     if (nValueReferences == 0) return fmi3OK;
     REQUIRE_NOT_NULL(valueReferences);
     REQUIRE_NOT_NULL(values);
-    Status status = OK;
-    for (size_t i = 0; i < nValueReferences; i++) {
-        const Status s = getFloat64(comp, FUNCTION, valueReferences[i], &values[i]);
-        if (s > Warning) return (fmi3Status)s;
-        if (s > status) status = s;
-    }
-    return (fmi3Status)status;
+    return (fmi3Status)getFloat64Array(comp, FUNCTION, valueReferences, nValueReferences, values);
 }
 
 fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference valueReferences[],

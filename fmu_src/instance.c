@@ -233,23 +233,27 @@ static const char *typeName(VariableType type) {
     return type == TypeBoolean ? "Boolean" : "Float64";
 }
 
-/* Error (logged) unless vr is a value reference of this model of the given type. */
-static Status checkValueReference(ModelInstance *comp, const char *function, uint32_t vr,
+/* The Error (logged) of a value reference that is not one of this model's of the given type. */
+static Status valueReferenceError(ModelInstance *comp, const char *function, uint32_t vr,
                                   VariableType type) {
-    if (vr >= N_VARIABLES) {
+    if (vr >= N_VARIABLES)
         logMessage(comp, Error, LogError,
                    "%s: unknown value reference %u (this model has 0..%u)", function,
                    (unsigned)vr, (unsigned)(N_VARIABLES - 1));
-        return Error;
-    }
-    if (modelVariables[vr].type != type) {
+    else
         logMessage(comp, Error, LogError,
                    "%s: variable %s (vr %u) is a %s, not a %s: use the %s functions", function,
                    modelVariables[vr].name, (unsigned)vr, typeName(modelVariables[vr].type),
                    typeName(type), typeName(modelVariables[vr].type));
-        return Error;
-    }
-    return OK;
+    return Error;
+}
+
+/* Error (logged) unless vr is a value reference of this model of the given type. (The check
+ * alone, inlined where values are read and set; the error's message apart.) */
+static inline Status checkValueReference(ModelInstance *comp, const char *function, uint32_t vr,
+                                         VariableType type) {
+    if (vr < N_VARIABLES && modelVariables[vr].type == type) return OK;
+    return valueReferenceError(comp, function, vr, type);
 }
 
 Status getBoolean(ModelInstance *comp, const char *function, uint32_t vr, bool *value) {
@@ -259,29 +263,38 @@ Status getBoolean(ModelInstance *comp, const char *function, uint32_t vr, bool *
     return OK;
 }
 
-Status getFloat64(ModelInstance *comp, const char *function, uint32_t vr, double *value) {
-    if (checkValueReference(comp, function, vr, TypeFloat64) != OK) return Error;
-    const VariableInfo *v = &modelVariables[vr];
-    switch (v->storage) {
-        case StoreTime:      *value = comp->d.time; return OK;
-        case StoreInput:     *value = comp->d.u[v->index]; return OK;
-        case StoreParameter: *value = comp->d.p[v->index]; return OK;
-        case StoreSolver:    *value = comp->d.solver[v->index]; return OK;
-        case StoreOutput: {
-            const Status status = updateOutputs(comp);
-            if (status > Warning) return status;
-            *value = comp->y[v->index];
-            return status;
-        }
-        case StoreState: {
-            double scratch[ARRAY_LEN(NX)];
-            const double *x = NULL;
-            if (currentState(comp, &x, scratch) != OK) return Error;
-            *value = x[v->index];
-            return OK;
+Status getFloat64Array(ModelInstance *comp, const char *function, const uint32_t vr[], size_t n,
+                       double values[]) {
+    /* (the state is taken once per call, not once per value) */
+    double scratch[ARRAY_LEN(NX)];
+    const double *x = NULL;    /* the current state, taken at the first state read */
+    Status status = OK;
+    for (size_t i = 0; i < n; i++) {
+        if (checkValueReference(comp, function, vr[i], TypeFloat64) != OK) return Error;
+        const VariableInfo *v = &modelVariables[vr[i]];
+        switch (v->storage) {
+            case StoreTime:      values[i] = comp->d.time; break;
+            case StoreInput:     values[i] = comp->d.u[v->index]; break;
+            case StoreParameter: values[i] = comp->d.p[v->index]; break;
+            case StoreSolver:    values[i] = comp->d.solver[v->index]; break;
+            case StoreOutput: {
+                /* (per output read: outputs that are not finite are computed and warned about
+                 * again at each, as they are not kept) */
+                const Status s = updateOutputs(comp);
+                if (s > Warning) return s;
+                if (s > status) status = s;
+                values[i] = comp->y[v->index];
+                break;
+            }
+            case StoreState:
+                if (x == NULL && currentState(comp, &x, scratch) != OK) return Error;
+                values[i] = x[v->index];
+                break;
+            default:
+                return Error;
         }
     }
-    return Error;
+    return status;
 }
 
 static Status setValue(ModelInstance *comp, const char *function, uint32_t vr, double value,

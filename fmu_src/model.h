@@ -39,7 +39,7 @@
 #define logMessage              GLUE(logMessage)
 #define checkState              GLUE(checkState)
 #define checkNotNull            GLUE(checkNotNull)
-#define getFloat64              GLUE(getFloat64)
+#define getFloat64Array         GLUE(getFloat64Array)
 #define setFloat64              GLUE(setFloat64)
 #define setFloat64Array         GLUE(setFloat64Array)
 #define getBoolean              GLUE(getBoolean)
@@ -197,7 +197,11 @@ Status checkState(ModelInstance *comp, const char *function, unsigned mask);
 Status checkNotNull(ModelInstance *comp, const char *function, const char *argument,
                     const void *p);
 
-Status getFloat64(ModelInstance *comp, const char *function, uint32_t vr, double *value);
+/* The n values of vr[] into values[]; Error (logged) at the first value reference that is not
+ * a Float64 variable's (the values before it read), the worst status of the reads otherwise
+ * (Warning: an output is not finite). */
+Status getFloat64Array(ModelInstance *comp, const char *function, const uint32_t vr[], size_t n,
+                       double values[]);
 /* Validates the value reference, the life-cycle state against the variable's causality and
  * variability, finiteness and [min, max]; the value is stored only if all checks pass and
  * apply is true (apply = false only checks). */

@@ -7,6 +7,7 @@ import ctypes
 import math
 
 import pytest
+from fmpy.fmi1 import FMICallException
 
 from fmu_harness import ERROR, OK, WARNING, Slave, pendulum_fmus  # noqa: F401  (fixture)
 
@@ -496,3 +497,35 @@ def test_m03_enable_is_a_boolean(fmu_files, version):
         assert s.get("knee_l.enable") == 0.0   # nothing applied
         assert s.do_step(0.0, 1e-3) == OK
         assert s.get("knee_l.tau") == 0.0      # off: no torque
+
+
+def test_one_getter_call_reads_what_single_reads_do_and_fails_at_a_bad_reference(slave):
+    """Every Float64 variable (time, inputs, parameters, states, outputs) read in one call, in a
+    mixed order, equals each read alone — in initialisation mode (the states the start state
+    x0(p), computed for the call) and after a step; a value reference that is not a Float64's
+    in the middle fails the call naming it, the values before it read."""
+    real = "Real" if slave.version == 2 else "Float64"
+    vrs = [v.valueReference for v in slave.md.modelVariables if v.type == real]
+    vrs = vrs[1::2] + vrs[::2]
+    causalities = {v.causality for v in slave.md.modelVariables if v.type == real}
+    assert {"input", "parameter", "output", "local"} <= causalities, causalities
+    assert slave.setup() == OK, slave.last_error()
+    for stage in ("initialisation", "step"):
+        if stage == "step":
+            assert slave.call("exitInitializationMode") == OK
+            assert slave.do_step(0.0, 1e-3) == OK
+        together = slave.get_vr(vrs)
+        assert together is not None, slave.last_error()
+        assert together == [slave.get_vr([vr])[0] for vr in vrs], stage
+    bad = max(v.valueReference for v in slave.md.modelVariables) + 1
+    n = len(vrs) // 2
+    values = (ctypes.c_double * len(vrs))()
+    refs = (ctypes.c_uint32 * (len(vrs) + 1))(*vrs[:n], bad, *vrs[n:])
+    getter = slave.fmu.fmi2GetReal if slave.version == 2 else slave.fmu.fmi3GetFloat64
+    args = (slave.fmu.component, refs, len(refs), values) + ((len(refs),) if slave.version == 3
+                                                             else ())
+    with pytest.raises(FMICallException) as failed:
+        getter(*args)
+    assert failed.value.status == ERROR
+    assert f"unknown value reference {bad}" in slave.last_error()
+    assert list(values)[:n] == together[:n]
