@@ -43,7 +43,6 @@ class FmuStepper:
         self.done = False
         self._due = self.step         # (the bus event's callable, made once)
 
-    @cython.locals(addr=object)
     def attach(self, port, model: BusModel, commands: PlantInputs, rowbuf, y, chunk, *,
                fmu_inputs, row_inputs=None, law=None, substeps: int = 1, step_late=None,
                flush, last_step) -> None:
@@ -53,10 +52,12 @@ class FmuStepper:
         holds them already) writes them into the row; ``law()`` (None: none) the torque law
         before each of the ``substeps``; ``step_late`` a Series of the lateness (None: lockstep);
         ``flush()`` writes the chunk's rows; ``last_step(t_ns)`` after the last step."""
-        if chunk.dtype != rowbuf.dtype or chunk.shape[1:] != rowbuf.shape \
-                or not chunk.flags.c_contiguous or not rowbuf.flags.c_contiguous:
-            raise ValueError("FmuStepper: the chunk's rows must be C-ordered copies of the row "
-                             "buffer")
+        if (rowbuf.dtype != "float64" or chunk.dtype != rowbuf.dtype or rowbuf.ndim != 1
+                or chunk.shape[1:] != rowbuf.shape or not chunk.flags.c_contiguous
+                or not rowbuf.flags.c_contiguous):
+            raise ValueError(f"FmuStepper: the row buffer must be a contiguous float64 vector "
+                             f"and the chunk C-ordered rows of it (got {rowbuf.dtype} "
+                             f"{rowbuf.shape} and {chunk.dtype} {chunk.shape})")
         self.port = port
         self.model = model
         self.commands = commands

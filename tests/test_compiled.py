@@ -529,6 +529,12 @@ print("time after the failed getter", port.time, st.k)
 st, port, u, model, flushed = stepper(outputs, h=1e6)        # (the FMU refuses it)
 show(lambda: st.step(10**15))
 print("time after the failed doStep", port.time, st.k)
+try:
+    FmuStepper(1, 1e-3, 1_000_000, 1).attach(port, model, PlantInputs(u), np.zeros(3), None,
+                                            np.zeros((2, 3), np.float32), fmu_inputs=None,
+                                            flush=None, last_step=None)
+except ValueError as exc:
+    print(exc)
 ''')
     assert out["compiled"] == out["interpreted"]
     lines = out["compiled"].splitlines()
@@ -544,4 +550,6 @@ print("time after the failed doStep", port.time, st.k)
         "FmuError m03_fmi3.fmu: fmi3GetFloat64 at t = 0.001000 s returned Error",
         "time after the failed getter 0.001 0",
         "FmuError m03_fmi3.fmu: doStep of 1e+06 s at t = 0.000000 s returned Error",
-        "time after the failed doStep 0.0 0"], lines[10:]
+        "time after the failed doStep 0.0 0",
+        "FmuStepper: the row buffer must be a contiguous float64 vector and the chunk C-ordered "
+        "rows of it (got float64 (3,) and float32 (2, 3))"], lines[10:]
