@@ -48,7 +48,9 @@ cdef class AkNode:
     cdef long long _motor_id, _reply_id
     cdef int _reply_length
     cdef object _temperature_encoding
-    cdef double _processing_latency, _thermal_period
+    cdef double _processing_latency, _thermal_period, _torque_per_amp
+    cdef bint _stock_thermal     # (the stock ThermalModel: its constants, stepped in C)
+    cdef double _th_ambient, _th_r, _th_rth, _th_cth, _th_over
 
     cpdef _plant_set(self, double p_des, double v_des, double kp, double kd, double tau_ff,
                      bint enabled)
@@ -65,6 +67,8 @@ cdef class AkNode:
     cpdef tuple _snapshot(self)
     cpdef _queue_reply(self, double now, object before)
     cpdef bytes _reply_data(self, object snap)
+    cpdef double current_a(self) except? -1
+    cpdef _update_thermal(self, double now)
 
 
 cdef class AkNodeHost(FrameReceiver):

@@ -246,6 +246,19 @@ class ThermalModel:
         return t_inf + (temperature - t_inf) * math.exp(-dt / tau)
 
 
+@cython.cfunc
+@cython.locals(ambient=cython.double, resistance=cython.double, r_th=cython.double,
+               c_th=cython.double, temperature=cython.double, current=cython.double,
+               dt=cython.double, t_inf=cython.double)
+@cython.returns(cython.double)
+def _stock_thermal_step(ambient: float, resistance: float, r_th: float, c_th: float,
+                        temperature: float, current: float, dt: float) -> float:
+    """:meth:`ThermalModel.step` of a ThermalModel with these constants, the same expression
+    (compiled: C doubles, the same libm exp; a node of the stock model calls this in C)."""
+    t_inf = ambient + (1.5 * resistance * current * current) * r_th
+    return t_inf + (temperature - t_inf) * math.exp(-dt / (r_th * c_th))
+
+
 BK_LOOP_HZ = 40_000.0
 """Rate of the BK firmware's control loop, which counts the CAN timeout in cycles."""
 
@@ -398,6 +411,12 @@ class AkNode:
         self._remember_last_command = config.remember_last_command
         self._processing_latency = config.processing_latency
         self._thermal_period = config.thermal_period
+        self._torque_per_amp = config.torque_per_amp
+        th = config.thermal
+        self._stock_thermal = type(th) is ThermalModel   # (a subclass's step is its own)
+        self._th_ambient, self._th_r = th.ambient_c, th.resistance_ohm
+        self._th_rth, self._th_cth = th.thermal_resistance_k_per_w, th.thermal_capacitance_j_per_k
+        self._th_over = th.over_temperature_c
         self._send = send
         self._send_frame = None
         self._port = None
@@ -544,16 +563,21 @@ class AkNode:
 
     def current_a(self) -> float:
         """The q-axis current the plant's torque implies."""
-        return self._plant_state()[2] / self.config.torque_per_amp
+        return self._plant_state()[2] / self._torque_per_amp
 
+    @cython.locals(dt=cython.double, i=cython.double)
     def _update_thermal(self, now: float) -> None:
         dt = now - self._thermal_time
         self._thermal_time = now
         i = self.current_a()
-        self.temperature = self.config.thermal.step(self.temperature, i, dt)
+        if self._stock_thermal:
+            self.temperature = _stock_thermal_step(self._th_ambient, self._th_r, self._th_rth,
+                                                   self._th_cth, self.temperature, i, dt)
+        else:
+            self.temperature = self.config.thermal.step(self.temperature, i, dt)
         if self.state == _FAULT:
             return
-        if self.temperature >= self.config.thermal.over_temperature_c:
+        if self.temperature >= self._th_over:
             self._fault(ak.MitError.OVER_TEMPERATURE)
         elif self.config.overcurrent_a is not None and abs(i) > self.config.overcurrent_a:
             self._fault(ak.MitError.OVER_CURRENT)

@@ -282,6 +282,30 @@ def test_thermal_model_over_temperature_fault_at_predicted_time():
     assert h.node.state == FirmwareState.REST and rep.error == 0
 
 
+def test_a_nodes_temperature_is_its_thermal_models_steps_exactly():
+    """The node steps the stock ThermalModel with its constants (compiled: in C) and any other
+    model by that model's own step: either way its temperature is the model's steps, bit for
+    bit, at the node's update times and currents."""
+    class Slower(ThermalModel):
+        def step(self, temperature, current_a, dt):
+            return super().step(temperature, current_a, dt / 2)
+
+    for thermal in (ThermalModel(thermal_capacitance_j_per_k=2.0, over_temperature_c=1e9),
+                    Slower(thermal_capacitance_j_per_k=2.0, over_temperature_c=1e9)):
+        h = Harness(plant=TinyPlant(load_torque=-10.0), thermal=thermal, watchdog_timeout=None)
+        h.enter()
+        h.command(t=7.3)
+        node, temps, expected = h.node, [], []
+        for k in range(1, 120):      # (advances shorter than the update period: one at most)
+            t0, temp0 = node._thermal_time, node.temperature
+            h.advance(k * 0.0073)
+            if node._thermal_time != t0:       # an update ran: one step from its last one
+                i = node._plant_state()[2] / node.config.torque_per_amp
+                expected.append(thermal.step(temp0, i, node._thermal_time - t0))
+                temps.append(node.temperature)
+        assert len(temps) > 40 and temps == expected and temps[-1] > 27.0
+
+
 def test_over_current_fault_and_clear():
     """Error byte 2 = over-current (TCC's table)."""
     h = _heated(over_temperature_c=500.0, overcurrent_a=5.0)
