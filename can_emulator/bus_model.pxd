@@ -24,7 +24,7 @@ cdef class FrameInfo:
     cdef public long long dur_ns
     cdef public bint extended
     cdef public long long ident
-    cdef _init(self, object can_id, object length, bytes data, object bits, object bitrate,
+    cdef _init(self, long long can_id, int length, bytes data, int bits, long long bitrate,
                bytes packed)
 
 cdef class Pending:

@@ -222,7 +222,7 @@ def _can_frame_bits(packed: bytes) -> int:
 
 @cython.cfunc
 @cython.locals(can_id=cython.longlong, n=cython.int, data=bytes, packed=bytes, bits=cython.int,
-               info=FrameInfo)
+               bitrate=cython.longlong, info=FrameInfo)
 def _local_frame_info(can_id: int, n: int, data: bytes, bitrate: int) -> FrameInfo:
     """The FrameInfo of a data frame of ``n`` <= 8 bytes ``data`` with struct can_frame ID
     ``can_id`` (valid: :meth:`BusModel.local_send_frame` checked it); compiled, its 16 bytes and
