@@ -2,6 +2,8 @@
 # compiled as written (the .py stays standard library only, no `import cython`); MitCodec, the
 # emulated motor's per-frame arithmetic, is an extension type with its range constants C doubles,
 # its methods C methods with typed locals, so that a compiled node calls them with C calls.
+# The client side's per-frame codecs, MitPacker (commands) and MitReplyDecoder (replies), are
+# extension types the same way: a controller calls their methods from Python, the bodies run C.
 cimport cython
 
 cdef long long _P_N, _V_N, _KP_N, _KD_N, _T_N
@@ -20,3 +22,28 @@ cdef class MitCodec:
     cpdef bytes reply(self, object motor_id, object position, object velocity, object torque,
                       object temperature=*, object error=*, object length=*,
                       object temperature_encoding=*)
+
+
+@cython.locals(y=cython.double, c=cython.longlong)
+cdef long long _tcc_count(double x, double lo, double hi, double ratio, long long top) except? -1
+
+
+cdef class MitPacker:
+    cdef readonly object ranges
+    cdef double p_lo, p_hi, p_ratio, v_lo, v_hi, v_ratio, kp_lo, kp_hi, kp_ratio
+    cdef double kd_lo, kd_hi, kd_ratio, t_lo, t_hi, t_ratio
+    cdef long long p_top, v_top, kp_top, kd_top, t_top
+
+    @cython.locals(x_p=cython.double, x_v=cython.double, x_kp=cython.double,
+                   x_kd=cython.double, x_t=cython.double, p=cython.longlong, v=cython.longlong,
+                   k=cython.longlong, d=cython.longlong, t=cython.longlong)
+    cpdef bytes pack(self, object p_des, object v_des, object kp, object kd, object t_ff)
+
+
+cdef class MitReplyDecoder:
+    cdef readonly object temperature_encoding
+    cdef object offset
+    cdef double p0, ps, pd, v0, vs, vd, t0, ts, td
+
+    @cython.locals(n=cython.Py_ssize_t, d=bytes, vt=cython.int)
+    cpdef tuple decode(self, object data)

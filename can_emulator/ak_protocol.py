@@ -2,7 +2,8 @@
 
 Pure Python, standard library only (no numpy, no emulator), so a controller can import it cheaply;
 where it is built, the same code runs compiled by Cython (:mod:`can_emulator.compiled`;
-``ak_protocol.pxd`` declares :class:`MitCodec`, the emulated motor's per-frame arithmetic).
+``ak_protocol.pxd`` declares :class:`MitCodec`, the emulated motor's per-frame arithmetic, and
+:class:`MitPacker` / :class:`MitReplyDecoder`, a client's).
 Every fact below is from ``docs/ak_series_can.md`` in the steering repository, which names its
 sources: MAN = CubeMars AK Series Actuator Driver Manual V1.0.8, TCC = TMotorCANControl 1.2.6,
 BK = Ben Katz's motorcontrol firmware, DFKI = mini-cheetah-tmotor-python-can.
@@ -135,15 +136,22 @@ def _tcc_params(x_min: float, x_max: float, bits: int) -> tuple[float, float, fl
 def _tcc_count(x: float, lo: float, hi: float, ratio: float, top: int) -> int:
     """:func:`float_to_uint_tcc` on its precomputed :func:`_tcc_params`. (The clamps as
     comparisons: max(x, lo) is lo exactly when x < lo, min(y, hi) is hi exactly when y > hi —
-    the same values as min/max, without two calls per clamp.)"""
+    the same values as min/max, without two calls per clamp.) Compiled, a C function on C
+    doubles (ak_protocol.pxd): a NaN raises what ``int`` raises for it, where a C cast would
+    give a number."""
     x = lo if x < lo else (hi if x > hi else x)
-    c = int((x - lo) * ratio)
+    y = (x - lo) * ratio
+    if y != y:
+        raise ValueError("cannot convert float NaN to integer")
+    c = int(y)
     return 0 if c < 0 else (top if c > top else c)
 
 
 def float_to_uint_tcc(x: float, x_min: float, x_max: float, bits: int) -> int:
-    """TMotorCANControl encoder: clamp x to [min, max - 2*span/2^bits], then ``int((x-min)*2^bits/span)``."""
-    return _tcc_count(x, *_tcc_params(x_min, x_max, bits))
+    """TMotorCANControl encoder: clamp x to [min, max - 2*span/2^bits], then ``int((x-min)*2^bits/span)``
+    (x taken as a float: a float32 or an int computes in double, as the packer does)."""
+    lo, hi, ratio, top = _tcc_params(x_min, x_max, bits)
+    return _tcc_count(float(x), lo, hi, ratio, top)
 
 
 def wrap_uint(u: int, bits: int) -> int:
@@ -219,43 +227,41 @@ def pack_mit_command(p_des: float, v_des: float, kp: float, kd: float, t_ff: flo
 def _packer(r: MitRanges, convention: str):
     if convention != "tcc":
         return functools.partial(_pack_mit_command, ranges=r, convention=convention)
-    (p0, p1, pr, pt), (v0, v1, vr, vt), (kp0, kp1, kpr, kpt), (kd0, kd1, kdr, kdt), \
-        (t0, t1, tr, tt) = (_tcc_params(r.p_min, r.p_max, P_BITS),
-                            _tcc_params(r.v_min, r.v_max, V_BITS),
-                            _tcc_params(r.kp_min, r.kp_max, KP_BITS),
-                            _tcc_params(r.kd_min, r.kd_max, KD_BITS),
-                            _tcc_params(r.t_min, r.t_max, T_BITS))
-    isfinite, count, words = math.isfinite, _tcc_count, _MIT_WORDS.pack
-    tail = (None, 0, 0, 0)     # (kp, kd, t_ff) last packed and what their counts put in the
-                               # frame: gains and t_ff often stay the same from one command to
-                               # the next
+    return MitPacker(r).pack
 
-    def pack(p_des, v_des, kp, kd, t_ff):
-        # float_to_uint_tcc per field on precomputed parameters, then pack_mit_raw's layout as
-        # four big-endian 16-bit words: p (16 bits); v (12) and kp's high 4; kp's low 8 and kd's
-        # high 8; kd's low 4 and t (12) — the same bytes, with one struct call and the cached
-        # words, where a byte at a time takes 17 shifts and masks (the interpreter's generic
-        # int paths; * and + on small ints are its specialised ones)
-        nonlocal tail
-        p_des, v_des = float(p_des), float(v_des)
-        last = tail                              # (one read: another thread may replace it)
-        if last[0] == (kp, kd, t_ff):            # (only finite values are ever kept there)
-            _, k_hi, w2, w3 = last
-        else:
-            kp, kd, t_ff = float(kp), float(kd), float(t_ff)
-            if not (isfinite(kp) and isfinite(kd) and isfinite(t_ff)):
-                return _pack_mit_command(p_des, v_des, kp, kd, t_ff, r, "tcc")   # (raises)
-            k = count(kp, kp0, kp1, kpr, kpt)
-            d = count(kd, kd0, kd1, kdr, kdt)
-            t = count(t_ff, t0, t1, tr, tt)
-            k_hi, w2, w3 = (k >> 8) & 0xF, (k & 0xFF) << 8 | (d >> 4) & 0xFF, (d & 0xF) << 12 | t & 0xFFF
-            tail = ((kp, kd, t_ff), k_hi, w2, w3)
-        if not (isfinite(p_des) and isfinite(v_des)):
-            return _pack_mit_command(p_des, v_des, kp, kd, t_ff, r, "tcc")   # (raises)
-        p = count(p_des, p0, p1, pr, pt)
-        v = count(v_des, v0, v1, vr, vt)
-        return words(p & 0xFFFF, (v & 0xFFF) * 16 + k_hi, w2, w3)
-    return pack
+
+class MitPacker:
+    """:func:`pack_mit_command` with TCC's encoder for one range set, its per-field scales
+    computed once (:func:`_tcc_params`): a client's per-command path. Compiled
+    (ak_protocol.pxd) an extension type, its scales C doubles and :meth:`pack` C arithmetic:
+    the same expressions, so the same bytes."""
+
+    def __init__(self, r: MitRanges):
+        self.ranges = r
+        self.p_lo, self.p_hi, self.p_ratio, self.p_top = _tcc_params(r.p_min, r.p_max, P_BITS)
+        self.v_lo, self.v_hi, self.v_ratio, self.v_top = _tcc_params(r.v_min, r.v_max, V_BITS)
+        self.kp_lo, self.kp_hi, self.kp_ratio, self.kp_top = _tcc_params(r.kp_min, r.kp_max,
+                                                                         KP_BITS)
+        self.kd_lo, self.kd_hi, self.kd_ratio, self.kd_top = _tcc_params(r.kd_min, r.kd_max,
+                                                                         KD_BITS)
+        self.t_lo, self.t_hi, self.t_ratio, self.t_top = _tcc_params(r.t_min, r.t_max, T_BITS)
+
+    def pack(self, p_des, v_des, kp, kd, t_ff) -> bytes:
+        """The 8 data bytes: float_to_uint_tcc per field, then pack_mit_raw's layout as four
+        big-endian 16-bit words: p (16 bits); v (12) and kp's high 4; kp's low 8 and kd's high
+        8; kd's low 4 and t (12). ValueError naming the first value that is not finite."""
+        x_p, x_v, x_kp, x_kd, x_t = float(p_des), float(v_des), float(kp), float(kd), float(t_ff)
+        # (x - x is 0.0 exactly for every finite x, NaN for a NaN or an infinity)
+        if not (x_p - x_p == 0.0 and x_v - x_v == 0.0 and x_kp - x_kp == 0.0
+                and x_kd - x_kd == 0.0 and x_t - x_t == 0.0):
+            return _pack_mit_command(x_p, x_v, x_kp, x_kd, x_t, self.ranges, "tcc")   # (raises)
+        p = _tcc_count(x_p, self.p_lo, self.p_hi, self.p_ratio, self.p_top)
+        v = _tcc_count(x_v, self.v_lo, self.v_hi, self.v_ratio, self.v_top)
+        k = _tcc_count(x_kp, self.kp_lo, self.kp_hi, self.kp_ratio, self.kp_top)
+        d = _tcc_count(x_kd, self.kd_lo, self.kd_hi, self.kd_ratio, self.kd_top)
+        t = _tcc_count(x_t, self.t_lo, self.t_hi, self.t_ratio, self.t_top)
+        return _MIT_WORDS.pack(p & 0xFFFF, ((v & 0xFFF) << 4) | ((k >> 8) & 0xF),
+                               ((k & 0xFF) << 8) | ((d >> 4) & 0xFF), ((d & 0xF) << 12) | (t & 0xFFF))
 
 
 _MIT_WORDS = struct.Struct(">4H")     # an MIT command's 8 bytes as four 16-bit words
@@ -460,30 +466,39 @@ def unpack_mit_reply(data: bytes, ranges: "str | MitRanges" = "AK80-9",
 
 @functools.lru_cache(maxsize=64)
 def _reply_decoder(r: MitRanges, temperature_encoding: str):
-    offset = TEMPERATURE_OFFSETS.get(temperature_encoding)
-    # uint_to_float per field: u * span / (2^bits - 1) + min, the span and divisor computed once
-    # (the divisor as a float: the same quotient, without converting the int on every reply)
-    p0, ps, pd = r.p_min, r.p_max - r.p_min, float((1 << P_BITS) - 1)
-    v0, vs, vd = r.v_min, r.v_max - r.v_min, float((1 << V_BITS) - 1)
-    t0, ts, td = r.t_min, r.t_max - r.t_min, float((1 << T_BITS) - 1)
+    return MitReplyDecoder(r, temperature_encoding).decode
 
-    def decode(d):
-        # the bytes taken by one unpacking, not indexed one by one (each index of a bytearray
-        # is a generic subscript; this is every reply's path)
-        n = len(d)
-        if n == 8:
-            motor, p_hi, p_lo, v_hi, vt, t_lo, temp, err = d
-            temp -= offset if offset is not None else _temperature_offset(temperature_encoding)
-        elif n == 6:
-            motor, p_hi, p_lo, v_hi, vt, t_lo = d
-            temp = err = None
-        else:
+
+class MitReplyDecoder:
+    """:func:`unpack_mit_reply`'s fields for one range set and temperature encoding, the
+    scales computed once: a client's per-reply path. uint_to_float per field, ``u * span /
+    (2^bits - 1) + min``, the span and the divisor computed once (the divisor as a float: the
+    same quotient). Compiled (ak_protocol.pxd) an extension type, its scales C doubles and
+    :meth:`decode` C arithmetic on the bytes: the same expressions, so the same numbers."""
+
+    def __init__(self, r: MitRanges, temperature_encoding: str):
+        self.temperature_encoding = temperature_encoding
+        self.offset = TEMPERATURE_OFFSETS.get(temperature_encoding)   # (None: unknown)
+        self.p0, self.ps, self.pd = r.p_min, r.p_max - r.p_min, float((1 << P_BITS) - 1)
+        self.v0, self.vs, self.vd = r.v_min, r.v_max - r.v_min, float((1 << V_BITS) - 1)
+        self.t0, self.ts, self.td = r.t_min, r.t_max - r.t_min, float((1 << T_BITS) - 1)
+
+    def decode(self, data) -> tuple:
+        """(motor_id, position, velocity, torque, temperature, error) of a 6- or 8-byte reply
+        (temperature and error None for 6); ValueError for another length."""
+        n = len(data)
+        if n != 8 and n != 6:
             raise ValueError(f"MIT reply must have 6 or 8 data bytes, got {n}")
-        # (bytes combined by * and +: the interpreter's specialised small-int paths; << and |
-        # are its generic ones. The same integers.)
-        return (motor, (p_hi * 256 + p_lo) * ps / pd + p0, (v_hi * 16 + (vt >> 4)) * vs / vd + v0,
-                ((vt & 0xF) * 256 + t_lo) * ts / td + t0, temp, err)
-    return decode
+        d = bytes(data)
+        temp = err = None
+        if n == 8:
+            if self.offset is None:
+                _temperature_offset(self.temperature_encoding)     # (raises, naming it)
+            temp, err = d[6] - self.offset, d[7]
+        vt = d[4]
+        return (d[0], (d[1] * 256 + d[2]) * self.ps / self.pd + self.p0,
+                (d[3] * 16 + (vt >> 4)) * self.vs / self.vd + self.v0,
+                ((vt & 0xF) * 256 + d[5]) * self.ts / self.td + self.t0, temp, err)
 
 
 def mit_reply_decoder(ranges: "str | MitRanges" = "AK80-9", temperature_encoding: str = "raw"):

@@ -1,7 +1,8 @@
 # The compiled build of sensor_protocol.py (can_emulator/compiled.py): the frame packers C
 # functions (the sensor nodes call them with C calls), their float arithmetic C doubles and
-# integer arithmetic C ints, the C function they round with. (The declarations are all here:
-# the .py imports nothing but the standard library.)
+# integer arithmetic C ints, the C function they round with; a reader's per-frame decoder,
+# SensorDecoder, an extension type whose decode is C on the frame's bytes. (The declarations
+# are all here: the .py imports nothing but the standard library.)
 cimport cython
 
 cdef extern from "math.h":
@@ -21,3 +22,12 @@ cdef bytes _pack_pair(object can_id, double a, double b, double scale_a, double 
 cpdef bytes pack_encoder(object can_id, double angle, object counter)
 cpdef bytes pack_imu_orientation(double pitch, double pitch_rate, object counter)
 cpdef bytes pack_imu_accel(double ax, double az, object counter)
+
+
+cdef class SensorDecoder:
+    cdef readonly object can_id
+    cdef readonly int kind, size, crc0
+    cdef readonly double scale_a, scale_b
+
+    @cython.locals(n=cython.Py_ssize_t, d=bytes, t=tuple, ia=int, ib=int, c=int, counter=int)
+    cpdef tuple decode(self, object data)

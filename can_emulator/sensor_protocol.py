@@ -5,7 +5,8 @@ and unpacked here with the standard library only, so a controller can import thi
 it is built, the same code runs compiled by Cython: :mod:`can_emulator.compiled`; the packers,
 on every sensor frame's path of a co-simulation, are C functions there, declared in
 ``sensor_protocol.pxd``, that the compiled sensor nodes call directly, their float and integer
-arithmetic C; the results are the same, tested against the definition in both modes).
+arithmetic C; a reader's decoder, :class:`SensorDecoder`, is an extension type the same way; the
+results are the same, tested against the definition in both modes).
 The nodes that send them are in :mod:`can_emulator.sensor_nodes`.
 All sensor frames are standard 11-bit IDs, little-endian (Intel) integers, with a rolling
 8-bit counter and a CRC-8/SAE-J1850 (poly 0x1D, init 0xFF, xor-out 0xFF, check("123456789") =
@@ -211,8 +212,6 @@ for _cid in (*ENCODER_IDS.values(), IMU_ORIENTATION_ID, IMU_ACCEL_ID):
     _id_crc(_cid)        # the shipped IDs' CRC registers made now (the receive path reads them)
 _LAYOUT = {**{cid: (ENCODER, 4) for cid in ENCODER_IDS.values()},
            IMU_ORIENTATION_ID: (IMU_ORIENTATION, 6), IMU_ACCEL_ID: (IMU_ACCEL, 6)}
-_I16 = struct.Struct("<h")
-_I16_PAIR = struct.Struct("<hh")
 _DECODERS: dict = {}            # frame ID -> its sensor_decoder (the sensor IDs only)
 
 
@@ -232,34 +231,53 @@ def unpack_sensor_fields(can_id: int, data) -> tuple:
 def sensor_decoder(can_id: int):
     """``decode(data) -> (kind, a, b, counter, crc_ok)`` of one frame ID (the fields as
     :func:`unpack_sensor_fields` gives them, which calls it), its layout and the CRC register
-    after its ID bytes looked up once (a reader's per-frame path); ValueError for a wrong length,
-    and for an ID that is not a sensor frame's a decoder that raises that ValueError on every
-    frame. (crc8_sae_j1850 over the ID bytes and the body, unrolled.)"""
-    layout = _LAYOUT.get(can_id)
-    if layout is None:
+    after its ID bytes looked up once (a reader's per-frame path): a :class:`SensorDecoder`'s
+    ``decode``; ValueError for a wrong length, and for an ID that is not a sensor frame's a
+    decoder that raises that ValueError on every frame."""
+    if can_id not in _LAYOUT:
         def foreign(data):
             raise ValueError(f"0x{can_id:x} is not a sensor frame ID")
         return foreign
-    kind, n = layout
-    t, c0 = _CRC8_TABLE, _ID_CRC[can_id]
-    if kind == ENCODER:
-        unpack, count = _I16.unpack_from, ENCODER_COUNT
+    return SensorDecoder(can_id).decode
 
-        def decode_encoder(data):
-            if len(data) != 4:
-                raise ValueError(f"encoder frame 0x{can_id:x} needs 4 bytes, got {len(data)}")
-            b0, b1, counter, crc = data         # (one unpacking, not four generic subscripts)
-            return (kind, unpack(data)[0] * count, None, counter,
-                    t[t[t[c0 ^ b0] ^ b1] ^ counter] ^ 0xFF == crc)
-        return decode_encoder
-    unpack_pair = _I16_PAIR.unpack_from
-    sa, sb = (PITCH_SCALE, RATE_SCALE) if kind == IMU_ORIENTATION else (ACCEL_SCALE, ACCEL_SCALE)
 
-    def decode_imu(data):
-        if len(data) != 6:
-            raise ValueError(f"IMU frame 0x{can_id:x} needs 6 bytes, got {len(data)}")
-        b0, b1, b2, b3, counter, crc = data
-        a, b = unpack_pair(data)
-        return (kind, a * sa, b * sb, counter,
-                (t[t[t[t[t[c0 ^ b0] ^ b1] ^ b2] ^ b3] ^ counter] ^ 0xFF) == crc)
-    return decode_imu
+class SensorDecoder:
+    """The decoder of one sensor frame ID: the int16 fields little-endian times their scale,
+    the counter byte, and crc8_sae_j1850 over the ID bytes and the body (unrolled from the
+    register after the ID). Compiled (sensor_protocol.pxd) an extension type whose ``decode``
+    is C arithmetic on the bytes: the same expressions (an int16 times a double scale), so
+    the same numbers."""
+
+    def __init__(self, can_id: int):
+        self.can_id = can_id
+        self.kind, self.size = _LAYOUT[can_id]
+        self.crc0 = _ID_CRC[can_id]
+        self.scale_a, self.scale_b = ((ENCODER_COUNT, 0.0) if self.kind == ENCODER else
+                                      (PITCH_SCALE, RATE_SCALE) if self.kind == IMU_ORIENTATION
+                                      else (ACCEL_SCALE, ACCEL_SCALE))
+
+    def decode(self, data) -> tuple:
+        """(kind, a, b, counter, crc_ok); b is None for an encoder frame."""
+        n = len(data)
+        if n != self.size:
+            what = "encoder" if self.kind == ENCODER else "IMU"
+            raise ValueError(f"{what} frame 0x{self.can_id:x} needs {self.size} bytes, got {n}")
+        d = bytes(data)
+        t = _CRC8_TABLE
+        ia = d[0] | (d[1] << 8)                 # struct "<h": the low byte first, signed
+        if ia >= 0x8000:
+            ia -= 0x10000
+        c = t[self.crc0 ^ d[0]]
+        c = t[c ^ d[1]]
+        if self.kind == ENCODER:
+            counter = d[2]
+            c = t[c ^ counter]
+            return (self.kind, ia * self.scale_a, None, counter, (c ^ 0xFF) == d[3])
+        ib = d[2] | (d[3] << 8)
+        if ib >= 0x8000:
+            ib -= 0x10000
+        counter = d[4]
+        c = t[c ^ d[2]]
+        c = t[c ^ d[3]]
+        c = t[c ^ counter]
+        return (self.kind, ia * self.scale_a, ib * self.scale_b, counter, (c ^ 0xFF) == d[5])

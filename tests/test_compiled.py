@@ -132,6 +132,63 @@ def test_the_sensor_nodes_readers_and_group_are_extension_types():
         out.gain = "two"
 
 
+def test_the_client_codecs_compute_compiled_what_they_compute_interpreted():
+    """The controller's per-frame codecs (MitPacker, MitReplyDecoder, SensorDecoder: extension
+    types compiled, ak_protocol.pxd / sensor_protocol.pxd) against the same source interpreted:
+    commands packed from floats, ints, numpy numbers, signed zeros, subnormals, values far outside
+    the ranges, text; replies and sensor frames decoded from bytes, bytearray, memoryview and
+    lists, good and bad CRCs, every length; and the errors for what they refuse (a non-finite
+    value named, a bad length, an unknown temperature encoding)."""
+    out = _in_both_modes('''
+import random
+import numpy as np
+from can_emulator import ak_protocol as ak, sensor_protocol as sp
+import os
+compiled = os.environ.get("M03_INTERPRETED") != "1"
+assert ak.__file__.endswith(".so") == sp.__file__.endswith(".so") == compiled
+for obj in (ak.MitPacker(ak.mit_ranges("AK80-9")), ak.MitReplyDecoder(ak.mit_ranges("AK80-9"), "raw"),
+            sp.SensorDecoder(0x110)):
+    assert hasattr(obj, "__dict__") != compiled, obj
+rng = random.Random(11)
+def show(fn):
+    try:
+        print(repr(fn()))
+    except Exception as exc:
+        print(type(exc).__name__, exc)
+ranges = [ak.mit_ranges("AK80-9"), ak.mit_ranges("AK80-9-V3"),
+          ak.MitRanges("ints", -12, 13, -45, 45, 0, 500, 0, 5, -18, 18)]
+odd = [0.0, -0.0, 5e-324, -5e-324, 1e300, -1e300, 3, -7, np.float32(0.3), np.float64(-2.5),
+       np.int64(4), True, "1.5", None, float("nan"), float("inf"), -float("inf")]
+for r in ranges:
+    pack = ak.mit_command_packer(r)
+    for _ in range(400):
+        cmd = [rng.uniform(-1.3, 1.3) * hi for hi in (r.p_max, r.v_max, r.kp_max, r.kd_max, r.t_max)]
+        if rng.random() < 0.5:
+            cmd[rng.randrange(5)] = rng.choice(odd)
+        show(lambda: pack(*cmd))
+    for enc in ("raw", "offset40", "bogus"):
+        decode = ak.mit_reply_decoder(r, enc)
+        for _ in range(200):
+            data = bytes(rng.randrange(256) for _ in range(rng.choice((0, 5, 6, 7, 8, 8, 9))))
+            kind = rng.choice((bytes, bytearray, memoryview, list))
+            show(lambda: decode(kind(data)))
+for cid in (*sp.ENCODER_IDS.values(), sp.IMU_ORIENTATION_ID, sp.IMU_ACCEL_ID, 0x300):
+    decode = sp.sensor_decoder(cid)
+    for _ in range(300):
+        n = rng.choice((0, 3, 4, 4, 5, 6, 6, 8))
+        body = bytes(rng.randrange(256) for _ in range(max(n - 1, 0)))
+        crc = sp.crc8_sae_j1850(cid.to_bytes(2, "little") + body)
+        data = body + bytes((crc if rng.random() < 0.7 else rng.randrange(256),)) if n else b""
+        kind = rng.choice((bytes, bytearray, memoryview, list))
+        show(lambda: decode(kind(data)))
+''')
+    assert out["compiled"] == out["interpreted"]
+    lines = out["compiled"].splitlines()
+    assert sum("Error" in ln for ln in lines) > 300 and sum("True)" in ln for ln in lines) > 200
+    assert "ValueError p_des must be a finite number, got nan" in lines
+    assert "ValueError unknown temperature encoding 'bogus'; known: raw, offset40" in lines
+
+
 def test_the_compiled_codecs_take_what_the_interpreted_ones_take():
     """The codecs, compiled as written (annotations type nothing): a bytearray (python-can's
     Message.data), numpy numbers and an IntEnum are taken as Python takes them."""
