@@ -83,7 +83,6 @@ class MitClient:
         self.state = [MotorState(m.name, m.can_id) for m in self.motors]
         self._by_id = {m.can_id: i for i, m in enumerate(self.motors)}
         self.send_errors = 0
-        self._packed: list = [None] * len(self.motors)     # (last command, its bytes) per motor
         # per motor one Message for its commands, its data replaced in place before each send
         # (the bus copies a frame's bytes when it is sent; python-can's interfaces do)
         self._cmd_msgs = [can.Message(0.0, m.can_id, False, False, False, None, None,
@@ -113,38 +112,40 @@ class MitClient:
         return self._send_msg(can.Message(0.0, can_id, False, False, False, None, None, data), pace)
 
     def _send_msg(self, msg: can.Message, pace=None) -> bool:
+        try:
+            self.bus.send(msg)
+            return True
+        except can.CanOperationError as exc:
+            return self._send_refused(msg, pace, exc)
+
+    def _send_refused(self, msg: can.Message, pace, exc: can.CanOperationError) -> bool:
+        """:meth:`_send_msg` after the bus refused ``msg`` with ``exc``."""
         waits = 0
-        while True:
+        while pace is not None and exc.error_code == errno.ENOBUFS and waits < PACE_WAITS:
+            waits += 1
+            pace()
             try:
                 self.bus.send(msg)
                 return True
-            except can.CanOperationError as exc:
-                if pace is None or exc.error_code != errno.ENOBUFS or waits >= PACE_WAITS:
-                    self.send_errors += 1
-                    return False
-                waits += 1
-                pace()
+            except can.CanOperationError as again:
+                exc = again
+        self.send_errors += 1
+        return False
 
     def send_command(self, i: int, cmd: ak.MitCommand, pace=None) -> bool:
         """Pack and send ``cmd`` to motor i; counts a clamped (out-of-range) command."""
         p, v, kp, kd, t = cmd.p_des, cmd.v_des, cmd.kp, cmd.kd, cmd.t_ff
         p0, p1, v0, v1, kp0, kp1, kd0, kd1, t0, t1 = self._limits[i]
+        s = self.state[i]
         if not (p0 <= p <= p1 and v0 <= v <= v1 and kp0 <= kp <= kp1 and kd0 <= kd <= kd1
                 and t0 <= t <= t1):
-            self.state[i].clamped += 1
-        last = self._packed[i]
-        values = (p, v, kp, kd, t)
-        if last is not None and last[0] == values:        # held setpoints: packed once
-            data = last[1]
-        else:
-            data = self._pack[i](p, v, kp, kd, t)
-            self._packed[i] = (values, data)
-        self.state[i].commanded = True
-        msg = self._cmd_msgs[i]
-        if len(data) == 8:
-            msg.data[:] = data
-        else:                                   # (a codec giving another length: a new frame)
+            s.clamped += 1
+        data = self._pack[i](p, v, kp, kd, t)
+        s.commanded = True
+        if len(data) != 8:                      # (a codec giving another length: a new frame)
             return self._send(self.motors[i].can_id, data, pace)
+        msg = self._cmd_msgs[i]
+        msg.data[:] = data
         return self._send_msg(msg, pace)
 
     def send_special(self, i: int, kind: ak.Special, pace=None) -> bool:
