@@ -72,30 +72,28 @@ class JointErrorEstimator:
 
     def __init__(self, jmap, cables: dict):
         self.jmap = jmap
-        self.index = []                 # (motor index, joint, kind, ratio, CableSpec)
+        self.index = []                 # (motor index, ratio, CableSpec, e_1's name, e_2's name)
+        self.names = []
         for i, m in enumerate(jmap.motors):
             if m.name in cables:
-                self.index.append((i, m.joint, m.kind, m.sign * m.ratio, cables[m.name]))
+                n1, n2 = (f"{m.joint}.{n}" for n in ERROR_NAMES.get(m.kind, ("e1", "e2")))
+                self.index.append((i, m.sign * m.ratio, cables[m.name], n1, n2))
+                self.names += [n1, n2]
         self.e1 = [0.0] * len(jmap.motors)
-        self.names = []
-        for _i, j, kind, _r, _c in self.index:
-            n1, n2 = ERROR_NAMES.get(kind, ("e1", "e2"))
-            self.names += [f"{j}.{n1}", f"{j}.{n2}"]
 
     def estimate(self, state, q_ref: dict) -> dict:
-        fwd, off = self.jmap._fwd, self.jmap.offset
+        m_target = self.jmap.to_motor(q_ref)
+        tau_all, m_all, isfinite, e1_all = state.motor_tau, state.motor_q, math.isfinite, self.e1
         out = {}
-        for i, j, kind, r, cable in self.index:
-            m_target = off[i] + sum(a * q_ref[jj] for jj, a in fwd[i])    # JointMap.to_motor's row
-            tau, m = state.motor_tau[i], state.motor_q[i]
-            n1, n2 = ERROR_NAMES.get(kind, ("e1", "e2"))
-            if tau is None or m is None or not (math.isfinite(tau) and math.isfinite(m)):
+        for i, r, cable, n1, n2 in self.index:
+            tau, m = tau_all[i], m_all[i]
+            if tau is None or m is None or not (isfinite(tau) and isfinite(m)):
                 e1 = e2 = math.nan
             else:
                 # e_1 = m / (sign r) - j: a motor counted the other way (sign -1) flips it
                 e1 = math.copysign(1.0, r) * cable.elastic_error(tau)
-                e2 = (m_target - m) / r
-            self.e1[i] = e1 if math.isfinite(e1) else 0.0
-            out[f"{j}.{n1}"] = e1
-            out[f"{j}.{n2}"] = e2
+                e2 = (m_target[i] - m) / r
+            e1_all[i] = e1 if isfinite(e1) else 0.0
+            out[n1] = e1
+            out[n2] = e2
         return out
