@@ -500,17 +500,18 @@ class EmulatorBus(BusABC):
         its end-of-frame time, not earlier. Filters are applied by the server.
         """
         rx = self._rx
-        if rx and self.lockstep and not self._is_shutdown and self._lock.acquire(False):
+        if rx and self.lockstep and not self._is_shutdown:
             # the lockstep hot path (a controller draining what its wake-up brought): as
-            # _recv_lockstep, which hands out held frames without reading the socket
+            # _recv_lockstep, which hands out held frames without reading the socket. Without
+            # the lock: it guards the socket and the poll object, which this path does not
+            # touch, and a held frame is taken by one atomic popleft (a thread that finds the
+            # queue emptied by another meanwhile goes the way below, as when it was empty)
             try:
-                if not rx:
-                    msg = None
-                else:
-                    msg = self._message(rx.popleft())
-            finally:
-                self._lock.release()
-            if msg is not None:
+                entry = rx.popleft()
+            except IndexError:
+                entry = None
+            if entry is not None:
+                msg = self._message(entry)
                 if self._log_recv:          # (python-can's "Received" debug line; see _dispatch)
                     log.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
                 return msg
@@ -556,11 +557,24 @@ class EmulatorBus(BusABC):
                 return self._recv_lockstep(timeout), True
             return self._recv_realtime(timeout), True
 
+    def _held(self) -> Message | None:
+        """The first frame of the receive queue as a Message, or None when it holds none (or
+        another thread's recv took the last one meanwhile: recv's lock-free path)."""
+        rx = self._rx
+        if rx:
+            try:
+                entry = rx.popleft()
+            except IndexError:
+                return None
+            return self._message(entry)
+        return None
+
     def _recv_lockstep(self, timeout: float | None) -> Message | None:
-        if self._rx:
-            # while this member runs, virtual time stands still: nothing newer than what it
-            # already holds can reach it, so no socket read is needed to keep the order
-            return self._message(self._rx.popleft())
+        # while this member runs, virtual time stands still: nothing newer than what it
+        # already holds can reach it, so no socket read is needed to keep the order
+        msg = self._held()
+        if msg is not None:
+            return msg
         if timeout is not None and timeout <= 0 and self._batch and not (self._spec_ok
                                                                          or self._spec):
             # a batching member polling (recv(0)) with nothing held: nothing can be in its
@@ -569,8 +583,9 @@ class EmulatorBus(BusABC):
             return None
         if not self._spec:
             self._drain()  # (while it consumes lookahead frames nothing else can be sent to it)
-        if self._rx:
-            return self._message(self._rx.popleft())
+        msg = self._held()
+        if msg is not None:
+            return msg
         if timeout is not None and timeout <= 0:
             return None
         deadline = bp.NO_DEADLINE if timeout is None else self._now_ns + max(1, round(timeout * 1e9))
@@ -585,8 +600,9 @@ class EmulatorBus(BusABC):
                           aux=self._frames_received & 0xFFFFFFFF, time_ns=deadline))
         while True:
             self._read_blocking()
-            if self._rx:
-                return self._message(self._rx.popleft())
+            msg = self._held()
+            if msg is not None:
+                return msg
             if self._woken:
                 return None
 

@@ -92,6 +92,78 @@ def test_each_received_message_has_its_own_data():
     assert itf._NO_BYTES == bytearray()
 
 
+def _held_frames_bus(n: int):
+    """An EmulatorBus (no server: its receive state only) in lockstep holding n frames."""
+    import threading
+    bus = itf.EmulatorBus.__new__(itf.EmulatorBus)
+    bus.channel, bus.lockstep, bus._is_shutdown, bus.control_only = "m03", True, False, False
+    bus._lock, bus._log_recv, bus._ready = threading.RLock(), False, None
+    bus._batch, bus._spec_ok, bus._spec = True, False, deque()
+    bus._rx = deque((1000 * k, 0, k & 0x7FF, 8, k.to_bytes(8, "little")) for k in range(n))
+    return bus
+
+
+def test_held_frames_are_received_while_another_thread_holds_the_bus_lock():
+    """A lockstep member's recv hands out the frames it holds without the bus's lock (which
+    guards the socket: a thread blocked in recv() holds it while it waits), so a second
+    thread's recv of held frames is not held up by it."""
+    import threading
+    bus = _held_frames_bus(3)
+    locked, release = threading.Event(), threading.Event()
+
+    def holder():
+        with bus._lock:
+            locked.set()
+            release.wait(10)
+    t = threading.Thread(target=holder)
+    t.start()
+    try:
+        assert locked.wait(10)
+        got = []
+        reader = threading.Thread(target=lambda: got.extend(bus.recv(0) for _ in range(3)))
+        reader.start()
+        reader.join(5)
+        assert not reader.is_alive(), "recv of a held frame waited for the lock"
+        assert [m.arbitration_id for m in got] == [0, 1, 2]
+    finally:
+        release.set()
+        t.join()
+        bus._is_shutdown = True              # (no server to leave)
+
+
+def test_two_threads_draining_one_member_get_every_frame_once():
+    """recv's lock-free path and the locked one take each held frame exactly once, however
+    two threads' calls interleave (the last frame taken by one between the other's check and
+    its pop is no error: that one finds the queue empty)."""
+    import sys as _sys
+    import threading
+    n = 20000
+    bus = _held_frames_bus(n)
+    got, errors = [[], []], []
+    start = threading.Barrier(2)
+
+    def drain(out):
+        start.wait()
+        try:
+            while (m := bus.recv(0)) is not None:
+                out.append(int.from_bytes(m.data, "little"))
+        except Exception as exc:             # noqa: BLE001 - reported below
+            errors.append(exc)
+    old = _sys.getswitchinterval()
+    _sys.setswitchinterval(1e-6)             # (switch threads as often as possible)
+    try:
+        threads = [threading.Thread(target=drain, args=(g,)) for g in got]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+    finally:
+        _sys.setswitchinterval(old)
+        bus._is_shutdown = True              # (no server to leave)
+    assert not errors
+    assert sorted(got[0] + got[1]) == list(range(n)) and got[0] == sorted(got[0])
+
+
 def test_a_reused_message_sent_twice_with_new_data_gives_two_frames():
     """The controller reuses one Message per motor and replaces its data in place: the plugin
     takes the bytes at send(), batched or not."""
