@@ -190,11 +190,15 @@ class MitCommand:
     t_ff: float
 
     def __init__(self, p_des: float, v_des: float, kp: float, kd: float, t_ff: float):
-        # the dataclass's frozen __init__ stores each field through object.__setattr__; its
-        # instance dict directly is the same object at about half the cost (a controller makes
-        # six per period)
-        d = self.__dict__
-        d["p_des"], d["v_des"], d["kp"], d["kd"], d["t_ff"] = p_des, v_des, kp, kd, t_ff
+        # the dataclass's frozen __init__ stores each field through object.__setattr__; one
+        # instance dict made whole and set is the same object at a fraction of the cost, and its
+        # fields read faster than from the instance dict filled in place (a controller makes
+        # six per period and reads each field twice: the frame, the log)
+        _set_attr(self, "__dict__", {"p_des": p_des, "v_des": v_des, "kp": kp, "kd": kd,
+                                     "t_ff": t_ff})
+
+
+_set_attr = object.__setattr__
 
 
 def pack_mit_raw(p: int, v: int, kp: int, kd: int, t: int) -> bytes:
