@@ -72,13 +72,13 @@ class TimingStats:
     a few thousand counters at most, not a list per tick."""
 
     def __init__(self):
-        self.n, self.total, self.max = 0, 0.0, None
+        self.n, self.total, self.max = 0, 0.0, -math.inf    # (max: summary's None while n is 0)
         self.bins: dict[int, int] = {}
 
     def append(self, x: float) -> None:
         self.n += 1
         self.total += x
-        if self.max is None or x > self.max:
+        if x > self.max:
             self.max = x
         k = _floor(_log(x if x > 1e-3 else 1e-3) / _LOG_BIN)
         bins = self.bins
@@ -273,6 +273,10 @@ class ControllerRun:
 
     def _loop(self, t0, mode, code, safe_end, period) -> int:
         cfg, client, clock = self.cfg, self.client, self.clock
+        # (the per-tick timing statistics' appends, looked up once)
+        add_compute, add_tick = self.compute_us.append, self.tick_us.append
+        add_receive, add_pack_send, add_log = (self.phase_us[p].append
+                                               for p in ("receive", "pack_send", "log"))
         k = 0
         while True:
             tk = t0 + k * period
@@ -330,11 +334,11 @@ class ControllerRun:
             w3 = time.perf_counter()
             self._log_row(now, tk, t, mode, ";".join(events), state, cmds, out)
             w4 = time.perf_counter()
-            self.compute_us.append((w2 - w1) * 1e6)
-            self.phase_us["receive"].append((w1 - w0) * 1e6)
-            self.phase_us["pack_send"].append((w3 - w2) * 1e6)
-            self.phase_us["log"].append((w4 - w3) * 1e6)
-            self.tick_us.append((w4 - w0) * 1e6)
+            add_compute((w2 - w1) * 1e6)
+            add_receive((w1 - w0) * 1e6)
+            add_pack_send((w3 - w2) * 1e6)
+            add_log((w4 - w3) * 1e6)
+            add_tick((w4 - w0) * 1e6)
             self.periods += 1
             k += 1
             delay = t0 + k * period - clock.now()

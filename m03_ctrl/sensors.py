@@ -25,7 +25,6 @@ class SensorReader:
         self.encoder_stamp = {n: None for n in self.encoder_names}
         self.imu = {k: math.nan for k in ("pitch", "pitch_rate", "ax", "az")} if imu_ids else {}
         self.imu_stamp = None
-        self._last_counter: dict[int, int] = {}
         self.frames = 0
         self.crc_errors = 0
         self.counter_gaps = 0          # frames missing according to the rolling counter
@@ -39,11 +38,11 @@ class SensorReader:
         """The handler of frame ID ``cid``: decode (the codec's decoder for that ID), count,
         keep the value and its stamp."""
         decode = sp.sensor_decoder(cid)
-        last_counter, stamp_of = self._last_counter, self.stamp_of
+        stamp_of = self.stamp_of
         name = self._enc_by_id.get(cid)
         encoder, encoder_stamp, imu = self.encoder, self.encoder_stamp, self.imu
         ORIENTATION, ACCEL = sp.IMU_ORIENTATION, sp.IMU_ACCEL
-        last = None                     # this ID's previous counter (also in _last_counter)
+        last = None                     # this ID's previous counter
 
         def handle(msg) -> bool:
             nonlocal last
@@ -63,7 +62,7 @@ class SensorReader:
                     self.repeats += 1
                 else:
                     self.counter_gaps += (counter - last - 1) & 0xFF
-            last = last_counter[cid] = counter
+            last = counter
             stamp = msg.timestamp - stamp_offset if stamp_of is None else stamp_of(msg)
             if name is not None:
                 encoder[name] = a
