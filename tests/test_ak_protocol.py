@@ -326,3 +326,16 @@ def test_command_fields_are_the_commands_fields():
             assert codec.command_fields(data) == (c.p_des, c.v_des, c.kp, c.kd, c.t_ff)
     with pytest.raises(ValueError, match="8 data bytes"):
         codec.command_fields(b"\x00" * 7)
+
+
+def test_float_to_uint_tcc_takes_a_float32_as_the_float_it_is():
+    """A numpy float32 reading is encoded as the same value as a Python float (double
+    arithmetic, as the packer takes every field with float()): numpy's own float32 arithmetic
+    on it gave another count for some values."""
+    import random
+    import numpy as np
+    rng = random.Random(1)
+    for _ in range(20000):
+        v = np.float32(rng.uniform(-13, 13))
+        assert ak.float_to_uint_tcc(v, -12.5, 12.5, 16) == ak.float_to_uint_tcc(float(v), -12.5,
+                                                                               12.5, 16), v
