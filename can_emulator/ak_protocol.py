@@ -148,8 +148,9 @@ def _tcc_count(x: float, lo: float, hi: float, ratio: float, top: int) -> int:
 
 
 def float_to_uint_tcc(x: float, x_min: float, x_max: float, bits: int) -> int:
-    """TMotorCANControl encoder: clamp x to [min, max - 2*span/2^bits], then ``int((x-min)*2^bits/span)``
-    (x taken as a float: a float32 or an int computes in double, as the packer does)."""
+    """TMotorCANControl encoder: clamp x to [min, max - 2*span/2^bits], then
+    ``int((x-min)*2^bits/span)`` (x taken as a float: a float32 or an int computes in double, as
+    the packer does)."""
     lo, hi, ratio, top = _tcc_params(x_min, x_max, bits)
     return _tcc_count(float(x), lo, hi, ratio, top)
 
@@ -265,7 +266,8 @@ class MitPacker:
         d = _tcc_count(x_kd, self.kd_lo, self.kd_hi, self.kd_ratio, self.kd_top)
         t = _tcc_count(x_t, self.t_lo, self.t_hi, self.t_ratio, self.t_top)
         return _MIT_WORDS.pack(p & 0xFFFF, ((v & 0xFFF) << 4) | ((k >> 8) & 0xF),
-                               ((k & 0xFF) << 8) | ((d >> 4) & 0xFF), ((d & 0xF) << 12) | (t & 0xFFF))
+                               ((k & 0xFF) << 8) | ((d >> 4) & 0xFF),
+                               ((d & 0xF) << 12) | (t & 0xFFF))
 
 
 _MIT_WORDS = struct.Struct(">4H")     # an MIT command's 8 bytes as four 16-bit words

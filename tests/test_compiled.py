@@ -146,8 +146,8 @@ from can_emulator import ak_protocol as ak, sensor_protocol as sp
 import os
 compiled = os.environ.get("M03_INTERPRETED") != "1"
 assert ak.__file__.endswith(".so") == sp.__file__.endswith(".so") == compiled
-for obj in (ak.MitPacker(ak.mit_ranges("AK80-9")), ak.MitReplyDecoder(ak.mit_ranges("AK80-9"), "raw"),
-            sp.SensorDecoder(0x110)):
+r0 = ak.mit_ranges("AK80-9")
+for obj in (ak.MitPacker(r0), ak.MitReplyDecoder(r0, "raw"), sp.SensorDecoder(0x110)):
     assert hasattr(obj, "__dict__") != compiled, obj
 rng = random.Random(11)
 def show(fn):
@@ -162,7 +162,8 @@ odd = [0.0, -0.0, 5e-324, -5e-324, 1e300, -1e300, 3, -7, np.float32(0.3), np.flo
 for r in ranges:
     pack = ak.mit_command_packer(r)
     for _ in range(400):
-        cmd = [rng.uniform(-1.3, 1.3) * hi for hi in (r.p_max, r.v_max, r.kp_max, r.kd_max, r.t_max)]
+        cmd = [rng.uniform(-1.3, 1.3) * hi
+               for hi in (r.p_max, r.v_max, r.kp_max, r.kd_max, r.t_max)]
         if rng.random() < 0.5:
             cmd[rng.randrange(5)] = rng.choice(odd)
         show(lambda: pack(*cmd))
