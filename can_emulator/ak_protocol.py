@@ -335,12 +335,14 @@ class MitCodec:
               temperature: float = 25.0, error: int = 0, length: int = 8,
               temperature_encoding: str = "raw") -> bytes:
         """:func:`pack_mit_reply`."""
-        if not 0 <= int(motor_id) <= 0xFF:
+        mid = int(motor_id)
+        if not 0 <= mid <= 0xFF:
             raise ValueError(f"motor_id must be 0..255, got {motor_id!r}")
         if length not in (6, 8):
             raise ValueError(f"MIT reply length must be 6 or 8, got {length!r}")
         x_p, x_v, x_t = float(position), float(velocity), float(torque)
-        if not (isfinite(x_p) and isfinite(x_v) and isfinite(x_t)):
+        # (x - x is 0.0 exactly for every finite x, NaN for a NaN or an infinity)
+        if not (x_p - x_p == 0.0 and x_v - x_v == 0.0 and x_t - x_t == 0.0):
             _finite("position", x_p)             # (raises, naming the first one that is not)
             _finite("velocity", x_v)
             _finite("torque", x_t)
@@ -348,9 +350,10 @@ class MitCodec:
         p = int((x_p - self.p_min) * _P_N / self.p_span) & _P_N
         v = int((x_v - self.v_min) * _V_N / self.v_span) & _V_N
         t = int((x_t - self.t_min) * _T_N / self.t_span) & _T_N
+        # (the layout of pack_mit_reply's bytes as id, p, v's high 8 bits, v's low 4 and t as a
+        # 16-bit word, temperature, error: one struct call)
         if length == 6:
-            return bytes((int(motor_id), p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (t >> 8),
-                          t & 0xFF))
+            return _MIT_REPLY6.pack(mid, p, v >> 4, ((v & 0xF) << 12) | t)
         off = TEMPERATURE_OFFSETS.get(temperature_encoding)
         if off is not None:
             temperature = float(temperature)
@@ -358,8 +361,10 @@ class MitCodec:
             temp = encode_temperature(temperature, temperature_encoding)   # (raises)
         else:
             temp = min(max(int(round(temperature)) + off, 0), 255)      # encode_temperature
-        return bytes((int(motor_id), p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (t >> 8),
-                      t & 0xFF, temp, int(error) & 0xFF))
+        return _MIT_REPLY8.pack(mid, p, v >> 4, ((v & 0xF) << 12) | t, temp, int(error) & 0xFF)
+
+
+_MIT_REPLY6, _MIT_REPLY8 = struct.Struct(">BHBH"), struct.Struct(">BHBHBB")
 
 
 # ---------------------------------------------------------------------------------------------
