@@ -5,8 +5,26 @@
 # are all here: the .py imports nothing but the standard library.)
 cimport cython
 
+from cpython.bytes cimport PyBytes_AS_STRING, PyBytes_FromStringAndSize
+
 cdef extern from "math.h":
     double rint(double x)
+
+
+# a frame's bytes from their values (0..255 each) without a Python call (compiled only: the .py
+# calls these where it runs compiled, its struct packers otherwise)
+cdef inline bytes _c_bytes4(int b0, int b1, int b2, int b3):
+    cdef bytes out = PyBytes_FromStringAndSize(NULL, 4)
+    cdef unsigned char *p = <unsigned char *>PyBytes_AS_STRING(out)
+    p[0] = b0; p[1] = b1; p[2] = b2; p[3] = b3
+    return out
+
+
+cdef inline bytes _c_bytes6(int b0, int b1, int b2, int b3, int b4, int b5):
+    cdef bytes out = PyBytes_FromStringAndSize(NULL, 6)
+    cdef unsigned char *p = <unsigned char *>PyBytes_AS_STRING(out)
+    p[0] = b0; p[1] = b1; p[2] = b2; p[3] = b3; p[4] = b4; p[5] = b5
+    return out
 
 @cython.locals(ids=dict)
 cdef int _id_crc(object can_id) except? -1

@@ -149,6 +149,8 @@ def pack_encoder(can_id: int, angle: float, counter: int) -> bytes:
     c = t[c ^ lo]
     c = t[c ^ hi]
     c = t[c ^ cnt]
+    if _COMPILED:
+        return _c_bytes4(lo, hi, cnt, c ^ 0xFF)  # noqa: F821 (sensor_protocol.pxd)
     return _BYTES4(lo, hi, cnt, c ^ 0xFF)
 
 
@@ -162,6 +164,8 @@ def _pack_pair(can_id: int, a: float, b: float, scale_a: float, scale_b: float, 
     c = t[c ^ b2]
     c = t[c ^ b3]
     c = t[c ^ cnt]
+    if _COMPILED:
+        return _c_bytes6(b0, b1, b2, b3, cnt, c ^ 0xFF)  # noqa: F821 (sensor_protocol.pxd)
     return _BYTES6(b0, b1, b2, b3, cnt, c ^ 0xFF)
 
 
