@@ -48,6 +48,7 @@ log = logging.getLogger("can_emulator.bus")
 _TIME_AT = struct.Struct("=q").unpack_from   # the header's time_ns field, at offset 8
 _HEADER_PACK = bp.HEADER.pack                 # (bound once: a frame handed out packs one of them)
 _SPEC_ENTRY_PACK = bp.SPEC_ENTRY.pack
+_SPEC_SIZE = bp.SPEC_ENTRY.size
 SUPPORTED_VERSIONS = (1, 2, 3)   # 2: frames held during a lockstep sleep come with the WAKE;
                                  # 3: a WAIT may carry the frames sent before it (WAIT_SENDS)
 
@@ -63,7 +64,7 @@ class SocketMember(Member):
         self.backlog: deque[bytes] = deque()
         self.backlog_frames = 0
         self.deferred: list[bytes] | None = None  # lockstep: its waking FRAME and what follows
-        self.held: list[bytes] = []   # lockstep, asleep: SPEC_ENTRY records for its WAKE
+        self.held = bytearray()       # lockstep, asleep: SPEC_ENTRY records for its WAKE
         self.reset_seen = False       # its connection reported ECONNRESET (reading on to EOF)
         self.member_rx_overflow = 0   # drops the member reported (REPORT) so far
         self.send_failed = False      # a send to it failed: the peer is gone; its datagrams
@@ -427,7 +428,7 @@ class BusServer(BusModel):
     @cython.locals(m=SocketMember)
     def _hand_frame(self, member, packed, t, flags):   # (C types in bus_server.pxd)
         m = cython.cast(SocketMember, member)            # (the model calls it for these only)
-        if m.backlog_frames + len(m.held) >= RX_BACKLOG_LIMIT:
+        if m.backlog_frames + len(m.held) // _SPEC_SIZE >= RX_BACKLOG_LIMIT:
             m.rx_overflow += 1
             self.stats.dropped["rx_overflow"] += 1
             return
@@ -446,7 +447,7 @@ class BusServer(BusModel):
                     return
             elif m.version >= 2 and m.deferred is None:
                 # asleep: nothing can look at it before the WAKE, which carries it
-                m.held.append(_SPEC_ENTRY_PACK(t, flags, packed))
+                self._hold(m, t, flags, packed)
                 return
         self._send(m, _HEADER_PACK(bp.FRAME, flags, 0, m.tx_done & 0xFFFFFFFF, t) + packed)
 
@@ -456,9 +457,24 @@ class BusServer(BusModel):
         else:
             self._send(m, bp.pack_json(bp.NOTICE, obj, time_ns=self.now()), control=True)
 
+    @cython.locals(n=cython.Py_ssize_t, size=cython.Py_ssize_t, at=cython.p_char)
+    def _hold(self, m: SocketMember, t: int, flags: int, packed: bytes) -> None:
+        """A frame for a sleeping member's WAKE: its SPEC_ENTRY record appended to ``held``
+        (compiled: written in place, a resize and three copies; a C method)."""
+        n, size = len(m.held), _SPEC_SIZE
+        if cython.compiled and len(packed) == 16:
+            PyByteArray_Resize(m.held, n + size)  # noqa: F821 (bus_server.pxd)
+            at = PyByteArray_AS_STRING(m.held) + n  # noqa: F821
+            memcpy(at, cython.address(t), 8)  # noqa: F821
+            at[8] = flags
+            memset(at + 9, 0, 7)  # noqa: F821
+            memcpy(at + 16, PyBytes_AS_STRING(packed), 16)  # noqa: F821
+        else:
+            m.held += _SPEC_ENTRY_PACK(t, flags, packed)
+
     def _wake(self, m: SocketMember, now: int) -> None:
-        held, m.held = m.held, []
-        self._send(m, bp.pack(bp.WAKE, b"".join(held), aux=m.tx_done, time_ns=now), control=True)
+        held, m.held = m.held, bytearray()
+        self._send(m, bp.pack(bp.WAKE, held, aux=m.tx_done, time_ns=now), control=True)
 
     def _release(self, m: SocketMember, lookahead: bytes) -> None:
         """Send a member its held waking FRAME, with ``lookahead`` entries appended, and what
