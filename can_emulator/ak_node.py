@@ -325,6 +325,18 @@ class AkNodeConfig:
             value = getattr(self, name)
             if value is not None and value <= 0:
                 problems.append(f"{name} must be positive or None")
+        th = self.thermal
+        for name in ("resistance_ohm", "thermal_resistance_k_per_w", "thermal_capacitance_j_per_k",
+                     "ambient_c", "over_temperature_c", "clear_below_c"):
+            value = getattr(th, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                    or not math.isfinite(value):
+                problems.append(f"thermal.{name} = {value!r} is not a finite number")
+            elif name in ("thermal_resistance_k_per_w", "thermal_capacitance_j_per_k") \
+                    and value <= 0:
+                problems.append(f"thermal.{name} must be > 0, got {value!r}")
+            elif name == "resistance_ohm" and value < 0:
+                problems.append(f"thermal.resistance_ohm must be >= 0, got {value!r}")
         if problems:
             raise ValueError("AkNodeConfig: " + "; ".join(problems))
         ak.mit_ranges(self.ranges)                     # raises for an unknown name

@@ -151,6 +151,8 @@ def float_to_uint_tcc(x: float, x_min: float, x_max: float, bits: int) -> int:
     """TMotorCANControl encoder: clamp x to [min, max - 2*span/2^bits], then
     ``int((x-min)*2^bits/span)`` (x taken as a float: a float32 or an int computes in double, as
     the packer does)."""
+    if isinstance(x, (str, bytes, bytearray)):      # (float() would parse text)
+        raise TypeError(f"float_to_uint_tcc: x must be a real number, got {x!r}")
     lo, hi, ratio, top = _tcc_params(x_min, x_max, bits)
     return _tcc_count(float(x), lo, hi, ratio, top)
 

@@ -10,7 +10,7 @@ from libc.string cimport memcpy
 
 cdef class Series:
     cdef public long long n, total, lo, hi
-    cdef public carray.array sample
+    cdef carray.array _sample   # (private: grown in place compiled, so never exported)
     cdef public object _rng
     cdef public Py_ssize_t cap
     cpdef add(self, long long v)

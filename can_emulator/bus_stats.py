@@ -26,7 +26,7 @@ MAX_IDS = 4096          # IDs counted one by one; frames of further IDs go to "o
 class Series:
     """Exact count/sum/min/max of integer nanoseconds plus a bounded sample for percentiles."""
 
-    __slots__ = ("n", "total", "lo", "hi", "sample", "_rng", "cap")
+    __slots__ = ("n", "total", "lo", "hi", "_sample", "_rng", "cap")
 
     def __init__(self, cap: int | None = None):
         self.cap = SAMPLES if cap is None else cap   # (read at construction: tests patch it)
@@ -34,7 +34,7 @@ class Series:
         self.total = 0              # (of int64 ns: exact far past any run's sum)
         self.lo = 0                 # (lo and hi: meaningful once n > 0)
         self.hi = 0
-        self.sample = array("q")
+        self._sample = array("q")
         self._rng = None
 
     @cython.locals(k=cython.Py_ssize_t)
@@ -45,22 +45,28 @@ class Series:
             self.lo = v
         if self.n == 1 or v > self.hi:
             self.hi = v
-        k = len(self.sample)
+        k = len(self._sample)
         if k < self.cap:
             if cython.compiled:   # (the append in C: no method call, no int object)
-                carray.resize_smart(self.sample, k + 1)  # noqa: F821 (bus_stats.pxd)
-                self.sample.data.as_longlongs[k] = v
+                carray.resize_smart(self._sample, k + 1)  # noqa: F821 (bus_stats.pxd)
+                self._sample.data.as_longlongs[k] = v
             else:
-                self.sample.append(v)
+                self._sample.append(v)
         else:  # reservoir sampling (Vitter's algorithm R)
             if self._rng is None:
                 self._rng = random.Random(0)
             j = self._rng.randrange(self.n)
             if j < self.cap:
-                self.sample[j] = v
+                self._sample[j] = v
+
+    @property
+    def sample(self) -> array:
+        """The values kept for percentiles (int64 ns; a copy: the series' own array grows in
+        place, so it is never handed out)."""
+        return array("q", self._sample)
 
     def summary(self) -> dict:
-        s = sorted(self.sample)
+        s = sorted(self._sample)
         nan = float("nan")
         return {"min": self.lo * 1e-9 if self.n else nan,
                 "mean": self.total / self.n * 1e-9 if self.n else nan,

@@ -24,7 +24,7 @@ cdef class FmuStepper:
     cdef public object port
     cdef public BusModel model
     cdef public PlantInputs commands
-    cdef public object rowbuf, y, chunk
+    cdef readonly object rowbuf, y, chunk   # (their addresses are taken by attach)
     cdef public object fmu_inputs, row_inputs, law, step_late, flush, last_step
     cdef public int substeps
     cdef object _due

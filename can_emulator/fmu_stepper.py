@@ -54,10 +54,12 @@ class FmuStepper:
         ``flush()`` writes the chunk's rows; ``last_step(t_ns)`` after the last step."""
         if (rowbuf.dtype != "float64" or chunk.dtype != rowbuf.dtype or rowbuf.ndim != 1
                 or chunk.shape[1:] != rowbuf.shape or not chunk.flags.c_contiguous
-                or not rowbuf.flags.c_contiguous):
+                or not rowbuf.flags.c_contiguous or not chunk.flags.writeable
+                or not chunk.flags.aligned or not rowbuf.flags.aligned):
             raise ValueError(f"FmuStepper: the row buffer must be a contiguous float64 vector "
-                             f"and the chunk C-ordered rows of it (got {rowbuf.dtype} "
-                             f"{rowbuf.shape} and {chunk.dtype} {chunk.shape})")
+                             f"and the chunk writable C-ordered rows of it (got {rowbuf.dtype} "
+                             f"{rowbuf.shape} and {chunk.dtype} {chunk.shape}, writable "
+                             f"{chunk.flags.writeable})")
         self.port = port
         self.model = model
         self.commands = commands
@@ -141,6 +143,9 @@ class FmuStepper:
 
     def record(self, t_ns):
         """A signals row at ``t_ns``: the time, the outputs, the inputs as the FMU gets them."""
+        if not 0 <= self.row < self._chunk_rows:   # (compiled, a row past it would be written)
+            raise RuntimeError(f"FmuStepper.record: row {self.row} is outside the chunk's "
+                               f"{self._chunk_rows} rows (its last flush did not empty it)")
         if self.row_inputs is not None:
             self.row_inputs()
         if cython.compiled:

@@ -57,9 +57,13 @@ def stuff_bits_of(bits: int, nbits: int) -> int:
 def exact_frame_bits(arbitration_id: int, is_extended_id: bool, is_remote_frame: bool,
                      dlc: int, data: bytes) -> int:
     """:func:`frame_bits` of an already validated frame (``data`` = its ``dlc`` data bytes, b""
-    for a remote frame), without the checks and uncached."""
-    return _frame_bits_c(arbitration_id, 1 if is_extended_id else 0, 1 if is_remote_frame else 0,
+    for a remote frame), without the checks and uncached (but a DLC outside 0..8, which the C
+    length refuses, is a ValueError)."""
+    bits = _frame_bits_c(arbitration_id, 1 if is_extended_id else 0, 1 if is_remote_frame else 0,
                          dlc, bytes(data).ljust(8, b"\0"))
+    if bits < 0:
+        raise ValueError(f"exact_frame_bits: DLC {dlc!r} is not 0..8")
+    return bits
 
 
 _frame_bits_cached = lru_cache(maxsize=65536)(exact_frame_bits)

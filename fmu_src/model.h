@@ -198,8 +198,9 @@ Status checkNotNull(ModelInstance *comp, const char *function, const char *argum
                     const void *p);
 
 /* The n values of vr[] into values[]; Error (logged) at the first value reference that is not
- * a Float64 variable's (the values before it read), the worst status of the reads otherwise
- * (Warning: an output is not finite). */
+ * a Float64 variable's (the values before it read), or when the start state or the outputs
+ * cannot be computed; the worst status of the reads otherwise (Warning: an output is not
+ * finite). */
 Status getFloat64Array(ModelInstance *comp, const char *function, const uint32_t vr[], size_t n,
                        double values[]);
 /* Validates the value reference, the life-cycle state against the variable's causality and

@@ -363,8 +363,8 @@ class PaperController:
                                        r * dq_ref[j] if error_damping else 0.0,
                                        k_j / (r * r), d_j / (r * r), 0.0))
             else:                        # ankle: eq. (1), target on the knee's estimated angle
-                q_c = dq_c = 0.0         # (the coupled joints' terms summed left to right from 0.0,
-                for k, c in self.coupling[i]:               # as sum() of them does)
+                q_c = dq_c = 0.0         # (the coupled joints' terms summed left to right from 0.0:
+                for k, c in self.coupling[i]:               # the definition, on every Python)
                     q_c += c * j_c.get(k, jq[k])
                     dq_c += c * state.joint_dq[k]
                 q_sum, dq_sum = q_ref[j] + q_c, dq_ref[j] + dq_c

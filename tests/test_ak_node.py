@@ -370,6 +370,15 @@ def test_config_errors_are_named():
         AkNodeConfig(ranges="AK99")
     with pytest.raises(ValueError, match="reply_id"):
         AkNodeConfig(motor_id=0)
+    # the thermal model's constants: finite numbers, the thermal resistance and capacitance
+    # positive (else the update divides by zero mid-run, or fails on a text value there)
+    for kw, why in ((dict(thermal_capacitance_j_per_k=0.0), "capacitance_j_per_k must be > 0"),
+                    (dict(thermal_resistance_k_per_w=-1.5), "resistance_k_per_w must be > 0"),
+                    (dict(ambient_c="25"), "ambient_c = '25' is not a finite number"),
+                    (dict(over_temperature_c=float("nan")), "over_temperature_c = nan"),
+                    (dict(resistance_ohm=-0.1), "resistance_ohm must be >= 0")):
+        with pytest.raises(ValueError, match=why):
+            AkNodeConfig(thermal=ThermalModel(**kw))
 
 
 # --- servo mode ---------------------------------------------------------------------------------

@@ -55,6 +55,8 @@ def test_tcc_encoder_endpoints():
     assert ak.float_to_uint_tcc(12.5, -12.5, 12.5, 16) == 65534
     assert ak.float_to_uint_tcc(99.0, -12.5, 12.5, 16) == 65534
     assert ak.float_to_uint_tcc(-99.0, -12.5, 12.5, 16) == 0
+    with pytest.raises(TypeError, match="real number"):      # text is not parsed
+        ak.float_to_uint_tcc("1.5", -12.5, 12.5, 16)
 
 
 def test_bk_encoder_truncates_and_does_not_clamp():

@@ -256,6 +256,22 @@ def test_latency_statistics_stay_bounded_and_exact_where_promised(monkeypatch):
     assert d["p50"] == pytest.approx(statistics.median(values) * 1e-9, rel=0.05)  # sampled
 
 
+def test_a_series_hands_out_a_copy_of_its_sample_and_grows_under_a_view_of_it():
+    """``sample`` is a copy (the series' own array grows in place, compiled): a view held on
+    one, e.g. numpy's for the figures, stays valid while the series grows, and shows the values
+    of the moment it was taken."""
+    import numpy as np
+    from can_emulator import bus_stats
+    s = bus_stats.Series()
+    for v in range(10):
+        s.add(v)
+    view = np.frombuffer(s.sample, dtype=np.int64)
+    for v in range(10, 5000):
+        s.add(v)
+    assert view.tolist() == list(range(10)) and list(s.sample) == list(range(5000))
+    assert s.sample is not s.sample
+
+
 def test_series_min_max_mean_from_the_first_value_on_and_nan_when_empty():
     """A series' extremes are its values' from the first one on (negative ones too: a realtime
     lateness can be), its mean the exact sum over the count; an empty series has none."""

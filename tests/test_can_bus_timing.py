@@ -197,6 +197,19 @@ def test_remote_frame_has_no_data_field():
     assert 47 <= frame_bits(0x123, is_remote_frame=True, dlc=8) <= 55
 
 
+def test_the_c_length_refuses_a_dlc_past_8():
+    """The C length's buffer holds 8 data bytes: a DLC outside 0..8 is refused (-2 from the C
+    function, a ValueError from exact_frame_bits), not written past it."""
+    from can_emulator import native
+    from can_emulator.frame_timing import exact_frame_bits
+    for dlc in (9, 15, 40, -1):
+        assert native.frame_bits(0x1FFFFFFF, 1, 0, dlc, b"\xff" * 8) == -2
+        with pytest.raises(ValueError, match="DLC"):
+            exact_frame_bits(0x1FFFFFFF, True, False, dlc, b"\xff" * 8)
+    assert exact_frame_bits(0x1FFFFFFF, True, False, 8, b"\xff" * 8) == \
+        frame_bits(0x1FFFFFFF, b"\xff" * 8, is_extended_id=True)
+
+
 def test_out_of_range_rejected():
     with pytest.raises(ValueError, match="out of range"):
         frame_bits(0x800, b"")

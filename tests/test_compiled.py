@@ -593,6 +593,20 @@ try:
                                             flush=None, last_step=None)
 except ValueError as exc:
     print(exc)
+st, port, u, model, flushed = stepper(outputs)
+st.flush = lambda: None                  # a flush that leaves the chunk full: no row past it
+try:
+    for k in range(1, 7):
+        st.step(k * 1_000_000)
+except RuntimeError as exc:
+    print(exc, st.k)
+ro = np.zeros((4, len(st.rowbuf)))
+ro.flags.writeable = False
+try:
+    FmuStepper(1, 1e-3, 1_000_000, 1).attach(port, model, PlantInputs(u), st.rowbuf, st.y, ro,
+                                            fmu_inputs=None, flush=None, last_step=None)
+except ValueError as exc:
+    print(exc)
 ''')
     assert out["compiled"] == out["interpreted"]
     lines = out["compiled"].splitlines()
@@ -609,5 +623,10 @@ except ValueError as exc:
         "time after the failed getter 0.001 0",
         "FmuError m03_fmi3.fmu: doStep of 1e+06 s at t = 0.000000 s returned Error",
         "time after the failed doStep 0.0 0",
-        "FmuStepper: the row buffer must be a contiguous float64 vector and the chunk C-ordered "
-        "rows of it (got float64 (3,) and float32 (2, 3))"], lines[10:]
+        "FmuStepper: the row buffer must be a contiguous float64 vector and the chunk writable "
+        "C-ordered rows of it (got float64 (3,) and float32 (2, 3), writable True)",
+        "FmuStepper.record: row 4 is outside the chunk's 4 rows (its last flush did not empty "
+        "it) 5",
+        lines[-1]], lines[10:]
+    assert lines[-1].startswith("FmuStepper: the row buffer") and lines[-1].endswith(
+        "writable False)"), lines[-1]

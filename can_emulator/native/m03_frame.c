@@ -48,11 +48,11 @@ static inline void stuff_bit(tx *t, int bit) {
  * state after them. A frame's bits are gathered into whole bytes first (bit_writer). */
 static uint16_t crc_table[256];
 static uint8_t stuff_table[9][256];     /* (stuff bits << 4) | next state */
-static volatile int tables_ready;       /* (filled once; a second filler writes the same) */
 
 static int stuff_state(const tx *t) { return t->last < 0 ? 0 : 1 + 4 * t->last + t->run - 1; }
 
-static void fill_tables(void) {
+/* filled when the library is loaded (before any call can read them, in any thread) */
+__attribute__((constructor)) static void fill_tables(void) {
     for (int x = 0; x < 256; x++) {
         tx t = {(uint32_t)x << 7, 0, -1, 0};
         for (int i = 0; i < 8; i++) crc_bit(&t, 0);
@@ -65,7 +65,6 @@ static void fill_tables(void) {
             stuff_table[s][b] = (uint8_t)((t.stuffed << 4) | stuff_state(&t));
         }
     }
-    tables_ready = 1;
 }
 
 typedef struct {
@@ -85,12 +84,12 @@ static void write_bits(bit_writer *w, uint32_t value, int nbits) {   /* nbits <=
     w->acc &= (1u << w->nacc) - 1;
 }
 
-/* Exact bits of a validated frame: ident (11 or 29 bits), ext, rtr, dlc 0..8, data (dlc bytes,
- * ignored for a remote frame). */
+/* Exact bits of a validated frame: ident (11 or 29 bits), ext, rtr, dlc 0..8 (else -2), data
+ * (dlc bytes, ignored for a remote frame). */
 int m03_frame_bits(uint32_t ident, int ext, int rtr, int dlc, const uint8_t *data) {
     bit_writer w = {{0}, 0, 0, 0};
     int n;
-    if (!tables_ready) fill_tables();
+    if (dlc < 0 || dlc > 8) return -2;
     rtr = rtr ? 1 : 0;
     if (ext) {   /* SOF(0), base ID, SRR(1), IDE(1), extension, RTR, r1(0), r0(0) */
         write_bits(&w, (ident >> 18) & 0x7FF, 12);
