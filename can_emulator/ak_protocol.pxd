@@ -45,5 +45,5 @@ cdef class MitReplyDecoder:
     cdef object offset
     cdef double p0, ps, pd, v0, vs, vd, t0, ts, td
 
-    @cython.locals(n=cython.Py_ssize_t, d=bytes, vt=cython.int)
+    @cython.locals(n=cython.Py_ssize_t, d=bytearray, vt=cython.int)
     cpdef tuple decode(self, object data)

@@ -500,7 +500,8 @@ class MitReplyDecoder:
         n = len(data)
         if n != 8 and n != 6:
             raise ValueError(f"MIT reply must have 6 or 8 data bytes, got {n}")
-        d = bytes(data)
+        # (a received python-can Message's data is a bytearray: read as it is, not copied)
+        d = data if type(data) is bytearray else bytearray(data)
         temp = err = None
         if n == 8:
             if self.offset is None:

@@ -29,5 +29,5 @@ cdef class SensorDecoder:
     cdef readonly int kind, size, crc0
     cdef readonly double scale_a, scale_b
 
-    @cython.locals(n=cython.Py_ssize_t, d=bytes, t=tuple, ia=int, ib=int, c=int, counter=int)
+    @cython.locals(n=cython.Py_ssize_t, d=bytearray, t=tuple, ia=int, ib=int, c=int, counter=int)
     cpdef tuple decode(self, object data)

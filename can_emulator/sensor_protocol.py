@@ -262,7 +262,8 @@ class SensorDecoder:
         if n != self.size:
             what = "encoder" if self.kind == ENCODER else "IMU"
             raise ValueError(f"{what} frame 0x{self.can_id:x} needs {self.size} bytes, got {n}")
-        d = bytes(data)
+        # (a received python-can Message's data is a bytearray: read as it is, not copied)
+        d = data if type(data) is bytearray else bytearray(data)
         t = _CRC8_TABLE
         ia = d[0] | (d[1] << 8)                 # struct "<h": the low byte first, signed
         if ia >= 0x8000:
