@@ -288,10 +288,8 @@ class Event:
         self.kind = kind
         self.data = data
 
-    @cython.locals(o="Event")
     def __lt__(self, other: "Event") -> bool:
-        o = other
-        return self.t < o.t or (self.t == o.t and self.seq < o.seq)
+        return _earlier(self, other)
 
     def __repr__(self) -> str:
         return f"Event(t={self.t}, seq={self.seq}, kind={self.kind!r})"
@@ -315,20 +313,25 @@ def _due_by(events: list, now: int) -> bool:
 # (heapq compares through Event.__lt__, a Python call per comparison, and is itself a Python
 # call); interpreted, they are heapq's own. Either keeps a valid heap, so the two can be mixed.
 @cython.cfunc
+@cython.inline
+@cython.returns(cython.bint)
+@cython.locals(a=Event, b=Event)
+def _earlier(a: Event, b: Event) -> bool:
+    """Whether ``a`` comes out of the queue before ``b``: by time, then by push order."""
+    return a.t < b.t or (a.t == b.t and a.seq < b.seq)
+
+
+@cython.cfunc
 @cython.boundscheck(False)   # (the sifts' indices are within the list by construction)
 @cython.wraparound(False)
-@cython.locals(events=list, e=Event, parent=Event, pos=cython.Py_ssize_t,
-               up=cython.Py_ssize_t)
-def _heap_push(events: list, e: Event) -> None:
-    if not cython.compiled:
-        heappush(events, e)
-        return
-    events.append(e)
-    pos = len(events) - 1
-    while pos > 0:                      # (heapq's _siftdown from the root)
+@cython.locals(events=list, e=Event, parent=Event, pos=cython.Py_ssize_t, up=cython.Py_ssize_t)
+def _place(events: list, pos: int, e: Event) -> None:
+    """heapq's _siftdown: ``e`` into the heap from ``pos`` towards the root, past every parent
+    that comes after it."""
+    while pos > 0:
         up = (pos - 1) >> 1
         parent = events[up]
-        if not (e.t < parent.t or (e.t == parent.t and e.seq < parent.seq)):
+        if not _earlier(e, parent):
             break
         events[pos] = parent
         pos = up
@@ -336,10 +339,20 @@ def _heap_push(events: list, e: Event) -> None:
 
 
 @cython.cfunc
+@cython.locals(events=list, e=Event)
+def _heap_push(events: list, e: Event) -> None:
+    if not cython.compiled:
+        heappush(events, e)
+        return
+    events.append(e)
+    _place(events, len(events) - 1, e)
+
+
+@cython.cfunc
 @cython.boundscheck(False)
 @cython.wraparound(False)
-@cython.locals(events=list, last=Event, top=Event, a=Event, b=Event, child=Event,
-               pos=cython.Py_ssize_t, end=cython.Py_ssize_t, c=cython.Py_ssize_t)
+@cython.locals(events=list, last=Event, top=Event, pos=cython.Py_ssize_t,
+               end=cython.Py_ssize_t, c=cython.Py_ssize_t)
 def _heap_pop(events: list) -> Event:
     if not cython.compiled:
         return heappop(events)
@@ -347,26 +360,17 @@ def _heap_pop(events: list) -> Event:
     if not events:
         return last
     top = events[0]
-    # heapq's _siftup: the smaller child moves up until a leaf, then last sifts down from there
+    # heapq's _siftup: the earlier child moves up until a leaf, then last goes in from there
     end = len(events)
     pos = 0
     c = 1
     while c < end:
-        if c + 1 < end:
-            a, b = events[c], events[c + 1]
-            if not (a.t < b.t or (a.t == b.t and a.seq < b.seq)):
-                c += 1
+        if c + 1 < end and not _earlier(events[c], events[c + 1]):
+            c += 1
         events[pos] = events[c]
         pos = c
         c = 2 * pos + 1
-    while pos > 0:
-        c = (pos - 1) >> 1
-        child = events[c]
-        if not (last.t < child.t or (last.t == child.t and last.seq < child.seq)):
-            break
-        events[pos] = child
-        pos = c
-    events[pos] = last
+    _place(events, pos, last)
     return top
 
 
