@@ -59,5 +59,23 @@ def main(argv: list[str] | None = None) -> int:
     return int(commands[name].load()(rest) or 0)
 
 
+def run() -> None:
+    """The ``m03`` console script: :func:`main`, then exit. After ``m03 cosim`` the process ends
+    once Python's own exit handlers have run, without the C libraries' exit code: an FMU's
+    binary may bring its own, and pythonfmu's FMUs finalize their embedded interpreter there,
+    reading memory the exit has already freed (valgrind shows it), which glibc sometimes
+    answers by aborting a run that has finished (exit status -6 instead of the run's). Every
+    file the run writes is closed when the command returns."""
+    code = main()
+    if sys.argv[1:2] == ["cosim"]:
+        import atexit
+        import os
+        atexit._run_exitfuncs()   # (logging's shutdown among them)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run()
