@@ -371,15 +371,18 @@ def test_c_mit_client_six_motors_500hz(motors_rig, client_bin):
     assert counts["replies"] == 6 * cycles == len(replies)
     assert sorted(m for _k, m, _t, _r in replies) == sorted(list(range(1, 7)) * cycles)
     # the observer (a thread here, released at each end of frame as the client is) may not have
-    # taken the last replies yet when the client has exited
+    # taken the last replies yet when the client has exited: it is given until every reply the
+    # client got is among its frames, or 30 s (a count of its replies would not do: the client's
+    # warm-up round adds six on the same ID)
     end = time.monotonic() + 30
-    while (sum(1 for m in rig.obs.frames[n0:] if m.arbitration_id == 0) < 6 * cycles
-           and time.monotonic() < end):
+    while True:
+        modelled = {(m.data[0], round(m.timestamp * 1e9)) for m in rig.obs.frames[n0:]
+                    if m.arbitration_id == 0}
+        missing = [(motor, ts) for _k, motor, ts, _r in replies
+                   if not any((motor, ts + d) in modelled for d in (0, -1, 1, -2, 2))]
+        if not missing or time.monotonic() > end:
+            break
         time.sleep(0.01)
-    modelled = {(m.data[0], round(m.timestamp * 1e9)) for m in rig.obs.frames[n0:]
-                if m.arbitration_id == 0}
-    near = lambda motor, ts: any((motor, ts + d) in modelled for d in (0, -1, 1, -2, 2))  # noqa: E731
-    missing = [(motor, ts) for _k, motor, ts, _r in replies if not near(motor, ts)]
     assert not missing, missing[:5]
     epoch = rig.obs.bus.clock.epoch_ns
     lateness = sorted(recv - (epoch + ts) for _k, _m, ts, recv in replies)
