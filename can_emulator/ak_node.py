@@ -237,25 +237,34 @@ class ThermalModel:
     clear_below_c: float = 70.0
 
     def heating_power(self, current_a: float) -> float:
-        return 1.5 * self.resistance_ohm * current_a * current_a
+        return _copper_loss(self.resistance_ohm, current_a)
 
     def step(self, temperature: float, current_a: float, dt: float) -> float:
         """Temperature after dt s at constant current (the exact solution of the linear ODE)."""
-        t_inf = self.ambient_c + self.heating_power(current_a) * self.thermal_resistance_k_per_w
-        tau = self.thermal_resistance_k_per_w * self.thermal_capacitance_j_per_k
-        return t_inf + (temperature - t_inf) * math.exp(-dt / tau)
+        return _thermal_step(self.ambient_c, self.heating_power(current_a),
+                             self.thermal_resistance_k_per_w, self.thermal_capacitance_j_per_k,
+                             temperature, dt)
+
+
+# The thermal model's two equations, once: ThermalModel's methods call them, and so does a node of
+# the stock model with its constants held as C doubles (compiled: C calls, the same libm exp).
+@cython.cfunc
+@cython.locals(resistance=cython.double, current=cython.double)
+@cython.returns(cython.double)
+def _copper_loss(resistance: float, current: float) -> float:
+    """1.5 R i_q^2: the three phases' copper loss of an amplitude-invariant q-axis current."""
+    return 1.5 * resistance * current * current
 
 
 @cython.cfunc
-@cython.locals(ambient=cython.double, resistance=cython.double, r_th=cython.double,
-               c_th=cython.double, temperature=cython.double, current=cython.double,
-               dt=cython.double, t_inf=cython.double)
+@cython.locals(ambient=cython.double, power=cython.double, r_th=cython.double,
+               c_th=cython.double, temperature=cython.double, dt=cython.double,
+               t_inf=cython.double)
 @cython.returns(cython.double)
-def _stock_thermal_step(ambient: float, resistance: float, r_th: float, c_th: float,
-                        temperature: float, current: float, dt: float) -> float:
-    """:meth:`ThermalModel.step` of a ThermalModel with these constants, the same expression
-    (compiled: C doubles, the same libm exp; a node of the stock model calls this in C)."""
-    t_inf = ambient + (1.5 * resistance * current * current) * r_th
+def _thermal_step(ambient: float, power: float, r_th: float, c_th: float, temperature: float,
+                  dt: float) -> float:
+    """C dT/dt = P - (T - T_amb) / R_th over dt at constant P, solved exactly."""
+    t_inf = ambient + power * r_th
     return t_inf + (temperature - t_inf) * math.exp(-dt / (r_th * c_th))
 
 
@@ -583,8 +592,8 @@ class AkNode:
         self._thermal_time = now
         i = self.current_a()
         if self._stock_thermal:
-            self.temperature = _stock_thermal_step(self._th_ambient, self._th_r, self._th_rth,
-                                                   self._th_cth, self.temperature, i, dt)
+            self.temperature = _thermal_step(self._th_ambient, _copper_loss(self._th_r, i),
+                                             self._th_rth, self._th_cth, self.temperature, dt)
         else:
             self.temperature = self.config.thermal.step(self.temperature, i, dt)
         if self.state == _FAULT:

@@ -441,8 +441,8 @@ class BusServer(BusModel):
                 m.waiting = None
                 if m.deferred is None:
                     # held until the end of this pass, when its lookahead is known (_maybe_speculate)
-                    m.deferred = [bp.HEADER.pack(bp.FRAME, flags | bp.FRAME_WOKE, 0,
-                                                 m.tx_done & 0xFFFFFFFF, t) + packed]
+                    m.deferred = [_HEADER_PACK(bp.FRAME, flags | bp.FRAME_WOKE, 0,
+                                               m.tx_done & 0xFFFFFFFF, t) + packed]
                     self._woken_pass.append(m)
                     return
             elif m.version >= 2 and m.deferred is None:
