@@ -811,6 +811,8 @@ class CoSimulation:
         next_flush = time.monotonic() + FLUSH_WALL_S
         while True:
             self.server.serve_once(max_block=0.02)
+            if self.all_left or self.outstayed:
+                break      # (the end: at once, not at the next check, up to 30 ms of wall later)
             now_wall = time.monotonic()
             if now_wall < next_check:
                 continue
@@ -845,8 +847,6 @@ class CoSimulation:
                               early=True, stop_steps=False)
             if died_at is not None and self.steps_done:
                 break
-            if self.all_left or self.outstayed:
-                break
             if self.steps_done and self.opt.external and not any(
                     not m.local for m in self.model.by_id.values()):
                 break        # the driver left before the end (else lockstep time runs on)
@@ -876,6 +876,7 @@ class CoSimulation:
         self.loop_wall = t_end - (self.t_joined or t_wall0)
         self.startup_wall = (self.t_joined - t_wall0) if self.t_joined else 0.0
         if bar is not None:
+            bar.update(min(self.model.now() if self.plant_started else 0, end_ns) * 1e-9 - bar.n)
             bar.close()
 
     def _end(self, reason: str, early: bool, stop_steps: bool = True) -> None:

@@ -7,7 +7,9 @@ controller hands it the row's values in one ``marshal`` record through a pipe (o
 tick, a few µs, instead of formatting some hundred floats itself, ~0.1 ms on the co-simulation's
 machine), and the writer formats and appends the rows, flushing whatever it has read. So the
 file grows while the controller runs, a few rows behind at most; the controller's exit waits
-for the writer (every row on disk when the controller has exited); a controller that is killed
+for the writer (every row on disk when the controller has exited: the writer, which reads the
+pipe every ``_POLL_S`` rather than waiting on it, wakes at once when the controller closes the
+log or ends, so that wait is its last rows' formatting, not a poll interval); a controller that is killed
 (SIGKILL, no handler runs) still gets every row it handed over written, the writer reading the
 pipe to its end. Where ``os.fork`` is missing (or ``writer="inline"``) the controller formats and
 writes each row itself, flushed every tick: the same bytes.
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import marshal
 import os
+import select
 import signal
 import sys
 import time
@@ -108,7 +111,7 @@ class TickLog:
         self.rows = 0
         self._text = _TextCaches({float: _FloatText(), int: _ExactText(), str: _ExactText(),
                                   type(None): _ExactText()})   # (format_row)
-        self._pipe = self._pid = None
+        self._pipe = self._end = self._pid = None
         if self._f and writer == "process":
             self._start_writer()
 
@@ -137,7 +140,8 @@ class TickLog:
                     rec = rec[os.write(self._pipe, rec):]
             except OSError as exc:
                 os.close(self._pipe)
-                self._pipe = None
+                os.close(self._end)
+                self._pipe = self._end = None
                 raise OSError(exc.errno, f"the log writer of {self.path} is gone "
                                          f"({self._reap()}; see stderr)") from exc
             self.rows += 1
@@ -154,6 +158,8 @@ class TickLog:
         if self._pipe is not None:
             os.close(self._pipe)
             self._pipe = None
+            os.close(self._end)               # (after the rows' pipe: the writer, woken, finds
+            self._end = None                  # that pipe's end and stops)
             status = self._reap()
             if status != "exited 0":
                 raise OSError(f"the log writer of {self.path} failed ({status}); see stderr")
@@ -169,12 +175,16 @@ class TickLog:
             fcntl.fcntl(w, getattr(fcntl, "F_SETPIPE_SZ", 1031), 1 << 20)
         except OSError:
             pass
+        # the end pipe carries nothing: its read end becomes readable when the controller closes
+        # its write end (close(), or the controller's death), which is what the writer sleeps on
+        end_r, end_w = os.pipe()
         pid = os.fork()
         if pid == 0:                            # the writer: never returns
             code = 1
             try:
                 os.close(w)
-                code = self._writer_main(r)
+                os.close(end_w)
+                code = self._writer_main(r, end_r)
             except BaseException as exc:        # noqa: BLE001 - report, then leave
                 try:
                     print(f"m03_ctrl: log writer: {self.path}: {type(exc).__name__}: {exc}",
@@ -184,12 +194,15 @@ class TickLog:
             finally:
                 os._exit(code)
         os.close(r)
-        self._pipe, self._pid = w, pid
+        os.close(end_r)
+        self._pipe, self._end, self._pid = w, end_w, pid
         self._f.close()                         # (the writer has its own copy of the file)
         self._f = None
 
-    def _writer_main(self, r: int) -> int:
-        """Read length-prefixed marshal records from ``r`` until its end; append their rows."""
+    def _writer_main(self, r: int, end_r: int) -> int:
+        """Read length-prefixed marshal records from ``r`` until its end; append their rows.
+        Between reads it waits on ``end_r`` (at most ``_POLL_S``), which is readable only once
+        the controller has closed the log or ended."""
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, signal.SIG_IGN)  # (the controller ends it by closing the pipe)
         null = os.open(os.devnull, os.O_RDWR)  # stdin, stdout: nothing (stderr: the controller's)
@@ -197,7 +210,7 @@ class TickLog:
         os.dup2(null, 1)
         os.close(null)
         lo = 3                                  # every other descriptor closed (the bus's socket:
-        for fd in sorted({r, self._f.fileno()}):  # the bus sees the controller leave when it does)
+        for fd in sorted({r, end_r, self._f.fileno()}):  # the bus sees the controller leave when it does)
             os.closerange(lo, fd)
             lo = fd + 1
         os.closerange(lo, max(os.sysconf("SC_OPEN_MAX"), lo + 1))
@@ -208,14 +221,19 @@ class TickLog:
             pass
         f, fmt, loads = self._f, self.format_row, marshal.loads
         os.set_blocking(r, False)
-        buf = b""
+        buf, ended = b"", False
         while True:
             # not blocked in read() but sleeping between polls: a write by the controller then
-            # wakes no process (measured: 2-3 us per row instead of ~30 on a woken reader)
+            # wakes no process (measured: 2-3 us per row instead of ~30 on a woken reader); the
+            # sleep ends early when the controller closes the end pipe (its exit need not wait
+            # for the next poll)
             try:
                 chunk = os.read(r, 1 << 20)
             except BlockingIOError:
-                time.sleep(_POLL_S)
+                if ended:         # (the end came, yet the rows' pipe is open: held elsewhere)
+                    time.sleep(_POLL_S)
+                else:
+                    ended = bool(select.select([end_r], [], [], _POLL_S)[0])
                 continue
             if not chunk:
                 break                           # the controller closed the pipe (or died)

@@ -385,6 +385,25 @@ def test_the_writer_process_writes_what_the_inline_writer_writes(tmp_path):
     assert texts[0].count(b"\n") == len(rows) + 1 and b'"a ""quoted"", event"' in texts[0]
 
 
+def test_the_writer_wakes_when_the_log_closes_not_at_its_next_poll(tmp_path, monkeypatch):
+    """close() waits for the writer, which sleeps between polls of its pipe: it wakes when the
+    log closes (its end pipe), not at the next poll. With an hour between polls a writer that
+    only polled would keep close() waiting that hour (here: the thread still alive)."""
+    import threading
+    from m03_ctrl import log as ctrl_log
+    monkeypatch.setattr(ctrl_log, "_POLL_S", 3600.0)      # (the forked writer inherits it)
+    path = tmp_path / "w.csv"
+    log = ctrl_log.TickLog(path, ["m"], ["j"], ["e"], True, ["j.e_k1_est"], writer="process")
+    rows = _rows(random.Random(5), 50)
+    for r in rows:
+        log.write(r)
+    closer = threading.Thread(target=log.close, daemon=True)
+    closer.start()
+    closer.join(120)
+    assert not closer.is_alive(), "close() still waiting for the writer's next poll"
+    assert path.read_bytes().count(b"\n") == len(rows) + 1
+
+
 def test_a_killed_process_keeps_every_row_it_handed_to_the_writer(tmp_path):
     """SIGKILL of the writing process right after its rows: the writer, reading the pipe to its
     end, still writes them all (a process forked here stands for the controller)."""
