@@ -13,6 +13,7 @@ import json
 import math
 import sys
 
+from . import log as tick_log
 from .config import ConfigError, load_config
 from .runner import EXIT_CODES, EXIT_ERROR, EXIT_USAGE, ControllerRun, write_summary
 
@@ -117,6 +118,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.log:
+        # its log's writer process forked first, while nothing runs yet: after the bus is
+        # joined, the fork would cost a co-simulation's run (tick_log.start_writer_ahead)
+        tick_log.start_writer_ahead()
+    try:
+        return _main(args)
+    finally:
+        tick_log.stop_writer_ahead()      # (one no log took: the run ended before its log)
+
+
+def _main(args) -> int:
     try:
         cfg = load_config(args.config)
     except ConfigError as exc:
@@ -226,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         run = ControllerRun(bus, cfg, factory, task_name, duration, period, missing_limit,
                             args.on_fault, args.log)
-        code = run.run()
+        code = run.run(leave=bus.shutdown)
     except ConfigError as exc:                       # the walking controller's joint check
         print(f"{PROG}: {exc}", file=sys.stderr)
         return EXIT_USAGE

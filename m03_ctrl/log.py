@@ -2,17 +2,18 @@
 trip), so two lockstep runs give byte-identical files; nothing wall-clock-dependent goes in
 (compute times go to the summary JSON).
 
-The CSV text is made by a writer process (forked when the log opens; POSIX): each tick the
-controller hands it the row's values in one ``marshal`` record through a pipe (one write per
-tick, a few µs, instead of formatting some hundred floats itself, ~0.1 ms on the co-simulation's
-machine), and the writer formats and appends the rows, flushing whatever it has read. So the
-file grows while the controller runs, a few rows behind at most; the controller's exit waits
-for the writer (every row on disk when the controller has exited: the writer, which reads the
-pipe every ``_POLL_S`` rather than waiting on it, wakes at once when the controller closes the
-log or ends, so that wait is its last rows' formatting, not a poll interval); a controller that is killed
-(SIGKILL, no handler runs) still gets every row it handed over written, the writer reading the
-pipe to its end. Where ``os.fork`` is missing (or ``writer="inline"``) the controller formats and
-writes each row itself, flushed every tick: the same bytes.
+The CSV text is made by a writer process (POSIX; forked when the log opens, or earlier by
+:func:`start_writer_ahead`, which ``python -m m03_ctrl`` calls before it opens its bus): each
+tick the controller hands it the row's values in one ``marshal`` record through a pipe (one
+write per tick, a few µs, instead of formatting some hundred floats itself, ~0.1 ms on the
+co-simulation's machine), and the writer formats and appends the rows, flushing whatever it has
+read. So the file grows while the controller runs, a few rows behind at most. The writer reads
+the pipe every ``_POLL_S`` rather than waiting on it (a write then wakes no process), and wakes
+at once when the controller closes the log or ends: the controller's exit waits for the writer
+only to format its last rows (every row on disk when the controller has exited); a controller
+that is killed (SIGKILL, no handler runs) still gets every row it handed over written, the
+writer reading the pipe to its end. Where ``os.fork`` is missing (or ``writer="inline"``) the
+controller formats and writes each row itself, flushed every tick: the same bytes.
 """
 from __future__ import annotations
 
@@ -75,6 +76,34 @@ class _TextCaches(dict):
 _UNCACHED = _Uncached()
 
 
+class RowText:
+    """A row's text (without the newline): ``_fmt`` of each value, taken from a per-type cache
+    where that is exact (``repr`` of a float is most of a row's cost, and most of a row's
+    values recur from tick to tick: the replies' quantised angles, speeds and torques, gains,
+    ages). The lookups run in C (``map``); only new values reach Python."""
+
+    def __init__(self):
+        self._caches = _TextCaches({float: _FloatText(), int: _ExactText(), str: _ExactText(),
+                                    type(None): _ExactText()})
+
+    def __call__(self, values: list) -> str:
+        caches = self._caches
+        if sum(map(len, caches.values())) > _TEXT_CACHE_MAX:
+            for c in caches.values():
+                c.clear()
+        return ",".join(map(dict.__getitem__, map(caches.__getitem__, map(type, values)),
+                            values))
+
+
+def _writer_mode(writer: str | None) -> str:
+    if writer is None:
+        writer = os.environ.get("M03_CTRL_LOG_WRITER") or (
+            "process" if hasattr(os, "fork") else "inline")
+    if writer not in ("process", "inline"):
+        raise ValueError(f"TickLog writer {writer!r}: 'process' or 'inline'")
+    return writer
+
+
 class TickLog:
     """Columns: t (bus time of the tick), t_loop (since the loop's first tick), late (time the
     tick's inputs were read minus tick time: 0 in lockstep), mode (run/safe), event; per motor ``<m>.q .. <m>.t_ff``; per joint
@@ -98,52 +127,34 @@ class TickLog:
             cols += ["imu.pitch", "imu.pitch_rate", "imu.ax", "imu.az", "imu.age"]
         cols += list(self.estimate_names)
         self.columns = cols
-        if writer is None:
-            writer = os.environ.get("M03_CTRL_LOG_WRITER") or (
-                "process" if hasattr(os, "fork") else "inline")
-        if writer not in ("process", "inline"):
-            raise ValueError(f"TickLog writer {writer!r}: 'process' or 'inline'")
+        writer = _writer_mode(writer)
         self.path = path
         self._f = open(path, "w", newline="") if path else None
         if self._f:
             self._f.write(",".join(cols) + "\n")
             self._f.flush()
         self.rows = 0
-        self._text = _TextCaches({float: _FloatText(), int: _ExactText(), str: _ExactText(),
-                                  type(None): _ExactText()})   # (format_row)
+        self._ended = False
+        self.format_row = RowText()     # (a row's text: see RowText)
         self._pipe = self._end = self._pid = None
         if self._f and writer == "process":
-            self._start_writer()
-
-    def format_row(self, values: list) -> str:
-        """The row's text (without the newline): ``_fmt`` of each value, taken from a per-type
-        cache where that is exact (``repr`` of a float is most of a row's cost, and most of a
-        row's values recur from tick to tick: the replies' quantised angles, speeds and
-        torques, gains, ages). The lookups run in C (``map``); only new values reach Python."""
-        caches = self._text
-        if sum(map(len, caches.values())) > _TEXT_CACHE_MAX:
-            for c in caches.values():
-                c.clear()
-        return ",".join(map(dict.__getitem__, map(caches.__getitem__, map(type, values)),
-                            values))
+            global _AHEAD
+            wp, _AHEAD = _AHEAD or _WriterProcess(), None     # (one started ahead, else now)
+            self._f.close()                     # (the writer appends to the file by its path)
+            self._f = None
+            self._pipe, self._end, self._pid = wp.rows, wp.end, wp.pid
+            self._send(marshal.dumps(os.path.abspath(path), 2))   # its first record: the file
 
     def write(self, values: list) -> None:
         """One row; values are floats, ints, None (empty) and short strings (mode, event)."""
+        if self._ended:
+            raise ValueError(f"{self.path}: a row written after the log ended")
         if self._pipe is not None:
             try:
                 rec = marshal.dumps(values, 2)     # (version 2: no refs, ~3x faster)
             except ValueError:                  # a value marshal cannot carry: its text
                 rec = marshal.dumps(self.format_row(values), 2)
-            rec = len(rec).to_bytes(4, "little") + rec
-            try:
-                while rec:
-                    rec = rec[os.write(self._pipe, rec):]
-            except OSError as exc:
-                os.close(self._pipe)
-                os.close(self._end)
-                self._pipe = self._end = None
-                raise OSError(exc.errno, f"the log writer of {self.path} is gone "
-                                         f"({self._reap()}; see stderr)") from exc
+            self._send(rec)
             self.rows += 1
             return
         if self._f is None:
@@ -152,106 +163,41 @@ class TickLog:
         self._f.flush()
         self.rows += 1
 
-    def close(self) -> None:
-        """Close the log; with a writer process, wait until it has written every row (an
-        OSError if it failed: its message went to stderr)."""
+    def _send(self, rec: bytes) -> None:
+        """One length-prefixed record to the writer process."""
+        rec = len(rec).to_bytes(4, "little") + rec
+        try:
+            while rec:
+                rec = rec[os.write(self._pipe, rec):]
+        except OSError as exc:
+            os.close(self._pipe)
+            os.close(self._end)
+            self._pipe = self._end = None
+            raise OSError(exc.errno, f"the log writer of {self.path} is gone "
+                                     f"({self._reap()}; see stderr)") from exc
+
+    def end(self) -> None:
+        """No more rows: the writer process is told (it writes what it has, then exits) and not
+        waited for (:meth:`close` waits). A controller that leaves its bus between the two
+        ends a co-simulation without waiting for its log's last rows' formatting."""
+        self._ended = True
         if self._pipe is not None:
             os.close(self._pipe)
             self._pipe = None
             os.close(self._end)               # (after the rows' pipe: the writer, woken, finds
             self._end = None                  # that pipe's end and stops)
+
+    def close(self) -> None:
+        """Close the log; with a writer process, wait until it has written every row (an
+        OSError if it failed: its message went to stderr)."""
+        self.end()
+        if self._pid is not None:
             status = self._reap()
             if status != "exited 0":
                 raise OSError(f"the log writer of {self.path} failed ({status}); see stderr")
         if self._f is not None:
             self._f.close()
             self._f = None
-
-    # --- the writer process ------------------------------------------------------------------
-    def _start_writer(self) -> None:
-        r, w = os.pipe()
-        try:                                    # room for many rows: the writer may lag a little
-            import fcntl
-            fcntl.fcntl(w, getattr(fcntl, "F_SETPIPE_SZ", 1031), 1 << 20)
-        except OSError:
-            pass
-        # the end pipe carries nothing: its read end becomes readable when the controller closes
-        # its write end (close(), or the controller's death), which is what the writer sleeps on
-        end_r, end_w = os.pipe()
-        pid = os.fork()
-        if pid == 0:                            # the writer: never returns
-            code = 1
-            try:
-                os.close(w)
-                os.close(end_w)
-                code = self._writer_main(r, end_r)
-            except BaseException as exc:        # noqa: BLE001 - report, then leave
-                try:
-                    print(f"m03_ctrl: log writer: {self.path}: {type(exc).__name__}: {exc}",
-                          file=sys.stderr, flush=True)
-                except BaseException:           # noqa: BLE001
-                    pass
-            finally:
-                os._exit(code)
-        os.close(r)
-        os.close(end_r)
-        self._pipe, self._end, self._pid = w, end_w, pid
-        self._f.close()                         # (the writer has its own copy of the file)
-        self._f = None
-
-    def _writer_main(self, r: int, end_r: int) -> int:
-        """Read length-prefixed marshal records from ``r`` until its end; append their rows.
-        Between reads it waits on ``end_r`` (at most ``_POLL_S``), which is readable only once
-        the controller has closed the log or ended."""
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, signal.SIG_IGN)  # (the controller ends it by closing the pipe)
-        null = os.open(os.devnull, os.O_RDWR)  # stdin, stdout: nothing (stderr: the controller's)
-        os.dup2(null, 0)
-        os.dup2(null, 1)
-        os.close(null)
-        lo = 3                                  # every other descriptor closed (the bus's socket:
-        for fd in sorted({r, end_r, self._f.fileno()}):  # the bus sees the controller leave when it does)
-            os.closerange(lo, fd)
-            lo = fd + 1
-        os.closerange(lo, max(os.sysconf("SC_OPEN_MAX"), lo + 1))
-        _leave_controller_cpus()
-        try:                                    # nor at its realtime priority
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        except (AttributeError, OSError):
-            pass
-        f, fmt, loads = self._f, self.format_row, marshal.loads
-        os.set_blocking(r, False)
-        buf, ended = b"", False
-        while True:
-            # not blocked in read() but sleeping between polls: a write by the controller then
-            # wakes no process (measured: 2-3 us per row instead of ~30 on a woken reader); the
-            # sleep ends early when the controller closes the end pipe (its exit need not wait
-            # for the next poll)
-            try:
-                chunk = os.read(r, 1 << 20)
-            except BlockingIOError:
-                if ended:         # (the end came, yet the rows' pipe is open: held elsewhere)
-                    time.sleep(_POLL_S)
-                else:
-                    ended = bool(select.select([end_r], [], [], _POLL_S)[0])
-                continue
-            if not chunk:
-                break                           # the controller closed the pipe (or died)
-            buf += chunk
-            lines, pos, n = [], 0, len(buf)
-            while n - pos >= 4:
-                size = int.from_bytes(buf[pos:pos + 4], "little")
-                if n - pos - 4 < size:
-                    break
-                rec = loads(buf[pos + 4:pos + 4 + size])
-                lines.append(rec if type(rec) is str else fmt(rec))
-                pos += 4 + size
-            buf = buf[pos:]
-            if lines:
-                f.write("\n".join(lines) + "\n")
-                f.flush()
-        f.close()                               # (a torn last record of a killed controller: dropped)
-        return 0
 
     def _reap(self) -> str:
         if self._pid is None:
@@ -264,6 +210,153 @@ class TickLog:
         if os.WIFSIGNALED(st):
             return f"killed by signal {signal.Signals(os.WTERMSIG(st)).name}"
         return f"exited {os.WEXITSTATUS(st)}"
+
+
+class _WriterProcess:
+    """A log's writer process, forked now; it waits for its file's path (the log's first record),
+    then appends the rows of the records that follow (see the module docstring).
+
+    ``rows``: the write end of the records' pipe; ``end``: the write end of a pipe that carries
+    nothing, closed (by the log, or the controller's death) after the last record: the writer
+    sleeps on it between its polls of the records' pipe, so it wakes at the end at once."""
+
+    def __init__(self):
+        r, w = os.pipe()
+        try:                                    # room for many rows: the writer may lag a little
+            import fcntl
+            fcntl.fcntl(w, getattr(fcntl, "F_SETPIPE_SZ", 1031), 1 << 20)
+        except OSError:
+            pass
+        end_r, end_w = os.pipe()
+        pid = os.fork()
+        if pid == 0:                            # the writer: never returns
+            code = 1
+            try:
+                os.close(w)
+                os.close(end_w)
+                code = _writer_main(r, end_r)
+            except BaseException as exc:        # noqa: BLE001 - report, then leave
+                try:
+                    print(f"m03_ctrl: log writer: {type(exc).__name__}: {exc}",
+                          file=sys.stderr, flush=True)
+                except BaseException:           # noqa: BLE001
+                    pass
+            finally:
+                os._exit(code)
+        os.close(r)
+        os.close(end_r)
+        self.rows, self.end, self.pid = w, end_w, pid
+
+
+# the writer process started ahead for the next TickLog (start_writer_ahead), until one takes it
+_AHEAD: _WriterProcess | None = None
+
+
+def start_writer_ahead(writer: str | None = None) -> None:
+    """Fork the next :class:`TickLog`'s writer process now (``writer`` as TickLog's: nothing
+    for "inline"). Forking costs the controller the fork and, after it, a copy-on-write fault
+    for each memory page it writes (the writer's start-up meanwhile on its CPU): measured in
+    the co-simulation, the controller's first 5 ms of bus time took 4.6 ms of wall with the
+    fork after it joined the bus, 1.8 ms without. ``python -m m03_ctrl`` calls this before it
+    opens the bus, where a fork costs its run nothing."""
+    global _AHEAD
+    if _AHEAD is None and _writer_mode(writer) == "process":
+        _AHEAD = _WriterProcess()
+
+
+def stop_writer_ahead() -> None:
+    """End a writer process started ahead that no log took (its pipes closed; it exits)."""
+    global _AHEAD
+    ahead, _AHEAD = _AHEAD, None
+    if ahead is not None:
+        os.close(ahead.rows)
+        os.close(ahead.end)
+        try:
+            os.waitpid(ahead.pid, 0)
+        except ChildProcessError:
+            pass
+
+
+def _read_exactly(fd: int, n: int) -> bytes:
+    """``n`` bytes from the (blocking) ``fd``; fewer only at its end."""
+    out = b""
+    while len(out) < n:
+        chunk = os.read(fd, n - len(out))
+        if not chunk:
+            break
+        out += chunk
+    return out
+
+
+def _writer_main(r: int, end_r: int) -> int:
+    """(The writer process.) Read length-prefixed marshal records from ``r`` until its end: the
+    first the file's path, the others rows, appended to it. Between reads it waits on
+    ``end_r`` (at most ``_POLL_S``), which is readable only once the controller has closed the
+    log or ended."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)  # (the controller ends it by closing the pipe)
+    null = os.open(os.devnull, os.O_RDWR)  # stdin, stdout: nothing (stderr: the controller's)
+    os.dup2(null, 0)
+    os.dup2(null, 1)
+    os.close(null)
+    lo = 3                                  # every other descriptor closed (the bus's socket:
+    for fd in sorted({r, end_r}):           # the bus sees the controller leave when it does)
+        os.closerange(lo, fd)
+        lo = fd + 1
+    os.closerange(lo, max(os.sysconf("SC_OPEN_MAX"), lo + 1))
+    _leave_controller_cpus()
+    try:                                    # nor at its realtime priority
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
+    head = _read_exactly(r, 4)              # the file (waiting for it: before the run)
+    size = int.from_bytes(head, "little") if len(head) == 4 else 0
+    job = _read_exactly(r, size) if size else b""
+    if len(job) < size or not job:
+        return 0                            # no log took this writer (or its controller died)
+    path = marshal.loads(job)
+    try:
+        _append_rows(r, end_r, path)
+    except Exception as exc:                # noqa: BLE001 - named, then the writer ends
+        print(f"m03_ctrl: log writer: {path}: {type(exc).__name__}: {exc}", file=sys.stderr,
+              flush=True)
+        return 1
+    return 0
+
+
+def _append_rows(r: int, end_r: int, path) -> None:
+    f, fmt, loads = open(path, "a", newline=""), RowText(), marshal.loads
+    os.set_blocking(r, False)
+    buf, ended = b"", False
+    while True:
+        # not blocked in read() but sleeping between polls: a write by the controller then
+        # wakes no process (measured: 2-3 us per row instead of ~30 on a woken reader); the
+        # sleep ends early when the controller closes the end pipe (its exit need not wait
+        # for the next poll)
+        try:
+            chunk = os.read(r, 1 << 20)
+        except BlockingIOError:
+            if ended:         # (the end came, yet the rows' pipe is open: held elsewhere)
+                time.sleep(_POLL_S)
+            else:
+                ended = bool(select.select([end_r], [], [], _POLL_S)[0])
+            continue
+        if not chunk:
+            break                           # the controller closed the pipe (or died)
+        buf += chunk
+        lines, pos, n = [], 0, len(buf)
+        while n - pos >= 4:
+            size = int.from_bytes(buf[pos:pos + 4], "little")
+            if n - pos - 4 < size:
+                break
+            rec = loads(buf[pos + 4:pos + 4 + size])
+            lines.append(rec if type(rec) is str else fmt(rec))
+            pos += 4 + size
+        buf = buf[pos:]
+        if lines:
+            f.write("\n".join(lines) + "\n")
+            f.flush()
+    f.close()                               # (a torn last record of a killed controller: dropped)
 
 
 def _leave_controller_cpus() -> None:

@@ -209,7 +209,10 @@ class ControllerRun:
         return out
 
     # --- the run ---------------------------------------------------------------------------
-    def run(self) -> int:
+    def run(self, leave=None) -> int:
+        """``leave``: called once the loop is over and the log has its last row, before the
+        wait for the log's writer process (``bus.shutdown``: a co-simulation's master then ends
+        the run without waiting for the log's last rows' formatting)."""
         self.stop.install()
         code = EXIT_ERROR
         try:
@@ -232,6 +235,9 @@ class ControllerRun:
                 pass
         finally:
             self.stop.restore()
+            self.log.end()
+            if leave is not None:
+                leave()
             try:
                 self.log.close()                 # (waits for the log's writer process)
             except OSError as exc:

@@ -404,6 +404,59 @@ def test_the_writer_wakes_when_the_log_closes_not_at_its_next_poll(tmp_path, mon
     assert path.read_bytes().count(b"\n") == len(rows) + 1
 
 
+def test_a_writer_started_ahead_is_the_next_logs_and_writes_the_same_bytes(tmp_path):
+    """start_writer_ahead forks the writer before the log exists (python -m m03_ctrl does, before
+    its bus): the next process-writer log takes it, the one after forks its own; the bytes are
+    those of the inline writer."""
+    from m03_ctrl import log as ctrl_log
+    rows = _rows(random.Random(6), 200)
+    ctrl_log.start_writer_ahead("process")
+    try:
+        ahead = ctrl_log._AHEAD.pid
+        logs = [ctrl_log.TickLog(tmp_path / f"{k}.csv", ["m"], ["j"], ["e"], True, ["j.e_k1_est"],
+                                 writer=writer) for k, writer in enumerate(("process", "process",
+                                                                            "inline"))]
+        assert logs[0]._pid == ahead and logs[1]._pid not in (None, ahead)
+        assert ctrl_log._AHEAD is None
+        for log in logs:
+            for r in rows:
+                log.write(r)
+            log.close()
+    finally:
+        ctrl_log.stop_writer_ahead()
+    texts = [(tmp_path / f"{k}.csv").read_bytes() for k in range(3)]
+    assert texts[0] == texts[1] == texts[2] and texts[0].count(b"\n") == len(rows) + 1
+
+
+def test_a_writer_started_ahead_that_no_log_takes_ends_with_stop(tmp_path):
+    from m03_ctrl import log as ctrl_log
+    ctrl_log.start_writer_ahead("inline")
+    assert ctrl_log._AHEAD is None                  # (inline: no writer process)
+    ctrl_log.start_writer_ahead("process")
+    pid = ctrl_log._AHEAD.pid
+    ctrl_log.stop_writer_ahead()
+    assert ctrl_log._AHEAD is None
+    with pytest.raises(ChildProcessError):          # (reaped: it ended)
+        os.waitpid(pid, os.WNOHANG)
+
+
+def test_end_tells_the_writer_and_close_waits_for_it(tmp_path):
+    """end(): no more rows, nothing waited for (a controller leaves its bus then); close()
+    after it waits for the writer: every row is in the file."""
+    from m03_ctrl.log import TickLog
+    path = tmp_path / "e.csv"
+    log = TickLog(path, ["m"], ["j"], ["e"], True, ["j.e_k1_est"], writer="process")
+    rows = _rows(random.Random(7), 300)
+    for r in rows:
+        log.write(r)
+    log.end()
+    log.end()                                       # (twice: nothing more)
+    with pytest.raises(ValueError, match="ended"):
+        log.write(rows[0])                          # (a row after the end: not lost silently)
+    log.close()
+    assert path.read_bytes().count(b"\n") == len(rows) + 1
+
+
 def test_a_killed_process_keeps_every_row_it_handed_to_the_writer(tmp_path):
     """SIGKILL of the writing process right after its rows: the writer, reading the pipe to its
     end, still writes them all (a process forked here stands for the controller)."""
