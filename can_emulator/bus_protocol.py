@@ -64,7 +64,10 @@ WAKE = 18      # lockstep: the wait's deadline was reached; time_ns = now; aux =
 REPLY = 19     # JSON answer to CTRL; aux = request id
 NOTICE = 20    # JSON: asynchronous news for this member (state change, rejected datagram)
 SPEC_ENTRY = struct.Struct("=qB7x16s")   # lookahead frame: timestamp ns, FRAME flags, can_frame
-MAX_DATAGRAM = 1 << 18   # bytes; members read into a buffer this big, the server never sends more
+RX_BACKLOG_LIMIT = 8192   # frames the server holds for a member that does not read, before drops
+# bytes; members read into a buffer this big, the server never sends more: the WAKE of a member
+# that slept while RX_BACKLOG_LIMIT frames were delivered to it the largest (262,160 bytes)
+MAX_DATAGRAM = HEADER_SIZE + RX_BACKLOG_LIMIT * SPEC_ENTRY.size
 MAX_LOOKAHEAD = (MAX_DATAGRAM - HEADER_SIZE - 16) // SPEC_ENTRY.size   # 8191 frames
 
 REPLY_MORE = 0x01      # REPLY: more pieces of this answer follow (concatenate the payloads)

@@ -497,6 +497,33 @@ def test_unread_frames_are_bounded_by_the_receive_queue():
             join(srv, rx_queue_len=0)
 
 
+def test_a_sleeping_member_gets_every_frame_the_server_held_for_it_in_its_wake():
+    """A member asleep in lockstep gets the frames delivered meanwhile in its WAKE datagram; the
+    server holds up to RX_BACKLOG_LIMIT (8,192) for it, drops (counting) the rest, and the
+    WAKE carrying all 8,192 fits what a member reads (MAX_DATAGRAM): none is lost unseen."""
+    from can_emulator import bus_protocol as bp
+    from can_emulator.bus_model import RX_BACKLOG_LIMIT
+    n = RX_BACKLOG_LIMIT + 808
+    frames = [msg(0x100 + (i % 8), bytes([i & 0xFF, i >> 8])) for i in range(n)]
+
+    def sleeper(bus):
+        bus.clock.sleep(2.0)                          # the whole stream passes meanwhile
+        return [bytes(m.data) for m in iter(lambda: bus.recv(0), None)], bus.rx_overflow
+
+    def sender(bus):
+        for m in frames:
+            bus.send(m)
+        bus.clock.sleep(2.5)
+
+    with bus_server() as srv:
+        (kept, member_dropped), _ = run_members(
+            srv, (sleeper, {"rx_queue_len": 2 * n}), (sender, {"tx_queue_len": n}))
+        stats = srv.snapshot()
+    assert kept == [bytes(m.data) for m in frames[:RX_BACKLOG_LIMIT]]   # in order, none lost
+    assert member_dropped == 0
+    assert stats["dropped"].get("rx_overflow") == n - RX_BACKLOG_LIMIT
+
+
 def test_batched_sends_travel_with_the_next_wait_and_change_nothing_else():
     """``batch_sends=True`` (lockstep): frames sent go to the server with the member's next wait,
     one datagram; the server has none of them before that wait, and what the bus does with them

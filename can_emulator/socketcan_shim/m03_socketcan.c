@@ -82,7 +82,7 @@ enum { HELLO = 1, SEND = 2, WAIT = 3, CTRL = 4, BYE = 5, COMMIT = 6,
 #define FRAME_OWN 0x01
 #define REPLY_MORE 0x01         /* REPLY: more pieces of this answer follow */
 #define HDR 16
-#define MAX_DGRAM (1 << 18)
+#define MAX_DGRAM (16 + 8192 * 32)   /* bus_protocol.MAX_DATAGRAM */
 
 struct hdr { uint8_t type, flags; uint16_t res; uint32_t aux; int64_t time_ns; } __attribute__((packed));
 
