@@ -372,7 +372,8 @@ class ControllerRun:
     def _log_row(self, now, tk, t, mode, event, state, cmds, out) -> None:
         """One CSV row; ``tk`` the tick's time on the clock, ``now`` when the tick woke (the
         same in lockstep), ``t`` the time since the loop started; ages are ``now`` - stamp."""
-        row = [tk, t, round(now - tk, 9), mode, event]
+        late = now - tk                  # (0.0 in lockstep, which round() leaves as it is)
+        row = [tk, t, round(late, 9) if late else late, mode, event]
         put = row.extend
         for s, c in zip(self.client.state, cmds):
             st = s.stamp
