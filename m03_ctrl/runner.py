@@ -209,7 +209,10 @@ class ControllerRun:
         return out
 
     # --- the run ---------------------------------------------------------------------------
-    def run(self) -> int:
+    def run(self, leave=None) -> int:
+        """``leave``: called once the loop is over and the log has its last row, before the
+        wait for the log's writer process (``bus.shutdown``: a co-simulation's master then ends
+        the run without waiting for the log's last rows' formatting)."""
         self.stop.install()
         code = EXIT_ERROR
         try:
@@ -232,6 +235,9 @@ class ControllerRun:
                 pass
         finally:
             self.stop.restore()
+            self.log.end()
+            if leave is not None:
+                leave()
             try:
                 self.log.close()                 # (waits for the log's writer process)
             except OSError as exc:
@@ -366,7 +372,8 @@ class ControllerRun:
     def _log_row(self, now, tk, t, mode, event, state, cmds, out) -> None:
         """One CSV row; ``tk`` the tick's time on the clock, ``now`` when the tick woke (the
         same in lockstep), ``t`` the time since the loop started; ages are ``now`` - stamp."""
-        row = [tk, t, round(now - tk, 9), mode, event]
+        late = now - tk                  # (0.0 in lockstep, which round() leaves as it is)
+        row = [tk, t, round(late, 9) if late else late, mode, event]
         put = row.extend
         for s, c in zip(self.client.state, cmds):
             st = s.stamp
