@@ -66,6 +66,7 @@ GRACE_AFTER_DEATH = 0.1   # s of bus time simulated after a participant died (wa
 LEAVE_AFTER_END = 0.1
 _CHUNK_ROWS = 100_000      # rows / frames converted at a time when the run folder is written
 STARTED = "started.json"   # what the master knew at the start, for --recover (removed at the end)
+SOCKET_DIR_PREFIX = "m03-cosim-"   # a run's own socket folder (a temporary one)
 # the raw signals and frames reach the disk every SIGNAL_ROWS rows and RAW_FRAMES frames (the
 # memory they take), and at least every FLUSH_WALL_S s of wall time (what a SIGKILLed master loses)
 SIGNAL_ROWS = 1000
@@ -635,7 +636,8 @@ class CoSimulation:
                                  f"or give another --socket-dir or [bus] channel")
         _prepare_run_folder(out)
         if sock_dir is None:
-            sock_dir = tempfile.mkdtemp(prefix="m03-cosim-")
+            sock_dir = tempfile.mkdtemp(prefix=SOCKET_DIR_PREFIX)
+        self.own_socket_dir = sock_dir if own_dir else None   # (removed at the end; --recover)
         self.socket_path = Path(sock_dir) / f"{self.config.channel}.sock"
         t_wall0 = time.monotonic()
         self.stepper = FmuStepper(self.n_steps, self.h, self.h_ns, self.opt.record_every)
@@ -787,6 +789,7 @@ class CoSimulation:
                 "fmu": str(self.fmu_path), "wiring": str(getattr(self.bound, "source", "")),
                 "master_step_s": self.h, "duration_s": self.n_steps * self.h,
                 "record_every": self.opt.record_every, "seed": self.config.seed,
+                "socket_dir": self.own_socket_dir,
                 "controller": ("external" if self.opt.external else self.opt.controller),
                 "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                 "master_pid": os.getpid(), "master_start_ticks": _start_ticks(os.getpid())}
@@ -1135,6 +1138,7 @@ def recover(run: Path) -> dict:
             _start_ticks(pid) == started["master_start_ticks"]:
         raise CosimError(f"--recover {run}: its master (pid {pid}) still runs; it writes the "
                          f"folder itself when it ends")
+    _remove_dead_socket_dir(started.get("socket_dir"), started.get("channel") or "m03")
     files = {}
     if (run / "signals.f64").exists():
         files["signals"] = _write_signals_csv(run, columns)
@@ -1192,6 +1196,18 @@ def recover(run: Path) -> dict:
     (run / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=True, default=str))
     started_file.unlink(missing_ok=True)
     return summary
+
+
+def _remove_dead_socket_dir(folder: str | None, channel: str) -> None:
+    """The temporary socket folder of a master that died (it removes it when it ends): its
+    bus socket, then the folder, if that is all it holds (anything else stays)."""
+    if not folder or not Path(folder).name.startswith(SOCKET_DIR_PREFIX):
+        return
+    try:
+        (Path(folder) / f"{channel}.sock").unlink(missing_ok=True)
+        Path(folder).rmdir()
+    except OSError:          # gone already, or holding something else: left as it is
+        pass
 
 
 def _start_ticks(pid: int) -> int | None:

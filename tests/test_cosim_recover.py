@@ -51,10 +51,13 @@ def test_a_sigkilled_master_is_recovered_as_the_start_of_a_complete_run(fmu_file
     for raw, cut in (("signals.f64", 13), ("can.frames", 10)):   # as if killed mid-write: a
         with open(killed / raw, "ab") as f:                       # part of a row / a record
             f.write(b"\x7f" * cut)
+    sock_dir = Path(json.loads((killed / "started.json").read_text())["socket_dir"])
+    assert sock_dir.is_dir()                     # (the dead master could not remove it)
     r = subprocess.run([M03, "cosim", "--recover", str(killed)], capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith(f"m03 cosim: recovered {killed}: "), r.stdout
+    assert not sock_dir.exists()                 # --recover removed it
     names = {p.name for p in killed.iterdir()}
     assert {"signals.csv", "signals.npy", "can.log", "summary.json", "controller.csv"} <= names
     assert not names & {"signals.f64", "can.frames", "started.json"}, names
