@@ -152,11 +152,15 @@ class FaultEvent:
         return f"{self.signal} to the controller at {self.at:g} s"
 
 
+# the keys of a [[fault]] schedule entry
+EVENT_KEYS = ("at", "until", "bus_off", "motor", "motor_fault", "kill_controller", *WINDOW_KEYS)
+
+
 def parse_fault_event(d: dict, where: str = "fault") -> FaultEvent:
     """One schedule entry from a table (TOML / JSON); ValueError naming ``where`` and the key."""
     if not isinstance(d, dict):
         raise ValueError(f"{where}: must be a table, got {d!r}")
-    known = {"at", "until", "bus_off", "motor", "motor_fault", "kill_controller", *WINDOW_KEYS}
+    known = set(EVENT_KEYS)
     unknown = sorted(set(d) - known)
     if unknown:
         raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")

@@ -596,8 +596,10 @@ class _Parser:
 
     def faults(self, d, motors) -> list:
         """[[fault]]: the schedule's schema (bus_faults.parse_schedule); motor names known."""
-        from .bus_faults import parse_schedule
+        from .bus_faults import EVENT_KEYS, parse_schedule
         tables = self.array(d, "fault")
+        for i, t in enumerate(tables):
+            self.keys(t, EVENT_KEYS, f"fault[{i}]")
         try:
             parse_schedule(tables)
         except ValueError as exc:
@@ -676,6 +678,8 @@ class _Parser:
         bus.update(table)
         if not isinstance(bus["faults"], dict):
             raise self.err("bus.faults", f"must be a table of faults, got {bus['faults']!r}")
+        from .bus_faults import Faults
+        self.keys(bus["faults"], [f.name for f in fields(Faults)], "bus.faults", extra=("seed",))
         check = {k: v for k, v in bus.items() if v is not None}
         check.setdefault("channel", "wiring-check")
         from .bus_server import BusConfig

@@ -334,7 +334,11 @@ def test_bus_validated_as_busconfig(tmp_path):
     msg = load_error(tmp_path, fmu_head() + '[bus]\nchannel = "a b"\n')
     assert "bad channel name" in msg
     msg = load_error(tmp_path, fmu_head() + '[bus]\nfaults = { no_such_fault = 1 }\n')
-    assert msg.startswith(str(tmp_path / "w.toml") + ": bus: ")
+    assert msg.startswith(str(tmp_path / "w.toml") + ": bus.faults.no_such_fault: unknown key")
+    msg = load_error(tmp_path, fmu_head() + '[bus]\nfaults = { los = 0.1 }\n')
+    assert "bus.faults.los: unknown key; did you mean 'loss'?" in msg
+    msg = load_error(tmp_path, fmu_head() + '[[fault]]\nat = 1.0\nmotor_falt = 3\n')
+    assert "fault[0].motor_falt: unknown key; did you mean 'motor_fault' or 'motor'?" in msg
     msg = load_error(tmp_path, fmu_head() + '[bus]\nfaults = { loss = 2.0 }\n')
     assert "bus: fault loss=2.0: a probability in [0, 1]" in msg
     msg = load_error(tmp_path, fmu_head() + '[bus]\nfaults = [1]\n')
