@@ -1425,6 +1425,25 @@ def _parser():
     return p
 
 
+def end_process(code: int):
+    """End this process after a run with exit status ``code``: Python's own exit handlers run
+    (logging's shutdown among them), the standard streams are flushed, then the process ends
+    without the C libraries' exit code. An FMU's binary may bring its own, and pythonfmu's FMUs
+    finalize their embedded interpreter there, reading memory the exit has already freed
+    (valgrind shows it), which glibc sometimes answers by aborting a run that has finished (exit
+    status -6 instead of the run's). Every file a run writes is closed when :func:`main` or
+    :meth:`CoSimulation.run` returns. (For a process that does nothing else after its run: a
+    thread still running is not waited for.)"""
+    import atexit
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):   # (closed, or its reader gone)
+            pass
+    os._exit(code)
+
+
 def main(argv: list[str] | None = None) -> int:
     """``m03 cosim``: one co-simulation run: an FMU behind emulated CAN nodes, the controller in its own process.
 

@@ -678,9 +678,11 @@ def known_columns(runs) -> list[str]:
 # --------------------------------------------------------------------------------------------
 
 # m03 cosim; SIGINT (run_timeout, the worker's death) raises KeyboardInterrupt in it even where
-# the worker was started with SIGINT ignored (a background job of a non-interactive shell)
+# the worker was started with SIGINT ignored (a background job of a non-interactive shell); it
+# ends as `m03 cosim` does (cosim.end_process: an FMU's exit code cannot fail a finished run)
 _COSIM_MAIN = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-               "from can_emulator.cosim import main; sys.exit(main(sys.argv[1:]))")
+               "from can_emulator.cosim import end_process, main; "
+               "end_process(main(sys.argv[1:]))")
 # the run's environment beyond the worker's: one BLAS/OpenMP thread (numpy's reductions then do
 # not depend on the worker's thread settings) and a fixed hash seed
 RUN_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",

@@ -60,20 +60,16 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run() -> None:
-    """The ``m03`` console script: :func:`main`, then exit. After ``m03 cosim`` the process ends
-    once Python's own exit handlers have run, without the C libraries' exit code: an FMU's
-    binary may bring its own, and pythonfmu's FMUs finalize their embedded interpreter there,
-    reading memory the exit has already freed (valgrind shows it), which glibc sometimes
-    answers by aborting a run that has finished (exit status -6 instead of the run's). Every
-    file the run writes is closed when the command returns."""
+    """The ``m03`` console script: :func:`main`, then exit — by the command's module's
+    ``end_process(code)`` where it defines one, else ``sys.exit``. (``m03 cosim``'s ends the
+    process without the C libraries' exit code, which an FMU's binary may bring:
+    ``can_emulator.cosim.end_process``; other commands exit as usual, some waiting for threads
+    of their own.)"""
     code = main()
-    if sys.argv[1:2] == ["cosim"]:
-        import atexit
-        import os
-        atexit._run_exitfuncs()   # (logging's shutdown among them)
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
+    ep = _commands().get(sys.argv[1]) if len(sys.argv) > 1 else None
+    end = getattr(sys.modules.get(ep.module), "end_process", None) if ep is not None else None
+    if end is not None:
+        end(code)
     sys.exit(code)
 
 

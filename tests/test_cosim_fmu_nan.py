@@ -124,3 +124,36 @@ def test_a_nan_state_under_the_masters_torque_law_ends_before_a_nan_torque_is_wr
     assert np.isfinite(tau).all() and np.isnan(sig[:, columns.index("q")][-1])
     assert [ln for ln in r.stderr.splitlines() if "NaN torque" in ln] == [
         f"m03 cosim: co-simulation: {reason}"]
+
+
+def test_a_run_process_ends_by_its_exit_handlers_without_the_c_exit_code(tmp_path):
+    """cosim.end_process (how `m03 cosim` and a sweep's run end): Python's exit handlers run and
+    the streams are flushed, the exit status is the run's, and C's own exit code does not run —
+    a C library's atexit handler (an FMU's binary may register one: pythonfmu's finalizes its
+    interpreter there, sometimes aborting a finished run) is not called."""
+    import ctypes.util
+    marker = tmp_path / "python_atexit"
+    script = textwrap.dedent(f"""
+        import atexit, ctypes, ctypes.util, sys
+        from can_emulator.cosim import end_process
+        atexit.register(lambda: open({str(marker)!r}, "w").write("ran"))
+        libc = ctypes.CDLL(ctypes.util.find_library("c"))
+        # a C exit handler that aborts (glibc's atexit is __cxa_atexit(f, arg, dso))
+        libc.__cxa_atexit(ctypes.cast(libc.abort, ctypes.c_void_p), None, None)
+        print("written", end="")                             # (not yet flushed)
+        sys.stderr.write("also")
+        end_process(3)
+    """)
+    libc = ctypes.util.find_library("c")
+    if not libc or not hasattr(ctypes.CDLL(libc), "__cxa_atexit"):
+        pytest.skip("no C library's __cxa_atexit to register an exit handler with")
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                       cwd=Path(__file__).resolve().parents[1], timeout=60)
+    assert r.returncode == 3, (r.returncode, r.stderr)
+    assert r.stdout == "written" and r.stderr == "also"
+    assert marker.read_text() == "ran"
+    # the same script ended by sys.exit runs the C handler: it aborts (what end_process avoids)
+    r = subprocess.run([sys.executable, "-c", script.replace("end_process(3)", "sys.exit(3)")],
+                       capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1],
+                       timeout=60)
+    assert r.returncode == -6
