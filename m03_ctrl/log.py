@@ -255,10 +255,9 @@ _AHEAD: _WriterProcess | None = None
 def start_writer_ahead(writer: str | None = None) -> None:
     """Fork the next :class:`TickLog`'s writer process now (``writer`` as TickLog's: nothing
     for "inline"). Forking costs the controller the fork and, after it, a copy-on-write fault
-    for each memory page it writes (the writer's start-up meanwhile on its CPU): measured in
-    the co-simulation, the controller's first 5 ms of bus time took 4.6 ms of wall with the
-    fork after it joined the bus, 1.8 ms without. ``python -m m03_ctrl`` calls this before it
-    opens the bus, where a fork costs its run nothing."""
+    for each memory page it writes (the writer's start-up meanwhile on its CPU): after it joined
+    a co-simulation's bus, that slowed its first periods (tests/bench/README.md). ``python -m
+    m03_ctrl`` calls this before it opens the bus, where a fork costs its run nothing."""
     global _AHEAD
     if _AHEAD is None and _writer_mode(writer) == "process":
         _AHEAD = _WriterProcess()

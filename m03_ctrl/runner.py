@@ -237,7 +237,10 @@ class ControllerRun:
             self.stop.restore()
             self.log.end()
             if leave is not None:
-                leave()
+                try:
+                    leave()
+                except Exception:                   # noqa: BLE001 - the caller shuts the bus
+                    pass                            # down again (python-can: safe) and sees it
             try:
                 self.log.close()                 # (waits for the log's writer process)
             except OSError as exc:
