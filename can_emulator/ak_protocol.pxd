@@ -6,11 +6,26 @@
 # extension types the same way: a controller calls their methods from Python, the bodies run C.
 cimport cython
 
+from cpython.bytes cimport PyBytes_AS_STRING, PyBytes_FromStringAndSize
+
+cdef extern from "math.h":
+    double rint(double x)
+
 cdef long long _P_N, _V_N, _KP_N, _KD_N, _T_N
+
+
+# an 8-byte reply from its bytes' values (0..255 each) without a Python call (compiled only: the
+# .py calls it where it runs compiled, its struct packer otherwise)
+cdef inline bytes _c_bytes8(int b0, int b1, int b2, int b3, int b4, int b5, int b6, int b7):
+    cdef bytes out = PyBytes_FromStringAndSize(NULL, 8)
+    cdef unsigned char *q = <unsigned char *>PyBytes_AS_STRING(out)
+    q[0] = b0; q[1] = b1; q[2] = b2; q[3] = b3; q[4] = b4; q[5] = b5; q[6] = b6; q[7] = b7
+    return out
 
 
 cdef class MitCodec:
     cdef public object ranges
+    cdef object _encoding, _offset
     cdef public double p_min, p_span, v_min, v_span, kp_min, kp_span, kd_min, kd_span
     cdef public double t_min, t_span
 
@@ -18,7 +33,8 @@ cdef class MitCodec:
     cpdef tuple command_fields(self, object data)
 
     @cython.locals(x_p=cython.double, x_v=cython.double, x_t=cython.double,
-                   p=cython.longlong, v=cython.longlong, t=cython.longlong)
+                   x_temp=cython.double, r=cython.double,
+                   p=cython.longlong, v=cython.longlong, t=cython.longlong, w=cython.longlong)
     cpdef bytes reply(self, object motor_id, object position, object velocity, object torque,
                       object temperature=*, object error=*, object length=*,
                       object temperature_encoding=*)

@@ -33,6 +33,7 @@ Servo mode (extended 29-bit IDs, ID = (mode << 8) | node ID, big-endian integers
 from __future__ import annotations
 
 import functools
+import importlib.machinery
 import math
 from math import isfinite
 import struct
@@ -301,6 +302,10 @@ def unpack_mit_command(data: bytes, ranges: "str | MitRanges" = "AK80-9") -> Mit
 
 _P_N, _V_N, _KP_N, _KD_N, _T_N = ((1 << b) - 1 for b in (P_BITS, V_BITS, KP_BITS, KD_BITS, T_BITS))
 
+# whether this module runs as its compiled build, an extension module (what Cython's
+# ``cython.compiled`` says, told without importing Cython: the codec stays standard library only)
+_COMPILED = __file__.endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES))
+
 
 class MitCodec:
     """The per-frame arithmetic of one range set with its constants computed once: the same
@@ -314,6 +319,7 @@ class MitCodec:
 
     def __init__(self, r: MitRanges):
         self.ranges = r
+        self._encoding, self._offset = "raw", TEMPERATURE_OFFSETS["raw"]   # (reply: the last)
         self.p_min, self.p_span = r.p_min, r.p_max - r.p_min
         self.v_min, self.v_span = r.v_min, r.v_max - r.v_min
         self.kp_min, self.kp_span = r.kp_min, r.kp_max - r.kp_min
@@ -365,17 +371,32 @@ class MitCodec:
         v = int((x_v - self.v_min) * _V_N / self.v_span) & _V_N
         t = int((x_t - self.t_min) * _T_N / self.t_span) & _T_N
         # (the layout of pack_mit_reply's bytes as id, p, v's high 8 bits, v's low 4 and t as a
-        # 16-bit word, temperature, error: one struct call)
+        # 16-bit word, temperature, error: one struct call; compiled, an 8-byte reply's bytes are
+        # written in C)
+        w = ((v & 0xF) << 12) | t
         if length == 6:
-            return _MIT_REPLY6.pack(mid, p, v >> 4, ((v & 0xF) << 12) | t)
-        off = TEMPERATURE_OFFSETS.get(temperature_encoding)
-        if off is not None:
-            temperature = float(temperature)
-        if off is None or not isfinite(temperature):
-            temp = encode_temperature(temperature, temperature_encoding)   # (raises)
+            return _MIT_REPLY6.pack(mid, p, v >> 4, w)
+        if temperature_encoding is self._encoding:   # (a node asks with one encoding: its offset
+            off = self._offset                       # is looked up once)
         else:
-            temp = min(max(int(round(temperature)) + off, 0), 255)      # encode_temperature
-        return _MIT_REPLY8.pack(mid, p, v >> 4, ((v & 0xF) << 12) | t, temp, int(error) & 0xFF)
+            off = TEMPERATURE_OFFSETS.get(temperature_encoding)
+            if off is not None:
+                self._encoding, self._offset = temperature_encoding, off
+        if off is not None:
+            x_temp = float(temperature)
+        if off is None or not isfinite(x_temp):
+            temp = encode_temperature(temperature, temperature_encoding)   # (raises)
+        elif _COMPILED:
+            # encode_temperature in C: rint is round-half-even, as Python's round of a float;
+            # the saturation on the double (no C integer overflow for a large temperature)
+            r = rint(x_temp) + off  # noqa: F821 (ak_protocol.pxd)
+            temp = 0 if r < 0.0 else 255 if r > 255.0 else int(r)
+        else:
+            temp = min(max(int(round(x_temp)) + off, 0), 255)      # encode_temperature
+        if _COMPILED:
+            return _c_bytes8(mid, p >> 8, p & 0xFF, v >> 4, w >> 8, w & 0xFF, temp,  # noqa: F821
+                             int(error) & 0xFF)
+        return _MIT_REPLY8.pack(mid, p, v >> 4, w, temp, int(error) & 0xFF)
 
 
 _MIT_REPLY6, _MIT_REPLY8 = struct.Struct(">BHBH"), struct.Struct(">BHBHBB")

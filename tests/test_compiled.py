@@ -78,10 +78,17 @@ for c in codecs:
     show(lambda: c.reply(256, 0.0, 0.0, 0.0))
     show(lambda: c.reply(1, 0.0, 0.0, 0.0, length=7))
     show(lambda: c.reply(1, 0.0, 0.0, 0.0, temperature=float("nan")))
+    # the temperature byte (compiled: rint and a saturation on the double) at the halves, the
+    # saturation's edges and beyond, in each encoding, also a name equal to but not the same
+    # string as a known one, and an unknown one, alternated on the one codec
+    for temp in (24.5, 25.5, -0.5, 0.5, 2.5, -2.5, 254.5, 255.5, 215.5, -40.5, 1e300, -1e300,
+                 0.49999999999999994, np.float64(26.5), 30):
+        for enc in ("raw", "offset40", "".join(["r", "aw"]), "bogus"):
+            show(lambda: c.reply(2, 0.1, 0.2, 0.3, temp, 0, 8, enc))
 ''')
     assert out["compiled"] == out["interpreted"]
     lines = out["compiled"].splitlines()
-    assert len(lines) == 3 * (302 + 3 * 209 + 6) and sum("Error" in ln for ln in lines) > 12
+    assert len(lines) == 3 * (302 + 3 * 209 + 6 + 60) and sum("Error" in ln for ln in lines) > 12
 
 
 def test_the_motor_nodes_classes_are_extension_types():
