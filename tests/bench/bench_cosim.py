@@ -5,9 +5,9 @@
    1 ms master step, bit-exact frame timing: `make demo`'s run (the Case 3 squat, ``virtual_leg``
    with the 3 kg payload; :func:`demo_wiring`). Its real-time factor (simulated s per wall s, from
    the controller joining to the end), with the master's and the controller's CPU time; placed
-   as `make demo` places it (master and controller on one CPU, ``--cpu auto``), and once more
-   where the OS puts them.
-2. The peer, in the same run: the plant-only fmpy loop — the same FMU, the same 1 ms step, the
+   as `make demo` places it (master and controller on one CPU, ``--cpu auto``), ``--runs`` times
+   (5; the median, its range, each run), and once more where the OS puts them.
+2. The peer, after each of those runs: the plant-only fmpy loop — the same FMU, the same 1 ms step, the
    same inputs written and every output read per step through the master's own FmuPort calls
    (fmpy's FMI functions by value reference, called from the compiled per-step path), no bus.
 3. The controller process reports its own tick phases (its summary JSON).
@@ -24,7 +24,7 @@ the FMU's steps, the sensor nodes' polls, the AK80-9 nodes' commands and timer p
 model's arbitration and its frames' completion, the socket transport both ways — and the rest
 (the lockstep loop itself, the master's Python: FMU step glue and recording, event dispatch).
 
-Usage: python tests/bench/bench_cosim.py [--fmu-dir DIR] [--seconds S] [--callgrind | --no-callgrind]
+Usage: python tests/bench/bench_cosim.py [--fmu-dir DIR] [--seconds S] [--runs N] [--callgrind | --no-callgrind]
 """
 from __future__ import annotations
 
@@ -219,6 +219,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fmu-dir", default="build/fmu")
     ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--runs", type=int, default=5,
+                    help="timed co-simulation runs (each followed by a peer run): this VM's "
+                         "speed moves by ~15 %% from run to run; the median and range are given")
     ap.add_argument("--callgrind", action="store_true",
                     help="count the master's instructions per control period instead (valgrind)")
     ap.add_argument("--no-callgrind", action="store_true",
@@ -233,26 +236,40 @@ def main(argv=None) -> int:
         seconds = min(a.seconds, 0.4)     # (under valgrind the master runs ~50x slower)
         _print_callgrind(*_callgrind(fmu, seconds))
         return 0
+    if a.runs < 1:
+        ap.error("--runs: at least 1")
     load = os.getloadavg()
+    runs = []                        # (co-simulation summary, its tick summary, peer steps/s)
     with tempfile.TemporaryDirectory() as d:
-        s = _cosim(fmu, Path(d) / "run", a.seconds, cpu=min(os.sched_getaffinity(0)))
-        tick_file = Path(d) / "run" / "controller.csv.summary.json"
-        tick = json.loads(tick_file.read_text()) if tick_file.is_file() else None
-        plant_sps = _plant_only(fmu, a.seconds)
+        for i in range(a.runs):      # (alternated with the peer: both see the same minute)
+            out = Path(d) / f"run{i}"
+            s = _cosim(fmu, out, a.seconds, cpu=min(os.sched_getaffinity(0)))
+            tick_file = out / "controller.csv.summary.json"
+            runs.append((s, json.loads(tick_file.read_text()) if tick_file.is_file() else None,
+                         _plant_only(fmu, a.seconds)))
         s_free = _cosim(fmu, Path(d) / "free", a.seconds)
+    # the run of the median real-time factor stands for all in the per-run figures below
+    by_rtf = sorted(runs, key=lambda r: r[0]["real_time_factor"])
+    s, tick, plant_sps = by_rtf[len(by_rtf) // 2]
+    rtfs = [r[0]["real_time_factor"] for r in by_rtf]
+    ratios = sorted(r[0]["real_time_factor"] / (r[2] * 1e-3) for r in runs)
     rtf = s["real_time_factor"]
     ctrl = s["participants"]["controller"]
     print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     print(f"co-simulation (lockstep, 6 motors + 5 sensor nodes, controller process at 200 Hz): "
           f"{a.seconds:g} s simulated in {s['wall_time_s']:.2f} s = {rtf:.2f}x real time "
-          f"({s['frames']} frames; master CPU {s['master_cpu_time_s']:.2f} s, controller CPU "
+          f"(the median of {a.runs} runs; {s['frames']} frames; master CPU "
+          f"{s['master_cpu_time_s']:.2f} s, controller CPU "
           f"{ctrl.get('cpu_time_s', float('nan')):.2f} s incl. its start-up; master and "
           f"controller on CPU {s['cpu']}, as make demo runs them)")
+    print(f"its {a.runs} runs: {' '.join(f'{x:.2f}' for x in rtfs)}x real time "
+          f"({sum(x >= 20 for x in rtfs)} of {a.runs} >= 20x)")
     print(f"the same where the OS puts them (no --cpu): {s_free['wall_time_s']:.2f} s = "
           f"{s_free['real_time_factor']:.2f}x real time")
     print(f"plant-only fmpy loop, same FMU and step: {plant_sps:.0f} steps/s = "
-          f"{plant_sps * 1e-3:.1f}x real time")
-    print(f"ratio co-simulation / plant alone: {rtf / (plant_sps * 1e-3):.3f}")
+          f"{plant_sps * 1e-3:.1f}x real time (after the median run)")
+    print(f"ratio co-simulation / plant alone: {ratios[len(ratios) // 2]:.3f} (median; "
+          f"{ratios[0]:.3f}-{ratios[-1]:.3f})")
     periods = a.seconds / 0.005
     print(f"per 5 ms control period: {1e6 * s['wall_time_s'] / periods:.0f} us wall, master "
           f"{1e6 * s['master_cpu_time_s'] / periods:.0f} us CPU")
