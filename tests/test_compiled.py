@@ -56,11 +56,6 @@ assert ak.__file__.endswith(".so") == (os.environ.get("M03_INTERPRETED") != "1")
 codecs = [ak.MitCodec(ak.mit_ranges("AK80-9")), ak.MitCodec(ak.mit_ranges("AK80-9-DFKI-V2")),
           ak.MitCodec(ak.MitRanges("ints", -12, 13, -45, 45, 0, 500, 0, 5, -18, 18))]
 rng = random.Random(7)
-def show(fn):
-    try:
-        print(repr(fn()))
-    except Exception as exc:
-        print(type(exc).__name__, exc)
 for c in codecs:
     for _ in range(300):
         data = bytes(rng.randrange(256) for _ in range(8))
@@ -157,11 +152,6 @@ r0 = ak.mit_ranges("AK80-9")
 for obj in (ak.MitPacker(r0), ak.MitReplyDecoder(r0, "raw"), sp.SensorDecoder(0x110)):
     assert hasattr(obj, "__dict__") != compiled, obj
 rng = random.Random(11)
-def show(fn):
-    try:
-        print(repr(fn()))
-    except Exception as exc:
-        print(type(exc).__name__, exc)
 ranges = [ak.mit_ranges("AK80-9"), ak.mit_ranges("AK80-9-V3"),
           ak.MitRanges("ints", -12, 13, -45, 45, 0, 500, 0, 5, -18, 18)]
 odd = [0.0, -0.0, 5e-324, -5e-324, 1e300, -1e300, 3, -7, np.float32(0.3), np.float64(-2.5),
@@ -309,11 +299,23 @@ def _without_pids(obj):
     return obj
 
 
+# every script's show(*label, fn): what fn() returns (its repr) or raises, after the labels
+_SHOW = """
+def show(*args):
+    *label, fn = args
+    try:
+        print(*label, repr(fn()))
+    except Exception as exc:
+        print(*label, type(exc).__name__, exc)
+"""
+
+
 def _in_both_modes(script: str) -> dict[str, str]:
     """What ``script`` prints run compiled and interpreted (each in a fresh process; it fails
-    unless the mode is the one asked for)."""
+    unless the mode is the one asked for), with :data:`_SHOW`'s ``show`` defined."""
     check = ("from can_emulator import compiled as _c, bus_model as _bm\n"
-             "assert (_bm.__file__.endswith('.so')) == ({mode!r} == 'compiled'), _c.status()\n")
+             "assert (_bm.__file__.endswith('.so')) == ({mode!r} == 'compiled'), _c.status()\n"
+             + _SHOW)
     out = {}
     for mode in ("compiled", "interpreted"):
         env = dict(os.environ)
@@ -329,11 +331,6 @@ def _in_both_modes(script: str) -> dict[str, str]:
 
 _TRY = '''
 from can_emulator.bus_model import BusConfig, BusModel
-def show(label, fn):
-    try:
-        print(label, repr(fn()))
-    except Exception as exc:
-        print(label, type(exc).__name__, exc)
 '''
 
 
