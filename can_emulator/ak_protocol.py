@@ -33,12 +33,13 @@ Servo mode (extended 29-bit IDs, ID = (mode << 8) | node ID, big-endian integers
 from __future__ import annotations
 
 import functools
-import importlib.machinery
 import math
 from math import isfinite
 import struct
 from dataclasses import dataclass
 from enum import IntEnum
+
+from .compiled import is_build   # (standard library only, as this module)
 
 # ---------------------------------------------------------------------------------------------
 # MIT mode: ranges per motor type and firmware version (data, not constants in the code paths)
@@ -302,9 +303,9 @@ def unpack_mit_command(data: bytes, ranges: "str | MitRanges" = "AK80-9") -> Mit
 
 _P_N, _V_N, _KP_N, _KD_N, _T_N = ((1 << b) - 1 for b in (P_BITS, V_BITS, KP_BITS, KD_BITS, T_BITS))
 
-# whether this module runs as its compiled build, an extension module (what Cython's
-# ``cython.compiled`` says, told without importing Cython: the codec stays standard library only)
-_COMPILED = __file__.endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES))
+# whether this module runs as its compiled build (told without importing Cython: the codec
+# stays standard library only)
+_COMPILED = is_build(__file__)
 
 
 class MitCodec:

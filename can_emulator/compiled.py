@@ -160,10 +160,16 @@ def _cimports(name: str) -> list[str]:
             if dep.endswith(".pxd") and dep[:-len(".pxd")] in MODULES and dep != f"{name}.pxd"]
 
 
+def is_build(path: str) -> bool:
+    """Whether the module whose ``__file__`` is ``path`` runs as its build (an extension module):
+    what Cython's ``cython.compiled`` says, for the listed modules that do not import Cython."""
+    return path.endswith(SUFFIX)
+
+
 def _origin(mod) -> str:
     """A loaded module's build path, or "interpreted"."""
     origin = getattr(mod, "__file__", None) or ""
-    return origin if origin.endswith(SUFFIX) else "interpreted"
+    return origin if is_build(origin) else "interpreted"
 
 
 def status() -> dict[str, str]:

@@ -26,10 +26,11 @@ Values past a field's range saturate at its limit. Default rate 500 Hz (``period
 """
 from __future__ import annotations
 
-import importlib.machinery
 import math
 import struct
 from dataclasses import dataclass
+
+from .compiled import is_build   # (standard library only, as this module)
 
 ENCODER_IDS = {"knee_l": 0x110, "ankle_l": 0x111, "knee_r": 0x112, "ankle_r": 0x113}
 IMU_ORIENTATION_ID = 0x120
@@ -76,10 +77,10 @@ def crc8_sae_j1850(data: bytes) -> int:
     return crc ^ 0xFF
 
 
-# whether this module runs as its compiled build, an extension module (what Cython's
-# ``cython.compiled`` says, told without importing Cython: the codec stays standard library
-# only); its C declarations, the packers' argument and local types, are in sensor_protocol.pxd
-_COMPILED = __file__.endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES))
+# whether this module runs as its compiled build (told without importing Cython: the codec
+# stays standard library only); its C declarations, the packers' argument and local types, are
+# in sensor_protocol.pxd
+_COMPILED = is_build(__file__)
 
 
 def _as_double(x) -> float:
