@@ -14,6 +14,9 @@
 #include <string.h>
 
 #define TRAILER_BITS 13
+#define CAN_EFF_FLAG 0x80000000u   /* <linux/can.h>: extended frame format */
+#define CAN_RTR_FLAG 0x40000000u   /* remote transmission request */
+#define CAN_ERR_FLAG 0x20000000u   /* error frame */
 #define MAX_HELPER_BITS 160   /* the test helpers take at most 20 bytes (a frame: <= 118 bits) */
 
 /* The transmitter, one bit at a time: the CRC-15 shift register over the bits it is fed, and
@@ -51,6 +54,12 @@ static uint8_t stuff_table[9][256];     /* (stuff bits << 4) | next state */
 
 static int stuff_state(const tx *t) { return t->last < 0 ? 0 : 1 + 4 * t->last + t->run - 1; }
 
+/* A transmitter in stuffing state s (stuff_state's inverse; its CRC and count zero). */
+static tx in_state(int s) {
+    tx t = {0, s == 0 ? 0 : (s - 1) % 4 + 1, s == 0 ? -1 : (s - 1) / 4, 0};
+    return t;
+}
+
 /* filled when the library is loaded (before any call can read them, in any thread) */
 __attribute__((constructor)) static void fill_tables(void) {
     for (int x = 0; x < 256; x++) {
@@ -60,7 +69,7 @@ __attribute__((constructor)) static void fill_tables(void) {
     }
     for (int s = 0; s < 9; s++) {
         for (int b = 0; b < 256; b++) {
-            tx t = {0, s == 0 ? 0 : (s - 1) % 4 + 1, s == 0 ? -1 : (s - 1) / 4, 0};
+            tx t = in_state(s);
             for (int i = 7; i >= 0; i--) stuff_bit(&t, (b >> i) & 1);
             stuff_table[s][b] = (uint8_t)((t.stuffed << 4) | stuff_state(&t));
         }
@@ -119,7 +128,7 @@ int m03_frame_bits(uint32_t ident, int ext, int rtr, int dlc, const uint8_t *dat
         stuffed += e >> 4;
         state = e & 0xF;
     }
-    tx s = {0, state == 0 ? 0 : (state - 1) % 4 + 1, state == 0 ? -1 : (state - 1) / 4, 0};
+    tx s = in_state(state);
     for (int i = w.nacc - 1; i >= 0; i--) stuff_bit(&s, (int)((w.acc >> i) & 1));
     return n + 15 + stuffed + s.stuffed + TRAILER_BITS;
 }
@@ -131,10 +140,10 @@ int m03_can_frame_bits(const uint8_t *frame) {
     uint32_t can_id;
     memcpy(&can_id, frame, 4);
     int len = frame[4];
-    if (can_id & 0x20000000u) return -1;
+    if (can_id & CAN_ERR_FLAG) return -1;
     if (len > 8) return -2;
-    int ext = (can_id & 0x80000000u) != 0;
-    int rtr = (can_id & 0x40000000u) != 0;
+    int ext = (can_id & CAN_EFF_FLAG) != 0;
+    int rtr = (can_id & CAN_RTR_FLAG) != 0;
     uint32_t ident = can_id & 0x1FFFFFFFu;
     if (!ext && ident > 0x7FF) return -3;
     return m03_frame_bits(ident, ext, rtr, len, frame + 8);
@@ -149,7 +158,7 @@ int m03_pack_can_frame(void *out, uint32_t can_id, const uint8_t *data, int len)
     memset(frame, 0, 16);
     memcpy(frame, &can_id, 4);
     frame[4] = (uint8_t)len;
-    if (len >= 0 && len <= 8 && !(can_id & 0x40000000u)) memcpy(frame + 8, data, (size_t)len);
+    if (len >= 0 && len <= 8 && !(can_id & CAN_RTR_FLAG)) memcpy(frame + 8, data, (size_t)len);
     return m03_can_frame_bits(frame);
 }
 
