@@ -8,6 +8,9 @@ from cpython.bytes cimport PyBytes_AS_STRING
 from libc.string cimport memcpy
 
 
+cdef Py_ssize_t _RECORD_SIZE
+
+
 cdef class Series:
     cdef public long long n, total, lo, hi
     cdef carray.array _sample   # (private: grown in place compiled, so never exported)

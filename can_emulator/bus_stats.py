@@ -187,6 +187,7 @@ REPLY = -1      # FrameRecord role of a reply ID: its first data byte names the 
 # its struct can_frame, 24 bytes in the host's byte order
 RECORD = struct.Struct("=q16s")
 _RECORD_PACK = RECORD.pack
+_RECORD_SIZE = RECORD.size      # (compiled, a C integer: bus_stats.pxd)
 
 
 class FrameRecord:
@@ -216,7 +217,7 @@ class FrameRecord:
     def frame_done(self, can_id, data, packed, eof):    # (C types in bus_stats.pxd)
         n = len(self.records)
         if cython.compiled and len(packed) == 16:   # (the record written in place: no objects)
-            PyByteArray_Resize(self.records, n + 24)  # noqa: F821 (bus_stats.pxd)
+            PyByteArray_Resize(self.records, n + _RECORD_SIZE)  # noqa: F821 (bus_stats.pxd)
             at = PyByteArray_AS_STRING(self.records) + n  # noqa: F821
             memcpy(at, cython.address(eof), 8)  # noqa: F821
             memcpy(at + 8, PyBytes_AS_STRING(packed), 16)  # noqa: F821
@@ -230,7 +231,7 @@ class FrameRecord:
                 t0 = self.last_command_eof.pop(data[0], None)
                 if t0 is not None:
                     self.latency.add(eof - t0)
-        if n + 24 >= self.full * 24:
+        if n + _RECORD_SIZE >= self.full * _RECORD_SIZE:
             self.on_full(self.records)
 
 
