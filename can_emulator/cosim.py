@@ -826,7 +826,7 @@ class CoSimulation:
                 self._flush_signals()
                 self._flush_frames()
                 next_flush = now_wall + FLUSH_WALL_S
-            t_ns = self.model.now() if self.plant_started else 0
+            t_ns = self._plant_ns()
             if ((self.opt.external or self.start_on_join) and self.t_joined is None
                     and now_wall - self.t_listening > self.opt.join_timeout):
                 self._end(f"no controller joined the bus within {self.opt.join_timeout:g} s" +
@@ -879,8 +879,12 @@ class CoSimulation:
         self.loop_wall = t_end - (self.t_joined or t_wall0)
         self.startup_wall = (self.t_joined - t_wall0) if self.t_joined else 0.0
         if bar is not None:
-            bar.update(min(self.model.now() if self.plant_started else 0, end_ns) * 1e-9 - bar.n)
+            bar.update(min(self._plant_ns(), end_ns) * 1e-9 - bar.n)   # (where the loop ended)
             bar.close()
+
+    def _plant_ns(self) -> int:
+        """The bus time the plant has reached (0 before it starts)."""
+        return self.model.now() if self.plant_started else 0
 
     def _end(self, reason: str, early: bool, stop_steps: bool = True) -> None:
         if self.end_reason is None:
