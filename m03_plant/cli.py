@@ -10,11 +10,13 @@ even when one command's dependencies are broken.
 from __future__ import annotations
 
 import ast
+import functools
 import importlib.util
 import sys
 from importlib.metadata import entry_points
 
 
+@functools.cache          # (the installed commands, looked up once per process)
 def _commands() -> dict:
     return {ep.name: ep for ep in entry_points(group="m03.commands")}
 
