@@ -34,6 +34,7 @@ cdef class Pending:
     cdef public long long sof
     cdef public long long eof
     cdef public list receivers
+    cdef public long long seq
     cdef _init(self, FrameInfo info, object owner, long long queued_ns)
 
 cdef class Event:
@@ -109,6 +110,8 @@ cdef class BusModel:
     cdef public int next_member_id
     cdef public int joined_ever
     cdef public list events
+    cdef public Pending ending
+    cdef public list ending_after
     cdef public long long event_seq
     cdef public list _woken_pass
     cdef public dict _frame_cache
@@ -132,6 +135,9 @@ cdef class BusModel:
     cpdef _schedule_delivery(self, Member m, object packed, object t, object flags)
     cpdef _deliver(self, Member m, object packed, object t, object flags)
     cpdef _push_event(self, object t, object kind, object data)
+    cdef bint _due(self, long long now) except -1
+    cdef object _take_due(self, long long now)
+    cdef Pending _pop_ending(self)
     # what an in-process participant (the compiled sensor group, a motor's host) asks
     cpdef long long now(self) except? -1
     cpdef call_at(self, object t_ns, object fn)

@@ -146,6 +146,10 @@ class BusConfig:
                 "seed": self.seed, "tx_latency": self.tx_latency}
 
 
+# (compiled, each of the per-frame classes -- FrameInfo, Event, Pending -- keeps up to 64 freed
+# instances for reuse: a frame makes and drops one of each without a call to the allocator)
+@cython.freelist(64)
+@cython.cclass
 class FrameInfo:
     """What the bus needs of a valid frame, computed once (frames repeat: the server caches these
     by their 16 wire bytes): its bit length, durations at the bus's bitrate, arbitration field.
@@ -271,11 +275,14 @@ def _frame_faults(faults: Faults) -> bool:
     return bool(faults.corrupt or faults.loss or faults.latency or faults.jitter)
 
 
+@cython.freelist(64)
+@cython.cclass
 class Event:
-    """An entry of the bus's event queue (a heap): at ``t`` (ns) ``kind`` — "eof" (a frame's
-    end of frame, ``data`` its Pending), "call" (``data(t)``), "deliver" (``data`` = (member,
-    packed, flags)), "restart" or "recovered" — ordered by time, then by ``seq``, the order
-    they were pushed in. Compiled, the heap's comparisons are C (no tuple compared field by
+    """An entry of the bus's event queue (a heap): at ``t`` (ns) ``kind`` — "call"
+    (``data(t)``), "deliver" (``data`` = (member, packed, flags)), "restart" or "recovered" —
+    ordered by time, then by ``seq``, the order they were pushed in (a frame's end of frame is
+    not an Event but its Pending in :attr:`BusModel.ending`, in the same order by its own
+    ``eof`` and ``seq``). Compiled, the heap's comparisons are C (no tuple compared field by
     field as Python objects)."""
 
     def __init__(self, t: int, seq: int, kind: str, data):
@@ -293,19 +300,6 @@ class Event:
 
     def __repr__(self) -> str:
         return f"Event(t={self.t}, seq={self.seq}, kind={self.kind!r})"
-
-
-@cython.cfunc
-@cython.inline
-@cython.returns(cython.bint)
-@cython.locals(events=list, now=cython.longlong, e=Event)
-def _due_by(events: list, now: int) -> bool:
-    """Whether the event queue's earliest event is due by ``now`` (compiled: in C integers,
-    no Python int made for ``now`` per test)."""
-    if not events:
-        return False
-    e = events[0]
-    return e.t <= now
 
 
 # The event queue is a binary heap of Events in a list, heapq's algorithm and layout. Compiled,
@@ -375,6 +369,16 @@ def _heap_pop(events: list) -> Event:
 
 
 @cython.cfunc
+@cython.inline
+@cython.returns(cython.bint)
+@cython.locals(p="Pending", e=Event)
+def _ends_first(p: "Pending", e: Event) -> bool:
+    """Whether the end of frame of ``p`` (on the wire) comes before the event ``e``: by time,
+    then by the order they were scheduled in, as two events are ordered."""
+    return p.eof < e.t or (p.eof == e.t and p.seq < e.seq)
+
+
+@cython.cfunc
 @cython.locals(e=Event, t=cython.longlong, seq=cython.longlong)
 def _new_event(t: int, seq: int, kind: str, data) -> Event:
     e = Event.__new__(Event)
@@ -390,10 +394,13 @@ def _new_pending(info: FrameInfo, owner, queued_ns: int) -> "Pending":
     return p
 
 
+@cython.freelist(64)
+@cython.cclass
 class Pending:
     """A frame in a transmit queue: from ``queued_ns`` on it may compete for the bus. On the
-    wire (:meth:`BusModel._transmit`) it also carries its ``sof``, ``eof`` and the
-    ``receivers`` its end-of-frame event serves."""
+    wire (:meth:`BusModel._transmit`) it also carries its ``sof``, ``eof``, the ``receivers``
+    its end of frame serves and ``seq``, its place among the events scheduled for one
+    instant (the end of frame is one of them, see :attr:`BusModel.ending`)."""
 
 
     def __init__(self, info: FrameInfo, owner, queued_ns: int):
@@ -588,7 +595,15 @@ class BusModel:
         self.next_member_id = 0
         self.joined_ever = 0                   # members that joined over a transport
         self.events: list = []                 # heap of Event (time_ns, seq, kind, data); kinds:
-        #   "eof" (a frame's end), "deliver", "call", "restart"/"recovered" (bus-off recovery)
+        #   "deliver", "call", "restart"/"recovered" (bus-off recovery)
+        # the frames whose end of frame is still to come: ``ending`` (a Pending, or None) the
+        # next, ``ending_after`` those after it, in that order (frames end in the order they
+        # started, one at a time on the bus; lockstep has one at most, realtime can have
+        # decided the next before the last one ended). Their ends are scheduled with the
+        # events (seq from the same count) but kept apart from the heap: one per frame, and a
+        # slot costs a fraction of a heap's push and pop
+        self.ending = None
+        self.ending_after: list = []
         self.event_seq = 0
         self._woken_pass: list[Member] = []   # lockstep: woken by a FRAME held for its lookahead
         self._frame_cache: dict[bytes, FrameInfo] = {}   # by the 16 wire bytes (see FrameInfo)
@@ -727,10 +742,11 @@ class BusModel:
         self._queued[m] = None
 
     def _complete_until(self, t: int) -> None:
-        """Run the end-of-frame events due by ``t`` that head the event queue (realtime)."""
-        events = self.events
-        while events and events[0].t <= t and events[0].kind == "eof":
-            self._end_of_frame(_heap_pop(events).data)
+        """Run the ends of frame due by ``t`` that come before every other event (realtime)."""
+        events: list = self.events
+        while (self.ending is not None and self.ending.eof <= t
+               and (not events or _ends_first(self.ending, events[0]))):
+            self._end_of_frame(self._pop_ending())
 
     @cython.locals(m=Member)
     def _on_wait(self, m: Member, flags: int, seen: int, deadline: int) -> None:
@@ -1052,7 +1068,7 @@ class BusModel:
         route = routes.get(can_id)
         if route is None:
             route = self._route(owner, can_id)
-        at_eof = []      # receivers served by the frame's own end-of-frame event
+        at_eof = []      # receivers served by the frame's own end of frame (BusModel.ending)
         lockstep = self.lockstep
         for entry in route:   # (a delivery that fails removes its member: route is a copy)
             m = entry[0]
@@ -1074,11 +1090,15 @@ class BusModel:
                 self._schedule_delivery(m, packed, t, entry[1])
         if lost:
             self.stats.frame_lost(info.extended, info.ident)
-        # one event delivers at the end of frame, then completes the frame (deliveries first,
-        # as separate events pushed before the completion would)
+        # its end of frame delivers to them, then completes the frame (deliveries first, as
+        # separate events pushed before the completion would)
         p.sof, p.eof, p.receivers = sof, eof, at_eof
         self.event_seq += 1
-        _heap_push(self.events, _new_event(eof, self.event_seq, "eof", p))
+        p.seq = self.event_seq
+        if self.ending is None:
+            self.ending = p
+        else:
+            self.ending_after.append(p)
 
     def _route(self, owner, can_id: int) -> list:
         """Who receives a frame of ``owner`` with ``can_id``: [(member, FRAME flags)], by
@@ -1097,7 +1117,8 @@ class BusModel:
 
     @cython.locals(p=Pending, m=Member, eof=cython.longlong, receiver=FrameReceiver)
     def _end_of_frame(self, p: Pending) -> None:
-        """A frame's end-of-frame event: its receivers served by it get it, then it completes."""
+        """A frame's end of frame (see :attr:`ending`): its receivers served by it get it, then
+        it completes."""
         packed = p.info.packed
         eof = p.eof
         for m, flags in p.receivers:
@@ -1180,6 +1201,48 @@ class BusModel:
         self.event_seq += 1
         _heap_push(self.events, _new_event(t, self.event_seq, kind, data))
 
+    @cython.locals(p=Pending)
+    def _pop_ending(self) -> Pending:
+        """Take the next end of frame off its queue (:attr:`ending`)."""
+        p = self.ending
+        self.ending = self.ending_after.pop(0) if self.ending_after else None
+        return p
+
+    @cython.locals(now=cython.longlong, p=Pending, e=Event)
+    def _due(self, now: int) -> bool:
+        """Whether an event or an end of frame is due by ``now``."""
+        p = self.ending
+        if p is not None and p.eof <= now:
+            return True
+        if self.events:
+            e = self.events[0]
+            return e.t <= now
+        return False
+
+    @cython.locals(now=cython.longlong, p=Pending, e=Event)
+    def _take_due(self, now: int):
+        """The next event or end of frame due by ``now`` (an Event, or the Pending whose frame
+        ends), taken off its queue; None when nothing is due."""
+        events: list = self.events
+        p = self.ending
+        if p is not None and p.eof <= now and (not events or _ends_first(p, events[0])):
+            return self._pop_ending()
+        if events:
+            e = events[0]
+            if e.t <= now:
+                return _heap_pop(events)
+        return None
+
+    @cython.locals(p=Pending)
+    def next_scheduled_ns(self):
+        """The instant (ns) of the next event or end of frame scheduled, None if there is none
+        (what runs at that instant: :meth:`_run_due`)."""
+        t = self.events[0].t if self.events else None
+        p = self.ending
+        if p is not None and (t is None or p.eof < t):
+            t = p.eof
+        return t
+
     # -- transport hooks (the socket server overrides them) ------------------------------------------
     def _hand_frame(self, m: Member, packed: bytes, t: int, flags: int) -> None:
         """Give a frame to a member of a transport (the model delivers local members itself)."""
@@ -1247,7 +1310,7 @@ class BusModel:
 
     def _due_now(self) -> bool:
         now = self.now()
-        if self.events and self.events[0].t <= now:
+        if self._due(now):
             return True
         if self.lockstep:
             if any(m.waiting is not None and m.waiting[0] <= now for m in self.remote.values()):
@@ -1259,9 +1322,13 @@ class BusModel:
         ready = self._earliest_ready()
         return ready is not None and max(ready, self.busy_until) <= now + self.decide_ahead_ns
 
+    @cython.locals(p=Pending)
     def _next_event(self) -> int | None:
         """The next instant something happens by itself (ns), or None."""
-        t = self.events[0].t if self.events else None
+        t = self.events[0].t if self.events else None     # (next_scheduled_ns, inlined)
+        p = self.ending
+        if p is not None and (t is None or p.eof < t):
+            t = p.eof
         ready = self._earliest_ready() if (self._queued or self.babbler is not None) else None
         if ready is not None:
             a = max(ready, self.busy_until)
@@ -1282,19 +1349,20 @@ class BusModel:
         for _ in range(max_steps):
             now = self.now()
             progressed = False
-            while self.events and self.events[0].t <= now:
-                e = _heap_pop(self.events)
+            while (item := self._take_due(now)) is not None:
+                progressed = True
+                if type(item) is Pending:
+                    self._end_of_frame(item)
+                    continue
+                e = item
                 _t, kind, data = e.t, e.kind, e.data
                 if kind == "deliver":
                     m, packed, flags = data
                     self._deliver(m, packed, _t, flags)
-                elif kind == "eof":
-                    self._end_of_frame(data)
                 elif kind == "call":
                     data(_t)
                 else:                       # "restart", "recovered"
                     self._on_recovery_event(kind, *data)
-                progressed = True
             if self._arbitrate(now):
                 continue
             if not progressed:
@@ -1310,7 +1378,7 @@ class BusModel:
         # one instant; when nothing else can happen before the next instant (no event, no
         # remote deadline), time moves on inside the pass and a frame that can start there is
         # arbitrated at once, as a pass at that instant would: a frame costs one pass, its
-        # end-of-frame event, instead of three)
+        # end of frame, instead of three)
         events = self.events
         remote = self.remote
         by_id = self.by_id
@@ -1319,12 +1387,14 @@ class BusModel:
         for _pass in range(max_steps):
             now = self.vnow
             progressed = False
-            while _due_by(events, now):
-                e = _heap_pop(events)
+            while (item := self._take_due(now)) is not None:
+                progressed = True
+                if type(item) is Pending:
+                    self._end_of_frame(item)
+                    continue
+                e = item
                 t, kind, data = e.t, e.kind, e.data
-                if kind == "eof":
-                    self._end_of_frame(data)
-                elif kind == "call":
+                if kind == "call":
                     data(t)
                 elif kind == "deliver":
                     m, packed, flags = data
@@ -1363,9 +1433,9 @@ class BusModel:
             # (progressed now means: a wait ended; the next pass sees that member running)
             advance = advance and connected
             if advance and self.busy_until <= now and self._arbitrate(now):
-                if _due_by(events, now) or self._corrupt:
+                if self._due(now) or self._corrupt:
                     continue
-            if progressed or _due_by(events, now):
+            if progressed or self._due(now):
                 continue
             if not advance:
                 self._maybe_speculate()
@@ -1380,6 +1450,9 @@ class BusModel:
                     t_next = e.t
                 else:
                     t_next = no_deadline
+                p = self.ending
+                if p is not None and p.eof < t_next:
+                    t_next = p.eof
                 # (a head starts at max(ready, busy_until) >= busy_until: an event due by then,
                 # such as the end of the frame on the wire, comes first whatever is ready)
                 bu = self.busy_until
@@ -1391,7 +1464,7 @@ class BusModel:
                         self.vnow = bu
                         if self._arbitrate(bu):
                             now = bu
-                            if self._corrupt or _due_by(events, now):
+                            if self._corrupt or self._due(now):
                                 break
                             continue
                         self.vnow = now
@@ -1408,11 +1481,11 @@ class BusModel:
                     self._maybe_speculate()   # (only at rest: nothing due, nothing to advance to)
                     return
                 self.vnow = now = t_next
-                if _due_by(events, now) or deadline <= now:
+                if self._due(now) or deadline <= now:
                     break                     # a full pass at this instant
                 if not (self.busy_until <= now and self._arbitrate(now)):
                     break                     # (cannot happen: t was a frame start; to be safe)
-                if self._corrupt or _due_by(events, now):
+                if self._corrupt or self._due(now):
                     break
 
     # -- lockstep lookahead --------------------------------------------------------------------------
@@ -1427,7 +1500,8 @@ class BusModel:
         f = self.faults
         if (not self.config.lookahead or self.babbler is not None or f.loss or f.corrupt
                 or f.latency or f.jitter or self._recovering
-                or any(e.kind != "eof" or e.data.receivers for e in self.events)):
+                or self.events or any(p.receivers for p in (self.ending, *self.ending_after)
+                                      if p is not None)):
             runner = None
         other_deadline = bp.NO_DEADLINE
         if runner is not None:

@@ -165,7 +165,7 @@ class BusServer(BusModel):
         """Realtime: bus time 0 is now (a co-simulation whose plant starts when its driver
         joins: called from a join hook, so the WELCOME carries the new epoch). Only on a bus on
         which nothing has happened yet: no event scheduled, no frame sent."""
-        if self.lockstep or self.events or self.stats.frames or self.busy_until:
+        if self.lockstep or self.events or self.ending is not None or self.stats.frames or self.busy_until:
             raise RuntimeError("restart_clock: only on a realtime bus on which nothing happened")
         self.epoch_ns = time.monotonic_ns()
         self._poll_until = 0

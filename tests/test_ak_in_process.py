@@ -233,7 +233,7 @@ def test_the_host_delivers_and_polls_as_the_masters_generic_path(jitter):
                     ak.pack_mit_command(rng.uniform(-1, 1), 0.0, 20.0, 1.0, 0.0, R))
             model.call_at(t_ns, lambda t, data=data: model.local_send_frame(driver, 2, data))
         end_ns = t_ns + 50_000_000
-        while model.events and model.events[0].t <= end_ns:   # (the node polls forever)
+        while (t := model.next_scheduled_ns()) is not None and t <= end_ns:   # (polls forever)
             model._run_due(1)
         runs.append((plant.advanced, frames, node.stats.as_dict(), model.scheduled))
     (adv_h, frames_h, st_h, sched_h), (adv_g, frames_g, st_g, sched_g) = runs

@@ -268,7 +268,7 @@ def _polled_times(period=0.002, phase=0.0, stop_at=None, until_ns=20_000_000):
         node.attach(None, lambda arb, data, ext, m=member: model.local_send_frame(m, arb, data, ext))
         group.add(node)
     group.start()
-    while model.events and min(model.events).t <= until_ns:
+    while (t := model.next_scheduled_ns()) is not None and t <= until_ns:
         model._run_due(1)        # (one instant a pass, at most)
     return readings, nodes, model
 

@@ -19,7 +19,7 @@ def _model(**kw) -> BusModel:
 def _run(model: BusModel) -> None:
     for _ in range(100):
         model._run_due(100000)
-        if not model.events:
+        if model.next_scheduled_ns() is None:
             return
 
 
@@ -325,6 +325,37 @@ def test_the_bus_model_runs_its_calls_by_time_then_in_the_order_they_were_schedu
     assert ran == sorted(ran) and sorted(t for t, _k in ran) == sorted(scheduled)
 
 
+def test_an_end_of_frame_runs_among_the_calls_of_its_instant_in_the_order_scheduled():
+    """A frame's end of frame is kept apart from the event heap (BusModel.ending) but is
+    ordered with the events as one of them: after the calls at its instant scheduled before
+    the frame went onto the wire, before those scheduled after; several frames in a row,
+    each end of frame at its own instant."""
+    model = _model()
+    tx = model.add_local_member("tx", lambda *a: None)
+    seen = []
+    model.add_local_member("rx", lambda t, packed, flags: seen.append(("frame", t)))
+    for k in range(3):
+        assert model.local_send_frame(tx, 0x10 + k, bytes([k]))
+    eofs, start = [], 0
+    for p in tx.queue:                                  # back to back from t = 0
+        eofs.append(start + p.info.eof_ns)
+        start += p.info.dur_ns
+    for i, t in enumerate(eofs):
+        model.call_at(t, lambda t, i=i: seen.append(("before", t)))
+    model._run_due(1)                                   # the first frame starts at 0: on the wire
+    assert model.ending is not None and model.ending.eof == eofs[0]
+    assert model.next_scheduled_ns() == eofs[0]
+    for t in eofs:
+        model.call_at(t, lambda t: seen.append(("after", t)))
+    _run(model)
+    assert model.ending is None and model.next_scheduled_ns() is None
+    # the first frame was on the wire before its "after" call was scheduled; the others went
+    # on the wire after every call had been scheduled: their ends come last at their instant
+    assert seen == [("before", eofs[0]), ("frame", eofs[0]), ("after", eofs[0]),
+                    ("before", eofs[1]), ("after", eofs[1]), ("frame", eofs[1]),
+                    ("before", eofs[2]), ("after", eofs[2]), ("frame", eofs[2])]
+
+
 def test_the_event_queue_pops_by_time_then_by_push_order():
     """Events (the bus's heap entries) come out by time, events at one instant in the order
     they were pushed, whatever the order of their times when pushed."""
@@ -338,4 +369,4 @@ def test_the_event_queue_pops_by_time_then_by_push_order():
         pushed.append(e)
     out = [heappop(heap) for _ in pushed]
     assert [(e.t, e.seq) for e in out] == sorted((e.t, e.seq) for e in pushed)
-    assert not Event(5, 1, "eof", None) < Event(5, 1, "eof", None)
+    assert not Event(5, 1, "call", None) < Event(5, 1, "call", None)
