@@ -23,6 +23,15 @@ cdef inline bytes _c_bytes8(int b0, int b1, int b2, int b3, int b4, int b5, int 
     return out
 
 
+# int(y) & mask of a double in C where that is exact: (long long)y truncates toward zero as
+# int() does for |y| < 2^63, and & on the two's complement is Python's & there; a larger
+# magnitude (a value far outside the field's range) goes through Python's exact integers
+cdef inline long long _c_wrap(double y, long long mask) except? -1:
+    if -9.2e18 < y < 9.2e18:
+        return (<long long>y) & mask
+    return int(y) & mask
+
+
 cdef class MitCodec:
     cdef public object ranges
     cdef object _encoding, _offset

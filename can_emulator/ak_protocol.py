@@ -343,7 +343,7 @@ class MitCodec:
     def command_fields(self, data: bytes) -> tuple[float, float, float, float, float]:
         """:meth:`command` as the tuple (p_des, v_des, kp, kd, t_ff), without the object (the
         emulated motor's path, once per command)."""
-        d = bytes(data)
+        d = data if type(data) is bytes else bytes(data)   # (a node's frame data: bytes)
         if len(d) != 8:
             raise ValueError(f"MIT command needs 8 data bytes, got {len(d)}")
         return (((d[0] << 8) | d[1]) * self.p_span / _P_N + self.p_min,
@@ -367,10 +367,16 @@ class MitCodec:
             _finite("position", x_p)             # (raises, naming the first one that is not)
             _finite("velocity", x_v)
             _finite("torque", x_t)
-        # float_to_uint_bk, then wrap_uint (the low bits, as the frame keeps them)
-        p = int((x_p - self.p_min) * _P_N / self.p_span) & _P_N
-        v = int((x_v - self.v_min) * _V_N / self.v_span) & _V_N
-        t = int((x_t - self.t_min) * _T_N / self.t_span) & _T_N
+        # float_to_uint_bk, then wrap_uint (the low bits, as the frame keeps them); compiled,
+        # the same in C integers (see _c_wrap in the .pxd)
+        if _COMPILED:
+            p = _c_wrap((x_p - self.p_min) * _P_N / self.p_span, _P_N)  # noqa: F821 (the .pxd)
+            v = _c_wrap((x_v - self.v_min) * _V_N / self.v_span, _V_N)  # noqa: F821
+            t = _c_wrap((x_t - self.t_min) * _T_N / self.t_span, _T_N)  # noqa: F821
+        else:
+            p = int((x_p - self.p_min) * _P_N / self.p_span) & _P_N
+            v = int((x_v - self.v_min) * _V_N / self.v_span) & _V_N
+            t = int((x_t - self.t_min) * _T_N / self.t_span) & _T_N
         # (the layout of pack_mit_reply's bytes as id, p, v's high 8 bits, v's low 4 and t as a
         # 16-bit word, temperature, error: one struct call; compiled, an 8-byte reply's bytes are
         # written in C)

@@ -44,7 +44,8 @@ def test_the_per_frame_classes_are_extension_types():
 def test_the_mit_codec_computes_compiled_what_it_computes_interpreted():
     """MitCodec (declared in ak_protocol.pxd: C double constants, C methods) against the same
     source interpreted: commands decoded and replies packed for float and integer range bounds,
-    numpy and integer inputs, values far outside the range (the low bits wrap), the largest
+    numpy and integer inputs, values far outside the range (the low bits wrap, on both sides
+    of the compiled build's C-integer limit), the largest
     finite float, an IntEnum error, both temperature encodings, and the errors for what it
     refuses (non-finite values, a bad length or motor ID)."""
     out = _in_both_modes('''
@@ -61,9 +62,14 @@ for c in codecs:
         data = bytes(rng.randrange(256) for _ in range(8))
         show(lambda: c.command_fields(data))
     show(lambda: c.command_fields(bytearray(8)))
+    show(lambda: c.command_fields(memoryview(bytes(range(8)))))
     show(lambda: c.command_fields(b"\\x01" * 7))
     values = [rng.uniform(-100, 100) for _ in range(200)] + [1e6, -1e17, 3e18, -9.3e18, 1e300,
               1.7976931348623157e308, np.float64(0.25), 7, -0.0]
+    # positions whose scaled field is about +-2^63, either side of where the compiled build
+    # wraps in C integers (inside) or in Python's (outside)
+    values += [y * c.p_span / 65535 + c.p_min for y in (9.19e18, 9.21e18, 9.3e18, -9.19e18,
+                                                          -9.21e18, -9.3e18)]
     for x in values:
         show(lambda: c.reply(3, x, -x / 3, x / 7, 31.6, ak.MitError.OVER_CURRENT))
         show(lambda: c.reply(np.int64(5), 0.5, x, 1.0, x, 0, 8, "offset40"))
@@ -83,7 +89,7 @@ for c in codecs:
 ''')
     assert out["compiled"] == out["interpreted"]
     lines = out["compiled"].splitlines()
-    assert len(lines) == 3 * (302 + 3 * 209 + 6 + 60) and sum("Error" in ln for ln in lines) > 12
+    assert len(lines) == 3 * (303 + 3 * 215 + 6 + 60) and sum("Error" in ln for ln in lines) > 12
 
 
 def test_the_motor_nodes_classes_are_extension_types():
