@@ -6,6 +6,8 @@ from libc.string cimport memcpy, memset
 
 from can_emulator.bus_model cimport BusModel, Member
 
+cdef Py_ssize_t _SPEC_SIZE, _BACKLOG_LIMIT
+
 
 cdef class SocketMember(Member):
     cdef public object sock, backlog, deferred

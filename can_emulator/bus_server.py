@@ -48,7 +48,8 @@ log = logging.getLogger("can_emulator.bus")
 _TIME_AT = struct.Struct("=q").unpack_from   # the header's time_ns field, at offset 8
 _HEADER_PACK = bp.HEADER.pack                 # (bound once: a frame handed out packs one of them)
 _SPEC_ENTRY_PACK = bp.SPEC_ENTRY.pack
-_SPEC_SIZE = bp.SPEC_ENTRY.size
+_SPEC_SIZE = bp.SPEC_ENTRY.size              # (compiled, these two are C integers: bus_server.pxd,
+_BACKLOG_LIMIT = RX_BACKLOG_LIMIT             # so that a frame handed out does C arithmetic)
 SUPPORTED_VERSIONS = (1, 2, 3)   # 2: frames held during a lockstep sleep come with the WAKE;
                                  # 3: a WAIT may carry the frames sent before it (WAIT_SENDS)
 
@@ -428,7 +429,7 @@ class BusServer(BusModel):
     @cython.locals(m=SocketMember)
     def _hand_frame(self, member, packed, t, flags):   # (C types in bus_server.pxd)
         m = cython.cast(SocketMember, member)            # (the model calls it for these only)
-        if m.backlog_frames + len(m.held) // _SPEC_SIZE >= RX_BACKLOG_LIMIT:
+        if m.backlog_frames + len(m.held) // _SPEC_SIZE >= _BACKLOG_LIMIT:
             m.rx_overflow += 1
             self.stats.dropped["rx_overflow"] += 1
             return
