@@ -75,6 +75,7 @@ cdef class Member:
     cdef public long long restart_gen
     cdef public bint never_waited_warned
     cdef public bint local   # an in-process member
+    cdef public bint in_queued   # listed in its model's _queued
     cdef dict __dict__           # (transport subclasses and tests add attributes)
     cdef object __weakref__      # (weak references to it work, as interpreted)
 
@@ -104,7 +105,7 @@ cdef class BusModel:
     cdef public dict by_id
     cdef public dict remote
     cdef public int _n_local
-    cdef public dict _queued
+    cdef public list _queued
     cdef public bint _rec_nonzero
     cdef public bint _maybe_recovering
     cdef public int next_member_id

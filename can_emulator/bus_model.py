@@ -449,6 +449,7 @@ class Member:
 
     def __init__(self, mid: int):
         self.local = False
+        self.in_queued = False       # (listed in its model's _queued, see BusModel)
         self.id = mid
         self.name = f"#{mid}"
         self.pid = 0
@@ -561,6 +562,30 @@ class Babbler:
 
 
 
+@cython.cfunc
+@cython.locals(queued=list, m=Member, out=list)
+def _prune_queued(queued: list) -> list:
+    """The model's list of members that may have frames queued without those that have none."""
+    out = []
+    for m in queued:
+        if m.queue:
+            out.append(m)
+        else:
+            m.in_queued = False
+    return out
+
+
+@cython.cfunc
+@cython.locals(queued=list, m=Member, i=cython.Py_ssize_t)
+def _unlist(queued: list, m: Member) -> None:
+    """Take ``m`` (listed) off the model's list of members that may have frames queued."""
+    m.in_queued = False
+    for i in range(len(queued)):
+        if queued[i] is m:
+            del queued[i]
+            return
+
+
 class BusModel:
     """The medium of one channel, without transport: members, queues, arbitration, timing,
     faults, error states, the lockstep event queue, statistics. :class:`BusServer
@@ -589,7 +614,10 @@ class BusModel:
         self.by_id: dict[int, Member] = {}
         self.remote: dict[int, Member] = {}    # the members joined over a transport, by id
         self._n_local = 0
-        self._queued: dict[Member, None] = {}  # members that may have queued frames (lazy)
+        # the members that may have frames queued, in the order they queued their first: kept
+        # lazily (a member whose queue was emptied otherwise -- bus-off, flush, removal -- is
+        # pruned by the next arbitration); a member's ``in_queued`` says whether it is listed
+        self._queued: list[Member] = []
         self._rec_nonzero = False              # some member's receive error counter is > 0
         self._maybe_recovering = False         # some member may be counting bus-off recovery
         self.next_member_id = 0
@@ -739,7 +767,9 @@ class BusModel:
             queued = min(max(t_ns, 0), self.now()) + self.tx_latency_ns
         _QUEUE_APPEND(queue, _new_pending(info, m, queued))
         m.tx_frames += 1
-        self._queued[m] = None
+        if not m.in_queued:
+            m.in_queued = True
+            self._queued.append(m)
 
     def _complete_until(self, t: int) -> None:
         """Run the ends of frame due by ``t`` that come before every other event (realtime)."""
@@ -918,26 +948,10 @@ class BusModel:
                                     self.now() if t is None else t)
 
     # -- the medium ---------------------------------------------------------------------------------
-    def _senders(self) -> list[Member]:
-        """The members with frames queued (``_queued`` is kept lazily: pruned here)."""
-        # (a member that is removed has its queue cleared, one that leaves keeps it until sent)
-        queued = self._queued
-        out = [m for m in queued if m.queue]
-        if len(out) != len(queued):
-            self._queued = dict.fromkeys(out)
-        return out
-
-    def _heads(self, upto_ns: int) -> list[Pending]:
-        heads = [m.queue[0] for m in self._senders()
-                 if m.queue[0].queued_ns <= upto_ns and not m.on_wire]
-        if self.babbler is not None and self.babbler.next_ns <= upto_ns:
-            heads.append(self.babbler.head())
-        return heads
-
     @cython.locals(m=Member)
     def _earliest_ready(self) -> int | None:
         t = None
-        for m in self._queued:    # (no pruning here: _arbitrate's _senders() does it)
+        for m in self._queued:    # (no pruning here: _arbitrate does it)
             if m.queue and not m.on_wire:
                 q = m.queue[0].queued_ns
                 t = q if t is None or q < t else t
@@ -949,7 +963,7 @@ class BusModel:
     @cython.locals(now=cython.longlong, horizon=cython.longlong, busy_until=cython.longlong,
                    first_t=cython.longlong, t=cython.longlong, sof=cython.longlong,
                    b=cython.longlong, m=Member, p=Pending, winner=Pending, first=Pending,
-                   stale=cython.bint)
+                   stale=cython.bint, queued=list)
     def _arbitrate(self, now: int) -> bool:
         """Start the next frame if the bus is free at ``now`` (realtime: up to
         ``decide_ahead_ns`` later, see __init__); True if one started."""
@@ -959,8 +973,8 @@ class BusModel:
             return False
         # one pass over the senders. Usually some head was ready by the instant the bus is free
         # (queued while the last frame was on the wire): those compete there. Otherwise the
-        # earliest ready heads compete at their instant. Members whose queue emptied are pruned
-        # from _queued (kept lazily)
+        # earliest ready heads compete at their instant. Members whose queue emptied otherwise
+        # are pruned from _queued (kept lazily)
         queued = self._queued
         winner = None        # the best head ready by busy_until
         first = None         # (none is) the best of the earliest ready heads, ready at first_t
@@ -980,7 +994,7 @@ class BusModel:
                                          or (t == first_t and _wins(p, first))):
                     first, first_t = p, t
         if stale:
-            self._queued = {m: None for m in queued if m.queue}
+            self._queued = _prune_queued(queued)
         if winner is None:
             winner, sof = first, first_t
         else:
@@ -1058,7 +1072,7 @@ class BusModel:
             _QUEUE_POPLEFT(q)
             sender.on_wire = 1
             if not q:
-                self._queued.pop(sender, None)   # (re-added by its next send)
+                _unlist(self._queued, sender)   # (listed again by its next send)
             routes = sender.routes
         packed = info.packed
         can_id = info.can_id

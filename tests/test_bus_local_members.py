@@ -168,7 +168,9 @@ def test_arbitration_picks_as_the_definition_does():
                 info = _frame_info(packed, model.bitrate)
                 p = Pending(info, m, rng.choice([0, 999, 1000, 1001, 5000, 7000]))
                 m.queue.append(p)
-                model._queued[m] = None
+                if not m.in_queued:          # (listed as _enqueue lists a sender)
+                    m.in_queued = True
+                    model._queued.append(m)
             if m.queue and rng.random() < 0.2:
                 m.on_wire = 1          # (its head cannot compete while one of its frames is out)
             elif m.queue:
@@ -196,6 +198,29 @@ def test_arbitration_picks_as_the_definition_does():
             assert started and len(got) == 1, case
             p, sof = got[0]
             assert (p.owner, p.info.can_id, sof) == want, case
+
+
+def test_the_list_of_senders_holds_each_once_and_forgets_an_emptied_queue():
+    """The model's list of members that may have frames queued (kept lazily): a member is listed
+    once however many frames it queues, leaves it when its last frame goes onto the wire, and
+    one whose queue was emptied otherwise (flushed: bus-off, flush_tx) is pruned at the next
+    arbitration and listed again by its next send, whose frame then goes out."""
+    model = _model()
+    got = []
+    a = model.add_local_member("a", lambda *x: None)
+    b = model.add_local_member("b", lambda *x: None)
+    model.add_local_member("rx", lambda t, packed, flags: got.append(packed[0]))
+    for k in range(3):
+        assert model.local_send_frame(a, 0x20 + k, b"")
+    assert model.local_send_frame(b, 0x10, b"")
+    assert model._queued == [a, b] and a.in_queued and b.in_queued
+    a.queue.clear()                                     # (what a flush does)
+    _run(model)
+    assert got == [0x10] and model._queued == [] and not a.in_queued and not b.in_queued
+    assert model.local_send_frame(a, 0x30, b"")
+    assert model._queued == [a]
+    _run(model)
+    assert got == [0x10, 0x30] and model._queued == [] and not a.in_queued
 
 
 def test_a_local_port_sends_as_local_send_frame_does():
