@@ -16,7 +16,10 @@ cdef class Series:
     cdef carray.array _sample   # (private: grown in place compiled, so never exported)
     cdef public object _rng
     cdef public Py_ssize_t cap
+    cdef public double _w
+    cdef public long long _next
     cpdef add(self, long long v)
+    cdef _skip(self)
 
 
 cdef class IdStats:

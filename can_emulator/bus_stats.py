@@ -10,6 +10,7 @@ bounded in long runs and the numbers stay reproducible.
 from __future__ import annotations
 
 import json
+import math
 import random
 import struct
 from array import array
@@ -26,7 +27,7 @@ MAX_IDS = 4096          # IDs counted one by one; frames of further IDs go to "o
 class Series:
     """Exact count/sum/min/max of integer nanoseconds plus a bounded sample for percentiles."""
 
-    __slots__ = ("n", "total", "lo", "hi", "_sample", "_rng", "cap")
+    __slots__ = ("n", "total", "lo", "hi", "_sample", "_rng", "cap", "_w", "_next")
 
     def __init__(self, cap: int | None = None):
         self.cap = SAMPLES if cap is None else cap   # (read at construction: tests patch it)
@@ -36,6 +37,8 @@ class Series:
         self.hi = 0
         self._sample = array("q")
         self._rng = None
+        self._w = 0.0               # (the reservoir's state once it is full: see _skip)
+        self._next = 0
 
     @cython.locals(k=cython.Py_ssize_t)
     def add(self, v):              # (v: int; C types in bus_stats.pxd)
@@ -52,12 +55,30 @@ class Series:
                 self._sample.data.as_longlongs[k] = v
             else:
                 self._sample.append(v)
-        else:  # reservoir sampling (Vitter's algorithm R)
-            if self._rng is None:
+            if k + 1 == self.cap:          # full: the first value it will take in
                 self._rng = random.Random(0)
-            j = self._rng.randrange(self.n)
-            if j < self.cap:
-                self._sample[j] = v
+                self._w = 1.0
+                self._next = self.n
+                self._skip()
+        elif self.n == self._next:         # the reservoir takes this one in for a random one
+            self._sample[self._rng.randrange(self.cap)] = v
+            self._skip()
+
+    @cython.locals(u=cython.double, skip=cython.double)
+    def _skip(self):               # (a C method: bus_stats.pxd)
+        """Reservoir sampling by Li's algorithm L: a uniform sample of ``cap`` values of the
+        series, whose next replacement is drawn ahead (the count of values passed over is
+        geometric), so a value costs no random number unless it is taken in (algorithm R draws
+        one per value: a Python call per frame once an ID's reservoir is full)."""
+        u = 1.0 - self._rng.random()                  # (0, 1]: its log is finite
+        self._w *= math.exp(math.log(u) / self.cap)
+        u = 1.0 - self._rng.random()
+        # (w is 1 only after a 0.0 drawn: the next value is taken; log1p(-w), exact for a small
+        # w, is negative for every w in (0, 1); a skip past 2^62 values is as good as never)
+        skip = math.floor(math.log(u) / math.log1p(-self._w)) if self._w < 1.0 else 0.0
+        if skip > 4.0e18:
+            skip = 4.0e18
+        self._next += int(skip) + 1
 
     @property
     def sample(self) -> array:

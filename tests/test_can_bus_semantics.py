@@ -256,6 +256,31 @@ def test_latency_statistics_stay_bounded_and_exact_where_promised(monkeypatch):
     assert d["p50"] == pytest.approx(statistics.median(values) * 1e-9, rel=0.05)  # sampled
 
 
+def test_a_full_reservoir_stays_a_uniform_sample_of_the_whole_series():
+    """Past its cap a series keeps a uniform sample of all its values (Li's algorithm L, the
+    next replacement drawn ahead): of 0..n-1 in order, each tenth of the stream holds about a
+    tenth of the sample, the last tenth as much as the first; every value at most once; the
+    same sample every time (a fixed seed)."""
+    from can_emulator import bus_stats
+    cap, n = 20_000, 2_000_000
+    samples = []
+    for _ in range(2):
+        s = bus_stats.Series(cap=cap)
+        for v in range(n):
+            s.add(v)
+        samples.append(list(s.sample))
+    sample = samples[0]
+    assert samples[1] == sample and len(sample) == cap == len(set(sample))
+    tenths = [0] * 10
+    for v in sample:
+        tenths[v * 10 // n] += 1
+    # each tenth ~ binomial(20000, 0.1): 2000 +- 42; chi-square with 9 degrees of freedom (a
+    # sampler that takes in half the values it should puts ~2,500 in the first tenth)
+    chi2 = sum((c - cap / 10) ** 2 / (cap / 10) for c in tenths)
+    assert chi2 < 27.9 and all(abs(c - cap / 10) < 250 for c in tenths), tenths  # (p < 0.001)
+    assert s.n == n and s.summary()["max"] == (n - 1) * 1e-9
+
+
 def test_a_series_hands_out_a_copy_of_its_sample_and_grows_under_a_view_of_it():
     """``sample`` is a copy (the series' own array grows in place, compiled): a view held on
     one, e.g. numpy's for the figures, stays valid while the series grows, and shows the values

@@ -92,6 +92,24 @@ for c in codecs:
     assert len(lines) == 3 * (303 + 3 * 215 + 6 + 60) and sum("Error" in ln for ln in lines) > 12
 
 
+def test_a_full_reservoir_keeps_the_same_sample_compiled_and_interpreted():
+    """Series' reservoir past its cap (algorithm L: C doubles and libm compiled, Python's
+    floats and math interpreted): the same values kept, in the same slots, for caps of 1, 7
+    and 500 and values in and out of order."""
+    out = _in_both_modes('''
+import random
+from can_emulator import bus_stats
+rng = random.Random(5)
+for cap in (1, 7, 500):
+    s = bus_stats.Series(cap=cap)
+    for v in range(60_000):
+        s.add(v if v % 3 else rng.randrange(-10**12, 10**12))
+    print(cap, s.n, s._next, list(s.sample))
+''')
+    assert out["compiled"] == out["interpreted"]
+    assert len(out["compiled"].splitlines()) == 3
+
+
 def test_the_motor_nodes_classes_are_extension_types():
     """AkNode, its counters, the array-backed plant, its input vector and the in-process host
     are extension types of the build with C-typed attributes, and the bus model's in-process
