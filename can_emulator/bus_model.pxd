@@ -139,6 +139,7 @@ cdef class BusModel:
     cdef bint _due(self, long long now) except -1
     cdef object _take_due(self, long long now)
     cdef Pending _pop_ending(self)
+    cdef _run_item(self, object item)
     # what an in-process participant (the compiled sensor group, a motor's host) asks
     cpdef long long now(self) except? -1
     cpdef call_at(self, object t_ns, object fn)

@@ -1247,6 +1247,21 @@ class BusModel:
                 return _heap_pop(events)
         return None
 
+    @cython.locals(e=Event)
+    def _run_item(self, item) -> None:
+        """Run what :meth:`_take_due` took: an end of frame (its Pending) or an event."""
+        if type(item) is Pending:
+            self._end_of_frame(item)
+            return
+        e = item
+        if e.kind == "call":
+            e.data(e.t)
+        elif e.kind == "deliver":
+            m, packed, flags = e.data
+            self._deliver(m, packed, e.t, flags)
+        else:                       # "restart", "recovered"
+            self._on_recovery_event(e.kind, *e.data)
+
     @cython.locals(p=Pending)
     def next_scheduled_ns(self):
         """The instant (ns) of the next event or end of frame scheduled, None if there is none
@@ -1365,18 +1380,7 @@ class BusModel:
             progressed = False
             while (item := self._take_due(now)) is not None:
                 progressed = True
-                if type(item) is Pending:
-                    self._end_of_frame(item)
-                    continue
-                e = item
-                _t, kind, data = e.t, e.kind, e.data
-                if kind == "deliver":
-                    m, packed, flags = data
-                    self._deliver(m, packed, _t, flags)
-                elif kind == "call":
-                    data(_t)
-                else:                       # "restart", "recovered"
-                    self._on_recovery_event(kind, *data)
+                self._run_item(item)
             if self._arbitrate(now):
                 continue
             if not progressed:
@@ -1403,19 +1407,7 @@ class BusModel:
             progressed = False
             while (item := self._take_due(now)) is not None:
                 progressed = True
-                if type(item) is Pending:
-                    self._end_of_frame(item)
-                    continue
-                e = item
-                t, kind, data = e.t, e.kind, e.data
-                if kind == "call":
-                    data(t)
-                elif kind == "deliver":
-                    m, packed, flags = data
-                    self._deliver(m, packed, t, flags)
-                else:                       # "restart", "recovered"
-                    self._on_recovery_event(kind, *data)
-                progressed = True
+                self._run_item(item)
             # may virtual time move (_may_advance)? and the earliest remote deadline
             advance = bool(by_id) and self.joined_ever >= config.start_members
             connected = self._n_local > 0
