@@ -465,16 +465,11 @@ class _Resolver:
         self._sha = {}
 
     def wiring(self, ref: str, where: str):
-        from .wiring import WIRINGS_DIR, WiringError, load_wiring
-        path = self.p.path(ref)
-        if not path.is_file() and "/" not in ref and not ref.endswith(".toml"):
-            shipped = WIRINGS_DIR / f"{ref}.toml"
-            if shipped.is_file():
-                path = shipped
-        if not path.is_file():
-            shipped = sorted(p.stem for p in WIRINGS_DIR.glob("*.toml"))
-            raise self.p.err(where, f"wiring file not found: {path} (a path relative to the spec, "
-                                    f"or a shipped wiring: {', '.join(shipped)})")
+        from .wiring import WiringError, find_wiring, load_wiring
+        try:
+            path = find_wiring(ref, base=self.p.dir)   # (a path relative to the spec's folder)
+        except WiringError as e:
+            raise self.p.err(where, str(e)) from None
         if path not in self._wirings:
             try:
                 self._wirings[path] = load_wiring(path)

@@ -1174,26 +1174,33 @@ def load_and_bind(path, build_dir=None, fmu_path=None) -> BoundWiring:
     return w.bind(fmu_path=fmu_path if fmu_path is not None else w.fmu_path(build_dir))
 
 
+def _shipped_names() -> str:
+    return ", ".join(sorted(q.stem for q in WIRINGS_DIR.glob("*.toml")))
+
+
 def shipped_wiring(name: str) -> Path:
     """Path of a shipped wiring by name (``m03``, ``joint_bench``, ``example_user_fmu``)."""
     p = WIRINGS_DIR / (name if name.endswith(".toml") else f"{name}.toml")
     if not p.is_file():
-        known = sorted(q.stem for q in WIRINGS_DIR.glob("*.toml"))
-        raise WiringError(p, "", f"no shipped wiring {name!r}; shipped: {', '.join(known)}")
+        raise WiringError(p, "", f"no shipped wiring {name!r}; shipped: {_shipped_names()}")
     return p
 
 
-def find_wiring(ref: str | os.PathLike) -> Path:
-    """The wiring file ``ref`` names: a path, or the name of a shipped wiring (``m03``,
+def find_wiring(ref: str | os.PathLike, base: str | os.PathLike | None = None) -> Path:
+    """The wiring file ``ref`` names: a path (relative to the folder ``base`` if given, e.g. a
+    sweep spec's, else to the working directory), or the name of a shipped wiring (``m03``,
     ``joint_bench``, ...) when no such file exists and ``ref`` is a plain name."""
-    path = Path(ref)
-    if path.exists():
+    name = Path(ref)
+    path = name.expanduser()
+    if base is not None and not path.is_absolute():
+        path = (Path(base) / path).resolve()
+    if path.is_file():
         return path
-    shipped = WIRINGS_DIR / f"{path.name}.toml"
-    if len(path.parts) == 1 and path.suffix != ".toml" and shipped.is_file():
+    shipped = WIRINGS_DIR / f"{name.name}.toml"
+    if len(name.parts) == 1 and name.suffix != ".toml" and shipped.is_file():
         return shipped
-    known = sorted(q.stem for q in WIRINGS_DIR.glob("*.toml"))
-    raise WiringError(path, "", f"wiring file not found (shipped wirings, by name: {', '.join(known)})")
+    raise WiringError(path, "", f"wiring file not found (shipped wirings, by name: "
+                                f"{_shipped_names()})")
 
 
 # ---------------------------------------------------------------------------------------------

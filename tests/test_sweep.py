@@ -71,7 +71,8 @@ def test_spec_errors_name_the_key(tmp_path, jb_fmu, body, key, problem):
 
 def test_spec_missing_files(tmp_path, jb_fmu):
     p = _spec(tmp_path, '[base]\nwiring = "nowhere.toml"\n')
-    with pytest.raises(SpecError, match=r"base.wiring: wiring file not found: .*nowhere.toml"):
+    with pytest.raises(SpecError, match=r"base.wiring: .*/nowhere.toml: wiring file not found "
+                                        r"\(shipped wirings, by name: .*joint_bench"):
         load_spec(p)
     p = _spec(tmp_path, '[base]\nwiring = "joint_bench"\nfmu = "missing.fmu"\n')
     with pytest.raises(SpecError, match=r"base.fmu: FMU file not found: .*missing.fmu"):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -519,6 +520,26 @@ def test_shipped_wirings_parse():
         load_wiring(shipped_wiring(n))
     with pytest.raises(WiringError, match="no shipped wiring 'm3'; shipped: example_user_fmu, joint_bench, m03"):
         shipped_wiring("m3")
+
+
+def test_find_wiring_takes_a_path_relative_to_its_base_or_a_shipped_name(tmp_path, monkeypatch):
+    """A wiring reference: a file relative to the folder given (a sweep spec's) or to the working
+    directory, else a plain name of a shipped wiring; a missing file names itself and the
+    shipped ones, and a path with a folder or a .toml suffix is never taken for a shipped name."""
+    from can_emulator.wiring import find_wiring
+    (tmp_path / "spec").mkdir()
+    mine = tmp_path / "spec" / "mine.toml"
+    mine.write_text("")
+    assert find_wiring("mine.toml", base=tmp_path / "spec") == mine.resolve()
+    monkeypatch.chdir(tmp_path)
+    assert find_wiring("spec/mine.toml") == Path("spec/mine.toml")
+    assert find_wiring("m03", base=tmp_path / "spec") == shipped_wiring("m03")
+    (tmp_path / "spec" / "m03.toml").write_text("")          # a file of that name comes first
+    assert find_wiring("m03.toml", base=tmp_path / "spec") == (tmp_path / "spec" / "m03.toml")
+    for ref in ("nowhere.toml", "sub/m03", "m3"):
+        with pytest.raises(WiringError, match=r"wiring file not found \(shipped wirings, by "
+                                              r"name: example_user_fmu, joint_bench, m03\)"):
+            find_wiring(ref, base=tmp_path / "spec")
 
 
 def test_shipped_motor_nodes_deliver_their_range_without_tripping():
