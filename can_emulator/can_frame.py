@@ -15,6 +15,7 @@ filters and are delivered when their error class is in the socket's error mask. 
 """
 from __future__ import annotations
 
+import operator
 import struct
 from dataclasses import dataclass
 
@@ -87,8 +88,10 @@ def make_frame(arbitration_id: int, data: bytes = b"", *, is_extended_id: bool =
     if dlc is None:
         dlc = len(data)
     limit = CAN_EFF_MASK if is_extended_id else CAN_SFF_MASK
-    if not isinstance(arbitration_id, int):
-        raise FrameError(f"arbitration ID {arbitration_id!r} is not an int")
+    try:   # (any integer type: numpy's too, as python-can's socketcan packs them; not a float)
+        arbitration_id = operator.index(arbitration_id)
+    except TypeError:
+        raise FrameError(f"arbitration ID {arbitration_id!r} is not an int") from None
     if not 0 <= arbitration_id <= limit:
         kind = "extended 29-bit" if is_extended_id else "standard 11-bit"
         raise FrameError(f"arbitration ID {arbitration_id!r} out of range 0..0x{limit:X} "

@@ -359,13 +359,16 @@ from can_emulator.bus_model import BusConfig, BusModel
 
 
 def test_arguments_are_taken_as_they_are_interpreted():
-    """Annotations are not C types compiled: a float ID is refused (not cut to an int), a
-    bytearray is data (not a TypeError), a receive-own flag is a bool, in both modes."""
+    """Annotations are not C types compiled: a float ID is refused (not cut to an int), a numpy
+    integer ID is an integer (range-checked), a bytearray is data (not a TypeError), a
+    receive-own flag is a bool, in both modes."""
     out = _in_both_modes(_TRY + '''
 model = BusModel(BusConfig("vcan0", clock="lockstep"))
 a = model.add_local_member("a", lambda *f: None)
+import numpy as np
 for ident, data in ((16.5, b"\\x01"), (16.0, b"\\x01"), (0x10, bytearray(b"\\x02")),
-                    (True, b"\\x03"), (0x7FF, memoryview(b"\\x04"))):
+                    (True, b"\\x03"), (0x7FF, memoryview(b"\\x04")), (np.int64(0x11), b"\\x05"),
+                    (np.uint16(0x800), b"")):
     show(f"send {ident!r} {type(data).__name__}",
          lambda: (model.local_send_frame(a, ident, data), a.rejected))
 print("queued", [(p.info.can_id, p.info.data) for p in a.queue])
@@ -376,10 +379,13 @@ show("recv_own", lambda: model.add_local_member("b", print, recv_own="no").info(
     lines = out["compiled"].splitlines()
     assert lines[0] == "send 16.5 bytes (False, 'frame rejected: arbitration ID 16.5 is not an int')"
     assert lines[1].startswith("send 16.0 bytes (False, 'frame rejected: arbitration ID 16.0 ")
-    assert lines[2:5] == ["send 16 bytearray (True, None)", "send True bytes (True, None)",
-                          "send 2047 memoryview (True, None)"]
-    assert lines[5] == "queued [(16, b'\\x02'), (1, b'\\x03'), (2047, b'\\x04')]"
-    assert lines[6] == "recv_own True"
+    assert lines[2:6] == ["send 16 bytearray (True, None)", "send True bytes (True, None)",
+                          "send 2047 memoryview (True, None)", "send np.int64(17) bytes (True, None)"]
+    assert lines[6].startswith("send np.uint16(2048) bytes (False, 'frame rejected: arbitration "
+                               "ID 2048 out")
+    assert lines[7] == ("queued [(16, b'\\x02'), (1, b'\\x03'), (2047, b'\\x04'), "
+                        "(17, b'\\x05')]")
+    assert lines[8] == "recv_own True"
 
 
 def test_the_sensor_packers_take_readings_as_they_are_interpreted():
