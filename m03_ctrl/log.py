@@ -17,6 +17,7 @@ controller formats and writes each row itself, flushed every tick: the same byte
 """
 from __future__ import annotations
 
+import itertools
 import marshal
 import os
 import select
@@ -276,22 +277,46 @@ def stop_writer_ahead() -> None:
             pass
 
 
-def _read_exactly(fd: int, n: int) -> bytes:
-    """``n`` bytes from the (blocking) ``fd``; fewer only at its end."""
-    out = b""
-    while len(out) < n:
-        chunk = os.read(fd, n - len(out))
+def _records(r: int, end_r: int):
+    """(The writer process.) The length-prefixed marshal records (:meth:`TickLog._send`'s) read
+    from ``r``, a list of those complete at each read, until its end (a torn last record of a
+    killed controller: dropped). It waits in ``read`` for the first ones (the file's path, sent
+    before the run); after them it is not blocked in ``read`` but sleeps between polls, so a
+    write by the controller wakes no process (measured: 2-3 us per row instead of ~30 on a woken
+    reader), on ``end_r`` (at most ``_POLL_S``), which is readable only once the controller has
+    closed the log or ended: its exit need not wait for the next poll."""
+    loads = marshal.loads
+    buf, polling, ended = b"", False, False
+    while True:
+        try:
+            chunk = os.read(r, 1 << 20)
+        except BlockingIOError:
+            if ended:         # (the end came, yet the rows' pipe is open: held elsewhere)
+                time.sleep(_POLL_S)
+            else:
+                ended = bool(select.select([end_r], [], [], _POLL_S)[0])
+            continue
         if not chunk:
-            break
-        out += chunk
-    return out
+            return                          # the controller closed the pipe (or died)
+        buf += chunk
+        recs, pos, n = [], 0, len(buf)
+        while n - pos >= 4:
+            size = int.from_bytes(buf[pos:pos + 4], "little")
+            if n - pos - 4 < size:
+                break
+            recs.append(loads(buf[pos + 4:pos + 4 + size]))
+            pos += 4 + size
+        buf = buf[pos:]
+        if recs:
+            if not polling:
+                polling = True
+                os.set_blocking(r, False)
+            yield recs
 
 
 def _writer_main(r: int, end_r: int) -> int:
-    """(The writer process.) Read length-prefixed marshal records from ``r`` until its end: the
-    first the file's path, the others rows, appended to it. Between reads it waits on
-    ``end_r`` (at most ``_POLL_S``), which is readable only once the controller has closed the
-    log or ended."""
+    """(The writer process.) Read the records from ``r`` (:func:`_records`) until its end: the
+    first the file's path, the others rows, appended to it."""
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)  # (the controller ends it by closing the pipe)
     null = os.open(os.devnull, os.O_RDWR)  # stdin, stdout: nothing (stderr: the controller's)
@@ -308,14 +333,13 @@ def _writer_main(r: int, end_r: int) -> int:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (AttributeError, OSError):
         pass
-    head = _read_exactly(r, 4)              # the file (waiting for it: before the run)
-    size = int.from_bytes(head, "little") if len(head) == 4 else 0
-    job = _read_exactly(r, size) if size else b""
-    if len(job) < size or not job:
+    batches = _records(r, end_r)
+    first = next(batches, None)             # the file (waiting for it: before the run)
+    if first is None:
         return 0                            # no log took this writer (or its controller died)
-    path = marshal.loads(job)
+    path = first[0]
     try:
-        _append_rows(r, end_r, path)
+        _append_rows(path, itertools.chain([first[1:]], batches))
     except Exception as exc:                # noqa: BLE001 - named, then the writer ends
         print(f"m03_ctrl: log writer: {path}: {type(exc).__name__}: {exc}", file=sys.stderr,
               flush=True)
@@ -323,39 +347,15 @@ def _writer_main(r: int, end_r: int) -> int:
     return 0
 
 
-def _append_rows(r: int, end_r: int, path) -> None:
-    f, fmt, loads = open(path, "a", newline=""), RowText(), marshal.loads
-    os.set_blocking(r, False)
-    buf, ended = b"", False
-    while True:
-        # not blocked in read() but sleeping between polls: a write by the controller then
-        # wakes no process (measured: 2-3 us per row instead of ~30 on a woken reader); the
-        # sleep ends early when the controller closes the end pipe (its exit need not wait
-        # for the next poll)
-        try:
-            chunk = os.read(r, 1 << 20)
-        except BlockingIOError:
-            if ended:         # (the end came, yet the rows' pipe is open: held elsewhere)
-                time.sleep(_POLL_S)
-            else:
-                ended = bool(select.select([end_r], [], [], _POLL_S)[0])
-            continue
-        if not chunk:
-            break                           # the controller closed the pipe (or died)
-        buf += chunk
-        lines, pos, n = [], 0, len(buf)
-        while n - pos >= 4:
-            size = int.from_bytes(buf[pos:pos + 4], "little")
-            if n - pos - 4 < size:
-                break
-            rec = loads(buf[pos + 4:pos + 4 + size])
-            lines.append(rec if type(rec) is str else fmt(rec))
-            pos += 4 + size
-        buf = buf[pos:]
-        if lines:
-            f.write("\n".join(lines) + "\n")
+def _append_rows(path, batches) -> None:
+    """Append the rows of ``batches`` (lists of records: a row's values, or its text) to the
+    file ``path``, flushed after each batch."""
+    f, fmt = open(path, "a", newline=""), RowText()
+    for recs in batches:
+        if recs:
+            f.write("\n".join([rec if type(rec) is str else fmt(rec) for rec in recs]) + "\n")
             f.flush()
-    f.close()                               # (a torn last record of a killed controller: dropped)
+    f.close()
 
 
 def _leave_controller_cpus() -> None:
