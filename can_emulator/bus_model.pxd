@@ -140,6 +140,7 @@ cdef class BusModel:
     cdef object _take_due(self, long long now)
     cdef Pending _pop_ending(self)
     cdef _run_item(self, object item)
+    cdef object _next_scheduled(self)
     # what an in-process participant (the compiled sensor group, a motor's host) asks
     cpdef long long now(self) except? -1
     cpdef call_at(self, object t_ns, object fn)

@@ -1262,10 +1262,14 @@ class BusModel:
         else:                       # "restart", "recovered"
             self._on_recovery_event(e.kind, *e.data)
 
-    @cython.locals(p=Pending)
     def next_scheduled_ns(self):
         """The instant (ns) of the next event or end of frame scheduled, None if there is none
         (what runs at that instant: :meth:`_run_due`)."""
+        return self._next_scheduled()
+
+    @cython.locals(p=Pending)
+    def _next_scheduled(self):
+        """:meth:`next_scheduled_ns` (compiled, a C method for the model's own loops)."""
         t = self.events[0].t if self.events else None
         p = self.ending
         if p is not None and (t is None or p.eof < t):
@@ -1351,13 +1355,9 @@ class BusModel:
         ready = self._earliest_ready()
         return ready is not None and max(ready, self.busy_until) <= now + self.decide_ahead_ns
 
-    @cython.locals(p=Pending)
     def _next_event(self) -> int | None:
         """The next instant something happens by itself (ns), or None."""
-        t = self.events[0].t if self.events else None     # (next_scheduled_ns, inlined)
-        p = self.ending
-        if p is not None and (t is None or p.eof < t):
-            t = p.eof
+        t = self._next_scheduled()
         ready = self._earliest_ready() if (self._queued or self.babbler is not None) else None
         if ready is not None:
             a = max(ready, self.busy_until)
