@@ -256,6 +256,25 @@ def is_reply(motor: int):
 
 
 # -- can-utils ---------------------------------------------------------------------------------------
+def test_the_librarys_copy_of_the_wire_protocol_is_bus_protocols():
+    """The library is a C client of the bus server: its message types, header size, flags and
+    largest datagram are copies of can_emulator.bus_protocol's (C cannot import them); each one
+    equals the Python definition (a datagram larger than the library's buffer would be cut)."""
+    from can_emulator import bus_protocol as bp
+    src = shim.SOURCE.read_text()
+    enum = re.search(r"enum \{ (HELLO = 1,.*?)\};", src, re.S).group(1)
+    types = {k: int(v) for k, v in re.findall(r"(\w+) = (\d+)", enum)}
+    assert types and types == {k: getattr(bp, k) for k in types}
+    defines = dict(re.findall(r"^#define (FRAME_OWN|REPLY_MORE|HDR|MAX_DGRAM) (.+?)(?:\s+/\*.*)?$",
+                              src, re.M))
+    size = re.fullmatch(r"\((\d+) \+ (\d+) \* (\d+)\)", defines["MAX_DGRAM"])
+    assert size, defines["MAX_DGRAM"]                         # (written as header + frames * entry)
+    assert int(size[1]) + int(size[2]) * int(size[3]) == bp.MAX_DATAGRAM
+    assert int(defines["HDR"]) == bp.HEADER_SIZE
+    assert int(defines["FRAME_OWN"], 16) == bp.FRAME_OWN
+    assert int(defines["REPLY_MORE"], 16) == bp.REPLY_MORE
+
+
 def test_candump_cansend_motor_replies_with_modelled_timestamps(motors_rig):
     """`candump -t a can0` shows `cansend`'s zero command to motor 1 and 2 and their replies, with
     the bus's modelled end-of-frame times (bus time base: exactly the observer's; wall base: the
